@@ -17,7 +17,8 @@ run: $(STAMP)
 	$(VENV)/bin/rrma-console
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check core hardware console tests
+	$(VENV)/bin/ruff check core hardware console tests examples
+	$(VENV)/bin/mypy core hardware console
 
 test: $(STAMP) lint
 	$(PY) -m pytest -q

@@ -21,7 +21,6 @@ it never computes physics.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import logging
 import math
@@ -31,8 +30,9 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import viser
@@ -47,7 +47,9 @@ from console.panels import (
 )
 from console.scene import SceneView, field_legend_html
 from core.control_types import Command, ControllerState, OperatorParams, Snapshot
+from core.runner import RealtimeRunner
 from hardware.base import HardwareError
+from hardware.system import TruthView as WithTruth  # noqa: F401  (the console's name)
 
 log = logging.getLogger(__name__)
 
@@ -89,42 +91,6 @@ class FieldTap:
         return m
 
 
-class WithTruth:
-    """A controller seen through the simulated world: snapshots carry ``truth``.
-
-    The world's ground truth is captured in the loop thread right after a tick
-    (every ``every`` ticks: consistent, ≤ 40 ms old at 100 Hz), and merged into the
-    latest snapshot only when the display asks for it. ``submit`` goes straight to the controller.
-    """
-
-    def __init__(self, controller, world, every: int = 4):
-        self.controller = controller
-        self._world = world
-        self._every = max(1, int(every))
-        self._truth: dict | None = None
-        self._n = 0
-        controller.subscribe(self._on_snapshot)
-
-    def _on_snapshot(self, snap: Snapshot) -> None:  # loop thread: keep it cheap
-        self._n += 1
-        if self._n % self._every == 0 or self._truth is None:
-            self._truth = self._world.truth()
-
-    def submit(self, cmd: Command) -> None:
-        self.controller.submit(cmd)
-
-    @property
-    def params(self) -> OperatorParams:
-        return self.controller.params
-
-    @property
-    def snapshot(self) -> Snapshot | None:
-        snap = self.controller.snapshot
-        if snap is None or snap.truth is not None or self._truth is None:
-            return snap
-        return replace(snap, truth=self._truth)
-
-
 # ---------------------------------------------------------------------------
 # The console on one viser server
 # ---------------------------------------------------------------------------
@@ -158,6 +124,7 @@ class Console:
         recording_fn: Callable[[], str | None] | None = None,
         rate_hz: float = DISPLAY_HZ,
         title: str = "RRMA capsule console",
+        arm_base=None,
     ):
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError(f"rate_hz must be > 0 Hz, got {rate_hz}")
@@ -194,7 +161,8 @@ class Console:
             self.plots = PlotsPanel(server.gui, folder=False)
         self._plots_panel.dock_left()
         self._plots_panel.set_width(340)
-        self.scene = SceneView(server.scene, sensor_positions, tube=tube)
+        scene_kw = {} if arm_base is None else {"arm_base": arm_base}
+        self.scene = SceneView(server.scene, sensor_positions, tube=tube, **scene_kw)
         self._legend = field_legend_html()
         sp = np.asarray(sensor_positions, dtype=float)
         cx, cy = float(sp[:, 0].mean()), float(sp[:, 1].mean())
@@ -236,9 +204,9 @@ class Console:
         return getattr(self.source, "params", None) or OperatorParams()
 
     def _make_send(self, client: viser.ClientHandle) -> Callable[[Command], None] | None:
-        if self.read_only:
-            return None
         submit = self._submit
+        if self.read_only or submit is None:
+            return None
 
         def send(cmd: Command) -> None:
             try:
@@ -283,7 +251,8 @@ class Console:
         else:
             _notify(ui.client, "Control requested",
                     "Waiting for the operator in control to hand over.", close_s=6)
-            holder = self.clients.get(self.arbiter.holder)
+            holder_id = self.arbiter.holder
+            holder = None if holder_id is None else self.clients.get(holder_id)
             if holder is not None:
                 _notify(holder.client, "Control requested",
                         f"Console {cid} asks for control: press “Hand over control”.",
@@ -385,7 +354,7 @@ class Console:
         # a warning's text may carry a live number ("net roll +78.5 turns …"): notify per
         # kind of warning, once while it persists and at most every WARNING_REPEAT_S
         now = time.monotonic()
-        kinds = {}
+        kinds: dict[str, str] = {}
         for w in snap.warnings:
             kinds.setdefault(_NUMBER.sub("#", w), w)
         for kind, text in kinds.items():
@@ -439,50 +408,46 @@ def build_console(
     recording_fn=None,
     rate_hz: float = DISPLAY_HZ,
     start: bool = True,
+    arm_base=None,
 ) -> Console:
-    """Put the console on ``server`` for ``source`` (a controller, or a SnapshotFeed)."""
+    """Put the console on ``server`` for ``source`` (a controller, or a SnapshotFeed);
+    ``arm_base`` (3,) m: where the configured arm stands (default: core.layout's)."""
     console = Console(server, source, sensor_positions=sensor_positions, tube=tube,
-                      field_fn=field_fn, recording_fn=recording_fn, rate_hz=rate_hz)
+                      field_fn=field_fn, recording_fn=recording_fn, rate_hz=rate_hz,
+                      arm_base=arm_base)
     return console.start() if start else console
 
 
 # ---------------------------------------------------------------------------
-# Composition: devices + localizer + controller + real-time runner
+# The live system (hardware.system.build_system) as the console shows it
 # ---------------------------------------------------------------------------
 class LiveSystem:
-    """The live stack for the console: devices (sim or real), controller, runner, recorder."""
+    """The console's view of the one system (``hardware.system.build_system``, real-time
+    runner): what to draw (sensors, tube, arm base), the field tap, the recording text."""
 
     def __init__(self, config_path: str | None = None, record_dir: str | None = None):
         try:
-            from core.controller import Controller, ControllerConfig
-            from core.runner import RealtimeRunner
-            from hardware.config import load_config, open_devices
+            from core.recording import default_recording_path
+            from hardware.system import build_system
         except ImportError as e:  # a part of the stack is missing from this install
             raise RuntimeError(f"the live console needs {e.name}, which is not available") from e
-        self._stack = contextlib.ExitStack()
-        try:
-            self.config = _sim_motor_timeout(load_config(config_path))
-            self.devices = self._stack.enter_context(open_devices(self.config))
-            self.world = getattr(self.devices, "world", None)
-            array = self.devices.array
-            self.sensor_positions = np.asarray(array.sensor_positions, dtype=float)
-            localizer = _make_localizer(self.config, self.devices)
-            ctrl_cfg = _controller_config(self.config, ControllerConfig)
-            self.controller = Controller(self.devices.arm, self.devices.motor, array,
-                                         localizer, ctrl_cfg)
-            self.field = FieldTap(getattr(array, "calibration", None))
-            self.controller.subscribe_frames(self.field)
-            self.source = (self.controller if self.world is None
-                           else WithTruth(self.controller, self.world))
-            self.recorder = None
-            if record_dir is not None:
-                self.recorder = _make_recorder(record_dir, self.controller, self.config)
-            self.runner = RealtimeRunner(self.controller, world=self.world,
-                                         period=float(getattr(array, "period", 0.01)))
-        except BaseException:
-            self._stack.close()
-            raise
-        self._closed = False
+        record = None if record_dir is None else default_recording_path(record_dir,
+                                                                       prefix="console")
+        self.system = build_system(config_path, runner="realtime", record=record,
+                                   record_metadata={"tool": "rrma-console"})
+        sys_ = self.system
+        self.config, self.devices, self.world = sys_.config, sys_.devices, sys_.world
+        self.controller, self.runner, self.recorder = sys_.controller, sys_.runner, sys_.recorder
+        self.source = sys_.source
+        array = sys_.array
+        self.sensor_positions = np.asarray(array.sensor_positions, dtype=float)
+        self.field = FieldTap(getattr(array, "calibration", None))
+        self.controller.subscribe_frames(self.field)
+
+    @property
+    def arm_base(self) -> np.ndarray:
+        """Where the configured arm's base stands (bed frame, m)."""
+        return np.asarray(self.config.arm.T_bed_base, dtype=float)[:3, 3].copy()
 
     @property
     def tube(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -502,91 +467,11 @@ class LiveSystem:
         return Path(rec.path).name if rec.recording else None
 
     def start(self) -> None:
-        self.runner.start()
+        self.system.start()
 
     def close(self) -> None:
         """Stop propulsion, stop the loop, leave the devices safe, close the recording."""
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            from core.control_types import CommandKind
-
-            self.controller.submit(Command(CommandKind.STOP, {}, client="shutdown"))
-            time.sleep(0.05)  # a few ticks to apply the stop
-        except Exception:  # noqa: BLE001
-            log.exception("could not submit the shutdown stop")
-        with contextlib.suppress(Exception):
-            self.runner.stop()
-        with contextlib.suppress(Exception):
-            self.controller.safe_stop("console shut down", ControllerState.IDLE)
-        if self.recorder is not None:
-            with contextlib.suppress(Exception):
-                self.recorder.close()
-        self._stack.close()  # devices: close() leaves each safe
-
-
-#: CAN reply timeout (s) for the *simulated* motor: its peer answers from a thread of
-#: this (shared, possibly loaded) process, and simulated time does not advance while
-#: the loop waits, so a longer wait changes nothing physical but avoids spurious
-#: faults (same value as rrma-bench propulsion). Real motors keep their configured 0.05 s.
-SIM_MOTOR_TIMEOUT_S = 1.0
-
-
-def _sim_motor_timeout(config):
-    motor = getattr(config, "motor", None)
-    if motor is None or motor.backend != "sim" or motor.timeout_s >= SIM_MOTOR_TIMEOUT_S:
-        return config
-    return replace(config, motor=replace(motor, timeout_s=SIM_MOTOR_TIMEOUT_S))
-
-
-def _array_background(array):
-    bg = getattr(array, "background", None)
-    if callable(bg):  # the simulated array computes a no-magnet capture
-        bg = bg()
-    return None if bg is None else np.asarray(bg, dtype=float)
-
-
-def _make_localizer(config, devices):
-    from core import magnetics
-    from core.localization import Localizer
-
-    array = devices.array
-    world = getattr(devices, "world", None)
-    wp = getattr(world, "params", None)
-    return Localizer(
-        np.asarray(array.sensor_positions, dtype=float),
-        calibration=getattr(array, "calibration", None),
-        background=_array_background(array),
-        capsule_moment=float(getattr(wp, "capsule_moment_Am2",
-                                     magnetics.CAPSULE_N38SH_RING.moment)),
-        actuator_moment=float(getattr(wp, "actuator_moment_Am2",
-                                      magnetics.ACTUATOR_N42_SPHERE_50MM.moment)),
-    )
-
-
-def _controller_config(config, cls):
-    """ControllerConfig from the system configuration's [limits] (SI)."""
-    lim = getattr(config, "limits", None)
-    if lim is None:
-        return cls()
-    return cls(
-        min_height=lim.min_height_m,
-        max_distance=lim.max_capsule_distance_m,
-        arm_max_speed=lim.arm_max_speed_m_s,
-        arm_max_accel=lim.arm_max_accel_m_s2,
-        arm_max_rot_speed=math.radians(lim.arm_max_angular_speed_deg_s),
-        motor_max_speed=math.radians(lim.motor_max_speed_dps),
-    )
-
-
-def _make_recorder(record_dir: str, controller, config):
-    from core.recording import Recorder, default_recording_path
-
-    rec = Recorder(default_recording_path(record_dir, prefix="console"))
-    rec.write_config(config)  # the system configuration, as metadata (rrma.config)
-    rec.attach(controller)
-    return rec
+        self.system.close()
 
 
 # ---------------------------------------------------------------------------
@@ -635,6 +520,70 @@ def _fail(parser: argparse.ArgumentParser, msg: str) -> int:
     return 2
 
 
+@dataclass
+class _Session:
+    """What ``main`` opened, closed in reverse order whatever happened."""
+
+    system: LiveSystem | None = None
+    feed: Any = None  # console.replay.ReplayFeed
+    server: viser.ViserServer | None = None
+    console: Console | None = None
+
+    def close(self) -> None:
+        for part in (self.system, self.feed, self.console, self.server):
+            if part is None:
+                continue
+            try:
+                (part.stop if isinstance(part, Console | viser.ViserServer) else part.close)()
+            except Exception:  # noqa: BLE001 - close the rest; the failure is logged
+                log.exception("rrma-console: closing %s failed", type(part).__name__)
+
+
+def _open_source(args, parser, session: _Session) -> dict | int:
+    """The console's source (the live system or a replay) as build_console keywords, or
+    the exit code of a one-line error."""
+    if args.replay:
+        from console.replay import ReplayFeed
+
+        try:
+            feed = session.feed = ReplayFeed(args.replay)
+        except (OSError, ValueError) as e:
+            return _fail(parser, f"--replay {args.replay}: {e}")
+        return {"source": feed, "sensor_positions": feed.sensor_positions, "tube": None,
+                "field_fn": feed.field_magnitudes, "recording_fn": lambda: f"replay {feed.name}"}
+    try:
+        system = session.system = LiveSystem(args.config,
+                                             None if args.no_record else args.record)
+    except (OSError, ValueError, RuntimeError, HardwareError) as e:
+        flag = f"--config {args.config}" if args.config else "simulated world"
+        return _fail(parser, f"{flag}: {e}")
+    return {"source": system.source, "sensor_positions": system.sensor_positions,
+            "tube": system.tube, "field_fn": system.field.magnitudes,
+            "recording_fn": system.recording_text, "arm_base": system.arm_base}
+
+
+def _serve(args, session: _Session, stop: threading.Event) -> None:
+    """Run until ``stop``; print the URL, then the loop summary."""
+    system, feed, console, server = session.system, session.feed, session.console, \
+        session.server
+    assert console is not None and server is not None
+    if feed is not None:  # replay: timeline slider, play/pause, speed (console.replay)
+        feed.add_timeline(server.gui, on_seek=console.scene.reset_trail)
+        feed.start()
+    if system is not None:
+        system.start()
+    host = args.host if ":" not in args.host else f"[{args.host}]"
+    print(f"Open http://{host}:{server.get_port()} in a browser (Ctrl-C to quit)", flush=True)
+    while not stop.wait(0.5):
+        pass
+    print("rrma-console: shutting down (propulsion stopped, devices safe)", file=sys.stderr)
+    if system is not None and isinstance(system.runner, RealtimeRunner):
+        summary = dict(system.runner.stats.summary())
+        if console.step_ms:
+            summary["display_step_ms_p99"] = float(np.percentile(console.step_ms, 99))
+        print("rrma-console: loop summary " + json.dumps(summary), file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = make_parser()
     args = parser.parse_args(argv)
@@ -650,61 +599,21 @@ def main(argv: list[str] | None = None) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     old_switch = sys.getswitchinterval()
-    system = feed = None
-    server = console = None
+    session = _Session()
     try:
-        if args.replay:
-            from console.replay import ReplayFeed
-
-            try:
-                feed = ReplayFeed(args.replay)
-            except (OSError, ValueError) as e:
-                return _fail(parser, f"--replay {args.replay}: {e}")
-            source, sensor_positions, tube = feed, feed.sensor_positions, None
-            field_fn, recording_fn = feed.field_magnitudes, lambda: f"replay {feed.name}"
-        else:
-            try:
-                system = LiveSystem(args.config, None if args.no_record else args.record)
-            except (OSError, ValueError, RuntimeError, HardwareError) as e:
-                flag = f"--config {args.config}" if args.config else "simulated world"
-                return _fail(parser, f"{flag}: {e}")
-            source, sensor_positions, tube = system.source, system.sensor_positions, \
-                system.tube
-            field_fn, recording_fn = system.field.magnitudes, system.recording_text
-        server = viser.ViserServer(host=args.host, port=args.port, label="rrma-console",
-                                   verbose=False)
-        console = build_console(server, source, sensor_positions=sensor_positions, tube=tube,
-                                field_fn=field_fn, recording_fn=recording_fn)
-        if feed is not None:  # replay: timeline slider, play/pause, speed (console.replay)
-            feed.add_timeline(server.gui, on_seek=console.scene.reset_trail)
+        opened = _open_source(args, parser, session)
+        if isinstance(opened, int):
+            return opened
+        session.server = viser.ViserServer(host=args.host, port=args.port,
+                                           label="rrma-console", verbose=False)
+        session.console = build_console(session.server, **opened)
         # the 100 Hz loop shares the interpreter with the display and the web server:
         # switch threads every 1 ms (default 5 ms) so a tick never waits long for the GIL
         sys.setswitchinterval(0.001)
-        if system is not None:
-            system.start()
-        if feed is not None:
-            feed.start()
-        host = args.host if ":" not in args.host else f"[{args.host}]"
-        print(f"Open http://{host}:{server.get_port()} in a browser (Ctrl-C to quit)",
-              flush=True)
-        while not stop.wait(0.5):
-            pass
-        print("rrma-console: shutting down (propulsion stopped, devices safe)", file=sys.stderr)
-        if system is not None:
-            summary = dict(system.runner.stats.summary())
-            if console is not None and console.step_ms:
-                summary["display_step_ms_p99"] = float(np.percentile(console.step_ms, 99))
-            print("rrma-console: loop summary " + json.dumps(summary), file=sys.stderr)
+        _serve(args, session, stop)
         return 0
     finally:
-        if system is not None:
-            system.close()
-        if feed is not None:
-            feed.close()
-        if console is not None:
-            console.stop()
-        if server is not None:
-            server.stop()
+        session.close()
         for s, h in old.items():
             signal.signal(s, h)
         sys.setswitchinterval(old_switch)

@@ -57,7 +57,7 @@ def moves_node(messages: list[dict], name: str = SCENE_NODE) -> bool:
                and m.get("name") == name for m in messages)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m console.bench_rate", description=__doc__.split(
         "\n\n")[0])
     ap.add_argument("--seconds", type=float, default=30.0, help="measurement window (s)")
@@ -65,109 +65,183 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--viewport", default="1400x900", metavar="WxH",
                     help="browser window size in px (software WebGL cost scales with it)")
     ap.add_argument("--json", metavar="PATH|-", default=None)
-    args = ap.parse_args(argv)
-    try:
-        vw, vh = (int(v) for v in args.viewport.lower().split("x"))
-        if not (200 <= vw <= 4000 and 200 <= vh <= 4000):
-            raise ValueError
-    except ValueError:
-        print(f"--viewport must be WxH with 200–4000 px each, got {args.viewport!r}",
-              file=sys.stderr)
-        return 2
-    if not 1.0 <= args.seconds <= 3600.0:
-        print(f"--seconds must be in [1, 3600], got {args.seconds}", file=sys.stderr)
-        return 2
-    if not Path(CHROMIUM).is_file():
-        print(f"{CHROMIUM} not found (apt-get install -y chromium)", file=sys.stderr)
-        return 2
-    from playwright.sync_api import sync_playwright
+    return ap.parse_args(argv)
 
-    port = _free_port()
-    proc = subprocess.Popen(
+
+def parse_viewport(text: str) -> tuple[int, int]:
+    """``"WxH"`` → (W, H) px, each in 200–4000; ValueError otherwise."""
+    try:
+        vw, vh = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        vw = vh = 0
+    if not (200 <= vw <= 4000 and 200 <= vh <= 4000):
+        raise ValueError(f"--viewport must be WxH with 200–4000 px each, got {text!r}")
+    return vw, vh
+
+
+def _check_args(args: argparse.Namespace) -> str | None:
+    """Why the run cannot start (a message for stderr), or None."""
+    try:
+        parse_viewport(args.viewport)
+    except ValueError as e:
+        return str(e)
+    if not 1.0 <= args.seconds <= 3600.0:
+        return f"--seconds must be in [1, 3600], got {args.seconds}"
+    if not Path(CHROMIUM).is_file():
+        return f"{CHROMIUM} not found (apt-get install -y chromium)"
+    return None
+
+
+def _start_console(port: int) -> subprocess.Popen[str]:
+    """``python -m console.app`` (simulated world, no recording) on ``port``."""
+    return subprocess.Popen(
         [sys.executable, "-m", "console.app", "--port", str(port), "--no-record"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
-    stamps: list[float] = []
-    frames = 0
-    recording = {"on": False}
-    try:
+
+
+def _wait_until_serving(proc: subprocess.Popen[str]) -> bool:
+    """Read the console's stdout up to its ``Open http…`` line; False if it exited first."""
+    assert proc.stdout is not None  # started with stdout=PIPE
+    line = proc.stdout.readline()
+    while line and "Open http" not in line:
         line = proc.stdout.readline()
-        while line and "Open http" not in line:
-            line = proc.stdout.readline()
-        if not line:
-            print("console did not start: " + proc.stderr.read()[-2000:], file=sys.stderr)
-            return 1
+    return bool(line)
 
-        def on_frame(payload):
-            nonlocal frames
-            if not recording["on"] or not isinstance(payload, bytes | bytearray):
-                return
-            frames += 1
-            try:
-                if moves_node(decode_window(bytes(payload))):
-                    stamps.append(time.perf_counter())
-            except Exception:  # noqa: BLE001 (a frame we cannot decode is not counted)
-                pass
 
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, headless=True,
-                                        args=CHROMIUM_ARGS)
-            page = browser.new_page(viewport={"width": vw, "height": vh})
-            page.on("websocket", lambda ws: ws.on("framereceived", on_frame))
-            page.goto(f"http://127.0.0.1:{port}")
-            page.get_by_text("You have control.").wait_for(timeout=60_000)
-            if args.mode != "RRMA":
-                page.get_by_role("combobox", name="Mode").click()
-                page.get_by_role("option", name=args.mode, exact=True).click()
-            page.get_by_role("button", name="Start", exact=True).click()
-            page.wait_for_timeout(2000)
-            recording["on"] = True
-            t0 = time.perf_counter()
-            page.wait_for_timeout(args.seconds * 1000)
-            recording["on"] = False
-            window = time.perf_counter() - t0
-            status = page.inner_text("body")
-            browser.close()
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
+def _stop_console(proc: subprocess.Popen[str]) -> str:
+    """SIGINT (the console's clean shutdown), then its stderr (killed after 30 s)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        _out, err = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _out, err = proc.communicate()
+    return err or ""
+
+
+class FrameCounter:
+    """Counts the websocket frames the browser receives while ``counting``, and stamps
+    (``time.perf_counter``, s) those that move :data:`SCENE_NODE`."""
+
+    def __init__(self) -> None:
+        self.counting = False
+        self.frames = 0
+        self.stamps: list[float] = []
+
+    def on_frame(self, payload) -> None:
+        if not self.counting or not isinstance(payload, bytes | bytearray):
+            return
+        self.frames += 1
         try:
-            _out, err = proc.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            _out, err = proc.communicate()
-    m = re.search(r"loop summary (\{.*\})", err or "")
-    loop = json.loads(m.group(1)) if m else {}
-    rate = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 else 0.0
-    gaps = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
+            if moves_node(decode_window(bytes(payload))):
+                self.stamps.append(time.perf_counter())
+        except Exception:  # noqa: BLE001 (a frame we cannot decode is not counted)
+            pass
+
+    @property
+    def rate_hz(self) -> float:
+        s = self.stamps
+        return (len(s) - 1) / (s[-1] - s[0]) if len(s) > 1 else 0.0
+
+    @property
+    def max_gap_ms(self) -> float | None:
+        gaps = [b - a for a, b in zip(self.stamps, self.stamps[1:], strict=False)]
+        return 1e3 * max(gaps) if gaps else None
+
+
+def _measure_in_browser(sync_playwright, port: int, args: argparse.Namespace,
+                        counter: FrameCounter) -> tuple[float, str]:
+    """Open the console, pick the mode, press Start, count for ``args.seconds``.
+    Returns (the window measured (s), the page's text at its end)."""
+    vw, vh = parse_viewport(args.viewport)
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True,
+                                    args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": vw, "height": vh})
+        page.on("websocket", lambda ws: ws.on("framereceived", counter.on_frame))
+        page.goto(f"http://127.0.0.1:{port}")
+        page.get_by_text("You have control.").wait_for(timeout=60_000)
+        if args.mode != "RRMA":
+            page.get_by_role("combobox", name="Mode").click()
+            page.get_by_role("option", name=args.mode, exact=True).click()
+        page.get_by_role("button", name="Start", exact=True).click()
+        page.wait_for_timeout(2000)
+        counter.counting = True
+        t0 = time.perf_counter()
+        page.wait_for_timeout(args.seconds * 1000)
+        counter.counting = False
+        window = time.perf_counter() - t0
+        status = page.inner_text("body")
+        browser.close()
+    return window, status
+
+
+def _result(args: argparse.Namespace, counter: FrameCounter, window: float, status: str,
+            console_stderr: str, exit_code: int | None) -> dict:
+    """The JSON record of one run."""
+    m = re.search(r"loop summary (\{.*\})", console_stderr)
     state = re.search(r"State: ([A-Z ]+)", status)
-    out = {
+    return {
         "tool": "console.bench_rate",
         "mode": args.mode,
         "window_s": window,
         "viewport": args.viewport,
-        "ws_frames": frames,
-        "scene_updates": len(stamps),
-        "scene_update_hz": rate,
-        "scene_gap_ms_max": 1e3 * max(gaps) if gaps else None,
+        "ws_frames": counter.frames,
+        "scene_updates": len(counter.stamps),
+        "scene_update_hz": counter.rate_hz,
+        "scene_gap_ms_max": counter.max_gap_ms,
         "final_state": state.group(1).strip() if state else None,
-        "loop": loop,
+        "loop": json.loads(m.group(1)) if m else {},
         "targets": {"scene_update_hz_min": 20.0, "tick_ms_p99_max": 5.0, "missed_ticks": 0},
-        "exit_code": proc.returncode,
+        "exit_code": exit_code,
     }
-    txt = (f"console.bench_rate — scene updates at the browser: {rate:.1f} Hz "
-           f"({len(stamps)} in {window:.1f} s, max gap {out['scene_gap_ms_max'] or 0:.0f} ms); "
-           f"loop: {loop.get('ticks')} ticks, tick p50 {loop.get('tick_ms_p50', float('nan')):.2f}"
-           f" ms, p99 {loop.get('tick_ms_p99', float('nan')):.2f} ms, missed "
-           f"{loop.get('missed_ticks')}, display step p99 "
-           f"{loop.get('display_step_ms_p99', float('nan')):.2f} ms")
-    print(txt, file=sys.stderr)
-    if args.json == "-":
+
+
+def _summary_line(out: dict) -> str:
+    loop = out["loop"]
+    nan = float("nan")
+    return (f"console.bench_rate — scene updates at the browser: {out['scene_update_hz']:.1f} Hz "
+            f"({out['scene_updates']} in {out['window_s']:.1f} s, max gap "
+            f"{out['scene_gap_ms_max'] or 0:.0f} ms); "
+            f"loop: {loop.get('ticks')} ticks, tick p50 {loop.get('tick_ms_p50', nan):.2f}"
+            f" ms, p99 {loop.get('tick_ms_p99', nan):.2f} ms, missed "
+            f"{loop.get('missed_ticks')}, display step p99 "
+            f"{loop.get('display_step_ms_p99', nan):.2f} ms")
+
+
+def _write_json(out: dict, dest: str | None) -> None:
+    if dest == "-":
         json.dump(out, sys.stdout, indent=1)
         sys.stdout.write("\n")
-    elif args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1))
+    elif dest:
+        Path(dest).write_text(json.dumps(out, indent=1))
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parse_args(argv)
+    problem = _check_args(args)
+    if problem is not None:
+        print(problem, file=sys.stderr)
+        return 2
+    from playwright.sync_api import sync_playwright  # before the console starts
+
+    port = _free_port()
+    proc = _start_console(port)
+    counter = FrameCounter()
+    try:
+        if not _wait_until_serving(proc):
+            assert proc.stderr is not None  # started with stderr=PIPE
+            print("console did not start: " + proc.stderr.read()[-2000:], file=sys.stderr)
+            return 1
+        window, status = _measure_in_browser(sync_playwright, port, args, counter)
+    finally:
+        err = _stop_console(proc)
+    out = _result(args, counter, window, status, err, proc.returncode)
+    print(_summary_line(out), file=sys.stderr)
+    _write_json(out, args.json)
     return 0
 
 

@@ -20,7 +20,7 @@ class SnapshotFeed:
 
     read_only = True
 
-    def __init__(self, sensor_positions=None):
+    def __init__(self, sensor_positions=None) -> None:
         self.sensor_positions = (
             None if sensor_positions is None else np.asarray(sensor_positions, dtype=float)
         )

@@ -50,7 +50,9 @@ def load_capsule_mesh(path: Path = CAPSULE_STL) -> trimesh.Trimesh:
     return build_capsule_mesh()
 
 
-def hemisphere(radius: float, north: bool, n_lat: int = 12, n_lon: int = 32):
+def hemisphere(
+    radius: float, north: bool, n_lat: int = 12, n_lon: int = 32
+) -> tuple[np.ndarray, np.ndarray]:
     """Closed hemisphere (vertices (V, 3) m, faces (F, 3)): z ≥ 0 if ``north``, with a flat cap."""
     sign = 1.0 if north else -1.0
     lat = np.linspace(0.0, np.pi / 2.0, n_lat + 1)[1:]  # polar angle from the pole
@@ -62,27 +64,27 @@ def hemisphere(radius: float, north: bool, n_lat: int = 12, n_lon: int = 32):
     pole = np.array([[0.0, 0.0, sign]])
     centre = np.zeros((1, 3))
     verts = np.concatenate([pole, ring, centre]) * radius
-    faces = []
+    parts: list[np.ndarray] = []
     j = np.arange(n_lon)
     jn = (j + 1) % n_lon
     # pole fan
-    faces.append(np.stack([np.zeros(n_lon, int), 1 + j, 1 + jn], axis=-1))
+    parts.append(np.stack([np.zeros(n_lon, int), 1 + j, 1 + jn], axis=-1))
     # quads between latitude rings
     for i in range(n_lat - 1):
         a, b = 1 + i * n_lon, 1 + (i + 1) * n_lon
-        faces.append(np.stack([a + j, b + j, b + jn], axis=-1))
-        faces.append(np.stack([a + j, b + jn, a + jn], axis=-1))
+        parts.append(np.stack([a + j, b + j, b + jn], axis=-1))
+        parts.append(np.stack([a + j, b + jn, a + jn], axis=-1))
     # equator cap fan
     last = 1 + (n_lat - 1) * n_lon
     c = len(verts) - 1
-    faces.append(np.stack([np.full(n_lon, c), last + jn, last + j], axis=-1))
-    faces = np.concatenate(faces)
+    parts.append(np.stack([np.full(n_lon, c), last + jn, last + j], axis=-1))
+    faces = np.concatenate(parts)
     if not north:  # keep outward winding after the mirror
         faces = faces[:, ::-1]
     return verts, faces.astype(np.int32)
 
 
-def tube_mesh(centreline, radius, n_sides: int = 24):
+def tube_mesh(centreline, radius, n_sides: int = 24) -> tuple[np.ndarray, np.ndarray]:
     """Swept-circle surface along ``centreline`` (M, 3) m with ``radius`` (M,) or scalar m.
 
     Uses parallel-transport frames (no twist flips). Returns (vertices (M·n, 3), faces).
@@ -106,11 +108,11 @@ def tube_mesh(centreline, radius, n_sides: int = 24):
     ang = np.linspace(0.0, 2.0 * np.pi, n_sides, endpoint=False)
     ring = np.cos(ang)[None, :, None] * n[:, None, :] + np.sin(ang)[None, :, None] * b[:, None, :]
     verts = (c[:, None, :] + r[:, None, None] * ring).reshape(-1, 3)
-    i = np.arange(len(c) - 1)[:, None]
+    k = np.arange(len(c) - 1)[:, None]  # ring index
     j = np.arange(n_sides)[None, :]
     jn = (j + 1) % n_sides
-    a0, a1 = i * n_sides + j, i * n_sides + jn
-    b0, b1 = (i + 1) * n_sides + j, (i + 1) * n_sides + jn
+    a0, a1 = k * n_sides + j, k * n_sides + jn
+    b0, b1 = (k + 1) * n_sides + j, (k + 1) * n_sides + jn
     faces = np.concatenate(
         [np.stack([a0, b0, b1], -1).reshape(-1, 3), np.stack([a0, b1, a1], -1).reshape(-1, 3)]
     )

@@ -15,7 +15,7 @@ import contextlib
 import math
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 
 import numpy as np
 import viser
@@ -77,6 +77,22 @@ MODES: tuple[str, ...] = tuple(m.value for m in Mode)
 _RUNNING = (ControllerState.ACQUIRING, ControllerState.PROPELLING)  # Start not offered
 _STOPPABLE = (ControllerState.ACQUIRING, ControllerState.PROPELLING, ControllerState.PAUSED)
 _LATCHED = (ControllerState.ESTOP, ControllerState.FAULT)
+
+
+def _show_value(handle: viser.GuiInputHandle, value) -> None:
+    """Assign a GUI input's value (runs its update callbacks with ``event.client`` None)."""
+    # viser 1.1.1 defines a method between ``value``'s getter and setter, so mypy sees a
+    # read-only property; the setter exists and is viser's documented way to set it.
+    handle.value = value  # type: ignore[misc]
+
+
+def _on_click(button: viser.GuiButtonHandle, action: Callable[[], object]) -> None:
+    """Call ``action()`` on every click of ``button`` (its return value is dropped)."""
+
+    def cb(_event: viser.GuiEvent) -> None:
+        action()
+
+    button.on_click(cb)
 
 
 def params_close(a: OperatorParams, b: OperatorParams) -> bool:
@@ -190,8 +206,8 @@ class ControlPanel:
         may_control: Callable[[], bool] = lambda: True,
         client_name: str = "local",
         initial: OperatorParams | None = None,
-        on_request_control: Callable[[], None] | None = None,
-        on_release_control: Callable[[], None] | None = None,
+        on_request_control: Callable[[], object] | None = None,
+        on_release_control: Callable[[], object] | None = None,
         order: float = 10.0,
     ):
         self._send = send
@@ -206,51 +222,54 @@ class ControlPanel:
 
         self.folder = gui.add_folder("Control", order=order)
         with self.folder:
-            self.gui_banner = gui.add_markdown("", order=0)
-            self.gui_request = gui.add_button(
-                "Request control", icon=viser.Icon.HAND_STOP, visible=False, order=1,
-                hint="Ask the operator who holds control to hand it over",
-            )
-            self.gui_mode = gui.add_dropdown(
-                "Mode", MODES, initial_value=Mode.parse(p.mode).value, order=2,
-                hint="DMA: drag · CRMA: continuous rotation · RRMA: reciprocating rotation",
-            )
-            self.gui_sliders: dict[str, viser.GuiSliderHandle] = {}
-            for i, s in enumerate(SLIDERS):
-                self.gui_sliders[s.field] = gui.add_slider(
-                    s.label, min=s.lo, max=s.hi, step=s.step,
-                    initial_value=s.from_si(getattr(p, s.field)), hint=s.hint, order=3 + i / 10,
-                )
-            self.gui_start = gui.add_button("Start", color="green", icon=viser.Icon.PLAYER_PLAY,
-                                            order=4, hint="Locate the capsule and propel it")
-            self.gui_stop = gui.add_button("Stop", icon=viser.Icon.PLAYER_STOP, order=5,
-                                           hint="Stop propulsion (actuator stops, arm holds)")
-            self.gui_estop = gui.add_button(
-                "Emergency stop", color="red", icon=viser.Icon.ALERT_OCTAGON, order=6,
-                hint="Stop motor and arm at once; latched until Reset. Always available.",
-            )
-            self.gui_reset = gui.add_button(
-                "Reset", icon=viser.Icon.REFRESH, order=7, disabled=True,
-                hint="Clear an emergency stop or fault (back to idle)",
-            )
-            self.gui_release = gui.add_button(
-                "Release control", icon=viser.Icon.HAND_OFF, order=8, visible=False,
-                color="gray",
-                hint="Give control to the console that asked for it (or free it)",
-            )
-
-        self.gui_mode.on_update(self._on_mode)
-        for s in SLIDERS:
-            self.gui_sliders[s.field].on_update(self._make_slider_cb(s))
-        self.gui_start.on_click(lambda _e: self.start())
-        self.gui_stop.on_click(lambda _e: self.stop())
-        self.gui_estop.on_click(lambda _e: self.emergency_stop())
-        self.gui_reset.on_click(lambda _e: self.reset())
+            self._add_controls(gui, p)
+        self.gui_mode.on_update(self._on_input)
+        for h in self.gui_sliders.values():
+            h.on_update(self._on_input)
+        _on_click(self.gui_start, self.start)
+        _on_click(self.gui_stop, self.stop)
+        _on_click(self.gui_estop, self.emergency_stop)
+        _on_click(self.gui_reset, self.reset)
         if on_request_control is not None:
-            self.gui_request.on_click(lambda _e: on_request_control())
+            _on_click(self.gui_request, on_request_control)
         if on_release_control is not None:
-            self.gui_release.on_click(lambda _e: on_release_control())
+            _on_click(self.gui_release, on_release_control)
         self.set_access(may_control(), None)
+
+    def _add_controls(self, gui: viser.GuiApi, p: OperatorParams) -> None:
+        """The handles, top to bottom: banner, Request control, Mode, sliders, buttons."""
+        self.gui_banner = gui.add_markdown("", order=0)
+        self.gui_request = gui.add_button(
+            "Request control", icon=viser.Icon.HAND_STOP, visible=False, order=1,
+            hint="Ask the operator who holds control to hand it over",
+        )
+        self.gui_mode = gui.add_dropdown(
+            "Mode", MODES, initial_value=Mode.parse(p.mode).value, order=2,
+            hint="DMA: drag · CRMA: continuous rotation · RRMA: reciprocating rotation",
+        )
+        self.gui_sliders: dict[str, viser.GuiSliderHandle] = {}
+        for i, s in enumerate(SLIDERS):
+            self.gui_sliders[s.field] = gui.add_slider(
+                s.label, min=s.lo, max=s.hi, step=s.step,
+                initial_value=s.from_si(getattr(p, s.field)), hint=s.hint, order=3 + i / 10,
+            )
+        self.gui_start = gui.add_button("Start", color="green", icon=viser.Icon.PLAYER_PLAY,
+                                        order=4, hint="Locate the capsule and propel it")
+        self.gui_stop = gui.add_button("Stop", icon=viser.Icon.PLAYER_STOP, order=5,
+                                       hint="Stop propulsion (actuator stops, arm holds)")
+        self.gui_estop = gui.add_button(
+            "Emergency stop", color="red", icon=viser.Icon.ALERT_OCTAGON, order=6,
+            hint="Stop motor and arm at once; latched until Reset. Always available.",
+        )
+        self.gui_reset = gui.add_button(
+            "Reset", icon=viser.Icon.REFRESH, order=7, disabled=True,
+            hint="Clear an emergency stop or fault (back to idle)",
+        )
+        self.gui_release = gui.add_button(
+            "Release control", icon=viser.Icon.HAND_OFF, order=8, visible=False,
+            color="gray",
+            hint="Give control to the console that asked for it (or free it)",
+        )
 
     # -- values ---------------------------------------------------------------
     def get_params(self) -> OperatorParams:
@@ -261,12 +280,17 @@ class ControlPanel:
     def set_params(self, params: OperatorParams) -> None:
         """Show ``params`` (e.g. the controller's) without sending anything."""
         with self._lock:
+            self._show(params)
+            self._params = self.get_params()
+
+    def _show(self, params: OperatorParams) -> None:
+        """Put ``params`` on the controls; the callbacks this runs send nothing."""
+        with self._lock:
             self._syncing += 1
             try:
-                self.gui_mode.value = Mode.parse(params.mode).value
+                _show_value(self.gui_mode, Mode.parse(params.mode).value)
                 for s in SLIDERS:
-                    self.gui_sliders[s.field].value = s.from_si(getattr(params, s.field))
-                self._params = self.get_params()
+                    _show_value(self.gui_sliders[s.field], s.from_si(getattr(params, s.field)))
             finally:
                 self._syncing -= 1
 
@@ -349,22 +373,11 @@ class ControlPanel:
             if self._submit(CommandKind.SET_PARAMS, changed):
                 self._params = p
             else:  # not allowed: snap the control back to the last accepted value
-                self._syncing += 1
-                try:
-                    self.gui_mode.value = Mode.parse(self._params.mode).value
-                    for s in SLIDERS:
-                        self.gui_sliders[s.field].value = s.from_si(getattr(self._params, s.field))
-                finally:
-                    self._syncing -= 1
+                self._show(self._params)
 
-    def _on_mode(self, _event) -> None:
+    def _on_input(self, _event: viser.GuiEvent) -> None:
+        """Mode or a slider changed (a browser, or a value assigned on the server)."""
         self._send_changed()
-
-    def _make_slider_cb(self, _spec: SliderSpec):
-        def cb(_event) -> None:
-            self._send_changed()
-
-        return cb
 
     def remove(self) -> None:
         self.folder.remove()
@@ -582,7 +595,3 @@ class ViewPanel:
     @property
     def follow(self) -> bool:
         return bool(self.gui_follow.value)
-
-
-def replace_params(p: OperatorParams, **kw) -> OperatorParams:
-    return replace(p, **kw)

@@ -16,6 +16,7 @@ Read-only by construction: nothing here can reach a device.
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -35,6 +36,8 @@ MAX_SPEED = 64.0
 #: when the playhead runs further ahead than this (recording s) of what was decoded,
 #: jump there through the index instead of decoding every message in between
 CATCH_UP_S = 1.0
+
+_log = logging.getLogger(__name__)
 
 
 class ReplaySource:
@@ -66,8 +69,8 @@ class ReplaySource:
         self._playing = False
         self._last_clock: float | None = None
         self._playhead = self.t_start
-        self._snap_it: Iterator[Snapshot] | None = None
-        self._frame_it: Iterator[MagFrame] | None = None
+        self._snap_it: Iterator[Snapshot] = iter(())
+        self._frame_it: Iterator[MagFrame] = iter(())
         self._next_snap: Snapshot | None = None
         self._next_frame: MagFrame | None = None
         self._current: Snapshot | None = None
@@ -112,9 +115,7 @@ class ReplaySource:
     def play(self) -> None:
         with self._lock:
             if self.finished:  # play at the end starts over
-                self._restart(self.t_start)
-                self._playhead = self.t_start
-                self._consume()
+                self._jump(self.t_start)
             self._playing = True
             self._last_clock = self.clock()
 
@@ -147,10 +148,7 @@ class ReplaySource:
         if not math.isfinite(t):
             raise ValueError(f"seek time must be finite, got {t!r}")
         with self._lock:
-            t = min(max(t, self.t_start), self.t_end)
-            self._restart(t)
-            self._playhead = t
-            self._consume()
+            self._jump(min(max(t, self.t_start), self.t_end))
             if self._current is None:  # before the first snapshot: show the first
                 self._current = self._next_snap
             if self._playing:
@@ -166,7 +164,7 @@ class ReplaySource:
             if self._playhead - self._decoded_t > CATCH_UP_S:
                 self._restart(self._playhead - 0.5 * CATCH_UP_S)
             self._consume()
-            if self._playhead >= self.t_end and self._next_snap is None:
+            if self.finished:
                 self._playing = False
             return self._current
 
@@ -177,6 +175,12 @@ class ReplaySource:
             step = (now - self._last_clock) * self._speed
             self._playhead = min(self.t_end, self._playhead + step)
         self._last_clock = now
+
+    def _jump(self, t: float) -> None:
+        """Put the playhead at ``t`` (s, inside the recording) and decode up to it."""
+        self._restart(t)
+        self._playhead = t
+        self._consume()
 
     def _restart(self, t: float) -> None:
         # start a little before t so that "the last snapshot at or before t" is found
@@ -302,9 +306,7 @@ class ReplayFeed(SnapshotFeed):
             try:
                 self.step()
             except Exception:  # noqa: BLE001 (a bad message must not kill the replay thread)
-                import logging
-
-                logging.getLogger(__name__).exception("replay step failed")
+                _log.exception("replay step failed")
 
     def add_timeline(self, gui, on_seek: Callable[[], None] | None = None,
                      order: float = 5.0) -> TimelinePanel:

@@ -6,20 +6,31 @@ loop) inside ``server.atomic()``. Geometry only — orientations follow DESIGN.m
 m̂_a = Rz(θaz) Ry(−θay) Rx(θax) ẑ, so the actuator's local frame is
 R_world_actuator = Rz(θaz) Ry(−θay) Rx(θax) (x̂ → ω̂_a, ẑ → m̂_a).
 
+The scene is split by job: static geometry (:func:`add_bed`, :class:`SensorGrid`,
+:func:`add_tube`) is built once; each moving object (:class:`CapsuleMarker` for the
+estimate and the simulated truth, :class:`HeadingArrow`, :class:`ActuatorMarker`,
+:class:`ArmLinks`, :class:`GeometryOverlay`, :class:`Trail`) owns its nodes and has
+``update(…)`` / ``hide()``. They share one :class:`NodeWriter`, which sends a property
+only when it changed.
+
 Units: metres in the scene; labels in mm and degrees.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
+import trimesh
 import viser
 import viser.transforms as vtf
 
 from console import meshes
 from core import actuation
 from core.control_types import Snapshot
+from core.layout import ARM_BASE_IN_BED_M
+from core.types import CapsuleEstimate
 
 # ---------------------------------------------------------------------------
 # colours (RGB 0–255)
@@ -47,8 +58,6 @@ _VIRIDIS = np.array(
     [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=float
 )
 
-#: UR5 base placement beside the bed (m, bed frame) — display only, *estimate*.
-ARM_BASE_M = np.array([0.0, 0.45, 0.0])
 #: UR5 link lengths (m, UR5 datasheet: shoulder height 89.2 mm, upper arm 425 mm,
 #: forearm 392 mm); the wrist offset to the magnet is a display *estimate*.
 UR5_SHOULDER_M = 0.0892
@@ -161,151 +170,18 @@ _UNSET = object()
 
 
 def _segments(points) -> np.ndarray:
+    """Line segments (n−1, 2, 3) float32 joining consecutive ``points`` (n, 3)."""
     p = np.asarray(points, dtype=np.float32)
     return np.stack([p[:-1], p[1:]], axis=1)
 
 
-class SceneView:
-    """All scene nodes; ``update(snapshot, field_T)`` moves them (see module doc).
+class NodeWriter:
+    """Assigns scene-node properties only when they change (each assignment is a message)."""
 
-    sensor_positions : (N, 3) m
-    tube             : (centreline (M, 3) m, radius (M,) m) or None (real hardware)
-    """
+    def __init__(self) -> None:
+        self._sent: dict[tuple[int, str], Any] = {}
 
-    def __init__(
-        self,
-        scene: viser.SceneApi,
-        sensor_positions,
-        *,
-        tube: tuple[np.ndarray, np.ndarray] | None = None,
-        arm_base=ARM_BASE_M,
-    ):
-        sp = np.asarray(sensor_positions, dtype=float)
-        if sp.ndim != 2 or sp.shape[1] != 3:
-            raise ValueError(f"sensor_positions must have shape (N, 3), got {sp.shape}")
-        self._scene = scene
-        self.sensor_positions = sp
-        self._arm_base = np.asarray(arm_base, dtype=float)
-        self._trail: list[np.ndarray] = []
-        self._trail_dirty = False
-        self._since_trail = 0
-        self.capsule_position: np.ndarray | None = None
-        self.updates = 0  # number of update() calls that moved the scene
-        self._sent: dict = {}
-
-        scene.set_up_direction("+z")
-        # no shadow maps: they cost the most on software-rendered browsers, add nothing here
-        scene.configure_default_lights(enabled=True, cast_shadow=False)
-
-        # --- static: bed, sensors, tube --------------------------------------
-        lo, hi = sp.min(axis=0), sp.max(axis=0)
-        margin = 0.05
-        size = (hi - lo)[:2] + 2 * margin
-        centre = (hi + lo) / 2.0
-        scene.add_box(
-            "/bed",
-            color=BED_RGB,
-            dimensions=(float(size[0]), float(size[1]), 0.012),
-            position=(float(centre[0]), float(centre[1]), -0.007),
-            flat_shading=False, cast_shadow=False, receive_shadow=False,
-        )
-        scene.add_grid(
-            "/floor", width=2.0, height=2.0, cell_size=0.1, section_size=0.5,
-            position=(0.0, 0.0, -0.0135), plane="xy", shadow_opacity=0.0,
-        )
-        self._sensors = scene.add_point_cloud(
-            "/sensors",
-            points=sp.astype(np.float32),
-            colors=np.tile(np.array(NO_FIELD_RGB, np.uint8), (len(sp), 1)),
-            point_size=0.013,
-            point_shape="square",
-            point_shading="flat",
-            precision="float32",
-        )
-        self.tube_nodes = []
-        if tube is not None:
-            centreline, radius = (np.asarray(a, dtype=float) for a in tube)
-            verts, faces = meshes.tube_mesh(centreline, radius)
-            self.tube_nodes.append(
-                scene.add_mesh_simple(
-                    "/tube/wall", verts, faces, color=TUBE_RGB, opacity=0.22, side="double",
-                    cast_shadow=False, receive_shadow=False,
-                )
-            )
-            self.tube_nodes.append(
-                scene.add_line_segments(
-                    "/tube/centreline", _segments(centreline), colors=(200, 80, 80),
-                    thickness=1.5, thickness_units="screen",
-                )
-            )
-
-        # --- capsule and ghost -------------------------------------------------
-        cap = meshes.load_capsule_mesh()
-        self._capsule = scene.add_mesh_simple(
-            "/capsule/estimate", cap.vertices.astype(np.float32), cap.faces.astype(np.int32),
-            color=CAPSULE_RGB, visible=False, cast_shadow=False, receive_shadow=False,
-        )
-        self._capsule_stripe = scene.add_arrows(
-            "/capsule/estimate/moment", np.array([[[0, 0, 0], [0.014, 0, 0]]], np.float32),
-            colors=NORTH_RGB, shaft_radius=0.0012, head_radius=0.0025, head_length=0.004,
-        )
-        self._ghost = scene.add_mesh_simple(
-            "/capsule/truth", cap.vertices.astype(np.float32), cap.faces.astype(np.int32),
-            color=GHOST_RGB, opacity=0.35, visible=False, cast_shadow=False,
-            receive_shadow=False,
-        )
-        self._heading = scene.add_arrows(
-            "/heading", np.array([[[0, 0, 0], [0.05, 0, 0]]], np.float32),
-            colors=HEADING_RGB, shaft_radius=0.0015, head_radius=0.004, head_length=0.01,
-            visible=False,
-        )
-        self._trail_node = scene.add_line_segments(
-            "/trail", np.zeros((1, 2, 3), np.float32), colors=TRAIL_RGB,
-            thickness=2.5, thickness_units="screen", visible=False,
-        )
-
-        # --- actuator -------------------------------------------------------
-        self._actuator = scene.add_frame("/actuator", show_axes=False, visible=False)
-        vn, fn = meshes.hemisphere(meshes.ACTUATOR_RADIUS_M, north=True)
-        vs, fs = meshes.hemisphere(meshes.ACTUATOR_RADIUS_M, north=False)
-        scene.add_mesh_simple("/actuator/north", vn.astype(np.float32), fn, color=NORTH_RGB,
-                              cast_shadow=False, receive_shadow=False)
-        scene.add_mesh_simple("/actuator/south", vs.astype(np.float32), fs, color=SOUTH_RGB,
-                              cast_shadow=False, receive_shadow=False)
-        scene.add_label(
-            "/actuator/N", "N", position=(0.0, 0.0, meshes.ACTUATOR_RADIUS_M + 0.006),
-            anchor="center-center", font_screen_scale=0.7,
-        )
-        self._axis = scene.add_arrows(
-            "/actuator_axis", np.zeros((1, 2, 3), np.float32), colors=AXIS_RGB,
-            shaft_radius=0.002, head_radius=0.005, head_length=0.012, visible=False,
-        )
-        self._axis_label = scene.add_label(
-            "/actuator_axis/label", "ω_a", anchor="bottom-left", font_screen_scale=0.8,
-            visible=False,
-        )
-        self._arm = scene.add_line_segments(
-            "/arm/links", np.zeros((4, 2, 3), np.float32), colors=ARM_RGB, thickness=0.018,
-            visible=False,
-        )
-        self._arm_joints = scene.add_point_cloud(
-            "/arm/joints", np.zeros((5, 3), np.float32), colors=(90, 100, 105),
-            point_size=0.032, point_shape="circle", visible=False,
-        )
-
-        # --- α / β / d geometry -------------------------------------------------
-        self._geometry = scene.add_line_segments(
-            "/geometry/lines", np.zeros((2, 2, 3), np.float32),
-            colors=np.zeros((2, 2, 3), np.uint8), thickness=2.0, thickness_units="screen",
-            visible=False,
-        )
-        self._geometry_label = scene.add_label(
-            "/geometry/label", "", anchor="center-left", font_screen_scale=0.8, visible=False,
-        )
-
-    # ------------------------------------------------------------------
-    def _set(self, handle, name: str, value) -> None:
-        """Assign a node property only if it changed (each assignment is a message)."""
+    def set(self, handle: viser.SceneNodeHandle, name: str, value) -> None:
         key = (id(handle), name)
         old = self._sent.get(key, _UNSET)
         if old is not _UNSET:
@@ -317,127 +193,382 @@ class SceneView:
         setattr(handle, name, value)
         self._sent[key] = value.copy() if isinstance(value, np.ndarray) else value
 
+    def place(self, handle: viser.SceneNodeHandle, position, R) -> None:
+        """Show ``handle`` at ``position`` (3,) m with rotation ``R`` (3, 3), parent-from-local."""
+        self.set(handle, "position", position)
+        self.set(handle, "wxyz", wxyz_from_matrix(R))
+        self.set(handle, "visible", True)
+
+    def show(self, visible: bool, *handles: viser.SceneNodeHandle) -> None:
+        for handle in handles:
+            self.set(handle, "visible", visible)
+
+
+# ---------------------------------------------------------------------------
+# static geometry: bed, sensor grid, tube
+# ---------------------------------------------------------------------------
+def add_bed(scene: viser.SceneApi, sensor_positions: np.ndarray, margin: float = 0.05) -> None:
+    """The bed (a slab under the sensors, ``margin`` m beyond them) and a floor grid."""
+    lo, hi = sensor_positions.min(axis=0), sensor_positions.max(axis=0)
+    size = (hi - lo)[:2] + 2 * margin
+    centre = (hi + lo) / 2.0
+    scene.add_box(
+        "/bed",
+        color=BED_RGB,
+        dimensions=(float(size[0]), float(size[1]), 0.012),
+        position=(float(centre[0]), float(centre[1]), -0.007),
+        flat_shading=False, cast_shadow=False, receive_shadow=False,
+    )
+    scene.add_grid(
+        "/floor", width=2.0, height=2.0, cell_size=0.1, section_size=0.5,
+        position=(0.0, 0.0, -0.0135), plane="xy", shadow_opacity=0.0,
+    )
+
+
+class SensorGrid:
+    """One square per sensor at ``sensor_positions`` (N, 3) m, coloured by its |B|."""
+
+    def __init__(self, scene: viser.SceneApi, sensor_positions: np.ndarray, writer: NodeWriter):
+        self._writer = writer
+        self._n = len(sensor_positions)
+        self.node = scene.add_point_cloud(
+            "/sensors",
+            points=sensor_positions.astype(np.float32),
+            colors=np.tile(np.array(NO_FIELD_RGB, np.uint8), (self._n, 1)),
+            point_size=0.013,
+            point_shape="square",
+            point_shading="flat",
+            precision="float32",
+        )
+
+    def show_field(self, field_T) -> None:
+        """Colour the squares by ``field_T`` (N,) |B| in T; other shapes are ignored."""
+        b = np.asarray(field_T, dtype=float).reshape(-1)
+        if b.shape == (self._n,):
+            self._writer.set(self.node, "colors", field_colors(b))
+
+
+def add_tube(scene: viser.SceneApi, centreline, radius) -> list[viser.SceneNodeHandle]:
+    """The lumen wall (translucent) and its centreline; ``centreline`` (M, 3) m,
+    ``radius`` (M,) m. Returns the two nodes."""
+    c = np.asarray(centreline, dtype=float)
+    verts, faces = meshes.tube_mesh(c, np.asarray(radius, dtype=float))
+    wall = scene.add_mesh_simple(
+        "/tube/wall", verts, faces, color=TUBE_RGB, opacity=0.22, side="double",
+        cast_shadow=False, receive_shadow=False,
+    )
+    line = scene.add_line_segments(
+        "/tube/centreline", _segments(c), colors=(200, 80, 80),
+        thickness=1.5, thickness_units="screen",
+    )
+    return [wall, line]
+
+
+# ---------------------------------------------------------------------------
+# moving objects
+# ---------------------------------------------------------------------------
+def truth_pose(truth: dict | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """(position (3,) m, R_world_capsule) of the simulated capsule, or None if not given."""
+    if not truth or truth.get("capsule_position") is None:
+        return None
+    tp = truth["capsule_position"]
+    ta = truth.get("capsule_axis")
+    tm = truth.get("capsule_moment")
+    if tm is None:
+        tm = np.cross(ta, [0.0, 0.0, 1.0]) if ta is not None else [0.0, 1.0, 0.0]
+    return np.asarray(tp, dtype=float), capsule_rotation(ta, tm)
+
+
+class CapsuleMarker:
+    """A capsule mesh at a pose: the estimate (with its moment arrow) or the truth ghost."""
+
+    def __init__(self, scene: viser.SceneApi, writer: NodeWriter, name: str,
+                 mesh: trimesh.Trimesh, color: tuple[int, int, int], *,
+                 opacity: float | None = None, moment_arrow: bool = False):
+        self._writer = writer
+        self.node = scene.add_mesh_simple(
+            name, mesh.vertices.astype(np.float32), mesh.faces.astype(np.int32),
+            color=color, opacity=opacity, visible=False, cast_shadow=False,
+            receive_shadow=False,
+        )
+        self.moment = None
+        if moment_arrow:
+            self.moment = scene.add_arrows(
+                f"{name}/moment", np.array([[[0, 0, 0], [0.014, 0, 0]]], np.float32),
+                colors=NORTH_RGB, shaft_radius=0.0012, head_radius=0.0025, head_length=0.004,
+            )
+
+    def update(self, position, R) -> None:
+        self._writer.place(self.node, position, R)
+
+    def hide(self) -> None:
+        self._writer.show(False, self.node)
+
+
+class HeadingArrow:
+    """The heading ω̂_dc in use, 5 cm long from the capsule centre."""
+
+    LENGTH_M = 0.05
+
+    def __init__(self, scene: viser.SceneApi, writer: NodeWriter):
+        self._writer = writer
+        self.node = scene.add_arrows(
+            "/heading", np.array([[[0, 0, 0], [self.LENGTH_M, 0, 0]]], np.float32),
+            colors=HEADING_RGB, shaft_radius=0.0015, head_radius=0.004, head_length=0.01,
+            visible=False,
+        )
+
+    def update(self, p_c: np.ndarray, heading) -> None:
+        h = actuation.unit(heading, "heading")
+        self._writer.set(self.node, "points",
+                         np.array([[p_c, p_c + self.LENGTH_M * h]], np.float32))
+        self._writer.show(True, self.node)
+
+    def hide(self) -> None:
+        self._writer.show(False, self.node)
+
+
+class Trail:
+    """The capsule's path (≤ ``TRAIL_MAX_POINTS`` points ``TRAIL_MIN_STEP_M`` apart),
+    re-sent every ``TRAIL_EVERY_UPDATES`` scene updates when it changed."""
+
+    def __init__(self, scene: viser.SceneApi):
+        self.node = scene.add_line_segments(
+            "/trail", np.zeros((1, 2, 3), np.float32), colors=TRAIL_RGB,
+            thickness=2.5, thickness_units="screen", visible=False,
+        )
+        self._points: list[np.ndarray] = []
+        self._dirty = False
+        self._since_flush = 0
+
+    def add(self, p: np.ndarray) -> None:
+        if self._points and np.linalg.norm(p - self._points[-1]) < TRAIL_MIN_STEP_M:
+            return
+        self._points.append(p.copy())
+        if len(self._points) > TRAIL_MAX_POINTS:
+            del self._points[: len(self._points) - TRAIL_MAX_POINTS]
+        self._dirty = True
+
+    def reset(self) -> None:
+        self._points.clear()
+        self._dirty = True
+
+    def tick(self) -> None:
+        """One scene update passed: flush if it is time and there is something new."""
+        self._since_flush += 1
+        if self._dirty and self._since_flush >= TRAIL_EVERY_UPDATES:
+            self.flush()
+
+    def flush(self) -> None:
+        self._since_flush = 0
+        if len(self._points) >= 2:
+            self.node.points = _segments(np.array(self._points))
+            self.node.visible = True
+        else:
+            self.node.visible = False
+        self._dirty = False
+
+
+class ActuatorMarker:
+    """The actuator sphere (red half = north along m̂_a) and its rotation axis ω̂_a."""
+
+    def __init__(self, scene: viser.SceneApi, writer: NodeWriter):
+        self._writer = writer
+        r = meshes.ACTUATOR_RADIUS_M
+        self.frame = scene.add_frame("/actuator", show_axes=False, visible=False)
+        for half, north, color in (("north", True, NORTH_RGB), ("south", False, SOUTH_RGB)):
+            v, f = meshes.hemisphere(r, north=north)
+            scene.add_mesh_simple(f"/actuator/{half}", v.astype(np.float32), f, color=color,
+                                  cast_shadow=False, receive_shadow=False)
+        scene.add_label("/actuator/N", "N", position=(0.0, 0.0, r + 0.006),
+                        anchor="center-center", font_screen_scale=0.7)
+        self.axis = scene.add_arrows(
+            "/actuator_axis", np.zeros((1, 2, 3), np.float32), colors=AXIS_RGB,
+            shaft_radius=0.002, head_radius=0.005, head_length=0.012, visible=False,
+        )
+        self.axis_label = scene.add_label(
+            "/actuator_axis/label", "ω_a", anchor="bottom-left", font_screen_scale=0.8,
+            visible=False,
+        )
+
+    def update(self, p_a: np.ndarray, axis, theta_ax: float) -> None:
+        """Place the magnet at ``p_a`` (3,) m: ω̂_a = ``axis``, turned to ``theta_ax`` rad."""
+        w = self._writer
+        a = np.asarray(axis, dtype=float)
+        w.place(self.frame, p_a, actuator_rotation(axis, theta_ax))
+        w.set(self.axis, "points", np.array([[p_a - 0.045 * a, p_a + 0.075 * a]], np.float32))
+        w.show(True, self.axis)
+        w.set(self.axis_label, "position", p_a + 0.08 * a)
+        w.show(True, self.axis_label)
+
+    def hide(self) -> None:
+        self._writer.show(False, self.frame, self.axis, self.axis_label)
+
+
+class ArmLinks:
+    """A UR5-like arm from ``base`` (3,) m, bed frame, to the magnet (display only)."""
+
+    def __init__(self, scene: viser.SceneApi, writer: NodeWriter, base):
+        self._writer = writer
+        self.base = np.asarray(base, dtype=float)
+        if self.base.shape != (3,):
+            raise ValueError(f"arm_base must have shape (3,) m, got {self.base.shape}")
+        self.links = scene.add_line_segments(
+            "/arm/links", np.zeros((4, 2, 3), np.float32), colors=ARM_RGB, thickness=0.018,
+            visible=False,
+        )
+        self.joints = scene.add_point_cloud(
+            "/arm/joints", np.zeros((5, 3), np.float32), colors=(90, 100, 105),
+            point_size=0.032, point_shape="circle", visible=False,
+        )
+
+    def update(self, p_a: np.ndarray) -> None:
+        joints = arm_points(self.base, p_a)
+        self._writer.set(self.links, "points", _segments(joints))
+        self._writer.set(self.joints, "points", joints.astype(np.float32))
+        self._writer.show(True, self.links, self.joints)
+
+    def hide(self) -> None:
+        self._writer.show(False, self.links, self.joints)
+
+
+class GeometryOverlay:
+    """d (capsule → actuator, purple), the α = β = 0 reference (grey) and their label."""
+
+    def __init__(self, scene: viser.SceneApi, writer: NodeWriter):
+        self._writer = writer
+        self.lines = scene.add_line_segments(
+            "/geometry/lines", np.zeros((2, 2, 3), np.float32),
+            colors=np.zeros((2, 2, 3), np.uint8), thickness=2.0, thickness_units="screen",
+            visible=False,
+        )
+        self.label = scene.add_label(
+            "/geometry/label", "", anchor="center-left", font_screen_scale=0.8, visible=False,
+        )
+
+    def update(self, snap: Snapshot, p_c: np.ndarray, p_a: np.ndarray) -> None:
+        """Draw for capsule ``p_c`` and actuator ``p_a`` (m); hidden without a heading."""
+        try:
+            up = actuation.heading_frame(snap.heading) @ np.array([0.0, 0.0, 1.0])
+        except ValueError:
+            self.hide()
+            return
+        p = snap.params
+        d = float(np.linalg.norm(p_a - p_c))
+        w = self._writer
+        w.set(self.lines, "points", np.array([[p_c, p_a], [p_c, p_c + d * up]], np.float32))
+        w.set(self.lines, "colors",
+              np.array([[GEOMETRY_RGB] * 2, [(150, 150, 150)] * 2], np.uint8))
+        w.set(self.label, "text", f"d {d * 1e3:.0f} mm · α {math.degrees(p.alpha):.0f}° · "
+                                  f"β {math.degrees(p.beta):.0f}°")
+        w.set(self.label, "position", (p_c + p_a) / 2.0)
+        w.show(True, self.lines, self.label)
+
+    def hide(self) -> None:
+        self._writer.show(False, self.lines, self.label)
+
+
+# ---------------------------------------------------------------------------
+# the whole scene
+# ---------------------------------------------------------------------------
+class SceneView:
+    """All scene nodes; ``update(snapshot, field_T)`` moves them (see module doc).
+
+    sensor_positions : (N, 3) m
+    tube             : (centreline (M, 3) m, radius (M,) m) or None (real hardware)
+    arm_base         : (3,) m, bed frame: where the arm drawn to the magnet stands
+    """
+
+    def __init__(
+        self,
+        scene: viser.SceneApi,
+        sensor_positions,
+        *,
+        tube: tuple[np.ndarray, np.ndarray] | None = None,
+        arm_base=ARM_BASE_IN_BED_M,
+    ):
+        sp = np.asarray(sensor_positions, dtype=float)
+        if sp.ndim != 2 or sp.shape[1] != 3:
+            raise ValueError(f"sensor_positions must have shape (N, 3), got {sp.shape}")
+        self.sensor_positions = sp
+        self.capsule_position: np.ndarray | None = None
+        self.updates = 0  # number of update() calls that moved the scene
+        writer = NodeWriter()
+
+        scene.set_up_direction("+z")
+        # no shadow maps: they cost the most on software-rendered browsers, add nothing here
+        scene.configure_default_lights(enabled=True, cast_shadow=False)
+        add_bed(scene, sp)
+        self.sensors = SensorGrid(scene, sp, writer)
+        self.tube_nodes = add_tube(scene, *tube) if tube is not None else []
+
+        cap = meshes.load_capsule_mesh()
+        self.capsule = CapsuleMarker(scene, writer, "/capsule/estimate", cap, CAPSULE_RGB,
+                                     moment_arrow=True)
+        self.ghost = CapsuleMarker(scene, writer, "/capsule/truth", cap, GHOST_RGB,
+                                   opacity=0.35)
+        self.heading_arrow = HeadingArrow(scene, writer)
+        self.trail = Trail(scene)
+        self.actuator = ActuatorMarker(scene, writer)
+        self.arm = ArmLinks(scene, writer, arm_base)
+        self.geometry = GeometryOverlay(scene, writer)
+
     def reset_trail(self) -> None:
-        self._trail.clear()
-        self._trail_dirty = True
+        self.trail.reset()
+
+    def flush_trail_now(self) -> None:
+        self.trail.flush()
 
     def update(self, snap: Snapshot | None, field_T=None, *, trail: bool = True) -> None:
         """Move the scene to ``snap``; ``field_T`` is (N,) |B| per sensor (T) or None."""
         if field_T is not None:
-            b = np.asarray(field_T, dtype=float).reshape(-1)
-            if b.shape == (len(self.sensor_positions),):
-                self._set(self._sensors, "colors", field_colors(b))
+            self.sensors.show_field(field_T)
         if snap is None:
             return
         self.updates += 1
-        est = snap.estimate
-        p_c = None
-        if est is not None and est.position is not None:
-            p_c = np.asarray(est.position, dtype=float)
-            self._set(self._capsule, "position", p_c)
-            self._set(self._capsule, "wxyz",
-                      wxyz_from_matrix(capsule_rotation(est.axis, est.moment_dir)))
-            self._set(self._capsule, "visible", True)
-            if trail:
-                self._add_trail(p_c)
-        else:
-            self._set(self._capsule, "visible", False)
-        self.capsule_position = p_c
-
-        truth = snap.truth or {}
-        tp = truth.get("capsule_position")
-        if tp is not None:
-            tp = np.asarray(tp, dtype=float)
-            ta = truth.get("capsule_axis")
-            tm = truth.get("capsule_moment")
-            if tm is None:
-                tm = np.cross(ta, [0.0, 0.0, 1.0]) if ta is not None else [0.0, 1.0, 0.0]
-            self._set(self._ghost, "position", tp)
-            self._set(self._ghost, "wxyz", wxyz_from_matrix(capsule_rotation(ta, tm)))
-            self._set(self._ghost, "visible", True)
-            if self.capsule_position is None:
-                self.capsule_position = tp
-        else:
-            self._set(self._ghost, "visible", False)
-
+        p_c = self._update_capsule(snap.estimate, trail)
+        p_truth = self._update_ghost(snap.truth)
+        self.capsule_position = p_c if p_c is not None else p_truth
         if p_c is not None and snap.heading is not None:
-            h = actuation.unit(snap.heading, "heading")
-            self._set(self._heading, "points", np.array([[p_c, p_c + 0.05 * h]], np.float32))
-            self._set(self._heading, "visible", True)
+            self.heading_arrow.update(p_c, snap.heading)
         else:
-            self._set(self._heading, "visible", False)
-
-        p_a = snap.actuator_actual if snap.actuator_actual is not None else snap.actuator_target
-        if p_a is not None:
-            p_a = np.asarray(p_a, dtype=float)
-            axis = snap.actuator_axis if snap.actuator_axis is not None else np.array([1.0, 0, 0])
-            self._set(self._actuator, "position", p_a)
-            self._set(self._actuator, "wxyz",
-                      wxyz_from_matrix(actuator_rotation(axis, snap.theta_ax)))
-            self._set(self._actuator, "visible", True)
-            a = np.asarray(axis, dtype=float)
-            self._set(self._axis, "points",
-                      np.array([[p_a - 0.045 * a, p_a + 0.075 * a]], np.float32))
-            self._set(self._axis, "visible", True)
-            self._set(self._axis_label, "position", p_a + 0.08 * a)
-            self._set(self._axis_label, "visible", True)
-            joints = arm_points(self._arm_base, p_a)
-            self._set(self._arm, "points", _segments(joints))
-            self._set(self._arm_joints, "points", joints.astype(np.float32))
-            self._set(self._arm, "visible", True)
-            self._set(self._arm_joints, "visible", True)
-        else:
-            for h in (self._actuator, self._axis, self._axis_label, self._arm, self._arm_joints):
-                self._set(h, "visible", False)
-
+            self.heading_arrow.hide()
+        p_a = self._update_actuator(snap)
         if p_c is not None and p_a is not None and snap.heading is not None:
-            self._update_geometry(snap, p_c, p_a)
+            self.geometry.update(snap, p_c, p_a)
         else:
-            self._set(self._geometry, "visible", False)
-            self._set(self._geometry_label, "visible", False)
+            self.geometry.hide()
+        self.trail.tick()
 
-        self._since_trail += 1
-        if self._trail_dirty and self._since_trail >= TRAIL_EVERY_UPDATES:
-            self._flush_trail()
+    def _update_capsule(self, est: CapsuleEstimate | None, trail: bool) -> np.ndarray | None:
+        """Show the estimate; returns its position (m) or None."""
+        if est is None or est.position is None:
+            self.capsule.hide()
+            return None
+        p_c = np.asarray(est.position, dtype=float)
+        self.capsule.update(p_c, capsule_rotation(est.axis, est.moment_dir))
+        if trail:
+            self.trail.add(p_c)
+        return p_c
 
-    def _update_geometry(self, snap: Snapshot, p_c, p_a) -> None:
-        """d: capsule → actuator; reference: where α = β = 0 would put the actuator."""
-        p = snap.params
-        try:
-            up = actuation.heading_frame(snap.heading) @ np.array([0.0, 0.0, 1.0])
-        except ValueError:
-            self._set(self._geometry, "visible", False)
-            self._set(self._geometry_label, "visible", False)
-            return
-        d = float(np.linalg.norm(p_a - p_c))
-        pts = np.array([[p_c, p_a], [p_c, p_c + d * up]], np.float32)
-        cols = np.array([[GEOMETRY_RGB] * 2, [(150, 150, 150)] * 2], np.uint8)
-        self._set(self._geometry, "points", pts)
-        self._set(self._geometry, "colors", cols)
-        self._set(self._geometry_label, "text",
-                  f"d {d * 1e3:.0f} mm · α {math.degrees(p.alpha):.0f}° · "
-                  f"β {math.degrees(p.beta):.0f}°")
-        self._set(self._geometry_label, "position", (p_c + p_a) / 2.0)
-        self._set(self._geometry, "visible", True)
-        self._set(self._geometry_label, "visible", True)
+    def _update_ghost(self, truth: dict | None) -> np.ndarray | None:
+        """Show the simulated truth; returns its position (m) or None."""
+        pose = truth_pose(truth)
+        if pose is None:
+            self.ghost.hide()
+            return None
+        self.ghost.update(*pose)
+        return pose[0]
 
-    def _add_trail(self, p) -> None:
-        if self._trail and np.linalg.norm(p - self._trail[-1]) < TRAIL_MIN_STEP_M:
-            return
-        self._trail.append(p.copy())
-        if len(self._trail) > TRAIL_MAX_POINTS:
-            del self._trail[: len(self._trail) - TRAIL_MAX_POINTS]
-        self._trail_dirty = True
-
-    def _flush_trail(self) -> None:
-        self._since_trail = 0
-        if len(self._trail) >= 2:
-            self._trail_node.points = _segments(np.array(self._trail))
-            self._trail_node.visible = True
-        else:
-            self._trail_node.visible = False
-        self._trail_dirty = False
-
-    def flush_trail_now(self) -> None:
-        self._flush_trail()
-
+    def _update_actuator(self, snap: Snapshot) -> np.ndarray | None:
+        """Show the magnet and the arm at the measured (else commanded) pose; returns p_a."""
+        p_a = snap.actuator_actual if snap.actuator_actual is not None else snap.actuator_target
+        if p_a is None:
+            self.actuator.hide()
+            self.arm.hide()
+            return None
+        p_a = np.asarray(p_a, dtype=float)
+        axis = snap.actuator_axis if snap.actuator_axis is not None else np.array([1.0, 0, 0])
+        self.actuator.update(p_a, axis, snap.theta_ax)
+        self.arm.update(p_a)
+        return p_a

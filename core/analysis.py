@@ -27,9 +27,11 @@ Volvulus (Sec. III-B, Fig. 4(c)(d))
     slightly less where ``step`` does not divide a leg, see ``_segment``):
     CRMA 0 → 360°; RRMA for θ_ar: 180° → 180° + θ_ar → 180° − θ_ar → 180°.
 
-μ is a model input: ``DEFAULT_MU`` = 0.1 is an *estimate* (PHYSICS.md lists
-0.0004–0.054 for intestine on polymers/steel); every friction value is
-proportional to it, so normalized plots do not depend on it.
+μ is a model input: the Coulomb coefficient of the capsule's shell on the wall, the
+same quantity as the simulated world's ``WorldParams.mu``. ``DEFAULT_MU`` is
+:data:`core.tissue_figures.WALL_FRICTION_MU` (0.01, an *estimate* inside the
+0.0004–0.054 measured on intestine against polymers and steel); every friction value
+is proportional to it, so normalized plots do not depend on it.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core import actuation, magnetics
+from core import actuation, magnetics, tissue_figures
 
 #: Paper's operating point (Sec. IV): α = 10°, β = 0°, d = 15 cm, θ_ar = 90°.
 DEFAULT_ALPHA = math.radians(10.0)  # rad
@@ -49,8 +51,12 @@ DEFAULT_D = 0.15  # m
 DEFAULT_HEADING = (1.0, 0.0, 0.0)  # world frame, normalized before use
 DEFAULT_STEP = math.radians(1.0)  # rad, largest θ_ax increment between samples
 DEFAULT_THETA_AR = tuple(math.radians(v) for v in (10.0, 30.0, 50.0, 70.0, 90.0))  # rad
-#: Wall friction coefficient: *estimate* (PHYSICS.md: 0.0004–0.054 measured on intestine).
-DEFAULT_MU = 0.1
+#: Wall friction coefficient (1), capsule shell on the wall: its one home, with source and
+#: range, is :data:`core.tissue_figures.WALL_FRICTION_MU` (an *estimate*).
+DEFAULT_MU = tissue_figures.WALL_FRICTION_MU
+#: Magnet moments (A·m²): the paper's actuator sphere and capsule ring (core.magnetics).
+DEFAULT_M_ACTUATOR = magnetics.ACTUATOR_N42_SPHERE_50MM.moment
+DEFAULT_M_CAPSULE = magnetics.CAPSULE_N38SH_RING.moment
 #: θ_ar range of the Fig. 8(b) theory curve (rad).
 CURVE_THETA_AR_MAX = math.radians(90.0)
 
@@ -111,6 +117,15 @@ def check_theta_ar(theta_ar: float) -> float:
     if not 0 < t <= math.pi + 1e-12:
         raise ValueError(f"theta_ar must be in (0°, 180°], got {math.degrees(t):.6g}°")
     return min(t, math.pi)
+
+
+def _check_common(d: float, heading, m_actuator: float, m_capsule: float, step: float):
+    """The inputs both analyses take, checked: (d (m), m_actuator, m_capsule (A·m²),
+    step (rad), unit heading)."""
+    d = check_positive("d", d, "m")
+    m_actuator = check_positive("m_actuator", m_actuator, "A·m²")
+    m_capsule = check_positive("m_capsule", m_capsule, "A·m²")
+    return d, m_actuator, m_capsule, check_step(step), check_heading(heading)
 
 
 def check_heading(heading) -> np.ndarray:
@@ -259,8 +274,8 @@ def forces_over_revolution(
     beta: float = DEFAULT_BETA,
     d: float = DEFAULT_D,
     heading=DEFAULT_HEADING,
-    m_actuator: float = magnetics.ACTUATOR_N42_SPHERE_50MM.moment,
-    m_capsule: float = magnetics.CAPSULE_N38SH_RING.moment,
+    m_actuator: float = DEFAULT_M_ACTUATOR,
+    m_capsule: float = DEFAULT_M_CAPSULE,
     step: float = DEFAULT_STEP,
     theta_ax=None,
 ) -> ForcesResult:
@@ -270,11 +285,7 @@ def forces_over_revolution(
     0 → 2π sampling at ``step``.
     """
     alpha, beta = check_alpha(alpha), check_beta(beta)
-    d = check_positive("d", d, "m")
-    m_actuator = check_positive("m_actuator", m_actuator, "A·m²")
-    m_capsule = check_positive("m_capsule", m_capsule, "A·m²")
-    step = check_step(step)
-    w = check_heading(heading)
+    d, m_actuator, m_capsule, step, w = _check_common(d, heading, m_actuator, m_capsule, step)
     pose = actuation.actuator_pose(np.zeros(3), w, d, alpha, beta)
     t = revolution_angles(step) if theta_ax is None else np.atleast_1d(np.asarray(theta_ax, float))
     split = actuation.force_split(pose, t, m_actuator, m_capsule)
@@ -466,8 +477,8 @@ def volvulus_analysis(
     mu: float = DEFAULT_MU,
     step: float = DEFAULT_STEP,
     heading=DEFAULT_HEADING,
-    m_actuator: float = magnetics.ACTUATOR_N42_SPHERE_50MM.moment,
-    m_capsule: float = magnetics.CAPSULE_N38SH_RING.moment,
+    m_actuator: float = DEFAULT_M_ACTUATOR,
+    m_capsule: float = DEFAULT_M_CAPSULE,
     curve_step: float | None = None,
 ) -> VolvulusResult:
     """CRMA and RRMA (each θ_ar, rad) cycles at α = β = 0 (Sec. III-B), and the max/mean
@@ -476,15 +487,11 @@ def volvulus_analysis(
     ars = tuple(check_theta_ar(t) for t in theta_ar)
     if not ars:
         raise ValueError("theta_ar must list at least one angle in (0°, 180°]")
-    d = check_positive("d", d, "m")
+    d, m_actuator, m_capsule, step, w = _check_common(d, heading, m_actuator, m_capsule, step)
     mu = _check_finite("mu", mu)
     if mu < 0:
         raise ValueError(f"mu must be >= 0, got {mu}")
-    m_actuator = check_positive("m_actuator", m_actuator, "A·m²")
-    m_capsule = check_positive("m_capsule", m_capsule, "A·m²")
-    step = check_step(step)
     curve_step = step if curve_step is None else check_step(curve_step)
-    w = check_heading(heading)
     pose = actuation.actuator_pose(np.zeros(3), w, d, 0.0, 0.0)
     sense = crma_sense(pose, m_actuator, m_capsule)
 

@@ -26,3 +26,10 @@ def grid_positions(
     iy = (np.arange(rows) - (rows - 1) / 2.0) * pitch
     xx, yy = np.meshgrid(ix, iy)
     return np.column_stack([xx.ravel(), yy.ravel(), np.zeros(rows * cols)])
+
+
+#: Where the arm's base stands in the bed frame (m): the one home of this figure. The
+#: simulated arm, the configuration's default ``[arm.base_in_bed] position_m`` and the
+#: console's scene all take it from here. *estimate*: a UR5 on a pedestal beside the bed,
+#: 0.45 m from the array centre (range 0.3–0.7 m to reach the whole array).
+ARM_BASE_IN_BED_M: tuple[float, float, float] = (0.0, 0.45, 0.0)

@@ -33,6 +33,16 @@ def _as3(x, name: str) -> np.ndarray:
     return a
 
 
+def _offset_inverse_powers(p_to, p_from, to_name: str, from_name: str):
+    """(r, 1/r², 1/r⁵) for r = p_to − p_from (..., 3) m: the factors of the dipole's
+    gradient and force. Non-finite at r = 0 (no warning: callers keep the errstate)."""
+    r = _as3(p_to, to_name) - _as3(p_from, from_name)
+    r2 = np.einsum("...i,...i->...", r, r)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_r2 = 1.0 / r2
+        return r, inv_r2, inv_r2 * inv_r2 / np.sqrt(r2)
+
+
 def dipole_field(p_obs, p_src, m) -> np.ndarray:
     """Magnetic flux density of point dipoles (paper eq. 5).
 
@@ -66,12 +76,9 @@ def dipole_field_gradient(p_obs, p_src, m) -> np.ndarray:
 
     Shapes as :func:`dipole_field`; returns (..., 3, 3).
     """
-    r = _as3(p_obs, "p_obs") - _as3(p_src, "p_src")
+    r, inv_r2, inv_r5 = _offset_inverse_powers(p_obs, p_src, "p_obs", "p_src")
     m = _as3(m, "m")
-    r2 = np.einsum("...i,...i->...", r, r)
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv_r2 = 1.0 / r2
-        inv_r5 = inv_r2 * inv_r2 / np.sqrt(r2)
         mr = np.einsum("...i,...i->...", m, r)
         outer_mr = m[..., :, None] * r[..., None, :]
         g = outer_mr + np.swapaxes(outer_mr, -1, -2)
@@ -87,13 +94,10 @@ def dipole_force(p_src, m_src, p_dst, m_dst) -> np.ndarray:
     F = 3μ0/(4π r⁵) [(m_s·r) m_d + (m_d·r) m_s + (m_s·m_d) r − 5 (m_s·r)(m_d·r) r / r²],
     which equals ∇(m_d · B_src) evaluated at p_dst. Shapes (..., 3), broadcast.
     """
-    r = _as3(p_dst, "p_dst") - _as3(p_src, "p_src")
+    r, inv_r2, inv_r5 = _offset_inverse_powers(p_dst, p_src, "p_dst", "p_src")
     ms = _as3(m_src, "m_src")
     md = _as3(m_dst, "m_dst")
-    r2 = np.einsum("...i,...i->...", r, r)
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv_r2 = 1.0 / r2
-        inv_r5 = inv_r2 * inv_r2 / np.sqrt(r2)
         msr = np.einsum("...i,...i->...", ms, r)
         mdr = np.einsum("...i,...i->...", md, r)
         msmd = np.einsum("...i,...i->...", ms, md)

@@ -171,6 +171,7 @@ class RealtimeRunner:
     def _set_priority(self) -> None:
         import os
 
+        assert self.rt_priority is not None
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
         except (AttributeError, OSError) as e:  # not Linux, or not permitted

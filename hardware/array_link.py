@@ -308,7 +308,8 @@ def save_background(path, background, std=None, count=None, sensor_positions=Non
         extra["count"] = np.asarray(count)
     if sensor_positions is not None:
         extra["sensor_positions"] = np.asarray(sensor_positions)
-    np.savez(Path(path), background=np.asarray(background), **extra)
+    extra["background"] = np.asarray(background)
+    np.savez(Path(path), **extra)  # type: ignore[arg-type]  # numpy stub: **kwds
 
 
 def load_background(path, n: int) -> np.ndarray:
@@ -474,7 +475,9 @@ class SerialMagnetometerArray(MagnetometerArray):
         self.decoder = FrameDecoder(n, restart_after=restart_after)
         self.overruns = 0  # frames dropped because the consumer fell behind
         self._owns_stream = stream is None
-        self.stream = stream if stream is not None else open_serial(port, baudrate)
+        if stream is None and port is None:
+            raise ValueError("give the board's serial port (port=...) or a stream")
+        self.stream = stream if stream is not None else open_serial(str(port), baudrate)
         self._frames: queue.Queue[MagFrame] = queue.Queue(maxsize=queue_frames)
         self._error: BaseException | None = None
         self._stop = threading.Event()

@@ -15,6 +15,7 @@ import argparse
 import math
 import sys
 import time
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -403,22 +404,16 @@ def _stats_us(samples) -> dict:
             "n": int(a.size)}
 
 
-def cmd_bench(args) -> int:
-    import json
+def _bench_rmd(n: int) -> dict:
+    """RMD request/reply round trip, driver ↔ simulated motor on a virtual bus."""
     import uuid
 
     import can
 
-    from hardware import array_link as al
-    from hardware.config import SystemConfig
     from hardware.rmd import RmdMotor
     from hardware.sim.motor_model import MotorModel
     from hardware.sim.rmd import SimRmdMotor
-    from hardware.ur5 import UR5Arm, axis_frame, make_transform, transform_to_pose
 
-    n = _positive_int("--n", args.n)
-    results: dict = {}
-    # 1. RMD request/reply round trip, driver ↔ simulated motor on a virtual bus
     ch = f"rrma-bench-{uuid.uuid4().hex[:8]}"
     bus_a, bus_b = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual",
                                                                         channel=ch)
@@ -434,14 +429,19 @@ def cmd_bench(args) -> int:
             motor.read_multi_turn_angle()
             tick.append(time.perf_counter() - t1)
             rt.append(t1 - t0)
-        results["rmd_round_trip"] = _stats_us(rt)
-        results["rmd_control_tick_0xA4_plus_0x92"] = _stats_us(tick)
+        return {"rmd_round_trip": _stats_us(rt),
+                "rmd_control_tick_0xA4_plus_0x92": _stats_us(tick)}
     finally:
         motor.close()
         sim.shutdown()
         bus_a.shutdown()
         bus_b.shutdown()
-    # 2. frame decoding (80 sensors) and the reader pipeline through a socket pair
+
+
+def _bench_array_link(n: int) -> dict:
+    """Frame decoding (80 sensors) and the reader pipeline through a socket pair."""
+    from hardware import array_link as al
+
     rng = np.random.default_rng(0)
     raw = rng.integers(-3000, 3000, (80, 3))
     frames = b"".join(al.encode_frame(k, 10_000 * k, raw) for k in range(n))
@@ -450,8 +450,8 @@ def cmd_bench(args) -> int:
     for i in range(0, len(frames), 4096):
         dec.feed(frames[i : i + 4096])
     dt = time.perf_counter() - t0
-    results["frame_decode"] = {"us_per_frame": 1e6 * dt / n, "frames": dec.stats.frames,
-                               "frame_bytes": al.frame_size(80)}
+    results: dict = {"frame_decode": {"us_per_frame": 1e6 * dt / n, "frames": dec.stats.frames,
+                                      "frame_bytes": al.frame_size(80)}}
     reader, writer = al.loopback_pair()
     b = rng.normal(0, 50e-6, (80, 3))
     board = al.SimulatedBoard(lambda: (b, np.ones(80, bool)), writer, n_sensors=80, period=None)
@@ -468,7 +468,14 @@ def cmd_bench(args) -> int:
         writer.close()
     results["link_pipeline"] = {"frames_per_s": n / dt,
                                 "encode_send_decode_scale_us_per_frame": 1e6 * dt / n}
-    # 3. UR5 servo call: pose conversion, roll choice, limit and fault checks
+    return results
+
+
+def _bench_ur5_servo(n: int) -> dict:
+    """One UR5 servo call: pose conversion, roll choice, limit and fault checks."""
+    from hardware.config import SystemConfig
+    from hardware.ur5 import UR5Arm, axis_frame, make_transform, transform_to_pose
+
     cfg = SystemConfig().arm
     p0 = np.array([0.0, 0.0, 0.3])
     T0 = np.linalg.inv(cfg.T_bed_base) @ make_transform(axis_frame([1.0, 0.0, 0.2]), p0)
@@ -486,7 +493,17 @@ def cmd_bench(args) -> int:
         samples.append(time.perf_counter() - t0)
         p0 = target
     arm.close()
-    results["ur5_servo_call"] = _stats_us(samples)
+    return {"ur5_servo_call": _stats_us(samples)}
+
+
+def cmd_bench(args) -> int:
+    import json
+
+    n = _positive_int("--n", args.n)
+    results: dict = {}
+    results.update(_bench_rmd(n))
+    results.update(_bench_array_link(n))
+    results.update(_bench_ur5_servo(n))
     text = json.dumps(results, indent=2)
     if args.json == "-":
         print(text)
@@ -510,6 +527,83 @@ def _add_config(p) -> None:
                    help="system configuration (TOML); default: all devices simulated")
 
 
+def _action(sub, name: str, summary: str, description: str | None = None,
+            arguments: Sequence[tuple[list[str], dict]] = ()) -> None:
+    """One ACTION of ``motor``/``array`` (``summary``: its one-line help): its arguments
+    ((flags, keywords) of ``add_argument``, in help order), then ``--config``."""
+    q = sub.add_parser(name, help=summary, description=description or summary)
+    for flags, keywords in arguments:
+        q.add_argument(*flags, **keywords)
+    _add_config(q)
+
+
+def _add_motor_parser(sub) -> None:
+    """``rrma-hw motor ACTION``."""
+    p = sub.add_parser("motor", help="RMD motor bring-up (status, angle, speed, position, ...)",
+                       description="Drive the configured motor. Angles in deg, speeds in dps.")
+    msub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    for name, hlp in (("status", "temperature, iq, speed, encoder, voltage and error flags"),
+                      ("angle", "multi-turn shaft angle (deg)"),
+                      ("stop", "stop and hold (0x81)"), ("off", "motor off (0x80)")):
+        _action(msub, name, hlp)
+    _action(msub, "speed", "run at DPS (0xA2)",
+            "Run at a constant speed (dps) for --duration s, then stop (every rrma-hw "
+            "command leaves the motor stopped on exit).", [
+                (["dps"], dict(type=float, metavar="DPS", help="speed (deg/s)")),
+                (["--duration"], dict(type=float, default=0.0, metavar="S",
+                                      help="run this long (s), printing the angle every 0.1 s "
+                                      "(default 0: one reading); the motor is stopped when "
+                                      "the command exits")),
+            ])
+    _action(msub, "position", "go to DEG (0xA4) at most --max-speed",
+            "Multi-turn position move (deg) with a speed limit (dps).", [
+                (["deg"], dict(type=float, metavar="DEG", help="target multi-turn angle (deg)")),
+                (["--max-speed"], dict(type=float, default=90.0, metavar="DPS",
+                                       help="speed limit (deg/s, default 90)")),
+                (["--duration"], dict(type=float, default=0.0, metavar="S",
+                                      help="print the angle for this long (s)")),
+            ])
+    p.set_defaults(func=cmd_motor)
+
+
+def _add_array_parser(sub) -> None:
+    """``rrma-hw array ACTION``."""
+    p = sub.add_parser("array", help="magnetometer array bring-up (stream, background, calibrate)",
+                       description="Read the configured magnetometer array.")
+    asub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    quiet = (["--quiet"], dict(action="store_true", help="no progress bar"))
+    _action(asub, "stream", "print a summary line per frame",
+            "Print one summary line per frame (and link counters).", [
+                (["--frames"], dict(type=int, default=10, metavar="N",
+                                    help="frames to read (default 10)")),
+            ])
+    _action(asub, "background", "capture the background (no magnet present)",
+            "Average N frames with no magnet near the array and save background (N, 3) T, "
+            "its std and valid counts to an NPZ file.", [
+                (["--out"], dict(required=True, metavar="FILE", help="output NPZ")),
+                (["--frames"], dict(type=int, default=200, metavar="N",
+                                    help="frames to average (default 200 = 2 s at 100 Hz)")),
+                quiet,
+            ])
+    _action(asub, "calibrate", "in-situ calibration sweep with the actuator magnet",
+            "Capsule absent: sweep the actuator magnet over the array with the arm and motor, "
+            "fit each sensor's offset and 3x3 gain, save NPZ.", [
+                (["--out"], dict(required=True, metavar="FILE",
+                                 help="output calibration NPZ")),
+                (["--heights-m"], dict(default="0.15,0.2,0.25", metavar="H,H,...",
+                                       help="sweep heights above the sensors (m, default "
+                                       "0.15,0.2,0.25)")),
+                (["--spacing-m"], dict(type=float, default=0.09, metavar="M",
+                                       help="grid spacing (m, default 0.09)")),
+                (["--frames-per-pose"], dict(type=int, default=5, metavar="N",
+                                             help="frames averaged per pose (default 5)")),
+                (["--max-poses"], dict(type=int, default=0, metavar="N",
+                                       help="use only the first N poses (0: all)")),
+                quiet,
+            ])
+    p.set_defaults(func=cmd_array)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rrma-hw", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
@@ -520,63 +614,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(p)
     p.set_defaults(func=cmd_check)
 
-    p = sub.add_parser("motor", help="RMD motor bring-up (status, angle, speed, position, ...)",
-                       description="Drive the configured motor. Angles in deg, speeds in dps.")
-    msub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
-    for name, hlp in (("status", "temperature, iq, speed, encoder, voltage and error flags"),
-                      ("angle", "multi-turn shaft angle (deg)"),
-                      ("stop", "stop and hold (0x81)"), ("off", "motor off (0x80)")):
-        q = msub.add_parser(name, help=hlp, description=hlp)
-        _add_config(q)
-    q = msub.add_parser("speed", help="run at DPS (0xA2)",
-                        description="Run at a constant speed (dps) for --duration s, then "
-                        "stop (every rrma-hw command leaves the motor stopped on exit).")
-    q.add_argument("dps", type=float, metavar="DPS", help="speed (deg/s)")
-    q.add_argument("--duration", type=float, default=0.0, metavar="S",
-                   help="run this long (s), printing the angle every 0.1 s (default 0: one "
-                   "reading); the motor is stopped when the command exits")
-    _add_config(q)
-    q = msub.add_parser("position", help="go to DEG (0xA4) at most --max-speed",
-                        description="Multi-turn position move (deg) with a speed limit (dps).")
-    q.add_argument("deg", type=float, metavar="DEG", help="target multi-turn angle (deg)")
-    q.add_argument("--max-speed", type=float, default=90.0, metavar="DPS",
-                   help="speed limit (deg/s, default 90)")
-    q.add_argument("--duration", type=float, default=0.0, metavar="S",
-                   help="print the angle for this long (s)")
-    _add_config(q)
-    p.set_defaults(func=cmd_motor)
-
-    p = sub.add_parser("array", help="magnetometer array bring-up (stream, background, calibrate)",
-                       description="Read the configured magnetometer array.")
-    asub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
-    q = asub.add_parser("stream", help="print a summary line per frame",
-                        description="Print one summary line per frame (and link counters).")
-    q.add_argument("--frames", type=int, default=10, metavar="N",
-                   help="frames to read (default 10)")
-    _add_config(q)
-    q = asub.add_parser("background", help="capture the background (no magnet present)",
-                        description="Average N frames with no magnet near the array and save "
-                        "background (N, 3) T, its std and valid counts to an NPZ file.")
-    q.add_argument("--out", required=True, metavar="FILE", help="output NPZ")
-    q.add_argument("--frames", type=int, default=200, metavar="N",
-                   help="frames to average (default 200 = 2 s at 100 Hz)")
-    q.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_config(q)
-    q = asub.add_parser("calibrate", help="in-situ calibration sweep with the actuator magnet",
-                        description="Capsule absent: sweep the actuator magnet over the array "
-                        "with the arm and motor, fit each sensor's offset and 3x3 gain, save NPZ.")
-    q.add_argument("--out", required=True, metavar="FILE", help="output calibration NPZ")
-    q.add_argument("--heights-m", default="0.15,0.2,0.25", metavar="H,H,...",
-                   help="sweep heights above the sensors (m, default 0.15,0.2,0.25)")
-    q.add_argument("--spacing-m", type=float, default=0.09, metavar="M",
-                   help="grid spacing (m, default 0.09)")
-    q.add_argument("--frames-per-pose", type=int, default=5, metavar="N",
-                   help="frames averaged per pose (default 5)")
-    q.add_argument("--max-poses", type=int, default=0, metavar="N",
-                   help="use only the first N poses (0: all)")
-    q.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_config(q)
-    p.set_defaults(func=cmd_array)
+    _add_motor_parser(sub)
+    _add_array_parser(sub)
 
     p = sub.add_parser("bench", help="measure driver-side costs (no hardware needed)",
                        description="Time the RMD request/reply round trip (driver ↔ simulated "

@@ -30,7 +30,6 @@ yaw about bed z) rotation of the child frame in the parent frame.
 from __future__ import annotations
 
 import importlib
-import itertools
 import math
 import tomllib
 from collections.abc import Iterable
@@ -41,7 +40,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from hardware.base import ConfigError, DeviceUnavailable
+from core.devices import ArmLimits, ConfigError, DeviceUnavailable
+from core.layout import ARM_BASE_IN_BED_M
 
 #: backend name → (module, class) per device; imported only when chosen
 BACKENDS: dict[str, dict[str, tuple[str, str]]] = {
@@ -57,6 +57,7 @@ CAN_INTERFACES = ("socketcan", "slcan", "pcan", "kvaser", "vector", "virtual", "
                   "canalystii", "ixxat", "serial", "usb2can")
 AXIS_MAPS = ("ak8963_in_mpu9250", "identity")
 DEVICES = ("arm", "motor", "array")
+SIM_MOTOR_LINKS = ("virtual", "inline")  # hardware.sim.can_link.CAN_KINDS
 
 
 # --------------------------------------------------------------------------
@@ -92,7 +93,7 @@ class ArmConfig:
     watchdog_hz: float = 10.0  # RTDE watchdog minimum frequency; 0 disables
     connect_retries: int = 3
     retry_delay_s: float = 1.0
-    T_bed_base: np.ndarray = field(default_factory=lambda: np.eye(4))  # base in bed frame
+    T_bed_base: np.ndarray = field(default_factory=lambda: _translation(ARM_BASE_IN_BED_M))
     T_flange_magnet: np.ndarray = field(
         default_factory=lambda: _magnet_in_flange((0.0, 0.0, 0.08), (0, 0, 1), (1, 0, 0))
     )
@@ -127,6 +128,9 @@ class SimConfig:
     tube: str = "phantom"
     seed: int = 0
     array_via_link: bool = False  # stream the sim array through the serial frame codec
+    #: the simulated motor's CAN transport (hardware.sim.can_link): "virtual" (python-can's
+    #: threaded virtual bus, like a real drive) or "inline" (the peer answers in send())
+    motor_link: str = "virtual"
 
 
 @dataclass(frozen=True)
@@ -141,6 +145,27 @@ class SystemConfig:
     @property
     def needs_world(self) -> bool:
         return "sim" in (self.arm.backend, self.motor.backend, self.array.backend)
+
+
+def _translation(p) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = p
+    return T
+
+
+def arm_limits(limits: LimitsConfig, arm: ArmConfig) -> ArmLimits:
+    """The :class:`core.devices.ArmLimits` every arm backend enforces, from ``[limits]``
+    and the arm's base (``[arm.base_in_bed]``) and servo period."""
+    return ArmLimits(
+        workspace_min=tuple(float(v) for v in limits.workspace_min_m),  # type: ignore[arg-type]
+        workspace_max=tuple(float(v) for v in limits.workspace_max_m),  # type: ignore[arg-type]
+        min_height=limits.min_height_m,
+        base_position=tuple(float(v) for v in np.asarray(arm.T_bed_base)[:3, 3]),  # type: ignore[arg-type]
+        reach=limits.reach_m,
+        max_speed=limits.arm_max_speed_m_s,
+        max_angular_speed=math.radians(limits.arm_max_angular_speed_deg_s),
+        servo_period=arm.servo_time_s,
+    )
 
 
 def _magnet_in_flange(position, motor_axis, zero_dir) -> np.ndarray:
@@ -228,7 +253,7 @@ class _Section:
         )
         if not ok:
             raise ConfigError(f"{self.key(k)} = {v!r}: expected 3 finite numbers [x, y, z]")
-        return tuple(float(x) for x in v)
+        return (float(v[0]), float(v[1]), float(v[2]))
 
     def file(self, k: str) -> Path | None:
         v = self._get(k)
@@ -297,7 +322,7 @@ def _parse_limits(sec: _Section) -> LimitsConfig:
 def _parse_arm(sec: _Section, limits: LimitsConfig) -> ArmConfig:
     d = ArmConfig()
     backend = sec.choice("backend", d.backend, BACKENDS["arm"])
-    base = _transform(sec.table("base_in_bed"), (0.0, 0.0, 0.0))
+    base = _transform(sec.table("base_in_bed"), ARM_BASE_IN_BED_M)
     mf = sec.table("magnet_in_flange")
     pos = mf.vector("position_m", (0.0, 0.0, 0.08))
     axis = mf.vector("motor_axis", (0.0, 0.0, 1.0))
@@ -371,6 +396,7 @@ def _parse_sim(sec: _Section) -> SimConfig:
         tube=sec.string("tube", d.tube),
         seed=sec.integer("seed", d.seed, 0, 2**32 - 1),
         array_via_link=sec.boolean("array_via_link", d.array_via_link),
+        motor_link=sec.choice("motor_link", d.motor_link, SIM_MOTOR_LINKS),
     )
     sec.done()
     return cfg
@@ -446,9 +472,6 @@ def backend_class(device: str, name: str):
     return getattr(mod, clsname)
 
 
-_virtual_channels = itertools.count()
-
-
 @dataclass
 class Devices:
     """The opened devices; a context manager that leaves everything safe (twice-safe)."""
@@ -459,7 +482,8 @@ class Devices:
     array: Any = None
     world: Any = None
     buses: list = field(default_factory=list)
-    peers: list = field(default_factory=list)  # simulated peers (SimRmdMotor, SimulatedBoard)
+    peers: list = field(default_factory=list)  # simulated peers (MotorLink, SimulatedBoard)
+    motor_link: Any = None  # the simulated motor's hardware.sim.can_link.MotorLink
     owns_world: bool = True  # False: the caller's world; its arm is stopped, not closed
     closed: bool = False
 
@@ -535,22 +559,19 @@ def _open_can_bus(cfg: MotorConfig):
 
 def _open_motor(config: SystemConfig, devs: Devices):
     cfg = config.motor
-    RmdMotor = backend_class("motor", "rmd")
     if cfg.backend == "rmd":
+        RmdMotor = backend_class("motor", "rmd")
         bus = _open_can_bus(cfg)
         devs.buses.append(bus)
         return RmdMotor(bus, cfg.motor_id, cfg.timeout_s)
-    import can
+    backend_class("motor", "sim")  # a missing python-can fails here, naming the backend
+    from hardware.sim.can_link import MotorLink
 
-    SimRmdMotor = backend_class("motor", "sim")
-    channel = f"rrma-sim-motor-{next(_virtual_channels)}"
-    bus_driver = can.Bus(interface="virtual", channel=channel)
-    devs.buses.append(bus_driver)
-    bus_sim = can.Bus(interface="virtual", channel=channel)
-    devs.buses.append(bus_sim)
-    model = getattr(devs.world, "motor_model", None)
-    devs.peers.insert(0, SimRmdMotor(bus_sim, cfg.motor_id, model=model))
-    return RmdMotor(bus_driver, cfg.motor_id, cfg.timeout_s)
+    link = MotorLink(getattr(devs.world, "motor_model", None), config.sim.motor_link,
+                     motor_id=cfg.motor_id)
+    devs.peers.insert(0, link)
+    devs.motor_link = link
+    return link.motor
 
 
 def _array_files(cfg: ArrayConfig):
@@ -608,7 +629,10 @@ def _open_array(config: SystemConfig, devs: Devices):
 
 def _open_arm(config: SystemConfig, devs: Devices):
     if config.arm.backend == "sim":
-        return devs.world.arm
+        arm = devs.world.arm
+        # the simulated arm enforces the bench's configured limits, as the UR5 does
+        arm.limits = arm_limits(config.limits, config.arm)
+        return arm
     UR5Arm = backend_class("arm", "ur5")
     return UR5Arm(config.arm, limits=config.limits)
 

@@ -46,7 +46,14 @@ import threading
 import time
 from dataclasses import dataclass
 
-from hardware.base import DeviceFault, DeviceTimeout, DeviceUnavailable, Motor, MotorStatus
+from core.devices import (
+    DeviceFault,
+    DeviceTimeout,
+    DeviceUnavailable,
+    Motor,
+    MotorReply,
+    MotorStatus,
+)
 
 REQUEST_BASE_ID = 0x140
 REPLY_BASE_ID_V3 = 0x240
@@ -175,14 +182,9 @@ def encode_int56(cmd: int, value: int) -> bytes:
     return bytes([cmd]) + int(value).to_bytes(7, "little", signed=True)
 
 
-@dataclass(frozen=True)
-class Status2:
-    """Reply of 0x9C and of the control commands 0xA1–0xA6."""
-
-    temperature: int  # °C
-    iq: int  # raw
-    speed: int  # dps
-    encoder: int  # raw
+#: Reply of 0x9C and of the control commands 0xA1–0xA6 (temperature °C, iq raw, speed
+#: dps, encoder raw): the device contract's MotorReply
+Status2 = MotorReply
 
 
 def decode_status2(data: bytes) -> Status2:

@@ -19,10 +19,11 @@ the moment at motor angle φ is F Rx(roll + φ) ẑ = m̂_a(θ_ax = φ + roll) o
 rotation) to the previous commanded frame, and reported in :class:`ArmState`.
 
 Limits (workspace box in the bed frame, minimum magnet height above the bed,
-reach sphere about the base origin, linear and angular speed) are enforced
-*before* anything is sent; a violation raises :class:`LimitViolation` naming the
-value and the limit. Faults read from the receive interface (protective stop,
-emergency stop, robot not running, program stopped) raise on the next command.
+reach of the flange from the base, linear and angular speed) are enforced by the
+:class:`core.devices.Arm` base *before* anything is sent, as for every arm backend; a
+violation raises :class:`LimitViolation` naming the value and the limit. Faults read
+from the receive interface (protective stop, emergency stop, robot not running, program
+stopped) raise on the next command.
 """
 
 from __future__ import annotations
@@ -35,14 +36,14 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from core.actuation import direction_angles, rot_x, rot_y, rot_z, unit
-from hardware.base import (
+from core.devices import (
     Arm,
     ArmState,
     ArmStatus,
+    DeviceClosed,
     DeviceFault,
     DeviceUnavailable,
     EmergencyStop,
-    LimitViolation,
     ProtectiveStop,
 )
 
@@ -170,9 +171,13 @@ class UR5Arm(Arm):
 
     def __init__(self, config, control_factory=None, receive_factory=None, *,
                  limits=None, clock=time.monotonic, sleep=time.sleep):
-        super().__init__()
+        from hardware.config import arm_limits
+
+        lim_cfg = limits if limits is not None else config.limits
+        super().__init__(arm_limits(lim_cfg, config))
+        #: m/s², deceleration of stops and the moveL acceleration cap (limits.arm_max_accel)
+        self.accel_limit_m_s2 = float(lim_cfg.arm_max_accel_m_s2)
         self.config = config
-        self.limits = limits if limits is not None else config.limits
         self._clock = clock
         self._sleep = sleep
         self.T_bed_base = np.asarray(config.T_bed_base, float)
@@ -183,8 +188,6 @@ class UR5Arm(Arm):
         self.control = None
         self.receive = None
         self._last_R: np.ndarray | None = None  # last commanded magnet frame (bed)
-        self._last_p: np.ndarray | None = None  # last commanded magnet centre (bed)
-        self._last_t: float | None = None
         self._roll = 0.0
         self._streaming = False
         self._watchdog_set = False
@@ -217,7 +220,6 @@ class UR5Arm(Arm):
         T_actual = self._actual_T_bed_magnet()
         _, self._roll = roll_of(T_actual[:3, :3])
         self._last_R = T_actual[:3, :3].copy()
-        self._last_p = T_actual[:3, 3].copy()
 
     def _disconnect_quietly(self) -> None:
         for itf in (self.control, self.receive):
@@ -246,47 +248,11 @@ class UR5Arm(Arm):
     def _actual_T_bed_magnet(self) -> np.ndarray:
         return self.T_bed_base @ pose_to_transform(self.receive.getActualTCPPose())
 
-    # -- limits -------------------------------------------------------------------
-    def check_workspace(self, T_bed_mag: np.ndarray) -> None:
-        lim = self.limits
-        p = T_bed_mag[:3, 3]
-        lo, hi = np.asarray(lim.workspace_min_m), np.asarray(lim.workspace_max_m)
-        for k, name in enumerate("xyz"):
-            if not lo[k] <= p[k] <= hi[k]:
-                raise LimitViolation(
-                    f"arm: magnet {name} = {p[k]:.4f} m outside the workspace box "
-                    f"[{lo[k]}, {hi[k]}] m (limits.workspace_min_m/_max_m)"
-                )
-        if p[2] < lim.min_height_m:
-            raise LimitViolation(
-                f"arm: magnet height {p[2]:.4f} m above the bed is below "
-                f"limits.min_height_m = {lim.min_height_m} m"
-            )
-        T_base_flange = self.T_base_bed @ T_bed_mag @ invert(self.T_flange_magnet)
-        reach = float(np.linalg.norm(T_base_flange[:3, 3]))
-        if reach > lim.reach_m:
-            raise LimitViolation(
-                f"arm: flange at {reach:.4f} m from the robot base exceeds "
-                f"limits.reach_m = {lim.reach_m} m"
-            )
-
-    def check_speed(self, T_bed_mag: np.ndarray, dt: float) -> None:
-        if self._last_p is None or dt <= 0:
-            return
-        lim = self.limits
-        v = float(np.linalg.norm(T_bed_mag[:3, 3] - self._last_p)) / dt
-        if v > lim.arm_max_speed_m_s:
-            raise LimitViolation(
-                f"arm: servo target needs {v:.4f} m/s, above limits.arm_max_speed_m_s = "
-                f"{lim.arm_max_speed_m_s} m/s"
-            )
-        w = rotation_angle(self._last_R, T_bed_mag[:3, :3]) / dt
-        wmax = math.radians(lim.arm_max_angular_speed_deg_s)
-        if w > wmax:
-            raise LimitViolation(
-                f"arm: servo target needs {math.degrees(w):.1f} deg/s, above "
-                f"limits.arm_max_angular_speed_deg_s = {lim.arm_max_angular_speed_deg_s} deg/s"
-            )
+    # -- limits (checked by the Arm base; here only what the UR5 adds) -------------
+    def _reach_point(self, p_actuator: np.ndarray, axis: np.ndarray) -> np.ndarray:
+        """The flange (bed frame, m): the UR5's reach limits the flange, not the magnet."""
+        T_bed_mag, _ = self.target_transform(p_actuator, axis)
+        return (T_bed_mag @ invert(self.T_flange_magnet))[:3, 3]
 
     # -- faults -------------------------------------------------------------------
     def _read_status(self) -> ArmStatus:
@@ -329,52 +295,46 @@ class UR5Arm(Arm):
 
     def _ensure_open(self) -> None:
         if self.closed or self.control is None:
-            raise DeviceFault("arm (ur5): driver is closed")
+            raise DeviceClosed("arm (ur5): driver is closed")
 
-    # -- interface -----------------------------------------------------------------
+    def _check_ready(self) -> None:
+        self._raise_on_fault(self._read_status())
+
     def move_to(self, p_actuator, axis, speed: float | None = None) -> None:
-        """Blocking ``moveL`` to the actuator pose (bed frame), at ``speed`` m/s."""
+        """As :meth:`Arm.move_to`; a control script ended by the RTDE watchdog (or a stop)
+        is restarted first (a stopped script while *streaming* stays a fault)."""
         self._ensure_open()
-        cfg, lim = self.config, self.limits
-        v = cfg.move_speed_m_s if speed is None else float(speed)
-        if not 0 < v <= lim.arm_max_speed_m_s:
-            raise LimitViolation(
-                f"arm: move speed {v} m/s outside (0, limits.arm_max_speed_m_s = "
-                f"{lim.arm_max_speed_m_s}] m/s"
-            )
-        acc = min(cfg.move_accel_m_s2, lim.arm_max_accel_m_s2)
-        T, roll = self.target_transform(p_actuator, axis)
-        self.check_workspace(T)
-        status = self._read_status()
-        if status.faults == ("program_stopped",):
-            # the RTDE watchdog (or a stop) ended the control script: restart it
+        if self._read_status().faults == ("program_stopped",):
             self.control.reuploadScript()
             self.control.setTcp(transform_to_pose(self.T_flange_magnet))
             self._watchdog_set = False
-            status = self._read_status()
-        self._raise_on_fault(status)
+        super().move_to(p_actuator, axis, speed)
+
+    def _now(self) -> float:
+        return self._clock()
+
+    def default_move_speed(self) -> float:
+        return self.config.move_speed_m_s
+
+    # -- interface -----------------------------------------------------------------
+    def _move_to(self, p_actuator: np.ndarray, axis: np.ndarray, speed: float) -> None:
+        """Blocking ``moveL`` to the actuator pose (bed frame), at ``speed`` m/s."""
+        cfg = self.config
+        acc = min(cfg.move_accel_m_s2, self.accel_limit_m_s2)
+        T, roll = self.target_transform(p_actuator, axis)
         if self._streaming:
-            self.control.servoStop(lim.arm_max_accel_m_s2 * 4)
+            self.control.servoStop(self.accel_limit_m_s2 * 4)
             self._streaming = False
-        ok = self.control.moveL(transform_to_pose(self.T_base_bed @ T), v, acc)
+        ok = self.control.moveL(transform_to_pose(self.T_base_bed @ T), speed, acc)
         if ok is False:
             self._raise_on_fault(self._read_status())
             raise DeviceFault(f"arm (ur5 at {cfg.host}): moveL was not executed")
         self._remember(T, roll)
 
-    def servo(self, p_actuator, axis) -> None:
+    def _servo(self, p_actuator: np.ndarray, axis: np.ndarray) -> None:
         """Stream one ``servoL`` target (call at the controller rate)."""
-        self._ensure_open()
         cfg = self.config
-        now = self._clock()
         T, roll = self.target_transform(p_actuator, axis)
-        self.check_workspace(T)
-        dt = cfg.servo_time_s
-        if self._streaming and self._last_t is not None:
-            # elapsed time between calls, clamped: the robot closes the gap within ~servo_time
-            dt = min(max(now - self._last_t, cfg.servo_time_s), 2.0 * cfg.servo_time_s)
-        self.check_speed(T, dt)
-        self._raise_on_fault(self._read_status())
         if cfg.watchdog_hz > 0 and not self._watchdog_set:
             self.control.setWatchdog(cfg.watchdog_hz)
             self._watchdog_set = True
@@ -389,12 +349,10 @@ class UR5Arm(Arm):
             cfg.gain,
         )
         self._streaming = True
-        self._remember(T, roll, now)
+        self._remember(T, roll)
 
-    def _remember(self, T: np.ndarray, roll: float, t: float | None = None) -> None:
+    def _remember(self, T: np.ndarray, roll: float) -> None:
         self._last_R = T[:3, :3].copy()
-        self._last_p = T[:3, 3].copy()
-        self._last_t = self._clock() if t is None else t
         self._roll = roll
 
     def state(self) -> ArmState:
@@ -407,11 +365,11 @@ class UR5Arm(Arm):
         self._ensure_open()
         return self._read_status()
 
-    def stop(self) -> None:
+    def _stop(self) -> None:
         """Decelerate now (``servoStop`` while streaming, else ``stopL``)."""
         if self.control is None:
             return
-        dec = self.limits.arm_max_accel_m_s2 * 4
+        dec = self.accel_limit_m_s2 * 4
         if self._streaming:
             self.control.servoStop(dec)
             self._streaming = False
@@ -425,7 +383,7 @@ class UR5Arm(Arm):
 
     def _shutdown(self) -> None:
         try:
-            self.stop()
+            self._stop()
         except Exception:  # noqa: BLE001 - close() must never raise
             pass
         try:

@@ -144,7 +144,7 @@ def test_all_sim_devices_share_the_world(world):
         assert world.motor_model.angle_deg == pytest.approx(33.0 + 90 * 0.5, abs=2.0)
     assert devs.closed
     devs.close()  # twice-safe
-    assert not devs.peers[0].running  # the simulated motor's thread ended
+    assert not devs.peers[0].sim.running  # the simulated motor's thread ended
 
 
 def test_open_subset_of_devices(world):

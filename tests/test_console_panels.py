@@ -8,6 +8,7 @@ small controller stand-in records the Commands it receives.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 from dataclasses import replace
@@ -45,7 +46,7 @@ from core.control_types import (
     OperatorParams,
     Snapshot,
 )
-from core.layout import grid_positions
+from core.layout import ARM_BASE_IN_BED_M, grid_positions
 from core.schedules import Mode
 from core.types import CapsuleEstimate, MagFrame, SensorCalibration
 
@@ -315,8 +316,9 @@ def test_status_panel_updates_its_markdown(server):
 
 def test_history_keeps_the_last_minute_in_time_order():
     h = History(window_s=60.0, dt_s=0.1)
+    base = make_snapshot()  # one force split, not 10 000: the history reads t and speed
     for k in range(10000):  # 100 s of snapshots at 100 Hz: sampled every 0.1 s
-        h.add(make_snapshot(t=k * 0.01, speed_m_s=k * 1e-6))
+        h.add(dataclasses.replace(base, t=k * 0.01, speed_m_s=k * 1e-6))
     t, v = h.arrays()
     assert len(t) == len(h) == 601
     assert t[-1] == 0.0 and t[0] == pytest.approx(-60.0, abs=0.02)
@@ -415,17 +417,52 @@ def test_scene_follows_the_snapshot(server):
     snap = make_snapshot(truth={"capsule_position": np.array([0.0, 0.0, 0.05]),
                                 "capsule_axis": np.array([1.0, 0.0, 0.0])})
     view.update(snap, field_T=np.full(len(sp), 1e-3))
-    np.testing.assert_allclose(view._capsule.position, snap.estimate.position)
-    np.testing.assert_allclose(view._actuator.position, snap.actuator_actual)
-    R = vtf_matrix(view._actuator.wxyz)
+    np.testing.assert_allclose(view.capsule.node.position, snap.estimate.position)
+    np.testing.assert_allclose(view.actuator.frame.position, snap.actuator_actual)
+    R = vtf_matrix(view.actuator.frame.wxyz)
     taz, tay = actuation.direction_angles(snap.actuator_axis)
     np.testing.assert_allclose(R @ [0, 0, 1],
                                actuation.actuator_moment_dir(snap.theta_ax, taz, tay), atol=1e-5)
-    assert view._ghost.visible and view._heading.visible and view._geometry.visible
-    assert "d 150 mm" in view._geometry_label.text and "α 10°" in view._geometry_label.text
+    assert view.ghost.node.visible and view.heading_arrow.node.visible
+    assert view.geometry.lines.visible and view.arm.links.visible
+    assert "d 150 mm" in view.geometry.label.text and "α 10°" in view.geometry.label.text
     assert len(view.tube_nodes) == 2
     view.update(replace(snap, estimate=None, truth=None))
-    assert not view._capsule.visible and not view._ghost.visible
+    assert not view.capsule.node.visible and not view.ghost.node.visible
+    assert not view.heading_arrow.node.visible and not view.geometry.lines.visible
+
+
+def test_scene_arm_stands_on_the_given_base(server):
+    base = np.array([0.1, -0.5, 0.0])
+    view = SceneView(server.scene, grid_positions(), arm_base=base)
+    snap = make_snapshot()
+    view.update(snap)
+    joints = np.asarray(view.arm.joints.points, dtype=float)  # float16 on the wire
+    np.testing.assert_allclose(joints[0], base, atol=1e-3)
+    np.testing.assert_allclose(joints[-1], snap.actuator_actual, atol=1e-3)
+    default = SceneView(server.scene, grid_positions())
+    np.testing.assert_allclose(default.arm.base, ARM_BASE_IN_BED_M)
+    with pytest.raises(ValueError, match="arm_base"):
+        SceneView(server.scene, grid_positions(), arm_base=(0.0, 0.45))
+
+
+def test_scene_trail_is_sent_every_few_updates_and_resets(server):
+    from console.scene import TRAIL_EVERY_UPDATES
+
+    view = SceneView(server.scene, grid_positions())
+    snap = make_snapshot()
+    est = snap.estimate
+    for k in range(TRAIL_EVERY_UPDATES - 1):
+        moved = replace(est, position=est.position + [0.002 * k, 0.0, 0.0])
+        view.update(replace(snap, estimate=moved))
+    assert not view.trail.node.visible  # not yet re-sent
+    view.update(replace(snap, estimate=replace(est, position=est.position + [0.05, 0, 0])))
+    assert view.trail.node.visible
+    assert len(view.trail.node.points) == TRAIL_EVERY_UPDATES - 1  # segments
+    view.update(snap, trail=False)  # a replayed jump adds nothing
+    view.reset_trail()
+    view.flush_trail_now()
+    assert not view.trail.node.visible
 
 
 def vtf_matrix(wxyz) -> np.ndarray:
@@ -584,3 +621,54 @@ def test_network_warning_only_off_loopback():
     assert network_warning("127.0.0.1") is None and network_warning("localhost") is None
     w = network_warning("0.0.0.0")
     assert w is not None and "0.0.0.0" in w and "network" in w
+
+
+# ---------------------------------------------------------------------------
+# console.bench_rate (no browser: its parts on hand-made frames)
+# ---------------------------------------------------------------------------
+
+
+def _viser_frame(messages: list[dict]) -> bytes:
+    """One websocket frame in viser's wire format (16-byte header, zstd msgpack)."""
+    import msgspec
+    import zstandard
+
+    inner = msgspec.msgpack.encode({"messages": messages})
+    comp = zstandard.ZstdCompressor().compress(inner)
+    return len(inner).to_bytes(8, "little") + len(comp).to_bytes(8, "little") + comp
+
+
+def test_bench_rate_counts_frames_that_move_the_actuator(monkeypatch):
+    from console import bench_rate as br
+
+    moved = _viser_frame([{"type": "SetPositionMessage", "name": "/actuator"}])
+    other = _viser_frame([{"type": "SetPositionMessage", "name": "/capsule/estimate"}])
+    assert br.decode_window(moved) == [{"type": "SetPositionMessage", "name": "/actuator"}]
+    counter = br.FrameCounter()
+    counter.on_frame(moved)  # not counting yet
+    assert counter.frames == 0
+    counter.counting = True
+    clock = iter([10.0, 10.05, 10.2])
+    monkeypatch.setattr(br.time, "perf_counter", lambda: next(clock))
+    for payload in (moved, other, moved, b"garbage", "text", moved):
+        counter.on_frame(payload)
+    assert counter.frames == 5 and len(counter.stamps) == 3  # the str frame is skipped
+    assert counter.rate_hz == pytest.approx(2 / 0.2)
+    assert counter.max_gap_ms == pytest.approx(150.0)
+    args = br._parse_args(["--seconds", "2", "--mode", "CRMA"])
+    out = br._result(args, counter, 2.0, "State: PROPELLING\nTravelled: 3 mm",
+                     'rrma-console: loop summary {"ticks": 200, "missed_ticks": 0}', 0)
+    assert out["final_state"] == "PROPELLING" and out["loop"]["ticks"] == 200
+    assert out["scene_updates"] == 3 and out["ws_frames"] == 5
+    assert "10.0 Hz" in br._summary_line(out) and "200 ticks" in br._summary_line(out)
+
+
+def test_bench_rate_rejects_bad_flags(capsys):
+    from console import bench_rate as br
+
+    assert br.parse_viewport("800X600") == (800, 600)
+    for bad in ("10x10", "abc", "800x600x2", "5000x600"):
+        with pytest.raises(ValueError, match="--viewport"):
+            br.parse_viewport(bad)
+    assert br.main(["--seconds", "0.5"]) == 2
+    assert "--seconds" in capsys.readouterr().err

@@ -20,6 +20,7 @@ from core.schedules import Mode
 from core.types import CapsuleEstimate, MagFrame
 from hardware.base import (
     Arm,
+    ArmLimits,
     ArmState,
     ArmStatus,
     DeviceTimeout,
@@ -34,8 +35,11 @@ PERIOD = 0.01
 
 
 class FakeArm(Arm):
+    #: the arm's limits agree with make()'s controller config (arm_max_speed 0.5 m/s)
+    LIMITS = ArmLimits(max_speed=0.5, max_angular_speed=math.pi)
+
     def __init__(self, p=(0.0, 0.0, 0.35), axis=(0.0, 1.0, 0.0)):
-        super().__init__()
+        super().__init__(self.LIMITS)
         self.p = np.array(p, float)
         self.axis = np.array(axis, float)
         self.status_ = ArmStatus()
@@ -43,10 +47,13 @@ class FakeArm(Arm):
         self.servos = 0
         self.raise_on_servo: Exception | None = None
 
-    def move_to(self, p_actuator, axis, speed=None):
-        self.servo(p_actuator, axis)
+    def _move_to(self, p_actuator, axis, speed):
+        self._servo(p_actuator, axis)
 
-    def servo(self, p_actuator, axis):
+    def _now(self):
+        return 0.0
+
+    def _servo(self, p_actuator, axis):
         if self.raise_on_servo is not None:
             raise self.raise_on_servo
         self.servos += 1
@@ -56,7 +63,7 @@ class FakeArm(Arm):
     def state(self):
         return ArmState(0.0, self.p.copy(), self.axis.copy(), 0.0, self.status_)
 
-    def stop(self):
+    def _stop(self):
         self.stops += 1
 
     def _shutdown(self):

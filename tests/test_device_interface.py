@@ -14,6 +14,7 @@ simulated acquisition board over a byte pipe.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 import uuid
@@ -27,13 +28,16 @@ from hardware.array_link import SerialMagnetometerArray, SimulatedBoard, loopbac
 from hardware.base import (
     Arm,
     ArmState,
+    DeviceClosed,
     EmergencyStop,
     HardwareError,
+    LimitViolation,
     MagnetometerArray,
     Motor,
     MotorStatus,
     ProtectiveStop,
     StaleFrame,
+    WorkspaceError,
 )
 from hardware.rmd import RmdMotor
 from hardware.sim import SimRmdMotor
@@ -197,6 +201,79 @@ class ArmBackToBack:
             pass
         arm.close()
         assert arm.closed
+
+
+    # -- limits: checked once, in the Arm base, so every backend raises the same type --
+    #: (label, command, expected type); every command is refused before anything moves
+    VIOLATIONS = (
+        ("below the minimum height", lambda a, p, x: a.servo(p * [1, 1, 0] + [0, 0, 0.06], x),
+         WorkspaceError),
+        ("move below the minimum height",
+         lambda a, p, x: a.move_to(p * [1, 1, 0] + [0, 0, 0.06], x), WorkspaceError),
+        ("outside the box in x", lambda a, p, x: a.move_to([0.6, 0.0, 0.3], x), WorkspaceError),
+        ("outside the box in y", lambda a, p, x: a.servo([0.0, -0.45, 0.3], x), WorkspaceError),
+        ("beyond the reach", lambda a, p, x: a.move_to([0.5, -0.4, 0.6], x), WorkspaceError),
+        ("non-finite position", lambda a, p, x: a.servo([np.nan, 0.0, 0.3], x), LimitViolation),
+        ("zero axis", lambda a, p, x: a.servo(p, [0.0, 0.0, 0.0]), LimitViolation),
+        ("axis of 2 numbers", lambda a, p, x: a.move_to(p, [1.0, 0.0]), LimitViolation),
+        ("servo jump (1 m/s)", lambda a, p, x: (a.servo(p, x), a.servo(p + [0.01, 0, 0], x)),
+         LimitViolation),
+        ("servo turn (≥ 300°/s)",
+         lambda a, p, x: (a.servo(p, x), a.servo(p, _turned(x, math.radians(3.0)))),
+         LimitViolation),
+        ("move faster than the limit", lambda a, p, x: a.move_to(p, x, speed=5.0),
+         LimitViolation),
+        ("move at zero speed", lambda a, p, x: a.move_to(p, x, speed=0.0), LimitViolation),
+    )
+
+    @pytest.mark.parametrize("label, command, expected", VIOLATIONS,
+                             ids=[v[0] for v in VIOLATIONS])
+    def test_limit_violations_raise_the_same_type(self, rig, label, command, expected):
+        arm, _ = rig
+        arm.limits = SHARED_LIMITS
+        s = arm.state()
+        p, x = np.asarray(s.p_actuator, float), np.asarray(s.axis, float)
+        with pytest.raises(expected) as e:
+            command(arm, p, x)
+        # the precise type, not a broader one, and the message names the limit
+        assert type(e.value) is expected, f"{label}: {type(e.value).__name__}"
+        assert isinstance(e.value, ValueError)  # both are ValueErrors for callers
+        np.testing.assert_allclose(arm.state().p_actuator, p, atol=1e-9)
+
+    def test_a_closed_arm_refuses_commands_with_device_closed(self, rig):
+        arm, _ = rig
+        s = arm.state()
+        arm.close()
+        with pytest.raises(DeviceClosed):
+            arm.servo(s.p_actuator, s.axis)
+        with pytest.raises(DeviceClosed):
+            arm.move_to(s.p_actuator, s.axis)
+
+    def test_servo_within_the_limits_is_accepted(self, rig):
+        arm, _ = rig
+        arm.limits = SHARED_LIMITS
+        s = arm.state()
+        p, x = np.asarray(s.p_actuator, float), np.asarray(s.axis, float)
+        arm.servo(p, x)
+        step = SHARED_LIMITS.max_speed * SHARED_LIMITS.servo_period * 0.9
+        arm.servo(p + [step, 0.0, 0.0], _turned(x, SHARED_LIMITS.max_angular_speed * 0.009))
+
+
+def _turned(axis, angle):
+    """``axis`` turned by ``angle`` (rad) about a perpendicular."""
+    perp = np.cross(axis, [0.0, 0.0, 1.0])
+    perp /= np.linalg.norm(perp)
+    return math.cos(angle) * axis + math.sin(angle) * perp
+
+
+def _shared_limits():
+    from hardware.config import arm_limits, parse_config
+
+    cfg = parse_config(ARM_TOML)
+    return arm_limits(cfg.limits, cfg.arm)
+
+
+SHARED_LIMITS = _shared_limits()
 
 
 class TestArmSimulated(ArmBackToBack):

@@ -1,8 +1,11 @@
-"""rrma-bench propulsion (contract 4/8), sweep and realtime: small, fast runs."""
+"""rrma-bench propulsion (contract 4/8), sweep and realtime: small, fast runs, and what the
+closed loop achieves: the phantom is easy for every mode, a magnet too weak to beat static
+friction moves nothing, CRMA twists the tissue more than RRMA."""
 
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 
@@ -32,15 +35,14 @@ def test_contract_keys_and_types(tmp_path, capsys):
     assert set(d["results"]) == {"dma", "rrma"}
     for mode, r in d["results"].items():
         assert r["trials"] == 1 and len(r["runs"]) == 1
-        assert 0.0 <= r["success_rate"] <= 1.0
-        assert r["mean_speed_mm_s"] is None or isinstance(r["mean_speed_mm_s"], float)
+        # 1.5 s cannot cover colon155's 155 mm: no success, so no mean over successes
+        assert r["success_rate"] == 0.0 and r["mean_speed_mm_s"] is None
         assert isinstance(r["peak_twist_deg"], float)
         run = r["runs"][0]
         for k, typ in RUN_KEYS.items():
             assert isinstance(run[k], typ), (k, run[k])
         assert run["seed"] == 7 and run["mode"] == mode.upper()
-        assert run["reason"] in ("timeout", "reached end", "stuck") or run["reason"].startswith(
-            "fault: ")
+        assert run["reason"] == "timeout"  # not stuck (30 s), no fault
         assert run["time_s"] == pytest.approx(1.5, abs=0.011)
         assert "mean_loc_error_mm" in run and "mean_heading_error_deg" in run
         # the localizer, not the truth, drives the loop: its error is finite but not zero
@@ -126,3 +128,72 @@ def test_realtime_bench_reports_tick_stats(tmp_path):
     assert d["ticks"] >= 10
     for k in ("tick_ms_p50", "tick_ms_p99", "missed_ticks"):
         assert k in d
+
+
+def _modes(tmp_path, *extra) -> dict:
+    """The study's per-mode results for one seed-0 trial per mode."""
+    out = tmp_path / "r.json"
+    rc = bench.main(["propulsion", "--trials", "1", "--jobs", "1", "--seed", "0",
+                     "--no-progress", "--json", str(out), *extra])
+    assert rc == 0
+    return json.loads(out.read_text())["results"]
+
+
+def test_rrma_propels_along_the_phantom_within_seconds(tmp_path):
+    # acquisition (≈ 4 s: find the capsule, bring the magnet over it), then propulsion
+    r = _modes(tmp_path, "--tube", "phantom", "--modes", "rrma", "--time-limit", "6")["rrma"]
+    run = r["runs"][0]
+    assert run["reason"] == "timeout" and run["propel_time_s"] > 1.0
+    assert run["travelled_mm"] > 20.0 and run["mean_speed_mm_s"] > 10.0  # tens of mm/s
+    assert run["mean_loc_error_mm"] < 3.0 and run["mean_heading_error_deg"] < 10.0
+
+
+@pytest.mark.slow
+def test_the_phantom_is_easy_and_crma_twists_more_than_rrma(tmp_path):
+    # README: on the phantom all modes move at tens of mm/s; CRMA and RRMA always finish
+    res = _modes(tmp_path, "--tube", "phantom", "--modes", "dma,crma,rrma", "--time-limit", "25")
+    for mode in ("crma", "rrma"):
+        assert res[mode]["success_rate"] == 1.0, res[mode]["runs"][0]
+        assert res[mode]["runs"][0]["reason"] == "reached end"
+    for mode, r in res.items():
+        run = r["runs"][0]
+        assert run["travelled_mm"] > 100.0 and run["mean_speed_mm_s"] > 10.0, (mode, run)
+    crma, rrma, dma = (res[m]["runs"][0] for m in ("crma", "rrma", "dma"))
+    assert res["crma"]["peak_twist_deg"] > 1.5 * res["rrma"]["peak_twist_deg"]
+    assert dma["peak_twist_deg"] < 5.0  # dragged, not rotated
+    # CRMA rolls the capsule on and on; RRMA's reciprocation cancels (net roll ≈ 0)
+    assert abs(crma["net_roll_turns"]) > 3.0 and abs(rrma["net_roll_turns"]) < 0.5
+    # the controller's roll estimate agrees with the simulator's true roll
+    for run in (crma, rrma):
+        assert run["net_roll_turns"] == pytest.approx(run["true_net_roll_turns"], abs=0.1)
+
+
+def test_a_magnet_too_weak_to_beat_static_friction_moves_nothing():
+    """Physically impossible, not tuned: with a Ø 2 mm NdFeB ball (0.005 A·m²) as the
+    actuator, the largest force two dipoles exert at d = 15 cm (coaxial, 3μ0 m_a m_c /
+    (2π d⁴)) and the largest torque (m_c · 2(μ0/4π) m_a / d³, over the capsule's radius)
+    together stay below the static friction of the capsule's weight on the wall even with
+    a tenth of the nominal μ. The capsule can neither slide nor roll, in any mode."""
+    from hardware.benchmarks.propulsion import run_trial
+    from hardware.sim.params import WorldParams
+
+    m_a = 0.005  # A·m²
+    p = WorldParams()
+    d, m_c = p.distance_m, p.capsule_moment_Am2
+    f_max = 3 * 4e-7 * math.pi * m_a * m_c / (2 * math.pi * d**4)  # N
+    torque_max = m_c * 2 * 1e-7 * m_a / d**3  # N·m
+    resultant = math.hypot(f_max, torque_max / p.capsule_radius_m)
+    assert resultant < 0.1 * p.mu * p.capsule_mass_kg * p.gravity_m_s2  # the premise
+    for mode in ("dma", "crma", "rrma"):
+        params = {"mode": mode.upper(), "theta_ar": math.radians(90.0),
+                  "alpha": math.radians(10.0), "beta": 0.0, "d": d,
+                  "speed": math.radians(360.0)}
+        run = run_trial({"mode": mode, "seed": 0, "tube": "phantom", "params": params,
+                         "world": {"actuator_moment_Am2": m_a}, "time_limit": 8.0,
+                         "stuck_time": 30.0, "record": None})
+        # the loop worked (capsule found and tracked, magnet over it, turning) ...
+        assert run["reason"] == "timeout" and run["propel_time_s"] > 3.0, run
+        assert run["mean_loc_error_mm"] < 2.0
+        # ... and the capsule neither slid nor rolled
+        assert not run["success"] and abs(run["travelled_mm"]) < 0.01, run
+        assert abs(run["true_net_roll_turns"]) < 0.001 and run["peak_twist_deg"] < 0.1

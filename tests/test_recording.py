@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import ast
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -580,23 +582,16 @@ def test_a_simulated_session_records_and_relocalizes_identically(tmp_path):
     recorded raw frames (rrma-localize on the .mcap) reproduces the logged estimates."""
     config_mod = pytest.importorskip("hardware.config")
     localize = pytest.importorskip("core.cli.localize")
-    from core.controller import Controller
-    from core.localization import Localizer
-    from core.runner import FastRunner
+    from hardware.system import build_system
 
     path = tmp_path / "sim.mcap"
     cfg = config_mod.load_config(None)
-    with config_mod.open_devices(cfg) as dev:
-        arr, wp = dev.array, dev.world.params
-        loc = Localizer(arr.sensor_positions, calibration=arr.calibration,
-                        background=arr.background(), capsule_moment=wp.capsule_moment_Am2,
-                        actuator_moment=wp.actuator_moment_Am2)
-        ctl = Controller(dev.arm, dev.motor, arr, loc)
+    with build_system(cfg, runner="fast") as system:
+        ctl = system.controller
         rec = Recorder(path).attach(ctl)
         rec.write_config(cfg)
         ctl.submit(Command(CommandKind.START, client="pytest"))
-        runner = FastRunner(dev.world, ctl)
-        snaps = [runner.step() for _ in range(150)]
+        snaps = [system.runner.step() for _ in range(150)]
         st = rec.close()
     assert st["dropped"] == 0 and st["error"] is None
     with RecordingReader(path) as rd:
@@ -676,3 +671,42 @@ def test_a_message_that_cannot_be_encoded_is_skipped_not_fatal(tmp_path):
         assert [f.seq for f in rd.frames()] == [0, 1]
         (ev,) = [m.data for m in rd.iter("/events")]
         assert ev["kind"] == "recorder" and "skipped" in ev["data"]["error"]
+
+
+def test_provenance_is_recorded_in_the_session_metadata(tmp_path):
+    path = tmp_path / "prov.mcap"
+    with Recorder(path, metadata={"tool": "pytest"}, provenance={"git_commit": "abc"}) as rec:
+        rec.write_event("note", {})
+    with RecordingReader(path) as rd:
+        session = rd.metadata["rrma.session"]
+    assert session["git_commit"] == "abc"
+    assert session["tool"] == "pytest" and session["format"] == "rrma-recording/1"
+    assert session["software_version"] not in ("", "unknown") and session["started_utc"]
+
+
+def test_without_provenance_only_what_core_knows_is_recorded(tmp_path):
+    path = tmp_path / "noprov.mcap"
+    with Recorder(path) as rec:
+        rec.write_event("note", {})
+    with RecordingReader(path) as rd:
+        session = rd.metadata["rrma.session"]
+    assert "git_commit" not in session
+    assert session["software_version"] not in ("", "unknown") and session["started_utc"]
+
+
+def test_core_recording_runs_no_subprocess():
+    """Core starts no process: the git look-up lives in hardware.provenance."""
+    package = ROOT / "core" / "recording"
+    sources = sorted(package.glob("*.py"))
+    assert sources and not (ROOT / "core" / "recording.py").exists()
+    for path in sources:
+        text = path.read_text(encoding="utf-8")
+        imported = set()
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.Import):
+                imported |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                imported.add(node.module.split(".")[0])
+        assert "subprocess" not in imported, f"{path.name} imports subprocess"
+        assert not re.search(r"^\s*(import|from)\s+subprocess\b|subprocess\.\w+\(", text, re.M), (
+            f"{path.name} uses subprocess")

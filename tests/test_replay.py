@@ -130,7 +130,7 @@ def test_replay_feed_errors(tmp_path):
 def test_timeline_panel_drives_the_feed(session):
     viser = pytest.importorskip("viser")
     path, _, _ = session
-    server = viser.ViserServer(host="127.0.0.1", port=8765, verbose=False)
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     feed = ReplayFeed(path, autoplay=False, clock=FakeClock())
     try:
         panel = feed.add_timeline(server.gui)

@@ -8,59 +8,18 @@ import numpy as np
 import pytest
 
 from core.control_types import Command, CommandKind, ControllerState
-from core.controller import Controller, ControllerConfig
 from core.runner import FastRunner, RealtimeRunner
 
-pytest.importorskip("hardware.sim.world")
-pytest.importorskip("core.localization")
 
+def _system(seed=3, runner="fast", link="inline"):
+    """The whole stack (hardware.system.build_system) on colon155, started."""
+    from hardware.config import SimConfig, SystemConfig
+    from hardware.system import build_system
 
-def _setup(seed=3):
-    from core.localization import Localizer
-    from hardware.sim.world import SimWorld
-
-    world = SimWorld(tube="colon155", seed=seed)
-    a = world.array
-    loc = Localizer(a.sensor_positions, calibration=a.calibration, background=a.background(),
-                    capsule_moment=world.params.capsule_moment_Am2,
-                    actuator_moment=world.params.actuator_moment_Am2)
-    # the motor model itself stands in for the CAN motor here (the CAN path is covered by
-    # the propulsion benchmark test)
-    ctl = Controller(world.arm, _ModelMotor(world.motor_model), a, loc, ControllerConfig())
-    ctl.submit(Command(CommandKind.START, client="test"))
-    return world, ctl
-
-
-class _ModelMotor:
-    """hardware.base.Motor-like adapter straight onto the simulated shaft (no CAN)."""
-
-    name = "motor (model)"
-
-    def __init__(self, model):
-        self.m = model
-
-    def run(self):
-        self.m.run()
-
-    def stop(self):
-        self.m.stop()
-
-    def off(self):
-        self.m.off()
-
-    def set_speed(self, dps):
-        self.m.set_speed(dps)
-
-    def set_position(self, deg, max_speed_dps):
-        self.m.set_position(deg, max_speed_dps)
-
-    def read_multi_turn_angle(self):
-        return self.m.angle_deg
-
-    def read_status(self):
-        from hardware.base import MotorStatus
-
-        return MotorStatus(30.0, 0, self.m.speed_dps, 0, tuple(self.m.errors))
+    system = build_system(SystemConfig(sim=SimConfig(tube="colon155", seed=seed,
+                                                     motor_link=link)), runner=runner)
+    system.controller.submit(Command(CommandKind.START, client="test"))
+    return system
 
 
 def _trajectory(snaps):
@@ -72,19 +31,21 @@ def _trajectory(snaps):
 
 def test_fast_and_realtime_runners_give_the_same_trajectory():
     n = 150  # 1.5 s
-    world, ctl = _setup()
-    fast = []
-    ctl.subscribe(fast.append)
-    FastRunner(world, ctl).run(max_ticks=n)
+    with _system() as fast_system:
+        fast = []
+        fast_system.controller.subscribe(fast.append)
+        assert isinstance(fast_system.runner, FastRunner)
+        fast_system.runner.run(max_ticks=n)
 
-    world2, ctl2 = _setup()
-    rt = []
-    ctl2.subscribe(rt.append)
-    runner = RealtimeRunner(ctl2, world=world2)
-    with runner:
-        assert runner.wait_ticks(n, timeout=60)
-    runner.stop()  # safe twice
-    assert runner.error is None
+    with _system(runner="realtime") as rt_system:
+        rt = []
+        rt_system.controller.subscribe(rt.append)
+        runner = rt_system.runner
+        assert isinstance(runner, RealtimeRunner)
+        with runner:
+            assert runner.wait_ticks(n, timeout=60)
+        runner.stop()  # safe twice
+        assert runner.error is None
     assert len(rt) >= n
     a, b = _trajectory(fast[:n]), _trajectory(rt[:n])
     assert np.array_equal(np.isnan(a), np.isnan(b))
@@ -95,18 +56,19 @@ def test_fast_and_realtime_runners_give_the_same_trajectory():
 
 
 def test_fast_runner_run_arguments():
-    world, ctl = _setup()
-    r = FastRunner(world, ctl)
-    with pytest.raises(ValueError, match="duration"):
-        r.run()
-    snap = r.run(duration=0.05)
-    assert snap.tick == 5 and world.t == pytest.approx(0.05)
-    snap = r.run(until=lambda s: s.tick >= 8)
-    assert snap.tick == 8
+    with _system() as system:
+        r, world = system.runner, system.world
+        with pytest.raises(ValueError, match="duration"):
+            r.run()
+        snap = r.run(duration=0.05)
+        assert snap.tick == 5 and world.t == pytest.approx(0.05)
+        snap = r.run(until=lambda s: s.tick >= 8)
+        assert snap.tick == 8
 
 
 def test_realtime_runner_stop_before_start_and_crash_is_safe():
-    world, ctl = _setup()
+    system = _system()
+    world, ctl = system.world, system.controller
     r = RealtimeRunner(ctl, world=world)
     r.stop()  # never started
 
@@ -121,48 +83,39 @@ def test_realtime_runner_stop_before_start_and_crash_is_safe():
         time.sleep(0.01)
     assert isinstance(r2.error, RuntimeError)
     assert ctl.state == ControllerState.FAULT and "crashed" in ctl.reason
+    system.close()
 
 
 # ------------------------------------------------- the real simulated devices, over CAN
 
 
 def _can_setup(seed=1):
-    from core.localization import Localizer
-    from hardware.benchmarks.propulsion import MotorLink
-    from hardware.sim.world import SimWorld
-
-    world = SimWorld(tube="colon155", seed=seed)
-    a = world.array
-    loc = Localizer(a.sensor_positions, calibration=a.calibration, background=a.background(),
-                    capsule_moment=world.params.capsule_moment_Am2,
-                    actuator_moment=world.params.actuator_moment_Am2)
-    link = MotorLink(world.motor_model, "inline")
-    link.motor.timeout = 0.05  # the real bus's timeout
-    ctl = Controller(world.arm, link.motor, a, loc, ControllerConfig())
-    ctl.submit(Command(CommandKind.START, client="test"))
-    runner = FastRunner(world, ctl)
-    snap = runner.run(until=lambda s: s.state == ControllerState.PROPELLING, max_ticks=3000)
+    system = _system(seed)
+    system.motor.timeout = 0.05  # the real bus's timeout
+    snap = system.runner.run(until=lambda s: s.state == ControllerState.PROPELLING,
+                             max_ticks=3000)
     assert snap.state == ControllerState.PROPELLING, snap.reason
-    runner.run(max_ticks=30)
-    return world, ctl, runner, link
+    system.runner.run(max_ticks=30)
+    return system.world, system.controller, system.runner, system
 
 
 def test_encoder_unwrapped_angle_matches_the_shaft():
-    world, ctl, runner, link = _can_setup()
+    world, ctl, runner, system = _can_setup()
     try:
         errs = []
         for _ in range(250):  # across a multi-turn resync
-            runner.step()
-            errs.append(abs(ctl._motor_deg - world.motor_model.angle_deg))
+            snap = runner.step()
+            errs.append(abs(snap.motor_angle_deg - world.motor_model.angle_deg))
         # one encoder count plus the 0.01° quantum of the multi-turn reading
         assert max(errs) <= 360.0 / ctl.config.motor_encoder_counts + 0.01
     finally:
-        link.close()
+        system.close()
 
 
 @pytest.mark.parametrize("fault", ["arm_protective_stop", "can_timeout", "array_stall"])
 def test_sim_device_faults_reach_the_safe_state(fault):
-    world, ctl, runner, link = _can_setup()
+    world, ctl, runner, system = _can_setup()
+    link = system.devices.motor_link
     try:
         n_allowed = 1
         if fault == "arm_protective_stop":
@@ -189,4 +142,46 @@ def test_sim_device_faults_reach_the_safe_state(fault):
         assert abs(world.motor_model.speed_dps) < 1e-6
         assert np.linalg.norm(world.arm.velocity) < 1e-6
     finally:
-        link.close()
+        system.close()
+
+
+# ------------------------------------------------------------------ hardware.system
+
+
+@pytest.mark.parametrize("runner", ["fast", "realtime"])
+def test_build_system_wires_one_stack_and_closes_it_cleanly(runner, caplog, tmp_path):
+    from core.recording import RecordingReader
+
+    path = tmp_path / "s.mcap"
+    with _system(runner=runner) as system:
+        if runner == "fast":
+            system.runner.run(max_ticks=20)
+        else:
+            system.start()
+            assert system.runner.wait_ticks(20, timeout=30)
+        ctl = system.controller
+        # one stack: the controller drives the devices the system opened
+        assert ctl.arm is system.arm and ctl.motor is system.motor and ctl.array is system.array
+        assert ctl.localizer is system.localizer
+        assert system.source.snapshot.truth is not None  # simulated: truth rides along
+    assert system.devices.closed and system.arm.closed and system.motor.closed
+    assert system.devices.motor_link.sim.running is False
+    system.close()  # twice-safe
+    assert [r for r in caplog.records if r.levelname == "ERROR"] == []
+    # a recording made through build_system carries the truth and the layout
+    from hardware.config import SimConfig, SystemConfig
+    from hardware.system import build_system
+
+    with build_system(SystemConfig(sim=SimConfig(tube="phantom", motor_link="inline")),
+                      runner="fast", record=path) as system:
+        system.runner.run(max_ticks=30)
+    with RecordingReader(path) as rd:
+        snaps = list(rd.snapshots())
+    assert len(snaps) >= 25 and all(s.truth is not None for s in snaps)
+
+
+def test_build_system_refuses_a_fast_runner_without_a_world_and_bad_names():
+    from hardware.system import build_system
+
+    with pytest.raises(ValueError, match="runner must be one of"):
+        build_system(None, runner="slow")

@@ -105,7 +105,7 @@ def test_faults_halt_and_refuse_until_cleared():
     with pytest.raises(ProtectiveStop):
         arm.servo(P0, (1, 0, 0))
     arm.clear_faults()
-    arm.servo(P0, (1, 0, 0))
+    arm.move_to(P0, (1, 0, 0))  # servo would be a 1 m/s jump
     arm.inject_estop()
     with pytest.raises(EmergencyStop):
         arm.move_to(P0, (1, 0, 0))

@@ -1,12 +1,21 @@
-"""``rrma-bench sim`` (contract 7): keys, units, flag errors."""
+"""``rrma-bench sim`` (contract 7): keys, units, flag errors, and what the physics gives:
+the phantom is easy for every mode, a vertical tube impossible for all, and CRMA winds the
+tissue up where RRMA keeps the twist bounded."""
 
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 
 from hardware import bench
+
+
+def sim(capsys, *argv) -> dict:
+    """``rrma-bench sim … --json -`` → its JSON."""
+    assert bench.main(["sim", *argv, "--json", "-", "--no-progress"]) == 0
+    return json.loads(capsys.readouterr().out)
 
 
 def test_sim_bench_writes_contract_keys(tmp_path, capsys):
@@ -21,7 +30,7 @@ def test_sim_bench_writes_contract_keys(tmp_path, capsys):
     assert d["realtime_factor"] == pytest.approx(d["sim_seconds"] / d["wall_seconds"])
     assert d["tube"] == "straight" and d["mode"] == "RRMA" and d["ticks"] == 30
     assert d["frames"] == (30 if d["sensors"] else 0)
-    assert d["peak_twist_deg"] >= 0
+    assert d["peak_twist_deg"] > 0  # RRMA turns the capsule: the wall twists with it
 
 
 def test_sim_bench_json_to_stdout_and_modes(capsys):
@@ -56,3 +65,50 @@ def test_sim_bench_bad_flags_exit_nonzero_naming_the_flag(argv, word, capsys):
     assert rc != 0
     err = capsys.readouterr().err
     assert word in err
+
+
+@pytest.mark.parametrize("mode", ["dma", "crma", "rrma"])
+def test_the_phantom_is_easy_for_every_mode(mode, capsys):
+    # a straight lumen slightly wider than the capsule (README, docs/simulation.md):
+    # nothing to distend, only the weight's friction (≈ 1 mN) against ≈ 6 mN of drive
+    d = sim(capsys, "--tube", "phantom", "--mode", mode, "--duration", "1", "--no-sensors")
+    assert d["mean_speed_mm_s"] > 20.0, d  # tens of mm/s at least (open loop: > 100)
+    assert d["travelled_mm"] == pytest.approx(d["mean_speed_mm_s"] * d["sim_seconds"])
+    assert d["synchronous_fraction"] == 1.0  # the moment follows the field: no pole slip
+    if mode == "dma":
+        assert d["peak_twist_deg"] < 1.0  # dragged, not rotated: nothing twists the wall
+
+
+def test_a_vertical_tube_cannot_be_climbed(tmp_path, capsys):
+    """Physically impossible, whatever the mode, the friction or the controller: the largest
+    force two dipoles of these moments exert on each other at d (coaxial, 3μ0 m_a m_c /
+    (2π d⁴)) is smaller than the capsule's weight."""
+    from hardware.sim.params import WorldParams
+
+    p = WorldParams()
+    f_max = 3 * 4e-7 * math.pi * p.actuator_moment_Am2 * p.capsule_moment_Am2 / (
+        2 * math.pi * p.distance_m**4)
+    weight = p.capsule_mass_kg * p.gravity_m_s2
+    assert f_max < 0.9 * weight  # the premise: 75 mN < 91 mN at d = 15 cm
+    tube = tmp_path / "vertical.json"  # straight up from 8 cm above the sensors
+    tube.write_text(json.dumps({"name": "vertical", "centreline": [[0, 0, 0.08], [0, 0, 0.38]],
+                                "radius": 0.5 * p.phantom_inner_diameter_m}))
+    for mode in ("dma", "crma", "rrma"):
+        d = sim(capsys, "--tube", str(tube), "--mode", mode, "--duration", "2", "--no-sensors")
+        assert d["tube"] == "vertical" and d["sim_seconds"] == pytest.approx(2.0)
+        assert abs(d["travelled_mm"]) < 1e-6 and d["progress"] < 1e-6 and not d["finished"]
+
+
+def test_crma_winds_the_tissue_up_rrma_keeps_it_bounded(capsys):
+    # colon155: the distended wall grips the capsule; CRMA's friction torque always turns
+    # the tissue one way (it creeps on), RRMA's reverses every half cycle
+    twist = {}
+    for mode in ("crma", "rrma"):
+        for seconds in (1, 4):
+            d = sim(capsys, "--tube", "colon155", "--mode", mode, "--duration", str(seconds),
+                    "--no-sensors")
+            twist[mode, seconds] = d["peak_twist_deg"]
+    assert twist["crma", 4] > twist["crma", 1] + 10.0  # still winding up
+    assert abs(twist["rrma", 4] - twist["rrma", 1]) < 3.0  # bounded within the first second
+    assert twist["crma", 4] > 2.0 * twist["rrma", 4]
+    assert 5.0 < twist["rrma", 4] < 90.0  # the wall's elastic swing, not a wind-up

@@ -7,10 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from core import actuation, magnetics
+from core import actuation, analysis, magnetics, tissue_figures
+from core.layout import ARM_BASE_IN_BED_M
 from core.schedules import Mode, ScheduleParams
 from hardware.sim.params import WorldParams
-from hardware.sim.tissue import TissueTwist, TwistCoefficients
+from hardware.sim.tissue import TissueTwist, TwistCoefficients, twist_step
 from hardware.sim.tubes import Tube
 from hardware.sim.world import OpenLoop, SimWorld
 
@@ -65,6 +66,15 @@ def test_params_replace_validates_and_describe_has_every_field():
     for name, _value, unit, source in rows:
         assert unit and source, name
     assert "| `mu` |" in p.describe_markdown()
+
+
+def test_shared_figures_have_one_home():
+    """μ of the world and of rrma-analyze is one figure; the arm base is the layout's."""
+    p = WorldParams()
+    assert p.mu == analysis.DEFAULT_MU == tissue_figures.WALL_FRICTION_MU
+    lo, hi = tissue_figures.WALL_FRICTION_MU_RANGE
+    assert lo <= p.mu <= hi
+    assert p.arm_base_position_m == ARM_BASE_IN_BED_M
 
 
 def test_distension_load_identity():
@@ -257,6 +267,25 @@ def test_constant_torque_creeps_as_the_burgers_compliance():
     # unbounded growth: the last 20 s add ≈ T·20/c3
     c = TwistCoefficients.from_params(WorldParams())
     assert psi[-1] - psi[-2001] == pytest.approx(torque * 20 / c.c3, rel=0.05)
+
+
+def test_world_twist_is_the_tissue_kernel_under_the_wall_torque():
+    """One sub-step per tick: the world's twist moves exactly as twist_step (and so as
+    TissueTwist) under the torque the world reports passing to the wall."""
+    p = WorldParams(substep_s=0.01, field_update_s=0.01)
+    w = SimWorld("straight", params=p, sensors=False)
+    loop = _run(w, "CRMA", 0.5)
+    c = TwistCoefficients.from_params(p)
+    for _ in range(20):
+        before = (w.psi, w.psi_k, w.psi_f)
+        loop.tick()
+        torque = w.truth()["friction_torque_N_m"]
+        expect = twist_step(*before, torque, 0.01, c.k1, c.k2, c.c0, c.c2, c.c3)
+        assert (w.psi, w.psidot, w.psi_k, w.psi_f) == pytest.approx(expect, rel=1e-12, abs=1e-18)
+        tw = TissueTwist(c)
+        tw.psi, tw.psi_k, tw.psi_f = before
+        assert tw.advance(torque, 0.01) == pytest.approx(w.psi, rel=1e-12, abs=1e-18)
+    assert abs(w.psi) > 0.01  # CRMA has twisted the wall
 
 
 def test_alternating_torque_keeps_the_twist_bounded():

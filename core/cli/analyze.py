@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core import analysis, magnetics
+from core import analysis, tissue_figures
 
 PROG = "rrma-analyze"
 
@@ -159,8 +159,7 @@ def _add_outputs(p: argparse.ArgumentParser) -> None:
 
 
 def _add_moments(p: argparse.ArgumentParser) -> None:
-    ma = magnetics.ACTUATOR_N42_SPHERE_50MM.moment
-    mc = magnetics.CAPSULE_N38SH_RING.moment
+    ma, mc = analysis.DEFAULT_M_ACTUATOR, analysis.DEFAULT_M_CAPSULE
     p.add_argument(
         "--m-actuator", type=moment_am2, default=ma, metavar="AM2",
         help=f"actuator moment (A·m², > 0; default {ma:.4g}: N42 sphere Ø 50 mm)",
@@ -208,9 +207,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "default 10,30,50,70,90)")
     v.add_argument("--d", type=distance_m, default=analysis.DEFAULT_D, metavar="M",
                    help="capsule–actuator distance (m, > 0; default 0.15)")
+    mu_lo, mu_hi = tissue_figures.WALL_FRICTION_MU_RANGE
     v.add_argument("--mu", type=mu_value, default=analysis.DEFAULT_MU, metavar="MU",
-                   help="wall friction coefficient (>= 0; default 0.1, an estimate: "
-                   "0.0004-0.054 measured on intestine)")
+                   help=f"wall friction coefficient of the capsule's shell (>= 0; default "
+                   f"{analysis.DEFAULT_MU:g}, an estimate: {mu_lo:g}-{mu_hi:g} measured on "
+                   "intestine)")
     v.add_argument("--heading", type=heading_vec, default=np.array(analysis.DEFAULT_HEADING),
                    metavar="X,Y,Z", help="tube axis = heading (normalized; default 1,0,0)")
     v.add_argument("--modes", type=mode_list, default=list(MODES), metavar="LIST",
@@ -417,12 +418,12 @@ def run_volvulus(args) -> int:
         _info(f"wrote {args.plot}")
     if not (args.json or args.csv or args.plot):
         print(f"{'cycle':>14} {'normal max (mN)':>16} {'normal mean (mN)':>17} {'net twist':>10}")
-        rows = []
+        table = []
         if "crma" in args.modes:
-            rows.append(("CRMA", res.crma))
+            table.append(("CRMA", res.crma))
         if "rrma" in args.modes:
-            rows += [(f"RRMA {k}°", res.rrma[k]) for k in dict.fromkeys(keys)]
-        for name, c in rows:
+            table += [(f"RRMA {k}°", res.rrma[k]) for k in dict.fromkeys(keys)]
+        for name, c in table:
             print(f"{name:>14} {1e3 * c.normal_max:16.3f} {1e3 * c.normal_mean:17.3f} "
                   f"{round(c.net_twist, 3) + 0.0:10.3f}")
     return 0

@@ -157,7 +157,7 @@ def export_csv(rec: RecordingReader, out_dir: Path, start=None, end=None, progre
 def export_npz(path_in: Path, path_out: Path) -> dict:
     arrays = load_localization_input(path_in)
     path_out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path_out, **arrays)
+    np.savez_compressed(path_out, **arrays)  # type: ignore[arg-type]  # numpy stub: **kwds
     return {k: list(v.shape) for k, v in arrays.items()}
 
 

@@ -20,6 +20,7 @@ Pipeline of :meth:`Localizer.update` (one call per 10 ms frame):
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -33,6 +34,18 @@ _K = MU0 / (4.0 * np.pi)
 #: Default sensor noise, RMS per axis (T). *Estimate*: the AK8963 datasheet gives no
 #: noise figure; PHYSICS.md quotes 0.3–1 µT at 100 Hz; we take 0.6 µT (≈ 4 LSB).
 DEFAULT_NOISE_T = 0.6e-6
+
+
+class _Fit(NamedTuple):
+    """One frame's fit with its problem and :meth:`Localizer._quality` verdict."""
+
+    sol: Solution
+    pr: Problem
+    ok: bool
+    position_std_m: float
+    moment_dir_std_rad: float
+    chi2_red: float
+    reason: str
 
 
 def _check_positions(sensor_positions) -> np.ndarray:
@@ -138,17 +151,18 @@ class Localizer:
                 )
             self._offset = np.asarray(calibration.offset, dtype=float)
             gain = np.asarray(calibration.gain, dtype=float)
-            self._ginv = None if np.allclose(gain, np.eye(3)) else np.linalg.inv(gain)
+            self._ginv: np.ndarray | None = (
+                None if np.allclose(gain, np.eye(3)) else np.linalg.inv(gain)
+            )
         else:
             self._offset = np.zeros((n, 3))
             self._ginv = None
+        self._bg: np.ndarray | None = None
         if background is not None:
             bg = np.asarray(background, dtype=float)
             if bg.shape != (n, 3):
                 raise ValueError(f"background must have shape ({n}, 3), got {bg.shape}")
             self._bg = bg
-        else:
-            self._bg = None
         for name, v in (("capsule_moment", capsule_moment), ("noise_T", noise_T)):
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")
@@ -200,10 +214,10 @@ class Localizer:
         self.reset()
         self._hint = p
 
-    def _predict_moment(self) -> np.ndarray:
-        """The last moment turned once more by the last frame-to-frame rotation (the
-        capsule's spin is smooth over 10 ms), as the warm start."""
-        m1, m0 = self._m, self._m_prev
+    def _predict_moment(self, m1: np.ndarray) -> np.ndarray:
+        """The last moment ``m1`` turned once more by the last frame-to-frame rotation
+        (the capsule's spin is smooth over 10 ms), as the warm start."""
+        m0 = self._m_prev
         if m0 is None:
             return m1
         a0, a1, a2 = float(m0[0]), float(m0[1]), float(m0[2])
@@ -278,8 +292,8 @@ class Localizer:
             act_prior_rel=self.actuator_scale_prior,
         )
 
-    def _quality(self, sol: Solution, pr: Problem, n_used: int):
-        """(ok, position_std_m, moment_dir_std_rad, chi2_red, reason)."""
+    def _quality(self, sol: Solution, pr: Problem, n_used: int) -> _Fit:
+        """The fit with its verdict: ok, position_std_m, moment_dir_std_rad, chi2_red, reason."""
         chi2_red = sol.chi2 / sol.dof
         infl = max(1.0, math.sqrt(chi2_red))
         pos_std = math.inf
@@ -314,7 +328,7 @@ class Localizer:
             reason = "moment implausible"
         elif dmin < 0.005:
             reason = "at a sensor"
-        return reason == "", pos_std, dir_std, chi2_red, reason
+        return _Fit(sol, pr, reason == "", pos_std, dir_std, chi2_red, reason)
 
     def _global_search(self, pr: Problem):
         costs, moms = linear_moment_scan(pr, self._grid)
@@ -343,6 +357,33 @@ class Localizer:
         self, frame: MagFrame, actuator_position=None, actuator_moment=None
     ) -> CapsuleEstimate:
         """Localize the capsule in one frame; the actuator's field is removed if given."""
+        s, b, b_act, n_used = self._frame_data(frame, actuator_position, actuator_moment)
+        info: dict = {"n_used": n_used, "reinit": False}
+        fit = None
+        if n_used >= 8:
+            if self._p is None and self._hint is not None:
+                self._start_at_hint(s, b, b_act, self._hint)
+            if self._p is not None and self._m is not None:
+                fit = self._track(s, b, b_act, n_used, self._p, self._m)
+            if (fit is None or not fit.ok) and (
+                frame.t - self._last_reinit_t >= self.reinit_interval_s - 1e-12
+            ):
+                self._last_reinit_t = frame.t
+                info["reinit"] = True
+                fit = self._reinitialize(s, b, b_act, n_used, fit)
+        if fit is None:
+            self.last_problem = None
+            self._p = None
+            nan3 = np.full(3, np.nan)
+            info.update(reason="no fit")
+            return CapsuleEstimate(frame.t, nan3, nan3, None, np.nan, np.nan, np.inf, False, info)
+        self._keep_track(fit, info["reinit"])
+        self.last_problem = fit.pr
+        return self._estimate(frame.t, fit, info)
+
+    def _frame_data(self, frame: MagFrame, actuator_position, actuator_moment):
+        """(s (n, 3) m, b (n, 3) T, b_act (n, 3) T or None, n_used) over the usable sensors:
+        the calibrated field minus the actuator's (when its pose is given)."""
         raw = frame.readings
         if raw.shape != self.s.shape:
             raise ValueError(
@@ -356,67 +397,62 @@ class Localizer:
             b_all -= b_act_all
         n_used = int(use.sum())
         if n_used == len(use):
-            s, b, b_act = self.s, b_all, b_act_all
-        else:
-            s = self.s[use]
-            b = b_all[use]
-            b_act = b_act_all[use] if b_act_all is not None else None
-        info: dict = {"n_used": n_used, "reinit": False}
-        sol = None
-        ok = False
-        reason = "no fit"
-        if n_used >= 8:
-            if self._p is None and self._hint is not None:
-                sig = self._sigma(s, b_act, None, None)
-                _, mh = linear_moment_scan(self._problem(s, b, sig, b_act), self._hint[None])
-                if np.all(np.isfinite(mh)) and np.any(mh[0] != 0):
-                    self._p, self._m = self._hint, mh[0] * (self.m0 / np.linalg.norm(mh[0]))
-                self._hint = None
-            if self._p is not None:
-                sig = self._sigma(s, b_act, self._p, self._m)
-                pr = self._problem(s, b, sig, b_act)
-                lin0 = self._lin if self._lin is not None and len(self._lin) == pr.n_lin else None
-                m_start = self._predict_moment()
-                self.last_start = (self._p.copy(), m_start.copy())
-                sol = solve(pr, self._p, m_start, lin0, max_iter=15,
-                            tol_sigma=self.step_tol_sigma)
-                sol_pr = pr
-                ok, pos_std, dir_std, chi2_red, reason = self._quality(sol, pr, n_used)
-            if not ok and frame.t - self._last_reinit_t >= self.reinit_interval_s - 1e-12:
-                self._last_reinit_t = frame.t
-                info["reinit"] = True
-                sig = self._sigma(s, b_act, None, None)
-                pr = self._problem(s, b, sig, b_act)
-                cand = self._global_search(pr)
-                if cand is not None:
-                    # re-weight with the capsule's predicted field and polish
-                    sig = self._sigma(s, b_act, cand.p, cand.m)
-                    pr = self._problem(s, b, sig, b_act)
-                    cand = solve(pr, cand.p, cand.m, cand.lin, max_iter=20)
-                    q = self._quality(cand, pr, n_used)
-                    if sol is None or q[0] or cand.chi2 < sol.chi2:
-                        self.last_start = (cand.p.copy(), cand.m.copy())
-                        sol, sol_pr = cand, pr
-                        ok, pos_std, dir_std, chi2_red, reason = q
-        if sol is None:
-            self.last_problem = None
+            return self.s, b_all, b_act_all, n_used
+        b_act = b_act_all[use] if b_act_all is not None else None
+        return self.s[use], b_all[use], b_act, n_used
+
+    def _start_at_hint(self, s, b, b_act, hint: np.ndarray) -> None:
+        """Take the :meth:`seed` position ``hint`` as the track, the moment solved linearly
+        there."""
+        sig = self._sigma(s, b_act, None, None)
+        _, mh = linear_moment_scan(self._problem(s, b, sig, b_act), hint[None])
+        if np.all(np.isfinite(mh)) and np.any(mh[0] != 0):
+            self._p, self._m = hint, mh[0] * (self.m0 / np.linalg.norm(mh[0]))
+        self._hint = None
+
+    def _track(self, s, b, b_act, n_used: int, p: np.ndarray, m: np.ndarray) -> _Fit:
+        """The fit warm-started from the last track (position ``p``, moment ``m``)."""
+        sig = self._sigma(s, b_act, p, m)
+        pr = self._problem(s, b, sig, b_act)
+        lin0 = self._lin if self._lin is not None and len(self._lin) == pr.n_lin else None
+        m_start = self._predict_moment(m)
+        self.last_start = (p.copy(), m_start.copy())
+        sol = solve(pr, p, m_start, lin0, max_iter=15, tol_sigma=self.step_tol_sigma)
+        return self._quality(sol, pr, n_used)
+
+    def _reinitialize(self, s, b, b_act, n_used: int, fit: _Fit | None) -> _Fit | None:
+        """Global search, re-weighted with the found capsule's field and polished; it
+        replaces ``fit`` if there was none, if it is ok, or if its χ² is lower."""
+        sig = self._sigma(s, b_act, None, None)
+        cand = self._global_search(self._problem(s, b, sig, b_act))
+        if cand is None:
+            return fit
+        sig = self._sigma(s, b_act, cand.p, cand.m)
+        pr = self._problem(s, b, sig, b_act)
+        cand = solve(pr, cand.p, cand.m, cand.lin, max_iter=20)
+        q = self._quality(cand, pr, n_used)
+        if fit is None or q.ok or cand.chi2 < fit.sol.chi2:
+            self.last_start = (cand.p.copy(), cand.m.copy())
+            return q
+        return fit
+
+    def _keep_track(self, fit: _Fit, reinit: bool) -> None:
+        """Warm start for the next frame: an ok fit becomes the track; a failed tracking fit
+        keeps the last good track; a failed search drops it (search again when allowed)."""
+        if fit.ok:
+            self._m_prev = None if reinit else self._m
+            self._p, self._m, self._lin = fit.sol.p.copy(), fit.sol.m.copy(), fit.sol.lin.copy()
+        elif reinit:
             self._p = None
-            nan3 = np.full(3, np.nan)
-            info.update(reason=reason)
-            return CapsuleEstimate(frame.t, nan3, nan3, None, np.nan, np.nan, np.inf, False, info)
-        if ok:
-            self._m_prev = None if info["reinit"] else self._m
-            self._p, self._m, self._lin = sol.p.copy(), sol.m.copy(), sol.lin.copy()
-        elif not info["reinit"]:
-            pass  # keep the last good track for the next warm start
-        else:
-            self._p = None  # lost: search again at the next allowed time
             self._m_prev = None
-        pr = self.last_problem = sol_pr
+
+    def _estimate(self, t: float, fit: _Fit, info: dict) -> CapsuleEstimate:
+        """The frame's :class:`CapsuleEstimate`, with the axis from the recent history."""
+        sol, pr, ok, pos_std, dir_std, chi2_red, reason = fit
         m_norm = float(np.sqrt(sol.m @ sol.m))
         m_dir = sol.m / m_norm
         if ok:
-            self._axis.push(frame.t, sol.p.copy(), m_dir)
+            self._axis.push(t, sol.p.copy(), m_dir)
         self._n_axis += 1
         ax = None
         if self._n_axis % self.axis_every:
@@ -437,7 +473,7 @@ class Localizer:
         if pr.b_act is not None:
             info["actuator_scale_error"] = float(sol.lin[-1])
         return CapsuleEstimate(
-            t=frame.t,
+            t=t,
             position=sol.p.copy(),
             moment_dir=m_dir,
             axis=ax.axis,

@@ -206,15 +206,125 @@ def _assemble(pr: Problem, p, m, lin, E=None):
     e[: 3 * n] = bw - model_w.reshape(-1)
     if n_pri:
         J[3 * n :] = 0.0
-    if has_mp:
+    if has_mp and pr.m_prior_rel:
         norm_m = math.sqrt(m @ m)
         sd = pr.m_prior_rel * pr.m0
         e[3 * n] = -(norm_m - pr.m0) / sd
         J[3 * n, 3:6] = m / (norm_m * sd)
-    if has_ap:
+    if has_ap and pr.act_prior_rel:
         e[-1] = -lin[-1] / pr.act_prior_rel
         J[-1, k - 1] = 1.0 / pr.act_prior_rel
     return e, J, None
+
+
+@dataclass(slots=True)
+class _Iterate:
+    """The current point of :func:`solve`: parameters, whitened residual and Jacobian there,
+    the Gauss–Newton matrix H = JᵀJ, the damping λ, and H⁻¹ if the last step gave it."""
+
+    p: np.ndarray  # (3,) m
+    m: np.ndarray  # (3,) A·m²
+    lin: np.ndarray  # nuisance values
+    E: np.ndarray | None  # (3, 2) tangent basis of m̂ ("fixed" moment), else None
+    e: np.ndarray
+    J: np.ndarray
+    H: np.ndarray
+    cost: float
+    lam: float = 1e-4
+    cov: np.ndarray | None = None
+
+
+def _start(pr: Problem, p0, m0_vec, lin0) -> _Iterate:
+    """The first iterate at (p0, m0_vec) (|m| = m0 for a "fixed" moment)."""
+    p = np.asarray(p0, dtype=float)  # never modified in place
+    m = np.asarray(m0_vec, dtype=float)
+    if pr.moment != "free":
+        m = m * (pr.m0 / np.sqrt(m @ m))
+    lin = np.zeros(pr.n_lin) if lin0 is None else np.asarray(lin0, dtype=float)
+    E = None if pr.moment == "free" else tangent_basis(m / np.sqrt(m @ m))
+    e, J, _ = _assemble(pr, p, m, lin, E)
+    return _Iterate(p, m, lin, E, e, J, J.T @ J, 0.5 * (e @ e))
+
+
+def _step_to(pr: Problem, it: _Iterate, dx: np.ndarray):
+    """(p, m, lin) after the step dx from ``it`` (a "fixed" moment stays on its sphere)."""
+    pn = it.p + dx[0:3]
+    if it.E is None:
+        return pn, it.m + dx[3:6], it.lin + dx[6:]
+    u = it.m / pr.m0 + it.E @ dx[3:5]
+    u /= np.sqrt(u @ u)
+    return pn, pr.m0 * u, it.lin + dx[5:]
+
+
+def _lm_iteration(
+    pr: Problem, it: _Iterate, tol_step_m: float, tol_m2: float, tol_sigma: float
+) -> tuple[bool, bool]:
+    """One Levenberg–Marquardt iteration on ``it`` (updated in place): raise λ until a
+    step lowers the cost (at most 8 tries). Returns (accepted, converged)."""
+    free = it.E is None
+    k = it.J.shape[1]
+    g = it.J.T @ it.e  # e = data − model, J = ∂model/∂x → the step solves H dx = g
+    dH = np.maximum(it.H.flat[:: k + 1], 1e-30)
+    for _ in range(8):
+        A = it.H.copy()
+        A.flat[:: k + 1] += it.lam * dH
+        try:
+            Ainv = np.linalg.inv(A)
+        except np.linalg.LinAlgError:
+            it.lam *= 10.0
+            continue
+        dx = Ainv @ g
+        dm = dx[3:6] if free else dx[3:5] * pr.m0
+        if (dx[0:3] @ dx[0:3] < tol_step_m**2 and dm @ dm < tol_m2) or np.all(
+            dx * dx * dH < tol_sigma**2
+        ):
+            # converged: take the last (tiny) step on the linearization
+            it.p, it.m, it.lin = _step_to(pr, it, dx)
+            it.e = it.e - it.J @ dx
+            it.cost = 0.5 * (it.e @ it.e)
+            it.cov = Ainv if it.lam <= 1e-3 else None  # ≈ H⁻¹ to ~λ (relative)
+            return True, True
+        pn, mn, ln = _step_to(pr, it, dx)
+        En = None if free else tangent_basis(mn / pr.m0)
+        en, Jn, _ = _assemble(pr, pn, mn, ln, En)
+        cn = 0.5 * (en @ en)
+        if math.isfinite(cn) and cn <= it.cost:
+            rel = (it.cost - cn) / max(it.cost, 1e-300)
+            it.p, it.m, it.lin, it.E, it.e, it.J, it.cost = pn, mn, ln, En, en, Jn, cn
+            it.H = Jn.T @ Jn
+            it.lam = max(it.lam / 5.0, 1e-9)
+            return True, bool(rel < 1e-14)
+        it.lam *= 6.0
+    return False, False
+
+
+def _solution(pr: Problem, it: _Iterate, iterations: int, converged: bool,
+              want_cov: bool) -> Solution:
+    """The :class:`Solution` at the final iterate (χ², covariance, unweighted residual)."""
+    n3 = 3 * len(pr.s)
+    es = it.e[:n3]
+    cov = None
+    if want_cov:
+        cov = it.cov
+        if cov is None:
+            try:
+                cov = np.linalg.inv(it.H)
+            except np.linalg.LinAlgError:
+                cov = None
+    resid = es.reshape(-1, 3) * pr.sigma[:, None]
+    return Solution(
+        p=it.p,
+        m=it.m,
+        lin=it.lin,
+        cost=float(it.cost),
+        chi2=float(es @ es),
+        dof=max(n3 - it.J.shape[1], 1),
+        iterations=iterations,
+        converged=bool(converged),
+        cov=cov,
+        residual_rms_T=math.sqrt(np.einsum("ij,ij->", resid, resid) / n3),
+        residual_T=resid,
+    )
 
 
 def solve(
@@ -237,99 +347,18 @@ def solve(
     (conditional) standard deviation 1/√H_jj — far below the statistical error; that
     last step is taken on the linearization. At most ``max_iter`` iterations.
     """
-    p = np.asarray(p0, dtype=float)  # never modified in place below
-    m = np.asarray(m0_vec, dtype=float)
-    free = pr.moment == "free"
-    if not free:
-        m = m * (pr.m0 / np.sqrt(m @ m))
-    lin = np.zeros(pr.n_lin) if lin0 is None else np.asarray(lin0, dtype=float)
-    E = None if free else tangent_basis(m / np.sqrt(m @ m))
-    e, J, _ = _assemble(pr, p, m, lin, E)
-    cost = 0.5 * (e @ e)
-    lam = 1e-4
-    converged = False
-    it = 0
-    k = J.shape[1]
+    it = _start(pr, p0, m0_vec, lin0)
     tol_m2 = (tol_moment_rel * pr.m0) ** 2
-    H = J.T @ J
-    cov_final = None
-
-    def step_to(dx):
-        pn = p + dx[0:3]
-        if free:
-            return pn, m + dx[3:6], lin + dx[6:]
-        u = m / pr.m0 + E @ dx[3:5]
-        u /= np.sqrt(u @ u)
-        return pn, pr.m0 * u, lin + dx[5:]
-
-    for it in range(1, max_iter + 1):  # noqa: B007
-        g = J.T @ e  # e = data − model, J = ∂model/∂x → the step solves H dx = g
-        dH = np.maximum(H.flat[:: k + 1], 1e-30)
-        accepted = False
-        for _ in range(8):
-            A = H.copy()
-            A.flat[:: k + 1] += lam * dH
-            try:
-                Ainv = np.linalg.inv(A)
-            except np.linalg.LinAlgError:
-                lam *= 10.0
-                continue
-            dx = Ainv @ g
-            dm = dx[3:6] if free else dx[3:5] * pr.m0
-            if (dx[0:3] @ dx[0:3] < tol_step_m**2 and dm @ dm < tol_m2) or np.all(
-                dx * dx * dH < tol_sigma**2
-            ):
-                # converged: take the last (tiny) step on the linearization
-                p, m, lin = step_to(dx)
-                e = e - J @ dx
-                cost = 0.5 * (e @ e)
-                converged = accepted = True
-                cov_final = Ainv if lam <= 1e-3 else None  # ≈ H⁻¹ to ~λ (relative)
-                break
-            pn, mn, ln = step_to(dx)
-            En = None if free else tangent_basis(mn / pr.m0)
-            en, Jn, _ = _assemble(pr, pn, mn, ln, En)
-            cn = 0.5 * (en @ en)
-            if math.isfinite(cn) and cn <= cost:
-                accepted = True
-                rel = (cost - cn) / max(cost, 1e-300)
-                p, m, lin, E, e, J, cost = pn, mn, ln, En, en, Jn, cn
-                H = J.T @ J
-                lam = max(lam / 5.0, 1e-9)
-                if rel < 1e-14:
-                    converged = True
-                break
-            lam *= 6.0
+    converged = False
+    n_iter = 0
+    for n_iter in range(1, max_iter + 1):  # noqa: B007
+        accepted, converged = _lm_iteration(pr, it, tol_step_m, tol_m2, tol_sigma)
         if converged:
             break
         if not accepted:  # no descent direction left: a minimum to working precision
             converged = True
             break
-    n3 = 3 * len(pr.s)
-    es = e[:n3]
-    chi2 = float(es @ es)
-    cov = None
-    if want_cov:
-        cov = cov_final
-        if cov is None:
-            try:
-                cov = np.linalg.inv(H)
-            except np.linalg.LinAlgError:
-                cov = None
-    resid = es.reshape(-1, 3) * pr.sigma[:, None]
-    return Solution(
-        p=p,
-        m=m,
-        lin=lin,
-        cost=float(cost),
-        chi2=chi2,
-        dof=max(n3 - k, 1),
-        iterations=it,
-        converged=bool(converged),
-        cov=cov,
-        residual_rms_T=math.sqrt(np.einsum("ij,ij->", resid, resid) / n3),
-        residual_T=resid,
-    )
+    return _solution(pr, it, n_iter, converged, want_cov)
 
 
 def fisher_information(pr: Problem, p, m, lin=None) -> np.ndarray:

@@ -28,6 +28,7 @@ import math
 import os
 import sys
 import time
+from typing import Any
 
 import numpy as np
 
@@ -206,11 +207,16 @@ def _strip(d: dict) -> dict:
     return {k: v for k, v in d.items() if not k.startswith("_")}
 
 
-def run(args) -> int:
+def _localizer_for(run: dict, **kw):
+    """The localizer under test for a simulated run (its background, nominal moment, noise)."""
     from core.localization import Localizer
-    from hardware.sim.array import ArrayErrors
-    from hardware.sim.recording_npz import RunSpec, simulate_run
 
+    return Localizer(run["sensor_positions"], background=run["background"],
+                     capsule_moment=float(run["capsule_moment"]), noise_T=NOISE_T, **kw)
+
+
+def _check_args(args) -> list[str]:
+    """Validate the flags; returns the modes of the realistic runs (upper case)."""
     if not (args.seconds >= 1.5 and math.isfinite(args.seconds)):
         raise ValueError(f"--seconds must be >= 1.5 s, got {args.seconds}")
     if args.realistic_seeds < 1:
@@ -219,32 +225,35 @@ def run(args) -> int:
     for m in modes:
         if m not in ("DMA", "CRMA", "RRMA"):
             raise ValueError(f"--modes: each must be one of dma, crma, rrma, got {m.lower()!r}")
-    pinned = None
-    if not args.no_pin and hasattr(os, "sched_setaffinity"):
-        cpus = sorted(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpus[-1]})
-        pinned = cpus[-1]
-    load = os.getloadavg() if hasattr(os, "getloadavg") else None
-    seed, secs = args.seed, args.seconds
-    out: dict = {"seed": seed, "seconds": secs, "pinned_cpu": pinned,
-                 "loadavg_at_start": list(load) if load else None, "noise_uT": NOISE_T * 1e6}
+    return modes
 
-    def loc_for(run, **kw):
-        return Localizer(run["sensor_positions"], background=run["background"],
-                         capsule_moment=float(run["capsule_moment"]), noise_T=NOISE_T, **kw)
 
-    # 1. noise only -------------------------------------------------------------
+def _pin_to_one_cpu(no_pin: bool) -> int | None:
+    """Pin this process to the last allowed CPU (Linux); returns it, or None."""
+    if no_pin or not hasattr(os, "sched_setaffinity"):
+        return None
+    cpus = sorted(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {cpus[-1]})
+    return cpus[-1]
+
+
+def _noise_only(seed: int, secs: float) -> dict:
+    """1. Point-dipole capsule, ideal sensors + noise: RMS errors vs the Cramér–Rao bounds."""
+    from hardware.sim.array import ArrayErrors
+    from hardware.sim.recording_npz import RunSpec, simulate_run
+
     spec = RunSpec(mode="RRMA", duration_s=secs, seed=seed, point_dipole=True,
                    errors=ArrayErrors.ideal(NOISE_T))
     r_n = simulate_run(spec)
-    matched = _run_localizer(r_n, loc_for(r_n, gain_rel_sigma=0.0, ring_length_m=0.0),
+    matched = _run_localizer(r_n, _localizer_for(r_n, gain_rel_sigma=0.0, ring_length_m=0.0),
                              "noise-only (matched weights)")
-    default = _run_localizer(r_n, loc_for(r_n), "noise-only (default weights)")
-    known = _run_localizer(r_n, loc_for(r_n, gain_rel_sigma=0.0, ring_length_m=0.0,
-                                        estimate_moment=False, estimate_actuator_scale=False),
+    default = _run_localizer(r_n, _localizer_for(r_n), "noise-only (default weights)")
+    known = _run_localizer(r_n, _localizer_for(r_n, gain_rel_sigma=0.0, ring_length_m=0.0,
+                                               estimate_moment=False,
+                                               estimate_actuator_scale=False),
                            "noise-only (known moment)")
     crb = _crb(r_n, NOISE_T)
-    out["noise_only"] = {
+    return {
         **crb,
         "ours_position_rms_mm": matched["position_error_rms_mm"],
         "ours_ratio_to_crb_model": matched["position_error_rms_mm"] / crb["crb_model_rms_mm"],
@@ -253,45 +262,57 @@ def run(args) -> int:
         "known_moment_ratio_to_crb_5d": known["position_error_rms_mm"] / crb["crb_5d_rms_mm"],
     }
 
-    # 2. realistic, per mode, over several seeds; without and with in-situ calibration
-    real = {}
-    keys = ("position_error_median_mm", "moment_dir_error_median_deg",
-            "axis_error_median_deg")
-    for mode in modes:
-        runs = []
-        for sd in range(seed, seed + args.realistic_seeds):
-            spec = RunSpec(mode=mode, duration_s=secs, seed=sd, capsule_moment_error=0.03,
-                           actuator_moment_error=0.01)
-            r = simulate_run(spec)
-            res = _strip(_run_localizer(r, loc_for(r), f"realistic {mode} seed {sd}"))
-            cal, _ = _calibrate(r, 0.01)
-            rc = _run_localizer(r, Localizer(r["sensor_positions"], calibration=cal,
-                                             background=r["background"],
-                                             capsule_moment=float(r["capsule_moment"]),
-                                             noise_T=NOISE_T, gain_rel_sigma=0.002),
-                                f"calibrated {mode} seed {sd}")
-            res["calibrated"] = {k: rc[k] for k in keys}
-            res["seed"] = sd
-            runs.append(res)
-        summ = {}
-        for k in keys + ("position_error_p95_mm", "ok_fraction", "per_frame_ms_median",
-                         "per_frame_ms_p99"):
-            vals = [x[k] for x in runs if x[k] is not None]
-            summ[k] = float(np.median(vals)) if vals else None
-            summ[k.replace("median", "worst") if "median" in k else k + "_worst"] = (
-                (float(max(vals)) if "ok" not in k else float(min(vals))) if vals else None)
-        for k in keys:
-            vals = [x["calibrated"][k] for x in runs if x["calibrated"][k] is not None]
-            summ["calibrated_" + k] = float(np.median(vals)) if vals else None
-            summ["calibrated_" + k.replace("median", "worst")] = float(max(vals)) if vals else None
-        summ["runs"] = runs
-        real[mode] = summ
-    out["realistic"] = real
 
-    # 3. error budget (RRMA, one source at a time) ------------------------------
-    budget = {}
+#: the accuracy figures reported per realistic run, without and with in-situ calibration
+_REALISTIC_KEYS = ("position_error_median_mm", "moment_dir_error_median_deg",
+                   "axis_error_median_deg")
+
+
+def _realistic_run(mode: str, seed: int, secs: float) -> dict:
+    """One realistic run (ring, sensor errors, moments off by +3 % / +1 %), localized
+    without and (under ``calibrated``) with an in-situ calibration."""
+    from core.localization import Localizer
+    from hardware.sim.recording_npz import RunSpec, simulate_run
+
+    spec = RunSpec(mode=mode, duration_s=secs, seed=seed, capsule_moment_error=0.03,
+                   actuator_moment_error=0.01)
+    r = simulate_run(spec)
+    res = _strip(_run_localizer(r, _localizer_for(r), f"realistic {mode} seed {seed}"))
+    cal, _ = _calibrate(r, 0.01)
+    rc = _run_localizer(r, Localizer(r["sensor_positions"], calibration=cal,
+                                     background=r["background"],
+                                     capsule_moment=float(r["capsule_moment"]),
+                                     noise_T=NOISE_T, gain_rel_sigma=0.002),
+                        f"calibrated {mode} seed {seed}")
+    res["calibrated"] = {k: rc[k] for k in _REALISTIC_KEYS}
+    res["seed"] = seed
+    return res
+
+
+def _summarize_realistic(runs: list[dict]) -> dict:
+    """Median over the runs of each figure, and the worst run (``…_worst``)."""
+    summ: dict[str, object] = {}
+    for k in _REALISTIC_KEYS + ("position_error_p95_mm", "ok_fraction", "per_frame_ms_median",
+                                "per_frame_ms_p99"):
+        vals = [x[k] for x in runs if x[k] is not None]
+        summ[k] = float(np.median(vals)) if vals else None
+        summ[k.replace("median", "worst") if "median" in k else k + "_worst"] = (
+            (float(max(vals)) if "ok" not in k else float(min(vals))) if vals else None)
+    for k in _REALISTIC_KEYS:
+        vals = [x["calibrated"][k] for x in runs if x["calibrated"][k] is not None]
+        summ["calibrated_" + k] = float(np.median(vals)) if vals else None
+        summ["calibrated_" + k.replace("median", "worst")] = float(max(vals)) if vals else None
+    summ["runs"] = runs
+    return summ
+
+
+def _error_budget(seed: int, secs: float) -> dict:
+    """3. RRMA with one error source at a time (ours)."""
+    from hardware.sim.array import ArrayErrors
+    from hardware.sim.recording_npz import RunSpec, simulate_run
+
     ideal = ArrayErrors.ideal(NOISE_T)
-    cases = {
+    cases: dict[str, dict[str, Any]] = {
         "noise": dict(errors=ideal, point_dipole=True),
         "ring_model": dict(errors=ideal),
         "gains_1pct_misalign_0.5deg": dict(
@@ -302,41 +323,70 @@ def run(args) -> int:
         "actuator_moment_+1pct": dict(errors=ideal, point_dipole=True,
                                       actuator_moment_error=0.01),
     }
+    budget = {}
     for name, kw in cases.items():
         r = simulate_run(RunSpec(mode="RRMA", duration_s=min(secs, 2.0), seed=seed, **kw))
-        res = _run_localizer(r, loc_for(r), f"budget {name}")
-        budget[name] = {k: res[k] for k in ("position_error_median_mm",
-                                            "moment_dir_error_median_deg",
-                                            "axis_error_median_deg")}
-    out["error_budget_rrma"] = budget
+        res = _run_localizer(r, _localizer_for(r), f"budget {name}")
+        budget[name] = {k: res[k] for k in _REALISTIC_KEYS}
+    return budget
 
-    # 4. plain known-moment fit under a 0.5 % actuator-moment error ---------------
+
+def _actuator_moment_error(seed: int, secs: float) -> dict:
+    """4. A plain known-moment fit and ours under a 0.5 % actuator-moment error."""
+    from hardware.sim.array import ArrayErrors
+    from hardware.sim.recording_npz import RunSpec, simulate_run
+
     r = simulate_run(RunSpec(mode="RRMA", duration_s=min(secs, 2.0), seed=seed,
-                             errors=ideal, actuator_moment_error=0.005))
-    plain = _run_localizer(r, loc_for(r, estimate_moment=False, estimate_actuator_scale=False,
-                                      gain_rel_sigma=0.0, ring_length_m=0.0), "plain 5-D")
-    ours = _run_localizer(r, loc_for(r), "ours")
-    out["actuator_moment_0.5pct"] = {
+                             errors=ArrayErrors.ideal(NOISE_T), actuator_moment_error=0.005))
+    plain = _run_localizer(r, _localizer_for(r, estimate_moment=False,
+                                             estimate_actuator_scale=False,
+                                             gain_rel_sigma=0.0, ring_length_m=0.0), "plain 5-D")
+    ours = _run_localizer(r, _localizer_for(r), "ours")
+    return {
         "plain_known_moment_position_error_median_mm": plain["position_error_median_mm"],
         "plain_known_moment_ok_fraction": plain["ok_fraction"],
         "ours_position_error_median_mm": ours["position_error_median_mm"],
     }
 
-    # 5. in-situ calibration: gain recovery on one array ---------------------------
+
+def _calibration_recovery(seed: int) -> dict:
+    """5. In-situ calibration: gain-matrix error before and after the fit, on one array."""
+    from hardware.sim.recording_npz import RunSpec, simulate_run
+
     r = simulate_run(RunSpec(mode="RRMA", duration_s=1.0, seed=seed))
     cal, K = _calibrate(r, 0.01)
     true_g = r["array"]._truth.gain  # the simulator's hidden truth, read only to report
-    out["calibration"] = {
+    return {
         "sweep_poses": K,
         "gain_matrix_rms_error_before": float(np.sqrt(np.mean((true_g - np.eye(3)) ** 2))),
         # the fit absorbs the actuator's +1 % moment error as a common gain scale
         "gain_matrix_rms_error_after": float(np.sqrt(np.mean((cal.gain / 1.01 - true_g) ** 2))),
     }
 
-    # 6. speed (interleaved, realistic RRMA frames) -----------------------------
+
+def run(args) -> int:
+    from hardware.sim.recording_npz import RunSpec, simulate_run
+
+    modes = _check_args(args)
+    pinned = _pin_to_one_cpu(args.no_pin)
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    seed, secs = args.seed, args.seconds
+    out: dict = {"seed": seed, "seconds": secs, "pinned_cpu": pinned,
+                 "loadavg_at_start": list(load) if load else None, "noise_uT": NOISE_T * 1e6}
+    out["noise_only"] = _noise_only(seed, secs)
+    # 2. realistic, per mode, over several seeds; without and with in-situ calibration
+    out["realistic"] = {
+        mode: _summarize_realistic([_realistic_run(mode, sd, secs)
+                                    for sd in range(seed, seed + args.realistic_seeds)])
+        for mode in modes
+    }
+    out["error_budget_rrma"] = _error_budget(seed, secs)
+    out["actuator_moment_0.5pct"] = _actuator_moment_error(seed, secs)
+    out["calibration"] = _calibration_recovery(seed)
+    # 6. speed (interleaved, realistic RRMA frames)
     r = simulate_run(RunSpec(mode="RRMA", duration_s=secs, seed=seed,
                              capsule_moment_error=0.03, actuator_moment_error=0.01))
-    out["speed"] = _speed(r, loc_for(r))
+    out["speed"] = _speed(r, _localizer_for(r))
     _print(out, sys.stderr if args.json == "-" else sys.stdout)
     if args.json:
         text = json.dumps(out, indent=1, default=float)

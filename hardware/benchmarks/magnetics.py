@@ -22,6 +22,7 @@ import math
 import platform
 import sys
 import time
+from typing import Any
 
 import numpy as np
 
@@ -80,7 +81,7 @@ def _field_case(repeats: int) -> dict:
         return out
 
     b = ours()
-    res = {
+    res: dict[str, Any] = {
         "sensors": len(sensors),
         "ours_us": _median_us(ours, repeats, inner=10),
         "naive_loop_us": _median_us(naive, max(3, repeats // 10)),
@@ -120,7 +121,7 @@ def _force_case(repeats: int, poses: int) -> dict:
     loop = naive()
     f_loop = np.concatenate([s.f for s in loop])
     scale = np.max(np.abs(split.f))
-    res = {
+    res: dict[str, Any] = {
         "poses": poses,
         "ours_us": _median_us(ours, max(3, repeats // 10)),
         "naive_loop_us": _median_us(naive, 3),

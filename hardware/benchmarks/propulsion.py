@@ -23,95 +23,14 @@ import math
 import os
 import sys
 import time
-import uuid
-from collections import deque
 
 import numpy as np
+
+from hardware.sim.can_link import CAN_KINDS  # the simulated motor's CAN transports
 
 HELP = "closed-loop propulsion study per mode (array → localization → controller → arm/CAN motor)"
 
 ALLOWED_MODES = ("dma", "crma", "rrma")
-
-#: CAN reply timeout of the benchmark's RmdMotor (s). The real bus uses 0.05 s; the
-#: simulated peer answers from a thread of a (shared, loaded) CPU while simulated time
-#: stands still, so a longer wait changes nothing physical but avoids spurious faults.
-SIM_CAN_TIMEOUT_S = 1.0
-
-
-# ------------------------------------------------------------------- the CAN link
-
-
-def make_can_bus(kind: str):
-    """The base class for :class:`InlinePeerBus` is python-can's; built lazily."""
-    import can
-
-    class InlinePeerBus(can.BusABC):
-        """A python-can bus whose peer answers inside ``send()``.
-
-        The RMD frames are encoded by :class:`hardware.rmd.RmdMotor`, decoded and
-        answered by :meth:`hardware.sim.rmd.SimRmdMotor.handle` and decoded again,
-        exactly as over a bus — only without the thread hand-off of the virtual bus,
-        whose wake-up latency (ms on a loaded machine) would dominate a simulated-time
-        study. Unanswered requests time out as on a real bus.
-        """
-
-        def __init__(self, peer, channel: str = "inline", **kwargs):
-            super().__init__(channel=channel, **kwargs)
-            self.channel_info = f"inline peer {peer.motor_id}"
-            self._peer = peer
-            self._rx: deque = deque()
-
-        def send(self, msg, timeout=None) -> None:
-            p = self._peer
-            if (msg.is_extended_id or msg.is_remote_frame or msg.arbitration_id != p.request_id
-                    or len(msg.data) < 8 or not p.respond):
-                return
-            reply = p.handle(bytes(msg.data[:8]))
-            if reply is not None:
-                self._rx.append(can.Message(arbitration_id=p.reply_id, data=reply,
-                                            is_extended_id=False))
-                p.requests_answered += 1
-
-        def _recv_internal(self, timeout):
-            if self._rx:
-                return self._rx.popleft(), False
-            if timeout:
-                time.sleep(timeout)
-            return None, False
-
-    return InlinePeerBus
-
-
-class MotorLink:
-    """RmdMotor ↔ SimRmdMotor over CAN: ``kind`` "inline" (:func:`make_can_bus`) or
-    "virtual" (python-can's threaded virtual bus, a private channel)."""
-
-    def __init__(self, model, kind: str = "inline"):
-        import can
-
-        from hardware.rmd import RmdMotor
-        from hardware.sim.rmd import SimRmdMotor
-
-        if kind not in CAN_KINDS:
-            raise ValueError(f"--can must be one of {', '.join(CAN_KINDS)}, got {kind!r}")
-        channel = f"rrma-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        self._buses = [can.Bus(interface="virtual", channel=channel)]
-        self.sim = SimRmdMotor(self._buses[0], motor_id=1, model=model)
-        if kind == "virtual":
-            self._buses.append(can.Bus(interface="virtual", channel=channel))
-        else:  # the peer's own thread listens on a channel nobody else uses
-            self._buses.append(make_can_bus(kind)(self.sim))
-        self.motor = RmdMotor(self._buses[1], motor_id=1, timeout=SIM_CAN_TIMEOUT_S)
-
-    def close(self) -> None:
-        self.motor.close()
-        self.sim.shutdown()
-        for b in self._buses:
-            b.shutdown()
-
-
-CAN_KINDS = ("inline", "virtual")
-
 
 # --------------------------------------------------------------------------- CLI
 
@@ -203,7 +122,7 @@ def _angle_deg(a, b) -> float:
     """Angle (°) between two directions, signed ones: a heading pointing backwards is 180°."""
     a = np.asarray(a, float)
     b = np.asarray(b, float)
-    c = float(a @ b) / (np.linalg.norm(a) * np.linalg.norm(b))
+    c = float(a @ b) / float(np.linalg.norm(a) * np.linalg.norm(b))
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
 
 
@@ -217,153 +136,130 @@ def operator_heading(tangent) -> tuple[float, float, float]:
     return (h[0], h[1], h[2])
 
 
-def run_trial(spec: dict) -> dict:
-    """One closed-loop run; ``spec``: mode, seed, tube, params (OperatorParams fields, SI),
-    world (WorldParams overrides), time_limit (s or None), stuck_time (s), record (path or
-    None). Returns the run's dict (see module doc)."""
-    from core.control_types import Command, CommandKind, ControllerState, OperatorParams
-    from core.controller import Controller, ControllerConfig
-    from core.localization import Localizer
-    from core.runner import FastRunner
+def trial_system(spec: dict, recording: str | None = None):
+    """The system of one run (hardware.system.build_system on a seeded simulated world,
+    fast runner, the motor over the inline CAN link unless ``spec["can"]`` says)."""
+    from core.control_types import OperatorParams
+    from hardware.config import SimConfig, SystemConfig
+    from hardware.sim.params import WorldParams
     from hardware.sim.world import SimWorld
+    from hardware.system import build_system
 
-    wall0 = time.perf_counter()
-    cpu0 = time.process_time()
     seed = int(spec["seed"])
-    world = SimWorld(tube=spec["tube"], seed=seed)
-    if spec.get("world"):
-        world = SimWorld(tube=spec["tube"], params=dataclasses.replace(world.params,
-                                                                       **spec["world"]),
-                         seed=seed)
-    wp = world.params
-    params = OperatorParams(**{k: v for k, v in spec["params"].items()})
-    time_limit = spec.get("time_limit") or default_time_limit(world.tube.length)
-    truth0 = world.truth()
-    cfg = ControllerConfig(stuck_time=float(spec.get("stuck_time", 30.0)),
-                           initial_heading=operator_heading(truth0["capsule_axis"]))
+    world = SimWorld(tube=spec["tube"], seed=seed,
+                     params=dataclasses.replace(WorldParams(), **(spec.get("world") or {})))
+    heading = operator_heading(world.truth()["capsule_axis"])
+    config = SystemConfig(sim=SimConfig(tube=spec["tube"], seed=seed,
+                                        motor_link=spec.get("can", "inline")))
+    meta = {"tool": "rrma-bench propulsion", "tube": spec["tube"], "seed": str(seed),
+            "mode": spec["params"]["mode"], "spec": json.dumps(spec)}
+    return build_system(
+        config, runner="fast", world=world,
+        controller={"stuck_time": float(spec.get("stuck_time", 30.0)),
+                    "initial_heading": heading},
+        params=OperatorParams(**spec["params"]), record=recording, record_metadata=meta,
+    )
 
-    link = MotorLink(world.motor_model, spec.get("can", "inline"))
-    motor = link.motor
-    recorder = None
-    try:
-        array = world.array
-        background = array.background()
-        localizer = Localizer(
-            array.sensor_positions,
-            calibration=array.calibration,
-            background=background,
-            capsule_moment=wp.capsule_moment_Am2,
-            actuator_moment=wp.actuator_moment_Am2,
-        )
-        ctl = Controller(world.arm, motor, array, localizer, cfg, params)
-        if spec.get("record"):
-            recorder = _open_recorder(spec, ctl, array, background, wp)
-        runner = FastRunner(world, ctl)
-        s0 = float(truth0["s_m"])
-        roll0 = float(truth0.get("roll_rad", 0.0))
-        ctl.submit(Command(CommandKind.START, client="rrma-bench"))
-        t_start = world.t
-        t_prop = None
-        s_prop = s0
-        loc_err, head_err = [], []
-        peak_twist = 0.0
-        reason = "timeout"
-        snap = None
-        while True:
-            snap = runner.step()
-            truth = world.truth()
-            if recorder is not None:
-                recorder.write_snapshot(dataclasses.replace(snap, truth=_truth_json(truth)))
-            peak_twist = max(peak_twist, abs(float(truth.get("twist_rad", 0.0))))
-            est = snap.estimate
-            if est is not None and est.ok:
-                loc_err.append(float(np.linalg.norm(est.position - truth["capsule_position"])))
-            if snap.state == ControllerState.PROPELLING:
-                if t_prop is None:
-                    t_prop, s_prop = world.t, float(truth["s_m"])
-                head_err.append(_angle_deg(snap.heading, truth["capsule_axis"]))
-            if truth.get("finished"):
-                reason = "reached end"
-                break
-            if snap.state in (ControllerState.FAULT, ControllerState.ESTOP):
-                reason = f"fault: {snap.reason}"
-                break
-            if snap.state == ControllerState.PAUSED and snap.reason.startswith("stuck"):
-                reason = "stuck"
-                break
-            if world.t - t_start >= time_limit:
-                break
-        t_end = world.t
-        s_end = float(truth["s_m"])
-        t0p = t_prop if t_prop is not None else t_end
+
+class TrialMonitor:
+    """Scores a run against the simulated truth, tick by tick (see the module doc)."""
+
+    def __init__(self, world):
+        self.world = world
+        truth0 = world.truth()
+        self.t_start = world.t
+        self.s0 = float(truth0["s_m"])
+        self.roll0 = float(truth0.get("roll_rad", 0.0))
+        self.t_prop: float | None = None
+        self.s_prop = self.s0
+        self.loc_err: list[float] = []
+        self.head_err: list[float] = []
+        self.peak_twist = 0.0
+        self.truth = truth0
+
+    def observe(self, snap) -> str | None:
+        """Record one tick; the reason the run ends, or None."""
+        from core.control_types import ControllerState
+
+        world = self.world
+        truth = self.truth = world.truth()
+        self.peak_twist = max(self.peak_twist, abs(float(truth.get("twist_rad", 0.0))))
+        est = snap.estimate
+        if est is not None and est.ok:
+            self.loc_err.append(float(np.linalg.norm(est.position - truth["capsule_position"])))
+        if snap.state == ControllerState.PROPELLING:
+            if self.t_prop is None:
+                self.t_prop, self.s_prop = world.t, float(truth["s_m"])
+            self.head_err.append(_angle_deg(snap.heading, truth["capsule_axis"]))
+        if truth.get("finished"):
+            return "reached end"
+        if snap.state in (ControllerState.FAULT, ControllerState.ESTOP):
+            return f"fault: {snap.reason}"
+        if snap.state == ControllerState.PAUSED and snap.reason.startswith("stuck"):
+            return "stuck"
+        return None
+
+    def summary(self, snap, reason: str, ticks: int, twist_limit_deg: float) -> dict:
+        t_end, truth = self.world.t, self.truth
+        t0p = self.t_prop if self.t_prop is not None else t_end
         dur = t_end - t0p
-        travelled = s_end - (s_prop if t_prop is not None else s0)
-        success = reason == "reached end"
-        run = {
-            "seed": seed,
-            "mode": str(ctl.params.mode),
-            "success": bool(success),
+        travelled = float(truth["s_m"]) - (self.s_prop if self.t_prop is not None else self.s0)
+        peak = math.degrees(self.peak_twist)
+        return {
+            "success": reason == "reached end",
             "reason": reason,
-            "time_s": float(t_end - t_start),
+            "time_s": float(t_end - self.t_start),
             "propel_time_s": float(dur),
-            "acquire_time_s": float(t0p - t_start),
+            "acquire_time_s": float(t0p - self.t_start),
             "travelled_mm": float(travelled * 1e3),
             "est_travelled_mm": float(snap.travelled_m * 1e3),
             "mean_speed_mm_s": float(travelled / dur * 1e3) if dur > 0 else 0.0,
-            "peak_twist_deg": float(math.degrees(peak_twist)),
-            "twist_limit_deg": float(wp.twist_limit_deg),
-            "twist_limit_exceeded": bool(math.degrees(peak_twist) > wp.twist_limit_deg),
+            "peak_twist_deg": float(peak),
+            "twist_limit_deg": float(twist_limit_deg),
+            "twist_limit_exceeded": bool(peak > twist_limit_deg),
             "net_roll_turns": float(snap.net_roll_turns),
             "true_net_roll_turns": float(
-                (float(truth.get("roll_rad", 0.0)) - roll0) / (2 * math.pi)),
-            "mean_loc_error_mm": float(np.mean(loc_err) * 1e3) if loc_err else None,
-            "loc_ok_fraction": float(len(loc_err) / max(1, runner.ticks)),
-            "mean_heading_error_deg": float(np.mean(head_err)) if head_err else None,
-            "sim_seconds": float(t_end - t_start),
-            "wall_seconds": float(time.perf_counter() - wall0),
-            "cpu_seconds": float(time.process_time() - cpu0),
+                (float(truth.get("roll_rad", 0.0)) - self.roll0) / (2 * math.pi)),
+            "mean_loc_error_mm": float(np.mean(self.loc_err) * 1e3) if self.loc_err else None,
+            "loc_ok_fraction": float(len(self.loc_err) / max(1, ticks)),
+            "mean_heading_error_deg": float(np.mean(self.head_err)) if self.head_err else None,
+            "sim_seconds": float(t_end - self.t_start),
         }
+
+
+def run_trial(spec: dict) -> dict:
+    """One closed-loop run; ``spec``: mode, seed, tube, params (OperatorParams fields, SI),
+    world (WorldParams overrides), time_limit (s or None), stuck_time (s), record (folder
+    or None), can. Returns the run's dict (see module doc)."""
+    from core.control_types import Command, CommandKind
+
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    recording = None
+    if spec.get("record"):
+        recording = os.path.join(spec["record"],
+                                 f"{spec['params']['mode'].lower()}_seed{spec['seed']}.mcap")
+    with trial_system(spec, recording) as system:
+        world, ctl = system.world, system.controller
+        time_limit = spec.get("time_limit") or default_time_limit(world.tube.length)
+        monitor = TrialMonitor(world)
+        ctl.submit(Command(CommandKind.START, client="rrma-bench"))
+        while True:
+            snap = system.runner.step()
+            reason = monitor.observe(snap)
+            if reason is None and world.t - monitor.t_start >= time_limit:
+                reason = "timeout"
+            if reason is not None:
+                break
+        run = {"seed": int(spec["seed"]), "mode": str(ctl.params.mode),
+               **monitor.summary(snap, reason, system.runner.ticks,
+                                 world.params.twist_limit_deg)}
+        run["wall_seconds"] = float(time.perf_counter() - wall0)
+        run["cpu_seconds"] = float(time.process_time() - cpu0)
         run["realtime_factor"] = run["sim_seconds"] / run["wall_seconds"]
         run["realtime_factor_cpu"] = run["sim_seconds"] / max(run["cpu_seconds"], 1e-9)
-        if recorder is not None:
-            recorder.write_event("run_end", run, t=t_end)
-        return run
-    finally:
-        if recorder is not None:
-            recorder.close()
-        link.close()
-        close = getattr(world, "close", None)
-        if callable(close):
-            close()
-
-
-def _truth_json(truth: dict) -> dict:
-    out = {}
-    for k, v in truth.items():
-        if isinstance(v, np.ndarray):
-            out[k] = v.tolist()
-        elif isinstance(v, bool | int | float | str) or v is None:
-            out[k] = v
-        elif isinstance(v, np.generic):
-            out[k] = v.item()
-    return out
-
-
-def _open_recorder(spec, ctl, array, background, wp):
-    try:
-        from core.recording import Recorder
-    except ImportError as e:
-        raise ValueError(f"--record: recording not available ({e})") from None
-    path = os.path.join(spec["record"], f"{spec['params']['mode'].lower()}_seed{spec['seed']}.mcap")
-    rec = Recorder(path, metadata={"tool": "rrma-bench propulsion", "tube": spec["tube"],
-                                   "seed": str(spec["seed"]), "mode": spec["params"]["mode"]})
-    rec.write_layout(array.sensor_positions, background=background,
-                     calibration=array.calibration, capsule_moment=wp.capsule_moment_Am2,
-                     actuator_moment=wp.actuator_moment_Am2, period=array.period)
-    rec.write_config({"spec": spec, "controller": dataclasses.asdict(ctl.config)})
-    ctl.subscribe_frames(rec.write_frame)
-    ctl.subscribe_commands(rec.write_command)
-    return rec
+        if system.recorder is not None:
+            system.recorder.write_event("run_end", run, t=world.t)
+    return run
 
 
 # --------------------------------------------------------------------- the study

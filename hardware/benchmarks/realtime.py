@@ -36,56 +36,63 @@ def add_arguments(p) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def realtime_system(args, mode: str):
+    """The console's stack (hardware.system.build_system, real-time runner) on a seeded
+    simulated world, propelling in ``mode``."""
+    from core.control_types import OperatorParams
+    from core.schedules import Mode
+    from hardware.benchmarks.propulsion import operator_heading
+    from hardware.config import SimConfig, SystemConfig
+    from hardware.sim.world import SimWorld
+    from hardware.system import build_system
+
+    world = SimWorld(tube=args.tube, seed=args.seed)
+    config = SystemConfig(sim=SimConfig(tube=args.tube, seed=args.seed, motor_link=args.can))
+    return build_system(
+        config, runner="realtime", world=world, rt_priority=args.rt_priority,
+        controller={"stuck_time": 1e6,
+                    "initial_heading": operator_heading(world.truth()["capsule_axis"])},
+        params=OperatorParams(mode=Mode.parse(mode)),
+    )
+
+
+def _run_for(runner, duration: float, progress: bool) -> float:
+    """Run the loop thread for ``duration`` wall seconds (a progress bar); wall time."""
+    from tqdm import tqdm
+
+    n_total = int(round(duration / runner.period))
+    bar = tqdm(total=n_total, desc="realtime", unit="tick", file=sys.stderr,
+               disable=not progress, mininterval=1.0)
+    wall0 = time.perf_counter()
+    with runner:
+        done = 0
+        while done < n_total and runner.running:
+            time.sleep(0.2)
+            now = min(runner.stats.ticks, n_total)
+            bar.update(now - done)
+            done = now
+    bar.close()
+    return time.perf_counter() - wall0
+
+
 def run(args) -> int:
     if not 0 < args.duration <= 86400:
         raise ValueError(f"--duration must be in (0, 86400] s, got {args.duration}")
-    from hardware.benchmarks.propulsion import MotorLink, operator_heading, parse_modes
+    from core.control_types import Command, CommandKind
+    from hardware.benchmarks.propulsion import parse_modes
 
     (mode,) = parse_modes(args.mode)[:1]
-    from tqdm import tqdm
-
-    from core.control_types import Command, CommandKind, OperatorParams
-    from core.controller import Controller, ControllerConfig
-    from core.localization import Localizer
-    from core.runner import RealtimeRunner
-    from hardware.sim.world import SimWorld
-
-    world = SimWorld(tube=args.tube, seed=args.seed)
-    wp = world.params
-    link = MotorLink(world.motor_model, args.can)
-    motor = link.motor
-    try:
-        array = world.array
-        loc = Localizer(array.sensor_positions, calibration=array.calibration,
-                        background=array.background(), capsule_moment=wp.capsule_moment_Am2,
-                        actuator_moment=wp.actuator_moment_Am2)
-        ctl = Controller(world.arm, motor, array, loc,
-                         ControllerConfig(stuck_time=1e6, initial_heading=operator_heading(
-                             world.truth()["capsule_axis"])),
-                         OperatorParams(mode=mode.upper()))
+    with realtime_system(args, mode) as system:
+        runner, ctl, world = system.runner, system.controller, system.world
         ctl.submit(Command(CommandKind.START, client="rrma-bench"))
-        runner = RealtimeRunner(ctl, world=world, rt_priority=args.rt_priority)
-        n_total = int(round(args.duration / runner.period))
-        bar = tqdm(total=n_total, desc="realtime", unit="tick", file=sys.stderr,
-                   disable=args.no_progress, mininterval=1.0)
-        wall0 = time.perf_counter()
-        with runner:
-            done = 0
-            while done < n_total and runner.running:
-                time.sleep(0.2)
-                now = min(runner.stats.ticks, n_total)
-                bar.update(now - done)
-                done = now
-        bar.close()
-        wall = time.perf_counter() - wall0
-        st = runner.stats.summary()
+        wall = _run_for(runner, args.duration, not args.no_progress)
         snap = ctl.snapshot
         out = {
             "tool": "rrma-bench realtime",
             "tube": args.tube, "mode": mode.upper(), "seed": args.seed, "can": args.can,
             "duration_s": wall,
             "period_s": runner.period,
-            **st,
+            **runner.stats.summary(),
             "final_state": str(snap.state) if snap else None,
             "final_reason": snap.reason if snap else None,
             "sim_seconds": world.t,
@@ -96,10 +103,13 @@ def run(args) -> int:
             "rt_priority": args.rt_priority,
             "rt_priority_error": runner.rt_priority_error,
         }
-    finally:
-        link.close()
-    txt = (f"rrma-bench realtime — {out['ticks']} ticks in {wall:.1f} s ({mode.upper()}, "
-           f"tube {args.tube}): tick p50 {out['tick_ms_p50']:.2f} ms, p99 "
+    _report(out, mode, args)
+    return 0
+
+
+def _report(out: dict, mode: str, args) -> None:
+    txt = (f"rrma-bench realtime — {out['ticks']} ticks in {out['wall_seconds']:.1f} s "
+           f"({mode.upper()}, tube {args.tube}): tick p50 {out['tick_ms_p50']:.2f} ms, p99 "
            f"{out['tick_ms_p99']:.2f} ms, max {out['tick_ms_max']:.2f} ms; loop (with world "
            f"physics) p99 {out['loop_ms_p99']:.2f} ms; missed ticks {out['missed_ticks']}; "
            f"final state {out['final_state']} {out['final_reason'] or ''}")
@@ -112,7 +122,6 @@ def run(args) -> int:
         if args.json:
             with open(args.json, "w") as fh:
                 json.dump(out, fh, indent=1, default=_nan_none)
-    return 0
 
 
 def _nan_none(v):

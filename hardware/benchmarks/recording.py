@@ -33,6 +33,7 @@ from core.layout import grid_positions
 from core.magnetics import dipole_field
 from core.recording import Recorder, RecordingReader
 from core.types import CapsuleEstimate, MagFrame
+from hardware.provenance import source_provenance
 
 HELP = "recording: MCAP write rate, MB per minute, 100 Hz pacing, replay start-up time"
 
@@ -81,14 +82,13 @@ def _write_session(path: Path, ticks: int, compression: str, fsync: bool, desc: 
                    progress: bool = True) -> dict:
     sess = SyntheticSession()
     rec = Recorder(path, metadata={"benchmark": "rrma-bench recording"},
-                   compression=compression, fsync=fsync)
+                   compression=compression, fsync=fsync, provenance=source_provenance())
     rec.write_layout(sess.pos, background=np.broadcast_to(EARTH_T, (sess.n, 3)),
                      capsule_moment=0.93, actuator_moment=67.7, period=PERIOD_S)
     t0 = time.perf_counter()
     it = range(ticks)
     if progress:
         it = tqdm(it, desc=desc, unit="tick", file=sys.stderr, leave=False)
-    pending = 0
     for k in it:
         frame, snap = sess.tick(k)
         while not rec.write_frame(frame, snap.actuator_actual, [0, 0, 67.7]):
@@ -99,7 +99,6 @@ def _write_session(path: Path, ticks: int, compression: str, fsync: bool, desc: 
             if rec.error:
                 raise RuntimeError(rec.error)
             time.sleep(0.001)
-        pending += 1
     st = rec.close(timeout=600)
     wall = time.perf_counter() - t0
     if st["error"]:
@@ -112,7 +111,7 @@ def _paced(path: Path, seconds: float, compression: str, fsync: bool) -> dict:
     sess = SyntheticSession(1)
     ticks = int(round(seconds / PERIOD_S))
     pre = [sess.tick(k) for k in range(min(ticks, 500))]  # synthesis is not the loop's cost
-    rec = Recorder(path, compression=compression, fsync=fsync)
+    rec = Recorder(path, compression=compression, fsync=fsync, provenance=source_provenance())
     cost = np.zeros(ticks)
     late = 0
     t0 = time.perf_counter()

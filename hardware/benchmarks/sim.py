@@ -75,37 +75,34 @@ def _make_world(args):
     return SimWorld(tube, seed=args.seed, sensors=args.sensors)
 
 
-def run(args) -> int:
-    from core.schedules import Mode, ScheduleParams
-    from hardware.sim.world import OpenLoop
+def _profiler(enabled: bool):
+    """A pyinstrument profiler (not started) if asked for, else None."""
+    if not enabled:
+        return None
+    try:
+        import pyinstrument
+    except ModuleNotFoundError:
+        raise ValueError("--profile needs pyinstrument (pip install .[profile])") from None
+    return pyinstrument.Profiler(interval=0.0005)
 
-    world = _make_world(args)
-    sched = ScheduleParams(
-        mode=Mode.parse(args.mode),
-        theta_ar=math.radians(args.theta_ar_deg),
-        speed=math.radians(args.speed_dps),
-    )
-    loop = OpenLoop(world, sched, dt=0.01)
-    n = int(round(args.duration / loop.dt))
-    s0 = world.s
-    sync_ticks = 0
-    profiler = None
-    if args.profile:
-        try:
-            import pyinstrument
-        except ModuleNotFoundError:
-            raise ValueError("--profile needs pyinstrument (pip install .[profile])") from None
-        profiler = pyinstrument.Profiler(interval=0.0005)
-    bar = None
-    if args.progress:
-        from tqdm import tqdm
 
-        bar = tqdm(total=n, desc=f"sim {world.tube.name} {sched.mode}", unit="tick",
-                   file=sys.stderr, mininterval=0.5, leave=False)
+def _progress_bar(enabled: bool, total: int, desc: str):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="tick", file=sys.stderr, mininterval=0.5,
+                leave=False)
+
+
+def _run_ticks(loop, n: int, profiler, bar) -> tuple[int, int, float]:
+    """Tick the open loop ``n`` times or until the capsule reaches the tube's end;
+    returns (ticks, synchronous ticks, wall seconds of the loop alone)."""
+    world = loop.world
     if profiler is not None:
         profiler.start()
     w0 = time.perf_counter()
-    ticks = 0
+    ticks = sync_ticks = 0
     for i in range(n):
         loop.tick()
         ticks += 1
@@ -119,12 +116,18 @@ def run(args) -> int:
         profiler.stop()
     if bar is not None:
         bar.close()
+    return ticks, sync_ticks, wall
+
+
+def _result(args, loop, mode: str, s0: float, ticks: int, sync_ticks: int, wall: float) -> dict:
+    """The JSON of contract 7 (SI unless the key says otherwise)."""
+    world = loop.world
     tr = world.truth()
     sim_s = world.t
-    out = {
+    return {
         "tube": world.tube.name,
         "tube_length_m": world.tube.length,
-        "mode": str(sched.mode),
+        "mode": mode,
         "seed": args.seed,
         "sensors": world.array is not None,
         "sim_seconds": sim_s,
@@ -141,20 +144,44 @@ def run(args) -> int:
         "final_twist_deg": math.degrees(tr["twist_rad"]),
         "synchronous_fraction": sync_ticks / max(ticks, 1),
     }
+
+
+def _emit(out: dict, json_path: str | None) -> None:
+    """The JSON to ``json_path`` ('-': stdout), else a one-line summary."""
+    doc = json.dumps(out, indent=2)
+    if json_path == "-":
+        print(doc)
+    elif json_path:
+        with open(json_path, "w") as f:
+            f.write(doc + "\n")
+    else:
+        print(
+            f"{out['tube']} {out['mode']}: {out['sim_seconds']:.2f} sim s in "
+            f"{out['wall_seconds']:.2f} wall s = {out['realtime_factor']:.1f}x real time; "
+            f"travelled {out['travelled_mm']:.2f} mm, peak twist {out['peak_twist_deg']:.1f} deg"
+        )
+
+
+def run(args) -> int:
+    from core.schedules import Mode, ScheduleParams
+    from hardware.sim.world import OpenLoop
+
+    world = _make_world(args)
+    sched = ScheduleParams(
+        mode=Mode.parse(args.mode),
+        theta_ar=math.radians(args.theta_ar_deg),
+        speed=math.radians(args.speed_dps),
+    )
+    loop = OpenLoop(world, sched, dt=0.01)
+    n = int(round(args.duration / loop.dt))
+    s0 = world.s
+    profiler = _profiler(args.profile)
+    bar = _progress_bar(args.progress, n, f"sim {world.tube.name} {sched.mode}")
+    ticks, sync_ticks, wall = _run_ticks(loop, n, profiler, bar)
+    out = _result(args, loop, str(sched.mode), s0, ticks, sync_ticks, wall)
     if profiler is not None:
         text = profiler.output_text(unicode=False, color=False)
         out["profile"] = text
         print(text, file=sys.stderr)
-    doc = json.dumps(out, indent=2)
-    if args.json == "-":
-        print(doc)
-    elif args.json:
-        with open(args.json, "w") as f:
-            f.write(doc + "\n")
-    else:
-        print(
-            f"{out['tube']} {out['mode']}: {sim_s:.2f} sim s in {wall:.2f} wall s = "
-            f"{out['realtime_factor']:.1f}x real time; travelled {out['travelled_mm']:.2f} mm, "
-            f"peak twist {out['peak_twist_deg']:.1f} deg"
-        )
+    _emit(out, args.json)
     return 0

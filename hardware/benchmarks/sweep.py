@@ -24,6 +24,7 @@ import math
 import os
 import sys
 import time
+from typing import Any
 
 import numpy as np
 
@@ -97,32 +98,36 @@ def _cell_changes(name: str, value: float, base_world) -> tuple[dict, dict]:
     raise ValueError(f"unknown sweep {name!r}")
 
 
-def run(args) -> int:
-    modes = prop.parse_modes(args.modes)
-    prop.check_common(args)
-    only = [s.strip().lower() for s in args.only.split(",") if s.strip()]
+def _parse_only(text: str) -> list[str]:
+    only = [s.strip().lower() for s in text.split(",") if s.strip()]
     bad = [s for s in only if s not in SWEEPS]
     if bad or not only:
-        raise ValueError(f"--only: unknown sweep(s) {bad or args.only!r}; allowed: "
+        raise ValueError(f"--only: unknown sweep(s) {bad or text!r}; allowed: "
                          f"{', '.join(SWEEPS)}")
-    from hardware.sim.params import WorldParams
+    return only
 
-    base_world = WorldParams()
-    values = {n: _floats(getattr(args, _AXES[n][0].lstrip("-").replace("-", "_")), _AXES[n][0])
-              for n in _AXES}
-    cells = []  # (sweep, {axis: value}, mode)
+
+def _cells(only: list[str], values: dict[str, list[float]], modes) -> list[tuple]:
+    """(sweep, {axis: value}, mode) for every cell; θ_ar cells for RRMA only."""
+    cells: list[tuple] = []
     for sw in only:
         if sw == "map":
             for mu in values["mu"]:
-                for rs in values["resistance"]:
+                for res in values["resistance"]:
                     for mode in modes:
-                        cells.append(("map", {"mu": mu, "resistance": rs}, mode))
+                        cells.append(("map", {"mu": mu, "resistance": res}, mode))
             continue
         for v in values[sw]:
             for mode in modes:
                 if sw == "theta_ar" and mode != "rrma":
                     continue
                 cells.append((sw, {sw: v}, mode))
+    return cells
+
+
+def _run_specs(cells: list[tuple], args, base_world) -> tuple[list[dict], list[int]]:
+    """One propulsion-run spec per cell and trial (trial k: seed SEED + k), and the index
+    of the cell each belongs to."""
     specs, owners = [], []
     for ci, (_sw, axes, mode) in enumerate(cells):
         params = prop.operator_params(args, mode)
@@ -137,17 +142,16 @@ def run(args) -> int:
                           "stuck_time": args.stuck_time_s, "record": None,
                           "can": args.can})
             owners.append(ci)
-    if not specs:
-        raise ValueError("--only/--modes: nothing to run (θ_ar applies to rrma only)")
-    os.makedirs(args.out, exist_ok=True)
-    wall0 = time.perf_counter()
-    runs = prop.run_specs(specs, args.jobs, not args.no_progress, "sweep")
-    wall = time.perf_counter() - wall0
+    return specs, owners
+
+
+def _rows(cells: list[tuple], runs: list[dict], owners: list[int]) -> list[tuple[dict, list]]:
+    """(CSV row, its runs) per cell: the axes, then the summary of its trials."""
     rows = []
     for ci, (sw, axes, mode) in enumerate(cells):
-        rs = [r for r, o in zip(runs, owners, strict=True) if o == ci]
-        s = prop.summarize(rs)
-        row = {"sweep": sw, "mode": mode.upper()}
+        cell_runs = [r for r, o in zip(runs, owners, strict=True) if o == ci]
+        s = prop.summarize(cell_runs)
+        row: dict[str, Any] = {"sweep": sw, "mode": mode.upper()}
         for name in ("theta_ar", "alpha", "d", "mu", "resistance", "stiffness"):
             row[name] = axes.get(name, "")
         row.update({k: s[k] for k in ("trials", "success_rate", "mean_speed_mm_s",
@@ -155,7 +159,12 @@ def run(args) -> int:
                                       "mean_abs_net_roll_turns", "mean_travelled_mm",
                                       "mean_loc_error_mm")})
         row["reasons"] = ";".join(f"{k}={n}" for k, n in s["reasons"].items())
-        rows.append((row, rs))
+        rows.append((row, cell_runs))
+    return rows
+
+
+def _write_tables(rows: list[tuple[dict, list]], runs: list[dict], args, wall: float) -> str:
+    """``sweep.csv`` and ``sweep.json`` in ``args.out``; returns the CSV's path."""
     csv_path = os.path.join(args.out, "sweep.csv")
     with open(csv_path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0][0].keys()))
@@ -168,9 +177,10 @@ def run(args) -> int:
                    "sim_seconds": float(sum(r["sim_seconds"] for r in runs)),
                    "units": {n: _AXES[n][1] for n in _AXES},
                    "cells": [dict(row, runs=rs) for row, rs in rows]}, fh, indent=1)
-    pngs = _plots(rows, only, modes, args.out)
-    print(f"rrma-bench sweep: {len(specs)} runs in {wall:.0f} s → {csv_path}, "
-          f"{', '.join(pngs)}")
+    return csv_path
+
+
+def _print_rows(rows: list[tuple[dict, list]]) -> None:
     for row, _ in rows:
         axes_txt = ", ".join(f"{k}={row[k]}" for k in _AXES if row[k] != "")
         sp = row["mean_speed_all_mm_s"]
@@ -178,6 +188,31 @@ def run(args) -> int:
               f"{row['success_rate'] * 100:5.0f}%  speed(all) "
               f"{'—' if sp is None else f'{sp:.2f}'} mm/s  twist {row['peak_twist_deg']:.0f}°",
               file=sys.stdout)
+
+
+def run(args) -> int:
+    modes = prop.parse_modes(args.modes)
+    prop.check_common(args)
+    only = _parse_only(args.only)
+    from hardware.sim.params import WorldParams
+
+    base_world = WorldParams()
+    values = {n: _floats(getattr(args, _AXES[n][0].lstrip("-").replace("-", "_")), _AXES[n][0])
+              for n in _AXES}
+    cells = _cells(only, values, modes)
+    specs, owners = _run_specs(cells, args, base_world)
+    if not specs:
+        raise ValueError("--only/--modes: nothing to run (θ_ar applies to rrma only)")
+    os.makedirs(args.out, exist_ok=True)
+    wall0 = time.perf_counter()
+    runs = prop.run_specs(specs, args.jobs, not args.no_progress, "sweep")
+    wall = time.perf_counter() - wall0
+    rows = _rows(cells, runs, owners)
+    csv_path = _write_tables(rows, runs, args, wall)
+    pngs = _plots(rows, only, modes, args.out)
+    print(f"rrma-bench sweep: {len(specs)} runs in {wall:.0f} s → {csv_path}, "
+          f"{', '.join(pngs)}")
+    _print_rows(rows)
     return 0
 
 

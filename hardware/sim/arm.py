@@ -8,9 +8,10 @@ as the world steps.
   acceleration limit (m/s²), braking in time to stop on the target;
 * axis: turns towards the target axis at most ``slew_rad_s`` (rad/s), about the
   axis ⟂ both (shortest arc);
-* workspace: a sphere of ``reach_m`` around ``base_position`` and a minimum
-  height ``min_height_m`` above the sensor plane; targets outside raise
-  :class:`WorkspaceError` naming the target and the limit;
+* limits: checked by the :class:`core.devices.Arm` base (as for every arm backend);
+  by default a sphere of ``arm_reach_m`` around ``arm_base_position_m`` and the
+  minimum height ``arm_min_height_m`` (:func:`sim_arm_limits`); the system
+  configuration replaces them with its ``[limits]``;
 * faults: :meth:`inject_protective_stop`, :meth:`inject_estop` halt the arm at
   once and make :meth:`servo` / :meth:`move_to` raise until :meth:`clear_faults`.
 
@@ -28,30 +29,38 @@ from collections.abc import Callable
 
 import numpy as np
 
-from core.schedules import stopping_speed
-from hardware.base import (
+from core.devices import (
     Arm,
+    ArmLimits,
     ArmState,
     ArmStatus,
     EmergencyStop,
     HardwareError,
     ProtectiveStop,
+    WorkspaceError,
 )
+from core.geometry import accelerate_towards, rotate_towards
+from core.geometry import checked_unit as _unit
+from core.schedules import stopping_speed
 from hardware.sim.params import WorldParams
 
-
-class WorkspaceError(HardwareError, ValueError):
-    """A pose target lies outside the arm's workspace (message: target and limit)."""
+__all__ = ["SimArm", "WorkspaceError", "sim_arm_limits"]
 
 
-def _unit(v, name: str) -> np.ndarray:
-    a = np.asarray(v, dtype=float).reshape(-1)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be 3 finite numbers, got {v!r}")
-    n = float(np.linalg.norm(a))
-    if n < 1e-12:
-        raise ValueError(f"{name} must be non-zero, got {v!r}")
-    return a / n
+def sim_arm_limits(p: WorldParams) -> ArmLimits:
+    """The simulated UR5's own limits: the sphere of its reach around its base above the
+    minimum height (no box), at the arm's speed and wrist slew (WorldParams)."""
+    base = np.asarray(p.arm_base_position_m, dtype=float)
+    r = float(p.arm_reach_m)
+    return ArmLimits(
+        workspace_min=(-math.inf, -math.inf, -math.inf),
+        workspace_max=(math.inf, math.inf, math.inf),
+        min_height=float(p.arm_min_height_m),
+        base_position=(float(base[0]), float(base[1]), float(base[2])),
+        reach=r,
+        max_speed=float(p.arm_speed_m_s),
+        max_angular_speed=float(p.arm_slew_rad_s),
+    )
 
 
 class SimArm(Arm):
@@ -68,11 +77,8 @@ class SimArm(Arm):
         clock: Callable[[], float] | None = None,
         tick_s: float = 0.01,
     ):
-        super().__init__()
         p = params or WorldParams()
-        self.base_position = np.asarray(p.arm_base_position_m, dtype=float)
-        self.reach_m = float(p.arm_reach_m)
-        self.min_height_m = float(p.arm_min_height_m)
+        super().__init__(sim_arm_limits(p))
         self.speed_m_s = float(p.arm_speed_m_s)
         self.accel_m_s2 = float(p.arm_accel_m_s2)
         self.slew_rad_s = float(p.arm_slew_rad_s)
@@ -80,8 +86,7 @@ class SimArm(Arm):
         self._clock = clock
         self._own_t = 0.0
         self.tick_s = float(tick_s)
-        p0 = np.asarray(p_actuator, dtype=float).reshape(3)
-        self.check_workspace(p0)
+        p0, _ = self.check_pose(p_actuator, axis)
         self._p = p0.copy()
         self._v = np.zeros(3)
         self._axis = _unit(axis, "axis")
@@ -93,48 +98,40 @@ class SimArm(Arm):
         self._idle = True
 
     # -- workspace -------------------------------------------------------------------
-    def check_workspace(self, p_actuator) -> np.ndarray:
-        """Raise :class:`WorkspaceError` unless the point (m) is reachable; return it."""
-        q = np.asarray(p_actuator, dtype=float).reshape(-1)
-        if q.shape != (3,) or not np.all(np.isfinite(q)):
-            raise WorkspaceError(f"p_actuator must be 3 finite numbers (m), got {p_actuator!r}")
-        dist = float(np.linalg.norm(q - self.base_position))
-        if dist > self.reach_m:
-            raise WorkspaceError(
-                f"target {np.round(q, 4).tolist()} m is {dist:.3f} m from the arm base "
-                f"{self.base_position.tolist()} m; the reach is {self.reach_m} m"
-            )
-        if q[2] < self.min_height_m:
-            raise WorkspaceError(
-                f"target {np.round(q, 4).tolist()} m is below the minimum height "
-                f"{self.min_height_m} m above the sensor plane (z = {q[2]:.4f} m)"
-            )
-        return q
+    @property
+    def base_position(self) -> np.ndarray:
+        return np.asarray(self.limits.base_position, dtype=float)
 
-    # -- commands ------------------------------------------------------------------------
+    def check_workspace(self, p_actuator, axis=(0.0, 0.0, 1.0)) -> np.ndarray:
+        """Raise :class:`WorkspaceError` unless the point (m) is reachable; return it."""
+        return self.check_pose(p_actuator, axis)[0]
+
+    # -- commands (limits are checked by the Arm base) ------------------------------
+    def _check_ready(self) -> None:
+        self._check_faults()
+
     def _check_faults(self) -> None:
         if self._estop:
             raise EmergencyStop("sim arm: emergency stop engaged; call clear_faults()")
         if self._pstop:
             raise ProtectiveStop("sim arm: protective stop; call clear_faults()")
-        if self.closed:
-            raise HardwareError("sim arm: closed")
 
-    def servo(self, p_actuator, axis) -> None:
+    def _servo(self, p_actuator: np.ndarray, axis: np.ndarray) -> None:
         """Set the pose target (m, unit axis); the arm tracks it as the world advances."""
         self._check_faults()
-        q = self.check_workspace(p_actuator)
-        self._target_p = q.copy()
-        self._target_axis = _unit(axis, "axis")
+        self._target_p = p_actuator.copy()
+        self._target_axis = axis.copy()
         self._speed_cap = self.speed_m_s
         self._idle = False
 
-    def move_to(self, p_actuator, axis, speed: float | None = None, timeout_s: float = 30.0):
+    def default_move_speed(self) -> float:
+        return min(self.speed_m_s, self.limits.max_speed)
+
+    def _move_to(self, p_actuator: np.ndarray, axis: np.ndarray, speed: float,
+                 timeout_s: float = 30.0) -> None:
         """Go to the pose and return when there (blocking in simulated time, see module doc)."""
-        if speed is not None and not (0 < speed <= self.speed_m_s):
-            raise ValueError(f"speed must be in (0, {self.speed_m_s}] m/s, got {speed}")
-        self.servo(p_actuator, axis)
-        self._speed_cap = self.speed_m_s if speed is None else float(speed)
+        self._servo(p_actuator, axis)
+        self._speed_cap = min(self.speed_m_s, speed)
         waited = 0.0
         while not self.arrived():
             if waited > timeout_s:
@@ -158,6 +155,7 @@ class SimArm(Arm):
         self._axis = _unit(axis, "axis")
         self._target_p = self._p.copy()
         self._target_axis = self._axis.copy()
+        self._last_target = None
         self._idle = True
 
     def arrived(self, tol_m: float = 1e-4, tol_rad: float = 1e-3) -> bool:
@@ -165,7 +163,7 @@ class SimArm(Arm):
         da = math.acos(max(-1.0, min(1.0, float(self._axis @ self._target_axis))))
         return dp < tol_m and da < tol_rad and float(np.linalg.norm(self._v)) < 1e-3
 
-    def stop(self) -> None:
+    def _stop(self) -> None:
         """Decelerate to rest (target = the stopping point under the acceleration limit)."""
         v = float(np.linalg.norm(self._v))
         stop_p = self._p + (self._v / v) * v * v / (2 * self.accel_m_s2) if v > 0 else self._p
@@ -191,11 +189,12 @@ class SimArm(Arm):
         self._target_axis = self._axis.copy()
 
     def _shutdown(self) -> None:
-        self.stop()
+        self._stop()
 
     # -- state ------------------------------------------------------------------------------
     def _now(self) -> float:
         return self._clock() if self._clock is not None else self._own_t
+
 
     def state(self) -> ArmState:
         faults = tuple(
@@ -243,37 +242,14 @@ class SimArm(Arm):
                     v_des = e / dt
             else:
                 v_des = np.zeros(3)
-            dv = v_des - self._v
-            n = float(np.linalg.norm(dv))
-            if n > a * dt:
-                dv *= a * dt / n
-            self._v += dv
+            self._v = accelerate_towards(self._v, v_des, a, dt)
             self._p += self._v * dt
             if dist < 1e-9 and float(np.linalg.norm(self._v)) < a * dt:
                 self._p = self._target_p.copy()
                 self._v[:] = 0.0
         # axis slew (shortest arc, at most slew·dt)
-        k = np.cross(self._axis, self._target_axis)
-        sn = float(np.linalg.norm(k))
-        c = float(self._axis @ self._target_axis)
-        ang = math.atan2(sn, c)
-        if ang > 1e-12:
-            step = min(ang, self.slew_rad_s * dt)
-            if sn < 1e-12:  # antiparallel: any perpendicular axis
-                k = np.cross(self._axis, [0.0, 0.0, 1.0])
-                if np.linalg.norm(k) < 1e-9:
-                    k = np.cross(self._axis, [1.0, 0.0, 0.0])
-                sn = float(np.linalg.norm(k))
-            k = k / sn
-            ax = self._axis
-            rot = ax * math.cos(step) + np.cross(k, ax) * math.sin(step) + k * (k @ ax) * (
-                1 - math.cos(step)
-            )
-            self._axis = rot / np.linalg.norm(rot)
-            if step >= ang:
-                self._axis = self._target_axis.copy()
-        elif ang > 0:
-            self._axis = self._target_axis.copy()
+        if not np.array_equal(self._axis, self._target_axis):
+            self._axis = rotate_towards(self._axis, self._target_axis, self.slew_rad_s * dt)
         self._idle = (
             not np.any(self._v)
             and np.array_equal(self._p, self._target_p)

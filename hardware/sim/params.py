@@ -15,7 +15,8 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
-from core import magnetics
+from core import magnetics, tissue_figures
+from core.layout import ARM_BASE_IN_BED_M
 
 #: metadata keys used on every field
 _UNIT, _SRC = "unit", "source"
@@ -55,11 +56,12 @@ class WorldParams:
 
     # -- friction ---------------------------------------------------------------------
     mu: float = _p(
-        0.01,
+        tissue_figures.WALL_FRICTION_MU,
         "1",
-        "estimate: PLA is a hard polymer like polycarbonate; PHYSICS.md gives 0.0004–0.018 "
-        "for polymers/steel on porcine small-intestine lumen (Lyle et al. 2013) and "
-        "0.007–0.054 for a steel sled (Lyle et al. 2013b); 0.01 is mid-range",
+        "estimate (core.tissue_figures.WALL_FRICTION_MU, shared with rrma-analyze): PLA is a "
+        "hard polymer like polycarbonate; PHYSICS.md gives 0.0004–0.018 for polymers/steel on "
+        "porcine small-intestine lumen (Lyle et al. 2013) and 0.007–0.054 for a steel sled "
+        "(Lyle et al. 2013b); 0.01 lies inside both",
     )
     mu_variation: float = _p(
         0.2,
@@ -193,9 +195,10 @@ class WorldParams:
 
     # -- arm (UR5) -------------------------------------------------------------------
     arm_base_position_m: tuple[float, float, float] = _p(
-        (0.0, 0.45, 0.0),
+        ARM_BASE_IN_BED_M,
         "m",
-        "estimate: UR5 on a pedestal beside the bed, 0.45 m from the array centre",
+        "core.layout.ARM_BASE_IN_BED_M (estimate: UR5 on a pedestal beside the bed, 0.45 m "
+        "from the array centre)",
     )
     arm_reach_m: float = _p(0.85, "m", "UR5 spec: 850 mm reach")
     arm_min_height_m: float = _p(
@@ -357,23 +360,29 @@ class WorldParams:
         F = ΔF·x/(1 + x²), x = v·τ/ℓ, with ΔF = π·(E_i − E_r)·h·(R − r0)²/r0 (the nose
         pressure p(r) = ΔE·h·(r − r0)/(r0·r) integrated over its projection).
         """
-        r, r0 = self.capsule_radius_m, float(inner_radius_m)
-        if r0 >= r:
+        r0 = float(inner_radius_m)
+        if r0 >= self.capsule_radius_m:
             return 0.0
-        df = math.pi * (self.wall_modulus_instant_Pa - self.wall_modulus_Pa)
-        df *= self.wall_thickness_m * (r - r0) ** 2 / r0
-        ell = math.sqrt(r * r - r0 * r0)
+        df, ell = self.env_loss(r0)
         x = abs(speed_m_s) * self.wall_relaxation_s / ell
         return df * x / (1.0 + x * x)
 
     def env_resistance_slope_N_s_m(self, inner_radius_m: float) -> float:
         """dF_env/dv at v = 0 (N·s/m)."""
-        r, r0 = self.capsule_radius_m, float(inner_radius_m)
-        if r0 >= r:
+        r0 = float(inner_radius_m)
+        if r0 >= self.capsule_radius_m:
             return 0.0
+        df, ell = self.env_loss(r0)
+        return df * self.wall_relaxation_s / ell
+
+    def env_loss(self, inner_radius_m: float) -> tuple[float, float]:
+        """(ΔF (N), ℓ (m)) of :meth:`env_resistance_N` for a lumen of natural radius r0 < R:
+        ΔF = π·(E_i − E_r)·h·(R − r0)²/r0, ℓ = √(R² − r0²) (the one home of this model;
+        the world evaluates it once per field chunk)."""
+        r, r0 = self.capsule_radius_m, float(inner_radius_m)
         df = math.pi * (self.wall_modulus_instant_Pa - self.wall_modulus_Pa)
         df *= self.wall_thickness_m * (r - r0) ** 2 / r0
-        return df * self.wall_relaxation_s / math.sqrt(r * r - r0 * r0)
+        return df, math.sqrt(r * r - r0 * r0)
 
     @property
     def twist_stiffness_N_m_rad(self) -> float:

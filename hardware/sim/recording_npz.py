@@ -20,6 +20,7 @@ import argparse
 import math
 import sys
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -79,7 +80,7 @@ def simulate_run(spec: RunSpec) -> dict:
                                capsule_point_dipole=spec.point_dipole)
     s = arr.sensor_positions
     n = len(s)
-    out = {
+    out: dict[str, Any] = {
         "readings": np.empty((n_t, n, 3)),
         "valid": np.empty((n_t, n), bool),
         "timestamps": np.empty(n_t),

@@ -13,9 +13,10 @@ k1 = G·2πR³h/L (a thin tube of the capsule's radius R, wall h, free length L)
 time constants c2/k2, c3/k1, c0/k1 and the ratio k2/k1 are *estimates* in
 :class:`~hardware.sim.params.WorldParams` (PHYSICS.md: no torsional data found).
 
-:meth:`TissueTwist.advance` integrates a prescribed torque (implicit in the spring,
-stable at any step); the world integrates the same equations coupled to the capsule's
-friction inside its implicit contact solve.
+One step of these equations is :func:`twist_step` (implicit in the spring, stable at
+any step), the one kernel of the model: :meth:`TissueTwist.advance` applies it to a
+prescribed torque, and :class:`hardware.sim.world.SimWorld` to the torque its implicit
+contact solve passes to the wall in each sub-step.
 """
 
 from __future__ import annotations
@@ -24,6 +25,26 @@ import math
 from dataclasses import dataclass
 
 from hardware.sim.params import WorldParams
+
+
+def twist_step(
+    psi: float, psi_k: float, psi_f: float, torque_N_m: float, dt: float,
+    k1: float, k2: float, c0: float, c2: float, c3: float,
+) -> tuple[float, float, float, float]:
+    """Advance the Burgers twist by ``dt`` (s) under the torque T (N·m) on the wall.
+
+    State in: ψ, ψ_k, ψ_f (rad); coefficients k1, k2 (N·m/rad), c0, c2, c3 (N·m·s/rad)
+    as in :class:`TwistCoefficients`. The spring k1 is implicit in ψ̇ (c0 + k1·dt), so the
+    step is stable at any ``dt``; ψ_k is implicit, ψ_f explicit in the updated spring
+    torque. Returns the new (ψ, ψ̇ (rad/s), ψ_k, ψ_f). Plain floats: the world calls this
+    in every physics sub-step.
+    """
+    psidot = (torque_N_m - k1 * (psi - psi_k - psi_f)) / (c0 + k1 * dt)
+    psi += dt * psidot
+    tau_s = k1 * (psi - psi_k - psi_f)
+    psi_k = (psi_k + dt * tau_s / c2) / (1.0 + dt * k2 / c2)
+    psi_f += dt * tau_s / c3
+    return psi, psidot, psi_k, psi_f
 
 
 @dataclass(frozen=True)
@@ -68,13 +89,9 @@ class TissueTwist:
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt}")
         c = self.c
-        c0p = c.c0 + c.k1 * dt  # the spring implicit: stable at any dt
-        tau_s = self.spring_torque
-        self.psidot = (torque_N_m - tau_s) / c0p
-        self.psi += dt * self.psidot
-        tau_s = self.spring_torque
-        self.psi_k = (self.psi_k + dt * tau_s / c.c2) / (1.0 + dt * c.k2 / c.c2)
-        self.psi_f += dt * tau_s / c.c3
+        self.psi, self.psidot, self.psi_k, self.psi_f = twist_step(
+            self.psi, self.psi_k, self.psi_f, torque_N_m, dt, c.k1, c.k2, c.c0, c.c2, c.c3
+        )
         return self.psi
 
     def static_twist(self, torque_N_m: float, t_s: float) -> float:

@@ -257,73 +257,76 @@ def load_tube(path) -> Tube:
     src = f"tube file {str(path)!r}"
     if not path.is_file():
         raise TubeError(f"{src}: no such file")
+    readers = {".json": _read_json, ".csv": _read_csv, ".npz": _read_npz}
     ext = path.suffix.lower()
-    name = path.stem
+    if ext not in readers:
+        raise TubeError(f"{src}: unknown extension {ext!r}; allowed: .json, .csv, .npz")
     try:
-        if ext == ".json":
-            try:
-                data = json.loads(path.read_text())
-            except json.JSONDecodeError as e:
-                raise TubeError(f"{src}: not valid JSON ({e})") from None
-            if not isinstance(data, dict):
-                raise TubeError(f"{src}: top level must be an object with 'centreline', 'radius'")
-            name = str(data.get("name", name))
-            if "centreline" in data:
-                pts, scale = data["centreline"], 1.0
-            elif "centreline_mm" in data:
-                pts, scale = data["centreline_mm"], 1e-3
-            else:
-                raise TubeError(f"{src}: missing field 'centreline' (list of [x, y, z] in m)")
-            if "radius" in data:
-                rad, rscale = data["radius"], 1.0
-            elif "radius_mm" in data:
-                rad, rscale = data["radius_mm"], 1e-3
-            else:
-                raise TubeError(f"{src}: missing field 'radius' (m, a number or one per point)")
-            try:
-                pts = np.asarray(pts, dtype=float) * scale
-                rad = np.asarray(rad, dtype=float) * rscale
-            except (TypeError, ValueError):
-                raise TubeError(f"{src}: 'centreline' and 'radius' must be numbers") from None
-        elif ext == ".csv":
-            lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
-            if not lines:
-                raise TubeError(f"{src}: empty file")
-            header = [h.strip().lower() for h in lines[0].split(",")]
-            idx, scale = None, 1.0
-            for cols, sc in ((["x", "y", "z", "radius"], 1.0),
-                             (["x_mm", "y_mm", "z_mm", "radius_mm"], 1e-3)):
-                if all(c in header for c in cols):
-                    idx, scale = [header.index(c) for c in cols], sc
-                    break
-            else:
-                raise TubeError(
-                    f"{src}: header must contain x,y,z,radius (m) or x_mm,y_mm,z_mm,radius_mm, "
-                    f"got {lines[0]!r}"
-                )
-            rows = []
-            for k, ln in enumerate(lines[1:], start=2):
-                parts = ln.split(",")
-                try:
-                    rows.append([float(parts[i]) for i in idx])
-                except (ValueError, IndexError):
-                    raise TubeError(
-                        f"{src}: line {k} is not {len(header)} numbers: {ln!r}"
-                    ) from None
-            arr = np.asarray(rows, dtype=float).reshape(-1, 4) * scale
-            pts, rad = arr[:, :3], arr[:, 3]
-        elif ext == ".npz":
-            with np.load(path) as z:
-                if "centreline" not in z or "radius" not in z:
-                    raise TubeError(f"{src}: needs arrays 'centreline' (M, 3) and 'radius'")
-                pts, rad = np.asarray(z["centreline"], float), np.asarray(z["radius"], float)
-        else:
-            raise TubeError(f"{src}: unknown extension {ext!r}; allowed: .json, .csv, .npz")
-    except TubeError:
-        raise
+        pts, rad, name = readers[ext](path, src)
     except OSError as e:
         raise TubeError(f"{src}: cannot read ({e})") from None
     return Tube(pts, rad, name=name, source=src)
+
+
+def _length_field(data: dict, key: str, src: str, what: str):
+    """``data[key]`` (m) or ``data[key + '_mm']`` (mm) → (value, its scale to m)."""
+    if key in data:
+        return data[key], 1.0
+    if key + "_mm" in data:
+        return data[key + "_mm"], 1e-3
+    raise TubeError(f"{src}: missing field {key!r} ({what})")
+
+
+def _read_json(path: Path, src: str):
+    """(centreline (M, 3) m, radius m, name) of a .json tube file."""
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise TubeError(f"{src}: not valid JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise TubeError(f"{src}: top level must be an object with 'centreline', 'radius'")
+    name = str(data.get("name", path.stem))
+    pts, scale = _length_field(data, "centreline", src, "list of [x, y, z] in m")
+    rad, rscale = _length_field(data, "radius", src, "m, a number or one per point")
+    try:
+        return np.asarray(pts, dtype=float) * scale, np.asarray(rad, dtype=float) * rscale, name
+    except (TypeError, ValueError):
+        raise TubeError(f"{src}: 'centreline' and 'radius' must be numbers") from None
+
+
+def _read_csv(path: Path, src: str):
+    """(centreline (M, 3) m, radius (M,) m, name) of a .csv tube file."""
+    lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
+    if not lines:
+        raise TubeError(f"{src}: empty file")
+    header = [h.strip().lower() for h in lines[0].split(",")]
+    for cols, sc in ((["x", "y", "z", "radius"], 1.0),
+                     (["x_mm", "y_mm", "z_mm", "radius_mm"], 1e-3)):
+        if all(c in header for c in cols):
+            idx, scale = [header.index(c) for c in cols], sc
+            break
+    else:
+        raise TubeError(
+            f"{src}: header must contain x,y,z,radius (m) or x_mm,y_mm,z_mm,radius_mm, "
+            f"got {lines[0]!r}"
+        )
+    rows = []
+    for k, ln in enumerate(lines[1:], start=2):
+        parts = ln.split(",")
+        try:
+            rows.append([float(parts[i]) for i in idx])
+        except (ValueError, IndexError):
+            raise TubeError(f"{src}: line {k} is not {len(header)} numbers: {ln!r}") from None
+    arr = np.asarray(rows, dtype=float).reshape(-1, 4) * scale
+    return arr[:, :3], arr[:, 3], path.stem
+
+
+def _read_npz(path: Path, src: str):
+    """(centreline (M, 3) m, radius m, name) of a .npz tube file."""
+    with np.load(path) as z:
+        if "centreline" not in z or "radius" not in z:
+            raise TubeError(f"{src}: needs arrays 'centreline' (M, 3) and 'radius'")
+        return np.asarray(z["centreline"], float), np.asarray(z["radius"], float), path.stem
 
 
 # --------------------------------------------------------------------------

@@ -25,7 +25,9 @@ the step is stable at any size and stick/slip emerges without regularization.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -34,10 +36,96 @@ from hardware.sim.arm import SimArm
 from hardware.sim.motor_model import MotorModel
 from hardware.sim.params import WorldParams
 from hardware.sim.sources import FieldSources
-from hardware.sim.tissue import TwistCoefficients
+from hardware.sim.tissue import TwistCoefficients, twist_step
 from hardware.sim.tubes import Tube, _smooth_noise, load_tube, make_tube
 
 _K = 1e-7  # μ0/4π (T·m/A)
+
+Vec3 = tuple[float, float, float]
+
+
+class FieldCoefficients(NamedTuple):
+    """The actuator's field and force at the capsule for one chunk, bilinear in
+    (cos θ_ax, sin θ_ax) × (cos φ, sin φ), components in the tube frame (t, u1, u2).
+
+    ``Bt``, ``B1``, ``B2`` (T per unit of (cos θ_ax, sin θ_ax)); ``Ft``, ``F1``, ``F2``
+    (N per A·m² of the capsule, flattened (cc, cs, sc, ss)); ``g`` the weight (N) along
+    (t, u1, u2); ``frame`` the tube frame ``(p_c, t, u1, u2, r0)`` at the capsule.
+    """
+
+    Bt: list[float]
+    B1: list[float]
+    B2: list[float]
+    Ft: list[float]
+    F1: list[float]
+    F2: list[float]
+    g: Vec3
+    frame: tuple
+
+
+@dataclass(slots=True)
+class ContactLoads:
+    """Loads at the end of the last chunk (SI; the tube frame (t, u1, u2) for vectors)."""
+
+    normal: float = 0.0  # N, wall normal load
+    friction: float = 0.0  # N, |Coulomb friction|
+    friction_axial: float = 0.0  # N, its axial part
+    friction_torque: float = 0.0  # N·m, torque on the wall (friction + viscous drag)
+    fmag: Vec3 = (0.0, 0.0, 0.0)  # N, magnetic force (t, u1, u2)
+    env: float = 0.0  # N, environmental (lumen-opening) resistance
+    lag: float = 0.0  # rad, in-plane field direction ahead of the moment (wrapped)
+    tau_m: float = 0.0  # N·m, magnetic torque about the axis
+
+
+def coulomb_disc_force(vs: float, us: float, a1: float, a2: float,
+                       fmax: float) -> tuple[float, float]:
+    """Isotropic Coulomb friction, implicit: (f1, f2) (N) on the two slip directions.
+
+    ``vs``, ``us`` (m/s): the free slip (axial, roll) the step would reach without
+    friction; ``a1``, ``a2`` (m/s per N): how much a friction force reduces each;
+    ``fmax`` (N): the disc |f| ≤ μN. Sticks when the force that stops both slips lies in
+    the disc; otherwise slips along u_i = u*_i λ/(λ + a_i fmax), λ ≥ 0 the root of the
+    convex decreasing Σ(u*_i/(λ + a_i fmax))² = 1 (Newton from 0).
+    """
+    if fmax <= 0.0:
+        return 0.0, 0.0
+    q1, q2 = vs / (a1 * fmax), us / (a2 * fmax)
+    if q1 * q1 + q2 * q2 <= 1.0:  # stick
+        return vs / a1, us / a2
+    b1f, b2f = a1 * fmax, a2 * fmax
+    lam = 0.0
+    for _ in range(30):
+        d1, d2 = lam + b1f, lam + b2f
+        e1, e2 = vs / d1, us / d2
+        gval = e1 * e1 + e2 * e2 - 1.0
+        if gval < 1e-12:
+            break
+        lam += gval / (2.0 * (e1 * e1 / d1 + e2 * e2 / d2))
+    return fmax * vs / (lam + b1f), fmax * us / (lam + b2f)
+
+
+def magnetic_load(
+    c: FieldCoefficients, m_capsule: float, ct: float, st: float, cp: float, sp: float
+) -> tuple[float, float, float, float, float, float, float]:
+    """(τ_m (N·m), f_t, f_1, f_2 (N), b_t, b_1, b_2 (T)) for cos/sin θ_ax = ct, st and
+    cos/sin φ = cp, sp: the bilinear forms of ``c`` evaluated (``m_capsule`` in A·m²)."""
+    Bt, B1, B2, Ft, F1, F2, _, _ = c
+    b1 = ct * B1[0] + st * B1[1]
+    b2 = ct * B2[0] + st * B2[1]
+    bt = ct * Bt[0] + st * Bt[1]
+    w_cc, w_cs, w_sc, w_ss = ct * cp, ct * sp, st * cp, st * sp
+    return (
+        m_capsule * (cp * b2 - sp * b1),
+        m_capsule * (w_cc * Ft[0] + w_cs * Ft[1] + w_sc * Ft[2] + w_ss * Ft[3]),
+        m_capsule * (w_cc * F1[0] + w_cs * F1[1] + w_sc * F1[2] + w_ss * F1[3]),
+        m_capsule * (w_cc * F2[0] + w_cs * F2[1] + w_sc * F2[2] + w_ss * F2[3]),
+        bt, b1, b2,
+    )
+
+
+def _wrap_pi(angle: float) -> float:
+    """An angle (rad) wrapped to [−π, π)."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class SimWorld:
@@ -78,9 +166,10 @@ class SimWorld:
         self._R = p.capsule_radius_m
         self._cr = p.roll_viscous_N_m_s
         tw = TwistCoefficients.from_params(p)
-        self._k1, self._k2, self._c0, self._c2, self._c3 = tw.k1, tw.k2, tw.c0, tw.c2, tw.c3
+        self._twist = (tw.k1, tw.k2, tw.c0, tw.c2, tw.c3)
         self._g = p.gravity_m_s2
         self._lever = 2.0 / p.contact_length_m
+        self._env_r0, self._env = math.nan, (0.0, 0.0)  # see _env_loss
         # the wall's friction coefficient along the tube (seeded smooth heterogeneity)
         rng = np.random.default_rng([0x5EED, self.seed])
         s_grid, _, r_grid = self.tube.samples
@@ -104,8 +193,7 @@ class SimWorld:
         self.finished = False
         self._last_slip_t = -math.inf
         self.pole_slips = 0
-        self._out = dict(normal=0.0, friction=0.0, friction_axial=0.0, friction_torque=0.0,
-                         fmag=(0.0, 0.0, 0.0), env=0.0, lag=0.0, tau_m=0.0)
+        self._out = ContactLoads()
         self._theta = self._theta_now()
         self.place_capsule(s0, roll_rad=None)
         # sensors (the localization helper's module; optional)
@@ -148,23 +236,19 @@ class SimWorld:
         self.finished = False
         self._last_slip_t = -math.inf
         self._update_field()
-        if roll_rad is None:
-            c = self._coef
-            th = self._theta
-            b1 = math.cos(th) * c["B1"][0] + math.sin(th) * c["B1"][1]
-            b2 = math.cos(th) * c["B2"][0] + math.sin(th) * c["B2"][1]
-            self.phi = math.atan2(b2, b1)
-        else:
-            self.phi = float(roll_rad)
-        self._out["lag"] = self._lag_now()
+        self.phi = self._field_roll() if roll_rad is None else float(roll_rad)
+        self._out.lag = self._lag_now()
+
+    def _field_roll(self) -> float:
+        """Roll angle (rad, from u1) of the actuator's in-plane field at the capsule now."""
+        c, th = self._coef, self._theta
+        b1 = math.cos(th) * c.B1[0] + math.sin(th) * c.B1[1]
+        b2 = math.cos(th) * c.B2[0] + math.sin(th) * c.B2[1]
+        return math.atan2(b2, b1)
 
     def _lag_now(self) -> float:
         """Lag (rad, wrapped) of the in-plane field direction ahead of the moment."""
-        c, th = self._coef, self._theta
-        b1 = math.cos(th) * c["B1"][0] + math.sin(th) * c["B1"][1]
-        b2 = math.cos(th) * c["B2"][0] + math.sin(th) * c["B2"][1]
-        lag = math.atan2(b2, b1) - self.phi
-        return (lag + math.pi) % (2.0 * math.pi) - math.pi
+        return _wrap_pi(self._field_roll() - self.phi)
 
     # ------------------------------------------------------------------------------
     # the actuator
@@ -219,9 +303,8 @@ class SimWorld:
 
         basis = (t, u1, u2)
         rq = [dot(r, q) for q in basis]  # r·t, r·u1, r·u2
-        coef = {}
         bt, b1, b2 = [], [], []
-        fq = {0: [], 1: [], 2: []}  # q index → [k][l] flattened as (c1, c2, s1, s2)
+        fq: list[list[float]] = [[], [], []]  # q index → [k][l] flattened as (c1, c2, s1, s2)
         for e in (e_c, e_s):
             a_k = dot(e, r)
             eq = [dot(e, q) for q in basis]
@@ -238,12 +321,11 @@ class SimWorld:
                         kf * (a_k * delta + c_l * eq[qi] + d_kl * rq[qi]
                               - 5.0 * a_k * c_l * rq[qi] * inv_r2)
                     )
-        coef["Bt"], coef["B1"], coef["B2"] = bt, b1, b2
-        coef["Ft"], coef["F1"], coef["F2"] = fq[0], fq[1], fq[2]
         mg = self._m * self._g
-        coef["g"] = (-mg * t[2], -mg * u1[2], -mg * u2[2])
-        coef["frame"] = (p_c, t, u1, u2, r0)
-        self._coef = coef
+        self._coef = FieldCoefficients(
+            bt, b1, b2, fq[0], fq[1], fq[2], (-mg * t[2], -mg * u1[2], -mg * u2[2]),
+            (p_c, t, u1, u2, r0),
+        )
 
     # ------------------------------------------------------------------------------
     # stepping
@@ -266,95 +348,81 @@ class SimWorld:
             self._integrate(h_chunk, th0, th1)
 
     def _integrate(self, h_chunk: float, th0: float, th1: float) -> None:
-        p = self.params
-        n = max(1, int(math.ceil(h_chunk / p.substep_s - 1e-9)))
+        """Advance capsule and tissue over one chunk of ``h_chunk`` s while θ_ax goes from
+        ``th0`` to ``th1`` (rad): equal sub-steps of ≤ ``substep_s``, then the loads."""
+        n = max(1, int(math.ceil(h_chunk / self.params.substep_s - 1e-9)))
         h = h_chunk / n
+        fr1, fr2, tq_wall, ce = self._substeps(h, n, th0, (th1 - th0) / n, self.t - h_chunk)
+        # report the loads at the end state (θ1, the updated φ)
+        o = self._out
+        o.friction, o.friction_axial = math.hypot(fr1, fr2), fr1
+        o.friction_torque, o.env = tq_wall, ce * self.v
+        tau_m, fa, f1, f2, _, _, _ = magnetic_load(
+            self._coef, self.capsule_moment, math.cos(th1), math.sin(th1),
+            math.cos(self.phi), math.sin(self.phi),
+        )
+        o.fmag, o.tau_m = (fa, f1, f2), tau_m
+
+    def _env_loss(self, r0: float) -> tuple[float, float]:
+        """(ΔF (N), τ/ℓ (s/m)) of the lumen-opening resistance F_env = ΔF·x/(1 + x²),
+        x = |v|·τ/ℓ, at natural radius r0 (m); (0, 0) where nothing is distended.
+        Kept for the last r0 (most chunks see the same lumen radius)."""
+        if r0 != self._env_r0:
+            self._env_r0 = r0
+            if r0 >= self._R:
+                self._env = (0.0, 0.0)
+            else:
+                df, ell = self.params.env_loss(r0)
+                self._env = (df, self.params.wall_relaxation_s / ell)
+        return self._env
+
+    def _substeps(
+        self, h: float, n: int, th0: float, dth: float, t0: float
+    ) -> tuple[float, float, float, float]:
+        """``n`` semi-implicit sub-steps of ``h`` s, θ_ax = th0 + dth·(j + 1) (rad) in
+        sub-step j; the chunk began at ``t0`` s. Updates the capsule and twist state, the
+        end stop, pole slips and the peak twist; ``self._out`` gets the normal load and
+        lag. Returns the last sub-step's (f1, f2) (N), wall torque (N·m) and ce (N·s/m)."""
         c = self._coef
-        Bt, B1, B2 = c["Bt"], c["B1"], c["B2"]
-        Ft, F1, F2 = c["Ft"], c["F1"], c["F2"]
-        gt, g1, g2 = c["g"]
-        mc = self.capsule_moment
-        m, inertia, R, cr = self._m, self._I, self._R, self._cr
-        k1, k2, c2, c3 = self._k1, self._k2, self._c2, self._c3
-        c0p = self._c0 + k1 * h
+        _, _, _, _, _, _, (gt, g1, g2), frame = c
+        mc, m, inertia, R, cr = self.capsule_moment, self._m, self._I, self._R, self._cr
+        k1, k2, c0, c2, c3 = self._twist
+        c0p = c0 + k1 * h  # the twist's damping with its spring implicit, as in twist_step
         A = h / inertia + 1.0 / c0p
         den2 = 1.0 + cr * A
         a2 = R * R * A / den2
-        lever = self._lever
-        ds = self._ds
-        mu_grid, nd_grid = self._mu_grid, self._ndist_grid
-        last = len(mu_grid) - 1
+        dfe, tau_e = self._env_loss(frame[4])
+        lever, ds, mu_grid, nd_grid = self._lever, self._ds, self._mu_grid, self._ndist_grid
+        last, smin, smax = len(mu_grid) - 1, self._s_min, self._s_max
         s, v, phi, phidot = self.s, self.v, self.phi, self.phidot
-        psi, psi_k, psi_f = self.psi, self.psi_k, self.psi_f
-        r0 = c["frame"][4]
-        ell = math.sqrt(max(R * R - r0 * r0, 0.0))
-        if r0 < R:
-            dfe = math.pi * (p.wall_modulus_instant_Pa - p.wall_modulus_Pa)
-            dfe *= p.wall_thickness_m * (R - r0) ** 2 / r0
-            tau_e = p.wall_relaxation_s / ell
-        else:
-            dfe, tau_e = 0.0, 0.0
-        smin, smax = self._s_min, self._s_max
-        dth = (th1 - th0) / n
-        fnorm = ffric = ffa = ftq = fenv = 0.0
-        fa = f1 = f2 = tau_m = 0.0
-        lag = lag_prev = self._out["lag"]
-        psidot = self.psidot
+        psi, psidot, psi_k, psi_f = self.psi, self.psidot, self.psi_k, self.psi_f
+        lag_prev = self._out.lag
+        normal = fr1 = fr2 = tq_wall = ce = 0.0
         for j in range(n):
             th = th0 + dth * (j + 1)
-            ct, st = math.cos(th), math.sin(th)
-            cp, sp = math.cos(phi), math.sin(phi)
-            b1 = ct * B1[0] + st * B1[1]
-            b2 = ct * B2[0] + st * B2[1]
-            bt = ct * Bt[0] + st * Bt[1]
-            tau_m = mc * (cp * b2 - sp * b1)
-            w_cc, w_cs, w_sc, w_ss = ct * cp, ct * sp, st * cp, st * sp
-            fa = mc * (w_cc * Ft[0] + w_cs * Ft[1] + w_sc * Ft[2] + w_ss * Ft[3])
-            f1 = mc * (w_cc * F1[0] + w_cs * F1[1] + w_sc * F1[2] + w_ss * F1[3])
-            f2 = mc * (w_cc * F2[0] + w_cs * F2[1] + w_sc * F2[2] + w_ss * F2[3])
+            tau_m, fa, f1, f2, bt, b1, b2 = magnetic_load(
+                c, mc, math.cos(th), math.sin(th), math.cos(phi), math.sin(phi)
+            )
             lat1, lat2 = f1 + g1, f2 + g2
             i = int(s / ds)
             i = last if i > last else i
             normal = nd_grid[i] + math.sqrt(lat1 * lat1 + lat2 * lat2) + lever * mc * abs(bt)
-            fmax = mu_grid[i] * normal
             # environmental resistance, secant-linearized: F_env = ce·v
             x = abs(v) * tau_e
             ce = dfe * tau_e / (1.0 + x * x)
             den1 = 1.0 + h * ce / m
             vs = (v + h * (fa + gt) / m) / den1
             a1 = (h / m) / den1
-            tau_s = k1 * (psi - psi_k - psi_f)
-            us = R * (phidot + h * tau_m / inertia + tau_s / c0p) / den2
-            # isotropic Coulomb friction, implicit: project onto the disc |f| ≤ fmax
-            if fmax <= 0.0:
-                fr1 = fr2 = 0.0
-            else:
-                q1, q2 = vs / (a1 * fmax), us / (a2 * fmax)
-                if q1 * q1 + q2 * q2 <= 1.0:  # stick
-                    fr1, fr2 = vs / a1, us / a2
-                else:  # slip: Σ (u*_i/(λ + a_i F))² = 1, convex decreasing in λ ≥ 0
-                    b1f, b2f = a1 * fmax, a2 * fmax
-                    lam = 0.0
-                    for _ in range(30):
-                        d1, d2 = lam + b1f, lam + b2f
-                        e1, e2 = vs / d1, us / d2
-                        gval = e1 * e1 + e2 * e2 - 1.0
-                        if gval < 1e-12:
-                            break
-                        lam += gval / (2.0 * (e1 * e1 / d1 + e2 * e2 / d2))
-                    fr1 = fmax * vs / (lam + b1f)
-                    fr2 = fmax * us / (lam + b2f)
+            us = R * (phidot + h * tau_m / inertia + k1 * (psi - psi_k - psi_f) / c0p) / den2
+            fr1, fr2 = coulomb_disc_force(vs, us, a1, a2, mu_grid[i] * normal)
             v = vs - a1 * fr1
             w = (us - a2 * fr2) / R
             tq_wall = R * fr2 + cr * w  # torque the capsule applies to the wall
             phidot = phidot + h / inertia * (tau_m - tq_wall)
-            psidot = (tq_wall - tau_s) / c0p
+            psi, psidot, psi_k, psi_f = twist_step(psi, psi_k, psi_f, tq_wall, h, k1, k2, c0,
+                                                   c2, c3)
             s += h * v
             phi += h * phidot
-            psi += h * psidot
-            tau_s = k1 * (psi - psi_k - psi_f)
-            psi_k = (psi_k + h * tau_s / c2) / (1.0 + h * k2 / c2)
-            psi_f += h * tau_s / c3
             if s <= smin:
                 s = smin
                 v = max(v, 0.0)
@@ -363,36 +431,18 @@ class SimWorld:
                 v = min(v, 0.0)
                 self.finished = True
             # pole slip: the lag of the moment behind the in-plane field wraps past ±180°
-            bp2 = b1 * b1 + b2 * b2
-            if bp2 > 1e-18:
-                lag = math.atan2(b2, b1) - phi
-                lag = (lag + math.pi) % (2.0 * math.pi) - math.pi
+            if b1 * b1 + b2 * b2 > 1e-18:
+                lag = (math.atan2(b2, b1) - phi + math.pi) % (2.0 * math.pi) - math.pi  # wrapped
                 if abs(lag - lag_prev) > math.pi:
-                    self._last_slip_t = self.t - h_chunk + h * (j + 1)
+                    self._last_slip_t = t0 + h * (j + 1)
                     self.pole_slips += 1
                 lag_prev = lag
-            apsi = abs(psi)
-            if apsi > self.peak_twist:
-                self.peak_twist = apsi
-            fnorm = normal
-            ffric = math.hypot(fr1, fr2)
-            ffa, ftq = fr1, tq_wall
-            fenv = ce * v
+            if abs(psi) > self.peak_twist:
+                self.peak_twist = abs(psi)
         self.s, self.v, self.phi, self.phidot = s, v, phi, phidot
         self.psi, self.psidot, self.psi_k, self.psi_f = psi, psidot, psi_k, psi_f
-        # report the magnetic load at the end state (θ1, the updated φ)
-        ct, st = math.cos(th1), math.sin(th1)
-        cp, sp = math.cos(phi), math.sin(phi)
-        tau_m = mc * (cp * (ct * B2[0] + st * B2[1]) - sp * (ct * B1[0] + st * B1[1]))
-        w_cc, w_cs, w_sc, w_ss = ct * cp, ct * sp, st * cp, st * sp
-        fa = mc * (w_cc * Ft[0] + w_cs * Ft[1] + w_sc * Ft[2] + w_ss * Ft[3])
-        f1 = mc * (w_cc * F1[0] + w_cs * F1[1] + w_sc * F1[2] + w_ss * F1[3])
-        f2 = mc * (w_cc * F2[0] + w_cs * F2[1] + w_sc * F2[2] + w_ss * F2[3])
-        o = self._out
-        o["normal"], o["friction"], o["friction_axial"] = fnorm, ffric, ffa
-        o["friction_torque"], o["env"], o["lag"] = ftq, fenv, lag
-        o["fmag"] = (fa, f1, f2)
-        o["tau_m"] = tau_m
+        self._out.normal, self._out.lag = normal, lag_prev
+        return fr1, fr2, tq_wall, ce
 
     # ------------------------------------------------------------------------------
     # lifecycle
@@ -442,7 +492,7 @@ class SimWorld:
         """Ground truth now (SI units; see the keys)."""
         pos, axis, mdir = self.capsule_pose()
         o = self._out
-        fa, f1, f2 = o["fmag"]
+        fa, f1, f2 = o.fmag
         _, t, u1, u2, r0 = self.tube.frame_fast(self.s)
         fvec = np.array([fa * t[i] + f1 * u1[i] + f2 * u2[i] for i in range(3)])
         span = self._s_max - self._s_min
@@ -460,16 +510,16 @@ class SimWorld:
             "twist_rate_rad_s": self.psidot,
             "peak_twist_rad": self.peak_twist,
             "twist_limit_exceeded": abs(self.psi) > math.radians(self.params.twist_limit_deg),
-            "normal_force_N": o["normal"],
-            "friction_N": o["friction"],
-            "friction_axial_N": o["friction_axial"],
-            "friction_torque_N_m": o["friction_torque"],
-            "env_resistance_N": o["env"],
+            "normal_force_N": o.normal,
+            "friction_N": o.friction,
+            "friction_axial_N": o.friction_axial,
+            "friction_torque_N_m": o.friction_torque,
+            "env_resistance_N": o.env,
             "magnetic_force_N": fvec,
             "magnetic_force_axial_N": fa,
-            "magnetic_torque_axial_N_m": o["tau_m"],
+            "magnetic_torque_axial_N_m": o.tau_m,
             "pole_slips": self.pole_slips,
-            "lag_rad": o["lag"],
+            "lag_rad": o.lag,
             "lumen_radius_m": r0,
             "synchronous": self.synchronous,
             "finished": self.finished,

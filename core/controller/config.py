@@ -1,0 +1,111 @@
+"""Controller settings (SI) and the operator parameters' checks."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+from core import actuation, magnetics
+from core.control_types import OperatorParams
+from core.schedules import Mode
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Loop, safety and acquisition settings (SI). Values marked *estimate* are choices."""
+
+    period: float = 0.01  # s, one tick per 100 Hz frame (paper Sec. IV-A)
+    # heading ω̂_dc
+    heading_tau: float = 0.5  # s, low-pass time constant (*estimate*)
+    heading_max_rate: float = math.radians(20.0)  # rad/s (*estimate*)
+    heading_max_axis_std: float = math.radians(20.0)  # rad; axis estimates less sure: unused
+    initial_heading: tuple[float, float, float] = (1.0, 0.0, 0.0)  # bed's long axis (+x)
+    position_tau: float = 0.1  # s, low-pass of the estimate used for the arm target
+    # localization loss
+    lost_hold_ticks: int = 5  # ticks not ok → hold arm and motor
+    lost_stop_ticks: int = 100  # ticks not ok → FAULT
+    watchdog_timeout: float = 0.05  # s without a fresh frame → FAULT (5 frames)
+    # limits
+    min_height: float = 0.08  # m, magnet centre above the bed (z = 0) (*estimate*)
+    max_distance: float = 0.25  # m, magnet–capsule distance limit (*estimate*)
+    min_distance: float = 0.06  # m, smallest allowed d (sphere radius + capsule + tissue)
+    arm_max_speed: float = 0.05  # m/s, magnet centre (*estimate*, UR5 allows ~1 m/s)
+    arm_max_accel: float = 0.25  # m/s² (*estimate*)
+    arm_max_rot_speed: float = math.radians(45.0)  # rad/s, turn rate of ω̂_a
+    motor_max_speed: float = math.radians(1500.0)  # rad/s (MotorModel estimate)
+    motor_speed_margin: float = 1.5  # position commands allow this × the schedule speed
+    motor_accel: float = math.radians(3600.0)  # rad/s², schedule limit (schedules.py)
+    motor_status_every: int = 25  # ticks between motor status (error flag) reads
+    motor_resync_ticks: int = 100  # ticks between multi-turn angle reads while propelling
+    motor_encoder_counts: int = 16384  # single-turn encoder counts (RMD-L-90: 14 bit)
+    failed_device_retry_ticks: int = 50  # latched after a motor error: retry reads this often
+    forces_every: int = 5  # ticks between model-force updates in the snapshot (display)
+    # progress
+    progress_step: float = 0.002  # m, displacement quantum of the travelled distance
+    progress_tau: float = 0.5  # s, low-pass of the estimate for progress
+    speed_window: float = 2.0  # s
+    stuck_time: float = 30.0  # s without min_progress → PAUSED ("stuck")
+    min_progress: float = 0.005  # m
+    net_roll_alarm: float = 3.0  # turns; |net roll| above → warning (*estimate*)
+    # acquisition
+    acquire_ok_ticks: int = 10  # consecutive ok estimates to accept the capsule
+    acquire_timeout: float = 20.0  # s to find the capsule → FAULT
+    approach_height: float = 0.30  # m, safe travel height of the magnet above the bed
+    approach_speed: float = 0.05  # m/s during the approach
+    pose_tolerance: float = 0.003  # m, "at the operating pose"
+    axis_tolerance: float = math.radians(3.0)  # rad
+    # magnets (moment magnitudes, A·m²)
+    m_actuator: float = magnetics.ACTUATOR_N42_SPHERE_50MM.moment
+    m_capsule: float = magnetics.CAPSULE_N38SH_RING.moment
+
+    def validated(self) -> ControllerConfig:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "initial_heading":
+                actuation.unit(v, "initial_heading")
+                continue
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"ControllerConfig.{f.name} must be > 0, got {v!r}")
+        if self.lost_stop_ticks < self.lost_hold_ticks:
+            raise ValueError(
+                f"lost_stop_ticks ({self.lost_stop_ticks}) must be >= lost_hold_ticks "
+                f"({self.lost_hold_ticks})"
+            )
+        if self.min_distance >= self.max_distance:
+            raise ValueError(
+                f"min_distance {self.min_distance} m must be < max_distance {self.max_distance} m"
+            )
+        return self
+
+
+_PARAM_NAMES = tuple(f.name for f in fields(OperatorParams))
+
+
+def validate_params(p: OperatorParams, config: ControllerConfig = ControllerConfig()):
+    """Check operator parameters; ValueError names the parameter, value and allowed range."""
+    mode = Mode.parse(p.mode)
+    deg = math.degrees
+    checks = (
+        ("theta_ar", p.theta_ar, 1e-9, math.pi, "°", deg),
+        ("alpha", p.alpha, -math.radians(80), math.radians(80), "°", deg),
+        ("beta", p.beta, -math.pi / 2, math.pi / 2, "°", deg),
+        ("d", p.d, config.min_distance, config.max_distance, " mm", lambda v: v * 1e3),
+        ("speed", p.speed, 1e-9, config.motor_max_speed, "°/s", deg),
+    )
+    for name, v, lo, hi, u, conv in checks:
+        if not (isinstance(v, int | float) and math.isfinite(v) and lo <= v <= hi):
+            shown = conv(v) if isinstance(v, int | float) else v
+            raise ValueError(
+                f"{name} must be in [{conv(lo):.4g}{u}, {conv(hi):.4g}{u}], got {shown}{u}"
+            )
+    return replace(p, mode=mode)
+
+
+def apply_changes(p: OperatorParams, changes: dict, config: ControllerConfig):
+    """``p`` with ``changes`` (OperatorParams fields, SI) applied and checked."""
+    unknown = sorted(set(changes) - set(_PARAM_NAMES))
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {unknown}; allowed: {', '.join(_PARAM_NAMES)}")
+    vals: dict[str, Any] = {k: (v if k == "mode" else float(v)) for k, v in changes.items()}
+    return validate_params(replace(p, **vals), config)

@@ -1,0 +1,589 @@
+"""The :class:`Controller`: command channel, state machine and the tick (see the
+package doc); its parts live beside it (config, limiter, observables, motor_drive)."""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import time
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+
+from core import actuation
+from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
+from core.controller.config import ControllerConfig, apply_changes, validate_params
+from core.controller.limiter import PoseLimiter
+from core.controller.motor_drive import MotorDrive
+from core.controller.observables import Heading, PositionFilter, Progress
+from core.devices import Arm, ArmState, DeviceTimeout, EmergencyStop, MagnetometerArray, Motor
+from core.geometry import angle_between, unit
+from core.schedules import ScheduleParams
+from core.types import CapsuleEstimate, MagFrame
+
+log = logging.getLogger(__name__)
+
+S = ControllerState
+_ACTIVE = (S.ACQUIRING, S.PROPELLING, S.PAUSED)
+_LATCHED = (S.FAULT, S.ESTOP)
+_COS_POSE_CACHE = math.cos(1e-3)
+
+
+class Subscribers:
+    """Callbacks called from the loop thread; one failing never breaks the loop."""
+
+    def __init__(self) -> None:
+        self._callbacks: list[Callable[..., object]] = []
+
+    def add(self, callback: Callable[..., object]) -> Callable[[], None]:
+        self._callbacks.append(callback)
+
+        def unsubscribe() -> None:
+            if callback in self._callbacks:
+                self._callbacks.remove(callback)
+
+        return unsubscribe
+
+    def __bool__(self) -> bool:
+        return bool(self._callbacks)
+
+    def notify(self, *args) -> None:
+        for cb in list(self._callbacks):
+            try:
+                cb(*args)
+            except Exception:  # a subscriber must not break the loop (it is logged)
+                log.exception("controller subscriber failed")
+
+
+class FrameWatchdog:
+    """Fresh-frame detection and the sensor watchdog (``watchdog_timeout``, in ticks)."""
+
+    def __init__(self, config: ControllerConfig):
+        self.config = config
+        self.last_seq: int | None = None
+        self.last_t: float | None = None
+        self.stale_ticks = 0
+
+    def fresh(self, frame: MagFrame | None) -> bool:
+        return (frame is not None
+                and (self.last_seq is None or frame.seq != self.last_seq)
+                and (self.last_t is None or frame.t > self.last_t))
+
+    def accept(self, frame: MagFrame) -> str | None:
+        """Take a fresh frame; the fault text if it came after a gap over the watchdog."""
+        cfg = self.config
+        gap = frame.t - self.last_t if self.last_t is not None else 0.0
+        self.last_seq, self.last_t = frame.seq, frame.t
+        self.stale_ticks = 0
+        if gap > cfg.watchdog_timeout + 1e-9:
+            return (f"sensor stream gap {gap * 1e3:.0f} ms > watchdog "
+                    f"{cfg.watchdog_timeout * 1e3:.0f} ms")
+        return None
+
+    def missed(self) -> str | None:
+        """No fresh frame this tick; the fault text once the watchdog has run out."""
+        cfg = self.config
+        self.stale_ticks += 1
+        if self.stale_ticks * cfg.period >= cfg.watchdog_timeout - 1e-9:
+            return (f"sensor stream stalled: no fresh frame for {self.stale_ticks} ticks "
+                    f"(watchdog {cfg.watchdog_timeout * 1e3:.0f} ms)")
+        return None
+
+
+class Controller:
+    """The SMAL loop over one arm, one motor and one magnetometer array (package doc).
+
+    ``localizer`` needs ``update(frame, actuator_position=..., actuator_moment=...)``
+    → :class:`CapsuleEstimate` (``core.localization.Localizer``). ``clock`` (s) is
+    used only to measure the loop rate; control depends on frame times only, so a
+    simulated run is deterministic.
+    """
+
+    def __init__(self, arm: Arm, motor: Motor, array: MagnetometerArray, localizer,
+                 config: ControllerConfig | None = None, params: OperatorParams | None = None,
+                 clock: Callable[[], float] | None = None):
+        self.arm, self.motor, self.array, self.localizer = arm, motor, array, localizer
+        self.config = (config or ControllerConfig()).validated()
+        self.params = validate_params(params or OperatorParams(), self.config)
+        self.clock = clock or time.perf_counter
+        self._commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
+        self._subscribers, self._frame_subscribers = Subscribers(), Subscribers()
+        self._command_subscribers = Subscribers()
+        self.state, self.reason = S.IDLE, ""
+        self._tick, self._t = 0, 0.0
+        self._watchdog = FrameWatchdog(self.config)
+        self._lost_ticks = self._ok_run = 0
+        self._holding = False
+        self._estimate: CapsuleEstimate | None = None
+        self._heading = Heading(self.config)
+        self._position = PositionFilter(self.config)
+        self._progress = Progress(self.config)
+        self._drive = MotorDrive(self.config, lambda m, *a: self._call(self.motor, m, *a))
+        self._limiter: PoseLimiter | None = None
+        self._forces: dict = {}
+        self._pose_cache: tuple | None = None
+        self._arm_state: ArmState | None = None
+        self._pose: actuation.ActuatorPose | None = None
+        self._phase, self._phase_t0 = "", 0.0
+        self._warnings: list[str] = []
+        self._events: deque[tuple[str, dict]] = deque(maxlen=10000)
+        self._last_clock: float | None = None
+        self._loop_hz = 0.0
+        self._snapshot: Snapshot | None = None
+
+    # ------------------------------------------------------------------ API
+    def submit(self, cmd: Command) -> None:
+        """Queue a command (thread-safe); it takes effect at the next tick.
+
+        SET_PARAMS is checked here against the current parameters so a GUI gets
+        the ValueError at once; it is applied (and re-checked) in the loop.
+        """
+        if not isinstance(cmd, Command):
+            raise TypeError(f"cmd must be a Command, got {type(cmd).__name__}")
+        if cmd.kind == CommandKind.SET_PARAMS:
+            apply_changes(self.params, cmd.params, self.config)
+        self._commands.put(cmd)
+
+    def subscribe(self, callback: Callable[[Snapshot], object]) -> Callable[[], None]:
+        """Call ``callback(snapshot)`` after every tick, from the loop thread (keep it cheap).
+
+        Returns a function that unsubscribes.
+        """
+        return self._subscribers.add(callback)
+
+    def subscribe_frames(self, callback: Callable[..., object]) -> Callable[[], None]:
+        """Call ``callback(frame, actuator_position, actuator_moment)`` for every fresh frame."""
+        return self._frame_subscribers.add(callback)
+
+    def subscribe_commands(self, callback: Callable[[Command], object]) -> Callable[[], None]:
+        """Call ``callback(command)`` for every command, when the loop applies it."""
+        return self._command_subscribers.add(callback)
+
+    @property
+    def snapshot(self) -> Snapshot | None:
+        """The latest published snapshot (None before the first tick)."""
+        return self._snapshot
+
+    @property
+    def heading(self) -> np.ndarray:
+        """ω̂_dc in use (3,) unit."""
+        return self._heading.value
+
+    def pop_events(self) -> list[tuple[str, dict]]:
+        """State changes and commands since the last call: [(kind, details)] (for recording)."""
+        ev = list(self._events)
+        self._events.clear()
+        return ev
+
+    def safe_stop(self, reason: str, state: ControllerState = S.FAULT) -> None:
+        """Arm stopped, motor stopped (each whatever the other does; the arm first),
+        state FAULT (or ESTOP), latched until Reset."""
+        for dev in (self.arm, self.motor):
+            try:
+                dev.stop()
+            except Exception as e:  # the device may be the one that failed
+                log.warning("safe_stop: %s.stop() failed: %s", dev.name, e)
+        self._drive.hold()
+        if self.state not in _LATCHED or state == S.ESTOP:
+            self._set_state(state, reason)
+
+    # --------------------------------------------------------------- the tick
+    def tick(self, frame: MagFrame | None = None) -> Snapshot:
+        """One control tick (see package doc); returns the published snapshot."""
+        self._warnings = []
+        self._measure_rate()
+        if frame is None:
+            frame = self._read_frame()
+        t0 = time.perf_counter()
+        self._tick += 1
+        self._drain_commands()
+        fresh = self._take_frame(frame)
+        self._read_feedback()
+        self._motor_step()
+        if fresh and self._arm_state is not None and self._drive.deg is not None:
+            self._localize(frame)  # type: ignore[arg-type]
+        est = self._estimate if fresh else None
+        ok = est is not None and bool(est.ok)
+        self._count_localization(fresh, ok)
+        if ok:
+            self._update_observables(est)  # type: ignore[arg-type]
+        self._run_state_machine()
+        return self._publish(t0)
+
+    def _measure_rate(self) -> None:
+        now = self.clock()
+        if self._last_clock is not None and now > self._last_clock:
+            hz = 1.0 / (now - self._last_clock)
+            self._loop_hz = hz if self._loop_hz == 0 else 0.9 * self._loop_hz + 0.1 * hz
+        self._last_clock = now
+
+    def _read_frame(self) -> MagFrame | None:
+        try:
+            return self.array.read_frame()
+        except DeviceTimeout:  # StaleFrame: the watchdog counts the missing frames
+            return None
+        except Exception as e:  # the link died: a warning now, the watchdog acts
+            self._warnings.append(f"array: {type(e).__name__}: {e}")
+            return None
+
+    def _take_frame(self, frame: MagFrame | None) -> bool:
+        """Whether ``frame`` is fresh; the watchdog faults on a gap or a stall."""
+        fresh = self._watchdog.fresh(frame)
+        if fresh:
+            assert frame is not None
+            self._t = frame.t
+            fault = self._watchdog.accept(frame)
+        else:
+            self._t += self.config.period
+            fault = self._watchdog.missed()
+        if fault:
+            self._fault(fault)
+        return fresh
+
+    def _count_localization(self, fresh: bool, ok: bool) -> None:
+        if fresh:
+            self._lost_ticks = 0 if ok else self._lost_ticks + 1
+            self._ok_run = self._ok_run + 1 if ok else 0
+        elif self.state in _ACTIVE:
+            self._lost_ticks += 1
+            self._ok_run = 0
+
+    # ------------------------------------------------------------ state changes
+    def _set_state(self, state: ControllerState, reason: str = "") -> None:
+        if state != self.state or reason != self.reason:
+            self._events.append(("state", {"from": str(self.state), "to": str(state),
+                                           "reason": reason, "t": self._t}))
+        self.state, self.reason = state, reason
+
+    def _fault(self, reason: str) -> None:
+        if self.state in _LATCHED:
+            return
+        self.safe_stop(reason)
+
+    def _drain_commands(self) -> None:
+        while True:
+            try:
+                cmd = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            self._events.append(("command", {"kind": str(cmd.kind), "params": dict(cmd.params),
+                                             "client": cmd.client, "t": self._t}))
+            self._command_subscribers.notify(cmd)
+            self._handle(cmd)
+
+    def _handle(self, cmd: Command) -> None:
+        k, s = cmd.kind, self.state
+        if k == CommandKind.ESTOP:
+            self.safe_stop(f"emergency stop by {cmd.client}", S.ESTOP)
+        elif k == CommandKind.RESET:
+            if s in _LATCHED:
+                self._set_state(S.IDLE, "")
+                self._lost_ticks = self._watchdog.stale_ticks = 0
+                self._drive.failed_tick = None
+        elif k == CommandKind.SET_PARAMS:
+            self._set_params(cmd.params)
+        elif s in _LATCHED:
+            self._warnings.append(f"{k} ignored: {s} is latched until Reset")
+        else:
+            self._handle_motion(k, s, cmd.client)
+
+    def _handle_motion(self, k: CommandKind, s: ControllerState, client: str) -> None:
+        if k == CommandKind.START and s == S.IDLE:
+            self._progress.reset(self._t)
+            self._progress.stuck_ref = (0.0, 0.0)
+            self._phase, self._phase_t0 = "find", self._t
+            self._set_state(S.ACQUIRING, "")
+        elif k in (CommandKind.START, CommandKind.RESUME) and s == S.PAUSED:
+            self._progress.mark(self._t)
+            self._enter_propelling()
+        elif k == CommandKind.STOP and s in _ACTIVE:
+            self._hold_devices()
+            self._set_state(S.IDLE, f"stopped by {client}")
+        elif k == CommandKind.PAUSE and s == S.PROPELLING:
+            self._hold_devices()
+            self._set_state(S.PAUSED, f"paused by {client}")
+
+    def _set_params(self, changes: dict) -> None:
+        try:
+            new = apply_changes(self.params, changes, self.config)
+        except ValueError as e:
+            self._warnings.append(f"parameters rejected: {e}")
+            return
+        self.params = new
+        self._drive.set_params(self._schedule_params())
+
+    def _schedule_params(self) -> ScheduleParams:
+        p = self.params
+        return ScheduleParams(p.mode, p.theta_ar, p.speed, self.config.motor_accel)
+
+    def _hold_devices(self) -> None:
+        """Stop motor and arm motion (not a fault); motion restarts from the actual pose."""
+        self._call(self.motor, "stop")
+        self._call(self.arm, "stop")
+        self._drive.hold()
+        self._limiter = None
+
+    # ------------------------------------------------------------ devices
+    def _call(self, dev, method: str, *args):
+        try:
+            return getattr(dev, method)(*args)
+        except Exception as e:  # every device error acts (fault or e-stop), none is lost
+            self._device_error(dev, e)
+            return None
+
+    def _device_error(self, dev, e: Exception) -> None:
+        if dev is self.motor:
+            self._drive.failed_tick = self._tick
+        name = getattr(dev, "name", type(dev).__name__)
+        text = f"{name}: {type(e).__name__}: {e}"
+        if isinstance(e, EmergencyStop):
+            self.safe_stop(text, S.ESTOP)
+        else:
+            self._fault(text)
+
+    def _read_feedback(self) -> None:
+        """Arm pose and status, motor error flags (every ``motor_status_every`` ticks)."""
+        st = self._call(self.arm, "state")
+        if st is not None:
+            self._arm_state = st
+            s = st.status
+            if s.emergency_stop:
+                self.safe_stop("arm: emergency stop", S.ESTOP)
+            elif s.protective_stop:
+                self._fault("arm: protective stop")
+            elif not s.ok:
+                self._fault("arm: " + (", ".join(s.faults) or "not ok"))
+        if self._tick % self.config.motor_status_every == 0:
+            ms = self._call(self.motor, "read_status")
+            if ms is not None and ms.errors:
+                self._fault("motor: " + ", ".join(ms.errors))
+
+    def _motor_step(self) -> None:
+        """The motor's command for this tick and its angle at this tick (one CAN exchange)."""
+        if self.state in _LATCHED and not self._drive.retry_due(self._tick):
+            return
+        roll = None if self._arm_state is None else float(self._arm_state.roll)
+        self._drive.step(self._tick, self.state == S.PROPELLING, roll,
+                         self._schedule_params(), self.params.speed)
+
+    def _theta_actual(self) -> float:
+        assert self._drive.deg is not None and self._arm_state is not None
+        return math.radians(self._drive.deg) + float(self._arm_state.roll)
+
+    def _actuator_moment(self) -> np.ndarray:
+        """m_a (A·m²) = m · Rz(θaz) Ry(−θay) Rx(θax) ẑ (eq. 2) for the arm's actual axis.
+
+        Scalar form of ``actuation.actuator_moment_dir`` (checked against it in the
+        tests): with the axis' angles, Rz Ry(−θay) ŷ = (−sin θaz, cos θaz, 0) and
+        Rz Ry(−θay) ẑ = (−sin θay cos θaz, −sin θay sin θaz, cos θay), and
+        Rx(θ) ẑ = −sin θ ŷ + cos θ ẑ.
+        """
+        assert self._arm_state is not None
+        ax, ay, az = (float(v) for v in self._arm_state.axis)
+        n = math.sqrt(ax * ax + ay * ay + az * az)
+        taz = math.atan2(ay, ax)
+        tay = math.asin(max(-1.0, min(1.0, az / n)))
+        th = self._theta_actual()
+        st, ct = math.sin(th), math.cos(th)
+        sz, cz, sy, cy = math.sin(taz), math.cos(taz), math.sin(tay), math.cos(tay)
+        m = self.config.m_actuator
+        return np.array([m * (st * sz - ct * sy * cz), m * (-st * cz - ct * sy * sz), m * ct * cy])
+
+    def _localize(self, frame: MagFrame) -> None:
+        assert self._arm_state is not None
+        p_a = np.asarray(self._arm_state.p_actuator, float)
+        m_a = self._actuator_moment()
+        if self._frame_subscribers:
+            self._frame_subscribers.notify(frame, p_a, m_a)
+        try:
+            self._estimate = self.localizer.update(frame, actuator_position=p_a,
+                                                   actuator_moment=m_a)
+        except Exception as e:  # a localizer bug must not leave the devices running
+            self._estimate = None
+            self._fault(f"localization: {type(e).__name__}: {e}")
+
+    def _update_observables(self, est: CapsuleEstimate) -> None:
+        p = np.asarray(est.position, float)
+        self._heading.update(est)
+        self._position.update(p)
+        if self.state == S.PROPELLING:
+            self._progress.update(self._t, p, est.moment_dir, self._heading.value)
+
+    # ------------------------------------------------------------ the state machine
+    def _operating_pose(self) -> tuple[actuation.ActuatorPose, np.ndarray]:
+        p, h, pc = self.params, self._heading.value, self._position.value
+        assert pc is not None
+        c = self._pose_cache
+        # r and ω̂_a depend only on the heading and (α, β, d): recompute them when the
+        # heading has turned by more than 1e-3 rad (d·1e-3 ≤ 0.25 mm at the actuator,
+        # below the arm's and the localization's resolution)
+        if c is None or c[0] is not p or float(c[1] @ h) < _COS_POSE_CACHE:
+            pose = actuation.actuator_pose(pc, h, p.d, p.alpha, p.beta)
+            self._pose_cache = (p, h.copy(), pose)
+        else:
+            q = c[2]
+            pc = pc.copy()
+            pose = actuation.ActuatorPose(pc, q.omega_dc, q.r, pc - q.r, q.axis, q.theta_az,
+                                          q.theta_ay)
+        target = pose.p_actuator.copy()
+        if target[2] < self.config.min_height:
+            target[2] = self.config.min_height
+            self._warnings.append(
+                f"magnet height limited to {self.config.min_height * 1e3:.0f} mm above the bed")
+        return pose, target
+
+    def _run_state_machine(self) -> None:
+        cfg, s = self.config, self.state
+        if s not in _ACTIVE or self._arm_state is None or self._drive.deg is None:
+            return
+        if s == S.ACQUIRING and self._phase == "find":
+            self._find_step()
+            return
+        if not self._localization_usable() or s == S.PAUSED:
+            return
+        pose, target = self._operating_pose()
+        self._pose = pose
+        if self._limiter is None:
+            self._limiter = PoseLimiter(self._arm_state.p_actuator, self._arm_state.axis)
+        if s == S.ACQUIRING:
+            self._acquire_step(pose, target, self._limiter)
+            return
+        assert self._position.value is not None
+        dist = float(np.linalg.norm(np.asarray(self._arm_state.p_actuator)
+                                    - self._position.value))
+        if dist > cfg.max_distance:
+            self._fault(f"magnet–capsule distance {dist * 1e3:.0f} mm > limit "
+                        f"{cfg.max_distance * 1e3:.0f} mm")
+            return
+        self._propel_step(pose, target, self._limiter)
+
+    def _find_step(self) -> None:
+        cfg = self.config
+        if self._ok_run >= cfg.acquire_ok_ticks and self._position.value is not None:
+            self._phase, self._phase_t0 = "rise", self._t
+            self._holding = False
+        elif self._t - self._phase_t0 > cfg.acquire_timeout:
+            self._fault(f"capsule not found within {cfg.acquire_timeout:.0f} s")
+
+    def _localization_usable(self) -> bool:
+        """Localization loss: hold after ``lost_hold_ticks``, FAULT after ``lost_stop_ticks``."""
+        cfg = self.config
+        if self._lost_ticks >= cfg.lost_stop_ticks:
+            self._fault(f"localization lost for {self._lost_ticks} ticks")
+            return False
+        if self._lost_ticks >= cfg.lost_hold_ticks:
+            if not self._holding:
+                self._hold_devices()
+                self._holding = True
+            self._warnings.append(f"holding: localization not ok for {self._lost_ticks} ticks")
+            return False
+        if self._holding:
+            self._holding = False
+            if self.state == S.PROPELLING:
+                self._enter_propelling()
+        return True
+
+    def _propel_step(self, pose, target, lim: PoseLimiter) -> None:
+        cfg = self.config
+        lim.step(target, pose.axis, cfg.period, cfg.arm_max_speed, cfg.arm_max_accel,
+                 cfg.arm_max_rot_speed)
+        self._call(self.arm, "servo", lim.p.copy(), lim.axis.copy())
+        self._drive.active = True
+        if self._progress.stuck(self._t):
+            self._hold_devices()
+            self._set_state(S.PAUSED, f"stuck: less than {cfg.min_progress * 1e3:.0f} mm in "
+                                      f"{cfg.stuck_time:.0f} s")
+        roll = self._progress.net_roll
+        if abs(roll) > cfg.net_roll_alarm:
+            self._warnings.append(
+                f"net roll {roll:+.1f} turns exceeds alarm {cfg.net_roll_alarm:.1f}")
+
+    def _enter_propelling(self) -> None:
+        self._limiter = None
+        self._drive.restart()
+        if self.state != S.PROPELLING:
+            self._progress.mark(self._t)
+        self._set_state(S.PROPELLING, "")
+
+    def _acquire_step(self, pose, target, lim: PoseLimiter) -> None:
+        """Rise to the safe height, traverse above the operating pose, descend onto it."""
+        cfg = self.config
+        goal = self._acquire_goal(target, lim)
+        lim.step(goal, pose.axis, cfg.period, cfg.approach_speed, cfg.arm_max_accel,
+                 cfg.arm_max_rot_speed)
+        self._call(self.arm, "servo", lim.p.copy(), lim.axis.copy())
+        if self.state != S.ACQUIRING:
+            return
+        near = lim.at_rest_near(goal, cfg.pose_tolerance)
+        if self._phase == "rise" and near:
+            self._phase = "traverse"
+        elif self._phase == "traverse" and near:
+            self._phase = "descend"
+        elif self._phase == "descend" and self._at_operating_pose(pose, target, lim):
+            self._enter_propelling()
+        if self._t - self._phase_t0 > 10 * cfg.acquire_timeout:
+            self._fault("acquisition did not reach the operating pose")
+
+    def _acquire_goal(self, target: np.ndarray, lim: PoseLimiter) -> np.ndarray:
+        z_safe = max(self.config.approach_height, float(target[2]))
+        cur = lim.p
+        if self._phase == "rise":
+            return np.array([cur[0], cur[1], max(z_safe, float(cur[2]))])
+        if self._phase == "traverse":
+            return np.array([target[0], target[1], cur[2]])
+        return target
+
+    def _at_operating_pose(self, pose, target: np.ndarray, lim: PoseLimiter) -> bool:
+        cfg, st = self.config, self._arm_state
+        assert st is not None
+        actual = np.asarray(st.p_actuator, float)
+        return bool(np.linalg.norm(actual - target) < cfg.pose_tolerance
+                    and np.linalg.norm(lim.p - target) < cfg.pose_tolerance
+                    and angle_between(unit(st.axis), pose.axis) < cfg.axis_tolerance)
+
+    # ------------------------------------------------------------ publishing
+    def _model_forces(self) -> dict:
+        """The model forces at the capsule for the display (every ``forces_every`` ticks)."""
+        pose = self._pose
+        if pose is None:
+            return {}
+        if self._tick % self.config.forces_every != 0:
+            return self._forces
+        th = self._drive.theta_cmd
+        try:
+            fs = actuation.force_split(pose, th, self.config.m_actuator, self.config.m_capsule)
+            forces = {"f_p": fs.f_p[0], "f_l": fs.f_l[0], "f_r": fs.f_r[0], "theta_ax": float(th)}
+        except ValueError:
+            forces = {}
+        self._forces = forces
+        return forces
+
+    def _publish(self, t0: float) -> Snapshot:
+        lim, st, prog = self._limiter, self._arm_state, self._progress
+        snap = Snapshot(
+            t=self._t,
+            tick=self._tick,
+            state=self.state,
+            reason=self.reason,
+            params=self.params,
+            estimate=self._estimate,
+            heading=self._heading.value.copy(),
+            actuator_target=None if lim is None else lim.p.copy(),
+            actuator_axis=None if lim is None else lim.axis.copy(),
+            theta_ax=float(self._drive.theta_cmd),
+            actuator_actual=None if st is None else np.asarray(st.p_actuator, float).copy(),
+            motor_angle_deg=self._drive.deg,
+            travelled_m=prog.travelled,
+            speed_m_s=prog.speed,
+            net_roll_turns=prog.net_roll,
+            forces=self._model_forces(),
+            faults=(self.reason,) if self.state in _LATCHED else (),
+            warnings=tuple(self._warnings),
+            tick_ms=(time.perf_counter() - t0) * 1e3,
+            loop_hz=self._loop_hz,
+        )
+        self._snapshot = snap
+        self._subscribers.notify(snap)
+        return snap

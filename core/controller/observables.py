@@ -1,0 +1,118 @@
+"""What the controller derives from the estimates: heading, filtered position, progress,
+speed and net roll (SI; see the package doc for the definitions)."""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from core.controller.config import ControllerConfig
+from core.geometry import rotate_towards, unit
+from core.types import CapsuleEstimate
+
+
+class Heading:
+    """ω̂_dc: the estimated axis, sign continuous with the heading in use, low-pass
+    filtered and rate-limited. Starts at the operator's ``initial_heading``."""
+
+    def __init__(self, config: ControllerConfig):
+        self.config = config
+        self.value = unit(config.initial_heading)
+
+    def update(self, est: CapsuleEstimate) -> None:
+        cfg, dt = self.config, self.config.period
+        axis_std = float(est.info.get("axis_std_rad", 0.0)) if est.info else 0.0
+        if est.axis is None or axis_std > cfg.heading_max_axis_std:
+            return
+        a = unit(est.axis)
+        if a @ self.value < 0:
+            a = -a
+        self.value = rotate_towards(self.value, a, cfg.heading_max_rate * dt,
+                                    min(1.0, dt / cfg.heading_tau))
+
+
+class Progress:
+    """Travelled distance (signed, along the heading, in quanta of ``progress_step``),
+    speed over ``speed_window`` and net roll (turns) since the last :meth:`reset`."""
+
+    def __init__(self, config: ControllerConfig):
+        self.config = config
+        self.reset(0.0)
+
+    def reset(self, t: float) -> None:
+        self.travelled = 0.0
+        self.speed = 0.0
+        self.net_roll = 0.0
+        self._anchor: np.ndarray | None = None
+        self._p_prog: np.ndarray | None = None
+        self._prev_m: np.ndarray | None = None
+        self._hist: deque[tuple[float, float]] = deque()
+        self.mark(t)
+
+    def mark(self, t: float) -> None:
+        """Progress is counted for stuck detection from here (Start, Resume)."""
+        self.stuck_ref = (t, self.travelled)
+
+    def update(self, t: float, p: np.ndarray, moment_dir, heading: np.ndarray) -> None:
+        cfg, dt = self.config, self.config.period
+        if self._p_prog is None:
+            self._p_prog = p.copy()
+            self._anchor = p.copy()
+        else:
+            self._p_prog += min(1.0, dt / cfg.progress_tau) * (p - self._p_prog)
+        step = self._p_prog - self._anchor
+        if np.linalg.norm(step) >= cfg.progress_step:
+            self.travelled += float(step @ heading)
+            self._anchor = self._p_prog.copy()
+        self._update_speed(t)
+        self._update_roll(np.asarray(moment_dir, float), heading)
+
+    def _update_speed(self, t: float) -> None:
+        hist = self._hist
+        hist.append((t, self.travelled))
+        while hist and hist[0][0] < t - self.config.speed_window:
+            hist.popleft()
+        t_old, s_old = hist[0]
+        self.speed = (self.travelled - s_old) / (t - t_old) if t > t_old else 0.0
+
+    def _update_roll(self, m: np.ndarray, h: np.ndarray) -> None:
+        """Net roll: the moment's angle about the heading, unwrapped tick to tick."""
+        m = m - (m @ h) * h
+        nm = math.sqrt(float(m @ m))
+        if nm <= 1e-6:
+            return
+        m = m / nm
+        q = self._prev_m
+        if q is not None:  # signed angle q → m about h: atan2(h·(q × m), q·m)
+            cx = q[1] * m[2] - q[2] * m[1]
+            cy = q[2] * m[0] - q[0] * m[2]
+            cz = q[0] * m[1] - q[1] * m[0]
+            d = math.atan2(float(h[0] * cx + h[1] * cy + h[2] * cz), float(q @ m))
+            self.net_roll += d / (2.0 * math.pi)
+        self._prev_m = m
+
+    def stuck(self, t: float) -> bool:
+        """No ``min_progress`` for ``stuck_time`` (moves the reference on progress)."""
+        cfg = self.config
+        t_ref, s_ref = self.stuck_ref
+        if self.travelled - s_ref >= cfg.min_progress:
+            self.stuck_ref = (t, self.travelled)
+            return False
+        return t - t_ref > cfg.stuck_time
+
+
+class PositionFilter:
+    """Low-pass of the estimated position used for the arm target (``position_tau``)."""
+
+    def __init__(self, config: ControllerConfig):
+        self.config = config
+        self.value: np.ndarray | None = None
+
+    def update(self, p: np.ndarray) -> None:
+        cfg = self.config
+        if self.value is None:
+            self.value = p.copy()
+        else:
+            self.value += min(1.0, cfg.period / cfg.position_tau) * (p - self.value)

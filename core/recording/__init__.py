@@ -1,0 +1,47 @@
+"""Session recordings as MCAP (JSON Schema + JSON messages; Foxglove and ``mcap`` open them).
+
+One job per module:
+
+* :mod:`core.recording.schemas` — the topics, their JSON Schemas, the format name;
+* :mod:`core.recording.messages` — Snapshot / frame / command / event ↔ JSON dicts;
+* :mod:`core.recording.writer` — :class:`Recorder`, the crash-safe background writer;
+* :mod:`core.recording.reader` — :class:`RecordingReader`, index-based seeking;
+* :mod:`core.recording.localization_input` — a recording → the contract-3 arrays of
+  ``rrma-localize``.
+
+Everything public is importable from ``core.recording`` itself. Core runs no
+subprocess: where the software came from (git commit, …) is the caller's
+``provenance`` (``hardware.provenance.source_provenance()``).
+"""
+
+from core.recording.localization_input import compare_with_logged, load_localization_input
+from core.recording.messages import (
+    frame_from_message,
+    frame_message,
+    snapshot_from_messages,
+    snapshot_messages,
+    to_jsonable,
+)
+from core.recording.reader import RecordedMessage, RecordingReader
+from core.recording.schemas import FORMAT, PROFILE, SCHEMAS, SNAPSHOT_TOPICS, TOPICS
+from core.recording.writer import Recorder, default_recording_path, software_version
+
+__all__ = [
+    "FORMAT",
+    "PROFILE",
+    "SCHEMAS",
+    "SNAPSHOT_TOPICS",
+    "TOPICS",
+    "RecordedMessage",
+    "Recorder",
+    "RecordingReader",
+    "compare_with_logged",
+    "default_recording_path",
+    "frame_from_message",
+    "frame_message",
+    "load_localization_input",
+    "snapshot_from_messages",
+    "snapshot_messages",
+    "software_version",
+    "to_jsonable",
+]

@@ -1,0 +1,706 @@
+"""The writer: :class:`Recorder` records one session to MCAP from one background thread.
+
+:class:`Recorder` takes frames, snapshots, operator commands, events and
+configuration from the control loop and writes them from **one background
+thread** through a bounded queue, so the 100 Hz loop never waits for the disk.
+The MCAP chunk in progress is closed and flushed to the OS at least every
+``flush_interval_s`` (1 s): a process killed mid-session leaves a readable file
+that misses at most the last second. On a write failure (disk full, folder not
+writable) the recorder stops, sets :attr:`Recorder.error` and calls
+``on_error`` — it never raises into the caller's loop; what the controller does
+then (carry on, pause) is the controller's policy.
+
+Metadata records: ``rrma.session`` (format, software version, start time, the
+caller's ``provenance`` — e.g. the git commit, which core does not look up — and
+``metadata``), ``rrma.config`` (the configuration as JSON), ``rrma.session_end``
+(statistics, written by :meth:`Recorder.close`).
+
+Inside: :class:`Recorder` is the caller's side (non-blocking ``write_*``, the queue,
+the thread's lifecycle); :class:`_ItemWriter` is the thread's side (queued items →
+MCAP messages, derived events, statistics); :class:`_McapFile` owns the open file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import enum
+import functools
+import json
+import math
+import os
+import queue
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.writer import CompressionType, IndexType, Writer
+
+from core.control_types import Command, Snapshot
+from core.recording.messages import (
+    command_message,
+    dumps_json,
+    event_message,
+    frame_message,
+    layout_message,
+    metadata_strings,
+    snapshot_messages,
+    to_jsonable,
+    to_ns,
+)
+from core.recording.schemas import FORMAT, PROFILE, SCHEMAS
+from core.types import MagFrame
+
+_STOP = object()
+_FLUSH = object()
+_COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
+
+# --------------------------------------------------------------------------
+# Session metadata and file names
+# --------------------------------------------------------------------------
+
+
+@functools.cache
+def software_version() -> str:
+    """The installed rrma-console version (``importlib.metadata``), or "unknown"."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("rrma-console")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _utc_now() -> _dt.datetime:
+    return _dt.datetime.now(_dt.UTC)
+
+
+def default_recording_path(dir: str | os.PathLike = "recordings", prefix: str = "session") -> Path:
+    """``DIR/PREFIX-YYYYmmddTHHMMSS.ffffffZ.mcap`` (UTC; never an existing file)."""
+    base = Path(dir)
+    stamp = _utc_now().strftime("%Y%m%dT%H%M%S.%fZ")
+    p = base / f"{prefix}-{stamp}.mcap"
+    k = 1
+    while p.exists():
+        p = base / f"{prefix}-{stamp}-{k}.mcap"
+        k += 1
+    return p
+
+
+def _session_metadata(
+    flush_interval_s: float,
+    compression: str,
+    provenance: dict[str, str] | None,
+    metadata: dict | None,
+) -> dict[str, Any]:
+    """The ``rrma.session`` record: what core knows, then ``provenance``, then ``metadata``."""
+    session: dict[str, Any] = {
+        "format": FORMAT,
+        "software_version": software_version(),
+        "started_utc": _utc_now().isoformat(),
+        "python": sys.version.split()[0],
+        "flush_interval_s": flush_interval_s,
+        "compression": compression,
+    }
+    session.update(provenance or {})
+    session.update(metadata or {})
+    return session
+
+
+def _check_arguments(
+    flush_interval_s: float, compression: str, queue_size: int, block_s: float
+) -> None:
+    if not (flush_interval_s > 0 and math.isfinite(flush_interval_s)):
+        raise ValueError(f"flush_interval_s must be > 0 s, got {flush_interval_s!r}")
+    if compression not in _COMPRESSION:
+        raise ValueError(f"compression must be one of zstd, lz4, none, got {compression!r}")
+    if queue_size < 1:
+        raise ValueError(f"queue_size must be >= 1, got {queue_size}")
+    if not (block_s >= 0 and math.isfinite(block_s)):
+        raise ValueError(f"block_s must be >= 0 s, got {block_s!r}")
+
+
+# --------------------------------------------------------------------------
+# The file and the writer thread's side
+# --------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class _Stats:
+    """Counters of one recording: the caller counts drops and queue depth, the writer
+    thread the rest; :meth:`Recorder.stats` reads them."""
+
+    messages: int = 0
+    frames: int = 0
+    snapshots: int = 0
+    dropped: int = 0
+    bad: int = 0  # items that could not be encoded (skipped, reported on /events)
+    high_water: int = 0
+    bytes: int = 0
+    flushes: int = 0
+    flush_ms_max: float = 0.0
+    t_first: float | None = None  # data clock (s) of the earliest / latest message
+    t_last: float | None = None
+
+    def note_message(self, t: float) -> None:
+        self.messages += 1
+        if self.t_first is None or t < self.t_first:
+            self.t_first = t
+        if self.t_last is None or t > self.t_last:
+            self.t_last = t
+
+    @property
+    def duration_s(self) -> float:
+        if self.t_first is None or self.t_last is None:
+            return 0.0
+        return self.t_last - self.t_first
+
+
+class _McapFile:
+    """An open MCAP file: one JSON channel per topic of :data:`SCHEMAS`, the session
+    record written and flushed to the OS. Raises OSError when it cannot be written."""
+
+    def __init__(self, path: Path, compression: str, session: dict, fsync: bool) -> None:
+        self.fsync = fsync
+        self.channel_ids: dict[str, int] = {}
+        path.parent.mkdir(parents=True, exist_ok=True)
+        f = open(path, "wb")  # noqa: SIM115 (closed by finish or close_quietly)
+        self.file: IO[bytes] | None = f
+        try:
+            self.writer = self._start(f, compression, session)
+        except BaseException:
+            self.close_quietly()
+            raise
+
+    def _start(self, f: IO[bytes], compression: str, session: dict) -> Writer:
+        """Header, schemas, channels and the session record, flushed to the OS."""
+        w = Writer(
+            f,
+            chunk_size=64 * 1024 * 1024,  # chunks are closed by the flush timer
+            compression=_COMPRESSION[compression],
+            index_types=IndexType.ALL,
+        )
+        w.start(profile=PROFILE, library=f"rrma-console/{session['software_version']}")
+        for topic, schema in SCHEMAS.items():
+            sid = w.register_schema(
+                name=schema["title"], encoding="jsonschema", data=dumps_json(schema)
+            )
+            self.channel_ids[topic] = w.register_channel(
+                topic=topic, message_encoding="json", schema_id=sid
+            )
+        w.add_metadata("rrma.session", metadata_strings(session))
+        f.flush()
+        return w
+
+    def _open_file(self) -> IO[bytes]:
+        if self.file is None:
+            raise OSError("recording file already closed")
+        return self.file
+
+    def add(self, topic: str, log_time_ns: int, data: bytes, sequence: int) -> None:
+        self.writer.add_message(
+            channel_id=self.channel_ids[topic], log_time=log_time_ns, data=data,
+            publish_time=time.time_ns(), sequence=sequence & 0xFFFFFFFF,
+        )
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self.writer.add_metadata(name, data)
+
+    def flush(self) -> int:
+        """Close the chunk in progress and hand it to the OS (``fsync``: to the disk);
+        the file size (bytes)."""
+        f = self._open_file()
+        self.writer.flush()
+        if self.fsync:
+            os.fsync(f.fileno())
+        return f.tell()
+
+    def finish(self) -> int:
+        """Write the summary and index and close the file; the file size (bytes)."""
+        f = self._open_file()
+        self.writer.finish()
+        f.flush()
+        if self.fsync:
+            os.fsync(f.fileno())
+        size = f.tell()
+        f.close()
+        self.file = None
+        return size
+
+    def close_quietly(self) -> None:
+        if self.file is not None:
+            try:
+                self.file.close()
+            except OSError:
+                pass
+            self.file = None
+
+
+class _ItemWriter:
+    """The writer thread's side: queued items → MCAP messages, derived events, statistics.
+
+    Items: ``("frame", frame, p_a, m_a)``, ``("snapshot", s)``, ``("command", cmd, t)``,
+    ``("event", kind, data, t)``, ``("raw", topic, msg)``, ``("metadata", name, data)``.
+    Commands, events and raw messages without a time, written before any frame or
+    snapshot, are held back and stamped with the time of the first one.
+    """
+
+    def __init__(self, mcap: _McapFile, stats: _Stats) -> None:
+        self.mcap = mcap
+        self.stats = stats
+        self._deferred: list = []
+        self._last_state: str | None = None
+        self._last_faults: tuple[str, ...] = ()
+
+    def handle_safely(self, item) -> None:
+        """Write one item; a message that cannot be encoded is skipped and reported as an
+        event (it must not end the recording); I/O errors propagate (they do)."""
+        try:
+            self._handle(item)
+        except OSError:
+            raise
+        except Exception as e:  # noqa: BLE001
+            self.stats.bad += 1
+            if self.stats.bad <= 10:
+                t = self.stats.t_last if self.stats.t_last is not None else 0.0
+                self._add("/events", t, event_message("recorder", {
+                    "error": f"message skipped: {type(e).__name__}: {e}",
+                    "item": str(item[0])}, t))
+
+    def flush(self) -> None:
+        t0 = time.perf_counter()
+        self.stats.bytes = self.mcap.flush()
+        self.stats.flushes += 1
+        self.stats.flush_ms_max = max(self.stats.flush_ms_max, (time.perf_counter() - t0) * 1e3)
+
+    def finish(self, end_stats: Callable[[], dict[str, Any]]) -> None:
+        """Write what is held back, the ``rrma.session_end`` record (``end_stats()``) and
+        the summary; close the file."""
+        if self._deferred:  # no data ever came: keep them at t = 0
+            self._write_deferred(0.0)
+        self.mcap.add_metadata("rrma.session_end", metadata_strings({
+            "ended_utc": _utc_now().isoformat(),
+            **{k: v for k, v in end_stats().items() if k not in ("path", "error")},
+        }))
+        self.stats.bytes = self.mcap.finish()
+
+    # ---------------------------------------------------------------- items
+
+    def _add(self, topic: str, t: float, msg: dict, plain: bool = False) -> None:
+        """Write one message; ``plain``: msg is JSON data already (skip the conversion)."""
+        data = dumps_json(msg if plain else to_jsonable(msg))
+        self.mcap.add(topic, to_ns(t), data, self.stats.messages)
+        self.stats.note_message(t)
+
+    def _handle(self, item) -> None:
+        kind = item[0]
+        if kind in ("frame", "snapshot") and self._deferred:
+            self._write_deferred(float(item[1].t))
+        elif self._needs_time(item):
+            self._deferred.append(item)
+            return
+        if kind == "frame":
+            _, frame, p_a, m_a = item
+            self._add("/array/frame", float(frame.t), frame_message(frame, p_a, m_a), True)
+            self.stats.frames += 1
+        elif kind == "snapshot":
+            self._write_snapshot(item[1])
+        elif kind == "command":
+            _, cmd, t = item
+            self._add("/operator", t, command_message(cmd, t))
+        elif kind == "event":
+            _, ekind, data, t = item
+            self._add("/events", t, event_message(ekind, data, t))
+        elif kind == "raw":
+            _, topic, msg = item
+            self._add(topic, float(msg.get("t", 0.0)), msg)
+        elif kind == "metadata":
+            _, name, data = item
+            self.mcap.add_metadata(name, data)
+
+    @staticmethod
+    def _needs_time(item) -> bool:
+        kind = item[0]
+        if kind in ("command", "event"):
+            return item[-1] is None
+        return kind == "raw" and item[2].get("t") is None
+
+    @staticmethod
+    def _stamp(item, t: float):
+        kind = item[0]
+        if kind == "command":
+            return (kind, item[1], t)
+        if kind == "event":
+            return (kind, item[1], item[2], t)
+        return (kind, item[1], {**item[2], "t": t})  # raw
+
+    def _write_deferred(self, t: float) -> None:
+        pending, self._deferred = self._deferred, []
+        for it in pending:
+            self._handle(self._stamp(it, t))
+
+    def _write_snapshot(self, s: Snapshot) -> None:
+        """The snapshot's topics, then a ``state`` event when the state changed and a
+        ``fault`` event for faults that were not in the previous snapshot."""
+        t = float(s.t)
+        for topic, msg in snapshot_messages(s):
+            self._add(topic, t, msg, True)
+        self.stats.snapshots += 1
+        state = str(s.state.value if isinstance(s.state, enum.Enum) else s.state)
+        if state != self._last_state:
+            self._add("/events", t, event_message(
+                "state", {"from": self._last_state, "to": state, "reason": s.reason}, t))
+            self._last_state = state
+        new = [f for f in s.faults if f not in self._last_faults]
+        if new:
+            self._add("/events", t, event_message("fault", {"faults": list(new)}, t))
+        self._last_faults = tuple(s.faults)
+
+
+# --------------------------------------------------------------------------
+# Recorder
+# --------------------------------------------------------------------------
+
+
+class Recorder:
+    """Record one session to ``path`` (MCAP) from a background writer thread.
+
+    path            : the .mcap file (parent folders are created)
+    metadata        : extra key/values for the ``rrma.session`` metadata record
+    flush_interval_s: the chunk in progress is closed and flushed at least this often (s)
+    compression     : "zstd" (default), "lz4" or "none"
+    fsync           : also ``os.fsync`` at every flush (survives a power cut, not just a
+                      killed process; costs a disk sync per second)
+    queue_size      : messages buffered between the caller and the writer thread
+                      (default 60 000 ≈ 60 s of a 100 Hz session with snapshots)
+    on_error        : called once (from the writer thread or the caller) with the error text
+    block_s         : how long (s) a write may wait for queue space before the message is
+                      dropped: 0 (default) for real-time loops, which must never wait;
+                      e.g. 60 for headless runs faster than real time, which should not drop
+    provenance      : where the software came from, for the ``rrma.session`` record
+                      (``git_commit``, ``software_version``, …; the tools pass
+                      ``hardware.provenance.source_provenance()``). None: only what core
+                      knows (the package version and the start time)
+
+    Every ``write_*`` method is non-blocking, never raises for I/O problems and
+    returns False when the message was not queued (recorder failed or closed, or
+    queue full — counted in ``stats()["dropped"]``).
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        metadata: dict | None = None,
+        flush_interval_s: float = 1.0,
+        *,
+        compression: str = "zstd",
+        fsync: bool = False,
+        queue_size: int = 60_000,
+        on_error: Callable[[str], None] | None = None,
+        block_s: float = 0.0,
+        provenance: dict[str, str] | None = None,
+    ) -> None:
+        _check_arguments(flush_interval_s, compression, queue_size, block_s)
+        self.block_s = float(block_s)
+        self.path = Path(path)
+        self.flush_interval_s = float(flush_interval_s)
+        self.fsync = bool(fsync)
+        self._on_error = on_error
+        self._error: str | None = None
+        self._closed = False
+        self._close_lock = threading.Lock()
+        self._q: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._last_t: float | None = None  # data clock (s) of the latest frame/snapshot
+        self._stats = _Stats()
+        self._wall_start = time.monotonic()
+        self._wall_end: float | None = None
+        self._thread: threading.Thread | None = None
+        self._unsubscribe: list[Callable[[], None]] = []
+        session = _session_metadata(self.flush_interval_s, compression, provenance, metadata)
+        mcap = self._open(compression, session)
+        if mcap is not None:
+            self._thread = threading.Thread(
+                target=self._run, args=(_ItemWriter(mcap, self._stats),),
+                name="rrma-recorder", daemon=True,
+            )
+            self._thread.start()
+
+    def _open(self, compression: str, session: dict) -> _McapFile | None:
+        try:
+            return _McapFile(self.path, compression, session, self.fsync)
+        except OSError as e:
+            self._fail(f"cannot write recording {self.path}: {e.strerror or e}")
+            return None
+
+    # ---------------------------------------------------------------- status
+
+    @property
+    def error(self) -> str | None:
+        """None while healthy, else the text of the failure (recording has stopped)."""
+        return self._error
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` was called."""
+        return self._closed
+
+    @property
+    def recording(self) -> bool:
+        """True while ``write_*`` calls are accepted: not closed and no failure."""
+        return not self._closed and self._error is None
+
+    def stats(self) -> dict[str, Any]:
+        """messages, frames, snapshots, bytes, duration_s (data clock), mb_per_min,
+        queue_high_water, queue_size, dropped, flushes, flush_ms_max, error."""
+        st = self._stats
+        dur = st.duration_s
+        wall_end = self._wall_end if self._wall_end is not None else time.monotonic()
+        return {
+            "path": str(self.path),
+            "messages": st.messages,
+            "frames": st.frames,
+            "snapshots": st.snapshots,
+            "bytes": st.bytes,
+            "duration_s": dur,
+            "wall_s": wall_end - self._wall_start,
+            "mb_per_min": (st.bytes / 1e6) / (dur / 60.0) if dur > 0 else 0.0,
+            "queue_high_water": st.high_water,
+            "queue_size": self._q.maxsize,
+            "dropped": st.dropped,
+            "skipped_bad": st.bad,
+            "flushes": st.flushes,
+            "flush_ms_max": st.flush_ms_max,
+            "error": self._error,
+        }
+
+    # ---------------------------------------------------------------- writing
+
+    def _put(self, item) -> bool:
+        if self._closed or self._error is not None:
+            return False
+        try:
+            if self.block_s > 0:
+                self._q.put(item, timeout=self.block_s)
+            else:
+                self._q.put_nowait(item)
+        except queue.Full:
+            self._stats.dropped += 1
+            if self._stats.dropped == 1:
+                # reported once; the session record keeps the count
+                self._notify(f"recording queue full ({self._q.maxsize} messages): "
+                             "the disk is not keeping up, messages are being dropped")
+            return False
+        n = self._q.qsize()
+        if n > self._stats.high_water:
+            self._stats.high_water = n
+        return True
+
+    def write_frame(self, frame: MagFrame, actuator_position=None, actuator_moment=None) -> bool:
+        """Record a raw magnetometer frame (optionally the actuator pose/moment at it)."""
+        self._note_time(frame)
+        return self._put(("frame", frame, actuator_position, actuator_moment))
+
+    def write_snapshot(self, snapshot: Snapshot) -> bool:
+        """Record a controller snapshot (split over the snapshot topics)."""
+        self._note_time(snapshot)
+        return self._put(("snapshot", snapshot))
+
+    def _note_time(self, obj) -> None:
+        t = getattr(obj, "t", None)  # a malformed object is the writer's problem, not ours
+        if isinstance(t, int | float) and math.isfinite(t):
+            self._last_t = float(t)
+
+    def write_command(self, cmd: Command, t: float | None = None) -> bool:
+        """Record an operator action (kind, changed params, client); ``t`` defaults to the
+        time of the latest frame/snapshot (the controller clock; before any: the first)."""
+        t = self._last_t if t is None else float(t)
+        return self._put(("command", cmd, t))
+
+    def write_event(self, kind: str, data: dict | None = None, t: float | None = None) -> bool:
+        """Record an event (fault, state change, note, …)."""
+        t = self._last_t if t is None else float(t)
+        return self._put(("event", str(kind), dict(data or {}), t))
+
+    def write_layout(
+        self,
+        sensor_positions,
+        *,
+        background=None,
+        calibration=None,
+        capsule_moment: float | None = None,
+        actuator_moment: float | None = None,
+        period: float | None = None,
+        t: float | None = None,
+    ) -> bool:
+        """Record the array layout (m), background (T), calibration and magnet moments (A·m²)."""
+        msg = layout_message(
+            sensor_positions, background=background, calibration=calibration,
+            capsule_moment=capsule_moment, actuator_moment=actuator_moment, period=period,
+            t=self._last_t if t is None else float(t),
+        )
+        return self._put(("raw", "/array/layout", msg))
+
+    def write_config(self, config: dict) -> bool:
+        """Record the configuration as the ``rrma.config`` metadata record."""
+        return self._put(("metadata", "rrma.config", {"json": json.dumps(to_jsonable(config))}))
+
+    def write_metadata(self, name: str, data: dict) -> bool:
+        """Record a metadata record ``name`` (values: strings, or JSON-encoded)."""
+        return self._put(("metadata", str(name), metadata_strings(data)))
+
+    def flush(self) -> bool:
+        """Ask the writer thread to close the current chunk now (non-blocking)."""
+        return self._put(_FLUSH)
+
+    # ---------------------------------------------------------------- subscriber
+
+    def attach(self, controller) -> Recorder:
+        """Record every snapshot a controller publishes (``controller.subscribe(cb)``),
+        its frames (``controller.subscribe_frames(cb)`` when the controller offers it)
+        and its commands (``controller.subscribe_commands(cb)`` when offered)."""
+        if getattr(controller, "array", None) is not None:
+            self._write_layout_of(controller)
+        cfg = getattr(controller, "config", None)
+        if dataclasses.is_dataclass(cfg):
+            self.write_metadata("rrma.controller_config", {"json": json.dumps(to_jsonable(cfg))})
+        for name, cb in (
+            ("subscribe", self.write_snapshot),
+            ("subscribe_frames", self.write_frame),
+            ("subscribe_commands", self.write_command),
+        ):
+            sub = getattr(controller, name, None)
+            if sub is not None:
+                unsub = sub(cb)
+                if callable(unsub):
+                    self._unsubscribe.append(unsub)
+        return self
+
+    def _write_layout_of(self, controller) -> None:
+        """The layout of ``controller.array`` (a layout we cannot read is not fatal)."""
+        array = controller.array
+        try:
+            bg = getattr(array, "background", None)
+            if callable(bg):  # the simulated array computes a no-magnet capture
+                bg = bg()
+            loc = getattr(controller, "localizer", None)
+            cfg = getattr(controller, "config", None)
+            self.write_layout(
+                array.sensor_positions,
+                background=bg,
+                calibration=array.calibration,
+                capsule_moment=getattr(loc, "m0", None),
+                actuator_moment=getattr(cfg, "m_actuator", None),
+                period=array.period,
+            )
+        except Exception as e:  # noqa: BLE001
+            self.write_event("recorder", {"note": f"no array layout: {e}"})
+
+    # ---------------------------------------------------------------- lifecycle
+
+    def close(self, timeout: float = 10.0) -> dict[str, Any]:
+        """Write what is queued, the summary and index, and close the file (idempotent).
+
+        Returns :meth:`stats`. Never raises for I/O problems (see :attr:`error`).
+        """
+        with self._close_lock:
+            if self._closed:
+                return self.stats()
+            self._closed = True
+        for unsub in self._unsubscribe:
+            try:
+                unsub()
+            except Exception:  # noqa: BLE001, S110
+                pass
+        if self._thread is not None:
+            self._stop_thread(self._thread, time.monotonic() + timeout)
+        self._wall_end = time.monotonic()
+        return self.stats()
+
+    def _stop_thread(self, thread: threading.Thread, deadline: float) -> None:
+        while True:
+            try:
+                self._q.put(_STOP, timeout=0.1)
+                break
+            except queue.Full:
+                if self._error is not None or time.monotonic() > deadline:
+                    break
+        thread.join(timeout=max(0.0, deadline - time.monotonic()))
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ---------------------------------------------------------------- errors
+
+    def _notify(self, text: str) -> None:
+        if self._on_error is not None:
+            try:
+                self._on_error(text)
+            except Exception:  # noqa: BLE001, S110 (never into the control loop)
+                pass
+
+    def _fail(self, text: str) -> None:
+        if self._error is None:
+            self._error = text
+            self._notify(text)
+
+    # ---------------------------------------------------------------- the thread
+
+    def _run(self, w: _ItemWriter) -> None:
+        try:
+            self._write_until_stopped(w)
+            w.finish(self.stats)
+        except Exception as e:  # noqa: BLE001 (disk full, EIO, …: stop, report, never raise)
+            text = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+            self._fail(f"recording to {self.path} stopped: {text} ({type(e).__name__})")
+            w.mcap.close_quietly()
+            # drain so that producers never see a full queue after a failure
+            try:
+                while True:
+                    self._q.get_nowait()
+            except queue.Empty:
+                pass
+
+    def _write_until_stopped(self, w: _ItemWriter) -> None:
+        """Write queued items, flushing at least every ``flush_interval_s``, until _STOP."""
+        next_flush = time.monotonic() + self.flush_interval_s
+        stop = False
+        while not stop:
+            stop, force = self._write_batch(w, next_flush)
+            now = time.monotonic()
+            if now >= next_flush or stop or force:
+                w.flush()
+                if now >= next_flush:
+                    # keep the cadence: the next deadline counts from this one, not
+                    # from the end of a (possibly slow) flush
+                    next_flush = max(next_flush + self.flush_interval_s,
+                                     time.monotonic() + 0.1 * self.flush_interval_s)
+
+    def _write_batch(self, w: _ItemWriter, next_flush: float) -> tuple[bool, bool]:
+        """Write queued items until the queue is empty, the flush deadline passes or a
+        sentinel comes; (stop, flush now)."""
+        try:
+            item = self._q.get(timeout=max(0.0, next_flush - time.monotonic()))
+        except queue.Empty:
+            return False, False
+        while True:
+            if item is _STOP:
+                return True, False
+            if item is _FLUSH:
+                return False, True
+            w.handle_safely(item)
+            if time.monotonic() >= next_flush:
+                return False, False
+            try:
+                item = self._q.get_nowait()
+            except queue.Empty:
+                return False, False

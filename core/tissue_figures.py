@@ -1,0 +1,21 @@
+"""Figures of the intestinal wall that more than one part of the project uses (SI units).
+
+The one home of each figure, with its unit, the range it was chosen from and its source
+(rows of ``shared/PHYSICS.md``); *estimate* marks a value chosen inside a measured range
+for a contact nobody measured as such. ``core`` tools (:mod:`core.analysis`) read these
+directly; the simulated world's :class:`hardware.sim.params.WorldParams` takes them as
+its field defaults (``hardware`` may import ``core``, never the reverse).
+"""
+
+from __future__ import annotations
+
+#: Coulomb friction coefficient (1) of the capsule's shell sliding on the intestinal wall
+#: (lumen side, mucus present): the μ of ``rrma-analyze volvulus`` and ``WorldParams.mu``.
+#: *Estimate*: the shell is FDM-printed PLA, a hard polymer like polycarbonate. Measured on
+#: porcine small-intestine lumen: 0.0004–0.018 against polycarbonate, steel and PDMS (PDMS
+#: highest; Lyle, Luftig, Rentschler 2013, Tribology International 62:171–176) and
+#: 0.007–0.054 for a steel sled, rising with sliding speed (Lyle, Terry, Schoen, Rentschler
+#: 2013, Tribology Letters 51:377–383). 0.01 lies inside both bands.
+WALL_FRICTION_MU = 0.01
+#: The measured span (1) ``WALL_FRICTION_MU`` is chosen from: both studies together.
+WALL_FRICTION_MU_RANGE = (0.0004, 0.054)

@@ -1,0 +1,302 @@
+"""Build the whole system once: devices → localizer → controller → runner (→ recorder).
+
+:func:`build_system` is the one place where the stack is wired; the console, every
+benchmark, the examples and the tests use it::
+
+    from hardware.config import SystemConfig, SimConfig
+    from hardware.system import build_system
+    from core.control_types import Command, CommandKind
+
+    with build_system(SystemConfig(sim=SimConfig(tube="phantom")), runner="fast") as system:
+        system.controller.submit(Command(CommandKind.START, client="example"))
+        snap = system.runner.run(duration=20.0)      # simulated seconds
+
+``runner="realtime"`` gives a :class:`core.runner.RealtimeRunner` (a thread at wall-
+clock pace: console, hardware); ``"fast"`` a :class:`core.runner.FastRunner` (simulated
+time as fast as the CPU allows: benchmarks, studies, tests; needs a simulated world).
+:meth:`System.close` stops the loop, leaves every device safe and closes the recording,
+once, whatever failed before.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from core import magnetics
+from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
+from core.controller import Controller, ControllerConfig
+from core.localization import Localizer
+from core.runner import FastRunner, RealtimeRunner
+from hardware.config import Devices, SystemConfig, load_config, open_devices
+
+log = logging.getLogger(__name__)
+
+RUNNERS = ("realtime", "fast")
+
+
+def controller_config(config: SystemConfig, **overrides: Any) -> ControllerConfig:
+    """The controller's settings from the configuration's ``[limits]`` (SI), then
+    ``overrides`` (ControllerConfig fields)."""
+    lim = config.limits
+    base = ControllerConfig(
+        min_height=lim.min_height_m,
+        max_distance=lim.max_capsule_distance_m,
+        arm_max_speed=lim.arm_max_speed_m_s,
+        arm_max_accel=lim.arm_max_accel_m_s2,
+        arm_max_rot_speed=math.radians(lim.arm_max_angular_speed_deg_s),
+        motor_max_speed=math.radians(lim.motor_max_speed_dps),
+    )
+    return dataclasses.replace(base, **overrides)
+
+
+def array_background(array) -> np.ndarray | None:
+    """The array's no-magnet background (N, 3) T, or None (the simulated array computes it)."""
+    bg = getattr(array, "background", None)
+    if callable(bg):
+        bg = bg()
+    return None if bg is None else np.asarray(bg, dtype=float)
+
+
+def magnet_moments(world) -> tuple[float, float]:
+    """(capsule, actuator) moment magnitudes (A·m²): the simulated world's, else the
+    reference hardware's (core.magnetics presets)."""
+    wp = getattr(world, "params", None)
+    return (float(getattr(wp, "capsule_moment_Am2", magnetics.CAPSULE_N38SH_RING.moment)),
+            float(getattr(wp, "actuator_moment_Am2", magnetics.ACTUATOR_N42_SPHERE_50MM.moment)))
+
+
+def make_localizer(devices: Devices) -> Localizer:
+    array = devices.array
+    m_capsule, m_actuator = magnet_moments(devices.world)
+    return Localizer(
+        np.asarray(array.sensor_positions, dtype=float),
+        calibration=getattr(array, "calibration", None),
+        background=array_background(array),
+        capsule_moment=m_capsule,
+        actuator_moment=m_actuator,
+    )
+
+
+def truth_json(truth: dict) -> dict:
+    """The simulated world's truth as JSON-able values (arrays → lists)."""
+    out: dict[str, Any] = {}
+    for k, v in truth.items():
+        if isinstance(v, np.ndarray):
+            out[k] = v.tolist()
+        elif isinstance(v, bool | int | float | str) or v is None:
+            out[k] = v
+        elif isinstance(v, np.generic):
+            out[k] = v.item()
+    return out
+
+
+class TruthView:
+    """The controller seen through the simulated world: snapshots carry ``truth``.
+
+    The truth is captured in the loop thread right after each tick (consistent with
+    the snapshot) and merged only when asked (``snapshot``); ``submit`` goes straight
+    to the controller.
+    """
+
+    def __init__(self, controller: Controller, world):
+        self.controller = controller
+        self._world = world
+        self._truth: dict | None = None
+        controller.subscribe(self._on_snapshot)
+
+    def _on_snapshot(self, snap: Snapshot) -> None:  # loop thread: ≈ 10 µs
+        self._truth = self._world.truth()
+
+    def submit(self, cmd: Command) -> None:
+        self.controller.submit(cmd)
+
+    @property
+    def params(self) -> OperatorParams:
+        return self.controller.params
+
+    @property
+    def truth(self) -> dict | None:
+        return self._truth
+
+    @property
+    def snapshot(self) -> Snapshot | None:
+        snap = self.controller.snapshot
+        if snap is None or snap.truth is not None or self._truth is None:
+            return snap
+        return dataclasses.replace(snap, truth=self._truth)
+
+
+@dataclasses.dataclass
+class System:
+    """The wired stack. ``world`` is the simulated world (None on real hardware);
+    ``source`` what a display reads (the controller, with truth in simulation)."""
+
+    config: SystemConfig
+    devices: Devices
+    localizer: Localizer
+    controller: Controller
+    runner: FastRunner | RealtimeRunner
+    recorder: Any = None
+    source: Any = None
+    _closed: bool = False
+    _on_close: list[Callable[[], None]] = dataclasses.field(default_factory=list)
+
+    @property
+    def world(self):
+        return self.devices.world
+
+    @property
+    def arm(self):
+        return self.devices.arm
+
+    @property
+    def motor(self):
+        return self.devices.motor
+
+    @property
+    def array(self):
+        return self.devices.array
+
+    def truth(self) -> dict | None:
+        """The simulated world's ground truth now, or None on hardware."""
+        return None if self.world is None else self.world.truth()
+
+    def start(self) -> System:
+        """Start the real-time loop thread (a fast runner is stepped by its caller)."""
+        if isinstance(self.runner, RealtimeRunner):
+            self.runner.start()
+        return self
+
+    def close(self) -> None:
+        """Stop propulsion and the loop, leave the devices safe, close the recording.
+        Safe to call twice; never raises (each failure is logged)."""
+        if self._closed:
+            return
+        self._closed = True
+        ctl = self.controller
+        if isinstance(self.runner, RealtimeRunner):
+            with _logged("stop the runner"):
+                if self.runner.running:
+                    ctl.submit(Command(CommandKind.STOP, {}, client="shutdown"))
+                    time.sleep(3 * self.runner.period)  # a few ticks to apply the stop
+                self.runner.stop()
+        with _logged("safe stop"):
+            ctl.safe_stop("system closed", ControllerState.IDLE)
+        for f in self._on_close:
+            with _logged("close hook"):
+                f()
+        if self.recorder is not None:
+            with _logged("close the recording"):
+                self.recorder.close()
+        self.devices.close()  # each device left safe; never raises
+
+    def __enter__(self) -> System:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+@contextlib.contextmanager
+def _logged(what: str):
+    try:
+        yield
+    except Exception:  # noqa: BLE001 - shutdown goes on; the failure is logged
+        log.exception("system close: could not %s", what)
+
+
+def build_system(
+    config: SystemConfig | str | Path | None = None,
+    *,
+    runner: str = "realtime",
+    world=None,
+    controller: ControllerConfig | dict | None = None,
+    params: OperatorParams | None = None,
+    record: str | Path | None = None,
+    record_metadata: dict | None = None,
+    provenance: dict[str, str] | None = None,
+    rt_priority: int | None = None,
+) -> System:
+    """Open the configured devices and wire localizer, controller, runner and recorder.
+
+    config     : a SystemConfig, a config file path, or None (all simulated)
+    runner     : "realtime" (wall clock, a thread) or "fast" (simulated time)
+    world      : an existing simulated world for the sim backends (else one is made)
+    controller : a ControllerConfig, or a dict of ControllerConfig overrides applied to
+                 the one derived from the configuration's limits
+    params     : the operator's initial parameters (default: the paper's point)
+    record     : an .mcap path: record the session (frames, snapshots with the ground
+                 truth in simulation, commands, layout, configuration)
+    """
+    if runner not in RUNNERS:
+        raise ValueError(f"runner must be one of {', '.join(RUNNERS)}, got {runner!r}")
+    cfg = config if isinstance(config, SystemConfig) else load_config(config)
+    devices = open_devices(cfg, world=world)
+    try:
+        return _wire(cfg, devices, runner, controller, params, record, record_metadata,
+                     provenance, rt_priority)
+    except BaseException:
+        devices.close()
+        raise
+
+
+def _wire(cfg, devices, runner, controller, params, record, record_metadata, provenance,
+          rt_priority) -> System:
+    if runner == "fast" and devices.world is None:
+        raise ValueError("runner='fast' needs a simulated world (simulated time); "
+                         "real devices run with runner='realtime'")
+    ctl_cfg = (controller if isinstance(controller, ControllerConfig)
+               else controller_config(cfg, **(controller or {})))
+    localizer = make_localizer(devices)
+    ctl = Controller(devices.arm, devices.motor, devices.array, localizer, ctl_cfg, params)
+    period = float(getattr(devices.array, "period", ctl_cfg.period))
+    run = (FastRunner(devices.world, ctl, period) if runner == "fast"
+           else RealtimeRunner(ctl, world=devices.world, period=period, rt_priority=rt_priority))
+    system = System(cfg, devices, localizer, ctl, run)
+    system.source = ctl if devices.world is None else TruthView(ctl, devices.world)
+    if record is not None:
+        system.recorder = _open_recorder(system, Path(record), record_metadata, provenance,
+                                         block_s=60.0 if runner == "fast" else 0.0)
+    return system
+
+
+def _open_recorder(system: System, path: Path, metadata: dict | None,
+                   provenance: dict[str, str] | None, block_s: float):
+    from core.recording import Recorder
+    from hardware.provenance import source_provenance
+
+    rec = Recorder(path, metadata=metadata,
+                   provenance=provenance if provenance is not None else source_provenance(),
+                   block_s=block_s)
+    ctl, array = system.controller, system.array
+    m_capsule, m_actuator = magnet_moments(system.world)
+    rec.write_layout(array.sensor_positions, background=array_background(array),
+                     calibration=getattr(array, "calibration", None),
+                     capsule_moment=m_capsule, actuator_moment=m_actuator,
+                     period=float(getattr(array, "period", ctl.config.period)))
+    rec.write_config({"system": _config_json(system.config),
+                      "controller": dataclasses.asdict(ctl.config)})
+    ctl.subscribe_frames(rec.write_frame)
+    ctl.subscribe_commands(rec.write_command)
+    world = system.world
+    if world is None:
+        ctl.subscribe(rec.write_snapshot)
+    else:  # the ground truth rides in every simulated session's snapshots
+        ctl.subscribe(lambda s: rec.write_snapshot(
+            dataclasses.replace(s, truth=truth_json(world.truth()))))
+    return rec
+
+
+def _config_json(config: SystemConfig) -> dict:
+    from core.recording import to_jsonable
+
+    return to_jsonable(config)
