@@ -560,6 +560,25 @@ class OpenLoop:
         self._last = None
         self.frames = 0
 
+    def _servo_within_limits(self, p_target: np.ndarray, axis: np.ndarray) -> bool:
+        """Servo towards the pose, at most the arm's speed and turn rate from where it is
+        (a fast capsule in a tight bend would otherwise ask for more than a UR5 can do);
+        True once the full target was sent."""
+        from core.geometry import rotate_towards
+
+        arm = self.world.arm
+        lim = arm.limits
+        step = p_target - arm.position
+        n = float(np.linalg.norm(step))
+        max_step = lim.max_speed * self.dt * 0.999
+        full = n <= max_step
+        if not full:
+            p_target = arm.position + step * (max_step / n)
+        limited = rotate_towards(arm.axis, axis, lim.max_angular_speed * self.dt * 0.999)
+        full = full and bool(np.allclose(limited, axis, atol=1e-12))
+        arm.servo(p_target, limited)
+        return full
+
     def tick(self):
         """One control period; returns the sensor frame (or None without sensors)."""
         w, p = self.world, self.world.params
@@ -571,8 +590,8 @@ class OpenLoop:
             or float(axis @ last[1]) < math.cos(self.retarget_rad)
         ):
             pose = actuation.actuator_pose(pos, axis, p.distance_m, p.alpha_rad, p.beta_rad)
-            w.arm.servo(pose.p_actuator, pose.axis)
-            self._last = (pos, axis)
+            if self._servo_within_limits(pose.p_actuator, pose.axis):
+                self._last = (pos, axis)
         theta = self.schedule.step(self.dt)
         w.motor_model.set_position(math.degrees(theta), w.motor_model.max_speed_dps)
         w.step(self.dt)
