@@ -38,6 +38,77 @@ class OperatorParams:
     speed: float = math.radians(360.0)  # rad/s, actuator speed
 
 
+@dataclass(frozen=True)
+class OperatorLimit:
+    """The allowed range of one operator parameter: the one table that the console's
+    sliders show, the console's server-side checks enforce and the controller validates.
+
+    ``lo``/``hi``/``step`` are in the GUI's unit (``label`` names it); ``si_per_unit``
+    converts to SI. ``reason`` says why the range is what it is.
+    """
+
+    field: str  # OperatorParams field
+    label: str
+    lo: float
+    hi: float
+    step: float
+    si_per_unit: float  # multiply the GUI value by this to get SI
+    reason: str
+
+    @property
+    def hint(self) -> str:
+        return self.reason
+
+    @property
+    def lo_si(self) -> float:
+        return self.lo * self.si_per_unit
+
+    @property
+    def hi_si(self) -> float:
+        return self.hi * self.si_per_unit
+
+    def to_si(self, value: float) -> float:
+        return float(value) * self.si_per_unit
+
+    def from_si(self, value: float) -> float:
+        v = float(value) / self.si_per_unit
+        return min(self.hi, max(self.lo, round(v / self.step) * self.step))
+
+    def contains_si(self, value) -> bool:
+        """Whether an SI value lies in the range (with a relative rounding margin)."""
+        if not (isinstance(value, int | float) and not isinstance(value, bool)
+                and math.isfinite(value)):
+            return False
+        tol = 1e-9 * max(abs(self.lo_si), abs(self.hi_si), 1e-12)
+        return self.lo_si - tol <= value <= self.hi_si + tol
+
+
+_DEG = math.pi / 180.0
+
+#: The operator's parameters and their ranges (why): θ_ar 10–180° — the schedule needs
+#: (0°, 180°], below 10° the reciprocation barely turns the capsule (the paper sweeps
+#: 10–90°, Sec. III-B); α ±30° and β ±45° keep the actuator well above the capsule
+#: (large tilts move it over the patient's side, toward the arm's reach limit) — the
+#: paper uses α = 10°, β = 0°; d 100–250 mm — the force scales as d⁻⁴, so below 100 mm
+#: the attraction of the 50 mm N42 sphere grows > 5× the operating point's and can press
+#: the capsule into the wall, above 250 mm it drops below ~13 % of it; actuator speed
+#: 30–720 °/s — the paper runs 360 °/s; 720 °/s stays far below the RMD-L-90's no-load
+#: speed while keeping the capsule able to follow the field.
+OPERATOR_LIMITS: tuple[OperatorLimit, ...] = (
+    OperatorLimit("theta_ar", "θ_ar (°)", 10.0, 180.0, 5.0, _DEG,
+                  "RRMA half-range: the actuator reciprocates over 180° ± θ_ar"),
+    OperatorLimit("alpha", "α (°)", -30.0, 30.0, 1.0, _DEG,
+                  "Tilt of the actuator offset about the plane normal (Fig. 2a)"),
+    OperatorLimit("beta", "β (°)", -45.0, 45.0, 1.0, _DEG,
+                  "Tilt of the actuator offset about the heading (Fig. 2b)"),
+    OperatorLimit("d", "d (mm)", 100.0, 250.0, 5.0, 1e-3,
+                  "Capsule–actuator centre distance"),
+    OperatorLimit("speed", "Actuator speed (°/s)", 30.0, 720.0, 10.0, _DEG,
+                  "Rotation speed of the actuator magnet"),
+)
+OPERATOR_LIMIT_BY_FIELD = {s.field: s for s in OPERATOR_LIMITS}
+
+
 class CommandKind(StrEnum):
     START = "start"
     STOP = "stop"
@@ -46,6 +117,9 @@ class CommandKind(StrEnum):
     ESTOP = "estop"
     RESET = "reset"
     SET_PARAMS = "set_params"
+    #: the operator in control vanished (browser closed, heartbeat lost): propulsion
+    #: pauses (acquisition stops); resuming needs an explicit Start
+    OPERATOR_LOST = "operator_lost"
 
 
 @dataclass(frozen=True)
@@ -82,3 +156,6 @@ class Snapshot:
     tick_ms: float = 0.0  # compute time of this tick
     loop_hz: float = 0.0  # measured tick rate
     truth: dict | None = None  # simulation only: {"capsule_position", "twist_deg", ...}
+    #: s, time.monotonic() when the snapshot was published: a display compares it with
+    #: its own clock to tell a live loop from a stopped one
+    published_monotonic: float = 0.0

@@ -29,6 +29,30 @@ from core.control_types import Snapshot
 
 log = logging.getLogger(__name__)
 
+#: consecutive ticks that raise before a real-time loop gives up (the console then shows
+#: "control loop stopped"); a single failing tick is a latched FAULT and the loop goes on
+MAX_FAILED_TICKS = 100
+
+
+def sense(world, period: float, controller):
+    """Advance the simulated world by ``period`` and read its frame. Never raises: a
+    stalled array gives None (the controller's watchdog counts it), any other error of
+    the world or the array becomes a latched FAULT of the controller and None."""
+    from core.devices import DeviceTimeout
+
+    try:
+        world.step(period)
+    except Exception as e:  # the simulated devices failed: a fault, shown, the loop goes on
+        controller.device_fault("simulated world", e)
+        return None
+    try:
+        return world.array.read_frame()
+    except DeviceTimeout:  # StaleFrame: the watchdog acts after watchdog_timeout
+        return None
+    except Exception as e:
+        controller.device_fault("array", e)
+        return None
+
 
 class FastRunner:
     """Step a simulated world and the controller in simulated time."""
@@ -43,8 +67,7 @@ class FastRunner:
 
     def step(self) -> Snapshot:
         """One tick: advance the world by one period, read its frame, tick the controller."""
-        self.world.step(self.period)
-        frame = self.world.array.read_frame()
+        frame = sense(self.world, self.period, self.controller)
         self.ticks += 1
         return self.controller.tick(frame)
 
@@ -182,40 +205,56 @@ class RealtimeRunner:
         if self.rt_priority is not None:
             self._set_priority()
         gc.freeze()  # long-lived set-up objects leave the collector: shorter gen-2 pauses
-        st, period = self.stats, self.period
-        next_t = time.perf_counter()
+        self._next_t = time.perf_counter()
+        failed = 0
         try:
             while not self._stop.is_set():
-                start = time.perf_counter()
-                if self.world is not None:
-                    st.late_ms.append(max(0.0, start - next_t) * 1e3)
-                    self.world.step(period)
-                    frame = self.world.array.read_frame()
-                else:
-                    frame = None
-                snap = self.controller.tick(frame)
-                end = time.perf_counter()
-                st.ticks += 1
-                st.tick_ms.append(snap.tick_ms)
-                st.loop_ms.append((end - start) * 1e3)
-                if self.world is None:
-                    continue  # the array's frames pace the loop
-                next_t += period
-                if st.ticks == 1:
-                    # start-up: the first tick runs the global search for the capsule
-                    # (tens of ms, once); the deadline clock starts after it
-                    st.startup_ms = (end - start) * 1e3
-                    next_t = end + period
-                elif end > next_t:  # this tick overran its period
-                    n_late = int((end - next_t) // period) + 1
-                    st.missed += n_late
-                    next_t += (n_late - 1) * period
-                    continue
-                self._stop.wait(max(0.0, next_t - time.perf_counter()))
+                try:
+                    self._one_tick()
+                    failed = 0
+                except Exception as e:  # a tick that raises: FAULT now, the loop goes on
+                    failed += 1
+                    log.exception("control tick failed (%d in a row)", failed)
+                    self.controller.safe_stop(f"control tick failed: {type(e).__name__}: {e}")
+                    if failed >= MAX_FAILED_TICKS:
+                        raise
+                    self._stop.wait(self.period)
         except BaseException as e:  # keep the devices safe whatever happened
             self.error = e
-            log.exception("control loop crashed")
+            log.exception("control loop stopped")
             try:
-                self.controller.safe_stop(f"control loop crashed: {type(e).__name__}: {e}")
+                self.controller.safe_stop(f"control loop stopped: {type(e).__name__}: {e}")
             except Exception:
-                log.exception("safe_stop after crash failed")
+                log.exception("safe_stop after the loop stopped failed")
+
+    def _one_tick(self) -> None:
+        st, period = self.stats, self.period
+        start = time.perf_counter()
+        if self.world is not None:
+            st.late_ms.append(max(0.0, start - self._next_t) * 1e3)
+            frame = sense(self.world, period, self.controller)
+        else:
+            frame = None
+        snap = self.controller.tick(frame)
+        end = time.perf_counter()
+        st.ticks += 1
+        st.tick_ms.append(snap.tick_ms)
+        st.loop_ms.append((end - start) * 1e3)
+        if self.world is None:
+            # the array's blocking read paces the loop; a failing array returns at once,
+            # so without a fresh frame wait one period (no busy loop)
+            if not self.controller.last_frame_fresh:
+                self._stop.wait(period)
+            return
+        self._next_t += period
+        if st.ticks == 1:
+            # start-up: the first tick runs the global search for the capsule
+            # (tens of ms, once); the deadline clock starts after it
+            st.startup_ms = (end - start) * 1e3
+            self._next_t = end + period
+        elif end > self._next_t:  # this tick overran its period
+            n_late = int((end - self._next_t) // period) + 1
+            st.missed += n_late
+            self._next_t += (n_late - 1) * period
+            return
+        self._stop.wait(max(0.0, self._next_t - time.perf_counter()))

@@ -34,6 +34,7 @@ import numpy as np
 from core import magnetics
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
 from core.controller import Controller, ControllerConfig
+from core.devices import DeviceUnavailable
 from core.localization import Localizer
 from core.runner import FastRunner, RealtimeRunner
 from hardware.config import Devices, SystemConfig, load_config, open_devices
@@ -119,6 +120,9 @@ class TruthView:
     def submit(self, cmd: Command) -> None:
         self.controller.submit(cmd)
 
+    def emergency_stop_now(self, client: str = "local") -> None:
+        self.controller.emergency_stop_now(client)
+
     @property
     def params(self) -> OperatorParams:
         return self.controller.params
@@ -149,6 +153,8 @@ class System:
     source: Any = None
     _closed: bool = False
     _on_close: list[Callable[[], None]] = dataclasses.field(default_factory=list)
+    #: after close(): device name → "stopped" or "FAILED to stop: <error>" (the true state)
+    close_report: dict[str, str] = dataclasses.field(default_factory=dict)
 
     @property
     def world(self):
@@ -191,6 +197,7 @@ class System:
                 self.runner.stop()
         with _logged("safe stop"):
             ctl.safe_stop("system closed", ControllerState.IDLE)
+        self.close_report = self._stop_each_device()
         for f in self._on_close:
             with _logged("close hook"):
                 f()
@@ -198,6 +205,42 @@ class System:
             with _logged("close the recording"):
                 self.recorder.close()
         self.devices.close()  # each device left safe; never raises
+
+    def _stop_each_device(self) -> dict[str, str]:
+        """Stop the arm, then the motor, each whatever the other does; what happened."""
+        report = {}
+        for name in ("arm", "motor"):
+            dev = getattr(self.devices, name)
+            try:
+                dev.stop()
+                report[name] = "stopped"
+            except Exception as e:  # noqa: BLE001 - reported, and logged
+                report[name] = f"FAILED to stop: {type(e).__name__}: {e}"
+                log.error("system close: %s did not stop: %s", name, e)
+        return report
+
+    def describe_close(self) -> str:
+        """One line for the operator: which devices were left stopped, which not."""
+        if not self.close_report:
+            return "devices: not closed yet"
+        parts = [f"{k} {v}" for k, v in self.close_report.items()]
+        ok = all(v == "stopped" for v in self.close_report.values())
+        return ("devices safe: " if ok else "WARNING: not every device stopped: ") + \
+            "; ".join(parts)
+
+    def check_devices(self) -> None:
+        """Talk to every device once (arm pose, motor status, one sensor frame); a device
+        that does not answer is a :class:`core.devices.DeviceUnavailable` naming it."""
+        checks = (("arm", lambda: self.arm.state()),
+                  ("motor", lambda: self.motor.read_status()),
+                  ("array", lambda: self.array.read_frame()))
+        for name, probe in checks:
+            try:
+                probe()
+            except Exception as e:
+                raise DeviceUnavailable(
+                    f"{name} did not answer at start ({type(e).__name__}: {e}); check its "
+                    f"connection and the [{name}] section of the configuration") from e
 
     def __enter__(self) -> System:
         return self
@@ -225,6 +268,8 @@ def build_system(
     record_metadata: dict | None = None,
     provenance: dict[str, str] | None = None,
     rt_priority: int | None = None,
+    check: bool = True,
+    stop_on_recording_failure: bool = False,
 ) -> System:
     """Open the configured devices and wire localizer, controller, runner and recorder.
 
@@ -236,21 +281,28 @@ def build_system(
     params     : the operator's initial parameters (default: the paper's point)
     record     : an .mcap path: record the session (frames, snapshots with the ground
                  truth in simulation, commands, layout, configuration)
+    check      : talk to every device once before returning (a silent device is an error
+                 naming it, instead of a system that starts and then cannot stop it)
+    stop_on_recording_failure : when the recording fails (disk full, …), stop propulsion
+                 (the failure is always logged and shown; this also stops)
     """
     if runner not in RUNNERS:
         raise ValueError(f"runner must be one of {', '.join(RUNNERS)}, got {runner!r}")
     cfg = config if isinstance(config, SystemConfig) else load_config(config)
     devices = open_devices(cfg, world=world)
     try:
-        return _wire(cfg, devices, runner, controller, params, record, record_metadata,
-                     provenance, rt_priority)
+        system = _wire(cfg, devices, runner, controller, params, record, record_metadata,
+                       provenance, rt_priority, stop_on_recording_failure)
+        if check:
+            system.check_devices()
+        return system
     except BaseException:
         devices.close()
         raise
 
 
 def _wire(cfg, devices, runner, controller, params, record, record_metadata, provenance,
-          rt_priority) -> System:
+          rt_priority, stop_on_recording_failure) -> System:
     if runner == "fast" and devices.world is None:
         raise ValueError("runner='fast' needs a simulated world (simulated time); "
                          "real devices run with runner='realtime'")
@@ -265,18 +317,33 @@ def _wire(cfg, devices, runner, controller, params, record, record_metadata, pro
     system.source = ctl if devices.world is None else TruthView(ctl, devices.world)
     if record is not None:
         system.recorder = _open_recorder(system, Path(record), record_metadata, provenance,
-                                         block_s=60.0 if runner == "fast" else 0.0)
+                                         block_s=60.0 if runner == "fast" else 0.0,
+                                         on_error=_recording_failed(ctl,
+                                                                    stop_on_recording_failure))
     return system
 
 
+def _recording_failed(controller: Controller, stop: bool) -> Callable[[str], None]:
+    """The recorder's on_error: logged (stderr) at once; with ``stop``, propulsion stops."""
+
+    def on_error(text: str) -> None:
+        log.error("recording failed: %s%s", text,
+                  " — stopping propulsion (stop_on_recording_failure)" if stop else "")
+        if stop:
+            controller.submit(Command(CommandKind.STOP, client=f"recorder ({text})"))
+
+    return on_error
+
+
 def _open_recorder(system: System, path: Path, metadata: dict | None,
-                   provenance: dict[str, str] | None, block_s: float):
+                   provenance: dict[str, str] | None, block_s: float,
+                   on_error: Callable[[str], None] | None = None):
     from core.recording import Recorder
     from hardware.provenance import source_provenance
 
     rec = Recorder(path, metadata=metadata,
                    provenance=provenance if provenance is not None else source_provenance(),
-                   block_s=block_s)
+                   block_s=block_s, on_error=on_error)
     ctl, array = system.controller, system.array
     m_capsule, m_actuator = magnet_moments(system.world)
     rec.write_layout(array.sensor_positions, background=array_background(array),

@@ -8,6 +8,7 @@ reports a scripted capsule (position, moment turning with the actuator angle).
 from __future__ import annotations
 
 import math
+import time
 import threading
 
 import numpy as np
@@ -290,12 +291,80 @@ def test_can_timeout_reaches_safe_state_in_one_tick():
     _assert_safe_now(c, arm, motor, c.tick(), text="DeviceTimeout")
 
 
-def test_motor_error_flags_fault():
+@pytest.mark.parametrize("phase", range(0, 30, 3))
+def test_motor_error_flags_fault_within_100_ms(phase):
     c, arm, motor, *_ = make()
     start_propelling(c)
+    run(c, phase)  # whatever tick of the polling cycle the fault appears at
     motor.errors = ("over_temperature",)
-    snap = run(c, c.config.motor_status_every)
-    assert snap.state == S.FAULT and "over_temperature" in snap.reason
+    ticks = 1
+    while c.tick().state != S.FAULT:
+        ticks += 1
+        assert ticks * c.config.period <= 0.1, "motor fault not latched within 100 ms"
+    assert "over_temperature" in c.reason
+
+
+def test_a_dead_motor_never_delays_the_arm_stop():
+    """safe_stop commands the arm first, whatever the motor's stop does (a silent CAN
+    motor blocks for its timeout)."""
+    c, arm, motor, *_ = make()
+    start_propelling(c)
+    order = []
+    arm_stop, motor_stop = arm._stop, motor.stop
+
+    def slow_motor_stop():
+        order.append(("motor", time.perf_counter()))
+        time.sleep(0.2)
+        motor_stop()
+        raise DeviceTimeout("no reply within 200 ms")
+
+    def arm_stop_logged():
+        order.append(("arm", time.perf_counter()))
+        arm_stop()
+
+    arm._stop, motor.stop = arm_stop_logged, slow_motor_stop
+    t0 = time.perf_counter()
+    c.safe_stop("test")
+    assert order[0][0] == "arm" and order[0][1] - t0 < 0.01
+    assert [d for d, _ in order] == ["arm", "motor"] and c.state == S.FAULT
+
+
+def test_operator_lost_pauses_propulsion_and_needs_an_explicit_start():
+    c, arm, motor, *_ = make()
+    start_propelling(c)
+    stops = motor.stops, arm.stops
+    c.submit(Command(CommandKind.OPERATOR_LOST, client="console-3"))
+    snap = c.tick()
+    assert snap.state == S.PAUSED and "operator lost" in snap.reason
+    assert motor.stops > stops[0] and arm.stops > stops[1]  # motor stopped, arm holding
+    n = len(motor.positions)
+    assert run(c, 20).state == S.PAUSED and len(motor.positions) == n
+    kinds = [e[1].get("kind") for e in c.pop_events() if e[0] == "command"]
+    assert "operator_lost" in kinds  # recorded
+    c.submit(Command(CommandKind.START, client="console-4"))
+    assert c.tick().state == S.PROPELLING
+
+
+def test_operator_lost_during_acquisition_stops():
+    c, arm, motor, *_ = make()
+    c.submit(Command(CommandKind.START))
+    run(c, 5)
+    assert c.state == S.ACQUIRING
+    c.submit(Command(CommandKind.OPERATOR_LOST, client="console-1"))
+    assert c.tick().state == S.IDLE and "operator lost" in c.reason
+    c.submit(Command(CommandKind.OPERATOR_LOST, client="console-1"))
+    assert c.tick().state == S.IDLE  # idle stays idle
+
+
+def test_d_at_the_top_of_its_range_never_faults_but_a_runaway_does():
+    c, arm, motor, array, loc = make(params=OperatorParams(d=0.25))
+    start_propelling(c)
+    assert run(c, 100).state == S.PROPELLING
+    loc.p = loc.p + np.array([0.0, 0.0, -0.02])  # capsule 20 mm further: d ≈ 270 mm
+    assert run(c, 100).state == S.PROPELLING  # within the tracking margin
+    loc.p = loc.p + np.array([0.0, 0.0, -0.2])  # far out of reach
+    snap = run(c, 60)
+    assert snap.state == S.FAULT and "distance" in snap.reason
 
 
 def test_stale_frames_trip_the_watchdog():

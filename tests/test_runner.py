@@ -66,24 +66,102 @@ def test_fast_runner_run_arguments():
         assert snap.tick == 8
 
 
-def test_realtime_runner_stop_before_start_and_crash_is_safe():
-    system = _system()
-    world, ctl = system.world, system.controller
-    r = RealtimeRunner(ctl, world=world)
-    r.stop()  # never started
-
-    class Boom:
-        def step(self, dt):
-            raise RuntimeError("physics exploded")
-
-    r2 = RealtimeRunner(ctl, world=Boom())
-    r2.start()
-    deadline = time.monotonic() + 5
-    while r2.running and time.monotonic() < deadline:
+def _wait(cond, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, "timed out"
         time.sleep(0.01)
-    assert isinstance(r2.error, RuntimeError)
-    assert ctl.state == ControllerState.FAULT and "crashed" in ctl.reason
-    system.close()
+
+
+class _FlakyWorld:
+    """A simulated world whose physics step raises while ``broken``."""
+
+    def __init__(self, world):
+        self.world, self.broken = world, False
+        self.array = world.array
+
+    def step(self, dt):
+        if self.broken:
+            raise RuntimeError("physics exploded")
+        self.world.step(dt)
+
+
+def test_a_failing_device_is_a_latched_fault_and_the_loop_lives_on():
+    system = _system()
+    ctl = system.controller
+    flaky = _FlakyWorld(system.world)
+    r = RealtimeRunner(ctl, world=flaky)
+    r.stop()  # never started: safe
+    try:
+        r.start()
+        _wait(lambda: r.stats.ticks > 5)
+        flaky.broken = True
+        _wait(lambda: ctl.state == ControllerState.FAULT)
+        assert "simulated world: RuntimeError: physics exploded" in ctl.reason
+        n = r.stats.ticks
+        _wait(lambda: r.stats.ticks > n + 10)  # the loop goes on ticking
+        assert r.running and r.error is None
+        ctl.submit(Command(CommandKind.RESET))  # still broken: faults again
+        _wait(lambda: r.stats.ticks > n + 30)
+        assert ctl.state == ControllerState.FAULT
+        ctl.submit(Command(CommandKind.ESTOP, client="test"))  # E-stop still acts
+        _wait(lambda: ctl.state == ControllerState.ESTOP)
+        flaky.broken = False  # the device is back: Reset recovers, Start works
+        ctl.submit(Command(CommandKind.RESET))
+        _wait(lambda: ctl.state == ControllerState.IDLE)
+        ctl.submit(Command(CommandKind.START))
+        _wait(lambda: ctl.state == ControllerState.ACQUIRING)
+    finally:
+        r.stop()
+        system.close()
+
+
+def test_a_sensor_stall_in_the_realtime_loop_faults_and_recovers():
+    """0.5 s of no frames (the array raises StaleFrame): FAULT by the watchdog, the
+    loop thread alive, Reset and Start work once frames flow again."""
+    system = _system(runner="realtime")
+    ctl, r, array = system.controller, system.runner, system.world.array
+    try:
+        system.start()
+        _wait(lambda: ctl.state == ControllerState.ACQUIRING)
+        array.stall(True)
+        t0 = time.monotonic()
+        _wait(lambda: ctl.state == ControllerState.FAULT)
+        assert time.monotonic() - t0 < 0.5 and "stalled" in ctl.reason
+        time.sleep(0.5)
+        assert r.running and r.error is None
+        array.stall(False)
+        ctl.submit(Command(CommandKind.RESET))
+        _wait(lambda: ctl.state == ControllerState.IDLE)
+        ctl.submit(Command(CommandKind.START))
+        _wait(lambda: ctl.state == ControllerState.ACQUIRING)
+    finally:
+        system.close()
+
+
+def test_a_tick_that_always_raises_ends_the_loop_safely(monkeypatch):
+    import core.runner as runner_mod
+
+    monkeypatch.setattr(runner_mod, "MAX_FAILED_TICKS", 5)
+    system = _system()
+    ctl = system.controller
+    r = RealtimeRunner(ctl, world=system.world)
+
+    def broken_tick(frame=None):
+        raise ZeroDivisionError("bug")
+
+    stops = []
+    real_stop = ctl.safe_stop
+    monkeypatch.setattr(ctl, "tick", broken_tick)
+    monkeypatch.setattr(ctl, "safe_stop", lambda *a: (stops.append(a), real_stop(*a)))
+    try:
+        r.start()
+        _wait(lambda: not r.running)
+        assert isinstance(r.error, ZeroDivisionError)
+        assert len(stops) >= 5 and "control loop stopped" in stops[-1][0]
+        assert ctl.state == ControllerState.FAULT
+    finally:
+        system.close()
 
 
 # ------------------------------------------------- the real simulated devices, over CAN
@@ -185,3 +263,56 @@ def test_build_system_refuses_a_fast_runner_without_a_world_and_bad_names():
 
     with pytest.raises(ValueError, match="runner must be one of"):
         build_system(None, runner="slow")
+
+
+def test_a_silent_motor_at_start_is_an_error_naming_it(monkeypatch):
+    from core.devices import DeviceUnavailable
+    from hardware.config import SimConfig, SystemConfig
+    from hardware.sim import rmd
+    from hardware.system import build_system
+
+    real_init = rmd.SimRmdMotor.__init__
+
+    def silent_init(self, *a, **kw):
+        real_init(self, *a, **kw)
+        self.respond = False
+
+    monkeypatch.setattr(rmd.SimRmdMotor, "__init__", silent_init)
+    monkeypatch.setattr("hardware.sim.can_link.SIM_CAN_TIMEOUT_S", 0.05)
+    with pytest.raises(DeviceUnavailable, match=r"^motor did not answer at start"):
+        build_system(SystemConfig(sim=SimConfig(tube="phantom", motor_link="inline")),
+                     runner="fast")
+
+
+def test_close_reports_the_true_state_of_each_device():
+    with _system() as system:
+        system.runner.run(max_ticks=10)
+        system.motor.timeout = 0.05
+        system.devices.motor_link.sim.respond = False  # the motor goes silent
+    assert system.close_report["arm"] == "stopped"
+    assert system.close_report["motor"].startswith("FAILED to stop: DeviceTimeout")
+    assert system.describe_close().startswith("WARNING: not every device stopped")
+    with _system() as ok:
+        ok.runner.run(max_ticks=5)
+    assert ok.describe_close().startswith("devices safe: arm stopped; motor stopped")
+
+
+@pytest.mark.parametrize("stop", [False, True])
+def test_a_failed_recording_is_logged_and_stops_propulsion_if_asked(stop, tmp_path, caplog):
+    from hardware.config import SimConfig, SystemConfig
+    from hardware.system import build_system
+
+    cfg = SystemConfig(sim=SimConfig(tube="phantom", motor_link="inline"))
+    with build_system(cfg, runner="fast", record=tmp_path / "r.mcap",
+                      stop_on_recording_failure=stop) as system:
+        ctl = system.controller
+        ctl.submit(Command(CommandKind.START, client="test"))
+        system.runner.run(max_ticks=20)
+        assert ctl.state == ControllerState.ACQUIRING
+        system.recorder._fail("No space left on device")  # what the writer thread calls
+        system.runner.run(max_ticks=3)
+        assert ("recording failed: No space left on device" in caplog.text)
+        if stop:
+            assert ctl.state == ControllerState.IDLE and "recorder" in ctl.reason
+        else:
+            assert ctl.state == ControllerState.ACQUIRING

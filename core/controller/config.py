@@ -7,7 +7,7 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from core import actuation, magnetics
-from core.control_types import OperatorParams
+from core.control_types import OPERATOR_LIMITS, OperatorParams
 from core.schedules import Mode
 
 
@@ -30,13 +30,19 @@ class ControllerConfig:
     min_height: float = 0.08  # m, magnet centre above the bed (z = 0) (*estimate*)
     max_distance: float = 0.25  # m, magnet–capsule distance limit (*estimate*)
     min_distance: float = 0.06  # m, smallest allowed d (sphere radius + capsule + tissue)
+    #: m, the distance fault sits this far above the largest d, so that d at the top of
+    #: its range never faults on the arm's tracking lag and the localization noise
+    #: (*estimate*: a few mm of each; range 0.01–0.05 m)
+    distance_fault_margin: float = 0.03
     arm_max_speed: float = 0.05  # m/s, magnet centre (*estimate*, UR5 allows ~1 m/s)
     arm_max_accel: float = 0.25  # m/s² (*estimate*)
     arm_max_rot_speed: float = math.radians(45.0)  # rad/s, turn rate of ω̂_a
     motor_max_speed: float = math.radians(1500.0)  # rad/s (MotorModel estimate)
     motor_speed_margin: float = 1.5  # position commands allow this × the schedule speed
     motor_accel: float = math.radians(3600.0)  # rad/s², schedule limit (schedules.py)
-    motor_status_every: int = 25  # ticks between motor status (error flag) reads
+    #: ticks between motor status (error flag) reads: 50 ms, so a drive fault (e.g.
+    #: over-temperature) latches within 100 ms (one CAN exchange more every 5 ticks)
+    motor_status_every: int = 5
     motor_resync_ticks: int = 100  # ticks between multi-turn angle reads while propelling
     motor_encoder_counts: int = 16384  # single-turn encoder counts (RMD-L-90: 14 bit)
     failed_device_retry_ticks: int = 50  # latched after a motor error: retry reads this often
@@ -83,22 +89,27 @@ _PARAM_NAMES = tuple(f.name for f in fields(OperatorParams))
 
 
 def validate_params(p: OperatorParams, config: ControllerConfig = ControllerConfig()):
-    """Check operator parameters; ValueError names the parameter, value and allowed range."""
+    """Check operator parameters against the one table of operator limits
+    (``core.control_types.OPERATOR_LIMITS``) and this controller's own limits (d within
+    [min_distance, max_distance], speed ≤ motor_max_speed); ValueError names the
+    parameter, the value and the allowed range (in the GUI's units)."""
     mode = Mode.parse(p.mode)
-    deg = math.degrees
-    checks = (
-        ("theta_ar", p.theta_ar, 1e-9, math.pi, "°", deg),
-        ("alpha", p.alpha, -math.radians(80), math.radians(80), "°", deg),
-        ("beta", p.beta, -math.pi / 2, math.pi / 2, "°", deg),
-        ("d", p.d, config.min_distance, config.max_distance, " mm", lambda v: v * 1e3),
-        ("speed", p.speed, 1e-9, config.motor_max_speed, "°/s", deg),
-    )
-    for name, v, lo, hi, u, conv in checks:
-        if not (isinstance(v, int | float) and math.isfinite(v) and lo <= v <= hi):
-            shown = conv(v) if isinstance(v, int | float) else v
+    for lim in OPERATOR_LIMITS:
+        v = getattr(p, lim.field)
+        lo, hi = lim.lo_si, lim.hi_si
+        if lim.field == "d":
+            lo, hi = max(lo, config.min_distance), min(hi, config.max_distance)
+        elif lim.field == "speed":
+            hi = min(hi, config.motor_max_speed)
+        unit = lim.label[lim.label.rfind("(") + 1:-1]
+        tol = 1e-9 * max(abs(lo), abs(hi))  # rounding of the GUI ↔ SI conversion
+        ok = (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+              and lo - tol <= v <= hi + tol)
+        if not ok:
+            shown = v / lim.si_per_unit if isinstance(v, int | float) else v
             raise ValueError(
-                f"{name} must be in [{conv(lo):.4g}{u}, {conv(hi):.4g}{u}], got {shown}{u}"
-            )
+                f"{lim.field} must be in [{lo / lim.si_per_unit:.4g}, "
+                f"{hi / lim.si_per_unit:.4g}] {unit}, got {shown!r} {unit}")
     return replace(p, mode=mode)
 
 

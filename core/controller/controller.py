@@ -64,7 +64,13 @@ class FrameWatchdog:
         self.config = config
         self.last_seq: int | None = None
         self.last_t: float | None = None
+        self._gap_from: float | None = None  # the frame time the next gap counts from
         self.stale_ticks = 0
+
+    def rearm(self) -> None:
+        """After Reset: the gap since the last frame before the fault does not count."""
+        self.stale_ticks = 0
+        self._gap_from = None
 
     def fresh(self, frame: MagFrame | None) -> bool:
         return (frame is not None
@@ -74,8 +80,9 @@ class FrameWatchdog:
     def accept(self, frame: MagFrame) -> str | None:
         """Take a fresh frame; the fault text if it came after a gap over the watchdog."""
         cfg = self.config
-        gap = frame.t - self.last_t if self.last_t is not None else 0.0
+        gap = frame.t - self._gap_from if self._gap_from is not None else 0.0
         self.last_seq, self.last_t = frame.seq, frame.t
+        self._gap_from = frame.t
         self.stale_ticks = 0
         if gap > cfg.watchdog_timeout + 1e-9:
             return (f"sensor stream gap {gap * 1e3:.0f} ms > watchdog "
@@ -132,6 +139,7 @@ class Controller:
         self._last_clock: float | None = None
         self._loop_hz = 0.0
         self._snapshot: Snapshot | None = None
+        self.last_frame_fresh = False  # whether the last tick had a fresh frame
 
     # ------------------------------------------------------------------ API
     def submit(self, cmd: Command) -> None:
@@ -177,6 +185,23 @@ class Controller:
         self._events.clear()
         return ev
 
+    def device_fault(self, source: str, error: BaseException) -> None:
+        """A device failed outside the tick (e.g. the simulated world's step in a runner):
+        a latched FAULT (an EmergencyStop: ESTOP) naming ``source`` and the error, the
+        devices stopped. Call from the loop thread; Reset clears it once the device is back."""
+        text = f"{source}: {type(error).__name__}: {error}"
+        if isinstance(error, EmergencyStop):
+            self.safe_stop(text, S.ESTOP)
+        else:
+            self._fault(text)
+
+    def emergency_stop_now(self, client: str = "local") -> None:
+        """Emergency stop from the caller's thread, straight to the devices: for when the
+        loop thread is not running (a display that sees no fresh snapshot). The ESTOP
+        command is queued too, so a loop that is alive records it at its next tick."""
+        self._commands.put(Command(CommandKind.ESTOP, client=client))
+        self.safe_stop(f"emergency stop by {client} (sent to the devices directly)", S.ESTOP)
+
     def safe_stop(self, reason: str, state: ControllerState = S.FAULT) -> None:
         """Arm stopped, motor stopped (each whatever the other does; the arm first),
         state FAULT (or ESTOP), latched until Reset."""
@@ -199,7 +224,7 @@ class Controller:
         t0 = time.perf_counter()
         self._tick += 1
         self._drain_commands()
-        fresh = self._take_frame(frame)
+        fresh = self.last_frame_fresh = self._take_frame(frame)
         self._read_feedback()
         self._motor_step()
         if fresh and self._arm_state is not None and self._drive.deg is not None:
@@ -280,7 +305,8 @@ class Controller:
         elif k == CommandKind.RESET:
             if s in _LATCHED:
                 self._set_state(S.IDLE, "")
-                self._lost_ticks = self._watchdog.stale_ticks = 0
+                self._lost_ticks = 0
+                self._watchdog.rearm()
                 self._drive.failed_tick = None
         elif k == CommandKind.SET_PARAMS:
             self._set_params(cmd.params)
@@ -304,6 +330,14 @@ class Controller:
         elif k == CommandKind.PAUSE and s == S.PROPELLING:
             self._hold_devices()
             self._set_state(S.PAUSED, f"paused by {client}")
+        elif k == CommandKind.OPERATOR_LOST and s in _ACTIVE:
+            self._hold_devices()
+            if s == S.ACQUIRING:
+                self._set_state(S.IDLE, f"operator lost ({client}) during acquisition: "
+                                        "stopped; take control and press Start")
+            else:
+                self._set_state(S.PAUSED, f"operator lost ({client}): paused; take control "
+                                          "and press Start to resume")
 
     def _set_params(self, changes: dict) -> None:
         try:
@@ -453,9 +487,11 @@ class Controller:
         assert self._position.value is not None
         dist = float(np.linalg.norm(np.asarray(self._arm_state.p_actuator)
                                     - self._position.value))
-        if dist > cfg.max_distance:
+        limit = cfg.max_distance + cfg.distance_fault_margin
+        if dist > limit:
             self._fault(f"magnet–capsule distance {dist * 1e3:.0f} mm > limit "
-                        f"{cfg.max_distance * 1e3:.0f} mm")
+                        f"{limit * 1e3:.0f} mm (largest d {cfg.max_distance * 1e3:.0f} mm "
+                        f"+ {cfg.distance_fault_margin * 1e3:.0f} mm tracking margin)")
             return
         self._propel_step(pose, target, self._limiter)
 
@@ -583,6 +619,7 @@ class Controller:
             warnings=tuple(self._warnings),
             tick_ms=(time.perf_counter() - t0) * 1e3,
             loop_hz=self._loop_hz,
+            published_monotonic=time.monotonic(),
         )
         self._snapshot = snap
         self._subscribers.notify(snap)

@@ -26,6 +26,7 @@ import time
 
 import numpy as np
 
+from core.control_types import OPERATOR_LIMIT_BY_FIELD
 from hardware.sim.can_link import CAN_KINDS  # the simulated motor's CAN transports
 
 HELP = "closed-loop propulsion study per mode (array → localization → controller → arm/CAN motor)"
@@ -40,18 +41,20 @@ def add_common_arguments(p: argparse.ArgumentParser, trials_default: int) -> Non
                    help="comma-separated actuation modes among dma, crma, rrma (any case)")
     p.add_argument("--trials", type=int, default=trials_default, help="runs per mode (≥ 1)")
     p.add_argument("--tube", default="colon155",
-                   help="tube name of hardware.sim.tubes (straight, colon155, intestine)")
+                   help="tube name of hardware.sim.tubes (phantom, straight, colon155, intestine) "
+                        "or a tube file (.json/.csv/.npz)")
     p.add_argument("--seed", type=int, default=0, help="trial k uses world seed SEED+k")
     p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
                    help="worker processes (default: 2, both cores)")
     p.add_argument("--time-limit", type=float, default=None, metavar="S",
                    help="simulated seconds per run (default: 3 × tube length at 1 mm/s, "
                         "within [60, 3600] s)")
-    p.add_argument("--theta-ar-deg", type=float, default=90.0, help="RRMA θ_ar (°), (0, 180]")
-    p.add_argument("--alpha-deg", type=float, default=10.0, help="α (°), [−80, 80]")
-    p.add_argument("--beta-deg", type=float, default=0.0, help="β (°), [−90, 90]")
-    p.add_argument("--d-mm", type=float, default=150.0, help="capsule–actuator distance d (mm)")
-    p.add_argument("--speed-dps", type=float, default=360.0, help="actuator speed (°/s)")
+    p.add_argument("--theta-ar-deg", type=float, default=90.0, help="RRMA θ_ar (°), [10, 180]")
+    p.add_argument("--alpha-deg", type=float, default=10.0, help="α (°), [−30, 30]")
+    p.add_argument("--beta-deg", type=float, default=0.0, help="β (°), [−45, 45]")
+    p.add_argument("--d-mm", type=float, default=150.0,
+                   help="capsule–actuator distance d (mm), [100, 250]")
+    p.add_argument("--speed-dps", type=float, default=360.0, help="actuator speed (°/s), [30, 720]")
     p.add_argument("--stuck-time-s", type=float, default=30.0,
                    help="no 5 mm of progress for this long → stuck (ends the run)")
     p.add_argument("--can", default="inline", choices=CAN_KINDS,
@@ -85,18 +88,20 @@ def check_common(args) -> None:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
     if args.time_limit is not None and not (0 < args.time_limit <= 86400):
         raise ValueError(f"--time-limit must be in (0, 86400] s, got {args.time_limit}")
-    if not 0 < args.theta_ar_deg <= 180:
-        raise ValueError(f"--theta-ar-deg must be in (0, 180], got {args.theta_ar_deg}")
-    if not -80 <= args.alpha_deg <= 80:
-        raise ValueError(f"--alpha-deg must be in [-80, 80], got {args.alpha_deg}")
-    if not -90 <= args.beta_deg <= 90:
-        raise ValueError(f"--beta-deg must be in [-90, 90], got {args.beta_deg}")
-    if not 60 <= args.d_mm <= 250:
-        raise ValueError(f"--d-mm must be in [60, 250] mm, got {args.d_mm}")
-    if not 0 < args.speed_dps <= 1500:
-        raise ValueError(f"--speed-dps must be in (0, 1500] °/s, got {args.speed_dps}")
+    for flag, field in _OPERATOR_FLAGS:
+        lim = OPERATOR_LIMIT_BY_FIELD[field]
+        v = getattr(args, flag.lstrip("-").replace("-", "_"))
+        if not lim.contains_si(lim.to_si(v)):
+            unit = lim.label[lim.label.rfind("(") + 1:-1]
+            raise ValueError(f"{flag} must be in [{lim.lo:g}, {lim.hi:g}] {unit} (the "
+                             f"console's range: {lim.reason}), got {v}")
     if not args.stuck_time_s > 0:
         raise ValueError(f"--stuck-time-s must be > 0 s, got {args.stuck_time_s}")
+
+
+#: flag → OperatorParams field: the CLI checks the same table as the console's sliders
+_OPERATOR_FLAGS = (("--theta-ar-deg", "theta_ar"), ("--alpha-deg", "alpha"),
+                   ("--beta-deg", "beta"), ("--d-mm", "d"), ("--speed-dps", "speed"))
 
 
 def operator_params(args, mode: str) -> dict:
