@@ -223,11 +223,16 @@ class Controller:
             frame = self._read_frame()
         t0 = time.perf_counter()
         self._tick += 1
+        was_latched = self.state in _LATCHED
         self._drain_commands()
         fresh = self.last_frame_fresh = self._take_frame(frame)
         self._read_feedback()
         self._motor_step()
-        if fresh and self._arm_state is not None and self._drive.deg is not None:
+        # a tick that has just latched a fault publishes it at once: localization (a global
+        # search after a lost track costs tens of ms) waits for the next tick
+        just_latched = self.state in _LATCHED and not was_latched
+        if (fresh and not just_latched and self._arm_state is not None
+                and self._drive.deg is not None):
             self._localize(frame)  # type: ignore[arg-type]
         est = self._estimate if fresh else None
         ok = est is not None and bool(est.ok)
@@ -353,14 +358,17 @@ class Controller:
         return ScheduleParams(p.mode, p.theta_ar, p.speed, self.config.motor_accel)
 
     def _hold_devices(self) -> None:
-        """Stop motor and arm motion (not a fault); motion restarts from the actual pose."""
-        self._call(self.motor, "stop")
+        """Stop arm and motor motion (not a fault; the arm first, as in safe_stop); motion
+        restarts from the actual pose."""
         self._call(self.arm, "stop")
+        self._call(self.motor, "stop")
         self._drive.hold()
         self._limiter = None
 
     # ------------------------------------------------------------ devices
     def _call(self, dev, method: str, *args):
+        if dev is self.motor and self._motor_resting():
+            return None  # a failed motor is not waited for again (see _motor_resting)
         try:
             return getattr(dev, method)(*args)
         except Exception as e:  # every device error acts (fault or e-stop), none is lost
@@ -394,9 +402,19 @@ class Controller:
             if ms is not None and ms.errors:
                 self._fault("motor: " + ", ".join(ms.errors))
 
+    def _motor_resting(self) -> bool:
+        """A motor that failed is not called again in the same tick, nor while latched
+        until ``failed_device_retry_ticks`` have passed (a silent CAN motor would cost its
+        timeout each call and stall the loop)."""
+        failed = self._drive.failed_tick
+        if failed is None:
+            return False
+        return failed == self._tick or (self.state in _LATCHED
+                                        and not self._drive.retry_due(self._tick))
+
     def _motor_step(self) -> None:
         """The motor's command for this tick and its angle at this tick (one CAN exchange)."""
-        if self.state in _LATCHED and not self._drive.retry_due(self._tick):
+        if self._motor_resting():
             return
         roll = None if self._arm_state is None else float(self._arm_state.roll)
         self._drive.step(self._tick, self.state == S.PROPELLING, roll,

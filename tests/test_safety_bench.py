@@ -1,0 +1,27 @@
+"""rrma-bench safety: the fault → safe-state times are measured on the live stack."""
+
+from __future__ import annotations
+
+import pytest
+
+from hardware.benchmarks import safety
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fault, state", [("can_timeout", "fault"),
+                                          ("estop_command", "emergency stop"),
+                                          ("operator_lost", "paused")])
+def test_each_fault_reaches_its_safe_state_and_the_arm_is_stopped_first(fault, state):
+    r = safety.measure(fault)
+    assert r["state"] == state, r["reason"]
+    # the arm is commanded to stop before (or with) the motor, within the detection time:
+    # one tick for a command, the 50 ms CAN timeout for a silent motor
+    limit_ms = 60.0 + (50.0 if fault == "can_timeout" else 0.0)
+    assert r["arm_stop_ms"] is not None and r["arm_stop_ms"] < limit_ms
+    assert r["motor_stop_ms"] is not None and r["arm_stop_ms"] <= r["motor_stop_ms"]
+    assert r["state_ms"] is not None and r["state_ms"] < 1000.0
+
+
+def test_unknown_faults_are_named():
+    with pytest.raises(ValueError, match="unknown fault.*allowed: arm_protective_stop"):
+        safety.parse_faults("arm_estop,meteor")
