@@ -3,12 +3,14 @@
 Usage::
 
     rrma-console [--host 127.0.0.1] [--port 8080] [--config FILE] [--replay FILE]
-                 [--record DIR | --no-record]
+                 [--record DIR | --no-record] [--stop-on-recording-failure]
 
 With no ``--config`` the simulated world runs in real time. The console binds to
-127.0.0.1 unless told otherwise (any other host prints a warning: the console can
-then be reached from the network) and prints the URL to open. Ctrl-C / SIGTERM
-stops propulsion, leaves the devices safe and closes the recording.
+127.0.0.1 unless told otherwise; any other address prints a warning and requires a
+random token, printed in the URL to open (``http://HOST:PORT/?token=…``); an address
+that cannot be bound is a one-line error (exit 2) before anything starts. Websockets
+from other web pages (a foreign ``Origin``) are refused (console.access). Ctrl-C /
+SIGTERM stops propulsion, leaves the devices safe and closes the recording.
 
 Structure: :func:`build_console` puts a :class:`Console` on a viser server for any
 *source* with a ``snapshot`` attribute (the latest :class:`Snapshot`) and, if it
@@ -29,6 +31,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,16 +40,20 @@ from typing import Any
 import numpy as np
 import viser
 
+from console.access import AccessPolicy, GuardedServer, console_urls, guard_gui_updates
 from console.panels import (
+    AlertBanner,
     ControlArbiter,
     ControlPanel,
     PlotsPanel,
     StatusPanel,
     ViewPanel,
+    client_label,
     params_close,
+    recording_failed,
 )
 from console.scene import SceneView, field_legend_html
-from core.control_types import Command, ControllerState, OperatorParams, Snapshot
+from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
 from core.runner import RealtimeRunner
 from hardware.base import HardwareError
 from hardware.system import TruthView as WithTruth  # noqa: F401  (the console's name)
@@ -62,6 +69,9 @@ STATUS_EVERY = 5  # display steps between status-text updates (5 Hz)
 PLOTS_EVERY = 10  # display steps between plot refreshes (2.5 Hz)
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 WARNING_REPEAT_S = 30.0  # a recurring kind of warning is notified at most this often
+#: s: a live controller publishes every 10 ms; a snapshot older than this, seen at two
+#: display steps in a row, means the control loop stopped (banner; E-stop goes direct)
+LOOP_STALE_S = 0.2
 _NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?")
 
 
@@ -110,7 +120,18 @@ class Console:
     sensor_positions : (N, 3) m
     tube          : (centreline (M, 3) m, radius (M,) m) in simulation, else None
     field_fn      : () → (N,) |B| per sensor (T) or None
-    recording_fn  : () → short text naming the recording in progress, or None
+    recording_fn  : () → short text naming the recording in progress ("FAILED (…)"
+                    when it failed), or None
+    event_fn      : (kind, details) → records a console event (a refused input, the
+                    loop stopping) in the session's recording; default: the source's
+                    ``record_event`` if it has one
+
+    Safety behaviour (docs/console.md): the operator in control disconnecting (or its
+    heartbeat, console.access) submits OPERATOR_LOST; a value outside the
+    operator-limits table is refused (kept in ``refusals``, recorded through
+    ``event_fn``); a stopped control loop or a failed recording raises a persistent
+    red banner (``alerts``), and while the loop is stopped Emergency stop calls
+    ``source.emergency_stop_now``.
     """
 
     def __init__(
@@ -122,6 +143,7 @@ class Console:
         tube=None,
         field_fn: Callable[[], np.ndarray | None] | None = None,
         recording_fn: Callable[[], str | None] | None = None,
+        event_fn: Callable[[str, dict], object] | None = None,
         rate_hz: float = DISPLAY_HZ,
         title: str = "RRMA capsule console",
         arm_base=None,
@@ -134,6 +156,7 @@ class Console:
         self.read_only = self._submit is None or bool(getattr(source, "read_only", False))
         self.field_fn = field_fn
         self.recording_fn = recording_fn
+        self.event_fn = event_fn or getattr(source, "record_event", None)
         self.period = 1.0 / rate_hz
         self.arbiter = ControlArbiter()
         self._lock = threading.RLock()
@@ -146,6 +169,9 @@ class Console:
         self._last_warnings: frozenset[str] = frozenset()
         self._warned_at: dict[str, float] = {}
         self._last_params: OperatorParams | None = None
+        self._stale_steps = 0  # display steps in a row that saw a stale snapshot
+        self._rec_failed = False
+        self.refusals: deque[dict] = deque(maxlen=1000)  # refused inputs (see _refused)
         self.step_ms: list[float] = []  # display step durations (for benchmarks)
 
         server.gui.configure_theme(
@@ -155,6 +181,8 @@ class Console:
         # layout: controls + status docked right, live plots docked left
         server.gui.main_panel.dock_right()
         server.gui.main_panel.set_width(380)
+        guard_gui_updates(server.gui)
+        self.alerts = AlertBanner(server.gui, order=1)
         self.status = StatusPanel(server.gui, order=20)
         self._plots_panel = server.gui.add_panel()
         with self._plots_panel.add_tab("Live plots (last 60 s)", viser.Icon.CHART_LINE):
@@ -209,6 +237,8 @@ class Console:
             return None
 
         def send(cmd: Command) -> None:
+            if cmd.kind == CommandKind.ESTOP and self._estop_direct(cmd.client):
+                return
             try:
                 submit(cmd)
             except ValueError as e:  # rejected parameters: tell the operator, keep going
@@ -217,16 +247,52 @@ class Console:
 
         return send
 
+    # -- the control loop's liveness ------------------------------------------------
+    def loop_age(self) -> float | None:
+        """s since the controller published its latest snapshot; None when unknown (a
+        replay, no snapshot yet, or a source that does not stamp its snapshots)."""
+        snap = None if self.read_only else self.source.snapshot
+        if snap is None or not snap.published_monotonic > 0:
+            return None
+        return time.monotonic() - snap.published_monotonic
+
+    def loop_stopped(self) -> bool:
+        age = self.loop_age()
+        return age is not None and age > LOOP_STALE_S
+
+    def _estop_direct(self, client_name: str) -> bool:
+        """Emergency stop straight to the devices while the loop publishes nothing (it
+        would never apply a queued command); True if done so."""
+        if not self.loop_stopped():
+            return False
+        direct = getattr(self.source, "emergency_stop_now", None)
+        if direct is None:
+            log.error("rrma-console: control loop stopped and the source has no "
+                      "emergency_stop_now: emergency stop only queued")
+            return False
+        log.warning("rrma-console: control loop stopped: emergency stop by %s sent to the "
+                    "devices directly", client_name)
+        try:
+            direct(client_name)
+        except Exception:  # noqa: BLE001 - still queue it (below), and say why
+            log.exception("rrma-console: direct emergency stop failed")
+            return False
+        self._broadcast("Emergency stop", f"By {client_name}: sent to the devices directly "
+                        "(the control loop is not running).", "red")
+        return True
+
     def _on_connect(self, client: viser.ClientHandle) -> None:
         cid = client.client_id
+        guard_gui_updates(client.gui)  # before the panel exists: no input slips past
         send = self._make_send(client)
         panel = ControlPanel(
             client.gui, send,
             may_control=lambda: self.arbiter.holds(cid),
-            client_name=f"console-{cid}",
+            client_name=client_label(cid),
             initial=self._current_params(),
             on_request_control=lambda: self._request(cid),
             on_release_control=lambda: self.arbiter.release(cid),
+            on_refused=lambda field, value, why: self._refused(cid, field, value, why),
             order=10,
         )
         view = ViewPanel(client.gui, order=40, legend_html=self._legend)
@@ -239,7 +305,54 @@ class Console:
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:
             self._clients.pop(client.client_id, None)
-        self.arbiter.disconnect(client.client_id)  # never stops anything
+        if self.arbiter.disconnect(client.client_id) and not self.read_only:
+            self._operator_lost(client.client_id)
+
+    def _operator_lost(self, cid: int) -> None:
+        """The operator in control went away (page closed, heartbeat lost): nobody may
+        drive unattended — the controller pauses propulsion (stops an acquisition)."""
+        name = client_label(cid)
+        snap = self.source.snapshot
+        state = None if snap is None else ControllerState(snap.state)
+        submit = self._submit
+        assert submit is not None  # not read-only
+        try:
+            submit(Command(CommandKind.OPERATOR_LOST, client=name))
+        except Exception:  # noqa: BLE001 - tell the watchers anyway
+            log.exception("rrma-console: submitting OPERATOR_LOST for %s failed", name)
+        what = {ControllerState.PROPELLING: "propulsion paused",
+                ControllerState.ACQUIRING: "acquisition stopped"}.get(
+                    state, "control is free")  # type: ignore[arg-type]
+        log.warning("rrma-console: operator %s disconnected: %s", name, what)
+        self._broadcast(f"Operator {name} disconnected: {what}",
+                        "Take control and press Start to resume." if state in (
+                            ControllerState.PROPELLING, ControllerState.ACQUIRING)
+                        else "Press Take control to operate.", "yellow")
+
+    def _record(self, kind: str, details: dict) -> None:
+        if self.event_fn is None:
+            return
+        try:
+            self.event_fn(kind, details)
+        except Exception:  # noqa: BLE001 - what happened stands; its record is lost
+            log.exception("rrma-console: recording the %s event failed", kind)
+
+    def _refused(self, cid: int, field: str, value: object, why: str) -> None:
+        """A shown value outside the operator-limits table (ControlPanel refused it):
+        kept in ``refusals``, recorded through ``event_fn``, logged, and the client
+        told."""
+        name = client_label(cid)
+        shown = repr(value)
+        shown = shown if len(shown) <= 40 else shown[:37] + "..."
+        event = {"client": name, "field": field, "value": shown, "reason": why,
+                 "t_monotonic": time.monotonic()}
+        self.refusals.append(event)
+        log.warning("rrma-console: refused %s = %s from %s: %s", field, shown, name, why)
+        self._record("refused_input", event)
+        ui = self.clients.get(cid)
+        if ui is not None:
+            _notify(ui.client, "Refused", f"{why} (got {shown}); the control shows the last "
+                    "accepted value.", color="yellow", close_s=8)
 
     def _request(self, cid: int) -> None:
         granted = self.arbiter.request(cid)
@@ -255,7 +368,7 @@ class Console:
             holder = None if holder_id is None else self.clients.get(holder_id)
             if holder is not None:
                 _notify(holder.client, "Control requested",
-                        f"Console {cid} asks for control: press “Hand over control”.",
+                        f"{client_label(cid)} asks for control: press “Hand over control”.",
                         color="yellow", close_s=10)
 
     def _refresh_access(self) -> None:
@@ -324,14 +437,54 @@ class Console:
             if self._last_params is None or not params_close(snap.params, self._last_params):
                 self._sync_watchers(snap.params)
                 self._last_params = snap.params
+        self._check_loop()
         if self._steps % STATUS_EVERY == 0 or state != self._last_state:
-            self.status.update(snap, self.recording_fn() if self.recording_fn else None)
+            recording = self.recording_fn() if self.recording_fn else None
+            self._check_recording(recording)
+            self.status.update(snap, recording)
         if self._steps % PLOTS_EVERY == 0:
             self.plots.refresh()
         self._last_state = state
         self.step_ms.append((time.perf_counter() - t0) * 1e3)
         if len(self.step_ms) > 10000:
             del self.step_ms[:5000]
+
+    def _check_loop(self) -> None:
+        """Banner + notification when the loop stops publishing, cleared when it is back."""
+        age = self.loop_age()
+        was = self._stale_steps >= 2
+        stale = age is not None and age > LOOP_STALE_S
+        self._stale_steps = self._stale_steps + 1 if stale else 0
+        now = self._stale_steps >= 2
+        if now == was:
+            return
+        if now:
+            assert age is not None
+            since = time.strftime("%H:%M:%S", time.localtime(time.time() - age))
+            text = (f"Control loop stopped: no controller update since {since}; the display "
+                    "is frozen. Emergency stop goes straight to the devices.")
+            self.alerts.set("loop", text)
+            self._broadcast("Control loop stopped", text, "red")
+            log.error("rrma-console: %s", text)
+            self._record("console", {"note": "control loop stopped", "age_s": age})
+        else:
+            self.alerts.set("loop", None)
+            self._broadcast("Control loop running", "Controller updates again.", "green",
+                            close_s=5)
+
+    def _check_recording(self, recording: str | None) -> None:
+        """Banner + notification while ``recording_fn()`` reports a failure."""
+        failed = recording_failed(recording)
+        if failed == self._rec_failed:
+            return
+        self._rec_failed = failed
+        if failed:
+            text = f"Recording {recording}: this session is not being recorded."
+            self.alerts.set("recording", text)
+            self._broadcast("Recording failed", text, "red")
+        else:
+            self.alerts.set("recording", None)
+            self._broadcast("Recording", "Recording again.", "green", close_s=5)
 
     def _on_state_change(self, snap: Snapshot | None) -> None:
         self._refresh_access()
@@ -406,6 +559,7 @@ def build_console(
     tube=None,
     field_fn=None,
     recording_fn=None,
+    event_fn=None,
     rate_hz: float = DISPLAY_HZ,
     start: bool = True,
     arm_base=None,
@@ -413,8 +567,8 @@ def build_console(
     """Put the console on ``server`` for ``source`` (a controller, or a SnapshotFeed);
     ``arm_base`` (3,) m: where the configured arm stands (default: core.layout's)."""
     console = Console(server, source, sensor_positions=sensor_positions, tube=tube,
-                      field_fn=field_fn, recording_fn=recording_fn, rate_hz=rate_hz,
-                      arm_base=arm_base)
+                      field_fn=field_fn, recording_fn=recording_fn, event_fn=event_fn,
+                      rate_hz=rate_hz, arm_base=arm_base)
     return console.start() if start else console
 
 
@@ -425,7 +579,8 @@ class LiveSystem:
     """The console's view of the one system (``hardware.system.build_system``, real-time
     runner): what to draw (sensors, tube, arm base), the field tap, the recording text."""
 
-    def __init__(self, config_path: str | None = None, record_dir: str | None = None):
+    def __init__(self, config_path: str | None = None, record_dir: str | None = None,
+                 stop_on_recording_failure: bool = False):
         try:
             from core.recording import default_recording_path
             from hardware.system import build_system
@@ -434,7 +589,8 @@ class LiveSystem:
         record = None if record_dir is None else default_recording_path(record_dir,
                                                                        prefix="console")
         self.system = build_system(config_path, runner="realtime", record=record,
-                                   record_metadata={"tool": "rrma-console"})
+                                   record_metadata={"tool": "rrma-console"},
+                                   stop_on_recording_failure=stop_on_recording_failure)
         sys_ = self.system
         self.config, self.devices, self.world = sys_.config, sys_.devices, sys_.world
         self.controller, self.runner, self.recorder = sys_.controller, sys_.runner, sys_.recorder
@@ -466,6 +622,11 @@ class LiveSystem:
             return f"FAILED ({rec.error})"
         return Path(rec.path).name if rec.recording else None
 
+    def record_event(self, kind: str, details: dict) -> None:
+        """Record a console event (kind, details) on the session's /events channel."""
+        if self.recorder is not None:
+            self.recorder.write_event(kind, details)
+
     def start(self) -> None:
         self.system.start()
 
@@ -494,8 +655,8 @@ def make_parser() -> argparse.ArgumentParser:
         "Simulated world unless --config names real hardware.",
     )
     p.add_argument("--host", default=DEFAULT_HOST,
-                   help="address to bind (default 127.0.0.1; anything else exposes the "
-                   "console on the network)")
+                   help="address to bind (default 127.0.0.1; any other address exposes the "
+                   "console on the network and requires the random token printed in the URL)")
     p.add_argument("--port", type=_port, default=DEFAULT_PORT, help="TCP port (default 8080)")
     p.add_argument("--config", metavar="FILE", default=None,
                    help="hardware configuration (TOML/JSON); default: simulated world")
@@ -504,6 +665,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", metavar="DIR", default="recordings",
                    help="record the session (MCAP) into DIR (default: recordings)")
     p.add_argument("--no-record", action="store_true", help="do not record the session")
+    p.add_argument("--stop-on-recording-failure", action="store_true",
+                   help="stop propulsion when the recording fails (disk full, …); without "
+                   "it a failure is shown and notified, and propulsion goes on")
     return p
 
 
@@ -511,8 +675,9 @@ def network_warning(host: str) -> str | None:
     """The warning printed when the console binds to anything but the loopback."""
     if host in LOCAL_HOSTS:
         return None
-    return (f"WARNING: binding to {host}: the console is exposed on the network; anyone who "
-            "can reach this port can move the magnet.")
+    return (f"WARNING: binding to {host}: the console is exposed on the network; it requires "
+            "the access token in the printed URL — anyone who has that URL and can reach "
+            "this port can move the magnet.")
 
 
 def _fail(parser: argparse.ArgumentParser, msg: str) -> int:
@@ -552,14 +717,16 @@ def _open_source(args, parser, session: _Session) -> dict | int:
         return {"source": feed, "sensor_positions": feed.sensor_positions, "tube": None,
                 "field_fn": feed.field_magnitudes, "recording_fn": lambda: f"replay {feed.name}"}
     try:
-        system = session.system = LiveSystem(args.config,
-                                             None if args.no_record else args.record)
+        system = session.system = LiveSystem(
+            args.config, None if args.no_record else args.record,
+            stop_on_recording_failure=args.stop_on_recording_failure)
     except (OSError, ValueError, RuntimeError, HardwareError) as e:
         flag = f"--config {args.config}" if args.config else "simulated world"
         return _fail(parser, f"{flag}: {e}")
     return {"source": system.source, "sensor_positions": system.sensor_positions,
             "tube": system.tube, "field_fn": system.field.magnitudes,
-            "recording_fn": system.recording_text, "arm_base": system.arm_base}
+            "recording_fn": system.recording_text, "event_fn": system.record_event,
+            "arm_base": system.arm_base}
 
 
 def _serve(args, session: _Session, stop: threading.Event) -> None:
@@ -572,8 +739,9 @@ def _serve(args, session: _Session, stop: threading.Event) -> None:
         feed.start()
     if system is not None:
         system.start()
-    host = args.host if ":" not in args.host else f"[{args.host}]"
-    print(f"Open http://{host}:{server.get_port()} in a browser (Ctrl-C to quit)", flush=True)
+    token = server.policy.token if isinstance(server, GuardedServer) else None
+    urls = console_urls(args.host, server.get_port(), token)
+    print(f"Open {' or '.join(urls)} in a browser (Ctrl-C to quit)", flush=True)
     while not stop.wait(0.5):
         pass
     print("rrma-console: shutting down (propulsion stopped, devices safe)", file=sys.stderr)
@@ -589,9 +757,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.replay and args.config:
         return _fail(parser, "--replay and --config are mutually exclusive")
-    warning = network_warning(args.host)
-    if warning:
-        print(warning, file=sys.stderr)
+    try:  # before anything starts: viser would retry an unusable address forever
+        policy = AccessPolicy.for_host(args.host)
+    except ValueError as e:
+        return _fail(parser, f"--host {args.host}: {e}")
+    if not policy.loopback:
+        print(network_warning(args.host) or "", file=sys.stderr)
     stop = threading.Event()
 
     def on_signal(signum, _frame):
@@ -604,8 +775,8 @@ def main(argv: list[str] | None = None) -> int:
         opened = _open_source(args, parser, session)
         if isinstance(opened, int):
             return opened
-        session.server = viser.ViserServer(host=args.host, port=args.port,
-                                           label="rrma-console", verbose=False)
+        session.server = GuardedServer(args.host, args.port, policy, label="rrma-console",
+                                       verbose=False)
         session.console = build_console(session.server, **opened)
         # the 100 Hz loop shares the interpreter with the display and the web server:
         # switch threads every 1 ms (default 5 ms) so a tick never waits long for the GIL

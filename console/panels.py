@@ -12,67 +12,58 @@ Units: GUI labels carry degrees, mm, mm/s, mN; everything passed out is SI.
 from __future__ import annotations
 
 import contextlib
+import html
 import math
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import fields
 
 import numpy as np
 import viser
 import viser.uplot as uplot
 
-from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
+from core.control_types import (
+    OPERATOR_LIMITS,
+    Command,
+    CommandKind,
+    ControllerState,
+    OperatorLimit,
+    OperatorParams,
+    Snapshot,
+)
 from core.schedules import Mode
-
 
 # ---------------------------------------------------------------------------
 # Control ranges (degrees / mm / deg/s at the GUI edge)
 # ---------------------------------------------------------------------------
-@dataclass(frozen=True)
-class SliderSpec:
-    """One operator slider: GUI label (with unit), range, step, SI scale and field name."""
-
-    field: str  # OperatorParams field
-    label: str
-    lo: float
-    hi: float
-    step: float
-    si_per_unit: float  # multiply the GUI value by this to get SI
-    hint: str
-
-    def to_si(self, value: float) -> float:
-        return float(value) * self.si_per_unit
-
-    def from_si(self, value: float) -> float:
-        v = float(value) / self.si_per_unit
-        return min(self.hi, max(self.lo, round(v / self.step) * self.step))
-
-
+#: One operator slider is one row of the operator-limits table in core (range, unit,
+#: step, SI scale and the reason for the range): the sliders show, the console checks and
+#: the controller validates the same numbers.
+SliderSpec = OperatorLimit
 DEG = math.pi / 180.0
-
-#: Ranges (why): θ_ar 10–180° — the schedule needs (0°, 180°], below 10° the
-#: reciprocation barely turns the capsule (the paper sweeps 10–90°, Sec. III-B);
-#: α ±30° and β ±45° keep the actuator well above the capsule (large tilts move
-#: it over the patient's side, toward the arm's reach limit) — the paper uses
-#: α = 10°, β = 0°; d 100–250 mm — the force scales as d⁻⁴, so below 100 mm the
-#: attraction of the 50 mm N42 sphere grows > 5× the operating point's and can
-#: press the capsule into the wall, above 250 mm it drops below ~13 % of it;
-#: actuator speed 30–720 °/s — the paper runs 360 °/s; 720 °/s stays far below the
-#: RMD-L-90's no-load speed while keeping the capsule able to follow the field.
-SLIDERS: tuple[SliderSpec, ...] = (
-    SliderSpec("theta_ar", "θ_ar (°)", 10.0, 180.0, 5.0, DEG,
-               "RRMA half-range: the actuator reciprocates over 180° ± θ_ar"),
-    SliderSpec("alpha", "α (°)", -30.0, 30.0, 1.0, DEG,
-               "Tilt of the actuator offset about the plane normal (Fig. 2a)"),
-    SliderSpec("beta", "β (°)", -45.0, 45.0, 1.0, DEG,
-               "Tilt of the actuator offset about the heading (Fig. 2b)"),
-    SliderSpec("d", "d (mm)", 100.0, 250.0, 5.0, 1e-3,
-               "Capsule–actuator centre distance"),
-    SliderSpec("speed", "Actuator speed (°/s)", 30.0, 720.0, 10.0, DEG,
-               "Rotation speed of the actuator magnet"),
-)
+SLIDERS: tuple[SliderSpec, ...] = OPERATOR_LIMITS
 SLIDER_BY_FIELD = {s.field: s for s in SLIDERS}
 MODES: tuple[str, ...] = tuple(m.value for m in Mode)
+
+
+def client_label(client_id: int) -> str:
+    """The one name of a browser in every message and record: "Console 1", "Console 2", …
+    (viser numbers its connections from 0)."""
+    return f"Console {int(client_id) + 1}"
+
+
+def refusal(mode: object, values: dict[str, object]) -> tuple[str, object, str] | None:
+    """Why the shown Mode / slider ``values`` (GUI units, by field) may not be sent:
+    (field, value, reason) for the first one outside the operator-limits table (an
+    unknown mode, a non-number, a number outside its slider's range), or None."""
+    if not isinstance(mode, str) or mode not in MODES:
+        return "mode", mode, f"Mode must be one of {', '.join(MODES)}"
+    for s in SLIDERS:
+        v = values[s.field]
+        number = isinstance(v, int | float) and not isinstance(v, bool)
+        if not (number and s.contains_si(s.to_si(v))):  # type: ignore[arg-type]
+            return s.field, v, f"{s.label} must be a number in [{s.lo:g}, {s.hi:g}]"
+    return None
 
 _RUNNING = (ControllerState.ACQUIRING, ControllerState.PROPELLING)  # Start not offered
 _STOPPABLE = (ControllerState.ACQUIRING, ControllerState.PROPELLING, ControllerState.PAUSED)
@@ -114,8 +105,9 @@ class ControlArbiter:
     * the first client to connect while control is free gets it;
     * a watcher's request takes free control at once, otherwise it is queued and
       shown to the holder, who may hand over (``release``);
-    * a disconnecting holder frees control (nothing is stopped); the next
-      connecting client, or the first watcher to ask, takes it.
+    * a disconnecting holder frees control (``disconnect`` says it held it: the console
+      then pauses propulsion); the next connecting client, or the first watcher to ask,
+      takes it.
     """
 
     def __init__(self) -> None:
@@ -152,14 +144,17 @@ class ControlArbiter:
             self._changed()
         return granted
 
-    def disconnect(self, client_id: int) -> None:
+    def disconnect(self, client_id: int) -> bool:
+        """Forget a client; returns whether it held control (control is then free)."""
         with self._lock:
-            changed = client_id in self._requests or self._holder == client_id
+            held = self._holder == client_id
+            changed = client_id in self._requests or held
             self._requests = [c for c in self._requests if c != client_id]
-            if self._holder == client_id:
+            if held:
                 self._holder = None
         if changed:
             self._changed()
+        return held
 
     def request(self, client_id: int) -> bool:
         """Ask for control: granted at once if free (True), else queued (False)."""
@@ -196,6 +191,9 @@ class ControlPanel:
     send        : thread-safe command sink (``controller.submit``), or None (read-only)
     may_control : returns True while this panel's client holds control
     client_name : recorded as ``Command.client``
+    on_refused  : called as ``on_refused(field, value, reason)`` when a shown value lies
+                  outside the operator-limits table (a forged or broken client); the
+                  value is not sent and the control snaps back to the last accepted one
     """
 
     def __init__(
@@ -208,9 +206,11 @@ class ControlPanel:
         initial: OperatorParams | None = None,
         on_request_control: Callable[[], object] | None = None,
         on_release_control: Callable[[], object] | None = None,
+        on_refused: Callable[[str, object, str], object] | None = None,
         order: float = 10.0,
     ):
         self._send = send
+        self._on_refused = on_refused
         self._may_control = may_control
         self._client_name = client_name
         self._lock = threading.RLock()  # read-then-submit atomically, in order
@@ -272,8 +272,14 @@ class ControlPanel:
         )
 
     # -- values ---------------------------------------------------------------
+    def _refusal(self) -> tuple[str, object, str] | None:
+        return refusal(self.gui_mode.value, {f: h.value for f, h in self.gui_sliders.items()})
+
     def get_params(self) -> OperatorParams:
-        """The operator's settings as shown, in SI units."""
+        """The operator's settings as shown, in SI units (while a shown value is outside
+        the limits, i.e. about to be refused, the last accepted settings)."""
+        if self._refusal() is not None:
+            return self._params
         kw = {s.field: s.to_si(self.gui_sliders[s.field].value) for s in SLIDERS}
         return OperatorParams(mode=Mode.parse(self.gui_mode.value), **kw)
 
@@ -362,6 +368,12 @@ class ControlPanel:
         with self._lock:
             if self._syncing:
                 return
+            bad = self._refusal()
+            if bad is not None:  # outside the table: never sent; snap back, report
+                self._show(self._params)
+                if self._on_refused is not None:
+                    self._on_refused(*bad)
+                return
             p = self.get_params()
             changed = {
                 f.name: getattr(p, f.name)
@@ -422,9 +434,17 @@ def roll_indicator(turns: float, width: int = 11, full_scale: float = 2.0) -> st
     return "".join(cells)
 
 
+def recording_failed(recording: str | None) -> bool:
+    """Whether the recording text (``recording_fn()``) reports a failed recording."""
+    return bool(recording) and str(recording).startswith("FAILED")
+
+
 def status_markdown(snap: Snapshot | None, recording: str | None = None) -> str:
     """The status panel's text (Markdown). Contains ``Travelled: <n> mm``."""
-    rec = f"● REC {recording}" if recording else "off"
+    if recording_failed(recording):
+        rec = f"**{recording}** — not recording"
+    else:
+        rec = f"● REC {recording}" if recording else "off"
     if snap is None:
         return f"**State:** waiting for the controller…\n\nTravelled: 0 mm\n\nRecording: {rec}"
     lines = []
@@ -467,6 +487,40 @@ def status_markdown(snap: Snapshot | None, recording: str | None = None) -> str:
     if snap.warnings:
         lines.append("**Warnings:** " + "; ".join(snap.warnings))
     return "\n\n".join(lines)
+
+
+class AlertBanner:
+    """Persistent red lines at the top of the panel, one per kind of alarm ("loop",
+    "recording", …), shown until cleared; hidden when there is none. Thread-safe."""
+
+    STYLE = ("background:#c0392b;color:#fff;padding:8px 10px;border-radius:6px;"
+             "font-weight:600;line-height:1.35")
+
+    def __init__(self, gui: viser.GuiApi, order: float = 0.0):
+        self._lock = threading.Lock()
+        self._lines: dict[str, str] = {}
+        self.gui_html = gui.add_html("", order=order, visible=False)
+
+    @property
+    def lines(self) -> tuple[str, ...]:
+        with self._lock:
+            return tuple(self._lines.values())
+
+    def set(self, key: str, text: str | None) -> bool:
+        """Show ``text`` as the ``key`` line (None clears it); returns whether it changed."""
+        with self._lock:
+            if self._lines.get(key) == text:
+                return False
+            if text is None:
+                self._lines.pop(key, None)
+            else:
+                self._lines[key] = text
+            lines = list(self._lines.values())
+            body = "<br>".join(html.escape(t) for t in lines)
+            self.gui_html.content = (f'<div id="rrma-alerts" role="alert" '
+                                     f'style="{self.STYLE}">{body}</div>')
+            self.gui_html.visible = bool(lines)
+        return True
 
 
 class StatusPanel:

@@ -12,6 +12,12 @@
   button, a **Playback speed** dropdown and a time readout.
 
 Read-only by construction: nothing here can reach a device.
+
+A recording that cannot be replayed at all (not an MCAP file, no readable snapshot)
+raises :class:`~core.recording.RecordingError` from ``ReplayFeed(path)`` (a ValueError:
+the console prints it as a one-line error). A damaged one plays what can be read: each
+damaged place is logged once as a warning when the playhead reaches it, and the
+timeline shows how many messages were unreadable so far.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import numpy as np
 from console.feed import SnapshotFeed
 from core.control_types import Snapshot
 from core.layout import grid_positions
-from core.recording import RecordingReader
+from core.recording import RecordingError, RecordingReader
 from core.types import MagFrame
 
 SPEEDS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
@@ -220,7 +226,10 @@ class ReplayFeed(SnapshotFeed):
             raise ValueError(f"rate_hz must be > 0 Hz, got {rate_hz}")
         self.name = self.path.name
         self._reader = RecordingReader(self.path)
+        self._reported: set[str] = set()
+        self._errors: set[str] = set()
         try:
+            self._check_replayable()
             layout = self._reader.layout() or {}
             sp = layout.get("sensor_positions")
             super().__init__(np.asarray(sp, dtype=float) if sp is not None else grid_positions())
@@ -240,6 +249,34 @@ class ReplayFeed(SnapshotFeed):
         self._thread: threading.Thread | None = None
         self._last_frame: MagFrame | None = None
         self._publish()
+
+    def _check_replayable(self) -> None:
+        """RecordingError when not one snapshot can be read; warn about damage seen."""
+        if next(self._reader.snapshots(), None) is None:
+            report = self._reader.report(0, "/controller/state")
+            what = "no controller snapshots: nothing to replay"
+            if report.lossy:
+                what = f"no readable controller snapshots ({report.summary('snapshots')})"
+            raise RecordingError(self.path, what)
+        self._warn_damage()
+
+    def _warn_damage(self) -> None:
+        """Log each damaged place of the recording once, when it is first met."""
+        for p in self._reader.problems:
+            text = str(p)
+            if text not in self._reported:
+                self._reported.add(text)
+                _log.warning("%s: %s (what can be read is replayed)", self.name, text)
+
+    @property
+    def unreadable(self) -> int:
+        """Messages found unreadable so far (damaged parts of the recording)."""
+        return sum(self._reader.unreadable.values())
+
+    @property
+    def damaged(self) -> bool:
+        """True once a damaged part of the recording was met."""
+        return bool(self._reported)
 
     # the timeline controls (thread-safe: ReplaySource locks)
     @property
@@ -273,6 +310,7 @@ class ReplayFeed(SnapshotFeed):
         """Advance and publish once (what the thread does every period)."""
         self.source.advance()
         self._publish()
+        self._warn_damage()
         if self.source.finished:
             if self.loop:
                 self.source.seek(self.source.t_start)
@@ -305,8 +343,11 @@ class ReplayFeed(SnapshotFeed):
         while not self._stop.wait(self.period):
             try:
                 self.step()
-            except Exception:  # noqa: BLE001 (a bad message must not kill the replay thread)
-                _log.exception("replay step failed")
+            except Exception as e:  # noqa: BLE001 (a bad message must not kill the replay thread)
+                text = f"{type(e).__name__}: {e}"
+                if text not in self._errors:  # once each, not 50 times a second
+                    self._errors.add(text)
+                    _log.error("%s: replay step failed: %s", self.name, text)
 
     def add_timeline(self, gui, on_seek: Callable[[], None] | None = None,
                      order: float = 5.0) -> TimelinePanel:
@@ -380,8 +421,12 @@ class TimelinePanel:
     def _info_text(self) -> str:
         src = self.feed.source
         state = "playing" if src.playing else ("end" if src.finished else "paused")
-        return (f"**{self.feed.name}** — t = {src.position - src.t_start:.2f} s of "
+        text = (f"**{self.feed.name}** — t = {src.position - src.t_start:.2f} s of "
                 f"{src.duration:.2f} s ({state}, {_speed_label(src.speed)}). Read-only replay.")
+        if self.feed.damaged:
+            text += (f" ⚠ Damaged recording: {self.feed.unreadable} messages unreadable so "
+                     "far (see the log).")
+        return text
 
     def _clamp(self, t: float) -> float:
         return min(max(round(t, 2), self._lo), self._hi)

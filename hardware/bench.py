@@ -1,14 +1,17 @@
 """``rrma-bench``: benchmarks and studies, one lazily imported module per subcommand.
 
 Each module ``hardware.benchmarks.<name>`` provides ``HELP`` (one line),
-``add_arguments(parser)`` and ``run(args) -> int``.
+``add_arguments(parser)`` and ``run(args) -> int``. Every numeric flag has a stated range
+and every output path is checked while parsing (``core.cli.args``), before any work
+starts: a bad value is one line naming the flag, the value and the range, exit status 2.
 """
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import sys
+
+from core.cli.args import BadArguments, OneLineParser
 
 SUBCOMMANDS = {
     "magnetics": "hardware.benchmarks.magnetics",
@@ -18,19 +21,30 @@ SUBCOMMANDS = {
     "sweep": "hardware.benchmarks.sweep",
     "realtime": "hardware.benchmarks.realtime",
     "recording": "hardware.benchmarks.recording",
+    "safety": "hardware.benchmarks.safety",
 }
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    parser = argparse.ArgumentParser(prog="rrma-bench", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="cmd", required=True, metavar="SUBCOMMAND")
+def build_parser() -> tuple[OneLineParser, dict]:
+    """The parser of every subcommand, and subcommand → its module."""
+    parser = OneLineParser(prog="rrma-bench", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="cmd", required=True, metavar="SUBCOMMAND",
+                                parser_class=OneLineParser)
     modules = {}
     for name, modname in SUBCOMMANDS.items():
         mod = modules[name] = importlib.import_module(modname)
         p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
-    args = parser.parse_args(argv)
+    return parser, modules
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser, modules = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except BadArguments as e:  # already printed on one line
+        return int(e.code or 2)
     try:
         return int(modules[args.cmd].run(args) or 0)
     except ValueError as e:

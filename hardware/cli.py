@@ -19,11 +19,45 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from core.cli.args import (
+    BadArguments,
+    BoundedList,
+    OneLineParser,
+    bounded,
+    output_file,
+)
 from hardware.base import HardwareError
 
 
 class UsageError(Exception):
     """A bad command-line value (message names the flag and the allowed range)."""
+
+
+# --------------------------------------------------------------------------
+# ranges of the numeric flags (core.cli.args: checked while parsing)
+# --------------------------------------------------------------------------
+
+#: the motor's speed: the configuration's limits.motor_max_speed_dps (≤ 1500 dps, its own
+#: range; 720 by default) is checked once the configuration is loaded
+MOTOR_DPS = bounded(-1500, 1500, "dps")
+MAX_SPEED_DPS = bounded(0, 1500, "dps", lo_open=True)
+#: multi-turn target: ±100 turns (50 s at 720 dps)
+POSITION_DEG = bounded(-36_000, 36_000, "°")
+#: how long a motor command prints (and, for speed, runs)
+DURATION_S = bounded(0, 3600, "s")
+#: frames to read: 10 min at 100 Hz
+FRAMES = bounded(1, 60_000, "frames", integer=True)
+#: calibration heights above the sensors: below 0.10 m the sensors under the 50 mm N42
+#: sphere saturate (±4.9 mT) and the arm's default limits.min_height_m stops it; above
+#: 0.40 m its field (< 0.2 µT) is below the sensor noise
+HEIGHTS_M = BoundedList(bounded(0.10, 0.40, "m"), 10)
+#: grid spacing: 5 cm (≈ the 6 cm sensor pitch) gives 2772 poses at 3 heights (≈ 1.5 h
+#: on a real arm at 2 s a pose); finer adds hours and no information
+SPACING_M = bounded(0.05, 0.30, "m")
+FRAMES_PER_POSE = bounded(1, 100, "frames", integer=True)
+MAX_POSES = bounded(0, 100_000, "poses", integer=True)
+#: driver-side repetitions: ≈ 1 ms each (CAN round trips, link, UR5 call): 100 000 ≈ 2 min
+BENCH_N = bounded(1, 100_000, "repetitions", integer=True)
 
 
 # --------------------------------------------------------------------------
@@ -144,15 +178,11 @@ def cmd_motor(args) -> int:
 
     config = _load(args)
     lim = config.limits.motor_max_speed_dps
-    if args.action == "speed" and not abs(args.dps) <= lim:
-        raise UsageError(f"DPS = {args.dps}: allowed range [-{lim}, {lim}] dps "
-                         "(limits.motor_max_speed_dps)")
-    if args.action == "position" and not 0 < args.max_speed <= lim:
-        raise UsageError(f"--max-speed = {args.max_speed}: allowed range (0, {lim}] dps "
-                         "(limits.motor_max_speed_dps)")
-    duration = getattr(args, "duration", 0.0)
-    if not (math.isfinite(duration) and 0 <= duration <= 3600):
-        raise UsageError(f"--duration = {duration}: allowed range [0, 3600] s")
+    why = "limits.motor_max_speed_dps of the configuration"
+    if args.action == "speed":
+        bounded(-lim, lim, "dps").check("DPS", args.dps, why)
+    if args.action == "position":
+        bounded(0, lim, "dps", lo_open=True).check("--max-speed", args.max_speed, why)
     with open_devices(config, devices=["motor"]) as devs:
         m = devs.motor
         if args.action == "status":
@@ -198,12 +228,6 @@ def _report_for(devs, m, duration: float) -> None:
 # --------------------------------------------------------------------------
 
 
-def _positive_int(flag: str, v: int) -> int:
-    if v < 1:
-        raise UsageError(f"{flag} = {v}: must be an integer >= 1")
-    return v
-
-
 def cmd_array(args) -> int:
     if args.action == "stream":
         return _array_stream(args)
@@ -215,7 +239,7 @@ def cmd_array(args) -> int:
 def _array_stream(args) -> int:
     from hardware.config import open_devices
 
-    n = _positive_int("--frames", args.frames)
+    n = args.frames
     config = _load(args)
     with open_devices(config, devices=["array"]) as devs:
         arr = devs.array
@@ -236,7 +260,7 @@ def _array_background(args) -> int:
     from hardware.array_link import capture_background, save_background
     from hardware.config import open_devices
 
-    n = _positive_int("--frames", args.frames)
+    n = args.frames
     config = _load(args)
     with open_devices(config, devices=["array"]) as devs:
         arr = devs.array
@@ -263,16 +287,6 @@ class _SteppedArray:
         return self.array.read_frame(timeout)
 
 
-def _parse_floats(flag: str, text: str) -> tuple[float, ...]:
-    try:
-        vals = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise UsageError(f"{flag} = {text!r}: expected comma-separated numbers") from None
-    if not vals or not all(math.isfinite(v) and v > 0 for v in vals):
-        raise UsageError(f"{flag} = {text!r}: values must be > 0")
-    return vals
-
-
 def _axis_and_angle_for(m_dir: np.ndarray, roll: float):
     """A rotation axis ⟂ m̂ and the motor angle (deg) that points the moment along m̂."""
     from hardware.ur5 import axis_frame
@@ -296,9 +310,7 @@ def _array_calibrate(args) -> int:
     from hardware.array_link import load_background, save_calibration
     from hardware.config import open_devices
 
-    heights = _parse_floats("--heights-m", args.heights_m)
-    (spacing,) = _parse_floats("--spacing-m", str(args.spacing_m))
-    per_pose = _positive_int("--frames-per-pose", args.frames_per_pose)
+    heights, spacing, per_pose = tuple(args.heights_m), args.spacing_m, args.frames_per_pose
     config = _load(args)
     with open_devices(config) as devs:
         arr, arm, motor = devs.array, devs.arm, devs.motor
@@ -499,7 +511,7 @@ def _bench_ur5_servo(n: int) -> dict:
 def cmd_bench(args) -> int:
     import json
 
-    n = _positive_int("--n", args.n)
+    n = args.n
     results: dict = {}
     results.update(_bench_rmd(n))
     results.update(_bench_array_link(n))
@@ -549,19 +561,24 @@ def _add_motor_parser(sub) -> None:
     _action(msub, "speed", "run at DPS (0xA2)",
             "Run at a constant speed (dps) for --duration s, then stop (every rrma-hw "
             "command leaves the motor stopped on exit).", [
-                (["dps"], dict(type=float, metavar="DPS", help="speed (deg/s)")),
-                (["--duration"], dict(type=float, default=0.0, metavar="S",
-                                      help="run this long (s), printing the angle every 0.1 s "
-                                      "(default 0: one reading); the motor is stopped when "
-                                      "the command exits")),
+                (["dps"], dict(type=MOTOR_DPS, metavar="DPS",
+                               help=f"speed, in {MOTOR_DPS} and within ± the configuration's "
+                               "limits.motor_max_speed_dps (720 by default)")),
+                (["--duration"], dict(type=DURATION_S, default=0.0, metavar="S",
+                                      help=f"run this long, in {DURATION_S}, printing the "
+                                      "angle every 0.1 s (default 0: one reading); the motor "
+                                      "is stopped when the command exits")),
             ])
     _action(msub, "position", "go to DEG (0xA4) at most --max-speed",
             "Multi-turn position move (deg) with a speed limit (dps).", [
-                (["deg"], dict(type=float, metavar="DEG", help="target multi-turn angle (deg)")),
-                (["--max-speed"], dict(type=float, default=90.0, metavar="DPS",
-                                       help="speed limit (deg/s, default 90)")),
-                (["--duration"], dict(type=float, default=0.0, metavar="S",
-                                      help="print the angle for this long (s)")),
+                (["deg"], dict(type=POSITION_DEG, metavar="DEG",
+                               help=f"target multi-turn angle, in {POSITION_DEG} (±100 turns)")),
+                (["--max-speed"], dict(type=MAX_SPEED_DPS, default=90.0, metavar="DPS",
+                                       help=f"speed limit, in {MAX_SPEED_DPS} and at most the "
+                                       "configuration's limits.motor_max_speed_dps (default "
+                                       "90)")),
+                (["--duration"], dict(type=DURATION_S, default=0.0, metavar="S",
+                                      help=f"print the angle for this long, in {DURATION_S}")),
             ])
     p.set_defaults(func=cmd_motor)
 
@@ -574,39 +591,46 @@ def _add_array_parser(sub) -> None:
     quiet = (["--quiet"], dict(action="store_true", help="no progress bar"))
     _action(asub, "stream", "print a summary line per frame",
             "Print one summary line per frame (and link counters).", [
-                (["--frames"], dict(type=int, default=10, metavar="N",
-                                    help="frames to read (default 10)")),
+                (["--frames"], dict(type=FRAMES, default=10, metavar="N",
+                                    help=f"frames to read, in {FRAMES} (default 10)")),
             ])
     _action(asub, "background", "capture the background (no magnet present)",
             "Average N frames with no magnet near the array and save background (N, 3) T, "
             "its std and valid counts to an NPZ file.", [
-                (["--out"], dict(required=True, metavar="FILE", help="output NPZ")),
-                (["--frames"], dict(type=int, default=200, metavar="N",
-                                    help="frames to average (default 200 = 2 s at 100 Hz)")),
+                (["--out"], dict(required=True, metavar="FILE", type=output_file(),
+                                 help="output NPZ (its directory must exist)")),
+                (["--frames"], dict(type=FRAMES, default=200, metavar="N",
+                                    help=f"frames to average, in {FRAMES} (default 200 = 2 s "
+                                    "at 100 Hz)")),
                 quiet,
             ])
     _action(asub, "calibrate", "in-situ calibration sweep with the actuator magnet",
             "Capsule absent: sweep the actuator magnet over the array with the arm and motor, "
             "fit each sensor's offset and 3x3 gain, save NPZ.", [
-                (["--out"], dict(required=True, metavar="FILE",
-                                 help="output calibration NPZ")),
+                (["--out"], dict(required=True, metavar="FILE", type=output_file(),
+                                 help="output calibration NPZ (its directory must exist)")),
                 (["--heights-m"], dict(default="0.15,0.2,0.25", metavar="H,H,...",
-                                       help="sweep heights above the sensors (m, default "
-                                       "0.15,0.2,0.25)")),
-                (["--spacing-m"], dict(type=float, default=0.09, metavar="M",
-                                       help="grid spacing (m, default 0.09)")),
-                (["--frames-per-pose"], dict(type=int, default=5, metavar="N",
-                                             help="frames averaged per pose (default 5)")),
-                (["--max-poses"], dict(type=int, default=0, metavar="N",
-                                       help="use only the first N poses (0: all)")),
+                                       type=HEIGHTS_M,
+                                       help=f"sweep heights above the sensors: {HEIGHTS_M} "
+                                       "(default 0.15,0.2,0.25)")),
+                (["--spacing-m"], dict(type=SPACING_M, default=0.09, metavar="M",
+                                       help=f"grid spacing, in {SPACING_M} (default 0.09: "
+                                       "1008 poses at 3 heights)")),
+                (["--frames-per-pose"], dict(type=FRAMES_PER_POSE, default=5, metavar="N",
+                                             help=f"frames averaged per pose, in "
+                                             f"{FRAMES_PER_POSE} (default 5)")),
+                (["--max-poses"], dict(type=MAX_POSES, default=0, metavar="N",
+                                       help=f"use only the first N poses, in {MAX_POSES} "
+                                       "(0: all)")),
                 quiet,
             ])
     p.set_defaults(func=cmd_array)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="rrma-hw", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+    parser = OneLineParser(prog="rrma-hw", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="cmd", required=True, metavar="COMMAND",
+                                parser_class=OneLineParser)
 
     p = sub.add_parser("check", help="probe every configured device (connect, read, safe stop)",
                        description="Probe each configured device: connect, read once, stop "
@@ -621,15 +645,20 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Time the RMD request/reply round trip (driver ↔ simulated "
                        "motor on a virtual CAN bus), frame decoding and the serial reader, "
                        "and one UR5 servo call (conversion + checks, RTDE stand-in).")
-    p.add_argument("--n", type=int, default=2000, metavar="N", help="repetitions (default 2000)")
-    p.add_argument("--json", metavar="PATH|-", default=None, help="write the numbers as JSON")
+    p.add_argument("--n", type=BENCH_N, default=2000, metavar="N",
+                   help=f"repetitions, in {BENCH_N} (default 2000)")
+    p.add_argument("--json", metavar="PATH|-", default=None, type=output_file(stdout=True),
+                   help="write the numbers as JSON ('-': stdout); its directory must exist")
     p.set_defaults(func=cmd_bench)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    except BadArguments as e:  # already printed on one line
+        return int(e.code or 2)
     where = " ".join(x for x in (args.cmd, getattr(args, "action", None)) if x)
     try:
         return int(args.func(args) or 0)

@@ -2,7 +2,11 @@
 
 ``load_config(path)`` reads the file (``None`` → the all-simulated defaults) and
 checks every key: an unknown key or a bad value raises :class:`ConfigError`
-naming the dotted key, the value and what is allowed. ``open_devices(config)``
+naming the dotted key, the value and what is allowed. A file key (``layout_file``,
+``calibration_file``, ``background_file``) must name an existing file (the error gives
+the resolved path); a key that only a real backend uses (``arm.host``;
+``motor.interface``, ``channel``, ``bitrate``; ``array.port``, ``baud``) in a section
+without a ``backend`` key is an error, not a silently simulated device. ``open_devices(config)``
 builds the configured backends; real ones import their libraries lazily (a
 registry name → module, class, as python-can does), so a missing vendor library
 fails only for the backend that needs it.
@@ -186,6 +190,7 @@ class _Section:
         if not isinstance(table, dict):
             raise ConfigError(f"[{path}] must be a table, got {table!r}")
         self.t = dict(table)
+        self.present = frozenset(self.t)  # the keys the file gave
         self.path = path
         self.base = base
         self.known: list[str] = []
@@ -256,6 +261,7 @@ class _Section:
         return (float(v[0]), float(v[1]), float(v[2]))
 
     def file(self, k: str) -> Path | None:
+        """An existing file (relative paths against the config's folder)."""
         v = self._get(k)
         if v is None or v == "":
             return None
@@ -264,7 +270,26 @@ class _Section:
         p = Path(v).expanduser()
         if not p.is_absolute() and self.base is not None:
             p = self.base / p
+        if not p.is_file():
+            what = "is a directory, not a file" if p.is_dir() else "does not exist"
+            raise ConfigError(
+                f"{self.key(k)} = {v!r} {what} (resolved to {str(p)!r}); remove or comment "
+                "out the key until the file exists"
+            )
         return p
+
+    def real_backend_keys(self, real: str, keys: Iterable[str]) -> None:
+        """A key only the real backend ``real`` uses, with no ``backend`` key: an error (the
+        simulated device would run silently instead of the configured one)."""
+        if "backend" in self.present:
+            return
+        for k in keys:
+            if k in self.present:
+                raise ConfigError(
+                    f'{self.key(k)} is set but {self.key("backend")} is "sim" (default): set '
+                    f'{self.key("backend")} = "{real}" to use the real device, or remove '
+                    f"{self.key(k)} (or set {self.key('backend')} = \"sim\" explicitly)"
+                )
 
     def table(self, k: str) -> _Section:
         v = self._get(k)
@@ -351,6 +376,7 @@ def _parse_arm(sec: _Section, limits: LimitsConfig) -> ArmConfig:
         limits=limits,
     )
     sec.done()
+    sec.real_backend_keys("ur5", ("host",))
     if cfg.move_speed_m_s > limits.arm_max_speed_m_s:
         raise ConfigError(
             f"arm.move_speed_m_s = {cfg.move_speed_m_s} exceeds limits.arm_max_speed_m_s = "
@@ -370,6 +396,7 @@ def _parse_motor(sec: _Section) -> MotorConfig:
         timeout_s=sec.number("timeout_s", d.timeout_s, 0.0, 5.0, lo_open=True),
     )
     sec.done()
+    sec.real_backend_keys("rmd", ("interface", "channel", "bitrate"))
     return cfg
 
 
@@ -387,6 +414,7 @@ def _parse_array(sec: _Section) -> ArrayConfig:
         stale_margin=sec.number("stale_margin", d.stale_margin, 0.0, 10.0),
     )
     sec.done()
+    sec.real_backend_keys("serial", ("port", "baud"))
     return cfg
 
 

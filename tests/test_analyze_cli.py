@@ -13,6 +13,7 @@ import json
 import math
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -115,6 +116,18 @@ def test_forces_heading_is_normalized_and_moments_scale(capsys):
     assert np.allclose(2 * np.array(a["f"]), np.array(b["f"]), rtol=1e-12, atol=0)
     c = _json(["forces", "--heading", "-1,0,0"], capsys)  # negative numbers parse as values
     assert np.allclose(c["heading"], [-1.0, 0.0, 0.0])
+
+
+def test_forces_huge_heading_components_do_not_overflow(capsys):
+    a = _json(["forces", "--heading", "1e308,1e308,0"], capsys)
+    assert np.allclose(a["heading"], [2**-0.5, 2**-0.5, 0.0])
+
+
+def test_forces_accepts_the_range_edges(capsys):
+    for d in ("0.04", "0.5"):
+        assert np.linalg.norm(_json(["forces", "--d", d, "--step", "10"], capsys)
+                              ["actuator_position"]) == pytest.approx(float(d))
+    assert len(_json(["forces", "--step", "0.01"], capsys)["theta_ax_deg"]) == 36001
 
 
 def test_forces_paper_symmetries(capsys):
@@ -278,32 +291,45 @@ def test_json_to_file(tmp_path, capsys):
 @pytest.mark.parametrize(
     ("argv", "flag", "allowed"),
     [
-        (["volvulus", "--theta-ar", "0"], "--theta-ar", "(0, 180]"),
-        (["volvulus", "--theta-ar", "10,181"], "--theta-ar", "(0, 180]"),
-        (["volvulus", "--theta-ar", "-5"], "--theta-ar", "(0, 180]"),
-        (["volvulus", "--theta-ar", "ten"], "--theta-ar", "(0, 180]"),
-        (["volvulus", "--theta-ar", ","], "--theta-ar", "(0, 180]"),
-        (["volvulus", "--d", "0"], "--d", "> 0 m"),
-        (["forces", "--d", "-0.1"], "--d", "> 0 m"),
-        (["forces", "--d", "nan"], "--d", "> 0 m"),
+        (["volvulus", "--theta-ar", "0"], "--theta-ar", "[0.1, 180] °"),
+        (["volvulus", "--theta-ar", "10,181"], "--theta-ar", "[0.1, 180] °"),
+        (["volvulus", "--theta-ar", "-5"], "--theta-ar", "[0.1, 180] °"),
+        (["volvulus", "--theta-ar", "ten"], "--theta-ar", "[0.1, 180] °"),
+        (["volvulus", "--theta-ar", ","], "--theta-ar", "[0.1, 180] °"),
+        (["volvulus", "--d", "0"], "--d", "[0.04, 0.5] m"),
+        (["forces", "--d", "-0.1"], "--d", "[0.04, 0.5] m"),
+        (["forces", "--d", "nan"], "--d", "[0.04, 0.5] m"),
         (["forces", "--heading", "0,0,0"], "--heading", "not all zero"),
         (["forces", "--heading", "1,2"], "--heading", "three finite numbers"),
         (["forces", "--heading", "1,x,0"], "--heading", "three finite numbers"),
         (["forces", "--heading", "1,inf,0"], "--heading", "three finite numbers"),
         (["forces", "--alpha", "90"], "--alpha", "(-90, 90)"),
         (["forces", "--beta", "270"], "--beta", "[-180, 180]"),
-        (["forces", "--step", "0"], "--step", "(0, 90]"),
-        (["forces", "--m-actuator", "0"], "--m-actuator", "> 0"),
-        (["volvulus", "--mu", "-1"], "--mu", ">= 0"),
+        (["forces", "--step", "0"], "--step", "[0.01, 90] °"),
+        (["forces", "--m-actuator", "0"], "--m-actuator", "[1, 1000] A·m²"),
+        (["volvulus", "--mu", "-1"], "--mu", "[0, 1]"),
         (["volvulus", "--modes", "dma"], "--modes", "crma, rrma"),
         (["volvulus", "--modes", "spiral"], "--modes", "crma, rrma"),
         (["twist"], "SUBCOMMAND", "forces"),
         (["forces", "--csv", "-"], "--csv", "PATH"),
+        # the hardening issue: each ran (NaN, memory error) or failed only after the work
+        (["forces", "--d", "1e308"], "--d", "[0.04, 0.5] m"),
+        (["forces", "--step", "1e-9"], "--step", "[0.01, 90] °"),
+        (["volvulus", "--step", "0.01"], "--step", "[0.05, 90] °"),
+        (["volvulus", "--theta-ar", "1", "--step", "1"], "--theta-ar", "--step below it"),
+        (["forces", "--m-capsule", "1e300"], "--m-capsule", "[0.001, 10] A·m²"),
+        (["volvulus", "--mu", "1e9"], "--mu", "[0, 1]"),
+        (["volvulus", "--theta-ar", ",".join(["10"] * 51)], "--theta-ar", "51 values"),
+        (["forces", "--plot", "/nonexistent-rrma/f.png"], "--plot", "does not exist"),
+        (["forces", "--csv", "/nonexistent-rrma/f.csv"], "--csv", "does not exist"),
+        (["volvulus", "--json", "/nonexistent-rrma/v.json"], "--json", "does not exist"),
     ],
 )
 def test_bad_input_exits_with_one_line(capsys, argv, flag, allowed):
+    t0 = time.perf_counter()
     rc, out, err = _run(argv + ["--json", "-"], capsys)
-    assert rc != 0
+    assert time.perf_counter() - t0 < 1.0  # checked before any work
+    assert rc == 2
     assert out == ""
     lines = err.strip().splitlines()
     assert len(lines) == 1, err

@@ -35,6 +35,11 @@ def test_defaults_are_all_sim():
     assert c.motor.bitrate == 1_000_000 and c.limits.reach_m == 0.85
 
 
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.toml")), ids=lambda p: p.name)
+def test_every_shipped_config_loads(path):
+    load_config(path)
+
+
 def test_shipped_configs_parse():
     sim = load_config(CONFIGS / "sim.toml")
     assert sim.arm.backend == "sim" and sim.sim.tube == "phantom"
@@ -111,8 +116,47 @@ def test_file_errors(tmp_path):
 
 
 def test_relative_files_resolve_against_the_config(tmp_path):
+    (tmp_path / "cal").mkdir()
+    (tmp_path / "cal" / "c.npz").write_bytes(b"")
     c = load_config(write(tmp_path, '[array]\ncalibration_file = "cal/c.npz"'))
     assert c.array.calibration_file == tmp_path.resolve() / "cal" / "c.npz"
+
+
+@pytest.mark.parametrize("key", ["layout_file", "calibration_file", "background_file"])
+def test_a_missing_file_names_the_key_and_the_resolved_path(tmp_path, key):
+    with pytest.raises(ConfigError) as ei:
+        load_config(write(tmp_path, f'[array]\nbackend = "serial"\n{key} = "nope/x.npz"'))
+    msg = str(ei.value)
+    assert f"array.{key}" in msg and "does not exist" in msg
+    assert str(tmp_path.resolve() / "nope" / "x.npz") in msg
+    with pytest.raises(ConfigError, match=f"array.{key} = '.' is a directory"):
+        load_config(write(tmp_path, f'[array]\n{key} = "."'))
+
+
+@pytest.mark.parametrize(
+    "text, key, backend",
+    [
+        ('[arm]\nhost = "10.1.2.3"', "arm.host", "ur5"),
+        ('[motor]\ninterface = "slcan"', "motor.interface", "rmd"),
+        ('[motor]\nchannel = "can1"', "motor.channel", "rmd"),
+        ('[motor]\nbitrate = 500000', "motor.bitrate", "rmd"),
+        ('[array]\nport = "/dev/ttyUSB0"', "array.port", "serial"),
+        ('[array]\nbaud = 115200', "array.baud", "serial"),
+    ],
+)
+def test_real_device_keys_without_a_backend_are_errors(tmp_path, text, key, backend):
+    """A real device's address without ``backend``: not silently the simulated device."""
+    dev = key.split(".")[0]
+    with pytest.raises(ConfigError) as ei:
+        load_config(write(tmp_path, text))
+    msg = str(ei.value)
+    assert msg.startswith(f'{key} is set but {dev}.backend is "sim" (default)')
+    assert f'set {dev}.backend = "{backend}"' in msg
+    # an explicit backend (sim or real) is the user's choice: no error
+    c = load_config(write(tmp_path, f'{text}\nbackend = "sim"'))
+    assert getattr(c, dev).backend == "sim"
+    c = load_config(write(tmp_path, f'{text}\nbackend = "{backend}"'))
+    assert getattr(c, dev).backend == backend
 
 
 def test_registry_imports_lazily():

@@ -2,12 +2,15 @@
 
 The real console runs in-process on the simulated world (real controller,
 localizer, sim arm, the RMD driver talking to the simulated motor over a virtual
-CAN bus, real-time runner) on a free port. The test finds the controls by their
-labels, changes Mode and sliders and checks the controller received them, starts
-propulsion and watches ``Travelled`` grow, checks that a second page only
-watches and that a reload does not stop anything, presses Emergency stop and
-checks the actuator stopped in the very tick that applied it, and saves a
-screenshot to ``tests/artifacts/console.png``.
+CAN bus, real-time runner) on a free port, behind the console's own access guard
+(``console.access.GuardedServer``: origin check, heartbeat). The tests find the
+controls by their labels, change Mode and sliders and check the controller received
+them, start propulsion and watch ``Travelled`` grow, check that a second page only
+watches and that reloading the controlling page pauses propulsion (nobody drives
+unattended), press Emergency stop and check the actuator stopped in the very tick that
+applied it; closing the controlling page mid-propulsion pauses within 1 s and tells the
+watchers; d at the top of its slider keeps propelling. Screenshots go to
+``tests/artifacts/`` (console.png, operator_lost.png).
 
 Without /usr/bin/chromium the test is skipped (and fails when ``CI`` is set).
 Never downloads a browser.
@@ -31,7 +34,8 @@ CHROMIUM_ARGS = [
     "--no-sandbox", "--disable-gpu", "--disable-background-networking",
     "--disable-component-update", "--disable-sync", "--no-first-run",
 ]
-ARTIFACT = Path(__file__).resolve().parent / "artifacts" / "console.png"
+ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
+ARTIFACT = ARTIFACTS / "console.png"
 #: interactions run in a small window (software WebGL renders every frame on the CPU);
 #: the screenshot is taken at SHOT size
 SMALL = {"width": 1000, "height": 760}
@@ -62,8 +66,7 @@ class Session:
     """The live console on the simulated world, plus what the loop applied."""
 
     def __init__(self):
-        import viser
-
+        from console.access import GuardedServer
         from console.app import LiveSystem, build_console
 
         self.system = LiveSystem(None, None)  # simulated world, no recording
@@ -74,7 +77,7 @@ class Session:
         self._lock = threading.Lock()
         self.controller.subscribe_commands(self._on_command)
         self.controller.subscribe(self._on_snapshot)
-        self.server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+        self.server = GuardedServer("127.0.0.1", 0, verbose=False)
         self.console = build_console(
             self.server, self.system.source, sensor_positions=self.system.sensor_positions,
             tube=self.system.tube, field_fn=self.system.field.magnitudes,
@@ -129,6 +132,19 @@ def browser():
         b.close()
 
 
+def non_loopback_address() -> str | None:
+    """This machine's address on its default route (IPv4), or None."""
+    import socket
+
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.connect(("192.0.2.1", 9))  # no packet is sent: picks the outgoing interface
+            addr = s.getsockname()[0]
+    except OSError:
+        return None
+    return None if addr.startswith("127.") else addr
+
+
 def open_page(browser, url):
     page = browser.new_context(viewport=SMALL).new_page()
     page.goto(url)
@@ -174,39 +190,12 @@ def travelled_mm(page) -> int | None:
     return None if m is None else int(m.group(1))
 
 
-def test_operator_session_in_the_browser(session, browser):
-    from core.control_types import CommandKind, ControllerState
+def _watcher_cannot_command(session, browser) -> None:
+    """A second page: shows the state at once, controls locked, E-stop available; its
+    stale or forged input is refused and put back."""
     from core.schedules import Mode
 
     ctl = session.controller
-    page = open_page(browser, session.url)
-    page.get_by_text("You have control.").wait_for(timeout=20_000)
-    assert travelled_mm(page) == 0
-
-    # Mode dropdown → the controller's mode
-    page.get_by_role("combobox", name="Mode").click()
-    page.get_by_role("option", name="CRMA", exact=True).click()
-    wait_for(lambda: ctl.params.mode == Mode.CRMA, 10, "mode CRMA at the controller")
-
-    # sliders, found by label, in GUI units → SI at the controller
-    set_slider(page, "d (mm)", 100)
-    wait_for(lambda: abs(ctl.params.d - 0.100) < 1e-9, 10, "d = 100 mm at the controller")
-    set_slider(page, "Actuator speed (°/s)", 720)
-    wait_for(lambda: abs(ctl.params.speed - math.radians(720)) < 1e-9, 10, "speed 720 °/s")
-    set_slider(page, "α (°)", 12)
-    wait_for(lambda: abs(ctl.params.alpha - math.radians(12)) < 1e-9, 10, "α = 12°")
-    clients = {c.client for c, _ in session.commands(CommandKind.SET_PARAMS)}
-    assert len(clients) == 1 and next(iter(clients)).startswith("console-")
-
-    # Start → acquiring → propelling
-    snap = ctl.snapshot
-    assert snap.state == ControllerState.IDLE, f"not idle: {snap.state} {snap.reason}"
-    page.get_by_role("button", name="Start", exact=True).click()
-    wait_for(lambda: ctl.snapshot.state in (ControllerState.ACQUIRING,
-                                            ControllerState.PROPELLING), 10, "Start applied")
-    assert ctl.snapshot.params.mode == Mode.CRMA  # the settings went with it
-
-    # a second page opens: it shows the current state at once and only watches
     page2 = open_page(browser, session.url)
     page2.get_by_text("Watching").wait_for(timeout=20_000)
     state_text = ctl.snapshot.state.value.upper()
@@ -229,11 +218,70 @@ def test_operator_session_in_the_browser(session, browser):
     assert ctl.params.mode == Mode.CRMA and ctl.params.d == pytest.approx(0.100)
     page2.context.close()
 
-    # reloading the controlling page stops nothing; it gets control back (it was free)
-    page.reload()
+
+def _estop_stops_in_the_applying_tick(session, page) -> None:
+    from core.control_types import CommandKind, ControllerState
+
+    ctl = session.controller
+    page.get_by_role("button", name="Emergency stop", exact=True).click()
+    estops = wait_for(lambda: session.commands(CommandKind.ESTOP), 5, "E-stop applied")
+    cmd, prev_tick = estops[0]
+    wait_for(lambda: ctl.snapshot.tick >= prev_tick + 4, 5, "ticks after the E-stop")
+    after = session.snapshots[prev_tick + 1]
+    assert after.state == ControllerState.ESTOP  # the tick that applied it
+    assert session.snapshots[prev_tick].state != ControllerState.ESTOP
+    thetas = [session.snapshots[prev_tick + k].theta_ax for k in (1, 2, 3, 4)]
+    assert max(thetas) - min(thetas) < 1e-12  # commanded angle frozen from that tick on
+    assert session.world.motor_model.speed_dps == pytest.approx(0.0, abs=1e-6)
+    page.get_by_text(re.compile("State: EMERGENCY STOP")).wait_for(timeout=5_000)
+
+
+def test_operator_session_in_the_browser(session, browser):
+    from core.control_types import CommandKind, ControllerState
+    from core.schedules import Mode
+
+    ctl = session.controller
+    page = open_page(browser, session.url)
     page.get_by_text("You have control.").wait_for(timeout=20_000)
-    assert ctl.snapshot.state in (ControllerState.ACQUIRING, ControllerState.PROPELLING)
+    assert travelled_mm(page) == 0
+
+    # Mode dropdown → the controller's mode
+    page.get_by_role("combobox", name="Mode").click()
+    page.get_by_role("option", name="CRMA", exact=True).click()
+    wait_for(lambda: ctl.params.mode == Mode.CRMA, 10, "mode CRMA at the controller")
+
+    # sliders, found by label, in GUI units → SI at the controller
+    set_slider(page, "d (mm)", 100)
+    wait_for(lambda: abs(ctl.params.d - 0.100) < 1e-9, 10, "d = 100 mm at the controller")
+    set_slider(page, "Actuator speed (°/s)", 720)
+    wait_for(lambda: abs(ctl.params.speed - math.radians(720)) < 1e-9, 10, "speed 720 °/s")
+    set_slider(page, "α (°)", 12)
+    wait_for(lambda: abs(ctl.params.alpha - math.radians(12)) < 1e-9, 10, "α = 12°")
+    clients = {c.client for c, _ in session.commands(CommandKind.SET_PARAMS)}
+    assert len(clients) == 1 and re.fullmatch(r"Console \d+", next(iter(clients)))
+
+    # Start → acquiring → propelling
+    snap = ctl.snapshot
+    assert snap.state == ControllerState.IDLE, f"not idle: {snap.state} {snap.reason}"
+    page.get_by_role("button", name="Start", exact=True).click()
+    wait_for(lambda: ctl.snapshot.state in (ControllerState.ACQUIRING,
+                                            ControllerState.PROPELLING), 10, "Start applied")
+    assert ctl.snapshot.params.mode == Mode.CRMA  # the settings went with it
+
+    # a second page opens: it shows the current state at once and only watches
+    _watcher_cannot_command(session, browser)
+
+    # reloading the controlling page: the operator left, so propulsion pauses (acquisition
+    # stops); the page gets control back (it was free) and Start resumes
+    wait_for(lambda: ctl.snapshot.state == ControllerState.PROPELLING, 40, "propelling")
+    page.reload()
+    wait_for(lambda: session.commands(CommandKind.OPERATOR_LOST), 5, "OPERATOR_LOST")
+    wait_for(lambda: ctl.snapshot.state == ControllerState.PAUSED, 2, "paused")
+    page.get_by_text("You have control.").wait_for(timeout=20_000)
     assert not [c for c, _ in session.commands() if c.kind == CommandKind.STOP]
+    start = page.get_by_role("button", name="Start", exact=True)
+    wait_for(start.is_enabled, 10, "Start enabled while paused")
+    start.click()
 
     # Travelled grows (shown from the controller's snapshot)
     wait_for(lambda: ctl.snapshot.state == ControllerState.PROPELLING, 40, "propelling")
@@ -253,17 +301,7 @@ def test_operator_session_in_the_browser(session, browser):
     page.set_viewport_size(SMALL)
 
     # Emergency stop: applied by the next tick, which stops the motor in that same tick
-    page.get_by_role("button", name="Emergency stop", exact=True).click()
-    estops = wait_for(lambda: session.commands(CommandKind.ESTOP), 5, "E-stop applied")
-    cmd, prev_tick = estops[0]
-    wait_for(lambda: ctl.snapshot.tick >= prev_tick + 4, 5, "ticks after the E-stop")
-    after = session.snapshots[prev_tick + 1]
-    assert after.state == ControllerState.ESTOP  # the tick that applied it
-    assert session.snapshots[prev_tick].state != ControllerState.ESTOP
-    thetas = [session.snapshots[prev_tick + k].theta_ax for k in (1, 2, 3, 4)]
-    assert max(thetas) - min(thetas) < 1e-12  # commanded angle frozen from that tick on
-    assert session.world.motor_model.speed_dps == pytest.approx(0.0, abs=1e-6)
-    page.get_by_text(re.compile("State: EMERGENCY STOP")).wait_for(timeout=5_000)
+    _estop_stops_in_the_applying_tick(session, page)
 
     # reset after the E-stop
     reset = page.get_by_role("button", name="Reset", exact=True)
@@ -271,3 +309,173 @@ def test_operator_session_in_the_browser(session, browser):
     reset.click()
     wait_for(lambda: ctl.snapshot.state == ControllerState.IDLE, 5, "idle after Reset")
     page.context.close()
+
+
+def _start_propelling(session, page, timeout: float = 60.0) -> None:
+    from core.control_types import ControllerState
+
+    ctl = session.controller
+    page.get_by_text("You have control.").wait_for(timeout=20_000)
+    if ctl.snapshot.state != ControllerState.IDLE:
+        page.get_by_role("button", name="Stop", exact=True).click()
+        wait_for(lambda: ctl.snapshot.state == ControllerState.IDLE, 5, "idle")
+    page.get_by_role("button", name="Start", exact=True).click()
+    wait_for(lambda: ctl.snapshot.state == ControllerState.PROPELLING, timeout, "propelling")
+
+
+def test_closing_the_controlling_page_pauses_within_1_s(session, browser):
+    """Contract 14: state leaves PROPELLING within 1 s of the controlling browser
+    disconnecting; the controller records OPERATOR_LOST; watchers are told."""
+    from core.control_types import CommandKind, ControllerState
+
+    ctl = session.controller
+    holder = open_page(browser, session.url)
+    _start_propelling(session, holder)
+    watcher = open_page(browser, session.url)
+    watcher.get_by_text("Watching").wait_for(timeout=20_000)
+    n_lost = len(session.commands(CommandKind.OPERATOR_LOST))
+    ctl.pop_events()  # (no recorder in this session: the test reads them)
+    t0 = time.monotonic()
+    holder.context.close()
+    wait_for(lambda: ctl.snapshot.state != ControllerState.PROPELLING, 2, "propulsion paused",
+             interval=0.005)
+    elapsed = time.monotonic() - t0
+    snap = ctl.snapshot
+    assert snap.state == ControllerState.PAUSED and "operator lost" in snap.reason
+    assert elapsed < 1.0, f"still propelling {elapsed:.2f} s after the page closed"
+    print(f"closed page → {snap.state.value} in {elapsed * 1e3:.0f} ms")
+    lost = session.commands(CommandKind.OPERATOR_LOST)[n_lost:]
+    assert len(lost) == 1 and re.fullmatch(r"Console \d+", lost[0][0].client)
+    events = [e for kind, e in ctl.pop_events() if kind == "command"]
+    assert [e["client"] for e in events if e["kind"] == "operator_lost"] == [lost[0][0].client]
+    # the motor stopped, the arm holds; nothing moves until someone presses Start
+    wait_for(lambda: abs(session.world.motor_model.speed_dps) < 1e-6, 2, "motor stopped")
+    name = lost[0][0].client
+    watcher.get_by_text(f"Operator {name} disconnected: propulsion paused").wait_for(
+        timeout=5_000)
+    watcher.get_by_text("Control is free").wait_for(timeout=5_000)
+    time.sleep(1.0)
+    assert ctl.snapshot.state == ControllerState.PAUSED
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    watcher.screenshot(path=str(ARTIFACTS / "operator_lost.png"))
+    watcher.context.close()
+
+
+def test_d_at_the_top_of_its_slider_keeps_propelling(session, browser):
+    """The slider's own maximum (d = 250 mm) never faults the system."""
+    from core.control_types import ControllerState
+
+    ctl = session.controller
+    page = open_page(browser, session.url)
+    page.get_by_text("You have control.").wait_for(timeout=20_000)
+    set_slider(page, "d (mm)", 250)
+    wait_for(lambda: abs(ctl.params.d - 0.250) < 1e-9, 10, "d = 250 mm at the controller")
+    _start_propelling(session, page)
+    first = ctl.snapshot.tick
+    time.sleep(4.0)
+    last = ctl.snapshot.tick
+    states = {session.snapshots[k].state for k in range(first, last + 1)
+              if k in session.snapshots}
+    assert last - first > 200 and states == {ControllerState.PROPELLING}, (
+        ctl.snapshot.state, ctl.snapshot.reason)
+    assert ctl.snapshot.params.d == pytest.approx(0.25)
+    page.get_by_role("button", name="Stop", exact=True).click()
+    wait_for(lambda: ctl.snapshot.state == ControllerState.IDLE, 5, "idle")
+    page.context.close()
+
+
+class _StoppedLoop:
+    """A controller stand-in whose loop has stopped: its last snapshot ages; it takes
+    commands and a direct emergency stop."""
+
+    def __init__(self):
+        from core.control_types import ControllerState, OperatorParams, Snapshot
+
+        self.alive = True
+        self._snapshot = Snapshot(
+            t=5.0, tick=500, state=ControllerState.PROPELLING, reason="",
+            params=OperatorParams(), estimate=None, heading=None, actuator_target=None,
+            actuator_axis=None, theta_ax=0.0, actuator_actual=None, motor_angle_deg=None,
+            travelled_m=0.0, speed_m_s=0.0, net_roll_turns=0.0, forces={},
+            published_monotonic=time.monotonic())
+        self.commands, self.direct = [], []
+
+    @property
+    def snapshot(self):
+        import dataclasses
+
+        if self.alive:  # a running loop publishes every 10 ms
+            self._snapshot = dataclasses.replace(self._snapshot,
+                                                 published_monotonic=time.monotonic())
+        return self._snapshot
+
+    def submit(self, cmd) -> None:
+        self.commands.append(cmd)
+
+    def emergency_stop_now(self, client: str = "local") -> None:
+        self.direct.append(client)
+
+
+def test_alarms_reach_the_browser(browser):
+    """A stopped loop and a failed recording: red banner lines and toasts on the page;
+    Emergency stop goes straight to the devices."""
+    _require_chromium()
+    from console.access import GuardedServer
+    from console.app import build_console
+    from core.layout import grid_positions
+
+    src = _StoppedLoop()
+    rec = {"text": "console-x.mcap"}
+    server = GuardedServer("127.0.0.1", 0, verbose=False)
+    con = build_console(server, src, sensor_positions=grid_positions(),
+                        recording_fn=lambda: rec["text"])
+    try:
+        page = open_page(browser, f"http://127.0.0.1:{server.get_port()}")
+        page.get_by_text("You have control.").wait_for(timeout=20_000)
+        banner = page.locator("#rrma-alerts")
+        page.wait_for_timeout(500)
+        assert not banner.is_visible()
+        rec["text"] = "FAILED (OSError: [Errno 28] No space left on device)"
+        src.alive = False  # the loop stops: no new snapshot from now on
+        banner.get_by_text(re.compile("Control loop stopped")).wait_for(timeout=15_000)
+        banner.get_by_text(re.compile("No space left on device")).wait_for(timeout=15_000)
+        page.get_by_text("Recording failed", exact=True).wait_for(timeout=15_000)
+        page.get_by_role("button", name="Emergency stop", exact=True).click()
+        wait_for(lambda: src.direct, 15, "the direct emergency stop")
+        assert re.fullmatch(r"Console \d+", src.direct[0]) and src.commands == []
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "alarms.png"))
+        page.context.close()
+    finally:
+        con.stop()
+        server.stop()
+
+
+def test_a_token_console_opens_from_its_url_only(browser):
+    """Off the loopback: the printed URL (with the token) opens a working console — the
+    page's cookie carries the token to its websocket; the bare address is refused."""
+    _require_chromium()
+    from console.access import AccessPolicy, GuardedServer, console_urls
+    from console.app import build_console
+    from core.layout import grid_positions
+
+    host = non_loopback_address()
+    if host is None:
+        pytest.skip("no non-loopback address on this machine")
+    policy = AccessPolicy.for_host(host)
+    server = GuardedServer(host, 0, policy, verbose=False)
+    con = build_console(server, _StoppedLoop(), sensor_positions=grid_positions())
+    try:
+        (url,) = console_urls(host, server.get_port(), policy.token)
+        page = browser.new_context(viewport=SMALL).new_page()
+        page.goto(url)
+        page.get_by_text("You have control.").wait_for(timeout=30_000)
+        bare = browser.new_context(viewport=SMALL).new_page()
+        response = bare.goto(url.split("?")[0])
+        assert response is not None and response.status == 403
+        assert "access token" in bare.inner_text("body")
+        page.context.close()
+        bare.context.close()
+    finally:
+        con.stop()
+        server.stop()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -500,7 +501,7 @@ def test_console_one_client_controls_the_others_watch(server, console):
     assert ctl.commands == []
     pa.gui_sliders["alpha"].value = 25.0
     assert ctl.commands[-1].params == {"alpha": pytest.approx(math.radians(25))}
-    assert ctl.commands[-1].client == "console-101"
+    assert ctl.commands[-1].client == "Console 102"  # one naming: viser's id + 1
     # the controller applies it; the display step mirrors it on the watcher's controls
     ctl.snapshot = replace(ctl.snapshot,
                            params=replace(ctl.snapshot.params, alpha=math.radians(25)))
@@ -513,10 +514,15 @@ def test_console_one_client_controls_the_others_watch(server, console):
     assert any("asks for control" in body for _t, body in a.notifications)
     click(pa.gui_release)
     assert con.arbiter.holder == 102 and not pb.gui_mode.disabled and pa.gui_mode.disabled
-    # the holder's page closes: nothing is sent, control becomes free to take
+    # the holder's page closes: OPERATOR_LOST (the controller pauses whatever runs),
+    # the watchers are told, control becomes free to take
     n = len(ctl.commands)
     con._on_disconnect(b)
-    assert con.arbiter.holder is None and len(ctl.commands) == n
+    assert [(c.kind, c.client) for c in ctl.commands[n:]] == [
+        (CommandKind.OPERATOR_LOST, "Console 103")]
+    assert ("Operator Console 103 disconnected: control is free",
+            "Press Take control to operate.") in a.notifications
+    assert con.arbiter.holder is None
     assert "free" in pa.gui_banner.content and pa.gui_request.label == "Take control"
     click(pa.gui_request)
     assert con.arbiter.holder == 101
@@ -530,11 +536,11 @@ def test_console_step_updates_status_and_notifies_faults(server, console):
         con.step()
     assert "Travelled: 12 mm" in con.status.gui_text.content
     ctl.snapshot = replace(ctl.snapshot, state=ControllerState.ESTOP,
-                           reason="emergency stop by console-201",
-                           faults=("emergency stop by console-201",))
+                           reason="emergency stop by Console 202",
+                           faults=("emergency stop by Console 202",))
     con.step()
     assert "EMERGENCY STOP" in con.status.gui_text.content
-    assert ("Emergency stop", "emergency stop by console-201") in a.notifications
+    assert ("Emergency stop", "emergency stop by Console 202") in a.notifications
     p = con.control_panel(201)
     assert not p.gui_reset.disabled and p.gui_start.disabled
     ctl.snapshot = replace(ctl.snapshot, warnings=("arm height clamped",))
@@ -672,3 +678,240 @@ def test_bench_rate_rejects_bad_flags(capsys):
             br.parse_viewport(bad)
     assert br.main(["--seconds", "0.5"]) == 2
     assert "--seconds" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------
+# Hardening: nobody drives unattended, limits enforced, loop and recording alarms
+# ---------------------------------------------------------------------------
+
+
+class RecordingStandIn(StandInController):
+    """A stand-in that also takes the console's refusal records and a direct E-stop."""
+
+    def __init__(self, snapshot=None):
+        super().__init__(snapshot)
+        self.events: list[tuple[str, dict]] = []
+        self.direct_estops: list[str] = []
+
+    def record_event(self, kind: str, details: dict) -> None:
+        self.events.append((kind, details))
+
+    def emergency_stop_now(self, client: str = "local") -> None:
+        self.direct_estops.append(client)
+
+
+@pytest.fixture
+def live_console(server):
+    """A console over a propelling stand-in whose snapshots are fresh (stamped now)."""
+    ctl = RecordingStandIn(make_snapshot(published_monotonic=time.monotonic()))
+    con = build_console(server, ctl, sensor_positions=grid_positions(), start=False)
+    yield con, ctl
+    for ui in con.clients.values():
+        ui.control.remove()
+        ui.view.folder.remove()
+    con.alerts.gui_html.remove()
+
+
+def test_one_name_per_browser_in_every_message():
+    from console.panels import client_label
+
+    assert [client_label(i) for i in (0, 1, 9)] == ["Console 1", "Console 2", "Console 10"]
+
+
+def test_controlling_client_lost_mid_propulsion_pauses_and_tells_the_watchers(
+        server, live_console):
+    con, ctl = live_console
+    holder, watcher = StandInClient(400, server.gui), StandInClient(401, server.gui)
+    con._on_connect(holder)
+    con._on_connect(watcher)
+    con._on_disconnect(watcher)  # a watcher leaving changes nothing
+    assert ctl.commands == [] and con.arbiter.holder == 400
+    con._on_connect(watcher := StandInClient(402, server.gui))
+    con._on_disconnect(holder)
+    assert [(c.kind, c.client) for c in ctl.commands] == [
+        (CommandKind.OPERATOR_LOST, "Console 401")]
+    assert ("Operator Console 401 disconnected: propulsion paused",
+            "Take control and press Start to resume.") in watcher.notifications
+    assert con.arbiter.holder is None
+
+
+FORGED = [("d", 60.0), ("alpha", 80.0), ("d", math.nan), ("speed", math.inf),
+          ("theta_ar", -5.0), ("beta", 46.0)]
+
+
+@pytest.mark.parametrize(("field", "value"), FORGED)
+def test_values_outside_the_table_are_refused_recorded_and_snap_back(
+        server, live_console, field, value):
+    con, ctl = live_console
+    client = StandInClient(410, server.gui)
+    con._on_connect(client)
+    panel = con.control_panel(410)
+    before = panel.gui_sliders[field].value
+    panel.gui_sliders[field].value = value  # as viser applies an incoming update
+    assert ctl.commands == []  # never sent
+    assert panel.gui_sliders[field].value == before  # snapped back
+    assert panel.get_params() == OperatorParams()
+    (refused,) = con.refusals
+    assert refused["client"] == "Console 411" and refused["field"] == field
+    assert ctl.events == [("refused_input", refused)]
+    assert any(t == "Refused" and "must be a number in" in b for t, b in client.notifications)
+
+
+def test_an_unknown_mode_is_refused_without_a_traceback(server, live_console, caplog):
+    con, ctl = live_console
+    con._on_connect(client := StandInClient(420, server.gui))
+    panel = con.control_panel(420)
+    with caplog.at_level("WARNING"):
+        panel.gui_mode.value = "BOGUS"
+    assert ctl.commands == [] and panel.gui_mode.value == "RRMA"
+    assert con.refusals[-1]["field"] == "mode" and con.refusals[-1]["value"] == "'BOGUS'"
+    assert ("Refused", "Mode must be one of DMA, CRMA, RRMA (got 'BOGUS'); the control "
+            "shows the last accepted value.") in client.notifications
+    assert not [r for r in caplog.records if r.exc_info]  # logged, no traceback
+    # a forged value in flight never leaks into what Start sends
+    panel._syncing += 1
+    panel.gui_sliders["d"].value = 60.0
+    panel._syncing -= 1
+    click(panel.gui_start)
+    assert ctl.commands[0].params["d"] == pytest.approx(0.15)
+    # the range's own ends are accepted
+    panel.gui_sliders["d"].value = 100.0
+    panel.gui_sliders["d"].value = 250.0
+    assert [c.params for c in ctl.commands[-2:]] == [{"d": pytest.approx(0.10)},
+                                                     {"d": pytest.approx(0.25)}]
+
+
+def test_sanitize_updates_keeps_only_a_value_of_the_inputs_type():
+    from console.access import sanitize_updates
+
+    assert sanitize_updates(150.0, {"value": 60}) == {"value": 60.0}
+    for bad in ("abc", None, [1.0], {"x": 1}, True):
+        (v,) = sanitize_updates(150.0, {"value": bad}).values()
+        assert math.isnan(v)  # the panel refuses NaN and snaps back
+    assert sanitize_updates(150.0, {"value": 60.0, "min": 0.0, "disabled": False}) == {
+        "value": 60.0}
+    assert sanitize_updates(150.0, {"min": 0.0}) == {}
+    assert sanitize_updates("RRMA", {"value": 3}) == {}
+    assert sanitize_updates("RRMA", {"value": "BOGUS"}) == {"value": "BOGUS"}
+    assert sanitize_updates(False, {"value": True}) == {"value": True}
+    assert sanitize_updates(False, {"value": "yes"}) == {}
+    assert sanitize_updates((1.0, 2.0), {"value": [3.0, 4.0]}) == {"value": [3.0, 4.0]}
+    assert sanitize_updates((1.0, 2.0), {"value": [3.0]}) == {}
+    assert sanitize_updates(1.0, "not a dict") == {}
+
+
+def test_a_stopped_loop_raises_the_banner_and_estop_goes_to_the_devices(server, live_console):
+    con, ctl = live_console
+    con._on_connect(client := StandInClient(430, server.gui))
+    panel = con.control_panel(430)
+    con.step()
+    con.step()
+    assert not con.loop_stopped() and not con.alerts.gui_html.visible
+    click(panel.gui_estop)  # loop alive: the command goes through the loop
+    assert ctl.kinds() == [CommandKind.ESTOP] and ctl.direct_estops == []
+    # the loop stops publishing: its last snapshot ages
+    ctl.snapshot = replace(ctl.snapshot, published_monotonic=time.monotonic() - 0.5)
+    con.step()
+    assert con.loop_stopped() and not con.alerts.gui_html.visible  # one step: not yet
+    con.step()
+    assert con.alerts.gui_html.visible
+    assert "Control loop stopped" in con.alerts.gui_html.content
+    assert any(t == "Control loop stopped" for t, _b in client.notifications)
+    click(panel.gui_estop)
+    assert ctl.direct_estops == ["Console 431"] and ctl.kinds() == [CommandKind.ESTOP]
+    # a watcher's E-stop too (E-stop never needs control)
+    con._on_connect(StandInClient(431, server.gui))
+    click(con.control_panel(431).gui_estop)
+    assert ctl.direct_estops == ["Console 431", "Console 432"]
+    # the loop is back: banner cleared
+    ctl.snapshot = replace(ctl.snapshot, published_monotonic=time.monotonic())
+    con.step()
+    assert not con.alerts.gui_html.visible and not con.alerts.lines
+
+
+def test_a_replay_is_never_a_stopped_loop(server):
+    feed = SnapshotFeed(grid_positions())
+    con = Console(server, feed, sensor_positions=feed.sensor_positions)
+    try:
+        feed.push(make_snapshot(published_monotonic=1.0))  # recorded long ago
+        for _ in range(3):
+            con.step()
+        assert con.loop_age() is None and not con.alerts.gui_html.visible
+    finally:
+        con.alerts.gui_html.remove()
+
+
+def test_a_failed_recording_is_notified_and_bannered_until_fine(server):
+    ctl = StandInController(make_snapshot(published_monotonic=time.monotonic()))
+    rec = {"text": "console-1.mcap"}
+    con = build_console(server, ctl, sensor_positions=grid_positions(), start=False,
+                        recording_fn=lambda: rec["text"])
+    con._on_connect(a := StandInClient(440, server.gui))
+    con._on_connect(b := StandInClient(441, server.gui))
+    try:
+        for _ in range(5):
+            con.step()
+        assert not con.alerts.gui_html.visible
+        rec["text"] = "FAILED (OSError: [Errno 28] No space left on device)"
+        for _ in range(5):
+            con.step()
+        for c in (a, b):
+            assert any(t == "Recording failed" and "No space left" in body
+                       for t, body in c.notifications)
+        assert con.alerts.gui_html.visible and "No space left" in con.alerts.gui_html.content
+        assert "**FAILED (OSError" in con.status.gui_text.content
+        n = len(a.notifications)
+        for _ in range(10):
+            con.step()
+        assert len(a.notifications) == n  # notified once, banner persists
+        assert con.alerts.gui_html.visible
+        rec["text"] = "console-2.mcap"
+        for _ in range(5):
+            con.step()
+        assert not con.alerts.gui_html.visible
+    finally:
+        for ui in con.clients.values():
+            ui.control.remove()
+            ui.view.folder.remove()
+        con.alerts.gui_html.remove()
+
+
+def test_cli_passes_stop_on_recording_failure(monkeypatch, capsys):
+    import console.app as app
+
+    seen = []
+
+    class FakeSystem:
+        def __init__(self, config, record_dir, stop_on_recording_failure=False):
+            seen.append(stop_on_recording_failure)
+            raise RuntimeError("stand-in: not starting")
+
+    monkeypatch.setattr(app, "LiveSystem", FakeSystem)
+    assert main(["--no-record", "--stop-on-recording-failure"]) == 2
+    assert main(["--no-record"]) == 2
+    assert seen == [True, False]
+    capsys.readouterr()
+
+
+def test_a_refused_value_is_in_the_session_recording(server, tmp_path):
+    """The live system's recording gets every refusal on /events (kind refused_input)."""
+    from console.app import LiveSystem
+    from core.recording import RecordingReader
+
+    system = LiveSystem(None, str(tmp_path))
+    try:
+        con = build_console(server, system.source, sensor_positions=system.sensor_positions,
+                            event_fn=system.record_event, start=False)
+        con._on_connect(StandInClient(450, server.gui))
+        con.control_panel(450).gui_sliders["alpha"].value = 80.0
+        con.control_panel(450).remove()
+        con.clients[450].view.folder.remove()
+        con.alerts.gui_html.remove()
+        path = system.recorder.path
+    finally:
+        system.close()
+    with RecordingReader(path) as reader:
+        events = [m.data for m in reader.iter("/events")]
+    refused = [e["data"] for e in events if e["kind"] == "refused_input"]
+    assert len(refused) == 1 and refused[0]["field"] == "alpha"
+    assert refused[0]["client"] == "Console 451" and refused[0]["value"] == "80.0"

@@ -8,8 +8,8 @@ reports a scripted capsule (position, moment turning with the actuator angle).
 from __future__ import annotations
 
 import math
-import time
 import threading
+import time
 
 import numpy as np
 import pytest

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -135,3 +136,53 @@ def test_rrma_localize_reads_the_exported_npz_and_the_mcap(tmp_path):
         assert np.linalg.norm(np.asarray(last["position"]) - p_c) < 1e-3
     with RecordingReader(src) as rd:
         assert rd.time_range == (0.0, 0.04)
+
+
+def test_outputs_and_numbers_are_checked_before_any_work(tmp_path, capsys):
+    src = tmp_path / "s.mcap"
+    record_session(src, n=5)
+    (tmp_path / "a-file").write_text("x")
+    cases = [
+        (["--npz", "/nonexistent/x.npz"], ["--npz", "/nonexistent", "does not exist"]),
+        (["--npz", str(tmp_path)], ["--npz", "is a directory"]),
+        (["--npz", str(tmp_path / "x.np")], ["--npz", "must end in .npz"]),
+        (["--csv", str(tmp_path / "a-file")], ["--csv", "not a directory"]),
+        (["--csv", str(tmp_path / "o"), "--start", "nan"], ["--start", "[0, 10000000000] s"]),
+        (["--csv", str(tmp_path / "o"), "--end", "1e11"], ["--end", "outside"]),
+        (["--csv", str(tmp_path / "o"), "--start", "-1"], ["--start", "outside"]),
+    ]
+    for extra, words in cases:
+        assert export.main([str(src), *extra, "--quiet"]) == 2, extra
+        err = capsys.readouterr().err
+        assert err.startswith("rrma-export: error: ") and err.count("\n") == 1, err
+        for w in words:
+            assert w in err, (w, err)
+    assert not Path("/nonexistent").exists() and not (tmp_path / "o").exists()
+    assert export.main(["--help"]) == 0
+    assert "[0, 10000000000] s" in capsys.readouterr().out
+
+
+def test_a_damaged_recording_is_exported_as_far_as_it_can_be_read(tmp_path, capsys):
+    src = tmp_path / "s.mcap"
+    with Recorder(src) as rec:
+        for k in range(30):
+            rec.write_snapshot(make_snapshot(k))
+            if k % 10 == 9:
+                rec.flush()
+    with RecordingReader(src) as rd:
+        bad = sorted(rd._chunks, key=lambda c: c.offset)[1]
+    data = bytearray(src.read_bytes())
+    data[bad.offset + bad.length // 2] ^= 1
+    src.write_bytes(bytes(data))
+    strict = tmp_path / "strict"
+    assert export.main([str(src), "--csv", str(strict), "--strict", "--quiet"]) == 2
+    assert "(--strict)" in capsys.readouterr().err and not strict.exists()  # before writing
+    out = tmp_path / "csv"
+    assert export.main([str(src), "--csv", str(out), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert err.startswith(f"rrma-export: warning: {src}: ") and err.count("\n") == 1
+    assert "of other topics unreadable" in err and "chunk 2/3" in err
+    _, rows = _read_csv(out / "controller_state.csv")
+    assert [int(r[1]) for r in rows] == [*range(10), *range(20, 30)]  # tick column, a gap
+    meta = json.loads((out / "metadata.json").read_text())
+    assert meta["unreadable"]["/controller/state"] == 10 and meta["problems"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import time
 
 import numpy as np
 import pytest
@@ -101,17 +102,49 @@ def test_motor_position(capsys):
 @pytest.mark.parametrize(
     "argv, flag",
     [
-        (["motor", "speed", "5000"], "DPS = 5000.0: allowed range [-720.0, 720.0]"),
-        (["motor", "position", "10", "--max-speed", "0"], "--max-speed = 0.0: allowed range"),
-        (["motor", "speed", "10", "--duration", "-1"], "--duration = -1.0"),
-        (["array", "stream", "--frames", "0"], "--frames = 0"),
+        (["motor", "speed", "5000"], "DPS: 5000 is outside the allowed range [-1500, 1500] dps"),
+        # within the flag's range, outside the configuration's limits.motor_max_speed_dps
+        (["motor", "speed", "800"], "DPS: 800.0 is outside the allowed range [-720, 720] dps "
+                                    "(limits.motor_max_speed_dps"),
+        (["motor", "position", "10", "--max-speed", "0"],
+         "--max-speed: 0 is outside the allowed range (0, 1500] dps"),
+        (["motor", "position", "10", "--max-speed", "1000"],
+         "--max-speed: 1000.0 is outside the allowed range (0, 720] dps"),
+        (["motor", "position", "1e9"], "DEG: 1e9 is outside the allowed range [-36000, 36000] °"),
+        (["motor", "speed", "10", "--duration", "-1"], "--duration: -1 is outside"),
+        (["motor", "speed", "10", "--duration", "1e9"], "[0, 3600] s"),
+        (["array", "stream", "--frames", "0"], "--frames: 0 is outside the allowed range"),
+        (["array", "stream", "--frames", "1000000000"], "[1, 60000] frames"),
+        (["array", "background", "--out", "b.npz", "--frames", "1e9"], "--frames: '1e9' is not"),
         (["array", "calibrate", "--out", "x.npz", "--heights-m", "a"], "--heights-m"),
+        (["array", "calibrate", "--out", "x.npz", "--heights-m", "0.01"], "[0.1, 0.4] m"),
+        (["array", "calibrate", "--out", "x.npz", "--spacing-m", "1e-9"],
+         "--spacing-m: 1e-9 is outside the allowed range [0.05, 0.3] m"),
+        (["array", "calibrate", "--out", "x.npz", "--frames-per-pose", "0"], "[1, 100] frames"),
+        (["array", "calibrate", "--out", "x.npz", "--max-poses", "-1"], "[0, 100000] poses"),
+        (["bench", "--n", "1000000000"], "--n: 1000000000 is outside the allowed range"),
+        # output paths, checked before any device is opened
+        (["array", "background", "--out", "/nonexistent-rrma/b.npz"], "--out: cannot write"),
+        (["array", "calibrate", "--out", "/nonexistent-rrma/c.npz"], "does not exist"),
+        (["array", "calibrate", "--out", "."], "--out: '.' is a directory"),
+        (["bench", "--json", "/nonexistent-rrma/b.json"], "--json"),
     ],
 )
 def test_bad_flags_exit_2_with_one_line(capsys, argv, flag):
+    t0 = time.perf_counter()
     rc, out, err = run(capsys, *argv)
+    assert time.perf_counter() - t0 < 1.0  # before any device is opened
     assert rc == 2
-    assert len(err.strip().splitlines()) == 1 and flag in err
+    assert len(err.strip().splitlines()) == 1 and flag in err, err
+    assert "Traceback" not in err and out == ""
+
+
+def test_bad_backend_less_config_is_one_line_naming_the_key(capsys, tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[arm]\nhost = "10.1.2.3"\n')
+    rc, out, err = run(capsys, "check", "--config", str(cfg))
+    assert rc != 0 and len(err.strip().splitlines()) == 1
+    assert 'arm.host is set but arm.backend is "sim" (default): set arm.backend = "ur5"' in err
 
 
 def test_array_stream(capsys):

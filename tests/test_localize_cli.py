@@ -148,3 +148,45 @@ def test_load_input_returns_float_arrays(tmp_path):
     d = load_input(_write(tmp_path, **_base()))
     assert d["readings"].dtype == float and d["background"] is None
     assert d["capsule_moment"] is None and d["initial_position"] is None
+
+
+@pytest.mark.parametrize("damage", ["empty", "truncated", "flipped", "npy", "directory"])
+def test_an_unreadable_npz_is_one_line_naming_the_file(tmp_path, capsys, damage):
+    good = _write(tmp_path, **_base())
+    data = good.read_bytes()
+    bad = tmp_path / "in.npz"
+    if damage == "empty":
+        bad.write_bytes(b"")
+    elif damage == "truncated":
+        bad.write_bytes(data[: len(data) // 2])
+    elif damage == "flipped":
+        bad.write_bytes(data[:200] + bytes([data[200] ^ 0x08]) + data[201:])
+    elif damage == "npy":
+        np.save(tmp_path / "one.npy", np.zeros(3))
+        (tmp_path / "one.npy").rename(bad)
+    else:
+        bad.mkdir()
+    assert main([str(bad), "--json", "-"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"rrma-localize: error: {bad}: ") and err.count("\n") == 1, err
+    assert "Traceback" not in err
+    if damage == "empty":
+        assert "empty file" in err
+
+
+def test_numeric_flags_have_stated_ranges_and_the_output_is_checked_first(tmp_path, capsys):
+    p = _write(tmp_path, **_base())
+    for flag, value in (("--noise-uT", "1e300"), ("--noise-uT", "nan"),
+                        ("--saturation-uT", "inf"), ("--saturation-uT", "10")):
+        assert main([str(p), flag, value]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"rrma-localize: error: argument {flag}: ") and "µT" in err
+        assert err.count("\n") == 1
+    for out, words in (("/nonexistent/o.json", "does not exist"),
+                       (str(tmp_path), "is a directory")):
+        assert main([str(p), "--json", out]) == 2
+        err = capsys.readouterr().err
+        assert "--json" in err and words in err and err.count("\n") == 1
+    assert main(["--help"]) == 0
+    helptext = capsys.readouterr().out
+    assert "[0.01, 100] µT" in helptext and "[100, 100000] µT" in helptext

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 
 import pytest
 
@@ -70,10 +71,20 @@ def test_json_to_stdout_keeps_stdout_parseable(capsys):
         (["--time-limit", "-1"], "--time-limit"),
         (["--theta-ar-deg", "200"], "--theta-ar-deg"),
         (["--tube", "nowhere"], "--tube"),
+        # the hardening issue: these ran (for hours) or failed only after the run
+        (["--trials", "1000000000"], "--trials"),
+        (["--time-limit", "1e9"], "--time-limit"),
+        (["--stuck-time-s", "0"], "--stuck-time-s"),
+        (["--jobs", "1000"], "--jobs"),
+        (["--json", "/nonexistent-rrma/x.json"], "--json"),
+        (["--record", __file__], "--record"),
     ],
 )
 def test_bad_flags_exit_2_naming_the_flag(argv, flag, capsys):
+    bench.build_parser()  # the imports: time the checks alone
+    t0 = time.perf_counter()
     rc = bench.main(["propulsion", "--no-progress", *argv])
+    assert time.perf_counter() - t0 < 1.0  # no run started
     assert rc == 2
     err = capsys.readouterr().err
     assert flag in err and len(err.strip().splitlines()) == 1
@@ -113,10 +124,25 @@ def test_sweep_writes_csv_and_plots(tmp_path):
     assert (out / "regime_map.png").stat().st_size > 0
 
 
-def test_sweep_bad_list_names_the_flag(capsys):
-    rc = bench.main(["sweep", "--no-progress", "--mu-list", "a,b"])
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["--mu-list", "a,b"], "--mu-list"),
+        (["--theta-ar-list", "5,90"], "--theta-ar-list"),
+        (["--trials", "1000"], "--trials"),
+        (["--out", __file__], "--out"),
+    ],
+)
+def test_sweep_bad_flags_name_the_flag(argv, flag, capsys):
+    rc = bench.main(["sweep", "--no-progress", *argv])
     assert rc == 2
-    assert "--mu-list" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert flag in err and len(err.strip().splitlines()) == 1
+
+
+def test_realtime_bad_flags_name_the_flag(capsys):
+    assert bench.main(["realtime", "--duration", "1e9", "--no-progress"]) == 2
+    assert "--duration: 1e9 is outside the allowed range [0.1, 3600] s" in capsys.readouterr().err
 
 
 def test_realtime_bench_reports_tick_stats(tmp_path):

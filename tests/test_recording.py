@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import errno
 import json
 import math
 import os
@@ -325,6 +326,129 @@ def test_truncated_file_reads_up_to_the_cut(tmp_path):
     assert last == len(frames)
 
 
+# ----------------------------------------------------------------- damaged files
+
+
+def _chunks_in_file_order(path: Path) -> list:
+    with RecordingReader(path) as rd:
+        return sorted(rd._chunks, key=lambda c: c.offset)
+
+
+def _flipped(src: Path, dst: Path, *offsets: int) -> Path:
+    data = bytearray(src.read_bytes())
+    for off in offsets:
+        data[off] ^= 0x20
+    dst.write_bytes(bytes(data))
+    return dst
+
+
+def _read_all(path: Path):
+    with RecordingReader(path) as rd:
+        frames = list(rd.frames())
+        return frames, rd.report(len(frames)), rd.indexed
+
+
+@pytest.fixture(scope="module")
+def chunked(tmp_path_factory):
+    """100 frames and snapshots in 10 chunks (a flush every 10 ticks)."""
+    path = tmp_path_factory.mktemp("damage") / "s.mcap"
+    rng = np.random.default_rng(2)
+    frames = [make_frame(k, rng) for k in range(100)]
+    with Recorder(path) as rec:
+        rec.write_layout(grid_positions(), capsule_moment=0.93)
+        for k, f in enumerate(frames):
+            rec.write_frame(f)
+            rec.write_snapshot(make_snapshot(k))
+            if k % 10 == 9:
+                rec.flush()
+    chunks = _chunks_in_file_order(path)
+    assert len(chunks) == 10
+    return path, frames, chunks
+
+
+def test_a_damaged_chunk_is_counted_and_the_rest_is_read(chunked, tmp_path):
+    path, frames, chunks = chunked
+    bad = chunks[2]
+    summary_at = path.stat().st_size - 200  # inside the summary: its CRC fails too
+    for offsets, indexed in (((bad.offset + bad.length // 2,), True),
+                             ((bad.offset + bad.length // 2, summary_at), False)):
+        got, report, was_indexed = _read_all(_flipped(path, tmp_path / "x.mcap", *offsets))
+        assert was_indexed is indexed
+        seqs = [f.seq for f in got]
+        assert 0 < report.unreadable < len(frames) and not report.unknown
+        assert len(got) + report.unreadable == len(frames)
+        for f in got:  # what is read is what was written
+            assert np.array_equal(f.readings, frames[f.seq].readings)
+        assert seqs == sorted(seqs) and seqs[0] == 0 and seqs[-1] == len(frames) - 1
+        (problem,) = report.problems
+        assert problem.where.startswith(f"chunk 3/{len(chunks)} (t ")
+        assert str(tmp_path / "x.mcap") in (report.text() or "")
+
+
+def test_a_damaged_summary_is_not_trusted_and_nothing_is_lost(chunked, tmp_path):
+    path, frames, _ = chunked
+    size = path.stat().st_size
+    for off in (size - 40, size - 300, size - 2000):  # footer, chunk index, statistics…
+        got, report, indexed = _read_all(_flipped(path, tmp_path / "s.mcap", off))
+        assert not indexed and not report.lossy
+        assert [f.seq for f in got] == list(range(len(frames)))
+
+
+def test_the_header_walk_steps_over_a_damaged_record(chunked, tmp_path):
+    """No summary (writer killed) and a chunk whose header is damaged: the walk resyncs on
+    the next record, and the damaged chunk's message indexes count what it held."""
+    path, frames, chunks = chunked
+    cut = chunks[-1].offset  # a crashed writer: no summary
+    bad = chunks[1]
+    # its record length, start time (after its end), compression name, data length
+    for field in (1, 9 + 7, 9 + 36, 9 + 40):
+        data = bytearray(path.read_bytes()[:cut])
+        data[bad.offset + field] ^= 0x40
+        (tmp_path / "w.mcap").write_bytes(bytes(data))
+        got, report, indexed = _read_all(tmp_path / "w.mcap")
+        assert not indexed
+        assert not report.unknown and report.unreadable > 0
+        with RecordingReader(path) as rd:
+            before_cut = sum(1 for f in rd.frames() if f.t * 1e9 < chunks[-1].start_ns)
+        assert len(got) + report.unreadable == before_cut
+        assert any(p.where.startswith("bytes ") for p in report.problems), report.problems
+
+
+@pytest.mark.parametrize("content, words", [
+    (b"", "empty file"),
+    (b"PK\x03\x04 a zip file", "not an MCAP file"),
+])
+def test_a_file_that_is_not_a_recording_is_a_recording_error(tmp_path, content, words):
+    from core.recording import RecordingError
+
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(content)
+    with pytest.raises(RecordingError, match=words) as info:
+        RecordingReader(bad)
+    assert isinstance(info.value, ValueError) and info.value.path == bad
+    assert str(info.value).startswith(f"{bad}: ")
+    with pytest.raises(RecordingError, match="cannot open"):
+        RecordingReader(tmp_path)  # a folder
+
+
+def test_the_localization_input_of_a_damaged_recording_has_gaps_not_garbage(chunked,
+                                                                           tmp_path):
+    from core.recording import RecordingError, read_localization_input
+
+    path, frames, chunks = chunked
+    bad = chunks[2]
+    x = _flipped(path, tmp_path / "x.mcap", bad.offset + bad.length // 2)
+    arrays, report = read_localization_input(x)
+    assert report.unreadable > 0 and len(arrays["seq"]) + report.unreadable == len(frames)
+    for k, seq in enumerate(arrays["seq"]):
+        assert np.array_equal(arrays["readings"][k], frames[seq].readings)
+    # the first chunk holds the layout: without it the sensor positions are unknown
+    first = chunks[0]
+    y = _flipped(path, tmp_path / "y.mcap", first.offset + first.length // 2)
+    with pytest.raises(RecordingError, match="/array/layout message is unreadable"):
+        load_localization_input(y)
+
+
 _CHILD = r"""
 import sys, time
 import numpy as np
@@ -431,6 +555,63 @@ def test_disk_full_stops_recording_without_raising():
     assert rec.write_frame(make_frame(k, rng)) is False
     rec.close()
     rec.close()
+
+
+class _DiskThatFills:
+    """A recording file whose writes fail with ENOSPC once ``full`` is set (what a disk that
+    fills up mid-session does); everything else is the real file."""
+
+    def __init__(self, f) -> None:
+        self._f = f
+        self.full = threading.Event()
+
+    def write(self, data) -> int:
+        if self.full.is_set():
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return self._f.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+
+def test_disk_full_mid_session_is_reported_within_one_flush_interval(tmp_path, monkeypatch):
+    import core.recording.writer as writer
+
+    disks: list[_DiskThatFills] = []
+
+    def open_filling(*args, **kwargs):
+        disks.append(_DiskThatFills(open(*args, **kwargs)))  # noqa: SIM115 (the recorder closes)
+        return disks[-1]
+
+    monkeypatch.setattr(writer, "open", open_filling, raising=False)
+    called: list[tuple[float, str, str | None, str]] = []
+    rec: Recorder | None = None
+
+    def on_error(text: str) -> None:
+        called.append((time.monotonic(), text, rec.error if rec else None,
+                       threading.current_thread().name))
+
+    rec = Recorder(tmp_path / "full.mcap", on_error=on_error)  # default: flush every 1 s
+    assert rec.flush_interval_s == 1.0 and rec.error is None
+    rng = np.random.default_rng(0)
+    t_full = None
+    t0 = time.monotonic()
+    k = 0
+    while not called and time.monotonic() < t0 + 10:  # a 100 Hz loop
+        if t_full is None and time.monotonic() > t0 + 0.7:  # the disk fills up mid-chunk
+            disks[0].full.set()
+            t_full = time.monotonic()
+        rec.write_frame(make_frame(k, rng))
+        rec.write_snapshot(make_snapshot(k))
+        k += 1
+        time.sleep(0.01)
+    assert called and t_full is not None, "on_error never called"
+    (t_called, text, error_then, thread), = called
+    assert t_called - t_full <= 1.5, f"on_error {t_called - t_full:.2f} s after the disk filled"
+    assert "No space left" in text and error_then == text == rec.error  # set at the same time
+    assert thread == "rrma-recorder"  # from the writer thread, not the caller's next write
+    assert rec.write_frame(make_frame(k, rng)) is False
+    assert rec.close()["error"] == text and len(called) == 1
 
 
 def test_queue_full_counts_every_dropped_message(tmp_path):

@@ -149,3 +149,39 @@ def test_timeline_panel_drives_the_feed(session):
     finally:
         feed.close()
         server.stop()
+
+
+def test_replay_feed_refuses_a_file_that_is_not_a_recording(tmp_path):
+    from core.recording import RecordingError
+
+    for name, content in (("empty.mcap", b""), ("junk.mcap", b"not a recording at all")):
+        bad = tmp_path / name
+        bad.write_bytes(content)
+        with pytest.raises(RecordingError) as info:  # a ValueError: one line in the console
+            ReplayFeed(bad)
+        assert str(info.value).startswith(f"{bad}: ")
+
+
+def test_replay_feed_plays_a_damaged_recording_and_warns_once(session, tmp_path, caplog):
+    path, _, snaps = session
+    with RecordingReader(path) as rd:
+        bad = sorted(rd._chunks, key=lambda c: c.offset)[len(rd._chunks) // 2]
+    data = bytearray(path.read_bytes())
+    data[bad.offset + bad.length // 2] ^= 0x04
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    clock = FakeClock()
+    feed = ReplayFeed(damaged, autoplay=False, clock=clock)
+    try:
+        shown = set()
+        feed.play()
+        for _ in range(300):
+            clock.t += 0.01
+            s = feed.step()
+            shown.add(s.tick)
+        assert feed.damaged and feed.unreadable > 0
+        assert 0 < len(shown) < len(snaps) and snaps[-1].tick in shown  # past the damage
+        warnings = [r for r in caplog.records if r.levelname == "WARNING"]
+        assert len(warnings) == 1 and "damaged.mcap: chunk " in warnings[0].getMessage()
+    finally:
+        feed.close()

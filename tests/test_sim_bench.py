@@ -55,16 +55,17 @@ def test_sim_bench_loads_a_tube_file(tmp_path, capsys):
         (["--tube", "duodenum"], "--tube"),
         (["--duration", "0"], "--duration"),
         (["--speed-dps", "5000"], "--speed-dps"),
+        (["--duration", "1e9"], "--duration"),  # ran for 1e9 simulated seconds
+        (["--theta-ar-deg", "1"], "--theta-ar-deg"),
+        (["--seed", "-1"], "--seed"),
+        (["--json", "/nonexistent-rrma/x.json"], "--json"),  # failed after the run
     ],
 )
-def test_sim_bench_bad_flags_exit_nonzero_naming_the_flag(argv, word, capsys):
-    try:
-        rc = bench.main(["sim", *argv, "--no-progress"])
-    except SystemExit as e:  # argparse errors
-        rc = e.code
-    assert rc != 0
+def test_sim_bench_bad_flags_exit_2_naming_the_flag(argv, word, capsys):
+    rc = bench.main(["sim", *argv, "--no-progress"])
+    assert rc == 2
     err = capsys.readouterr().err
-    assert word in err
+    assert word in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize("mode", ["dma", "crma", "rrma"])

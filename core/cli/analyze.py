@@ -23,20 +23,33 @@ from pathlib import Path
 import numpy as np
 
 from core import analysis, tissue_figures
+from core.cli.args import BadArguments, Bounded, BoundedList, OneLineParser, bounded, output_file
 
 PROG = "rrma-analyze"
 
 
-class _ArgumentParser(argparse.ArgumentParser):
-    """argparse with one-line errors: ``rrma-analyze forces: error: argument --d: …``."""
-
-    def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 # --------------------------------------------------------------------------
-# Argument types: each message names the allowed range (argparse adds the flag)
+# Argument ranges (core.cli.args): each message names the value and the range
 # --------------------------------------------------------------------------
+
+#: α: ±90° puts r along the heading (no propulsion, the model's frame degenerates)
+ALPHA_DEG = bounded(-90, 90, "°", lo_open=True, hi_open=True)
+BETA_DEG = bounded(-180, 180, "°")
+#: d: 4 cm ≈ the 50 mm sphere's radius + the capsule's (8 mm) + a few mm of wall, closer
+#: the dipole model is meaningless; 0.5 m: the force is then < 1 % of d = 0.15 m's
+D_M = bounded(0.04, 0.5, "m")
+#: moments: a 10 mm cube of NdFeB (≈ 1 A·m²) … a 110 mm sphere (≈ 1000 A·m²) as the
+#: actuator; a 1 mm cube (0.001 A·m²) … a 25 mm cube (≈ 10 A·m²) in the capsule
+M_ACTUATOR = bounded(1.0, 1000.0, "A·m²")
+M_CAPSULE = bounded(0.001, 10.0, "A·m²")
+#: θ_ax sampling: 0.01° is 36 000 samples per revolution (0.5 s); volvulus keeps a cycle
+#: per θ_ar step for the Fig. 8(b) curve, memory ∝ 1/step² (0.05°: ≈ 0.4 GB, 3 s)
+STEP_FORCES_DEG = bounded(0.01, 90, "°")
+STEP_VOLVULUS_DEG = bounded(0.05, 90, "°")
+#: μ of the shell on tissue: 0.003–0.04 measured on intestine; 1 is already rubber on wood
+MU = bounded(0.0, 1.0)
+#: θ_ar list: each RRMA half-range, at most 50 (a cycle each, a plot column each)
+THETA_AR_DEG = BoundedList(bounded(0.1, 180, "°"), 50)
 
 
 def _number(text: str) -> float:
@@ -49,29 +62,6 @@ def _number(text: str) -> float:
     return v
 
 
-def _ranged(check, describe: str):
-    """Type converter: a finite float for which ``check(v)`` holds, else name the range."""
-
-    def convert(text: str) -> float:
-        try:
-            v = _number(text)
-        except argparse.ArgumentTypeError:
-            raise argparse.ArgumentTypeError(f"must be {describe}, got {text!r}") from None
-        if not check(v):
-            raise argparse.ArgumentTypeError(f"must be {describe}, got {text!r}")
-        return v
-
-    return convert
-
-
-alpha_deg = _ranged(lambda v: -90 < v < 90, "in (-90, 90) degrees (±90 puts r along the heading)")
-beta_deg = _ranged(lambda v: -180 <= v <= 180, "in [-180, 180] degrees")
-distance_m = _ranged(lambda v: v > 0, "a distance > 0 m")
-moment_am2 = _ranged(lambda v: v > 0, "a moment > 0 A·m²")
-step_deg = _ranged(lambda v: 0 < v <= 90, "in (0, 90] degrees")
-mu_value = _ranged(lambda v: v >= 0, "a friction coefficient >= 0")
-
-
 def heading_vec(text: str) -> np.ndarray:
     """``X,Y,Z`` → unit vector; three finite numbers, not all zero."""
     parts = [p for p in re.split(r"[,\s]+", text.strip()) if p]
@@ -82,30 +72,16 @@ def heading_vec(text: str) -> np.ndarray:
         v = np.array([_number(p) for p in parts])
     except argparse.ArgumentTypeError:
         raise argparse.ArgumentTypeError(msg) from None
-    if np.linalg.norm(v) < 1e-12:
+    scale = float(np.max(np.abs(v)))  # 1e308,1e308,0 must not overflow the norm
+    if scale < 1e-12:
         raise argparse.ArgumentTypeError(msg)
+    v = v / scale
     return v / np.linalg.norm(v)
 
 
 def theta_ar_list(text: str) -> list[tuple[str, float]]:
-    """``10,30,22.5`` → [(key, degrees)]; every angle in (0, 180] degrees."""
-    parts = [p for p in re.split(r"[,\s]+", text.strip()) if p]
-    if not parts:
-        raise argparse.ArgumentTypeError(
-            f"must be a comma-separated list of angles in (0, 180] degrees, got {text!r}"
-        )
-    out = []
-    for p in parts:
-        try:
-            v = _number(p)
-        except argparse.ArgumentTypeError:
-            v = float("nan")
-        if not 0 < v <= 180:
-            raise argparse.ArgumentTypeError(
-                f"every angle must be in (0, 180] degrees, got {p!r} in {text!r}"
-            )
-        out.append((analysis.theta_ar_key(v), v))
-    return out
+    """``10,30,22.5`` → [(key, degrees)], every angle in THETA_AR_DEG's range."""
+    return [(analysis.theta_ar_key(v), v) for v in THETA_AR_DEG(text)]
 
 
 MODES = ("crma", "rrma")
@@ -153,27 +129,33 @@ def _join_negative_values(argv: list[str], parser: argparse.ArgumentParser) -> l
 
 
 def _add_outputs(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--json", metavar="PATH|-", help="write JSON to PATH ('-' = stdout only)")
-    p.add_argument("--csv", metavar="PATH", help="write a tidy CSV table to PATH")
-    p.add_argument("--plot", metavar="PNG", help="write a figure (PNG) to this path")
+    """--json/--csv/--plot: checked at start (the directory exists, not a directory)."""
+    p.add_argument("--json", metavar="PATH|-", type=output_file(stdout=True),
+                   help="write JSON to PATH ('-' = stdout only); its directory must exist")
+    p.add_argument("--csv", metavar="PATH", type=output_file(),
+                   help="write a tidy CSV table to PATH; its directory must exist")
+    p.add_argument("--plot", metavar="PNG", type=output_file(),
+                   help="write a figure (PNG) to this path; its directory must exist")
 
 
-def _add_moments(p: argparse.ArgumentParser) -> None:
+def _add_common(p: argparse.ArgumentParser, step: Bounded) -> None:
+    """--d, --m-actuator, --m-capsule and --step (its range per subcommand)."""
+    p.add_argument("--d", type=D_M, default=analysis.DEFAULT_D, metavar="M",
+                   help=f"capsule–actuator distance, in {D_M} (default 0.15)")
     ma, mc = analysis.DEFAULT_M_ACTUATOR, analysis.DEFAULT_M_CAPSULE
-    p.add_argument(
-        "--m-actuator", type=moment_am2, default=ma, metavar="AM2",
-        help=f"actuator moment (A·m², > 0; default {ma:.4g}: N42 sphere Ø 50 mm)",
-    )
-    p.add_argument(
-        "--m-capsule", type=moment_am2, default=mc, metavar="AM2",
-        help=f"capsule moment (A·m², > 0; default {mc:.4g}: N38SH ring 12.8/9/15 mm)",
-    )
+    p.add_argument("--m-actuator", type=M_ACTUATOR, default=ma, metavar="AM2",
+                   help=f"actuator moment, in {M_ACTUATOR} (default {ma:.4g}: N42 sphere Ø 50 mm)")
+    p.add_argument("--m-capsule", type=M_CAPSULE, default=mc, metavar="AM2",
+                   help=f"capsule moment, in {M_CAPSULE} (default {mc:.4g}: N38SH ring "
+                   "12.8/9/15 mm)")
+    p.add_argument("--step", type=step, default=1.0, metavar="DEG",
+                   help=f"θ_ax sampling step, in {step} (default 1)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog=PROG, description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="cmd", required=True, metavar="SUBCOMMAND",
-                                parser_class=_ArgumentParser)
+                                parser_class=OneLineParser)
 
     f = sub.add_parser(
         "forces", help="f, f_p, f_l, f_r over one actuator revolution (Fig. 2(e))",
@@ -181,18 +163,14 @@ def build_parser() -> argparse.ArgumentParser:
         "split into f_p (along the heading), f_l (normal of plane U) and f_r (the rest). "
         "Capsule at the origin, ω_c = ω_dc = heading (DESIGN.md contract 1).",
     )
-    f.add_argument("--alpha", type=alpha_deg, default=10.0, metavar="DEG",
-                   help="α (degrees, in (-90, 90); default 10)")
-    f.add_argument("--beta", type=beta_deg, default=0.0, metavar="DEG",
-                   help="β (degrees, in [-180, 180]; default 0)")
-    f.add_argument("--d", type=distance_m, default=analysis.DEFAULT_D, metavar="M",
-                   help="capsule–actuator distance (m, > 0; default 0.15)")
+    f.add_argument("--alpha", type=ALPHA_DEG, default=10.0, metavar="DEG",
+                   help=f"α, in {ALPHA_DEG} (default 10)")
+    f.add_argument("--beta", type=BETA_DEG, default=0.0, metavar="DEG",
+                   help=f"β, in {BETA_DEG} (default 0)")
     f.add_argument("--heading", type=heading_vec, default=np.array(analysis.DEFAULT_HEADING),
                    metavar="X,Y,Z", help="desired heading ω_dc (world frame, normalized; "
                    "default 1,0,0)")
-    _add_moments(f)
-    f.add_argument("--step", type=step_deg, default=1.0, metavar="DEG",
-                   help="θ_ax sampling step (degrees, in (0, 90]; default 1)")
+    _add_common(f, STEP_FORCES_DEG)
     _add_outputs(f)
 
     v = sub.add_parser(
@@ -203,22 +181,18 @@ def build_parser() -> argparse.ArgumentParser:
         "as in Sec. III-B (DESIGN.md contract 2).",
     )
     v.add_argument("--theta-ar", type=theta_ar_list, default=theta_ar_list("10,30,50,70,90"),
-                   metavar="LIST", help="RRMA half-ranges θ_ar (degrees, each in (0, 180]; "
-                   "default 10,30,50,70,90)")
-    v.add_argument("--d", type=distance_m, default=analysis.DEFAULT_D, metavar="M",
-                   help="capsule–actuator distance (m, > 0; default 0.15)")
+                   metavar="LIST", help=f"RRMA half-ranges θ_ar: {THETA_AR_DEG}, each larger "
+                   "than --step (default 10,30,50,70,90)")
     mu_lo, mu_hi = tissue_figures.WALL_FRICTION_MU_RANGE
-    v.add_argument("--mu", type=mu_value, default=analysis.DEFAULT_MU, metavar="MU",
-                   help=f"wall friction coefficient of the capsule's shell (>= 0; default "
+    v.add_argument("--mu", type=MU, default=analysis.DEFAULT_MU, metavar="MU",
+                   help=f"wall friction coefficient of the capsule's shell, in {MU} (default "
                    f"{analysis.DEFAULT_MU:g}, an estimate: {mu_lo:g}-{mu_hi:g} measured on "
                    "intestine)")
     v.add_argument("--heading", type=heading_vec, default=np.array(analysis.DEFAULT_HEADING),
                    metavar="X,Y,Z", help="tube axis = heading (normalized; default 1,0,0)")
     v.add_argument("--modes", type=mode_list, default=list(MODES), metavar="LIST",
                    help="which cycles to compute: subset of crma,rrma (default both)")
-    _add_moments(v)
-    v.add_argument("--step", type=step_deg, default=1.0, metavar="DEG",
-                   help="θ_ax sampling step (degrees, in (0, 90]; default 1)")
+    _add_common(v, STEP_VOLVULUS_DEG)
     _add_outputs(v)
     return parser
 
@@ -361,9 +335,13 @@ def plot_volvulus(res: analysis.VolvulusResult, path: str, modes: list[str]) -> 
 # --------------------------------------------------------------------------
 
 
-def _check_outputs(args) -> None:
-    if args.csv == "-":
-        raise ValueError("--csv needs a file PATH ('-' is only for --json)")
+def _check_sampling(args) -> None:
+    """Each RRMA leg needs two samples at least: θ_ar > step (else the cycle is
+    [π, π+θ_ar, π, π−θ_ar, π] and its net twist is meaningless, 1/3 instead of 0)."""
+    for key, v in getattr(args, "theta_ar", []):
+        if not v > args.step:
+            raise ValueError(f"argument --theta-ar: {key} needs a --step below it (two samples "
+                             f"per leg of the RRMA cycle at least); --step is {args.step:g}")
 
 
 def run_forces(args) -> int:
@@ -432,9 +410,12 @@ def run_volvulus(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    args = parser.parse_args(_join_negative_values(argv, parser))
     try:
-        _check_outputs(args)
+        args = parser.parse_args(_join_negative_values(argv, parser))
+    except BadArguments as e:  # already printed on one line
+        return int(e.code or 2)
+    try:
+        _check_sampling(args)
         if args.cmd == "forces":
             return run_forces(args)
         return run_volvulus(args)

@@ -10,6 +10,14 @@
   ``logged_ok`` (the localization logged during the session, NaN where none).
 
 ``--start S`` / ``--end S`` (s, recording clock) export a time window of the CSVs.
+
+A damaged recording is exported as far as it can be read, with one warning line on
+stderr saying what was lost (``--strict``: an error instead, before anything is
+written); a file that cannot be read at all is a one-line error (status 2). Outputs are
+checked before any work: the folder they go into must exist.
+
+Argument types come from :mod:`core.cli.args`; :func:`parse_args` and
+:func:`report_damage` at the end are shared with ``rrma-localize``.
 """
 
 from __future__ import annotations
@@ -24,7 +32,19 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from core.recording import SCHEMAS, RecordingReader, load_localization_input
+from core.cli.args import OneLineParser, bounded, output_dir, output_file
+from core.recording import (
+    SCHEMAS,
+    ReadReport,
+    RecordingError,
+    RecordingReader,
+    read_localization_input,
+)
+
+PROG = "rrma-export"
+#: --start / --end (s, recording clock): log times are unsigned 64-bit ns, so every
+#: recorded time lies in [0, 1e10] s (Unix-epoch clocks included)
+TIME_S = bounded(0, 1e10, "s")
 
 _AXES = ("x", "y", "z")
 
@@ -113,6 +133,8 @@ def _flat(topic: str, data: dict, vec_fields: set[str]) -> dict:
 
 
 def export_csv(rec: RecordingReader, out_dir: Path, start=None, end=None, progress=True) -> dict:
+    """One CSV per topic (rows in the window start ≤ t < end, s) and metadata.json in
+    ``out_dir`` (created if missing); topic → {file, rows, columns}."""
     out_dir.mkdir(parents=True, exist_ok=True)
     counts = rec.message_counts()
     written = {}
@@ -121,19 +143,9 @@ def export_csv(rec: RecordingReader, out_dir: Path, start=None, end=None, progre
         if n_total == 0:
             continue
         vec = _vector_fields(topic)
-        # pass 1: the union of columns, in order of first appearance
-        columns: dict[tuple, None] = {}
-        if topic == "/array/frame":  # fixed layout: the first frame has every column
-            first = next(rec.iter(topic, start, end), None)
-            if first is None:
-                continue
-            columns.update(dict.fromkeys(_flat(topic, first.data, vec)))
-        else:
-            for m in rec.iter(topic, start, end):
-                columns.update(dict.fromkeys(_flat(topic, m.data, vec)))
-        if not columns:
+        cols = _columns(rec, topic, vec, start, end)
+        if not cols:
             continue
-        cols = list(columns)
         path = out_dir / (topic.strip("/").replace("/", "_") + ".csv")
         n = 0
         with open(path, "w", newline="", encoding="utf-8") as f:
@@ -149,62 +161,142 @@ def export_csv(rec: RecordingReader, out_dir: Path, start=None, end=None, progre
                 n += 1
         written[topic] = {"file": str(path), "rows": n, "columns": len(cols)}
     meta = {"metadata": rec.metadata, "config": rec.config, "time_range_s": rec.time_range,
-            "truncated": rec.truncated, "indexed": rec.indexed}
+            "truncated": rec.truncated, "indexed": rec.indexed,
+            "unreadable": rec.unreadable, "problems": [str(p) for p in rec.problems]}
     (out_dir / "metadata.json").write_text(json.dumps(meta, indent=2, default=str))
     return written
 
 
-def export_npz(path_in: Path, path_out: Path) -> dict:
-    arrays = load_localization_input(path_in)
-    path_out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path_out, **arrays)  # type: ignore[arg-type]  # numpy stub: **kwds
-    return {k: list(v.shape) for k, v in arrays.items()}
+def _columns(rec: RecordingReader, topic: str, vec: set[str], start, end) -> list[tuple]:
+    """The union of a topic's columns, in order of first appearance (pass 1)."""
+    columns: dict[tuple, None] = {}
+    if topic == "/array/frame":  # fixed layout: the first frame has every column
+        first = next(rec.iter(topic, start, end), None)
+        if first is not None:
+            columns.update(dict.fromkeys(_flat(topic, first.data, vec)))
+    else:
+        for m in rec.iter(topic, start, end):
+            columns.update(dict.fromkeys(_flat(topic, m.data, vec)))
+    return list(columns)
+
+
+def export_npz(path_in: Path, path_out: Path, strict: bool = False) -> tuple[dict, ReadReport]:
+    """The contract-3 arrays of a recording into ``path_out`` (its folder must exist);
+    (key → shape, what the read lost). ``strict``: a lossy read raises RecordingError
+    before anything is written."""
+    arrays, report = read_localization_input(path_in)
+    if strict:
+        report_damage(PROG, report, strict=True)
+    with open(path_out, "wb") as f:  # exactly this name (savez would append .npz)
+        np.savez_compressed(f, **arrays)  # type: ignore[arg-type]  # numpy stub: **kwds
+    return {k: list(v.shape) for k, v in arrays.items()}, report
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="rrma-export",
+    p = OneLineParser(
+        prog=PROG,
         description="Export an MCAP recording to CSV files (one per topic) and/or a contract-3 "
         "npz that rrma-localize re-localizes.",
     )
     p.add_argument("file", metavar="FILE", help="recording (.mcap)")
-    p.add_argument("--csv", metavar="DIR", help="write one CSV per topic into DIR")
-    p.add_argument("--npz", metavar="FILE", help="write the raw frames as contract-3 npz")
-    p.add_argument("--start", type=float, metavar="S", help="CSV window start (s)")
-    p.add_argument("--end", type=float, metavar="S", help="CSV window end (s)")
+    p.add_argument("--csv", metavar="DIR", type=output_dir(),
+                   help="write one CSV per topic into DIR (created if missing)")
+    p.add_argument("--npz", metavar="FILE", type=output_file(),
+                   help="write the raw frames as contract-3 npz (FILE ends in .npz; its "
+                   "directory must exist)")
+    p.add_argument("--start", type=TIME_S, metavar="S",
+                   help=f"CSV window start (s, recording clock), in {TIME_S}")
+    p.add_argument("--end", type=TIME_S, metavar="S",
+                   help=f"CSV window end (s, recording clock), in {TIME_S}, after --start")
+    p.add_argument("--strict", action="store_true",
+                   help="a damaged or cut recording is an error (default: export what can be "
+                   "read and say on stderr what was lost)")
     p.add_argument("--quiet", action="store_true", help="no progress bars or summary")
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    prog = "rrma-export"
+def _check_arguments(args) -> None:
+    """What the argument types cannot check alone (ValueError naming the flag)."""
     if not args.csv and not args.npz:
-        print(f"{prog}: error: give --csv DIR and/or --npz FILE", file=sys.stderr)
-        return 2
+        raise ValueError("give --csv DIR and/or --npz FILE")
     if args.start is not None and args.end is not None and args.end <= args.start:
-        print(f"{prog}: error: --end ({args.end} s) must be after --start ({args.start} s)",
-              file=sys.stderr)
-        return 2
+        raise ValueError(f"--end ({args.end} s) must be after --start ({args.start} s)")
+    if args.npz and Path(args.npz).suffix.lower() != ".npz":
+        raise ValueError(f"argument --npz: {args.npz!r} must end in .npz (rrma-localize "
+                         "reads an input by its suffix)")
+
+
+def _export_csv(args, src: Path) -> tuple[dict, ReadReport]:
+    with RecordingReader(src) as rec:
+        if args.strict:  # read it all first: fail before writing anything
+            report_damage(PROG, rec.report(rec.check().get("/array/frame", 0)), strict=True)
+        written = export_csv(rec, Path(args.csv), args.start, args.end, progress=not args.quiet)
+        report = rec.report(written.get("/array/frame", {}).get("rows", 0))
+        if not written and report.lossy:
+            raise RecordingError(src, f"nothing could be read ({report.summary()})")
+        return {"file": str(src), "time_range_s": list(rec.time_range),
+                "truncated": rec.truncated, "csv": written,
+                "unreadable": rec.unreadable}, report
+
+
+def _export(args) -> dict:
     src = Path(args.file)
+    summary: dict = {"file": str(src)}
+    reports = []
+    if args.csv:
+        part, report = _export_csv(args, src)
+        summary.update(part)
+        reports.append(report)
+    if args.npz:
+        arrays, report = export_npz(src, Path(args.npz), strict=args.strict)
+        summary["npz"] = {"file": args.npz, "arrays": arrays}
+        reports.append(report)
+    for report in {r.text(): r for r in reports}.values():  # the same loss once
+        report_damage(PROG, report, strict=False)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(_parser(), argv)
+    if isinstance(args, int):
+        return args
     try:
-        with RecordingReader(src) as rec:
-            summary = {"file": str(src), "time_range_s": list(rec.time_range),
-                       "truncated": rec.truncated}
-            if args.csv:
-                summary["csv"] = export_csv(rec, Path(args.csv), args.start, args.end,
-                                            progress=not args.quiet)
-        if args.npz:
-            summary["npz"] = {"file": args.npz, "arrays": export_npz(src, Path(args.npz))}
-    except ValueError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
+        _check_arguments(args)
+        summary = _export(args)
+    except ValueError as e:  # RecordingError, bad arguments
+        print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:
-        print(f"{prog}: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
+        print(f"{PROG}: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
         return 1
     if not args.quiet:
         print(json.dumps(summary, indent=2))
     return 0
+
+
+# --------------------------------------------------------------------------
+# Shared with rrma-localize (argument types: core.cli.args)
+# --------------------------------------------------------------------------
+
+
+def parse_args(parser: argparse.ArgumentParser,
+               argv: list[str] | None) -> argparse.Namespace | int:
+    """The parsed arguments, or the exit status (bad arguments: 2, already printed on one
+    line by :class:`~core.cli.args.OneLineParser`; ``--help``: 0)."""
+    try:
+        return parser.parse_args(argv)
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else 2
+
+
+def report_damage(prog: str, report: ReadReport | None, strict: bool,
+                  noun: str = "frames") -> None:
+    """A lossy read: one warning line on stderr, or (``strict``) a RecordingError."""
+    if report is None or not report.lossy:
+        return
+    if strict:
+        raise RecordingError(report.path, f"{report.summary(noun)} (--strict)")
+    print(f"{prog}: warning: {report.text(noun)}", file=sys.stderr)
 
 
 if __name__ == "__main__":

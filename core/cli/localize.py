@@ -12,6 +12,13 @@ known), ``residual_rms_T``, ``ok``, ``moment``, ``position_std_m``,
 ``moment_dir_std_rad``, ``reinit``}] and ``per_frame_ms_median`` (plus
 ``per_frame_ms_p99``, ``ok_fraction``, ``n_frames``). Non-finite numbers are written
 as null.
+
+Bad input is a one-line error naming the file (status 2): a missing, empty, truncated or
+damaged ``.npz``, a recording that cannot be read, a missing or mis-shaped key. A
+recording (``.mcap``) with damaged parts is localized as far as it can be read, with one
+warning line on stderr saying how many frames were unreadable (``--strict``: an error
+instead). Every numeric flag has a range (``--help``) checked before any work, and so is
+the ``--json`` path (its folder must exist).
 """
 
 from __future__ import annotations
@@ -25,11 +32,21 @@ from pathlib import Path
 
 import numpy as np
 
+from core.cli.args import OneLineParser, bounded, output_file
+from core.cli.export import parse_args, report_damage
 from core.localization import DEFAULT_NOISE_T, Localizer
 from core.magnetics import CAPSULE_N38SH_RING
+from core.recording import ReadReport
 from core.types import MagFrame
 
+PROG = "rrma-localize"
 AK8963_RANGE_UT = 4912.0
+#: --noise-uT (µT RMS per axis): MEMS magnetometers lie inside (AK8963 ≈ 0.6 µT, 0.15 µT
+#: per LSB); above ≈ 100 µT the capsule's signal is buried and the fit stops converging
+NOISE_UT = bounded(0.01, 100, "µT")
+#: --saturation-uT (µT): a sensor must at least read the Earth's field (≈ 50 µT); 0.1 T
+#: is beyond any magnetometer array (AK8963: 4912 µT)
+SATURATION_UT = bounded(100, 1e5, "µT")
 
 
 class InputError(ValueError):
@@ -71,44 +88,70 @@ def _get(data, key: str, expected: tuple, required: bool = True, dims: dict | No
     return a
 
 
-def _load_npz(path: Path) -> dict:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except (OSError, ValueError) as e:
-        raise InputError(f"cannot read {path}: {e}") from None
+def _load_npz(path: Path) -> tuple[dict, None]:
+    # our own file object: np.load leaks the one it opens when the zip is damaged
+    with open(path, "rb") as f:
+        try:
+            z = np.load(f, allow_pickle=False)
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise InputError(f"{path}: one .npy array, not an .npz archive of named arrays")
+            with z:
+                return {k: z[k] for k in z.files}, None
+        except InputError:
+            raise
+        except Exception as e:  # noqa: BLE001 (BadZipFile, EOFError, zlib.error, a bad header…)
+            raise InputError(f"{path}: not a readable .npz file ({_problem(e)})") from None
 
 
-def _load_mcap(path: Path) -> dict:
+def _problem(e: BaseException) -> str:
+    if isinstance(e, EOFError) and "No data left" in str(e):
+        return "empty file"
+    kind = type(e).__name__
+    if type(e).__module__ not in ("builtins", "numpy"):
+        kind = f"{type(e).__module__}.{kind}"  # zlib.error, zipfile.BadZipFile
+    return f"{kind}: {e}" if str(e) else kind
+
+
+def _load_mcap(path: Path) -> tuple[dict, ReadReport]:
     """A session recording (core.recording): its raw frames as contract-3 arrays."""
-    from core.recording import load_localization_input
+    from core.recording import read_localization_input
 
     try:
-        return load_localization_input(path)
-    except (OSError, ValueError) as e:
-        raise InputError(f"cannot read {path}: {e}") from None
+        return read_localization_input(path)
+    except OSError as e:
+        raise InputError(f"{path}: cannot read: {e.strerror or e}") from None
 
 
-#: input loaders by file suffix
+#: input loaders by file suffix: path → (raw contract-3 dict, ReadReport or None)
 LOADERS = {".npz": _load_npz, ".mcap": _load_mcap}
 
 
 def load_input(path) -> dict:
     """Read and validate a localization input; returns the contract-3 arrays (float64).
 
-    Dispatches on the file suffix (see ``LOADERS``); raises :class:`InputError` naming
-    the key, the expected shape and the shape found.
+    Dispatches on the file suffix (see ``LOADERS``); raises :class:`InputError` (or,
+    for a recording, :class:`~core.recording.RecordingError`) naming the file and, for
+    a bad key, the key, the expected shape and the shape found.
     """
+    return read_input(path)[0]
+
+
+def read_input(path) -> tuple[dict, dict, ReadReport | None]:
+    """(validated arrays, raw arrays as loaded, what a damaged recording lost)."""
     p = Path(path)
     loader = LOADERS.get(p.suffix.lower())
     if loader is None:
         raise InputError(
-            f"unsupported input {p.name!r}: expected one of {', '.join(sorted(LOADERS))}"
+            f"{p}: unsupported input: expected one of {', '.join(sorted(LOADERS))}"
         )
-    if not p.exists():
-        raise InputError(f"input file not found: {p}")
-    raw = loader(p)
-    return validate_input(raw)
+    if not p.is_file():
+        raise InputError(f"{p}: input file not found" if not p.exists() else
+                         f"{p}: not a file")
+    raw, report = loader(p)
+    try:
+        return validate_input(raw), raw, report
+    except InputError as e:
+        raise InputError(f"{p}: {e}") from None
 
 
 def validate_input(raw: dict) -> dict:
@@ -217,46 +260,46 @@ def localize(data: dict, noise_T: float = DEFAULT_NOISE_T, estimate_moment: bool
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="rrma-localize",
+def _parser() -> argparse.ArgumentParser:
+    ap = OneLineParser(
+        prog=PROG,
         description="Offline 6-D localization of recorded raw magnetometer frames (contract 3).",
     )
     ap.add_argument("input", help="INPUT.npz (contract-3 keys) or a recording .mcap")
-    ap.add_argument("--json", default="-", metavar="PATH|-", help="output JSON ('-': stdout)")
-    ap.add_argument("--noise-uT", type=float, default=DEFAULT_NOISE_T * 1e6,
-                    help="sensor noise RMS per axis (µT), > 0; default %(default)s")
-    ap.add_argument("--saturation-uT", type=float, default=AK8963_RANGE_UT,
-                    help="readings at or above this magnitude (µT) are invalid; "
-                         "default %(default)s (AK8963)")
+    ap.add_argument("--json", default="-", metavar="PATH|-", type=output_file(stdout=True),
+                    help="output JSON ('-': stdout; else its directory must exist)")
+    ap.add_argument("--noise-uT", type=NOISE_UT, default=DEFAULT_NOISE_T * 1e6,
+                    help=f"sensor noise RMS per axis, in {NOISE_UT}; default %(default)s µT")
+    ap.add_argument("--saturation-uT", type=SATURATION_UT, default=AK8963_RANGE_UT,
+                    help=f"readings at or above this magnitude are invalid, in {SATURATION_UT}; "
+                         "default %(default)s µT (AK8963)")
     ap.add_argument("--known-moment", action="store_true",
                     help="fit with the nominal moment magnitude (5-D) instead of estimating it")
+    ap.add_argument("--strict", action="store_true",
+                    help="a damaged or cut recording is an error (default: localize the "
+                         "frames that can be read and say on stderr how many could not)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
-    a = ap.parse_args(argv)
-    if not (a.noise_uT > 0 and math.isfinite(a.noise_uT)):
-        print(f"rrma-localize: error: --noise-uT must be > 0 µT, got {a.noise_uT}",
-              file=sys.stderr)
-        return 2
-    if not (a.saturation_uT > 0):
-        print(f"rrma-localize: error: --saturation-uT must be > 0 µT, got {a.saturation_uT}",
-              file=sys.stderr)
-        return 2
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = parse_args(_parser(), argv)
+    if isinstance(a, int):
+        return a
     try:
-        data = load_input(a.input)
+        data, raw, report = read_input(a.input)
+        report_damage(PROG, report, a.strict)
         result = localize(data, noise_T=a.noise_uT * 1e-6, estimate_moment=not a.known_moment,
                           saturation_T=a.saturation_uT * 1e-6, progress=not a.no_progress)
-    except InputError as e:
-        print(f"rrma-localize: error: {e}", file=sys.stderr)
+    except ValueError as e:  # InputError, RecordingError
+        print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
-    except ValueError as e:
-        print(f"rrma-localize: error: {e}", file=sys.stderr)
-        return 2
-    if Path(a.input).suffix.lower() == ".mcap":  # compare with what the session logged
-        from core.recording import compare_with_logged, load_localization_input
+    if report is not None:  # a recording: compare with what the session logged
+        from core.recording import compare_with_logged
 
-        cmp = compare_with_logged(load_localization_input(a.input), result["frames"])
+        cmp = compare_with_logged(raw, result["frames"])
         result["logged_comparison"] = cmp
-        print(f"rrma-localize: vs. logged localization: {json.dumps(cmp)}", file=sys.stderr)
+        print(f"{PROG}: vs. logged localization: {json.dumps(cmp)}", file=sys.stderr)
     text = json.dumps(result, allow_nan=False)
     if a.json == "-":
         sys.stdout.write(text + "\n")
@@ -264,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             Path(a.json).write_text(text + "\n")
         except OSError as e:
-            print(f"rrma-localize: error: --json {a.json}: {e}", file=sys.stderr)
+            print(f"{PROG}: error: --json {a.json}: {e.strerror or e}", file=sys.stderr)
             return 2
     return 0
 

@@ -5,7 +5,11 @@ One job per module:
 * :mod:`core.recording.schemas` — the topics, their JSON Schemas, the format name;
 * :mod:`core.recording.messages` — Snapshot / frame / command / event ↔ JSON dicts;
 * :mod:`core.recording.writer` — :class:`Recorder`, the crash-safe background writer;
+* :mod:`core.recording.index` — the chunk index: the summary, or a header walk that
+  steps over damage;
 * :mod:`core.recording.reader` — :class:`RecordingReader`, index-based seeking;
+* :mod:`core.recording.damage` — :class:`RecordingError` (a file that cannot be read),
+  :class:`Problem` and :class:`ReadReport` (what a damaged file lost);
 * :mod:`core.recording.localization_input` — a recording → the contract-3 arrays of
   ``rrma-localize``.
 
@@ -14,7 +18,12 @@ subprocess: where the software came from (git commit, …) is the caller's
 ``provenance`` (``hardware.provenance.source_provenance()``).
 """
 
-from core.recording.localization_input import compare_with_logged, load_localization_input
+from core.recording.damage import Problem, ReadReport, RecordingError
+from core.recording.localization_input import (
+    compare_with_logged,
+    load_localization_input,
+    read_localization_input,
+)
 from core.recording.messages import (
     frame_from_message,
     frame_message,
@@ -32,14 +41,18 @@ __all__ = [
     "SCHEMAS",
     "SNAPSHOT_TOPICS",
     "TOPICS",
+    "Problem",
+    "ReadReport",
     "RecordedMessage",
     "Recorder",
+    "RecordingError",
     "RecordingReader",
     "compare_with_logged",
     "default_recording_path",
     "frame_from_message",
     "frame_message",
     "load_localization_input",
+    "read_localization_input",
     "snapshot_from_messages",
     "snapshot_messages",
     "software_version",

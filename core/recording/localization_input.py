@@ -1,8 +1,9 @@
 """Contract 3 from a recording: its raw frames as the arrays ``rrma-localize`` takes.
 
 :func:`load_localization_input` gives the npz-style arrays of contract 3 (plus the
-localization the controller logged for each frame); :func:`compare_with_logged`
-compares an offline re-localization with that logged one.
+localization the controller logged for each frame), :func:`read_localization_input`
+the same and what a damaged recording lost; :func:`compare_with_logged` compares an
+offline re-localization with that logged one.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from core.recording.damage import ReadReport, RecordingError
 from core.recording.messages import to_ns
 from core.recording.reader import RecordingReader
 
@@ -24,16 +26,40 @@ def load_localization_input(path: str | os.PathLike) -> dict[str, np.ndarray]:
     valid (T,N); background (N,3) T, actuator_positions (T,3) m, actuator_moments
     (T,3) A·m², capsule_moment (A·m²) when recorded; ``logged_*`` arrays with the
     localization the controller logged for each frame (NaN where none).
+
+    A damaged recording gives the frames that could be read (``seq`` shows the gaps);
+    :func:`read_localization_input` also says what was lost. Raises
+    :class:`~core.recording.damage.RecordingError` when no frame can be read.
     """
+    return read_localization_input(path)[0]
+
+
+def read_localization_input(
+    path: str | os.PathLike,
+) -> tuple[dict[str, np.ndarray], ReadReport]:
+    """:func:`load_localization_input` and the :class:`ReadReport` of its frames."""
     with RecordingReader(path) as rec:
         layout = rec.layout()
         frames = [m.data for m in rec.iter("/array/frame")]
-        if not frames:
-            raise ValueError(f"{path}: no /array/frame messages: nothing to localize")
         logged = {
-            to_ns(m.data["t"]): m.data for m in rec.iter("/localization") if m.data.get("present")
+            to_ns(m.data["t"]): m.data for m in rec.iter("/localization")
+            if m.data.get("present") and isinstance(m.data.get("t"), int | float)
         }
-    out = _frame_arrays(frames)
+        try:
+            out = _frame_arrays(frames)
+        except (KeyError, TypeError, ValueError) as e:
+            raise RecordingError(path, f"/array/frame messages of different shapes ({e})") from None
+        report = rec.report(len(frames))
+        if not frames:
+            what = "no /array/frame messages: nothing to localize"
+            if report.lossy:
+                what = f"no readable /array/frame messages ({report.summary()})"
+            raise RecordingError(path, what)
+        lost_layout = layout is None and bool(rec.unreadable.get("/array/layout")
+                                              or rec.unreadable_unknown)
+    if lost_layout:
+        raise RecordingError(path, "the /array/layout message is unreadable: the sensor "
+                             f"positions are unknown ({report.summary()})")
     out.update(_layout_arrays(path, layout, out["readings"].shape[1]))
     p_a = [d.get("actuator_position") for d in frames]
     m_a = [d.get("actuator_moment") for d in frames]
@@ -42,7 +68,7 @@ def load_localization_input(path: str | os.PathLike) -> dict[str, np.ndarray]:
         out["actuator_moments"] = np.asarray(m_a, dtype=float)
     if logged:
         out.update(_logged_arrays(logged, out["timestamps"]))
-    return out
+    return out, report
 
 
 def _frame_arrays(frames: list[dict]) -> dict[str, np.ndarray]:
@@ -73,14 +99,14 @@ def _layout_arrays(
 
         grid = grid_positions()
         if len(grid) != n:
-            raise ValueError(
-                f"{path}: no /array/layout message and {n} sensors per frame "
+            raise RecordingError(
+                path, f"no /array/layout message and {n} sensors per frame "
                 f"(the default grid has {len(grid)}): cannot know the sensor positions"
             )
         out["sensor_positions"] = grid
     if out["sensor_positions"].shape != (n, 3):
-        raise ValueError(
-            f"{path}: /array/layout has {out['sensor_positions'].shape} sensor positions, "
+        raise RecordingError(
+            path, f"/array/layout has {out['sensor_positions'].shape} sensor positions, "
             f"frames have {n} sensors"
         )
     return out

@@ -2,9 +2,15 @@
 
 :class:`RecordingReader` uses the MCAP summary's chunk index (one chunk per
 second), so opening a 30-minute file and seeking to any time touches only the
-summary and one chunk. A file without a summary (the writer was killed) is
-indexed by a linear walk over the chunk headers that stops cleanly at the
-truncation point.
+summary and one chunk. A file without a summary (the writer was killed) or with a
+damaged one is indexed by a walk over the record headers (:mod:`core.recording.index`)
+that stops cleanly at the truncation point and steps over damaged records.
+
+Damaged files are read as far as possible: a chunk that does not decompress or fails
+its CRC, a message that does not parse, is counted, never raised and never dropped in
+silence — ``unreadable`` (topic → messages), ``problems`` and :meth:`RecordingReader.report`
+say what was lost, in the parts of the file read so far. A file that is not a recording
+at all raises :class:`~core.recording.damage.RecordingError`.
 """
 
 from __future__ import annotations
@@ -14,24 +20,24 @@ import io
 import json
 import os
 import struct
+import zlib
+from collections import Counter
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import NamedTuple
 
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
+from mcap.exceptions import UnsupportedCompressionError
 from mcap.opcode import Opcode
-from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, Message, Metadata, Schema
-from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import CRCValidationError
 
 from core.control_types import Snapshot
+from core.recording.damage import Problem, ReadReport, RecordingError, describe
+from core.recording.index import MAGIC, MAX_CHUNK_BYTES, ChunkRef, build_index, message_counts
 from core.recording.messages import frame_from_message, snapshot_from_messages, to_ns
 from core.recording.schemas import SNAPSHOT_TOPICS
 from core.types import MagFrame
-
-_MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
-_OPCODES = frozenset(int(o) for o in Opcode)
 
 
 class RecordedMessage(NamedTuple):
@@ -41,19 +47,64 @@ class RecordedMessage(NamedTuple):
     log_time_ns: int
 
 
-class _ChunkRef(NamedTuple):
-    start_ns: int
-    end_ns: int
-    offset: int  # of the chunk record's opcode byte
-    channels: frozenset | None  # channel ids with messages in it (None: unknown)
+def _decompress(chunk: Chunk, expected: int) -> bytes:
+    """A chunk's records, checked: sizes agree with the index, and the CRC matches."""
+    if chunk.uncompressed_size != expected or expected > MAX_CHUNK_BYTES:
+        raise ValueError("damaged chunk header (its sizes disagree)")
+    if chunk.compression == "zstd":
+        import zstandard
+
+        n = zstandard.frame_content_size(chunk.data)
+        if n not in (-1, expected):
+            raise ValueError(f"zstd: frame of {n} bytes, the chunk says {expected}")
+        data = zstandard.decompress(chunk.data, max_output_size=expected)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise UnsupportedCompressionError(chunk.compression)
+    if len(data) != expected:
+        raise ValueError(f"{len(data)} bytes uncompressed, the chunk says {expected}")
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise CRCValidationError(chunk.uncompressed_crc, zlib.crc32(data), chunk)
+    return data
+
+
+def _chunk_records(data: bytes) -> list[Message | Channel | Schema]:
+    """The messages, channels and schemas in a chunk's (checked) records."""
+    stream = ReadDataStream(io.BytesIO(data))
+    out: list[Message | Channel | Schema] = []
+    while stream.count < len(data):
+        op = stream.read1()
+        length = stream.read8()
+        begin = stream.count
+        if op == Opcode.MESSAGE:
+            out.append(Message.read(stream, length))
+        elif op == Opcode.CHANNEL:
+            out.append(Channel.read(stream))
+        elif op == Opcode.SCHEMA:
+            out.append(Schema.read(stream))
+        rest = length - (stream.count - begin)
+        if rest > 0:
+            stream.read(rest)
+    return out
 
 
 class RecordingReader:
     """Read a recording: topics, time range, time-ordered iteration and indexed seeking.
 
-    Uses the MCAP summary (chunk index) when present; a truncated file (writer
-    killed) is indexed by walking its chunk headers up to the truncation point
-    (``truncated`` is then True and ``truncated_at`` the byte offset).
+    Uses the MCAP summary (chunk index) when it is present and intact; otherwise the
+    file is indexed by walking its record headers, up to the truncation point when the
+    writer was killed (``truncated`` is then True and ``truncated_at`` the byte offset).
+
+    Raises :class:`RecordingError` (a ValueError naming the file) when the file cannot
+    be opened or is not an MCAP file. Damaged parts are counted, not raised:
+    ``unreadable`` (topic → messages the file held that could not be read),
+    ``unreadable_unknown`` (damage of unknown size), ``problems`` and :meth:`report`
+    cover the parts of the file read so far (:meth:`check` reads it all).
     """
 
     def __init__(self, path: str | os.PathLike) -> None:
@@ -61,169 +112,132 @@ class RecordingReader:
         try:
             self._f = open(self.path, "rb")  # noqa: SIM115 (closed in close())
         except OSError as e:
-            raise ValueError(f"cannot open recording {self.path}: {e.strerror or e}") from None
-        head = self._f.read(8)
-        if head != _MAGIC:
-            self._f.close()
-            raise ValueError(f"{self.path} is not an MCAP file (bad magic {head!r})")
-        self._size = os.fstat(self._f.fileno()).st_size
-        self.truncated = False
-        self.truncated_at: int | None = None
-        self._channels: dict[int, Channel] = {}
-        self._schemas: dict[int, Schema] = {}
-        self._metadata: dict[str, dict[str, str]] = {}
-        self._chunks: list[_ChunkRef] = []
-        self._message_counts: dict[int, int] | None = None
-        #: True when the MCAP summary (chunk index) was used; False after a linear scan
-        self.indexed = self._load_summary()
-        if not self.indexed:
-            self._scan()
-        self._chunks.sort(key=lambda c: (c.start_ns, c.offset))
-        self._chunk_cache: tuple[int, list] | None = None
-
-    # ---------------------------------------------------------------- index
-
-    def _load_summary(self) -> bool:
+            raise RecordingError(self.path, f"cannot open: {e.strerror or e}") from None
         try:
-            self._f.seek(0)
-            reader = SeekingReader(self._f)
-            summary = reader.get_summary()
-            if summary is None or not summary.chunk_indexes:
-                return False
-            self._channels = dict(summary.channels)
-            self._schemas = dict(summary.schemas)
-            self._chunks = [
-                _ChunkRef(c.message_start_time, c.message_end_time, c.chunk_start_offset,
-                          frozenset(c.message_index_offsets) or None)
-                for c in summary.chunk_indexes
-            ]
-            if summary.statistics is not None:
-                self._message_counts = dict(summary.statistics.channel_message_counts)
-            for mi in summary.metadata_indexes:
-                self._f.seek(mi.offset + 9)
-                md = Metadata.read(ReadDataStream(self._f))
-                self._metadata[md.name] = dict(md.metadata)
-            return True
-        except (McapError, struct.error, OSError, ValueError, KeyError, EOFError):
-            self._channels, self._schemas, self._chunks, self._metadata = {}, {}, [], {}
-            return False
+            self._size = os.fstat(self._f.fileno()).st_size
+            head = self._f.read(8)
+            if head != MAGIC:
+                raise RecordingError(self.path, "empty file: not a recording" if not head else
+                                     f"not an MCAP file (it starts {head!r})")
+            index = build_index(self._f, self._size)
+        except OSError as e:
+            self._f.close()
+            raise RecordingError(self.path, f"cannot read: {e.strerror or e}") from None
+        except BaseException:
+            self._f.close()
+            raise
+        #: True when the MCAP summary (chunk index) was used; False after a header walk
+        self.indexed = index.indexed
+        self.truncated = index.truncated
+        self.truncated_at = index.truncated_at
+        self._channels = index.channels
+        self._schemas = index.schemas
+        self._metadata = index.metadata
+        self._chunks = index.chunks
+        self._message_counts = index.message_counts
+        self._damage: dict[tuple, Problem] = {("index", k): p for k, p in
+                                              enumerate(index.problems)}
+        self._chunk_cache: tuple[int, list[Message]] | None = None
+        if not self.indexed:
+            self._find_chunk_channels(index.needed)
 
-    def _scan(self) -> None:
-        """Index a file without a usable summary by walking record headers."""
-        self._scan_records()
-        self._find_chunk_channels()
+    # ---------------------------------------------------------------- chunks
 
-    def _scan_records(self) -> None:
-        """Walk the top-level records up to the summary or the truncation point."""
-        f = self._f
-        pos = 8
-        size = self._size
-        chunk_channels: set[int] = set()
-        while True:
-            if pos + 9 > size:
-                self.truncated = pos != size
-                break
-            f.seek(pos)
-            op, length = struct.unpack("<BQ", f.read(9))
-            end = pos + 9 + length
-            if end > size:  # record cut by the crash
-                self.truncated = True
-                break
-            if not self._scan_record(op, length, pos, chunk_channels):
-                break
-            pos = end
-        self.truncated_at = pos if self.truncated else None
-        if self.truncated and self._chunks:  # its message indexes may be cut: unknown
-            self._chunks[-1] = self._chunks[-1]._replace(channels=None)
-
-    def _scan_record(self, op: int, length: int, pos: int, chunk_channels: set[int]) -> bool:
-        """Index one record at ``pos`` (the file is just past its header); False: stop
-        here (end of data, or unreadable: then ``truncated`` is set)."""
-        f = self._f
-        if op == Opcode.CHUNK:
-            start_ns, end_ns = struct.unpack("<QQ", f.read(16))
-            self._chunks.append(_ChunkRef(start_ns, end_ns, pos, None))
-            chunk_channels.clear()
-        elif op == Opcode.MESSAGE_INDEX and self._chunks:
-            # the writer follows each chunk with one message index per channel in it
-            chunk_channels.add(struct.unpack("<H", f.read(2))[0])
-            self._chunks[-1] = self._chunks[-1]._replace(channels=frozenset(chunk_channels))
-        elif op in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA):
-            try:
-                self._read_definition(op, f.read(length))
-            except (McapError, struct.error, UnicodeDecodeError):
-                self.truncated = True
-                return False
-        elif op in (Opcode.DATA_END, Opcode.FOOTER):
-            return False
-        elif op not in _OPCODES:
-            self.truncated = True  # garbage: treat as the end of readable data
-            return False
-        return True
-
-    def _read_definition(self, op: int, data: bytes) -> None:
-        """Keep a schema, channel or metadata record, given its body."""
-        body = ReadDataStream(io.BytesIO(data))
-        if op == Opcode.SCHEMA:
-            s = Schema.read(body)
-            self._schemas[s.id] = s
-        elif op == Opcode.CHANNEL:
-            c = Channel.read(body)
-            self._channels[c.id] = c
-        elif op == Opcode.METADATA:
-            md = Metadata.read(body)
-            self._metadata[md.name] = dict(md.metadata)
-
-    def _find_chunk_channels(self) -> None:
-        """Channels live inside chunks: walk the chunks' records (headers only), in file
-        order, until every channel the message indexes name is known (with this writer:
-        the first chunk). A chunk whose index was cut (channels None) brings its own
-        channel records when it is decoded (_decode_chunk)."""
-        needed: set[int] = set()
-        for ref in self._chunks:
-            if ref.channels is not None:
-                needed |= ref.channels
-        for ref in self._chunks:
+    def _find_chunk_channels(self, needed: set[int]) -> None:
+        """Channels live inside chunks: decode chunks in file order until every channel
+        the message indexes name is known (with this writer: the first chunk)."""
+        for ref in sorted(self._chunks, key=lambda c: c.offset):
             if needed and needed <= self._channels.keys():
                 break
-            records = self._chunk_bytes(ref)
-            if records is None:
-                continue
-            i, n = 0, len(records)
-            while i + 9 <= n:
-                op, length = struct.unpack_from("<BQ", records, i)
-                if op in (Opcode.SCHEMA, Opcode.CHANNEL):
-                    self._read_definition(op, records[i + 9 : i + 9 + length])
-                i += 9 + length
+            self._decode_chunk(ref)
 
-    def _read_chunk(self, ref: _ChunkRef) -> Chunk:
-        self._f.seek(ref.offset + 9)
-        return Chunk.read(ReadDataStream(self._f))
-
-    def _chunk_bytes(self, ref: _ChunkRef) -> bytes | None:
-        try:
-            stream, n = get_chunk_data_stream(self._read_chunk(ref))
-            return stream.read(n)
-        except (McapError, struct.error, RuntimeError, ValueError):
-            return None
-
-    def _decode_chunk(self, ref: _ChunkRef) -> list[Message]:
-        if self._chunk_cache is not None and self._chunk_cache[0] == ref.offset:
-            return self._chunk_cache[1]
-        try:
-            records = breakup_chunk(self._read_chunk(ref))
-        except (McapError, struct.error, RuntimeError, ValueError):
-            return []
+    def _load_chunk(self, ref: ChunkRef) -> list[Message]:
+        """The messages of chunk ``ref`` (keeps its channels and schemas); raises on damage."""
+        self._f.seek(ref.offset)
+        op, length = struct.unpack("<BQ", self._f.read(9))
+        if op != Opcode.CHUNK or 9 + length != ref.length or ref.offset + ref.length > self._size:
+            raise ValueError("damaged record header")
+        chunk = Chunk.read(ReadDataStream(io.BytesIO(self._f.read(length))))
         msgs = []
-        for r in records:
+        for r in _chunk_records(_decompress(chunk, ref.uncompressed_size)):
             if isinstance(r, Message):
                 msgs.append(r)
             elif isinstance(r, Channel):
-                self._channels[r.id] = r
-            elif isinstance(r, Schema):
-                self._schemas[r.id] = r
+                self._channels.setdefault(r.id, r)
+            else:
+                self._schemas.setdefault(r.id, r)
+        return msgs
+
+    def _decode_chunk(self, ref: ChunkRef) -> list[Message]:
+        """The messages of chunk ``ref``; a damaged chunk is counted and gives none."""
+        if self._chunk_cache is not None and self._chunk_cache[0] == ref.offset:
+            return self._chunk_cache[1]
+        try:
+            msgs = self._load_chunk(ref)
+        except Exception as e:  # noqa: BLE001 (damaged bytes raise anything: zstd, struct, …)
+            key = ("chunk", ref.offset)
+            if key not in self._damage:
+                self._damage[key] = Problem(ref.label(len(self._chunks)), describe(e),
+                                            *message_counts(self._f, self._size, ref))
+            msgs = []
         self._chunk_cache = (ref.offset, msgs)
         return msgs
+
+    def _bad_message(self, key: tuple, ref: ChunkRef, cid: int, what: str) -> None:
+        if key not in self._damage:
+            self._damage[key] = Problem(ref.label(len(self._chunks)), what, {cid: 1})
+
+    # ---------------------------------------------------------------- damage
+
+    def _tally(self) -> tuple[Counter, set[str], bool]:
+        """(topic → messages lost, topics that lost an unknown number, any topic may have)."""
+        lost: Counter = Counter()
+        unknown: set[str] = set()
+        anything = False
+        for p in self._damage.values():
+            anything = anything or p.unknown is None
+            for cid in p.unknown or ():
+                ch = self._channels.get(cid)
+                anything = anything or ch is None
+                unknown.update([ch.topic] if ch is not None else [])
+            for cid, n in p.lost.items():
+                ch = self._channels.get(cid)
+                if ch is None:  # a channel the file does not define: which topic?
+                    anything = anything or n > 0
+                else:
+                    lost[ch.topic] += n
+        return lost, unknown, anything
+
+    @property
+    def unreadable(self) -> dict[str, int]:
+        """Topic → messages the file held that could not be read (parts read so far)."""
+        return {k: v for k, v in self._tally()[0].items() if v}
+
+    @property
+    def unreadable_unknown(self) -> bool:
+        """True when damage of unknown size was found (``unreadable`` is a lower bound)."""
+        _, unknown, anything = self._tally()
+        return anything or bool(unknown)
+
+    @property
+    def problems(self) -> list[Problem]:
+        """Every damaged place found so far (one entry per place and kind of damage)."""
+        seen: dict[str, Problem] = {}
+        for p in self._damage.values():
+            seen.setdefault(str(p), p)
+        return list(seen.values())
+
+    def report(self, read: int, topic: str = "/array/frame") -> ReadReport:
+        """What a read of ``topic`` that delivered ``read`` messages lost (see ReadReport)."""
+        lost, unknown, anything = self._tally()
+        mine = lost.pop(topic, 0)
+        return ReadReport(self.path, topic, read, mine, anything or topic in unknown,
+                          sum(lost.values()), tuple(self.problems), self.truncated_at)
+
+    def check(self) -> dict[str, int]:
+        """Read every message once (finds all damage); topic → messages read."""
+        counts: Counter = Counter(m.topic for m in self.iter())
+        return dict(counts)
 
     # ---------------------------------------------------------------- queries
 
@@ -238,12 +252,21 @@ class RecordingReader:
     @property
     def config(self) -> dict | None:
         md = self._metadata.get("rrma.config")
-        return json.loads(md["json"]) if md and "json" in md else None
+        if not md or "json" not in md:
+            return None
+        try:
+            return json.loads(md["json"])
+        except ValueError as e:
+            self._damage[("config",)] = Problem("metadata 'rrma.config'", f"bad JSON ({e})")
+            return None
 
     def schema(self, topic: str) -> dict | None:
         for c in self._channels.values():
             if c.topic == topic and c.schema_id in self._schemas:
-                return json.loads(self._schemas[c.schema_id].data)
+                try:
+                    return json.loads(self._schemas[c.schema_id].data)
+                except ValueError:
+                    return None
         return None
 
     @property
@@ -255,14 +278,60 @@ class RecordingReader:
                 max(c.end_ns for c in self._chunks) / 1e9)
 
     def message_counts(self) -> dict[str, int]:
-        """Messages per topic (from the summary statistics; counted on truncated files)."""
+        """Messages per topic the file holds (from the summary statistics; on a file without
+        one, the messages that could be read)."""
         if self._message_counts is not None:
             return {self._channels[cid].topic: n for cid, n in self._message_counts.items()
                     if cid in self._channels}
-        counts: dict[str, int] = {}
-        for m in self.iter():
-            counts[m.topic] = counts.get(m.topic, 0) + 1
-        return counts
+        return self.check()
+
+    def _chunks_for(self, want_ids: set[int] | None, start_ns: int | None,
+                    end_ns: int | None) -> list[ChunkRef]:
+        return [
+            c for c in self._chunks
+            if (start_ns is None or c.end_ns >= start_ns)
+            and (end_ns is None or c.start_ns < end_ns)
+            and (want_ids is None or c.channels is None or not c.channels.isdisjoint(want_ids))
+        ]
+
+    def _iter(
+        self, topics: Iterable[str] | str | None, start: float | None, end: float | None
+    ) -> Iterator[tuple[tuple, ChunkRef, int, RecordedMessage]]:
+        """(key, chunk, channel id, message) in log-time order, start ≤ t < end (s)."""
+        if isinstance(topics, str):
+            topics = [topics]
+        want = None if topics is None else set(topics)
+        want_ids = (None if want is None
+                    else {cid for cid, c in self._channels.items() if c.topic in want})
+        start_ns = None if start is None else to_ns(start)
+        end_ns = None if end is None else to_ns(end) if end > 0 else 0
+        chunks = self._chunks_for(want_ids, start_ns, end_ns)
+        heap: list = []
+        i = 0
+        while i < len(chunks) or heap:
+            if i < len(chunks) and (not heap or chunks[i].start_ns <= heap[0][0]):
+                ref = chunks[i]
+                for k, m in enumerate(self._decode_chunk(ref)):
+                    if (start_ns is not None and m.log_time < start_ns) or (
+                            end_ns is not None and m.log_time >= end_ns):
+                        continue
+                    ch = self._channels.get(m.channel_id)
+                    if ch is None:
+                        self._bad_message(("msg", ref.offset, k), ref, m.channel_id,
+                                          "messages on channels the file does not define")
+                    elif want is None or ch.topic in want:
+                        heapq.heappush(heap, (m.log_time, ref.offset, k, ref, ch.topic, m))
+                i += 1
+                continue
+            log_time, _, k, ref, topic, m = heapq.heappop(heap)
+            try:
+                data = json.loads(m.data)
+            except ValueError:  # bad JSON or not UTF-8
+                self._bad_message(("msg", ref.offset, k), ref, m.channel_id,
+                                  f"{topic} message that is not JSON")
+                continue
+            yield ("msg", ref.offset, k), ref, m.channel_id, RecordedMessage(
+                topic, log_time / 1e9, data, log_time)
 
     def iter(
         self,
@@ -271,66 +340,49 @@ class RecordingReader:
         end: float | None = None,
     ) -> Iterator[RecordedMessage]:
         """Messages in log-time order with start ≤ t < end (s); only the chunks that
-        overlap the range are read."""
-        if isinstance(topics, str):
-            topics = [topics]
-        want = None if topics is None else set(topics)
-        want_ids = (
-            None if want is None
-            else {cid for cid, c in self._channels.items() if c.topic in want}
-        )
-        start_ns = None if start is None else to_ns(start)
-        end_ns = None if end is None else to_ns(end) if end > 0 else 0
-        chunks = [
-            c for c in self._chunks
-            if (start_ns is None or c.end_ns >= start_ns)
-            and (end_ns is None or c.start_ns < end_ns)
-            and (want_ids is None or c.channels is None or not c.channels.isdisjoint(want_ids))
-        ]
-        heap: list = []
-        i = 0
-        counter = 0
-        while i < len(chunks) or heap:
-            if i < len(chunks) and (not heap or chunks[i].start_ns <= heap[0][0]):
-                for m in self._decode_chunk(chunks[i]):
-                    ch = self._channels.get(m.channel_id)
-                    if ch is None or (want is not None and ch.topic not in want):
-                        continue
-                    if start_ns is not None and m.log_time < start_ns:
-                        continue
-                    if end_ns is not None and m.log_time >= end_ns:
-                        continue
-                    heapq.heappush(heap, (m.log_time, counter, ch.topic, m))
-                    counter += 1
-                i += 1
-                continue
-            log_time, _, topic, m = heapq.heappop(heap)
-            try:
-                data = json.loads(m.data)
-            except (ValueError, UnicodeDecodeError):
-                continue
-            yield RecordedMessage(topic, log_time / 1e9, data, log_time)
+        overlap the range are read. Unreadable messages are counted (``unreadable``)."""
+        for _key, _ref, _cid, m in self._iter(topics, start, end):
+            yield m
 
     def frames(self, start: float | None = None, end: float | None = None) -> Iterator[MagFrame]:
-        for m in self.iter("/array/frame", start, end):
-            yield frame_from_message(m.data)
+        for key, ref, cid, m in self._iter("/array/frame", start, end):
+            try:
+                yield frame_from_message(m.data)
+            except (KeyError, TypeError, ValueError) as e:
+                self._bad_message(key, ref, cid, f"/array/frame message without its fields "
+                                                 f"({type(e).__name__}: {e})")
 
     def snapshots(
         self, start: float | None = None, end: float | None = None
     ) -> Iterator[Snapshot]:
         """Controller snapshots rebuilt from their topics, in time order."""
         group: dict[str, dict] = {}
+        where = None
         key = None
-        for m in self.iter(SNAPSHOT_TOPICS, start, end):
-            k = (m.log_time_ns, m.data.get("tick"))
-            if k != key and group:
-                if "/controller/state" in group:
-                    yield snapshot_from_messages(group)
+        for k, ref, cid, m in self._iter(SNAPSHOT_TOPICS, start, end):
+            tick = (m.log_time_ns, m.data.get("tick") if isinstance(m.data, dict) else None)
+            if tick != key and group:
+                snap = self._snapshot(group, where)
+                if snap is not None:
+                    yield snap
                 group = {}
-            key = k
+            key = tick
             group[m.topic] = m.data
-        if "/controller/state" in group:
-            yield snapshot_from_messages(group)
+            if m.topic == "/controller/state":
+                where = (k, ref, cid)
+        snap = self._snapshot(group, where)
+        if snap is not None:
+            yield snap
+
+    def _snapshot(self, group: dict[str, dict], where) -> Snapshot | None:
+        if "/controller/state" not in group:
+            return None
+        try:
+            return snapshot_from_messages(group)
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            self._bad_message(where[0], where[1], where[2],
+                              f"snapshot that does not rebuild ({type(e).__name__}: {e})")
+            return None
 
     def seek(self, t: float) -> Snapshot | None:
         """The first snapshot at or after ``t`` (s), or None past the end."""
@@ -350,4 +402,3 @@ class RecordingReader:
 
     def __exit__(self, *exc) -> None:
         self.close()
-

@@ -380,7 +380,10 @@ class Recorder:
                       killed process; costs a disk sync per second)
     queue_size      : messages buffered between the caller and the writer thread
                       (default 60 000 ≈ 60 s of a 100 Hz session with snapshots)
-    on_error        : called once (from the writer thread or the caller) with the error text
+    on_error        : called once with the error text, from the writer thread the moment a
+                      write fails (data reaches the file at every flush, so within one
+                      ``flush_interval_s`` of the disk filling up), or from the caller when
+                      the file cannot be opened; :attr:`error` is already set then
     block_s         : how long (s) a write may wait for queue space before the message is
                       dropped: 0 (default) for real-time loops, which must never wait;
                       e.g. 60 for headless runs faster than real time, which should not drop
@@ -414,6 +417,7 @@ class Recorder:
         self.fsync = bool(fsync)
         self._on_error = on_error
         self._error: str | None = None
+        self._error_lock = threading.Lock()
         self._closed = False
         self._close_lock = threading.Lock()
         self._q: queue.Queue = queue.Queue(maxsize=queue_size)
@@ -649,9 +653,12 @@ class Recorder:
                 pass
 
     def _fail(self, text: str) -> None:
-        if self._error is None:
+        """Stop for good: ``error`` is set first, then ``on_error`` is called, once."""
+        with self._error_lock:
+            if self._error is not None:
+                return
             self._error = text
-            self._notify(text)
+        self._notify(text)
 
     # ---------------------------------------------------------------- the thread
 

@@ -32,19 +32,32 @@ from typing import Any
 
 import numpy as np
 
+from core.cli.args import SEED, bounded, output_file
+
 HELP = "localization: speed vs scipy least_squares, accuracy vs ground truth and Cramér–Rao"
 
 NOISE_T = 0.6e-6  # AK8963 noise RMS per axis, estimate (PHYSICS.md 0.3–1 µT)
 
 
+#: simulated seconds per run: ≥ 1.5 s (the axis needs 1 s of history, then frames to score);
+#: ≤ 60 s: about 25 runs of it at ≈ 1–2 ms a frame (simulation + fit) ≈ 1 h at most
+SECONDS = bounded(1.5, 60, "s")
+#: seeds per mode of the realistic runs (3 modes × 20 × SECONDS)
+REALISTIC_SEEDS = bounded(1, 20, "seeds", integer=True)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
+    p.add_argument("--seed", type=SEED, default=0, help=f"simulation seed, in {SEED} (default 0)")
+    # --seconds is checked in run() (ValueError naming it), not by an argparse type: callers
+    # build the parser themselves and expect run() to reject it
     p.add_argument("--seconds", type=float, default=3.0,
-                   help="simulated seconds per run, >= 1.5 (default 3)")
+                   help=f"simulated seconds per run, in {SECONDS} (default 3)")
     p.add_argument("--modes", default="dma,crma,rrma", help="modes of the realistic runs")
-    p.add_argument("--realistic-seeds", type=int, default=5,
-                   help="seeds per mode for the realistic runs, >= 1 (default 5)")
-    p.add_argument("--json", default=None, metavar="PATH|-", help="also write JSON")
+    p.add_argument("--realistic-seeds", type=REALISTIC_SEEDS, default=5,
+                   help=f"seeds per mode for the realistic runs, in {REALISTIC_SEEDS} "
+                   "(default 5)")
+    p.add_argument("--json", default=None, metavar="PATH|-", type=output_file(stdout=True),
+                   help="also write JSON ('-': stdout); its directory must exist")
     p.add_argument("--no-pin", action="store_true", help="do not pin to one CPU")
 
 
@@ -217,10 +230,8 @@ def _localizer_for(run: dict, **kw):
 
 def _check_args(args) -> list[str]:
     """Validate the flags; returns the modes of the realistic runs (upper case)."""
-    if not (args.seconds >= 1.5 and math.isfinite(args.seconds)):
-        raise ValueError(f"--seconds must be >= 1.5 s, got {args.seconds}")
-    if args.realistic_seeds < 1:
-        raise ValueError(f"--realistic-seeds must be >= 1, got {args.realistic_seeds}")
+    SECONDS.check("--seconds", args.seconds)
+    REALISTIC_SEEDS.check("--realistic-seeds", args.realistic_seeds)
     modes = [m.strip().upper() for m in args.modes.split(",") if m.strip()]
     for m in modes:
         if m not in ("DMA", "CRMA", "RRMA"):

@@ -27,16 +27,26 @@ from typing import Any
 import numpy as np
 
 from core import actuation, layout, magnetics
+from core.cli.args import bounded, output_file
 
 HELP = "time the vectorized dipole field (80 sensors) and force split vs magpylib / loops"
 
 
+#: timed repeats and poses of the force case: the naive per-pose loop runs 3 × N poses
+#: (≈ 0.15 ms each: 100 000 poses ≈ 45 s) and magpylib's getFT every 30th repeat (≈ 30 ms
+#: per 10 000 poses); both at their maximum the run stays within a few minutes
+REPEATS = bounded(3, 10_000, "repeats", integer=True)
+POSES = bounded(1, 100_000, "poses", integer=True)
+
+
 def add_arguments(parser) -> None:
-    parser.add_argument("--repeats", type=int, default=300, metavar="N",
-                        help="timed repeats of each fast case (>= 3; default 300)")
-    parser.add_argument("--poses", type=int, default=10_000, metavar="N",
-                        help="number of θ_ax poses in the force case (>= 1; default 10000)")
-    parser.add_argument("--json", metavar="PATH|-", help="write JSON to PATH ('-' = stdout only)")
+    parser.add_argument("--repeats", type=REPEATS, default=300, metavar="N",
+                        help=f"timed repeats of each fast case, in {REPEATS} (default 300)")
+    parser.add_argument("--poses", type=POSES, default=10_000, metavar="N",
+                        help=f"number of θ_ax poses in the force case, in {POSES} "
+                        "(default 10000)")
+    parser.add_argument("--json", metavar="PATH|-", type=output_file(stdout=True),
+                        help="write JSON to PATH ('-' = stdout only); its directory must exist")
 
 
 def _median_us(fn, repeats: int, inner: int = 1) -> float:
@@ -154,10 +164,8 @@ def _force_case(repeats: int, poses: int) -> dict:
 
 
 def run(args) -> int:
-    if args.repeats < 3:
-        raise ValueError(f"--repeats must be >= 3, got {args.repeats}")
-    if args.poses < 1:
-        raise ValueError(f"--poses must be >= 1, got {args.poses}")
+    REPEATS.check("--repeats", args.repeats)
+    POSES.check("--poses", args.poses)
     from tqdm import tqdm
 
     out = {

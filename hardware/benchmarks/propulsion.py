@@ -26,6 +26,7 @@ import time
 
 import numpy as np
 
+from core.cli.args import SEED, Bounded, bounded, operator_range, output_dir, output_file
 from core.control_types import OPERATOR_LIMIT_BY_FIELD
 from hardware.sim.can_link import CAN_KINDS  # the simulated motor's CAN transports
 
@@ -36,38 +37,62 @@ ALLOWED_MODES = ("dma", "crma", "rrma")
 # --------------------------------------------------------------------------- CLI
 
 
-def add_common_arguments(p: argparse.ArgumentParser, trials_default: int) -> None:
+#: runs per mode: 10× the paper's 5; 3 modes × 50 runs on colon155 (≈ 37 CPU-s a run at
+#: its default 465 s limit, 12.7× real time per CPU second) ≈ 1 h on 2 cores
+TRIALS = bounded(1, 50, "runs", integer=True)
+#: worker processes: more than this machine's CPUs only adds contention
+JOBS = bounded(1, max(1, os.cpu_count() or 1), "processes", integer=True)
+#: simulated seconds per run: one 100 Hz tick … 1 h (the cap of the default limit)
+TIME_LIMIT_S = bounded(0.01, 3600, "s")
+#: the stuck window; any value above the time limit never triggers (1e6 switches it off)
+STUCK_TIME_S = bounded(1, 1e6, "s")
+
+
+def add_common_arguments(p: argparse.ArgumentParser, trials_default: int,
+                         trials: Bounded = TRIALS) -> None:
     p.add_argument("--modes", default="dma,crma,rrma",
                    help="comma-separated actuation modes among dma, crma, rrma (any case)")
-    p.add_argument("--trials", type=int, default=trials_default, help="runs per mode (≥ 1)")
+    p.add_argument("--trials", type=trials, default=trials_default,
+                   help=f"runs per mode, in {trials} (default {trials_default})")
     p.add_argument("--tube", default="colon155",
                    help="tube name of hardware.sim.tubes (phantom, straight, colon155, intestine) "
                         "or a tube file (.json/.csv/.npz)")
-    p.add_argument("--seed", type=int, default=0, help="trial k uses world seed SEED+k")
-    p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
-                   help="worker processes (default: 2, both cores)")
-    p.add_argument("--time-limit", type=float, default=None, metavar="S",
-                   help="simulated seconds per run (default: 3 × tube length at 1 mm/s, "
-                        "within [60, 3600] s)")
-    p.add_argument("--theta-ar-deg", type=float, default=90.0, help="RRMA θ_ar (°), [10, 180]")
-    p.add_argument("--alpha-deg", type=float, default=10.0, help="α (°), [−30, 30]")
-    p.add_argument("--beta-deg", type=float, default=0.0, help="β (°), [−45, 45]")
-    p.add_argument("--d-mm", type=float, default=150.0,
-                   help="capsule–actuator distance d (mm), [100, 250]")
-    p.add_argument("--speed-dps", type=float, default=360.0, help="actuator speed (°/s), [30, 720]")
-    p.add_argument("--stuck-time-s", type=float, default=30.0,
-                   help="no 5 mm of progress for this long → stuck (ends the run)")
+    p.add_argument("--seed", type=SEED, default=0,
+                   help=f"trial k uses world seed SEED+k; SEED in {SEED}")
+    p.add_argument("--jobs", type=JOBS, default=min(2, os.cpu_count() or 1),
+                   help=f"worker processes, in {JOBS} (default: 2, both cores)")
+    p.add_argument("--time-limit", type=TIME_LIMIT_S, default=None, metavar="S",
+                   help=f"simulated seconds per run, in {TIME_LIMIT_S} (default: 3 × tube "
+                        "length at 1 mm/s, within [60, 3600] s)")
+    for flag, field, default, what in _OPERATOR_FLAG_HELP:
+        rng = operator_range(field)
+        p.add_argument(flag, type=rng, default=default,
+                       help=f"{what}, in {rng} (the console's range; default {default:g})")
+    p.add_argument("--stuck-time-s", type=STUCK_TIME_S, default=30.0,
+                   help=f"no 5 mm of progress for this long → stuck (ends the run); in "
+                        f"{STUCK_TIME_S}, default 30")
     p.add_argument("--can", default="inline", choices=CAN_KINDS,
                    help="CAN transport to the simulated motor: inline (peer answers in send(), "
                         "default) or virtual (python-can's threaded virtual bus)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+#: (flag, OperatorParams field, default, help) of the operating point's flags
+_OPERATOR_FLAG_HELP = (
+    ("--theta-ar-deg", "theta_ar", 90.0, "RRMA θ_ar"),
+    ("--alpha-deg", "alpha", 10.0, "α"),
+    ("--beta-deg", "beta", 0.0, "β"),
+    ("--d-mm", "d", 150.0, "capsule–actuator distance d"),
+    ("--speed-dps", "speed", 360.0, "actuator speed"),
+)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p, trials_default=5)
-    p.add_argument("--json", metavar="PATH|-", default=None, help="write results as JSON")
-    p.add_argument("--record", metavar="DIR", default=None,
-                   help="write one MCAP recording per run into DIR")
+    p.add_argument("--json", metavar="PATH|-", default=None, type=output_file(stdout=True),
+                   help="write results as JSON ('-': stdout); its directory must exist")
+    p.add_argument("--record", metavar="DIR", default=None, type=output_dir(),
+                   help="write one MCAP recording per run into DIR (created if missing)")
 
 
 def parse_modes(text: str) -> list[str]:
@@ -81,13 +106,14 @@ def parse_modes(text: str) -> list[str]:
     return list(dict.fromkeys(modes))
 
 
-def check_common(args) -> None:
-    if args.trials < 1:
-        raise ValueError(f"--trials must be >= 1, got {args.trials}")
-    if args.jobs < 1:
-        raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
-    if args.time_limit is not None and not (0 < args.time_limit <= 86400):
-        raise ValueError(f"--time-limit must be in (0, 86400] s, got {args.time_limit}")
+def check_common(args, trials: Bounded = TRIALS) -> None:
+    """The common flags' ranges again, for ``args`` not made by the parser (the parser's
+    types check them already); ValueError names the flag, the value and the range."""
+    trials.check("--trials", args.trials)
+    JOBS.check("--jobs", args.jobs)
+    SEED.check("--seed", args.seed)
+    if args.time_limit is not None:
+        TIME_LIMIT_S.check("--time-limit", args.time_limit)
     for flag, field in _OPERATOR_FLAGS:
         lim = OPERATOR_LIMIT_BY_FIELD[field]
         v = getattr(args, flag.lstrip("-").replace("-", "_"))
@@ -95,8 +121,7 @@ def check_common(args) -> None:
             unit = lim.label[lim.label.rfind("(") + 1:-1]
             raise ValueError(f"{flag} must be in [{lim.lo:g}, {lim.hi:g}] {unit} (the "
                              f"console's range: {lim.reason}), got {v}")
-    if not args.stuck_time_s > 0:
-        raise ValueError(f"--stuck-time-s must be > 0 s, got {args.stuck_time_s}")
+    STUCK_TIME_S.check("--stuck-time-s", args.stuck_time_s)
 
 
 #: flag → OperatorParams field: the CLI checks the same table as the console's sliders

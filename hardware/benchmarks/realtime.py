@@ -16,23 +16,34 @@ import math
 import sys
 import time
 
+from core.cli.args import SEED, bounded, output_file
+
 HELP = "real-time runner on the simulated world: tick p50/p99 (ms) and missed ticks"
 
 
+#: wall-clock seconds: the run lasts exactly this long (target 300 = 5 min; 1 h at most:
+#: a longer soak is a loop of these)
+DURATION_S = bounded(0.1, 3600, "s")
+#: SCHED_FIFO priorities on Linux
+RT_PRIORITY = bounded(1, 99, integer=True)
+
+
 def add_arguments(p) -> None:
-    p.add_argument("--duration", type=float, default=60.0, metavar="S",
-                   help="wall-clock seconds to run (target: 300 = 5 min)")
+    p.add_argument("--duration", type=DURATION_S, default=60.0, metavar="S",
+                   help=f"wall-clock seconds to run, in {DURATION_S} (default 60; target: "
+                   "300 = 5 min)")
     p.add_argument("--tube", default="intestine", help="tube name (long tube: no early end)")
     p.add_argument("--mode", default="rrma", help="dma, crma or rrma (any case)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", metavar="PATH|-", default=None)
+    p.add_argument("--seed", type=SEED, default=0, help=f"world seed, in {SEED} (default 0)")
+    p.add_argument("--json", metavar="PATH|-", default=None, type=output_file(stdout=True),
+                   help="write the results as JSON ('-': stdout); its directory must exist")
     p.add_argument("--can", default="virtual", choices=("inline", "virtual"),
                    help="CAN transport to the simulated motor: virtual (python-can's threaded "
                         "virtual bus, default: a peer with its own thread like a real drive) or "
                         "inline (the peer answers inside send())")
-    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
-                   help="run the loop thread SCHED_FIFO at priority N (1–99, Linux, needs "
-                        "the privilege)")
+    p.add_argument("--rt-priority", type=RT_PRIORITY, default=None, metavar="N",
+                   help=f"run the loop thread SCHED_FIFO at priority N, in {RT_PRIORITY} (Linux, "
+                   "needs the privilege)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -76,8 +87,9 @@ def _run_for(runner, duration: float, progress: bool) -> float:
 
 
 def run(args) -> int:
-    if not 0 < args.duration <= 86400:
-        raise ValueError(f"--duration must be in (0, 86400] s, got {args.duration}")
+    DURATION_S.check("--duration", args.duration)
+    if args.rt_priority is not None:
+        RT_PRIORITY.check("--rt-priority", args.rt_priority)
     from core.control_types import Command, CommandKind
     from hardware.benchmarks.propulsion import parse_modes
 

@@ -11,6 +11,10 @@ Earth field and sensor noise, plus a full controller snapshot per tick):
    seek to the middle and get the first snapshot there (target < 2 s), for the
    finished file (indexed) and for a copy cut at 90 % (a crashed session: linear
    index walk).
+
+``--replay-file FILE`` times an existing recording instead: one that cannot be read is a
+one-line error before any measurement; a damaged one is timed, with a warning line
+saying what could not be read.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from core.cli.args import bounded, input_file, output_dir, output_file
 from core.control_types import ControllerState, OperatorParams, Snapshot
 from core.layout import grid_positions
 from core.magnetics import dipole_field
@@ -157,6 +162,7 @@ def _time_open_seek(path: Path) -> dict:
     t_seek = time.perf_counter() - t0 - t_open
     frame = next(rd.frames(start=mid), None)
     total = time.perf_counter() - t0
+    problems = [str(p) for p in rd.problems]
     out = {
         "open_s": t_open,
         "seek_first_snapshot_s": t_seek,
@@ -166,32 +172,61 @@ def _time_open_seek(path: Path) -> dict:
         "duration_s": t_hi - t_lo,
         "snapshot_t": None if snap is None else snap.t,
         "frame_t": None if frame is None else frame.t,
+        "unreadable": rd.unreadable,
+        "problems": problems,
     }
     rd.close()
+    if problems:
+        more = f"; +{len(problems) - 1} more" if len(problems) > 1 else ""
+        print(f"rrma-bench recording: warning: {path}: damaged ({problems[0]}{more}); "
+              "timed what could be read", file=sys.stderr)
     return out
 
 
+#: session minutes of the throughput and replay tests: 2 h ≈ 2 GB on disk at the measured
+#: 11–17 MB per minute (0 skips the test)
+MINUTES = bounded(0, 120, "min")
+#: the paced test runs in real time: 10 min at most (0 skips it)
+PACED_S = bounded(0, 600, "s")
+#: the files this benchmark writes in --dir (removed afterwards unless --keep)
+_FILES = ("throughput.mcap", "paced.mcap", "replay.mcap", "replay-crashed.mcap")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--minutes", type=float, default=1.0,
-                   help="session length for the throughput test (min, default 1)")
-    p.add_argument("--paced-seconds", type=float, default=10.0,
-                   help="wall-clock 100 Hz test length (s, default 10; 0 to skip)")
-    p.add_argument("--replay-minutes", type=float, default=30.0,
-                   help="recording length for the replay start-up test (min, default 30; 0 skips)")
-    p.add_argument("--replay-file", metavar="FILE",
+    p.add_argument("--minutes", type=MINUTES, default=1.0,
+                   help=f"session length for the throughput test, in {MINUTES} (default 1)")
+    p.add_argument("--paced-seconds", type=PACED_S, default=10.0,
+                   help=f"wall-clock 100 Hz test length, in {PACED_S} (default 10; 0 to skip)")
+    p.add_argument("--replay-minutes", type=MINUTES, default=30.0,
+                   help=f"recording length for the replay start-up test, in {MINUTES} "
+                   "(default 30; 0 skips)")
+    p.add_argument("--replay-file", metavar="FILE", type=input_file(),
                    help="time the replay start-up on this recording instead of a synthetic one")
     p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
     p.add_argument("--fsync", action="store_true", help="fsync at every flush")
-    p.add_argument("--dir", metavar="DIR", help="where to write (default: a temporary folder)")
+    p.add_argument("--dir", metavar="DIR", type=output_dir(),
+                   help="where to write (created if missing; default: a temporary folder)")
     p.add_argument("--keep", action="store_true", help="keep the files written")
-    p.add_argument("--json", metavar="PATH|-", help="write the results as JSON")
+    p.add_argument("--json", metavar="PATH|-", type=output_file(stdout=True),
+                   help="write the results as JSON ('-': stdout); its directory must exist")
+
+
+def _clean(base: Path, created: bool) -> None:
+    """Remove what the run wrote: the whole folder if the run made it, else only its files
+    (a --dir that already held other files keeps them)."""
+    if created:
+        shutil.rmtree(base, ignore_errors=True)
+        return
+    for name in _FILES:
+        (base / name).unlink(missing_ok=True)
 
 
 def run(args) -> int:
-    for name in ("minutes", "paced_seconds", "replay_minutes"):
-        v = getattr(args, name)
-        if not (math.isfinite(v) and 0 <= v <= 600):
-            raise ValueError(f"--{name.replace('_', '-')} must be in [0, 600], got {v}")
+    MINUTES.check("--minutes", args.minutes)
+    PACED_S.check("--paced-seconds", args.paced_seconds)
+    MINUTES.check("--replay-minutes", args.replay_minutes)
+    created = not args.dir or not Path(args.dir).exists()
+    _check_paths(args)
     base = Path(args.dir) if args.dir else Path(tempfile.mkdtemp(prefix="rrma-bench-rec-"))
     base.mkdir(parents=True, exist_ok=True)
     res: dict = {"compression": args.compression, "fsync": bool(args.fsync),
@@ -219,9 +254,9 @@ def run(args) -> int:
             res["paced_100hz"] = _paced(base / "paced.mcap", args.paced_seconds,
                                         args.compression, args.fsync)
         if args.replay_file:
-            res["replay_file"] = {"file": args.replay_file,
-                                  "file_mb": Path(args.replay_file).stat().st_size / 1e6,
-                                  "finished": _time_open_seek(Path(args.replay_file))}
+            path = Path(args.replay_file)
+            res["replay_file"] = {"file": args.replay_file, "file_mb": path.stat().st_size / 1e6,
+                                  "finished": _time_open_seek(path)}
         elif args.replay_minutes > 0:
             path = base / "replay.mcap"
             ticks = int(round(args.replay_minutes * 60 / PERIOD_S))
@@ -236,7 +271,7 @@ def run(args) -> int:
             res["replay"]["crashed_90pct"] = _time_open_seek(cut)
     finally:
         if not args.keep:
-            shutil.rmtree(base, ignore_errors=True)
+            _clean(base, created)
     _print(res)
     if args.json:
         text = json.dumps(res, indent=2)
@@ -245,6 +280,15 @@ def run(args) -> int:
         else:
             Path(args.json).write_text(text)
     return 0
+
+
+def _check_paths(args) -> None:
+    """The recording to time is readable, before any measurement (RecordingError, a
+    ValueError naming the file: a one-line error); output paths are checked by their
+    argparse types."""
+    if args.replay_file:
+        with RecordingReader(args.replay_file):
+            pass
 
 
 def _print(res: dict) -> None:

@@ -23,6 +23,8 @@ import sys
 import threading
 import time
 
+from core.cli.args import SEED, output_file
+
 HELP = "fault → safe state on the real-time stack: ms and ticks per fault"
 
 FAULTS = ("arm_protective_stop", "arm_estop", "can_timeout", "array_stall",
@@ -32,8 +34,9 @@ FAULTS = ("arm_protective_stop", "arm_estop", "can_timeout", "array_stall",
 def add_arguments(p) -> None:
     p.add_argument("--faults", default=",".join(FAULTS),
                    help=f"comma-separated faults among {', '.join(FAULTS)}")
-    p.add_argument("--seed", type=int, default=0, help="world seed")
-    p.add_argument("--json", metavar="PATH|-", default=None, help="write results as JSON")
+    p.add_argument("--seed", type=SEED, default=0, help=f"world seed, {SEED}")
+    p.add_argument("--json", metavar="PATH|-", default=None, type=output_file(stdout=True),
+                   help="write results as JSON (its folder must exist; - for stdout)")
 
 
 def parse_faults(text: str) -> list[str]:
@@ -98,6 +101,7 @@ def _inject(fault: str, system) -> None:
 def measure(fault: str, seed: int = 0, timeout_s: float = 30.0) -> dict:
     """One fault on a fresh system; the times (ms) and ticks to the safe state."""
     from core.control_types import Command, CommandKind, ControllerState
+    from core.runner import RealtimeRunner
     from hardware.config import SimConfig, SystemConfig
     from hardware.system import build_system
 
@@ -105,6 +109,7 @@ def measure(fault: str, seed: int = 0, timeout_s: float = 30.0) -> dict:
     cfg = SystemConfig(sim=SimConfig(tube="phantom", seed=seed, motor_link="virtual"))
     with build_system(cfg, runner="realtime", controller={"stuck_time": 1e6}) as system:
         ctl, runner = system.controller, system.runner
+        assert isinstance(runner, RealtimeRunner)
         system.motor.timeout = 0.05  # a real bus's timeout, as on the bench
         clock = _StopClock(system)
         left = threading.Event()

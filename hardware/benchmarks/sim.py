@@ -18,39 +18,37 @@ import math
 import sys
 import time
 
+from core.cli.args import SEED, bounded, operator_range, output_file
+
 HELP = "simulated world alone, open loop at the operating point: realtime factor (contract 7)"
 
 
-def _positive(name: str, lo: float, hi: float):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not (lo < v <= hi) or not math.isfinite(v):
-            raise argparse.ArgumentTypeError(f"{name} must be in ({lo:g}, {hi:g}], got {text}")
-        return v
-
-    return parse
+#: simulated seconds: one tick … 1 h (≈ 50× real time here: ≈ 75 s of wall time)
+DURATION_S = bounded(0.01, 3600, "s")
+#: the open loop runs the console's operating ranges (core.control_types.OPERATOR_LIMITS)
+THETA_AR_DEG = operator_range("theta_ar")
+SPEED_DPS = operator_range("speed")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tube", default="colon155",
                         help="tube name (straight, colon155, intestine) or a .json/.csv/.npz file")
-    parser.add_argument("--seed", type=int, default=0, help="seed (tube shape, wall, sensors)")
+    parser.add_argument("--seed", type=SEED, default=0,
+                        help=f"seed (tube shape, wall, sensors), in {SEED}")
     parser.add_argument("--mode", default="rrma", type=str.lower, choices=["dma", "crma", "rrma"],
                         help="actuation mode (default rrma)")
-    parser.add_argument("--duration", type=_positive("--duration", 0.0, 86400.0), default=20.0,
-                        help="simulated seconds, in (0, 86400] (default 20)")
-    parser.add_argument("--theta-ar-deg", type=_positive("--theta-ar-deg", 0.0, 180.0),
-                        default=90.0, help="RRMA half-range θ_ar in (0, 180] deg (default 90)")
-    parser.add_argument("--speed-dps", type=_positive("--speed-dps", 0.0, 1500.0),
-                        default=360.0, help="actuator speed in (0, 1500] deg/s (default 360)")
+    parser.add_argument("--duration", type=DURATION_S, default=20.0,
+                        help=f"simulated seconds, in {DURATION_S} (default 20)")
+    parser.add_argument("--theta-ar-deg", type=THETA_AR_DEG, default=90.0,
+                        help=f"RRMA half-range θ_ar, in {THETA_AR_DEG} (default 90)")
+    parser.add_argument("--speed-dps", type=SPEED_DPS, default=360.0,
+                        help=f"actuator speed, in {SPEED_DPS} (default 360)")
     parser.add_argument("--sensors", dest="sensors", action="store_true", default=True,
                         help="read one sensor frame per tick (default)")
     parser.add_argument("--no-sensors", dest="sensors", action="store_false",
                         help="skip the sensor frames")
-    parser.add_argument("--json", metavar="PATH|-", default=None, help="write the JSON result")
+    parser.add_argument("--json", metavar="PATH|-", default=None, type=output_file(stdout=True),
+                        help="write the JSON result ('-': stdout); its directory must exist")
     parser.add_argument("--profile", action="store_true",
                         help="profile with pyinstrument and print where the time goes")
     parser.add_argument("--no-progress", dest="progress", action="store_false", default=True,

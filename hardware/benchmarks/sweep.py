@@ -28,72 +28,68 @@ from typing import Any
 
 import numpy as np
 
+from core.cli.args import BoundedList, bounded, operator_range, output_dir
 from hardware.benchmarks import propulsion as prop
 
 HELP = "parameter sweeps (θ_ar, α, d, μ, resistance, torsional stiffness) → CSV + regime maps"
 
 SWEEPS = ("theta_ar", "alpha", "d", "mu", "resistance", "stiffness", "map")
 
-# name → (flag, unit label, default values)
+#: values per sweep axis: the μ × resistance map is the product of two (≤ 400 cells/mode)
+MAX_VALUES = 20
+#: trials per cell: every trial multiplies every cell (the default sweep has 110 cells ×
+#: 2 trials ≈ 1 h on 2 cores at colon155's default time limit); 10 is ≈ 5 h
+TRIALS = bounded(1, 10, "runs", integer=True)
+
+
+def _op_values(field: str) -> BoundedList:
+    """A list of the console's range of one operator parameter (the controller checks it)."""
+    return BoundedList(operator_range(field), MAX_VALUES)
+
+
+# name → (flag, unit label, default values, the allowed values)
 _AXES = {
-    "theta_ar": ("--theta-ar-list", "θ_ar (°)", "15,45,90,135,180"),
-    "alpha": ("--alpha-list", "α (°)", "0,10,20,30"),
-    "d": ("--d-list", "d (mm)", "110,130,150,170"),
-    "mu": ("--mu-list", "friction coefficient μ (1)", "0.003,0.01,0.02,0.04"),
+    "theta_ar": ("--theta-ar-list", "θ_ar (°)", "15,45,90,135,180", _op_values("theta_ar")),
+    "alpha": ("--alpha-list", "α (°)", "0,10,20,30", _op_values("alpha")),
+    "d": ("--d-list", "d (mm)", "110,130,150,170", _op_values("d")),
+    "mu": ("--mu-list", "friction coefficient μ (1)", "0.003,0.01,0.02,0.04",
+           BoundedList(bounded(0, 1), MAX_VALUES)),
     "resistance": ("--resistance-list", "environmental resistance scale (× nominal)",
-                   "0.25,1,2,4"),
+                   "0.25,1,2,4", BoundedList(bounded(0, 100, "× nominal"), MAX_VALUES)),
     "stiffness": ("--stiffness-list", "wall torsional stiffness scale (× nominal)",
-                  "0.25,1,4"),
+                  "0.25,1,4", BoundedList(bounded(0, 100, "× nominal", lo_open=True),
+                                          MAX_VALUES)),
 }
 
 
 def add_arguments(p) -> None:
-    prop.add_common_arguments(p, trials_default=2)
-    p.add_argument("--out", default="sweep_out", metavar="DIR",
-                   help="folder for sweep.csv, sweep.json and the PNG plots")
+    prop.add_common_arguments(p, trials_default=2, trials=TRIALS)
+    p.add_argument("--out", default="sweep_out", metavar="DIR", type=output_dir(),
+                   help="folder for sweep.csv, sweep.json and the PNG plots (created if "
+                   "missing)")
     p.add_argument("--only", default="theta_ar,alpha,d,mu,resistance,stiffness,map",
                    help=f"comma-separated sweeps among {', '.join(SWEEPS)}")
-    for flag, unit, default in _AXES.values():
-        p.add_argument(flag, default=default, help=f"values of {unit}, comma-separated")
-
-
-def _floats(text: str, flag: str) -> list[float]:
-    try:
-        vals = [float(v) for v in str(text).split(",") if v.strip()]
-    except ValueError:
-        raise ValueError(f"{flag}: expected comma-separated numbers, got {text!r}") from None
-    if not vals or not all(math.isfinite(v) for v in vals):
-        raise ValueError(f"{flag}: expected finite numbers, got {text!r}")
-    return vals
+    for flag, unit, default, values in _AXES.values():
+        p.add_argument(flag, default=default, type=values,
+                       help=f"values of {unit}: {values} (default {default})")
 
 
 def _cell_changes(name: str, value: float, base_world) -> tuple[dict, dict]:
-    """(operator-param overrides (SI), world-param overrides) for one cell."""
+    """(operator-param overrides (SI), world-param overrides) for one cell (``value`` in
+    the axis's range, checked by the parser)."""
     if name == "theta_ar":
-        if not 0 < value <= 180:
-            raise ValueError(f"--theta-ar-list values must be in (0, 180] °, got {value}")
         return {"theta_ar": math.radians(value)}, {}
     if name == "alpha":
-        if not -80 <= value <= 80:
-            raise ValueError(f"--alpha-list values must be in [-80, 80] °, got {value}")
         return {"alpha": math.radians(value)}, {}
     if name == "d":
-        if not 60 <= value <= 250:
-            raise ValueError(f"--d-list values must be in [60, 250] mm, got {value}")
         return {"d": value * 1e-3}, {}
     if name == "mu":
-        if not 0 <= value <= 1:
-            raise ValueError(f"--mu-list values must be in [0, 1], got {value}")
         return {}, {"mu": value}
     if name == "resistance":
-        if not 0 <= value <= 100:
-            raise ValueError(f"--resistance-list values must be in [0, 100], got {value}")
         er = base_world.wall_modulus_Pa
         de = base_world.wall_modulus_instant_Pa - er
         return {}, {"wall_modulus_instant_Pa": er + max(value, 1e-6) * de}
     if name == "stiffness":
-        if not 0 < value <= 100:
-            raise ValueError(f"--stiffness-list values must be in (0, 100], got {value}")
         return {}, {"twist_shear_modulus_Pa": base_world.twist_shear_modulus_Pa * value}
     raise ValueError(f"unknown sweep {name!r}")
 
@@ -192,13 +188,13 @@ def _print_rows(rows: list[tuple[dict, list]]) -> None:
 
 def run(args) -> int:
     modes = prop.parse_modes(args.modes)
-    prop.check_common(args)
+    prop.check_common(args, trials=TRIALS)
     only = _parse_only(args.only)
     from hardware.sim.params import WorldParams
 
     base_world = WorldParams()
-    values = {n: _floats(getattr(args, _AXES[n][0].lstrip("-").replace("-", "_")), _AXES[n][0])
-              for n in _AXES}
+    # lists of numbers in each axis's range (the parser's types)
+    values = {n: getattr(args, _AXES[n][0].lstrip("-").replace("-", "_")) for n in _AXES}
     cells = _cells(only, values, modes)
     specs, owners = _run_specs(cells, args, base_world)
     if not specs:
