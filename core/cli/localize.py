@@ -96,11 +96,35 @@ def _load_npz(path: Path) -> tuple[dict, None]:
             if not isinstance(z, np.lib.npyio.NpzFile):
                 raise InputError(f"{path}: one .npy array, not an .npz archive of named arrays")
             with z:
-                return {k: z[k] for k in z.files}, None
+                arrays = {k: z[k] for k in z.files}
+            f.seek(0)
+            missing = _members_missing_from_directory(f.read(), set(z.files))
+            if missing:
+                raise InputError(f"{path}: damaged .npz: the archive's directory lists "
+                                 f"{len(z.files)} arrays but the file holds "
+                                 f"{', '.join(sorted(missing))} too")
+            return arrays, None
         except InputError:
             raise
         except Exception as e:  # noqa: BLE001 (BadZipFile, EOFError, zlib.error, a bad header…)
             raise InputError(f"{path}: not a readable .npz file ({_problem(e)})") from None
+
+
+def _members_missing_from_directory(data: bytes, listed: set[str]) -> set[str]:
+    """Array names whose local zip headers are in ``data`` but which the (possibly
+    damaged) central directory does not list: a damaged directory that zipfile reads
+    without complaint drops them silently."""
+    found, sig, p = set(), b"PK\x03\x04", data.find(b"PK\x03\x04")
+    while p >= 0 and p + 30 <= len(data):
+        n = int.from_bytes(data[p + 26:p + 28], "little")
+        name = data[p + 30:p + 30 + n]
+        if name.endswith(b".npy"):
+            try:
+                found.add(name[:-4].decode("ascii"))
+            except UnicodeDecodeError:
+                pass  # a signature inside compressed data, not a header
+        p = data.find(sig, p + 4)
+    return found - listed
 
 
 def _problem(e: BaseException) -> str:

@@ -29,6 +29,8 @@ S = ControllerState
 _ACTIVE = (S.ACQUIRING, S.PROPELLING, S.PAUSED)
 _LATCHED = (S.FAULT, S.ESTOP)
 _COS_POSE_CACHE = math.cos(1e-3)
+#: device methods that make something move: never sent while FAULT or ESTOP is latched
+_MOTION_COMMANDS = frozenset({"servo", "move_to", "run", "set_position", "set_speed"})
 
 
 class Subscribers:
@@ -367,6 +369,10 @@ class Controller:
 
     # ------------------------------------------------------------ devices
     def _call(self, dev, method: str, *args):
+        if method in _MOTION_COMMANDS and self.state in _LATCHED:
+            # latched (possibly by emergency_stop_now from another thread while this tick
+            # was in flight): no device is commanded to move again until Reset
+            return None
         if dev is self.motor and self._motor_resting():
             return None  # a failed motor is not waited for again (see _motor_resting)
         try:

@@ -1,21 +1,28 @@
 """The capsule's axis ω̂_c (its 6th DoF and moving direction) from a short history.
 
 A diametrically magnetized ring's moment is ⟂ its axis, so one frame gives the
-axis only up to a rotation about m̂_c. Two estimates from the recent past are fused
-(after IMOT, Xu et al. 2020, as cited by the RRMA paper, Sec. III-C):
+axis only up to a rotation about m̂_c. The recent past gives the rest (after IMOT,
+Xu et al. 2020, as cited by the RRMA paper, Sec. III-C), in two separate parts:
 
-* **normal fit** — while the capsule rotates, m̂_c sweeps the plane ⟂ ω̂_c: the
-  normal is the eigenvector of the smallest eigenvalue of the scatter Σ m̂ m̂ᵀ over
-  the window. Usable when the in-plane spread (second eigenvalue) shows a sweep
-  of more than ~±20°; its variance ≈ λ₃ / (K_eff λ₂).
-* **trajectory** — the direction of a weighted straight-line fit of the recent
-  positions over time (the gradient of a degree-1 Bézier/least-squares curve);
-  its angular variance ≈ var(v⊥) / |v|².
+* **the unsigned axis** — while the capsule rotates (CRMA, RRMA, the acquisition's
+  calibration manoeuvre), m̂_c sweeps the plane ⟂ ω̂_c: the normal is the eigenvector
+  of the smallest eigenvalue of the scatter Σ m̂ m̂ᵀ over the window. Usable when the
+  in-plane spread (second eigenvalue) shows a sweep of more than ~±20°; its variance
+  ≈ λ₃ / (K_eff λ₂). Without rotation (DMA) the axis is the direction of real
+  progress (below), and unobservable while the capsule does not move.
+* **its sign, from real progress only** — the slope of a least-squares line through
+  the window's positions, fitted *together with* the actuator's moment direction as
+  regressors: a position error (or a real wobble) that is periodic with the actuator
+  is absorbed by those and never counts as motion. The motion is real when the slope
+  is beyond ``progress_sigma`` of its standard error *and* the displacement over the
+  window beyond ``min_progress_m`` and ``progress_sigma`` × √2 × the tracker's position
+  σ. Until then the sign is the seed's (:meth:`AxisEstimator.seed`: the operator's
+  initial heading, the tube's entry direction) or, without one, arbitrary; the first
+  real progress sets it, and from then on it is continuous: the axis never flips.
 
-The two are fused by spherical linear interpolation with inverse-variance
-weights; the sign comes from the direction of travel (else continuity with the
-previous axis); the result is made ⟂ m̂_c. Under DMA (no rotation) only the
-trajectory is available.
+The result is made ⟂ m̂_c. ``AxisResult.sign`` says where the sign came from
+(``"progress"``, ``"seed"``, ``"arbitrary"``), ``source`` where the direction did
+(``"normal"``, ``"trajectory"``, ``"held"``: the last one kept, ``"none"``).
 """
 
 from __future__ import annotations
@@ -76,10 +83,12 @@ def sym3_smallest_eig(S: np.ndarray):
 class AxisResult:
     axis: np.ndarray | None  # (3,) unit, or None
     std_rad: float  # 1-σ angular uncertainty (rad), inf when unknown
-    source: str  # "none", "normal", "trajectory", "fused", "held"
+    source: str  # "none", "normal", "trajectory", "held"
     normal_std_rad: float
     trajectory_std_rad: float
-    speed_m_s: float
+    speed_m_s: float  # |slope| of the window's positions, periodic part removed (m/s)
+    sign: str = "none"  # "progress", "seed", "arbitrary", "none"
+    progress_m: float = 0.0  # displacement over the window if it is real progress, else 0
 
 
 class AxisEstimator:
@@ -91,7 +100,14 @@ class AxisEstimator:
     min_sweep_l2   : minimum in-plane spread λ₂ of m̂ for the normal fit (≈ ±20° sweep)
     corr_frames    : frames per independent sample in the window (errors of
                      consecutive frames are correlated; *estimate*)
+    min_progress_m : displacement over the window below which motion is never real (m)
+    progress_sigma : how many standard errors real progress needs
     """
+
+    #: buffer columns: [1, t, p (3), m̂ (3), m̂_actuator (3)]
+    _COLS = 11
+    _X = np.array([0, 1, 8, 9, 10])  # trajectory regressors: 1, t, m̂_actuator
+    _Y = np.array([2, 3, 4])
 
     def __init__(
         self,
@@ -100,6 +116,8 @@ class AxisEstimator:
         min_sweep_l2: float = 0.03,
         corr_frames: float = 5.0,
         floor_rad: float = np.radians(0.5),
+        min_progress_m: float = 0.001,
+        progress_sigma: float = 3.0,
     ):
         if not history_s > 0:
             raise ValueError(f"history_s must be > 0 s, got {history_s}")
@@ -108,20 +126,44 @@ class AxisEstimator:
         self.min_sweep_l2 = float(min_sweep_l2)
         self.corr_frames = float(corr_frames)
         self.floor_rad = float(floor_rad)
+        self.min_progress_m = float(min_progress_m)
+        self.progress_sigma = float(progress_sigma)
+        self._seed: np.ndarray | None = None
         self.reset()
 
     def reset(self) -> None:
-        # window in one buffer, columns [1, t, p (3), m̂ (3)]; rows [_a, _b) are live.
-        # All window statistics come from one Gram matrix of the live rows.
-        self._buf = np.empty((256, 8))
+        """Forget the history and the axis (the seed stays)."""
+        # window in one buffer (see _COLS); rows [_a, _b) are live. All window
+        # statistics come from one Gram matrix of the live rows.
+        self._buf = np.zeros((256, self._COLS))
         self._a = 0
         self._b = 0
         self._last: np.ndarray | None = None
         self._last_res: AxisResult | None = None
+        self._sign = "none"
+
+    def seed(self, direction) -> None:
+        """The sign to use until real progress decides it (a direction, e.g. the
+        operator's initial heading; None: none)."""
+        if direction is None:
+            self._seed = None
+            return
+        d = np.asarray(direction, dtype=float).reshape(3)
+        nd = math.sqrt(float(d @ d))
+        if not (nd > 0 and math.isfinite(nd)):
+            raise ValueError(f"seed direction must be a finite non-zero (3,) vector, got {d}")
+        self._seed = d / nd
+        if self._sign != "progress":
+            self._last = None  # the seed decides the sign of the next estimate
+            self._sign = "none"
+
+    @property
+    def sign_source(self) -> str:
+        return self._sign
 
     def cached(self, m_dir_now: np.ndarray) -> AxisResult | None:
-        """The last fused estimate, made ⟂ the current moment (cheap; for the frames
-        between full updates). None if there is none."""
+        """The last estimate, made ⟂ the current moment (cheap; for the frames between
+        full updates). None if there is none."""
         r = self._last_res
         if r is None or r.axis is None:
             return r
@@ -130,14 +172,16 @@ class AxisEstimator:
         if na < 1e-6:
             return None
         return AxisResult(a / na, r.std_rad, r.source, r.normal_std_rad,
-                          r.trajectory_std_rad, r.speed_m_s)
+                          r.trajectory_std_rad, r.speed_m_s, r.sign, r.progress_m)
 
-    def push(self, t: float, p: np.ndarray, m_dir: np.ndarray) -> None:
-        """Add one trusted frame (t s, position m, unit moment direction)."""
+    def push(self, t: float, p: np.ndarray, m_dir: np.ndarray,
+             actuator_dir: np.ndarray | None = None) -> None:
+        """Add one trusted frame (t s, position m, unit moment direction, the actuator's
+        unit moment direction or None)."""
         if self._b == len(self._buf):
             live = self._buf[self._a : self._b]
             if len(live) > len(self._buf) // 2:
-                self._buf = np.vstack([live, np.empty_like(self._buf)])
+                self._buf = np.vstack([live, np.zeros_like(self._buf)])
             else:
                 self._buf[: len(live)] = live.copy()
             self._a, self._b = 0, len(live)
@@ -146,6 +190,7 @@ class AxisEstimator:
         row[1] = t
         row[2:5] = p
         row[5:8] = m_dir
+        row[8:11] = 0.0 if actuator_dir is None else actuator_dir
         self._b += 1
         ts = self._buf[self._a : self._b, 1]
         if ts[0] < t - self.history_s:
@@ -161,69 +206,81 @@ class AxisEstimator:
         std = math.sqrt(l3 / (k_eff * l2) + self.floor_rad**2)
         return v, std
 
-    def _trajectory(self, g: np.ndarray):
-        """Straight-line fit p(t) from the Gram matrix g of [1, t, p]."""
+    def _trajectory(self, g: np.ndarray, span: float, track_std_m: float):
+        """Real progress from the Gram matrix g of the window: (direction or None, its
+        angular σ, speed (m/s), speed σ (m/s), displacement (m) if real else 0)."""
         k = g[0, 0]
-        st, stt = g[0, 1], g[1, 1] - g[0, 1] ** 2 / k
-        if stt <= 0:
-            return None, np.inf, 0.0, 0.0
-        sp = g[0, 2:5]
-        v = (g[1, 2:5] - st * sp / k) / stt  # slope (m/s)
-        ss = g[2, 2] + g[3, 3] + g[4, 4] - (sp @ sp) / k - stt * (v @ v)
+        X, Y = self._X, self._Y
+        gxx = g[np.ix_(X, X)]
+        gxx[[2, 3, 4], [2, 3, 4]] += 1e-6 * k  # the actuator terms: ridge (DMA: constant)
+        gxy = g[np.ix_(X, Y)]
+        try:
+            ixx = np.linalg.inv(gxx)
+        except np.linalg.LinAlgError:
+            return None, np.inf, 0.0, 0.0, 0.0
+        beta = ixx @ gxy
+        v = beta[1]  # slope (m/s)
+        ss = g[2, 2] + g[3, 3] + g[4, 4] - float(np.einsum("ij,ij->", beta, gxy))
         k_eff = max(k / self.corr_frames, 2.0)
-        var_p = max(ss, 0.0) / max(k - 2, 1) / 3.0  # per axis
-        var_v = var_p / stt * (k / k_eff)
+        var_p = max(ss, 0.0) / max(k - len(X), 1) / 3.0  # per axis
+        var_v = var_p * max(ixx[1, 1], 0.0) * (k / k_eff)
         speed = float(np.sqrt(v @ v))
         sv = float(np.sqrt(var_v))
-        if speed < 3.0 * sv or speed == 0.0:
-            return None, np.inf, speed, sv
-        std = float(np.sqrt(2.0 * var_v) / speed)
-        return v / speed, std, speed, sv
+        disp = speed * span
+        need = max(self.min_progress_m, self.progress_sigma * math.sqrt(2.0) * track_std_m)
+        if speed == 0.0 or speed < self.progress_sigma * sv or disp < need:
+            return None, np.inf, speed, sv, 0.0
+        return v / speed, float(np.sqrt(2.0 * var_v) / speed), speed, sv, disp
 
-    def estimate(self, m_dir_now: np.ndarray) -> AxisResult:
-        """Fused axis for the current moment direction (unit)."""
-        self._last_res = self._estimate(m_dir_now)
+    def estimate(self, m_dir_now: np.ndarray, track_std_m: float = 0.0) -> AxisResult:
+        """The axis for the current moment direction (unit); ``track_std_m`` (m): the
+        tracker's position σ (motion below it is never real)."""
+        self._last_res = self._estimate(m_dir_now, track_std_m)
         return self._last_res
 
-    def _estimate(self, m_dir_now: np.ndarray) -> AxisResult:
-        none = AxisResult(None, np.inf, "none", np.inf, np.inf, 0.0)
+    def _estimate(self, m_dir_now: np.ndarray, track_std_m: float) -> AxisResult:
+        none = AxisResult(None, np.inf, "none", np.inf, np.inf, 0.0, self._sign)
         w = self._buf[self._a : self._b]
         k = len(w)
         if k < 5 or w[-1, 1] - w[0, 1] < self.min_span:
             return self._hold(none, m_dir_now)
+        span = float(w[-1, 1] - w[0, 1])
         # centre t and p on the newest sample for conditioning
-        w = w - np.concatenate([[0.0], w[-1, 1:5], [0.0, 0.0, 0.0]])
+        shift = np.zeros(self._COLS)
+        shift[1:5] = w[-1, 1:5]
+        w = w - shift
         g = w.T @ w
         n, sn = self._normal(g[5:8, 5:8] / k, k)
-        d, st, speed, sv = self._trajectory(g[0:5, 0:5])
+        d, st, speed, sv, disp = self._trajectory(g, span, track_std_m)
         if n is None and d is None:
-            return self._hold(AxisResult(None, np.inf, "none", sn, st, speed), m_dir_now)
-        if n is not None:
-            # sign: travel direction if resolved, else the net displacement if it is
-            # significant, else continuity with the previous axis
-            ref = d
-            if ref is None and speed > 2.0 * sv and speed > 0:
-                ref = w[-1, 2:5] - w[0, 2:5]
-            if ref is None:
-                ref = self._last
-            if ref is not None and n @ ref < 0:
-                n = -n
-        if n is not None and d is not None:
-            wt = sn**2 / (sn**2 + st**2)  # weight of the trajectory
-            a = slerp(n, d, wt)
-            std = float(np.sqrt(1.0 / (1.0 / sn**2 + 1.0 / st**2)))
-            src = "fused"
-        elif n is not None:
-            a, std, src = n, sn, "normal"
-        else:
-            a, std, src = d, st, "trajectory"
+            return self._hold(AxisResult(None, np.inf, "none", sn, st, speed, self._sign),
+                              m_dir_now)
+        a, std, src = (n, sn, "normal") if n is not None else (d, st, "trajectory")
+        a = self._signed(a, d)
         a = a - (a @ m_dir_now) * m_dir_now
         na = np.sqrt(a @ a)
         if na < 1e-6:
-            return self._hold(AxisResult(None, np.inf, "none", sn, st, speed), m_dir_now)
+            return self._hold(AxisResult(None, np.inf, "none", sn, st, speed, self._sign),
+                              m_dir_now)
         a = a / na
         self._last = a
-        return AxisResult(a, std, src, sn, st, speed)
+        return AxisResult(a, std, src, sn, st, speed, self._sign, disp)
+
+    def _signed(self, a: np.ndarray, progress_dir: np.ndarray | None) -> np.ndarray:
+        """``a`` with its sign: the first real progress decides it, then continuity with
+        the last axis; before any progress, the seed's (else arbitrary)."""
+        ref = None
+        if progress_dir is not None and self._sign != "progress":
+            ref, self._sign = progress_dir, "progress"
+        elif self._last is not None:
+            ref = self._last
+        elif self._seed is not None:
+            ref, self._sign = self._seed, "seed"
+        else:
+            self._sign = "arbitrary"
+        if ref is not None and a @ ref < 0:
+            return -a
+        return a
 
     def _hold(self, res: AxisResult, m_dir_now: np.ndarray) -> AxisResult:
         """Keep the last known axis (made ⟂ the current moment) when no new estimate."""
@@ -236,4 +293,4 @@ class AxisEstimator:
         a = a / na
         self._last = a
         return AxisResult(a, np.inf, "held", res.normal_std_rad, res.trajectory_std_rad,
-                          res.speed_m_s)
+                          res.speed_m_s, self._sign)

@@ -1,31 +1,44 @@
-"""Frame-by-frame 6-D capsule localization: preprocessing, dipole fit, quality, axis.
+"""Frame-by-frame 6-D capsule localization: preprocessing, dipole fit, self-calibration,
+tracking, quality, axis.
 
 Pipeline of :meth:`Localizer.update` (one call per 10 ms frame):
 
-1. raw → field: ``B = gain⁻¹ (raw − background)`` (or ``raw − offset`` without a
-   background capture, and then a uniform offset field is estimated);
+1. raw → field: ``B = Ĝ⁻¹ G_bench⁻¹ (raw − background)`` (or ``raw − offset`` without a
+   background capture, and then a uniform offset field is estimated), Ĝ the session's
+   self-calibrated gain matrices (:mod:`core.localization.selfcal`);
 2. the actuator's field, exact for a sphere, is computed from its pose and moment
    and subtracted; invalid (saturated, dead) sensors are dropped;
-3. per-sensor σ: noise ⊕ relative error of the subtracted actuator field ⊕ relative
-   error of the capsule's predicted field (sensor gains, ring-vs-dipole model) —
-   sensors next to the actuator are thereby down-weighted;
-4. LM fit of position + moment vector (+ uniform field, + actuator-moment scale),
-   warm-started from the last frame; a global re-initialization (grid scan with the
-   moment solved linearly per candidate, then LM on the best few) when the capsule is
-   first found or the fit is lost;
-5. quality: residual RMS, reduced χ², position/direction σ from the Jacobian, ``ok``;
-6. axis ω̂_c from the recent history (:mod:`core.localization.axis`).
+3. per-sensor σ: noise ⊕ the gains' remaining error on the subtracted actuator field ⊕
+   (gain ⊕ ring-vs-dipole model) error of the capsule's predicted field — sensors
+   next to the actuator are thereby down-weighted, less and less as Ĝ converges;
+4. LM fit, warm-started from the last frame: while the gains are being learnt,
+   position + moment vector + actuator-moment scale (+ uniform field); once they have
+   converged, the session's moment magnitude is fixed and the actuator scale dropped
+   (the gains absorbed it): the efficient 5-D known-moment fit. A global
+   re-initialization (grid scan with the moment solved linearly per candidate, then LM
+   on the best few) when the capsule is first found or the fit is lost;
+5. self-calibration: the frame's fitted capsule field plus the actuator's is what each
+   sensor should have read; Ĝ is re-solved every few frames;
+6. tracking: a constant-velocity Kalman filter over the fits, with each fit's covariance
+   (:mod:`core.localization.tracker`): ``position`` and ``position_std_m`` are the
+   track's (the fit's are in ``info``);
+7. quality: residual RMS, reduced χ², position/direction σ from the Jacobian, ``ok``;
+8. axis ω̂_c from the recent history (:mod:`core.localization.axis`): unsigned from the
+   moment's sweep plane, its sign from real progress (or the seed).
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import NamedTuple
 
 import numpy as np
 
 from core.localization.axis import AxisEstimator
 from core.localization.model import Problem, Solution, linear_moment_scan, solve
+from core.localization.selfcal import SelfCalibration
+from core.localization.tracker import ACCEL_PSD, ConstantVelocityTracker
 from core.magnetics import CAPSULE_N38SH_RING, MU0
 from core.types import CapsuleEstimate, MagFrame, SensorCalibration
 
@@ -34,6 +47,12 @@ _K = MU0 / (4.0 * np.pi)
 #: Default sensor noise, RMS per axis (T). *Estimate*: the AK8963 datasheet gives no
 #: noise figure; PHYSICS.md quotes 0.3–1 µT at 100 Hz; we take 0.6 µT (≈ 4 LSB).
 DEFAULT_NOISE_T = 0.6e-6
+#: without a background capture, the self-calibration learns each sensor's constant too:
+#: its prior 1-σ (T), the offsets' ±300 µT (PS-MPU-9250A-01 §3.3) plus the Earth field
+OFFSET_PRIOR_T = 500e-6
+#: relative error of the fitted capsule field taken as the truth by the self-calibration
+#: (*estimate*: the fit's position error of ≲ 1 mm at ≥ 5 cm moves the field by ≲ 2 %)
+CAPSULE_FIT_REL = 0.02
 
 
 class _Fit(NamedTuple):
@@ -84,25 +103,36 @@ def ring_model_rel_error(r: np.ndarray, length_m: float = 0.015) -> np.ndarray:
     return 0.12 * (length_m / r) ** 2
 
 
+def _dipole_field(s: np.ndarray, p: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """(n, 3) T: a point dipole ``m`` (A·m²) at ``p`` (m), seen at ``s`` (n, 3) m."""
+    r = s - p
+    inv_r2 = 1.0 / np.einsum("ij,ij->i", r, r)
+    k3 = _K * inv_r2 * np.sqrt(inv_r2)
+    mr = (r @ m) * inv_r2
+    return k3[:, None] * (3.0 * mr[:, None] * r - m)
+
+
 class Localizer:
     """Stateful 6-D localizer for one capsule magnet over an array of 3-axis sensors.
 
     Parameters (SI)
     ----------
     sensor_positions : (N, 3) m
-    calibration      : per-sensor offset/gain; identity if None
+    calibration      : per-sensor offset/gain (a bench calibration); identity if None
     background       : (N, 3) T raw readings with no magnet present (Earth + offsets);
                        if None, a uniform offset field is estimated each frame
     capsule_moment   : nominal capsule moment magnitude (A·m²)
     actuator_moment  : if given, the magnitude (A·m²) used for the actuator moment
                        passed to :meth:`update` (its direction is kept)
-    estimate_moment  : fit |m| too (6-D + nuisance) instead of a known magnitude (5-D)
+    estimate_moment  : fit |m| too (6-D + nuisance) until the session's magnitude is
+                       known, instead of the nominal magnitude throughout (5-D)
     noise_T          : sensor noise RMS per axis (T)
     history_s        : window of the axis estimate (s)
     gain_rel_sigma   : relative error of a computed field at a sensor (gain,
-                       misalignment): 1 % per the sensors' pre-calibration spread
+                       misalignment) before this session's self-calibration: 1 % per the
+                       sensors' pre-calibration spread; the self-calibration's prior
     estimate_actuator_scale : fit a scale error of the actuator moment (prior
-                       ``actuator_scale_prior``, 1-σ relative)
+                       ``actuator_scale_prior``, 1-σ relative) until the gains absorb it
     moment_prior_rel : 1-σ prior on |m| relative to ``capsule_moment`` (None: no prior)
     estimate_uniform : fit a uniform offset field; default: only without background
     max_position_std_m, max_chi2_red : ``ok`` gates
@@ -116,6 +146,17 @@ class Localizer:
     axis_every       : full axis re-estimation every this many frames; in between the
                        last axis is re-orthogonalized to the current moment (the
                        heading changes ≪ 1° in 40 ms)
+    self_calibrate   : learn the gains in the session (:mod:`.selfcal`; needs the
+                       actuator's pose, and ``gain_rel_sigma`` > 0)
+    self_calibration : a :class:`SelfCalibration` to continue (e.g. loaded from the
+                       array's file); default: a new one with the prior above
+    session_moment   : once the gains have converged, fix |m| at the session's estimate
+                       and drop the actuator scale (the efficient 5-D fit)
+    calibration_min_s, calibration_converged_rel : that happens no earlier than this
+                       long (s) after the first self-calibrated frame, and when the
+                       gains' relative error along the actuator's field is below this
+    track            : report the constant-velocity tracker's position (else the fit's)
+    tracker_accel_psd: the tracker's acceleration noise density (m²/s³)
     """
 
     def __init__(
@@ -140,34 +181,23 @@ class Localizer:
         init_candidates: int = 1500,
         step_tol_sigma: float = 3.0,
         axis_every: int = 4,
+        self_calibrate: bool = True,
+        self_calibration: SelfCalibration | None = None,
+        session_moment: bool = True,
+        calibration_min_s: float = 1.0,
+        calibration_converged_rel: float = 0.003,
+        track: bool = True,
+        tracker_accel_psd: float = ACCEL_PSD,
     ):
         self.s = _check_positions(sensor_positions)
-        n = len(self.s)
-        if calibration is not None:
-            if calibration.offset.shape != (n, 3) or calibration.gain.shape != (n, 3, 3):
-                raise ValueError(
-                    f"calibration must have offset ({n}, 3) and gain ({n}, 3, 3), got "
-                    f"{calibration.offset.shape} and {calibration.gain.shape}"
-                )
-            self._offset = np.asarray(calibration.offset, dtype=float)
-            gain = np.asarray(calibration.gain, dtype=float)
-            self._ginv: np.ndarray | None = (
-                None if np.allclose(gain, np.eye(3)) else np.linalg.inv(gain)
-            )
-        else:
-            self._offset = np.zeros((n, 3))
-            self._ginv = None
-        self._bg: np.ndarray | None = None
-        if background is not None:
-            bg = np.asarray(background, dtype=float)
-            if bg.shape != (n, 3):
-                raise ValueError(f"background must have shape ({n}, 3), got {bg.shape}")
-            self._bg = bg
+        self._init_inputs(calibration, background)
         for name, v in (("capsule_moment", capsule_moment), ("noise_T", noise_T)):
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")
         if actuator_moment is not None and not (actuator_moment > 0):
             raise ValueError(f"actuator_moment must be > 0 A·m², got {actuator_moment}")
+        if int(axis_every) < 1:
+            raise ValueError(f"axis_every must be >= 1 frame, got {axis_every}")
         self.m0 = float(capsule_moment)
         self.actuator_moment = actuator_moment
         self.estimate_moment = bool(estimate_moment)
@@ -182,17 +212,54 @@ class Localizer:
         self.reinit_interval_s = float(reinit_interval_s)
         self.ring_length_m = float(ring_length_m)
         self.step_tol_sigma = float(step_tol_sigma)
-        if int(axis_every) < 1:
-            raise ValueError(f"axis_every must be >= 1 frame, got {axis_every}")
         self.axis_every = int(axis_every)
+        self.session_moment = bool(session_moment)
+        self.calibration_min_s = float(calibration_min_s)
+        self.calibration_converged_rel = float(calibration_converged_rel)
         self._grid = init_grid(self.s, init_candidates)
         self._axis = AxisEstimator(history_s)
-        self.reset()
+        self._tracker = ConstantVelocityTracker(tracker_accel_psd) if track else None
+        self.self_calibration = self._init_self_calibration(self_calibrate, self_calibration)
+        self.reset_session()
+
+    def _init_inputs(self, calibration: SensorCalibration | None, background) -> None:
+        """The bench calibration (offset, gain⁻¹) and the background capture, checked."""
+        n = len(self.s)
+        self._offset = np.zeros((n, 3))
+        self._ginv: np.ndarray | None = None
+        if calibration is not None:
+            if calibration.offset.shape != (n, 3) or calibration.gain.shape != (n, 3, 3):
+                raise ValueError(
+                    f"calibration must have offset ({n}, 3) and gain ({n}, 3, 3), got "
+                    f"{calibration.offset.shape} and {calibration.gain.shape}"
+                )
+            self._offset = np.asarray(calibration.offset, dtype=float)
+            gain = np.asarray(calibration.gain, dtype=float)
+            if not np.allclose(gain, np.eye(3)):
+                self._ginv = np.linalg.inv(gain)
+        self._bg: np.ndarray | None = None
+        if background is not None:
+            bg = np.asarray(background, dtype=float)
+            if bg.shape != (n, 3):
+                raise ValueError(f"background must have shape ({n}, 3), got {bg.shape}")
+            self._bg = bg
+
+    def _init_self_calibration(self, enabled: bool, given: SelfCalibration | None):
+        if not enabled or self.gain_rel_sigma <= 0:
+            return None
+        n = len(self.s)
+        if given is not None:
+            if given.n != n:
+                raise ValueError(f"self_calibration is for {given.n} sensors, not {n}")
+            return given
+        # without a background capture the constant (Earth field + offset) is learnt too
+        return SelfCalibration(n, prior_gain_sigma=self.gain_rel_sigma,
+                               offset_sigma_T=0.0 if self._bg is not None else OFFSET_PRIOR_T)
 
     # ------------------------------------------------------------------
-    # ------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget the track (next frame runs the global search) and the axis history."""
+        """Forget the track (next frame runs the global search), the tracker and the axis
+        history; the session's calibration (gains, moment magnitude) stays."""
         self._p: np.ndarray | None = None
         self._m: np.ndarray | None = None
         self._lin: np.ndarray | None = None
@@ -204,6 +271,24 @@ class Localizer:
         self.last_start: tuple[np.ndarray, np.ndarray] | None = None
         self._axis.reset()
         self._n_axis = -1
+        if self._tracker is not None:
+            self._tracker.reset()
+
+    def reset_session(self) -> None:
+        """:meth:`reset`, and forget the session's gains and moment magnitude too."""
+        if self.self_calibration is not None:
+            self.self_calibration.reset()
+        #: the session's moment magnitude (A·m²) once fixed, else None
+        self.session_moment_Am2: float | None = None
+        self._m_hist: deque[float] = deque(maxlen=50)
+        self._cal_t0: float | None = None
+        self._sc_rel = math.inf
+        self.reset()
+
+    @property
+    def calibrated(self) -> bool:
+        """The session's gains have converged and its moment magnitude is fixed."""
+        return self.session_moment_Am2 is not None
 
     def seed(self, position) -> None:
         """Start the next fit near ``position`` (3,) m instead of a global search (the
@@ -213,6 +298,11 @@ class Localizer:
             raise ValueError(f"position must be a finite (3,) vector in m, got {position!r}")
         self.reset()
         self._hint = p
+
+    def seed_heading(self, direction) -> None:
+        """The axis's sign until real progress decides it: a direction (3,) (the operator's
+        initial heading, the tube's entry direction), or None."""
+        self._axis.seed(direction)
 
     def _predict_moment(self, m1: np.ndarray) -> np.ndarray:
         """The last moment ``m1`` turned once more by the last frame-to-frame rotation
@@ -238,12 +328,26 @@ class Localizer:
         ])
 
     # ------------------------------------------------------------------
-    def field(self, readings: np.ndarray) -> np.ndarray:
-        """(N, 3) T: calibrated field with the background (or the offsets) removed."""
+    def _reading(self, readings: np.ndarray) -> np.ndarray:
+        """(N, 3) T: the reading with the background (or the offsets) removed and the
+        bench calibration's gains undone — what the self-calibration regresses."""
         d = readings - (self._bg if self._bg is not None else self._offset)
         if self._ginv is not None:
             d = np.einsum("nij,nj->ni", self._ginv, d)
         return d
+
+    def _corrected(self, y: np.ndarray) -> np.ndarray:
+        """(N, 3) T: ``y`` (see :meth:`_reading`) with the session's gains undone."""
+        sc = self.self_calibration
+        if sc is None or sc.frames == 0:
+            return y
+        if sc.k == 4:
+            y = y - sc.offset
+        return np.einsum("nij,nj->ni", sc.gain_inv, y)
+
+    def field(self, readings: np.ndarray) -> np.ndarray:
+        """(N, 3) T: calibrated field with the background (or the offsets) removed."""
+        return self._corrected(self._reading(readings))
 
     def actuator_field(self, actuator_position, actuator_moment) -> np.ndarray:
         """(N, 3) T: the actuator sphere's (exact dipole) field at the sensors."""
@@ -253,41 +357,52 @@ class Localizer:
             nm = math.sqrt(ma @ ma)
             if nm > 0:
                 ma = ma * (self.actuator_moment / nm)
-        r = self.s - pa
-        r2 = np.einsum("ij,ij->i", r, r)
-        inv_r = 1.0 / np.sqrt(r2)
-        k3 = _K * inv_r**3
-        mr = (r @ ma) * inv_r * inv_r
-        return k3[:, None] * (3.0 * mr[:, None] * r - ma)
+        return _dipole_field(self.s, pa, ma)
 
-    def _sigma(self, s, b_act, p_pred, m_pred):
+    def _sigma(self, s, b_act, p_pred, m_pred, use=None):
         """Per-sensor 1-σ (T): noise ⊕ gain error of the subtracted actuator field ⊕
         (gain ⊕ ring-model) error of the capsule's predicted dipole field, using
-        |B_dipole|² = (μ0/4π)² (|m|² + 3 (m·r̂)²) / r⁶."""
+        |B_dipole|² = (μ0/4π)² (|m|² + 3 (m·r̂)²) / r⁶. The gain errors are the
+        self-calibration's posterior (its prior ``gain_rel_sigma`` until it has data)."""
+        sc = self.self_calibration
         g2 = self.gain_rel_sigma**2
         var = self.noise_T**2
         if b_act is not None:
-            var = var + g2 * np.einsum("ij,ij->i", b_act, b_act)
+            if sc is not None:
+                va = sc.prediction_var(b_act, use)
+                self._sc_rel = math.sqrt(va.sum() / max(np.einsum("ij,ij->", b_act, b_act),
+                                                        1e-300))
+                var = var + va
+            else:
+                var = var + g2 * np.einsum("ij,ij->i", b_act, b_act)
         if p_pred is not None:
             r = s - p_pred
             inv_r2 = 1.0 / np.einsum("ij,ij->i", r, r)
             mr = r @ m_pred
             cl = 0.12 * self.ring_length_m**2  # ring_model_rel_error = cl / r²
             b2 = (_K * _K) * inv_r2 * inv_r2 * inv_r2 * (m_pred @ m_pred + 3.0 * mr * mr * inv_r2)
-            var = var + (g2 + cl * cl * inv_r2 * inv_r2) * b2
+            gc = sc.element_var(use) if sc is not None else g2
+            var = var + (gc + cl * cl * inv_r2 * inv_r2) * b2
         if np.ndim(var) == 0:
             return np.full(len(s), math.sqrt(var))
         return np.sqrt(var)
 
+    def _moment_model(self) -> tuple[str, float, bool]:
+        """(moment parameterization, |m| nominal or fixed (A·m²), fit the actuator scale)."""
+        if self.session_moment_Am2 is not None:
+            return "fixed", self.session_moment_Am2, False
+        return ("free" if self.estimate_moment else "fixed"), self.m0, self.estimate_actuator_scale
+
     def _problem(self, s, b, sigma, b_act) -> Problem:
+        moment, m0, act = self._moment_model()
         return Problem(
             s=s,
             b=b,
             sigma=sigma,
-            b_act=b_act if (b_act is not None and self.estimate_actuator_scale) else None,
+            b_act=b_act if (b_act is not None and act) else None,
             uniform=self.uniform,
-            m0=self.m0,
-            moment="free" if self.estimate_moment else "fixed",
+            m0=m0,
+            moment=moment,
             m_prior_rel=self.moment_prior_rel,
             act_prior_rel=self.actuator_scale_prior,
         )
@@ -346,7 +461,7 @@ class Localizer:
             nm = np.sqrt(m0 @ m0)
             if not nm > 0:
                 continue
-            m0 = m0 * (self.m0 / nm)
+            m0 = m0 * (pr.m0 / nm)
             sol = solve(pr, self._grid[i], m0, None, max_iter=40)
             if best is None or sol.cost < best.cost:
                 best = sol
@@ -357,62 +472,76 @@ class Localizer:
         self, frame: MagFrame, actuator_position=None, actuator_moment=None
     ) -> CapsuleEstimate:
         """Localize the capsule in one frame; the actuator's field is removed if given."""
-        s, b, b_act, n_used = self._frame_data(frame, actuator_position, actuator_moment)
+        s, b, b_act, n_used, use, y = self._frame_data(frame, actuator_position,
+                                                       actuator_moment)
         info: dict = {"n_used": n_used, "reinit": False}
         fit = None
         if n_used >= 8:
             if self._p is None and self._hint is not None:
-                self._start_at_hint(s, b, b_act, self._hint)
+                self._start_at_hint(s, b, b_act, use, self._hint)
             if self._p is not None and self._m is not None:
-                fit = self._track(s, b, b_act, n_used, self._p, self._m)
+                fit = self._track(s, b, b_act, use, n_used, self._p, self._m)
             if (fit is None or not fit.ok) and (
                 frame.t - self._last_reinit_t >= self.reinit_interval_s - 1e-12
             ):
                 self._last_reinit_t = frame.t
                 info["reinit"] = True
-                fit = self._reinitialize(s, b, b_act, n_used, fit)
+                fit = self._reinitialize(s, b, b_act, use, n_used, fit)
         if fit is None:
             self.last_problem = None
             self._p = None
+            if self._tracker is not None:
+                self._tracker.predict(frame.t)
             nan3 = np.full(3, np.nan)
             info.update(reason="no fit")
             return CapsuleEstimate(frame.t, nan3, nan3, None, np.nan, np.nan, np.inf, False, info)
         self._keep_track(fit, info["reinit"])
         self.last_problem = fit.pr
-        return self._estimate(frame.t, fit, info)
+        if fit.ok and b_act is not None:
+            self._learn(fit, s, b_act, y, use, frame.t)
+        ma_dir = None
+        if actuator_moment is not None:
+            ma = np.asarray(actuator_moment, dtype=float).reshape(3)
+            nma = math.sqrt(ma @ ma)
+            ma_dir = ma / nma if nma > 0 else None
+        return self._estimate(frame.t, fit, info, ma_dir)
 
     def _frame_data(self, frame: MagFrame, actuator_position, actuator_moment):
-        """(s (n, 3) m, b (n, 3) T, b_act (n, 3) T or None, n_used) over the usable sensors:
-        the calibrated field minus the actuator's (when its pose is given)."""
+        """Over the usable sensors: (s (n, 3) m, b (n, 3) T the calibrated field minus the
+        actuator's (when its pose is given), b_act (n, 3) T or None, n_used, their indices
+        (None: all), y (n, 3) T the reading before the session's gains)."""
         raw = frame.readings
         if raw.shape != self.s.shape:
             raise ValueError(
                 f"frame.readings must have shape {self.s.shape}, got {raw.shape}"
             )
-        b_all = self.field(raw)
+        y_all = self._reading(raw)
+        b_all = self._corrected(y_all)
         use = frame.valid & np.isfinite(b_all).all(axis=1)
         b_act_all = None
         if actuator_position is not None and actuator_moment is not None:
             b_act_all = self.actuator_field(actuator_position, actuator_moment)
-            b_all -= b_act_all
+            b_all = b_all - b_act_all
         n_used = int(use.sum())
         if n_used == len(use):
-            return self.s, b_all, b_act_all, n_used
-        b_act = b_act_all[use] if b_act_all is not None else None
-        return self.s[use], b_all[use], b_act, n_used
+            return self.s, b_all, b_act_all, n_used, None, y_all
+        idx = np.flatnonzero(use)
+        b_act = b_act_all[idx] if b_act_all is not None else None
+        return self.s[idx], b_all[idx], b_act, n_used, idx, y_all[idx]
 
-    def _start_at_hint(self, s, b, b_act, hint: np.ndarray) -> None:
+    def _start_at_hint(self, s, b, b_act, use, hint: np.ndarray) -> None:
         """Take the :meth:`seed` position ``hint`` as the track, the moment solved linearly
         there."""
-        sig = self._sigma(s, b_act, None, None)
-        _, mh = linear_moment_scan(self._problem(s, b, sig, b_act), hint[None])
+        sig = self._sigma(s, b_act, None, None, use)
+        pr = self._problem(s, b, sig, b_act)
+        _, mh = linear_moment_scan(pr, hint[None])
         if np.all(np.isfinite(mh)) and np.any(mh[0] != 0):
-            self._p, self._m = hint, mh[0] * (self.m0 / np.linalg.norm(mh[0]))
+            self._p, self._m = hint, mh[0] * (pr.m0 / np.linalg.norm(mh[0]))
         self._hint = None
 
-    def _track(self, s, b, b_act, n_used: int, p: np.ndarray, m: np.ndarray) -> _Fit:
+    def _track(self, s, b, b_act, use, n_used: int, p: np.ndarray, m: np.ndarray) -> _Fit:
         """The fit warm-started from the last track (position ``p``, moment ``m``)."""
-        sig = self._sigma(s, b_act, p, m)
+        sig = self._sigma(s, b_act, p, m, use)
         pr = self._problem(s, b, sig, b_act)
         lin0 = self._lin if self._lin is not None and len(self._lin) == pr.n_lin else None
         m_start = self._predict_moment(m)
@@ -420,14 +549,14 @@ class Localizer:
         sol = solve(pr, p, m_start, lin0, max_iter=15, tol_sigma=self.step_tol_sigma)
         return self._quality(sol, pr, n_used)
 
-    def _reinitialize(self, s, b, b_act, n_used: int, fit: _Fit | None) -> _Fit | None:
+    def _reinitialize(self, s, b, b_act, use, n_used: int, fit: _Fit | None) -> _Fit | None:
         """Global search, re-weighted with the found capsule's field and polished; it
         replaces ``fit`` if there was none, if it is ok, or if its χ² is lower."""
-        sig = self._sigma(s, b_act, None, None)
+        sig = self._sigma(s, b_act, None, None, use)
         cand = self._global_search(self._problem(s, b, sig, b_act))
         if cand is None:
             return fit
-        sig = self._sigma(s, b_act, cand.p, cand.m)
+        sig = self._sigma(s, b_act, cand.p, cand.m, use)
         pr = self._problem(s, b, sig, b_act)
         cand = solve(pr, cand.p, cand.m, cand.lin, max_iter=20)
         q = self._quality(cand, pr, n_used)
@@ -446,27 +575,75 @@ class Localizer:
             self._p = None
             self._m_prev = None
 
-    def _estimate(self, t: float, fit: _Fit, info: dict) -> CapsuleEstimate:
-        """The frame's :class:`CapsuleEstimate`, with the axis from the recent history."""
+    # ------------------------------------------------------------------ the session
+    def _learn(self, fit: _Fit, s, b_act, y, use, t: float) -> None:
+        """Self-calibration: what the sensors should have read (the nominal actuator
+        field + the fitted capsule's) against what they read; then the session's moment."""
+        sc = self.self_calibration
+        if sc is None:
+            return
+        sol = fit.sol
+        bc = _dipole_field(s, sol.p, sol.m)
+        r = s - sol.p
+        inv_r2 = 1.0 / np.einsum("ij,ij->i", r, r)
+        cl = 0.12 * self.ring_length_m**2
+        rel2 = cl * cl * inv_r2 * inv_r2 + CAPSULE_FIT_REL**2
+        sig = np.sqrt(self.noise_T**2 + rel2 * np.einsum("ij,ij->i", bc, bc))
+        sc.accumulate(b_act + bc, y, sig, use)
+        if self.session_moment_Am2 is not None or not (self.estimate_moment
+                                                       and self.session_moment):
+            return
+        if self._cal_t0 is None:
+            self._cal_t0 = t
+        self._m_hist.append(math.sqrt(sol.m @ sol.m))
+        if (t - self._cal_t0 >= self.calibration_min_s
+                and self._sc_rel <= self.calibration_converged_rel
+                and len(self._m_hist) == self._m_hist.maxlen):
+            self.session_moment_Am2 = float(np.mean(self._m_hist))
+
+    def _position_cov(self, fit: _Fit) -> np.ndarray:
+        """(3, 3) m²: the fit's position covariance, inflated by χ²_red when > 1."""
+        c = fit.sol.cov
+        if c is None or not np.all(np.isfinite(c[0:3, 0:3])):
+            return np.eye(3) * fit.position_std_m**2
+        return c[0:3, 0:3] * max(1.0, fit.chi2_red)
+
+    def _estimate(self, t: float, fit: _Fit, info: dict, ma_dir) -> CapsuleEstimate:
+        """The frame's :class:`CapsuleEstimate`: the track's position, the fit's moment,
+        the axis from the recent history."""
         sol, pr, ok, pos_std, dir_std, chi2_red, reason = fit
         m_norm = float(np.sqrt(sol.m @ sol.m))
         m_dir = sol.m / m_norm
+        pos, std = sol.p.copy(), pos_std
+        tr = self._tracker
+        if tr is not None:
+            if ok:
+                info["track_gated"] = not tr.update(t, sol.p, self._position_cov(fit))
+                pos, std = tr.p.copy(), tr.position_std
+                info["track_velocity_m_s"] = tr.v.copy()
+            else:
+                tr.predict(t)
         if ok:
-            self._axis.push(t, sol.p.copy(), m_dir)
+            self._axis.push(t, sol.p.copy(), m_dir, ma_dir)
         self._n_axis += 1
         ax = None
         if self._n_axis % self.axis_every:
             ax = self._axis.cached(m_dir)
         if ax is None:
-            ax = self._axis.estimate(m_dir)
+            ax = self._axis.estimate(m_dir, std if tr is not None else 0.0)
         info.update(
             iterations=sol.iterations,
             chi2_red=chi2_red,
             moment_dir_std_rad=dir_std,
             axis_std_rad=ax.std_rad,
             axis_source=ax.source,
+            axis_sign=ax.sign,
             speed_m_s=ax.speed_m_s,
             reason=reason,
+            fit_position=sol.p.copy(),
+            fit_position_std_m=pos_std,
+            calibrated=self.session_moment_Am2 is not None,
+            selfcal_rel_std=self._sc_rel,
         )
         if self.uniform:
             info["uniform_field_T"] = sol.lin[0:3].copy()
@@ -474,12 +651,12 @@ class Localizer:
             info["actuator_scale_error"] = float(sol.lin[-1])
         return CapsuleEstimate(
             t=t,
-            position=sol.p.copy(),
+            position=pos,
             moment_dir=m_dir,
             axis=ax.axis,
             moment=m_norm,
             residual_rms_T=sol.residual_rms_T,
-            position_std_m=pos_std,
+            position_std_m=std,
             ok=bool(ok),
             info=info,
         )
