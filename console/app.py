@@ -744,7 +744,7 @@ def _serve(args, session: _Session, stop: threading.Event) -> None:
     print(f"Open {' or '.join(urls)} in a browser (Ctrl-C to quit)", flush=True)
     while not stop.wait(0.5):
         pass
-    print("rrma-console: shutting down (propulsion stopped, devices safe)", file=sys.stderr)
+    print("rrma-console: shutting down (stopping propulsion)", file=sys.stderr)
     if system is not None and isinstance(system.runner, RealtimeRunner):
         summary = dict(system.runner.stats.summary())
         if console.step_ms:
@@ -785,6 +785,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     finally:
         session.close()
+        if session.system is not None:  # the devices' true state, not a promise
+            print(f"rrma-console: {session.system.system.describe_close()}", file=sys.stderr)
         for s, h in old.items():
             signal.signal(s, h)
         sys.setswitchinterval(old_switch)

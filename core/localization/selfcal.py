@@ -18,6 +18,16 @@ observable. Per sensor the sufficient statistics are k × k and 3 × k (k = 3 or
 accumulated every frame in one vectorized outer product; the posterior is solved
 every ``update_every`` frames (80 batched 4 × 4 solves).
 
+The capsule's moment follows the actuator's field, so its field at a sensor is nearly a
+linear function of the actuator's there: a gain matrix can absorb a wrong capsule
+position, and a regression on the per-frame fits alone locks their early errors in.
+The regression therefore also estimates θ, a correction (position 3, m; moment
+magnitude 1, A·m²) common to the fits in its memory, with the model
+``y_i = G_i x_i + A_i θ`` (A_i the capsule field's Jacobian at the fit): θ is what the
+data say about the fits' bias once the gains are free, and the gains are solved
+consistently with it. What the data cannot separate stays with the prior. The memory
+fades with time constant ``memory_s`` (the fits' bias changes as the gains converge).
+
 A common error of the actuator's moment (its magnitude is known to ~1 %) is a common
 gain scale here: G absorbs it, and the capsule's fitted moment absorbs its inverse,
 so neither needs to stay free once this has converged (:class:`Localizer` then fixes
@@ -58,13 +68,18 @@ class SelfCalibration:
     offset_sigma_T   : 1-σ prior on the constant c_i (T); 0: no constant (a background
                        capture removed it)
     update_every     : frames between posterior solves
+    prior_precision  : (n, k, k) prior precision of a row [G | c] (default from the σ's)
     reuse_floor      : a loaded posterior's relative std is at least this (drift)
+    memory_s         : time constant (s) of the data's weight; inf: never forgets
+    period_s         : frame period (s), for ``memory_s``
+    bias_prior       : 1-σ prior of θ: (position m, moment magnitude A·m²); None: no θ
     """
 
     def __init__(self, n: int, prior_gain: np.ndarray | None = None,
                  prior_gain_sigma: float = PRIOR_GAIN_SIGMA, offset_sigma_T: float = 0.0,
                  update_every: int = 10, prior_precision: np.ndarray | None = None,
-                 reuse_floor: float = 1e-3):
+                 reuse_floor: float = 1e-3, memory_s: float = 3.0, period_s: float = 0.01,
+                 bias_prior: tuple[float, float] | None = (0.005, 0.05)):
         if n < 1:
             raise ValueError(f"n must be >= 1 sensor, got {n}")
         if not (prior_gain_sigma > 0 and np.isfinite(prior_gain_sigma)):
@@ -73,58 +88,87 @@ class SelfCalibration:
             raise ValueError(f"offset_sigma_T must be >= 0 T, got {offset_sigma_T}")
         if int(update_every) < 1:
             raise ValueError(f"update_every must be >= 1 frame, got {update_every}")
+        if not (memory_s > 0 and period_s > 0):
+            raise ValueError(f"memory_s and period_s must be > 0 s, got {memory_s}, {period_s}")
         self.n = int(n)
         self.k = 4 if offset_sigma_T > 0 else 3
         self.prior_gain_sigma = float(prior_gain_sigma)
         self.offset_sigma_T = float(offset_sigma_T)
         self.update_every = int(update_every)
         self.reuse_floor = float(reuse_floor)
+        self.memory_s = float(memory_s)
+        #: weight of the past data after one solve (``update_every`` frames)
+        self._fade = float(np.exp(-self.update_every * period_s / self.memory_s))
+        self._lam_theta = None if bias_prior is None else np.diag(
+            [bias_prior[0] ** -2.0] * 3 + [bias_prior[1] ** -2.0])
+        self._m0, self._lam0 = self._prior(prior_gain, prior_precision)
+        self._m0lam = self._m0 @ self._lam0  # (n, 3, k)
+        self.reset()
+
+    def _prior(self, prior_gain, prior_precision) -> tuple[np.ndarray, np.ndarray]:
+        """(prior mean of the rows [G | c] (n, 3, k), their prior precision (n, k, k))."""
+        n, k = self.n, self.k
         g0 = np.broadcast_to(np.eye(3), (n, 3, 3)) if prior_gain is None else prior_gain
         g0 = np.asarray(g0, dtype=float)
         if g0.shape != (n, 3, 3):
             raise ValueError(f"prior_gain must have shape ({n}, 3, 3), got {g0.shape}")
-        self._m0 = np.zeros((n, 3, self.k))  # prior mean of the rows [G | c]
-        self._m0[:, :, :3] = g0
+        m0 = np.zeros((n, 3, k))
+        m0[:, :, :3] = g0
         if prior_precision is None:
-            lam = np.zeros((n, self.k, self.k))
+            lam = np.zeros((n, k, k))
             lam[:, [0, 1, 2], [0, 1, 2]] = 1.0 / self.prior_gain_sigma**2
-            if self.k == 4:
+            if k == 4:
                 lam[:, 3, 3] = 1.0 / self.offset_sigma_T**2
         else:
             lam = np.asarray(prior_precision, dtype=float)
-            if lam.shape != (n, self.k, self.k):
-                raise ValueError(f"prior_precision must have shape ({n}, {self.k}, "
-                                 f"{self.k}), got {lam.shape}")
-        self._lam0 = lam
-        self._m0lam = self._m0 @ lam  # (n, 3, k)
-        self.reset()
+            if lam.shape != (n, k, k):
+                raise ValueError(f"prior_precision must have shape ({n}, {k}, {k}), got "
+                                 f"{lam.shape}")
+        return m0, lam
 
     def reset(self) -> None:
         """Forget the session's data (back to the prior)."""
-        k = self.k
-        self._S = np.zeros((self.n, k + 3, k + 3))  # Σ w z zᵀ, z = [x, (1), y]
+        n, k = self.n, self.k
+        self._S = np.zeros((n, k + 3, k + 3))  # Σ w z zᵀ, z = [x, (1), y]
+        self._K = np.zeros((n, 4, 3, k))  # Σ w A[r, a] z[l]
+        self._AA = np.zeros((4, 4))  # Σ w AᵀA over the sensors
+        self._Ay = np.zeros(4)  # Σ w Aᵀ (y − x)
+        self._new = [np.zeros_like(a) for a in (self._S, self._K, self._AA, self._Ay)]
         self.frames = 0
         self._since = 0
+        #: θ of the last solve: (δp (3) m, δ|m| A·m²), the fits' common bias
+        self.bias = np.zeros(4)
         self._solve()
 
     # ------------------------------------------------------------------ data
     def accumulate(self, x: np.ndarray, y: np.ndarray, sigma: np.ndarray,
-                   use: np.ndarray | None = None) -> bool:
+                   use: np.ndarray | None = None, jac: np.ndarray | None = None) -> bool:
         """Add one frame: model field ``x`` (m, 3) T, measured ``y`` (m, 3) T, per-sensor
-        1-σ ``sigma`` (m,) T, for the sensors ``use`` (indices or a mask into n; all if
-        None, then m = n). Returns True when the posterior was re-solved this frame."""
+        1-σ ``sigma`` (m,) T, for the sensors ``use`` (indices into n; all if None, then
+        m = n); ``jac`` (m, 3, 4): ∂(capsule field)/∂(position (3), |m|) at the fit (T/m,
+        T/(A·m²)), for θ. Returns True when the posterior was re-solved this frame."""
         k = self.k
         z = np.empty((len(x), k + 3))
         z[:, :3] = x
         if k == 4:
             z[:, 3] = 1.0
         z[:, k:] = y
-        zw = z * (1.0 / (sigma * sigma))[:, None]
-        outer = zw[:, :, None] * z[:, None, :]
+        w = 1.0 / (sigma * sigma)
+        zw = z * w[:, None]
+        S, K, AA, Ay = self._new
         if use is None:
-            self._S += outer
+            S += zw[:, :, None] * z[:, None, :]
         else:
-            self._S[use] += outer
+            S[use] += zw[:, :, None] * z[:, None, :]
+        if jac is not None and self._lam_theta is not None:
+            kk = np.einsum("nra,nl->narl", jac, zw[:, :k])
+            if use is None:
+                K += kk
+            else:
+                K[use] += kk
+            jw = jac * w[:, None, None]
+            AA += np.einsum("nra,nrb->ab", jw, jac)
+            Ay += np.einsum("nra,nr->a", jw, y - x)
         self.frames += 1
         self._since += 1
         if self._since >= self.update_every:
@@ -133,11 +177,25 @@ class SelfCalibration:
         return False
 
     def _solve(self) -> None:
-        """Posterior: precision A = Σ w z zᵀ + Λ0, rows [G | c] = (Σ w y zᵀ + M0 Λ0) A⁻¹."""
+        """Fold the new frames in (the old ones fade), then the posterior: per sensor
+        P = (Σ w z zᵀ + Λ0)⁻¹; θ from the normal equations with every G eliminated; the
+        rows [G | c] = (Σ w y zᵀ + M0 Λ0 − θ·K) P."""
         k = self.k
-        a = self._S[:, :k, :k] + self._lam0
-        p = np.linalg.inv(a)
-        rows = (self._S[:, k:, :k] + self._m0lam) @ p  # (n, 3, k)
+        for old, new in zip((self._S, self._K, self._AA, self._Ay), self._new, strict=True):
+            old *= self._fade
+            old += new
+            new[...] = 0.0
+        p = np.linalg.inv(self._S[:, :k, :k] + self._lam0)
+        cl = self._S[:, k:, :k] + self._m0lam  # (n, 3, k)
+        if self._lam_theta is not None and self._AA[0, 0] > 0:
+            kp = self._K @ p[:, None, :, :]  # (n, 4, 3, k)
+            # Ay counts y − x = (G − I)x + Aθ: its (G − I)x part is eliminated with G
+            cl0 = cl - self._m0lam
+            nmat = self._AA - np.einsum("narm,nbrm->ab", kp, self._K) + self._lam_theta
+            g = self._Ay - np.einsum("narm,nrm->a", kp, cl0 - self._s_x(k))
+            self.bias = np.linalg.solve(nmat, g)
+            cl = cl - np.einsum("a,narl->nrl", self.bias, self._K)
+        rows = cl @ p  # (n, 3, k)
         self._p = p
         self._rows = rows
         self.gain = np.ascontiguousarray(rows[:, :, :3])
