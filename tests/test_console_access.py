@@ -368,6 +368,7 @@ def test_cli_off_the_loopback_prints_a_token_url_and_enforces_it():
         assert m, line
         with pytest.raises(urllib.error.HTTPError) as e:
             urllib.request.urlopen(f"http://{host}:{port}/", timeout=10)
+        e.value.close()  # the error holds the response's socket
         assert e.value.code == 403
         with urllib.request.urlopen(m.group(0), timeout=10) as r:
             assert r.status == 200 and m.group(1) in r.headers["Set-Cookie"]

@@ -41,6 +41,7 @@ are relearnt.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -67,19 +68,20 @@ class SelfCalibration:
     prior_gain_sigma : 1-σ prior on each element of G (dimensionless)
     offset_sigma_T   : 1-σ prior on the constant c_i (T); 0: no constant (a background
                        capture removed it)
-    update_every     : frames between posterior solves
+    update_every     : frames per epoch: the gains change only between epochs
     prior_precision  : (n, k, k) prior precision of a row [G | c] (default from the σ's)
     reuse_floor      : a loaded posterior's relative std is at least this (drift)
     memory_s         : time constant (s) of the data's weight; inf: never forgets
     period_s         : frame period (s), for ``memory_s``
-    bias_prior       : 1-σ prior of θ: (position m, moment magnitude A·m²); None: no θ
+    bias_prior       : (q,) 1-σ prior of θ, the fits' common bias in the units of
+                       ``accumulate``'s ``jac`` columns; None: no θ
     """
 
     def __init__(self, n: int, prior_gain: np.ndarray | None = None,
                  prior_gain_sigma: float = PRIOR_GAIN_SIGMA, offset_sigma_T: float = 0.0,
-                 update_every: int = 10, prior_precision: np.ndarray | None = None,
-                 reuse_floor: float = 1e-3, memory_s: float = 3.0, period_s: float = 0.01,
-                 bias_prior: tuple[float, float] | None = (0.005, 0.05)):
+                 update_every: int = 50, prior_precision: np.ndarray | None = None,
+                 reuse_floor: float = 1e-3, memory_s: float = math.inf, period_s: float = 0.01,
+                 bias_prior=None):
         if n < 1:
             raise ValueError(f"n must be >= 1 sensor, got {n}")
         if not (prior_gain_sigma > 0 and np.isfinite(prior_gain_sigma)):
@@ -99,8 +101,9 @@ class SelfCalibration:
         self.memory_s = float(memory_s)
         #: weight of the past data after one solve (``update_every`` frames)
         self._fade = float(np.exp(-self.update_every * period_s / self.memory_s))
+        self.q = 0 if bias_prior is None else len(bias_prior)
         self._lam_theta = None if bias_prior is None else np.diag(
-            [bias_prior[0] ** -2.0] * 3 + [bias_prior[1] ** -2.0])
+            np.asarray(bias_prior, dtype=float) ** -2.0)
         self._m0, self._lam0 = self._prior(prior_gain, prior_precision)
         self._m0lam = self._m0 @ self._lam0  # (n, 3, k)
         self.reset()
@@ -129,24 +132,24 @@ class SelfCalibration:
     def reset(self) -> None:
         """Forget the session's data (back to the prior)."""
         n, k = self.n, self.k
-        self._S = np.zeros((n, k + 3, k + 3))  # Σ w z zᵀ, z = [x, (1), y]
-        self._K = np.zeros((n, 4, 3, k))  # Σ w A[r, a] z[l]
-        self._AA = np.zeros((4, 4))  # Σ w AᵀA over the sensors
-        self._Ay = np.zeros(4)  # Σ w Aᵀ (y − x)
-        self._new = [np.zeros_like(a) for a in (self._S, self._K, self._AA, self._Ay)]
+        q = max(self.q, 1)
+        self._S = np.zeros((n, k + 3, k + 3))  # Σ w z zᵀ, z = [x, (1), y]: earlier epochs
+        # this epoch: the same, and Σ w A[r, a] z[l], Σ w AᵀA, Σ w Aᵀy (A = ∂x/∂θ)
+        self._epoch = (np.zeros_like(self._S), np.zeros((n, q, 3, k + 3)), np.zeros((q, q)),
+                       np.zeros(q))
         self.frames = 0
         self._since = 0
-        #: θ of the last solve: (δp (3) m, δ|m| A·m²), the fits' common bias
-        self.bias = np.zeros(4)
-        self._solve()
+        #: θ of the last epoch: its fits' bias (see ``bias_prior``)
+        self.bias = np.zeros(q)
+        self._solve(self._S)
 
     # ------------------------------------------------------------------ data
     def accumulate(self, x: np.ndarray, y: np.ndarray, sigma: np.ndarray,
                    use: np.ndarray | None = None, jac: np.ndarray | None = None) -> bool:
         """Add one frame: model field ``x`` (m, 3) T, measured ``y`` (m, 3) T, per-sensor
         1-σ ``sigma`` (m,) T, for the sensors ``use`` (indices into n; all if None, then
-        m = n); ``jac`` (m, 3, 4): ∂(capsule field)/∂(position (3), |m|) at the fit (T/m,
-        T/(A·m²)), for θ. Returns True when the posterior was re-solved this frame."""
+        m = n); ``jac`` (m, 3, q): ∂x/∂θ at the fit. Returns True when an epoch ended and
+        the gains changed (from the next frame on)."""
         k = self.k
         z = np.empty((len(x), k + 3))
         z[:, :3] = x
@@ -155,47 +158,58 @@ class SelfCalibration:
         z[:, k:] = y
         w = 1.0 / (sigma * sigma)
         zw = z * w[:, None]
-        S, K, AA, Ay = self._new
+        S, K, AA, Ay = self._epoch
         if use is None:
             S += zw[:, :, None] * z[:, None, :]
         else:
             S[use] += zw[:, :, None] * z[:, None, :]
-        if jac is not None and self._lam_theta is not None:
-            kk = np.einsum("nra,nl->narl", jac, zw[:, :k])
+        if jac is not None and self.q:
+            kk = np.einsum("nra,nl->narl", jac, zw)
             if use is None:
                 K += kk
             else:
                 K[use] += kk
             jw = jac * w[:, None, None]
             AA += np.einsum("nra,nrb->ab", jw, jac)
-            Ay += np.einsum("nra,nr->a", jw, y - x)
+            Ay += np.einsum("nra,nr->a", jw, y)
         self.frames += 1
         self._since += 1
         if self._since >= self.update_every:
-            self._solve()
+            self._end_epoch()
             return True
         return False
 
-    def _solve(self) -> None:
-        """Fold the new frames in (the old ones fade), then the posterior: per sensor
-        P = (Σ w z zᵀ + Λ0)⁻¹; θ from the normal equations with every G eliminated; the
-        rows [G | c] = (Σ w y zᵀ + M0 Λ0 − θ·K) P."""
+    def _end_epoch(self) -> None:
+        """θ of this epoch (its fits were made with one set of gains, so their bias is one
+        function of the actuator's direction) from the joint normal equations with every G
+        eliminated; this epoch's data, corrected by θ (x → x + Aθ, to first order), join
+        the earlier ones (which fade); the gains are re-solved from all of them."""
         k = self.k
-        for old, new in zip((self._S, self._K, self._AA, self._Ay), self._new, strict=True):
-            old *= self._fade
-            old += new
-            new[...] = 0.0
-        p = np.linalg.inv(self._S[:, :k, :k] + self._lam0)
-        cl = self._S[:, k:, :k] + self._m0lam  # (n, 3, k)
-        if self._lam_theta is not None and self._AA[0, 0] > 0:
-            kp = self._K @ p[:, None, :, :]  # (n, 4, 3, k)
-            # Ay counts y − x = (G − I)x + Aθ: its (G − I)x part is eliminated with G
-            cl0 = cl - self._m0lam
-            nmat = self._AA - np.einsum("narm,nbrm->ab", kp, self._K) + self._lam_theta
-            g = self._Ay - np.einsum("narm,nrm->a", kp, cl0 - self._s_x(k))
+        S, K, AA, Ay = self._epoch
+        if self.q and AA[0, 0] > 0:
+            tot = self._S + S
+            p = np.linalg.inv(tot[:, :k, :k] + self._lam0)
+            cl = tot[:, k:, :k] + self._m0lam  # (n, 3, k)
+            kk = K[..., :k]
+            kp = kk @ p[:, None, :, :]  # (n, q, 3, k)
+            nmat = AA - np.einsum("narm,nbrm->ab", kp, kk) + self._lam_theta
+            g = Ay - np.einsum("narm,nrm->a", kp, cl)
             self.bias = np.linalg.solve(nmat, g)
-            cl = cl - np.einsum("a,narl->nrl", self.bias, self._K)
-        rows = cl @ p  # (n, 3, k)
+            t = np.einsum("a,narl->nrl", self.bias, K)  # Σ w (Aθ)[r] z[l]
+            S[:, :3, :] += t
+            S[:, :, :3] += np.swapaxes(t, 1, 2)
+        self._S *= self._fade
+        self._S += S
+        for a in self._epoch:
+            a[...] = 0.0
+        self._solve(self._S)
+
+    def _solve(self, stats: np.ndarray) -> None:
+        """Posterior from ``stats`` (Σ w z zᵀ): per sensor P = (Σ w x xᵀ + Λ0)⁻¹ and the
+        rows [G | c] = (Σ w y xᵀ + M0 Λ0) P."""
+        k = self.k
+        p = np.linalg.inv(stats[:, :k, :k] + self._lam0)
+        rows = (stats[:, k:, :k] + self._m0lam) @ p  # (n, 3, k)
         self._p = p
         self._rows = rows
         self.gain = np.ascontiguousarray(rows[:, :, :3])
