@@ -206,10 +206,9 @@ class AxisEstimator:
         std = math.sqrt(l3 / (k_eff * l2) + self.floor_rad**2)
         return v, std
 
-    def _regress(self, g: np.ndarray):
-        """The window's line p(t) = β0 + β1 t + β_a·m̂_a(t) (t, p centred on the newest
-        frame) from its Gram matrix: (β (5, 3), (XᵀX)⁻¹ (5, 5), residual per axis (m²),
-        independent samples), or None."""
+    def _trajectory(self, g: np.ndarray, span: float, track_std_m: float):
+        """Real progress from the Gram matrix g of the window: (direction or None, its
+        angular σ, speed (m/s), speed σ (m/s), displacement (m) if real else 0)."""
         k = g[0, 0]
         X, Y = self._X, self._Y
         gxx = g[np.ix_(X, X)]
@@ -218,21 +217,13 @@ class AxisEstimator:
         try:
             ixx = np.linalg.inv(gxx)
         except np.linalg.LinAlgError:
-            return None
-        beta = ixx @ gxy
-        ss = g[2, 2] + g[3, 3] + g[4, 4] - float(np.einsum("ij,ij->", beta, gxy))
-        var_p = max(ss, 0.0) / max(k - len(X), 1) / 3.0
-        return beta, ixx, var_p, max(k / self.corr_frames, 2.0)
-
-    def _trajectory(self, g: np.ndarray, span: float, track_std_m: float):
-        """Real progress from the Gram matrix g of the window: (direction or None, its
-        angular σ, speed (m/s), speed σ (m/s), displacement (m) if real else 0)."""
-        reg = self._regress(g)
-        if reg is None:
             return None, np.inf, 0.0, 0.0, 0.0
-        beta, ixx, var_p, k_eff = reg
+        beta = ixx @ gxy
         v = beta[1]  # slope (m/s)
-        var_v = var_p * max(ixx[1, 1], 0.0) * (g[0, 0] / k_eff)
+        ss = g[2, 2] + g[3, 3] + g[4, 4] - float(np.einsum("ij,ij->", beta, gxy))
+        k_eff = max(k / self.corr_frames, 2.0)
+        var_p = max(ss, 0.0) / max(k - len(X), 1) / 3.0  # per axis
+        var_v = var_p * max(ixx[1, 1], 0.0) * (k / k_eff)
         speed = float(np.sqrt(v @ v))
         sv = float(np.sqrt(var_v))
         disp = speed * span
@@ -240,25 +231,6 @@ class AxisEstimator:
         if speed == 0.0 or speed < self.progress_sigma * sv or disp < need:
             return None, np.inf, speed, sv, 0.0
         return v / speed, float(np.sqrt(2.0 * var_v) / speed), speed, sv, disp
-
-    def smooth_position(self) -> tuple[np.ndarray, float] | None:
-        """(position (3,) m, its 1-σ (m)) now, from the window's line with the part that is
-        periodic with the actuator removed (what the capsule did, not what the fit's
-        actuator-phase errors made of it); None before the window spans ``min_span``."""
-        w = self._buf[self._a : self._b]
-        if len(w) < 8 or w[-1, 1] - w[0, 1] < self.min_span:
-            return None
-        shift = np.zeros(self._COLS)
-        shift[1:5] = w[-1, 1:5]
-        wc = w - shift
-        g = wc.T @ wc
-        reg = self._regress(g)
-        if reg is None:
-            return None
-        beta, ixx, var_p, k_eff = reg
-        mean_a = g[0, 8:11] / g[0, 0]
-        p = w[-1, 2:5] + beta[0] + mean_a @ beta[2:5]
-        return p, math.sqrt(var_p * max(ixx[0, 0], 0.0) * (g[0, 0] / k_eff))
 
     def estimate(self, m_dir_now: np.ndarray, track_std_m: float = 0.0) -> AxisResult:
         """The axis for the current moment direction (unit); ``track_std_m`` (m): the

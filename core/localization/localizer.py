@@ -36,13 +36,7 @@ from typing import NamedTuple
 import numpy as np
 
 from core.localization.axis import AxisEstimator
-from core.localization.model import (
-    Problem,
-    Solution,
-    field_and_jacobians,
-    linear_moment_scan,
-    solve,
-)
+from core.localization.model import Problem, Solution, linear_moment_scan, solve
 from core.localization.selfcal import SelfCalibration
 from core.localization.tracker import ACCEL_PSD, ConstantVelocityTracker
 from core.magnetics import CAPSULE_N38SH_RING, MU0
@@ -56,10 +50,9 @@ DEFAULT_NOISE_T = 0.6e-6
 #: without a background capture, the self-calibration learns each sensor's constant too:
 #: its prior 1-σ (T), the offsets' ±300 µT (PS-MPU-9250A-01 §3.3) plus the Earth field
 OFFSET_PRIOR_T = 500e-6
-#: prior 1-σ of the fits' bias that the self-calibration estimates with the gains (per
-#: coefficient of [1, m̂_actuator]): position (m) and moment (relative to |m|)
-BIAS_PRIOR_M = 0.005
-BIAS_PRIOR_REL = 0.05
+#: relative error of the fitted capsule field taken as the truth by the self-calibration
+#: (*estimate*: the fit's position error of ≲ 1 mm at ≥ 5 cm moves the field by ≲ 2 %)
+CAPSULE_FIT_REL = 0.02
 
 
 class _Fit(NamedTuple):
@@ -260,10 +253,8 @@ class Localizer:
                 raise ValueError(f"self_calibration is for {given.n} sensors, not {n}")
             return given
         # without a background capture the constant (Earth field + offset) is learnt too
-        bias_sd = np.repeat([BIAS_PRIOR_M] * 3 + [BIAS_PRIOR_REL * self.m0] * 3, 4)
         return SelfCalibration(n, prior_gain_sigma=self.gain_rel_sigma,
-                               offset_sigma_T=0.0 if self._bg is not None else OFFSET_PRIOR_T,
-                               bias_prior=bias_sd)
+                               offset_sigma_T=0.0 if self._bg is not None else OFFSET_PRIOR_T)
 
     # ------------------------------------------------------------------
     def reset(self) -> None:
@@ -506,13 +497,13 @@ class Localizer:
             return CapsuleEstimate(frame.t, nan3, nan3, None, np.nan, np.nan, np.inf, False, info)
         self._keep_track(fit, info["reinit"])
         self.last_problem = fit.pr
+        if fit.ok and b_act is not None:
+            self._learn(fit, s, b_act, y, use, frame.t)
         ma_dir = None
         if actuator_moment is not None:
             ma = np.asarray(actuator_moment, dtype=float).reshape(3)
             nma = math.sqrt(ma @ ma)
             ma_dir = ma / nma if nma > 0 else None
-        if fit.ok and b_act is not None:
-            self._learn(fit, s, b_act, y, use, frame.t, ma_dir)
         return self._estimate(frame.t, fit, info, ma_dir)
 
     def _frame_data(self, frame: MagFrame, actuator_position, actuator_moment):
@@ -585,37 +576,26 @@ class Localizer:
             self._m_prev = None
 
     # ------------------------------------------------------------------ the session
-    def _learn(self, fit: _Fit, s, b_act, y, use, t: float, ma_dir) -> None:
+    def _learn(self, fit: _Fit, s, b_act, y, use, t: float) -> None:
         """Self-calibration: what the sensors should have read (the nominal actuator
         field + the fitted capsule's) against what they read; then the session's moment."""
         sc = self.self_calibration
         if sc is None:
             return
         sol = fit.sol
-        bc, jp, jm = field_and_jacobians(s, sol.p, sol.m)
-        nm = math.sqrt(sol.m @ sol.m)
-        # θ: the fits' bias in position and moment, a function of the actuator's moment
-        # direction (what it is periodic with): coefficients of [1, m̂_a]
-        f = np.ones(4)
-        if ma_dir is not None:
-            f[1:] = ma_dir
-        jac = np.empty((len(s), 3, 6, 4))
-        jac[:, :, 0:3, :] = jp[:, :, :, None] * f
-        jac[:, :, 3:6, :] = jm[:, :, :, None] * f
-        jac = jac.reshape(len(s), 3, 24)
+        bc = _dipole_field(s, sol.p, sol.m)
         r = s - sol.p
         inv_r2 = 1.0 / np.einsum("ij,ij->i", r, r)
         cl = 0.12 * self.ring_length_m**2
-        # the fit's own scatter moves its field by ≈ 3 σ_p / r (relative)
-        rel2 = cl * cl * inv_r2 * inv_r2 + 9.0 * fit.position_std_m**2 * inv_r2
+        rel2 = cl * cl * inv_r2 * inv_r2 + CAPSULE_FIT_REL**2
         sig = np.sqrt(self.noise_T**2 + rel2 * np.einsum("ij,ij->i", bc, bc))
-        sc.accumulate(b_act + bc, y, sig, use, jac)
+        sc.accumulate(b_act + bc, y, sig, use)
         if self.session_moment_Am2 is not None or not (self.estimate_moment
                                                        and self.session_moment):
             return
         if self._cal_t0 is None:
             self._cal_t0 = t
-        self._m_hist.append(nm)
+        self._m_hist.append(math.sqrt(sol.m @ sol.m))
         if (t - self._cal_t0 >= self.calibration_min_s
                 and self._sc_rel <= self.calibration_converged_rel
                 and len(self._m_hist) == self._m_hist.maxlen):

@@ -18,16 +18,6 @@ observable. Per sensor the sufficient statistics are k × k and 3 × k (k = 3 or
 accumulated every frame in one vectorized outer product; the posterior is solved
 every ``update_every`` frames (80 batched 4 × 4 solves).
 
-The capsule's moment follows the actuator's field, so its field at a sensor is nearly a
-linear function of the actuator's there: a gain matrix can absorb a wrong capsule
-position, and a regression on the per-frame fits alone locks their early errors in.
-The regression therefore also estimates θ, a correction (position 3, m; moment
-magnitude 1, A·m²) common to the fits in its memory, with the model
-``y_i = G_i x_i + A_i θ`` (A_i the capsule field's Jacobian at the fit): θ is what the
-data say about the fits' bias once the gains are free, and the gains are solved
-consistently with it. What the data cannot separate stays with the prior. The memory
-fades with time constant ``memory_s`` (the fits' bias changes as the gains converge).
-
 A common error of the actuator's moment (its magnitude is known to ~1 %) is a common
 gain scale here: G absorbs it, and the capsule's fitted moment absorbs its inverse,
 so neither needs to stay free once this has converged (:class:`Localizer` then fixes
@@ -41,7 +31,6 @@ are relearnt.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -68,20 +57,14 @@ class SelfCalibration:
     prior_gain_sigma : 1-σ prior on each element of G (dimensionless)
     offset_sigma_T   : 1-σ prior on the constant c_i (T); 0: no constant (a background
                        capture removed it)
-    update_every     : frames per epoch: the gains change only between epochs
-    prior_precision  : (n, k, k) prior precision of a row [G | c] (default from the σ's)
+    update_every     : frames between posterior solves
     reuse_floor      : a loaded posterior's relative std is at least this (drift)
-    memory_s         : time constant (s) of the data's weight; inf: never forgets
-    period_s         : frame period (s), for ``memory_s``
-    bias_prior       : (q,) 1-σ prior of θ, the fits' common bias in the units of
-                       ``accumulate``'s ``jac`` columns; None: no θ
     """
 
     def __init__(self, n: int, prior_gain: np.ndarray | None = None,
                  prior_gain_sigma: float = PRIOR_GAIN_SIGMA, offset_sigma_T: float = 0.0,
-                 update_every: int = 50, prior_precision: np.ndarray | None = None,
-                 reuse_floor: float = 1e-3, memory_s: float = math.inf, period_s: float = 0.01,
-                 bias_prior=None):
+                 update_every: int = 10, prior_precision: np.ndarray | None = None,
+                 reuse_floor: float = 1e-3):
         if n < 1:
             raise ValueError(f"n must be >= 1 sensor, got {n}")
         if not (prior_gain_sigma > 0 and np.isfinite(prior_gain_sigma)):
@@ -90,126 +73,71 @@ class SelfCalibration:
             raise ValueError(f"offset_sigma_T must be >= 0 T, got {offset_sigma_T}")
         if int(update_every) < 1:
             raise ValueError(f"update_every must be >= 1 frame, got {update_every}")
-        if not (memory_s > 0 and period_s > 0):
-            raise ValueError(f"memory_s and period_s must be > 0 s, got {memory_s}, {period_s}")
         self.n = int(n)
         self.k = 4 if offset_sigma_T > 0 else 3
         self.prior_gain_sigma = float(prior_gain_sigma)
         self.offset_sigma_T = float(offset_sigma_T)
         self.update_every = int(update_every)
         self.reuse_floor = float(reuse_floor)
-        self.memory_s = float(memory_s)
-        #: weight of the past data after one solve (``update_every`` frames)
-        self._fade = float(np.exp(-self.update_every * period_s / self.memory_s))
-        self.q = 0 if bias_prior is None else len(bias_prior)
-        self._lam_theta = None if bias_prior is None else np.diag(
-            np.asarray(bias_prior, dtype=float) ** -2.0)
-        self._m0, self._lam0 = self._prior(prior_gain, prior_precision)
-        self._m0lam = self._m0 @ self._lam0  # (n, 3, k)
-        self.reset()
-
-    def _prior(self, prior_gain, prior_precision) -> tuple[np.ndarray, np.ndarray]:
-        """(prior mean of the rows [G | c] (n, 3, k), their prior precision (n, k, k))."""
-        n, k = self.n, self.k
         g0 = np.broadcast_to(np.eye(3), (n, 3, 3)) if prior_gain is None else prior_gain
         g0 = np.asarray(g0, dtype=float)
         if g0.shape != (n, 3, 3):
             raise ValueError(f"prior_gain must have shape ({n}, 3, 3), got {g0.shape}")
-        m0 = np.zeros((n, 3, k))
-        m0[:, :, :3] = g0
+        self._m0 = np.zeros((n, 3, self.k))  # prior mean of the rows [G | c]
+        self._m0[:, :, :3] = g0
         if prior_precision is None:
-            lam = np.zeros((n, k, k))
+            lam = np.zeros((n, self.k, self.k))
             lam[:, [0, 1, 2], [0, 1, 2]] = 1.0 / self.prior_gain_sigma**2
-            if k == 4:
+            if self.k == 4:
                 lam[:, 3, 3] = 1.0 / self.offset_sigma_T**2
         else:
             lam = np.asarray(prior_precision, dtype=float)
-            if lam.shape != (n, k, k):
-                raise ValueError(f"prior_precision must have shape ({n}, {k}, {k}), got "
-                                 f"{lam.shape}")
-        return m0, lam
+            if lam.shape != (n, self.k, self.k):
+                raise ValueError(f"prior_precision must have shape ({n}, {self.k}, "
+                                 f"{self.k}), got {lam.shape}")
+        self._lam0 = lam
+        self._m0lam = self._m0 @ lam  # (n, 3, k)
+        self.reset()
 
     def reset(self) -> None:
         """Forget the session's data (back to the prior)."""
-        n, k = self.n, self.k
-        q = max(self.q, 1)
-        self._S = np.zeros((n, k + 3, k + 3))  # Σ w z zᵀ, z = [x, (1), y]: earlier epochs
-        # this epoch: the same, and Σ w A[r, a] z[l], Σ w AᵀA, Σ w Aᵀy (A = ∂x/∂θ)
-        self._epoch = (np.zeros_like(self._S), np.zeros((n, q, 3, k + 3)), np.zeros((q, q)),
-                       np.zeros(q))
+        k = self.k
+        self._S = np.zeros((self.n, k + 3, k + 3))  # Σ w z zᵀ, z = [x, (1), y]
         self.frames = 0
         self._since = 0
-        #: θ of the last epoch: its fits' bias (see ``bias_prior``)
-        self.bias = np.zeros(q)
-        self._solve(self._S)
+        self._solve()
 
     # ------------------------------------------------------------------ data
     def accumulate(self, x: np.ndarray, y: np.ndarray, sigma: np.ndarray,
-                   use: np.ndarray | None = None, jac: np.ndarray | None = None) -> bool:
+                   use: np.ndarray | None = None) -> bool:
         """Add one frame: model field ``x`` (m, 3) T, measured ``y`` (m, 3) T, per-sensor
-        1-σ ``sigma`` (m,) T, for the sensors ``use`` (indices into n; all if None, then
-        m = n); ``jac`` (m, 3, q): ∂x/∂θ at the fit. Returns True when an epoch ended and
-        the gains changed (from the next frame on)."""
+        1-σ ``sigma`` (m,) T, for the sensors ``use`` (indices or a mask into n; all if
+        None, then m = n). Returns True when the posterior was re-solved this frame."""
         k = self.k
         z = np.empty((len(x), k + 3))
         z[:, :3] = x
         if k == 4:
             z[:, 3] = 1.0
         z[:, k:] = y
-        w = 1.0 / (sigma * sigma)
-        zw = z * w[:, None]
-        S, K, AA, Ay = self._epoch
+        zw = z * (1.0 / (sigma * sigma))[:, None]
+        outer = zw[:, :, None] * z[:, None, :]
         if use is None:
-            S += zw[:, :, None] * z[:, None, :]
+            self._S += outer
         else:
-            S[use] += zw[:, :, None] * z[:, None, :]
-        if jac is not None and self.q:
-            kk = np.einsum("nra,nl->narl", jac, zw)
-            if use is None:
-                K += kk
-            else:
-                K[use] += kk
-            jw = jac * w[:, None, None]
-            AA += np.einsum("nra,nrb->ab", jw, jac)
-            Ay += np.einsum("nra,nr->a", jw, y)
+            self._S[use] += outer
         self.frames += 1
         self._since += 1
         if self._since >= self.update_every:
-            self._end_epoch()
+            self._solve()
             return True
         return False
 
-    def _end_epoch(self) -> None:
-        """θ of this epoch (its fits were made with one set of gains, so their bias is one
-        function of the actuator's direction) from the joint normal equations with every G
-        eliminated; this epoch's data, corrected by θ (x → x + Aθ, to first order), join
-        the earlier ones (which fade); the gains are re-solved from all of them."""
+    def _solve(self) -> None:
+        """Posterior: precision A = Σ w z zᵀ + Λ0, rows [G | c] = (Σ w y zᵀ + M0 Λ0) A⁻¹."""
         k = self.k
-        S, K, AA, Ay = self._epoch
-        if self.q and AA[0, 0] > 0:
-            tot = self._S + S
-            p = np.linalg.inv(tot[:, :k, :k] + self._lam0)
-            cl = tot[:, k:, :k] + self._m0lam  # (n, 3, k)
-            kk = K[..., :k]
-            kp = kk @ p[:, None, :, :]  # (n, q, 3, k)
-            nmat = AA - np.einsum("narm,nbrm->ab", kp, kk) + self._lam_theta
-            g = Ay - np.einsum("narm,nrm->a", kp, cl)
-            self.bias = np.linalg.solve(nmat, g)
-            t = np.einsum("a,narl->nrl", self.bias, K)  # Σ w (Aθ)[r] z[l]
-            S[:, :3, :] += t
-            S[:, :, :3] += np.swapaxes(t, 1, 2)
-        self._S *= self._fade
-        self._S += S
-        for a in self._epoch:
-            a[...] = 0.0
-        self._solve(self._S)
-
-    def _solve(self, stats: np.ndarray) -> None:
-        """Posterior from ``stats`` (Σ w z zᵀ): per sensor P = (Σ w x xᵀ + Λ0)⁻¹ and the
-        rows [G | c] = (Σ w y xᵀ + M0 Λ0) P."""
-        k = self.k
-        p = np.linalg.inv(stats[:, :k, :k] + self._lam0)
-        rows = (stats[:, k:, :k] + self._m0lam) @ p  # (n, 3, k)
+        a = self._S[:, :k, :k] + self._lam0
+        p = np.linalg.inv(a)
+        rows = (self._S[:, k:, :k] + self._m0lam) @ p  # (n, 3, k)
         self._p = p
         self._rows = rows
         self.gain = np.ascontiguousarray(rows[:, :, :3])
