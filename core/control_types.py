@@ -159,3 +159,10 @@ class Snapshot:
     #: s, time.monotonic() when the snapshot was published: a display compares it with
     #: its own clock to tell a live loop from a stopped one
     published_monotonic: float = 0.0
+    #: the net-roll (twist) alarm (core.controller.alarms): its phase now ("" none, "warn",
+    #: "pause", "unwinding", "braking"), the configured action ("warn", "pause", "unwind"),
+    #: the alarm level and the level unwinding returns to (turns; NaN if not unwinding)
+    twist_alarm: str = ""
+    twist_alarm_action: str = ""
+    net_roll_alarm_turns: float = math.nan
+    net_roll_unwind_to_turns: float = math.nan

@@ -75,16 +75,39 @@ def magnet_moments(world) -> tuple[float, float]:
             float(getattr(wp, "actuator_moment_Am2", magnetics.ACTUATOR_N42_SPHERE_50MM.moment)))
 
 
-def make_localizer(devices: Devices) -> Localizer:
+def make_localizer(devices: Devices, selfcal_file: Path | None = None) -> Localizer:
+    """The localizer for the opened array; ``selfcal_file``: the array's persisted
+    self-calibration to continue from (core.localization.selfcal), if it exists."""
     array = devices.array
     m_capsule, m_actuator = magnet_moments(devices.world)
+    positions = np.asarray(array.sensor_positions, dtype=float)
+    kw: dict[str, Any] = {}
+    if selfcal_file is not None and selfcal_file.exists():
+        from core.localization.selfcal import SelfCalibration
+
+        try:
+            kw["self_calibration"] = SelfCalibration.load(selfcal_file, positions)
+            log.info("self-calibration continued from %s", selfcal_file)
+        except (OSError, ValueError, KeyError) as e:  # another array, a damaged file
+            log.warning("self-calibration %s not used (%s): starting afresh", selfcal_file, e)
     return Localizer(
-        np.asarray(array.sensor_positions, dtype=float),
+        positions,
         calibration=getattr(array, "calibration", None),
         background=array_background(array),
         capsule_moment=m_capsule,
         actuator_moment=m_actuator,
+        **kw,
     )
+
+
+def selfcal_file(config: SystemConfig) -> Path | None:
+    """Where this configuration's array keeps its self-calibration (next to the config
+    file); None for the built-in all-simulated configuration (nothing to persist)."""
+    if config.source is None:
+        return None
+    from core.localization.selfcal import selfcal_path
+
+    return selfcal_path(config.source)
 
 
 def truth_json(truth: dict) -> dict:
@@ -308,12 +331,15 @@ def _wire(cfg, devices, runner, controller, params, record, record_metadata, pro
                          "real devices run with runner='realtime'")
     ctl_cfg = (controller if isinstance(controller, ControllerConfig)
                else controller_config(cfg, **(controller or {})))
-    localizer = make_localizer(devices)
+    cal_file = selfcal_file(cfg)
+    localizer = make_localizer(devices, cal_file)
     ctl = Controller(devices.arm, devices.motor, devices.array, localizer, ctl_cfg, params)
     period = float(getattr(devices.array, "period", ctl_cfg.period))
     run = (FastRunner(devices.world, ctl, period) if runner == "fast"
            else RealtimeRunner(ctl, world=devices.world, period=period, rt_priority=rt_priority))
     system = System(cfg, devices, localizer, ctl, run)
+    if cal_file is not None:
+        system._on_close.append(lambda: _save_selfcal(localizer, cal_file))
     system.source = ctl if devices.world is None else TruthView(ctl, devices.world)
     if record is not None:
         system.recorder = _open_recorder(system, Path(record), record_metadata, provenance,
@@ -321,6 +347,15 @@ def _wire(cfg, devices, runner, controller, params, record, record_metadata, pro
                                          on_error=_recording_failed(ctl,
                                                                     stop_on_recording_failure))
     return system
+
+
+def _save_selfcal(localizer: Localizer, path: Path) -> None:
+    """Persist what the session learnt of the array's gains (if it learnt anything)."""
+    sc = getattr(localizer, "self_calibration", None)
+    if sc is None or not getattr(sc, "frames", 0):
+        return
+    sc.save(path)
+    log.info("self-calibration saved to %s", path)
 
 
 def _recording_failed(controller: Controller, stop: bool) -> Callable[[str], None]:

@@ -17,6 +17,7 @@ import pytest
 from core import actuation
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams
 from core.controller import Controller, ControllerConfig, validate_params
+from core.controller.manoeuvre import turned_axis
 from core.schedules import Mode
 from core.types import CapsuleEstimate, MagFrame
 from hardware.base import (
@@ -634,3 +635,93 @@ def test_failed_motor_is_not_polled_every_tick_while_faulted():
     assert c.tick().state == S.IDLE
     run(c, 3)
     assert len(calls) >= 3  # polled every tick again after Reset
+
+
+# ------------------------------------------------------- issue 14: manoeuvre, heading
+
+
+class SeededLocalizer(FakeLocalizer):
+    """Records the heading the controller seeds the axis's sign with."""
+
+    def __init__(self):
+        super().__init__()
+        self.seeds: list[np.ndarray] = []
+
+    def seed_heading(self, direction):
+        self.seeds.append(np.asarray(direction, float).copy())
+
+
+def test_calibration_manoeuvre_sweeps_the_motor_and_turns_the_axis_at_the_safe_height():
+    """Before propulsion, at the safe height above the operating pose: the motor sweeps
+    ±45° about 180° twice, the arm turns ω̂_a by 60° and back; then the descent."""
+    c, arm, motor, array, loc = make(ControllerConfig(
+        acquire_ok_ticks=3, approach_speed=0.5, arm_max_speed=0.5, arm_max_accel=5.0,
+        calibration_manoeuvre=True))
+    cfg = c.config
+    log = []  # (state, motor command count, arm height, arm axis) per tick
+    c.subscribe(lambda s: log.append((s.state, len(motor.positions), arm.p[2], arm.axis.copy())))
+    start_propelling(c)
+    acq = [x for x in log if x[0] == S.ACQUIRING]
+    assert motor.positions, "the motor never moved before propulsion"
+    swept = np.array(motor.positions) - 180.0  # all commanded while acquiring
+    assert swept.min() == pytest.approx(-45.0, abs=3.0) and swept.max() == pytest.approx(45.0,
+                                                                                         abs=3.0)
+    # every sweep command came at the safe height, before the descent
+    moving = [x for i, x in enumerate(acq) if i and x[1] > acq[i - 1][1]]
+    assert all(x[2] >= cfg.approach_height - 1e-6 for x in moving)
+    ref = moving[0][3]  # the operating axis, when the first sweep began
+    first = next(i for i, x in enumerate(acq) if x is moving[0])
+    turned = [math.degrees(math.acos(np.clip(x[3] @ ref, -1, 1))) for x in acq[first:]]
+    goal = turned_axis(ref, cfg.calibration_turn)  # 60° about the vertical
+    want = math.degrees(math.acos(np.clip(goal @ ref, -1, 1)))
+    assert want > 45.0  # two clearly non-parallel sweep planes
+    assert max(turned) == pytest.approx(want, abs=2.0 + math.degrees(cfg.axis_tolerance))
+    assert np.allclose(arm.axis, ref, atol=0.06)  # turned back onto the operating axis
+    # the second sweep was about the turned axis
+    second = [x for x in moving if x[3] @ goal > math.cos(cfg.axis_tolerance + 0.01)]
+    assert len(second) >= 0.4 * len(moving)
+
+
+def test_no_manoeuvre_when_switched_off():
+    cfg = ControllerConfig(acquire_ok_ticks=3, approach_speed=0.5, arm_max_speed=0.5,
+                           arm_max_accel=5.0, calibration_manoeuvre=False)
+    c, arm, motor, array, loc = make(cfg)
+    start_propelling(c)
+    assert motor.positions == []
+
+
+def test_start_seeds_the_localizers_heading_and_the_heading_never_flips():
+    arm, motor, loc = FakeArm(), FakeMotor(), SeededLocalizer()
+    cfg = ControllerConfig(acquire_ok_ticks=3, approach_speed=0.5, arm_max_speed=0.5,
+                           arm_max_accel=5.0, initial_heading=(0.0, 1.0, 0.0))
+    c = Controller(arm, motor, FakeArray(on_frame=motor.advance), loc, cfg)
+    loc.axis = np.array([0.0, 1.0, 0.0])
+    start_propelling(c)
+    assert len(loc.seeds) == 1 and loc.seeds[0] @ np.array([0.0, 1.0, 0.0]) > 0.999
+    for k in range(300):  # an estimate whose sign jitters: the heading keeps its own
+        loc.axis = np.array([0.05, 1.0, 0.0]) * (1 if k % 3 else -1)
+        snap = c.tick()
+        assert snap.heading @ np.array([0.0, 1.0, 0.0]) > 0.99
+
+
+def test_heading_is_assumed_until_the_axis_is_observed():
+    """No axis (the capsule neither rotates nor moves, as under DMA at rest): the snapshot
+    says ``heading: assumed`` (the console shows its warnings); once the localizer observes
+    the axis, the heading takes it and the warning is gone; when it is no longer observed
+    the heading is held, not assumed."""
+    c, arm, motor, array, loc = make()
+    loc.axis = None
+    snap = start_propelling(c)
+    for _ in range(50):
+        snap = c.tick()
+    assert c.heading_status == "assumed"
+    assert any(w.startswith("heading: assumed") for w in snap.warnings)
+    np.testing.assert_allclose(snap.heading, [1.0, 0.0, 0.0])  # the operator's
+    loc.axis = np.array([0.0, 1.0, 0.0])
+    snap = c.tick()
+    assert c.heading_status == "observed"
+    assert not any(w.startswith("heading") for w in snap.warnings)
+    assert snap.heading @ np.array([0.0, 1.0, 0.0]) > 0.999  # the first observation replaces it
+    loc.axis = None
+    snap = c.tick()
+    assert c.heading_status == "held" and not any(w.startswith("heading") for w in snap.warnings)

@@ -247,7 +247,7 @@ def test_axis_estimate_under_each_mode(mode):
     assert np.median(errs) < 3.0
     for e, _ in late:  # the axis is ⟂ the moment (diametric magnetization)
         assert abs(float(e.axis @ e.moment_dir)) < 1e-9
-    want = {"DMA": "trajectory", "CRMA": "fused", "RRMA": "fused"}[mode]
+    want = {"DMA": "trajectory", "CRMA": "normal", "RRMA": "normal"}[mode]
     assert late[-1][0].info["axis_source"] == want
 
 
@@ -351,12 +351,129 @@ def test_benchmark_runs_and_reports(tmp_path, capsys):
     bench.add_arguments(p)
     out = tmp_path / "b.json"
     args = p.parse_args(["--seconds", "1.5", "--modes", "rrma", "--realistic-seeds", "1",
-                         "--json", str(out), "--no-pin"])
+                         "--heights-cm", "8", "--json", str(out), "--no-pin"])
     assert bench.run(args) == 0
     d = json.loads(out.read_text())
     assert d["speed"]["frames"] > 100
-    assert d["noise_only"]["ours_ratio_to_crb_model"] < 1.25
-    assert d["realistic"]["RRMA"]["position_error_median_mm"] < 1.5
-    assert "full 6-D pipeline" in capsys.readouterr().out
+    assert d["noise_only"]["8cm"]["new"]["ratio_to_crb_5d"] < 1.5
+    no_man, man = d["realistic"]["RRMA"]
+    assert not no_man["manoeuvre"] and man["manoeuvre"]
+    for case in (no_man, man):  # the new pipeline beats the plain and current ones at 8 cm
+        new = case["new"]["position_error_median_mm"]
+        assert new < 0.6 and new < case["current"]["position_error_median_mm"]
+        assert new < case["plain"]["position_error_median_mm"]
+        assert case["crb_5d_rms_mm"] < case["crb_current_rms_mm"]
+    assert "realistic" in capsys.readouterr().out
     with pytest.raises(ValueError, match="--seconds"):
         bench.run(p.parse_args(["--seconds", "0.5"]))
+
+
+# --------------------------------------------------------------------------
+# issue 14: a heading that never flips, the known-moment fit's efficiency, self-calibration
+# --------------------------------------------------------------------------
+
+
+def _reciprocating(axis_est: AxisEstimator, axis, seconds: float, velocity, error_m: float,
+                   t0: float = 0.0):
+    """Feed ``axis_est`` an RRMA-like history: the actuator's moment reciprocates ±90° at
+    ≈ 1 Hz, the capsule's moment sweeps the plane ⟂ ``axis`` with it, the capsule moves at
+    ``velocity`` (m/s) and its fitted position has an error of ``error_m`` that is periodic
+    with the actuator (what uncalibrated gains do; with a second harmonic that the
+    regression does not model). Returns every 4th frame's estimate."""
+    e = tangent_basis(axis)
+    out = []
+    for k in range(int(seconds * 100)):
+        t = t0 + k * 0.01
+        th = math.pi + 0.5 * math.pi * math.sin(2 * math.pi * t)
+        ma = np.array([0.0, -math.sin(th), math.cos(th)])
+        m = e[:, 0] * math.cos(th) + e[:, 1] * math.sin(th)
+        p = np.array([0.0, 0.0, 0.1]) + np.asarray(velocity) * t + error_m * np.array(
+            [ma[1] + 0.3 * math.cos(2 * th), ma[2] + 1.0, 0.5 * ma[1]])  # + a 2nd harmonic
+        axis_est.push(t, p, m, ma)
+        if k % 4 == 0:
+            out.append(axis_est.estimate(m, track_std_m=1e-4))
+    return out
+
+
+def test_heading_never_flips_under_a_periodic_position_error_of_the_magnet():
+    """The capsule at rest while its fitted position swings by ±3 mm with the reciprocating
+    magnet (apparent speeds of several mm/s): that motion is never taken as progress, so the
+    sign stays the seed's for 20 s and the axis never points backwards."""
+    axis = np.array([0.6, 0.8, 0.0])
+    est = AxisEstimator(history_s=1.0)
+    est.seed([1.0, 0.0, 0.0])  # the operator's coarse heading, 53° off
+    res = [r for r in _reciprocating(est, axis, 20.0, np.zeros(3), 3e-3) if r.axis is not None]
+    assert len(res) > 400
+    assert all(r.sign == "seed" and r.progress_m == 0.0 for r in res)
+    assert all(r.axis @ axis > 0.99 for r in res)  # never reversed, and the normal's own
+
+
+def test_real_progress_sets_the_sign_and_then_it_is_continuous():
+    """Real progress (2.5 mm/s backwards with respect to the seed) decides the sign despite a
+    periodic error; afterwards the sign is continuous even when the capsule stops."""
+    axis = np.array([0.6, 0.8, 0.0])
+    est = AxisEstimator(history_s=1.0)
+    est.seed(axis)
+    res = _reciprocating(est, axis, 4.0, -2.5e-3 * axis, 1e-3)
+    assert res[-1].sign == "progress" and res[-1].axis @ axis < -0.99
+    res = _reciprocating(est, axis, 4.0, np.zeros(3), 1e-3, t0=4.0)
+    assert all(r.axis @ axis < -0.99 for r in res if r.axis is not None)
+
+
+def _independent_crb_5d(s, p, m, sigma, h=1e-7):
+    """RMS 3-D position bound of the known-|m| 5-D problem from a central-difference
+    Jacobian of core.magnetics.dipole_field in (p, polar angles of m) — not the solver's."""
+    th, ph = math.acos(m[2] / np.linalg.norm(m)), math.atan2(m[1], m[0])
+    m0 = float(np.linalg.norm(m))
+
+    def f(x):
+        mm = m0 * np.array([math.sin(x[3]) * math.cos(x[4]), math.sin(x[3]) * math.sin(x[4]),
+                            math.cos(x[3])])
+        return dipole_field(s, x[:3], mm).reshape(-1) / sigma
+
+    x0 = np.r_[p, th, ph]
+    jac = np.column_stack([(f(x0 + h * np.eye(5)[j]) - f(x0 - h * np.eye(5)[j])) / (2 * h)
+                           for j in range(5)])
+    return np.trace(np.linalg.inv(jac.T @ jac)[:3, :3])
+
+
+def test_known_moment_fit_is_efficient_against_an_independent_cramer_rao_bound():
+    """Noise only (point dipole, ideal sensors, 1 µT), 8 cm above the array: the 5-D fit's
+    RMS error matches the bound computed here by finite differences, within sampling."""
+    run = simulate_run(RunSpec(mode="RRMA", duration_s=2.0, seed=9, start=(-0.04, -0.02, 0.08),
+                               errors=ArrayErrors.ideal(1e-6), point_dipole=True))
+    loc = Localizer(run["sensor_positions"], background=run["background"], noise_T=1e-6,
+                    estimate_moment=False, estimate_actuator_scale=False, gain_rel_sigma=0.0,
+                    ring_length_m=0.0, track=False)
+    err2, crb = [], []
+    for k in range(len(run["timestamps"])):
+        f = MagFrame(k, run["timestamps"][k], run["readings"][k], run["valid"][k])
+        est = loc.update(f, run["actuator_positions"][k], run["actuator_moments"][k])
+        err2.append(np.sum((est.position - run["true_positions"][k]) ** 2))
+        if k % 10 == 0:
+            crb.append(_independent_crb_5d(run["sensor_positions"], run["true_positions"][k],
+                                           run["true_moment_dirs"][k] * M0, 1e-6))
+    ratio = math.sqrt(np.mean(err2) / np.mean(crb))
+    assert 0.88 < ratio < 1.12
+
+
+def test_self_calibration_and_tracking_beat_the_current_pipeline_at_11_cm():
+    """11 cm, all realistic errors (ring, 1 % gains, 0.5° misalignment, offsets, LSB,
+    capsule ±3 %, actuator +1 %, 1 µT, moment lag): from 2 s on, the new pipeline's median
+    error is well below the current pipeline's, and within 1 mm."""
+    run = simulate_run(RunSpec(mode="RRMA", duration_s=4.0, seed=1, start=(-0.04, -0.02, 0.11),
+                               errors=ArrayErrors(noise_T=1e-6), capsule_moment_error=0.03,
+                               actuator_moment_error=0.01, moment_lag_s=0.02))
+    med = {}
+    for name, kw in (("current", dict(self_calibrate=False, track=False)), ("new", {})):
+        loc = Localizer(run["sensor_positions"], background=run["background"], noise_T=1e-6,
+                        **kw)
+        e = []
+        for k in range(len(run["timestamps"])):
+            f = MagFrame(k, run["timestamps"][k], run["readings"][k], run["valid"][k])
+            est = loc.update(f, run["actuator_positions"][k], run["actuator_moments"][k])
+            if run["timestamps"][k] >= 2.0:
+                e.append(np.linalg.norm(est.position - run["true_positions"][k]))
+        med[name] = float(np.median(e))
+    assert med["new"] < 1e-3
+    assert med["new"] < 0.4 * med["current"]

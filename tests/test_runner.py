@@ -316,3 +316,27 @@ def test_a_failed_recording_is_logged_and_stops_propulsion_if_asked(stop, tmp_pa
             assert ctl.state == ControllerState.IDLE and "recorder" in ctl.reason
         else:
             assert ctl.state == ControllerState.ACQUIRING
+
+
+def test_the_arrays_self_calibration_is_persisted_next_to_the_config_and_reused(tmp_path):
+    from hardware.config import load_config
+    from hardware.system import build_system, selfcal_file
+
+    cfg_path = tmp_path / "bench.toml"
+    cfg_path.write_text('[sim]\ntube = "phantom"\nmotor_link = "inline"\n')
+    cfg = load_config(cfg_path)
+    path = selfcal_file(cfg)
+    assert path == tmp_path / "bench.selfcal.npz" and not path.exists()
+    with build_system(cfg, runner="fast") as system:
+        system.controller.submit(Command(CommandKind.START, client="test"))
+        system.runner.run(duration=8.0)
+        learnt = system.localizer.self_calibration
+        assert learnt is not None and learnt.frames > 0
+        gain = learnt.gain.copy()
+    assert path.exists()
+    assert not np.allclose(gain, np.eye(3))  # it learnt something (the sim's gains ≠ 1)
+    with build_system(cfg, runner="fast") as again:  # the next session continues from it
+        start = again.localizer.self_calibration
+        assert start is not learnt and start.frames == 0
+        np.testing.assert_allclose(start.gain, gain, atol=1e-12)
+    assert selfcal_file(load_config(None)) is None  # the built-in config persists nothing

@@ -9,9 +9,15 @@ component reaches the saturation level (``--saturation-uT``) or is not finite.
 
 Output JSON: ``frames`` [{``t``, ``position``, ``moment_dir``, ``axis`` (null until
 known), ``residual_rms_T``, ``ok``, ``moment``, ``position_std_m``,
-``moment_dir_std_rad``, ``reinit``}] and ``per_frame_ms_median`` (plus
-``per_frame_ms_p99``, ``ok_fraction``, ``n_frames``). Non-finite numbers are written
-as null.
+``moment_dir_std_rad``, ``reinit``, ``fit_position``, ``axis_source``, ``axis_sign``,
+``calibrated``}] and ``per_frame_ms_median`` (plus ``per_frame_ms_p99``,
+``ok_fraction``, ``n_frames``, ``position_source``, ``session_moment_Am2``). Non-finite
+numbers are written as null.
+
+``position`` (and ``position_std_m``) is the causal tracker's, as the controller uses it;
+the frame's own fit is ``fit_position``. The whole pipeline runs on the file's frames:
+the gains are self-calibrated from the recorded actuator poses (the session's moment
+magnitude fixed once they have converged), the axis's sign comes from real progress.
 
 Bad input is a one-line error naming the file (status 2): a missing, empty, truncated or
 damaged ``.npz``, a recording that cannot be read, a missing or mis-shaped key. A
@@ -272,6 +278,10 @@ def localize(data: dict, noise_T: float = DEFAULT_NOISE_T, estimate_moment: bool
                 "position_std_m": _num(est.position_std_m),
                 "moment_dir_std_rad": _num(est.info.get("moment_dir_std_rad", math.inf)),
                 "reinit": bool(est.info.get("reinit", False)),
+                "fit_position": _vec(est.info.get("fit_position")),
+                "axis_source": str(est.info.get("axis_source", "none")),
+                "axis_sign": str(est.info.get("axis_sign", "none")),
+                "calibrated": bool(est.info.get("calibrated", False)),
             }
         )
     ms = np.asarray(times) * 1e3
@@ -281,6 +291,10 @@ def localize(data: dict, noise_T: float = DEFAULT_NOISE_T, estimate_moment: bool
         "per_frame_ms_p99": _num(np.percentile(ms, 99)) if T else None,
         "n_frames": T,
         "ok_fraction": _num(np.mean([f["ok"] for f in frames])) if T else None,
+        # what `position` is: the causal tracker's estimate (the per-frame fit is
+        # `fit_position`), as the controller and the console use it
+        "position_source": "tracker",
+        "session_moment_Am2": _num(loc.session_moment_Am2) if loc.calibrated else None,
     }
 
 

@@ -10,6 +10,9 @@ from core import actuation, magnetics
 from core.control_types import OPERATOR_LIMITS, OperatorParams
 from core.schedules import Mode
 
+#: what the net-roll (twist) alarm may do (core.controller.alarms)
+NET_ROLL_ACTIONS = ("warn", "pause", "unwind")
+
 
 @dataclass(frozen=True)
 class ControllerConfig:
@@ -53,7 +56,10 @@ class ControllerConfig:
     speed_window: float = 2.0  # s
     stuck_time: float = 30.0  # s without min_progress → PAUSED ("stuck")
     min_progress: float = 0.005  # m
-    net_roll_alarm: float = 3.0  # turns; |net roll| above → warning (*estimate*)
+    net_roll_alarm: float = 3.0  # turns; |net roll| above → the alarm (*estimate*)
+    #: what the alarm does: "warn", "pause" or "unwind" (core.controller.alarms)
+    net_roll_action: str = "warn"
+    net_roll_unwind_to: float = 0.5  # turns; "unwind" turns back until |net roll| ≤ this
     # acquisition
     acquire_ok_ticks: int = 10  # consecutive ok estimates to accept the capsule
     acquire_timeout: float = 20.0  # s to find the capsule → FAULT
@@ -61,6 +67,23 @@ class ControllerConfig:
     approach_speed: float = 0.05  # m/s during the approach
     pose_tolerance: float = 0.003  # m, "at the operating pose"
     axis_tolerance: float = math.radians(3.0)  # rad
+    # the acquisition's calibration manoeuvre (at the safe height above the operating pose,
+    # before the descent): the
+    # motor sweeps θ_ax through ±calibration_theta_ar and back, the arm turns ω̂_a by
+    # calibration_turn about the vertical, the motor sweeps again, the arm turns back. The
+    # actuator's field then sweeps two non-parallel planes at every sensor, so the
+    # localizer's self-calibration learns each sensor's full 3 × 3 gain (misalignment
+    # too); the capsule rolls back and forth with it (no net twist) and shows its axis.
+    #: off by default for now: on the low-friction phantom the turned sweep dragged the
+    #: capsule 51 mm and the localization was lost (examples/03 at seed 0); enable it per
+    #: bench (ControllerConfig(calibration_manoeuvre=True)) where the capsule is held
+    calibration_manoeuvre: bool = False
+    calibration_sweep_s: float = 0.8  # s per sweep: a ±45° cycle at 360°/s and the reversal
+    #                                     ramps (*estimate*)
+    #: rad, half-range of a sweep: ±45° keeps the tissue's twist below RRMA's own (*estimate*)
+    calibration_theta_ar: float = math.radians(45.0)
+    calibration_speed: float = math.radians(360.0)  # rad/s, the paper's actuator speed
+    calibration_turn: float = math.radians(60.0)  # rad: the planes' angle (*estimate*)
     # magnets (moment magnitudes, A·m²)
     m_actuator: float = magnetics.ACTUATOR_N42_SPHERE_50MM.moment
     m_capsule: float = magnetics.CAPSULE_N38SH_RING.moment
@@ -68,8 +91,15 @@ class ControllerConfig:
     def validated(self) -> ControllerConfig:
         for f in fields(self):
             v = getattr(self, f.name)
+            if isinstance(v, bool):
+                continue
             if f.name == "initial_heading":
                 actuation.unit(v, "initial_heading")
+                continue
+            if f.name == "net_roll_action":
+                if v not in NET_ROLL_ACTIONS:
+                    raise ValueError(f"ControllerConfig.net_roll_action must be one of "
+                                     f"{', '.join(NET_ROLL_ACTIONS)}, got {v!r}")
                 continue
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"ControllerConfig.{f.name} must be > 0, got {v!r}")

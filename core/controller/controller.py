@@ -14,8 +14,10 @@ import numpy as np
 
 from core import actuation
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
+from core.controller.alarms import TwistAlarm
 from core.controller.config import ControllerConfig, apply_changes, validate_params
 from core.controller.limiter import PoseLimiter
+from core.controller.manoeuvre import CalibrationManoeuvre
 from core.controller.motor_drive import MotorDrive
 from core.controller.observables import Heading, PositionFilter, Progress
 from core.devices import Arm, ArmState, DeviceTimeout, EmergencyStop, MagnetometerArray, Motor
@@ -129,7 +131,10 @@ class Controller:
         self._heading = Heading(self.config)
         self._position = PositionFilter(self.config)
         self._progress = Progress(self.config)
+        self._twist = TwistAlarm(self.config)  # the net-roll alarm's action (alarms.py)
         self._drive = MotorDrive(self.config, lambda m, *a: self._call(self.motor, m, *a))
+        self._manoeuvre = CalibrationManoeuvre(self.config)
+        self._manoeuvre_done = False
         self._limiter: PoseLimiter | None = None
         self._forces: dict = {}
         self._pose_cache: tuple | None = None
@@ -180,6 +185,12 @@ class Controller:
     def heading(self) -> np.ndarray:
         """ω̂_dc in use (3,) unit."""
         return self._heading.value
+
+    @property
+    def heading_status(self) -> str:
+        """``"assumed"`` (the operator's initial heading: the axis not observed yet),
+        ``"observed"`` or ``"held"`` (see :class:`~core.controller.observables.Heading`)."""
+        return self._heading.status
 
     def pop_events(self) -> list[tuple[str, dict]]:
         """State changes and commands since the last call: [(kind, details)] (for recording)."""
@@ -324,6 +335,10 @@ class Controller:
 
     def _handle_motion(self, k: CommandKind, s: ControllerState, client: str) -> None:
         if k == CommandKind.START and s == S.IDLE:
+            self._manoeuvre.phase, self._manoeuvre_done = None, False
+            seed = getattr(self.localizer, "seed_heading", None)
+            if callable(seed):  # the axis's sign: the operator's heading until real progress
+                seed(self._heading.value)
             self._progress.reset(self._t)
             self._progress.stuck_ref = (0.0, 0.0)
             self._phase, self._phase_t0 = "find", self._t
@@ -366,6 +381,8 @@ class Controller:
         self._call(self.motor, "stop")
         self._drive.hold()
         self._limiter = None
+        self._manoeuvre.phase = None  # an interrupted manoeuvre runs again from its start
+        self._manoeuvre_done = False
 
     # ------------------------------------------------------------ devices
     def _call(self, dev, method: str, *args):
@@ -423,6 +440,10 @@ class Controller:
         if self._motor_resting():
             return
         roll = None if self._arm_state is None else float(self._arm_state.roll)
+        if self.state == S.ACQUIRING and self._manoeuvre.sweeping:  # calibration manoeuvre
+            self._drive.step(self._tick, True, roll, self._manoeuvre.schedule(),
+                             self.config.calibration_speed)
+            return
         self._drive.step(self._tick, self.state == S.PROPELLING, roll,
                          self._schedule_params(), self.params.speed)
 
@@ -555,10 +576,12 @@ class Controller:
             self._hold_devices()
             self._set_state(S.PAUSED, f"stuck: less than {cfg.min_progress * 1e3:.0f} mm in "
                                       f"{cfg.stuck_time:.0f} s")
-        roll = self._progress.net_roll
-        if abs(roll) > cfg.net_roll_alarm:
-            self._warnings.append(
-                f"net roll {roll:+.1f} turns exceeds alarm {cfg.net_roll_alarm:.1f}")
+        alarm = self._twist.step(self._t, self._progress.net_roll, self._drive,
+                                 self._schedule_params())
+        self._warnings += alarm.warnings
+        if alarm.pause and self.state == S.PROPELLING:
+            self._hold_devices()
+            self._set_state(S.PAUSED, alarm.pause)
 
     def _enter_propelling(self) -> None:
         self._limiter = None
@@ -568,19 +591,36 @@ class Controller:
         self._set_state(S.PROPELLING, "")
 
     def _acquire_step(self, pose, target, lim: PoseLimiter) -> None:
-        """Rise to the safe height, traverse above the operating pose, descend onto it."""
-        cfg = self.config
+        """Rise to the safe height, traverse above the operating pose, there the calibration
+        manoeuvre (:mod:`.manoeuvre`), descend onto the pose, then propulsion."""
+        cfg, man = self.config, self._manoeuvre
         goal = self._acquire_goal(target, lim)
-        lim.step(goal, pose.axis, cfg.period, cfg.approach_speed, cfg.arm_max_accel,
+        goal_axis = pose.axis if man.phase is None else man.goal_axis(pose.axis)
+        lim.step(goal, goal_axis, cfg.period, cfg.approach_speed, cfg.arm_max_accel,
                  cfg.arm_max_rot_speed)
         self._call(self.arm, "servo", lim.p.copy(), lim.axis.copy())
         if self.state != S.ACQUIRING:
             return
         near = lim.at_rest_near(goal, cfg.pose_tolerance)
-        if self._phase == "rise" and near:
+        if man.phase is not None:
+            was_sweeping = man.sweeping
+            if man.advance(self._t, lim.axis, goal_axis, near):
+                if man.sweeping:
+                    self._drive.restart()
+                elif was_sweeping:
+                    self._drive.hold()
+        elif self._phase == "rise" and near:
             self._phase = "traverse"
         elif self._phase == "traverse" and near:
-            self._phase = "descend"
+            if not (cfg.calibration_manoeuvre and not self._manoeuvre_done):
+                self._phase = "descend"
+            elif angle_between(lim.axis, unit(pose.axis)) < cfg.axis_tolerance:
+                # at the safe height above the operating pose, about its axis: the magnet's
+                # forces on the capsule are ≈ 5× weaker than at d (∝ 1/d⁴), so the sweeps
+                # do not propel it
+                self._manoeuvre_done = True
+                man.start(self._t)
+                self._drive.restart()
         elif self._phase == "descend" and self._at_operating_pose(pose, target, lim):
             self._enter_propelling()
         if self._t - self._phase_t0 > 10 * cfg.acquire_timeout:
@@ -622,6 +662,9 @@ class Controller:
 
     def _publish(self, t0: float) -> Snapshot:
         lim, st, prog = self._limiter, self._arm_state, self._progress
+        if self.state in _ACTIVE and self._heading.status == "assumed":
+            self._warnings.append("heading: assumed (the operator's; the capsule's axis is "
+                                  "not observed until it rotates or moves)")
         snap = Snapshot(
             t=self._t,
             tick=self._tick,
@@ -644,6 +687,7 @@ class Controller:
             tick_ms=(time.perf_counter() - t0) * 1e3,
             loop_hz=self._loop_hz,
             published_monotonic=time.monotonic(),
+            **self._twist.snapshot_fields(),
         )
         self._snapshot = snap
         self._subscribers.notify(snap)

@@ -14,23 +14,45 @@ from core.types import CapsuleEstimate
 
 
 class Heading:
-    """ω̂_dc: the estimated axis, sign continuous with the heading in use, low-pass
-    filtered and rate-limited. Starts at the operator's ``initial_heading``."""
+    """ω̂_dc: the estimated axis, low-pass filtered and rate-limited, its sign continuous
+    with the heading in use (which starts at the operator's ``initial_heading``): it
+    never flips. The localizer gives the unsigned axis from the moment's sweep plane and
+    its sign from real progress only (``core.localization.axis``; it is seeded with the
+    same heading at Start); only estimates it reports as observed (``axis_source``
+    ``normal`` or ``trajectory``) with a 1-σ below ``heading_max_axis_std`` are used.
+
+    ``status``: ``"assumed"`` until the axis has been observed (it needs the capsule to
+    rotate or to move: under DMA at rest it is not), then ``"observed"`` while it is and
+    ``"held"`` while it is not (the last observation is kept). The first observation
+    replaces the assumption at once (its sign still the assumed one's); later ones are
+    filtered and rate-limited."""
+
+    #: the localizer's axis sources that are an observation (else: none, or held)
+    OBSERVED = ("normal", "trajectory")
 
     def __init__(self, config: ControllerConfig):
         self.config = config
         self.value = unit(config.initial_heading)
+        self.status = "assumed"
 
     def update(self, est: CapsuleEstimate) -> None:
         cfg, dt = self.config, self.config.period
-        axis_std = float(est.info.get("axis_std_rad", 0.0)) if est.info else 0.0
-        if est.axis is None or axis_std > cfg.heading_max_axis_std:
+        info = est.info or {}
+        axis_std = float(info.get("axis_std_rad", 0.0))
+        observed = est.axis is not None and info.get("axis_source", "normal") in self.OBSERVED
+        if not observed or axis_std > cfg.heading_max_axis_std:
+            if self.status == "observed":
+                self.status = "held"
             return
         a = unit(est.axis)
         if a @ self.value < 0:
             a = -a
-        self.value = rotate_towards(self.value, a, cfg.heading_max_rate * dt,
-                                    min(1.0, dt / cfg.heading_tau))
+        if self.status == "assumed":  # the first observation replaces the assumption
+            self.value = a
+        else:
+            self.value = rotate_towards(self.value, a, cfg.heading_max_rate * dt,
+                                        min(1.0, dt / cfg.heading_tau))
+        self.status = "observed"
 
 
 class Progress:
@@ -97,7 +119,7 @@ class Progress:
         """No ``min_progress`` for ``stuck_time`` (moves the reference on progress)."""
         cfg = self.config
         t_ref, s_ref = self.stuck_ref
-        if self.travelled - s_ref >= cfg.min_progress:
+        if abs(self.travelled - s_ref) >= cfg.min_progress:  # moving, either way
             self.stuck_ref = (t, self.travelled)
             return False
         return t - t_ref > cfg.stuck_time

@@ -16,9 +16,11 @@ Xu et al. 2020, as cited by the RRMA paper, Sec. III-C), in two separate parts:
   is absorbed by those and never counts as motion. The motion is real when the slope
   is beyond ``progress_sigma`` of its standard error *and* the displacement over the
   window beyond ``min_progress_m`` and ``progress_sigma`` × √2 × the tracker's position
-  σ. Until then the sign is the seed's (:meth:`AxisEstimator.seed`: the operator's
-  initial heading, the tube's entry direction) or, without one, arbitrary; the first
-  real progress sets it, and from then on it is continuous: the axis never flips.
+  σ, in two estimates in a row, and while the positions are comparable (not while the
+  self-calibration is still changing the gains: that moves the fits too). Until then
+  the sign is the seed's (:meth:`AxisEstimator.seed`: the operator's initial heading,
+  the tube's entry direction) or, without one, arbitrary; the first real progress sets
+  it, and from then on it is continuous: the axis never flips.
 
 The result is made ⟂ m̂_c. ``AxisResult.sign`` says where the sign came from
 (``"progress"``, ``"seed"``, ``"arbitrary"``), ``source`` where the direction did
@@ -141,6 +143,7 @@ class AxisEstimator:
         self._last: np.ndarray | None = None
         self._last_res: AxisResult | None = None
         self._sign = "none"
+        self._progress_dir: np.ndarray | None = None
 
     def seed(self, direction) -> None:
         """The sign to use until real progress decides it (a direction, e.g. the
@@ -241,32 +244,17 @@ class AxisEstimator:
             return None, np.inf, speed, sv, 0.0
         return v / speed, float(np.sqrt(2.0 * var_v) / speed), speed, sv, disp
 
-    def smooth_position(self) -> tuple[np.ndarray, float] | None:
-        """(position (3,) m, its 1-σ (m)) now, from the window's line with the part that is
-        periodic with the actuator removed (what the capsule did, not what the fit's
-        actuator-phase errors made of it); None before the window spans ``min_span``."""
-        w = self._buf[self._a : self._b]
-        if len(w) < 8 or w[-1, 1] - w[0, 1] < self.min_span:
-            return None
-        shift = np.zeros(self._COLS)
-        shift[1:5] = w[-1, 1:5]
-        wc = w - shift
-        g = wc.T @ wc
-        reg = self._regress(g)
-        if reg is None:
-            return None
-        beta, ixx, var_p, k_eff = reg
-        mean_a = g[0, 8:11] / g[0, 0]
-        p = w[-1, 2:5] + beta[0] + mean_a @ beta[2:5]
-        return p, math.sqrt(var_p * max(ixx[0, 0], 0.0) * (g[0, 0] / k_eff))
-
-    def estimate(self, m_dir_now: np.ndarray, track_std_m: float = 0.0) -> AxisResult:
+    def estimate(self, m_dir_now: np.ndarray, track_std_m: float = 0.0,
+                 progress_ok: bool = True) -> AxisResult:
         """The axis for the current moment direction (unit); ``track_std_m`` (m): the
-        tracker's position σ (motion below it is never real)."""
-        self._last_res = self._estimate(m_dir_now, track_std_m)
+        tracker's position σ (motion below it is never real); ``progress_ok``: False while
+        the positions are not comparable over the window (the gains are being learnt: a
+        change of the gains moves the fits), so no motion is real."""
+        self._last_res = self._estimate(m_dir_now, track_std_m, progress_ok)
         return self._last_res
 
-    def _estimate(self, m_dir_now: np.ndarray, track_std_m: float) -> AxisResult:
+    def _estimate(self, m_dir_now: np.ndarray, track_std_m: float,
+                  progress_ok: bool) -> AxisResult:
         none = AxisResult(None, np.inf, "none", np.inf, np.inf, 0.0, self._sign)
         w = self._buf[self._a : self._b]
         k = len(w)
@@ -280,6 +268,12 @@ class AxisEstimator:
         g = w.T @ w
         n, sn = self._normal(g[5:8, 5:8] / k, k)
         d, st, speed, sv, disp = self._trajectory(g, span, track_std_m)
+        if not progress_ok:
+            d, st, disp = None, np.inf, 0.0
+        # real progress must hold for two estimates in a row, the same way
+        prev, self._progress_dir = self._progress_dir, d
+        if d is not None and (prev is None or float(d @ prev) < 0.5):
+            d, st, disp = None, np.inf, 0.0
         if n is None and d is None:
             return self._hold(AxisResult(None, np.inf, "none", sn, st, speed, self._sign),
                               m_dir_now)

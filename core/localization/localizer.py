@@ -30,7 +30,6 @@ Pipeline of :meth:`Localizer.update` (one call per 10 ms frame):
 from __future__ import annotations
 
 import math
-from collections import deque
 from typing import NamedTuple
 
 import numpy as np
@@ -39,7 +38,6 @@ from core.localization.axis import AxisEstimator
 from core.localization.model import (
     Problem,
     Solution,
-    field_and_jacobians,
     linear_moment_scan,
     solve,
 )
@@ -56,10 +54,6 @@ DEFAULT_NOISE_T = 0.6e-6
 #: without a background capture, the self-calibration learns each sensor's constant too:
 #: its prior 1-σ (T), the offsets' ±300 µT (PS-MPU-9250A-01 §3.3) plus the Earth field
 OFFSET_PRIOR_T = 500e-6
-#: prior 1-σ of the fits' bias that the self-calibration estimates with the gains (per
-#: coefficient of [1, m̂_actuator]): position (m) and moment (relative to |m|)
-BIAS_PRIOR_M = 0.005
-BIAS_PRIOR_REL = 0.05
 
 
 class _Fit(NamedTuple):
@@ -161,7 +155,7 @@ class Localizer:
                        and drop the actuator scale (the efficient 5-D fit)
     calibration_min_s, calibration_converged_rel : that happens no earlier than this
                        long (s) after the first self-calibrated frame, and when the
-                       gains' relative error along the actuator's field is below this
+                       joint window knows |m| to this (relative 1-σ)
     track            : report the constant-velocity tracker's position (else the fit's)
     tracker_accel_psd: the tracker's acceleration noise density (m²/s³)
     """
@@ -260,10 +254,10 @@ class Localizer:
                 raise ValueError(f"self_calibration is for {given.n} sensors, not {n}")
             return given
         # without a background capture the constant (Earth field + offset) is learnt too
-        bias_sd = np.repeat([BIAS_PRIOR_M] * 3 + [BIAS_PRIOR_REL * self.m0] * 3, 4)
-        return SelfCalibration(n, prior_gain_sigma=self.gain_rel_sigma,
+        mp = None if not self.moment_prior_rel else (self.m0, self.moment_prior_rel * self.m0)
+        return SelfCalibration(self.s, prior_gain_sigma=self.gain_rel_sigma,
                                offset_sigma_T=0.0 if self._bg is not None else OFFSET_PRIOR_T,
-                               bias_prior=bias_sd)
+                               moment_prior=mp)
 
     # ------------------------------------------------------------------
     def reset(self) -> None:
@@ -282,6 +276,8 @@ class Localizer:
         self._n_axis = -1
         if self._tracker is not None:
             self._tracker.reset()
+        if self.self_calibration is not None:
+            self.self_calibration.restart()
 
     def reset_session(self) -> None:
         """:meth:`reset`, and forget the session's gains and moment magnitude too."""
@@ -289,7 +285,6 @@ class Localizer:
             self.self_calibration.reset()
         #: the session's moment magnitude (A·m²) once fixed, else None
         self.session_moment_Am2: float | None = None
-        self._m_hist: deque[float] = deque(maxlen=50)
         self._cal_t0: float | None = None
         self._sc_rel = math.inf
         self.reset()
@@ -511,9 +506,12 @@ class Localizer:
             ma = np.asarray(actuator_moment, dtype=float).reshape(3)
             nma = math.sqrt(ma @ ma)
             ma_dir = ma / nma if nma > 0 else None
-        if fit.ok and b_act is not None:
-            self._learn(fit, s, b_act, y, use, frame.t, ma_dir)
-        return self._estimate(frame.t, fit, info, ma_dir)
+        if fit.ok:
+            m_dir = fit.sol.m / math.sqrt(fit.sol.m @ fit.sol.m)
+            self._axis.push(frame.t, fit.sol.p.copy(), m_dir, ma_dir)
+            if b_act is not None:
+                self._learn(fit, s, b_act, y, use, frame.t)
+        return self._estimate(frame.t, fit, info)
 
     def _frame_data(self, frame: MagFrame, actuator_position, actuator_moment):
         """Over the usable sensors: (s (n, 3) m, b (n, 3) T the calibrated field minus the
@@ -585,41 +583,34 @@ class Localizer:
             self._m_prev = None
 
     # ------------------------------------------------------------------ the session
-    def _learn(self, fit: _Fit, s, b_act, y, use, t: float, ma_dir) -> None:
-        """Self-calibration: what the sensors should have read (the nominal actuator
-        field + the fitted capsule's) against what they read; then the session's moment."""
+    def _learn(self, fit: _Fit, s, b_act, y, use, t: float) -> None:
+        """Self-calibration (:mod:`.selfcal`): this frame's readings, actuator field and fit
+        join the joint window; then, once converged, the session's moment magnitude."""
         sc = self.self_calibration
         if sc is None:
             return
+        if not sc.wants():
+            sc.skip()
+            return
         sol = fit.sol
-        bc, jp, jm = field_and_jacobians(s, sol.p, sol.m)
-        nm = math.sqrt(sol.m @ sol.m)
-        # θ: the fits' bias in position and moment, a function of the actuator's moment
-        # direction (what it is periodic with): coefficients of [1, m̂_a]
-        f = np.ones(4)
-        if ma_dir is not None:
-            f[1:] = ma_dir
-        jac = np.empty((len(s), 3, 6, 4))
-        jac[:, :, 0:3, :] = jp[:, :, :, None] * f
-        jac[:, :, 3:6, :] = jm[:, :, :, None] * f
-        jac = jac.reshape(len(s), 3, 24)
         r = s - sol.p
         inv_r2 = 1.0 / np.einsum("ij,ij->i", r, r)
-        cl = 0.12 * self.ring_length_m**2
-        # the fit's own scatter moves its field by ≈ 3 σ_p / r (relative)
-        rel2 = cl * cl * inv_r2 * inv_r2 + 9.0 * fit.position_std_m**2 * inv_r2
-        sig = np.sqrt(self.noise_T**2 + rel2 * np.einsum("ij,ij->i", bc, bc))
-        sc.accumulate(b_act + bc, y, sig, use, jac)
-        if self.session_moment_Am2 is not None or not (self.estimate_moment
-                                                       and self.session_moment):
+        mr = r @ sol.m
+        b2 = (_K * _K) * inv_r2**3 * (sol.m @ sol.m + 3.0 * mr * mr * inv_r2)
+        cl = 0.12 * self.ring_length_m**2  # the ring-vs-dipole model error, as in _sigma
+        sig = np.sqrt(self.noise_T**2 + cl * cl * inv_r2 * inv_r2 * b2)
+        if not sc.add_frame(t, y, b_act, sig, sol.p, sol.m, use):
+            return
+        if not (self.estimate_moment and self.session_moment):
             return
         if self._cal_t0 is None:
             self._cal_t0 = t
-        self._m_hist.append(nm)
-        if (t - self._cal_t0 >= self.calibration_min_s
-                and self._sc_rel <= self.calibration_converged_rel
-                and len(self._m_hist) == self._m_hist.maxlen):
-            self.session_moment_Am2 = float(np.mean(self._m_hist))
+        m_win = sc.window_moment
+        if m_win is not None and (self.session_moment_Am2 is not None or (
+                t - self._cal_t0 >= self.calibration_min_s
+                and sc.moment_std <= self.calibration_converged_rel * m_win)):
+            # fixed from now on, at the joint window's estimate (refined at every iteration)
+            self.session_moment_Am2 = m_win
 
     def _position_cov(self, fit: _Fit) -> np.ndarray:
         """(3, 3) m²: the fit's position covariance, inflated by χ²_red when > 1."""
@@ -628,7 +619,7 @@ class Localizer:
             return np.eye(3) * fit.position_std_m**2
         return c[0:3, 0:3] * max(1.0, fit.chi2_red)
 
-    def _estimate(self, t: float, fit: _Fit, info: dict, ma_dir) -> CapsuleEstimate:
+    def _estimate(self, t: float, fit: _Fit, info: dict) -> CapsuleEstimate:
         """The frame's :class:`CapsuleEstimate`: the track's position, the fit's moment,
         the axis from the recent history."""
         sol, pr, ok, pos_std, dir_std, chi2_red, reason = fit
@@ -636,21 +627,24 @@ class Localizer:
         m_dir = sol.m / m_norm
         pos, std = sol.p.copy(), pos_std
         tr = self._tracker
+        cov = self._position_cov(fit)
         if tr is not None:
             if ok:
-                info["track_gated"] = not tr.update(t, sol.p, self._position_cov(fit))
-                pos, std = tr.p.copy(), tr.position_std
+                info["track_gated"] = not tr.update(t, sol.p, cov)
+                pos, std, cov = tr.p.copy(), tr.position_std, tr.position_cov
                 info["track_velocity_m_s"] = tr.v.copy()
             else:
                 tr.predict(t)
-        if ok:
-            self._axis.push(t, sol.p.copy(), m_dir, ma_dir)
+        info["position_cov_m2"] = cov  # of `position` (the track's, else the fit's)
         self._n_axis += 1
         ax = None
         if self._n_axis % self.axis_every:
             ax = self._axis.cached(m_dir)
         if ax is None:
-            ax = self._axis.estimate(m_dir, std if tr is not None else 0.0)
+            sc = self.self_calibration
+            # while the gains are being learnt, the fits move with them: no real progress
+            progress_ok = sc is None or sc.solves == 0 or self.calibrated
+            ax = self._axis.estimate(m_dir, std if tr is not None else 0.0, progress_ok)
         info.update(
             iterations=sol.iterations,
             chi2_red=chi2_red,

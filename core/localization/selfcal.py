@@ -1,37 +1,48 @@
 """Self-calibration of the array's gains in the session, from the actuator's known field.
 
 The actuator sphere's field at every sensor is known from the arm's pose and the motor
-angle (an exact dipole) and is 10–100× the capsule's at 8–15 cm. So, frame after frame,
-each sensor's gain matrix (per-axis gain and misalignment) is a linear regression of
-what the sensor reads on what it should read (SI units)::
+angle (an exact dipole) and is 10–100× the capsule's at 8–15 cm, so each sensor's
+gain matrix (per-axis gain and misalignment) is observable from the session's own
+frames (SI units)::
 
-    y_i = G_i x_i (+ c_i) + noise,     x_i = B_actuator,i (nominal) + B_capsule,i (the fit)
+    y_i = G_i (B_actuator,i + B_capsule,i(p, m)) (+ c_i) + noise
 
-with ``y_i`` the reading with the background (or the bench calibration's offset)
-removed, and the constant ``c_i`` only without a background capture. Each row of
-G_i (the same regressor for the three output axes) has the Gaussian prior
-N(row of ``prior_gain``, ``prior_gain_sigma``² I): a sensor axis the field has not yet
-swept keeps its prior, so a gain seen along one plane only (RRMA at a fixed pose) is
-right in that plane and no worse than the prior elsewhere; a sweep through two
-non-parallel planes (the acquisition's calibration manoeuvre) makes the whole 3 × 3
-observable. Per sensor the sufficient statistics are k × k and 3 × k (k = 3 or 4),
-accumulated every frame in one vectorized outer product; the posterior is solved
-every ``update_every`` frames (80 batched 4 × 4 solves).
+``y_i`` the reading with the background (or the bench calibration's offset) removed,
+the constant ``c_i`` only without a background capture. Each row of [G_i | c_i] has a
+Gaussian prior (``prior_gain_sigma`` around the identity: the sensors' 1 % spread).
 
-The capsule's moment follows the actuator's field, so its field at a sensor is nearly a
-linear function of the actuator's there: a gain matrix can absorb a wrong capsule
-position, and a regression on the per-frame fits alone locks their early errors in.
-The regression therefore also estimates θ, a correction (position 3, m; moment
-magnitude 1, A·m²) common to the fits in its memory, with the model
-``y_i = G_i x_i + A_i θ`` (A_i the capsule field's Jacobian at the fit): θ is what the
-data say about the fits' bias once the gains are free, and the gains are solved
-consistently with it. What the data cannot separate stays with the prior. The memory
-fades with time constant ``memory_s`` (the fits' bias changes as the gains converge).
+**Why jointly with the capsule.** The capsule's moment follows the actuator's field, so
+at each sensor its field is nearly a linear function of the actuator's: a gain matrix
+can absorb a wrong capsule position, and a regression of the readings on the per-frame
+fits locks the fits' errors in (measured: a 2.5 mm bias at 11 cm stays after any number
+of such passes). What separates the two is that the capsule moves *smoothly* while the
+fits' gain-induced errors follow the actuator's phase. So the gains are estimated
+together with the capsule over a sliding window (``window_s``, every ``every``-th frame):
+a straight-line trajectory p(t) = p₀ + v t, one moment magnitude μ (the capsule's is
+constant; a free magnitude per frame would leave the gain scale ↔ distance trade-off
+open), a moment direction per frame, and every G_i, by Gauss–Newton. The G_i enter
+linearly and independently per sensor, so they are eliminated in closed form (a Schur
+complement with k × k blocks; each frame's readings are a Kronecker product of the
+identity and the field, so the reduced system over the 7 + 2T capsule unknowns is built
+from T × T matrices per sensor, with batched BLAS products): one iteration costs
+≈ 2–5 ms for T = 15 and runs every ``solve_every`` frames, consecutive windows acting as
+further iterations. Frames leaving the window join a per-sensor regression with their
+field fixed at the estimate (its error, ``settled_std_m``, counted as noise). A batch
+check (11 cm, RRMA, 1 µT, 1 % gains, 0.5° misalignment, 2 s) brings the uncalibrated
+fits' 2.5 mm bias to 0.35–0.6 mm, the joint problem's own Cramér–Rao bound
+(:func:`window_bound`); a window in which the actuator's field did not turn
+(``min_sweep``: DMA) is not solved, and its frames are dropped.
+
+A sweep through two non-parallel planes (the acquisition's calibration manoeuvre)
+makes the whole 3 × 3 observable; with one plane (RRMA at a fixed pose) G is right in
+that plane and no worse than the prior elsewhere. Under DMA nothing rotates: the gains
+stay at their prior (physics, not a limitation of the estimator).
 
 A common error of the actuator's moment (its magnitude is known to ~1 %) is a common
-gain scale here: G absorbs it, and the capsule's fitted moment absorbs its inverse,
-so neither needs to stay free once this has converged (:class:`Localizer` then fixes
-the session's moment magnitude and drops the actuator-scale nuisance).
+gain scale here: G absorbs it, and the capsule's moment absorbs its inverse, so
+neither needs to stay free once this has converged (:class:`Localizer` then fixes the
+session's moment magnitude, from this window's moments, and drops the actuator-scale
+nuisance).
 
 The posterior (mean and precision) persists per array: :meth:`save` / :meth:`load`
 (``.npz``, checked against the sensor positions); a loaded one is the next session's
@@ -42,15 +53,20 @@ are relearnt.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from core.magnetics import MU0
+
+_K = MU0 / (4.0 * np.pi)
 
 #: *estimate*: the sensors' pre-calibration spread (gain 1 % per axis, misalignment 0.5°
 #: ≈ 0.9 % off the diagonal), the prior's 1-σ on every element of G
 PRIOR_GAIN_SIGMA = 0.01
 #: the file format's version (a load refuses another)
-_VERSION = 1
+_VERSION = 2
 
 
 def selfcal_path(config_path) -> Path:
@@ -60,52 +76,90 @@ def selfcal_path(config_path) -> Path:
     return p.with_name(p.stem + ".selfcal.npz")
 
 
-class SelfCalibration:
-    """Online Bayesian regression of every sensor's 3 × 3 gain (+ offset) on the model field.
+def dipole_fields(s: np.ndarray, p: np.ndarray, m: np.ndarray):
+    """Dipole field and Jacobians for T frames at once: sensors ``s`` (n, 3) m, positions
+    ``p`` (T, 3) m, moments ``m`` (T, 3) A·m². Returns B (T, n, 3) T, ∂B/∂p (T, n, 3, 3)
+    T/m, ∂B/∂m (T, n, 3, 3) T/(A·m²) (the formulas of ``model.field_and_jacobians``)."""
+    r = s[None, :, :] - p[:, None, :]
+    inv_r2 = 1.0 / np.einsum("tni,tni->tn", r, r)
+    inv_r = np.sqrt(inv_r2)
+    u = r * inv_r[..., None]
+    k3 = _K * inv_r2 * inv_r
+    uu = u[..., :, None] * u[..., None, :]
+    d = 3.0 * uu
+    d[..., [0, 1, 2], [0, 1, 2]] -= 1.0
+    d *= k3[..., None, None]
+    mu = np.einsum("tni,ti->tn", u, m)
+    b = k3[..., None] * (3.0 * mu[..., None] * u - m[:, None, :])
+    mr = m[:, None, :, None] * u[..., None, :]
+    g = mr + np.swapaxes(mr, -1, -2)
+    g -= (5.0 * mu)[..., None, None] * uu
+    g[..., [0, 1, 2], [0, 1, 2]] += mu[..., None]
+    g *= (-3.0 * k3 * inv_r)[..., None, None]
+    return b, g, d
 
-    n                : number of sensors
+
+@dataclass
+class _Window:
+    """The stored frames (T of them), newest last: times (s), readings y (T, n, 3) T,
+    actuator fields (T, n, 3) T, weights 1/σ² (T, n) (0: sensor unused), moment
+    directions (T, 3) (unit; the magnitude is one for the window)."""
+
+    t: np.ndarray
+    y: np.ndarray
+    ba: np.ndarray
+    w: np.ndarray
+    m: np.ndarray
+
+
+class SelfCalibration:
+    """The session's gain matrices (+ offsets), estimated jointly with the capsule.
+
+    sensor_positions : (n, 3) m
     prior_gain       : (n, 3, 3) prior mean of G (identity if None)
     prior_gain_sigma : 1-σ prior on each element of G (dimensionless)
     offset_sigma_T   : 1-σ prior on the constant c_i (T); 0: no constant (a background
                        capture removed it)
-    update_every     : frames per epoch: the gains change only between epochs
     prior_precision  : (n, k, k) prior precision of a row [G | c] (default from the σ's)
+    window_s, every  : the sliding window (s) and its subsampling (frames)
+    solve_every      : frames between Gauss–Newton iterations
+    moment_prior     : (nominal |m|, 1-σ) A·m² of the capsule's moment magnitude, or None
+    min_sweep        : the window is solved only when the actuator's field turned this
+                       much (:meth:`_sweep`); under DMA it does not, and nothing is learnt
+    settled_std_m    : the trajectory's error (m) when a frame leaves the window: its field
+                       error (≈ 3σ/r of the capsule's field) is noise for the regression
     reuse_floor      : a loaded posterior's relative std is at least this (drift)
-    memory_s         : time constant (s) of the data's weight; inf: never forgets
-    period_s         : frame period (s), for ``memory_s``
-    bias_prior       : (q,) 1-σ prior of θ, the fits' common bias in the units of
-                       ``accumulate``'s ``jac`` columns; None: no θ
     """
 
-    def __init__(self, n: int, prior_gain: np.ndarray | None = None,
+    def __init__(self, sensor_positions, prior_gain: np.ndarray | None = None,
                  prior_gain_sigma: float = PRIOR_GAIN_SIGMA, offset_sigma_T: float = 0.0,
-                 update_every: int = 50, prior_precision: np.ndarray | None = None,
-                 reuse_floor: float = 1e-3, memory_s: float = math.inf, period_s: float = 0.01,
-                 bias_prior=None):
-        if n < 1:
-            raise ValueError(f"n must be >= 1 sensor, got {n}")
+                 prior_precision: np.ndarray | None = None, window_s: float = 1.5,
+                 every: int = 10, solve_every: int = 50, reuse_floor: float = 1e-3,
+                 moment_prior: tuple[float, float] | None = None,
+                 min_sweep: float = 0.02, settled_std_m: float = 3e-4):
+        s = np.asarray(sensor_positions, dtype=float)
+        if s.ndim != 2 or s.shape[1] != 3 or len(s) < 1:
+            raise ValueError(f"sensor_positions must have shape (n, 3), got {s.shape}")
         if not (prior_gain_sigma > 0 and np.isfinite(prior_gain_sigma)):
             raise ValueError(f"prior_gain_sigma must be > 0, got {prior_gain_sigma}")
         if not offset_sigma_T >= 0:
             raise ValueError(f"offset_sigma_T must be >= 0 T, got {offset_sigma_T}")
-        if int(update_every) < 1:
-            raise ValueError(f"update_every must be >= 1 frame, got {update_every}")
-        if not (memory_s > 0 and period_s > 0):
-            raise ValueError(f"memory_s and period_s must be > 0 s, got {memory_s}, {period_s}")
-        self.n = int(n)
+        if not window_s > 0 or int(every) < 1 or int(solve_every) < 1:
+            raise ValueError(f"window_s must be > 0 s and every, solve_every >= 1 frame, got "
+                             f"{window_s}, {every}, {solve_every}")
+        self.s = s
+        self.n = len(s)
         self.k = 4 if offset_sigma_T > 0 else 3
         self.prior_gain_sigma = float(prior_gain_sigma)
         self.offset_sigma_T = float(offset_sigma_T)
-        self.update_every = int(update_every)
+        self.window_s = float(window_s)
+        self.every = int(every)
+        self.solve_every = int(solve_every)
         self.reuse_floor = float(reuse_floor)
-        self.memory_s = float(memory_s)
-        #: weight of the past data after one solve (``update_every`` frames)
-        self._fade = float(np.exp(-self.update_every * period_s / self.memory_s))
-        self.q = 0 if bias_prior is None else len(bias_prior)
-        self._lam_theta = None if bias_prior is None else np.diag(
-            np.asarray(bias_prior, dtype=float) ** -2.0)
-        self._m0, self._lam0 = self._prior(prior_gain, prior_precision)
-        self._m0lam = self._m0 @ self._lam0  # (n, 3, k)
+        self.moment_prior = moment_prior
+        self.min_sweep = float(min_sweep)
+        self.settled_std_m = float(settled_std_m)
+        self._r0, self._lam0 = self._prior(prior_gain, prior_precision)
         self.reset()
 
     def _prior(self, prior_gain, prior_precision) -> tuple[np.ndarray, np.ndarray]:
@@ -115,8 +169,8 @@ class SelfCalibration:
         g0 = np.asarray(g0, dtype=float)
         if g0.shape != (n, 3, 3):
             raise ValueError(f"prior_gain must have shape ({n}, 3, 3), got {g0.shape}")
-        m0 = np.zeros((n, 3, k))
-        m0[:, :, :3] = g0
+        r0 = np.zeros((n, 3, k))
+        r0[:, :, :3] = g0
         if prior_precision is None:
             lam = np.zeros((n, k, k))
             lam[:, [0, 1, 2], [0, 1, 2]] = 1.0 / self.prior_gain_sigma**2
@@ -127,98 +181,168 @@ class SelfCalibration:
             if lam.shape != (n, k, k):
                 raise ValueError(f"prior_precision must have shape ({n}, {k}, {k}), got "
                                  f"{lam.shape}")
-        return m0, lam
+        return r0, lam
 
     def reset(self) -> None:
         """Forget the session's data (back to the prior)."""
-        n, k = self.n, self.k
-        q = max(self.q, 1)
-        self._S = np.zeros((n, k + 3, k + 3))  # Σ w z zᵀ, z = [x, (1), y]: earlier epochs
-        # this epoch: the same, and Σ w A[r, a] z[l], Σ w AᵀA, Σ w Aᵀy (A = ∂x/∂θ)
-        self._epoch = (np.zeros_like(self._S), np.zeros((n, q, 3, k + 3)), np.zeros((q, q)),
-                       np.zeros(q))
-        self.frames = 0
+        # the frames that left the window, as a linear regression with their field fixed
+        # (Σ w z zᵀ, Σ w y zᵀ), on top of the prior: precision and "Λ·mean" of the rows
+        self._lam = self._lam0.copy()
+        self._lmean = self._r0 @ self._lam0  # (n, 3, k); Λ symmetric
+        self._G = self._r0.copy()  # the estimate
+        self._P = np.linalg.inv(self._lam)  # its (block-diagonal) posterior covariance
+        self.frames = 0  # frames offered
+        self.solves = 0
+        self.restart()
+        self._publish()
+
+    def restart(self) -> None:
+        """Drop the window and the trajectory (the capsule was lost); the gains stay."""
+        n = self.n
+        self._win = _Window(np.zeros(0), np.zeros((0, n, 3)), np.zeros((0, n, 3)),
+                            np.zeros((0, n)), np.zeros((0, 3)))
+        self._traj: tuple[np.ndarray, np.ndarray, float] | None = None  # (p₀, v, t₀)
+        self._mu: float | None = None  # the moment's magnitude (A·m²)
+        self.moment_std = math.inf  # its 1-σ (A·m²)
+        self._p_fit: list[np.ndarray] = []
+        self._mu_fit: list[float] = []
         self._since = 0
-        #: θ of the last epoch: its fits' bias (see ``bias_prior``)
-        self.bias = np.zeros(q)
-        self._solve(self._S)
+
+    def _publish(self) -> None:
+        g = self._G
+        self.gain = np.ascontiguousarray(g[:, :, :3])
+        self.offset = g[:, :, 3].copy() if self.k == 4 else np.zeros((self.n, 3))
+        self.gain_inv = np.linalg.inv(self.gain)
+        self._pg = np.ascontiguousarray(self._P[:, :3, :3])
 
     # ------------------------------------------------------------------ data
-    def accumulate(self, x: np.ndarray, y: np.ndarray, sigma: np.ndarray,
-                   use: np.ndarray | None = None, jac: np.ndarray | None = None) -> bool:
-        """Add one frame: model field ``x`` (m, 3) T, measured ``y`` (m, 3) T, per-sensor
-        1-σ ``sigma`` (m,) T, for the sensors ``use`` (indices into n; all if None, then
-        m = n); ``jac`` (m, 3, q): ∂x/∂θ at the fit. Returns True when an epoch ended and
-        the gains changed (from the next frame on)."""
-        k = self.k
-        z = np.empty((len(x), k + 3))
-        z[:, :3] = x
-        if k == 4:
-            z[:, 3] = 1.0
-        z[:, k:] = y
-        w = 1.0 / (sigma * sigma)
-        zw = z * w[:, None]
-        S, K, AA, Ay = self._epoch
-        if use is None:
-            S += zw[:, :, None] * z[:, None, :]
-        else:
-            S[use] += zw[:, :, None] * z[:, None, :]
-        if jac is not None and self.q:
-            kk = np.einsum("nra,nl->narl", jac, zw)
-            if use is None:
-                K += kk
-            else:
-                K[use] += kk
-            jw = jac * w[:, None, None]
-            AA += np.einsum("nra,nrb->ab", jw, jac)
-            Ay += np.einsum("nra,nr->a", jw, y)
+    def add_frame(self, t: float, y: np.ndarray, b_act: np.ndarray, sigma: np.ndarray,
+                  p_fit: np.ndarray, m_fit: np.ndarray, use: np.ndarray | None = None) -> bool:
+        """Offer one frame with a trusted fit: time (s), readings ``y`` (m, 3) T, nominal
+        actuator field ``b_act`` (m, 3) T, per-sensor 1-σ ``sigma`` (m,) T (noise and
+        model error, not the gains), the fit's position (3,) m and moment (3,) A·m², for
+        the sensors ``use`` (indices into n; all if None, then m = n). Every ``every``-th
+        is stored; returns True when an iteration ran (the gains changed)."""
         self.frames += 1
-        self._since += 1
-        if self._since >= self.update_every:
-            self._end_epoch()
-            return True
-        return False
-
-    def _end_epoch(self) -> None:
-        """θ of this epoch (its fits were made with one set of gains, so their bias is one
-        function of the actuator's direction) from the joint normal equations with every G
-        eliminated; this epoch's data, corrected by θ (x → x + Aθ, to first order), join
-        the earlier ones (which fade); the gains are re-solved from all of them."""
-        k = self.k
-        S, K, AA, Ay = self._epoch
-        if self.q and AA[0, 0] > 0:
-            tot = self._S + S
-            p = np.linalg.inv(tot[:, :k, :k] + self._lam0)
-            cl = tot[:, k:, :k] + self._m0lam  # (n, 3, k)
-            kk = K[..., :k]
-            kp = kk @ p[:, None, :, :]  # (n, q, 3, k)
-            nmat = AA - np.einsum("narm,nbrm->ab", kp, kk) + self._lam_theta
-            g = Ay - np.einsum("narm,nrm->a", kp, cl)
-            self.bias = np.linalg.solve(nmat, g)
-            t = np.einsum("a,narl->nrl", self.bias, K)  # Σ w (Aθ)[r] z[l]
-            S[:, :3, :] += t
-            S[:, :, :3] += np.swapaxes(t, 1, 2)
-        self._S *= self._fade
-        self._S += S
-        for a in self._epoch:
-            a[...] = 0.0
-        self._solve(self._S)
-
-    def _solve(self, stats: np.ndarray) -> None:
-        """Posterior from ``stats`` (Σ w z zᵀ): per sensor P = (Σ w x xᵀ + Λ0)⁻¹ and the
-        rows [G | c] = (Σ w y xᵀ + M0 Λ0) P."""
-        k = self.k
-        p = np.linalg.inv(stats[:, :k, :k] + self._lam0)
-        rows = (stats[:, k:, :k] + self._m0lam) @ p  # (n, 3, k)
-        self._p = p
-        self._rows = rows
-        self.gain = np.ascontiguousarray(rows[:, :, :3])
-        self.offset = rows[:, :, 3].copy() if k == 4 else np.zeros((self.n, 3))
-        self.gain_inv = np.linalg.inv(self.gain)
-        self._pg = np.ascontiguousarray(p[:, :3, :3])
+        if not self.wants(self.frames - 1):
+            return False
+        n = self.n
+        if use is None:
+            yy, bb, ww = y, b_act, 1.0 / (sigma * sigma)
+        else:
+            yy, bb, ww = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n)
+            yy[use], bb[use], ww[use] = y, b_act, 1.0 / (sigma * sigma)
+        win = self._win
+        self._win = _Window(np.append(win.t, t), np.concatenate([win.y, yy[None]]),
+                            np.concatenate([win.ba, bb[None]]), np.concatenate([win.w, ww[None]]),
+                            np.concatenate([win.m, (m_fit / np.linalg.norm(m_fit))[None]]))
+        self._p_fit.append(np.asarray(p_fit, dtype=float))
+        self._mu_fit.append(float(np.linalg.norm(m_fit)))
+        self._since += self.every
+        if self._since < self.solve_every or len(self._win.t) < 4:
+            return False
         self._since = 0
+        informative = self._sweep() >= self.min_sweep
+        if informative:
+            self._iterate()
+        self._marginalize(informative)
+        self._publish()
+        return informative
+
+    def _sweep(self) -> float:
+        """How much the actuator's field turned over the window: the mean over the sensors
+        of the second eigenvalue of the scatter of its unit direction (0: it did not turn,
+        as under DMA; ≈ 0.15 for a ±40° sweep in a plane)."""
+        ba = self._win.ba
+        nb = np.linalg.norm(ba, axis=2, keepdims=True)
+        u = ba / np.where(nb > 0, nb, 1.0)
+        scatter = np.einsum("tni,tnj->nij", u, u) / len(u)
+        return float(np.mean(np.linalg.eigvalsh(scatter)[:, 1]))
+
+    def wants(self, frame: int | None = None) -> bool:
+        """Whether the next offered frame (or frame number ``frame``) will be stored (every
+        ``every``-th is): the caller may skip preparing the others."""
+        return ((self.frames if frame is None else frame) % self.every) == 0
+
+    def skip(self) -> None:
+        """Count an offered frame that is not stored (see :meth:`wants`)."""
+        self.frames += 1
+
+    def _trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """(p₀, v) at the window's newest time: the last estimate carried forward, or a
+        line through the fits' positions at first."""
+        tn = float(self._win.t[-1])
+        if self._traj is None:
+            tt = self._win.t - tn
+            x = np.column_stack([np.ones_like(tt), tt])
+            beta = np.linalg.lstsq(x, np.array(self._p_fit), rcond=None)[0]
+            return beta[0], beta[1]
+        p0, v, t0 = self._traj
+        return p0 + v * (tn - t0), v
+
+    def _iterate(self) -> None:
+        """One Gauss–Newton iteration of the window's joint problem (module doc)."""
+        win = self._win
+        tn = float(win.t[-1])
+        p0, v = self._trajectory()
+        tt = win.t - tn
+        mu = float(np.median(self._mu_fit)) if self._mu is None else self._mu
+        dp, dv, dmu, du, dg, post, var_mu = window_step(
+            self.s, tt, win.y, win.ba, win.w, win.m, mu, p0, v, self._G, self._lmean,
+            self._lam, self.moment_prior)
+        self.moment_std = math.sqrt(max(var_mu, 0.0))
+        self._traj = (p0 + dp, v + dv, tn)
+        self._mu = mu + dmu
+        u = win.m + du
+        win.m[...] = u / np.linalg.norm(u, axis=1)[:, None]
+        self._G = self._G + dg
+        self._P = post
+        self.solves += 1
+
+    def _marginalize(self, informative: bool) -> None:
+        """Frames older than the window leave it: their readings join the regression with
+        the field at the current estimate, fixed from then on — if the window was
+        informative (else they are dropped: a field that did not turn pins the capsule's
+        pose to whatever it was estimated at)."""
+        win = self._win
+        old = win.t < win.t[-1] - self.window_s
+        if not np.any(old):
+            return
+        if not informative or self._traj is None or self._mu is None:
+            self._drop(~old)
+            return
+        p0, v, t0 = self._traj
+        pos = p0 + v * (win.t[old] - t0)[:, None]
+        b, _, _ = dipole_fields(self.s, pos, self._mu * win.m[old])
+        z = _regressors(win.ba[old] + b, self.k)
+        # the field is fixed at an estimate whose error (≈ settled_std_m) moves it by ≈ 3σ/r
+        d = self.s[None] - pos[:, None]
+        db2 = 9.0 * self.settled_std_m**2 * np.einsum("tni,tni->tn", b, b) / np.einsum(
+            "tni,tni->tn", d, d)
+        w = 1.0 / (1.0 / win.w[old] + db2)
+        zt = (z * w[..., None]).transpose(1, 0, 2)  # (n, T_old, k)
+        self._lam = self._lam + zt.transpose(0, 2, 1) @ z.transpose(1, 0, 2)
+        self._lmean = self._lmean + win.y[old].transpose(1, 2, 0) @ zt
+        self._drop(~old)
+
+    def _drop(self, keep: np.ndarray) -> None:
+        """Keep only the window's frames ``keep`` (mask)."""
+        win = self._win
+        self._win = _Window(win.t[keep], win.y[keep], win.ba[keep], win.w[keep], win.m[keep])
+        self._p_fit = [p for p, k in zip(self._p_fit, keep, strict=True) if k]
+        self._mu_fit = [m for m, k in zip(self._mu_fit, keep, strict=True) if k]
 
     # ------------------------------------------------------------------ outputs
+    @property
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """(p₀ (3,) m, v (3,) m/s, t₀ s) of the last window, or None."""
+        return self._traj
+
+    @property
+    def window_moment(self) -> float | None:
+        """The window's moment magnitude |m| (A·m²) after the last iteration, or None."""
+        return self._mu
+
     def prediction_var(self, b: np.ndarray, use: np.ndarray | None = None) -> np.ndarray:
         """(m,) T²: variance, per axis, of the error (G − Ĝ)·b of a computed field ``b``
         (m, 3) T at the sensors ``use`` — the self-calibration's part of the per-sensor σ."""
@@ -238,16 +362,12 @@ class SelfCalibration:
         return float(np.sqrt(v.sum() / max(np.einsum("ij,ij->", b, b), 1e-300)))
 
     # ------------------------------------------------------------------ persistence
-    def save(self, path, sensor_positions) -> None:
-        """Write the posterior (mean, precision) for the array at ``sensor_positions``."""
-        s = np.asarray(sensor_positions, dtype=float)
-        if s.shape != (self.n, 3):
-            raise ValueError(f"sensor_positions must have shape ({self.n}, 3), got {s.shape}")
-        a = self._S[:, :self.k, :self.k] + self._lam0
+    def save(self, path) -> None:
+        """Write the posterior (mean, precision) for this array."""
         with open(Path(path), "wb") as f:
-            np.savez(f, version=_VERSION, sensor_positions=s, rows=self._rows, precision=a,
-                     prior_gain_sigma=self.prior_gain_sigma, offset_sigma_T=self.offset_sigma_T,
-                     frames=self.frames)
+            np.savez(f, version=_VERSION, sensor_positions=self.s, rows=self._G,
+                     precision=np.linalg.inv(self._P), prior_gain_sigma=self.prior_gain_sigma,
+                     offset_sigma_T=self.offset_sigma_T, frames=self.frames)
 
     @classmethod
     def load(cls, path, sensor_positions, **kw) -> SelfCalibration:
@@ -269,10 +389,127 @@ class SelfCalibration:
         floor = float(kw.get("reuse_floor", 1e-3))
         lam_max = np.linalg.eigvalsh(a[:, :3, :3])[:, -1]
         scale = np.minimum(1.0, 1.0 / (floor**2 * lam_max))
-        cal = cls(len(s), prior_gain=rows[:, :, :3], prior_precision=a * scale[:, None, None],
-                  **kw)
+        cal = cls(s, prior_gain=rows[:, :, :3], prior_precision=a * scale[:, None, None], **kw)
         if cal.k == 4:  # the offsets' prior mean as saved
-            cal._m0[:, :, 3] = rows[:, :, 3]
-            cal._m0lam = cal._m0 @ cal._lam0
-            cal._solve()
+            cal._r0[:, :, 3] = rows[:, :, 3]
+            cal.reset()
         return cal
+
+
+def _regressors(x: np.ndarray, k: int) -> np.ndarray:
+    """(…, k): the field ``x`` (…, 3) T, and 1 for the offset when k = 4."""
+    if k == 3:
+        return x
+    z = np.ones(x.shape[:-1] + (4,))
+    z[..., :3] = x
+    return z
+
+
+def _tangents(u: np.ndarray) -> np.ndarray:
+    """(T, 3, 2) orthonormal bases of the planes ⟂ the unit vectors ``u`` (T, 3)."""
+    a = np.zeros_like(u)
+    use_x = np.abs(u[:, 0]) < 0.9
+    a[use_x, 0] = 1.0
+    a[~use_x, 1] = 1.0
+    e1 = a - np.einsum("ti,ti->t", a, u)[:, None] * u
+    e1 /= np.linalg.norm(e1, axis=1)[:, None]
+    return np.stack([e1, np.cross(u, e1)], axis=2)
+
+
+def window_step(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, mu_prior=None):
+    """One Gauss–Newton iteration of the window's joint problem (module doc), all SI.
+
+    s (n, 3) sensors; tt (T,) frame times relative to p₀'s; y, ba (T, n, 3) readings and
+    actuator fields; w (T, n) weights 1/σ²; u (T, 3) unit moment directions and mu the
+    magnitude (A·m²); p₀, v (3,) the line; gain (n, 3, k) the rows [G | c] now; what is
+    known without the window about them, as a quadratic ½ gᵀΛg − gᵀ(Λ·mean) per row:
+    lmean (n, 3, k), lam (n, k, k); mu_prior (mean, 1-σ) A·m² or None. Returns (δp₀, δv,
+    δμ, δu (T, 3) in the tangent planes, δG (n, 3, k), posterior covariance of a row
+    (n, k, k), var(μ) (A·m²)²). Written with batched matrix products (BLAS), not einsum."""
+    sy = _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam)
+    hmat, rhs, al, be, tb, c, ztn, post = sy
+    nt, nc, nf = len(tt), al.shape[3], be.shape[3]
+    if mu_prior is not None:
+        hmat[6, 6] += mu_prior[1] ** -2.0
+        rhs[6] += (mu_prior[0] - mu) * mu_prior[1] ** -2.0
+    hmat[np.diag_indices_from(hmat)] *= 1.0 + 1e-6
+    unit = np.zeros(len(rhs))
+    unit[6] = 1.0
+    sol = np.linalg.solve(hmat, np.column_stack([rhs, unit]))
+    dx, var_mu = sol[:, 0], float(sol[6, 1])
+    dc, df = dx[:nc], dx[nc:].reshape(nt, nf)
+    d = al @ dc + (be @ df[:, None, :, None])[..., 0]  # (T, n, 3)
+    dg = c - (d.transpose(1, 2, 0) @ ztn) @ post
+    return dc[:3], dc[3:6], float(dc[6]), (tb @ df[:, :, None])[..., 0], dg, post, var_mu
+
+
+def window_bound(s, tt, ba, w, u, mu, p0, v, gain, lam) -> np.ndarray:
+    """Cramér–Rao bound of the window's joint problem at the truth (a line, one |m|, a
+    moment direction per frame, every sensor's gain with prior precision ``lam``):
+    the covariance (7, 7) of (p₀ (m), v (m/s), μ (A·m²)), p₀ at the newest frame. Same
+    arguments as :func:`window_step` (the readings do not enter)."""
+    y = np.zeros((len(tt), len(s), 3))
+    hmat = _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, gain @ lam, lam)[0]
+    return np.linalg.inv(hmat)[:7, :7]
+
+
+def _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam):
+    """The window's normal equations over (p₀, v, μ, tangents of û_t) with every G
+    eliminated, and what the step needs to recover δG: (h, rhs, ∂pred/∂common,
+    ∂pred/∂own, tangent bases, P b_g, Z̃ per sensor, P)."""
+    k = gain.shape[2]
+    b, jp, jm = dipole_fields(s, p0 + tt[:, None] * v, mu * u)
+    z = _regressors(ba + b, k)  # (T, n, k)
+    e = y - (gain[None] @ z[..., None])[..., 0]
+    g3 = gain[None, :, :, :3]
+    gb = g3 @ jm  # ∂pred/∂m (T, n, 3, 3)
+    tb = _tangents(u)  # (T, 3, 2)
+    be = (gb @ tb[:, None]) * mu  # ∂pred/∂(tangent of û_t) (T, n, 3, 2)
+    gj = g3 @ jp
+    gmu = (gb @ u[:, None, :, None])  # ∂pred/∂μ (T, n, 3, 1)
+    al = np.concatenate([gj, gj * tt[:, None, None, None], gmu], axis=3)  # (p₀, v, μ)
+    zt = z * w[..., None]
+    ztn, zn = zt.transpose(1, 0, 2), z.transpose(1, 0, 2)  # (n, T, k)
+    post = np.linalg.inv(ztn.transpose(0, 2, 1) @ zn + lam)
+    bg = e.transpose(1, 2, 0) @ ztn + lmean - gain @ lam  # (n, 3, k); Λ symmetric
+    c = bg @ post
+    sm = ztn @ post @ ztn.transpose(0, 2, 1)  # Sᵢ = Z̃ᵢ Pᵢ Z̃ᵢᵀ (n, T, T)
+    q = (ztn[:, None, :, :] @ c[:, :, :, None])[..., 0]  # (n, 3, T): Z̃ᵢ Pᵢ b_g,ir
+    hmat, rhs = _reduced_system(al, be, w, e, sm, q.transpose(2, 0, 1))
+    return hmat, rhs, al, be, tb, c, ztn, post
+
+
+def _reduced_system(al, be, w, e, sm, q):
+    """The normal equations over the common unknowns (``al``'s last axis, c of them) and
+    each frame's own (``be``'s, f per frame) with every G eliminated: the direct terms
+    minus Σ_i Aᵢᵀ Sᵢ Aᵢ (Sᵢ = Z̃ᵢ Pᵢ Z̃ᵢᵀ); ``q`` (T, n, 3) = Z̃ᵢ Pᵢ b_g per frame."""
+    nt, n, _, nc = al.shape
+    nf = be.shape[3]
+    u = nc + nf * nt
+    sw = np.sqrt(w)[:, :, None, None]
+    alw = (al * sw).reshape(nt, 3 * n, nc)
+    bew = (be * sw).reshape(nt, 3 * n, nf)
+    h = np.zeros((u, u))
+    # Yᵢ = Sᵢᵀ Aᵢ (common columns), per sensor
+    aln = al.transpose(1, 0, 2, 3).reshape(n, nt, 3 * nc)
+    yt = (sm.transpose(0, 2, 1) @ aln).reshape(n, nt, 3, nc).transpose(1, 0, 2, 3)
+    h[:nc, :nc] = alw.reshape(-1, nc).T @ alw.reshape(-1, nc) - (
+        yt.reshape(-1, nc).T @ al.reshape(-1, nc))
+    tm = alw.transpose(0, 2, 1) @ bew - yt.reshape(nt, 3 * n, nc).transpose(0, 2, 1) @ (
+        be.reshape(nt, 3 * n, nf))
+    h[:nc, nc:] = np.transpose(tm, (1, 0, 2)).reshape(nc, nf * nt)
+    h[nc:, :nc] = h[:nc, nc:].T
+    bt = be.transpose(1, 0, 3, 2).reshape(n, nf * nt, 3)  # [(t, a), r]
+    mmr = -np.einsum("ntasb,nts->tasb",
+                     (bt @ bt.transpose(0, 2, 1)).reshape(n, nt, nf, nt, nf), sm, optimize=True)
+    idx = np.arange(nt)
+    mmr[idx, :, idx, :] += bew.transpose(0, 2, 1) @ bew
+    h[nc:, nc:] = mmr.reshape(nf * nt, nf * nt)
+    ew = (e * np.sqrt(w)[:, :, None]).reshape(nt, 3 * n)
+    qf = q.reshape(nt, 3 * n)
+    rhs = np.concatenate([
+        alw.reshape(-1, nc).T @ ew.reshape(-1) - al.reshape(-1, nc).T @ qf.reshape(-1),
+        ((bew.transpose(0, 2, 1) @ ew[:, :, None])[..., 0]
+         - (be.reshape(nt, 3 * n, nf).transpose(0, 2, 1) @ qf[:, :, None])[..., 0]).reshape(-1),
+    ])
+    return h, rhs

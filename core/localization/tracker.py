@@ -9,8 +9,7 @@ filter's position time constant is ≈ 0.2 s and its steady 1-σ is ≈ ¼ of th
 
 A measurement whose innovation is beyond ``gate_sigma`` (Mahalanobis) is not used; after
 ``max_rejects`` such frames in a row the track restarts at the fit (a real jump, e.g.
-after the global search). Everything is written in 3 × 3 blocks (P_pp, P_pv, P_vv), so
-a frame costs a handful of small numpy operations.
+after the global search). A frame costs a handful of 6 × 6 products (≈ 15 µs).
 """
 
 from __future__ import annotations
@@ -38,45 +37,57 @@ class ConstantVelocityTracker:
         self.gate2 = float(gate_sigma) ** 2
         self.max_rejects = int(max_rejects)
         self.v0_var = float(initial_speed_std) ** 2
+        self._model: tuple[float, np.ndarray, np.ndarray] | None = None  # (dt, F, Q)
         self.reset()
 
     def reset(self) -> None:
         """No track: the next measurement starts one."""
         self.t: float | None = None
-        self.p = np.full(3, np.nan)
-        self.v = np.zeros(3)
-        self.Ppp = np.full((3, 3), np.nan)
-        self.Ppv = np.zeros((3, 3))
-        self.Pvv = np.eye(3) * self.v0_var
+        self.x = np.zeros(6)  # (p, v)
+        self.P = np.eye(6) * np.nan
         self.rejects = 0
         self.last_d2 = 0.0
+        self._n = 0
 
     @property
     def active(self) -> bool:
         return self.t is not None
 
+    @property
+    def p(self) -> np.ndarray:
+        """(3,) m, the position."""
+        return self.x[:3]
+
+    @property
+    def v(self) -> np.ndarray:
+        """(3,) m/s, the velocity."""
+        return self.x[3:]
+
     def _start(self, t: float, z: np.ndarray, R: np.ndarray) -> None:
         self.t = t
-        self.p = z.copy()
-        self.v = np.zeros(3)
-        self.Ppp = R.copy()
-        self.Ppv = np.zeros((3, 3))
-        self.Pvv = np.eye(3) * self.v0_var
+        self.x = np.concatenate([z, np.zeros(3)])
+        self.P = np.zeros((6, 6))
+        self.P[:3, :3] = R
+        self.P[3:, 3:] = np.eye(3) * self.v0_var
         self.rejects = 0
         self.last_d2 = 0.0
+
+    def _transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """(F, Q) for a step of ``dt`` s (kept for the last dt: frames are periodic)."""
+        if self._model is None or abs(self._model[0] - dt) > 1e-9:
+            f = np.eye(6)
+            f[:3, 3:] = np.eye(3) * dt
+            q = self.q * np.kron([[dt**3 / 3.0, dt * dt / 2.0], [dt * dt / 2.0, dt]], np.eye(3))
+            self._model = (dt, f, q)
+        return self._model[1], self._model[2]
 
     def predict(self, t: float) -> None:
         """Propagate the state to time ``t`` (s); no-op without a track or for t ≤ now."""
         if self.t is None or t <= self.t:
             return
-        dt = t - self.t
-        q = self.q
-        self.p = self.p + dt * self.v
-        pv, vv = self.Ppv, self.Pvv
-        self.Ppp = (self.Ppp + dt * (pv + pv.T) + (dt * dt) * vv
-                    + np.eye(3) * (q * dt**3 / 3.0))
-        self.Ppv = pv + dt * vv + np.eye(3) * (q * dt * dt / 2.0)
-        self.Pvv = vv + np.eye(3) * (q * dt)
+        f, q = self._transition(t - self.t)
+        self.x = f @ self.x
+        self.P = f @ self.P @ f.T + q
         self.t = t
 
     def update(self, t: float, z: np.ndarray, R: np.ndarray) -> bool:
@@ -86,13 +97,12 @@ class ConstantVelocityTracker:
             self._start(t, z, R)
             return True
         self.predict(t)
-        S = self.Ppp + R
-        try:
-            Si = np.linalg.inv(S)
-        except np.linalg.LinAlgError:
+        S = self.P[:3, :3] + R
+        si = _inv3(S)
+        if si is None:
             return False
-        e = z - self.p
-        d2 = float(e @ Si @ e)
+        e = z - self.x[:3]
+        d2 = float(e @ (si @ e))
         self.last_d2 = d2
         if not d2 <= self.gate2:
             self.rejects += 1
@@ -101,19 +111,39 @@ class ConstantVelocityTracker:
                 return True
             return False
         self.rejects = 0
-        Kp = self.Ppp @ Si
-        Kv = self.Ppv.T @ Si
-        self.p = self.p + Kp @ e
-        self.v = self.v + Kv @ e
-        pp, pv = self.Ppp, self.Ppv
-        self.Ppp = pp - Kp @ pp
-        self.Ppv = pv - Kp @ pv
-        self.Pvv = self.Pvv - Kv @ pv
-        self.Ppp = 0.5 * (self.Ppp + self.Ppp.T)
-        self.Pvv = 0.5 * (self.Pvv + self.Pvv.T)
+        ph = self.P[:, :3]
+        k = ph @ si  # (6, 3)
+        self.x = self.x + k @ e
+        self.P = self.P - k @ ph.T
+        self._n += 1
+        if self._n % 64 == 0:  # rounding makes P drift from symmetric over many updates
+            self.P = 0.5 * (self.P + self.P.T)
         return True
 
     @property
     def position_std(self) -> float:
         """RMS over the axes of the position's 1-σ (m)."""
-        return math.sqrt(max(float(np.trace(self.Ppp)), 0.0) / 3.0)
+        return math.sqrt(max(float(self.P[0, 0] + self.P[1, 1] + self.P[2, 2]), 0.0) / 3.0)
+
+    @property
+    def position_cov(self) -> np.ndarray:
+        """(3, 3) m², the position's covariance."""
+        return self.P[:3, :3].copy()
+
+
+def _inv3(a: np.ndarray) -> np.ndarray | None:
+    """Inverse of a 3 × 3 matrix by cofactors (None if singular): cheaper than LAPACK's
+    call overhead at this size."""
+    a00, a01, a02 = float(a[0, 0]), float(a[0, 1]), float(a[0, 2])
+    a10, a11, a12 = float(a[1, 0]), float(a[1, 1]), float(a[1, 2])
+    a20, a21, a22 = float(a[2, 0]), float(a[2, 1]), float(a[2, 2])
+    c00, c01, c02 = a11 * a22 - a12 * a21, a12 * a20 - a10 * a22, a10 * a21 - a11 * a20
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    if not (det != 0.0 and math.isfinite(det)):
+        return None
+    inv = 1.0 / det
+    return np.array([
+        [c00 * inv, (a02 * a21 - a01 * a22) * inv, (a01 * a12 - a02 * a11) * inv],
+        [c01 * inv, (a00 * a22 - a02 * a20) * inv, (a02 * a10 - a00 * a12) * inv],
+        [c02 * inv, (a01 * a20 - a00 * a21) * inv, (a00 * a11 - a01 * a10) * inv],
+    ])

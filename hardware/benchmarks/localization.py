@@ -1,20 +1,33 @@
-"""``rrma-bench localization``: speed and accuracy of the localizer on simulated frames.
+"""``rrma-bench localization``: accuracy and speed of the localizer on simulated frames.
 
-Side by side in one run (frames from :class:`hardware.sim.array.SimMagnetometerArray`):
+Side by side in one run (frames from :class:`hardware.sim.array.SimMagnetometerArray`),
+three pipelines on the same frames:
 
-* **speed** — per-frame time (median, p99) of the full 6-D pipeline
-  (:meth:`core.localization.Localizer.update`) vs. ``scipy.optimize.least_squares``
-  with a finite-difference Jacobian solving the same 5-D problems (known |m|, the
-  same data, weights and warm starts), and our own 5-D solver on them;
-* **noise only** (point-dipole capsule, ideal sensors + noise): position RMS error
-  vs. the Cramér–Rao bound from the Jacobian at the true pose, for the 5-D
-  known-moment problem and for the estimator's own parameterization;
-* **realistic** (ring magnet, 1 % gains, 0.5° misalignment, offsets + background,
-  quantization, saturation, capsule moment +3 %, actuator moment +1 %): median
-  position / moment-direction errors, axis error after 1 s, for DMA, CRMA, RRMA;
-* **error budget** — one error source at a time;
-* **plain known-moment fit** under a 0.5 % actuator-moment error;
-* **in-situ calibration** — sweep, fit, and the accuracy with vs. without it.
+* **plain** — the known-moment 5-D fit: nominal |m|, no nuisance terms, sensor errors
+  not modelled, no tracker;
+* **current** — the issue-13 pipeline: free moment (5 % prior) + actuator-moment scale,
+  1 % gain error in the weights, per-frame output;
+* **new** — self-calibration of the gains in the session jointly with the capsule
+  (:mod:`core.localization.selfcal`), the session's |m| fixed once known (5-D), the
+  constant-velocity tracker, the axis's sign from real progress (seeded with the tube's
+  entry direction rounded to ±x/±y, as the operator's heading).
+
+Sections:
+
+* **realistic** — capsule heights (``--heights-cm``, default 5, 8, 11, 14), ring
+  magnet, 1 % per-axis gains, 0.5° misalignment, offsets with a background capture,
+  quantization, saturation, capsule moment ±3 % (alternating over the seeds), actuator
+  moment +1 %, 1 µT noise, the capsule's moment lagging the field (20 ms), each with
+  and without the calibration manoeuvre (4 s at the start, the capsule at rest), per
+  mode; medians from 2 s after the start of the session; the Cramér–Rao bounds of
+  each parameterization at the true poses (5-D known moment; the current model; the
+  joint window of the self-calibration with the gains unknown, 1 % prior);
+* **noise only** — point-dipole capsule, ideal sensors + 1 µT: the per-frame fit's RMS
+  after self-calibration against the 5-D known-moment bound;
+* **in-situ calibration** — the bench sweep without capsule (``rrma-hw array calibrate``);
+* **speed** — per-frame time (median, mean with the self-calibration's iterations
+  amortized, p99), interleaved with ``scipy.optimize.least_squares`` on the same 5-D
+  problems.
 
 The process pins itself to one CPU (Linux) unless ``--no-pin``; on a shared machine
 the times are pessimistic.
@@ -32,30 +45,37 @@ from typing import Any
 
 import numpy as np
 
-from core.cli.args import SEED, bounded, output_file
+from core.cli.args import SEED, BoundedList, bounded, output_file
 
-HELP = "localization: speed vs scipy least_squares, accuracy vs ground truth and Cramér–Rao"
+HELP = "localization: accuracy vs ground truth and Cramér–Rao at 5–14 cm, speed vs scipy"
 
-NOISE_T = 0.6e-6  # AK8963 noise RMS per axis, estimate (PHYSICS.md 0.3–1 µT)
+NOISE_T = 1.0e-6  # noise RMS per axis of these cases (the issue's 1 µT; PHYSICS.md 0.3–1 µT)
+MANOEUVRE_S = 4.0  # the calibration manoeuvre at the start of a session (s)
+EVAL_FROM_S = 2.0  # accuracy counted from this long after the start of the session (s)
 
-
-#: simulated seconds per run: ≥ 1.5 s (the axis needs 1 s of history, then frames to score);
-#: ≤ 60 s: about 25 runs of it at ≈ 1–2 ms a frame (simulation + fit) ≈ 1 h at most
+#: simulated seconds per run after the manoeuvre: ≥ 1.5 s; ≤ 60 s (about 70 runs of it at
+#: ≈ 1 ms a frame for the three pipelines ≈ 1 h at most)
 SECONDS = bounded(1.5, 60, "s")
-#: seeds per mode of the realistic runs (3 modes × 20 × SECONDS)
+#: seeds per case (capsule moment +3 % on even seeds, −3 % on odd ones)
 REALISTIC_SEEDS = bounded(1, 20, "seeds", integer=True)
+#: capsule heights above the sensor plane (cm): the world's tube height 8 cm, a patient's
+#: 8–15 cm; the array's own z = 0 is excluded (a sensor would sit in the magnet)
+HEIGHTS_CM = BoundedList(bounded(2, 30, "cm"), 8)
+PIPELINES = ("plain", "current", "new")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=SEED, default=0, help=f"simulation seed, in {SEED} (default 0)")
     # --seconds is checked in run() (ValueError naming it), not by an argparse type: callers
     # build the parser themselves and expect run() to reject it
-    p.add_argument("--seconds", type=float, default=3.0,
-                   help=f"simulated seconds per run, in {SECONDS} (default 3)")
-    p.add_argument("--modes", default="dma,crma,rrma", help="modes of the realistic runs")
-    p.add_argument("--realistic-seeds", type=REALISTIC_SEEDS, default=5,
-                   help=f"seeds per mode for the realistic runs, in {REALISTIC_SEEDS} "
-                   "(default 5)")
+    p.add_argument("--seconds", type=float, default=5.0,
+                   help=f"simulated seconds per run after the manoeuvre, in {SECONDS} (default 5)")
+    p.add_argument("--modes", default="rrma,crma,dma", help="modes of the realistic runs")
+    p.add_argument("--heights-cm", type=HEIGHTS_CM, default=[5.0, 8.0, 11.0, 14.0],
+                   help=f"capsule heights of the realistic runs, {HEIGHTS_CM} (default 5,8,11,14)")
+    p.add_argument("--realistic-seeds", type=REALISTIC_SEEDS, default=3,
+                   help=f"seeds per case for the realistic runs, in {REALISTIC_SEEDS} "
+                   "(default 3)")
     p.add_argument("--json", default=None, metavar="PATH|-", type=output_file(stdout=True),
                    help="also write JSON ('-': stdout); its directory must exist")
     p.add_argument("--no-pin", action="store_true", help="do not pin to one CPU")
@@ -66,16 +86,44 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(c))
 
 
-def _run_localizer(run: dict, loc, label: str, calibration=None) -> dict:
+def _entry_heading(run: dict) -> np.ndarray:
+    """The operator's coarse "go this way": the true entry axis rounded to ±x or ±y."""
+    a = run["true_axes"][0]
+    k = int(np.argmax(np.abs(a[:2])))
+    h = np.zeros(3)
+    h[k] = 1.0 if a[k] >= 0 else -1.0
+    return h
+
+
+def _localizer(run: dict, pipeline: str):
+    """The pipeline under test for a simulated run (its background, nominal moment)."""
+    from core.localization import Localizer
+
+    kws: dict[str, dict[str, Any]] = {
+        "plain": dict(estimate_moment=False, estimate_actuator_scale=False,
+                      gain_rel_sigma=0.0, ring_length_m=0.0, self_calibrate=False, track=False),
+        "current": dict(self_calibrate=False, track=False),
+        "new": {},
+        "known_5d": dict(estimate_moment=False, estimate_actuator_scale=False,
+                         gain_rel_sigma=0.0, ring_length_m=0.0, track=False),
+    }
+    kw = kws[pipeline]
+    loc = Localizer(run["sensor_positions"], background=run["background"],
+                    capsule_moment=float(run["capsule_moment"]), noise_T=NOISE_T, **kw)
+    loc.seed_heading(_entry_heading(run))
+    return loc
+
+
+def _run_localizer(run: dict, loc, label: str, t_eval: float) -> dict:
+    """Localize every frame; errors from ``t_eval`` (s) on: position (the output and the
+    per-frame fit), moment direction, axis (signed), and the per-frame times."""
     from tqdm import tqdm
 
     from core.types import MagFrame
 
     T = len(run["timestamps"])
-    pos = np.full((T, 3), np.nan)
-    mdir = np.full((T, 3), np.nan)
-    axis = np.full((T, 3), np.nan)
-    ok = np.zeros(T, bool)
+    pos, fit, mdir, axis = (np.full((T, 3), np.nan) for _ in range(4))
+    ok, cal = np.zeros(T, bool), np.zeros(T, bool)
     times = np.empty(T)
     for k in tqdm(range(T), desc=label, unit="frame", file=sys.stderr, leave=False):
         f = MagFrame(k, float(run["timestamps"][k]), run["readings"][k], run["valid"][k])
@@ -83,56 +131,74 @@ def _run_localizer(run: dict, loc, label: str, calibration=None) -> dict:
         est = loc.update(f, run["actuator_positions"][k], run["actuator_moments"][k])
         times[k] = time.perf_counter() - t0
         pos[k], mdir[k], ok[k] = est.position, est.moment_dir, est.ok
+        fit[k] = est.info.get("fit_position", est.position)
+        cal[k] = bool(est.info.get("calibrated", False))
         if est.axis is not None:
             axis[k] = est.axis
-    t = run["timestamps"]
-    pe = np.linalg.norm(pos - run["true_positions"], axis=1)
-    me = _angle_deg(mdir, run["true_moment_dirs"])
-    late = t >= t[0] + 1.0
-    have_axis = late & np.all(np.isfinite(axis), axis=1)
-    ae = _angle_deg(axis[have_axis], run["true_axes"][have_axis])
+    late = run["timestamps"] >= t_eval
+    pe = np.linalg.norm(pos - run["true_positions"], axis=1)[late]
+    fe = np.linalg.norm(fit - run["true_positions"], axis=1)[late]
+    me = _angle_deg(mdir, run["true_moment_dirs"])[late]
+    have = late & np.all(np.isfinite(axis), axis=1)
+    ae = _angle_deg(axis[have], run["true_axes"][have])
     ms = times[1:] * 1e3
     return {
         "position_error_median_mm": float(np.nanmedian(pe) * 1e3),
         "position_error_p95_mm": float(np.nanpercentile(pe, 95) * 1e3),
-        "position_error_rms_mm": float(np.sqrt(np.nanmean(pe**2)) * 1e3),
+        "fit_position_error_median_mm": float(np.nanmedian(fe) * 1e3),
         "moment_dir_error_median_deg": float(np.nanmedian(me)),
         "axis_error_median_deg": float(np.median(ae)) if len(ae) else None,
-        "axis_error_p95_deg": float(np.percentile(ae, 95)) if len(ae) else None,
-        "axis_available_fraction_after_1s": float(have_axis.sum() / max(late.sum(), 1)),
+        "axis_available_fraction": float(have.sum() / max(late.sum(), 1)),
         "ok_fraction": float(ok.mean()),
+        "calibrated_from_s": (float(run["timestamps"][np.argmax(cal)]) if cal.any() else None),
         "per_frame_ms_median": float(np.median(ms)),
+        "per_frame_ms_mean": float(np.mean(ms)),
         "per_frame_ms_p99": float(np.percentile(ms, 99)),
-        "first_frame_ms": float(times[0] * 1e3),
-        "_pe": pe,
+        "_fit": fit, "_cal": cal,
     }
 
 
-def _crb(run: dict, sigma_T: float, every: int = 5) -> dict:
-    """RMS 3-D position Cramér–Rao bounds (m) at the true poses: 5-D known moment, and
-    the estimator's model (free moment with 5 % prior, actuator-scale nuisance, 2 % prior)."""
+def _crb(run: dict, sigma_T: float, every: int = 10, window_every: int = 50) -> dict:
+    """RMS 3-D position Cramér–Rao bounds (mm) at the true poses: 5-D known moment; the
+    current model (free moment with 5 % prior, actuator-scale nuisance, 2 % prior); the
+    self-calibration's joint window (1.5 s, every 10th frame, the gains unknown with a
+    1 % prior; position at the window's newest frame)."""
     from core.localization.model import Problem, fisher_information
+    from core.localization.selfcal import PRIOR_GAIN_SIGMA, window_bound
     from core.magnetics import dipole_field
 
     s = run["sensor_positions"]
     m0 = float(run["capsule_moment"])
-    tr5, tr6 = [], []
+    tr5, tr6, trw = [], [], []
     for k in range(0, len(run["timestamps"]), every):
         v = run["valid"][k]
         sig = np.full(int(v.sum()), sigma_T)
-        m = run["true_moment_dirs"][k] * m0
-        p = run["true_positions"][k]
+        m, p = run["true_moment_dirs"][k] * m0, run["true_positions"][k]
         b_act = dipole_field(s[v], run["actuator_positions"][k], run["actuator_moments"][k])
         pr5 = Problem(s=s[v], b=np.zeros((v.sum(), 3)), sigma=sig, m0=m0, moment="fixed")
         pr6 = Problem(s=s[v], b=np.zeros((v.sum(), 3)), sigma=sig, m0=m0, moment="free",
                       b_act=b_act, m_prior_rel=0.05, act_prior_rel=0.02)
         tr5.append(np.trace(np.linalg.inv(fisher_information(pr5, p, m))[0:3, 0:3]))
         tr6.append(np.trace(np.linalg.inv(fisher_information(pr6, p, m, np.zeros(1)))[0:3, 0:3]))
-    return {"crb_5d_rms_mm": float(np.sqrt(np.mean(tr5)) * 1e3),
-            "crb_model_rms_mm": float(np.sqrt(np.mean(tr6)) * 1e3)}
+    n = len(s)
+    lam = np.broadcast_to(np.eye(3) / PRIOR_GAIN_SIGMA**2, (n, 3, 3))
+    for end in range(150, len(run["timestamps"]), window_every):
+        fr = np.arange(end - 150 + 10, end + 1, 10)
+        ba = np.array([dipole_field(s, run["actuator_positions"][k], run["actuator_moments"][k])
+                       for k in fr])
+        tt = run["timestamps"][fr] - run["timestamps"][end]
+        vel = (run["true_positions"][fr[-1]] - run["true_positions"][fr[0]]) / max(-tt[0], 1e-9)
+        cov = window_bound(s, tt, ba, run["valid"][fr] / sigma_T**2, run["true_moment_dirs"][fr],
+                           m0, run["true_positions"][end], vel,
+                           np.broadcast_to(np.eye(3), (n, 3, 3)), lam)
+        trw.append(np.trace(cov[:3, :3]))
+    out: dict[str, float | None] = {"crb_5d_rms_mm": float(np.sqrt(np.mean(tr5)) * 1e3),
+           "crb_current_rms_mm": float(np.sqrt(np.mean(tr6)) * 1e3)}
+    out["crb_joint_window_rms_mm"] = float(np.sqrt(np.mean(trw)) * 1e3) if trw else None
+    return out
 
 
-def _speed(run: dict, loc, max_frames: int = 300) -> dict:
+def _speed(run: dict, loc, max_frames: int = 500) -> dict:
     """Interleaved per-frame timing (so that all three see the same machine load):
     the full pipeline ``update()``, then on that frame's data, weights and warm start
     the 5-D known-magnitude problem solved by scipy ``least_squares`` (2-point
@@ -185,6 +251,7 @@ def _speed(run: dict, loc, max_frames: int = 300) -> dict:
     return {
         "frames": len(t_full),
         "full_pipeline_ms_median": float(np.median(ms_f)),
+        "full_pipeline_ms_mean": float(np.mean(ms_f)),
         "full_pipeline_ms_p99": float(np.percentile(ms_f, 99)),
         "scipy_fd_ms_median": float(np.median(ms_sp)),
         "scipy_fd_ms_p99": float(np.percentile(ms_sp, 99)),
@@ -220,14 +287,6 @@ def _strip(d: dict) -> dict:
     return {k: v for k, v in d.items() if not k.startswith("_")}
 
 
-def _localizer_for(run: dict, **kw):
-    """The localizer under test for a simulated run (its background, nominal moment, noise)."""
-    from core.localization import Localizer
-
-    return Localizer(run["sensor_positions"], background=run["background"],
-                     capsule_moment=float(run["capsule_moment"]), noise_T=NOISE_T, **kw)
-
-
 def _check_args(args) -> list[str]:
     """Validate the flags; returns the modes of the realistic runs (upper case)."""
     SECONDS.check("--seconds", args.seconds)
@@ -248,116 +307,80 @@ def _pin_to_one_cpu(no_pin: bool) -> int | None:
     return cpus[-1]
 
 
-def _noise_only(seed: int, secs: float) -> dict:
-    """1. Point-dipole capsule, ideal sensors + noise: RMS errors vs the Cramér–Rao bounds."""
+def _realistic_spec(mode: str, height_m: float, manoeuvre: bool, seed: int, secs: float):
     from hardware.sim.array import ArrayErrors
-    from hardware.sim.recording_npz import RunSpec, simulate_run
+    from hardware.sim.recording_npz import RunSpec
 
-    spec = RunSpec(mode="RRMA", duration_s=secs, seed=seed, point_dipole=True,
-                   errors=ArrayErrors.ideal(NOISE_T))
-    r_n = simulate_run(spec)
-    matched = _run_localizer(r_n, _localizer_for(r_n, gain_rel_sigma=0.0, ring_length_m=0.0),
-                             "noise-only (matched weights)")
-    default = _run_localizer(r_n, _localizer_for(r_n), "noise-only (default weights)")
-    known = _run_localizer(r_n, _localizer_for(r_n, gain_rel_sigma=0.0, ring_length_m=0.0,
-                                               estimate_moment=False,
-                                               estimate_actuator_scale=False),
-                           "noise-only (known moment)")
-    crb = _crb(r_n, NOISE_T)
-    return {
-        **crb,
-        "ours_position_rms_mm": matched["position_error_rms_mm"],
-        "ours_ratio_to_crb_model": matched["position_error_rms_mm"] / crb["crb_model_rms_mm"],
-        "ours_default_weights_position_rms_mm": default["position_error_rms_mm"],
-        "known_moment_fit_position_rms_mm": known["position_error_rms_mm"],
-        "known_moment_ratio_to_crb_5d": known["position_error_rms_mm"] / crb["crb_5d_rms_mm"],
-    }
+    man = MANOEUVRE_S if manoeuvre else 0.0
+    # both last as long: the accuracy is counted over the same span of the session
+    return RunSpec(mode=mode, duration_s=secs + MANOEUVRE_S, seed=seed,
+                   start=(-0.04, -0.02, height_m), errors=ArrayErrors(noise_T=NOISE_T),
+                   capsule_moment_error=0.03 if seed % 2 == 0 else -0.03,
+                   actuator_moment_error=0.01, moment_lag_s=0.02, manoeuvre_s=man)
 
 
-#: the accuracy figures reported per realistic run, without and with in-situ calibration
-_REALISTIC_KEYS = ("position_error_median_mm", "moment_dir_error_median_deg",
-                   "axis_error_median_deg")
+#: the accuracy figures reported per realistic run and pipeline
+_KEYS = ("position_error_median_mm", "fit_position_error_median_mm",
+         "moment_dir_error_median_deg", "axis_error_median_deg")
 
 
-def _realistic_run(mode: str, seed: int, secs: float) -> dict:
-    """One realistic run (ring, sensor errors, moments off by +3 % / +1 %), localized
-    without and (under ``calibrated``) with an in-situ calibration."""
-    from core.localization import Localizer
-    from hardware.sim.recording_npz import RunSpec, simulate_run
+def _realistic_case(mode: str, height_m: float, manoeuvre: bool, seeds, secs: float) -> dict:
+    """One case over the seeds: each pipeline's medians (median over seeds [worst]), the
+    bounds, and the new pipeline's times."""
+    from hardware.sim.recording_npz import simulate_run
 
-    spec = RunSpec(mode=mode, duration_s=secs, seed=seed, capsule_moment_error=0.03,
-                   actuator_moment_error=0.01)
-    r = simulate_run(spec)
-    res = _strip(_run_localizer(r, _localizer_for(r), f"realistic {mode} seed {seed}"))
-    cal, _ = _calibrate(r, 0.01)
-    rc = _run_localizer(r, Localizer(r["sensor_positions"], calibration=cal,
-                                     background=r["background"],
-                                     capsule_moment=float(r["capsule_moment"]),
-                                     noise_T=NOISE_T, gain_rel_sigma=0.002),
-                        f"calibrated {mode} seed {seed}")
-    res["calibrated"] = {k: rc[k] for k in _REALISTIC_KEYS}
-    res["seed"] = seed
-    return res
+    runs: dict[str, list[dict]] = {p: [] for p in PIPELINES}
+    bounds = []
+    for sd in seeds:
+        r = simulate_run(_realistic_spec(mode, height_m, manoeuvre, sd, secs))
+        for p in PIPELINES:
+            res = _run_localizer(r, _localizer(r, p), f"{mode} {height_m * 100:.0f} cm {p} "
+                                 f"seed {sd}", EVAL_FROM_S)
+            runs[p].append(_strip(res))
+        bounds.append(_crb(r, NOISE_T))
+    out: dict[str, Any] = {"height_cm": height_m * 100, "manoeuvre": manoeuvre}
+    for p, rs in runs.items():
+        out[p] = _summary(rs)
+    for k in bounds[0]:
+        vals = [b[k] for b in bounds if b[k] is not None]
+        out[k] = float(np.median(vals)) if vals else None
+    return out
 
 
-def _summarize_realistic(runs: list[dict]) -> dict:
-    """Median over the runs of each figure, and the worst run (``…_worst``)."""
-    summ: dict[str, object] = {}
-    for k in _REALISTIC_KEYS + ("position_error_p95_mm", "ok_fraction", "per_frame_ms_median",
-                                "per_frame_ms_p99"):
+def _summary(runs: list[dict]) -> dict:
+    """Median over the runs of each figure and the worst run (``…_worst``); the runs."""
+    summ: dict[str, Any] = {}
+    for k in _KEYS + ("per_frame_ms_median", "per_frame_ms_mean", "ok_fraction"):
         vals = [x[k] for x in runs if x[k] is not None]
         summ[k] = float(np.median(vals)) if vals else None
-        summ[k.replace("median", "worst") if "median" in k else k + "_worst"] = (
-            (float(max(vals)) if "ok" not in k else float(min(vals))) if vals else None)
-    for k in _REALISTIC_KEYS:
-        vals = [x["calibrated"][k] for x in runs if x["calibrated"][k] is not None]
-        summ["calibrated_" + k] = float(np.median(vals)) if vals else None
-        summ["calibrated_" + k.replace("median", "worst")] = float(max(vals)) if vals else None
+        if k in _KEYS:
+            summ[k.replace("median", "worst")] = float(max(vals)) if vals else None
     summ["runs"] = runs
     return summ
 
 
-def _error_budget(seed: int, secs: float) -> dict:
-    """3. RRMA with one error source at a time (ours)."""
+def _noise_only(seed: int, heights=(0.08, 0.11), secs: float = 10.0) -> dict:
+    """Point-dipole capsule, ideal sensors + noise: each pipeline's per-frame fit RMS (the
+    new one's once calibrated) against the 5-D known-moment bound, and its output RMS."""
     from hardware.sim.array import ArrayErrors
     from hardware.sim.recording_npz import RunSpec, simulate_run
 
-    ideal = ArrayErrors.ideal(NOISE_T)
-    cases: dict[str, dict[str, Any]] = {
-        "noise": dict(errors=ideal, point_dipole=True),
-        "ring_model": dict(errors=ideal),
-        "gains_1pct_misalign_0.5deg": dict(
-            errors=ArrayErrors(offset_max_T=0.0, lsb_T=0.0), point_dipole=True),
-        "offsets_quantization": dict(
-            errors=ArrayErrors(gain_sigma=0.0, misalignment_sigma_rad=0.0), point_dipole=True),
-        "capsule_moment_+3pct": dict(errors=ideal, point_dipole=True, capsule_moment_error=0.03),
-        "actuator_moment_+1pct": dict(errors=ideal, point_dipole=True,
-                                      actuator_moment_error=0.01),
-    }
-    budget = {}
-    for name, kw in cases.items():
-        r = simulate_run(RunSpec(mode="RRMA", duration_s=min(secs, 2.0), seed=seed, **kw))
-        res = _run_localizer(r, _localizer_for(r), f"budget {name}")
-        budget[name] = {k: res[k] for k in _REALISTIC_KEYS}
-    return budget
-
-
-def _actuator_moment_error(seed: int, secs: float) -> dict:
-    """4. A plain known-moment fit and ours under a 0.5 % actuator-moment error."""
-    from hardware.sim.array import ArrayErrors
-    from hardware.sim.recording_npz import RunSpec, simulate_run
-
-    r = simulate_run(RunSpec(mode="RRMA", duration_s=min(secs, 2.0), seed=seed,
-                             errors=ArrayErrors.ideal(NOISE_T), actuator_moment_error=0.005))
-    plain = _run_localizer(r, _localizer_for(r, estimate_moment=False,
-                                             estimate_actuator_scale=False,
-                                             gain_rel_sigma=0.0, ring_length_m=0.0), "plain 5-D")
-    ours = _run_localizer(r, _localizer_for(r), "ours")
-    return {
-        "plain_known_moment_position_error_median_mm": plain["position_error_median_mm"],
-        "plain_known_moment_ok_fraction": plain["ok_fraction"],
-        "ours_position_error_median_mm": ours["position_error_median_mm"],
-    }
+    out = {}
+    for h in heights:
+        r = simulate_run(RunSpec(mode="RRMA", duration_s=secs, seed=seed, start=(-0.04, -0.02, h),
+                                 point_dipole=True, errors=ArrayErrors.ideal(NOISE_T)))
+        crb = _crb(r, NOISE_T)
+        case: dict[str, Any] = {"crb_5d_rms_mm": crb["crb_5d_rms_mm"]}
+        for p in ("known_5d", "current", "new"):
+            res = _run_localizer(r, _localizer(r, p), f"noise only {h * 100:.0f} cm {p}", 0.0)
+            use = res["_cal"] if p == "new" and res["_cal"].any() else (
+                r["timestamps"] >= EVAL_FROM_S)
+            e = res["_fit"][use] - r["true_positions"][use]
+            rms = float(np.sqrt(np.mean(np.sum(e * e, axis=1))) * 1e3)
+            case[p] = {"fit_rms_mm": rms, "ratio_to_crb_5d": rms / crb["crb_5d_rms_mm"],
+                       "calibrated_from_s": res["calibrated_from_s"]}
+        out[f"{h * 100:.0f}cm"] = case
+    return out
 
 
 def _calibration_recovery(seed: int) -> dict:
@@ -376,28 +399,25 @@ def _calibration_recovery(seed: int) -> dict:
 
 
 def run(args) -> int:
-    from hardware.sim.recording_npz import RunSpec, simulate_run
+    from hardware.sim.recording_npz import simulate_run
 
     modes = _check_args(args)
     pinned = _pin_to_one_cpu(args.no_pin)
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     seed, secs = args.seed, args.seconds
-    out: dict = {"seed": seed, "seconds": secs, "pinned_cpu": pinned,
-                 "loadavg_at_start": list(load) if load else None, "noise_uT": NOISE_T * 1e6}
-    out["noise_only"] = _noise_only(seed, secs)
-    # 2. realistic, per mode, over several seeds; without and with in-situ calibration
+    seeds = range(seed, seed + args.realistic_seeds)
+    out: dict = {"seed": seed, "seconds": secs, "pinned_cpu": pinned, "noise_uT": NOISE_T * 1e6,
+                 "loadavg_at_start": list(load) if load else None,
+                 "manoeuvre_s": MANOEUVRE_S, "evaluated_from_s": EVAL_FROM_S}
     out["realistic"] = {
-        mode: _summarize_realistic([_realistic_run(mode, sd, secs)
-                                    for sd in range(seed, seed + args.realistic_seeds)])
+        mode: [_realistic_case(mode, h / 100.0, man, seeds, secs)
+               for h in args.heights_cm for man in (False, True)]
         for mode in modes
     }
-    out["error_budget_rrma"] = _error_budget(seed, secs)
-    out["actuator_moment_0.5pct"] = _actuator_moment_error(seed, secs)
+    out["noise_only"] = _noise_only(seed)
     out["calibration"] = _calibration_recovery(seed)
-    # 6. speed (interleaved, realistic RRMA frames)
-    r = simulate_run(RunSpec(mode="RRMA", duration_s=secs, seed=seed,
-                             capsule_moment_error=0.03, actuator_moment_error=0.01))
-    out["speed"] = _speed(r, _localizer_for(r))
+    r = simulate_run(_realistic_spec("RRMA", 0.11, False, seed, secs))
+    out["speed"] = _speed(r, _localizer(r, "new"))
     _print(out, sys.stderr if args.json == "-" else sys.stdout)
     if args.json:
         text = json.dumps(out, indent=1, default=float)
@@ -410,66 +430,60 @@ def run(args) -> int:
 
 
 def _print(o: dict, stream) -> None:
-    """The side-by-side table (to stderr when the JSON goes to stdout)."""
+    """The side-by-side tables (to stderr when the JSON goes to stdout)."""
 
     def p(*a):
         print(*a, file=stream)
 
-    sp = o["speed"]
-    p(f"rrma-bench localization  seed={o['seed']}  {o['seconds']} s/run  "
-      f"cpu={o['pinned_cpu']}  loadavg={o['loadavg_at_start']}")
-    p("\n== speed (per frame, ms) ==")
-    p(f"  {'':32s} {'median':>8s} {'p99':>8s}")
-    p(f"  {'full 6-D pipeline (update)':32s} {sp['full_pipeline_ms_median']:8.3f} "
-      f"{sp['full_pipeline_ms_p99']:8.3f}")
-    p(f"  {'ours, 5-D LM analytic J':32s} {sp['ours_5d_ms_median']:8.3f} "
-      f"{sp['ours_5d_ms_p99']:8.3f}")
-    p(f"  {'scipy least_squares 2-point J':32s} {sp['scipy_fd_ms_median']:8.3f} "
-      f"{sp['scipy_fd_ms_p99']:8.3f}")
-    p(f"  speed-up vs scipy: full pipeline {sp['speedup_full_vs_scipy']:.1f}x, 5-D solver "
-      f"{sp['speedup_5d_vs_scipy']:.1f}x  ({sp['frames']} frames, interleaved; scipy "
-      f"median {sp['scipy_fd_nfev_median']:.0f} evaluations; 5-D solutions agree within "
-      f"{sp['solutions_max_difference_mm']:.2e} mm)")
-    n = o["noise_only"]
-    p("\n== noise only (point dipole, ideal sensors + noise) ==")
-    p(f"  ours (6-D + nuisance):  RMS {n['ours_position_rms_mm']:.4f} mm   CRB(model) "
-      f"{n['crb_model_rms_mm']:.4f} mm   ratio {n['ours_ratio_to_crb_model']:.3f}")
-    p(f"  known-moment 5-D fit:   RMS {n['known_moment_fit_position_rms_mm']:.4f} mm   "
-      f"CRB(5-D) {n['crb_5d_rms_mm']:.4f} mm   ratio {n['known_moment_ratio_to_crb_5d']:.3f}")
-    p(f"  ours with default (robust) weights: RMS "
-      f"{n['ours_default_weights_position_rms_mm']:.4f} mm")
-    p("\n== realistic errors (ring, gains 1 %, misalign 0.5°, offsets, LSB, saturation, "
-      "capsule m +3 %, actuator m +1 %) ==")
-    p("   median over seeds of the per-run medians [worst seed]; axis after 1 s of motion")
-    p(f"  {'mode':5s} {'position mm':>16s} {'moment dir °':>16s} {'axis °':>16s} {'ok':>5s} "
-      f"{'ms med':>7s} {'ms p99':>7s}")
+    p(f"rrma-bench localization  seed={o['seed']}  {o['seconds']} s/run (+{o['manoeuvre_s']:g} s "
+      f"manoeuvre)  cpu={o['pinned_cpu']}  loadavg={o['loadavg_at_start']}")
+    p(f"\n== realistic (ring, gains 1 %, misalign 0.5°, offsets, LSB, saturation, capsule m ±3 %, "
+      f"actuator m +1 %, {o['noise_uT']:g} µT, moment lag 20 ms) ==")
+    p(f"   medians from {o['evaluated_from_s']:g} s after the start over the seeds [worst seed]; "
+      "position = the output (tracker for 'new'); CRB mm: 5-D | current | joint window")
+    for mode, cases in o["realistic"].items():
+        p(f"  {mode}")
+        p(f"  {'cm':>3s} {'man':>3s} {'pipeline':8s} {'position mm':>15s} {'fit mm':>7s} "
+          f"{'moment °':>14s} {'axis °':>14s} {'ms med/mean':>12s}  CRB")
+        for c in cases:
+            _print_case(p, c)
+    _print_tail(p, o)
 
-    def cell(r, k, pre=""):
-        v, w = r[pre + k], r[pre + k.replace("median", "worst")]
-        return "n/a" if v is None else f"{v:.3f} [{w:.3f}]"
 
-    for mode, r in o["realistic"].items():
-        p(f"  {mode:5s} {cell(r, 'position_error_median_mm'):>16s} "
-          f"{cell(r, 'moment_dir_error_median_deg'):>16s} "
-          f"{cell(r, 'axis_error_median_deg'):>16s} {r['ok_fraction']:5.2f} "
-          f"{r['per_frame_ms_median']:7.3f} {r['per_frame_ms_p99']:7.3f}")
-    p("  after in-situ calibration (same runs):")
-    for mode, r in o["realistic"].items():
-        p(f"  {mode:5s} {cell(r, 'position_error_median_mm', 'calibrated_'):>16s} "
-          f"{cell(r, 'moment_dir_error_median_deg', 'calibrated_'):>16s} "
-          f"{cell(r, 'axis_error_median_deg', 'calibrated_'):>16s}")
-    p("\n== error budget (RRMA, one source at a time; ours) ==")
-    for name, r in o["error_budget_rrma"].items():
-        ax = r["axis_error_median_deg"]
-        p(f"  {name:30s} pos {r['position_error_median_mm']:.3f} mm  m̂ "
-          f"{r['moment_dir_error_median_deg']:.3f}°  axis "
-          f"{'n/a' if ax is None else f'{ax:.2f}°'}")
-    a = o["actuator_moment_0.5pct"]
-    p("\n== actuator moment 0.5 % off ==")
-    p(f"  plain known-moment fit: {a['plain_known_moment_position_error_median_mm']:.3f} mm "
-      f"(ok {a['plain_known_moment_ok_fraction']:.2f});  ours: "
-      f"{a['ours_position_error_median_mm']:.3f} mm")
+def _cell(r: dict, k: str) -> str:
+    v, w = r[k], r[k.replace("median", "worst")]
+    return "n/a" if v is None else f"{v:.2f} [{w:.2f}]"
+
+
+def _print_case(p, c: dict) -> None:
+    crb = " | ".join("n/a" if c[k] is None else f"{c[k]:.3f}" for k in
+                     ("crb_5d_rms_mm", "crb_current_rms_mm", "crb_joint_window_rms_mm"))
+    for i, name in enumerate(PIPELINES):
+        r = c[name]
+        man = "yes" if c["manoeuvre"] else "no"
+        head = f"  {c['height_cm']:3.0f} {man:>3s}" if i == 0 else " " * 9
+        p(f"{head} {name:8s} {_cell(r, 'position_error_median_mm'):>15s} "
+          f"{r['fit_position_error_median_mm']:7.2f} "
+          f"{_cell(r, 'moment_dir_error_median_deg'):>14s} "
+          f"{_cell(r, 'axis_error_median_deg'):>14s} {r['per_frame_ms_median']:5.3f}/"
+          f"{r['per_frame_ms_mean']:5.3f}" + (f"  {crb}" if i == 0 else ""))
+
+
+def _print_tail(p, o: dict) -> None:
+    p("\n== noise only (point dipole, ideal sensors + noise): per-frame fit RMS / CRB 5-D ==")
+    for h, c in o["noise_only"].items():
+        p(f"  {h}: CRB 5-D {c['crb_5d_rms_mm']:.4f} mm;  " + ";  ".join(
+            f"{k} {c[k]['fit_rms_mm']:.4f} mm ({c[k]['ratio_to_crb_5d']:.3f}×)"
+            for k in ("known_5d", "current", "new"))
+          + f"  [new calibrated from {c['new']['calibrated_from_s']} s]")
     c = o["calibration"]
-    p(f"\n== in-situ calibration ({c['sweep_poses']} sweep poses) ==")
+    p(f"\n== in-situ calibration, bench sweep without capsule ({c['sweep_poses']} poses) ==")
     p(f"  gain-matrix RMS error {c['gain_matrix_rms_error_before']:.4f} -> "
       f"{c['gain_matrix_rms_error_after']:.5f}")
+    sp = o["speed"]
+    p("\n== speed (per frame, ms; new pipeline, interleaved with scipy) ==")
+    p(f"  full pipeline: median {sp['full_pipeline_ms_median']:.3f}, mean (self-calibration "
+      f"amortized) {sp['full_pipeline_ms_mean']:.3f}, p99 {sp['full_pipeline_ms_p99']:.3f}")
+    p(f"  5-D LM {sp['ours_5d_ms_median']:.3f};  scipy least_squares 2-point "
+      f"{sp['scipy_fd_ms_median']:.3f}  ({sp['frames']} frames; solutions agree within "
+      f"{sp['solutions_max_difference_mm']:.2e} mm)")

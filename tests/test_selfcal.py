@@ -1,0 +1,164 @@
+"""Self-calibration of the gains in the session: the window's eliminated Gauss–Newton step
+against a dense one built by finite differences; the gains converge to the simulated
+array's true gains (the whole 3 × 3 with the calibration manoeuvre); nothing is learnt
+without a turning field (DMA); persistence per array."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.layout import grid_positions
+from core.localization import Localizer
+from core.localization.selfcal import (
+    SelfCalibration,
+    _tangents,
+    dipole_fields,
+    selfcal_path,
+    window_step,
+)
+from core.magnetics import dipole_field
+from core.types import MagFrame
+from hardware.sim.array import ArrayErrors
+from hardware.sim.recording_npz import RunSpec, simulate_run
+
+
+def _pred(s, tt, ba, u, mu, p0, v, gain, x):
+    """The readings the window's model predicts for parameters x = (δp₀, δv, δμ, δ_t)."""
+    nt = len(tt)
+    dp, dv, dmu, dt = x[:3], x[3:6], x[6], x[7:7 + 2 * nt].reshape(nt, 2)
+    uu = u + (_tangents(u) @ dt[:, :, None])[..., 0]
+    uu /= np.linalg.norm(uu, axis=1)[:, None]
+    b, _, _ = dipole_fields(s, (p0 + dp) + tt[:, None] * (v + dv), (mu + dmu) * uu)
+    z = ba + b
+    if gain.shape[2] == 4:
+        z = np.concatenate([z, np.ones(z.shape[:2] + (1,))], axis=2)
+    return np.einsum("nrl,tnl->tnr", gain, z), z
+
+
+@pytest.mark.parametrize("k", [3, 4])
+def test_window_step_matches_a_dense_gauss_newton(k):
+    """Same linearization point, same priors: the eliminated step (δp₀, δv, δμ, δû, δG)
+    equals the dense normal equations' over every unknown (capsule part by central
+    finite differences, the gains' exactly)."""
+    rng = np.random.default_rng(4)
+    s = grid_positions()[::4]  # 20 sensors
+    n, nt = len(s), 6
+    tt = np.linspace(-0.4, 0.0, nt)
+    u = rng.standard_normal((nt, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    mu, p0, v = 0.93, np.array([0.01, 0.02, 0.08]), np.array([2e-3, 0.0, 0.0])
+    ba = np.stack([dipole_field(s, [0.02 * t, 0.0, 0.25], [40.0, 30.0 * t, 50.0]) for t in tt])
+    gain = np.zeros((n, 3, k))
+    gain[:, :, :3] = np.eye(3) + 0.01 * rng.standard_normal((n, 3, 3))
+    if k == 4:
+        gain[:, :, 3] = 1e-6 * rng.standard_normal((n, 3))
+    y = _pred(s, tt, ba, u, mu, p0, v, gain, np.zeros(7 + 2 * nt))[0] + 1e-6 * rng.standard_normal(
+        (nt, n, 3))
+    w = rng.uniform(0.5, 2.0, (nt, n)) * 1e12
+    lam = np.broadcast_to(np.eye(k) * 1e4, (n, k, k)).copy()
+    lmean = (np.eye(3, k)[None] + 0.002 * rng.standard_normal((n, 3, k))) @ lam
+    dp, dv, dmu, du, dg, _, _ = window_step(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam)
+
+    nc = 7 + 2 * nt
+    base, z = _pred(s, tt, ba, u, mu, p0, v, gain, np.zeros(nc))
+    jc = np.empty((nt, n, 3, nc))
+    h = np.r_[[1e-7] * 6, 1e-7, [1e-7] * (2 * nt)]
+    for j in range(nc):
+        e = np.zeros(nc)
+        e[j] = h[j]
+        jc[..., j] = (_pred(s, tt, ba, u, mu, p0, v, gain, e)[0]
+                      - _pred(s, tt, ba, u, mu, p0, v, gain, -e)[0]) / (2 * h[j])
+    jg = np.zeros((nt, n, 3, n, 3, k))  # ∂pred_r / ∂G[n, r, l] = z_l
+    for i in range(n):
+        for r in range(3):
+            jg[:, i, r, i, r, :] = z[:, i, :]
+    jac = np.concatenate([jc, jg.reshape(nt, n, 3, -1)], axis=3).reshape(-1, nc + 3 * n * k)
+    ww = np.repeat(w.reshape(-1), 3)
+    hmat = jac.T @ (jac * ww[:, None])
+    g = jac.T @ (ww * (y - base).reshape(-1))
+    for i in range(n):
+        for r in range(3):
+            sl = slice(nc + (i * 3 + r) * k, nc + (i * 3 + r + 1) * k)
+            hmat[sl, sl] += lam[i]
+            g[sl] += lmean[i, r] - lam[i] @ gain[i, r]
+    dx = np.linalg.solve(hmat, g)
+    dense_du = (_tangents(u) @ dx[7:nc].reshape(nt, 2)[:, :, None])[..., 0]
+    np.testing.assert_allclose(dp, dx[:3], rtol=1e-4, atol=1e-9)
+    np.testing.assert_allclose(dv, dx[3:6], rtol=1e-4, atol=1e-9)
+    assert dmu == pytest.approx(dx[6], rel=1e-4, abs=1e-9)
+    np.testing.assert_allclose(du, dense_du, atol=1e-4 * np.abs(dense_du).max())
+    dense_dg = dx[nc:].reshape(n, 3, k)
+    np.testing.assert_allclose(dg, dense_dg, atol=1e-4 * np.abs(dense_dg).max())
+
+
+def _session(manoeuvre_s: float, mode: str = "RRMA", seconds: float = 3.0):
+    """A simulated session (gain + misalignment errors, no offsets, LSB or ring model, so
+    only the gains are to learn) through the localizer; returns (localizer, true gains)."""
+    run = simulate_run(RunSpec(mode=mode, duration_s=manoeuvre_s + seconds, seed=3,
+                               start=(-0.04, -0.02, 0.08), point_dipole=True,
+                               manoeuvre_s=manoeuvre_s,
+                               errors=ArrayErrors(noise_T=0.6e-6, offset_max_T=0.0, lsb_T=0.0)))
+    loc = Localizer(run["sensor_positions"], background=run["background"], noise_T=0.6e-6)
+    for k in range(len(run["timestamps"])):
+        f = MagFrame(k, run["timestamps"][k], run["readings"][k], run["valid"][k])
+        loc.update(f, run["actuator_positions"][k], run["actuator_moments"][k])
+    return loc, run["array"]._truth.gain  # the simulator's hidden truth, read to compare
+
+
+def _rms(a: np.ndarray, off_diagonal: bool = False) -> float:
+    if off_diagonal:
+        a = a - np.einsum("nii->ni", a)[:, :, None] * np.eye(3)
+        return float(np.sqrt(np.sum(a * a) / (len(a) * 6)))
+    return float(np.sqrt(np.mean(a * a)))
+
+
+def test_gains_converge_to_the_true_gains_with_the_manoeuvre():
+    """Two non-parallel sweep planes: every element of every sensor's 3 × 3 gain is learnt,
+    from the 1 % spread (0.9 % RMS) to ≈ 0.1 %; one plane (RRMA at a fixed pose) learns
+    only part of it (the misalignment out of the plane stays at the prior)."""
+    loc, truth = _session(4.0)
+    g = loc.self_calibration.gain
+    before = np.eye(3) - truth
+    assert _rms(before) > 0.008
+    assert _rms(g - truth) < 0.2 * _rms(before)
+    assert _rms(g - truth, off_diagonal=True) < 0.25 * _rms(before, off_diagonal=True)
+    one_plane, _ = _session(0.0)
+    g1 = one_plane.self_calibration.gain
+    assert _rms(g1 - truth) > 2.0 * _rms(g - truth)
+    assert loc.calibrated and loc.session_moment_Am2 == pytest.approx(
+        loc.m0, rel=0.01)  # the point-dipole capsule's moment is the nominal one
+
+
+def test_nothing_is_learnt_when_the_field_does_not_turn():
+    """DMA: the actuator's field never turns, so a gain cannot be told from the capsule's
+    pose; the gains stay at the prior and the moment is not fixed."""
+    loc, _ = _session(0.0, mode="DMA", seconds=2.0)
+    sc = loc.self_calibration
+    assert sc.solves == 0
+    np.testing.assert_array_equal(sc.gain, np.broadcast_to(np.eye(3), sc.gain.shape))
+    assert not loc.calibrated
+
+
+def test_calibration_persists_per_array(tmp_path):
+    loc, truth = _session(4.0, seconds=1.0)
+    sc = loc.self_calibration
+    path = selfcal_path(tmp_path / "rig.toml")
+    assert path.name == "rig.selfcal.npz"
+    sc.save(path)
+    again = SelfCalibration.load(path, sc.s)
+    np.testing.assert_allclose(again.gain, sc.gain, atol=1e-12)  # the next session's prior
+    assert _rms(again.gain - truth) < 0.25 * _rms(np.eye(3) - truth)
+    assert again.frames == 0 and again.solves == 0  # a new session's data
+    with pytest.raises(ValueError, match="another array"):
+        SelfCalibration.load(path, sc.s + 0.01)
+
+
+def test_input_validation():
+    s = grid_positions()
+    with pytest.raises(ValueError, match="sensor_positions"):
+        SelfCalibration(np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="prior_gain_sigma"):
+        SelfCalibration(s, prior_gain_sigma=0.0)
+    with pytest.raises(ValueError, match="prior_gain"):
+        SelfCalibration(s, prior_gain=np.eye(3))

@@ -1,0 +1,92 @@
+"""The constant-velocity tracker: its covariance against Monte-Carlo scatter, its velocity,
+gating and restart; the 3 × 3 inverse it uses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.localization.tracker import ConstantVelocityTracker, _inv3
+
+DT = 0.01
+
+
+def _measurement_cov(rng) -> np.ndarray:
+    """An anisotropic, rotated covariance like a dipole fit's (0.3, 0.5, 1.0 mm)."""
+    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    return q @ np.diag(np.array([0.3e-3, 0.5e-3, 1.0e-3]) ** 2) @ q.T
+
+
+def test_covariance_matches_monte_carlo_scatter():
+    """Truth from the tracker's own model (white acceleration of density q), measurements
+    with covariance R: after 300 frames the error's scatter over 300 independent runs
+    matches the reported covariance (per axis, and the mean NEES is 3)."""
+    rng = np.random.default_rng(3)
+    q, n_runs, n_steps = 1e-6, 300, 300
+    R = _measurement_cov(rng)
+    L = np.linalg.cholesky(R)
+    qd = q * np.array([[DT**3 / 3, DT**2 / 2], [DT**2 / 2, DT]])
+    lq = np.linalg.cholesky(qd)
+    errs, nees, P = [], [], None
+    for _ in range(n_runs):
+        tr = ConstantVelocityTracker(accel_psd=q, initial_speed_std=1e-9, gate_sigma=1e3)
+        p, v = np.array([0.0, 0.0, 0.1]), np.zeros(3)
+        for k in range(n_steps):
+            if k:
+                w = lq @ rng.standard_normal((2, 3))  # (pos, vel) × axes
+                p, v = p + DT * v + w[0], v + w[1]
+            tr.update(k * DT, p + L @ rng.standard_normal(3), R)
+        e = tr.p - p
+        P = tr.position_cov
+        errs.append(e)
+        nees.append(float(e @ np.linalg.solve(P, e)))
+    assert P is not None
+    emp = np.cov(np.array(errs).T, bias=True)
+    ratio = np.diag(emp) / np.diag(P)
+    assert np.all((0.75 < ratio) & (ratio < 1.33)), ratio
+    assert 2.6 < np.mean(nees) < 3.4
+    assert tr.position_std == pytest.approx(np.sqrt(np.trace(P) / 3.0))
+
+
+def test_velocity_of_a_steady_capsule_is_estimated_within_its_uncertainty():
+    rng = np.random.default_rng(5)
+    R = _measurement_cov(rng)
+    L = np.linalg.cholesky(R)
+    v_true = np.array([2.5e-3, -1.0e-3, 0.0])  # m/s, a capsule speed
+    tr = ConstantVelocityTracker()
+    for k in range(1000):
+        p = np.array([0.01, 0.02, 0.1]) + v_true * k * DT
+        tr.update(k * DT, p + L @ rng.standard_normal(3), R)
+    sv = np.sqrt(np.diag(tr.P[3:, 3:]))
+    assert np.all(np.abs(tr.v - v_true) < 4 * sv)
+    assert np.all(sv < 1e-3)  # better than 1 mm/s after 10 s
+
+
+def test_outlier_is_gated_and_a_real_jump_restarts_the_track():
+    R = np.eye(3) * (0.5e-3) ** 2
+    tr = ConstantVelocityTracker(max_rejects=3)
+    p = np.array([0.0, 0.0, 0.1])
+    for k in range(100):
+        tr.update(k * DT, p, R)
+    assert not tr.update(1.0, p + 0.05, R)  # 5 cm off: not used
+    np.testing.assert_allclose(tr.p, p, atol=1e-4)
+    assert not tr.update(1.01, p + 0.05, R)
+    assert tr.update(1.02, p + 0.05, R)  # the third in a row: the capsule is there
+    np.testing.assert_allclose(tr.p, p + 0.05)
+    tr.reset()
+    assert not tr.active
+
+
+def test_inverse_3x3_matches_numpy_and_rejects_singular():
+    rng = np.random.default_rng(1)
+    for _ in range(100):
+        a = rng.standard_normal((3, 3))
+        np.testing.assert_allclose(_inv3(a), np.linalg.inv(a), rtol=1e-8, atol=1e-10)
+    assert _inv3(np.zeros((3, 3))) is None
+
+
+def test_validation():
+    with pytest.raises(ValueError, match="accel_psd"):
+        ConstantVelocityTracker(accel_psd=0.0)
+    with pytest.raises(ValueError, match="gate_sigma"):
+        ConstantVelocityTracker(gate_sigma=-1.0)
