@@ -9,7 +9,14 @@ actuator's field about the capsule's axis (paper eq. 6). The frames come from
 
 Error sources (all optional): sensor errors (:class:`ArrayErrors`), the capsule's
 true moment differing from its nominal value (``capsule_moment_error``, relative),
-the actuator's true moment differing from the recorded one (``actuator_moment_error``).
+the actuator's true moment differing from the recorded one (``actuator_moment_error``),
+the capsule's moment lagging the field (``moment_lag_s``: its roll follows the field's
+in-plane direction as a first-order lag of that time constant, ≈ 7° at 360°/s and 20 ms).
+
+``manoeuvre_s`` > 0 starts the run with the acquisition's calibration manoeuvre (the
+capsule at rest): in four equal parts, the motor sweeps θ_ax through ±90° and back
+about the operating axis; the arm turns the axis by 90° about the vertical; the
+motor sweeps again; the arm turns back. Then the capsule moves.
 
 ``python -m hardware.sim.recording_npz OUT.npz --mode rrma --seconds 3`` writes one.
 """
@@ -24,7 +31,13 @@ from typing import Any
 
 import numpy as np
 
-from core.actuation import actuator_pose, capsule_moment_dir
+from core.actuation import (
+    actuator_moment_dir,
+    actuator_pose,
+    capsule_moment_dir,
+    direction_angles,
+    rot_z,
+)
 from core.magnetics import ACTUATOR_N42_SPHERE_50MM, CAPSULE_N38SH_RING, dipole_field
 from core.schedules import AngleSchedule, Mode, ScheduleParams
 from hardware.sim.array import ArrayErrors, RingGeometry, SimMagnetometerArray
@@ -59,6 +72,36 @@ class RunSpec:
     sensor_positions: np.ndarray | None = None
     seed: int = 0
     with_actuator: bool = True
+    moment_lag_s: float = 0.0  # time constant of the capsule's roll behind the field (s)
+    manoeuvre_s: float = 0.0  # length of the calibration manoeuvre at the start (s)
+
+
+def _manoeuvre(spec: RunSpec, t: float, pose, theta_sched: float):
+    """(θ_ax (rad), actuator axis (3,)) at time ``t`` (s) of the calibration manoeuvre, or
+    the schedule's θ and the pose's axis after it (see the module doc)."""
+    q = spec.manoeuvre_s / 4.0
+    if t >= spec.manoeuvre_s:
+        return theta_sched, pose.axis
+    phase, u = int(t // q), (t % q) / q
+    turned = rot_z(0.5 * math.pi) @ pose.axis
+    if phase in (0, 2):  # sweep: θ = π + (π/2) sin(2π u)
+        return math.pi + 0.5 * math.pi * math.sin(2.0 * math.pi * u), (
+            pose.axis if phase == 0 else turned)
+    a = 0.5 * math.pi * (u if phase == 1 else 1.0 - u)
+    return math.pi, rot_z(a) @ pose.axis
+
+
+def _capsule_roll(spec: RunSpec, b_c: np.ndarray, w: np.ndarray, prev: np.ndarray | None):
+    """m̂_c: the field's in-plane direction (eq. 6), or lagging behind it."""
+    target = capsule_moment_dir(b_c, w)
+    if prev is None or spec.moment_lag_s <= 0:
+        return target
+    prev = prev - (prev @ w) * w
+    prev = prev / np.linalg.norm(prev)
+    ang = math.atan2(float(np.cross(prev, target) @ w), float(prev @ target))
+    ang *= 1.0 - math.exp(-spec.period_s / spec.moment_lag_s)
+    c, sn = math.cos(ang), math.sin(ang)
+    return prev * c + np.cross(w, prev) * sn + w * (w @ prev) * (1.0 - c)
 
 
 def simulate_run(spec: RunSpec) -> dict:
@@ -93,18 +136,22 @@ def simulate_run(spec: RunSpec) -> dict:
     p = np.array(spec.start, dtype=float)
     m_true_c = spec.capsule_moment * (1.0 + spec.capsule_moment_error)
     m_true_a = spec.actuator_moment * (1.0 + spec.actuator_moment_error)
+    mc_dir = None
+    t_move = 0.0  # time since the capsule started moving (after the manoeuvre)
     for k in range(n_t):
         t = k * spec.period_s
-        head = spec.heading_rad + spec.turn_rate_rad_s * t
+        head = spec.heading_rad + spec.turn_rate_rad_s * t_move
         w = np.array([math.cos(head) * math.cos(spec.climb_rad),
                       math.sin(head) * math.cos(spec.climb_rad), math.sin(spec.climb_rad)])
-        theta = sched.step(spec.period_s)
+        pose = actuator_pose(p, w, spec.d_m, spec.alpha_rad, spec.beta_rad)
+        theta, axis = _manoeuvre(spec, t, pose, 0.0)
+        if t >= spec.manoeuvre_s:
+            theta = sched.step(spec.period_s)
         if spec.reverse_rotation:
             theta = 2.0 * math.pi - theta
-        pose = actuator_pose(p, w, spec.d_m, spec.alpha_rad, spec.beta_rad)
-        ma_dir = pose.moment_dir(theta)
+        ma_dir = actuator_moment_dir(theta, *direction_angles(axis, "actuator axis"))
         b_c = dipole_field(p, pose.p_actuator, ma_dir * m_true_a)
-        mc_dir = capsule_moment_dir(b_c, w)
+        mc_dir = _capsule_roll(spec, b_c, w, mc_dir)
         if spec.with_actuator:
             pa, ma = pose.p_actuator, ma_dir * m_true_a
         else:
@@ -119,7 +166,9 @@ def simulate_run(spec: RunSpec) -> dict:
         out["true_positions"][k] = p
         out["true_axes"][k] = w
         out["true_moment_dirs"][k] = mc_dir
-        p = p + w * spec.speed_m_s * spec.period_s
+        if t >= spec.manoeuvre_s:
+            p = p + w * spec.speed_m_s * spec.period_s
+            t_move += spec.period_s
     out["sensor_positions"] = s
     out["background"] = arr.background()
     out["capsule_moment"] = np.float64(spec.capsule_moment)
