@@ -34,28 +34,44 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import viser
 
 from console.access import AccessPolicy, GuardedServer, console_urls, guard_gui_updates
+from console.indicators import (
+    UNCOMMANDED_SPEED_MM_S,
+    LoopHealth,
+    MotionWatch,
+    StateBanner,
+    TwistAlarmLatch,
+    direction_text,
+    roll_gauge_html,
+    tube_progress_text,
+)
+from console.minimap import minimap_svg
 from console.panels import (
+    CAMERA_PRESETS,
+    FOCUS_DISTANCE_M,
     AlertBanner,
     ControlArbiter,
     ControlPanel,
     PlotsPanel,
     StatusPanel,
+    TwistPanel,
     ViewPanel,
     client_label,
     params_close,
     recording_failed,
 )
 from console.scene import SceneView, field_legend_html
+from console.scene_aids import scene_legend_html
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
+from core.controller.config import NET_ROLL_ACTIONS
 from core.runner import RealtimeRunner
 from hardware.base import HardwareError
+from hardware.loop_process import FrameTap, LoopProcess, recording_text, runner_stats
 from hardware.system import TruthView as WithTruth  # noqa: F401  (the console's name)
 
 log = logging.getLogger(__name__)
@@ -67,7 +83,11 @@ DEFAULT_PORT = 8080
 DISPLAY_HZ = 25.0
 STATUS_EVERY = 5  # display steps between status-text updates (5 Hz)
 PLOTS_EVERY = 10  # display steps between plot refreshes (2.5 Hz)
+MINIMAP_EVERY = 25  # display steps between minimap redraws (1 Hz)
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
+#: SCHED_FIFO priority of the loop process (low among real-time priorities: above every
+#: normal process, below the kernel's own real-time threads)
+DEFAULT_RT_PRIORITY = 10
 WARNING_REPEAT_S = 30.0  # a recurring kind of warning is notified at most this often
 #: s: a live controller publishes every 10 ms; a snapshot older than this, seen at two
 #: display steps in a row, means the control loop stopped (banner; E-stop goes direct)
@@ -78,27 +98,8 @@ _NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?")
 # ---------------------------------------------------------------------------
 # Field magnitudes for the sensor colours (tapped from the controller's frames)
 # ---------------------------------------------------------------------------
-class FieldTap:
-    """Keeps the latest frame (called from the control loop: O(1)); ``magnitudes()``
-    returns |B| per sensor (N,) T, calibrated, NaN for invalid sensors, or None."""
-
-    def __init__(self, calibration=None):
-        self._calibration = calibration
-        self._frame = None
-
-    def __call__(self, frame, *_args, **_kwargs) -> None:
-        self._frame = frame
-
-    def magnitudes(self) -> np.ndarray | None:
-        frame = self._frame
-        if frame is None:
-            return None
-        b = np.asarray(frame.readings, dtype=float)
-        if self._calibration is not None:
-            b = self._calibration.apply(b)
-        m = np.linalg.norm(b, axis=1)
-        m[~np.asarray(frame.valid, dtype=bool)] = np.nan
-        return m
+#: Keeps the latest frame for the sensor colours (hardware.loop_process.FrameTap)
+FieldTap = FrameTap
 
 
 # ---------------------------------------------------------------------------
@@ -110,6 +111,7 @@ class _ClientUI:
     control: ControlPanel
     view: ViewPanel
     access_key: tuple = ()
+    followed: np.ndarray | None = None  # the capsule position the camera last followed
 
 
 class Console:
@@ -147,6 +149,7 @@ class Console:
         rate_hz: float = DISPLAY_HZ,
         title: str = "RRMA capsule console",
         arm_base=None,
+        loop_fn: Callable[[], dict | None] | None = None,
     ):
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError(f"rate_hz must be > 0 Hz, got {rate_hz}")
@@ -157,6 +160,12 @@ class Console:
         self.field_fn = field_fn
         self.recording_fn = recording_fn
         self.event_fn = event_fn or getattr(source, "record_event", None)
+        #: () → the runner's statistics (ticks, missed_ticks, tick_ms_p99, period_s)
+        self.loop_fn = loop_fn or getattr(source, "loop_stats", None)
+        self._reset_fn = None if self.read_only else getattr(source, "reset_world", None)
+        self._resetting = threading.Lock()
+        self.loop_health = LoopHealth()
+        self.motion = MotionWatch()
         self.period = 1.0 / rate_hz
         self.arbiter = ControlArbiter()
         self._lock = threading.RLock()
@@ -170,10 +179,21 @@ class Console:
         self._warned_at: dict[str, float] = {}
         self._last_params: OperatorParams | None = None
         self._stale_steps = 0  # display steps in a row that saw a stale snapshot
+        self._loop_told_at = -math.inf  # when "Control loop stopped" was last notified
+        self._loop_told = False  # whether it was, for the stop in progress
         self._rec_failed = False
         self.refusals: deque[dict] = deque(maxlen=1000)  # refused inputs (see _refused)
         self.step_ms: list[float] = []  # display step durations (for benchmarks)
 
+        self._end_told = False
+        self._build_page(server, sensor_positions, tube, arm_base)
+        self.arbiter.on_change(self._refresh_access)
+        server.on_client_connect(self._on_connect)
+        server.on_client_disconnect(self._on_disconnect)
+
+    def _build_page(self, server: viser.ViserServer, sensor_positions, tube, arm_base) -> None:
+        """The shared page: theme and layout, banners, twist gauge, status, plots and
+        minimap (left), the scene and the initial camera."""
         server.gui.configure_theme(
             control_width="large", show_logo=False, show_share_button=False,
             brand_color=(41, 128, 185),
@@ -182,24 +202,30 @@ class Console:
         server.gui.main_panel.dock_right()
         server.gui.main_panel.set_width(380)
         guard_gui_updates(server.gui)
+        self.state_banner = StateBanner(server.gui, order=0)
         self.alerts = AlertBanner(server.gui, order=1)
+        self.twist = TwistAlarmLatch()
+        self.twist_panel = TwistPanel(server.gui, self._acknowledge_twist, order=15)
         self.status = StatusPanel(server.gui, order=20)
         self._plots_panel = server.gui.add_panel()
-        with self._plots_panel.add_tab("Live plots (last 60 s)", viser.Icon.CHART_LINE):
+        plots_title = "Recorded plots" if self.read_only else "Live plots (last 60 s)"
+        with self._plots_panel.add_tab(plots_title, viser.Icon.CHART_LINE):
             self.plots = PlotsPanel(server.gui, folder=False)
+            self.gui_minimap = server.gui.add_html("")
+        self._tube = None if tube is None else np.asarray(tube[0], dtype=float)
+        self._tube_length = None if self._tube is None else float(
+            np.sum(np.linalg.norm(np.diff(self._tube, axis=0), axis=1)))
         self._plots_panel.dock_left()
         self._plots_panel.set_width(340)
         scene_kw = {} if arm_base is None else {"arm_base": arm_base}
         self.scene = SceneView(server.scene, sensor_positions, tube=tube, **scene_kw)
-        self._legend = field_legend_html()
+        self._legend = field_legend_html() + scene_legend_html()
         sp = np.asarray(sensor_positions, dtype=float)
         cx, cy = float(sp[:, 0].mean()), float(sp[:, 1].mean())
         server.initial_camera.fov = math.radians(45.0)
-        server.initial_camera.position = (cx + 0.12, cy - 1.25, 0.85)
-        server.initial_camera.look_at = (cx, cy + 0.05, 0.05)
-        self.arbiter.on_change(self._refresh_access)
-        server.on_client_connect(self._on_connect)
-        server.on_client_disconnect(self._on_disconnect)
+        # the operator's view of the array, close enough to see the capsule and the tube
+        server.initial_camera.position = (cx + 0.25, cy - 0.75, 0.58)
+        server.initial_camera.look_at = (cx, cy + 0.02, 0.06)
 
     # -- lifecycle --------------------------------------------------------------
     def start(self) -> Console:
@@ -293,9 +319,12 @@ class Console:
             on_request_control=lambda: self._request(cid),
             on_release_control=lambda: self.arbiter.release(cid),
             on_refused=lambda field, value, why: self._refused(cid, field, value, why),
+            on_reset_world=(None if self._reset_fn is None
+                            else lambda: self._reset_world(cid)),
             order=10,
         )
-        view = ViewPanel(client.gui, order=40, legend_html=self._legend)
+        view = ViewPanel(client.gui, order=40, legend_html=self._legend,
+                         on_camera=lambda name: self._camera(client, name))
         with self._lock:
             self._clients[cid] = _ClientUI(client, panel, view)
         if not self.read_only:
@@ -429,6 +458,10 @@ class Console:
             self.scene.update(snap, field)
             self._follow_cameras()
         self.plots.add(snap)
+        self.loop_health.observe(snap)
+        self.motion.observe(snap)
+        if self.twist.observe(snap):
+            self._twist_raised()
         self._steps += 1
         if state != self._last_state:
             self._on_state_change(snap)
@@ -439,15 +472,152 @@ class Console:
                 self._last_params = snap.params
         self._check_loop()
         if self._steps % STATUS_EVERY == 0 or state != self._last_state:
-            recording = self.recording_fn() if self.recording_fn else None
-            self._check_recording(recording)
-            self.status.update(snap, recording)
+            self._refresh_status(snap)
         if self._steps % PLOTS_EVERY == 0:
             self.plots.refresh()
+        if self._steps % MINIMAP_EVERY == 1:
+            self._refresh_minimap(snap)
         self._last_state = state
         self.step_ms.append((time.perf_counter() - t0) * 1e3)
         if len(self.step_ms) > 10000:
             del self.step_ms[:5000]
+
+    def _refresh_status(self, snap: Snapshot | None) -> None:
+        """Status text and the state banner (5 Hz, and at every change of state)."""
+        recording = self.recording_fn() if self.recording_fn else None
+        self._check_recording(recording)
+        stats = None
+        if self.loop_fn is not None and not self.read_only:
+            try:
+                stats = self.loop_fn()
+            except Exception:  # noqa: BLE001 - the health line says "—" instead
+                log.debug("loop statistics unavailable", exc_info=True)
+        loop = None if self.read_only else self.loop_health.report(stats)
+        motion = self.motion.report(snap)
+        twist_deg = None
+        if snap is not None and snap.truth and snap.truth.get("twist_rad") is not None:
+            twist_deg = math.degrees(float(snap.truth["twist_rad"]))
+        roll = None
+        if snap is not None:
+            self.twist_panel.update(
+                roll_gauge_html(snap.net_roll_turns, snap.net_roll_alarm_turns,
+                                snap.twist_alarm_action, snap.net_roll_unwind_to_turns,
+                                twist_deg),
+                self.twist.text if self.twist.raised else None)
+            roll = (f"Net roll: {snap.net_roll_turns:+.2f} turns (gauge under *Twist / net "
+                    "roll*)" + ("" if twist_deg is None else
+                                f" · tube twist (sim) {twist_deg:+.0f}°"))
+        self.status.update(snap, recording, loop=loop, motion=motion, roll=roll,
+                           tube=tube_progress_text(None if snap is None else snap.truth,
+                                                   self._tube_length, motion))
+        extra: list[str] = []
+        end = self._check_end_of_tube(snap)
+        if end:
+            extra.append(end)
+        if self.twist.raised:
+            extra.append(self.twist.text)
+        if loop is not None and loop.degraded:
+            extra.append("Loop degraded: " + "; ".join(loop.degraded))
+        detail = "REPLAY of a recording (read-only)" if self.read_only else ""
+        propelling = snap is not None and ControllerState(snap.state) == \
+            ControllerState.PROPELLING
+        if propelling and not self.read_only:
+            assert snap is not None
+            v = snap.speed_m_s * 1e3
+            detail = f"{snap.params.mode} · {direction_text(v)}"
+            if v < -UNCOMMANDED_SPEED_MM_S:
+                extra.append(f"Capsule moving BACKWARD {-v:.1f} mm/s, against the heading: "
+                             "Stop if this is not intended")
+        elif motion.uncommanded:
+            extra.append("Capsule moving while not propelled: "
+                         + direction_text(motion.speed_mm_s))
+        self.state_banner.update(snap, detail=detail, loop_stopped=self._stale_steps >= 2,
+                                 extra=tuple(extra),
+                                 action="use the Replay timeline (Play, Time, speed)."
+                                 if self.read_only else None)
+
+    def _refresh_minimap(self, snap: Snapshot | None) -> None:
+        truth = (snap.truth if snap is not None else None) or {}
+        tp = truth.get("capsule_position")
+        est = None if snap is None else snap.estimate
+        svg = minimap_svg(self.scene.sensor_positions, self._tube, self.scene.trail.points(),
+                          None if est is None else est.position,
+                          None if tp is None else np.asarray(tp)[:2],
+                          bool(truth.get("finished")))
+        if svg != self.gui_minimap.content:
+            self.gui_minimap.content = svg
+
+    def _check_end_of_tube(self, snap: Snapshot | None) -> str | None:
+        """Simulation only: the banner line (and one notification) once the capsule has
+        reached the end of the known tube."""
+        finished = bool(snap is not None and snap.truth and snap.truth.get("finished"))
+        if not finished:
+            self._end_told = False
+            return None
+        text = "END OF TUBE (sim): the capsule reached the end of the simulated tube."
+        if not self._end_told:
+            self._end_told = True
+            self._broadcast("End of tube", text + " Stop, or Reset world to start again.",
+                            "blue")
+        return text
+
+    def _reset_world(self, cid: int) -> None:
+        """Reset world (the holder, while nothing moves): the source rebuilds the system
+        (``reset_world()``) in a thread of its own; the display starts afresh."""
+        snap = self.source.snapshot
+        state = None if snap is None else ControllerState(snap.state)
+        ui = self.clients.get(cid)
+        if not self.arbiter.holds(cid) or state not in (ControllerState.IDLE,
+                                                        ControllerState.FAULT,
+                                                        ControllerState.ESTOP):
+            if ui is not None:
+                _notify(ui.client, "Not reset", "Reset world needs control and an idle, "
+                        "faulted or emergency-stopped system (press Stop first).",
+                        color="yellow", close_s=6)
+            return
+        if not self._resetting.acquire(blocking=False):
+            return
+        name = client_label(cid)
+        self._record("console", {"note": "reset world", "client": name})
+        self._broadcast("Reset world", f"By {name}: rebuilding the system…", "blue", close_s=5)
+
+        def run() -> None:
+            try:
+                assert self._reset_fn is not None
+                self._reset_fn()
+                self.scene.reset_trail()
+                self.motion.reset()
+                self.twist.acknowledge()
+                self.plots.history.clear()
+                self._broadcast("Reset world", "A fresh world: the capsule is back at the "
+                                "start.", "green", close_s=6)
+            except Exception as e:  # noqa: BLE001 - told to every page, logged
+                log.exception("rrma-console: reset world failed")
+                self._broadcast("Reset world failed", f"{type(e).__name__}: {e}", "red")
+            finally:
+                self._resetting.release()
+
+        threading.Thread(target=run, name="console-reset-world", daemon=True).start()
+
+    def _twist_raised(self) -> None:
+        text = self.twist.text
+        log.warning("rrma-console: %s", text)
+        self._broadcast("Twist alarm", text, "red")
+        self._record("console", {"note": "twist alarm raised", "text": text})
+
+    def _acknowledge_twist(self, client_id: int | None) -> None:
+        """The twist alarm's message is cleared by the operator in control only."""
+        ui = None if client_id is None else self.clients.get(client_id)
+        if not self.read_only and not self.arbiter.holds(client_id):
+            if ui is not None:
+                _notify(ui.client, "Not acknowledged", "Only the operator in control can "
+                        "acknowledge the twist alarm.", color="yellow", close_s=6)
+            return
+        name = "local" if client_id is None else client_label(client_id)
+        self._record("console", {"note": "twist alarm acknowledged", "client": name,
+                                 "text": self.twist.text})
+        self.twist.acknowledge()
+        self._refresh_status(self.source.snapshot)
 
     def _check_loop(self) -> None:
         """Banner + notification when the loop stops publishing, cleared when it is back."""
@@ -463,14 +633,19 @@ class Console:
             since = time.strftime("%H:%M:%S", time.localtime(time.time() - age))
             text = (f"Control loop stopped: no controller update since {since}; the display "
                     "is frozen. Emergency stop goes straight to the devices.")
-            self.alerts.set("loop", text)
-            self._broadcast("Control loop stopped", text, "red")
+            self.alerts.set("loop", text)  # the banner and this line stay while it lasts
+            now_s = time.monotonic()
+            self._loop_told = now_s - self._loop_told_at >= WARNING_REPEAT_S
+            if self._loop_told:  # one toast per WARNING_REPEAT_S, not a pile of them
+                self._broadcast("Control loop stopped", text, "red")
+                self._loop_told_at = now_s
             log.error("rrma-console: %s", text)
             self._record("console", {"note": "control loop stopped", "age_s": age})
         else:
             self.alerts.set("loop", None)
-            self._broadcast("Control loop running", "Controller updates again.", "green",
-                            close_s=5)
+            if self._loop_told:  # the pages were told it stopped: tell them it runs
+                self._broadcast("Control loop running", "Controller updates again.",
+                                "green", close_s=5)
 
     def _check_recording(self, recording: str | None) -> None:
         """Banner + notification while ``recording_fn()`` reports a failure."""
@@ -523,18 +698,62 @@ class Console:
             if not self.arbiter.holds(cid) and not params_close(ui.control.get_params(), params):
                 ui.control.set_params(params)
 
+    def _look_point(self) -> np.ndarray:
+        """What the camera presets look at: the capsule, else the array's centre at the
+        tube's height."""
+        p = self.scene.capsule_position
+        if p is not None:
+            return np.asarray(p, dtype=float)
+        return np.array([*self.scene.sensor_positions.mean(axis=0)[:2], 0.06])
+
+    def _camera(self, client: viser.ClientHandle, name: str) -> None:
+        """A camera preset (CAMERA_PRESETS) or "Focus capsule" (same view direction, from
+        FOCUS_DISTANCE_M) for one client."""
+        target = self._look_point()
+        cam = client.camera
+        if name == "Focus capsule":
+            try:
+                d = np.asarray(cam.position) - np.asarray(cam.look_at)
+            except AssertionError:  # camera not reported yet
+                d = np.array(CAMERA_PRESETS["Operator"])
+            offset = d / max(float(np.linalg.norm(d)), 1e-9) * FOCUS_DISTANCE_M
+        elif name in CAMERA_PRESETS:
+            offset = np.array(CAMERA_PRESETS[name])
+        else:
+            return
+        with client.atomic():
+            # position first: viser's client keeps the camera's offset to its old target
+            # when the position comes second (the look-at would be lost)
+            cam.position = target + offset
+            cam.look_at = target
+        ui = self.clients.get(client.client_id)
+        if ui is not None:
+            ui.followed = target
+
     def _follow_cameras(self) -> None:
+        """Move each following camera with the capsule (translate look-at and position by
+        the capsule's displacement): the operator's zoom and orbit are kept."""
         p = self.scene.capsule_position
         if p is None:
             return
+        p = np.asarray(p, dtype=float)
         for ui in self.clients.values():
             if not ui.view.follow:
+                ui.followed = None
                 continue
             cam = ui.client.camera
             try:
-                offset = np.asarray(p) - np.asarray(cam.look_at)
-                if np.linalg.norm(offset) > 1e-4:
-                    cam.position = np.asarray(cam.position) + offset
+                if ui.followed is None:  # just switched on: centre on the capsule
+                    delta = p - np.asarray(cam.look_at)
+                else:
+                    delta = p - ui.followed
+                if np.linalg.norm(delta) < 1e-3:  # < 1 mm: leave the camera (and the
+                    continue                      # wheel) alone
+                look_at, position = np.asarray(cam.look_at), np.asarray(cam.position)
+                with ui.client.atomic():  # (position first: see _camera)
+                    cam.position = position + delta
+                    cam.look_at = look_at + delta
+                ui.followed = p
             except (AssertionError, ValueError):  # camera not reported yet
                 continue
 
@@ -551,6 +770,11 @@ def _notify(client, title: str, body: str, color: str | None = None,
         log.debug("notification to client failed", exc_info=True)
 
 
+def controller_overrides(twist_action: str | None) -> dict | None:
+    """ControllerConfig overrides for the console's options (None: the configuration's)."""
+    return None if twist_action is None else {"net_roll_action": twist_action}
+
+
 def build_console(
     server: viser.ViserServer,
     source,
@@ -563,12 +787,13 @@ def build_console(
     rate_hz: float = DISPLAY_HZ,
     start: bool = True,
     arm_base=None,
+    loop_fn=None,
 ) -> Console:
     """Put the console on ``server`` for ``source`` (a controller, or a SnapshotFeed);
     ``arm_base`` (3,) m: where the configured arm stands (default: core.layout's)."""
     console = Console(server, source, sensor_positions=sensor_positions, tube=tube,
                       field_fn=field_fn, recording_fn=recording_fn, event_fn=event_fn,
-                      rate_hz=rate_hz, arm_base=arm_base)
+                      rate_hz=rate_hz, arm_base=arm_base, loop_fn=loop_fn)
     return console.start() if start else console
 
 
@@ -577,28 +802,68 @@ def build_console(
 # ---------------------------------------------------------------------------
 class LiveSystem:
     """The console's view of the one system (``hardware.system.build_system``, real-time
-    runner): what to draw (sensors, tube, arm base), the field tap, the recording text."""
+    runner), in this process: what to draw (sensors, tube, arm base), the field tap, the
+    recording text; and a console source itself (``snapshot``, ``submit``,
+    ``emergency_stop_now``, ``loop_stats``, ``reset_world``), so the system behind it can
+    be rebuilt (Reset world) while the console stays."""
+
+    read_only = False
 
     def __init__(self, config_path: str | None = None, record_dir: str | None = None,
-                 stop_on_recording_failure: bool = False):
+                 stop_on_recording_failure: bool = False, twist_action: str | None = None,
+                 controller: dict | None = None):
         try:
             from core.recording import default_recording_path
             from hardware.system import build_system
         except ImportError as e:  # a part of the stack is missing from this install
             raise RuntimeError(f"the live console needs {e.name}, which is not available") from e
-        record = None if record_dir is None else default_recording_path(record_dir,
-                                                                       prefix="console")
-        self.system = build_system(config_path, runner="realtime", record=record,
-                                   record_metadata={"tool": "rrma-console"},
-                                   stop_on_recording_failure=stop_on_recording_failure)
+        self._build_system, self._recording_path = build_system, default_recording_path
+        overrides = {**(controller or {}), **(controller_overrides(twist_action) or {})}
+        self._args = (config_path, record_dir, stop_on_recording_failure, overrides or None)
+        self._lock = threading.RLock()
+        self.field = FieldTap()
+        self._build()
+
+    def _build(self) -> None:
+        config_path, record_dir, stop_on_failure, overrides = self._args
+        record = None if record_dir is None else self._recording_path(record_dir,
+                                                                      prefix="console")
+        self.system = self._build_system(config_path, runner="realtime", record=record,
+                                         record_metadata={"tool": "rrma-console"},
+                                         stop_on_recording_failure=stop_on_failure,
+                                         controller=overrides)
         sys_ = self.system
         self.config, self.devices, self.world = sys_.config, sys_.devices, sys_.world
         self.controller, self.runner, self.recorder = sys_.controller, sys_.runner, sys_.recorder
         self.source = sys_.source
         array = sys_.array
         self.sensor_positions = np.asarray(array.sensor_positions, dtype=float)
-        self.field = FieldTap(getattr(array, "calibration", None))
+        self.field.set_calibration(getattr(array, "calibration", None))
         self.controller.subscribe_frames(self.field)
+
+    # -- the console's source ---------------------------------------------------
+    @property
+    def snapshot(self) -> Snapshot | None:
+        return self.source.snapshot
+
+    @property
+    def params(self) -> OperatorParams:
+        return self.controller.params
+
+    def submit(self, cmd: Command) -> None:
+        self.source.submit(cmd)
+
+    def emergency_stop_now(self, client: str = "local") -> None:
+        self.source.emergency_stop_now(client)
+
+    def reset_world(self) -> None:
+        """Close the system (propulsion stopped, devices safe, recording closed) and build
+        it again from the same configuration: a fresh simulated world (on hardware: the
+        devices reopened). Blocks until the new loop runs."""
+        with self._lock:
+            self.system.close()
+            self._build()
+            self.start()
 
     @property
     def arm_base(self) -> np.ndarray:
@@ -614,13 +879,26 @@ class LiveSystem:
         _s, centreline, radius = tube.samples
         return np.asarray(centreline, dtype=float), np.asarray(radius, dtype=float)
 
+    def loop_stats(self) -> dict:
+        """The real-time runner's statistics: ``ticks``, ``missed_ticks``, ``tick_ms_p99``
+        (over the last 500 ticks, ms), ``period_s``."""
+        return runner_stats(self.runner)
+
     def recording_text(self) -> str | None:
-        rec = self.recorder
-        if rec is None:
-            return None
-        if getattr(rec, "error", None):
-            return f"FAILED ({rec.error})"
-        return Path(rec.path).name if rec.recording else None
+        return recording_text(self.recorder)
+
+    def field_magnitudes(self) -> np.ndarray | None:
+        """|B| per sensor (N,) T of the latest frame (the sensor colours)."""
+        return self.field.magnitudes()
+
+    def loop_summary(self) -> dict:
+        """The runner's summary (ticks, tick p50/p99, missed ticks, …)."""
+        runner = self.runner
+        assert isinstance(runner, RealtimeRunner)  # the console runs in real time
+        return dict(runner.stats.summary())
+
+    def describe_close(self) -> str:
+        return self.system.describe_close()
 
     def record_event(self, kind: str, details: dict) -> None:
         """Record a console event (kind, details) on the session's /events channel."""
@@ -638,14 +916,24 @@ class LiveSystem:
 # ---------------------------------------------------------------------------
 # CLI
 # ---------------------------------------------------------------------------
-def _port(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer 1–65535, got {text!r}") from None
-    if not 1 <= v <= 65535:
-        raise argparse.ArgumentTypeError(f"must be in 1–65535, got {v}")
-    return v
+def _int_in(lo: int, hi: int):
+    """An argparse type: an integer in [lo, hi], else a one-line error."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"must be an integer {lo}–{hi}, got {text!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be in {lo}–{hi}, got {v}")
+        return v
+
+    return parse
+
+
+_port = _int_in(1, 65535)
+_rt_priority = _int_in(0, 99)
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -665,6 +953,18 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", metavar="DIR", default="recordings",
                    help="record the session (MCAP) into DIR (default: recordings)")
     p.add_argument("--no-record", action="store_true", help="do not record the session")
+    p.add_argument("--twist-action", choices=NET_ROLL_ACTIONS, default="pause",
+                   help="what the twist (net-roll) alarm does: warn, pause propulsion "
+                   "(default), or unwind (turn the actuator back until the net roll is under "
+                   "the unwind threshold)")
+    p.add_argument("--in-process", action="store_true",
+                   help="run the control loop in this process (default: a process of its "
+                   "own, which the display cannot slow)")
+    p.add_argument("--rt-priority", type=_rt_priority, default=DEFAULT_RT_PRIORITY,
+                   metavar="0-99",
+                   help="SCHED_FIFO priority of the loop process's threads (default "
+                   f"{DEFAULT_RT_PRIORITY}; 0: normal scheduling; refused without the "
+                   "privilege: normal scheduling, with a warning)")
     p.add_argument("--stop-on-recording-failure", action="store_true",
                    help="stop propulsion when the recording fails (disk full, …); without "
                    "it a failure is shown and notified, and propulsion goes on")
@@ -689,7 +989,7 @@ def _fail(parser: argparse.ArgumentParser, msg: str) -> int:
 class _Session:
     """What ``main`` opened, closed in reverse order whatever happened."""
 
-    system: LiveSystem | None = None
+    system: LiveSystem | LoopProcess | None = None
     feed: Any = None  # console.replay.ReplayFeed
     server: viser.ViserServer | None = None
     console: Console | None = None
@@ -711,22 +1011,39 @@ def _open_source(args, parser, session: _Session) -> dict | int:
         from console.replay import ReplayFeed
 
         try:
-            feed = session.feed = ReplayFeed(args.replay)
+            feed = session.feed = ReplayFeed(args.replay, autoplay=False)  # Play starts it
         except (OSError, ValueError) as e:
             return _fail(parser, f"--replay {args.replay}: {e}")
         return {"source": feed, "sensor_positions": feed.sensor_positions, "tube": None,
                 "field_fn": feed.field_magnitudes, "recording_fn": lambda: f"replay {feed.name}"}
     try:
-        system = session.system = LiveSystem(
-            args.config, None if args.no_record else args.record,
-            stop_on_recording_failure=args.stop_on_recording_failure)
+        system = session.system = _live_system(args)
     except (OSError, ValueError, RuntimeError, HardwareError) as e:
         flag = f"--config {args.config}" if args.config else "simulated world"
         return _fail(parser, f"{flag}: {e}")
-    return {"source": system.source, "sensor_positions": system.sensor_positions,
-            "tube": system.tube, "field_fn": system.field.magnitudes,
+    return {"source": system, "sensor_positions": system.sensor_positions,
+            "tube": system.tube, "field_fn": system.field_magnitudes,
             "recording_fn": system.recording_text, "event_fn": system.record_event,
-            "arm_base": system.arm_base}
+            "arm_base": system.arm_base, "loop_fn": system.loop_stats}
+
+
+def _live_system(args) -> LiveSystem | LoopProcess:
+    """The live system: its control loop in a process of its own (hardware.loop_process),
+    or in this one with ``--in-process``."""
+    record_dir = None if args.no_record else args.record
+    if args.in_process:
+        return LiveSystem(args.config, record_dir,
+                          stop_on_recording_failure=args.stop_on_recording_failure,
+                          twist_action=args.twist_action)
+    from core.recording import default_recording_path
+
+    return LoopProcess(
+        config=args.config, record_metadata={"tool": "rrma-console"},
+        record=None if record_dir is None else default_recording_path(record_dir,
+                                                                      prefix="console"),
+        stop_on_recording_failure=args.stop_on_recording_failure,
+        controller=controller_overrides(args.twist_action),
+        rt_priority=args.rt_priority or None)
 
 
 def _serve(args, session: _Session, stop: threading.Event) -> None:
@@ -745,8 +1062,9 @@ def _serve(args, session: _Session, stop: threading.Event) -> None:
     while not stop.wait(0.5):
         pass
     print("rrma-console: shutting down (stopping propulsion)", file=sys.stderr)
-    if system is not None and isinstance(system.runner, RealtimeRunner):
-        summary = dict(system.runner.stats.summary())
+    if system is not None:
+        system.close()  # (again in _Session.close: safe twice) the summary is complete now
+        summary = system.loop_summary()
         if console.step_ms:
             summary["display_step_ms_p99"] = float(np.percentile(console.step_ms, 99))
         print("rrma-console: loop summary " + json.dumps(summary), file=sys.stderr)
@@ -786,7 +1104,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         session.close()
         if session.system is not None:  # the devices' true state, not a promise
-            print(f"rrma-console: {session.system.system.describe_close()}", file=sys.stderr)
+            print(f"rrma-console: {session.system.describe_close()}", file=sys.stderr)
         for s, h in old.items():
             signal.signal(s, h)
         sys.setswitchinterval(old_switch)

@@ -1,13 +1,15 @@
 """Scene-update rate reaching a browser, and the control loop's timing meanwhile.
 
-``python -m console.bench_rate [--seconds 30] [--mode RRMA] [--json PATH|-]``
+``python -m console.bench_rate [--seconds 30] [--mode RRMA] [--tube intestine] [--json PATH|-]``
 
-Starts the real console (``python -m console.app``, simulated world, no recording)
-in a subprocess on a free port, opens it in Debian's headless chromium through
-Playwright, presses Start, and for ``--seconds`` decodes every websocket frame the
-*browser* receives (viser's wire format: 16-byte header, zstd-compressed msgpack)
-to count the frames that move the actuator node (``/actuator`` position or
-orientation): that is the scene update rate seen by the client. It then stops the
+Starts the real console (``python -m console.app``, its loop in a process of its own,
+simulated world on ``--tube`` — the 3 m intestine by default, so that a long run keeps
+propelling —, no recording) in a subprocess on a free port, opens it in Debian's
+headless chromium through Playwright, presses Start, and for ``--seconds`` decodes every
+websocket frame the *browser* receives (viser's wire format: 16-byte header,
+zstd-compressed msgpack) to count the frames that move the magnet or the capsule's
+estimate (``/actuator``, ``/capsule/estimate``: position or orientation): that is the
+scene update rate seen by the client. It then stops the
 console with SIGINT and reads its loop summary (tick p50/p99, missed ticks,
 display step p99). Targets: ≥ 20 Hz scene updates; 100 Hz loop with p99 tick
 ≤ 5 ms and no missed ticks. Numbers on a shared 2-core machine are pessimistic.
@@ -23,6 +25,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -32,6 +35,11 @@ CHROMIUM_ARGS = [
     "--disable-component-update", "--disable-sync", "--no-first-run",
 ]
 SCENE_NODE = "/actuator"
+#: the nodes whose moves count as scene updates: the magnet (it moves while propelling)
+#: and the capsule's estimate (it moves with every new estimate, in any state)
+SCENE_NODES = (SCENE_NODE, "/capsule/estimate")
+#: the simulated tube of the run: long (3 m), so that a 5-minute run keeps propelling
+DEFAULT_TUBE = "intestine"
 
 
 def _free_port() -> int:
@@ -52,9 +60,11 @@ def decode_window(payload: bytes) -> list[dict]:
     return list(msgspec.msgpack.decode(inner).get("messages", ()))
 
 
-def moves_node(messages: list[dict], name: str = SCENE_NODE) -> bool:
+def moves_node(messages: list[dict], name: str | tuple[str, ...] = SCENE_NODES) -> bool:
+    """Whether one of the messages moves the node ``name`` (or one of the names)."""
+    names = (name,) if isinstance(name, str) else name
     return any(m.get("type") in ("SetPositionMessage", "SetOrientationMessage")
-               and m.get("name") == name for m in messages)
+               and m.get("name") in names for m in messages)
 
 
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -62,6 +72,9 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
         "\n\n")[0])
     ap.add_argument("--seconds", type=float, default=30.0, help="measurement window (s)")
     ap.add_argument("--mode", default="RRMA", choices=("DMA", "CRMA", "RRMA"))
+    ap.add_argument("--tube", default=DEFAULT_TUBE,
+                    help=f"simulated tube (default {DEFAULT_TUBE}: 3 m, propelling all along "
+                    "a long run; phantom, straight, colon155 are shorter)")
     ap.add_argument("--viewport", default="1400x900", metavar="WxH",
                     help="browser window size in px (software WebGL cost scales with it)")
     ap.add_argument("--json", metavar="PATH|-", default=None)
@@ -92,10 +105,23 @@ def _check_args(args: argparse.Namespace) -> str | None:
     return None
 
 
-def _start_console(port: int) -> subprocess.Popen[str]:
+def sim_config(tube: str, directory: str) -> str:
+    """A copy of ``configs/sim.toml`` with ``[sim] tube`` set to ``tube``; its path."""
+    import tomllib
+
+    src = Path(__file__).resolve().parents[1] / "configs" / "sim.toml"
+    tomllib.loads(src.read_text())  # (it parses)
+    text = re.sub(r'(?m)^tube\s*=\s*"[^"]*"', f'tube = "{tube}"', src.read_text(), count=1)
+    path = Path(directory) / f"bench_rate_{tube}.toml"
+    path.write_text(text)
+    return str(path)
+
+
+def _start_console(port: int, config: str | None = None) -> subprocess.Popen[str]:
     """``python -m console.app`` (simulated world, no recording) on ``port``."""
+    extra = [] if config is None else ["--config", config]
     return subprocess.Popen(
-        [sys.executable, "-m", "console.app", "--port", str(port), "--no-record"],
+        [sys.executable, "-m", "console.app", "--port", str(port), "--no-record", *extra],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
@@ -124,7 +150,7 @@ def _stop_console(proc: subprocess.Popen[str]) -> str:
 
 class FrameCounter:
     """Counts the websocket frames the browser receives while ``counting``, and stamps
-    (``time.perf_counter``, s) those that move :data:`SCENE_NODE`."""
+    (``time.perf_counter``, s) those that move a node of :data:`SCENE_NODES`."""
 
     def __init__(self) -> None:
         self.counting = False
@@ -187,6 +213,7 @@ def _result(args: argparse.Namespace, counter: FrameCounter, window: float, stat
     return {
         "tool": "console.bench_rate",
         "mode": args.mode,
+        "tube": args.tube,
         "window_s": window,
         "viewport": args.viewport,
         "ws_frames": counter.frames,
@@ -229,7 +256,8 @@ def main(argv: list[str] | None = None) -> int:
     from playwright.sync_api import sync_playwright  # before the console starts
 
     port = _free_port()
-    proc = _start_console(port)
+    tmp = tempfile.mkdtemp(prefix="rrma-bench-rate-")
+    proc = _start_console(port, sim_config(args.tube, tmp))
     counter = FrameCounter()
     try:
         if not _wait_until_serving(proc):

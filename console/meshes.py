@@ -84,15 +84,12 @@ def hemisphere(
     return verts, faces.astype(np.int32)
 
 
-def tube_mesh(centreline, radius, n_sides: int = 24) -> tuple[np.ndarray, np.ndarray]:
-    """Swept-circle surface along ``centreline`` (M, 3) m with ``radius`` (M,) or scalar m.
-
-    Uses parallel-transport frames (no twist flips). Returns (vertices (M·n, 3), faces).
-    """
+def transport_frames(centreline) -> tuple[np.ndarray, np.ndarray]:
+    """Unit tangents and parallel-transported unit normals (M, 3) along ``centreline``
+    (M, 3) m: the normals never flip or twist (the untwisted tube's wall lines)."""
     c = np.asarray(centreline, dtype=float)
     if c.ndim != 2 or c.shape[1] != 3 or len(c) < 2:
         raise ValueError(f"centreline must have shape (M>=2, 3), got {c.shape}")
-    r = np.broadcast_to(np.asarray(radius, dtype=float), (len(c),))
     t = np.gradient(c, axis=0)
     t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
     # initial normal: any vector not parallel to the first tangent
@@ -104,6 +101,17 @@ def tube_mesh(centreline, radius, n_sides: int = 24) -> tuple[np.ndarray, np.nda
         v = n[i - 1] - np.dot(n[i - 1], t[i]) * t[i]
         nv = np.linalg.norm(v)
         n[i] = v / nv if nv > 1e-12 else n[i - 1]
+    return t, n
+
+
+def tube_mesh(centreline, radius, n_sides: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """Swept-circle surface along ``centreline`` (M, 3) m with ``radius`` (M,) or scalar m.
+
+    Uses parallel-transport frames (no twist flips). Returns (vertices (M·n, 3), faces).
+    """
+    c = np.asarray(centreline, dtype=float)
+    r = np.broadcast_to(np.asarray(radius, dtype=float), (len(c),))
+    t, n = transport_frames(c)
     b = np.cross(t, n)
     ang = np.linspace(0.0, 2.0 * np.pi, n_sides, endpoint=False)
     ring = np.cos(ang)[None, :, None] * n[:, None, :] + np.sin(ang)[None, :, None] * b[:, None, :]

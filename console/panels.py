@@ -22,6 +22,13 @@ import numpy as np
 import viser
 import viser.uplot as uplot
 
+from console.indicators import (
+    LoopReport,
+    MotionReport,
+    direction_text,
+    localization_quality,
+    signed_mm,
+)
 from core.control_types import (
     OPERATOR_LIMITS,
     Command,
@@ -68,6 +75,7 @@ def refusal(mode: object, values: dict[str, object]) -> tuple[str, object, str] 
 _RUNNING = (ControllerState.ACQUIRING, ControllerState.PROPELLING)  # Start not offered
 _STOPPABLE = (ControllerState.ACQUIRING, ControllerState.PROPELLING, ControllerState.PAUSED)
 _LATCHED = (ControllerState.ESTOP, ControllerState.FAULT)
+_WORLD_RESETTABLE = (ControllerState.IDLE, *_LATCHED)  # nothing moves: rebuild allowed
 
 
 def _show_value(handle: viser.GuiInputHandle, value) -> None:
@@ -207,6 +215,7 @@ class ControlPanel:
         on_request_control: Callable[[], object] | None = None,
         on_release_control: Callable[[], object] | None = None,
         on_refused: Callable[[str, object, str], object] | None = None,
+        on_reset_world: Callable[[], object] | None = None,
         order: float = 10.0,
     ):
         self._send = send
@@ -234,6 +243,9 @@ class ControlPanel:
             _on_click(self.gui_request, on_request_control)
         if on_release_control is not None:
             _on_click(self.gui_release, on_release_control)
+        self.gui_reset_world.visible = on_reset_world is not None
+        if on_reset_world is not None:
+            _on_click(self.gui_reset_world, on_reset_world)
         self.set_access(may_control(), None)
 
     def _add_controls(self, gui: viser.GuiApi, p: OperatorParams) -> None:
@@ -264,6 +276,11 @@ class ControlPanel:
         self.gui_reset = gui.add_button(
             "Reset", icon=viser.Icon.REFRESH, order=7, disabled=True,
             hint="Clear an emergency stop or fault (back to idle)",
+        )
+        self.gui_reset_world = gui.add_button(
+            "Reset world", icon=viser.Icon.WORLD, order=7.5, visible=False, disabled=True,
+            hint="Rebuild the system: a fresh simulated world, the capsule back at the "
+                 "start (only while idle, faulted or stopped)",
         )
         self.gui_release = gui.add_button(
             "Release control", icon=viser.Icon.HAND_OFF, order=8, visible=False,
@@ -315,9 +332,11 @@ class ControlPanel:
         self.gui_mode.disabled = watch
         for h in self.gui_sliders.values():
             h.disabled = watch
+        self._theta_ar_access()
         self.gui_start.disabled = watch or latched or state in _RUNNING
         self.gui_stop.disabled = watch or state not in _STOPPABLE
         self.gui_reset.disabled = watch or not latched
+        self.gui_reset_world.disabled = watch or state not in _WORLD_RESETTABLE
         # Emergency stop is never disabled while a controller is attached (safety).
         self.gui_estop.disabled = self._send is None
         self.gui_request.visible = watch and self._send is not None
@@ -387,9 +406,18 @@ class ControlPanel:
             else:  # not allowed: snap the control back to the last accepted value
                 self._show(self._params)
 
+    def _theta_ar_access(self) -> None:
+        """θ_ar acts only in RRMA: its slider is disabled in DMA and CRMA (hint says why)."""
+        rrma = self.gui_mode.value == Mode.RRMA.value
+        h = self.gui_sliders["theta_ar"]
+        h.disabled = not (self._controlling and rrma)
+        h.hint = (SLIDER_BY_FIELD["theta_ar"].hint if rrma
+                  else "θ_ar acts in RRMA only (disabled in DMA and CRMA)")
+
     def _on_input(self, _event: viser.GuiEvent) -> None:
         """Mode or a slider changed (a browser, or a value assigned on the server)."""
         self._send_changed()
+        self._theta_ar_access()
 
     def remove(self) -> None:
         self.folder.remove()
@@ -439,48 +467,89 @@ def recording_failed(recording: str | None) -> bool:
     return bool(recording) and str(recording).startswith("FAILED")
 
 
-def status_markdown(snap: Snapshot | None, recording: str | None = None) -> str:
-    """The status panel's text (Markdown). Contains ``Travelled: <n> mm``."""
+def _recording_text(recording: str | None) -> str:
     if recording_failed(recording):
-        rec = f"**{recording}** — not recording"
+        return f"**{recording}** — not recording"
+    if recording and str(recording).startswith("replay"):
+        return str(recording)  # a replay records nothing: no "● REC"
+    return f"● REC {recording}" if recording else "off"
+
+
+def _localization_line(snap: Snapshot) -> str:
+    est = snap.estimate
+    if est is None:
+        return "Localization: no estimate"
+    q = localization_quality(est)
+    return (f"Localization: **{q.word}** ({q.rule}) · residual {est.residual_rms_T * 1e6:.2f} µT"
+            f" · σ {est.position_std_m * 1e3:.1f} mm")
+
+
+def _motion_lines(snap: Snapshot, motion: MotionReport | None) -> list[str]:
+    """Speed, direction and Travelled (signed); blank while not propelling, where the
+    controller's speed is not updated — the estimate's own motion is shown instead."""
+    propelling = ControllerState(snap.state) == ControllerState.PROPELLING
+    lines = []
+    if propelling:
+        v = snap.speed_m_s * 1e3
+        lines.append(f"Capsule speed: {v:+.2f} mm/s · {direction_text(v) or '—'}")
     else:
-        rec = f"● REC {recording}" if recording else "off"
+        lines.append("Capsule speed: — (not propelling)")
+    travelled = snap.travelled_m * 1e3
+    trend = " (backward)" if travelled <= -0.5 else ""
+    lines.append(f"Travelled: {round(travelled)} mm{trend} — signed, along the heading, "
+                 "while propelling")
+    if motion is not None and motion.since_start_mm is not None:
+        lines.append(f"Moved since Start (estimate): {signed_mm(motion.since_start_mm)} mm "
+                     "along "
+                     f"the heading, {motion.straight_mm:.0f} mm straight-line, path "
+                     f"{motion.path_mm:.0f} mm")
+    if motion is not None and motion.uncommanded:
+        lines.append(f"**⚠ Capsule moving while not propelled: "
+                     f"{direction_text(motion.speed_mm_s)}**")
+    return lines
+
+
+def _force_line(snap: Snapshot) -> str:
+    fp, fl, fr = force_components_mN(snap)
+    if ControllerState(snap.state) != ControllerState.PROPELLING:
+        return "Force at capsule (model, mN): — (not propelling)"
+    if not math.isfinite(fp):
+        return "Force at capsule (model, mN): —"
+    return f"Force at capsule (model, mN): f_p {fp:+.1f} · |f_l| {fl:.1f} · |f_r| {fr:.1f}"
+
+
+def status_markdown(snap: Snapshot | None, recording: str | None = None, *,
+                    loop: LoopReport | None = None, motion: MotionReport | None = None,
+                    roll: str | None = None, tube: str | None = None) -> str:
+    """The status panel's text (Markdown). Contains ``Travelled: <n> mm`` (signed) and
+    ``State: <STATE>``. ``loop``: the loop's health; ``motion``: the estimate's motion;
+    ``roll``: the net-roll line (with its alarm gauge); ``tube``: progress along the
+    simulated tube."""
+    rec = _recording_text(recording)
     if snap is None:
         return f"**State:** waiting for the controller…\n\nTravelled: 0 mm\n\nRecording: {rec}"
-    lines = []
     state = ControllerState(snap.state)
     head = f"**State:** {state.value.upper()}"
     if snap.reason:
         head += f" — {snap.reason}"
-    lines.append(head)
     p = snap.params
-    lines.append(
-        f"In use: {Mode.parse(p.mode).value} · θ_ar {math.degrees(p.theta_ar):.0f}° · "
-        f"α {math.degrees(p.alpha):.0f}° · β {math.degrees(p.beta):.0f}° · d {p.d * 1e3:.0f} mm · "
-        f"{math.degrees(p.speed):.0f} °/s · t = {snap.t:.1f} s"
-    )
-    lines.append(f"Loop: {snap.loop_hz:.1f} Hz · tick {snap.tick_ms:.2f} ms")
-    est = snap.estimate
-    if est is None:
-        lines.append("Localization: no estimate")
+    lines = [head,
+             f"In use: {Mode.parse(p.mode).value} · θ_ar {math.degrees(p.theta_ar):.0f}° · "
+             f"α {math.degrees(p.alpha):.0f}° · β {math.degrees(p.beta):.0f}° · "
+             f"d {p.d * 1e3:.0f} mm · {math.degrees(p.speed):.0f} °/s · t = {snap.t:.1f} s"]
+    if loop is None:
+        lines.append(f"Loop: tick {snap.tick_ms:.2f} ms")
     else:
-        ok = "ok" if est.ok else "NOT OK"
-        lines.append(
-            f"Localization: {ok} · residual {est.residual_rms_T * 1e6:.2f} µT · "
-            f"σ {est.position_std_m * 1e3:.1f} mm"
-        )
-    lines.append(f"Capsule speed: {snap.speed_m_s * 1e3:.2f} mm/s")
-    lines.append(f"Travelled: {round(max(snap.travelled_m, 0.0) * 1e3)} mm")
-    roll = f"Net roll: {snap.net_roll_turns:+.2f} turns `{roll_indicator(snap.net_roll_turns)}`"
-    if snap.truth and snap.truth.get("twist_deg") is not None:
-        roll += f" · tube twist (sim) {float(snap.truth['twist_deg']):+.0f}°"
-    lines.append(roll)
-    fp, fl, fr = force_components_mN(snap)
-    if math.isfinite(fp):
-        lines.append(f"Force at capsule (model, mN): f_p {fp:+.1f} · |f_l| {fl:.1f} · "
-                     f"|f_r| {fr:.1f}")
-    else:
-        lines.append("Force at capsule (model, mN): —")
+        lines.append(loop.text() + (f" · **⚠ {'; '.join(loop.degraded)}**"
+                                    if loop.degraded else ""))
+    lines.append(_localization_line(snap))
+    lines += _motion_lines(snap, motion)
+    if tube:
+        lines.append(tube)
+    lines.append(roll if roll is not None else
+                 f"Net roll: {snap.net_roll_turns:+.2f} turns "
+                 f"`{roll_indicator(snap.net_roll_turns)}`")
+    lines.append(_force_line(snap))
     lines.append(f"Recording: {rec}")
     if snap.faults:
         lines.append("**Faults:** " + "; ".join(snap.faults))
@@ -523,6 +592,44 @@ class AlertBanner:
         return True
 
 
+class TwistPanel:
+    """The net-roll gauge (scaled to the alarm) and, once the twist alarm is raised, a red
+    box and an **Acknowledge twist alarm** button that clears it (``on_ack(client_id)``
+    decides whether that page may)."""
+
+    BOX = ("background:#c0392b;color:#fff;padding:8px 10px;border-radius:6px;"
+           "font-weight:700;line-height:1.35;margin-bottom:4px;")
+
+    def __init__(self, gui: viser.GuiApi, on_ack: Callable[[int | None], object],
+                 order: float = 15.0):
+        self.folder = gui.add_folder("Twist / net roll", order=order)
+        with self.folder:
+            self.gui_box = gui.add_html("", visible=False)
+            self.gui_ack = gui.add_button("Acknowledge twist alarm", color="red",
+                                          icon=viser.Icon.CHECK, visible=False,
+                                          hint="Clear the twist alarm message (the operator "
+                                               "in control)")
+            self.gui_gauge = gui.add_html("")
+
+        def cb(event: viser.GuiEvent) -> None:
+            on_ack(event.client_id)
+
+        self.gui_ack.on_click(cb)
+
+    def update(self, gauge_html: str, alarm_text: str | None) -> None:
+        if self.gui_gauge.content != gauge_html:
+            self.gui_gauge.content = gauge_html
+        raised = alarm_text is not None
+        if alarm_text is not None:
+            box = (f'<div id="rrma-twist-alarm" role="alert" style="{self.BOX}">'
+                   f"{html.escape(alarm_text)}</div>")
+            if self.gui_box.content != box:
+                self.gui_box.content = box
+        if self.gui_box.visible != raised:
+            self.gui_box.visible = raised
+            self.gui_ack.visible = raised
+
+
 class StatusPanel:
     """Controller state, loop rate, localization quality, speed, travelled, roll, forces."""
 
@@ -531,8 +638,9 @@ class StatusPanel:
         with self.folder:
             self.gui_text = gui.add_markdown(status_markdown(None))
 
-    def update(self, snap: Snapshot | None, recording: str | None = None) -> str:
-        text = status_markdown(snap, recording)
+    def update(self, snap: Snapshot | None, recording: str | None = None, **kw) -> str:
+        """Show ``status_markdown(snap, recording, **kw)``; returns the text."""
+        text = status_markdown(snap, recording, **kw)
         if text != self.gui_text.content:
             self.gui_text.content = text
         return text
@@ -564,8 +672,12 @@ class History:
         if snap.t - self._last_t < self.dt_s * 0.999:
             return False
         fp, fl, fr = force_components_mN(snap)
+        v = snap.speed_m_s * 1e3
+        if ControllerState(snap.state) != ControllerState.PROPELLING:
+            # not updated by the controller then: a gap, not a flat stale line
+            v = fp = fl = fr = math.nan
         self._t[self._i] = snap.t
-        self._v[self._i] = (snap.speed_m_s * 1e3, fp, fl, fr, snap.net_roll_turns)
+        self._v[self._i] = (v, fp, fl, fr, snap.net_roll_turns)
         self._i = (self._i + 1) % len(self._t)
         self._count = min(self._count + 1, len(self._t))
         self._last_t = snap.t
@@ -591,60 +703,110 @@ def _series(label: str, color: str) -> uplot.Series:
     return uplot.Series(label=label, stroke=color, width=2)
 
 
+def _gappy(values: np.ndarray) -> list:
+    """A column for uPlot with None where not finite: uPlot breaks its line at null (a NaN
+    would be drawn through: the canvas skips the point and joins its neighbours)."""
+    return [None if not math.isfinite(v) else float(v) for v in values.tolist()]
+
+
+def send_plot_data(handle: viser.GuiUplotHandle, t: np.ndarray, cols: list[np.ndarray]) -> None:
+    """Put (t, *cols) on a uPlot chart with its gaps as gaps. viser's ``data`` setter casts
+    to float64 (no null), so the gapped columns go in a GUI update message of their own;
+    the handle keeps the float64 copy (what a page that connects later gets first)."""
+    arrays = (np.asarray(t, dtype=float), *(np.asarray(c, dtype=float) for c in cols))
+    handle._impl.props.data = arrays  # type: ignore[attr-defined]
+    handle._queue_update("data", (arrays[0].tolist(), *(_gappy(c) for c in arrays[1:])))
+
+
+#: uPlot layout: room above the top tick (padding: top, right, bottom, left in px), a
+#: static legend (no "t (s): --" hover readout), an aspect that suits the 340 px panel
+_PLOT_KW: dict = {"aspect": 2.1, "padding": (14, 12, 0, 0),
+                  "legend": uplot.Legend(show=True, live=False)}
+
+
 class PlotsPanel:
-    """uPlot charts of speed (mm/s), forces (mN) and net roll (turns) over the last minute."""
+    """uPlot charts of speed (mm/s), forces (mN) and net roll (turns) over the last minute.
+    Speed and forces are gaps while not propelling (the controller does not update them)."""
 
     def __init__(self, gui: viser.GuiApi, order: float = 30.0, window_s: float = 60.0,
                  folder: bool = True):
         self.history = History(window_s)
         empty = (np.zeros(1), np.zeros(1))
         x_scale = {"x": uplot.Scale(time=False, range=(-window_s, 0.0))}
-        axes = (uplot.Axis(label="time (s)"), uplot.Axis())
+
+        def axes(unit: str) -> tuple[uplot.Axis, uplot.Axis]:
+            return (uplot.Axis(label="time before now (s)"), uplot.Axis(label=unit, size=56))
+
         self.folder = gui.add_folder("Plots (last 60 s)", order=order) if folder else None
         with self.folder if self.folder is not None else contextlib.nullcontext():
             self.gui_speed = gui.add_uplot(
                 empty, (uplot.Series(label="t (s)"), _series("speed (mm/s)", "#2980b9")),
-                title="Capsule speed (mm/s)", scales=x_scale, axes=axes, aspect=2.2,
+                title="Capsule speed along the heading (mm/s)", scales=x_scale,
+                axes=axes("mm/s"), **_PLOT_KW,
             )
             self.gui_forces = gui.add_uplot(
                 (np.zeros(1),) * 4,
-                (uplot.Series(label="t (s)"), _series("f_p (mN)", "#27ae60"),
-                 _series("|f_l| (mN)", "#e67e22"), _series("|f_r| (mN)", "#8e44ad")),
-                title="Model force at capsule (mN)", scales=x_scale, axes=axes, aspect=2.2,
+                (uplot.Series(label="t (s)"), _series("f_p", "#27ae60"),
+                 _series("|f_l|", "#e67e22"), _series("|f_r|", "#8e44ad")),
+                title="Model force at capsule (mN)", scales=x_scale, axes=axes("mN"),
+                **_PLOT_KW,
             )
             self.gui_roll = gui.add_uplot(
-                empty, (uplot.Series(label="t (s)"), _series("net roll (turns)", "#c0392b")),
-                title="Net roll (turns)", scales=x_scale, axes=axes, aspect=2.2,
+                empty, (uplot.Series(label="t (s)"), _series("net roll", "#c0392b")),
+                title="Net roll (turns)", scales=x_scale, axes=axes("turns"), **_PLOT_KW,
             )
 
     def add(self, snap: Snapshot | None) -> bool:
         return snap is not None and self.history.add(snap)
 
     def refresh(self) -> None:
-        """Send the history; each chart gets the samples where its series are all finite
-        (uPlot's auto-range breaks on NaN, e.g. forces before the first pose)."""
+        """Send the history (gaps where a series is not finite: not propelling, forces
+        before the first pose); a chart with fewer than 2 finite samples is left as is."""
         t, v = self.history.arrays()
         for handle, cols in ((self.gui_speed, [0]), (self.gui_forces, [1, 2, 3]),
                              (self.gui_roll, [4])):
-            ok = np.all(np.isfinite(v[:, cols]), axis=1)
+            ok = np.any(np.isfinite(v[:, cols]), axis=1)
             if np.count_nonzero(ok) >= 2:
-                handle.data = (t[ok], *(v[ok, c] for c in cols))
+                send_plot_data(handle, t, [v[:, c] for c in cols])
 
 
 # ---------------------------------------------------------------------------
 # View options (per client)
 # ---------------------------------------------------------------------------
-class ViewPanel:
-    """Per-client view options: camera follow, ghost/tube visibility."""
+#: camera presets: (offset of the camera from the point it looks at (m), name); the point
+#: is the capsule (else the array centre)
+CAMERA_PRESETS: dict[str, tuple[float, float, float]] = {
+    "Top": (0.0, -0.02, 0.70),
+    "Side": (0.0, -0.70, 0.10),
+    "Operator": (0.40, -0.45, 0.35),
+}
+FOCUS_DISTANCE_M = 0.25  # "Focus capsule": this far from the capsule, same direction
 
-    def __init__(self, gui: viser.GuiApi, order: float = 40.0, legend_html: str | None = None):
+
+class ViewPanel:
+    """Per-client view options: camera presets (``on_camera(name)``: "Top", "Side",
+    "Operator", "Focus capsule"), camera follow, the legends."""
+
+    def __init__(self, gui: viser.GuiApi, order: float = 40.0, legend_html: str | None = None,
+                 on_camera: Callable[[str], object] | None = None):
         self.folder = gui.add_folder("View", order=order)
         with self.folder:
+            self.gui_presets = gui.add_button_group("Camera", tuple(CAMERA_PRESETS),
+                                                    hint="Top, side or operator's view")
+            self.gui_focus = gui.add_button("Focus capsule", icon=viser.Icon.FOCUS_2,
+                                            hint="Look at the capsule from close by")
             self.gui_follow = gui.add_checkbox(
-                "Camera follow", initial_value=False, hint="Keep the capsule in the view centre"
+                "Camera follow", initial_value=False,
+                hint="Keep the capsule in the view centre (zoom with the wheel as usual)"
             )
             if legend_html:
                 self.gui_legend = gui.add_html(legend_html)
+        if on_camera is not None:
+            def preset(event: viser.GuiEvent) -> None:
+                on_camera(str(event.target.value))
+
+            self.gui_presets.on_click(preset)
+            _on_click(self.gui_focus, lambda: on_camera("Focus capsule"))
 
     @property
     def follow(self) -> bool:

@@ -26,9 +26,11 @@ import trimesh
 import viser
 import viser.transforms as vtf
 
-from console import meshes
+from console import meshes, scene_aids
+from console.arm import UR5Model
+from console.indicators import localization_quality
 from core import actuation
-from core.control_types import Snapshot
+from core.control_types import ControllerState, Snapshot
 from core.layout import ARM_BASE_IN_BED_M
 from core.types import CapsuleEstimate
 
@@ -37,8 +39,11 @@ from core.types import CapsuleEstimate
 # ---------------------------------------------------------------------------
 NORTH_RGB = (214, 48, 49)
 SOUTH_RGB = (9, 132, 227)
+#: the magnet's halves while it does not drive the capsule (any state but PROPELLING)
+NORTH_GREY = (150, 128, 128)
+SOUTH_GREY = (120, 128, 140)
 CAPSULE_RGB = (240, 240, 235)
-GHOST_RGB = (120, 220, 120)
+GHOST_RGB = (170, 90, 220)  # the simulated truth: violet, unlike any quality colour
 TUBE_RGB = (232, 160, 160)
 HEADING_RGB = (39, 174, 96)
 AXIS_RGB = (243, 156, 18)
@@ -58,12 +63,17 @@ _VIRIDIS = np.array(
     [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=float
 )
 
-#: UR5 link lengths (m, UR5 datasheet: shoulder height 89.2 mm, upper arm 425 mm,
-#: forearm 392 mm); the wrist offset to the magnet is a display *estimate*.
-UR5_SHOULDER_M = 0.0892
-UR5_UPPER_M = 0.425
-UR5_FOREARM_M = 0.392
-WRIST_TO_MAGNET_M = 0.12
+#: m, where the labels near the capsule and the magnet sit (bed frame), apart by ≥ 3 cm
+#: across the bed and in height, so that they do not overlap from the operator's, the side
+#: or the top view
+LABEL_STATE_OFFSET_M = np.array([0.0, 0.05, 0.05])  # from the magnet
+LABEL_GEOMETRY_OFFSET_M = np.array([0.0, -0.04, 0.01])  # from a third of the way up d
+LABEL_ERROR_OFFSET_M = np.array([0.0, 0.03, -0.03])  # from the true capsule
+
+#: the slowly changing parts (the arm's pose, the ellipsoid's shape, the twist stripe) are
+#: updated every this many scene updates (5 Hz at 25 Hz): each costs a few ms of the
+#: display thread, which the web server shares
+SLOW_EVERY_UPDATES = 5
 
 TRAIL_MAX_POINTS = 2000
 TRAIL_MIN_STEP_M = 0.001
@@ -138,32 +148,6 @@ def capsule_rotation(axis, moment_dir) -> np.ndarray:
         if np.linalg.norm(axis) < 1e-6:
             axis = np.array([1.0, 0.0, 0.0])
     return frame_from_axes(axis, moment_dir)
-
-
-def arm_points(base, target) -> np.ndarray:
-    """Display joints (5, 3) of a UR5-like arm reaching ``target`` (m): base, shoulder,
-    elbow, wrist, magnet. Planar two-link solution in the vertical plane (elbow up)."""
-    base = np.asarray(base, float)
-    target = np.asarray(target, float)
-    shoulder = base + np.array([0.0, 0.0, UR5_SHOULDER_M])
-    wrist = target + np.array([0.0, 0.0, WRIST_TO_MAGNET_M])
-    v = wrist - shoulder
-    dist = float(np.linalg.norm(v))
-    l1, l2 = UR5_UPPER_M, UR5_FOREARM_M
-    if dist < 1e-9:
-        elbow = shoulder + np.array([0.0, 0.0, l1])
-    elif dist >= l1 + l2:
-        elbow = shoulder + v / dist * l1 * dist / (l1 + l2)
-    else:
-        a = (l1**2 - l2**2 + dist**2) / (2.0 * dist)
-        h = math.sqrt(max(l1**2 - a**2, 0.0))
-        u = v / dist
-        up = np.array([0.0, 0.0, 1.0]) - np.dot([0.0, 0.0, 1.0], u) * u
-        if np.linalg.norm(up) < 1e-9:
-            up = np.array([1.0, 0.0, 0.0])
-        up /= np.linalg.norm(up)
-        elbow = shoulder + a * u + h * up
-    return np.stack([base, shoulder, elbow, wrist, target])
 
 
 _UNSET = object()
@@ -353,6 +337,10 @@ class Trail:
         self._points.clear()
         self._dirty = True
 
+    def points(self) -> np.ndarray:
+        """The trail (K, 3) m, oldest first."""
+        return np.array(self._points) if self._points else np.zeros((0, 3))
+
     def tick(self) -> None:
         """One scene update passed: flush if it is time and there is something new."""
         self._since_flush += 1
@@ -376,10 +364,16 @@ class ActuatorMarker:
         self._writer = writer
         r = meshes.ACTUATOR_RADIUS_M
         self.frame = scene.add_frame("/actuator", show_axes=False, visible=False)
+        self.halves = []
         for half, north, color in (("north", True, NORTH_RGB), ("south", False, SOUTH_RGB)):
             v, f = meshes.hemisphere(r, north=north)
-            scene.add_mesh_simple(f"/actuator/{half}", v.astype(np.float32), f, color=color,
-                                  cast_shadow=False, receive_shadow=False)
+            self.halves.append(scene.add_mesh_simple(
+                f"/actuator/{half}", v.astype(np.float32), f, color=color,
+                cast_shadow=False, receive_shadow=False))
+        # in the world frame (not the turning magnet's): above the magnet, over ω_a's label
+        self.state_label = scene.add_label(
+            "/actuator_state", "", anchor="bottom-center", font_screen_scale=0.9,
+            visible=False)
         scene.add_label("/actuator/N", "N", position=(0.0, 0.0, r + 0.006),
                         anchor="center-center", font_screen_scale=0.7)
         self.axis = scene.add_arrows(
@@ -400,36 +394,20 @@ class ActuatorMarker:
         w.show(True, self.axis)
         w.set(self.axis_label, "position", p_a + 0.08 * a)
         w.show(True, self.axis_label)
+        w.set(self.state_label, "position", p_a + LABEL_STATE_OFFSET_M)
+
+    def show_state(self, driving: bool, label: str = "") -> None:
+        """Colours while the magnet drives the capsule (PROPELLING), grey otherwise, with
+        ``label`` (the state) under it."""
+        w = self._writer
+        for h, rgb, grey in zip(self.halves, (NORTH_RGB, SOUTH_RGB), (NORTH_GREY, SOUTH_GREY),
+                                strict=True):
+            w.set(h, "color", rgb if driving else grey)
+        w.set(self.state_label, "text", label)
+        w.show(bool(label) and not driving, self.state_label)
 
     def hide(self) -> None:
-        self._writer.show(False, self.frame, self.axis, self.axis_label)
-
-
-class ArmLinks:
-    """A UR5-like arm from ``base`` (3,) m, bed frame, to the magnet (display only)."""
-
-    def __init__(self, scene: viser.SceneApi, writer: NodeWriter, base):
-        self._writer = writer
-        self.base = np.asarray(base, dtype=float)
-        if self.base.shape != (3,):
-            raise ValueError(f"arm_base must have shape (3,) m, got {self.base.shape}")
-        self.links = scene.add_line_segments(
-            "/arm/links", np.zeros((4, 2, 3), np.float32), colors=ARM_RGB, thickness=0.018,
-            visible=False,
-        )
-        self.joints = scene.add_point_cloud(
-            "/arm/joints", np.zeros((5, 3), np.float32), colors=(90, 100, 105),
-            point_size=0.032, point_shape="circle", visible=False,
-        )
-
-    def update(self, p_a: np.ndarray) -> None:
-        joints = arm_points(self.base, p_a)
-        self._writer.set(self.links, "points", _segments(joints))
-        self._writer.set(self.joints, "points", joints.astype(np.float32))
-        self._writer.show(True, self.links, self.joints)
-
-    def hide(self) -> None:
-        self._writer.show(False, self.links, self.joints)
+        self._writer.show(False, self.frame, self.axis, self.axis_label, self.state_label)
 
 
 class GeometryOverlay:
@@ -461,11 +439,114 @@ class GeometryOverlay:
               np.array([[GEOMETRY_RGB] * 2, [(150, 150, 150)] * 2], np.uint8))
         w.set(self.label, "text", f"d {d * 1e3:.0f} mm · α {math.degrees(p.alpha):.0f}° · "
                                   f"β {math.degrees(p.beta):.0f}°")
-        w.set(self.label, "position", (p_c + p_a) / 2.0)
+        # a third of the way up from the capsule, to −y: clear of the magnet's N, ω_a and
+        # state (+y) and of the truth's error label (+y) in the top view as well
+        w.set(self.label, "position", p_c + (p_a - p_c) / 3.0 + LABEL_GEOMETRY_OFFSET_M)
         w.show(True, self.lines, self.label)
 
     def hide(self) -> None:
         self._writer.show(False, self.lines, self.label)
+
+
+class EstimateQuality:
+    """The estimate's uncertainty ellipsoid (``ELLIPSOID_SIGMAS`` σ, from its covariance)
+    in the colour of its localization quality (console.indicators thresholds); the
+    capsule itself takes the same colour."""
+
+    def __init__(self, scene: viser.SceneApi, writer: NodeWriter, capsule: CapsuleMarker):
+        self._writer, self._capsule = writer, capsule
+        v, f = scene_aids.ellipsoid_mesh(np.eye(3) * 1e-6)
+        self.node = scene.add_mesh_simple(
+            "/capsule/uncertainty", v, f, color=(39, 174, 96), opacity=0.3, visible=False,
+            cast_shadow=False, receive_shadow=False)
+        self._cov: np.ndarray | None = None
+
+    def update(self, est: CapsuleEstimate, shape: bool = True) -> None:
+        """Colour (every call) and, with ``shape``, the ellipsoid's shape when its size
+        changed by more than 25 %."""
+        q = localization_quality(est)
+        if shape:
+            cov = scene_aids.position_cov(est)
+            old = self._cov
+            if old is None or abs(np.trace(cov) - np.trace(old)) > 0.25 * np.trace(old) or \
+                    not np.allclose(cov, old, rtol=0.25, atol=0.25 * np.trace(old) / 3):
+                v, _f = scene_aids.ellipsoid_mesh(cov)
+                self._writer.set(self.node, "vertices", v)
+                self._cov = cov
+        self._writer.set(self.node, "color", q.rgb)
+        self._writer.set(self._capsule.node, "color", tuple(
+            int(0.55 * c + 0.45 * w) for c, w in zip(q.rgb, CAPSULE_RGB, strict=True)))
+        self._writer.place(self.node, np.asarray(est.position, float), np.eye(3))
+
+    def hide(self) -> None:
+        self._writer.show(False, self.node)
+
+
+class TruthError:
+    """Simulation only: a line from the estimate to the truth ghost and the error (mm)."""
+
+    def __init__(self, scene: viser.SceneApi, writer: NodeWriter):
+        self._writer = writer
+        self.line = scene.add_line_segments(
+            "/capsule/error", np.zeros((1, 2, 3), np.float32), colors=GHOST_RGB,
+            thickness=2.0, thickness_units="screen", visible=False)
+        self.label = scene.add_label("/capsule/error/label", "", anchor="top-left",
+                                     font_screen_scale=0.75, visible=False)
+
+    def update(self, p_est: np.ndarray, p_true: np.ndarray) -> None:
+        err_mm = float(np.linalg.norm(p_true - p_est)) * 1e3
+        w = self._writer
+        w.set(self.line, "points", np.array([[p_est, p_true]], np.float32))
+        w.set(self.label, "text", f"truth (sim) · error {err_mm:.1f} mm")
+        w.set(self.label, "position", p_true + LABEL_ERROR_OFFSET_M)
+        w.show(True, self.line, self.label)
+
+    def hide(self) -> None:
+        self._writer.show(False, self.line, self.label)
+
+
+class TwistStripe:
+    """Simulation only: a line along the tube wall that the simulated twist ψ turns
+    around the capsule (straight when untwisted), coloured green → red at 180°."""
+
+    def __init__(self, scene: viser.SceneApi, writer: NodeWriter, centreline, radius):
+        self._writer = writer
+        self.c = np.asarray(centreline, dtype=float)
+        self.r = np.broadcast_to(np.asarray(radius, dtype=float), (len(self.c),))
+        _t, self.n = meshes.transport_frames(self.c)
+        self.s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.c, axis=0),
+                                                                 axis=1))])
+        self.node = scene.add_line_segments(
+            "/tube/twist", np.zeros((1, 2, 3), np.float32), colors=(39, 174, 96),
+            thickness=4.0, thickness_units="screen", visible=False)
+        # at the stripe's far end, behind the capsule (the error label sits at the capsule)
+        self.label = scene.add_label("/tube/twist/label", "", anchor="bottom-right",
+                                     font_screen_scale=0.75, visible=False)
+        self._key: tuple | None = None
+
+    def update(self, truth: dict) -> None:
+        s_c, psi = truth.get("s_m"), truth.get("twist_rad")
+        if s_c is None or psi is None:
+            self.hide()
+            return
+        key = (round(float(s_c), 3), round(math.degrees(float(psi))))
+        if key == self._key:
+            return
+        self._key = key
+        pts = scene_aids.twisted_stripe(self.c, self.r, self.n, self.s, float(s_c), float(psi))
+        if len(pts) < 2:
+            self.hide()
+            return
+        w = self._writer
+        w.set(self.node, "points", _segments(pts))
+        w.set(self.node, "colors", np.tile(np.array(scene_aids.twist_colour(float(psi)),
+                                                    np.uint8), (len(pts) - 1, 2, 1)))
+        w.set(self.label, "text", f"tube twist (sim) {math.degrees(float(psi)):+.0f}°")
+        w.set(self.label, "position", pts[0])
+        w.show(True, self.node, self.label)
+
+    def hide(self) -> None:
+        self._writer.show(False, self.node, self.label)
 
 
 # ---------------------------------------------------------------------------
@@ -499,18 +580,22 @@ class SceneView:
         # no shadow maps: they cost the most on software-rendered browsers, add nothing here
         scene.configure_default_lights(enabled=True, cast_shadow=False)
         add_bed(scene, sp)
+        scene_aids.add_room(scene, sp)
         self.sensors = SensorGrid(scene, sp, writer)
         self.tube_nodes = add_tube(scene, *tube) if tube is not None else []
+        self.twist = TwistStripe(scene, writer, *tube) if tube is not None else None
 
         cap = meshes.load_capsule_mesh()
         self.capsule = CapsuleMarker(scene, writer, "/capsule/estimate", cap, CAPSULE_RGB,
                                      moment_arrow=True)
+        self.quality = EstimateQuality(scene, writer, self.capsule)
         self.ghost = CapsuleMarker(scene, writer, "/capsule/truth", cap, GHOST_RGB,
                                    opacity=0.35)
+        self.error = TruthError(scene, writer)
         self.heading_arrow = HeadingArrow(scene, writer)
         self.trail = Trail(scene)
         self.actuator = ActuatorMarker(scene, writer)
-        self.arm = ArmLinks(scene, writer, arm_base)
+        self.arm = UR5Model(scene, writer, arm_base)
         self.geometry = GeometryOverlay(scene, writer)
 
     def reset_trail(self) -> None:
@@ -529,6 +614,12 @@ class SceneView:
         p_c = self._update_capsule(snap.estimate, trail)
         p_truth = self._update_ghost(snap.truth)
         self.capsule_position = p_c if p_c is not None else p_truth
+        if p_c is not None and p_truth is not None:
+            self.error.update(p_c, p_truth)
+        else:
+            self.error.hide()
+        if self.twist is not None and self.updates % SLOW_EVERY_UPDATES == 0:
+            self.twist.update(snap.truth or {})
         if p_c is not None and snap.heading is not None:
             self.heading_arrow.update(p_c, snap.heading)
         else:
@@ -544,10 +635,12 @@ class SceneView:
         """Show the estimate; returns its position (m) or None."""
         if est is None or est.position is None:
             self.capsule.hide()
+            self.quality.hide()
             return None
         p_c = np.asarray(est.position, dtype=float)
         self.capsule.update(p_c, capsule_rotation(est.axis, est.moment_dir))
-        if trail:
+        self.quality.update(est, shape=self.updates % SLOW_EVERY_UPDATES == 0)
+        if trail and est.ok:  # an estimate the controller does not trust is no path
             self.trail.add(p_c)
         return p_c
 
@@ -570,5 +663,10 @@ class SceneView:
         p_a = np.asarray(p_a, dtype=float)
         axis = snap.actuator_axis if snap.actuator_axis is not None else np.array([1.0, 0, 0])
         self.actuator.update(p_a, axis, snap.theta_ax)
-        self.arm.update(p_a)
+        state = ControllerState(snap.state)
+        self.actuator.show_state(state == ControllerState.PROPELLING,
+                                 f"{state.value.upper()} · magnet "
+                                 + ("moving to the capsule"
+                                    if state == ControllerState.ACQUIRING else "stopped"))
+        self.arm.update(p_a)  # (returns at once unless the magnet moved by > 1 mm)
         return p_a

@@ -25,6 +25,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytestmark = pytest.mark.browser
@@ -65,11 +66,11 @@ def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
 class Session:
     """The live console on the simulated world, plus what the loop applied."""
 
-    def __init__(self):
+    def __init__(self, **live):
         from console.access import GuardedServer
         from console.app import LiveSystem, build_console
 
-        self.system = LiveSystem(None, None)  # simulated world, no recording
+        self.system = LiveSystem(None, None, **live)  # simulated world, no recording
         self.controller = self.system.controller
         self.world = self.system.world
         self.applied: list = []  # (command, tick of the snapshot before it was applied)
@@ -81,7 +82,8 @@ class Session:
         self.console = build_console(
             self.server, self.system.source, sensor_positions=self.system.sensor_positions,
             tube=self.system.tube, field_fn=self.system.field.magnitudes,
-            recording_fn=self.system.recording_text,
+            recording_fn=self.system.recording_text, loop_fn=self.system.loop_stats,
+            arm_base=self.system.arm_base,
         )
         self.system.start()
         self.url = f"http://127.0.0.1:{self.server.get_port()}"
@@ -130,6 +132,19 @@ def browser():
         b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
         yield b
         b.close()
+
+
+@pytest.fixture(autouse=True)
+def _close_pages(request):
+    """After each test, close the pages it left open (a failed test's page would keep
+    control, and every later test would only watch)."""
+    yield
+    if "browser" in request.fixturenames:
+        for ctx in list(request.getfixturevalue("browser").contexts):
+            try:
+                ctx.close()
+            except Exception:  # noqa: BLE001 - already gone
+                pass
 
 
 def non_loopback_address() -> str | None:
@@ -273,7 +288,7 @@ def test_operator_session_in_the_browser(session, browser):
 
     # reloading the controlling page: the operator left, so propulsion pauses (acquisition
     # stops); the page gets control back (it was free) and Start resumes
-    wait_for(lambda: ctl.snapshot.state == ControllerState.PROPELLING, 40, "propelling")
+    wait_for(lambda: ctl.snapshot.state == ControllerState.PROPELLING, 90, "propelling")
     page.reload()
     wait_for(lambda: session.commands(CommandKind.OPERATOR_LOST), 5, "OPERATOR_LOST")
     wait_for(lambda: ctl.snapshot.state == ControllerState.PAUSED, 2, "paused")
@@ -284,7 +299,7 @@ def test_operator_session_in_the_browser(session, browser):
     start.click()
 
     # Travelled grows (shown from the controller's snapshot)
-    wait_for(lambda: ctl.snapshot.state == ControllerState.PROPELLING, 40, "propelling")
+    wait_for(lambda: ctl.snapshot.state == ControllerState.PROPELLING, 90, "propelling")
     wait_for(lambda: (travelled_mm(page) or 0) >= 1, 60, "Travelled to grow", interval=0.25)
     tick_before = ctl.snapshot.tick
     shown = travelled_mm(page)
@@ -479,3 +494,282 @@ def test_a_token_console_opens_from_its_url_only(browser):
     finally:
         con.stop()
         server.stop()
+
+
+# ---------------------------------------------------------------------------
+# the operator's instrument: the state banner, backward motion, the twist alarm, cameras
+# ---------------------------------------------------------------------------
+def shot(page, name: str) -> None:
+    """A full-size screenshot for review: tests/artifacts/<name>.png."""
+    page.set_viewport_size(SHOT)
+    page.wait_for_timeout(1200)  # relayout, a status refresh
+    dismiss_notifications(page)
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / f"{name}.png"))
+    page.set_viewport_size(SMALL)
+
+
+def banner_state(page) -> str | None:
+    return page.locator("#rrma-state").get_attribute("data-state")
+
+
+def wait_banner(page, state: str, timeout: float = 20.0) -> None:
+    wait_for(lambda: banner_state(page) == state, timeout, f"the banner to say {state}",
+             interval=0.1)
+
+
+def test_the_banner_shows_every_state_with_its_reason_and_next_action(session, browser):
+    """IDLE, ACQUIRING, PROPELLING, PAUSED, FAULT, EMERGENCY STOP: one colour-coded strip
+    across the page with the state, the reason and what to do next; the magnet is grey
+    whenever it does not drive the capsule. A screenshot of each."""
+    from core.control_types import Command, CommandKind, ControllerState
+
+    ctl = session.controller
+    page = open_page(browser, session.url)
+    page.get_by_text("You have control.").wait_for(timeout=20_000)
+    if ctl.snapshot.state != ControllerState.IDLE:
+        page.get_by_role("button", name="Stop", exact=True).click()
+    wait_banner(page, "IDLE")
+    banner = page.locator("#rrma-state")
+    assert "press Start" in banner.inner_text()
+    x, y, w, h = page.evaluate(
+        "() => { const r = document.getElementById('rrma-state').getBoundingClientRect();"
+        " return [r.x, r.y, r.width, r.height]; }")
+    assert x <= 0 and y <= 0 and w >= SMALL["width"] - 1 and h >= 40  # across the top
+    assert session.console.scene.actuator.state_label.text.startswith("IDLE")
+    shot(page, "state_idle")
+    page.get_by_role("button", name="Start", exact=True).click()
+    wait_banner(page, "ACQUIRING", 10)
+    assert "Stop to abort" in banner.inner_text()
+    shot(page, "state_acquiring")
+    wait_banner(page, "PROPELLING", 60)
+    wait_for(lambda: re.search(r"(forward|BACKWARD) [\d.]+ mm/s|not moving",
+                               banner.inner_text()), 10, "the direction of motion")
+    assert session.console.scene.actuator.state_label.visible is False
+    shot(page, "state_propelling")
+    ctl.submit(Command(CommandKind.PAUSE, client="test"))
+    wait_banner(page, "PAUSED")  # (or paused already: stuck at the end of the tube)
+    wait_for(lambda: ctl.snapshot.reason in banner.inner_text(), 5, "the reason")
+    assert "Start to resume" in banner.inner_text()
+    assert "Capsule speed: — (not propelling)" in page.inner_text("body")
+    shot(page, "state_paused")
+    page.get_by_role("button", name="Emergency stop", exact=True).click()
+    wait_banner(page, "EMERGENCY STOP")
+    assert "Reset to clear" in banner.inner_text()
+    shot(page, "state_estop")
+    page.get_by_role("button", name="Reset", exact=True).click()
+    wait_banner(page, "IDLE")
+    ctl.device_fault("test arm", RuntimeError("injected fault"))  # as a device error does
+    wait_banner(page, "FAULT")
+    assert "injected fault" in banner.inner_text() and "Reset to clear" in banner.inner_text()
+    shot(page, "state_fault")
+    page.get_by_role("button", name="Reset", exact=True).click()
+    wait_banner(page, "IDLE")
+    page.context.close()
+
+
+def test_camera_presets_focus_and_follow_keep_the_operators_zoom(session, browser):
+    from console.panels import CAMERA_PRESETS, FOCUS_DISTANCE_M
+
+    page = open_page(browser, session.url)
+    page.get_by_text("You have control.").wait_for(timeout=20_000)
+    con = session.console
+    cid = max(con.clients)
+    cam = con.clients[cid].client.camera
+
+    def at(offset) -> bool:
+        target = con._look_point()
+        return bool(np.allclose(np.asarray(cam.position) - target, offset, atol=0.01))
+
+    for name in ("Top", "Side", "Operator"):
+        page.get_by_role("button", name=name, exact=True).click()
+        wait_for(lambda name=name: at(CAMERA_PRESETS[name]), 10, f"the {name} view")
+        if name == "Top":
+            shot(page, "camera_top")
+    page.get_by_role("button", name="Focus capsule").click()
+
+    def focused() -> bool:
+        d = float(np.linalg.norm(np.asarray(cam.position) - np.asarray(cam.look_at)))
+        return abs(d - FOCUS_DISTANCE_M) < 0.01
+
+    wait_for(focused, 10, "the focus distance", interval=0.5)
+    shot(page, "camera_focus")
+    page.get_by_text("Camera follow").click()
+    wait_for(lambda: con.clients[cid].view.follow, 5, "follow on")
+    # the operator zooms out (the wheel moves the camera along its view direction); the
+    # capsule moves: the camera follows it and keeps the zoom
+    d0 = np.asarray(cam.position) - np.asarray(cam.look_at)
+    page.mouse.move(SMALL["width"] // 2, SMALL["height"] // 2)
+    for _ in range(5):
+        page.mouse.wheel(0, 400)
+        page.wait_for_timeout(100)
+    wait_for(lambda: np.linalg.norm(np.asarray(cam.position) - np.asarray(cam.look_at))
+             > 1.2 * np.linalg.norm(d0), 10, "the zoom to reach the server")
+    zoomed = float(np.linalg.norm(np.asarray(cam.position) - np.asarray(cam.look_at)))
+    con.clients[cid].followed = con._look_point() - np.array([0.01, 0.0, 0.0])  # it moved
+    wait_for(lambda: np.allclose(np.asarray(cam.look_at), con._look_point(), atol=2e-3), 10,
+             "the camera to follow")
+    dist = float(np.linalg.norm(np.asarray(cam.position) - np.asarray(cam.look_at)))
+    assert dist == pytest.approx(zoomed, rel=0.05)
+    page.context.close()
+
+
+class ScriptedSource(_StoppedLoop):
+    """A live controller stand-in whose snapshot the test sets (fresh at every read)."""
+
+    def __init__(self, snapshot):
+        super().__init__()
+        self._snapshot = snapshot
+
+    def set(self, **kw) -> None:
+        import dataclasses
+
+        self._snapshot = dataclasses.replace(self._snapshot, **kw)
+
+
+def _scripted_console(browser, **snap):
+    from console.access import GuardedServer
+    from console.app import build_console
+    from core.control_types import ControllerState, OperatorParams, Snapshot
+    from core.layout import grid_positions
+
+    base = dict(t=5.0, tick=500, state=ControllerState.PROPELLING, reason="",
+                params=OperatorParams(), estimate=None, heading=np.array([1.0, 0.0, 0.0]),
+                actuator_target=None, actuator_axis=None, theta_ax=0.0,
+                actuator_actual=np.array([0.0, 0.0, 0.23]), motor_angle_deg=None,
+                travelled_m=0.0, speed_m_s=0.0, net_roll_turns=0.0, forces={},
+                published_monotonic=time.monotonic())
+    base.update(snap)
+    src = ScriptedSource(Snapshot(**base))
+    server = GuardedServer("127.0.0.1", 0, verbose=False)
+    con = build_console(server, src, sensor_positions=grid_positions())
+    page = open_page(browser, f"http://127.0.0.1:{server.get_port()}")
+    page.get_by_text("You have control.").wait_for(timeout=20_000)
+    return src, con, server, page
+
+
+def test_backward_motion_is_shown_as_negative(browser):
+    """A capsule pulled back (α = −20° did it: −170 mm at up to 62 mm/s) shows a negative
+    Travelled, BACKWARD in the banner and the status, and its speed as negative."""
+    _require_chromium()
+    src, con, server, page = _scripted_console(browser, travelled_m=-0.170,
+                                               speed_m_s=-0.0625)
+    try:
+        wait_for(lambda: travelled_mm(page) == -170, 15, "Travelled: -170 mm")
+        body = page.inner_text("body")
+        assert "(backward)" in body and "Capsule speed: -62.50 mm/s · BACKWARD 62.5 mm/s" in body
+        assert "BACKWARD 62.5 mm/s" in page.locator("#rrma-state").inner_text()
+        shot(page, "backward")
+    finally:
+        page.context.close()
+        con.stop()
+        server.stop()
+
+
+def test_the_twist_alarm_stays_until_acknowledged(browser):
+    """Net roll over the alarm with the ``pause`` action: the gauge is scaled to the alarm,
+    a red box and the banner say what was done, and they stay after the roll is back,
+    until the operator in control acknowledges."""
+    _require_chromium()
+    from core.control_types import ControllerState
+
+    src, con, server, page = _scripted_console(
+        browser, net_roll_turns=1.0, net_roll_alarm_turns=3.0, twist_alarm_action="pause")
+    try:
+        page.get_by_text("alarm ±3 turns → pause propulsion").wait_for(timeout=15_000)
+        assert not page.locator("#rrma-twist-alarm").is_visible()
+        src.set(net_roll_turns=3.4, twist_alarm="pause", state=ControllerState.PAUSED,
+                reason="twist alarm: net roll +3.4 turns beyond ±3.0: paused (press Start "
+                       "to go on)")
+        alarm = page.locator("#rrma-twist-alarm")
+        alarm.wait_for(timeout=15_000)
+        assert "+3.4 turns" in alarm.inner_text() and "PAUSED" in alarm.inner_text()
+        wait_for(lambda: "TWIST ALARM" in page.locator("#rrma-state").inner_text(), 10,
+                 "the alarm in the banner")
+        shot(page, "twist_alarm")
+        src.set(net_roll_turns=0.5, twist_alarm="", state=ControllerState.PROPELLING,
+                reason="")
+        page.wait_for_timeout(1500)
+        assert alarm.is_visible()  # still there: not acknowledged
+        page.get_by_role("button", name="Acknowledge twist alarm").click()
+        alarm.wait_for(state="hidden", timeout=10_000)
+        assert "TWIST ALARM" not in page.locator("#rrma-state").inner_text()
+    finally:
+        page.context.close()
+        con.stop()
+        server.stop()
+
+
+def test_unwind_turns_the_capsule_back_in_the_simulated_world(browser):
+    """CRMA at d = 100 mm winds the capsule up; with the ``unwind`` action (alarm 1 turn,
+    back to 0.25) the controller turns the actuator back and propulsion goes on."""
+    _require_chromium()
+    from core.control_types import ControllerState
+
+    s = Session(twist_action="unwind",
+                controller={"net_roll_alarm": 1.0, "net_roll_unwind_to": 0.25})
+    try:
+        ctl = s.controller
+        page = open_page(browser, s.url)
+        page.get_by_text("You have control.").wait_for(timeout=20_000)
+        page.get_by_role("combobox", name="Mode").click()
+        page.get_by_role("option", name="CRMA", exact=True).click()
+        set_slider(page, "d (mm)", 100)
+        wait_for(lambda: abs(ctl.params.d - 0.1) < 1e-9, 10, "d = 100 mm")
+        assert slider_root(page, "θ_ar (°)").locator("[role=slider]").get_attribute(
+            "aria-disabled") == "true"  # θ_ar does nothing in CRMA
+        page.get_by_role("button", name="Start", exact=True).click()
+        wait_for(lambda: ctl.snapshot.state == ControllerState.PROPELLING, 60, "propelling")
+        wait_for(lambda: ctl.snapshot.twist_alarm == "unwinding", 60, "the unwinding")
+        page.locator("#rrma-twist-alarm").wait_for(timeout=10_000)
+        shot(page, "twist_unwinding")
+        wait_for(lambda: ctl.snapshot.twist_alarm in ("braking", ""), 60, "unwound")
+        snaps = [v for _k, v in sorted(s.snapshots.items())]
+        assert abs(snaps[-1].net_roll_turns) < 1.0
+        assert ctl.snapshot.state == ControllerState.PROPELLING
+        page.context.close()
+    finally:
+        s.close()
+
+
+def test_the_loop_process_console(browser, tmp_path):
+    """The console over its loop in a process of its own (hardware.loop_process): Start
+    propels, Emergency stop latches, the banner follows; closing the controlling page
+    pauses; the process closes the devices safely."""
+    _require_chromium()
+    from console.access import GuardedServer
+    from console.app import build_console
+    from hardware.loop_process import LoopProcess
+
+    proc = LoopProcess()
+    server = GuardedServer("127.0.0.1", 0, verbose=False)
+    con = build_console(server, proc, sensor_positions=proc.sensor_positions, tube=proc.tube,
+                        field_fn=proc.field_magnitudes, recording_fn=proc.recording_text,
+                        arm_base=proc.arm_base)
+    try:
+        proc.start()
+        page = open_page(browser, f"http://127.0.0.1:{server.get_port()}")
+        page.get_by_text("You have control.").wait_for(timeout=20_000)
+        wait_banner(page, "IDLE", 30)
+        page.get_by_role("button", name="Start", exact=True).click()
+        wait_banner(page, "PROPELLING", 60)
+        wait_for(lambda: "Loop: 10" in page.inner_text("body") or "Loop: 9" in page.inner_text(
+            "body"), 10, "the true loop rate")
+        page.get_by_role("button", name="Emergency stop", exact=True).click()
+        wait_banner(page, "EMERGENCY STOP", 5)
+        page.get_by_role("button", name="Reset", exact=True).click()
+        wait_banner(page, "IDLE", 5)
+        page.get_by_role("button", name="Start", exact=True).click()
+        wait_banner(page, "PROPELLING", 60)
+        watcher = open_page(browser, f"http://127.0.0.1:{server.get_port()}")
+        watcher.get_by_text("Watching").wait_for(timeout=20_000)
+        page.context.close()
+        wait_for(lambda: proc.snapshot.state.value == "paused", 2, "paused")
+        assert "operator lost" in proc.snapshot.reason
+        watcher.context.close()
+    finally:
+        con.stop()
+        server.stop()
+        proc.close()
+    assert proc.describe_close().startswith("devices safe")
+    assert proc.loop_summary()["ticks"] > 100

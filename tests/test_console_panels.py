@@ -13,6 +13,7 @@ import math
 import threading
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,6 +23,7 @@ import viser
 from console import meshes
 from console.app import Console, FieldTap, WithTruth, build_console, main, network_warning
 from console.feed import SnapshotFeed
+from console.indicators import LoopHealth, LoopReport, MotionWatch, state_banner_html
 from console.panels import (
     MODES,
     SLIDERS,
@@ -35,7 +37,6 @@ from console.panels import (
 from console.scene import (
     SceneView,
     actuator_rotation,
-    arm_points,
     capsule_rotation,
     field_colors,
 )
@@ -292,9 +293,10 @@ def test_arbiter_first_client_holds_requests_queue_and_disconnect_frees():
 
 def test_status_text_reports_the_snapshot():
     snap = make_snapshot(warnings=("net roll above 3 turns",))
-    text = status_markdown(snap, recording="console-1.mcap")
+    loop = LoopReport(rate_hz=100.0, missed=0, missed_recent=0, tick_ms_p99=1.5)
+    text = status_markdown(snap, recording="console-1.mcap", loop=loop)
     assert "Travelled: 12 mm" in text
-    assert "PROPELLING" in text and "100.0 Hz" in text
+    assert "PROPELLING" in text and "100.0 Hz" in text and "tick p99 1.50 ms" in text
     assert "In use: RRMA · θ_ar 90° · α 10° · β 0° · d 150 mm · 360 °/s" in text
     assert "residual 0.40 µT" in text and "σ 1.2 mm" in text
     assert "2.50 mm/s" in text and "+0.25 turns" in text
@@ -304,6 +306,68 @@ def test_status_text_reports_the_snapshot():
     assert "Travelled: 0 mm" in status_markdown(None)
     assert "Travelled: 0 mm" in status_markdown(make_snapshot(travelled_m=0.0))
     assert "Recording: off" in status_markdown(make_snapshot())
+
+
+def test_backward_motion_is_negative_and_stale_numbers_are_blank():
+    """Travelled is signed (backward shows negative); speed and forces are blank while not
+    propelling (the controller does not update them then)."""
+    back = status_markdown(make_snapshot(travelled_m=-0.170, speed_m_s=-0.0625))
+    assert "Travelled: -170 mm (backward)" in back and "BACKWARD 62.5 mm/s" in back
+    paused = status_markdown(make_snapshot(state=ControllerState.PAUSED, speed_m_s=-0.0625))
+    assert "Capsule speed: — (not propelling)" in paused and "62.5" not in paused
+    assert "Force at capsule (model, mN): — (not propelling)" in paused
+    h = History(dt_s=0.1)
+    for k, st in enumerate([ControllerState.PROPELLING] * 3 + [ControllerState.IDLE] * 2):
+        h.add(make_snapshot(t=0.1 * k, state=st))
+    _t, v = h.arrays()
+    assert np.isfinite(v[:3, 0]).all() and np.isnan(v[3:, :4]).all()  # a gap, not a line
+    assert np.isfinite(v[:, 4]).all()  # net roll is a state: always shown
+
+
+def test_loop_health_counts_ticks_against_wall_time_and_flags_degradation():
+    now = [0.0]
+    health = LoopHealth(clock=lambda: now[0])
+    for k in range(0, 301, 4):  # a loop at 80 Hz seen by a 25 Hz display
+        now[0] = k / 80.0
+        health.observe(make_snapshot(tick=k, published_monotonic=1.0 + k / 80.0))
+    rep = health.report({"ticks": 300, "missed_ticks": 0, "tick_ms_p99": 1.0, "period_s": 0.01})
+    assert rep.rate_hz == pytest.approx(80.0) and "80.0 Hz" in rep.degraded[0]
+    now[0] += 1.0
+    rep = health.report({"missed_ticks": 3, "tick_ms_p99": 7.5, "period_s": 0.01})
+    assert rep.missed == 3 and rep.missed_recent == 3
+    assert any("3 missed ticks" in w for w in rep.degraded)
+    assert any("tick p99 7.5 ms > 5 ms" in w for w in rep.degraded)
+    assert "missed ticks 3 (3 in the last 10 s)" in rep.text()
+
+
+def test_motion_while_not_propelled_is_reported_signed_along_the_heading():
+    watch = MotionWatch()
+    base = make_snapshot(state=ControllerState.IDLE)
+    watch.observe(base)
+    for k in range(30):  # dragged backward at 60 mm/s during the acquisition
+        p = base.estimate.position - base.heading * 0.06 * (0.1 * k)
+        est = replace(base.estimate, position=p)
+        watch.observe(replace(base, t=1.0 + 0.1 * k, state=ControllerState.ACQUIRING,
+                              estimate=est))
+    rep = watch.report(replace(base, state=ControllerState.ACQUIRING))
+    assert rep.uncommanded and rep.speed_mm_s == pytest.approx(-60.0, rel=1e-6)
+    assert rep.since_start_mm == pytest.approx(-174.0, rel=1e-6)
+
+
+@pytest.mark.parametrize(("state", "title", "action"), [
+    (ControllerState.IDLE, "IDLE", "press Start"),
+    (ControllerState.ACQUIRING, "ACQUIRING", "Stop to abort"),
+    (ControllerState.PROPELLING, "PROPELLING", "Stop to halt"),
+    (ControllerState.PAUSED, "PAUSED", "Start to resume"),
+    (ControllerState.FAULT, "FAULT", "Reset to clear"),
+    (ControllerState.ESTOP, "EMERGENCY STOP", "Reset to clear"),
+])
+def test_the_state_banner_names_the_state_its_reason_and_the_next_action(state, title,
+                                                                          action):
+    text = state_banner_html(make_snapshot(state=state, reason="because"))
+    assert f'data-state="{title}"' in text and "because" in text and action in text
+    assert 'data-state="CONTROL LOOP STOPPED"' in state_banner_html(make_snapshot(),
+                                                                    loop_stopped=True)
 
 
 def test_status_panel_updates_its_markdown(server):
@@ -339,8 +403,9 @@ def test_plots_panel_refresh_sends_the_history(server):
         plots.refresh()
         t, roll = plots.gui_roll.data
         assert len(t) == 50 and roll[-1] == pytest.approx(0.49)
-        tf, fp, fl, fr = plots.gui_forces.data
-        assert len(tf) == 40 and np.all(np.isfinite(fp)) and tf[-1] == 0.0
+        tf, fp, fl, fr = plots.gui_forces.data  # the samples without forces are a gap
+        assert len(tf) == 50 and np.isnan(fp[:10]).all() and np.isfinite(fp[10:]).all()
+        assert tf[-1] == 0.0
     finally:
         plots.folder.remove()
 
@@ -374,13 +439,30 @@ def test_capsule_frame_long_axis_and_moment():
     assert np.linalg.det(R2) == pytest.approx(1.0)
 
 
-def test_arm_links_keep_ur5_lengths_when_reachable():
+def test_the_arm_has_the_ur5_dimensions_and_holds_the_magnet_tool_down():
+    from console.arm import TOOL_M, UR5_A2, UR5_A3, UR5_D1, UR5_D4, UR5_D5, UR5_D6, ur5_joints
+
     base = np.array([0.0, 0.45, 0.0])
-    j = arm_points(base, np.array([0.05, 0.0, 0.25]))
-    np.testing.assert_allclose(j[0], base)
-    assert np.linalg.norm(j[2] - j[1]) == pytest.approx(0.425)
-    assert np.linalg.norm(j[3] - j[2]) == pytest.approx(0.392)
-    np.testing.assert_allclose(j[-1], [0.05, 0.0, 0.25])
+    j = ur5_joints(base, np.array([0.05, 0.0, 0.25]))
+    np.testing.assert_allclose(j["base"], base)
+
+    def length(a, b):
+        return float(np.linalg.norm(j[b] - j[a]))
+
+    assert length("base", "shoulder") == pytest.approx(UR5_D1)  # 89.159 mm
+    assert length("shoulder", "elbow") == pytest.approx(UR5_A2)  # 425 mm
+    assert length("elbow", "wrist1") == pytest.approx(UR5_A3)  # 392.25 mm
+    assert length("wrist1", "wrist2") == pytest.approx(UR5_D4)  # 109.15 mm
+    assert length("wrist2", "wrist3") == pytest.approx(UR5_D5)  # 94.65 mm
+    assert length("wrist3", "flange") == pytest.approx(UR5_D6)  # 82.3 mm
+    np.testing.assert_allclose(j["flange"] - j["magnet"], [0, 0, TOOL_M])  # tool down
+    # the shoulder, elbow and wrist 1 lie in one vertical plane through the base axis,
+    # the wrist offset d4 across it, along the joints' common axis
+    n = j["axis"]
+    for k in ("shoulder", "elbow", "wrist1"):
+        assert abs(float((j[k] - base) @ n)) < 1e-9
+    np.testing.assert_allclose(j["wrist2"] - j["wrist1"], UR5_D4 * n, atol=1e-12)
+    assert j["elbow"][2] > j["shoulder"][2]  # elbow up
 
 
 def test_field_colours_are_monotonic_on_the_log_scale():
@@ -425,7 +507,7 @@ def test_scene_follows_the_snapshot(server):
     np.testing.assert_allclose(R @ [0, 0, 1],
                                actuation.actuator_moment_dir(snap.theta_ax, taz, tay), atol=1e-5)
     assert view.ghost.node.visible and view.heading_arrow.node.visible
-    assert view.geometry.lines.visible and view.arm.links.visible
+    assert view.geometry.lines.visible and view.arm.nodes["upper_arm"].visible
     assert "d 150 mm" in view.geometry.label.text and "α 10°" in view.geometry.label.text
     assert len(view.tube_nodes) == 2
     view.update(replace(snap, estimate=None, truth=None))
@@ -438,9 +520,9 @@ def test_scene_arm_stands_on_the_given_base(server):
     view = SceneView(server.scene, grid_positions(), arm_base=base)
     snap = make_snapshot()
     view.update(snap)
-    joints = np.asarray(view.arm.joints.points, dtype=float)  # float16 on the wire
-    np.testing.assert_allclose(joints[0], base, atol=1e-3)
-    np.testing.assert_allclose(joints[-1], snap.actuator_actual, atol=1e-3)
+    np.testing.assert_allclose(view.arm.joints["base"], base)
+    np.testing.assert_allclose(view.arm.joints["magnet"], snap.actuator_actual)
+    np.testing.assert_allclose(view.arm.nodes["base"].position, base)  # the drawn column
     default = SceneView(server.scene, grid_positions())
     np.testing.assert_allclose(default.arm.base, ARM_BASE_IN_BED_M)
     with pytest.raises(ValueError, match="arm_base"):
@@ -648,7 +730,7 @@ def test_bench_rate_counts_frames_that_move_the_actuator(monkeypatch):
     from console import bench_rate as br
 
     moved = _viser_frame([{"type": "SetPositionMessage", "name": "/actuator"}])
-    other = _viser_frame([{"type": "SetPositionMessage", "name": "/capsule/estimate"}])
+    other = _viser_frame([{"type": "SetPositionMessage", "name": "/trail"}])
     assert br.decode_window(moved) == [{"type": "SetPositionMessage", "name": "/actuator"}]
     counter = br.FrameCounter()
     counter.on_frame(moved)  # not counting yet
@@ -667,6 +749,19 @@ def test_bench_rate_counts_frames_that_move_the_actuator(monkeypatch):
     assert out["final_state"] == "PROPELLING" and out["loop"]["ticks"] == 200
     assert out["scene_updates"] == 3 and out["ws_frames"] == 5
     assert "10.0 Hz" in br._summary_line(out) and "200 ticks" in br._summary_line(out)
+    assert br.moves_node([{"type": "SetPositionMessage", "name": "/capsule/estimate"}])
+
+
+def test_bench_rate_runs_on_a_long_tube(tmp_path):
+    """A 5-minute run must keep propelling: the console gets a copy of the simulated
+    configuration on the 3 m intestine (the phantom's end stops it within a minute)."""
+    import tomllib
+
+    from console import bench_rate as br
+
+    assert br._parse_args([]).tube == "intestine"
+    cfg = tomllib.loads(Path(br.sim_config("intestine", str(tmp_path))).read_text())
+    assert cfg["sim"]["tube"] == "intestine" and cfg["arm"]["backend"] == "sim"
 
 
 def test_bench_rate_rejects_bad_flags(capsys):
@@ -882,14 +977,21 @@ def test_cli_passes_stop_on_recording_failure(monkeypatch, capsys):
     seen = []
 
     class FakeSystem:
-        def __init__(self, config, record_dir, stop_on_recording_failure=False):
+        def __init__(self, config, record_dir, stop_on_recording_failure=False, **_kw):
             seen.append(stop_on_recording_failure)
             raise RuntimeError("stand-in: not starting")
 
+    class FakeProcess:
+        def __init__(self, stop_on_recording_failure=False, **_kw):
+            seen.append(("process", stop_on_recording_failure))
+            raise RuntimeError("stand-in: not starting")
+
     monkeypatch.setattr(app, "LiveSystem", FakeSystem)
-    assert main(["--no-record", "--stop-on-recording-failure"]) == 2
-    assert main(["--no-record"]) == 2
-    assert seen == [True, False]
+    monkeypatch.setattr(app, "LoopProcess", FakeProcess)
+    assert main(["--no-record", "--stop-on-recording-failure", "--in-process"]) == 2
+    assert main(["--no-record", "--in-process"]) == 2
+    assert main(["--no-record", "--stop-on-recording-failure"]) == 2  # the loop process
+    assert seen == [True, False, ("process", True)]
     capsys.readouterr()
 
 
@@ -915,3 +1017,49 @@ def test_a_refused_value_is_in_the_session_recording(server, tmp_path):
     refused = [e["data"] for e in events if e["kind"] == "refused_input"]
     assert len(refused) == 1 and refused[0]["field"] == "alpha"
     assert refused[0]["client"] == "Console 451" and refused[0]["value"] == "80.0"
+
+
+def test_the_twist_latch_holds_until_acknowledged_and_the_gauge_scales_to_the_alarm():
+    from console.indicators import TwistAlarmLatch, roll_gauge_html
+
+    latch = TwistAlarmLatch()
+    calm = make_snapshot(net_roll_turns=1.0, net_roll_alarm_turns=3.0,
+                         twist_alarm_action="unwind")
+    assert not latch.observe(calm) and not latch.raised
+    over = replace(calm, net_roll_turns=3.6, twist_alarm="unwinding")
+    assert latch.observe(over) and not latch.observe(over)  # raised once
+    assert latch.observe(replace(calm, net_roll_turns=0.2)) is False and latch.raised
+    assert "+3.6 turns" in latch.text and "UNWINDING" in latch.text
+    latch.acknowledge()
+    assert not latch.raised
+    gauge = roll_gauge_html(3.6, 3.0, "unwind", 0.5, twist_deg=37.0)
+    assert "alarm ±3 turns → unwind (turn back)" in gauge and "−4.5" in gauge
+    assert "tube twist (sim) +37°" in gauge and "#c0392b" in gauge  # over: red marker
+
+
+def test_progress_along_the_simulated_tube_and_the_minimap():
+    from console.indicators import MotionReport, tube_progress_text
+    from console.minimap import minimap_svg
+
+    truth = {"s_m": 0.1234, "progress": 0.62, "finished": True}
+    text = tube_progress_text(truth, 0.155, MotionReport(tube_since_start_mm=45.0))
+    assert text == ("Along the tube (sim): 123 mm of 155 mm (62 % of the known tube) · "
+                    "+45 mm along it since Start · **END OF TUBE reached**")
+    assert tube_progress_text(None, None, MotionReport()) is None
+    trail = np.array([[0.0, 0.0, 0.05], [0.01, 0.002, 0.05], [0.02, 0.004, 0.05]])
+    svg = minimap_svg(grid_positions(), tube_xy=trail, trail_xy=trail, capsule_xy=trail[-1],
+                      truth_xy=trail[-1][:2], end_reached=True)
+    assert svg.count("<polyline") == 2 and "END REACHED" in svg and "100 mm" in svg
+
+
+def test_theta_ar_is_disabled_outside_rrma(server):
+    panel = ControlPanel(server.gui, StandInController().submit)
+    try:
+        assert not panel.gui_sliders["theta_ar"].disabled
+        panel.gui_mode.value = "CRMA"
+        assert panel.gui_sliders["theta_ar"].disabled
+        assert "RRMA only" in panel.gui_sliders["theta_ar"].hint
+        panel.gui_mode.value = "RRMA"
+        assert not panel.gui_sliders["theta_ar"].disabled
+    finally:
+        panel.remove()

@@ -1,0 +1,451 @@
+"""What the operator must not miss: the state banner, the loop's health and motion
+that nobody commanded. Display logic only (no viser types outside :class:`StateBanner`).
+
+* :func:`state_banner_html` — one full-width, colour-coded strip per controller state
+  (IDLE grey, ACQUIRING blue, PROPELLING green, PAUSED amber, FAULT red, EMERGENCY STOP
+  dark red) with the reason and the next action ("Reset to clear").
+* :class:`LoopHealth` — the true tick rate (ticks counted over the snapshots' publish
+  times, not a smoothed 1/Δt), missed ticks and tick p99 from the runner's statistics,
+  and the reasons the loop counts as degraded (thresholds below).
+* :class:`MotionWatch` — the capsule's displacement since Start and its speed from the
+  estimate track, so motion while not propelling (dragged during an acquisition,
+  pulled back) is shown, signed along the heading.
+
+Units: SI in, mm / mm/s / ms / Hz in the texts.
+"""
+
+from __future__ import annotations
+
+import html
+import math
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.control_types import ControllerState, Snapshot
+
+S = ControllerState
+
+#: state → (background, title, next action). Colours chosen for white text (WCAG ≥ 4.5:1).
+STATE_LOOK: dict[ControllerState, tuple[str, str, str]] = {
+    S.IDLE: ("#4d5656", "IDLE", "Set Mode and parameters, then press Start."),
+    S.ACQUIRING: ("#1f618d", "ACQUIRING",
+                  "Locating the capsule, bringing the magnet to the operating pose · "
+                  "Stop to abort."),
+    S.PROPELLING: ("#1d7a46", "PROPELLING", "Stop to halt · Emergency stop if in doubt."),
+    S.PAUSED: ("#9a5b00", "PAUSED", "Start to resume · Stop to end."),
+    S.FAULT: ("#b03a2e", "FAULT", "Motor and arm stopped. Remove the cause, then Reset to "
+                                  "clear."),
+    S.ESTOP: ("#6e1a12", "EMERGENCY STOP", "Motor and arm stopped (latched). Reset to clear."),
+}
+WAITING_LOOK = ("#4d5656", "WAITING", "Waiting for the controller's first snapshot.")
+STOPPED_LOOK = ("#6e1a12", "CONTROL LOOP STOPPED",
+                "No new state from the controller. Emergency stop goes to the devices "
+                "directly.")
+#: the banner's height (px) with up to one alarm line, and per further alarm line: the
+#: page's panels are pushed down by as much
+BANNER_PX = 58
+EXTRA_LINE_PX = 18
+
+#: loop health thresholds: degraded when the true rate is below this fraction of the
+#: nominal rate, when a tick was missed in the last ``RECENT_S``, or the tick p99 exceeds
+#: ``TICK_P99_MAX_MS`` (the loop's budget: half the 10 ms period, docs/console.md)
+RATE_MIN_FRACTION = 0.95
+TICK_P99_MAX_MS = 5.0
+RECENT_S = 10.0
+RATE_WINDOW_S = 2.0
+#: mm/s: capsule speed from the estimate above which motion while not propelling is shown
+#: as a warning (the estimate's noise is ≈ 1 mm, so 2 mm/s over 2 s is real motion)
+UNCOMMANDED_SPEED_MM_S = 2.0
+
+
+def state_look(snap: Snapshot | None, loop_stopped: bool = False) -> tuple[str, str, str]:
+    """(background colour, title, next action) for the banner."""
+    if loop_stopped:
+        return STOPPED_LOOK
+    if snap is None:
+        return WAITING_LOOK
+    return STATE_LOOK[ControllerState(snap.state)]
+
+
+def state_banner_html(snap: Snapshot | None, *, detail: str = "",
+                      loop_stopped: bool = False, extra: tuple[str, ...] = (),
+                      action: str | None = None) -> str:
+    """The banner: a strip fixed across the top of the page (id ``rrma-state``, with
+    ``data-state`` = the title), the state in large letters, then the reason, ``detail``
+    (e.g. the direction of motion), the next action and ``extra`` lines (alarms)."""
+    bg, title, next_action = state_look(snap, loop_stopped)
+    action = next_action if action is None else action
+    reason = "" if snap is None or loop_stopped else snap.reason
+    parts = [p for p in (reason, detail) if p]
+    sub = " · ".join(html.escape(p) for p in parts)
+    extra_html = "".join(
+        f'<div style="font-size:13px;font-weight:700;margin-top:2px;">⚠ {html.escape(e)}</div>'
+        for e in extra)
+    # the strip grows by a line per alarm (the page's panels start below it)
+    height = BANNER_PX + EXTRA_LINE_PX * max(0, len(extra) - 1)
+    stripes = ("background-image:repeating-linear-gradient(45deg,transparent 0 14px,"
+               "rgba(255,255,255,0.10) 14px 28px);" if title in ("EMERGENCY STOP", "FAULT",
+                                                                  "CONTROL LOOP STOPPED")
+               else "")
+    return (
+        f'<div id="rrma-state" data-state="{html.escape(title)}" role="status" '
+        f'style="position:fixed;top:0;left:0;right:0;z-index:400;height:{height}px;'
+        f"box-sizing:border-box;padding:6px 16px;background:{bg};{stripes}color:#fff;"
+        'display:flex;align-items:center;gap:18px;font-family:system-ui,sans-serif;'
+        'box-shadow:0 2px 6px rgba(0,0,0,0.35);">'
+        f'<div style="font-size:26px;font-weight:800;letter-spacing:1px;white-space:nowrap;">'
+        f"{html.escape(title)}</div>"
+        '<div style="font-size:14px;line-height:1.3;">'
+        f'<div style="font-weight:600;">{sub}</div>'
+        f"<div>Next: {html.escape(action)}</div>{extra_html}</div></div>"
+        # the docked panels start below the strip
+        f"<style>#root > div {{ padding-top:{height}px; box-sizing:border-box; }}"
+        # viser leaves the number box beside a disabled slider editable: make it look and
+        # act disabled (the server refuses a watcher's value anyway)
+        "div:has(> .mantine-Slider-root[data-disabled]) input.mantine-NumberInput-input"
+        "{pointer-events:none;background:#f1f3f5;color:#868e96;}</style>"
+    )
+
+
+class StateBanner:
+    """The state strip across the top of every page (one shared GUI element)."""
+
+    def __init__(self, gui, order: float = 0.0):
+        self._content = ""
+        self.gui_html = gui.add_html(state_banner_html(None), order=order)
+
+    def update(self, snap: Snapshot | None, *, detail: str = "", loop_stopped: bool = False,
+               extra: tuple[str, ...] = (), action: str | None = None) -> str:
+        text = state_banner_html(snap, detail=detail, loop_stopped=loop_stopped, extra=extra,
+                                 action=action)
+        if text != self._content:
+            self._content = text
+            self.gui_html.content = text
+        return text
+
+
+# ---------------------------------------------------------------------------
+# loop health
+# ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LoopReport:
+    """The loop as it is: true rate (Hz), missed ticks (total, in the last RECENT_S),
+    tick p99 (ms, recent ticks) and why it counts as degraded (empty: healthy)."""
+
+    rate_hz: float = math.nan
+    nominal_hz: float = 100.0
+    missed: int | None = None
+    missed_recent: int | None = None
+    tick_ms_p99: float | None = None
+    degraded: tuple[str, ...] = ()
+
+    def text(self) -> str:
+        rate = "—" if not math.isfinite(self.rate_hz) else f"{self.rate_hz:.1f} Hz"
+        parts = [f"Loop: {rate} (nominal {self.nominal_hz:.0f} Hz)"]
+        if self.missed is not None:
+            parts.append(f"missed ticks {self.missed} ({self.missed_recent or 0} in the last "
+                         f"{RECENT_S:.0f} s)")
+        if self.tick_ms_p99 is not None and math.isfinite(self.tick_ms_p99):
+            parts.append(f"tick p99 {self.tick_ms_p99:.2f} ms")
+        return " · ".join(parts)
+
+
+class LoopHealth:
+    """Counts ticks against the snapshots' publish times (``published_monotonic``): the
+    rate the loop really runs at, over the last ``RATE_WINDOW_S``; ``stats`` (from the
+    runner: ``ticks``, ``missed_ticks``, ``tick_ms_p99``, ``period_s``) adds the rest."""
+
+    def __init__(self, nominal_hz: float = 100.0, clock=time.monotonic):
+        self.nominal_hz = float(nominal_hz)
+        self._clock = clock
+        self._seen: deque[tuple[float, int]] = deque()
+        self._missed: deque[tuple[float, int]] = deque()
+
+    def observe(self, snap: Snapshot | None) -> None:
+        if snap is None or not snap.published_monotonic > 0:
+            return
+        seen = self._seen
+        if seen and snap.tick < seen[-1][1]:
+            seen.clear()  # a new controller
+        if not seen or snap.tick != seen[-1][1]:
+            seen.append((snap.published_monotonic, snap.tick))
+        while len(seen) > 2 and seen[-1][0] - seen[0][0] > RATE_WINDOW_S:
+            seen.popleft()
+
+    def rate_hz(self) -> float:
+        seen = self._seen
+        if len(seen) < 2 or seen[-1][0] - seen[0][0] < 0.5:
+            return math.nan
+        (t0, k0), (t1, k1) = seen[0], seen[-1]
+        return (k1 - k0) / (t1 - t0)
+
+    def report(self, stats: dict | None = None) -> LoopReport:
+        stats = stats or {}
+        nominal = 1.0 / stats["period_s"] if stats.get("period_s") else self.nominal_hz
+        rate = self.rate_hz()
+        missed = stats.get("missed_ticks")
+        recent = None
+        if missed is not None:
+            now = self._clock()
+            self._missed.append((now, int(missed)))
+            while self._missed and now - self._missed[0][0] > RECENT_S:
+                self._missed.popleft()
+            recent = int(missed) - self._missed[0][1]
+        p99 = stats.get("tick_ms_p99")
+        why = []
+        if math.isfinite(rate) and rate < RATE_MIN_FRACTION * nominal:
+            why.append(f"loop at {rate:.1f} Hz < {RATE_MIN_FRACTION * nominal:.0f} Hz")
+        if recent:
+            why.append(f"{recent} missed ticks in the last {RECENT_S:.0f} s")
+        if p99 is not None and math.isfinite(p99) and p99 > TICK_P99_MAX_MS:
+            why.append(f"tick p99 {p99:.1f} ms > {TICK_P99_MAX_MS:.0f} ms")
+        return LoopReport(rate, nominal, None if missed is None else int(missed), recent,
+                          p99, tuple(why))
+
+
+# ---------------------------------------------------------------------------
+# motion of the capsule (from the estimate track)
+# ---------------------------------------------------------------------------
+@dataclass
+class MotionReport:
+    """Displacement since Start (mm, signed along the heading, and straight-line), the
+    estimate's speed along the heading (mm/s) over the last ``RATE_WINDOW_S``, and whether
+    the capsule moves while not propelled."""
+
+    since_start_mm: float | None = None
+    straight_mm: float | None = None
+    speed_mm_s: float | None = None
+    uncommanded: bool = False
+    path_mm: float = 0.0  # length of the estimate's path since Start (1 mm steps)
+    #: simulation only: arc length along the known tube since Start (mm, signed)
+    tube_since_start_mm: float | None = None
+
+
+class MotionWatch:
+    """Capsule positions from the estimates since Start (the ACQUIRING that follows
+    IDLE): where it is relative to where it started, and how fast it moves now."""
+
+    def __init__(self) -> None:
+        self._start: np.ndarray | None = None
+        self._recent: deque[tuple[float, np.ndarray]] = deque()
+        self._last_state: ControllerState | None = None
+        self._anchor: np.ndarray | None = None
+        self._path = 0.0
+        self._s_start: float | None = None
+        self._s_now: float | None = None
+
+    def reset(self) -> None:
+        self._start = self._anchor = self._s_start = self._s_now = None
+        self._recent.clear()
+        self._path = 0.0
+
+    def observe(self, snap: Snapshot | None) -> None:
+        if snap is None:
+            return
+        state = ControllerState(snap.state)
+        if state == S.ACQUIRING and self._last_state in (None, S.IDLE):
+            self.reset()
+        self._last_state = state
+        est = snap.estimate
+        if est is None or est.position is None or not est.ok:
+            return
+        p = np.asarray(est.position, dtype=float)
+        if self._start is None and state != S.IDLE:
+            self._start = p.copy()
+        s_true = (snap.truth or {}).get("s_m")
+        if s_true is not None and state != S.IDLE:
+            self._s_now = float(s_true)
+            if self._s_start is None:
+                self._s_start = self._s_now
+        if self._start is not None:
+            if self._anchor is None:
+                self._anchor = p.copy()
+            elif float(np.linalg.norm(p - self._anchor)) >= 1e-3:
+                self._path += float(np.linalg.norm(p - self._anchor))
+                self._anchor = p.copy()
+        rec = self._recent
+        if rec and snap.t < rec[-1][0]:
+            rec.clear()
+        if not rec or snap.t > rec[-1][0]:
+            rec.append((snap.t, p))
+        while len(rec) > 2 and rec[-1][0] - rec[0][0] > RATE_WINDOW_S:
+            rec.popleft()
+
+    def report(self, snap: Snapshot | None) -> MotionReport:
+        out = MotionReport(path_mm=self._path * 1e3)
+        if self._s_start is not None and self._s_now is not None:
+            out.tube_since_start_mm = (self._s_now - self._s_start) * 1e3
+        if snap is None or not self._recent:
+            return out
+        h = None if snap.heading is None else np.asarray(snap.heading, dtype=float)
+        p_now = self._recent[-1][1]
+        if self._start is not None:
+            d = p_now - self._start
+            out.straight_mm = float(np.linalg.norm(d)) * 1e3
+            out.since_start_mm = None if h is None else float(d @ h) * 1e3
+        (t0, p0), (t1, p1) = self._recent[0], self._recent[-1]
+        if t1 - t0 >= 0.75 * RATE_WINDOW_S:
+            v = (p1 - p0) / (t1 - t0)
+            out.speed_mm_s = float(v @ h) * 1e3 if h is not None else float(
+                np.linalg.norm(v)) * 1e3
+            moving = float(np.linalg.norm(v)) * 1e3 > UNCOMMANDED_SPEED_MM_S
+            out.uncommanded = moving and ControllerState(snap.state) != S.PROPELLING
+        return out
+
+
+def signed_mm(v: float) -> str:
+    """A signed whole number of mm: "+12", "-3", "0" (never "-0")."""
+    return "0" if abs(v) < 0.5 else f"{v:+.0f}"
+
+
+def direction_text(speed_mm_s: float | None, still_mm_s: float = 0.3) -> str:
+    """"forward 2.4 mm/s", "BACKWARD 62.5 mm/s" or "not moving" (signed along the heading)."""
+    if speed_mm_s is None or not math.isfinite(speed_mm_s):
+        return ""
+    if abs(speed_mm_s) < still_mm_s:
+        return "not moving"
+    word = "forward" if speed_mm_s > 0 else "BACKWARD"
+    return f"{word} {abs(speed_mm_s):.1f} mm/s"
+
+
+# ---------------------------------------------------------------------------
+# localization quality (the colour of the estimate in the scene and the status word)
+# ---------------------------------------------------------------------------
+#: mm, 1-σ position uncertainty of the estimate: ≤ GOOD is "good" (green), ≤ FAIR "fair"
+#: (amber), above or not ``ok`` "poor" (red). The paper's localization error is
+#: 4.3 ± 1.9 mm (Sec. IV): a σ of 2 mm is well inside it, 5 mm is at its edge.
+LOC_GOOD_MM = 2.0
+LOC_FAIR_MM = 5.0
+
+
+@dataclass(frozen=True)
+class Quality:
+    word: str
+    rgb: tuple[int, int, int]
+    rule: str
+
+
+def localization_quality(est) -> Quality:
+    """good / fair / poor from ``est.ok`` and ``est.position_std_m`` (thresholds above)."""
+    sigma = float(est.position_std_m) * 1e3 if est is not None else math.inf
+    if est is None or not est.ok or not math.isfinite(sigma) or sigma > LOC_FAIR_MM:
+        return Quality("poor", (192, 57, 43), f"σ > {LOC_FAIR_MM:.0f} mm or not ok")
+    if sigma > LOC_GOOD_MM:
+        return Quality("fair", (230, 126, 34), f"σ {LOC_GOOD_MM:.0f}–{LOC_FAIR_MM:.0f} mm")
+    return Quality("good", (39, 174, 96), f"σ ≤ {LOC_GOOD_MM:.0f} mm")
+
+
+# ---------------------------------------------------------------------------
+# the twist (net-roll) alarm: gauge, latch, acknowledgement
+# ---------------------------------------------------------------------------
+ACTION_TEXT = {"warn": "warn only", "pause": "pause propulsion",
+               "unwind": "unwind (turn back)"}
+PHASE_TEXT = {"warn": "propulsion goes on (warn only)", "pause": "propulsion PAUSED",
+              "unwinding": "UNWINDING: the actuator turns back",
+              "braking": "unwound: back to the mode"}
+
+
+def _num(v) -> float:
+    """A number from a snapshot field; NaN for None (a recording stores NaN as null)."""
+    return math.nan if v is None else float(v)
+
+
+def roll_gauge_html(turns: float, alarm: float, action: str = "",
+                    unwind_to: float = math.nan, twist_deg: float | None = None) -> str:
+    """A bar gauge of net roll scaled to the alarm: full scale ±1.5 × the alarm, red zones
+    beyond ±alarm, dashed marks at ±``unwind_to``, the marker at ``turns``."""
+    turns, alarm, unwind_to = _num(turns), _num(alarm), _num(unwind_to)
+    if not (math.isfinite(alarm) and alarm > 0):
+        alarm = 3.0
+    full = 1.5 * alarm
+
+    def x(v: float) -> float:
+        return 50.0 + 50.0 * max(-1.0, min(1.0, v / full))
+
+    marks = "".join(
+        f'<div style="position:absolute;left:{x(s * unwind_to):.1f}%;top:0;bottom:0;'
+        'border-left:2px dashed #2471a3;"></div>'
+        for s in (-1, 1) if math.isfinite(unwind_to))
+    over = math.isfinite(turns) and abs(turns) > alarm
+    colour = "#c0392b" if over else "#1d7a46"
+    marker = ("" if not math.isfinite(turns) else
+              f'<div style="position:absolute;left:calc({x(turns):.1f}% - 5px);top:-3px;'
+              f'width:10px;height:20px;border-radius:3px;background:{colour};"></div>')
+    zone = 100.0 * (full - alarm) / (2 * full)
+    value = "—" if not math.isfinite(turns) else f"{turns:+.2f}"
+    twist = "" if twist_deg is None else f" · tube twist (sim) {twist_deg:+.0f}°"
+    act = ACTION_TEXT.get(action, action or "—")
+    return (
+        '<div style="font-size:13px;margin:2px 0 6px 0;">'
+        f'<div><b>Net roll: {value} turns</b>{twist}</div>'
+        '<div style="position:relative;height:14px;margin:6px 4px 2px 4px;border-radius:3px;'
+        'background:#e8f6ee;">'
+        f'<div style="position:absolute;left:0;width:{zone:.1f}%;top:0;bottom:0;'
+        'background:#f5b7b1;border-radius:3px 0 0 3px;"></div>'
+        f'<div style="position:absolute;right:0;width:{zone:.1f}%;top:0;bottom:0;'
+        'background:#f5b7b1;border-radius:0 3px 3px 0;"></div>'
+        '<div style="position:absolute;left:50%;top:0;bottom:0;border-left:1px solid #555;">'
+        f"</div>{marks}{marker}</div>"
+        '<div style="display:flex;justify-content:space-between;font-size:11px;color:#555;">'
+        f"<span>−{full:g}</span><span>alarm ±{alarm:g} turns → {html.escape(act)}</span>"
+        f"<span>+{full:g}</span></div></div>"
+    )
+
+
+class TwistAlarmLatch:
+    """Keeps the twist alarm on screen from the moment it is raised until it is
+    acknowledged (even when the net roll is back): ``observe(snap)`` returns True when it
+    is newly raised; ``text`` describes it (largest |net roll| seen, what was done)."""
+
+    def __init__(self) -> None:
+        self.raised = False
+        self.peak = 0.0
+        self.phase = ""
+        self.action = ""
+        self.alarm = math.nan
+
+    def observe(self, snap: Snapshot | None) -> bool:
+        if snap is None:
+            return False
+        alarm = _num(snap.net_roll_alarm_turns)
+        over = math.isfinite(alarm) and abs(snap.net_roll_turns) > alarm
+        active = over or snap.twist_alarm in ("pause", "unwinding", "braking")
+        if not active:
+            return False
+        new = not self.raised
+        self.raised, self.alarm, self.action = True, alarm, snap.twist_alarm_action or ""
+        if abs(snap.net_roll_turns) > abs(self.peak) or new:
+            self.peak = snap.net_roll_turns
+        if snap.twist_alarm:
+            self.phase = snap.twist_alarm
+        return new
+
+    def acknowledge(self) -> None:
+        self.raised = False
+        self.peak = 0.0
+        self.phase = ""
+
+    @property
+    def text(self) -> str:
+        what = PHASE_TEXT.get(self.phase, ACTION_TEXT.get(self.action, ""))
+        return (f"TWIST ALARM: net roll reached {self.peak:+.1f} turns (alarm ±{self.alarm:g}) "
+                f"— {what}. Acknowledge to clear this message.")
+
+
+def tube_progress_text(truth: dict | None, tube_length_m: float | None,
+                       motion: MotionReport) -> str | None:
+    """Simulation only: where the capsule is along the known tube, the fraction of it
+    behind, the distance along it since Start, and the end when reached."""
+    if not truth or truth.get("s_m") is None:
+        return None
+    s_mm = float(truth["s_m"]) * 1e3
+    length = f" of {tube_length_m * 1e3:.0f} mm" if tube_length_m else ""
+    frac = truth.get("progress")
+    frac_text = "" if frac is None else f" ({100.0 * float(frac):.0f} % of the known tube)"
+    since = ("" if motion.tube_since_start_mm is None
+             else f" · {signed_mm(motion.tube_since_start_mm)} mm along it since Start")
+    end = " · **END OF TUBE reached**" if truth.get("finished") else ""
+    return f"Along the tube (sim): {s_mm:.0f} mm{length}{frac_text}{since}{end}"
