@@ -47,6 +47,7 @@ from console.indicators import (
     StateBanner,
     TwistAlarmLatch,
     direction_text,
+    located,
     roll_gauge_html,
     tube_progress_text,
 )
@@ -186,6 +187,8 @@ class Console:
         self.step_ms: list[float] = []  # display step durations (for benchmarks)
 
         self._end_told = False
+        self._lost_since: float | None = None  # monotonic s when the capsule was lost
+        self._scene_failed_at = -math.inf
         self._build_page(server, sensor_positions, tube, arm_base)
         self.arbiter.on_change(self._refresh_access)
         server.on_client_connect(self._on_connect)
@@ -455,7 +458,10 @@ class Console:
         ):
             self.scene.reset_trail()
         with self.server.atomic():
-            self.scene.update(snap, field)
+            try:
+                self.scene.update(snap, field)
+            except Exception:  # noqa: BLE001 - the banner and status must still update
+                self._scene_failed()
             self._follow_cameras()
         self.plots.add(snap)
         self.loop_health.observe(snap)
@@ -481,6 +487,14 @@ class Console:
         self.step_ms.append((time.perf_counter() - t0) * 1e3)
         if len(self.step_ms) > 10000:
             del self.step_ms[:5000]
+
+    def _scene_failed(self) -> None:
+        """A scene update raised (a snapshot the scene cannot draw): logged at most every
+        WARNING_REPEAT_S; the rest of the display step (banner, status) goes on."""
+        now = time.monotonic()
+        if now - self._scene_failed_at >= WARNING_REPEAT_S:
+            self._scene_failed_at = now
+            log.exception("rrma-console: scene update failed (the status and banner go on)")
 
     def _refresh_status(self, snap: Snapshot | None) -> None:
         """Status text and the state banner (5 Hz, and at every change of state)."""
@@ -510,7 +524,20 @@ class Console:
         self.status.update(snap, recording, loop=loop, motion=motion, roll=roll,
                            tube=tube_progress_text(None if snap is None else snap.truth,
                                                    self._tube_length, motion))
+        detail, extra = self._banner_lines(snap, loop, motion)
+        self.state_banner.update(snap, detail=detail, loop_stopped=self._stale_steps >= 2,
+                                 extra=tuple(extra),
+                                 action="use the Replay timeline (Play, Time, speed)."
+                                 if self.read_only else None)
+
+    def _banner_lines(self, snap: Snapshot | None, loop, motion) -> tuple[str, list[str]]:
+        """The banner's detail (mode and direction of motion while propelling) and its
+        alarm lines: localization lost, end of tube, twist alarm, loop degraded, motion
+        against the heading or while not propelled."""
         extra: list[str] = []
+        lost = self._lost_text(snap)
+        if lost:
+            extra.append(lost)
         end = self._check_end_of_tube(snap)
         if end:
             extra.append(end)
@@ -531,17 +558,28 @@ class Console:
         elif motion.uncommanded:
             extra.append("Capsule moving while not propelled: "
                          + direction_text(motion.speed_mm_s))
-        self.state_banner.update(snap, detail=detail, loop_stopped=self._stale_steps >= 2,
-                                 extra=tuple(extra),
-                                 action="use the Replay timeline (Play, Time, speed)."
-                                 if self.read_only else None)
+        return detail, extra
+
+    def _lost_text(self, snap: Snapshot | None) -> str | None:
+        """The banner line while the localizer has lost the capsule (its estimate has no
+        finite position): since when, and where the scene shows it."""
+        est = None if snap is None else snap.estimate
+        if est is None or located(est):
+            self._lost_since = None
+            return None
+        if self._lost_since is None:
+            self._lost_since = time.monotonic()
+            self._record("console", {"note": "localization lost"})
+        lost_s = time.monotonic() - self._lost_since
+        return (f"LOCALIZATION LOST for {lost_s:.0f} s: the capsule is not located "
+                "(grey in the scene where it was last located)")
 
     def _refresh_minimap(self, snap: Snapshot | None) -> None:
         truth = (snap.truth if snap is not None else None) or {}
         tp = truth.get("capsule_position")
         est = None if snap is None else snap.estimate
         svg = minimap_svg(self.scene.sensor_positions, self._tube, self.scene.trail.points(),
-                          None if est is None else est.position,
+                          est.position if est is not None and located(est) else None,
                           None if tp is None else np.asarray(tp)[:2],
                           bool(truth.get("finished")))
         if svg != self.gui_minimap.content:

@@ -250,7 +250,7 @@ class MotionWatch:
             self.reset()
         self._last_state = state
         est = snap.estimate
-        if est is None or est.position is None or not est.ok:
+        if est is None or not located(est) or not est.ok:
             return
         p = np.asarray(est.position, dtype=float)
         if self._start is None and state != S.IDLE:
@@ -321,6 +321,34 @@ LOC_GOOD_MM = 2.0
 LOC_FAIR_MM = 5.0
 
 
+LOST_RGB = (150, 150, 150)  # the capsule drawn where it was last located
+
+
+def located(est) -> bool:
+    """Whether the estimate places the capsule: a finite (3,) position and a finite,
+    non-zero moment direction (a localizer that lost the capsule reports NaN there)."""
+    if est is None:
+        return False
+    try:
+        p = np.asarray(est.position, dtype=float)
+        m = np.asarray(est.moment_dir, dtype=float)
+    except (TypeError, ValueError):
+        return False
+    return (p.shape == (3,) and m.shape == (3,) and bool(np.all(np.isfinite(p)))
+            and bool(np.all(np.isfinite(m))) and float(np.linalg.norm(m)) > 1e-9)
+
+
+def finite_axis(est) -> np.ndarray | None:
+    """The estimate's axis ω̂_c (3,) if it has a finite, non-zero one, else None."""
+    a = getattr(est, "axis", None)
+    if a is None:
+        return None
+    a = np.asarray(a, dtype=float)
+    if a.shape != (3,) or not np.all(np.isfinite(a)) or float(np.linalg.norm(a)) < 1e-9:
+        return None
+    return a
+
+
 @dataclass(frozen=True)
 class Quality:
     word: str
@@ -329,7 +357,10 @@ class Quality:
 
 
 def localization_quality(est) -> Quality:
-    """good / fair / poor from ``est.ok`` and ``est.position_std_m`` (thresholds above)."""
+    """LOST (no located estimate: NaN position) or good / fair / poor from ``est.ok``
+    and ``est.position_std_m`` (thresholds above)."""
+    if est is not None and not located(est):
+        return Quality("LOST", LOST_RGB, "the capsule is not located")
     sigma = float(est.position_std_m) * 1e3 if est is not None else math.inf
     if est is None or not est.ok or not math.isfinite(sigma) or sigma > LOC_FAIR_MM:
         return Quality("poor", (192, 57, 43), f"σ > {LOC_FAIR_MM:.0f} mm or not ok")

@@ -480,6 +480,9 @@ def _localization_line(snap: Snapshot) -> str:
     if est is None:
         return "Localization: no estimate"
     q = localization_quality(est)
+    if q.word == "LOST":
+        return ("Localization: **LOST** — the capsule is not located (shown grey where it "
+                "was last located)")
     return (f"Localization: **{q.word}** ({q.rule}) · residual {est.residual_rms_T * 1e6:.2f} µT"
             f" · σ {est.position_std_m * 1e3:.1f} mm")
 

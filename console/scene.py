@@ -28,7 +28,7 @@ import viser.transforms as vtf
 
 from console import meshes, scene_aids
 from console.arm import UR5Model
-from console.indicators import localization_quality
+from console.indicators import LOST_RGB, finite_axis, localization_quality, located
 from core import actuation
 from core.control_types import ControllerState, Snapshot
 from core.layout import ARM_BASE_IN_BED_M
@@ -69,6 +69,7 @@ _VIRIDIS = np.array(
 LABEL_STATE_OFFSET_M = np.array([0.0, 0.05, 0.05])  # from the magnet
 LABEL_GEOMETRY_OFFSET_M = np.array([0.0, -0.04, 0.01])  # from a third of the way up d
 LABEL_ERROR_OFFSET_M = np.array([0.0, 0.03, -0.03])  # from the true capsule
+LABEL_LOST_OFFSET_M = np.array([0.0, 0.0, 0.03])  # above the last located capsule
 
 #: the slowly changing parts (the arm's pose, the ellipsoid's shape, the twist stripe) are
 #: updated every this many scene updates (5 Hz at 25 Hz): each costs a few ms of the
@@ -151,6 +152,14 @@ def capsule_rotation(axis, moment_dir) -> np.ndarray:
 
 
 _UNSET = object()
+
+
+def _finite3(v) -> np.ndarray | None:
+    """``v`` as a finite (3,) float array, or None (absent, wrong shape, NaN)."""
+    if v is None:
+        return None
+    a = np.asarray(v, dtype=float)
+    return a if a.shape == (3,) and bool(np.all(np.isfinite(a))) else None
 
 
 def _segments(points) -> np.ndarray:
@@ -284,6 +293,10 @@ class CapsuleMarker:
 
     def update(self, position, R) -> None:
         self._writer.place(self.node, position, R)
+
+    def arrows(self) -> tuple[viser.SceneNodeHandle, ...]:
+        """The moment arrow (if any): hidden while the capsule is not located."""
+        return () if self.moment is None else (self.moment,)
 
     def hide(self) -> None:
         self._writer.show(False, self.node)
@@ -465,18 +478,23 @@ class EstimateQuality:
         """Colour (every call) and, with ``shape``, the ellipsoid's shape when its size
         changed by more than 25 %."""
         q = localization_quality(est)
-        if shape:
+        if shape or self._cov is None:  # (at once for the first estimate)
             cov = scene_aids.position_cov(est)
             old = self._cov
-            if old is None or abs(np.trace(cov) - np.trace(old)) > 0.25 * np.trace(old) or \
-                    not np.allclose(cov, old, rtol=0.25, atol=0.25 * np.trace(old) / 3):
+            if cov is None:  # no finite uncertainty: no ellipsoid (not a stale one)
+                self._cov = None
+            elif old is None or abs(np.trace(cov) - np.trace(old)) > 0.25 * np.trace(old) \
+                    or not np.allclose(cov, old, rtol=0.25, atol=0.25 * np.trace(old) / 3):
                 v, _f = scene_aids.ellipsoid_mesh(cov)
                 self._writer.set(self.node, "vertices", v)
                 self._cov = cov
         self._writer.set(self.node, "color", q.rgb)
         self._writer.set(self._capsule.node, "color", tuple(
             int(0.55 * c + 0.45 * w) for c, w in zip(q.rgb, CAPSULE_RGB, strict=True)))
-        self._writer.place(self.node, np.asarray(est.position, float), np.eye(3))
+        if self._cov is None:
+            self.hide()
+        else:
+            self._writer.place(self.node, np.asarray(est.position, float), np.eye(3))
 
     def hide(self) -> None:
         self._writer.show(False, self.node)
@@ -574,7 +592,11 @@ class SceneView:
         self.sensor_positions = sp
         self.capsule_position: np.ndarray | None = None
         self.updates = 0  # number of update() calls that moved the scene
-        writer = NodeWriter()
+        #: whether the latest estimate had lost the capsule (NaN position): drawn grey
+        #: where it was last located, with a label
+        self.lost = False
+        self._last_located: tuple[np.ndarray, np.ndarray] | None = None
+        self._writer = writer = NodeWriter()
 
         scene.set_up_direction("+z")
         # no shadow maps: they cost the most on software-rendered browsers, add nothing here
@@ -592,6 +614,9 @@ class SceneView:
         self.ghost = CapsuleMarker(scene, writer, "/capsule/truth", cap, GHOST_RGB,
                                    opacity=0.35)
         self.error = TruthError(scene, writer)
+        self.lost_label = scene.add_label(
+            "/capsule/lost_label", "LOCALIZATION LOST · last located here",
+            anchor="bottom-center", font_screen_scale=0.9, visible=False)
         self.heading_arrow = HeadingArrow(scene, writer)
         self.trail = Trail(scene)
         self.actuator = ActuatorMarker(scene, writer)
@@ -620,25 +645,43 @@ class SceneView:
             self.error.hide()
         if self.twist is not None and self.updates % SLOW_EVERY_UPDATES == 0:
             self.twist.update(snap.truth or {})
-        if p_c is not None and snap.heading is not None:
-            self.heading_arrow.update(p_c, snap.heading)
+        heading = _finite3(snap.heading)
+        if p_c is not None and heading is not None:
+            self.heading_arrow.update(p_c, heading)
         else:
             self.heading_arrow.hide()
         p_a = self._update_actuator(snap)
-        if p_c is not None and p_a is not None and snap.heading is not None:
+        if p_c is not None and p_a is not None and heading is not None:
             self.geometry.update(snap, p_c, p_a)
         else:
             self.geometry.hide()
         self.trail.tick()
 
     def _update_capsule(self, est: CapsuleEstimate | None, trail: bool) -> np.ndarray | None:
-        """Show the estimate; returns its position (m) or None."""
-        if est is None or est.position is None:
-            self.capsule.hide()
+        """Show the estimate; returns its position (m), or None (no estimate, or one that
+        lost the capsule: then drawn grey where it was last located)."""
+        w = self._writer
+        self.lost = est is not None and not located(est)
+        if not located(est):
             self.quality.hide()
+            w.show(False, *self.capsule.arrows())
+            if self.lost and self._last_located is not None:
+                self.capsule.update(*self._last_located)
+                w.set(self.capsule.node, "color", LOST_RGB)
+                w.set(self.lost_label, "position",
+                      self._last_located[0] + LABEL_LOST_OFFSET_M)
+                w.show(True, self.lost_label)
+            else:
+                self.capsule.hide()
+                w.show(False, self.lost_label)
             return None
+        assert est is not None
+        w.show(False, self.lost_label)
+        w.show(True, *self.capsule.arrows())
         p_c = np.asarray(est.position, dtype=float)
-        self.capsule.update(p_c, capsule_rotation(est.axis, est.moment_dir))
+        R = capsule_rotation(finite_axis(est), est.moment_dir)
+        self._last_located = (p_c, R)
+        self.capsule.update(p_c, R)
         self.quality.update(est, shape=self.updates % SLOW_EVERY_UPDATES == 0)
         if trail and est.ok:  # an estimate the controller does not trust is no path
             self.trail.add(p_c)
@@ -655,13 +698,16 @@ class SceneView:
 
     def _update_actuator(self, snap: Snapshot) -> np.ndarray | None:
         """Show the magnet and the arm at the measured (else commanded) pose; returns p_a."""
-        p_a = snap.actuator_actual if snap.actuator_actual is not None else snap.actuator_target
+        p_a = _finite3(snap.actuator_actual)
+        if p_a is None:
+            p_a = _finite3(snap.actuator_target)
         if p_a is None:
             self.actuator.hide()
             self.arm.hide()
             return None
-        p_a = np.asarray(p_a, dtype=float)
-        axis = snap.actuator_axis if snap.actuator_axis is not None else np.array([1.0, 0, 0])
+        axis = _finite3(snap.actuator_axis)
+        if axis is None or float(np.linalg.norm(axis)) < 1e-9:
+            axis = np.array([1.0, 0.0, 0.0])
         self.actuator.update(p_a, axis, snap.theta_ax)
         state = ControllerState(snap.state)
         self.actuator.show_state(state == ControllerState.PROPELLING,

@@ -101,15 +101,17 @@ def _unit_sphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(sphere.vertices, dtype=float), np.asarray(sphere.faces, dtype=np.int32)
 
 
-def position_cov(est) -> np.ndarray:
-    """The estimate's position covariance (3, 3) m²: ``info["position_cov_m2"]`` if the
-    localizer gives one, else isotropic from ``position_std_m``."""
+def position_cov(est) -> np.ndarray | None:
+    """The estimate's position covariance (3, 3) m²: ``info["position_cov_m2"]`` (the
+    tracker's) if the localizer gives a finite one, else isotropic from a finite
+    ``position_std_m``, else None (nothing to draw)."""
     cov = (est.info or {}).get("position_cov_m2")
     if cov is not None:
         c = np.asarray(cov, dtype=float)
         if c.shape == (3, 3) and np.all(np.isfinite(c)):
             return c
-    return np.eye(3) * float(est.position_std_m) ** 2
+    std = float(est.position_std_m)
+    return np.eye(3) * std ** 2 if math.isfinite(std) else None
 
 
 def twisted_stripe(centreline: np.ndarray, radius: np.ndarray, normals: np.ndarray,

@@ -21,6 +21,7 @@ import trimesh
 import viser
 
 from console import meshes
+from console.app import STATUS_EVERY as STATUS_EVERY_STEPS
 from console.app import Console, FieldTap, WithTruth, build_console, main, network_warning
 from console.feed import SnapshotFeed
 from console.indicators import LoopHealth, LoopReport, MotionWatch, state_banner_html
@@ -1063,3 +1064,45 @@ def test_theta_ar_is_disabled_outside_rrma(server):
         assert not panel.gui_sliders["theta_ar"].disabled
     finally:
         panel.remove()
+
+
+def lost_estimate(snap: Snapshot) -> CapsuleEstimate:
+    """What the localizer reports when it lost the capsule: no finite pose."""
+    nan3 = np.full(3, np.nan)
+    return replace(snap.estimate, position=nan3, moment_dir=nan3, axis=None,
+                   position_std_m=math.nan, ok=False, info={"position_cov_m2": np.eye(3)})
+
+
+def test_a_lost_capsule_is_drawn_grey_where_last_located_and_never_raises(server):
+    sp = grid_positions()
+    view = SceneView(server.scene, sp)
+    snap = make_snapshot()
+    lost = replace(snap, estimate=lost_estimate(snap), state=ControllerState.PAUSED)
+    view.update(lost)  # lost before it was ever located: nothing to draw, no exception
+    assert view.lost and not view.capsule.node.visible and not view.lost_label.visible
+    view.update(snap)
+    assert not view.lost and view.capsule.node.visible and view.quality.node.visible
+    view.update(lost)
+    assert view.lost and view.capsule.node.visible and view.lost_label.visible
+    np.testing.assert_allclose(view.capsule.node.position, snap.estimate.position)
+    assert tuple(view.capsule.node.color) == (150, 150, 150)
+    assert not view.quality.node.visible and not view.heading_arrow.node.visible
+    assert not view.capsule.moment.visible and view.capsule_position is None
+    view.update(snap)  # found again: in its quality colour, no label
+    assert not view.lost_label.visible and tuple(view.capsule.node.color) != (150, 150, 150)
+
+
+def test_the_console_shows_a_lost_capsule_as_lost(server):
+    snap = make_snapshot()
+    ctl = StandInController(replace(snap, estimate=lost_estimate(snap)))
+    con = build_console(server, ctl, sensor_positions=grid_positions(), start=False)
+    for _ in range(STATUS_EVERY_STEPS):
+        con.step()
+    assert "Localization: **LOST**" in con.status.gui_text.content
+    assert "LOCALIZATION LOST for" in con.state_banner._content
+    assert "nan" not in con.gui_minimap.content.lower()
+    ctl.snapshot = snap  # found again: the line goes
+    for _ in range(STATUS_EVERY_STEPS):
+        con.step()
+    assert "LOCALIZATION LOST" not in con.state_banner._content
+    assert "Localization: **good**" in con.status.gui_text.content
