@@ -59,6 +59,9 @@ RATE_WINDOW_S = 2.0
 #: mm/s: capsule speed from the estimate above which motion while not propelling is shown
 #: as a warning (the estimate's noise is ≈ 1 mm, so 2 mm/s over 2 s is real motion)
 UNCOMMANDED_SPEED_MM_S = 2.0
+#: s: the estimate track's speed is shown only while its latest located estimate is at
+#: most this old (a capsule that is not located has no speed to show)
+MOTION_FRESH_S = 0.5
 
 
 def state_look(snap: Snapshot | None, loop_stopped: bool = False) -> tuple[str, str, str]:
@@ -219,7 +222,6 @@ class MotionReport:
     straight_mm: float | None = None
     speed_mm_s: float | None = None
     uncommanded: bool = False
-    path_mm: float = 0.0  # length of the estimate's path since Start (1 mm steps)
     #: simulation only: arc length along the known tube since Start (mm, signed)
     tube_since_start_mm: float | None = None
 
@@ -232,15 +234,12 @@ class MotionWatch:
         self._start: np.ndarray | None = None
         self._recent: deque[tuple[float, np.ndarray]] = deque()
         self._last_state: ControllerState | None = None
-        self._anchor: np.ndarray | None = None
-        self._path = 0.0
         self._s_start: float | None = None
         self._s_now: float | None = None
 
     def reset(self) -> None:
-        self._start = self._anchor = self._s_start = self._s_now = None
+        self._start = self._s_start = self._s_now = None
         self._recent.clear()
-        self._path = 0.0
 
     def observe(self, snap: Snapshot | None) -> None:
         if snap is None:
@@ -260,12 +259,6 @@ class MotionWatch:
             self._s_now = float(s_true)
             if self._s_start is None:
                 self._s_start = self._s_now
-        if self._start is not None:
-            if self._anchor is None:
-                self._anchor = p.copy()
-            elif float(np.linalg.norm(p - self._anchor)) >= 1e-3:
-                self._path += float(np.linalg.norm(p - self._anchor))
-                self._anchor = p.copy()
         rec = self._recent
         if rec and snap.t < rec[-1][0]:
             rec.clear()
@@ -275,7 +268,7 @@ class MotionWatch:
             rec.popleft()
 
     def report(self, snap: Snapshot | None) -> MotionReport:
-        out = MotionReport(path_mm=self._path * 1e3)
+        out = MotionReport()
         if self._s_start is not None and self._s_now is not None:
             out.tube_since_start_mm = (self._s_now - self._s_start) * 1e3
         if snap is None or not self._recent:
@@ -287,7 +280,8 @@ class MotionWatch:
             out.straight_mm = float(np.linalg.norm(d)) * 1e3
             out.since_start_mm = None if h is None else float(d @ h) * 1e3
         (t0, p0), (t1, p1) = self._recent[0], self._recent[-1]
-        if t1 - t0 >= 0.75 * RATE_WINDOW_S:
+        fresh = snap.t - t1 <= MOTION_FRESH_S  # (not while the capsule is not located)
+        if fresh and t1 - t0 >= 0.75 * RATE_WINDOW_S:
             v = (p1 - p0) / (t1 - t0)
             out.speed_mm_s = float(v @ h) * 1e3 if h is not None else float(
                 np.linalg.norm(v)) * 1e3
@@ -474,9 +468,10 @@ def tube_progress_text(truth: dict | None, tube_length_m: float | None,
         return None
     s_mm = float(truth["s_m"]) * 1e3
     length = f" of {tube_length_m * 1e3:.0f} mm" if tube_length_m else ""
-    frac = truth.get("progress")
-    frac_text = "" if frac is None else f" ({100.0 * float(frac):.0f} % of the known tube)"
+    frac = truth.get("progress")  # of the way the capsule's centre can go (half a
+    frac_text = ("" if frac is None  # capsule from either end)
+                 else f" ({100.0 * float(frac):.0f} % of the way to the end)")
     since = ("" if motion.tube_since_start_mm is None
              else f" · {signed_mm(motion.tube_since_start_mm)} mm along it since Start")
     end = " · **END OF TUBE reached**" if truth.get("finished") else ""
-    return f"Along the tube (sim): {s_mm:.0f} mm{length}{frac_text}{since}{end}"
+    return f"Along the tube (sim): centre at {s_mm:.0f} mm{length}{frac_text}{since}{end}"

@@ -503,9 +503,7 @@ def _motion_lines(snap: Snapshot, motion: MotionReport | None) -> list[str]:
                  "while propelling")
     if motion is not None and motion.since_start_mm is not None:
         lines.append(f"Moved since Start (estimate): {signed_mm(motion.since_start_mm)} mm "
-                     "along "
-                     f"the heading, {motion.straight_mm:.0f} mm straight-line, path "
-                     f"{motion.path_mm:.0f} mm")
+                     f"along the heading, {motion.straight_mm:.0f} mm straight-line")
     if motion is not None and motion.uncommanded:
         lines.append(f"**⚠ Capsule moving while not propelled: "
                      f"{direction_text(motion.speed_mm_s)}**")

@@ -1,4 +1,4 @@
-"""Analyses of the RRMA model behind ``rrma-analyze`` (paper Sec. III, Figs. 2(e), 4, 8(b)).
+"""Analyses of the RRMA model behind ``rrma-analyze`` (paper Sec. III, Figs. 2(e), 3(c, d), 6(b)).
 
 Pure functions over :mod:`core.actuation`; SI units inside (rad, m, A·m², N).
 Results are small frozen dataclasses with a ``to_dict()`` that produces the JSON
@@ -11,7 +11,7 @@ Forces over one revolution (Fig. 2(e))
     eq. (7) on the capsule (moment from eq. 6) is split into f_p (along ω̂_dc), f_l
     (along the normal of plane U) and f_r (the rest).
 
-Volvulus (Sec. III-B, Fig. 4(c)(d))
+Volvulus (Sec. III-B, Fig. 3(c)(d))
     α = β = 0. The capsule presses on the wall with the lateral force:
     normal = |f · n̂_U|. The capsule spins about ω̂_dc following its moment; the
     friction on the wall is μ·normal along the capsule's surface velocity at the
@@ -57,7 +57,7 @@ DEFAULT_MU = tissue_figures.WALL_FRICTION_MU
 #: Magnet moments (A·m²): the paper's actuator sphere and capsule ring (core.magnetics).
 DEFAULT_M_ACTUATOR = magnetics.ACTUATOR_N42_SPHERE_50MM.moment
 DEFAULT_M_CAPSULE = magnetics.CAPSULE_N38SH_RING.moment
-#: θ_ar range of the Fig. 8(b) theory curve (rad).
+#: θ_ar range of the Fig. 6(b) theory curve (rad).
 CURVE_THETA_AR_MAX = math.radians(90.0)
 
 MAX_STEP = math.pi / 2  # rad; coarser sampling cannot resolve a cycle
@@ -176,7 +176,7 @@ def rrma_cycle(theta_ar: float, step: float = DEFAULT_STEP) -> np.ndarray:
     All legs use the same offsets from 180° (equal increments θ_ar / ⌈θ_ar / step⌉),
     so the cycle is sampled symmetrically and hits its turning points exactly.
     θ_ar = 0 gives the single sample [π] (the actuator at rest, used as the start of
-    the Fig. 8(b) curve).
+    the Fig. 6(b) curve).
     """
     step = check_step(step)
     if theta_ar == 0:
@@ -294,7 +294,7 @@ def forces_over_revolution(
 
 
 # --------------------------------------------------------------------------
-# Volvulus (Sec. III-B, Fig. 4(c)(d), Fig. 8(b); contract 2)
+# Volvulus (Sec. III-B, Fig. 3(c)(d), Fig. 6(b); contract 2)
 # --------------------------------------------------------------------------
 
 
@@ -399,7 +399,7 @@ def theta_ar_key(theta_ar_deg: float) -> str:
 
 @dataclass(frozen=True)
 class VolvulusResult:
-    """CRMA and RRMA cycles for the listed θ_ar, plus the Fig. 8(b) curve."""
+    """CRMA and RRMA cycles for the listed θ_ar, plus the Fig. 6(b) curve."""
 
     d: float  # m
     heading: np.ndarray  # (3,)
@@ -459,7 +459,7 @@ class VolvulusResult:
         return header, rows
 
     def curve_csv_rows(self) -> tuple[list[str], list[list]]:
-        """Tidy table of the Fig. 8(b) curve: one row per θ_ar."""
+        """Tidy table of the Fig. 6(b) curve: one row per θ_ar."""
         header = ["theta_ar_deg", "normal_max_N", "normal_mean_N", "friction_abs_mean_N"]
         rows = [
             [_deg_list(t), float(a), float(b), float(c)]
@@ -482,7 +482,7 @@ def volvulus_analysis(
     curve_step: float | None = None,
 ) -> VolvulusResult:
     """CRMA and RRMA (each θ_ar, rad) cycles at α = β = 0 (Sec. III-B), and the max/mean
-    normal force against θ_ar from 0° to 90° (Fig. 8(b) theory curve, sampled every
+    normal force against θ_ar from 0° to 90° (Fig. 6(b) theory curve, sampled every
     ``curve_step`` rad, default ``step``)."""
     ars = tuple(check_theta_ar(t) for t in theta_ar)
     if not ars:

@@ -406,3 +406,21 @@ def test_rrma_net_twist_cancels_for_any_sampling(theta_ar, step):
     assert np.max(np.abs(np.diff(t))) <= step + 1e-9
     assert np.allclose(np.sort(t[t > 180]) - 180, np.sort(180 - t[t < 180])[: (t > 180).sum()])
     assert v.crma.net_twist == pytest.approx(1.0)
+
+
+def test_the_paper_view_plots_theta_ax_over_each_cycles_own_range(tmp_path, capsys):
+    """--paper-view: each volvulus column is plotted against θ_ax over that cycle's own
+    range (RRMA at θ_ar: 180° ± θ_ar, as the paper's Fig. 3(c, d)); without it, against
+    the actuator's travel from 0 to the cycle's end."""
+    res = analysis.volvulus_analysis((math.radians(30),), step=math.radians(5))
+    rrma = res.rrma[analysis.theta_ar_key(30)]
+    x, xlim, label = analyze._cycle_axis(rrma, paper_view=True)
+    assert xlim == pytest.approx((150.0, 210.0)) and label == "θ_ax (°)"
+    x, xlim, label = analyze._cycle_axis(rrma, paper_view=False)
+    assert xlim[0] == 0.0 and xlim[1] == pytest.approx(4 * 30.0) and x[-1] == xlim[1]
+    x, xlim, _ = analyze._cycle_axis(res.crma, paper_view=True)
+    assert xlim[1] - xlim[0] == pytest.approx(360.0, abs=5.0)
+    for sub in (["forces", "--step", "10"], ["volvulus", "--theta-ar", "30", "--step", "5"]):
+        png = tmp_path / f"{sub[0]}.png"
+        rc, _out, _err = _run([*sub, "--plot", str(png), "--paper-view"], capsys)
+        assert rc == 0 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -353,6 +353,14 @@ def test_motion_while_not_propelled_is_reported_signed_along_the_heading():
     rep = watch.report(replace(base, state=ControllerState.ACQUIRING))
     assert rep.uncommanded and rep.speed_mm_s == pytest.approx(-60.0, rel=1e-6)
     assert rep.since_start_mm == pytest.approx(-174.0, rel=1e-6)
+    # then the capsule is lost: no speed from the old track, no "moving" warning
+    nan3 = np.full(3, np.nan)
+    lost = replace(base, t=1.0 + 0.1 * 29 + 1.0, state=ControllerState.ACQUIRING,
+                   estimate=replace(base.estimate, position=nan3, moment_dir=nan3, ok=False))
+    watch.observe(lost)
+    rep = watch.report(lost)
+    assert rep.speed_mm_s is None and not rep.uncommanded
+    assert rep.since_start_mm == pytest.approx(-174.0, rel=1e-6)  # where it was last seen
 
 
 @pytest.mark.parametrize(("state", "title", "action"), [
@@ -1044,7 +1052,8 @@ def test_progress_along_the_simulated_tube_and_the_minimap():
 
     truth = {"s_m": 0.1234, "progress": 0.62, "finished": True}
     text = tube_progress_text(truth, 0.155, MotionReport(tube_since_start_mm=45.0))
-    assert text == ("Along the tube (sim): 123 mm of 155 mm (62 % of the known tube) · "
+    assert text == ("Along the tube (sim): centre at 123 mm of 155 mm (62 % of the way to "
+                    "the end) · "
                     "+45 mm along it since Start · **END OF TUBE reached**")
     assert tube_progress_text(None, None, MotionReport()) is None
     trail = np.array([[0.0, 0.0, 0.05], [0.01, 0.002, 0.05], [0.02, 0.004, 0.05]])

@@ -2,8 +2,8 @@
 
 Subcommands
   forces    f, f_p, f_l, f_r over one actuator revolution (Fig. 2(e)), any α, β, d, heading.
-  volvulus  normal force and signed wall friction over one CRMA / RRMA cycle (Fig. 4(c)(d)),
-            net twist per cycle, and max/mean normal force against θ_ar (Fig. 8(b) theory).
+  volvulus  normal force and signed wall friction over one CRMA / RRMA cycle (Fig. 3(c)(d)),
+            net twist per cycle, and max/mean normal force against θ_ar (Fig. 6(b) theory).
 
 Angles on the command line in degrees, lengths in m, moments in A·m². ``--json -``
 prints JSON only on stdout; ``--csv PATH`` writes a tidy CSV; ``--plot PNG`` a figure.
@@ -43,7 +43,7 @@ D_M = bounded(0.04, 0.5, "m")
 M_ACTUATOR = bounded(1.0, 1000.0, "A·m²")
 M_CAPSULE = bounded(0.001, 10.0, "A·m²")
 #: θ_ax sampling: 0.01° is 36 000 samples per revolution (0.5 s); volvulus keeps a cycle
-#: per θ_ar step for the Fig. 8(b) curve, memory ∝ 1/step² (0.05°: ≈ 0.4 GB, 3 s)
+#: per θ_ar step for the Fig. 6(b) curve, memory ∝ 1/step² (0.05°: ≈ 0.4 GB, 3 s)
 STEP_FORCES_DEG = bounded(0.01, 90, "°")
 STEP_VOLVULUS_DEG = bounded(0.05, 90, "°")
 #: μ of the shell on tissue: 0.003–0.04 measured on intestine; 1 is already rubber on wood
@@ -136,6 +136,10 @@ def _add_outputs(p: argparse.ArgumentParser) -> None:
                    help="write a tidy CSV table to PATH; its directory must exist")
     p.add_argument("--plot", metavar="PNG", type=output_file(),
                    help="write a figure (PNG) to this path; its directory must exist")
+    p.add_argument("--paper-view", action="store_true",
+                   help="plot as the paper does: forces normalized to their largest value "
+                   "(Fig. 2(e)); cycles against θ_ax itself (Fig. 3(c, d)) instead of the "
+                   "actuator's travel")
 
 
 def _add_common(p: argparse.ArgumentParser, step: Bounded) -> None:
@@ -174,7 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_outputs(f)
 
     v = sub.add_parser(
-        "volvulus", help="normal force and wall friction over CRMA/RRMA cycles (Fig. 4, 8(b))",
+        "volvulus",
+        help="normal force and wall friction over CRMA/RRMA cycles (Fig. 3(c, d), 6(b))",
         description="Normal force (= |lateral magnetic force|) and signed friction on the wall "
         "over one actuator cycle, for CRMA and for RRMA at each θ_ar, with the net twist per "
         "cycle; and the max/mean normal force against θ_ar from 0 to 90 degrees. α = β = 0 "
@@ -240,12 +245,16 @@ def _pyplot():
     return plt
 
 
-def plot_forces(res: analysis.ForcesResult, path: str, theta_ar_deg: float = 90.0) -> None:
-    """Fig. 2(e)-like: |f_p|, |f_l|, |f_r| (mN) over one revolution, dashed means,
-    the RRMA range at θ_ar shaded and its centre (180°) dashed."""
+def plot_forces(res: analysis.ForcesResult, path: str, theta_ar_deg: float = 90.0,
+                paper_view: bool = False) -> None:
+    """Fig. 2(e)-like: |f_p|, |f_l|, |f_r| over one revolution (mN, or with ``paper_view``
+    normalized to the largest of them as in the paper), dashed means, the RRMA range at
+    θ_ar shaded and its centre (180°) dashed."""
     plt = _pyplot()
     s = res.split
     t = np.degrees(s.theta_ax)
+    peak = max(float(np.max(np.linalg.norm(a, axis=1))) for a in (s.f_p, s.f_l, s.f_r))
+    scale = 1.0 / peak if paper_view and peak > 0 else 1e3
     fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
     ax.axvspan(180 - theta_ar_deg, 180 + theta_ar_deg, color="tab:red", alpha=0.12,
                label=f"RRMA range, θ_ar = {theta_ar_deg:g}°")
@@ -256,18 +265,20 @@ def plot_forces(res: analysis.ForcesResult, path: str, theta_ar_deg: float = 90.
         ("f_l", s.f_l, "tab:orange", "lateral |f_l|"),
         ("f_r", s.f_r, "tab:green", "remainder |f_r|"),
     ):
-        ax.plot(t, 1e3 * np.linalg.norm(arr, axis=1), color=color, label=label)
-        ax.axhline(1e3 * means[key], color=color, ls="--", lw=1)
+        ax.plot(t, scale * np.linalg.norm(arr, axis=1), color=color, label=label)
+        ax.axhline(scale * means[key], color=color, ls="--", lw=1)
     ax.set_xlim(0, 360)
     ax.set_xticks(range(0, 361, 45))
     ax.set_xlabel("θ_ax (°)")
-    ax.set_ylabel("force (mN)")
+    ax.set_ylabel(f"force (normalized, 1 = {peak * 1e3:.3g} mN)" if paper_view
+                  else "force (mN)")
     h = res.heading
     ax.set_title(
         f"Force on the capsule over one actuator revolution: α = {math.degrees(res.alpha):g}°, "
         f"β = {math.degrees(res.beta):g}°, d = {res.d * 1e3:g} mm, heading "
         f"({h[0]:.3g}, {h[1]:.3g}, {h[2]:.3g})\n"
-        f"m_a = {res.m_actuator:.4g} A·m², m_c = {res.m_capsule:.4g} A·m²; dashed: means",
+        f"m_a = {res.m_actuator:.4g} A·m², m_c = {res.m_capsule:.4g} A·m²; dashed: means "
+        "(cf. the paper's Fig. 2(e))",
         fontsize=9,
     )
     ax.grid(alpha=0.3)
@@ -281,9 +292,21 @@ def _travel_deg(theta_ax: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(np.abs(np.diff(np.degrees(theta_ax))))])
 
 
-def plot_volvulus(res: analysis.VolvulusResult, path: str, modes: list[str]) -> None:
-    """Fig. 4(c)(d)-like cycles (normalized to the largest normal force) and the
-    Fig. 8(b)-like max/mean normal force against θ_ar (mN)."""
+def _cycle_axis(c, paper_view: bool) -> tuple[np.ndarray, tuple[float, float], str]:
+    """x values, x-range and label of one cycle's column: the actuator's travel in the
+    cycle (0 to its end), or with ``paper_view`` θ_ax itself over the cycle's range."""
+    if paper_view:
+        x = np.degrees(c.theta_ax)
+        return x, (float(x.min()), float(x.max())), "θ_ax (°)"
+    x = _travel_deg(c.theta_ax)
+    return x, (0.0, float(x[-1])), "actuator travel in the cycle (°)"
+
+
+def plot_volvulus(res: analysis.VolvulusResult, path: str, modes: list[str],
+                  paper_view: bool = False) -> None:
+    """Fig. 3(c)(d)-like cycles (normalized to the largest normal force; one x-range per
+    column, shared by its normal-force and friction rows) and the Fig. 6(b)-like max/mean
+    normal force against θ_ar (mN)."""
     plt = _pyplot()
     series = []
     if "crma" in modes:
@@ -297,7 +320,7 @@ def plot_volvulus(res: analysis.VolvulusResult, path: str, modes: list[str]) -> 
     peak = peak if peak > 0 else 1.0
     fpeak = res.mu * peak if res.mu > 0 else 1.0
     for j, (name, c) in enumerate(series):
-        x = _travel_deg(c.theta_ax)
+        x, xlim, xlabel = _cycle_axis(c, paper_view)
         a1 = fig.add_subplot(grid[0, j])
         a1.plot(x, c.normal / peak, color="tab:blue")
         a1.set_ylim(-0.05, 1.05)
@@ -307,7 +330,8 @@ def plot_volvulus(res: analysis.VolvulusResult, path: str, modes: list[str]) -> 
         a2.axhline(0, color="k", lw=0.5)
         a2.set_ylim(-1.05, 1.05)
         a2.set_title(f"net twist {round(c.net_twist, 2) + 0.0:+.2f}", fontsize=9)
-        a2.set_xlabel("actuator travel in the cycle (°)", fontsize=8)
+        a2.set_xlabel(xlabel, fontsize=8)
+        a1.set_xlim(*xlim)  # the column's one x-range (a2 shares it)
         if j == 0:
             a1.set_ylabel(f"normal force\n(normalized, 1 = {peak * 1e3:.3g} mN)", fontsize=8)
             a2.set_ylabel(f"friction (normalized,\n+ = CRMA twist, μ = {res.mu:g})", fontsize=8)
@@ -322,10 +346,12 @@ def plot_volvulus(res: analysis.VolvulusResult, path: str, modes: list[str]) -> 
     a3.set_xlabel("θ_ar (°)")
     a3.set_ylabel("normal force (mN)")
     a3.set_xlim(0, 90)
-    a3.set_title(f"Normal force against θ_ar over one RRMA cycle (theory, cf. Fig. 8(b)); "
+    a3.set_title(f"Normal force against θ_ar over one RRMA cycle (theory, cf. Fig. 6(b)); "
                  f"d = {res.d * 1e3:g} mm, α = β = 0", fontsize=9)
     a3.grid(alpha=0.3)
     a3.legend(fontsize=8)
+    fig.suptitle("Normal force and wall friction over one actuator cycle (cf. the paper's "
+                 "Fig. 3(c, d))", fontsize=10)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -357,7 +383,7 @@ def run_forces(args) -> int:
         _write_csv(Path(args.csv), *res.csv_rows())
         _info(f"wrote {args.csv}")
     if args.plot:
-        plot_forces(res, args.plot)
+        plot_forces(res, args.plot, paper_view=args.paper_view)
         _info(f"wrote {args.plot}")
     if not (args.json or args.csv or args.plot):
         m = res.means()
@@ -392,7 +418,7 @@ def run_volvulus(args) -> int:
         _write_csv(curve, *res.curve_csv_rows())
         _info(f"wrote {args.csv} and {curve}")
     if args.plot:
-        plot_volvulus(res, args.plot, args.modes)
+        plot_volvulus(res, args.plot, args.modes, paper_view=args.paper_view)
         _info(f"wrote {args.plot}")
     if not (args.json or args.csv or args.plot):
         print(f"{'cycle':>14} {'normal max (mN)':>16} {'normal mean (mN)':>17} {'net twist':>10}")
