@@ -223,3 +223,23 @@ def test_a_magnet_too_weak_to_beat_static_friction_moves_nothing():
         # ... and the capsule neither slid nor rolled
         assert not run["success"] and abs(run["travelled_mm"]) < 0.01, run
         assert abs(run["true_net_roll_turns"]) < 0.001 and run["peak_twist_deg"] < 0.1
+
+
+def test_the_table_headers_sit_over_their_numbers():
+    """Every header ends where its column's cells end (right-aligned to one width), with
+    "—" for a value there is none of."""
+    from hardware.benchmarks.propulsion import _TABLE_COLUMNS, format_table
+
+    r = {"trials": 5, "success_rate": 0.4, "mean_speed_mm_s": 2.58, "mean_speed_all_mm_s": 1.2,
+         "peak_twist_deg": 1234.5, "twist_limit_exceeded_rate": 0.2,
+         "mean_abs_net_roll_turns": 29.9, "mean_loc_error_mm": None,
+         "mean_heading_error_deg": 3.1, "mean_travelled_mm": 155.0,
+         "reasons": {"reached end": 2, "stuck": 3}}
+    head, rule, crma, dma = format_table({"crma": r, "dma": {**r, "mean_speed_mm_s": None}}
+                                         ).splitlines()
+    assert len(rule) == len(head) and set(rule) == {"-"}
+    for header, _cell in _TABLE_COLUMNS:
+        end = head.index(header) + len(header)
+        for row in (crma, dma):
+            assert row[end - 1] != " " and row[end] == " ", (header, row)
+    assert "—" in dma and "—" in crma and crma.endswith("reached end 2, stuck 3")

@@ -23,6 +23,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -350,28 +351,46 @@ def summarize(runs: list[dict]) -> dict:
     }
 
 
-def format_table(results: dict, title: str = "") -> str:
-    def f(v, fmt):
-        return "—".rjust(int(fmt.split(".")[0])) if v is None else format(v, fmt)
+def _cell(v, fmt: str, suffix: str = "") -> str:
+    """One value as the table shows it ("—" when there is none)."""
+    return "—" if v is None else format(v, fmt) + suffix
 
-    head = (f"{'mode':<5} {'trials':>6} {'success':>8} {'speed mm/s':>10} {'all runs':>8} "
-            f"{'peak twist °':>12} "
-            f"{'twist>limit':>11} "
-            f"{'|net roll| turns':>16} {'loc err mm':>10} {'heading err °':>13} "
-            f"{'travelled mm':>12}  reasons")
-    lines = [title, head, "-" * len(head)] if title else [head, "-" * len(head)]
-    for mode, r in results.items():
-        reasons = ", ".join(f"{k} {n}" for k, n in r["reasons"].items())
-        lines.append(
-            f"{mode.upper():<5} {r['trials']:>6d} {r['success_rate'] * 100:>7.0f}% "
-            f"{f(r['mean_speed_mm_s'], '10.2f')} {f(r['mean_speed_all_mm_s'], '8.3f')} "
-            f"{r['peak_twist_deg']:>12.1f} "
-            f"{r.get('twist_limit_exceeded_rate', 0.0) * 100:>10.0f}% "
-            f"{r['mean_abs_net_roll_turns']:>16.2f} {f(r['mean_loc_error_mm'], '10.2f')} "
-            f"{f(r['mean_heading_error_deg'], '13.1f')} {f(r['mean_travelled_mm'], '12.1f')}  "
-            f"{reasons}"
-        )
-    return "\n".join(lines)
+
+#: the table's columns: (header, the cell from one mode's results); every header and its
+#: cells are right-aligned to one width (the widest of them), so nothing drifts
+_TABLE_COLUMNS: tuple[tuple[str, Callable[[dict], str]], ...] = (
+    ("trials", lambda r: f"{r['trials']:d}"),
+    ("success", lambda r: _cell(r["success_rate"] * 100, ".0f", "%")),
+    ("speed mm/s (successes)", lambda r: _cell(r["mean_speed_mm_s"], ".2f")),
+    ("speed mm/s (all runs)", lambda r: _cell(r["mean_speed_all_mm_s"], ".3f")),
+    ("peak twist °", lambda r: _cell(r["peak_twist_deg"], ".1f")),
+    ("twist > limit", lambda r: _cell(r.get("twist_limit_exceeded_rate", 0.0) * 100, ".0f",
+                                      "%")),
+    ("|net roll| turns", lambda r: _cell(r["mean_abs_net_roll_turns"], ".2f")),
+    ("loc err mm", lambda r: _cell(r["mean_loc_error_mm"], ".2f")),
+    ("heading err °", lambda r: _cell(r["mean_heading_error_deg"], ".1f")),
+    ("travelled mm", lambda r: _cell(r["mean_travelled_mm"], ".1f")),
+)
+
+
+def format_table(results: dict, title: str = "") -> str:
+    """The results as a text table: one row per mode, every column as wide as its widest
+    cell or header (a header never sits off its numbers), then the end reasons."""
+    rows = [[mode.upper(), *(cell(r) for _h, cell in _TABLE_COLUMNS),
+             ", ".join(f"{k} {n}" for k, n in r["reasons"].items())]
+            for mode, r in results.items()]
+    header = ["mode", *(h for h, _c in _TABLE_COLUMNS), "reasons"]
+    widths = [max(len(x) for x in col) for col in zip(header, *rows, strict=True)]
+
+    def line(cells: list[str]) -> str:
+        first, *mid, last = cells
+        return "  ".join([first.ljust(widths[0]),
+                          *(c.rjust(w) for c, w in zip(mid, widths[1:-1], strict=True)),
+                          last]).rstrip()
+
+    head = line(header)
+    out = [title] if title else []
+    return "\n".join([*out, head, "-" * len(head), *(line(r) for r in rows)])
 
 
 def run(args) -> int:
