@@ -90,6 +90,10 @@ LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 #: normal process, below the kernel's own real-time threads)
 DEFAULT_RT_PRIORITY = 10
 WARNING_REPEAT_S = 30.0  # a recurring kind of warning is notified at most this often
+#: s: a toast for what the state banner or the alarm lines keep on screen anyway (E-stop,
+#: fault, loop stopped, twist alarm, failed recording) closes itself after this long, so
+#: that toasts do not pile up over the scene
+TOAST_S = 20.0
 #: s: a live controller publishes every 10 ms; a snapshot older than this, seen at two
 #: display steps in a row, means the control loop stopped (banner; E-stop goes direct)
 LOOP_STALE_S = 0.2
@@ -307,7 +311,7 @@ class Console:
             log.exception("rrma-console: direct emergency stop failed")
             return False
         self._broadcast("Emergency stop", f"By {client_name}: sent to the devices directly "
-                        "(the control loop is not running).", "red")
+                        "(the control loop is not running).", "red", close_s=TOAST_S)
         return True
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
@@ -596,7 +600,7 @@ class Console:
         if not self._end_told:
             self._end_told = True
             self._broadcast("End of tube", text + " Stop, or Reset world to start again.",
-                            "blue")
+                            "blue", close_s=TOAST_S)
         return text
 
     def _reset_world(self, cid: int) -> None:
@@ -640,7 +644,7 @@ class Console:
     def _twist_raised(self) -> None:
         text = self.twist.text
         log.warning("rrma-console: %s", text)
-        self._broadcast("Twist alarm", text, "red")
+        self._broadcast("Twist alarm", text, "red", close_s=TOAST_S)
         self._record("console", {"note": "twist alarm raised", "text": text})
 
     def _acknowledge_twist(self, client_id: int | None) -> None:
@@ -675,7 +679,7 @@ class Console:
             now_s = time.monotonic()
             self._loop_told = now_s - self._loop_told_at >= WARNING_REPEAT_S
             if self._loop_told:  # one toast per WARNING_REPEAT_S, not a pile of them
-                self._broadcast("Control loop stopped", text, "red")
+                self._broadcast("Control loop stopped", text, "red", close_s=TOAST_S)
                 self._loop_told_at = now_s
             log.error("rrma-console: %s", text)
             self._record("console", {"note": "control loop stopped", "age_s": age})
@@ -694,7 +698,7 @@ class Console:
         if failed:
             text = f"Recording {recording}: this session is not being recorded."
             self.alerts.set("recording", text)
-            self._broadcast("Recording failed", text, "red")
+            self._broadcast("Recording failed", text, "red", close_s=TOAST_S)
         else:
             self.alerts.set("recording", None)
             self._broadcast("Recording", "Recording again.", "green", close_s=5)
@@ -705,9 +709,11 @@ class Console:
             return
         state = ControllerState(snap.state)
         if state == ControllerState.ESTOP:
-            self._broadcast("Emergency stop", snap.reason or "Motor and arm stopped.", "red")
+            self._broadcast("Emergency stop", snap.reason or "Motor and arm stopped.", "red",
+                            close_s=TOAST_S)
         elif state == ControllerState.FAULT:
-            self._broadcast("Fault", snap.reason or "Propulsion stopped.", "red")
+            self._broadcast("Fault", snap.reason or "Propulsion stopped.", "red",
+                            close_s=TOAST_S)
 
     def _notify_new(self, snap: Snapshot) -> None:
         faults = tuple(snap.faults)
@@ -715,7 +721,7 @@ class Console:
             if f not in self._last_faults and ControllerState(snap.state) not in (
                 ControllerState.ESTOP, ControllerState.FAULT
             ):
-                self._broadcast("Fault", f, "red")
+                self._broadcast("Fault", f, "red", close_s=TOAST_S)
         self._last_faults = faults
         # a warning's text may carry a live number ("net roll +78.5 turns …"): notify per
         # kind of warning, once while it persists and at most every WARNING_REPEAT_S

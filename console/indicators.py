@@ -44,9 +44,11 @@ WAITING_LOOK = ("#4d5656", "WAITING", "Waiting for the controller's first snapsh
 STOPPED_LOOK = ("#6e1a12", "CONTROL LOOP STOPPED",
                 "No new state from the controller. Emergency stop goes to the devices "
                 "directly.")
-#: the banner's height (px) with up to one alarm line, and per further alarm line: the
-#: page's panels are pushed down by as much
+#: the banner's least height (px), the height of its reason and next-action lines and of
+#: each alarm line (one line each: cut with "…" when narrow): the page's panels are pushed
+#: down by as much
 BANNER_PX = 58
+TEXT_LINE_PX = 19
 EXTRA_LINE_PX = 18
 
 #: loop health thresholds: degraded when the true rate is below this fraction of the
@@ -83,12 +85,14 @@ def state_banner_html(snap: Snapshot | None, *, detail: str = "",
     action = next_action if action is None else action
     reason = "" if snap is None or loop_stopped else snap.reason
     parts = [p for p in (reason, detail) if p]
-    sub = " · ".join(html.escape(p) for p in parts)
+    sub = " · ".join(parts)
+    # one line each, cut with "…" when the window is narrow (the full text is in the status
+    # panel and the line's tooltip): the strip's height is then exactly known
+    one = "white-space:nowrap;overflow:hidden;text-overflow:ellipsis;"
     extra_html = "".join(
-        f'<div style="font-size:13px;font-weight:700;margin-top:2px;">⚠ {html.escape(e)}</div>'
-        for e in extra)
-    # the strip grows by a line per alarm (the page's panels start below it)
-    height = BANNER_PX + EXTRA_LINE_PX * max(0, len(extra) - 1)
+        f'<div title="{html.escape(e)}" style="{one}font-size:13px;font-weight:700;'
+        f'line-height:{EXTRA_LINE_PX}px;">⚠ {html.escape(e)}</div>' for e in extra)
+    height = max(BANNER_PX, 12 + 2 * TEXT_LINE_PX + EXTRA_LINE_PX * len(extra))
     stripes = ("background-image:repeating-linear-gradient(45deg,transparent 0 14px,"
                "rgba(255,255,255,0.10) 14px 28px);" if title in ("EMERGENCY STOP", "FAULT",
                                                                   "CONTROL LOOP STOPPED")
@@ -98,18 +102,20 @@ def state_banner_html(snap: Snapshot | None, *, detail: str = "",
         f'style="position:fixed;top:0;left:0;right:0;z-index:400;height:{height}px;'
         f"box-sizing:border-box;padding:6px 16px;background:{bg};{stripes}color:#fff;"
         'display:flex;align-items:center;gap:18px;font-family:system-ui,sans-serif;'
-        'box-shadow:0 2px 6px rgba(0,0,0,0.35);">'
+        'box-shadow:0 2px 6px rgba(0,0,0,0.35);overflow:hidden;">'
         f'<div style="font-size:26px;font-weight:800;letter-spacing:1px;white-space:nowrap;">'
         f"{html.escape(title)}</div>"
-        '<div style="font-size:14px;line-height:1.3;">'
-        f'<div style="font-weight:600;">{sub}</div>'
-        f"<div>Next: {html.escape(action)}</div>{extra_html}</div></div>"
+        f'<div style="font-size:14px;line-height:{TEXT_LINE_PX}px;min-width:0;flex:1;">'
+        f'<div title="{html.escape(sub)}" style="{one}font-weight:600;">{html.escape(sub)}'
+        f'</div><div style="{one}">Next: {html.escape(action)}</div>{extra_html}</div></div>'
         # the docked panels start below the strip
         f"<style>#root > div {{ padding-top:{height}px; box-sizing:border-box; }}"
         # viser leaves the number box beside a disabled slider editable: make it look and
         # act disabled (the server refuses a watcher's value anyway)
         "div:has(> .mantine-Slider-root[data-disabled]) input.mantine-NumberInput-input"
-        "{pointer-events:none;background:#f1f3f5;color:#868e96;}</style>"
+        "{pointer-events:none;background:#f1f3f5;color:#868e96;}"
+        # toasts at the bottom of the scene, not over the capsule and the magnet
+        ".mantine-Notifications-root{top:auto !important;bottom:12px !important;}</style>"
     )
 
 

@@ -193,11 +193,12 @@ def dismiss_notifications(page) -> None:
     for _ in range(10):
         if close.count() == 0:
             return
-        try:
-            close.first.click(timeout=2_000)
+        try:  # (a click in the page: no waiting for the toast to be "stable")
+            page.evaluate("() => document.querySelectorAll("
+                          "'button.mantine-Notification-closeButton').forEach(b => b.click())")
         except Error:
             pass
-        page.wait_for_timeout(300)
+        page.wait_for_timeout(400)
 
 
 def travelled_mm(page) -> int | None:
@@ -326,14 +327,25 @@ def test_operator_session_in_the_browser(session, browser):
     page.context.close()
 
 
+def to_idle(session, page) -> None:
+    """Back to IDLE whatever the session was left in: Reset a latched fault (the simulated
+    localization may have lost the capsule in an earlier test), Stop a running one."""
+    from core.control_types import ControllerState
+
+    ctl = session.controller
+    if ctl.snapshot.state in (ControllerState.FAULT, ControllerState.ESTOP):
+        page.get_by_role("button", name="Reset", exact=True).click()
+    elif ctl.snapshot.state != ControllerState.IDLE:
+        page.get_by_role("button", name="Stop", exact=True).click()
+    wait_for(lambda: ctl.snapshot.state == ControllerState.IDLE, 5, "idle")
+
+
 def _start_propelling(session, page, timeout: float = 60.0) -> None:
     from core.control_types import ControllerState
 
     ctl = session.controller
     page.get_by_text("You have control.").wait_for(timeout=20_000)
-    if ctl.snapshot.state != ControllerState.IDLE:
-        page.get_by_role("button", name="Stop", exact=True).click()
-        wait_for(lambda: ctl.snapshot.state == ControllerState.IDLE, 5, "idle")
+    to_idle(session, page)
     page.get_by_role("button", name="Start", exact=True).click()
     wait_for(lambda: ctl.snapshot.state == ControllerState.PROPELLING, timeout, "propelling")
 
@@ -522,13 +534,12 @@ def test_the_banner_shows_every_state_with_its_reason_and_next_action(session, b
     """IDLE, ACQUIRING, PROPELLING, PAUSED, FAULT, EMERGENCY STOP: one colour-coded strip
     across the page with the state, the reason and what to do next; the magnet is grey
     whenever it does not drive the capsule. A screenshot of each."""
-    from core.control_types import Command, CommandKind, ControllerState
+    from core.control_types import Command, CommandKind
 
     ctl = session.controller
     page = open_page(browser, session.url)
     page.get_by_text("You have control.").wait_for(timeout=20_000)
-    if ctl.snapshot.state != ControllerState.IDLE:
-        page.get_by_role("button", name="Stop", exact=True).click()
+    to_idle(session, page)
     wait_banner(page, "IDLE")
     banner = page.locator("#rrma-state")
     assert "press Start" in banner.inner_text()
@@ -666,6 +677,35 @@ def test_backward_motion_is_shown_as_negative(browser):
         server.stop()
 
 
+def test_a_lost_capsule_is_shown_as_lost(browser):
+    """The localizer loses the capsule (its estimate has NaN position and moment): the
+    page says LOCALIZATION LOST in the banner and the status, the scene keeps the capsule
+    grey where it was last located — and the display goes on (no exception each step)."""
+    _require_chromium()
+    from core.types import CapsuleEstimate
+
+    found = CapsuleEstimate(5.0, np.array([0.02, 0.01, 0.05]), np.array([0.0, 1.0, 0.0]),
+                            np.array([1.0, 0.0, 0.0]), 0.93, 4e-7, 1.2e-3, True)
+    nan3 = np.full(3, np.nan)
+    src, con, server, page = _scripted_console(browser, estimate=found)
+    try:
+        page.get_by_text(re.compile(r"Localization: good")).wait_for(timeout=15_000)
+        steps = con.scene.updates
+        src.set(estimate=CapsuleEstimate(5.1, nan3, nan3, None, 0.93, math.nan, math.nan,
+                                         False))
+        wait_for(lambda: "LOCALIZATION LOST" in page.locator("#rrma-state").inner_text(), 15,
+                 "the banner to say the capsule is lost")
+        page.get_by_text(re.compile(r"Localization: LOST")).wait_for(timeout=10_000)
+        wait_for(lambda: con.scene.updates > steps + 10, 10, "the scene to go on updating")
+        assert con.scene.lost and con.scene.capsule.node.visible
+        assert con.scene.lost_label.visible
+        shot(page, "localization_lost")
+    finally:
+        page.context.close()
+        con.stop()
+        server.stop()
+
+
 def test_the_twist_alarm_stays_until_acknowledged(browser):
     """Net roll over the alarm with the ``pause`` action: the gauge is scaled to the alarm,
     a red box and the banner say what was done, and they stay after the roll is back,
@@ -682,7 +722,7 @@ def test_the_twist_alarm_stays_until_acknowledged(browser):
                 reason="twist alarm: net roll +3.4 turns beyond ±3.0: paused (press Start "
                        "to go on)")
         alarm = page.locator("#rrma-twist-alarm")
-        alarm.wait_for(timeout=15_000)
+        alarm.wait_for(timeout=30_000)  # (software WebGL under load: the page is slow)
         assert "+3.4 turns" in alarm.inner_text() and "PAUSED" in alarm.inner_text()
         wait_for(lambda: "TWIST ALARM" in page.locator("#rrma-state").inner_text(), 10,
                  "the alarm in the banner")
