@@ -387,6 +387,8 @@ class LoopProcess:
 
     # -- what the console reads ---------------------------------------------------------
     def _read(self) -> tuple[Snapshot | None, np.ndarray | None, dict]:
+        if self._closed:  # the slot is gone: the last snapshot read (a display may ask on)
+            return self._latest
         seq, data = self.slot.read()
         if data is not None and seq != self._seq:
             self._seq = seq

@@ -83,9 +83,11 @@ def test_close_leaves_the_devices_safe_and_reports_the_loop():
     p = LoopProcess()
     p.start()
     wait_for(lambda: p.snapshot is not None and p.snapshot.tick > 20, 60, "ticks")
+    last = p.snapshot
     p.close()
     p.close()  # safe twice
     assert not p.alive
+    assert p.snapshot is not None and p.snapshot.tick >= last.tick  # a display may ask on
     assert p.describe_close().startswith("devices safe")
     assert p.loop_summary()["ticks"] > 20
 
