@@ -215,7 +215,8 @@ class Console:
         self.twist_panel = TwistPanel(server.gui, self._acknowledge_twist, order=15)
         self.status = StatusPanel(server.gui, order=20)
         self._plots_panel = server.gui.add_panel()
-        plots_title = "Recorded plots" if self.read_only else "Live plots (last 60 s)"
+        plots_title = ("Recorded plots (60 s, 0 = now)" if self.read_only
+                       else "Live plots (last 60 s, 0 = now)")
         with self._plots_panel.add_tab(plots_title, viser.Icon.CHART_LINE):
             self.plots = PlotsPanel(server.gui, folder=False)
             self.gui_minimap = server.gui.add_html("")

@@ -11,7 +11,7 @@ import html
 
 import numpy as np
 
-WIDTH_PX, HEIGHT_PX = 320, 240
+WIDTH_PX, HEIGHT_PX = 320, 200
 MARGIN_M = 0.04
 
 

@@ -499,8 +499,8 @@ def _motion_lines(snap: Snapshot, motion: MotionReport | None) -> list[str]:
         lines.append("Capsule speed: — (not propelling)")
     travelled = snap.travelled_m * 1e3
     trend = " (backward)" if travelled <= -0.5 else ""
-    lines.append(f"Travelled: {round(travelled)} mm{trend} — signed, along the heading, "
-                 "while propelling")
+    lines.append(f"Travelled: {round(travelled)} mm{trend} (along the path while "
+                 "propelling; + forward, − back)")
     if motion is not None and motion.since_start_mm is not None:
         lines.append(f"Moved since Start (estimate): {signed_mm(motion.since_start_mm)} mm "
                      f"along the heading, {motion.straight_mm:.0f} mm straight-line")
@@ -719,10 +719,13 @@ def send_plot_data(handle: viser.GuiUplotHandle, t: np.ndarray, cols: list[np.nd
     handle._queue_update("data", (arrays[0].tolist(), *(_gappy(c) for c in arrays[1:])))
 
 
-#: uPlot layout: room above the top tick (padding: top, right, bottom, left in px), a
-#: static legend (no "t (s): --" hover readout), an aspect that suits the 340 px panel
-_PLOT_KW: dict = {"aspect": 2.1, "padding": (14, 12, 0, 0),
-                  "legend": uplot.Legend(show=True, live=False)}
+#: uPlot layout: room above the top tick (padding: top, right, bottom, left in px), an
+#: aspect that suits the 340 px panel; the units are in the titles, the x axis is seconds
+#: before now (the tab says so): no axis labels, so the three charts and the top view fit
+_PLOT_KW: dict = {"aspect": 2.4, "padding": (14, 12, 0, 0)}
+#: a static legend (no "t (s): --" hover readout), only where there are several series
+_LEGEND = uplot.Legend(show=True, live=False)
+_NO_LEGEND = uplot.Legend(show=False)
 
 
 class PlotsPanel:
@@ -736,25 +739,27 @@ class PlotsPanel:
         x_scale = {"x": uplot.Scale(time=False, range=(-window_s, 0.0))}
 
         def axes(unit: str) -> tuple[uplot.Axis, uplot.Axis]:
-            return (uplot.Axis(label="time before now (s)"), uplot.Axis(label=unit, size=56))
+            del unit  # (in the title)
+            return (uplot.Axis(size=30), uplot.Axis(size=44))
 
         self.folder = gui.add_folder("Plots (last 60 s)", order=order) if folder else None
         with self.folder if self.folder is not None else contextlib.nullcontext():
             self.gui_speed = gui.add_uplot(
                 empty, (uplot.Series(label="t (s)"), _series("speed (mm/s)", "#2980b9")),
                 title="Capsule speed along the heading (mm/s)", scales=x_scale,
-                axes=axes("mm/s"), **_PLOT_KW,
+                axes=axes("mm/s"), legend=_NO_LEGEND, **_PLOT_KW,
             )
             self.gui_forces = gui.add_uplot(
                 (np.zeros(1),) * 4,
                 (uplot.Series(label="t (s)"), _series("f_p", "#27ae60"),
                  _series("|f_l|", "#e67e22"), _series("|f_r|", "#8e44ad")),
                 title="Model force at capsule (mN)", scales=x_scale, axes=axes("mN"),
-                **_PLOT_KW,
+                legend=_LEGEND, **_PLOT_KW,
             )
             self.gui_roll = gui.add_uplot(
                 empty, (uplot.Series(label="t (s)"), _series("net roll", "#c0392b")),
-                title="Net roll (turns)", scales=x_scale, axes=axes("turns"), **_PLOT_KW,
+                title="Net roll (turns)", scales=x_scale, axes=axes("turns"),
+                legend=_NO_LEGEND, **_PLOT_KW,
             )
 
     def add(self, snap: Snapshot | None) -> bool:

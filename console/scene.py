@@ -75,6 +75,8 @@ LABEL_LOST_OFFSET_M = np.array([0.0, 0.0, 0.03])  # above the last located capsu
 #: updated every this many scene updates (5 Hz at 25 Hz): each costs a few ms of the
 #: display thread, which the web server shares
 SLOW_EVERY_UPDATES = 5
+#: °: the tube's twist label shows from this |ψ| on (the stripe itself always)
+TWIST_LABEL_MIN_DEG = 10.0
 
 TRAIL_MAX_POINTS = 2000
 TRAIL_MIN_STEP_M = 0.001
@@ -561,7 +563,9 @@ class TwistStripe:
                                                     np.uint8), (len(pts) - 1, 2, 1)))
         w.set(self.label, "text", f"tube twist (sim) {math.degrees(float(psi)):+.0f}°")
         w.set(self.label, "position", pts[0])
-        w.show(True, self.node, self.label)
+        w.show(True, self.node)
+        # the label only once there is a twist to read (near 0° it is clutter by the capsule)
+        w.show(abs(math.degrees(float(psi))) >= TWIST_LABEL_MIN_DEG, self.label)
 
     def hide(self) -> None:
         self._writer.show(False, self.node, self.label)

@@ -1115,3 +1115,69 @@ def test_the_console_shows_a_lost_capsule_as_lost(server):
         con.step()
     assert "LOCALIZATION LOST" not in con.state_banner._content
     assert "Localization: **good**" in con.status.gui_text.content
+
+
+def test_the_twist_stripe_turns_by_the_tubes_twist_at_the_capsule_and_not_beyond_its_span():
+    from console.scene_aids import TWIST_SPAN_M, twisted_stripe
+
+    n_pts = 200
+    c = np.stack([np.linspace(0.0, 0.3, n_pts), np.zeros(n_pts), np.full(n_pts, 0.05)], 1)
+    r = np.full(n_pts, 0.01)
+    t, normals = meshes.transport_frames(c)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))])
+    b = np.cross(t[0], normals[0])
+
+    def angle_at(pts, x):  # the stripe's angle about the tube axis at x (rad)
+        p = pts[np.argmin(np.abs(pts[:, 0] - x))] - [x, 0.0, 0.05]
+        return math.atan2(float(p @ b), float(p @ normals[0]))
+
+    straight = twisted_stripe(c, r, normals, s, 0.15, 0.0)
+    np.testing.assert_allclose(np.linalg.norm(straight[:, 1:] - [0, 0.05], axis=1), 0.0102,
+                               rtol=1e-6)  # on the wall, one straight line
+    assert abs(angle_at(straight, 0.15)) < 1e-9
+    psi = math.radians(120.0)
+    pts = twisted_stripe(c, r, normals, s, 0.15, psi)
+    assert angle_at(pts, 0.15) == pytest.approx(psi, abs=math.radians(2))
+    assert angle_at(pts, 0.15 + TWIST_SPAN_M / 2) == pytest.approx(psi / 2, abs=math.radians(3))
+    assert abs(angle_at(pts, 0.15 + 1.1 * TWIST_SPAN_M)) < 1e-6  # untwisted beyond the span
+
+
+def test_the_uncertainty_ellipsoid_is_the_3_sigma_surface_of_the_covariance():
+    from console.scene_aids import ELLIPSOID_SIGMAS, ellipsoid_mesh, position_cov
+
+    cov = np.diag([4e-6, 1e-6, 0.25e-6])  # σ = 2, 1, 0.5 mm
+    v, f = ellipsoid_mesh(cov)
+    m = np.einsum("ni,ij,nj->n", v.astype(float), np.linalg.inv(cov), v.astype(float))
+    np.testing.assert_allclose(m, ELLIPSOID_SIGMAS**2, rtol=1e-4)
+    assert f.max() < len(v)
+    est = make_snapshot().estimate
+    np.testing.assert_allclose(position_cov(replace(est, info={"position_cov_m2": cov})), cov)
+    np.testing.assert_allclose(position_cov(est), np.eye(3) * est.position_std_m**2)
+    assert position_cov(replace(est, position_std_m=math.nan)) is None  # nothing to draw
+
+
+def test_the_scene_shows_the_truth_error_the_quality_and_the_tube_twist(server):
+    from console.indicators import LOC_FAIR_MM, localization_quality
+
+    sp = grid_positions()
+    n_pts = 60
+    c = np.stack([np.linspace(-0.2, 0.2, n_pts), np.zeros(n_pts), np.full(n_pts, 0.05)], 1)
+    view = SceneView(server.scene, sp, tube=(c, np.full(n_pts, 0.008)))
+    snap = make_snapshot()
+    p_true = snap.estimate.position + np.array([0.003, 0.004, 0.0])  # 5 mm off
+    truth = {"capsule_position": p_true, "capsule_axis": snap.heading, "s_m": 0.22,
+             "twist_rad": math.pi}
+    for _ in range(5):  # (the twist is redrawn every few updates)
+        view.update(replace(snap, truth=truth))
+    assert view.error.label.visible and "error 5.0 mm" in view.error.label.text
+    assert tuple(view.quality.node.color) == localization_quality(snap.estimate).rgb
+    assert view.quality.node.visible
+    poor = replace(snap.estimate, position_std_m=2 * LOC_FAIR_MM * 1e-3)
+    view.update(replace(snap, estimate=poor, truth=truth))
+    assert localization_quality(poor).word == "poor"
+    assert tuple(view.quality.node.color) == localization_quality(poor).rgb
+    assert view.twist.node.visible and "+180°" in view.twist.label.text
+    assert view.twist.label.visible and tuple(view.twist.node.colors[0, 0]) == (192, 57, 43)
+    for _ in range(5):  # untwisted: the stripe stays (straight, green), the label goes
+        view.update(replace(snap, truth={**truth, "twist_rad": 0.0}))
+    assert view.twist.node.visible and not view.twist.label.visible
