@@ -40,6 +40,7 @@ SCENE_NODE = "/actuator"
 SCENE_NODES = (SCENE_NODE, "/capsule/estimate")
 #: the simulated tube of the run: long (3 m), so that a 5-minute run keeps propelling
 DEFAULT_TUBE = "intestine"
+STATE_EVERY_S = 5.0  # s between readings of the page's state banner during the window
 
 
 def _free_port() -> int:
@@ -156,6 +157,8 @@ class FrameCounter:
         self.counting = False
         self.frames = 0
         self.stamps: list[float] = []
+        #: the state banner's state, read every STATE_EVERY_S of the window
+        self.states: list[str | None] = []
 
     def on_frame(self, payload) -> None:
         if not self.counting or not isinstance(payload, bytes | bytearray):
@@ -187,17 +190,23 @@ def _measure_in_browser(sync_playwright, port: int, args: argparse.Namespace,
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True,
                                     args=CHROMIUM_ARGS)
         page = browser.new_page(viewport={"width": vw, "height": vh})
+        # a software-rendered page on a loaded machine is slow to answer: wait long, and do
+        # not wait for "navigations" after a click (there are none)
+        page.set_default_timeout(120_000)
         page.on("websocket", lambda ws: ws.on("framereceived", counter.on_frame))
         page.goto(f"http://127.0.0.1:{port}")
-        page.get_by_text("You have control.").wait_for(timeout=60_000)
+        page.get_by_text("You have control.").wait_for()
         if args.mode != "RRMA":
-            page.get_by_role("combobox", name="Mode").click()
-            page.get_by_role("option", name=args.mode, exact=True).click()
-        page.get_by_role("button", name="Start", exact=True).click()
+            page.get_by_role("combobox", name="Mode").click(no_wait_after=True)
+            page.get_by_role("option", name=args.mode, exact=True).click(no_wait_after=True)
+        page.get_by_role("button", name="Start", exact=True).click(no_wait_after=True)
         page.wait_for_timeout(2000)
         counter.counting = True
         t0 = time.perf_counter()
-        page.wait_for_timeout(args.seconds * 1000)
+        while (left := args.seconds - (time.perf_counter() - t0)) > 0:
+            page.wait_for_timeout(min(STATE_EVERY_S, left) * 1000)
+            counter.states.append(page.evaluate(
+                "() => document.getElementById('rrma-state')?.dataset.state ?? null"))
         counter.counting = False
         window = time.perf_counter() - t0
         status = page.inner_text("body")
@@ -221,6 +230,10 @@ def _result(args: argparse.Namespace, counter: FrameCounter, window: float, stat
         "scene_update_hz": counter.rate_hz,
         "scene_gap_ms_max": counter.max_gap_ms,
         "final_state": state.group(1).strip() if state else None,
+        # the banner's state every STATE_EVERY_S: the loop's numbers are for this mix
+        "states_seen": {k: counter.states.count(k) for k in dict.fromkeys(counter.states)},
+        "propelling_fraction": (counter.states.count("PROPELLING") / len(counter.states)
+                                if counter.states else None),
         "loop": json.loads(m.group(1)) if m else {},
         "targets": {"scene_update_hz_min": 20.0, "tick_ms_p99_max": 5.0, "missed_ticks": 0},
         "exit_code": exit_code,
@@ -236,7 +249,8 @@ def _summary_line(out: dict) -> str:
             f"loop: {loop.get('ticks')} ticks, tick p50 {loop.get('tick_ms_p50', nan):.2f}"
             f" ms, p99 {loop.get('tick_ms_p99', nan):.2f} ms, missed "
             f"{loop.get('missed_ticks')}, display step p99 "
-            f"{loop.get('display_step_ms_p99', nan):.2f} ms")
+            f"{loop.get('display_step_ms_p99', nan):.2f} ms; states seen "
+            f"{out.get('states_seen')}")
 
 
 def _write_json(out: dict, dest: str | None) -> None:
