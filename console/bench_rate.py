@@ -78,6 +78,9 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
                     "a long run; phantom, straight, colon155 are shorter)")
     ap.add_argument("--viewport", default="1400x900", metavar="WxH",
                     help="browser window size in px (software WebGL cost scales with it)")
+    ap.add_argument("--in-process", action="store_true",
+                    help="the loop in the console's process (rrma-console --in-process: "
+                    "the display shares the interpreter with the loop), for comparison")
     ap.add_argument("--json", metavar="PATH|-", default=None)
     return ap.parse_args(argv)
 
@@ -118,9 +121,12 @@ def sim_config(tube: str, directory: str) -> str:
     return str(path)
 
 
-def _start_console(port: int, config: str | None = None) -> subprocess.Popen[str]:
-    """``python -m console.app`` (simulated world, no recording) on ``port``."""
+def _start_console(port: int, config: str | None = None,
+                   in_process: bool = False) -> subprocess.Popen[str]:
+    """``python -m console.app`` (simulated world, no recording) on ``port``; with
+    ``in_process`` its loop in the console's process (``--in-process``)."""
     extra = [] if config is None else ["--config", config]
+    extra += ["--in-process"] if in_process else []
     return subprocess.Popen(
         [sys.executable, "-m", "console.app", "--port", str(port), "--no-record", *extra],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -181,6 +187,23 @@ class FrameCounter:
         return 1e3 * max(gaps) if gaps else None
 
 
+def _banner(page) -> str | None:
+    return page.evaluate("() => document.getElementById('rrma-state')?.dataset.state ?? null")
+
+
+def _press_start(page, tries: int = 6) -> None:
+    """Press Start until the banner leaves IDLE (a click on a page still busy building
+    itself can be lost), then give the acquisition 2 s."""
+    for _ in range(tries):
+        page.get_by_role("button", name="Start", exact=True).click(no_wait_after=True)
+        for _ in range(20):
+            page.wait_for_timeout(500)
+            if _banner(page) not in (None, "IDLE", "WAITING"):
+                page.wait_for_timeout(2000)
+                return
+    raise RuntimeError("the console did not leave IDLE after Start")
+
+
 def _measure_in_browser(sync_playwright, port: int, args: argparse.Namespace,
                         counter: FrameCounter) -> tuple[float, str]:
     """Open the console, pick the mode, press Start, count for ``args.seconds``.
@@ -199,14 +222,12 @@ def _measure_in_browser(sync_playwright, port: int, args: argparse.Namespace,
         if args.mode != "RRMA":
             page.get_by_role("combobox", name="Mode").click(no_wait_after=True)
             page.get_by_role("option", name=args.mode, exact=True).click(no_wait_after=True)
-        page.get_by_role("button", name="Start", exact=True).click(no_wait_after=True)
-        page.wait_for_timeout(2000)
+        _press_start(page)
         counter.counting = True
         t0 = time.perf_counter()
         while (left := args.seconds - (time.perf_counter() - t0)) > 0:
             page.wait_for_timeout(min(STATE_EVERY_S, left) * 1000)
-            counter.states.append(page.evaluate(
-                "() => document.getElementById('rrma-state')?.dataset.state ?? null"))
+            counter.states.append(_banner(page))
         counter.counting = False
         window = time.perf_counter() - t0
         status = page.inner_text("body")
@@ -218,10 +239,11 @@ def _result(args: argparse.Namespace, counter: FrameCounter, window: float, stat
             console_stderr: str, exit_code: int | None) -> dict:
     """The JSON record of one run."""
     m = re.search(r"loop summary (\{.*\})", console_stderr)
-    state = re.search(r"State: ([A-Z ]+)", status)
+    state = re.search(r"State: ([A-Z]+(?: [A-Z]+)*)(?: — ([^\n]*))?", status)
     return {
         "tool": "console.bench_rate",
         "mode": args.mode,
+        "loop_in": "console process" if args.in_process else "loop process",
         "tube": args.tube,
         "window_s": window,
         "viewport": args.viewport,
@@ -230,6 +252,7 @@ def _result(args: argparse.Namespace, counter: FrameCounter, window: float, stat
         "scene_update_hz": counter.rate_hz,
         "scene_gap_ms_max": counter.max_gap_ms,
         "final_state": state.group(1).strip() if state else None,
+        "final_reason": (state.group(2) or "").strip() if state else None,
         # the banner's state every STATE_EVERY_S: the loop's numbers are for this mix
         "states_seen": {k: counter.states.count(k) for k in dict.fromkeys(counter.states)},
         "propelling_fraction": (counter.states.count("PROPELLING") / len(counter.states)
@@ -271,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
 
     port = _free_port()
     tmp = tempfile.mkdtemp(prefix="rrma-bench-rate-")
-    proc = _start_console(port, sim_config(args.tube, tmp))
+    proc = _start_console(port, sim_config(args.tube, tmp), args.in_process)
     counter = FrameCounter()
     try:
         if not _wait_until_serving(proc):

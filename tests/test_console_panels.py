@@ -754,9 +754,10 @@ def test_bench_rate_counts_frames_that_move_the_actuator(monkeypatch):
     assert counter.max_gap_ms == pytest.approx(150.0)
     args = br._parse_args(["--seconds", "2", "--mode", "CRMA"])
     counter.states = ["ACQUIRING", "PROPELLING", "PROPELLING", "PAUSED"]
-    out = br._result(args, counter, 2.0, "State: PROPELLING\nTravelled: 3 mm",
+    out = br._result(args, counter, 2.0, "State: PROPELLING — a reason\nTravelled: 3 mm",
                      'rrma-console: loop summary {"ticks": 200, "missed_ticks": 0}', 0)
     assert out["final_state"] == "PROPELLING" and out["loop"]["ticks"] == 200
+    assert out["final_reason"] == "a reason"
     assert out["scene_updates"] == 3 and out["ws_frames"] == 5
     assert out["states_seen"] == {"ACQUIRING": 1, "PROPELLING": 2, "PAUSED": 1}
     assert out["propelling_fraction"] == 0.5
