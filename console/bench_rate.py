@@ -165,6 +165,8 @@ class FrameCounter:
         self.stamps: list[float] = []
         #: the state banner's state, read every STATE_EVERY_S of the window
         self.states: list[str | None] = []
+        #: times the console paused because it took the page for gone (missed heartbeat)
+        self.operator_lost = 0
 
     def on_frame(self, payload) -> None:
         if not self.counting or not isinstance(payload, bytes | bytearray):
@@ -204,6 +206,20 @@ def _press_start(page, tries: int = 6) -> None:
     raise RuntimeError("the console did not leave IDLE after Start")
 
 
+def _resume_after_operator_lost(page) -> bool:
+    """If the console took this page for gone (its heartbeat missed: a starved machine)
+    and paused: take control again and press Start, as an operator would. Whether it did."""
+    text = page.locator("#rrma-state").inner_text() if _banner(page) == "PAUSED" else ""
+    if "operator lost" not in text:
+        return False
+    take = page.get_by_role("button", name="Take control")
+    if take.is_visible():
+        take.click(no_wait_after=True)
+        page.get_by_text("You have control.").wait_for()
+    page.get_by_role("button", name="Start", exact=True).click(no_wait_after=True)
+    return True
+
+
 def _measure_in_browser(sync_playwright, port: int, args: argparse.Namespace,
                         counter: FrameCounter) -> tuple[float, str]:
     """Open the console, pick the mode, press Start, count for ``args.seconds``.
@@ -228,6 +244,8 @@ def _measure_in_browser(sync_playwright, port: int, args: argparse.Namespace,
         while (left := args.seconds - (time.perf_counter() - t0)) > 0:
             page.wait_for_timeout(min(STATE_EVERY_S, left) * 1000)
             counter.states.append(_banner(page))
+            if _resume_after_operator_lost(page):
+                counter.operator_lost += 1
         counter.counting = False
         window = time.perf_counter() - t0
         status = page.inner_text("body")
@@ -255,6 +273,7 @@ def _result(args: argparse.Namespace, counter: FrameCounter, window: float, stat
         "final_reason": (state.group(2) or "").strip() if state else None,
         # the banner's state every STATE_EVERY_S: the loop's numbers are for this mix
         "states_seen": {k: counter.states.count(k) for k in dict.fromkeys(counter.states)},
+        "operator_lost_resumed": counter.operator_lost,
         "propelling_fraction": (counter.states.count("PROPELLING") / len(counter.states)
                                 if counter.states else None),
         "loop": json.loads(m.group(1)) if m else {},
@@ -273,7 +292,8 @@ def _summary_line(out: dict) -> str:
             f" ms, p99 {loop.get('tick_ms_p99', nan):.2f} ms, missed "
             f"{loop.get('missed_ticks')}, display step p99 "
             f"{loop.get('display_step_ms_p99', nan):.2f} ms; states seen "
-            f"{out.get('states_seen')}")
+            f"{out.get('states_seen')}, resumed after 'operator lost' "
+            f"{out.get('operator_lost_resumed')}×")
 
 
 def _write_json(out: dict, dest: str | None) -> None:
