@@ -1,6 +1,7 @@
 """Scene-update rate reaching a browser, and the control loop's timing meanwhile.
 
-``python -m console.bench_rate [--seconds 30] [--mode RRMA] [--tube intestine] [--json PATH|-]``
+``python -m console.bench_rate [--seconds 30] [--mode RRMA] [--tube intestine] [--in-process]
+[--viewport 1400x900] [--json PATH|-]``
 
 Starts the real console (``python -m console.app``, its loop in a process of its own,
 simulated world on ``--tube`` — the 3 m intestine by default, so that a long run keeps
@@ -9,10 +10,15 @@ headless chromium through Playwright, presses Start, and for ``--seconds`` decod
 websocket frame the *browser* receives (viser's wire format: 16-byte header,
 zstd-compressed msgpack) to count the frames that move the magnet or the capsule's
 estimate (``/actuator``, ``/capsule/estimate``: position or orientation): that is the
-scene update rate seen by the client. It then stops the
-console with SIGINT and reads its loop summary (tick p50/p99, missed ticks,
-display step p99). Targets: ≥ 20 Hz scene updates; 100 Hz loop with p99 tick
-≤ 5 ms and no missed ticks. Numbers on a shared 2-core machine are pessimistic.
+scene update rate seen by the client. Every 5 s it reads the page's state banner
+(``states_seen``); a pause (the simulated capsule stuck, or the console taking the page
+for gone on a starved machine) is resumed as an operator would (take control, Start;
+``pauses_resumed``), so that the window is a propelling run. It then stops the console
+with SIGINT and reads its loop summary (tick p50/p99, missed ticks, display step p99).
+``--in-process`` runs the console with its loop in the console's own process (the
+display then shares the interpreter with the loop), for the comparison. Targets: ≥ 20 Hz
+scene updates; 100 Hz loop with p99 tick ≤ 5 ms and no missed ticks. Numbers on a shared
+2-core machine are pessimistic.
 """
 
 from __future__ import annotations
@@ -165,8 +171,9 @@ class FrameCounter:
         self.stamps: list[float] = []
         #: the state banner's state, read every STATE_EVERY_S of the window
         self.states: list[str | None] = []
-        #: times the console paused because it took the page for gone (missed heartbeat)
-        self.operator_lost = 0
+        #: pauses resumed during the window, by reason ("stuck", "operator lost": the
+        #: console took the page for gone, its heartbeat missed; "other")
+        self.resumed: dict[str, int] = {}
 
     def on_frame(self, payload) -> None:
         if not self.counting or not isinstance(payload, bytes | bytearray):
@@ -206,18 +213,21 @@ def _press_start(page, tries: int = 6) -> None:
     raise RuntimeError("the console did not leave IDLE after Start")
 
 
-def _resume_after_operator_lost(page) -> bool:
-    """If the console took this page for gone (its heartbeat missed: a starved machine)
-    and paused: take control again and press Start, as an operator would. Whether it did."""
-    text = page.locator("#rrma-state").inner_text() if _banner(page) == "PAUSED" else ""
-    if "operator lost" not in text:
-        return False
+def _resume_if_paused(page) -> str | None:
+    """A 5-minute run is a propelling run: when the console pauses — the simulated
+    capsule stuck, or the console took this page for gone (its heartbeat missed on a
+    starved machine) — take control again if needed and press Start, as an operator
+    would. Returns the pause's reason when it did, else None."""
+    if _banner(page) != "PAUSED":
+        return None
+    text = page.locator("#rrma-state").inner_text()
     take = page.get_by_role("button", name="Take control")
     if take.is_visible():
         take.click(no_wait_after=True)
         page.get_by_text("You have control.").wait_for()
     page.get_by_role("button", name="Start", exact=True).click(no_wait_after=True)
-    return True
+    return "operator lost" if "operator lost" in text else (
+        "stuck" if "stuck" in text else "other")
 
 
 def _measure_in_browser(sync_playwright, port: int, args: argparse.Namespace,
@@ -244,8 +254,9 @@ def _measure_in_browser(sync_playwright, port: int, args: argparse.Namespace,
         while (left := args.seconds - (time.perf_counter() - t0)) > 0:
             page.wait_for_timeout(min(STATE_EVERY_S, left) * 1000)
             counter.states.append(_banner(page))
-            if _resume_after_operator_lost(page):
-                counter.operator_lost += 1
+            why = _resume_if_paused(page)
+            if why is not None:
+                counter.resumed[why] = counter.resumed.get(why, 0) + 1
         counter.counting = False
         window = time.perf_counter() - t0
         status = page.inner_text("body")
@@ -273,7 +284,7 @@ def _result(args: argparse.Namespace, counter: FrameCounter, window: float, stat
         "final_reason": (state.group(2) or "").strip() if state else None,
         # the banner's state every STATE_EVERY_S: the loop's numbers are for this mix
         "states_seen": {k: counter.states.count(k) for k in dict.fromkeys(counter.states)},
-        "operator_lost_resumed": counter.operator_lost,
+        "pauses_resumed": dict(counter.resumed),
         "propelling_fraction": (counter.states.count("PROPELLING") / len(counter.states)
                                 if counter.states else None),
         "loop": json.loads(m.group(1)) if m else {},
@@ -292,8 +303,7 @@ def _summary_line(out: dict) -> str:
             f" ms, p99 {loop.get('tick_ms_p99', nan):.2f} ms, missed "
             f"{loop.get('missed_ticks')}, display step p99 "
             f"{loop.get('display_step_ms_p99', nan):.2f} ms; states seen "
-            f"{out.get('states_seen')}, resumed after 'operator lost' "
-            f"{out.get('operator_lost_resumed')}×")
+            f"{out.get('states_seen')}, pauses resumed {out.get('pauses_resumed')}")
 
 
 def _write_json(out: dict, dest: str | None) -> None:

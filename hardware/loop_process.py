@@ -156,7 +156,9 @@ def runner_stats(runner, recent: int = 500) -> dict:
     """``ticks``, ``missed_ticks``, ``tick_ms_p99`` (the last ``recent`` ticks, the
     start-up tick left out) and ``period_s`` of a :class:`core.runner.RealtimeRunner`."""
     st = runner.stats
-    tail = st.tick_ms[1:][-recent:]
+    # (a slice of the last ``recent`` only: the list grows all session long, and this runs
+    # in the loop thread every STATS_EVERY ticks)
+    tail = st.tick_ms[max(1, len(st.tick_ms) - recent):]
     return {"ticks": st.ticks, "missed_ticks": st.missed, "period_s": runner.period,
             "tick_ms_p99": float(np.percentile(tail, 99)) if tail else None}
 
