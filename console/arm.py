@@ -55,7 +55,10 @@ HOUSINGS: tuple[tuple[str, float, float], ...] = (
 #: the arm is context, not the subject: translucent, so that the magnet, the capsule and
 #: the tube under the wrist stay visible (from the top view above all)
 ARM_OPACITY = 0.35
-MOVE_MIN_M = 1e-3  # the arm is posed again when the magnet moved by more than this
+#: m: the arm is posed again when the magnet moved by more than this (the arm is context:
+#: posing its 10 links costs ≈ 1.5 ms of the display thread; a 3 mm lag of the drawn
+#: flange behind the Ø 50 mm magnet does not show)
+MOVE_MIN_M = 3e-3
 JOINTS = ("base", "shoulder", "elbow", "wrist1", "wrist2", "wrist3", "flange", "magnet")
 
 
@@ -153,6 +156,7 @@ class UR5Model:
         self.nodes: dict[str, Any] = {}
         self._lengths: dict[str, float] = {}
         self.joints: dict[str, np.ndarray] | None = None
+        self._shown = False  # posed and visible (update() since the last hide())
         self._radius = {n: r for n, _a, _b, r in LINKS}
         self._radius.update({f"{j}_housing": r for j, r, _l in HOUSINGS})
         # every node at its DH length now (the first update only places them)
@@ -181,13 +185,15 @@ class UR5Model:
         less than ``MOVE_MIN_M`` since the last pose)."""
         m = np.asarray(magnet, dtype=float)
         j = self.joints
-        if j is not None and float(np.linalg.norm(m - j["magnet"])) < MOVE_MIN_M and all(
-                self.nodes[n].visible for n in self.nodes):
+        if self._shown and j is not None and float(np.linalg.norm(m - j["magnet"])) < \
+                MOVE_MIN_M:
             return
         self.joints = ur5_joints(self.base, m)
         for name, (start, R, length) in link_poses(self.joints).items():
             self._writer.place(self._node(name, length), start, R)
+        self._shown = True
 
     def hide(self) -> None:
         for node in self.nodes.values():
             self._writer.show(False, node)
+        self._shown = False

@@ -154,6 +154,7 @@ def capsule_rotation(axis, moment_dir) -> np.ndarray:
 
 
 _UNSET = object()
+_NO_R = np.full((3, 3), np.nan)  # no rotation sent yet (never equal to one)
 
 
 def _finite3(v) -> np.ndarray | None:
@@ -191,7 +192,11 @@ class NodeWriter:
     def place(self, handle: viser.SceneNodeHandle, position, R) -> None:
         """Show ``handle`` at ``position`` (3,) m with rotation ``R`` (3, 3), parent-from-local."""
         self.set(handle, "position", position)
-        self.set(handle, "wxyz", wxyz_from_matrix(R))
+        R = np.asarray(R, dtype=float)
+        key = (id(handle), "R")
+        if not np.array_equal(self._sent.get(key, _NO_R), R):  # (the conversion costs more
+            self._sent[key] = R.copy()                          # than the comparison)
+            self.set(handle, "wxyz", wxyz_from_matrix(R))
         self.set(handle, "visible", True)
 
     def show(self, visible: bool, *handles: viser.SceneNodeHandle) -> None:
@@ -718,5 +723,5 @@ class SceneView:
                                  f"{state.value.upper()} · magnet "
                                  + ("moving to the capsule"
                                     if state == ControllerState.ACQUIRING else "stopped"))
-        self.arm.update(p_a)  # (returns at once unless the magnet moved by > 1 mm)
+        self.arm.update(p_a)  # (returns at once unless the magnet moved by > 3 mm)
         return p_a
