@@ -100,3 +100,17 @@ def test_the_loop_process_closes_the_system_when_the_console_is_gone():
     p._proc.join(30)
     assert p._proc.exitcode == 0  # it closed the system (devices safe) and ended
     p.slot.close()
+
+
+def test_the_loop_alone_reports_its_timing(tmp_path, capsys):
+    """``python -m hardware.loop_process``: the console's loop process with no console
+    (the baseline of console.bench_rate) propels and reports the runner's summary."""
+    import json
+
+    from hardware.loop_process import main
+
+    out = tmp_path / "alone.json"
+    assert main(["--seconds", "2", "--tube", "phantom", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["loop"]["ticks"] > 100 and res["final_state"] in ("acquiring", "propelling")
+    assert "loop process alone" in capsys.readouterr().err
