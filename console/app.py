@@ -210,7 +210,8 @@ class Console:
         server.gui.main_panel.set_width(380)
         guard_gui_updates(server.gui)
         self.state_banner = StateBanner(server.gui, order=0)
-        self.alerts = AlertBanner(server.gui, order=1)
+        # below the Control folder (order 10): a line appearing must not move the buttons
+        self.alerts = AlertBanner(server.gui, order=12)
         self.twist = TwistAlarmLatch()
         self.twist_panel = TwistPanel(server.gui, self._acknowledge_twist, order=15)
         self.status = StatusPanel(server.gui, order=20)
@@ -543,6 +544,8 @@ class Console:
         lost = self._lost_text(snap)
         if lost:
             extra.append(lost)
+        if self._rec_failed:
+            extra.append("RECORDING FAILED: this session is not being recorded")
         end = self._check_end_of_tube(snap)
         if end:
             extra.append(end)

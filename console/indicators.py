@@ -44,12 +44,23 @@ WAITING_LOOK = ("#4d5656", "WAITING", "Waiting for the controller's first snapsh
 STOPPED_LOOK = ("#6e1a12", "CONTROL LOOP STOPPED",
                 "No new state from the controller. Emergency stop goes to the devices "
                 "directly.")
-#: the banner's least height (px), the height of its reason and next-action lines and of
-#: each alarm line (one line each: cut with "…" when narrow): the page's panels are pushed
-#: down by as much
-BANNER_PX = 58
+#: the banner's lines (px): the reason, the next action and ALARM_LINES alarm lines, one
+#: line each (cut with "…" when narrow). Its height never changes — the page's panels
+#: start below it, and a strip that grew or shrank with each alarm would move the buttons
+#: under the operator's pointer (a click meant for Start landing on another control)
 TEXT_LINE_PX = 19
 EXTRA_LINE_PX = 18
+ALARM_LINES = 2
+BANNER_PX = 12 + 2 * TEXT_LINE_PX + ALARM_LINES * EXTRA_LINE_PX
+
+
+def alarm_lines(extra: tuple[str, ...], n: int = ALARM_LINES) -> list[str]:
+    """The banner's ``n`` alarm lines ("" where none): the first n − 1 alarms, then the
+    next one, or with more "(+k more: see Status)" and the rest after it."""
+    out = list(extra[:n])
+    if len(extra) > n:
+        out[-1] = f"(+{len(extra) - n + 1} more, see Status) " + " · ".join(extra[n - 1:])
+    return out + [""] * (n - len(out))
 
 #: loop health thresholds: degraded when the true rate is below this fraction of the
 #: nominal rate, when a tick was missed in the last ``RECENT_S``, or the tick p99 exceeds
@@ -91,8 +102,9 @@ def state_banner_html(snap: Snapshot | None, *, detail: str = "",
     one = "white-space:nowrap;overflow:hidden;text-overflow:ellipsis;"
     extra_html = "".join(
         f'<div title="{html.escape(e)}" style="{one}font-size:13px;font-weight:700;'
-        f'line-height:{EXTRA_LINE_PX}px;">⚠ {html.escape(e)}</div>' for e in extra)
-    height = max(BANNER_PX, 12 + 2 * TEXT_LINE_PX + EXTRA_LINE_PX * len(extra))
+        f'line-height:{EXTRA_LINE_PX}px;">{"⚠ " if e else ""}{html.escape(e)}&nbsp;</div>'
+        for e in alarm_lines(extra))
+    height = BANNER_PX
     stripes = ("background-image:repeating-linear-gradient(45deg,transparent 0 14px,"
                "rgba(255,255,255,0.10) 14px 28px);" if title in ("EMERGENCY STOP", "FAULT",
                                                                   "CONTROL LOOP STOPPED")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import threading
 import time
 from dataclasses import replace
@@ -1185,3 +1186,17 @@ def test_the_scene_shows_the_truth_error_the_quality_and_the_tube_twist(server):
     for _ in range(5):  # untwisted: the stripe stays (straight, green), the label goes
         view.update(replace(snap, truth={**truth, "twist_rad": 0.0}))
     assert view.twist.node.visible and not view.twist.label.visible
+
+
+def test_the_banner_keeps_its_height_whatever_the_alarms():
+    """The strip never grows or shrinks (the panels below it would jump under the
+    operator's pointer): two alarm lines, the rest summed up on the second."""
+    from console.indicators import BANNER_PX, alarm_lines
+
+    heights = set()
+    for extra in ((), ("one",), ("one", "two"), ("one", "two", "three", "four")):
+        text = state_banner_html(make_snapshot(), extra=extra)
+        heights.add(re.search(r"height:(\d+)px", text).group(1))
+    assert heights == {str(BANNER_PX)}
+    assert alarm_lines(()) == ["", ""] and alarm_lines(("a",)) == ["a", ""]
+    assert alarm_lines(("a", "b", "c")) == ["a", "(+2 more, see Status) b · c"]
