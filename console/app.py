@@ -216,8 +216,7 @@ class Console:
         self.twist_panel = TwistPanel(server.gui, self._acknowledge_twist, order=15)
         self.status = StatusPanel(server.gui, order=20)
         self._plots_panel = server.gui.add_panel()
-        plots_title = ("Recorded plots (60 s, 0 = now)" if self.read_only
-                       else "Live plots (last 60 s, 0 = now)")
+        plots_title = "Recorded plots (60 s)" if self.read_only else "Live plots (last 60 s)"
         with self._plots_panel.add_tab(plots_title, viser.Icon.CHART_LINE):
             self.plots = PlotsPanel(server.gui, folder=False)
             self.gui_minimap = server.gui.add_html("")
@@ -859,7 +858,7 @@ class LiveSystem:
 
     def __init__(self, config_path: str | None = None, record_dir: str | None = None,
                  stop_on_recording_failure: bool = False, twist_action: str | None = None,
-                 controller: dict | None = None):
+                 controller: dict | None = None, rt_priority: int | None = None):
         try:
             from core.recording import default_recording_path
             from hardware.system import build_system
@@ -868,6 +867,7 @@ class LiveSystem:
         self._build_system, self._recording_path = build_system, default_recording_path
         overrides = {**(controller or {}), **(controller_overrides(twist_action) or {})}
         self._args = (config_path, record_dir, stop_on_recording_failure, overrides or None)
+        self._rt_priority = rt_priority  # the loop thread's SCHED_FIFO priority, or None
         self._lock = threading.RLock()
         self.field = FieldTap()
         self._build()
@@ -879,7 +879,7 @@ class LiveSystem:
         self.system = self._build_system(config_path, runner="realtime", record=record,
                                          record_metadata={"tool": "rrma-console"},
                                          stop_on_recording_failure=stop_on_failure,
-                                         controller=overrides)
+                                         controller=overrides, rt_priority=self._rt_priority)
         sys_ = self.system
         self.config, self.devices, self.world = sys_.config, sys_.devices, sys_.world
         self.controller, self.runner, self.recorder = sys_.controller, sys_.runner, sys_.recorder
@@ -1010,7 +1010,8 @@ def make_parser() -> argparse.ArgumentParser:
                    "own, which the display cannot slow)")
     p.add_argument("--rt-priority", type=_rt_priority, default=DEFAULT_RT_PRIORITY,
                    metavar="0-99",
-                   help="SCHED_FIFO priority of the loop process's threads (default "
+                   help="SCHED_FIFO priority of the loop process's threads (with "
+                   "--in-process: of the loop thread) (default "
                    f"{DEFAULT_RT_PRIORITY}; 0: normal scheduling; refused without the "
                    "privilege: normal scheduling, with a warning)")
     p.add_argument("--stop-on-recording-failure", action="store_true",
@@ -1082,7 +1083,7 @@ def _live_system(args) -> LiveSystem | LoopProcess:
     if args.in_process:
         return LiveSystem(args.config, record_dir,
                           stop_on_recording_failure=args.stop_on_recording_failure,
-                          twist_action=args.twist_action)
+                          twist_action=args.twist_action, rt_priority=args.rt_priority or None)
     from core.recording import default_recording_path
 
     return LoopProcess(

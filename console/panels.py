@@ -766,14 +766,15 @@ class PlotsPanel:
         return snap is not None and self.history.add(snap)
 
     def refresh(self) -> None:
-        """Send the history (gaps where a series is not finite: not propelling, forces
-        before the first pose); a chart with fewer than 2 finite samples is left as is."""
+        """Send the history to every chart (gaps where a series is not finite: not
+        propelling, forces before the first pose) — an all-gap window too: an empty chart,
+        never the last data sent standing as if it were recent."""
         t, v = self.history.arrays()
+        if len(t) < 2:
+            return
         for handle, cols in ((self.gui_speed, [0]), (self.gui_forces, [1, 2, 3]),
                              (self.gui_roll, [4])):
-            ok = np.any(np.isfinite(v[:, cols]), axis=1)
-            if np.count_nonzero(ok) >= 2:
-                send_plot_data(handle, t, [v[:, c] for c in cols])
+            send_plot_data(handle, t, [v[:, c] for c in cols])
 
 
 # ---------------------------------------------------------------------------

@@ -70,7 +70,9 @@ class Session:
         from console.access import GuardedServer
         from console.app import LiveSystem, build_console
 
-        self.system = LiveSystem(None, None, **live)  # simulated world, no recording
+        # simulated world, no recording; the loop thread SCHED_FIFO as rrma-console runs
+        # it (a warning and normal scheduling where that is not permitted)
+        self.system = LiveSystem(None, None, rt_priority=10, **live)
         self.controller = self.system.controller
         self.world = self.system.world
         self.applied: list = []  # (command, tick of the snapshot before it was applied)
@@ -781,7 +783,7 @@ def test_the_loop_process_console(browser, tmp_path):
     from console.app import build_console
     from hardware.loop_process import LoopProcess
 
-    proc = LoopProcess()
+    proc = LoopProcess(rt_priority=10)  # as rrma-console runs it
     server = GuardedServer("127.0.0.1", 0, verbose=False)
     con = build_console(server, proc, sensor_positions=proc.sensor_positions, tube=proc.tube,
                         field_fn=proc.field_magnitudes, recording_fn=proc.recording_text,

@@ -416,6 +416,13 @@ def test_plots_panel_refresh_sends_the_history(server):
         tf, fp, fl, fr = plots.gui_forces.data  # the samples without forces are a gap
         assert len(tf) == 50 and np.isnan(fp[:10]).all() and np.isfinite(fp[10:]).all()
         assert tf[-1] == 0.0
+        # then a minute and more without propelling: the charts are emptied (all gaps),
+        # the old speed is not left standing as if it were recent
+        for k in range(50, 700):
+            plots.add(make_snapshot(t=k * 0.1, state=ControllerState.IDLE))
+        plots.refresh()
+        ts, speed = plots.gui_speed.data
+        assert len(ts) == 601 and np.isnan(speed).all()
     finally:
         plots.folder.remove()
 
