@@ -185,3 +185,32 @@ def test_replay_feed_plays_a_damaged_recording_and_warns_once(session, tmp_path,
         assert len(warnings) == 1 and "damaged.mcap: chunk " in warnings[0].getMessage()
     finally:
         feed.close()
+
+
+def test_the_console_opens_a_replay_paused_and_never_says_it_records(session):
+    """rrma-console --replay: the timeline starts paused (Play starts it), the status's
+    recording line names the replay without "● REC", the plots are "Recorded plots"."""
+    import viser
+
+    from console.app import Console, _open_source, _Session, make_parser
+    from console.panels import status_markdown
+
+    path, _, snaps = session
+    parser = make_parser()
+    sess = _Session()
+    try:
+        opened = _open_source(parser.parse_args(["--replay", str(path)]), parser, sess)
+        assert isinstance(opened, dict) and sess.feed is not None
+        assert sess.feed.autoplay is False
+        rec = opened["recording_fn"]()
+        text = status_markdown(snaps[-1], rec)
+        assert f"Recording: {rec}" in text and "REC" not in text
+        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+        try:
+            con = Console(server, sess.feed, sensor_positions=opened["sensor_positions"])
+            assert con.read_only
+            assert "Recorded plots" in con._plots_panel._impl.props._tab_labels[0]
+        finally:
+            server.stop()
+    finally:
+        sess.close()
