@@ -719,10 +719,11 @@ def send_plot_data(handle: viser.GuiUplotHandle, t: np.ndarray, cols: list[np.nd
     handle._queue_update("data", (arrays[0].tolist(), *(_gappy(c) for c in arrays[1:])))
 
 
-#: uPlot layout: room above the top tick (padding: top, right, bottom, left in px), an
+#: uPlot layout: room above the top tick and left of "-60" (padding: top, right, bottom,
+#: left in px; a chart with no data in its window — all gaps — has no y axis), an
 #: aspect that suits the 340 px panel; the units are in the titles, the x axis is seconds
 #: before now (the tab says so): no axis labels, so the three charts and the top view fit
-_PLOT_KW: dict = {"aspect": 2.4, "padding": (14, 12, 0, 0)}
+_PLOT_KW: dict = {"aspect": 2.4, "padding": (14, 12, 0, 10)}
 #: a static legend (no "t (s): --" hover readout), only where there are several series
 _LEGEND = uplot.Legend(show=True, live=False)
 _NO_LEGEND = uplot.Legend(show=False)
