@@ -120,6 +120,10 @@ class CommandKind(StrEnum):
     #: the operator in control vanished (browser closed, heartbeat lost): propulsion
     #: pauses (acquisition stops); resuming needs an explicit Start
     OPERATOR_LOST = "operator_lost"
+    #: the autopilot's operator settings (mode Auto, core.controller.autopilot): ``params``
+    #: ``{"freeze": [names], "unfreeze": [names], "ranges": {name: [lo, hi] (SI)}}``; a
+    #: frozen parameter stays as set, a range narrows the operator limits Auto may use
+    AUTOPILOT = "autopilot"
 
 
 @dataclass(frozen=True)
@@ -166,3 +170,8 @@ class Snapshot:
     twist_alarm_action: str = ""
     net_roll_alarm_turns: float = math.nan
     net_roll_unwind_to_turns: float = math.nan
+    #: mode Auto only (core.controller.autopilot): its state now ({"phase", "frozen",
+    #: "ranges", "speed_mm_s", "pole_slips", …}), None in the other modes
+    autopilot: dict | None = None
+    #: the autopilot's decisions in this tick, each with its reason ("θ_ar 90° → 135°: …")
+    autopilot_events: tuple[str, ...] = ()

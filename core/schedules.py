@@ -3,6 +3,8 @@
 * DMA  — dragging: the actuator holds θ_ax = 180° (mod 360°).
 * CRMA — continuous rotation at ``speed`` (rad/s) in +θ_ax.
 * RRMA — reciprocation between 180° − θ_ar and 180° + θ_ar at ``speed``.
+* Auto — the autopilot (:mod:`core.controller.autopilot`): the RRMA schedule with the
+  θ_ar and speed the autopilot sets (a schedule given ``Auto`` runs as RRMA).
 
 The schedule is a small stateful integrator (angle, angular velocity): each
 ``step(dt)`` moves towards the mode's target with |ω| ≤ speed and |dω/dt| ≤
@@ -32,16 +34,24 @@ class Mode(StrEnum):
     DMA = "DMA"
     CRMA = "CRMA"
     RRMA = "RRMA"
+    AUTO = "Auto"
 
     @classmethod
     def parse(cls, value: str | Mode) -> Mode:
+        """The mode named ``value`` (any case, surrounding spaces ignored)."""
         if isinstance(value, Mode):
             return value
-        try:
-            return cls(str(value).strip().upper())
-        except ValueError:
-            allowed = ", ".join(m.value for m in cls)
-            raise ValueError(f"mode must be one of {allowed}, got {value!r}") from None
+        key = str(value).strip().upper()
+        for m in cls:
+            if m.value.upper() == key:
+                return m
+        allowed = ", ".join(m.value for m in cls)
+        raise ValueError(f"mode must be one of {allowed}, got {value!r}")
+
+    @property
+    def reciprocating(self) -> bool:
+        """The schedule reciprocates (RRMA, and Auto which runs the RRMA schedule)."""
+        return self in (Mode.RRMA, Mode.AUTO)
 
 
 @dataclass(frozen=True)
@@ -100,7 +110,7 @@ class AngleSchedule:
         new = params.validated()
         if new.mode != self._p.mode:
             self._centre = self._nearest_centre()
-            if new.mode == Mode.RRMA:
+            if new.mode.reciprocating:
                 self._direction = 1.0 if self.omega >= 0 else -1.0
         self._p = new
 

@@ -9,20 +9,30 @@ import queue
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
 from core import actuation
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
 from core.controller.alarms import TwistAlarm
+from core.controller.autopilot import Autopilot, Observation, moment_lag, operator_ranges
 from core.controller.config import ControllerConfig, apply_changes, validate_params
 from core.controller.limiter import PoseLimiter
 from core.controller.manoeuvre import CalibrationManoeuvre
 from core.controller.motor_drive import MotorDrive
 from core.controller.observables import Heading, PositionFilter, Progress
-from core.devices import Arm, ArmState, DeviceTimeout, EmergencyStop, MagnetometerArray, Motor
+from core.devices import (
+    Arm,
+    ArmState,
+    DeviceTimeout,
+    EmergencyStop,
+    LimitViolation,
+    MagnetometerArray,
+    Motor,
+)
 from core.geometry import angle_between, unit
-from core.schedules import ScheduleParams
+from core.schedules import Mode, ScheduleParams
 from core.types import CapsuleEstimate, MagFrame
 
 log = logging.getLogger(__name__)
@@ -132,6 +142,11 @@ class Controller:
         self._position = PositionFilter(self.config)
         self._progress = Progress(self.config)
         self._twist = TwistAlarm(self.config)  # the net-roll alarm's action (alarms.py)
+        cfg = self.config  # mode Auto's decisions (autopilot.py), within validate_params' ranges
+        self._auto = Autopilot(operator_ranges(cfg.min_distance, cfg.max_distance,
+                                               cfg.motor_max_speed))
+        self._auto_events: list[str] = []
+        self._field_inputs: tuple[np.ndarray, np.ndarray] | None = None  # p_a, m_a of the frame
         self._drive = MotorDrive(self.config, lambda m, *a: self._call(self.motor, m, *a))
         self._manoeuvre = CalibrationManoeuvre(self.config)
         self._manoeuvre_done = False
@@ -159,6 +174,8 @@ class Controller:
             raise TypeError(f"cmd must be a Command, got {type(cmd).__name__}")
         if cmd.kind == CommandKind.SET_PARAMS:
             apply_changes(self.params, cmd.params, self.config)
+        elif cmd.kind == CommandKind.AUTOPILOT:
+            self._auto.check_command(cmd.params)
         self._commands.put(cmd)
 
     def subscribe(self, callback: Callable[[Snapshot], object]) -> Callable[[], None]:
@@ -231,6 +248,7 @@ class Controller:
     def tick(self, frame: MagFrame | None = None) -> Snapshot:
         """One control tick (see package doc); returns the published snapshot."""
         self._warnings = []
+        self._auto_events = []
         self._measure_rate()
         if frame is None:
             frame = self._read_frame()
@@ -250,6 +268,9 @@ class Controller:
         est = self._estimate if fresh else None
         ok = est is not None and bool(est.ok)
         self._count_localization(fresh, ok)
+        if fresh and self._auto_active():
+            std = float(est.position_std_m) if ok and est is not None else math.nan
+            self._auto.note_frame(self._t, ok, std)
         if ok:
             self._update_observables(est)  # type: ignore[arg-type]
         self._run_state_machine()
@@ -328,6 +349,11 @@ class Controller:
                 self._drive.failed_tick = None
         elif k == CommandKind.SET_PARAMS:
             self._set_params(cmd.params)
+        elif k == CommandKind.AUTOPILOT:
+            try:
+                self._auto_note(self._auto.command(cmd.params, cmd.client, self.params))
+            except ValueError as e:
+                self._warnings.append(f"autopilot command rejected: {e}")
         elif s in _LATCHED:
             self._warnings.append(f"{k} ignored: {s} is latched until Reset")
         else:
@@ -341,6 +367,7 @@ class Controller:
                 seed(self._heading.value)
             self._progress.reset(self._t)
             self._progress.stuck_ref = (0.0, 0.0)
+            self._auto.reset(self._t)
             self._phase, self._phase_t0 = "find", self._t
             self._set_state(S.ACQUIRING, "")
         elif k in (CommandKind.START, CommandKind.RESUME) and s == S.PAUSED:
@@ -367,12 +394,18 @@ class Controller:
         except ValueError as e:
             self._warnings.append(f"parameters rejected: {e}")
             return
-        self.params = new
+        old, self.params = self.params, new
+        if old.mode == Mode.AUTO and new.mode != Mode.AUTO:
+            self._auto.leave(self._drive, new)
+            self._progress.mark(self._t)
+        elif new.mode == Mode.AUTO and old.mode != Mode.AUTO:
+            self._auto.begin(self._t)
         self._drive.set_params(self._schedule_params())
 
     def _schedule_params(self) -> ScheduleParams:
-        p = self.params
-        return ScheduleParams(p.mode, p.theta_ar, p.speed, self.config.motor_accel)
+        p = self.params  # Auto runs the RRMA schedule with the θ_ar and speed it sets
+        mode = Mode.RRMA if p.mode == Mode.AUTO else p.mode
+        return ScheduleParams(mode, p.theta_ar, p.speed, self.config.motor_accel)
 
     def _hold_devices(self) -> None:
         """Stop arm and motor motion (not a fault; the arm first, as in safe_stop); motion
@@ -474,6 +507,7 @@ class Controller:
         assert self._arm_state is not None
         p_a = np.asarray(self._arm_state.p_actuator, float)
         m_a = self._actuator_moment()
+        self._field_inputs = (p_a, m_a)
         if self._frame_subscribers:
             self._frame_subscribers.notify(frame, p_a, m_a)
         try:
@@ -572,7 +606,9 @@ class Controller:
                  cfg.arm_max_rot_speed)
         self._call(self.arm, "servo", lim.p.copy(), lim.axis.copy())
         self._drive.active = True
-        if self._progress.stuck(self._t):
+        if self.params.mode == Mode.AUTO:  # Auto's recovery ladder replaces the stuck rule
+            self._auto_step(bool(target[2] > pose.p_actuator[2] + 1e-9))
+        elif self._progress.stuck(self._t):
             self._hold_devices()
             self._set_state(S.PAUSED, f"stuck: less than {cfg.min_progress * 1e3:.0f} mm in "
                                       f"{cfg.stuck_time:.0f} s")
@@ -588,7 +624,59 @@ class Controller:
         self._drive.restart()
         if self.state != S.PROPELLING:
             self._progress.mark(self._t)
+            self._auto.begin(self._t)
+        else:  # back from a hold on lost localization
+            self._auto.held(self._t)
         self._set_state(S.PROPELLING, "")
+
+    # ------------------------------------------------------------ mode Auto
+    def _auto_active(self) -> bool:
+        return self.params.mode == Mode.AUTO and self.state == S.PROPELLING
+
+    def _auto_step(self, height_limited: bool) -> None:
+        """One tick of the autopilot (autopilot.py): its changes applied (checked), its
+        events recorded, its request to pause and ask the operator carried out."""
+        prog, est = self._progress, self._estimate
+        lag = None
+        if self.last_frame_fresh and est is not None and est.ok and self._field_inputs:
+            lag = moment_lag(est.position, est.moment_dir, self._heading.value,
+                             *self._field_inputs)
+        obs = Observation(self._t, prog.path, prog.net_roll, float(self._drive.theta_cmd),
+                          self._twist.threshold, self._twist.status, lag, height_limited)
+        dec = self._auto.step(obs, self.params, self._drive, self._auto_feasible)
+        if dec.changes:
+            self.params = validate_params(replace(self.params, **dec.changes), self.config)
+            self._drive.set_params(self._schedule_params())
+        self._auto_note(dec.events)
+        if dec.pause and self.state == S.PROPELLING:
+            self._hold_devices()
+            self._set_state(S.PAUSED, dec.pause)
+
+    def _auto_note(self, texts: list[str]) -> None:
+        for text in texts:
+            self._events.append(("autopilot", {"text": text, "t": self._t}))
+            self._auto_events.append(text)
+            self._warnings.append("Auto: " + text)
+
+    def _auto_feasible(self, changes: dict) -> str | None:
+        """None if the pose for ``changes`` (α, d) keeps the magnet above its minimum
+        height (with the autopilot's margin) and inside the arm's limits, else why not."""
+        pc = self._position.value
+        if pc is None:
+            return "no capsule position"
+        p = replace(self.params, **changes)
+        pose = actuation.actuator_pose(pc, self._heading.value, p.d, p.alpha, p.beta)
+        z, z_min = float(pose.p_actuator[2]), self.config.min_height + \
+            self._auto.config.height_margin
+        if z < z_min:
+            return f"magnet {z * 1e3:.0f} mm above the bed, below {z_min * 1e3:.0f} mm"
+        check = getattr(self.arm, "check_pose", None)
+        if callable(check):
+            try:
+                check(pose.p_actuator, pose.axis)
+            except LimitViolation as e:
+                return str(e)
+        return None
 
     def _acquire_step(self, pose, target, lim: PoseLimiter) -> None:
         """Rise to the safe height, traverse above the operating pose, there the calibration
@@ -688,6 +776,8 @@ class Controller:
             loop_hz=self._loop_hz,
             published_monotonic=time.monotonic(),
             **self._twist.snapshot_fields(),
+            autopilot=self._auto.status() if self.params.mode == Mode.AUTO else None,
+            autopilot_events=tuple(self._auto_events),
         )
         self._snapshot = snap
         self._subscribers.notify(snap)

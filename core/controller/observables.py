@@ -57,7 +57,11 @@ class Heading:
 
 class Progress:
     """Travelled distance (signed, along the heading, in quanta of ``progress_step``),
-    speed over ``speed_window`` and net roll (turns) since the last :meth:`reset`."""
+    speed over ``speed_window`` and net roll (turns) since the last :meth:`reset`.
+
+    ``path`` (m) is the same signed progress without the quanta: the low-pass filtered
+    position's steps along the heading, summed tick by tick (the autopilot's speed over
+    its window; localization noise does not add up in it, the filter's steps telescope)."""
 
     def __init__(self, config: ControllerConfig):
         self.config = config
@@ -65,6 +69,7 @@ class Progress:
 
     def reset(self, t: float) -> None:
         self.travelled = 0.0
+        self.path = 0.0
         self.speed = 0.0
         self.net_roll = 0.0
         self._anchor: np.ndarray | None = None
@@ -83,7 +88,9 @@ class Progress:
             self._p_prog = p.copy()
             self._anchor = p.copy()
         else:
-            self._p_prog += min(1.0, dt / cfg.progress_tau) * (p - self._p_prog)
+            dp = min(1.0, dt / cfg.progress_tau) * (p - self._p_prog)
+            self._p_prog += dp
+            self.path += float(dp @ heading)
         step = self._p_prog - self._anchor
         if np.linalg.norm(step) >= cfg.progress_step:
             self.travelled += float(step @ heading)

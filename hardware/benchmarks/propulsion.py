@@ -28,11 +28,13 @@ import numpy as np
 
 from core.cli.args import SEED, Bounded, bounded, operator_range, output_dir, output_file
 from core.control_types import OPERATOR_LIMIT_BY_FIELD
+from core.schedules import Mode
 from hardware.sim.can_link import CAN_KINDS  # the simulated motor's CAN transports
 
 HELP = "closed-loop propulsion study per mode (array → localization → controller → arm/CAN motor)"
 
-ALLOWED_MODES = ("dma", "crma", "rrma")
+#: the controller's modes, lower case: dma, crma, rrma and auto (the autopilot, issue 17)
+ALLOWED_MODES = tuple(m.value.lower() for m in Mode)
 
 # --------------------------------------------------------------------------- CLI
 
@@ -51,7 +53,8 @@ STUCK_TIME_S = bounded(1, 1e6, "s")
 def add_common_arguments(p: argparse.ArgumentParser, trials_default: int,
                          trials: Bounded = TRIALS) -> None:
     p.add_argument("--modes", default="dma,crma,rrma",
-                   help="comma-separated actuation modes among dma, crma, rrma (any case)")
+                   help=f"comma-separated actuation modes among {', '.join(ALLOWED_MODES)} "
+                        "(any case; auto: the autopilot)")
     p.add_argument("--trials", type=trials, default=trials_default,
                    help=f"runs per mode, in {trials} (default {trials_default})")
     p.add_argument("--tube", default="colon155",

@@ -1,0 +1,779 @@
+"""Mode Auto: the autopilot that tunes θ_ar, the actuator speed, α and d while propelling.
+
+The paper (Sec. III-B, IV) sets α = 10°, d = 15 cm, θ_ar = 90°, 360°/s "empirically";
+the best setting changes along the bowel. Auto starts from the operator's settings (the
+paper's point by default: OperatorParams) and adapts them within the operator's limits
+(``OPERATOR_LIMITS``, narrowed by the controller's own limits and by any range the
+operator gives Auto) and the safety envelope (the arm's workspace and reach, the
+magnet's minimum height), from what the controller measures:
+
+* progress: the signed, filtered path along the heading (``Progress.path``: the
+  tracker's estimate low-pass filtered, unquantized), as a speed over a window of
+  ``window_s`` that starts ``settle_s`` after the last change — never from one frame;
+* the net roll (turns) and the twist alarm's state;
+* synchrony: pole slips, counted when the measured moment's lag behind the actuator's
+  field (both projected on the plane normal to the heading) wraps past ±180°;
+* localization quality: the fraction of frames not ``ok`` and the mean 1-σ position.
+
+Method: a rule set with hysteresis around a perturb-and-observe climb (a discrete
+extremum seeker), see ``docs/controller.md`` for why. Per tick, in this order:
+
+1. a one-way turn or a turn back in progress runs to its end (nothing else changes);
+2. while the twist alarm acts (``TwistAlarm.status``), nothing changes;
+3. guards, at once: |net roll| above ``roll_unwind`` × the alarm → turn back to
+   ``roll_unwind_to`` × the alarm; ``slip_count`` pole slips in ``slip_window_s`` → speed
+   one step down and a ceiling there for ``ceiling_hold_s`` (doubling each time it is
+   hit again); localization poor → d one step up and a floor there for ``floor_hold_s``
+   (doubling); the magnet held at its minimum height → d one step up;
+4. at the end of a window: a probe running is kept if the speed rose by
+   ``accept_gain`` (relative) and ``accept_abs``, else reverted, and that direction of
+   that parameter waits ``backoff_s`` before its next probe (doubling each rejection up
+   to ``backoff_max_s``: the probing dies down where nothing helps); else below
+   ``stuck_speed`` the recovery ladder takes its next step (a larger θ_ar, d closer,
+   d down to its limit, a larger α, a one-way turn of ``spin_turns`` with the same turn
+   back after), and when it is exhausted Auto pauses and asks the operator; else the
+   next probe: one step of one parameter (speed, θ_ar, d, α in turn, the last good
+   direction first).
+
+Every change is an event with its reason (``Decision.events``); a frozen parameter
+(``freeze``) is never changed; Stop and E-stop act in the controller before Auto runs.
+Units: SI (m, rad, rad/s, s, turns for the net roll).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+from core.control_types import OPERATOR_LIMIT_BY_FIELD, OperatorParams
+from core.controller.alarms import UnwindSchedule
+from core.schedules import AngleSchedule, Mode, ScheduleParams
+
+#: the parameters Auto adapts (β, the offset's tilt about the heading, is left as set)
+TUNED = ("speed", "theta_ar", "d", "alpha")
+#: the climb's first direction per parameter: faster, wider, closer, more forward tilt
+FIRST_DIRECTION = {"speed": 1, "theta_ar": 1, "d": -1, "alpha": 1}
+SYMBOL = {"theta_ar": "θ_ar", "speed": "speed", "alpha": "α", "d": "d", "beta": "β"}
+#: the recovery ladder, in order (then: pause and ask the operator)
+LADDER = ("theta_ar", "d", "d_limit", "alpha", "turn")
+_TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True)
+class AutopilotConfig:
+    """The autopilot's settings (SI). All are *estimates* (choices), stated in the docs."""
+
+    window_s: float = 8.0  # s, progress window of one evaluation
+    settle_s: float = 2.0  # s after a change before the window starts
+    stuck_speed: float = 0.3e-3  # m/s: below it over a window → the recovery ladder
+    accept_gain: float = 0.10  # a probe is kept if the speed rose by this fraction …
+    accept_abs: float = 0.05e-3  # m/s … and by at least this much
+    backoff_s: float = 40.0  # s before a rejected direction is probed again (doubles)
+    backoff_max_s: float = 640.0  # s
+    step_speed: float = math.radians(60.0)  # rad/s, one climb step of each parameter
+    step_theta_ar: float = math.radians(15.0)  # rad
+    step_alpha: float = math.radians(2.0)  # rad
+    step_d: float = 0.005  # m
+    recover_theta_ar: float = math.radians(45.0)  # rad, recovery: a larger reciprocation
+    recover_d: float = 0.020  # m, recovery: the magnet this much closer
+    recover_alpha: float = math.radians(10.0)  # rad, recovery: a larger tilt
+    spin_turns: float = 2.0  # turns of the capsule in the one-way turn (then back)
+    slip_window_s: float = 5.0  # s
+    slip_count: int = 2  # pole slips in the window → speed down
+    ceiling_hold_s: float = 60.0  # s, the speed ceiling after slips (doubles when hit again)
+    loc_window_s: float = 5.0  # s
+    loc_bad_fraction: float = 0.05  # frames not ok in the window → d up
+    loc_std_bad: float = 2e-3  # m, mean 1-σ position in the window → d up
+    floor_hold_s: float = 120.0  # s, the d floor after poor localization (doubles)
+    roll_guard: float = 0.4  # × alarm: above, no probe of more speed or θ_ar, no turn
+    roll_unwind: float = 0.6  # × alarm: above, turn back …
+    roll_unwind_to: float = 0.15  # × alarm: … until |net roll| is below this
+    turn_probe_s: float = 1.0  # s: a turn back that winds further after this reverses
+    height_margin: float = 0.005  # m above the controller's min_height for a new pose
+
+    def validated(self) -> AutopilotConfig:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"AutopilotConfig.{f.name} must be > 0, got {v!r}")
+        if not self.roll_unwind_to < self.roll_guard < self.roll_unwind < 1.0:
+            raise ValueError("AutopilotConfig needs roll_unwind_to < roll_guard < roll_unwind < 1")
+        return self
+
+    def step(self, name: str) -> float:
+        return float(getattr(self, "step_" + name))
+
+
+@dataclass
+class Observation:
+    """What Auto sees in one propelling tick (SI; turns for the roll)."""
+
+    t: float  # s, controller time
+    path: float  # m, signed filtered progress along the heading (Progress.path)
+    net_roll: float  # turns
+    theta_ax: float = math.pi  # rad, commanded actuator angle (unwrapped)
+    alarm: float = 3.0  # turns, the net-roll alarm level
+    alarm_status: str = ""  # TwistAlarm.status ("" when it does not act)
+    lag: float | None = None  # rad, the field ahead of the measured moment (None: unknown)
+    height_limited: bool = False  # the magnet is held at its minimum height this tick
+
+
+@dataclass
+class Decision:
+    """What one tick of Auto asks of the controller."""
+
+    changes: dict[str, float] = field(default_factory=dict)  # OperatorParams fields (SI)
+    events: list[str] = field(default_factory=list)  # each change with its reason
+    pause: str | None = None  # pause and ask the operator, with this reason
+
+
+@dataclass
+class _Turn:
+    kind: str  # "spin" (one-way), "back" (the spin's return), "roll" (net roll guard)
+    direction: float
+    t0: float
+    roll0: float
+    goal: float  # turns
+    t_max: float
+    sched: UnwindSchedule
+    sign: float = 0.0  # "back": the sign of the spin's roll change
+    probed: bool = False
+
+
+def moment_lag(p_c, m_c, heading, p_a, m_a) -> float | None:
+    """The angle (rad, (−π, π]) from the capsule's measured moment ``m_c`` to the
+    actuator's dipole field at ``p_c``, both projected on the plane normal to ``heading``
+    (positive: the field ahead about the heading); None when either projection vanishes.
+    ``p_c``, ``p_a`` (3,) m; ``m_c`` direction; ``m_a`` (3,) A·m². Scalar arithmetic:
+    once a tick (the field's magnitude does not matter, only its direction)."""
+    h0, h1, h2 = float(heading[0]), float(heading[1]), float(heading[2])
+    r0, r1, r2 = (float(p_c[0]) - float(p_a[0]), float(p_c[1]) - float(p_a[1]),
+                  float(p_c[2]) - float(p_a[2]))
+    rr = r0 * r0 + r1 * r1 + r2 * r2
+    if rr <= 0.0:
+        return None
+    a0, a1, a2 = float(m_a[0]), float(m_a[1]), float(m_a[2])
+    k = 3.0 * (a0 * r0 + a1 * r1 + a2 * r2) / rr
+    b = (k * r0 - a0, k * r1 - a1, k * r2 - a2)  # ∝ 3(m·r̂)r̂ − m
+    m = (float(m_c[0]), float(m_c[1]), float(m_c[2]))
+    bh = b[0] * h0 + b[1] * h1 + b[2] * h2
+    mh = m[0] * h0 + m[1] * h1 + m[2] * h2
+    b = (b[0] - bh * h0, b[1] - bh * h1, b[2] - bh * h2)
+    m = (m[0] - mh * h0, m[1] - mh * h1, m[2] - mh * h2)
+    nb = b[0] * b[0] + b[1] * b[1] + b[2] * b[2]
+    nm = m[0] * m[0] + m[1] * m[1] + m[2] * m[2]
+    if nb <= 1e-30 or nm <= 1e-12:
+        return None
+    cx = m[1] * b[2] - m[2] * b[1]
+    cy = m[2] * b[0] - m[0] * b[2]
+    cz = m[0] * b[1] - m[1] * b[0]
+    return math.atan2(h0 * cx + h1 * cy + h2 * cz, m[0] * b[0] + m[1] * b[1] + m[2] * b[2])
+
+
+def show(name: str, value: float) -> str:
+    """``value`` (SI) in the console's unit: "90°", "360°/s", "150 mm"."""
+    lim = OPERATOR_LIMIT_BY_FIELD[name]
+    unit = lim.label[lim.label.rfind("(") + 1:-1]
+    v = value / lim.si_per_unit
+    text = f"{v:.0f}" if abs(v - round(v)) < 0.05 else f"{v:.1f}"
+    return f"{text} {unit}" if unit == "mm" else f"{text}{unit}"
+
+
+def change_text(name: str, old: float, new: float, reason: str) -> str:
+    return f"{SYMBOL[name]} {show(name, old)} → {show(name, new)}: {reason}"
+
+
+def operator_ranges(min_distance: float, max_distance: float,
+                    motor_max_speed: float) -> dict[str, tuple[float, float]]:
+    """The tuned parameters' ranges (SI): OPERATOR_LIMITS narrowed by the controller's
+    limits exactly as ``core.controller.config.validate_params`` checks them."""
+    out = {}
+    for name in TUNED:
+        lim = OPERATOR_LIMIT_BY_FIELD[name]
+        lo, hi = lim.lo_si, lim.hi_si
+        if name == "d":
+            lo, hi = max(lo, min_distance), min(hi, max_distance)
+        elif name == "speed":
+            hi = min(hi, motor_max_speed)
+        out[name] = (lo, hi)
+    return out
+
+
+class Autopilot:
+    """The decision logic of mode Auto (module doc). The controller calls
+    :meth:`note_frame` for every fresh frame while propelling in Auto, :meth:`step`
+    once per propelling tick, :meth:`begin` when propulsion (re)starts, :meth:`leave`
+    when the mode changes away, and :meth:`command` for the operator's Auto settings.
+
+    ``ranges``: name → (lo, hi) SI, the limits it may use (``operator_ranges``).
+    ``step(..., drive, feasible)``: ``drive`` is the controller's MotorDrive (its
+    ``schedule`` is swapped for a one-way turn, as the twist alarm does); ``feasible``
+    (``dict`` of changes → None, or the reason the pose would leave the envelope) checks
+    a new α or d against the arm's limits and the magnet's minimum height.
+    """
+
+    def __init__(self, ranges: dict[str, tuple[float, float]],
+                 config: AutopilotConfig | None = None):
+        self.config = (config or AutopilotConfig()).validated()
+        self.limits = {k: (float(lo), float(hi)) for k, (lo, hi) in ranges.items()}
+        self.frozen: set[str] = set()
+        self.ranges: dict[str, tuple[float, float]] = {}  # the operator's, for Auto
+        self.reset(0.0)
+
+    # ------------------------------------------------------------------ lifecycle
+    def reset(self, t: float) -> None:
+        """Forget everything learned (Start from IDLE); frozen parameters and the
+        operator's ranges stay."""
+        self._bounds: dict[str, tuple[str, float, float, float]] = {}  # name → kind, v, until, hold
+        self._backoff: dict[tuple[str, int], tuple[float, float]] = {}  # → (until, hold)
+        self._pref = dict(FIRST_DIRECTION)
+        self._order = 0
+        self._repeat: str | None = None
+        self.slips_total = 0
+        self.asks = 0
+        self.n_changes = 0
+        self.cost = [0.0, 0.0, 0]  # s: sum, max, ticks of step()
+        self._corr = 0.0
+        self._turn: _Turn | None = None
+        self.begin(t)
+
+    def begin(self, t: float) -> None:
+        """Propulsion (re)starts: a fresh window, the ladder from its first step."""
+        self.phase = "climb"
+        self._probe: tuple[str, float, float, float, int] | None = None
+        self._ladder = 0
+        self._v_ref: float | None = None
+        self.v_last: float | None = None
+        self._slips: deque[float] = deque()
+        self._lag_prev: float | None = None
+        self._loc: deque[tuple[float, bool, float]] = deque()
+        self._loc_sum = [0, 0.0]  # frames not ok, Σ position 1-σ
+        self._prev: tuple[float, float] | None = None  # (θ_ax, roll) of the last tick
+        self._height_t = -math.inf
+        self._ranges_dirty = True
+        self._held = False
+        self._restart(t)
+
+    def held(self, t: float) -> None:
+        """Propulsion goes on after the controller held on lost localization: the window
+        starts again and the localization guard acts at the next tick."""
+        self._held = True
+        self._probe = None
+        self._restart(t)
+
+    def leave(self, drive, params: OperatorParams) -> None:
+        """The mode changes away from Auto: a turn in progress hands its angle and speed
+        to the new mode's schedule (no jump; it brakes under its limits)."""
+        tr = self._turn
+        if tr is not None and drive is not None and drive.schedule is tr.sched:
+            s = AngleSchedule(_rrma(tr.sched.params, params), theta0=tr.sched.theta)
+            s.omega = tr.sched.omega
+            drive.schedule = s
+        self._turn = None
+        self.phase = "off"
+
+    def _restart(self, t: float, settle: bool = True) -> None:
+        self._win_t0 = t + (self.config.settle_s if settle else 0.0)
+        self._win_path: float | None = None
+
+    # ------------------------------------------------------------------ operator
+    def check_command(self, params: dict) -> None:
+        """ValueError naming what is wrong in an AUTOPILOT command's ``params``."""
+        unknown = sorted(set(params) - {"freeze", "unfreeze", "ranges"})
+        if unknown:
+            raise ValueError(f"autopilot command: unknown key(s) {unknown}; allowed: "
+                             "freeze, unfreeze, ranges")
+        for key in ("freeze", "unfreeze"):
+            names = params.get(key, [])
+            if not isinstance(names, list | tuple | set) or not all(n in TUNED for n in names):
+                raise ValueError(f"autopilot {key}: a list of {', '.join(TUNED)}, got {names!r}")
+        for name, r in dict(params.get("ranges", {})).items():
+            if name not in TUNED:
+                raise ValueError(f"autopilot ranges: unknown parameter {name!r}; allowed: "
+                                 f"{', '.join(TUNED)}")
+            lo, hi = self.limits[name]
+            ok = (isinstance(r, list | tuple) and len(r) == 2
+                  and all(isinstance(x, int | float) and math.isfinite(x) for x in r))
+            tol = 1e-9 * max(abs(lo), abs(hi))
+            if not ok or not lo - tol <= r[0] <= r[1] <= hi + tol:
+                raise ValueError(f"autopilot ranges: {name} needs [lo, hi] within "
+                                 f"[{show(name, lo)}, {show(name, hi)}], got {r!r}")
+
+    def command(self, params: dict, client: str, current: OperatorParams) -> list[str]:
+        """Apply the operator's Auto settings (checked); returns the events."""
+        self.check_command(params)
+        out = []
+        for name in params.get("freeze", []):
+            self.frozen.add(name)
+            if self._probe is not None and self._probe[0] == name:
+                self._probe = None
+            out.append(f"{SYMBOL[name]} frozen at {show(name, getattr(current, name))} by "
+                       f"{client}")
+        for name in params.get("unfreeze", []):
+            self.frozen.discard(name)
+            out.append(f"{SYMBOL[name]} released to Auto by {client}")
+        for name, (lo, hi) in dict(params.get("ranges", {})).items():
+            self.ranges[name] = (float(lo), float(hi))
+            self._ranges_dirty = True
+            out.append(f"Auto's range of {SYMBOL[name]} set to [{show(name, lo)}, "
+                       f"{show(name, hi)}] by {client}")
+        return out
+
+    def status(self) -> dict:
+        """The snapshot's ``autopilot`` field."""
+        c = self.cost
+        return {
+            "phase": self.phase,
+            "frozen": sorted(self.frozen),
+            "ranges": {k: list(v) for k, v in self.ranges.items()},
+            "speed_mm_s": None if self.v_last is None else self.v_last * 1e3,
+            "probe": None if self._probe is None else self._probe[0],
+            "recovery_step": self._ladder,
+            "pole_slips": self.slips_total,
+            "operator_requests": self.asks,
+            "changes": self.n_changes,
+            "decision_ms_mean": c[0] / c[2] * 1e3 if c[2] else 0.0,
+            "decision_ms_max": c[1] * 1e3,
+        }
+
+    # ------------------------------------------------------------------ measuring
+    def note_frame(self, t: float, ok: bool, position_std: float) -> None:
+        """One fresh frame's localization quality (while propelling in Auto)."""
+        std = position_std if ok and math.isfinite(position_std) else 0.0
+        self._loc.append((t, bool(ok), std))
+        self._loc_sum[0] += 0 if ok else 1
+        self._loc_sum[1] += std
+        while self._loc and self._loc[0][0] < t - self.config.loc_window_s:
+            _, o, s = self._loc.popleft()
+            self._loc_sum[0] -= 0 if o else 1
+            self._loc_sum[1] -= s
+
+    def _observe(self, obs: Observation) -> None:
+        lag, prev = obs.lag, self._lag_prev
+        if lag is not None and prev is not None and abs(lag - prev) > math.pi:
+            self._slips.append(obs.t)  # the lag wrapped past ±180°: a pole slip
+            self.slips_total += 1
+        self._lag_prev = lag
+        while self._slips and self._slips[0] < obs.t - self.config.slip_window_s:
+            self._slips.popleft()
+        if self._prev is not None:  # how θ_ax couples to the roll: the way to turn back
+            self._corr = 0.999 * self._corr + ((obs.theta_ax - self._prev[0])
+                                               * (obs.net_roll - self._prev[1]))
+        self._prev = (obs.theta_ax, obs.net_roll)
+        if self._win_path is None and obs.t >= self._win_t0:
+            self._win_path, self._win_start = obs.path, obs.t
+
+    # ------------------------------------------------------------------ the tick
+    def step(self, obs: Observation, params: OperatorParams, drive=None,
+             feasible=None) -> Decision:
+        """One propelling tick in Auto (module doc); returns what to change."""
+        t0 = time.perf_counter()
+        dec = Decision()
+        self._observe(obs)
+        if self._turn is not None:
+            self._turn_step(obs, params, drive, dec)
+        elif obs.alarm_status:
+            self.phase = "twist alarm"
+            self._probe = None  # not judged: the alarm's action changed the motion
+            self._restart(obs.t)
+        else:
+            if self.phase in ("twist alarm", "off"):
+                self.phase = "climb"
+            ctx = _Ctx(self, obs, params, feasible, dec)
+            if self._ranges_dirty:
+                self._ranges_dirty = False
+                self._enforce_ranges(ctx)
+            if not self._guards(ctx, drive) and self._window_done(obs):
+                self._evaluate(ctx, drive)
+        self.n_changes += len(dec.changes)
+        dt = time.perf_counter() - t0
+        c = self.cost
+        c[0] += dt
+        c[1] = max(c[1], dt)
+        c[2] += 1
+        return dec
+
+    def _window_done(self, obs: Observation) -> bool:
+        return (self._win_path is not None
+                and obs.t - self._win_start >= self.config.window_s - 1e-9)
+
+    # ------------------------------------------------------------------ ranges
+    def range(self, name: str, t: float, bounds: bool = True) -> tuple[float, float]:
+        """The range (SI) Auto may use for ``name`` now: the limits, the operator's Auto
+        range, and (``bounds``) a speed ceiling or d floor still in force."""
+        lo, hi = self.limits[name]
+        r = self.ranges.get(name)
+        if r is not None:
+            lo, hi = max(lo, r[0]), min(hi, r[1])
+        b = self._bounds.get(name)
+        if bounds and b is not None and t < b[2]:
+            if b[0] == "hi":
+                hi = max(lo, min(hi, b[1]))
+            else:
+                lo = min(hi, max(lo, b[1]))
+        return lo, hi
+
+    def _snap(self, name: str, value: float, t: float) -> float:
+        """``value`` on the console slider's grid, inside :meth:`range`."""
+        lim = OPERATOR_LIMIT_BY_FIELD[name]
+        q = lim.step * lim.si_per_unit
+        lo, hi = self.range(name, t)
+        v = round(value / q) * q
+        return min(hi, max(lo, v))
+
+    def _enforce_ranges(self, ctx: _Ctx) -> None:
+        """A parameter outside the operator's Auto range (at the start, or just narrowed)
+        moves into it (once; the guards keep the envelope)."""
+        for name in TUNED:
+            if name in self.frozen:
+                continue
+            v = getattr(ctx.params, name)
+            lo, hi = self.range(name, ctx.obs.t, bounds=False)
+            if not lo - 1e-12 <= v <= hi + 1e-12:
+                ctx.change(name, min(hi, max(lo, v)), f"the operator's Auto range "
+                                                        f"[{show(name, lo)}, {show(name, hi)}]",
+                           snap=False, check=False)
+
+    def _set_bound(self, name: str, kind: str, value: float, t: float) -> float:
+        """A ceiling (``hi``) or floor (``lo``) for ``name`` from ``t``; its hold doubles
+        when it is set again while (or soon after) the last one held. Returns the hold."""
+        cfg = self.config
+        base = cfg.ceiling_hold_s if kind == "hi" else cfg.floor_hold_s
+        old = self._bounds.get(name)
+        hold = base
+        if old is not None and t < old[2] + old[3]:
+            hold = min(16.0 * base, 2.0 * old[3])
+        self._bounds[name] = (kind, value, t + hold, hold)
+        return hold
+
+    # ------------------------------------------------------------------ guards
+    def _guards(self, ctx: _Ctx, drive) -> bool:
+        """The fast rules (module doc, 3); True if one acted this tick."""
+        obs, cfg = ctx.obs, self.config
+        roll = obs.net_roll
+        if abs(roll) > cfg.roll_unwind * obs.alarm and drive is not None \
+                and drive.schedule is not None:
+            self._cancel_probe(ctx, "the net roll rose")
+            goal = cfg.roll_unwind_to * obs.alarm
+            self._start_turn(ctx, drive, "roll", self._back_direction(roll), goal,
+                             f"net roll {roll:+.2f} turns > {cfg.roll_unwind:.0%} of the alarm "
+                             f"({obs.alarm:.1f} turns): turning back to ±{goal:.2f} turns")
+            return True
+        if len(self._slips) >= cfg.slip_count:
+            return self._slip_guard(ctx)
+        if self._loc_poor(obs.t):
+            return self._loc_guard(ctx)
+        if obs.height_limited and obs.t - self._height_t > cfg.settle_s:
+            self._height_t = obs.t
+            self._cancel_probe(ctx, "the magnet reached its minimum height")
+            ctx.change("d", ctx.params.d + cfg.step_d, "the magnet is held at its minimum "
+                                                       "height (the pose's d is not reached)")
+            self._set_bound("d", "lo", ctx.value("d"), obs.t)
+            return True
+        return False
+
+    def _slip_guard(self, ctx: _Ctx) -> bool:
+        cfg, t = self.config, ctx.obs.t
+        n = len(self._slips)
+        self._slips.clear()
+        why = (f"{n} pole slips in {cfg.slip_window_s:.0f} s (the capsule's moment lost the "
+               "field)")
+        self._cancel_probe(ctx, "pole slips", keep="speed")
+        new = self._snap("speed", ctx.params.speed - cfg.step_speed, t)
+        if "speed" in self.frozen or new >= ctx.params.speed:
+            ctx.dec.events.append(f"{why}: speed {show('speed', ctx.params.speed)} "
+                                  + ("frozen" if "speed" in self.frozen else "at its lowest")
+                                  + ", not changed")
+            self._restart(t)
+            return True
+        hold = self._set_bound("speed", "hi", new, t)
+        ctx.change("speed", new, f"{why}; no faster than {show('speed', new)} for {hold:.0f} s")
+        self._restart(t)
+        return True
+
+    def _loc_poor(self, t: float) -> bool:
+        cfg, loc = self.config, self._loc
+        if self._held:
+            return True
+        if len(loc) < 20 or t - loc[0][0] < 0.8 * cfg.loc_window_s:
+            return False
+        bad, s = self._loc_sum
+        n_ok = len(loc) - bad
+        return bad > cfg.loc_bad_fraction * len(loc) or (n_ok > 0 and s / n_ok > cfg.loc_std_bad)
+
+    def _loc_guard(self, ctx: _Ctx) -> bool:
+        cfg, t = self.config, ctx.obs.t
+        bad, s = self._loc_sum
+        n = max(1, len(self._loc))
+        why = (f"localization poor ({bad / n:.0%} of frames not ok, mean 1-σ "
+               f"{s / max(1, n - bad) * 1e3:.1f} mm over {cfg.loc_window_s:.0f} s)")
+        if self._held:
+            why = "localization lost: the controller held the magnet"
+            self._held = False
+        self._loc.clear()
+        self._loc_sum = [0, 0.0]
+        self._cancel_probe(ctx, "localization poor", keep="d")
+        if "d" in self.frozen:
+            ctx.dec.events.append(f"{why}: d frozen, not changed")
+            return True
+        new = self._snap("d", ctx.params.d + cfg.step_d, t)
+        if new > ctx.params.d:
+            hold = self._set_bound("d", "lo", new, t)
+            ctx.change("d", new, f"{why}; no closer than {show('d', new)} for {hold:.0f} s",
+                       snap=False)
+        self._restart(t)
+        return True
+
+    # ------------------------------------------------------------------ evaluation
+    def _window_speed(self, obs: Observation) -> float:
+        assert self._win_path is not None
+        return (obs.path - self._win_path) / max(obs.t - self._win_start, 1e-9)
+
+    def _evaluate(self, ctx: _Ctx, drive) -> None:
+        """End of a window: judge a probe, or recover when stuck, or the next probe."""
+        cfg, t = self.config, ctx.obs.t
+        v = self.v_last = self._window_speed(ctx.obs)
+        if self._probe is not None:
+            self._judge_probe(ctx, v)
+        elif v < cfg.stuck_speed:
+            self._recover(ctx, v, drive)
+        else:
+            if self._ladder:
+                ctx.dec.events.append(f"recovered: progress {v * 1e3:.2f} mm/s over "
+                                      f"{cfg.window_s:.0f} s after recovery step "
+                                      f"{self._ladder}/{len(LADDER)}")
+                self._ladder = 0
+            self.phase = "climb"
+            self._v_ref = v
+            self._next_probe(ctx, v)
+        if self._turn is None:
+            self._restart(t, settle=bool(ctx.dec.changes))
+
+    def _judge_probe(self, ctx: _Ctx, v: float) -> None:
+        cfg, t = self.config, ctx.obs.t
+        assert self._probe is not None
+        name, old, new, v_ref, direction = self._probe
+        self._probe = None
+        need = max(cfg.accept_gain * abs(v_ref), cfg.accept_abs)
+        word = "up" if direction > 0 else "down"
+        if v - v_ref >= need:
+            self._backoff.pop((name, direction), None)
+            self._pref[name] = direction
+            self._repeat = name
+            self._v_ref = v
+            ctx.dec.events.append(f"{SYMBOL[name]} {show(name, new)} kept: progress "
+                                  f"{v * 1e3:.2f} mm/s vs {v_ref * 1e3:.2f} mm/s before")
+            return
+        until, hold = self._backoff.get((name, direction), (0.0, 0.0))
+        hold = cfg.backoff_s if hold == 0.0 else min(cfg.backoff_max_s, 2.0 * hold)
+        self._backoff[(name, direction)] = (t + hold, hold)
+        self._pref[name] = -direction
+        self._repeat = None
+        ctx.change(name, old, f"probe rejected: progress {v * 1e3:.2f} mm/s vs "
+                              f"{v_ref * 1e3:.2f} mm/s before (needs +{need * 1e3:.2f}); "
+                              f"next {SYMBOL[name]} {word} probe in {hold:.0f} s",
+                   snap=False, check=False)
+
+    def _cancel_probe(self, ctx: _Ctx, why: str, keep: str | None = None) -> None:
+        """A guard acts during a probe: the probe is undone (unless it was of ``keep``,
+        which the guard changes itself) and not judged."""
+        p = self._probe
+        if p is None:
+            return
+        self._probe = None
+        if p[0] != keep:
+            ctx.change(p[0], p[1], f"probe undone: {why}", snap=False, check=False)
+
+    def _next_probe(self, ctx: _Ctx, v: float) -> None:
+        cfg, t = self.config, ctx.obs.t
+        guarded = abs(ctx.obs.net_roll) > cfg.roll_guard * ctx.obs.alarm
+        names = list(TUNED[self._order:] + TUNED[:self._order])
+        if self._repeat in names:
+            names.remove(self._repeat)
+            names.insert(0, self._repeat)
+        for name in names:
+            if name in self.frozen:
+                continue
+            for direction in (self._pref[name], -self._pref[name]):
+                if self._backoff.get((name, direction), (0.0,))[0] > t:
+                    continue
+                if guarded and direction > 0 and name in ("speed", "theta_ar"):
+                    continue
+                cur = getattr(ctx.params, name)
+                word = "up" if direction > 0 else "down"
+                if ctx.change(name, cur + direction * cfg.step(name),
+                              f"probe {word}: progress {v * 1e3:.2f} mm/s over "
+                              f"{cfg.window_s:.0f} s") is None:
+                    self._probe = (name, cur, ctx.value(name), v, direction)
+                    self._order = (TUNED.index(name) + 1) % len(TUNED)
+                    self.phase = "probe"
+                    return
+        self.phase = "settled"
+
+    # ------------------------------------------------------------------ recovery
+    def _recover(self, ctx: _Ctx, v: float, drive) -> None:
+        """The next step of the ladder that changes something; exhausted: ask."""
+        cfg, p = self.config, ctx.params
+        why = (f"stuck: progress {v * 1e3:.2f} mm/s < {cfg.stuck_speed * 1e3:.1f} mm/s over "
+               f"{cfg.window_s:.0f} s")
+        while self._ladder < len(LADDER):
+            stepname = LADDER[self._ladder]
+            self._ladder += 1
+            k = f"recovery {self._ladder}/{len(LADDER)}"
+            if stepname == "theta_ar":
+                no = ctx.change("theta_ar", p.theta_ar + cfg.recover_theta_ar,
+                                f"{why} ({k}: a larger reciprocation)")
+            elif stepname == "d":
+                no = ctx.change("d", p.d - cfg.recover_d, f"{why} ({k}: the magnet closer)")
+            elif stepname == "d_limit":
+                no = self._closest_d(ctx, f"{why} ({k}: the magnet down to its limit)")
+            elif stepname == "alpha":
+                no = ctx.change("alpha", p.alpha + cfg.recover_alpha,
+                                f"{why} ({k}: a larger tilt, more propulsive force)")
+            else:
+                no = self._start_spin(ctx, drive, f"{why} ({k}")
+            if no is None:
+                self.phase = "recover"
+                return
+            ctx.dec.events.append(f"{k} skipped: {no}")
+        self._ladder = 0
+        self.asks += 1
+        self.phase = "asked"
+        ctx.dec.pause = (f"stuck: Auto's recovery did not restore progress ({v * 1e3:.2f} mm/s;"
+                         f" θ_ar {show('theta_ar', p.theta_ar)}, d {show('d', p.d)}, α "
+                         f"{show('alpha', p.alpha)}, a one-way turn): operator needed "
+                         "(Start resumes)")
+        ctx.dec.events.append(ctx.dec.pause)
+
+    def _closest_d(self, ctx: _Ctx, reason: str) -> str | None:
+        lo, _ = self.range("d", ctx.obs.t)
+        q = OPERATOR_LIMIT_BY_FIELD["d"].step * OPERATOR_LIMIT_BY_FIELD["d"].si_per_unit
+        d, why = lo, "d at its limit"
+        while d < ctx.params.d - 1e-9:
+            why = ctx.change("d", d, reason) or ""
+            if not why:
+                return None
+            d += q
+        return why
+
+    def _start_spin(self, ctx: _Ctx, drive, why: str) -> str | None:
+        cfg, obs = self.config, ctx.obs
+        if drive is None or drive.schedule is None:
+            return "the motor is not running"
+        if abs(obs.net_roll) > cfg.roll_guard * obs.alarm:
+            return f"net roll {obs.net_roll:+.2f} turns too close to the alarm"
+        turns = min(cfg.spin_turns, 0.8 * obs.alarm - abs(obs.net_roll))
+        if turns < 0.5:
+            return "no room under the twist alarm"
+        self._start_turn(ctx, drive, "spin", self._back_direction(obs.net_roll), turns,
+                         f"{why}: a one-way turn of {turns:.1f} turns at "
+                         f"{show('speed', ctx.params.speed)}, then the same back)")
+        return None
+
+    # ------------------------------------------------------------------ turns
+    def _back_direction(self, roll: float) -> float:
+        """The θ_ax direction (±1) that lowers |roll| (from how θ_ax moved the roll)."""
+        couple = 1.0 if self._corr >= 0 else -1.0
+        return -couple if roll >= 0 else couple
+
+    def _start_turn(self, ctx: _Ctx, drive, kind: str, direction: float, goal: float,
+                    text: str) -> None:
+        obs, s = ctx.obs, drive.schedule
+        sched = UnwindSchedule(_rrma(s.params, ctx.params), float(s.theta),
+                               float(getattr(s, "omega", 0.0)), direction)
+        drive.schedule = sched
+        turns = goal if kind == "spin" else abs(obs.net_roll) + 1.0
+        t_max = obs.t + 2.0 * turns * _TWO_PI / ctx.params.speed + 2.0
+        self._turn = _Turn(kind, direction, obs.t, obs.net_roll, goal, t_max, sched)
+        self.phase = {"spin": "one-way turn", "roll": "turning back"}[kind]
+        ctx.dec.events.append(text)
+
+    def _turn_step(self, obs: Observation, params: OperatorParams, drive,
+                   dec: Decision) -> None:
+        tr = self._turn
+        assert tr is not None
+        if drive is None or drive.schedule is not tr.sched:  # dropped (hold, alarm, stop)
+            self._turn = None
+            self.phase = "climb"
+            self._restart(obs.t)
+            return
+        if tr.sched.braking:
+            if tr.sched.at_rest:
+                self._turn_rested(obs, params, drive, dec)
+            return
+        moved = obs.net_roll - tr.roll0
+        if tr.kind == "spin":
+            done = abs(moved) >= tr.goal
+        elif tr.kind == "back":
+            done = moved * tr.sign <= tr.goal
+        else:
+            done = abs(obs.net_roll) <= tr.goal
+            if not tr.probed and obs.t - tr.t0 >= self.config.turn_probe_s:
+                tr.probed = True
+                if abs(obs.net_roll) > abs(tr.roll0) + 0.05:  # it winds further: reverse
+                    tr.sched.direction = -tr.sched.direction
+        if done or obs.t >= tr.t_max:
+            tr.sched.brake()
+
+    def _turn_rested(self, obs: Observation, params: OperatorParams, drive,
+                     dec: Decision) -> None:
+        tr = self._turn
+        assert tr is not None
+        moved = obs.net_roll - tr.roll0
+        if tr.kind == "spin" and abs(moved) >= 0.1:
+            sched = UnwindSchedule(tr.sched.params, tr.sched.theta, 0.0, -tr.direction)
+            drive.schedule = sched
+            self._turn = _Turn("back", -tr.direction, obs.t, tr.roll0, 0.1,
+                               obs.t + 1.5 * (obs.t - tr.t0) + 2.0, sched,
+                               sign=1.0 if moved > 0 else -1.0)
+            self.phase = "turning back"
+            dec.events.append(f"one-way turn done ({moved:+.2f} turns of net roll): turning "
+                              "the same back")
+            return
+        drive.schedule = AngleSchedule(_rrma(tr.sched.params, params), theta0=tr.sched.theta)
+        self._turn = None
+        self.phase = "recover" if tr.kind != "roll" else "climb"
+        dec.events.append(f"turn over: net roll {obs.net_roll:+.2f} turns; reciprocation "
+                          "again")
+        self._restart(obs.t)
+
+
+def _rrma(sched: ScheduleParams, params: OperatorParams) -> ScheduleParams:
+    """The RRMA schedule parameters of Auto's current settings."""
+    return ScheduleParams(Mode.RRMA, params.theta_ar, params.speed, sched.accel)
+
+
+class _Ctx:
+    """One tick's decision context: the observation, the parameters as changed so far
+    this tick, and the Decision being built."""
+
+    def __init__(self, ap: Autopilot, obs: Observation, params: OperatorParams, feasible,
+                 dec: Decision):
+        self.ap, self.obs, self.params, self.feasible, self.dec = ap, obs, params, feasible, dec
+
+    def value(self, name: str) -> float:
+        return float(self.dec.changes.get(name, getattr(self.params, name)))
+
+    def change(self, name: str, value: float, reason: str, snap: bool = True,
+               check: bool = True) -> str | None:
+        """Set ``name`` to ``value`` (on the grid and in range when ``snap``; against the
+        envelope when ``check``); None when changed, else why not."""
+        ap = self.ap
+        if name in ap.frozen:
+            return f"{SYMBOL[name]} frozen"
+        cur = self.value(name)
+        new = ap._snap(name, value, self.obs.t) if snap else float(value)
+        if abs(new - cur) <= 1e-12:
+            return f"{SYMBOL[name]} at its limit ({show(name, cur)})"
+        if check and name in ("d", "alpha") and self.feasible is not None:
+            why = self.feasible({**self.dec.changes, name: new})
+            if why:
+                return f"{SYMBOL[name]} {show(name, new)} leaves the envelope: {why}"
+        self.dec.changes[name] = new
+        self.dec.events.append(change_text(name, cur, new, reason))
+        kw: dict[str, Any] = {name: new}
+        self.params = replace(self.params, **kw)
+        return None
