@@ -28,7 +28,8 @@ extremum seeker), see ``docs/controller.md`` for why. Per tick, in this order:
 4. at the end of a window: a probe running is kept if the speed rose by
    ``accept_gain`` (relative) and ``accept_abs``, else reverted, and that direction of
    that parameter waits ``backoff_s`` before its next probe (doubling each rejection up
-   to ``backoff_max_s``: the probing dies down where nothing helps); else below
+   to ``backoff_max_s``: the probing dies down where nothing helps; a probe that looks
+   better is confirmed over a second window and kept on the mean of both); else below
    ``stuck_speed`` the recovery ladder takes its next step (a larger θ_ar, d closer,
    d down to its limit, a larger α, a one-way turn of ``spin_turns`` with the same turn
    back after), and when it is exhausted Auto pauses and asks the operator; else the
@@ -244,6 +245,7 @@ class Autopilot:
         """Propulsion (re)starts: a fresh window, the ladder from its first step."""
         self.phase = "climb"
         self._probe: tuple[str, float, float, float, int] | None = None
+        self._confirm: float | None = None  # a probe's first window's speed, if it was better
         self._ladder = 0
         self._v_ref: float | None = None
         self.v_last: float | None = None
@@ -261,7 +263,7 @@ class Autopilot:
         """Propulsion goes on after the controller held on lost localization: the window
         starts again and the localization guard acts at the next tick."""
         self._held = True
-        self._probe = None
+        self._probe = self._confirm = None
         self._restart(t)
 
     def leave(self, drive, params: OperatorParams) -> None:
@@ -309,7 +311,7 @@ class Autopilot:
         for name in params.get("freeze", []):
             self.frozen.add(name)
             if self._probe is not None and self._probe[0] == name:
-                self._probe = None
+                self._probe = self._confirm = None
             out.append(f"{SYMBOL[name]} frozen at {show(name, getattr(current, name))} by "
                        f"{client}")
         for name in params.get("unfreeze", []):
@@ -377,7 +379,7 @@ class Autopilot:
             self._turn_step(obs, params, drive, dec)
         elif obs.alarm_status:
             self.phase = "twist alarm"
-            self._probe = None  # not judged: the alarm's action changed the motion
+            self._probe = self._confirm = None  # not judged: the alarm's action changed the motion
             self._restart(obs.t)
         else:
             if self.phase in ("twist alarm", "off"):
@@ -556,9 +558,15 @@ class Autopilot:
         cfg, t = self.config, ctx.obs.t
         assert self._probe is not None
         name, old, new, v_ref, direction = self._probe
-        self._probe = None
         need = max(cfg.accept_gain * abs(v_ref), cfg.accept_abs)
         word = "up" if direction > 0 else "down"
+        if v - v_ref >= need and self._confirm is None:  # better: confirm over one more window
+            self._confirm = v
+            return
+        if self._confirm is not None:  # kept on the mean of both windows
+            v = 0.5 * (v + self._confirm)
+            self._confirm = None
+        self._probe = None
         if v - v_ref >= need:
             self._backoff.pop((name, direction), None)
             self._pref[name] = direction
@@ -583,7 +591,7 @@ class Autopilot:
         p = self._probe
         if p is None:
             return
-        self._probe = None
+        self._probe = self._confirm = None
         if p[0] != keep:
             ctx.change(p[0], p[1], f"probe undone: {why}", snap=False, check=False)
 
@@ -636,7 +644,8 @@ class Autopilot:
             else:
                 no = self._start_spin(ctx, drive, f"{why} ({k}")
             if no is None:
-                self.phase = "recover"
+                if self._turn is None:
+                    self.phase = "recover"
                 return
             ctx.dec.events.append(f"{k} skipped: {no}")
         self._ladder = 0
