@@ -18,6 +18,7 @@ SUBCOMMANDS = {
     "localization": "hardware.benchmarks.localization",
     "sim": "hardware.benchmarks.sim",
     "propulsion": "hardware.benchmarks.propulsion",
+    "autopilot": "hardware.benchmarks.autopilot",
     "sweep": "hardware.benchmarks.sweep",
     "realtime": "hardware.benchmarks.realtime",
     "recording": "hardware.benchmarks.recording",

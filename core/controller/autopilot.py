@@ -44,7 +44,6 @@ Units: SI (m, rad, rad/s, s, turns for the net roll).
 from __future__ import annotations
 
 import math
-import time
 from collections import deque
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
@@ -236,7 +235,7 @@ class Autopilot:
         self.slips_total = 0
         self.asks = 0
         self.n_changes = 0
-        self.cost = [0.0, 0.0, 0]  # s: sum, max, ticks of step()
+        self.cost = [0.0, 0.0, 0, 0]  # step(): Σ s, max s, ticks, ticks over 0.1 ms
         self._corr = 0.0
         self._turn: _Turn | None = None
         self.begin(t)
@@ -339,6 +338,8 @@ class Autopilot:
             "changes": self.n_changes,
             "decision_ms_mean": c[0] / c[2] * 1e3 if c[2] else 0.0,
             "decision_ms_max": c[1] * 1e3,
+            "decision_ticks": c[2],
+            "decision_ticks_over_0_1ms": c[3],
         }
 
     # ------------------------------------------------------------------ measuring
@@ -372,7 +373,6 @@ class Autopilot:
     def step(self, obs: Observation, params: OperatorParams, drive=None,
              feasible=None) -> Decision:
         """One propelling tick in Auto (module doc); returns what to change."""
-        t0 = time.perf_counter()
         dec = Decision()
         self._observe(obs)
         if self._turn is not None:
@@ -391,12 +391,16 @@ class Autopilot:
             if not self._guards(ctx, drive) and self._window_done(obs):
                 self._evaluate(ctx, drive)
         self.n_changes += len(dec.changes)
-        dt = time.perf_counter() - t0
-        c = self.cost
-        c[0] += dt
-        c[1] = max(c[1], dt)
-        c[2] += 1
         return dec
+
+    def account(self, seconds: float) -> None:
+        """The compute (CPU) time of one tick of Auto: the controller measures its whole
+        hook (the lag, the observation, this step and applying the decision)."""
+        c = self.cost
+        c[0] += seconds
+        c[1] = max(c[1], seconds)
+        c[2] += 1
+        c[3] += seconds > 1e-4
 
     def _window_done(self, obs: Observation) -> bool:
         return (self._win_path is not None

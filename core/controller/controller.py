@@ -636,6 +636,7 @@ class Controller:
     def _auto_step(self, height_limited: bool) -> None:
         """One tick of the autopilot (autopilot.py): its changes applied (checked), its
         events recorded, its request to pause and ask the operator carried out."""
+        t0 = time.thread_time()  # CPU time: what the decisions cost, not the machine's load
         prog, est = self._progress, self._estimate
         lag = None
         if self.last_frame_fresh and est is not None and est.ok and self._field_inputs:
@@ -651,6 +652,7 @@ class Controller:
         if dec.pause and self.state == S.PROPELLING:
             self._hold_devices()
             self._set_state(S.PAUSED, dec.pause)
+        self._auto.account(time.thread_time() - t0)
 
     def _auto_note(self, texts: list[str]) -> None:
         for text in texts:
