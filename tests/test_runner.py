@@ -323,7 +323,8 @@ def test_the_arrays_self_calibration_is_persisted_next_to_the_config_and_reused(
     from hardware.system import build_system, selfcal_file
 
     cfg_path = tmp_path / "bench.toml"
-    cfg_path.write_text('[sim]\ntube = "phantom"\nmotor_link = "inline"\n')
+    # colon155: the capsule creeps (the self-calibration learns only below 10 mm/s)
+    cfg_path.write_text('[sim]\ntube = "colon155"\nmotor_link = "inline"\n')
     cfg = load_config(cfg_path)
     path = selfcal_file(cfg)
     assert path == tmp_path / "bench.selfcal.npz" and not path.exists()

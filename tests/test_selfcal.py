@@ -162,3 +162,40 @@ def test_input_validation():
         SelfCalibration(s, prior_gain_sigma=0.0)
     with pytest.raises(ValueError, match="prior_gain"):
         SelfCalibration(s, prior_gain=np.eye(3))
+
+
+def _offer(jump_m: float, seconds: float = 2.0):
+    """Frames of a capsule 9 cm above the array under a turning actuator field, true
+    gains = identity, exact readings (+0.6 µT noise) and exact fits; the capsule either
+    creeps on a line (jump 0) or jumps ``jump_m`` along x halfway (a slip)."""
+    rng = np.random.default_rng(2)
+    s = grid_positions()
+    sc = SelfCalibration(s, every=10, solve_every=50, window_s=1.5)
+    sigma = np.full(len(s), 0.6e-6)
+    p_act = np.array([0.0, 0.0, 0.25])
+    for k in range(int(seconds * 100)):
+        t = k * 0.01
+        th = np.radians(360.0) * t
+        m_act = 67.7 * np.array([np.cos(th), 0.0, np.sin(th)])
+        p = np.array([-0.04 + 2e-3 * t + (jump_m if t >= seconds / 2 else 0.0), 0.0, 0.09])
+        b_act = dipole_field(s, p_act, m_act)
+        m_c = 0.93 * m_act / np.linalg.norm(m_act)
+        y = b_act + dipole_field(s, p, m_c) + 0.6e-6 * rng.standard_normal((len(s), 3))
+        sc.add_frame(t, y, b_act, sigma, p, m_c)
+    return sc
+
+
+def test_a_window_that_is_not_one_smooth_path_teaches_nothing():
+    """A slip (8 mm in one frame) inside the window: the line-plus-gains model cannot
+    explain it (χ² ≫ 1); the window is dropped and the gains stay where they were, instead
+    of absorbing the motion (which lost the capsule on the phantom). The same session
+    without the slip is learnt from (its χ² ≈ 1)."""
+    smooth = _offer(0.0)
+    assert smooth.solves >= 2 and smooth.rejected == 0
+    assert smooth.window_chi2 < 1.5
+    slip = _offer(0.008)
+    assert slip.rejected >= 1
+    # the true gains are I: the slip leaves them within a quarter of the prior's 1 % (RMS;
+    # measured 0.14 % against 0.08 % without it), not absorbing the motion
+    assert _rms(slip.gain - np.eye(3)) < 0.25 * 0.01
+    assert _rms(smooth.gain - np.eye(3)) < 0.1 * 0.01

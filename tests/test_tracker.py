@@ -90,3 +90,48 @@ def test_validation():
         ConstantVelocityTracker(accel_psd=0.0)
     with pytest.raises(ValueError, match="gate_sigma"):
         ConstantVelocityTracker(gate_sigma=-1.0)
+
+
+def test_a_manoeuvre_opens_the_filter_and_a_creeping_capsule_closes_it():
+    """A capsule at rest that slips to 30 mm/s (a fold letting go, the phantom's drag):
+    the adaptive track follows within a few frames (lag < 1.5 mm after 0.2 s), while the
+    fixed-density track lags by centimetres; back at rest, the process noise returns to
+    the creeping density and the track smooths the fits again."""
+    rng = np.random.default_rng(11)
+    R = np.eye(3) * (0.5e-3) ** 2
+    L = np.linalg.cholesky(R)
+    fixed = ConstantVelocityTracker(adapt=False, gate_sigma=1e3)
+    adaptive = ConstantVelocityTracker()
+    p = np.array([0.0, 0.0, 0.1])
+    lag = {}
+    for k in range(600):
+        t = k * DT
+        v = np.array([0.03, 0.0, 0.0]) if 1.0 <= t < 2.0 else np.zeros(3)
+        p = p + v * DT
+        z = p + L @ rng.standard_normal(3)
+        for name, tr in (("fixed", fixed), ("adaptive", adaptive)):
+            tr.update(t, z, R)
+            if abs(t - 1.2) < 1e-9:
+                lag[name] = float(np.linalg.norm(tr.p - p))
+    assert lag["adaptive"] < 1.5e-3 and lag["adaptive"] < 0.5 * lag["fixed"]
+    assert adaptive.q_scale == 1.0  # 4 s at rest: back to the creeping density
+    # and it smooths again: the track's error is well below one fit's (0.5 mm per axis)
+    errs = []
+    for k in range(600, 900):
+        z = p + L @ rng.standard_normal(3)
+        adaptive.update(k * DT, z, R)
+        errs.append(np.linalg.norm(adaptive.p - p))
+    assert np.sqrt(np.mean(np.square(errs))) < 0.5 * np.sqrt(3) * 0.5e-3
+
+
+def test_a_single_outlier_does_not_open_the_filter():
+    R = np.eye(3) * (0.5e-3) ** 2
+    tr = ConstantVelocityTracker()
+    p = np.array([0.0, 0.0, 0.1])
+    for k in range(200):
+        tr.update(k * DT, p, R)
+    assert not tr.update(2.0, p + 0.05, R)  # gated
+    assert tr.q_scale <= 4.0  # at most one ×4 step from one capped frame
+    for k in range(201, 300):
+        tr.update(k * DT, p, R)
+    assert tr.q_scale == 1.0

@@ -486,7 +486,12 @@ class Controller:
     def _update_observables(self, est: CapsuleEstimate) -> None:
         p = np.asarray(est.position, float)
         self._heading.update(est)
-        self._position.update(p)
+        # the arm target follows the frame's own fit (low-passed by position_tau): the
+        # track lags a capsule that slips or is dragged, and a magnet placed behind the
+        # capsule pulls it back (measured on the phantom: 5 mm in 8 s instead of 265 mm);
+        # heading, progress, speed and the display use the track
+        fit_p = est.info.get("fit_position")
+        self._position.update(np.asarray(fit_p, float) if fit_p is not None else p)
         if self.state == S.PROPELLING:
             self._progress.update(self._t, p, est.moment_dir, self._heading.value)
 

@@ -129,6 +129,13 @@ class SelfCalibration:
     settled_std_m    : the trajectory's error (m) when a frame leaves the window: its field
                        error (≈ 3σ/r of the capsule's field) is noise for the regression
     reuse_floor      : a loaded posterior's relative std is at least this (drift)
+    max_window_chi2  : a window whose reduced χ² after its step is above this is not one
+                       smooth straight path (a slip, a jump, a wrong fit): it is dropped
+                       and G kept (*estimate*: 1.5; a consistent window gives 0.9–1.0,
+                       an 8 mm slip in it 1.6)
+    max_path_dev_m   : nor is one whose per-frame fits stray from a straight line by more
+                       than this RMS (m; *estimate*: 3 mm, above the uncalibrated fits'
+                       phase-locked 1–2.5 mm error, below a slip or the phantom's drag)
     """
 
     def __init__(self, sensor_positions, prior_gain: np.ndarray | None = None,
@@ -136,7 +143,8 @@ class SelfCalibration:
                  prior_precision: np.ndarray | None = None, window_s: float = 1.5,
                  every: int = 10, solve_every: int = 50, reuse_floor: float = 1e-3,
                  moment_prior: tuple[float, float] | None = None,
-                 min_sweep: float = 0.02, settled_std_m: float = 3e-4):
+                 min_sweep: float = 0.02, settled_std_m: float = 3e-4,
+                 max_window_chi2: float = 1.5, max_path_dev_m: float = 3e-3):
         s = np.asarray(sensor_positions, dtype=float)
         if s.ndim != 2 or s.shape[1] != 3 or len(s) < 1:
             raise ValueError(f"sensor_positions must have shape (n, 3), got {s.shape}")
@@ -159,6 +167,8 @@ class SelfCalibration:
         self.moment_prior = moment_prior
         self.min_sweep = float(min_sweep)
         self.settled_std_m = float(settled_std_m)
+        self.max_window_chi2 = float(max_window_chi2)
+        self.max_path_dev_m = float(max_path_dev_m)
         self._r0, self._lam0 = self._prior(prior_gain, prior_precision)
         self.reset()
 
@@ -193,6 +203,8 @@ class SelfCalibration:
         self._P = np.linalg.inv(self._lam)  # its (block-diagonal) posterior covariance
         self.frames = 0  # frames offered
         self.solves = 0
+        self.rejected = 0  # windows dropped because the model did not explain them
+        self.window_chi2 = math.nan  # the last window's reduced χ² after its step
         self.restart()
         self._publish()
 
@@ -243,11 +255,27 @@ class SelfCalibration:
             return False
         self._since = 0
         informative = self._sweep() >= self.min_sweep
-        if informative:
-            self._iterate()
+        if informative and (self._path_deviation() > self.max_path_dev_m
+                            or not self._iterate()):
+            # the window is not one straight, smooth path (a slip, a jump, a wrong fit):
+            # learning from it would let the gains absorb the motion — drop it, keep G
+            self.rejected += 1
+            self.restart()
+            return False
         self._marginalize(informative)
         self._publish()
         return informative
+
+    def _path_deviation(self) -> float:
+        """RMS distance (m) of the window's per-frame fits from the straight line through
+        them: ≈ the fits' own error (0.3–2.5 mm) for a creeping capsule, centimetres for
+        one that slips back and forth."""
+        tt = self._win.t - self._win.t[-1]
+        x = np.column_stack([np.ones_like(tt), tt])
+        pf = np.array(self._p_fit)
+        beta = np.linalg.lstsq(x, pf, rcond=None)[0]
+        r = pf - x @ beta
+        return float(np.sqrt(np.sum(r * r) / len(r)))
 
     def _sweep(self) -> float:
         """How much the actuator's field turned over the window: the mean over the sensors
@@ -280,8 +308,10 @@ class SelfCalibration:
         p0, v, t0 = self._traj
         return p0 + v * (tn - t0), v
 
-    def _iterate(self) -> None:
-        """One Gauss–Newton iteration of the window's joint problem (module doc)."""
+    def _iterate(self) -> bool:
+        """One Gauss–Newton iteration of the window's joint problem (module doc); False
+        (nothing changed) when the stepped model does not explain the window: its
+        reduced χ² (per reading, weights 1/σ²) above ``max_window_chi2``."""
         win = self._win
         tn = float(win.t[-1])
         p0, v = self._trajectory()
@@ -290,14 +320,21 @@ class SelfCalibration:
         dp, dv, dmu, du, dg, post, var_mu = window_step(
             self.s, tt, win.y, win.ba, win.w, win.m, mu, p0, v, self._G, self._lmean,
             self._lam, self.moment_prior)
+        u = win.m + du
+        u = u / np.linalg.norm(u, axis=1)[:, None]
+        g_new = self._G + dg
+        self.window_chi2 = window_chi2(self.s, tt, win.y, win.ba, win.w, u, mu + dmu,
+                                       p0 + dp, v + dv, g_new)
+        if not self.window_chi2 <= self.max_window_chi2:
+            return False
         self.moment_std = math.sqrt(max(var_mu, 0.0))
         self._traj = (p0 + dp, v + dv, tn)
         self._mu = mu + dmu
-        u = win.m + du
-        win.m[...] = u / np.linalg.norm(u, axis=1)[:, None]
-        self._G = self._G + dg
+        win.m[...] = u
+        self._G = g_new
         self._P = post
         self.solves += 1
+        return True
 
     def _marginalize(self, informative: bool) -> None:
         """Frames older than the window leave it: their readings join the regression with
@@ -394,6 +431,22 @@ class SelfCalibration:
             cal._r0[:, :, 3] = rows[:, :, 3]
             cal.reset()
         return cal
+
+
+def window_chi2(s, tt, y, ba, w, u, mu, p0, v, gain) -> float:
+    """Reduced χ² (per used reading) of the window under the model: a line p₀ + v·t, the
+    moments μ·û_t, the rows [G | c] ``gain``; arguments as :func:`window_step`. ≈ 1 when
+    the model explains the window to its noise (the gains' own fit takes < 25 % of the
+    degrees of freedom for T ≥ 4 frames of 80 sensors), ≫ 1 when the capsule did not
+    move on one smooth line."""
+    b, _, _ = dipole_fields(s, p0 + tt[:, None] * v, mu * u)
+    z = _regressors(ba + b, gain.shape[2])
+    e = y - (gain[None] @ z[..., None])[..., 0]
+    used = w > 0
+    n = 3 * int(used.sum())
+    if n == 0:
+        return math.inf
+    return float(np.sum(w * np.einsum("tni,tni->tn", e, e)) / n)
 
 
 def _regressors(x: np.ndarray, k: int) -> np.ndarray:

@@ -10,6 +10,17 @@ filter's position time constant is ≈ 0.2 s and its steady 1-σ is ≈ ¼ of th
 A measurement whose innovation is beyond ``gate_sigma`` (Mahalanobis) is not used; after
 ``max_rejects`` such frames in a row the track restarts at the fit (a real jump, e.g.
 after the global search). A frame costs a handful of 6 × 6 products (≈ 15 µs).
+
+**Manoeuvres.** A capsule does not always creep: it slips free of a fold, is dragged by
+the magnet at tens of mm/s in a rigid phantom, stops dead. With the creeping density the
+track would lag such motion by centimetres, and a controller that places the magnet
+relative to the track would then pull the capsule back (measured on the phantom: 5 mm
+of progress in 8 s instead of 265 mm). So the innovations are watched: their normalized
+squared size (NIS, 1 per axis when the model holds) is averaged over ``nis_tau_s``; when
+the average exceeds ``nis_high`` the process noise is raised (×4 per frame, at most
+``max_q_scale``), when it is back under ``nis_low`` it decays (÷1.25 per frame) to the
+creeping density — an adaptive (fading-memory) Kalman filter. A single outlier counts at
+most the gate in the average, so it is gated without opening the filter.
 """
 
 from __future__ import annotations
@@ -22,13 +33,19 @@ import numpy as np
 #: change over seconds; RRMA's reciprocation adds a ±0.3 mm motion at ~1 Hz that the track
 #: follows with ≈ 0.2 s lag)
 ACCEL_PSD = 1e-6
+#: *estimate*: the most the process noise is raised during a manoeuvre (density 1e-2
+#: m²/s³: a capsule that goes from rest to 30 mm/s in ≈ 0.3 s, a slip off a fold or the
+#: phantom's drag, is followed within a few frames)
+MAX_Q_SCALE = 1e4
 
 
 class ConstantVelocityTracker:
     """Kalman filter of the capsule's position and velocity (bed frame, SI)."""
 
     def __init__(self, accel_psd: float = ACCEL_PSD, gate_sigma: float = 6.0,
-                 max_rejects: int = 5, initial_speed_std: float = 0.005):
+                 max_rejects: int = 5, initial_speed_std: float = 0.005,
+                 adapt: bool = True, max_q_scale: float = MAX_Q_SCALE,
+                 nis_tau_s: float = 0.1, nis_high: float = 2.0, nis_low: float = 1.2):
         if not (accel_psd > 0 and math.isfinite(accel_psd)):
             raise ValueError(f"accel_psd must be > 0 m²/s³, got {accel_psd}")
         if not gate_sigma > 0:
@@ -37,6 +54,13 @@ class ConstantVelocityTracker:
         self.gate2 = float(gate_sigma) ** 2
         self.max_rejects = int(max_rejects)
         self.v0_var = float(initial_speed_std) ** 2
+        if not (max_q_scale >= 1 and nis_tau_s > 0 and 0 < nis_low < nis_high):
+            raise ValueError(f"need max_q_scale >= 1, nis_tau_s > 0 s, 0 < nis_low < nis_high, "
+                             f"got {max_q_scale}, {nis_tau_s}, {nis_low}, {nis_high}")
+        self.adapt = bool(adapt)
+        self.max_q_scale = float(max_q_scale)
+        self.nis_tau_s = float(nis_tau_s)
+        self.nis_high, self.nis_low = float(nis_high), float(nis_low)
         self._model: tuple[float, np.ndarray, np.ndarray] | None = None  # (dt, F, Q)
         self.reset()
 
@@ -48,6 +72,8 @@ class ConstantVelocityTracker:
         self.rejects = 0
         self.last_d2 = 0.0
         self._n = 0
+        self.nis = 1.0  # the innovations' averaged normalized squared size, per axis
+        self.q_scale = 1.0  # the process noise's current factor over ``accel_psd``
 
     @property
     def active(self) -> bool:
@@ -79,7 +105,8 @@ class ConstantVelocityTracker:
             f[:3, 3:] = np.eye(3) * dt
             q = self.q * np.kron([[dt**3 / 3.0, dt * dt / 2.0], [dt * dt / 2.0, dt]], np.eye(3))
             self._model = (dt, f, q)
-        return self._model[1], self._model[2]
+        q = self._model[2]
+        return self._model[1], (q if self.q_scale == 1.0 else q * self.q_scale)
 
     def predict(self, t: float) -> None:
         """Propagate the state to time ``t`` (s); no-op without a track or for t ≤ now."""
@@ -96,6 +123,7 @@ class ConstantVelocityTracker:
         if self.t is None:
             self._start(t, z, R)
             return True
+        dt = t - self.t
         self.predict(t)
         S = self.P[:3, :3] + R
         si = _inv3(S)
@@ -104,6 +132,8 @@ class ConstantVelocityTracker:
         e = z - self.x[:3]
         d2 = float(e @ (si @ e))
         self.last_d2 = d2
+        if self.adapt:
+            self._adapt(d2, dt)
         if not d2 <= self.gate2:
             self.rejects += 1
             if self.rejects >= self.max_rejects:
@@ -119,6 +149,16 @@ class ConstantVelocityTracker:
         if self._n % 64 == 0:  # rounding makes P drift from symmetric over many updates
             self.P = 0.5 * (self.P + self.P.T)
         return True
+
+    def _adapt(self, d2: float, dt_s: float) -> None:
+        """Average the NIS (each frame's capped at the gate) and set the process noise's
+        factor from it (module doc)."""
+        beta = min(1.0, max(dt_s, 0.0) / self.nis_tau_s)
+        self.nis += beta * (min(d2, self.gate2) / 3.0 - self.nis)
+        if self.nis > self.nis_high:
+            self.q_scale = min(self.q_scale * 4.0, self.max_q_scale)
+        elif self.nis < self.nis_low:
+            self.q_scale = max(self.q_scale / 1.25, 1.0)
 
     @property
     def position_std(self) -> float:
