@@ -131,7 +131,7 @@ def test_labels_ranges_and_defaults_are_the_contract(server):
     ctl = StandInController()
     panel = ControlPanel(server.gui, ctl.submit)
     try:
-        assert MODES == ("DMA", "CRMA", "RRMA")
+        assert MODES == ("DMA", "CRMA", "RRMA", "Auto")  # contract 14: Auto too
         assert panel.gui_mode.label == "Mode" and tuple(panel.gui_mode.options) == MODES
         labels = [s.label for s in SLIDERS]
         assert labels[:4] == ["θ_ar (°)", "α (°)", "β (°)", "d (mm)"]
@@ -765,7 +765,7 @@ def test_an_unknown_mode_is_refused_without_a_traceback(server, live_console, ca
         panel.gui_mode.value = "BOGUS"
     assert ctl.commands == [] and panel.gui_mode.value == "RRMA"
     assert con.refusals[-1]["field"] == "mode" and con.refusals[-1]["value"] == "'BOGUS'"
-    assert ("Refused", "Mode must be one of DMA, CRMA, RRMA (got 'BOGUS'); the control "
+    assert ("Refused", "Mode must be one of DMA, CRMA, RRMA, Auto (got 'BOGUS'); the control "
             "shows the last accepted value.") in client.notifications
     assert not [r for r in caplog.records if r.exc_info]  # logged, no traceback
     # a forged value in flight never leaks into what Start sends
