@@ -481,3 +481,20 @@ def test_closed_loop_auto_makes_progress_on_the_simulated_colon():
     assert travelled >= 0.010, (travelled, events)
     assert any("recovery" in e for e in events)
     validate_params(snap.params, CFG)
+
+
+def test_auto_s_state_and_events_are_recorded_with_the_snapshot():
+    from test_controller import run, start_propelling
+
+    from core.recording.messages import snapshot_from_messages, snapshot_messages
+
+    c, *_ = _controller()
+    start_propelling(c)
+    snaps = []
+    c.subscribe(lambda s: snaps.append(s) if s.autopilot_events else None)
+    run(c, 1500)
+    snap = snaps[0]
+    back = snapshot_from_messages(dict(snapshot_messages(snap)))
+    assert back.autopilot_events == snap.autopilot_events
+    assert back.autopilot["phase"] == snap.autopilot["phase"]
+    assert back.params.mode == Mode.AUTO
