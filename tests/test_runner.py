@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import time
 
 import numpy as np
@@ -125,9 +126,12 @@ def test_a_sensor_stall_in_the_realtime_loop_faults_and_recovers():
         system.start()
         _wait(lambda: ctl.state == ControllerState.ACQUIRING)
         array.stall(True)
-        t0 = time.monotonic()
         _wait(lambda: ctl.state == ControllerState.FAULT)
-        assert time.monotonic() - t0 < 0.5 and "stalled" in ctl.reason
+        # latched by the watchdog, which counts missed ticks (wall time depends on load)
+        m = re.search(r"stalled: no fresh frame for (\d+) ticks", ctl.reason)
+        assert m, ctl.reason
+        cfg = ctl.config
+        assert int(m.group(1)) * cfg.period <= cfg.watchdog_timeout + cfg.period + 1e-9
         time.sleep(0.5)
         assert r.running and r.error is None
         array.stall(False)

@@ -213,10 +213,6 @@ class Localizer:
         #: only fits this consistent teach the self-calibration (*estimate*: a fit the
         #: model explains to its noise has χ²_red ≈ 1; an ``ok`` one may reach 25)
         self.learn_max_chi2_red = 4.0
-        #: nor while the track moves faster than this (m/s; *estimate*: the paper's capsule
-        #: creeps at ≤ 5 mm/s; faster it slips or is dragged, and the self-calibration's
-        #: straight smooth path over its window does not hold)
-        self.learn_max_speed = 0.010
         self.reinit_interval_s = float(reinit_interval_s)
         self.ring_length_m = float(ring_length_m)
         self.step_tol_sigma = float(step_tol_sigma)
@@ -516,9 +512,7 @@ class Localizer:
         if fit.ok:
             m_dir = fit.sol.m / math.sqrt(fit.sol.m @ fit.sol.m)
             self._axis.push(frame.t, fit.sol.p.copy(), m_dir, ma_dir)
-            if b_act is not None and fit.chi2_red <= self.learn_max_chi2_red and (
-                    self._tracker is None or not self._tracker.active
-                    or float(self._tracker.v @ self._tracker.v) <= self.learn_max_speed**2):
+            if b_act is not None and fit.chi2_red <= self.learn_max_chi2_red:
                 self._learn(fit, s, b_act, y, use, frame.t)
         return self._estimate(frame.t, fit, info)
 

@@ -133,9 +133,11 @@ class SelfCalibration:
                        smooth straight path (a slip, a jump, a wrong fit): it is dropped
                        and G kept (*estimate*: 1.5; a consistent window gives 0.9–1.0,
                        an 8 mm slip in it 1.6)
-    max_path_dev_m   : nor is one whose per-frame fits stray from a straight line by more
-                       than this RMS (m; *estimate*: 3 mm, above the uncalibrated fits'
-                       phase-locked 1–2.5 mm error, below a slip or the phantom's drag)
+    max_path_dev_m, max_speed_m_s : nor is one whose per-frame fits stray from their
+                       straight line by more than this RMS (m), or whose joint solution
+                       moves faster than this (m/s) (*estimates*: 10 mm, above the
+                       uncalibrated fits' wandering up to 14 cm; 10 mm/s, twice the
+                       paper's creeping speed: faster, the capsule slips or is dragged)
     """
 
     def __init__(self, sensor_positions, prior_gain: np.ndarray | None = None,
@@ -144,7 +146,8 @@ class SelfCalibration:
                  every: int = 10, solve_every: int = 50, reuse_floor: float = 1e-3,
                  moment_prior: tuple[float, float] | None = None,
                  min_sweep: float = 0.02, settled_std_m: float = 3e-4,
-                 max_window_chi2: float = 1.5, max_path_dev_m: float = 3e-3):
+                 max_window_chi2: float = 1.5, max_path_dev_m: float = 10e-3,
+                 max_speed_m_s: float = 10e-3):
         s = np.asarray(sensor_positions, dtype=float)
         if s.ndim != 2 or s.shape[1] != 3 or len(s) < 1:
             raise ValueError(f"sensor_positions must have shape (n, 3), got {s.shape}")
@@ -169,6 +172,9 @@ class SelfCalibration:
         self.settled_std_m = float(settled_std_m)
         self.max_window_chi2 = float(max_window_chi2)
         self.max_path_dev_m = float(max_path_dev_m)
+        self.max_speed_m_s = float(max_speed_m_s)
+        self.path_dev_m = math.nan  # the last solved window's fits: RMS off their line (m)
+        self.path_speed_m_s = math.nan  # the last window's joint speed after its step (m/s)
         self._r0, self._lam0 = self._prior(prior_gain, prior_precision)
         self.reset()
 
@@ -255,27 +261,29 @@ class SelfCalibration:
             return False
         self._since = 0
         informative = self._sweep() >= self.min_sweep
-        if informative and (self._path_deviation() > self.max_path_dev_m
-                            or not self._iterate()):
+        if informative and (not self._path_plausible() or not self._iterate()):
             # the window is not one straight, smooth path (a slip, a jump, a wrong fit):
-            # learning from it would let the gains absorb the motion — drop it, keep G
+            # learning from it would let the gains absorb the motion — keep G, and drop
+            # the window once it is full (a short one is judged again with more frames)
             self.rejected += 1
-            self.restart()
+            if self._win.t[-1] - self._win.t[0] >= self.window_s - 1e-9:
+                self.restart()
             return False
         self._marginalize(informative)
         self._publish()
         return informative
 
-    def _path_deviation(self) -> float:
-        """RMS distance (m) of the window's per-frame fits from the straight line through
-        them: ≈ the fits' own error (0.3–2.5 mm) for a creeping capsule, centimetres for
-        one that slips back and forth."""
+    def _path_plausible(self) -> bool:
+        """Whether the window's per-frame fits stray from the straight line through them
+        by less than ``max_path_dev_m`` RMS (the uncalibrated fits' own error wanders by
+        1.5–5 mm at 14 cm; a capsule dragged back and forth, by centimetres)."""
         tt = self._win.t - self._win.t[-1]
         x = np.column_stack([np.ones_like(tt), tt])
         pf = np.array(self._p_fit)
         beta = np.linalg.lstsq(x, pf, rcond=None)[0]
         r = pf - x @ beta
-        return float(np.sqrt(np.sum(r * r) / len(r)))
+        self.path_dev_m = float(np.sqrt(np.sum(r * r) / len(r)))
+        return self.path_dev_m <= self.max_path_dev_m
 
     def _sweep(self) -> float:
         """How much the actuator's field turned over the window: the mean over the sensors
@@ -325,7 +333,9 @@ class SelfCalibration:
         g_new = self._G + dg
         self.window_chi2 = window_chi2(self.s, tt, win.y, win.ba, win.w, u, mu + dmu,
                                        p0 + dp, v + dv, g_new)
-        if not self.window_chi2 <= self.max_window_chi2:
+        self.path_speed_m_s = float(np.linalg.norm(v + dv))
+        if not (self.window_chi2 <= self.max_window_chi2
+                and self.path_speed_m_s <= self.max_speed_m_s):
             return False
         self.moment_std = math.sqrt(max(var_mu, 0.0))
         self._traj = (p0 + dp, v + dv, tn)
