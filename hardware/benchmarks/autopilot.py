@@ -111,6 +111,8 @@ def run_case(spec: dict) -> dict:
                 reason = "timeout"
             if reason is not None:
                 break
+        if reason == "reached end" and mon.t_prop is None:
+            reason = "reached end while acquiring"  # dragged through: the mode never ran
         run = {"case": spec["case"], "tube": spec["tube"], "seed": spec["seed"],
                "mode": spec["mode"], "world": pspec["world"],
                **mon.summary(snap, reason, system.runner.ticks, world.params.twist_limit_deg),
@@ -301,6 +303,9 @@ def run(args) -> int:
     runs = run_all(specs, args.jobs, not args.no_progress)
     wall = time.perf_counter() - wall0
     results = {m: summarize([r for r in runs if r["mode"] == m]) for m in modes}
+    tubes = sorted({r["tube"] for r in runs})
+    per_tube = {t: {m: summarize([r for r in runs if r["mode"] == m and r["tube"] == t])
+                    for m in modes} for t in tubes}
     by_case: dict[str, dict[str, dict]] = {}
     for r in runs:
         by_case.setdefault(r["case"], {})[r["mode"]] = r
@@ -316,8 +321,12 @@ def run(args) -> int:
            "max_interventions": args.max_interventions,
            "operating_point": {"theta_ar_deg": 90.0, "alpha_deg": 10.0, "d_mm": 150.0,
                                "speed_dps": 360.0},
-           "results": results, "oracle": {"summary": best_summary, "cases": best},
-           "targets": targets(by_case, best), "runs": runs,
+           "results": results, "results_by_tube": per_tube,
+           "oracle": {"summary": best_summary, "cases": best},
+           "targets": targets(by_case, best),
+           "targets_by_tube": {t: targets({c: v for c, v in by_case.items()
+                                           if c.startswith(t + "/")}, best) for t in tubes},
+           "runs": runs,
            "sim_seconds": float(sum(r["sim_seconds"] for r in runs)),
            "wall_seconds": wall}
     table = format_table(results, best_summary,
@@ -325,6 +334,15 @@ def run(args) -> int:
                          + (f"{args.draws} draws" if args.draws else
                             f"seeds {args.seed}..{args.seed + args.seeds - 1}")
                          + f", ≤ {args.max_interventions} operator interventions a run")
+    if len(tubes) > 1:
+        for t in tubes:
+            sub = {c: b for c, b in best.items() if c.startswith(t + "/")}
+            won_t = [b for b in sub.values() if b["success"]]
+            table += "\n\n" + format_table(per_tube[t], {
+                "cases": len(sub), "success_rate": len(won_t) / max(1, len(sub)),
+                "median_speed_mm_s": _median([b["mean_speed_mm_s"] for b in won_t]),
+                "picked": {m: sum(b["mode"] == m for b in sub.values()) for m in FIXED
+                           if any(b["mode"] == m for b in sub.values())}}, f"tube {t}")
     table += "\ntargets: " + json.dumps({k: v.get("met", v) if isinstance(v, dict) else v
                                          for k, v in out["targets"].items()})
     table += f"\nsimulated {out['sim_seconds']:.0f} s in {wall:.0f} s wall"
