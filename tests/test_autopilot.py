@@ -326,6 +326,8 @@ def test_command_checks_names_and_ranges():
         ap.check_command({"ranges": {"d": [0.05, 0.12]}})
     with pytest.raises(ValueError, match="d needs"):
         ap.check_command({"ranges": {"d": [0.14, 0.12]}})
+    with pytest.raises(ValueError, match="a dict"):
+        ap.check_command({"ranges": [["d", 0.1, 0.2]]})
     with pytest.raises(ValueError, match="must be > 0"):
         AutopilotConfig(window_s=0.0).validated()
 

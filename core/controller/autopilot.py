@@ -291,7 +291,10 @@ class Autopilot:
             names = params.get(key, [])
             if not isinstance(names, list | tuple | set) or not all(n in TUNED for n in names):
                 raise ValueError(f"autopilot {key}: a list of {', '.join(TUNED)}, got {names!r}")
-        for name, r in dict(params.get("ranges", {})).items():
+        ranges = params.get("ranges", {})
+        if not isinstance(ranges, dict):
+            raise ValueError(f"autopilot ranges: a dict name → [lo, hi] (SI), got {ranges!r}")
+        for name, r in ranges.items():
             if name not in TUNED:
                 raise ValueError(f"autopilot ranges: unknown parameter {name!r}; allowed: "
                                  f"{', '.join(TUNED)}")
