@@ -29,9 +29,10 @@ Volvulus (Sec. III-B, Fig. 4(c)(d))
 
 μ is a model input: the Coulomb coefficient of the capsule's shell on the wall, the
 same quantity as the simulated world's ``WorldParams.mu``. ``DEFAULT_MU`` is
-:data:`core.tissue_figures.WALL_FRICTION_MU` (0.01, an *estimate* inside the
-0.0004–0.054 measured on intestine against polymers and steel); every friction value
-is proportional to it, so normalized plots do not depend on it.
+:data:`core.tissue_figures.WALL_FRICTION_MU` (0.03, an *estimate*: the middle of the
+0.01–0.05 of PHYSICS.md's slip law, inside the 0.0004–0.054 measured on intestine against
+polymers and steel); every friction value is proportional to it, so normalized plots do
+not depend on it.
 """
 
 from __future__ import annotations

@@ -11,11 +11,15 @@ from __future__ import annotations
 
 #: Coulomb friction coefficient (1) of the capsule's shell sliding on the intestinal wall
 #: (lumen side, mucus present): the μ of ``rrma-analyze volvulus`` and ``WorldParams.mu``.
-#: *Estimate*: the shell is FDM-printed PLA, a hard polymer like polycarbonate. Measured on
-#: porcine small-intestine lumen: 0.0004–0.018 against polycarbonate, steel and PDMS (PDMS
-#: highest; Lyle, Luftig, Rentschler 2013, Tribology International 62:171–176) and
+#: *Estimate*: the middle of 0.01–0.05, the range ``shared/PHYSICS.md``'s (revised) slip law
+#: states for the shell on a mucus-covered lumen (:data:`WALL_FRICTION_MU_RANGE`). Measured
+#: on porcine small-intestine lumen: 0.0004–0.018 against polycarbonate, steel and PDMS
+#: (PDMS highest; Lyle, Luftig, Rentschler 2013, Tribology International 62:171–176) and
 #: 0.007–0.054 for a steel sled, rising with sliding speed (Lyle, Terry, Schoen, Rentschler
-#: 2013, Tribology Letters 51:377–383). 0.01 lies inside both bands.
-WALL_FRICTION_MU = 0.01
-#: The measured span (1) ``WALL_FRICTION_MU`` is chosen from: both studies together.
-WALL_FRICTION_MU_RANGE = (0.0004, 0.054)
+#: 2013, Tribology Letters 51:377–383); the shell is FDM-printed PLA, a hard polymer.
+WALL_FRICTION_MU = 0.03
+#: The range (1) ``WALL_FRICTION_MU`` is the middle of (PHYSICS.md's slip law, μ 0.01–0.05);
+#: the prior-predictive study draws μ from it.
+WALL_FRICTION_MU_RANGE = (0.01, 0.05)
+#: The measured span (1) of both studies together, for the record.
+WALL_FRICTION_MU_MEASURED = (0.0004, 0.054)

@@ -14,14 +14,16 @@ schedule. No localization and no controller, so this is the physics alone, and f
 Run it:
 
     .venv/bin/python examples/04_custom_world.py
-    .venv/bin/python examples/04_custom_world.py --d-m 0.13 --mu 0.003 --seconds 10
-    .venv/bin/python examples/04_custom_world.py --radius-mm 9 --mode dma  # an open lumen
+    .venv/bin/python examples/04_custom_world.py --d-m 0.13 --mu 0.01 --seconds 10
+    .venv/bin/python examples/04_custom_world.py --radius-mm 7 --mode dma  # a stricture
 
-It prints the tube, the fields changed, and for each world the wall's load from
-opening the lumen and its Coulomb friction (N), then the distance travelled (mm), the
-mean speed (mm/s) and the peak twist of the tissue (°). With the defaults (a collapsed
-13 mm lumen the 16 mm capsule must open, RRMA) bringing the magnet from 15 to 11 cm
-multiplies the drive by 3.5 and the distance travelled by several times.
+It prints the tube, the fields changed, and for each world the wall's normal load on the
+capsule at rest without the magnet (a loose lumen: the draped wall on top, its weight at
+the bottom; plus the hoop load where the natural radius is below the capsule's 8 mm) and
+its Coulomb friction μ·N (N), then the distance travelled (mm), the mean speed (mm/s)
+and the peak twist of the tissue (°). With the defaults (a loose lumen of natural Ø 32 mm,
+like a pig colon, RRMA) bringing the magnet from 15 to 11 cm multiplies the drive by 3.5
+and the distance travelled about tenfold.
 """
 
 from __future__ import annotations
@@ -44,6 +46,15 @@ def s_bend(length_m: float, bend_m: float, height_m: float, n: int = 9) -> np.nd
     return np.column_stack([x, y, np.full(n, height_m)])
 
 
+def rest_load_N(params: WorldParams, radius_m: float) -> float:
+    """Normal load (N) of the wall on the capsule at rest, no magnet, in a loose lumen of
+    natural radius ``radius_m`` (m): drape on top plus drape and weight at the bottom,
+    plus the hoop load of a stricture (zero unless the radius is below the capsule's)."""
+    weight = params.capsule_mass_kg * params.gravity_m_s2
+    bottom, top = params.loose_lumen_loads_N(-weight, radius_m)
+    return bottom + top + params.distension_load_N(radius_m)
+
+
 def run_open_loop(world: SimWorld, mode: str, seconds: float) -> dict:
     """Open loop for ``seconds`` (or to the tube's end); what the run did, in SI."""
     loop = OpenLoop(world, ScheduleParams(mode=Mode.parse(mode)), dt=0.01)
@@ -62,8 +73,8 @@ def main(
     mode: str = "RRMA",
     seconds: float = 5.0,
     d_m: float = 0.11,
-    mu: float = 0.01,
-    radius_mm: float = 6.5,
+    mu: float = 0.03,
+    radius_mm: float = 16.05,
     bend_mm: float = 20.0,
 ) -> dict:
     """Run the nominal and the changed world on the same tube; returns both runs (SI).
@@ -72,8 +83,9 @@ def main(
         mode: actuation mode: DMA, CRMA or RRMA
         seconds: simulated time per world (s)
         d_m: capsule–actuator distance of the changed world (m); nominal 0.15
-        mu: wall friction coefficient of the changed world; nominal 0.01
-        radius_mm: natural inner radius of the lumen (mm); the capsule's is 8 mm
+        mu: wall friction coefficient of the changed world; nominal 0.03
+        radius_mm: natural inner radius of the lumen (mm), a loose (flattened) tube;
+            the capsule's is 8 mm: below it the wall is a stricture the capsule distends
         bend_mm: amplitude of the S-bend (mm)
     """
     nominal = WorldParams()
@@ -94,11 +106,11 @@ def main(
     print(f"{'world':<8} {'load N':>7} {'friction N':>10} {'travelled mm':>12} "
           f"{'speed mm/s':>10} {'peak twist °':>12}  ({mode.upper()}, {seconds:g} s)")
     for name, params in (("nominal", nominal), ("custom", custom)):
-        load = params.distension_load_N(radius_mm * 1e-3)  # from opening the lumen
+        load = rest_load_N(params, radius_mm * 1e-3)
         with SimWorld(tube, params=params, seed=0, sensors=False) as world:
             r = run_open_loop(world, mode, seconds)
-        results[name] = {**r, "distension_load_N": load, "friction_N": params.mu * load}
-        print(f"{name:<8} {load:>7.2f} {params.mu * load:>10.3f} "
+        results[name] = {**r, "rest_load_N": load, "friction_N": params.mu * load}
+        print(f"{name:<8} {load:>7.2f} {params.mu * load:>10.4f} "
               f"{r['travelled_m'] * 1e3:>12.1f} {r['mean_speed_m_s'] * 1e3:>10.2f} "
               f"{math.degrees(r['peak_twist_rad']):>12.1f}"
               + ("  reached the end" if r["finished"] else ""))

@@ -17,6 +17,7 @@ SUBCOMMANDS = {
     "magnetics": "hardware.benchmarks.magnetics",
     "localization": "hardware.benchmarks.localization",
     "sim": "hardware.benchmarks.sim",
+    "tissue": "hardware.benchmarks.tissue",
     "propulsion": "hardware.benchmarks.propulsion",
     "sweep": "hardware.benchmarks.sweep",
     "realtime": "hardware.benchmarks.realtime",

@@ -129,7 +129,7 @@ class ArrayConfig:
 
 @dataclass(frozen=True)
 class SimConfig:
-    tube: str = "phantom"
+    tube: str = "colon155"  # the loose pig colon (docs/simulation.md); "phantom": the easy bore
     seed: int = 0
     array_via_link: bool = False  # stream the sim array through the serial frame codec
     #: the simulated motor's CAN transport (hardware.sim.can_link): "virtual" (python-can's

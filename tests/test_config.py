@@ -42,7 +42,8 @@ def test_every_shipped_config_loads(path):
 
 def test_shipped_configs_parse():
     sim = load_config(CONFIGS / "sim.toml")
-    assert sim.arm.backend == "sim" and sim.sim.tube == "phantom"
+    assert sim.arm.backend == "sim" and sim.sim.tube == "colon155"  # the loose pig colon
+    assert load_config(CONFIGS / "phantom.toml").sim.tube == "phantom"  # one flag away
     hw = load_config(CONFIGS / "example-hardware.toml")
     assert (hw.arm.backend, hw.motor.backend, hw.array.backend) == ("ur5", "rmd", "serial")
     assert hw.motor.channel == "can0" and hw.motor.interface == "socketcan"

@@ -128,8 +128,9 @@ def test_closed_loop_moves_the_capsule_along_the_phantom(capsys):
     assert re.search(r"^\s+[\d.]+ s  PROPELLING$", out, flags=re.MULTILINE)
     true_mm = number(r"true progress: ([\d.]+) mm", out)[0]
     est_mm = number(r"travelled \(controller's estimate\): ([\d.]+) mm", out)[0]
-    # acquisition takes ~4 s; then the capsule moves along the phantom
-    assert true_mm > 40.0 and res["speed_mm_s"] > 2.0
+    # acquisition takes ~4 s; then the capsule moves along the phantom (μ 0.03 + the
+    # mucus film: several mm/s, ≈ 36 mm in the remaining 4 s at seed 0)
+    assert true_mm > 25.0 and res["speed_mm_s"] > 2.0
     # the controller's own odometry (2 mm steps of the filtered estimate) matches the truth
     assert est_mm == pytest.approx(true_mm, rel=0.2, abs=4.0)
     assert res["sim_seconds"] == pytest.approx(8.0, abs=0.02)
@@ -141,26 +142,39 @@ def test_custom_world_prints_what_changed_and_the_closer_magnet_wins(capsys):
     out = capsys.readouterr().out
     assert "changed: distance_m 0.15 → 0.11" in out
     assert res["changed"] == {"distance_m": (0.15, 0.11)}
-    assert re.search(r"tube 's-bend': 9 points, \d+ mm long, lumen Ø 13 mm", out)
+    assert re.search(r"tube 's-bend': 9 points, \d+ mm long, lumen Ø 32.1 mm", out)
     nominal, custom = res["nominal"], res["custom"]
-    # the collapsed 13 mm lumen loads the wall the same in both (it is the tissue's)
-    assert nominal["distension_load_N"] == custom["distension_load_N"] > 1.0
-    # 3.5× the drive at 11 cm: the capsule gets several times further
+    # the loose lumen loads the capsule the same in both (the tissue's: drape + weight,
+    # a tenth of a newton, nothing stretched)
+    p = ex.WorldParams()
+    weight = p.capsule_mass_kg * p.gravity_m_s2
+    assert nominal["rest_load_N"] == custom["rest_load_N"] == pytest.approx(
+        2 * p.drape_weight_N(0.01605) + weight)
+    assert 0.05 < nominal["rest_load_N"] < 0.2
+    # 3.5× the drive at 11 cm: the capsule gets further
     assert custom["travelled_m"] > 3 * nominal["travelled_m"] > 0
     load_n, friction_n, travelled_mm = number(
         r"(?m)^custom\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)", out)
     assert travelled_mm == pytest.approx(custom["travelled_m"] * 1e3, abs=0.05)
-    assert friction_n == pytest.approx(0.01 * load_n, abs=0.001)
+    assert friction_n == pytest.approx(0.03 * load_n, abs=0.001)
+
+
+def test_custom_world_a_stricture_loads_the_wall_as_a_hoop(capsys):
+    ex = load("04_custom_world.py")
+    res = ex.main(mode="DMA", seconds=0.5, radius_mm=7.0)
+    p = ex.WorldParams()
+    assert res["nominal"]["rest_load_N"] > p.distension_load_N(0.007) > 1.0  # newtons
+    assert "lumen Ø 14 mm" in capsys.readouterr().out
 
 
 def test_custom_world_flags_change_friction(capsys):
     ex = load("04_custom_world.py")
     res = _cli.run(ex.main, ["--mu", "0.003", "--d-m", "0.15", "--seconds", "2"])
-    assert res["changed"] == {"mu": (0.01, 0.003)}
-    assert res["custom"]["friction_N"] == pytest.approx(0.3 * res["nominal"]["friction_N"])
+    assert res["changed"] == {"mu": (0.03, 0.003)}
+    assert res["custom"]["friction_N"] == pytest.approx(0.1 * res["nominal"]["friction_N"])
     # less friction: less of the rotation is taken up by twisting the wall
     assert res["custom"]["peak_twist_rad"] < res["nominal"]["peak_twist_rad"]
-    assert "changed: mu 0.01 → 0.003" in capsys.readouterr().out
+    assert "changed: mu 0.03 → 0.003" in capsys.readouterr().out
 
 
 def test_rmd_motor_reaches_the_target_over_the_virtual_bus(capsys):

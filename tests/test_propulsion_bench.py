@@ -1,6 +1,8 @@
 """rrma-bench propulsion (contract 4/8), sweep and realtime: small, fast runs, and what the
-closed loop achieves: the phantom is easy for every mode, a magnet too weak to beat static
-friction moves nothing, CRMA twists the tissue more than RRMA."""
+closed loop achieves: the phantom (a bore held open: no drape, nothing to open ahead, a
+closed section in torsion) is easy for every mode, a magnet too weak to beat static
+friction moves nothing, CRMA twists the tissue more than RRMA (on the phantom and on the
+loose colon)."""
 
 from __future__ import annotations
 
@@ -90,6 +92,22 @@ def test_bad_flags_exit_2_naming_the_flag(argv, flag, capsys):
     assert flag in err and len(err.strip().splitlines()) == 1
 
 
+def test_set_reaches_every_run_and_unknown_names_list_the_valid_ones(tmp_path, capsys):
+    d = _run(tmp_path, "--modes", "rrma", "--set", "twist_free_length_m=0.15",
+             "--set", "mu=0.02")
+    assert d["world_overrides"] == {"twist_free_length_m": 0.15, "mu": 0.02}
+    run = d["results"]["rrma"]["runs"][0]
+    for k in ("mean_lateral_offset_mm", "max_abs_lateral_offset_mm", "mean_yaw_deg",
+              "max_abs_yaw_deg", "mean_normal_load_N"):
+        assert k in run
+    for argv in (["--set", "tube_stiffness=3"], ["--set", "mu"], ["--set", "mu=-1"]):
+        rc = bench.main(["propulsion", *argv, "--no-progress"])
+        err = capsys.readouterr().err
+        assert rc == 2 and "--set" in err and len(err.strip().splitlines()) == 1, err
+    rc = bench.main(["propulsion", "--set", "tube_stiffness=3", "--no-progress"])
+    assert "twist_free_length_m" in capsys.readouterr().err  # the valid names are listed
+
+
 def test_record_writes_one_mcap_per_run(tmp_path):
     pytest.importorskip("core.recording")
     rec = tmp_path / "rec"
@@ -122,6 +140,26 @@ def test_sweep_writes_csv_and_plots(tmp_path):
     assert {r["sweep"] for r in rows} == {"theta_ar", "mu", "map"}
     assert (out / "sweep_theta_ar.png").stat().st_size > 0
     assert (out / "regime_map.png").stat().st_size > 0
+
+
+def test_sweep_resistance_knob_scales_the_loose_colons_resistance():
+    """The sweep's resistance axis acts on colon155 (no stricture): the wall's resistance
+    beyond Coulomb (film + nose) scales with it, the Coulomb part does not."""
+    from hardware.benchmarks.sweep import _cell_changes
+    from hardware.benchmarks.tissue import measure
+    from hardware.sim.params import WorldParams
+
+    base = WorldParams()
+    res = []
+    for scale in (0.0, 1.0, 2.0):
+        _op, world = _cell_changes("resistance", scale, base)
+        r = measure("colon155", 0, base.replace(**world), [2.0], 0.0, 1.0)
+        res.append(r["resistance_N"][0])
+    assert res[0] < res[1] < res[2]
+    assert res[2] - res[0] == pytest.approx(2 * (res[1] - res[0]), rel=0.05)
+    # what is left at scale 0 is Coulomb: μ times the normal load of the push
+    n = measure("colon155", 0, base, [2.0], 0.0, 1.0)["normal_load_N"][0]
+    assert res[0] == pytest.approx(base.mu * n, rel=0.25)  # μ varies ± 20 % along the wall
 
 
 @pytest.mark.parametrize(
@@ -167,24 +205,27 @@ def _modes(tmp_path, *extra) -> dict:
 
 def test_rrma_propels_along_the_phantom_within_seconds(tmp_path):
     # acquisition (≈ 4 s: find the capsule, bring the magnet over it), then propulsion
-    r = _modes(tmp_path, "--tube", "phantom", "--modes", "rrma", "--time-limit", "6")["rrma"]
+    # (the acquisition takes ≈ 6 s since the controller's calibration manoeuvre; 10 s leaves
+    # ≥ 3 s of propulsion)
+    r = _modes(tmp_path, "--tube", "phantom", "--modes", "rrma", "--time-limit", "10")["rrma"]
     run = r["runs"][0]
     assert run["reason"] == "timeout" and run["propel_time_s"] > 1.0
-    assert run["travelled_mm"] > 20.0 and run["mean_speed_mm_s"] > 10.0  # tens of mm/s
+    assert run["travelled_mm"] > 15.0 and run["mean_speed_mm_s"] > 5.0  # ≈ 9 mm/s
     assert run["mean_loc_error_mm"] < 3.0 and run["mean_heading_error_deg"] < 10.0
 
 
 @pytest.mark.slow
-def test_the_phantom_is_easy_and_crma_twists_more_than_rrma(tmp_path):
-    # README: on the phantom all modes move at tens of mm/s; CRMA and RRMA always finish
-    res = _modes(tmp_path, "--tube", "phantom", "--modes", "dma,crma,rrma", "--time-limit", "25")
+def test_the_phantom_is_easy(tmp_path):
+    # README: on the phantom every mode moves at mm/s (DMA ≈ 1, CRMA and RRMA ≈ 7-8 mm/s:
+    # μ 0.03 and the mucus film against the 6 mN drive); CRMA and RRMA always finish
+    res = _modes(tmp_path, "--tube", "phantom", "--modes", "dma,crma,rrma", "--time-limit", "60")
     for mode in ("crma", "rrma"):
         assert res[mode]["success_rate"] == 1.0, res[mode]["runs"][0]
         assert res[mode]["runs"][0]["reason"] == "reached end"
-    for mode, r in res.items():
-        run = r["runs"][0]
-        assert run["travelled_mm"] > 100.0 and run["mean_speed_mm_s"] > 10.0, (mode, run)
     crma, rrma, dma = (res[m]["runs"][0] for m in ("crma", "rrma", "dma"))
+    for run in (crma, rrma):
+        assert run["travelled_mm"] > 100.0 and run["mean_speed_mm_s"] > 2.0, run
+    assert dma["travelled_mm"] > 30.0 and dma["mean_speed_mm_s"] > 0.5, dma  # slides
     assert res["crma"]["peak_twist_deg"] > 1.5 * res["rrma"]["peak_twist_deg"]
     assert dma["peak_twist_deg"] < 5.0  # dragged, not rotated
     # CRMA rolls the capsule on and on; RRMA's reciprocation cancels (net roll ≈ 0)
@@ -192,6 +233,22 @@ def test_the_phantom_is_easy_and_crma_twists_more_than_rrma(tmp_path):
     # the controller's roll estimate agrees with the simulator's true roll
     for run in (crma, rrma):
         assert run["net_roll_turns"] == pytest.approx(run["true_net_roll_turns"], abs=0.1)
+
+
+@pytest.mark.slow
+def test_crma_twists_the_colon_more_than_rrma(tmp_path):
+    # the loose colon (open-section wall): CRMA's one-way torque winds it up, RRMA's
+    # alternation keeps it to the wall's elastic swing; DMA hardly turns the capsule
+    res = _modes(tmp_path, "--tube", "colon155", "--modes", "dma,crma,rrma",
+                 "--time-limit", "30")
+    crma, rrma, dma = (res[m]["runs"][0] for m in ("crma", "rrma", "dma"))
+    assert res["crma"]["peak_twist_deg"] > 1.5 * res["rrma"]["peak_twist_deg"]
+    assert crma["peak_twist_deg"] > 180.0 and rrma["peak_twist_deg"] < 180.0
+    assert dma["peak_twist_deg"] < 0.5 * rrma["peak_twist_deg"]
+    assert abs(crma["net_roll_turns"]) > abs(rrma["net_roll_turns"])
+    for run in (crma, rrma, dma):
+        assert run["max_abs_lateral_offset_mm"] is not None
+        assert 0.05 < run["mean_normal_load_N"] < 1e3
 
 
 def test_a_magnet_too_weak_to_beat_static_friction_moves_nothing():
@@ -215,7 +272,7 @@ def test_a_magnet_too_weak_to_beat_static_friction_moves_nothing():
                   "alpha": math.radians(10.0), "beta": 0.0, "d": d,
                   "speed": math.radians(360.0)}
         run = run_trial({"mode": mode, "seed": 0, "tube": "phantom", "params": params,
-                         "world": {"actuator_moment_Am2": m_a}, "time_limit": 8.0,
+                         "world": {"actuator_moment_Am2": m_a}, "time_limit": 10.0,
                          "stuck_time": 30.0, "record": None})
         # the loop worked (capsule found and tracked, magnet over it, turning) ...
         assert run["reason"] == "timeout" and run["propel_time_s"] > 3.0, run

@@ -1,4 +1,4 @@
-"""``rrma-bench sim`` (contract 7): keys, units, flag errors, and what the physics gives:
+"""``rrma-bench sim`` (contracts 7, 11): keys, units, flag errors, and what the physics gives:
 the phantom is easy for every mode, a vertical tube impossible for all, and CRMA winds the
 tissue up where RRMA keeps the twist bounded."""
 
@@ -31,6 +31,30 @@ def test_sim_bench_writes_contract_keys(tmp_path, capsys):
     assert d["tube"] == "straight" and d["mode"] == "RRMA" and d["ticks"] == 30
     assert d["frames"] == (30 if d["sensors"] else 0)
     assert d["peak_twist_deg"] > 0  # RRMA turns the capsule: the wall twists with it
+
+
+def test_sim_bench_reports_the_lateral_freedom_keys_of_contract_11(capsys):
+    d = sim(capsys, "--tube", "colon155", "--mode", "rrma", "--duration", "2", "--no-sensors")
+    for k in ("lateral_offset_mm", "max_abs_lateral_offset_mm", "max_yaw_deg",
+              "mean_normal_load_N"):
+        assert isinstance(d[k], float), k
+    assert d["max_abs_lateral_offset_mm"] >= abs(d["lateral_offset_mm"])
+    assert 0.0 < d["max_abs_lateral_offset_mm"] < 12.7  # inside the lumen's lateral room
+    assert 0.0 < d["max_yaw_deg"] < 45.0
+    # the paper's point on a loose colon: ≈ 85–130 mN of wall load (PHYSICS.md), not N
+    assert 0.07 < d["mean_normal_load_N"] < 0.2
+    assert d["world_overrides"] == {}
+
+
+def test_sim_bench_set_changes_the_world_and_rejects_unknown_names(capsys):
+    base = sim(capsys, "--tube", "colon155", "--duration", "1", "--no-sensors")
+    wet = sim(capsys, "--tube", "colon155", "--duration", "1", "--no-sensors",
+              "--set", "film_coefficient_N_s_m=10", "--set", "mu=0.05")
+    assert wet["world_overrides"] == {"film_coefficient_N_s_m": 10.0, "mu": 0.05}
+    assert wet["travelled_mm"] < base["travelled_mm"]
+    rc = bench.main(["sim", "--set", "wall_stiffness=1", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "wall_stiffness" in err and "twist_free_length_m" in err
 
 
 def test_sim_bench_json_to_stdout_and_modes(capsys):
@@ -70,10 +94,11 @@ def test_sim_bench_bad_flags_exit_2_naming_the_flag(argv, word, capsys):
 
 @pytest.mark.parametrize("mode", ["dma", "crma", "rrma"])
 def test_the_phantom_is_easy_for_every_mode(mode, capsys):
-    # a straight lumen slightly wider than the capsule (README, docs/simulation.md):
-    # nothing to distend, only the weight's friction (≈ 1 mN) against ≈ 6 mN of drive
-    d = sim(capsys, "--tube", "phantom", "--mode", mode, "--duration", "1", "--no-sensors")
-    assert d["mean_speed_mm_s"] > 20.0, d  # tens of mm/s at least (open loop: > 100)
+    # a straight bore held open slightly wider than the capsule (README, docs/simulation.md):
+    # nothing to distend or to open ahead, no drape; ≈ 1 mN of Coulomb and the mucus film
+    # against ≈ 6 mN of drive
+    d = sim(capsys, "--tube", "phantom", "--mode", mode, "--duration", "2", "--no-sensors")
+    assert d["mean_speed_mm_s"] > 2.0, d  # mm/s (DMA ≈ 3, CRMA/RRMA ≈ 9 open loop)
     assert d["travelled_mm"] == pytest.approx(d["mean_speed_mm_s"] * d["sim_seconds"])
     assert d["synchronous_fraction"] == 1.0  # the moment follows the field: no pole slip
     if mode == "dma":

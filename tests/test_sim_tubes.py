@@ -23,12 +23,59 @@ def test_straight_tube_is_exact():
     assert math.isinf(t.min_curvature_radius)
 
 
-def test_colon155_matches_the_phantom():
+def test_colon155_is_a_loose_pig_colon():
     t = make_tube("colon155")
     assert t.length == pytest.approx(0.155, rel=1e-3)
     s, p, r = t.samples
     np.testing.assert_allclose(p[:, 2], WorldParams().tube_height_m)  # lies on the table
-    assert np.all(r < WorldParams().capsule_radius_m)  # narrower than the capsule
+    # a loose lumen that keeps its natural perimeter, twice the capsule's circumference:
+    # nothing is stretched
+    assert t.wall == "loose"
+    assert np.all(2 * np.pi * r > 1.9 * np.pi * WorldParams().capsule_diameter_m)
+    assert make_tube("phantom").wall == "open"
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_the_seeded_intestine_has_strictures_and_is_loose_elsewhere(seed):
+    p = WorldParams()
+    t = make_tube("intestine", seed=seed)
+    s, _, r = t.samples
+    tight = r < p.capsule_radius_m
+    assert 0 < np.mean(tight) < 0.05  # a few short tight segments
+    assert np.all(r >= 0.5 * p.intestine_stricture_diameter_m - 1e-9)
+    # each tight run is shorter than a stricture
+    edges = np.flatnonzero(np.diff(tight.astype(int)))
+    runs = np.diff(edges)[::2] * (s[1] - s[0]) if len(edges) > 1 else np.array([])
+    assert np.all(runs <= p.intestine_stricture_length_m + 0.002)
+    assert np.median(r) > 0.9 * 0.5 * p.intestine_inner_diameter_m * (
+        1 - p.intestine_diameter_variation)
+
+
+def test_lateral_frame_is_horizontal_and_right_handed():
+    for name in ("colon155", "intestine"):
+        t = make_tube(name, seed=1)
+        for si in np.linspace(0.01, t.length - 0.01, 40):
+            nl, gamma, kappa = t.lateral_fast(float(si))
+            tt, u1, u2 = t.frame(float(si))
+            nl = np.array(nl)
+            assert nl @ tt == pytest.approx(0.0, abs=1e-3)
+            assert abs(nl[2]) < 1e-9 and np.linalg.norm(nl) == pytest.approx(1.0)
+            nv = np.cross(nl, tt)
+            assert nv[2] > 0.9  # the in-section vertical points up
+            assert np.cos(gamma) * u1 + np.sin(gamma) * u2 == pytest.approx(nv, abs=2e-3)
+    c = make_tube("colon155")
+    # the C-curve of radius 0.12 m bends towards +y, i.e. to the left: κ_l = −1/0.12
+    assert c.lateral_fast(0.07)[2] == pytest.approx(-1 / 0.12, rel=0.02)
+
+
+def test_wall_kind_in_files(tmp_path):
+    f = tmp_path / "open.json"
+    f.write_text(json.dumps({"centreline": _GOOD, "radius": 0.009, "wall": "open"}))
+    assert load_tube(f).wall == "open"
+    assert load_tube(f).to_json()["wall"] == "open"
+    f.write_text(json.dumps({"centreline": _GOOD, "radius": 0.009, "wall": "soft"}))
+    with pytest.raises(TubeError, match="wall"):
+        load_tube(f)
 
 
 def test_arc_length_equals_chord_sum_and_tangent_is_derivative():

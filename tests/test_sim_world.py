@@ -17,13 +17,17 @@ from hardware.sim.world import OpenLoop, SimWorld
 
 #: an actuator too weak to matter (the world always has one): the capsule feels gravity only
 WEAK = dict(actuator_moment_Am2=1e-12, mu_variation=0.0)
+#: Coulomb alone: no mucus film, no nose/peel term, no drape (for the textbook cases)
+COULOMB = dict(film_coefficient_N_s_m=0.0, nose_resistance_N=0.0, drape_width_m=0.0)
+#: a wall too stiff in torsion to turn with the capsule (isolates the slip law)
+STIFF_WALL = dict(twist_shear_modulus_Pa=1e12)
 
 
 def _inclined_tube(angle_rad: float, length: float = 0.3, height: float = 0.08) -> Tube:
     """Straight tube rising at ``angle_rad`` along +s (in the x–z plane)."""
     d = np.array([math.cos(angle_rad), 0.0, math.sin(angle_rad)])
     p0 = np.array([-0.1, 0.0, height])
-    return Tube(np.stack([p0, p0 + length * d]), 0.0065, name="inclined")
+    return Tube(np.stack([p0, p0 + length * d]), 0.016, name="inclined")  # a loose colon
 
 
 def _run(world: SimWorld, mode: str, seconds: float, speed_dps: float = 360.0) -> OpenLoop:
@@ -69,12 +73,89 @@ def test_params_replace_validates_and_describe_has_every_field():
 
 
 def test_shared_figures_have_one_home():
-    """μ of the world and of rrma-analyze is one figure; the arm base is the layout's."""
+    """The world's μ is the one core.tissue_figures records (shared with rrma-analyze),
+    the middle of its range, inside the measured span; the arm base is the layout's."""
     p = WorldParams()
     assert p.mu == analysis.DEFAULT_MU == tissue_figures.WALL_FRICTION_MU
     lo, hi = tissue_figures.WALL_FRICTION_MU_RANGE
-    assert lo <= p.mu <= hi
+    assert WorldParams.field_range("mu") == (lo, hi)
+    assert p.mu == pytest.approx(0.5 * (lo + hi))  # the middle of PHYSICS.md's 0.01–0.05
+    mlo, mhi = tissue_figures.WALL_FRICTION_MU_MEASURED
+    assert mlo <= lo < hi <= mhi
     assert p.arm_base_position_m == ARM_BASE_IN_BED_M
+
+
+def test_every_range_has_its_nominal_in_the_middle_and_any_draw_is_a_world():
+    """Calibration, not tuning: each nominal is the middle of its stated range (geometric
+    middle for a range of a decade or more), and the corners of the study's ranges are
+    valid worlds."""
+    import dataclasses
+
+    from hardware.sim.params import estimated_ranges, range_middle, range_scale
+
+    p = WorldParams()
+    ranged = [f.name for f in dataclasses.fields(p) if WorldParams.field_range(f.name)]
+    assert len(ranged) >= 25
+    for name in ranged:
+        lo, hi = WorldParams.field_range(name)
+        assert getattr(p, name) == pytest.approx(range_middle(lo, hi), rel=1e-9, abs=1e-15), name
+        assert "estimate" in dict((r[0], r[3]) for r in p.describe())[name] or lo < hi
+    ranges = estimated_ranges()
+    for name in ("mu", "film_coefficient_N_s_m", "film_exponent", "nose_resistance_N",
+                 "drape_width_m", "drape_length_m", "trough_radius_m", "twist_free_length_m",
+                 "twist_shear_modulus_Pa", "twist_creep_s", "colon_inner_diameter_m"):
+        assert name in ranges
+    for lo, hi, scale in ranges.values():
+        assert scale == range_scale(lo, hi)
+        assert scale == ("log" if lo > 0 and hi / lo >= 10 * (1 - 1e-9) else "linear")
+    assert ranges["film_coefficient_N_s_m"][2] == "log" and ranges["mu"][2] == "linear"
+    for corner in (0, 1):
+        draw = {k: v[corner] for k, v in ranges.items()}
+        SimWorld("colon155", params=WorldParams(**draw), sensors=False).step(0.01)
+
+
+def test_loose_lumen_loads_closed_forms():
+    """PHYSICS.md's loose lumen: W_d = ρ g h w_d L_d on top; weight + W_d − lift at the
+    bottom; nothing stretched (the natural perimeter is twice the capsule's)."""
+    p = WorldParams()
+    wd = 1050 * 9.81 * p.wall_thickness_m * p.drape_width_m * p.drape_length_m
+    assert p.drape_weight_N() == pytest.approx(wd, rel=1e-12)
+    assert 0.016 <= wd <= 0.062  # PHYSICS.md's 16–62 mN
+    weight = p.capsule_mass_kg * p.gravity_m_s2
+    assert p.loose_lumen_loads_N(-weight) == pytest.approx((weight + wd, wd))
+    # the actuator's pull (37–72 mN at the paper's point) lifts part of the weight off
+    bottom, top = p.loose_lumen_loads_N(0.055 - weight)
+    assert bottom == pytest.approx(weight + wd - 0.055) and top == pytest.approx(wd)
+    assert 0.085 <= bottom + top <= 0.135  # PHYSICS.md: ≈ 85–126 mN
+    # a pull above weight + drape lifts the capsule against the top wall
+    assert p.loose_lumen_loads_N(0.2) == pytest.approx((0.0, 0.2))
+    r0 = 0.5 * p.colon_inner_diameter_m
+    assert p.distension_load_N(r0) == 0.0 and 2 * math.pi * r0 > 1.9 * math.pi * 0.016
+    assert p.lateral_room_m(r0) == pytest.approx(0.5 * math.pi * (r0 - 0.008))
+
+
+def test_open_section_twist_and_its_constriction_closed_forms():
+    """J = P h³/3 of a flattened tube (≈ 40× softer than a closed ring of the capsule's
+    radius); the fixed-end constriction N = E h ε sin²γ / r0 · π D L_c with tan γ = r0 ψ/L:
+    negligible at 90° over 10 cm, ≈ 0.5 N at 180°, several N at 360°, ∝ ψ⁴ when small."""
+    p = WorldParams()
+    r0, h = 0.5 * p.colon_inner_diameter_m, p.wall_thickness_m
+    assert p.torsion_constant_m4() == pytest.approx(2 * math.pi * r0 * h**3 / 3, rel=1e-12)
+    ring = 2 * math.pi * 0.008**3 * h
+    assert 20 < ring / p.torsion_constant_m4() < 60
+    assert p.twist_stiffness_N_m_rad == pytest.approx(
+        p.twist_shear_modulus_Pa * p.torsion_constant_m4() / p.twist_free_length_m)
+    for psi in (math.pi / 2, math.pi, 2 * math.pi):
+        tg = r0 * psi / p.twist_free_length_m
+        eps = math.sqrt(1 + tg * tg) - 1
+        sin2 = tg * tg / (1 + tg * tg)
+        n = p.wall_modulus_Pa * h * eps * sin2 / r0 * math.pi * 0.016 * p.contact_length_m
+        assert p.twist_constriction_N(psi) == pytest.approx(n, rel=1e-9)
+    assert p.twist_constriction_N(math.pi / 2) < 0.05
+    assert 0.3 < p.twist_constriction_N(math.pi) < 1.0
+    assert p.twist_constriction_N(2 * math.pi) > 3.0
+    small = p.twist_constriction_N(0.02)
+    assert p.twist_constriction_N(0.04) / small == pytest.approx(16.0, rel=1e-3)
 
 
 def test_distension_load_identity():
@@ -109,23 +190,25 @@ def test_capsule_at_rest_under_gravity_stays_put():
     assert tr["s_m"] == s0 and tr["speed_m_s"] == 0.0
     assert tr["roll_rad"] == pytest.approx(phi0, abs=1e-12)
     assert abs(tr["twist_rad"]) < 1e-12
-    # the wall carries the weight and the distension load
+    assert abs(tr["lateral_offset_m"]) < 1e-15 and abs(tr["yaw_rad"]) < 1e-12
+    # the trough carries weight and drape, the drape lies on top: nothing is distended
     p = w.params
-    expect = p.distension_load_N(0.0065) + p.capsule_mass_kg * p.gravity_m_s2
-    assert tr["normal_force_N"] == pytest.approx(expect, rel=1e-6)
+    wd, weight = p.drape_weight_N(), p.capsule_mass_kg * p.gravity_m_s2
+    assert tr["normal_bottom_N"] == pytest.approx(weight + wd, rel=1e-9)
+    assert tr["normal_top_N"] == pytest.approx(wd, rel=1e-9)
+    assert tr["normal_force_N"] == pytest.approx(weight + 2 * wd, rel=1e-9)
 
 
 def _slide_threshold(p: WorldParams) -> float:
-    return math.atan(p.mu)  # m g sin θ = μ m g cos θ without distension
+    return math.atan(p.mu)  # m g sin θ = μ m g cos θ (Coulomb alone, no drape)
 
 
 @pytest.mark.parametrize("factor, slides", [(0.8, False), (0.97, False), (1.05, True), (2.0, True)])
 def test_without_rotation_it_slides_only_when_the_axial_force_exceeds_mu_n(factor, slides):
-    # a lumen wider than the capsule: no distension, no lumen to open; N = m g cos θ
-    p = WorldParams().replace(colon_inner_diameter_m=0.02, **WEAK)
+    # a loose lumen, Coulomb alone (no film, nose or drape): N = m g cos θ
+    p = WorldParams().replace(**WEAK, **COULOMB)
     theta = factor * _slide_threshold(p)
-    tube = Tube(_inclined_tube(theta).control_points, 0.01, name="wide")
-    w = SimWorld(tube, params=p, sensors=False)
+    w = SimWorld(_inclined_tube(theta), params=p, sensors=False)
     w.place_capsule(0.2)
     s0 = w.s
     t_run = 1.0
@@ -142,42 +225,74 @@ def test_without_rotation_it_slides_only_when_the_axial_force_exceeds_mu_n(facto
     assert tr["friction_N"] == pytest.approx(p.mu * tr["normal_force_N"], rel=1e-9)
 
 
-def test_distension_holds_the_capsule_against_a_pull_below_mu_n_and_not_above():
-    """A magnetic pull along the tube against μN of the distended lumen (no rotation)."""
-    p = WorldParams().replace(mu_variation=0.0)
-    n_expect = p.distension_load_N(0.0065) + p.capsule_mass_kg * p.gravity_m_s2
-    for scale, moves in ((0.5, False), (0.95, False), (1.1, True), (3.0, True)):
-        w = SimWorld("straight", params=p, sensors=False)
-        pc = w.capsule_pose()[0]
-        # actuator ahead on the tube's axis, moment ⟂ axis: F = 3μ0 m_a m_c / (4π d⁴) along x
-        f_target = scale * p.mu * n_expect
-        d = (3e-7 * p.actuator_moment_Am2 * p.capsule_moment_Am2 / f_target) ** 0.25
-        w.arm.reset_pose(pc + [d, 0.0, 0.0], [1.0, 0.0, 0.0], check=False)
-        w.place_capsule(w.s, roll_rad=None)  # the ring aligned with the field
-        s0 = w.s
-        w.step(0.001)
-        tr = w.truth()
-        assert tr["magnetic_force_axial_N"] == pytest.approx(f_target, rel=0.02)
-        assert tr["normal_force_N"] == pytest.approx(n_expect, rel=1e-6)
-        for _ in range(20):
+def test_the_nose_term_holds_until_the_pull_exceeds_mu_n_plus_f_h():
+    """The rate-independent nose/peel term is a second static threshold, axial only:
+    m g sin θ must exceed μ N + F_h (no film, no drape)."""
+    p = WorldParams().replace(**WEAK, **{**COULOMB, "nose_resistance_N": 0.004})
+    weight = p.capsule_mass_kg * p.gravity_m_s2
+    for excess, slides in ((-0.0005, False), (0.0005, True)):
+        # solve m g sin θ − μ m g cos θ = F_h + excess for θ
+        theta, target = 0.0, p.nose_resistance_N + excess
+        for _ in range(50):
+            f = weight * (math.sin(theta) - p.mu * math.cos(theta)) - target
+            theta -= f / (weight * (math.cos(theta) + p.mu * math.sin(theta)))
+        w = SimWorld(_inclined_tube(theta), params=p, sensors=False)
+        w.place_capsule(0.2)
+        for _ in range(50):
             w.step(0.01)
-        assert (w.s > s0 + 1e-9) == moves
-        if not moves:
-            assert w.s == s0
+        assert (w.s < 0.2 - 1e-9) == slides
+        if slides:  # a = excess / m
+            assert w.v == pytest.approx(-excess / p.capsule_mass_kg * 0.5, rel=1e-4)
+
+
+def test_distension_holds_the_capsule_only_in_a_stricture():
+    """Hoop distension only where the natural perimeter is below the capsule's: a 13 mm
+    stricture squeezes the capsule with N = E ε h / R · π D L_c (9.8 N); a magnetic pull
+    of a few mN cannot move it there."""
+    p = WorldParams().replace(mu_variation=0.0)
+    tube = Tube([[-0.15, 0, 0.08], [0.15, 0, 0.08]], 0.0065, name="stricture")
+    w = SimWorld(tube, params=p, sensors=False)
+    w.place_capsule(w.s, roll_rad=None)
+    for _ in range(20):
+        w.step(0.01)
+    tr = w.truth()
+    assert tr["normal_force_N"] > p.distension_load_N(0.0065) > 9.0
+    assert abs(w.s - 0.0175) < 1e-6
+    loose = SimWorld("straight", params=p, sensors=False)
+    loose.step(0.01)
+    assert loose.truth()["normal_force_N"] < 0.2  # the loose colon: two orders below
 
 
 def test_magnetic_force_and_torque_match_core_magnetics():
+    """The bilinear coefficients in the capsule's frame (off the centreline, yawed) give
+    core.magnetics' dipole force and torque exactly."""
+    from hardware.sim.world import magnetic_load
+
     w = SimWorld("colon155", sensors=False)
     _run(w, "RRMA", 0.37)
+    assert abs(w.y) > 1e-5 and abs(w.chi) > 1e-4  # off the centreline and turned
+    w._update_field()  # the coefficients at the state now (a step freezes them per 10 ms)
     src = w.sources()
-    tr = w.truth()
     f = magnetics.dipole_force(src.actuator_position, src.actuator_moment,
                                src.capsule_position, src.capsule_moment)
-    np.testing.assert_allclose(tr["magnetic_force_N"], f, rtol=1e-9, atol=1e-12)
+    tau_m, fa, fv, fl, bt, _, _ = magnetic_load(w._coef, w.capsule_moment, math.cos(w._theta),
+                                                math.sin(w._theta), math.cos(w.phi),
+                                                math.sin(w.phi))
+    t = w.tube.tangent(w.s)
+    nl = np.array(w.tube.lateral_fast(w.s)[0])
+    fvec = fa * t + fv * np.cross(nl, t) + fl * nl
+    np.testing.assert_allclose(fvec, f, rtol=1e-9, atol=1e-12)
     b = magnetics.dipole_field(src.capsule_position, src.actuator_position, src.actuator_moment)
     tau = magnetics.dipole_torque(src.capsule_moment, b)
-    assert tr["magnetic_torque_axial_N_m"] == pytest.approx(float(tau @ src.capsule_axis),
-                                                            rel=1e-9, abs=1e-15)
+    assert tau_m == pytest.approx(float(tau @ src.capsule_axis), rel=1e-9, abs=1e-15)
+    assert bt == pytest.approx(float(b @ src.capsule_axis), rel=1e-9, abs=1e-15)
+    # the yaw torque (about t × n_l) the integrator uses: −M_c b_t sin(φ − γ)
+    k = w._chunk(w._coef.frame[4], w._coef.lateral)
+    yaw = -w.capsule_moment * bt * (math.sin(w.phi) * k.cg - math.cos(w.phi) * k.sg)
+    assert yaw == pytest.approx(float(tau @ np.cross(t, nl)), rel=1e-6, abs=1e-15)
+    # over one chunk the frozen coefficients stay within 2 % of the exact force
+    tr = w.truth()
+    np.testing.assert_allclose(tr["magnetic_force_N"], f, rtol=0.02, atol=2e-4 * np.linalg.norm(f))
     # the fast moment equals eq. (2) from core.actuation
     np.testing.assert_allclose(src.actuator_moment, w.actuator_moment_vector(), rtol=1e-12)
 
@@ -202,55 +317,212 @@ def test_start_state_is_the_operating_point():
 
 
 def test_rotating_field_is_followed_when_slow_and_lost_when_too_fast():
-    slow = SimWorld("straight", sensors=False)
+    # a wall stiff in torsion: the capsule rolls against its slip law, not a wound-up wall
+    slow = SimWorld("straight", params=WorldParams().replace(**STIFF_WALL), sensors=False)
     _run(slow, "CRMA", 1.0, speed_dps=360.0)
     phi0, t0 = slow.phi, slow.t
-    _run(slow, "CRMA", 2.0, speed_dps=360.0)
+    _run(slow, "CRMA", 1.0, speed_dps=360.0)
     rate_slow = math.degrees((slow.phi - phi0) / (slow.t - t0))
     assert rate_slow == pytest.approx(360.0, rel=0.01)
     assert slow.synchronous and slow.pole_slips == 0
 
-    fast = SimWorld("straight", sensors=False)
+    # at nominal the film lets it follow the motor's 1500°/s; a Newtonian film at the top
+    # of its range (c_f = 10 N·s/m) does not
+    thick = WorldParams().replace(film_coefficient_N_s_m=10.0, film_exponent=1.0, **STIFF_WALL)
+    fast = SimWorld("straight", params=thick, sensors=False)
     _run(fast, "CRMA", 1.0, speed_dps=1500.0)
     phi0, t0 = fast.phi, fast.t
-    _run(fast, "CRMA", 2.0, speed_dps=1500.0)
+    _run(fast, "CRMA", 1.0, speed_dps=1500.0)
     rate_fast = math.degrees((fast.phi - phi0) / (fast.t - t0))
     assert rate_fast < 0.5 * 1500.0  # the capsule cannot follow
     assert not fast.synchronous and fast.pole_slips > 5
-    # the capacity it lost to: peak magnetic torque below friction + viscous drag at 1500°/s
+    # the capacity it lost to: peak magnetic torque below the slip law's roll drag at
+    # 1500°/s on a wall that does not turn
     p = fast.params
-    tq_needed = p.mu * p.distension_load_N(0.0065) * p.capsule_radius_m
-    tq_needed += p.roll_viscous_N_m_s * math.radians(1500.0)
+    tq_needed = p.roll_drag_torque_N_m(p.capsule_radius_m * math.radians(1500.0),
+                                       fast.truth()["normal_force_N"])
     src = fast.sources()
     b = magnetics.dipole_field(src.capsule_position, src.actuator_position, src.actuator_moment)
     b_perp = b - (b @ src.capsule_axis) * src.capsule_axis
     assert p.capsule_moment_Am2 * 2.0 * np.linalg.norm(b_perp) < 2 * tq_needed
 
 
-def test_rotation_relieves_axial_friction():
-    """With the capsule rolling the axial friction is μN·v/|slip| ≪ μN (isotropic Coulomb)."""
-    w = SimWorld("straight", sensors=False)
-    _run(w, "CRMA", 2.0)
+def test_roll_drag_stays_below_the_torque_capacity_at_the_papers_point():
+    """PHYSICS.md's consistency check: rolling at 360°/s on a wall that does not turn
+    (the worst case: all of ωR is slip) needs less torque than the magnet can give over a
+    turn at α = 10°, d = 15 cm (M_c |B_⊥| ≥ 1.9 mN·m)."""
+    w = SimWorld("colon155", sensors=False)
+    _run(w, "RRMA", 1.0)
+    p = w.params
+    cap, n_max = math.inf, 0.0
+    c = w._coef
+    for th in np.linspace(0.0, 2 * math.pi, 73):
+        b1 = math.cos(th) * c.B1[0] + math.sin(th) * c.B1[1]
+        b2 = math.cos(th) * c.B2[0] + math.sin(th) * c.B2[1]
+        cap = min(cap, p.capsule_moment_Am2 * math.hypot(b1, b2))
+    for _ in range(100):
+        w.step(0.01)
+        n_max = max(n_max, w.truth()["normal_force_N"])
+    drag = p.roll_drag_torque_N_m(p.capsule_radius_m * math.radians(360.0), n_max, 0.0025)
+    assert 1.7e-3 < cap < 2.2e-3
+    assert drag < 0.5 * cap, (drag, cap)
+
+
+def test_a_constant_speed_push_gives_mu_n_plus_film_plus_nose():
+    """Pushed at constant v without rotation the wall resists with μN + c_f (v/u_ref)^(n−1) v
+    + F_h, and holds nothing sideways."""
+    p = WorldParams().replace(**WEAK)
+    w = SimWorld("straight", params=p, sensors=False)
+    for v in (0.001, 0.0025, 0.005):
+        w.place_capsule(0.1)
+        w.drive(v)
+        for _ in range(30):
+            w.step(0.01)
+        tr = w.truth()
+        n = tr["normal_force_N"]
+        film = p.film_coefficient_N_s_m * (v / p.film_ref_speed_m_s) ** (p.film_exponent - 1) * v
+        expect = p.mu * n + film + p.nose_resistance_N
+        assert tr["friction_axial_N"] == pytest.approx(expect, rel=1e-6)
+        assert tr["film_axial_N"] == pytest.approx(film, rel=1e-6)
+        assert tr["nose_force_N"] == pytest.approx(p.nose_resistance_N, rel=1e-9)
+        assert tr["friction_axial_N"] == pytest.approx(p.axial_resistance_N(v, n), rel=1e-6)
+    w.drive(None)
+
+
+def test_rotation_divides_the_axial_coulomb_part_by_omega_r_over_v():
+    """Rolling at ωR ≫ v on a wall that does not turn: the axial Coulomb part is
+    μN·v/√(v² + ω²R²) ≈ μN·v/(ωR); the film's axial part is relieved the same way
+    (it acts on the same slip) and the nose term not at all."""
+    p = WorldParams().replace(**WEAK)
+    w = SimWorld("straight", params=p, sensors=False)
+    v, omega, r = 0.0025, math.radians(360.0), p.capsule_radius_m
+    u = math.hypot(v, omega * r)
+    w.place_capsule(0.1)
+    w.drive(v, omega, hold_wall=True)
+    for _ in range(30):
+        w.step(0.01)
     tr = w.truth()
-    fmax = w._mu_grid[0] * tr["normal_force_N"]
-    assert abs(tr["friction_axial_N"]) < 0.2 * fmax
-    assert tr["speed_m_s"] > 0  # it advances
-    dma = SimWorld("straight", sensors=False)
-    _run(dma, "DMA", 2.0)
-    assert dma.s == pytest.approx(0.0175, abs=1e-12)  # 6 mN cannot beat μN ≈ 0.1 N
+    n = tr["normal_force_N"]
+    coulomb = p.mu * n * v / u
+    film = p.film_coefficient_N_s_m * (u / p.film_ref_speed_m_s) ** (p.film_exponent - 1) * v
+    assert tr["friction_axial_N"] == pytest.approx(coulomb + film + p.nose_resistance_N, rel=1e-6)
+    assert coulomb == pytest.approx(p.mu * n / (omega * r / v), rel=2e-3)
+    still = p.axial_resistance_N(v, n)
+    assert tr["friction_axial_N"] < 0.6 * still
+    assert tr["friction_axial_N"] - p.nose_resistance_N < 0.25 * (still - p.nose_resistance_N)
+    w.drive(None)
 
 
-def test_friction_dissipates():
+def test_friction_only_dissipates_and_stays_within_the_slip_law():
     w = SimWorld("colon155", sensors=False)
     loop = OpenLoop(w, ScheduleParams(mode=Mode.CRMA))
+    p = w.params
     for _ in range(150):
         loop.tick()
         tr = w.truth()
         assert tr["friction_axial_N"] * tr["speed_m_s"] >= -1e-15
         slip = tr["roll_rate_rad_s"] - tr["twist_rate_rad_s"]
         assert tr["friction_torque_N_m"] * slip >= -1e-15
-        assert tr["friction_N"] <= w.params.mu * (1 + 3 * w.params.mu_variation) * tr[
-            "normal_force_N"] + 1e-12
+        bound = p.mu * (1 + 3 * p.mu_variation) * tr["normal_force_N"]
+        bound += p.film_force_N(max(tr["slip_m_s"], 1e-3)) * 3 + p.nose_resistance_N
+        assert tr["friction_N"] <= bound + 1e-12
+
+
+def _energy(w: SimWorld) -> float:
+    """Kinetic + elastic energy (J) of the capsule, the trough and the twist body (no
+    magnet, level tube: gravity does no work)."""
+    p = w.params
+    k1, k2 = w._twist[0], w._twist[1]
+    nb = p.capsule_mass_kg * p.gravity_m_s2 + p.drape_weight_N(w.tube.radius(w.s))
+    kt = 1.0 / p.trough_radius_m
+    return (0.5 * p.capsule_mass_kg * (w.v**2 + w.ydot**2) + 0.5 * w._I * w.phidot**2
+            + 0.5 * w._Iy * w.chidot**2 + 0.5 * nb * kt * (w.y**2 + w._ell**2 * w.chi**2)
+            + 0.5 * k1 * (w.psi - w.psi_k - w.psi_f) ** 2 + 0.5 * k2 * w.psi_k**2)
+
+
+def test_energy_is_only_dissipated():
+    """No magnet, a level loose tube, the capsule thrown sideways, rolling, yawing and
+    moving along, the wall twisted: the mechanical energy never grows."""
+    p = WorldParams().replace(**WEAK)
+    w = SimWorld("straight", params=p, sensors=False)
+    w.place_capsule(0.15)
+    w.v, w.ydot, w.phidot, w.chidot = 0.02, 0.01, 20.0, 0.5
+    w.y, w.chi, w.psi = 0.003, 0.1, 0.3
+    e = [_energy(w)]
+    for _ in range(300):
+        w.step(0.002)
+        e.append(_energy(w))
+    de = np.diff(e)
+    assert np.all(de <= 1e-12 * e[0]), de.max()
+    assert e[-1] < 0.5 * e[0]
+
+
+def _run_direction(world: SimWorld, seconds: float, sign: float) -> list[float]:
+    """CRMA at 360°/s in the direction ``sign`` (±1) with the actuator kept over the true
+    capsule; the lateral offset (m) after every tick."""
+    loop = OpenLoop(world, ScheduleParams(mode=Mode.CRMA))
+
+    class _OneWay:
+        theta = math.radians(world.motor_model.angle_deg)
+
+        def step(self, dt):
+            self.theta += sign * math.radians(360.0) * dt
+            return self.theta
+
+    loop.schedule = _OneWay()  # type: ignore[assignment]
+    out = []
+    for _ in range(int(round(seconds / loop.dt))):
+        loop.tick()
+        out.append(world.y)
+    return out
+
+
+def test_rolling_drifts_sideways_one_way_under_crma_and_cancels_under_rrma():
+    """Top and bottom contacts slip in opposite directions under roll: the bottom carries
+    more load, so the capsule is pushed sideways, the way depending on the sense of
+    rotation; RRMA alternates and its drift averages out."""
+    p = WorldParams().replace(mu_variation=0.0, **STIFF_WALL)
+    drift = {}
+    for sign in (1.0, -1.0):
+        w = SimWorld("straight", params=p, sensors=False)
+        y = _run_direction(w, 3.0, sign)
+        drift[sign] = float(np.mean(y[100:]))
+    assert drift[1.0] * drift[-1.0] < 0  # opposite sides
+    assert abs(drift[1.0]) > 1e-4 and abs(drift[-1.0]) > 1e-4  # 0.1 mm at least
+    assert drift[1.0] == pytest.approx(-drift[-1.0], rel=0.25)  # mirror images
+    rrma = SimWorld("straight", params=p, sensors=False)
+    loop = OpenLoop(rrma, ScheduleParams(mode=Mode.RRMA))
+    ys = []
+    for _ in range(800):
+        loop.tick()
+        ys.append(rrma.y)
+    # the lateral magnetic force swings it by ± a few mm each stroke, but on average (2–8 s)
+    # the offset cancels
+    assert max(map(abs, ys)) > abs(drift[1.0])
+    assert abs(float(np.mean(ys[200:]))) < 0.1 * min(abs(drift[1.0]), abs(drift[-1.0]))
+
+
+def test_the_trough_and_the_side_wall_restore_the_capsule():
+    """Put off the centreline and turned, the capsule slides back towards the trough's
+    bottom (k_y = N_bottom / trough radius) until friction holds it; beyond the lateral
+    room the taut side wall pushes it back."""
+    p = WorldParams().replace(**WEAK)
+    w = SimWorld("straight", params=p, sensors=False)
+    w.place_capsule(0.15)
+    w.y, w.chi = 0.006, 0.3
+    for _ in range(300):
+        w.step(0.01)
+    assert 0.0 <= w.y < 0.006 and 0.0 <= w.chi < 0.3
+    # the remaining offset is held by static friction: k_y·y ≤ μN
+    n = w.truth()["normal_force_N"]
+    kb = w.truth()["normal_bottom_N"] / p.trough_radius_m
+    assert kb * w.y <= p.mu * n * 1.01
+    room = p.lateral_room_m(w.tube.radius(w.s))
+    w.place_capsule(0.15)
+    w.y = room + 0.002
+    w.step(0.002)
+    tr = w.truth()
+    assert tr["normal_side_N"] > 0 and w.ydot < 0
 
 
 # ------------------------------------------------------------------------------
@@ -286,6 +558,24 @@ def test_world_twist_is_the_tissue_kernel_under_the_wall_torque():
         tw.psi, tw.psi_k, tw.psi_f = before
         assert tw.advance(torque, 0.01) == pytest.approx(w.psi, rel=1e-12, abs=1e-18)
     assert abs(w.psi) > 0.01  # CRMA has twisted the wall
+
+
+def test_a_stick_passes_the_full_magnetic_torque_to_the_wall():
+    """CRMA on the loose colon: the open-section wall is soft, the capsule sticks to it at
+    times (once the twist has squeezed it, always); while stuck, the torque on the wall is
+    the magnetic torque (less the tiny roll inertia), not the μNR of a sliding contact."""
+    w = SimWorld("straight", sensors=False)
+    loop = OpenLoop(w, ScheduleParams(mode=Mode.CRMA))
+    stuck = []
+    for _ in range(300):
+        loop.tick()
+        tr = w.truth()
+        if tr["slip_m_s"] < 1e-12:
+            stuck.append((tr["friction_torque_N_m"], tr["magnetic_torque_axial_N_m"]))
+    assert len(stuck) > 50
+    for wall, magnet in stuck:
+        assert wall == pytest.approx(magnet, rel=0.15)
+    assert max(abs(m) for _, m in stuck) > 10 * w.params.mu * 0.16 * w.params.capsule_radius_m
 
 
 def test_alternating_torque_keeps_the_twist_bounded():
@@ -355,15 +645,16 @@ def test_step_and_place_validate():
 def test_step_size_does_not_change_the_physics_much():
     a = SimWorld("straight", sensors=False)
     b = SimWorld("straight", params=WorldParams().replace(substep_s=0.0005), sensors=False)
-    _run(a, "CRMA", 3.0)
-    _run(b, "CRMA", 3.0)
-    assert a.psi == pytest.approx(b.psi, rel=0.03)
+    _run(a, "RRMA", 3.0)
+    _run(b, "RRMA", 3.0)
+    assert a.peak_twist == pytest.approx(b.peak_twist, rel=0.03)
     assert a.s - 0.0175 == pytest.approx(b.s - 0.0175, rel=0.05)
+    assert a.s - 0.0175 > 0.003  # it moved
 
 
 def test_finishes_at_the_end_of_the_tube():
-    p = WorldParams().replace(colon_inner_diameter_m=0.02, **WEAK)
-    w = SimWorld(Tube(_inclined_tube(-0.3).control_points, 0.01), params=p, sensors=False)
+    p = WorldParams().replace(**WEAK, **COULOMB)
+    w = SimWorld(_inclined_tube(-0.3), params=p, sensors=False)
     for _ in range(300):
         w.step(0.01)
     tr = w.truth()
@@ -391,19 +682,19 @@ def test_close_is_idempotent_and_realtime_pacer_sleeps_to_the_wall_clock():
 
 
 def test_steady_rolling_speed_balances_the_resistances():
-    """Quasi-static balance along the tube: F_axial = F_env(v) + μN·v/√(v² + (R·ω_rel)²)."""
-    p = WorldParams().replace(mu_variation=0.0)
+    """Quasi-static balance along the tube under CRMA (a wall stiff in torsion, so the
+    slip is R·φ̇): F_axial = F_h + (μN/|u| + c_film(|u|))·v, u = (v, R·ω_rel)."""
+    p = WorldParams().replace(mu_variation=0.0, **STIFF_WALL)
     w = SimWorld("straight", params=p, sensors=False)
     _run(w, "CRMA", 3.0)
     tr = w.truth()
     v = tr["speed_m_s"]
     w_rel = tr["roll_rate_rad_s"] - tr["twist_rate_rad_s"]
     r = p.capsule_radius_m
-    coulomb = p.mu * tr["normal_force_N"] * v / math.hypot(v, r * w_rel)
-    resist = p.env_resistance_N(v, 0.0065) + coulomb
-    assert v > 0
+    resist = p.axial_resistance_N(v, tr["normal_force_N"], r * w_rel)
+    assert v > 0.001  # mm/s under rotation
     assert tr["magnetic_force_axial_N"] == pytest.approx(resist, rel=0.03)
-    assert tr["friction_axial_N"] == pytest.approx(coulomb, rel=0.03)
+    assert tr["friction_axial_N"] == pytest.approx(resist, rel=0.03)
 
 
 @pytest.mark.parametrize("name, seed", [("straight", 0), ("colon155", 0), ("intestine", 0),

@@ -183,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--theta-ar", type=theta_ar_list, default=theta_ar_list("10,30,50,70,90"),
                    metavar="LIST", help=f"RRMA half-ranges θ_ar: {THETA_AR_DEG}, each larger "
                    "than --step (default 10,30,50,70,90)")
-    mu_lo, mu_hi = tissue_figures.WALL_FRICTION_MU_RANGE
+    mu_lo, mu_hi = tissue_figures.WALL_FRICTION_MU_MEASURED
     v.add_argument("--mu", type=MU, default=analysis.DEFAULT_MU, metavar="MU",
                    help=f"wall friction coefficient of the capsule's shell, in {MU} (default "
                    f"{analysis.DEFAULT_MU:g}, an estimate: {mu_lo:g}-{mu_hi:g} measured on "

@@ -23,6 +23,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -89,6 +90,10 @@ _OPERATOR_FLAG_HELP = (
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p, trials_default=5)
+    p.add_argument("--set", dest="set_params", action="append", default=[],
+                   metavar="NAME=VALUE",
+                   help="a WorldParams field of every run's world (repeatable; SI units as "
+                        "the field's name says), e.g. --set twist_free_length_m=0.15")
     p.add_argument("--json", metavar="PATH|-", default=None, type=output_file(stdout=True),
                    help="write results as JSON ('-': stdout); its directory must exist")
     p.add_argument("--record", metavar="DIR", default=None, type=output_dir(),
@@ -206,6 +211,9 @@ class TrialMonitor:
         self.head_err: list[float] = []
         self.peak_twist = 0.0
         self.truth = truth0
+        #: during propulsion: Σ and extremes of the lateral offset (m), the yaw (rad) of the
+        #: capsule's axis from the local tangent (its heading drift) and the normal load (N)
+        self.lat = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # Σy, max|y|, Σχ, max|χ|, ΣN, ticks
 
     def observe(self, snap) -> str | None:
         """Record one tick; the reason the run ends, or None."""
@@ -221,8 +229,18 @@ class TrialMonitor:
             if self.t_prop is None:
                 self.t_prop, self.s_prop = world.t, float(truth["s_m"])
             self.head_err.append(_angle_deg(snap.heading, truth["capsule_axis"]))
+            y, chi = float(truth.get("lateral_offset_m", 0.0)), float(truth.get("yaw_rad", 0.0))
+            lat = self.lat
+            lat[0] += y
+            lat[1] = max(lat[1], abs(y))
+            lat[2] += chi
+            lat[3] = max(lat[3], abs(chi))
+            lat[4] += float(truth.get("normal_force_N", 0.0))
+            lat[5] += 1
         if truth.get("finished"):
-            return "reached end"
+            # dragged through by the magnet while the controller was still acquiring: the
+            # mode never ran, so the run does not score as the mode's success
+            return "reached end" if self.t_prop is not None else "reached end while acquiring"
         if snap.state in (ControllerState.FAULT, ControllerState.ESTOP):
             return f"fault: {snap.reason}"
         if snap.state == ControllerState.PAUSED and snap.reason.startswith("stuck"):
@@ -253,8 +271,21 @@ class TrialMonitor:
             "mean_loc_error_mm": float(np.mean(self.loc_err) * 1e3) if self.loc_err else None,
             "loc_ok_fraction": float(len(self.loc_err) / max(1, ticks)),
             "mean_heading_error_deg": float(np.mean(self.head_err)) if self.head_err else None,
+            **self._lateral_summary(),
             "sim_seconds": float(t_end - self.t_start),
         }
+
+    def _lateral_summary(self) -> dict:
+        """Lateral offset (signed mean, to the right looking along the tube; largest |·|),
+        heading drift (the capsule axis' yaw from the tangent: signed mean, largest |·|) and
+        mean normal load over the propulsion ticks (None before propulsion)."""
+        sy, my, sc, mc, sn, n = self.lat
+        if n == 0:
+            return dict.fromkeys(("mean_lateral_offset_mm", "max_abs_lateral_offset_mm",
+                                  "mean_yaw_deg", "max_abs_yaw_deg", "mean_normal_load_N"))
+        return {"mean_lateral_offset_mm": 1e3 * sy / n, "max_abs_lateral_offset_mm": 1e3 * my,
+                "mean_yaw_deg": math.degrees(sc / n), "max_abs_yaw_deg": math.degrees(mc),
+                "mean_normal_load_N": sn / n}
 
 
 def run_trial(spec: dict) -> dict:
@@ -344,40 +375,79 @@ def summarize(runs: list[dict]) -> dict:
         "mean_loc_error_mm": mean("mean_loc_error_mm", runs),
         "mean_heading_error_deg": mean("mean_heading_error_deg", runs),
         "mean_travelled_mm": mean("travelled_mm", runs),
+        "mean_lateral_offset_mm": mean("mean_lateral_offset_mm", runs),
+        "mean_abs_lateral_offset_mm": _mean_abs(runs, "mean_lateral_offset_mm"),
+        "max_abs_lateral_offset_mm": max((r["max_abs_lateral_offset_mm"] or 0.0 for r in runs),
+                                         default=0.0),
+        "mean_yaw_deg": mean("mean_yaw_deg", runs),
+        "mean_abs_yaw_deg": _mean_abs(runs, "mean_yaw_deg"),
+        "max_abs_yaw_deg": max((r["max_abs_yaw_deg"] or 0.0 for r in runs), default=0.0),
+        "mean_normal_load_N": mean("mean_normal_load_N", runs),
         "reasons": {k: sum(r["reason"].split(":")[0] == k for r in runs)
                     for k in sorted({r["reason"].split(":")[0] for r in runs})},
         "runs": runs,
     }
 
 
-def format_table(results: dict, title: str = "") -> str:
-    def f(v, fmt):
-        return "—".rjust(int(fmt.split(".")[0])) if v is None else format(v, fmt)
+def _mean_abs(runs: list[dict], key: str) -> float | None:
+    """Mean over the runs of |run[key]| (runs without it left out), or None."""
+    v = [abs(r[key]) for r in runs if r.get(key) is not None]
+    return float(np.mean(v)) if v else None
 
-    head = (f"{'mode':<5} {'trials':>6} {'success':>8} {'speed mm/s':>10} {'all runs':>8} "
-            f"{'peak twist °':>12} "
-            f"{'twist>limit':>11} "
-            f"{'|net roll| turns':>16} {'loc err mm':>10} {'heading err °':>13} "
-            f"{'travelled mm':>12}  reasons")
-    lines = [title, head, "-" * len(head)] if title else [head, "-" * len(head)]
-    for mode, r in results.items():
-        reasons = ", ".join(f"{k} {n}" for k, n in r["reasons"].items())
-        lines.append(
-            f"{mode.upper():<5} {r['trials']:>6d} {r['success_rate'] * 100:>7.0f}% "
-            f"{f(r['mean_speed_mm_s'], '10.2f')} {f(r['mean_speed_all_mm_s'], '8.3f')} "
-            f"{r['peak_twist_deg']:>12.1f} "
-            f"{r.get('twist_limit_exceeded_rate', 0.0) * 100:>10.0f}% "
-            f"{r['mean_abs_net_roll_turns']:>16.2f} {f(r['mean_loc_error_mm'], '10.2f')} "
-            f"{f(r['mean_heading_error_deg'], '13.1f')} {f(r['mean_travelled_mm'], '12.1f')}  "
-            f"{reasons}"
-        )
-    return "\n".join(lines)
+
+def _cell(v, fmt: str, suffix: str = "") -> str:
+    """One value as the table shows it ("—" when there is none)."""
+    return "—" if v is None else format(v, fmt) + suffix
+
+
+#: the table's columns: (header, the cell from one mode's results); every header and its
+#: cells are right-aligned to one width (the widest of them), so nothing drifts
+_TABLE_COLUMNS: tuple[tuple[str, Callable[[dict], str]], ...] = (
+    ("trials", lambda r: f"{r['trials']:d}"),
+    ("success", lambda r: _cell(r["success_rate"] * 100, ".0f", "%")),
+    ("speed mm/s (successes)", lambda r: _cell(r["mean_speed_mm_s"], ".2f")),
+    ("speed mm/s (all runs)", lambda r: _cell(r["mean_speed_all_mm_s"], ".3f")),
+    ("peak twist °", lambda r: _cell(r["peak_twist_deg"], ".1f")),
+    ("twist > limit", lambda r: _cell(r.get("twist_limit_exceeded_rate", 0.0) * 100, ".0f",
+                                      "%")),
+    ("|net roll| turns", lambda r: _cell(r["mean_abs_net_roll_turns"], ".2f")),
+    ("loc err mm", lambda r: _cell(r["mean_loc_error_mm"], ".2f")),
+    ("heading err °", lambda r: _cell(r["mean_heading_error_deg"], ".1f")),
+    ("travelled mm", lambda r: _cell(r["mean_travelled_mm"], ".1f")),
+    ("lateral mm (max)", lambda r: f"{_cell(r.get('mean_abs_lateral_offset_mm'), '.2f')} "
+                                   f"({r.get('max_abs_lateral_offset_mm', 0.0):.2f})"),
+    ("yaw ° (max)", lambda r: f"{_cell(r.get('mean_abs_yaw_deg'), '.1f')} "
+                              f"({r.get('max_abs_yaw_deg', 0.0):.1f})"),
+)
+
+
+def format_table(results: dict, title: str = "") -> str:
+    """The results as a text table: one row per mode, every column as wide as its widest
+    cell or header (a header never sits off its numbers), then the end reasons."""
+    rows = [[mode.upper(), *(cell(r) for _h, cell in _TABLE_COLUMNS),
+             ", ".join(f"{k} {n}" for k, n in r["reasons"].items())]
+            for mode, r in results.items()]
+    header = ["mode", *(h for h, _c in _TABLE_COLUMNS), "reasons"]
+    widths = [max(len(x) for x in col) for col in zip(header, *rows, strict=True)]
+
+    def line(cells: list[str]) -> str:
+        first, *mid, last = cells
+        return "  ".join([first.ljust(widths[0]),
+                          *(c.rjust(w) for c, w in zip(mid, widths[1:-1], strict=True)),
+                          last]).rstrip()
+
+    head = line(header)
+    out = [title] if title else []
+    return "\n".join([*out, head, "-" * len(head), *(line(r) for r in rows)])
 
 
 def run(args) -> int:
     modes = parse_modes(args.modes)
     check_common(args)
+    from hardware.sim.params import parse_overrides
     from hardware.sim.tubes import make_tube
+
+    world = parse_overrides(getattr(args, "set_params", None))
 
     try:
         tube = make_tube(args.tube, args.seed)
@@ -394,7 +464,7 @@ def run(args) -> int:
         for k in range(args.trials):
             specs.append({
                 "mode": mode, "seed": args.seed + k, "tube": args.tube,
-                "params": operator_params(args, mode), "world": {},
+                "params": operator_params(args, mode), "world": dict(world),
                 "time_limit": args.time_limit, "stuck_time": args.stuck_time_s,
                 "record": args.record, "can": args.can,
             })
@@ -419,6 +489,7 @@ def run(args) -> int:
                    "at rest aligned with the actuator's field (not seeded)",
         "params": {"theta_ar_deg": args.theta_ar_deg, "alpha_deg": args.alpha_deg,
                    "beta_deg": args.beta_deg, "d_mm": args.d_mm, "speed_dps": args.speed_dps},
+        "world_overrides": world,
         "time_limit_s": args.time_limit or default_time_limit(tube.length),
         "jobs": args.jobs,
         "can": args.can,

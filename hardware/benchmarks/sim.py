@@ -7,7 +7,11 @@ JSON (SI unless the key says otherwise): ``sim_seconds``, ``wall_seconds``,
 ``realtime_factor`` (sim s per wall s), plus ``tube``, ``mode``, ``seed``,
 ``ticks``, ``frames``, ``travelled_mm``, ``mean_speed_mm_s``, ``progress``,
 ``finished``, ``peak_twist_deg``, ``final_twist_deg``, ``synchronous_fraction``,
-``per_tick_ms`` and, with ``--profile``, ``profile`` (a text summary also on stderr).
+``per_tick_ms``, and (contract 11) ``lateral_offset_mm`` (time-mean signed offset of the
+capsule centre from the centreline along t̂ × ẑ, to the right looking along the tube),
+``max_abs_lateral_offset_mm``, ``max_yaw_deg`` (capsule axis vs the local tangent),
+``mean_normal_load_N``, ``mean_yaw_deg``, ``world_overrides``; with ``--profile``,
+``profile`` (a text summary also on stderr).
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import sys
 import time
 
 from core.cli.args import SEED, bounded, operator_range, output_file
+from hardware.sim.params import parse_overrides
 
 HELP = "simulated world alone, open loop at the operating point: realtime factor (contract 7)"
 
@@ -47,6 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="read one sensor frame per tick (default)")
     parser.add_argument("--no-sensors", dest="sensors", action="store_false",
                         help="skip the sensor frames")
+    parser.add_argument("--set", dest="set_params", action="append", default=[],
+                        metavar="NAME=VALUE",
+                        help="a WorldParams field (repeatable), e.g. --set mu=0.02")
     parser.add_argument("--json", metavar="PATH|-", default=None, type=output_file(stdout=True),
                         help="write the JSON result ('-': stdout); its directory must exist")
     parser.add_argument("--profile", action="store_true",
@@ -58,6 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _make_world(args):
     from pathlib import Path
 
+    from hardware.sim.params import WorldParams
     from hardware.sim.tubes import TUBE_NAMES, load_tube
     from hardware.sim.world import SimWorld
 
@@ -70,7 +79,8 @@ def _make_world(args):
                 f"--tube must be one of {', '.join(TUBE_NAMES)} or a .json/.csv/.npz file, "
                 f"got {args.tube!r}"
             )
-    return SimWorld(tube, seed=args.seed, sensors=args.sensors)
+    params = WorldParams().replace(**parse_overrides(getattr(args, "set_params", None)))
+    return SimWorld(tube, params=params, seed=args.seed, sensors=args.sensors)
 
 
 def _profiler(enabled: bool):
@@ -93,9 +103,10 @@ def _progress_bar(enabled: bool, total: int, desc: str):
                 leave=False)
 
 
-def _run_ticks(loop, n: int, profiler, bar) -> tuple[int, int, float]:
+def _run_ticks(loop, n: int, profiler, bar, lateral: list) -> tuple[int, int, float]:
     """Tick the open loop ``n`` times or until the capsule reaches the tube's end;
-    returns (ticks, synchronous ticks, wall seconds of the loop alone)."""
+    returns (ticks, synchronous ticks, wall seconds of the loop alone); ``lateral`` gets
+    Σy, max|y| (m), Σχ, max|χ| (rad), ΣN (N) over the ticks."""
     world = loop.world
     if profiler is not None:
         profiler.start()
@@ -105,6 +116,12 @@ def _run_ticks(loop, n: int, profiler, bar) -> tuple[int, int, float]:
         loop.tick()
         ticks += 1
         sync_ticks += world.synchronous
+        y, chi = world.y, world.chi
+        lateral[0] += y
+        lateral[1] = max(lateral[1], abs(y))
+        lateral[2] += chi
+        lateral[3] = max(lateral[3], abs(chi))
+        lateral[4] += world._out.normal
         if bar is not None and (i & 63) == 63:
             bar.update(64)
         if world.finished:
@@ -117,11 +134,13 @@ def _run_ticks(loop, n: int, profiler, bar) -> tuple[int, int, float]:
     return ticks, sync_ticks, wall
 
 
-def _result(args, loop, mode: str, s0: float, ticks: int, sync_ticks: int, wall: float) -> dict:
-    """The JSON of contract 7 (SI unless the key says otherwise)."""
+def _result(args, loop, mode: str, s0: float, ticks: int, sync_ticks: int, wall: float,
+            lateral: list) -> dict:
+    """The JSON of contracts 7 and 11 (SI unless the key says otherwise)."""
     world = loop.world
     tr = world.truth()
     sim_s = world.t
+    k = max(ticks, 1)
     return {
         "tube": world.tube.name,
         "tube_length_m": world.tube.length,
@@ -141,6 +160,12 @@ def _result(args, loop, mode: str, s0: float, ticks: int, sync_ticks: int, wall:
         "peak_twist_deg": math.degrees(tr["peak_twist_rad"]),
         "final_twist_deg": math.degrees(tr["twist_rad"]),
         "synchronous_fraction": sync_ticks / max(ticks, 1),
+        "lateral_offset_mm": 1e3 * lateral[0] / k,
+        "max_abs_lateral_offset_mm": 1e3 * lateral[1],
+        "mean_yaw_deg": math.degrees(lateral[2] / k),
+        "max_yaw_deg": math.degrees(lateral[3]),
+        "mean_normal_load_N": lateral[4] / k,
+        "world_overrides": parse_overrides(getattr(args, "set_params", None)),
     }
 
 
@@ -156,7 +181,10 @@ def _emit(out: dict, json_path: str | None) -> None:
         print(
             f"{out['tube']} {out['mode']}: {out['sim_seconds']:.2f} sim s in "
             f"{out['wall_seconds']:.2f} wall s = {out['realtime_factor']:.1f}x real time; "
-            f"travelled {out['travelled_mm']:.2f} mm, peak twist {out['peak_twist_deg']:.1f} deg"
+            f"travelled {out['travelled_mm']:.2f} mm, peak twist {out['peak_twist_deg']:.1f} deg, "
+            f"lateral {out['lateral_offset_mm']:+.2f} mm "
+            f"(max {out['max_abs_lateral_offset_mm']:.2f}), max yaw {out['max_yaw_deg']:.1f} deg, "
+            f"mean N {1e3 * out['mean_normal_load_N']:.0f} mN"
         )
 
 
@@ -175,8 +203,9 @@ def run(args) -> int:
     s0 = world.s
     profiler = _profiler(args.profile)
     bar = _progress_bar(args.progress, n, f"sim {world.tube.name} {sched.mode}")
-    ticks, sync_ticks, wall = _run_ticks(loop, n, profiler, bar)
-    out = _result(args, loop, str(sched.mode), s0, ticks, sync_ticks, wall)
+    lateral = [0.0] * 5
+    ticks, sync_ticks, wall = _run_ticks(loop, n, profiler, bar, lateral)
+    out = _result(args, loop, str(sched.mode), s0, ticks, sync_ticks, wall, lateral)
     if profiler is not None:
         text = profiler.output_text(unicode=False, color=False)
         out["profile"] = text

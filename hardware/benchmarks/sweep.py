@@ -5,10 +5,12 @@ seeding: trial k uses world seed SEED+k) with one parameter changed:
 
 * operating point: θ_ar (RRMA only — DMA and CRMA do not use it), α, d;
 * tissue parameters the literature leaves uncertain (``shared/PHYSICS.md``):
-  friction coefficient μ (``WorldParams.mu``), environmental resistance (a
-  scale on the viscoelastic loss part of the wall, ``wall_modulus_instant_Pa −
-  wall_modulus_Pa``, which sets the Zhang-form resistance of opening the lumen)
-  and wall torsional stiffness (a scale on ``twist_shear_modulus_Pa``);
+  friction coefficient μ (``WorldParams.mu``), environmental resistance (one scale on
+  every resistance of the wall besides Coulomb: the mucus film's coefficient
+  ``film_coefficient_N_s_m``, the nose/peel force ``nose_resistance_N`` and, where a
+  stricture is opened, the viscoelastic loss part ``wall_modulus_instant_Pa −
+  wall_modulus_Pa`` of the Zhang-form resistance; on a loose colon the first two are
+  the whole of it) and wall torsional stiffness (a scale on ``twist_shear_modulus_Pa``);
 * a 2-D regime map μ × resistance per mode: where DMA stalls and rotation helps.
 
 Outputs in ``--out DIR``: ``sweep.csv`` (one row per cell and mode),
@@ -54,7 +56,8 @@ _AXES = {
     "d": ("--d-list", "d (mm)", "110,130,150,170", _op_values("d")),
     "mu": ("--mu-list", "friction coefficient μ (1)", "0.003,0.01,0.02,0.04",
            BoundedList(bounded(0, 1), MAX_VALUES)),
-    "resistance": ("--resistance-list", "environmental resistance scale (× nominal)",
+    "resistance": ("--resistance-list",
+                   "environmental resistance scale: film, nose, stricture loss (× nominal)",
                    "0.25,1,2,4", BoundedList(bounded(0, 100, "× nominal"), MAX_VALUES)),
     "stiffness": ("--stiffness-list", "wall torsional stiffness scale (× nominal)",
                   "0.25,1,4", BoundedList(bounded(0, 100, "× nominal", lo_open=True),
@@ -86,12 +89,22 @@ def _cell_changes(name: str, value: float, base_world) -> tuple[dict, dict]:
     if name == "mu":
         return {}, {"mu": value}
     if name == "resistance":
-        er = base_world.wall_modulus_Pa
-        de = base_world.wall_modulus_instant_Pa - er
-        return {}, {"wall_modulus_instant_Pa": er + max(value, 1e-6) * de}
+        return {}, resistance_changes(value, base_world)
     if name == "stiffness":
         return {}, {"twist_shear_modulus_Pa": base_world.twist_shear_modulus_Pa * value}
     raise ValueError(f"unknown sweep {name!r}")
+
+
+def resistance_changes(scale: float, base_world) -> dict:
+    """WorldParams overrides scaling every non-Coulomb resistance of the wall by ``scale``
+    (≥ 0): the mucus film's coefficient, the nose/peel force, and the viscoelastic loss
+    part of the stricture-opening resistance (kept a hair above zero: the wall's
+    instantaneous modulus must exceed its relaxed one)."""
+    er = base_world.wall_modulus_Pa
+    de = base_world.wall_modulus_instant_Pa - er
+    return {"film_coefficient_N_s_m": base_world.film_coefficient_N_s_m * scale,
+            "nose_resistance_N": base_world.nose_resistance_N * scale,
+            "wall_modulus_instant_Pa": er + max(scale, 1e-6) * de}
 
 
 def _parse_only(text: str) -> list[str]:

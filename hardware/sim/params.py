@@ -19,11 +19,34 @@ from core import magnetics, tissue_figures
 from core.layout import ARM_BASE_IN_BED_M
 
 #: metadata keys used on every field
-_UNIT, _SRC = "unit", "source"
+_UNIT, _SRC, _LO, _HI, _DRAW = "unit", "source", "lo", "hi", "draw"
 
 
-def _p(default, unit: str, source: str):
-    return field(default=default, metadata={_UNIT: unit, _SRC: source})
+def _p(default, unit: str, source: str, lo: float | None = None, hi: float | None = None,
+       draw: bool = True):
+    """A field with its unit and source and, for an uncertain value, its range [lo, hi].
+
+    ``draw``: the field is one a prior-predictive study draws (a tissue or contact figure,
+    see :func:`estimated_ranges`); scenario and geometry estimates carry a range with
+    ``draw=False``. The nominal value of a ranged field is the middle of its range (the
+    geometric middle where the range spans a decade or more): chosen before any outcome.
+    """
+    meta: dict = {_UNIT: unit, _SRC: source}
+    if lo is not None or hi is not None:
+        if lo is None or hi is None or not lo <= hi:
+            raise ValueError(f"a range needs lo <= hi, got {lo!r}, {hi!r}")
+        meta.update({_LO: float(lo), _HI: float(hi), _DRAW: bool(draw)})
+    return field(default=default, metadata=meta)
+
+
+def range_scale(lo: float, hi: float) -> str:
+    """``"log"`` if [lo, hi] spans a decade or more (lo > 0), else ``"linear"``."""
+    return "log" if lo > 0 and hi / lo >= 10.0 * (1.0 - 1e-9) else "linear"
+
+
+def range_middle(lo: float, hi: float) -> float:
+    """The middle of a range on its own scale (geometric mean for a log range)."""
+    return math.sqrt(lo * hi) if range_scale(lo, hi) == "log" else 0.5 * (lo + hi)
 
 
 @dataclass(frozen=True)
@@ -34,7 +57,8 @@ class WorldParams:
     capsule_diameter_m: float = _p(0.016, "m", "paper Sec. IV-A: 16 mm shell")
     capsule_length_m: float = _p(0.035, "m", "paper Sec. IV-A: 35 mm shell")
     shell_thickness_m: float = _p(
-        0.001, "m", "estimate: 1 mm FDM-printed PLA wall (typical minimum for a sealed shell)"
+        0.001, "m", "estimate: 1 mm FDM-printed PLA wall (typical minimum for a sealed shell)",
+        lo=0.0008, hi=0.0012, draw=False,
     )
     pla_density_kg_m3: float = _p(1240.0, "kg/m³", "PLA 1.24 g/cm³ (NatureWorks Ingeo datasheet)")
     ring_outer_diameter_m: float = _p(0.0128, "m", "paper Sec. IV-A: ring OD 12.8 mm")
@@ -54,107 +78,188 @@ class WorldParams:
         "N38SH ring, B_r 1.20 T: B_r·V/μ0 (core.magnetics preset)",
     )
 
-    # -- friction ---------------------------------------------------------------------
+    # -- the slip law: Coulomb + shear-thinning mucus film + nose/peel -----------------
     mu: float = _p(
         tissue_figures.WALL_FRICTION_MU,
         "1",
-        "estimate (core.tissue_figures.WALL_FRICTION_MU, shared with rrma-analyze): PLA is a "
-        "hard polymer like polycarbonate; PHYSICS.md gives 0.0004–0.018 for polymers/steel on "
-        "porcine small-intestine lumen (Lyle et al. 2013) and 0.007–0.054 for a steel sled "
-        "(Lyle et al. 2013b); 0.01 lies inside both",
+        "estimate (core.tissue_figures.WALL_FRICTION_MU, shared with rrma-analyze): "
+        "PHYSICS.md model forms, μ 0.01–0.05 for the shell on mucus-covered lumen (Lyle et "
+        "al. 2013: 0.0004–0.018 polymers/steel; Lyle et al. 2013b: 0.007–0.054 steel sled, "
+        "rising with speed); the middle of 0.01–0.05",
+        lo=tissue_figures.WALL_FRICTION_MU_RANGE[0], hi=tissue_figures.WALL_FRICTION_MU_RANGE[1],
     )
     mu_variation: float = _p(
         0.2,
         "1",
         "estimate: relative spread of μ along the wall (mucus, folds), smooth seeded "
         "noise; Lyle 2013b report ~±30 % between sites",
+        lo=0.1, hi=0.3,
     )
     mu_variation_wavelength_m: float = _p(
-        0.03, "m", "estimate: shortest wavelength of the μ heterogeneity (about a fold spacing)"
+        0.035, "m", "estimate: shortest wavelength of the μ heterogeneity (about a fold "
+        "spacing, 2–5 cm)", lo=0.02, hi=0.05,
     )
-    roll_viscous_N_m_s: float = _p(
-        1.1e-4,
-        "N·m·s",
-        "estimate: Couette drag of a mucus film, η·2πR³L/h with η ≈ 0.1 Pa·s (shear-thinned "
-        "mucus), film h ≈ 0.1 mm, R = 8 mm, L = 35 mm",
+    film_coefficient_N_s_m: float = _p(
+        math.sqrt(3.0),
+        "N·s/m",
+        "estimate (PHYSICS.md: c_f 0.3–10 N·s/m): mucus-film drag F = c_f·(|u|/u_ref)^(n−1)·u "
+        "on the slip u relative to the wall at the reference slip u_ref; geometric middle",
+        lo=0.3, hi=10.0,
+    )
+    film_exponent: float = _p(
+        0.65,
+        "1",
+        "estimate (PHYSICS.md: n 0.3–1): shear-thinning power-law index of porcine mucus "
+        "(its friction falls with speed); n = 1 is Newtonian",
+        lo=0.3, hi=1.0,
+    )
+    film_ref_speed_m_s: float = _p(
+        0.0025, "m/s", "PHYSICS.md: u_ref = 2.5 mm/s, the slip at which c_f is stated "
+        "(a definition, not a figure to vary)",
+    )
+    film_plateau_speed_m_s: float = _p(
+        math.sqrt(3e-5 * 3e-4),
+        "m/s",
+        "estimate: below this slip the film is Newtonian (mucus has a zero-shear "
+        "viscosity plateau; Carreau-like), 0.03–0.3 mm/s; geometric middle",
+        lo=3e-5, hi=3e-4,
+    )
+    nose_resistance_N: float = _p(
+        0.0025,
+        "N",
+        "estimate (PHYSICS.md: F_h 0–5 mN): rate-independent nose/peel resistance to axial "
+        "motion (mucosal peel energy ≈ 0.55 J/m², tack ≈ 2 J/m², Terry et al. 2012); not "
+        "relieved by rotation",
+        lo=0.0, hi=0.005,
     )
 
-    # -- lumen and wall (distension contact load) ------------------------------------
+    # -- lumen: a loose (flattened) tube keeps its perimeter -------------------------------
     colon_inner_diameter_m: float = _p(
-        0.013,
+        0.0321,
         "m",
-        "estimate: ex-vivo pig colon, not insufflated (flattened, collapsed); insufflated it "
-        "is 32.1 mm (PHYSICS.md, PMC7047728); must be < 16 mm so the capsule distends it",
+        "pig colon, insufflated Ø 32.1 ± 3.9 mm (PHYSICS.md, PMC7047728): the natural "
+        "(open) diameter; at rest the colon lies flattened and keeps its perimeter π·D ≈ "
+        "101 mm, twice the capsule's 50 mm: nothing is stretched",
+        lo=0.0282, hi=0.0360,
     )
     phantom_inner_diameter_m: float = _p(
         0.018,
         "m",
         "estimate: the paper's Sec. III-B idealization, 'a fixed tubular intestine with an "
-        "inner diameter slightly larger than the capsule's diameter' (16 mm): no distension, "
-        "so no lumen-opening resistance; the bench phantom of the default console world",
+        "inner diameter slightly larger than the capsule's diameter' (16 mm): a bore held "
+        "open (no drape, no distension); the bench phantom, one flag from the default world",
+        lo=0.017, hi=0.019, draw=False,
     )
     intestine_inner_diameter_m: float = _p(
-        0.013,
+        0.025,
         "m",
-        "estimate: collapsed small intestine at rest; open it is ≈ 25 mm in humans "
-        "(Helander & Fändriks 2014), the paper says ≈ 2 cm",
+        "human small intestine ≈ 2.5 cm (Helander & Fändriks 2014; the paper says ≈ 2 cm): "
+        "natural diameter of the seeded intestine between strictures",
+        lo=0.020, hi=0.030, draw=False,
     )
     intestine_diameter_variation: float = _p(
-        0.15, "1", "estimate: relative spread of the natural diameter along the seeded intestine"
+        0.15, "1", "estimate: relative spread of the natural diameter along the seeded "
+        "intestine", lo=0.05, hi=0.25, draw=False,
+    )
+    intestine_stricture_spacing_m: float = _p(
+        0.75, "m", "estimate: mean spacing of tight segments (strictures, contracted "
+        "segments) along the seeded intestine, where the natural perimeter is below the "
+        "capsule's", lo=0.5, hi=1.0, draw=False,
+    )
+    intestine_stricture_diameter_m: float = _p(
+        0.014, "m", "estimate: natural diameter at a stricture's narrowest (< the 16 mm "
+        "capsule: it distends there)", lo=0.012, hi=0.016, draw=False,
+    )
+    intestine_stricture_length_m: float = _p(
+        0.02, "m", "estimate: length of a stricture segment", lo=0.01, hi=0.03, draw=False,
+    )
+
+    # -- wall: loads on a loose lumen ----------------------------------------------------
+    wall_density_kg_m3: float = _p(
+        1050.0, "kg/m³", "PHYSICS.md: ρ ≈ 1050 kg/m³ (soft tissue)",
+    )
+    wall_thickness_m: float = _p(
+        0.00175, "m", "estimate (PHYSICS.md: h 1.5–2 mm): pig colon / small-intestine wall",
+        lo=0.0015, hi=0.002,
+    )
+    drape_width_m: float = _p(
+        0.040, "m", "estimate (PHYSICS.md: w_d ≤ half the perimeter): width of the wall "
+        "draped over the capsule; 30–50 mm gives PHYSICS.md's 16–62 mN drape weight",
+        lo=0.030, hi=0.050,
+    )
+    drape_length_m: float = _p(
+        0.0475, "m", "estimate (PHYSICS.md: L_d 35–60 mm): length of the draped wall resting "
+        "on the capsule", lo=0.035, hi=0.060,
+    )
+    trough_radius_m: float = _p(
+        0.0205, "m", "estimate (PHYSICS.md: 16–25 mm): radius of the trough the loose tube "
+        "lies in; the lateral restoring stiffness is k_y = N_bottom / radius",
+        lo=0.016, hi=0.025,
+    )
+    contact_length_m: float = _p(
+        0.025,
+        "m",
+        "estimate: length of the shell in contact with the wall (cylindrical 19 mm part "
+        "plus part of the domed ends of the 35 mm shell): the squeezed length of the "
+        "stricture and twist loads, the lever of the pitch and yaw moments",
+        lo=0.019, hi=0.031,
     )
     wall_modulus_Pa: float = _p(
         180e3,
         "Pa",
         "porcine small intestine, circumferential low-strain modulus 180 ± 17 kPa "
-        "(Terry et al. 2014, PHYSICS.md)",
+        "(Terry et al. 2014, PHYSICS.md): the hoop of a stricture, the helical fibres of a "
+        "twisted segment, the taut side of the flattened tube",
+        lo=163e3, hi=197e3,
     )
     wall_modulus_instant_Pa: float = _p(
         270e3,
         "Pa",
         "estimate: instantaneous (unrelaxed) modulus of the standard linear solid, 1.5× the "
-        "relaxed one: peak loss tangent ΔE/(2√(E_r·E_i)) ≈ 0.2, typical of soft tissue "
-        "(Smith et al. 2005 fit an SLS; constants not reported)",
+        "relaxed one (1.2–1.8×): peak loss tangent ≈ 0.2, typical of soft tissue (Smith et "
+        "al. 2005 fit an SLS; constants not reported); only where a stricture is distended",
+        lo=216e3, hi=324e3,
     )
     wall_relaxation_s: float = _p(
-        1.0, "s", "estimate: SLS relaxation time of the wall (Smith et al. 2005: order seconds)"
-    )
-    wall_thickness_m: float = _p(
-        0.0015, "m", "estimate: pig colon / small-intestine wall 1–2 mm (histology, typical)"
-    )
-    contact_length_m: float = _p(
-        0.025,
-        "m",
-        "estimate: length of the shell in contact with the distended wall (cylindrical "
-        "19 mm part plus part of the domed ends of the 35 mm shell)",
+        1.0, "s", "estimate: SLS relaxation time of the wall (Smith et al. 2005: order "
+        "seconds); only where a stricture is distended", lo=0.1, hi=10.0,
     )
 
-    # -- tissue twist (Burgers body driven by the friction torque) --------------------
+    # -- tissue twist (Burgers body driven by the torque passed to the wall) --------------
     twist_free_length_m: float = _p(
         0.10,
         "m",
-        "estimate: length of bowel between the capsule and the nearest fixation "
-        "(mesentery / the phantom's clamps) that twists",
+        "estimate (PHYSICS.md: the decisive unmeasured quantity): length of bowel between "
+        "the capsule and the nearest fixation (mesentery / the ex-vivo colon's clamps) "
+        "that twists; 5–15 cm",
+        lo=0.05, hi=0.15,
     )
     twist_shear_modulus_Pa: float = _p(
-        60e3, "Pa", "E/3 of the 180 kPa wall (incompressible isotropic estimate)"
+        81e3, "Pa", "estimate: E/3 (incompressible isotropic) of the low-strain moduli, "
+        "180 kPa circumferential to 307 kPa longitudinal (Terry et al. 2014)",
+        lo=60e3, hi=102e3,
     )
     twist_delayed_ratio: float = _p(
         1.0,
         "1",
         "estimate: Kelvin (delayed-elastic) stiffness relative to the instantaneous one",
+        lo=0.25, hi=4.0,
     )
-    twist_delay_s: float = _p(2.0, "s", "estimate: Kelvin retardation time of the twist")
+    twist_delay_s: float = _p(2.0, "s", "estimate: Kelvin retardation time of the twist "
+                              "(order seconds)", lo=0.5, hi=8.0)
     twist_creep_s: float = _p(
-        30.0,
+        math.sqrt(10.0 * 100.0),
         "s",
         "estimate: Maxwell flow time constant c/k of the twist: sustained torque creeps "
-        "(tissue and mesentery slide), order tens of seconds",
+        "(tissue and mesentery slide), order tens of seconds (10–100 s, geometric middle)",
+        lo=10.0, hi=100.0,
     )
     twist_damping_ratio_s: float = _p(
         0.05,
         "s",
         "estimate: local wall damping c0 as a time constant c0/k of the tube's instantaneous "
         "twist response",
+        lo=0.01, hi=0.25,
     )
     twist_limit_deg: float = _p(
         180.0, "deg", "PHYSICS.md: obstruction follows a twist beyond ≈ 180° (clinical)"
@@ -168,6 +273,7 @@ class WorldParams:
         "estimate: height of the bowel above the sensor plane for a supine patient: ≈ 1 cm "
         "board/mattress plus ≈ 7 cm from the back skin to the mid small bowel (abdominal "
         "antero-posterior depth ≈ 20 cm, bowel in its middle third)",
+        lo=0.06, hi=0.10, draw=False,
     )
     intestine_length_m: float = _p(
         3.0,
@@ -176,7 +282,8 @@ class WorldParams:
         "what one session would explore",
     )
     intestine_min_curvature_radius_m: float = _p(
-        0.035, "m", "estimate: ≥ the 35 mm capsule length so it fits the bends"
+        0.035, "m", "estimate: ≥ the 35 mm capsule length so it fits the bends",
+        lo=0.035, hi=0.035, draw=False,
     )
     intestine_region_m: tuple[float, float] = _p(
         (0.48, 0.36),
@@ -185,7 +292,8 @@ class WorldParams:
         "with a 3 cm margin",
     )
     intestine_height_amplitude_m: float = _p(
-        0.01, "m", "estimate: vertical undulation of the bowel loops (± 1 cm)"
+        0.01, "m", "estimate: vertical undulation of the bowel loops (± 1 cm)",
+        lo=0.0, hi=0.02, draw=False,
     )
 
     # -- operating point (paper Sec. IV) ------------------------------------------------
@@ -202,7 +310,8 @@ class WorldParams:
     )
     arm_reach_m: float = _p(0.85, "m", "UR5 spec: 850 mm reach")
     arm_min_height_m: float = _p(
-        0.10, "m", "estimate: lowest allowed actuator centre above the sensor plane"
+        0.10, "m", "estimate: lowest allowed actuator centre above the sensor plane",
+        lo=0.10, hi=0.10, draw=False,
     )
     arm_speed_m_s: float = _p(1.0, "m/s", "UR5 spec: TCP speed ≤ 1 m/s")
     arm_accel_m_s2: float = _p(
@@ -231,8 +340,11 @@ class WorldParams:
             "capsule_diameter_m", "capsule_length_m", "shell_thickness_m", "pla_density_kg_m3",
             "ring_outer_diameter_m", "ring_inner_diameter_m", "ring_length_m",
             "ndfeb_density_kg_m3", "actuator_moment_Am2", "capsule_moment_Am2",
+            "film_exponent", "film_ref_speed_m_s", "film_plateau_speed_m_s",
             "colon_inner_diameter_m", "intestine_inner_diameter_m", "phantom_inner_diameter_m",
-            "wall_modulus_Pa",
+            "intestine_stricture_spacing_m", "intestine_stricture_diameter_m",
+            "intestine_stricture_length_m", "wall_density_kg_m3", "drape_length_m",
+            "trough_radius_m", "wall_modulus_Pa",
             "wall_modulus_instant_Pa", "wall_relaxation_s", "wall_thickness_m",
             "contact_length_m", "twist_free_length_m",
             "twist_shear_modulus_Pa", "twist_delayed_ratio", "twist_delay_s", "twist_creep_s",
@@ -244,13 +356,17 @@ class WorldParams:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"WorldParams.{name} must be a finite number > 0, got {v!r}")
-        nonneg = ["mu", "mu_variation", "roll_viscous_N_m_s", "gravity_m_s2",
+        nonneg = ["mu", "mu_variation", "film_coefficient_N_s_m", "nose_resistance_N",
+                  "drape_width_m", "gravity_m_s2",
                   "intestine_diameter_variation", "intestine_height_amplitude_m",
                   "arm_min_height_m"]
         for name in nonneg:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"WorldParams.{name} must be a finite number >= 0, got {v!r}")
+        if not self.film_exponent <= 1.0:
+            raise ValueError(f"WorldParams.film_exponent must be in (0, 1] (shear-thinning or "
+                             f"Newtonian), got {self.film_exponent}")
         if not self.ring_inner_diameter_m < self.ring_outer_diameter_m < self.capsule_diameter_m:
             raise ValueError(
                 "WorldParams needs ring_inner_diameter_m < ring_outer_diameter_m < "
@@ -282,12 +398,21 @@ class WorldParams:
             raise ValueError(f"unknown WorldParams field(s) {bad}; allowed: {sorted(names)}")
         return dataclasses.replace(self, **changes)
 
+    @staticmethod
+    def field_range(name: str) -> tuple[float, float] | None:
+        """(lo, hi) of a field's stated range, or None for a field without one."""
+        f = _FIELDS[name]
+        return (f.metadata[_LO], f.metadata[_HI]) if _LO in f.metadata else None
+
     def describe(self) -> list[tuple[str, object, str, str]]:
-        """(name, value, unit, source) of every field, then the derived quantities."""
-        rows = [
-            (f.name, getattr(self, f.name), f.metadata[_UNIT], f.metadata[_SRC])
-            for f in dataclasses.fields(self)
-        ]
+        """(name, value, unit, source) of every field (a ranged field's source ends with
+        its range), then the derived quantities."""
+        rows = []
+        for f in dataclasses.fields(self):
+            src = f.metadata[_SRC]
+            if _LO in f.metadata:
+                src += f" [range {f.metadata[_LO]:.4g}–{f.metadata[_HI]:.4g}]"
+            rows.append((f.name, getattr(self, f.name), f.metadata[_UNIT], src))
         d = self.derived()
         rows += [(k, v[0], v[1], "derived") for k, v in d.items()]
         return rows
@@ -338,8 +463,84 @@ class WorldParams:
         r_mid = self.capsule_radius_m - 0.5 * self.shell_thickness_m
         return self.ring_mass_kg * (ro * ro + ri * ri) / 2.0 + self.shell_mass_kg * r_mid**2
 
+    @property
+    def yaw_inertia_kg_m2(self) -> float:
+        """About a transverse axis through the centre: ring m((R_o²+R_i²)/4 + L_r²/12) plus
+        the shell as a thin-walled cylinder of the capsule's length m(r_mid²/2 + L²/12)."""
+        ro, ri = 0.5 * self.ring_outer_diameter_m, 0.5 * self.ring_inner_diameter_m
+        r_mid = self.capsule_radius_m - 0.5 * self.shell_thickness_m
+        ring = self.ring_mass_kg * ((ro * ro + ri * ri) / 4.0 + self.ring_length_m**2 / 12.0)
+        shell = self.shell_mass_kg * (r_mid**2 / 2.0 + self.capsule_length_m**2 / 12.0)
+        return ring + shell
+
+    # -- loads on a loose lumen -----------------------------------------------------------
+    def drape_weight_N(self, inner_radius_m: float | None = None) -> float:
+        """W_d = ρ·g·h·w_d·L_d (N): the draped wall resting on the capsule; the draped
+        width is at most half the natural perimeter π·r0 (default: the colon's)."""
+        r0 = 0.5 * self.colon_inner_diameter_m if inner_radius_m is None else inner_radius_m
+        w = min(self.drape_width_m, math.pi * r0)
+        return (self.wall_density_kg_m3 * self.gravity_m_s2 * self.wall_thickness_m * w
+                * self.drape_length_m)
+
+    def lateral_room_m(self, inner_radius_m: float, held_open: bool = False) -> float:
+        """How far (m) the capsule centre moves sideways before the side wall is taut: a
+        flattened tube of perimeter 2π·r0 around a capsule of circumference 2π·R leaves two
+        side flaps of (2π·r0 − 2π·R)/4 each; a bore held open leaves r0 − R."""
+        r, r0 = self.capsule_radius_m, float(inner_radius_m)
+        return max(0.0, r0 - r) if held_open else max(0.0, 0.5 * math.pi * (r0 - r))
+
+    def side_wall_stiffness_N_m(self, inner_radius_m: float) -> float:
+        """k_w = E·h·L_c/(π·r0) (N/m): the taut side of the tube stretched by the capsule
+        (half the perimeter strained over the contact length)."""
+        return (self.wall_modulus_Pa * self.wall_thickness_m * self.contact_length_m
+                / (math.pi * float(inner_radius_m)))
+
+    def film_force_N(self, slip_m_s: float) -> float:
+        """|F_film| (N) at slip speed |u| (m/s): c_f·(max(|u|, u_0)/u_ref)^(n−1)·|u|
+        (Newtonian below the plateau speed u_0)."""
+        u = abs(float(slip_m_s))
+        return self.film_drag_N_s_m(u) * u
+
+    def film_drag_N_s_m(self, slip_m_s: float) -> float:
+        """The film's secant drag coefficient c_f·(max(|u|, u_0)/u_ref)^(n−1) (N·s/m)."""
+        u = max(abs(float(slip_m_s)), self.film_plateau_speed_m_s)
+        return self.film_coefficient_N_s_m * (u / self.film_ref_speed_m_s) ** (
+            self.film_exponent - 1.0)
+
+    def axial_resistance_N(self, speed_m_s: float, normal_N: float,
+                           roll_slip_m_s: float = 0.0) -> float:
+        """The slip law's axial resistance (N) at axial speed v and roll slip R·(φ̇ − ψ̇):
+        (μN/|u| + c_film(|u|))·|v| + F_h, u = (v, roll slip): the closed form of a
+        constant-speed push."""
+        v = abs(float(speed_m_s))
+        u = math.hypot(v, float(roll_slip_m_s))
+        if u == 0.0:
+            return 0.0
+        return (self.mu * normal_N / u + self.film_drag_N_s_m(u)) * v + self.nose_resistance_N
+
+    def roll_drag_torque_N_m(self, roll_slip_m_s: float, normal_N: float,
+                             speed_m_s: float = 0.0) -> float:
+        """Torque (N·m) the slip law needs to roll at roll slip R·(φ̇ − ψ̇) while moving at
+        v: R·(μN/|u| + c_film(|u|))·|roll slip|."""
+        w = abs(float(roll_slip_m_s))
+        u = math.hypot(w, float(speed_m_s))
+        if u == 0.0:
+            return 0.0
+        return self.capsule_radius_m * (self.mu * normal_N / u + self.film_drag_N_s_m(u)) * w
+
+    def loose_lumen_loads_N(self, lift_N: float,
+                            inner_radius_m: float | None = None) -> tuple[float, float]:
+        """(bottom, top) normal loads (N) on a capsule in a loose lumen with net upward pull
+        ``lift_N`` = F_z − m·g: the draped wall W_d rests on top; the bottom carries
+        W_d − lift while it is positive, else the capsule lifts the drape and presses the
+        top wall with the lift."""
+        wd = self.drape_weight_N(inner_radius_m)
+        return max(0.0, wd - lift_N), max(wd, lift_N)
+
+    # -- distension (a stricture, a narrow bore) -------------------------------------------
     def distension_strain(self, inner_radius_m: float) -> float:
-        """Hoop strain ε = (R − r0)/r0 of a lumen of natural radius r0 opened to R (≥ 0)."""
+        """Hoop strain ε = (R − r0)/r0 of a lumen of natural radius r0 opened to R (≥ 0):
+        nonzero only where the natural perimeter is below the capsule's."""
         r0 = float(inner_radius_m)
         return max(0.0, (self.capsule_radius_m - r0) / r0)
 
@@ -351,7 +552,8 @@ class WorldParams:
         return p * math.pi * self.capsule_diameter_m * self.contact_length_m
 
     def env_resistance_N(self, speed_m_s: float, inner_radius_m: float) -> float:
-        """Environmental resistance F_env(v) ≥ 0 (N) of opening the lumen ahead (Zhang 2012 form).
+        """Environmental resistance F_env(v) ≥ 0 (N) of opening a stricture ahead (Zhang
+        2012 form).
 
         The domed nose opens the lumen from r0 to R over the axial length
         ℓ = √(R² − r0²); the wall ahead is loaded, the wall behind unloaded, and a
@@ -384,29 +586,113 @@ class WorldParams:
         df *= self.wall_thickness_m * (r - r0) ** 2 / r0
         return df, math.sqrt(r * r - r0 * r0)
 
+    # -- twist -----------------------------------------------------------------------------
+    def torsion_constant_m4(self, inner_radius_m: float | None = None,
+                            held_open: bool = False) -> float:
+        """J (m⁴): a flattened tube is an open section, J = P·h³/3 (P = 2π·r0 its
+        perimeter); a bore held open is a closed thin ring, J = 2π·r0³·h."""
+        r0 = 0.5 * self.colon_inner_diameter_m if inner_radius_m is None else inner_radius_m
+        h = self.wall_thickness_m
+        if held_open:
+            return 2.0 * math.pi * r0**3 * h
+        return 2.0 * math.pi * r0 * h**3 / 3.0
+
+    def twist_stiffness(self, inner_radius_m: float | None = None,
+                        held_open: bool = False) -> float:
+        """k1 = G·J/L (N·m/rad) over the free length L to the nearest fixation."""
+        j = self.torsion_constant_m4(inner_radius_m, held_open)
+        return self.twist_shear_modulus_Pa * j / self.twist_free_length_m
+
     @property
     def twist_stiffness_N_m_rad(self) -> float:
-        """k1 = G·J/L, J = 2π r³ h (thin tube of radius R, wall h, free length L)."""
-        r = self.capsule_radius_m
-        j = 2.0 * math.pi * r**3 * self.wall_thickness_m
-        return self.twist_shear_modulus_Pa * j / self.twist_free_length_m
+        """k1 of the loose colon (open section): :meth:`twist_stiffness`."""
+        return self.twist_stiffness()
+
+    def twist_constriction_N(self, twist_rad: float, inner_radius_m: float | None = None) -> float:
+        """Normal load (N) of a twisted segment with fixed ends pressing on the capsule:
+        its fibres run helically, tan γ = r0·ψ/L, strain ε_g = √(1 + tan²γ) − 1, and the
+        wall presses with N_tw = E·h·ε_g·sin²γ/r0 · π·D·L_c (grows as (ψ/L)⁴ when small)."""
+        r0 = 0.5 * self.colon_inner_diameter_m if inner_radius_m is None else inner_radius_m
+        tg = r0 * float(twist_rad) / self.twist_free_length_m
+        t2 = tg * tg
+        eps = t2 / (math.sqrt(1.0 + t2) + 1.0)  # √(1 + t²) − 1 without cancellation
+        sin2 = t2 / (1.0 + t2)
+        return (self.wall_modulus_Pa * self.wall_thickness_m * eps * sin2 / r0
+                * math.pi * self.capsule_diameter_m * self.contact_length_m)
 
     def derived(self) -> dict[str, tuple[float, str]]:
         r_colon = 0.5 * self.colon_inner_diameter_m
-        k1 = self.twist_stiffness_N_m_rad
+        weight = self.capsule_mass_kg * self.gravity_m_s2
+        wd = self.drape_weight_N(r_colon)
+        n_rest = sum(self.loose_lumen_loads_N(-weight, r_colon))
         return {
             "capsule_mass_kg": (self.capsule_mass_kg, "kg"),
             "shell_mass_kg": (self.shell_mass_kg, "kg"),
             "ring_mass_kg": (self.ring_mass_kg, "kg"),
-            "capsule_weight_N": (self.capsule_mass_kg * self.gravity_m_s2, "N"),
+            "capsule_weight_N": (weight, "N"),
             "roll_inertia_kg_m2": (self.roll_inertia_kg_m2, "kg·m²"),
-            "colon_distension_strain": (self.distension_strain(r_colon), "1"),
+            "yaw_inertia_kg_m2": (self.yaw_inertia_kg_m2, "kg·m²"),
+            "colon_drape_weight_N": (wd, "N"),
+            "colon_normal_load_no_magnet_N": (n_rest, "N"),
+            "colon_lateral_room_m": (self.lateral_room_m(r_colon), "m"),
             "colon_distension_load_N": (self.distension_load_N(r_colon), "N"),
-            "colon_friction_N": (self.mu * self.distension_load_N(r_colon), "N"),
-            "colon_friction_torque_N_m": (
-                self.mu * self.distension_load_N(r_colon) * self.capsule_radius_m, "N·m"),
-            "colon_env_resistance_at_2.5mm_s_N": (self.env_resistance_N(0.0025, r_colon), "N"),
-            "colon_env_resistance_slope_N_s_m": (self.env_resistance_slope_N_s_m(r_colon),
-                                                 "N·s/m"),
-            "twist_stiffness_N_m_rad": (k1, "N·m/rad"),
+            "colon_resistance_at_2.5mm_s_no_magnet_N": (
+                self.axial_resistance_N(0.0025, n_rest), "N"),
+            "film_force_at_2.5mm_s_N": (self.film_force_N(0.0025), "N"),
+            "twist_torsion_constant_m4": (self.torsion_constant_m4(r_colon), "m⁴"),
+            "twist_stiffness_N_m_rad": (self.twist_stiffness_N_m_rad, "N·m/rad"),
+            "twist_constriction_at_180deg_N": (self.twist_constriction_N(math.pi), "N"),
+            "twist_constriction_at_360deg_N": (self.twist_constriction_N(2 * math.pi), "N"),
         }
+
+
+_FIELDS = {f.name: f for f in dataclasses.fields(WorldParams)}
+
+
+def estimated_ranges() -> dict[str, tuple[float, float, str]]:
+    """The parameters a prior-predictive study draws: name → (lo, hi, scale), scale
+    ``"log"`` where the range spans a decade or more (draw log-uniformly), else
+    ``"linear"``. Every tissue and contact figure of :class:`WorldParams` with a stated
+    range; scenario and geometry estimates (tube height, the seeded intestine's shape,
+    the phantom's bore) have ranges too but are not drawn. The nominal value of every
+    entry is the middle of its range (:func:`range_middle`). Any draw is a valid
+    ``WorldParams(**draw)``."""
+    out: dict[str, tuple[float, float, str]] = {}
+    for name, f in _FIELDS.items():
+        if _LO in f.metadata and f.metadata[_DRAW]:
+            lo, hi = f.metadata[_LO], f.metadata[_HI]
+            out[name] = (lo, hi, range_scale(lo, hi))
+    return out
+
+
+def settable_fields() -> list[str]:
+    """The WorldParams fields a ``--set NAME=VALUE`` may change (the numeric ones)."""
+    return sorted(n for n, f in _FIELDS.items() if f.type in ("float", float))
+
+
+def parse_overrides(items: list[str] | None) -> dict[str, float]:
+    """``["NAME=VALUE", ...]`` → {name: float} for :meth:`WorldParams.replace`; ValueError
+    naming the item for a malformed one, an unknown or non-numeric field (listing the valid
+    names) or a value the params reject (the whole set is validated together)."""
+    out: dict[str, float] = {}
+    valid = settable_fields()
+    for item in items or []:
+        name, sep, text = str(item).partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise ValueError(f"--set {item!r}: expected NAME=VALUE")
+        if name not in valid:
+            raise ValueError(f"--set {item!r}: unknown WorldParams field {name!r}; valid "
+                             f"names: {', '.join(valid)}")
+        try:
+            value = float(text)
+        except ValueError:
+            raise ValueError(f"--set {item!r}: {text.strip()!r} is not a number") from None
+        if not math.isfinite(value):
+            raise ValueError(f"--set {item!r}: the value must be finite")
+        out[name] = value
+    try:
+        WorldParams().replace(**out)
+    except ValueError as e:
+        raise ValueError(f"--set: {e}") from None
+    return out

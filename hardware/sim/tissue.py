@@ -9,9 +9,11 @@ the capsule applies to the wall (friction + viscous drag) is resisted by
 
 so a sustained one-way torque makes ψ grow without bound (ψ_f creeps at T/c3), while
 a zero-mean alternating torque leaves ψ bounded (ψ_f integrates a zero-mean torque).
-k1 = G·2πR³h/L (a thin tube of the capsule's radius R, wall h, free length L); the
-time constants c2/k2, c3/k1, c0/k1 and the ratio k2/k1 are *estimates* in
-:class:`~hardware.sim.params.WorldParams` (PHYSICS.md: no torsional data found).
+k1 = G·J/L over the free length L to the nearest fixation, with the torsion constant of
+a flattened tube, an open section: J = P·h³/3 (perimeter P, wall h; PHYSICS.md), about
+40× softer than a closed ring; the time constants c2/k2, c3/k1, c0/k1 and the ratio
+k2/k1 are *estimates* in :class:`~hardware.sim.params.WorldParams` (PHYSICS.md: no
+torsional data found).
 
 One step of these equations is :func:`twist_step` (implicit in the spring, stable at
 any step), the one kernel of the model: :meth:`TissueTwist.advance` applies it to a
@@ -58,8 +60,10 @@ class TwistCoefficients:
     c3: float
 
     @classmethod
-    def from_params(cls, p: WorldParams) -> TwistCoefficients:
-        k1 = p.twist_stiffness_N_m_rad
+    def from_params(cls, p: WorldParams, k1: float | None = None) -> TwistCoefficients:
+        """The coefficients of ``p`` (k1 = ``p.twist_stiffness_N_m_rad``, the loose colon's
+        open section, unless given in N·m/rad)."""
+        k1 = p.twist_stiffness_N_m_rad if k1 is None else float(k1)
         k2 = k1 * p.twist_delayed_ratio
         return cls(k1=k1, k2=k2, c0=k1 * p.twist_damping_ratio_s, c2=k2 * p.twist_delay_s,
                    c3=k1 * p.twist_creep_s)

@@ -10,13 +10,23 @@ measured in it does not change when the capsule moves through a bend.
 Named tubes (:func:`make_tube`, :data:`TUBE_NAMES`) are placed above the sensor
 array (bed frame, sensors in z = 0, z up) at ``WorldParams.tube_height_m``:
 
-* ``straight`` — 0.30 m along +x, natural diameter of the collapsed colon;
-* ``phantom`` — the same 0.30 m straight path with a lumen slightly wider than the
-  capsule (the paper's Sec. III-B idealization): nothing to distend, so only the
-  wall friction resists; the default world of the console;
-* ``colon155`` — 155 mm planar curve (like the paper's ex-vivo pig colon);
+* ``straight`` — 0.30 m along +x, a loose pig colon (natural Ø 32 mm, flattened);
+* ``phantom`` — the same 0.30 m straight path, a bore of tissue *held open* slightly
+  wider than the capsule (the paper's Sec. III-B idealization, "a fixed tubular
+  intestine"): no drape, no lumen to open ahead (no nose/peel term), a closed section in
+  torsion (≈ 45× stiffer than the flattened colon); the same Coulomb + mucus-film slip;
+* ``colon155`` — 155 mm planar curve, a loose pig colon (like the paper's ex-vivo
+  colon): the console's default world;
 * ``intestine`` — a seeded, winding small-intestine path of
-  ``WorldParams.intestine_length_m`` within the array area, bends ≥ 3.5 cm radius.
+  ``WorldParams.intestine_length_m`` within the array area, bends ≥ 3.5 cm radius, a
+  loose lumen of natural Ø 25 mm with seeded strictures (natural Ø below the capsule's:
+  the only places the wall is distended).
+
+A tube's ``wall`` is ``"loose"`` (soft tissue: a flattened tube that keeps its natural
+perimeter 2π·r; the capsule lies in its trough under the draped wall, has room to move
+sideways, passes torque to a wall that twists as an open section) or ``"open"`` (a
+bore of tissue held open at radius r: the capsule lies at its bottom, the wall twists as
+a closed ring).
 
 Files (:func:`load_tube`): ``.json`` ``{"name"?, "centreline": [[x, y, z], ...],
 "radius": r | [r, ...]}`` (m; ``"centreline_mm"``/``"radius_mm"`` in mm also
@@ -36,6 +46,8 @@ from scipy.interpolate import CubicSpline
 from hardware.sim.params import WorldParams
 
 TUBE_NAMES = ("straight", "colon155", "intestine", "phantom")
+#: a tube's wall: soft flattened tissue, or a bore of tissue held open (see the module doc)
+WALL_KINDS = ("loose", "open")
 
 _RESAMPLE_M = 0.001  # dense resampling step (m)
 
@@ -47,8 +59,12 @@ class TubeError(ValueError):
 class Tube:
     """A lumen: smooth centreline (m) with natural inner radius (m) along arc length s (m)."""
 
-    def __init__(self, centreline, radius, name: str = "tube", source: str | None = None):
+    def __init__(self, centreline, radius, name: str = "tube", source: str | None = None,
+                 wall: str = "loose"):
         src = source or f"tube {name!r}"
+        if wall not in WALL_KINDS:
+            raise TubeError(f"{src}: wall must be one of {', '.join(WALL_KINDS)}, got {wall!r}")
+        self.wall = wall
         p = np.asarray(centreline, dtype=float)
         if p.ndim != 2 or p.shape[1] != 3:
             raise TubeError(f"{src}: centreline must have shape (M, 3), got {p.shape}")
@@ -113,11 +129,29 @@ class Tube:
         with np.errstate(divide="ignore"):
             rc = np.where(ang > 1e-12, self._ds / np.maximum(ang, 1e-300), np.inf)
         self._min_curvature_radius = float(np.min(rc)) if len(rc) else math.inf
+        self._lateral = _lateral_frame(self._t, self._u1, self._ds)
         # python lists for the world's per-step scalar look-ups
         self._pl = self._p.tolist()
         self._tl = self._t.tolist()
         self._ul = self._u1.tolist()
         self._rl = self._r.tolist()
+        self._latl = np.column_stack(self._lateral).tolist()
+
+    def set_radius_profile(self, s, radius) -> None:
+        """Replace the natural radius (m) along the dense samples by the profile
+        ``radius`` (m) at arc lengths ``s`` (m), linearly interpolated (a profile finer than
+        the control points: the seeded intestine's strictures)."""
+        r = np.interp(self._s, np.asarray(s, float), np.asarray(radius, float))
+        if not np.all(r > 0):
+            raise TubeError(f"tube {self.name!r}: radius profile must be > 0 m")
+        self._r = r
+        self._rl = r.tolist()
+        self.control_radius = np.interp(self._control_s(), self._s, r)
+
+    def _control_s(self) -> np.ndarray:
+        """Arc length (m) of the nearest dense sample to each control point."""
+        d = self.control_points[:, None, :] - self._p[None, :, :]
+        return self._s[np.argmin(np.einsum("ijk,ijk->ij", d, d), axis=1)]
 
     # -- geometry -------------------------------------------------------------------------
     @property
@@ -185,6 +219,19 @@ class Tube:
         r = self._rl[i] + w * (self._rl[i + 1] - self._rl[i])
         return p, t, u, v, r
 
+    def lateral_fast(self, s: float) -> tuple[tuple[float, float, float], float, float]:
+        """(n_l, γ, κ_l) at s (plain floats): the horizontal lateral unit n_l = t × ẑ
+        (normalized; to the right looking along the tube), the angle γ (rad) of the
+        in-section vertical n_v = n_l × t from u1 towards u2, and the signed curvature
+        κ_l = (dt/ds)·n_l (1/m) of the centreline towards n_l."""
+        x = min(max(s, 0.0), self._length) / self._ds
+        i = min(int(x), len(self._latl) - 2)
+        w = x - i
+        a, b = self._latl[i], self._latl[i + 1]
+        q = [a[k] + w * (b[k] - a[k]) for k in range(6)]
+        n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
+        return (q[0] / n, q[1] / n, q[2] / n), math.atan2(q[4], q[3]), q[5]
+
     def project(self, p) -> tuple[float, np.ndarray]:
         """Nearest centreline point to ``p`` (3,) m: (s (m), lateral offset p − point(s) (3,))."""
         q = np.asarray(p, dtype=float).reshape(3)
@@ -207,13 +254,30 @@ class Tube:
             "name": self.name,
             "centreline": self.control_points.tolist(),
             "radius": self.control_radius.tolist(),
+            "wall": self.wall,
         }
 
     def __repr__(self) -> str:
         return (
             f"Tube({self.name!r}, length={self._length:.4f} m, radius "
-            f"{self._r.min() * 1e3:.1f}–{self._r.max() * 1e3:.1f} mm)"
+            f"{self._r.min() * 1e3:.1f}–{self._r.max() * 1e3:.1f} mm, {self.wall} wall)"
         )
+
+
+def _lateral_frame(t: np.ndarray, u1: np.ndarray, ds: float):
+    """Per sample: n_l = t × ẑ normalized (K, 3) (u2 = t × u1 where the tube is vertical),
+    cos γ, sin γ (K,) of n_v = n_l × t in the (u1, u2) frame, κ_l = (dt/ds)·n_l (K,)."""
+    z = np.array([0.0, 0.0, 1.0])
+    u2 = np.cross(t, u1)
+    nl = np.cross(t, z)
+    norm = np.linalg.norm(nl, axis=1, keepdims=True)
+    nl = np.where(norm > 1e-6, nl / np.maximum(norm, 1e-300), u2)
+    nv = np.cross(nl, t)
+    cg = np.einsum("ij,ij->i", nv, u1)
+    sg = np.einsum("ij,ij->i", nv, u2)
+    dt = np.gradient(t, ds, axis=0) if len(t) > 2 else np.zeros_like(t)
+    kl = np.einsum("ij,ij->i", dt, nl)
+    return nl[:, 0], nl[:, 1], nl[:, 2], cg, sg, kl
 
 
 def _parallel_transport(t: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -262,10 +326,10 @@ def load_tube(path) -> Tube:
     if ext not in readers:
         raise TubeError(f"{src}: unknown extension {ext!r}; allowed: .json, .csv, .npz")
     try:
-        pts, rad, name = readers[ext](path, src)
+        pts, rad, name, *wall = readers[ext](path, src)
     except OSError as e:
         raise TubeError(f"{src}: cannot read ({e})") from None
-    return Tube(pts, rad, name=name, source=src)
+    return Tube(pts, rad, name=name, source=src, wall=wall[0] if wall else "loose")
 
 
 def _length_field(data: dict, key: str, src: str, what: str):
@@ -288,8 +352,12 @@ def _read_json(path: Path, src: str):
     name = str(data.get("name", path.stem))
     pts, scale = _length_field(data, "centreline", src, "list of [x, y, z] in m")
     rad, rscale = _length_field(data, "radius", src, "m, a number or one per point")
+    wall = data.get("wall", "loose")
+    if wall not in WALL_KINDS:
+        raise TubeError(f"{src}: 'wall' must be one of {', '.join(WALL_KINDS)}, got {wall!r}")
     try:
-        return np.asarray(pts, dtype=float) * scale, np.asarray(rad, dtype=float) * rscale, name
+        return (np.asarray(pts, dtype=float) * scale, np.asarray(rad, dtype=float) * rscale,
+                name, wall)
     except (TypeError, ValueError):
         raise TubeError(f"{src}: 'centreline' and 'radius' must be numbers") from None
 
@@ -346,7 +414,7 @@ def make_tube(name: str, seed: int = 0, params: WorldParams | None = None) -> Tu
     if key == "phantom":
         x = np.linspace(-0.15, 0.15, 2)
         pts = np.column_stack([x, np.zeros(2), np.full(2, h)])
-        return Tube(pts, 0.5 * p.phantom_inner_diameter_m, name="phantom")
+        return Tube(pts, 0.5 * p.phantom_inner_diameter_m, name="phantom", wall="open")
     if key == "colon155":
         # a planar C-curve of 155 mm: arc of radius 0.12 m (74°), chord along +x, centred
         length, rc = 0.155, 0.12
@@ -403,4 +471,25 @@ def _make_intestine(seed: int, p: WorldParams) -> Tube:
     rad = r0 * (1.0 + p.intestine_diameter_variation * np.clip(
         _smooth_noise(rng, s, 0.05), -2.0, 2.0) / 2.0)
     pts = np.column_stack([xs, ys, z])[::4]  # control points every 2 cm; spline smooths
-    return Tube(pts, rad[::4], name="intestine")
+    tube = Tube(pts, rad[::4], name="intestine")
+    s_fine = np.linspace(0.0, tube.length, int(math.ceil(tube.length / 0.001)) + 1)
+    r_fine = np.interp(s_fine, s * (tube.length / s[-1]), rad)
+    tube.set_radius_profile(s_fine, _strictures(rng, s_fine, r_fine, p))
+    return tube
+
+
+def _strictures(rng: np.random.Generator, s: np.ndarray, r: np.ndarray, p: WorldParams):
+    """The radius profile ``r`` (m) along ``s`` (m) with seeded strictures: a Poisson
+    number (mean length / spacing) of raised-cosine dips to the stricture radius over
+    the stricture length, placed clear of the ends by a capsule length."""
+    n = int(rng.poisson(s[-1] / p.intestine_stricture_spacing_m))
+    lo, hi = p.capsule_length_m, s[-1] - p.capsule_length_m
+    if n == 0 or hi <= lo:
+        return r
+    r = r.copy()
+    r_s, half = 0.5 * p.intestine_stricture_diameter_m, 0.5 * p.intestine_stricture_length_m
+    for c in np.sort(rng.uniform(lo, hi, n)):
+        w = np.clip(np.abs(s - c) / half, 0.0, 1.0)
+        dip = 0.5 * (1.0 + np.cos(np.pi * w))  # 1 at the centre, 0 beyond ± half
+        r = np.minimum(r, r - dip * (r - r_s))
+    return r

@@ -4,22 +4,29 @@ Ground truth for the simulated devices (DESIGN.md: ``hardware/sim`` owns it).
 Equations and parameter choices are written down in ``docs/simulation.md``;
 every parameter lives in :class:`hardware.sim.params.WorldParams`.
 
-State of the capsule (its axis is kept on the local tube tangent; 35 mm in a
-lumen narrower than 16 mm leaves no room to tilt):
+State of the capsule, relative to the tube's centreline at arc length ``s``:
 
-* ``s`` (m) arc length of the capsule centre along the tube, ``v`` (m/s) axial speed,
-* ``phi`` (rad) roll of the ring's moment about the axis, measured from the
-  tube's parallel-transported normal ``u1`` towards ``u2 = t × u1``; ``phidot`` (rad/s),
-* ``psi`` (rad) twist of the tissue at the capsule about the same axis, with the
+* ``s`` (m) arc length of the capsule centre along the tube, ``v`` (m/s) axial speed;
+* ``y`` (m) lateral offset of the centre along n_l = t × ẑ (to the right looking along
+  the tube), ``ydot``; ``chi`` (rad) yaw of the capsule's axis from the local tangent
+  towards n_l (about t × n_l), ``chidot``: the capsule lies in the lumen's trough, free
+  to move sideways and to turn, restored by the trough and the side wall;
+* ``phi`` (rad) roll of the ring's moment about the capsule's axis, measured from the
+  tube's parallel-transported normal ``u1`` (turned with the yaw) towards ``u2``;
+  ``phidot`` (rad/s);
+* ``psi`` (rad) twist of the tissue at the capsule about the tube's axis, with the
   Burgers body's internal states ``psi_k`` (delayed elastic) and ``psi_f`` (creep).
 
 One :meth:`SimWorld.step` advances in chunks of ≤ ``field_update_s`` (the actuator's
 field and gradient at the capsule are evaluated once per chunk in a bilinear form
 in (cos θ_ax, sin θ_ax) × (cos φ, sin φ), exact for the dipole model since field
 and force are linear in each moment), each split into sub-steps of ≤ ``substep_s``
-solved semi-implicitly: inertia, viscous drags, the wall's spring and the isotropic
-Coulomb friction are implicit (an exact projection onto the friction disc), so
-the step is stable at any size and stick/slip emerges without regularization.
+solved semi-implicitly: inertia, the trough and side-wall springs, the wall's twist
+spring, the lumen-opening drag, the mucus film (its shear-thinning coefficient taken
+at the previous sub-step's slip) and the isotropic Coulomb friction on the slip
+(v, ẏ, R(φ̇ − ψ̇), ℓ·χ̇) relative to the wall are implicit (an exact projection onto
+the friction disc), the rate-independent nose term an exact axial projection before
+it; the step is stable at any size and stick/slip emerges without regularization.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 
@@ -40,76 +47,104 @@ from hardware.sim.tissue import TwistCoefficients, twist_step
 from hardware.sim.tubes import Tube, _smooth_noise, load_tube, make_tube
 
 _K = 1e-7  # μ0/4π (T·m/A)
+_HELD = 1e12  # kg (kg·m²): the inertia of a degree of freedom held by a kinematic push
 
 Vec3 = tuple[float, float, float]
 
 
 class FieldCoefficients(NamedTuple):
     """The actuator's field and force at the capsule for one chunk, bilinear in
-    (cos θ_ax, sin θ_ax) × (cos φ, sin φ), components in the tube frame (t, u1, u2).
+    (cos θ_ax, sin θ_ax) × (cos φ, sin φ).
 
-    ``Bt``, ``B1``, ``B2`` (T per unit of (cos θ_ax, sin θ_ax)); ``Ft``, ``F1``, ``F2``
-    (N per A·m² of the capsule, flattened (cc, cs, sc, ss)); ``g`` the weight (N) along
-    (t, u1, u2); ``frame`` the tube frame ``(p_c, t, u1, u2, r0)`` at the capsule.
+    ``Bt``, ``B1``, ``B2`` (T per unit of (cos θ_ax, sin θ_ax)): the field along the
+    capsule's axis c and its roll frame (u1', u2'); ``Ft``, ``Fv``, ``Fl`` (N per A·m² of
+    the capsule, flattened (cc, cs, sc, ss)): the force along the tube frame (t, n_v, n_l)
+    (tangent, in-section vertical, lateral); ``g`` the weight (N) along (t, n_v, n_l);
+    ``frame`` the capsule frame ``(p, c, u1', u2', r0)`` (position with the lateral
+    offset, axis with the yaw; r0 the lumen's natural radius); ``lateral``
+    ``(n_l, n_v, γ, κ_l)`` (see :meth:`hardware.sim.tubes.Tube.lateral_fast`).
     """
 
     Bt: list[float]
     B1: list[float]
     B2: list[float]
     Ft: list[float]
-    F1: list[float]
-    F2: list[float]
+    Fv: list[float]
+    Fl: list[float]
     g: Vec3
     frame: tuple
+    lateral: tuple
 
 
 @dataclass(slots=True)
 class ContactLoads:
-    """Loads at the end of the last chunk (SI; the tube frame (t, u1, u2) for vectors)."""
+    """Loads at the end of the last chunk (SI; vectors in the tube frame (t, n_v, n_l))."""
 
-    normal: float = 0.0  # N, wall normal load
-    friction: float = 0.0  # N, |Coulomb friction|
-    friction_axial: float = 0.0  # N, its axial part
-    friction_torque: float = 0.0  # N·m, torque on the wall (friction + viscous drag)
-    fmag: Vec3 = (0.0, 0.0, 0.0)  # N, magnetic force (t, u1, u2)
-    env: float = 0.0  # N, environmental (lumen-opening) resistance
+    normal: float = 0.0  # N, total wall normal load (all contacts)
+    bottom: float = 0.0  # N, bottom contact (trough)
+    top: float = 0.0  # N, top contact (draped wall, or the lift against it)
+    side: float = 0.0  # N, side wall (capsule ends against the taut side)
+    constriction: float = 0.0  # N, twisted segment pressing on the capsule
+    friction: float = 0.0  # N, |Coulomb + film friction| on the slip
+    friction_axial: float = 0.0  # N, axial friction (Coulomb + film)
+    film_axial: float = 0.0  # N, the film's axial part
+    nose: float = 0.0  # N, the nose/peel force (axial)
+    friction_torque: float = 0.0  # N·m, torque on the wall
+    fmag: Vec3 = (0.0, 0.0, 0.0)  # N, magnetic force (t, n_v, n_l)
+    env: float = 0.0  # N, environmental (stricture-opening) resistance
     lag: float = 0.0  # rad, in-plane field direction ahead of the moment (wrapped)
     tau_m: float = 0.0  # N·m, magnetic torque about the axis
+    tau_yaw: float = 0.0  # N·m, magnetic torque turning the axis towards n_l
+    slip: float = 0.0  # m/s, |slip| relative to the wall
 
 
 def coulomb_disc_force(vs: float, us: float, a1: float, a2: float,
                        fmax: float) -> tuple[float, float]:
-    """Isotropic Coulomb friction, implicit: (f1, f2) (N) on the two slip directions.
+    """Isotropic Coulomb friction, implicit: (f1, f2) (N) on two slip directions
+    (:func:`coulomb_disc_force4` with the other two slips zero)."""
+    f1, f2, _, _ = coulomb_disc_force4(vs, us, 0.0, 0.0, a1, a2, 1.0, 1.0, fmax)
+    return f1, f2
 
-    ``vs``, ``us`` (m/s): the free slip (axial, roll) the step would reach without
-    friction; ``a1``, ``a2`` (m/s per N): how much a friction force reduces each;
-    ``fmax`` (N): the disc |f| ≤ μN. Sticks when the force that stops both slips lies in
-    the disc; otherwise slips along u_i = u*_i λ/(λ + a_i fmax), λ ≥ 0 the root of the
-    convex decreasing Σ(u*_i/(λ + a_i fmax))² = 1 (Newton from 0).
+
+def coulomb_disc_force4(
+    u1: float, u2: float, u3: float, u4: float,
+    a1: float, a2: float, a3: float, a4: float, fmax: float,
+) -> tuple[float, float, float, float]:
+    """Isotropic Coulomb friction, implicit, on four slip components: (f1..f4) (N).
+
+    ``u_i`` (m/s): the free slip the step would reach without this friction; ``a_i``
+    (m/s per N): how much a friction force reduces each; ``fmax`` (N): the disc
+    |f| ≤ μN. Sticks when the force that stops every slip lies in the disc; otherwise
+    slips along u_i·λ/(λ + a_i·fmax), λ = |slip| ≥ 0 the root of the convex decreasing
+    Σ(u_i/(λ + a_i·fmax))² = 1 (Newton from 0, monotone). The returned f_i has the sign
+    of the slip (it reduces it): the force on the capsule is −f_i.
     """
     if fmax <= 0.0:
-        return 0.0, 0.0
-    q1, q2 = vs / (a1 * fmax), us / (a2 * fmax)
-    if q1 * q1 + q2 * q2 <= 1.0:  # stick
-        return vs / a1, us / a2
-    b1f, b2f = a1 * fmax, a2 * fmax
-    lam = 0.0
-    for _ in range(30):
-        d1, d2 = lam + b1f, lam + b2f
-        e1, e2 = vs / d1, us / d2
-        gval = e1 * e1 + e2 * e2 - 1.0
+        return 0.0, 0.0, 0.0, 0.0
+    b1, b2, b3, b4 = a1 * fmax, a2 * fmax, a3 * fmax, a4 * fmax
+    q1, q2, q3, q4 = u1 / b1, u2 / b2, u3 / b3, u4 / b4
+    if q1 * q1 + q2 * q2 + q3 * q3 + q4 * q4 <= 1.0:  # stick
+        return u1 / a1, u2 / a2, u3 / a3, u4 / a4
+    # start left of the root: each term ≤ 1 there, so λ ≥ |u_i| − b_i for every i
+    lam = max(0.0, abs(u1) - b1, abs(u2) - b2, abs(u3) - b3, abs(u4) - b4)
+    for _ in range(40):
+        d1, d2, d3, d4 = lam + b1, lam + b2, lam + b3, lam + b4
+        e1, e2, e3, e4 = u1 / d1, u2 / d2, u3 / d3, u4 / d4
+        gval = e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4 - 1.0
         if gval < 1e-12:
             break
-        lam += gval / (2.0 * (e1 * e1 / d1 + e2 * e2 / d2))
-    return fmax * vs / (lam + b1f), fmax * us / (lam + b2f)
+        lam += gval / (2.0 * (e1 * e1 / d1 + e2 * e2 / d2 + e3 * e3 / d3 + e4 * e4 / d4))
+    return (fmax * u1 / (lam + b1), fmax * u2 / (lam + b2), fmax * u3 / (lam + b3),
+            fmax * u4 / (lam + b4))
 
 
 def magnetic_load(
     c: FieldCoefficients, m_capsule: float, ct: float, st: float, cp: float, sp: float
 ) -> tuple[float, float, float, float, float, float, float]:
-    """(τ_m (N·m), f_t, f_1, f_2 (N), b_t, b_1, b_2 (T)) for cos/sin θ_ax = ct, st and
-    cos/sin φ = cp, sp: the bilinear forms of ``c`` evaluated (``m_capsule`` in A·m²)."""
-    Bt, B1, B2, Ft, F1, F2, _, _ = c
+    """(τ_m (N·m) about the capsule's axis, f_t, f_v, f_l (N) along the tube frame,
+    b_t, b_1, b_2 (T) along the capsule frame) for cos/sin θ_ax = ct, st and cos/sin φ =
+    cp, sp: the bilinear forms of ``c`` evaluated (``m_capsule`` in A·m²)."""
+    Bt, B1, B2, Ft, Fv, Fl = c[0], c[1], c[2], c[3], c[4], c[5]
     b1 = ct * B1[0] + st * B1[1]
     b2 = ct * B2[0] + st * B2[1]
     bt = ct * Bt[0] + st * Bt[1]
@@ -117,8 +152,8 @@ def magnetic_load(
     return (
         m_capsule * (cp * b2 - sp * b1),
         m_capsule * (w_cc * Ft[0] + w_cs * Ft[1] + w_sc * Ft[2] + w_ss * Ft[3]),
-        m_capsule * (w_cc * F1[0] + w_cs * F1[1] + w_sc * F1[2] + w_ss * F1[3]),
-        m_capsule * (w_cc * F2[0] + w_cs * F2[1] + w_sc * F2[2] + w_ss * F2[3]),
+        m_capsule * (w_cc * Fv[0] + w_cs * Fv[1] + w_sc * Fv[2] + w_ss * Fv[3]),
+        m_capsule * (w_cc * Fl[0] + w_cs * Fl[1] + w_sc * Fl[2] + w_ss * Fl[3]),
         bt, b1, b2,
     )
 
@@ -126,6 +161,60 @@ def magnetic_load(
 def _wrap_pi(angle: float) -> float:
     """An angle (rad) wrapped to [−π, π)."""
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _dot(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _yawed(t: Vec3, u1: Vec3, u2: Vec3, nl: Vec3, chi: float) -> tuple[Vec3, Vec3, Vec3]:
+    """(c, u1', u2'): the tube frame (t, u1, u2) turned by the yaw χ (rad) about
+    a = t × n_l (Rodrigues), so that c = cos χ·t + sin χ·n_l."""
+    if chi == 0.0:
+        return t, u1, u2
+    ax = (t[1] * nl[2] - t[2] * nl[1], t[2] * nl[0] - t[0] * nl[2], t[0] * nl[1] - t[1] * nl[0])
+    cs, sn = math.cos(chi), math.sin(chi)
+
+    def rot(u: Vec3) -> Vec3:
+        x = (ax[1] * u[2] - ax[2] * u[1], ax[2] * u[0] - ax[0] * u[2], ax[0] * u[1] - ax[1] * u[0])
+        k = _dot(ax, u) * (1.0 - cs)
+        return (u[0] * cs + x[0] * sn + ax[0] * k, u[1] * cs + x[1] * sn + ax[1] * k,
+                u[2] * cs + x[2] * sn + ax[2] * k)
+
+    return rot(t), rot(u1), rot(u2)
+
+
+class _Chunk(NamedTuple):
+    """Per-chunk constants of the sub-step loop (plain floats; see :meth:`SimWorld._chunk`)."""
+
+    wd: float  # N, drape weight on top
+    kt: float  # 1/m, trough curvature: k_y = N_bottom·kt
+    room: float  # m, lateral room before the side wall is taut
+    k_side: float  # N/m, side-wall stiffness
+    dfe: float  # N, lumen-opening loss ΔF
+    tau_e: float  # s/m, τ/ℓ of the lumen-opening resistance
+    k_tw: float  # N, constriction scale E·h·π·D·L_c/r0
+    g_tw: float  # 1/rad, tan γ per rad of twist: r0/L
+    cg: float  # cos γ of the in-section vertical in the (u1, u2) frame
+    sg: float  # sin γ
+    kappa: float  # 1/m, curvature of the centreline towards n_l
+
+
+def _side_wall(k: _Chunk, y: float, chi: float, half: float):
+    """(normal load (N), lateral force (N), yaw moment (N·m), stiffness (N/m)) of the
+    taut side wall on the capsule's ends at ±``half`` (m) for the lateral offset y (m) and
+    yaw χ (rad): each end beyond the lateral room presses with k_side × its penetration."""
+    n_side = fs = ms = stiff = 0.0
+    for arm in (half, -half):
+        ye = y + arm * math.sin(chi)
+        pen = abs(ye) - k.room
+        if pen > 0.0:
+            f = -k.k_side * pen if ye > 0 else k.k_side * pen
+            fs += f
+            ms += arm * f
+            n_side += k.k_side * pen
+            stiff += k.k_side
+    return n_side, fs, ms, stiff
 
 
 class SimWorld:
@@ -160,23 +249,7 @@ class SimWorld:
                 f"than the capsule ({p.capsule_length_m} m)"
             )
         self._s_min, self._s_max = half, self.tube.length - half
-        # constants of the integrator (plain floats)
-        self._m = p.capsule_mass_kg
-        self._I = p.roll_inertia_kg_m2
-        self._R = p.capsule_radius_m
-        self._cr = p.roll_viscous_N_m_s
-        tw = TwistCoefficients.from_params(p)
-        self._twist = (tw.k1, tw.k2, tw.c0, tw.c2, tw.c3)
-        self._g = p.gravity_m_s2
-        self._lever = 2.0 / p.contact_length_m
-        self._env_r0, self._env = math.nan, (0.0, 0.0)  # see _env_loss
-        # the wall's friction coefficient along the tube (seeded smooth heterogeneity)
-        rng = np.random.default_rng([0x5EED, self.seed])
-        s_grid, _, r_grid = self.tube.samples
-        noise = _smooth_noise(rng, s_grid, p.mu_variation_wavelength_m)
-        self._mu_grid = (p.mu * np.maximum(0.2, 1.0 + p.mu_variation * noise)).tolist()
-        self._ndist_grid = [p.distension_load_N(r) for r in r_grid.tolist()]
-        self._ds = self.tube.length / (len(s_grid) - 1)
+        self._init_constants(p)
         # devices
         self.motor_model = MotorModel(clock=lambda: self.t)
         self.motor_model.set_angle_origin(180.0)
@@ -187,8 +260,10 @@ class SimWorld:
         )
         # capsule state
         self.s, self.v = s0, 0.0
+        self.y = self.ydot = self.chi = self.chidot = 0.0
         self.phi, self.phidot = 0.0, 0.0
         self.psi, self.psidot, self.psi_k, self.psi_f = 0.0, 0.0, 0.0, 0.0
+        self._slip_prev, self._froll_prev = 0.0, 0.0
         self.peak_twist = 0.0
         self.finished = False
         self._last_slip_t = -math.inf
@@ -209,6 +284,41 @@ class SimWorld:
             else:
                 self.array = SimMagnetometerArray(self.sources, seed=self.seed)
 
+    def _init_constants(self, p: WorldParams) -> None:
+        """Plain-float constants of the integrator, the wall's friction heterogeneity and
+        the twist body of this tube (open section for a loose wall, a closed ring for a bore
+        held open)."""
+        self._m = p.capsule_mass_kg
+        self._I = p.roll_inertia_kg_m2
+        self._Iy = p.yaw_inertia_kg_m2
+        self._R = p.capsule_radius_m
+        self._ell = p.contact_length_m / math.sqrt(12.0)  # RMS lever of the yaw slip
+        self._open = self.tube.wall == "open"
+        s_grid, _, r_grid = self.tube.samples
+        r_mean = float(np.mean(r_grid))
+        k1 = p.twist_stiffness(r_mean, held_open=self._open)
+        tw = TwistCoefficients.from_params(p, k1=k1)
+        self._twist = (tw.k1, tw.k2, tw.c0, tw.c2, tw.c3)
+        self._g = p.gravity_m_s2
+        self._lever = 2.0 / p.contact_length_m
+        # the slip law: Coulomb + film everywhere; the nose/peel term opens a collapsed lumen
+        # (none ahead in a bore held open)
+        self._film = (p.film_coefficient_N_s_m, p.film_exponent - 1.0,
+                      1.0 / p.film_ref_speed_m_s, p.film_plateau_speed_m_s)
+        self._nose = 0.0 if self._open else p.nose_resistance_N
+        self._chunk_r0, self._chunk_k = math.nan, cast("_Chunk | None", None)
+        self._film_axial, self._nose_f = 0.0, 0.0
+        self._pose_cache: tuple | None = None
+        self._driven: tuple[float, float] | None = None
+        self._hold_wall = False
+        self._truth_cache: tuple | None = None
+        # the wall's friction coefficient along the tube (seeded smooth heterogeneity)
+        rng = np.random.default_rng([0x5EED, self.seed])
+        noise = _smooth_noise(rng, s_grid, p.mu_variation_wavelength_m)
+        self._mu_grid = (p.mu * np.maximum(0.2, 1.0 + p.mu_variation * noise)).tolist()
+        self._ndist_grid = [p.distension_load_N(r) for r in r_grid.tolist()]
+        self._ds = self.tube.length / (len(s_grid) - 1)
+
     # ------------------------------------------------------------------------------
     # set-up helpers
     # ------------------------------------------------------------------------------
@@ -221,7 +331,8 @@ class SimWorld:
         )
 
     def place_capsule(self, s_m: float, roll_rad: float | None = 0.0) -> None:
-        """Put the capsule at rest at arc length s (m), tissue untwisted.
+        """Put the capsule at rest at arc length s (m) on the centreline, along the
+        tangent, tissue untwisted.
 
         ``roll_rad`` is φ (rad, from the tube frame's u1); ``None`` aligns the moment with
         the actuator's field at the capsule (the magnetic rest position).
@@ -232,15 +343,33 @@ class SimWorld:
                 f"tube {self.tube.name!r}), got {s_m}"
             )
         self.s, self.v, self.phidot = float(s_m), 0.0, 0.0
+        self.y = self.ydot = self.chi = self.chidot = 0.0
         self.psi = self.psidot = self.psi_k = self.psi_f = 0.0
+        self._slip_prev, self._froll_prev = 0.0, 0.0
         self.finished = False
         self._last_slip_t = -math.inf
         self._update_field()
         self.phi = self._field_roll() if roll_rad is None else float(roll_rad)
         self._out.lag = self._lag_now()
 
+    def drive(self, speed_m_s: float | None, roll_rate_rad_s: float = 0.0,
+              hold_wall: bool = False) -> None:
+        """Hold the capsule's axial speed (m/s) and roll rate (rad/s) from the next step on
+        (a kinematic push, as a tissue test rig does; its lateral offset and yaw are held
+        too), or release it with ``None``. The wall twists under the torque the slip passes
+        to it unless ``hold_wall`` (then the roll slip is R·φ̇ exactly);
+        ``truth()["friction_axial_N"]`` is the wall's resistance (Coulomb + film + nose)."""
+        self._hold_wall = bool(hold_wall) and speed_m_s is not None
+        if speed_m_s is None:
+            self._driven = None
+            return
+        v, w = float(speed_m_s), float(roll_rate_rad_s)
+        if not (math.isfinite(v) and math.isfinite(w)):
+            raise ValueError(f"drive speed and roll rate must be finite, got {v}, {w}")
+        self._driven = (v, w)
+
     def _field_roll(self) -> float:
-        """Roll angle (rad, from u1) of the actuator's in-plane field at the capsule now."""
+        """Roll angle (rad, from u1') of the actuator's in-plane field at the capsule now."""
         c, th = self._coef, self._theta
         b1 = math.cos(th) * c.B1[0] + math.sin(th) * c.B1[1]
         b2 = math.cos(th) * c.B2[0] + math.sin(th) * c.B2[1]
@@ -287,44 +416,52 @@ class SimWorld:
         c, s = math.cos(th), math.sin(th)
         return np.array([c * e_c[0] + s * e_s[0], c * e_c[1] + s * e_s[1], c * e_c[2] + s * e_s[2]])
 
+    def _capsule_frame(self):
+        """((p, c, u1', u2', r0), (n_l, n_v, γ, κ_l), t): the capsule's frame now — centre
+        with the lateral offset, axis with the yaw — and the tube's lateral frame."""
+        p_c, t, u1, u2, r0 = self.tube.frame_fast(self.s)
+        nl, gamma, kappa = self.tube.lateral_fast(self.s)
+        nv = (nl[1] * t[2] - nl[2] * t[1], nl[2] * t[0] - nl[0] * t[2], nl[0] * t[1] - nl[1] * t[0])
+        y = self.y
+        pos = (p_c[0] + y * nl[0], p_c[1] + y * nl[1], p_c[2] + y * nl[2])
+        c, v1, v2 = _yawed(t, u1, u2, nl, self.chi)
+        return (pos, c, v1, v2, r0), (nl, nv, gamma, kappa), t
+
     def _update_field(self) -> None:
         """Bilinear field/force coefficients at the capsule for the arm's current pose."""
-        p_c, t, u1, u2, r0 = self.tube.frame_fast(self.s)
+        frame, lateral, t = self._capsule_frame()
+        pos, c, v1, v2, _ = frame
+        nl, nv = lateral[0], lateral[1]
         pa = self.arm.position
         e_c, e_s = self._actuator_basis()
-        r = (p_c[0] - float(pa[0]), p_c[1] - float(pa[1]), p_c[2] - float(pa[2]))
+        r = (pos[0] - float(pa[0]), pos[1] - float(pa[1]), pos[2] - float(pa[2]))
         r2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
         inv_r2 = 1.0 / r2
         inv_r3 = inv_r2 / math.sqrt(r2)
-        kf = 3.0 * _K * inv_r3 * inv_r2
-
-        def dot(a, b):
-            return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-        basis = (t, u1, u2)
-        rq = [dot(r, q) for q in basis]  # r·t, r·u1, r·u2
-        bt, b1, b2 = [], [], []
-        fq: list[list[float]] = [[], [], []]  # q index → [k][l] flattened as (c1, c2, s1, s2)
+        kf, kb = 3.0 * _K * inv_r3 * inv_r2, _K * inv_r3
+        fbasis = (t, nv, nl)  # force components along the tube frame
+        cbasis = (c, v1, v2)  # field components along the capsule frame
+        rq = [_dot(r, q) for q in fbasis]
+        rb = [_dot(r, q) for q in cbasis]
+        mq = ([_dot(v1, q) for q in fbasis], [_dot(v2, q) for q in fbasis])
+        b_all: list[list[float]] = [[], [], []]  # along (c, u1', u2'), per e
+        fq: list[list[float]] = [[], [], []]  # q index → (cc, cs, sc, ss)
         for e in (e_c, e_s):
-            a_k = dot(e, r)
-            eq = [dot(e, q) for q in basis]
-            bq = [_K * inv_r3 * (3.0 * a_k * rq[i] * inv_r2 - eq[i]) for i in range(3)]
-            bt.append(bq[0])
-            b1.append(bq[1])
-            b2.append(bq[2])
-            for lidx in (1, 2):  # capsule moment basis u1, u2 (unit; scaled by m_c later)
-                c_l = rq[lidx]
-                d_kl = eq[lidx]
+            a_k = _dot(e, r)
+            ar = 3.0 * a_k * inv_r2
+            eb = [_dot(e, q) for q in cbasis]
+            eq = [_dot(e, q) for q in fbasis]
+            for i in range(3):
+                b_all[i].append(kb * (ar * rb[i] - eb[i]))
+            for li in (0, 1):  # capsule moment basis u1', u2' (unit; scaled by m_c later)
+                c_l, d_kl, m_l = rb[li + 1], eb[li + 1], mq[li]
+                w5 = 5.0 * a_k * c_l * inv_r2
                 for qi in range(3):
-                    delta = 1.0 if qi == lidx else 0.0
-                    fq[qi].append(
-                        kf * (a_k * delta + c_l * eq[qi] + d_kl * rq[qi]
-                              - 5.0 * a_k * c_l * rq[qi] * inv_r2)
-                    )
+                    fq[qi].append(kf * (a_k * m_l[qi] + c_l * eq[qi] + (d_kl - w5) * rq[qi]))
         mg = self._m * self._g
         self._coef = FieldCoefficients(
-            bt, b1, b2, fq[0], fq[1], fq[2], (-mg * t[2], -mg * u1[2], -mg * u2[2]),
-            (p_c, t, u1, u2, r0),
+            b_all[0], b_all[1], b_all[2], fq[0], fq[1], fq[2],
+            (-mg * t[2], -mg * nv[2], -mg * nl[2]), frame, lateral,
         )
 
     # ------------------------------------------------------------------------------
@@ -352,97 +489,166 @@ class SimWorld:
         ``th0`` to ``th1`` (rad): equal sub-steps of ≤ ``substep_s``, then the loads."""
         n = max(1, int(math.ceil(h_chunk / self.params.substep_s - 1e-9)))
         h = h_chunk / n
-        fr1, fr2, tq_wall, ce = self._substeps(h, n, th0, (th1 - th0) / n, self.t - h_chunk)
-        # report the loads at the end state (θ1, the updated φ)
+        self._substeps(h, n, th0, (th1 - th0) / n, self.t - h_chunk)
         o = self._out
-        o.friction, o.friction_axial = math.hypot(fr1, fr2), fr1
-        o.friction_torque, o.env = tq_wall, ce * self.v
-        tau_m, fa, f1, f2, _, _, _ = magnetic_load(
+        tau_m, fa, fv, fl, bt, _, _ = magnetic_load(
             self._coef, self.capsule_moment, math.cos(th1), math.sin(th1),
             math.cos(self.phi), math.sin(self.phi),
         )
-        o.fmag, o.tau_m = (fa, f1, f2), tau_m
+        k = self._chunk(self._coef.frame[4], self._coef.lateral)
+        o.fmag, o.tau_m = (fa, fv, fl), tau_m
+        o.tau_yaw = -self.capsule_moment * bt * (math.sin(self.phi) * k.cg
+                                                 - math.cos(self.phi) * k.sg)
 
-    def _env_loss(self, r0: float) -> tuple[float, float]:
-        """(ΔF (N), τ/ℓ (s/m)) of the lumen-opening resistance F_env = ΔF·x/(1 + x²),
-        x = |v|·τ/ℓ, at natural radius r0 (m); (0, 0) where nothing is distended.
-        Kept for the last r0 (most chunks see the same lumen radius)."""
-        if r0 != self._env_r0:
-            self._env_r0 = r0
-            if r0 >= self._R:
-                self._env = (0.0, 0.0)
-            else:
-                df, ell = self.params.env_loss(r0)
-                self._env = (df, self.params.wall_relaxation_s / ell)
-        return self._env
+    def _chunk(self, r0: float, lateral: tuple) -> _Chunk:
+        """The per-chunk constants at natural radius r0 (m) and the lateral frame; the
+        r0-dependent part is kept for the last r0 (most chunks see the same lumen)."""
+        if r0 != self._chunk_r0 or self._chunk_k is None:
+            p, held = self.params, self._open
+            r = self._R
+            dfe = tau_e = 0.0
+            if r0 < r:
+                dfe, ell = p.env_loss(r0)
+                tau_e = p.wall_relaxation_s / ell
+            kt = 1.0 / max(r0 - r, 1e-4) if held else 1.0 / p.trough_radius_m
+            k_tw = (p.wall_modulus_Pa * p.wall_thickness_m * math.pi * p.capsule_diameter_m
+                    * p.contact_length_m / r0)
+            self._chunk_r0 = r0
+            self._chunk_k = _Chunk(
+                wd=0.0 if held else p.drape_weight_N(r0), kt=kt,
+                room=p.lateral_room_m(r0, held_open=held),
+                k_side=p.side_wall_stiffness_N_m(r0),
+                dfe=dfe, tau_e=tau_e, k_tw=k_tw, g_tw=r0 / p.twist_free_length_m,
+                cg=1.0, sg=0.0, kappa=0.0,
+            )
+        _, _, gamma, kappa = lateral
+        return self._chunk_k._replace(cg=math.cos(gamma), sg=math.sin(gamma), kappa=kappa)
 
-    def _substeps(
-        self, h: float, n: int, th0: float, dth: float, t0: float
-    ) -> tuple[float, float, float, float]:
+    def _substeps(self, h: float, n: int, th0: float, dth: float, t0: float) -> None:
         """``n`` semi-implicit sub-steps of ``h`` s, θ_ax = th0 + dth·(j + 1) (rad) in
         sub-step j; the chunk began at ``t0`` s. Updates the capsule and twist state, the
-        end stop, pole slips and the peak twist; ``self._out`` gets the normal load and
-        lag. Returns the last sub-step's (f1, f2) (N), wall torque (N·m) and ce (N·s/m)."""
-        c = self._coef
-        _, _, _, _, _, _, (gt, g1, g2), frame = c
-        mc, m, inertia, R, cr = self.capsule_moment, self._m, self._I, self._R, self._cr
+        end stop, pole slips, the peak twist and ``self._out``'s loads and lag."""
+        c, k = self._coef, self._chunk(self._coef.frame[4], self._coef.lateral)
+        gt, gv, _ = c.g
+        mc, m, inertia, R, iy, ell = (self.capsule_moment, self._m, self._I, self._R,
+                                      self._Iy, self._ell)
+        if self._driven is not None:  # kinematic push: v and φ̇ held, the rest free
+            self.v, self.phidot = self._driven
+            m = inertia = iy = _HELD
         k1, k2, c0, c2, c3 = self._twist
-        c0p = c0 + k1 * h  # the twist's damping with its spring implicit, as in twist_step
-        A = h / inertia + 1.0 / c0p
-        den2 = 1.0 + cr * A
-        a2 = R * R * A / den2
-        dfe, tau_e = self._env_loss(frame[4])
-        lever, ds, mu_grid, nd_grid = self._lever, self._ds, self._mu_grid, self._ndist_grid
-        last, smin, smax = len(mu_grid) - 1, self._s_min, self._s_max
+        rigid, a2, wall, mu, n_fix = self._roll_constants(h, inertia)
+        smin, smax, half = self._s_min, self._s_max, 0.5 * self.params.capsule_length_m
+        lc2, lever, wd, kt, cg, sg = ell * ell, self._lever, k.wd, k.kt, k.cg, k.sg
         s, v, phi, phidot = self.s, self.v, self.phi, self.phidot
+        y, ydot, chi, chidot = self.y, self.ydot, self.chi, self.chidot
         psi, psidot, psi_k, psi_f = self.psi, self.psidot, self.psi_k, self.psi_f
-        lag_prev = self._out.lag
-        normal = fr1 = fr2 = tq_wall = ce = 0.0
+        slip, froll = self._slip_prev, self._froll_prev
+        lag_prev, side, ce = self._out.lag, (0.0, 0.0, 0.0, 0.0), 0.0
         for j in range(n):
             th = th0 + dth * (j + 1)
-            tau_m, fa, f1, f2, bt, b1, b2 = magnetic_load(
-                c, mc, math.cos(th), math.sin(th), math.cos(phi), math.sin(phi)
-            )
-            lat1, lat2 = f1 + g1, f2 + g2
-            i = int(s / ds)
-            i = last if i > last else i
-            normal = nd_grid[i] + math.sqrt(lat1 * lat1 + lat2 * lat2) + lever * mc * abs(bt)
-            # environmental resistance, secant-linearized: F_env = ce·v
-            x = abs(v) * tau_e
-            ce = dfe * tau_e / (1.0 + x * x)
-            den1 = 1.0 + h * ce / m
-            vs = (v + h * (fa + gt) / m) / den1
-            a1 = (h / m) / den1
-            us = R * (phidot + h * tau_m / inertia + k1 * (psi - psi_k - psi_f) / c0p) / den2
-            fr1, fr2 = coulomb_disc_force(vs, us, a1, a2, mu_grid[i] * normal)
-            v = vs - a1 * fr1
-            w = (us - a2 * fr2) / R
-            tq_wall = R * fr2 + cr * w  # torque the capsule applies to the wall
-            phidot = phidot + h / inertia * (tau_m - tq_wall)
-            psi, psidot, psi_k, psi_f = twist_step(psi, psi_k, psi_f, tq_wall, h, k1, k2, c0,
-                                                   c2, c3)
+            cp, sp = math.cos(phi), math.sin(phi)
+            tau_m, fa, fv, fl, bt, b1, b2 = magnetic_load(c, mc, math.cos(th), math.sin(th),
+                                                          cp, sp)
+            # loads: drape on top, weight minus lift at the bottom, pitch couple, twist
+            lift = fv + gv
+            nb = wd - lift if wd > lift else 0.0
+            nt = wd if wd > lift else (lift if lift > 0.0 else 0.0)
+            t2 = k.g_tw * psi
+            t2 *= t2
+            n_tw = k.k_tw * t2 * t2 / ((math.sqrt(1.0 + t2) + 1.0) * (1.0 + t2))
+            if abs(y) + half * abs(chi) > k.room:  # an end against the taut side wall
+                side = _side_wall(k, y, chi, half)
+            elif side[0]:
+                side = (0.0, 0.0, 0.0, 0.0)
+            ntot = nb + nt + lever * abs(mc * bt * (cp * cg + sp * sg)) + n_tw + n_fix + side[0]
+            # free slips (no friction) with inertia and the implicit springs
+            x = abs(v) * k.tau_e
+            ce = k.dfe * k.tau_e / (1.0 + x * x)  # stricture-opening drag, secant-linear
+            den = 1.0 + h * ce / m
+            vs, a1 = (v + h * (fa + gt) / m) / den, (h / m) / den
+            kty = nb * kt + side[3]
+            den = 1.0 + h * h * kty / m
+            fy = fl + side[1] - nb * kt * y + ((nb - nt) / ntot * froll if ntot > 0 else 0.0)
+            ys, a3 = (ydot + h * fy / m) / den, (h / m) / den
+            den = 1.0 + h * h * (nb * kt * lc2 + side[3] * half * half) / iy
+            tyaw = side[2] - mc * bt * (sp * cg - cp * sg) - nb * kt * lc2 * chi
+            cs, a4 = ell * (chidot + h * tyaw / iy) / den, lc2 * (h / iy) / den
+            us = R * (phidot + h * tau_m / inertia + wall * (psi - psi_k - psi_f))
+            forces = self._slip_law(vs, us, ys, cs, a1, a2, a3, a4, mu * ntot, slip)
+            fr1, fr2, fr3, fr4, froll, slip = forces
+            v, ydot, chidot = vs - a1 * fr1, ys - a3 * fr3, (cs - a4 * fr4) / ell
+            phidot = phidot + h / inertia * (tau_m - R * fr2)  # R·f_roll: torque on the wall
+            if not rigid:
+                psi, psidot, psi_k, psi_f = twist_step(psi, psi_k, psi_f, R * fr2, h, k1, k2,
+                                                       c0, c2, c3)
             s += h * v
+            y += h * ydot
+            chi += h * (chidot - k.kappa * v)  # the tangent turns under a moving capsule
             phi += h * phidot
             if s <= smin:
-                s = smin
-                v = max(v, 0.0)
+                s, v = smin, max(v, 0.0)
             elif s >= smax:
-                s = smax
-                v = min(v, 0.0)
+                s, v = smax, min(v, 0.0)
                 self.finished = True
-            # pole slip: the lag of the moment behind the in-plane field wraps past ±180°
-            if b1 * b1 + b2 * b2 > 1e-18:
-                lag = (math.atan2(b2, b1) - phi + math.pi) % (2.0 * math.pi) - math.pi  # wrapped
+            if b1 * b1 + b2 * b2 > 1e-18:  # pole slip: the lag wraps past ±180°
+                lag = (math.atan2(b2, b1) - phi + math.pi) % (2.0 * math.pi) - math.pi
                 if abs(lag - lag_prev) > math.pi:
                     self._last_slip_t = t0 + h * (j + 1)
                     self.pole_slips += 1
                 lag_prev = lag
-            if abs(psi) > self.peak_twist:
-                self.peak_twist = abs(psi)
+        self.peak_twist = max(self.peak_twist, abs(psi))
         self.s, self.v, self.phi, self.phidot = s, v, phi, phidot
+        self.y, self.ydot, self.chi, self.chidot = y, ydot, chi, chidot
         self.psi, self.psidot, self.psi_k, self.psi_f = psi, psidot, psi_k, psi_f
-        self._out.normal, self._out.lag = normal, lag_prev
-        return fr1, fr2, tq_wall, ce
+        self._slip_prev, self._froll_prev = slip, froll
+        self._report((nb, nt, ntot, side[0], n_tw), forces, lag_prev, ce * v)
+
+    def _roll_constants(self, h: float, inertia: float):
+        """(wall held?, roll compliance a2 (m/s per N), the twist spring's pull on the free
+        roll slip (1/s), μ and the distension load (N) at the chunk's start (≤ 1 mm))."""
+        k1, c0 = self._twist[0], self._twist[2]
+        rigid = self._hold_wall  # the wall held by a test rig does not turn
+        c0p = c0 + k1 * h  # the twist's damping with its spring implicit, as in twist_step
+        a2 = self._R * self._R * (h / inertia + (0.0 if rigid else 1.0 / c0p))
+        i = min(int(self.s / self._ds), len(self._mu_grid) - 1)
+        return rigid, a2, 0.0 if rigid else k1 / c0p, self._mu_grid[i], self._ndist_grid[i]
+
+    def _slip_law(self, vs: float, us: float, ys: float, cs: float, a1: float, a2: float,
+                  a3: float, a4: float, fmax: float, slip_prev: float):
+        """The one slip law on the free slips (axial, roll, lateral, yaw·ℓ) (m/s) with
+        their compliances (m/s per N): the rate-independent nose term as an exact axial
+        projection, the shear-thinning film as a linear drag at the coefficient of the
+        previous slip ``slip_prev`` (m/s), the Coulomb disc |f| ≤ ``fmax`` exactly. Returns
+        the total friction (f_axial, f_roll, f_lateral, f_yaw) (N, signed like the slip:
+        the force on the capsule is −f), the Coulomb roll part and the new |slip|."""
+        fh = self._nose * a1
+        if vs > fh:
+            vs, fn = vs - fh, self._nose
+        elif vs < -fh:
+            vs, fn = vs + fh, -self._nose
+        else:
+            vs, fn = 0.0, vs / a1
+        cf, nm1, inv_ref, u0 = self._film
+        cf = cf * ((slip_prev if slip_prev > u0 else u0) * inv_ref) ** nm1 if cf > 0 else 0.0
+        d1, d2, d3, d4 = 1.0 + a1 * cf, 1.0 + a2 * cf, 1.0 + a3 * cf, 1.0 + a4 * cf
+        vs, us, ys, cs = vs / d1, us / d2, ys / d3, cs / d4
+        a1, a2, a3, a4 = a1 / d1, a2 / d2, a3 / d3, a4 / d4
+        f1, f2, f3, f4 = coulomb_disc_force4(vs, us, ys, cs, a1, a2, a3, a4, fmax)
+        u1, u2, u3, u4 = vs - a1 * f1, us - a2 * f2, ys - a3 * f3, cs - a4 * f4
+        self._film_axial, self._nose_f = cf * u1, fn
+        return (fn + f1 + cf * u1, f2 + cf * u2, f3 + cf * u3, f4 + cf * u4, f2,
+                math.sqrt(u1 * u1 + u2 * u2 + u3 * u3 + u4 * u4))
+
+    def _report(self, loads: tuple, forces: tuple, lag: float, env: float) -> None:
+        """The last sub-step's loads (bottom, top, total, side, constriction) (N) and
+        friction forces into ``self._out``."""
+        o = self._out
+        o.bottom, o.top, o.normal, o.side, o.constriction = loads
+        f1, f2, f3, f4 = forces[0], forces[1], forces[2], forces[3]
+        o.friction = math.sqrt(f1 * f1 + f2 * f2 + f3 * f3 + f4 * f4)
+        o.friction_axial, o.friction_torque = f1, self._R * f2
+        o.film_axial, o.nose = self._film_axial, self._nose_f
+        o.env, o.lag, o.slip = env, lag, forces[5]
 
     # ------------------------------------------------------------------------------
     # lifecycle
@@ -469,11 +675,17 @@ class SimWorld:
         return (self.t - self._last_slip_t) > self.params.sync_window_s
 
     def capsule_pose(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(position (3,) m, axis (3,) unit, moment direction (3,) unit), world frame."""
-        p_c, t, u1, u2, _ = self.tube.frame_fast(self.s)
-        cp, sp = math.cos(self.phi), math.sin(self.phi)
-        mdir = np.array([cp * u1[i] + sp * u2[i] for i in range(3)])
-        return np.array(p_c), np.array(t), mdir
+        """(position (3,) m, axis (3,) unit, moment direction (3,) unit), world frame: the
+        centre off the centreline by the lateral offset, the axis turned by the yaw (fresh
+        arrays; computed once per state)."""
+        key = (self.s, self.y, self.chi, self.phi)
+        if self._pose_cache is None or self._pose_cache[0] != key:
+            (pos, c, v1, v2, _), _, _ = self._capsule_frame()
+            cp, sp = math.cos(self.phi), math.sin(self.phi)
+            mdir = (cp * v1[0] + sp * v2[0], cp * v1[1] + sp * v2[1], cp * v1[2] + sp * v2[2])
+            self._pose_cache = (key, pos, c, mdir)
+        _, pos, c, mdir = self._pose_cache
+        return np.array(pos), np.array(c), np.array(mdir)
 
     def sources(self) -> FieldSources:
         """What the simulated sensors see now (world frame, SI)."""
@@ -489,12 +701,24 @@ class SimWorld:
         )
 
     def truth(self) -> dict:
-        """Ground truth now (SI units; see the keys)."""
+        """Ground truth now (SI units; see the keys): a fresh dict, computed once per state
+        (the system and the benchmarks both ask every tick)."""
+        key = (self.t, self.s, self.phi, self.psi, self.y)
+        if self._truth_cache is None or self._truth_cache[0] != key:
+            self._truth_cache = (key, self._truth_now())
+        out = dict(self._truth_cache[1])
+        for k in ("capsule_position", "capsule_axis", "capsule_moment_dir", "magnetic_force_N"):
+            out[k] = out[k].copy()
+        return out
+
+    def _truth_now(self) -> dict:
         pos, axis, mdir = self.capsule_pose()
         o = self._out
-        fa, f1, f2 = o.fmag
-        _, t, u1, u2, r0 = self.tube.frame_fast(self.s)
-        fvec = np.array([fa * t[i] + f1 * u1[i] + f2 * u2[i] for i in range(3)])
+        fa, fv, fl = o.fmag
+        _, t, _, _, r0 = self.tube.frame_fast(self.s)
+        nl, _, _ = self.tube.lateral_fast(self.s)
+        nv = (nl[1] * t[2] - nl[2] * t[1], nl[2] * t[0] - nl[0] * t[2], nl[0] * t[1] - nl[1] * t[0])
+        fvec = np.array([fa * t[i] + fv * nv[i] + fl * nl[i] for i in range(3)])
         span = self._s_max - self._s_min
         return {
             "t": self.t,
@@ -504,6 +728,10 @@ class SimWorld:
             "s_m": self.s,
             "progress": (self.s - self._s_min) / span,
             "speed_m_s": self.v,
+            "lateral_offset_m": self.y,
+            "lateral_speed_m_s": self.ydot,
+            "yaw_rad": self.chi,
+            "yaw_rate_rad_s": self.chidot,
             "roll_rad": self.phi,
             "roll_rate_rad_s": self.phidot,
             "twist_rad": self.psi,
@@ -511,13 +739,21 @@ class SimWorld:
             "peak_twist_rad": self.peak_twist,
             "twist_limit_exceeded": abs(self.psi) > math.radians(self.params.twist_limit_deg),
             "normal_force_N": o.normal,
+            "normal_bottom_N": o.bottom,
+            "normal_top_N": o.top,
+            "normal_side_N": o.side,
+            "twist_constriction_N": o.constriction,
             "friction_N": o.friction,
             "friction_axial_N": o.friction_axial,
+            "film_axial_N": o.film_axial,
+            "nose_force_N": o.nose,
             "friction_torque_N_m": o.friction_torque,
+            "slip_m_s": o.slip,
             "env_resistance_N": o.env,
             "magnetic_force_N": fvec,
             "magnetic_force_axial_N": fa,
             "magnetic_torque_axial_N_m": o.tau_m,
+            "magnetic_torque_yaw_N_m": o.tau_yaw,
             "pole_slips": self.pole_slips,
             "lag_rad": o.lag,
             "lumen_radius_m": r0,
@@ -541,8 +777,8 @@ class OpenLoop:
         world: SimWorld,
         schedule_params=None,
         dt: float = 0.01,
-        retarget_m: float = 1e-4,
-        retarget_rad: float = 1e-3,
+        retarget_m: float = 5e-4,
+        retarget_rad: float = 5e-3,
     ):
         from core.schedules import AngleSchedule, ScheduleParams
 
@@ -554,7 +790,8 @@ class OpenLoop:
             schedule_params or ScheduleParams(), theta0=math.radians(world.motor_model.angle_deg)
         )
         # the pose is recomputed when the capsule has moved retarget_m (m) or turned
-        # retarget_rad (rad) since the last target: far below the arm's tracking error
+        # retarget_rad (rad) since the last target: 0.5 mm and 0.3° at d = 15 cm point the
+        # field 0.2° off, far below the localization's error the closed loop lives with
         self.retarget_m = float(retarget_m)
         self.retarget_rad = float(retarget_rad)
         self._last = None

@@ -1,0 +1,67 @@
+"""``rrma-bench tissue`` (contract 10): the wall's resistance against speed, without and
+with rotation, against the slip law's closed form and PHYSICS.md's measured band."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from hardware import bench
+from hardware.sim.params import WorldParams
+
+
+def tissue(capsys, *argv) -> dict:
+    assert bench.main(["tissue", *argv, "--json", "-"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_contract_keys_and_the_closed_form(capsys):
+    d = tissue(capsys, "--tube", "straight", "--speeds-mm-s", "1,2.5,5", "--push-s", "0.6",
+               "--set", "mu_variation=0")
+    for k in ("speeds_mm_s", "resistance_N", "resistance_rotating_N", "normal_load_N",
+              "resistance_rotating_free_wall_N", "twist_free_wall_deg"):
+        assert isinstance(d[k], list) and len(d[k]) == 3, k
+    assert d["speeds_mm_s"] == [1.0, 2.5, 5.0] and d["tube"] == "straight"
+    p = WorldParams().replace(mu_variation=0.0)
+    assert d["params"]["mu_variation"] == 0.0 and d["params"]["mu"] == p.mu
+    r = p.capsule_radius_m
+    for v_mm, res, rot, n in zip(d["speeds_mm_s"], d["resistance_N"],
+                                 d["resistance_rotating_N"], d["normal_load_N"], strict=True):
+        v = 1e-3 * v_mm
+        # no magnet: the trough carries weight + drape, the drape lies on top
+        assert n == pytest.approx(p.capsule_mass_kg * p.gravity_m_s2 + 2 * p.drape_weight_N(),
+                                  rel=1e-6)
+        assert res == pytest.approx(p.axial_resistance_N(v, n), rel=1e-6)
+        assert rot == pytest.approx(p.axial_resistance_N(v, n, r * math.radians(360.0)),
+                                    rel=1e-6)
+        assert rot < res  # rotation relieves the Coulomb and the film part
+    # resistance grows with speed (the film), the nose term is its floor
+    assert d["resistance_N"][0] < d["resistance_N"][1] < d["resistance_N"][2]
+    assert min(d["resistance_rotating_N"]) > p.nose_resistance_N
+
+
+def test_nominal_colon_at_1_to_5_mm_s_is_mN_to_tens_of_mN(capsys):
+    """Calibration, not tuning: the nominal (mid-range) wall at 1–5 mm/s without rotation
+    lies at the lower edge of PHYSICS.md's measured band (tens of mN; the sled's 13–80 mN),
+    and the top of the film's range reaches into it."""
+    d = tissue(capsys, "--speeds-mm-s", "1,5", "--push-s", "0.4")
+    assert 0.005 < d["resistance_N"][0] < d["resistance_N"][1] < 0.05
+    wet = tissue(capsys, "--speeds-mm-s", "1,5", "--push-s", "0.4",
+                 "--set", "film_coefficient_N_s_m=10")
+    assert 0.013 < wet["resistance_N"][0] and wet["resistance_N"][1] < 0.08
+
+
+def test_plot_and_bad_flags(tmp_path, capsys):
+    png = tmp_path / "t.png"
+    assert bench.main(["tissue", "--speeds-mm-s", "1,2", "--push-s", "0.2", "--plot",
+                       str(png)]) == 0
+    assert png.stat().st_size > 10_000
+    capsys.readouterr()
+    for argv, word in ((["--speeds-mm-s", "0"], "--speeds-mm-s"),
+                       (["--push-s", "1000"], "--push-s"),
+                       (["--set", "nope=1"], "nope"),
+                       (["--tube", "duodenum"], "--tube")):
+        assert bench.main(["tissue", *argv]) == 2
+        assert word in capsys.readouterr().err
