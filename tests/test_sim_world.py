@@ -413,6 +413,34 @@ def test_rotation_divides_the_axial_coulomb_part_by_omega_r_over_v():
     w.drive(None)
 
 
+def test_a_fixed_end_twist_presses_with_the_stated_constriction_load():
+    """A segment twisted by ψ with its ends held presses on the capsule with PHYSICS.md's
+    N_tw (tan γ = r0 ψ/L): the world's normal load grows by exactly that, and a
+    constant-speed push meets μ·N_tw more resistance."""
+    p = WorldParams().replace(**WEAK)
+    w = SimWorld("straight", params=p, sensors=False)
+    r0 = w.tube.radius(0.1)
+    out = []
+    for psi in (0.0, math.pi, 1.5 * math.pi):
+        w.place_capsule(0.1)
+        w.psi = psi
+        w.drive(0.0025, 0.0, hold_wall=True)  # the wall held: ψ stays where it was put
+        for _ in range(30):
+            w.step(0.01)
+        tr = w.truth()
+        assert tr["twist_rad"] == psi
+        out.append((tr["normal_force_N"], tr["twist_constriction_N"], tr["friction_axial_N"]))
+        w.drive(None)
+    (n0, c0, f0), *twisted = out
+    assert c0 == 0.0
+    mu = w._mu_grid[int(w.s / w._ds)]  # the same stretch of wall in every push
+    for psi, (n, c, f) in zip((math.pi, 1.5 * math.pi), twisted, strict=True):
+        assert c == pytest.approx(p.twist_constriction_N(psi, r0), rel=1e-9)
+        assert n - n0 == pytest.approx(c, rel=1e-9)
+        assert f - f0 == pytest.approx(mu * c, rel=1e-6)
+    assert 0.3 < twisted[0][1] < 1.0  # ≈ 0.5 N at 180° over 10 cm
+
+
 def test_friction_only_dissipates_and_stays_within_the_slip_law():
     w = SimWorld("colon155", sensors=False)
     loop = OpenLoop(w, ScheduleParams(mode=Mode.CRMA))
