@@ -13,7 +13,10 @@ from hardware.sim.array import (
     RingGeometry,
     SimMagnetometerArray,
     ring_field,
+    ring_l2_field,
     ring_quadrature,
+    ring_shape_moment,
+    ring_tensor,
 )
 from hardware.sim.sources import FieldSources
 
@@ -61,6 +64,85 @@ def test_ring_tends_to_its_dipole_and_the_error_bound_holds():
         # the localizer's ring-model error term bounds the true model error
         assert rel.max() <= ring_model_rel_error(dist, L)
     assert rel.max() < 1e-3  # at 0.3 m
+
+
+def test_ring_tensor_is_the_ring_field_per_unit_moment():
+    obs = _dirs(40, 3) * 0.05
+    c, axis = np.array([0.002, -0.001, 0.003]), np.array([0.6, 0.8, 0.0])
+    t = ring_tensor(obs, c, axis, OD, ID, L)
+    for m in (np.array([0.0, 0.0, M]), np.array([0.8 * M, -0.6 * M, 0.0])):
+        np.testing.assert_allclose(t @ m, ring_field(obs, c, axis, m, OD, ID, L),
+                                   rtol=1e-12, atol=1e-15)
+
+
+def test_the_rings_l2_term_is_the_hessian_of_its_shape_potential_and_most_of_the_rest():
+    """B₂ = K (q₂/V) ∇∇f·m, f = (3u² − r²)/(2r⁵): the closed-form Hessian against finite
+    differences of f, and against the quadrature ring: what is left of ring − dipole
+    after B₂ is a small part of it (the l = 4 term, falling faster with distance)."""
+    q2 = ring_shape_moment(OD, ID, L)
+    assert q2 == pytest.approx(L**2 / 12 - ((OD / 2) ** 2 + (ID / 2) ** 2) / 4)
+    a = np.array([0.36, 0.48, 0.8])
+    c = np.array([0.001, -0.002, 0.0])
+
+    def f(x):
+        d = x - c
+        r2 = d @ d
+        return (3 * (a @ d) ** 2 - r2) / (2 * r2**2.5)
+
+    x0, h = np.array([0.03, -0.02, 0.05]), 1e-4
+    hess = np.empty((3, 3))
+    for i, ei in enumerate(np.eye(3) * h):
+        for j, ej in enumerate(np.eye(3) * h):
+            hess[i, j] = (f(x0 + ei + ej) - f(x0 + ei - ej) - f(x0 - ei + ej)
+                          + f(x0 - ei - ej)) / (4 * h * h)
+    for m in np.eye(3) * M:
+        b = ring_l2_field(x0[None, :], c, a, m, q2)[0]
+        np.testing.assert_allclose(b, 1e-7 * q2 * hess @ m, rtol=2e-4)  # FD: O((h/r)²)
+    for dist in (0.06, 0.08, 0.12, 0.2):  # the rest falls as 1/r² relative: ≈ 5e-4 m²/r²
+        part = 6e-4 / dist**2
+        obs = _dirs(300, 4) * dist
+        for m in ([M, 0, 0], [0, 0, M]):
+            ring = ring_field(obs, [0, 0, 0], [0, 0, 1], m, OD, ID, L)
+            corr = ring - dipole_field(obs, [0, 0, 0], m)
+            rest = corr - ring_l2_field(obs, [0, 0, 0], [0, 0, 1], m, q2)
+            assert np.abs(rest).max() < part * np.abs(corr).max(), (dist, m)
+            both = ring_l2_field(obs, [0, 0, 0], [0, 0, 1], m, q2, with_dipole=True)
+            np.testing.assert_allclose(both, ring - rest, rtol=1e-10, atol=1e-18)
+
+
+@pytest.mark.parametrize("height, bound", [(0.06, 0.1e-6), (0.08, 0.015e-6)])
+def test_the_cached_ring_correction_is_off_by_less_than_an_lsb(height, bound):
+    """Within the cache's tolerances (2 mm and 25 mrad together) of the pose it was
+    computed at, the array's field differs from a fresh ring evaluation by < 0.1 µT with
+    the capsule 6 cm above the sensors (the lowest tube height; the LSB is 0.15 µT, the
+    noise 0.6 µT) and < 0.015 µT at the nominal 8 cm."""
+    rng = np.random.default_rng(5)
+    state = {}
+
+    def src():
+        return FieldSources(t=0.0, capsule_position=state["c"], capsule_axis=state["a"],
+                            capsule_moment=state["m"], actuator_position=np.zeros(3),
+                            actuator_moment=np.zeros(3), capsule_present=True)
+
+    def unit():
+        return _dirs(1, int(rng.integers(1_000_000)))[0]
+
+    arr = SimMagnetometerArray(src, errors=ArrayErrors.ideal())
+    tol_p, tol_a = arr.RING_CACHE_POS_M, arr.RING_CACHE_AXIS_RAD
+    for _ in range(30):
+        c0 = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), height])
+        a0 = unit()
+        state.update(c=c0, a=a0, m=M * unit())
+        arr._ring_cache = None
+        arr.true_field(src())  # fills the cache at (c0, a0)
+        da = np.cross(a0, unit())
+        state["c"] = c0 + 0.999 * tol_p * unit()
+        state["a"] = a0 + 0.99 * tol_a * da / np.linalg.norm(da)
+        b = arr.true_field(src())
+        assert np.allclose(arr._ring_cache[0], c0)  # served from the cache
+        fresh = (ring_field(arr.sensor_positions, state["c"], state["a"], state["m"], OD, ID,
+                            L) + arr.earth_field_T)
+        assert np.abs(b - fresh).max() < bound
 
 
 def test_quadrature_weights_and_geometry_checks():

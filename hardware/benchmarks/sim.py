@@ -4,9 +4,11 @@ The actuator is kept at the operating point (α, β, d of ``WorldParams``) over 
 *true* capsule (:class:`hardware.sim.world.OpenLoop`), the motor follows the mode's
 angle schedule, one sensor frame is read per 10 ms tick (unless ``--no-sensors``).
 JSON (SI unless the key says otherwise): ``sim_seconds``, ``wall_seconds``,
-``realtime_factor`` (sim s per wall s), plus ``tube``, ``mode``, ``seed``,
-``ticks``, ``frames``, ``travelled_mm``, ``mean_speed_mm_s``, ``progress``,
-``finished``, ``peak_twist_deg``, ``final_twist_deg``, ``synchronous_fraction``,
+``realtime_factor`` (sim s per wall s), ``cpu_seconds`` and ``realtime_factor_cpu`` (sim
+s per CPU second of this process: the cost on one core, whatever else the machine runs),
+plus ``tube``, ``mode``, ``seed``, ``ticks``, ``frames``, ``travelled_mm``,
+``mean_speed_mm_s``, ``progress``, ``finished``, ``peak_twist_deg``, ``final_twist_deg``,
+``synchronous_fraction``,
 ``per_tick_ms``, and (contract 11) ``lateral_offset_mm`` (time-mean signed offset of the
 capsule centre from the centreline along t̂ × ẑ, to the right looking along the tube),
 ``max_abs_lateral_offset_mm``, ``max_yaw_deg`` (capsule axis vs the local tangent),
@@ -103,14 +105,14 @@ def _progress_bar(enabled: bool, total: int, desc: str):
                 leave=False)
 
 
-def _run_ticks(loop, n: int, profiler, bar, lateral: list) -> tuple[int, int, float]:
+def _run_ticks(loop, n: int, profiler, bar, lateral: list) -> tuple[int, int, float, float]:
     """Tick the open loop ``n`` times or until the capsule reaches the tube's end;
-    returns (ticks, synchronous ticks, wall seconds of the loop alone); ``lateral`` gets
-    Σy, max|y| (m), Σχ, max|χ| (rad), ΣN (N) over the ticks."""
+    returns (ticks, synchronous ticks, wall seconds and CPU seconds of the loop alone);
+    ``lateral`` gets Σy, max|y| (m), Σχ, max|χ| (rad), ΣN (N) over the ticks."""
     world = loop.world
     if profiler is not None:
         profiler.start()
-    w0 = time.perf_counter()
+    w0, c0 = time.perf_counter(), time.process_time()
     ticks = sync_ticks = 0
     for i in range(n):
         loop.tick()
@@ -126,21 +128,22 @@ def _run_ticks(loop, n: int, profiler, bar, lateral: list) -> tuple[int, int, fl
             bar.update(64)
         if world.finished:
             break
-    wall = time.perf_counter() - w0
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     if profiler is not None:
         profiler.stop()
     if bar is not None:
         bar.close()
-    return ticks, sync_ticks, wall
+    return ticks, sync_ticks, wall, cpu
 
 
-def _result(args, loop, mode: str, s0: float, ticks: int, sync_ticks: int, wall: float,
-            lateral: list) -> dict:
+def _result(args, loop, mode: str, s0: float, ticks: int, sync_ticks: int,
+            times: tuple[float, float], lateral: list) -> dict:
     """The JSON of contracts 7 and 11 (SI unless the key says otherwise)."""
     world = loop.world
     tr = world.truth()
     sim_s = world.t
     k = max(ticks, 1)
+    wall, cpu = times
     return {
         "tube": world.tube.name,
         "tube_length_m": world.tube.length,
@@ -150,6 +153,9 @@ def _result(args, loop, mode: str, s0: float, ticks: int, sync_ticks: int, wall:
         "sim_seconds": sim_s,
         "wall_seconds": wall,
         "realtime_factor": sim_s / wall if wall > 0 else math.inf,
+        # the process's CPU time: what the loop costs on one core, whatever else runs
+        "cpu_seconds": cpu,
+        "realtime_factor_cpu": sim_s / cpu if cpu > 0 else math.inf,
         "ticks": ticks,
         "frames": loop.frames,
         "per_tick_ms": 1e3 * wall / max(ticks, 1),
@@ -180,7 +186,8 @@ def _emit(out: dict, json_path: str | None) -> None:
     else:
         print(
             f"{out['tube']} {out['mode']}: {out['sim_seconds']:.2f} sim s in "
-            f"{out['wall_seconds']:.2f} wall s = {out['realtime_factor']:.1f}x real time; "
+            f"{out['wall_seconds']:.2f} wall s = {out['realtime_factor']:.1f}x real time "
+            f"({out['realtime_factor_cpu']:.1f}x per CPU second); "
             f"travelled {out['travelled_mm']:.2f} mm, peak twist {out['peak_twist_deg']:.1f} deg, "
             f"lateral {out['lateral_offset_mm']:+.2f} mm "
             f"(max {out['max_abs_lateral_offset_mm']:.2f}), max yaw {out['max_yaw_deg']:.1f} deg, "
@@ -204,8 +211,8 @@ def run(args) -> int:
     profiler = _profiler(args.profile)
     bar = _progress_bar(args.progress, n, f"sim {world.tube.name} {sched.mode}")
     lateral = [0.0] * 5
-    ticks, sync_ticks, wall = _run_ticks(loop, n, profiler, bar, lateral)
-    out = _result(args, loop, str(sched.mode), s0, ticks, sync_ticks, wall, lateral)
+    ticks, sync_ticks, wall, cpu = _run_ticks(loop, n, profiler, bar, lateral)
+    out = _result(args, loop, str(sched.mode), s0, ticks, sync_ticks, (wall, cpu), lateral)
     if profiler is not None:
         text = profiler.output_text(unicode=False, color=False)
         out["profile"] = text

@@ -22,10 +22,14 @@ Error figures (:class:`ArrayErrors`; SI):
 The capsule's field is that of the *ring* (uniformly, diametrically magnetized
 hollow cylinder), by volume quadrature of point dipoles (:func:`ring_field`), not a
 single point dipole: the localizer's dipole model therefore has a real model error.
+Per frame it is evaluated as the dipole plus the ring's closed-form l = 2 shape term
+(:func:`ring_l2_field`), both at the exact pose, plus the small rest of the quadrature,
+cached over 2 mm (< 0.1 µT off; :attr:`SimMagnetometerArray.RING_CACHE_POS_M`).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -118,6 +122,72 @@ def ring_field(p_obs, center, axis, moment_vec, od: float, id: float, length: fl
     wk = w[None, :] * inv_r3
     # Σ_q w_q K/r³ (3 (m·r̂) r̂ − m)
     b = 3.0 * np.einsum("nq,nqi->ni", wk * mr, r) - wk.sum(axis=1)[:, None] * m
+    return _K * b
+
+
+def ring_tensor(p_obs, center, axis, od: float, id: float, length: float,
+                quadrature=None) -> np.ndarray:
+    """(N, 3, 3) T per A·m²: the ring's field is linear in its moment, B = T·m at the
+    observers ``p_obs`` (N, 3) m (same arguments and validity as :func:`ring_field`; one
+    pass over the quadrature nodes for all three moment directions).
+    T = Σ_q w_q K/r³ (3 r̂ r̂ᵀ − I)."""
+    p_obs = np.asarray(p_obs, dtype=float).reshape(-1, 3)
+    c = np.asarray(center, dtype=float).reshape(3)
+    nodes, w = quadrature if quadrature is not None else ring_quadrature(od, id, length)
+    R = _frame_from_axis(np.asarray(axis, dtype=float).reshape(3))
+    r = p_obs[:, None, :] - (c + nodes @ R.T)[None, :, :]  # (N, Q, 3)
+    inv_r2 = 1.0 / np.einsum("nqi,nqi->nq", r, r)
+    wk = w[None, :] * inv_r2 * np.sqrt(inv_r2)  # w_q / r³
+    t = np.einsum("nq,nqi,nqj->nij", 3.0 * wk * inv_r2, r, r)
+    t -= wk.sum(axis=1)[:, None, None] * np.eye(3)
+    return _K * t
+
+
+def _dipole_rows(p_obs: np.ndarray, position, moment: np.ndarray) -> np.ndarray:
+    """(N, 3) T of a point dipole ``moment`` (3,) A·m² at ``position`` (3,) m at the
+    observers (N, 3) m: K (3 (m·r̂) r̂ − m)/r³."""
+    r = p_obs - np.asarray(position, dtype=float).reshape(3)
+    inv_r2 = 1.0 / np.einsum("ij,ij->i", r, r)
+    inv_r3 = inv_r2 * np.sqrt(inv_r2)
+    return _K * ((3.0 * (r @ moment) * inv_r2 * inv_r3)[:, None] * r - inv_r3[:, None] * moment)
+
+
+def ring_shape_moment(od: float, id: float, length: float) -> float:
+    """q₂/V (m²) of the ring's volume: ∫(z² − ρ²/2) dV / V = L²/12 − (R_o² + R_i²)/4, the
+    l = 2 coefficient of its uniform-density potential Φ = ∫ dV'/|x − x'| (axisymmetric
+    and symmetric about its mid-plane, so l = 1, 3 vanish)."""
+    return length**2 / 12.0 - ((0.5 * od) ** 2 + (0.5 * id) ** 2) / 4.0
+
+
+def ring_l2_field(p_obs, center, axis, moment_vec, q2_m2: float,
+                  with_dipole: bool = False) -> np.ndarray:
+    """(N, 3) T: the first correction of a uniformly magnetized axisymmetric body beyond
+    its dipole, B₂ = K·(q₂/V)·∇∇f·m with f = P₂(â·r̂)/r³ = (3u² − r²)/(2r⁵), u = â·x,
+    x = p_obs − center (the body's field is K·∇∇Φ·M with Φ its uniform-density
+    potential; Φ's l = 0 term gives the dipole). ``q2_m2``: :func:`ring_shape_moment`;
+    ``with_dipole`` adds the dipole K (3 (m·r̂) r̂ − m)/r³ (one pass for both).
+    Closed form of the Hessian (traceless: f is harmonic):
+    ∇∇f = 3r⁻⁵ ââᵀ − 15u r⁻⁷(â xᵀ + x âᵀ) + (1.5r⁻⁵ − 7.5u² r⁻⁷) I + (52.5u² r⁻⁹ − 7.5r⁻⁷) x xᵀ.
+    """
+    x = np.asarray(p_obs, dtype=float).reshape(-1, 3) - np.asarray(center, float).reshape(3)
+    a = np.asarray(axis, dtype=float).reshape(3)
+    a = a / math.sqrt(a @ a)
+    m = np.asarray(moment_vec, dtype=float).reshape(3)
+    inv_r2 = 1.0 / np.einsum("ij,ij->i", x, x)
+    i3 = inv_r2 * np.sqrt(inv_r2)
+    i5 = i3 * inv_r2
+    i7 = i5 * inv_r2
+    u, xm, am, q = x @ a, x @ m, float(a @ m), float(q2_m2)
+    uu, i7xm = u * u, i7 * xm
+    # b = A·â + B·x + C·m per observer (N,): the Hessian above applied to m
+    coef_a = q * (3.0 * am * i5 - 15.0 * u * i7xm)
+    coef_x = q * (-15.0 * am * u * i7 + (52.5 * uu * inv_r2 - 7.5) * i7xm)
+    coef_m = q * (1.5 * i5 - 7.5 * uu * i7)
+    if with_dipole:
+        coef_x += 3.0 * xm * i5
+        coef_m -= i3
+    b = np.array([coef_a, coef_m]).T @ np.array([a, m])
+    b += coef_x[:, None] * x
     return _K * b
 
 
@@ -234,6 +304,12 @@ class SimMagnetometerArray(MagnetometerArray):
                 raise ValueError(f"ArrayErrors.dead index {i} outside 0..{n - 1}")
             dead[i] = True
         self._truth = _Truth(gain, offset, dead)
+        self._any_dead = bool(dead.any())
+        self._no_sensor = np.zeros(n, bool)
+        self._earth_rows = np.broadcast_to(self.earth_field_T, s.shape).copy()
+        self._ring_cache: tuple | None = None
+        self._q2 = ring_shape_moment(self.geometry.od, self.geometry.id, self.geometry.length)
+        self._act_cache: tuple | None = None
         self._rng = np.random.default_rng([seed, 1])
         self._seq = 0
         self._stalled = False
@@ -266,86 +342,104 @@ class SimMagnetometerArray(MagnetometerArray):
     def true_field(self, src: FieldSources) -> np.ndarray:
         """(N, 3) T: the field at the sensors, before any sensor error.
 
-        Earth field + the point-dipole fields of the capsule and the actuator (evaluated
-        together, vectorized over both sources) + for the ring capsule the cached
-        ring-minus-dipole correction (see :meth:`_ring_correction`).
+        Earth field + the capsule's point-dipole field and, for the ring, its first shape
+        correction (:func:`ring_l2_field`), both every frame at the exact pose, plus the
+        cached rest of the quadrature ring (see :meth:`_ring_correction`) + the actuator
+        sphere's field (exactly a dipole; from its tensor while the arm stands still: the
+        field is linear in the moment, which turns every frame).
         """
-        pos, mom = [], []
+        b = self._earth_rows.copy()
         if src.capsule_present:
-            pos.append(src.capsule_position)
-            mom.append(src.capsule_moment)
-        ma = np.asarray(src.actuator_moment, dtype=float)
-        if np.any(ma != 0):
-            pos.append(src.actuator_position)
-            mom.append(ma)
-        b = self.earth_field_T + np.zeros_like(self._s)
-        if pos:
-            p = np.asarray(pos, dtype=float)  # (S, 3)
-            m = np.asarray(mom, dtype=float)
-            r = self._s[:, None, :] - p[None, :, :]  # (N, S, 3)
-            inv_r2 = 1.0 / np.einsum("nsi,nsi->ns", r, r)
-            inv_r3 = inv_r2 * np.sqrt(inv_r2)
-            mr = np.einsum("nsi,si->ns", r, m)
-            b += _K * (
-                np.einsum("ns,nsi->ni", 3.0 * mr * inv_r2 * inv_r3, r) - inv_r3 @ m
-            )
-        if src.capsule_present and not self.capsule_point_dipole:
-            b += self._ring_correction(src) @ np.asarray(src.capsule_moment, dtype=float)
+            m = np.asarray(src.capsule_moment, dtype=float).reshape(3)
+            if self.capsule_point_dipole:
+                b += _dipole_rows(self._s, src.capsule_position, m)
+            else:
+                b += ring_l2_field(self._s, src.capsule_position, src.capsule_axis, m, self._q2,
+                                   with_dipole=True)
+                b += (self._ring_correction(src) @ m).reshape(-1, 3)
+        ma = np.asarray(src.actuator_moment, dtype=float).reshape(3)
+        if ma[0] != 0.0 or ma[1] != 0.0 or ma[2] != 0.0:
+            b += self._actuator_field(src.actuator_position, ma)
         return b
 
-    #: the ring-minus-dipole correction is recomputed when the capsule has moved more
-    #: than this (m) or its axis turned more than this (rad); the correction is < 1 % of
-    #: the field beyond 5 cm and changes by ~5·Δ/r relative, so the staleness error is
-    #: < 1e-4 of the field (< 0.05 µT, below the 0.15 µT LSB).
-    RING_CACHE_POS_M = 1e-4
-    RING_CACHE_AXIS_RAD = 1e-3
+    def _actuator_field(self, position, moment: np.ndarray) -> np.ndarray:
+        """(N, 3) T of a point dipole ``moment`` (3,) A·m² at ``position`` (3,) m: directly
+        while the arm moves; from the tensor K/r³ (3 r̂ r̂ᵀ − I) (built once the position
+        repeats, exact) while it stands still."""
+        p = np.asarray(position, dtype=float).reshape(3)
+        cache = self._act_cache
+        if cache is not None and np.array_equal(p, cache[0]):
+            if cache[1] is None:
+                r = self._s - p
+                inv_r2 = 1.0 / np.einsum("ij,ij->i", r, r)
+                t = (3.0 * _K * inv_r2**2.5)[:, None, None] * r[:, :, None] * r[:, None, :]
+                t -= (_K * inv_r2**1.5)[:, None, None] * np.eye(3)
+                cache = self._act_cache = (cache[0], t.reshape(-1, 3))
+            return (cache[1] @ moment).reshape(-1, 3)
+        self._act_cache = (p.copy(), None)
+        return _dipole_rows(self._s, p, moment)
+
+    #: the rest of the ring's field (quadrature ring − dipole − l = 2 term) is recomputed
+    #: when the capsule has moved more than this (m) or its axis turned more than this
+    #: (rad). That rest is ≤ 0.28 µT at 6 cm above the array (the dipole 860 µT, the l = 2
+    #: term 2.1 µT) and ≤ 0.03 µT at 8 cm; moved and turned by both tolerances, the stale
+    #: rest is off by ≤ 0.09 µT at 6 cm (the lowest tube height) and ≤ 0.011 µT at the
+    #: nominal 8 cm (measured over random poses; tests/test_sim_array.py checks it): below
+    #: the 0.15 µT LSB and a sixth of the 0.6 µT noise at worst. The capsule wobbles by
+    #: ~0.1 mm and ~0.5 mrad per 10 ms frame.
+    RING_CACHE_POS_M = 2e-3
+    RING_CACHE_AXIS_RAD = 0.025
 
     def _ring_correction(self, src: FieldSources) -> np.ndarray:
-        """(N, 3, 3) tensor C with B_ring = B_dipole + C·m for the capsule's pose.
+        """(3N, 3) tensor C (rows: sensor, axis) with B_ring = B_dipole + B₂ + C·m for the
+        capsule's pose (B₂: :func:`ring_l2_field`).
 
         The ring's field is linear in its moment, B = T(c, axis)·m, so T depends only on
         the centre and the axis, which move slowly compared with the moment (the capsule
-        rolls at up to hundreds of °/s). The dipole part is evaluated every frame in
-        :meth:`true_field`; the small quadrature correction C = T − T_dipole is
-        recomputed only when the pose has changed by the cache tolerances.
+        rolls at up to hundreds of °/s). The dipole and l = 2 parts are evaluated every
+        frame in :meth:`true_field`; the rest C = T − T_dipole − T₂ of the quadrature
+        (:func:`ring_tensor`) is recomputed only when the pose has changed by the cache
+        tolerances.
         """
-        c = np.asarray(src.capsule_position, dtype=float).reshape(3)
-        a = np.asarray(src.capsule_axis, dtype=float).reshape(3)
-        a = a / np.sqrt(a @ a)
-        cache = getattr(self, "_ring_cache", None)
-        if (
-            cache is None
-            or np.sum((c - cache[0]) ** 2) > self.RING_CACHE_POS_M**2
-            or np.sum((a - cache[1]) ** 2) > self.RING_CACHE_AXIS_RAD**2
-        ):
-            g = self.geometry
-            eye = np.eye(3)
-            ring = np.stack(
-                [ring_field(self._s, c, a, eye[k], g.od, g.id, g.length, self._quad)
-                 for k in range(3)], axis=-1)  # (N, 3, 3): column k = field of unit m_k
-            r = self._s - c
-            r2 = np.einsum("ij,ij->i", r, r)
-            inv_r = 1.0 / np.sqrt(r2)
-            dip = (_K * inv_r**3)[:, None, None] * (
-                3.0 * (inv_r * inv_r)[:, None, None] * r[:, :, None] * r[:, None, :] - eye
-            )
-            cache = (c, a, ring - dip)
-            self._ring_cache = cache
+        cl = np.asarray(src.capsule_position, dtype=float).reshape(3).tolist()
+        al = np.asarray(src.capsule_axis, dtype=float).reshape(3).tolist()
+        n = math.sqrt(al[0] * al[0] + al[1] * al[1] + al[2] * al[2])
+        al = [al[0] / n, al[1] / n, al[2] / n]
+        cache = self._ring_cache
+        if cache is not None:
+            c0, a0 = cache[0], cache[1]
+            dc = (cl[0] - c0[0]) ** 2 + (cl[1] - c0[1]) ** 2 + (cl[2] - c0[2]) ** 2
+            da = (al[0] - a0[0]) ** 2 + (al[1] - a0[1]) ** 2 + (al[2] - a0[2]) ** 2
+            if dc <= self.RING_CACHE_POS_M**2 and da <= self.RING_CACHE_AXIS_RAD**2:
+                return cache[2]
+        c, a = np.array(cl), np.array(al)
+        g = self.geometry
+        rest = ring_tensor(self._s, c, a, g.od, g.id, g.length, self._quad)
+        for k, e in enumerate(np.eye(3)):  # minus the dipole and l = 2 parts, column k
+            rest[:, :, k] -= ring_l2_field(self._s, c, a, e, self._q2, with_dipole=True)
+        cache = self._ring_cache = (cl, al, rest.reshape(-1, 3))
         return cache[2]
 
     def sense(self, true_field: np.ndarray, noise: bool = True):
         """Apply the sensor model to a true field (N, 3) T → (raw (N, 3) T, valid (N,))."""
         t = self._truth
         e = self.errors
-        raw = np.einsum("nij,nj->ni", t.gain, true_field) + t.offset
+        raw = np.einsum("nij,nj->ni", t.gain, true_field)
+        raw += t.offset
         if noise and e.noise_T > 0:
-            raw = raw + e.noise_T * self._rng.standard_normal(raw.shape)
+            raw += e.noise_T * self._rng.standard_normal(raw.shape)
         if e.lsb_T > 0:
-            raw = np.round(raw / e.lsb_T) * e.lsb_T
-        sat = np.any(np.abs(raw) >= e.saturation_T, axis=1)
-        raw = np.clip(raw, -e.saturation_T, e.saturation_T)
-        raw[t.dead] = 0.0
-        return raw, ~(sat | t.dead)
+            raw = np.rint(raw * (1.0 / e.lsb_T)) * e.lsb_T
+        lim = e.saturation_T
+        if raw.max() >= lim or raw.min() <= -lim:  # rare: clip and flag (HOFL)
+            sat = np.any(np.abs(raw) >= lim, axis=1)
+            raw = np.clip(raw, -lim, lim)
+        else:
+            sat = self._no_sensor
+        if self._any_dead:
+            raw[t.dead] = 0.0
+            return raw, ~(sat | t.dead)
+        return raw, ~sat
 
     def read_frame(self, timeout: float | None = None) -> MagFrame:
         if self.closed:

@@ -309,6 +309,7 @@ class SimWorld:
         self._chunk_r0, self._chunk_k = math.nan, cast("_Chunk | None", None)
         self._film_axial, self._nose_f = 0.0, 0.0
         self._pose_cache: tuple | None = None
+        self._frame_cache: tuple | None = None
         self._driven: tuple[float, float] | None = None
         self._hold_wall = False
         self._truth_cache: tuple | None = None
@@ -418,7 +419,18 @@ class SimWorld:
 
     def _capsule_frame(self):
         """((p, c, u1', u2', r0), (n_l, n_v, γ, κ_l), t): the capsule's frame now — centre
-        with the lateral offset, axis with the yaw — and the tube's lateral frame."""
+        with the lateral offset, axis with the yaw — and the tube's lateral frame (kept for
+        the state it was computed at: the sensors' frame after a step and the next step's
+        field ask for the same one)."""
+        key = (self.s, self.y, self.chi)
+        cache = self._frame_cache
+        if cache is not None and cache[0] == key:
+            return cache[1]
+        out = self._capsule_frame_now()
+        self._frame_cache = (key, out)
+        return out
+
+    def _capsule_frame_now(self):
         p_c, t, u1, u2, r0 = self.tube.frame_fast(self.s)
         nl, gamma, kappa = self.tube.lateral_fast(self.s)
         nv = (nl[1] * t[2] - nl[2] * t[1], nl[2] * t[0] - nl[0] * t[2], nl[0] * t[1] - nl[1] * t[0])
