@@ -20,6 +20,7 @@ SUBCOMMANDS = {
     "tissue": "hardware.benchmarks.tissue",
     "propulsion": "hardware.benchmarks.propulsion",
     "sweep": "hardware.benchmarks.sweep",
+    "study": "hardware.benchmarks.study",
     "realtime": "hardware.benchmarks.realtime",
     "recording": "hardware.benchmarks.recording",
     "safety": "hardware.benchmarks.safety",
