@@ -253,3 +253,23 @@ def test_the_open_loop_run_is_rrma_bench_sims_world(tmp_path):
     assert run["sim_seconds"] == pytest.approx(ref["sim_seconds"])
     assert run["travelled_mm"] == pytest.approx(ref["travelled_mm"], rel=1e-12)
     assert run["peak_twist_deg"] == pytest.approx(ref["peak_twist_deg"], rel=1e-12)
+
+
+def test_a_study_on_a_running_scheduler_by_its_tcp_address(tmp_path):
+    """--scheduler tcp://HOST:PORT: the study connects to a running scheduler (here a
+    LocalCluster's, one worker process) and gets the serial numbers; the cluster is left
+    running (it is not the study's to close)."""
+    from dask.distributed import LocalCluster
+
+    common = ["--draws", "2", "--modes", "rrma", "--seed", "4", "--time-limit", "3",
+              "--loop", "open"]
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                      dashboard_address="127.0.0.1:0") as cluster:
+        address = cluster.scheduler_address
+        assert address.startswith("tcp://")
+        rc, remote = _study(tmp_path, *common, "--scheduler", address, out="remote")
+        assert rc == 0 and remote["executor"] == "dask" and remote["workers"] == 1
+        assert remote["scheduler"] == address
+        assert cluster.scheduler_info["workers"]  # still up
+    rc, serial = _study(tmp_path, *common, "--scheduler", "serial", out="serial")
+    assert rc == 0 and remote["draws"] == serial["draws"]

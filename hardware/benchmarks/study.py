@@ -66,6 +66,10 @@ RUNS_FILE = "runs.jsonl"
 #: per-run fields a draw keeps for each mode
 RUN_FIELDS = ("success", "mean_speed_mm_s", "peak_twist_deg", "travelled_mm", "reason",
               "twist_limit_exceeded", "sim_seconds")
+#: the LocalCluster's scheduler HTTP endpoint (metrics; the dashboard needs bokeh): any
+#: free loopback port, so that two studies (or another session's Dask) never collide on
+#: the default 8787
+_NO_FIXED_PORT = "127.0.0.1:0"
 #: what each run simulates (see the module doc)
 LOOPS = ("closed", "open")
 #: the open loop's stuck rule: less than this progress (m) in --stuck-time-s (the
@@ -327,7 +331,7 @@ def dask_client(scheduler: str, workers: int) -> Iterator:
 
     if scheduler == "local":
         with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                          dashboard_address=None) as cluster, Client(cluster) as client:
+                          dashboard_address=_NO_FIXED_PORT) as cluster, Client(cluster) as client:
             yield client
         return
     try:
