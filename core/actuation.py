@@ -18,6 +18,7 @@ raise :class:`ValueError` naming the argument.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -183,13 +184,52 @@ class ActuatorPose:
 
 
 def actuator_pose(p_capsule, omega_dc, d: float, alpha: float, beta: float) -> ActuatorPose:
-    """Actuator position and rotation axis for the operator's (α, β, d), eqs. (3)–(5′)."""
+    """Actuator position and rotation axis for the operator's (α, β, d), eqs. (3)–(5′).
+
+    The same as :func:`actuator_offset`, :func:`actuator_axis` and
+    :func:`direction_angles` composed (tested), written out in floats: the controller and
+    the simulated open loop ask for it every tick."""
     p_c = np.asarray(p_capsule, dtype=float).reshape(3)
     w = unit(omega_dc, "omega_dc")
-    r = actuator_offset(d, alpha, beta, w)
-    axis = actuator_axis(r, w)
-    taz, tay = direction_angles(axis, "omega_a")
-    return ActuatorPose(p_c, w, r, p_c - r, axis, taz, tay)
+    if not math.isfinite(d) or d <= 0:
+        raise ValueError(f"d must be > 0 m, got {d}")
+    for nm, v in (("alpha", alpha), ("beta", beta)):
+        if not math.isfinite(v):
+            raise ValueError(f"{nm} must be finite, got {v}")
+    r, axis, taz, tay = _pose_floats(float(w[0]), float(w[1]), float(w[2]), float(d),
+                                     float(alpha), float(beta))
+    r_a = np.array(r)
+    return ActuatorPose(p_c, w, r_a, p_c - r_a, np.array(axis), taz, tay)
+
+
+def _angles(x: float, y: float, z: float) -> tuple[float, float]:
+    """:func:`direction_angles` of a unit (x, y, z), in floats."""
+    tz = math.atan2(y, x) % (2 * math.pi)
+    if tz >= 2 * math.pi:
+        tz = 0.0
+    return tz, math.atan2(z, math.hypot(x, y))
+
+
+def _pose_floats(w0: float, w1: float, w2: float, d: float, alpha: float, beta: float):
+    """(r, ω̂_a, θaz, θay) of eqs. (3)–(5′) for a unit heading (w0, w1, w2): r = d·F·Rx(β)
+    Ry(α)(0, 0, −1) with F = Rz(θcz) Ry(−θcy), whose columns are ω̂_dc, Rz(θcz) ŷ and
+    Rz(θcz) Ry(−θcy) ẑ."""
+    tz, ty = _angles(w0, w1, w2)
+    cz, sz, cy, sy = math.cos(tz), math.sin(tz), math.cos(ty), math.sin(ty)
+    sa, ca, sb, cb = math.sin(alpha), math.cos(alpha), math.sin(beta), math.cos(beta)
+    v0, v1, v2 = -sa, sb * ca, -cb * ca  # Rx(β) Ry(α) (0, 0, −1)
+    f0 = (cy * cz, cy * sz, sy)  # F x̂
+    f1 = (-sz, cz, 0.0)  # F ŷ
+    f2 = (-sy * cz, -sy * sz, cy)  # F ẑ
+    r = tuple(d * (v0 * f0[k] + v1 * f1[k] + v2 * f2[k]) for k in range(3))
+    n = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+    rh = (r[0] / n, r[1] / n, r[2] / n)
+    rw = rh[0] * w0 + rh[1] * w1 + rh[2] * w2
+    a = (3.0 * rh[0] * rw - w0, 3.0 * rh[1] * rw - w1, 3.0 * rh[2] * rw - w2)
+    na = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])  # ≥ 1: always defined
+    axis = (a[0] / na, a[1] / na, a[2] / na)
+    taz, tay = _angles(*axis)
+    return r, axis, taz, tay
 
 
 @dataclass(frozen=True)

@@ -120,6 +120,33 @@ def test_offset_geometry_alpha_beta_d(w, alpha, beta, d):
     assert abs(_wrap(math.atan2(perp @ side, perp @ down) - beta)) < 1e-9
 
 
+@settings(max_examples=60, deadline=None)
+@given(w=unit_vectors, alpha=alphas, beta=betas, d=distances)
+def test_actuator_pose_is_the_composition_of_eqs_3_to_5(w, alpha, beta, d):
+    """actuator_pose (written out in floats) = actuator_offset, actuator_axis and
+    direction_angles composed, including a vertical heading."""
+    p_c = np.array([0.01, -0.02, 0.03])
+    for heading in (w, np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -1.0])):
+        pose = act.actuator_pose(p_c, heading, d, alpha, beta)
+        r = act.actuator_offset(d, alpha, beta, heading)
+        axis = act.actuator_axis(r, heading)
+        np.testing.assert_allclose(pose.r, r, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(pose.p_actuator, p_c - r, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(pose.axis, axis, rtol=0, atol=1e-13)
+        taz, tay = act.direction_angles(axis, "omega_a")
+        assert abs(_wrap(pose.theta_az - taz)) < 1e-12 and pose.theta_ay == pytest.approx(
+            tay, abs=1e-12)
+
+
+def test_actuator_pose_rejects_bad_inputs_by_name():
+    for args, name in [((0.0, 0.1, 0.0), "d"), ((0.15, math.nan, 0.0), "alpha"),
+                       ((0.15, 0.1, math.inf), "beta")]:
+        with pytest.raises(ValueError, match=name):
+            act.actuator_pose(np.zeros(3), [1.0, 0.0, 0.0], *args)
+    with pytest.raises(ValueError, match="omega_dc"):
+        act.actuator_pose(np.zeros(3), [0.0, 0.0, 0.0], 0.15, 0.1, 0.0)
+
+
 def test_offset_at_the_operating_point_puts_the_actuator_above_and_ahead():
     pose = act.actuator_pose(np.zeros(3), [1.0, 0.0, 0.0], 0.15, math.radians(10), 0.0)
     assert np.allclose(

@@ -818,13 +818,14 @@ class OpenLoop:
         arm = self.world.arm
         lim = arm.limits
         step = p_target - arm.position
-        n = float(np.linalg.norm(step))
+        n = math.sqrt(float(step @ step))
         max_step = lim.max_speed * self.dt * 0.999
         full = n <= max_step
         if not full:
             p_target = arm.position + step * (max_step / n)
         limited = rotate_towards(arm.axis, axis, lim.max_angular_speed * self.dt * 0.999)
-        full = full and bool(np.allclose(limited, axis, atol=1e-12))
+        # rotate_towards returns the target itself when the whole turn fits in the step
+        full = full and bool(np.array_equal(limited, axis))
         arm.servo(p_target, limited)
         return full
 
