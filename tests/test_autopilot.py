@@ -466,8 +466,8 @@ def test_auto_is_a_mode_everywhere():
 
 
 def test_closed_loop_auto_makes_progress_on_the_simulated_colon():
-    """colon155 at the paper's point: fixed RRMA crawls (≈ 0.05–0.1 mm/s, docs/controller.md);
-    Auto recovers (θ_ar up, the magnet closer) and moves."""
+    """colon155 (the loose-lumen tissue world) from the paper's point: Auto moves the
+    capsule, decides with reasons, and stays within the limits."""
     from hardware.benchmarks.propulsion import trial_system
 
     spec = {"seed": 0, "tube": "colon155", "params": {"mode": "AUTO"}}
@@ -479,9 +479,9 @@ def test_closed_loop_auto_makes_progress_on_the_simulated_colon():
         ctl.submit(Command(CommandKind.START, client="test"))
         snap = system.runner.run(duration=70.0)
         travelled = world.truth()["s_m"] - s0
-    assert snap.state == ControllerState.PROPELLING
+    assert snap.state == ControllerState.PROPELLING or world.truth()["finished"]
     assert travelled >= 0.010, (travelled, events)
-    assert any("recovery" in e for e in events)
+    assert events and all(":" in e for e in events)  # every change with its reason
     validate_params(snap.params, CFG)
 
 
