@@ -4,6 +4,7 @@ Usage::
 
     rrma-console [--host 127.0.0.1] [--port 8080] [--config FILE] [--replay FILE]
                  [--record DIR | --no-record] [--stop-on-recording-failure]
+                 [--foxglove [PORT]]
 
 With no ``--config`` the simulated world runs in real time. The console binds to
 127.0.0.1 unless told otherwise; any other address prints a warning and requires a
@@ -40,6 +41,7 @@ from typing import Any
 import numpy as np
 import viser
 
+from console import foxglove_live  # --foxglove (console/foxglove_live.py)
 from console.access import AccessPolicy, GuardedServer, console_urls, guard_gui_updates
 from console.panels import (
     AlertBanner,
@@ -668,6 +670,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--stop-on-recording-failure", action="store_true",
                    help="stop propulsion when the recording fails (disk full, …); without "
                    "it a failure is shown and notified, and propulsion goes on")
+    foxglove_live.add_argument(p)  # --foxglove [PORT]: the live Foxglove view
     return p
 
 
@@ -778,6 +781,8 @@ def main(argv: list[str] | None = None) -> int:
         session.server = GuardedServer(args.host, args.port, policy, label="rrma-console",
                                        verbose=False)
         session.console = build_console(session.server, **opened)
+        if foxglove_live.start(args, session.system, policy) == 2:  # --foxglove [PORT]
+            return 2
         # the 100 Hz loop shares the interpreter with the display and the web server:
         # switch threads every 1 ms (default 5 ms) so a tick never waits long for the GIL
         sys.setswitchinterval(0.001)

@@ -379,23 +379,50 @@ def _open_recorder(system: System, path: Path, metadata: dict | None,
     rec = Recorder(path, metadata=metadata,
                    provenance=provenance if provenance is not None else source_provenance(),
                    block_s=block_s, on_error=on_error)
+    rec.write_config({"system": _config_json(system.config),
+                      "controller": dataclasses.asdict(system.controller.config)})
+    return attach_recorder(system, rec)
+
+
+def attach_recorder(system: System, rec):
+    """Feed a :class:`core.recording.Recorder` from ``system``: the array layout, the scene
+    geometry (arm base; the tube in simulation), every frame the controller localizes, its
+    commands and its snapshots — with the ground truth in every simulated session. What
+    ``build_system(record=PATH)`` does; also for a recorder without a file (a live view).
+    The subscriptions end when the system closes. Returns ``rec``."""
     ctl, array = system.controller, system.array
     m_capsule, m_actuator = magnet_moments(system.world)
     rec.write_layout(array.sensor_positions, background=array_background(array),
                      calibration=getattr(array, "calibration", None),
                      capsule_moment=m_capsule, actuator_moment=m_actuator,
                      period=float(getattr(array, "period", ctl.config.period)))
-    rec.write_config({"system": _config_json(system.config),
-                      "controller": dataclasses.asdict(ctl.config)})
-    ctl.subscribe_frames(rec.write_frame)
-    ctl.subscribe_commands(rec.write_command)
+    rec.write_geometry(arm_base=np.asarray(system.config.arm.T_bed_base, dtype=float)[:3, 3],
+                       tube=_tube_samples(system.world))
     world = system.world
     if world is None:
-        ctl.subscribe(rec.write_snapshot)
+        on_snapshot = rec.write_snapshot
     else:  # the ground truth rides in every simulated session's snapshots
-        ctl.subscribe(lambda s: rec.write_snapshot(
-            dataclasses.replace(s, truth=truth_json(world.truth()))))
+        def on_snapshot(s: Snapshot) -> None:
+            rec.write_snapshot(dataclasses.replace(s, truth=truth_json(world.truth())))
+    unsubscribe = [ctl.subscribe_frames(rec.write_frame), ctl.subscribe_commands(
+        rec.write_command), ctl.subscribe(on_snapshot)]
+
+    def detach() -> None:
+        for u in unsubscribe:
+            if callable(u):
+                u()
+
+    system._on_close.append(detach)
     return rec
+
+
+def _tube_samples(world) -> tuple[np.ndarray, np.ndarray] | None:
+    """(centreline (M, 3) m, radius (M,) m) of the simulated lumen, None on hardware."""
+    tube = getattr(world, "tube", None)
+    if tube is None:
+        return None
+    _s, centreline, radius = tube.samples
+    return np.asarray(centreline, dtype=float), np.asarray(radius, dtype=float)
 
 
 def _config_json(config: SystemConfig) -> dict:

@@ -63,7 +63,7 @@ def test_csv_round_trip_with_units(tmp_path):
 
     meta = json.loads((out / "metadata.json").read_text())
     assert meta["config"]["world"]["tube"] == "colon155"
-    assert meta["metadata"]["rrma.session"]["format"] == "rrma-recording/1"
+    assert meta["metadata"]["rrma.session"]["format"] == "rrma-recording/2"
 
 
 def test_csv_window(tmp_path):

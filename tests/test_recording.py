@@ -28,6 +28,8 @@ from core.control_types import (
 )
 from core.layout import grid_positions
 from core.recording import (
+    FORMAT,
+    PROJECT_TOPICS,
     SCHEMAS,
     SNAPSHOT_TOPICS,
     TOPICS,
@@ -88,7 +90,8 @@ def make_snapshot(k: int) -> Snapshot:
         warnings=("slow",) if k == 3 else (),
         tick_ms=0.8,
         loop_hz=100.0,
-        truth={"capsule_position": [0.001 * k, -0.02, 0.1], "twist_deg": 0.5 * k},
+        truth={"capsule_position": [0.001 * k, -0.02, 0.1], "capsule_axis": [1.0, 0.0, 0.0],
+               "capsule_moment_dir": [0.0, math.cos(k), math.sin(k)], "twist_deg": 0.5 * k},
     )
 
 
@@ -105,6 +108,10 @@ def record_session(path: Path, n: int = 60, **kw) -> tuple[list[MagFrame], list[
         period=0.01,
     )
     rec.write_config({"world": {"tube": "colon155", "seed": 3}, "alpha_deg": 10.0})
+    line = np.linspace(0.0, 0.15, 31)
+    rec.write_geometry(arm_base=[0.45, 0.35, 0.0],
+                       tube=(np.stack([line - 0.05, 0 * line - 0.02, 0 * line + 0.1], 1),
+                             np.full(31, 0.012)))
     for k in range(n):
         f = make_frame(k, rng)
         s = make_snapshot(k)
@@ -190,7 +197,7 @@ def test_round_trip_every_topic(tmp_path):
         assert np.array_equal(layout["sensor_positions"], grid_positions())
         assert layout["capsule_moment"] == 0.93
         md = rd.metadata
-        assert md["rrma.session"]["format"] == "rrma-recording/1"
+        assert md["rrma.session"]["format"] == FORMAT == "rrma-recording/2"
         assert md["rrma.session"]["software_version"] not in ("", "unknown")
         assert md["rrma.session"]["operator"] == "test"
         assert rd.config == {"world": {"tube": "colon155", "seed": 3}, "alpha_deg": 10.0}
@@ -409,7 +416,8 @@ def test_the_header_walk_steps_over_a_damaged_record(chunked, tmp_path):
         assert not indexed
         assert not report.unknown and report.unreadable > 0
         with RecordingReader(path) as rd:
-            before_cut = sum(1 for f in rd.frames() if f.t * 1e9 < chunks[-1].start_ns)
+            before_cut = sum(1 for f in rd.frames()
+                             if rd.log_time_offset_ns + round(f.t * 1e9) < chunks[-1].start_ns)
         assert len(got) + report.unreadable == before_cut
         assert any(p.where.startswith("bytes ") for p in report.problems), report.problems
 
@@ -454,7 +462,9 @@ import sys, time
 import numpy as np
 from core.recording import Recorder
 from core.types import MagFrame
+from hardware.benchmarks.recording import SyntheticSession
 rec = Recorder(sys.argv[1])
+session = SyntheticSession()
 rng = np.random.default_rng(0)
 period = 0.01
 t0 = time.monotonic()
@@ -467,6 +477,7 @@ while True:
         time.sleep(deadline - now)
     rec.write_frame(MagFrame(seq=k, t=k * period, readings=rng.normal(0, 4e-5, (80, 3)),
                              valid=np.ones(80, bool)))
+    rec.write_snapshot(session.tick(k)[1])  # snapshots: the Foxglove views are written too
     print(k, time.monotonic(), flush=True)
     k += 1
 """
@@ -513,11 +524,36 @@ def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path):
     with RecordingReader(path) as rd:
         assert not rd.indexed  # no summary: the writer never finished
         seqs = [f.seq for f in rd.frames()]
+        assert not rd.report(len(seqs)).lossy  # it ends in a footer: nothing is cut
     assert seqs == list(range(len(seqs))), "frames out of order or missing"
     # every frame handed to the recorder more than 1 s before the kill is on disk
     old_enough = [k for k, t_sub in submitted if t_sub <= t_kill - 1.0]
     assert len(seqs) >= len(old_enough) > 0
     assert len(seqs) <= len(submitted)
+    _official_readers_read_the_killed_file(path, seqs, tmp_path / "recovered.mcap")
+
+
+def _official_readers_read_the_killed_file(path: Path, seqs: list[int], out: Path) -> None:
+    """The mcap library's readers (seeking and not, in log-time order, CRCs checked) read
+    the same frames as ours, the Foxglove views among the rest, and ``recover`` (what
+    ``mcap recover`` does) makes a finished, indexed file of it."""
+    from mcap.reader import NonSeekingReader, make_reader
+
+    from core.recording import recover
+
+    for make in (lambda f: NonSeekingReader(f, validate_crcs=True), make_reader):
+        with open(path, "rb") as f:
+            got = [(c.topic, json.loads(m.data)) for _s, c, m in make(f).iter_messages()]
+        assert [d["seq"] for topic, d in got if topic == "/array/frame"] == seqs
+        topics = {topic for topic, _d in got}
+        assert {"/foxglove/tf", "/foxglove/scene", "/foxglove/log"} <= topics
+    info = recover(path, out)
+    assert info["stopped"] is None and info["messages"] == len(got)
+    with open(out, "rb") as f:
+        summary = make_reader(f).get_summary()
+        assert summary.statistics.message_count == len(got) and summary.chunk_indexes
+    with RecordingReader(out) as rd:
+        assert rd.indexed and [f.seq for f in rd.frames()] == seqs
 
 
 def test_unwritable_folder_sets_error_and_never_raises(tmp_path):
@@ -575,7 +611,7 @@ class _DiskThatFills:
 
 
 def test_disk_full_mid_session_is_reported_within_one_flush_interval(tmp_path, monkeypatch):
-    import core.recording.writer as writer
+    import core.recording.mcap_file as writer
 
     disks: list[_DiskThatFills] = []
 
@@ -826,7 +862,7 @@ def test_messages_before_any_data_take_the_first_data_time(tmp_path):
             rec.write_frame(MagFrame(seq=k, t=1000.0 + f.t, readings=f.readings, valid=f.valid))
     with RecordingReader(path) as rd:
         assert rd.time_range == (1000.0, pytest.approx(1000.04))
-        first = list(rd.iter(end=1000.001))
+        first = list(rd.iter(PROJECT_TOPICS, end=1000.001))
         assert [m.topic for m in first] == ["/array/layout", "/operator", "/events",
                                             "/array/frame"]
         assert all(m.data["t"] == 1000.0 for m in first)
@@ -861,7 +897,7 @@ def test_provenance_is_recorded_in_the_session_metadata(tmp_path):
     with RecordingReader(path) as rd:
         session = rd.metadata["rrma.session"]
     assert session["git_commit"] == "abc"
-    assert session["tool"] == "pytest" and session["format"] == "rrma-recording/1"
+    assert session["tool"] == "pytest" and session["format"] == FORMAT
     assert session["software_version"] not in ("", "unknown") and session["started_utc"]
 
 
@@ -891,3 +927,38 @@ def test_core_recording_runs_no_subprocess():
         assert "subprocess" not in imported, f"{path.name} imports subprocess"
         assert not re.search(r"^\s*(import|from)\s+subprocess\b|subprocess\.\w+\(", text, re.M), (
             f"{path.name} uses subprocess")
+
+
+def test_a_writer_stopped_between_the_two_writes_of_a_flush_leaves_a_readable_file(
+        tmp_path, monkeypatch):
+    """A flush writes its records and a new footer after the old footer, then pads the old
+    one: stopped in between, the file still ends (for every reader) at the old footer."""
+    from mcap.reader import NonSeekingReader
+
+    import core.recording.mcap_file as mcap_file
+
+    real, pads = mcap_file._write_at, []
+
+    def write_at(f, pos, data):
+        if data == mcap_file.PAD:
+            pads.append(pos)
+            if len(pads) == 3:  # the third flush's padding: the process "dies" here
+                raise OSError(errno.EIO, "stopped between the two writes")
+        real(f, pos, data)
+
+    monkeypatch.setattr(mcap_file, "_write_at", write_at)
+    path = tmp_path / "half.mcap"
+    rng = np.random.default_rng(0)
+    rec = Recorder(path, flush_interval_s=60.0, foxglove=False)
+    for k in range(40):
+        rec.write_frame(make_frame(k, rng))
+        if k % 10 == 9:
+            rec.flush()
+    rec.close()
+    assert rec.error is not None and "stopped between" in rec.error
+    with open(path, "rb") as f:  # official reader, log-time order: no exception at the end
+        seqs = [json.loads(m.data)["seq"] for _s, c, m in NonSeekingReader(f).iter_messages()
+                if c.topic == "/array/frame"]
+    assert seqs == list(range(20))  # the first two flushes; the third is past the footer
+    with RecordingReader(path) as rd:
+        assert [fr.seq for fr in rd.frames()] == seqs

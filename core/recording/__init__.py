@@ -1,5 +1,9 @@
 """Session recordings as MCAP (JSON Schema + JSON messages; Foxglove and ``mcap`` open them).
 
+Log times are Unix-epoch nanoseconds; every message carries ``t``, the controller clock
+(s), and :class:`RecordingReader` speaks that clock (``t``, ``time_range``, ``start`` /
+``end``, ``seek``) for files of both formats.
+
 One job per module:
 
 * :mod:`core.recording.schemas` — the topics, their JSON Schemas, the format name;
@@ -11,7 +15,13 @@ One job per module:
 * :mod:`core.recording.damage` — :class:`RecordingError` (a file that cannot be read),
   :class:`Problem` and :class:`ReadReport` (what a damaged file lost);
 * :mod:`core.recording.localization_input` — a recording → the contract-3 arrays of
-  ``rrma-localize``.
+  ``rrma-localize``;
+* :mod:`core.recording.foxglove` (and ``foxglove_schemas``) — the 3-D state in
+  Foxglove's well-known types (transforms, scene, capsule pose, log), encoded by the
+  writer thread;
+* :mod:`core.recording.mcap_file` — the open file, a complete MCAP file after every
+  flush (a footer that moves), so the official readers read a killed session too;
+* :mod:`core.recording.recover` — :func:`recover`, ``mcap recover`` in Python.
 
 Everything public is importable from ``core.recording`` itself. Core runs no
 subprocess: where the software came from (git commit, …) is the caller's
@@ -19,6 +29,7 @@ subprocess: where the software came from (git commit, …) is the caller's
 """
 
 from core.recording.damage import Problem, ReadReport, RecordingError
+from core.recording.foxglove import FOXGLOVE_SCHEMAS, FOXGLOVE_TOPICS
 from core.recording.localization_input import (
     compare_with_logged,
     load_localization_input,
@@ -32,12 +43,25 @@ from core.recording.messages import (
     to_jsonable,
 )
 from core.recording.reader import RecordedMessage, RecordingReader
-from core.recording.schemas import FORMAT, PROFILE, SCHEMAS, SNAPSHOT_TOPICS, TOPICS
+from core.recording.recover import recover
+from core.recording.schemas import (
+    FORMAT,
+    PROFILE,
+    PROJECT_SCHEMAS,
+    PROJECT_TOPICS,
+    SCHEMAS,
+    SNAPSHOT_TOPICS,
+    TOPICS,
+)
 from core.recording.writer import Recorder, default_recording_path, software_version
 
 __all__ = [
     "FORMAT",
+    "FOXGLOVE_SCHEMAS",
+    "FOXGLOVE_TOPICS",
     "PROFILE",
+    "PROJECT_SCHEMAS",
+    "PROJECT_TOPICS",
     "SCHEMAS",
     "SNAPSHOT_TOPICS",
     "TOPICS",
@@ -53,6 +77,7 @@ __all__ = [
     "frame_message",
     "load_localization_input",
     "read_localization_input",
+    "recover",
     "snapshot_from_messages",
     "snapshot_messages",
     "software_version",

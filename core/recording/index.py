@@ -35,9 +35,10 @@ from mcap.records import (
 from mcap.stream_reader import StreamReader
 
 from core.recording.damage import Problem, describe
+from core.recording.mcap_file import MAGIC, PAD, PAD_OPCODE
 
-MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
-_OPCODES = frozenset(int(o) for o in Opcode)
+#: the MCAP record types, and the padding the writer leaves where a trailer was
+_OPCODES = frozenset(int(o) for o in Opcode) | {PAD_OPCODE}
 _FOOTER = 9 + 20  # footer record: header, summary start, summary offset start, CRC
 _CHUNK_FIXED = 8 + 8 + 8 + 4 + 4  # start, end, uncompressed size, CRC, compression length
 _PEEK = _CHUNK_FIXED + 4 + 8  # enough of a record body to check a chunk's or an index's header
@@ -59,9 +60,11 @@ class ChunkRef(NamedTuple):
     counts_complete: bool  # False: a message index of it was damaged or cut (walk)
     index_offsets: tuple[tuple[int, int], ...]  # (channel id, offset of its message index)
 
-    def label(self, total: int) -> str:
-        return (f"chunk {self.number}/{total} (t {self.start_ns / 1e9:.2f}–"
-                f"{self.end_ns / 1e9:.2f} s)")
+    def label(self, total: int, offset_ns: int = 0) -> str:
+        """``chunk 3/9 (t 2.00–3.00 s)``: times on the controller clock (log time minus
+        ``offset_ns``)."""
+        return (f"chunk {self.number}/{total} (t {(self.start_ns - offset_ns) / 1e9:.2f}–"
+                f"{(self.end_ns - offset_ns) / 1e9:.2f} s)")
 
 
 @dataclasses.dataclass
@@ -215,6 +218,8 @@ def _plausible(op: int, length: int, body: bytes, pos: int, size: int) -> bool:
         return _chunk_header(body, length) is not None
     if op == Opcode.MESSAGE_INDEX:
         return _index_header(struct.pack("<BQ", op, length) + body[:6]) is not None
+    if op == PAD_OPCODE:
+        return length == len(PAD) - 9
     if op == Opcode.DATA_END:
         return length == 4
     if op == Opcode.FOOTER:

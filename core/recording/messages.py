@@ -240,3 +240,19 @@ def command_message(cmd: Command, t: float) -> dict[str, Any]:
 def event_message(kind: str, data: dict, t: float) -> dict[str, Any]:
     """The /events message: ``kind`` (fault, state, recorder, …) and its data at ``t`` (s)."""
     return {"t": t, "kind": kind, "data": data}
+
+
+def geometry_message(arm_base=None, tube=None, t: float | None = None) -> dict[str, Any]:
+    """The /scene/geometry message: the arm base (3,) m and the simulated tube
+    (``(centreline (M, 3) m, radius (M,) m)``), checked here."""
+    base = None if arm_base is None else np.asarray(arm_base, dtype=float).reshape(-1)
+    if base is not None and base.shape != (3,):
+        raise ValueError(f"arm_base must have shape (3,) m, got {base.shape}")
+    centre = radius = None
+    if tube is not None:
+        centre = np.asarray(tube[0], dtype=float)
+        radius = np.asarray(tube[1], dtype=float).reshape(-1)
+        if centre.ndim != 2 or centre.shape[1] != 3 or len(radius) != len(centre):
+            raise ValueError(f"tube needs a centreline (M, 3) m and radius (M,) m, got "
+                             f"{centre.shape} and {radius.shape}")
+    return {"t": t, "arm_base": base, "tube_centreline": centre, "tube_radius": radius}

@@ -42,9 +42,9 @@ from core.types import MagFrame
 
 class RecordedMessage(NamedTuple):
     topic: str
-    t: float  # log time (s)
+    t: float  # s, controller clock: (log time − the file's log_time_offset_ns) / 1e9
     data: dict
-    log_time_ns: int
+    log_time_ns: int  # as in the file (Unix-epoch ns; the controller clock in old files)
 
 
 def _decompress(chunk: Chunk, expected: int) -> bytes:
@@ -140,6 +140,30 @@ class RecordingReader:
         self._chunk_cache: tuple[int, list[Message]] | None = None
         if not self.indexed:
             self._find_chunk_channels(index.needed)
+        #: Unix-epoch ns at controller clock 0: log time = offset + t (0 in files of format
+        #: rrma-recording/1, whose log time is the controller clock itself)
+        self.log_time_offset_ns = self._clock_offset()
+
+    def _clock_offset(self) -> int:
+        """The ``rrma.clock`` offset; without that record, what the first message says
+        (its log time minus its ``t``: 0 for a file whose log time is the controller
+        clock)."""
+        text = self._metadata.get("rrma.clock", {}).get("log_time_offset_ns")
+        if text is not None:
+            try:
+                return max(0, int(text))
+            except ValueError:
+                self._damage[("clock",)] = Problem("metadata 'rrma.clock'",
+                                                   f"bad offset {text!r}")
+        for ref in self._chunks[:1]:
+            for m in self._decode_chunk(ref):
+                try:
+                    t = json.loads(m.data).get("t")
+                except (ValueError, AttributeError):
+                    continue
+                if isinstance(t, int | float) and not isinstance(t, bool) and t >= 0:
+                    return max(0, m.log_time - to_ns(t))
+        return 0
 
     # ---------------------------------------------------------------- chunks
 
@@ -177,7 +201,7 @@ class RecordingReader:
         except Exception as e:  # noqa: BLE001 (damaged bytes raise anything: zstd, struct, …)
             key = ("chunk", ref.offset)
             if key not in self._damage:
-                self._damage[key] = Problem(ref.label(len(self._chunks)), describe(e),
+                self._damage[key] = Problem(self._label(ref), describe(e),
                                             *message_counts(self._f, self._size, ref))
             msgs = []
         self._chunk_cache = (ref.offset, msgs)
@@ -185,7 +209,10 @@ class RecordingReader:
 
     def _bad_message(self, key: tuple, ref: ChunkRef, cid: int, what: str) -> None:
         if key not in self._damage:
-            self._damage[key] = Problem(ref.label(len(self._chunks)), what, {cid: 1})
+            self._damage[key] = Problem(self._label(ref), what, {cid: 1})
+
+    def _label(self, ref: ChunkRef) -> str:
+        return ref.label(len(self._chunks), getattr(self, "log_time_offset_ns", 0))
 
     # ---------------------------------------------------------------- damage
 
@@ -271,11 +298,13 @@ class RecordingReader:
 
     @property
     def time_range(self) -> tuple[float, float]:
-        """(first, last) log time of any message (s); (0, 0) for an empty recording."""
+        """(first, last) time of any message (s, controller clock); (0, 0) for an empty
+        recording."""
         if not self._chunks:
             return (0.0, 0.0)
-        return (min(c.start_ns for c in self._chunks) / 1e9,
-                max(c.end_ns for c in self._chunks) / 1e9)
+        off = self.log_time_offset_ns
+        return ((min(c.start_ns for c in self._chunks) - off) / 1e9,
+                (max(c.end_ns for c in self._chunks) - off) / 1e9)
 
     def message_counts(self) -> dict[str, int]:
         """Messages per topic the file holds (from the summary statistics; on a file without
@@ -297,14 +326,16 @@ class RecordingReader:
     def _iter(
         self, topics: Iterable[str] | str | None, start: float | None, end: float | None
     ) -> Iterator[tuple[tuple, ChunkRef, int, RecordedMessage]]:
-        """(key, chunk, channel id, message) in log-time order, start ≤ t < end (s)."""
+        """(key, chunk, channel id, message) in log-time order, start ≤ t < end (s,
+        controller clock)."""
         if isinstance(topics, str):
             topics = [topics]
         want = None if topics is None else set(topics)
         want_ids = (None if want is None
                     else {cid for cid, c in self._channels.items() if c.topic in want})
-        start_ns = None if start is None else to_ns(start)
-        end_ns = None if end is None else to_ns(end) if end > 0 else 0
+        off = self.log_time_offset_ns
+        start_ns = None if start is None else off + to_ns(start)
+        end_ns = None if end is None else off + (to_ns(end) if end > 0 else 0)
         chunks = self._chunks_for(want_ids, start_ns, end_ns)
         heap: list = []
         i = 0
@@ -331,7 +362,7 @@ class RecordingReader:
                                   f"{topic} message that is not JSON")
                 continue
             yield ("msg", ref.offset, k), ref, m.channel_id, RecordedMessage(
-                topic, log_time / 1e9, data, log_time)
+                topic, (log_time - off) / 1e9, data, log_time)
 
     def iter(
         self,

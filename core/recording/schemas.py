@@ -1,6 +1,7 @@
 """The recording's channels: one topic each, its JSON Schema, and the file format name.
 
-Topics (log time = the controller/array clock, ns; ``t`` in every message, s)::
+The project's own topics (log time = Unix-epoch ns, see ``rrma.clock`` in
+docs/recordings.md; ``t`` in every message = the controller/array clock, s)::
 
     /array/layout      sensor positions (m), background (T), calibration, moments (A·m²)
     /array/frame       seq, t, readings_T (N,3) raw in world axes, valid (N,)
@@ -14,6 +15,12 @@ Topics (log time = the controller/array clock, ns; ``t`` in every message, s)::
     /sim/truth         simulation ground truth (simulated sessions only)
     /operator          operator actions and parameter changes, with the client
     /events            faults, state changes, recorder notices
+    /scene/geometry    what the 3-D view draws that is not in a snapshot: the arm base (m)
+                       and, in simulation, the tube (centreline m, radius m)
+
+plus the Foxglove views of the same data in Foxglove's well-known types
+(:data:`~core.recording.foxglove.FOXGLOVE_SCHEMAS`: transforms, scene, capsule pose,
+log). :data:`SCHEMAS` holds every channel a recording declares.
 
 A controller :class:`~core.control_types.Snapshot` is spread over
 :data:`SNAPSHOT_TOPICS`; :data:`SNAPSHOT_SPLIT` names the Snapshot fields that have a
@@ -25,8 +32,11 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 from core.control_types import CommandKind, ControllerState
+from core.recording.foxglove import FOXGLOVE_SCHEMAS
 
-FORMAT = "rrma-recording/1"
+#: /1: log time = the controller clock; /2: log time = Unix-epoch ns (``rrma.clock``
+#: metadata gives the offset), Foxglove channels and /scene/geometry added
+FORMAT = "rrma-recording/2"
 PROFILE = ""  # no ROS profile: plain JSON messages
 
 _NUM = {"type": "number"}
@@ -48,7 +58,7 @@ def _schema(title: str, props: dict, required: Iterable[str], extra: bool = True
     }
 
 
-SCHEMAS: dict[str, dict] = {
+PROJECT_SCHEMAS: dict[str, dict] = {
     "/array/layout": _schema(
         "rrma.ArrayLayout",
         {
@@ -191,9 +201,24 @@ SCHEMAS: dict[str, dict] = {
         },
         ["t", "kind", "data"],
     ),
+    "/scene/geometry": _schema(
+        "rrma.SceneGeometry",
+        {
+            "t": _T,
+            "arm_base": {**_VEC3_OR_NULL, "description": "arm base, bed frame (m)"},
+            "tube_centreline": {"type": ["array", "null"], "items": _VEC3,
+                                "description": "(M, 3) simulated lumen centreline (m)"},
+            "tube_radius": {"type": ["array", "null"], "items": _NUM,
+                            "description": "(M,) lumen radius (m)"},
+        },
+        ["t"],
+    ),
 }
+#: every channel of a recording: the project's and the Foxglove views
+SCHEMAS: dict[str, dict] = {**PROJECT_SCHEMAS, **FOXGLOVE_SCHEMAS}
 
 TOPICS: tuple[str, ...] = tuple(SCHEMAS)
+PROJECT_TOPICS: tuple[str, ...] = tuple(PROJECT_SCHEMAS)
 
 #: Snapshot fields recorded on a topic of their own; every other field goes to
 #: /controller/state (fields added to Snapshot later are recorded there too).

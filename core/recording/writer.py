@@ -4,20 +4,28 @@
 configuration from the control loop and writes them from **one background
 thread** through a bounded queue, so the 100 Hz loop never waits for the disk.
 The MCAP chunk in progress is closed and flushed to the OS at least every
-``flush_interval_s`` (1 s): a process killed mid-session leaves a readable file
-that misses at most the last second. On a write failure (disk full, folder not
-writable) the recorder stops, sets :attr:`Recorder.error` and calls
+``flush_interval_s`` (1 s), followed by a footer (:mod:`core.recording.mcap_file`): a
+process killed mid-session leaves a complete MCAP file, readable by the official
+readers too, that misses at most the last second. Log times are Unix-epoch ns: the
+wall clock at the first message minus its controller time, plus the controller time
+(``rrma.clock`` metadata: the offset; every message still carries ``t``, the
+controller clock). The writer thread also encodes the Foxglove views
+(:mod:`core.recording.foxglove`) and hands every message to the taps (a live view).
+On a write failure (disk full, folder
+not writable) the recorder stops, sets :attr:`Recorder.error` and calls
 ``on_error`` — it never raises into the caller's loop; what the controller does
 then (carry on, pause) is the controller's policy.
 
 Metadata records: ``rrma.session`` (format, software version, start time, the
 caller's ``provenance`` — e.g. the git commit, which core does not look up — and
-``metadata``), ``rrma.config`` (the configuration as JSON), ``rrma.session_end``
-(statistics, written by :meth:`Recorder.close`).
+``metadata``), ``rrma.clock`` (the log-time offset, at the first message),
+``rrma.config`` (the configuration as JSON), ``rrma.session_end`` (statistics,
+written by :meth:`Recorder.close`).
 
 Inside: :class:`Recorder` is the caller's side (non-blocking ``write_*``, the queue,
 the thread's lifecycle); :class:`_ItemWriter` is the thread's side (queued items →
-MCAP messages, derived events, statistics); :class:`_McapFile` owns the open file.
+MCAP messages, derived events, Foxglove views, statistics); :class:`_Output` stamps
+log times and feeds the file and the taps; ``mcap_file.McapFile`` owns the open file.
 """
 
 from __future__ import annotations
@@ -35,16 +43,18 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any
-
-from mcap.writer import CompressionType, IndexType, Writer
+from typing import Any
 
 from core.control_types import Command, Snapshot
+from core.recording.foxglove import STATIC_SCENE_TOPIC, FoxgloveEncoder
+from core.recording.foxglove_schemas import LOG_INFO
+from core.recording.mcap_file import COMPRESSION, McapFile, NullFile
 from core.recording.messages import (
     command_message,
     dumps_json,
     event_message,
     frame_message,
+    geometry_message,
     layout_message,
     metadata_strings,
     snapshot_messages,
@@ -56,11 +66,6 @@ from core.types import MagFrame
 
 _STOP = object()
 _FLUSH = object()
-_COMPRESSION = {
-    "zstd": CompressionType.ZSTD,
-    "lz4": CompressionType.LZ4,
-    "none": CompressionType.NONE,
-}
 
 # --------------------------------------------------------------------------
 # Session metadata and file names
@@ -119,7 +124,7 @@ def _check_arguments(
 ) -> None:
     if not (flush_interval_s > 0 and math.isfinite(flush_interval_s)):
         raise ValueError(f"flush_interval_s must be > 0 s, got {flush_interval_s!r}")
-    if compression not in _COMPRESSION:
+    if compression not in COMPRESSION:
         raise ValueError(f"compression must be one of zstd, lz4, none, got {compression!r}")
     if queue_size < 1:
         raise ValueError(f"queue_size must be >= 1, got {queue_size}")
@@ -146,6 +151,10 @@ class _Stats:
     bytes: int = 0
     flushes: int = 0
     flush_ms_max: float = 0.0
+    foxglove: int = 0  # Foxglove view messages written (part of ``messages``)
+    writer_cpu_s: float = 0.0  # CPU time of the writer thread (set when it ends)
+    foxglove_errors: int = 0
+    tap_errors: list[str] = dataclasses.field(default_factory=list)
     t_first: float | None = None  # data clock (s) of the earliest / latest message
     t_last: float | None = None
 
@@ -163,101 +172,77 @@ class _Stats:
         return self.t_last - self.t_first
 
 
-class _McapFile:
-    """An open MCAP file: one JSON channel per topic of :data:`SCHEMAS`, the session
-    record written and flushed to the OS. Raises OSError when it cannot be written."""
+class _Output:
+    """Where the writer thread's messages go: the file (log time = Unix-epoch ns, module
+    doc), then every tap. Keeps the latest message of :data:`LATCHED_TOPICS` for taps
+    added later (a live view that connects mid-session needs the layout and the static
+    scene)."""
 
-    def __init__(self, path: Path, compression: str, session: dict, fsync: bool) -> None:
-        self.fsync = fsync
-        self.channel_ids: dict[str, int] = {}
-        path.parent.mkdir(parents=True, exist_ok=True)
-        f = open(path, "wb")  # noqa: SIM115 (closed by finish or close_quietly)
-        self.file: IO[bytes] | None = f
+    def __init__(self, mcap: McapFile | NullFile, stats: _Stats) -> None:
+        self.mcap = mcap
+        self.stats = stats
+        self.offset_ns: int | None = None  # Unix ns at controller clock 0
+        self.taps: list[Callable[[str, int, bytes], object]] = []
+        self.latched: dict[str, tuple[int, bytes]] = {}
+
+    def log_ns(self, t: float) -> int:
+        """The log time (Unix-epoch ns) of controller time ``t`` (s). The offset is fixed
+        at the first message: the wall clock then, minus its controller time."""
+        if self.offset_ns is None:
+            self.offset_ns = max(0, time.time_ns() - to_ns(t))
+            self.mcap.add_metadata("rrma.clock", clock_metadata(self.offset_ns))
+        return self.offset_ns + to_ns(t)
+
+    def add(self, topic: str, t: float, data: bytes) -> None:
+        ns = self.log_ns(t)
+        self.mcap.add(topic, ns, data, self.stats.messages, time.time_ns())
+        self.stats.note_message(t)
+        if topic in LATCHED_TOPICS:
+            self.latched[topic] = (ns, data)
+        for tap in list(self.taps):
+            self._call(tap, topic, ns, data)
+
+    def add_tap(self, tap: Callable[[str, int, bytes], object]) -> None:
+        """Start calling ``tap(topic, log_time_ns, json_bytes)``, the latched messages first."""
+        self.taps.append(tap)
+        for topic, (ns, data) in list(self.latched.items()):
+            self._call(tap, topic, ns, data)
+
+    def _call(self, tap, topic: str, ns: int, data: bytes) -> None:
         try:
-            self.writer = self._start(f, compression, session)
-        except BaseException:
-            self.close_quietly()
-            raise
+            tap(topic, ns, data)
+        except Exception as e:  # noqa: BLE001 (a broken view must not stop the recording)
+            if tap in self.taps:
+                self.taps.remove(tap)
+            self.stats.tap_errors.append(f"{type(e).__name__}: {e}")
 
-    def _start(self, f: IO[bytes], compression: str, session: dict) -> Writer:
-        """Header, schemas, channels and the session record, flushed to the OS."""
-        w = Writer(
-            f,
-            chunk_size=64 * 1024 * 1024,  # chunks are closed by the flush timer
-            compression=_COMPRESSION[compression],
-            index_types=IndexType.ALL,
-        )
-        w.start(profile=PROFILE, library=f"rrma-console/{session['software_version']}")
-        for topic, schema in SCHEMAS.items():
-            sid = w.register_schema(
-                name=schema["title"], encoding="jsonschema", data=dumps_json(schema)
-            )
-            self.channel_ids[topic] = w.register_channel(
-                topic=topic, message_encoding="json", schema_id=sid
-            )
-        w.add_metadata("rrma.session", metadata_strings(session))
-        f.flush()
-        return w
 
-    def _open_file(self) -> IO[bytes]:
-        if self.file is None:
-            raise OSError("recording file already closed")
-        return self.file
-
-    def add(self, topic: str, log_time_ns: int, data: bytes, sequence: int) -> None:
-        self.writer.add_message(
-            channel_id=self.channel_ids[topic], log_time=log_time_ns, data=data,
-            publish_time=time.time_ns(), sequence=sequence & 0xFFFFFFFF,
-        )
-
-    def add_metadata(self, name: str, data: dict[str, str]) -> None:
-        self.writer.add_metadata(name, data)
-
-    def flush(self) -> int:
-        """Close the chunk in progress and hand it to the OS (``fsync``: to the disk);
-        the file size (bytes)."""
-        f = self._open_file()
-        self.writer.flush()
-        if self.fsync:
-            os.fsync(f.fileno())
-        return f.tell()
-
-    def finish(self) -> int:
-        """Write the summary and index and close the file; the file size (bytes)."""
-        f = self._open_file()
-        self.writer.finish()
-        f.flush()
-        if self.fsync:
-            os.fsync(f.fileno())
-        size = f.tell()
-        f.close()
-        self.file = None
-        return size
-
-    def close_quietly(self) -> None:
-        if self.file is not None:
-            try:
-                self.file.close()
-            except OSError:
-                pass
-            self.file = None
+def clock_metadata(offset_ns: int) -> dict[str, str]:
+    """The ``rrma.clock`` metadata record (how log times relate to the controller clock)."""
+    return {"log_time": "unix_epoch_ns", "log_time_offset_ns": str(int(offset_ns)),
+            "controller_clock": "t (s) = (log_time - log_time_offset_ns) / 1e9"}
 
 
 class _ItemWriter:
-    """The writer thread's side: queued items → MCAP messages, derived events, statistics.
+    """The writer thread's side: queued items → MCAP messages, derived events, the
+    Foxglove views (:class:`~core.recording.foxglove.FoxgloveEncoder`), statistics.
 
     Items: ``("frame", frame, p_a, m_a)``, ``("snapshot", s)``, ``("command", cmd, t)``,
-    ``("event", kind, data, t)``, ``("raw", topic, msg)``, ``("metadata", name, data)``.
-    Commands, events and raw messages without a time, written before any frame or
-    snapshot, are held back and stamped with the time of the first one.
+    ``("event", kind, data, t)``, ``("raw", topic, msg)``, ``("metadata", name, data)``,
+    ``("tap", fn)``. Commands, events and raw messages without a time, written before any
+    frame or snapshot, are held back and stamped with the time of the first one.
     """
 
-    def __init__(self, mcap: _McapFile, stats: _Stats) -> None:
+    def __init__(self, mcap: McapFile | NullFile, stats: _Stats, foxglove: bool = True,
+                 started: str = "") -> None:
+        self.out = _Output(mcap, stats)
         self.mcap = mcap
         self.stats = stats
+        self.fox = FoxgloveEncoder() if foxglove else None
         self._deferred: list = []
         self._last_state: str | None = None
         self._last_faults: tuple[str, ...] = ()
+        self._started = started
 
     def handle_safely(self, item) -> None:
         """Write one item; a message that cannot be encoded is skipped and reported as an
@@ -287,6 +272,7 @@ class _ItemWriter:
             self._write_deferred(0.0)
         self.mcap.add_metadata("rrma.session_end", metadata_strings({
             "ended_utc": _utc_now().isoformat(),
+            "log_time_offset_ns": self.out.offset_ns,
             **{k: v for k, v in end_stats().items() if k not in ("path", "error")},
         }))
         self.stats.bytes = self.mcap.finish()
@@ -295,9 +281,29 @@ class _ItemWriter:
 
     def _add(self, topic: str, t: float, msg: dict, plain: bool = False) -> None:
         """Write one message; ``plain``: msg is JSON data already (skip the conversion)."""
-        data = dumps_json(msg if plain else to_jsonable(msg))
-        self.mcap.add(topic, to_ns(t), data, self.stats.messages)
-        self.stats.note_message(t)
+        first = self.out.offset_ns is None
+        self.out.add(topic, t, dumps_json(msg if plain else to_jsonable(msg)))
+        if first:
+            self._fox(t, "note", LOG_INFO, f"recording started{self._started}")
+
+    def _fox(self, t: float, method: str, *args) -> None:
+        """The Foxglove messages of ``FoxgloveEncoder.<method>(*args, ns)`` at ``t`` (s).
+        A view that cannot be encoded is counted and reported once; it never costs the
+        project's own messages (already written)."""
+        if self.fox is None:
+            return
+        try:
+            out = getattr(self.fox, method)(*args, self.out.log_ns(t))
+            for topic, msg in out:
+                self.out.add(topic, t, msg if isinstance(msg, bytes) else dumps_json(msg))
+                self.stats.foxglove += 1
+        except OSError:
+            raise
+        except Exception as e:  # noqa: BLE001
+            self.stats.foxglove_errors += 1
+            if self.stats.foxglove_errors == 1:
+                self._add("/events", t, event_message("recorder", {
+                    "error": f"Foxglove view not written: {type(e).__name__}: {e}"}, t))
 
     def _handle(self, item) -> None:
         kind = item[0]
@@ -310,20 +316,36 @@ class _ItemWriter:
             _, frame, p_a, m_a = item
             self._add("/array/frame", float(frame.t), frame_message(frame, p_a, m_a), True)
             self.stats.frames += 1
+            if self.fox is not None:
+                self.fox.frame(frame)
         elif kind == "snapshot":
             self._write_snapshot(item[1])
-        elif kind == "command":
-            _, cmd, t = item
-            self._add("/operator", t, command_message(cmd, t))
-        elif kind == "event":
-            _, ekind, data, t = item
-            self._add("/events", t, event_message(ekind, data, t))
-        elif kind == "raw":
-            _, topic, msg = item
-            self._add(topic, float(msg.get("t", 0.0)), msg)
+        elif kind in ("command", "event", "raw"):
+            self._write_message(item)
         elif kind == "metadata":
             _, name, data = item
             self.mcap.add_metadata(name, data)
+        elif kind == "tap":
+            self.out.add_tap(item[1])
+
+    def _write_message(self, item) -> None:
+        """An operator command, an event or a ready message (layout, geometry)."""
+        kind = item[0]
+        if kind == "command":
+            _, cmd, t = item
+            msg = command_message(cmd, t)
+            self._add("/operator", t, msg)
+            self._fox(t, "command", to_jsonable(msg))
+        elif kind == "event":
+            _, ekind, data, t = item
+            self._add("/events", t, event_message(ekind, data, t))
+            self._fox(t, "event", ekind, to_jsonable(data))
+        else:
+            _, topic, msg = item
+            t = float(msg.get("t", 0.0))
+            self._add(topic, t, msg)
+            if topic in _FOX_OF_RAW:
+                self._fox(t, _FOX_OF_RAW[topic], msg)
 
     @staticmethod
     def _needs_time(item) -> bool:
@@ -348,20 +370,28 @@ class _ItemWriter:
 
     def _write_snapshot(self, s: Snapshot) -> None:
         """The snapshot's topics, then a ``state`` event when the state changed and a
-        ``fault`` event for faults that were not in the previous snapshot."""
+        ``fault`` event for faults that were not in the previous snapshot, then the
+        Foxglove views."""
         t = float(s.t)
         for topic, msg in snapshot_messages(s):
             self._add(topic, t, msg, True)
         self.stats.snapshots += 1
         state = str(s.state.value if isinstance(s.state, enum.Enum) else s.state)
         if state != self._last_state:
-            self._add("/events", t, event_message(
-                "state", {"from": self._last_state, "to": state, "reason": s.reason}, t))
+            self._write_message(("event", "state", {
+                "from": self._last_state, "to": state, "reason": s.reason}, t))
             self._last_state = state
         new = [f for f in s.faults if f not in self._last_faults]
         if new:
-            self._add("/events", t, event_message("fault", {"faults": list(new)}, t))
+            self._write_message(("event", "fault", {"faults": list(new)}, t))
         self._last_faults = tuple(s.faults)
+        self._fox(t, "snapshot", s)
+
+
+#: ready messages whose topic has a Foxglove view: topic → FoxgloveEncoder method
+_FOX_OF_RAW = {"/array/layout": "layout", "/scene/geometry": "geometry"}
+#: topics a tap added later gets the latest message of first
+LATCHED_TOPICS = frozenset({"/array/layout", "/scene/geometry", STATIC_SCENE_TOPIC})
 
 
 # --------------------------------------------------------------------------
@@ -372,7 +402,8 @@ class _ItemWriter:
 class Recorder:
     """Record one session to ``path`` (MCAP) from a background writer thread.
 
-    path            : the .mcap file (parent folders are created)
+    path            : the .mcap file (parent folders are created); None: no file, only
+                      the taps (:meth:`add_tap`: a live view of a session not recorded)
     metadata        : extra key/values for the ``rrma.session`` metadata record
     flush_interval_s: the chunk in progress is closed and flushed at least this often (s)
     compression     : "zstd" (default), "lz4" or "none"
@@ -391,6 +422,8 @@ class Recorder:
                       (``git_commit``, ``software_version``, …; the tools pass
                       ``hardware.provenance.source_provenance()``). None: only what core
                       knows (the package version and the start time)
+    foxglove        : also write the Foxglove views (transforms, scene, capsule pose,
+                      log: :mod:`core.recording.foxglove`), encoded by the writer thread
 
     Every ``write_*`` method is non-blocking, never raises for I/O problems and
     returns False when the message was not queued (recorder failed or closed, or
@@ -399,7 +432,7 @@ class Recorder:
 
     def __init__(
         self,
-        path: str | os.PathLike,
+        path: str | os.PathLike | None,
         metadata: dict | None = None,
         flush_interval_s: float = 1.0,
         *,
@@ -409,10 +442,11 @@ class Recorder:
         on_error: Callable[[str], None] | None = None,
         block_s: float = 0.0,
         provenance: dict[str, str] | None = None,
+        foxglove: bool = True,
     ) -> None:
         _check_arguments(flush_interval_s, compression, queue_size, block_s)
         self.block_s = float(block_s)
-        self.path = Path(path)
+        self.path = None if path is None else Path(path)
         self.flush_interval_s = float(flush_interval_s)
         self.fsync = bool(fsync)
         self._on_error = on_error
@@ -430,15 +464,18 @@ class Recorder:
         session = _session_metadata(self.flush_interval_s, compression, provenance, metadata)
         mcap = self._open(compression, session)
         if mcap is not None:
+            started = f" ({session.get('tool', 'rrma-console')} {session['software_version']})"
             self._thread = threading.Thread(
-                target=self._run, args=(_ItemWriter(mcap, self._stats),),
+                target=self._run, args=(_ItemWriter(mcap, self._stats, foxglove, started),),
                 name="rrma-recorder", daemon=True,
             )
             self._thread.start()
 
-    def _open(self, compression: str, session: dict) -> _McapFile | None:
+    def _open(self, compression: str, session: dict) -> McapFile | NullFile | None:
+        if self.path is None:
+            return NullFile()
         try:
-            return _McapFile(self.path, compression, session, self.fsync)
+            return McapFile(self.path, compression, session, self.fsync, SCHEMAS, PROFILE)
         except OSError as e:
             self._fail(f"cannot write recording {self.path}: {e.strerror or e}")
             return None
@@ -467,7 +504,7 @@ class Recorder:
         dur = st.duration_s
         wall_end = self._wall_end if self._wall_end is not None else time.monotonic()
         return {
-            "path": str(self.path),
+            "path": None if self.path is None else str(self.path),
             "messages": st.messages,
             "frames": st.frames,
             "snapshots": st.snapshots,
@@ -481,6 +518,10 @@ class Recorder:
             "skipped_bad": st.bad,
             "flushes": st.flushes,
             "flush_ms_max": st.flush_ms_max,
+            "foxglove_messages": st.foxglove,
+            "writer_cpu_s": st.writer_cpu_s,
+            "foxglove_errors": st.foxglove_errors,
+            "tap_errors": list(st.tap_errors),
             "error": self._error,
         }
 
@@ -550,6 +591,19 @@ class Recorder:
             t=self._last_t if t is None else float(t),
         )
         return self._put(("raw", "/array/layout", msg))
+
+    def write_geometry(self, arm_base=None, tube=None, t: float | None = None) -> bool:
+        """Record what the 3-D view draws that no snapshot carries: the arm base (3,) m and,
+        in simulation, the tube ``(centreline (M, 3) m, radius (M,) m)`` (/scene/geometry
+        and the static Foxglove scene)."""
+        msg = geometry_message(arm_base, tube, self._last_t if t is None else float(t))
+        return self._put(("raw", "/scene/geometry", msg))
+
+    def add_tap(self, tap: Callable[[str, int, bytes], object]) -> bool:
+        """Also hand every message the writer thread writes to ``tap(topic, log_time_ns,
+        json_bytes)``, from that thread, in order (the latest layout, geometry and static
+        scene first). A tap that raises is dropped (``stats()["tap_errors"]``)."""
+        return self._put(("tap", tap))
 
     def write_config(self, config: dict) -> bool:
         """Record the configuration as the ``rrma.config`` metadata record."""
@@ -663,8 +717,10 @@ class Recorder:
     # ---------------------------------------------------------------- the thread
 
     def _run(self, w: _ItemWriter) -> None:
+        cpu0 = time.thread_time()
         try:
             self._write_until_stopped(w)
+            self._stats.writer_cpu_s = time.thread_time() - cpu0
             w.finish(self.stats)
         except Exception as e:  # noqa: BLE001 (disk full, EIO, …: stop, report, never raise)
             text = e.strerror if isinstance(e, OSError) and e.strerror else str(e)

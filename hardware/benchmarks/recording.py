@@ -1,12 +1,18 @@
 """Recording write rate, file size per minute, 100 Hz pacing and replay start-up time.
 
 Three measurements on a synthetic session (80-sensor frames of a moving capsule with
-Earth field and sensor noise, plus a full controller snapshot per tick):
+Earth field and sensor noise, plus a full controller snapshot per tick, the arm base and
+a 30 cm tube for the 3--D scene):
 
 1. *throughput*: ``--minutes`` of 100 Hz data written as fast as possible → ticks/s,
-   MB/s, MB per minute of session, max queue depth, dropped messages, worst flush;
+   MB/s, MB per minute of session, max queue depth, dropped messages, worst flush —
+   with the Foxglove views (transforms, scene, pose, log) and, for comparison, without
+   them (``throughput_no_foxglove``; ``--no-foxglove`` skips the first);
 2. *paced*: ``--paced-seconds`` at 100 Hz wall-clock → the caller's cost per tick
-   (p50/p99/max µs: the control loop never waits for the disk), dropped frames;
+   (p50/p99/max µs: the control loop never waits for the disk), dropped frames, and the
+   compute time of a stand-in tick (≈ 0.7 ms of numpy field evaluations, as the
+   localizer does) while the writer thread encodes: p50/p99 ms with the Foxglove views
+   and without them (``paced_100hz_no_foxglove``): the views' impact on the loop;
 3. *replay*: a ``--replay-minutes`` recording (30 by default) → time to open it,
    seek to the middle and get the first snapshot there (target < 2 s), for the
    finished file (indexed) and for a copy cut at 90 % (a crashed session: linear
@@ -82,14 +88,29 @@ class SyntheticSession:
         )
         return frame, snap
 
+    def write_static(self, rec: Recorder) -> None:
+        """The layout and the scene geometry (arm base, a straight 30 cm tube)."""
+        rec.write_layout(self.pos, background=np.broadcast_to(EARTH_T, (self.n, 3)),
+                         capsule_moment=0.93, actuator_moment=67.7, period=PERIOD_S)
+        s = np.linspace(0.0, 0.3, 301)
+        line = np.stack([s - 0.2, 0.0 * s, 0.0 * s + 0.10], axis=1)
+        rec.write_geometry(arm_base=[0.45, 0.35, 0.0], tube=(line, np.full(len(s), 0.012)))
+
+
+def _tick_work(pos: np.ndarray) -> None:
+    """A stand-in for the control loop's compute (≈ 0.7 ms: field evaluations, as the
+    localizer's fit does)."""
+    for k in range(40):
+        dipole_field(pos, np.array([0.001 * k, 0.0, 0.1]), np.array([0.0, 0.93, 0.0]))
+
 
 def _write_session(path: Path, ticks: int, compression: str, fsync: bool, desc: str,
-                   progress: bool = True) -> dict:
+                   progress: bool = True, foxglove: bool = True) -> dict:
     sess = SyntheticSession()
     rec = Recorder(path, metadata={"benchmark": "rrma-bench recording"},
-                   compression=compression, fsync=fsync, provenance=source_provenance())
-    rec.write_layout(sess.pos, background=np.broadcast_to(EARTH_T, (sess.n, 3)),
-                     capsule_moment=0.93, actuator_moment=67.7, period=PERIOD_S)
+                   compression=compression, fsync=fsync, provenance=source_provenance(),
+                   foxglove=foxglove)
+    sess.write_static(rec)
     t0 = time.perf_counter()
     it = range(ticks)
     if progress:
@@ -112,12 +133,16 @@ def _write_session(path: Path, ticks: int, compression: str, fsync: bool, desc: 
     return st
 
 
-def _paced(path: Path, seconds: float, compression: str, fsync: bool) -> dict:
+def _paced(path: Path, seconds: float, compression: str, fsync: bool,
+           foxglove: bool = True) -> dict:
     sess = SyntheticSession(1)
     ticks = int(round(seconds / PERIOD_S))
     pre = [sess.tick(k) for k in range(min(ticks, 500))]  # synthesis is not the loop's cost
-    rec = Recorder(path, compression=compression, fsync=fsync, provenance=source_provenance())
+    rec = Recorder(path, compression=compression, fsync=fsync, provenance=source_provenance(),
+                   foxglove=foxglove)
+    sess.write_static(rec)
     cost = np.zeros(ticks)
+    work = np.zeros(ticks)
     late = 0
     t0 = time.perf_counter()
     for k in range(ticks):
@@ -130,9 +155,12 @@ def _paced(path: Path, seconds: float, compression: str, fsync: bool) -> dict:
         frame, snap = pre[k % len(pre)]
         frame = MagFrame(seq=k, t=k * PERIOD_S, readings=frame.readings, valid=frame.valid)
         c0 = time.perf_counter()
+        _tick_work(sess.pos)
+        c1 = time.perf_counter()
         rec.write_frame(frame)
         rec.write_snapshot(snap)
-        cost[k] = time.perf_counter() - c0
+        cost[k] = time.perf_counter() - c1
+        work[k] = c1 - c0
     st = rec.close()
     with RecordingReader(path) as rd:
         seqs = [m.data["seq"] for m in rd.iter("/array/frame")]
@@ -146,6 +174,11 @@ def _paced(path: Path, seconds: float, compression: str, fsync: bool) -> dict:
         "caller_us_p50": float(np.percentile(cost, 50) * 1e6),
         "caller_us_p99": float(np.percentile(cost, 99) * 1e6),
         "caller_us_max": float(cost.max() * 1e6),
+        "tick_work_ms_p50": float(np.percentile(work, 50) * 1e3),
+        "tick_work_ms_p99": float(np.percentile(work, 99) * 1e3),
+        "foxglove": foxglove,
+        "foxglove_messages": st["foxglove_messages"],
+        "writer_cpu_ms_per_s": st["writer_cpu_s"] * 1e3 / seconds,
         "late_ticks": late,
         "flush_ms_max": st["flush_ms_max"],
     }
@@ -189,7 +222,8 @@ MINUTES = bounded(0, 120, "min")
 #: the paced test runs in real time: 10 min at most (0 skips it)
 PACED_S = bounded(0, 600, "s")
 #: the files this benchmark writes in --dir (removed afterwards unless --keep)
-_FILES = ("throughput.mcap", "paced.mcap", "replay.mcap", "replay-crashed.mcap")
+_FILES = ("throughput.mcap", "throughput-nofox.mcap", "paced.mcap", "replay.mcap",
+          "replay-crashed.mcap")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -204,6 +238,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="time the replay start-up on this recording instead of a synthetic one")
     p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
     p.add_argument("--fsync", action="store_true", help="fsync at every flush")
+    p.add_argument("--no-foxglove", action="store_true",
+                   help="only the project's channels (no Foxglove views): the recording as "
+                   "before them")
     p.add_argument("--dir", metavar="DIR", type=output_dir(),
                    help="where to write (created if missing; default: a temporary folder)")
     p.add_argument("--keep", action="store_true", help="keep the files written")
@@ -221,6 +258,65 @@ def _clean(base: Path, created: bool) -> None:
         (base / name).unlink(missing_ok=True)
 
 
+def _throughput(path: Path, args, foxglove: bool) -> dict:
+    ticks = int(round(args.minutes * 60 / PERIOD_S))
+    st = _write_session(path, ticks, args.compression, args.fsync,
+                        "throughput" if foxglove else "throughput (no Foxglove)",
+                        foxglove=foxglove)
+    return {
+        "session_minutes": args.minutes,
+        "ticks": ticks,
+        "foxglove": foxglove,
+        "messages": st["messages"],
+        "writer_cpu_ms_per_tick": st["writer_cpu_s"] * 1e3 / ticks,
+        "foxglove_messages": st["foxglove_messages"],
+        "wall_s": st["wall_s"],
+        "ticks_per_s": ticks / st["wall_s"],
+        "realtime_factor": ticks * PERIOD_S / st["wall_s"],
+        "write_mb_per_s": st["bytes"] / 1e6 / st["wall_s"],
+        "file_mb": st["bytes"] / 1e6,
+        "mb_per_session_minute": st["bytes"] / 1e6 / args.minutes,
+        "queue_high_water": st["queue_high_water"],
+        "dropped": st["dropped"],
+        "flush_ms_max": st["flush_ms_max"],
+    }
+
+
+def _replay(base: Path, args) -> dict:
+    path = base / "replay.mcap"
+    ticks = int(round(args.replay_minutes * 60 / PERIOD_S))
+    st = _write_session(path, ticks, args.compression, False, "replay file",
+                        foxglove=not args.no_foxglove)
+    out = {"session_minutes": args.replay_minutes, "file_mb": st["bytes"] / 1e6,
+           "finished": _time_open_seek(path)}
+    cut = base / "replay-crashed.mcap"
+    with open(path, "rb") as src, open(cut, "wb") as dst:
+        shutil.copyfileobj(src, dst)
+        dst.truncate(int(path.stat().st_size * 0.9))
+    out["crashed_90pct"] = _time_open_seek(cut)
+    return out
+
+
+def _measure(base: Path, args, res: dict) -> None:
+    """The measurements ``args`` asks for, into ``res``."""
+    if args.minutes > 0:
+        if not args.no_foxglove:
+            res["throughput"] = _throughput(base / "throughput.mcap", args, True)
+        res["throughput_no_foxglove"] = _throughput(base / "throughput-nofox.mcap", args, False)
+    if args.paced_seconds > 0:
+        for key, fox in (("paced_100hz", True), ("paced_100hz_no_foxglove", False)):
+            if fox and args.no_foxglove:
+                continue
+            res[key] = _paced(base / "paced.mcap", args.paced_seconds, args.compression,
+                              args.fsync, foxglove=fox)
+    if args.replay_file:
+        path = Path(args.replay_file)
+        res["replay_file"] = {"file": args.replay_file, "file_mb": path.stat().st_size / 1e6,
+                              "finished": _time_open_seek(path)}
+    elif args.replay_minutes > 0:
+        res["replay"] = _replay(base, args)
+
+
 def run(args) -> int:
     MINUTES.check("--minutes", args.minutes)
     PACED_S.check("--paced-seconds", args.paced_seconds)
@@ -232,43 +328,7 @@ def run(args) -> int:
     res: dict = {"compression": args.compression, "fsync": bool(args.fsync),
                  "cpu_count": os.cpu_count()}
     try:
-        if args.minutes > 0:
-            ticks = int(round(args.minutes * 60 / PERIOD_S))
-            st = _write_session(base / "throughput.mcap", ticks, args.compression, args.fsync,
-                                "throughput")
-            res["throughput"] = {
-                "session_minutes": args.minutes,
-                "ticks": ticks,
-                "messages": st["messages"],
-                "wall_s": st["wall_s"],
-                "ticks_per_s": ticks / st["wall_s"],
-                "realtime_factor": ticks * PERIOD_S / st["wall_s"],
-                "write_mb_per_s": st["bytes"] / 1e6 / st["wall_s"],
-                "file_mb": st["bytes"] / 1e6,
-                "mb_per_session_minute": st["bytes"] / 1e6 / args.minutes,
-                "queue_high_water": st["queue_high_water"],
-                "dropped": st["dropped"],
-                "flush_ms_max": st["flush_ms_max"],
-            }
-        if args.paced_seconds > 0:
-            res["paced_100hz"] = _paced(base / "paced.mcap", args.paced_seconds,
-                                        args.compression, args.fsync)
-        if args.replay_file:
-            path = Path(args.replay_file)
-            res["replay_file"] = {"file": args.replay_file, "file_mb": path.stat().st_size / 1e6,
-                                  "finished": _time_open_seek(path)}
-        elif args.replay_minutes > 0:
-            path = base / "replay.mcap"
-            ticks = int(round(args.replay_minutes * 60 / PERIOD_S))
-            st = _write_session(path, ticks, args.compression, False, "replay file")
-            res["replay"] = {"session_minutes": args.replay_minutes,
-                             "file_mb": st["bytes"] / 1e6,
-                             "finished": _time_open_seek(path)}
-            cut = base / "replay-crashed.mcap"
-            with open(path, "rb") as src, open(cut, "wb") as dst:
-                shutil.copyfileobj(src, dst)
-                dst.truncate(int(path.stat().st_size * 0.9))
-            res["replay"]["crashed_90pct"] = _time_open_seek(cut)
+        _measure(base, args, res)
     finally:
         if not args.keep:
             _clean(base, created)
@@ -291,29 +351,30 @@ def _check_paths(args) -> None:
             pass
 
 
+def _present(res: dict, *keys: str) -> list[dict]:
+    return [res[k] for k in keys if k in res]
+
+
 def _print(res: dict) -> None:
     out = sys.stderr
-    if "throughput" in res:
-        t = res["throughput"]
-        print(f"throughput ({res['compression']}, fsync={res['fsync']}): "
+    for t in _present(res, "throughput", "throughput_no_foxglove"):
+        fox = "with" if t["foxglove"] else "without"
+        print(f"throughput ({res['compression']}, fsync={res['fsync']}, {fox} Foxglove views): "
               f"{t['ticks_per_s']:.0f} ticks/s = {t['realtime_factor']:.1f}x real time, "
               f"{t['write_mb_per_s']:.2f} MB/s; {t['mb_per_session_minute']:.2f} MB per minute "
               f"of 100 Hz session; queue max {t['queue_high_water']}, dropped {t['dropped']}, "
-              f"worst flush {t['flush_ms_max']:.1f} ms", file=out)
-    if "paced_100hz" in res:
-        p = res["paced_100hz"]
-        print(f"paced 100 Hz, {p['seconds']:.0f} s: frames missing {p['frames_missing']}, "
+              f"worst flush {t['flush_ms_max']:.1f} ms; writer CPU "
+              f"{t['writer_cpu_ms_per_tick']:.2f} ms per tick", file=out)
+    for p in _present(res, "paced_100hz", "paced_100hz_no_foxglove"):
+        print(f"paced 100 Hz, {p['seconds']:.0f} s, {'with' if p['foxglove'] else 'without'} "
+              f"Foxglove views: frames missing {p['frames_missing']}, "
               f"in order {p['in_order_no_gaps']}, dropped {p['dropped']}, queue max "
               f"{p['queue_high_water']}; caller cost per tick p50 {p['caller_us_p50']:.0f} µs, "
-              f"p99 {p['caller_us_p99']:.0f} µs, max {p['caller_us_max']:.0f} µs", file=out)
-    for key in ("replay", "replay_file"):
-        if key not in res:
-            continue
-        r = res[key]
-        for k in ("finished", "crashed_90pct"):
-            if k not in r:
-                continue
-            x = r[k]
+              f"p99 {p['caller_us_p99']:.0f} µs, max {p['caller_us_max']:.0f} µs; tick work "
+              f"p50 {p['tick_work_ms_p50']:.2f} ms, p99 {p['tick_work_ms_p99']:.2f} ms; "
+              f"writer CPU {p['writer_cpu_ms_per_s']:.0f} ms per s", file=out)
+    for r in _present(res, "replay", "replay_file"):
+        for k, x in ((k, r[k]) for k in ("finished", "crashed_90pct") if k in r):
             print(f"replay {r.get('session_minutes', x['duration_s'] / 60):.0f} min "
                   f"({r['file_mb']:.0f} MB), {k}: open "
                   f"{x['open_s']:.3f} s, seek+first snapshot {x['seek_first_snapshot_s']:.3f} s,"

@@ -1,0 +1,487 @@
+"""Recordings as Foxglove opens them, and the live Foxglove view (rrma-console --foxglove).
+
+A simulated session recorded through ``build_system(record=…)`` and read back with the
+official ``mcap`` reader: every Foxglove channel decodes with its schema (a JSON Schema
+validator, and the Foxglove SDK's own message classes), the transforms form one tree
+rooted at the bed frame, log times are Unix-epoch and increasing; old files (log time =
+controller clock) still read; the live server delivers to a plain WebSocket client
+speaking the protocol's subscribe message, with the console's token off the loopback.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import time
+from argparse import Namespace
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.control_types import Command, CommandKind
+from core.recording import (
+    FOXGLOVE_SCHEMAS,
+    PROJECT_TOPICS,
+    Recorder,
+    RecordingReader,
+    load_localization_input,
+)
+from core.recording.foxglove import BED, CAPSULE_TRUTH, SCENE_TOPIC, STATIC_SCENE_TOPIC, TF_TOPIC
+
+SIM_SECONDS = 4.0
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    """A 4-s simulated RRMA session (fast runner) recorded as rrma-bench and the console do;
+    (path, wall clock before, wall clock after) in Unix ns."""
+    from hardware.config import SimConfig, SystemConfig
+    from hardware.system import build_system
+
+    path = tmp_path_factory.mktemp("fox") / "session.mcap"
+    before = time.time_ns()
+    with build_system(SystemConfig(sim=SimConfig(tube="phantom", seed=0)), runner="fast",
+                      record=path) as system:
+        system.controller.submit(Command(CommandKind.START, client="pytest"))
+        system.runner.run(duration=SIM_SECONDS / 2)
+        system.controller.submit(Command(CommandKind.SET_PARAMS, {"alpha": 0.15}, "pytest"))
+        system.runner.run(duration=SIM_SECONDS / 2)
+    return path, before, time.time_ns()
+
+
+def _official(path: Path):
+    """(schema, channel, message) of every message, read by the mcap library."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return list(make_reader(f).iter_messages(log_time_order=False))
+
+
+# ------------------------------------------------------------ the SDK's message classes
+
+
+def _sdk(value, schema: dict):
+    """The Foxglove SDK message object a JSON value describes (built from the schema's
+    titles: raises when a field name or type is not the SDK's)."""
+    import foxglove.messages as fm
+
+    title = schema.get("title", "")
+    if "oneOf" in schema:
+        enum = {"foxglove.LineType": fm.LinePrimitiveLineType, "foxglove.LogLevel": fm.LogLevel,
+                "foxglove.SceneEntityDeletionType": fm.SceneEntityDeletionType}[title]
+        (member,) = [m for m in _members(enum) if int(m) == value]
+        return member
+    if schema.get("type") == "array":
+        return [_sdk(v, schema["items"]) for v in value]
+    if title in ("time", "duration"):
+        return (fm.Timestamp if title == "time" else fm.Duration)(value["sec"], value["nsec"])
+    if title.startswith("foxglove."):
+        cls = getattr(fm, title.split(".", 1)[1])
+        return cls(**{k: _sdk(v, schema["properties"][k]) for k, v in value.items()})
+    return value
+
+
+def _members(enum) -> list:
+    return [getattr(enum, n) for n in dir(enum) if n[:1].isupper()]
+
+
+# ------------------------------------------------------------------ the recording
+
+
+def test_every_foxglove_channel_decodes_with_its_schema(session):
+    import jsonschema
+
+    path, _, _ = session
+    validators: dict[int, jsonschema.Draft202012Validator] = {}
+    seen: dict[str, int] = defaultdict(int)
+    for schema, channel, message in _official(path):
+        assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+        if channel.topic not in FOXGLOVE_SCHEMAS:
+            continue
+        declared = json.loads(schema.data)
+        assert declared == FOXGLOVE_SCHEMAS[channel.topic]
+        assert schema.name == declared["title"] and schema.name.startswith("foxglove.")
+        if schema.id not in validators:
+            jsonschema.Draft202012Validator.check_schema(declared)
+            validators[schema.id] = jsonschema.Draft202012Validator(declared)
+        msg = json.loads(message.data)
+        validators[schema.id].validate(msg)
+        if seen[channel.topic] < 25:  # the SDK's classes take exactly these fields
+            assert _sdk(msg, declared).encode()
+        seen[channel.topic] += 1
+    assert set(seen) == set(FOXGLOVE_SCHEMAS), seen
+    # rates: transforms 50 Hz, scene 10 Hz, a pose per estimate (≤ 100 Hz)
+    assert seen[TF_TOPIC] == pytest.approx(50 * SIM_SECONDS, abs=3)
+    assert seen[SCENE_TOPIC] == pytest.approx(10 * SIM_SECONDS, abs=2)
+    assert seen[STATIC_SCENE_TOPIC] == 2  # the bed plate, the tube
+
+
+def _scene_entities(path: Path) -> dict[str, set[str]]:
+    """Entity id → the frames it was drawn in."""
+    out: dict[str, set[str]] = defaultdict(set)
+    for _s, channel, message in _official(path):
+        if channel.topic in (SCENE_TOPIC, STATIC_SCENE_TOPIC):
+            for e in json.loads(message.data)["entities"]:
+                out[e["id"]].add(e["frame_id"])
+    return out
+
+
+def test_transforms_form_one_tree_rooted_at_the_bed_frame(session):
+    path, _, _ = session
+    parent: dict[str, str] = {}
+    for _s, channel, message in _official(path):
+        if channel.topic != TF_TOPIC:
+            continue
+        tfs = json.loads(message.data)["transforms"]
+        children = [tf["child_frame_id"] for tf in tfs]
+        assert len(children) == len(set(children))
+        for tf in tfs:
+            # one parent per frame, for the whole session; no frame is its own ancestor
+            assert parent.setdefault(tf["child_frame_id"], tf["parent_frame_id"]) == \
+                tf["parent_frame_id"]
+            q = tf["rotation"]
+            assert np.linalg.norm([q["x"], q["y"], q["z"], q["w"]]) == pytest.approx(1, abs=1e-6)
+    for frame in parent:
+        seen, f = set(), frame
+        while f != BED:
+            assert f not in seen and f in parent, f"{frame} does not reach {BED}"
+            seen.add(f)
+            f = parent[f]
+    assert BED not in parent
+    assert set(parent) == {"sensor_array", "actuator", "capsule_estimate", CAPSULE_TRUTH}
+    # everything the scene draws hangs in that tree
+    entities = _scene_entities(path)
+    assert {"sensors", "capsule_estimate", "capsule_truth", "magnet", "arm", "tube",
+            "bed_plate"} <= set(entities)
+    for frames in entities.values():
+        assert frames <= set(parent) | {BED}
+
+
+def test_log_times_are_unix_epoch_and_increasing(session):
+    path, before, after = session
+    last: dict[str, int] = {}
+    with RecordingReader(path) as rd:
+        offset = rd.log_time_offset_ns
+    assert before - 10**9 <= offset <= after
+    for _s, channel, message in _official(path):
+        ns = message.log_time
+        # the wall clock when the session started, plus the (simulated) controller time
+        assert before <= ns <= after + int((SIM_SECONDS + 1) * 1e9)
+        assert ns >= last.get(channel.topic, 0), channel.topic
+        last[channel.topic] = ns
+        data = json.loads(message.data)
+        if "t" in data and channel.topic in PROJECT_TOPICS:  # the controller clock stays
+            assert data["t"] == pytest.approx((ns - offset) / 1e9, abs=1e-9)
+        stamp = data.get("timestamp") or (data.get("transforms") or [{}])[0].get("timestamp")
+        if stamp is not None:
+            assert stamp["sec"] * 10**9 + stamp["nsec"] == ns
+    lines = [json.loads(m.data)["message"] for _s, c, m in _official(path)
+             if c.topic == "/foxglove/log"]
+    assert lines[0].startswith("recording started (rrma-console ")
+    assert any("operator start (pytest)" in x for x in lines)
+    assert any(x.startswith("operator set_params (pytest): alpha=8.594°") for x in lines)
+    assert any(x.startswith("state acquiring") for x in lines)
+
+
+def test_the_project_reader_speaks_the_controller_clock(session):
+    path, _, _ = session
+    with RecordingReader(path) as rd:
+        t0, t1 = rd.time_range
+        assert t0 == pytest.approx(0.01) and t1 == pytest.approx(SIM_SECONDS)
+        snap = rd.seek(1.0)
+        assert snap.t == pytest.approx(1.0)
+        assert snap.truth is not None and snap.truth["capsule_position"] is not None
+        assert [m.t for m in rd.iter("/array/frame", start=2.0, end=2.03)] == \
+            pytest.approx([2.0, 2.01, 2.02])
+        counts = rd.message_counts()
+    assert counts["/sim/truth"] == counts["/controller/state"] == counts["/array/frame"]
+    assert counts["/scene/geometry"] == 1
+
+
+# ------------------------------------------------------------------ old files
+
+
+def _as_old_file(src: Path, dst: Path) -> None:
+    """``src`` rewritten as the recorder wrote it before (format rrma-recording/1): log
+    time = the controller clock, no rrma.clock record, only the project's channels."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with RecordingReader(src) as rd:
+        offset = rd.log_time_offset_ns
+    with open(src, "rb") as f:
+        reader = make_reader(f)
+        messages = list(reader.iter_messages())
+        f.seek(0)
+        metadata = [(m.name, m.metadata) for m in make_reader(f).iter_metadata()]
+    with open(dst, "wb") as g:
+        w = Writer(g)
+        w.start()
+        ids: dict[str, int] = {}
+        for schema, channel, message in messages:
+            if channel.topic not in PROJECT_TOPICS or channel.topic == "/scene/geometry":
+                continue
+            if channel.topic not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.topic] = w.register_channel(channel.topic, "json", sid)
+            w.add_message(ids[channel.topic], message.log_time - offset, message.data,
+                          message.publish_time)
+        for name, data in metadata:
+            if name != "rrma.clock":
+                w.add_metadata(name, data)
+        w.finish()
+
+
+def test_old_files_read_as_before_and_new_files_the_same(session, tmp_path):
+    from console.replay import ReplaySource
+
+    path, _, _ = session
+    old = tmp_path / "old.mcap"
+    _as_old_file(path, old)
+    with RecordingReader(old) as a, RecordingReader(path) as b:
+        assert a.log_time_offset_ns == 0 and b.log_time_offset_ns > 1.7e18
+        assert a.time_range == pytest.approx(b.time_range)
+        fa, fb = list(a.frames(start=1.0, end=1.5)), list(b.frames(start=1.0, end=1.5))
+        assert [f.seq for f in fa] == [f.seq for f in fb] and len(fa) == 50
+        assert a.seek(2.5).t == b.seek(2.5).t == pytest.approx(2.5)
+        ra, rb = ReplaySource(a, clock=lambda: 0.0), ReplaySource(b, clock=lambda: 0.0)
+        assert ra.t_start == rb.t_start and ra.duration == pytest.approx(rb.duration)
+        assert ra.seek(3.0).tick == rb.seek(3.0).tick
+    la, lb = load_localization_input(old), load_localization_input(path)
+    assert set(la) == set(lb)
+    for k in la:
+        assert np.array_equal(la[k], lb[k], equal_nan=la[k].dtype.kind == "f"), k
+
+
+def test_rrma_localize_and_rrma_export_on_a_new_file(session, tmp_path, capsys):
+    from core.cli import export, localize
+
+    path, _, _ = session
+    old = tmp_path / "old.mcap"
+    _as_old_file(path, old)
+    outs = []
+    for src in (path, old):
+        out = tmp_path / f"{src.stem}.json"
+        assert localize.main([str(src), "--json", str(out)]) == 0
+        outs.append(json.loads(out.read_text()))
+    new, before = outs
+    assert new["frames"] == before["frames"] and len(new["frames"]) == 100 * SIM_SECONDS
+    assert new["logged_comparison"]["position_diff_median_mm"] < 0.1
+    assert export.main([str(path), "--csv", str(tmp_path / "csv"), "--npz",
+                        str(tmp_path / "f.npz"), "--quiet"]) == 0
+    assert (tmp_path / "csv" / "foxglove_tf.csv").exists()
+    assert np.load(tmp_path / "f.npz")["readings"].shape == (100 * SIM_SECONDS, 80, 3)
+    capsys.readouterr()
+
+
+# ------------------------------------------------------------------ the live view
+
+
+def _subscribe(ws, topics: list[str]) -> dict[int, str]:
+    """Read serverInfo and the advertisement, subscribe to ``topics``; sub id → topic."""
+    info = json.loads(ws.recv(timeout=10))
+    assert info["op"] == "serverInfo" and info["capabilities"] == []  # read-only
+    channels: dict[str, int] = {}
+    while not set(topics) <= set(channels):
+        msg = json.loads(ws.recv(timeout=10))
+        if msg["op"] == "advertise":
+            channels.update({c["topic"]: c["id"] for c in msg["channels"]})
+    subs = {k + 1: topic for k, topic in enumerate(topics)}
+    ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+        {"id": k, "channelId": channels[topic]} for k, topic in subs.items()]}))
+    return subs
+
+
+def _receive(ws, subs: dict[int, str], feed, want: set[str]) -> dict[str, list]:
+    """Messages per topic (JSON), ``feed()`` between reads, until every ``want`` came."""
+    got: dict[str, list] = defaultdict(list)
+    deadline = time.monotonic() + 20
+    while not want <= set(got) and time.monotonic() < deadline:
+        feed()
+        try:
+            m = ws.recv(timeout=0.05)
+        except TimeoutError:
+            continue
+        if isinstance(m, bytes) and m[0] == 1:  # message data: op, sub id, log time, payload
+            sub, ns = struct.unpack_from("<IQ", m, 1)
+            got[subs[sub]].append((ns, json.loads(m[13:])))
+    return got
+
+
+class _Feed:
+    """A synthetic 100 Hz session fed to a recorder, a few ticks per call."""
+
+    def __init__(self, rec: Recorder) -> None:
+        from hardware.benchmarks.recording import SyntheticSession
+
+        self.rec, self.sess, self.k = rec, SyntheticSession(), 0
+
+    def __call__(self, n: int = 3) -> None:
+        for _ in range(n):
+            frame, snap = self.sess.tick(self.k)
+            self.rec.write_frame(frame)
+            self.rec.write_snapshot(snap)
+            self.k += 1
+
+
+def test_the_live_server_delivers_to_a_plain_websocket_client():
+    from websockets.sync.client import connect
+
+    from console.foxglove_live import SUBPROTOCOLS, FoxgloveLive
+
+    live = FoxgloveLive(port=0)
+    rec = Recorder(None)  # no file: a live view of a session that is not recorded
+    try:
+        feed = _Feed(rec)
+        rec.write_layout(feed.sess.pos, capsule_moment=0.93)
+        rec.add_tap(live.publish)
+        feed(20)  # the layout was latched before anyone connected
+        assert live.url == f"ws://127.0.0.1:{live.port}"
+        with connect(live.url, subprotocols=list(SUBPROTOCOLS), open_timeout=10) as ws:
+            topics = [TF_TOPIC, SCENE_TOPIC, "/foxglove/capsule_pose", "/array/layout"]
+            subs = _subscribe(ws, topics)
+            got = _receive(ws, subs, feed, set(topics))
+    finally:
+        rec.close()
+        live.close()
+    assert set(got) == set(topics)
+    assert got["/array/layout"][0][1]["capsule_moment"] == 0.93
+    ns, tf = got[TF_TOPIC][-1]
+    assert ns > 1.7e18 and {t["child_frame_id"] for t in tf["transforms"]} >= {"actuator",
+                                                                             "capsule_estimate"}
+
+
+def test_off_the_loopback_the_live_view_needs_the_console_token():
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    from console.access import AccessPolicy
+    from console.foxglove_live import SUBPROTOCOLS, FoxgloveLive
+
+    policy = AccessPolicy(loopback=False, token="s3cret-token")
+    live = FoxgloveLive("127.0.0.1", 0, policy)  # the proxy, on a loopback test address
+    rec = Recorder(None)
+    try:
+        rec.add_tap(live.publish)
+        feed = _Feed(rec)
+        for url in (f"ws://127.0.0.1:{live.port}/", f"ws://127.0.0.1:{live.port}/?token=x"):
+            with pytest.raises(InvalidStatus, match="403"):
+                connect(url, subprotocols=list(SUBPROTOCOLS), open_timeout=10)
+        assert live.url.endswith("/?token=s3cret-token")
+        with connect(live.url, subprotocols=list(SUBPROTOCOLS), open_timeout=10) as ws:
+            assert ws.subprotocol in SUBPROTOCOLS
+            subs = _subscribe(ws, [TF_TOPIC])
+            got = _receive(ws, subs, feed, {TF_TOPIC})
+    finally:
+        rec.close()
+        live.close()
+    assert got[TF_TOPIC] and len(live.proxy.refused) == 2
+
+
+def test_the_console_session_records_and_serves_the_ground_truth(tmp_path):
+    """rrma-console's LiveSystem: its recording has /sim/truth at every tick, and
+    ``--foxglove`` with ``--no-record`` serves it live through a file-less recorder."""
+    from websockets.sync.client import connect
+
+    from console import foxglove_live
+    from console.access import AccessPolicy
+    from console.app import LiveSystem, make_parser
+
+    assert make_parser().parse_args(["--foxglove"]).foxglove == foxglove_live.DEFAULT_PORT
+    assert make_parser().parse_args([]).foxglove is None
+    recorded = LiveSystem(None, str(tmp_path))
+    recorded.start()
+    deadline = time.monotonic() + 60  # a loaded machine runs fewer ticks per second
+    while recorded.recorder.stats()["snapshots"] < 20 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    recorded.close()
+    (path,) = tmp_path.glob("console-*.mcap")
+    with RecordingReader(path) as rd:
+        counts = rd.message_counts()
+        assert counts["/sim/truth"] == counts["/controller/state"] >= 20
+        assert "capsule_position" in next(rd.iter("/sim/truth")).data
+    unrecorded = LiveSystem(None, None)
+    args = Namespace(foxglove=0, host="127.0.0.1")
+    live = foxglove_live.start(args, unrecorded, AccessPolicy())
+    assert isinstance(live, foxglove_live.FoxgloveLive)
+    try:
+        unrecorded.start()
+        with connect(live.url, subprotocols=list(foxglove_live.SUBPROTOCOLS),
+                     open_timeout=10) as ws:
+            subs = _subscribe(ws, ["/sim/truth", STATIC_SCENE_TOPIC])
+            got = _receive(ws, subs, lambda: None, {"/sim/truth", STATIC_SCENE_TOPIC})
+    finally:
+        unrecorded.close()
+    assert live.closed  # closed with the system
+    assert "capsule_position" in got["/sim/truth"][0][1]
+    ids = {e["id"] for _ns, m in got[STATIC_SCENE_TOPIC] for e in m["entities"]}
+    assert "tube" in ids
+
+
+def test_the_frames_rotate_as_the_design_says():
+    """Actuator: local x̂ = ω̂_a, local ẑ = m̂_a (eq. 2, core.actuation); capsule: local
+    ẑ = ω̂_c, local x̂ = the part of m̂_c ⟂ ω̂_c."""
+    from scipy.spatial.transform import Rotation
+
+    from core import actuation
+    from core.recording.foxglove import actuator_quaternion, capsule_quaternion
+
+    def matrix(q: dict) -> np.ndarray:
+        return Rotation.from_quat([q["x"], q["y"], q["z"], q["w"]]).as_matrix()
+
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        theta = rng.uniform(-20, 20)
+        R = matrix(actuator_quaternion(axis, theta))
+        taz, tay = actuation.direction_angles(axis)
+        assert R[:, 0] == pytest.approx(axis, abs=1e-6)
+        assert R[:, 2] == pytest.approx(actuation.actuator_moment_dir(theta, taz, tay),
+                                        abs=1e-6)
+        m = rng.normal(size=3)
+        Rc = matrix(capsule_quaternion(axis, m))
+        perp = m - np.dot(m, axis) * axis
+        assert Rc[:, 2] == pytest.approx(axis, abs=1e-6)
+        assert Rc[:, 0] == pytest.approx(perp / np.linalg.norm(perp), abs=1e-6)
+    assert capsule_quaternion(None, [0.0, 0.0, 1.0]) is not None  # no axis yet
+    assert capsule_quaternion([1.0, 0, 0], [np.nan, 0, 0]) is None
+    assert actuator_quaternion([0.0, 0.0, 0.0], 0.0) is None
+
+
+def _leaves(node) -> list[str]:
+    return [node] if isinstance(node, str) else _leaves(node["first"]) + _leaves(node["second"])
+
+
+def _value(data, path: str):
+    """A Foxglove message path (``.forces.f_p[0]``) evaluated on a JSON message."""
+    for part in path.split("."):
+        name, _, index = part.partition("[")
+        data = data[name]
+        if index:
+            data = data[int(index.rstrip("]"))]
+    return data
+
+
+def test_the_layout_shows_what_the_recording_holds(session):
+    layout = json.loads((Path(__file__).parents[1] / "docs" / "foxglove-layout.json")
+                        .read_text())
+    panels = layout["configById"]
+    assert sorted(_leaves(layout["layout"])) == sorted(panels)
+    kinds = {pid.split("!")[0] for pid in panels}
+    assert {"3D", "Plot", "RosOut"} <= kinds
+    path, _, _ = session
+    with RecordingReader(path) as rd:
+        latest = {m.topic: m.data for m in rd.iter()}  # the last message of each topic
+    for pid, config in panels.items():
+        for series in config.get("paths", []):
+            topic, field = series["value"].split(".", 1)
+            assert isinstance(_value(latest[topic], field), float), (pid, series["value"])
+        for topic in config.get("topics", {}):
+            assert topic in FOXGLOVE_SCHEMAS and topic in latest, (pid, topic)
+    assert panels["RosOut!rrma-log"]["topicToRender"] == "/foxglove/log"
+    plotted = {s["value"] for c in panels.values() for s in c.get("paths", [])}
+    assert {"/controller/state.speed_m_s", "/controller/state.net_roll_turns",
+            "/localization.residual_rms_T"} <= plotted
