@@ -6,7 +6,8 @@ simulated arm and the motor over CAN — propelling the capsule, and reports the
 tick compute time (localization + control + commands: p50/p99/max ms), the
 whole loop including the world's physics step, and missed ticks (a tick that
 ends after the next deadline). Targets: tick p99 ≤ 5 ms, no missed ticks over
-5 minutes.
+5 minutes. ``--record DIR`` records the run as the console does (the Foxglove views
+included) and reports the frames recorded against the ticks run, and the size.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import math
 import sys
 import time
 
-from core.cli.args import SEED, bounded, output_file
+from core.cli.args import SEED, bounded, output_dir, output_file
 
 HELP = "real-time runner on the simulated world: tick p50/p99 (ms) and missed ticks"
 
@@ -45,9 +46,12 @@ def add_arguments(p) -> None:
                    help=f"run the loop thread SCHED_FIFO at priority N, in {RT_PRIORITY} (Linux, "
                    "needs the privilege)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--record", metavar="DIR", type=output_dir(), default=None,
+                   help="record the session into DIR (MCAP, with the Foxglove views, as the "
+                   "console does) and report the frames recorded")
 
 
-def realtime_system(args, mode: str):
+def realtime_system(args, mode: str, record=None):
     """The console's stack (hardware.system.build_system, real-time runner) on a seeded
     simulated world, propelling in ``mode``."""
     from core.control_types import OperatorParams
@@ -64,6 +68,7 @@ def realtime_system(args, mode: str):
         controller={"stuck_time": 1e6,
                     "initial_heading": operator_heading(world.truth()["capsule_axis"])},
         params=OperatorParams(mode=Mode.parse(mode)),
+        record=record, record_metadata={"tool": "rrma-bench realtime"},
     )
 
 
@@ -94,7 +99,12 @@ def run(args) -> int:
     from hardware.benchmarks.propulsion import parse_modes
 
     (mode,) = parse_modes(args.mode)[:1]
-    with realtime_system(args, mode) as system:
+    record = None
+    if getattr(args, "record", None):
+        from core.recording import default_recording_path
+
+        record = default_recording_path(args.record, prefix=f"realtime-{mode}")
+    with realtime_system(args, mode, record) as system:
         runner, ctl, world = system.runner, system.controller, system.world
         ctl.submit(Command(CommandKind.START, client="rrma-bench"))
         wall = _run_for(runner, args.duration, not args.no_progress)
@@ -115,6 +125,8 @@ def run(args) -> int:
             "rt_priority": args.rt_priority,
             "rt_priority_error": runner.rt_priority_error,
         }
+    if record is not None:
+        out["recording"] = _recorded(record, out["ticks"])
     _report(out, mode, args)
     return 0
 
@@ -125,6 +137,11 @@ def _report(out: dict, mode: str, args) -> None:
            f"{out['tick_ms_p99']:.2f} ms, max {out['tick_ms_max']:.2f} ms; loop (with world "
            f"physics) p99 {out['loop_ms_p99']:.2f} ms; missed ticks {out['missed_ticks']}; "
            f"final state {out['final_state']} {out['final_reason'] or ''}")
+    if "recording" in out:
+        r = out["recording"]
+        txt += (f"; recorded {r['frames']} frames of {r['ticks']} ticks "
+                f"({100 * (r['frames_fraction'] or 0):.1f} %), {r['file_mb']:.1f} MB "
+                f"({r['mb_per_minute'] or 0:.1f} MB/min)")
     if args.json == "-":
         print(txt, file=sys.stderr)
         json.dump(out, sys.stdout, indent=1, default=_nan_none)
@@ -134,6 +151,21 @@ def _report(out: dict, mode: str, args) -> None:
         if args.json:
             with open(args.json, "w") as fh:
                 json.dump(out, fh, indent=1, default=_nan_none)
+
+
+def _recorded(path, ticks: int) -> dict:
+    """What the recording of the run holds: frames (of the loop's ticks), messages, size."""
+    from core.recording import RecordingReader
+
+    with RecordingReader(path) as rd:
+        counts = rd.message_counts()
+        t0, t1 = rd.time_range
+    frames = counts.get("/array/frame", 0)
+    size = path.stat().st_size
+    return {"file": str(path), "frames": frames, "ticks": ticks,
+            "frames_fraction": frames / ticks if ticks else None,
+            "messages": sum(counts.values()), "file_mb": size / 1e6,
+            "mb_per_minute": size / 1e6 / ((t1 - t0) / 60.0) if t1 > t0 else None}
 
 
 def _nan_none(v):
