@@ -39,6 +39,7 @@ from websockets.asyncio.client import connect as ws_connect
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
+from console.foxglove_client import SUBPROTOCOLS
 from core.cli.args import bounded
 from core.recording import SCHEMAS, Recorder
 from core.recording.messages import dumps_json
@@ -50,7 +51,6 @@ if TYPE_CHECKING:  # console.access imports viser: not needed where the loop run
 log = logging.getLogger(__name__)
 
 DEFAULT_PORT = 8765
-SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
 
 
 #: the --foxglove port (0: any free port)

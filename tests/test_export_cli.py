@@ -167,7 +167,7 @@ def test_a_damaged_recording_is_exported_as_far_as_it_can_be_read(tmp_path, caps
     with Recorder(src) as rec:
         for k in range(30):
             rec.write_snapshot(make_snapshot(k))
-            if k % 10 == 9:
+            if k % 10 == 9 and k < 29:  # closing flushes the last (with the end's log line)
                 rec.flush()
     with RecordingReader(src) as rd:
         bad = sorted(rd._chunks, key=lambda c: c.offset)[1]

@@ -10,7 +10,9 @@ speaking the protocol's subscribe message, with the console's token off the loop
 
 from __future__ import annotations
 
+import contextlib
 import json
+import math
 import struct
 import time
 from argparse import Namespace
@@ -90,11 +92,39 @@ def _members(enum) -> list:
 # ------------------------------------------------------------------ the recording
 
 
-def test_every_foxglove_channel_decodes_with_its_schema(session):
+#: Foxglove's own JSON Schemas of the four types (npm @foxglove/schemas 2.1.0, verbatim)
+PUBLISHED = json.loads((Path(__file__).parent / "data" / "foxglove_jsonschema.json").read_text())
+
+
+def _without_docs(schema):
+    """A schema without its descriptions and comments (what a validator ignores)."""
+    if isinstance(schema, dict):
+        return {k: _without_docs(v) for k, v in schema.items()
+                if k not in ("description", "$comment", "$schema")}
+    if isinstance(schema, list):
+        return [_without_docs(v) for v in schema]
+    return schema
+
+
+def _published_validator(name: str):
     import jsonschema
 
+    schema = PUBLISHED[name]
+    jsonschema.Draft202012Validator.check_schema(schema)
+    return jsonschema.Draft202012Validator(schema)
+
+
+def test_the_declared_schemas_are_foxgloves_published_ones():
+    """What a recording declares for its Foxglove channels is Foxglove's published JSON
+    Schema of that type (titles, properties, types, required fields, enums), less the
+    descriptions."""
+    for topic, schema in FOXGLOVE_SCHEMAS.items():
+        assert _without_docs(schema) == _without_docs(PUBLISHED[schema["title"]]), topic
+
+
+def test_every_foxglove_channel_decodes_with_its_schema(session):
     path, _, _ = session
-    validators: dict[int, jsonschema.Draft202012Validator] = {}
+    validators: dict[str, object] = {}
     seen: dict[str, int] = defaultdict(int)
     for schema, channel, message in _official(path):
         assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
@@ -103,11 +133,10 @@ def test_every_foxglove_channel_decodes_with_its_schema(session):
         declared = json.loads(schema.data)
         assert declared == FOXGLOVE_SCHEMAS[channel.topic]
         assert schema.name == declared["title"] and schema.name.startswith("foxglove.")
-        if schema.id not in validators:
-            jsonschema.Draft202012Validator.check_schema(declared)
-            validators[schema.id] = jsonschema.Draft202012Validator(declared)
+        if schema.name not in validators:
+            validators[schema.name] = _published_validator(schema.name)
         msg = json.loads(message.data)
-        validators[schema.id].validate(msg)
+        validators[schema.name].validate(msg)  # type: ignore[attr-defined]
         if seen[channel.topic] < 25:  # the SDK's classes take exactly these fields
             assert _sdk(msg, declared).encode()
         seen[channel.topic] += 1
@@ -116,6 +145,61 @@ def test_every_foxglove_channel_decodes_with_its_schema(session):
     assert seen[TF_TOPIC] == pytest.approx(50 * SIM_SECONDS, abs=3)
     assert seen[SCENE_TOPIC] == pytest.approx(10 * SIM_SECONDS, abs=2)
     assert seen[STATIC_SCENE_TOPIC] == 2  # the bed plate, the tube
+
+
+def test_the_scene_draws_every_part_and_colours_the_grid_by_the_field(session):
+    """One scene update: 80 sensor cubes whose colours follow |B| (the capsule's field
+    varies over the grid), the capsule (estimate and truth), the magnet, the arm's links;
+    the static scene: the tube's wall and centreline, the bed plate."""
+    path, _, _ = session
+    scenes = [json.loads(m.data) for _s, c, m in _official(path) if c.topic == SCENE_TOPIC]
+    ents = {e["id"]: e for e in scenes[-1]["entities"]}
+    assert {"sensors", "capsule_estimate", "capsule_truth", "magnet", "arm"} <= set(ents)
+    cubes = ents["sensors"]["cubes"]
+    assert len(cubes) == 80
+    assert len({json.dumps(c["color"], sort_keys=True) for c in cubes}) > 5
+    assert ents["capsule_estimate"]["cylinders"] and ents["magnet"]["spheres"]
+    (arm,) = ents["arm"]["lines"]
+    assert len(arm["points"]) == 5  # base, shoulder, elbow, wrist, magnet
+    static = {e["id"]: e for _s, c, m in _official(path) if c.topic == STATIC_SCENE_TOPIC
+              for e in json.loads(m.data)["entities"]}
+    assert static["tube"]["triangles"][0]["indices"] and static["tube"]["lines"]
+    assert static["bed_plate"]["cubes"]
+
+
+def test_nan_estimates_and_readings_give_valid_messages_without_the_lost_parts():
+    """A NaN estimate (a localizer that lost the capsule), NaN truth and NaN readings:
+    every message is still valid against Foxglove's schemas; the capsule pose and its
+    frame are left out (the scene entity expires), sensors with NaN are grey."""
+    import dataclasses
+
+    from core.recording.foxglove import CAPSULE_ESTIMATE, POSE_TOPIC, FoxgloveEncoder
+    from hardware.benchmarks.recording import SyntheticSession
+
+    sess, enc = SyntheticSession(), FoxgloveEncoder()
+    enc.layout({"sensor_positions": sess.pos.tolist()}, 1)
+    frame, snap = sess.tick(0)
+    nan3 = np.full(3, np.nan)
+    readings = frame.readings.copy()
+    readings[:10] = np.nan
+    enc.frame(dataclasses.replace(frame, readings=readings))
+    snap = dataclasses.replace(
+        snap, estimate=dataclasses.replace(snap.estimate, position=nan3, moment_dir=nan3),
+        truth={"capsule_position": [math.nan] * 3}, theta_ax=math.nan)
+    out = enc.snapshot(snap, 1_800_000_000_000_000_000)
+    topics = [topic for topic, _m in out]
+    assert POSE_TOPIC not in topics and TF_TOPIC in topics and SCENE_TOPIC in topics
+    for topic, msg in out:
+        data = json.loads(msg) if isinstance(msg, bytes) else msg
+        _published_validator(FOXGLOVE_SCHEMAS[topic]["title"]).validate(data)
+        if topic == TF_TOPIC:
+            assert {t["child_frame_id"] for t in data["transforms"]} == {"sensor_array"}
+        if topic == SCENE_TOPIC:
+            ents = {e["id"]: e for e in data["entities"]}
+            assert CAPSULE_ESTIMATE not in ents and "magnet" not in ents
+            grey = ents["sensors"]["cubes"][0]["color"]
+            assert [c["color"] for c in ents["sensors"]["cubes"][:10]] == [grey] * 10
+            assert ents["sensors"]["cubes"][40]["color"] != grey
 
 
 def _scene_entities(path: Path) -> dict[str, set[str]]:
@@ -180,6 +264,7 @@ def test_log_times_are_unix_epoch_and_increasing(session):
     lines = [json.loads(m.data)["message"] for _s, c, m in _official(path)
              if c.topic == "/foxglove/log"]
     assert lines[0].startswith("recording started (rrma-console ")
+    assert lines[-1].startswith(f"recording ended ({int(100 * SIM_SECONDS)} frames, ")
     assert any("operator start (pytest)" in x for x in lines)
     assert any(x.startswith("operator set_params (pytest): alpha=8.594°") for x in lines)
     assert any(x.startswith("state acquiring") for x in lines)
@@ -485,3 +570,131 @@ def test_the_layout_shows_what_the_recording_holds(session):
     plotted = {s["value"] for c in panels.values() for s in c.get("paths", [])}
     assert {"/controller/state.speed_m_s", "/controller/state.net_roll_turns",
             "/localization.residual_rms_T"} <= plotted
+
+
+def test_alarms_faults_and_parameter_changes_are_log_lines():
+    """The Log channel: the twist alarm's phases (WARNING, then INFO when it clears), a
+    snapshot warning once per kind and 5 s, faults and latched states as ERROR, parameter
+    changes with their values in the GUI's units."""
+    import dataclasses
+
+    from core.recording.foxglove import LOG_TOPIC, FoxgloveEncoder
+    from core.recording.foxglove_schemas import LOG_ERROR, LOG_INFO, LOG_WARNING
+    from hardware.benchmarks.recording import SyntheticSession
+
+    sess, enc = SyntheticSession(), FoxgloveEncoder()
+    check = _published_validator("foxglove.Log")
+
+    def logs(out) -> list[tuple[int, str]]:
+        lines = [m for topic, m in out if topic == LOG_TOPIC]
+        for m in lines:
+            check.validate(m)
+        return [(m["level"], m["message"]) for m in lines]
+
+    _f, snap = sess.tick(0)
+    alarm = dataclasses.replace(snap, twist_alarm="pause", twist_alarm_action="pause",
+                                net_roll_turns=2.5, net_roll_alarm_turns=2.0,
+                                warnings=("net roll 2.5 turns for 3 ticks",))
+    (wl, wtext), (lvl, text) = logs(enc.snapshot(alarm, 10))
+    assert lvl == LOG_WARNING and text.startswith("twist alarm: pause (net roll 2.50 turns")
+    assert wl == LOG_WARNING and "net roll 2.5 turns" in wtext
+    again = dataclasses.replace(alarm, t=alarm.t + 1.0, warnings=("net roll 2.6 turns for 4 "
+                                                                   "ticks",))
+    assert logs(enc.snapshot(again, 11)) == []  # same alarm, same kind of warning
+    cleared = dataclasses.replace(snap, t=snap.t + 2.0, twist_alarm="")
+    assert logs(enc.snapshot(cleared, 12)) == [(LOG_INFO, "twist alarm cleared (net roll "
+                                                          "0.01 turns)")]
+    assert logs(enc.event("fault", {"faults": ["arm: timeout"]}, 13)) == [
+        (LOG_ERROR, "fault: arm: timeout")]
+    assert logs(enc.event("state", {"from": "propelling", "to": "fault", "reason": "arm"},
+                          14))[0][0] == LOG_ERROR
+    ((lvl, text),) = logs(enc.command({"kind": "set_params", "client": "web-1", "params": {
+        "theta_ar": math.radians(30), "d": 0.15}}, 15))
+    assert lvl == LOG_INFO and text == "operator set_params (web-1): theta_ar=30°, d=150 mm"
+    assert logs(enc.command({"kind": "estop", "client": "web-1"}, 16))[0][0] == LOG_WARNING
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _read_while_written(path: Path) -> list:
+    """The file as the official non-seeking reader reads it now (it may be mid-flush)."""
+    from mcap.reader import NonSeekingReader
+
+    for _ in range(20):
+        try:
+            with open(path, "rb") as f:
+                return list(NonSeekingReader(f).iter_messages())
+        except Exception:  # noqa: BLE001 (caught between the two writes of a flush)
+            time.sleep(0.05)
+    raise AssertionError(f"{path} stayed unreadable")
+
+
+def test_kill_9_of_the_console_leaves_a_file_the_official_reader_reads_to_the_end(tmp_path):
+    """``rrma-console --foxglove``, a simulated session: the live view delivers to a
+    Foxglove client; ``kill -9`` of the console; the official reader (non-seeking, and
+    the seeking one) and ``recover`` read the file, ground truth at every tick, and what
+    it holds is what the live view sent, byte for byte, up to its last flush."""
+    import signal
+    import subprocess
+    import sys
+
+    from mcap.reader import make_reader
+    from websockets.exceptions import ConnectionClosed
+
+    from console.foxglove_client import FoxgloveClient
+    from core.recording import recover
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "console.app", "--port", str(_free_port()), "--record",
+         str(tmp_path), "--foxglove", str(_free_port())],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    live: dict[str, list] = defaultdict(list)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        while line and "Foxglove live view: open ws://" not in line:
+            line = proc.stdout.readline()
+        url = line.split("open ", 1)[1].split()[0]
+        with FoxgloveClient(url, ["/sim/truth", TF_TOPIC]) as client:
+            (path,) = tmp_path.glob("console-*.mcap")
+            deadline = time.monotonic() + 120  # a loaded machine is slow, never this slow
+            on_disk = 0
+            while on_disk < 150 and time.monotonic() < deadline:
+                got = client.receive(0.5)
+                if got is not None:
+                    live[got[0]].append(got)
+                if len(live["/sim/truth"]) % 50 == 1:
+                    on_disk = sum(c.topic == "/sim/truth" for _s, c, _m in
+                                  _read_while_written(path))
+            assert on_disk >= 150, "the console recorded too little"
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(30)
+            with contextlib.suppress(ConnectionClosed):  # what was on its way
+                while (got := client.receive(0.5)) is not None:
+                    live[got[0]].append(got)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
+        if proc.stdout is not None:
+            proc.stdout.close()
+    official = _read_while_written(path)  # nothing writes it any more
+    with open(path, "rb") as f:
+        assert len(list(make_reader(f).iter_messages(log_time_order=False))) == len(official)
+    info = recover(path, tmp_path / "recovered.mcap")
+    assert info["stopped"] is None and info["messages"] == len(official)
+    truth = [(m.log_time, m.data) for _s, c, m in official if c.topic == "/sim/truth"]
+    states = [m for _s, c, m in official if c.topic == "/controller/state"]
+    assert len(truth) == len(states) >= 150
+    assert all(json.loads(d)["capsule_position"] is not None for _ns, d in truth)
+    assert truth == [(ns, data) for _t, ns, data in live["/sim/truth"][:len(truth)]]
+    assert truth[0][0] > 1.7e18  # Unix-epoch log times
+    tfs = [json.loads(m.data) for _s, c, m in official if c.topic == TF_TOPIC]
+    assert {CAPSULE_TRUTH, "actuator", "sensor_array"} <= {
+        t["child_frame_id"] for tf in tfs for t in tf["transforms"]}

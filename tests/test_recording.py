@@ -366,8 +366,8 @@ def chunked(tmp_path_factory):
         for k, f in enumerate(frames):
             rec.write_frame(f)
             rec.write_snapshot(make_snapshot(k))
-            if k % 10 == 9:
-                rec.flush()
+            if k % 10 == 9 and k < 99:  # the last chunk: closing flushes it (with the
+                rec.flush()                 # log line that the recording ended)
     chunks = _chunks_in_file_order(path)
     assert len(chunks) == 10
     return path, frames, chunks

@@ -243,6 +243,7 @@ class _ItemWriter:
         self._last_state: str | None = None
         self._last_faults: tuple[str, ...] = ()
         self._started = started
+        self._ended = False
 
     def handle_safely(self, item) -> None:
         """Write one item; a message that cannot be encoded is skipped and reported as an
@@ -265,11 +266,22 @@ class _ItemWriter:
         self.stats.flushes += 1
         self.stats.flush_ms_max = max(self.stats.flush_ms_max, (time.perf_counter() - t0) * 1e3)
 
+    def closing(self) -> None:
+        """The last messages, before the last flush: what is held back (no data ever came:
+        at t = 0) and the log line that the recording ends (once)."""
+        if self._deferred:
+            self._write_deferred(0.0)
+        st = self.stats
+        if st.t_last is not None and not self._ended:
+            self._ended = True
+            self._fox(st.t_last, "note", LOG_INFO,
+                      f"recording ended ({st.frames} frames, {st.snapshots} snapshots, "
+                      f"{st.duration_s:.1f} s)")
+
     def finish(self, end_stats: Callable[[], dict[str, Any]]) -> None:
         """Write what is held back, the ``rrma.session_end`` record (``end_stats()``) and
         the summary; close the file."""
-        if self._deferred:  # no data ever came: keep them at t = 0
-            self._write_deferred(0.0)
+        self.closing()
         self.mcap.add_metadata("rrma.session_end", metadata_strings({
             "ended_utc": _utc_now().isoformat(),
             "log_time_offset_ns": self.out.offset_ns,
@@ -739,6 +751,8 @@ class Recorder:
         stop = False
         while not stop:
             stop, force = self._write_batch(w, next_flush)
+            if stop:
+                w.closing()  # in the last chunk
             now = time.monotonic()
             if now >= next_flush or stop or force:
                 w.flush()
