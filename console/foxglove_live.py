@@ -61,9 +61,9 @@ def add_argument(parser: argparse.ArgumentParser) -> None:
     """``--foxglove [PORT]`` (default port 8765; 0: any free port)."""
     parser.add_argument(
         "--foxglove", nargs="?", const=DEFAULT_PORT, default=None, type=PORT, metavar="PORT",
-        help=f"also serve the session live to the Foxglove app (WebSocket, default port "
-        f"{DEFAULT_PORT}; read-only; loopback only unless --host is another address, "
-        "then the console's token is required)")
+        help=f"also serve the session live to the Foxglove app (WebSocket on PORT, in {PORT}; "
+        f"default {DEFAULT_PORT}, 0: any free port; read-only; loopback only unless --host "
+        "is another address, then the console's token is required)")
 
 
 class _Listener(foxglove.ServerListener):

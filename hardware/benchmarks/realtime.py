@@ -10,25 +10,19 @@ ends after the next deadline). Targets: tick p99 ≤ 5 ms, no missed ticks over
 included) and reports the frames recorded against the ticks run, and the size;
 ``--foxglove [PORT]`` also serves it live (console.foxglove_live) to a subscriber of every
 channel in a process of its own; ``--compare-recording N`` runs N interleaved rounds of
-"off", "record" and "record+live" and reports the tick p99 of each and the paired
-differences (the recording's impact on the loop).
+"off", "record" and "record+live", and ``--alternate-recording`` one run with the
+recorder and the live view fed in alternate blocks: the recording's impact on the loop
+(:mod:`hardware.benchmarks.recording_impact`).
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
 import select
-import shutil
 import subprocess
 import sys
-import tempfile
 import time
-from pathlib import Path
-from typing import Any
-
-import numpy as np
 
 from core.cli.args import SEED, bounded, output_dir, output_file
 
@@ -43,6 +37,8 @@ RT_PRIORITY = bounded(1, 99, integer=True)
 #: --foxglove PORT (0: any free port) and the rounds of --compare-recording
 LIVE_PORT = bounded(0, 65535, integer=True)
 ROUNDS = bounded(1, 50, integer=True)
+#: ms: sys.setswitchinterval (rrma-console: 1 ms)
+SWITCH_MS = bounded(0.1, 100, "ms")
 
 
 def add_arguments(p) -> None:
@@ -62,17 +58,28 @@ def add_arguments(p) -> None:
                    help=f"run the loop thread SCHED_FIFO at priority N, in {RT_PRIORITY} (Linux, "
                    "needs the privilege)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--switch-interval-ms", type=SWITCH_MS, default=1.0, metavar="MS",
+                   help=f"the interpreter's thread switch interval, in {SWITCH_MS} (default "
+                   "1 ms, as rrma-console sets it: a tick never waits long for the GIL that "
+                   "the recorder's writer thread or the world's peers hold; Python's own "
+                   "default is 5)")
     p.add_argument("--record", metavar="DIR", type=output_dir(), default=None,
                    help="record the session into DIR (MCAP, with the Foxglove views, as the "
                    "console does) and report the frames recorded")
     p.add_argument("--foxglove", nargs="?", const=0, default=None, type=LIVE_PORT,
-                   metavar="PORT", help="also serve the run live over the Foxglove WebSocket "
-                   "protocol (loopback; default: any free port) to a subscriber of every "
-                   "channel in a process of its own, and report what it received")
+                   metavar="PORT", help=f"also serve the run live over the Foxglove WebSocket "
+                   f"protocol on PORT, in {LIVE_PORT} (loopback; default 0: any free port) to "
+                   "a subscriber of every channel in a process of its own, and report what it "
+                   "received")
     p.add_argument("--compare-recording", type=ROUNDS, default=None, metavar="N",
                    help=f"N rounds, in {ROUNDS}, of three interleaved runs of --duration s: "
                    "not recording, recording, recording + the live Foxglove view with a "
-                   "subscriber; tick p99 per condition and paired differences")
+                   "subscriber; tick p99 per condition and paired differences "
+                   "(hardware/benchmarks/recording_impact.py)")
+    p.add_argument("--alternate-recording", action="store_true",
+                   help="one run of --duration s, recording + the live view (with a "
+                   "subscriber) fed in alternate 2-s blocks: tick and loop p50/p99 of the "
+                   "on and off blocks, and their p99 difference per 20-s segment")
 
 
 def realtime_system(args, mode: str, record=None):
@@ -122,9 +129,22 @@ def run(args) -> int:
     from hardware.benchmarks.propulsion import parse_modes
 
     (mode,) = parse_modes(args.mode)[:1]
-    if getattr(args, "compare_recording", None):
-        return _compare(args, mode)
-    out = one_run(args, mode, getattr(args, "record", None), getattr(args, "foxglove", None))
+    switch = getattr(args, "switch_interval_ms", None)
+    if switch is not None:
+        SWITCH_MS.check("--switch-interval-ms", switch)
+    old_switch = sys.getswitchinterval()
+    try:
+        if switch is not None:
+            sys.setswitchinterval(switch / 1e3)
+        if getattr(args, "compare_recording", None) or getattr(args, "alternate_recording",
+                                                                False):
+            from hardware.benchmarks import recording_impact
+
+            return recording_impact.run(args, mode)
+        out = one_run(args, mode, getattr(args, "record", None),
+                      getattr(args, "foxglove", None))
+    finally:
+        sys.setswitchinterval(old_switch)
     _report(out, mode, args)
     return 0
 
@@ -163,6 +183,7 @@ def one_run(args, mode: str, record_dir: str | None, live_port: int | None) -> d
             "error": None if runner.error is None else repr(runner.error),
             "rt_priority": args.rt_priority,
             "rt_priority_error": runner.rt_priority_error,
+            "switch_interval_ms": sys.getswitchinterval() * 1e3,
         }
         if client is not None:
             out["foxglove_live"] = _client_result(client)
@@ -197,92 +218,6 @@ def _client_result(proc: subprocess.Popen) -> dict:
         return {"error": "the Foxglove client did not stop"}
     lines = [ln for ln in text.splitlines() if ln.startswith("{")]
     return json.loads(lines[-1]) if lines else {"error": f"client exit {proc.returncode}"}
-
-
-#: the conditions of --compare-recording, each run once per round (rotated order)
-CONDITIONS = ("off", "record", "record+live")
-
-
-def _compare(args, mode: str) -> int:
-    """--compare-recording N: N rounds of the three :data:`CONDITIONS`, interleaved (the
-    machine's load drifts), each ``--duration`` s; per condition the tick and loop p99 of
-    every run, their medians, and the paired differences against "off"."""
-    rounds = int(args.compare_recording)
-    runs: dict[str, list[dict]] = {c: [] for c in CONDITIONS}
-    tmp = tempfile.mkdtemp(prefix="rrma-bench-rt-")
-    try:
-        for k in range(rounds):
-            for c in CONDITIONS[k % 3:] + CONDITIONS[:k % 3]:
-                out = one_run(args, mode, tmp if c != "off" else None,
-                              0 if c == "record+live" else None)
-                runs[c].append(out)
-                print(f"round {k + 1}/{rounds} {c}: tick p99 {out['tick_ms_p99']:.2f} ms, "
-                      f"loop p99 {out['loop_ms_p99']:.2f} ms", file=sys.stderr)
-                for f in Path(tmp).glob("*.mcap"):
-                    f.unlink()
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    res = compare_summary(runs)
-    res.update(tool="rrma-bench realtime --compare-recording", tube=args.tube,
-               mode=mode.upper(), seed=args.seed, rounds=rounds, duration_s=args.duration,
-               load_average=list(os.getloadavg()))
-    _report_compare(res, args)
-    return 0
-
-
-def compare_summary(runs: dict[str, list[dict]]) -> dict:
-    """Medians per condition and paired differences against "off" (ms)."""
-    out: dict = {"conditions": {}, "paired_diff_vs_off_ms": {}}
-    for c, rs in runs.items():
-        row: dict[str, Any] = {k: [r[k] for r in rs] for k in (
-            "tick_ms_p50", "tick_ms_p99", "loop_ms_p99", "missed_ticks")}
-        row.update({f"{k}_median": float(np.median(row[k])) for k in list(row)})
-        row["frames_fraction"] = [r["recording"]["frames_fraction"] for r in rs
-                                  if "recording" in r]
-        row["mb_per_minute"] = [r["recording"]["mb_per_minute"] for r in rs
-                                if "recording" in r]
-        row["live_messages"] = [r["foxglove_live"].get("messages") for r in rs
-                                if "foxglove_live" in r]
-        out["conditions"][c] = row
-    base = runs.get("off", [])
-    for c, rs in runs.items():
-        if c == "off" or not base:
-            continue
-        for k in ("tick_ms_p99", "loop_ms_p99"):
-            d = [r[k] - b[k] for r, b in zip(rs, base, strict=False)]
-            out["paired_diff_vs_off_ms"].setdefault(c, {})[k] = {
-                "median": float(np.median(d)), "min": float(min(d)), "max": float(max(d))}
-    return out
-
-
-def _report_compare(res: dict, args) -> None:
-    lines = [f"rrma-bench realtime --compare-recording {res['rounds']} × {args.duration:g} s "
-             f"({res['mode']}, tube {res['tube']}; load {res['load_average'][0]:.1f})"]
-    for c, row in res["conditions"].items():
-        extra = ""
-        if row["frames_fraction"]:
-            extra += (f"; frames recorded {100 * min(row['frames_fraction']):.1f}–"
-                      f"{100 * max(row['frames_fraction']):.1f} %")
-        if row["live_messages"]:
-            extra += f"; live messages received {row['live_messages']}"
-        lines.append(f"  {c:12s} tick p50 {row['tick_ms_p50_median']:.2f} ms, p99 median "
-                     f"{row['tick_ms_p99_median']:.2f} ms {_ms(row['tick_ms_p99'])}; loop p99 "
-                     f"median {row['loop_ms_p99_median']:.2f} ms{extra}")
-    for c, d in res["paired_diff_vs_off_ms"].items():
-        t, lp = d["tick_ms_p99"], d["loop_ms_p99"]
-        lines.append(f"  {c:12s} − off: tick p99 {t['median']:+.2f} ms ({t['min']:+.2f} … "
-                     f"{t['max']:+.2f}), loop p99 {lp['median']:+.2f} ms")
-    print("\n".join(lines), file=sys.stderr if args.json == "-" else sys.stdout)
-    if args.json:
-        text = json.dumps(res, indent=1, default=_nan_none)
-        if args.json == "-":
-            print(text)
-        else:
-            Path(args.json).write_text(text)
-
-
-def _ms(values: list[float]) -> str:
-    return "[" + ", ".join(f"{v:.2f}" for v in values) + "]"
 
 
 def _report(out: dict, mode: str, args) -> None:
