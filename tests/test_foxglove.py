@@ -698,3 +698,68 @@ def test_kill_9_of_the_console_leaves_a_file_the_official_reader_reads_to_the_en
     tfs = [json.loads(m.data) for _s, c, m in official if c.topic == TF_TOPIC]
     assert {CAPSULE_TRUTH, "actuator", "sensor_array"} <= {
         t["child_frame_id"] for tf in tfs for t in tf["transforms"]}
+
+
+# ------------------------------------------------------------------ the loop-impact bench
+
+
+def test_rrma_bench_realtime_records_and_serves_live(tmp_path):
+    """``rrma-bench realtime --record DIR --foxglove``: the real-time loop recorded (every
+    frame it localized) and served live to a subscriber of every channel in a process of
+    its own, which gets what the file holds (but the last ticks, after it stopped)."""
+    from hardware import bench
+
+    out = tmp_path / "rt.json"
+    assert bench.main(["realtime", "--duration", "2", "--tube", "colon155", "--no-progress",
+                       "--record", str(tmp_path), "--foxglove", "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    rec, live = d["recording"], d["foxglove_live"]
+    assert rec["frames"] == rec["ticks"] == d["ticks"] > 10
+    assert d["switch_interval_ms"] == pytest.approx(1.0)
+    # the client stops first: the last ticks (the stop) and the end reach only the file
+    assert live["per_topic"]["/array/frame"] >= rec["frames"] - 10
+    assert {TF_TOPIC, SCENE_TOPIC, "/sim/truth", "/foxglove/capsule_pose"} <= set(
+        live["per_topic"])
+    assert 0.9 * rec["messages"] <= live["messages"] <= rec["messages"]
+
+
+def test_the_alternate_blocks_summary_finds_a_shift_of_the_on_blocks():
+    """--alternate-recording's statistics: ticks of the even blocks (recorder fed) against
+    the odd ones, start-up blocks and each block's settling ticks dropped."""
+    from hardware.benchmarks.recording_impact import SEGMENT_BLOCKS, Gate, alternate_summary
+
+    block, settle = 200, 20
+    n = block * SEGMENT_BLOCKS * 4
+    rng = np.random.default_rng(0)
+    tick = rng.gamma(4.0, 0.3, n)  # ms
+    on = (np.arange(n) // block) % 2 == 0
+    tick[on] += 0.5
+    tick[(np.arange(n) % block) < settle] += 100.0  # settling ticks: ignored
+    tick[: 2 * block] += 100.0  # start-up: ignored
+    res = alternate_summary(tick, tick.copy(), block, settle)
+    assert res["ticks_compared"] == (n - 2 * block) * (block - settle) // block
+    assert res["tick_ms_p50_on"] - res["tick_ms_p50_off"] == pytest.approx(0.5, abs=0.05)
+    assert len(res["tick_ms_p99_diff_segments"]) == 4
+    assert res["tick_ms_p99_diff_median"] == pytest.approx(0.5, abs=0.5)
+
+    class Stats:
+        ticks = 0
+
+    class Rec:
+        def write_frame(self, *a):
+            return True
+
+        def write_snapshot(self, s):
+            return True
+
+        def close(self):
+            return "closed"
+
+    stats = Stats()
+    gate = Gate(Rec(), stats, block)
+    fed = []
+    for k in range(4 * block):
+        stats.ticks = k
+        fed.append(gate.write_frame(None) and gate.write_snapshot(None))
+    assert fed == [k // block % 2 == 0 for k in range(4 * block)]
+    assert gate.close() == "closed"
