@@ -763,3 +763,26 @@ def test_the_alternate_blocks_summary_finds_a_shift_of_the_on_blocks():
         fed.append(gate.write_frame(None) and gate.write_snapshot(None))
     assert fed == [k // block % 2 == 0 for k in range(4 * block)]
     assert gate.close() == "closed"
+
+
+def test_a_busy_foxglove_port_is_a_one_line_error(capsys):
+    import socket
+
+    from console import foxglove_live
+    from console.access import AccessPolicy
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+
+        class Live:
+            system = object()  # never reached: the server fails first
+
+        args = Namespace(foxglove=port, host="127.0.0.1")
+        assert foxglove_live.start(args, Live(), AccessPolicy()) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"rrma-console: error: --foxglove {port}: ")
+    assert "in use" in err[0]
+    assert foxglove_live.start(Namespace(foxglove=None, host="127.0.0.1"), Live(),
+                               AccessPolicy()) is None  # off by default
