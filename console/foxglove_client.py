@@ -9,8 +9,9 @@ it in a process of its own (``python -m console.foxglove_client URL``) as a subs
 of every channel, so the loop is measured with the server actually sending.
 
 ``python -m console.foxglove_client URL [--topics T,…]`` counts what arrives until its
-standard input closes (or ``--seconds`` pass), then prints one JSON line: ``messages``,
-``bytes``, ``per_topic``, ``last_log_time_ns``.
+standard input closes (then what was on its way: until nothing came for 1 s) or
+``--seconds`` pass, then prints one JSON line: ``messages``, ``bytes``, ``per_topic``,
+``last_log_time_ns``.
 """
 
 from __future__ import annotations
@@ -96,19 +97,32 @@ class FoxgloveClient:
         self.close()
 
 
+#: s: once told to stop, the client still reads until nothing came for this long (what
+#: was on its way), at most :data:`DRAIN_MAX_S`
+DRAIN_QUIET_S = 1.0
+DRAIN_MAX_S = 15.0
+
+
 def _count(client: FoxgloveClient, stop: threading.Event, seconds: float | None) -> dict:
     counts: Counter[str] = Counter()
     size, last = 0, 0
     deadline = None if seconds is None else time.monotonic() + seconds
-    while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+    drain_until = None
+    while deadline is None or time.monotonic() < deadline:
+        if stop.is_set() and drain_until is None:
+            drain_until = time.monotonic() + DRAIN_MAX_S
         try:
-            got = client.receive(0.2)
+            got = client.receive(DRAIN_QUIET_S if drain_until is not None else 0.2)
         except ConnectionClosed:
             break
         if got is not None:
             counts[got[0]] += 1
             size += len(got[2])
             last = max(last, got[1])
+        elif drain_until is not None:  # nothing more on its way
+            break
+        if drain_until is not None and time.monotonic() > drain_until:
+            break
     return {"messages": sum(counts.values()), "bytes": size, "per_topic": dict(counts),
             "last_log_time_ns": last}
 

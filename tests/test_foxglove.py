@@ -706,7 +706,7 @@ def test_kill_9_of_the_console_leaves_a_file_the_official_reader_reads_to_the_en
 def test_rrma_bench_realtime_records_and_serves_live(tmp_path):
     """``rrma-bench realtime --record DIR --foxglove``: the real-time loop recorded (every
     frame it localized) and served live to a subscriber of every channel in a process of
-    its own, which gets what the file holds (but the last ticks, after it stopped)."""
+    its own, which gets what the file holds (but what closing the system adds)."""
     from hardware import bench
 
     out = tmp_path / "rt.json"
@@ -716,11 +716,12 @@ def test_rrma_bench_realtime_records_and_serves_live(tmp_path):
     rec, live = d["recording"], d["foxglove_live"]
     assert rec["frames"] == rec["ticks"] == d["ticks"] > 10
     assert d["switch_interval_ms"] == pytest.approx(1.0)
-    # the client stops first: the last ticks (the stop) and the end reach only the file
-    assert live["per_topic"]["/array/frame"] >= rec["frames"] - 10
+    # the loop had stopped when the client was told to: it got every frame; only what the
+    # system's closing writes (state, end of recording) reaches the file alone
+    assert live["per_topic"]["/array/frame"] == rec["frames"]
     assert {TF_TOPIC, SCENE_TOPIC, "/sim/truth", "/foxglove/capsule_pose"} <= set(
         live["per_topic"])
-    assert 0.9 * rec["messages"] <= live["messages"] <= rec["messages"]
+    assert rec["messages"] - 50 <= live["messages"] <= rec["messages"]
 
 
 def test_the_alternate_blocks_summary_finds_a_shift_of_the_on_blocks():
