@@ -19,6 +19,7 @@ SUBCOMMANDS = {
     "sim": "hardware.benchmarks.sim",
     "tissue": "hardware.benchmarks.tissue",
     "propulsion": "hardware.benchmarks.propulsion",
+    "autopilot": "hardware.benchmarks.autopilot",
     "sweep": "hardware.benchmarks.sweep",
     "study": "hardware.benchmarks.study",
     "realtime": "hardware.benchmarks.realtime",
