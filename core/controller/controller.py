@@ -643,10 +643,12 @@ class Controller:
         events recorded, its request to pause and ask the operator carried out."""
         t0 = time.thread_time()  # CPU time: what the decisions cost, not the machine's load
         prog, est = self._progress, self._estimate
-        lag = None
-        if self.last_frame_fresh and est is not None and est.ok and self._field_inputs:
-            lag = moment_lag(est.position, est.moment_dir, self._heading.value,
-                             *self._field_inputs)
+        lag = None  # only from a sure estimate: a poor one would count slips that are not
+        if (self.last_frame_fresh and est is not None and est.ok and self._field_inputs
+                and est.position_std_m <= self._auto.config.loc_std_bad):
+            fit_p = est.info.get("fit_position") if est.info else None  # this frame's fit
+            lag = moment_lag(est.position if fit_p is None else fit_p, est.moment_dir,
+                             self._heading.value, *self._field_inputs)
         obs = Observation(self._t, prog.path, prog.net_roll, float(self._drive.theta_cmd),
                           self._twist.threshold, self._twist.status, lag, height_limited)
         dec = self._auto.step(obs, self.params, self._drive, self._auto_feasible)
