@@ -1079,6 +1079,11 @@ def _live_system(args) -> LiveSystem | LoopProcess:
     """The live system: its control loop in a process of its own (hardware.loop_process),
     or in this one with ``--in-process``."""
     record_dir = None if args.no_record else args.record
+    if getattr(args, "foxglove", None) is not None and not args.in_process:
+        # the live Foxglove view taps the recorder of the loop: it runs in this process
+        print("rrma-console: --foxglove: the control loop runs in this process "
+              "(as with --in-process)", flush=True)
+        args.in_process = True
     if args.in_process:
         return LiveSystem(args.config, record_dir,
                           stop_on_recording_failure=args.stop_on_recording_failure,
