@@ -210,6 +210,9 @@ class Localizer:
         self.uniform = (background is None) if estimate_uniform is None else bool(estimate_uniform)
         self.max_position_std_m = float(max_position_std_m)
         self.max_chi2_red = float(max_chi2_red)
+        #: only fits this consistent teach the self-calibration (*estimate*: a fit the
+        #: model explains to its noise has χ²_red ≈ 1; an ``ok`` one may reach 25)
+        self.learn_max_chi2_red = 4.0
         self.reinit_interval_s = float(reinit_interval_s)
         self.ring_length_m = float(ring_length_m)
         self.step_tol_sigma = float(step_tol_sigma)
@@ -509,7 +512,7 @@ class Localizer:
         if fit.ok:
             m_dir = fit.sol.m / math.sqrt(fit.sol.m @ fit.sol.m)
             self._axis.push(frame.t, fit.sol.p.copy(), m_dir, ma_dir)
-            if b_act is not None:
+            if b_act is not None and fit.chi2_red <= self.learn_max_chi2_red:
                 self._learn(fit, s, b_act, y, use, frame.t)
         return self._estimate(frame.t, fit, info)
 
