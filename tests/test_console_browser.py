@@ -254,6 +254,16 @@ def _estop_stops_in_the_applying_tick(session, page) -> None:
     page.get_by_text(re.compile("State: EMERGENCY STOP")).wait_for(timeout=5_000)
 
 
+def wait_state(ctl, state, timeout: float) -> None:
+    """Wait for the controller's state; on a timeout say where it is and why."""
+    try:
+        wait_for(lambda: ctl.snapshot.state == state, timeout, state.value)
+    except AssertionError as e:
+        snap = ctl.snapshot
+        raise AssertionError(f"{e}: the controller is {snap.state.value} ({snap.reason!r}, "
+                             f"warnings {list(snap.warnings)})") from None
+
+
 def test_operator_session_in_the_browser(session, browser):
     from core.control_types import CommandKind, ControllerState
     from core.schedules import Mode
@@ -291,7 +301,7 @@ def test_operator_session_in_the_browser(session, browser):
 
     # reloading the controlling page: the operator left, so propulsion pauses (acquisition
     # stops); the page gets control back (it was free) and Start resumes
-    wait_for(lambda: ctl.snapshot.state == ControllerState.PROPELLING, 90, "propelling")
+    wait_state(ctl, ControllerState.PROPELLING, 90)
     page.reload()
     wait_for(lambda: session.commands(CommandKind.OPERATOR_LOST), 5, "OPERATOR_LOST")
     wait_for(lambda: ctl.snapshot.state == ControllerState.PAUSED, 2, "paused")
@@ -302,7 +312,7 @@ def test_operator_session_in_the_browser(session, browser):
     start.click()
 
     # Travelled grows (shown from the controller's snapshot)
-    wait_for(lambda: ctl.snapshot.state == ControllerState.PROPELLING, 90, "propelling")
+    wait_state(ctl, ControllerState.PROPELLING, 90)
     wait_for(lambda: (travelled_mm(page) or 0) >= 1, 60, "Travelled to grow", interval=0.25)
     tick_before = ctl.snapshot.tick
     shown = travelled_mm(page)
@@ -410,6 +420,8 @@ def test_d_at_the_top_of_its_slider_keeps_propelling(session, browser):
     assert ctl.snapshot.params.d == pytest.approx(0.25)
     page.get_by_role("button", name="Stop", exact=True).click()
     wait_for(lambda: ctl.snapshot.state == ControllerState.IDLE, 5, "idle")
+    set_slider(page, "d (mm)", 150)  # back to the paper's d for the tests after
+    wait_for(lambda: abs(ctl.params.d - 0.150) < 1e-9, 10, "d = 150 mm at the controller")
     page.context.close()
 
 
@@ -527,9 +539,36 @@ def banner_state(page) -> str | None:
     return page.locator("#rrma-state").get_attribute("data-state")
 
 
-def wait_banner(page, state: str, timeout: float = 20.0) -> None:
-    wait_for(lambda: banner_state(page) == state, timeout, f"the banner to say {state}",
-             interval=0.1)
+def wait_banner(page, state: str, timeout: float = 20.0, controller=None) -> None:
+    try:
+        wait_for(lambda: banner_state(page) == state, timeout, f"the banner to say {state}",
+                 interval=0.1)
+    except AssertionError as e:
+        seen = f"banner: {banner_state(page)!r}, {page.locator('#rrma-state').inner_text()!r}"
+        if controller is not None:
+            snap = controller.snapshot
+            seen += f"; controller: {snap.state} {snap.reason!r}, warnings {snap.warnings}"
+        raise AssertionError(f"{e} ({seen})") from None
+
+
+_WATCH_BANNER = """() => {
+  window.__rrmaBanner = [];
+  const log = () => { const el = document.getElementById('rrma-state');
+    if (el) window.__rrmaBanner.push([el.getAttribute('data-state'), el.innerText]); };
+  new MutationObserver(log).observe(document.body,
+    {subtree: true, childList: true, attributes: true, characterData: true});
+  log();
+}"""
+
+
+def banner_seen(page, state: str) -> str | None:
+    """The banner's text the first time the page showed ``state`` since it was watched
+    (a state shorter than a poll, e.g. an acquisition of a capsule already under the magnet,
+    is still caught)."""
+    for seen, text in page.evaluate("() => window.__rrmaBanner"):
+        if seen == state:
+            return str(text)
+    return None
 
 
 def test_the_banner_shows_every_state_with_its_reason_and_next_action(session, browser):
@@ -542,6 +581,10 @@ def test_the_banner_shows_every_state_with_its_reason_and_next_action(session, b
     page = open_page(browser, session.url)
     page.get_by_text("You have control.").wait_for(timeout=20_000)
     to_idle(session, page)
+    # the paper's d: from an earlier test's d = 250 mm the magnet is already above the safe
+    # height and the acquisition is over within a few ticks, too short to be drawn
+    set_slider(page, "d (mm)", 150)
+    wait_for(lambda: abs(ctl.params.d - 0.150) < 1e-9, 10, "d = 150 mm at the controller")
     wait_banner(page, "IDLE")
     banner = page.locator("#rrma-state")
     assert "press Start" in banner.inner_text()
@@ -551,9 +594,11 @@ def test_the_banner_shows_every_state_with_its_reason_and_next_action(session, b
     assert x <= 0 and y <= 0 and w >= SMALL["width"] - 1 and h >= 40  # across the top
     assert session.console.scene.actuator.state_label.text.startswith("IDLE")
     shot(page, "state_idle")
+    page.evaluate(_WATCH_BANNER)
     page.get_by_role("button", name="Start", exact=True).click()
-    wait_banner(page, "ACQUIRING", 10)
-    assert "Stop to abort" in banner.inner_text()
+    acquiring = wait_for(lambda: banner_seen(page, "ACQUIRING"), 10,
+                         "the banner to say ACQUIRING")
+    assert "Stop to abort" in acquiring
     shot(page, "state_acquiring")
     wait_banner(page, "PROPELLING", 60)
     wait_for(lambda: re.search(r"(forward|BACKWARD) [\d.]+ mm/s|not moving",
