@@ -135,3 +135,74 @@ def test_a_single_outlier_does_not_open_the_filter():
     for k in range(201, 300):
         tr.update(k * DT, p, R)
     assert tr.q_scale == 1.0
+
+
+def test_a_non_finite_fit_is_not_used_and_the_track_goes_on():
+    R = np.eye(3) * (0.5e-3) ** 2
+    tr = ConstantVelocityTracker()
+    p = np.array([0.01, -0.02, 0.1])
+    for k in range(50):
+        assert tr.update(k * DT, p, R)
+    assert not tr.update(50 * DT, np.array([np.nan, 0.0, 0.1]), R)
+    assert not tr.update(51 * DT, p, R * np.nan)
+    assert np.all(np.isfinite(tr.x)) and np.all(np.isfinite(tr.P))
+    assert tr.update(52 * DT, p, R)
+    np.testing.assert_allclose(tr.p, p, atol=1e-4)
+
+
+def test_a_singular_innovation_restarts_the_track_instead_of_freezing_it():
+    """Before: ``_inv3`` → None returned False without counting a reject, so the filter
+    predicted for ever on its last velocity (2·10⁴⁷ mm in a closed-loop run)."""
+    tr = ConstantVelocityTracker()
+    R = np.eye(3) * (0.5e-3) ** 2
+    for k in range(20):  # the capsule moves at 20 mm/s along x
+        tr.update(k * DT, np.array([0.02 * k * DT, 0.0, 0.1]), R)
+    tr.P[:] = np.inf  # a state covariance that has become unusable
+    z = np.array([0.5, 0.0, 0.1])
+    assert tr.update(20 * DT, z, R)
+    np.testing.assert_allclose(tr.p, z)
+    assert np.all(np.isfinite(tr.P)) and tr.position_std < 1e-3
+
+
+def test_a_track_that_lost_its_way_restarts_at_the_fit():
+    """Long without an accepted frame the track's 1-σ grows past ``max_track_std_m``: the
+    next fit restarts it there (instead of being gated against a prediction that means
+    nothing), and a track's 1-σ never stays above the bound after a finite fit."""
+    R = np.eye(3) * (0.5e-3) ** 2
+    tr = ConstantVelocityTracker(max_track_std_m=0.01, max_q_scale=1e4)
+    for k in range(30):
+        tr.update(k * DT, np.array([0.0, 0.0, 0.1]), R)
+    tr.q_scale = 1e4  # a manoeuvre's process noise
+    tr.predict(30 * DT + 5.0)  # 5 s of frames that were not ok
+    assert tr.position_std > 0.01
+    z = np.array([0.2, 0.1, 0.1])  # far from the prediction: beyond the gate of a sane track
+    assert tr.update(30 * DT + 5.01, z, R)
+    np.testing.assert_allclose(tr.p, z)
+    assert tr.position_std <= 0.01
+    with pytest.raises(ValueError, match="max_track_std_m"):
+        ConstantVelocityTracker(max_track_std_m=0.0)
+
+
+def test_the_track_stays_finite_and_near_noisy_fits_over_random_sessions():
+    """Invariant over random sessions with outliers, NaN frames and gaps: the track's
+    position is finite, and after each accepted frame it is within 6 σ + the motion of
+    the innovation's scale of the fits around it."""
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        tr = ConstantVelocityTracker()
+        t, p = 0.0, np.array([0.0, 0.0, 0.1])
+        v = rng.normal(0, 0.01, 3)
+        for _k in range(400):
+            t += DT * (1 + 20 * (rng.random() < 0.01))  # occasional gaps
+            p = p + v * DT
+            sig = rng.uniform(2e-4, 2e-3)
+            R = np.eye(3) * sig**2
+            z = p + rng.normal(0, sig, 3)
+            u = rng.random()
+            if u < 0.02:
+                z = z + rng.normal(0, 0.05, 3)  # an outlier
+            elif u < 0.03:
+                z = z * np.nan
+            tr.update(t, z, R)
+            assert np.all(np.isfinite(tr.x))
+            assert np.linalg.norm(tr.p - p) < 0.05  # never far from the capsule

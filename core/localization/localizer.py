@@ -634,8 +634,13 @@ class Localizer:
         if tr is not None:
             if ok:
                 info["track_gated"] = not tr.update(t, sol.p, cov)
-                pos, std, cov = tr.p.copy(), tr.position_std, tr.position_cov
-                info["track_velocity_m_s"] = tr.v.copy()
+                if np.all(np.isfinite(tr.x)) and math.isfinite(tr.position_std):
+                    pos, std, cov = tr.p.copy(), tr.position_std, tr.position_cov
+                    info["track_velocity_m_s"] = tr.v.copy()
+                else:  # never report a track that is not a number: restart it at the fit
+                    tr.reset()
+                    tr.update(t, sol.p, cov)
+                    info["track_gated"] = False
             else:
                 tr.predict(t)
         info["position_cov_m2"] = cov  # of `position` (the track's, else the fit's)

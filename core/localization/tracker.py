@@ -11,6 +11,15 @@ A measurement whose innovation is beyond ``gate_sigma`` (Mahalanobis) is not use
 ``max_rejects`` such frames in a row the track restarts at the fit (a real jump, e.g.
 after the global search). A frame costs a handful of 6 × 6 products (≈ 15 µs).
 
+**The track never runs away.** A measurement that is not finite (a NaN fit or covariance)
+is not used and counts as a rejected frame; an innovation covariance that cannot be
+inverted, or a state that is not finite, restarts the track at the next finite fit; and
+a track whose own 1-σ has grown past ``max_track_std_m`` (no accepted frame for long:
+the capsule was not where the track predicted it) restarts at the fit. Before these
+rules, one non-invertible innovation left the filter predicting for ever, its position
+integrating a stale velocity (2·10⁴⁷ mm in one closed-loop run, reported under an ``ok``
+fit).
+
 **Manoeuvres.** A capsule does not always creep: it slips free of a fold, is dragged by
 the magnet at tens of mm/s in a rigid phantom, stops dead. With the creeping density the
 track would lag such motion by centimetres, and a controller that places the magnet
@@ -45,7 +54,8 @@ class ConstantVelocityTracker:
     def __init__(self, accel_psd: float = ACCEL_PSD, gate_sigma: float = 6.0,
                  max_rejects: int = 5, initial_speed_std: float = 0.005,
                  adapt: bool = True, max_q_scale: float = MAX_Q_SCALE,
-                 nis_tau_s: float = 0.1, nis_high: float = 2.0, nis_low: float = 1.2):
+                 nis_tau_s: float = 0.1, nis_high: float = 2.0, nis_low: float = 1.2,
+                 max_track_std_m: float = 0.01):
         if not (accel_psd > 0 and math.isfinite(accel_psd)):
             raise ValueError(f"accel_psd must be > 0 m²/s³, got {accel_psd}")
         if not gate_sigma > 0:
@@ -57,6 +67,9 @@ class ConstantVelocityTracker:
         if not (max_q_scale >= 1 and nis_tau_s > 0 and 0 < nis_low < nis_high):
             raise ValueError(f"need max_q_scale >= 1, nis_tau_s > 0 s, 0 < nis_low < nis_high, "
                              f"got {max_q_scale}, {nis_tau_s}, {nis_low}, {nis_high}")
+        if not (max_track_std_m > 0 and math.isfinite(max_track_std_m)):
+            raise ValueError(f"max_track_std_m must be > 0 m, got {max_track_std_m}")
+        self.max_track_std_m = float(max_track_std_m)
         self.adapt = bool(adapt)
         self.max_q_scale = float(max_q_scale)
         self.nis_tau_s = float(nis_tau_s)
@@ -120,15 +133,21 @@ class ConstantVelocityTracker:
     def update(self, t: float, z: np.ndarray, R: np.ndarray) -> bool:
         """Fuse the fit ``z`` (3,) m with covariance ``R`` (3, 3) m² at time ``t`` (s).
         Returns False when the measurement was gated out (the track is kept)."""
-        if self.t is None:
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R)) and math.isfinite(t)):
+            if math.isfinite(t):
+                self.predict(t)
+            self.rejects += 1
+            return False
+        if self.t is None or not (np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.P))):
             self._start(t, z, R)
             return True
         dt = t - self.t
         self.predict(t)
         S = self.P[:3, :3] + R
         si = _inv3(S)
-        if si is None:
-            return False
+        if si is None or self.position_std > self.max_track_std_m:
+            self._start(t, z, R)  # the track cannot weigh this fit, or has lost its way
+            return True
         e = z - self.x[:3]
         d2 = float(e @ (si @ e))
         self.last_d2 = d2
