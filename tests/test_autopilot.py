@@ -189,14 +189,15 @@ def test_stuck_runs_the_recovery_ladder_in_order_then_asks_the_operator():
     assert r.pause is not None and r.pause.startswith("stuck: Auto's recovery")
     text = _texts(r)
     order = ["θ_ar 90° → 135°", "d 150 mm → 130 mm", "d 130 mm → 100 mm", "α 10° → 20°",
-             "a one-way turn of 2.0 turns", "one-way turn done", "turn over",
+             "a one-way turn of 0.", "one-way turn done", "turn over",
              "operator needed"]
     pos = [text.find(s) for s in order]
     assert all(p >= 0 for p in pos), (order, pos, text)
     assert pos == sorted(pos)
     assert len(LADDER) == 5
-    # the turn went one way and came back: the net roll ends where it started (±0.1)
-    assert max(abs(x) for x in r.rolls) >= 1.9
+    # the turn went one way, never past the twist budget (0.5 turn), and came back
+    peak = max(abs(x) for x in r.rolls)
+    assert 0.25 <= peak <= 0.5 + 0.05
     assert abs(r.rolls[-1]) <= 0.35
     assert r.ap.asks == 1
     assert r.t < 120  # five windows of 8 s after 2 s settling, the turn and back

@@ -80,7 +80,12 @@ class AutopilotConfig:
     recover_theta_ar: float = math.radians(45.0)  # rad, recovery: a larger reciprocation
     recover_d: float = 0.020  # m, recovery: the magnet this much closer
     recover_alpha: float = math.radians(10.0)  # rad, recovery: a larger tilt
-    spin_turns: float = 2.0  # turns of the capsule in the one-way turn (then back)
+    spin_turns: float = 0.5  # turns of the capsule in the one-way turn (then back) …
+    #: … and at most this |net roll| (turns) at its end: the ≈ 180° of twist beyond which
+    #: obstruction follows clinically (PHYSICS.md). Where the capsule grips the wall the
+    #: tissue's twist follows its net roll turn for turn (the long intestine, seed 0: a
+    #: 2-turn one-way turn twisted the wall −722°, against ±75° for RRMA at θ_ar 90°)
+    twist_budget_turns: float = 0.5
     slip_window_s: float = 5.0  # s
     slip_count: int = 2  # pole slips in the window → speed down
     ceiling_hold_s: float = 60.0  # s, the speed ceiling after slips (doubles when hit again)
@@ -681,11 +686,13 @@ class Autopilot:
             return "the motor is not running"
         if abs(obs.net_roll) > cfg.roll_guard * obs.alarm:
             return f"net roll {obs.net_roll:+.2f} turns too close to the alarm"
-        turns = min(cfg.spin_turns, 0.8 * obs.alarm - abs(obs.net_roll))
-        if turns < 0.5:
-            return "no room under the twist alarm"
+        turns = min(cfg.spin_turns, 0.8 * obs.alarm - abs(obs.net_roll),
+                    cfg.twist_budget_turns - abs(obs.net_roll))
+        if turns < 0.25:
+            return (f"no room for a one-way turn under the twist budget "
+                    f"({cfg.twist_budget_turns:.2f} turns, net roll {obs.net_roll:+.2f})")
         self._start_turn(ctx, drive, "spin", self._back_direction(obs.net_roll), turns,
-                         f"{why}: a one-way turn of {turns:.1f} turns at "
+                         f"{why}: a one-way turn of {turns:.2f} turns at "
                          f"{show('speed', ctx.params.speed)}, then the same back)")
         return None
 
