@@ -527,7 +527,11 @@ class Controller:
         fit_p = est.info.get("fit_position")
         self._position.update(np.asarray(fit_p, float) if fit_p is not None else p)
         if self.state == S.PROPELLING:
-            self._progress.update(self._t, p, est.moment_dir, self._heading.value)
+            axis = None
+            if est.info.get("axis_source") == "normal" and est.axis is not None \
+                    and np.all(np.isfinite(est.axis)):
+                axis = np.asarray(est.axis, float)  # the moment's sweep-plane normal
+            self._progress.update(self._t, p, est.moment_dir, self._heading.value, axis)
 
     # ------------------------------------------------------------ the state machine
     def _operating_pose(self) -> tuple[actuation.ActuatorPose, np.ndarray]:

@@ -75,6 +75,7 @@ class Progress:
         self._anchor: np.ndarray | None = None
         self._p_prog: np.ndarray | None = None
         self._prev_m: np.ndarray | None = None
+        self._roll_axis: np.ndarray | None = None
         self._hist: deque[tuple[float, float]] = deque()
         self.mark(t)
 
@@ -82,7 +83,14 @@ class Progress:
         """Progress is counted for stuck detection from here (Start, Resume)."""
         self.stuck_ref = (t, self.travelled)
 
-    def update(self, t: float, p: np.ndarray, moment_dir, heading: np.ndarray) -> None:
+    def update(self, t: float, p: np.ndarray, moment_dir, heading: np.ndarray,
+               roll_axis: np.ndarray | None = None) -> None:
+        """One estimate. ``roll_axis``: the capsule's own axis where it is known (the
+        normal of the plane its moment sweeps); the net roll is counted about it, else
+        about the heading. (About the heading in use, which swung past 90° from the axis
+        while the capsule was dragged through bends, a capsule that turned 5.5 times
+        read at most 0.56 turns: the long intestine, seed 1, in Auto; about its axis the
+        count follows the simulated truth there.)"""
         cfg, dt = self.config, self.config.period
         if self._p_prog is None:
             self._p_prog = p.copy()
@@ -96,7 +104,12 @@ class Progress:
             self.travelled += float(step @ heading)
             self._anchor = self._p_prog.copy()
         self._update_speed(t)
-        self._update_roll(np.asarray(moment_dir, float), heading)
+        a = heading if roll_axis is None else np.asarray(roll_axis, float)
+        q = heading if self._roll_axis is None else self._roll_axis
+        if float(a @ q) < 0.0:  # one sense of roll (the heading's), whatever the source
+            a = -a
+        self._roll_axis = a
+        self._update_roll(np.asarray(moment_dir, float), a)
 
     def _update_speed(self, t: float) -> None:
         hist = self._hist
