@@ -136,13 +136,13 @@ def _texts(run: Run) -> str:
 
 def test_theta_ar_rises_where_progress_rises_with_it():
     world = World(speed=lambda p: 0.5 * MM * (p.theta_ar / (90 * DEG)) ** 2)
-    r = Run(world).run(600)
-    assert r.params.theta_ar == pytest.approx(180 * DEG)
-    assert "θ_ar 165° kept" in _texts(r) or "θ_ar 180° kept" in _texts(r)
-    # the other parameters do not help here: their probes were undone (one may be running)
-    for sym in ("speed", "α", "d"):
-        assert f"\n{sym} " not in "\n" + "\n".join(e for e in _texts(r).split("\n")
-                                                     if " kept" in e)
+    r = Run(world).run(300)
+    # up to the twist budget's share (0.75 × 180° = 135°: the swing alone winds the wall)
+    assert r.params.theta_ar == pytest.approx(135 * DEG)
+    assert "θ_ar 120° kept" in _texts(r) or "θ_ar 135° kept" in _texts(r)
+    # the other parameters do not help here: they end at the paper's point, but for one
+    # probe that may be running (once θ_ar is at its cap, a window's ±5 % noise can get a
+    # probe of them kept and then undone: not asserted)
     off = [n for n in ("speed", "alpha", "d") if getattr(r.params, n) != getattr(PAPER, n)]
     assert len(off) <= 1
 
@@ -501,3 +501,29 @@ def test_auto_s_state_and_events_are_recorded_with_the_snapshot():
     assert back.autopilot_events == snap.autopilot_events
     assert back.autopilot["phase"] == snap.autopilot["phase"]
     assert back.params.mode == Mode.AUTO
+
+
+def test_a_winding_the_turn_back_cannot_undo_pauses_and_asks_within_two_budgets():
+    """The capsule is wound by something the actuator's rotation does not undo (dragged
+    and tumbling, the long intestine's seed 1): whatever the alarm (3 turns), Auto pauses
+    and asks the operator once |net roll| passes 2 × its twist budget (1 turn)."""
+    for sign in (1.0, -1.0):
+        world = World(drift=lambda p, s=sign: 0.2 * s, coupling=0.0)
+        r = Run(world).run(300)
+        assert r.pause is not None and "twist budget" in r.pause, (sign, r.pause)
+        assert "operator needed" in r.pause
+        assert 1.0 < max(abs(x) for x in r.rolls) <= 1.0 + 0.05
+        assert r.ap.asks == 1
+        assert "turning back" in _texts(r)  # the turn back was tried first (at 0.75 turn)
+
+
+def test_auto_widens_theta_ar_at_most_to_the_twist_budgets_share():
+    """The reciprocation alone swings a gripped wall by ±θ_ar: Auto's θ_ar stops at
+    0.75 × the 180° budget (135°) even where wider would be faster, unless the operator's
+    own Auto range for θ_ar lies above it."""
+    world = World(speed=lambda p: 0.5 * MM * (p.theta_ar / (90 * DEG)) ** 4)
+    r = Run(world).run(300)
+    assert max(r.values("theta_ar")) == pytest.approx(135 * DEG)
+    ap = Autopilot(RANGES)
+    ap.command({"ranges": {"theta_ar": [150 * DEG, 170 * DEG]}}, "op", PAPER)
+    assert ap.range("theta_ar", 0.0) == pytest.approx((150 * DEG, 150 * DEG))

@@ -86,6 +86,16 @@ class AutopilotConfig:
     #: tissue's twist follows its net roll turn for turn (the long intestine, seed 0: a
     #: 2-turn one-way turn twisted the wall −722°, against ±75° for RRMA at θ_ar 90°)
     twist_budget_turns: float = 0.5
+    #: Auto widens θ_ar at most to this fraction of the budget (0.75 → 135°): the
+    #: reciprocation alone swings the capsule, and a gripped wall, by ±θ_ar
+    theta_ar_budget_frac: float = 0.75
+    #: × the budget (1 turn): a net roll beyond it is a winding, not the reciprocation's
+    #: swing (≤ 0.375 turn at 135°); Auto pauses and asks the operator, again at every
+    #: further turn, whatever the twist alarm is set to
+    roll_ask_budgets: float = 2.0
+    #: × the budget (0.75 turn): the net-roll guard turns back from here, or from
+    #: ``roll_unwind`` × the alarm if that is lower, to half the budget
+    roll_turn_budgets: float = 1.5
     slip_window_s: float = 5.0  # s
     slip_count: int = 2  # pole slips in the window → speed down
     ceiling_hold_s: float = 60.0  # s, the speed ceiling after slips (doubles when hit again)
@@ -242,6 +252,7 @@ class Autopilot:
         self.n_changes = 0
         self.cost = [0.0, 0.0, 0, 0]  # step(): Σ s, max s, ticks, ticks over 0.1 ms
         self._corr = 0.0
+        self._ask_roll = self.config.roll_ask_budgets * self.config.twist_budget_turns
         self._turn: _Turn | None = None
         self.begin(t)
 
@@ -383,6 +394,8 @@ class Autopilot:
         """One propelling tick in Auto (module doc); returns what to change."""
         dec = Decision()
         self._observe(obs)
+        if self._wound(obs, dec):
+            return dec
         if self._turn is not None:
             self._turn_step(obs, params, drive, dec)
         elif obs.alarm_status:
@@ -400,6 +413,29 @@ class Autopilot:
                 self._evaluate(ctx, drive)
         self.n_changes += len(dec.changes)
         return dec
+
+    def _wound(self, obs: Observation, dec: Decision) -> bool:
+        """The winding guard (before everything, a turn included): |net roll| past
+        ``roll_ask_budgets`` × the twist budget pauses and asks the operator; the next ask
+        comes a turn further, or again once the roll was back within the budget."""
+        cfg = self.config
+        budget = cfg.twist_budget_turns
+        roll = abs(obs.net_roll)
+        if roll < budget:
+            self._ask_roll = cfg.roll_ask_budgets * budget
+        if roll <= self._ask_roll:
+            return False
+        self._ask_roll = roll + 1.0
+        self._turn = None
+        self._probe = self._confirm = None
+        self.asks += 1
+        self.phase = "asked"
+        dec.pause = (f"net roll {obs.net_roll:+.2f} turns: beyond "
+                     f"{cfg.roll_ask_budgets:.0f}× Auto's twist budget of {budget:.2f} turns "
+                     "the tissue may be twisted past ≈ 180°: operator needed (unwind, or "
+                     "Start resumes)")
+        dec.events.append(dec.pause)
+        return True
 
     def account(self, seconds: float) -> None:
         """The compute (CPU) time of one tick of Auto: the controller measures its whole
@@ -422,6 +458,9 @@ class Autopilot:
         r = self.ranges.get(name)
         if r is not None:
             lo, hi = max(lo, r[0]), min(hi, r[1])
+        if name == "theta_ar":  # the twist budget's share for the reciprocation's swing
+            cfg = self.config  # (an operator's Auto range wholly above it wins)
+            hi = max(lo, min(hi, _TWO_PI * cfg.twist_budget_turns * cfg.theta_ar_budget_frac))
         b = self._bounds.get(name)
         if bounds and b is not None and t < b[2]:
             if b[0] == "hi":
@@ -468,13 +507,17 @@ class Autopilot:
         """The fast rules (module doc, 3); True if one acted this tick."""
         obs, cfg = ctx.obs, self.config
         roll = obs.net_roll
-        if abs(roll) > cfg.roll_unwind * obs.alarm and drive is not None \
-                and drive.schedule is not None:
+        budget = cfg.twist_budget_turns
+        at = min(cfg.roll_unwind * obs.alarm, cfg.roll_turn_budgets * budget)
+        if abs(roll) > at and drive is not None and drive.schedule is not None:
             self._cancel_probe(ctx, "the net roll rose")
-            goal = cfg.roll_unwind_to * obs.alarm
+            goal = min(cfg.roll_unwind_to * obs.alarm, 0.5 * budget)
+            limit = (f"{cfg.roll_unwind:.0%} of the alarm ({obs.alarm:.1f} turns)"
+                     if at < cfg.roll_turn_budgets * budget else
+                     f"{cfg.roll_turn_budgets:.1f}× the twist budget ({budget:.2f} turns)")
             self._start_turn(ctx, drive, "roll", self._back_direction(roll), goal,
-                             f"net roll {roll:+.2f} turns > {cfg.roll_unwind:.0%} of the alarm "
-                             f"({obs.alarm:.1f} turns): turning back to ±{goal:.2f} turns")
+                             f"net roll {roll:+.2f} turns > {at:.2f} turns, {limit}: turning "
+                             f"back to ±{goal:.2f} turns")
             return True
         if len(self._slips) >= cfg.slip_count:
             return self._slip_guard(ctx)
@@ -609,7 +652,8 @@ class Autopilot:
 
     def _next_probe(self, ctx: _Ctx, v: float) -> None:
         cfg, t = self.config, ctx.obs.t
-        guarded = abs(ctx.obs.net_roll) > cfg.roll_guard * ctx.obs.alarm
+        guarded = abs(ctx.obs.net_roll) > min(cfg.roll_guard * ctx.obs.alarm,
+                                              cfg.twist_budget_turns)
         names = list(TUNED[self._order:] + TUNED[:self._order])
         if self._repeat in names:
             names.remove(self._repeat)
