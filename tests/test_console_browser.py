@@ -102,6 +102,11 @@ class Session:
                 for k in sorted(self.snapshots)[:1000]:
                     del self.snapshots[k]
 
+    def snapshot_list(self) -> list:
+        """The snapshots kept so far, in tick order (taken under the loop thread's lock)."""
+        with self._lock:
+            return [v for _k, v in sorted(self.snapshots.items())]
+
     def commands(self, kind=None) -> list:
         with self._lock:
             return [(c, t) for c, t in self.applied if kind is None or c.kind == kind]
@@ -811,7 +816,7 @@ def test_unwind_turns_the_capsule_back_in_the_simulated_world(browser):
         page.locator("#rrma-twist-alarm").wait_for(timeout=10_000)
         shot(page, "twist_unwinding")
         wait_for(lambda: ctl.snapshot.twist_alarm in ("braking", ""), 60, "unwound")
-        snaps = [v for _k, v in sorted(s.snapshots.items())]
+        snaps = s.snapshot_list()
         assert abs(snaps[-1].net_roll_turns) < 1.0
         assert ctl.snapshot.state == ControllerState.PROPELLING
         page.context.close()
