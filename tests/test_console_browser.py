@@ -600,11 +600,16 @@ def test_the_banner_shows_every_state_with_its_reason_and_next_action(session, b
     assert session.console.scene.actuator.state_label.text.startswith("IDLE")
     shot(page, "state_idle")
     page.evaluate(_WATCH_BANNER)
+    page.set_viewport_size(SHOT)  # laid out before Start: the acquisition lasts ≈ 3 s
+    page.wait_for_timeout(1200)
+    dismiss_notifications(page)
     page.get_by_role("button", name="Start", exact=True).click()
     acquiring = wait_for(lambda: banner_seen(page, "ACQUIRING"), 10,
                          "the banner to say ACQUIRING")
     assert "Stop to abort" in acquiring
-    shot(page, "state_acquiring")
+    if banner_state(page) == "ACQUIRING":  # (never saved under a wrong name)
+        page.screenshot(path=str(ARTIFACTS / "state_acquiring.png"))
+    page.set_viewport_size(SMALL)
     wait_banner(page, "PROPELLING", 60)
     wait_for(lambda: re.search(r"(forward|BACKWARD) [\d.]+ mm/s|not moving",
                                banner.inner_text()), 10, "the direction of motion")
