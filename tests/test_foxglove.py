@@ -693,7 +693,21 @@ def test_kill_9_of_the_console_leaves_a_file_the_official_reader_reads_to_the_en
     states = [m for _s, c, m in official if c.topic == "/controller/state"]
     assert len(truth) == len(states) >= 150
     assert all(json.loads(d)["capsule_position"] is not None for _ns, d in truth)
-    assert truth == [(ns, data) for _t, ns, data in live["/sim/truth"][:len(truth)]]
+    # the client subscribes after the console has started recording (on a loaded
+    # machine a few ticks later): from its first message on, the file holds exactly what
+    # the live view sent, byte for byte, to the file's last flush
+    sent = [(ns, data) for _t, ns, data in live["/sim/truth"]]
+    assert sent, "the live view sent nothing"
+    first = [k for k, msg in enumerate(truth) if msg[0] == sent[0][0]]
+    assert first, "the live view's first message is not in the file"
+    k0 = first[0]
+    assert k0 < len(truth) - 100  # it saw most of the session
+    got = sent[:len(truth) - k0]
+    bad = next((k for k, (a, b) in enumerate(zip(truth[k0:], got, strict=False)) if a != b),
+               None)
+    assert bad is None and len(got) == len(truth) - k0, (
+        f"file vs live view from the live view's first message (file index {k0}): "
+        f"first difference at {bad}, {len(got)} sent vs {len(truth) - k0} on file")
     assert truth[0][0] > 1.7e18  # Unix-epoch log times
     tfs = [json.loads(m.data) for _s, c, m in official if c.topic == TF_TOPIC]
     assert {CAPSULE_TRUTH, "actuator", "sensor_array"} <= {
