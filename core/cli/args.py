@@ -163,6 +163,25 @@ def _writable_dir_error(d: Path) -> str | None:
     return None
 
 
+def emit_report(text: str, out: dict, dest: str | None, default=None) -> None:
+    """A benchmark's human-readable ``text`` and its JSON ``out``: with ``dest`` ``-`` the
+    JSON goes to stdout and the text to stderr; else the text to stdout and, with a
+    ``dest``, the JSON to that file. ``default``: ``json.dump``'s, for values it cannot
+    write."""
+    import json
+    import sys
+
+    if dest == "-":
+        print(text, file=sys.stderr)
+        json.dump(out, sys.stdout, indent=1, default=default)
+        sys.stdout.write("\n")
+        return
+    print(text)
+    if dest:
+        with open(dest, "w") as fh:
+            json.dump(out, fh, indent=1, default=default)
+
+
 def output_file(*, stdout: bool = False) -> Callable[[str], str]:
     """argparse ``type`` for a file to write: its directory exists and is writable, the path
     is not an existing directory; ``-`` (stdout) only if ``stdout``. Returns the text."""

@@ -633,14 +633,10 @@ class Localizer:
         cov = self._position_cov(fit)
         if tr is not None:
             if ok:
+                # (the tracker restarts itself at the fit rather than run away)
                 info["track_gated"] = not tr.update(t, sol.p, cov)
-                if np.all(np.isfinite(tr.x)) and math.isfinite(tr.position_std):
-                    pos, std, cov = tr.p.copy(), tr.position_std, tr.position_cov
-                    info["track_velocity_m_s"] = tr.v.copy()
-                else:  # never report a track that is not a number: restart it at the fit
-                    tr.reset()
-                    tr.update(t, sol.p, cov)
-                    info["track_gated"] = False
+                pos, std, cov = tr.p.copy(), tr.position_std, tr.position_cov
+                info["track_velocity_m_s"] = tr.v.copy()
             else:
                 tr.predict(t)
         info["position_cov_m2"] = cov  # of `position` (the track's, else the fit's)

@@ -37,7 +37,7 @@ import time
 
 import numpy as np
 
-from core.cli.args import SEED, bounded, output_file
+from core.cli.args import SEED, bounded, emit_report, output_file
 from hardware.benchmarks import propulsion as prop
 
 HELP = "mode Auto vs each fixed mode and the best fixed mode per case (success, speed, twist)"
@@ -346,13 +346,5 @@ def run(args) -> int:
     table += "\ntargets: " + json.dumps({k: v.get("met", v) if isinstance(v, dict) else v
                                          for k, v in out["targets"].items()})
     table += f"\nsimulated {out['sim_seconds']:.0f} s in {wall:.0f} s wall"
-    if args.json == "-":
-        print(table, file=sys.stderr)
-        json.dump(out, sys.stdout, indent=1)
-        sys.stdout.write("\n")
-    else:
-        print(table)
-        if args.json:
-            with open(args.json, "w") as fh:
-                json.dump(out, fh, indent=1)
+    emit_report(table, out, args.json)
     return 0

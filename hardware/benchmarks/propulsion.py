@@ -27,7 +27,15 @@ from collections.abc import Callable
 
 import numpy as np
 
-from core.cli.args import SEED, Bounded, bounded, operator_range, output_dir, output_file
+from core.cli.args import (
+    SEED,
+    Bounded,
+    bounded,
+    emit_report,
+    operator_range,
+    output_dir,
+    output_file,
+)
 from core.control_types import OPERATOR_LIMIT_BY_FIELD
 from core.schedules import Mode
 from hardware.sim.can_link import CAN_KINDS  # the simulated motor's CAN transports
@@ -509,13 +517,5 @@ def run(args) -> int:
     table += (f"\nsimulated {sim_s:.0f} s in {wall:.1f} s wall: {out['realtime_factor']:.1f}× "
               f"real time ({out['realtime_factor_per_process']:.1f}× per process wall, "
               f"{out['realtime_factor_per_cpu_second']:.1f}× per CPU second)")
-    if args.json == "-":
-        print(table, file=sys.stderr)
-        json.dump(out, sys.stdout, indent=1)
-        sys.stdout.write("\n")
-    else:
-        print(table)
-        if args.json:
-            with open(args.json, "w") as fh:
-                json.dump(out, fh, indent=1)
+    emit_report(table, out, args.json)
     return 0

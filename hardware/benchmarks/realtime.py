@@ -24,7 +24,7 @@ import subprocess
 import sys
 import time
 
-from core.cli.args import SEED, bounded, output_dir, output_file
+from core.cli.args import SEED, bounded, emit_report, output_dir, output_file
 
 HELP = "real-time runner on the simulated world: tick p50/p99 (ms) and missed ticks"
 
@@ -231,15 +231,7 @@ def _report(out: dict, mode: str, args) -> None:
         txt += (f"; recorded {r['frames']} frames of {r['ticks']} ticks "
                 f"({100 * (r['frames_fraction'] or 0):.1f} %), {r['file_mb']:.1f} MB "
                 f"({r['mb_per_minute'] or 0:.1f} MB/min)")
-    if args.json == "-":
-        print(txt, file=sys.stderr)
-        json.dump(out, sys.stdout, indent=1, default=_nan_none)
-        sys.stdout.write("\n")
-    else:
-        print(txt)
-        if args.json:
-            with open(args.json, "w") as fh:
-                json.dump(out, fh, indent=1, default=_nan_none)
+    emit_report(txt, out, args.json, default=_nan_none)
 
 
 def _recorded(path, ticks: int) -> dict:

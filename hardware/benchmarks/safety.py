@@ -17,13 +17,11 @@ drive's error flag, polled), ``estop_command`` (the operator's button),
 
 from __future__ import annotations
 
-import json
 import math
-import sys
 import threading
 import time
 
-from core.cli.args import SEED, output_file
+from core.cli.args import SEED, emit_report, output_file
 
 HELP = "fault → safe state on the real-time stack: ms and ticks per fault"
 
@@ -158,15 +156,7 @@ def run(args) -> int:
                      f"{_f(r['arm_stop_ms']):>11} {_f(r['motor_stop_ms']):>13}  "
                      f"{r['reason'][:60]}")
     text = "\n".join(lines)
-    if args.json == "-":
-        print(text, file=sys.stderr)
-        json.dump(out, sys.stdout, indent=1)
-        sys.stdout.write("\n")
-    else:
-        print(text)
-        if args.json:
-            with open(args.json, "w") as fh:
-                json.dump(out, fh, indent=1)
+    emit_report(text, out, args.json)
     return 0
 
 
