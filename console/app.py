@@ -58,6 +58,7 @@ from console.panels import (
     CAMERA_PRESETS,
     FOCUS_DISTANCE_M,
     AlertBanner,
+    AutopilotPanel,
     ControlArbiter,
     ControlPanel,
     PlotsPanel,
@@ -73,6 +74,7 @@ from console.scene_aids import scene_legend_html
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
 from core.controller.config import NET_ROLL_ACTIONS
 from core.runner import RealtimeRunner
+from core.schedules import Mode
 from hardware.base import HardwareError
 from hardware.loop_process import FrameTap, LoopProcess, recording_text, runner_stats
 from hardware.system import TruthView as WithTruth  # noqa: F401  (the console's name)
@@ -117,6 +119,7 @@ class _ClientUI:
     client: viser.ClientHandle
     control: ControlPanel
     view: ViewPanel
+    auto: AutopilotPanel | None = None
     access_key: tuple = ()
     followed: np.ndarray | None = None  # the capsule position the camera last followed
 
@@ -333,10 +336,12 @@ class Console:
                             else lambda: self._reset_world(cid)),
             order=10,
         )
+        auto = AutopilotPanel(client.gui, send, may_control=lambda: self.arbiter.holds(cid),
+                              client_name=client_label(cid), order=16)
         view = ViewPanel(client.gui, order=40, legend_html=self._legend,
                          on_camera=lambda name: self._camera(client, name))
         with self._lock:
-            self._clients[cid] = _ClientUI(client, panel, view)
+            self._clients[cid] = _ClientUI(client, panel, view, auto=auto)
         if not self.read_only:
             self.arbiter.connect(cid)
         self._refresh_access()
@@ -528,6 +533,9 @@ class Console:
             roll = (f"Net roll: {snap.net_roll_turns:+.2f} turns (gauge under *Twist / net "
                     "roll*)" + ("" if twist_deg is None else
                                 f" · tube twist (sim) {twist_deg:+.0f}°"))
+        for cid, ui in self.clients.items():
+            if ui.auto is not None:
+                ui.auto.update(snap, self.arbiter.holds(cid))
         self.status.update(snap, recording, loop=loop, motion=motion, roll=roll,
                            tube=tube_progress_text(None if snap is None else snap.truth,
                                                    self._tube_length, motion))
@@ -743,8 +751,12 @@ class Console:
         self._last_warnings = frozenset(kinds)
 
     def _sync_watchers(self, params: OperatorParams) -> None:
+        """The controller's settings changed: every watcher's controls show them, and in
+        mode Auto the holder's too (Auto changed them: the sliders show what is in use)."""
+        auto = Mode.parse(params.mode) == Mode.AUTO
         for cid, ui in self.clients.items():
-            if not self.arbiter.holds(cid) and not params_close(ui.control.get_params(), params):
+            if (auto or not self.arbiter.holds(cid)) \
+                    and not params_close(ui.control.get_params(), params):
                 ui.control.set_params(params)
 
     def _look_point(self) -> np.ndarray:

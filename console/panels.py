@@ -408,11 +408,11 @@ class ControlPanel:
 
     def _theta_ar_access(self) -> None:
         """θ_ar acts only in RRMA: its slider is disabled in DMA and CRMA (hint says why)."""
-        rrma = self.gui_mode.value == Mode.RRMA.value
+        rrma = self.gui_mode.value in (Mode.RRMA.value, Mode.AUTO.value)
         h = self.gui_sliders["theta_ar"]
         h.disabled = not (self._controlling and rrma)
         h.hint = (SLIDER_BY_FIELD["theta_ar"].hint if rrma
-                  else "θ_ar acts in RRMA only (disabled in DMA and CRMA)")
+                  else "θ_ar acts in RRMA and Auto only (disabled in DMA and CRMA)")
 
     def _on_input(self, _event: viser.GuiEvent) -> None:
         """Mode or a slider changed (a browser, or a value assigned on the server)."""
@@ -629,6 +629,144 @@ class TwistPanel:
         if self.gui_box.visible != raised:
             self.gui_box.visible = raised
             self.gui_ack.visible = raised
+
+
+#: Auto's tuned parameters (core.controller.autopilot.TUNED), as the console labels them
+AUTO_TUNED: tuple[tuple[str, str], ...] = (
+    ("theta_ar", "θ_ar"), ("speed", "speed"), ("alpha", "α"), ("d", "d"))
+
+
+def _param_text(name: str, value: float) -> str:
+    s = SLIDER_BY_FIELD[name]
+    unit = s.label[s.label.rfind("(") + 1:-1]
+    v = s.from_si(value)
+    return f"{v:.0f} {unit}" if unit == "mm" else f"{v:.0f}{unit}"
+
+
+def _count(n, word: str) -> str:
+    n = int(n)
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
+def autopilot_html(status: dict | None, params: OperatorParams | None,
+                   now_t: float | None = None,
+                   state: ControllerState | None = ControllerState.PROPELLING) -> str:
+    """Mode Auto's state for the operator: phase (and the controller's state when not
+    propelling), measured progress, the settings in use (frozen ones marked) and the
+    latest decisions with their reasons, newest first (``status``: the snapshot's
+    ``autopilot``; None outside Auto)."""
+    if status is None:
+        return ("<p style='margin:0;color:#666'>Auto is not active. Choose <b>Mode: "
+                "Auto</b> and press Start: it tunes θ_ar, speed, α and d from the measured "
+                "progress and net roll.</p>")
+    speed = status.get("speed_mm_s")
+    frozen = set(status.get("frozen", ()))
+    phase = html.escape(str(status.get("phase", "")))
+    if state == ControllerState.IDLE:
+        phase = "ready (IDLE): press Start"
+    elif state is not None and state != ControllerState.PROPELLING:
+        phase = f"{phase} ({ControllerState(state).value.upper()})"
+    head = (f"<b>Auto: {phase}</b>"
+            + ("" if status.get("probe") is None
+               else f" ({html.escape(dict(AUTO_TUNED).get(status['probe'], ''))})")
+            + " · progress " + ("—" if speed is None else f"{speed:+.2f} mm/s")
+            + f" · {_count(status.get('changes', 0), 'change')}")
+    counts = (f"{_count(status.get('pole_slips', 0), 'pole slip')} · "
+              f"{_count(status.get('relaxed', 0), 'recovery step')} undone · "
+              f"{_count(status.get('operator_requests', 0), 'operator request')}")
+    now = ""
+    if params is not None:
+        now = " · ".join(f"{label} {_param_text(name, getattr(params, name))}"
+                         + (" <b>(frozen)</b>" if name in frozen else "")
+                         for name, label in AUTO_TUNED)
+    rows = []
+    for t, text in reversed(list(status.get("log", ()))[-6:]):
+        ago = "" if now_t is None else f" ({max(0.0, now_t - float(t)):.0f} s ago)"
+        rows.append(f"<li><span style='color:#555'>t {float(t):.1f} s{ago}</span> — "
+                    f"{html.escape(str(text))}</li>")
+    log = ("<ul style='margin:2px 0 0 0;padding-left:16px'>" + "".join(rows) + "</ul>"
+           if rows else "<p style='margin:2px 0 0 0;color:#666'>No decision yet.</p>")
+    return (f"<div style='line-height:1.35'>{head}<br><span style='color:#555'>{counts}"
+            f"</span><br>In use: {now}<br><b>Latest decisions</b> (controller time)"
+            f"{log}</div>")
+
+
+class AutopilotPanel:
+    """Mode Auto for one page: its state and latest decisions (``autopilot_html``) and a
+    **Freeze** checkbox per tuned parameter. A frozen parameter stays as the operator set
+    it; a change of a checkbox sends an AUTOPILOT command through ``send`` (only while
+    ``may_control()``; otherwise, or when refused, it snaps back to the controller's)."""
+
+    def __init__(self, gui: viser.GuiApi, send: Callable[[Command], None] | None, *,
+                 may_control: Callable[[], bool] = lambda: True, client_name: str = "local",
+                 order: float = 16.0):
+        self._send, self._may_control, self._client_name = send, may_control, client_name
+        self._syncing = 0
+        self._frozen: frozenset[str] = frozenset()
+        self.folder = gui.add_folder("Autopilot (mode Auto)", order=order)
+        with self.folder:
+            self.gui_text = gui.add_html(autopilot_html(None, None))
+            self.gui_freeze: dict[str, viser.GuiCheckboxHandle] = {}
+            for name, label in AUTO_TUNED:
+                unit = SLIDER_BY_FIELD[name].label
+                h = gui.add_checkbox(f"Freeze {label}", False, disabled=True,
+                                     hint=f"Auto keeps {unit} as set while checked")
+                h.on_update(self._toggle_cb(name))
+                self.gui_freeze[name] = h
+
+    def _toggle_cb(self, name: str) -> Callable[[viser.GuiEvent], None]:
+        def cb(_event: viser.GuiEvent) -> None:
+            self._on_toggle(name)
+
+        return cb
+
+    def _on_toggle(self, name: str) -> None:
+        if self._syncing:
+            return
+        want = bool(self.gui_freeze[name].value)
+        send = self._send
+        ok = send is not None and self._may_control()
+        if ok and send is not None:
+            try:
+                send(Command(CommandKind.AUTOPILOT,
+                                   {"freeze" if want else "unfreeze": [name]},
+                                   client=self._client_name))
+            except ValueError:
+                ok = False
+        if not ok:
+            self._show_frozen(self._frozen)
+
+    def _show_frozen(self, frozen) -> None:
+        self._syncing += 1
+        try:
+            for name, h in self.gui_freeze.items():
+                _show_value(h, name in frozen)
+        finally:
+            self._syncing -= 1
+
+    def update(self, snap: Snapshot | None, controlling: bool) -> str:
+        """Show ``snap``'s Auto state; the checkboxes follow the controller's frozen set
+        and are enabled for the page in control while the mode is Auto."""
+        status = None if snap is None else snap.autopilot
+        params = None if snap is None else snap.params
+        text = autopilot_html(status, params, None if snap is None else snap.t,
+                              None if snap is None else ControllerState(snap.state))
+        if self.gui_text.content != text:
+            self.gui_text.content = text
+        frozen = frozenset(() if status is None else status.get("frozen", ()))
+        if frozen != self._frozen or any(h.value != (n in frozen)
+                                         for n, h in self.gui_freeze.items()):
+            self._frozen = frozen
+            self._show_frozen(frozen)
+        auto = params is not None and Mode.parse(params.mode) == Mode.AUTO
+        disabled = not (controlling and auto and self._send is not None)
+        for h in self.gui_freeze.values():
+            if h.disabled != disabled:
+                h.disabled = disabled
+        return text
+
+    def remove(self) -> None:
+        self.folder.remove()
 
 
 class StatusPanel:

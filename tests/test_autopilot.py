@@ -137,9 +137,9 @@ def _texts(run: Run) -> str:
 def test_theta_ar_rises_where_progress_rises_with_it():
     world = World(speed=lambda p: 0.5 * MM * (p.theta_ar / (90 * DEG)) ** 2)
     r = Run(world).run(300)
-    # up to the twist budget's share (0.75 × 180° = 135°: the swing alone winds the wall)
-    assert r.params.theta_ar == pytest.approx(135 * DEG)
-    assert "θ_ar 120° kept" in _texts(r) or "θ_ar 135° kept" in _texts(r)
+    # up to the twist budget's share (0.6 × 180° = 108°: the swing alone winds the wall)
+    assert r.params.theta_ar == pytest.approx(108 * DEG)
+    assert "θ_ar 105° kept" in _texts(r) or "θ_ar 108° kept" in _texts(r)
     # the other parameters do not help here: they end at the paper's point, but for one
     # probe that may be running (once θ_ar is at its cap, a window's ±5 % noise can get a
     # probe of them kept and then undone: not asserted)
@@ -188,7 +188,7 @@ def test_stuck_runs_the_recovery_ladder_in_order_then_asks_the_operator():
     r = Run(World(speed=lambda p: 0.0)).run(400)
     assert r.pause is not None and r.pause.startswith("stuck: Auto's recovery")
     text = _texts(r)
-    order = ["θ_ar 90° → 135°", "d 150 mm → 130 mm", "d 130 mm → 100 mm", "α 10° → 20°",
+    order = ["θ_ar 90° → 108°", "d 150 mm → 130 mm", "d 130 mm → 100 mm", "α 10° → 20°",
              "a one-way turn of 0.", "one-way turn done", "turn over",
              "operator needed"]
     pos = [text.find(s) for s in order]
@@ -395,10 +395,17 @@ def test_stuck_in_the_controller_pauses_with_auto_s_reason_not_the_stuck_rule():
     snap = run(c, 12000)  # the scripted capsule never moves
     assert snap.state == ControllerState.PAUSED
     assert snap.reason.startswith("stuck: Auto's recovery")
-    assert any(e.startswith("θ_ar 90° → 135°") for e in events)
+    assert any(e.startswith("θ_ar 90° → 108°") for e in events)
     recorded = [d["text"] for k, d in c.pop_events() if k == "autopilot"]
     assert recorded == events  # every decision is an event of the controller, with its reason
     assert "Auto: " + events[0] in warnings  # and shown (the console notifies warnings)
+    # … and kept in the snapshot's log for a display that samples only some ticks: the
+    # latest ones, in order, each at the controller time it was decided
+    log = snap.autopilot["log"]
+    assert [text for _, text in log] == events[-len(log):] and len(log) == 8
+    times = [t for t, _ in log]
+    assert times == sorted(times) and times[-1] <= snap.t
+    assert snap.autopilot["events"] == len(events)
 
 
 @pytest.mark.parametrize("kind", [CommandKind.STOP, CommandKind.ESTOP])
@@ -519,11 +526,83 @@ def test_a_winding_the_turn_back_cannot_undo_pauses_and_asks_within_two_budgets(
 
 def test_auto_widens_theta_ar_at_most_to_the_twist_budgets_share():
     """The reciprocation alone swings a gripped wall by ±θ_ar: Auto's θ_ar stops at
-    0.75 × the 180° budget (135°) even where wider would be faster, unless the operator's
+    0.6 × the 180° budget (108°) even where wider would be faster, unless the operator's
     own Auto range for θ_ar lies above it."""
     world = World(speed=lambda p: 0.5 * MM * (p.theta_ar / (90 * DEG)) ** 4)
     r = Run(world).run(300)
-    assert max(r.values("theta_ar")) == pytest.approx(135 * DEG)
+    assert max(r.values("theta_ar")) == pytest.approx(108 * DEG)
     ap = Autopilot(RANGES)
     ap.command({"ranges": {"theta_ar": [150 * DEG, 170 * DEG]}}, "op", PAPER)
     assert ap.range("theta_ar", 0.0) == pytest.approx((150 * DEG, 150 * DEG))
+
+
+def test_the_one_way_turn_stops_in_time_within_the_twist_budget():
+    """The turn brakes at the motor's acceleration limit: the braking distance (18° from
+    360°/s at 3600°/s²) counts, so the roll it leaves is within the 0.5-turn budget (it
+    was 0.54 turn, 194°, before: the long intestine's seed 0). θ_ar frozen at 10° so the
+    turn starts from a roll near 0 and needs (nearly) the whole budget."""
+    lo = OPERATOR_LIMIT_BY_FIELD["theta_ar"].lo_si
+    params = replace(PAPER, theta_ar=max(lo, 10 * DEG))
+    ap = Autopilot(RANGES)
+    ap.command({"freeze": ["theta_ar"]}, "op", params)
+    r = Run(World(speed=lambda p: 0.0), params=params, ap=ap, dt=CFG.period).run(300)
+    assert "one-way turn done" in _texts(r)
+    assert 0.4 <= max(abs(x) for x in r.rolls) <= ap.config.twist_budget_turns
+
+
+def _tumbling(p: OperatorParams) -> float:
+    """Stuck; at d ≤ 100 mm with α ≥ 20° (the recovery's closest, most tilted pose) the
+    capsule winds 0.4 turn/s beyond the field's rotation (the long intestine's seed 1:
+    freed and tumbling under the magnet, its roll no longer followed θ_ax)."""
+    return 0.4 if p.d <= 0.1005 and p.alpha >= 19.9 * DEG else 0.0
+
+
+def test_a_winding_under_the_recovery_s_pose_undoes_the_recovery_latest_first():
+    r = Run(World(speed=lambda p: 0.0, drift=_tumbling)).run(200)
+    text = _texts(r)
+    undone = [e.split(":")[0] for _, e in r.events if "undone" in e]
+    assert undone == ["α 20° → 10°", "d 100 mm → 130 mm", "d 130 mm → 150 mm"], text
+    i = next(i for i, (_, e) in enumerate(r.events) if "undone" in e)
+    assert "recovery step 4/5 undone; no more than 10° for 60 s" in r.events[i][1]
+    assert "turning back" in r.events[i + 3][1] and r.events[i + 3][0] == r.events[i][0]
+    assert r.ap.status()["relaxed"] == 3
+    # held: no recovery brings the magnet closer again while the floors hold
+    t_undo = r.events[i][0]
+    assert min(r.values("d", since=t_undo)) >= 0.150 - 1e-9
+    assert max(abs(x) for x in r.rolls) <= 0.75 + 0.1  # (+ the reversal and braking)
+
+
+def test_turning_back_again_and_again_pauses_and_asks():
+    """Something winds the capsule faster than the reciprocation unwinds it (+0.5 turn/s:
+    the turn back at 1 turn/s brings it back, then it winds again): the third turn back
+    within 60 s pauses and asks the operator instead."""
+    r = Run(World(drift=lambda p: 0.5)).run(120)
+    assert r.pause is not None and "3 times in 60 s: turning back does not hold" in r.pause
+    assert "operator needed" in r.pause
+    assert sum("turning back to" in e for _, e in r.events) == 2
+    assert r.ap.asks == 1 and max(abs(x) for x in r.rolls) <= 0.75 + 0.15
+
+
+def test_a_roll_that_outruns_the_field_pauses_and_asks_within_a_fraction_of_a_second():
+    """The capsule's roll jumps ahead of the field (3 turns/s against the field's 1 turn/s
+    at 360°/s: a tumble, seen as a 1-turn jump in 0.2 s on the long intestine's seed 1):
+    its roll count is no longer sure. Auto pauses and asks within the 0.2-s window, having
+    undone the recovery's closer d and larger α. The reciprocation's own swing (1× the
+    field) never trips it."""
+    spin = [0.0]
+    r = Run(World(speed=lambda p: 0.0, drift=lambda p: spin[0]), dt=CFG.period)
+    r.run(150)  # stuck: the ladder has brought the magnet closer and tilted it
+    assert r.pause is not None and r.pause.startswith("stuck")  # (the ladder asked first)
+    assert "outran" not in _texts(r) and "ran at" not in _texts(r)
+    r.pause = None
+    r.ap.begin(r.t)  # the operator resumes
+    closer = r.params
+    assert closer.d < 0.150 and closer.alpha > 10 * DEG
+    r.run(3)
+    spin[0] = 3.0
+    t0 = r.t
+    r.run(2)
+    assert r.pause is not None and "× the field's 1.0 turns/s" in r.pause, r.pause
+    assert "operator needed" in r.pause
+    assert r.t - t0 <= r.ap.config.outrun_window_s + 3 * r.dt
+    assert r.params.d == pytest.approx(0.150) and r.params.alpha == pytest.approx(10 * DEG)

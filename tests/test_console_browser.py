@@ -636,6 +636,54 @@ def test_the_banner_shows_every_state_with_its_reason_and_next_action(session, b
     page.context.close()
 
 
+def test_mode_auto_shows_its_decisions_and_the_operator_freezes_a_parameter(session,
+                                                                            browser):
+    """Mode Auto from the page: its panel shows the phase, the settings in use and its
+    decisions with their reasons as they come; ticking *Freeze d* freezes d at the
+    controller (an event says who froze it). Screenshot: auto.png."""
+    from core.control_types import ControllerState
+    from core.schedules import Mode
+
+    ctl = session.controller
+    page = open_page(browser, session.url)
+    page.get_by_text("You have control.").wait_for(timeout=20_000)
+    to_idle(session, page)
+    before = ctl.params.mode
+    page.get_by_role("combobox", name="Mode").click()
+    page.get_by_role("option", name="Auto", exact=True).click()
+    wait_for(lambda: ctl.params.mode == Mode.AUTO, 10, "mode AUTO at the controller")
+    page.get_by_text("Auto: ready (IDLE): press Start").wait_for(timeout=10_000)
+    freeze_d = page.get_by_label("Freeze d")
+    wait_for(freeze_d.is_enabled, 10, "Freeze d enabled in Auto (before Start too)")
+    freeze_d.check()  # the operator fixes d before starting
+    wait_for(lambda: "d" in (ctl.snapshot.autopilot or {}).get("frozen", ()), 10,
+             "d frozen at the controller")
+    page.get_by_text(re.compile(r"d frozen at \d+ mm by Console \d+")).wait_for(timeout=10_000)
+    d_set = ctl.params.d
+    page.get_by_role("button", name="Start", exact=True).click()
+    wait_state(ctl, ControllerState.PROPELLING, 60)
+    page.get_by_text(re.compile(r"Auto: (climb|probe|recover|settled)")).wait_for(
+        timeout=15_000)
+    # Auto's own first decision arrives after its first window (settle 2 s + 8 s)
+    page.get_by_text(re.compile(r"(probe (up|down)|stuck): progress")).first.wait_for(
+        timeout=40_000)
+    body = page.inner_text("body")
+    assert "Latest decisions" in body and f"d {d_set * 1e3:.0f} mm (frozen)" in body
+    assert ctl.params.d == d_set  # frozen: Auto's probes leave it
+    page.set_viewport_size(SHOT)
+    page.wait_for_timeout(1500)
+    dismiss_notifications(page)
+    page.screenshot(path=str(ARTIFACTS / "auto.png"))
+    page.set_viewport_size(SMALL)
+    freeze_d.uncheck()
+    wait_for(lambda: "d" not in ctl.snapshot.autopilot.get("frozen", ()), 10, "d released")
+    to_idle(session, page)
+    page.get_by_role("combobox", name="Mode").click()
+    page.get_by_role("option", name=before.value, exact=True).click()
+    wait_for(lambda: ctl.params.mode == before, 10, "the mode restored")
+    page.context.close()
+
+
 def test_camera_presets_focus_and_follow_keep_the_operators_zoom(session, browser):
     from console.panels import CAMERA_PRESETS, FOCUS_DISTANCE_M
 

@@ -29,11 +29,13 @@ from console.indicators import LoopHealth, LoopReport, MotionWatch, state_banner
 from console.panels import (
     MODES,
     SLIDERS,
+    AutopilotPanel,
     ControlArbiter,
     ControlPanel,
     History,
     PlotsPanel,
     StatusPanel,
+    autopilot_html,
     status_markdown,
 )
 from console.scene import (
@@ -584,6 +586,8 @@ def console(server):
     for ui in con.clients.values():
         ui.control.remove()
         ui.view.folder.remove()
+        if ui.auto is not None:
+            ui.auto.remove()
 
 
 def test_console_one_client_controls_the_others_watch(server, console):
@@ -1080,8 +1084,10 @@ def test_theta_ar_is_disabled_outside_rrma(server):
         assert not panel.gui_sliders["theta_ar"].disabled
         panel.gui_mode.value = "CRMA"
         assert panel.gui_sliders["theta_ar"].disabled
-        assert "RRMA only" in panel.gui_sliders["theta_ar"].hint
+        assert "RRMA and Auto only" in panel.gui_sliders["theta_ar"].hint
         panel.gui_mode.value = "RRMA"
+        assert not panel.gui_sliders["theta_ar"].disabled
+        panel.gui_mode.value = "AUTO"  # Auto runs RRMA and tunes θ_ar (a start it may move)
         assert not panel.gui_sliders["theta_ar"].disabled
     finally:
         panel.remove()
@@ -1207,3 +1213,93 @@ def test_the_banner_keeps_its_height_whatever_the_alarms():
     assert heights == {str(BANNER_PX)}
     assert alarm_lines(()) == ["", ""] and alarm_lines(("a",)) == ["a", ""]
     assert alarm_lines(("a", "b", "c")) == ["a", "(+2 more, see Status) b · c"]
+
+
+# ---------------------------------------------------------------------------
+# Mode Auto (issue 17): its decisions shown, its parameters frozen from the page
+# ---------------------------------------------------------------------------
+
+
+def auto_status(**kw) -> dict:
+    base = {"phase": "probe", "probe": "theta_ar", "frozen": ["d"], "ranges": {},
+            "speed_mm_s": 1.234, "recovery_step": 0, "pole_slips": 1, "relaxed": 2,
+            "operator_requests": 0, "changes": 7, "events": 9,
+            "log": [[10.0 + i, f"event {i}"] for i in range(7)] + [
+                [30.0, "θ_ar 90° → 105°: probe up: <b>progress</b> 1.23 mm/s over 8 s"]]}
+    base.update(kw)
+    return base
+
+
+def test_autopilot_html_shows_the_state_the_settings_and_the_latest_decisions_first():
+    params = OperatorParams(mode=Mode.AUTO, theta_ar=math.radians(105), d=0.13)
+    text = autopilot_html(auto_status(), params, now_t=32.0)
+    assert "Auto: probe</b> (θ_ar)" in text and "progress +1.23 mm/s" in text
+    assert "7 changes" in text
+    assert "1 pole slip · 2 recovery steps undone · 0 operator requests" in text
+    assert "θ_ar 105°" in text and "speed 360°/s" in text and "d 130 mm <b>(frozen)</b>" in text
+    assert "α 10°" in text and "α 10° <b>(frozen)" not in text
+    items = re.findall(r"<li>(.*?)</li>", text)
+    assert len(items) == 6  # the latest six, newest first, each with its controller time
+    assert items[0].startswith("<span style='color:#555'>t 30.0 s (2 s ago)</span>")
+    assert "&lt;b&gt;progress&lt;/b&gt;" in items[0]  # escaped, never markup
+    assert [re.search(r"event (\d)", i).group(1) for i in items[1:]] == list("65432")
+    assert "Auto: ready (IDLE): press Start" in autopilot_html(auto_status(), params, 32.0,
+                                                               ControllerState.IDLE)
+    assert "Auto: asked (PAUSED)" in autopilot_html(auto_status(phase="asked", probe=None),
+                                                    params, 32.0, ControllerState.PAUSED)
+    idle = autopilot_html(None, None)
+    assert "Auto is not active" in idle and "<li>" not in idle
+    assert "No decision yet" in autopilot_html(auto_status(log=[]), params)
+
+
+def test_the_holder_freezes_and_releases_auto_s_parameters_watchers_cannot(server, console):
+    con, ctl = console
+    params = OperatorParams(mode=Mode.AUTO)
+    ctl.snapshot = make_snapshot(params=params, autopilot=auto_status(frozen=[]))
+    a, b = StandInClient(301, server.gui), StandInClient(302, server.gui)
+    con._on_connect(a)
+    con._on_connect(b)
+    for _ in range(STATUS_EVERY_STEPS):
+        con.step()
+    pa, pb = con.clients[301].auto, con.clients[302].auto
+    assert isinstance(pa, AutopilotPanel) and isinstance(pb, AutopilotPanel)
+    assert "Auto: probe" in pa.gui_text.content and "event 6" in pb.gui_text.content
+    assert not pa.gui_freeze["d"].disabled and pb.gui_freeze["d"].disabled
+    n = len(ctl.commands)
+    pa.gui_freeze["theta_ar"].value = True
+    assert [(c.kind, c.params, c.client) for c in ctl.commands[n:]] == [
+        (CommandKind.AUTOPILOT, {"freeze": ["theta_ar"]}, "Console 302")]
+    pb.gui_freeze["alpha"].value = True  # a watcher: nothing sent, the box snaps back
+    assert len(ctl.commands) == n + 1 and pb.gui_freeze["alpha"].value is False
+    # the controller applies the freeze: every page shows it
+    ctl.snapshot = replace(ctl.snapshot, autopilot=auto_status(frozen=["theta_ar"]))
+    for _ in range(STATUS_EVERY_STEPS):
+        con.step()
+    assert pb.gui_freeze["theta_ar"].value is True and pa.gui_freeze["theta_ar"].value
+    pa.gui_freeze["theta_ar"].value = False
+    assert ctl.commands[-1].params == {"unfreeze": ["theta_ar"]}
+    # outside Auto the boxes are disabled for everyone
+    ctl.snapshot = make_snapshot(params=OperatorParams(mode=Mode.RRMA))
+    for _ in range(STATUS_EVERY_STEPS):
+        con.step()
+    assert pa.gui_freeze["d"].disabled and "Auto is not active" in pa.gui_text.content
+
+
+def test_in_auto_the_holder_s_sliders_show_what_auto_set_and_send_nothing(server, console):
+    con, ctl = console
+    params = OperatorParams(mode=Mode.AUTO)
+    ctl.snapshot = make_snapshot(params=params, autopilot=auto_status())
+    a = StandInClient(401, server.gui)
+    con._on_connect(a)
+    con.step()
+    assert con.arbiter.holds(401)
+    n = len(ctl.commands)
+    ctl.snapshot = replace(ctl.snapshot, params=replace(params, theta_ar=math.radians(120),
+                                                        d=0.13))
+    con.step()
+    pa = con.control_panel(401)
+    assert pa.gui_sliders["theta_ar"].value == pytest.approx(120.0)
+    assert pa.gui_sliders["d"].value == pytest.approx(130.0)
+    assert len(ctl.commands) == n  # showing Auto's settings sends nothing
+    pa.gui_sliders["alpha"].value = 14.0  # the operator's own change still goes out
+    assert ctl.commands[-1].params == {"alpha": pytest.approx(math.radians(14))}

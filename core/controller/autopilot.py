@@ -60,6 +60,8 @@ SYMBOL = {"theta_ar": "θ_ar", "speed": "speed", "alpha": "α", "d": "d", "beta"
 #: the recovery ladder, in order (then: pause and ask the operator)
 LADDER = ("theta_ar", "d", "d_limit", "alpha", "turn")
 _TWO_PI = 2.0 * math.pi
+#: events kept in ``Autopilot.log`` (the snapshot's ``autopilot["log"]``)
+LOG_LENGTH = 8
 
 
 @dataclass(frozen=True)
@@ -86,16 +88,34 @@ class AutopilotConfig:
     #: tissue's twist follows its net roll turn for turn (the long intestine, seed 0: a
     #: 2-turn one-way turn twisted the wall −722°, against ±75° for RRMA at θ_ar 90°)
     twist_budget_turns: float = 0.5
-    #: Auto widens θ_ar at most to this fraction of the budget (0.75 → 135°): the
-    #: reciprocation alone swings the capsule, and a gripped wall, by ±θ_ar
-    theta_ar_budget_frac: float = 0.75
+    #: Auto widens θ_ar at most to this fraction of the budget (0.6 → 108°): the
+    #: reciprocation alone swings the capsule, and a gripped wall, by ±θ_ar, and the
+    #: rest (72°) is left for what the capsule's roll does not show: the wall's creep
+    #: (the long intestine, seed 2, at 135°: 217° of twist at 0.44 turn, 158°, of roll)
+    #: and the mean roll (*estimate*; 0.75 before, 135°)
+    theta_ar_budget_frac: float = 0.6
     #: × the budget (1 turn): a net roll beyond it is a winding, not the reciprocation's
-    #: swing (≤ 0.375 turn at 135°); Auto pauses and asks the operator, again at every
+    #: swing (≤ 0.3 turn at 108°); Auto pauses and asks the operator, again at every
     #: further turn, whatever the twist alarm is set to
     roll_ask_budgets: float = 2.0
     #: × the budget (0.75 turn): the net-roll guard turns back from here, or from
     #: ``roll_unwind`` × the alarm if that is lower, to half the budget
     roll_turn_budgets: float = 1.5
+    #: the net-roll guard turning back this many times within ``rewind_window_s`` means
+    #: something other than θ_ax winds the capsule (it tumbles, or the count lost the
+    #: true roll): Auto pauses and asks the operator (the long intestine, seed 1: a turn
+    #: back every 1.5 s for an hour while the wall's twist grew to 426°)
+    rewinds: int = 3
+    rewind_window_s: float = 60.0  # s
+    #: the net roll turning faster than this × the field's rotation (the actuator's
+    #: speed) over ``outrun_window_s``: the capsule cannot follow a field it outruns, so
+    #: it tumbles (its axis swinging through the field) or the count slipped; its roll,
+    #: and so the wall's twist, is no longer known → undo the recovery and ask. Measured
+    #: (rrma-bench autopilot runs): ≤ 1.8 on the study's draws and the intestine, 3.4 in
+    #: the long intestine's seed-1 tumble, where the true roll jumped 1 turn in 0.2 s
+    #: and the count lost 2 turns (*estimate*)
+    outrun_ratio: float = 2.5
+    outrun_window_s: float = 0.2  # s
     slip_window_s: float = 5.0  # s
     slip_count: int = 2  # pole slips in the window → speed down
     ceiling_hold_s: float = 60.0  # s, the speed ceiling after slips (doubles when hit again)
@@ -236,6 +256,10 @@ class Autopilot:
         self.limits = {k: (float(lo), float(hi)) for k, (lo, hi) in ranges.items()}
         self.frozen: set[str] = set()
         self.ranges: dict[str, tuple[float, float]] = {}  # the operator's, for Auto
+        #: the latest events, [t (s, controller time), text], newest last (``note``): the
+        #: console shows them from any snapshot, whichever ticks it samples
+        self.log: deque[list] = deque(maxlen=LOG_LENGTH)
+        self.n_events = 0
         self.reset(0.0)
 
     # ------------------------------------------------------------------ lifecycle
@@ -248,12 +272,17 @@ class Autopilot:
         self._order = 0
         self._repeat: str | None = None
         self.slips_total = 0
+        self.relaxed = 0
         self.asks = 0
         self.n_changes = 0
         self.cost = [0.0, 0.0, 0, 0]  # step(): Σ s, max s, ticks, ticks over 0.1 ms
         self._corr = 0.0
         self._ask_roll = self.config.roll_ask_budgets * self.config.twist_budget_turns
         self._turn: _Turn | None = None
+        #: the recovery's d/α changes still in force, (name, value before, step), kept
+        #: across a pause and resume (the settings are): ``_relax`` undoes them
+        self._undo: list[tuple[str, float, int]] = []
+        self._rewinds: deque[float] = deque()  # times the net-roll guard turned back
         self.begin(t)
 
     def begin(self, t: float) -> None:
@@ -265,6 +294,7 @@ class Autopilot:
         self._v_ref: float | None = None
         self.v_last: float | None = None
         self._slips: deque[float] = deque()
+        self._rolls: deque[tuple[float, float]] = deque()  # (t, net roll), outrun window
         self._lag_prev: float | None = None
         self._loc: deque[tuple[float, bool, float]] = deque()
         self._loc_sum = [0, 0.0]  # frames not ok, Σ position 1-σ
@@ -342,10 +372,18 @@ class Autopilot:
                        f"{show(name, hi)}] by {client}")
         return out
 
+    def note(self, t: float, texts) -> None:
+        """Events (Auto's decisions, the operator's freezes) at controller time ``t``."""
+        for text in texts:
+            self.log.append([float(t), str(text)])
+            self.n_events += 1
+
     def status(self) -> dict:
         """The snapshot's ``autopilot`` field."""
         c = self.cost
         return {
+            "log": [list(e) for e in self.log],
+            "events": self.n_events,
             "phase": self.phase,
             "frozen": sorted(self.frozen),
             "ranges": {k: list(v) for k, v in self.ranges.items()},
@@ -353,6 +391,7 @@ class Autopilot:
             "probe": None if self._probe is None else self._probe[0],
             "recovery_step": self._ladder,
             "pole_slips": self.slips_total,
+            "relaxed": self.relaxed,
             "operator_requests": self.asks,
             "changes": self.n_changes,
             "decision_ms_mean": c[0] / c[2] * 1e3 if c[2] else 0.0,
@@ -385,6 +424,10 @@ class Autopilot:
             self._corr = 0.999 * self._corr + ((obs.theta_ax - self._prev[0])
                                                * (obs.net_roll - self._prev[1]))
         self._prev = (obs.theta_ax, obs.net_roll)
+        rolls = self._rolls
+        rolls.append((obs.t, obs.net_roll))
+        while obs.t - rolls[0][0] > self.config.outrun_window_s + 1e-9:
+            rolls.popleft()
         if self._win_path is None and obs.t >= self._win_t0:
             self._win_path, self._win_start = obs.path, obs.t
 
@@ -394,7 +437,7 @@ class Autopilot:
         """One propelling tick in Auto (module doc); returns what to change."""
         dec = Decision()
         self._observe(obs)
-        if self._wound(obs, dec):
+        if self._wound(obs, dec) or self._outrun(obs, params, feasible, dec):
             return dec
         if self._turn is not None:
             self._turn_step(obs, params, drive, dec)
@@ -434,6 +477,32 @@ class Autopilot:
                      f"{cfg.roll_ask_budgets:.0f}× Auto's twist budget of {budget:.2f} turns "
                      "the tissue may be twisted past ≈ 180°: operator needed (unwind, or "
                      "Start resumes)")
+        dec.events.append(dec.pause)
+        return True
+
+    def _outrun(self, obs: Observation, params: OperatorParams, feasible,
+                dec: Decision) -> bool:
+        """The tumble guard (after the winding guard, a turn included): the net roll
+        outran the field (``outrun_ratio``) → the recovery's closer d and larger α are
+        undone and Auto pauses and asks the operator."""
+        cfg, rolls = self.config, self._rolls
+        if not rolls or obs.t - rolls[0][0] < 0.9 * cfg.outrun_window_s or params.speed <= 0:
+            return False
+        dt = obs.t - rolls[0][0]
+        rate = abs(obs.net_roll - rolls[0][1]) / dt
+        field = params.speed / _TWO_PI
+        if rate <= cfg.outrun_ratio * field:
+            return False
+        rolls.clear()
+        why = (f"net roll ran at {rate:.1f} turns/s, {rate / field:.1f}× the field's "
+               f"{field:.1f} turns/s: the capsule may tumble, its roll count is not sure")
+        self._relax(_Ctx(self, obs, params, feasible, dec), why)
+        self._turn = None
+        self._probe = self._confirm = None
+        self.asks += 1
+        self.phase = "asked"
+        dec.pause = (f"{why}: operator needed (check the capsule, its net roll and its heading: "
+                     "turned end over end it would lead the magnet backwards; Start resumes)")
         dec.events.append(dec.pause)
         return True
 
@@ -515,9 +584,24 @@ class Autopilot:
             limit = (f"{cfg.roll_unwind:.0%} of the alarm ({obs.alarm:.1f} turns)"
                      if at < cfg.roll_turn_budgets * budget else
                      f"{cfg.roll_turn_budgets:.1f}× the twist budget ({budget:.2f} turns)")
+            why = f"net roll {roll:+.2f} turns > {at:.2f} turns, {limit}"
+            rw = self._rewinds
+            while rw and rw[0] < obs.t - cfg.rewind_window_s:
+                rw.popleft()
+            if len(rw) + 1 >= cfg.rewinds:
+                rw.clear()
+                self.asks += 1
+                self.phase = "asked"
+                ctx.dec.pause = (f"{why}, {cfg.rewinds} times in "
+                                 f"{cfg.rewind_window_s:.0f} s: turning back does not hold "
+                                 "(the capsule may tumble, or its roll count may be off): "
+                                 "operator needed (unwind, or Start resumes)")
+                ctx.dec.events.append(ctx.dec.pause)
+                return True
+            rw.append(obs.t)
+            self._relax(ctx, why)
             self._start_turn(ctx, drive, "roll", self._back_direction(roll), goal,
-                             f"net roll {roll:+.2f} turns > {at:.2f} turns, {limit}: turning "
-                             f"back to ±{goal:.2f} turns")
+                             f"{why}: turning back to ±{goal:.2f} turns")
             return True
         if len(self._slips) >= cfg.slip_count:
             return self._slip_guard(ctx)
@@ -531,6 +615,33 @@ class Autopilot:
             self._set_bound("d", "lo", ctx.value("d"), obs.t)
             return True
         return False
+
+    def _relax(self, ctx: _Ctx, why: str) -> None:
+        """The net roll winds past the turn-back level: every recovery step that brought
+        the magnet closer or tilted it more and is still in force is undone, latest first,
+        each held there (a floor for d, a ceiling for α). Close and tilted, the field's
+        gradient tumbles a freed capsule, whose roll then no longer follows θ_ax: the
+        long intestine's seed 1 at d 100 mm, α 30° wound 0.4 → 2.9 turns (244° of wall
+        twist) while the turn back ran."""
+        t = ctx.obs.t
+        while self._undo:
+            name, old, k = self._undo.pop()
+            cur = ctx.value(name)
+            if name in self.frozen or not (old > cur + 1e-12 if name == "d"
+                                           else old < cur - 1e-12):
+                continue  # frozen since, or already as far back (a probe, a guard)
+            prev = self._bounds.get(name)
+            hold = self._set_bound(name, "lo" if name == "d" else "hi", old, t)
+            word = "no closer than" if name == "d" else "no more than"
+            no = ctx.change(name, old, f"{why}: recovery step {k}/{len(LADDER)} undone; "
+                                       f"{word} {show(name, old)} for {hold:.0f} s",
+                            snap=False)
+            if no is None:
+                self.relaxed += 1
+            elif prev is None:
+                self._bounds.pop(name, None)
+            else:
+                self._bounds[name] = prev
 
     def _slip_guard(self, ctx: _Ctx) -> bool:
         cfg, t = self.config, ctx.obs.t
@@ -700,6 +811,9 @@ class Autopilot:
             else:
                 no = self._start_spin(ctx, drive, f"{why} ({k}")
             if no is None:
+                for name in ("d", "alpha"):
+                    if name in ctx.dec.changes and ctx.value(name) != getattr(p, name):
+                        self._undo.append((name, float(getattr(p, name)), self._ladder))
                 if self._turn is None:
                     self.phase = "recover"
                 return
@@ -772,8 +886,10 @@ class Autopilot:
                 self._turn_rested(obs, params, drive, dec)
             return
         moved = obs.net_roll - tr.roll0
-        if tr.kind == "spin":
-            done = abs(moved) >= tr.goal
+        if tr.kind == "spin":  # it stops in time: the braking distance counts (≈ 18° from
+            sp = tr.sched.params  # 360°/s at 3600°/s², past a 0.5-turn budget otherwise)
+            braking = tr.sched.omega * tr.sched.omega / (2.0 * sp.accel * _TWO_PI)
+            done = abs(moved) + braking >= tr.goal
         elif tr.kind == "back":
             done = moved * tr.sign <= tr.goal
         else:

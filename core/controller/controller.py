@@ -666,6 +666,7 @@ class Controller:
         self._auto.account(time.thread_time() - t0)
 
     def _auto_note(self, texts: list[str]) -> None:
+        self._auto.note(self._t, texts)
         for text in texts:
             self._events.append(("autopilot", {"text": text, "t": self._t}))
             self._auto_events.append(text)
