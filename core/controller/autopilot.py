@@ -18,10 +18,15 @@ magnet's minimum height), from what the controller measures:
 Method: a rule set with hysteresis around a perturb-and-observe climb (a discrete
 extremum seeker), see ``docs/controller.md`` for why. Per tick, in this order:
 
+0. the winding guard (|net roll| past ``roll_ask_budgets`` × the twist budget) and the
+   tumble guard (the net roll outrunning the field ``outrun_ratio`` ×: the recovery's
+   closer d and larger α undone) pause and ask the operator, a turn included;
 1. a one-way turn or a turn back in progress runs to its end (nothing else changes);
 2. while the twist alarm acts (``TwistAlarm.status``), nothing changes;
-3. guards, at once: |net roll| above ``roll_unwind`` × the alarm → turn back to
-   ``roll_unwind_to`` × the alarm; ``slip_count`` pole slips in ``slip_window_s`` → speed
+3. guards, at once: |net roll| above ``roll_unwind`` × the alarm (or
+   ``roll_turn_budgets`` × the twist budget) → the recovery's closer d and larger α
+   undone, and turn back (the ``rewinds``-th turn back within ``rewind_window_s`` asks
+   the operator instead); ``slip_count`` pole slips in ``slip_window_s`` → speed
    one step down and a ceiling there for ``ceiling_hold_s`` (doubling each time it is
    hit again); localization poor → d one step up and a floor there for ``floor_hold_s``
    (doubling); the magnet held at its minimum height → d one step up;
