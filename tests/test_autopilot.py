@@ -283,10 +283,15 @@ def _range_strategy(name):
 
 @settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(ranges=st.fixed_dictionaries({n: _range_strategy(n) for n in TUNED}),
+       later=st.fixed_dictionaries({n: _range_strategy(n) for n in TUNED}),
        gains=st.lists(st.floats(-3.0, 3.0), min_size=4, max_size=4),
        slip_above=st.floats(100 * DEG, 800 * DEG), bad_below=st.floats(0.05, 0.2),
-       stuck=st.booleans(), seed=st.integers(0, 1000))
-def test_no_limit_is_ever_exceeded(ranges, gains, slip_above, bad_below, stuck, seed):
+       stuck=st.booleans(), wind=st.sampled_from([0.0, 0.4, 3.0]),
+       seed=st.integers(0, 1000))
+def test_no_limit_is_ever_exceeded(ranges, later, gains, slip_above, bad_below, stuck, wind,
+                                   seed):
+    """… over worlds (progress, slips, localization, a winding or a tumble when the magnet
+    is close) and operator ranges, given at the start and narrowed or moved mid-run."""
     ap = Autopilot(RANGES)
     ap.command({"ranges": {k: list(v) for k, v in ranges.items()}}, "op", PAPER)
 
@@ -298,11 +303,23 @@ def test_no_limit_is_ever_exceeded(ranges, gains, slip_above, bad_below, stuck, 
         return max(0.0, 0.8 * MM * (1.0 + x))
 
     world = World(speed=speed, slips=lambda p: 3.0 if p.speed > slip_above else 0.0,
-                  bad=lambda p: 0.3 if p.d < bad_below else 0.0, seed=seed)
-    r = Run(world, ap=ap, dt=0.1).run(400)
+                  bad=lambda p: 0.3 if p.d < bad_below else 0.0,
+                  drift=lambda p: wind if p.d < 0.125 else 0.0, seed=seed)
+    r = Run(world, ap=ap, dt=0.1).run(250)
+    if r.pause is not None:  # the operator resumes whatever Auto asked
+        r.pause = None
+        ap.begin(r.t)
+    t_later = r.t
+    ap.command({"ranges": {k: list(v) for k, v in later.items()}}, "op", r.params)
+    r.run(250)
     for t, p in r.history[1:]:
         validate_params(p, CFG)  # the operator limits and the controller's
-        for name, (lo, hi) in ranges.items():
+        for name in TUNED:
+            lo, hi = (ranges if t <= t_later else later)[name]
+            if t > t_later and not lo - 1e-9 <= getattr(p, name) <= hi + 1e-9:
+                # just narrowed: moved into the new range at the next tick, never after
+                assert t <= t_later + 0.1 + 1e-9, (t, name, getattr(p, name))
+                continue
             assert lo - 1e-9 <= getattr(p, name) <= hi + 1e-9, (t, name, getattr(p, name))
     assert max(abs(x) for x in r.rolls) <= 3.0
 

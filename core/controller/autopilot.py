@@ -444,6 +444,11 @@ class Autopilot:
         self._observe(obs)
         if self._wound(obs, dec) or self._outrun(obs, params, feasible, dec):
             return dec
+        if self._ranges_dirty:  # at once, a turn or the twist alarm's action included
+            self._ranges_dirty = False
+            ctx0 = _Ctx(self, obs, params, feasible, dec)
+            self._enforce_ranges(ctx0)
+            params = ctx0.params
         if self._turn is not None:
             self._turn_step(obs, params, drive, dec)
         elif obs.alarm_status:
@@ -454,9 +459,6 @@ class Autopilot:
             if self.phase in ("twist alarm", "off"):
                 self.phase = "climb"
             ctx = _Ctx(self, obs, params, feasible, dec)
-            if self._ranges_dirty:
-                self._ranges_dirty = False
-                self._enforce_ranges(ctx)
             if not self._guards(ctx, drive) and self._window_done(obs):
                 self._evaluate(ctx, drive)
         self.n_changes += len(dec.changes)
@@ -542,6 +544,12 @@ class Autopilot:
             else:
                 lo = min(hi, max(lo, b[1]))
         return lo, hi
+
+    def _clamp(self, name: str, value: float, t: float) -> float:
+        """``value`` inside the limits and the operator's Auto range (a value from before
+        the operator narrowed it: a probe's old value, a recovery step's)."""
+        lo, hi = self.range(name, t, bounds=False)
+        return min(hi, max(lo, value))
 
     def _snap(self, name: str, value: float, t: float) -> float:
         """``value`` on the console slider's grid, inside :meth:`range`."""
@@ -631,6 +639,7 @@ class Autopilot:
         t = ctx.obs.t
         while self._undo:
             name, old, k = self._undo.pop()
+            old = self._clamp(name, old, t)  # (the operator may have narrowed the range)
             cur = ctx.value(name)
             if name in self.frozen or not (old > cur + 1e-12 if name == "d"
                                            else old < cur - 1e-12):
@@ -751,9 +760,10 @@ class Autopilot:
         self._backoff[(name, direction)] = (t + hold, hold)
         self._pref[name] = -direction
         self._repeat = None
-        ctx.change(name, old, f"probe rejected: progress {v * 1e3:.2f} mm/s vs "
-                              f"{v_ref * 1e3:.2f} mm/s before (needs +{need * 1e3:.2f}); "
-                              f"next {SYMBOL[name]} {word} probe in {hold:.0f} s",
+        ctx.change(name, self._clamp(name, old, t),
+                   f"probe rejected: progress {v * 1e3:.2f} mm/s vs "
+                   f"{v_ref * 1e3:.2f} mm/s before (needs +{need * 1e3:.2f}); "
+                   f"next {SYMBOL[name]} {word} probe in {hold:.0f} s",
                    snap=False, check=False)
 
     def _cancel_probe(self, ctx: _Ctx, why: str, keep: str | None = None) -> None:
@@ -764,7 +774,8 @@ class Autopilot:
             return
         self._probe = self._confirm = None
         if p[0] != keep:
-            ctx.change(p[0], p[1], f"probe undone: {why}", snap=False, check=False)
+            ctx.change(p[0], self._clamp(p[0], p[1], ctx.obs.t), f"probe undone: {why}",
+                       snap=False, check=False)
 
     def _next_probe(self, ctx: _Ctx, v: float) -> None:
         cfg, t = self.config, ctx.obs.t
