@@ -752,11 +752,13 @@ class Console:
 
     def _sync_watchers(self, params: OperatorParams) -> None:
         """The controller's settings changed: every watcher's controls show them, and in
-        mode Auto the holder's too (Auto changed them: the sliders show what is in use)."""
+        mode Auto the holder's too (Auto changed them: the sliders show what is in use) —
+        unless the holder has just chosen another mode (not applied yet: kept as chosen)."""
         auto = Mode.parse(params.mode) == Mode.AUTO
         for cid, ui in self.clients.items():
-            if (auto or not self.arbiter.holds(cid)) \
-                    and not params_close(ui.control.get_params(), params):
+            shown = ui.control.get_params()
+            holder_auto = auto and Mode.parse(shown.mode) == Mode.AUTO
+            if (holder_auto or not self.arbiter.holds(cid)) and not params_close(shown, params):
                 ui.control.set_params(params)
 
     def _look_point(self) -> np.ndarray:

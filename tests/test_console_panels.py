@@ -1303,3 +1303,10 @@ def test_in_auto_the_holder_s_sliders_show_what_auto_set_and_send_nothing(server
     assert len(ctl.commands) == n  # showing Auto's settings sends nothing
     pa.gui_sliders["alpha"].value = 14.0  # the operator's own change still goes out
     assert ctl.commands[-1].params == {"alpha": pytest.approx(math.radians(14))}
+    # the holder picks RRMA; before the controller applies it Auto changes d once more:
+    # the page keeps the operator's choice (it is not reset to Auto)
+    pa.gui_mode.value = "RRMA"
+    assert ctl.commands[-1].params == {"mode": Mode.RRMA}
+    ctl.snapshot = replace(ctl.snapshot, params=replace(ctl.snapshot.params, d=0.125))
+    con.step()
+    assert pa.gui_mode.value == "RRMA"
