@@ -116,7 +116,8 @@ class AutopilotConfig:
     #: speed) over ``outrun_window_s``: the capsule cannot follow a field it outruns, so
     #: it tumbles (its axis swinging through the field) or the count slipped; its roll,
     #: and so the wall's twist, is no longer known → undo the recovery and ask. Measured
-    #: (rrma-bench autopilot runs): ≤ 1.8 on the study's draws and the intestine, 3.4 in
+    #: (rrma-bench autopilot runs): ≤ 1.8 on study draws 0–4 and intestine seeds 0, 2, 3
+    #: (it never tripped on the 10 draws), 3.4 in
     #: the long intestine's seed-1 tumble, where the true roll jumped 1 turn in 0.2 s
     #: and the count lost 2 turns (*estimate*)
     outrun_ratio: float = 2.5
