@@ -38,6 +38,7 @@ from core.control_types import (
     OperatorParams,
     Snapshot,
 )
+from core.controller.autopilot import SYMBOL, show
 from core.schedules import Mode
 
 # ---------------------------------------------------------------------------
@@ -631,16 +632,10 @@ class TwistPanel:
             self.gui_ack.visible = raised
 
 
-#: Auto's tuned parameters (core.controller.autopilot.TUNED), as the console labels them
-AUTO_TUNED: tuple[tuple[str, str], ...] = (
-    ("theta_ar", "θ_ar"), ("speed", "speed"), ("alpha", "α"), ("d", "d"))
-
-
-def _param_text(name: str, value: float) -> str:
-    s = SLIDER_BY_FIELD[name]
-    unit = s.label[s.label.rfind("(") + 1:-1]
-    v = s.from_si(value)
-    return f"{v:.0f} {unit}" if unit == "mm" else f"{v:.0f}{unit}"
+#: Auto's tuned parameters (core.controller.autopilot.TUNED) in the sliders' order, with
+#: the names its events use
+AUTO_TUNED: tuple[tuple[str, str], ...] = tuple(
+    (name, SYMBOL[name]) for name in ("theta_ar", "speed", "alpha", "d"))
 
 
 def _count(n, word: str) -> str:
@@ -676,7 +671,7 @@ def autopilot_html(status: dict | None, params: OperatorParams | None,
               f"{_count(status.get('operator_requests', 0), 'operator request')}")
     now = ""
     if params is not None:
-        now = " · ".join(f"{label} {_param_text(name, getattr(params, name))}"
+        now = " · ".join(f"{label} {show(name, getattr(params, name))}"
                          + (" <b>(frozen)</b>" if name in frozen else "")
                          for name, label in AUTO_TUNED)
     rows = []

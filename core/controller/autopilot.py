@@ -388,7 +388,7 @@ class Autopilot:
         """The snapshot's ``autopilot`` field."""
         c = self.cost
         return {
-            "log": [list(e) for e in self.log],
+            "log": list(self.log),  # (its entries are never changed once noted)
             "events": self.n_events,
             "phase": self.phase,
             "frozen": sorted(self.frozen),
@@ -477,16 +477,10 @@ class Autopilot:
         if roll <= self._ask_roll:
             return False
         self._ask_roll = roll + 1.0
-        self._turn = None
-        self._probe = self._confirm = None
-        self.asks += 1
-        self.phase = "asked"
-        dec.pause = (f"net roll {obs.net_roll:+.2f} turns: beyond "
-                     f"{cfg.roll_ask_budgets:.0f}× Auto's twist budget of {budget:.2f} turns "
-                     "the tissue may be twisted past ≈ 180°: operator needed (unwind, or "
-                     "Start resumes)")
-        dec.events.append(dec.pause)
-        return True
+        return self._ask(dec, f"net roll {obs.net_roll:+.2f} turns: beyond "
+                              f"{cfg.roll_ask_budgets:.0f}× Auto's twist budget of "
+                              f"{budget:.2f} turns the tissue may be twisted past ≈ 180°: "
+                              "operator needed (unwind, or Start resumes)")
 
     def _outrun(self, obs: Observation, params: OperatorParams, feasible,
                 dec: Decision) -> bool:
@@ -505,13 +499,19 @@ class Autopilot:
         why = (f"net roll ran at {rate:.1f} turns/s, {rate / field:.1f}× the field's "
                f"{field:.1f} turns/s: the capsule may tumble, its roll count is not sure")
         self._relax(_Ctx(self, obs, params, feasible, dec), why)
+        return self._ask(dec, f"{why}: operator needed (check the capsule, its net roll and "
+                              "its heading: turned end over end it would lead the magnet "
+                              "backwards; Start resumes)")
+
+    def _ask(self, dec: Decision, reason: str) -> bool:
+        """Pause and ask the operator with ``reason`` (also the event); a turn or a probe
+        in progress is dropped (the controller holds the devices). Returns True."""
         self._turn = None
         self._probe = self._confirm = None
         self.asks += 1
         self.phase = "asked"
-        dec.pause = (f"{why}: operator needed (check the capsule, its net roll and its heading: "
-                     "turned end over end it would lead the magnet backwards; Start resumes)")
-        dec.events.append(dec.pause)
+        dec.pause = reason
+        dec.events.append(reason)
         return True
 
     def account(self, seconds: float) -> None:
@@ -604,14 +604,11 @@ class Autopilot:
                 rw.popleft()
             if len(rw) + 1 >= cfg.rewinds:
                 rw.clear()
-                self.asks += 1
-                self.phase = "asked"
-                ctx.dec.pause = (f"{why}, {cfg.rewinds} times in "
-                                 f"{cfg.rewind_window_s:.0f} s: turning back does not hold "
-                                 "(the capsule may tumble, or its roll count may be off): "
-                                 "operator needed (unwind, or Start resumes)")
-                ctx.dec.events.append(ctx.dec.pause)
-                return True
+                return self._ask(ctx.dec, f"{why}, {cfg.rewinds} times in "
+                                          f"{cfg.rewind_window_s:.0f} s: turning back does "
+                                          "not hold (the capsule may tumble, or its roll "
+                                          "count may be off): operator needed (unwind, or "
+                                          "Start resumes)")
             rw.append(obs.t)
             self._relax(ctx, why)
             self._start_turn(ctx, drive, "roll", self._back_direction(roll), goal,
@@ -836,13 +833,10 @@ class Autopilot:
                 return
             ctx.dec.events.append(f"{k} skipped: {no}")
         self._ladder = 0
-        self.asks += 1
-        self.phase = "asked"
-        ctx.dec.pause = (f"stuck: Auto's recovery did not restore progress ({v * 1e3:.2f} mm/s;"
-                         f" θ_ar {show('theta_ar', p.theta_ar)}, d {show('d', p.d)}, α "
-                         f"{show('alpha', p.alpha)}, a one-way turn): operator needed "
-                         "(Start resumes)")
-        ctx.dec.events.append(ctx.dec.pause)
+        self._ask(ctx.dec, f"stuck: Auto's recovery did not restore progress "
+                           f"({v * 1e3:.2f} mm/s; θ_ar {show('theta_ar', p.theta_ar)}, d "
+                           f"{show('d', p.d)}, α {show('alpha', p.alpha)}, a one-way turn): "
+                           "operator needed (Start resumes)")
 
     def _closest_d(self, ctx: _Ctx, reason: str) -> str | None:
         lo, _ = self.range("d", ctx.obs.t)
