@@ -758,6 +758,8 @@ class AutopilotPanel:
         for h in self.gui_freeze.values():
             if h.disabled != disabled:
                 h.disabled = disabled
+            if h.visible != auto:  # outside Auto they only push Status down the panel
+                h.visible = auto
         return text
 
     def remove(self) -> None:

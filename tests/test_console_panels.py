@@ -1283,6 +1283,7 @@ def test_the_holder_freezes_and_releases_auto_s_parameters_watchers_cannot(serve
     for _ in range(STATUS_EVERY_STEPS):
         con.step()
     assert pa.gui_freeze["d"].disabled and "Auto is not active" in pa.gui_text.content
+    assert not any(h.visible for h in pa.gui_freeze.values())  # (shown in Auto only)
 
 
 def test_in_auto_the_holder_s_sliders_show_what_auto_set_and_send_nothing(server, console):
