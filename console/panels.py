@@ -15,6 +15,7 @@ import contextlib
 import html
 import math
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import fields
 
@@ -686,6 +687,10 @@ def autopilot_html(status: dict | None, params: OperatorParams | None,
             f"{log}</div>")
 
 
+#: s a Freeze tick keeps its shown value before the controller's state is shown again
+PENDING_S = 2.0
+
+
 class AutopilotPanel:
     """Mode Auto for one page: its state and latest decisions (``autopilot_html``) and a
     **Freeze** checkbox per tuned parameter. A frozen parameter stays as the operator set
@@ -698,6 +703,9 @@ class AutopilotPanel:
         self._send, self._may_control, self._client_name = send, may_control, client_name
         self._syncing = 0
         self._frozen: frozenset[str] = frozenset()
+        #: name → (wanted, time.monotonic() sent): a tick sent and not yet seen applied;
+        #: the box keeps it meanwhile (it would flick back at the next refresh otherwise)
+        self._pending: dict[str, tuple[bool, float]] = {}
         self.folder = gui.add_folder("Autopilot (mode Auto)", order=order)
         with self.folder:
             self.gui_text = gui.add_html(autopilot_html(None, None))
@@ -728,7 +736,9 @@ class AutopilotPanel:
                                    client=self._client_name))
             except ValueError:
                 ok = False
-        if not ok:
+        if ok:
+            self._pending[name] = (want, time.monotonic())
+        else:
             self._show_frozen(self._frozen)
 
     def _show_frozen(self, frozen) -> None:
@@ -749,10 +759,18 @@ class AutopilotPanel:
         if self.gui_text.content != text:
             self.gui_text.content = text
         frozen = frozenset(() if status is None else status.get("frozen", ()))
-        if frozen != self._frozen or any(h.value != (n in frozen)
-                                         for n, h in self.gui_freeze.items()):
-            self._frozen = frozen
-            self._show_frozen(frozen)
+        self._frozen = frozen
+        now = time.monotonic()
+        shown = set(frozen)
+        for name, (want, sent) in list(self._pending.items()):
+            if (name in frozen) == want or now - sent > PENDING_S:
+                del self._pending[name]  # applied, or not applied in time: the controller's
+            elif want:
+                shown.add(name)
+            else:
+                shown.discard(name)
+        if any(h.value != (n in shown) for n, h in self.gui_freeze.items()):
+            self._show_frozen(shown)
         auto = params is not None and Mode.parse(params.mode) == Mode.AUTO
         disabled = not (controlling and auto and self._send is not None)
         for h in self.gui_freeze.values():

@@ -655,10 +655,11 @@ def test_mode_auto_shows_its_decisions_and_the_operator_freezes_a_parameter(sess
     page.get_by_text("Auto: ready (IDLE): press Start").wait_for(timeout=10_000)
     freeze_d = page.get_by_label("Freeze d")
     wait_for(freeze_d.is_enabled, 10, "Freeze d enabled in Auto (before Start too)")
-    freeze_d.check()  # the operator fixes d before starting
+    freeze_d.click()  # the operator fixes d before starting (a click, as at the bed)
     wait_for(lambda: "d" in (ctl.snapshot.autopilot or {}).get("frozen", ()), 10,
              "d frozen at the controller")
     page.get_by_text(re.compile(r"d frozen at \d+ mm by Console \d+")).wait_for(timeout=10_000)
+    assert freeze_d.is_checked()  # (kept ticked through the refreshes before and after)
     d_set = ctl.params.d
     page.get_by_role("button", name="Start", exact=True).click()
     wait_state(ctl, ControllerState.PROPELLING, 60)
@@ -675,7 +676,7 @@ def test_mode_auto_shows_its_decisions_and_the_operator_freezes_a_parameter(sess
     dismiss_notifications(page)
     page.screenshot(path=str(ARTIFACTS / "auto.png"))
     page.set_viewport_size(SMALL)
-    freeze_d.uncheck()
+    freeze_d.click()
     wait_for(lambda: "d" not in ctl.snapshot.autopilot.get("frozen", ()), 10, "d released")
     to_idle(session, page)
     page.get_by_role("combobox", name="Mode").click()

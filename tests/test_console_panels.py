@@ -1269,6 +1269,10 @@ def test_the_holder_freezes_and_releases_auto_s_parameters_watchers_cannot(serve
     pa.gui_freeze["theta_ar"].value = True
     assert [(c.kind, c.params, c.client) for c in ctl.commands[n:]] == [
         (CommandKind.AUTOPILOT, {"freeze": ["theta_ar"]}, "Console 302")]
+    # until the controller applies it, a refresh keeps the holder's tick (no flicker)
+    for _ in range(STATUS_EVERY_STEPS):
+        con.step()
+    assert pa.gui_freeze["theta_ar"].value is True
     pb.gui_freeze["alpha"].value = True  # a watcher: nothing sent, the box snaps back
     assert len(ctl.commands) == n + 1 and pb.gui_freeze["alpha"].value is False
     # the controller applies the freeze: every page shows it
