@@ -305,6 +305,11 @@ class Arm(Device):
     def status(self) -> ArmStatus:
         return self.state().status
 
+    def recover(self) -> None:
+        """After a fault, when the operator resets: bring the device back to a state it
+        can move from (a real arm restarts its control program and re-verifies its tool
+        frame), or raise the fault that still holds. The default has nothing to do."""
+
     def default_move_speed(self) -> float:
         """``move_to``'s speed when none is given (m/s)."""
         return min(0.05, self.limits.max_speed)

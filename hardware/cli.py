@@ -375,9 +375,28 @@ class _EchoRTDE:
 
     def __init__(self, pose):
         self.pose = list(pose)
+        self.tcp = [0.0] * 6
+        self.t = 0.0
 
-    def __call__(self, host, frequency):
+    def __call__(self, host, frequency=None):
         return self
+
+    def polyscopeVersion(self):
+        return "3.15.7.106331"
+
+    def setTcp(self, pose):
+        self.tcp = list(pose)
+        return True
+
+    def getTCPOffset(self):
+        return self.tcp
+
+    def getTimestamp(self):
+        self.t += 0.008
+        return self.t
+
+    def isConnected(self):
+        return True
 
     def getActualTCPPose(self):
         return self.pose
@@ -407,7 +426,7 @@ class _EchoRTDE:
     def _noop(self, *args):
         return True
 
-    setTcp = setWatchdog = kickWatchdog = servoStop = stopL = stopScript = disconnect = _noop
+    setWatchdog = kickWatchdog = servoStop = stopL = stopScript = disconnect = _noop
 
 
 def _stats_us(samples) -> dict:
@@ -493,7 +512,7 @@ def _bench_ur5_servo(n: int) -> dict:
     T0 = np.linalg.inv(cfg.T_bed_base) @ make_transform(axis_frame([1.0, 0.0, 0.2]), p0)
     rtde = _EchoRTDE(transform_to_pose(T0))
     ticks = [0.0]
-    arm = UR5Arm(cfg, rtde, rtde, clock=lambda: ticks[0])
+    arm = UR5Arm(cfg, rtde, rtde, dashboard_factory=rtde, clock=lambda: ticks[0])
     samples = []
     for k in range(n):
         ticks[0] = 0.01 * (k + 1)

@@ -88,8 +88,10 @@ class LimitsConfig:
 class ArmConfig:
     backend: str = "sim"
     host: str = "192.168.1.10"
-    frequency_hz: float = 125.0  # RTDE rate: 125 Hz CB3, 500 Hz e-Series
-    servo_time_s: float = 0.01  # servoL "time": the controller period (100 Hz)
+    #: RTDE rate (Hz): 125 on a CB3, up to 500 on an e-Series; -1: the controller's own
+    frequency_hz: float = -1.0
+    #: servoL "time" (s): a multiple of the controller period (CB3 8 ms, e-Series 2 ms)
+    servo_time_s: float = 0.008
     lookahead_time_s: float = 0.1  # servoL lookahead, ur_rtde range [0.03, 0.2]
     gain: float = 300.0  # servoL gain, ur_rtde range [100, 2000]
     move_speed_m_s: float = 0.05  # moveL speed to the approach pose
@@ -97,6 +99,10 @@ class ArmConfig:
     watchdog_hz: float = 10.0  # RTDE watchdog minimum frequency; 0 disables
     connect_retries: int = 3
     retry_delay_s: float = 1.0
+    #: the RTDE timestamp not advancing this long is a lost link (two 100 Hz ticks)
+    link_timeout_s: float = 0.02
+    #: upload → control script running, at most (s)
+    program_start_timeout_s: float = 5.0
     T_bed_base: np.ndarray = field(default_factory=lambda: _translation(ARM_BASE_IN_BED_M))
     T_flange_magnet: np.ndarray = field(
         default_factory=lambda: _magnet_in_flange((0.0, 0.0, 0.08), (0, 0, 1), (1, 0, 0))
@@ -159,7 +165,7 @@ def _translation(p) -> np.ndarray:
 
 def arm_limits(limits: LimitsConfig, arm: ArmConfig) -> ArmLimits:
     """The :class:`core.devices.ArmLimits` every arm backend enforces, from ``[limits]``
-    and the arm's base (``[arm.base_in_bed]``) and servo period."""
+    and the arm's base (``[arm.base_in_bed]``)."""
     return ArmLimits(
         workspace_min=tuple(float(v) for v in limits.workspace_min_m),  # type: ignore[arg-type]
         workspace_max=tuple(float(v) for v in limits.workspace_max_m),  # type: ignore[arg-type]
@@ -168,7 +174,8 @@ def arm_limits(limits: LimitsConfig, arm: ArmConfig) -> ArmLimits:
         reach=limits.reach_m,
         max_speed=limits.arm_max_speed_m_s,
         max_angular_speed=math.radians(limits.arm_max_angular_speed_deg_s),
-        servo_period=arm.servo_time_s,
+        # servo targets come once per control tick (100 Hz), whatever the servoL time
+        servo_period=ArmLimits.servo_period,
     )
 
 
@@ -344,6 +351,16 @@ def _parse_limits(sec: _Section) -> LimitsConfig:
     return lim
 
 
+def _rtde_frequency(sec: _Section, default: float) -> float:
+    """``arm.frequency_hz``: -1 (the controller's own rate, as ur_rtde takes it) or 1…500."""
+    f = sec.number("frequency_hz", default, -1.0, 500.0)
+    if f != -1.0 and f < 1.0:
+        raise ConfigError(f"{sec.key('frequency_hz')} = {f}: allowed -1 (the controller's own "
+                          "rate: 125 Hz on a CB3, 500 Hz on an e-Series) or 1…500 Hz, at most "
+                          "the controller's rate")
+    return f
+
+
 def _parse_arm(sec: _Section, limits: LimitsConfig) -> ArmConfig:
     d = ArmConfig()
     backend = sec.choice("backend", d.backend, BACKENDS["arm"])
@@ -361,7 +378,7 @@ def _parse_arm(sec: _Section, limits: LimitsConfig) -> ArmConfig:
     cfg = ArmConfig(
         backend=backend,
         host=sec.string("host", d.host),
-        frequency_hz=sec.number("frequency_hz", d.frequency_hz, 1.0, 500.0),
+        frequency_hz=_rtde_frequency(sec, d.frequency_hz),
         servo_time_s=sec.number("servo_time_s", d.servo_time_s, 0.002, 0.1),
         lookahead_time_s=sec.number("lookahead_time_s", d.lookahead_time_s, 0.03, 0.2),
         gain=sec.number("gain", d.gain, 100.0, 2000.0),
@@ -371,6 +388,9 @@ def _parse_arm(sec: _Section, limits: LimitsConfig) -> ArmConfig:
         watchdog_hz=sec.number("watchdog_hz", d.watchdog_hz, 0.0, 500.0),
         connect_retries=sec.integer("connect_retries", d.connect_retries, 1, 100),
         retry_delay_s=sec.number("retry_delay_s", d.retry_delay_s, 0.0, 60.0),
+        link_timeout_s=sec.number("link_timeout_s", d.link_timeout_s, 0.0, 5.0, lo_open=True),
+        program_start_timeout_s=sec.number("program_start_timeout_s",
+                                           d.program_start_timeout_s, 0.0, 60.0, lo_open=True),
         T_bed_base=base,
         T_flange_magnet=T_fm,
         limits=limits,

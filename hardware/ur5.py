@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import re
 import time
 
 import numpy as np
@@ -140,15 +141,15 @@ def rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
 # --------------------------------------------------------------------------
 
 
-def _rtde_interface(module: str, cls: str, host: str, frequency: float):
-    """ur_rtde's ``module.cls(host, frequency)``, imported only when a UR5 is configured."""
+def _rtde_interface(module: str, cls: str, *args):
+    """ur_rtde's ``module.cls(*args)``, imported only when a UR5 is configured."""
     try:
         mod = importlib.import_module(module)
     except ImportError as e:
         raise DeviceUnavailable(
             f"arm (ur5): the ur_rtde package ({module}) is not installed: {e}"
         ) from e
-    return getattr(mod, cls)(host, frequency)
+    return getattr(mod, cls)(*args)
 
 
 def _default_control(host: str, frequency: float):
@@ -159,18 +160,76 @@ def _default_receive(host: str, frequency: float):
     return _rtde_interface("rtde_receive", "RTDEReceiveInterface", host, frequency)
 
 
+def _default_dashboard(host: str):
+    db = _rtde_interface("dashboard_client", "DashboardClient", host)
+    db.connect()
+    return db
+
+
+#: controller generation → its control period (s): CB3 125 Hz, e-Series 500 Hz
+CONTROLLER_PERIOD_S = {"cb3": 0.008, "e-series": 0.002}
+
+
+def controller_generation(polyscope_version: str) -> str:
+    """"cb3" or "e-series" from the dashboard's PolyScope version ("3.15.7.106331")."""
+    m = re.search(r"(\d+)\.(\d+)", polyscope_version or "")
+    if m is None:
+        raise DeviceFault(f"arm (ur5): cannot read the PolyScope version from "
+                          f"{polyscope_version!r}")
+    return "cb3" if int(m.group(1)) < 5 else "e-series"
+
+
+def check_timing(cfg, generation: str) -> None:
+    """The configured RTDE rate and servo time against the controller's period."""
+    period = CONTROLLER_PERIOD_S[generation]
+    rate = 1.0 / period
+    if cfg.frequency_hz > rate + 1e-9:
+        raise DeviceUnavailable(
+            f"arm.frequency_hz = {cfg.frequency_hz:g} exceeds the {generation} controller's "
+            f"{rate:g} Hz: set it to {rate:g} or -1 (the controller's own rate)")
+    n = cfg.servo_time_s / period
+    if abs(n - round(n)) > 1e-6 or round(n) < 1:
+        lo = max(1, math.floor(n)) * period
+        raise DeviceUnavailable(
+            f"arm.servo_time_s = {cfg.servo_time_s:g} s is not a multiple of the "
+            f"{generation} controller's {period * 1e3:g} ms period: use {lo:g} s or "
+            f"{lo + period:g} s")
+
+
+def poses_equal(a, b, tol_m: float = 1e-6, tol_rad: float = 1e-5) -> bool:
+    """Two UR poses equal as transforms (axis-angle has two spellings near π)."""
+    Ta, Tb = pose_to_transform(a), pose_to_transform(b)
+    return (float(np.linalg.norm(Ta[:3, 3] - Tb[:3, 3])) <= tol_m
+            and rotation_angle(Ta[:3, :3], Tb[:3, :3]) <= tol_rad)
+
+
 class UR5Arm(Arm):
     """UR5 through ur_rtde.
 
-    config          : :class:`hardware.config.ArmConfig` with the limits attached
-                      (``config.limits``: :class:`hardware.config.LimitsConfig`)
-    control_factory : ``(host, frequency) -> RTDEControlInterface``-like (default: ur_rtde)
-    receive_factory : ``(host, frequency) -> RTDEReceiveInterface``-like (default: ur_rtde)
-    clock, sleep    : time source and sleep (s) for the speed check and the retries
+    config            : :class:`hardware.config.ArmConfig` with the limits attached
+                        (``config.limits``: :class:`hardware.config.LimitsConfig`)
+    control_factory   : ``(host, frequency) -> RTDEControlInterface``-like (default: ur_rtde)
+    receive_factory   : ``(host, frequency) -> RTDEReceiveInterface``-like (default: ur_rtde)
+    dashboard_factory : ``host -> DashboardClient``-like, connected (default: ur_rtde's)
+    clock, sleep      : time source and sleep (s) for the speed check, the retries and the
+                        waits (program start, asynchronous moves)
+
+    The driver keeps the control script alive and its TCP right:
+
+    * the RTDE watchdog (``arm.watchdog_hz``) is fed on every call while connected —
+      every ``servo`` (its data package updates the watched register), every
+      :meth:`state` / :meth:`status` between them (the controller reads the state each
+      tick, holds included), every poll of an approach move (asynchronous ``moveL``);
+    * after any (re)upload: wait until the program runs, ``setTcp``, read it back with
+      ``getTCPOffset`` and refuse to move until it equals ``T_flange_magnet``;
+    * a link loss (``isConnected()`` false, or the RTDE timestamp not advancing for
+      ``arm.link_timeout_s``) is a :class:`DeviceUnavailable` fault; after any fault the
+      arm moves again only after :meth:`recover` (the controller's Reset) or an
+      approach ``move_to``, both of which re-upload and re-verify.
     """
 
     def __init__(self, config, control_factory=None, receive_factory=None, *,
-                 limits=None, clock=time.monotonic, sleep=time.sleep):
+                 dashboard_factory=None, limits=None, clock=time.monotonic, sleep=time.sleep):
         from hardware.config import arm_limits
 
         lim_cfg = limits if limits is not None else config.limits
@@ -183,14 +242,26 @@ class UR5Arm(Arm):
         self.T_bed_base = np.asarray(config.T_bed_base, float)
         self.T_base_bed = invert(self.T_bed_base)
         self.T_flange_magnet = np.asarray(config.T_flange_magnet, float)
+        self.tcp_pose = transform_to_pose(self.T_flange_magnet)
         self._control_factory = control_factory or _default_control
         self._receive_factory = receive_factory or _default_receive
+        self._dashboard_factory = dashboard_factory or _default_dashboard
         self.control = None
         self.receive = None
+        self.dashboard = None
+        self.generation = ""  # "cb3" / "e-series", from the dashboard at connect
+        self.polyscope_version = ""
         self._last_R: np.ndarray | None = None  # last commanded magnet frame (bed)
         self._roll = 0.0
         self._streaming = False
         self._watchdog_set = False
+        self._servoed = False  # a servo fed the watchdog since the last state read
+        self._ready = False  # program running with the TCP verified since the last fault
+        self._last_ts: float | None = None
+        self._last_ts_clock = 0.0
+        #: what happened on this connection (the emulated session's measurements)
+        self.counters = {"script_uploads": 0, "tcp_readbacks": 0, "tcp_mismatches": 0,
+                         "watchdog_kicks": 0, "link_losses": 0, "recoveries": 0}
         self._connect()
 
     # -- connection ------------------------------------------------------------
@@ -200,10 +271,15 @@ class UR5Arm(Arm):
         last: BaseException | None = None
         for attempt in range(1, tries + 1):
             try:
+                self.dashboard = self._dashboard_factory(cfg.host)
+                self.polyscope_version = str(self.dashboard.polyscopeVersion())
+                self.generation = controller_generation(self.polyscope_version)
+                check_timing(cfg, self.generation)
                 self.receive = self._receive_factory(cfg.host, cfg.frequency_hz)
                 self.control = self._control_factory(cfg.host, cfg.frequency_hz)
                 break
             except DeviceUnavailable:
+                self._disconnect_quietly()
                 raise
             except Exception as e:  # noqa: BLE001 - ur_rtde raises RuntimeError
                 last = e
@@ -216,19 +292,73 @@ class UR5Arm(Arm):
                 f"{cfg.frequency_hz} Hz) after {tries} tries "
                 f"(arm.connect_retries={cfg.connect_retries}): {last}"
             )
-        self.control.setTcp(transform_to_pose(self.T_flange_magnet))
+        try:
+            self._start_program(reupload=False)
+        except BaseException:
+            self._disconnect_quietly()
+            raise
         T_actual = self._actual_T_bed_magnet()
         _, self._roll = roll_of(T_actual[:3, :3])
         self._last_R = T_actual[:3, :3].copy()
 
+    def _start_program(self, reupload: bool) -> None:
+        """(Re)upload the control script if asked or not running, wait until it runs, set
+        the TCP and verify it by reading it back; raise :class:`DeviceFault` otherwise."""
+        cfg, c = self.config, self.control
+        self._ready = False
+        self._streaming = False
+        self._watchdog_set = False
+        if reupload or not c.isProgramRunning():
+            self.counters["script_uploads"] += 1
+            if c.reuploadScript() is False:
+                raise DeviceFault(f"arm (ur5 at {cfg.host}): the control script upload failed")
+        deadline = self._clock() + cfg.program_start_timeout_s
+        while not c.isProgramRunning():
+            self._raise_on_fault(self._read_status(), "program start")
+            if self._clock() > deadline:
+                raise DeviceFault(
+                    f"arm (ur5 at {cfg.host}): the control script is not running "
+                    f"{cfg.program_start_timeout_s:g} s after the upload "
+                    f"(arm.program_start_timeout_s)")
+            self._sleep(0.01)
+        want = self.tcp_pose
+        got: list[float] | None = None
+        for _ in range(3):
+            if c.setTcp(want) is not False:
+                got = [float(v) for v in c.getTCPOffset()]
+                self.counters["tcp_readbacks"] += 1
+                if poses_equal(got, want):
+                    self._ready = True
+                    self._last_ts = None
+                    return
+                self.counters["tcp_mismatches"] += 1
+            self._sleep(0.02)
+        raise DeviceFault(
+            f"arm (ur5 at {cfg.host}): the TCP could not be set — wanted {want} "
+            f"(T_flange_magnet), the controller reports {got}: refusing to move")
+
+    def recover(self) -> None:
+        """After a fault (the controller's Reset): reconnect a lost link, clear nothing the
+        operator must clear (a protective or emergency stop stays a fault), re-upload the
+        script and verify the TCP."""
+        self._ensure_open()
+        self.counters["recoveries"] += 1
+        if not self._link_up():
+            self._disconnect_quietly()
+            self._connect()
+            return
+        self._raise_on_fault(self._status_only(), "recover")
+        self._start_program(reupload=not self.control.isProgramRunning())
+
     def _disconnect_quietly(self) -> None:
-        for itf in (self.control, self.receive):
+        for itf in (self.control, self.receive, self.dashboard):
             if itf is not None:
                 try:
                     itf.disconnect()
                 except Exception:  # noqa: BLE001 - best effort
                     pass
-        self.control = self.receive = None
+        self.control = self.receive = self.dashboard = None
+        self._ready = False
 
     # -- conversion --------------------------------------------------------------
     def target_transform(self, p_actuator, axis) -> tuple[np.ndarray, float]:
@@ -255,7 +385,37 @@ class UR5Arm(Arm):
         return (T_bed_mag @ invert(self.T_flange_magnet))[:3, 3]
 
     # -- faults -------------------------------------------------------------------
-    def _read_status(self) -> ArmStatus:
+    def _link_up(self) -> bool:
+        r, c = self.receive, self.control
+        if r is None or c is None:
+            return False
+        try:
+            return bool(r.isConnected()) and bool(c.isConnected())
+        except Exception:  # noqa: BLE001 - a client in a broken state is a lost link
+            return False
+
+    def _check_link(self) -> None:
+        """Raise :class:`DeviceUnavailable` when the link is gone: the client says so, or the
+        controller's timestamp has not advanced for ``arm.link_timeout_s``."""
+        cfg = self.config
+        if not self._link_up():
+            self._lost("the RTDE client reports the connection closed")
+        ts = float(self.receive.getTimestamp())
+        now = self._clock()
+        if self._last_ts is None or ts != self._last_ts:
+            self._last_ts, self._last_ts_clock = ts, now
+        elif now - self._last_ts_clock > cfg.link_timeout_s:
+            self._lost(f"the controller's RTDE timestamp has not advanced for "
+                       f"{(now - self._last_ts_clock) * 1e3:.0f} ms "
+                       f"(arm.link_timeout_s = {cfg.link_timeout_s:g})")
+
+    def _lost(self, why: str):
+        self._ready = False
+        self._streaming = False
+        self.counters["link_losses"] += 1
+        raise DeviceUnavailable(f"arm (ur5 at {self.config.host}): link lost: {why}")
+
+    def _status_only(self) -> ArmStatus:
         r = self.receive
         prot = bool(r.isProtectiveStopped())
         estop = bool(r.isEmergencyStopped())
@@ -275,6 +435,8 @@ class UR5Arm(Arm):
             faults.append(f"robot_mode_{mode}")
         if not running:
             faults.append("program_stopped")
+        elif not self._ready:
+            faults.append("tcp_not_verified")
         return ArmStatus(
             ok=not faults,
             protective_stop=prot or safety == 3,
@@ -283,15 +445,26 @@ class UR5Arm(Arm):
             faults=tuple(faults),
         )
 
-    def _raise_on_fault(self, status: ArmStatus) -> None:
+    def _read_status(self) -> ArmStatus:
+        self._check_link()
+        st = self._status_only()
+        if not st.ok:
+            self._ready = self._ready and st.faults == ("tcp_not_verified",)
+            self._streaming = False
+        return st
+
+    def _raise_on_fault(self, status: ArmStatus, phase: str = "") -> None:
+        where = f"arm (ur5 at {self.config.host})" + (f", {phase}" if phase else "")
         if status.emergency_stop:
-            raise EmergencyStop(f"arm (ur5 at {self.config.host}): emergency stop "
-                                f"({', '.join(status.faults)})")
+            raise EmergencyStop(f"{where}: emergency stop ({', '.join(status.faults)})")
         if status.protective_stop:
-            raise ProtectiveStop(f"arm (ur5 at {self.config.host}): protective stop "
-                                 f"({', '.join(status.faults)})")
-        if not status.ok:
-            raise DeviceFault(f"arm (ur5 at {self.config.host}): {', '.join(status.faults)}")
+            raise ProtectiveStop(f"{where}: protective stop ({', '.join(status.faults)})")
+        if status.ok:
+            return
+        if phase == "program start" and set(status.faults) <= {"program_stopped",
+                                                                "tcp_not_verified"}:
+            return  # what waiting for a program start looks like
+        raise DeviceFault(f"{where}: {', '.join(status.faults)}")
 
     def _ensure_open(self) -> None:
         if self.closed or self.control is None:
@@ -300,14 +473,22 @@ class UR5Arm(Arm):
     def _check_ready(self) -> None:
         self._raise_on_fault(self._read_status())
 
+    def _kick(self) -> None:
+        """Feed the RTDE watchdog (a data package on the watched register)."""
+        if self._watchdog_set and self.control is not None:
+            if self.control.kickWatchdog() is False:
+                self._raise_on_fault(self._read_status(), "watchdog")
+                raise DeviceFault(f"arm (ur5 at {self.config.host}): kickWatchdog failed")
+            self.counters["watchdog_kicks"] += 1
+
     def move_to(self, p_actuator, axis, speed: float | None = None) -> None:
-        """As :meth:`Arm.move_to`; a control script ended by the RTDE watchdog (or a stop)
-        is restarted first (a stopped script while *streaming* stays a fault)."""
+        """As :meth:`Arm.move_to`; a control script that is not running (ended by a stop, a
+        watchdog, a reconnect) is restarted and its TCP verified first; a protective or
+        emergency stop stays a fault."""
         self._ensure_open()
-        if self._read_status().faults == ("program_stopped",):
-            self.control.reuploadScript()
-            self.control.setTcp(transform_to_pose(self.T_flange_magnet))
-            self._watchdog_set = False
+        st = self._read_status()
+        if not self._ready and not (st.protective_stop or st.emergency_stop):
+            self._start_program(reupload=not st.program_running)
         super().move_to(p_actuator, axis, speed)
 
     def _now(self) -> float:
@@ -318,29 +499,57 @@ class UR5Arm(Arm):
 
     # -- interface -----------------------------------------------------------------
     def _move_to(self, p_actuator: np.ndarray, axis: np.ndarray, speed: float) -> None:
-        """Blocking ``moveL`` to the actuator pose (bed frame), at ``speed`` m/s."""
+        """An asynchronous ``moveL`` to the actuator pose (bed frame) at ``speed`` m/s,
+        polled each controller period (watchdog fed, faults and the link checked) until the
+        TCP is on the target."""
         cfg = self.config
         acc = min(cfg.move_accel_m_s2, self.accel_limit_m_s2)
         T, roll = self.target_transform(p_actuator, axis)
         if self._streaming:
-            self.control.servoStop(self.accel_limit_m_s2 * 4)
+            if self.control.servoStop(self.accel_limit_m_s2 * 4) is False:
+                self._raise_on_fault(self._read_status(), "servoStop")
             self._streaming = False
-        ok = self.control.moveL(transform_to_pose(self.T_base_bed @ T), speed, acc)
-        if ok is False:
-            self._raise_on_fault(self._read_status())
+        self._ensure_watchdog()
+        pose = transform_to_pose(self.T_base_bed @ T)
+        T_now = self._actual_T_bed_magnet()
+        dist = float(np.linalg.norm(T[:3, 3] - T_now[:3, 3]))
+        budget = 2.0 * (dist / speed + speed / acc) + cfg.program_start_timeout_s
+        if self.control.moveL(pose, speed, acc, True) is False:
+            self._raise_on_fault(self._read_status(), "moveL")
             raise DeviceFault(f"arm (ur5 at {cfg.host}): moveL was not executed")
+        t0 = self._clock()
+        period = cfg.servo_time_s
+        while True:
+            self._sleep(period)
+            self._raise_on_fault(self._read_status(), "moveL")
+            self._kick()
+            running = self.control.getAsyncOperationProgress() >= 0
+            T_now = self._actual_T_bed_magnet()
+            err = float(np.linalg.norm(T_now[:3, 3] - T[:3, 3]))
+            ang = rotation_angle(T_now[:3, :3], T[:3, :3])
+            if not running and err < 1e-3 and ang < 1e-2:
+                break
+            if self._clock() - t0 > budget:
+                self.control.stopL(self.accel_limit_m_s2 * 4)
+                raise DeviceFault(
+                    f"arm (ur5 at {cfg.host}): moveL did not reach its target in "
+                    f"{budget:.1f} s ({err * 1e3:.1f} mm, {math.degrees(ang):.1f}° away)")
         self._remember(T, roll)
+
+    def _ensure_watchdog(self) -> None:
+        cfg = self.config
+        if cfg.watchdog_hz > 0 and not self._watchdog_set:
+            if self.control.setWatchdog(cfg.watchdog_hz) is False:
+                self._raise_on_fault(self._read_status(), "setWatchdog")
+                raise DeviceFault(f"arm (ur5 at {cfg.host}): setWatchdog failed")
+            self._watchdog_set = True
 
     def _servo(self, p_actuator: np.ndarray, axis: np.ndarray) -> None:
         """Stream one ``servoL`` target (call at the controller rate)."""
         cfg = self.config
         T, roll = self.target_transform(p_actuator, axis)
-        if cfg.watchdog_hz > 0 and not self._watchdog_set:
-            self.control.setWatchdog(cfg.watchdog_hz)
-            self._watchdog_set = True
-        if self._watchdog_set:
-            self.control.kickWatchdog()
-        self.control.servoL(
+        self._ensure_watchdog()
+        ok = self.control.servoL(
             transform_to_pose(self.T_base_bed @ T),
             0.0,
             0.0,
@@ -348,33 +557,53 @@ class UR5Arm(Arm):
             cfg.lookahead_time_s,
             cfg.gain,
         )
+        if ok is False:
+            self._streaming = False
+            self._raise_on_fault(self._read_status(), "servoL")
+            raise DeviceFault(f"arm (ur5 at {cfg.host}): servoL was not accepted")
         self._streaming = True
+        self._servoed = True
         self._remember(T, roll)
 
     def _remember(self, T: np.ndarray, roll: float) -> None:
         self._last_R = T[:3, :3].copy()
         self._roll = roll
 
+    def _feed(self) -> None:
+        """Between servos (holds, idle): keep the watchdog fed."""
+        if self._servoed:
+            self._servoed = False
+            return
+        if self._ready:
+            self._kick()
+
     def state(self) -> ArmState:
         self._ensure_open()
+        st = self._read_status()
+        self._feed()
         T = self._actual_T_bed_magnet()
         axis, roll = roll_of(T[:3, :3])
-        return ArmState(self._clock(), T[:3, 3].copy(), axis, roll, self._read_status())
+        return ArmState(self._clock(), T[:3, 3].copy(), axis, roll, st)
 
     def status(self) -> ArmStatus:
         self._ensure_open()
-        return self._read_status()
+        st = self._read_status()
+        self._feed()
+        return st
 
     def _stop(self) -> None:
-        """Decelerate now (``servoStop`` while streaming, else ``stopL``)."""
+        """Decelerate now (``servoStop`` while streaming, else ``stopL``); the watchdog
+        stays set and is fed by the state reads that follow."""
         if self.control is None:
             return
         dec = self.accel_limit_m_s2 * 4
         if self._streaming:
-            self.control.servoStop(dec)
             self._streaming = False
+            ok = self.control.servoStop(dec)
         else:
-            self.control.stopL(dec)
+            ok = self.control.stopL(dec)
+        if ok is False and self._link_up() and self.control.isProgramRunning():
+            raise DeviceFault(f"arm (ur5 at {self.config.host}): the stop was not accepted")
 
     @property
     def roll(self) -> float:

@@ -270,18 +270,19 @@ def test_mixed_real_arm_and_sim_devices_construct(tmp_path, world, monkeypatch):
     import hardware.ur5 as ur5
 
     try:
-        from test_ur5 import FakeControl, FakeReceive, FakeRobot, start_pose
+        from test_ur5 import FakeControl, FakeDashboard, FakeReceive, FakeRobot, start_pose
     except ImportError:  # tests/ as a package
-        from tests.test_ur5 import FakeControl, FakeReceive, FakeRobot, start_pose
+        from tests.test_ur5 import FakeControl, FakeDashboard, FakeReceive, FakeRobot, start_pose
 
     c = load_config(write(tmp_path, '[arm]\nbackend = "ur5"\nhost = "10.1.2.3"\n'))
     robot = FakeRobot(start_pose(c.arm))
     monkeypatch.setattr(ur5, "_default_control", lambda h, f: FakeControl(robot, h, f))
     monkeypatch.setattr(ur5, "_default_receive", lambda h, f: FakeReceive(robot, h, f))
+    monkeypatch.setattr(ur5, "_default_dashboard", FakeDashboard)
     with open_devices(c, world=world) as devs:
         assert isinstance(devs.arm, ur5.UR5Arm) and devs.array is world.array
         assert devs.arm.state().status.ok
-    assert ("control", "10.1.2.3", 125.0) in robot.hosts
+    assert ("control", "10.1.2.3", -1.0) in robot.hosts
     assert [k[0] for k in robot.calls].count("stopScript") == 1  # closed safely
 
 

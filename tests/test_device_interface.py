@@ -7,7 +7,9 @@ on a bench, the same classes run against the real devices:
   [RRMA_TEST_MOTOR_ID=1] pytest tests/test_device_interface.py -k Motor``
   (the motor must be free to turn a few degrees).
 
-Arm: :class:`SimArm` and :class:`UR5Arm` (through the ur_rtde stand-in of test_ur5).
+Arm: :class:`SimArm`, :class:`UR5Arm` through the ur_rtde stand-in of test_ur5, and
+:class:`UR5Arm` through the real ur_rtde client against the UR controller emulator
+(hardware/sim/ur_controller.py, its own process on a loopback address of its own).
 Array: :class:`SimMagnetometerArray` and :class:`SerialMagnetometerArray` fed by the
 simulated acquisition board over a byte pipe.
 """
@@ -47,9 +49,16 @@ from hardware.sim.motor_model import MotorModel
 from hardware.sim.sources import FieldSources
 
 try:  # the ur_rtde stand-in lives with the UR5 driver's own tests
-    from test_ur5 import ARM_TOML, FakeControl, FakeReceive, FakeRobot, start_pose
+    from test_ur5 import ARM_TOML, FakeControl, FakeDashboard, FakeReceive, FakeRobot, start_pose
 except ImportError:  # tests/ as a package
-    from tests.test_ur5 import ARM_TOML, FakeControl, FakeReceive, FakeRobot, start_pose
+    from tests.test_ur5 import (
+        ARM_TOML,
+        FakeControl,
+        FakeDashboard,
+        FakeReceive,
+        FakeRobot,
+        start_pose,
+    )
 
 # =========================================================================================
 # Motor
@@ -297,7 +306,7 @@ class TestArmUR5(ArmBackToBack):
         cfg = parse_config(ARM_TOML).arm
         robot = FakeRobot(start_pose(cfg, p=np.array([0.0, 0.0, 0.25])))
         arm = UR5Arm(cfg, lambda h, f: FakeControl(robot, h, f),
-                     lambda h, f: FakeReceive(robot, h, f))
+                     lambda h, f: FakeReceive(robot, h, f), dashboard_factory=FakeDashboard)
 
         def inject(kind):
             if kind == "protective":
@@ -307,6 +316,50 @@ class TestArmUR5(ArmBackToBack):
 
         yield arm, inject
         arm.close()
+
+
+def _wait_until(pred, what: str, timeout: float = 30.0, poll: float = 0.005):
+    """Wait for an event (not for a time): ``pred()`` true, or fail naming ``what``."""
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(poll)
+
+
+class TestArmUR5Emulated(ArmBackToBack):
+    """The same interface through the installed ur_rtde against the emulated controller."""
+
+    @pytest.fixture
+    def rig(self):
+        pytest.importorskip("rtde_control")
+        from hardware.config import parse_config
+        from hardware.sim.ur_controller import EmulatorConfig, UREmulator, free_loopback_host
+        from hardware.ur5 import UR5Arm
+
+        host = free_loopback_host()
+        toml = {"arm": dict(ARM_TOML["arm"], host=host)}
+        cfg = parse_config(toml).arm
+        T_bed_mag = np.eye(4)
+        T_bed_mag[:3, 3] = [0.0, 0.0, 0.25]
+        from hardware.ur5 import transform_to_pose
+        T_base_flange = (np.linalg.inv(cfg.T_bed_base) @ T_bed_mag
+                         @ np.linalg.inv(cfg.T_flange_magnet))
+        emu = UREmulator(EmulatorConfig(
+            host=host, initial_flange_pose=tuple(transform_to_pose(T_base_flange)))).start()
+        arm = None
+        try:
+            arm = UR5Arm(cfg)
+
+            def inject(kind):
+                emu.inject("protective_stop" if kind == "protective" else "emergency_stop")
+                _wait_until(lambda: not arm.status().ok, f"the driver to see the {kind} stop")
+
+            yield arm, inject
+        finally:
+            if arm is not None:
+                arm.close()
+            emu.stop()
 
 
 # =========================================================================================

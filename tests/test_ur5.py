@@ -1,4 +1,6 @@
-"""UR5 driver against an injected stand-in for ur_rtde's control and receive interfaces."""
+"""UR5 driver against an injected stand-in for ur_rtde's control and receive interfaces:
+the pose conversion, the limits and the fault mapping, call by call. The driver against
+the real ur_rtde client and the UR controller emulator: tests/test_ur_emulator.py."""
 
 from __future__ import annotations
 
@@ -42,9 +44,22 @@ class FakeRobot:
         self.program_running = True
         self.connect_failures = 0
         self.hosts: list[tuple] = []
+        self.tcp_offset = [0.0] * 6
+        self.timestamp = 0.0
+
 
     def sent(self, name):
         return [c for c in self.calls if c[0] == name]
+
+class FakeDashboard:
+    def __init__(self, host, version="3.15.7.106331"):
+        self.version = version
+
+    def polyscopeVersion(self):
+        return self.version
+
+    def disconnect(self):
+        pass
 
 
 class FakeControl:
@@ -60,8 +75,19 @@ class FakeControl:
 
     def setTcp(self, pose):
         self._rec("setTcp", list(pose))
+        self.r.tcp_offset = list(pose)
+        return True
 
-    def moveL(self, pose, speed, acceleration):
+    def getTCPOffset(self):
+        return list(self.r.tcp_offset)
+
+    def isConnected(self):
+        return True
+
+    def getAsyncOperationProgress(self):
+        return -1
+
+    def moveL(self, pose, speed, acceleration, asynchronous=False):
         self._rec("moveL", list(pose), speed, acceleration)
         self.r.tcp = list(pose)
         return True
@@ -104,6 +130,13 @@ class FakeReceive:
 
     def getActualTCPPose(self):
         return list(self.r.tcp)
+
+    def isConnected(self):
+        return True
+
+    def getTimestamp(self):
+        self.r.timestamp += 0.008
+        return self.r.timestamp
 
     def isProtectiveStopped(self):
         return self.r.protective
@@ -161,7 +194,9 @@ def arm(cfg, robot):
         cfg,
         control_factory=lambda h, f: FakeControl(robot, h, f),
         receive_factory=lambda h, f: FakeReceive(robot, h, f),
+        dashboard_factory=FakeDashboard,
         clock=lambda: 0.0,
+        sleep=lambda s: None,
     )
     yield a
     a.close()
@@ -175,8 +210,8 @@ def bed_transform(cfg, pose):
 
 
 def test_connect_sets_tcp_to_the_magnet(arm, robot, cfg):
-    assert ("receive", "10.0.0.5", 125.0) in robot.hosts
-    assert ("control", "10.0.0.5", 125.0) in robot.hosts
+    assert ("receive", "10.0.0.5", -1.0) in robot.hosts
+    assert ("control", "10.0.0.5", -1.0) in robot.hosts
     (call,) = robot.sent("setTcp")
     T = pose_to_transform(call[1])
     np.testing.assert_allclose(T[:3, 3], [0.0, 0.0, 0.085], atol=1e-12)
@@ -190,8 +225,8 @@ def test_connect_retries_then_succeeds(cfg):
     robot.connect_failures = 2
     sleeps = []
     UR5Arm(cfg, lambda h, f: FakeControl(robot, h, f), lambda h, f: FakeReceive(robot, h, f),
-           sleep=sleeps.append).close()
-    assert len(sleeps) == 2 and robot.hosts.count(("control", "10.0.0.5", 125.0)) == 1
+           dashboard_factory=FakeDashboard, sleep=sleeps.append).close()
+    assert len(sleeps) == 2 and robot.hosts.count(("control", "10.0.0.5", -1.0)) == 1
 
 
 def test_connect_gives_up_naming_host_and_tries(cfg):
@@ -199,7 +234,7 @@ def test_connect_gives_up_naming_host_and_tries(cfg):
     robot.connect_failures = 10
     with pytest.raises(DeviceUnavailable) as ei:
         UR5Arm(cfg, lambda h, f: FakeControl(robot, h, f), lambda h, f: FakeReceive(robot, h, f),
-               sleep=lambda s: None)
+               dashboard_factory=FakeDashboard, sleep=lambda s: None)
     msg = str(ei.value)
     assert "arm.host='10.0.0.5'" in msg and "3 tries" in msg and "Could not connect" in msg
 
@@ -272,10 +307,12 @@ def test_closest_roll_beats_every_other_roll(axis, rv_prev):
 # -- streaming -------------------------------------------------------------------------------
 
 
-def test_servo_sends_servoL_with_config_and_kicks_the_watchdog(cfg, robot):
+def test_servo_sends_servoL_with_config_and_state_reads_feed_the_watchdog(cfg, robot):
+    """servoL's own data package feeds the watchdog; a state read with no servo since the
+    last one (a hold) kicks it, so that a pause never starves the RTDE watchdog."""
     t = [0.0]
     arm = UR5Arm(cfg, lambda h, f: FakeControl(robot, h, f), lambda h, f: FakeReceive(robot, h, f),
-                 clock=lambda: t[0])
+                 dashboard_factory=FakeDashboard, clock=lambda: t[0], sleep=lambda s: None)
     for k in range(5):
         t[0] = 0.01 * k
         arm.servo(P0 + [0.0005 * k, 0.0, 0.0], AXIS0)
@@ -283,11 +320,17 @@ def test_servo_sends_servoL_with_config_and_kicks_the_watchdog(cfg, robot):
     assert len(calls) == 5
     for k, c in enumerate(calls):
         _, pose, speed, acc, time_, lookahead, gain = c
-        assert (speed, acc, time_, lookahead, gain) == (0.0, 0.0, 0.01, 0.1, 300.0)
+        assert (speed, acc, time_, lookahead, gain) == (0.0, 0.0, 0.008, 0.1, 300.0)
         np.testing.assert_allclose(bed_transform(cfg, pose)[:3, 3], P0 + [0.0005 * k, 0, 0],
                                    atol=1e-9)
     assert robot.sent("setWatchdog") == [("setWatchdog", 10.0)]
-    assert len(robot.sent("kickWatchdog")) == 5
+    assert robot.sent("kickWatchdog") == []
+    arm.state()  # the tick's read right after a servo: fed by that servo
+    assert robot.sent("kickWatchdog") == []
+    arm.stop()
+    for _ in range(3):  # holding: every read feeds it
+        arm.state()
+    assert len(robot.sent("kickWatchdog")) == 3
     arm.close()
     assert ("servoStop", cfg.limits.arm_max_accel_m_s2 * 4) in robot.calls
 
@@ -330,7 +373,7 @@ def test_reach_limit(cfg, robot):
 
     lim = dataclasses.replace(cfg.limits, reach_m=0.4)
     arm = UR5Arm(cfg, lambda h, f: FakeControl(robot, h, f), lambda h, f: FakeReceive(robot, h, f),
-                 limits=lim)
+                 dashboard_factory=FakeDashboard, sleep=lambda s: None, limits=lim)
     with pytest.raises(LimitViolation, match="reach_m"):
         arm.move_to([0.2, 0.0, 0.3], AXIS0)
     arm.close()
@@ -381,7 +424,8 @@ def test_robot_not_running_is_reported(arm, robot):
 
 
 def test_close_is_safe_twice_and_stops(cfg, robot):
-    arm = UR5Arm(cfg, lambda h, f: FakeControl(robot, h, f), lambda h, f: FakeReceive(robot, h, f))
+    arm = UR5Arm(cfg, lambda h, f: FakeControl(robot, h, f), lambda h, f: FakeReceive(robot, h, f),
+                 dashboard_factory=FakeDashboard, sleep=lambda s: None)
     with arm:
         arm.move_to(P0, AXIS0)
     arm.close()

@@ -344,6 +344,9 @@ class Controller:
         elif k == CommandKind.RESET:
             if s in _LATCHED:
                 self._set_state(S.IDLE, "")
+                # the arm back to a state it can move from (a UR5 restarts its script and
+                # re-verifies its TCP); a fault that still holds latches again, named
+                self._call(self.arm, "recover")
                 self._lost_ticks = 0
                 self._watchdog.rearm()
                 self._drive.failed_tick = None

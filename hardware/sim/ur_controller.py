@@ -307,7 +307,8 @@ class URControllerCore:
         self.async_wr_count = self.async_op_id = 0
         self.link_down = False
         self.messages: list[tuple[float, str]] = []
-        self.stats: dict[str, Any] = {"programs_started": 0, "uploads": 0, "set_tcp": 0, "get_tcp_offset": 0,
+        self.stats: dict[str, Any] = {"programs_started": 0, "uploads": 0, "set_tcp": 0,
+                      "get_tcp_offset": 0,
                       "watchdog_stops": 0, "program_stops": 0, "ik_failures": 0,
                       "servo_commands": 0, "rtde_connections": 0, "data_packages_in": 0,
                       "last_stop_reason": ""}
@@ -1156,7 +1157,12 @@ class UREmulator:
         if not self._conn.poll(timeout):
             self.stop()
             raise RuntimeError(f"UR emulator on {self.host} did not start within {timeout} s")
-        kind, val = self._conn.recv()
+        try:
+            kind, val = self._conn.recv()
+        except EOFError:
+            kind, val = "error", ("the emulator process ended at start (a script that starts "
+                                  "it needs an `if __name__ == \"__main__\":` guard: the "
+                                  "process is spawned)")
         if kind != "ready":
             self.stop()
             raise RuntimeError(f"UR emulator on {self.host} failed to start: {val}")
