@@ -11,6 +11,7 @@ Exception hierarchy (every device error derives from :class:`HardwareError`)::
      ├── DeviceUnavailable      library missing or device unreachable (says device, setting, tries)
      ├── DeviceTimeout          no reply / no frame within the configured time
      │    └── StaleFrame        the magnetometer stream stalled (> one frame period)
+     ├── UnsupportedCommand     the connected firmware lacks the command (nothing was sent)
      ├── LimitViolation         a command would leave the operating limits (nothing was sent)
      │    └── WorkspaceError    a pose target outside the arm's workspace
      └── DeviceFault            the device reports a fault state
@@ -63,6 +64,11 @@ class DeviceTimeout(HardwareError, TimeoutError):
 
 class StaleFrame(DeviceTimeout):
     """The magnetometer array delivered no new frame within one frame period."""
+
+
+class UnsupportedCommand(HardwareError, NotImplementedError):
+    """The connected device's firmware has no such command (nothing was sent); the
+    message names the device, the command and the firmware."""
 
 
 class LimitViolation(HardwareError, ValueError):
@@ -342,42 +348,58 @@ class Arm(Device):
 
 class _MotorStatusFields(NamedTuple):
     temperature: float  # °C
-    iq: int  # torque current, raw (−2048..2048 ↔ −33..33 A on the RMD-L-90)
+    iq: int  # torque current, raw as the drive sends it (see ``iq_a`` for amperes)
     speed: float  # dps
-    encoder: int  # raw single-turn encoder count
+    encoder: int  # single-turn encoder count (14-bit scale, 0…16383)
 
 
 class MotorStatus(_MotorStatusFields):
     """Motor status (contract 5): unpacks as ``temperature, iq, speed, encoder``.
 
-    ``errors`` (decoded error flags, e.g. ``("over_temperature",)``) rides along as
-    an attribute and is not part of the tuple (so 4-way unpacking keeps working).
+    ``iq`` is the drive's raw torque current, whose unit depends on the firmware: GYEMS
+    V1.6x ±2048 ↔ ±33 A (≈ 0.0161 A/LSB), MyActuator V3 0.01 A/LSB. ``iq_a`` is the same
+    current in amperes (None if the backend does not know it). ``encoder`` is a
+    single-turn count on the 14-bit scale (V3 replies carry a 1 °/LSB shaft angle
+    instead, converted to that scale; ``angle_deg`` then holds the angle itself).
+
+    ``errors`` (decoded error flags, e.g. ``("over_temperature",)``), ``iq_a`` and
+    ``angle_deg`` ride along as attributes and are not part of the tuple (so 4-way
+    unpacking keeps working).
     """
 
     errors: tuple[str, ...] = ()
+    iq_a: float | None = None
+    angle_deg: float | None = None
 
-    def __new__(cls, temperature, iq, speed, encoder, errors=()):
+    def __new__(cls, temperature, iq, speed, encoder, errors=(), iq_a=None, angle_deg=None):
         self = super().__new__(cls, temperature, iq, speed, encoder)
         self.errors = tuple(errors)
+        self.iq_a = None if iq_a is None else float(iq_a)
+        self.angle_deg = None if angle_deg is None else float(angle_deg)
         return self
 
     def __repr__(self) -> str:
         return (
             f"MotorStatus(temperature={self.temperature!r}, iq={self.iq!r}, "
-            f"speed={self.speed!r}, encoder={self.encoder!r}, errors={self.errors!r})"
+            f"speed={self.speed!r}, encoder={self.encoder!r}, errors={self.errors!r}, "
+            f"iq_a={self.iq_a!r}, angle_deg={self.angle_deg!r})"
         )
 
 
 @dataclass(frozen=True)
 class MotorReply:
     """A drive's reply to a control command (speed or position): what the controller
-    reads back in the same exchange. temperature °C, iq raw, speed dps, encoder raw
-    single-turn count (the RMD's 0x9C/0xA1–0xA6 reply)."""
+    reads back in the same exchange. temperature °C, iq raw (firmware unit, see
+    :class:`MotorStatus`), speed dps, encoder single-turn count on the 14-bit scale (the
+    RMD's 0x9C/0xA1–0xA6 reply); ``iq_a`` the current in A, ``angle_deg`` the shaft angle
+    (deg) where the reply carries one (MyActuator V3), else None."""
 
     temperature: int
     iq: int
     speed: int
     encoder: int
+    iq_a: float | None = None
+    angle_deg: float | None = None
 
 
 class Motor(Device):

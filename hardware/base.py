@@ -21,5 +21,6 @@ from core.devices import (  # noqa: F401
     MotorStatus,
     ProtectiveStop,
     StaleFrame,
+    UnsupportedCommand,
     WorkspaceError,
 )

@@ -41,7 +41,11 @@ def rig(channel):
     bus_sim = can.Bus(interface="virtual", channel=channel)
     sniffer = can.Bus(interface="virtual", channel=channel)
     sim = SimRmdMotor(bus_sim, motor_id=1, model=model)
-    drv = RmdMotor(bus_drv, motor_id=1, timeout=0.5)
+    drv = RmdMotor(bus_drv, motor_id=1, timeout=0.5)  # protocol "auto": probes with 0x9A
+    probe = sniffed(sniffer, 2)
+    assert [(m.arbitration_id, bytes(m.data)) for m in probe] == [
+        (0x141, bytes.fromhex("9A 00 00 00 00 00 00 00")), (0x141, probe[1].data)]
+    assert drv.protocol == "v1"
     yield drv, sim, model, clock, sniffer
     drv.close()
     sim.shutdown()
@@ -219,7 +223,7 @@ def test_single_turn_direction_ccw_goes_down(rig):
 def test_timeout_names_motor_command_and_time(channel):
     bus = can.Bus(interface="virtual", channel=channel)
     try:
-        drv = RmdMotor(bus, motor_id=3, timeout=0.02)
+        drv = RmdMotor(bus, motor_id=3, timeout=0.02, protocol="v1")  # no probe at connect
         with pytest.raises(DeviceTimeout) as ei:
             drv.read_multi_turn_angle()
         msg = str(ei.value)
@@ -255,13 +259,16 @@ def test_unrelated_frames_are_skipped(rig, channel):
 
 
 def test_v3_reply_id_accepted(channel):
+    # was: a sim with reply_base_id=0x240 but V1 encodings, a drive that does not exist;
+    # a V3 drive (0x240 + id) also encodes 0x92 as V3 does (int32 in bytes 4-7)
     bus_drv = can.Bus(interface="virtual", channel=channel)
     bus_sim = can.Bus(interface="virtual", channel=channel)
     model = MotorModel(clock=ManualClock())
     model.set_angle_origin(-5.0)
-    sim = SimRmdMotor(bus_sim, motor_id=2, model=model, reply_base_id=0x240)
+    sim = SimRmdMotor(bus_sim, motor_id=2, model=model, protocol="v3")
     try:
         drv = RmdMotor(bus_drv, motor_id=2, timeout=0.5)
+        assert drv.protocol == "v3" and drv.reply_ids == (0x242,)
         assert drv.read_multi_turn_angle() == pytest.approx(-5.0)
     finally:
         sim.shutdown()
@@ -274,7 +281,9 @@ def test_other_motor_id_gets_no_answer(channel):
     bus_sim = can.Bus(interface="virtual", channel=channel)
     sim = SimRmdMotor(bus_sim, motor_id=1)
     try:
-        drv = RmdMotor(bus_drv, motor_id=2, timeout=0.05)
+        with pytest.raises(DeviceTimeout, match="motor 2"):  # the probe at connect
+            RmdMotor(bus_drv, motor_id=2, timeout=0.05)
+        drv = RmdMotor(bus_drv, motor_id=2, timeout=0.05, protocol="v1")
         with pytest.raises(DeviceTimeout, match="motor 2"):
             drv.read_status()
     finally:
@@ -299,7 +308,7 @@ def test_status_from_a_responder_without_0x9A(channel):
     th = threading.Thread(target=peer, daemon=True)
     th.start()
     try:
-        drv = RmdMotor(bus_drv, timeout=0.05)
+        drv = RmdMotor(bus_drv, timeout=0.05, protocol="v1")
         temperature, iq, speed, encoder = s = drv.read_status()
         assert (temperature, iq, speed, encoder) == (45, 16, 180.0, 0x3FFF)
         assert s.errors == ("status1_unavailable",) and drv.status1_timeouts == 1
@@ -314,7 +323,7 @@ def test_send_failure_is_device_unavailable(channel):
     from hardware.base import DeviceUnavailable
 
     bus = can.Bus(interface="virtual", channel=channel)
-    drv = RmdMotor(bus, motor_id=5)
+    drv = RmdMotor(bus, motor_id=5, protocol="v1")
     bus.shutdown()  # a bus that went away
     with pytest.raises(DeviceUnavailable, match="motor 5"):
         drv.set_speed(10)
@@ -348,6 +357,6 @@ def test_default_model_uses_wall_clock(channel):
         drv.set_speed(360)
         time.sleep(0.1)
         assert drv.read_multi_turn_angle() > 0.0
-        assert sim.requests_answered == 2
+        assert sim.requests_answered == 3  # the protocol probe (0x9A), 0xA2, 0x92
     bus_drv.shutdown()
     bus_sim.shutdown()

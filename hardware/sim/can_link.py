@@ -69,25 +69,38 @@ class InlinePeerBus(can.BusABC):
 class MotorLink:
     """RmdMotor ↔ SimRmdMotor over CAN (``kind``: "inline" or "virtual", module doc).
 
+    ``protocol``: the simulated drive's firmware ("v1" or "v3"); ``driver_protocol``: the
+    driver's (default: the same, so connecting sends no probe; "auto" probes the peer).
     ``motor`` is the driver the controller uses; ``sim`` the simulated drive; ``close()``
     closes the driver, the peer and the buses (safe to call twice).
     """
 
     def __init__(self, model=None, kind: str = "virtual", motor_id: int = 1,
-                 timeout: float = SIM_CAN_TIMEOUT_S):
+                 timeout: float = SIM_CAN_TIMEOUT_S, protocol: str = "v1",
+                 driver_protocol: str | None = None):
         if kind not in CAN_KINDS:
             raise ValueError(f"CAN link kind must be one of {', '.join(CAN_KINDS)}, "
                              f"got {kind!r}")
         channel = f"rrma-sim-motor-{os.getpid()}-{next(_channels)}"
         self.kind = kind
-        self._buses: list[can.BusABC] = [can.Bus(interface="virtual", channel=channel)]
-        self.sim = SimRmdMotor(self._buses[0], motor_id=motor_id, model=model)
-        if kind == "virtual":
-            self._buses.append(can.Bus(interface="virtual", channel=channel))
-        else:  # the peer's own thread listens on a channel nobody else uses
-            self._buses.append(InlinePeerBus(self.sim))
-        self.motor = RmdMotor(self._buses[1], motor_id=motor_id, timeout=timeout)
         self._closed = False
+        self._buses: list[can.BusABC] = [can.Bus(interface="virtual", channel=channel)]
+        try:
+            self.sim = SimRmdMotor(self._buses[0], motor_id=motor_id, model=model,
+                                   protocol=protocol)
+            if kind == "virtual":
+                self._buses.append(can.Bus(interface="virtual", channel=channel))
+            else:  # the peer's own thread listens on a channel nobody else uses
+                self._buses.append(InlinePeerBus(self.sim))
+            self.motor = RmdMotor(self._buses[1], motor_id=motor_id, timeout=timeout,
+                                  protocol=driver_protocol or protocol)
+        except BaseException:
+            sim = getattr(self, "sim", None)
+            if sim is not None:
+                sim.shutdown()
+            for b in self._buses:
+                b.shutdown()
+            raise
 
     def close(self) -> None:
         if self._closed:

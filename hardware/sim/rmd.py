@@ -1,27 +1,40 @@
 """Simulated RMD servo: answers the RMD CAN protocol (see :mod:`hardware.rmd`) on any bus.
 
 A peer of the real motor, not a mock: it listens on a python-can bus from its
-own thread, decodes the same frames, drives a :class:`MotorModel` and replies
-as the V1/V2 firmware does (same arbitration id ``0x140 + motor_id``, command
-byte echoed). With python-can's ``virtual`` interface, give the simulated motor
-its own bus instance on the driver's channel (a virtual bus does not receive
-its own messages).
+own thread, decodes the same frames with the same codec, drives a :class:`MotorModel`
+and replies as the chosen firmware does (``protocol``):
+
+* ``"v1"`` (default) — GYEMS V1.6x: replies from ``0x140 + motor_id``, V1 encodings;
+* ``"v3"`` — MyActuator V3 (Motor Motion Protocol V4.2): replies from ``0x240 + motor_id``,
+  V3 encodings; ignores (does not answer) the commands V4.2 lacks (0x88, 0x9B, 0xA3,
+  0xA5); answers 0xB2 (version date), 0xB3 (communication-interruption timeout) and
+  0xB5 (model). With a 0xB3 timeout set, it cuts its output (the shaft is brought to
+  rest, mode "off") when no frame for it has arrived for that long, on the model's
+  clock; the next frame restores communication and the next control command runs again.
+
+With python-can's ``virtual`` interface, give the simulated motor its own bus instance on
+the driver's channel (a virtual bus does not receive its own messages).
 
 Simulation parameters (units, sources):
 * encoder_bits 14 (0…16383 per turn) — *estimate* for the RMD-L-90's encoder.
 * voltage_v 24 V — the RMD-L-90's rated supply (GYEMS catalogue).
-* iq_per_dps 0.05 raw LSB per dps — *estimate*, viscous load of the bearing/magnet.
+* iq_a_per_dps 0.0008 A per dps — *estimate*, viscous load of the bearing/magnet
+  (≈ 0.05 V1 LSB per dps).
+* model_name "L-90V3" and version_date 20220206 (V3 only) — placeholders: the V4.2
+  document's examples, not a real drive's values.
 * Torque control (0xA1) is not modelled: the shaft keeps its current command.
 """
 
 from __future__ import annotations
 
+import struct
 import threading
+from collections import Counter
 
 from hardware import rmd
 from hardware.sim.motor_model import MotorModel
 
-_ERROR_FLAG = {name: bit for bit, name in rmd.ERROR_BITS.items()}
+SIM_PROTOCOLS = ("v1", "v3")
 
 
 class SimRmdMotor:
@@ -30,7 +43,9 @@ class SimRmdMotor:
     bus      : python-can ``BusABC`` (not owned)
     motor_id : 1…32
     model    : the shaft dynamics to drive (default: a new wall-clock MotorModel)
-    reply_base_id : 0x140 (V1/V2, default) or 0x240 (V3 drivers)
+    protocol : "v1" (GYEMS V1.6x, default) or "v3" (MyActuator V4.2), module docstring
+    comm_timeout_ms : V3: the communication-interruption timeout at power-up (0 = off;
+               0xB3 changes it)
     """
 
     def __init__(
@@ -39,29 +54,50 @@ class SimRmdMotor:
         motor_id: int = 1,
         model: MotorModel | None = None,
         *,
+        protocol: str = "v1",
         encoder_bits: int = 14,
         voltage_v: float = 24.0,
-        iq_per_dps: float = 0.05,
-        reply_base_id: int = rmd.REQUEST_BASE_ID,
+        iq_a_per_dps: float = 0.0008,
+        comm_timeout_ms: int = 0,
+        model_name: str = "L-90V3",
+        version_date: int = 20220206,
         poll_s: float = 0.02,
     ):
         motor_id = rmd.check_motor_id(motor_id)
-        if reply_base_id not in (rmd.REQUEST_BASE_ID, rmd.REPLY_BASE_ID_V3):
-            raise ValueError(f"reply_base_id must be 0x140 or 0x240, got 0x{reply_base_id:X}")
+        if protocol not in SIM_PROTOCOLS:
+            raise ValueError(f"protocol must be one of {', '.join(SIM_PROTOCOLS)}, "
+                             f"got {protocol!r}")
         if not 8 <= encoder_bits <= 16:
             raise ValueError(f"encoder_bits must be in [8, 16], got {encoder_bits}")
+        if not 0 <= int(comm_timeout_ms) <= 2**32 - 1:
+            raise ValueError(f"comm_timeout_ms must be in [0, 2**32 - 1] ms, got "
+                             f"{comm_timeout_ms}")
+        rmd.V3.encode_model(model_name)  # checks: at most 7 ASCII characters
         self.bus = bus
         self.motor_id = motor_id
+        self.protocol = protocol
+        self.codec = rmd.CODECS[protocol]
         self.model = model if model is not None else MotorModel()
         self.encoder_bits = encoder_bits
         self.voltage_v = float(voltage_v)
-        self.iq_per_dps = float(iq_per_dps)
+        self.iq_a_per_dps = float(iq_a_per_dps)
+        self.model_name = model_name
+        self.version_date = int(version_date)
         self.request_id = rmd.REQUEST_BASE_ID + motor_id
-        self.reply_id = reply_base_id + motor_id
+        self.reply_id = self.codec.reply_base_id + motor_id
         self.poll_s = float(poll_s)
         self.encoder_offset = 0
         self.requests_answered = 0
+        self.requests_ignored = 0  # frames for us with a command this firmware lacks
+        self.commands_seen: Counter[int] = Counter()  # command byte → frames for us
         self.respond = True  # set False to simulate a silent (unplugged) motor
+        self.comm_timeout_ms = int(comm_timeout_ms)
+        self.comm_timeouts = 0  # how often the interruption protection cut the output
+        #: set when the interruption protection cuts the output (tests wait for it)
+        self.comm_timeout_event = threading.Event()
+        self._last_frame_t: float | None = None  # model clock of the last frame for us
+        self._cut = False  # the protection has cut the output; cleared by the next frame
+        self._wd_lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(
             target=self._loop, name=f"SimRmdMotor-{motor_id}", daemon=True
@@ -90,6 +126,7 @@ class SimRmdMotor:
         import can
 
         while not self._stop.is_set():
+            self.check_comm_timeout()
             try:
                 msg = self.bus.recv(timeout=self.poll_s)
             except (can.CanError, OSError, ValueError):
@@ -117,39 +154,63 @@ class SimRmdMotor:
                 if self._stop.is_set():
                     return
 
+    def check_comm_timeout(self) -> bool:
+        """V3 communication-interruption protection: cut the output if no frame for us
+        has arrived for ``comm_timeout_ms`` (model clock). True if it cut it now."""
+        if self.protocol != "v3" or self.comm_timeout_ms <= 0:
+            return False
+        with self._wd_lock:
+            if self._cut or self._last_frame_t is None:
+                return False
+            if self.model.clock() - self._last_frame_t <= self.comm_timeout_ms * 1e-3:
+                return False
+            self._cut = True
+            self.comm_timeouts += 1
+        self.model.off()
+        self.comm_timeout_event.set()
+        return True
+
+    def _frame_seen(self, cmd: int) -> None:
+        self.check_comm_timeout()  # a late frame: the silence before it still counts
+        with self._wd_lock:
+            self._last_frame_t = self.model.clock()
+            self._cut = False
+        self.commands_seen[cmd] += 1
+
     def _encoder(self, angle_deg: float) -> int:
-        counts = 1 << self.encoder_bits
-        return int(round((angle_deg % 360.0) / 360.0 * counts)) % counts
+        return rmd.degrees_to_counts(angle_deg, 1 << self.encoder_bits)
 
     def _error_bits(self) -> int:
+        flag = {name: bit for bit, name in self.codec.error_bits.items()}
         bits = 0
         for name in self.model.errors:
-            bits |= _ERROR_FLAG.get(name, 0)
+            bits |= flag.get(name, 0)
         return bits
 
     def _status2(self, cmd: int) -> bytes:
         angle = self.model.angle_deg
         speed = self.model.speed_dps
-        iq = 0 if self.model.mode == "off" else round(self.iq_per_dps * speed)
+        iq_a = 0.0 if self.model.mode == "off" else self.iq_a_per_dps * speed
         enc = (self._encoder(angle) - self.encoder_offset) % (1 << self.encoder_bits)
-        return rmd.encode_status2(
-            cmd, round(self.model.temperature_c), iq, round(speed), enc
-        )
+        return self.codec.encode_reply(cmd, self.model.temperature_c, iq_a, speed, angle, enc)
 
     def _status1(self, cmd: int) -> bytes:
-        return rmd.encode_status1(
-            cmd, round(self.model.temperature_c), self.voltage_v, self._error_bits()
-        )
+        return self.codec.encode_status1(cmd, self.model.temperature_c, self.voltage_v,
+                                         self._error_bits(), brake_released=True)
 
     def handle(self, data: bytes) -> bytes | None:
         """The reply to one request frame (None for commands the firmware ignores)."""
         cmd = data[0]
+        self._frame_seen(cmd)
+        if not self.codec.supports(cmd):
+            self.requests_ignored += 1
+            return None
         m = self.model
         if cmd in (rmd.CMD_OFF, rmd.CMD_STOP, rmd.CMD_RUN):
             {rmd.CMD_OFF: m.off, rmd.CMD_STOP: m.stop, rmd.CMD_RUN: m.run}[cmd]()
             return rmd.frame(cmd)
         if cmd == rmd.CMD_READ_MULTI_TURN:
-            return rmd.encode_int56(cmd, round(m.angle_deg * 100.0))
+            return self.codec.encode_multi_turn(m.angle_deg)
         if cmd == rmd.CMD_READ_SINGLE_TURN:
             return rmd.encode_single_turn_reply(m.angle_deg)
         if cmd == rmd.CMD_READ_ENCODER:
@@ -161,25 +222,23 @@ class SimRmdMotor:
         if cmd == rmd.CMD_CLEAR_ERRORS:
             m.errors.clear()
             return self._status1(cmd)
-        if cmd == rmd.CMD_READ_STATUS2:
-            return self._status2(cmd)
-        if cmd == rmd.CMD_TORQUE:
+        if cmd in (rmd.CMD_READ_STATUS2, rmd.CMD_TORQUE):
             return self._status2(cmd)
         if cmd == rmd.CMD_SPEED:
-            (raw,) = rmd.struct.unpack_from("<i", data, 4)
+            (raw,) = struct.unpack_from("<i", data, 4)
             m.set_speed(raw * 0.01)
             return self._status2(cmd)
         if cmd in (rmd.CMD_POSITION_MULTI, rmd.CMD_POSITION_MULTI_SPEED):
-            (raw,) = rmd.struct.unpack_from("<i", data, 4)
+            (raw,) = struct.unpack_from("<i", data, 4)
             limit = None
             if cmd == rmd.CMD_POSITION_MULTI_SPEED:
-                (limit,) = rmd.struct.unpack_from("<H", data, 2)
+                (limit,) = struct.unpack_from("<H", data, 2)
             m.set_position(raw * 0.01, limit or None)
             return self._status2(cmd)
         if cmd in (rmd.CMD_POSITION_SINGLE, rmd.CMD_POSITION_SINGLE_SPEED):
             direction = data[1]
-            (limit,) = rmd.struct.unpack_from("<H", data, 2)
-            (raw,) = rmd.struct.unpack_from("<H", data, 4)
+            (limit,) = struct.unpack_from("<H", data, 2)
+            (raw,) = struct.unpack_from("<H", data, 4)
             now = m.angle_deg
             delta = (raw * 0.01 - now) % 360.0  # clockwise = increasing angle
             if direction == rmd.DIR_CCW and delta > 0:
@@ -187,4 +246,12 @@ class SimRmdMotor:
             speed = limit if cmd == rmd.CMD_POSITION_SINGLE_SPEED and limit else None
             m.set_position(now + delta, speed)
             return self._status2(cmd)
+        if cmd == rmd.CMD_COMM_TIMEOUT:
+            self.comm_timeout_ms = rmd.V3.decode_comm_timeout(data)
+            return bytes(data)  # §2.30.3: the reply repeats the request
+        if cmd == rmd.CMD_READ_VERSION_DATE:
+            return rmd.V3.encode_version_date(self.version_date)
+        if cmd == rmd.CMD_READ_MODEL:
+            return rmd.V3.encode_model(self.model_name)
+        self.requests_ignored += 1
         return None
