@@ -123,6 +123,9 @@ def _probe(device: str, config, world) -> list[str]:
                 row[5] = (f"temperature={st.temperature} C speed={st.speed:.0f} dps "
                           f"angle={ang:.2f} deg encoder={st.encoder} errors="
                           f"{','.join(st.errors) or 'none'}")
+                if hasattr(dev, "protocol"):  # the RMD driver: firmware and CAN bus
+                    row[5] += (f" protocol={dev.protocol} CAN bus state={dev.bus_state} "
+                               f"bitrate {dev.bitrate_check}")
             else:
                 f = dev.read_frame(timeout=max(0.5, 5 * dev.period))
                 b_med = 1e6 * float(np.median(np.linalg.norm(f.readings, axis=1)))
@@ -214,10 +217,14 @@ def cmd_motor(args) -> int:
 
 
 def _report_for(devs, m, duration: float) -> None:
-    """Print angle and speed every 0.1 s for ``duration`` s (once if 0)."""
+    """Print angle and speed every 0.1 s for ``duration`` s (once if 0). The drive hears
+    from us every 0.05 s, within a V3 drive's communication-interruption timeout (0xB3,
+    100 ms by default), which would otherwise cut its output between two reports."""
     for _ in range(max(1, int(round(duration / 0.1)))):
         if duration > 0:
-            _wait(devs, 0.1)
+            _wait(devs, 0.05)
+            m.read_multi_turn_angle()
+            _wait(devs, 0.05)
         s = m.read_status()
         print(f"angle={m.read_multi_turn_angle():.2f} deg speed={s.speed:.0f} dps "
               f"iq={s.iq} temperature={s.temperature} C")

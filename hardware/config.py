@@ -19,13 +19,18 @@ Sections (units in the key names; see ``configs/sim.toml`` and
               retry_delay_s
     [arm.base_in_bed]       position_m = [x, y, z], rpy_deg = [roll, pitch, yaw]
     [arm.magnet_in_flange]  position_m, motor_axis, zero_dir   (flange frame)
-    [motor]   backend = "sim" | "rmd", interface, channel, bitrate, motor_id, timeout_s
+    [motor]   backend = "sim" | "rmd", interface, channel, bitrate, motor_id, timeout_s,
+              protocol = "auto" | "v1" | "v3", comm_timeout_ms
     [array]   backend = "sim" | "serial", port, baud, layout_file, calibration_file,
               background_file, axis_map, period_s, stale_margin
-    [sim]     tube, seed, array_via_link
+    [sim]     tube, seed, array_via_link, motor_link, motor_protocol = "v1" | "v3"
     [limits]  min_height_m, max_capsule_distance_m, arm_max_speed_m_s,
               arm_max_accel_m_s2, arm_max_angular_speed_deg_s, reach_m,
               workspace_min_m, workspace_max_m, motor_max_speed_dps
+
+On ``socketcan`` the interface's bitrate is read back (``ip -details -json link show``;
+python-can's socketcan backend ignores ``bitrate``) and a mismatch is refused with the
+command that fixes it (:func:`read_socketcan_bitrate`).
 
 ``rpy_deg`` is the extrinsic x-y-z (roll about bed x, then pitch about bed y, then
 yaw about bed z) rotation of the child frame in the parent frame.
@@ -34,7 +39,10 @@ yaw about bed z) rotation of the child frame in the parent frame.
 from __future__ import annotations
 
 import importlib
+import json
 import math
+import re
+import subprocess
 import tomllib
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
@@ -62,6 +70,8 @@ CAN_INTERFACES = ("socketcan", "slcan", "pcan", "kvaser", "vector", "virtual", "
 AXIS_MAPS = ("ak8963_in_mpu9250", "identity")
 DEVICES = ("arm", "motor", "array")
 SIM_MOTOR_LINKS = ("virtual", "inline")  # hardware.sim.can_link.CAN_KINDS
+RMD_PROTOCOLS = ("auto", "v1", "v3")  # hardware.rmd.PROTOCOLS
+SIM_MOTOR_PROTOCOLS = ("v1", "v3")  # hardware.sim.rmd.SIM_PROTOCOLS
 
 
 # --------------------------------------------------------------------------
@@ -112,6 +122,10 @@ class MotorConfig:
     bitrate: int = 1_000_000
     motor_id: int = 1
     timeout_s: float = 0.05
+    #: the drive's firmware: "auto" probes at connect (hardware.rmd.RmdMotor)
+    protocol: str = "auto"
+    #: V3 communication-interruption timeout set at connect (0xB3), ms; 0 = off
+    comm_timeout_ms: int = 100
 
 
 @dataclass(frozen=True)
@@ -135,6 +149,8 @@ class SimConfig:
     #: the simulated motor's CAN transport (hardware.sim.can_link): "virtual" (python-can's
     #: threaded virtual bus, like a real drive) or "inline" (the peer answers in send())
     motor_link: str = "virtual"
+    #: the simulated drive's firmware: "v1" (GYEMS V1.6x) or "v3" (MyActuator V4.2)
+    motor_protocol: str = "v1"
 
 
 @dataclass(frozen=True)
@@ -394,6 +410,8 @@ def _parse_motor(sec: _Section) -> MotorConfig:
         bitrate=sec.integer("bitrate", d.bitrate, 10_000, 1_000_000),
         motor_id=sec.integer("motor_id", d.motor_id, 1, 32),
         timeout_s=sec.number("timeout_s", d.timeout_s, 0.0, 5.0, lo_open=True),
+        protocol=sec.choice("protocol", d.protocol, RMD_PROTOCOLS),
+        comm_timeout_ms=sec.integer("comm_timeout_ms", d.comm_timeout_ms, 0, 60_000),
     )
     sec.done()
     sec.real_backend_keys("rmd", ("interface", "channel", "bitrate"))
@@ -425,6 +443,7 @@ def _parse_sim(sec: _Section) -> SimConfig:
         seed=sec.integer("seed", d.seed, 0, 2**32 - 1),
         array_via_link=sec.boolean("array_via_link", d.array_via_link),
         motor_link=sec.choice("motor_link", d.motor_link, SIM_MOTOR_LINKS),
+        motor_protocol=sec.choice("motor_protocol", d.motor_protocol, SIM_MOTOR_PROTOCOLS),
     )
     sec.done()
     return cfg
@@ -443,11 +462,18 @@ def parse_config(data: dict, source: Path | None = None) -> SystemConfig:
             "arm, motor, array, sim, limits"
         )
     limits = _parse_limits(_Section(sections["limits"], "limits", base))
+    motor = _parse_motor(_Section(sections["motor"], "motor", base))
+    sim = _parse_sim(_Section(sections["sim"], "sim", base))
+    if motor.backend == "sim" and motor.protocol not in ("auto", sim.motor_protocol):
+        raise ConfigError(
+            f"motor.protocol = {motor.protocol!r} but the simulated drive speaks "
+            f"sim.motor_protocol = {sim.motor_protocol!r}: set motor.protocol to "
+            f"\"auto\" or {sim.motor_protocol!r}, or sim.motor_protocol to {motor.protocol!r}")
     return SystemConfig(
         arm=_parse_arm(_Section(sections["arm"], "arm", base), limits),
-        motor=_parse_motor(_Section(sections["motor"], "motor", base)),
+        motor=motor,
         array=_parse_array(_Section(sections["array"], "array", base)),
-        sim=_parse_sim(_Section(sections["sim"], "sim", base)),
+        sim=sim,
         limits=limits,
         source=source,
     )
@@ -571,6 +597,68 @@ def _make_world(config: SystemConfig):
             from e
 
 
+def parse_ip_link_bitrate(output: str) -> int | None:
+    """The CAN bitrate (bit/s) in ``ip -details [-json] link show DEV`` output, or None if
+    it shows none (not a CAN interface, or no bit timing configured). JSON: the first
+    link's ``linkinfo.info_data.bittiming.bitrate``; text: the ``bitrate N`` field (not
+    CAN FD's ``dbitrate``)."""
+    text = output.strip()
+    if text.startswith(("[", "{")):
+        try:
+            data = json.loads(text)
+        except ValueError:
+            data = None
+        if data is not None:
+            for link in data if isinstance(data, list) else [data]:
+                info = (link.get("linkinfo") or {}).get("info_data") or {}
+                rate = (info.get("bittiming") or {}).get("bitrate")
+                if rate is not None:
+                    return int(rate)
+            return None
+    m = re.search(r"(?<![A-Za-z_])bitrate (\d+)", text)
+    return int(m.group(1)) if m else None
+
+
+def read_socketcan_bitrate(channel: str, run=subprocess.run) -> tuple[int | None, str]:
+    """(bitrate in bit/s or None, how it was read or why not) for a SocketCAN interface,
+    from ``ip -details -json link show CHANNEL`` (``run``: subprocess.run, replaceable)."""
+    cmd = ["ip", "-details", "-json", "link", "show", channel]
+    try:
+        out = run(cmd, capture_output=True, text=True, timeout=5.0)
+    except FileNotFoundError:
+        return None, "not read back: the ip command (iproute2) is not installed"
+    except (OSError, subprocess.SubprocessError) as e:
+        return None, f"not read back: {' '.join(cmd)} failed: {e}"
+    if out.returncode != 0:
+        return None, (f"not read back: {' '.join(cmd)} exited {out.returncode}: "
+                      f"{(out.stderr or '').strip()}")
+    rate = parse_ip_link_bitrate(out.stdout)
+    if rate is None:
+        return None, f"not read back: {' '.join(cmd)} shows no CAN bit timing for {channel}"
+    return rate, f"{rate} bit/s, read back with {' '.join(cmd)}"
+
+
+def bitrate_fix_command(channel: str, bitrate: int) -> str:
+    return (f"sudo ip link set {channel} down && sudo ip link set {channel} type can "
+            f"bitrate {bitrate} && sudo ip link set {channel} up")
+
+
+def check_can_bitrate(cfg: MotorConfig, run=subprocess.run) -> str:
+    """How ``motor.bitrate`` was checked (one line for ``rrma-hw check``); a SocketCAN
+    interface running at another bitrate is :class:`DeviceUnavailable` with the fix."""
+    if cfg.interface == "virtual":
+        return "not readable: python-can's virtual interface has no bit timing"
+    if cfg.interface != "socketcan":
+        return f"set by python-can's {cfg.interface} backend at open (not read back)"
+    rate, how = read_socketcan_bitrate(cfg.channel, run)
+    if rate is not None and rate != cfg.bitrate:
+        raise DeviceUnavailable(
+            f"motor (rmd): CAN interface {cfg.channel} runs at {rate} bit/s but "
+            f"motor.bitrate = {cfg.bitrate} (python-can's socketcan backend cannot set it); "
+            f"fix it with: {bitrate_fix_command(cfg.channel, cfg.bitrate)}")
+    return how
+
+
 def _open_can_bus(cfg: MotorConfig):
     try:
         import can
@@ -589,14 +677,23 @@ def _open_motor(config: SystemConfig, devs: Devices):
     cfg = config.motor
     if cfg.backend == "rmd":
         RmdMotor = backend_class("motor", "rmd")
+        bitrate_check = check_can_bitrate(cfg)
         bus = _open_can_bus(cfg)
         devs.buses.append(bus)
-        return RmdMotor(bus, cfg.motor_id, cfg.timeout_s)
+        motor = RmdMotor(bus, cfg.motor_id, cfg.timeout_s, cfg.protocol,
+                         comm_timeout_ms=cfg.comm_timeout_ms)
+        motor.bitrate_check = bitrate_check
+        return motor
     backend_class("motor", "sim")  # a missing python-can fails here, naming the backend
     from hardware.sim.can_link import MotorLink
 
+    # the link knows its peer's firmware: the driver is told it (no probe) unless
+    # [motor] protocol names one (parse_config checks that it matches)
     link = MotorLink(getattr(devs.world, "motor_model", None), config.sim.motor_link,
-                     motor_id=cfg.motor_id)
+                     motor_id=cfg.motor_id, protocol=config.sim.motor_protocol,
+                     driver_protocol=None if cfg.protocol == "auto" else cfg.protocol,
+                     comm_timeout_ms=cfg.comm_timeout_ms)
+    link.motor.bitrate_check = "not readable: simulated motor on python-can's virtual bus"
     devs.peers.insert(0, link)
     devs.motor_link = link
     return link.motor

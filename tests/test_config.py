@@ -80,6 +80,9 @@ rpy_deg = [0.0, 0.0, 90.0]
         ('[limits]\nworkspace_min_m = [0, 0]', "limits.workspace_min_m", "3 finite numbers"),
         ('[sim]\narray_via_link = 1', "sim.array_via_link", "true or false"),
         ('[array]\naxis_map = "xyz"', "array.axis_map", "ak8963_in_mpu9250, identity"),
+        ('[motor]\nprotocol = "v2"', "motor.protocol", "auto, v1, v3"),
+        ('[motor]\ncomm_timeout_ms = -1', "motor.comm_timeout_ms", "60000"),
+        ('[sim]\nmotor_protocol = "auto"', "sim.motor_protocol", "v1, v3"),
     ],
 )
 def test_bad_values_name_key_value_and_allowed(tmp_path, text, key, allowed):
@@ -292,3 +295,135 @@ def test_sim_package_exports_lazily():
     assert hs.SimulatedBoard.__module__ == "hardware.array_link"
     with pytest.raises(AttributeError, match="no attribute"):
         hs.NoSuchThing  # noqa: B018
+
+
+# -- [motor] protocol, [sim] motor_protocol, CAN bitrate readback -----------------------------
+
+
+def test_motor_protocol_keys(tmp_path):
+    c = load_config(None)
+    assert (c.motor.protocol, c.motor.comm_timeout_ms, c.sim.motor_protocol) == ("auto", 100, "v1")
+    c = load_config(write(tmp_path, '[motor]\nbackend = "rmd"\nprotocol = "v3"\n'
+                                    'comm_timeout_ms = 250'))
+    assert (c.motor.protocol, c.motor.comm_timeout_ms) == ("v3", 250)
+    with pytest.raises(ConfigError, match=r"motor.protocol = 'v1' .*sim.motor_protocol = 'v3'"):
+        load_config(write(tmp_path, '[motor]\nprotocol = "v1"\n[sim]\nmotor_protocol = "v3"'))
+    from hardware import rmd
+    from hardware.config import RMD_PROTOCOLS, SIM_MOTOR_PROTOCOLS
+    from hardware.sim.rmd import SIM_PROTOCOLS
+
+    assert RMD_PROTOCOLS == rmd.PROTOCOLS and SIM_MOTOR_PROTOCOLS == SIM_PROTOCOLS
+
+
+@pytest.mark.parametrize("motor_protocol", ["auto", "v3"])
+def test_emulated_config_runs_the_driver_against_a_simulated_v3_drive(tmp_path, world,
+                                                                        motor_protocol):
+    c = load_config(write(tmp_path, f'[motor]\nprotocol = "{motor_protocol}"\n'
+                                    '[sim]\nmotor_protocol = "v3"'))
+    with open_devices(c, devices=["motor"], world=world) as devs:
+        m, sim = devs.motor, devs.motor_link.sim
+        assert isinstance(m, RmdMotor) and (m.protocol, sim.protocol) == ("v3", "v3")
+        assert m.reply_ids == (0x241,) and sim.comm_timeout_ms == 100
+        m.run()
+        m.set_position(30.0, 360.0)
+        assert abs(m.read_multi_turn_angle() - world.motor_model.angle_deg) < 0.01
+        assert 0x88 not in sim.commands_seen and 0xB3 in sim.commands_seen
+
+
+def test_real_driver_config_passes_protocol(tmp_path, world):
+    from hardware.sim import SimRmdMotor
+
+    ch = f"test-cfg-{uuid.uuid4().hex[:8]}"
+    c = load_config(write(tmp_path, f'[motor]\nbackend = "rmd"\ninterface = "virtual"\n'
+                                    f'channel = "{ch}"\nmotor_id = 3\ncomm_timeout_ms = 0'))
+    peer_bus = can.Bus(interface="virtual", channel=ch)
+    peer = SimRmdMotor(peer_bus, motor_id=3, protocol="v3")
+    try:
+        with open_devices(c, devices=["motor"], world=world) as devs:
+            assert devs.motor.protocol == "v3" and devs.motor.comm_timeout_ms is None
+            assert "virtual" in devs.motor.bitrate_check
+            assert devs.motor.bus_state == "ACTIVE"
+    finally:
+        peer.shutdown()
+        peer_bus.shutdown()
+
+
+# ``ip -details -json link show can0`` of a gs_usb adaptor at 1 Mbit/s (iproute2 6.x), cut
+IP_JSON_1M = """[{"ifindex":4,"ifname":"can0","flags":["NOARP","UP","LOWER_UP","ECHO"],
+"mtu":16,"qdisc":"pfifo_fast","operstate":"UP","linkmode":"DEFAULT","group":"default",
+"txqlen":10,"link_type":"can","promiscuity":0,"min_mtu":0,"max_mtu":0,
+"linkinfo":{"info_kind":"can","info_data":{"ctrlmode":[],"state":"ERROR-ACTIVE",
+"berr_counter":{"tx":0,"rx":0},"restart_ms":0,"bittiming":{"bitrate":1000000,
+"sample_point":"0.875","tq":12,"prop_seg":34,"phase_seg1":35,"phase_seg2":10,"sjw":1,
+"brp":1},"bittiming_const":{"name":"gs_usb","tseg1":{"min":1,"max":16},"tseg2":{"min":1,
+"max":8},"sjw":{"min":1,"max":4},"brp":{"min":1,"max":1024},"brp_inc":1},
+"clock":80000000}},"num_tx_queues":1,"num_rx_queues":1}]"""
+# the same interface, text output, brought up at 500 kbit/s
+IP_TEXT_500K = ("4: can0: <NOARP,UP,LOWER_UP,ECHO> mtu 16 qdisc pfifo_fast state UP mode "
+                "DEFAULT group default qlen 10\n") + """\
+    link/can  promiscuity 0 allmulti 0 minmtu 0 maxmtu 0
+    can state ERROR-ACTIVE (berr-counter tx 0 rx 0) restart-ms 0
+\t  bitrate 500000 sample-point 0.875
+\t  tq 25 prop-seg 34 phase-seg1 35 phase-seg2 10 sjw 1 brp 2
+\t  gs_usb: tseg1 1..16 tseg2 1..8 sjw 1..4 brp 1..1024 brp_inc 1
+\t  clock 80000000 numtxqueues 1 numrxqueues 1"""
+# CAN FD: the data phase's dbitrate must not be taken for the bitrate
+IP_TEXT_FD = """    can <FD> state ERROR-ACTIVE restart-ms 0
+\t  bitrate 1000000 sample-point 0.800
+\t  dbitrate 5000000 dsample-point 0.750"""
+# an interface that is down and was never given a bitrate: no bittiming at all
+IP_JSON_UNSET = """[{"ifindex":5,"ifname":"can1","link_type":"can",
+"linkinfo":{"info_kind":"can","info_data":{"ctrlmode":[],"state":"STOPPED",
+"restart_ms":0,"clock":80000000}}}]"""
+
+
+def test_bitrate_readback_parsing():
+    from hardware.config import parse_ip_link_bitrate
+
+    assert parse_ip_link_bitrate(IP_JSON_1M) == 1_000_000
+    assert parse_ip_link_bitrate(IP_TEXT_500K) == 500_000
+    assert parse_ip_link_bitrate(IP_TEXT_FD) == 1_000_000
+    assert parse_ip_link_bitrate("dbitrate 2000000") is None
+    assert parse_ip_link_bitrate(IP_JSON_UNSET) is None
+    assert parse_ip_link_bitrate('[{"ifname":"lo","link_type":"loopback"}]') is None
+    assert parse_ip_link_bitrate("") is None
+
+
+class FakeRun:
+    def __init__(self, stdout="", returncode=0, stderr="", exc=None):
+        self.stdout, self.returncode, self.stderr, self.exc = stdout, returncode, stderr, exc
+        self.calls = []
+
+    def __call__(self, cmd, **kw):
+        self.calls.append(cmd)
+        if self.exc is not None:
+            raise self.exc
+        import subprocess
+
+        return subprocess.CompletedProcess(cmd, self.returncode, self.stdout, self.stderr)
+
+
+def test_bitrate_mismatch_is_refused_with_the_fix():
+    from hardware.config import MotorConfig, check_can_bitrate
+
+    cfg = MotorConfig(backend="rmd", interface="socketcan", channel="can0", bitrate=1_000_000)
+    run = FakeRun(IP_TEXT_500K)
+    with pytest.raises(DeviceUnavailable) as ei:
+        check_can_bitrate(cfg, run)
+    msg = str(ei.value)
+    assert "can0 runs at 500000 bit/s" in msg and "motor.bitrate = 1000000" in msg
+    assert ("sudo ip link set can0 down && sudo ip link set can0 type can bitrate 1000000 "
+            "&& sudo ip link set can0 up") in msg
+    assert run.calls == [["ip", "-details", "-json", "link", "show", "can0"]]
+    assert check_can_bitrate(cfg, FakeRun(IP_JSON_1M)).startswith("1000000 bit/s, read back")
+    # where it cannot be read, say so (and open the bus anyway: python-can will fail if
+    # the interface is missing)
+    assert "shows no CAN bit timing" in check_can_bitrate(cfg, FakeRun(IP_JSON_UNSET))
+    assert "exited 1: Device \"can0\" does not exist." in check_can_bitrate(
+        cfg, FakeRun(returncode=1, stderr='Device "can0" does not exist.'))
+    assert "iproute2" in check_can_bitrate(cfg, FakeRun(exc=FileNotFoundError("ip")))
+    virtual = MotorConfig(backend="rmd", interface="virtual", channel="x")
+    assert check_can_bitrate(virtual, FakeRun(exc=AssertionError("not called"))) == \
+        "not readable: python-can's virtual interface has no bit timing"
+    pcan = MotorConfig(backend="rmd", interface="pcan", channel="PCAN_USBBUS1")
+    assert "set by python-can's pcan backend" in check_can_bitrate(pcan, FakeRun())

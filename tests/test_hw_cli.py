@@ -34,6 +34,7 @@ def test_check_all_sim(capsys):
     for dev in t.values():
         assert dev[1] == "sim" and dev[2:5] == ["ok", "ok", "ok"]
     assert "angle=180.00 deg" in out  # the world's motor, read over the CAN protocol
+    assert "protocol=v1 CAN bus state=ACTIVE bitrate not readable: simulated" in out
     assert "80 sensors, 80 valid" in out
 
 
@@ -192,3 +193,12 @@ def test_bench_reports_every_measurement(capsys):
     assert set(res) == {"rmd_round_trip", "rmd_control_tick_0xA4_plus_0x92", "frame_decode",
                         "link_pipeline", "ur5_servo_call"}
     assert res["frame_decode"]["frames"] == 20 and res["frame_decode"]["frame_bytes"] == 581
+
+
+def test_check_reports_a_simulated_v3_drive(capsys, tmp_path):
+    cfg = tmp_path / "v3.toml"
+    cfg.write_text('[sim]\nmotor_protocol = "v3"\n')
+    rc, out, err = run(capsys, "check", "--config", str(cfg))
+    assert rc == 0, out + err
+    assert rows(out)["motor"][2:5] == ["ok", "ok", "ok"]
+    assert "protocol=v3 CAN bus state=ACTIVE" in out

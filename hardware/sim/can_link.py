@@ -21,7 +21,7 @@ from collections import deque
 
 import can
 
-from hardware.rmd import RmdMotor
+from hardware.rmd import DEFAULT_COMM_TIMEOUT_MS, RmdMotor
 from hardware.sim.rmd import SimRmdMotor
 
 #: CAN reply timeout (s) of the RmdMotor talking to the *simulated* drive. A real bus
@@ -70,14 +70,17 @@ class MotorLink:
     """RmdMotor ↔ SimRmdMotor over CAN (``kind``: "inline" or "virtual", module doc).
 
     ``protocol``: the simulated drive's firmware ("v1" or "v3"); ``driver_protocol``: the
-    driver's (default: the same, so connecting sends no probe; "auto" probes the peer).
+    driver's (default: the same, so connecting sends no probe; "auto" probes the peer);
+    ``comm_timeout_ms``: the V3 communication-interruption timeout the driver sets (the
+    simulated drive measures it on its model's clock, simulated time in a study).
     ``motor`` is the driver the controller uses; ``sim`` the simulated drive; ``close()``
     closes the driver, the peer and the buses (safe to call twice).
     """
 
     def __init__(self, model=None, kind: str = "virtual", motor_id: int = 1,
                  timeout: float = SIM_CAN_TIMEOUT_S, protocol: str = "v1",
-                 driver_protocol: str | None = None):
+                 driver_protocol: str | None = None,
+                 comm_timeout_ms: int = DEFAULT_COMM_TIMEOUT_MS):
         if kind not in CAN_KINDS:
             raise ValueError(f"CAN link kind must be one of {', '.join(CAN_KINDS)}, "
                              f"got {kind!r}")
@@ -93,7 +96,8 @@ class MotorLink:
             else:  # the peer's own thread listens on a channel nobody else uses
                 self._buses.append(InlinePeerBus(self.sim))
             self.motor = RmdMotor(self._buses[1], motor_id=motor_id, timeout=timeout,
-                                  protocol=driver_protocol or protocol)
+                                  protocol=driver_protocol or protocol,
+                                  comm_timeout_ms=comm_timeout_ms)
         except BaseException:
             sim = getattr(self, "sim", None)
             if sim is not None:
