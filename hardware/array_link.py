@@ -27,17 +27,28 @@ the package's accelerometer axes, which we mount along the bed axes).
 The decoder resynchronises on the sync bytes; frames with a bad header or CRC
 (corrupt or truncated) and frames whose seq does not increase (out of order)
 are counted and dropped, never raised.
+
+The reader (:class:`SerialMagnetometerArray`) survives what USB bridges do: when the
+port fails (a read raises, or the device node disappears or is replaced) every
+``read_frame`` raises :class:`DeviceFault` naming the port and the error while it is
+gone, and the reader thread reopens it every ``reopen_interval_s`` until it is back
+(``stats.link_drops``, ``stats.reopens``). Staleness allows for a bridge that holds
+bytes back (an FTDI's latency timer, 16 ms by default): the next frame is due one
+period (plus margin) after the last one *by the board's clock*, plus ``latency_s``.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import os
 import queue
 import socket
 import struct
 import threading
 import time
 import zlib
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +56,16 @@ from pathlib import Path
 import numpy as np
 
 from core.types import MagFrame, SensorCalibration
-from hardware.base import DeviceFault, DeviceUnavailable, MagnetometerArray, StaleFrame
+from hardware.base import (
+    DeviceClosed,
+    DeviceFault,
+    DeviceTimeout,
+    DeviceUnavailable,
+    MagnetometerArray,
+    StaleFrame,
+)
+
+log = logging.getLogger(__name__)
 
 SYNC = b"\xa5\x5a"
 VERSION = 1
@@ -115,6 +135,8 @@ class LinkStats:
     missed: int = 0  # gaps in seq between delivered frames
     restarts: int = 0  # seq restarted (board reset) after many out-of-order frames
     skipped_bytes: int = 0  # bytes discarded while searching for sync
+    link_drops: int = 0  # the port failed (read error, device node gone or replaced)
+    reopens: int = 0  # the port was opened again after a drop
 
     @property
     def dropped(self) -> int:
@@ -144,6 +166,14 @@ class FrameDecoder:
         self.last_seq: int | None = None
         self._ooo_run = 0
         self._buf = bytearray()
+
+    def resync(self) -> None:
+        """Forget the partial frame and the last seq (the link was reopened: the bytes
+        before are gone, and the board may have restarted its sequence)."""
+        self.stats.skipped_bytes += len(self._buf)
+        self._buf.clear()
+        self.last_seq = None
+        self._ooo_run = 0
 
     def _header_ok(self, buf, i: int) -> bool:
         return buf[i + 2] == VERSION and int.from_bytes(buf[i + 3 : i + 5], "little") == self.n
@@ -356,7 +386,11 @@ def capture_background(array: MagnetometerArray, n_frames: int = 200, progress: 
 
 
 class SocketStream:
-    """``read(n)`` over one end of a socket pair (returns b"" after ``timeout`` s)."""
+    """``read(n)`` over one end of a socket pair (returns b"" after ``timeout`` s).
+
+    The peer closing its end raises :class:`ConnectionResetError` (an ``OSError``, as a
+    serial port's failure is): an empty read means "no data yet", never "gone".
+    """
 
     def __init__(self, sock: socket.socket, timeout: float | None = 0.02):
         self.sock = sock
@@ -364,11 +398,12 @@ class SocketStream:
 
     def read(self, n: int) -> bytes:
         try:
-            return self.sock.recv(n)
+            data = self.sock.recv(n)
         except (TimeoutError, BlockingIOError):
             return b""
-        except OSError:
-            return b""
+        if not data:
+            raise ConnectionResetError("socket stream: the peer closed the link")
+        return data
 
     def write(self, data: bytes) -> int:
         self.sock.sendall(data)
@@ -377,7 +412,7 @@ class SocketStream:
     def close(self) -> None:
         try:
             self.sock.shutdown(socket.SHUT_RDWR)
-        except OSError:
+        except OSError:  # not connected any more: nothing to shut down
             pass
         self.sock.close()
 
@@ -393,7 +428,7 @@ def loopback_pair(timeout: float = 0.02) -> tuple[SocketStream, SocketStream]:
 
 
 def open_serial(port: str, baudrate: int, timeout: float = 0.02):
-    """Open ``port`` with pyserial (imported lazily)."""
+    """Open ``port`` with pyserial (imported lazily); :class:`DeviceUnavailable` if not."""
     try:
         import serial  # type: ignore[import-not-found]
     except ImportError as e:
@@ -409,27 +444,109 @@ def open_serial(port: str, baudrate: int, timeout: float = 0.02):
         ) from e
 
 
+def _node_id(path: str) -> tuple[int, int] | None:
+    """(st_rdev, st_ino) of the device node ``path`` now (symlinks followed), None if gone."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_rdev, st.st_ino
+
+
 # --------------------------------------------------------------------------
 # The reader
 # --------------------------------------------------------------------------
+
+#: default allowance for a USB–serial bridge that holds bytes back (s): an FTDI's
+#: latency timer is 16 ms by default (/sys/bus/usb-serial/devices/ttyUSB*/latency_timer)
+DEFAULT_LATENCY_S = 0.016
+#: default time between attempts to reopen a failed port (s)
+DEFAULT_REOPEN_INTERVAL_S = 0.5
+#: frames over which the board-clock → host-clock offset is estimated (minimum delay)
+_OFFSET_WINDOW = 128
+
+
+class StaleRule:
+    """When the next frame is overdue, judged by the board's own timestamps (pure).
+
+    A USB bridge may hold bytes for up to ``latency_s`` (an FTDI's latency timer) and
+    then hand over several frames at once, so the time between *arrivals* is no measure
+    of a stall. The board stamps each frame: the frame after the last one (seq + 1) is
+    made ``period`` later on the board's clock. Mapped onto the host's clock with the
+    smallest arrival delay seen over the last ``window`` frames (the least-held frame:
+    an estimate of the clock offset, as NTP's minimum filter; it follows drift), it is
+    due by::
+
+        due = t_last + min(arrival − t) + period·(1 + stale_margin) + latency_s
+
+    and a consumer that asks at ``call`` waits until ``max(call + period·(1 +
+    stale_margin), due)``: never shorter than the plain per-call rule. All times s.
+    """
+
+    def __init__(self, period: float, stale_margin: float, latency_s: float,
+                 window: int = _OFFSET_WINDOW):
+        self.period = float(period)
+        self.stale_margin = float(stale_margin)
+        self.latency_s = float(latency_s)
+        self._delays: deque[float] = deque(maxlen=window)
+        self.last_t: float | None = None
+
+    def note(self, arrival: float, t: float) -> None:
+        """A frame stamped ``t`` (board clock, s) arrived at ``arrival`` (host clock, s)."""
+        self._delays.append(arrival - t)
+        self.last_t = t
+
+    def reset(self) -> None:
+        """The board's clock was rebased: forget the offset estimate."""
+        self._delays.clear()
+
+    def due(self) -> float | None:
+        """Host time by which the next frame should have arrived (None: no frame yet)."""
+        if self.last_t is None or not self._delays:
+            return None
+        return (self.last_t + min(self._delays)
+                + self.period * (1.0 + self.stale_margin) + self.latency_s)
+
+    def deadline(self, call: float) -> float:
+        """Host time until which a read that starts at ``call`` waits for a frame."""
+        wait = call + self.period * (1.0 + self.stale_margin)
+        due = self.due()
+        return wait if due is None else max(wait, due)
 
 
 class SerialMagnetometerArray(MagnetometerArray):
     """Magnetometer array read from the acquisition board's byte stream.
 
     stream           : any object with ``read(n) -> bytes`` that returns (possibly
-                       fewer or zero bytes) within a short time; or None with ``port``
-    port, baudrate   : open a serial port through pyserial instead
+                       fewer or zero bytes) within a short time, and raises ``OSError``
+                       when the link fails; or None with ``port``
+    port, baudrate   : open a serial port through pyserial instead; the reader reopens
+                       it after a failure (a given ``stream`` cannot be reopened: its
+                       failure is a fault on every later read)
     sensor_positions : (N, 3) m, bed frame
     axis_map         : (N, 3, 3) or (3, 3) sensor → world signed permutations
     calibration      : per-sensor calibration (raw world-axis T → true), identity if None
     period           : s, nominal frame period (0.01 at 100 Hz)
-    stale_margin     : fraction of a period added to the default read timeout
+    stale_margin     : fraction of a period a frame may be late
+    latency_s        : s, how long the USB bridge may hold bytes back (FTDI latency
+                       timer: 16 ms by default; 0 for a USB-CDC board)
+    reopen_interval_s: s between attempts to reopen a failed port
     queue_frames     : decoded frames kept for the consumer (oldest dropped beyond)
 
     Readings are raw (uncalibrated) in world axes, T; ``valid`` is False for flagged or
     saturated sensors. A background thread reads and decodes; :meth:`read_frame`
-    returns frames in order and raises :class:`StaleFrame` when none arrives.
+    returns frames in order. With the default timeout it raises :class:`StaleFrame`
+    when no frame has come by :meth:`StaleRule.deadline` (the next frame is due by
+    the board's timestamps plus ``latency_s``: a burst held back by the bridge is not
+    a stall); with a ``timeout`` (s) after that. While the port is gone it raises
+    :class:`DeviceFault`
+    (frames already decoded are delivered first); a dead reader thread is a
+    :class:`DeviceFault` on every read.
+
+    ``MagFrame.t`` is the board's timestamp; if the board's clock goes back, or after a
+    reopen advanced by less than half the host's time (the board was reset, e.g.
+    re-powered with its USB link), ``t`` continues from the last frame's plus the host
+    time since, so it never decreases and the gap shows.
     """
 
     def __init__(
@@ -444,6 +561,8 @@ class SerialMagnetometerArray(MagnetometerArray):
         background: np.ndarray | None = None,
         period: float = 0.01,
         stale_margin: float = 0.5,
+        latency_s: float = DEFAULT_LATENCY_S,
+        reopen_interval_s: float = DEFAULT_REOPEN_INTERVAL_S,
         queue_frames: int = 64,
         restart_after: int | None = 100,
         read_chunk: int = 4096,
@@ -460,6 +579,10 @@ class SerialMagnetometerArray(MagnetometerArray):
             raise ValueError(f"period must be > 0 s, got {period}")
         if not stale_margin >= 0:
             raise ValueError(f"stale_margin must be >= 0, got {stale_margin}")
+        if not 0 <= latency_s <= 1.0:
+            raise ValueError(f"latency_s must be in [0, 1] s, got {latency_s}")
+        if not 0 < reopen_interval_s <= 60.0:
+            raise ValueError(f"reopen_interval_s must be in (0, 60] s, got {reopen_interval_s}")
         n = len(pos)
         self._positions = pos
         self.axis_map = check_axis_map(axis_map, n)
@@ -471,18 +594,32 @@ class SerialMagnetometerArray(MagnetometerArray):
         self.background = None if background is None else np.asarray(background, float)
         self._period = float(period)
         self.stale_margin = float(stale_margin)
+        self.latency_s = float(latency_s)
+        self.reopen_interval_s = float(reopen_interval_s)
         self.read_chunk = int(read_chunk)
         self.decoder = FrameDecoder(n, restart_after=restart_after)
         self.overruns = 0  # frames dropped because the consumer fell behind
-        self._owns_stream = stream is None
         if stream is None and port is None:
             raise ValueError("give the board's serial port (port=...) or a stream")
+        self.port = None if port is None else str(port)
+        self.baudrate = int(baudrate)
+        self.link = f"port {self.port!r}" if stream is None else "stream"
+        self._owns_stream = stream is None
         self.stream = stream if stream is not None else open_serial(str(port), baudrate)
+        self._node = self._stream_node()
         self._frames: queue.Queue[MagFrame] = queue.Queue(maxsize=queue_frames)
-        self._error: BaseException | None = None
+        self._error: BaseException | None = None  # the reader thread died of it
+        self._link_error: str | None = None  # why the port is gone (None: it is up)
+        self._reopen_error: str | None = None  # why the last reopening failed
+        self._down_since: float | None = None  # time.monotonic() of the drop
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self.last_frame_time: float | None = None  # time.monotonic() of the last frame
+        self._last_t: float | None = None  # MagFrame.t of the last frame (s)
+        self._last_board_t: float | None = None  # the board's timestamp of it (s)
+        self._t_offset = 0.0  # MagFrame.t − board time (s), changed when the board resets
+        self._resynced = False  # the port was reopened since the last frame
+        self.stale_rule = StaleRule(self._period, self.stale_margin, self.latency_s)
         self._thread = threading.Thread(target=self._reader, name="array-reader", daemon=True)
         self._thread.start()
 
@@ -503,53 +640,185 @@ class SerialMagnetometerArray(MagnetometerArray):
     def stats(self) -> LinkStats:
         return self.decoder.stats
 
+    @property
+    def link_up(self) -> bool:
+        """False while the port is gone (between a drop and its reopening)."""
+        return self._down_since is None and self._error is None
+
+    def next_frame_due(self) -> float | None:
+        """time.monotonic() by which the next frame should have arrived (None before the
+        first frame): :class:`StaleRule`."""
+        with self._lock:
+            return self.stale_rule.due()
+
     def read_frame(self, timeout: float | None = None) -> MagFrame:
         if self.closed:
-            raise DeviceFault("array (serial): reader is closed")
-        wait = self._period * (1.0 + self.stale_margin) if timeout is None else float(timeout)
-        try:
-            return self._frames.get(timeout=max(wait, 0.0))
-        except queue.Empty:
-            pass
-        if self._error is not None:
-            raise DeviceFault(f"array (serial): the byte stream failed: {self._error}")
+            raise DeviceClosed("array (serial): reader is closed")
+        self._raise_if_dead()
+        start = time.monotonic()
+        if timeout is None:
+            with self._lock:
+                deadline = self.stale_rule.deadline(start)
+        else:
+            deadline = start + max(float(timeout), 0.0)
+        # while the port is gone, wait at most one period (the loop keeps its pace and the
+        # port may come back), then fault
+        fault_after = start + min(self._period, deadline - start)
+        while True:
+            try:
+                return self._frames.get_nowait()
+            except queue.Empty:
+                pass
+            now = time.monotonic()
+            if self._error is not None or (self._down_since is not None
+                                           and now >= fault_after):
+                break
+            if now >= deadline:
+                break
+            try:
+                return self._frames.get(timeout=min(deadline - now, 0.005))
+            except queue.Empty:
+                continue
+        self._raise_if_dead()
+        down_since, why, again = self._down_since, self._link_error, self._reopen_error
+        if down_since is not None:
+            if again:
+                why = f"{why}; last reopen attempt: {again}"
+            raise DeviceFault(
+                f"array (serial): {self.link} is gone ({why}) since "
+                f"{time.monotonic() - down_since:.3f} s; reopening every "
+                f"{self.reopen_interval_s} s (link_drops {self.stats.link_drops}, "
+                f"reopens {self.stats.reopens})"
+            )
         since = (
             "no frame yet"
             if self.last_frame_time is None
             else f"last frame {time.monotonic() - self.last_frame_time:.3f} s ago"
         )
         raise StaleFrame(
-            f"array (serial): no new frame within {wait:.3f} s (period {self._period} s, "
-            f"{since}; link stats {self.stats.as_dict()})"
+            f"array (serial): no new frame within {time.monotonic() - start:.3f} s (period "
+            f"{self._period} s, latency allowance {self.latency_s} s, {since}; link stats "
+            f"{self.stats.as_dict()})"
         )
+
+    def _raise_if_dead(self) -> None:
+        e = self._error
+        if e is not None:
+            raise DeviceFault(
+                f"array (serial): the reader of {self.link} stopped: {type(e).__name__}: {e}"
+            ) from e
 
     # -- background reader -----------------------------------------------------
     def _reader(self) -> None:
+        try:
+            self._read_loop()
+        except BaseException as e:  # noqa: BLE001 - the thread's death is a fault on read
+            if not self._stop.is_set():
+                self._error = e
+                log.error("array (serial): the reader of %s stopped: %r", self.link, e)
+
+    def _read_loop(self) -> None:
+        last_check = time.monotonic()
         while not self._stop.is_set():
+            stream = self.stream
+            if stream is None:
+                if not self._reopen():
+                    self._stop.wait(self.reopen_interval_s)
+                continue
             try:
                 # pyserial: ask only for what is waiting (at least 1 byte) to keep latency low
-                waiting = getattr(self.stream, "in_waiting", None)
+                waiting = getattr(stream, "in_waiting", None)
                 n = self.read_chunk if waiting is None else max(1, min(self.read_chunk, waiting))
-                data = self.stream.read(n)
-            except Exception as e:  # noqa: BLE001 - reported through read_frame
-                if not self._stop.is_set():
-                    self._error = e
-                return
-            if not data:
-                if data is None:
-                    time.sleep(0.001)
+                data = stream.read(n)
+            except OSError as e:  # pyserial's SerialException is an OSError
+                if self._stop.is_set():
+                    return
+                if not self._owns_stream:
+                    raise  # a given stream cannot be reopened: a fault on every read
+                self._lost(f"{type(e).__name__}: {e}")
                 continue
-            for rf in self.decoder.feed(data):
-                self._deliver(rf)
+            if data:
+                for rf in self.decoder.feed(data):
+                    self._deliver(rf)
+                continue
+            if data is None:
+                time.sleep(0.001)
+            now = time.monotonic()
+            if self._owns_stream and now - last_check >= self.reopen_interval_s:
+                # a node that vanished or now names another device: the board is gone
+                last_check = now
+                node = _node_id(str(self.port))
+                if node is None or (self._node is not None and node != self._node):
+                    what = "disappeared" if node is None else "now names another device"
+                    self._lost(f"the device node {self.port} {what}")
+
+    def _stream_node(self) -> tuple[int, int] | None:
+        """(st_rdev, st_ino) of the opened port's device (None for a given stream)."""
+        if not self._owns_stream:
+            return None
+        try:
+            st = os.fstat(self.stream.fileno())
+        except (AttributeError, OSError, ValueError):
+            return None
+        return st.st_rdev, st.st_ino
+
+    def _lost(self, why: str) -> None:
+        with self._lock:
+            old, self.stream = self.stream, None
+            self._link_error = why
+            self._down_since = time.monotonic()
+            self._resynced = True  # the board may restart while it is gone
+            self.stats.link_drops += 1
+        log.warning("array (serial): %s lost (%s); reopening every %s s", self.link, why,
+                    self.reopen_interval_s)
+        try:
+            old.close()
+        except Exception as e:  # noqa: BLE001 - the port is gone; closing it may fail too
+            log.info("array (serial): closing the failed %s: %r", self.link, e)
+        self.decoder.resync()
+
+    def _reopen(self) -> bool:
+        try:
+            s = open_serial(str(self.port), self.baudrate)
+        except DeviceUnavailable as e:
+            self._reopen_error = str(e)
+            return False
+        with self._lock:
+            if self._stop.is_set():  # closed meanwhile: do not keep the port open
+                s.close()
+                return False
+            self.stream = s
+            self._node = self._stream_node()
+            self._down_since = None
+            self._link_error = self._reopen_error = None
+            self.stats.reopens += 1
+        log.warning("array (serial): %s reopened", self.link)
+        return True
 
     def _deliver(self, rf: RawFrame) -> None:
+        now = time.monotonic()
+        board_t = rf.timestamp_us * 1e-6
+        with self._lock:
+            if self._last_board_t is not None:
+                assert self._last_t is not None and self.last_frame_time is not None
+                since = now - self.last_frame_time
+                # the board's clock went back, or (after a reopen) it advanced by less than
+                # half the host's time: the board restarted; keep t increasing
+                if board_t <= self._last_board_t or (
+                        self._resynced and board_t - self._last_board_t < 0.5 * since):
+                    self._t_offset = self._last_t + max(since, self._period) - board_t
+                    self.stale_rule.reset()
+            self._resynced = False
+            t = board_t + self._t_offset
+            self.stale_rule.note(now, t)
+            self._last_board_t, self._last_t = board_t, t
+            self.last_frame_time = now
         f = MagFrame(
             seq=rf.seq,
-            t=rf.timestamp_us * 1e-6,
+            t=t,
             readings=raw_to_world(rf.raw, self.axis_map),
             valid=status_valid(rf.raw, rf.status),
         )
-        self.last_frame_time = time.monotonic()
         while True:
             try:
                 self._frames.put_nowait(f)
@@ -563,12 +832,16 @@ class SerialMagnetometerArray(MagnetometerArray):
 
     def _shutdown(self) -> None:
         self._stop.set()
-        if self._owns_stream or hasattr(self.stream, "close"):
+        with self._lock:
+            stream = self.stream
+        if stream is not None and (self._owns_stream or hasattr(stream, "close")):
             try:
-                self.stream.close()
-            except Exception:  # noqa: BLE001 - closing must not raise
-                pass
-        self._thread.join(timeout=1.0)
+                stream.close()
+            except Exception as e:  # noqa: BLE001 - closing must not raise
+                log.warning("array (serial): closing %s: %r", self.link, e)
+        self._thread.join(timeout=2.0)
+        if self._thread.is_alive():
+            log.error("array (serial): the reader of %s did not stop within 2 s", self.link)
 
 
 # --------------------------------------------------------------------------
@@ -584,6 +857,15 @@ class SimulatedBoard:
     writer   : object with ``write(bytes)``
     axis_map : the reader's axis map (the board sends sensor axes)
     period   : s between frames (wall clock); None sends as fast as the source allows
+    hold_s   : s, emulate a USB bridge's latency timer: bytes are held until the oldest
+               is ``hold_s`` old, then written at once (frames arrive in bursts); 0: none
+
+    Fault injection: :attr:`paused` (set → no frames), :meth:`corrupt_next` (one byte of
+    the payload flipped), :meth:`truncate_next` (the frame cut short), :meth:`reset` (a
+    board restart: seq and clock from 0). ``sent``, ``corrupted``, ``truncated`` count
+    the frames written; a source that is stale for a period (:class:`DeviceTimeout`)
+    gives no frame that period (``skipped``). A failing ``writer`` ends the board:
+    ``error`` holds it and it is logged.
     """
 
     def __init__(
@@ -594,6 +876,7 @@ class SimulatedBoard:
         period: float | None = 0.01,
         n_sensors: int | None = None,
         clock: Callable[[], float] = time.monotonic,
+        hold_s: float = 0.0,
     ):
         if isinstance(source, MagnetometerArray):
             n_sensors = len(source.sensor_positions)
@@ -605,19 +888,45 @@ class SimulatedBoard:
 
         if n_sensors is None:
             raise ValueError("n_sensors is required when source is a callable")
+        if not 0 <= hold_s <= 1.0:
+            raise ValueError(f"hold_s must be in [0, 1] s, got {hold_s}")
         self.n = n_sensors
         self.source = source
         self.writer = writer
         self.axis_map = check_axis_map(axis_map, n_sensors)
         self.period = period
+        self.hold_s = float(hold_s)
         self.clock = clock
         self.seq = 0
         self.t0 = clock()
         self.paused = threading.Event()  # set → stall the stream (no frames)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._faults: deque[tuple[str, int | None]] = deque()
+        self._fault_lock = threading.Lock()
+        self.sent = self.corrupted = self.truncated = self.skipped = 0
+        self.damaged: list[tuple[int, str]] = []  # (seq, "corrupt" | "truncate") as sent
         self.error: BaseException | None = None
 
+    # -- fault injection -----------------------------------------------------------
+    def corrupt_next(self, frames: int = 1, offset: int | None = None) -> None:
+        """Flip every bit of one byte (default: the middle one, in the payload) in each
+        of the next ``frames`` frames: the CRC rejects them."""
+        with self._fault_lock:
+            self._faults.extend([("corrupt", offset)] * frames)
+
+    def truncate_next(self, frames: int = 1, keep_bytes: int | None = None) -> None:
+        """Send only the first ``keep_bytes`` (default: half) of each of the next
+        ``frames`` frames."""
+        with self._fault_lock:
+            self._faults.extend([("truncate", keep_bytes)] * frames)
+
+    def reset(self) -> None:
+        """A board restart: seq from 0, the board clock from 0."""
+        self.seq = 0
+        self.t0 = self.clock()
+
+    # -- frames --------------------------------------------------------------------
     def encode_next(self) -> bytes:
         readings, valid = self.source()
         raw = world_to_raw(readings, self.axis_map)
@@ -629,31 +938,69 @@ class SimulatedBoard:
         self.seq += 1
         return data
 
+    def _next_bytes(self) -> bytes | None:
+        """The next frame as sent, faults applied; None if the source is stale."""
+        try:
+            data = self.encode_next()
+        except DeviceTimeout:
+            self.skipped += 1
+            return None
+        with self._fault_lock:
+            fault = self._faults.popleft() if self._faults else None
+        if fault is not None:
+            kind, arg = fault
+            self.damaged.append((self.seq - 1, kind))
+            if kind == "corrupt":
+                b = bytearray(data)
+                i = len(b) // 2 if arg is None else int(arg) % len(b)
+                b[i] ^= 0xFF
+                data = bytes(b)
+                self.corrupted += 1
+            else:
+                data = data[: len(data) // 2 if arg is None else int(arg)]
+                self.truncated += 1
+        self.sent += 1
+        return data
+
     def start(self) -> SimulatedBoard:
         self._thread = threading.Thread(target=self._loop, name="sim-board", daemon=True)
         self._thread.start()
         return self
 
     def _loop(self) -> None:
+        try:
+            self._run()
+        except Exception as e:  # noqa: BLE001 - the board stops; the reader goes stale
+            self.error = e
+            log.error("simulated board: stopped: %r", e)
+
+    def _run(self) -> None:
         next_t = time.monotonic()
+        held = bytearray()
+        held_since = 0.0
         while not self._stop.is_set():
-            if self.period is not None:
-                delay = next_t - time.monotonic()
-                if delay > 0:
-                    self._stop.wait(delay)
-                next_t = max(next_t + self.period, time.monotonic() - self.period)
-            if self._stop.is_set():
-                return
-            if self.paused.is_set():
+            now = time.monotonic()
+            if held and now >= held_since + self.hold_s:
+                self.writer.write(bytes(held))
+                held.clear()
+            if self.period is None or now >= next_t:
+                if self.period is not None:
+                    next_t = max(next_t + self.period, now - self.period)
+                data = None if self.paused.is_set() else self._next_bytes()
+                if data is not None and self.hold_s > 0:
+                    if not held:
+                        held_since = now
+                    held += data
+                elif data is not None:
+                    self.writer.write(data)
+                if self.period is None and data is None:
+                    self._stop.wait(0.001)
                 continue
-            try:
-                self.writer.write(self.encode_next())
-            except Exception as e:  # noqa: BLE001 - the board stops; the reader goes stale
-                self.error = e
-                return
+            wake = next_t if not held else min(next_t, held_since + self.hold_s)
+            self._stop.wait(max(0.0, wake - time.monotonic()))
 
     def stop(self) -> None:
         """Stop streaming; safe to call twice."""
         self._stop.set()
         if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=1.0)
+            self._thread.join(timeout=2.0)

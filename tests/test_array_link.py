@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hardware import array_link as al
-from hardware.base import StaleFrame
+from hardware.base import DeviceClosed, DeviceFault, StaleFrame
 
 N = 80
 
@@ -318,3 +318,100 @@ def test_capture_background_averages_valid_samples():
     assert np.all(cnt == 100)
     assert np.abs(mean - base).max() < 6 * noise / np.sqrt(100) + al.LSB_T
     assert 0.5 * noise < np.median(std) < 2 * noise
+
+
+def test_given_stream_that_fails_is_a_fault_on_every_read():
+    """A stream the reader cannot reopen (the peer closed it): a fault, never a stall."""
+    reader, writer = al.loopback_pair()
+    writer.write(frame_bytes(0))
+    arr = al.SerialMagnetometerArray(reader)
+    try:
+        assert arr.read_frame(timeout=2.0).seq == 0
+        writer.close()
+        with pytest.raises(DeviceFault, match="peer closed"):
+            _until_raises(arr)
+        with pytest.raises(DeviceFault, match="ConnectionResetError"):
+            arr.read_frame(timeout=0.0)  # and on every read after
+    finally:
+        arr.close()
+
+
+def test_reader_thread_that_dies_is_a_fault_on_the_next_read():
+    class Broken:
+        def read(self, n):
+            raise RuntimeError("decoder bug")
+
+    arr = al.SerialMagnetometerArray(Broken())
+    try:
+        with pytest.raises(DeviceFault, match="stopped: RuntimeError: decoder bug"):
+            _until_raises(arr)
+        assert not arr.link_up
+    finally:
+        arr.close()
+    with pytest.raises(DeviceClosed):
+        arr.read_frame()
+
+
+def _until_raises(arr, cap_s=10.0):
+    """read_frame until it raises something other than StaleFrame (a generous cap)."""
+    end = time.monotonic() + cap_s
+    while time.monotonic() < end:
+        try:
+            arr.read_frame(timeout=0.5)
+        except StaleFrame:
+            continue
+    raise AssertionError(f"no fault within {cap_s} s")
+
+
+# -- staleness with a bridge that holds bytes (FTDI latency timer) ----------------------------
+
+
+def _ftdi_arrivals(gen, hold):
+    """Host arrival time of each frame generated at ``gen`` (s) through a bridge that holds
+    bytes until the oldest is ``hold`` s old and then hands them all over."""
+    out, first = [], None
+    for g in gen:
+        if first is not None and g >= first + hold:
+            first = None
+        if first is None:
+            first = g
+        out.append(first + hold)
+    return np.array(out)
+
+
+def _false_stales(rule_factory, gen, arrival):
+    """Reads by a consumer that asks again as soon as it has a frame: how many would give
+    up (StaleFrame) before the next frame arrived."""
+    rule = rule_factory()
+    stale = 0
+    for k in range(len(gen) - 1):
+        rule.note(arrival[k], gen[k])
+        call = arrival[k]  # the consumer takes frame k the moment it arrives, asks again
+        if k + 1 < len(gen) and arrival[k + 1] <= call:
+            continue  # frame k+1 came in the same burst: in the queue already
+        if arrival[k + 1] > rule.deadline(call):
+            stale += 1
+    return stale
+
+
+@pytest.mark.parametrize("drift_ppm", [0.0, 100.0, -100.0])
+def test_stale_rule_allows_16_ms_bursts_but_not_a_stall(drift_ppm):
+    period, hold = 0.01, 0.016
+    rng = np.random.default_rng(3)
+    board = np.arange(2000) * period  # the board's timestamps
+    host_gen = board * (1 + drift_ppm * 1e-6) + 5.0  # the same instants, host clock
+    arrival = _ftdi_arrivals(host_gen, hold) + rng.uniform(0, 0.004, len(board))
+    arrival = np.maximum.accumulate(arrival)  # a byte stream keeps its order
+    assert (np.diff(arrival) > 1.5 * period).sum() > 500  # bursts: gaps of 20 ms
+    old = _false_stales(lambda: al.StaleRule(period, 0.5, 0.0), board, arrival)
+    new = _false_stales(lambda: al.StaleRule(period, 0.5, hold), board, arrival)
+    assert old > 500  # the 15 ms rule trips on every burst
+    assert new == 0
+    # a stall: no frame after the last one; the deadline is bounded by board time
+    rule = al.StaleRule(period, 0.5, hold)
+    for g, a in zip(board, arrival, strict=True):
+        rule.note(a, g)
+    due = rule.due()
+    assert due is not None
+    assert due <= arrival[-1] + period * 1.5 + hold + 1e-9
+    assert rule.deadline(due + 1.0) == pytest.approx(due + 1.0 + period * 1.5)

@@ -20,6 +20,8 @@ _LAZY = {
     "SimMagnetometerArray": ("hardware.sim.array", "SimMagnetometerArray"),
     # the acquisition board's peer lives with the link codec it speaks
     "SimulatedBoard": ("hardware.array_link", "SimulatedBoard"),
+    # the same board behind a pty: the real serial driver reads it by name
+    "PtyBoard": ("hardware.sim.board", "PtyBoard"),
 }
 
 __all__ = sorted(_LAZY)
