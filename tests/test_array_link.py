@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
+import re
 import struct
 import time
 import zlib
@@ -415,3 +417,195 @@ def test_stale_rule_allows_16_ms_bursts_but_not_a_stall(drift_ppm):
     assert due is not None
     assert due <= arrival[-1] + period * 1.5 + hold + 1e-9
     assert rule.deadline(due + 1.0) == pytest.approx(due + 1.0 + period * 1.5)
+
+
+# -- a real serial line: the simulated board behind a pty ---------------------------------------
+
+NP = 16  # sensors on the pty board (small frames: 133 bytes)
+B_PTY = np.linspace(-40e-6, 40e-6, NP * 3).reshape(NP, 3)
+
+
+@pytest.fixture
+def pty_board():
+    from hardware.sim.board import PtyBoard
+
+    boards = []
+
+    def make(**kw):
+        kw.setdefault("period", 0.01)
+        b = PtyBoard(lambda: (B_PTY, np.ones(NP, bool)), n_sensors=NP, **kw)
+        boards.append(b)
+        return b.start()
+
+    yield make
+    for b in boards:
+        b.stop()
+        b.stop()  # twice-safe
+
+
+def _pty_reader(board, **kw):
+    kw.setdefault("reopen_interval_s", 0.1)
+    return al.SerialMagnetometerArray(port=board.port, sensor_positions=np.zeros((NP, 3)),
+                                      **kw)
+
+
+def _frames_until(arr, pred, cap_s=10.0):
+    """Frames read (timeout 1 s each) until ``pred(frame)``; faults and stalls are retried
+    until the generous cap."""
+    got = []
+    end = time.monotonic() + cap_s
+    while time.monotonic() < end:
+        try:
+            f = arr.read_frame(timeout=1.0)
+        except (StaleFrame, DeviceFault):
+            continue
+        got.append(f)
+        if pred(f):
+            return got
+    raise AssertionError(f"condition not met within {cap_s} s; stats {arr.stats.as_dict()}")
+
+
+def test_pty_board_streams_through_pyserial(pty_board):
+    import os
+
+    board = pty_board()
+    assert os.path.islink(board.port) and os.readlink(board.port) == board.slave_path
+    arr = _pty_reader(board)
+    try:
+        got = [arr.read_frame(timeout=2.0) for _ in range(20)]
+        seqs = [f.seq for f in got]
+        assert seqs == list(range(seqs[0], seqs[0] + 20))
+        np.testing.assert_allclose(got[-1].readings, B_PTY, atol=0.5 * al.LSB_T)
+        assert got[-1].valid.all()
+        assert arr.stats.dropped == 0 and arr.stats.link_drops == 0
+    finally:
+        arr.close()
+
+
+def test_pty_corrupt_frames_are_rejected_and_counted(pty_board):
+    board = pty_board()
+    arr = _pty_reader(board)
+    try:
+        first = arr.read_frame(timeout=2.0).seq
+        board.corrupt_next(3)
+        got = _frames_until(arr, lambda f: len(board.board.damaged) == 3
+                            and f.seq > board.board.damaged[-1][0] + 2)
+        bad = [s for s, kind in board.board.damaged]
+        assert [k for _, k in board.board.damaged] == ["corrupt"] * 3
+        seqs = [first] + [f.seq for f in got]
+        assert not set(bad) & set(seqs)  # the CRC rejected every damaged frame
+        assert sorted(set(range(first, seqs[-1] + 1)) - set(seqs)) == bad  # and only those
+        assert arr.stats.corrupt == 3 and arr.stats.truncated == 0
+        assert arr.stats.missed == 3
+    finally:
+        arr.close()
+
+
+def test_pty_truncated_frames_are_rejected_and_counted(pty_board):
+    board = pty_board()
+    arr = _pty_reader(board)
+    try:
+        first = arr.read_frame(timeout=2.0).seq
+        board.truncate_next(2)
+        got = _frames_until(arr, lambda f: len(board.board.damaged) == 2
+                            and f.seq > board.board.damaged[-1][0] + 2)
+        bad = [s for s, _ in board.board.damaged]
+        seqs = [first] + [f.seq for f in got]
+        assert sorted(set(range(first, seqs[-1] + 1)) - set(seqs)) == bad
+        assert arr.stats.truncated == 2 and arr.stats.corrupt == 0
+        np.testing.assert_allclose(got[-1].readings, B_PTY, atol=0.5 * al.LSB_T)
+    finally:
+        arr.close()
+
+
+def test_pty_drop_is_a_fault_while_gone_then_frames_again(pty_board):
+    board = pty_board()
+    arr = _pty_reader(board)
+    try:
+        before = _frames_until(arr, lambda f: f.seq >= 10)[-1]
+        board.drop()
+        # the fault comes (an event, awaited with a generous cap), naming the port
+        with pytest.raises(DeviceFault, match=re.escape(repr(board.port)) + " is gone") as e:
+            end = time.monotonic() + 10.0
+            while time.monotonic() < end:
+                try:
+                    arr.read_frame(timeout=1.0)  # frames decoded before the drop come first
+                except StaleFrame:
+                    pass
+        assert "reopening every 0.1 s" in str(e.value)
+        assert not arr.link_up and arr.stats.link_drops == 1
+        # while gone: a fault on every read (not a stall, not a hang), naming the error
+        for _ in range(3):
+            with pytest.raises(DeviceFault, match="No such file or directory"):
+                arr.read_frame(timeout=1.0)
+        board.paused.set()  # (so that its first frame after the restart is seen)
+        board.reconnect()  # the same name, a new pty, the board restarted (seq from 0)
+        end = time.monotonic() + 10.0
+        while not arr.link_up and time.monotonic() < end:
+            with contextlib.suppress(DeviceFault, StaleFrame):
+                arr.read_frame(timeout=0.2)
+        assert arr.link_up and arr.stats.reopens == 1 and arr.stats.link_drops == 1
+        board.paused.clear()
+        after = _frames_until(arr, lambda f: True)
+        assert after[0].seq == 0  # the restarted board's sequence, accepted at once
+        assert after[0].t > before.t  # t keeps increasing across the board's restart
+        assert arr.stats.out_of_order == 0
+    finally:
+        arr.close()
+
+
+def test_replaced_device_node_is_a_drop(tmp_path):
+    """The name now points at another device while the old one just went silent (no read
+    error): the reader notices the node changed and reopens it."""
+    import os
+    import tty
+
+    fds = []
+    try:
+        m1, s1 = os.openpty()
+        fds += [m1, s1]
+        tty.setraw(s1)
+        link = tmp_path / "ttyACM0"
+        os.symlink(os.ttyname(s1), link)
+        os.write(m1, frame_bytes(0, n=NP) + frame_bytes(1, n=NP))
+        arr = al.SerialMagnetometerArray(port=str(link), sensor_positions=np.zeros((NP, 3)),
+                                         reopen_interval_s=0.1)
+        try:
+            m2, s2 = os.openpty()
+            fds += [m2, s2]
+            tty.setraw(s2)
+            os.unlink(link)
+            os.symlink(os.ttyname(s2), link)
+            end = time.monotonic() + 10.0
+            while arr.stats.reopens == 0 and time.monotonic() < end:
+                with contextlib.suppress(StaleFrame, DeviceFault):
+                    arr.read_frame(timeout=0.5)
+            assert arr.stats.link_drops == 1 and arr.stats.reopens == 1
+            os.write(m2, frame_bytes(50, n=NP))
+            f = _frames_until(arr, lambda f: f.seq == 50)[-1]
+            assert f.seq == 50
+        finally:
+            arr.close()
+    finally:
+        for fd in fds:
+            os.close(fd)
+
+
+def test_pty_bursts_deliver_every_frame_and_a_real_stall_is_stale(pty_board):
+    """A bridge holding bytes 16 ms (frames in bursts): every frame arrives, in order; a
+    stall of the board is a StaleFrame; frames again after it."""
+    board = pty_board(hold_s=0.016)
+    arr = _pty_reader(board, latency_s=0.016)
+    try:
+        got = [arr.read_frame(timeout=2.0) for _ in range(40)]
+        seqs = [f.seq for f in got]
+        assert seqs == list(range(seqs[0], seqs[0] + 40))
+        assert arr.stats.missed == 0 and arr.stats.dropped == 0
+        board.paused.set()
+        with pytest.raises(StaleFrame, match="latency allowance 0.016 s"):
+            for _ in range(1000):  # drain what was in flight; the default timeout bounds each
+                arr.read_frame()
+        board.paused.clear()
+        assert _frames_until(arr, lambda f: True)[-1].seq > seqs[-1]
+    finally:
+        arr.close()
