@@ -21,8 +21,10 @@ Sections (units in the key names; see ``configs/sim.toml`` and
     [arm.magnet_in_flange]  position_m, motor_axis, zero_dir   (flange frame)
     [motor]   backend = "sim" | "rmd", interface, channel, bitrate, motor_id, timeout_s
     [array]   backend = "sim" | "serial", port, baud, layout_file, calibration_file,
-              background_file, axis_map, period_s, stale_margin
-    [sim]     tube, seed, array_via_link
+              background_file, axis_map, period_s, stale_margin, latency_ms,
+              reopen_interval_s
+    [sim]     tube, seed, array_link = "direct" | "socket" | "pty", array_via_link
+              (old spelling of array_link = "socket"), motor_link
     [limits]  min_height_m, max_capsule_distance_m, arm_max_speed_m_s,
               arm_max_accel_m_s2, arm_max_angular_speed_deg_s, reach_m,
               workspace_min_m, workspace_max_m, motor_max_speed_dps
@@ -60,6 +62,10 @@ BACKENDS: dict[str, dict[str, tuple[str, str]]] = {
 CAN_INTERFACES = ("socketcan", "slcan", "pcan", "kvaser", "vector", "virtual", "gs_usb",
                   "canalystii", "ixxat", "serial", "usb2can")
 AXIS_MAPS = ("ak8963_in_mpu9250", "identity")
+#: how a simulated array reaches the controller: "direct" (the world's array object),
+#: "socket" (the serial codec and reader over a socket pair), "pty" (the real serial
+#: driver, pyserial, over a pseudo-terminal to the simulated board: hardware.sim.board)
+SIM_ARRAY_LINKS = ("direct", "socket", "pty")
 DEVICES = ("arm", "motor", "array")
 SIM_MOTOR_LINKS = ("virtual", "inline")  # hardware.sim.can_link.CAN_KINDS
 
@@ -125,16 +131,31 @@ class ArrayConfig:
     axis_map: str = "ak8963_in_mpu9250"
     period_s: float = 0.01
     stale_margin: float = 0.5
+    #: how long the USB bridge may hold bytes back (ms): an FTDI's latency timer is 16 ms
+    #: by default (frames then arrive in bursts); a USB-CDC board needs ~1 ms
+    latency_ms: float = 16.0
+    reopen_interval_s: float = 0.5  # between attempts to reopen a failed port
 
 
 @dataclass(frozen=True)
 class SimConfig:
     tube: str = "colon155"  # the loose pig colon (docs/simulation.md); "phantom": the easy bore
     seed: int = 0
-    array_via_link: bool = False  # stream the sim array through the serial frame codec
+    #: SIM_ARRAY_LINKS; "socket" or "pty" stream the sim array through the frame codec
+    array_link: str = "direct"
+    array_via_link: bool = False  # old spelling: True = array_link "socket" (or "pty")
     #: the simulated motor's CAN transport (hardware.sim.can_link): "virtual" (python-can's
     #: threaded virtual bus, like a real drive) or "inline" (the peer answers in send())
     motor_link: str = "virtual"
+
+    def __post_init__(self) -> None:
+        if self.array_link not in SIM_ARRAY_LINKS:
+            raise ConfigError(f"sim.array_link = {self.array_link!r}: allowed values are "
+                              f"{', '.join(SIM_ARRAY_LINKS)}")
+        # the two spellings agree: array_via_link is "through any link"
+        if self.array_via_link and self.array_link == "direct":
+            object.__setattr__(self, "array_link", "socket")
+        object.__setattr__(self, "array_via_link", self.array_link != "direct")
 
 
 @dataclass(frozen=True)
@@ -412,6 +433,9 @@ def _parse_array(sec: _Section) -> ArrayConfig:
         axis_map=sec.choice("axis_map", d.axis_map, AXIS_MAPS),
         period_s=sec.number("period_s", d.period_s, 0.0, 1.0, lo_open=True),
         stale_margin=sec.number("stale_margin", d.stale_margin, 0.0, 10.0),
+        latency_ms=sec.number("latency_ms", d.latency_ms, 0.0, 255.0),
+        reopen_interval_s=sec.number("reopen_interval_s", d.reopen_interval_s, 0.0, 60.0,
+                                     lo_open=True),
     )
     sec.done()
     sec.real_backend_keys("serial", ("port", "baud"))
@@ -420,10 +444,18 @@ def _parse_array(sec: _Section) -> ArrayConfig:
 
 def _parse_sim(sec: _Section) -> SimConfig:
     d = SimConfig()
+    link = sec.choice("array_link", d.array_link, SIM_ARRAY_LINKS)
+    via = sec.boolean("array_via_link", d.array_via_link)
+    if "array_via_link" in sec.present and "array_link" in sec.present and \
+            via != (link != "direct"):
+        raise ConfigError(
+            f"sim.array_via_link = {str(via).lower()} contradicts sim.array_link = {link!r}: "
+            f'remove sim.array_via_link (the old spelling of array_link = "socket")')
     cfg = SimConfig(
         tube=sec.string("tube", d.tube),
         seed=sec.integer("seed", d.seed, 0, 2**32 - 1),
-        array_via_link=sec.boolean("array_via_link", d.array_via_link),
+        array_link=link,
+        array_via_link=via,
         motor_link=sec.choice("motor_link", d.motor_link, SIM_MOTOR_LINKS),
     )
     sec.done()
@@ -631,25 +663,35 @@ def _array_files(cfg: ArrayConfig):
 
 def _open_array(config: SystemConfig, devs: Devices):
     cfg = config.array
-    if cfg.backend == "sim" and not config.sim.array_via_link:
+    link = config.sim.array_link
+    if cfg.backend == "sim" and link == "direct":
         return devs.world.array
     al = importlib.import_module("hardware.array_link")
     Serial = backend_class("array", "serial")
     pos, amap, cal, bg = _array_files(cfg)
+    timing = dict(period=cfg.period_s, stale_margin=cfg.stale_margin,
+                  latency_s=cfg.latency_ms * 1e-3, reopen_interval_s=cfg.reopen_interval_s)
     if cfg.backend == "serial":
-        return Serial(
-            port=cfg.port, baudrate=cfg.baud, sensor_positions=pos, axis_map=amap,
-            calibration=cal, background=bg, period=cfg.period_s, stale_margin=cfg.stale_margin,
-        )
+        return Serial(port=cfg.port, baudrate=cfg.baud, sensor_positions=pos, axis_map=amap,
+                      calibration=cal, background=bg, **timing)
     # the simulated array streamed through the real frame codec and reader
     sim_array = devs.world.array
+    sim_pos = np.asarray(sim_array.sensor_positions)
+    if link == "pty":
+        # the real serial driver (pyserial) over a pseudo-terminal to the simulated board
+        from hardware.sim.board import PtyBoard
+
+        pty = PtyBoard(sim_array, axis_map=amap, period=cfg.period_s)
+        devs.peers.append(pty)
+        arr = Serial(port=pty.port, baudrate=cfg.baud, sensor_positions=sim_pos,
+                     axis_map=amap, calibration=cal, background=bg, **timing)
+        pty.start()
+        return arr
     reader, writer = al.loopback_pair()
     board = al.SimulatedBoard(sim_array, writer, axis_map=amap, period=cfg.period_s)
     devs.peers.append(board)
-    arr = Serial(
-        reader, sensor_positions=np.asarray(sim_array.sensor_positions), axis_map=amap,
-        calibration=cal, background=bg, period=cfg.period_s, stale_margin=cfg.stale_margin,
-    )
+    arr = Serial(reader, sensor_positions=sim_pos, axis_map=amap, calibration=cal,
+                 background=bg, **timing)
     board.start()
     devs.peers.append(writer)
     return arr

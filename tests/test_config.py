@@ -80,6 +80,11 @@ rpy_deg = [0.0, 0.0, 90.0]
         ('[limits]\nworkspace_min_m = [0, 0]', "limits.workspace_min_m", "3 finite numbers"),
         ('[sim]\narray_via_link = 1', "sim.array_via_link", "true or false"),
         ('[array]\naxis_map = "xyz"', "array.axis_map", "ak8963_in_mpu9250, identity"),
+        ('[array]\nlatency_ms = -1', "array.latency_ms", "[0.0, 255.0]"),
+        ('[array]\nreopen_interval_s = 0', "array.reopen_interval_s", "(0.0, 60.0]"),
+        ('[sim]\narray_link = "usb"', "sim.array_link", "direct, socket, pty"),
+        ('[sim]\narray_via_link = true\narray_link = "direct"', "sim.array_via_link",
+         'array_link = "socket"'),
     ],
 )
 def test_bad_values_name_key_value_and_allowed(tmp_path, text, key, allowed):
@@ -207,6 +212,54 @@ def test_array_via_link_uses_the_real_reader(tmp_path, world):
         assert isinstance(devs.array, SerialMagnetometerArray)
         f = devs.array.read_frame(timeout=2.0)
         assert f.readings.shape == (80, 3) and f.valid.any()
+
+
+def test_array_link_spellings_agree(tmp_path):
+    c = load_config(write(tmp_path, "[sim]\narray_via_link = true"))
+    assert (c.sim.array_link, c.sim.array_via_link) == ("socket", True)
+    c = load_config(write(tmp_path, '[sim]\narray_link = "pty"'))
+    assert (c.sim.array_link, c.sim.array_via_link) == ("pty", True)
+    c = load_config(write(tmp_path, '[sim]\narray_link = "direct"\narray_via_link = false'))
+    assert (c.sim.array_link, c.sim.array_via_link) == ("direct", False)
+    c = load_config(write(tmp_path, '[array]\nlatency_ms = 1\nreopen_interval_s = 2.0'))
+    assert (c.array.latency_ms, c.array.reopen_interval_s) == (1.0, 2.0)
+
+
+def test_emulated_config_runs_the_serial_driver_over_a_pty(world):
+    """configs/emulated.toml: the real serial driver (pyserial) on a pty to the simulated
+    board of the world's array; closing the devices closes the pty and its name."""
+    import os
+
+    from hardware.array_link import SerialMagnetometerArray
+    from hardware.sim.board import PtyBoard
+
+    c = load_config(CONFIGS / "emulated.toml")
+    assert c.sim.array_link == "pty" and c.array.latency_ms == 16.0
+    with open_devices(c, devices=["array"], world=world) as devs:
+        arr = devs.array
+        assert isinstance(arr, SerialMagnetometerArray) and arr.latency_s == 0.016
+        (board,) = [p for p in devs.peers if isinstance(p, PtyBoard)]
+        assert arr.port == board.port and os.path.islink(board.port)
+        f = arr.read_frame(timeout=5.0)
+        assert f.readings.shape == (80, 3) and f.valid.any()
+        assert arr.stats.link_drops == 0
+    assert arr.closed and not os.path.lexists(board.port) and not board.connected
+
+
+def test_serial_backend_on_a_pty_board(tmp_path):
+    from hardware.array_link import AK8963_IN_MPU9250
+    from hardware.sim.board import PtyBoard
+
+    b = np.full((80, 3), 30e-6)
+    with PtyBoard(lambda: (b, np.ones(80, bool)), AK8963_IN_MPU9250, n_sensors=80) as board:
+        board.start()
+        c = load_config(write(tmp_path, f'[array]\nbackend = "serial"\nport = "{board.port}"\n'
+                                        "latency_ms = 1\nreopen_interval_s = 0.2"))
+        with open_devices(c, devices=["array"]) as devs:
+            arr = devs.array
+            assert (arr.port, arr.latency_s, arr.reopen_interval_s) == (board.port, 0.001, 0.2)
+            f = arr.read_frame(timeout=5.0)
+            np.testing.assert_allclose(f.readings, b, atol=0.15e-6)
 
 
 def test_mixed_config_real_driver_on_virtual_can(tmp_path, world):
