@@ -609,3 +609,25 @@ def test_pty_bursts_deliver_every_frame_and_a_real_stall_is_stale(pty_board):
         assert _frames_until(arr, lambda f: True)[-1].seq > seqs[-1]
     finally:
         arr.close()
+
+
+def test_documented_example_frame_matches_the_encoder():
+    """docs/hardware.md's byte-level example frame is what encode_frame sends."""
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "hardware.md").read_text()
+    section = doc.split("### Example frame", 1)[1].split("\n### ", 1)[0]
+    rows = re.findall(r"^\| (\d+) \| `([0-9A-F ]+)` \|", section, re.M)
+    assert len(rows) >= 10
+    documented = b""
+    for offset, hexbytes in rows:
+        assert int(offset) == len(documented)  # offsets are contiguous
+        documented += bytes.fromhex(hexbytes)
+    raw = np.array([[100, -200, 300], [0, 0, 0]])
+    status = np.array([0, al.STATUS_NO_DATA], np.uint8)
+    assert documented == al.encode_frame(7, 70_000, raw, status)
+    (f,) = al.FrameDecoder(2).feed(documented)
+    amap = al.check_axis_map(al.AK8963_IN_MPU9250, 2)
+    np.testing.assert_allclose(al.raw_to_world(f.raw, amap)[0], [-30e-6, 15e-6, -45e-6])
+    np.testing.assert_array_equal(al.status_valid(f.raw, f.status), [True, False])
+    assert "0xD8FF893C" in section and f"{zlib.crc32(documented[2:31]):08X}" == "D8FF893C"
