@@ -631,3 +631,28 @@ def test_documented_example_frame_matches_the_encoder():
     np.testing.assert_allclose(al.raw_to_world(f.raw, amap)[0], [-30e-6, 15e-6, -45e-6])
     np.testing.assert_array_equal(al.status_valid(f.raw, f.status), [True, False])
     assert "0xD8FF893C" in section and f"{zlib.crc32(documented[2:31]):08X}" == "D8FF893C"
+
+
+def test_board_skips_periods_while_its_source_is_stale():
+    """A stalled simulated array gives no frame that period; the board keeps running."""
+    calls = {"n": 0}
+    b = np.zeros((N, 3))
+
+    def src():
+        calls["n"] += 1
+        if 3 <= calls["n"] < 6:
+            raise StaleFrame("sim array stalled")
+        return b, np.ones(N, bool)
+
+    reader, writer = al.loopback_pair()
+    board = al.SimulatedBoard(src, writer, n_sensors=N, period=None)
+    arr = al.SerialMagnetometerArray(reader)
+    board.start()
+    try:
+        got = [arr.read_frame(timeout=2.0).seq for _ in range(5)]
+    finally:
+        board.stop()
+        arr.close()
+        writer.close()
+    assert got == [0, 1, 2, 3, 4]  # seq counts frames sent, not periods
+    assert board.skipped == 3 and board.error is None

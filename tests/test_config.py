@@ -343,5 +343,6 @@ def test_sim_package_exports_lazily():
 
     assert hs.SimRmdMotor.__module__ == "hardware.sim.rmd"
     assert hs.SimulatedBoard.__module__ == "hardware.array_link"
+    assert hs.PtyBoard.__module__ == "hardware.sim.board"
     with pytest.raises(AttributeError, match="no attribute"):
         hs.NoSuchThing  # noqa: B018
