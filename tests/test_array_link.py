@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
+import re
 import struct
 import time
 import zlib
@@ -13,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hardware import array_link as al
-from hardware.base import StaleFrame
+from hardware.base import DeviceClosed, DeviceFault, StaleFrame
 
 N = 80
 
@@ -318,3 +320,339 @@ def test_capture_background_averages_valid_samples():
     assert np.all(cnt == 100)
     assert np.abs(mean - base).max() < 6 * noise / np.sqrt(100) + al.LSB_T
     assert 0.5 * noise < np.median(std) < 2 * noise
+
+
+def test_given_stream_that_fails_is_a_fault_on_every_read():
+    """A stream the reader cannot reopen (the peer closed it): a fault, never a stall."""
+    reader, writer = al.loopback_pair()
+    writer.write(frame_bytes(0))
+    arr = al.SerialMagnetometerArray(reader)
+    try:
+        assert arr.read_frame(timeout=2.0).seq == 0
+        writer.close()
+        with pytest.raises(DeviceFault, match="peer closed"):
+            _until_raises(arr)
+        with pytest.raises(DeviceFault, match="ConnectionResetError"):
+            arr.read_frame(timeout=0.0)  # and on every read after
+    finally:
+        arr.close()
+
+
+def test_reader_thread_that_dies_is_a_fault_on_the_next_read():
+    class Broken:
+        def read(self, n):
+            raise RuntimeError("decoder bug")
+
+    arr = al.SerialMagnetometerArray(Broken())
+    try:
+        with pytest.raises(DeviceFault, match="stopped: RuntimeError: decoder bug"):
+            _until_raises(arr)
+        assert not arr.link_up
+    finally:
+        arr.close()
+    with pytest.raises(DeviceClosed):
+        arr.read_frame()
+
+
+def _until_raises(arr, cap_s=10.0):
+    """read_frame until it raises something other than StaleFrame (a generous cap)."""
+    end = time.monotonic() + cap_s
+    while time.monotonic() < end:
+        try:
+            arr.read_frame(timeout=0.5)
+        except StaleFrame:
+            continue
+    raise AssertionError(f"no fault within {cap_s} s")
+
+
+# -- staleness with a bridge that holds bytes (FTDI latency timer) ----------------------------
+
+
+def _ftdi_arrivals(gen, hold):
+    """Host arrival time of each frame generated at ``gen`` (s) through a bridge that holds
+    bytes until the oldest is ``hold`` s old and then hands them all over."""
+    out, first = [], None
+    for g in gen:
+        if first is not None and g >= first + hold:
+            first = None
+        if first is None:
+            first = g
+        out.append(first + hold)
+    return np.array(out)
+
+
+def _false_stales(rule_factory, gen, arrival):
+    """Reads by a consumer that asks again as soon as it has a frame: how many would give
+    up (StaleFrame) before the next frame arrived."""
+    rule = rule_factory()
+    stale = 0
+    for k in range(len(gen) - 1):
+        rule.note(arrival[k], gen[k])
+        call = arrival[k]  # the consumer takes frame k the moment it arrives, asks again
+        if k + 1 < len(gen) and arrival[k + 1] <= call:
+            continue  # frame k+1 came in the same burst: in the queue already
+        if arrival[k + 1] > rule.deadline(call):
+            stale += 1
+    return stale
+
+
+@pytest.mark.parametrize("drift_ppm", [0.0, 100.0, -100.0])
+def test_stale_rule_allows_16_ms_bursts_but_not_a_stall(drift_ppm):
+    period, hold = 0.01, 0.016
+    rng = np.random.default_rng(3)
+    board = np.arange(2000) * period  # the board's timestamps
+    host_gen = board * (1 + drift_ppm * 1e-6) + 5.0  # the same instants, host clock
+    arrival = _ftdi_arrivals(host_gen, hold) + rng.uniform(0, 0.004, len(board))
+    arrival = np.maximum.accumulate(arrival)  # a byte stream keeps its order
+    assert (np.diff(arrival) > 1.5 * period).sum() > 500  # bursts: gaps of 20 ms
+    old = _false_stales(lambda: al.StaleRule(period, 0.5, 0.0), board, arrival)
+    new = _false_stales(lambda: al.StaleRule(period, 0.5, hold), board, arrival)
+    assert old > 500  # the 15 ms rule trips on every burst
+    assert new == 0
+    # a stall: no frame after the last one; the deadline is bounded by board time
+    rule = al.StaleRule(period, 0.5, hold)
+    for g, a in zip(board, arrival, strict=True):
+        rule.note(a, g)
+    due = rule.due()
+    assert due is not None
+    assert due <= arrival[-1] + period * 1.5 + hold + 1e-9
+    assert rule.deadline(due + 1.0) == pytest.approx(due + 1.0 + period * 1.5)
+
+
+# -- a real serial line: the simulated board behind a pty ---------------------------------------
+
+NP = 16  # sensors on the pty board (small frames: 133 bytes)
+B_PTY = np.linspace(-40e-6, 40e-6, NP * 3).reshape(NP, 3)
+
+
+@pytest.fixture
+def pty_board():
+    from hardware.sim.board import PtyBoard
+
+    boards = []
+
+    def make(**kw):
+        kw.setdefault("period", 0.01)
+        b = PtyBoard(lambda: (B_PTY, np.ones(NP, bool)), n_sensors=NP, **kw)
+        boards.append(b)
+        return b.start()
+
+    yield make
+    for b in boards:
+        b.stop()
+        b.stop()  # twice-safe
+
+
+def _pty_reader(board, **kw):
+    kw.setdefault("reopen_interval_s", 0.1)
+    return al.SerialMagnetometerArray(port=board.port, sensor_positions=np.zeros((NP, 3)),
+                                      **kw)
+
+
+def _frames_until(arr, pred, cap_s=10.0):
+    """Frames read (timeout 1 s each) until ``pred(frame)``; faults and stalls are retried
+    until the generous cap."""
+    got = []
+    end = time.monotonic() + cap_s
+    while time.monotonic() < end:
+        try:
+            f = arr.read_frame(timeout=1.0)
+        except (StaleFrame, DeviceFault):
+            continue
+        got.append(f)
+        if pred(f):
+            return got
+    raise AssertionError(f"condition not met within {cap_s} s; stats {arr.stats.as_dict()}")
+
+
+def test_pty_board_streams_through_pyserial(pty_board):
+    import os
+
+    board = pty_board()
+    assert os.path.islink(board.port) and os.readlink(board.port) == board.slave_path
+    arr = _pty_reader(board)
+    try:
+        got = [arr.read_frame(timeout=2.0) for _ in range(20)]
+        seqs = [f.seq for f in got]
+        assert seqs == list(range(seqs[0], seqs[0] + 20))
+        np.testing.assert_allclose(got[-1].readings, B_PTY, atol=0.5 * al.LSB_T)
+        assert got[-1].valid.all()
+        assert arr.stats.dropped == 0 and arr.stats.link_drops == 0
+    finally:
+        arr.close()
+
+
+def test_pty_corrupt_frames_are_rejected_and_counted(pty_board):
+    board = pty_board()
+    arr = _pty_reader(board)
+    try:
+        first = arr.read_frame(timeout=2.0).seq
+        board.corrupt_next(3)
+        got = _frames_until(arr, lambda f: len(board.board.damaged) == 3
+                            and f.seq > board.board.damaged[-1][0] + 2)
+        bad = [s for s, kind in board.board.damaged]
+        assert [k for _, k in board.board.damaged] == ["corrupt"] * 3
+        seqs = [first] + [f.seq for f in got]
+        assert not set(bad) & set(seqs)  # the CRC rejected every damaged frame
+        assert sorted(set(range(first, seqs[-1] + 1)) - set(seqs)) == bad  # and only those
+        assert arr.stats.corrupt == 3 and arr.stats.truncated == 0
+        assert arr.stats.missed == 3
+    finally:
+        arr.close()
+
+
+def test_pty_truncated_frames_are_rejected_and_counted(pty_board):
+    board = pty_board()
+    arr = _pty_reader(board)
+    try:
+        first = arr.read_frame(timeout=2.0).seq
+        board.truncate_next(2)
+        got = _frames_until(arr, lambda f: len(board.board.damaged) == 2
+                            and f.seq > board.board.damaged[-1][0] + 2)
+        bad = [s for s, _ in board.board.damaged]
+        seqs = [first] + [f.seq for f in got]
+        assert sorted(set(range(first, seqs[-1] + 1)) - set(seqs)) == bad
+        assert arr.stats.truncated == 2 and arr.stats.corrupt == 0
+        np.testing.assert_allclose(got[-1].readings, B_PTY, atol=0.5 * al.LSB_T)
+    finally:
+        arr.close()
+
+
+def test_pty_drop_is_a_fault_while_gone_then_frames_again(pty_board):
+    board = pty_board()
+    arr = _pty_reader(board)
+    try:
+        before = _frames_until(arr, lambda f: f.seq >= 10)[-1]
+        board.drop()
+        # the fault comes (an event, awaited with a generous cap), naming the port
+        with pytest.raises(DeviceFault, match=re.escape(repr(board.port)) + " is gone") as e:
+            end = time.monotonic() + 10.0
+            while time.monotonic() < end:
+                try:
+                    arr.read_frame(timeout=1.0)  # frames decoded before the drop come first
+                except StaleFrame:
+                    pass
+        assert "reopening every 0.1 s" in str(e.value)
+        assert not arr.link_up and arr.stats.link_drops == 1
+        # while gone: a fault on every read (not a stall, not a hang), naming the error
+        for _ in range(3):
+            with pytest.raises(DeviceFault, match="No such file or directory"):
+                arr.read_frame(timeout=1.0)
+        board.paused.set()  # (so that its first frame after the restart is seen)
+        board.reconnect()  # the same name, a new pty, the board restarted (seq from 0)
+        end = time.monotonic() + 10.0
+        while not arr.link_up and time.monotonic() < end:
+            with contextlib.suppress(DeviceFault, StaleFrame):
+                arr.read_frame(timeout=0.2)
+        assert arr.link_up and arr.stats.reopens == 1 and arr.stats.link_drops == 1
+        board.paused.clear()
+        after = _frames_until(arr, lambda f: True)
+        assert after[0].seq == 0  # the restarted board's sequence, accepted at once
+        assert after[0].t > before.t  # t keeps increasing across the board's restart
+        assert arr.stats.out_of_order == 0
+    finally:
+        arr.close()
+
+
+def test_replaced_device_node_is_a_drop(tmp_path):
+    """The name now points at another device while the old one just went silent (no read
+    error): the reader notices the node changed and reopens it."""
+    import os
+    import tty
+
+    fds = []
+    try:
+        m1, s1 = os.openpty()
+        fds += [m1, s1]
+        tty.setraw(s1)
+        link = tmp_path / "ttyACM0"
+        os.symlink(os.ttyname(s1), link)
+        os.write(m1, frame_bytes(0, n=NP) + frame_bytes(1, n=NP))
+        arr = al.SerialMagnetometerArray(port=str(link), sensor_positions=np.zeros((NP, 3)),
+                                         reopen_interval_s=0.1)
+        try:
+            m2, s2 = os.openpty()
+            fds += [m2, s2]
+            tty.setraw(s2)
+            os.unlink(link)
+            os.symlink(os.ttyname(s2), link)
+            end = time.monotonic() + 10.0
+            while arr.stats.reopens == 0 and time.monotonic() < end:
+                with contextlib.suppress(StaleFrame, DeviceFault):
+                    arr.read_frame(timeout=0.5)
+            assert arr.stats.link_drops == 1 and arr.stats.reopens == 1
+            os.write(m2, frame_bytes(50, n=NP))
+            f = _frames_until(arr, lambda f: f.seq == 50)[-1]
+            assert f.seq == 50
+        finally:
+            arr.close()
+    finally:
+        for fd in fds:
+            os.close(fd)
+
+
+def test_pty_bursts_deliver_every_frame_and_a_real_stall_is_stale(pty_board):
+    """A bridge holding bytes 16 ms (frames in bursts): every frame arrives, in order; a
+    stall of the board is a StaleFrame; frames again after it."""
+    board = pty_board(hold_s=0.016)
+    arr = _pty_reader(board, latency_s=0.016)
+    try:
+        got = [arr.read_frame(timeout=2.0) for _ in range(40)]
+        seqs = [f.seq for f in got]
+        assert seqs == list(range(seqs[0], seqs[0] + 40))
+        assert arr.stats.missed == 0 and arr.stats.dropped == 0
+        board.paused.set()
+        with pytest.raises(StaleFrame, match="latency allowance 0.016 s"):
+            for _ in range(1000):  # drain what was in flight; the default timeout bounds each
+                arr.read_frame()
+        board.paused.clear()
+        assert _frames_until(arr, lambda f: True)[-1].seq > seqs[-1]
+    finally:
+        arr.close()
+
+
+def test_documented_example_frame_matches_the_encoder():
+    """docs/hardware.md's byte-level example frame is what encode_frame sends."""
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "hardware.md").read_text()
+    section = doc.split("### Example frame", 1)[1].split("\n### ", 1)[0]
+    rows = re.findall(r"^\| (\d+) \| `([0-9A-F ]+)` \|", section, re.M)
+    assert len(rows) >= 10
+    documented = b""
+    for offset, hexbytes in rows:
+        assert int(offset) == len(documented)  # offsets are contiguous
+        documented += bytes.fromhex(hexbytes)
+    raw = np.array([[100, -200, 300], [0, 0, 0]])
+    status = np.array([0, al.STATUS_NO_DATA], np.uint8)
+    assert documented == al.encode_frame(7, 70_000, raw, status)
+    (f,) = al.FrameDecoder(2).feed(documented)
+    amap = al.check_axis_map(al.AK8963_IN_MPU9250, 2)
+    np.testing.assert_allclose(al.raw_to_world(f.raw, amap)[0], [-30e-6, 15e-6, -45e-6])
+    np.testing.assert_array_equal(al.status_valid(f.raw, f.status), [True, False])
+    assert "0xD8FF893C" in section and f"{zlib.crc32(documented[2:31]):08X}" == "D8FF893C"
+
+
+def test_board_skips_periods_while_its_source_is_stale():
+    """A stalled simulated array gives no frame that period; the board keeps running."""
+    calls = {"n": 0}
+    b = np.zeros((N, 3))
+
+    def src():
+        calls["n"] += 1
+        if 3 <= calls["n"] < 6:
+            raise StaleFrame("sim array stalled")
+        return b, np.ones(N, bool)
+
+    reader, writer = al.loopback_pair()
+    board = al.SimulatedBoard(src, writer, n_sensors=N, period=None)
+    arr = al.SerialMagnetometerArray(reader)
+    board.start()
+    try:
+        got = [arr.read_frame(timeout=2.0).seq for _ in range(5)]
+    finally:
+        board.stop()
+        arr.close()
+        writer.close()
+    assert got == [0, 1, 2, 3, 4]  # seq counts frames sent, not periods
+    assert board.skipped == 3 and board.error is None
