@@ -34,8 +34,13 @@ log = logging.getLogger(__name__)
 MAX_FAILED_TICKS = 100
 
 
+def _is_same(a, b) -> bool:
+    return a is b
+
+
 def sense(world, period: float, controller):
-    """Advance the simulated world by ``period`` and read its frame. Never raises: a
+    """Advance the simulated world by ``period`` and read its frame (None when the
+    controller reads its own array through a link). Never raises: a
     stalled array gives None (the controller's watchdog counts it), any other error of
     the world or the array becomes a latched FAULT of the controller and None."""
     from core.devices import DeviceTimeout
@@ -45,8 +50,13 @@ def sense(world, period: float, controller):
     except Exception as e:  # the simulated devices failed: a fault, shown, the loop goes on
         controller.device_fault("simulated world", e)
         return None
+    array = world.array
+    if not _is_same(getattr(controller, "array", None), array):
+        # the controller has its own array (the simulated board streamed through the
+        # serial driver, sim.array_link): it reads its frame itself, as on hardware
+        return None
     try:
-        return world.array.read_frame()
+        return array.read_frame()
     except DeviceTimeout:  # StaleFrame: the watchdog acts after watchdog_timeout
         return None
     except Exception as e:
@@ -132,10 +142,21 @@ class RealtimeRunner:
     rt_priority : if given (1–99), the loop thread asks Linux for SCHED_FIFO at this
              priority (needs the privilege; if refused the loop runs normally and
              ``rt_priority_error`` says why). For a dedicated control PC.
+    world_clock : "sim" (each tick steps the world by one period: a late tick delays the
+             world with the loop) or "wall" (each tick steps it by the wall time since the
+             last, at most MAX_WALL_STEP_S: for worlds whose peers run on the wall clock —
+             the UR controller emulator, a simulated board behind a pty)
     """
 
+    #: s, the longest wall-clock step of a "wall" world (a stalled process resumes here)
+    MAX_WALL_STEP_S = 0.25
+
     def __init__(self, controller, world=None, period: float | None = None,
-                 rt_priority: int | None = None):
+                 rt_priority: int | None = None, world_clock: str = "sim"):
+        if world_clock not in ("sim", "wall"):
+            raise ValueError(f"world_clock must be 'sim' or 'wall', got {world_clock!r}")
+        self.world_clock = world_clock
+        self._world_wall: float | None = None
         if rt_priority is not None and not (isinstance(rt_priority, int)
                                             and 1 <= rt_priority <= 99):
             raise ValueError(f"rt_priority must be an integer in [1, 99], got {rt_priority!r}")
@@ -232,7 +253,17 @@ class RealtimeRunner:
         start = time.perf_counter()
         if self.world is not None:
             st.late_ms.append(max(0.0, start - self._next_t) * 1e3)
-            frame = sense(self.world, period, self.controller)
+            dt = period
+            if self.world_clock == "wall":
+                if self._world_wall is not None:
+                    dt = min(max(start - self._world_wall, 1e-4), self.MAX_WALL_STEP_S)
+                self._world_wall = start
+                arr = getattr(self.world, "array", None)
+                if arr is not None and dt > 1.5 * period:
+                    # the periods this late tick spans had frames the loop did not take: a
+                    # late loop (counted in missed ticks), not a gap in the sensor stream
+                    arr.superseded = getattr(arr, "superseded", 0) + int(dt / period + 0.5) - 1
+            frame = sense(self.world, dt, self.controller)
         else:
             frame = None
         snap = self.controller.tick(frame)

@@ -532,6 +532,11 @@ class SerialMagnetometerArray(MagnetometerArray):
                        timer: 16 ms by default; 0 for a USB-CDC board)
     reopen_interval_s: s between attempts to reopen a failed port
     queue_frames     : decoded frames kept for the consumer (oldest dropped beyond)
+    latest           : :meth:`read_frame` returns the newest decoded frame and counts the
+                       older ones it passes over (``superseded``): a control loop that fell
+                       behind (one long tick) acts on the present, not on a backlog that
+                       would keep it a tick late for ever; False (default): every frame in
+                       order (captures, tests of the link)
 
     Readings are raw (uncalibrated) in world axes, T; ``valid`` is False for flagged or
     saturated sensors. A background thread reads and decodes; :meth:`read_frame`
@@ -566,8 +571,11 @@ class SerialMagnetometerArray(MagnetometerArray):
         queue_frames: int = 64,
         restart_after: int | None = 100,
         read_chunk: int = 4096,
+        latest: bool = False,
     ):
         super().__init__()
+        self.latest = bool(latest)
+        self.superseded = 0  # older frames passed over by read_frame (latest=True)
         if sensor_positions is None:
             from core.layout import grid_positions
 
@@ -651,6 +659,18 @@ class SerialMagnetometerArray(MagnetometerArray):
         with self._lock:
             return self.stale_rule.due()
 
+    def _newest(self, frame: MagFrame) -> MagFrame:
+        """``frame``, or with ``latest`` the newest one queued behind it (counted)."""
+        if not self.latest:
+            return frame
+        while True:
+            try:
+                nxt = self._frames.get_nowait()
+            except queue.Empty:
+                return frame
+            self.superseded += 1
+            frame = nxt
+
     def read_frame(self, timeout: float | None = None) -> MagFrame:
         if self.closed:
             raise DeviceClosed("array (serial): reader is closed")
@@ -666,7 +686,7 @@ class SerialMagnetometerArray(MagnetometerArray):
         fault_after = start + min(self._period, deadline - start)
         while True:
             try:
-                return self._frames.get_nowait()
+                return self._newest(self._frames.get_nowait())
             except queue.Empty:
                 pass
             now = time.monotonic()
@@ -676,7 +696,7 @@ class SerialMagnetometerArray(MagnetometerArray):
             if now >= deadline:
                 break
             try:
-                return self._frames.get(timeout=min(deadline - now, 0.005))
+                return self._newest(self._frames.get(timeout=min(deadline - now, 0.005)))
             except queue.Empty:
                 continue
         self._raise_if_dead()
@@ -927,21 +947,28 @@ class SimulatedBoard:
         self.t0 = self.clock()
 
     # -- frames --------------------------------------------------------------------
-    def encode_next(self) -> bytes:
-        readings, valid = self.source()
+    def encode_next(self, t: float | None = None) -> bytes:
+        """The next frame's bytes; ``t``: its sample time on the board clock (default now;
+        a source may give it as a third item: ``(readings, valid, t)``)."""
+        out = self.source()
+        readings, valid = out[0], out[1]
+        if len(out) > 2 and out[2] is not None:
+            t = float(out[2])
         raw = world_to_raw(readings, self.axis_map)
         big = np.any(np.abs(np.asarray(readings) / LSB_T) >= RAW_LIMIT, axis=1)
         raw[big] = np.clip(raw[big], -RAW_LIMIT, RAW_LIMIT)
         status = np.where(big, STATUS_OVERFLOW, 0) | np.where(np.asarray(valid), 0, STATUS_NO_DATA)
-        ts = int(round((self.clock() - self.t0) * 1e6))
+        ts = int(round(((self.clock() if t is None else t) - self.t0) * 1e6))
+        if t is not None:  # a source's sample time: never before the board started
+            ts = max(ts, 0)
         data = encode_frame(self.seq, ts, raw, status.astype(np.uint8))
         self.seq += 1
         return data
 
-    def _next_bytes(self) -> bytes | None:
+    def _next_bytes(self, t: float | None = None) -> bytes | None:
         """The next frame as sent, faults applied; None if the source is stale."""
         try:
-            data = self.encode_next()
+            data = self.encode_next(t)
         except DeviceTimeout:
             self.skipped += 1
             return None
@@ -961,6 +988,9 @@ class SimulatedBoard:
                 self.truncated += 1
         self.sent += 1
         return data
+
+    #: s, the longest hold-up whose missed frames are sent afterwards (a board's FIFO)
+    CATCH_UP_S = 0.5
 
     def start(self) -> SimulatedBoard:
         self._thread = threading.Thread(target=self._loop, name="sim-board", daemon=True)
@@ -984,9 +1014,17 @@ class SimulatedBoard:
                 self.writer.write(bytes(held))
                 held.clear()
             if self.period is None or now >= next_t:
+                t_sample = None
                 if self.period is not None:
-                    next_t = max(next_t + self.period, now - self.period)
-                data = None if self.paused.is_set() else self._next_bytes()
+                    # a board samples on its own clock: a frame per period, stamped with
+                    # its sample time; when this thread was held up (the GIL, a loaded
+                    # machine) the missed periods go out back to back, as a board's FIFO
+                    # would send them — up to CATCH_UP_S, beyond which the gap is real
+                    if now - next_t > self.CATCH_UP_S:
+                        next_t = now
+                    t_sample = self.clock() - (now - next_t)
+                    next_t += self.period
+                data = None if self.paused.is_set() else self._next_bytes(t_sample)
                 if data is not None and self.hold_s > 0:
                     if not held:
                         held_since = now

@@ -26,7 +26,7 @@ Sections (units in the key names; see ``configs/sim.toml`` and
               reopen_interval_s
     [sim]     tube, seed, array_link = "direct" | "socket" | "pty", array_via_link
               (old spelling of array_link = "socket"), motor_link,
-              motor_protocol = "v1" | "v3"
+              motor_protocol = "v1" | "v3", ur_emulator = "none" | "cb3" | "e-series"
     [limits]  min_height_m, max_capsule_distance_m, arm_max_speed_m_s,
               arm_max_accel_m_s2, arm_max_angular_speed_deg_s, reach_m,
               workspace_min_m, workspace_max_m, motor_max_speed_dps
@@ -41,6 +41,7 @@ yaw about bed z) rotation of the child frame in the parent frame.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 import math
@@ -79,6 +80,7 @@ DEVICES = ("arm", "motor", "array")
 SIM_MOTOR_LINKS = ("virtual", "inline")  # hardware.sim.can_link.CAN_KINDS
 RMD_PROTOCOLS = ("auto", "v1", "v3")  # hardware.rmd.PROTOCOLS
 SIM_MOTOR_PROTOCOLS = ("v1", "v3")  # hardware.sim.rmd.SIM_PROTOCOLS
+SIM_UR_EMULATORS = ("none", "cb3", "e-series")  # hardware.sim.ur_controller.PROFILES
 
 
 # --------------------------------------------------------------------------
@@ -170,6 +172,10 @@ class SimConfig:
     motor_link: str = "virtual"
     #: the simulated drive's firmware: "v1" (GYEMS V1.6x) or "v3" (MyActuator V4.2)
     motor_protocol: str = "v1"
+    #: SIM_UR_EMULATORS: "none", or the UR controller generation to emulate for an
+    #: ``[arm] backend = "ur5"`` on a loopback host (the real driver and ur_rtde against
+    #: hardware.sim.ur_controller; the world's magnet follows the emulated robot)
+    ur_emulator: str = "none"
 
     def __post_init__(self) -> None:
         if self.array_link not in SIM_ARRAY_LINKS:
@@ -192,7 +198,8 @@ class SystemConfig:
 
     @property
     def needs_world(self) -> bool:
-        return "sim" in (self.arm.backend, self.motor.backend, self.array.backend)
+        return ("sim" in (self.arm.backend, self.motor.backend, self.array.backend)
+                or self.sim.ur_emulator != "none")
 
 
 def _translation(p) -> np.ndarray:
@@ -497,6 +504,7 @@ def _parse_sim(sec: _Section) -> SimConfig:
         array_via_link=via,
         motor_link=sec.choice("motor_link", d.motor_link, SIM_MOTOR_LINKS),
         motor_protocol=sec.choice("motor_protocol", d.motor_protocol, SIM_MOTOR_PROTOCOLS),
+        ur_emulator=sec.choice("ur_emulator", d.ur_emulator, SIM_UR_EMULATORS),
     )
     sec.done()
     return cfg
@@ -516,14 +524,28 @@ def parse_config(data: dict, source: Path | None = None) -> SystemConfig:
         )
     limits = _parse_limits(_Section(sections["limits"], "limits", base))
     motor = _parse_motor(_Section(sections["motor"], "motor", base))
+    arm = _parse_arm(_Section(sections["arm"], "arm", base), limits)
     sim = _parse_sim(_Section(sections["sim"], "sim", base))
+    if sim.ur_emulator != "none":
+        if arm.backend != "ur5":
+            raise ConfigError(
+                f"sim.ur_emulator = {sim.ur_emulator!r} emulates the UR controller for the "
+                f"real driver: it needs arm.backend = \"ur5\", got {arm.backend!r}")
+        if not (arm.host == "auto" or arm.host.startswith("127.")):
+            raise ConfigError(
+                f"sim.ur_emulator = {sim.ur_emulator!r}: arm.host = {arm.host!r} must be a "
+                "loopback address (127.0.0.N) or \"auto\" (a free one): the emulator never "
+                "serves on a network a robot may be on")
+    elif arm.backend == "ur5" and arm.host == "auto":
+        raise ConfigError('arm.host = "auto" picks a loopback address for sim.ur_emulator; '
+                          "a real UR5 needs its IP address")
     if motor.backend == "sim" and motor.protocol not in ("auto", sim.motor_protocol):
         raise ConfigError(
             f"motor.protocol = {motor.protocol!r} but the simulated drive speaks "
             f"sim.motor_protocol = {sim.motor_protocol!r}: set motor.protocol to "
             f"\"auto\" or {sim.motor_protocol!r}, or sim.motor_protocol to {motor.protocol!r}")
     return SystemConfig(
-        arm=_parse_arm(_Section(sections["arm"], "arm", base), limits),
+        arm=arm,
         motor=motor,
         array=_parse_array(_Section(sections["array"], "array", base)),
         sim=sim,
@@ -591,6 +613,7 @@ class Devices:
     buses: list = field(default_factory=list)
     peers: list = field(default_factory=list)  # simulated peers (MotorLink, SimulatedBoard)
     motor_link: Any = None  # the simulated motor's hardware.sim.can_link.MotorLink
+    ur_emulator: Any = None  # hardware.sim.ur_controller.UREmulator (sim.ur_emulator)
     owns_world: bool = True  # False: the caller's world; its arm is stopped, not closed
     closed: bool = False
 
@@ -790,26 +813,33 @@ def _open_array(config: SystemConfig, devs: Devices):
     timing = dict(period=cfg.period_s, stale_margin=cfg.stale_margin,
                   latency_s=cfg.latency_ms * 1e-3, reopen_interval_s=cfg.reopen_interval_s)
     if cfg.backend == "serial":
+        # the control loop acts on the newest frame (superseded ones are counted)
         return Serial(port=cfg.port, baudrate=cfg.baud, sensor_positions=pos, axis_map=amap,
-                      calibration=cal, background=bg, **timing)
+                      calibration=cal, background=bg, latest=True, **timing)
     # the simulated array streamed through the real frame codec and reader
     sim_array = devs.world.array
     sim_pos = np.asarray(sim_array.sensor_positions)
+    if bg is None:
+        # the bench's no-magnet capture, as `rrma-hw array background` takes on hardware
+        # (without one the localizer would fit the Earth field and the sensor offsets)
+        bg = np.asarray(sim_array.background(), dtype=float)
     if link == "pty":
         # the real serial driver (pyserial) over a pseudo-terminal to the simulated board
-        from hardware.sim.board import PtyBoard
+        from hardware.sim.board import PtyBoard, StepSampler
 
-        pty = PtyBoard(sim_array, axis_map=amap, period=cfg.period_s)
+        # one frame per world step, sent when the step is done (see StepSampler)
+        pty = PtyBoard(StepSampler(devs.world, sim_array, cfg.period_s), axis_map=amap, period=None,
+                       n_sensors=len(sim_pos))
         devs.peers.append(pty)
         arr = Serial(port=pty.port, baudrate=cfg.baud, sensor_positions=sim_pos,
-                     axis_map=amap, calibration=cal, background=bg, **timing)
+                     axis_map=amap, calibration=cal, background=bg, latest=True, **timing)
         pty.start()
         return arr
     reader, writer = al.loopback_pair()
     board = al.SimulatedBoard(sim_array, writer, axis_map=amap, period=cfg.period_s)
     devs.peers.append(board)
     arr = Serial(reader, sensor_positions=sim_pos, axis_map=amap, calibration=cal,
-                 background=bg, **timing)
+                 background=bg, latest=True, **timing)
     board.start()
     devs.peers.append(writer)
     return arr
@@ -822,7 +852,38 @@ def _open_arm(config: SystemConfig, devs: Devices):
         arm.limits = arm_limits(config.limits, config.arm)
         return arm
     UR5Arm = backend_class("arm", "ur5")
+    if config.sim.ur_emulator != "none":
+        return _open_emulated_arm(config, devs, UR5Arm)
     return UR5Arm(config.arm, limits=config.limits)
+
+
+def _open_emulated_arm(config: SystemConfig, devs: Devices, UR5Arm):
+    """The real driver against the UR controller emulator; the world's magnet follows the
+    emulated robot (hardware.sim.emulated_arm)."""
+    from hardware.sim.emulated_arm import EmulatedArmView, flange_pose_for
+    from hardware.sim.ur_controller import EmulatorConfig, UREmulator, free_loopback_host
+
+    cfg = config.arm
+    host = free_loopback_host() if cfg.host == "auto" else cfg.host
+    if host != cfg.host:
+        cfg = dataclasses.replace(cfg, host=host)
+    world = devs.world
+    sim_arm = world.arm
+    # the robot powers on holding the magnet where the world's session starts
+    pose = flange_pose_for(cfg.T_bed_base, cfg.T_flange_magnet, sim_arm.position,
+                           sim_arm.axis)
+    emu = UREmulator(EmulatorConfig(host=host, profile=config.sim.ur_emulator,
+                                    initial_flange_pose=pose))
+    try:
+        emu.start()
+    except RuntimeError as e:
+        raise DeviceUnavailable(f"arm (UR emulator, sim.ur_emulator = "
+                                f"{config.sim.ur_emulator!r}) on {host}: {e}") from e
+    devs.peers.append(emu)
+    devs.ur_emulator = emu
+    world.arm = EmulatedArmView(emu, cfg.T_bed_base, cfg.T_flange_magnet)
+    sim_arm.close()
+    return UR5Arm(cfg, limits=config.limits)
 
 
 def open_devices(config: SystemConfig | None = None, devices: Iterable[str] = DEVICES,
@@ -840,7 +901,8 @@ def open_devices(config: SystemConfig | None = None, devices: Iterable[str] = DE
             raise ConfigError(f"unknown device {d!r}: allowed {', '.join(DEVICES)}")
     devs = Devices(config, owns_world=world is None)
     try:
-        if any(getattr(config, d).backend == "sim" for d in wanted):
+        if any(getattr(config, d).backend == "sim" for d in wanted) or (
+                "arm" in wanted and config.sim.ur_emulator != "none"):
             devs.world = world if world is not None else _make_world(config)
         if "motor" in wanted:
             devs.motor = _open_motor(config, devs)

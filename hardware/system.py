@@ -329,14 +329,21 @@ def _wire(cfg, devices, runner, controller, params, record, record_metadata, pro
     if runner == "fast" and devices.world is None:
         raise ValueError("runner='fast' needs a simulated world (simulated time); "
                          "real devices run with runner='realtime'")
+    if runner == "fast" and cfg.sim.ur_emulator != "none":
+        raise ValueError(f"runner='fast' runs in simulated time; sim.ur_emulator = "
+                         f"{cfg.sim.ur_emulator!r} runs on the wall clock: use "
+                         "runner='realtime'")
     ctl_cfg = (controller if isinstance(controller, ControllerConfig)
                else controller_config(cfg, **(controller or {})))
     cal_file = selfcal_file(cfg)
     localizer = make_localizer(devices, cal_file)
     ctl = Controller(devices.arm, devices.motor, devices.array, localizer, ctl_cfg, params)
     period = float(getattr(devices.array, "period", ctl_cfg.period))
+    # peers on the wall clock (the UR emulator, a board behind a pty): so is the world
+    wall = cfg.sim.ur_emulator != "none" or cfg.sim.array_link == "pty"
     run = (FastRunner(devices.world, ctl, period) if runner == "fast"
-           else RealtimeRunner(ctl, world=devices.world, period=period, rt_priority=rt_priority))
+           else RealtimeRunner(ctl, world=devices.world, period=period, rt_priority=rt_priority,
+                               world_clock="wall" if wall else "sim"))
     system = System(cfg, devices, localizer, ctl, run)
     if cal_file is not None:
         system._on_close.append(lambda: _save_selfcal(localizer, cal_file))

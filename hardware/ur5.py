@@ -461,9 +461,9 @@ class UR5Arm(Arm):
             raise ProtectiveStop(f"{where}: protective stop ({', '.join(status.faults)})")
         if status.ok:
             return
-        if phase == "program start" and set(status.faults) <= {"program_stopped",
-                                                                "tcp_not_verified"}:
-            return  # what waiting for a program start looks like
+        if phase in ("program start", "recover") and set(status.faults) <= {
+                "program_stopped", "tcp_not_verified"}:
+            return  # what waiting for (or recovering to) a program start looks like
         raise DeviceFault(f"{where}: {', '.join(status.faults)}")
 
     def _ensure_open(self) -> None:

@@ -228,15 +228,16 @@ def test_array_link_spellings_agree(tmp_path):
     assert (c.array.latency_ms, c.array.reopen_interval_s) == (1.0, 2.0)
 
 
-def test_emulated_config_runs_the_serial_driver_over_a_pty(world):
-    """configs/emulated.toml: the real serial driver (pyserial) on a pty to the simulated
-    board of the world's array; closing the devices closes the pty and its name."""
+def test_array_link_pty_runs_the_serial_driver_over_a_pty(world, tmp_path):
+    """sim.array_link = "pty": the real serial driver (pyserial) on a pty to the simulated
+    board of the world's array, one frame per world step; closing the devices closes the
+    pty and its name."""
     import os
 
     from hardware.array_link import SerialMagnetometerArray
     from hardware.sim.board import PtyBoard
 
-    c = load_config(CONFIGS / "emulated.toml")
+    c = load_config(write(tmp_path, '[array]\nlatency_ms = 16\n[sim]\narray_link = "pty"'))
     assert c.sim.array_link == "pty" and c.array.latency_ms == 16.0
     with open_devices(c, devices=["array"], world=world) as devs:
         arr = devs.array
@@ -245,6 +246,11 @@ def test_emulated_config_runs_the_serial_driver_over_a_pty(world):
         assert arr.port == board.port and os.path.islink(board.port)
         f = arr.read_frame(timeout=5.0)
         assert f.readings.shape == (80, 3) and f.valid.any()
+        assert arr.latest  # the control loop acts on the newest frame
+        # the board sends when the world has stepped: a new field, a new frame
+        world.step(0.01)
+        g = arr.read_frame(timeout=5.0)
+        assert g.seq > f.seq and g.t > f.t
         assert arr.stats.link_drops == 0
     assert arr.closed and not os.path.lexists(board.port) and not board.connected
 

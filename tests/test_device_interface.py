@@ -353,7 +353,10 @@ class TestArmUR5Emulated(ArmBackToBack):
 
             def inject(kind):
                 emu.inject("protective_stop" if kind == "protective" else "emergency_stop")
-                _wait_until(lambda: not arm.status().ok, f"the driver to see the {kind} stop")
+                # two RTDE streams (control, receive): wait for the safety mode itself
+                flag = "protective_stop" if kind == "protective" else "emergency_stop"
+                _wait_until(lambda: getattr(arm.status(), flag),
+                            f"the driver to see the {kind} stop")
 
             yield arm, inject
         finally:

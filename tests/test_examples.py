@@ -185,8 +185,9 @@ def test_rmd_motor_reaches_the_target_over_the_virtual_bus(capsys):
     assert 0.0 < res["midway_deg"] <= 180.0  # read while turning (wall clock)
     assert "status: 30 °C, iq 0, 0 °/s, encoder 0, errors none" in out
     assert "180.00° once settled (target 180°)" in out
-    # status (0x9C + 0x9A), angle, position, angle, angle, stop: one reply each
-    assert res["frames_answered"] == 7 and "answered 7 frames" in out
+    # the protocol probe at connect (protocol "auto"), status (0x9C + 0x9A), angle,
+    # position, angle, angle, stop: one reply each
+    assert res["frames_answered"] == 8 and "answered 8 frames" in out
 
 
 def test_a_script_runs_from_the_command_line():

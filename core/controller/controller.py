@@ -91,10 +91,15 @@ class FrameWatchdog:
                 and (self.last_seq is None or frame.seq != self.last_seq)
                 and (self.last_t is None or frame.t > self.last_t))
 
-    def accept(self, frame: MagFrame) -> str | None:
-        """Take a fresh frame; the fault text if it came after a gap over the watchdog."""
+    def accept(self, frame: MagFrame, passed_over: int = 0) -> str | None:
+        """Take a fresh frame; the fault text if it came after a gap over the watchdog.
+
+        ``passed_over``: frames the array received since the last one taken but passed
+        over for this newer one (the loop was late: a long tick) — the stream had no gap,
+        its frames are ``passed_over + 1`` intervals over the time since the last."""
         cfg = self.config
         gap = frame.t - self._gap_from if self._gap_from is not None else 0.0
+        gap /= 1 + max(int(passed_over), 0)
         self.last_seq, self.last_t = frame.seq, frame.t
         self._gap_from = frame.t
         self.stale_ticks = 0
@@ -126,6 +131,7 @@ class Controller:
                  config: ControllerConfig | None = None, params: OperatorParams | None = None,
                  clock: Callable[[], float] | None = None):
         self.arm, self.motor, self.array, self.localizer = arm, motor, array, localizer
+        self._superseded = 0  # the array's count of frames passed over, as last seen
         self.config = (config or ControllerConfig()).validated()
         self.params = validate_params(params or OperatorParams(), self.config)
         self.clock = clock or time.perf_counter
@@ -298,7 +304,10 @@ class Controller:
         if fresh:
             assert frame is not None
             self._t = frame.t
-            fault = self._watchdog.accept(frame)
+            # a linked array that hands over its newest frame counts the ones it passed
+            superseded = int(getattr(self.array, "superseded", 0) or 0)
+            passed_over, self._superseded = superseded - self._superseded, superseded
+            fault = self._watchdog.accept(frame, passed_over)
         else:
             self._t += self.config.period
             fault = self._watchdog.missed()

@@ -220,6 +220,11 @@ class SimArm(Arm):
         return self._axis
 
     @property
+    def roll(self) -> float:
+        """Roll of the actuator frame about its axis (rad): always 0 for this arm."""
+        return 0.0
+
+    @property
     def velocity(self) -> np.ndarray:
         return self._v.copy()
 

@@ -20,11 +20,13 @@ reader sees may hold a cut-off frame, as a real one does.
 
 from __future__ import annotations
 
+import collections
 import errno
 import os
 import select
 import tempfile
 import threading
+import time
 import tty
 from pathlib import Path
 
@@ -195,3 +197,63 @@ class PtyBoard:
         if self._tmp is not None:
             self._tmp.cleanup()
             self._tmp = None
+
+
+class StepSampler:
+    """A board source that samples a simulated array once per world step.
+
+    A simulated world exists only at its steps: a board thread reading it on its own
+    clock pairs the field of one step with the actuator state the controller reads at
+    the next (up to a period later, plus the thread's scheduling), which no real board
+    does to a real field. This source waits for a step (``world.add_step_listener``),
+    then reads the array and sends at once (the board's ``period`` is None). A step of
+    several periods (a late loop on the wall clock) gives that many frames, as a real
+    board would have sent over that time (the reader passes over the older ones).
+    ``timeout_s`` without a step: the source is stale (the board skips).
+    """
+
+    def __init__(self, world, array=None, period: float = 0.01, timeout_s: float = 0.1):
+        if not period > 0:
+            raise ValueError(f"period must be > 0 s, got {period}")
+        self.array = array if array is not None else world.array
+        self.period = float(period)
+        self.timeout_s = float(timeout_s)
+        self._cond = threading.Condition()
+        now = time.monotonic()
+        #: sample times (wall s) of the frames still to send; the first: at power-on
+        self._stamps: collections.deque[float] = collections.deque([now], maxlen=64)
+        self._last_t = float(world.t)
+        self._last_wall = now
+        self._frame: tuple | None = None
+        world.add_step_listener(self._on_step)
+
+    def _on_step(self, t: float) -> None:
+        # the field is sampled here, in the stepping thread, at the step's end: the
+        # world as it is now, never half-way through the next step
+        f = self.array.read_frame()
+        with self._cond:
+            n = max(1, int((t - self._last_t) / self.period + 0.5))
+            now = time.monotonic()
+            w0 = self._last_wall
+            self._stamps.extend(w0 + (now - w0) * k / n for k in range(1, n + 1))
+            self._last_t, self._last_wall = t, now
+            self._frame = (f.readings, f.valid)
+            self._cond.notify_all()
+
+    def __call__(self):
+        """(readings, valid, sample time on the wall clock): a step of n periods gives n
+        frames stamped evenly from the previous step to this one, sent in order (a board
+        thread that fell behind sends the backlog, up to 64 frames)."""
+        from core.devices import DeviceTimeout
+
+        with self._cond:
+            if not self._cond.wait_for(lambda: bool(self._stamps), self.timeout_s):
+                raise DeviceTimeout(f"no world step within {self.timeout_s} s")
+            stamp = self._stamps.popleft()
+            frame = self._frame
+        if frame is None:
+            f = self.array.read_frame()
+            frame = (f.readings, f.valid)
+            with self._cond:
+                self._frame = frame
+        return frame[0], frame[1], stamp

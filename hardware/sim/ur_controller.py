@@ -108,6 +108,9 @@ READY, DONE = 1, 2
 JOINT_ACCEL_MAX = 15.0  # rad/s², servoj — estimate
 STOP_LEVER_M = 0.4  # m: tool deceleration → joint deceleration — estimate
 UNLOCK_PSTOP_AFTER_S = 5.0  # PolyScope refuses to unlock a protective stop sooner
+#: s, a program that has just ended still answers the dashboard's stop with "Stopped"
+#: (*estimate*: PolyScope tears the program down; range 0-2 s)
+STOP_TEARDOWN_S = 1.0
 
 #: RTDE output variables (name → type) as the UR RTDE guide lists them
 _V6 = "VECTOR6D"
@@ -306,6 +309,7 @@ class URControllerCore:
         self.watchdogs: dict[str, float] = {}
         self.async_wr_count = self.async_op_id = 0
         self.link_down = False
+        self.stopped_at = -math.inf
         self.messages: list[tuple[float, str]] = []
         self.stats: dict[str, Any] = {"programs_started": 0, "uploads": 0, "set_tcp": 0,
                       "get_tcp_offset": 0,
@@ -390,6 +394,7 @@ class URControllerCore:
         self.blocking = None
         self.stats["program_stops"] += 1
         self.stats["last_stop_reason"] = reason
+        self.stopped_at = self.now()
         self.textmsg(f"program stopped: {reason}")
         self._begin_stop(4.0)
 
@@ -749,6 +754,8 @@ class URControllerServer:
     # -- lifecycle -----------------------------------------------------------------
     def start(self) -> None:
         self._listen()
+        with self.core.lock:
+            self._publish()  # the power-on pose is published before anyone is told "ready"
         t = threading.Thread(target=self._cycle, name="ur-emulator-cycle", daemon=True)
         t.start()
         self._threads.append(t)
@@ -838,8 +845,10 @@ class URControllerServer:
         if self.shared is None:
             return
         c = self.core
-        vals = [c.timestamp, *kin.T_to_pose(c.flange_T()), *kin.T_to_pose(c.tcp),
-                float(c.runtime_state), float(c.safety_mode)]
+        T_flange = c.flange_T()
+        vals = [c.timestamp, *kin.T_to_pose(T_flange), *kin.T_to_pose(c.tcp),
+                float(c.runtime_state), float(c.safety_mode),
+                *kin.T_to_pose(T_flange @ c.tcp)]
         with self.shared.get_lock():
             self.shared[0] += 1.0
             self.shared[1:1 + len(vals)] = vals
@@ -988,7 +997,11 @@ class URControllerServer:
             if cmd == "is in remote control":
                 return "true" if self.config.remote_control else "false"
             if cmd == "stop":
-                if core.runtime_state == RUNTIME_STOPPED:
+                # a program that ended within the last second is still being torn down by
+                # PolyScope (*estimate*): ur_rtde's reuploadScript sends stop right after
+                # its stop-script command and expects "Stopped"
+                if core.runtime_state == RUNTIME_STOPPED and \
+                        core.now() - core.stopped_at > STOP_TEARDOWN_S:
                     return "Failed to execute: stop"
                 core.stop_program("dashboard stop")
                 return "Stopped"
@@ -1127,7 +1140,7 @@ def free_loopback_host(rng: random.Random | None = None) -> str:
 
 #: layout of the shared pose array
 SHARED_FIELDS = ("seq", "timestamp", "flange_pose", "tcp_pose", "runtime_state", "safety_mode")
-_SHARED_LEN = 1 + 1 + 6 + 6 + 1 + 1
+_SHARED_LEN = 1 + 1 + 6 + 6 + 1 + 1 + 6
 
 
 class UREmulator:
@@ -1191,11 +1204,12 @@ class UREmulator:
 
     def shared(self) -> dict:
         """The latest published state: seq, timestamp (s), flange_pose and tcp_pose (base
-        frame, UR pose), runtime_state, safety_mode."""
+        frame, UR pose), tcp_offset (the TCP in the flange frame, as ``get_tcp_offset``),
+        runtime_state, safety_mode."""
         with self._shared.get_lock():
             v = list(self._shared[:])
-        return {"seq": v[0], "timestamp": v[1], "flange_pose": v[2:8], "tcp_pose": v[8:14],
-                "runtime_state": int(v[14]), "safety_mode": int(v[15])}
+        return {"seq": v[0], "timestamp": v[1], "flange_pose": v[2:8], "tcp_offset": v[8:14],
+                "runtime_state": int(v[14]), "safety_mode": int(v[15]), "tcp_pose": v[16:22]}
 
     def alive(self) -> bool:
         return self._proc.is_alive()

@@ -251,6 +251,7 @@ class SimWorld:
         self._s_min, self._s_max = half, self.tube.length - half
         self._init_constants(p)
         # devices
+        self._step_listeners: list = []
         self.motor_model = MotorModel(clock=lambda: self.t)
         self.motor_model.set_angle_origin(180.0)
         s0 = self._s_min
@@ -384,8 +385,9 @@ class SimWorld:
     # the actuator
     # ------------------------------------------------------------------------------
     def _theta_now(self) -> float:
-        """θ_ax (rad) = radians(motor angle) + arm roll."""
-        return math.radians(self.motor_model.angle_deg) + 0.0
+        """θ_ax (rad) = radians(motor angle) + arm roll (the simulated arm never rolls; an
+        emulated UR5 does, as its driver keeps the roll closest to the last pose)."""
+        return math.radians(self.motor_model.angle_deg) + self.arm.roll
 
     def actuator_moment_vector(self) -> np.ndarray:
         """m_a (A·m²) from the arm's actual axis and the motor angle (eq. 2)."""
@@ -495,6 +497,13 @@ class SimWorld:
             self._theta = th1
             self._update_field()
             self._integrate(h_chunk, th0, th1)
+        for listener in self._step_listeners:
+            listener(self.t)
+
+    def add_step_listener(self, listener) -> None:
+        """Call ``listener(t)`` after every :meth:`step` (a simulated board sampling the
+        world as its time advances: hardware.sim.board.StepSampler)."""
+        self._step_listeners.append(listener)
 
     def _integrate(self, h_chunk: float, th0: float, th1: float) -> None:
         """Advance capsule and tissue over one chunk of ``h_chunk`` s while θ_ax goes from

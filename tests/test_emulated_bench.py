@@ -1,0 +1,251 @@
+"""The pieces that put the simulated world behind the real drivers (configs/emulated.toml).
+
+* a board that samples the world once per step (hardware.sim.board.StepSampler);
+* a serial reader that hands the control loop its newest frame and counts the others
+  (``SerialMagnetometerArray(latest=True)``), and a sensor watchdog that does not take
+  the frames a late loop passed over for a gap in the stream;
+* the real-time runner stepping a world on the wall clock (peers that run on it);
+* the emulated arm: the real UR5 driver against the UR controller emulator, and the
+  world's magnet where the emulated robot holds it.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from core.controller.config import ControllerConfig
+from core.controller.controller import FrameWatchdog
+from core.devices import ConfigError, DeviceTimeout
+from core.types import MagFrame
+from hardware import array_link as al
+from hardware.sim.board import StepSampler
+
+N = 4
+
+
+class FakeWorld:
+    def __init__(self):
+        self.t = 0.0
+        self.listeners = []
+        self.array = FakeArray()
+
+    def add_step_listener(self, f):
+        self.listeners.append(f)
+
+    def step(self, dt):
+        self.t += dt
+        self.array.value = self.t
+        for f in self.listeners:
+            f(self.t)
+
+
+class FakeArray:
+    def __init__(self):
+        self.value = 0.0
+        self.reads: list[str] = []
+
+    def read_frame(self, timeout=None):
+        self.reads.append(threading.current_thread().name)
+        r = np.full((N, 3), self.value * 1e-6)
+        return MagFrame(seq=len(self.reads), t=self.value, readings=r, valid=np.ones(N, bool))
+
+
+def test_step_sampler_sends_one_frame_per_period_of_each_step_sampled_at_its_end():
+    w = FakeWorld()
+    src = StepSampler(w, period=0.01, timeout_s=0.05)
+    first = src()  # power-on: the world as it stands
+    assert first[0][0, 0] == 0.0
+    with pytest.raises(DeviceTimeout):
+        src()  # no step yet: stale, the board skips
+    threading.current_thread().name = "loop"
+    try:
+        w.step(0.01)
+        w.step(0.05)  # a late tick: five periods
+    finally:
+        threading.current_thread().name = "MainThread"
+    out = [src() for _ in range(6)]
+    # the field is read in the stepping thread, once per step, at its end
+    assert w.array.reads[-2:] == ["loop", "loop"]
+    stamps = [o[2] for o in out]
+    assert np.all(np.diff(stamps) > 0)
+    # the five frames of the long step are spread over it, all with its field
+    assert all(o[0][0, 0] == pytest.approx(0.06e-6) for o in out[1:])
+    gaps = np.diff(stamps[1:])
+    np.testing.assert_allclose(gaps, gaps[0], rtol=1e-6)
+    with pytest.raises(DeviceTimeout):
+        src()
+
+
+def test_step_sampler_rejects_a_bad_period():
+    with pytest.raises(ValueError, match="period"):
+        StepSampler(FakeWorld(), period=0.0)
+
+
+def _frames(n, t0=0.0, period=0.01):
+    return [al.encode_frame(k, int(round((t0 + k * period) * 1e6)),
+                            np.zeros((N, 3), np.int16), np.zeros(N, np.uint8))
+            for k in range(n)]
+
+
+@pytest.mark.parametrize("latest", [False, True])
+def test_a_reader_that_fell_behind_hands_over_the_newest_frame_and_counts_the_rest(latest):
+    reader, writer = al.loopback_pair()
+    arr = al.SerialMagnetometerArray(reader, sensor_positions=np.zeros((N, 3)),
+                                     axis_map=np.eye(3), latest=latest, latency_s=0.0)
+    try:
+        for b in _frames(6):
+            writer.write(b)
+        deadline = time.monotonic() + 30.0
+        while arr._frames.qsize() < 6:  # wait for the reader thread to decode them
+            assert time.monotonic() < deadline, "the reader did not decode the frames"
+            time.sleep(0.002)
+        f = arr.read_frame(timeout=1.0)
+        if latest:
+            assert f.seq == 5 and arr.superseded == 5
+        else:
+            assert f.seq == 0 and arr.superseded == 0
+            assert [arr.read_frame(timeout=1.0).seq for _ in range(5)] == [1, 2, 3, 4, 5]
+    finally:
+        arr.close()
+        writer.close()
+
+
+def test_the_sensor_watchdog_counts_passed_over_frames_as_intervals_not_a_gap():
+    cfg = ControllerConfig()
+    wd = FrameWatchdog(cfg)
+
+    def frame(seq, t):
+        return MagFrame(seq=seq, t=t, readings=np.zeros((N, 3)), valid=np.ones(N, bool))
+
+    assert wd.accept(frame(0, 0.0)) is None
+    late = cfg.watchdog_timeout * 2  # one long tick: 2 watchdog timeouts later
+    n_between = int(round(late / cfg.period)) - 1
+    assert wd.accept(frame(1 + n_between, late), passed_over=n_between) is None
+    # the same gap with nothing passed over is a gap in the stream
+    wd2 = FrameWatchdog(cfg)
+    wd2.accept(frame(0, 0.0))
+    assert "sensor stream gap" in wd2.accept(frame(1, late))
+
+
+class _Ctl:
+    """A controller stand-in whose third tick is long (the runner's clock is tested)."""
+
+    def __init__(self, config):
+        self.config = config
+        self.last_frame_fresh = True
+        self.n = 0
+
+    def tick(self, frame=None):
+        from core.control_types import Snapshot  # noqa: F401 - the runner keeps tick_ms
+
+        self.n += 1
+        if self.n == 3:
+            time.sleep(0.05)
+
+        class S:
+            tick_ms = 0.0
+
+        return S()
+
+    def device_fault(self, where, e):
+        raise AssertionError(f"{where}: {e}")
+
+    def safe_stop(self, *a, **k):
+        pass
+
+
+class _World:
+    def __init__(self):
+        self.dts: list[float] = []
+        self.t = 0.0
+        self.array = FakeArray()
+
+    def step(self, dt):
+        self.dts.append(dt)
+        self.t += dt
+
+
+@pytest.mark.parametrize("clock", ["sim", "wall"])
+def test_the_runner_steps_a_wall_clock_world_by_the_time_that_passed(clock):
+    from core.runner import RealtimeRunner
+
+    cfg = ControllerConfig()
+    world = _World()
+    ctl = _Ctl(cfg)
+    run = RealtimeRunner(ctl, world=world, period=cfg.period, world_clock=clock)
+    with run:
+        assert run.wait_ticks(6, timeout=60.0)
+    if clock == "sim":
+        assert set(world.dts[:6]) == {cfg.period}
+    else:
+        assert world.dts[0] == cfg.period
+        assert world.dts[3] >= 0.05  # the step after the long tick spans it
+        assert all(0 < d <= RealtimeRunner.MAX_WALL_STEP_S for d in world.dts)
+        # the periods the long step spans are counted as passed over, not lost
+        assert world.array.superseded >= 4
+    with pytest.raises(ValueError, match="world_clock"):
+        RealtimeRunner(ctl, world=world, world_clock="gps")
+
+
+# -- the emulated arm -----------------------------------------------------------------------
+
+
+def _toml(tmp_path, text):
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("text, key", [
+    ('[sim]\nur_emulator = "cb3"', "arm.backend"),
+    ('[arm]\nbackend = "ur5"\nhost = "192.168.1.10"\n[sim]\nur_emulator = "cb3"', "loopback"),
+    ('[arm]\nbackend = "ur5"\nhost = "auto"', "sim.ur_emulator"),
+    ('[sim]\nur_emulator = "cb2"', "sim.ur_emulator"),
+])
+def test_emulator_configuration_errors_name_the_key(tmp_path, text, key):
+    from hardware.config import load_config
+
+    with pytest.raises(ConfigError, match=key):
+        load_config(_toml(tmp_path, text))
+
+
+def test_the_emulated_config_drives_the_world_through_the_real_driver():
+    pytest.importorskip("rtde_control")
+    from hardware.config import load_config, open_devices
+    from hardware.sim.emulated_arm import EmulatedArmView
+    from hardware.ur5 import UR5Arm
+
+    cfg = load_config("configs/emulated.toml")
+    assert cfg.needs_world and cfg.sim.ur_emulator == "cb3"
+    with open_devices(cfg, devices=["arm"]) as devs:
+        arm, view = devs.arm, devs.world.arm
+        assert isinstance(arm, UR5Arm) and isinstance(view, EmulatedArmView)
+        assert devs.ur_emulator.alive() and arm.config.host.startswith("127.")
+        s = arm.state()
+        np.testing.assert_allclose(view.position, s.p_actuator, atol=1e-4)
+        np.testing.assert_allclose(view.axis, s.axis, atol=1e-4)
+        assert view.roll == pytest.approx(s.roll, abs=1e-4)
+        target = np.asarray(s.p_actuator) + [0.01, 0.0, 0.0]
+        arm.move_to(target, s.axis)
+        view.refresh()  # the world's next chunk reads the robot where it went
+        np.testing.assert_allclose(view.position, target, atol=1e-3)
+        # the robot's safety state reaches the world's view
+        devs.ur_emulator.inject("protective_stop")
+        deadline = time.monotonic() + 30.0
+        while not view.state().status.protective_stop:
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+            view.refresh()
+        emu = devs.ur_emulator
+    assert not emu.alive()  # stopped with the devices
+
+
+def test_the_fast_runner_refuses_a_wall_clock_emulator():
+    from hardware.system import build_system
+
+    with pytest.raises(ValueError, match="ur_emulator"):
+        build_system("configs/emulated.toml", runner="fast")
