@@ -3,6 +3,8 @@
     rrma-hw check [--config FILE]                 probe each device: connect, read, safe stop
     rrma-hw motor {status,angle,speed,position,stop,off} [--config FILE]
     rrma-hw array {stream,background,calibrate} [--config FILE]
+    rrma-hw arm exercise [--config FILE] [--duration-s S] [--hold-s S] [--radius-mm R]
+                         [--json PATH|-]          circle, hold as PAUSED, circle, approach
     rrma-hw bench [--n N] [--json PATH|-]         driver-side timings (no hardware)
 
 Without ``--config`` every device is simulated (the RMD driver then talks to the
@@ -56,6 +58,10 @@ HEIGHTS_M = BoundedList(bounded(0.10, 0.40, "m"), 10)
 SPACING_M = bounded(0.05, 0.30, "m")
 FRAMES_PER_POSE = bounded(1, 100, "frames", integer=True)
 MAX_POSES = bounded(0, 100_000, "poses", integer=True)
+#: arm exercise: a circle of 0.5–50 mm streamed for 0.1–600 s, a hold of 0–600 s
+EXERCISE_DURATION_S = bounded(0.1, 600, "s")
+EXERCISE_HOLD_S = bounded(0, 600, "s")
+EXERCISE_RADIUS_MM = bounded(0.5, 50, "mm")
 #: driver-side repetitions: ≈ 1 ms each (CAN round trips, link, UR5 call): 100 000 ≈ 2 min
 BENCH_N = bounded(1, 100_000, "repetitions", integer=True)
 
@@ -169,6 +175,68 @@ def cmd_check(args) -> int:
     print(f"rrma-hw check: {config.source or 'all-simulated defaults (no --config)'}")
     print(_table(rows, header))
     return 0 if all(r[2] == r[3] == r[4] == "ok" for r in rows) else 1
+
+
+# --------------------------------------------------------------------------
+# arm
+# --------------------------------------------------------------------------
+
+
+def cmd_arm(args) -> int:
+    from core.cli.args import emit_report
+    from hardware.exercise import run_exercise
+
+    config = _load(args)
+    res = run_exercise(config, duration_s=args.duration_s, hold_s=args.hold_s,
+                       radius_m=args.radius_mm * 1e-3)
+    res["config"] = str(config.source) if config.source else None
+    if not res["ok"]:  # the fault's one stderr line is out already
+        if args.json:
+            emit_report("", res, args.json) if args.json != "-" else _json_stdout(res)
+        return 1
+    lines = [f"rrma-hw arm exercise: ok ({config.source or 'all-simulated defaults'})"]
+    for ph in res["phases"]:
+        extra = ""
+        if ph.get("tracking_error_mm_p99") is not None:
+            extra = (f"  tracking error p50 {ph['tracking_error_mm_p50']:.3f} mm, p99 "
+                     f"{ph['tracking_error_mm_p99']:.3f} mm")
+        lines.append(f"  {ph['name']:<13} {ph['seconds']:7.2f} s{extra}")
+    emit_report("\n".join(lines), res, args.json)
+    return 0
+
+
+def _json_stdout(out: dict) -> None:
+    import json
+
+    json.dump(out, sys.stdout, indent=1)
+    sys.stdout.write("\n")
+
+
+def _add_arm_parser(sub) -> None:
+    """``rrma-hw arm ACTION``."""
+    p = sub.add_parser("arm", help="arm bring-up (exercise: circle, hold, circle, approach)",
+                       description="Exercise the configured arm as the console drives it.")
+    asub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    _action(asub, "exercise", "circle, hold as PAUSED, circle, approach back, stop",
+            "Connect the arm as the console does; stream servo targets at the control rate "
+            "on a horizontal circle about the magnet pose read at connect; hold as the "
+            "controller does when PAUSED; stream the circle again; approach the start pose "
+            "(blocking move); stop; disconnect. Exit 0 and JSON ok true when all "
+            "succeeded; on a fault one stderr line naming device, phase and fault, exit 1.", [
+                (["--duration-s"], dict(type=EXERCISE_DURATION_S, default=2.0, metavar="S",
+                                        help=f"each circle's duration, in "
+                                        f"{EXERCISE_DURATION_S} (default 2)")),
+                (["--hold-s"], dict(type=EXERCISE_HOLD_S, default=5.0, metavar="S",
+                                    help=f"the hold, in {EXERCISE_HOLD_S} (default 5)")),
+                (["--radius-mm"], dict(type=EXERCISE_RADIUS_MM, default=5.0, metavar="R",
+                                       help=f"circle radius, in {EXERCISE_RADIUS_MM} "
+                                       "(default 5)")),
+                (["--json"], dict(metavar="PATH|-", default=None,
+                                  type=output_file(stdout=True),
+                                  help="write the result as JSON ('-': stdout); its "
+                                  "directory must exist")),
+            ])
+    p.set_defaults(func=cmd_arm)
 
 
 # --------------------------------------------------------------------------
@@ -664,6 +732,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(p)
     p.set_defaults(func=cmd_check)
 
+    _add_arm_parser(sub)
     _add_motor_parser(sub)
     _add_array_parser(sub)
 

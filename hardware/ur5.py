@@ -31,6 +31,7 @@ from __future__ import annotations
 import importlib
 import math
 import re
+import threading
 import time
 
 import numpy as np
@@ -168,6 +169,14 @@ def _default_dashboard(host: str):
 
 #: controller generation → its control period (s): CB3 125 Hz, e-Series 500 Hz
 CONTROLLER_PERIOD_S = {"cb3": 0.008, "e-series": 0.002}
+#: reads of an unchanged RTDE timestamp (besides the first) before a link counts as lost
+LINK_STALE_READS = 2
+#: controller periods a program stop waits for the safety mode that may explain it
+CAUSE_WAIT_FRAMES = 3
+#: s, how often a call that waits for the script's acknowledgement checks the link
+ACK_POLL_S = 0.005
+#: s, the longest a disconnect may take (then the client is left to its own timeouts)
+DISCONNECT_BUDGET_S = 2.0
 
 
 def controller_generation(polyscope_version: str) -> str:
@@ -259,6 +268,8 @@ class UR5Arm(Arm):
         self._ready = False  # program running with the TCP verified since the last fault
         self._last_ts: float | None = None
         self._last_ts_clock = 0.0
+        self._same_ts_reads = 0
+        self._stuck: str | None = None  # a client call left blocked on a lost link
         #: what happened on this connection (the emulated session's measurements)
         self.counters = {"script_uploads": 0, "tcp_readbacks": 0, "tcp_mismatches": 0,
                          "watchdog_kicks": 0, "link_losses": 0, "recoveries": 0}
@@ -310,7 +321,7 @@ class UR5Arm(Arm):
         self._watchdog_set = False
         if reupload or not c.isProgramRunning():
             self.counters["script_uploads"] += 1
-            if c.reuploadScript() is False:
+            if self._ack("reuploadScript") is False:
                 raise DeviceFault(f"arm (ur5 at {cfg.host}): the control script upload failed")
         deadline = self._clock() + cfg.program_start_timeout_s
         while not c.isProgramRunning():
@@ -324,8 +335,8 @@ class UR5Arm(Arm):
         want = self.tcp_pose
         got: list[float] | None = None
         for _ in range(3):
-            if c.setTcp(want) is not False:
-                got = [float(v) for v in c.getTCPOffset()]
+            if self._ack("setTcp", want) is not False:
+                got = [float(v) for v in self._ack("getTCPOffset")]
                 self.counters["tcp_readbacks"] += 1
                 if poses_equal(got, want):
                     self._ready = True
@@ -343,7 +354,7 @@ class UR5Arm(Arm):
         script and verify the TCP."""
         self._ensure_open()
         self.counters["recoveries"] += 1
-        if not self._link_up():
+        if self._stuck is not None or not self._link_up():
             self._disconnect_quietly()
             self._connect()
             return
@@ -351,14 +362,24 @@ class UR5Arm(Arm):
         self._start_program(reupload=not self.control.isProgramRunning())
 
     def _disconnect_quietly(self) -> None:
-        for itf in (self.control, self.receive, self.dashboard):
-            if itf is not None:
+        """Disconnect every interface, at most DISCONNECT_BUDGET_S in all (a client
+        blocked on a lost link may not let go: it is left to ur_rtde's own timeout)."""
+        itfs = [i for i in (self.control, self.receive, self.dashboard) if i is not None]
+
+        def run():
+            for itf in itfs:
                 try:
                     itf.disconnect()
                 except Exception:  # noqa: BLE001 - best effort
                     pass
+
+        if itfs:
+            t = threading.Thread(target=run, daemon=True, name="ur5-disconnect")
+            t.start()
+            t.join(DISCONNECT_BUDGET_S)
         self.control = self.receive = self.dashboard = None
         self._ready = False
+        self._stuck = None
 
     # -- conversion --------------------------------------------------------------
     def target_transform(self, p_actuator, axis) -> tuple[np.ndarray, float]:
@@ -404,7 +425,13 @@ class UR5Arm(Arm):
         now = self._clock()
         if self._last_ts is None or ts != self._last_ts:
             self._last_ts, self._last_ts_clock = ts, now
-        elif now - self._last_ts_clock > cfg.link_timeout_s:
+            self._same_ts_reads = 0
+            return
+        self._same_ts_reads += 1
+        # frozen for link_timeout_s, seen so by at least LINK_STALE_READS reads (one late
+        # read of ours after a pause of our own thread is not a frozen controller)
+        if now - self._last_ts_clock > cfg.link_timeout_s and \
+                self._same_ts_reads >= LINK_STALE_READS:
             self._lost(f"the controller's RTDE timestamp has not advanced for "
                        f"{(now - self._last_ts_clock) * 1e3:.0f} ms "
                        f"(arm.link_timeout_s = {cfg.link_timeout_s:g})")
@@ -448,6 +475,14 @@ class UR5Arm(Arm):
     def _read_status(self) -> ArmStatus:
         self._check_link()
         st = self._status_only()
+        if st.faults == ("program_stopped",) and self._ready:
+            # the program just stopped: the control interface's RTDE stream may show it a
+            # frame before the receive interface's shows the safety stop that caused it
+            for _ in range(CAUSE_WAIT_FRAMES):
+                self._sleep(CONTROLLER_PERIOD_S.get(self.generation, 0.008))
+                st = self._status_only()
+                if st.protective_stop or st.emergency_stop or st.ok:
+                    break
         if not st.ok:
             self._ready = self._ready and st.faults == ("tcp_not_verified",)
             self._streaming = False
@@ -469,6 +504,40 @@ class UR5Arm(Arm):
     def _ensure_open(self) -> None:
         if self.closed or self.control is None:
             raise DeviceClosed("arm (ur5): driver is closed")
+
+    def _ack(self, name: str, *args):
+        """A control-interface call that waits for the script's acknowledgement (ur_rtde
+        waits up to 300 s for it: a silent controller would hang us). Run in a thread
+        (ur_rtde releases the GIL) while the link is watched; a link that freezes meanwhile
+        is a :class:`DeviceUnavailable` now, the call left behind (the interface is not
+        used again: :meth:`recover` reconnects)."""
+        if self._stuck is not None:
+            raise DeviceUnavailable(
+                f"arm (ur5 at {self.config.host}): {self._stuck} is still blocked on the lost "
+                "link; Reset reconnects")
+        fn = getattr(self.control, name)
+        box: list = []
+
+        def call():
+            try:
+                box.append((True, fn(*args)))
+            except BaseException as e:  # noqa: BLE001 - handed to the caller
+                box.append((False, e))
+
+        t = threading.Thread(target=call, daemon=True, name=f"ur5-{name}")
+        t.start()
+        while True:
+            t.join(ACK_POLL_S)
+            if box:
+                ok, val = box[0]
+                if ok:
+                    return val
+                raise val
+            try:
+                self._check_link()
+            except DeviceUnavailable as e:
+                self._stuck = name
+                raise DeviceUnavailable(f"{e} (during {name}; the call is abandoned)") from e
 
     def _check_ready(self) -> None:
         self._raise_on_fault(self._read_status())
@@ -506,7 +575,7 @@ class UR5Arm(Arm):
         acc = min(cfg.move_accel_m_s2, self.accel_limit_m_s2)
         T, roll = self.target_transform(p_actuator, axis)
         if self._streaming:
-            if self.control.servoStop(self.accel_limit_m_s2 * 4) is False:
+            if self._ack("servoStop", self.accel_limit_m_s2 * 4) is False:
                 self._raise_on_fault(self._read_status(), "servoStop")
             self._streaming = False
         self._ensure_watchdog()
@@ -514,7 +583,7 @@ class UR5Arm(Arm):
         T_now = self._actual_T_bed_magnet()
         dist = float(np.linalg.norm(T[:3, 3] - T_now[:3, 3]))
         budget = 2.0 * (dist / speed + speed / acc) + cfg.program_start_timeout_s
-        if self.control.moveL(pose, speed, acc, True) is False:
+        if self._ack("moveL", pose, speed, acc, True) is False:
             self._raise_on_fault(self._read_status(), "moveL")
             raise DeviceFault(f"arm (ur5 at {cfg.host}): moveL was not executed")
         t0 = self._clock()
@@ -530,7 +599,7 @@ class UR5Arm(Arm):
             if not running and err < 1e-3 and ang < 1e-2:
                 break
             if self._clock() - t0 > budget:
-                self.control.stopL(self.accel_limit_m_s2 * 4)
+                self._ack("stopL", self.accel_limit_m_s2 * 4)
                 raise DeviceFault(
                     f"arm (ur5 at {cfg.host}): moveL did not reach its target in "
                     f"{budget:.1f} s ({err * 1e3:.1f} mm, {math.degrees(ang):.1f}° away)")
@@ -539,7 +608,7 @@ class UR5Arm(Arm):
     def _ensure_watchdog(self) -> None:
         cfg = self.config
         if cfg.watchdog_hz > 0 and not self._watchdog_set:
-            if self.control.setWatchdog(cfg.watchdog_hz) is False:
+            if self._ack("setWatchdog", cfg.watchdog_hz) is False:
                 self._raise_on_fault(self._read_status(), "setWatchdog")
                 raise DeviceFault(f"arm (ur5 at {cfg.host}): setWatchdog failed")
             self._watchdog_set = True
@@ -599,9 +668,9 @@ class UR5Arm(Arm):
         dec = self.accel_limit_m_s2 * 4
         if self._streaming:
             self._streaming = False
-            ok = self.control.servoStop(dec)
+            ok = self._ack("servoStop", dec)
         else:
-            ok = self.control.stopL(dec)
+            ok = self._ack("stopL", dec)
         if ok is False and self._link_up() and self.control.isProgramRunning():
             raise DeviceFault(f"arm (ur5 at {self.config.host}): the stop was not accepted")
 

@@ -387,3 +387,76 @@ def test_move_to_arrives_with_the_magnet_not_the_flange(emulated):
     np.testing.assert_allclose(T_tcp[:3, 3], target, atol=1e-3)
     T_flange = arm.T_bed_base @ pose_to_transform(emu.shared()["flange_pose"])
     assert np.linalg.norm(T_flange[:3, 3] - target) > 0.05  # the flange is elsewhere
+
+
+# =========================================================================================
+# rrma-hw arm exercise (contract 16) against the emulator, faults injected mid-phase
+# =========================================================================================
+
+
+def _exercise_proc(tmp_path, host, *extra):
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "arm.toml"
+    # link_timeout_s: a loaded 2-core test machine may hold either process up for 20 ms
+    cfg.write_text(f'[arm]\nbackend = "ur5"\nhost = "{host}"\nconnect_retries = 1\n'
+                   'link_timeout_s = 0.5\n'
+                   'base_in_bed = { position_m = [-0.5, 0.1, 0.02], rpy_deg = [0.0, 0.0, 90.0] }\n'
+                   'magnet_in_flange = { position_m = [0.0, 0.0, 0.085], '
+                   'motor_axis = [0.0, 0.0, 1.0], zero_dir = [1.0, 0.0, 0.0] }\n')
+    out = tmp_path / "exercise.json"
+    cmd = [sys.executable, "-m", "hardware.cli", "arm", "exercise", "--config", str(cfg),
+           "--json", str(out), *extra]
+    return subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                            text=True), out
+
+
+def test_exercise_completes_against_the_emulator(emulated, tmp_path):
+    import json
+
+    emu, cfg = emulated()
+    proc, out = _exercise_proc(tmp_path, cfg.host, "--hold-s", "1.5", "--duration-s", "1")
+    with proc:
+        _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr
+    res = json.loads(out.read_text())
+    assert res["ok"] is True and res["error"] is None
+    assert [p["name"] for p in res["phases"]] == [
+        "connect", "circle", "hold", "circle_again", "approach", "stop", "disconnect"]
+    # the hold did not stop the program: one upload, one program, no watchdog stop
+    st = emu.stats()
+    assert st["watchdog_stops"] == 0 and st["programs_started"] == 1
+    assert res["phases"][1]["ticks"] == 100 and res["phases"][4]["error_mm"] < 1.0
+
+
+@pytest.mark.parametrize("fault, phase, words", [
+    ("protective_stop", "circle", ("protective",)),
+    ("link_drop", "hold", ("link lost",)),
+    ("program_stop", "circle_again", ("program_stopped",)),
+])
+def test_exercise_reports_a_fault_in_one_line_and_exits_1(emulated, tmp_path, fault, phase,
+                                                           words):
+    import json
+
+    emu, cfg = emulated()
+    proc, out = _exercise_proc(tmp_path, cfg.host, "--hold-s", "1.0", "--duration-s", "1")
+    with proc:  # the pipes closed, the process reaped, whatever happens
+        try:
+            # the phase has begun: servo commands counted by the controller (a circle
+            # is 100 of them)
+            begun = {"circle": 10, "hold": 100, "circle_again": 110}[phase]
+            _wait_until(lambda: emu.stats()["servo_commands"] >= begun, f"phase {phase}", 120)
+            emu.inject(fault)
+            line = proc.stderr.readline()
+            proc.wait(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert proc.returncode == 1
+    assert line.startswith("rrma-hw") and "arm" in line
+    for w in words:
+        assert w in line.lower() or w in line
+    res = json.loads(out.read_text())
+    assert res["ok"] is False and res["error"]
+    assert res["failed_phase"] in ("circle", "hold", "circle_again")
