@@ -25,6 +25,7 @@ SUBCOMMANDS = {
     "realtime": "hardware.benchmarks.realtime",
     "recording": "hardware.benchmarks.recording",
     "safety": "hardware.benchmarks.safety",
+    "emulated": "hardware.benchmarks.emulated",
 }
 
 

@@ -123,6 +123,18 @@ def _probe(device: str, config, world) -> list[str]:
                           f"({', '.join(f'{v:.3f}' for v in s.axis)}) roll="
                           f"{math.degrees(s.roll):.1f} deg status="
                           f"{'ok' if s.status.ok else ','.join(s.status.faults)}")
+                if hasattr(dev, "readbacks"):  # the UR5: what the controller is set to
+                    rb = dev.readbacks()
+                    rc = rb["remote_control"]
+                    row[5] += (
+                        f" | PolyScope {rb['polyscope']} ({rb['generation']}) TCP offset="
+                        f"[{', '.join(f'{v:.4f}' for v in rb['tcp_offset'])}] "
+                        f"({'= T_flange_magnet' if rb['tcp_is_magnet'] else 'NOT the magnet'})"
+                        f" payload={rb['payload_kg']:.2f} kg speed scaling="
+                        f"{100 * rb['speed_scaling']:.0f} % safety={rb['safety_mode']} "
+                        f"remote control={'n/a (CB3)' if rc is None else rc}")
+                    if not rb["tcp_is_magnet"]:
+                        raise HardwareError("the controller's TCP is not T_flange_magnet")
             elif device == "motor":
                 st = dev.read_status()
                 ang = dev.read_multi_turn_angle()

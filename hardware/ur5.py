@@ -295,6 +295,11 @@ class UR5Arm(Arm):
             except Exception as e:  # noqa: BLE001 - ur_rtde raises RuntimeError
                 last = e
                 self._disconnect_quietly()
+                if "remote control" in str(e).lower():  # retrying cannot help
+                    raise DeviceUnavailable(
+                        f"arm (ur5 at {cfg.host}): the robot is in Local Control: switch the "
+                        "teach pendant to Remote Control (e-Series: the icon at the top "
+                        f"right), then connect again ({e})") from e
                 if attempt < tries:
                     self._sleep(cfg.retry_delay_s)
         else:
@@ -347,6 +352,28 @@ class UR5Arm(Arm):
         raise DeviceFault(
             f"arm (ur5 at {cfg.host}): the TCP could not be set — wanted {want} "
             f"(T_flange_magnet), the controller reports {got}: refusing to move")
+
+    def readbacks(self) -> dict:
+        """What the controller says it is set to (``rrma-hw check``): the TCP offset (and
+        whether it equals T_flange_magnet), payload (kg), speed scaling (the pendant's
+        slider, 0–1), safety mode, remote control (e-Series; a CB3 has none), versions."""
+        self._ensure_open()
+        r = self.receive
+        tcp = [float(v) for v in self._ack("getTCPOffset")]
+        safety = int(r.getSafetyMode())
+        out = {
+            "polyscope": self.polyscope_version, "generation": self.generation,
+            "tcp_offset": tcp, "tcp_is_magnet": poses_equal(tcp, self.tcp_pose),
+            "payload_kg": float(r.getPayload()), "speed_scaling": float(r.getSpeedScaling()),
+            "safety_mode": SAFETY_MODES.get(safety, f"safety_mode_{safety}"),
+            "remote_control": None,
+        }
+        if self.generation == "e-series" and self.dashboard is not None:
+            try:
+                out["remote_control"] = bool(self.dashboard.isInRemoteControl())
+            except Exception as e:  # noqa: BLE001 - reported, not fatal
+                out["remote_control"] = f"unreadable: {e}"
+        return out
 
     def recover(self) -> None:
         """After a fault (the controller's Reset): reconnect a lost link, clear nothing the

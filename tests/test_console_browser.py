@@ -658,7 +658,9 @@ def test_mode_auto_shows_its_decisions_and_the_operator_freezes_a_parameter(sess
     freeze_d.click()  # the operator fixes d before starting (a click, as at the bed)
     wait_for(lambda: "d" in (ctl.snapshot.autopilot or {}).get("frozen", ()), 10,
              "d frozen at the controller")
-    page.get_by_text(re.compile(r"d frozen at \d+ mm by Console \d+")).wait_for(timeout=10_000)
+    # the toast and the log line say it: either will do (the first to show)
+    page.get_by_text(re.compile(r"d frozen at \d+ mm by Console \d+")).first.wait_for(
+        timeout=10_000)
     assert freeze_d.is_checked()  # (kept ticked through the refreshes before and after)
     d_set = ctl.params.d
     page.get_by_role("button", name="Start", exact=True).click()

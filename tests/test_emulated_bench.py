@@ -249,3 +249,14 @@ def test_the_fast_runner_refuses_a_wall_clock_emulator():
 
     with pytest.raises(ValueError, match="ur_emulator"):
         build_system("configs/emulated.toml", runner="fast")
+
+
+def test_the_emulated_benchmark_checks_its_arguments(capsys):
+    from hardware.bench import main
+
+    assert main(["emulated", "--parts", "tracking,nonsense"]) == 2
+    assert "--parts: unknown nonsense" in capsys.readouterr().err
+    assert main(["emulated", "--session-s", "5"]) == 2  # below its 10 s
+    assert "--session-s" in capsys.readouterr().err
+    assert main(["emulated", "--config", "configs/sim.toml"]) == 2
+    assert "sim.ur_emulator" in capsys.readouterr().err

@@ -460,3 +460,25 @@ def test_exercise_reports_a_fault_in_one_line_and_exits_1(emulated, tmp_path, fa
     res = json.loads(out.read_text())
     assert res["ok"] is False and res["error"]
     assert res["failed_phase"] in ("circle", "hold", "circle_again")
+
+
+def test_readbacks_report_what_the_controller_is_set_to(emulated):
+    emu, arm = _arm(emulated, profile="e-series", arm_cfg={"servo_time_s": 0.01})
+    rb = arm.readbacks()
+    assert rb["generation"] == "e-series" and rb["polyscope"].startswith("5.")
+    assert rb["tcp_is_magnet"] and rb["payload_kg"] == pytest.approx(1.6)
+    assert rb["safety_mode"] == "normal" and rb["remote_control"] is True
+    emu.set_speed_scaling(0.5)
+    _wait_until(lambda: arm.readbacks()["speed_scaling"] == pytest.approx(0.5),
+                "the speed scaling to be read back")
+
+
+def test_an_e_series_in_local_control_is_refused_at_once_with_the_fix(emulated):
+    from hardware.ur5 import UR5Arm
+
+    emu, cfg = emulated(profile="e-series", remote_control=False,
+                        arm_cfg={"servo_time_s": 0.01, "connect_retries": 3})
+    with pytest.raises(DeviceUnavailable, match="Remote Control"):
+        UR5Arm(cfg)
+    # one try: the receive and the control interface; not retried (retrying cannot help)
+    assert emu.stats()["rtde_connections"] <= 2
