@@ -1,7 +1,7 @@
 """``rrma-hw``: hardware bring-up — probe the configured devices, drive the motor, read the array.
 
     rrma-hw check [--config FILE]                 probe each device: connect, read, safe stop
-    rrma-hw motor {status,angle,speed,position,stop,off} [--config FILE]
+    rrma-hw motor {status,angle,speed,position,stop,off,direction} [--config FILE]
     rrma-hw array {stream,background,calibrate} [--config FILE]
     rrma-hw arm exercise [--config FILE] [--duration-s S] [--hold-s S] [--radius-mm R]
                          [--json PATH|-]          circle, hold as PAUSED, circle, approach
@@ -266,6 +266,8 @@ def cmd_motor(args) -> int:
         bounded(-lim, lim, "dps").check("DPS", args.dps, why)
     if args.action == "position":
         bounded(0, lim, "dps", lo_open=True).check("--max-speed", args.max_speed, why)
+    if args.action == "direction":
+        return _motor_direction(config, args)
     with open_devices(config, devices=["motor"]) as devs:
         m = devs.motor
         if args.action == "status":
@@ -294,6 +296,26 @@ def cmd_motor(args) -> int:
             m.off()
             print("off")
     return 0
+
+
+def _motor_direction(config, args) -> int:
+    from core.cli.args import emit_report
+    from hardware.config import open_devices
+    from hardware.motor_check import direction_check
+
+    with open_devices(config) as devs:
+        devs.motor.run()
+        res = direction_check(devs, frames=args.frames, wait=lambda s: _wait(devs, s))
+        devs.motor.stop()
+    lines = [f"rrma-hw motor direction: {'ok' if res['ok'] else 'CHECK FAILED'} — sign "
+             f"{res['sign']:+d} ({'as eq. 2' if res['sign'] > 0 else 'REVERSED'}), zero "
+             f"offset {res['zero_offset_deg']:+.1f}° (spread {res['offset_spread_deg']:.1f}°; "
+             f"allowed ±{res['limits']['max_offset_deg']:g}°)"]
+    for r in res["angles"]:
+        lines.append(f"  φ {r['phi_deg']:5.0f}°: offset {r['offset_deg']:+6.1f}°, |m| "
+                     f"{r['moment_Am2']:.2f} A·m², residual {r['residual_uT']:.1f} µT")
+    emit_report("\n".join(lines), res, args.json)
+    return 0 if res["ok"] else 1
 
 
 def _report_for(devs, m, duration: float) -> None:
@@ -685,6 +707,18 @@ def _add_motor_parser(sub) -> None:
                                        "90)")),
                 (["--duration"], dict(type=DURATION_S, default=0.0, metavar="S",
                                       help=f"print the angle for this long, in {DURATION_S}")),
+            ])
+    _action(msub, "direction", "does the motor turn the magnet as eq. 2 says? (uses the array)",
+            "With the arm still and the capsule away: put the motor at 0, 90, 180, 270° "
+            "from where it is, fit the magnet's moment from the array at each, and compare "
+            "with eq. (2): the sign of the rotation and the zero offset (deg). Exit 1 if the "
+            "motor is reversed or the offset exceeds 10°.", [
+                (["--frames"], dict(type=FRAMES_PER_POSE, default=20, metavar="N",
+                                    help=f"frames averaged per angle, in {FRAMES_PER_POSE} "
+                                    "(default 20)")),
+                (["--json"], dict(metavar="PATH|-", default=None,
+                                  type=output_file(stdout=True),
+                                  help="write the result as JSON ('-': stdout)")),
             ])
     p.set_defaults(func=cmd_motor)
 

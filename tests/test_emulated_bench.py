@@ -260,3 +260,41 @@ def test_the_emulated_benchmark_checks_its_arguments(capsys):
     assert "--session-s" in capsys.readouterr().err
     assert main(["emulated", "--config", "configs/sim.toml"]) == 2
     assert "sim.ur_emulator" in capsys.readouterr().err
+
+
+# -- the motor's direction and zero against eq. (2), through the array ----------------------
+
+
+class _Skewed:
+    """A motor whose reported angle is ``sign``·physical + ``offset`` (deg): a drive
+    mounted reversed, or a magnet turned in its holder."""
+
+    def __init__(self, motor, sign=1.0, offset=0.0):
+        self.m, self.sign, self.offset = motor, sign, offset
+
+    def read_multi_turn_angle(self):
+        return self.sign * self.m.read_multi_turn_angle() + self.offset
+
+    def set_position(self, deg, dps):
+        return self.m.set_position((deg - self.offset) / self.sign, dps)
+
+    def __getattr__(self, name):
+        return getattr(self.m, name)
+
+
+@pytest.mark.parametrize("sign, offset, ok", [(1.0, 0.0, True), (-1.0, 0.0, False),
+                                              (1.0, 30.0, False)])
+def test_the_direction_check_finds_a_reversed_motor_and_a_turned_magnet(sign, offset, ok):
+    from hardware.config import SystemConfig, open_devices
+    from hardware.motor_check import direction_check
+
+    with open_devices(SystemConfig()) as devs:
+        devs.motor.run()
+        devs.motor = _Skewed(devs.motor, sign, offset)
+        res = direction_check(devs, frames=5, wait=devs.world.step)
+    assert res["ok"] is ok and res["sign"] == (1 if sign > 0 else -1)
+    if sign > 0:
+        # the fitted moment's north sits ``offset`` behind where eq. (2) puts it
+        assert res["zero_offset_deg"] == pytest.approx(-offset, abs=3.0)
+        # the moment's size: the 50 mm N42 sphere, ≈ 67 A·m² (core.magnetics)
+        assert all(50 < r["moment_Am2"] < 85 for r in res["angles"])
