@@ -30,6 +30,14 @@ SESSION_S = bounded(10, 3600, "s")
 PAUSE_EVERY_S = bounded(5, 3600, "s")
 HOLD_S = bounded(0, 60, "s")
 PARTS = ("tracking", "faults", "session")
+#: mm along the tube: the session's time to each (the speed, before a short tube's end)
+MILESTONES_MM = (25.0, 50.0, 100.0)
+
+
+def _milestones(hit: dict, progress_mm: float, t: float) -> None:
+    for m in MILESTONES_MM:
+        if progress_mm >= m and m not in hit:
+            hit[m] = t
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "emulated.toml"
 
 
@@ -152,7 +160,9 @@ def _session(config, session_s: float, pause_every_s: float) -> dict:
             _submit(ctl, K.START)
             t0 = time.perf_counter()
             next_pause = pause_every_s
+            hit: dict = {}
             while (el := time.perf_counter() - t0) < session_s:
+                _milestones(hit, 1e3 * (world.s - s0), world.t)
                 if el >= next_pause:
                     _submit(ctl, K.PAUSE)
                     time.sleep(5.0)
@@ -165,6 +175,7 @@ def _session(config, session_s: float, pause_every_s: float) -> dict:
         return {
             "wall_s": session_s, "sim_s": world.t, "pauses": pauses,
             "progress_mm": 1e3 * (world.s - s0),
+            "t_to_mm_s": {f"{m:g}": hit.get(m) for m in MILESTONES_MM},
             "final_state": str(snap.state) if snap else None,
             "final_reason": snap.reason if snap else None,
             "script_uploads": arm.counters["script_uploads"],
@@ -193,7 +204,9 @@ def _all_sim_session(config, session_s: float, pause_every_s: float) -> dict:
         s0 = world.s
         _submit(ctl, K.START)
         next_pause = pause_every_s
+        hit: dict = {}
         while world.t < session_s:
+            _milestones(hit, 1e3 * (world.s - s0), world.t)
             if world.t >= next_pause:
                 _submit(ctl, K.PAUSE)
                 run.run(duration=5.0)
@@ -202,6 +215,7 @@ def _all_sim_session(config, session_s: float, pause_every_s: float) -> dict:
             run.step()
         snap = ctl.snapshot
         return {"sim_s": world.t, "progress_mm": 1e3 * (world.s - s0),
+                "t_to_mm_s": {f"{m:g}": hit.get(m) for m in MILESTONES_MM},
                 "final_state": str(snap.state) if snap else None,
                 "final_reason": snap.reason if snap else None}
     finally:
@@ -237,8 +251,11 @@ def run(args) -> int:
     if "session" in parts:
         s = out["session"] = _session(config, args.session_s, args.pause_every_s)
         a = out["all_simulated"] = _all_sim_session(config, args.session_s, args.pause_every_s)
+        tt = " ".join(f"{m} mm at {s['t_to_mm_s'][m] or math.nan:.0f} s "
+                      f"({a['t_to_mm_s'][m] or math.nan:.0f} s)" for m in s["t_to_mm_s"])
         lines.append(f"  session {args.session_s:g} s, {s['pauses']} pauses: progress "
                      f"{s['progress_mm']:.1f} mm (all-simulated {a['progress_mm']:.1f} mm); "
+                     f"{tt}; "
                      f"uploads {s['script_uploads']}, programs {s['programs_started']}, TCP "
                      f"read-backs {s['tcp_readbacks']} ({s['tcp_mismatches']} mismatched), "
                      f"watchdog stops {s['watchdog_stops']}, link losses {s['link_losses']}")
