@@ -22,6 +22,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -32,10 +33,6 @@ log = logging.getLogger(__name__)
 #: consecutive ticks that raise before a real-time loop gives up (the console then shows
 #: "control loop stopped"); a single failing tick is a latched FAULT and the loop goes on
 MAX_FAILED_TICKS = 100
-
-
-def _is_same(a, b) -> bool:
-    return a is b
 
 
 def sense(world, period: float, controller):
@@ -50,8 +47,9 @@ def sense(world, period: float, controller):
     except Exception as e:  # the simulated devices failed: a fault, shown, the loop goes on
         controller.device_fault("simulated world", e)
         return None
-    array = world.array
-    if not _is_same(getattr(controller, "array", None), array):
+    array: Any = world.array
+    own: Any = getattr(controller, "array", None)
+    if own is not array:
         # the controller has its own array (the simulated board streamed through the
         # serial driver, sim.array_link): it reads its frame itself, as on hardware
         return None

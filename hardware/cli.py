@@ -202,9 +202,9 @@ def cmd_arm(args) -> int:
     res = run_exercise(config, duration_s=args.duration_s, hold_s=args.hold_s,
                        radius_m=args.radius_mm * 1e-3)
     res["config"] = str(config.source) if config.source else None
-    if not res["ok"]:  # the fault's one stderr line is out already
+    if not res["ok"]:  # the fault's one stderr line is out already: only the JSON now
         if args.json:
-            emit_report("", res, args.json) if args.json != "-" else _json_stdout(res)
+            _write_json(res, args.json)
         return 1
     lines = [f"rrma-hw arm exercise: ok ({config.source or 'all-simulated defaults'})"]
     for ph in res["phases"]:
@@ -217,11 +217,22 @@ def cmd_arm(args) -> int:
     return 0
 
 
-def _json_stdout(out: dict) -> None:
+def _write_json(out: dict, dest: str) -> None:
+    """``out`` as JSON to ``dest`` ('-': stdout), with no report text beside it."""
     import json
 
-    json.dump(out, sys.stdout, indent=1)
-    sys.stdout.write("\n")
+    if dest == "-":
+        json.dump(out, sys.stdout, indent=1)
+        sys.stdout.write("\n")
+        return
+    with open(dest, "w") as fh:
+        json.dump(out, fh, indent=1)
+
+
+#: ``--json PATH|-`` of the bring-up commands that report a result
+JSON_ARG = (["--json"], dict(metavar="PATH|-", default=None, type=output_file(stdout=True),
+                             help="write the result as JSON ('-': stdout); its directory "
+                             "must exist"))
 
 
 def _add_arm_parser(sub) -> None:
@@ -243,10 +254,7 @@ def _add_arm_parser(sub) -> None:
                 (["--radius-mm"], dict(type=EXERCISE_RADIUS_MM, default=5.0, metavar="R",
                                        help=f"circle radius, in {EXERCISE_RADIUS_MM} "
                                        "(default 5)")),
-                (["--json"], dict(metavar="PATH|-", default=None,
-                                  type=output_file(stdout=True),
-                                  help="write the result as JSON ('-': stdout); its "
-                                  "directory must exist")),
+                JSON_ARG,
             ])
     p.set_defaults(func=cmd_arm)
 
@@ -716,9 +724,7 @@ def _add_motor_parser(sub) -> None:
                 (["--frames"], dict(type=FRAMES_PER_POSE, default=20, metavar="N",
                                     help=f"frames averaged per angle, in {FRAMES_PER_POSE} "
                                     "(default 20)")),
-                (["--json"], dict(metavar="PATH|-", default=None,
-                                  type=output_file(stdout=True),
-                                  help="write the result as JSON ('-': stdout)")),
+                JSON_ARG,
             ])
     p.set_defaults(func=cmd_motor)
 

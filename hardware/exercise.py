@@ -143,7 +143,7 @@ def run_exercise(config, duration_s: float = 2.0, hold_s: float = 5.0,
     result's ``client_output``: the only line on stderr is ours, naming the fault."""
     if stderr is not None:
         return _run(config, duration_s, hold_s, radius_m, stderr, clock)
-    with _CapturedStderr() as cap:
+    with _CapturedOutput() as cap:
         res = _run(config, duration_s, hold_s, radius_m, cap.original, clock)
     if cap.text:
         res["client_output"] = cap.text[-4000:]
@@ -215,7 +215,7 @@ def _run(config, duration_s: float, hold_s: float, radius_m: float, stderr, cloc
         return result
 
 
-class _CapturedStderr:
+class _CapturedOutput:
     """File descriptors 1 and 2 into a temporary file for a while (C++ libraries
     included): ``original`` is a file on the real stderr for our own lines; stdout stays
     clean for the JSON written after."""
