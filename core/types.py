@@ -19,12 +19,17 @@ class MagFrame:
     t         : timestamp (s), the array's clock
     readings  : (N, 3) flux density (T), *raw* (uncalibrated) but in world axes
     valid     : (N,) bool; False for saturated (AK8963 HOFL), dead or flagged sensors
+    t_host    : ``time.monotonic()`` (s) at which the field was sampled, when the link can
+                tell (the serial reader maps the board's clock onto the host's); None: the
+                field is the one at the moment it is read (a simulated array read directly).
+                The controller pairs the frame with the actuator's state at that time.
     """
 
     seq: int
     t: float
     readings: np.ndarray
     valid: np.ndarray
+    t_host: float | None = None
 
     def __post_init__(self):
         r = np.asarray(self.readings, dtype=float)

@@ -500,6 +500,14 @@ class StaleRule:
         """The board's clock was rebased: forget the offset estimate."""
         self._delays.clear()
 
+    def host_time(self, t: float) -> float | None:
+        """Host time (s) at which the frame stamped ``t`` was sampled: ``t`` plus the
+        smallest arrival delay (the clock offset, late by the least-held frame's transfer
+        time); None before any frame."""
+        if not self._delays:
+            return None
+        return t + min(self._delays)
+
     def due(self) -> float | None:
         """Host time by which the next frame should have arrived (None: no frame yet)."""
         if self.last_t is None or not self._delays:
@@ -548,6 +556,9 @@ class SerialMagnetometerArray(MagnetometerArray):
     (frames already decoded are delivered first); a dead reader thread is a
     :class:`DeviceFault` on every read.
 
+    ``MagFrame.t_host`` is when the board sampled the frame on this host's
+    ``time.monotonic()`` (:meth:`StaleRule.host_time`), so that the control loop pairs
+    the field with the actuator's state of that moment, not of the tick that reads it.
     ``MagFrame.t`` is the board's timestamp; if the board's clock goes back, or after a
     reopen advanced by less than half the host's time (the board was reset, e.g.
     re-powered with its USB link), ``t`` continues from the last frame's plus the host
@@ -831,6 +842,7 @@ class SerialMagnetometerArray(MagnetometerArray):
             self._resynced = False
             t = board_t + self._t_offset
             self.stale_rule.note(now, t)
+            t_host = self.stale_rule.host_time(t)
             self._last_board_t, self._last_t = board_t, t
             self.last_frame_time = now
         f = MagFrame(
@@ -838,6 +850,7 @@ class SerialMagnetometerArray(MagnetometerArray):
             t=t,
             readings=raw_to_world(rf.raw, self.axis_map),
             valid=status_valid(rf.raw, rf.status),
+            t_host=t_host,
         )
         while True:
             try:

@@ -611,7 +611,8 @@ def test_scalar_actuator_moment_matches_eq2():
         taz, tay = actuation.direction_angles(arm.axis)
         ref = c.config.m_actuator * actuation.actuator_moment_dir(math.radians(motor.deg),
                                                                   taz, tay)
-        assert np.allclose(c._actuator_moment(), ref, rtol=0, atol=1e-12)
+        assert np.allclose(c._actuator_moment(math.radians(motor.deg), arm.axis),
+                           ref, rtol=0, atol=1e-12)
 
 
 def test_failed_motor_is_not_polled_every_tick_while_faulted():

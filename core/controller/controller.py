@@ -15,6 +15,7 @@ import numpy as np
 
 from core import actuation
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
+from core.controller.actuator_history import ActuatorHistory
 from core.controller.alarms import TwistAlarm
 from core.controller.autopilot import Autopilot, Observation, moment_lag, operator_ranges
 from core.controller.config import ControllerConfig, apply_changes, validate_params
@@ -125,6 +126,11 @@ class Controller:
     → :class:`CapsuleEstimate` (``core.localization.Localizer``). ``clock`` (s) is
     used only to measure the loop rate; control depends on frame times only, so a
     simulated run is deterministic.
+
+    A frame that carries ``t_host`` (a linked array: sampled before this tick reads it)
+    is fitted with the actuator's state at that moment, interpolated between the states
+    the ticks read (``core.controller.actuator_history``); a frame without it, with this
+    tick's state.
     """
 
     def __init__(self, arm: Arm, motor: Motor, array: MagnetometerArray, localizer,
@@ -154,6 +160,10 @@ class Controller:
         self._auto_events: list[str] = []
         self._field_inputs: tuple[np.ndarray, np.ndarray] | None = None  # p_a, m_a of the frame
         self._drive = MotorDrive(self.config, lambda m, *a: self._call(self.motor, m, *a))
+        self._history = ActuatorHistory()  # for frames sampled before the tick reads them
+        #: the clock of MagFrame.t_host (time.monotonic; a test may replace it)
+        self.host_clock: Callable[[], float] = time.monotonic
+        self.frame_lag_s = 0.0  # s, the last localized frame's age at this tick's read
         self._manoeuvre = CalibrationManoeuvre(self.config)
         self._manoeuvre_done = False
         self._limiter: PoseLimiter | None = None
@@ -264,7 +274,9 @@ class Controller:
         self._drain_commands()
         fresh = self.last_frame_fresh = self._take_frame(frame)
         self._read_feedback()
+        m0 = self.host_clock()
         self._motor_step()
+        self._record_actuator(m0, self.host_clock())
         # a tick that has just latched a fault publishes it at once: localization (a global
         # search after a lost track costs tens of ms) waits for the next tick
         just_latched = self.state in _LATCHED and not was_latched
@@ -492,11 +504,34 @@ class Controller:
         self._drive.step(self._tick, self.state == S.PROPELLING, roll,
                          self._schedule_params(), self.params.speed)
 
+    def _record_actuator(self, m0: float, m1: float) -> None:
+        """The state this tick read, stamped at the middle of the motor's exchange
+        (``time.monotonic()`` s), for frames that arrive later (``MagFrame.t_host``)."""
+        if self._drive.deg is None or self._arm_state is None or self._drive.failed_tick == self._tick:
+            return
+        st = self._arm_state
+        self._history.record(0.5 * (m0 + m1), self._theta_actual(),
+                             np.asarray(st.p_actuator, float), np.asarray(st.axis, float))
+
+    def _actuator_at(self, frame: MagFrame) -> tuple[np.ndarray, np.ndarray]:
+        """(p_a m, m_a A·m²) when ``frame`` was sampled: this tick's state for a frame
+        read at once (``t_host`` None), else the recorded states interpolated at its
+        ``t_host`` (``frame_lag_s``: how long before this tick's read it was sampled)."""
+        st = self._arm_state
+        assert st is not None
+        if frame.t_host is None or not len(self._history):
+            self.frame_lag_s = 0.0
+            return np.asarray(st.p_actuator, float), self._actuator_moment(
+                self._theta_actual(), st.axis)
+        self.frame_lag_s = self.host_clock() - float(frame.t_host)
+        theta, p, axis = self._history.at(float(frame.t_host))
+        return p, self._actuator_moment(theta, axis)
+
     def _theta_actual(self) -> float:
         assert self._drive.deg is not None and self._arm_state is not None
         return math.radians(self._drive.deg) + float(self._arm_state.roll)
 
-    def _actuator_moment(self) -> np.ndarray:
+    def _actuator_moment(self, th: float, axis) -> np.ndarray:
         """m_a (A·m²) = m · Rz(θaz) Ry(−θay) Rx(θax) ẑ (eq. 2) for the arm's actual axis.
 
         Scalar form of ``actuation.actuator_moment_dir`` (checked against it in the
@@ -504,21 +539,17 @@ class Controller:
         Rz Ry(−θay) ẑ = (−sin θay cos θaz, −sin θay sin θaz, cos θay), and
         Rx(θ) ẑ = −sin θ ŷ + cos θ ẑ.
         """
-        assert self._arm_state is not None
-        ax, ay, az = (float(v) for v in self._arm_state.axis)
+        ax, ay, az = (float(v) for v in axis)
         n = math.sqrt(ax * ax + ay * ay + az * az)
         taz = math.atan2(ay, ax)
         tay = math.asin(max(-1.0, min(1.0, az / n)))
-        th = self._theta_actual()
         st, ct = math.sin(th), math.cos(th)
         sz, cz, sy, cy = math.sin(taz), math.cos(taz), math.sin(tay), math.cos(tay)
         m = self.config.m_actuator
         return np.array([m * (st * sz - ct * sy * cz), m * (-st * cz - ct * sy * sz), m * ct * cy])
 
     def _localize(self, frame: MagFrame) -> None:
-        assert self._arm_state is not None
-        p_a = np.asarray(self._arm_state.p_actuator, float)
-        m_a = self._actuator_moment()
+        p_a, m_a = self._actuator_at(frame)
         self._field_inputs = (p_a, m_a)
         if self._frame_subscribers:
             self._frame_subscribers.notify(frame, p_a, m_a)
