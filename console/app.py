@@ -67,17 +67,19 @@ from console.panels import (
     ViewPanel,
     client_label,
     params_close,
-    recording_failed,
+    recording_label,
 )
+from console.safety import LOOP_STALE_S, TOAST_S, SafetyWatch  # noqa: F401 (re-exported)
 from console.scene import SceneView, field_legend_html
 from console.scene_aids import scene_legend_html
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
 from core.controller.config import NET_ROLL_ACTIONS
 from core.runner import RealtimeRunner
 from core.schedules import Mode
+from core.session import LiveSession, RecordingStatus, SessionView, require
 from hardware.base import HardwareError
-from hardware.loop_process import FrameTap, LoopProcess, recording_text, runner_stats
-from hardware.system import TruthView as WithTruth  # noqa: F401  (the console's name)
+from hardware.loop_process import LoopProcess
+from hardware.system import FrameTap, InProcessSession, runner_stats
 
 log = logging.getLogger(__name__)
 
@@ -97,17 +99,13 @@ WARNING_REPEAT_S = 30.0  # a recurring kind of warning is notified at most this 
 #: s: a toast for what the state banner or the alarm lines keep on screen anyway (E-stop,
 #: fault, loop stopped, twist alarm, failed recording) closes itself after this long, so
 #: that toasts do not pile up over the scene
-TOAST_S = 20.0
-#: s: a live controller publishes every 10 ms; a snapshot older than this, seen at two
-#: display steps in a row, means the control loop stopped (banner; E-stop goes direct)
-LOOP_STALE_S = 0.2
 _NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?")
 
 
 # ---------------------------------------------------------------------------
 # Field magnitudes for the sensor colours (tapped from the controller's frames)
 # ---------------------------------------------------------------------------
-#: Keeps the latest frame for the sensor colours (hardware.loop_process.FrameTap)
+#: Keeps the latest frame for the sensor colours (hardware.system.FrameTap)
 FieldTap = FrameTap
 
 
@@ -128,20 +126,18 @@ class Console:
     """Shared scene, status and plots; per-client control panels arbitrated by
     :class:`ControlArbiter`; a display thread at ``rate_hz`` (see module doc).
 
-    source        : ``.snapshot`` → Snapshot | None, optional ``.submit(Command)``
+    source        : a :class:`core.session.LiveSession` (``read_only`` False: commands,
+                    the direct emergency stop, the loop's health, the recording, the
+                    event record, a world reset) or a :class:`core.session.SessionView`
+                    (a replay, a feed: read-only controls); checked at construction
+                    (:func:`core.session.require`: a TypeError names what it lacks)
     sensor_positions : (N, 3) m
     tube          : (centreline (M, 3) m, radius (M,) m) in simulation, else None
-    field_fn      : () → (N,) |B| per sensor (T) or None
-    recording_fn  : () → short text naming the recording in progress ("FAILED (…)"
-                    when it failed), or None
-    event_fn      : (kind, details) → records a console event (a refused input, the
-                    loop stopping) in the session's recording; default: the source's
-                    ``record_event`` if it has one
 
     Safety behaviour (docs/console.md): the operator in control disconnecting (or its
     heartbeat, console.access) submits OPERATOR_LOST; a value outside the
     operator-limits table is refused (kept in ``refusals``, recorded through
-    ``event_fn``); a stopped control loop or a failed recording raises a persistent
+    ``source.record_event``); a stopped control loop or a failed recording raises a persistent
     red banner (``alerts``), and while the loop is stopped Emergency stop calls
     ``source.emergency_stop_now``.
     """
@@ -153,26 +149,17 @@ class Console:
         *,
         sensor_positions,
         tube=None,
-        field_fn: Callable[[], np.ndarray | None] | None = None,
-        recording_fn: Callable[[], str | None] | None = None,
-        event_fn: Callable[[str, dict], object] | None = None,
         rate_hz: float = DISPLAY_HZ,
         title: str = "RRMA capsule console",
         arm_base=None,
-        loop_fn: Callable[[], dict | None] | None = None,
     ):
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError(f"rate_hz must be > 0 Hz, got {rate_hz}")
         self.server = server
-        self.source = source
-        self._submit = getattr(source, "submit", None)
-        self.read_only = self._submit is None or bool(getattr(source, "read_only", False))
-        self.field_fn = field_fn
-        self.recording_fn = recording_fn
-        self.event_fn = event_fn or getattr(source, "record_event", None)
-        #: () → the runner's statistics (ticks, missed_ticks, tick_ms_p99, period_s)
-        self.loop_fn = loop_fn or getattr(source, "loop_stats", None)
-        self._reset_fn = None if self.read_only else getattr(source, "reset_world", None)
+        self.source: SessionView = require(source)
+        self.read_only = self.source.read_only
+        #: the live session (None for a read-only view)
+        self.live: LiveSession | None = None if self.read_only else source
         self._resetting = threading.Lock()
         self.loop_health = LoopHealth()
         self.motion = MotionWatch()
@@ -188,10 +175,6 @@ class Console:
         self._last_warnings: frozenset[str] = frozenset()
         self._warned_at: dict[str, float] = {}
         self._last_params: OperatorParams | None = None
-        self._stale_steps = 0  # display steps in a row that saw a stale snapshot
-        self._loop_told_at = -math.inf  # when "Control loop stopped" was last notified
-        self._loop_told = False  # whether it was, for the stop in progress
-        self._rec_failed = False
         self.refusals: deque[dict] = deque(maxlen=1000)  # refused inputs (see _refused)
         self.step_ms: list[float] = []  # display step durations (for benchmarks)
 
@@ -199,6 +182,11 @@ class Console:
         self._lost_since: float | None = None  # monotonic s when the capsule was lost
         self._scene_failed_at = -math.inf
         self._build_page(server, sensor_positions, tube, arm_base)
+        #: loop stopped, direct E-stop, operator lost, recording failed (console.safety)
+        self.safety = SafetyWatch(
+            self.live, record=self._record, alert=self.alerts.set,
+            announce=lambda title, body, color, close_s: self._broadcast(
+                title, body, color, close_s=close_s))
         self.arbiter.on_change(self._refresh_access)
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
@@ -268,12 +256,12 @@ class Console:
         snap = self.source.snapshot
         if snap is not None:
             return snap.params
-        return getattr(self.source, "params", None) or OperatorParams()
+        return OperatorParams() if self.live is None else self.live.params
 
     def _make_send(self, client: viser.ClientHandle) -> Callable[[Command], None] | None:
-        submit = self._submit
-        if self.read_only or submit is None:
+        if self.live is None:
             return None
+        submit = self.live.submit
 
         def send(cmd: Command) -> None:
             if cmd.kind == CommandKind.ESTOP and self._estop_direct(cmd.client):
@@ -286,39 +274,16 @@ class Console:
 
         return send
 
-    # -- the control loop's liveness ------------------------------------------------
+    # -- the control loop's liveness (console.safety) ------------------------------
     def loop_age(self) -> float | None:
-        """s since the controller published its latest snapshot; None when unknown (a
-        replay, no snapshot yet, or a source that does not stamp its snapshots)."""
-        snap = None if self.read_only else self.source.snapshot
-        if snap is None or not snap.published_monotonic > 0:
-            return None
-        return time.monotonic() - snap.published_monotonic
+        """s since the controller published its latest snapshot (None: unknown)."""
+        return self.safety.loop_age()
 
     def loop_stopped(self) -> bool:
-        age = self.loop_age()
-        return age is not None and age > LOOP_STALE_S
+        return self.safety.loop_stopped()
 
     def _estop_direct(self, client_name: str) -> bool:
-        """Emergency stop straight to the devices while the loop publishes nothing (it
-        would never apply a queued command); True if done so."""
-        if not self.loop_stopped():
-            return False
-        direct = getattr(self.source, "emergency_stop_now", None)
-        if direct is None:
-            log.error("rrma-console: control loop stopped and the source has no "
-                      "emergency_stop_now: emergency stop only queued")
-            return False
-        log.warning("rrma-console: control loop stopped: emergency stop by %s sent to the "
-                    "devices directly", client_name)
-        try:
-            direct(client_name)
-        except Exception:  # noqa: BLE001 - still queue it (below), and say why
-            log.exception("rrma-console: direct emergency stop failed")
-            return False
-        self._broadcast("Emergency stop", f"By {client_name}: sent to the devices directly "
-                        "(the control loop is not running).", "red", close_s=TOAST_S)
-        return True
+        return self.safety.emergency_stop_direct(client_name)
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         cid = client.client_id
@@ -332,8 +297,8 @@ class Console:
             on_request_control=lambda: self._request(cid),
             on_release_control=lambda: self.arbiter.release(cid),
             on_refused=lambda field, value, why: self._refused(cid, field, value, why),
-            on_reset_world=(None if self._reset_fn is None
-                            else lambda: self._reset_world(cid)),
+            on_reset_world=(lambda: self._reset_world(cid))
+            if self.live is not None and self.live.can_reset_world else None,
             order=10,
         )
         auto = AutopilotPanel(client.gui, send, may_control=lambda: self.arbiter.holds(cid),
@@ -353,37 +318,19 @@ class Console:
             self._operator_lost(client.client_id)
 
     def _operator_lost(self, cid: int) -> None:
-        """The operator in control went away (page closed, heartbeat lost): nobody may
-        drive unattended — the controller pauses propulsion (stops an acquisition)."""
-        name = client_label(cid)
-        snap = self.source.snapshot
-        state = None if snap is None else ControllerState(snap.state)
-        submit = self._submit
-        assert submit is not None  # not read-only
-        try:
-            submit(Command(CommandKind.OPERATOR_LOST, client=name))
-        except Exception:  # noqa: BLE001 - tell the watchers anyway
-            log.exception("rrma-console: submitting OPERATOR_LOST for %s failed", name)
-        what = {ControllerState.PROPELLING: "propulsion paused",
-                ControllerState.ACQUIRING: "acquisition stopped"}.get(
-                    state, "control is free")  # type: ignore[arg-type]
-        log.warning("rrma-console: operator %s disconnected: %s", name, what)
-        self._broadcast(f"Operator {name} disconnected: {what}",
-                        "Take control and press Start to resume." if state in (
-                            ControllerState.PROPELLING, ControllerState.ACQUIRING)
-                        else "Press Take control to operate.", "yellow")
+        self.safety.operator_lost(client_label(cid))
 
     def _record(self, kind: str, details: dict) -> None:
-        if self.event_fn is None:
+        if self.live is None:
             return
         try:
-            self.event_fn(kind, details)
+            self.live.record_event(kind, details)
         except Exception:  # noqa: BLE001 - what happened stands; its record is lost
             log.exception("rrma-console: recording the %s event failed", kind)
 
     def _refused(self, cid: int, field: str, value: object, why: str) -> None:
         """A shown value outside the operator-limits table (ControlPanel refused it):
-        kept in ``refusals``, recorded through ``event_fn``, logged, and the client
+        kept in ``refusals``, recorded through ``source.record_event``, logged, and the client
         told."""
         name = client_label(cid)
         shown = repr(value)
@@ -463,7 +410,7 @@ class Console:
         """One display update: scene, then (less often) status text, plots, notifications."""
         t0 = time.perf_counter()
         snap: Snapshot | None = self.source.snapshot
-        field = self.field_fn() if self.field_fn is not None else None
+        field = self.source.field_magnitudes()
         state = None if snap is None else ControllerState(snap.state)
         if state == ControllerState.ACQUIRING and self._last_state in (
             None, ControllerState.IDLE
@@ -488,7 +435,7 @@ class Console:
             if self._last_params is None or not params_close(snap.params, self._last_params):
                 self._sync_watchers(snap.params)
                 self._last_params = snap.params
-        self._check_loop()
+        self.safety.check_loop()
         if self._steps % STATUS_EVERY == 0 or state != self._last_state:
             self._refresh_status(snap)
         if self._steps % PLOTS_EVERY == 0:
@@ -510,12 +457,13 @@ class Console:
 
     def _refresh_status(self, snap: Snapshot | None) -> None:
         """Status text and the state banner (5 Hz, and at every change of state)."""
-        recording = self.recording_fn() if self.recording_fn else None
-        self._check_recording(recording)
+        status = self.source.recording()
+        recording = recording_label(status)
+        self.safety.check_recording(status, recording)
         stats = None
-        if self.loop_fn is not None and not self.read_only:
+        if self.live is not None:
             try:
-                stats = self.loop_fn()
+                stats = self.live.loop_stats()
             except Exception:  # noqa: BLE001 - the health line says "—" instead
                 log.debug("loop statistics unavailable", exc_info=True)
         loop = None if self.read_only else self.loop_health.report(stats)
@@ -540,7 +488,7 @@ class Console:
                            tube=tube_progress_text(None if snap is None else snap.truth,
                                                    self._tube_length, motion))
         detail, extra = self._banner_lines(snap, loop, motion)
-        self.state_banner.update(snap, detail=detail, loop_stopped=self._stale_steps >= 2,
+        self.state_banner.update(snap, detail=detail, loop_stopped=self.safety.loop_down,
                                  extra=tuple(extra),
                                  action="use the Replay timeline (Play, Time, speed)."
                                  if self.read_only else None)
@@ -553,7 +501,7 @@ class Console:
         lost = self._lost_text(snap)
         if lost:
             extra.append(lost)
-        if self._rec_failed:
+        if self.safety.recording_failed:
             extra.append("RECORDING FAILED: this session is not being recorded")
         end = self._check_end_of_tube(snap)
         if end:
@@ -638,8 +586,8 @@ class Console:
 
         def run() -> None:
             try:
-                assert self._reset_fn is not None
-                self._reset_fn()
+                assert self.live is not None
+                self.live.reset_world()
                 self.scene.reset_trail()
                 self.motion.reset()
                 self.twist.acknowledge()
@@ -673,48 +621,6 @@ class Console:
                                  "text": self.twist.text})
         self.twist.acknowledge()
         self._refresh_status(self.source.snapshot)
-
-    def _check_loop(self) -> None:
-        """Banner + notification when the loop stops publishing, cleared when it is back."""
-        age = self.loop_age()
-        was = self._stale_steps >= 2
-        stale = age is not None and age > LOOP_STALE_S
-        self._stale_steps = self._stale_steps + 1 if stale else 0
-        now = self._stale_steps >= 2
-        if now == was:
-            return
-        if now:
-            assert age is not None
-            since = time.strftime("%H:%M:%S", time.localtime(time.time() - age))
-            text = (f"Control loop stopped: no controller update since {since}; the display "
-                    "is frozen. Emergency stop goes straight to the devices.")
-            self.alerts.set("loop", text)  # the banner and this line stay while it lasts
-            now_s = time.monotonic()
-            self._loop_told = now_s - self._loop_told_at >= WARNING_REPEAT_S
-            if self._loop_told:  # one toast per WARNING_REPEAT_S, not a pile of them
-                self._broadcast("Control loop stopped", text, "red", close_s=TOAST_S)
-                self._loop_told_at = now_s
-            log.error("rrma-console: %s", text)
-            self._record("console", {"note": "control loop stopped", "age_s": age})
-        else:
-            self.alerts.set("loop", None)
-            if self._loop_told:  # the pages were told it stopped: tell them it runs
-                self._broadcast("Control loop running", "Controller updates again.",
-                                "green", close_s=5)
-
-    def _check_recording(self, recording: str | None) -> None:
-        """Banner + notification while ``recording_fn()`` reports a failure."""
-        failed = recording_failed(recording)
-        if failed == self._rec_failed:
-            return
-        self._rec_failed = failed
-        if failed:
-            text = f"Recording {recording}: this session is not being recorded."
-            self.alerts.set("recording", text)
-            self._broadcast("Recording failed", text, "red", close_s=TOAST_S)
-        else:
-            self.alerts.set("recording", None)
-            self._broadcast("Recording", "Recording again.", "green", close_s=5)
 
     def _on_state_change(self, snap: Snapshot | None) -> None:
         self._refresh_access()
@@ -844,19 +750,14 @@ def build_console(
     *,
     sensor_positions,
     tube=None,
-    field_fn=None,
-    recording_fn=None,
-    event_fn=None,
     rate_hz: float = DISPLAY_HZ,
     start: bool = True,
     arm_base=None,
-    loop_fn=None,
 ) -> Console:
     """Put the console on ``server`` for ``source`` (a controller, or a SnapshotFeed);
     ``arm_base`` (3,) m: where the configured arm stands (default: core.layout's)."""
     console = Console(server, source, sensor_positions=sensor_positions, tube=tube,
-                      field_fn=field_fn, recording_fn=recording_fn, event_fn=event_fn,
-                      rate_hz=rate_hz, arm_base=arm_base, loop_fn=loop_fn)
+                      rate_hz=rate_hz, arm_base=arm_base)
     return console.start() if start else console
 
 
@@ -864,13 +765,14 @@ def build_console(
 # The live system (hardware.system.build_system) as the console shows it
 # ---------------------------------------------------------------------------
 class LiveSystem:
-    """The console's view of the one system (``hardware.system.build_system``, real-time
-    runner), in this process: what to draw (sensors, tube, arm base), the field tap, the
-    recording text; and a console source itself (``snapshot``, ``submit``,
-    ``emergency_stop_now``, ``loop_stats``, ``reset_world``), so the system behind it can
-    be rebuilt (Reset world) while the console stays."""
+    """The one system (``hardware.system.build_system``, real-time runner) in this
+    process as the console's :class:`core.session.LiveSession`: what to draw (sensors,
+    tube, arm base) and the session itself, delegated to the system's
+    :class:`hardware.system.InProcessSession` — which Reset world replaces with a new
+    one while the console stays."""
 
     read_only = False
+    can_reset_world = True
 
     def __init__(self, config_path: str | None = None, record_dir: str | None = None,
                  stop_on_recording_failure: bool = False, twist_action: str | None = None,
@@ -899,7 +801,8 @@ class LiveSystem:
         sys_ = self.system
         self.config, self.devices, self.world = sys_.config, sys_.devices, sys_.world
         self.controller, self.runner, self.recorder = sys_.controller, sys_.runner, sys_.recorder
-        self.source = sys_.source
+        assert sys_.source is not None
+        self.source: InProcessSession = sys_.source
         array = sys_.array
         self.sensor_positions = np.asarray(array.sensor_positions, dtype=float)
         self.field.set_calibration(getattr(array, "calibration", None))
@@ -948,8 +851,8 @@ class LiveSystem:
         (over the last 500 ticks, ms), ``period_s``."""
         return runner_stats(self.runner)
 
-    def recording_text(self) -> str | None:
-        return recording_text(self.recorder)
+    def recording(self) -> RecordingStatus:
+        return self.source.recording()
 
     def field_magnitudes(self) -> np.ndarray | None:
         """|B| per sensor (N,) T of the latest frame (the sensor colours)."""
@@ -966,8 +869,7 @@ class LiveSystem:
 
     def record_event(self, kind: str, details: dict) -> None:
         """Record a console event (kind, details) on the session's /events channel."""
-        if self.recorder is not None:
-            self.recorder.write_event(kind, details)
+        self.source.record_event(kind, details)
 
     def start(self) -> None:
         self.system.start()
@@ -1080,17 +982,14 @@ def _open_source(args, parser, session: _Session) -> dict | int:
             feed = session.feed = ReplayFeed(args.replay, autoplay=False)  # Play starts it
         except (OSError, ValueError) as e:
             return _fail(parser, f"--replay {args.replay}: {e}")
-        return {"source": feed, "sensor_positions": feed.sensor_positions, "tube": None,
-                "field_fn": feed.field_magnitudes, "recording_fn": lambda: f"replay {feed.name}"}
+        return {"source": feed, "sensor_positions": feed.sensor_positions, "tube": None}
     try:
         system = session.system = _live_system(args)
     except (OSError, ValueError, RuntimeError, HardwareError) as e:
         flag = f"--config {args.config}" if args.config else "simulated world"
         return _fail(parser, f"{flag}: {e}")
     return {"source": system, "sensor_positions": system.sensor_positions,
-            "tube": system.tube, "field_fn": system.field_magnitudes,
-            "recording_fn": system.recording_text, "event_fn": system.record_event,
-            "arm_base": system.arm_base, "loop_fn": system.loop_stats}
+            "tube": system.tube, "arm_base": system.arm_base}
 
 
 def _live_system(args) -> LiveSystem | LoopProcess:

@@ -1,7 +1,7 @@
 """A read-only Snapshot source: the hook that lets the console show something other
 than a live controller (a recording, a remote stream, a test).
 
-Anything with a ``snapshot`` attribute can drive :func:`console.app.build_console`;
+A :class:`core.session.SessionView` drives :func:`console.app.build_console` read-only;
 :class:`SnapshotFeed` is the simplest: whoever produces Snapshots calls ``push()``.
 It has no ``submit``, so every console shows read-only controls.
 """
@@ -13,6 +13,7 @@ import threading
 import numpy as np
 
 from core.control_types import Snapshot
+from core.session import RecordingStatus
 
 
 class SnapshotFeed:
@@ -45,3 +46,7 @@ class SnapshotFeed:
 
     def field_magnitudes(self) -> np.ndarray | None:
         return self._field
+
+    def recording(self) -> RecordingStatus:
+        """A feed records nothing."""
+        return RecordingStatus()

@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import fields
+from pathlib import Path
 
 import numpy as np
 import viser
@@ -464,8 +465,20 @@ def roll_indicator(turns: float, width: int = 11, full_scale: float = 2.0) -> st
     return "".join(cells)
 
 
+def recording_label(status) -> str | None:
+    """The status line's text for a :class:`core.session.RecordingStatus`: "FAILED (…)"
+    after a failure, "replay NAME" for a replay, the file's name while recording, None
+    when not recording."""
+    if status.failed:
+        return f"FAILED ({status.error})"
+    if status.path is None:
+        return None
+    name = Path(status.path).name
+    return f"replay {name}" if status.replay else name
+
+
 def recording_failed(recording: str | None) -> bool:
-    """Whether the recording text (``recording_fn()``) reports a failed recording."""
+    """Whether the recording text (:func:`recording_label`) reports a failed recording."""
     return bool(recording) and str(recording).startswith("FAILED")
 
 

@@ -35,6 +35,7 @@ from console.feed import SnapshotFeed
 from core.control_types import Snapshot
 from core.layout import grid_positions
 from core.recording import RecordingError, RecordingReader
+from core.session import RecordingStatus
 from core.types import MagFrame
 
 SPEEDS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
@@ -353,6 +354,10 @@ class ReplayFeed(SnapshotFeed):
                      order: float = 5.0) -> TimelinePanel:
         """Put the timeline controls on a viser GUI (``server.gui``: shared by all clients)."""
         return TimelinePanel(gui, self, on_seek=on_seek, order=order)
+
+    def recording(self) -> RecordingStatus:
+        """The recording played back (a replay records nothing)."""
+        return RecordingStatus(path=str(self.path), replay=True)
 
     def close(self) -> None:
         self._stop.set()

@@ -44,6 +44,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
+import logging
 import math
 import re
 import subprocess
@@ -58,6 +59,8 @@ from scipy.spatial.transform import Rotation
 
 from core.devices import ArmLimits, ConfigError, DeviceUnavailable
 from core.layout import ARM_BASE_IN_BED_M
+
+log = logging.getLogger(__name__)
 
 #: backend name → (module, class) per device; imported only when chosen
 BACKENDS: dict[str, dict[str, tuple[str, str]]] = {
@@ -616,6 +619,8 @@ class Devices:
     ur_emulator: Any = None  # hardware.sim.ur_controller.UREmulator (sim.ur_emulator)
     owns_world: bool = True  # False: the caller's world; its arm is stopped, not closed
     closed: bool = False
+    #: after close(): what failed to stop or close ("arm stop: DeviceFault: …"), in order
+    close_errors: list = field(default_factory=list)
 
     def __enter__(self) -> Devices:
         return self
@@ -624,44 +629,43 @@ class Devices:
         self.close()
 
     def close(self) -> None:
-        """Stop the motor, stop the arm, close the array, then peers and buses. Never raises."""
+        """Stop the arm first (the part that can hurt), then close the motor, the arm, the
+        array, the peers, the buses and an owned world. Never raises: every failure is
+        logged with what failed and the rest is closed all the same (``close_errors``)."""
         if self.closed:
             return
         self.closed = True
+        self.close_errors = []
+
+        def attempt(what: str, f) -> None:
+            try:
+                f()
+            except Exception as e:  # noqa: BLE001 - logged; keep closing the rest
+                self.close_errors.append(f"{what}: {type(e).__name__}: {e}")
+                log.error("closing devices: %s failed: %s: %s", what, type(e).__name__, e)
+
         world_devs = () if self.world is None else (
             getattr(self.world, "arm", None), getattr(self.world, "array", None))
-        for dev in (self.motor, self.arm, self.array):
+        if self.arm is not None:
+            attempt("arm stop", self.arm.stop)
+        for name, dev in (("motor", self.motor), ("arm", self.arm), ("array", self.array)):
             if dev is None:
                 continue
-            try:
-                if not self.owns_world and any(dev is w for w in world_devs):
-                    if dev is self.arm:
-                        dev.stop()  # the caller's world: leave it safe, keep it usable
-                else:
-                    dev.close()
-            except Exception:  # noqa: BLE001 - keep closing the rest
-                pass
+            if not self.owns_world and any(dev is w for w in world_devs):
+                continue  # the caller's world: left safe (stopped above), kept usable
+            attempt(f"{name} close", dev.close)
         for peer in self.peers:
             for meth in ("shutdown", "stop", "close"):
                 f = getattr(peer, meth, None)
                 if callable(f):
-                    try:
-                        f()
-                    except Exception:  # noqa: BLE001
-                        pass
+                    attempt(f"{type(peer).__name__}.{meth}", f)
                     break
         for bus in self.buses:
-            try:
-                bus.shutdown()
-            except Exception:  # noqa: BLE001
-                pass
+            attempt(f"CAN bus {getattr(bus, 'channel_info', bus)!s} shutdown", bus.shutdown)
         if self.world is not None and self.owns_world:
             f = getattr(self.world, "close", None)
             if callable(f):
-                try:
-                    f()
-                except Exception:  # noqa: BLE001
-                    pass
+                attempt("simulated world close", f)
 
 
 def _make_world(config: SystemConfig):

@@ -29,7 +29,7 @@ neighbours are its own devices' threads and the recorder.
 
 The console uses it through the same interface as its in-process ``LiveSystem``:
 ``snapshot``, ``params``, ``submit``, ``emergency_stop_now``, ``record_event``,
-``loop_stats``, ``field_magnitudes``, ``recording_text``, ``reset_world``, ``start``,
+``loop_stats``, ``field_magnitudes``, ``recording``, ``reset_world``, ``start``,
 ``close``, ``loop_summary``, ``describe_close`` and the geometry to draw
 (``sensor_positions``, ``tube``, ``arm_base``). Units: SI.
 """
@@ -54,6 +54,8 @@ from typing import Any
 import numpy as np
 
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
+from core.session import RecordingStatus
+from hardware.system import FrameTap, recording_status, runner_stats
 
 log = logging.getLogger(__name__)
 
@@ -125,53 +127,6 @@ class SnapshotSlot:
 # ---------------------------------------------------------------------------
 # |B| per sensor from the controller's frames
 # ---------------------------------------------------------------------------
-class FrameTap:
-    """Keeps the latest frame (called from the control loop: O(1)); ``magnitudes()``
-    returns |B| per sensor (N,) T, calibrated, NaN for invalid sensors, or None."""
-
-    def __init__(self, calibration=None):
-        self._calibration = calibration
-        self._frame = None
-
-    def set_calibration(self, calibration) -> None:
-        """A new array's calibration (the last frame is forgotten)."""
-        self._calibration, self._frame = calibration, None
-
-    def __call__(self, frame, *_args, **_kwargs) -> None:
-        self._frame = frame
-
-    def magnitudes(self) -> np.ndarray | None:
-        frame = self._frame
-        if frame is None:
-            return None
-        b = np.asarray(frame.readings, dtype=float)
-        if self._calibration is not None:
-            b = self._calibration.apply(b)
-        m = np.linalg.norm(b, axis=1)
-        m[~np.asarray(frame.valid, dtype=bool)] = np.nan
-        return m
-
-
-def runner_stats(runner, recent: int = 500) -> dict:
-    """``ticks``, ``missed_ticks``, ``tick_ms_p99`` (the last ``recent`` ticks, the
-    start-up tick left out) and ``period_s`` of a :class:`core.runner.RealtimeRunner`."""
-    st = runner.stats
-    # (a slice of the last ``recent`` only: the list grows all session long, and this runs
-    # in the loop thread every STATS_EVERY ticks)
-    tail = st.tick_ms[max(1, len(st.tick_ms) - recent):]
-    return {"ticks": st.ticks, "missed_ticks": st.missed, "period_s": runner.period,
-            "tick_ms_p99": float(np.percentile(tail, 99)) if tail else None}
-
-
-def recording_text(recorder) -> str | None:
-    """The recording's file name, "FAILED (…)" after a failure, or None (not recording)."""
-    if recorder is None:
-        return None
-    if getattr(recorder, "error", None):
-        return f"FAILED ({recorder.error})"
-    return Path(recorder.path).name if recorder.recording else None
-
-
 # ---------------------------------------------------------------------------
 # the child
 # ---------------------------------------------------------------------------
@@ -214,7 +169,7 @@ class _Child:
         sys_ = self.system
         if snap.tick % STATS_EVERY == 0:
             self.stats = runner_stats(sys_.runner)
-            self.stats["recording"] = recording_text(sys_.recorder)
+            self.stats["recording"] = recording_status(sys_.recorder)
         truth = getattr(sys_.source, "truth", None)
         if truth is not None:
             snap = dataclasses.replace(snap, truth=truth)
@@ -330,6 +285,7 @@ class LoopProcess:
     """
 
     read_only = False
+    can_reset_world = True
 
     def __init__(self, rt_priority: int | None = None, **build_kwargs):
         self._ctx = mp.get_context("spawn")
@@ -410,10 +366,10 @@ class LoopProcess:
         return self._read()[1]
 
     def loop_stats(self) -> dict:
-        return dict(self._read()[2])
+        return {k: v for k, v in self._read()[2].items() if k != "recording"}
 
-    def recording_text(self) -> str | None:
-        return self._read()[2].get("recording")
+    def recording(self) -> RecordingStatus:
+        return self._read()[2].get("recording") or RecordingStatus()
 
     @property
     def alive(self) -> bool:

@@ -34,9 +34,10 @@ import numpy as np
 from core import magnetics
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
 from core.controller import Controller, ControllerConfig
-from core.devices import DeviceUnavailable
+from core.devices import DeviceUnavailable, UnsupportedCommand
 from core.localization import Localizer
 from core.runner import FastRunner, RealtimeRunner
+from core.session import RecordingStatus
 from hardware.config import Devices, SystemConfig, load_config, open_devices
 
 log = logging.getLogger(__name__)
@@ -123,22 +124,103 @@ def truth_json(truth: dict) -> dict:
     return out
 
 
-class TruthView:
-    """The controller seen through the simulated world: snapshots carry ``truth``.
+class FrameTap:
+    """Keeps the latest frame (called from the control loop: O(1)); ``magnitudes()``
+    returns |B| per sensor (N,) T, calibrated, NaN for invalid sensors, or None."""
 
-    The truth is captured in the loop thread right after each tick (consistent with
-    the snapshot) and merged only when asked (``snapshot``); ``submit`` goes straight
-    to the controller.
+    def __init__(self, calibration=None):
+        self._calibration = calibration
+        self._frame = None
+
+    def set_calibration(self, calibration) -> None:
+        """A new array's calibration (the last frame is forgotten)."""
+        self._calibration, self._frame = calibration, None
+
+    def __call__(self, frame, *_args, **_kwargs) -> None:
+        self._frame = frame
+
+    def magnitudes(self) -> np.ndarray | None:
+        frame = self._frame
+        if frame is None:
+            return None
+        b = np.asarray(frame.readings, dtype=float)
+        if self._calibration is not None:
+            b = self._calibration.apply(b)
+        m = np.linalg.norm(b, axis=1)
+        m[~np.asarray(frame.valid, dtype=bool)] = np.nan
+        return m
+
+
+def runner_stats(runner, recent: int = 500) -> dict:
+    """``ticks``, ``missed_ticks``, ``tick_ms_p99`` (the last ``recent`` ticks, the
+    start-up tick left out) and ``period_s`` of a :class:`core.runner.RealtimeRunner`."""
+    st = runner.stats
+    # (a slice of the last ``recent`` only: the list grows all session long, and this runs
+    # in the loop thread every STATS_EVERY ticks)
+    tail = st.tick_ms[max(1, len(st.tick_ms) - recent):]
+    return {"ticks": st.ticks, "missed_ticks": st.missed, "period_s": runner.period,
+            "tick_ms_p99": float(np.percentile(tail, 99)) if tail else None}
+
+
+def recording_status(recorder) -> RecordingStatus:
+    """A :class:`core.recording.Recorder`'s state (or no recording for None)."""
+    if recorder is None:
+        return RecordingStatus()
+    error = getattr(recorder, "error", None)
+    path = getattr(recorder, "path", None)
+    return RecordingStatus(path=None if path is None else str(path), failed=bool(error),
+                           error=str(error or ""),
+                           size_bytes=int(getattr(recorder, "bytes_written", 0) or 0))
+
+
+class InProcessSession:
+    """The controller in this process as a :class:`core.session.LiveSession`.
+
+    ``world`` (simulation): snapshots carry ``truth``, captured in the loop thread right
+    after each tick (consistent with the snapshot) and merged only when asked
+    (``snapshot``). ``runner``: the loop's health; ``recorder``: the recording and the
+    front end's events; ``tap``: the sensor colours (it is subscribed to the frames);
+    ``rebuild``: what :meth:`reset_world` calls (None: this session cannot reset, and
+    says so). Commands go straight to the controller.
     """
 
-    def __init__(self, controller: Controller, world):
+    read_only = False
+
+    def __init__(self, controller: Controller, world=None, *, runner=None, recorder=None,
+                 tap: FrameTap | None = None, rebuild: Callable[[], None] | None = None):
         self.controller = controller
         self._world = world
+        self._runner, self._recorder, self._rebuild = runner, recorder, rebuild
         self._truth: dict | None = None
-        controller.subscribe(self._on_snapshot)
+        self.tap = tap
+        if world is not None:
+            controller.subscribe(self._on_snapshot)
+        if tap is not None:
+            controller.subscribe_frames(tap)
 
     def _on_snapshot(self, snap: Snapshot) -> None:  # loop thread: ≈ 10 µs
         self._truth = self._world.truth()
+
+    # -- SessionView
+    @property
+    def snapshot(self) -> Snapshot | None:
+        snap = self.controller.snapshot
+        if snap is None or snap.truth is not None or self._truth is None:
+            return snap
+        return dataclasses.replace(snap, truth=self._truth)
+
+    def field_magnitudes(self) -> np.ndarray | None:
+        return None if self.tap is None else self.tap.magnitudes()
+
+    # -- LiveSession
+    @property
+    def params(self) -> OperatorParams:
+        return self.controller.params
+
+    @property
+    def truth(self) -> dict | None:
+        """The simulated world's truth after the latest tick (None on hardware)."""
+        return self._truth
 
     def submit(self, cmd: Command) -> None:
         self.controller.submit(cmd)
@@ -146,20 +228,25 @@ class TruthView:
     def emergency_stop_now(self, client: str = "local") -> None:
         self.controller.emergency_stop_now(client)
 
-    @property
-    def params(self) -> OperatorParams:
-        return self.controller.params
+    def loop_stats(self) -> dict | None:
+        return None if self._runner is None else runner_stats(self._runner)
+
+    def recording(self) -> RecordingStatus:
+        return recording_status(self._recorder)
+
+    def record_event(self, kind: str, details: dict) -> None:
+        if self._recorder is not None:
+            self._recorder.write_event(kind, details)
 
     @property
-    def truth(self) -> dict | None:
-        return self._truth
+    def can_reset_world(self) -> bool:
+        return self._rebuild is not None
 
-    @property
-    def snapshot(self) -> Snapshot | None:
-        snap = self.controller.snapshot
-        if snap is None or snap.truth is not None or self._truth is None:
-            return snap
-        return dataclasses.replace(snap, truth=self._truth)
+    def reset_world(self) -> None:
+        if self._rebuild is None:
+            raise UnsupportedCommand("this session cannot reset its world (it was not "
+                                     "built from a configuration)")
+        self._rebuild()
 
 
 @dataclasses.dataclass
@@ -173,7 +260,7 @@ class System:
     controller: Controller
     runner: FastRunner | RealtimeRunner
     recorder: Any = None
-    source: Any = None
+    source: InProcessSession | None = None  # the session a front end drives
     _closed: bool = False
     _on_close: list[Callable[[], None]] = dataclasses.field(default_factory=list)
     #: after close(): device name → "stopped" or "FAILED to stop: <error>" (the true state)
@@ -347,12 +434,14 @@ def _wire(cfg, devices, runner, controller, params, record, record_metadata, pro
     system = System(cfg, devices, localizer, ctl, run)
     if cal_file is not None:
         system._on_close.append(lambda: _save_selfcal(localizer, cal_file))
-    system.source = ctl if devices.world is None else TruthView(ctl, devices.world)
     if record is not None:
         system.recorder = _open_recorder(system, Path(record), record_metadata, provenance,
                                          block_s=60.0 if runner == "fast" else 0.0,
                                          on_error=_recording_failed(ctl,
                                                                     stop_on_recording_failure))
+    system.source = InProcessSession(
+        ctl, devices.world, runner=run if isinstance(run, RealtimeRunner) else None,
+        recorder=system.recorder)
     return system
 
 

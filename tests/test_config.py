@@ -488,3 +488,40 @@ def test_bitrate_mismatch_is_refused_with_the_fix():
         "not readable: python-can's virtual interface has no bit timing"
     pcan = MotorConfig(backend="rmd", interface="pcan", channel="PCAN_USBBUS1")
     assert "set by python-can's pcan backend" in check_can_bitrate(pcan, FakeRun())
+
+
+def test_devices_close_stops_the_arm_first_and_logs_every_failure(caplog):
+    """Devices.close: the arm is stopped before anything else; a device that fails to
+    close is logged and named in close_errors, and the rest is closed all the same."""
+    from hardware.config import Devices, SystemConfig
+
+    order: list[str] = []
+
+    class Dev:
+        def __init__(self, name, fail=None):
+            self.name, self.fail = name, fail
+
+        def stop(self):
+            order.append(f"{self.name}.stop")
+
+        def close(self):
+            order.append(f"{self.name}.close")
+            if self.fail:
+                raise self.fail
+
+    class Bus:
+        channel_info = "virtual vcan-test"
+
+        def shutdown(self):
+            order.append("bus.shutdown")
+            raise OSError("already gone")
+
+    devs = Devices(SystemConfig(), arm=Dev("arm"), motor=Dev("motor", RuntimeError("CAN timeout")),
+                   array=Dev("array"), buses=[Bus()])
+    with caplog.at_level("ERROR", logger="hardware.config"):
+        devs.close()
+        devs.close()  # twice-safe
+    assert order == ["arm.stop", "motor.close", "arm.close", "array.close", "bus.shutdown"]
+    assert devs.close_errors == ["motor close: RuntimeError: CAN timeout",
+                                 "CAN bus virtual vcan-test shutdown: OSError: already gone"]
+    assert "motor close failed: RuntimeError: CAN timeout" in caplog.text

@@ -20,10 +20,8 @@ import msgspec
 import pytest
 import viser
 import websockets.sync.client as ws_client
-from test_console_browser import (  # (tests/ is on sys.path under pytest)
-    non_loopback_address,
-    wait_for,
-)
+from conftest import StandInSession, wait_for  # (tests/ is on sys.path under pytest)
+from test_console_browser import non_loopback_address
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from console import access
@@ -49,24 +47,17 @@ def snapshot(state=ControllerState.PROPELLING) -> Snapshot:
                     published_monotonic=time.monotonic())
 
 
-class Controller:
-    """Records submitted commands with their arrival time; snapshots always fresh."""
+class Controller(StandInSession):
+    """Records submitted commands with their arrival time (``arrivals``); its snapshot is
+    always fresh (a running loop)."""
 
     def __init__(self):
-        self.commands: list = []  # (monotonic time, Command)
-        self._snapshot = snapshot()
-
-    @property
-    def snapshot(self) -> Snapshot:
-        import dataclasses
-
-        return dataclasses.replace(self._snapshot, published_monotonic=time.monotonic())
+        super().__init__(snapshot(), alive=True)
+        self.arrivals: list = []  # (monotonic time, Command)
 
     def submit(self, cmd) -> None:
-        self.commands.append((time.monotonic(), cmd))
-
-    def kinds(self) -> list:
-        return [c.kind for _t, c in self.commands]
+        super().submit(cmd)
+        self.arrivals.append((time.monotonic(), cmd))
 
 
 class RawClient:
@@ -177,7 +168,7 @@ def test_forged_gui_updates_are_refused_and_snap_back(console):
         # a value inside the range goes through
         client.send({"type": "GuiUpdateMessage", "uuid": d, "updates": {"value": 250.0}})
         wait_for(lambda: ctl.commands, 5, "d = 250 mm at the controller")
-        ((_t, cmd),) = ctl.commands
+        ((_t, cmd),) = ctl.arrivals
         assert cmd.kind == CommandKind.SET_PARAMS and cmd.params == {"d": pytest.approx(0.25)}
     finally:
         client.close()
@@ -193,7 +184,7 @@ def test_closing_the_controlling_client_submits_operator_lost_at_once(console):
     t0 = time.monotonic()
     holder.close()
     wait_for(lambda: ctl.commands, 2, "OPERATOR_LOST")
-    t, cmd = ctl.commands[0]
+    t, cmd = ctl.arrivals[0]
     assert cmd.kind == CommandKind.OPERATOR_LOST and cmd.client == f"Console {cid + 1}"
     assert t - t0 < 0.5
     wait_for(lambda: watcher.of_type("NotificationShowMessage"), 5, "the watcher told")
@@ -225,7 +216,7 @@ def test_a_vanished_controlling_client_is_dropped_within_the_heartbeat(console):
         (cid,) = wait_for(lambda: list(con.clients), 5, "the silent client")
         assert con.arbiter.holds(cid)
         wait_for(lambda: ctl.commands, 3, "OPERATOR_LOST after the heartbeat")
-        t, cmd = ctl.commands[0]
+        t, cmd = ctl.arrivals[0]
         assert cmd.kind == CommandKind.OPERATOR_LOST and cmd.client == f"Console {cid + 1}"
         # silent since the handshake: gone after HEARTBEAT_TIMEOUT_S (+ a check period)
         assert access.HEARTBEAT_TIMEOUT_S <= t - t0 < 1.0, t - t0

@@ -27,6 +27,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import StandInSession, wait_for
+
+from core.session import RecordingStatus
 
 pytestmark = pytest.mark.browser
 
@@ -53,16 +56,6 @@ def _require_chromium() -> None:
     pytest.importorskip("playwright.sync_api")
 
 
-def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-
-
 class Session:
     """The live console on the simulated world, plus what the loop applied."""
 
@@ -82,10 +75,8 @@ class Session:
         self.controller.subscribe(self._on_snapshot)
         self.server = GuardedServer("127.0.0.1", 0, verbose=False)
         self.console = build_console(
-            self.server, self.system.source, sensor_positions=self.system.sensor_positions,
-            tube=self.system.tube, field_fn=self.system.field.magnitudes,
-            recording_fn=self.system.recording_text, loop_fn=self.system.loop_stats,
-            arm_base=self.system.arm_base,
+            self.server, self.system, sensor_positions=self.system.sensor_positions,
+            tube=self.system.tube, arm_base=self.system.arm_base,
         )
         self.system.start()
         self.url = f"http://127.0.0.1:{self.server.get_port()}"
@@ -124,7 +115,10 @@ def session():
 
     old = sys.getswitchinterval()
     sys.setswitchinterval(0.001)  # as rrma-console does: the loop, display and test share a GIL
-    s = Session()
+    # the pages' tests do not wait on the capsule's progress: on a loaded machine a second
+    # page can take longer to open than the stuck rule's 30 s of a CRMA run that is not
+    # getting anywhere, and the capsule would pause on its own under the test's feet
+    s = Session(controller={"stuck_time": 3600.0})
     yield s
     s.close()
     sys.setswitchinterval(old)
@@ -430,36 +424,19 @@ def test_d_at_the_top_of_its_slider_keeps_propelling(session, browser):
     page.context.close()
 
 
-class _StoppedLoop:
-    """A controller stand-in whose loop has stopped: its last snapshot ages; it takes
-    commands and a direct emergency stop."""
+class _StoppedLoop(StandInSession):
+    """A live session stand-in whose loop the test stops: while ``alive`` its snapshot is
+    fresh at every read, then it ages; it takes commands and a direct emergency stop."""
 
     def __init__(self):
         from core.control_types import ControllerState, OperatorParams, Snapshot
 
-        self.alive = True
-        self._snapshot = Snapshot(
+        super().__init__(Snapshot(
             t=5.0, tick=500, state=ControllerState.PROPELLING, reason="",
             params=OperatorParams(), estimate=None, heading=None, actuator_target=None,
             actuator_axis=None, theta_ax=0.0, actuator_actual=None, motor_angle_deg=None,
             travelled_m=0.0, speed_m_s=0.0, net_roll_turns=0.0, forces={},
-            published_monotonic=time.monotonic())
-        self.commands, self.direct = [], []
-
-    @property
-    def snapshot(self):
-        import dataclasses
-
-        if self.alive:  # a running loop publishes every 10 ms
-            self._snapshot = dataclasses.replace(self._snapshot,
-                                                 published_monotonic=time.monotonic())
-        return self._snapshot
-
-    def submit(self, cmd) -> None:
-        self.commands.append(cmd)
-
-    def emergency_stop_now(self, client: str = "local") -> None:
-        self.direct.append(client)
+            published_monotonic=time.monotonic()), alive=True)
 
 
 def test_alarms_reach_the_browser(browser):
@@ -471,17 +448,18 @@ def test_alarms_reach_the_browser(browser):
     from core.layout import grid_positions
 
     src = _StoppedLoop()
-    rec = {"text": "console-x.mcap"}
+    src.recording_status = RecordingStatus(path="/tmp/rec/console-x.mcap")
     server = GuardedServer("127.0.0.1", 0, verbose=False)
-    con = build_console(server, src, sensor_positions=grid_positions(),
-                        recording_fn=lambda: rec["text"])
+    con = build_console(server, src, sensor_positions=grid_positions())
     try:
         page = open_page(browser, f"http://127.0.0.1:{server.get_port()}")
         page.get_by_text("You have control.").wait_for(timeout=20_000)
         banner = page.locator("#rrma-alerts")
         page.wait_for_timeout(500)
         assert not banner.is_visible()
-        rec["text"] = "FAILED (OSError: [Errno 28] No space left on device)"
+        src.recording_status = RecordingStatus(
+            path="/tmp/rec/console-x.mcap", failed=True,
+            error="OSError: [Errno 28] No space left on device")
         src.alive = False  # the loop stops: no new snapshot from now on
         banner.get_by_text(re.compile("Control loop stopped")).wait_for(timeout=15_000)
         banner.get_by_text(re.compile("No space left on device")).wait_for(timeout=15_000)
@@ -892,7 +870,6 @@ def test_the_loop_process_console(browser, tmp_path):
     proc = LoopProcess(rt_priority=10)  # as rrma-console runs it
     server = GuardedServer("127.0.0.1", 0, verbose=False)
     con = build_console(server, proc, sensor_positions=proc.sensor_positions, tube=proc.tube,
-                        field_fn=proc.field_magnitudes, recording_fn=proc.recording_text,
                         arm_base=proc.arm_base)
     try:
         proc.start()

@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from test_console_browser import wait_for  # (tests/ is on sys.path under pytest)
+from conftest import wait_for  # (tests/ is on sys.path under pytest)
 
 from core.control_types import Command, CommandKind, ControllerState
 from hardware.loop_process import _HEADER, LoopProcess, SnapshotSlot

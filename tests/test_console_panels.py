@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -20,10 +19,11 @@ import numpy as np
 import pytest
 import trimesh
 import viser
+from conftest import StandInSession
 
 from console import meshes
 from console.app import STATUS_EVERY as STATUS_EVERY_STEPS
-from console.app import Console, FieldTap, WithTruth, build_console, main, network_warning
+from console.app import Console, FieldTap, build_console, main, network_warning
 from console.feed import SnapshotFeed
 from console.indicators import LoopHealth, LoopReport, MotionWatch, state_banner_html
 from console.panels import (
@@ -54,7 +54,9 @@ from core.control_types import (
 )
 from core.layout import ARM_BASE_IN_BED_M, grid_positions
 from core.schedules import Mode
+from core.session import RecordingStatus
 from core.types import CapsuleEstimate, MagFrame, SensorCalibration
+from hardware.system import InProcessSession
 
 # ---------------------------------------------------------------------------
 # stand-ins
@@ -83,23 +85,9 @@ def make_snapshot(**kw) -> Snapshot:
     return Snapshot(**base)
 
 
-class StandInController:
-    """Records commands; raises ValueError for out-of-range d like the real controller."""
-
-    def __init__(self, snapshot: Snapshot | None = None):
-        self.commands: list[Command] = []
-        self.snapshot = snapshot
-        self._lock = threading.Lock()
-
-    def submit(self, cmd: Command) -> None:
-        if cmd.kind == CommandKind.SET_PARAMS and "d" in cmd.params:
-            if not 0.06 <= cmd.params["d"] <= 0.25:
-                raise ValueError(f"d must be in [60 mm, 250 mm], got {cmd.params['d'] * 1e3} mm")
-        with self._lock:
-            self.commands.append(cmd)
-
-    def kinds(self) -> list[CommandKind]:
-        return [c.kind for c in self.commands]
+class StandInController(StandInSession):
+    """A live session stand-in (tests/conftest.py): records commands, rejects what the
+    real controller's rules reject."""
 
 
 class StandInClient:
@@ -698,7 +686,7 @@ def test_field_tap_and_truth_merge():
             return {"capsule_position": np.zeros(3)}
 
     ctl = Ctl()
-    src = WithTruth(ctl, World())
+    src = InProcessSession(ctl, World())
     assert src.snapshot is None
     ctl.snapshot = make_snapshot()
     ctl.subs[0](ctl.snapshot)
@@ -806,18 +794,11 @@ def test_bench_rate_rejects_bad_flags(capsys):
 
 
 class RecordingStandIn(StandInController):
-    """A stand-in that also takes the console's refusal records and a direct E-stop."""
+    """A stand-in whose console refusal records and direct E-stops the tests read."""
 
-    def __init__(self, snapshot=None):
-        super().__init__(snapshot)
-        self.events: list[tuple[str, dict]] = []
-        self.direct_estops: list[str] = []
-
-    def record_event(self, kind: str, details: dict) -> None:
-        self.events.append((kind, details))
-
-    def emergency_stop_now(self, client: str = "local") -> None:
-        self.direct_estops.append(client)
+    @property
+    def direct_estops(self) -> list[str]:
+        return self.direct
 
 
 @pytest.fixture
@@ -963,16 +944,17 @@ def test_a_replay_is_never_a_stopped_loop(server):
 
 def test_a_failed_recording_is_notified_and_bannered_until_fine(server):
     ctl = StandInController(make_snapshot(published_monotonic=time.monotonic()))
-    rec = {"text": "console-1.mcap"}
-    con = build_console(server, ctl, sensor_positions=grid_positions(), start=False,
-                        recording_fn=lambda: rec["text"])
+    ctl.recording_status = RecordingStatus(path="/tmp/rec/console-1.mcap")
+    con = build_console(server, ctl, sensor_positions=grid_positions(), start=False)
     con._on_connect(a := StandInClient(440, server.gui))
     con._on_connect(b := StandInClient(441, server.gui))
     try:
         for _ in range(5):
             con.step()
         assert not con.alerts.gui_html.visible
-        rec["text"] = "FAILED (OSError: [Errno 28] No space left on device)"
+        ctl.recording_status = RecordingStatus(
+            path="/tmp/rec/console-1.mcap", failed=True,
+            error="OSError: [Errno 28] No space left on device")
         for _ in range(5):
             con.step()
         for c in (a, b):
@@ -985,7 +967,7 @@ def test_a_failed_recording_is_notified_and_bannered_until_fine(server):
             con.step()
         assert len(a.notifications) == n  # notified once, banner persists
         assert con.alerts.gui_html.visible
-        rec["text"] = "console-2.mcap"
+        ctl.recording_status = RecordingStatus(path="/tmp/rec/console-2.mcap")
         for _ in range(5):
             con.step()
         assert not con.alerts.gui_html.visible
@@ -1027,8 +1009,8 @@ def test_a_refused_value_is_in_the_session_recording(server, tmp_path):
 
     system = LiveSystem(None, str(tmp_path))
     try:
-        con = build_console(server, system.source, sensor_positions=system.sensor_positions,
-                            event_fn=system.record_event, start=False)
+        con = build_console(server, system, sensor_positions=system.sensor_positions,
+                            start=False)
         con._on_connect(StandInClient(450, server.gui))
         con.control_panel(450).gui_sliders["alpha"].value = 80.0
         con.control_panel(450).remove()

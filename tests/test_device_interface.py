@@ -338,7 +338,10 @@ class TestArmUR5Emulated(ArmBackToBack):
         from hardware.ur5 import UR5Arm
 
         host = free_loopback_host()
-        toml = {"arm": dict(ARM_TOML["arm"], host=host)}
+        # link_timeout_s: the emulator is a process of its own, and a loaded 2-core machine
+        # may hold it up for more than the default two periods (20 ms); these tests are of
+        # the interface, the link-loss detection has its own (tests/test_ur_emulator.py)
+        toml = {"arm": dict(ARM_TOML["arm"], host=host, link_timeout_s=0.5)}
         cfg = parse_config(toml).arm
         T_bed_mag = np.eye(4)
         T_bed_mag[:3, 3] = [0.0, 0.0, 0.25]

@@ -15,11 +15,11 @@ import time
 
 import numpy as np
 import pytest
+from test_controller import PERIOD, make, run, start_propelling
 
 from core import actuation
 from core.controller.actuator_history import ActuatorHistory
 from core.types import MagFrame
-from tests.test_controller import PERIOD, make, run, start_propelling
 
 
 def _unit(v):
@@ -152,7 +152,7 @@ def test_serial_frames_carry_a_host_time_between_sampling_and_arrival():
         arr.close()
         writer.close()
     t0 = board.t0
-    for f, arrived in zip(frames, arrivals):
+    for f, arrived in zip(frames, arrivals, strict=True):
         assert f.t_host is not None
         true_sample = t0 + f.t  # the board stamps clock() − t0 (s, µs resolution)
         # the minimum filter's offset is the least-held frame's delay (≥ 0): never

@@ -124,6 +124,37 @@ def test_record_writes_one_mcap_per_run(tmp_path):
     assert snaps[-1].truth is not None and "capsule_position" in snaps[-1].truth
 
 
+#: what a recording may change: how long the run took on this machine
+_TIMING_KEYS = {"wall_seconds", "cpu_seconds", "realtime_factor", "realtime_factor_cpu",
+                "realtime_factor_per_process", "realtime_factor_per_cpu_second"}
+
+
+def _without_timing(d):
+    if isinstance(d, dict):
+        return {k: _without_timing(v) for k, v in d.items() if k not in _TIMING_KEYS}
+    if isinstance(d, list):
+        return [_without_timing(v) for v in d]
+    return d
+
+
+def test_a_recorded_run_is_the_same_run(tmp_path):
+    """--record changes nothing but the time taken: the same JSON to every digit (the
+    recorder's layout asks the simulated array for its background again; that capture
+    has its own noise stream and leaves the frames' noise alone)."""
+    pytest.importorskip("core.recording")
+    argv = ["propulsion", "--modes", "rrma", "--trials", "1", "--tube", "colon155",
+            "--seed", "5152", "--time-limit", "6", "--jobs", "1", "--no-progress"]
+    out = {}
+    for name, extra in (("plain", []), ("recorded", ["--record", str(tmp_path / "rec")])):
+        path = tmp_path / f"{name}.json"
+        assert bench.main([*argv, *extra, "--json", str(path)]) == 0
+        out[name] = json.loads(path.read_text())
+    plain, recorded = (_without_timing(out[k]) for k in ("plain", "recorded"))
+    recorded.pop("record", None), plain.pop("record", None)
+    assert recorded == plain
+    assert plain["results"]["rrma"]["runs"][0]["travelled_mm"] > 0.5  # it did move
+
+
 def test_sweep_writes_csv_and_plots(tmp_path):
     out = tmp_path / "sw"
     rc = bench.main(["sweep", "--modes", "rrma,dma", "--trials", "1", "--time-limit", "0.3",

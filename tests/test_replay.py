@@ -193,7 +193,7 @@ def test_the_console_opens_a_replay_paused_and_never_says_it_records(session):
     import viser
 
     from console.app import Console, _open_source, _Session, make_parser
-    from console.panels import status_markdown
+    from console.panels import recording_label, status_markdown
 
     path, _, snaps = session
     parser = make_parser()
@@ -202,7 +202,10 @@ def test_the_console_opens_a_replay_paused_and_never_says_it_records(session):
         opened = _open_source(parser.parse_args(["--replay", str(path)]), parser, sess)
         assert isinstance(opened, dict) and sess.feed is not None
         assert sess.feed.autoplay is False
-        rec = opened["recording_fn"]()
+        status = opened["source"].recording()
+        assert status.replay and not status.recording and status.path == str(path)
+        rec = recording_label(status)
+        assert rec == f"replay {path.name}"
         text = status_markdown(snaps[-1], rec)
         assert f"Recording: {rec}" in text and "REC" not in text
         server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)

@@ -507,7 +507,8 @@ class Controller:
     def _record_actuator(self, m0: float, m1: float) -> None:
         """The state this tick read, stamped at the middle of the motor's exchange
         (``time.monotonic()`` s), for frames that arrive later (``MagFrame.t_host``)."""
-        if self._drive.deg is None or self._arm_state is None or self._drive.failed_tick == self._tick:
+        if (self._drive.deg is None or self._arm_state is None
+                or self._drive.failed_tick == self._tick):
             return
         st = self._arm_state
         self._history.record(0.5 * (m0 + m1), self._theta_actual(),
@@ -557,6 +558,7 @@ class Controller:
             self._estimate = self.localizer.update(frame, actuator_position=p_a,
                                                    actuator_moment=m_a)
         except Exception as e:  # a localizer bug must not leave the devices running
+            log.exception("localization failed at t = %.3f s (frame %d)", frame.t, frame.seq)
             self._estimate = None
             self._fault(f"localization: {type(e).__name__}: {e}")
 

@@ -310,7 +310,8 @@ class SimMagnetometerArray(MagnetometerArray):
         self._ring_cache: tuple | None = None
         self._q2 = ring_shape_moment(self.geometry.od, self.geometry.id, self.geometry.length)
         self._act_cache: tuple | None = None
-        self._rng = np.random.default_rng([seed, 1])
+        self._rng = np.random.default_rng([seed, 1])  # the frames' noise
+        self._seed = int(seed)
         self._seq = 0
         self._stalled = False
         self._cal = SensorCalibration.identity(n)
@@ -455,12 +456,17 @@ class SimMagnetometerArray(MagnetometerArray):
 
     def background(self, n_avg: int = 100) -> np.ndarray:
         """(N, 3) T: a no-magnet capture (Earth field + offsets), averaged over ``n_avg``
-        noisy frames (computed in closed form: noise σ/√n_avg)."""
+        noisy frames (computed in closed form: noise σ/√n_avg).
+
+        The session's one capture: its noise comes from its own stream (seed, n_avg), so
+        asking again (a recorder writing the layout) gives the same capture and leaves the
+        frames' noise — and so the run — as it was."""
         t = self._truth
         e = self.errors
         bg = np.einsum("nij,j->ni", t.gain, self.earth_field_T) + t.offset
         if e.noise_T > 0:
-            bg = bg + e.noise_T / np.sqrt(n_avg) * self._rng.standard_normal(bg.shape)
+            rng = np.random.default_rng([self._seed, 2, int(n_avg)])
+            bg = bg + e.noise_T / np.sqrt(n_avg) * rng.standard_normal(bg.shape)
         return bg
 
     def _shutdown(self) -> None:
