@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-test
 
-.PHONY: run test lint bench clean-venv
+.PHONY: run test test-fast lint bench clean-venv
 
 $(VENV)/bin/python:
 	python3 -m venv $(VENV)
@@ -22,6 +22,10 @@ lint: $(STAMP)
 
 test: $(STAMP) lint
 	$(PY) -m pytest -q
+
+# while working: no browser, no process of its own (emulator, loop process, Dask, scripts)
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not browser and not slow"
 
 clean-venv:
 	rm -rf $(VENV)

@@ -79,7 +79,7 @@ from core.schedules import Mode
 from core.session import LiveSession, RecordingStatus, SessionView, require
 from hardware.base import HardwareError
 from hardware.loop_process import LoopProcess
-from hardware.system import FrameTap, InProcessSession, runner_stats
+from hardware.system import FrameTap, InProcessSession, geometry, runner_stats
 
 log = logging.getLogger(__name__)
 
@@ -835,16 +835,12 @@ class LiveSystem:
     @property
     def arm_base(self) -> np.ndarray:
         """Where the configured arm's base stands (bed frame, m)."""
-        return np.asarray(self.config.arm.T_bed_base, dtype=float)[:3, 3].copy()
+        return geometry(self.system).arm_base
 
     @property
     def tube(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(centreline (M, 3) m, radius (M,) m) of the simulated lumen, None on hardware."""
-        tube = getattr(self.world, "tube", None)
-        if tube is None:
-            return None
-        _s, centreline, radius = tube.samples
-        return np.asarray(centreline, dtype=float), np.asarray(radius, dtype=float)
+        return geometry(self.system).tube
 
     def loop_stats(self) -> dict:
         """The real-time runner's statistics: ``ticks``, ``missed_ticks``, ``tick_ms_p99``

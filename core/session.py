@@ -26,6 +26,17 @@ from core.control_types import Command, OperatorParams, Snapshot
 
 
 @dataclass(frozen=True)
+class SessionGeometry:
+    """What a front end draws around the capsule, in the bed frame (m): the sensors
+    (N, 3), the simulated lumen (centreline (M, 3), radius (M,); None on hardware) and
+    where the arm's base stands (3,)."""
+
+    sensor_positions: np.ndarray
+    tube: tuple[np.ndarray, np.ndarray] | None
+    arm_base: np.ndarray
+
+
+@dataclass(frozen=True)
 class RecordingStatus:
     """The session's recording: ``path`` (None: not recording), ``failed`` with the
     reason ``error`` (the recorder stopped writing: the session goes on unrecorded unless

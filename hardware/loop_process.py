@@ -55,7 +55,7 @@ import numpy as np
 
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
 from core.session import RecordingStatus
-from hardware.system import FrameTap, recording_status, runner_stats
+from hardware.system import FrameTap, geometry, recording_status, runner_stats
 
 log = logging.getLogger(__name__)
 
@@ -152,14 +152,9 @@ class _Child:
     def info(self) -> dict:
         """What the console draws and checks against (sent once per build)."""
         sys_ = self.system
-        tube = getattr(sys_.world, "tube", None)
-        samples = None
-        if tube is not None:
-            _s, c, r = tube.samples
-            samples = (np.asarray(c, dtype=float), np.asarray(r, dtype=float))
-        return {"sensor_positions": np.asarray(sys_.array.sensor_positions, dtype=float),
-                "tube": samples,
-                "arm_base": np.asarray(sys_.config.arm.T_bed_base, dtype=float)[:3, 3].copy(),
+        geo = geometry(sys_)
+        return {"sensor_positions": geo.sensor_positions, "tube": geo.tube,
+                "arm_base": geo.arm_base,
                 "controller_config": sys_.controller.config,
                 "params": sys_.controller.params, "pid": os.getpid()}
 

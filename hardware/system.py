@@ -37,7 +37,7 @@ from core.controller import Controller, ControllerConfig
 from core.devices import DeviceUnavailable, UnsupportedCommand
 from core.localization import Localizer
 from core.runner import FastRunner, RealtimeRunner
-from core.session import RecordingStatus
+from core.session import RecordingStatus, SessionGeometry
 from hardware.config import Devices, SystemConfig, load_config, open_devices
 
 log = logging.getLogger(__name__)
@@ -190,7 +190,8 @@ class InProcessSession:
                  tap: FrameTap | None = None, rebuild: Callable[[], None] | None = None):
         self.controller = controller
         self._world = world
-        self._runner, self._recorder, self._rebuild = runner, recorder, rebuild
+        self._runner, self._rebuild = runner, rebuild
+        self.recorder = recorder  # the session's core.recording.Recorder (None: none)
         self._truth: dict | None = None
         self.tap = tap
         if world is not None:
@@ -232,11 +233,11 @@ class InProcessSession:
         return None if self._runner is None else runner_stats(self._runner)
 
     def recording(self) -> RecordingStatus:
-        return recording_status(self._recorder)
+        return recording_status(self.recorder)
 
     def record_event(self, kind: str, details: dict) -> None:
-        if self._recorder is not None:
-            self._recorder.write_event(kind, details)
+        if self.recorder is not None:
+            self.recorder.write_event(kind, details)
 
     @property
     def can_reset_world(self) -> bool:
@@ -434,14 +435,14 @@ def _wire(cfg, devices, runner, controller, params, record, record_metadata, pro
     system = System(cfg, devices, localizer, ctl, run)
     if cal_file is not None:
         system._on_close.append(lambda: _save_selfcal(localizer, cal_file))
+    system.source = InProcessSession(
+        ctl, devices.world, runner=run if isinstance(run, RealtimeRunner) else None)
     if record is not None:
         system.recorder = _open_recorder(system, Path(record), record_metadata, provenance,
                                          block_s=60.0 if runner == "fast" else 0.0,
                                          on_error=_recording_failed(ctl,
                                                                     stop_on_recording_failure))
-    system.source = InProcessSession(
-        ctl, devices.world, runner=run if isinstance(run, RealtimeRunner) else None,
-        recorder=system.recorder)
+        system.source.recorder = system.recorder
     return system
 
 
@@ -492,12 +493,17 @@ def attach_recorder(system: System, rec):
                      calibration=getattr(array, "calibration", None),
                      capsule_moment=m_capsule, actuator_moment=m_actuator,
                      period=float(getattr(array, "period", ctl.config.period)))
-    rec.write_geometry(arm_base=np.asarray(system.config.arm.T_bed_base, dtype=float)[:3, 3],
-                       tube=_tube_samples(system.world))
-    world = system.world
+    geo = geometry(system)
+    rec.write_geometry(arm_base=geo.arm_base, tube=geo.tube)
+    world, source = system.world, system.source
     if world is None:
         on_snapshot = rec.write_snapshot
-    else:  # the ground truth rides in every simulated session's snapshots
+    elif source is not None:
+        # the ground truth rides in every simulated session's snapshots: the one the
+        # session captured after this tick (subscribed before us), not a second world.truth()
+        def on_snapshot(s: Snapshot) -> None:
+            rec.write_snapshot(dataclasses.replace(s, truth=truth_json(source.truth)))
+    else:
         def on_snapshot(s: Snapshot) -> None:
             rec.write_snapshot(dataclasses.replace(s, truth=truth_json(world.truth())))
     unsubscribe = [ctl.subscribe_frames(rec.write_frame), ctl.subscribe_commands(
@@ -512,13 +518,18 @@ def attach_recorder(system: System, rec):
     return rec
 
 
-def _tube_samples(world) -> tuple[np.ndarray, np.ndarray] | None:
-    """(centreline (M, 3) m, radius (M,) m) of the simulated lumen, None on hardware."""
-    tube = getattr(world, "tube", None)
-    if tube is None:
-        return None
-    _s, centreline, radius = tube.samples
-    return np.asarray(centreline, dtype=float), np.asarray(radius, dtype=float)
+def geometry(system: System) -> SessionGeometry:
+    """The sensors, the simulated lumen and the arm's base of ``system`` (bed frame, m):
+    the one derivation the console, the loop process and the recorder share."""
+    tube = getattr(system.world, "tube", None)
+    samples = None
+    if tube is not None:
+        _s, centreline, radius = tube.samples
+        samples = (np.asarray(centreline, dtype=float), np.asarray(radius, dtype=float))
+    return SessionGeometry(
+        sensor_positions=np.asarray(system.array.sensor_positions, dtype=float).copy(),
+        tube=samples,
+        arm_base=np.asarray(system.config.arm.T_bed_base, dtype=float)[:3, 3].copy())
 
 
 def _config_json(config: SystemConfig) -> dict:

@@ -99,3 +99,19 @@ class StandInSession:
 
     def reset_world(self) -> None:
         raise NotImplementedError("a stand-in session has no world to reset")
+
+
+#: modules whose every test starts a process of its own (the UR emulator, the loop
+#: process, a Dask cluster, a script): marked ``slow``, left out by ``make test-fast``
+_PROCESS_MODULES = {"test_ur_emulator", "test_emulated_bench", "test_console_loop_process",
+                    "test_study", "test_examples"}
+
+
+def pytest_collection_modifyitems(config, items):
+    import pytest
+
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
+        cls = item.cls.__name__ if item.cls is not None else ""
+        if module in _PROCESS_MODULES or cls.endswith("Emulated"):
+            item.add_marker(pytest.mark.slow)

@@ -345,3 +345,30 @@ def test_the_arrays_self_calibration_is_persisted_next_to_the_config_and_reused(
         assert start is not learnt and start.frames == 0
         np.testing.assert_allclose(start.gain, gain, atol=1e-12)
     assert selfcal_file(load_config(None)) is None  # the built-in config persists nothing
+
+
+def test_a_recorded_session_reads_the_world_truth_once_a_tick(tmp_path):
+    """The session captures the truth after each tick; the recorder writes that one (a
+    second world.truth() per tick cost time and could differ from the snapshot's)."""
+    pytest.importorskip("core.recording")
+    from hardware.config import SimConfig, SystemConfig
+    from hardware.system import build_system
+
+    system = build_system(SystemConfig(sim=SimConfig(tube="straight", seed=1)), runner="fast",
+                          record=tmp_path / "s.mcap")
+    try:
+        world = system.world
+        calls = []
+        truth = world.truth
+        world.truth = lambda: calls.append(1) or truth()
+        for _ in range(50):
+            system.runner.step()
+        assert len(calls) == 50
+        assert system.source.truth is not None
+    finally:
+        system.close()
+    from core.recording import RecordingReader
+
+    with RecordingReader(tmp_path / "s.mcap") as r:
+        snaps = list(r.snapshots())
+    assert len(snaps) >= 50 and all(s.truth is not None for s in snaps[-50:])

@@ -33,6 +33,7 @@ def test_each_view_has_every_member_and_is_read_only(cls):
     assert cls.read_only is True
 
 
+@pytest.mark.slow
 def test_the_type_checker_agrees():
     """mypy on tests/session_types.py: each class assigned to its Protocol."""
     r = subprocess.run([sys.executable, "-m", "mypy", "--follow-imports=silent",
