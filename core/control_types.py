@@ -159,7 +159,9 @@ class Snapshot:
     warnings: tuple[str, ...] = ()
     tick_ms: float = 0.0  # compute time of this tick
     loop_hz: float = 0.0  # measured tick rate
-    truth: dict | None = None  # simulation only: {"capsule_position", "twist_deg", ...}
+    #: simulation only: hardware.sim.world.SimWorld.truth() — "capsule_position" (3,) m,
+    #: "s_m", "twist_rad", "peak_twist_rad", forces in N, … (SI, units in every key)
+    truth: dict | None = None
     #: s, time.monotonic() when the snapshot was published: a display compares it with
     #: its own clock to tell a live loop from a stopped one
     published_monotonic: float = 0.0

@@ -260,6 +260,25 @@ def test_the_emulated_benchmark_checks_its_arguments(capsys):
     assert "--session-s" in capsys.readouterr().err
     assert main(["emulated", "--config", "configs/sim.toml"]) == 2
     assert "sim.ur_emulator" in capsys.readouterr().err
+    assert main(["emulated", "--alignment-s", "1"]) == 2  # below its 5 s
+    assert "--alignment-s" in capsys.readouterr().err
+
+
+def test_the_alignment_part_pairs_frames_with_the_actuator_of_their_sampling(tmp_path):
+    """On configs/emulated.toml (the array over a pty, the arm through ur_rtde to the
+    emulator): frames arrive late, and the moment each was fitted with is nearer the
+    world's at its sampling than the reading tick's own state would be."""
+    import json
+
+    from hardware.bench import main
+
+    out = tmp_path / "a.json"
+    assert main(["emulated", "--parts", "alignment", "--alignment-s", "8",
+                 "--json", str(out)]) == 0
+    a = json.loads(out.read_text())["alignment"]
+    assert a["frames"] > 50, a
+    assert a["frame_age_ms"]["p50"] > 0  # late, as over any real link
+    assert a["aligned_deg"]["p50"] < a["tick_state_deg"]["p50"]
 
 
 # -- the motor's direction and zero against eq. (2), through the array ----------------------

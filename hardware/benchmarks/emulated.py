@@ -10,6 +10,11 @@ drive, the simulated world following the emulated robot):
 * ``faults`` — on the console's stack, propelling: a link drop, a protective stop and a
   program stop injected into the emulator; the wall time from the injection to the
   controller's FAULT (ms), then Reset (the driver re-uploads and re-verifies the TCP);
+* ``alignment`` — ``--alignment-s`` of RRMA on the configured stack with the array over
+  its link: the angle (°, p50/p90/p99) between the actuator moment the localizer was
+  given for each frame and the world's own when that frame was sampled; beside it the
+  same frames paired with the state of the tick that read them (no time alignment), and
+  the frames' age at the read (ms);
 * ``session`` — ``--session-s`` of RRMA with a 5 s pause every ``--pause-every-s``:
   script uploads, program starts and TCP read-backs, and the progress along the tube, next
   to the same pattern on the all-simulated stack (simulated time, same tube and seed).
@@ -29,7 +34,8 @@ HELP = "real drivers vs their emulated peers: tracking, fault → FAULT, a pause
 SESSION_S = bounded(10, 3600, "s")
 PAUSE_EVERY_S = bounded(5, 3600, "s")
 HOLD_S = bounded(0, 60, "s")
-PARTS = ("tracking", "faults", "session")
+PARTS = ("tracking", "faults", "alignment", "session")
+ALIGNMENT_S = bounded(5, 600, "s")
 #: mm along the tube: the session's time to each (the speed, before a short tube's end)
 MILESTONES_MM = (25.0, 50.0, 100.0)
 
@@ -48,6 +54,8 @@ def add_arguments(p) -> None:
                    help=f"the session's length, in {SESSION_S} (default 300)")
     p.add_argument("--pause-every-s", type=PAUSE_EVERY_S, default=60.0, metavar="S",
                    help=f"a 5 s pause this often, in {PAUSE_EVERY_S} (default 60)")
+    p.add_argument("--alignment-s", type=ALIGNMENT_S, default=20.0, metavar="S",
+                   help=f"the alignment part's run, in {ALIGNMENT_S} (default 20)")
     p.add_argument("--hold-s", type=HOLD_S, default=5.0, metavar="S",
                    help=f"the exercise's pause, in {HOLD_S} (default 5)")
     p.add_argument("--config", default=str(CONFIG), metavar="FILE",
@@ -143,6 +151,74 @@ def _faults(config) -> dict:
     finally:
         system.close()
     return out
+
+
+def _angle_deg(a, b) -> float:
+    import numpy as np
+
+    c = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def _alignment(config, seconds: float) -> dict:
+    """The actuator moment given to the localizer against the world's at each frame's
+    sampling (module doc)."""
+    import bisect
+    import threading
+
+    import numpy as np
+
+    from core.control_types import CommandKind as K
+    from core.control_types import ControllerState
+    from hardware.system import build_system
+
+    system = build_system(config)
+    try:
+        ctl, world = system.controller, system.world
+        lock = threading.Lock()
+        steps_t: list[float] = []
+        steps_m: list[np.ndarray] = []
+        aligned: list[float] = []
+        unaligned: list[float] = []
+        age_ms: list[float] = []
+
+        def on_step(_t: float) -> None:  # the stepping thread, where the board samples
+            with lock:
+                steps_t.append(time.monotonic())
+                steps_m.append(world.actuator_moment_vector().copy())
+
+        def on_frame(frame, _p_a, m_a) -> None:  # the loop thread, before the fit
+            if ctl.state != ControllerState.PROPELLING or frame.t_host is None:
+                return
+            with lock:
+                i = bisect.bisect_right(steps_t, frame.t_host) - 1
+                m_true = steps_m[i] if i >= 0 else None
+            if m_true is None:
+                return
+            # the counterfactual: this tick's own state (the newest recorded)
+            h = ctl._history
+            k = (h._n - 1) % h._size
+            m_tick = ctl._actuator_moment(float(h._theta[k]), h._axis[k])
+            aligned.append(_angle_deg(m_true, m_a))
+            unaligned.append(_angle_deg(m_true, m_tick))
+            age_ms.append(1e3 * ctl.frame_lag_s)
+
+        world.add_step_listener(on_step)
+        ctl.subscribe_frames(on_frame)
+        with system.runner:
+            _submit(ctl, K.START)
+            time.sleep(seconds)
+        if not aligned:
+            return {"frames": 0, "why": "no frame with a host time while propelling (is the "
+                                      "array read over a link? sim.array_link)"}
+
+        def pct(x):
+            return {f"p{q}": float(np.percentile(x, q)) for q in (50, 90, 99)}
+
+        return {"seconds": seconds, "frames": len(aligned), "aligned_deg": pct(aligned),
+                "tick_state_deg": pct(unaligned), "frame_age_ms": pct(age_ms)}
+    finally:
+        system.close()
 
 
 def _session(config, session_s: float, pause_every_s: float) -> dict:
@@ -248,6 +324,17 @@ def run(args) -> int:
                              f"{'never' if ms is None else f'{ms:.0f} ms'}; Reset "
                              f"{'ok' if r['reset_ok'] else 'FAILED'} in {r['reset_s']:.1f} s "
                              f"({r['script_uploads']} uploads)")
+    if "alignment" in parts:
+        al = out["alignment"] = _alignment(config, args.alignment_s)
+        if al["frames"]:
+            a_, u_, g_ = al["aligned_deg"], al["tick_state_deg"], al["frame_age_ms"]
+            lines.append(f"  frame vs actuator over {al['frames']} frames: aligned p50 "
+                         f"{a_['p50']:.2f}° p90 {a_['p90']:.2f}° p99 {a_['p99']:.2f}°; with the "
+                         f"tick's state p50 {u_['p50']:.2f}° p90 {u_['p90']:.2f}° p99 "
+                         f"{u_['p99']:.2f}°; frame age p50 {g_['p50']:.1f} ms p99 "
+                         f"{g_['p99']:.1f} ms")
+        else:
+            lines.append(f"  alignment: {al['why']}")
     if "session" in parts:
         s = out["session"] = _session(config, args.session_s, args.pause_every_s)
         a = out["all_simulated"] = _all_sim_session(config, args.session_s, args.pause_every_s)
