@@ -502,7 +502,10 @@ def attach_recorder(system: System, rec):
         # the ground truth rides in every simulated session's snapshots: the one the
         # session captured after this tick (subscribed before us), not a second world.truth()
         def on_snapshot(s: Snapshot) -> None:
-            rec.write_snapshot(dataclasses.replace(s, truth=truth_json(source.truth)))
+            truth = source.truth
+            if truth is None:  # (only if the session subscribed after us)
+                truth = world.truth()
+            rec.write_snapshot(dataclasses.replace(s, truth=truth_json(truth)))
     else:
         def on_snapshot(s: Snapshot) -> None:
             rec.write_snapshot(dataclasses.replace(s, truth=truth_json(world.truth())))
