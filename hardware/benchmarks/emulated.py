@@ -205,7 +205,8 @@ def _alignment(config, seconds: float) -> dict:
 
         world.add_step_listener(on_step)
         ctl.subscribe_frames(on_frame)
-        with system.runner:
+        runner: Any = system.runner  # real time
+        with runner:
             _submit(ctl, K.START)
             time.sleep(seconds)
         if not aligned:
