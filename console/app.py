@@ -102,6 +102,15 @@ WARNING_REPEAT_S = 30.0  # a recurring kind of warning is notified at most this 
 _NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?")
 
 
+def warning_kinds(snap: Snapshot) -> tuple[str, ...]:
+    """The kind of each of ``snap.warnings``: its code (``Snapshot.warning_codes``); for a
+    snapshot without codes (an old recording) its text with the numbers taken out (the
+    text may carry a live number: "net roll +78.5 turns …")."""
+    if len(snap.warning_codes) == len(snap.warnings):
+        return tuple(snap.warning_codes)
+    return tuple("text:" + _NUMBER.sub("#", w) for w in snap.warnings)
+
+
 # ---------------------------------------------------------------------------
 # Field magnitudes for the sensor colours (tapped from the controller's frames)
 # ---------------------------------------------------------------------------
@@ -642,12 +651,12 @@ class Console:
             ):
                 self._broadcast("Fault", f, "red", close_s=TOAST_S)
         self._last_faults = faults
-        # a warning's text may carry a live number ("net roll +78.5 turns …"): notify per
-        # kind of warning, once while it persists and at most every WARNING_REPEAT_S
+        # notify per kind of warning (its code), once while it persists and at most every
+        # WARNING_REPEAT_S
         now = time.monotonic()
         kinds: dict[str, str] = {}
-        for w in snap.warnings:
-            kinds.setdefault(_NUMBER.sub("#", w), w)
+        for code, w in zip(warning_kinds(snap), snap.warnings, strict=True):
+            kinds.setdefault(code, w)
         for kind, text in kinds.items():
             if kind in self._last_warnings:
                 continue

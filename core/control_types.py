@@ -135,6 +135,21 @@ class Command:
     client: str = "local"  # who sent it (recorded)
 
 
+#: Snapshot.warning_codes: the kinds of warning the controller publishes (code → what it
+#: means). A front end keys its notifications and priorities on these.
+WARNING_CODES: dict[str, str] = {
+    "array_read": "the array's read failed this tick (the sensor watchdog acts on a gap)",
+    "autopilot_rejected": "a command to mode Auto was refused",
+    "command_ignored": "a motion command while a fault or E-stop is latched",
+    "params_rejected": "operator parameters outside the limits were refused",
+    "height_limited": "the magnet's target was raised to the minimum height",
+    "holding_lost": "holding the devices: localization not ok for several ticks",
+    "net_roll": "the capsule's net roll passed the twist alarm level",
+    "auto": "mode Auto's decision or note",
+    "heading_assumed": "the heading is the operator's: the capsule's axis is not known",
+}
+
+
 @dataclass(frozen=True)
 class Snapshot:
     """Controller state after one tick (world frame, SI)."""
@@ -156,7 +171,10 @@ class Snapshot:
     net_roll_turns: float  # capsule net roll about its axis since Start (turns)
     forces: dict  # model forces at the capsule: {"f_p","f_l","f_r"} → (3,) N
     faults: tuple[str, ...] = ()
-    warnings: tuple[str, ...] = ()
+    warnings: tuple[str, ...] = ()  # what the operator reads, one line each
+    #: the kind of each warning (WARNING_CODES), same order: a front end dedupes and ranks
+    #: by it, never by the text (which may carry a live number); empty in old recordings
+    warning_codes: tuple[str, ...] = ()
     tick_ms: float = 0.0  # compute time of this tick
     loop_hz: float = 0.0  # measured tick rate
     #: simulation only: hardware.sim.world.SimWorld.truth() — "capsule_position" (3,) m,

@@ -23,7 +23,7 @@ from conftest import StandInSession
 
 from console import meshes
 from console.app import STATUS_EVERY as STATUS_EVERY_STEPS
-from console.app import Console, FieldTap, build_console, main, network_warning
+from console.app import Console, FieldTap, build_console, main, network_warning, warning_kinds
 from console.feed import SnapshotFeed
 from console.indicators import LoopHealth, LoopReport, MotionWatch, state_banner_html
 from console.panels import (
@@ -1297,3 +1297,22 @@ def test_in_auto_the_holder_s_sliders_show_what_auto_set_and_send_nothing(server
     ctl.snapshot = replace(ctl.snapshot, params=replace(ctl.snapshot.params, d=0.125))
     con.step()
     assert pa.gui_mode.value == "RRMA"
+
+
+def test_warnings_are_notified_once_per_code_not_per_text(console):
+    """Two texts of one kind (Auto's notes, their numbers changing) are one toast; a
+    warning of another kind is another; an old recording's snapshot (no codes) falls
+    back to the text without its numbers."""
+    con, ctl = console
+    con._on_connect(client := StandInClient(470, con.server.gui))
+    snap = make_snapshot(warnings=("Auto: d 150 → 140 mm", "Auto: θ_ar 90° → 120°",
+                                   "magnet height limited to 100 mm above the bed"),
+                         warning_codes=("auto", "auto", "height_limited"))
+    con._notify_new(snap)
+    warned = [b for t, b in client.notifications if t == "Warning"]
+    assert warned == ["Auto: d 150 → 140 mm", "magnet height limited to 100 mm above the bed"]
+    con._notify_new(replace(snap, warnings=("Auto: d 140 → 130 mm",), warning_codes=("auto",)))
+    assert len([t for t, _ in client.notifications if t == "Warning"]) == 2  # persists
+    old = make_snapshot(warnings=("holding: localization not ok for 5 ticks",
+                                  "holding: localization not ok for 6 ticks"))
+    assert len(set(warning_kinds(old))) == 1

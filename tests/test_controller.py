@@ -726,3 +726,26 @@ def test_heading_is_assumed_until_the_axis_is_observed():
     loc.axis = None
     snap = c.tick()
     assert c.heading_status == "held" and not any(w.startswith("heading") for w in snap.warnings)
+
+
+def test_every_warning_has_its_code_in_the_same_order():
+    """Snapshot.warning_codes names each warning's kind (WARNING_CODES), same order, so
+    a front end dedupes by kind, not by text that carries live numbers."""
+    from core.control_types import WARNING_CODES
+
+    cfg = ControllerConfig(acquire_ok_ticks=3, approach_speed=0.5, min_height=0.25)
+    c, arm, motor, array, loc = make(cfg)
+    start_propelling(c)
+    snaps = [c.tick() for _ in range(5)]
+    c.submit(Command(CommandKind.ESTOP))
+    snaps.append(c.tick())
+    c.submit(Command(CommandKind.START))  # latched until Reset: ignored, said so
+    snaps += [c.tick() for _ in range(3)]
+    seen = set()
+    for snap in snaps:
+        assert len(snap.warning_codes) == len(snap.warnings)
+        assert all(code in WARNING_CODES for code in snap.warning_codes)
+        seen.update(zip(snap.warning_codes, snap.warnings, strict=True))
+    codes = {code for code, _ in seen}
+    assert {"height_limited", "command_ignored"} <= codes
+    assert all(("height" in w) == (code == "height_limited") for code, w in seen)

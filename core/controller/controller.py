@@ -14,7 +14,14 @@ from dataclasses import replace
 import numpy as np
 
 from core import actuation
-from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
+from core.control_types import (
+    WARNING_CODES,
+    Command,
+    CommandKind,
+    ControllerState,
+    OperatorParams,
+    Snapshot,
+)
 from core.controller.actuator_history import ActuatorHistory
 from core.controller.alarms import TwistAlarm
 from core.controller.autopilot import Autopilot, Observation, moment_lag, operator_ranges
@@ -173,6 +180,7 @@ class Controller:
         self._pose: actuation.ActuatorPose | None = None
         self._phase, self._phase_t0 = "", 0.0
         self._warnings: list[str] = []
+        self._warning_codes: list[str] = []  # WARNING_CODES, one per warning
         self._events: deque[tuple[str, dict]] = deque(maxlen=10000)
         self._last_clock: float | None = None
         self._loop_hz = 0.0
@@ -264,6 +272,7 @@ class Controller:
     def tick(self, frame: MagFrame | None = None) -> Snapshot:
         """One control tick (see package doc); returns the published snapshot."""
         self._warnings = []
+        self._warning_codes = []
         self._auto_events = []
         self._measure_rate()
         if frame is None:
@@ -294,6 +303,13 @@ class Controller:
         self._run_state_machine()
         return self._publish(t0)
 
+    def _warn(self, code: str, text: str) -> None:
+        """A warning for this tick's snapshot: ``code`` (one of WARNING_CODES) names its
+        kind, ``text`` says it to the operator."""
+        assert code in WARNING_CODES, code
+        self._warnings.append(text)
+        self._warning_codes.append(code)
+
     def _measure_rate(self) -> None:
         now = self.clock()
         if self._last_clock is not None and now > self._last_clock:
@@ -307,7 +323,7 @@ class Controller:
         except DeviceTimeout:  # StaleFrame: the watchdog counts the missing frames
             return None
         except Exception as e:  # the link died: a warning now, the watchdog acts
-            self._warnings.append(f"array: {type(e).__name__}: {e}")
+            self._warn("array_read", f"array: {type(e).__name__}: {e}")
             return None
 
     def _take_frame(self, frame: MagFrame | None) -> bool:
@@ -377,9 +393,9 @@ class Controller:
             try:
                 self._auto_note(self._auto.command(cmd.params, cmd.client, self.params))
             except ValueError as e:
-                self._warnings.append(f"autopilot command rejected: {e}")
+                self._warn("autopilot_rejected", f"autopilot command rejected: {e}")
         elif s in _LATCHED:
-            self._warnings.append(f"{k} ignored: {s} is latched until Reset")
+            self._warn("command_ignored", f"{k} ignored: {s} is latched until Reset")
         else:
             self._handle_motion(k, s, cmd.client)
 
@@ -416,7 +432,7 @@ class Controller:
         try:
             new = apply_changes(self.params, changes, self.config)
         except ValueError as e:
-            self._warnings.append(f"parameters rejected: {e}")
+            self._warn("params_rejected", f"parameters rejected: {e}")
             return
         old, self.params = self.params, new
         if old.mode == Mode.AUTO and new.mode != Mode.AUTO:
@@ -597,8 +613,8 @@ class Controller:
         target = pose.p_actuator.copy()
         if target[2] < self.config.min_height:
             target[2] = self.config.min_height
-            self._warnings.append(
-                f"magnet height limited to {self.config.min_height * 1e3:.0f} mm above the bed")
+            self._warn("height_limited", f"magnet height limited to "
+                       f"{self.config.min_height * 1e3:.0f} mm above the bed")
         return pose, target
 
     def _run_state_machine(self) -> None:
@@ -646,7 +662,7 @@ class Controller:
             if not self._holding:
                 self._hold_devices()
                 self._holding = True
-            self._warnings.append(f"holding: localization not ok for {self._lost_ticks} ticks")
+            self._warn("holding_lost", f"holding: localization not ok for {self._lost_ticks} ticks")
             return False
         if self._holding:
             self._holding = False
@@ -668,7 +684,8 @@ class Controller:
                                       f"{cfg.stuck_time:.0f} s")
         alarm = self._twist.step(self._t, self._progress.net_roll, self._drive,
                                  self._schedule_params())
-        self._warnings += alarm.warnings
+        for w in alarm.warnings:
+            self._warn("net_roll", w)
         if alarm.pause and self.state == S.PROPELLING:
             self._hold_devices()
             self._set_state(S.PAUSED, alarm.pause)
@@ -715,7 +732,7 @@ class Controller:
         for text in texts:
             self._events.append(("autopilot", {"text": text, "t": self._t}))
             self._auto_events.append(text)
-            self._warnings.append("Auto: " + text)
+            self._warn("auto", "Auto: " + text)
 
     def _auto_feasible(self, changes: dict) -> str | None:
         """None if the pose for ``changes`` (α, d) keeps the magnet above its minimum
@@ -810,7 +827,7 @@ class Controller:
     def _publish(self, t0: float) -> Snapshot:
         lim, st, prog = self._limiter, self._arm_state, self._progress
         if self.state in _ACTIVE and self._heading.status == "assumed":
-            self._warnings.append("heading: assumed (the operator's; the capsule's axis is "
+            self._warn("heading_assumed", "heading: assumed (the operator's; the capsule's axis is "
                                   "not observed until it rotates or moves)")
         snap = Snapshot(
             t=self._t,
@@ -831,6 +848,7 @@ class Controller:
             forces=self._model_forces(),
             faults=(self.reason,) if self.state in _LATCHED else (),
             warnings=tuple(self._warnings),
+            warning_codes=tuple(self._warning_codes),
             tick_ms=(time.perf_counter() - t0) * 1e3,
             loop_hz=self._loop_hz,
             published_monotonic=time.monotonic(),

@@ -449,7 +449,7 @@ class FoxgloveEncoder:
         if t >= self._next_scene:
             self._next_scene = max(self._next_scene + 1.0 / SCENE_HZ, t + 0.5 / SCENE_HZ)
             out.append((SCENE_TOPIC, self._scene_json(s, ns, p_c)))
-        out += self._warnings(s.warnings, t, ns)
+        out += self._warnings(s.warnings, t, ns, getattr(s, "warning_codes", ()))
         out += self._twist_alarm(s, ns)
         return out
 
@@ -527,12 +527,16 @@ class FoxgloveEncoder:
         mag[~np.asarray(fr.valid, dtype=bool)] = np.nan
         return mag
 
-    def _warnings(self, warnings, t: float, ns: int) -> Out:
-        """The snapshot's warnings, each kind (its text without the numbers: "… for 5
-        ticks", "… for 6 ticks" are one kind) at most once per :data:`WARNING_REPEAT_S`."""
+    def _warnings(self, warnings, t: float, ns: int, codes=()) -> Out:
+        """The snapshot's warnings, each kind (its code; without codes, an old recording,
+        its text without the numbers: "… for 5 ticks", "… for 6 ticks" are one kind) at
+        most once per :data:`WARNING_REPEAT_S`."""
         out: Out = []
-        for w in warnings or ():
-            kind = _DIGITS.sub("#", str(w))
+        warnings = tuple(warnings or ())
+        codes = tuple(codes or ())
+        if len(codes) != len(warnings):
+            codes = tuple(_DIGITS.sub("#", str(w)) for w in warnings)
+        for w, kind in zip(warnings, codes, strict=True):
             if t - self._warned.get(kind, -math.inf) >= WARNING_REPEAT_S:
                 self._warned[kind] = t
                 out.append((LOG_TOPIC, log_message(ns, LOG_WARNING, f"warning: {w}",

@@ -171,6 +171,7 @@ def snapshot_from_messages(msgs: dict[str, dict]) -> Snapshot:
             "forces": lambda f: {k: _arr(v) for k, v in f.items()},
             "faults": tuple,
             "warnings": tuple,
+            "warning_codes": tuple,
             "autopilot_events": tuple,
             "theta_ax": lambda x: float("nan") if x is None else float(x),
         },

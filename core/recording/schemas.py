@@ -135,6 +135,8 @@ PROJECT_SCHEMAS: dict[str, dict] = {
             "forces": {"type": "object", "description": "f_p, f_l, f_r at the capsule (N)"},
             "faults": {"type": "array", "items": {"type": "string"}},
             "warnings": {"type": "array", "items": {"type": "string"}},
+            "warning_codes": {"type": "array", "items": {"type": "string"},
+                              "description": "the kind of each warning (same order)"},
             "tick_ms": {**_NUM_OR_NULL, "description": "compute time of the tick (ms)"},
             "loop_hz": {**_NUM_OR_NULL, "description": "measured tick rate (Hz)"},
         },
