@@ -104,7 +104,7 @@ def _table(rows: list[list[str]], header: list[str]) -> str:
 
 def _probe(device: str, config, world) -> list[str]:
     """One row: device, backend, connect, read, safe stop, detail."""
-    from hardware.config import open_devices
+    from hardware.opening import open_devices
 
     backend = getattr(config, device).backend
     row = [device, backend, "-", "-", "-", ""]
@@ -168,7 +168,7 @@ def _err(e: BaseException) -> str:
 
 
 def cmd_check(args) -> int:
-    from hardware.config import _make_world
+    from hardware.opening import _make_world
 
     config = _load(args)
     header = ["device", "backend", "connect", "read", "safe stop", "detail"]
@@ -265,7 +265,7 @@ def _add_arm_parser(sub) -> None:
 
 
 def cmd_motor(args) -> int:
-    from hardware.config import open_devices
+    from hardware.opening import open_devices
 
     config = _load(args)
     lim = config.limits.motor_max_speed_dps
@@ -308,8 +308,8 @@ def cmd_motor(args) -> int:
 
 def _motor_direction(config, args) -> int:
     from core.cli.args import emit_report
-    from hardware.config import open_devices
     from hardware.motor_check import direction_check
+    from hardware.opening import open_devices
 
     with open_devices(config) as devs:
         devs.motor.run()
@@ -354,7 +354,7 @@ def cmd_array(args) -> int:
 
 
 def _array_stream(args) -> int:
-    from hardware.config import open_devices
+    from hardware.opening import open_devices
 
     n = args.frames
     config = _load(args)
@@ -375,7 +375,7 @@ def _array_stream(args) -> int:
 
 def _array_background(args) -> int:
     from hardware.array_link import capture_background, save_background
-    from hardware.config import open_devices
+    from hardware.opening import open_devices
 
     n = args.frames
     config = _load(args)
@@ -425,7 +425,7 @@ def _array_calibrate(args) -> int:
     from core.actuation import actuator_moment_dir, direction_angles
     from core.magnetics import ACTUATOR_N42_SPHERE_50MM
     from hardware.array_link import load_background, save_calibration
-    from hardware.config import open_devices
+    from hardware.opening import open_devices
 
     heights, spacing, per_pose = tuple(args.heights_m), args.spacing_m, args.frames_per_pose
     config = _load(args)

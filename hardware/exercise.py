@@ -1,6 +1,6 @@
 """``rrma-hw arm exercise`` (DESIGN.md contract 16): the arm's first-day drill.
 
-Connects the configured arm as the console does (:func:`hardware.config.open_devices`),
+Connects the configured arm as the console does (:func:`hardware.opening.open_devices`),
 then, at the control rate (the controller's period, 100 Hz):
 
 1. ``circle``  — servo targets on a horizontal circle of radius R about the magnet pose
@@ -151,7 +151,7 @@ def run_exercise(config, duration_s: float = 2.0, hold_s: float = 5.0,
 
 
 def _run(config, duration_s: float, hold_s: float, radius_m: float, stderr, clock) -> dict:
-    from hardware.config import open_devices
+    from hardware.opening import open_devices
 
     phases: list[dict] = []
     result: dict = {"ok": False, "phases": phases, "error": None,

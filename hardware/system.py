@@ -38,7 +38,8 @@ from core.devices import DeviceUnavailable, UnsupportedCommand
 from core.localization import Localizer
 from core.runner import FastRunner, RealtimeRunner
 from core.session import RecordingStatus, SessionGeometry
-from hardware.config import Devices, SystemConfig, load_config, open_devices
+from hardware.config import SystemConfig, load_config
+from hardware.opening import Devices, open_devices
 
 log = logging.getLogger(__name__)
 

@@ -15,8 +15,8 @@ from hardware.config import (
     SystemConfig,
     backend_class,
     load_config,
-    open_devices,
 )
+from hardware.opening import open_devices
 from hardware.rmd import RmdMotor
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -302,7 +302,7 @@ def test_unreachable_devices_name_the_setting(tmp_path):
 def test_failure_closes_what_was_opened(tmp_path, world):
     c = load_config(write(tmp_path, '[array]\nbackend = "serial"\nport = "/dev/nonexistent-rrma"'))
     opened = []
-    import hardware.config as hc
+    import hardware.opening as hc
 
     real = hc._open_motor
 
@@ -439,7 +439,7 @@ IP_JSON_UNSET = """[{"ifindex":5,"ifname":"can1","link_type":"can",
 
 
 def test_bitrate_readback_parsing():
-    from hardware.config import parse_ip_link_bitrate
+    from hardware.opening import parse_ip_link_bitrate
 
     assert parse_ip_link_bitrate(IP_JSON_1M) == 1_000_000
     assert parse_ip_link_bitrate(IP_TEXT_500K) == 500_000
@@ -465,7 +465,8 @@ class FakeRun:
 
 
 def test_bitrate_mismatch_is_refused_with_the_fix():
-    from hardware.config import MotorConfig, check_can_bitrate
+    from hardware.config import MotorConfig
+    from hardware.opening import check_can_bitrate
 
     cfg = MotorConfig(backend="rmd", interface="socketcan", channel="can0", bitrate=1_000_000)
     run = FakeRun(IP_TEXT_500K)
@@ -493,7 +494,8 @@ def test_bitrate_mismatch_is_refused_with_the_fix():
 def test_devices_close_stops_the_arm_first_and_logs_every_failure(caplog):
     """Devices.close: the arm is stopped before anything else; a device that fails to
     close is logged and named in close_errors, and the rest is closed all the same."""
-    from hardware.config import Devices, SystemConfig
+    from hardware.config import SystemConfig
+    from hardware.opening import Devices
 
     order: list[str] = []
 
@@ -518,7 +520,7 @@ def test_devices_close_stops_the_arm_first_and_logs_every_failure(caplog):
 
     devs = Devices(SystemConfig(), arm=Dev("arm"), motor=Dev("motor", RuntimeError("CAN timeout")),
                    array=Dev("array"), buses=[Bus()])
-    with caplog.at_level("ERROR", logger="hardware.config"):
+    with caplog.at_level("ERROR", logger="hardware.opening"):
         devs.close()
         devs.close()  # twice-safe
     assert order == ["arm.stop", "motor.close", "arm.close", "array.close", "bus.shutdown"]

@@ -215,7 +215,8 @@ def test_emulator_configuration_errors_name_the_key(tmp_path, text, key):
 
 def test_the_emulated_config_drives_the_world_through_the_real_driver():
     pytest.importorskip("rtde_control")
-    from hardware.config import load_config, open_devices
+    from hardware.config import load_config
+    from hardware.opening import open_devices
     from hardware.sim.emulated_arm import EmulatedArmView
     from hardware.ur5 import UR5Arm
 
@@ -304,8 +305,9 @@ class _Skewed:
 @pytest.mark.parametrize("sign, offset, ok", [(1.0, 0.0, True), (-1.0, 0.0, False),
                                               (1.0, 30.0, False)])
 def test_the_direction_check_finds_a_reversed_motor_and_a_turned_magnet(sign, offset, ok):
-    from hardware.config import SystemConfig, open_devices
+    from hardware.config import SystemConfig
     from hardware.motor_check import direction_check
+    from hardware.opening import open_devices
 
     with open_devices(SystemConfig()) as devs:
         devs.motor.run()
