@@ -164,8 +164,10 @@ def test_serial_frames_carry_a_host_time_between_sampling_and_arrival():
 def test_the_closed_loop_behind_a_pty_fits_the_actuator_of_the_frames_moment(tmp_path):
     """The world sampled once per step and sent over a pty, read by the real serial
     driver a tick or so later, while RRMA turns the magnet: the moment the localizer
-    gets is the world's own at the frame's sampling (median ≤ 0.6°); paired with the
-    tick's state instead it is off by the turn since (measured: median 0.9°, p99 8°)."""
+    gets is the world's own at the frame's sampling, where the reading tick's state is
+    off by the turn since for every frame that arrives late: the tail shows it (measured
+    quiet: p99 0.25–0.84° against 3.6–7.9°; the median depends on how many frames are
+    late, which the machine's load decides)."""
     from core.control_types import Command, CommandKind
     from hardware.config import load_config
     from hardware.system import build_system
@@ -184,7 +186,12 @@ def test_the_closed_loop_behind_a_pty_fits_the_actuator_of_the_frames_moment(tmp
             steps_m.append(world.actuator_moment_vector().copy())
 
     errors: list[float] = []
+    tick_errors: list[float] = []
     lags: list[float] = []
+
+    def angle(a, b):
+        c = np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b))
+        return math.degrees(math.acos(min(1.0, max(-1.0, c))))
     enough = threading.Event()
 
     def on_frame(frame, p_a, m_a):
@@ -195,8 +202,10 @@ def test_the_closed_loop_behind_a_pty_fits_the_actuator_of_the_frames_moment(tmp
             m_true = steps_m[i] if i >= 0 else None
         if m_true is None:
             return
-        c = np.dot(m_true, m_a) / (np.linalg.norm(m_true) * np.linalg.norm(m_a))
-        errors.append(math.degrees(math.acos(min(1.0, max(-1.0, c)))))
+        h = ctl._history  # the counterfactual: this tick's own (newest) state
+        k = (h._n - 1) % h._size
+        errors.append(angle(m_true, m_a))
+        tick_errors.append(angle(m_true, ctl._actuator_moment(float(h._theta[k]), h._axis[k])))
         lags.append(ctl.frame_lag_s)
         if len(errors) >= 300:
             enough.set()
@@ -210,6 +219,9 @@ def test_the_closed_loop_behind_a_pty_fits_the_actuator_of_the_frames_moment(tmp
                                         f"{ctl.state} {ctl.reason}")
     finally:
         system.close()
-    e = np.asarray(errors)
+    e, u = np.asarray(errors), np.asarray(tick_errors)
     assert max(lags) > 0  # the frames were late, as over any real link
-    assert float(np.median(e)) <= 0.6, np.percentile(e, [50, 90, 99])
+    report = (f"aligned {np.percentile(e, [50, 90, 99])}°, tick's state "
+              f"{np.percentile(u, [50, 90, 99])}°")
+    assert float(np.percentile(e, 99)) < float(np.percentile(u, 99)), report
+    assert float(np.median(e)) < 2.0, report
