@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import logging
 import math
 import time
@@ -483,13 +484,19 @@ def _open_recorder(system: System, path: Path, metadata: dict | None,
 
 
 def attach_recorder(system: System, rec):
-    """Feed a :class:`core.recording.Recorder` from ``system``: the array layout, the scene
+    """Feed a :class:`core.recording.Recorder` from ``system`` — the one wiring, for the
+    console, the benchmarks and the tests alike: the controller's configuration
+    (``rrma.controller_config``), the array layout, the scene
     geometry (arm base; the tube in simulation), every frame the controller localizes, its
     commands and its snapshots — with the ground truth in every simulated session. What
     ``build_system(record=PATH)`` does; also for a recorder without a file (a live view).
     The subscriptions end when the system closes. Returns ``rec``."""
     ctl, array = system.controller, system.array
     m_capsule, m_actuator = magnet_moments(system.world)
+    from core.recording import to_jsonable
+
+    rec.write_metadata("rrma.controller_config",
+                       {"json": json.dumps(to_jsonable(ctl.config))})
     rec.write_layout(array.sensor_positions, background=array_background(array),
                      calibration=getattr(array, "calibration", None),
                      capsule_moment=m_capsule, actuator_moment=m_actuator,

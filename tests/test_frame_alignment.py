@@ -163,11 +163,9 @@ def test_serial_frames_carry_a_host_time_between_sampling_and_arrival():
 # ------------------------------------------- the whole chain: simulated world behind a pty
 def test_the_closed_loop_behind_a_pty_fits_the_actuator_of_the_frames_moment(tmp_path):
     """The world sampled once per step and sent over a pty, read by the real serial
-    driver a tick or so later, while RRMA turns the magnet: the moment the localizer
-    gets is the world's own at the frame's sampling, where the reading tick's state is
-    off by the turn since for every frame that arrives late: the tail shows it (measured
-    quiet: p99 0.25–0.84° against 3.6–7.9°; the median depends on how many frames are
-    late, which the machine's load decides)."""
+    driver, while RRMA turns the magnet: a frame read a tick late is fitted with the
+    moment of its sampling, not the reading tick's, which has turned on by a step (3.6°);
+    in every regime the fitted moment stays within 2° (median) of the world's."""
     from core.control_types import Command, CommandKind
     from hardware.config import load_config
     from hardware.system import build_system
@@ -219,9 +217,16 @@ def test_the_closed_loop_behind_a_pty_fits_the_actuator_of_the_frames_moment(tmp
                                         f"{ctl.state} {ctl.reason}")
     finally:
         system.close()
-    e, u = np.asarray(errors), np.asarray(tick_errors)
-    assert max(lags) > 0  # the frames were late, as over any real link
+    e, u, lag = np.asarray(errors), np.asarray(tick_errors), np.asarray(lags)
+    late = lag > 0.5 * PERIOD  # sampled a step or more before the tick that read it
     report = (f"aligned {np.percentile(e, [50, 90, 99])}°, tick's state "
-              f"{np.percentile(u, [50, 90, 99])}°")
-    assert float(np.percentile(e, 99)) < float(np.percentile(u, 99)), report
+              f"{np.percentile(u, [50, 90, 99])}°, {int(late.sum())} late frames")
+    # two regimes, decided by the scheduler: every frame read a tick late (the tick's
+    # state is one step, 3.6°, on), or every frame read in the tick of its step (then the
+    # tick's state is the frame's, and the aligned one carries the simulated world's
+    # small bias: its state changes at the step, the tick stamps it a little later)
+    if late.sum() >= 10:
+        # on the late frames the tick's state has turned on; the aligned one has not
+        assert float(e[late].mean()) < 0.5 * float(u[late].mean()), report
     assert float(np.median(e)) < 2.0, report
+    assert max(lags) > 0, report  # never ahead of the read: the frames came over a link

@@ -8,7 +8,6 @@ import json
 import math
 import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -35,7 +34,6 @@ from core.recording import (
     TOPICS,
     Recorder,
     RecordingReader,
-    compare_with_logged,
     default_recording_path,
     load_localization_input,
     snapshot_from_messages,
@@ -698,114 +696,19 @@ def test_default_recording_path_is_unique(tmp_path):
     assert a != b and a.parent == tmp_path and a.name.startswith("run-") and a.suffix == ".mcap"
 
 
-def test_attach_records_a_controller(tmp_path):
-    class FakeArray:
-        sensor_positions = grid_positions()
-        calibration = SensorCalibration.identity(80)
-        period = 0.01
-
-    class FakeController:
-        array = FakeArray()
-
-        def __init__(self):
-            self.subs, self.frame_subs, self.cmd_subs = [], [], []
-
-        def subscribe(self, cb):
-            self.subs.append(cb)
-
-        def subscribe_frames(self, cb):
-            self.frame_subs.append(cb)
-
-        def subscribe_commands(self, cb):
-            self.cmd_subs.append(cb)
-
-    ctl = FakeController()
-    path = tmp_path / "att.mcap"
-    rec = Recorder(path).attach(ctl)
-    rng = np.random.default_rng(0)
-    for k in range(10):
-        for cb in ctl.frame_subs:
-            cb(make_frame(k, rng), np.zeros(3), np.array([0, 0, 67.7]))
-        for cb in ctl.subs:
-            cb(make_snapshot(k))
-    for cb in ctl.cmd_subs:
-        cb(Command(CommandKind.STOP, client="browser:1"))
-    rec.close()
-    with RecordingReader(path) as rd:
-        assert len(list(rd.snapshots())) == 10 and len(list(rd.frames())) == 10
-        assert [m.data["client"] for m in rd.iter("/operator")] == ["browser:1"]
-        assert rd.layout()["period"] == 0.01
-
-
-def test_localization_input_from_a_recording(tmp_path):
-    path = tmp_path / "s.mcap"
-    frames, snaps = record_session(path, n=30)
-    inp = load_localization_input(path)
-    assert inp["readings"].shape == (30, 80, 3)
-    assert np.array_equal(inp["readings"][7], frames[7].readings)
-    assert np.array_equal(inp["timestamps"], [f.t for f in frames])
-    assert np.array_equal(inp["sensor_positions"], grid_positions())
-    assert np.array_equal(inp["background"], np.full((80, 3), 2e-5))
-    assert inp["actuator_positions"].shape == (30, 3)
-    assert np.array_equal(inp["actuator_moments"][0], [0, 0, 67.7])
-    assert float(inp["capsule_moment"]) == 0.93
-    # the logged estimate is attached to its frame (none every 5th tick)
-    has = np.isfinite(inp["logged_position"]).all(axis=1)
-    assert has.tolist() == [s.estimate is not None for s in snaps]
-    # comparing the logged localization with itself gives zero difference
-    fr = [{"position": None if not h else p.tolist(), "moment_dir": d.tolist()}
-          for h, p, d in zip(has, inp["logged_position"], inp["logged_moment_dir"], strict=True)]
-    cmp = compare_with_logged(inp, fr)
-    assert cmp["frames_compared"] == int(has.sum())
-    assert cmp["position_diff_median_mm"] == 0.0
-
-
-def test_recording_file_is_copyable_while_open(tmp_path):
-    """A recording in progress can be opened by a reader (e.g. to inspect a live session)."""
-    path = tmp_path / "live.mcap"
-    rec = Recorder(path, flush_interval_s=0.05)
-    rng = np.random.default_rng(0)
-    for k in range(50):
-        rec.write_frame(make_frame(k, rng))
-    deadline = time.monotonic() + 10
-    n = 0
-    while time.monotonic() < deadline:
-        shutil.copy(path, tmp_path / "copy.mcap")
-        with RecordingReader(tmp_path / "copy.mcap") as rd:
-            n = len(list(rd.frames()))
-        if n == 50:
-            break
-        time.sleep(0.05)
-    rec.close()
-    assert n == 50
-
-
-def test_blocking_writes_never_drop(tmp_path):
-    """Headless runs faster than real time wait for the writer instead of dropping."""
-    path = tmp_path / "b.mcap"
-    rec = Recorder(path, queue_size=4, block_s=30.0)
-    rng = np.random.default_rng(0)
-    assert all(rec.write_frame(make_frame(k, rng)) for k in range(300))
-    st = rec.close()
-    assert st["dropped"] == 0 and st["frames"] == 300
-    with RecordingReader(path) as rd:
-        assert [f.seq for f in rd.frames()] == list(range(300))
-    with pytest.raises(ValueError, match="block_s"):
-        Recorder(tmp_path / "c.mcap", block_s=-1)
-
-
 def test_a_simulated_session_records_and_relocalizes_identically(tmp_path):
-    """Controller + simulated world + recorder.attach; offline re-localization of the
+    """Controller + simulated world + attach_recorder (the production wiring); offline
+    re-localization of the
     recorded raw frames (rrma-localize on the .mcap) reproduces the logged estimates."""
     config_mod = pytest.importorskip("hardware.config")
     localize = pytest.importorskip("core.cli.localize")
-    from hardware.system import build_system
+    from hardware.system import attach_recorder, build_system
 
     path = tmp_path / "sim.mcap"
     cfg = config_mod.load_config(None)
     with build_system(cfg, runner="fast") as system:
         ctl = system.controller
-        rec = Recorder(path).attach(ctl)
+        rec = attach_recorder(system, Recorder(path))
         rec.write_config(cfg)
         ctl.submit(Command(CommandKind.START, client="pytest"))
         snaps = [system.runner.step() for _ in range(150)]

@@ -631,49 +631,6 @@ class Recorder:
 
     # ---------------------------------------------------------------- subscriber
 
-    def attach(self, controller) -> Recorder:
-        """Record every snapshot a controller publishes (``controller.subscribe(cb)``),
-        its frames (``controller.subscribe_frames(cb)`` when the controller offers it)
-        and its commands (``controller.subscribe_commands(cb)`` when offered)."""
-        if getattr(controller, "array", None) is not None:
-            self._write_layout_of(controller)
-        cfg = getattr(controller, "config", None)
-        if dataclasses.is_dataclass(cfg):
-            self.write_metadata("rrma.controller_config", {"json": json.dumps(to_jsonable(cfg))})
-        for name, cb in (
-            ("subscribe", self.write_snapshot),
-            ("subscribe_frames", self.write_frame),
-            ("subscribe_commands", self.write_command),
-        ):
-            sub = getattr(controller, name, None)
-            if sub is not None:
-                unsub = sub(cb)
-                if callable(unsub):
-                    self._unsubscribe.append(unsub)
-        return self
-
-    def _write_layout_of(self, controller) -> None:
-        """The layout of ``controller.array`` (a layout we cannot read is not fatal)."""
-        array = controller.array
-        try:
-            bg = getattr(array, "background", None)
-            if callable(bg):  # the simulated array computes a no-magnet capture
-                bg = bg()
-            loc = getattr(controller, "localizer", None)
-            cfg = getattr(controller, "config", None)
-            self.write_layout(
-                array.sensor_positions,
-                background=bg,
-                calibration=array.calibration,
-                capsule_moment=getattr(loc, "m0", None),
-                actuator_moment=getattr(cfg, "m_actuator", None),
-                period=array.period,
-            )
-        except Exception as e:  # noqa: BLE001
-            self.write_event("recorder", {"note": f"no array layout: {e}"})
-
-    # ---------------------------------------------------------------- lifecycle
-
     def close(self, timeout: float = 10.0) -> dict[str, Any]:
         """Write what is queued, the summary and index, and close the file (idempotent).
 
