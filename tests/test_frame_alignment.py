@@ -200,10 +200,8 @@ def test_the_closed_loop_behind_a_pty_fits_the_actuator_of_the_frames_moment(tmp
             m_true = steps_m[i] if i >= 0 else None
         if m_true is None:
             return
-        h = ctl._history  # the counterfactual: this tick's own (newest) state
-        k = (h._n - 1) % h._size
         errors.append(angle(m_true, m_a))
-        tick_errors.append(angle(m_true, ctl._actuator_moment(float(h._theta[k]), h._axis[k])))
+        tick_errors.append(angle(m_true, ctl.moment_at_read()))  # this tick's own state
         lags.append(ctl.frame_lag_s)
         if len(errors) >= 300:
             enough.set()

@@ -54,6 +54,12 @@ class ActuatorHistory:
         self._axis[k] = axis
         self._n += 1
 
+    def newest(self) -> tuple[float, np.ndarray, np.ndarray]:
+        """(θ rad, p (3,) m, unit axis (3,)) of the state recorded last."""
+        if not len(self):
+            raise LookupError("no actuator state recorded yet")
+        return self._state((self._n - 1) % self._size)
+
     def at(self, t: float) -> tuple[float, np.ndarray, np.ndarray]:
         """(θ rad, p (3,) m, unit axis (3,)) at host time ``t``; clamped to the oldest or
         newest state outside the recorded span (counted in ``outside`` / ``ahead``)."""

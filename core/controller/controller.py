@@ -544,6 +544,12 @@ class Controller:
         theta, p, axis = self._history.at(float(frame.t_host))
         return p, self._actuator_moment(theta, axis)
 
+    def moment_at_read(self) -> np.ndarray:
+        """m_a (A·m²) of this tick's own state: what a frame read at once is fitted with
+        (benchmarks compare it with the time-aligned one)."""
+        theta, _p, axis = self._history.newest()
+        return self._actuator_moment(theta, axis)
+
     def _theta_actual(self) -> float:
         assert self._drive.deg is not None and self._arm_state is not None
         return math.radians(self._drive.deg) + float(self._arm_state.roll)

@@ -195,10 +195,7 @@ def _alignment(config, seconds: float) -> dict:
                 m_true = steps_m[i] if i >= 0 else None
             if m_true is None:
                 return
-            # the counterfactual: this tick's own state (the newest recorded)
-            h = ctl._history
-            k = (h._n - 1) % h._size
-            m_tick = ctl._actuator_moment(float(h._theta[k]), h._axis[k])
+            m_tick = ctl.moment_at_read()  # the counterfactual: this tick's own state
             aligned.append(_angle_deg(m_true, m_a))
             unaligned.append(_angle_deg(m_true, m_tick))
             age_ms.append(1e3 * ctl.frame_lag_s)
