@@ -236,7 +236,7 @@ def serve_system(system, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
 
 
 def start(args, live_system, policy: AccessPolicy) -> FoxgloveLive | int | None:
-    """``--foxglove``: serve ``live_system`` (console.app.LiveSystem, whose ``system`` is
+    """``--foxglove``: serve ``live_system`` (console.live.LiveSystem, whose ``system`` is
     the in-process system; None in a replay) live. None when not asked for; 2 after a
     one-line error."""
     port = getattr(args, "foxglove", None)

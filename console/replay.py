@@ -36,7 +36,7 @@ from core.control_types import Snapshot
 from core.layout import grid_positions
 from core.recording import RecordingError, RecordingReader
 from core.session import RecordingStatus
-from core.types import MagFrame
+from core.types import MagFrame, SensorCalibration, field_magnitudes
 
 SPEEDS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
 MAX_SPEED = 64.0
@@ -234,11 +234,9 @@ class ReplayFeed(SnapshotFeed):
             layout = self._reader.layout() or {}
             sp = layout.get("sensor_positions")
             super().__init__(np.asarray(sp, dtype=float) if sp is not None else grid_positions())
-            off, gain = layout.get("calibration_offset"), layout.get("calibration_gain")
-            self._offset = None if off is None else np.asarray(off, dtype=float)
-            self._gain = None if gain is None else np.asarray(gain, dtype=float)
-            if self._gain is not None and np.allclose(self._gain, np.eye(3)):
-                self._gain = None
+            self._n_sensors = len(self.sensor_positions) if sp is not None else len(
+                grid_positions())
+            self._calibration = self._layout_calibration(layout)
             self.source = ReplaySource(self._reader, speed=speed, clock=clock)
         except BaseException:
             self._reader.close()
@@ -331,14 +329,20 @@ class ReplayFeed(SnapshotFeed):
             self.push(snap, field)
 
     def _magnitudes(self, frame: MagFrame) -> np.ndarray:
-        b = np.asarray(frame.readings, dtype=float)
-        if self._offset is not None and self._offset.shape == b.shape:
-            b = b - self._offset
-        if self._gain is not None and self._gain.shape == (len(b), 3, 3):
-            b = np.linalg.solve(self._gain, b[..., None])[..., 0]
-        m = np.linalg.norm(b, axis=1)
-        m[~np.asarray(frame.valid, dtype=bool)] = np.nan
-        return m
+        return field_magnitudes(frame, self._calibration)
+
+    def _layout_calibration(self, layout: dict) -> SensorCalibration | None:
+        """The recorded array's calibration (for the sensor colours), None without one; a
+        calibration that does not fit the recorded sensors is reported and not used."""
+        off, gain = layout.get("calibration_offset"), layout.get("calibration_gain")
+        if off is None and gain is None:
+            return None
+        try:
+            return SensorCalibration.from_parts(self._n_sensors, off, gain)
+        except ValueError as e:
+            _log.warning("%s: the recorded calibration is not used for the sensor colours: %s",
+                         self.name, e)
+            return None
 
     def _run(self) -> None:
         while not self._stop.wait(self.period):

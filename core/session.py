@@ -9,7 +9,7 @@ Two declared interfaces, checked by the type checker where they are implemented 
   stopped loop (:meth:`LiveSession.emergency_stop_now`), the loop's health, the
   recording's state, the session's own event record, and a world reset.
 
-Implementations: ``console.app.LiveSystem`` (in this process) and
+Implementations: ``console.live.LiveSystem`` (in this process) and
 ``hardware.loop_process.LoopProcess`` (the loop in a child process) are live;
 ``console.feed.SnapshotFeed`` and ``console.replay.ReplayFeed`` are views. Nothing here
 imports a device or a UI library.

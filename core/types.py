@@ -61,6 +61,32 @@ class SensorCalibration:
         """Calibrated field (N, 3) T from raw readings (N, 3) T."""
         return np.linalg.solve(self.gain, (np.asarray(raw) - self.offset)[..., None])[..., 0]
 
+    @classmethod
+    def from_parts(cls, n: int, offset=None, gain=None) -> SensorCalibration:
+        """The calibration of ``n`` sensors from a recording's layout: ``offset`` (N, 3) T
+        and ``gain`` (N, 3, 3), each None for none (zeros, identity). A part of another
+        shape is a ValueError naming it and the shape expected."""
+        cal = cls.identity(n)
+        off = cal.offset if offset is None else np.asarray(offset, dtype=float)
+        g = cal.gain if gain is None else np.asarray(gain, dtype=float)
+        if off.shape != (n, 3):
+            raise ValueError(f"calibration offset must have shape ({n}, 3), got {off.shape}")
+        if g.shape != (n, 3, 3):
+            raise ValueError(f"calibration gain must have shape ({n}, 3, 3), got {g.shape}")
+        return cls(off, g)
+
+
+def field_magnitudes(frame: MagFrame, calibration: SensorCalibration | None = None
+                     ) -> np.ndarray:
+    """|B| per sensor (N,) T of ``frame``, calibrated when ``calibration`` is given
+    (:meth:`SensorCalibration.apply`), NaN where the frame marks the sensor invalid."""
+    b = np.asarray(frame.readings, dtype=float)
+    if calibration is not None:
+        b = calibration.apply(b)
+    m = np.linalg.norm(b, axis=1)
+    m[~np.asarray(frame.valid, dtype=bool)] = np.nan
+    return m
+
 
 @dataclass(frozen=True)
 class CapsuleEstimate:

@@ -39,6 +39,7 @@ from core.devices import DeviceUnavailable, UnsupportedCommand
 from core.localization import Localizer
 from core.runner import FastRunner, RealtimeRunner
 from core.session import RecordingStatus, SessionGeometry
+from core.types import field_magnitudes
 from hardware.config import SystemConfig, load_config
 from hardware.opening import Devices, open_devices
 
@@ -145,12 +146,7 @@ class FrameTap:
         frame = self._frame
         if frame is None:
             return None
-        b = np.asarray(frame.readings, dtype=float)
-        if self._calibration is not None:
-            b = self._calibration.apply(b)
-        m = np.linalg.norm(b, axis=1)
-        m[~np.asarray(frame.valid, dtype=bool)] = np.nan
-        return m
+        return field_magnitudes(frame, self._calibration)
 
 
 def runner_stats(runner, recent: int = 500) -> dict:

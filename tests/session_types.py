@@ -6,8 +6,8 @@ from __future__ import annotations
 
 from conftest import StandInSession
 
-from console.app import LiveSystem
 from console.feed import SnapshotFeed
+from console.live import LiveSystem
 from console.replay import ReplayFeed
 from core.session import LiveSession, SessionView
 from hardware.loop_process import LoopProcess

@@ -61,7 +61,8 @@ class Session:
 
     def __init__(self, **live):
         from console.access import GuardedServer
-        from console.app import LiveSystem, build_console
+        from console.app import build_console
+        from console.live import LiveSystem
 
         # simulated world, no recording; the loop thread SCHED_FIFO as rrma-console runs
         # it (a warning and normal scheduling where that is not permitted)
@@ -675,7 +676,7 @@ def test_camera_presets_focus_and_follow_keep_the_operators_zoom(session, browse
     cam = con.clients[cid].client.camera
 
     def at(offset) -> bool:
-        target = con._look_point()
+        target = con.camera.look_point()
         return bool(np.allclose(np.asarray(cam.position) - target, offset, atol=0.01))
 
     for name in ("Top", "Side", "Operator"):
@@ -703,8 +704,8 @@ def test_camera_presets_focus_and_follow_keep_the_operators_zoom(session, browse
     wait_for(lambda: np.linalg.norm(np.asarray(cam.position) - np.asarray(cam.look_at))
              > 1.2 * np.linalg.norm(d0), 10, "the zoom to reach the server")
     zoomed = float(np.linalg.norm(np.asarray(cam.position) - np.asarray(cam.look_at)))
-    con.clients[cid].followed = con._look_point() - np.array([0.01, 0.0, 0.0])  # it moved
-    wait_for(lambda: np.allclose(np.asarray(cam.look_at), con._look_point(), atol=2e-3), 10,
+    con.clients[cid].followed = con.camera.look_point() - np.array([0.01, 0.0, 0.0])  # it moved
+    wait_for(lambda: np.allclose(np.asarray(cam.look_at), con.camera.look_point(), atol=2e-3), 10,
              "the camera to follow")
     dist = float(np.linalg.norm(np.asarray(cam.position) - np.asarray(cam.look_at)))
     assert dist == pytest.approx(zoomed, rel=0.05)

@@ -23,9 +23,10 @@ from conftest import StandInSession
 
 from console import meshes
 from console.app import STATUS_EVERY as STATUS_EVERY_STEPS
-from console.app import Console, FieldTap, build_console, main, network_warning, warning_kinds
+from console.app import Console, build_console, main, network_warning
 from console.feed import SnapshotFeed
 from console.indicators import LoopHealth, LoopReport, MotionWatch, state_banner_html
+from console.notifier import warning_kinds
 from console.panels import (
     MODES,
     SLIDERS,
@@ -56,7 +57,7 @@ from core.layout import ARM_BASE_IN_BED_M, grid_positions
 from core.schedules import Mode
 from core.session import RecordingStatus
 from core.types import CapsuleEstimate, MagFrame, SensorCalibration
-from hardware.system import InProcessSession
+from hardware.system import FrameTap, InProcessSession
 
 # ---------------------------------------------------------------------------
 # stand-ins
@@ -581,8 +582,8 @@ def console(server):
 def test_console_one_client_controls_the_others_watch(server, console):
     con, ctl = console
     a, b = StandInClient(101, server.gui), StandInClient(102, server.gui)
-    con._on_connect(a)
-    con._on_connect(b)
+    con.connect(a)
+    con.connect(b)
     pa, pb = con.control_panel(101), con.control_panel(102)
     assert con.arbiter.holder == 101
     assert not pa.gui_mode.disabled and pb.gui_mode.disabled and not pb.gui_estop.disabled
@@ -608,7 +609,7 @@ def test_console_one_client_controls_the_others_watch(server, console):
     # the holder's page closes: OPERATOR_LOST (the controller pauses whatever runs),
     # the watchers are told, control becomes free to take
     n = len(ctl.commands)
-    con._on_disconnect(b)
+    con.disconnect(b)
     assert [(c.kind, c.client) for c in ctl.commands[n:]] == [
         (CommandKind.OPERATOR_LOST, "Console 103")]
     assert ("Operator Console 103 disconnected: control is free",
@@ -622,7 +623,7 @@ def test_console_one_client_controls_the_others_watch(server, console):
 def test_console_step_updates_status_and_notifies_faults(server, console):
     con, ctl = console
     a = StandInClient(201, server.gui)
-    con._on_connect(a)
+    con.connect(a)
     for _ in range(5):
         con.step()
     assert "Travelled: 12 mm" in con.status.gui_text.content
@@ -643,7 +644,7 @@ def test_console_on_a_readonly_feed(server):
     feed = SnapshotFeed(grid_positions())
     con = Console(server, feed, sensor_positions=feed.sensor_positions)
     c = StandInClient(301, server.gui)
-    con._on_connect(c)
+    con.connect(c)
     try:
         p = con.control_panel(301)
         assert con.read_only and con.arbiter.holder is None
@@ -656,12 +657,12 @@ def test_console_on_a_readonly_feed(server):
         assert feed.field_magnitudes().shape == (80,)
     finally:
         p.remove()
-        con._clients[301].view.folder.remove()
+        con.clients[301].view.folder.remove()
 
 
 def test_field_tap_and_truth_merge():
     cal = SensorCalibration(np.full((3, 3), 1e-5), np.broadcast_to(2 * np.eye(3), (3, 3, 3)))
-    tap = FieldTap(cal)
+    tap = FrameTap(cal)
     assert tap.magnitudes() is None
     raw = np.array([[1e-5 + 2e-4, 1e-5, 1e-5], [1e-5, 1e-5, 1e-5], [1.0, 1.0, 1.0]])
     tap(MagFrame(1, 0.0, raw, np.array([True, True, False])))
@@ -823,12 +824,12 @@ def test_controlling_client_lost_mid_propulsion_pauses_and_tells_the_watchers(
         server, live_console):
     con, ctl = live_console
     holder, watcher = StandInClient(400, server.gui), StandInClient(401, server.gui)
-    con._on_connect(holder)
-    con._on_connect(watcher)
-    con._on_disconnect(watcher)  # a watcher leaving changes nothing
+    con.connect(holder)
+    con.connect(watcher)
+    con.disconnect(watcher)  # a watcher leaving changes nothing
     assert ctl.commands == [] and con.arbiter.holder == 400
-    con._on_connect(watcher := StandInClient(402, server.gui))
-    con._on_disconnect(holder)
+    con.connect(watcher := StandInClient(402, server.gui))
+    con.disconnect(holder)
     assert [(c.kind, c.client) for c in ctl.commands] == [
         (CommandKind.OPERATOR_LOST, "Console 401")]
     assert ("Operator Console 401 disconnected: propulsion paused",
@@ -845,7 +846,7 @@ def test_values_outside_the_table_are_refused_recorded_and_snap_back(
         server, live_console, field, value):
     con, ctl = live_console
     client = StandInClient(410, server.gui)
-    con._on_connect(client)
+    con.connect(client)
     panel = con.control_panel(410)
     before = panel.gui_sliders[field].value
     panel.gui_sliders[field].value = value  # as viser applies an incoming update
@@ -860,7 +861,7 @@ def test_values_outside_the_table_are_refused_recorded_and_snap_back(
 
 def test_an_unknown_mode_is_refused_without_a_traceback(server, live_console, caplog):
     con, ctl = live_console
-    con._on_connect(client := StandInClient(420, server.gui))
+    con.connect(client := StandInClient(420, server.gui))
     panel = con.control_panel(420)
     with caplog.at_level("WARNING"):
         panel.gui_mode.value = "BOGUS"
@@ -903,7 +904,7 @@ def test_sanitize_updates_keeps_only_a_value_of_the_inputs_type():
 
 def test_a_stopped_loop_raises_the_banner_and_estop_goes_to_the_devices(server, live_console):
     con, ctl = live_console
-    con._on_connect(client := StandInClient(430, server.gui))
+    con.connect(client := StandInClient(430, server.gui))
     panel = con.control_panel(430)
     con.step()
     con.step()
@@ -921,7 +922,7 @@ def test_a_stopped_loop_raises_the_banner_and_estop_goes_to_the_devices(server, 
     click(panel.gui_estop)
     assert ctl.direct_estops == ["Console 431"] and ctl.kinds() == [CommandKind.ESTOP]
     # a watcher's E-stop too (E-stop never needs control)
-    con._on_connect(StandInClient(431, server.gui))
+    con.connect(StandInClient(431, server.gui))
     click(con.control_panel(431).gui_estop)
     assert ctl.direct_estops == ["Console 431", "Console 432"]
     # the loop is back: banner cleared
@@ -946,8 +947,8 @@ def test_a_failed_recording_is_notified_and_bannered_until_fine(server):
     ctl = StandInController(make_snapshot(published_monotonic=time.monotonic()))
     ctl.recording_status = RecordingStatus(path="/tmp/rec/console-1.mcap")
     con = build_console(server, ctl, sensor_positions=grid_positions(), start=False)
-    con._on_connect(a := StandInClient(440, server.gui))
-    con._on_connect(b := StandInClient(441, server.gui))
+    con.connect(a := StandInClient(440, server.gui))
+    con.connect(b := StandInClient(441, server.gui))
     try:
         for _ in range(5):
             con.step()
@@ -1004,14 +1005,14 @@ def test_cli_passes_stop_on_recording_failure(monkeypatch, capsys):
 
 def test_a_refused_value_is_in_the_session_recording(server, tmp_path):
     """The live system's recording gets every refusal on /events (kind refused_input)."""
-    from console.app import LiveSystem
+    from console.live import LiveSystem
     from core.recording import RecordingReader
 
     system = LiveSystem(None, str(tmp_path))
     try:
         con = build_console(server, system, sensor_positions=system.sensor_positions,
                             start=False)
-        con._on_connect(StandInClient(450, server.gui))
+        con.connect(StandInClient(450, server.gui))
         con.control_panel(450).gui_sliders["alpha"].value = 80.0
         con.control_panel(450).remove()
         con.clients[450].view.folder.remove()
@@ -1109,7 +1110,7 @@ def test_the_console_shows_a_lost_capsule_as_lost(server):
         con.step()
     assert "Localization: **LOST**" in con.status.gui_text.content
     assert "LOCALIZATION LOST for" in con.state_banner._content
-    assert "nan" not in con.gui_minimap.content.lower()
+    assert "nan" not in con.page.minimap.content.lower()
     ctl.snapshot = snap  # found again: the line goes
     for _ in range(STATUS_EVERY_STEPS):
         con.step()
@@ -1239,8 +1240,8 @@ def test_the_holder_freezes_and_releases_auto_s_parameters_watchers_cannot(serve
     params = OperatorParams(mode=Mode.AUTO)
     ctl.snapshot = make_snapshot(params=params, autopilot=auto_status(frozen=[]))
     a, b = StandInClient(301, server.gui), StandInClient(302, server.gui)
-    con._on_connect(a)
-    con._on_connect(b)
+    con.connect(a)
+    con.connect(b)
     for _ in range(STATUS_EVERY_STEPS):
         con.step()
     pa, pb = con.clients[301].auto, con.clients[302].auto
@@ -1277,7 +1278,7 @@ def test_in_auto_the_holder_s_sliders_show_what_auto_set_and_send_nothing(server
     params = OperatorParams(mode=Mode.AUTO)
     ctl.snapshot = make_snapshot(params=params, autopilot=auto_status())
     a = StandInClient(401, server.gui)
-    con._on_connect(a)
+    con.connect(a)
     con.step()
     assert con.arbiter.holds(401)
     n = len(ctl.commands)
@@ -1304,14 +1305,14 @@ def test_warnings_are_notified_once_per_code_not_per_text(console):
     warning of another kind is another; an old recording's snapshot (no codes) falls
     back to the text without its numbers."""
     con, ctl = console
-    con._on_connect(client := StandInClient(470, con.server.gui))
+    con.connect(client := StandInClient(470, con.server.gui))
     snap = make_snapshot(warnings=("Auto: d 150 → 140 mm", "Auto: θ_ar 90° → 120°",
                                    "magnet height limited to 100 mm above the bed"),
                          warning_codes=("auto", "auto", "height_limited"))
-    con._notify_new(snap)
+    con.notifier.new(snap)
     warned = [b for t, b in client.notifications if t == "Warning"]
     assert warned == ["Auto: d 150 → 140 mm", "magnet height limited to 100 mm above the bed"]
-    con._notify_new(replace(snap, warnings=("Auto: d 140 → 130 mm",), warning_codes=("auto",)))
+    con.notifier.new(replace(snap, warnings=("Auto: d 140 → 130 mm",), warning_codes=("auto",)))
     assert len([t for t, _ in client.notifications if t == "Warning"]) == 2  # persists
     old = make_snapshot(warnings=("holding: localization not ok for 5 ticks",
                                   "holding: localization not ok for 6 ticks"))

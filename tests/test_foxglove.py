@@ -472,7 +472,8 @@ def test_the_console_session_records_and_serves_the_ground_truth(tmp_path):
 
     from console import foxglove_live
     from console.access import AccessPolicy
-    from console.app import LiveSystem, make_parser
+    from console.app import make_parser
+    from console.live import LiveSystem
 
     assert make_parser().parse_args(["--foxglove"]).foxglove == foxglove_live.DEFAULT_PORT
     assert make_parser().parse_args([]).foxglove is None

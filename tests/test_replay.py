@@ -9,9 +9,9 @@ from console.replay import ReplayFeed, ReplaySource
 from core.recording import RecordingReader
 
 try:  # tests/ as a package or as a rootdir-relative folder
-    from tests.test_recording import record_session
+    from tests.test_recording import make_frame, make_snapshot, record_session
 except ImportError:
-    from test_recording import record_session
+    from test_recording import make_frame, make_snapshot, record_session
 
 
 class FakeClock:
@@ -212,8 +212,73 @@ def test_the_console_opens_a_replay_paused_and_never_says_it_records(session):
         try:
             con = Console(server, sess.feed, sensor_positions=opened["sensor_positions"])
             assert con.read_only
-            assert "Recorded plots" in con._plots_panel._impl.props._tab_labels[0]
+            assert "Recorded plots" in con.page.plots_panel._impl.props._tab_labels[0]
         finally:
             server.stop()
     finally:
         sess.close()
+
+
+def _record_with_calibration(path, calibration, n_frames: int = 3):
+    from core.layout import grid_positions
+    from core.recording import Recorder
+
+    rng = np.random.default_rng(7)
+    frames = []
+    rec = Recorder(path)
+    rec.write_layout(grid_positions(), calibration=calibration, period=0.01)
+    for k in range(n_frames):
+        f = make_frame(k, rng)
+        rec.write_frame(f, actuator_position=[0, 0, 0.25], actuator_moment=[0, 0, 67.7])
+        rec.write_snapshot(make_snapshot(k))
+        frames.append(f)
+    rec.close()
+    return frames
+
+
+def test_replay_colours_the_sensors_with_the_recorded_calibration(tmp_path):
+    """The sensor colours of a replay use the recorded calibration: |G⁻¹(raw − c)| per
+    sensor (computed here by explicit inverses), NaN where invalid."""
+    from core.types import SensorCalibration
+
+    rng = np.random.default_rng(3)
+    n = 80
+    gain = np.eye(3) + 0.05 * rng.standard_normal((n, 3, 3))
+    offset = 3e-6 * rng.standard_normal((n, 3))
+    path = tmp_path / "cal.mcap"
+    frames = _record_with_calibration(path, SensorCalibration(offset, gain))
+    feed = ReplayFeed(path, autoplay=False, clock=FakeClock())
+    try:
+        feed.seek(0.02)
+        f = frames[feed.snapshot.tick]
+        mag = feed.field_magnitudes()
+        true = np.einsum("nij,nj->ni", np.linalg.inv(gain), f.readings - offset)
+        expected = np.linalg.norm(true, axis=1)
+        expected[~f.valid] = np.nan
+        np.testing.assert_allclose(mag, expected, rtol=1e-12)
+        raw = np.linalg.norm(f.readings, axis=1)
+        assert np.nanmax(np.abs(mag - raw) / raw) > 1e-3  # the calibration made a difference
+    finally:
+        feed.close()
+
+
+def test_replay_refuses_a_calibration_that_does_not_fit_its_sensors(tmp_path, caplog):
+    """A calibration for another number of sensors is reported and not used (raw |B|)."""
+    import logging
+
+    from core.types import SensorCalibration
+
+    path = tmp_path / "bad.mcap"
+    frames = _record_with_calibration(path, SensorCalibration.identity(79))
+    with caplog.at_level(logging.WARNING):
+        feed = ReplayFeed(path, autoplay=False, clock=FakeClock())
+    try:
+        assert any("calibration" in r.getMessage() and "(80, 3)" in r.getMessage()
+                   for r in caplog.records)
+        feed.seek(0.0)
+        f = frames[feed.snapshot.tick]
+        expected = np.linalg.norm(f.readings, axis=1)
+        expected[~f.valid] = np.nan
+        np.testing.assert_array_equal(feed.field_magnitudes(), expected)
+    finally:
+        feed.close()

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 from conftest import StandInSession
 
-from console.app import LiveSystem
 from console.feed import SnapshotFeed
+from console.live import LiveSystem
 from console.replay import ReplayFeed
 from core.session import LiveSession, RecordingStatus, SessionView, missing, require
 from hardware.loop_process import LoopProcess

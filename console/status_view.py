@@ -1,0 +1,166 @@
+"""The console's words about the session, refreshed at 5 Hz and at every change of
+state: Status, the state banner and its alarm lines (localization lost, recording
+failed, end of tube, twist alarm, loop degraded, motion against the heading or while not
+propelled), the twist gauge, the Auto panels, and (1 Hz) the minimap."""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from console.clients import ClientRegistry
+from console.indicators import (
+    UNCOMMANDED_SPEED_MM_S,
+    LoopHealth,
+    MotionWatch,
+    TwistAlarmLatch,
+    direction_text,
+    located,
+    roll_gauge_html,
+    tube_progress_text,
+)
+from console.minimap import minimap_svg
+from console.notifier import Broadcast
+from console.page import Page
+from console.panels import ControlArbiter, recording_label
+from console.safety import TOAST_S, SafetyWatch
+from core.control_types import ControllerState, Snapshot
+from core.session import LiveSession, SessionView
+
+log = logging.getLogger(__name__)
+
+REPLAY_ACTION = "use the Replay timeline (Play, Time, speed)."
+
+
+class StatusView:
+    """Writes the shared page's status parts from the latest snapshot (module doc)."""
+
+    def __init__(self, page: Page, source: SessionView, live: LiveSession | None, *,
+                 safety: SafetyWatch,
+                 loop_health: LoopHealth, motion: MotionWatch, twist: TwistAlarmLatch,
+                 clients: ClientRegistry, arbiter: ControlArbiter,
+                 record: Callable[[str, dict], object], broadcast: Broadcast,
+                 clock: Callable[[], float] = time.monotonic):
+        self.page, self.source = page, source
+        self.read_only, self.live = source.read_only, live
+        self.safety, self.loop_health, self.motion, self.twist = safety, loop_health, motion, twist
+        self.clients, self.arbiter = clients, arbiter
+        self._record, self._broadcast, self.clock = record, broadcast, clock
+        self._end_told = False
+        self._lost_since: float | None = None  # clock s when the capsule was lost
+
+    def refresh(self, snap: Snapshot | None) -> None:
+        """Status text, the twist gauge, the Auto panels and the state banner."""
+        status = self.source.recording()
+        recording = recording_label(status)
+        self.safety.check_recording(status, recording)
+        loop = None if self.read_only else self.loop_health.report(self._loop_stats())
+        motion = self.motion.report(snap)
+        twist_deg = None
+        if snap is not None and snap.truth and snap.truth.get("twist_rad") is not None:
+            twist_deg = math.degrees(float(snap.truth["twist_rad"]))
+        roll = None
+        if snap is not None:
+            self.page.twist_panel.update(
+                roll_gauge_html(snap.net_roll_turns, snap.net_roll_alarm_turns,
+                                snap.twist_alarm_action, snap.net_roll_unwind_to_turns,
+                                twist_deg),
+                self.twist.text if self.twist.raised else None)
+            roll = (f"Net roll: {snap.net_roll_turns:+.2f} turns (gauge under *Twist / net "
+                    "roll*)" + ("" if twist_deg is None else
+                                f" · tube twist (sim) {twist_deg:+.0f}°"))
+        for cid, ui in self.clients.all().items():
+            if ui.auto is not None:
+                ui.auto.update(snap, self.arbiter.holds(cid))
+        self.page.status.update(snap, recording, loop=loop, motion=motion, roll=roll,
+                                tube=tube_progress_text(None if snap is None else snap.truth,
+                                                        self.page.tube_length_m, motion))
+        detail, extra = self.banner_lines(snap, loop, motion)
+        self.page.state_banner.update(snap, detail=detail, loop_stopped=self.safety.loop_down,
+                                      extra=tuple(extra),
+                                      action=REPLAY_ACTION if self.read_only else None)
+
+    def _loop_stats(self) -> dict | None:
+        if self.live is None:
+            return None
+        try:
+            return self.live.loop_stats()
+        except Exception:  # noqa: BLE001 - the health line says "—" instead
+            log.debug("loop statistics unavailable", exc_info=True)
+            return None
+
+    def banner_lines(self, snap: Snapshot | None, loop, motion) -> tuple[str, list[str]]:
+        """The banner's detail (mode and direction of motion while propelling) and its
+        alarm lines (module doc)."""
+        extra: list[str] = []
+        lost = self.lost_text(snap)
+        if lost:
+            extra.append(lost)
+        if self.safety.recording_failed:
+            extra.append("RECORDING FAILED: this session is not being recorded")
+        end = self.end_of_tube(snap)
+        if end:
+            extra.append(end)
+        if self.twist.raised:
+            extra.append(self.twist.text)
+        if loop is not None and loop.degraded:
+            extra.append("Loop degraded: " + "; ".join(loop.degraded))
+        detail = "REPLAY of a recording (read-only)" if self.read_only else ""
+        propelling = snap is not None and ControllerState(snap.state) == \
+            ControllerState.PROPELLING
+        if propelling and not self.read_only:
+            assert snap is not None
+            v = snap.speed_m_s * 1e3
+            detail = f"{snap.params.mode} · {direction_text(v)}"
+            if v < -UNCOMMANDED_SPEED_MM_S:
+                extra.append(f"Capsule moving BACKWARD {-v:.1f} mm/s, against the heading: "
+                             "Stop if this is not intended")
+        elif motion.uncommanded:
+            extra.append("Capsule moving while not propelled: "
+                         + direction_text(motion.speed_mm_s))
+        return detail, extra
+
+    def lost_text(self, snap: Snapshot | None) -> str | None:
+        """The banner line while the localizer has lost the capsule (its estimate has no
+        finite position): since when, and where the scene shows it."""
+        est = None if snap is None else snap.estimate
+        if est is None or located(est):
+            self._lost_since = None
+            return None
+        if self._lost_since is None:
+            self._lost_since = self.clock()
+            self._record("console", {"note": "localization lost"})
+        lost_s = self.clock() - self._lost_since
+        return (f"LOCALIZATION LOST for {lost_s:.0f} s: the capsule is not located "
+                "(grey in the scene where it was last located)")
+
+    def end_of_tube(self, snap: Snapshot | None) -> str | None:
+        """Simulation only: the banner line (and one notification) once the capsule has
+        reached the end of the known tube."""
+        finished = bool(snap is not None and snap.truth and snap.truth.get("finished"))
+        if not finished:
+            self._end_told = False
+            return None
+        text = "END OF TUBE (sim): the capsule reached the end of the simulated tube."
+        if not self._end_told:
+            self._end_told = True
+            self._broadcast("End of tube", text + " Stop, or Reset world to start again.",
+                            "blue", TOAST_S)
+        return text
+
+    def minimap(self, snap: Snapshot | None) -> None:
+        """The top view: sensors, tube, trail, the estimate and (sim) the true capsule."""
+        truth = (snap.truth if snap is not None else None) or {}
+        tp = truth.get("capsule_position")
+        est = None if snap is None else snap.estimate
+        scene = self.page.scene
+        svg = minimap_svg(scene.sensor_positions, self.page.tube, scene.trail.points(),
+                          est.position if est is not None and located(est) else None,
+                          None if tp is None else np.asarray(tp)[:2],
+                          bool(truth.get("finished")))
+        if svg != self.page.minimap.content:
+            self.page.minimap.content = svg
