@@ -233,9 +233,9 @@ class ReplayFeed(SnapshotFeed):
             self._check_replayable()
             layout = self._reader.layout() or {}
             sp = layout.get("sensor_positions")
-            super().__init__(np.asarray(sp, dtype=float) if sp is not None else grid_positions())
-            self._n_sensors = len(self.sensor_positions) if sp is not None else len(
-                grid_positions())
+            positions = np.asarray(sp, dtype=float) if sp is not None else grid_positions()
+            super().__init__(positions)
+            self._n_sensors = len(positions)
             self._calibration = self._layout_calibration(layout)
             self.source = ReplaySource(self._reader, speed=speed, clock=clock)
         except BaseException:
