@@ -75,3 +75,10 @@ def rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     """Angle (rad) of the rotation taking Ra to Rb."""
     c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
     return math.acos(max(-1.0, min(1.0, c)))
+
+
+def poses_equal(a, b, tol_m: float = 1e-6, tol_rad: float = 1e-5) -> bool:
+    """Two UR poses equal as transforms (axis-angle has two spellings near π)."""
+    Ta, Tb = pose_to_transform(a), pose_to_transform(b)
+    return (float(np.linalg.norm(Ta[:3, 3] - Tb[:3, 3])) <= tol_m
+            and rotation_angle(Ta[:3, :3], Tb[:3, :3]) <= tol_rad)

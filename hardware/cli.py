@@ -406,7 +406,7 @@ class _SteppedArray:
 
 def _axis_and_angle_for(m_dir: np.ndarray, roll: float):
     """A rotation axis ⟂ m̂ and the motor angle (deg) that points the moment along m̂."""
-    from hardware.ur5 import axis_frame
+    from core.frames import axis_frame
 
     axis = np.array([0.0, 1.0, 0.0]) if abs(m_dir[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
     F = axis_frame(axis)
@@ -621,8 +621,9 @@ def _bench_array_link(n: int) -> dict:
 
 def _bench_ur5_servo(n: int) -> dict:
     """One UR5 servo call: pose conversion, roll choice, limit and fault checks."""
+    from core.frames import axis_frame, make_transform, transform_to_pose
     from hardware.config import SystemConfig
-    from hardware.ur5 import UR5Arm, axis_frame, make_transform, transform_to_pose
+    from hardware.ur5 import UR5Arm
 
     cfg = SystemConfig().arm
     p0 = np.array([0.0, 0.0, 0.3])

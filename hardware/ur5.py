@@ -36,7 +36,6 @@ import time
 
 import numpy as np
 
-from core.actuation import rot_x
 from core.devices import (
     Arm,
     ArmState,
@@ -47,19 +46,8 @@ from core.devices import (
     EmergencyStop,
     ProtectiveStop,
 )
-
-# the pose helpers are core.frames' (re-exported: the tools import them from here)
-from core.frames import (  # noqa: F401
-    axis_frame,
-    closest_roll,
-    invert,
-    magnet_frame_in_flange,
-    make_transform,
-    pose_to_transform,
-    roll_of,
-    rotation_angle,
-    transform_to_pose,
-)
+from core.frames import poses_equal, roll_of, rotation_angle
+from hardware.ur5_mount import MagnetMount
 
 ROBOT_MODE_RUNNING = 7  # UR robot mode (RTDE robot_mode)
 SAFETY_MODES = {
@@ -148,13 +136,6 @@ def check_timing(cfg, generation: str) -> None:
             f"{lo + period:g} s")
 
 
-def poses_equal(a, b, tol_m: float = 1e-6, tol_rad: float = 1e-5) -> bool:
-    """Two UR poses equal as transforms (axis-angle has two spellings near π)."""
-    Ta, Tb = pose_to_transform(a), pose_to_transform(b)
-    return (float(np.linalg.norm(Ta[:3, 3] - Tb[:3, 3])) <= tol_m
-            and rotation_angle(Ta[:3, :3], Tb[:3, :3]) <= tol_rad)
-
-
 class UR5Arm(Arm):
     """UR5 through ur_rtde.
 
@@ -191,10 +172,8 @@ class UR5Arm(Arm):
         self.config = config
         self._clock = clock
         self._sleep = sleep
-        self.T_bed_base = np.asarray(config.T_bed_base, float)
-        self.T_base_bed = invert(self.T_bed_base)
-        self.T_flange_magnet = np.asarray(config.T_flange_magnet, float)
-        self.tcp_pose = transform_to_pose(self.T_flange_magnet)
+        #: bed → base → flange → magnet, and the roll kept from pose to pose
+        self.mount = MagnetMount(config.T_bed_base, config.T_flange_magnet)
         self._control_factory = control_factory or _default_control
         self._receive_factory = receive_factory or _default_receive
         self._dashboard_factory = dashboard_factory or _default_dashboard
@@ -203,8 +182,6 @@ class UR5Arm(Arm):
         self.dashboard = None
         self.generation = ""  # "cb3" / "e-series", from the dashboard at connect
         self.polyscope_version = ""
-        self._last_R: np.ndarray | None = None  # last commanded magnet frame (bed)
-        self._roll = 0.0
         self._streaming = False
         self._watchdog_set = False
         self._servoed = False  # a servo fed the watchdog since the last state read
@@ -256,9 +233,7 @@ class UR5Arm(Arm):
         except BaseException:
             self._disconnect_quietly()
             raise
-        T_actual = self._actual_T_bed_magnet()
-        _, self._roll = roll_of(T_actual[:3, :3])
-        self._last_R = T_actual[:3, :3].copy()
+        self.mount.adopt(self._actual_T_bed_magnet())
 
     def _start_program(self, reupload: bool) -> None:
         """(Re)upload the control script if asked or not running, wait until it runs, set
@@ -280,7 +255,7 @@ class UR5Arm(Arm):
                     f"{cfg.program_start_timeout_s:g} s after the upload "
                     f"(arm.program_start_timeout_s)")
             self._sleep(0.01)
-        want = self.tcp_pose
+        want = self.mount.tcp_offset
         got: list[float] | None = None
         for _ in range(3):
             if self._ack("setTcp", want) is not False:
@@ -306,7 +281,7 @@ class UR5Arm(Arm):
         safety = int(r.getSafetyMode())
         out = {
             "polyscope": self.polyscope_version, "generation": self.generation,
-            "tcp_offset": tcp, "tcp_is_magnet": poses_equal(tcp, self.tcp_pose),
+            "tcp_offset": tcp, "tcp_is_magnet": poses_equal(tcp, self.mount.tcp_offset),
             "payload_kg": float(r.getPayload()), "speed_scaling": float(r.getSpeedScaling()),
             "safety_mode": SAFETY_MODES.get(safety, f"safety_mode_{safety}"),
             "remote_control": None,
@@ -352,28 +327,13 @@ class UR5Arm(Arm):
         self._stuck = None
 
     # -- conversion --------------------------------------------------------------
-    def target_transform(self, p_actuator, axis) -> tuple[np.ndarray, float]:
-        """T_bed_magnet for (p_a, ω̂_a) with the roll closest to the last pose, and that roll."""
-        p = np.asarray(p_actuator, float).reshape(3)
-        if not np.all(np.isfinite(p)):
-            raise ValueError(f"p_actuator must be finite, got {p}")
-        F = axis_frame(axis)
-        roll = closest_roll(F, self._last_R, self._roll)
-        return make_transform(F @ rot_x(roll), p), roll
-
-    def tcp_pose(self, p_actuator, axis) -> tuple[list[float], float]:
-        """UR TCP pose (base frame) for an actuator pose (bed frame), and the roll (rad)."""
-        T_bed_mag, roll = self.target_transform(p_actuator, axis)
-        return transform_to_pose(self.T_base_bed @ T_bed_mag), roll
-
     def _actual_T_bed_magnet(self) -> np.ndarray:
-        return self.T_bed_base @ pose_to_transform(self.receive.getActualTCPPose())
+        return self.mount.magnet_in_bed(self.receive.getActualTCPPose())
 
     # -- limits (checked by the Arm base; here only what the UR5 adds) -------------
     def _reach_point(self, p_actuator: np.ndarray, axis: np.ndarray) -> np.ndarray:
         """The flange (bed frame, m): the UR5's reach limits the flange, not the magnet."""
-        T_bed_mag, _ = self.target_transform(p_actuator, axis)
-        return (T_bed_mag @ invert(self.T_flange_magnet))[:3, 3]
+        return self.mount.flange_point(p_actuator, axis)
 
     # -- faults -------------------------------------------------------------------
     def _link_up(self) -> bool:
@@ -543,13 +503,13 @@ class UR5Arm(Arm):
         TCP is on the target."""
         cfg = self.config
         acc = min(cfg.move_accel_m_s2, self.accel_limit_m_s2)
-        T, roll = self.target_transform(p_actuator, axis)
+        T, roll = self.mount.target(p_actuator, axis)
         if self._streaming:
             if self._ack("servoStop", self.accel_limit_m_s2 * 4) is False:
                 self._raise_on_fault(self._read_status(), "servoStop")
             self._streaming = False
         self._ensure_watchdog()
-        pose = transform_to_pose(self.T_base_bed @ T)
+        pose = self.mount.tcp_target(T)
         T_now = self._actual_T_bed_magnet()
         dist = float(np.linalg.norm(T[:3, 3] - T_now[:3, 3]))
         budget = 2.0 * (dist / speed + speed / acc) + cfg.program_start_timeout_s
@@ -573,7 +533,7 @@ class UR5Arm(Arm):
                 raise DeviceFault(
                     f"arm (ur5 at {cfg.host}): moveL did not reach its target in "
                     f"{budget:.1f} s ({err * 1e3:.1f} mm, {math.degrees(ang):.1f}° away)")
-        self._remember(T, roll)
+        self.mount.remember(T, roll)
 
     def _ensure_watchdog(self) -> None:
         cfg = self.config
@@ -586,10 +546,10 @@ class UR5Arm(Arm):
     def _servo(self, p_actuator: np.ndarray, axis: np.ndarray) -> None:
         """Stream one ``servoL`` target (call at the controller rate)."""
         cfg = self.config
-        T, roll = self.target_transform(p_actuator, axis)
+        T, roll = self.mount.target(p_actuator, axis)
         self._ensure_watchdog()
         ok = self.control.servoL(
-            transform_to_pose(self.T_base_bed @ T),
+            self.mount.tcp_target(T),
             0.0,
             0.0,
             cfg.servo_time_s,
@@ -602,11 +562,7 @@ class UR5Arm(Arm):
             raise DeviceFault(f"arm (ur5 at {cfg.host}): servoL was not accepted")
         self._streaming = True
         self._servoed = True
-        self._remember(T, roll)
-
-    def _remember(self, T: np.ndarray, roll: float) -> None:
-        self._last_R = T[:3, :3].copy()
-        self._roll = roll
+        self.mount.remember(T, roll)
 
     def _feed(self) -> None:
         """Between servos (holds, idle): keep the watchdog fed."""
@@ -647,7 +603,7 @@ class UR5Arm(Arm):
     @property
     def roll(self) -> float:
         """Roll (rad) of the last commanded pose: θ_ax = motor_angle + roll."""
-        return self._roll
+        return self.mount.roll
 
     def _shutdown(self) -> None:
         try:

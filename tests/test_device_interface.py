@@ -345,7 +345,7 @@ class TestArmUR5Emulated(ArmBackToBack):
         cfg = parse_config(toml).arm
         T_bed_mag = np.eye(4)
         T_bed_mag[:3, 3] = [0.0, 0.0, 0.25]
-        from hardware.ur5 import transform_to_pose
+        from core.frames import transform_to_pose
         T_base_flange = (np.linalg.inv(cfg.T_bed_base) @ T_bed_mag
                          @ np.linalg.inv(cfg.T_flange_magnet))
         emu = UREmulator(EmulatorConfig(

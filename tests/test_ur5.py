@@ -13,6 +13,13 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from core.actuation import actuator_moment_dir, direction_angles, rot_x
+from core.frames import (
+    axis_frame,
+    closest_roll,
+    make_transform,
+    pose_to_transform,
+    transform_to_pose,
+)
 from hardware.base import (
     DeviceFault,
     DeviceUnavailable,
@@ -21,14 +28,7 @@ from hardware.base import (
     ProtectiveStop,
 )
 from hardware.config import parse_config
-from hardware.ur5 import (
-    UR5Arm,
-    axis_frame,
-    closest_roll,
-    make_transform,
-    pose_to_transform,
-    transform_to_pose,
-)
+from hardware.ur5 import UR5Arm
 
 
 class FakeRobot:

@@ -173,7 +173,7 @@ def _cfg(host, **arm):
 
 
 def _flange_pose_for(cfg, p=(0.0, 0.0, 0.25)):
-    from hardware.ur5 import transform_to_pose
+    from core.frames import transform_to_pose
 
     T_bed_mag = np.eye(4)
     T_bed_mag[:3, 3] = p
@@ -214,7 +214,7 @@ def _arm(emulated, **kw):
 
 
 def test_connect_sets_and_reads_back_the_tcp(emulated):
-    from hardware.ur5 import pose_to_transform
+    from core.frames import pose_to_transform
 
     emu, arm = _arm(emulated)
     st = emu.stats()
@@ -225,7 +225,7 @@ def test_connect_sets_and_reads_back_the_tcp(emulated):
     sh = emu.shared()
     T_flange = pose_to_transform(sh["flange_pose"])
     T_tcp = pose_to_transform(sh["tcp_pose"])
-    np.testing.assert_allclose(T_flange @ arm.T_flange_magnet, T_tcp, atol=1e-6)
+    np.testing.assert_allclose(T_flange @ arm.mount.T_flange_magnet, T_tcp, atol=1e-6)
     s = arm.state()
     np.testing.assert_allclose(s.p_actuator, [0.0, 0.0, 0.25], atol=1e-4)
 
@@ -243,9 +243,9 @@ def test_a_reupload_leaves_the_tcp_unset_until_the_driver_sets_it(emulated):
     assert emu.stats()["set_tcp"] == sets
     # the driver recovers: re-upload, wait, set, read back
     arm.recover()
-    from hardware.ur5 import poses_equal
+    from core.frames import poses_equal
 
-    assert poses_equal(ctrl.getTCPOffset(), arm.tcp_pose)
+    assert poses_equal(ctrl.getTCPOffset(), arm.mount.tcp_offset)
     assert emu.stats()["set_tcp"] > sets and arm.status().ok
 
 
@@ -377,15 +377,15 @@ def test_an_e_series_accepts_its_own_rate(emulated):
 
 
 def test_move_to_arrives_with_the_magnet_not_the_flange(emulated):
-    from hardware.ur5 import pose_to_transform
+    from core.frames import pose_to_transform
 
     emu, arm = _arm(emulated)
     target = np.array([0.03, -0.02, 0.27])
     axis = np.array([0.0, 1.0, 0.0])
     arm.move_to(target, axis)
-    T_tcp = arm.T_bed_base @ pose_to_transform(emu.shared()["tcp_pose"])
+    T_tcp = arm.mount.T_bed_base @ pose_to_transform(emu.shared()["tcp_pose"])
     np.testing.assert_allclose(T_tcp[:3, 3], target, atol=1e-3)
-    T_flange = arm.T_bed_base @ pose_to_transform(emu.shared()["flange_pose"])
+    T_flange = arm.mount.T_bed_base @ pose_to_transform(emu.shared()["flange_pose"])
     assert np.linalg.norm(T_flange[:3, 3] - target) > 0.05  # the flange is elsewhere
 
 

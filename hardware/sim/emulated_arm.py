@@ -19,17 +19,13 @@ import math
 
 import numpy as np
 
+from core.actuation import rot_x
 from core.devices import ArmState, ArmStatus
+from core.frames import axis_frame, make_transform, pose_to_transform, roll_of, transform_to_pose
 
 #: the emulator's safety modes that are a protective / emergency stop (UR RTDE guide)
 _PSTOP_MODES = (3,)
 _ESTOP_MODES = (5, 6, 7)
-
-
-def _pose_to_T(pose) -> np.ndarray:
-    from hardware.ur5 import pose_to_transform
-
-    return pose_to_transform(pose)
 
 
 class EmulatedArmView:
@@ -60,10 +56,9 @@ class EmulatedArmView:
     # -- the emulator's state --------------------------------------------------------
     def refresh(self) -> None:
         """Read the emulator's latest published flange pose."""
-        from hardware.ur5 import roll_of
 
         sh = self.emulator.shared()
-        T = self.T_bed_base @ _pose_to_T(sh["flange_pose"]) @ self.T_flange_magnet
+        T = self.T_bed_base @ pose_to_transform(sh["flange_pose"]) @ self.T_flange_magnet
         self._T = T
         self._p = T[:3, 3].copy()
         axis, roll = roll_of(T[:3, :3])
@@ -129,7 +124,6 @@ class EmulatedArmView:
 
 def flange_pose_for(T_bed_base, T_flange_magnet, p_actuator, axis, roll: float = 0.0):
     """The UR flange pose (base frame) that puts the magnet at (p, ω̂, roll) in the bed."""
-    from hardware.ur5 import axis_frame, make_transform, rot_x, transform_to_pose
 
     T_bed_mag = make_transform(axis_frame(axis) @ rot_x(roll), p_actuator)
     T = np.linalg.inv(T_bed_base) @ T_bed_mag @ np.linalg.inv(T_flange_magnet)
