@@ -297,6 +297,34 @@ def test_magnetic_force_and_torque_match_core_magnetics():
     np.testing.assert_allclose(src.actuator_moment, w.actuator_moment_vector(), rtol=1e-12)
 
 
+def test_the_field_coefficients_are_core_magnetics_dipole():
+    """Each bilinear coefficient is core.magnetics' dipole: the field of each actuator
+    basis moment along the capsule's frame, the force of each pair (actuator basis moment,
+    capsule unit moment) along the tube's frame (off the centreline, yawed)."""
+    w = SimWorld("colon155", sensors=False)
+    _run(w, "RRMA", 0.37)
+    assert abs(w.y) > 1e-5 and abs(w.chi) > 1e-4
+    w._update_field()
+    c = w._coef
+    p_c, axis, u1, u2 = (np.array(v) for v in c.frame[:4])
+    nl, nv = np.array(c.lateral[0]), np.array(c.lateral[1])
+    t = np.array(w.tube.frame_fast(w.s)[1])
+    p_a = w.arm.position
+    th = math.radians(w.motor_model.angle_deg)
+    m_a = w.actuator_moment_vector()
+    # eq. 2's basis: m_a(θ_ax) = cos θ_ax·e_c + sin θ_ax·e_s with e_s = ω̂_a × e_c
+    a_x_m = np.cross(w.arm.axis, m_a)
+    basis = np.array([m_a * math.cos(th) - a_x_m * math.sin(th),
+                      a_x_m * math.cos(th) + m_a * math.sin(th)])
+    b = magnetics.dipole_field(p_c, p_a, basis) @ np.array([axis, u1, u2]).T  # (e, axes)
+    np.testing.assert_allclose(np.array([c.Bt, c.B1, c.B2]), b.T, rtol=1e-12,
+                               atol=1e-12 * np.abs(b).max())
+    f = magnetics.dipole_force(p_a, basis[:, None, :], p_c, np.array([u1, u2]))
+    fq = f.reshape(4, 3) @ np.array([t, nv, nl]).T  # ((cc, cs, sc, ss), axes)
+    np.testing.assert_allclose(np.array([c.Ft, c.Fv, c.Fl]), fq.T, rtol=1e-12,
+                               atol=1e-12 * np.abs(fq).max())
+
+
 def test_start_state_is_the_operating_point():
     w = SimWorld("colon155", sensors=False)
     p = w.params

@@ -40,40 +40,21 @@ import numpy as np
 
 from core import actuation
 from hardware.sim.arm import SimArm
+from hardware.sim.field_model import (
+    actuator_basis,
+    field_coefficients,
+    field_roll,
+    magnetic_load,
+)
 from hardware.sim.motor_model import MotorModel
 from hardware.sim.params import WorldParams
 from hardware.sim.sources import FieldSources
 from hardware.sim.tissue import TwistCoefficients, twist_step
 from hardware.sim.tubes import Tube, _smooth_noise, load_tube, make_tube
 
-_K = 1e-7  # μ0/4π (T·m/A)
 _HELD = 1e12  # kg (kg·m²): the inertia of a degree of freedom held by a kinematic push
 
 Vec3 = tuple[float, float, float]
-
-
-class FieldCoefficients(NamedTuple):
-    """The actuator's field and force at the capsule for one chunk, bilinear in
-    (cos θ_ax, sin θ_ax) × (cos φ, sin φ).
-
-    ``Bt``, ``B1``, ``B2`` (T per unit of (cos θ_ax, sin θ_ax)): the field along the
-    capsule's axis c and its roll frame (u1', u2'); ``Ft``, ``Fv``, ``Fl`` (N per A·m² of
-    the capsule, flattened (cc, cs, sc, ss)): the force along the tube frame (t, n_v, n_l)
-    (tangent, in-section vertical, lateral); ``g`` the weight (N) along (t, n_v, n_l);
-    ``frame`` the capsule frame ``(p, c, u1', u2', r0)`` (position with the lateral
-    offset, axis with the yaw; r0 the lumen's natural radius); ``lateral``
-    ``(n_l, n_v, γ, κ_l)`` (see :meth:`hardware.sim.tubes.Tube.lateral_fast`).
-    """
-
-    Bt: list[float]
-    B1: list[float]
-    B2: list[float]
-    Ft: list[float]
-    Fv: list[float]
-    Fl: list[float]
-    g: Vec3
-    frame: tuple
-    lateral: tuple
 
 
 @dataclass(slots=True)
@@ -136,26 +117,6 @@ def coulomb_disc_force4(
         lam += gval / (2.0 * (e1 * e1 / d1 + e2 * e2 / d2 + e3 * e3 / d3 + e4 * e4 / d4))
     return (fmax * u1 / (lam + b1), fmax * u2 / (lam + b2), fmax * u3 / (lam + b3),
             fmax * u4 / (lam + b4))
-
-
-def magnetic_load(
-    c: FieldCoefficients, m_capsule: float, ct: float, st: float, cp: float, sp: float
-) -> tuple[float, float, float, float, float, float, float]:
-    """(τ_m (N·m) about the capsule's axis, f_t, f_v, f_l (N) along the tube frame,
-    b_t, b_1, b_2 (T) along the capsule frame) for cos/sin θ_ax = ct, st and cos/sin φ =
-    cp, sp: the bilinear forms of ``c`` evaluated (``m_capsule`` in A·m²)."""
-    Bt, B1, B2, Ft, Fv, Fl = c[0], c[1], c[2], c[3], c[4], c[5]
-    b1 = ct * B1[0] + st * B1[1]
-    b2 = ct * B2[0] + st * B2[1]
-    bt = ct * Bt[0] + st * Bt[1]
-    w_cc, w_cs, w_sc, w_ss = ct * cp, ct * sp, st * cp, st * sp
-    return (
-        m_capsule * (cp * b2 - sp * b1),
-        m_capsule * (w_cc * Ft[0] + w_cs * Ft[1] + w_sc * Ft[2] + w_ss * Ft[3]),
-        m_capsule * (w_cc * Fv[0] + w_cs * Fv[1] + w_sc * Fv[2] + w_ss * Fv[3]),
-        m_capsule * (w_cc * Fl[0] + w_cs * Fl[1] + w_sc * Fl[2] + w_ss * Fl[3]),
-        bt, b1, b2,
-    )
 
 
 def _wrap_pi(angle: float) -> float:
@@ -372,10 +333,7 @@ class SimWorld:
 
     def _field_roll(self) -> float:
         """Roll angle (rad, from u1') of the actuator's in-plane field at the capsule now."""
-        c, th = self._coef, self._theta
-        b1 = math.cos(th) * c.B1[0] + math.sin(th) * c.B1[1]
-        b2 = math.cos(th) * c.B2[0] + math.sin(th) * c.B2[1]
-        return math.atan2(b2, b1)
+        return field_roll(self._coef, self._theta)
 
     def _lag_now(self) -> float:
         """Lag (rad, wrapped) of the in-plane field direction ahead of the moment."""
@@ -396,25 +354,8 @@ class SimWorld:
         th = math.radians(self.motor_model.angle_deg) + st.roll
         return self.actuator_moment * actuation.actuator_moment_dir(th, taz, tay)
 
-    def _actuator_basis(self):
-        """(e_c, e_s) (A·m², tuples): m_a(θ_ax) = cos θ_ax·e_c + sin θ_ax·e_s for the arm axis.
-
-        e_c = M·Rz(θaz)Ry(−θay)ẑ, e_s = −M·Rz(θaz)Ry(−θay)ŷ (eq. 2, with the angles of the
-        axis as in :func:`core.actuation.direction_angles`, written out in floats).
-        """
-        ax = self.arm.axis
-        ax0, ax1, ax2 = float(ax[0]), float(ax[1]), float(ax[2])
-        cb = math.hypot(ax0, ax1)
-        sb = ax2
-        if cb > 1e-12:
-            ca, sa = ax0 / cb, ax1 / cb
-        else:
-            ca, sa = 1.0, 0.0
-        ma = self.actuator_moment
-        return (-sb * ca * ma, -sb * sa * ma, cb * ma), (sa * ma, -ca * ma, 0.0)
-
     def _actuator_moment_fast(self) -> np.ndarray:
-        e_c, e_s = self._actuator_basis()
+        e_c, e_s = actuator_basis(self.arm.axis, self.actuator_moment)
         th = self._theta_now()
         c, s = math.cos(th), math.sin(th)
         return np.array([c * e_c[0] + s * e_s[0], c * e_c[1] + s * e_s[1], c * e_c[2] + s * e_s[2]])
@@ -444,39 +385,9 @@ class SimWorld:
     def _update_field(self) -> None:
         """Bilinear field/force coefficients at the capsule for the arm's current pose."""
         frame, lateral, t = self._capsule_frame()
-        pos, c, v1, v2, _ = frame
-        nl, nv = lateral[0], lateral[1]
-        pa = self.arm.position
-        e_c, e_s = self._actuator_basis()
-        r = (pos[0] - float(pa[0]), pos[1] - float(pa[1]), pos[2] - float(pa[2]))
-        r2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
-        inv_r2 = 1.0 / r2
-        inv_r3 = inv_r2 / math.sqrt(r2)
-        kf, kb = 3.0 * _K * inv_r3 * inv_r2, _K * inv_r3
-        fbasis = (t, nv, nl)  # force components along the tube frame
-        cbasis = (c, v1, v2)  # field components along the capsule frame
-        rq = [_dot(r, q) for q in fbasis]
-        rb = [_dot(r, q) for q in cbasis]
-        mq = ([_dot(v1, q) for q in fbasis], [_dot(v2, q) for q in fbasis])
-        b_all: list[list[float]] = [[], [], []]  # along (c, u1', u2'), per e
-        fq: list[list[float]] = [[], [], []]  # q index → (cc, cs, sc, ss)
-        for e in (e_c, e_s):
-            a_k = _dot(e, r)
-            ar = 3.0 * a_k * inv_r2
-            eb = [_dot(e, q) for q in cbasis]
-            eq = [_dot(e, q) for q in fbasis]
-            for i in range(3):
-                b_all[i].append(kb * (ar * rb[i] - eb[i]))
-            for li in (0, 1):  # capsule moment basis u1', u2' (unit; scaled by m_c later)
-                c_l, d_kl, m_l = rb[li + 1], eb[li + 1], mq[li]
-                w5 = 5.0 * a_k * c_l * inv_r2
-                for qi in range(3):
-                    fq[qi].append(kf * (a_k * m_l[qi] + c_l * eq[qi] + (d_kl - w5) * rq[qi]))
-        mg = self._m * self._g
-        self._coef = FieldCoefficients(
-            b_all[0], b_all[1], b_all[2], fq[0], fq[1], fq[2],
-            (-mg * t[2], -mg * nv[2], -mg * nl[2]), frame, lateral,
-        )
+        self._coef = field_coefficients(frame, lateral, t, self.arm.position,
+                                        actuator_basis(self.arm.axis, self.actuator_moment),
+                                        self._m * self._g)
 
     # ------------------------------------------------------------------------------
     # stepping
