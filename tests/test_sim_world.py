@@ -287,7 +287,7 @@ def test_magnetic_force_and_torque_match_core_magnetics():
     assert tau_m == pytest.approx(float(tau @ src.capsule_axis), rel=1e-9, abs=1e-15)
     assert bt == pytest.approx(float(b @ src.capsule_axis), rel=1e-9, abs=1e-15)
     # the yaw torque (about t × n_l) the integrator uses: −M_c b_t sin(φ − γ)
-    k = w._chunk(w._coef.frame[4], w._coef.lateral)
+    k = w.contact.chunk(w._coef.frame[4], w._coef.lateral)
     yaw = -w.capsule_moment * bt * (math.sin(w.phi) * k.cg - math.cos(w.phi) * k.sg)
     assert yaw == pytest.approx(float(tau @ np.cross(t, nl)), rel=1e-6, abs=1e-15)
     # over one chunk the frozen coefficients stay within 2 % of the exact force
@@ -461,7 +461,7 @@ def test_a_fixed_end_twist_presses_with_the_stated_constriction_load():
         w.drive(None)
     (n0, c0, f0), *twisted = out
     assert c0 == 0.0
-    mu = w._mu_grid[int(w.s / w._ds)]  # the same stretch of wall in every push
+    mu = w.contact.wall_at(w.s)[0]  # the same stretch of wall in every push
     for psi, (n, c, f) in zip((math.pi, 1.5 * math.pi), twisted, strict=True):
         assert c == pytest.approx(p.twist_constriction_N(psi, r0), rel=1e-9)
         assert n - n0 == pytest.approx(c, rel=1e-9)
