@@ -478,8 +478,8 @@ class Console:
         loop = None if self.read_only else self.loop_health.report(stats)
         motion = self.motion.report(snap)
         twist_deg = None
-        if snap is not None and snap.truth and snap.truth.get("twist_rad") is not None:
-            twist_deg = math.degrees(float(snap.truth["twist_rad"]))
+        if snap is not None and snap.truth is not None and math.isfinite(snap.truth.twist_rad):
+            twist_deg = math.degrees(snap.truth.twist_rad)
         roll = None
         if snap is not None:
             self.twist_panel.update(
@@ -549,20 +549,20 @@ class Console:
                 "(grey in the scene where it was last located)")
 
     def _refresh_minimap(self, snap: Snapshot | None) -> None:
-        truth = (snap.truth if snap is not None else None) or {}
-        tp = truth.get("capsule_position")
+        truth = None if snap is None else snap.truth
+        tp = None if truth is None else truth.capsule_position_m
         est = None if snap is None else snap.estimate
         svg = minimap_svg(self.scene.sensor_positions, self._tube, self.scene.trail.points(),
                           est.position if est is not None and located(est) else None,
-                          None if tp is None else np.asarray(tp)[:2],
-                          bool(truth.get("finished")))
+                          None if tp is None else tp[:2],
+                          truth is not None and truth.finished)
         if svg != self.gui_minimap.content:
             self.gui_minimap.content = svg
 
     def _check_end_of_tube(self, snap: Snapshot | None) -> str | None:
         """Simulation only: the banner line (and one notification) once the capsule has
         reached the end of the known tube."""
-        finished = bool(snap is not None and snap.truth and snap.truth.get("finished"))
+        finished = bool(snap is not None and snap.truth is not None and snap.truth.finished)
         if not finished:
             self._end_told = False
             return None

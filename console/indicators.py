@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.control_types import ControllerState, Snapshot
+from core.types import SimTruth
 
 S = ControllerState
 
@@ -272,9 +273,9 @@ class MotionWatch:
         p = np.asarray(est.position, dtype=float)
         if self._start is None and state != S.IDLE:
             self._start = p.copy()
-        s_true = (snap.truth or {}).get("s_m")
-        if s_true is not None and state != S.IDLE:
-            self._s_now = float(s_true)
+        s_true = math.nan if snap.truth is None else snap.truth.s_m
+        if math.isfinite(s_true) and state != S.IDLE:
+            self._s_now = s_true
             if self._s_start is None:
                 self._s_start = self._s_now
         rec = self._recent
@@ -478,18 +479,18 @@ class TwistAlarmLatch:
                 f"— {what}. Acknowledge to clear this message.")
 
 
-def tube_progress_text(truth: dict | None, tube_length_m: float | None,
+def tube_progress_text(truth: SimTruth | None, tube_length_m: float | None,
                        motion: MotionReport) -> str | None:
     """Simulation only: where the capsule is along the known tube, the fraction of it
     behind, the distance along it since Start, and the end when reached."""
-    if not truth or truth.get("s_m") is None:
+    if truth is None or not math.isfinite(truth.s_m):
         return None
-    s_mm = float(truth["s_m"]) * 1e3
+    s_mm = truth.s_m * 1e3
     length = f" of {tube_length_m * 1e3:.0f} mm" if tube_length_m else ""
-    frac = truth.get("progress")  # of the way the capsule's centre can go (half a
-    frac_text = ("" if frac is None  # capsule from either end)
-                 else f" ({100.0 * float(frac):.0f} % of the way to the end)")
+    frac = truth.progress_fraction  # of the way the capsule's centre can go (half a
+    frac_text = ("" if not math.isfinite(frac)  # capsule from either end)
+                 else f" ({100.0 * frac:.0f} % of the way to the end)")
     since = ("" if motion.tube_since_start_mm is None
              else f" · {signed_mm(motion.tube_since_start_mm)} mm along it since Start")
-    end = " · **END OF TUBE reached**" if truth.get("finished") else ""
+    end = " · **END OF TUBE reached**" if truth.finished else ""
     return f"Along the tube (sim): centre at {s_mm:.0f} mm{length}{frac_text}{since}{end}"

@@ -32,7 +32,7 @@ from console.indicators import LOST_RGB, finite_axis, localization_quality, loca
 from core import actuation
 from core.control_types import ControllerState, Snapshot
 from core.layout import ARM_BASE_IN_BED_M
-from core.types import CapsuleEstimate
+from core.types import CapsuleEstimate, SimTruth
 
 # ---------------------------------------------------------------------------
 # colours (RGB 0–255)
@@ -267,16 +267,13 @@ def add_tube(scene: viser.SceneApi, centreline, radius) -> list[viser.SceneNodeH
 # ---------------------------------------------------------------------------
 # moving objects
 # ---------------------------------------------------------------------------
-def truth_pose(truth: dict | None) -> tuple[np.ndarray, np.ndarray] | None:
-    """(position (3,) m, R_world_capsule) of the simulated capsule, or None if not given."""
-    if not truth or truth.get("capsule_position") is None:
+def truth_pose(truth: SimTruth | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """(position (3,) m, R_world_capsule) of the simulated capsule, or None if not given
+    (or not finite: a recording without it)."""
+    if truth is None or not np.isfinite(truth.capsule_position_m).all():
         return None
-    tp = truth["capsule_position"]
-    ta = truth.get("capsule_axis")
-    tm = truth.get("capsule_moment")
-    if tm is None:
-        tm = np.cross(ta, [0.0, 0.0, 1.0]) if ta is not None else [0.0, 1.0, 0.0]
-    return np.asarray(tp, dtype=float), capsule_rotation(ta, tm)
+    return truth.capsule_position_m, capsule_rotation(truth.capsule_axis_dir,
+                                                      truth.capsule_moment_dir)
 
 
 class CapsuleMarker:
@@ -549,11 +546,11 @@ class TwistStripe:
                                      font_screen_scale=0.75, visible=False)
         self._key: tuple | None = None
 
-    def update(self, truth: dict) -> None:
-        s_c, psi = truth.get("s_m"), truth.get("twist_rad")
-        if s_c is None or psi is None:
+    def update(self, truth: SimTruth | None) -> None:
+        if truth is None or not (math.isfinite(truth.s_m) and math.isfinite(truth.twist_rad)):
             self.hide()
             return
+        s_c, psi = truth.s_m, truth.twist_rad
         key = (round(float(s_c), 3), round(math.degrees(float(psi))))
         if key == self._key:
             return
@@ -653,7 +650,7 @@ class SceneView:
         else:
             self.error.hide()
         if self.twist is not None and self.updates % SLOW_EVERY_UPDATES == 0:
-            self.twist.update(snap.truth or {})
+            self.twist.update(snap.truth)
         heading = _finite3(snap.heading)
         if p_c is not None and heading is not None:
             self.heading_arrow.update(p_c, heading)
@@ -696,7 +693,7 @@ class SceneView:
             self.trail.add(p_c)
         return p_c
 
-    def _update_ghost(self, truth: dict | None) -> np.ndarray | None:
+    def _update_ghost(self, truth: SimTruth | None) -> np.ndarray | None:
         """Show the simulated truth; returns its position (m) or None."""
         pose = truth_pose(truth)
         if pose is None:

@@ -14,7 +14,7 @@ from enum import StrEnum
 import numpy as np
 
 from core.schedules import Mode
-from core.types import CapsuleEstimate
+from core.types import CapsuleEstimate, SimTruth
 
 
 class ControllerState(StrEnum):
@@ -177,9 +177,10 @@ class Snapshot:
     warning_codes: tuple[str, ...] = ()
     tick_ms: float = 0.0  # compute time of this tick
     loop_hz: float = 0.0  # measured tick rate
-    #: simulation only: hardware.sim.world.SimWorld.truth() — "capsule_position" (3,) m,
-    #: "s_m", "twist_rad", "peak_twist_rad", forces in N, … (SI, units in every key)
-    truth: dict | None = None
+    #: simulation only (None on hardware): the world's ground truth after the tick,
+    #: hardware.sim.world.SimWorld.truth() — capsule_position_m, s_m, twist_rad, loads in
+    #: N, … (SI, the unit in each field's name; recorded as /sim/truth)
+    truth: SimTruth | None = None
     #: s, time.monotonic() when the snapshot was published: a display compares it with
     #: its own clock to tell a live loop from a stopped one
     published_monotonic: float = 0.0

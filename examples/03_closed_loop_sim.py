@@ -8,7 +8,8 @@ browser and no wall clock: 20 simulated seconds take a few seconds.
 
 The controller only sees what the real one would: raw sensor frames, from which it
 localizes the capsule and infers its heading, and the arm's and the motor's feedback.
-The simulation's ground truth (``system.world.truth()``) is read here only to compare.
+The simulation's ground truth (``system.world.truth()``, a ``core.types.SimTruth``) is read
+here only to compare.
 
 Run it:
 
@@ -43,7 +44,7 @@ def main(tube: str = "phantom", mode: str = "RRMA", seconds: float = 20.0, seed:
     """
     config = SystemConfig(sim=SimConfig(tube=tube, seed=seed))
     with build_system(config, runner="fast") as system:
-        s0 = system.world.truth()["s_m"]  # m along the tube, the capsule's start
+        s0 = system.world.truth().s_m  # m along the tube, the capsule's start
         system.controller.submit(Command(CommandKind.SET_PARAMS, {"mode": mode},
                                          client="example"))
         system.controller.submit(Command(CommandKind.START, client="example"))
@@ -61,22 +62,22 @@ def main(tube: str = "phantom", mode: str = "RRMA", seconds: float = 20.0, seed:
 
     for t, state in states:
         print(f"{t:6.2f} s  {str(state).upper()}")
-    progress_mm = 1e3 * (truth["s_m"] - s0)
-    print(f"after {truth['t']:.1f} s simulated: state {str(snap.state).upper()}"
+    progress_mm = 1e3 * (truth.s_m - s0)
+    print(f"after {truth.t_s:.1f} s simulated: state {str(snap.state).upper()}"
           + (f" ({snap.reason})" if snap.reason else ""))
     print(f"travelled (controller's estimate): {snap.travelled_m * 1e3:.1f} mm, "
           f"speed {snap.speed_m_s * 1e3:.1f} mm/s")
     print(f"true progress: {progress_mm:.1f} mm of the {length_m * 1e3:.0f} mm tube "
-          f"({100 * truth['progress']:.0f} % of the way)"
-          + (", reached the end" if truth["finished"] else ""))
+          f"({100 * truth.progress_fraction:.0f} % of the way)"
+          + (", reached the end" if truth.finished else ""))
     return {
         "state": str(snap.state),
         "states": [str(s) for _, s in states],
         "travelled_mm": snap.travelled_m * 1e3,
         "speed_mm_s": snap.speed_m_s * 1e3,
         "true_progress_mm": progress_mm,
-        "finished": bool(truth["finished"]),
-        "sim_seconds": float(truth["t"]),
+        "finished": truth.finished,
+        "sim_seconds": truth.t_s,
     }
 
 

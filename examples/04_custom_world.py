@@ -66,7 +66,7 @@ def run_open_loop(world: SimWorld, mode: str, seconds: float) -> dict:
     truth = world.truth()
     return {"travelled_m": world.s - s0, "time_s": world.t,
             "mean_speed_m_s": (world.s - s0) / world.t,
-            "peak_twist_rad": truth["peak_twist_rad"], "finished": truth["finished"]}
+            "peak_twist_rad": truth.peak_twist_rad, "finished": truth.finished}
 
 
 def main(

@@ -39,6 +39,7 @@ from core.devices import DeviceUnavailable, UnsupportedCommand
 from core.localization import Localizer
 from core.runner import FastRunner, RealtimeRunner
 from core.session import RecordingStatus, SessionGeometry
+from core.types import SimTruth
 from hardware.config import SystemConfig, load_config
 from hardware.opening import Devices, open_devices
 
@@ -113,19 +114,6 @@ def selfcal_file(config: SystemConfig) -> Path | None:
     return selfcal_path(config.source)
 
 
-def truth_json(truth: dict) -> dict:
-    """The simulated world's truth as JSON-able values (arrays → lists)."""
-    out: dict[str, Any] = {}
-    for k, v in truth.items():
-        if isinstance(v, np.ndarray):
-            out[k] = v.tolist()
-        elif isinstance(v, bool | int | float | str) or v is None:
-            out[k] = v
-        elif isinstance(v, np.generic):
-            out[k] = v.item()
-    return out
-
-
 class FrameTap:
     """Keeps the latest frame (called from the control loop: O(1)); ``magnitudes()``
     returns |B| per sensor (N,) T, calibrated, NaN for invalid sensors, or None."""
@@ -194,7 +182,7 @@ class InProcessSession:
         self._world = world
         self._runner, self._rebuild = runner, rebuild
         self.recorder = recorder  # the session's core.recording.Recorder (None: none)
-        self._truth: dict | None = None
+        self._truth: SimTruth | None = None
         self.tap = tap
         if world is not None:
             controller.subscribe(self._on_snapshot)
@@ -221,7 +209,7 @@ class InProcessSession:
         return self.controller.params
 
     @property
-    def truth(self) -> dict | None:
+    def truth(self) -> SimTruth | None:
         """The simulated world's truth after the latest tick (None on hardware)."""
         return self._truth
 
@@ -285,7 +273,7 @@ class System:
     def array(self):
         return self.devices.array
 
-    def truth(self) -> dict | None:
+    def truth(self) -> SimTruth | None:
         """The simulated world's ground truth now, or None on hardware."""
         return None if self.world is None else self.world.truth()
 
@@ -513,10 +501,10 @@ def attach_recorder(system: System, rec):
             truth = source.truth
             if truth is None:  # (only if the session subscribed after us)
                 truth = world.truth()
-            rec.write_snapshot(dataclasses.replace(s, truth=truth_json(truth)))
+            rec.write_snapshot(dataclasses.replace(s, truth=truth))
     else:
         def on_snapshot(s: Snapshot) -> None:
-            rec.write_snapshot(dataclasses.replace(s, truth=truth_json(world.truth())))
+            rec.write_snapshot(dataclasses.replace(s, truth=world.truth()))
     unsubscribe = [ctl.subscribe_frames(rec.write_frame), ctl.subscribe_commands(
         rec.write_command), ctl.subscribe(on_snapshot)]
 

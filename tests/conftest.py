@@ -1,8 +1,8 @@
-"""Shared test helpers: waiting on events (never on the wall clock alone) and a
-stand-in live session validated by the real rules.
+"""Shared test helpers: waiting on events (never on the wall clock alone), a stand-in
+live session validated by the real rules and a simulated ground truth to put in a snapshot.
 
-Import them as ``from conftest import StandInSession, wait_for`` (tests/ is on sys.path
-under pytest).
+Import them as ``from conftest import StandInSession, make_truth, wait_for`` (tests/ is on
+sys.path under pytest).
 """
 
 from __future__ import annotations
@@ -11,9 +11,12 @@ import dataclasses
 import threading
 import time
 
+import numpy as np
+
 from core.control_types import Command, CommandKind, OperatorParams, Snapshot
 from core.controller.config import ControllerConfig, apply_changes
 from core.session import RecordingStatus
+from core.types import SimTruth
 
 
 def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
@@ -99,6 +102,20 @@ class StandInSession:
 
     def reset_world(self) -> None:
         raise NotImplementedError("a stand-in session has no world to reset")
+
+
+def make_truth(**fields) -> SimTruth:
+    """A :class:`core.types.SimTruth` of a capsule at rest 8 cm above the array's centre,
+    along x̂ with its moment along ŷ, untwisted, nothing loaded; ``fields`` (SimTruth
+    field names, SI) override any of it."""
+    base: dict = {name: 0.0 for name in (f.name for f in dataclasses.fields(SimTruth))}
+    base.update(capsule_position_m=np.array([0.0, 0.0, 0.08]),
+                capsule_axis_dir=np.array([1.0, 0.0, 0.0]),
+                capsule_moment_dir=np.array([0.0, 1.0, 0.0]), magnetic_force_N=np.zeros(3),
+                s_m=0.0175, lumen_radius_m=0.012, pole_slip_count=0,
+                twist_limit_exceeded=False, synchronous=True, finished=False)
+    base.update(fields)
+    return SimTruth(**base)
 
 
 #: modules whose every test starts a process of its own (the UR emulator, the loop

@@ -499,12 +499,12 @@ def test_closed_loop_auto_makes_progress_on_the_simulated_colon():
     events: list[str] = []
     with trial_system(spec) as system:
         world, ctl = system.world, system.controller
-        s0 = world.truth()["s_m"]
+        s0 = world.truth().s_m
         ctl.subscribe(lambda s: events.extend(s.autopilot_events))
         ctl.submit(Command(CommandKind.START, client="test"))
         snap = system.runner.run(duration=70.0)
-        travelled = world.truth()["s_m"] - s0
-    assert snap.state == ControllerState.PROPELLING or world.truth()["finished"]
+        travelled = world.truth().s_m - s0
+    assert snap.state == ControllerState.PROPELLING or world.truth().finished
     assert travelled >= 0.010, (travelled, events)
     assert events and all(":" in e for e in events)  # every change with its reason
     validate_params(snap.params, CFG)

@@ -49,7 +49,7 @@ def test_commands_reach_the_loop_and_the_snapshots_come_back(proc):
     proc.submit(Command(CommandKind.START, client="test"))
     wait_for(lambda: proc.snapshot.state == ControllerState.PROPELLING, 90, "propelling")
     snap = proc.snapshot
-    assert snap.truth is not None and "twist_rad" in snap.truth  # the simulated truth rides
+    assert snap.truth is not None and math.isfinite(snap.truth.twist_rad)  # the truth rides
     assert proc.field_magnitudes().shape == (len(proc.sensor_positions),)
     stats = wait_for(proc.loop_stats, 5, "the runner's statistics")
     assert stats["period_s"] == pytest.approx(0.01) and stats["ticks"] > 0

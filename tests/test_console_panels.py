@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import trimesh
 import viser
-from conftest import StandInSession
+from conftest import StandInSession, make_truth
 
 from console import meshes
 from console.app import STATUS_EVERY as STATUS_EVERY_STEPS
@@ -504,8 +504,8 @@ def test_scene_follows_the_snapshot(server):
     sp = grid_positions()
     centreline = np.stack([np.linspace(-0.2, 0.2, 30), np.zeros(30), np.full(30, 0.05)], 1)
     view = SceneView(server.scene, sp, tube=(centreline, np.full(30, 0.008)))
-    snap = make_snapshot(truth={"capsule_position": np.array([0.0, 0.0, 0.05]),
-                                "capsule_axis": np.array([1.0, 0.0, 0.0])})
+    snap = make_snapshot(truth=make_truth(capsule_position_m=np.array([0.0, 0.0, 0.05]),
+                                          capsule_axis_dir=np.array([1.0, 0.0, 0.0])))
     view.update(snap, field_T=np.full(len(sp), 1e-3))
     np.testing.assert_allclose(view.capsule.node.position, snap.estimate.position)
     np.testing.assert_allclose(view.actuator.frame.position, snap.actuator_actual)
@@ -681,16 +681,18 @@ def test_field_tap_and_truth_merge():
         def submit(self, cmd):
             self.sent.append(cmd)
 
+    truth = make_truth(capsule_position_m=np.zeros(3))
+
     class World:
         def truth(self):
-            return {"capsule_position": np.zeros(3)}
+            return truth
 
     ctl = Ctl()
     src = InProcessSession(ctl, World())
     assert src.snapshot is None
     ctl.snapshot = make_snapshot()
     ctl.subs[0](ctl.snapshot)
-    assert src.snapshot.truth == {"capsule_position": pytest.approx(np.zeros(3))}
+    assert src.snapshot.truth is truth  # the one captured after the tick
     src.submit(Command(CommandKind.STOP))
     assert ctl.sent[0].kind == CommandKind.STOP
 
@@ -1048,7 +1050,7 @@ def test_progress_along_the_simulated_tube_and_the_minimap():
     from console.indicators import MotionReport, tube_progress_text
     from console.minimap import minimap_svg
 
-    truth = {"s_m": 0.1234, "progress": 0.62, "finished": True}
+    truth = make_truth(s_m=0.1234, progress_fraction=0.62, finished=True)
     text = tube_progress_text(truth, 0.155, MotionReport(tube_since_start_mm=45.0))
     assert text == ("Along the tube (sim): centre at 123 mm of 155 mm (62 % of the way to "
                     "the end) · "
@@ -1165,8 +1167,8 @@ def test_the_scene_shows_the_truth_error_the_quality_and_the_tube_twist(server):
     view = SceneView(server.scene, sp, tube=(c, np.full(n_pts, 0.008)))
     snap = make_snapshot()
     p_true = snap.estimate.position + np.array([0.003, 0.004, 0.0])  # 5 mm off
-    truth = {"capsule_position": p_true, "capsule_axis": snap.heading, "s_m": 0.22,
-             "twist_rad": math.pi}
+    truth = make_truth(capsule_position_m=p_true, capsule_axis_dir=snap.heading, s_m=0.22,
+                       twist_rad=math.pi)
     for _ in range(5):  # (the twist is redrawn every few updates)
         view.update(replace(snap, truth=truth))
     assert view.error.label.visible and "error 5.0 mm" in view.error.label.text
@@ -1179,7 +1181,7 @@ def test_the_scene_shows_the_truth_error_the_quality_and_the_tube_twist(server):
     assert view.twist.node.visible and "+180°" in view.twist.label.text
     assert view.twist.label.visible and tuple(view.twist.node.colors[0, 0]) == (192, 57, 43)
     for _ in range(5):  # untwisted: the stripe stays (straight, green), the label goes
-        view.update(replace(snap, truth={**truth, "twist_rad": 0.0}))
+        view.update(replace(snap, truth=replace(truth, twist_rad=0.0)))
     assert view.twist.node.visible and not view.twist.label.visible
 
 

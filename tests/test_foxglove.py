@@ -185,7 +185,7 @@ def test_nan_estimates_and_readings_give_valid_messages_without_the_lost_parts()
     enc.frame(dataclasses.replace(frame, readings=readings))
     snap = dataclasses.replace(
         snap, estimate=dataclasses.replace(snap.estimate, position=nan3, moment_dir=nan3),
-        truth={"capsule_position": [math.nan] * 3}, theta_ax=math.nan)
+        truth=dataclasses.replace(snap.truth, capsule_position_m=nan3), theta_ax=math.nan)
     out = enc.snapshot(snap, 1_800_000_000_000_000_000)
     topics = [topic for topic, _m in out]
     assert POSE_TOPIC not in topics and TF_TOPIC in topics and SCENE_TOPIC in topics
@@ -277,7 +277,7 @@ def test_the_project_reader_speaks_the_controller_clock(session):
         assert t0 == pytest.approx(0.01) and t1 == pytest.approx(SIM_SECONDS)
         snap = rd.seek(1.0)
         assert snap.t == pytest.approx(1.0)
-        assert snap.truth is not None and snap.truth["capsule_position"] is not None
+        assert snap.truth is not None and np.isfinite(snap.truth.capsule_position_m).all()
         assert [m.t for m in rd.iter("/array/frame", start=2.0, end=2.03)] == \
             pytest.approx([2.0, 2.01, 2.02])
         counts = rd.message_counts()

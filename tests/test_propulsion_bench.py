@@ -121,7 +121,8 @@ def test_record_writes_one_mcap_per_run(tmp_path):
         snaps = list(r.snapshots())
     assert counts.get("/array/frame", 0) >= 100  # 1.5 s at 100 Hz
     assert len(snaps) >= 100
-    assert snaps[-1].truth is not None and "capsule_position" in snaps[-1].truth
+    truth = snaps[-1].truth
+    assert truth is not None and all(map(math.isfinite, truth.capsule_position_m))
 
 
 #: what a recording may change: how long the run took on this machine

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import dataclasses
 import errno
 import json
 import math
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import make_truth
 
 from core.control_types import (
     Command,
@@ -39,8 +41,8 @@ from core.recording import (
     snapshot_from_messages,
     snapshot_messages,
 )
-from core.schedules import Mode
-from core.types import CapsuleEstimate, MagFrame, SensorCalibration
+from core.schedules import Mode, ScheduleParams
+from core.types import CapsuleEstimate, MagFrame, SensorCalibration, SimTruth
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -88,8 +90,10 @@ def make_snapshot(k: int) -> Snapshot:
         warnings=("slow",) if k == 3 else (),
         tick_ms=0.8,
         loop_hz=100.0,
-        truth={"capsule_position": [0.001 * k, -0.02, 0.1], "capsule_axis": [1.0, 0.0, 0.0],
-               "capsule_moment_dir": [0.0, math.cos(k), math.sin(k)], "twist_deg": 0.5 * k},
+        truth=make_truth(t_s=t, capsule_position_m=[0.001 * k, -0.02, 0.1],
+                         capsule_moment_dir=[0.0, math.cos(k), math.sin(k)],
+                         twist_rad=math.radians(0.5 * k), lag_rad=math.nan if k == 5 else 0.1,
+                         pole_slip_count=k // 20, finished=k == 59),
     )
 
 
@@ -283,6 +287,60 @@ def test_snapshot_split_is_invertible():
         msgs = dict(snapshot_messages(s))
         json.dumps(msgs, allow_nan=False)
         assert_snapshot_equal(s, snapshot_from_messages(msgs))
+
+
+#: the /sim/truth message's keys (and order) since the first simulated session
+TRUTH_KEYS = [
+    "t", "capsule_position", "capsule_axis", "capsule_moment_dir", "s_m", "progress",
+    "speed_m_s", "lateral_offset_m", "lateral_speed_m_s", "yaw_rad", "yaw_rate_rad_s",
+    "roll_rad", "roll_rate_rad_s", "twist_rad", "twist_rate_rad_s", "peak_twist_rad",
+    "twist_limit_exceeded", "normal_force_N", "normal_bottom_N", "normal_top_N",
+    "normal_side_N", "twist_constriction_N", "friction_N", "friction_axial_N", "film_axial_N",
+    "nose_force_N", "friction_torque_N_m", "slip_m_s", "env_resistance_N", "magnetic_force_N",
+    "magnetic_force_axial_N", "magnetic_torque_axial_N_m", "magnetic_torque_yaw_N_m",
+    "pole_slips", "lag_rad", "lumen_radius_m", "synchronous", "finished",
+]
+
+
+def test_a_recording_gives_back_the_worlds_truth(tmp_path):
+    """The simulated world's SimTruth, recorded with its snapshot, reads back as an equal
+    SimTruth (NaN as null and back); the /sim/truth message keeps the recorded keys, in
+    their order, with the world's time as its t."""
+    from hardware.sim.world import OpenLoop, SimWorld
+
+    world = SimWorld("colon155", seed=1, sensors=False)
+    loop = OpenLoop(world, ScheduleParams(mode=Mode.RRMA))
+    path, truths = tmp_path / "truth.mcap", []
+    with Recorder(path) as rec:
+        for k in range(30):
+            loop.tick()
+            tr = world.truth()
+            if k == 7:  # a quantity the world could not compute reads back as NaN
+                tr = dataclasses.replace(tr, lag_rad=math.nan,
+                                         magnetic_force_N=[0.0, math.nan, 0.0])
+            truths.append(tr)
+            rec.write_snapshot(dataclasses.replace(make_snapshot(k), truth=tr))
+    with RecordingReader(path) as rd:
+        got = [s.truth for s in rd.snapshots()]
+        msgs = [m.data for m in rd.iter("/sim/truth")]
+    assert got == truths and all(isinstance(t, SimTruth) for t in got)
+    assert np.isnan(got[7].lag_rad) and np.isnan(got[7].magnetic_force_N[1])
+    assert [list(m) for m in msgs] == [["t", "tick", *TRUTH_KEYS[1:]]] * 30
+    assert [m["t"] for m in msgs] == [t.t_s for t in truths]
+    assert msgs[7]["lag_rad"] is None and msgs[3]["pole_slips"] == truths[3].pole_slip_count
+    assert msgs[3]["capsule_position"] == truths[3].capsule_position_m.tolist()
+
+
+def test_a_truth_from_an_older_recording_fills_what_it_lacks():
+    """A /sim/truth message from before a field existed: the missing numbers read as NaN,
+    flags as False, the slips as 0; keys no field has are ignored."""
+    tr = SimTruth.from_record({"t": 1.5, "tick": 150, "capsule_position": [0.0, 0.01, 0.08],
+                               "s_m": 0.05, "twist_deg": 3.0, "finished": True})
+    assert tr.t_s == 1.5 and tr.s_m == 0.05 and tr.finished and not tr.synchronous
+    np.testing.assert_array_equal(tr.capsule_position_m, [0.0, 0.01, 0.08])
+    assert np.isnan(tr.normal_side_N) and np.isnan(tr.capsule_axis_dir).all()
+    assert tr.pole_slip_count == 0
+    assert list(tr.to_record()) == TRUTH_KEYS
 
 
 def test_non_finite_values_become_null_and_come_back_as_nan(tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 from core import actuation, analysis, magnetics, tissue_figures
 from core.layout import ARM_BASE_IN_BED_M
 from core.schedules import Mode, ScheduleParams
+from core.types import SimTruth
 from hardware.sim.params import WorldParams
 from hardware.sim.tissue import TissueTwist, TwistCoefficients, twist_step
 from hardware.sim.tubes import Tube
@@ -187,16 +189,16 @@ def test_capsule_at_rest_under_gravity_stays_put():
     for _ in range(200):
         w.step(0.01)
     tr = w.truth()
-    assert tr["s_m"] == s0 and tr["speed_m_s"] == 0.0
-    assert tr["roll_rad"] == pytest.approx(phi0, abs=1e-12)
-    assert abs(tr["twist_rad"]) < 1e-12
-    assert abs(tr["lateral_offset_m"]) < 1e-15 and abs(tr["yaw_rad"]) < 1e-12
+    assert tr.s_m == s0 and tr.speed_m_s == 0.0
+    assert tr.roll_rad == pytest.approx(phi0, abs=1e-12)
+    assert abs(tr.twist_rad) < 1e-12
+    assert abs(tr.lateral_offset_m) < 1e-15 and abs(tr.yaw_rad) < 1e-12
     # the trough carries weight and drape, the drape lies on top: nothing is distended
     p = w.params
     wd, weight = p.drape_weight_N(), p.capsule_mass_kg * p.gravity_m_s2
-    assert tr["normal_bottom_N"] == pytest.approx(weight + wd, rel=1e-9)
-    assert tr["normal_top_N"] == pytest.approx(wd, rel=1e-9)
-    assert tr["normal_force_N"] == pytest.approx(weight + 2 * wd, rel=1e-9)
+    assert tr.normal_bottom_N == pytest.approx(weight + wd, rel=1e-9)
+    assert tr.normal_top_N == pytest.approx(wd, rel=1e-9)
+    assert tr.normal_force_N == pytest.approx(weight + 2 * wd, rel=1e-9)
 
 
 def _slide_threshold(p: WorldParams) -> float:
@@ -222,7 +224,7 @@ def test_without_rotation_it_slides_only_when_the_axial_force_exceeds_mu_n(facto
     assert w.v == pytest.approx(-a * t_run, rel=1e-6)
     assert w.s - s0 == pytest.approx(-0.5 * a * t_run**2, rel=2e-3)
     tr = w.truth()
-    assert tr["friction_N"] == pytest.approx(p.mu * tr["normal_force_N"], rel=1e-9)
+    assert tr.friction_N == pytest.approx(p.mu * tr.normal_force_N, rel=1e-9)
 
 
 def test_the_nose_term_holds_until_the_pull_exceeds_mu_n_plus_f_h():
@@ -256,11 +258,11 @@ def test_distension_holds_the_capsule_only_in_a_stricture():
     for _ in range(20):
         w.step(0.01)
     tr = w.truth()
-    assert tr["normal_force_N"] > p.distension_load_N(0.0065) > 9.0
+    assert tr.normal_force_N > p.distension_load_N(0.0065) > 9.0
     assert abs(w.s - 0.0175) < 1e-6
     loose = SimWorld("straight", params=p, sensors=False)
     loose.step(0.01)
-    assert loose.truth()["normal_force_N"] < 0.2  # the loose colon: two orders below
+    assert loose.truth().normal_force_N < 0.2  # the loose colon: two orders below
 
 
 def test_magnetic_force_and_torque_match_core_magnetics():
@@ -292,9 +294,31 @@ def test_magnetic_force_and_torque_match_core_magnetics():
     assert yaw == pytest.approx(float(tau @ np.cross(t, nl)), rel=1e-6, abs=1e-15)
     # over one chunk the frozen coefficients stay within 2 % of the exact force
     tr = w.truth()
-    np.testing.assert_allclose(tr["magnetic_force_N"], f, rtol=0.02, atol=2e-4 * np.linalg.norm(f))
+    np.testing.assert_allclose(tr.magnetic_force_N, f, rtol=0.02, atol=2e-4 * np.linalg.norm(f))
     # the fast moment equals eq. (2) from core.actuation
     np.testing.assert_allclose(src.actuator_moment, w.actuator_moment_vector(), rtol=1e-12)
+
+
+def test_truth_is_one_immutable_record_of_the_state():
+    """truth() is a core.types.SimTruth of the state now, computed once per state (every
+    caller shares it: it cannot be changed), a new one once the world moves."""
+    w = SimWorld("colon155", sensors=False)
+    _run(w, "RRMA", 0.2)
+    tr = w.truth()
+    assert isinstance(tr, SimTruth) and w.truth() is tr
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        tr.s_m = 0.0  # type: ignore[misc]
+    with pytest.raises(ValueError, match="read-only"):
+        tr.capsule_position_m[0] = 0.0
+    pos, axis, mdir = w.capsule_pose()
+    np.testing.assert_array_equal(tr.capsule_position_m, pos)
+    np.testing.assert_array_equal(tr.capsule_axis_dir, axis)
+    np.testing.assert_array_equal(tr.capsule_moment_dir, mdir)
+    assert (tr.t_s, tr.s_m, tr.roll_rad, tr.twist_rad, tr.lateral_offset_m, tr.yaw_rad) == (
+        w.t, w.s, w.phi, w.psi, w.y, w.chi)
+    assert tr.pole_slip_count == w.pole_slips and tr.synchronous == w.synchronous
+    w.step(0.01)
+    assert w.truth() is not tr and w.truth().t_s == pytest.approx(tr.t_s + 0.01)
 
 
 def test_the_field_coefficients_are_core_magnetics_dipole():
@@ -368,7 +392,7 @@ def test_rotating_field_is_followed_when_slow_and_lost_when_too_fast():
     # 1500°/s on a wall that does not turn
     p = fast.params
     tq_needed = p.roll_drag_torque_N_m(p.capsule_radius_m * math.radians(1500.0),
-                                       fast.truth()["normal_force_N"])
+                                       fast.truth().normal_force_N)
     src = fast.sources()
     b = magnetics.dipole_field(src.capsule_position, src.actuator_position, src.actuator_moment)
     b_perp = b - (b @ src.capsule_axis) * src.capsule_axis
@@ -390,7 +414,7 @@ def test_roll_drag_stays_below_the_torque_capacity_at_the_papers_point():
         cap = min(cap, p.capsule_moment_Am2 * math.hypot(b1, b2))
     for _ in range(100):
         w.step(0.01)
-        n_max = max(n_max, w.truth()["normal_force_N"])
+        n_max = max(n_max, w.truth().normal_force_N)
     drag = p.roll_drag_torque_N_m(p.capsule_radius_m * math.radians(360.0), n_max, 0.0025)
     assert 1.7e-3 < cap < 2.2e-3
     assert drag < 0.5 * cap, (drag, cap)
@@ -407,13 +431,13 @@ def test_a_constant_speed_push_gives_mu_n_plus_film_plus_nose():
         for _ in range(30):
             w.step(0.01)
         tr = w.truth()
-        n = tr["normal_force_N"]
+        n = tr.normal_force_N
         film = p.film_coefficient_N_s_m * (v / p.film_ref_speed_m_s) ** (p.film_exponent - 1) * v
         expect = p.mu * n + film + p.nose_resistance_N
-        assert tr["friction_axial_N"] == pytest.approx(expect, rel=1e-6)
-        assert tr["film_axial_N"] == pytest.approx(film, rel=1e-6)
-        assert tr["nose_force_N"] == pytest.approx(p.nose_resistance_N, rel=1e-9)
-        assert tr["friction_axial_N"] == pytest.approx(p.axial_resistance_N(v, n), rel=1e-6)
+        assert tr.friction_axial_N == pytest.approx(expect, rel=1e-6)
+        assert tr.film_axial_N == pytest.approx(film, rel=1e-6)
+        assert tr.nose_force_N == pytest.approx(p.nose_resistance_N, rel=1e-9)
+        assert tr.friction_axial_N == pytest.approx(p.axial_resistance_N(v, n), rel=1e-6)
     w.drive(None)
 
 
@@ -430,14 +454,14 @@ def test_rotation_divides_the_axial_coulomb_part_by_omega_r_over_v():
     for _ in range(30):
         w.step(0.01)
     tr = w.truth()
-    n = tr["normal_force_N"]
+    n = tr.normal_force_N
     coulomb = p.mu * n * v / u
     film = p.film_coefficient_N_s_m * (u / p.film_ref_speed_m_s) ** (p.film_exponent - 1) * v
-    assert tr["friction_axial_N"] == pytest.approx(coulomb + film + p.nose_resistance_N, rel=1e-6)
+    assert tr.friction_axial_N == pytest.approx(coulomb + film + p.nose_resistance_N, rel=1e-6)
     assert coulomb == pytest.approx(p.mu * n / (omega * r / v), rel=2e-3)
     still = p.axial_resistance_N(v, n)
-    assert tr["friction_axial_N"] < 0.6 * still
-    assert tr["friction_axial_N"] - p.nose_resistance_N < 0.25 * (still - p.nose_resistance_N)
+    assert tr.friction_axial_N < 0.6 * still
+    assert tr.friction_axial_N - p.nose_resistance_N < 0.25 * (still - p.nose_resistance_N)
     w.drive(None)
 
 
@@ -456,8 +480,8 @@ def test_a_fixed_end_twist_presses_with_the_stated_constriction_load():
         for _ in range(30):
             w.step(0.01)
         tr = w.truth()
-        assert tr["twist_rad"] == psi
-        out.append((tr["normal_force_N"], tr["twist_constriction_N"], tr["friction_axial_N"]))
+        assert tr.twist_rad == psi
+        out.append((tr.normal_force_N, tr.twist_constriction_N, tr.friction_axial_N))
         w.drive(None)
     (n0, c0, f0), *twisted = out
     assert c0 == 0.0
@@ -476,12 +500,12 @@ def test_friction_only_dissipates_and_stays_within_the_slip_law():
     for _ in range(150):
         loop.tick()
         tr = w.truth()
-        assert tr["friction_axial_N"] * tr["speed_m_s"] >= -1e-15
-        slip = tr["roll_rate_rad_s"] - tr["twist_rate_rad_s"]
-        assert tr["friction_torque_N_m"] * slip >= -1e-15
-        bound = p.mu * (1 + 3 * p.mu_variation) * tr["normal_force_N"]
-        bound += p.film_force_N(max(tr["slip_m_s"], 1e-3)) * 3 + p.nose_resistance_N
-        assert tr["friction_N"] <= bound + 1e-12
+        assert tr.friction_axial_N * tr.speed_m_s >= -1e-15
+        slip = tr.roll_rate_rad_s - tr.twist_rate_rad_s
+        assert tr.friction_torque_N_m * slip >= -1e-15
+        bound = p.mu * (1 + 3 * p.mu_variation) * tr.normal_force_N
+        bound += p.film_force_N(max(tr.slip_m_s, 1e-3)) * 3 + p.nose_resistance_N
+        assert tr.friction_N <= bound + 1e-12
 
 
 def _energy(w: SimWorld) -> float:
@@ -570,15 +594,15 @@ def test_the_trough_and_the_side_wall_restore_the_capsule():
         w.step(0.01)
     assert 0.0 <= w.y < 0.006 and 0.0 <= w.chi < 0.3
     # the remaining offset is held by static friction: k_y·y ≤ μN
-    n = w.truth()["normal_force_N"]
-    kb = w.truth()["normal_bottom_N"] / p.trough_radius_m
+    n = w.truth().normal_force_N
+    kb = w.truth().normal_bottom_N / p.trough_radius_m
     assert kb * w.y <= p.mu * n * 1.01
     room = p.lateral_room_m(w.tube.radius(w.s))
     w.place_capsule(0.15)
     w.y = room + 0.002
     w.step(0.002)
     tr = w.truth()
-    assert tr["normal_side_N"] > 0 and w.ydot < 0
+    assert tr.normal_side_N > 0 and w.ydot < 0
 
 
 # ------------------------------------------------------------------------------
@@ -607,7 +631,7 @@ def test_world_twist_is_the_tissue_kernel_under_the_wall_torque():
     for _ in range(20):
         before = (w.psi, w.psi_k, w.psi_f)
         loop.tick()
-        torque = w.truth()["friction_torque_N_m"]
+        torque = w.truth().friction_torque_N_m
         expect = twist_step(*before, torque, 0.01, c.k1, c.k2, c.c0, c.c2, c.c3)
         assert (w.psi, w.psidot, w.psi_k, w.psi_f) == pytest.approx(expect, rel=1e-12, abs=1e-18)
         tw = TissueTwist(c)
@@ -626,8 +650,8 @@ def test_a_stick_passes_the_full_magnetic_torque_to_the_wall():
     for _ in range(300):
         loop.tick()
         tr = w.truth()
-        if tr["slip_m_s"] < 1e-12:
-            stuck.append((tr["friction_torque_N_m"], tr["magnetic_torque_axial_N_m"]))
+        if tr.slip_m_s < 1e-12:
+            stuck.append((tr.friction_torque_N_m, tr.magnetic_torque_axial_N_m))
     assert len(stuck) > 50
     for wall, magnet in stuck:
         assert wall == pytest.approx(magnet, rel=0.15)
@@ -663,7 +687,7 @@ def test_crma_accumulates_twist_and_rrma_does_not():
     _run(rrma, "RRMA", 5.0)
     assert rrma.peak_twist <= 1.2 * first
     assert rrma.peak_twist < 0.5 * b
-    assert not rrma.truth()["twist_limit_exceeded"]
+    assert not rrma.truth().twist_limit_exceeded
 
 
 # ------------------------------------------------------------------------------
@@ -714,7 +738,7 @@ def test_finishes_at_the_end_of_the_tube():
     for _ in range(300):
         w.step(0.01)
     tr = w.truth()
-    assert tr["finished"] and tr["progress"] == pytest.approx(1.0)
+    assert tr.finished and tr.progress_fraction == pytest.approx(1.0)
 
 
 def test_close_is_idempotent_and_realtime_pacer_sleeps_to_the_wall_clock():
@@ -744,13 +768,13 @@ def test_steady_rolling_speed_balances_the_resistances():
     w = SimWorld("straight", params=p, sensors=False)
     _run(w, "CRMA", 3.0)
     tr = w.truth()
-    v = tr["speed_m_s"]
-    w_rel = tr["roll_rate_rad_s"] - tr["twist_rate_rad_s"]
+    v = tr.speed_m_s
+    w_rel = tr.roll_rate_rad_s - tr.twist_rate_rad_s
     r = p.capsule_radius_m
-    resist = p.axial_resistance_N(v, tr["normal_force_N"], r * w_rel)
+    resist = p.axial_resistance_N(v, tr.normal_force_N, r * w_rel)
     assert v > 0.001  # mm/s under rotation
-    assert tr["magnetic_force_axial_N"] == pytest.approx(resist, rel=0.03)
-    assert tr["friction_axial_N"] == pytest.approx(resist, rel=0.03)
+    assert tr.magnetic_force_axial_N == pytest.approx(resist, rel=0.03)
+    assert tr.friction_axial_N == pytest.approx(resist, rel=0.03)
 
 
 @pytest.mark.parametrize("name, seed", [("straight", 0), ("colon155", 0), ("intestine", 0),

@@ -49,6 +49,7 @@ from core.recording.foxglove_schemas import (
     PRIMITIVE_KINDS,
     SCENE_UPDATE,
 )
+from core.types import SimTruth
 
 TF_TOPIC = "/foxglove/tf"
 POSE_TOPIC = "/foxglove/capsule_pose"
@@ -597,13 +598,12 @@ def _actuator_pose(s) -> tuple[Vec | None, dict | None]:
     return p_a, actuator_quaternion(axis, float(s.theta_ax))
 
 
-def _truth_pose(truth: dict | None) -> tuple[Vec, dict] | None:
-    """(position, rotation) of the simulated capsule, or None."""
-    if not truth:
+def _truth_pose(truth: SimTruth | None) -> tuple[Vec, dict] | None:
+    """(position, rotation) of the simulated capsule, or None (no truth, or not finite)."""
+    if truth is None:
         return None
-    p = _finite(truth.get("capsule_position"))
-    m = truth.get("capsule_moment_dir", truth.get("capsule_moment"))
-    q = capsule_quaternion(truth.get("capsule_axis"), m) if m is not None else None
+    p = _finite(truth.capsule_position_m)
+    q = capsule_quaternion(truth.capsule_axis_dir, truth.capsule_moment_dir)
     return None if p is None or q is None else (p, q)
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from core.control_types import Command, ControllerState, OperatorParams, Snapshot
 from core.recording.schemas import SNAPSHOT_SPLIT
 from core.schedules import Mode
-from core.types import CapsuleEstimate, MagFrame
+from core.types import CapsuleEstimate, MagFrame, SimTruth
 
 # --------------------------------------------------------------------------
 # Plain JSON
@@ -89,11 +89,13 @@ def metadata_strings(d: dict) -> dict[str, str]:
 
 def snapshot_messages(s: Snapshot) -> list[tuple[str, dict]]:
     """Split a Snapshot into (topic, JSON dict) messages; inverse: snapshot_from_messages."""
-    d = to_jsonable(s)
+    # the truth under its recorded keys (SimTruth.to_record), every other field by name
+    d = {f.name: to_jsonable(getattr(s, f.name)) for f in dataclasses.fields(s)
+         if f.name != "truth"}
     head = {"t": d.pop("t"), "tick": d.pop("tick")}
     out: list[tuple[str, dict]] = []
     est = d.pop("estimate")
-    truth = d.pop("truth", None)
+    truth = None if s.truth is None else to_jsonable(s.truth.to_record())
     split = {topic: {k: d.pop(k, None) for k in keys} for topic, keys in SNAPSHOT_SPLIT.items()}
     out.append(("/controller/state", {**head, **d}))
     if est is None:
@@ -153,10 +155,8 @@ def snapshot_from_messages(msgs: dict[str, dict]) -> Snapshot:
             d.update({k: v for k, v in part.items() if k not in ("t", "tick")})
     loc = msgs.get("/localization")
     d["estimate"] = _estimate_from(loc) if loc is not None else None
-    truth = msgs.get("/sim/truth")
-    d["truth"] = (
-        {k: v for k, v in truth.items() if k not in ("t", "tick")} if truth is not None else None
-    )
+    truth = msgs.get("/sim/truth")  # its t is the world's (the truth's overrides the head)
+    d["truth"] = None if truth is None else SimTruth.from_record(truth)
     vec = _arr
     return _build_dataclass(
         Snapshot,

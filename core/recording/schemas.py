@@ -12,7 +12,8 @@ docs/recordings.md; ``t`` in every message = the controller/array clock, s)::
     /arm/feedback      actuator_actual (m)
     /motor/command     theta_ax (rad, unwrapped)
     /motor/feedback    motor_angle_deg (deg)
-    /sim/truth         simulation ground truth (simulated sessions only)
+    /sim/truth         simulation ground truth (simulated sessions only): core.types.SimTruth
+                       under its recorded keys (SimTruth.to_record)
     /operator          operator actions and parameter changes, with the client
     /events            faults, state changes, recorder notices
     /scene/geometry    what the 3-D view draws that is not in a snapshot: the arm base (m)

@@ -96,10 +96,10 @@ def run_case(spec: dict) -> dict:
             snap = system.runner.step()
             reason = mon.observe(snap)
             roll_max = max(roll_max, abs(snap.net_roll_turns))
-            true_max = max(true_max, abs(float(mon.truth.get("roll_rad", 0.0)) - mon.roll0)
+            true_max = max(true_max, abs(float(mon.truth.roll_rad) - mon.roll0)
                            / (2 * math.pi))
             if slips0 is None and mon.t_prop is not None:
-                slips0 = int(mon.truth.get("pole_slips", 0))
+                slips0 = int(mon.truth.pole_slip_count)
             if reason is None and snap.state == ControllerState.PAUSED \
                     and not snap.reason.startswith("paused by"):
                 reason = "paused"  # any other pause asks the operator too (twist alarm)
@@ -119,7 +119,7 @@ def run_case(spec: dict) -> dict:
                "interventions": asked, "max_abs_net_roll_turns": roll_max,
                "max_abs_true_roll_turns": true_max,
                "net_roll_alarm_turns": float(snap.net_roll_alarm_turns),
-               "pole_slips": int(mon.truth.get("pole_slips", 0)) - (slips0 or 0),
+               "pole_slips": int(mon.truth.pole_slip_count) - (slips0 or 0),
                "final_params": {"theta_ar_deg": math.degrees(snap.params.theta_ar),
                                 "speed_dps": math.degrees(snap.params.speed),
                                 "alpha_deg": math.degrees(snap.params.alpha),

@@ -194,7 +194,7 @@ def trial_system(spec: dict, recording: str | None = None):
     seed = int(spec["seed"])
     world = SimWorld(tube=spec["tube"], seed=seed,
                      params=dataclasses.replace(WorldParams(), **(spec.get("world") or {})))
-    heading = operator_heading(world.truth()["capsule_axis"])
+    heading = operator_heading(world.truth().capsule_axis_dir)
     config = SystemConfig(sim=SimConfig(tube=spec["tube"], seed=seed,
                                         motor_link=spec.get("can", "inline")))
     meta = {"tool": "rrma-bench propulsion", "tube": spec["tube"], "seed": str(seed),
@@ -214,8 +214,8 @@ class TrialMonitor:
         self.world = world
         truth0 = world.truth()
         self.t_start = world.t
-        self.s0 = float(truth0["s_m"])
-        self.roll0 = float(truth0.get("roll_rad", 0.0))
+        self.s0 = float(truth0.s_m)
+        self.roll0 = float(truth0.roll_rad)
         self.t_prop: float | None = None
         self.s_prop = self.s0
         self.loc_err: list[float] = []
@@ -232,23 +232,23 @@ class TrialMonitor:
 
         world = self.world
         truth = self.truth = world.truth()
-        self.peak_twist = max(self.peak_twist, abs(float(truth.get("twist_rad", 0.0))))
+        self.peak_twist = max(self.peak_twist, abs(float(truth.twist_rad)))
         est = snap.estimate
         if est is not None and est.ok:
-            self.loc_err.append(float(np.linalg.norm(est.position - truth["capsule_position"])))
+            self.loc_err.append(float(np.linalg.norm(est.position - truth.capsule_position_m)))
         if snap.state == ControllerState.PROPELLING:
             if self.t_prop is None:
-                self.t_prop, self.s_prop = world.t, float(truth["s_m"])
-            self.head_err.append(_angle_deg(snap.heading, truth["capsule_axis"]))
-            y, chi = float(truth.get("lateral_offset_m", 0.0)), float(truth.get("yaw_rad", 0.0))
+                self.t_prop, self.s_prop = world.t, float(truth.s_m)
+            self.head_err.append(_angle_deg(snap.heading, truth.capsule_axis_dir))
+            y, chi = float(truth.lateral_offset_m), float(truth.yaw_rad)
             lat = self.lat
             lat[0] += y
             lat[1] = max(lat[1], abs(y))
             lat[2] += chi
             lat[3] = max(lat[3], abs(chi))
-            lat[4] += float(truth.get("normal_force_N", 0.0))
+            lat[4] += float(truth.normal_force_N)
             lat[5] += 1
-        if truth.get("finished"):
+        if truth.finished:
             # dragged through by the magnet while the controller was still acquiring: the
             # mode never ran, so the run does not score as the mode's success
             return "reached end" if self.t_prop is not None else "reached end while acquiring"
@@ -262,7 +262,7 @@ class TrialMonitor:
         t_end, truth = self.world.t, self.truth
         t0p = self.t_prop if self.t_prop is not None else t_end
         dur = t_end - t0p
-        travelled = float(truth["s_m"]) - (self.s_prop if self.t_prop is not None else self.s0)
+        travelled = float(truth.s_m) - (self.s_prop if self.t_prop is not None else self.s0)
         peak = math.degrees(self.peak_twist)
         return {
             "success": reason == "reached end",
@@ -278,7 +278,7 @@ class TrialMonitor:
             "twist_limit_exceeded": bool(peak > twist_limit_deg),
             "net_roll_turns": float(snap.net_roll_turns),
             "true_net_roll_turns": float(
-                (float(truth.get("roll_rad", 0.0)) - self.roll0) / (2 * math.pi)),
+                (float(truth.roll_rad) - self.roll0) / (2 * math.pi)),
             "mean_loc_error_mm": float(np.mean(self.loc_err) * 1e3) if self.loc_err else None,
             "loc_ok_fraction": float(len(self.loc_err) / max(1, ticks)),
             "mean_heading_error_deg": float(np.mean(self.head_err)) if self.head_err else None,

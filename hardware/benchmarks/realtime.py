@@ -97,7 +97,7 @@ def realtime_system(args, mode: str, record=None):
     return build_system(
         config, runner="realtime", world=world, rt_priority=args.rt_priority,
         controller={"stuck_time": 1e6,
-                    "initial_heading": operator_heading(world.truth()["capsule_axis"])},
+                    "initial_heading": operator_heading(world.truth().capsule_axis_dir)},
         params=OperatorParams(mode=Mode.parse(mode)),
         record=record, record_metadata={"tool": "rrma-bench realtime"},
     )

@@ -43,7 +43,7 @@ from core.control_types import ControllerState, OperatorParams, Snapshot
 from core.layout import grid_positions
 from core.magnetics import dipole_field
 from core.recording import Recorder, RecordingReader
-from core.types import CapsuleEstimate, MagFrame
+from core.types import CapsuleEstimate, MagFrame, SimTruth
 from hardware.provenance import source_provenance
 
 HELP = "recording: MCAP write rate, MB per minute, 100 Hz pacing, replay start-up time"
@@ -51,6 +51,27 @@ HELP = "recording: MCAP write rate, MB per minute, 100 Hz pacing, replay start-u
 PERIOD_S = 0.01  # 100 Hz, the array's rate (paper Sec. IV-A)
 EARTH_T = np.array([2.0e-5, 0.0, -4.4e-5])  # T, typical mid-latitude Earth field (estimate)
 NOISE_T = 0.3e-6  # T, 1-σ sensor noise, ~2 LSB of the AK8963 (0.15 µT/LSB, datasheet)
+
+
+def _truth(t: float, p_c: np.ndarray, m_dir: np.ndarray, roll: float) -> SimTruth:
+    """A simulated session's ground truth (every field, as the world records it) for the
+    capsule at ``p_c`` (m) with the moment along ``m_dir``, rolled by ``roll`` (rad), on
+    the 30 cm tube along x from x = −0.2 m."""
+    s = float(p_c[0]) + 0.2
+    return SimTruth(
+        t_s=t, capsule_position_m=p_c, capsule_axis_dir=np.array([1.0, 0.0, 0.0]),
+        capsule_moment_dir=m_dir, s_m=s, progress_fraction=(s - 0.0175) / 0.265,
+        speed_m_s=0.0025, lateral_offset_m=1e-4, lateral_speed_m_s=0.0, yaw_rad=0.01,
+        yaw_rate_rad_s=0.0, roll_rad=roll, roll_rate_rad_s=math.pi * math.cos(t),
+        twist_rad=0.3 * roll, twist_rate_rad_s=0.3 * math.pi * math.cos(t),
+        peak_twist_rad=0.3 * math.pi, twist_limit_exceeded=False, normal_force_N=0.11,
+        normal_bottom_N=0.1, normal_top_N=0.01, normal_side_N=0.0, twist_constriction_N=0.0,
+        friction_N=0.004, friction_axial_N=0.003, film_axial_N=0.001, nose_force_N=0.002,
+        friction_torque_N_m=2e-5, slip_m_s=0.01, env_resistance_N=0.0,
+        magnetic_force_N=np.array([0.004, 0.0, -0.3]), magnetic_force_axial_N=0.004,
+        magnetic_torque_axial_N_m=1e-4, magnetic_torque_yaw_N_m=1e-6, pole_slip_count=0,
+        lag_rad=0.2, lumen_radius_m=0.012, synchronous=True, finished=False,
+    )
 
 
 class SyntheticSession:
@@ -84,7 +105,7 @@ class SyntheticSession:
             forces={"f_p": np.array([0.05, 0, 0]), "f_l": np.array([0, 0.01, 0]),
                     "f_r": np.array([0, 0, -0.3])},
             tick_ms=1.2, loop_hz=100.0,
-            truth={"capsule_position": p_c.tolist(), "twist_deg": 1.0},
+            truth=_truth(t, p_c, m_c / 0.93, roll),
         )
         return frame, snap
 

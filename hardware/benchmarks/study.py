@@ -246,7 +246,7 @@ def open_loop_trial(spec: dict) -> dict:
             "mean_speed_mm_s": 1e3 * travelled / t if t > 0 else 0.0,
             "peak_twist_deg": peak_deg, "twist_limit_deg": p.twist_limit_deg,
             "twist_limit_exceeded": bool(peak_deg > p.twist_limit_deg),
-            "true_net_roll_turns": tr["roll_rad"] / (2 * math.pi), "sim_seconds": t,
+            "true_net_roll_turns": tr.roll_rad / (2 * math.pi), "sim_seconds": t,
             "wall_seconds": time.perf_counter() - wall0,
             "cpu_seconds": time.process_time() - cpu0}
 

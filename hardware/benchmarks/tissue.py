@@ -75,8 +75,8 @@ def push(world, speed_m_s: float, roll_rad_s: float, seconds: float,
         world.step(0.01)
         if i >= n // 2:
             tr = world.truth()
-            res += tr["friction_axial_N"] + tr["env_resistance_N"]
-            load += tr["normal_force_N"]
+            res += tr.friction_axial_N + tr.env_resistance_N
+            load += tr.normal_force_N
     world.drive(None)
     k = n - n // 2
     return {"resistance_N": res / k, "normal_load_N": load / k, "twist_rad": world.psi}

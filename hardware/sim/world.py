@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from core import actuation
+from core.types import SimTruth
 from hardware.sim.arm import SimArm
 from hardware.sim.contact import ContactLoads, WallContact, side_wall
 from hardware.sim.field_model import (
@@ -211,7 +212,7 @@ class SimWorld:
         (a kinematic push, as a tissue test rig does; its lateral offset and yaw are held
         too), or release it with ``None``. The wall twists under the torque the slip passes
         to it unless ``hold_wall`` (then the roll slip is R·φ̇ exactly);
-        ``truth()["friction_axial_N"]`` is the wall's resistance (Coulomb + film + nose)."""
+        ``truth().friction_axial_N`` is the wall's resistance (Coulomb + film + nose)."""
         self._hold_wall = bool(hold_wall) and speed_m_s is not None
         if speed_m_s is None:
             self._driven = None
@@ -462,18 +463,15 @@ class SimWorld:
             capsule_present=self.capsule_present,
         )
 
-    def truth(self) -> dict:
-        """Ground truth now (SI units; see the keys): a fresh dict, computed once per state
-        (the system and the benchmarks both ask every tick)."""
+    def truth(self) -> SimTruth:
+        """Ground truth now (:class:`core.types.SimTruth`, SI), computed once per state (the
+        system and the benchmarks both ask every tick); immutable, so callers share it."""
         key = (self.t, self.s, self.phi, self.psi, self.y)
         if self._truth_cache is None or self._truth_cache[0] != key:
             self._truth_cache = (key, self._truth_now())
-        out = dict(self._truth_cache[1])
-        for k in ("capsule_position", "capsule_axis", "capsule_moment_dir", "magnetic_force_N"):
-            out[k] = out[k].copy()
-        return out
+        return self._truth_cache[1]
 
-    def _truth_now(self) -> dict:
+    def _truth_now(self) -> SimTruth:
         pos, axis, mdir = self.capsule_pose()
         o = self._out
         fa, fv, fl = o.fmag
@@ -482,46 +480,24 @@ class SimWorld:
         nv = (nl[1] * t[2] - nl[2] * t[1], nl[2] * t[0] - nl[0] * t[2], nl[0] * t[1] - nl[1] * t[0])
         fvec = np.array([fa * t[i] + fv * nv[i] + fl * nl[i] for i in range(3)])
         span = self._s_max - self._s_min
-        return {
-            "t": self.t,
-            "capsule_position": pos,
-            "capsule_axis": axis,
-            "capsule_moment_dir": mdir,
-            "s_m": self.s,
-            "progress": (self.s - self._s_min) / span,
-            "speed_m_s": self.v,
-            "lateral_offset_m": self.y,
-            "lateral_speed_m_s": self.ydot,
-            "yaw_rad": self.chi,
-            "yaw_rate_rad_s": self.chidot,
-            "roll_rad": self.phi,
-            "roll_rate_rad_s": self.phidot,
-            "twist_rad": self.psi,
-            "twist_rate_rad_s": self.psidot,
-            "peak_twist_rad": self.peak_twist,
-            "twist_limit_exceeded": abs(self.psi) > math.radians(self.params.twist_limit_deg),
-            "normal_force_N": o.normal,
-            "normal_bottom_N": o.bottom,
-            "normal_top_N": o.top,
-            "normal_side_N": o.side,
-            "twist_constriction_N": o.constriction,
-            "friction_N": o.friction,
-            "friction_axial_N": o.friction_axial,
-            "film_axial_N": o.film_axial,
-            "nose_force_N": o.nose,
-            "friction_torque_N_m": o.friction_torque,
-            "slip_m_s": o.slip,
-            "env_resistance_N": o.env,
-            "magnetic_force_N": fvec,
-            "magnetic_force_axial_N": fa,
-            "magnetic_torque_axial_N_m": o.tau_m,
-            "magnetic_torque_yaw_N_m": o.tau_yaw,
-            "pole_slips": self.pole_slips,
-            "lag_rad": o.lag,
-            "lumen_radius_m": r0,
-            "synchronous": self.synchronous,
-            "finished": self.finished,
-        }
+        return SimTruth(
+            t_s=self.t, capsule_position_m=pos, capsule_axis_dir=axis, capsule_moment_dir=mdir,
+            s_m=self.s, progress_fraction=(self.s - self._s_min) / span, speed_m_s=self.v,
+            lateral_offset_m=self.y, lateral_speed_m_s=self.ydot,
+            yaw_rad=self.chi, yaw_rate_rad_s=self.chidot,
+            roll_rad=self.phi, roll_rate_rad_s=self.phidot,
+            twist_rad=self.psi, twist_rate_rad_s=self.psidot, peak_twist_rad=self.peak_twist,
+            twist_limit_exceeded=abs(self.psi) > math.radians(self.params.twist_limit_deg),
+            normal_force_N=o.normal, normal_bottom_N=o.bottom, normal_top_N=o.top,
+            normal_side_N=o.side, twist_constriction_N=o.constriction,
+            friction_N=o.friction, friction_axial_N=o.friction_axial,
+            film_axial_N=o.film_axial, nose_force_N=o.nose,
+            friction_torque_N_m=o.friction_torque, slip_m_s=o.slip, env_resistance_N=o.env,
+            magnetic_force_N=fvec, magnetic_force_axial_N=fa,
+            magnetic_torque_axial_N_m=o.tau_m, magnetic_torque_yaw_N_m=o.tau_yaw,
+            pole_slip_count=self.pole_slips, lag_rad=o.lag, lumen_radius_m=r0,
+            synchronous=self.synchronous, finished=self.finished,
+        )
 
 
 class OpenLoop:
