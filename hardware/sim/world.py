@@ -18,15 +18,18 @@ State of the capsule, relative to the tube's centreline at arc length ``s``:
   Burgers body's internal states ``psi_k`` (delayed elastic) and ``psi_f`` (creep).
 
 One :meth:`SimWorld.step` advances in chunks of ≤ ``field_update_s`` (the actuator's
-field and gradient at the capsule are evaluated once per chunk in a bilinear form
+field and force at the capsule are evaluated once per chunk in a bilinear form
 in (cos θ_ax, sin θ_ax) × (cos φ, sin φ), exact for the dipole model since field
-and force are linear in each moment), each split into sub-steps of ≤ ``substep_s``
-solved semi-implicitly: inertia, the trough and side-wall springs, the wall's twist
-spring, the lumen-opening drag, the mucus film (its shear-thinning coefficient taken
-at the previous sub-step's slip) and the isotropic Coulomb friction on the slip
-(v, ẏ, R(φ̇ − ψ̇), ℓ·χ̇) relative to the wall are implicit (an exact projection onto
-the friction disc), the rate-independent nose term an exact axial projection before
-it; the step is stable at any size and stick/slip emerges without regularization.
+and force are linear in each moment: :mod:`hardware.sim.field_model`), each split into
+sub-steps of ≤ ``substep_s`` solved semi-implicitly: inertia, the trough and side-wall
+springs, the wall's twist spring, the lumen-opening drag, the mucus film (its
+shear-thinning coefficient taken at the previous sub-step's slip) and the isotropic
+Coulomb friction on the slip (v, ẏ, R(φ̇ − ψ̇), ℓ·χ̇) relative to the wall are implicit
+(an exact projection onto the friction disc), the rate-independent nose term an exact
+axial projection before it (the wall and its slip law:
+:class:`hardware.sim.contact.WallContact`); the step is stable at any size and stick/slip
+emerges without regularization. :meth:`SimWorld.truth` reports the state as a
+:class:`core.types.SimTruth`.
 """
 
 from __future__ import annotations
