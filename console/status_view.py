@@ -10,8 +10,6 @@ import math
 import time
 from collections.abc import Callable
 
-import numpy as np
-
 from console.clients import ClientRegistry
 from console.indicators import (
     UNCOMMANDED_SPEED_MM_S,
@@ -61,8 +59,8 @@ class StatusView:
         loop = None if self.read_only else self.loop_health.report(self._loop_stats())
         motion = self.motion.report(snap)
         twist_deg = None
-        if snap is not None and snap.truth and snap.truth.get("twist_rad") is not None:
-            twist_deg = math.degrees(float(snap.truth["twist_rad"]))
+        if snap is not None and snap.truth is not None and math.isfinite(snap.truth.twist_rad):
+            twist_deg = math.degrees(snap.truth.twist_rad)
         roll = None
         if snap is not None:
             self.page.twist_panel.update(
@@ -141,7 +139,7 @@ class StatusView:
     def end_of_tube(self, snap: Snapshot | None) -> str | None:
         """Simulation only: the banner line (and one notification) once the capsule has
         reached the end of the known tube."""
-        finished = bool(snap is not None and snap.truth and snap.truth.get("finished"))
+        finished = bool(snap is not None and snap.truth is not None and snap.truth.finished)
         if not finished:
             self._end_told = False
             return None
@@ -154,13 +152,13 @@ class StatusView:
 
     def minimap(self, snap: Snapshot | None) -> None:
         """The top view: sensors, tube, trail, the estimate and (sim) the true capsule."""
-        truth = (snap.truth if snap is not None else None) or {}
-        tp = truth.get("capsule_position")
+        truth = None if snap is None else snap.truth
+        tp = None if truth is None else truth.capsule_position_m
         est = None if snap is None else snap.estimate
         scene = self.page.scene
         svg = minimap_svg(scene.sensor_positions, self.page.tube, scene.trail.points(),
                           est.position if est is not None and located(est) else None,
-                          None if tp is None else np.asarray(tp)[:2],
-                          bool(truth.get("finished")))
+                          None if tp is None else tp[:2],
+                          truth is not None and truth.finished)
         if svg != self.page.minimap.content:
             self.page.minimap.content = svg

@@ -18,144 +18,46 @@ State of the capsule, relative to the tube's centreline at arc length ``s``:
   Burgers body's internal states ``psi_k`` (delayed elastic) and ``psi_f`` (creep).
 
 One :meth:`SimWorld.step` advances in chunks of ≤ ``field_update_s`` (the actuator's
-field and gradient at the capsule are evaluated once per chunk in a bilinear form
+field and force at the capsule are evaluated once per chunk in a bilinear form
 in (cos θ_ax, sin θ_ax) × (cos φ, sin φ), exact for the dipole model since field
-and force are linear in each moment), each split into sub-steps of ≤ ``substep_s``
-solved semi-implicitly: inertia, the trough and side-wall springs, the wall's twist
-spring, the lumen-opening drag, the mucus film (its shear-thinning coefficient taken
-at the previous sub-step's slip) and the isotropic Coulomb friction on the slip
-(v, ẏ, R(φ̇ − ψ̇), ℓ·χ̇) relative to the wall are implicit (an exact projection onto
-the friction disc), the rate-independent nose term an exact axial projection before
-it; the step is stable at any size and stick/slip emerges without regularization.
+and force are linear in each moment: :mod:`hardware.sim.field_model`), each split into
+sub-steps of ≤ ``substep_s`` solved semi-implicitly: inertia, the trough and side-wall
+springs, the wall's twist spring, the lumen-opening drag, the mucus film (its
+shear-thinning coefficient taken at the previous sub-step's slip) and the isotropic
+Coulomb friction on the slip (v, ẏ, R(φ̇ − ψ̇), ℓ·χ̇) relative to the wall are implicit
+(an exact projection onto the friction disc), the rate-independent nose term an exact
+axial projection before it (the wall and its slip law:
+:class:`hardware.sim.contact.WallContact`); the step is stable at any size and stick/slip
+emerges without regularization. :meth:`SimWorld.truth` reports the state as a
+:class:`core.types.SimTruth`.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple, cast
 
 import numpy as np
 
 from core import actuation
+from core.types import SimTruth
 from hardware.sim.arm import SimArm
+from hardware.sim.contact import ContactLoads, WallContact, side_wall
+from hardware.sim.field_model import (
+    actuator_basis,
+    field_coefficients,
+    field_roll,
+    magnetic_load,
+)
 from hardware.sim.motor_model import MotorModel
 from hardware.sim.params import WorldParams
 from hardware.sim.sources import FieldSources
 from hardware.sim.tissue import TwistCoefficients, twist_step
-from hardware.sim.tubes import Tube, _smooth_noise, load_tube, make_tube
+from hardware.sim.tubes import Tube, load_tube, make_tube
 
-_K = 1e-7  # μ0/4π (T·m/A)
 _HELD = 1e12  # kg (kg·m²): the inertia of a degree of freedom held by a kinematic push
 
 Vec3 = tuple[float, float, float]
-
-
-class FieldCoefficients(NamedTuple):
-    """The actuator's field and force at the capsule for one chunk, bilinear in
-    (cos θ_ax, sin θ_ax) × (cos φ, sin φ).
-
-    ``Bt``, ``B1``, ``B2`` (T per unit of (cos θ_ax, sin θ_ax)): the field along the
-    capsule's axis c and its roll frame (u1', u2'); ``Ft``, ``Fv``, ``Fl`` (N per A·m² of
-    the capsule, flattened (cc, cs, sc, ss)): the force along the tube frame (t, n_v, n_l)
-    (tangent, in-section vertical, lateral); ``g`` the weight (N) along (t, n_v, n_l);
-    ``frame`` the capsule frame ``(p, c, u1', u2', r0)`` (position with the lateral
-    offset, axis with the yaw; r0 the lumen's natural radius); ``lateral``
-    ``(n_l, n_v, γ, κ_l)`` (see :meth:`hardware.sim.tubes.Tube.lateral_fast`).
-    """
-
-    Bt: list[float]
-    B1: list[float]
-    B2: list[float]
-    Ft: list[float]
-    Fv: list[float]
-    Fl: list[float]
-    g: Vec3
-    frame: tuple
-    lateral: tuple
-
-
-@dataclass(slots=True)
-class ContactLoads:
-    """Loads at the end of the last chunk (SI; vectors in the tube frame (t, n_v, n_l))."""
-
-    normal: float = 0.0  # N, total wall normal load (all contacts)
-    bottom: float = 0.0  # N, bottom contact (trough)
-    top: float = 0.0  # N, top contact (draped wall, or the lift against it)
-    side: float = 0.0  # N, side wall (capsule ends against the taut side)
-    constriction: float = 0.0  # N, twisted segment pressing on the capsule
-    friction: float = 0.0  # N, |Coulomb + film friction| on the slip
-    friction_axial: float = 0.0  # N, axial friction (Coulomb + film)
-    film_axial: float = 0.0  # N, the film's axial part
-    nose: float = 0.0  # N, the nose/peel force (axial)
-    friction_torque: float = 0.0  # N·m, torque on the wall
-    fmag: Vec3 = (0.0, 0.0, 0.0)  # N, magnetic force (t, n_v, n_l)
-    env: float = 0.0  # N, environmental (stricture-opening) resistance
-    lag: float = 0.0  # rad, in-plane field direction ahead of the moment (wrapped)
-    tau_m: float = 0.0  # N·m, magnetic torque about the axis
-    tau_yaw: float = 0.0  # N·m, magnetic torque turning the axis towards n_l
-    slip: float = 0.0  # m/s, |slip| relative to the wall
-
-
-def coulomb_disc_force(vs: float, us: float, a1: float, a2: float,
-                       fmax: float) -> tuple[float, float]:
-    """Isotropic Coulomb friction, implicit: (f1, f2) (N) on two slip directions
-    (:func:`coulomb_disc_force4` with the other two slips zero)."""
-    f1, f2, _, _ = coulomb_disc_force4(vs, us, 0.0, 0.0, a1, a2, 1.0, 1.0, fmax)
-    return f1, f2
-
-
-def coulomb_disc_force4(
-    u1: float, u2: float, u3: float, u4: float,
-    a1: float, a2: float, a3: float, a4: float, fmax: float,
-) -> tuple[float, float, float, float]:
-    """Isotropic Coulomb friction, implicit, on four slip components: (f1..f4) (N).
-
-    ``u_i`` (m/s): the free slip the step would reach without this friction; ``a_i``
-    (m/s per N): how much a friction force reduces each; ``fmax`` (N): the disc
-    |f| ≤ μN. Sticks when the force that stops every slip lies in the disc; otherwise
-    slips along u_i·λ/(λ + a_i·fmax), λ = |slip| ≥ 0 the root of the convex decreasing
-    Σ(u_i/(λ + a_i·fmax))² = 1 (Newton from 0, monotone). The returned f_i has the sign
-    of the slip (it reduces it): the force on the capsule is −f_i.
-    """
-    if fmax <= 0.0:
-        return 0.0, 0.0, 0.0, 0.0
-    b1, b2, b3, b4 = a1 * fmax, a2 * fmax, a3 * fmax, a4 * fmax
-    q1, q2, q3, q4 = u1 / b1, u2 / b2, u3 / b3, u4 / b4
-    if q1 * q1 + q2 * q2 + q3 * q3 + q4 * q4 <= 1.0:  # stick
-        return u1 / a1, u2 / a2, u3 / a3, u4 / a4
-    # start left of the root: each term ≤ 1 there, so λ ≥ |u_i| − b_i for every i
-    lam = max(0.0, abs(u1) - b1, abs(u2) - b2, abs(u3) - b3, abs(u4) - b4)
-    for _ in range(40):
-        d1, d2, d3, d4 = lam + b1, lam + b2, lam + b3, lam + b4
-        e1, e2, e3, e4 = u1 / d1, u2 / d2, u3 / d3, u4 / d4
-        gval = e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4 - 1.0
-        if gval < 1e-12:
-            break
-        lam += gval / (2.0 * (e1 * e1 / d1 + e2 * e2 / d2 + e3 * e3 / d3 + e4 * e4 / d4))
-    return (fmax * u1 / (lam + b1), fmax * u2 / (lam + b2), fmax * u3 / (lam + b3),
-            fmax * u4 / (lam + b4))
-
-
-def magnetic_load(
-    c: FieldCoefficients, m_capsule: float, ct: float, st: float, cp: float, sp: float
-) -> tuple[float, float, float, float, float, float, float]:
-    """(τ_m (N·m) about the capsule's axis, f_t, f_v, f_l (N) along the tube frame,
-    b_t, b_1, b_2 (T) along the capsule frame) for cos/sin θ_ax = ct, st and cos/sin φ =
-    cp, sp: the bilinear forms of ``c`` evaluated (``m_capsule`` in A·m²)."""
-    Bt, B1, B2, Ft, Fv, Fl = c[0], c[1], c[2], c[3], c[4], c[5]
-    b1 = ct * B1[0] + st * B1[1]
-    b2 = ct * B2[0] + st * B2[1]
-    bt = ct * Bt[0] + st * Bt[1]
-    w_cc, w_cs, w_sc, w_ss = ct * cp, ct * sp, st * cp, st * sp
-    return (
-        m_capsule * (cp * b2 - sp * b1),
-        m_capsule * (w_cc * Ft[0] + w_cs * Ft[1] + w_sc * Ft[2] + w_ss * Ft[3]),
-        m_capsule * (w_cc * Fv[0] + w_cs * Fv[1] + w_sc * Fv[2] + w_ss * Fv[3]),
-        m_capsule * (w_cc * Fl[0] + w_cs * Fl[1] + w_sc * Fl[2] + w_ss * Fl[3]),
-        bt, b1, b2,
-    )
 
 
 def _wrap_pi(angle: float) -> float:
@@ -182,39 +84,6 @@ def _yawed(t: Vec3, u1: Vec3, u2: Vec3, nl: Vec3, chi: float) -> tuple[Vec3, Vec
                 u[2] * cs + x[2] * sn + ax[2] * k)
 
     return rot(t), rot(u1), rot(u2)
-
-
-class _Chunk(NamedTuple):
-    """Per-chunk constants of the sub-step loop (plain floats; see :meth:`SimWorld._chunk`)."""
-
-    wd: float  # N, drape weight on top
-    kt: float  # 1/m, trough curvature: k_y = N_bottom·kt
-    room: float  # m, lateral room before the side wall is taut
-    k_side: float  # N/m, side-wall stiffness
-    dfe: float  # N, lumen-opening loss ΔF
-    tau_e: float  # s/m, τ/ℓ of the lumen-opening resistance
-    k_tw: float  # N, constriction scale E·h·π·D·L_c/r0
-    g_tw: float  # 1/rad, tan γ per rad of twist: r0/L
-    cg: float  # cos γ of the in-section vertical in the (u1, u2) frame
-    sg: float  # sin γ
-    kappa: float  # 1/m, curvature of the centreline towards n_l
-
-
-def _side_wall(k: _Chunk, y: float, chi: float, half: float):
-    """(normal load (N), lateral force (N), yaw moment (N·m), stiffness (N/m)) of the
-    taut side wall on the capsule's ends at ±``half`` (m) for the lateral offset y (m) and
-    yaw χ (rad): each end beyond the lateral room presses with k_side × its penetration."""
-    n_side = fs = ms = stiff = 0.0
-    for arm in (half, -half):
-        ye = y + arm * math.sin(chi)
-        pen = abs(ye) - k.room
-        if pen > 0.0:
-            f = -k.k_side * pen if ye > 0 else k.k_side * pen
-            fs += f
-            ms += arm * f
-            n_side += k.k_side * pen
-            stiff += k.k_side
-    return n_side, fs, ms, stiff
 
 
 class SimWorld:
@@ -286,40 +155,26 @@ class SimWorld:
                 self.array = SimMagnetometerArray(self.sources, seed=self.seed)
 
     def _init_constants(self, p: WorldParams) -> None:
-        """Plain-float constants of the integrator, the wall's friction heterogeneity and
-        the twist body of this tube (open section for a loose wall, a closed ring for a bore
-        held open)."""
+        """Plain-float constants of the integrator, the twist body of this tube (open section
+        for a loose wall, a closed ring for a bore held open) and its wall contact."""
         self._m = p.capsule_mass_kg
         self._I = p.roll_inertia_kg_m2
         self._Iy = p.yaw_inertia_kg_m2
         self._R = p.capsule_radius_m
         self._ell = p.contact_length_m / math.sqrt(12.0)  # RMS lever of the yaw slip
-        self._open = self.tube.wall == "open"
-        s_grid, _, r_grid = self.tube.samples
-        r_mean = float(np.mean(r_grid))
-        k1 = p.twist_stiffness(r_mean, held_open=self._open)
+        r_mean = float(np.mean(self.tube.samples[2]))
+        k1 = p.twist_stiffness(r_mean, held_open=self.tube.wall == "open")
         tw = TwistCoefficients.from_params(p, k1=k1)
         self._twist = (tw.k1, tw.k2, tw.c0, tw.c2, tw.c3)
         self._g = p.gravity_m_s2
         self._lever = 2.0 / p.contact_length_m
-        # the slip law: Coulomb + film everywhere; the nose/peel term opens a collapsed lumen
-        # (none ahead in a bore held open)
-        self._film = (p.film_coefficient_N_s_m, p.film_exponent - 1.0,
-                      1.0 / p.film_ref_speed_m_s, p.film_plateau_speed_m_s)
-        self._nose = 0.0 if self._open else p.nose_resistance_N
-        self._chunk_r0, self._chunk_k = math.nan, cast("_Chunk | None", None)
-        self._film_axial, self._nose_f = 0.0, 0.0
+        #: the wall under the capsule: friction along the tube, loads, the slip law
+        self.contact = WallContact(self.tube, p, self.seed)
         self._pose_cache: tuple | None = None
         self._frame_cache: tuple | None = None
         self._driven: tuple[float, float] | None = None
         self._hold_wall = False
         self._truth_cache: tuple | None = None
-        # the wall's friction coefficient along the tube (seeded smooth heterogeneity)
-        rng = np.random.default_rng([0x5EED, self.seed])
-        noise = _smooth_noise(rng, s_grid, p.mu_variation_wavelength_m)
-        self._mu_grid = (p.mu * np.maximum(0.2, 1.0 + p.mu_variation * noise)).tolist()
-        self._ndist_grid = [p.distension_load_N(r) for r in r_grid.tolist()]
-        self._ds = self.tube.length / (len(s_grid) - 1)
 
     # ------------------------------------------------------------------------------
     # set-up helpers
@@ -360,7 +215,7 @@ class SimWorld:
         (a kinematic push, as a tissue test rig does; its lateral offset and yaw are held
         too), or release it with ``None``. The wall twists under the torque the slip passes
         to it unless ``hold_wall`` (then the roll slip is R·φ̇ exactly);
-        ``truth()["friction_axial_N"]`` is the wall's resistance (Coulomb + film + nose)."""
+        ``truth().friction_axial_N`` is the wall's resistance (Coulomb + film + nose)."""
         self._hold_wall = bool(hold_wall) and speed_m_s is not None
         if speed_m_s is None:
             self._driven = None
@@ -372,10 +227,7 @@ class SimWorld:
 
     def _field_roll(self) -> float:
         """Roll angle (rad, from u1') of the actuator's in-plane field at the capsule now."""
-        c, th = self._coef, self._theta
-        b1 = math.cos(th) * c.B1[0] + math.sin(th) * c.B1[1]
-        b2 = math.cos(th) * c.B2[0] + math.sin(th) * c.B2[1]
-        return math.atan2(b2, b1)
+        return field_roll(self._coef, self._theta)
 
     def _lag_now(self) -> float:
         """Lag (rad, wrapped) of the in-plane field direction ahead of the moment."""
@@ -396,25 +248,8 @@ class SimWorld:
         th = math.radians(self.motor_model.angle_deg) + st.roll
         return self.actuator_moment * actuation.actuator_moment_dir(th, taz, tay)
 
-    def _actuator_basis(self):
-        """(e_c, e_s) (A·m², tuples): m_a(θ_ax) = cos θ_ax·e_c + sin θ_ax·e_s for the arm axis.
-
-        e_c = M·Rz(θaz)Ry(−θay)ẑ, e_s = −M·Rz(θaz)Ry(−θay)ŷ (eq. 2, with the angles of the
-        axis as in :func:`core.actuation.direction_angles`, written out in floats).
-        """
-        ax = self.arm.axis
-        ax0, ax1, ax2 = float(ax[0]), float(ax[1]), float(ax[2])
-        cb = math.hypot(ax0, ax1)
-        sb = ax2
-        if cb > 1e-12:
-            ca, sa = ax0 / cb, ax1 / cb
-        else:
-            ca, sa = 1.0, 0.0
-        ma = self.actuator_moment
-        return (-sb * ca * ma, -sb * sa * ma, cb * ma), (sa * ma, -ca * ma, 0.0)
-
     def _actuator_moment_fast(self) -> np.ndarray:
-        e_c, e_s = self._actuator_basis()
+        e_c, e_s = actuator_basis(self.arm.axis, self.actuator_moment)
         th = self._theta_now()
         c, s = math.cos(th), math.sin(th)
         return np.array([c * e_c[0] + s * e_s[0], c * e_c[1] + s * e_s[1], c * e_c[2] + s * e_s[2]])
@@ -444,39 +279,9 @@ class SimWorld:
     def _update_field(self) -> None:
         """Bilinear field/force coefficients at the capsule for the arm's current pose."""
         frame, lateral, t = self._capsule_frame()
-        pos, c, v1, v2, _ = frame
-        nl, nv = lateral[0], lateral[1]
-        pa = self.arm.position
-        e_c, e_s = self._actuator_basis()
-        r = (pos[0] - float(pa[0]), pos[1] - float(pa[1]), pos[2] - float(pa[2]))
-        r2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
-        inv_r2 = 1.0 / r2
-        inv_r3 = inv_r2 / math.sqrt(r2)
-        kf, kb = 3.0 * _K * inv_r3 * inv_r2, _K * inv_r3
-        fbasis = (t, nv, nl)  # force components along the tube frame
-        cbasis = (c, v1, v2)  # field components along the capsule frame
-        rq = [_dot(r, q) for q in fbasis]
-        rb = [_dot(r, q) for q in cbasis]
-        mq = ([_dot(v1, q) for q in fbasis], [_dot(v2, q) for q in fbasis])
-        b_all: list[list[float]] = [[], [], []]  # along (c, u1', u2'), per e
-        fq: list[list[float]] = [[], [], []]  # q index → (cc, cs, sc, ss)
-        for e in (e_c, e_s):
-            a_k = _dot(e, r)
-            ar = 3.0 * a_k * inv_r2
-            eb = [_dot(e, q) for q in cbasis]
-            eq = [_dot(e, q) for q in fbasis]
-            for i in range(3):
-                b_all[i].append(kb * (ar * rb[i] - eb[i]))
-            for li in (0, 1):  # capsule moment basis u1', u2' (unit; scaled by m_c later)
-                c_l, d_kl, m_l = rb[li + 1], eb[li + 1], mq[li]
-                w5 = 5.0 * a_k * c_l * inv_r2
-                for qi in range(3):
-                    fq[qi].append(kf * (a_k * m_l[qi] + c_l * eq[qi] + (d_kl - w5) * rq[qi]))
-        mg = self._m * self._g
-        self._coef = FieldCoefficients(
-            b_all[0], b_all[1], b_all[2], fq[0], fq[1], fq[2],
-            (-mg * t[2], -mg * nv[2], -mg * nl[2]), frame, lateral,
-        )
+        self._coef = field_coefficients(frame, lateral, t, self.arm.position,
+                                        actuator_basis(self.arm.axis, self.actuator_moment),
+                                        self._m * self._g)
 
     # ------------------------------------------------------------------------------
     # stepping
@@ -516,40 +321,16 @@ class SimWorld:
             self._coef, self.capsule_moment, math.cos(th1), math.sin(th1),
             math.cos(self.phi), math.sin(self.phi),
         )
-        k = self._chunk(self._coef.frame[4], self._coef.lateral)
+        k = self.contact.chunk(self._coef.frame[4], self._coef.lateral)
         o.fmag, o.tau_m = (fa, fv, fl), tau_m
         o.tau_yaw = -self.capsule_moment * bt * (math.sin(self.phi) * k.cg
                                                  - math.cos(self.phi) * k.sg)
-
-    def _chunk(self, r0: float, lateral: tuple) -> _Chunk:
-        """The per-chunk constants at natural radius r0 (m) and the lateral frame; the
-        r0-dependent part is kept for the last r0 (most chunks see the same lumen)."""
-        if r0 != self._chunk_r0 or self._chunk_k is None:
-            p, held = self.params, self._open
-            r = self._R
-            dfe = tau_e = 0.0
-            if r0 < r:
-                dfe, ell = p.env_loss(r0)
-                tau_e = p.wall_relaxation_s / ell
-            kt = 1.0 / max(r0 - r, 1e-4) if held else 1.0 / p.trough_radius_m
-            k_tw = (p.wall_modulus_Pa * p.wall_thickness_m * math.pi * p.capsule_diameter_m
-                    * p.contact_length_m / r0)
-            self._chunk_r0 = r0
-            self._chunk_k = _Chunk(
-                wd=0.0 if held else p.drape_weight_N(r0), kt=kt,
-                room=p.lateral_room_m(r0, held_open=held),
-                k_side=p.side_wall_stiffness_N_m(r0),
-                dfe=dfe, tau_e=tau_e, k_tw=k_tw, g_tw=r0 / p.twist_free_length_m,
-                cg=1.0, sg=0.0, kappa=0.0,
-            )
-        _, _, gamma, kappa = lateral
-        return self._chunk_k._replace(cg=math.cos(gamma), sg=math.sin(gamma), kappa=kappa)
 
     def _substeps(self, h: float, n: int, th0: float, dth: float, t0: float) -> None:
         """``n`` semi-implicit sub-steps of ``h`` s, θ_ax = th0 + dth·(j + 1) (rad) in
         sub-step j; the chunk began at ``t0`` s. Updates the capsule and twist state, the
         end stop, pole slips, the peak twist and ``self._out``'s loads and lag."""
-        c, k = self._coef, self._chunk(self._coef.frame[4], self._coef.lateral)
+        c, k = self._coef, self.contact.chunk(self._coef.frame[4], self._coef.lateral)
         gt, gv, _ = c.g
         mc, m, inertia, R, iy, ell = (self.capsule_moment, self._m, self._I, self._R,
                                       self._Iy, self._ell)
@@ -565,6 +346,7 @@ class SimWorld:
         psi, psidot, psi_k, psi_f = self.psi, self.psidot, self.psi_k, self.psi_f
         slip, froll = self._slip_prev, self._froll_prev
         lag_prev, side, ce = self._out.lag, (0.0, 0.0, 0.0, 0.0), 0.0
+        slip_law = self.contact.slip_law
         for j in range(n):
             th = th0 + dth * (j + 1)
             cp, sp = math.cos(phi), math.sin(phi)
@@ -578,7 +360,7 @@ class SimWorld:
             t2 *= t2
             n_tw = k.k_tw * t2 * t2 / ((math.sqrt(1.0 + t2) + 1.0) * (1.0 + t2))
             if abs(y) + half * abs(chi) > k.room:  # an end against the taut side wall
-                side = _side_wall(k, y, chi, half)
+                side = side_wall(k, y, chi, half)
             elif side[0]:
                 side = (0.0, 0.0, 0.0, 0.0)
             ntot = nb + nt + lever * abs(mc * bt * (cp * cg + sp * sg)) + n_tw + n_fix + side[0]
@@ -595,7 +377,7 @@ class SimWorld:
             tyaw = side[2] - mc * bt * (sp * cg - cp * sg) - nb * kt * lc2 * chi
             cs, a4 = ell * (chidot + h * tyaw / iy) / den, lc2 * (h / iy) / den
             us = R * (phidot + h * tau_m / inertia + wall * (psi - psi_k - psi_f))
-            forces = self._slip_law(vs, us, ys, cs, a1, a2, a3, a4, mu * ntot, slip)
+            forces = slip_law(vs, us, ys, cs, a1, a2, a3, a4, mu * ntot, slip)
             fr1, fr2, fr3, fr4, froll, slip = forces
             v, ydot, chidot = vs - a1 * fr1, ys - a3 * fr3, (cs - a4 * fr4) / ell
             phidot = phidot + h / inertia * (tau_m - R * fr2)  # R·f_roll: torque on the wall
@@ -622,7 +404,7 @@ class SimWorld:
         self.y, self.ydot, self.chi, self.chidot = y, ydot, chi, chidot
         self.psi, self.psidot, self.psi_k, self.psi_f = psi, psidot, psi_k, psi_f
         self._slip_prev, self._froll_prev = slip, froll
-        self._report((nb, nt, ntot, side[0], n_tw), forces, lag_prev, ce * v)
+        self.contact.report(self._out, (nb, nt, ntot, side[0], n_tw), forces, lag_prev, ce * v)
 
     def _roll_constants(self, h: float, inertia: float):
         """(wall held?, roll compliance a2 (m/s per N), the twist spring's pull on the free
@@ -631,45 +413,8 @@ class SimWorld:
         rigid = self._hold_wall  # the wall held by a test rig does not turn
         c0p = c0 + k1 * h  # the twist's damping with its spring implicit, as in twist_step
         a2 = self._R * self._R * (h / inertia + (0.0 if rigid else 1.0 / c0p))
-        i = min(int(self.s / self._ds), len(self._mu_grid) - 1)
-        return rigid, a2, 0.0 if rigid else k1 / c0p, self._mu_grid[i], self._ndist_grid[i]
-
-    def _slip_law(self, vs: float, us: float, ys: float, cs: float, a1: float, a2: float,
-                  a3: float, a4: float, fmax: float, slip_prev: float):
-        """The one slip law on the free slips (axial, roll, lateral, yaw·ℓ) (m/s) with
-        their compliances (m/s per N): the rate-independent nose term as an exact axial
-        projection, the shear-thinning film as a linear drag at the coefficient of the
-        previous slip ``slip_prev`` (m/s), the Coulomb disc |f| ≤ ``fmax`` exactly. Returns
-        the total friction (f_axial, f_roll, f_lateral, f_yaw) (N, signed like the slip:
-        the force on the capsule is −f), the Coulomb roll part and the new |slip|."""
-        fh = self._nose * a1
-        if vs > fh:
-            vs, fn = vs - fh, self._nose
-        elif vs < -fh:
-            vs, fn = vs + fh, -self._nose
-        else:
-            vs, fn = 0.0, vs / a1
-        cf, nm1, inv_ref, u0 = self._film
-        cf = cf * ((slip_prev if slip_prev > u0 else u0) * inv_ref) ** nm1 if cf > 0 else 0.0
-        d1, d2, d3, d4 = 1.0 + a1 * cf, 1.0 + a2 * cf, 1.0 + a3 * cf, 1.0 + a4 * cf
-        vs, us, ys, cs = vs / d1, us / d2, ys / d3, cs / d4
-        a1, a2, a3, a4 = a1 / d1, a2 / d2, a3 / d3, a4 / d4
-        f1, f2, f3, f4 = coulomb_disc_force4(vs, us, ys, cs, a1, a2, a3, a4, fmax)
-        u1, u2, u3, u4 = vs - a1 * f1, us - a2 * f2, ys - a3 * f3, cs - a4 * f4
-        self._film_axial, self._nose_f = cf * u1, fn
-        return (fn + f1 + cf * u1, f2 + cf * u2, f3 + cf * u3, f4 + cf * u4, f2,
-                math.sqrt(u1 * u1 + u2 * u2 + u3 * u3 + u4 * u4))
-
-    def _report(self, loads: tuple, forces: tuple, lag: float, env: float) -> None:
-        """The last sub-step's loads (bottom, top, total, side, constriction) (N) and
-        friction forces into ``self._out``."""
-        o = self._out
-        o.bottom, o.top, o.normal, o.side, o.constriction = loads
-        f1, f2, f3, f4 = forces[0], forces[1], forces[2], forces[3]
-        o.friction = math.sqrt(f1 * f1 + f2 * f2 + f3 * f3 + f4 * f4)
-        o.friction_axial, o.friction_torque = f1, self._R * f2
-        o.film_axial, o.nose = self._film_axial, self._nose_f
-        o.env, o.lag, o.slip = env, lag, forces[5]
+        mu, n_dist = self.contact.wall_at(self.s)
+        return rigid, a2, 0.0 if rigid else k1 / c0p, mu, n_dist
 
     # ------------------------------------------------------------------------------
     # lifecycle
@@ -721,18 +466,15 @@ class SimWorld:
             capsule_present=self.capsule_present,
         )
 
-    def truth(self) -> dict:
-        """Ground truth now (SI units; see the keys): a fresh dict, computed once per state
-        (the system and the benchmarks both ask every tick)."""
+    def truth(self) -> SimTruth:
+        """Ground truth now (:class:`core.types.SimTruth`, SI), computed once per state (the
+        system and the benchmarks both ask every tick); immutable, so callers share it."""
         key = (self.t, self.s, self.phi, self.psi, self.y)
         if self._truth_cache is None or self._truth_cache[0] != key:
             self._truth_cache = (key, self._truth_now())
-        out = dict(self._truth_cache[1])
-        for k in ("capsule_position", "capsule_axis", "capsule_moment_dir", "magnetic_force_N"):
-            out[k] = out[k].copy()
-        return out
+        return self._truth_cache[1]
 
-    def _truth_now(self) -> dict:
+    def _truth_now(self) -> SimTruth:
         pos, axis, mdir = self.capsule_pose()
         o = self._out
         fa, fv, fl = o.fmag
@@ -741,46 +483,24 @@ class SimWorld:
         nv = (nl[1] * t[2] - nl[2] * t[1], nl[2] * t[0] - nl[0] * t[2], nl[0] * t[1] - nl[1] * t[0])
         fvec = np.array([fa * t[i] + fv * nv[i] + fl * nl[i] for i in range(3)])
         span = self._s_max - self._s_min
-        return {
-            "t": self.t,
-            "capsule_position": pos,
-            "capsule_axis": axis,
-            "capsule_moment_dir": mdir,
-            "s_m": self.s,
-            "progress": (self.s - self._s_min) / span,
-            "speed_m_s": self.v,
-            "lateral_offset_m": self.y,
-            "lateral_speed_m_s": self.ydot,
-            "yaw_rad": self.chi,
-            "yaw_rate_rad_s": self.chidot,
-            "roll_rad": self.phi,
-            "roll_rate_rad_s": self.phidot,
-            "twist_rad": self.psi,
-            "twist_rate_rad_s": self.psidot,
-            "peak_twist_rad": self.peak_twist,
-            "twist_limit_exceeded": abs(self.psi) > math.radians(self.params.twist_limit_deg),
-            "normal_force_N": o.normal,
-            "normal_bottom_N": o.bottom,
-            "normal_top_N": o.top,
-            "normal_side_N": o.side,
-            "twist_constriction_N": o.constriction,
-            "friction_N": o.friction,
-            "friction_axial_N": o.friction_axial,
-            "film_axial_N": o.film_axial,
-            "nose_force_N": o.nose,
-            "friction_torque_N_m": o.friction_torque,
-            "slip_m_s": o.slip,
-            "env_resistance_N": o.env,
-            "magnetic_force_N": fvec,
-            "magnetic_force_axial_N": fa,
-            "magnetic_torque_axial_N_m": o.tau_m,
-            "magnetic_torque_yaw_N_m": o.tau_yaw,
-            "pole_slips": self.pole_slips,
-            "lag_rad": o.lag,
-            "lumen_radius_m": r0,
-            "synchronous": self.synchronous,
-            "finished": self.finished,
-        }
+        return SimTruth(
+            t_s=self.t, capsule_position_m=pos, capsule_axis_dir=axis, capsule_moment_dir=mdir,
+            s_m=self.s, progress_fraction=(self.s - self._s_min) / span, speed_m_s=self.v,
+            lateral_offset_m=self.y, lateral_speed_m_s=self.ydot,
+            yaw_rad=self.chi, yaw_rate_rad_s=self.chidot,
+            roll_rad=self.phi, roll_rate_rad_s=self.phidot,
+            twist_rad=self.psi, twist_rate_rad_s=self.psidot, peak_twist_rad=self.peak_twist,
+            twist_limit_exceeded=abs(self.psi) > math.radians(self.params.twist_limit_deg),
+            normal_force_N=o.normal, normal_bottom_N=o.bottom, normal_top_N=o.top,
+            normal_side_N=o.side, twist_constriction_N=o.constriction,
+            friction_N=o.friction, friction_axial_N=o.friction_axial,
+            film_axial_N=o.film_axial, nose_force_N=o.nose,
+            friction_torque_N_m=o.friction_torque, slip_m_s=o.slip, env_resistance_N=o.env,
+            magnetic_force_N=fvec, magnetic_force_axial_N=fa,
+            magnetic_torque_axial_N_m=o.tau_m, magnetic_torque_yaw_N_m=o.tau_yaw,
+            pole_slip_count=self.pole_slips, lag_rad=o.lag, lumen_radius_m=r0,
+            synchronous=self.synchronous, finished=self.finished,
+        )
 
 
 class OpenLoop:
