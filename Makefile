@@ -17,8 +17,8 @@ run: $(STAMP)
 	$(VENV)/bin/rrma-console
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check core hardware console tests examples
-	$(VENV)/bin/mypy core hardware console
+	$(VENV)/bin/ruff check core hardware console bench tests examples
+	$(VENV)/bin/mypy core hardware console bench
 
 test: $(STAMP) lint
 	$(PY) -m pytest -q

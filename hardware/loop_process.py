@@ -443,7 +443,7 @@ class LoopProcess:
 def main(argv: list[str] | None = None) -> int:
     """The console's loop process with no console and no browser: start it on the
     simulated ``--tube``, propel in ``--mode`` (the stuck pause off) for ``--seconds``,
-    close it and print the runner's summary (the baseline of ``console.bench_rate``)."""
+    close it and print the runner's summary (the baseline of ``bench.console_rate``)."""
     import argparse
     import json
 

@@ -479,8 +479,8 @@ def test_leaving_auto_mid_turn_hands_over_without_a_jump():
 
 
 def test_auto_is_a_mode_everywhere():
+    from bench.propulsion import parse_modes
     from console.panels import MODES
-    from hardware.benchmarks.propulsion import parse_modes
 
     assert "Auto" in MODES
     assert parse_modes("rrma,AUTO") == ["rrma", "auto"]
@@ -493,7 +493,7 @@ def test_auto_is_a_mode_everywhere():
 def test_closed_loop_auto_makes_progress_on_the_simulated_colon():
     """colon155 (the loose-lumen tissue world) from the paper's point: Auto moves the
     capsule, decides with reasons, and stays within the limits."""
-    from hardware.benchmarks.propulsion import trial_system
+    from bench.propulsion import trial_system
 
     spec = {"seed": 0, "tube": "colon155", "params": {"mode": "AUTO"}}
     events: list[str] = []

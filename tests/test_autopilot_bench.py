@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-from hardware.bench import main as bench_main
-from hardware.benchmarks.autopilot import oracle, summarize, targets
+from bench.autopilot import oracle, summarize, targets
+from bench.cli import main as bench_main
 
 
 def _run(mode, success, speed, slips=0, roll=0.2, interventions=0, case="c"):

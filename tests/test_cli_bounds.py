@@ -10,9 +10,9 @@ import time
 
 import pytest
 
+from bench import cli as bench
 from core.cli import analyze
 from core.cli.args import Bounded, BoundedList, bounded, output_dir, output_file
-from hardware import bench
 from hardware import cli as hw
 
 NOWHERE = "/nonexistent-rrma-dir"

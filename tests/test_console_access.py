@@ -24,10 +24,10 @@ from conftest import StandInSession, wait_for  # (tests/ is on sys.path under py
 from test_console_browser import non_loopback_address
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
+from bench.console_rate import decode_window
 from console import access
 from console.access import AccessPolicy, GuardedServer
 from console.app import build_console
-from console.bench_rate import decode_window
 from core.control_types import CommandKind, ControllerState, OperatorParams, Snapshot
 from core.layout import grid_positions
 

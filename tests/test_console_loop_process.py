@@ -104,7 +104,7 @@ def test_the_loop_process_closes_the_system_when_the_console_is_gone():
 
 def test_the_loop_alone_reports_its_timing(tmp_path, capsys):
     """``python -m hardware.loop_process``: the console's loop process with no console
-    (the baseline of console.bench_rate) propels and reports the runner's summary."""
+    (the baseline of bench.console_rate) propels and reports the runner's summary."""
     import json
 
     from hardware.loop_process import main

@@ -721,7 +721,7 @@ def test_network_warning_only_off_loopback():
 
 
 # ---------------------------------------------------------------------------
-# console.bench_rate (no browser: its parts on hand-made frames)
+# bench.console_rate (no browser: its parts on hand-made frames)
 # ---------------------------------------------------------------------------
 
 

@@ -148,7 +148,7 @@ def check_reader(path: Path, frames: dict, cut: bool) -> tuple[bool, bool] | Non
 
 
 def check_clis(path: Path, tmp: Path, lossy: bool | None) -> None:
-    from hardware.bench import main as bench
+    from bench.cli import main as bench
 
     rc, err = run_cli(export.main, [str(path), "--npz", str(tmp / "x.npz"), "--quiet"])
     assert_clean("rrma-export", rc, err, path, lossy)

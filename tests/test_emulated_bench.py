@@ -253,7 +253,7 @@ def test_the_fast_runner_refuses_a_wall_clock_emulator():
 
 
 def test_the_emulated_benchmark_checks_its_arguments(capsys):
-    from hardware.bench import main
+    from bench.cli import main
 
     assert main(["emulated", "--parts", "tracking,nonsense"]) == 2
     assert "--parts: unknown nonsense" in capsys.readouterr().err
@@ -271,7 +271,7 @@ def test_the_alignment_part_pairs_frames_with_the_actuator_of_their_sampling(tmp
     world's at its sampling than the reading tick's own state would be."""
     import json
 
-    from hardware.bench import main
+    from bench.cli import main
 
     out = tmp_path / "a.json"
     assert main(["emulated", "--parts", "alignment", "--alignment-s", "8",

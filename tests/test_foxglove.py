@@ -173,8 +173,8 @@ def test_nan_estimates_and_readings_give_valid_messages_without_the_lost_parts()
     frame are left out (the scene entity expires), sensors with NaN are grey."""
     import dataclasses
 
+    from bench.recording import SyntheticSession
     from core.recording.foxglove import CAPSULE_ESTIMATE, POSE_TOPIC, FoxgloveEncoder
-    from hardware.benchmarks.recording import SyntheticSession
 
     sess, enc = SyntheticSession(), FoxgloveEncoder()
     enc.layout({"sensor_positions": sess.pos.tolist()}, 1)
@@ -399,7 +399,7 @@ class _Feed:
     """A synthetic 100 Hz session fed to a recorder, a few ticks per call."""
 
     def __init__(self, rec: Recorder) -> None:
-        from hardware.benchmarks.recording import SyntheticSession
+        from bench.recording import SyntheticSession
 
         self.rec, self.sess, self.k = rec, SyntheticSession(), 0
 
@@ -578,9 +578,9 @@ def test_alarms_faults_and_parameter_changes_are_log_lines():
     changes with their values in the GUI's units."""
     import dataclasses
 
+    from bench.recording import SyntheticSession
     from core.recording.foxglove import LOG_TOPIC, FoxgloveEncoder
     from core.recording.foxglove_schemas import LOG_ERROR, LOG_INFO, LOG_WARNING
-    from hardware.benchmarks.recording import SyntheticSession
 
     sess, enc = SyntheticSession(), FoxgloveEncoder()
     check = _published_validator("foxglove.Log")
@@ -721,7 +721,7 @@ def test_rrma_bench_realtime_records_and_serves_live(tmp_path):
     """``rrma-bench realtime --record DIR --foxglove``: the real-time loop recorded (every
     frame it localized) and served live to a subscriber of every channel in a process of
     its own, which gets what the file holds (but what closing the system adds)."""
-    from hardware import bench
+    from bench import cli as bench
 
     out = tmp_path / "rt.json"
     assert bench.main(["realtime", "--duration", "2", "--tube", "colon155", "--no-progress",
@@ -741,7 +741,7 @@ def test_rrma_bench_realtime_records_and_serves_live(tmp_path):
 def test_the_alternate_blocks_summary_finds_a_shift_of_the_on_blocks():
     """--alternate-recording's statistics: ticks of the even blocks (recorder fed) against
     the odd ones, start-up blocks and each block's settling ticks dropped."""
-    from hardware.benchmarks.recording_impact import SEGMENT_BLOCKS, Gate, alternate_summary
+    from bench.recording_impact import SEGMENT_BLOCKS, Gate, alternate_summary
 
     block, settle = 200, 20
     n = block * SEGMENT_BLOCKS * 4

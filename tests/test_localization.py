@@ -345,7 +345,7 @@ def test_benchmark_runs_and_reports(tmp_path, capsys):
     import argparse
     import json
 
-    from hardware.benchmarks import localization as bench
+    from bench import localization as bench
 
     p = argparse.ArgumentParser()
     bench.add_arguments(p)

@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from hardware import bench
+from bench import cli as bench
 
 pytest.importorskip("hardware.sim.world")
 
@@ -176,8 +176,8 @@ def test_sweep_writes_csv_and_plots(tmp_path):
 def test_sweep_resistance_knob_scales_the_loose_colons_resistance():
     """The sweep's resistance axis acts on colon155 (no stricture): the wall's resistance
     beyond Coulomb (film + nose) scales with it, the Coulomb part does not."""
-    from hardware.benchmarks.sweep import _cell_changes
-    from hardware.benchmarks.tissue import measure
+    from bench.sweep import _cell_changes
+    from bench.tissue import measure
     from hardware.sim.params import WorldParams
 
     base = WorldParams()
@@ -288,7 +288,7 @@ def test_a_magnet_too_weak_to_beat_static_friction_moves_nothing():
     (2π d⁴)) and the largest torque (m_c · 2(μ0/4π) m_a / d³, over the capsule's radius)
     together stay below the static friction of the capsule's weight on the wall even with
     a tenth of the nominal μ. The capsule can neither slide nor roll, in any mode."""
-    from hardware.benchmarks.propulsion import run_trial
+    from bench.propulsion import run_trial
     from hardware.sim.params import WorldParams
 
     m_a = 0.005  # A·m²
@@ -316,7 +316,7 @@ def test_a_magnet_too_weak_to_beat_static_friction_moves_nothing():
 def test_the_table_headers_sit_over_their_numbers():
     """Every header ends where its column's cells end (right-aligned to one width), with
     "—" for a value there is none of."""
-    from hardware.benchmarks.propulsion import _TABLE_COLUMNS, format_table
+    from bench.propulsion import _TABLE_COLUMNS, format_table
 
     r = {"trials": 5, "success_rate": 0.4, "mean_speed_mm_s": 2.58, "mean_speed_all_mm_s": 1.2,
          "peak_twist_deg": 1234.5, "twist_limit_exceeded_rate": 0.2,

@@ -460,7 +460,7 @@ import sys, time
 import numpy as np
 from core.recording import Recorder
 from core.types import MagFrame
-from hardware.benchmarks.recording import SyntheticSession
+from bench.recording import SyntheticSession
 rec = Recorder(sys.argv[1])
 session = SyntheticSession()
 rng = np.random.default_rng(0)
@@ -733,7 +733,7 @@ def test_a_simulated_session_records_and_relocalizes_identically(tmp_path):
 
 
 def test_recording_benchmark_reports_its_numbers(tmp_path, capsys):
-    from hardware.bench import main as bench
+    from bench.cli import main as bench
 
     out = tmp_path / "bench.json"
     assert bench(["recording", "--minutes", "0.02", "--paced-seconds", "0.3",

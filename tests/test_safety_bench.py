@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from hardware.benchmarks import safety
+from bench import safety
 
 
 @pytest.mark.slow

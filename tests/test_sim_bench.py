@@ -9,7 +9,7 @@ import math
 
 import pytest
 
-from hardware import bench
+from bench import cli as bench
 
 
 def sim(capsys, *argv) -> dict:

@@ -10,8 +10,8 @@ import os
 import numpy as np
 import pytest
 
-from hardware import bench
-from hardware.benchmarks import study
+from bench import cli as bench
+from bench import study
 from hardware.sim import params as world_params
 
 #: a small table of existing WorldParams fields, until the tissue model states its ranges
@@ -234,7 +234,7 @@ def test_the_open_loop_study_on_dask_equals_serial_and_moves_the_capsule(tmp_pat
 def test_the_open_loop_run_is_rrma_bench_sims_world(tmp_path):
     """open_loop_trial on the nominal world is the open loop of rrma-bench sim: the same
     distance in the same simulated time."""
-    from hardware.benchmarks.sim import run as sim_run
+    from bench.sim import run as sim_run
 
     spec = {"mode": "rrma", "seed": 0, "tube": "colon155", "world": {}, "time_limit": 3.0,
             "stuck_time": 30.0, "loop": "open",
@@ -244,7 +244,7 @@ def test_the_open_loop_run_is_rrma_bench_sims_world(tmp_path):
     out = tmp_path / "sim.json"
     import argparse
 
-    from hardware.benchmarks.sim import add_arguments
+    from bench.sim import add_arguments
     p = argparse.ArgumentParser()
     add_arguments(p)
     assert sim_run(p.parse_args(["--tube", "colon155", "--duration", "3", "--no-sensors",

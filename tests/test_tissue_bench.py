@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from hardware import bench
+from bench import cli as bench
 from hardware.sim.params import WorldParams
 
 

@@ -108,7 +108,7 @@ class EmulatedArmView:
                            program_running=self._running, faults=faults)
         return ArmState(self._t, self._p.copy(), self._axis.copy(), self._roll, status)
 
-    # -- faults, as the simulated arm offers them (hardware.benchmarks.safety) ----------
+    # -- faults, as the simulated arm offers them (bench.safety) ----------
     def inject_protective_stop(self) -> None:
         self.emulator.inject("protective_stop")
 

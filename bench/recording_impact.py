@@ -4,7 +4,7 @@ and ``--alternate-recording``).
 The question (issue 16): does recording — the project's channels and the Foxglove views,
 encoded by the recorder's writer thread — and serving it live to a Foxglove client change
 the control loop's tick p99 (target: within 0.2 ms)? The loop is
-``hardware.benchmarks.realtime``'s: the console's stack, real-time runner, RRMA on the
+``bench.realtime``'s: the console's stack, real-time runner, RRMA on the
 simulated intestine. Two designs, because this machine is shared and its load drifts by
 tens of ms of p99 within minutes:
 
@@ -51,7 +51,7 @@ def run(args, mode: str) -> int:
     text = (_alternate_text(res) if args.alternate_recording else _compare_text(res, args))
     print(text, file=sys.stderr if args.json == "-" else sys.stdout)
     if args.json:
-        from hardware.benchmarks.realtime import _nan_none
+        from bench.realtime import _nan_none
 
         out = json.dumps(res, indent=1, default=_nan_none)
         if args.json == "-":
@@ -67,7 +67,7 @@ def run(args, mode: str) -> int:
 
 
 def compare(args, mode: str) -> dict:
-    from hardware.benchmarks.realtime import one_run
+    from bench.realtime import one_run
 
     rounds = int(args.compare_recording)
     runs: dict[str, list[dict]] = {c: [] for c in CONDITIONS}
@@ -166,10 +166,10 @@ class Gate:
 
 
 def alternate(args, mode: str) -> dict:
+    from bench.realtime import _client_result, _live_client, _run_for
+    from bench.realtime import realtime_system as build
     from core.control_types import Command, CommandKind
     from core.recording import Recorder
-    from hardware.benchmarks.realtime import _client_result, _live_client, _run_for
-    from hardware.benchmarks.realtime import realtime_system as build
     from hardware.provenance import source_provenance
     from hardware.system import attach_recorder
 

@@ -3,10 +3,10 @@
 A *case* is a simulated world: a tube (``--tubes``) with world seed S + k (sensor errors,
 the wall's friction heterogeneity, the seeded intestine's path), and with ``--draws`` a
 draw of the estimated tissue parameters of the prior-predictive study (contract 13,
-``hardware.benchmarks.study``, when it is on this branch). Every mode runs on every case
+``bench.study``, when it is on this branch). Every mode runs on every case
 at the paper's operating point (α = 10°, d = 15 cm, θ_ar = 90°, 360°/s; Auto starts
 there), through the whole closed loop of ``rrma-bench propulsion``
-(:func:`hardware.benchmarks.propulsion.trial_system`, scored by its ``TrialMonitor``
+(:func:`bench.propulsion.trial_system`, scored by its ``TrialMonitor``
 against the simulated truth).
 
 A simulated operator answers every pause that asks for one (the stuck rule of a fixed
@@ -37,8 +37,8 @@ import time
 
 import numpy as np
 
+from bench import propulsion as prop
 from core.cli.args import SEED, bounded, emit_report, output_file
-from hardware.benchmarks import propulsion as prop
 
 HELP = "mode Auto vs each fixed mode and the best fixed mode per case (success, speed, twist)"
 
@@ -159,9 +159,9 @@ def run_all(specs: list[dict], jobs: int, progress: bool) -> list[dict]:
 def study_draws(seed: int, n: int) -> list[dict]:
     """``n`` draws of the study's estimated tissue parameters (contract 13)."""
     try:
-        from hardware.benchmarks import study  # type: ignore[attr-defined]
+        from bench import study  # type: ignore[attr-defined]
     except ImportError:
-        raise ValueError("--draws: the prior-predictive study (hardware.benchmarks.study, "
+        raise ValueError("--draws: the prior-predictive study (bench.study, "
                          "issue 13) is not on this branch; use --draws 0") from None
     ranges = study.parameter_ranges()
     return [study.draw_params(seed, k, ranges) for k in range(n)]

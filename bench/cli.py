@@ -1,6 +1,6 @@
 """``rrma-bench``: benchmarks and studies, one lazily imported module per subcommand.
 
-Each module ``hardware.benchmarks.<name>`` provides ``HELP`` (one line),
+Each module ``bench.<name>`` provides ``HELP`` (one line),
 ``add_arguments(parser)`` and ``run(args) -> int``. Every numeric flag has a stated range
 and every output path is checked while parsing (``core.cli.args``), before any work
 starts: a bad value is one line naming the flag, the value and the range, exit status 2.
@@ -14,18 +14,18 @@ import sys
 from core.cli.args import BadArguments, OneLineParser
 
 SUBCOMMANDS = {
-    "magnetics": "hardware.benchmarks.magnetics",
-    "localization": "hardware.benchmarks.localization",
-    "sim": "hardware.benchmarks.sim",
-    "tissue": "hardware.benchmarks.tissue",
-    "propulsion": "hardware.benchmarks.propulsion",
-    "autopilot": "hardware.benchmarks.autopilot",
-    "sweep": "hardware.benchmarks.sweep",
-    "study": "hardware.benchmarks.study",
-    "realtime": "hardware.benchmarks.realtime",
-    "recording": "hardware.benchmarks.recording",
-    "safety": "hardware.benchmarks.safety",
-    "emulated": "hardware.benchmarks.emulated",
+    "magnetics": "bench.magnetics",
+    "localization": "bench.localization",
+    "sim": "bench.sim",
+    "tissue": "bench.tissue",
+    "propulsion": "bench.propulsion",
+    "autopilot": "bench.autopilot",
+    "sweep": "bench.sweep",
+    "study": "bench.study",
+    "realtime": "bench.realtime",
+    "recording": "bench.recording",
+    "safety": "bench.safety",
+    "emulated": "bench.emulated",
 }
 
 

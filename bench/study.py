@@ -5,7 +5,7 @@ name → (lo, hi, "log"|"linear"), log-uniform or uniform on [lo, hi]) is made f
 (``--seed``, k) alone — each parameter from its own stream seeded by (SEED, k, the
 name's CRC-32), so adding a parameter or changing ``--draws`` leaves the other draws as
 they were — and never from the scheduling. Every mode runs once on every draw: the
-closed loop of ``rrma-bench propulsion`` (:func:`hardware.benchmarks.propulsion.run_trial`,
+closed loop of ``rrma-bench propulsion`` (:func:`bench.propulsion.run_trial`,
 same scoring) with ``spec["world"]`` = the draw and world seed SEED + k (the same sensor
 errors and wall heterogeneity for every mode of a draw), at the paper's operating point
 unless the flags say otherwise. One draw alone is
@@ -51,8 +51,8 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
+from bench import propulsion as prop
 from core.cli.args import SEED, SEED_MAX, bounded, operator_range, output_dir, output_file
-from hardware.benchmarks import propulsion as prop
 
 HELP = ("prior-predictive study on Dask: draws of the estimated tissue parameters × modes "
         "→ success, speed, rank sensitivities (contract 13)")

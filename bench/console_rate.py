@@ -1,6 +1,6 @@
 """Scene-update rate reaching a browser, and the control loop's timing meanwhile.
 
-``python -m console.bench_rate [--seconds 30] [--mode RRMA] [--tube intestine] [--in-process]
+``python -m bench.console_rate [--seconds 30] [--mode RRMA] [--tube intestine] [--in-process]
 [--viewport 1400x900] [--json PATH|-]``
 
 Starts the real console (``python -m console.app``, its loop in a process of its own,
@@ -75,7 +75,7 @@ def moves_node(messages: list[dict], name: str | tuple[str, ...] = SCENE_NODES) 
 
 
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="python -m console.bench_rate", description=__doc__.split(
+    ap = argparse.ArgumentParser(prog="python -m bench.console_rate", description=__doc__.split(
         "\n\n")[0])
     ap.add_argument("--seconds", type=float, default=30.0, help="measurement window (s)")
     ap.add_argument("--mode", default="RRMA", choices=("DMA", "CRMA", "RRMA"))
@@ -270,7 +270,7 @@ def _result(args: argparse.Namespace, counter: FrameCounter, window: float, stat
     m = re.search(r"loop summary (\{.*\})", console_stderr)
     state = re.search(r"State: ([A-Z]+(?: [A-Z]+)*)(?: — ([^\n]*))?", status)
     return {
-        "tool": "console.bench_rate",
+        "tool": "bench.console_rate",
         "mode": args.mode,
         "loop_in": "console process" if args.in_process else "loop process",
         "tube": args.tube,
@@ -296,7 +296,7 @@ def _result(args: argparse.Namespace, counter: FrameCounter, window: float, stat
 def _summary_line(out: dict) -> str:
     loop = out["loop"]
     nan = float("nan")
-    return (f"console.bench_rate — scene updates at the browser: {out['scene_update_hz']:.1f} Hz "
+    return (f"bench.console_rate — scene updates at the browser: {out['scene_update_hz']:.1f} Hz "
             f"({out['scene_updates']} in {out['window_s']:.1f} s, max gap "
             f"{out['scene_gap_ms_max'] or 0:.0f} ms); "
             f"loop: {loop.get('ticks')} ticks, tick p50 {loop.get('tick_ms_p50', nan):.2f}"

@@ -30,8 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from bench import propulsion as prop
 from core.cli.args import BoundedList, bounded, operator_range, output_dir
-from hardware.benchmarks import propulsion as prop
 
 HELP = "parameter sweeps (θ_ar, α, d, μ, resistance, torsional stiffness) → CSV + regime maps"
 

@@ -12,7 +12,7 @@ included) and reports the frames recorded against the ticks run, and the size;
 channel in a process of its own; ``--compare-recording N`` runs N interleaved rounds of
 "off", "record" and "record+live", and ``--alternate-recording`` one run with the
 recorder and the live view fed in alternate blocks: the recording's impact on the loop
-(:mod:`hardware.benchmarks.recording_impact`).
+(:mod:`bench.recording_impact`).
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def add_arguments(p) -> None:
                    help=f"N rounds, in {ROUNDS}, of three interleaved runs of --duration s: "
                    "not recording, recording, recording + the live Foxglove view with a "
                    "subscriber; tick p99 per condition and paired differences "
-                   "(hardware/benchmarks/recording_impact.py)")
+                   "(bench/recording_impact.py)")
     p.add_argument("--alternate-recording", action="store_true",
                    help="one run of --duration s, recording + the live view (with a "
                    "subscriber) fed in alternate 2-s blocks: tick and loop p50/p99 of the "
@@ -85,9 +85,9 @@ def add_arguments(p) -> None:
 def realtime_system(args, mode: str, record=None):
     """The console's stack (hardware.system.build_system, real-time runner) on a seeded
     simulated world, propelling in ``mode``."""
+    from bench.propulsion import operator_heading
     from core.control_types import OperatorParams
     from core.schedules import Mode
-    from hardware.benchmarks.propulsion import operator_heading
     from hardware.config import SimConfig, SystemConfig
     from hardware.sim.world import SimWorld
     from hardware.system import build_system
@@ -126,7 +126,7 @@ def run(args) -> int:
     DURATION_S.check("--duration", args.duration)
     if args.rt_priority is not None:
         RT_PRIORITY.check("--rt-priority", args.rt_priority)
-    from hardware.benchmarks.propulsion import parse_modes
+    from bench.propulsion import parse_modes
 
     (mode,) = parse_modes(args.mode)[:1]
     switch = getattr(args, "switch_interval_ms", None)
@@ -138,7 +138,7 @@ def run(args) -> int:
             sys.setswitchinterval(switch / 1e3)
         if getattr(args, "compare_recording", None) or getattr(args, "alternate_recording",
                                                                 False):
-            from hardware.benchmarks import recording_impact
+            from bench import recording_impact
 
             return recording_impact.run(args, mode)
         out = one_run(args, mode, getattr(args, "record", None),
