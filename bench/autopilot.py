@@ -6,7 +6,7 @@ draw of the estimated tissue parameters of the prior-predictive study (contract 
 ``bench.study``, when it is on this branch). Every mode runs on every case
 at the paper's operating point (α = 10°, d = 15 cm, θ_ar = 90°, 360°/s; Auto starts
 there), through the whole closed loop of ``rrma-bench propulsion``
-(:func:`bench.propulsion.trial_system`, scored by its ``TrialMonitor``
+(:func:`hardware.sim.trial.trial_system`, scored by its ``TrialMonitor``
 against the simulated truth).
 
 A simulated operator answers every pause that asks for one (the stuck rule of a fixed
@@ -39,6 +39,7 @@ import numpy as np
 
 from bench import propulsion as prop
 from core.cli.args import SEED, bounded, emit_report, output_file
+from hardware.sim.trial import TrialMonitor, default_time_limit, trial_system
 
 HELP = "mode Auto vs each fixed mode and the best fixed mode per case (success, speed, twist)"
 
@@ -84,10 +85,10 @@ def run_case(spec: dict) -> dict:
     wall0 = time.perf_counter()
     pspec = {"seed": spec["seed"], "tube": spec["tube"], "world": spec.get("world") or {},
              "params": {"mode": spec["mode"].upper()}, "stuck_time": 30.0}
-    with prop.trial_system(pspec) as system:
+    with trial_system(pspec) as system:
         world, ctl = system.world, system.controller
-        limit = spec.get("time_limit") or prop.default_time_limit(world.tube.length)
-        mon = prop.TrialMonitor(world)
+        limit = spec.get("time_limit") or default_time_limit(world.tube.length)
+        mon = TrialMonitor(world)
         ctl.submit(Command(CommandKind.START, client="rrma-bench"))
         asked = 0
         roll_max = true_max = 0.0

@@ -85,10 +85,10 @@ def add_arguments(p) -> None:
 def realtime_system(args, mode: str, record=None):
     """The console's stack (hardware.system.build_system, real-time runner) on a seeded
     simulated world, propelling in ``mode``."""
-    from bench.propulsion import operator_heading
     from core.control_types import OperatorParams
     from core.schedules import Mode
     from hardware.config import SimConfig, SystemConfig
+    from hardware.sim.trial import operator_heading
     from hardware.sim.world import SimWorld
     from hardware.system import build_system
 

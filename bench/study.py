@@ -5,7 +5,7 @@ name → (lo, hi, "log"|"linear"), log-uniform or uniform on [lo, hi]) is made f
 (``--seed``, k) alone — each parameter from its own stream seeded by (SEED, k, the
 name's CRC-32), so adding a parameter or changing ``--draws`` leaves the other draws as
 they were — and never from the scheduling. Every mode runs once on every draw: the
-closed loop of ``rrma-bench propulsion`` (:func:`bench.propulsion.run_trial`,
+closed loop of ``rrma-bench propulsion`` (:func:`hardware.sim.trial.run_trial`,
 same scoring) with ``spec["world"]`` = the draw and world seed SEED + k (the same sensor
 errors and wall heterogeneity for every mode of a draw), at the paper's operating point
 unless the flags say otherwise. One draw alone is
@@ -53,6 +53,7 @@ import numpy as np
 
 from bench import propulsion as prop
 from core.cli.args import SEED, SEED_MAX, bounded, operator_range, output_dir, output_file
+from hardware.sim import trial as sim_trial
 
 HELP = ("prior-predictive study on Dask: draws of the estimated tissue parameters × modes "
         "→ success, speed, rank sensitivities (contract 13)")
@@ -214,7 +215,7 @@ def task_id(task: dict) -> str:
 def run_task(task: dict) -> dict:
     """One task's line of runs.jsonl: the task and its run (executes on a Dask worker)."""
     spec = task["spec"]
-    trial = open_loop_trial if spec.get("loop") == "open" else prop.run_trial
+    trial = open_loop_trial if spec.get("loop") == "open" else sim_trial.run_trial
     return {**task, "run": trial(spec)}
 
 
@@ -235,7 +236,7 @@ def open_loop_trial(spec: dict) -> dict:
         sched = ScheduleParams(mode=Mode.parse(op["mode"]), theta_ar=op["theta_ar"],
                                speed=op["speed"])
         loop = OpenLoop(world, sched, dt=0.01)
-        limit = spec.get("time_limit") or prop.default_time_limit(world.tube.length)
+        limit = spec.get("time_limit") or sim_trial.default_time_limit(world.tube.length)
         reason, peak, s0 = _run_open_loop(loop, limit, float(spec.get("stuck_time", 30.0)))
         tr = world.truth()
         travelled, t = world.s - s0, world.t

@@ -493,7 +493,7 @@ def test_auto_is_a_mode_everywhere():
 def test_closed_loop_auto_makes_progress_on_the_simulated_colon():
     """colon155 (the loose-lumen tissue world) from the paper's point: Auto moves the
     capsule, decides with reasons, and stays within the limits."""
-    from bench.propulsion import trial_system
+    from hardware.sim.trial import trial_system
 
     spec = {"seed": 0, "tube": "colon155", "params": {"mode": "AUTO"}}
     events: list[str] = []

@@ -288,8 +288,8 @@ def test_a_magnet_too_weak_to_beat_static_friction_moves_nothing():
     (2π d⁴)) and the largest torque (m_c · 2(μ0/4π) m_a / d³, over the capsule's radius)
     together stay below the static friction of the capsule's weight on the wall even with
     a tenth of the nominal μ. The capsule can neither slide nor roll, in any mode."""
-    from bench.propulsion import run_trial
     from hardware.sim.params import WorldParams
+    from hardware.sim.trial import run_trial
 
     m_a = 0.005  # A·m²
     p = WorldParams()

@@ -81,7 +81,7 @@ def test_parameter_ranges_are_checked(monkeypatch):
 
 
 def test_sensitivities_winner_and_summary_of_a_known_answer(tmp_path, ranges, monkeypatch):
-    monkeypatch.setattr(study.prop, "run_trial", _fake_trial)
+    monkeypatch.setattr(study.sim_trial, "run_trial", _fake_trial)
     rc, d = _study(tmp_path, "--draws", "40", "--modes", "dma,rrma", "--scheduler", "serial",
                    "--plot", str(tmp_path / "study.png"))
     assert rc == 0 and d["executor"] == "serial" and d["n_draws"] == 40
@@ -111,7 +111,7 @@ def test_sensitivities_winner_and_summary_of_a_known_answer(tmp_path, ranges, mo
 
 def test_a_rerun_resumes_from_the_finished_runs(tmp_path, ranges, monkeypatch):
     calls = []
-    monkeypatch.setattr(study.prop, "run_trial", lambda s: calls.append(s) or _fake_trial(s))
+    monkeypatch.setattr(study.sim_trial, "run_trial", lambda s: calls.append(s) or _fake_trial(s))
     args = ["--modes", "dma,rrma", "--scheduler", "serial", "--seed", "3"]
     rc, first = _study(tmp_path, "--draws", "2", *args)
     assert rc == 0 and len(calls) == 4 and first["runs_resumed"] == 0
@@ -139,12 +139,12 @@ def test_a_failed_run_keeps_the_others_for_a_rerun(tmp_path, ranges, monkeypatch
             raise ArithmeticError("boom")
         return _fake_trial(spec)
 
-    monkeypatch.setattr(study.prop, "run_trial", flaky)
+    monkeypatch.setattr(study.sim_trial, "run_trial", flaky)
     rc, d = _study(tmp_path, "--draws", "2", "--modes", "dma,rrma", "--scheduler", "serial")
     assert rc == 1 and d is None
     assert "1 of 4 runs failed" in capsys.readouterr().err
     assert len((tmp_path / "out" / study.RUNS_FILE).read_text().splitlines()) == 3
-    monkeypatch.setattr(study.prop, "run_trial", _fake_trial)
+    monkeypatch.setattr(study.sim_trial, "run_trial", _fake_trial)
     rc, d = _study(tmp_path, "--draws", "2", "--modes", "dma,rrma", "--scheduler", "serial")
     assert rc == 0 and d["runs_resumed"] == 3 and d["runs_computed"] == 1
 
