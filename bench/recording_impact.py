@@ -4,7 +4,7 @@ and ``--alternate-recording``).
 The question (issue 16): does recording — the project's channels and the Foxglove views,
 encoded by the recorder's writer thread — and serving it live to a Foxglove client change
 the control loop's tick p99 (target: within 0.2 ms)? The loop is
-``bench.realtime``'s: the console's stack, real-time runner, RRMA on the
+``bench.realtime_loop``'s: the console's stack, real-time runner, RRMA on the
 simulated intestine. Two designs, because this machine is shared and its load drifts by
 tens of ms of p99 within minutes:
 
@@ -35,6 +35,9 @@ from typing import Any
 
 import numpy as np
 
+from bench.realtime_loop import client_result, live_client, nan_none, one_run, run_for
+from bench.realtime_loop import realtime_system as build
+
 #: the conditions of --compare-recording, each run once per round (rotated order)
 CONDITIONS = ("off", "record", "record+live")
 #: --alternate-recording: block length, settling time dropped at each block's start, and
@@ -51,9 +54,7 @@ def run(args, mode: str) -> int:
     text = (_alternate_text(res) if args.alternate_recording else _compare_text(res, args))
     print(text, file=sys.stderr if args.json == "-" else sys.stdout)
     if args.json:
-        from bench.realtime import _nan_none
-
-        out = json.dumps(res, indent=1, default=_nan_none)
+        out = json.dumps(res, indent=1, default=nan_none)
         if args.json == "-":
             print(out)
         else:
@@ -67,8 +68,6 @@ def run(args, mode: str) -> int:
 
 
 def compare(args, mode: str) -> dict:
-    from bench.realtime import one_run
-
     rounds = int(args.compare_recording)
     runs: dict[str, list[dict]] = {c: [] for c in CONDITIONS}
     tmp = tempfile.mkdtemp(prefix="rrma-bench-rt-")
@@ -166,8 +165,6 @@ class Gate:
 
 
 def alternate(args, mode: str) -> dict:
-    from bench.realtime import _client_result, _live_client, _run_for
-    from bench.realtime import realtime_system as build
     from core.control_types import Command, CommandKind
     from core.recording import Recorder
     from hardware.provenance import source_provenance
@@ -181,11 +178,11 @@ def alternate(args, mode: str) -> dict:
             rec = Recorder(Path(tmp) / "alternate.mcap", provenance=source_provenance(),
                            metadata={"tool": "rrma-bench realtime --alternate-recording"})
             system.recorder = attach_recorder(system, Gate(rec, runner.stats, block))
-            client = _live_client(system, 0)
+            client = live_client(system, 0)
             system.controller.submit(Command(CommandKind.START, client="rrma-bench"))
-            wall = _run_for(runner, args.duration, not args.no_progress)
+            wall = run_for(runner, args.duration, not args.no_progress)
             tick, loop = np.array(runner.stats.tick_ms), np.array(runner.stats.loop_ms)
-            live = _client_result(client)
+            live = client_result(client)
         rec_stats = rec.stats()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
