@@ -26,6 +26,9 @@ SUBCOMMANDS = {
     "recording": "bench.recording",
     "safety": "bench.safety",
     "emulated": "bench.emulated",
+    "drivers": "bench.drivers",
+    "loop": "bench.loop_alone",
+    "console-rate": "bench.console_rate",
 }
 
 

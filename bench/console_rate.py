@@ -1,7 +1,7 @@
 """Scene-update rate reaching a browser, and the control loop's timing meanwhile.
 
-``python -m bench.console_rate [--seconds 30] [--mode RRMA] [--tube intestine] [--in-process]
-[--viewport 1400x900] [--json PATH|-]``
+``rrma-bench console-rate [--seconds 30] [--mode RRMA] [--tube intestine] [--in-process]
+[--viewport 1400x900] [--json PATH|-]`` (also ``python -m bench.console_rate …``)
 
 Starts the real console (``python -m console.app``, its loop in a process of its own,
 simulated world on ``--tube`` — the 3 m intestine by default, so that a long run keeps
@@ -35,6 +35,13 @@ import tempfile
 import time
 from pathlib import Path
 
+from core.cli.args import BadArguments, OneLineParser, bounded, emit_report, output_file
+
+HELP = ("scene updates reaching a browser (the real console, headless chromium) and the "
+        "loop's timing meanwhile")
+
+#: the measurement window: s
+SECONDS = bounded(1.0, 3600.0, "s")
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
     "--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -74,10 +81,9 @@ def moves_node(messages: list[dict], name: str | tuple[str, ...] = SCENE_NODES) 
                and m.get("name") in names for m in messages)
 
 
-def _parse_args(argv: list[str] | None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="python -m bench.console_rate", description=__doc__.split(
-        "\n\n")[0])
-    ap.add_argument("--seconds", type=float, default=30.0, help="measurement window (s)")
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--seconds", type=SECONDS, default=30.0,
+                    help=f"measurement window, in {SECONDS} (default 30)")
     ap.add_argument("--mode", default="RRMA", choices=("DMA", "CRMA", "RRMA"))
     ap.add_argument("--tube", default=DEFAULT_TUBE,
                     help=f"simulated tube (default {DEFAULT_TUBE}: 3 m, propelling all along "
@@ -87,7 +93,13 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--in-process", action="store_true",
                     help="the loop in the console's process (rrma-console --in-process: "
                     "the display shares the interpreter with the loop), for comparison")
-    ap.add_argument("--json", metavar="PATH|-", default=None)
+    ap.add_argument("--json", metavar="PATH|-", default=None, type=output_file(stdout=True),
+                    help="write the result as JSON ('-': stdout); its directory must exist")
+
+
+def _parse_args(argv: list[str] | None) -> argparse.Namespace:
+    ap = OneLineParser(prog="rrma-bench console-rate", description=HELP)
+    add_arguments(ap)
     return ap.parse_args(argv)
 
 
@@ -108,8 +120,8 @@ def _check_args(args: argparse.Namespace) -> str | None:
         parse_viewport(args.viewport)
     except ValueError as e:
         return str(e)
-    if not 1.0 <= args.seconds <= 3600.0:
-        return f"--seconds must be in [1, 3600], got {args.seconds}"
+    if not SECONDS.contains(args.seconds):
+        return f"--seconds must be in {SECONDS}, got {args.seconds}"
     if not Path(CHROMIUM).is_file():
         return f"{CHROMIUM} not found (apt-get install -y chromium)"
     return None
@@ -270,7 +282,7 @@ def _result(args: argparse.Namespace, counter: FrameCounter, window: float, stat
     m = re.search(r"loop summary (\{.*\})", console_stderr)
     state = re.search(r"State: ([A-Z]+(?: [A-Z]+)*)(?: — ([^\n]*))?", status)
     return {
-        "tool": "bench.console_rate",
+        "tool": "rrma-bench console-rate",
         "mode": args.mode,
         "loop_in": "console process" if args.in_process else "loop process",
         "tube": args.tube,
@@ -296,7 +308,8 @@ def _result(args: argparse.Namespace, counter: FrameCounter, window: float, stat
 def _summary_line(out: dict) -> str:
     loop = out["loop"]
     nan = float("nan")
-    return (f"bench.console_rate — scene updates at the browser: {out['scene_update_hz']:.1f} Hz "
+    return (f"rrma-bench console-rate — scene updates at the browser: "
+            f"{out['scene_update_hz']:.1f} Hz "
             f"({out['scene_updates']} in {out['window_s']:.1f} s, max gap "
             f"{out['scene_gap_ms_max'] or 0:.0f} ms); "
             f"loop: {loop.get('ticks')} ticks, tick p50 {loop.get('tick_ms_p50', nan):.2f}"
@@ -306,16 +319,7 @@ def _summary_line(out: dict) -> str:
             f"{out.get('states_seen')}, pauses resumed {out.get('pauses_resumed')}")
 
 
-def _write_json(out: dict, dest: str | None) -> None:
-    if dest == "-":
-        json.dump(out, sys.stdout, indent=1)
-        sys.stdout.write("\n")
-    elif dest:
-        Path(dest).write_text(json.dumps(out, indent=1))
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = _parse_args(argv)
+def run(args: argparse.Namespace) -> int:
     problem = _check_args(args)
     if problem is not None:
         print(problem, file=sys.stderr)
@@ -335,9 +339,17 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         err = _stop_console(proc)
     out = _result(args, counter, window, status, err, proc.returncode)
-    print(_summary_line(out), file=sys.stderr)
-    _write_json(out, args.json)
+    emit_report(_summary_line(out), out, args.json)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m bench.console_rate …``: as ``rrma-bench console-rate …``."""
+    try:
+        args = _parse_args(argv)
+    except BadArguments as e:  # already printed on one line
+        return int(e.code or 2)
+    return run(args)
 
 
 if __name__ == "__main__":

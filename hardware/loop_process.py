@@ -48,7 +48,6 @@ import sys
 import threading
 import time
 from multiprocessing import shared_memory
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -437,56 +436,5 @@ class LoopProcess:
         return math.inf if snap is None else time.monotonic() - snap.published_monotonic
 
 
-# ---------------------------------------------------------------------------
-# the loop alone: ``python -m hardware.loop_process --seconds 300 --tube intestine``
-# ---------------------------------------------------------------------------
-def main(argv: list[str] | None = None) -> int:
-    """The console's loop process with no console and no browser: start it on the
-    simulated ``--tube``, propel in ``--mode`` (the stuck pause off) for ``--seconds``,
-    close it and print the runner's summary (the baseline of ``bench.console_rate``)."""
-    import argparse
-    import json
-
-    from core.cli.args import bounded
-    from hardware.config import load_config
-
-    ap = argparse.ArgumentParser(prog="python -m hardware.loop_process",
-                                 description=main.__doc__)
-    ap.add_argument("--seconds", type=bounded(1.0, 3600.0, "s"), default=60.0,
-                    help="wall-clock seconds to propel, in [1, 3600] s (default 60)")
-    ap.add_argument("--tube", default="intestine",
-                    help="simulated tube (default intestine: 3 m, propelling all along)")
-    ap.add_argument("--mode", default="RRMA", choices=("DMA", "CRMA", "RRMA"))
-    ap.add_argument("--rt-priority", type=int, default=10, choices=range(0, 100),
-                    metavar="0-99", help="SCHED_FIFO priority (default 10, as the console; "
-                    "0: normal scheduling)")
-    ap.add_argument("--json", metavar="PATH|-", default=None)
-    args = ap.parse_args(argv)
-    cfg = load_config(None)
-    cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, tube=args.tube))
-    proc = LoopProcess(rt_priority=args.rt_priority or None, config=cfg,
-                       controller={"stuck_time": 1e6},
-                       params=OperatorParams(mode=args.mode))
-    try:
-        proc.start()
-        proc.submit(Command(CommandKind.START, client="hardware.loop_process"))
-        time.sleep(args.seconds)
-        state = None if proc.snapshot is None else str(proc.snapshot.state)
-    finally:
-        proc.close()
-    out = {"tool": "hardware.loop_process", "tube": args.tube, "mode": args.mode,
-           "seconds": args.seconds, "final_state": state, "loop": proc.loop_summary()}
-    loop = out["loop"]
-    print(f"loop process alone — {loop.get('ticks')} ticks in {args.seconds:g} s: tick p50 "
-          f"{loop.get('tick_ms_p50', math.nan):.2f} ms, p99 {loop.get('tick_ms_p99', math.nan):.2f}"
-          f" ms, max {loop.get('tick_ms_max', math.nan):.1f} ms, missed "
-          f"{loop.get('missed_ticks')}; final state {state}", file=sys.stderr)
-    if args.json == "-":
-        json.dump(out, sys.stdout, indent=1)
-    elif args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+if __name__ == "__main__":  # the loop alone is a benchmark: bench/loop_alone.py
+    sys.exit("python -m hardware.loop_process: moved to `rrma-bench loop` (the same flags)")

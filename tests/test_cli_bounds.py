@@ -112,6 +112,13 @@ def _bench(argv, capsys):
                                             "[0, 120] min"),
         (["recording", "--paced-seconds", "-1"], "--paced-seconds: -1 is outside"),
         (["recording", "--replay-minutes", "inf"], "--replay-minutes: inf is outside"),
+        (["drivers", "--n", "1000000000"], "--n: 1000000000 is outside the allowed range "
+                                           "[1, 100000] repetitions"),
+        (["loop", "--seconds", "0.5"], "--seconds: 0.5 is outside the allowed range [1, 3600] s"),
+        (["loop", "--rt-priority", "100"], "--rt-priority: 100 is outside the allowed range "
+                                           "[0, 99]"),
+        (["console-rate", "--seconds", "1e9"], "--seconds: 1e9 is outside the allowed range "
+                                               "[1, 3600] s"),
     ],
 )
 def test_bench_numbers_out_of_range(argv, expect, capsys):
@@ -148,6 +155,9 @@ def a_file(tmp_path):
         (["localization", "--json", "{dir}"], "--json: '{dir}' is a directory"),
         (["sim", "--json", f"{NOWHERE}/s.json"], "--json: cannot write"),
         (["realtime", "--json", f"{NOWHERE}/r.json"], "--json: cannot write"),
+        (["drivers", "--json", f"{NOWHERE}/b.json"], "--json: cannot write"),
+        (["loop", "--json", "{dir}"], "--json: '{dir}' is a directory"),
+        (["console-rate", "--json", f"{NOWHERE}/c.json"], "--json: cannot write"),
     ],
 )
 def test_bench_paths_checked_before_the_run(argv, expect, capsys, a_file, tmp_path):

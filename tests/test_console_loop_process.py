@@ -103,14 +103,15 @@ def test_the_loop_process_closes_the_system_when_the_console_is_gone():
 
 
 def test_the_loop_alone_reports_its_timing(tmp_path, capsys):
-    """``python -m hardware.loop_process``: the console's loop process with no console
-    (the baseline of bench.console_rate) propels and reports the runner's summary."""
+    """``rrma-bench loop`` (was ``python -m hardware.loop_process``): the console's loop
+    process with no console (the baseline of bench/console_rate.py) propels and reports
+    the runner's summary."""
     import json
 
-    from hardware.loop_process import main
+    from bench.cli import main
 
     out = tmp_path / "alone.json"
-    assert main(["--seconds", "2", "--tube", "phantom", "--json", str(out)]) == 0
+    assert main(["loop", "--seconds", "2", "--tube", "phantom", "--json", str(out)]) == 0
     res = json.loads(out.read_text())
     assert res["loop"]["ticks"] > 100 and res["final_state"] in ("acquiring", "propelling")
-    assert "loop process alone" in capsys.readouterr().err
+    assert "loop process alone" in capsys.readouterr().out

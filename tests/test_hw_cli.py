@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
 import re
 import time
 
 import numpy as np
 import pytest
 
-from hardware.cli import main
+from hardware.cli import build_parser, main
 
 
 def run(capsys, *argv):
@@ -123,12 +124,10 @@ def test_motor_position(capsys):
          "--spacing-m: 1e-9 is outside the allowed range [0.05, 0.3] m"),
         (["array", "calibrate", "--out", "x.npz", "--frames-per-pose", "0"], "[1, 100] frames"),
         (["array", "calibrate", "--out", "x.npz", "--max-poses", "-1"], "[0, 100000] poses"),
-        (["bench", "--n", "1000000000"], "--n: 1000000000 is outside the allowed range"),
         # output paths, checked before any device is opened
         (["array", "background", "--out", "/nonexistent-rrma/b.npz"], "--out: cannot write"),
         (["array", "calibrate", "--out", "/nonexistent-rrma/c.npz"], "does not exist"),
         (["array", "calibrate", "--out", "."], "--out: '.' is a directory"),
-        (["bench", "--json", "/nonexistent-rrma/b.json"], "--json"),
     ],
 )
 def test_bad_flags_exit_2_with_one_line(capsys, argv, flag):
@@ -184,15 +183,14 @@ def test_array_calibrate_recovers_the_simulated_gains(capsys, tmp_path):
     assert np.median(err_per_sensor) < 0.7 * np.median(ident)
 
 
-def test_bench_reports_every_measurement(capsys):
-    import json
-
-    rc, out, _ = run(capsys, "bench", "--n", "20", "--json", "-")
-    assert rc == 0
-    res = json.loads(out)
-    assert set(res) == {"rmd_round_trip", "rmd_control_tick_0xA4_plus_0x92", "frame_decode",
-                        "link_pipeline", "ur5_servo_call"}
-    assert res["frame_decode"]["frames"] == 20 and res["frame_decode"]["frame_bytes"] == 581
+def test_bench_left_rrma_hw_for_rrma_bench_drivers(capsys):
+    """rrma-hw keeps the device commands: ``rrma-hw bench`` names the new command."""
+    for argv in (["bench"], ["bench", "--n", "20", "--json", "-"]):
+        rc, out, err = run(capsys, *argv)
+        assert rc == 2 and out == ""
+        assert len(err.strip().splitlines()) == 1 and "`rrma-bench drivers`" in err, err
+    subs = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert "bench" not in subs.choices and {"check", "arm", "motor", "array"} <= set(subs.choices)
 
 
 def test_check_reports_a_simulated_v3_drive(capsys, tmp_path):
