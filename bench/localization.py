@@ -36,7 +36,7 @@ the times are pessimistic.
 from __future__ import annotations
 
 import argparse
-import json
+import io
 import math
 import os
 import sys
@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from core.cli.args import SEED, BoundedList, bounded, output_file
+from core.cli.args import SEED, BoundedList, bounded, emit_report, output_file
 
 HELP = "localization: accuracy vs ground truth and Cramér–Rao at 5–14 cm, speed vs scipy"
 
@@ -418,19 +418,14 @@ def run(args) -> int:
     out["calibration"] = _calibration_recovery(seed)
     r = simulate_run(_realistic_spec("RRMA", 0.11, False, seed, secs))
     out["speed"] = _speed(r, _localizer(r, "new"))
-    _print(out, sys.stderr if args.json == "-" else sys.stdout)
-    if args.json:
-        text = json.dumps(out, indent=1, default=float)
-        if args.json == "-":
-            sys.stdout.write(text + "\n")
-        else:
-            with open(args.json, "w") as f:
-                f.write(text + "\n")
+    text = io.StringIO()
+    _print(out, text)
+    emit_report(text.getvalue().rstrip("\n"), out, args.json, default=float)
     return 0
 
 
 def _print(o: dict, stream) -> None:
-    """The side-by-side tables (to stderr when the JSON goes to stdout)."""
+    """The side-by-side tables, written to ``stream``."""
 
     def p(*a):
         print(*a, file=stream)

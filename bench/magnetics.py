@@ -17,7 +17,6 @@ also checked for agreement, so a fast wrong answer cannot pass unnoticed.
 
 from __future__ import annotations
 
-import json
 import math
 import platform
 import sys
@@ -27,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from core import actuation, layout, magnetics
-from core.cli.args import bounded, output_file
+from core.cli.args import bounded, emit_report, output_file
 
 HELP = "time the vectorized dipole field (80 sensors) and force split vs magpylib / loops"
 
@@ -180,32 +179,30 @@ def run(args) -> int:
                          leave=False):
         out[name] = fn()
 
-    if args.json:
-        text = json.dumps(out, indent=2, allow_nan=False)
-        if args.json == "-":
-            print(text)
-            return 0
-        with open(args.json, "w", encoding="utf-8") as fh:
-            fh.write(text + "\n")
-
-    f, g = out["field_80_sensors"], out["force_split"]
-    print(f"field of one dipole at {f['sensors']} sensors (median, µs per evaluation)")
-    print(f"  core.magnetics.dipole_field  {f['ours_us']:10.1f}")
-    if f.get("magpylib"):
-        print(f"  magpylib {f['magpylib']} getB(Dipole) {f['magpylib_getB_us']:10.1f}   "
-              f"ratio {f['speedup_vs_magpylib']:.1f}× (max rel diff "
-              f"{f['magpylib_max_rel_diff']:.1e})")
-    else:
-        print("  magpylib not installed: compared with the naive loop only")
-    print(f"  naive per-sensor loop        {f['naive_loop_us']:10.1f}   "
-          f"ratio {f['speedup_vs_naive']:.1f}×")
-    print(f"force split for {g['poses']} poses (median, µs per evaluation of all poses)")
-    print(f"  core.actuation.force_split   {g['ours_us']:10.1f}")
-    if g.get("magpylib"):
-        print(f"  magpylib getFT(Dipole path)  {g['magpylib_getFT_us']:10.1f}   "
-              f"ratio {g['speedup_vs_magpylib']:.1f}× (force only; max rel diff "
-              f"{g['magpylib_max_rel_diff']:.1e})")
-    print(f"  naive per-pose loop          {g['naive_loop_us']:10.1f}   "
-          f"ratio {g['speedup_vs_naive']:.1f}×")
-    print("(2-core machine shared with other jobs: absolute numbers are pessimistic)")
+    emit_report(format_report(out), out, args.json, allow_nan=False)
     return 0
+
+
+def format_report(out: dict) -> str:
+    """The timings as text: µs per evaluation, and the ratios."""
+    f, g = out["field_80_sensors"], out["force_split"]
+    lines = [f"field of one dipole at {f['sensors']} sensors (median, µs per evaluation)",
+             f"  core.magnetics.dipole_field  {f['ours_us']:10.1f}"]
+    if f.get("magpylib"):
+        lines.append(f"  magpylib {f['magpylib']} getB(Dipole) {f['magpylib_getB_us']:10.1f}   "
+                     f"ratio {f['speedup_vs_magpylib']:.1f}× (max rel diff "
+                     f"{f['magpylib_max_rel_diff']:.1e})")
+    else:
+        lines.append("  magpylib not installed: compared with the naive loop only")
+    lines += [f"  naive per-sensor loop        {f['naive_loop_us']:10.1f}   "
+              f"ratio {f['speedup_vs_naive']:.1f}×",
+              f"force split for {g['poses']} poses (median, µs per evaluation of all poses)",
+              f"  core.actuation.force_split   {g['ours_us']:10.1f}"]
+    if g.get("magpylib"):
+        lines.append(f"  magpylib getFT(Dipole path)  {g['magpylib_getFT_us']:10.1f}   "
+                     f"ratio {g['speedup_vs_magpylib']:.1f}× (force only; max rel diff "
+                     f"{g['magpylib_max_rel_diff']:.1e})")
+    lines += [f"  naive per-pose loop          {g['naive_loop_us']:10.1f}   "
+              f"ratio {g['speedup_vs_naive']:.1f}×",
+              "(2-core machine shared with other jobs: absolute numbers are pessimistic)"]
+    return "\n".join(lines)

@@ -26,7 +26,7 @@ saying what could not be read.
 from __future__ import annotations
 
 import argparse
-import json
+import io
 import math
 import os
 import shutil
@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from core.cli.args import bounded, input_file, output_dir, output_file
+from core.cli.args import bounded, emit_report, input_file, output_dir, output_file
 from core.control_types import ControllerState, OperatorParams, Snapshot
 from core.layout import grid_positions
 from core.magnetics import dipole_field
@@ -332,13 +332,9 @@ def run(args) -> int:
     finally:
         if not args.keep:
             _clean(base, created)
-    _print(res)
-    if args.json:
-        text = json.dumps(res, indent=2)
-        if args.json == "-":
-            print(text)
-        else:
-            Path(args.json).write_text(text)
+    text = io.StringIO()
+    _print(res, text)
+    emit_report(text.getvalue().rstrip("\n"), res, args.json)
     return 0
 
 
@@ -355,8 +351,8 @@ def _present(res: dict, *keys: str) -> list[dict]:
     return [res[k] for k in keys if k in res]
 
 
-def _print(res: dict) -> None:
-    out = sys.stderr
+def _print(res: dict, out) -> None:
+    """The measurements as text, written to ``out``."""
     for t in _present(res, "throughput", "throughput_no_foxglove"):
         fox = "with" if t["foxglove"] else "without"
         print(f"throughput ({res['compression']}, fsync={res['fsync']}, {fox} Foxglove views): "

@@ -25,7 +25,6 @@ tens of ms of p99 within minutes:
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import sys
@@ -37,6 +36,7 @@ import numpy as np
 
 from bench.realtime_loop import client_result, live_client, nan_none, one_run, run_for
 from bench.realtime_loop import realtime_system as build
+from core.cli.args import emit_report
 
 #: the conditions of --compare-recording, each run once per round (rotated order)
 CONDITIONS = ("off", "record", "record+live")
@@ -52,13 +52,7 @@ def run(args, mode: str) -> int:
     res.update(tube=args.tube, mode=mode.upper(), seed=args.seed, duration_s=args.duration,
                load_average=list(os.getloadavg()), cpu_count=os.cpu_count())
     text = (_alternate_text(res) if args.alternate_recording else _compare_text(res, args))
-    print(text, file=sys.stderr if args.json == "-" else sys.stdout)
-    if args.json:
-        out = json.dumps(res, indent=1, default=nan_none)
-        if args.json == "-":
-            print(out)
-        else:
-            Path(args.json).write_text(out)
+    emit_report(text, res, args.json, default=nan_none)
     return 0
 
 

@@ -19,12 +19,11 @@ capsule centre from the centreline along t̂ × ẑ, to the right looking along 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
 
-from core.cli.args import SEED, bounded, operator_range, output_file
+from core.cli.args import SEED, bounded, emit_report, operator_range, output_file
 from hardware.sim.params import parse_overrides
 
 HELP = "simulated world alone, open loop at the operating point: realtime factor (contract 7)"
@@ -175,24 +174,15 @@ def _result(args, loop, mode: str, s0: float, ticks: int, sync_ticks: int,
     }
 
 
-def _emit(out: dict, json_path: str | None) -> None:
-    """The JSON to ``json_path`` ('-': stdout), else a one-line summary."""
-    doc = json.dumps(out, indent=2)
-    if json_path == "-":
-        print(doc)
-    elif json_path:
-        with open(json_path, "w") as f:
-            f.write(doc + "\n")
-    else:
-        print(
-            f"{out['tube']} {out['mode']}: {out['sim_seconds']:.2f} sim s in "
+def _summary(out: dict) -> str:
+    """The run in one line."""
+    return (f"{out['tube']} {out['mode']}: {out['sim_seconds']:.2f} sim s in "
             f"{out['wall_seconds']:.2f} wall s = {out['realtime_factor']:.1f}x real time "
             f"({out['realtime_factor_cpu']:.1f}x per CPU second); "
             f"travelled {out['travelled_mm']:.2f} mm, peak twist {out['peak_twist_deg']:.1f} deg, "
             f"lateral {out['lateral_offset_mm']:+.2f} mm "
             f"(max {out['max_abs_lateral_offset_mm']:.2f}), max yaw {out['max_yaw_deg']:.1f} deg, "
-            f"mean N {1e3 * out['mean_normal_load_N']:.0f} mN"
-        )
+            f"mean N {1e3 * out['mean_normal_load_N']:.0f} mN")
 
 
 def run(args) -> int:
@@ -217,5 +207,5 @@ def run(args) -> int:
         text = profiler.output_text(unicode=False, color=False)
         out["profile"] = text
         print(text, file=sys.stderr)
-    _emit(out, args.json)
+    emit_report(_summary(out), out, args.json)
     return 0

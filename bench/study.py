@@ -52,7 +52,15 @@ from collections.abc import Callable, Iterator
 import numpy as np
 
 from bench import propulsion as prop
-from core.cli.args import SEED, SEED_MAX, bounded, operator_range, output_dir, output_file
+from core.cli.args import (
+    SEED,
+    SEED_MAX,
+    bounded,
+    emit_report,
+    operator_range,
+    output_dir,
+    output_file,
+)
 from hardware.sim import trial as sim_trial
 
 HELP = ("prior-predictive study on Dask: draws of the estimated tissue parameters × modes "
@@ -610,12 +618,7 @@ def run(args) -> int:
                                     "note": "os.getloadavg() 1/5/15 min, whole machine"}})
     if args.plot:
         plot(report, args.plot)
-    to_stdout = args.json == "-"  # then the table goes to stderr: stdout stays JSON
-    print(format_summary(report), file=sys.stderr if to_stdout else sys.stdout)
-    if args.json:
-        with contextlib.nullcontext(sys.stdout) if to_stdout else open(args.json, "w") as fh:
-            json.dump(report, fh, indent=1)
-            fh.write("\n")
+    emit_report(format_summary(report), report, args.json)
     return 0
 
 

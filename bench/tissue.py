@@ -17,10 +17,9 @@ with), ``params`` (the WorldParams used).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 
-from core.cli.args import SEED, BoundedList, bounded, output_file
+from core.cli.args import SEED, BoundedList, bounded, emit_report, output_file
 
 HELP = "the wall's resistance on a capsule pushed at constant speed, with and without roll " \
        "(contract 10)"
@@ -155,19 +154,18 @@ def run(args) -> int:
                      args.speeds_mm_s, args.roll_dps, args.push_s)
     if args.plot:
         plot(result, args.plot)
-    doc = json.dumps(result, indent=1)
-    if args.json == "-":
-        print(doc)
-    elif args.json:
-        with open(args.json, "w") as f:
-            f.write(doc + "\n")
-    if args.json != "-":
-        print(f"{'v mm/s':>7} {'still mN':>9} {'rolling mN':>10} {'free wall mN':>12} "
-              f"{'twist °':>8} {'N mN':>7}")
-        for i, v in enumerate(result["speeds_mm_s"]):
-            print(f"{v:7.2f} {1e3 * result['resistance_N'][i]:9.2f} "
-                  f"{1e3 * result['resistance_rotating_N'][i]:10.2f} "
-                  f"{1e3 * result['resistance_rotating_free_wall_N'][i]:12.2f} "
-                  f"{result['twist_free_wall_deg'][i]:8.1f} "
-                  f"{1e3 * result['normal_load_N'][i]:7.1f}")
+    emit_report(format_table(result), result, args.json)
     return 0
+
+
+def format_table(result: dict) -> str:
+    """One row per speed: the resistances (mN), the free wall's twist (°), the normal load."""
+    rows = [f"{'v mm/s':>7} {'still mN':>9} {'rolling mN':>10} {'free wall mN':>12} "
+            f"{'twist °':>8} {'N mN':>7}"]
+    for i, v in enumerate(result["speeds_mm_s"]):
+        rows.append(f"{v:7.2f} {1e3 * result['resistance_N'][i]:9.2f} "
+                    f"{1e3 * result['resistance_rotating_N'][i]:10.2f} "
+                    f"{1e3 * result['resistance_rotating_free_wall_N'][i]:12.2f} "
+                    f"{result['twist_free_wall_deg'][i]:8.1f} "
+                    f"{1e3 * result['normal_load_N'][i]:7.1f}")
+    return "\n".join(rows)

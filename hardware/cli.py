@@ -202,8 +202,7 @@ def cmd_arm(args) -> int:
                        radius_m=args.radius_mm * 1e-3)
     res["config"] = str(config.source) if config.source else None
     if not res["ok"]:  # the fault's one stderr line is out already: only the JSON now
-        if args.json:
-            _write_json(res, args.json)
+        emit_report("", res, args.json)
         return 1
     lines = [f"rrma-hw arm exercise: ok ({config.source or 'all-simulated defaults'})"]
     for ph in res["phases"]:
@@ -214,18 +213,6 @@ def cmd_arm(args) -> int:
         lines.append(f"  {ph['name']:<13} {ph['seconds']:7.2f} s{extra}")
     emit_report("\n".join(lines), res, args.json)
     return 0
-
-
-def _write_json(out: dict, dest: str) -> None:
-    """``out`` as JSON to ``dest`` ('-': stdout), with no report text beside it."""
-    import json
-
-    if dest == "-":
-        json.dump(out, sys.stdout, indent=1)
-        sys.stdout.write("\n")
-        return
-    with open(dest, "w") as fh:
-        json.dump(out, fh, indent=1)
 
 
 #: ``--json PATH|-`` of the bring-up commands that report a result

@@ -163,23 +163,29 @@ def _writable_dir_error(d: Path) -> str | None:
     return None
 
 
-def emit_report(text: str, out: dict, dest: str | None, default=None) -> None:
+def emit_report(text: str, out: dict, dest: str | None, default=None, *,
+                allow_nan: bool = True) -> None:
     """A benchmark's human-readable ``text`` and its JSON ``out``: with ``dest`` ``-`` the
     JSON goes to stdout and the text to stderr; else the text to stdout and, with a
     ``dest``, the JSON to that file. ``default``: ``json.dump``'s, for values it cannot
-    write."""
+    write; ``allow_nan=False``: a NaN or infinity is a ValueError, not invalid JSON. An
+    empty ``text`` prints nothing."""
     import json
     import sys
 
-    if dest == "-":
-        print(text, file=sys.stderr)
-        json.dump(out, sys.stdout, indent=1, default=default)
-        sys.stdout.write("\n")
+    if not dest:
+        if text:
+            print(text)
         return
-    print(text)
-    if dest:
-        with open(dest, "w") as fh:
-            json.dump(out, fh, indent=1, default=default)
+    # serialized before anything is written: a value json refuses leaves no half a report
+    doc = json.dumps(out, indent=1, default=default, allow_nan=allow_nan)
+    if text:
+        print(text, file=sys.stderr if dest == "-" else sys.stdout)
+    if dest == "-":
+        sys.stdout.write(doc + "\n")
+        return
+    with open(dest, "w") as fh:
+        fh.write(doc)
 
 
 def output_file(*, stdout: bool = False) -> Callable[[str], str]:
