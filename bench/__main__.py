@@ -1,0 +1,5 @@
+"""``python -m bench SUBCOMMAND …``: as ``rrma-bench SUBCOMMAND …``."""
+
+from bench.cli import main
+
+raise SystemExit(main())
