@@ -44,7 +44,7 @@ def _milestones(hit: dict, progress_mm: float, t: float) -> None:
     for m in MILESTONES_MM:
         if progress_mm >= m and m not in hit:
             hit[m] = t
-CONFIG = Path(__file__).resolve().parents[2] / "configs" / "emulated.toml"
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "emulated.toml"
 
 
 def add_arguments(p) -> None:

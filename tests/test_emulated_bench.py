@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -250,6 +251,13 @@ def test_the_fast_runner_refuses_a_wall_clock_emulator():
 
     with pytest.raises(ValueError, match="ur_emulator"):
         build_system("configs/emulated.toml", runner="fast")
+
+
+def test_the_emulated_benchmark_defaults_to_the_repository_config():
+    from bench import emulated
+
+    assert emulated.CONFIG == Path(__file__).resolve().parents[1] / "configs" / "emulated.toml"
+    assert emulated.CONFIG.is_file()
 
 
 def test_the_emulated_benchmark_checks_its_arguments(capsys):
