@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -252,8 +253,15 @@ def test_the_fast_runner_refuses_a_wall_clock_emulator():
         build_system("configs/emulated.toml", runner="fast")
 
 
+def test_the_emulated_benchmark_defaults_to_the_repository_config():
+    from bench import emulated
+
+    assert emulated.CONFIG == Path(__file__).resolve().parents[1] / "configs" / "emulated.toml"
+    assert emulated.CONFIG.is_file()
+
+
 def test_the_emulated_benchmark_checks_its_arguments(capsys):
-    from hardware.bench import main
+    from bench.cli import main
 
     assert main(["emulated", "--parts", "tracking,nonsense"]) == 2
     assert "--parts: unknown nonsense" in capsys.readouterr().err
@@ -271,7 +279,7 @@ def test_the_alignment_part_pairs_frames_with_the_actuator_of_their_sampling(tmp
     world's at its sampling than the reading tick's own state would be."""
     import json
 
-    from hardware.bench import main
+    from bench.cli import main
 
     out = tmp_path / "a.json"
     assert main(["emulated", "--parts", "alignment", "--alignment-s", "8",

@@ -10,8 +10,8 @@ import os
 import numpy as np
 import pytest
 
-from hardware import bench
-from hardware.benchmarks import study
+from bench import cli as bench
+from bench import study
 from hardware.sim import params as world_params
 
 #: a small table of existing WorldParams fields, until the tissue model states its ranges
@@ -81,7 +81,7 @@ def test_parameter_ranges_are_checked(monkeypatch):
 
 
 def test_sensitivities_winner_and_summary_of_a_known_answer(tmp_path, ranges, monkeypatch):
-    monkeypatch.setattr(study.prop, "run_trial", _fake_trial)
+    monkeypatch.setattr(study.sim_trial, "run_trial", _fake_trial)
     rc, d = _study(tmp_path, "--draws", "40", "--modes", "dma,rrma", "--scheduler", "serial",
                    "--plot", str(tmp_path / "study.png"))
     assert rc == 0 and d["executor"] == "serial" and d["n_draws"] == 40
@@ -111,7 +111,7 @@ def test_sensitivities_winner_and_summary_of_a_known_answer(tmp_path, ranges, mo
 
 def test_a_rerun_resumes_from_the_finished_runs(tmp_path, ranges, monkeypatch):
     calls = []
-    monkeypatch.setattr(study.prop, "run_trial", lambda s: calls.append(s) or _fake_trial(s))
+    monkeypatch.setattr(study.sim_trial, "run_trial", lambda s: calls.append(s) or _fake_trial(s))
     args = ["--modes", "dma,rrma", "--scheduler", "serial", "--seed", "3"]
     rc, first = _study(tmp_path, "--draws", "2", *args)
     assert rc == 0 and len(calls) == 4 and first["runs_resumed"] == 0
@@ -139,12 +139,12 @@ def test_a_failed_run_keeps_the_others_for_a_rerun(tmp_path, ranges, monkeypatch
             raise ArithmeticError("boom")
         return _fake_trial(spec)
 
-    monkeypatch.setattr(study.prop, "run_trial", flaky)
+    monkeypatch.setattr(study.sim_trial, "run_trial", flaky)
     rc, d = _study(tmp_path, "--draws", "2", "--modes", "dma,rrma", "--scheduler", "serial")
     assert rc == 1 and d is None
     assert "1 of 4 runs failed" in capsys.readouterr().err
     assert len((tmp_path / "out" / study.RUNS_FILE).read_text().splitlines()) == 3
-    monkeypatch.setattr(study.prop, "run_trial", _fake_trial)
+    monkeypatch.setattr(study.sim_trial, "run_trial", _fake_trial)
     rc, d = _study(tmp_path, "--draws", "2", "--modes", "dma,rrma", "--scheduler", "serial")
     assert rc == 0 and d["runs_resumed"] == 3 and d["runs_computed"] == 1
 
@@ -234,7 +234,7 @@ def test_the_open_loop_study_on_dask_equals_serial_and_moves_the_capsule(tmp_pat
 def test_the_open_loop_run_is_rrma_bench_sims_world(tmp_path):
     """open_loop_trial on the nominal world is the open loop of rrma-bench sim: the same
     distance in the same simulated time."""
-    from hardware.benchmarks.sim import run as sim_run
+    from bench.sim import run as sim_run
 
     spec = {"mode": "rrma", "seed": 0, "tube": "colon155", "world": {}, "time_limit": 3.0,
             "stuck_time": 30.0, "loop": "open",
@@ -244,7 +244,7 @@ def test_the_open_loop_run_is_rrma_bench_sims_world(tmp_path):
     out = tmp_path / "sim.json"
     import argparse
 
-    from hardware.benchmarks.sim import add_arguments
+    from bench.sim import add_arguments
     p = argparse.ArgumentParser()
     add_arguments(p)
     assert sim_run(p.parse_args(["--tube", "colon155", "--duration", "3", "--no-sensors",

@@ -4,7 +4,7 @@ and ``--alternate-recording``).
 The question (issue 16): does recording — the project's channels and the Foxglove views,
 encoded by the recorder's writer thread — and serving it live to a Foxglove client change
 the control loop's tick p99 (target: within 0.2 ms)? The loop is
-``hardware.benchmarks.realtime``'s: the console's stack, real-time runner, RRMA on the
+``bench.realtime_loop``'s: the console's stack, real-time runner, RRMA on the
 simulated intestine. Two designs, because this machine is shared and its load drifts by
 tens of ms of p99 within minutes:
 
@@ -25,7 +25,6 @@ tens of ms of p99 within minutes:
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import sys
@@ -34,6 +33,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from bench.realtime_loop import client_result, live_client, nan_none, one_run, run_for
+from bench.realtime_loop import realtime_system as build
+from core.cli.args import emit_report
 
 #: the conditions of --compare-recording, each run once per round (rotated order)
 CONDITIONS = ("off", "record", "record+live")
@@ -49,15 +52,7 @@ def run(args, mode: str) -> int:
     res.update(tube=args.tube, mode=mode.upper(), seed=args.seed, duration_s=args.duration,
                load_average=list(os.getloadavg()), cpu_count=os.cpu_count())
     text = (_alternate_text(res) if args.alternate_recording else _compare_text(res, args))
-    print(text, file=sys.stderr if args.json == "-" else sys.stdout)
-    if args.json:
-        from hardware.benchmarks.realtime import _nan_none
-
-        out = json.dumps(res, indent=1, default=_nan_none)
-        if args.json == "-":
-            print(out)
-        else:
-            Path(args.json).write_text(out)
+    emit_report(text, res, args.json, default=nan_none)
     return 0
 
 
@@ -67,8 +62,6 @@ def run(args, mode: str) -> int:
 
 
 def compare(args, mode: str) -> dict:
-    from hardware.benchmarks.realtime import one_run
-
     rounds = int(args.compare_recording)
     runs: dict[str, list[dict]] = {c: [] for c in CONDITIONS}
     tmp = tempfile.mkdtemp(prefix="rrma-bench-rt-")
@@ -168,8 +161,6 @@ class Gate:
 def alternate(args, mode: str) -> dict:
     from core.control_types import Command, CommandKind
     from core.recording import Recorder
-    from hardware.benchmarks.realtime import _client_result, _live_client, _run_for
-    from hardware.benchmarks.realtime import realtime_system as build
     from hardware.provenance import source_provenance
     from hardware.system import attach_recorder
 
@@ -181,11 +172,11 @@ def alternate(args, mode: str) -> dict:
             rec = Recorder(Path(tmp) / "alternate.mcap", provenance=source_provenance(),
                            metadata={"tool": "rrma-bench realtime --alternate-recording"})
             system.recorder = attach_recorder(system, Gate(rec, runner.stats, block))
-            client = _live_client(system, 0)
+            client = live_client(system, 0)
             system.controller.submit(Command(CommandKind.START, client="rrma-bench"))
-            wall = _run_for(runner, args.duration, not args.no_progress)
+            wall = run_for(runner, args.duration, not args.no_progress)
             tick, loop = np.array(runner.stats.tick_ms), np.array(runner.stats.loop_ms)
-            live = _client_result(client)
+            live = client_result(client)
         rec_stats = rec.stats()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
