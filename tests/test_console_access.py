@@ -296,7 +296,10 @@ def test_an_unusable_host_is_one_line_and_exit_2_at_once():
         assert r.returncode == 2, r.stderr
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith(f"rrma-console: error: --host {host}")
-        assert r.stdout == "" and elapsed < 30  # (interpreter start-up and imports)
+        # "at once": no retrying (viser would retry an unusable address forever; the
+        # subprocess timeout is the hang guard) — the time is printed, not asserted
+        assert r.stdout == "", r.stdout
+        print(f"--host {host}: exit 2 after {elapsed:.1f} s")
     for bad in ("", " 127.0.0.1", "nonexistent.invalid"):
         with pytest.raises(ValueError):
             access.check_bind_host(bad)

@@ -739,7 +739,7 @@ def _viser_frame(messages: list[dict]) -> bytes:
 
 
 def test_bench_rate_counts_frames_that_move_the_actuator(monkeypatch):
-    from console import bench_rate as br
+    from bench import console_rate as br
 
     moved = _viser_frame([{"type": "SetPositionMessage", "name": "/actuator"}])
     other = _viser_frame([{"type": "SetPositionMessage", "name": "/trail"}])
@@ -773,7 +773,7 @@ def test_bench_rate_runs_on_a_long_tube(tmp_path):
     configuration on the 3 m intestine (the phantom's end stops it within a minute)."""
     import tomllib
 
-    from console import bench_rate as br
+    from bench import console_rate as br
 
     assert br._parse_args([]).tube == "intestine"
     cfg = tomllib.loads(Path(br.sim_config("intestine", str(tmp_path))).read_text())
@@ -781,7 +781,7 @@ def test_bench_rate_runs_on_a_long_tube(tmp_path):
 
 
 def test_bench_rate_rejects_bad_flags(capsys):
-    from console import bench_rate as br
+    from bench import console_rate as br
 
     assert br.parse_viewport("800X600") == (800, 600)
     for bad in ("10x10", "abc", "800x600x2", "5000x600"):
