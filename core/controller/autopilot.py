@@ -53,6 +53,7 @@ from collections import deque
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+from core import magnetics
 from core.control_types import OPERATOR_LIMIT_BY_FIELD, OperatorParams
 from core.controller.alarms import UnwindSchedule
 from core.schedules import AngleSchedule, Mode, ScheduleParams
@@ -187,26 +188,22 @@ class _Turn:
 def moment_lag(p_c, m_c, heading, p_a, m_a) -> float | None:
     """The angle (rad, (−π, π]) from the capsule's measured moment ``m_c`` to the
     actuator's dipole field at ``p_c``, both projected on the plane normal to ``heading``
-    (positive: the field ahead about the heading); None when either projection vanishes.
-    ``p_c``, ``p_a`` (3,) m; ``m_c`` direction; ``m_a`` (3,) A·m². Scalar arithmetic:
-    once a tick (the field's magnitude does not matter, only its direction)."""
+    (positive: the field ahead about the heading); None when either projection vanishes
+    (or the field is not finite: ``p_c`` at ``p_a``). ``p_c``, ``p_a`` (3,) m; ``m_c``
+    direction; ``heading`` unit (3,); ``m_a`` (3,) A·m². The field is
+    :func:`core.magnetics.dipole_field` (T; only its direction matters), the projections
+    scalar arithmetic (once a tick)."""
+    b0, b1, b2 = (float(v) for v in magnetics.dipole_field(p_c, p_a, m_a))
     h0, h1, h2 = float(heading[0]), float(heading[1]), float(heading[2])
-    r0, r1, r2 = (float(p_c[0]) - float(p_a[0]), float(p_c[1]) - float(p_a[1]),
-                  float(p_c[2]) - float(p_a[2]))
-    rr = r0 * r0 + r1 * r1 + r2 * r2
-    if rr <= 0.0:
-        return None
-    a0, a1, a2 = float(m_a[0]), float(m_a[1]), float(m_a[2])
-    k = 3.0 * (a0 * r0 + a1 * r1 + a2 * r2) / rr
-    b = (k * r0 - a0, k * r1 - a1, k * r2 - a2)  # ∝ 3(m·r̂)r̂ − m
     m = (float(m_c[0]), float(m_c[1]), float(m_c[2]))
-    bh = b[0] * h0 + b[1] * h1 + b[2] * h2
+    bb = b0 * b0 + b1 * b1 + b2 * b2
+    bh = b0 * h0 + b1 * h1 + b2 * h2
     mh = m[0] * h0 + m[1] * h1 + m[2] * h2
-    b = (b[0] - bh * h0, b[1] - bh * h1, b[2] - bh * h2)
+    b = (b0 - bh * h0, b1 - bh * h1, b2 - bh * h2)
     m = (m[0] - mh * h0, m[1] - mh * h1, m[2] - mh * h2)
     nb = b[0] * b[0] + b[1] * b[1] + b[2] * b[2]
     nm = m[0] * m[0] + m[1] * m[1] + m[2] * m[2]
-    if nb <= 1e-30 or nm <= 1e-12:
+    if not nb > 1e-30 * bb or nm <= 1e-12:  # (False for a non-finite field too)
         return None
     cx = m[1] * b[2] - m[2] * b[1]
     cy = m[2] * b[0] - m[0] * b[2]
