@@ -26,6 +26,20 @@ class ControllerState(StrEnum):
     ESTOP = "emergency stop"  # latched until Reset
 
 
+class AutoPhase(StrEnum):
+    """What mode Auto (core.controller.autopilot) is doing, as its status reports it."""
+
+    CLIMB = "climb"  # between probes of the perturb-and-observe climb
+    PROBE = "probe"  # a probe's window runs (one parameter one step off)
+    SETTLED = "settled"  # no probe may run now (frozen, backed off or guarded)
+    RECOVER = "recover"  # a step of the recovery ladder acts (stuck)
+    ONE_WAY_TURN = "one-way turn"  # the ladder's one-way turn
+    TURNING_BACK = "turning back"  # the turn's way back, or the net-roll guard's
+    TWIST_ALARM = "twist alarm"  # the twist alarm acts: nothing changes
+    ASKED = "asked"  # paused to ask the operator
+    OFF = "off"  # the mode changed away from Auto
+
+
 @dataclass(frozen=True)
 class OperatorParams:
     """The operator's settings. Defaults: the paper's operating point (Sec. IV)."""
