@@ -17,6 +17,7 @@ import pytest
 from core import actuation
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams
 from core.controller import Controller, ControllerConfig, validate_params
+from core.controller.actuator_history import actuator_moment
 from core.controller.manoeuvre import turned_axis
 from core.schedules import Mode
 from core.types import CapsuleEstimate, MagFrame
@@ -183,7 +184,8 @@ def start_propelling(c, max_ticks=2000):
         snap = c.tick()
         if snap.state == S.PROPELLING:
             return snap
-    raise AssertionError(f"never reached propelling: {c.state} {c.reason} phase {c._phase}")
+    raise AssertionError(f"never reached propelling: {c.state} {c.reason} phase "
+                         f"{c._acquisition.phase}")
 
 
 # ---------------------------------------------------------------- states
@@ -570,7 +572,7 @@ def test_forces_in_snapshot_match_force_split():
         snap = c.tick()
         if snap.tick % c.config.forces_every == 0 and snap.tick > 50:
             break
-    pose = c._pose
+    pose = c._pose.last
     assert snap.forces["theta_ax"] == snap.theta_ax
     fs = actuation.force_split(pose, snap.theta_ax, c.config.m_actuator, c.config.m_capsule)
     for k in ("f_p", "f_l", "f_r"):
@@ -611,8 +613,8 @@ def test_scalar_actuator_moment_matches_eq2():
         taz, tay = actuation.direction_angles(arm.axis)
         ref = c.config.m_actuator * actuation.actuator_moment_dir(math.radians(motor.deg),
                                                                   taz, tay)
-        assert np.allclose(c._actuator_moment(math.radians(motor.deg), arm.axis),
-                           ref, rtol=0, atol=1e-12)
+        assert np.allclose(actuator_moment(c.config.m_actuator, math.radians(motor.deg),
+                                           arm.axis), ref, rtol=0, atol=1e-12)
 
 
 def test_failed_motor_is_not_polled_every_tick_while_faulted():

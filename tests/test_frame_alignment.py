@@ -93,7 +93,7 @@ def test_a_late_frame_is_fitted_with_the_motor_angle_of_its_sampling():
     start_propelling(c)
     run(c, 5)
     # the ticks' states: (host time of the motor exchange, motor angle) from the ring
-    h = c._history
+    h = c._track.actuator.history
     newest = (h._n - 1) % h._size
     t1, th1, ax1 = h._t[newest], h._theta[newest], h._axis[newest].copy()
     t0, th0, ax0 = h._t[newest - 1], h._theta[newest - 1], h._axis[newest - 1].copy()
@@ -118,7 +118,7 @@ def test_a_frame_read_at_once_is_fitted_with_this_ticks_state():
     start_propelling(c)
     run(c, 5)
     _, p_a, m_a = loc.calls[-1]
-    h = c._history  # this tick's state, as it was recorded before the fit
+    h = c._track.actuator.history  # this tick's state, as it was recorded before the fit
     newest = (h._n - 1) % h._size
     assert np.allclose(p_a, h._p[newest])
     assert math.degrees(h._theta[newest]) == pytest.approx(motor.deg)

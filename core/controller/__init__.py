@@ -51,8 +51,15 @@ about the heading (turns), the observable proxy for twist risk.
 
 Structure: :mod:`.config` (settings and the operator parameters' checks),
 :mod:`.limiter` (the arm target's rate limiter), :mod:`.observables` (heading,
-position filter, progress, net roll), :mod:`.motor_drive` (schedule and shaft
-angle), :mod:`.controller` (command channel, state machine, safety, the tick).
+position filter, progress, net roll), :mod:`.tracking` (the localizer fed with the
+actuator's field, the estimate, the observables, localization loss),
+:mod:`.actuator_history` (the actuator's state when a frame was sampled),
+:mod:`.device_link` (the arm and motor calls, feedback, the latch),
+:mod:`.motor_drive` (schedule and shaft angle), :mod:`.pose` (the operating pose, the
+envelope check, the model forces), :mod:`.acquisition` (ACQUIRING's phases) and
+:mod:`.manoeuvre` (its calibration manoeuvre), :mod:`.alarms` (the twist alarm),
+:mod:`.autopilot` (mode Auto), :mod:`.controller` (command channel, state machine,
+safety, the tick).
 """
 
 from core.controller.config import ControllerConfig, apply_changes, validate_params

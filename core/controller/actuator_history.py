@@ -10,11 +10,20 @@ the sensor noise, and the fit loses the capsule. Each tick records the state it 
 (stamped at the middle of the exchange); :meth:`ActuatorHistory.at` interpolates it
 at the frame's ``t_host`` (linear in θ, the arm position and the axis, which then is
 normalized). All times are ``time.monotonic()`` s, angles rad, positions m.
+
+:class:`ActuatorTrack` is the controller's side of it: it records each tick's state and
+gives the fit of a frame the actuator's position and moment (:func:`actuator_moment`)
+at the frame's sampling.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
+
 import numpy as np
+
+from core.types import MagFrame
 
 #: states kept: 0.64 s at 100 Hz, far more than any frame's delay that a fit can use
 HISTORY_LEN = 64
@@ -89,3 +98,56 @@ class ActuatorHistory:
     def _state(self, k: int) -> tuple[float, np.ndarray, np.ndarray]:
         a = self._axis[k]
         return float(self._theta[k]), self._p[k].copy(), a / np.linalg.norm(a)
+
+
+def actuator_moment(m: float, theta: float, axis) -> np.ndarray:
+    """m_a (A·m²) = m · Rz(θaz) Ry(−θay) Rx(θax) ẑ (eq. 2) for the motor's axis ``axis``
+    (3,) and θ_ax = ``theta`` (rad); ``m`` the moment's magnitude (A·m²).
+
+    Scalar form of ``actuation.actuator_moment_dir`` (checked against it in the
+    tests): with the axis' angles, Rz Ry(−θay) ŷ = (−sin θaz, cos θaz, 0) and
+    Rz Ry(−θay) ẑ = (−sin θay cos θaz, −sin θay sin θaz, cos θay), and
+    Rx(θ) ẑ = −sin θ ŷ + cos θ ẑ.
+    """
+    ax, ay, az = (float(v) for v in axis)
+    n = math.sqrt(ax * ax + ay * ay + az * az)
+    taz = math.atan2(ay, ax)
+    tay = math.asin(max(-1.0, min(1.0, az / n)))
+    st, ct = math.sin(theta), math.cos(theta)
+    sz, cz, sy, cy = math.sin(taz), math.cos(taz), math.sin(tay), math.cos(tay)
+    return np.array([m * (st * sz - ct * sy * cz), m * (-st * cz - ct * sy * sz), m * ct * cy])
+
+
+class ActuatorTrack:
+    """The actuator states the ticks read (``history``) and what a frame is fitted with.
+
+    ``m_actuator`` (A·m²): the magnet's moment; ``frame_lag_s``: how long before the last
+    fit's tick read its state that its frame was sampled (s; 0 for a frame read at
+    once)."""
+
+    def __init__(self, m_actuator: float):
+        self.m_actuator = m_actuator
+        self.history = ActuatorHistory()
+        self.frame_lag_s = 0.0
+
+    def record(self, t: float, theta: float, p, axis) -> None:
+        """The state (θ_ax rad, p_a (3,) m, ω̂_a (3,)) a tick read at host time ``t`` (s)."""
+        self.history.record(t, theta, np.asarray(p, float), np.asarray(axis, float))
+
+    def for_frame(self, frame: MagFrame, theta: float, p, axis,
+                  host_clock: Callable[[], float]) -> tuple[np.ndarray, np.ndarray]:
+        """(p_a m, m_a A·m²) when ``frame`` was sampled: this tick's state (``theta`` rad,
+        ``p`` m, ``axis``) for a frame read at once (``t_host`` None, or nothing recorded
+        yet), else the recorded states interpolated at its ``t_host`` (``host_clock``:
+        the clock of ``MagFrame.t_host``, read once, for ``frame_lag_s``)."""
+        if frame.t_host is None or not len(self.history):
+            self.frame_lag_s = 0.0
+            return np.asarray(p, float), actuator_moment(self.m_actuator, theta, axis)
+        self.frame_lag_s = host_clock() - float(frame.t_host)
+        theta_s, p_s, axis_s = self.history.at(float(frame.t_host))
+        return p_s, actuator_moment(self.m_actuator, theta_s, axis_s)
+
+    def newest_moment(self) -> np.ndarray:
+        """m_a (A·m²) of the state recorded last."""
+        theta, _p, axis = self.history.newest()
+        return actuator_moment(self.m_actuator, theta, axis)

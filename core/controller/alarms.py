@@ -68,6 +68,15 @@ class UnwindSchedule:
         return self.theta
 
 
+@dataclass(frozen=True)
+class _DirectionCheck:
+    """When the unwinding's direction is checked: from ``t`` (s), with |net roll| then
+    ``abs_roll`` (turns)."""
+
+    t: float
+    abs_roll: float
+
+
 @dataclass
 class AlarmStep:
     """What one tick of the alarm asks of the controller: warnings to publish and, for
@@ -97,7 +106,7 @@ class TwistAlarm:
         self.status = ""
         self._pause_level = self.threshold
         self._unwinder: UnwindSchedule | None = None
-        self._probe: tuple[float, float] | None = None  # (t, |roll|) at the direction check
+        self._probe: _DirectionCheck | None = None
         self._started_at = 0.0  # |roll| when the unwinding started
 
     def snapshot_fields(self) -> dict:
@@ -155,8 +164,8 @@ class TwistAlarm:
             self.status = "braking"
             return
         probe = self._probe
-        if probe is not None and t - probe[0] >= UNWIND_PROBE_S:
-            if abs(roll) > probe[1] - UNWIND_PROBE_TURNS:  # the wrong way: turn round
+        if probe is not None and t - probe.t >= UNWIND_PROBE_S:
+            if abs(roll) > probe.abs_roll - UNWIND_PROBE_TURNS:  # the wrong way: turn round
                 u.direction = -u.direction
             self._probe = None  # checked once
         if abs(roll) > self._started_at + 1.0:  # it winds further whichever way: stop
@@ -173,7 +182,7 @@ class TwistAlarm:
         direction = -1.0 if omega >= 0 else 1.0
         self._unwinder = UnwindSchedule(params, float(s.theta), omega, direction)
         drive.schedule = self._unwinder
-        self._probe = (t, abs(roll))
+        self._probe = _DirectionCheck(t, abs(roll))
         self._started_at = abs(roll)
         self.status = "unwinding"
 

@@ -1,5 +1,6 @@
 """The :class:`Controller`: command channel, state machine and the tick (see the
-package doc); its parts live beside it (config, limiter, observables, motor_drive)."""
+package doc); its parts live beside it (config, limiter, observables, motor_drive,
+acquisition, tracking, device_link, pose)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,6 @@ from dataclasses import replace
 
 import numpy as np
 
-from core import actuation
 from core.control_types import (
     WARNING_CODES,
     Command,
@@ -22,35 +22,24 @@ from core.control_types import (
     OperatorParams,
     Snapshot,
 )
-from core.controller.actuator_history import ActuatorHistory
+from core.controller.acquisition import Acquisition
 from core.controller.alarms import TwistAlarm
-from core.controller.autopilot import Autopilot, Observation, moment_lag, operator_ranges
+from core.controller.autopilot import Autopilot, Observation, operator_ranges
 from core.controller.config import ControllerConfig, apply_changes, validate_params
+from core.controller.device_link import DeviceLink
 from core.controller.limiter import PoseLimiter
-from core.controller.manoeuvre import CalibrationManoeuvre
-from core.controller.motor_drive import MotorDrive
-from core.controller.observables import Heading, PositionFilter, Progress
-from core.devices import (
-    Arm,
-    ArmState,
-    DeviceTimeout,
-    EmergencyStop,
-    LimitViolation,
-    MagnetometerArray,
-    Motor,
-)
-from core.geometry import angle_between, unit
+from core.controller.observables import ProgressMark
+from core.controller.pose import ModelForces, OperatingPose, PoseTarget, pose_infeasible
+from core.controller.tracking import CapsuleTrack, LossVerdict
+from core.devices import Arm, DeviceTimeout, EmergencyStop, MagnetometerArray, Motor
 from core.schedules import Mode, ScheduleParams
-from core.types import CapsuleEstimate, MagFrame
+from core.types import MagFrame
 
 log = logging.getLogger(__name__)
 
 S = ControllerState
 _ACTIVE = (S.ACQUIRING, S.PROPELLING, S.PAUSED)
 _LATCHED = (S.FAULT, S.ESTOP)
-_COS_POSE_CACHE = math.cos(1e-3)
-#: device methods that make something move: never sent while FAULT or ESTOP is latched
-_MOTION_COMMANDS = frozenset({"servo", "move_to", "run", "set_position", "set_speed"})
 
 
 class Subscribers:
@@ -126,6 +115,69 @@ class FrameWatchdog:
         return None
 
 
+class TickWarnings:
+    """This tick's warnings, in order: what the operator reads (``texts``) and the kind of
+    each (``codes``, one of WARNING_CODES: a front end dedupes and ranks by it)."""
+
+    def __init__(self) -> None:
+        self.texts: list[str] = []
+        self.codes: list[str] = []
+
+    def clear(self) -> None:
+        self.texts, self.codes = [], []
+
+    def add(self, code: str, text: str) -> None:
+        assert code in WARNING_CODES, code
+        self.texts.append(text)
+        self.codes.append(code)
+
+
+class FrameIntake:
+    """The magnetometer frames as the loop takes them: read (a ``StaleFrame`` is a missing
+    frame, any other read error a warning: the watchdog acts on the gap), fresh or not,
+    and the sensor watchdog (``watchdog``), counting the frames a linked array passed
+    over for a newer one (its ``superseded``) as intervals, not a gap."""
+
+    def __init__(self, array: MagnetometerArray, config: ControllerConfig):
+        self.array = array
+        self.watchdog = FrameWatchdog(config)
+        self._superseded = 0  # the array's count of frames passed over, as last seen
+
+    def read(self) -> tuple[MagFrame | None, str | None]:
+        """(the array's frame or None, the warning text of a failed read or None)."""
+        try:
+            return self.array.read_frame(), None
+        except DeviceTimeout:  # StaleFrame: the watchdog counts the missing frames
+            return None, None
+        except Exception as e:  # the link died: a warning now, the watchdog acts
+            return None, f"array: {type(e).__name__}: {e}"
+
+    def take(self, frame: MagFrame | None) -> tuple[bool, str | None]:
+        """(whether ``frame`` is fresh, the watchdog's fault text on a gap or a stall)."""
+        if not self.watchdog.fresh(frame):
+            return False, self.watchdog.missed()
+        assert frame is not None
+        superseded = int(getattr(self.array, "superseded", 0) or 0)
+        passed_over, self._superseded = superseded - self._superseded, superseded
+        return True, self.watchdog.accept(frame, passed_over)
+
+
+class RateMeter:
+    """The loop's tick rate (Hz), low-pass filtered, from a clock (s)."""
+
+    def __init__(self, clock: Callable[[], float]):
+        self.clock = clock
+        self.hz = 0.0
+        self._last: float | None = None
+
+    def tick(self) -> None:
+        now = self.clock()
+        if self._last is not None and now > self._last:
+            hz = 1.0 / (now - self._last)
+            self.hz = hz if self.hz == 0 else 0.9 * self.hz + 0.1 * hz
+        self._last = now
+
+
 class Controller:
     """The SMAL loop over one arm, one motor and one magnetometer array (package doc).
 
@@ -144,46 +196,32 @@ class Controller:
                  config: ControllerConfig | None = None, params: OperatorParams | None = None,
                  clock: Callable[[], float] | None = None):
         self.arm, self.motor, self.array, self.localizer = arm, motor, array, localizer
-        self._superseded = 0  # the array's count of frames passed over, as last seen
-        self.config = (config or ControllerConfig()).validated()
-        self.params = validate_params(params or OperatorParams(), self.config)
-        self.clock = clock or time.perf_counter
+        cfg = self.config = (config or ControllerConfig()).validated()
+        self.params = validate_params(params or OperatorParams(), cfg)
+        self._rate = RateMeter(clock or time.perf_counter)
         self._commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
         self._subscribers, self._frame_subscribers = Subscribers(), Subscribers()
         self._command_subscribers = Subscribers()
         self.state, self.reason = S.IDLE, ""
         self._tick, self._t = 0, 0.0
-        self._watchdog = FrameWatchdog(self.config)
-        self._lost_ticks = self._ok_run = 0
-        self._holding = False
-        self._estimate: CapsuleEstimate | None = None
-        self._heading = Heading(self.config)
-        self._position = PositionFilter(self.config)
-        self._progress = Progress(self.config)
-        self._twist = TwistAlarm(self.config)  # the net-roll alarm's action (alarms.py)
-        cfg = self.config  # mode Auto's decisions (autopilot.py), within validate_params' ranges
+        self._frames = FrameIntake(array, cfg)
+        self._devices = DeviceLink(arm, motor, cfg, lambda: self.state in _LATCHED,
+                                   self._device_fault)
+        self._drive = self._devices.drive  # the motor's schedule and angle (motor_drive.py)
+        self._track = CapsuleTrack(cfg, localizer)  # estimate, heading, position, progress
+        self._twist = TwistAlarm(cfg)  # the net-roll alarm's action (alarms.py)
+        # mode Auto's decisions (autopilot.py), within validate_params' ranges
         self._auto = Autopilot(operator_ranges(cfg.min_distance, cfg.max_distance,
                                                cfg.motor_max_speed))
         self._auto_events: list[str] = []
-        self._field_inputs: tuple[np.ndarray, np.ndarray] | None = None  # p_a, m_a of the frame
-        self._drive = MotorDrive(self.config, lambda m, *a: self._call(self.motor, m, *a))
-        self._history = ActuatorHistory()  # for frames sampled before the tick reads them
         #: the clock of MagFrame.t_host (time.monotonic; a test may replace it)
         self.host_clock: Callable[[], float] = time.monotonic
-        self.frame_lag_s = 0.0  # s, the last localized frame's age at this tick's read
-        self._manoeuvre = CalibrationManoeuvre(self.config)
-        self._manoeuvre_done = False
+        self._acquisition = Acquisition(cfg)  # ACQUIRING's phases (acquisition.py)
+        self._pose = OperatingPose(cfg)
+        self._forces = ModelForces(cfg)
         self._limiter: PoseLimiter | None = None
-        self._forces: dict = {}
-        self._pose_cache: tuple | None = None
-        self._arm_state: ArmState | None = None
-        self._pose: actuation.ActuatorPose | None = None
-        self._phase, self._phase_t0 = "", 0.0
-        self._warnings: list[str] = []
-        self._warning_codes: list[str] = []  # WARNING_CODES, one per warning
+        self._warnings = TickWarnings()
         self._events: deque[tuple[str, dict]] = deque(maxlen=10000)
-        self._last_clock: float | None = None
-        self._loop_hz = 0.0
         self._snapshot: Snapshot | None = None
         self.last_frame_fresh = False  # whether the last tick had a fresh frame
 
@@ -225,13 +263,23 @@ class Controller:
     @property
     def heading(self) -> np.ndarray:
         """ω̂_dc in use (3,) unit."""
-        return self._heading.value
+        return self._track.heading.value
 
     @property
     def heading_status(self) -> str:
         """``"assumed"`` (the operator's initial heading: the axis not observed yet),
         ``"observed"`` or ``"held"`` (see :class:`~core.controller.observables.Heading`)."""
-        return self._heading.status
+        return self._track.heading.status
+
+    @property
+    def frame_lag_s(self) -> float:
+        """s, the last localized frame's age at this tick's read (0: read at once)."""
+        return self._track.actuator.frame_lag_s
+
+    def moment_at_read(self) -> np.ndarray:
+        """m_a (A·m²) of this tick's own state: what a frame read at once is fitted with
+        (benchmarks compare it with the time-aligned one)."""
+        return self._track.actuator.newest_moment()
 
     def pop_events(self) -> list[tuple[str, dict]]:
         """State changes and commands since the last call: [(kind, details)] (for recording)."""
@@ -243,11 +291,8 @@ class Controller:
         """A device failed outside the tick (e.g. the simulated world's step in a runner):
         a latched FAULT (an EmergencyStop: ESTOP) naming ``source`` and the error, the
         devices stopped. Call from the loop thread; Reset clears it once the device is back."""
-        text = f"{source}: {type(error).__name__}: {error}"
-        if isinstance(error, EmergencyStop):
-            self.safe_stop(text, S.ESTOP)
-        else:
-            self._fault(text)
+        self._device_fault(f"{source}: {type(error).__name__}: {error}",
+                           isinstance(error, EmergencyStop))
 
     def emergency_stop_now(self, client: str = "local") -> None:
         """Emergency stop from the caller's thread, straight to the devices: for when the
@@ -259,97 +304,56 @@ class Controller:
     def safe_stop(self, reason: str, state: ControllerState = S.FAULT) -> None:
         """Arm stopped, motor stopped (each whatever the other does; the arm first),
         state FAULT (or ESTOP), latched until Reset."""
-        for dev in (self.arm, self.motor):
-            try:
-                dev.stop()
-            except Exception as e:  # the device may be the one that failed
-                log.warning("safe_stop: %s.stop() failed: %s", dev.name, e)
-        self._drive.hold()
+        self._devices.stop_all()
         if self.state not in _LATCHED or state == S.ESTOP:
             self._set_state(state, reason)
 
     # --------------------------------------------------------------- the tick
     def tick(self, frame: MagFrame | None = None) -> Snapshot:
         """One control tick (see package doc); returns the published snapshot."""
-        self._warnings = []
-        self._warning_codes = []
+        self._warnings.clear()
         self._auto_events = []
-        self._measure_rate()
+        self._rate.tick()
         if frame is None:
-            frame = self._read_frame()
+            frame, failed = self._frames.read()
+            if failed:
+                self._warnings.add("array_read", failed)
         t0 = time.perf_counter()
         self._tick += 1
+        self._devices.tick = self._tick
         was_latched = self.state in _LATCHED
         self._drain_commands()
         fresh = self.last_frame_fresh = self._take_frame(frame)
-        self._read_feedback()
+        self._devices.read_feedback()
         m0 = self.host_clock()
         self._motor_step()
-        self._record_actuator(m0, self.host_clock())
+        # the state this tick read, stamped at the middle of the motor's exchange, for the
+        # frames that arrive later (MagFrame.t_host)
+        self._devices.record_state(self._track.actuator, m0, self.host_clock())
         # a tick that has just latched a fault publishes it at once: localization (a global
         # search after a lost track costs tens of ms) waits for the next tick
         just_latched = self.state in _LATCHED and not was_latched
-        if (fresh and not just_latched and self._arm_state is not None
-                and self._drive.deg is not None):
+        if fresh and not just_latched and self._devices.ready:
             self._localize(frame)  # type: ignore[arg-type]
-        est = self._estimate if fresh else None
+        est = self._track.estimate if fresh else None
         ok = est is not None and bool(est.ok)
-        self._count_localization(fresh, ok)
+        self._track.count(fresh, ok, self.state in _ACTIVE)
         if fresh and self._auto_active():
             std = float(est.position_std_m) if ok and est is not None else math.nan
             self._auto.note_frame(self._t, ok, std)
         if ok:
-            self._update_observables(est)  # type: ignore[arg-type]
+            self._track.observe(est, self._t, self.state == S.PROPELLING)  # type: ignore[arg-type]
         self._run_state_machine()
         return self._publish(t0)
 
-    def _warn(self, code: str, text: str) -> None:
-        """A warning for this tick's snapshot: ``code`` (one of WARNING_CODES) names its
-        kind, ``text`` says it to the operator."""
-        assert code in WARNING_CODES, code
-        self._warnings.append(text)
-        self._warning_codes.append(code)
-
-    def _measure_rate(self) -> None:
-        now = self.clock()
-        if self._last_clock is not None and now > self._last_clock:
-            hz = 1.0 / (now - self._last_clock)
-            self._loop_hz = hz if self._loop_hz == 0 else 0.9 * self._loop_hz + 0.1 * hz
-        self._last_clock = now
-
-    def _read_frame(self) -> MagFrame | None:
-        try:
-            return self.array.read_frame()
-        except DeviceTimeout:  # StaleFrame: the watchdog counts the missing frames
-            return None
-        except Exception as e:  # the link died: a warning now, the watchdog acts
-            self._warn("array_read", f"array: {type(e).__name__}: {e}")
-            return None
-
     def _take_frame(self, frame: MagFrame | None) -> bool:
-        """Whether ``frame`` is fresh; the watchdog faults on a gap or a stall."""
-        fresh = self._watchdog.fresh(frame)
-        if fresh:
-            assert frame is not None
-            self._t = frame.t
-            # a linked array that hands over its newest frame counts the ones it passed
-            superseded = int(getattr(self.array, "superseded", 0) or 0)
-            passed_over, self._superseded = superseded - self._superseded, superseded
-            fault = self._watchdog.accept(frame, passed_over)
-        else:
-            self._t += self.config.period
-            fault = self._watchdog.missed()
+        """Whether ``frame`` is fresh (it sets the controller time); the watchdog faults on
+        a gap or a stall."""
+        fresh, fault = self._frames.take(frame)
+        self._t = frame.t if fresh and frame is not None else self._t + self.config.period
         if fault:
             self._fault(fault)
         return fresh
-
-    def _count_localization(self, fresh: bool, ok: bool) -> None:
-        if fresh:
-            self._lost_ticks = 0 if ok else self._lost_ticks + 1
-            self._ok_run = self._ok_run + 1 if ok else 0
-        elif self.state in _ACTIVE:
-            self._lost_ticks += 1
-            self._ok_run = 0
 
     # ------------------------------------------------------------ state changes
     def _set_state(self, state: ControllerState, reason: str = "") -> None:
@@ -362,6 +366,13 @@ class Controller:
         if self.state in _LATCHED:
             return
         self.safe_stop(reason)
+
+    def _device_fault(self, text: str, estop: bool) -> None:
+        """A device's fault (``estop``: an emergency stop) latches FAULT (ESTOP)."""
+        if estop:
+            self.safe_stop(text, S.ESTOP)
+        else:
+            self._fault(text)
 
     def _drain_commands(self) -> None:
         while True:
@@ -383,9 +394,9 @@ class Controller:
                 self._set_state(S.IDLE, "")
                 # the arm back to a state it can move from (a UR5 restarts its script and
                 # re-verifies its TCP); a fault that still holds latches again, named
-                self._call(self.arm, "recover")
-                self._lost_ticks = 0
-                self._watchdog.rearm()
+                self._devices.call(self.arm, "recover")
+                self._track.lost_ticks = 0
+                self._frames.watchdog.rearm()
                 self._drive.failed_tick = None
         elif k == CommandKind.SET_PARAMS:
             self._set_params(cmd.params)
@@ -393,25 +404,25 @@ class Controller:
             try:
                 self._auto_note(self._auto.command(cmd.params, cmd.client, self.params))
             except ValueError as e:
-                self._warn("autopilot_rejected", f"autopilot command rejected: {e}")
+                self._warnings.add("autopilot_rejected", f"autopilot command rejected: {e}")
         elif s in _LATCHED:
-            self._warn("command_ignored", f"{k} ignored: {s} is latched until Reset")
+            self._warnings.add("command_ignored", f"{k} ignored: {s} is latched until Reset")
         else:
             self._handle_motion(k, s, cmd.client)
 
     def _handle_motion(self, k: CommandKind, s: ControllerState, client: str) -> None:
         if k == CommandKind.START and s == S.IDLE:
-            self._manoeuvre.phase, self._manoeuvre_done = None, False
             seed = getattr(self.localizer, "seed_heading", None)
             if callable(seed):  # the axis's sign: the operator's heading until real progress
-                seed(self._heading.value)
-            self._progress.reset(self._t)
-            self._progress.stuck_ref = (0.0, 0.0)
+                seed(self._track.heading.value)
+            prog = self._track.progress
+            prog.reset(self._t)
+            prog.stuck_ref = ProgressMark(0.0, 0.0)
             self._auto.reset(self._t)
-            self._phase, self._phase_t0 = "find", self._t
+            self._acquisition.start(self._t)
             self._set_state(S.ACQUIRING, "")
         elif k in (CommandKind.START, CommandKind.RESUME) and s == S.PAUSED:
-            self._progress.mark(self._t)
+            self._track.progress.mark(self._t)
             self._enter_propelling()
         elif k == CommandKind.STOP and s in _ACTIVE:
             self._hold_devices()
@@ -432,12 +443,12 @@ class Controller:
         try:
             new = apply_changes(self.params, changes, self.config)
         except ValueError as e:
-            self._warn("params_rejected", f"parameters rejected: {e}")
+            self._warnings.add("params_rejected", f"parameters rejected: {e}")
             return
         old, self.params = self.params, new
         if old.mode == Mode.AUTO and new.mode != Mode.AUTO:
             self._auto.leave(self._drive, new)
-            self._progress.mark(self._t)
+            self._track.progress.mark(self._t)
         elif new.mode == Mode.AUTO and old.mode != Mode.AUTO:
             self._auto.begin(self._t)
         self._drive.set_params(self._schedule_params())
@@ -449,249 +460,121 @@ class Controller:
 
     def _hold_devices(self) -> None:
         """Stop arm and motor motion (not a fault; the arm first, as in safe_stop); motion
-        restarts from the actual pose."""
-        self._call(self.arm, "stop")
-        self._call(self.motor, "stop")
-        self._drive.hold()
+        restarts from the actual pose, an interrupted manoeuvre from its start."""
+        self._devices.hold()
         self._limiter = None
-        self._manoeuvre.phase = None  # an interrupted manoeuvre runs again from its start
-        self._manoeuvre_done = False
+        self._acquisition.interrupt()
 
-    # ------------------------------------------------------------ devices
-    def _call(self, dev, method: str, *args):
-        if method in _MOTION_COMMANDS and self.state in _LATCHED:
-            # latched (possibly by emergency_stop_now from another thread while this tick
-            # was in flight): no device is commanded to move again until Reset
-            return None
-        if dev is self.motor and self._motor_resting():
-            return None  # a failed motor is not waited for again (see _motor_resting)
-        try:
-            return getattr(dev, method)(*args)
-        except Exception as e:  # every device error acts (fault or e-stop), none is lost
-            self._device_error(dev, e)
-            return None
-
-    def _device_error(self, dev, e: Exception) -> None:
-        if dev is self.motor:
-            self._drive.failed_tick = self._tick
-        name = getattr(dev, "name", type(dev).__name__)
-        text = f"{name}: {type(e).__name__}: {e}"
-        if isinstance(e, EmergencyStop):
-            self.safe_stop(text, S.ESTOP)
-        else:
-            self._fault(text)
-
-    def _read_feedback(self) -> None:
-        """Arm pose and status, motor error flags (every ``motor_status_every`` ticks)."""
-        st = self._call(self.arm, "state")
-        if st is not None:
-            self._arm_state = st
-            s = st.status
-            if s.emergency_stop:
-                self.safe_stop("arm: emergency stop", S.ESTOP)
-            elif s.protective_stop:
-                self._fault("arm: protective stop")
-            elif not s.ok:
-                self._fault("arm: " + (", ".join(s.faults) or "not ok"))
-        if self._tick % self.config.motor_status_every == 0:
-            ms = self._call(self.motor, "read_status")
-            if ms is not None and ms.errors:
-                self._fault("motor: " + ", ".join(ms.errors))
-
-    def _motor_resting(self) -> bool:
-        """A motor that failed is not called again in the same tick, nor while latched
-        until ``failed_device_retry_ticks`` have passed (a silent CAN motor would cost its
-        timeout each call and stall the loop)."""
-        failed = self._drive.failed_tick
-        if failed is None:
-            return False
-        return failed == self._tick or (self.state in _LATCHED
-                                        and not self._drive.retry_due(self._tick))
-
+    # ------------------------------------------------------------ devices, the fit
     def _motor_step(self) -> None:
         """The motor's command for this tick and its angle at this tick (one CAN exchange)."""
-        if self._motor_resting():
+        if self.state == S.ACQUIRING and self._acquisition.sweeping:  # calibration manoeuvre
+            self._devices.motor_step(True, self._acquisition.manoeuvre.schedule(),
+                                     self.config.calibration_speed)
             return
-        roll = None if self._arm_state is None else float(self._arm_state.roll)
-        if self.state == S.ACQUIRING and self._manoeuvre.sweeping:  # calibration manoeuvre
-            self._drive.step(self._tick, True, roll, self._manoeuvre.schedule(),
-                             self.config.calibration_speed)
-            return
-        self._drive.step(self._tick, self.state == S.PROPELLING, roll,
-                         self._schedule_params(), self.params.speed)
-
-    def _record_actuator(self, m0: float, m1: float) -> None:
-        """The state this tick read, stamped at the middle of the motor's exchange
-        (``time.monotonic()`` s), for frames that arrive later (``MagFrame.t_host``)."""
-        if (self._drive.deg is None or self._arm_state is None
-                or self._drive.failed_tick == self._tick):
-            return
-        st = self._arm_state
-        self._history.record(0.5 * (m0 + m1), self._theta_actual(),
-                             np.asarray(st.p_actuator, float), np.asarray(st.axis, float))
-
-    def _actuator_at(self, frame: MagFrame) -> tuple[np.ndarray, np.ndarray]:
-        """(p_a m, m_a A·m²) when ``frame`` was sampled: this tick's state for a frame
-        read at once (``t_host`` None), else the recorded states interpolated at its
-        ``t_host`` (``frame_lag_s``: how long before this tick's read it was sampled)."""
-        st = self._arm_state
-        assert st is not None
-        if frame.t_host is None or not len(self._history):
-            self.frame_lag_s = 0.0
-            return np.asarray(st.p_actuator, float), self._actuator_moment(
-                self._theta_actual(), st.axis)
-        self.frame_lag_s = self.host_clock() - float(frame.t_host)
-        theta, p, axis = self._history.at(float(frame.t_host))
-        return p, self._actuator_moment(theta, axis)
-
-    def moment_at_read(self) -> np.ndarray:
-        """m_a (A·m²) of this tick's own state: what a frame read at once is fitted with
-        (benchmarks compare it with the time-aligned one)."""
-        theta, _p, axis = self._history.newest()
-        return self._actuator_moment(theta, axis)
-
-    def _theta_actual(self) -> float:
-        assert self._drive.deg is not None and self._arm_state is not None
-        return math.radians(self._drive.deg) + float(self._arm_state.roll)
-
-    def _actuator_moment(self, th: float, axis) -> np.ndarray:
-        """m_a (A·m²) = m · Rz(θaz) Ry(−θay) Rx(θax) ẑ (eq. 2) for the arm's actual axis.
-
-        Scalar form of ``actuation.actuator_moment_dir`` (checked against it in the
-        tests): with the axis' angles, Rz Ry(−θay) ŷ = (−sin θaz, cos θaz, 0) and
-        Rz Ry(−θay) ẑ = (−sin θay cos θaz, −sin θay sin θaz, cos θay), and
-        Rx(θ) ẑ = −sin θ ŷ + cos θ ẑ.
-        """
-        ax, ay, az = (float(v) for v in axis)
-        n = math.sqrt(ax * ax + ay * ay + az * az)
-        taz = math.atan2(ay, ax)
-        tay = math.asin(max(-1.0, min(1.0, az / n)))
-        st, ct = math.sin(th), math.cos(th)
-        sz, cz, sy, cy = math.sin(taz), math.cos(taz), math.sin(tay), math.cos(tay)
-        m = self.config.m_actuator
-        return np.array([m * (st * sz - ct * sy * cz), m * (-st * cz - ct * sy * sz), m * ct * cy])
+        self._devices.motor_step(self.state == S.PROPELLING, self._schedule_params(),
+                                 self.params.speed)
 
     def _localize(self, frame: MagFrame) -> None:
-        p_a, m_a = self._actuator_at(frame)
-        self._field_inputs = (p_a, m_a)
+        st = self._devices.arm_state
+        assert st is not None
+        inputs = self._track.pair(frame, self._devices.theta_actual(), st, self.host_clock)
         if self._frame_subscribers:
-            self._frame_subscribers.notify(frame, p_a, m_a)
-        try:
-            self._estimate = self.localizer.update(frame, actuator_position=p_a,
-                                                   actuator_moment=m_a)
-        except Exception as e:  # a localizer bug must not leave the devices running
-            log.exception("localization failed at t = %.3f s (frame %d)", frame.t, frame.seq)
-            self._estimate = None
-            self._fault(f"localization: {type(e).__name__}: {e}")
-
-    def _update_observables(self, est: CapsuleEstimate) -> None:
-        p = np.asarray(est.position, float)
-        self._heading.update(est)
-        # the arm target follows the frame's own fit (low-passed by position_tau): the
-        # track lags a capsule that slips or is dragged, and a magnet placed behind the
-        # capsule pulls it back (measured on the phantom: 5 mm in 8 s instead of 265 mm);
-        # heading, progress, speed and the display use the track
-        fit_p = est.info.get("fit_position")
-        self._position.update(np.asarray(fit_p, float) if fit_p is not None else p)
-        if self.state == S.PROPELLING:
-            axis = None
-            if est.info.get("axis_source") == "normal" and est.axis is not None \
-                    and np.all(np.isfinite(est.axis)):
-                axis = np.asarray(est.axis, float)  # the moment's sweep-plane normal
-            self._progress.update(self._t, p, est.moment_dir, self._heading.value, axis)
+            self._frame_subscribers.notify(frame, inputs.p_actuator, inputs.m_actuator)
+        fault = self._track.localize(frame, inputs)
+        if fault:
+            self._fault(fault)
 
     # ------------------------------------------------------------ the state machine
-    def _operating_pose(self) -> tuple[actuation.ActuatorPose, np.ndarray]:
-        p, h, pc = self.params, self._heading.value, self._position.value
+    def _operating_pose(self) -> PoseTarget:
+        pc = self._track.position.value
         assert pc is not None
-        c = self._pose_cache
-        # r and ω̂_a depend only on the heading and (α, β, d): recompute them when the
-        # heading has turned by more than 1e-3 rad (d·1e-3 ≤ 0.25 mm at the actuator,
-        # below the arm's and the localization's resolution)
-        if c is None or c[0] is not p or float(c[1] @ h) < _COS_POSE_CACHE:
-            pose = actuation.actuator_pose(pc, h, p.d, p.alpha, p.beta)
-            self._pose_cache = (p, h.copy(), pose)
-        else:
-            q = c[2]
-            pc = pc.copy()
-            pose = actuation.ActuatorPose(pc, q.omega_dc, q.r, pc - q.r, q.axis, q.theta_az,
-                                          q.theta_ay)
-        target = pose.p_actuator.copy()
-        if target[2] < self.config.min_height:
-            target[2] = self.config.min_height
-            self._warn("height_limited", f"magnet height limited to "
+        pt = self._pose.at(pc, self._track.heading.value, self.params)
+        if pt.height_limited:
+            self._warnings.add("height_limited", f"magnet height limited to "
                        f"{self.config.min_height * 1e3:.0f} mm above the bed")
-        return pose, target
+        return pt
 
     def _run_state_machine(self) -> None:
-        cfg, s = self.config, self.state
-        if s not in _ACTIVE or self._arm_state is None or self._drive.deg is None:
+        cfg, s, st = self.config, self.state, self._devices.arm_state
+        if s not in _ACTIVE or st is None or self._drive.deg is None:
             return
-        if s == S.ACQUIRING and self._phase == "find":
-            self._find_step()
+        if s == S.ACQUIRING and self._acquisition.finding:
+            fault = self._acquisition.find(self._t, self._track.ok_run >= cfg.acquire_ok_ticks
+                                           and self._track.position.value is not None)
+            if fault:
+                self._fault(fault)
+            elif not self._acquisition.finding:
+                self._track.holding = False
             return
         if not self._localization_usable() or s == S.PAUSED:
             return
-        pose, target = self._operating_pose()
-        self._pose = pose
+        pt = self._operating_pose()
         if self._limiter is None:
-            self._limiter = PoseLimiter(self._arm_state.p_actuator, self._arm_state.axis)
+            self._limiter = PoseLimiter(st.p_actuator, st.axis)
         if s == S.ACQUIRING:
-            self._acquire_step(pose, target, self._limiter)
+            self._acquire_step(pt, self._limiter)
             return
-        assert self._position.value is not None
-        dist = float(np.linalg.norm(np.asarray(self._arm_state.p_actuator)
-                                    - self._position.value))
+        pc = self._track.position.value
+        assert pc is not None
+        dist = float(np.linalg.norm(np.asarray(st.p_actuator) - pc))
         limit = cfg.max_distance + cfg.distance_fault_margin
         if dist > limit:
             self._fault(f"magnet–capsule distance {dist * 1e3:.0f} mm > limit "
                         f"{limit * 1e3:.0f} mm (largest d {cfg.max_distance * 1e3:.0f} mm "
                         f"+ {cfg.distance_fault_margin * 1e3:.0f} mm tracking margin)")
             return
-        self._propel_step(pose, target, self._limiter)
-
-    def _find_step(self) -> None:
-        cfg = self.config
-        if self._ok_run >= cfg.acquire_ok_ticks and self._position.value is not None:
-            self._phase, self._phase_t0 = "rise", self._t
-            self._holding = False
-        elif self._t - self._phase_t0 > cfg.acquire_timeout:
-            self._fault(f"capsule not found within {cfg.acquire_timeout:.0f} s")
+        self._propel_step(pt, self._limiter)
 
     def _localization_usable(self) -> bool:
         """Localization loss: hold after ``lost_hold_ticks``, FAULT after ``lost_stop_ticks``."""
-        cfg = self.config
-        if self._lost_ticks >= cfg.lost_stop_ticks:
-            self._fault(f"localization lost for {self._lost_ticks} ticks")
+        tr = self._track
+        verdict = tr.loss()
+        if verdict == LossVerdict.FAULT:
+            self._fault(f"localization lost for {tr.lost_ticks} ticks")
             return False
-        if self._lost_ticks >= cfg.lost_hold_ticks:
-            if not self._holding:
+        if verdict in (LossVerdict.HOLD, LossVerdict.HOLDING):
+            if verdict == LossVerdict.HOLD:
                 self._hold_devices()
-                self._holding = True
-            self._warn("holding_lost", f"holding: localization not ok for {self._lost_ticks} ticks")
+            self._warnings.add("holding_lost",
+                               f"holding: localization not ok for {tr.lost_ticks} ticks")
             return False
-        if self._holding:
-            self._holding = False
-            if self.state == S.PROPELLING:
-                self._enter_propelling()
+        if verdict == LossVerdict.RESUMED and self.state == S.PROPELLING:
+            self._enter_propelling()
         return True
 
-    def _propel_step(self, pose, target, lim: PoseLimiter) -> None:
-        cfg = self.config
-        lim.step(target, pose.axis, cfg.period, cfg.arm_max_speed, cfg.arm_max_accel,
+    def _acquire_step(self, pt: PoseTarget, lim: PoseLimiter) -> None:
+        """The approach's tick (:mod:`.acquisition`): the arm towards this phase's goal,
+        the next phase when it is over, propulsion at the operating pose."""
+        cfg, acq = self.config, self._acquisition
+        goal, goal_axis = acq.goal(pt.target, lim.p, pt.pose.axis)
+        lim.step(goal, goal_axis, cfg.period, cfg.approach_speed, cfg.arm_max_accel,
                  cfg.arm_max_rot_speed)
-        self._call(self.arm, "servo", lim.p.copy(), lim.axis.copy())
+        self._devices.servo(lim.p.copy(), lim.axis.copy())
+        if self.state != S.ACQUIRING:
+            return
+        st = self._devices.arm_state
+        assert st is not None
+        if acq.advance(self._t, pt.pose, pt.target, goal, goal_axis, lim, st, self._drive):
+            self._enter_propelling()
+        if acq.timed_out(self._t):
+            self._fault("acquisition did not reach the operating pose")
+
+    def _propel_step(self, pt: PoseTarget, lim: PoseLimiter) -> None:
+        cfg, prog = self.config, self._track.progress
+        lim.step(pt.target, pt.pose.axis, cfg.period, cfg.arm_max_speed, cfg.arm_max_accel,
+                 cfg.arm_max_rot_speed)
+        self._devices.servo(lim.p.copy(), lim.axis.copy())
         self._drive.active = True
         if self.params.mode == Mode.AUTO:  # Auto's recovery ladder replaces the stuck rule
-            self._auto_step(bool(target[2] > pose.p_actuator[2] + 1e-9))
-        elif self._progress.stuck(self._t):
+            self._auto_step(bool(pt.target[2] > pt.pose.p_actuator[2] + 1e-9))
+        elif prog.stuck(self._t):
             self._hold_devices()
             self._set_state(S.PAUSED, f"stuck: less than {cfg.min_progress * 1e3:.0f} mm in "
                                       f"{cfg.stuck_time:.0f} s")
-        alarm = self._twist.step(self._t, self._progress.net_roll, self._drive,
-                                 self._schedule_params())
+        alarm = self._twist.step(self._t, prog.net_roll, self._drive, self._schedule_params())
         for w in alarm.warnings:
-            self._warn("net_roll", w)
+            self._warnings.add("net_roll", w)
         if alarm.pause and self.state == S.PROPELLING:
             self._hold_devices()
             self._set_state(S.PAUSED, alarm.pause)
@@ -700,7 +583,7 @@ class Controller:
         self._limiter = None
         self._drive.restart()
         if self.state != S.PROPELLING:
-            self._progress.mark(self._t)
+            self._track.progress.mark(self._t)
             self._auto.begin(self._t)
         else:  # back from a hold on lost localization
             self._auto.held(self._t)
@@ -714,13 +597,8 @@ class Controller:
         """One tick of the autopilot (autopilot.py): its changes applied (checked), its
         events recorded, its request to pause and ask the operator carried out."""
         t0 = time.thread_time()  # CPU time: what the decisions cost, not the machine's load
-        prog, est = self._progress, self._estimate
-        lag = None  # only from a sure estimate: a poor one would count slips that are not
-        if (self.last_frame_fresh and est is not None and est.ok and self._field_inputs
-                and est.position_std_m <= self._auto.config.loc_std_bad):
-            fit_p = est.info.get("fit_position") if est.info else None  # this frame's fit
-            lag = moment_lag(est.position if fit_p is None else fit_p, est.moment_dir,
-                             self._heading.value, *self._field_inputs)
+        prog = self._track.progress
+        lag = self._track.lag(self.last_frame_fresh, self._auto.config.loc_std_bad)
         obs = Observation(self._t, prog.path, prog.net_roll, float(self._drive.theta_cmd),
                           self._twist.threshold, self._twist.status, lag, height_limited)
         dec = self._auto.step(obs, self.params, self._drive, self._auto_feasible)
@@ -738,111 +616,30 @@ class Controller:
         for text in texts:
             self._events.append(("autopilot", {"text": text, "t": self._t}))
             self._auto_events.append(text)
-            self._warn("auto", "Auto: " + text)
+            self._warnings.add("auto", "Auto: " + text)
 
     def _auto_feasible(self, changes: dict) -> str | None:
         """None if the pose for ``changes`` (α, d) keeps the magnet above its minimum
         height (with the autopilot's margin) and inside the arm's limits, else why not."""
-        pc = self._position.value
-        if pc is None:
-            return "no capsule position"
-        p = replace(self.params, **changes)
-        pose = actuation.actuator_pose(pc, self._heading.value, p.d, p.alpha, p.beta)
-        z, z_min = float(pose.p_actuator[2]), self.config.min_height + \
-            self._auto.config.height_margin
-        if z < z_min:
-            return f"magnet {z * 1e3:.0f} mm above the bed, below {z_min * 1e3:.0f} mm"
-        check = getattr(self.arm, "check_pose", None)
-        if callable(check):
-            try:
-                check(pose.p_actuator, pose.axis)
-            except LimitViolation as e:
-                return str(e)
-        return None
-
-    def _acquire_step(self, pose, target, lim: PoseLimiter) -> None:
-        """Rise to the safe height, traverse above the operating pose, there the calibration
-        manoeuvre (:mod:`.manoeuvre`), descend onto the pose, then propulsion."""
-        cfg, man = self.config, self._manoeuvre
-        goal = self._acquire_goal(target, lim)
-        goal_axis = pose.axis if man.phase is None else man.goal_axis(pose.axis)
-        lim.step(goal, goal_axis, cfg.period, cfg.approach_speed, cfg.arm_max_accel,
-                 cfg.arm_max_rot_speed)
-        self._call(self.arm, "servo", lim.p.copy(), lim.axis.copy())
-        if self.state != S.ACQUIRING:
-            return
-        near = lim.at_rest_near(goal, cfg.pose_tolerance)
-        if man.phase is not None:
-            was_sweeping = man.sweeping
-            if man.advance(self._t, lim.axis, goal_axis, near):
-                if man.sweeping:
-                    self._drive.restart()
-                elif was_sweeping:
-                    self._drive.hold()
-        elif self._phase == "rise" and near:
-            self._phase = "traverse"
-        elif self._phase == "traverse" and near:
-            if not (cfg.calibration_manoeuvre and not self._manoeuvre_done):
-                self._phase = "descend"
-            elif angle_between(lim.axis, unit(pose.axis)) < cfg.axis_tolerance:
-                # at the safe height above the operating pose, about its axis: the magnet's
-                # forces on the capsule are ≈ 5× weaker than at d (∝ 1/d⁴), so the sweeps
-                # do not propel it
-                self._manoeuvre_done = True
-                man.start(self._t)
-                self._drive.restart()
-        elif self._phase == "descend" and self._at_operating_pose(pose, target, lim):
-            self._enter_propelling()
-        if self._t - self._phase_t0 > 10 * cfg.acquire_timeout:
-            self._fault("acquisition did not reach the operating pose")
-
-    def _acquire_goal(self, target: np.ndarray, lim: PoseLimiter) -> np.ndarray:
-        z_safe = max(self.config.approach_height, float(target[2]))
-        cur = lim.p
-        if self._phase == "rise":
-            return np.array([cur[0], cur[1], max(z_safe, float(cur[2]))])
-        if self._phase == "traverse":
-            return np.array([target[0], target[1], cur[2]])
-        return target
-
-    def _at_operating_pose(self, pose, target: np.ndarray, lim: PoseLimiter) -> bool:
-        cfg, st = self.config, self._arm_state
-        assert st is not None
-        actual = np.asarray(st.p_actuator, float)
-        return bool(np.linalg.norm(actual - target) < cfg.pose_tolerance
-                    and np.linalg.norm(lim.p - target) < cfg.pose_tolerance
-                    and angle_between(unit(st.axis), pose.axis) < cfg.axis_tolerance)
+        return pose_infeasible(self._track.position.value, self._track.heading.value,
+                               self.params, changes,
+                               self.config.min_height + self._auto.config.height_margin,
+                               self.arm)
 
     # ------------------------------------------------------------ publishing
-    def _model_forces(self) -> dict:
-        """The model forces at the capsule for the display (every ``forces_every`` ticks)."""
-        pose = self._pose
-        if pose is None:
-            return {}
-        if self._tick % self.config.forces_every != 0:
-            return self._forces
-        th = self._drive.theta_cmd
-        try:
-            fs = actuation.force_split(pose, th, self.config.m_actuator, self.config.m_capsule)
-            forces = {"f_p": fs.f_p[0], "f_l": fs.f_l[0], "f_r": fs.f_r[0], "theta_ax": float(th)}
-        except ValueError:
-            forces = {}
-        self._forces = forces
-        return forces
-
     def _publish(self, t0: float) -> Snapshot:
-        lim, st, prog = self._limiter, self._arm_state, self._progress
-        if self.state in _ACTIVE and self._heading.status == "assumed":
-            self._warn("heading_assumed", "heading: assumed (the operator's; the capsule's axis is "
-                                  "not observed until it rotates or moves)")
+        lim, st, prog = self._limiter, self._devices.arm_state, self._track.progress
+        if self.state in _ACTIVE and self._track.heading.status == "assumed":
+            self._warnings.add("heading_assumed", "heading: assumed (the operator's; the "
+                               "capsule's axis is not observed until it rotates or moves)")
         snap = Snapshot(
             t=self._t,
             tick=self._tick,
             state=self.state,
             reason=self.reason,
             params=self.params,
-            estimate=self._estimate,
-            heading=self._heading.value.copy(),
+            estimate=self._track.estimate,
+            heading=self._track.heading.value.copy(),
             actuator_target=None if lim is None else lim.p.copy(),
             actuator_axis=None if lim is None else lim.axis.copy(),
             theta_ax=float(self._drive.theta_cmd),
@@ -851,12 +648,12 @@ class Controller:
             travelled_m=prog.travelled,
             speed_m_s=prog.speed,
             net_roll_turns=prog.net_roll,
-            forces=self._model_forces(),
+            forces=self._forces.at(self._tick, self._pose.last, self._drive.theta_cmd),
             faults=(self.reason,) if self.state in _LATCHED else (),
-            warnings=tuple(self._warnings),
-            warning_codes=tuple(self._warning_codes),
+            warnings=tuple(self._warnings.texts),
+            warning_codes=tuple(self._warnings.codes),
             tick_ms=(time.perf_counter() - t0) * 1e3,
-            loop_hz=self._loop_hz,
+            loop_hz=self._rate.hz,
             published_monotonic=time.monotonic(),
             **self._twist.snapshot_fields(),
             autopilot=self._auto.status() if self.params.mode == Mode.AUTO else None,

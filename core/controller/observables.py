@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -55,6 +56,14 @@ class Heading:
         self.status = "observed"
 
 
+@dataclass(frozen=True)
+class ProgressMark:
+    """The travelled distance ``travelled`` (m) at controller time ``t`` (s)."""
+
+    t: float
+    travelled: float
+
+
 class Progress:
     """Travelled distance (signed, along the heading, in quanta of ``progress_step``),
     speed over ``speed_window`` and net roll (turns) since the last :meth:`reset`.
@@ -65,6 +74,16 @@ class Progress:
 
     def __init__(self, config: ControllerConfig):
         self.config = config
+        self.travelled = 0.0  # m, in quanta of progress_step
+        self.path = 0.0  # m, unquantized
+        self.speed = 0.0  # m/s, over speed_window
+        self.net_roll = 0.0  # turns
+        self.stuck_ref = ProgressMark(0.0, 0.0)  # where the stuck rule counts from
+        self._anchor: np.ndarray | None = None  # m, where the current quantum started
+        self._p_prog: np.ndarray | None = None  # m, the low-pass filtered position
+        self._prev_m: np.ndarray | None = None  # the last moment direction (unit)
+        self._roll_axis: np.ndarray | None = None  # the axis the roll is counted about
+        self._hist: deque[ProgressMark] = deque()  # over speed_window
         self.reset(0.0)
 
     def reset(self, t: float) -> None:
@@ -72,16 +91,16 @@ class Progress:
         self.path = 0.0
         self.speed = 0.0
         self.net_roll = 0.0
-        self._anchor: np.ndarray | None = None
-        self._p_prog: np.ndarray | None = None
-        self._prev_m: np.ndarray | None = None
-        self._roll_axis: np.ndarray | None = None
-        self._hist: deque[tuple[float, float]] = deque()
+        self._anchor = None
+        self._p_prog = None
+        self._prev_m = None
+        self._roll_axis = None
+        self._hist = deque()
         self.mark(t)
 
     def mark(self, t: float) -> None:
         """Progress is counted for stuck detection from here (Start, Resume)."""
-        self.stuck_ref = (t, self.travelled)
+        self.stuck_ref = ProgressMark(t, self.travelled)
 
     def update(self, t: float, p: np.ndarray, moment_dir, heading: np.ndarray,
                roll_axis: np.ndarray | None = None) -> None:
@@ -113,10 +132,10 @@ class Progress:
 
     def _update_speed(self, t: float) -> None:
         hist = self._hist
-        hist.append((t, self.travelled))
-        while hist and hist[0][0] < t - self.config.speed_window:
+        hist.append(ProgressMark(t, self.travelled))
+        while hist and hist[0].t < t - self.config.speed_window:
             hist.popleft()
-        t_old, s_old = hist[0]
+        t_old, s_old = hist[0].t, hist[0].travelled
         self.speed = (self.travelled - s_old) / (t - t_old) if t > t_old else 0.0
 
     def _update_roll(self, m: np.ndarray, h: np.ndarray) -> None:
@@ -138,9 +157,9 @@ class Progress:
     def stuck(self, t: float) -> bool:
         """No ``min_progress`` for ``stuck_time`` (moves the reference on progress)."""
         cfg = self.config
-        t_ref, s_ref = self.stuck_ref
+        t_ref, s_ref = self.stuck_ref.t, self.stuck_ref.travelled
         if abs(self.travelled - s_ref) >= cfg.min_progress:  # moving, either way
-            self.stuck_ref = (t, self.travelled)
+            self.stuck_ref = ProgressMark(t, self.travelled)
             return False
         return t - t_ref > cfg.stuck_time
 

@@ -1,0 +1,116 @@
+"""The operating pose the arm follows, whether a new (α, d) keeps it inside the envelope,
+and the model forces at it for the display (bed frame, SI).
+
+The operating pose is the RRMA actuator pose (eqs. 3–5′, ``core.actuation.actuator_pose``)
+of the filtered capsule position for the heading in use and the operator's (α, β, d); its
+target is raised to ``min_height`` (the magnet's centre above the bed, z = 0) when the
+pose would put it lower.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from core import actuation
+from core.control_types import OperatorParams
+from core.controller.config import ControllerConfig
+from core.devices import Arm, LimitViolation
+
+#: r and ω̂_a depend only on the heading and (α, β, d): they are recomputed when the
+#: heading has turned by more than 1e-3 rad (d·1e-3 ≤ 0.25 mm at the actuator, below the
+#: arm's and the localization's resolution)
+_COS_POSE_CACHE = math.cos(1e-3)
+
+
+@dataclass(frozen=True)
+class PoseTarget:
+    """The operating pose and the arm's target for it: ``target`` (3,) m is
+    ``pose.p_actuator`` raised to the minimum height if ``height_limited``."""
+
+    pose: actuation.ActuatorPose
+    target: np.ndarray
+    height_limited: bool
+
+
+@dataclass(frozen=True)
+class _Cached:
+    params: OperatorParams  # the parameters it was computed for (by identity)
+    heading: np.ndarray  # (3,) unit ω̂_dc it was computed for
+    pose: actuation.ActuatorPose
+
+
+class OperatingPose:
+    """The operating pose per tick (module doc), its offset and axis cached on the
+    heading; ``last``: the pose of the last tick that computed one (None before)."""
+
+    def __init__(self, config: ControllerConfig):
+        self.config = config
+        self.last: actuation.ActuatorPose | None = None
+        self._cache: _Cached | None = None
+
+    def at(self, p_capsule: np.ndarray, heading: np.ndarray,
+           params: OperatorParams) -> PoseTarget:
+        """The pose for the capsule at ``p_capsule`` (3,) m and the unit ``heading``."""
+        p, h, c = params, heading, self._cache
+        if c is None or c.params is not p or float(c.heading @ h) < _COS_POSE_CACHE:
+            pose = actuation.actuator_pose(p_capsule, h, p.d, p.alpha, p.beta)
+            self._cache = _Cached(p, h.copy(), pose)
+        else:
+            q, pc = c.pose, p_capsule.copy()
+            pose = actuation.ActuatorPose(pc, q.omega_dc, q.r, pc - q.r, q.axis, q.theta_az,
+                                          q.theta_ay)
+        target = pose.p_actuator.copy()
+        limited = bool(target[2] < self.config.min_height)
+        if limited:
+            target[2] = self.config.min_height
+        self.last = pose
+        return PoseTarget(pose, target, limited)
+
+
+def pose_infeasible(p_capsule: np.ndarray | None, heading: np.ndarray,
+                    params: OperatorParams, changes: dict, z_min: float,
+                    arm: Arm) -> str | None:
+    """None if the operating pose for ``params`` with ``changes`` (α, d; SI) keeps the
+    magnet's centre at least ``z_min`` (m) above the bed and inside ``arm``'s limits,
+    else why not."""
+    if p_capsule is None:
+        return "no capsule position"
+    p = replace(params, **changes)
+    pose = actuation.actuator_pose(p_capsule, heading, p.d, p.alpha, p.beta)
+    z = float(pose.p_actuator[2])
+    if z < z_min:
+        return f"magnet {z * 1e3:.0f} mm above the bed, below {z_min * 1e3:.0f} mm"
+    try:
+        arm.check_pose(pose.p_actuator, pose.axis)
+    except LimitViolation as e:
+        return str(e)
+    return None
+
+
+class ModelForces:
+    """The model forces at the capsule for the display, recomputed every
+    ``forces_every`` ticks (between, the last ones)."""
+
+    def __init__(self, config: ControllerConfig):
+        self.config = config
+        self._last: dict = {}
+
+    def at(self, tick: int, pose: actuation.ActuatorPose | None, theta_ax: float) -> dict:
+        """f_p, f_l, f_r (3,) N at actuator angle ``theta_ax`` (rad) for ``pose``
+        (``{}`` before the first pose, or if the model refuses it)."""
+        if pose is None:
+            return {}
+        if tick % self.config.forces_every != 0:
+            return self._last
+        cfg = self.config
+        try:
+            fs = actuation.force_split(pose, theta_ax, cfg.m_actuator, cfg.m_capsule)
+            forces = {"f_p": fs.f_p[0], "f_l": fs.f_l[0], "f_r": fs.f_r[0],
+                      "theta_ax": float(theta_ax)}
+        except ValueError:
+            forces = {}
+        self._last = forces
+        return forces
