@@ -33,6 +33,7 @@ from console.indicators import (
 )
 from core.control_types import (
     OPERATOR_LIMITS,
+    AutopilotStatus,
     Command,
     CommandKind,
     ControllerState,
@@ -442,15 +443,14 @@ def _fmt_vec_mN(f, along=None) -> float:
 
 def force_components_mN(snap: Snapshot) -> tuple[float, float, float]:
     """(f_p along the heading, |f_l|, |f_r|) in mN from the snapshot's model forces."""
-    f = snap.forces or {}
+    f = snap.forces
+    if f is None:
+        return math.nan, math.nan, math.nan
     h = None
     if snap.heading is not None:
         h = np.asarray(snap.heading, dtype=float)
         h = h / max(np.linalg.norm(h), 1e-12)
-    out = []
-    for key, along in (("f_p", h), ("f_l", None), ("f_r", None)):
-        out.append(_fmt_vec_mN(f[key], along) if key in f and f[key] is not None else math.nan)
-    return out[0], out[1], out[2]
+    return _fmt_vec_mN(f.f_p, h), _fmt_vec_mN(f.f_l), _fmt_vec_mN(f.f_r)
 
 
 def roll_indicator(turns: float, width: int = 11, full_scale: float = 2.0) -> str:
@@ -657,7 +657,7 @@ def _count(n, word: str) -> str:
     return f"{n} {word}" + ("" if n == 1 else "s")
 
 
-def autopilot_html(status: dict | None, params: OperatorParams | None,
+def autopilot_html(status: AutopilotStatus | None, params: OperatorParams | None,
                    now_t: float | None = None,
                    state: ControllerState | None = ControllerState.PROPELLING) -> str:
     """Mode Auto's state for the operator: phase (and the controller's state when not
@@ -668,31 +668,31 @@ def autopilot_html(status: dict | None, params: OperatorParams | None,
         return ("<p style='margin:0;color:#666'>Auto is not active. Choose <b>Mode: "
                 "Auto</b> and press Start: it tunes θ_ar, speed, α and d from the measured "
                 "progress and net roll.</p>")
-    speed = status.get("speed_mm_s")
-    frozen = set(status.get("frozen", ()))
-    phase = html.escape(str(status.get("phase", "")))
+    speed = None if status.speed_m_s is None else status.speed_m_s * 1e3  # mm/s
+    frozen = set(status.frozen)
+    phase = html.escape(str(status.phase))
     if state == ControllerState.IDLE:
         phase = "ready (IDLE): press Start"
     elif state is not None and state != ControllerState.PROPELLING:
         phase = f"{phase} ({ControllerState(state).value.upper()})"
     head = (f"<b>Auto: {phase}</b>"
-            + ("" if status.get("probe") is None
-               else f" ({html.escape(dict(AUTO_TUNED).get(status['probe'], ''))})")
+            + ("" if status.probe is None
+               else f" ({html.escape(dict(AUTO_TUNED).get(status.probe, ''))})")
             + " · progress " + ("—" if speed is None else f"{speed:+.2f} mm/s")
-            + f" · {_count(status.get('changes', 0), 'change')}")
-    counts = (f"{_count(status.get('pole_slips', 0), 'pole slip')} · "
-              f"{_count(status.get('relaxed', 0), 'recovery step')} undone · "
-              f"{_count(status.get('operator_requests', 0), 'operator request')}")
+            + f" · {_count(status.changes, 'change')}")
+    counts = (f"{_count(status.pole_slips, 'pole slip')} · "
+              f"{_count(status.relaxed, 'recovery step')} undone · "
+              f"{_count(status.operator_requests, 'operator request')}")
     now = ""
     if params is not None:
         now = " · ".join(f"{label} {show(name, getattr(params, name))}"
                          + (" <b>(frozen)</b>" if name in frozen else "")
                          for name, label in AUTO_TUNED)
     rows = []
-    for t, text in reversed(list(status.get("log", ()))[-6:]):
-        ago = "" if now_t is None else f" ({max(0.0, now_t - float(t)):.0f} s ago)"
-        rows.append(f"<li><span style='color:#555'>t {float(t):.1f} s{ago}</span> — "
-                    f"{html.escape(str(text))}</li>")
+    for entry in reversed(status.log[-6:]):
+        ago = "" if now_t is None else f" ({max(0.0, now_t - entry.t):.0f} s ago)"
+        rows.append(f"<li><span style='color:#555'>t {entry.t:.1f} s{ago}</span> — "
+                    f"{html.escape(entry.text)}</li>")
     log = ("<ul style='margin:2px 0 0 0;padding-left:16px'>" + "".join(rows) + "</ul>"
            if rows else "<p style='margin:2px 0 0 0;color:#666'>No decision yet.</p>")
     return (f"<div style='line-height:1.35'>{head}<br><span style='color:#555'>{counts}"
@@ -771,7 +771,7 @@ class AutopilotPanel:
                               None if snap is None else ControllerState(snap.state))
         if self.gui_text.content != text:
             self.gui_text.content = text
-        frozen = frozenset(() if status is None else status.get("frozen", ()))
+        frozen = frozenset(() if status is None else status.frozen)
         self._frozen = frozen
         now = time.monotonic()
         shown = set(frozen)

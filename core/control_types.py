@@ -165,6 +165,54 @@ WARNING_CODES: dict[str, str] = {
 
 
 @dataclass(frozen=True)
+class ForceSplit:
+    """The model force on the capsule at one actuator angle, split as in the paper's
+    Fig. 2(d) (world frame, N): ``f_p`` along the heading ω̂_dc (propulsive), ``f_l`` along
+    the normal of plane U (lateral), ``f_r`` the rest (f = f_p + f_l + f_r). The sweep over
+    many angles is :class:`core.actuation.ForceSplit`; this is one of its rows."""
+
+    f_p: np.ndarray  # (3,) N
+    f_l: np.ndarray  # (3,) N
+    f_r: np.ndarray  # (3,) N
+    #: rad, the commanded actuator angle θ_ax they are for (NaN: not known, as in a
+    #: recording written without it)
+    theta_ax: float = math.nan
+
+
+@dataclass(frozen=True)
+class AutopilotLogEntry:
+    """One of mode Auto's events (a decision with its reason, an operator's setting)."""
+
+    t: float  # s, controller time it was noted
+    text: str
+
+
+@dataclass(frozen=True)
+class AutopilotStatus:
+    """Mode Auto's state in a snapshot (core.controller.autopilot; SI units).
+
+    A recording keeps its JSON form (``core.recording.messages``: speeds there in mm/s,
+    decision times in ms, the log as [t, text] pairs)."""
+
+    log: tuple[AutopilotLogEntry, ...]  # the latest events (at most LOG_LENGTH), oldest first
+    events: int  # events noted since the autopilot was made (the log keeps the latest)
+    phase: AutoPhase
+    frozen: tuple[str, ...]  # the parameters the operator froze, sorted
+    ranges: dict[str, tuple[float, float]]  # the operator's Auto ranges (lo, hi), SI
+    speed_m_s: float | None  # m/s, progress over the last window (None before one ended)
+    probe: str | None  # the parameter being probed, if any
+    recovery_step: int  # the recovery ladder's steps taken (0: none)
+    pole_slips: int  # pole slips counted since Start
+    relaxed: int  # recovery steps undone since Start
+    operator_requests: int  # pauses that asked the operator since Start
+    changes: int  # parameter changes since Start
+    decision_s_mean: float  # s, mean compute (CPU) time of a tick of Auto
+    decision_s_max: float  # s, the largest
+    decision_ticks: int  # ticks of Auto measured
+    decision_ticks_over_0_1ms: int  # of them, the ones over 0.1 ms
+
+
+@dataclass(frozen=True)
 class Snapshot:
     """Controller state after one tick (world frame, SI)."""
 
@@ -183,7 +231,7 @@ class Snapshot:
     travelled_m: float  # distance travelled along the path since Start
     speed_m_s: float  # capsule speed (smoothed)
     net_roll_turns: float  # capsule net roll about its axis since Start (turns)
-    forces: dict  # model forces at the capsule: {"f_p","f_l","f_r"} → (3,) N
+    forces: ForceSplit | None  # model forces at the capsule (None before the first pose)
     faults: tuple[str, ...] = ()
     warnings: tuple[str, ...] = ()  # what the operator reads, one line each
     #: the kind of each warning (WARNING_CODES), same order: a front end dedupes and ranks
@@ -204,8 +252,7 @@ class Snapshot:
     twist_alarm_action: str = ""
     net_roll_alarm_turns: float = math.nan
     net_roll_unwind_to_turns: float = math.nan
-    #: mode Auto only (core.controller.autopilot): its state now ({"phase", "frozen",
-    #: "ranges", "speed_mm_s", "pole_slips", …}), None in the other modes
-    autopilot: dict | None = None
+    #: mode Auto only (core.controller.autopilot): its state now, None in the other modes
+    autopilot: AutopilotStatus | None = None
     #: the autopilot's decisions in this tick, each with its reason ("θ_ar 90° → 135°: …")
     autopilot_events: tuple[str, ...] = ()

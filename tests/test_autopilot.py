@@ -395,8 +395,8 @@ def test_auto_runs_the_rrma_schedule_and_reports_in_the_snapshot():
     snap = start_propelling(c)
     snap = run(c, 300)
     assert snap.state == ControllerState.PROPELLING and snap.params.mode == Mode.AUTO
-    assert snap.autopilot is not None and snap.autopilot["phase"] in ("climb", "probe",
-                                                                      "recover")
+    assert snap.autopilot is not None and snap.autopilot.phase in ("climb", "probe",
+                                                                    "recover")
     assert c._drive.schedule.params.mode == Mode.RRMA
     th = np.degrees(np.unwrap(np.radians(motor.positions[-200:])))
     assert th.max() - th.min() == pytest.approx(180.0, abs=8.0)  # ±θ_ar = ±90°
@@ -418,11 +418,11 @@ def test_stuck_in_the_controller_pauses_with_auto_s_reason_not_the_stuck_rule():
     assert "Auto: " + events[0] in warnings  # and shown (the console notifies warnings)
     # … and kept in the snapshot's log for a display that samples only some ticks: the
     # latest ones, in order, each at the controller time it was decided
-    log = snap.autopilot["log"]
-    assert [text for _, text in log] == events[-len(log):] and len(log) == 8
-    times = [t for t, _ in log]
+    log = snap.autopilot.log
+    assert [e.text for e in log] == events[-len(log):] and len(log) == 8
+    times = [e.t for e in log]
     assert times == sorted(times) and times[-1] <= snap.t
-    assert snap.autopilot["events"] == len(events)
+    assert snap.autopilot.events == len(events)
 
 
 @pytest.mark.parametrize("kind", [CommandKind.STOP, CommandKind.ESTOP])
@@ -456,7 +456,7 @@ def test_freeze_by_command_through_the_controller():
     snap = run(c, 6000)
     assert (snap.params.theta_ar, snap.params.d, snap.params.alpha, snap.params.speed) == (
         PAPER.theta_ar, PAPER.d, PAPER.alpha, PAPER.speed)
-    assert snap.autopilot["frozen"] == ["alpha", "d", "speed", "theta_ar"]
+    assert snap.autopilot.frozen == ("alpha", "d", "speed", "theta_ar")
 
 
 def test_leaving_auto_mid_turn_hands_over_without_a_jump():
@@ -512,6 +512,7 @@ def test_closed_loop_auto_makes_progress_on_the_simulated_colon():
 
 def test_auto_s_state_and_events_are_recorded_with_the_snapshot():
     from test_controller import run, start_propelling
+    from test_recording import assert_autopilot_equal
 
     from core.recording.messages import snapshot_from_messages, snapshot_messages
 
@@ -523,7 +524,7 @@ def test_auto_s_state_and_events_are_recorded_with_the_snapshot():
     snap = snaps[0]
     back = snapshot_from_messages(dict(snapshot_messages(snap)))
     assert back.autopilot_events == snap.autopilot_events
-    assert back.autopilot["phase"] == snap.autopilot["phase"]
+    assert_autopilot_equal(snap.autopilot, back.autopilot)  # (SI again within an ulp)
     assert back.params.mode == Mode.AUTO
 
 
@@ -582,7 +583,7 @@ def test_a_winding_under_the_recovery_s_pose_undoes_the_recovery_latest_first():
     i = next(i for i, (_, e) in enumerate(r.events) if "undone" in e)
     assert "recovery step 4/5 undone; no more than 10° for 60 s" in r.events[i][1]
     assert "turning back" in r.events[i + 3][1] and r.events[i + 3][0] == r.events[i][0]
-    assert r.ap.status()["relaxed"] == 3
+    assert r.ap.status().relaxed == 3
     # held: no recovery brings the magnet closer again while the floors hold
     t_undo = r.events[i][0]
     assert min(r.values("d", since=t_undo)) >= 0.150 - 1e-9

@@ -43,7 +43,7 @@ def snapshot(state=ControllerState.PROPELLING) -> Snapshot:
     return Snapshot(t=1.0, tick=100, state=state, reason="", params=OperatorParams(),
                     estimate=None, heading=None, actuator_target=None, actuator_axis=None,
                     theta_ax=0.0, actuator_actual=None, motor_angle_deg=None,
-                    travelled_m=0.0, speed_m_s=0.0, net_roll_turns=0.0, forces={},
+                    travelled_m=0.0, speed_m_s=0.0, net_roll_turns=0.0, forces=None,
                     published_monotonic=time.monotonic())
 
 

@@ -435,7 +435,7 @@ class _StoppedLoop(StandInSession):
             t=5.0, tick=500, state=ControllerState.PROPELLING, reason="",
             params=OperatorParams(), estimate=None, heading=None, actuator_target=None,
             actuator_axis=None, theta_ax=0.0, actuator_actual=None, motor_angle_deg=None,
-            travelled_m=0.0, speed_m_s=0.0, net_roll_turns=0.0, forces={},
+            travelled_m=0.0, speed_m_s=0.0, net_roll_turns=0.0, forces=None,
             published_monotonic=time.monotonic()), alive=True)
 
 
@@ -634,8 +634,8 @@ def test_mode_auto_shows_its_decisions_and_the_operator_freezes_a_parameter(sess
     freeze_d = page.get_by_label("Freeze d")
     wait_for(freeze_d.is_enabled, 10, "Freeze d enabled in Auto (before Start too)")
     freeze_d.click()  # the operator fixes d before starting (a click, as at the bed)
-    wait_for(lambda: "d" in (ctl.snapshot.autopilot or {}).get("frozen", ()), 10,
-             "d frozen at the controller")
+    wait_for(lambda: ctl.snapshot.autopilot is not None and "d" in ctl.snapshot.autopilot.frozen,
+             10, "d frozen at the controller")
     # the toast and the log line say it: either will do (the first to show)
     page.get_by_text(re.compile(r"d frozen at \d+ mm by Console \d+")).first.wait_for(
         timeout=10_000)
@@ -657,7 +657,7 @@ def test_mode_auto_shows_its_decisions_and_the_operator_freezes_a_parameter(sess
     page.screenshot(path=str(ARTIFACTS / "auto.png"))
     page.set_viewport_size(SMALL)
     freeze_d.click()
-    wait_for(lambda: "d" not in ctl.snapshot.autopilot.get("frozen", ()), 10, "d released")
+    wait_for(lambda: "d" not in ctl.snapshot.autopilot.frozen, 10, "d released")
     to_idle(session, page)
     page.get_by_role("combobox", name="Mode").click()
     page.get_by_role("option", name=before.value, exact=True).click()
@@ -734,7 +734,7 @@ def _scripted_console(browser, **snap):
                 params=OperatorParams(), estimate=None, heading=np.array([1.0, 0.0, 0.0]),
                 actuator_target=None, actuator_axis=None, theta_ax=0.0,
                 actuator_actual=np.array([0.0, 0.0, 0.23]), motor_angle_deg=None,
-                travelled_m=0.0, speed_m_s=0.0, net_roll_turns=0.0, forces={},
+                travelled_m=0.0, speed_m_s=0.0, net_roll_turns=0.0, forces=None,
                 published_monotonic=time.monotonic())
     base.update(snap)
     src = ScriptedSource(Snapshot(**base))

@@ -46,9 +46,13 @@ from console.scene import (
 )
 from core import actuation
 from core.control_types import (
+    AutoPhase,
+    AutopilotLogEntry,
+    AutopilotStatus,
     Command,
     CommandKind,
     ControllerState,
+    ForceSplit,
     OperatorParams,
     Snapshot,
 )
@@ -78,7 +82,7 @@ def make_snapshot(**kw) -> Snapshot:
         estimate=est, heading=heading, actuator_target=pose.p_actuator,
         actuator_axis=pose.axis, theta_ax=theta, actuator_actual=pose.p_actuator,
         motor_angle_deg=math.degrees(theta), travelled_m=0.0123, speed_m_s=0.0025,
-        net_roll_turns=0.25, forces={"f_p": fs.f_p[0], "f_l": fs.f_l[0], "f_r": fs.f_r[0]},
+        net_roll_turns=0.25, forces=ForceSplit(fs.f_p[0], fs.f_l[0], fs.f_r[0], theta),
         tick_ms=1.5, loop_hz=100.0,
     )
     base.update(kw)
@@ -293,7 +297,7 @@ def test_status_text_reports_the_snapshot():
     assert "residual 0.40 µT" in text and "σ 1.2 mm" in text
     assert "2.50 mm/s" in text and "+0.25 turns" in text
     assert "REC console-1.mcap" in text and "net roll above 3 turns" in text
-    fp = float(np.dot(snap.forces["f_p"], snap.heading)) * 1e3
+    fp = float(np.dot(snap.forces.f_p, snap.heading)) * 1e3
     assert f"f_p {fp:+.1f}" in text
     assert "Travelled: 0 mm" in status_markdown(None)
     assert "Travelled: 0 mm" in status_markdown(make_snapshot(travelled_m=0.0))
@@ -399,7 +403,7 @@ def test_plots_panel_refresh_sends_the_history(server):
     try:
         for k in range(50):  # no forces for the first 10 samples (no pose yet)
             plots.add(make_snapshot(t=k * 0.1, net_roll_turns=k * 0.01,
-                                    **({"forces": {}} if k < 10 else {})))
+                                    **({"forces": None} if k < 10 else {})))
         plots.refresh()
         t, roll = plots.gui_roll.data
         assert len(t) == 50 and roll[-1] == pytest.approx(0.49)
@@ -1202,14 +1206,15 @@ def test_the_banner_keeps_its_height_whatever_the_alarms():
 # ---------------------------------------------------------------------------
 
 
-def auto_status(**kw) -> dict:
-    base = {"phase": "probe", "probe": "theta_ar", "frozen": ["d"], "ranges": {},
-            "speed_mm_s": 1.234, "recovery_step": 0, "pole_slips": 1, "relaxed": 2,
-            "operator_requests": 0, "changes": 7, "events": 9,
-            "log": [[10.0 + i, f"event {i}"] for i in range(7)] + [
-                [30.0, "θ_ar 90° → 105°: probe up: <b>progress</b> 1.23 mm/s over 8 s"]]}
+def auto_status(**kw) -> AutopilotStatus:
+    log = tuple(AutopilotLogEntry(10.0 + i, f"event {i}") for i in range(7)) + (
+        AutopilotLogEntry(30.0, "θ_ar 90° → 105°: probe up: <b>progress</b> 1.23 mm/s over 8 s"),)
+    base = dict(phase=AutoPhase.PROBE, probe="theta_ar", frozen=("d",), ranges={},
+                speed_m_s=1.234e-3, recovery_step=0, pole_slips=1, relaxed=2,
+                operator_requests=0, changes=7, events=9, log=log, decision_s_mean=2e-5,
+                decision_s_max=1e-4, decision_ticks=900, decision_ticks_over_0_1ms=0)
     base.update(kw)
-    return base
+    return AutopilotStatus(**base)
 
 
 def test_autopilot_html_shows_the_state_the_settings_and_the_latest_decisions_first():
@@ -1227,17 +1232,17 @@ def test_autopilot_html_shows_the_state_the_settings_and_the_latest_decisions_fi
     assert [re.search(r"event (\d)", i).group(1) for i in items[1:]] == list("65432")
     assert "Auto: ready (IDLE): press Start" in autopilot_html(auto_status(), params, 32.0,
                                                                ControllerState.IDLE)
-    assert "Auto: asked (PAUSED)" in autopilot_html(auto_status(phase="asked", probe=None),
+    assert "Auto: asked (PAUSED)" in autopilot_html(auto_status(phase=AutoPhase.ASKED, probe=None),
                                                     params, 32.0, ControllerState.PAUSED)
     idle = autopilot_html(None, None)
     assert "Auto is not active" in idle and "<li>" not in idle
-    assert "No decision yet" in autopilot_html(auto_status(log=[]), params)
+    assert "No decision yet" in autopilot_html(auto_status(log=()), params)
 
 
 def test_the_holder_freezes_and_releases_auto_s_parameters_watchers_cannot(server, console):
     con, ctl = console
     params = OperatorParams(mode=Mode.AUTO)
-    ctl.snapshot = make_snapshot(params=params, autopilot=auto_status(frozen=[]))
+    ctl.snapshot = make_snapshot(params=params, autopilot=auto_status(frozen=()))
     a, b = StandInClient(301, server.gui), StandInClient(302, server.gui)
     con._on_connect(a)
     con._on_connect(b)
@@ -1258,7 +1263,7 @@ def test_the_holder_freezes_and_releases_auto_s_parameters_watchers_cannot(serve
     pb.gui_freeze["alpha"].value = True  # a watcher: nothing sent, the box snaps back
     assert len(ctl.commands) == n + 1 and pb.gui_freeze["alpha"].value is False
     # the controller applies the freeze: every page shows it
-    ctl.snapshot = replace(ctl.snapshot, autopilot=auto_status(frozen=["theta_ar"]))
+    ctl.snapshot = replace(ctl.snapshot, autopilot=auto_status(frozen=("theta_ar",)))
     for _ in range(STATUS_EVERY_STEPS):
         con.step()
     assert pb.gui_freeze["theta_ar"].value is True and pa.gui_freeze["theta_ar"].value

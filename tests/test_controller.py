@@ -573,12 +573,13 @@ def test_forces_in_snapshot_match_force_split():
         if snap.tick % c.config.forces_every == 0 and snap.tick > 50:
             break
     pose = c._pose.last
-    assert snap.forces["theta_ax"] == snap.theta_ax
+    assert snap.forces is not None and snap.forces.theta_ax == snap.theta_ax
     fs = actuation.force_split(pose, snap.theta_ax, c.config.m_actuator, c.config.m_capsule)
     for k in ("f_p", "f_l", "f_r"):
-        assert np.allclose(snap.forces[k], getattr(fs, k)[0])
+        assert np.allclose(getattr(snap.forces, k), getattr(fs, k)[0])
     # f_p lies along the heading
-    assert abs(np.linalg.norm(snap.forces["f_p"]) - abs(snap.forces["f_p"] @ snap.heading)) < 1e-12
+    f_p = snap.forces.f_p
+    assert abs(np.linalg.norm(f_p) - abs(f_p @ snap.heading)) < 1e-12
 
 
 def test_localizer_gets_the_actual_actuator_moment():

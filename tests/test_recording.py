@@ -13,15 +13,20 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from core.control_types import (
+    AutoPhase,
+    AutopilotLogEntry,
+    AutopilotStatus,
     Command,
     CommandKind,
     ControllerState,
+    ForceSplit,
     OperatorParams,
     Snapshot,
 )
@@ -54,6 +59,32 @@ def make_frame(k: int, rng: np.random.Generator, n: int = 80) -> MagFrame:
     return MagFrame(seq=k, t=k * 0.01, readings=rng.normal(0.0, 4e-5, (n, 3)), valid=valid)
 
 
+def make_forces(k: int) -> ForceSplit | None:
+    """None before the first pose (k = 0); every third without its θ_ax (as written by
+    tools that did not record it)."""
+    if k == 0:
+        return None
+    return ForceSplit(np.array([0.1, 0.001 * k, 0]), np.array([0.0, 0.01, 1e-23]),
+                      np.array([0, 0, -1.0 - 0.01 * k]),
+                      math.nan if k % 3 == 1 else 0.1 * k + 0.3)
+
+
+def make_autopilot(k: int) -> AutopilotStatus | None:
+    """Mode Auto's status from k = 20 on (none before), its speed unknown at first."""
+    if k < 20:
+        return None
+    return AutopilotStatus(
+        log=tuple(AutopilotLogEntry(0.01 * j + 0.005, f"event {j}: θ_ar 90° → 105°")
+                  for j in range(min(8, k - 20))),
+        events=k - 20, phase=(AutoPhase.CLIMB, AutoPhase.PROBE, AutoPhase.ONE_WAY_TURN)[k % 3],
+        frozen=("d",) if k % 2 else (), ranges={"speed": (0.5, 10.0)} if k > 30 else {},
+        speed_m_s=None if k == 20 else 1.0e-4 * k + 1.0e-6 / 3,
+        probe="theta_ar" if k % 3 == 1 else None, recovery_step=k % 5, pole_slips=k // 7,
+        relaxed=k // 11, operator_requests=k // 13, changes=k - 19,
+        decision_s_mean=3.0e-5 + 1e-7 / 7 * k, decision_s_max=2.5e-4 + 1e-8 * k,
+        decision_ticks=100 * k, decision_ticks_over_0_1ms=k // 4)
+
+
 def make_snapshot(k: int) -> Snapshot:
     t = k * 0.01
     est = CapsuleEstimate(
@@ -83,13 +114,15 @@ def make_snapshot(k: int) -> Snapshot:
         travelled_m=0.0005 * k,
         speed_m_s=0.0025,
         net_roll_turns=0.01 * k,
-        forces={"f_p": np.array([0.1, 0, 0]), "f_l": np.zeros(3), "f_r": np.array([0, 0, -1.0])},
+        forces=make_forces(k),
         faults=() if k < 40 else ("arm: protective stop",),
         warnings=("slow",) if k == 3 else (),
         tick_ms=0.8,
         loop_hz=100.0,
         truth={"capsule_position": [0.001 * k, -0.02, 0.1], "capsule_axis": [1.0, 0.0, 0.0],
                "capsule_moment_dir": [0.0, math.cos(k), math.sin(k)], "twist_deg": 0.5 * k},
+        autopilot=make_autopilot(k),
+        autopilot_events=("event",) if k == 25 else (),
     )
 
 
@@ -134,6 +167,32 @@ def _vec_equal(a, b) -> bool:
     return np.array_equal(np.asarray(a, float), np.asarray(b, float))
 
 
+def assert_forces_equal(a: ForceSplit | None, b: ForceSplit | None) -> None:
+    if a is None or b is None:
+        assert a is None and b is None
+        return
+    for name in ("f_p", "f_l", "f_r"):
+        assert _vec_equal(getattr(a, name), getattr(b, name)), name
+    assert a.theta_ax == b.theta_ax or (math.isnan(a.theta_ax) and math.isnan(b.theta_ax))
+
+
+#: AutopilotStatus fields recorded in other units (mm/s, ms): back in SI within an ulp
+_CONVERTED = ("speed_m_s", "decision_s_mean", "decision_s_max")
+
+
+def assert_autopilot_equal(a: AutopilotStatus | None, b: AutopilotStatus | None) -> None:
+    if a is None or b is None:
+        assert a is None and b is None
+        return
+    for name in _CONVERTED:
+        va, vb = getattr(a, name), getattr(b, name)
+        assert (va is None and vb is None) or vb == pytest.approx(va, rel=1e-15, abs=0), name
+    assert replace(a, **{n: None for n in _CONVERTED}) == replace(b, **{n: None
+                                                                       for n in _CONVERTED})
+    assert isinstance(b.phase, AutoPhase) and all(isinstance(e, AutopilotLogEntry)
+                                                  for e in b.log)
+
+
 def assert_snapshot_equal(a: Snapshot, b: Snapshot) -> None:
     assert a.t == b.t and a.tick == b.tick and a.state == b.state and a.reason == b.reason
     assert a.params == b.params
@@ -142,9 +201,9 @@ def assert_snapshot_equal(a: Snapshot, b: Snapshot) -> None:
     assert a.theta_ax == b.theta_ax and a.motor_angle_deg == b.motor_angle_deg
     assert (a.travelled_m, a.speed_m_s, a.net_roll_turns) == (
         b.travelled_m, b.speed_m_s, b.net_roll_turns)
-    assert a.forces.keys() == b.forces.keys()
-    for k in a.forces:
-        assert _vec_equal(a.forces[k], b.forces[k])
+    assert_forces_equal(a.forces, b.forces)
+    assert_autopilot_equal(a.autopilot, b.autopilot)
+    assert a.autopilot_events == b.autopilot_events
     assert a.faults == b.faults and a.warnings == b.warnings
     assert a.truth == b.truth
     if a.estimate is None:
@@ -283,6 +342,59 @@ def test_snapshot_split_is_invertible():
         msgs = dict(snapshot_messages(s))
         json.dumps(msgs, allow_nan=False)
         assert_snapshot_equal(s, snapshot_from_messages(msgs))
+
+
+def test_typed_forces_and_autopilot_are_recorded_in_their_json_form_as_before():
+    """Snapshot.forces (ForceSplit) and .autopilot (AutopilotStatus) are recorded exactly
+    as the dicts they replaced were: the same keys in the same order, the autopilot's
+    speed in mm/s, its decision times in ms, its log as [t, text] pairs."""
+    k = 41
+    s = make_snapshot(k)
+    state = dict(snapshot_messages(s))["/controller/state"]
+    f = make_forces(k)
+    assert list(state["forces"]) == ["f_p", "f_l", "f_r", "theta_ax"]
+    assert state["forces"] == {"f_p": f.f_p.tolist(), "f_l": f.f_l.tolist(),
+                               "f_r": f.f_r.tolist(), "theta_ax": f.theta_ax}
+    a = make_autopilot(k)
+    legacy = {  # Autopilot.status() as it was: the dict the snapshot carried
+        "log": [[e.t, e.text] for e in a.log], "events": a.events, "phase": a.phase.value,
+        "frozen": list(a.frozen), "ranges": {n: list(r) for n, r in a.ranges.items()},
+        "speed_mm_s": a.speed_m_s * 1e3, "probe": a.probe, "recovery_step": a.recovery_step,
+        "pole_slips": a.pole_slips, "relaxed": a.relaxed,
+        "operator_requests": a.operator_requests, "changes": a.changes,
+        "decision_ms_mean": a.decision_s_mean * 1e3, "decision_ms_max": a.decision_s_max * 1e3,
+        "decision_ticks": a.decision_ticks,
+        "decision_ticks_over_0_1ms": a.decision_ticks_over_0_1ms}
+    assert list(state["autopilot"]) == list(legacy) and state["autopilot"] == legacy
+    # none: {} and null as before; a θ_ax not known is left out, not null
+    early = dict(snapshot_messages(make_snapshot(0)))["/controller/state"]
+    assert early["forces"] == {} and early["autopilot"] is None
+    assert "theta_ax" not in dict(snapshot_messages(make_snapshot(4)))["/controller/state"][
+        "forces"]
+    json.dumps(state, allow_nan=False)
+
+
+def test_a_recording_read_back_builds_the_same_typed_records_and_rewrites_the_same(
+        tmp_path):
+    path = tmp_path / "typed.mcap"
+    _frames, snaps = record_session(path)
+    with RecordingReader(path) as rd:
+        back = list(rd.snapshots())
+    assert len(back) == len(snaps)
+    assert any(b.forces is None for b in back) and any(b.autopilot for b in back)
+    for a, b in zip(snaps, back, strict=True):
+        assert b.forces is None or isinstance(b.forces, ForceSplit)
+        assert_forces_equal(a.forces, b.forces)
+        assert_autopilot_equal(a.autopilot, b.autopilot)
+        # written again, a read-back snapshot is the same JSON, to the last digit
+        assert (dict(snapshot_messages(b))["/controller/state"]
+                == dict(snapshot_messages(a))["/controller/state"])
+    # an older recording's autopilot without the keys added since reads as none
+    state = dict(snapshot_messages(snaps[30]))
+    del state["/controller/state"]["autopilot"]["relaxed"]
+    del state["/controller/state"]["autopilot"]["decision_ms_max"]
+    st = snapshot_from_messages(state).autopilot
+    assert st is not None and st.relaxed == 0 and math.isnan(st.decision_s_max)
 
 
 def test_non_finite_values_become_null_and_come_back_as_nan(tmp_path):

@@ -58,7 +58,7 @@ import math
 from collections import deque
 
 from core import magnetics
-from core.control_types import AutoPhase, OperatorParams
+from core.control_types import AutoPhase, AutopilotLogEntry, AutopilotStatus, OperatorParams
 from core.controller.autopilot_memory import (
     BoundKind,
     Bounds,
@@ -144,9 +144,9 @@ class Autopilot:
         #: the limits, the operator's freezes and Auto ranges (kept over a Start), the
         #: bounds Auto set itself (forgotten at a Start)
         self.envelope = Envelope(ranges, cfg)
-        #: the latest events, [t (s, controller time), text], newest last (``note``): the
-        #: console shows them from any snapshot, whichever ticks it samples
-        self.log: deque[list] = deque(maxlen=LOG_LENGTH)
+        #: the latest events, newest last (``note``): the console shows them from any
+        #: snapshot, whichever ticks it samples
+        self.log: deque[AutopilotLogEntry] = deque(maxlen=LOG_LENGTH)
         self.n_events = 0
         # what is learnt, forgotten at a Start (reset)
         self.climb = Climb()
@@ -257,30 +257,30 @@ class Autopilot:
     def note(self, t: float, texts) -> None:
         """Events (Auto's decisions, the operator's freezes) at controller time ``t``."""
         for text in texts:
-            self.log.append([float(t), str(text)])
+            self.log.append(AutopilotLogEntry(float(t), str(text)))
             self.n_events += 1
 
-    def status(self) -> dict:
+    def status(self) -> AutopilotStatus:
         """The snapshot's ``autopilot`` field."""
         c, env, probe = self.cost, self.envelope, self.climb.probe
-        return {
-            "log": list(self.log),  # (its entries are never changed once noted)
-            "events": self.n_events,
-            "phase": self.phase,
-            "frozen": sorted(env.frozen),
-            "ranges": {k: list(v) for k, v in env.ranges.items()},
-            "speed_mm_s": None if self.v_last is None else self.v_last * 1e3,
-            "probe": None if probe is None else probe.name,
-            "recovery_step": self.ladder.step,
-            "pole_slips": self.slips.total,
-            "relaxed": self.ladder.relaxed,
-            "operator_requests": self.asks,
-            "changes": self.n_changes,
-            "decision_ms_mean": c.mean_s * 1e3,
-            "decision_ms_max": c.max_s * 1e3,
-            "decision_ticks": c.ticks,
-            "decision_ticks_over_0_1ms": c.ticks_over_0_1ms,
-        }
+        return AutopilotStatus(
+            log=tuple(self.log),
+            events=self.n_events,
+            phase=self.phase,
+            frozen=tuple(sorted(env.frozen)),
+            ranges=dict(env.ranges),
+            speed_m_s=self.v_last,
+            probe=None if probe is None else probe.name,
+            recovery_step=self.ladder.step,
+            pole_slips=self.slips.total,
+            relaxed=self.ladder.relaxed,
+            operator_requests=self.asks,
+            changes=self.n_changes,
+            decision_s_mean=c.mean_s,
+            decision_s_max=c.max_s,
+            decision_ticks=c.ticks,
+            decision_ticks_over_0_1ms=c.ticks_over_0_1ms,
+        )
 
     def account(self, seconds: float) -> None:
         """The compute (CPU) time of one tick of Auto: the controller measures its whole

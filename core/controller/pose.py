@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from core import actuation
-from core.control_types import OperatorParams
+from core.control_types import ForceSplit, OperatorParams
 from core.controller.config import ControllerConfig
 from core.devices import Arm, LimitViolation
 
@@ -96,21 +96,22 @@ class ModelForces:
 
     def __init__(self, config: ControllerConfig):
         self.config = config
-        self._last: dict = {}
+        self._last: ForceSplit | None = None
 
-    def at(self, tick: int, pose: actuation.ActuatorPose | None, theta_ax: float) -> dict:
-        """f_p, f_l, f_r (3,) N at actuator angle ``theta_ax`` (rad) for ``pose``
-        (``{}`` before the first pose, or if the model refuses it)."""
+    def at(self, tick: int, pose: actuation.ActuatorPose | None,
+           theta_ax: float) -> ForceSplit | None:
+        """f_p, f_l, f_r (3,) N at actuator angle ``theta_ax`` (rad) for ``pose`` (None
+        before the first pose, or if the model refuses it)."""
         if pose is None:
-            return {}
+            return None
         if tick % self.config.forces_every != 0:
             return self._last
         cfg = self.config
         try:
             fs = actuation.force_split(pose, theta_ax, cfg.m_actuator, cfg.m_capsule)
-            forces = {"f_p": fs.f_p[0], "f_l": fs.f_l[0], "f_r": fs.f_r[0],
-                      "theta_ax": float(theta_ax)}
-        except ValueError:
-            forces = {}
+            forces: ForceSplit | None = ForceSplit(fs.f_p[0], fs.f_l[0], fs.f_r[0],
+                                                   float(theta_ax))
+        except ValueError:  # the model refuses the pose: no forces shown
+            forces = None
         self._last = forces
         return forces

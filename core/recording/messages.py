@@ -4,6 +4,13 @@
 :class:`~core.control_types.Command` and events ↔ plain JSON dicts (SI units; non-finite
 floats become ``null`` and come back as NaN), plus the small encodings the writer and
 the reader share (log time in ns, MCAP metadata strings).
+
+The snapshot's typed records keep the JSON form recordings have always had:
+:class:`~core.control_types.ForceSplit` is ``forces`` ``{"f_p", "f_l", "f_r": [x, y, z]
+N, "theta_ax": rad}`` (``{}``: none); :class:`~core.control_types.AutopilotStatus` is
+``autopilot`` with ``speed_mm_s`` (mm/s), ``decision_ms_mean`` / ``decision_ms_max``
+(ms) and ``log`` as ``[[t, text], …]`` (:func:`forces_json`, :func:`autopilot_json` and
+their inverses).
 """
 
 from __future__ import annotations
@@ -18,7 +25,16 @@ from typing import Any
 
 import numpy as np
 
-from core.control_types import Command, ControllerState, OperatorParams, Snapshot
+from core.control_types import (
+    AutoPhase,
+    AutopilotLogEntry,
+    AutopilotStatus,
+    Command,
+    ControllerState,
+    ForceSplit,
+    OperatorParams,
+    Snapshot,
+)
 from core.recording.schemas import SNAPSHOT_SPLIT
 from core.schedules import Mode
 from core.types import CapsuleEstimate, MagFrame
@@ -87,9 +103,93 @@ def metadata_strings(d: dict) -> dict[str, str]:
 # --------------------------------------------------------------------------
 
 
+def forces_json(f: ForceSplit | None) -> dict:
+    """The recorded ``forces`` of a snapshot: ``{}`` for none; ``theta_ax`` is left out
+    when it is not known (NaN)."""
+    if f is None:
+        return {}
+    d = {"f_p": to_jsonable(f.f_p), "f_l": to_jsonable(f.f_l), "f_r": to_jsonable(f.f_r)}
+    if math.isfinite(f.theta_ax):
+        d["theta_ax"] = float(f.theta_ax)
+    return d
+
+
+def forces_from_json(d: dict | None) -> ForceSplit | None:
+    """The :class:`ForceSplit` of a recorded ``forces`` (None for ``{}``)."""
+    if not d:
+        return None
+    th = d.get("theta_ax")
+    vec = {k: np.asarray(d[k], dtype=float) for k in ("f_p", "f_l", "f_r")}  # null → NaN
+    return ForceSplit(vec["f_p"], vec["f_l"], vec["f_r"], math.nan if th is None else float(th))
+
+
+def autopilot_json(a: AutopilotStatus | None) -> dict | None:
+    """The recorded ``autopilot`` of a snapshot (None outside mode Auto): plain JSON, the
+    speed in mm/s, the decision times in ms, the log as [t, text] pairs."""
+    if a is None:
+        return None
+    return to_jsonable({
+        "log": [[e.t, e.text] for e in a.log],
+        "events": a.events,
+        "phase": a.phase,
+        "frozen": list(a.frozen),
+        "ranges": {k: [lo, hi] for k, (lo, hi) in a.ranges.items()},
+        "speed_mm_s": None if a.speed_m_s is None else a.speed_m_s * 1e3,
+        "probe": a.probe,
+        "recovery_step": a.recovery_step,
+        "pole_slips": a.pole_slips,
+        "relaxed": a.relaxed,
+        "operator_requests": a.operator_requests,
+        "changes": a.changes,
+        "decision_ms_mean": a.decision_s_mean * 1e3,
+        "decision_ms_max": a.decision_s_max * 1e3,
+        "decision_ticks": a.decision_ticks,
+        "decision_ticks_over_0_1ms": a.decision_ticks_over_0_1ms,
+    })
+
+
+def autopilot_from_json(d: dict | None) -> AutopilotStatus | None:
+    """The :class:`AutopilotStatus` of a recorded ``autopilot`` (a key an older recording
+    lacks reads as none: 0, empty, or None; a speed or time null as NaN)."""
+    if d is None:
+        return None
+
+    def si(key: str) -> float:  # ms → s
+        v = d.get(key)
+        return math.nan if v is None else float(v) / 1e3
+
+    speed = d.get("speed_mm_s")
+    return AutopilotStatus(
+        log=tuple(AutopilotLogEntry(float(t), str(text)) for t, text in d.get("log") or ()),
+        events=int(d.get("events") or 0),
+        phase=AutoPhase(d["phase"]),
+        frozen=tuple(d.get("frozen") or ()),
+        ranges={k: (float(v[0]), float(v[1])) for k, v in (d.get("ranges") or {}).items()},
+        speed_m_s=None if speed is None else float(speed) / 1e3,
+        probe=d.get("probe"),
+        recovery_step=int(d.get("recovery_step") or 0),
+        pole_slips=int(d.get("pole_slips") or 0),
+        relaxed=int(d.get("relaxed") or 0),
+        operator_requests=int(d.get("operator_requests") or 0),
+        changes=int(d.get("changes") or 0),
+        decision_s_mean=si("decision_ms_mean"),
+        decision_s_max=si("decision_ms_max"),
+        decision_ticks=int(d.get("decision_ticks") or 0),
+        decision_ticks_over_0_1ms=int(d.get("decision_ticks_over_0_1ms") or 0),
+    )
+
+
+#: Snapshot fields whose JSON form is their own (recorded exactly as before they were typed)
+_SNAPSHOT_JSON: dict[str, Callable[[Any], Any]] = {
+    "forces": forces_json,
+    "autopilot": autopilot_json,
+}
+
+
 def snapshot_messages(s: Snapshot) -> list[tuple[str, dict]]:
     """Split a Snapshot into (topic, JSON dict) messages; inverse: snapshot_from_messages."""
-    d = to_jsonable(s)
+    d = {f.name: (_SNAPSHOT_JSON[f.name] if f.name in _SNAPSHOT_JSON else to_jsonable)(
+        getattr(s, f.name)) for f in dataclasses.fields(s)}
     head = {"t": d.pop("t"), "tick": d.pop("tick")}
     out: list[tuple[str, dict]] = []
     est = d.pop("estimate")
@@ -168,7 +268,8 @@ def snapshot_from_messages(msgs: dict[str, dict]) -> Snapshot:
             "actuator_target": vec,
             "actuator_axis": vec,
             "actuator_actual": vec,
-            "forces": lambda f: {k: _arr(v) for k, v in f.items()},
+            "forces": forces_from_json,
+            "autopilot": autopilot_from_json,
             "faults": tuple,
             "warnings": tuple,
             "warning_codes": tuple,

@@ -38,6 +38,7 @@ import time
 import numpy as np
 
 from core.cli.args import SEED, bounded, emit_report, output_file
+from core.recording.messages import autopilot_json
 from hardware.benchmarks import propulsion as prop
 
 HELP = "mode Auto vs each fixed mode and the best fixed mode per case (success, speed, twist)"
@@ -124,7 +125,8 @@ def run_case(spec: dict) -> dict:
                                 "speed_dps": math.degrees(snap.params.speed),
                                 "alpha_deg": math.degrees(snap.params.alpha),
                                 "d_mm": snap.params.d * 1e3},
-               "autopilot": snap.autopilot, "wall_seconds": time.perf_counter() - wall0}
+               "autopilot": autopilot_json(snap.autopilot),  # as recorded (mm/s, ms)
+               "wall_seconds": time.perf_counter() - wall0}
     return run
 
 

@@ -39,7 +39,7 @@ import numpy as np
 from tqdm import tqdm
 
 from core.cli.args import bounded, input_file, output_dir, output_file
-from core.control_types import ControllerState, OperatorParams, Snapshot
+from core.control_types import ControllerState, ForceSplit, OperatorParams, Snapshot
 from core.layout import grid_positions
 from core.magnetics import dipole_field
 from core.recording import Recorder, RecordingReader
@@ -81,8 +81,8 @@ class SyntheticSession:
             actuator_axis=np.array([0.98, 0.0, 0.17]), theta_ax=2 * math.pi * t,
             actuator_actual=p_a + 1e-4, motor_angle_deg=360.0 * t, travelled_m=0.0025 * t,
             speed_m_s=0.0025, net_roll_turns=0.01,
-            forces={"f_p": np.array([0.05, 0, 0]), "f_l": np.array([0, 0.01, 0]),
-                    "f_r": np.array([0, 0, -0.3])},
+            forces=ForceSplit(np.array([0.05, 0, 0]), np.array([0, 0.01, 0]),
+                              np.array([0, 0, -0.3])),
             tick_ms=1.2, loop_hz=100.0,
             truth={"capsule_position": p_c.tolist(), "twist_deg": 1.0},
         )
