@@ -107,7 +107,7 @@ def moment_lag(p_c, m_c, heading, p_a, m_a) -> float | None:
     direction; ``heading`` unit (3,); ``m_a`` (3,) A·m². The field is
     :func:`core.magnetics.dipole_field` (T; only its direction matters), the projections
     scalar arithmetic (once a tick)."""
-    b0, b1, b2 = (float(v) for v in magnetics.dipole_field(p_c, p_a, m_a))
+    b0, b1, b2 = magnetics.dipole_field(p_c, p_a, m_a).tolist()
     h0, h1, h2 = float(heading[0]), float(heading[1]), float(heading[2])
     m = (float(m_c[0]), float(m_c[1]), float(m_c[2]))
     bb = b0 * b0 + b1 * b1 + b2 * b2
