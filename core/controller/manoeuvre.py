@@ -19,6 +19,8 @@ rolls back and forth with the field (no net roll: no twist) and so shows its axi
 
 from __future__ import annotations
 
+from enum import StrEnum
+
 import numpy as np
 
 from core.actuation import rot_x, rot_z
@@ -26,7 +28,15 @@ from core.controller.config import ControllerConfig
 from core.geometry import angle_between
 from core.schedules import Mode, ScheduleParams
 
-PHASES = ("sweep", "turn", "sweep2", "return")
+
+class ManoeuvrePhase(StrEnum):
+    SWEEP = "sweep"
+    TURN = "turn"
+    SWEEP2 = "sweep2"
+    RETURN = "return"
+
+
+PHASES = tuple(ManoeuvrePhase)
 
 
 def turned_axis(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -43,7 +53,7 @@ class CalibrationManoeuvre:
 
     def __init__(self, config: ControllerConfig):
         self.config = config
-        self.phase: str | None = None
+        self.phase: ManoeuvrePhase | None = None
         self._t0 = 0.0
 
     def start(self, t: float) -> None:
@@ -52,7 +62,7 @@ class CalibrationManoeuvre:
     @property
     def sweeping(self) -> bool:
         """The motor sweeps (in this phase its schedule is :meth:`schedule`)."""
-        return self.phase in ("sweep", "sweep2")
+        return self.phase in (ManoeuvrePhase.SWEEP, ManoeuvrePhase.SWEEP2)
 
     def schedule(self) -> ScheduleParams:
         cfg = self.config
@@ -61,7 +71,7 @@ class CalibrationManoeuvre:
 
     def goal_axis(self, operating_axis: np.ndarray) -> np.ndarray:
         """ω̂_a the arm should have now, for the operating pose's ``operating_axis``."""
-        if self.phase in ("turn", "sweep2"):
+        if self.phase in (ManoeuvrePhase.TURN, ManoeuvrePhase.SWEEP2):
             return turned_axis(operating_axis, self.config.calibration_turn)
         return np.asarray(operating_axis, dtype=float)
 
