@@ -4,6 +4,16 @@ Two tiers, as in magpylib: the functions here take plain arrays of shape
 ``(..., 3)`` that broadcast against each other and loop nowhere; the
 :class:`MagnetSpec` presets are a thin layer on top.
 
+The point-dipole kernel is defined here once, for the whole project (the localizer's
+model, its self-calibration, the simulated array, the benchmarks): μ0/4π
+(:data:`MU0_OVER_4PI`) and the functions of the offsets r = p_obs − p_src —
+:func:`dipole_field_at`, :func:`dipole_tensor_at` (B = D m), :func:`dipole_gradient_at`,
+:func:`dipole_jacobians_at` (field, ∂B/∂p_src and ∂B/∂m in one pass, optionally
+whitened), :func:`dipole_field_sq_at` (|B|²) and :func:`dipole_force_at` — vectorized over
+any leading shape (sensors, candidates, frames, sub-steps), with ``out=`` buffers for the
+hot paths. The positional functions (:func:`dipole_field`, …) check their inputs and call
+them.
+
 Conventions
 -----------
 * positions in m, moments in A·m², fields in T, gradients in T/m, forces in N,
@@ -23,7 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 
 MU0 = 4e-7 * np.pi  # vacuum permeability (T·m/A); SI 2019 value differs by < 1e-9 relative
-_K = MU0 / (4.0 * np.pi)  # μ0 / 4π (T·m/A)
+#: μ0/4π (T·m/A): the point dipole's constant, defined here once for the whole project
+MU0_OVER_4PI = MU0 / (4.0 * np.pi)
 
 
 def _as3(x, name: str) -> np.ndarray:
@@ -33,14 +44,149 @@ def _as3(x, name: str) -> np.ndarray:
     return a
 
 
-def _offset_inverse_powers(p_to, p_from, to_name: str, from_name: str):
-    """(r, 1/r², 1/r⁵) for r = p_to − p_from (..., 3) m: the factors of the dipole's
-    gradient and force. Non-finite at r = 0 (no warning: callers keep the errstate)."""
-    r = _as3(p_to, to_name) - _as3(p_from, from_name)
+# --------------------------------------------------------------------------
+# The kernel: functions of the offsets r = p_obs − p_src (..., 3) m
+#
+# Plain float arrays that broadcast against each other, no input checks (check at the
+# boundary: the positional functions below, a Problem, a sensor array), no loops. Each
+# accepts ``out=`` buffers (writeable arrays of the result's shape) so that a hot path
+# can reuse its memory. Non-finite at r = 0, with numpy's warning (the callers that can
+# meet r = 0 keep an ``np.errstate``).
+# --------------------------------------------------------------------------
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a·b over the last axis (...,), broadcast."""
+    return np.einsum("...i,...i->...", a, b)
+
+
+def _unit_offsets(r: np.ndarray, scale):
+    """(r̂ (..., 3), 1/r (...,) 1/m, k3 = μ0/(4π r³) (× scale) (...,)) of offsets r (..., 3) m."""
+    inv_r = 1.0 / np.sqrt(_dot(r, r))
+    k3 = MU0_OVER_4PI * inv_r * inv_r * inv_r
+    if scale is not None:
+        k3 = scale * k3
+    return r * inv_r[..., None], inv_r, k3
+
+
+def _diagonals(a: np.ndarray) -> np.ndarray:
+    """A writeable view (..., 3) of the diagonals of ``a`` (..., 3, 3)."""
+    if a.flags.c_contiguous:
+        return a.reshape(a.shape[:-2] + (9,))[..., ::4]
+    return np.einsum("...ii->...i", a)
+
+
+def _tensor(u: np.ndarray, k3: np.ndarray, out) -> np.ndarray:
+    """D = k3 (3 r̂ r̂ᵀ − I) (..., 3, 3)."""
+    d = np.multiply(u[..., :, None], ((3.0 * k3)[..., None] * u)[..., None, :], out=out)
+    _diagonals(d)[...] -= k3[..., None]
+    return d
+
+
+def _gradient(u: np.ndarray, m: np.ndarray, mu: np.ndarray, c: np.ndarray, out) -> np.ndarray:
+    """c [r̂ mᵀ + m r̂ᵀ + (m·r̂) (I − 5 r̂ r̂ᵀ)] (..., 3, 3), written r̂ aᵀ + a r̂ᵀ + c (m·r̂) I
+    with a = c (m − 2.5 (m·r̂) r̂); c = 3k3/r gives G = ∂B/∂r."""
+    a = m - (2.5 * mu)[..., None] * u
+    a *= c[..., None]
+    g = np.multiply(u[..., :, None], a[..., None, :], out=out)
+    np.add(g, np.swapaxes(g, -1, -2), out=g)  # numpy buffers the overlapping operands
+    _diagonals(g)[...] += (c * mu)[..., None]
+    return g
+
+
+def _tensor_basis(u: np.ndarray, k3: np.ndarray, basis: np.ndarray, out) -> np.ndarray:
+    """D E = k3 (3 r̂ (r̂ᵀ E) − E) (..., 3, q) for a basis E (3, q), without D itself."""
+    ue = u @ basis
+    ue *= (3.0 * k3)[..., None]
+    de = np.multiply(u[..., :, None], ue[..., None, :], out=out)
+    de -= k3[..., None, None] * basis
+    return de
+
+
+def dipole_field_at(r: np.ndarray, m: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """B (..., 3) T at offsets ``r`` (..., 3) m from point dipoles ``m`` (..., 3) A·m²:
+    μ0/(4π) (3 (m·r̂) r̂ − m) / r³ (paper eq. 5)."""
+    inv_r = 1.0 / np.sqrt(_dot(r, r))
+    inv_r3 = inv_r * inv_r * inv_r
+    t = _dot(m, r) * (inv_r3 * inv_r * inv_r)
+    t *= 3.0
+    b = np.multiply(t[..., None], r, out=out)
+    b -= inv_r3[..., None] * m
+    b *= MU0_OVER_4PI
+    return b
+
+
+def dipole_tensor_at(r: np.ndarray, scale=None, out: np.ndarray | None = None) -> np.ndarray:
+    """D(r) = μ0/(4π r³) (3 r̂ r̂ᵀ − I) (..., 3, 3) T/(A·m²), B = D m, at offsets ``r``
+    (..., 3) m; symmetric and traceless. ``scale`` (...,) multiplies each D (e.g. 1/σ)."""
+    u, _, k3 = _unit_offsets(r, scale)
+    return _tensor(u, k3, out)
+
+
+def dipole_gradient_at(r: np.ndarray, m: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """G[..., i, j] = ∂B_i/∂r_j (..., 3, 3) T/m at offsets ``r`` (..., 3) m from dipoles
+    ``m`` (..., 3) A·m²: 3μ0/(4π r⁴) [r̂ mᵀ + m r̂ᵀ + (m·r̂) (I − 5 r̂ r̂ᵀ)], symmetric and
+    traceless. Moving the source by dp changes B by −G dp."""
+    u, inv_r, k3 = _unit_offsets(r, None)
+    return _gradient(u, m, _dot(u, m), 3.0 * k3 * inv_r, out)
+
+
+def dipole_jacobians_at(r: np.ndarray, m: np.ndarray, scale=None, basis=None, out=None):
+    """The field and its derivatives with respect to the source, in one pass.
+
+    r     : (..., 3) m, offsets p_obs − p_src
+    m     : (..., 3) A·m², the moments (broadcast against ``r``)
+    scale : (...,) or None, a factor of every result (e.g. the whitening 1/σ)
+    basis : (3, q) or None: the moment's coordinates, m = E x (e.g. the tangent plane
+            of a moment of known magnitude); None: x = m
+    out   : (B, Jp, Jm) buffers (any of them None)
+
+    Returns ``(B, Jp, Jm)``: B (..., 3) T, the field (:func:`dipole_field_at`);
+    Jp = ∂B/∂p_src = −G (..., 3, 3) T/m (:func:`dipole_gradient_at`); Jm = ∂B/∂x = D E
+    (..., 3, q), or D (..., 3, 3) T/(A·m²) (:func:`dipole_tensor_at`), each times
+    ``scale``. (Contiguous buffers are the fast ones: numpy's small-array loops write a
+    strided view of a larger matrix slower than they copy into it.)
+    """
+    ob, op, om = (None, None, None) if out is None else out
+    u, inv_r, k3 = _unit_offsets(r, scale)
+    mu = u @ m if m.ndim == 1 else _dot(u, m)
+    b = np.multiply(u, (3.0 * mu)[..., None], out=ob)  # k3 (3 (m·r̂) r̂ − m)
+    b -= m
+    b *= k3[..., None]
+    jm = _tensor(u, k3, om) if basis is None else _tensor_basis(u, k3, basis, om)
+    return b, _gradient(u, m, mu, -3.0 * k3 * inv_r, op), jm
+
+
+def dipole_field_sq_at(r: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """|B|² (...,) T² at offsets ``r`` (..., 3) m from dipoles ``m`` (3,) or (..., 3) A·m²:
+    (μ0/4π)² (|m|² + 3 (m·r)² / r²) / r⁶ (no field vector, no square root)."""
+    inv_r2 = 1.0 / _dot(r, r)
+    if m.ndim == 1:
+        mr, mm = r @ m, m @ m
+    else:
+        mr, mm = _dot(r, m), _dot(m, m)
+    k2 = MU0_OVER_4PI * MU0_OVER_4PI
+    return k2 * inv_r2 * inv_r2 * inv_r2 * (mm + 3.0 * mr * mr * inv_r2)
+
+
+def dipole_force_at(r: np.ndarray, m_src: np.ndarray, m_dst: np.ndarray) -> np.ndarray:
+    """Force (..., 3) N on dipoles ``m_dst`` at offsets ``r`` = p_dst − p_src (..., 3) m
+    from dipoles ``m_src`` (A·m²) (paper eq. 7): G(r, m_src) m_dst, written symmetric in
+    the two moments so that Newton's third law holds to rounding."""
     r2 = np.einsum("...i,...i->...", r, r)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv_r2 = 1.0 / r2
-        return r, inv_r2, inv_r2 * inv_r2 / np.sqrt(r2)
+    inv_r2 = 1.0 / r2
+    inv_r5 = inv_r2 * inv_r2 / np.sqrt(r2)
+    msr = np.einsum("...i,...i->...", m_src, r)
+    mdr = np.einsum("...i,...i->...", m_dst, r)
+    msmd = np.einsum("...i,...i->...", m_src, m_dst)
+    f = msr[..., None] * m_dst + mdr[..., None] * m_src + (msmd - 5.0 * msr * mdr * inv_r2)[
+        ..., None] * r
+    return (3.0 * MU0_OVER_4PI * inv_r5)[..., None] * f
+
+
+# --------------------------------------------------------------------------
+# Positions in, checked (the boundary)
+# --------------------------------------------------------------------------
 
 
 def dipole_field(p_obs, p_src, m) -> np.ndarray:
@@ -59,13 +205,8 @@ def dipole_field(p_obs, p_src, m) -> np.ndarray:
     """
     r = _as3(p_obs, "p_obs") - _as3(p_src, "p_src")
     m = _as3(m, "m")
-    r2 = np.einsum("...i,...i->...", r, r)
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv_r = 1.0 / np.sqrt(r2)
-        inv_r3 = inv_r * inv_r * inv_r
-        inv_r5 = inv_r3 * inv_r * inv_r
-        mr = np.einsum("...i,...i->...", m, r)
-        return _K * (3.0 * (mr * inv_r5)[..., None] * r - inv_r3[..., None] * m)
+        return dipole_field_at(r, m)
 
 
 def dipole_field_gradient(p_obs, p_src, m) -> np.ndarray:
@@ -76,15 +217,10 @@ def dipole_field_gradient(p_obs, p_src, m) -> np.ndarray:
 
     Shapes as :func:`dipole_field`; returns (..., 3, 3).
     """
-    r, inv_r2, inv_r5 = _offset_inverse_powers(p_obs, p_src, "p_obs", "p_src")
+    r = _as3(p_obs, "p_obs") - _as3(p_src, "p_src")
     m = _as3(m, "m")
     with np.errstate(divide="ignore", invalid="ignore"):
-        mr = np.einsum("...i,...i->...", m, r)
-        outer_mr = m[..., :, None] * r[..., None, :]
-        g = outer_mr + np.swapaxes(outer_mr, -1, -2)
-        g = g + mr[..., None, None] * np.eye(3)
-        g = g - (5.0 * mr * inv_r2)[..., None, None] * (r[..., :, None] * r[..., None, :])
-        return (3.0 * _K * inv_r5)[..., None, None] * g
+        return dipole_gradient_at(r, m)
 
 
 def dipole_force(p_src, m_src, p_dst, m_dst) -> np.ndarray:
@@ -94,19 +230,11 @@ def dipole_force(p_src, m_src, p_dst, m_dst) -> np.ndarray:
     F = 3μ0/(4π r⁵) [(m_s·r) m_d + (m_d·r) m_s + (m_s·m_d) r − 5 (m_s·r)(m_d·r) r / r²],
     which equals ∇(m_d · B_src) evaluated at p_dst. Shapes (..., 3), broadcast.
     """
-    r, inv_r2, inv_r5 = _offset_inverse_powers(p_dst, p_src, "p_dst", "p_src")
+    r = _as3(p_dst, "p_dst") - _as3(p_src, "p_src")
     ms = _as3(m_src, "m_src")
     md = _as3(m_dst, "m_dst")
     with np.errstate(divide="ignore", invalid="ignore"):
-        msr = np.einsum("...i,...i->...", ms, r)
-        mdr = np.einsum("...i,...i->...", md, r)
-        msmd = np.einsum("...i,...i->...", ms, md)
-        f = (
-            msr[..., None] * md
-            + mdr[..., None] * ms
-            + (msmd - 5.0 * msr * mdr * inv_r2)[..., None] * r
-        )
-        return (3.0 * _K * inv_r5)[..., None] * f
+        return dipole_force_at(r, ms, md)
 
 
 def dipole_torque(m, b) -> np.ndarray:

@@ -43,10 +43,8 @@ from core.localization.model import (
 )
 from core.localization.selfcal import SelfCalibration
 from core.localization.tracker import ACCEL_PSD, ConstantVelocityTracker
-from core.magnetics import CAPSULE_N38SH_RING, MU0
+from core.magnetics import CAPSULE_N38SH_RING, dipole_field_at, dipole_field_sq_at
 from core.types import CapsuleEstimate, MagFrame, SensorCalibration
-
-_K = MU0 / (4.0 * np.pi)
 
 #: Default sensor noise, RMS per axis (T). *Estimate*: the AK8963 datasheet gives no
 #: noise figure; PHYSICS.md quotes 0.3–1 µT at 100 Hz; we take 0.6 µT (≈ 4 LSB).
@@ -102,15 +100,6 @@ def ring_model_rel_error(r: np.ndarray, length_m: float = 0.015) -> np.ndarray:
     (measured up to 5.8 % at 2 cm, 0.75 % at 5 cm, 0.15 % at 12 cm; see
     tests/test_sim_array.py)."""
     return 0.12 * (length_m / r) ** 2
-
-
-def _dipole_field(s: np.ndarray, p: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """(n, 3) T: a point dipole ``m`` (A·m²) at ``p`` (m), seen at ``s`` (n, 3) m."""
-    r = s - p
-    inv_r2 = 1.0 / np.einsum("ij,ij->i", r, r)
-    k3 = _K * inv_r2 * np.sqrt(inv_r2)
-    mr = (r @ m) * inv_r2
-    return k3[:, None] * (3.0 * mr[:, None] * r - m)
 
 
 class Localizer:
@@ -364,7 +353,7 @@ class Localizer:
             nm = math.sqrt(ma @ ma)
             if nm > 0:
                 ma = ma * (self.actuator_moment / nm)
-        return _dipole_field(self.s, pa, ma)
+        return dipole_field_at(self.s - pa, ma)
 
     def _sigma(self, s, b_act, p_pred, m_pred, use=None):
         """Per-sensor 1-σ (T): noise ⊕ gain error of the subtracted actuator field ⊕
@@ -385,9 +374,8 @@ class Localizer:
         if p_pred is not None:
             r = s - p_pred
             inv_r2 = 1.0 / np.einsum("ij,ij->i", r, r)
-            mr = r @ m_pred
             cl = 0.12 * self.ring_length_m**2  # ring_model_rel_error = cl / r²
-            b2 = (_K * _K) * inv_r2 * inv_r2 * inv_r2 * (m_pred @ m_pred + 3.0 * mr * mr * inv_r2)
+            b2 = dipole_field_sq_at(r, m_pred)
             gc = sc.element_var(use) if sc is not None else g2
             var = var + (gc + cl * cl * inv_r2 * inv_r2) * b2
         if np.ndim(var) == 0:
@@ -598,8 +586,7 @@ class Localizer:
         sol = fit.sol
         r = s - sol.p
         inv_r2 = 1.0 / np.einsum("ij,ij->i", r, r)
-        mr = r @ sol.m
-        b2 = (_K * _K) * inv_r2**3 * (sol.m @ sol.m + 3.0 * mr * mr * inv_r2)
+        b2 = dipole_field_sq_at(r, sol.m)
         cl = 0.12 * self.ring_length_m**2  # the ring-vs-dipole model error, as in _sigma
         sig = np.sqrt(self.noise_T**2 + cl * cl * inv_r2 * inv_r2 * b2)
         if not sc.add_frame(t, y, b_act, sig, sol.p, sol.m, use):

@@ -31,52 +31,25 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from core.magnetics import MU0
+from core.magnetics import dipole_jacobians_at, dipole_tensor_at
 
-_K = MU0 / (4.0 * np.pi)  # μ0/4π (T·m/A)
+#: D(r) (..., 3, 3) T/(A·m²) with B = D m, for offsets r = s − p (..., 3) m (the kernel's
+#: :func:`core.magnetics.dipole_tensor_at`, under the name this module always gave it)
+dipole_tensor = dipole_tensor_at
 
 
 # --------------------------------------------------------------------------
-# Field, tensor and Jacobian blocks (vectorized over sensors and candidates)
+# Field and Jacobian blocks (the kernel, vectorized over sensors and candidates)
 # --------------------------------------------------------------------------
-
-
-def dipole_tensor(r: np.ndarray) -> np.ndarray:
-    """D(r) (..., 3, 3) in T/(A·m²) with B = D m, for offsets r = s − p (..., 3) m."""
-    r2 = np.einsum("...i,...i->...", r, r)
-    inv_r2 = 1.0 / r2
-    inv_r3 = inv_r2 / np.sqrt(r2)
-    d = 3.0 * inv_r2[..., None, None] * (r[..., :, None] * r[..., None, :])
-    d -= np.eye(3)
-    d *= (_K * inv_r3)[..., None, None]
-    return d
 
 
 def field_and_jacobians(s: np.ndarray, p: np.ndarray, m: np.ndarray):
     """Dipole field and its derivatives at sensors ``s`` (n, 3) m.
 
     Returns ``(B, Jp, D)``: B (n, 3) T; Jp = ∂B/∂p (n, 3, 3) T/m (= −G);
-    D = ∂B/∂m (n, 3, 3) T/(A·m²).
+    D = ∂B/∂m (n, 3, 3) T/(A·m²) (:func:`core.magnetics.dipole_jacobians_at`).
     """
-    r = s - p
-    r2 = np.einsum("ij,ij->i", r, r)
-    inv_r2 = 1.0 / r2
-    inv_r = np.sqrt(inv_r2)
-    u = r * inv_r[:, None]  # r̂
-    k3 = _K * inv_r2 * inv_r  # K / r³
-    uu = u[:, :, None] * u[:, None, :]
-    D = 3.0 * uu
-    D -= np.eye(3)
-    D *= k3[:, None, None]
-    mu = u @ m  # m·r̂ (n,)
-    B = k3[:, None] * (3.0 * mu[:, None] * u - m)
-    # G = 3K/r⁴ [m r̂ᵀ + r̂ mᵀ + (m·r̂)(I − 5 r̂ r̂ᵀ)],  ∂B/∂p = −G
-    mr = m[None, :, None] * u[:, None, :]
-    G = mr + np.swapaxes(mr, 1, 2)
-    G -= (5.0 * mu)[:, None, None] * uu
-    G[:, [0, 1, 2], [0, 1, 2]] += mu[:, None]
-    G *= (-3.0 * k3 * inv_r)[:, None, None]
-    return B, G, D
+    return dipole_jacobians_at(s - p, m)
 
 
 def tangent_basis(u: np.ndarray) -> np.ndarray:
@@ -175,25 +148,11 @@ def _assemble(pr: Problem, p, m, lin, E=None):
     n = len(pr.s)
     J = np.empty((3 * n + n_pri, k))
     Jv = J[: 3 * n].reshape(n, 3, k)
-    r = pr.s - p
-    inv_r = 1.0 / np.sqrt(np.einsum("ij,ij->i", r, r))
-    u = r * inv_r[:, None]
-    wk3 = w * (_K * inv_r * inv_r * inv_r)
-    mu = u @ m
-    # D·w = w K/r³ (3 r̂r̂ᵀ − I)
-    D = u[:, :, None] * (3.0 * wk3[:, None] * u)[:, None, :]
-    D.reshape(n, 9)[:, ::4] -= wk3[:, None]
-    model_w = D @ m  # whitened dipole field
-    # ∂B/∂p · w = −G w,  G = 3K/r⁴ [r̂ (m − 5(m·r̂) r̂)ᵀ + m r̂ᵀ + (m·r̂) I]
-    t = m - (5.0 * mu)[:, None] * u
-    G = u[:, :, None] * t[:, None, :]
-    G += m[None, :, None] * u[:, None, :]
-    G.reshape(n, 9)[:, ::4] += mu[:, None]
-    Jv[:, :, 0:3] = G * (-3.0 * wk3 * inv_r)[:, None, None]
-    if nm == 3:
-        Jv[:, :, 3:6] = D
-    else:
-        Jv[:, :, 3:5] = (D @ E) * pr.m0
+    # the whitened dipole field w·B and w·∂B/∂p, w·∂B/∂(moment coordinates): m (free) or
+    # the tangent step m0 E dx (fixed), copied into J (faster than a strided write)
+    model_w, jp, jm = dipole_jacobians_at(pr.s - p, m, w, None if E is None else E * pr.m0)
+    Jv[:, :, 0:3] = jp
+    Jv[:, :, 3 : 3 + nm] = jm
     c = 3 + nm
     if wI is not None:
         Jv[:, :, c : c + 3] = wI

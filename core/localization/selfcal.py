@@ -58,9 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.magnetics import MU0
-
-_K = MU0 / (4.0 * np.pi)
+from core.magnetics import dipole_jacobians_at
 
 #: *estimate*: the sensors' pre-calibration spread (gain 1 % per axis, misalignment 0.5°
 #: ≈ 0.9 % off the diagonal), the prior's 1-σ on every element of G
@@ -79,24 +77,8 @@ def selfcal_path(config_path) -> Path:
 def dipole_fields(s: np.ndarray, p: np.ndarray, m: np.ndarray):
     """Dipole field and Jacobians for T frames at once: sensors ``s`` (n, 3) m, positions
     ``p`` (T, 3) m, moments ``m`` (T, 3) A·m². Returns B (T, n, 3) T, ∂B/∂p (T, n, 3, 3)
-    T/m, ∂B/∂m (T, n, 3, 3) T/(A·m²) (the formulas of ``model.field_and_jacobians``)."""
-    r = s[None, :, :] - p[:, None, :]
-    inv_r2 = 1.0 / np.einsum("tni,tni->tn", r, r)
-    inv_r = np.sqrt(inv_r2)
-    u = r * inv_r[..., None]
-    k3 = _K * inv_r2 * inv_r
-    uu = u[..., :, None] * u[..., None, :]
-    d = 3.0 * uu
-    d[..., [0, 1, 2], [0, 1, 2]] -= 1.0
-    d *= k3[..., None, None]
-    mu = np.einsum("tni,ti->tn", u, m)
-    b = k3[..., None] * (3.0 * mu[..., None] * u - m[:, None, :])
-    mr = m[:, None, :, None] * u[..., None, :]
-    g = mr + np.swapaxes(mr, -1, -2)
-    g -= (5.0 * mu)[..., None, None] * uu
-    g[..., [0, 1, 2], [0, 1, 2]] += mu[..., None]
-    g *= (-3.0 * k3 * inv_r)[..., None, None]
-    return b, g, d
+    T/m, ∂B/∂m (T, n, 3, 3) T/(A·m²) (:func:`core.magnetics.dipole_jacobians_at`)."""
+    return dipole_jacobians_at(s[None, :, :] - p[:, None, :], m[:, None, :])
 
 
 @dataclass

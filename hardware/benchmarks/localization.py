@@ -207,6 +207,7 @@ def _speed(run: dict, loc, max_frames: int = 500) -> dict:
     from tqdm import tqdm
 
     from core.localization.model import Problem, solve
+    from core.magnetics import dipole_field_at
     from core.types import MagFrame
 
     def sph(u):
@@ -229,11 +230,7 @@ def _speed(run: dict, loc, max_frames: int = 500) -> dict:
         def resid(x, s=s, b=b, w=w, m0=m0):
             st, ct = math.sin(x[3]), math.cos(x[3])
             m = m0 * np.array([st * math.cos(x[4]), st * math.sin(x[4]), ct])
-            r = s - x[0:3]
-            r2 = np.einsum("ij,ij->i", r, r)
-            ir = 1.0 / np.sqrt(r2)
-            bm = (1e-7 * ir**3)[:, None] * (3.0 * ((r @ m) * ir * ir)[:, None] * r - m)
-            return ((b - bm) * w[:, None]).ravel()
+            return ((b - dipole_field_at(s - x[0:3], m)) * w[:, None]).ravel()
 
         x0 = np.r_[p0, sph(m0v / np.linalg.norm(m0v))]
         t0 = time.perf_counter()

@@ -83,6 +83,8 @@ def _field_case(repeats: int) -> dict:
         return magnetics.dipole_field(sensors, p_src, m)
 
     def naive():
+        # deliberately independent of core.magnetics (its own loop, formula and 1e-7 for
+        # μ0/4π): the reference "naive_max_rel_diff" checks the kernel against
         out = np.empty((len(sensors), 3))
         for i, p in enumerate(sensors):
             r = p - p_src

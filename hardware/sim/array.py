@@ -36,12 +36,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.layout import grid_positions
-from core.magnetics import MU0
+from core.magnetics import MU0_OVER_4PI, dipole_field_at, dipole_tensor_at
 from core.types import MagFrame, SensorCalibration
 from hardware.base import MagnetometerArray, StaleFrame
 from hardware.sim.sources import FieldSources
-
-_K = MU0 / (4.0 * np.pi)
 
 #: Earth field in the bed frame (T). *Estimate*: a mid-latitude field of ≈ 48 µT with
 #: 65° inclination (World Magnetic Model range 25–65 µT), bed axis x towards north.
@@ -113,16 +111,8 @@ def ring_field(p_obs, center, axis, moment_vec, od: float, id: float, length: fl
     m = np.asarray(moment_vec, dtype=float).reshape(3)
     nodes, w = quadrature if quadrature is not None else ring_quadrature(od, id, length)
     R = _frame_from_axis(np.asarray(axis, dtype=float).reshape(3))
-    q = c + nodes @ R.T  # (Q, 3)
-    r = p_obs[:, None, :] - q[None, :, :]  # (N, Q, 3)
-    r2 = np.einsum("nqi,nqi->nq", r, r)
-    inv_r2 = 1.0 / r2
-    inv_r3 = inv_r2 * np.sqrt(inv_r2)
-    mr = (r @ m) * inv_r2  # (N, Q)
-    wk = w[None, :] * inv_r3
-    # Σ_q w_q K/r³ (3 (m·r̂) r̂ − m)
-    b = 3.0 * np.einsum("nq,nqi->ni", wk * mr, r) - wk.sum(axis=1)[:, None] * m
-    return _K * b
+    r = p_obs[:, None, :] - (c + nodes @ R.T)[None, :, :]  # (N, Q, 3)
+    return np.einsum("nqi,q->ni", dipole_field_at(r, m), w)  # Σ_q w_q B_dipole(r_nq)
 
 
 def ring_tensor(p_obs, center, axis, od: float, id: float, length: float,
@@ -130,26 +120,13 @@ def ring_tensor(p_obs, center, axis, od: float, id: float, length: float,
     """(N, 3, 3) T per A·m²: the ring's field is linear in its moment, B = T·m at the
     observers ``p_obs`` (N, 3) m (same arguments and validity as :func:`ring_field`; one
     pass over the quadrature nodes for all three moment directions).
-    T = Σ_q w_q K/r³ (3 r̂ r̂ᵀ − I)."""
+    T = Σ_q w_q D(r_q), D the dipole tensor (:func:`core.magnetics.dipole_tensor_at`)."""
     p_obs = np.asarray(p_obs, dtype=float).reshape(-1, 3)
     c = np.asarray(center, dtype=float).reshape(3)
     nodes, w = quadrature if quadrature is not None else ring_quadrature(od, id, length)
     R = _frame_from_axis(np.asarray(axis, dtype=float).reshape(3))
     r = p_obs[:, None, :] - (c + nodes @ R.T)[None, :, :]  # (N, Q, 3)
-    inv_r2 = 1.0 / np.einsum("nqi,nqi->nq", r, r)
-    wk = w[None, :] * inv_r2 * np.sqrt(inv_r2)  # w_q / r³
-    t = np.einsum("nq,nqi,nqj->nij", 3.0 * wk * inv_r2, r, r)
-    t -= wk.sum(axis=1)[:, None, None] * np.eye(3)
-    return _K * t
-
-
-def _dipole_rows(p_obs: np.ndarray, position, moment: np.ndarray) -> np.ndarray:
-    """(N, 3) T of a point dipole ``moment`` (3,) A·m² at ``position`` (3,) m at the
-    observers (N, 3) m: K (3 (m·r̂) r̂ − m)/r³."""
-    r = p_obs - np.asarray(position, dtype=float).reshape(3)
-    inv_r2 = 1.0 / np.einsum("ij,ij->i", r, r)
-    inv_r3 = inv_r2 * np.sqrt(inv_r2)
-    return _K * ((3.0 * (r @ moment) * inv_r2 * inv_r3)[:, None] * r - inv_r3[:, None] * moment)
+    return np.einsum("nqij,q->nij", dipole_tensor_at(r), w)
 
 
 def ring_shape_moment(od: float, id: float, length: float) -> float:
@@ -165,7 +142,7 @@ def ring_l2_field(p_obs, center, axis, moment_vec, q2_m2: float,
     its dipole, B₂ = K·(q₂/V)·∇∇f·m with f = P₂(â·r̂)/r³ = (3u² − r²)/(2r⁵), u = â·x,
     x = p_obs − center (the body's field is K·∇∇Φ·M with Φ its uniform-density
     potential; Φ's l = 0 term gives the dipole). ``q2_m2``: :func:`ring_shape_moment`;
-    ``with_dipole`` adds the dipole K (3 (m·r̂) r̂ − m)/r³ (one pass for both).
+    ``with_dipole`` adds the point dipole's field (:func:`core.magnetics.dipole_field_at`).
     Closed form of the Hessian (traceless: f is harmonic):
     ∇∇f = 3r⁻⁵ ââᵀ − 15u r⁻⁷(â xᵀ + x âᵀ) + (1.5r⁻⁵ − 7.5u² r⁻⁷) I + (52.5u² r⁻⁹ − 7.5r⁻⁷) x xᵀ.
     """
@@ -183,12 +160,12 @@ def ring_l2_field(p_obs, center, axis, moment_vec, q2_m2: float,
     coef_a = q * (3.0 * am * i5 - 15.0 * u * i7xm)
     coef_x = q * (-15.0 * am * u * i7 + (52.5 * uu * inv_r2 - 7.5) * i7xm)
     coef_m = q * (1.5 * i5 - 7.5 * uu * i7)
-    if with_dipole:
-        coef_x += 3.0 * xm * i5
-        coef_m -= i3
     b = np.array([coef_a, coef_m]).T @ np.array([a, m])
     b += coef_x[:, None] * x
-    return _K * b
+    b *= MU0_OVER_4PI
+    if with_dipole:
+        b += dipole_field_at(x, m)
+    return b
 
 
 # --------------------------------------------------------------------------
@@ -353,7 +330,7 @@ class SimMagnetometerArray(MagnetometerArray):
         if src.capsule_present:
             m = np.asarray(src.capsule_moment, dtype=float).reshape(3)
             if self.capsule_point_dipole:
-                b += _dipole_rows(self._s, src.capsule_position, m)
+                b += dipole_field_at(self._s - np.asarray(src.capsule_position, float), m)
             else:
                 b += ring_l2_field(self._s, src.capsule_position, src.capsule_axis, m, self._q2,
                                    with_dipole=True)
@@ -371,14 +348,11 @@ class SimMagnetometerArray(MagnetometerArray):
         cache = self._act_cache
         if cache is not None and np.array_equal(p, cache[0]):
             if cache[1] is None:
-                r = self._s - p
-                inv_r2 = 1.0 / np.einsum("ij,ij->i", r, r)
-                t = (3.0 * _K * inv_r2**2.5)[:, None, None] * r[:, :, None] * r[:, None, :]
-                t -= (_K * inv_r2**1.5)[:, None, None] * np.eye(3)
-                cache = self._act_cache = (cache[0], t.reshape(-1, 3))
+                t = dipole_tensor_at(self._s - p).reshape(-1, 3)
+                cache = self._act_cache = (cache[0], t)
             return (cache[1] @ moment).reshape(-1, 3)
         self._act_cache = (p.copy(), None)
-        return _dipole_rows(self._s, p, moment)
+        return dipole_field_at(self._s - p, moment)
 
     #: the rest of the ring's field (quadrature ring − dipole − l = 2 term) is recomputed
     #: when the capsule has moved more than this (m) or its axis turned more than this
@@ -416,8 +390,9 @@ class SimMagnetometerArray(MagnetometerArray):
         c, a = np.array(cl), np.array(al)
         g = self.geometry
         rest = ring_tensor(self._s, c, a, g.od, g.id, g.length, self._quad)
-        for k, e in enumerate(np.eye(3)):  # minus the dipole and l = 2 parts, column k
-            rest[:, :, k] -= ring_l2_field(self._s, c, a, e, self._q2, with_dipole=True)
+        rest -= dipole_tensor_at(self._s - c)  # minus the dipole part
+        for k, e in enumerate(np.eye(3)):  # and the l = 2 part, column k
+            rest[:, :, k] -= ring_l2_field(self._s, c, a, e, self._q2)
         cache = self._ring_cache = (cl, al, rest.reshape(-1, 3))
         return cache[2]
 
