@@ -6,6 +6,10 @@
 * force vs the numerical gradient of m·B, vs G·m, vs magpylib's getFT, Newton's third law;
 * torque = m × B;
 * broadcasting over batch shapes (hypothesis), scaling laws, input checks.
+* the kernel of offsets: the field against the gradient of the scalar potential, the
+  tensor against the Hessian of 1/r (symmetric, traceless, D m = B), analytic on-axis
+  and equatorial values, the Jacobians against finite differences, batches over frames,
+  ``out=`` buffers, |B|² and the force.
 """
 
 from __future__ import annotations
@@ -312,3 +316,178 @@ def test_broadcasting_matches_elementwise(shapes, seed):
 def test_field_of_n_points_shape(shape):
     pts = np.full(shape + (3,), 0.1)
     assert mg.dipole_field(pts, np.zeros(3), [0.0, 0.0, 1.0]).shape == shape + (3,)
+
+
+# --------------------------------------------------------------------------
+# The kernel (functions of the offsets r = p_obs − p_src) against independent
+# computations: the scalar potential, the Hessian of 1/r, analytic values
+# --------------------------------------------------------------------------
+
+
+@pytest.fixture
+def offsets():
+    """Offsets (60, 3) m, 3–30 cm long, and moments (60, 3) A·m²."""
+    rng = np.random.default_rng(11)
+    r = _random_dirs(60, 5) * rng.uniform(0.03, 0.3, size=(60, 1))
+    return r, rng.normal(size=(60, 3))
+
+
+def _close(a, b, rel: float) -> None:
+    """|a − b| ≤ rel · max|b| everywhere (relative to the array's scale: components that
+    cancel to near zero carry the absolute rounding of the large ones)."""
+    np.testing.assert_allclose(a, b, rtol=0, atol=rel * np.max(np.abs(b)))
+
+
+def _fd_gradient(fun, x: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Central differences ∂fun/∂x_j (..., 3) of a scalar fun of x (..., 3), step h (...,)."""
+    out = np.empty(x.shape)
+    for j in range(3):
+        e = np.zeros(x.shape)
+        e[..., j] = h
+        out[..., j] = (fun(x + e) - fun(x - e)) / (2 * h)
+    return out
+
+
+def test_mu0_over_4pi_is_the_one_constant():
+    assert mg.MU0_OVER_4PI == mg.MU0 / (4 * math.pi)
+    assert mg.MU0_OVER_4PI == pytest.approx(1e-7, rel=1e-15)
+
+
+def test_kernel_field_is_minus_the_gradient_of_the_scalar_potential(offsets):
+    """B = −μ0 ∇ψ with ψ = m·r / (4π r³) outside the source (not the field formula)."""
+    r, m = offsets
+    k = mg.MU0_OVER_4PI
+
+    def potential(x):
+        return k * np.einsum("ni,ni->n", m, x) / np.linalg.norm(x, axis=1) ** 3
+
+    h = 1e-5 * np.linalg.norm(r, axis=1)
+    fd = -_fd_gradient(potential, r, h)
+    b = mg.dipole_field_at(r, m)
+    assert np.max(_rel(b, fd)) < 1e-8
+    np.testing.assert_array_equal(b, mg.dipole_field(r, np.zeros(3), m))
+
+
+def test_kernel_tensor_is_the_hessian_of_one_over_r(offsets):
+    """D = μ0/4π ∇∇(1/r), by second differences of 1/r; symmetric, traceless, D m = B."""
+    r, m = offsets
+    d = mg.dipole_tensor_at(r)
+    h = (1e-4 * np.linalg.norm(r, axis=1))[:, None]
+    hess = np.empty((len(r), 3, 3))
+    for i in range(3):
+        for j in range(3):
+            ei = np.zeros(3)
+            ej = np.zeros(3)
+            ei[i], ej[j] = 1.0, 1.0
+
+            def f(x):
+                return 1.0 / np.linalg.norm(x, axis=1)
+
+            hess[:, i, j] = (f(r + h * (ei + ej)) - f(r + h * (ei - ej)) - f(r - h * (ei - ej))
+                             + f(r - h * (ei + ej))) / (4 * h[:, 0] ** 2)
+    scale = np.max(np.abs(d), axis=(1, 2))
+    assert np.max(np.abs(d - mg.MU0_OVER_4PI * hess).max(axis=(1, 2)) / scale) < 1e-6
+    _close(d, np.swapaxes(d, 1, 2), 1e-15)
+    assert np.max(np.abs(np.trace(d, axis1=1, axis2=2)) / scale) < 1e-14
+    assert np.max(_rel(np.einsum("nij,nj->ni", d, m), mg.dipole_field_at(r, m))) < 1e-14
+
+
+def test_kernel_on_axis_and_equatorial_values():
+    """At r = d ẑ: D = μ0/(4π d³) diag(−1, −1, 2); for m = m ẑ, B = 2 μ0 m/(4π d³) ẑ and
+    G = 3 μ0 m/(4π d⁴) diag(1, 1, −2) (∂B_z/∂z = −6 μ0 m/(4π d⁴)); at r = d x̂ the field
+    is −μ0 m/(4π d³) ẑ."""
+    k, d, m = mg.MU0_OVER_4PI, 0.08, 0.93
+    axial = np.array([0.0, 0.0, d])
+    mz = np.array([0.0, 0.0, m])
+    np.testing.assert_allclose(mg.dipole_tensor_at(axial), k / d**3 * np.diag([-1.0, -1.0, 2.0]),
+                               rtol=1e-15, atol=1e-22)
+    np.testing.assert_allclose(mg.dipole_field_at(axial, mz), [0.0, 0.0, 2 * k * m / d**3],
+                               rtol=1e-15, atol=0)
+    np.testing.assert_allclose(mg.dipole_gradient_at(axial, mz),
+                               3 * k * m / d**4 * np.diag([1.0, 1.0, -2.0]), rtol=1e-15, atol=1e-20)
+    np.testing.assert_allclose(mg.dipole_field_at(np.array([d, 0.0, 0.0]), mz),
+                               [0.0, 0.0, -k * m / d**3], rtol=1e-15, atol=1e-22)
+    b, jp, jm = mg.dipole_jacobians_at(axial, mz)
+    np.testing.assert_allclose(b, [0.0, 0.0, 2 * k * m / d**3], rtol=1e-15, atol=0)
+    np.testing.assert_allclose(jp, -3 * k * m / d**4 * np.diag([1.0, 1.0, -2.0]), rtol=1e-15,
+                               atol=1e-20)
+
+
+def test_kernel_jacobians_match_finite_differences(offsets):
+    """∂B/∂p_src and ∂B/∂m of dipole_jacobians_at against central differences of the
+    field; the moment block in a basis E is D E; ``scale`` scales all three."""
+    r, m = offsets
+    b, jp, jm = mg.dipole_jacobians_at(r, m)
+    _close(b, mg.dipole_field_at(r, m), 1e-14)
+    h = 1e-6 * np.linalg.norm(r, axis=1, keepdims=True)
+    for j in range(3):
+        e = np.zeros(3)
+        e[j] = 1.0
+        # moving the source by +h e_j is the offset moving by −h e_j
+        fd_p = (mg.dipole_field_at(r - h * e, m) - mg.dipole_field_at(r + h * e, m)) / (2 * h)
+        scale = np.abs(jp).max(axis=(1, 2))[:, None]
+        assert np.max(np.abs(jp[:, :, j] - fd_p) / scale) < 1e-7
+        fd_m = (mg.dipole_field_at(r, m + e) - mg.dipole_field_at(r, m - e)) / 2.0
+        _close(jm[:, :, j], fd_m, 1e-9)
+    _close(jp, -mg.dipole_gradient_at(r, m), 1e-14)
+    basis = np.linalg.qr(np.random.default_rng(3).normal(size=(3, 2)))[0]
+    _, _, jme = mg.dipole_jacobians_at(r, m, basis=basis)
+    _close(jme, jm @ basis, 1e-14)
+    w = np.random.default_rng(4).uniform(0.5, 2.0, len(r))
+    for scaled, plain in zip(mg.dipole_jacobians_at(r, m, w), (b, jp, jm), strict=True):
+        extra = (slice(None),) + (None,) * (plain.ndim - 1)
+        _close(scaled, w[extra] * plain, 1e-14)
+    _close(mg.dipole_tensor_at(r, w), w[:, None, None] * jm, 1e-14)
+
+
+def test_kernel_batches_over_frames_as_the_self_calibration_does():
+    """Sensors (n, 3) against T frames of source position and moment, in one call
+    (r (T, n, 3), m (T, 1, 3)), equals the frames one at a time."""
+    rng = np.random.default_rng(5)
+    s = rng.uniform(-0.2, 0.2, (12, 3)) * [1, 1, 0]
+    p = rng.uniform(-0.1, 0.1, (4, 3)) + [0, 0, 0.1]
+    m = rng.normal(size=(4, 3))
+    batch = mg.dipole_jacobians_at(s[None] - p[:, None], m[:, None])
+    assert [a.shape for a in batch] == [(4, 12, 3), (4, 12, 3, 3), (4, 12, 3, 3)]
+    for t in range(4):
+        for got, one in zip(batch, mg.dipole_jacobians_at(s - p[t], m[t]), strict=True):
+            _close(got[t], one, 1e-14)
+    b2 = mg.dipole_field_sq_at(s[None] - p[:, None], m[:, None])
+    np.testing.assert_allclose(b2, np.sum(batch[0] ** 2, axis=-1), rtol=1e-13)
+
+
+def test_kernel_writes_into_the_given_buffers(offsets):
+    """``out=`` returns the given arrays, filled with what an allocating call returns;
+    a strided view of a larger matrix is a valid buffer."""
+    r, m = offsets
+    n = len(r)
+    ref_b, ref_jp, ref_d = mg.dipole_jacobians_at(r, m)
+    big = np.full((n, 3, 7), np.nan)
+    ob = np.empty((n, 3))
+    got = mg.dipole_jacobians_at(r, m, out=(ob, big[:, :, 0:3], big[:, :, 3:6]))
+    assert got[0] is ob and np.shares_memory(got[1], big) and np.shares_memory(got[2], big)
+    np.testing.assert_array_equal(ob, ref_b)
+    np.testing.assert_array_equal(big[:, :, 0:3], ref_jp)
+    np.testing.assert_array_equal(big[:, :, 3:6], ref_d)
+    assert np.isnan(big[:, :, 6]).all()  # nothing written beyond the views
+    for fn, args, ref in ((mg.dipole_field_at, (r, m), ref_b),
+                          (mg.dipole_gradient_at, (r, m), -ref_jp),
+                          (mg.dipole_tensor_at, (r,), ref_d)):
+        buf = np.empty(ref.shape)
+        assert fn(*args, out=buf) is buf
+        _close(buf, ref, 1e-14)
+
+
+def test_kernel_field_sq_and_force(offsets):
+    """|B|² without the field vector; the force on m_dst is G(r, m_src) m_dst."""
+    r, m = offsets
+    md = np.random.default_rng(6).normal(size=m.shape)
+    b = mg.dipole_field_at(r, m)
+    np.testing.assert_allclose(mg.dipole_field_sq_at(r, m), np.sum(b * b, axis=1), rtol=1e-13)
+    one = mg.dipole_field_sq_at(r, m[0])
+    np.testing.assert_allclose(one, np.sum(mg.dipole_field_at(r, m[0]) ** 2, axis=1), rtol=1e-13)
+    f = mg.dipole_force_at(r, m, md)
+    _close(f, np.einsum("nij,nj->ni", mg.dipole_gradient_at(r, m), md), 1e-14)
+    np.testing.assert_array_equal(f, mg.dipole_force(np.zeros(3), m, r, md))
+    # Newton's third law, to rounding: the force on the source is the opposite one
+    _close(mg.dipole_force_at(-r, md, m), -f, 1e-15)
