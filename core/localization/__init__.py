@@ -4,6 +4,9 @@
   quality outputs; see :mod:`core.localization.localizer`.
 * :mod:`core.localization.model` — dipole measurement model, analytic Jacobian,
   Levenberg–Marquardt solver, linear moment scan for the global search.
+* :mod:`core.localization.inputs`, :mod:`~core.localization.weights`,
+  :mod:`~core.localization.quality` — the localizer's preprocessing (raw readings → field),
+  per-sensor σ, and a fit's verdict.
 * :mod:`core.localization.axis` — the unsigned axis from the moment's sweep plane, its
   sign from real progress only.
 * :mod:`core.localization.selfcal` — the session's gains, learnt jointly with the capsule.

@@ -5,12 +5,14 @@ Pipeline of :meth:`Localizer.update` (one call per 10 ms frame):
 
 1. raw → field: ``B = Ĝ⁻¹ G_bench⁻¹ (raw − background)`` (or ``raw − offset`` without a
    background capture, and then a uniform offset field is estimated), Ĝ the session's
-   self-calibrated gain matrices (:mod:`core.localization.selfcal`);
+   self-calibrated gain matrices (:mod:`core.localization.selfcal`;
+   :mod:`core.localization.inputs`);
 2. the actuator's field, exact for a sphere, is computed from its pose and moment
    and subtracted; invalid (saturated, dead) sensors are dropped;
-3. per-sensor σ: noise ⊕ the gains' remaining error on the subtracted actuator field ⊕
-   (gain ⊕ ring-vs-dipole model) error of the capsule's predicted field — sensors
-   next to the actuator are thereby down-weighted, less and less as Ĝ converges;
+3. per-sensor σ (:mod:`core.localization.weights`): noise ⊕ the gains' remaining error
+   on the subtracted actuator field ⊕ (gain ⊕ ring-vs-dipole model) error of the
+   capsule's predicted field — sensors next to the actuator are thereby down-weighted,
+   less and less as Ĝ converges;
 4. LM fit, warm-started from the last frame: while the gains are being learnt,
    position + moment vector + actuator-moment scale (+ uniform field); once they have
    converged, the session's moment magnitude is fixed and the actuator scale dropped
@@ -22,7 +24,8 @@ Pipeline of :meth:`Localizer.update` (one call per 10 ms frame):
 6. tracking: a constant-velocity Kalman filter over the fits, with each fit's covariance
    (:mod:`core.localization.tracker`): ``position`` and ``position_std_m`` are the
    track's (the fit's are in ``info``);
-7. quality: residual RMS, reduced χ², position/direction σ from the Jacobian, ``ok``;
+7. quality (:mod:`core.localization.quality`): residual RMS, reduced χ², position/direction
+   σ from the Jacobian, ``ok``;
 8. axis ω̂_c from the recent history (:mod:`core.localization.axis`): unsigned from the
    moment's sweep plane, its sign from real progress (or the seed).
 """
@@ -30,20 +33,18 @@ Pipeline of :meth:`Localizer.update` (one call per 10 ms frame):
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import numpy as np
 
 from core.localization.axis import AxisEstimator
-from core.localization.model import (
-    Problem,
-    Solution,
-    linear_moment_scan,
-    solve,
-)
+from core.localization.inputs import SensorInputs
+from core.localization.model import Problem, linear_moment_scan, solve
+from core.localization.quality import Fit, FitGate
 from core.localization.selfcal import SelfCalibration
 from core.localization.tracker import ACCEL_PSD, ConstantVelocityTracker
-from core.magnetics import CAPSULE_N38SH_RING, dipole_field_at, dipole_field_sq_at
+from core.localization.weights import SensorSigma
+from core.localization.weights import ring_model_rel_error as ring_model_rel_error  # moved
+from core.magnetics import CAPSULE_N38SH_RING, dipole_field_at
 from core.types import CapsuleEstimate, MagFrame, SensorCalibration
 
 #: Default sensor noise, RMS per axis (T). *Estimate*: the AK8963 datasheet gives no
@@ -52,18 +53,6 @@ DEFAULT_NOISE_T = 0.6e-6
 #: without a background capture, the self-calibration learns each sensor's constant too:
 #: its prior 1-σ (T), the offsets' ±300 µT (PS-MPU-9250A-01 §3.3) plus the Earth field
 OFFSET_PRIOR_T = 500e-6
-
-
-class _Fit(NamedTuple):
-    """One frame's fit with its problem and :meth:`Localizer._quality` verdict."""
-
-    sol: Solution
-    pr: Problem
-    ok: bool
-    position_std_m: float
-    moment_dir_std_rad: float
-    chi2_red: float
-    reason: str
 
 
 def _check_positions(sensor_positions) -> np.ndarray:
@@ -90,16 +79,6 @@ def init_grid(sensor_positions: np.ndarray, n_target: int = 1500) -> np.ndarray:
     g = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     d2 = ((g[:, None, :] - s[None, :, :]) ** 2).sum(-1).min(axis=1)
     return g[d2 > 0.01**2]
-
-
-def ring_model_rel_error(r: np.ndarray, length_m: float = 0.015) -> np.ndarray:
-    """Relative error (dimensionless) of the point-dipole model of the capsule's ring at
-    distance r (m): the ring's leading correction is octupolar, ∝ (ℓ/r)². The
-    coefficient 0.12 with ℓ = magnet length bounds the worst direction for the
-    capsule's ring (OD 12.8 / ID 9 / L 15 mm) against the exact ring field
-    (measured up to 5.8 % at 2 cm, 0.75 % at 5 cm, 0.15 % at 12 cm; see
-    tests/test_sim_array.py)."""
-    return 0.12 * (length_m / r) ** 2
 
 
 class Localizer:
@@ -180,7 +159,7 @@ class Localizer:
         tracker_accel_psd: float = ACCEL_PSD,
     ):
         self.s = _check_positions(sensor_positions)
-        self._init_inputs(calibration, background)
+        self._inputs = SensorInputs(self.s, calibration, background)
         for name, v in (("capsule_moment", capsule_moment), ("noise_T", noise_T)):
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")
@@ -191,19 +170,18 @@ class Localizer:
         self.m0 = float(capsule_moment)
         self.actuator_moment = actuator_moment
         self.estimate_moment = bool(estimate_moment)
-        self.noise_T = float(noise_T)
-        self.gain_rel_sigma = float(gain_rel_sigma)
+        #: the per-sensor error model (noise_T, gain_rel_sigma, ring_length_m)
+        self.sigma_model = SensorSigma(noise_T, gain_rel_sigma, ring_length_m)
         self.estimate_actuator_scale = bool(estimate_actuator_scale)
         self.actuator_scale_prior = actuator_scale_prior
         self.moment_prior_rel = moment_prior_rel
         self.uniform = (background is None) if estimate_uniform is None else bool(estimate_uniform)
-        self.max_position_std_m = float(max_position_std_m)
-        self.max_chi2_red = float(max_chi2_red)
+        #: the ``ok`` gates (max_position_std_m, max_chi2_red)
+        self.gate = FitGate(self.s, self.m0, max_position_std_m, max_chi2_red)
         #: only fits this consistent teach the self-calibration (*estimate*: a fit the
         #: model explains to its noise has χ²_red ≈ 1; an ``ok`` one may reach 25)
         self.learn_max_chi2_red = 4.0
         self.reinit_interval_s = float(reinit_interval_s)
-        self.ring_length_m = float(ring_length_m)
         self.step_tol_sigma = float(step_tol_sigma)
         self.axis_every = int(axis_every)
         self.session_moment = bool(session_moment)
@@ -214,28 +192,6 @@ class Localizer:
         self._tracker = ConstantVelocityTracker(tracker_accel_psd) if track else None
         self.self_calibration = self._init_self_calibration(self_calibrate, self_calibration)
         self.reset_session()
-
-    def _init_inputs(self, calibration: SensorCalibration | None, background) -> None:
-        """The bench calibration (offset, gain⁻¹) and the background capture, checked."""
-        n = len(self.s)
-        self._offset = np.zeros((n, 3))
-        self._ginv: np.ndarray | None = None
-        if calibration is not None:
-            if calibration.offset.shape != (n, 3) or calibration.gain.shape != (n, 3, 3):
-                raise ValueError(
-                    f"calibration must have offset ({n}, 3) and gain ({n}, 3, 3), got "
-                    f"{calibration.offset.shape} and {calibration.gain.shape}"
-                )
-            self._offset = np.asarray(calibration.offset, dtype=float)
-            gain = np.asarray(calibration.gain, dtype=float)
-            if not np.allclose(gain, np.eye(3)):
-                self._ginv = np.linalg.inv(gain)
-        self._bg: np.ndarray | None = None
-        if background is not None:
-            bg = np.asarray(background, dtype=float)
-            if bg.shape != (n, 3):
-                raise ValueError(f"background must have shape ({n}, 3), got {bg.shape}")
-            self._bg = bg
 
     def _init_self_calibration(self, enabled: bool, given: SelfCalibration | None):
         if not enabled or self.gain_rel_sigma <= 0:
@@ -248,7 +204,8 @@ class Localizer:
         # without a background capture the constant (Earth field + offset) is learnt too
         mp = None if not self.moment_prior_rel else (self.m0, self.moment_prior_rel * self.m0)
         return SelfCalibration(self.s, prior_gain_sigma=self.gain_rel_sigma,
-                               offset_sigma_T=0.0 if self._bg is not None else OFFSET_PRIOR_T,
+                               offset_sigma_T=(0.0 if self._inputs.background is not None
+                                               else OFFSET_PRIOR_T),
                                moment_prior=mp)
 
     # ------------------------------------------------------------------
@@ -285,6 +242,31 @@ class Localizer:
     def calibrated(self) -> bool:
         """The session's gains have converged and its moment magnitude is fixed."""
         return self.session_moment_Am2 is not None
+
+    @property
+    def max_position_std_m(self) -> float:
+        """The ``ok`` gate on the position σ (m)."""
+        return self.gate.max_position_std_m
+
+    @property
+    def max_chi2_red(self) -> float:
+        """The ``ok`` gate on the reduced χ²."""
+        return self.gate.max_chi2_red
+
+    @property
+    def noise_T(self) -> float:
+        """Sensor noise RMS per axis (T)."""
+        return self.sigma_model.noise_T
+
+    @property
+    def gain_rel_sigma(self) -> float:
+        """Relative gain error before the session's self-calibration (its prior)."""
+        return self.sigma_model.gain_rel_sigma
+
+    @property
+    def ring_length_m(self) -> float:
+        """Capsule magnet length of the ring-model error term (m)."""
+        return self.sigma_model.ring_length_m
 
     def seed(self, position) -> None:
         """Start the next fit near ``position`` (3,) m instead of a global search (the
@@ -324,26 +306,9 @@ class Localizer:
         ])
 
     # ------------------------------------------------------------------
-    def _reading(self, readings: np.ndarray) -> np.ndarray:
-        """(N, 3) T: the reading with the background (or the offsets) removed and the
-        bench calibration's gains undone — what the self-calibration regresses."""
-        d = readings - (self._bg if self._bg is not None else self._offset)
-        if self._ginv is not None:
-            d = np.einsum("nij,nj->ni", self._ginv, d)
-        return d
-
-    def _corrected(self, y: np.ndarray) -> np.ndarray:
-        """(N, 3) T: ``y`` (see :meth:`_reading`) with the session's gains undone."""
-        sc = self.self_calibration
-        if sc is None or sc.frames == 0:
-            return y
-        if sc.k == 4:
-            y = y - sc.offset
-        return np.einsum("nij,nj->ni", sc.gain_inv, y)
-
     def field(self, readings: np.ndarray) -> np.ndarray:
         """(N, 3) T: calibrated field with the background (or the offsets) removed."""
-        return self._corrected(self._reading(readings))
+        return self._inputs.corrected(self._inputs.reading(readings), self.self_calibration)
 
     def actuator_field(self, actuator_position, actuator_moment) -> np.ndarray:
         """(N, 3) T: the actuator sphere's (exact dipole) field at the sensors."""
@@ -355,32 +320,13 @@ class Localizer:
                 ma = ma * (self.actuator_moment / nm)
         return dipole_field_at(self.s - pa, ma)
 
-    def _sigma(self, s, b_act, p_pred, m_pred, use=None):
-        """Per-sensor 1-σ (T): noise ⊕ gain error of the subtracted actuator field ⊕
-        (gain ⊕ ring-model) error of the capsule's predicted dipole field, using
-        |B_dipole|² = (μ0/4π)² (|m|² + 3 (m·r̂)²) / r⁶. The gain errors are the
-        self-calibration's posterior (its prior ``gain_rel_sigma`` until it has data)."""
-        sc = self.self_calibration
-        g2 = self.gain_rel_sigma**2
-        var = self.noise_T**2
-        if b_act is not None:
-            if sc is not None:
-                va = sc.prediction_var(b_act, use)
-                self._sc_rel = math.sqrt(va.sum() / max(np.einsum("ij,ij->", b_act, b_act),
-                                                        1e-300))
-                var = var + va
-            else:
-                var = var + g2 * np.einsum("ij,ij->i", b_act, b_act)
-        if p_pred is not None:
-            r = s - p_pred
-            inv_r2 = 1.0 / np.einsum("ij,ij->i", r, r)
-            cl = 0.12 * self.ring_length_m**2  # ring_model_rel_error = cl / r²
-            b2 = dipole_field_sq_at(r, m_pred)
-            gc = sc.element_var(use) if sc is not None else g2
-            var = var + (gc + cl * cl * inv_r2 * inv_r2) * b2
-        if np.ndim(var) == 0:
-            return np.full(len(s), math.sqrt(var))
-        return np.sqrt(var)
+    def _sigma(self, s, b_act, p_pred, m_pred, use=None) -> np.ndarray:
+        """Per-sensor 1-σ (T) (:class:`~core.localization.weights.SensorSigma`), with the
+        session's gain errors; keeps their relative error on the actuator field."""
+        sig, rel = self.sigma_model.sigma(s, b_act, p_pred, m_pred, self.self_calibration, use)
+        if rel is not None:
+            self._sc_rel = rel
+        return sig
 
     def _moment_model(self) -> tuple[str, float, bool]:
         """(moment parameterization, |m| nominal or fixed (A·m²), fit the actuator scale)."""
@@ -401,44 +347,6 @@ class Localizer:
             m_prior_rel=self.moment_prior_rel,
             act_prior_rel=self.actuator_scale_prior,
         )
-
-    def _quality(self, sol: Solution, pr: Problem, n_used: int) -> _Fit:
-        """The fit with its verdict: ok, position_std_m, moment_dir_std_rad, chi2_red, reason."""
-        chi2_red = sol.chi2 / sol.dof
-        infl = max(1.0, math.sqrt(chi2_red))
-        pos_std = math.inf
-        dir_std = math.inf
-        c = sol.cov
-        if c is not None:
-            tp = c[0, 0] + c[1, 1] + c[2, 2]
-            nm2 = sol.m @ sol.m
-            if pr.moment == "free":
-                C = c[3:6, 3:6]
-                tm = (C[0, 0] + C[1, 1] + C[2, 2] - (sol.m @ C @ sol.m) / nm2) / nm2
-            else:
-                tm = c[3, 3] + c[4, 4]
-            if math.isfinite(tp) and math.isfinite(tm):
-                pos_std = math.sqrt(max(tp, 0.0) / 3.0) * infl
-                dir_std = math.sqrt(max(tm, 0.0) / 2.0) * infl
-        nm = math.sqrt(sol.m @ sol.m)
-        d = self.s - sol.p
-        dmin = math.sqrt(np.einsum("ij,ij->i", d, d).min())
-        reason = ""
-        if not (math.isfinite(sol.p[0]) and math.isfinite(sol.p[1]) and math.isfinite(sol.p[2])):
-            reason = "non-finite"
-        elif n_used < pr.n_params + 3:
-            reason = "too few sensors"
-        elif not sol.converged:
-            reason = "not converged"
-        elif chi2_red > self.max_chi2_red:
-            reason = "residual too large"
-        elif pos_std > self.max_position_std_m:
-            reason = "position uncertain"
-        elif not (0.5 * self.m0 < nm < 2.0 * self.m0):
-            reason = "moment implausible"
-        elif dmin < 0.005:
-            reason = "at a sensor"
-        return _Fit(sol, pr, reason == "", pos_std, dir_std, chi2_red, reason)
 
     def _global_search(self, pr: Problem):
         costs, moms = linear_moment_scan(pr, self._grid)
@@ -467,8 +375,11 @@ class Localizer:
         self, frame: MagFrame, actuator_position=None, actuator_moment=None
     ) -> CapsuleEstimate:
         """Localize the capsule in one frame; the actuator's field is removed if given."""
-        s, b, b_act, n_used, use, y = self._frame_data(frame, actuator_position,
-                                                       actuator_moment)
+        b_act_all = None
+        if actuator_position is not None and actuator_moment is not None:
+            b_act_all = self.actuator_field(actuator_position, actuator_moment)
+        s, b, b_act, n_used, use, y = self._inputs.frame_data(frame, b_act_all,
+                                                              self.self_calibration)
         info: dict = {"n_used": n_used, "reinit": False}
         fit = None
         if n_used >= 8:
@@ -504,29 +415,6 @@ class Localizer:
                 self._learn(fit, s, b_act, y, use, frame.t)
         return self._estimate(frame.t, fit, info)
 
-    def _frame_data(self, frame: MagFrame, actuator_position, actuator_moment):
-        """Over the usable sensors: (s (n, 3) m, b (n, 3) T the calibrated field minus the
-        actuator's (when its pose is given), b_act (n, 3) T or None, n_used, their indices
-        (None: all), y (n, 3) T the reading before the session's gains)."""
-        raw = frame.readings
-        if raw.shape != self.s.shape:
-            raise ValueError(
-                f"frame.readings must have shape {self.s.shape}, got {raw.shape}"
-            )
-        y_all = self._reading(raw)
-        b_all = self._corrected(y_all)
-        use = frame.valid & np.isfinite(b_all).all(axis=1)
-        b_act_all = None
-        if actuator_position is not None and actuator_moment is not None:
-            b_act_all = self.actuator_field(actuator_position, actuator_moment)
-            b_all = b_all - b_act_all
-        n_used = int(use.sum())
-        if n_used == len(use):
-            return self.s, b_all, b_act_all, n_used, None, y_all
-        idx = np.flatnonzero(use)
-        b_act = b_act_all[idx] if b_act_all is not None else None
-        return self.s[idx], b_all[idx], b_act, n_used, idx, y_all[idx]
-
     def _start_at_hint(self, s, b, b_act, use, hint: np.ndarray) -> None:
         """Take the :meth:`seed` position ``hint`` as the track, the moment solved linearly
         there."""
@@ -537,7 +425,7 @@ class Localizer:
             self._p, self._m = hint, mh[0] * (pr.m0 / np.linalg.norm(mh[0]))
         self._hint = None
 
-    def _track(self, s, b, b_act, use, n_used: int, p: np.ndarray, m: np.ndarray) -> _Fit:
+    def _track(self, s, b, b_act, use, n_used: int, p: np.ndarray, m: np.ndarray) -> Fit:
         """The fit warm-started from the last track (position ``p``, moment ``m``)."""
         sig = self._sigma(s, b_act, p, m, use)
         pr = self._problem(s, b, sig, b_act)
@@ -545,9 +433,9 @@ class Localizer:
         m_start = self._predict_moment(m)
         self.last_start = (p.copy(), m_start.copy())
         sol = solve(pr, p, m_start, lin0, max_iter=15, tol_sigma=self.step_tol_sigma)
-        return self._quality(sol, pr, n_used)
+        return self.gate.judge(sol, pr, n_used)
 
-    def _reinitialize(self, s, b, b_act, use, n_used: int, fit: _Fit | None) -> _Fit | None:
+    def _reinitialize(self, s, b, b_act, use, n_used: int, fit: Fit | None) -> Fit | None:
         """Global search, re-weighted with the found capsule's field and polished; it
         replaces ``fit`` if there was none, if it is ok, or if its χ² is lower."""
         sig = self._sigma(s, b_act, None, None, use)
@@ -557,13 +445,13 @@ class Localizer:
         sig = self._sigma(s, b_act, cand.p, cand.m, use)
         pr = self._problem(s, b, sig, b_act)
         cand = solve(pr, cand.p, cand.m, cand.lin, max_iter=20)
-        q = self._quality(cand, pr, n_used)
+        q = self.gate.judge(cand, pr, n_used)
         if fit is None or q.ok or cand.chi2 < fit.sol.chi2:
             self.last_start = (cand.p.copy(), cand.m.copy())
             return q
         return fit
 
-    def _keep_track(self, fit: _Fit, reinit: bool) -> None:
+    def _keep_track(self, fit: Fit, reinit: bool) -> None:
         """Warm start for the next frame: an ok fit becomes the track; a failed tracking fit
         keeps the last good track; a failed search drops it (search again when allowed)."""
         if fit.ok:
@@ -574,7 +462,7 @@ class Localizer:
             self._m_prev = None
 
     # ------------------------------------------------------------------ the session
-    def _learn(self, fit: _Fit, s, b_act, y, use, t: float) -> None:
+    def _learn(self, fit: Fit, s, b_act, y, use, t: float) -> None:
         """Self-calibration (:mod:`.selfcal`): this frame's readings, actuator field and fit
         join the joint window; then, once converged, the session's moment magnitude."""
         sc = self.self_calibration
@@ -584,11 +472,7 @@ class Localizer:
             sc.skip()
             return
         sol = fit.sol
-        r = s - sol.p
-        inv_r2 = 1.0 / np.einsum("ij,ij->i", r, r)
-        b2 = dipole_field_sq_at(r, sol.m)
-        cl = 0.12 * self.ring_length_m**2  # the ring-vs-dipole model error, as in _sigma
-        sig = np.sqrt(self.noise_T**2 + cl * cl * inv_r2 * inv_r2 * b2)
+        sig = self.sigma_model.learning_sigma(s, sol.p, sol.m)
         if not sc.add_frame(t, y, b_act, sig, sol.p, sol.m, use):
             return
         if not (self.estimate_moment and self.session_moment):
@@ -602,14 +486,7 @@ class Localizer:
             # fixed from now on, at the joint window's estimate (refined at every iteration)
             self.session_moment_Am2 = m_win
 
-    def _position_cov(self, fit: _Fit) -> np.ndarray:
-        """(3, 3) m²: the fit's position covariance, inflated by χ²_red when > 1."""
-        c = fit.sol.cov
-        if c is None or not np.all(np.isfinite(c[0:3, 0:3])):
-            return np.eye(3) * fit.position_std_m**2
-        return c[0:3, 0:3] * max(1.0, fit.chi2_red)
-
-    def _estimate(self, t: float, fit: _Fit, info: dict) -> CapsuleEstimate:
+    def _estimate(self, t: float, fit: Fit, info: dict) -> CapsuleEstimate:
         """The frame's :class:`CapsuleEstimate`: the track's position, the fit's moment,
         the axis from the recent history."""
         sol, pr, ok, pos_std, dir_std, chi2_red, reason = fit
@@ -617,7 +494,7 @@ class Localizer:
         m_dir = sol.m / m_norm
         pos, std = sol.p.copy(), pos_std
         tr = self._tracker
-        cov = self._position_cov(fit)
+        cov = fit.position_cov()
         if tr is not None:
             if ok:
                 # (the tracker restarts itself at the fit rather than run away)
