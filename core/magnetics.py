@@ -88,10 +88,17 @@ def _gradient(u: np.ndarray, m: np.ndarray, mu: np.ndarray, c: np.ndarray, out) 
     with a = c (m − 2.5 (m·r̂) r̂); c = 3k3/r gives G = ∂B/∂r."""
     a = m - (2.5 * mu)[..., None] * u
     a *= c[..., None]
-    g = np.multiply(u[..., :, None], a[..., None, :], out=out)
-    np.add(g, np.swapaxes(g, -1, -2), out=g)  # numpy buffers the overlapping operands
+    ua = u[..., :, None] * a[..., None, :]
+    g = np.add(ua, np.swapaxes(ua, -1, -2), out=out)
     _diagonals(g)[...] += (c * mu)[..., None]
     return g
+
+
+def _tensor_times(d: np.ndarray, m: np.ndarray, out) -> np.ndarray:
+    """D m (..., 3) for tensors (..., 3, 3) and moments (3,) or (..., 3)."""
+    if m.ndim == 1:
+        return np.matmul(d, m, out=out)
+    return np.einsum("...ij,...j->...i", d, m, out=out)
 
 
 def _tensor_basis(u: np.ndarray, k3: np.ndarray, basis: np.ndarray, out) -> np.ndarray:
@@ -141,7 +148,7 @@ def dipole_jacobians_at(r: np.ndarray, m: np.ndarray, scale=None, basis=None, ou
             of a moment of known magnitude); None: x = m
     out   : (B, Jp, Jm) buffers (any of them None)
 
-    Returns ``(B, Jp, Jm)``: B (..., 3) T, the field (:func:`dipole_field_at`);
+    Returns ``(B, Jp, Jm)``: B (..., 3) T, the field (:func:`dipole_field_at` to rounding);
     Jp = ∂B/∂p_src = −G (..., 3, 3) T/m (:func:`dipole_gradient_at`); Jm = ∂B/∂x = D E
     (..., 3, q), or D (..., 3, 3) T/(A·m²) (:func:`dipole_tensor_at`), each times
     ``scale``. (Contiguous buffers are the fast ones: numpy's small-array loops write a
@@ -150,10 +157,14 @@ def dipole_jacobians_at(r: np.ndarray, m: np.ndarray, scale=None, basis=None, ou
     ob, op, om = (None, None, None) if out is None else out
     u, inv_r, k3 = _unit_offsets(r, scale)
     mu = u @ m if m.ndim == 1 else _dot(u, m)
-    b = np.multiply(u, (3.0 * mu)[..., None], out=ob)  # k3 (3 (m·r̂) r̂ − m)
-    b -= m
-    b *= k3[..., None]
-    jm = _tensor(u, k3, om) if basis is None else _tensor_basis(u, k3, basis, om)
+    if basis is None:
+        jm = _tensor(u, k3, om)
+        b = _tensor_times(jm, m, ob)  # B = D m
+    else:  # D E without D (fewer operations), and B from r̂ directly
+        jm = _tensor_basis(u, k3, basis, om)
+        b = np.multiply(u, (3.0 * mu)[..., None], out=ob)  # k3 (3 (m·r̂) r̂ − m)
+        b -= m
+        b *= k3[..., None]
     return b, _gradient(u, m, mu, -3.0 * k3 * inv_r, op), jm
 
 
