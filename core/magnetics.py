@@ -69,17 +69,24 @@ def _unit_offsets(r: np.ndarray, scale):
     return r * inv_r[..., None], inv_r, k3
 
 
-def _diagonals(a: np.ndarray) -> np.ndarray:
-    """A writeable view (..., 3) of the diagonals of ``a`` (..., 3, 3)."""
-    if a.flags.c_contiguous:
-        return a.reshape(a.shape[:-2] + (9,))[..., ::4]
-    return np.einsum("...ii->...i", a)
+def _add_to_diagonals(a: np.ndarray, x: np.ndarray) -> None:
+    """a[..., i, i] += x (...,) for i = 0, 1, 2, in place (three strided columns: faster
+    than one broadcast over a (..., 3) diagonal view)."""
+    a[..., 0, 0] += x
+    a[..., 1, 1] += x
+    a[..., 2, 2] += x
+
+
+def _outer(u: np.ndarray, v: np.ndarray, out=None) -> np.ndarray:
+    """u vᵀ (..., 3, q) of u (..., 3) and v (..., q) (a matrix product of (3, 1) by (1, q):
+    the same products as broadcasting, in fewer numpy loop iterations)."""
+    return np.matmul(u[..., :, None], v[..., None, :], out=out)
 
 
 def _tensor(u: np.ndarray, k3: np.ndarray, out) -> np.ndarray:
     """D = k3 (3 r̂ r̂ᵀ − I) (..., 3, 3)."""
-    d = np.multiply(u[..., :, None], ((3.0 * k3)[..., None] * u)[..., None, :], out=out)
-    _diagonals(d)[...] -= k3[..., None]
+    d = _outer(u, (3.0 * k3)[..., None] * u, out)
+    _add_to_diagonals(d, -k3)
     return d
 
 
@@ -88,9 +95,9 @@ def _gradient(u: np.ndarray, m: np.ndarray, mu: np.ndarray, c: np.ndarray, out) 
     with a = c (m − 2.5 (m·r̂) r̂); c = 3k3/r gives G = ∂B/∂r."""
     a = m - (2.5 * mu)[..., None] * u
     a *= c[..., None]
-    ua = u[..., :, None] * a[..., None, :]
+    ua = _outer(u, a)
     g = np.add(ua, np.swapaxes(ua, -1, -2), out=out)
-    _diagonals(g)[...] += (c * mu)[..., None]
+    _add_to_diagonals(g, c * mu)
     return g
 
 
@@ -105,7 +112,7 @@ def _tensor_basis(u: np.ndarray, k3: np.ndarray, basis: np.ndarray, out) -> np.n
     """D E = k3 (3 r̂ (r̂ᵀ E) − E) (..., 3, q) for a basis E (3, q), without D itself."""
     ue = u @ basis
     ue *= (3.0 * k3)[..., None]
-    de = np.multiply(u[..., :, None], ue[..., None, :], out=out)
+    de = _outer(u, ue, out)
     de -= k3[..., None, None] * basis
     return de
 

@@ -112,7 +112,7 @@ def ring_field(p_obs, center, axis, moment_vec, od: float, id: float, length: fl
     nodes, w = quadrature if quadrature is not None else ring_quadrature(od, id, length)
     R = _frame_from_axis(np.asarray(axis, dtype=float).reshape(3))
     r = p_obs[:, None, :] - (c + nodes @ R.T)[None, :, :]  # (N, Q, 3)
-    return np.einsum("nqi,q->ni", dipole_field_at(r, m), w)  # Σ_q w_q B_dipole(r_nq)
+    return w @ dipole_field_at(r, m)  # Σ_q w_q B_dipole(r_nq)
 
 
 def ring_tensor(p_obs, center, axis, od: float, id: float, length: float,
@@ -126,7 +126,7 @@ def ring_tensor(p_obs, center, axis, od: float, id: float, length: float,
     nodes, w = quadrature if quadrature is not None else ring_quadrature(od, id, length)
     R = _frame_from_axis(np.asarray(axis, dtype=float).reshape(3))
     r = p_obs[:, None, :] - (c + nodes @ R.T)[None, :, :]  # (N, Q, 3)
-    return np.einsum("nqij,q->nij", dipole_tensor_at(r), w)
+    return (w @ dipole_tensor_at(r).reshape(len(r), len(w), 9)).reshape(-1, 3, 3)
 
 
 def ring_shape_moment(od: float, id: float, length: float) -> float:
@@ -324,35 +324,46 @@ class SimMagnetometerArray(MagnetometerArray):
         correction (:func:`ring_l2_field`), both every frame at the exact pose, plus the
         cached rest of the quadrature ring (see :meth:`_ring_correction`) + the actuator
         sphere's field (exactly a dipole; from its tensor while the arm stands still: the
-        field is linear in the moment, which turns every frame).
+        field is linear in the moment, which turns every frame). The frame's point
+        dipoles are evaluated in one call of the kernel.
         """
         b = self._earth_rows.copy()
+        offsets, moments = [], []  # the point dipoles evaluated directly
         if src.capsule_present:
             m = np.asarray(src.capsule_moment, dtype=float).reshape(3)
-            if self.capsule_point_dipole:
-                b += dipole_field_at(self._s - np.asarray(src.capsule_position, float), m)
-            else:
-                b += ring_l2_field(self._s, src.capsule_position, src.capsule_axis, m, self._q2,
-                                   with_dipole=True)
+            c = np.asarray(src.capsule_position, dtype=float).reshape(3)
+            offsets.append(self._s - c)
+            moments.append(m)
+            if not self.capsule_point_dipole:
+                b += ring_l2_field(self._s, c, src.capsule_axis, m, self._q2)
                 b += (self._ring_correction(src) @ m).reshape(-1, 3)
         ma = np.asarray(src.actuator_moment, dtype=float).reshape(3)
         if ma[0] != 0.0 or ma[1] != 0.0 or ma[2] != 0.0:
-            b += self._actuator_field(src.actuator_position, ma)
+            pa = np.asarray(src.actuator_position, dtype=float).reshape(3)
+            tensor = self._actuator_tensor(pa)
+            if tensor is None:
+                offsets.append(self._s - pa)
+                moments.append(ma)
+            else:
+                b += (tensor @ ma).reshape(-1, 3)
+        if len(offsets) == 1:
+            b += dipole_field_at(offsets[0], moments[0])
+        elif offsets:
+            b += dipole_field_at(np.array(offsets), np.array(moments)[:, None, :]).sum(axis=0)
         return b
 
-    def _actuator_field(self, position, moment: np.ndarray) -> np.ndarray:
-        """(N, 3) T of a point dipole ``moment`` (3,) A·m² at ``position`` (3,) m: directly
-        while the arm moves; from the tensor K/r³ (3 r̂ r̂ᵀ − I) (built once the position
-        repeats, exact) while it stands still."""
-        p = np.asarray(position, dtype=float).reshape(3)
+    def _actuator_tensor(self, p: np.ndarray) -> np.ndarray | None:
+        """(3N, 3) T/(A·m²): the actuator's dipole tensor K/r³ (3 r̂ r̂ᵀ − I) at the sensors
+        once its position ``p`` (3,) m repeats (built then, exact: the arm stands still and
+        only the moment turns); None while it moves (its field is then evaluated
+        directly)."""
         cache = self._act_cache
         if cache is not None and np.array_equal(p, cache[0]):
             if cache[1] is None:
-                t = dipole_tensor_at(self._s - p).reshape(-1, 3)
-                cache = self._act_cache = (cache[0], t)
-            return (cache[1] @ moment).reshape(-1, 3)
+                cache = self._act_cache = (cache[0], dipole_tensor_at(self._s - p).reshape(-1, 3))
+            return cache[1]
         self._act_cache = (p.copy(), None)
-        return dipole_field_at(self._s - p, moment)
+        return None
 
     #: the rest of the ring's field (quadrature ring − dipole − l = 2 term) is recomputed
     #: when the capsule has moved more than this (m) or its axis turned more than this
