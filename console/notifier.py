@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 
 from console.safety import TOAST_S
+from console.warning_text import warning_texts
 from core.control_types import ControllerState, Snapshot
 
 WARNING_REPEAT_S = 30.0  # s: a recurring kind of warning is notified at most this often
@@ -63,7 +64,7 @@ class Notifier:
         self._last_faults = faults
         now = self.clock()
         kinds: dict[str, str] = {}
-        for code, w in zip(warning_kinds(snap), snap.warnings, strict=True):
+        for code, w in zip(warning_kinds(snap), warning_texts(snap), strict=True):
             kinds.setdefault(code, w)
         for kind, text in kinds.items():
             if kind in self._last_warnings:

@@ -31,6 +31,7 @@ from console.indicators import (
     localization_quality,
     signed_mm,
 )
+from console.warning_text import warning_texts
 from core.control_types import (
     OPERATOR_LIMITS,
     AutopilotStatus,
@@ -570,7 +571,7 @@ def status_markdown(snap: Snapshot | None, recording: str | None = None, *,
     if snap.faults:
         lines.append("**Faults:** " + "; ".join(snap.faults))
     if snap.warnings:
-        lines.append("**Warnings:** " + "; ".join(snap.warnings))
+        lines.append("**Warnings:** " + "; ".join(warning_texts(snap)))
     return "\n\n".join(lines)
 
 

@@ -237,6 +237,11 @@ class Snapshot:
     #: the kind of each warning (WARNING_CODES), same order: a front end dedupes and ranks
     #: by it, never by the text (which may carry a live number); empty in old recordings
     warning_codes: tuple[str, ...] = ()
+    #: what each warning is about, same order: its numbers in SI and names (e.g.
+    #: height_limited: {"min_height_m": 0.08}); the console words a warning from its code
+    #: and these (console.warning_text), ``warnings`` is the log's plain line. Empty dicts
+    #: for warnings without fields; empty in old recordings
+    warning_fields: tuple[dict, ...] = ()
     tick_ms: float = 0.0  # compute time of this tick
     loop_hz: float = 0.0  # measured tick rate
     #: simulation only (None on hardware): the world's ground truth after the tick,

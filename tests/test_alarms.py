@@ -49,6 +49,8 @@ def test_warn_warns_above_the_alarm_only_and_never_pauses():
     assert [bool(s.warnings) for s in steps] == [False, False, True, True, False, True]
     assert all(s.pause is None for s in steps)
     assert "net roll -3.5 turns exceeds alarm 3.0" in steps[-1].warnings[0]
+    assert steps[-1].fields == [{"net_roll_turns": -3.5, "alarm_turns": 3.0,
+                                 "unwinding": False, "unwind_to_turns": a.unwind_to}]
     assert a.snapshot_fields()["twist_alarm"] == "warn"
     assert a.snapshot_fields()["net_roll_alarm_turns"] == 3.0
 

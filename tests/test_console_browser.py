@@ -162,8 +162,30 @@ def non_loopback_address() -> str | None:
     return None if addr.startswith("127.") else addr
 
 
+#: frames per second the page may draw: software WebGL renders every animation frame on the
+#: CPU, and at the browser's 60 frames/s a 2-core machine running the loop, the display and
+#: the test left a click waiting seconds (measured: a Mode click 2.3–3.7 s at 60 frames/s,
+#: 0.1–0.3 s at 10). The tests read the page and take screenshots; the scene's own rate is
+#: measured by ``rrma-bench console-rate``, unthrottled.
+TEST_RENDER_FPS = 10
+_THROTTLE_FRAMES = """(() => {
+  const raf = window.requestAnimationFrame.bind(window), every = 1000 / FPS;
+  let last = -Infinity;
+  window.requestAnimationFrame = (cb) => raf(function frame(ts) {
+    if (ts - last >= every - 1) { last = ts; cb(ts); } else { raf(frame); }
+  });
+})();""".replace("FPS", str(TEST_RENDER_FPS))
+
+
+def new_page(browser, viewport=SMALL):
+    """A page in a context of its own, drawing at most TEST_RENDER_FPS frames per second."""
+    context = browser.new_context(viewport=viewport)
+    context.add_init_script(_THROTTLE_FRAMES)
+    return context.new_page()
+
+
 def open_page(browser, url):
-    page = browser.new_context(viewport=SMALL).new_page()
+    page = new_page(browser)
     page.goto(url)
     page.get_by_text("Status", exact=True).wait_for(timeout=30_000)
     return page
@@ -498,10 +520,10 @@ def test_a_token_console_opens_from_its_url_only(browser):
     con = build_console(server, _StoppedLoop(), sensor_positions=grid_positions())
     try:
         (url,) = console_urls(host, server.get_port(), policy.token)
-        page = browser.new_context(viewport=SMALL).new_page()
+        page = new_page(browser)
         page.goto(url)
         page.get_by_text("You have control.").wait_for(timeout=30_000)
-        bare = browser.new_context(viewport=SMALL).new_page()
+        bare = new_page(browser)
         response = bare.goto(url.split("?")[0])
         assert response is not None and response.status == 403
         assert "access token" in bare.inner_text("body")

@@ -45,6 +45,7 @@ from console.scene import (
     capsule_rotation,
     field_colors,
 )
+from console.warning_text import warning_texts
 from core import actuation
 from core.control_types import (
     AutoPhase,
@@ -1321,6 +1322,13 @@ def test_warnings_are_notified_once_per_code_not_per_text(console):
     assert warned == ["Auto: d 150 → 140 mm", "magnet height limited to 100 mm above the bed"]
     con.notifier.new(replace(snap, warnings=("Auto: d 140 → 130 mm",), warning_codes=("auto",)))
     assert len([t for t, _ in client.notifications if t == "Warning"]) == 2  # persists
+    # worded by the console from the fields (SI → mm), the controller's line without them
+    worded = make_snapshot(warnings=("magnet height limited to 0.100 m above the bed",
+                                     "holding: localization not ok for 5 ticks"),
+                           warning_codes=("height_limited", "holding_lost"),
+                           warning_fields=({"min_height_m": 0.1}, {}))
+    assert warning_texts(worded) == ("Magnet height limited to 100 mm above the bed",
+                                     "holding: localization not ok for 5 ticks")
     old = make_snapshot(warnings=("holding: localization not ok for 5 ticks",
                                   "holding: localization not ok for 6 ticks"))
     assert len(set(warning_kinds(old))) == 1

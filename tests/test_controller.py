@@ -745,10 +745,15 @@ def test_every_warning_has_its_code_in_the_same_order():
     c.submit(Command(CommandKind.START))  # latched until Reset: ignored, said so
     snaps += [c.tick() for _ in range(3)]
     seen = set()
+    fields: dict[str, dict] = {}
     for snap in snaps:
-        assert len(snap.warning_codes) == len(snap.warnings)
+        assert len(snap.warning_codes) == len(snap.warnings) == len(snap.warning_fields)
         assert all(code in WARNING_CODES for code in snap.warning_codes)
         seen.update(zip(snap.warning_codes, snap.warnings, strict=True))
+        fields.update(zip(snap.warning_codes, snap.warning_fields, strict=True))
     codes = {code for code, _ in seen}
     assert {"height_limited", "command_ignored"} <= codes
     assert all(("height" in w) == (code == "height_limited") for code, w in seen)
+    # what each is about, in SI and names: the console words it (console.warning_text)
+    assert fields["height_limited"] == {"min_height_m": 0.25}
+    assert fields["command_ignored"] == {"command": "start", "state": "emergency stop"}

@@ -83,6 +83,9 @@ class AlarmStep:
     ``pause``, the reason to pause with (None: go on)."""
 
     warnings: list[str] = field(default_factory=list)
+    #: what each warning is about (same order): net_roll_turns, alarm_turns, unwinding,
+    #: unwind_to_turns (turns)
+    fields: list[dict] = field(default_factory=list)
     pause: str | None = None
 
 
@@ -127,6 +130,8 @@ class TwistAlarm:
                                 f"{self.threshold:.1f}" if over else
                                 f"unwinding: net roll {roll:+.1f} turns, to "
                                 f"±{self.unwind_to:.1f}")
+            out.fields.append({"net_roll_turns": float(roll), "alarm_turns": self.threshold,
+                               "unwinding": not over, "unwind_to_turns": self.unwind_to})
         if self.action == "warn":
             self.status = "warn" if over else ""
         elif self.action == "pause":

@@ -122,14 +122,18 @@ class TickWarnings:
     def __init__(self) -> None:
         self.texts: list[str] = []
         self.codes: list[str] = []
+        self.fields: list[dict] = []
 
     def clear(self) -> None:
-        self.texts, self.codes = [], []
+        self.texts, self.codes, self.fields = [], [], []
 
-    def add(self, code: str, text: str) -> None:
+    def add(self, code: str, text: str, **fields) -> None:
+        """One warning: its ``code``, the log's ``text`` and what it is about (``fields``:
+        SI numbers, names; JSON-able)."""
         assert code in WARNING_CODES, code
         self.texts.append(text)
         self.codes.append(code)
+        self.fields.append(fields)
 
 
 class FrameIntake:
@@ -317,7 +321,7 @@ class Controller:
         if frame is None:
             frame, failed = self._frames.read()
             if failed:
-                self._warnings.add("array_read", failed)
+                self._warnings.add("array_read", failed, error=failed)
         t0 = time.perf_counter()
         self._tick += 1
         self._devices.tick = self._tick
@@ -404,9 +408,11 @@ class Controller:
             try:
                 self._auto_note(self._auto.command(cmd.params, cmd.client, self.params))
             except ValueError as e:
-                self._warnings.add("autopilot_rejected", f"autopilot command rejected: {e}")
+                self._warnings.add("autopilot_rejected", f"autopilot command rejected: {e}",
+                                   error=str(e))
         elif s in _LATCHED:
-            self._warnings.add("command_ignored", f"{k} ignored: {s} is latched until Reset")
+            self._warnings.add("command_ignored", f"{k} ignored: {s} is latched until Reset",
+                               command=str(k), state=str(s))
         else:
             self._handle_motion(k, s, cmd.client)
 
@@ -443,7 +449,7 @@ class Controller:
         try:
             new = apply_changes(self.params, changes, self.config)
         except ValueError as e:
-            self._warnings.add("params_rejected", f"parameters rejected: {e}")
+            self._warnings.add("params_rejected", f"parameters rejected: {e}", error=str(e))
             return
         old, self.params = self.params, new
         if old.mode == Mode.AUTO and new.mode != Mode.AUTO:
@@ -492,7 +498,8 @@ class Controller:
         pt = self._pose.at(pc, self._track.heading.value, self.params)
         if pt.height_limited:
             self._warnings.add("height_limited", f"magnet height limited to "
-                       f"{self.config.min_height * 1e3:.0f} mm above the bed")
+                               f"{self.config.min_height:.3f} m above the bed",
+                               min_height_m=float(self.config.min_height))
         return pt
 
     def _run_state_machine(self) -> None:
@@ -537,7 +544,9 @@ class Controller:
             if verdict == LossVerdict.HOLD:
                 self._hold_devices()
             self._warnings.add("holding_lost",
-                               f"holding: localization not ok for {tr.lost_ticks} ticks")
+                               f"holding: localization not ok for {tr.lost_ticks} ticks",
+                               lost_ticks=int(tr.lost_ticks),
+                               lost_s=float(tr.lost_ticks * self.config.period))
             return False
         if verdict == LossVerdict.RESUMED and self.state == S.PROPELLING:
             self._enter_propelling()
@@ -573,8 +582,8 @@ class Controller:
             self._set_state(S.PAUSED, f"stuck: less than {cfg.min_progress * 1e3:.0f} mm in "
                                       f"{cfg.stuck_time:.0f} s")
         alarm = self._twist.step(self._t, prog.net_roll, self._drive, self._schedule_params())
-        for w in alarm.warnings:
-            self._warnings.add("net_roll", w)
+        for w, fields in zip(alarm.warnings, alarm.fields, strict=True):
+            self._warnings.add("net_roll", w, **fields)
         if alarm.pause and self.state == S.PROPELLING:
             self._hold_devices()
             self._set_state(S.PAUSED, alarm.pause)
@@ -616,7 +625,7 @@ class Controller:
         for text in texts:
             self._events.append(("autopilot", {"text": text, "t": self._t}))
             self._auto_events.append(text)
-            self._warnings.add("auto", "Auto: " + text)
+            self._warnings.add("auto", "Auto: " + text, decision=text)
 
     def _auto_feasible(self, changes: dict) -> str | None:
         """None if the pose for ``changes`` (α, d) keeps the magnet above its minimum
@@ -652,6 +661,7 @@ class Controller:
             faults=(self.reason,) if self.state in _LATCHED else (),
             warnings=tuple(self._warnings.texts),
             warning_codes=tuple(self._warnings.codes),
+            warning_fields=tuple(self._warnings.fields),
             tick_ms=(time.perf_counter() - t0) * 1e3,
             loop_hz=self._rate.hz,
             published_monotonic=time.monotonic(),

@@ -273,6 +273,7 @@ def snapshot_from_messages(msgs: dict[str, dict]) -> Snapshot:
             "faults": tuple,
             "warnings": tuple,
             "warning_codes": tuple,
+            "warning_fields": lambda x: tuple(dict(d) for d in x),
             "autopilot_events": tuple,
             "theta_ax": lambda x: float("nan") if x is None else float(x),
         },

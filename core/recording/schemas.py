@@ -138,6 +138,8 @@ PROJECT_SCHEMAS: dict[str, dict] = {
             "warnings": {"type": "array", "items": {"type": "string"}},
             "warning_codes": {"type": "array", "items": {"type": "string"},
                               "description": "the kind of each warning (same order)"},
+            "warning_fields": {"type": "array", "items": {"type": "object"},
+                               "description": "what each warning is about (SI, same order)"},
             "tick_ms": {**_NUM_OR_NULL, "description": "compute time of the tick (ms)"},
             "loop_hz": {**_NUM_OR_NULL, "description": "measured tick rate (Hz)"},
         },

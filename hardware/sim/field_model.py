@@ -20,9 +20,9 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from core.magnetics import MU0
+from core.magnetics import MU0_OVER_4PI
 
-_K = MU0 / (4.0 * math.pi)  # μ0/4π (T·m/A)
+_K = MU0_OVER_4PI  # μ0/4π (T·m/A), core.magnetics
 
 Vec3 = tuple[float, float, float]
 
