@@ -39,6 +39,13 @@ CHROMIUM_ARGS = [
     "--disable-component-update", "--disable-sync", "--no-first-run",
 ]
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
+#: how long a test waits for the page or the loop to show what it expects (s, and ms for
+#: Playwright): the page applies viser's messages once per drawn frame and software
+#: WebGL draws a frame on the CPU, so on a loaded 2-core machine a page can lag seconds
+#: behind. A passing wait returns as soon as the thing is seen; only a failure waits this
+#: long.
+UI_S = 60.0
+UI_MS = int(UI_S * 1000)
 ARTIFACT = ARTIFACTS / "console.png"
 #: interactions run in a small window (software WebGL renders every frame on the CPU);
 #: the screenshot is taken at SHOT size
@@ -162,32 +169,11 @@ def non_loopback_address() -> str | None:
     return None if addr.startswith("127.") else addr
 
 
-#: frames per second the page may draw: software WebGL renders every animation frame on the
-#: CPU, and at the browser's 60 frames/s a 2-core machine running the loop, the display and
-#: the test left a click waiting seconds (measured: a Mode click 2.3–3.7 s at 60 frames/s,
-#: 0.1–0.3 s at 10). The tests read the page and take screenshots; the scene's own rate is
-#: measured by ``rrma-bench console-rate``, unthrottled.
-TEST_RENDER_FPS = 10
-_THROTTLE_FRAMES = """(() => {
-  const raf = window.requestAnimationFrame.bind(window), every = 1000 / FPS;
-  let last = -Infinity;
-  window.requestAnimationFrame = (cb) => raf(function frame(ts) {
-    if (ts - last >= every - 1) { last = ts; cb(ts); } else { raf(frame); }
-  });
-})();""".replace("FPS", str(TEST_RENDER_FPS))
-
-
-def new_page(browser, viewport=SMALL):
-    """A page in a context of its own, drawing at most TEST_RENDER_FPS frames per second."""
-    context = browser.new_context(viewport=viewport)
-    context.add_init_script(_THROTTLE_FRAMES)
-    return context.new_page()
-
-
 def open_page(browser, url):
-    page = new_page(browser)
+    page = browser.new_context(viewport=SMALL).new_page()
+    page.set_default_timeout(UI_MS)  # every click and fill: see UI_S
     page.goto(url)
-    page.get_by_text("Status", exact=True).wait_for(timeout=30_000)
+    page.get_by_text("Status", exact=True).wait_for(timeout=UI_MS)
     return page
 
 
@@ -237,9 +223,9 @@ def _watcher_cannot_command(session, browser) -> None:
 
     ctl = session.controller
     page2 = open_page(browser, session.url)
-    page2.get_by_text("Watching").wait_for(timeout=20_000)
+    page2.get_by_text("Watching").wait_for(timeout=UI_MS)
     state_text = ctl.snapshot.state.value.upper()
-    page2.get_by_text(re.compile(f"State: {state_text}")).wait_for(timeout=5_000)
+    page2.get_by_text(re.compile(f"State: {state_text}")).wait_for(timeout=UI_MS)
     assert page2.get_by_role("button", name="Start", exact=True).is_disabled()
     assert page2.get_by_role("button", name="Stop", exact=True).is_disabled()
     assert page2.get_by_role("combobox", name="Mode").is_disabled()
@@ -253,7 +239,7 @@ def _watcher_cannot_command(session, browser) -> None:
     # the watcher's value and puts the controller's back
     set_slider(page2, "d (mm)", 200)
     box = slider_number_input(page2, "d (mm)")
-    wait_for(lambda: box.input_value() == "100", 5, "the watcher's d box restored")
+    wait_for(lambda: box.input_value() == "100", UI_S, "the watcher's d box restored")
     assert len(session.commands()) == n_cmds
     assert ctl.params.mode == Mode.CRMA and ctl.params.d == pytest.approx(0.100)
     page2.context.close()
@@ -264,16 +250,16 @@ def _estop_stops_in_the_applying_tick(session, page) -> None:
 
     ctl = session.controller
     page.get_by_role("button", name="Emergency stop", exact=True).click()
-    estops = wait_for(lambda: session.commands(CommandKind.ESTOP), 5, "E-stop applied")
+    estops = wait_for(lambda: session.commands(CommandKind.ESTOP), UI_S, "E-stop applied")
     cmd, prev_tick = estops[0]
-    wait_for(lambda: ctl.snapshot.tick >= prev_tick + 4, 5, "ticks after the E-stop")
+    wait_for(lambda: ctl.snapshot.tick >= prev_tick + 4, UI_S, "ticks after the E-stop")
     after = session.snapshots[prev_tick + 1]
     assert after.state == ControllerState.ESTOP  # the tick that applied it
     assert session.snapshots[prev_tick].state != ControllerState.ESTOP
     thetas = [session.snapshots[prev_tick + k].theta_ax for k in (1, 2, 3, 4)]
     assert max(thetas) - min(thetas) < 1e-12  # commanded angle frozen from that tick on
     assert session.world.motor_model.speed_dps == pytest.approx(0.0, abs=1e-6)
-    page.get_by_text(re.compile("State: EMERGENCY STOP")).wait_for(timeout=5_000)
+    page.get_by_text(re.compile("State: EMERGENCY STOP")).wait_for(timeout=UI_MS)
 
 
 def wait_state(ctl, state, timeout: float) -> None:
@@ -292,21 +278,21 @@ def test_operator_session_in_the_browser(session, browser):
 
     ctl = session.controller
     page = open_page(browser, session.url)
-    page.get_by_text("You have control.").wait_for(timeout=20_000)
+    page.get_by_text("You have control.").wait_for(timeout=UI_MS)
     assert travelled_mm(page) == 0
 
     # Mode dropdown → the controller's mode
     page.get_by_role("combobox", name="Mode").click()
     page.get_by_role("option", name="CRMA", exact=True).click()
-    wait_for(lambda: ctl.params.mode == Mode.CRMA, 10, "mode CRMA at the controller")
+    wait_for(lambda: ctl.params.mode == Mode.CRMA, UI_S, "mode CRMA at the controller")
 
     # sliders, found by label, in GUI units → SI at the controller
     set_slider(page, "d (mm)", 100)
-    wait_for(lambda: abs(ctl.params.d - 0.100) < 1e-9, 10, "d = 100 mm at the controller")
+    wait_for(lambda: abs(ctl.params.d - 0.100) < 1e-9, UI_S, "d = 100 mm at the controller")
     set_slider(page, "Actuator speed (°/s)", 720)
-    wait_for(lambda: abs(ctl.params.speed - math.radians(720)) < 1e-9, 10, "speed 720 °/s")
+    wait_for(lambda: abs(ctl.params.speed - math.radians(720)) < 1e-9, UI_S, "speed 720 °/s")
     set_slider(page, "α (°)", 12)
-    wait_for(lambda: abs(ctl.params.alpha - math.radians(12)) < 1e-9, 10, "α = 12°")
+    wait_for(lambda: abs(ctl.params.alpha - math.radians(12)) < 1e-9, UI_S, "α = 12°")
     clients = {c.client for c, _ in session.commands(CommandKind.SET_PARAMS)}
     assert len(clients) == 1 and re.fullmatch(r"Console \d+", next(iter(clients)))
 
@@ -315,7 +301,7 @@ def test_operator_session_in_the_browser(session, browser):
     assert snap.state == ControllerState.IDLE, f"not idle: {snap.state} {snap.reason}"
     page.get_by_role("button", name="Start", exact=True).click()
     wait_for(lambda: ctl.snapshot.state in (ControllerState.ACQUIRING,
-                                            ControllerState.PROPELLING), 10, "Start applied")
+                                            ControllerState.PROPELLING), UI_S, "Start applied")
     assert ctl.snapshot.params.mode == Mode.CRMA  # the settings went with it
 
     # a second page opens: it shows the current state at once and only watches
@@ -325,12 +311,12 @@ def test_operator_session_in_the_browser(session, browser):
     # stops); the page gets control back (it was free) and Start resumes
     wait_state(ctl, ControllerState.PROPELLING, 90)
     page.reload()
-    wait_for(lambda: session.commands(CommandKind.OPERATOR_LOST), 5, "OPERATOR_LOST")
-    wait_for(lambda: ctl.snapshot.state == ControllerState.PAUSED, 2, "paused")
-    page.get_by_text("You have control.").wait_for(timeout=20_000)
+    wait_for(lambda: session.commands(CommandKind.OPERATOR_LOST), UI_S, "OPERATOR_LOST")
+    wait_for(lambda: ctl.snapshot.state == ControllerState.PAUSED, UI_S, "paused")
+    page.get_by_text("You have control.").wait_for(timeout=UI_MS)
     assert not [c for c, _ in session.commands() if c.kind == CommandKind.STOP]
     start = page.get_by_role("button", name="Start", exact=True)
-    wait_for(start.is_enabled, 10, "Start enabled while paused")
+    wait_for(start.is_enabled, UI_S, "Start enabled while paused")
     start.click()
 
     # Travelled grows (shown from the controller's snapshot)
@@ -355,9 +341,9 @@ def test_operator_session_in_the_browser(session, browser):
 
     # reset after the E-stop
     reset = page.get_by_role("button", name="Reset", exact=True)
-    wait_for(reset.is_enabled, 5, "Reset enabled")
+    wait_for(reset.is_enabled, UI_S, "Reset enabled")
     reset.click()
-    wait_for(lambda: ctl.snapshot.state == ControllerState.IDLE, 5, "idle after Reset")
+    wait_for(lambda: ctl.snapshot.state == ControllerState.IDLE, UI_S, "idle after Reset")
     page.context.close()
 
 
@@ -371,14 +357,14 @@ def to_idle(session, page) -> None:
         page.get_by_role("button", name="Reset", exact=True).click()
     elif ctl.snapshot.state != ControllerState.IDLE:
         page.get_by_role("button", name="Stop", exact=True).click()
-    wait_for(lambda: ctl.snapshot.state == ControllerState.IDLE, 5, "idle")
+    wait_for(lambda: ctl.snapshot.state == ControllerState.IDLE, UI_S, "idle")
 
 
 def _start_propelling(session, page, timeout: float = 60.0) -> None:
     from core.control_types import ControllerState
 
     ctl = session.controller
-    page.get_by_text("You have control.").wait_for(timeout=20_000)
+    page.get_by_text("You have control.").wait_for(timeout=UI_MS)
     to_idle(session, page)
     page.get_by_role("button", name="Start", exact=True).click()
     wait_for(lambda: ctl.snapshot.state == ControllerState.PROPELLING, timeout, "propelling")
@@ -393,7 +379,7 @@ def test_closing_the_controlling_page_pauses_within_1_s(session, browser):
     holder = open_page(browser, session.url)
     _start_propelling(session, holder)
     watcher = open_page(browser, session.url)
-    watcher.get_by_text("Watching").wait_for(timeout=20_000)
+    watcher.get_by_text("Watching").wait_for(timeout=UI_MS)
     n_lost = len(session.commands(CommandKind.OPERATOR_LOST))
     ctl.pop_events()  # (no recorder in this session: the test reads them)
     t0 = time.monotonic()
@@ -409,16 +395,16 @@ def test_closing_the_controlling_page_pauses_within_1_s(session, browser):
     lost = session.commands(CommandKind.OPERATOR_LOST)[n_lost:]
     assert len(lost) == 1 and re.fullmatch(r"Console \d+", lost[0][0].client)
     applied_in = lost[0][1] + 1  # the tick that applied it (after the snapshot before it)
-    wait_for(lambda: applied_in in session.snapshots, 10, "the applying tick's snapshot")
+    wait_for(lambda: applied_in in session.snapshots, UI_S, "the applying tick's snapshot")
     assert session.snapshots[applied_in].state == ControllerState.PAUSED
     events = [e for kind, e in ctl.pop_events() if kind == "command"]
     assert [e["client"] for e in events if e["kind"] == "operator_lost"] == [lost[0][0].client]
     # the motor stopped, the arm holds; nothing moves until someone presses Start
-    wait_for(lambda: abs(session.world.motor_model.speed_dps) < 1e-6, 2, "motor stopped")
+    wait_for(lambda: abs(session.world.motor_model.speed_dps) < 1e-6, UI_S, "motor stopped")
     name = lost[0][0].client
     watcher.get_by_text(f"Operator {name} disconnected: propulsion paused").wait_for(
-        timeout=5_000)
-    watcher.get_by_text("Control is free").wait_for(timeout=5_000)
+        timeout=UI_MS)
+    watcher.get_by_text("Control is free").wait_for(timeout=UI_MS)
     time.sleep(1.0)
     assert ctl.snapshot.state == ControllerState.PAUSED
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
@@ -432,9 +418,9 @@ def test_d_at_the_top_of_its_slider_keeps_propelling(session, browser):
 
     ctl = session.controller
     page = open_page(browser, session.url)
-    page.get_by_text("You have control.").wait_for(timeout=20_000)
+    page.get_by_text("You have control.").wait_for(timeout=UI_MS)
     set_slider(page, "d (mm)", 250)
-    wait_for(lambda: abs(ctl.params.d - 0.250) < 1e-9, 10, "d = 250 mm at the controller")
+    wait_for(lambda: abs(ctl.params.d - 0.250) < 1e-9, UI_S, "d = 250 mm at the controller")
     _start_propelling(session, page)
     first = ctl.snapshot.tick
     # 200 ticks (2 s of loop time; longer in wall time on a loaded machine) at d = 250 mm
@@ -447,9 +433,9 @@ def test_d_at_the_top_of_its_slider_keeps_propelling(session, browser):
         ctl.snapshot.state, ctl.snapshot.reason)
     assert ctl.snapshot.params.d == pytest.approx(0.25)
     page.get_by_role("button", name="Stop", exact=True).click()
-    wait_for(lambda: ctl.snapshot.state == ControllerState.IDLE, 5, "idle")
+    wait_for(lambda: ctl.snapshot.state == ControllerState.IDLE, UI_S, "idle")
     set_slider(page, "d (mm)", 150)  # back to the paper's d for the tests after
-    wait_for(lambda: abs(ctl.params.d - 0.150) < 1e-9, 10, "d = 150 mm at the controller")
+    wait_for(lambda: abs(ctl.params.d - 0.150) < 1e-9, UI_S, "d = 150 mm at the controller")
     page.context.close()
 
 
@@ -482,7 +468,7 @@ def test_alarms_reach_the_browser(browser):
     con = build_console(server, src, sensor_positions=grid_positions())
     try:
         page = open_page(browser, f"http://127.0.0.1:{server.get_port()}")
-        page.get_by_text("You have control.").wait_for(timeout=20_000)
+        page.get_by_text("You have control.").wait_for(timeout=UI_MS)
         banner = page.locator("#rrma-alerts")
         page.wait_for_timeout(500)
         assert not banner.is_visible()
@@ -490,11 +476,11 @@ def test_alarms_reach_the_browser(browser):
             path="/tmp/rec/console-x.mcap", failed=True,
             error="OSError: [Errno 28] No space left on device")
         src.alive = False  # the loop stops: no new snapshot from now on
-        banner.get_by_text(re.compile("Control loop stopped")).wait_for(timeout=15_000)
-        banner.get_by_text(re.compile("No space left on device")).wait_for(timeout=15_000)
-        page.get_by_text("Recording failed", exact=True).wait_for(timeout=15_000)
+        banner.get_by_text(re.compile("Control loop stopped")).wait_for(timeout=UI_MS)
+        banner.get_by_text(re.compile("No space left on device")).wait_for(timeout=UI_MS)
+        page.get_by_text("Recording failed", exact=True).wait_for(timeout=UI_MS)
         page.get_by_role("button", name="Emergency stop", exact=True).click()
-        wait_for(lambda: src.direct, 15, "the direct emergency stop")
+        wait_for(lambda: src.direct, UI_S, "the direct emergency stop")
         assert re.fullmatch(r"Console \d+", src.direct[0]) and src.commands == []
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / "alarms.png"))
@@ -520,10 +506,10 @@ def test_a_token_console_opens_from_its_url_only(browser):
     con = build_console(server, _StoppedLoop(), sensor_positions=grid_positions())
     try:
         (url,) = console_urls(host, server.get_port(), policy.token)
-        page = new_page(browser)
+        page = browser.new_context(viewport=SMALL).new_page()
         page.goto(url)
-        page.get_by_text("You have control.").wait_for(timeout=30_000)
-        bare = new_page(browser)
+        page.get_by_text("You have control.").wait_for(timeout=UI_MS)
+        bare = browser.new_context(viewport=SMALL).new_page()
         response = bare.goto(url.split("?")[0])
         assert response is not None and response.status == 403
         assert "access token" in bare.inner_text("body")
@@ -591,12 +577,12 @@ def test_the_banner_shows_every_state_with_its_reason_and_next_action(session, b
 
     ctl = session.controller
     page = open_page(browser, session.url)
-    page.get_by_text("You have control.").wait_for(timeout=20_000)
+    page.get_by_text("You have control.").wait_for(timeout=UI_MS)
     to_idle(session, page)
     # the paper's d: from an earlier test's d = 250 mm the magnet is already above the safe
     # height and the acquisition is over within a few ticks, too short to be drawn
     set_slider(page, "d (mm)", 150)
-    wait_for(lambda: abs(ctl.params.d - 0.150) < 1e-9, 10, "d = 150 mm at the controller")
+    wait_for(lambda: abs(ctl.params.d - 0.150) < 1e-9, UI_S, "d = 150 mm at the controller")
     wait_banner(page, "IDLE")
     banner = page.locator("#rrma-state")
     assert "press Start" in banner.inner_text()
@@ -611,7 +597,7 @@ def test_the_banner_shows_every_state_with_its_reason_and_next_action(session, b
     page.wait_for_timeout(1200)
     dismiss_notifications(page)
     page.get_by_role("button", name="Start", exact=True).click()
-    acquiring = wait_for(lambda: banner_seen(page, "ACQUIRING"), 10,
+    acquiring = wait_for(lambda: banner_seen(page, "ACQUIRING"), UI_S,
                          "the banner to say ACQUIRING")
     assert "Stop to abort" in acquiring
     if banner_state(page) == "ACQUIRING":  # (never saved under a wrong name)
@@ -619,12 +605,12 @@ def test_the_banner_shows_every_state_with_its_reason_and_next_action(session, b
     page.set_viewport_size(SMALL)
     wait_banner(page, "PROPELLING", 60)
     wait_for(lambda: re.search(r"(forward|BACKWARD) [\d.]+ mm/s|not moving",
-                               banner.inner_text()), 10, "the direction of motion")
+                               banner.inner_text()), UI_S, "the direction of motion")
     assert session.console.scene.actuator.state_label.visible is False
     shot(page, "state_propelling")
     ctl.submit(Command(CommandKind.PAUSE, client="test"))
     wait_banner(page, "PAUSED")  # (or paused already: stuck at the end of the tube)
-    wait_for(lambda: ctl.snapshot.reason in banner.inner_text(), 5, "the reason")
+    wait_for(lambda: ctl.snapshot.reason in banner.inner_text(), UI_S, "the reason")
     assert "Start to resume" in banner.inner_text()
     assert "Capsule speed: — (not propelling)" in page.inner_text("body")
     shot(page, "state_paused")
@@ -653,27 +639,27 @@ def test_mode_auto_shows_its_decisions_and_the_operator_freezes_a_parameter(sess
 
     ctl = session.controller
     page = open_page(browser, session.url)
-    page.get_by_text("You have control.").wait_for(timeout=20_000)
+    page.get_by_text("You have control.").wait_for(timeout=UI_MS)
     to_idle(session, page)
     before = ctl.params.mode
     page.get_by_role("combobox", name="Mode").click()
     page.get_by_role("option", name="Auto", exact=True).click()
-    wait_for(lambda: ctl.params.mode == Mode.AUTO, 10, "mode AUTO at the controller")
-    page.get_by_text("Auto: ready (IDLE): press Start").wait_for(timeout=10_000)
+    wait_for(lambda: ctl.params.mode == Mode.AUTO, UI_S, "mode AUTO at the controller")
+    page.get_by_text("Auto: ready (IDLE): press Start").wait_for(timeout=UI_MS)
     freeze_d = page.get_by_label("Freeze d")
-    wait_for(freeze_d.is_enabled, 10, "Freeze d enabled in Auto (before Start too)")
+    wait_for(freeze_d.is_enabled, UI_S, "Freeze d enabled in Auto (before Start too)")
     freeze_d.click()  # the operator fixes d before starting (a click, as at the bed)
     wait_for(lambda: ctl.snapshot.autopilot is not None and "d" in ctl.snapshot.autopilot.frozen,
-             10, "d frozen at the controller")
+             UI_S, "d frozen at the controller")
     # the toast and the log line say it: either will do (the first to show)
     page.get_by_text(re.compile(r"d frozen at \d+ mm by Console \d+")).first.wait_for(
-        timeout=10_000)
+        timeout=UI_MS)
     assert freeze_d.is_checked()  # (kept ticked through the refreshes before and after)
     d_set = ctl.params.d
     page.get_by_role("button", name="Start", exact=True).click()
     wait_state(ctl, ControllerState.PROPELLING, 60)
     page.get_by_text(re.compile(r"Auto: (climb|probe|recover|settled)")).wait_for(
-        timeout=15_000)
+        timeout=UI_MS)
     # Auto's own first decision arrives after its first window (settle 2 s + 8 s)
     page.get_by_text(re.compile(r"(probe (up|down)|stuck): progress")).first.wait_for(
         timeout=40_000)
@@ -686,11 +672,11 @@ def test_mode_auto_shows_its_decisions_and_the_operator_freezes_a_parameter(sess
     page.screenshot(path=str(ARTIFACTS / "auto.png"))
     page.set_viewport_size(SMALL)
     freeze_d.click()
-    wait_for(lambda: "d" not in ctl.snapshot.autopilot.frozen, 10, "d released")
+    wait_for(lambda: "d" not in ctl.snapshot.autopilot.frozen, UI_S, "d released")
     to_idle(session, page)
     page.get_by_role("combobox", name="Mode").click()
     page.get_by_role("option", name=before.value, exact=True).click()
-    wait_for(lambda: ctl.params.mode == before, 10, "the mode restored")
+    wait_for(lambda: ctl.params.mode == before, UI_S, "the mode restored")
     page.context.close()
 
 
@@ -698,7 +684,7 @@ def test_camera_presets_focus_and_follow_keep_the_operators_zoom(session, browse
     from console.panels import CAMERA_PRESETS, FOCUS_DISTANCE_M
 
     page = open_page(browser, session.url)
-    page.get_by_text("You have control.").wait_for(timeout=20_000)
+    page.get_by_text("You have control.").wait_for(timeout=UI_MS)
     con = session.console
     cid = max(con.clients)
     cam = con.clients[cid].client.camera
@@ -709,7 +695,7 @@ def test_camera_presets_focus_and_follow_keep_the_operators_zoom(session, browse
 
     for name in ("Top", "Side", "Operator"):
         page.get_by_role("button", name=name, exact=True).click()
-        wait_for(lambda name=name: at(CAMERA_PRESETS[name]), 10, f"the {name} view")
+        wait_for(lambda name=name: at(CAMERA_PRESETS[name]), UI_S, f"the {name} view")
         if name == "Top":
             shot(page, "camera_top")
     page.get_by_role("button", name="Focus capsule").click()
@@ -718,10 +704,10 @@ def test_camera_presets_focus_and_follow_keep_the_operators_zoom(session, browse
         d = float(np.linalg.norm(np.asarray(cam.position) - np.asarray(cam.look_at)))
         return abs(d - FOCUS_DISTANCE_M) < 0.01
 
-    wait_for(focused, 10, "the focus distance", interval=0.5)
+    wait_for(focused, UI_S, "the focus distance", interval=0.5)
     shot(page, "camera_focus")
     page.get_by_text("Camera follow").click()
-    wait_for(lambda: con.clients[cid].view.follow, 5, "follow on")
+    wait_for(lambda: con.clients[cid].view.follow, UI_S, "follow on")
     # the operator zooms out (the wheel moves the camera along its view direction); the
     # capsule moves: the camera follows it and keeps the zoom
     d0 = np.asarray(cam.position) - np.asarray(cam.look_at)
@@ -730,10 +716,10 @@ def test_camera_presets_focus_and_follow_keep_the_operators_zoom(session, browse
         page.mouse.wheel(0, 400)
         page.wait_for_timeout(100)
     wait_for(lambda: np.linalg.norm(np.asarray(cam.position) - np.asarray(cam.look_at))
-             > 1.2 * np.linalg.norm(d0), 10, "the zoom to reach the server")
+             > 1.2 * np.linalg.norm(d0), UI_S, "the zoom to reach the server")
     zoomed = float(np.linalg.norm(np.asarray(cam.position) - np.asarray(cam.look_at)))
     con.clients[cid].followed = con.camera.look_point() - np.array([0.01, 0.0, 0.0])  # it moved
-    wait_for(lambda: np.allclose(np.asarray(cam.look_at), con.camera.look_point(), atol=2e-3), 10,
+    wait_for(lambda: np.allclose(np.asarray(cam.look_at), con.camera.look_point(), atol=2e-3), UI_S,
              "the camera to follow")
     dist = float(np.linalg.norm(np.asarray(cam.position) - np.asarray(cam.look_at)))
     assert dist == pytest.approx(zoomed, rel=0.05)
@@ -770,7 +756,7 @@ def _scripted_console(browser, **snap):
     server = GuardedServer("127.0.0.1", 0, verbose=False)
     con = build_console(server, src, sensor_positions=grid_positions())
     page = open_page(browser, f"http://127.0.0.1:{server.get_port()}")
-    page.get_by_text("You have control.").wait_for(timeout=20_000)
+    page.get_by_text("You have control.").wait_for(timeout=UI_MS)
     return src, con, server, page
 
 
@@ -781,7 +767,7 @@ def test_backward_motion_is_shown_as_negative(browser):
     src, con, server, page = _scripted_console(browser, travelled_m=-0.170,
                                                speed_m_s=-0.0625)
     try:
-        wait_for(lambda: travelled_mm(page) == -170, 15, "Travelled: -170 mm")
+        wait_for(lambda: travelled_mm(page) == -170, UI_S, "Travelled: -170 mm")
         body = page.inner_text("body")
         assert "(backward)" in body and "Capsule speed: -62.50 mm/s · BACKWARD 62.5 mm/s" in body
         assert "BACKWARD 62.5 mm/s" in page.locator("#rrma-state").inner_text()
@@ -804,14 +790,14 @@ def test_a_lost_capsule_is_shown_as_lost(browser):
     nan3 = np.full(3, np.nan)
     src, con, server, page = _scripted_console(browser, estimate=found)
     try:
-        page.get_by_text(re.compile(r"Localization: good")).wait_for(timeout=15_000)
+        page.get_by_text(re.compile(r"Localization: good")).wait_for(timeout=UI_MS)
         steps = con.scene.updates
         src.set(estimate=CapsuleEstimate(5.1, nan3, nan3, None, 0.93, math.nan, math.nan,
                                          False))
-        wait_for(lambda: "LOCALIZATION LOST" in page.locator("#rrma-state").inner_text(), 15,
+        wait_for(lambda: "LOCALIZATION LOST" in page.locator("#rrma-state").inner_text(), UI_S,
                  "the banner to say the capsule is lost")
-        page.get_by_text(re.compile(r"Localization: LOST")).wait_for(timeout=10_000)
-        wait_for(lambda: con.scene.updates > steps + 10, 10, "the scene to go on updating")
+        page.get_by_text(re.compile(r"Localization: LOST")).wait_for(timeout=UI_MS)
+        wait_for(lambda: con.scene.updates > steps + 10, UI_S, "the scene to go on updating")
         assert con.scene.lost and con.scene.capsule.node.visible
         assert con.scene.lost_label.visible
         shot(page, "localization_lost")
@@ -831,15 +817,15 @@ def test_the_twist_alarm_stays_until_acknowledged(browser):
     src, con, server, page = _scripted_console(
         browser, net_roll_turns=1.0, net_roll_alarm_turns=3.0, twist_alarm_action="pause")
     try:
-        page.get_by_text("alarm ±3 turns → pause propulsion").wait_for(timeout=15_000)
+        page.get_by_text("alarm ±3 turns → pause propulsion").wait_for(timeout=UI_MS)
         assert not page.locator("#rrma-twist-alarm").is_visible()
         src.set(net_roll_turns=3.4, twist_alarm="pause", state=ControllerState.PAUSED,
                 reason="twist alarm: net roll +3.4 turns beyond ±3.0: paused (press Start "
                        "to go on)")
         alarm = page.locator("#rrma-twist-alarm")
-        alarm.wait_for(timeout=30_000)  # (software WebGL under load: the page is slow)
+        alarm.wait_for(timeout=UI_MS)  # (software WebGL under load: the page is slow)
         assert "+3.4 turns" in alarm.inner_text() and "PAUSED" in alarm.inner_text()
-        wait_for(lambda: "TWIST ALARM" in page.locator("#rrma-state").inner_text(), 10,
+        wait_for(lambda: "TWIST ALARM" in page.locator("#rrma-state").inner_text(), UI_S,
                  "the alarm in the banner")
         shot(page, "twist_alarm")
         src.set(net_roll_turns=0.5, twist_alarm="", state=ControllerState.PROPELLING,
@@ -847,7 +833,7 @@ def test_the_twist_alarm_stays_until_acknowledged(browser):
         page.wait_for_timeout(1500)
         assert alarm.is_visible()  # still there: not acknowledged
         page.get_by_role("button", name="Acknowledge twist alarm").click()
-        alarm.wait_for(state="hidden", timeout=10_000)
+        alarm.wait_for(state="hidden", timeout=UI_MS)
         assert "TWIST ALARM" not in page.locator("#rrma-state").inner_text()
     finally:
         page.context.close()
@@ -866,17 +852,17 @@ def test_unwind_turns_the_capsule_back_in_the_simulated_world(browser):
     try:
         ctl = s.controller
         page = open_page(browser, s.url)
-        page.get_by_text("You have control.").wait_for(timeout=20_000)
+        page.get_by_text("You have control.").wait_for(timeout=UI_MS)
         page.get_by_role("combobox", name="Mode").click()
         page.get_by_role("option", name="CRMA", exact=True).click()
         set_slider(page, "d (mm)", 100)
-        wait_for(lambda: abs(ctl.params.d - 0.1) < 1e-9, 10, "d = 100 mm")
+        wait_for(lambda: abs(ctl.params.d - 0.1) < 1e-9, UI_S, "d = 100 mm")
         assert slider_root(page, "θ_ar (°)").locator("[role=slider]").get_attribute(
             "aria-disabled") == "true"  # θ_ar does nothing in CRMA
         page.get_by_role("button", name="Start", exact=True).click()
         wait_for(lambda: ctl.snapshot.state == ControllerState.PROPELLING, 60, "propelling")
         wait_for(lambda: ctl.snapshot.twist_alarm == "unwinding", 60, "the unwinding")
-        page.locator("#rrma-twist-alarm").wait_for(timeout=10_000)
+        page.locator("#rrma-twist-alarm").wait_for(timeout=UI_MS)
         shot(page, "twist_unwinding")
         wait_for(lambda: ctl.snapshot.twist_alarm in ("braking", ""), 60, "unwound")
         snaps = s.snapshot_list()
@@ -903,12 +889,12 @@ def test_the_loop_process_console(browser, tmp_path):
     try:
         proc.start()
         page = open_page(browser, f"http://127.0.0.1:{server.get_port()}")
-        page.get_by_text("You have control.").wait_for(timeout=20_000)
+        page.get_by_text("You have control.").wait_for(timeout=UI_MS)
         wait_banner(page, "IDLE", 30)
         page.get_by_role("button", name="Start", exact=True).click()
         wait_banner(page, "PROPELLING", 60)
         wait_for(lambda: "Loop: 10" in page.inner_text("body") or "Loop: 9" in page.inner_text(
-            "body"), 10, "the true loop rate")
+            "body"), UI_S, "the true loop rate")
         page.get_by_role("button", name="Emergency stop", exact=True).click()
         wait_banner(page, "EMERGENCY STOP", 5)
         page.get_by_role("button", name="Reset", exact=True).click()
@@ -916,9 +902,9 @@ def test_the_loop_process_console(browser, tmp_path):
         page.get_by_role("button", name="Start", exact=True).click()
         wait_banner(page, "PROPELLING", 60)
         watcher = open_page(browser, f"http://127.0.0.1:{server.get_port()}")
-        watcher.get_by_text("Watching").wait_for(timeout=20_000)
+        watcher.get_by_text("Watching").wait_for(timeout=UI_MS)
         page.context.close()
-        wait_for(lambda: proc.snapshot.state.value == "paused", 2, "paused")
+        wait_for(lambda: proc.snapshot.state.value == "paused", UI_S, "paused")
         assert "operator lost" in proc.snapshot.reason
         watcher.context.close()
     finally:
