@@ -58,10 +58,12 @@ from console.panels import (
     client_label,
     params_close,
 )
+from console.replay import ReplayFeed
 from console.safety import TOAST_S, SafetyWatch
 from console.status_view import StatusView
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
 from core.controller.config import NET_ROLL_ACTIONS
+from core.recording import default_recording_path
 from core.schedules import Mode
 from core.session import LiveSession, SessionView, require
 from hardware.base import HardwareError
@@ -465,7 +467,6 @@ def _open_source(args, parser, session: _Session) -> dict | int:
     """The console's source (the live system or a replay) as build_console keywords, or
     the exit code of a one-line error."""
     if args.replay:
-        from console.replay import ReplayFeed
 
         try:
             feed = session.feed = ReplayFeed(args.replay, autoplay=False)  # Play starts it
@@ -494,7 +495,6 @@ def _live_system(args) -> LiveSystem | LoopProcess:
         return LiveSystem(args.config, record_dir,
                           stop_on_recording_failure=args.stop_on_recording_failure,
                           twist_action=args.twist_action, rt_priority=args.rt_priority or None)
-    from core.recording import default_recording_path
 
     return LoopProcess(
         config=args.config, record_metadata={"tool": "rrma-console"},

@@ -44,6 +44,7 @@ from core.cli.args import bounded
 from core.recording import SCHEMAS, Recorder
 from core.recording.messages import dumps_json
 from core.recording.writer import LATCHED_TOPICS
+from hardware.system import attach_recorder
 
 if TYPE_CHECKING:  # console.access imports viser: not needed where the loop runs
     from console.access import AccessPolicy
@@ -226,7 +227,6 @@ def serve_system(system, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
     live = FoxgloveLive(host, port, policy)
     recorder = system.recorder
     if recorder is None:  # --no-record: a recorder without a file feeds the view
-        from hardware.system import attach_recorder
 
         recorder = attach_recorder(system, Recorder(None, metadata={"tool": "rrma-console"}))
         system._on_close.append(recorder.close)

@@ -18,6 +18,8 @@ import math
 import numpy as np
 import trimesh
 
+from console.indicators import LOC_FAIR_MM, LOC_GOOD_MM
+
 #: m: the patient bed under the array (display estimate: a 2.0 × 0.7 m table top)
 BED_SIZE_M = (2.0, 0.70)
 #: m: torso outline, an ellipse of these half-axes (x along the bed, y across) at
@@ -151,7 +153,6 @@ def twist_colour(twist_rad: float, limit_rad: float = math.pi) -> tuple[int, int
 
 def scene_legend_html() -> str:
     """What the colours and shapes in the scene mean (under *View*)."""
-    from console.indicators import LOC_FAIR_MM, LOC_GOOD_MM
 
     def dot(rgb: str) -> str:
         return (f'<span style="display:inline-block;width:10px;height:10px;border-radius:5px;'

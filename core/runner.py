@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from core.control_types import Snapshot
+from core.devices import DeviceTimeout
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +41,6 @@ def sense(world, period: float, controller):
     controller reads its own array through a link). Never raises: a
     stalled array gives None (the controller's watchdog counts it), any other error of
     the world or the array becomes a latched FAULT of the controller and None."""
-    from core.devices import DeviceTimeout
 
     try:
         world.step(period)

@@ -55,6 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.layout import grid_positions
 from core.types import MagFrame, SensorCalibration
 from hardware.base import (
     DeviceClosed,
@@ -588,7 +589,6 @@ class SerialMagnetometerArray(MagnetometerArray):
         self.latest = bool(latest)
         self.superseded = 0  # older frames passed over by read_frame (latest=True)
         if sensor_positions is None:
-            from core.layout import grid_positions
 
             sensor_positions = grid_positions()
         pos = np.asarray(sensor_positions, dtype=float)

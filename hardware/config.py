@@ -48,6 +48,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from core.devices import ArmLimits, ConfigError, DeviceUnavailable
+from core.frames import magnet_frame_in_flange
 from core.layout import ARM_BASE_IN_BED_M
 
 #: backend name → (module, class) per device; imported only when chosen
@@ -216,7 +217,6 @@ def arm_limits(limits: LimitsConfig, arm: ArmConfig) -> ArmLimits:
 
 
 def _magnet_in_flange(position, motor_axis, zero_dir) -> np.ndarray:
-    from core.frames import magnet_frame_in_flange
 
     return magnet_frame_in_flange(position, motor_axis, zero_dir)
 

@@ -29,6 +29,7 @@ from collections.abc import Callable
 import numpy as np
 
 from hardware.base import DeviceFault, EmergencyStop, ProtectiveStop
+from hardware.opening import open_devices
 
 #: s, the control period the exercise streams at (the controller's, 100 Hz)
 CONTROL_PERIOD_S = 0.01
@@ -151,7 +152,6 @@ def run_exercise(config, duration_s: float = 2.0, hold_s: float = 5.0,
 
 
 def _run(config, duration_s: float, hold_s: float, radius_m: float, stderr, clock) -> dict:
-    from hardware.opening import open_devices
 
     phases: list[dict] = []
     result: dict = {"ok": False, "phases": phases, "error": None,

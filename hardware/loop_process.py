@@ -53,8 +53,9 @@ from typing import Any
 import numpy as np
 
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
+from core.controller import apply_changes
 from core.session import RecordingStatus
-from hardware.system import FrameTap, geometry, recording_status, runner_stats
+from hardware.system import FrameTap, build_system, geometry, recording_status, runner_stats
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +141,6 @@ class _Child:
     stats: dict = dataclasses.field(default_factory=dict)
 
     def build(self) -> dict:
-        from hardware.system import build_system
 
         self.system = sys_ = build_system(runner="realtime", **self.kwargs)
         self.tap.set_calibration(getattr(sys_.array, "calibration", None))
@@ -376,7 +376,6 @@ class LoopProcess:
         if not isinstance(cmd, Command):
             raise TypeError(f"cmd must be a Command, got {type(cmd).__name__}")
         if cmd.kind == CommandKind.SET_PARAMS:
-            from core.controller import apply_changes
 
             apply_changes(self.params, cmd.params, self.controller_config)
         self._send("submit", cmd)

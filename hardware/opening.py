@@ -26,6 +26,8 @@ from typing import Any
 import numpy as np
 
 from core.devices import ConfigError, DeviceUnavailable
+from core.layout import grid_positions
+from hardware import array_link as al
 from hardware.config import (
     DEVICES,
     ArrayConfig,
@@ -34,6 +36,10 @@ from hardware.config import (
     arm_limits,
     backend_class,
 )
+from hardware.sim.board import PtyBoard, StepSampler
+from hardware.sim.can_link import MotorLink
+from hardware.sim.emulated_arm import EmulatedArmView, flange_pose_for
+from hardware.sim.ur_controller import EmulatorConfig, UREmulator, free_loopback_host
 
 log = logging.getLogger(__name__)
 
@@ -199,7 +205,6 @@ def _open_motor(config: SystemConfig, devs: Devices):
         motor.bitrate_check = bitrate_check
         return motor
     backend_class("motor", "sim")  # a missing python-can fails here, naming the backend
-    from hardware.sim.can_link import MotorLink
 
     # the link knows its peer's firmware: the driver is told it (no probe) unless
     # [motor] protocol names one (parse_config checks that it matches)
@@ -214,8 +219,6 @@ def _open_motor(config: SystemConfig, devs: Devices):
 
 
 def _array_files(cfg: ArrayConfig):
-    from core.layout import grid_positions
-    from hardware import array_link as al
 
     amap = al.AK8963_IN_MPU9250 if cfg.axis_map == "ak8963_in_mpu9250" else np.eye(3)
     try:
@@ -263,7 +266,6 @@ def _open_array(config: SystemConfig, devs: Devices):
         bg = np.asarray(sim_array.background(), dtype=float)
     if link == "pty":
         # the real serial driver (pyserial) over a pseudo-terminal to the simulated board
-        from hardware.sim.board import PtyBoard, StepSampler
 
         # one frame per world step, sent when the step is done (see StepSampler)
         pty = PtyBoard(StepSampler(devs.world, sim_array, cfg.period_s), axis_map=amap, period=None,
@@ -298,8 +300,6 @@ def _open_arm(config: SystemConfig, devs: Devices):
 def _open_emulated_arm(config: SystemConfig, devs: Devices, UR5Arm):
     """The real driver against the UR controller emulator; the world's magnet follows the
     emulated robot (hardware.sim.emulated_arm)."""
-    from hardware.sim.emulated_arm import EmulatedArmView, flange_pose_for
-    from hardware.sim.ur_controller import EmulatorConfig, UREmulator, free_loopback_host
 
     cfg = config.arm
     host = free_loopback_host() if cfg.host == "auto" else cfg.host

@@ -37,11 +37,14 @@ from core.control_types import Command, CommandKind, ControllerState, OperatorPa
 from core.controller import Controller, ControllerConfig
 from core.devices import DeviceUnavailable, UnsupportedCommand
 from core.localization import Localizer
+from core.localization.selfcal import SelfCalibration, selfcal_path
+from core.recording import Recorder, to_jsonable
 from core.runner import FastRunner, RealtimeRunner
 from core.session import RecordingStatus, SessionGeometry
 from core.types import SimTruth, field_magnitudes
 from hardware.config import SystemConfig, load_config
 from hardware.opening import Devices, open_devices
+from hardware.provenance import source_provenance
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +90,6 @@ def make_localizer(devices: Devices, selfcal_file: Path | None = None) -> Locali
     positions = np.asarray(array.sensor_positions, dtype=float)
     kw: dict[str, Any] = {}
     if selfcal_file is not None and selfcal_file.exists():
-        from core.localization.selfcal import SelfCalibration
 
         try:
             kw["self_calibration"] = SelfCalibration.load(selfcal_file, positions)
@@ -109,7 +111,6 @@ def selfcal_file(config: SystemConfig) -> Path | None:
     file); None for the built-in all-simulated configuration (nothing to persist)."""
     if config.source is None:
         return None
-    from core.localization.selfcal import selfcal_path
 
     return selfcal_path(config.source)
 
@@ -455,8 +456,6 @@ def _recording_failed(controller: Controller, stop: bool) -> Callable[[str], Non
 def _open_recorder(system: System, path: Path, metadata: dict | None,
                    provenance: dict[str, str] | None, block_s: float,
                    on_error: Callable[[str], None] | None = None):
-    from core.recording import Recorder
-    from hardware.provenance import source_provenance
 
     rec = Recorder(path, metadata=metadata,
                    provenance=provenance if provenance is not None else source_provenance(),
@@ -476,7 +475,6 @@ def attach_recorder(system: System, rec):
     The subscriptions end when the system closes. Returns ``rec``."""
     ctl, array = system.controller, system.array
     m_capsule, m_actuator = magnet_moments(system.world)
-    from core.recording import to_jsonable
 
     rec.write_metadata("rrma.controller_config",
                        {"json": json.dumps(to_jsonable(ctl.config))})
@@ -527,6 +525,5 @@ def geometry(system: System) -> SessionGeometry:
 
 
 def _config_json(config: SystemConfig) -> dict:
-    from core.recording import to_jsonable
 
     return to_jsonable(config)

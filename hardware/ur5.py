@@ -47,6 +47,7 @@ from core.devices import (
     ProtectiveStop,
 )
 from core.frames import poses_equal, roll_of, rotation_angle
+from hardware.config import arm_limits
 from hardware.ur5_mount import MagnetMount
 
 ROBOT_MODE_RUNNING = 7  # UR robot mode (RTDE robot_mode)
@@ -163,7 +164,6 @@ class UR5Arm(Arm):
 
     def __init__(self, config, control_factory=None, receive_factory=None, *,
                  dashboard_factory=None, limits=None, clock=time.monotonic, sleep=time.sleep):
-        from hardware.config import arm_limits
 
         lim_cfg = limits if limits is not None else config.limits
         super().__init__(arm_limits(lim_cfg, config))

@@ -99,13 +99,14 @@ def assert_clean(prog: str, rc: int, err: str, path: Path, lossy: bool | None,
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
     """A real simulated session (200 ticks), several chunks, and its frames by seq."""
+    import hardware.system
     from core.control_types import Command, CommandKind
     from hardware.config import SimConfig, SystemConfig
     from hardware.system import build_system
 
     path = tmp_path_factory.mktemp("corrupt") / "session.mcap"
     with pytest.MonkeyPatch.context() as mp:  # a chunk every 20 ms: damage hits one of many
-        mp.setattr(core.recording, "Recorder",
+        mp.setattr(hardware.system, "Recorder",  # (attach_recorder's)
                    functools.partial(core.recording.Recorder, flush_interval_s=0.02))
         config = SystemConfig(sim=SimConfig(tube="phantom", motor_link="inline"))
         with build_system(config, runner="fast", record=path) as system:

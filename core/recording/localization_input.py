@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from core.layout import grid_positions
 from core.recording.damage import ReadReport, RecordingError
 from core.recording.messages import to_ns
 from core.recording.reader import RecordingReader
@@ -95,7 +96,6 @@ def _layout_arrays(
         if layout.get("capsule_moment") is not None:
             out["capsule_moment"] = np.asarray(float(layout["capsule_moment"]))
     else:
-        from core.layout import grid_positions
 
         grid = grid_positions()
         if len(grid) != n:

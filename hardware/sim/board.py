@@ -30,6 +30,7 @@ import time
 import tty
 from pathlib import Path
 
+from core.devices import DeviceTimeout
 from hardware.array_link import AK8963_IN_MPU9250, SimulatedBoard
 
 
@@ -244,7 +245,6 @@ class StepSampler:
         """(readings, valid, sample time on the wall clock): a step of n periods gives n
         frames stamped evenly from the previous step to this one, sent in order (a board
         thread that fell behind sends the backlog, up to 64 frames)."""
-        from core.devices import DeviceTimeout
 
         with self._cond:
             if not self._cond.wait_for(lambda: bool(self._stamps), self.timeout_s):

@@ -26,6 +26,12 @@ import time
 
 import numpy as np
 
+from core.control_types import Command, CommandKind, ControllerState, OperatorParams
+from hardware.config import SimConfig, SystemConfig
+from hardware.sim.params import WorldParams
+from hardware.sim.world import SimWorld
+from hardware.system import build_system
+
 
 def default_time_limit(length_m: float) -> float:
     """3 × the tube length at 1 mm/s, bounded to [60, 3600] s."""
@@ -53,11 +59,6 @@ def operator_heading(tangent) -> tuple[float, float, float]:
 def trial_system(spec: dict, recording: str | None = None):
     """The system of one run (hardware.system.build_system on a seeded simulated world,
     fast runner, the motor over the inline CAN link unless ``spec["can"]`` says)."""
-    from core.control_types import OperatorParams
-    from hardware.config import SimConfig, SystemConfig
-    from hardware.sim.params import WorldParams
-    from hardware.sim.world import SimWorld
-    from hardware.system import build_system
 
     seed = int(spec["seed"])
     world = SimWorld(tube=spec["tube"], seed=seed,
@@ -96,7 +97,6 @@ class TrialMonitor:
 
     def observe(self, snap) -> str | None:
         """Record one tick; the reason the run ends, or None."""
-        from core.control_types import ControllerState
 
         world = self.world
         truth = self.truth = world.truth()
@@ -171,7 +171,6 @@ def run_trial(spec: dict) -> dict:
     """One closed-loop run; ``spec``: mode, seed, tube, params (OperatorParams fields, SI),
     world (WorldParams overrides), time_limit (s or None), stuck_time (s), record (folder
     or None), can. Returns the run's dict (see module doc)."""
-    from core.control_types import Command, CommandKind
 
     wall0, cpu0 = time.perf_counter(), time.process_time()
     recording = None

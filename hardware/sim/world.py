@@ -40,6 +40,8 @@ from pathlib import Path
 import numpy as np
 
 from core import actuation
+from core.geometry import rotate_towards
+from core.schedules import AngleSchedule, ScheduleParams
 from core.types import SimTruth
 from hardware.sim.arm import SimArm
 from hardware.sim.contact import ContactLoads, WallContact, side_wall
@@ -521,7 +523,6 @@ class OpenLoop:
         retarget_m: float = 5e-4,
         retarget_rad: float = 5e-3,
     ):
-        from core.schedules import AngleSchedule, ScheduleParams
 
         if not dt > 0:
             raise ValueError(f"dt must be > 0 s, got {dt}")
@@ -542,7 +543,6 @@ class OpenLoop:
         """Servo towards the pose, at most the arm's speed and turn rate from where it is
         (a fast capsule in a tight bend would otherwise ask for more than a UR5 can do);
         True once the full target was sent."""
-        from core.geometry import rotate_towards
 
         arm = self.world.arm
         lim = arm.limits
