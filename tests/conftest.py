@@ -1,22 +1,48 @@
 """Shared test helpers: waiting on events (never on the wall clock alone), a stand-in
-live session validated by the real rules and a simulated ground truth to put in a snapshot.
+live session validated by the real rules, a simulated ground truth and a propelling
+snapshot for the console's tests, and this machine's non-loopback address.
 
 Import them as ``from conftest import StandInSession, make_truth, wait_for`` (tests/ is on
-sys.path under pytest).
+sys.path under pytest). Larger helpers shared by several test modules live beside this
+file, named for what they hold, and are imported the same way (``from helpers_x import``):
+
+* ``helpers_controller``: the controller's doubles (arm, motor, array, scripted localizer)
+  and ``make``/``run``/``start_propelling``;
+* ``helpers_recording``: a recorded session (frames, snapshots, ``record_session``) and
+  the equality of what is read back;
+* ``helpers_ur``: the stand-in for ur_rtde's interfaces, a UR5 config and start pose.
+
+No test module imports another (tests/test_layers.py checks it).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import socket
 import threading
 import time
 
 import numpy as np
+import pytest
 
-from core.control_types import Command, CommandKind, OperatorParams, Snapshot
+from core import actuation
+from core.control_types import (
+    Command,
+    CommandKind,
+    ControllerState,
+    ForceSplit,
+    OperatorParams,
+    Snapshot,
+)
 from core.controller.config import ControllerConfig, apply_changes
 from core.session import RecordingStatus
-from core.types import SimTruth
+from core.types import CapsuleEstimate, SimTruth
+
+#: the shared helper modules beside this file: their asserts explain a failure as a test
+#: module's do (pytest rewrites them too; registered before any test module imports them)
+HELPER_MODULES = ("helpers_controller", "helpers_recording", "helpers_ur")
+pytest.register_assert_rewrite(*HELPER_MODULES)
 
 
 def wait_for(predicate, timeout: float, what: str, interval: float = 0.05):
@@ -118,6 +144,43 @@ def make_truth(**fields) -> SimTruth:
     return SimTruth(**base)
 
 
+def make_live_snapshot(**fields) -> Snapshot:
+    """A plausible propelling snapshot for the console (geometry from the RRMA model, SI):
+    the capsule at (1, 2, 5) cm heading along (1, 0.2, 0), the actuator at the pose of
+    ``params`` (default :class:`OperatorParams`), θ_ax = ``theta_ax`` (rad, default 2),
+    its force split from :func:`core.actuation.force_split`; ``fields`` (Snapshot field
+    names) override any of it."""
+    p_c = np.array([0.01, 0.02, 0.05])
+    heading = actuation.unit([1.0, 0.2, 0.0])
+    params = fields.pop("params", OperatorParams())
+    pose = actuation.actuator_pose(p_c, heading, params.d, params.alpha, params.beta)
+    theta = fields.pop("theta_ax", 2.0)
+    fs = actuation.force_split(pose, theta, 67.7, 0.93)
+    est = CapsuleEstimate(1.0, p_c, np.cross(heading, [0, 0, 1.0]), heading, 0.93, 4e-7,
+                          1.2e-3, True)
+    base = dict(
+        t=1.0, tick=100, state=ControllerState.PROPELLING, reason="", params=params,
+        estimate=est, heading=heading, actuator_target=pose.p_actuator,
+        actuator_axis=pose.axis, theta_ax=theta, actuator_actual=pose.p_actuator,
+        motor_angle_deg=math.degrees(theta), travelled_m=0.0123, speed_m_s=0.0025,
+        net_roll_turns=0.25, forces=ForceSplit(fs.f_p[0], fs.f_l[0], fs.f_r[0], theta),
+        tick_ms=1.5, loop_hz=100.0,
+    )
+    base.update(fields)
+    return Snapshot(**base)
+
+
+def non_loopback_address() -> str | None:
+    """This machine's address on its default route (IPv4), or None."""
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.connect(("192.0.2.1", 9))  # no packet is sent: picks the outgoing interface
+            addr = s.getsockname()[0]
+    except OSError:
+        return None
+    return None if addr.startswith("127.") else addr
+
+
 #: modules whose every test starts a process of its own (the UR emulator, the loop
 #: process, a Dask cluster, a script): marked ``slow``, left out by ``make test-fast``
 _PROCESS_MODULES = {"test_ur_emulator", "test_emulated_bench", "test_console_loop_process",
@@ -125,8 +188,6 @@ _PROCESS_MODULES = {"test_ur_emulator", "test_emulated_bench", "test_console_loo
 
 
 def pytest_collection_modifyitems(config, items):
-    import pytest
-
     for item in items:
         module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
         cls = item.cls.__name__ if item.cls is not None else ""

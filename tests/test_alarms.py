@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers_controller import make, start_propelling
 
 from core.controller import ControllerConfig
 from core.controller.alarms import TwistAlarm, UnwindSchedule, check_action
@@ -119,8 +120,6 @@ def test_a_held_drive_ends_the_unwinding():
 
 
 def _controller(action: str):
-    from test_controller import make, start_propelling  # (tests/ is on sys.path)
-
     from core.control_types import OperatorParams
 
     cfg = ControllerConfig(acquire_ok_ticks=3, approach_speed=0.5, arm_max_speed=0.5,

@@ -15,6 +15,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from helpers_controller import make, run, start_propelling
+from helpers_recording import assert_autopilot_equal
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -370,10 +372,9 @@ def test_moment_lag_agrees_with_the_dipole_field():
 
 
 def _controller(params=None):
-    """test_controller's doubles, the scripted capsule's moment following the actuator's
-    field (its in-plane direction, eq. 6): a capsule that rolls with the field."""
-    from test_controller import make
-
+    """The controller's doubles (helpers_controller), the scripted capsule's moment
+    following the actuator's field (its in-plane direction, eq. 6): a capsule that rolls
+    with the field."""
     c, arm, motor, array, loc = make(params=params or OperatorParams(mode=Mode.AUTO))
     plain = loc.update
 
@@ -389,8 +390,6 @@ def _controller(params=None):
 
 
 def test_auto_runs_the_rrma_schedule_and_reports_in_the_snapshot():
-    from test_controller import run, start_propelling
-
     c, arm, motor, _array, loc = _controller()
     snap = start_propelling(c)
     snap = run(c, 300)
@@ -403,8 +402,6 @@ def test_auto_runs_the_rrma_schedule_and_reports_in_the_snapshot():
 
 
 def test_stuck_in_the_controller_pauses_with_auto_s_reason_not_the_stuck_rule():
-    from test_controller import run, start_propelling
-
     c, arm, motor, _array, loc = _controller()
     start_propelling(c)
     events, warnings = [], []
@@ -427,8 +424,6 @@ def test_stuck_in_the_controller_pauses_with_auto_s_reason_not_the_stuck_rule():
 
 @pytest.mark.parametrize("kind", [CommandKind.STOP, CommandKind.ESTOP])
 def test_stop_and_estop_preempt_auto_within_one_tick(kind):
-    from test_controller import run, start_propelling
-
     c, arm, motor, _array, loc = _controller()
     start_propelling(c)
     run(c, 1500)  # into the ladder: a change or a turn is due any tick
@@ -445,8 +440,6 @@ def test_stop_and_estop_preempt_auto_within_one_tick(kind):
 
 
 def test_freeze_by_command_through_the_controller():
-    from test_controller import run, start_propelling
-
     c, *_ = _controller()
     with pytest.raises(ValueError, match="freeze"):
         c.submit(Command(CommandKind.AUTOPILOT, {"freeze": "theta_ar"}))
@@ -460,8 +453,6 @@ def test_freeze_by_command_through_the_controller():
 
 
 def test_leaving_auto_mid_turn_hands_over_without_a_jump():
-    from test_controller import run, start_propelling
-
     c, arm, motor, _array, loc = _controller()
     start_propelling(c)
     for _ in range(20000):
@@ -511,9 +502,6 @@ def test_closed_loop_auto_makes_progress_on_the_simulated_colon():
 
 
 def test_auto_s_state_and_events_are_recorded_with_the_snapshot():
-    from test_controller import run, start_propelling
-    from test_recording import assert_autopilot_equal
-
     from core.recording.messages import snapshot_from_messages, snapshot_messages
 
     c, *_ = _controller()

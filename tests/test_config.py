@@ -8,6 +8,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from helpers_ur import FakeControl, FakeDashboard, FakeReceive, FakeRobot, start_pose
 
 from hardware.base import ConfigError, DeviceUnavailable
 from hardware.config import (
@@ -330,11 +331,6 @@ def test_bad_calibration_file_names_the_key(tmp_path, world):
 
 def test_mixed_real_arm_and_sim_devices_construct(tmp_path, world, monkeypatch):
     import hardware.ur5 as ur5
-
-    try:
-        from test_ur5 import FakeControl, FakeDashboard, FakeReceive, FakeRobot, start_pose
-    except ImportError:  # tests/ as a package
-        from tests.test_ur5 import FakeControl, FakeDashboard, FakeReceive, FakeRobot, start_pose
 
     c = load_config(write(tmp_path, '[arm]\nbackend = "ur5"\nhost = "10.1.2.3"\n'))
     robot = FakeRobot(start_pose(c.arm))

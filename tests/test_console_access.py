@@ -20,8 +20,11 @@ import msgspec
 import pytest
 import viser
 import websockets.sync.client as ws_client
-from conftest import StandInSession, wait_for  # (tests/ is on sys.path under pytest)
-from test_console_browser import non_loopback_address
+from conftest import (  # (tests/ is on sys.path under pytest)
+    StandInSession,
+    non_loopback_address,
+    wait_for,
+)
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from bench.console_rate import decode_window

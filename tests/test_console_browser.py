@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import StandInSession, wait_for
+from conftest import StandInSession, non_loopback_address, wait_for
 
 from core.session import RecordingStatus
 
@@ -147,19 +147,6 @@ def _close_pages(request):
                 ctx.close()
             except Exception:  # noqa: BLE001 - already gone
                 pass
-
-
-def non_loopback_address() -> str | None:
-    """This machine's address on its default route (IPv4), or None."""
-    import socket
-
-    try:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.connect(("192.0.2.1", 9))  # no packet is sent: picks the outgoing interface
-            addr = s.getsockname()[0]
-    except OSError:
-        return None
-    return None if addr.startswith("127.") else addr
 
 
 def open_page(browser, url):

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import trimesh
 import viser
-from conftest import StandInSession, make_truth
+from conftest import StandInSession, make_live_snapshot, make_truth
 
 from console import meshes
 from console.app import STATUS_EVERY as STATUS_EVERY_STEPS
@@ -53,7 +53,6 @@ from core.control_types import (
     Command,
     CommandKind,
     ControllerState,
-    ForceSplit,
     OperatorParams,
     Snapshot,
 )
@@ -66,28 +65,6 @@ from hardware.system import FrameTap, InProcessSession
 # ---------------------------------------------------------------------------
 # stand-ins
 # ---------------------------------------------------------------------------
-
-
-def make_snapshot(**kw) -> Snapshot:
-    """A plausible propelling snapshot (geometry from the RRMA model, SI)."""
-    p_c = np.array([0.01, 0.02, 0.05])
-    heading = actuation.unit([1.0, 0.2, 0.0])
-    params = kw.pop("params", OperatorParams())
-    pose = actuation.actuator_pose(p_c, heading, params.d, params.alpha, params.beta)
-    theta = kw.pop("theta_ax", 2.0)
-    fs = actuation.force_split(pose, theta, 67.7, 0.93)
-    est = CapsuleEstimate(1.0, p_c, np.cross(heading, [0, 0, 1.0]), heading, 0.93, 4e-7,
-                          1.2e-3, True)
-    base = dict(
-        t=1.0, tick=100, state=ControllerState.PROPELLING, reason="", params=params,
-        estimate=est, heading=heading, actuator_target=pose.p_actuator,
-        actuator_axis=pose.axis, theta_ax=theta, actuator_actual=pose.p_actuator,
-        motor_angle_deg=math.degrees(theta), travelled_m=0.0123, speed_m_s=0.0025,
-        net_roll_turns=0.25, forces=ForceSplit(fs.f_p[0], fs.f_l[0], fs.f_r[0], theta),
-        tick_ms=1.5, loop_hz=100.0,
-    )
-    base.update(kw)
-    return Snapshot(**base)
 
 
 class StandInController(StandInSession):
@@ -289,7 +266,7 @@ def test_arbiter_first_client_holds_requests_queue_and_disconnect_frees():
 
 
 def test_status_text_reports_the_snapshot():
-    snap = make_snapshot(warnings=("net roll above 3 turns",))
+    snap = make_live_snapshot(warnings=("net roll above 3 turns",))
     loop = LoopReport(rate_hz=100.0, missed=0, missed_recent=0, tick_ms_p99=1.5)
     text = status_markdown(snap, recording="console-1.mcap", loop=loop)
     assert "Travelled: 12 mm" in text
@@ -301,21 +278,21 @@ def test_status_text_reports_the_snapshot():
     fp = float(np.dot(snap.forces.f_p, snap.heading)) * 1e3
     assert f"f_p {fp:+.1f}" in text
     assert "Travelled: 0 mm" in status_markdown(None)
-    assert "Travelled: 0 mm" in status_markdown(make_snapshot(travelled_m=0.0))
-    assert "Recording: off" in status_markdown(make_snapshot())
+    assert "Travelled: 0 mm" in status_markdown(make_live_snapshot(travelled_m=0.0))
+    assert "Recording: off" in status_markdown(make_live_snapshot())
 
 
 def test_backward_motion_is_negative_and_stale_numbers_are_blank():
     """Travelled is signed (backward shows negative); speed and forces are blank while not
     propelling (the controller does not update them then)."""
-    back = status_markdown(make_snapshot(travelled_m=-0.170, speed_m_s=-0.0625))
+    back = status_markdown(make_live_snapshot(travelled_m=-0.170, speed_m_s=-0.0625))
     assert "Travelled: -170 mm (backward)" in back and "BACKWARD 62.5 mm/s" in back
-    paused = status_markdown(make_snapshot(state=ControllerState.PAUSED, speed_m_s=-0.0625))
+    paused = status_markdown(make_live_snapshot(state=ControllerState.PAUSED, speed_m_s=-0.0625))
     assert "Capsule speed: — (not propelling)" in paused and "62.5" not in paused
     assert "Force at capsule (model, mN): — (not propelling)" in paused
     h = History(dt_s=0.1)
     for k, st in enumerate([ControllerState.PROPELLING] * 3 + [ControllerState.IDLE] * 2):
-        h.add(make_snapshot(t=0.1 * k, state=st))
+        h.add(make_live_snapshot(t=0.1 * k, state=st))
     _t, v = h.arrays()
     assert np.isfinite(v[:3, 0]).all() and np.isnan(v[3:, :4]).all()  # a gap, not a line
     assert np.isfinite(v[:, 4]).all()  # net roll is a state: always shown
@@ -326,7 +303,7 @@ def test_loop_health_counts_ticks_against_wall_time_and_flags_degradation():
     health = LoopHealth(clock=lambda: now[0])
     for k in range(0, 301, 4):  # a loop at 80 Hz seen by a 25 Hz display
         now[0] = k / 80.0
-        health.observe(make_snapshot(tick=k, published_monotonic=1.0 + k / 80.0))
+        health.observe(make_live_snapshot(tick=k, published_monotonic=1.0 + k / 80.0))
     rep = health.report({"ticks": 300, "missed_ticks": 0, "tick_ms_p99": 1.0, "period_s": 0.01})
     assert rep.rate_hz == pytest.approx(80.0) and "80.0 Hz" in rep.degraded[0]
     now[0] += 1.0
@@ -339,7 +316,7 @@ def test_loop_health_counts_ticks_against_wall_time_and_flags_degradation():
 
 def test_motion_while_not_propelled_is_reported_signed_along_the_heading():
     watch = MotionWatch()
-    base = make_snapshot(state=ControllerState.IDLE)
+    base = make_live_snapshot(state=ControllerState.IDLE)
     watch.observe(base)
     for k in range(30):  # dragged backward at 60 mm/s during the acquisition
         p = base.estimate.position - base.heading * 0.06 * (0.1 * k)
@@ -369,16 +346,16 @@ def test_motion_while_not_propelled_is_reported_signed_along_the_heading():
 ])
 def test_the_state_banner_names_the_state_its_reason_and_the_next_action(state, title,
                                                                           action):
-    text = state_banner_html(make_snapshot(state=state, reason="because"))
+    text = state_banner_html(make_live_snapshot(state=state, reason="because"))
     assert f'data-state="{title}"' in text and "because" in text and action in text
-    assert 'data-state="CONTROL LOOP STOPPED"' in state_banner_html(make_snapshot(),
+    assert 'data-state="CONTROL LOOP STOPPED"' in state_banner_html(make_live_snapshot(),
                                                                     loop_stopped=True)
 
 
 def test_status_panel_updates_its_markdown(server):
     panel = StatusPanel(server.gui)
     try:
-        panel.update(make_snapshot(travelled_m=0.0421))
+        panel.update(make_live_snapshot(travelled_m=0.0421))
         assert "Travelled: 42 mm" in panel.gui_text.content
     finally:
         panel.folder.remove()
@@ -386,7 +363,7 @@ def test_status_panel_updates_its_markdown(server):
 
 def test_history_keeps_the_last_minute_in_time_order():
     h = History(window_s=60.0, dt_s=0.1)
-    base = make_snapshot()  # one force split, not 10 000: the history reads t and speed
+    base = make_live_snapshot()  # one force split, not 10 000: the history reads t and speed
     for k in range(10000):  # 100 s of snapshots at 100 Hz: sampled every 0.1 s
         h.add(dataclasses.replace(base, t=k * 0.01, speed_m_s=k * 1e-6))
     t, v = h.arrays()
@@ -395,7 +372,7 @@ def test_history_keeps_the_last_minute_in_time_order():
     assert np.all(np.diff(t) > 0)
     assert np.all(np.diff(v[:, 0]) > 0)  # speed rises with time, in order
     assert v[-1, 0] == pytest.approx(9990 * 1e-6 * 1e3)
-    h.add(make_snapshot(t=0.0))  # controller restarted: history starts afresh
+    h.add(make_live_snapshot(t=0.0))  # controller restarted: history starts afresh
     assert len(h) == 1
 
 
@@ -403,7 +380,7 @@ def test_plots_panel_refresh_sends_the_history(server):
     plots = PlotsPanel(server.gui)
     try:
         for k in range(50):  # no forces for the first 10 samples (no pose yet)
-            plots.add(make_snapshot(t=k * 0.1, net_roll_turns=k * 0.01,
+            plots.add(make_live_snapshot(t=k * 0.1, net_roll_turns=k * 0.01,
                                     **({"forces": None} if k < 10 else {})))
         plots.refresh()
         t, roll = plots.gui_roll.data
@@ -414,7 +391,7 @@ def test_plots_panel_refresh_sends_the_history(server):
         # then a minute and more without propelling: the charts are emptied (all gaps),
         # the old speed is not left standing as if it were recent
         for k in range(50, 700):
-            plots.add(make_snapshot(t=k * 0.1, state=ControllerState.IDLE))
+            plots.add(make_live_snapshot(t=k * 0.1, state=ControllerState.IDLE))
         plots.refresh()
         ts, speed = plots.gui_speed.data
         assert len(ts) == 601 and np.isnan(speed).all()
@@ -509,7 +486,7 @@ def test_scene_follows_the_snapshot(server):
     sp = grid_positions()
     centreline = np.stack([np.linspace(-0.2, 0.2, 30), np.zeros(30), np.full(30, 0.05)], 1)
     view = SceneView(server.scene, sp, tube=(centreline, np.full(30, 0.008)))
-    snap = make_snapshot(truth=make_truth(capsule_position_m=np.array([0.0, 0.0, 0.05]),
+    snap = make_live_snapshot(truth=make_truth(capsule_position_m=np.array([0.0, 0.0, 0.05]),
                                           capsule_axis_dir=np.array([1.0, 0.0, 0.0])))
     view.update(snap, field_T=np.full(len(sp), 1e-3))
     np.testing.assert_allclose(view.capsule.node.position, snap.estimate.position)
@@ -530,7 +507,7 @@ def test_scene_follows_the_snapshot(server):
 def test_scene_arm_stands_on_the_given_base(server):
     base = np.array([0.1, -0.5, 0.0])
     view = SceneView(server.scene, grid_positions(), arm_base=base)
-    snap = make_snapshot()
+    snap = make_live_snapshot()
     view.update(snap)
     np.testing.assert_allclose(view.arm.joints["base"], base)
     np.testing.assert_allclose(view.arm.joints["magnet"], snap.actuator_actual)
@@ -545,7 +522,7 @@ def test_scene_trail_is_sent_every_few_updates_and_resets(server):
     from console.scene import TRAIL_EVERY_UPDATES
 
     view = SceneView(server.scene, grid_positions())
-    snap = make_snapshot()
+    snap = make_live_snapshot()
     est = snap.estimate
     for k in range(TRAIL_EVERY_UPDATES - 1):
         moved = replace(est, position=est.position + [0.002 * k, 0.0, 0.0])
@@ -573,7 +550,7 @@ def vtf_matrix(wxyz) -> np.ndarray:
 
 @pytest.fixture
 def console(server):
-    ctl = StandInController(make_snapshot(state=ControllerState.IDLE))
+    ctl = StandInController(make_live_snapshot(state=ControllerState.IDLE))
     con = build_console(server, ctl, sensor_positions=grid_positions(), start=False)
     yield con, ctl
     for ui in con.clients.values():
@@ -655,7 +632,7 @@ def test_console_on_a_readonly_feed(server):
         assert p.gui_mode.disabled and p.gui_estop.disabled and "Replay" in p.gui_banner.content
         with pytest.raises(TypeError):
             feed.push("not a snapshot")
-        feed.push(make_snapshot(travelled_m=0.1), field_T=np.full(80, 2e-4))
+        feed.push(make_live_snapshot(travelled_m=0.1), field_T=np.full(80, 2e-4))
         con.step()
         assert "Travelled: 100 mm" in con.status.gui_text.content
         assert feed.field_magnitudes().shape == (80,)
@@ -695,7 +672,7 @@ def test_field_tap_and_truth_merge():
     ctl = Ctl()
     src = InProcessSession(ctl, World())
     assert src.snapshot is None
-    ctl.snapshot = make_snapshot()
+    ctl.snapshot = make_live_snapshot()
     ctl.subs[0](ctl.snapshot)
     assert src.snapshot.truth is truth  # the one captured after the tick
     src.submit(Command(CommandKind.STOP))
@@ -811,7 +788,7 @@ class RecordingStandIn(StandInController):
 @pytest.fixture
 def live_console(server):
     """A console over a propelling stand-in whose snapshots are fresh (stamped now)."""
-    ctl = RecordingStandIn(make_snapshot(published_monotonic=time.monotonic()))
+    ctl = RecordingStandIn(make_live_snapshot(published_monotonic=time.monotonic()))
     con = build_console(server, ctl, sensor_positions=grid_positions(), start=False)
     yield con, ctl
     for ui in con.clients.values():
@@ -941,7 +918,7 @@ def test_a_replay_is_never_a_stopped_loop(server):
     feed = SnapshotFeed(grid_positions())
     con = Console(server, feed, sensor_positions=feed.sensor_positions)
     try:
-        feed.push(make_snapshot(published_monotonic=1.0))  # recorded long ago
+        feed.push(make_live_snapshot(published_monotonic=1.0))  # recorded long ago
         for _ in range(3):
             con.step()
         assert con.loop_age() is None and not con.alerts.gui_html.visible
@@ -950,7 +927,7 @@ def test_a_replay_is_never_a_stopped_loop(server):
 
 
 def test_a_failed_recording_is_notified_and_bannered_until_fine(server):
-    ctl = StandInController(make_snapshot(published_monotonic=time.monotonic()))
+    ctl = StandInController(make_live_snapshot(published_monotonic=time.monotonic()))
     ctl.recording_status = RecordingStatus(path="/tmp/rec/console-1.mcap")
     con = build_console(server, ctl, sensor_positions=grid_positions(), start=False)
     con.connect(a := StandInClient(440, server.gui))
@@ -1037,7 +1014,7 @@ def test_the_twist_latch_holds_until_acknowledged_and_the_gauge_scales_to_the_al
     from console.indicators import TwistAlarmLatch, roll_gauge_html
 
     latch = TwistAlarmLatch()
-    calm = make_snapshot(net_roll_turns=1.0, net_roll_alarm_turns=3.0,
+    calm = make_live_snapshot(net_roll_turns=1.0, net_roll_alarm_turns=3.0,
                          twist_alarm_action="unwind")
     assert not latch.observe(calm) and not latch.raised
     over = replace(calm, net_roll_turns=3.6, twist_alarm="unwinding")
@@ -1092,7 +1069,7 @@ def lost_estimate(snap: Snapshot) -> CapsuleEstimate:
 def test_a_lost_capsule_is_drawn_grey_where_last_located_and_never_raises(server):
     sp = grid_positions()
     view = SceneView(server.scene, sp)
-    snap = make_snapshot()
+    snap = make_live_snapshot()
     lost = replace(snap, estimate=lost_estimate(snap), state=ControllerState.PAUSED)
     view.update(lost)  # lost before it was ever located: nothing to draw, no exception
     assert view.lost and not view.capsule.node.visible and not view.lost_label.visible
@@ -1109,7 +1086,7 @@ def test_a_lost_capsule_is_drawn_grey_where_last_located_and_never_raises(server
 
 
 def test_the_console_shows_a_lost_capsule_as_lost(server):
-    snap = make_snapshot()
+    snap = make_live_snapshot()
     ctl = StandInController(replace(snap, estimate=lost_estimate(snap)))
     con = build_console(server, ctl, sensor_positions=grid_positions(), start=False)
     for _ in range(STATUS_EVERY_STEPS):
@@ -1157,7 +1134,7 @@ def test_the_uncertainty_ellipsoid_is_the_3_sigma_surface_of_the_covariance():
     m = np.einsum("ni,ij,nj->n", v.astype(float), np.linalg.inv(cov), v.astype(float))
     np.testing.assert_allclose(m, ELLIPSOID_SIGMAS**2, rtol=1e-4)
     assert f.max() < len(v)
-    est = make_snapshot().estimate
+    est = make_live_snapshot().estimate
     np.testing.assert_allclose(position_cov(replace(est, info={"position_cov_m2": cov})), cov)
     np.testing.assert_allclose(position_cov(est), np.eye(3) * est.position_std_m**2)
     assert position_cov(replace(est, position_std_m=math.nan)) is None  # nothing to draw
@@ -1170,7 +1147,7 @@ def test_the_scene_shows_the_truth_error_the_quality_and_the_tube_twist(server):
     n_pts = 60
     c = np.stack([np.linspace(-0.2, 0.2, n_pts), np.zeros(n_pts), np.full(n_pts, 0.05)], 1)
     view = SceneView(server.scene, sp, tube=(c, np.full(n_pts, 0.008)))
-    snap = make_snapshot()
+    snap = make_live_snapshot()
     p_true = snap.estimate.position + np.array([0.003, 0.004, 0.0])  # 5 mm off
     truth = make_truth(capsule_position_m=p_true, capsule_axis_dir=snap.heading, s_m=0.22,
                        twist_rad=math.pi)
@@ -1197,7 +1174,7 @@ def test_the_banner_keeps_its_height_whatever_the_alarms():
 
     heights = set()
     for extra in ((), ("one",), ("one", "two"), ("one", "two", "three", "four")):
-        text = state_banner_html(make_snapshot(), extra=extra)
+        text = state_banner_html(make_live_snapshot(), extra=extra)
         heights.add(re.search(r"height:(\d+)px", text).group(1))
     assert heights == {str(BANNER_PX)}
     assert alarm_lines(()) == ["", ""] and alarm_lines(("a",)) == ["a", ""]
@@ -1245,7 +1222,7 @@ def test_autopilot_html_shows_the_state_the_settings_and_the_latest_decisions_fi
 def test_the_holder_freezes_and_releases_auto_s_parameters_watchers_cannot(server, console):
     con, ctl = console
     params = OperatorParams(mode=Mode.AUTO)
-    ctl.snapshot = make_snapshot(params=params, autopilot=auto_status(frozen=()))
+    ctl.snapshot = make_live_snapshot(params=params, autopilot=auto_status(frozen=()))
     a, b = StandInClient(301, server.gui), StandInClient(302, server.gui)
     con.connect(a)
     con.connect(b)
@@ -1273,7 +1250,7 @@ def test_the_holder_freezes_and_releases_auto_s_parameters_watchers_cannot(serve
     pa.gui_freeze["theta_ar"].value = False
     assert ctl.commands[-1].params == {"unfreeze": ["theta_ar"]}
     # outside Auto the boxes are disabled for everyone
-    ctl.snapshot = make_snapshot(params=OperatorParams(mode=Mode.RRMA))
+    ctl.snapshot = make_live_snapshot(params=OperatorParams(mode=Mode.RRMA))
     for _ in range(STATUS_EVERY_STEPS):
         con.step()
     assert pa.gui_freeze["d"].disabled and "Auto is not active" in pa.gui_text.content
@@ -1283,7 +1260,7 @@ def test_the_holder_freezes_and_releases_auto_s_parameters_watchers_cannot(serve
 def test_in_auto_the_holder_s_sliders_show_what_auto_set_and_send_nothing(server, console):
     con, ctl = console
     params = OperatorParams(mode=Mode.AUTO)
-    ctl.snapshot = make_snapshot(params=params, autopilot=auto_status())
+    ctl.snapshot = make_live_snapshot(params=params, autopilot=auto_status())
     a = StandInClient(401, server.gui)
     con.connect(a)
     con.step()
@@ -1313,7 +1290,7 @@ def test_warnings_are_notified_once_per_code_not_per_text(console):
     back to the text without its numbers."""
     con, ctl = console
     con.connect(client := StandInClient(470, con.server.gui))
-    snap = make_snapshot(warnings=("Auto: d 150 → 140 mm", "Auto: θ_ar 90° → 120°",
+    snap = make_live_snapshot(warnings=("Auto: d 150 → 140 mm", "Auto: θ_ar 90° → 120°",
                                    "magnet height limited to 100 mm above the bed"),
                          warning_codes=("auto", "auto", "height_limited"))
     con.notifier.new(snap)
@@ -1321,6 +1298,6 @@ def test_warnings_are_notified_once_per_code_not_per_text(console):
     assert warned == ["Auto: d 150 → 140 mm", "magnet height limited to 100 mm above the bed"]
     con.notifier.new(replace(snap, warnings=("Auto: d 140 → 130 mm",), warning_codes=("auto",)))
     assert len([t for t, _ in client.notifications if t == "Warning"]) == 2  # persists
-    old = make_snapshot(warnings=("holding: localization not ok for 5 ticks",
+    old = make_live_snapshot(warnings=("holding: localization not ok for 5 ticks",
                                   "holding: localization not ok for 6 ticks"))
     assert len(set(warning_kinds(old))) == 1

@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 import pytest
-from conftest import StandInSession
+from conftest import StandInSession, make_live_snapshot
 
 from console.safety import LOOP_STALE_S, SafetyWatch
 from core.control_types import CommandKind, ControllerState
@@ -22,10 +22,8 @@ class Clock:
 
 
 def _watch(state=ControllerState.PROPELLING):
-    from test_console_panels import make_snapshot
-
     clock = Clock()
-    sess = StandInSession(make_snapshot(state=state, published_monotonic=clock.t))
+    sess = StandInSession(make_live_snapshot(state=state, published_monotonic=clock.t))
     said, alerts, records = [], {}, []
     w = SafetyWatch(sess, announce=lambda *a: said.append(a),
                     alert=lambda k, text: alerts.__setitem__(k, text),

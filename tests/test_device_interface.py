@@ -7,7 +7,7 @@ on a bench, the same classes run against the real devices:
   [RRMA_TEST_MOTOR_ID=1] pytest tests/test_device_interface.py -k Motor``
   (the motor must be free to turn a few degrees).
 
-Arm: :class:`SimArm`, :class:`UR5Arm` through the ur_rtde stand-in of test_ur5, and
+Arm: :class:`SimArm`, :class:`UR5Arm` through the ur_rtde stand-in (helpers_ur), and
 :class:`UR5Arm` through the real ur_rtde client against the UR controller emulator
 (hardware/sim/ur_controller.py, its own process on a loopback address of its own).
 Array: :class:`SimMagnetometerArray` and :class:`SerialMagnetometerArray` fed by the
@@ -24,6 +24,7 @@ import uuid
 import can
 import numpy as np
 import pytest
+from helpers_ur import ARM_TOML, FakeControl, FakeDashboard, FakeReceive, FakeRobot, start_pose
 
 from core.types import MagFrame
 from hardware.array_link import SerialMagnetometerArray, SimulatedBoard, loopback_pair
@@ -47,18 +48,6 @@ from hardware.sim.arm import SimArm
 from hardware.sim.array import ArrayErrors, SimMagnetometerArray
 from hardware.sim.motor_model import MotorModel
 from hardware.sim.sources import FieldSources
-
-try:  # the ur_rtde stand-in lives with the UR5 driver's own tests
-    from test_ur5 import ARM_TOML, FakeControl, FakeDashboard, FakeReceive, FakeRobot, start_pose
-except ImportError:  # tests/ as a package
-    from tests.test_ur5 import (
-        ARM_TOML,
-        FakeControl,
-        FakeDashboard,
-        FakeReceive,
-        FakeRobot,
-        start_pose,
-    )
 
 # =========================================================================================
 # Motor

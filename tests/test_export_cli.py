@@ -8,15 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers_recording import make_recorded_snapshot, record_session
 
 from core.cli import export
 from core.layout import grid_positions
 from core.recording import Recorder, RecordingReader
-
-try:  # tests/ as a package or as a rootdir-relative folder
-    from tests.test_recording import make_snapshot, record_session
-except ImportError:
-    from test_recording import make_snapshot, record_session
 
 
 def _read_csv(path):
@@ -105,7 +101,7 @@ def test_errors_exit_nonzero_with_one_line(tmp_path, capsys):
     # a recording without frames cannot become a localization input
     empty = tmp_path / "e.mcap"
     with Recorder(empty) as rec:
-        rec.write_snapshot(make_snapshot(0))
+        rec.write_snapshot(make_recorded_snapshot(0))
     assert export.main([str(empty), "--npz", str(tmp_path / "e.npz")]) == 2
     assert "/array/frame" in capsys.readouterr().err
 
@@ -166,7 +162,7 @@ def test_a_damaged_recording_is_exported_as_far_as_it_can_be_read(tmp_path, caps
     src = tmp_path / "s.mcap"
     with Recorder(src) as rec:
         for k in range(30):
-            rec.write_snapshot(make_snapshot(k))
+            rec.write_snapshot(make_recorded_snapshot(k))
             if k % 10 == 9 and k < 29:  # closing flushes the last (with the end's log line)
                 rec.flush()
     with RecordingReader(src) as rd:

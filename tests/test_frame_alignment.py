@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 import pytest
-from test_controller import PERIOD, make, run, start_propelling
+from helpers_controller import PERIOD, make, run, start_propelling
 
 from core import actuation
 from core.controller.actuator_history import ActuatorHistory

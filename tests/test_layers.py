@@ -12,6 +12,11 @@ Layer order: ``core`` < ``hardware`` < ``console`` < ``bench`` (tests may import
   ``from hardware.sim import SimWorld`` → ``hardware.sim``), not to the parent packages
   Python also initialises: a package's ``__init__`` that re-exports its submodules is
   not a cycle with them.
+
+And the tests' own rule: **no test module imports another.** A helper shared by test
+modules lives in ``tests/conftest.py`` or a ``tests/helpers_*.py`` module, never in a
+``test_*.py`` that others import (pytest would then collect and run its tests twice, and
+a rename there breaks modules nobody looked at).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+TESTS = ROOT / "tests"
 #: the project's packages, lowest layer first
 LAYERS = ("core", "hardware", "console", "bench")
 
@@ -186,6 +192,46 @@ def _where(imp: Import, known: dict[str, Path], root: Path) -> str:
     return f"{known[imp.source].relative_to(root)}:{imp.line}"
 
 
+def _names_a_test_module(name: str) -> bool:
+    """``test_x``, ``test_x.y``, ``tests.test_x`` (dotted): a test module of tests/."""
+    parts = name.split(".")
+    if parts[0] == "tests":
+        parts = parts[1:]
+    return bool(parts) and parts[0].startswith("test_")
+
+
+def _imported_names(node: ast.AST) -> list[str]:
+    """The dotted names an import statement, or an ``importlib.import_module``/
+    ``__import__`` call of a literal, may bring in (a relative import's names as if
+    from tests/ itself, the folder being flat)."""
+    if isinstance(node, ast.Import):
+        return [alias.name for alias in node.names]
+    if isinstance(node, ast.ImportFrom):
+        base = node.module or ""
+        subs = [f"{base}.{a.name}" if base else a.name for a in node.names]
+        return [base, *subs] if base else subs
+    if isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant):
+        func = node.func
+        name = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", "")
+        if name in ("import_module", "__import__") and isinstance(node.args[0].value, str):
+            return [node.args[0].value]
+    return []
+
+
+def imports_of_test_modules(folder: Path) -> list[str]:
+    """``file:line: imports name`` for every import, at any depth, of a test module
+    (``test_*``) by a module of ``folder`` (test modules, conftest, helpers)."""
+    found = []
+    for path in sorted(folder.glob("*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        for node in ast.walk(tree):
+            for name in _imported_names(node):
+                if _names_a_test_module(name):
+                    found.append(f"{path.name}:{node.lineno}: imports {name}")
+                    break
+    return sorted(found, key=lambda w: (w.split(":")[0], int(w.split(":")[1])))
+
+
 # ---------------------------------------------------------------------------
 # the project
 # ---------------------------------------------------------------------------
@@ -209,6 +255,13 @@ def test_no_import_cycles():
     cycles = import_cycles(import_graph(ROOT))
     assert not cycles, "import cycles:\n" + "\n".join(
         "  " + " -> ".join(c) for c in cycles)
+
+
+def test_no_test_module_imports_another():
+    assert len(list(TESTS.glob("test_*.py"))) > 40  # the walk found the suite
+    bad = imports_of_test_modules(TESTS)
+    assert not bad, ("test modules imported (move the helper to tests/conftest.py or a "
+                     "tests/helpers_*.py):\n" + "\n".join("  " + b for b in bad))
 
 
 # ---------------------------------------------------------------------------
@@ -276,3 +329,26 @@ def test_the_checker_resolves_relative_and_package_imports(tmp_path):
 @pytest.mark.parametrize("layer", LAYERS)
 def test_layer_of_names_the_top_package(layer):
     assert LAYERS[layer_of(f"{layer}.some.module")] == layer
+
+
+def test_the_checker_finds_a_test_module_imported_in_every_form(tmp_path):
+    files = {
+        "test_a.py": "def f():\n    from test_b import make\n",
+        "test_b.py": "try:\n    from tests.test_c import X\nexcept ImportError:\n    pass\n",
+        "test_c.py": "import test_a as a\nfrom tests import test_b\n",
+        "test_d.py": "from . import test_a\nimport importlib\nimportlib.import_module('test_c')\n",
+        "helpers_x.py": "from test_a import f\n",
+        "test_ok.py": ("from conftest import wait_for\nfrom helpers_x import make\n"
+                       "from core.selfcal import test_statistic\nimport pytest\n"),
+    }
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+    assert imports_of_test_modules(tmp_path) == [
+        "helpers_x.py:1: imports test_a",
+        "test_a.py:2: imports test_b",
+        "test_b.py:2: imports tests.test_c",
+        "test_c.py:1: imports test_a",
+        "test_c.py:2: imports tests.test_b",
+        "test_d.py:1: imports test_a",
+        "test_d.py:3: imports test_c",
+    ]

@@ -14,24 +14,22 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import make_truth
-
-from core.control_types import (
-    AutoPhase,
-    AutopilotLogEntry,
-    AutopilotStatus,
-    Command,
-    CommandKind,
-    ControllerState,
-    ForceSplit,
-    OperatorParams,
-    Snapshot,
+from helpers_recording import (
+    assert_autopilot_equal,
+    assert_forces_equal,
+    assert_snapshot_equal,
+    make_autopilot,
+    make_forces,
+    make_frame,
+    make_recorded_snapshot,
+    record_session,
 )
+
+from core.control_types import Command, CommandKind, ForceSplit
 from core.layout import grid_positions
 from core.recording import (
     FORMAT,
@@ -47,177 +45,9 @@ from core.recording import (
     snapshot_messages,
 )
 from core.schedules import Mode, ScheduleParams
-from core.types import CapsuleEstimate, MagFrame, SensorCalibration, SimTruth
+from core.types import MagFrame, SimTruth
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-# ----------------------------------------------------------------- fixtures
-
-
-def make_frame(k: int, rng: np.random.Generator, n: int = 80) -> MagFrame:
-    valid = np.ones(n, bool)
-    valid[k % n] = False
-    return MagFrame(seq=k, t=k * 0.01, readings=rng.normal(0.0, 4e-5, (n, 3)), valid=valid)
-
-
-def make_forces(k: int) -> ForceSplit | None:
-    """None before the first pose (k = 0); every third without its θ_ax (as written by
-    tools that did not record it)."""
-    if k == 0:
-        return None
-    return ForceSplit(np.array([0.1, 0.001 * k, 0]), np.array([0.0, 0.01, 1e-23]),
-                      np.array([0, 0, -1.0 - 0.01 * k]),
-                      math.nan if k % 3 == 1 else 0.1 * k + 0.3)
-
-
-def make_autopilot(k: int) -> AutopilotStatus | None:
-    """Mode Auto's status from k = 20 on (none before), its speed unknown at first."""
-    if k < 20:
-        return None
-    return AutopilotStatus(
-        log=tuple(AutopilotLogEntry(0.01 * j + 0.005, f"event {j}: θ_ar 90° → 105°")
-                  for j in range(min(8, k - 20))),
-        events=k - 20, phase=(AutoPhase.CLIMB, AutoPhase.PROBE, AutoPhase.ONE_WAY_TURN)[k % 3],
-        frozen=("d",) if k % 2 else (), ranges={"speed": (0.5, 10.0)} if k > 30 else {},
-        speed_m_s=None if k == 20 else 1.0e-4 * k + 1.0e-6 / 3,
-        probe="theta_ar" if k % 3 == 1 else None, recovery_step=k % 5, pole_slips=k // 7,
-        relaxed=k // 11, operator_requests=k // 13, changes=k - 19,
-        decision_s_mean=3.0e-5 + 1e-7 / 7 * k, decision_s_max=2.5e-4 + 1e-8 * k,
-        decision_ticks=100 * k, decision_ticks_over_0_1ms=k // 4)
-
-
-def make_snapshot(k: int) -> Snapshot:
-    t = k * 0.01
-    est = CapsuleEstimate(
-        t=t,
-        position=np.array([0.001 * k, -0.02, 0.1]),
-        moment_dir=np.array([0.0, math.cos(k), math.sin(k)]),
-        axis=None if k < 3 else np.array([1.0, 0.0, 0.0]),
-        moment=0.93,
-        residual_rms_T=1e-7 * (1 + k % 3),
-        position_std_m=1e-3,
-        ok=k % 7 != 0,
-        info={"iterations": k % 4},
-    )
-    return Snapshot(
-        t=t,
-        tick=k,
-        state=ControllerState.PROPELLING if k < 40 else ControllerState.FAULT,
-        reason="" if k < 40 else "arm: protective stop",
-        params=OperatorParams(mode=Mode.CRMA if k > 20 else Mode.RRMA, alpha=0.1 + 0.001 * k),
-        estimate=None if k % 5 == 4 else est,
-        heading=np.array([1.0, 0.0, 0.0]),
-        actuator_target=np.array([0.001 * k, 0.0, 0.25]),
-        actuator_axis=np.array([1.0, 0.0, 0.0]),
-        theta_ax=0.1 * k,
-        actuator_actual=None if k == 0 else np.array([0.001 * k, 0.0, 0.2499]),
-        motor_angle_deg=None if k == 0 else 5.0 * k,
-        travelled_m=0.0005 * k,
-        speed_m_s=0.0025,
-        net_roll_turns=0.01 * k,
-        forces=make_forces(k),
-        faults=() if k < 40 else ("arm: protective stop",),
-        warnings=("slow",) if k == 3 else (),
-        tick_ms=0.8,
-        loop_hz=100.0,
-        truth=make_truth(t_s=t, capsule_position_m=[0.001 * k, -0.02, 0.1],
-                         capsule_moment_dir=[0.0, math.cos(k), math.sin(k)],
-                         twist_rad=math.radians(0.5 * k), lag_rad=math.nan if k == 5 else 0.1,
-                         pole_slip_count=k // 20, finished=k == 59),
-        autopilot=make_autopilot(k),
-        autopilot_events=("event",) if k == 25 else (),
-    )
-
-
-def record_session(path: Path, n: int = 60, **kw) -> tuple[list[MagFrame], list[Snapshot]]:
-    rng = np.random.default_rng(1)
-    frames, snaps = [], []
-    rec = Recorder(path, metadata={"operator": "test"}, **kw)
-    rec.write_layout(
-        grid_positions(),
-        background=np.full((80, 3), 2e-5),
-        calibration=SensorCalibration.identity(80),
-        capsule_moment=0.93,
-        actuator_moment=67.7,
-        period=0.01,
-    )
-    rec.write_config({"world": {"tube": "colon155", "seed": 3}, "alpha_deg": 10.0})
-    line = np.linspace(0.0, 0.15, 31)
-    rec.write_geometry(arm_base=[0.45, 0.35, 0.0],
-                       tube=(np.stack([line - 0.05, 0 * line - 0.02, 0 * line + 0.1], 1),
-                             np.full(31, 0.012)))
-    for k in range(n):
-        f = make_frame(k, rng)
-        s = make_snapshot(k)
-        rec.write_frame(f, actuator_position=[0.001 * k, 0, 0.25], actuator_moment=[0, 0, 67.7])
-        rec.write_snapshot(s)
-        if k == 10:
-            rec.write_command(
-                Command(CommandKind.SET_PARAMS, {"alpha": 0.2, "mode": Mode.CRMA}, "ws:client-7")
-            )
-        if k == 30:
-            rec.write_event("note", {"text": "operator pressed pause"})
-        frames.append(f)
-        snaps.append(s)
-    st = rec.close()
-    assert st["error"] is None and st["dropped"] == 0
-    return frames, snaps
-
-
-def _vec_equal(a, b) -> bool:
-    if a is None or b is None:
-        return a is None and b is None
-    return np.array_equal(np.asarray(a, float), np.asarray(b, float))
-
-
-def assert_forces_equal(a: ForceSplit | None, b: ForceSplit | None) -> None:
-    if a is None or b is None:
-        assert a is None and b is None
-        return
-    for name in ("f_p", "f_l", "f_r"):
-        assert _vec_equal(getattr(a, name), getattr(b, name)), name
-    assert a.theta_ax == b.theta_ax or (math.isnan(a.theta_ax) and math.isnan(b.theta_ax))
-
-
-#: AutopilotStatus fields recorded in other units (mm/s, ms): back in SI within an ulp
-_CONVERTED = ("speed_m_s", "decision_s_mean", "decision_s_max")
-
-
-def assert_autopilot_equal(a: AutopilotStatus | None, b: AutopilotStatus | None) -> None:
-    if a is None or b is None:
-        assert a is None and b is None
-        return
-    for name in _CONVERTED:
-        va, vb = getattr(a, name), getattr(b, name)
-        assert (va is None and vb is None) or vb == pytest.approx(va, rel=1e-15, abs=0), name
-    assert replace(a, **{n: None for n in _CONVERTED}) == replace(b, **{n: None
-                                                                       for n in _CONVERTED})
-    assert isinstance(b.phase, AutoPhase) and all(isinstance(e, AutopilotLogEntry)
-                                                  for e in b.log)
-
-
-def assert_snapshot_equal(a: Snapshot, b: Snapshot) -> None:
-    assert a.t == b.t and a.tick == b.tick and a.state == b.state and a.reason == b.reason
-    assert a.params == b.params
-    for name in ("heading", "actuator_target", "actuator_axis", "actuator_actual"):
-        assert _vec_equal(getattr(a, name), getattr(b, name)), name
-    assert a.theta_ax == b.theta_ax and a.motor_angle_deg == b.motor_angle_deg
-    assert (a.travelled_m, a.speed_m_s, a.net_roll_turns) == (
-        b.travelled_m, b.speed_m_s, b.net_roll_turns)
-    assert_forces_equal(a.forces, b.forces)
-    assert_autopilot_equal(a.autopilot, b.autopilot)
-    assert a.autopilot_events == b.autopilot_events
-    assert a.faults == b.faults and a.warnings == b.warnings
-    assert a.truth == b.truth
-    if a.estimate is None:
-        assert b.estimate is None
-    else:
-        ea, eb = a.estimate, b.estimate
-        assert ea.t == eb.t and ea.ok == eb.ok and ea.moment == eb.moment
-        for name in ("position", "moment_dir", "axis"):
-            assert _vec_equal(getattr(ea, name), getattr(eb, name)), name
-        assert ea.residual_rms_T == eb.residual_rms_T and ea.info == eb.info
 
 
 # ------------------------------------------------------------------- tests
@@ -342,7 +172,7 @@ def test_schemas_are_json_schema_and_messages_conform(tmp_path):
 
 def test_snapshot_split_is_invertible():
     for k in (0, 3, 4, 41):
-        s = make_snapshot(k)
+        s = make_recorded_snapshot(k)
         msgs = dict(snapshot_messages(s))
         json.dumps(msgs, allow_nan=False)
         assert_snapshot_equal(s, snapshot_from_messages(msgs))
@@ -378,7 +208,7 @@ def test_a_recording_gives_back_the_worlds_truth(tmp_path):
                 tr = dataclasses.replace(tr, lag_rad=math.nan,
                                          magnetic_force_N=[0.0, math.nan, 0.0])
             truths.append(tr)
-            rec.write_snapshot(dataclasses.replace(make_snapshot(k), truth=tr))
+            rec.write_snapshot(dataclasses.replace(make_recorded_snapshot(k), truth=tr))
     with RecordingReader(path) as rd:
         got = [s.truth for s in rd.snapshots()]
         msgs = [m.data for m in rd.iter("/sim/truth")]
@@ -407,7 +237,7 @@ def test_typed_forces_and_autopilot_are_recorded_in_their_json_form_as_before():
     as the dicts they replaced were: the same keys in the same order, the autopilot's
     speed in mm/s, its decision times in ms, its log as [t, text] pairs."""
     k = 41
-    s = make_snapshot(k)
+    s = make_recorded_snapshot(k)
     state = dict(snapshot_messages(s))["/controller/state"]
     f = make_forces(k)
     assert list(state["forces"]) == ["f_p", "f_l", "f_r", "theta_ax"]
@@ -425,10 +255,10 @@ def test_typed_forces_and_autopilot_are_recorded_in_their_json_form_as_before():
         "decision_ticks_over_0_1ms": a.decision_ticks_over_0_1ms}
     assert list(state["autopilot"]) == list(legacy) and state["autopilot"] == legacy
     # none: {} and null as before; a θ_ax not known is left out, not null
-    early = dict(snapshot_messages(make_snapshot(0)))["/controller/state"]
+    early = dict(snapshot_messages(make_recorded_snapshot(0)))["/controller/state"]
     assert early["forces"] == {} and early["autopilot"] is None
-    assert "theta_ax" not in dict(snapshot_messages(make_snapshot(4)))["/controller/state"][
-        "forces"]
+    fourth = dict(snapshot_messages(make_recorded_snapshot(4)))["/controller/state"]
+    assert "theta_ax" not in fourth["forces"]
     json.dumps(state, allow_nan=False)
 
 
@@ -533,7 +363,7 @@ def chunked(tmp_path_factory):
         rec.write_layout(grid_positions(), capsule_moment=0.93)
         for k, f in enumerate(frames):
             rec.write_frame(f)
-            rec.write_snapshot(make_snapshot(k))
+            rec.write_snapshot(make_recorded_snapshot(k))
             if k % 10 == 9 and k < 99:  # the last chunk: closing flushes it (with the
                 rec.flush()                 # log line that the recording ended)
     chunks = _chunks_in_file_order(path)
@@ -735,7 +565,7 @@ def test_unwritable_folder_sets_error_and_never_raises(tmp_path):
     # the control loop keeps calling; nothing raises, nothing is queued
     for k in range(50):
         assert rec.write_frame(make_frame(k, rng)) is False
-        assert rec.write_snapshot(make_snapshot(k)) is False
+        assert rec.write_snapshot(make_recorded_snapshot(k)) is False
     assert rec.write_event("x", {}) is False
     st = rec.close()
     assert rec.close() == st  # idempotent
@@ -751,7 +581,7 @@ def test_disk_full_stops_recording_without_raising():
     k = 0
     while rec.error is None and time.monotonic() < deadline:
         rec.write_frame(make_frame(k, rng))
-        rec.write_snapshot(make_snapshot(k))
+        rec.write_snapshot(make_recorded_snapshot(k))
         k += 1
         time.sleep(0.001)
     assert rec.error is not None and "No space left" in rec.error
@@ -806,7 +636,7 @@ def test_disk_full_mid_session_is_reported_within_one_flush_interval(tmp_path, m
             disks[0].full.set()
             t_full = time.monotonic()
         rec.write_frame(make_frame(k, rng))
-        rec.write_snapshot(make_snapshot(k))
+        rec.write_snapshot(make_recorded_snapshot(k))
         k += 1
         time.sleep(0.01)
     assert called and t_full is not None, "on_error never called"

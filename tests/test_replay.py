@@ -4,14 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers_recording import make_frame, make_recorded_snapshot, record_session
 
 from console.replay import ReplayFeed, ReplaySource
 from core.recording import RecordingReader
-
-try:  # tests/ as a package or as a rootdir-relative folder
-    from tests.test_recording import make_frame, make_snapshot, record_session
-except ImportError:
-    from test_recording import make_frame, make_snapshot, record_session
 
 
 class FakeClock:
@@ -230,7 +226,7 @@ def _record_with_calibration(path, calibration, n_frames: int = 3):
     for k in range(n_frames):
         f = make_frame(k, rng)
         rec.write_frame(f, actuator_position=[0, 0, 0.25], actuator_moment=[0, 0, 67.7])
-        rec.write_snapshot(make_snapshot(k))
+        rec.write_snapshot(make_recorded_snapshot(k))
         frames.append(f)
     rec.close()
     return frames

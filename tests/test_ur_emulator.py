@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 import pytest
+from helpers_ur import ARM_TOML
 
 from hardware.base import DeviceFault, DeviceUnavailable, EmergencyStop, ProtectiveStop
 from hardware.sim import ur_kinematics as kin
@@ -28,11 +29,6 @@ from hardware.sim.ur_controller import (
     _Trapezoid,
     free_loopback_host,
 )
-
-try:
-    from test_ur5 import ARM_TOML
-except ImportError:  # tests/ as a package
-    from tests.test_ur5 import ARM_TOML
 
 # =========================================================================================
 # The core, stepped by hand (no sockets, no processes)
