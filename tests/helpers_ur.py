@@ -1,7 +1,7 @@
 """A stand-in for ur_rtde's control, receive and dashboard interfaces (shared by the UR5
 driver, config, back-to-back interface and emulator tests): one :class:`FakeRobot`
 holding the state, the interfaces recording every call on it, and a config and start
-pose for :class:`hardware.ur5.UR5Arm`.
+pose for :class:`hardware.ur5.UR5Arm`, and a wait that polls an arm at its own pace.
 
 Import as ``from helpers_ur import FakeRobot, ...`` (tests/ is on sys.path under pytest).
 """
@@ -9,6 +9,7 @@ Import as ``from helpers_ur import FakeRobot, ...`` (tests/ is on sys.path under
 from __future__ import annotations
 
 import numpy as np
+from conftest import wait_for
 
 from core.actuation import rot_x
 from core.frames import axis_frame, make_transform, transform_to_pose
@@ -171,3 +172,11 @@ def start_pose(cfg, p=P0, axis=AXIS0, roll=0.3):
     """TCP pose (magnet frame in the base frame) for a bed pose with a given roll."""
     T_bed_mag = make_transform(axis_frame(axis) @ rot_x(roll), p)
     return transform_to_pose(np.linalg.inv(cfg.T_bed_base) @ T_bed_mag)
+
+
+def wait_for_arm(predicate, what: str, timeout: float = 30.0):
+    """conftest's ``wait_for`` polling every 5 ms: a predicate reading a
+    :class:`hardware.ur5.UR5Arm`'s state or status feeds its RTDE watchdog (as the
+    controller's 100 Hz reads do), so a coarser poll could starve the watchdog it waits on.
+    ``timeout`` (s) only ends a hung test."""
+    return wait_for(predicate, timeout, what, interval=0.005)

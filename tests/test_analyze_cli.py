@@ -13,7 +13,6 @@ import json
 import math
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -325,10 +324,13 @@ def test_json_to_file(tmp_path, capsys):
         (["volvulus", "--json", "/nonexistent-rrma/v.json"], "--json", "does not exist"),
     ],
 )
-def test_bad_input_exits_with_one_line(capsys, argv, flag, allowed):
-    t0 = time.perf_counter()
-    rc, out, err = _run(argv + ["--json", "-"], capsys)
-    assert time.perf_counter() - t0 < 1.0  # checked before any work
+def test_bad_input_exits_with_one_line(capsys, monkeypatch, argv, flag, allowed):
+    def refuse(*_a, **_k):
+        raise AssertionError("the analysis started before the flags were checked")
+
+    for work in ("forces_over_revolution", "volvulus_analysis"):  # what the runs compute
+        monkeypatch.setattr(analysis, work, refuse)
+    rc, out, err = _run(argv + ["--json", "-"], capsys)  # checked before any work
     assert rc == 2
     assert out == ""
     lines = err.strip().splitlines()

@@ -1,12 +1,12 @@
 """Every numeric flag of rrma-analyze, rrma-bench and rrma-hw has a stated range (in its
 --help, with the unit) and every output path is checked, before any work starts: a bad
 value is one line naming the flag, the value and the range, exit status 2, no traceback,
-within a second (core.cli.args)."""
+and no subcommand's run begun (core.cli.args)."""
 
 from __future__ import annotations
 
 import argparse
-import time
+import importlib
 
 import pytest
 
@@ -40,7 +40,10 @@ def _actions():
 
 #: the one numeric flag checked in run() instead (tests/test_localization.py builds the
 #: parser itself and expects run() to reject --seconds); its help still states the range
-CHECKED_IN_RUN = {("rrma-bench localization", "--seconds")}
+#: flags a subcommand's run() checks itself (a ValueError naming the flag, before its
+#: work), not the parser → the function that does that run's work (module, name)
+CHECKED_IN_RUN = {("rrma-bench localization", "--seconds"):
+                  ("hardware.sim.recording_npz", "simulate_run")}
 
 
 @pytest.mark.parametrize("parser, action", _actions())
@@ -57,13 +60,37 @@ def test_every_numeric_flag_states_its_range(parser, action):
         assert action.type not in (int, float) or (name, flag) in CHECKED_IN_RUN, flag
 
 
-def _bench(argv, capsys):
-    bench.build_parser()  # imports done: time the parse and the checks only
-    t0 = time.perf_counter()
+def _refuse_work(*_a, **_k):
+    raise AssertionError("the work started before the flags were checked")
+
+
+def _bench(argv, capsys, monkeypatch):
+    """rrma-bench on ``argv``, every subcommand's run() watched and the work of the runs
+    that check flags themselves refused: (exit status, stdout, stderr, the subcommands
+    whose run() was entered)."""
+    _parser, modules = bench.build_parser()
+    entered: list[str] = []
+
+    def watched(name, run):
+        def run_watched(args):
+            entered.append(name)
+            return run(args)
+        return run_watched
+
+    for name, mod in modules.items():
+        monkeypatch.setattr(mod, "run", watched(name, mod.run))
+    for module, work in CHECKED_IN_RUN.values():
+        monkeypatch.setattr(importlib.import_module(module), work, _refuse_work)
     rc = bench.main(argv)
-    dt = time.perf_counter() - t0
     out, err = capsys.readouterr()
-    return rc, out, err, dt
+    return rc, out, err, entered
+
+
+def _nothing_ran(argv, entered) -> bool:
+    """No run() began, or only the one that checks this flag itself (its work refused)."""
+    if (f"rrma-bench {argv[0]}", argv[1]) in CHECKED_IN_RUN:
+        return entered == [argv[0]]
+    return entered == []
 
 
 @pytest.mark.parametrize(
@@ -121,13 +148,13 @@ def _bench(argv, capsys):
                                                "[1, 3600] s"),
     ],
 )
-def test_bench_numbers_out_of_range(argv, expect, capsys):
-    rc, out, err, dt = _bench(argv + (["--no-progress"] if argv[0] in (
-        "sim", "propulsion", "sweep", "realtime") else []), capsys)
+def test_bench_numbers_out_of_range(argv, expect, capsys, monkeypatch):
+    rc, out, err, entered = _bench(argv + (["--no-progress"] if argv[0] in (
+        "sim", "propulsion", "sweep", "realtime") else []), capsys, monkeypatch)
     assert rc == 2 and out == ""
     assert err.count("\n") == 1 and "Traceback" not in err, err
     assert err.startswith(f"rrma-bench {argv[0]}: error: argument ") and expect in err, err
-    assert dt < 1.0  # nothing ran
+    assert _nothing_ran(argv, entered), entered
 
 
 @pytest.fixture
@@ -160,13 +187,14 @@ def a_file(tmp_path):
         (["console-rate", "--json", f"{NOWHERE}/c.json"], "--json: cannot write"),
     ],
 )
-def test_bench_paths_checked_before_the_run(argv, expect, capsys, a_file, tmp_path):
+def test_bench_paths_checked_before_the_run(argv, expect, capsys, monkeypatch, a_file,
+                                            tmp_path):
     fill = {"file": str(a_file), "dir": str(tmp_path)}
     argv = [a.format(**fill) for a in argv]
-    rc, out, err, dt = _bench(argv, capsys)
+    rc, out, err, entered = _bench(argv, capsys, monkeypatch)
     assert rc == 2 and out == "" and "Traceback" not in err
     assert err.count("\n") == 1 and expect.format(**fill) in err, err
-    assert dt < 1.0
+    assert _nothing_ran(argv, entered), entered
     assert a_file.read_text() == "keep me\n"
 
 

@@ -51,7 +51,7 @@ def test_commands_reach_the_loop_and_the_snapshots_come_back(proc):
     snap = proc.snapshot
     assert snap.truth is not None and math.isfinite(snap.truth.twist_rad)  # the truth rides
     assert proc.field_magnitudes().shape == (len(proc.sensor_positions),)
-    stats = wait_for(proc.loop_stats, 5, "the runner's statistics")
+    stats = wait_for(proc.loop_stats, 20, "the runner's statistics")
     assert stats["period_s"] == pytest.approx(0.01) and stats["ticks"] > 0
     assert 0.0 < proc.age_s() < 1.0
 
@@ -59,14 +59,14 @@ def test_commands_reach_the_loop_and_the_snapshots_come_back(proc):
 def test_emergency_stop_latches_queued_or_direct(proc):
     wait_for(lambda: proc.snapshot is not None, 60, "the first snapshot")
     proc.submit(Command(CommandKind.ESTOP, client="test"))
-    wait_for(lambda: proc.snapshot.state == ControllerState.ESTOP, 5, "E-stop")
+    wait_for(lambda: proc.snapshot.state == ControllerState.ESTOP, 20, "E-stop")
     proc.submit(Command(CommandKind.RESET, client="test"))
-    wait_for(lambda: proc.snapshot.state == ControllerState.IDLE, 5, "reset")
+    wait_for(lambda: proc.snapshot.state == ControllerState.IDLE, 20, "reset")
     proc.emergency_stop_now("test (direct)")  # from the command thread, not the loop
-    wait_for(lambda: proc.snapshot.state == ControllerState.ESTOP, 5, "direct E-stop")
+    wait_for(lambda: proc.snapshot.state == ControllerState.ESTOP, 20, "direct E-stop")
     assert "test (direct)" in proc.snapshot.reason
     proc.submit(Command(CommandKind.RESET, client="test"))
-    wait_for(lambda: proc.snapshot.state == ControllerState.IDLE, 5, "reset")
+    wait_for(lambda: proc.snapshot.state == ControllerState.IDLE, 20, "reset")
 
 
 def test_reset_world_builds_a_fresh_system(proc):

@@ -787,8 +787,9 @@ class RecordingStandIn(StandInController):
 
 @pytest.fixture
 def live_console(server):
-    """A console over a propelling stand-in whose snapshots are fresh (stamped now)."""
-    ctl = RecordingStandIn(make_live_snapshot(published_monotonic=time.monotonic()))
+    """A console over a propelling stand-in whose snapshots are fresh (stamped at every
+    read, as a running loop publishes: however slowly the machine runs the test)."""
+    ctl = RecordingStandIn(make_live_snapshot(), alive=True)
     con = build_console(server, ctl, sensor_positions=grid_positions(), start=False)
     yield con, ctl
     for ui in con.clients.values():
@@ -895,6 +896,7 @@ def test_a_stopped_loop_raises_the_banner_and_estop_goes_to_the_devices(server, 
     click(panel.gui_estop)  # loop alive: the command goes through the loop
     assert ctl.kinds() == [CommandKind.ESTOP] and ctl.direct_estops == []
     # the loop stops publishing: its last snapshot ages
+    ctl.alive = False
     ctl.snapshot = replace(ctl.snapshot, published_monotonic=time.monotonic() - 0.5)
     con.step()
     assert con.loop_stopped() and not con.alerts.gui_html.visible  # one step: not yet
@@ -909,7 +911,7 @@ def test_a_stopped_loop_raises_the_banner_and_estop_goes_to_the_devices(server, 
     click(con.control_panel(431).gui_estop)
     assert ctl.direct_estops == ["Console 431", "Console 432"]
     # the loop is back: banner cleared
-    ctl.snapshot = replace(ctl.snapshot, published_monotonic=time.monotonic())
+    ctl.alive = True
     con.step()
     assert not con.alerts.gui_html.visible and not con.alerts.lines
 
@@ -927,7 +929,7 @@ def test_a_replay_is_never_a_stopped_loop(server):
 
 
 def test_a_failed_recording_is_notified_and_bannered_until_fine(server):
-    ctl = StandInController(make_live_snapshot(published_monotonic=time.monotonic()))
+    ctl = StandInController(make_live_snapshot(), alive=True)  # a running loop
     ctl.recording_status = RecordingStatus(path="/tmp/rec/console-1.mcap")
     con = build_console(server, ctl, sensor_positions=grid_positions(), start=False)
     con.connect(a := StandInClient(440, server.gui))

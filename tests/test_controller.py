@@ -163,20 +163,20 @@ def test_a_dead_motor_never_delays_the_arm_stop():
     arm_stop, motor_stop = arm._stop, motor.stop
 
     def slow_motor_stop():
-        order.append(("motor", time.perf_counter()))
-        time.sleep(0.2)
+        order.append("motor")
+        time.sleep(0.2)  # the stand-in of a silent motor: blocks for its timeout
         motor_stop()
         raise DeviceTimeout("no reply within 200 ms")
 
     def arm_stop_logged():
-        order.append(("arm", time.perf_counter()))
+        order.append("arm")
         arm_stop()
 
     arm._stop, motor.stop = arm_stop_logged, slow_motor_stop
-    t0 = time.perf_counter()
     c.safe_stop("test")
-    assert order[0][0] == "arm" and order[0][1] - t0 < 0.01
-    assert [d for d, _ in order] == ["arm", "motor"] and c.state == S.FAULT
+    # the arm's stop was commanded before the motor's began: nothing the motor does can
+    # delay it (the order of the calls, whatever the machine's speed)
+    assert order == ["arm", "motor"] and c.state == S.FAULT
 
 
 def test_operator_lost_pauses_propulsion_and_needs_an_explicit_start():

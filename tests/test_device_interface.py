@@ -24,7 +24,15 @@ import uuid
 import can
 import numpy as np
 import pytest
-from helpers_ur import ARM_TOML, FakeControl, FakeDashboard, FakeReceive, FakeRobot, start_pose
+from helpers_ur import (
+    ARM_TOML,
+    FakeControl,
+    FakeDashboard,
+    FakeReceive,
+    FakeRobot,
+    start_pose,
+    wait_for_arm,
+)
 
 from core.types import MagFrame
 from hardware.array_link import SerialMagnetometerArray, SimulatedBoard, loopback_pair
@@ -307,15 +315,6 @@ class TestArmUR5(ArmBackToBack):
         arm.close()
 
 
-def _wait_until(pred, what: str, timeout: float = 30.0, poll: float = 0.005):
-    """Wait for an event (not for a time): ``pred()`` true, or fail naming ``what``."""
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting for {what}")
-        time.sleep(poll)
-
-
 class TestArmUR5Emulated(ArmBackToBack):
     """The same interface through the installed ur_rtde against the emulated controller."""
 
@@ -347,7 +346,7 @@ class TestArmUR5Emulated(ArmBackToBack):
                 emu.inject("protective_stop" if kind == "protective" else "emergency_stop")
                 # two RTDE streams (control, receive): wait for the safety mode itself
                 flag = "protective_stop" if kind == "protective" else "emergency_stop"
-                _wait_until(lambda: getattr(arm.status(), flag),
+                wait_for_arm(lambda: getattr(arm.status(), flag),
                             f"the driver to see the {kind} stop")
 
             yield arm, inject

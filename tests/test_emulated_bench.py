@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import wait_for
 
 from core.controller.config import ControllerConfig
 from core.controller.controller import FrameWatchdog
@@ -100,10 +101,8 @@ def test_a_reader_that_fell_behind_hands_over_the_newest_frame_and_counts_the_re
     try:
         for b in _frames(6):
             writer.write(b)
-        deadline = time.monotonic() + 30.0
-        while arr._frames.qsize() < 6:  # wait for the reader thread to decode them
-            assert time.monotonic() < deadline, "the reader did not decode the frames"
-            time.sleep(0.002)
+        wait_for(lambda: arr._frames.qsize() >= 6, 30, "the reader thread to decode the frames",
+                 interval=0.002)
         f = arr.read_frame(timeout=1.0)
         if latest:
             assert f.seq == 5 and arr.superseded == 5
@@ -237,11 +236,14 @@ def test_the_emulated_config_drives_the_world_through_the_real_driver():
         np.testing.assert_allclose(view.position, target, atol=1e-3)
         # the robot's safety state reaches the world's view
         devs.ur_emulator.inject("protective_stop")
-        deadline = time.monotonic() + 30.0
-        while not view.state().status.protective_stop:
-            assert time.monotonic() < deadline
-            time.sleep(0.005)
+
+        def stopped() -> bool:
+            if view.state().status.protective_stop:
+                return True
             view.refresh()
+            return False
+
+        wait_for(stopped, 30, "the world's view to see the protective stop", interval=0.005)
         emu = devs.ur_emulator
     assert not emu.alive()  # stopped with the devices
 

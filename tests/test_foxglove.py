@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import wait_for
 
 from core.control_types import Command, CommandKind
 from core.recording import (
@@ -479,10 +480,11 @@ def test_the_console_session_records_and_serves_the_ground_truth(tmp_path):
     assert make_parser().parse_args([]).foxglove is None
     recorded = LiveSystem(None, str(tmp_path))
     recorded.start()
-    deadline = time.monotonic() + 60  # a loaded machine runs fewer ticks per second
-    while recorded.recorder.stats()["snapshots"] < 20 and time.monotonic() < deadline:
-        time.sleep(0.1)
-    recorded.close()
+    try:  # a loaded machine runs fewer ticks per second
+        wait_for(lambda: recorded.recorder.stats()["snapshots"] >= 20, 60, "20 snapshots",
+                 interval=0.1)
+    finally:
+        recorded.close()
     (path,) = tmp_path.glob("console-*.mcap")
     with RecordingReader(path) as rd:
         counts = rd.message_counts()
@@ -627,13 +629,15 @@ def _read_while_written(path: Path) -> list:
     """The file as the official non-seeking reader reads it now (it may be mid-flush)."""
     from mcap.reader import NonSeekingReader
 
-    for _ in range(20):
+    def read() -> tuple[list] | None:
         try:
             with open(path, "rb") as f:
-                return list(NonSeekingReader(f).iter_messages())
+                return (list(NonSeekingReader(f).iter_messages()),)
         except Exception:  # noqa: BLE001 (caught between the two writes of a flush)
-            time.sleep(0.05)
-    raise AssertionError(f"{path} stayed unreadable")
+            return None
+
+    (messages,) = wait_for(read, 20, f"{path} to be readable (between two flushes)")
+    return messages
 
 
 def test_kill_9_of_the_console_leaves_a_file_the_official_reader_reads_to_the_end(tmp_path):

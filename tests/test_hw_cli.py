@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import re
-import time
 
 import numpy as np
 import pytest
@@ -130,10 +129,14 @@ def test_motor_position(capsys):
         (["array", "calibrate", "--out", "."], "--out: '.' is a directory"),
     ],
 )
-def test_bad_flags_exit_2_with_one_line(capsys, argv, flag):
-    t0 = time.perf_counter()
-    rc, out, err = run(capsys, *argv)
-    assert time.perf_counter() - t0 < 1.0  # before any device is opened
+def test_bad_flags_exit_2_with_one_line(capsys, monkeypatch, argv, flag):
+    import hardware.opening
+
+    def refuse(*_a, **_k):
+        raise AssertionError("a device was opened before the flags were checked")
+
+    monkeypatch.setattr(hardware.opening, "open_devices", refuse)  # every command's way in
+    rc, out, err = run(capsys, *argv)  # refused before any device is opened
     assert rc == 2
     assert len(err.strip().splitlines()) == 1 and flag in err, err
     assert "Traceback" not in err and out == ""

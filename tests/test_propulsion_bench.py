@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 
 import pytest
 
@@ -82,11 +81,14 @@ def test_json_to_stdout_keeps_stdout_parseable(capsys):
         (["--record", __file__], "--record"),
     ],
 )
-def test_bad_flags_exit_2_naming_the_flag(argv, flag, capsys):
-    bench.build_parser()  # the imports: time the checks alone
-    t0 = time.perf_counter()
-    rc = bench.main(["propulsion", "--no-progress", *argv])
-    assert time.perf_counter() - t0 < 1.0  # no run started
+def test_bad_flags_exit_2_naming_the_flag(argv, flag, capsys, monkeypatch):
+    from bench import propulsion
+
+    def refuse(*_a, **_k):
+        raise AssertionError("a run started before the flags were checked")
+
+    monkeypatch.setattr(propulsion, "run_specs", refuse)  # where the trials run
+    rc = bench.main(["propulsion", "--no-progress", *argv])  # refused: no run started
     assert rc == 2
     err = capsys.readouterr().err
     assert flag in err and len(err.strip().splitlines()) == 1

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import wait_for
 from helpers_recording import (
     assert_autopilot_equal,
     assert_forces_equal,
@@ -476,13 +477,27 @@ while True:
     rec.write_frame(MagFrame(seq=k, t=k * period, readings=rng.normal(0, 4e-5, (80, 3)),
                              valid=np.ones(80, bool)))
     rec.write_snapshot(session.tick(k)[1])  # snapshots: the Foxglove views are written too
-    print(k, time.monotonic(), flush=True)
+    st = rec.stats()  # frames put in a chunk by the writer, then flushes done (in order)
+    print(k, time.monotonic(), st["frames"], st["flushes"], flush=True)
     k += 1
 """
 
 
+def _on_disk_by_then(lines: list[tuple[int, float, int, int]]) -> int:
+    """How many frames (the first ones) a flush has put on disk by the last of the child's
+    lines ``(k, time, frames written, flushes)``: a line's frames, read before its flush
+    count F, were written before flush F + 1 began (one writer thread), so a later line
+    that counts F + 1 flushes has them on disk."""
+    last = lines[-1][3] if lines else 0
+    return max((w for _k, _t, w, f in lines if f < last), default=0)
+
+
 @pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="needs SIGKILL")
 def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path):
+    """What the periodic flushes (every second) put on disk survives a SIGKILL: the
+    child reports its writer's frames and flushes, the kill comes once flushes have put a
+    second of frames on disk, and every frame flushed by then is read back; how long
+    before the kill the oldest lost frame was handed over is printed."""
     path = tmp_path / "killed.mcap"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
@@ -491,6 +506,12 @@ def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path):
     )
     lines: list[str] = []
     ready = threading.Event()
+
+    def reported() -> list[tuple[int, float, int, int]]:
+        """The child's complete frame lines (the kill may cut the last one)."""
+        done = [ln.split() for ln in list(lines[1:]) if ln.endswith("\n")]
+        return [(int(k), float(t), int(w), int(f)) for k, t, w, f in
+                (x for x in done if len(x) == 4)]
 
     def pump():
         for line in proc.stdout:
@@ -503,7 +524,10 @@ def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path):
     try:
         assert ready.wait(60), proc.stderr.read() if proc.poll() is not None else "no start"
         t_ready = float(lines[0].split()[1])
-        time.sleep(2.5)
+        # until flushes have put a second of frames on disk (1 to 2 s at full speed)
+        wait_for(lambda: _on_disk_by_then(reported()) >= 100 or proc.poll() is not None, 60,
+                 "a second flush of the session's frames")
+        assert proc.poll() is None, proc.stderr.read()
         t_kill = time.monotonic()
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
@@ -514,20 +538,22 @@ def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path):
         th.join(5)
         proc.stdout.close()
         proc.stderr.close()
-    # the kill may cut the last line: keep complete lines only
-    done = [ln.split() for ln in lines[1:] if ln.endswith("\n")]
-    submitted = [(int(a), float(b)) for a, b in (x for x in done if len(x) == 2)]
-    elapsed = t_kill - t_ready
-    assert elapsed >= 2.5
+    submitted = reported()
+    flushed = _on_disk_by_then(submitted)
     with RecordingReader(path) as rd:
         assert not rd.indexed  # no summary: the writer never finished
         seqs = [f.seq for f in rd.frames()]
         assert not rd.report(len(seqs)).lossy  # it ends in a footer: nothing is cut
     assert seqs == list(range(len(seqs))), "frames out of order or missing"
-    # every frame handed to the recorder more than 1 s before the kill is on disk
-    old_enough = [k for k, t_sub in submitted if t_sub <= t_kill - 1.0]
-    assert len(seqs) >= len(old_enough) > 0
-    assert len(seqs) <= len(submitted)
+    # every frame a flush put on disk before the kill is there …
+    assert len(seqs) >= flushed >= 100
+    # … and nothing the child had not handed over (it may have handed over one more than
+    # it reported: the kill can fall between a write and its line)
+    assert len(seqs) <= len(submitted) + 1
+    lost = [t for k, t, _w, _f in submitted if k >= len(seqs)]
+    print(f"killed {t_kill - t_ready:.2f} s into the session: {len(seqs)} of "
+          f"{len(submitted)} frames on disk, the oldest lost one handed over "
+          f"{t_kill - min(lost, default=t_kill):.2f} s before the kill")
     _official_readers_read_the_killed_file(path, seqs, tmp_path / "recovered.mcap")
 
 
@@ -598,9 +624,11 @@ class _DiskThatFills:
     def __init__(self, f) -> None:
         self._f = f
         self.full = threading.Event()
+        self.refused = 0  # writes failed since ``full``
 
     def write(self, data) -> int:
         if self.full.is_set():
+            self.refused += 1
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         return self._f.write(data)
 
@@ -618,12 +646,12 @@ def test_disk_full_mid_session_is_reported_within_one_flush_interval(tmp_path, m
         return disks[-1]
 
     monkeypatch.setattr(writer, "open", open_filling, raising=False)
-    called: list[tuple[float, str, str | None, str]] = []
+    called: list[tuple[float, str, str | None, str, int]] = []
     rec: Recorder | None = None
 
     def on_error(text: str) -> None:
         called.append((time.monotonic(), text, rec.error if rec else None,
-                       threading.current_thread().name))
+                       threading.current_thread().name, disks[0].refused))
 
     rec = Recorder(tmp_path / "full.mcap", on_error=on_error)  # default: flush every 1 s
     assert rec.flush_interval_s == 1.0 and rec.error is None
@@ -631,7 +659,7 @@ def test_disk_full_mid_session_is_reported_within_one_flush_interval(tmp_path, m
     t_full = None
     t0 = time.monotonic()
     k = 0
-    while not called and time.monotonic() < t0 + 10:  # a 100 Hz loop
+    while not called and time.monotonic() < t0 + 60:  # a 100 Hz loop (the cap: a hang)
         if t_full is None and time.monotonic() > t0 + 0.7:  # the disk fills up mid-chunk
             disks[0].full.set()
             t_full = time.monotonic()
@@ -640,8 +668,11 @@ def test_disk_full_mid_session_is_reported_within_one_flush_interval(tmp_path, m
         k += 1
         time.sleep(0.01)
     assert called and t_full is not None, "on_error never called"
-    (t_called, text, error_then, thread), = called
-    assert t_called - t_full <= 1.5, f"on_error {t_called - t_full:.2f} s after the disk filled"
+    (t_called, text, error_then, thread, refused), = called
+    # the file is written at the flushes only (every flush_interval_s): the first write
+    # refused, at the first flush after the disk filled, is the one reported
+    assert refused == 1
+    print(f"on_error {t_called - t_full:.2f} s after the disk filled")
     assert "No space left" in text and error_then == text == rec.error  # set at the same time
     assert thread == "rrma-recorder"  # from the writer thread, not the caller's next write
     assert rec.write_frame(make_frame(k, rng)) is False

@@ -54,7 +54,8 @@ def rig(channel):
         b.shutdown()
 
 
-def sniffed(sniffer, n: int = 2, timeout: float = 1.0) -> list[can.Message]:
+def sniffed(sniffer, n: int = 2, timeout: float = 10.0) -> list[can.Message]:
+    """The next ``n`` frames on the bus (fewer if ``timeout`` s pass: a bound on a hang)."""
     out = []
     deadline = time.monotonic() + timeout
     while len(out) < n and time.monotonic() < deadline:
@@ -356,7 +357,7 @@ def test_default_model_uses_wall_clock(channel):
     with SimRmdMotor(bus_sim) as sim:
         drv = RmdMotor(bus_drv)
         drv.set_speed(360)
-        time.sleep(0.1)
+        time.sleep(0.1)  # wall time passes (any amount will do): the model integrates it
         assert drv.read_multi_turn_angle() > 0.0
         assert sim.requests_answered == 3  # the protocol probe (0x9A), 0xA2, 0x92
     bus_drv.shutdown()

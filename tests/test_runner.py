@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import wait_for
 
 from core.control_types import Command, CommandKind, ControllerState
 from core.runner import FastRunner, RealtimeRunner
@@ -67,11 +68,9 @@ def test_fast_runner_run_arguments():
         assert snap.tick == 8
 
 
-def _wait(cond, timeout=5.0):
-    deadline = time.monotonic() + timeout
-    while not cond():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.01)
+#: s: the cap on a wait for the real-time loop (a bound on a hang: a loaded 2-core machine
+#: runs the 100 Hz loop several times slower)
+WAIT_S = 30.0
 
 
 class _FlakyWorld:
@@ -95,23 +94,23 @@ def test_a_failing_device_is_a_latched_fault_and_the_loop_lives_on():
     r.stop()  # never started: safe
     try:
         r.start()
-        _wait(lambda: r.stats.ticks > 5)
+        wait_for(lambda: r.stats.ticks > 5, WAIT_S, "5 ticks")
         flaky.broken = True
-        _wait(lambda: ctl.state == ControllerState.FAULT)
+        wait_for(lambda: ctl.state == ControllerState.FAULT, WAIT_S, "FAULT")
         assert "simulated world: RuntimeError: physics exploded" in ctl.reason
         n = r.stats.ticks
-        _wait(lambda: r.stats.ticks > n + 10)  # the loop goes on ticking
+        wait_for(lambda: r.stats.ticks > n + 10, WAIT_S, "10 more ticks: the loop goes on")
         assert r.running and r.error is None
         ctl.submit(Command(CommandKind.RESET))  # still broken: faults again
-        _wait(lambda: r.stats.ticks > n + 30)
+        wait_for(lambda: r.stats.ticks > n + 30, WAIT_S, "30 more ticks")
         assert ctl.state == ControllerState.FAULT
         ctl.submit(Command(CommandKind.ESTOP, client="test"))  # E-stop still acts
-        _wait(lambda: ctl.state == ControllerState.ESTOP)
+        wait_for(lambda: ctl.state == ControllerState.ESTOP, WAIT_S, "ESTOP")
         flaky.broken = False  # the device is back: Reset recovers, Start works
         ctl.submit(Command(CommandKind.RESET))
-        _wait(lambda: ctl.state == ControllerState.IDLE)
+        wait_for(lambda: ctl.state == ControllerState.IDLE, WAIT_S, "IDLE")
         ctl.submit(Command(CommandKind.START))
-        _wait(lambda: ctl.state == ControllerState.ACQUIRING)
+        wait_for(lambda: ctl.state == ControllerState.ACQUIRING, WAIT_S, "ACQUIRING")
     finally:
         r.stop()
         system.close()
@@ -124,21 +123,21 @@ def test_a_sensor_stall_in_the_realtime_loop_faults_and_recovers():
     ctl, r, array = system.controller, system.runner, system.world.array
     try:
         system.start()
-        _wait(lambda: ctl.state == ControllerState.ACQUIRING)
+        wait_for(lambda: ctl.state == ControllerState.ACQUIRING, WAIT_S, "ACQUIRING")
         array.stall(True)
-        _wait(lambda: ctl.state == ControllerState.FAULT)
+        wait_for(lambda: ctl.state == ControllerState.FAULT, WAIT_S, "FAULT")
         # latched by the watchdog, which counts missed ticks (wall time depends on load)
         m = re.search(r"stalled: no fresh frame for (\d+) ticks", ctl.reason)
         assert m, ctl.reason
         cfg = ctl.config
         assert int(m.group(1)) * cfg.period <= cfg.watchdog_timeout + cfg.period + 1e-9
-        time.sleep(0.5)
+        time.sleep(0.5)  # a window in which nothing may happen: the stalled loop lives on
         assert r.running and r.error is None
         array.stall(False)
         ctl.submit(Command(CommandKind.RESET))
-        _wait(lambda: ctl.state == ControllerState.IDLE)
+        wait_for(lambda: ctl.state == ControllerState.IDLE, WAIT_S, "IDLE")
         ctl.submit(Command(CommandKind.START))
-        _wait(lambda: ctl.state == ControllerState.ACQUIRING)
+        wait_for(lambda: ctl.state == ControllerState.ACQUIRING, WAIT_S, "ACQUIRING")
     finally:
         system.close()
 
@@ -160,7 +159,7 @@ def test_a_tick_that_always_raises_ends_the_loop_safely(monkeypatch):
     monkeypatch.setattr(ctl, "safe_stop", lambda *a: (stops.append(a), real_stop(*a)))
     try:
         r.start()
-        _wait(lambda: not r.running)
+        wait_for(lambda: not r.running, WAIT_S, "the loop to end")
         assert isinstance(r.error, ZeroDivisionError)
         assert len(stops) >= 5 and "control loop stopped" in stops[-1][0]
         assert ctl.state == ControllerState.FAULT

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 import pytest
-from helpers_ur import ARM_TOML
+from helpers_ur import ARM_TOML, wait_for_arm
 
 from hardware.base import DeviceFault, DeviceUnavailable, EmergencyStop, ProtectiveStop
 from hardware.sim import ur_kinematics as kin
@@ -148,18 +148,6 @@ rtde_control = pytest.importorskip("rtde_control")
 rtde_receive = pytest.importorskip("rtde_receive")
 
 
-def _wait_until(pred, what: str, timeout: float = 30.0, poll: float = 0.005):
-    """Wait for an event, or fail naming it (the timeout only ends a hung test)."""
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting for {what}")
-        time.sleep(poll)
-
-
 def _cfg(host, **arm):
     from hardware.config import parse_config
 
@@ -232,8 +220,8 @@ def test_a_reupload_leaves_the_tcp_unset_until_the_driver_sets_it(emulated):
     ctrl = arm.control
     sets = emu.stats()["set_tcp"]
     assert ctrl.reuploadScript()
-    _wait_until(lambda: emu.stats()["programs_started"] == 2, "the new program to start")
-    _wait_until(ctrl.isProgramRunning, "the client to see the new program")
+    wait_for_arm(lambda: emu.stats()["programs_started"] == 2, "the new program to start")
+    wait_for_arm(ctrl.isProgramRunning, "the client to see the new program")
     # the new program runs with the installation's TCP (the flange), not the magnet
     assert np.allclose(ctrl.getTCPOffset(), [0.0] * 6, atol=1e-9)
     assert emu.stats()["set_tcp"] == sets
@@ -272,8 +260,8 @@ def test_the_client_alone_starves_the_watchdog(emulated):
     ctrl = rtde_control.RTDEControlInterface(cfg.host, -1.0)
     try:
         assert ctrl.setWatchdog(10.0)
-        _wait_until(lambda: emu.stats()["watchdog_stops"] == 1, "the watchdog to stop it")
-        _wait_until(lambda: not ctrl.isProgramRunning(), "the client to see the stop")
+        wait_for_arm(lambda: emu.stats()["watchdog_stops"] == 1, "the watchdog to stop it")
+        wait_for_arm(lambda: not ctrl.isProgramRunning(), "the client to see the stop")
         assert "RTDE watchdog" in emu.stats()["last_stop_reason"]
     finally:
         ctrl.disconnect()
@@ -283,7 +271,7 @@ def test_a_program_stop_is_a_fault_and_recover_restores_the_tcp(emulated):
     emu, arm = _arm(emulated)
     x = arm.state().axis
     emu.inject("program_stop")
-    _wait_until(lambda: not arm.status().ok, "the driver to see the program stop")
+    wait_for_arm(lambda: not arm.status().ok, "the driver to see the program stop")
     assert "program_stopped" in arm.status().faults
     with pytest.raises(DeviceFault, match="program_stopped"):
         arm.servo(arm.state().p_actuator, x)
@@ -299,13 +287,13 @@ def test_a_protective_stop_stays_until_released(emulated):
     emu.inject("protective_stop")
     # the control and receive interfaces are two RTDE streams: "program not running" may
     # be seen a frame before the safety mode; wait for the safety mode itself
-    _wait_until(lambda: arm.status().protective_stop, "the driver to see the protective stop")
+    wait_for_arm(lambda: arm.status().protective_stop, "the driver to see the protective stop")
     with pytest.raises(ProtectiveStop):
         arm.servo(arm.state().p_actuator, arm.state().axis)
     with pytest.raises(ProtectiveStop):
         arm.recover()  # Reset does not clear what the operator must clear
     emu.inject("release")
-    _wait_until(lambda: not arm.status().protective_stop, "the release to be seen")
+    wait_for_arm(lambda: not arm.status().protective_stop, "the release to be seen")
     arm.recover()
     assert arm.status().ok
 
@@ -313,7 +301,7 @@ def test_a_protective_stop_stays_until_released(emulated):
 def test_an_emergency_stop_is_seen(emulated):
     emu, arm = _arm(emulated)
     emu.inject("emergency_stop")
-    _wait_until(lambda: arm.status().emergency_stop, "the driver to see the e-stop")
+    wait_for_arm(lambda: arm.status().emergency_stop, "the driver to see the e-stop")
     with pytest.raises(EmergencyStop):
         arm.move_to([0.02, 0.0, 0.25], arm.state().axis)
 
@@ -330,12 +318,12 @@ def test_a_dropped_link_is_a_fault_not_a_healthy_reading(emulated):
             return True
         return False
 
-    _wait_until(lost, "the driver to see the frozen link")
+    wait_for_arm(lost, "the driver to see the frozen link")
     assert arm.counters["link_losses"] >= 1
     with pytest.raises(DeviceUnavailable, match="link lost"):
         arm.servo([0.0, 0.0, 0.25], [1.0, 0.0, 0.0])
     emu.inject("link_restore")
-    _wait_until(lambda: _recovered(arm), "the driver to recover the link")
+    wait_for_arm(lambda: _recovered(arm), "the driver to recover the link")
     assert arm.status().ok
 
 
@@ -442,7 +430,7 @@ def test_exercise_reports_a_fault_in_one_line_and_exits_1(emulated, tmp_path, fa
             # the phase has begun: servo commands counted by the controller (a circle
             # is 100 of them)
             begun = {"circle": 10, "hold": 100, "circle_again": 110}[phase]
-            _wait_until(lambda: emu.stats()["servo_commands"] >= begun, f"phase {phase}", 120)
+            wait_for_arm(lambda: emu.stats()["servo_commands"] >= begun, f"phase {phase}", 120)
             emu.inject(fault)
             line = proc.stderr.readline()
             proc.wait(timeout=60)
@@ -465,7 +453,7 @@ def test_readbacks_report_what_the_controller_is_set_to(emulated):
     assert rb["tcp_is_magnet"] and rb["payload_kg"] == pytest.approx(1.6)
     assert rb["safety_mode"] == "normal" and rb["remote_control"] is True
     emu.set_speed_scaling(0.5)
-    _wait_until(lambda: arm.readbacks()["speed_scaling"] == pytest.approx(0.5),
+    wait_for_arm(lambda: arm.readbacks()["speed_scaling"] == pytest.approx(0.5),
                 "the speed scaling to be read back")
 
 
