@@ -35,6 +35,7 @@ from core.control_types import (
     OperatorParams,
     Snapshot,
 )
+from core.controller.autopilot import Autopilot, operator_ranges
 from core.controller.config import ControllerConfig, apply_changes
 from core.session import RecordingStatus
 from core.types import CapsuleEstimate, SimTruth
@@ -63,9 +64,12 @@ class StandInSession:
 
     ``snapshot`` is what the test sets; while ``alive`` its ``published_monotonic`` is
     refreshed at every read (a running loop publishes every 10 ms), and when ``alive`` is
-    set False it ages (a stopped loop). ``submit`` applies a SET_PARAMS with the
-    controller's own rules (``core.controller.config.apply_changes``: a ValueError as the
-    controller raises) and records every command; ``emergency_stop_now`` records its
+    set False it ages (a stopped loop). ``submit`` refuses what
+    :meth:`core.controller.Controller.submit` refuses, by the controller's own rules (a
+    TypeError for what is not a Command; a SET_PARAMS by
+    ``core.controller.config.apply_changes``, then applied; an AUTOPILOT command by the
+    autopilot's ``check_command``, over the same ranges as the controller's: the same
+    ValueError) and records every command accepted; ``emergency_stop_now`` records its
     client in ``direct``; ``record_event`` in ``events``; ``recording_status`` is what
     ``recording()`` reports. ``reset_world`` is not offered (``can_reset_world``).
     """
@@ -78,6 +82,10 @@ class StandInSession:
         self._snapshot = snapshot
         self.alive = alive
         self.config = config or ControllerConfig()
+        cfg = self.config
+        #: the checks of mode Auto's commands, built as the controller builds its own
+        self._autopilot = Autopilot(operator_ranges(cfg.min_distance, cfg.max_distance,
+                                                    cfg.motor_max_speed))
         self._params = snapshot.params if snapshot is not None else OperatorParams()
         self.commands: list[Command] = []
         self.direct: list[str] = []
@@ -106,8 +114,12 @@ class StandInSession:
         return None
 
     def submit(self, cmd: Command) -> None:
+        if not isinstance(cmd, Command):
+            raise TypeError(f"cmd must be a Command, got {type(cmd).__name__}")
         if cmd.kind == CommandKind.SET_PARAMS:
             self._params = apply_changes(self._params, cmd.params, self.config)
+        elif cmd.kind == CommandKind.AUTOPILOT:
+            self._autopilot.check_command(cmd.params)
         with self._lock:
             self.commands.append(cmd)
 

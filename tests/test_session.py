@@ -1,19 +1,24 @@
 """The session layer (core.session): every implementation conforms to its Protocol
-(statically, by mypy, and member by member at run time), and a front end given a source
-that lacks part of its interface refuses it, naming what is missing."""
+(statically, by mypy, and member by member at run time), a front end given a source
+that lacks part of its interface refuses it, naming what is missing, and the console
+tests' stand-in refuses the commands the controller refuses."""
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 from conftest import StandInSession
+from helpers_controller import make
 
 from console.feed import SnapshotFeed
 from console.live import LiveSystem
 from console.replay import ReplayFeed
+from core.control_types import Command, CommandKind
+from core.controller import ControllerConfig
 from core.session import LiveSession, RecordingStatus, SessionView, missing, require
 from hardware.loop_process import LoopProcess
 from hardware.system import InProcessSession, recording_status
@@ -109,3 +114,43 @@ def test_an_in_process_session_without_a_rebuild_says_so():
     assert s.can_reset_world is False and s.loop_stats() is None
     with pytest.raises(UnsupportedCommand, match="cannot reset its world"):
         s.reset_world()
+
+
+#: commands the controller takes or refuses (SI): the stand-in must agree on each
+COMMANDS = [
+    Command(CommandKind.SET_PARAMS, {"d": 0.2, "alpha": math.radians(20)}),
+    Command(CommandKind.SET_PARAMS, {"d": 0.6}),  # beyond the operator's limit
+    Command(CommandKind.SET_PARAMS, {"speed": 1e3}),  # beyond the motor's
+    Command(CommandKind.SET_PARAMS, {"alpha": math.nan}),
+    Command(CommandKind.SET_PARAMS, {"mode": "HELICAL"}),
+    Command(CommandKind.SET_PARAMS, {"gain": 1.0}),  # no such parameter
+    Command(CommandKind.AUTOPILOT, {"freeze": ["d", "theta_ar"]}),
+    Command(CommandKind.AUTOPILOT, {"freeze": "theta_ar"}),  # not a list
+    Command(CommandKind.AUTOPILOT, {"ranges": {"d": [0.0, 1.0]}}),  # beyond the limits
+    Command(CommandKind.AUTOPILOT, {"thaw": ["d"]}),  # no such key
+    Command(CommandKind.START, client="test"),
+    ("START", {}),  # not a Command
+]
+
+
+def _outcome(session, cmd) -> tuple[type, str] | None:
+    """None if ``session.submit(cmd)`` took it, else the error's type and text."""
+    try:
+        session.submit(cmd)
+    except (TypeError, ValueError) as e:
+        return type(e), str(e)
+    return None
+
+
+@pytest.mark.parametrize("cmd", COMMANDS, ids=lambda c: (
+    f"{c.kind.value} {c.params}" if isinstance(c, Command) else "not a Command"))
+def test_the_stand_in_refuses_what_the_controller_refuses(cmd):
+    cfg = ControllerConfig()
+    controller = make(cfg)[0]
+    stand_in = StandInSession(config=cfg)
+    expected = _outcome(controller, cmd)
+    assert _outcome(stand_in, cmd) == expected
+    if expected is None and cmd.kind == CommandKind.SET_PARAMS:
+        controller.tick()  # applied by the loop at its next tick
+        assert stand_in.params == controller.params
+    assert stand_in.commands == ([] if expected else [cmd])
