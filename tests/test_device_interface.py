@@ -7,7 +7,7 @@ on a bench, the same classes run against the real devices:
   [RRMA_TEST_MOTOR_ID=1] pytest tests/test_device_interface.py -k Motor``
   (the motor must be free to turn a few degrees).
 
-Arm: :class:`SimArm`, :class:`UR5Arm` through the ur_rtde stand-in of test_ur5, and
+Arm: :class:`SimArm`, :class:`UR5Arm` through the ur_rtde stand-in (helpers_ur), and
 :class:`UR5Arm` through the real ur_rtde client against the UR controller emulator
 (hardware/sim/ur_controller.py, its own process on a loopback address of its own).
 Array: :class:`SimMagnetometerArray` and :class:`SerialMagnetometerArray` fed by the
@@ -24,6 +24,15 @@ import uuid
 import can
 import numpy as np
 import pytest
+from helpers_ur import (
+    ARM_TOML,
+    FakeControl,
+    FakeDashboard,
+    FakeReceive,
+    FakeRobot,
+    start_pose,
+    wait_for_arm,
+)
 
 from core.types import MagFrame
 from hardware.array_link import SerialMagnetometerArray, SimulatedBoard, loopback_pair
@@ -47,18 +56,6 @@ from hardware.sim.arm import SimArm
 from hardware.sim.array import ArrayErrors, SimMagnetometerArray
 from hardware.sim.motor_model import MotorModel
 from hardware.sim.sources import FieldSources
-
-try:  # the ur_rtde stand-in lives with the UR5 driver's own tests
-    from test_ur5 import ARM_TOML, FakeControl, FakeDashboard, FakeReceive, FakeRobot, start_pose
-except ImportError:  # tests/ as a package
-    from tests.test_ur5 import (
-        ARM_TOML,
-        FakeControl,
-        FakeDashboard,
-        FakeReceive,
-        FakeRobot,
-        start_pose,
-    )
 
 # =========================================================================================
 # Motor
@@ -318,15 +315,6 @@ class TestArmUR5(ArmBackToBack):
         arm.close()
 
 
-def _wait_until(pred, what: str, timeout: float = 30.0, poll: float = 0.005):
-    """Wait for an event (not for a time): ``pred()`` true, or fail naming ``what``."""
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting for {what}")
-        time.sleep(poll)
-
-
 class TestArmUR5Emulated(ArmBackToBack):
     """The same interface through the installed ur_rtde against the emulated controller."""
 
@@ -358,7 +346,7 @@ class TestArmUR5Emulated(ArmBackToBack):
                 emu.inject("protective_stop" if kind == "protective" else "emergency_stop")
                 # two RTDE streams (control, receive): wait for the safety mode itself
                 flag = "protective_stop" if kind == "protective" else "emergency_stop"
-                _wait_until(lambda: getattr(arm.status(), flag),
+                wait_for_arm(lambda: getattr(arm.status(), flag),
                             f"the driver to see the {kind} stop")
 
             yield arm, inject

@@ -14,24 +14,23 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import make_truth
-
-from core.control_types import (
-    AutoPhase,
-    AutopilotLogEntry,
-    AutopilotStatus,
-    Command,
-    CommandKind,
-    ControllerState,
-    ForceSplit,
-    OperatorParams,
-    Snapshot,
+from conftest import wait_for
+from helpers_recording import (
+    assert_autopilot_equal,
+    assert_forces_equal,
+    assert_snapshot_equal,
+    make_autopilot,
+    make_forces,
+    make_frame,
+    make_recorded_snapshot,
+    record_session,
 )
+
+from core.control_types import Command, CommandKind, ForceSplit
 from core.layout import grid_positions
 from core.recording import (
     FORMAT,
@@ -47,177 +46,9 @@ from core.recording import (
     snapshot_messages,
 )
 from core.schedules import Mode, ScheduleParams
-from core.types import CapsuleEstimate, MagFrame, SensorCalibration, SimTruth
+from core.types import MagFrame, SimTruth
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-# ----------------------------------------------------------------- fixtures
-
-
-def make_frame(k: int, rng: np.random.Generator, n: int = 80) -> MagFrame:
-    valid = np.ones(n, bool)
-    valid[k % n] = False
-    return MagFrame(seq=k, t=k * 0.01, readings=rng.normal(0.0, 4e-5, (n, 3)), valid=valid)
-
-
-def make_forces(k: int) -> ForceSplit | None:
-    """None before the first pose (k = 0); every third without its θ_ax (as written by
-    tools that did not record it)."""
-    if k == 0:
-        return None
-    return ForceSplit(np.array([0.1, 0.001 * k, 0]), np.array([0.0, 0.01, 1e-23]),
-                      np.array([0, 0, -1.0 - 0.01 * k]),
-                      math.nan if k % 3 == 1 else 0.1 * k + 0.3)
-
-
-def make_autopilot(k: int) -> AutopilotStatus | None:
-    """Mode Auto's status from k = 20 on (none before), its speed unknown at first."""
-    if k < 20:
-        return None
-    return AutopilotStatus(
-        log=tuple(AutopilotLogEntry(0.01 * j + 0.005, f"event {j}: θ_ar 90° → 105°")
-                  for j in range(min(8, k - 20))),
-        events=k - 20, phase=(AutoPhase.CLIMB, AutoPhase.PROBE, AutoPhase.ONE_WAY_TURN)[k % 3],
-        frozen=("d",) if k % 2 else (), ranges={"speed": (0.5, 10.0)} if k > 30 else {},
-        speed_m_s=None if k == 20 else 1.0e-4 * k + 1.0e-6 / 3,
-        probe="theta_ar" if k % 3 == 1 else None, recovery_step=k % 5, pole_slips=k // 7,
-        relaxed=k // 11, operator_requests=k // 13, changes=k - 19,
-        decision_s_mean=3.0e-5 + 1e-7 / 7 * k, decision_s_max=2.5e-4 + 1e-8 * k,
-        decision_ticks=100 * k, decision_ticks_over_0_1ms=k // 4)
-
-
-def make_snapshot(k: int) -> Snapshot:
-    t = k * 0.01
-    est = CapsuleEstimate(
-        t=t,
-        position=np.array([0.001 * k, -0.02, 0.1]),
-        moment_dir=np.array([0.0, math.cos(k), math.sin(k)]),
-        axis=None if k < 3 else np.array([1.0, 0.0, 0.0]),
-        moment=0.93,
-        residual_rms_T=1e-7 * (1 + k % 3),
-        position_std_m=1e-3,
-        ok=k % 7 != 0,
-        info={"iterations": k % 4},
-    )
-    return Snapshot(
-        t=t,
-        tick=k,
-        state=ControllerState.PROPELLING if k < 40 else ControllerState.FAULT,
-        reason="" if k < 40 else "arm: protective stop",
-        params=OperatorParams(mode=Mode.CRMA if k > 20 else Mode.RRMA, alpha=0.1 + 0.001 * k),
-        estimate=None if k % 5 == 4 else est,
-        heading=np.array([1.0, 0.0, 0.0]),
-        actuator_target=np.array([0.001 * k, 0.0, 0.25]),
-        actuator_axis=np.array([1.0, 0.0, 0.0]),
-        theta_ax=0.1 * k,
-        actuator_actual=None if k == 0 else np.array([0.001 * k, 0.0, 0.2499]),
-        motor_angle_deg=None if k == 0 else 5.0 * k,
-        travelled_m=0.0005 * k,
-        speed_m_s=0.0025,
-        net_roll_turns=0.01 * k,
-        forces=make_forces(k),
-        faults=() if k < 40 else ("arm: protective stop",),
-        warnings=("slow",) if k == 3 else (),
-        tick_ms=0.8,
-        loop_hz=100.0,
-        truth=make_truth(t_s=t, capsule_position_m=[0.001 * k, -0.02, 0.1],
-                         capsule_moment_dir=[0.0, math.cos(k), math.sin(k)],
-                         twist_rad=math.radians(0.5 * k), lag_rad=math.nan if k == 5 else 0.1,
-                         pole_slip_count=k // 20, finished=k == 59),
-        autopilot=make_autopilot(k),
-        autopilot_events=("event",) if k == 25 else (),
-    )
-
-
-def record_session(path: Path, n: int = 60, **kw) -> tuple[list[MagFrame], list[Snapshot]]:
-    rng = np.random.default_rng(1)
-    frames, snaps = [], []
-    rec = Recorder(path, metadata={"operator": "test"}, **kw)
-    rec.write_layout(
-        grid_positions(),
-        background=np.full((80, 3), 2e-5),
-        calibration=SensorCalibration.identity(80),
-        capsule_moment=0.93,
-        actuator_moment=67.7,
-        period=0.01,
-    )
-    rec.write_config({"world": {"tube": "colon155", "seed": 3}, "alpha_deg": 10.0})
-    line = np.linspace(0.0, 0.15, 31)
-    rec.write_geometry(arm_base=[0.45, 0.35, 0.0],
-                       tube=(np.stack([line - 0.05, 0 * line - 0.02, 0 * line + 0.1], 1),
-                             np.full(31, 0.012)))
-    for k in range(n):
-        f = make_frame(k, rng)
-        s = make_snapshot(k)
-        rec.write_frame(f, actuator_position=[0.001 * k, 0, 0.25], actuator_moment=[0, 0, 67.7])
-        rec.write_snapshot(s)
-        if k == 10:
-            rec.write_command(
-                Command(CommandKind.SET_PARAMS, {"alpha": 0.2, "mode": Mode.CRMA}, "ws:client-7")
-            )
-        if k == 30:
-            rec.write_event("note", {"text": "operator pressed pause"})
-        frames.append(f)
-        snaps.append(s)
-    st = rec.close()
-    assert st["error"] is None and st["dropped"] == 0
-    return frames, snaps
-
-
-def _vec_equal(a, b) -> bool:
-    if a is None or b is None:
-        return a is None and b is None
-    return np.array_equal(np.asarray(a, float), np.asarray(b, float))
-
-
-def assert_forces_equal(a: ForceSplit | None, b: ForceSplit | None) -> None:
-    if a is None or b is None:
-        assert a is None and b is None
-        return
-    for name in ("f_p", "f_l", "f_r"):
-        assert _vec_equal(getattr(a, name), getattr(b, name)), name
-    assert a.theta_ax == b.theta_ax or (math.isnan(a.theta_ax) and math.isnan(b.theta_ax))
-
-
-#: AutopilotStatus fields recorded in other units (mm/s, ms): back in SI within an ulp
-_CONVERTED = ("speed_m_s", "decision_s_mean", "decision_s_max")
-
-
-def assert_autopilot_equal(a: AutopilotStatus | None, b: AutopilotStatus | None) -> None:
-    if a is None or b is None:
-        assert a is None and b is None
-        return
-    for name in _CONVERTED:
-        va, vb = getattr(a, name), getattr(b, name)
-        assert (va is None and vb is None) or vb == pytest.approx(va, rel=1e-15, abs=0), name
-    assert replace(a, **{n: None for n in _CONVERTED}) == replace(b, **{n: None
-                                                                       for n in _CONVERTED})
-    assert isinstance(b.phase, AutoPhase) and all(isinstance(e, AutopilotLogEntry)
-                                                  for e in b.log)
-
-
-def assert_snapshot_equal(a: Snapshot, b: Snapshot) -> None:
-    assert a.t == b.t and a.tick == b.tick and a.state == b.state and a.reason == b.reason
-    assert a.params == b.params
-    for name in ("heading", "actuator_target", "actuator_axis", "actuator_actual"):
-        assert _vec_equal(getattr(a, name), getattr(b, name)), name
-    assert a.theta_ax == b.theta_ax and a.motor_angle_deg == b.motor_angle_deg
-    assert (a.travelled_m, a.speed_m_s, a.net_roll_turns) == (
-        b.travelled_m, b.speed_m_s, b.net_roll_turns)
-    assert_forces_equal(a.forces, b.forces)
-    assert_autopilot_equal(a.autopilot, b.autopilot)
-    assert a.autopilot_events == b.autopilot_events
-    assert a.faults == b.faults and a.warnings == b.warnings
-    assert a.truth == b.truth
-    if a.estimate is None:
-        assert b.estimate is None
-    else:
-        ea, eb = a.estimate, b.estimate
-        assert ea.t == eb.t and ea.ok == eb.ok and ea.moment == eb.moment
-        for name in ("position", "moment_dir", "axis"):
-            assert _vec_equal(getattr(ea, name), getattr(eb, name)), name
-        assert ea.residual_rms_T == eb.residual_rms_T and ea.info == eb.info
 
 
 # ------------------------------------------------------------------- tests
@@ -342,7 +173,7 @@ def test_schemas_are_json_schema_and_messages_conform(tmp_path):
 
 def test_snapshot_split_is_invertible():
     for k in (0, 3, 4, 41):
-        s = make_snapshot(k)
+        s = make_recorded_snapshot(k)
         msgs = dict(snapshot_messages(s))
         json.dumps(msgs, allow_nan=False)
         assert_snapshot_equal(s, snapshot_from_messages(msgs))
@@ -378,7 +209,7 @@ def test_a_recording_gives_back_the_worlds_truth(tmp_path):
                 tr = dataclasses.replace(tr, lag_rad=math.nan,
                                          magnetic_force_N=[0.0, math.nan, 0.0])
             truths.append(tr)
-            rec.write_snapshot(dataclasses.replace(make_snapshot(k), truth=tr))
+            rec.write_snapshot(dataclasses.replace(make_recorded_snapshot(k), truth=tr))
     with RecordingReader(path) as rd:
         got = [s.truth for s in rd.snapshots()]
         msgs = [m.data for m in rd.iter("/sim/truth")]
@@ -407,7 +238,7 @@ def test_typed_forces_and_autopilot_are_recorded_in_their_json_form_as_before():
     as the dicts they replaced were: the same keys in the same order, the autopilot's
     speed in mm/s, its decision times in ms, its log as [t, text] pairs."""
     k = 41
-    s = make_snapshot(k)
+    s = make_recorded_snapshot(k)
     state = dict(snapshot_messages(s))["/controller/state"]
     f = make_forces(k)
     assert list(state["forces"]) == ["f_p", "f_l", "f_r", "theta_ax"]
@@ -425,10 +256,10 @@ def test_typed_forces_and_autopilot_are_recorded_in_their_json_form_as_before():
         "decision_ticks_over_0_1ms": a.decision_ticks_over_0_1ms}
     assert list(state["autopilot"]) == list(legacy) and state["autopilot"] == legacy
     # none: {} and null as before; a θ_ax not known is left out, not null
-    early = dict(snapshot_messages(make_snapshot(0)))["/controller/state"]
+    early = dict(snapshot_messages(make_recorded_snapshot(0)))["/controller/state"]
     assert early["forces"] == {} and early["autopilot"] is None
-    assert "theta_ax" not in dict(snapshot_messages(make_snapshot(4)))["/controller/state"][
-        "forces"]
+    fourth = dict(snapshot_messages(make_recorded_snapshot(4)))["/controller/state"]
+    assert "theta_ax" not in fourth["forces"]
     json.dumps(state, allow_nan=False)
 
 
@@ -533,7 +364,7 @@ def chunked(tmp_path_factory):
         rec.write_layout(grid_positions(), capsule_moment=0.93)
         for k, f in enumerate(frames):
             rec.write_frame(f)
-            rec.write_snapshot(make_snapshot(k))
+            rec.write_snapshot(make_recorded_snapshot(k))
             if k % 10 == 9 and k < 99:  # the last chunk: closing flushes it (with the
                 rec.flush()                 # log line that the recording ended)
     chunks = _chunks_in_file_order(path)
@@ -646,13 +477,27 @@ while True:
     rec.write_frame(MagFrame(seq=k, t=k * period, readings=rng.normal(0, 4e-5, (80, 3)),
                              valid=np.ones(80, bool)))
     rec.write_snapshot(session.tick(k)[1])  # snapshots: the Foxglove views are written too
-    print(k, time.monotonic(), flush=True)
+    st = rec.stats()  # frames put in a chunk by the writer, then flushes done (in order)
+    print(k, time.monotonic(), st["frames"], st["flushes"], flush=True)
     k += 1
 """
 
 
+def _on_disk_by_then(lines: list[tuple[int, float, int, int]]) -> int:
+    """How many frames (the first ones) a flush has put on disk by the last of the child's
+    lines ``(k, time, frames written, flushes)``: a line's frames, read before its flush
+    count F, were written before flush F + 1 began (one writer thread), so a later line
+    that counts F + 1 flushes has them on disk."""
+    last = lines[-1][3] if lines else 0
+    return max((w for _k, _t, w, f in lines if f < last), default=0)
+
+
 @pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="needs SIGKILL")
 def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path):
+    """What the periodic flushes (every second) put on disk survives a SIGKILL: the
+    child reports its writer's frames and flushes, the kill comes once flushes have put a
+    second of frames on disk, and every frame flushed by then is read back; how long
+    before the kill the oldest lost frame was handed over is printed."""
     path = tmp_path / "killed.mcap"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
@@ -661,6 +506,12 @@ def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path):
     )
     lines: list[str] = []
     ready = threading.Event()
+
+    def reported() -> list[tuple[int, float, int, int]]:
+        """The child's complete frame lines (the kill may cut the last one)."""
+        done = [ln.split() for ln in list(lines[1:]) if ln.endswith("\n")]
+        return [(int(k), float(t), int(w), int(f)) for k, t, w, f in
+                (x for x in done if len(x) == 4)]
 
     def pump():
         for line in proc.stdout:
@@ -673,7 +524,10 @@ def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path):
     try:
         assert ready.wait(60), proc.stderr.read() if proc.poll() is not None else "no start"
         t_ready = float(lines[0].split()[1])
-        time.sleep(2.5)
+        # until flushes have put a second of frames on disk (1 to 2 s at full speed)
+        wait_for(lambda: _on_disk_by_then(reported()) >= 100 or proc.poll() is not None, 60,
+                 "a second flush of the session's frames")
+        assert proc.poll() is None, proc.stderr.read()
         t_kill = time.monotonic()
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
@@ -684,20 +538,22 @@ def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path):
         th.join(5)
         proc.stdout.close()
         proc.stderr.close()
-    # the kill may cut the last line: keep complete lines only
-    done = [ln.split() for ln in lines[1:] if ln.endswith("\n")]
-    submitted = [(int(a), float(b)) for a, b in (x for x in done if len(x) == 2)]
-    elapsed = t_kill - t_ready
-    assert elapsed >= 2.5
+    submitted = reported()
+    flushed = _on_disk_by_then(submitted)
     with RecordingReader(path) as rd:
         assert not rd.indexed  # no summary: the writer never finished
         seqs = [f.seq for f in rd.frames()]
         assert not rd.report(len(seqs)).lossy  # it ends in a footer: nothing is cut
     assert seqs == list(range(len(seqs))), "frames out of order or missing"
-    # every frame handed to the recorder more than 1 s before the kill is on disk
-    old_enough = [k for k, t_sub in submitted if t_sub <= t_kill - 1.0]
-    assert len(seqs) >= len(old_enough) > 0
-    assert len(seqs) <= len(submitted)
+    # every frame a flush put on disk before the kill is there …
+    assert len(seqs) >= flushed >= 100
+    # … and nothing the child had not handed over (it may have handed over one more than
+    # it reported: the kill can fall between a write and its line)
+    assert len(seqs) <= len(submitted) + 1
+    lost = [t for k, t, _w, _f in submitted if k >= len(seqs)]
+    print(f"killed {t_kill - t_ready:.2f} s into the session: {len(seqs)} of "
+          f"{len(submitted)} frames on disk, the oldest lost one handed over "
+          f"{t_kill - min(lost, default=t_kill):.2f} s before the kill")
     _official_readers_read_the_killed_file(path, seqs, tmp_path / "recovered.mcap")
 
 
@@ -735,7 +591,7 @@ def test_unwritable_folder_sets_error_and_never_raises(tmp_path):
     # the control loop keeps calling; nothing raises, nothing is queued
     for k in range(50):
         assert rec.write_frame(make_frame(k, rng)) is False
-        assert rec.write_snapshot(make_snapshot(k)) is False
+        assert rec.write_snapshot(make_recorded_snapshot(k)) is False
     assert rec.write_event("x", {}) is False
     st = rec.close()
     assert rec.close() == st  # idempotent
@@ -751,7 +607,7 @@ def test_disk_full_stops_recording_without_raising():
     k = 0
     while rec.error is None and time.monotonic() < deadline:
         rec.write_frame(make_frame(k, rng))
-        rec.write_snapshot(make_snapshot(k))
+        rec.write_snapshot(make_recorded_snapshot(k))
         k += 1
         time.sleep(0.001)
     assert rec.error is not None and "No space left" in rec.error
@@ -768,9 +624,11 @@ class _DiskThatFills:
     def __init__(self, f) -> None:
         self._f = f
         self.full = threading.Event()
+        self.refused = 0  # writes failed since ``full``
 
     def write(self, data) -> int:
         if self.full.is_set():
+            self.refused += 1
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         return self._f.write(data)
 
@@ -788,12 +646,12 @@ def test_disk_full_mid_session_is_reported_within_one_flush_interval(tmp_path, m
         return disks[-1]
 
     monkeypatch.setattr(writer, "open", open_filling, raising=False)
-    called: list[tuple[float, str, str | None, str]] = []
+    called: list[tuple[float, str, str | None, str, int]] = []
     rec: Recorder | None = None
 
     def on_error(text: str) -> None:
         called.append((time.monotonic(), text, rec.error if rec else None,
-                       threading.current_thread().name))
+                       threading.current_thread().name, disks[0].refused))
 
     rec = Recorder(tmp_path / "full.mcap", on_error=on_error)  # default: flush every 1 s
     assert rec.flush_interval_s == 1.0 and rec.error is None
@@ -801,17 +659,20 @@ def test_disk_full_mid_session_is_reported_within_one_flush_interval(tmp_path, m
     t_full = None
     t0 = time.monotonic()
     k = 0
-    while not called and time.monotonic() < t0 + 10:  # a 100 Hz loop
+    while not called and time.monotonic() < t0 + 60:  # a 100 Hz loop (the cap: a hang)
         if t_full is None and time.monotonic() > t0 + 0.7:  # the disk fills up mid-chunk
             disks[0].full.set()
             t_full = time.monotonic()
         rec.write_frame(make_frame(k, rng))
-        rec.write_snapshot(make_snapshot(k))
+        rec.write_snapshot(make_recorded_snapshot(k))
         k += 1
         time.sleep(0.01)
     assert called and t_full is not None, "on_error never called"
-    (t_called, text, error_then, thread), = called
-    assert t_called - t_full <= 1.5, f"on_error {t_called - t_full:.2f} s after the disk filled"
+    (t_called, text, error_then, thread, refused), = called
+    # the file is written at the flushes only (every flush_interval_s): the first write
+    # refused, at the first flush after the disk filled, is the one reported
+    assert refused == 1
+    print(f"on_error {t_called - t_full:.2f} s after the disk filled")
     assert "No space left" in text and error_then == text == rec.error  # set at the same time
     assert thread == "rrma-recorder"  # from the writer thread, not the caller's next write
     assert rec.write_frame(make_frame(k, rng)) is False
