@@ -20,12 +20,16 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check core hardware console bench tests examples
 	$(VENV)/bin/mypy core hardware console bench
 
+# two workers, a module to each at a time (module fixtures stay in one process), the
+# browser module first (the longest); see README "Tests"
+XDIST := -n 2 --dist loadfile --no-loadscope-reorder
+
 test: $(STAMP) lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q $(XDIST)
 
 # while working: no browser, no process of its own (emulator, loop process, Dask, scripts)
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not browser and not slow"
+	$(PY) -m pytest -q $(XDIST) -m "not browser and not slow"
 
 clean-venv:
 	rm -rf $(VENV)

@@ -200,6 +200,10 @@ _PROCESS_MODULES = {"test_ur_emulator", "test_emulated_bench", "test_console_loo
 
 
 def pytest_collection_modifyitems(config, items):
+    # the browser module first: it is the longest (≈ 4 min), and ``make test``'s workers
+    # take modules in this order (xdist's --no-loadscope-reorder), so the other worker
+    # runs the rest beside it instead of the browser tests running alone at the end
+    items.sort(key=lambda it: it.get_closest_marker("browser") is None)
     for item in items:
         module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
         cls = item.cls.__name__ if item.cls is not None else ""
