@@ -1,17 +1,19 @@
 """``rrma-bench realtime``: the wall-clock runner on the simulated world, tick timing.
 
-Runs :class:`core.runner.RealtimeRunner` (100 Hz, ``time.perf_counter``
-deadlines) with the full loop — simulated array → localization → controller →
-simulated arm and the motor over CAN — propelling the capsule, and reports the
-tick compute time (localization + control + commands: p50/p99/max ms), the
-whole loop including the world's physics step, and missed ticks (a tick that
-ends after the next deadline). Targets: tick p99 ≤ 5 ms, no missed ticks over
-5 minutes. ``--record DIR`` records the run as the console does (the Foxglove views
-included) and reports the frames recorded against the ticks run, and the size;
-``--foxglove [PORT]`` also serves it live (console.foxglove_live) to a subscriber of every
-channel in a process of its own; ``--compare-recording N`` runs N interleaved rounds of
-"off", "record" and "record+live", and ``--alternate-recording`` one run with the
-recorder and the live view fed in alternate blocks: the recording's impact on the loop
+Runs :class:`core.runner.RealtimeRunner` (100 Hz, ``time.perf_counter`` deadlines) with
+the full loop — simulated array → localization → controller → simulated arm and the
+motor over CAN — propelling the capsule, and reports the tick compute time (localization
++ control + commands: p50/p99/max ms), the whole loop including the world's physics
+step, missed ticks (a tick that ends after the next deadline), how often the capsule was
+lost and found again, and the capsule search off the tick (core.localization.search: its
+compute times, late adoptions). Targets: tick p99 ≤ 3 ms, max ≤ 20 ms, no missed ticks
+over 5 minutes, the capsule lost and found at least once. ``--record DIR`` records the
+run as the console does (the Foxglove views included) and reports the frames recorded
+against the ticks run, and the size; ``--foxglove [PORT]`` also serves it live
+(console.foxglove_live) to a subscriber of every channel in a process of its own;
+``--compare-recording N`` runs N interleaved rounds of "off", "record" and
+"record+live", and ``--alternate-recording`` one run with the recorder and the live view
+fed in alternate blocks: the recording's impact on the loop
 (:mod:`bench.recording_impact`); the loop itself is :mod:`bench.realtime_loop`.
 """
 
@@ -107,7 +109,11 @@ def _report(out: dict, mode: str, args) -> None:
     txt = (f"rrma-bench realtime — {out['ticks']} ticks in {out['wall_seconds']:.1f} s "
            f"({mode.upper()}, tube {args.tube}): tick p50 {out['tick_ms_p50']:.2f} ms, p99 "
            f"{out['tick_ms_p99']:.2f} ms, max {out['tick_ms_max']:.2f} ms; loop (with world "
-           f"physics) p99 {out['loop_ms_p99']:.2f} ms; missed ticks {out['missed_ticks']}; "
+           f"physics) p99 {out['loop_ms_p99']:.2f} ms, max {out['loop_ms_max']:.2f} ms; "
+           f"missed ticks {out['missed_ticks']}; capsule lost {out['capsule_lost']}×, found "
+           f"again {out['capsule_found_again']}×; capsule search ({out['search']['where']}) "
+           f"{out['search']['jobs']}× ≤ {out['search']['compute_ms_max']:.0f} ms, "
+           f"{out['search']['late']} late; "
            f"final state {out['final_state']} {out['final_reason'] or ''}")
     if "recording" in out:
         r = out["recording"]

@@ -70,6 +70,8 @@ def one_run(args, mode: str, record_dir: str | None, live_port: int | None) -> d
         runner, ctl, world = system.runner, system.controller, system.world
         if live_port is not None:
             client = live_client(system, live_port)
+        found = FoundCount()
+        ctl.subscribe(found)
         ctl.submit(Command(CommandKind.START, client="rrma-bench"))
         wall = run_for(runner, args.duration, not args.no_progress)
         snap = ctl.snapshot
@@ -84,7 +86,11 @@ def one_run(args, mode: str, record_dir: str | None, live_port: int | None) -> d
             "sim_seconds": world.t,
             "wall_seconds": wall,
             "realtime_factor": world.t / wall if wall > 0 else None,
-            "targets": {"tick_ms_p99_max": 5.0, "missed_ticks": 0},
+            "targets": {"tick_ms_p99_max": 3.0, "tick_ms_max_max": 20.0, "missed_ticks": 0,
+                        "lost_and_found_min": 1},
+            "capsule_lost": found.lost, "capsule_found_again": found.found_again,
+            **system.localizer.offload_stats(),
+            "loop_ms_max": max(runner.stats.loop_ms[1:], default=float("nan")),
             "error": None if runner.error is None else repr(runner.error),
             "rt_priority": args.rt_priority,
             "rt_priority_error": runner.rt_priority_error,
@@ -95,6 +101,27 @@ def one_run(args, mode: str, record_dir: str | None, live_port: int | None) -> d
     if record is not None:
         out["recording"] = recorded(record, out["ticks"])
     return out
+
+
+class FoundCount:
+    """Counts, from the snapshots (the loop thread), how often the localization lost the
+    capsule after having it, and how often it found it again."""
+
+    def __init__(self) -> None:
+        self.lost = 0
+        self.found_again = 0
+        self._had = False
+        self._lost = False
+
+    def __call__(self, snap) -> None:
+        ok = snap.estimate is not None and bool(snap.estimate.ok)
+        if ok:
+            if self._lost:
+                self.found_again += 1
+            self._had, self._lost = True, False
+        elif self._had and not self._lost:
+            self.lost += 1
+            self._lost = True
 
 
 def live_client(system, port: int) -> subprocess.Popen:

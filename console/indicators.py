@@ -163,6 +163,11 @@ class LoopReport:
     missed_recent: int | None = None
     tick_ms_p99: float | None = None
     degraded: tuple[str, ...] = ()
+    #: the capsule search off the tick (core.localization.search): its longest compute
+    #: time (ms), how many were adopted later than their latency, where it runs
+    search_ms_max: float | None = None
+    search_late: int | None = None
+    search_where: str | None = None
 
     def text(self) -> str:
         rate = "—" if not math.isfinite(self.rate_hz) else f"{self.rate_hz:.1f} Hz"
@@ -172,6 +177,10 @@ class LoopReport:
                          f"{RECENT_S:.0f} s)")
         if self.tick_ms_p99 is not None and math.isfinite(self.tick_ms_p99):
             parts.append(f"tick p99 {self.tick_ms_p99:.2f} ms")
+        if self.search_ms_max is not None and self.search_ms_max > 0:
+            where = "off the tick" if self.search_where == "process" else "in the tick"
+            parts.append(f"capsule search ≤ {self.search_ms_max:.0f} ms ({where}, "
+                         f"{self.search_late or 0} late)")
         return " · ".join(parts)
 
 
@@ -224,8 +233,12 @@ class LoopHealth:
             why.append(f"{recent} missed ticks in the last {RECENT_S:.0f} s")
         if p99 is not None and math.isfinite(p99) and p99 > TICK_P99_MAX_MS:
             why.append(f"tick p99 {p99:.1f} ms > {TICK_P99_MAX_MS:.0f} ms")
+        search = stats.get("search") or {}
+        if search.get("error"):
+            why.append(str(search["error"]))
         return LoopReport(rate, nominal, None if missed is None else int(missed), recent,
-                          p99, tuple(why))
+                          p99, tuple(why), search.get("compute_ms_max"), search.get("late"),
+                          search.get("where"))
 
 
 # ---------------------------------------------------------------------------

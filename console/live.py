@@ -100,8 +100,9 @@ class LiveSystem:
 
     def loop_stats(self) -> dict:
         """The real-time runner's statistics: ``ticks``, ``missed_ticks``, ``tick_ms_p99``
-        (over the last 500 ticks, ms), ``period_s``."""
-        return runner_stats(self.runner)
+        and ``tick_ms_max`` (over the last 500 ticks, ms), ``period_s``; ``search``: the
+        capsule search's (hardware.system.runner_stats)."""
+        return runner_stats(self.runner, self.system.localizer)
 
     def recording(self) -> RecordingStatus:
         return self.source.recording()

@@ -162,7 +162,7 @@ class _Child:
             return
         sys_ = self.system
         if snap.tick % STATS_EVERY == 0:
-            self.stats = runner_stats(sys_.runner)
+            self.stats = runner_stats(sys_.runner, sys_.localizer)
             self.stats["recording"] = recording_status(sys_.recorder)
         truth = getattr(sys_.source, "truth", None)
         if truth is not None:

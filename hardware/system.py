@@ -37,7 +37,9 @@ from core.control_types import Command, CommandKind, ControllerState, OperatorPa
 from core.controller import Controller, ControllerConfig
 from core.devices import DeviceUnavailable, UnsupportedCommand
 from core.localization import Localizer
-from core.localization.selfcal import SelfCalibration, selfcal_path
+from core.localization.offload import OFFLOAD_LATENCY_S, InlineWorker, Offload, ProcessWorker
+from core.localization.search import InlineSearch, ProcessSearch, SearchWorker
+from core.localization.selfcal import SelfCalibration, selfcal_path, window_solve
 from core.recording import Recorder, to_jsonable
 from core.runner import FastRunner, RealtimeRunner
 from core.session import RecordingStatus, SessionGeometry
@@ -82,9 +84,12 @@ def magnet_moments(world) -> tuple[float, float]:
             float(getattr(wp, "actuator_moment_Am2", magnetics.ACTUATOR_N42_SPHERE_50MM.moment)))
 
 
-def make_localizer(devices: Devices, selfcal_file: Path | None = None) -> Localizer:
+def make_localizer(devices: Devices, selfcal_file: Path | None = None,
+                   offload: Offloads | None = None) -> Localizer:
     """The localizer for the opened array; ``selfcal_file``: the array's persisted
-    self-calibration to continue from (core.localization.selfcal), if it exists."""
+    self-calibration to continue from (core.localization.selfcal), if it exists;
+    ``offload``: where its global searches and window solves run (default: in the
+    tick)."""
     array = devices.array
     m_capsule, m_actuator = magnet_moments(devices.world)
     positions = np.asarray(array.sensor_positions, dtype=float)
@@ -102,8 +107,42 @@ def make_localizer(devices: Devices, selfcal_file: Path | None = None) -> Locali
         background=array_background(array),
         capsule_moment=m_capsule,
         actuator_moment=m_actuator,
+        search=None if offload is None else offload.search,
+        selfcal_solver=None if offload is None else offload.selfcal,
         **kw,
     )
+
+
+@dataclasses.dataclass
+class Offloads:
+    """The localizer's work off the tick (core.localization.offload): the global search
+    and the self-calibration's window solves."""
+
+    search: SearchWorker
+    selfcal: Offload
+
+    def close(self) -> None:
+        self.search.close()
+        self.selfcal.close()
+
+
+def offloads(runner: str, period: float, latency_s: float = OFFLOAD_LATENCY_S) -> Offloads:
+    """The global search and the window solves off the tick, adopted ``latency_s`` after
+    they were asked for: each in a process of its own for the wall-clock runner; computed
+    inline and delivered as late in simulated time (the same frames as a worker on time: a
+    simulated run sees the live session's delay)."""
+    if not (isinstance(latency_s, (int, float)) and math.isfinite(latency_s)
+            and 0 < latency_s <= 10):
+        raise ValueError(f"offload_latency_s must be in (0, 10] s, got {latency_s!r}")
+    frames = max(1, int(round(latency_s / period)))
+    if runner != "realtime":
+        return Offloads(InlineSearch(frames), InlineWorker(window_solve, frames))
+    search = ProcessSearch(frames)
+    try:
+        return Offloads(search, ProcessWorker(window_solve, frames, name="window solve"))
+    except BaseException:
+        search.close()
+        raise
 
 
 def selfcal_file(config: SystemConfig) -> Path | None:
@@ -137,15 +176,21 @@ class FrameTap:
         return field_magnitudes(frame, self._calibration)
 
 
-def runner_stats(runner, recent: int = 500) -> dict:
-    """``ticks``, ``missed_ticks``, ``tick_ms_p99`` (the last ``recent`` ticks, the
-    start-up tick left out) and ``period_s`` of a :class:`core.runner.RealtimeRunner`."""
+def runner_stats(runner, localizer: Localizer | None = None, recent: int = 500) -> dict:
+    """``ticks``, ``missed_ticks``, ``tick_ms_p99`` and ``tick_ms_max`` (the last
+    ``recent`` ticks, the start-up tick left out) and ``period_s`` of a
+    :class:`core.runner.RealtimeRunner`; with the ``localizer``, its work off the tick
+    (``search``, ``selfcal``: core.localization.offload stats)."""
     st = runner.stats
     # (a slice of the last ``recent`` only: the list grows all session long, and this runs
     # in the loop thread every STATS_EVERY ticks)
     tail = st.tick_ms[max(1, len(st.tick_ms) - recent):]
-    return {"ticks": st.ticks, "missed_ticks": st.missed, "period_s": runner.period,
-            "tick_ms_p99": float(np.percentile(tail, 99)) if tail else None}
+    out = {"ticks": st.ticks, "missed_ticks": st.missed, "period_s": runner.period,
+           "tick_ms_p99": float(np.percentile(tail, 99)) if tail else None,
+           "tick_ms_max": float(max(tail)) if tail else None}
+    if localizer is not None:
+        out.update(localizer.offload_stats())
+    return out
 
 
 def recording_status(recorder) -> RecordingStatus:
@@ -216,7 +261,9 @@ class InProcessSession:
         self.controller.emergency_stop_now(client)
 
     def loop_stats(self) -> dict | None:
-        return None if self._runner is None else runner_stats(self._runner)
+        if self._runner is None:
+            return None
+        return runner_stats(self._runner, self.controller.localizer)
 
     def recording(self) -> RecordingStatus:
         return recording_status(self.recorder)
@@ -367,6 +414,7 @@ def build_system(
     rt_priority: int | None = None,
     check: bool = True,
     stop_on_recording_failure: bool = False,
+    offload_latency_s: float = OFFLOAD_LATENCY_S,
 ) -> System:
     """Open the configured devices and wire localizer, controller, runner and recorder.
 
@@ -382,24 +430,32 @@ def build_system(
                  naming it, instead of a system that starts and then cannot stop it)
     stop_on_recording_failure : when the recording fails (disk full, …), stop propulsion
                  (the failure is always logged and shown; this also stops)
+    offload_latency_s : s from a global search for the capsule, or a self-calibration
+                 window solve, to its adoption (core.localization.offload; the same in
+                 simulated time)
     """
     if runner not in RUNNERS:
         raise ValueError(f"runner must be one of {', '.join(RUNNERS)}, got {runner!r}")
     cfg = config if isinstance(config, SystemConfig) else load_config(config)
     devices = open_devices(cfg, world=world)
+    system = None
     try:
         system = _wire(cfg, devices, runner, controller, params, record, record_metadata,
-                       provenance, rt_priority, stop_on_recording_failure)
+                       provenance, rt_priority, stop_on_recording_failure, offload_latency_s)
         if check:
             system.check_devices()
         return system
     except BaseException:
+        if system is not None:
+            system.localizer.search.close()
+            if system.localizer.self_calibration is not None:
+                system.localizer.self_calibration.solver.close()
         devices.close()
         raise
 
 
 def _wire(cfg, devices, runner, controller, params, record, record_metadata, provenance,
-          rt_priority, stop_on_recording_failure) -> System:
+          rt_priority, stop_on_recording_failure, offload_latency_s) -> System:
     if runner == "fast" and devices.world is None:
         raise ValueError("runner='fast' needs a simulated world (simulated time); "
                          "real devices run with runner='realtime'")
@@ -410,15 +466,22 @@ def _wire(cfg, devices, runner, controller, params, record, record_metadata, pro
     ctl_cfg = (controller if isinstance(controller, ControllerConfig)
                else controller_config(cfg, **(controller or {})))
     cal_file = selfcal_file(cfg)
-    localizer = make_localizer(devices, cal_file)
-    ctl = Controller(devices.arm, devices.motor, devices.array, localizer, ctl_cfg, params)
     period = float(getattr(devices.array, "period", ctl_cfg.period))
-    # peers on the wall clock (the UR emulator, a board behind a pty): so is the world
-    wall = cfg.sim.ur_emulator != "none" or cfg.sim.array_link == "pty"
-    run = (FastRunner(devices.world, ctl, period) if runner == "fast"
-           else RealtimeRunner(ctl, world=devices.world, period=period, rt_priority=rt_priority,
-                               world_clock="wall" if wall else "sim"))
+    work = offloads(runner, period, offload_latency_s)
+    try:
+        localizer = make_localizer(devices, cal_file, work)
+        ctl = Controller(devices.arm, devices.motor, devices.array, localizer, ctl_cfg, params)
+        # peers on the wall clock (the UR emulator, a board behind a pty): so is the world
+        wall = cfg.sim.ur_emulator != "none" or cfg.sim.array_link == "pty"
+        run = (FastRunner(devices.world, ctl, period) if runner == "fast"
+               else RealtimeRunner(ctl, world=devices.world, period=period,
+                                   rt_priority=rt_priority,
+                                   world_clock="wall" if wall else "sim"))
+    except BaseException:
+        work.close()
+        raise
     system = System(cfg, devices, localizer, ctl, run)
+    system._on_close.append(work.close)
     if cal_file is not None:
         system._on_close.append(lambda: _save_selfcal(localizer, cal_file))
     system.source = InProcessSession(

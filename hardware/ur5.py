@@ -29,6 +29,7 @@ stopped) raise on the next command.
 from __future__ import annotations
 
 import importlib
+import logging
 import math
 import re
 import threading
@@ -49,6 +50,8 @@ from core.devices import (
 from core.frames import poses_equal, roll_of, rotation_angle
 from hardware.config import arm_limits
 from hardware.ur5_mount import MagnetMount
+
+log = logging.getLogger(__name__)
 
 ROBOT_MODE_RUNNING = 7  # UR robot mode (RTDE robot_mode)
 SAFETY_MODES = {
@@ -192,7 +195,9 @@ class UR5Arm(Arm):
         self._stuck: str | None = None  # a client call left blocked on a lost link
         #: what happened on this connection (the emulated session's measurements)
         self.counters = {"script_uploads": 0, "tcp_readbacks": 0, "tcp_mismatches": 0,
-                         "watchdog_kicks": 0, "link_losses": 0, "recoveries": 0}
+                         "watchdog_kicks": 0, "link_losses": 0, "recoveries": 0,
+                         "reconnects_in_place": 0}
+        self._next_reconnect = -math.inf  # (the arm's clock) no reconnection before this
         self._connect()
 
     # -- connection ------------------------------------------------------------
@@ -300,11 +305,49 @@ class UR5Arm(Arm):
         self._ensure_open()
         self.counters["recoveries"] += 1
         if self._stuck is not None or not self._link_up():
+            # one reconnection per arm.retry_delay_s, however often Reset is pressed: a
+            # client library torn down and rebuilt while the controller's server restarts
+            # can crash (ur_rtde 1.6, seen against the emulator on a loaded machine)
+            now = self._clock()
+            if now < self._next_reconnect:
+                raise DeviceUnavailable(
+                    f"arm (ur5 at {self.config.host}): reconnecting: the next attempt in "
+                    f"{self._next_reconnect - now:.1f} s (arm.retry_delay_s)")
+            self._next_reconnect = now + self.config.retry_delay_s
+            if self._stuck is None and self._reconnect_in_place():
+                return
             self._disconnect_quietly()
             self._connect()
             return
         self._raise_on_fault(self._status_only(), "recover")
         self._start_program(reupload=not self.control.isProgramRunning())
+
+    def _reconnect_in_place(self) -> bool:
+        """A lost link, the interfaces intact (no call blocked in them): reconnect them with
+        ur_rtde's own ``reconnect()`` (its control interface may have done so by itself),
+        then restart the script and verify the TCP. New interfaces beside the old ones
+        would find the controller's input registers taken by the old one's own
+        reconnection (ur_rtde 1.6 reconnects a dropped control interface in its receive
+        thread). False if that did not work (the caller rebuilds the interfaces)."""
+        r, c = self.receive, self.control
+        if r is None or c is None:
+            return False
+        try:
+            for itf in (r, c):
+                if not itf.isConnected() and itf.reconnect() is False:
+                    return False
+            if not self._link_up():
+                return False
+            self._last_ts = None  # the controller's clock starts afresh
+            self._start_program(reupload=not c.isProgramRunning())
+        except (DeviceUnavailable, DeviceFault):
+            raise
+        except Exception as e:  # noqa: BLE001 - ur_rtde raises RuntimeError: rebuild
+            log.info("arm (ur5 at %s): reconnecting in place failed (%s): new interfaces",
+                     self.config.host, e)
+            return False
+        self.counters["reconnects_in_place"] += 1
+        return True
 
     def _disconnect_quietly(self) -> None:
         """Disconnect every interface, at most DISCONNECT_BUDGET_S in all (a client

@@ -11,6 +11,7 @@ import zlib
 
 import numpy as np
 import pytest
+from conftest import wait_for
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -641,9 +642,9 @@ def test_board_skips_periods_while_its_source_is_stale():
     calls = {"n": 0}
     b = np.zeros((N, 3))
 
-    def src():
+    def src():  # frames at calls 1–2 and 6–8; stale at 3–5 and from 9 on
         calls["n"] += 1
-        if 3 <= calls["n"] < 6:
+        if 3 <= calls["n"] < 6 or calls["n"] > 8:
             raise StaleFrame("sim array stalled")
         return b, np.ones(N, bool)
 
@@ -652,10 +653,15 @@ def test_board_skips_periods_while_its_source_is_stale():
     arr = al.SerialMagnetometerArray(reader)
     board.start()
     try:
-        got = [arr.read_frame(timeout=2.0).seq for _ in range(5)]
+        # the reader keeps the newest frame: on a loaded machine it may not see each one
+        got = [arr.read_frame(timeout=30.0).seq]
+        while got[-1] < 4:
+            got.append(arr.read_frame(timeout=30.0).seq)
+        wait_for(lambda: board.skipped >= 4, 30, "the stale periods after the last frame")
     finally:
         board.stop()
         arr.close()
         writer.close()
-    assert got == [0, 1, 2, 3, 4]  # seq counts frames sent, not periods
-    assert board.skipped == 3 and board.error is None
+    # seq counts frames sent, not periods: five frames, 0…4, whatever the reader kept
+    assert got == sorted(set(got)) and got[-1] == 4 and board.sent == 5
+    assert board.error is None

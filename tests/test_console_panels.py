@@ -313,6 +313,15 @@ def test_loop_health_counts_ticks_against_wall_time_and_flags_degradation():
     assert any("3 missed ticks" in w for w in rep.degraded)
     assert any("tick p99 7.5 ms > 5 ms" in w for w in rep.degraded)
     assert "missed ticks 3 (3 in the last 10 s)" in rep.text()
+    # the capsule search off the tick: its longest time and its late adoptions shown; a
+    # worker that ended is a degradation, said in its own words
+    search = {"where": "process", "compute_ms_max": 84.4, "late": 2, "error": None}
+    rep = health.report({"missed_ticks": 3, "period_s": 0.01, "search": search})
+    assert "capsule search ≤ 84 ms (off the tick, 2 late)" in rep.text()
+    err = "the search worker (pid 7, exit code -9) ended (…): searching in the control tick"
+    rep = health.report({"missed_ticks": 3, "period_s": 0.01,
+                         "search": {**search, "where": "process", "error": err}})
+    assert err in rep.degraded
 
 
 def test_motion_while_not_propelled_is_reported_signed_along_the_heading():

@@ -477,3 +477,24 @@ def test_self_calibration_and_tracking_beat_the_current_pipeline_at_11_cm():
         med[name] = float(np.median(e))
     assert med["new"] < 1e-3
     assert med["new"] < 0.4 * med["current"]
+
+
+@pytest.mark.parametrize("std", [2e-3, math.inf])
+def test_a_fit_without_a_covariance_reports_its_sigma_on_the_diagonal(std):
+    """A fit whose covariance is unknown (singular, or not computed) reports σ² on the
+    diagonal and 0 off it — also for an unbounded σ (0 × ∞ would be NaN: seen on a loaded
+    machine as 'invalid value encountered in multiply', which faulted the controller)."""
+    import warnings
+
+    from core.localization.model import Problem, Solution
+    from core.localization.quality import Fit
+
+    sol = Solution(p=np.zeros(3), m=np.ones(3), lin=np.zeros(0), cost=1.0, chi2=1.0, dof=1,
+                   iterations=1, converged=False, cov=None, residual_rms_T=1e-6)
+    fit = Fit(sol, Problem(s=np.zeros((4, 3)), b=np.zeros((4, 3)), sigma=np.ones(4)), False,
+              std, math.inf, 1.0, "test")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cov = fit.position_cov()
+    np.testing.assert_array_equal(np.diag(cov), [std**2] * 3)
+    assert np.all(cov[~np.eye(3, dtype=bool)] == 0.0)

@@ -13,13 +13,13 @@ from core.control_types import Command, CommandKind, ControllerState
 from core.runner import FastRunner, RealtimeRunner
 
 
-def _system(seed=3, runner="fast", link="inline"):
+def _system(seed=3, runner="fast", link="inline", **kw):
     """The whole stack (hardware.system.build_system) on colon155, started."""
     from hardware.config import SimConfig, SystemConfig
     from hardware.system import build_system
 
     system = build_system(SystemConfig(sim=SimConfig(tube="colon155", seed=seed,
-                                                     motor_link=link)), runner=runner)
+                                                     motor_link=link)), runner=runner, **kw)
     system.controller.submit(Command(CommandKind.START, client="test"))
     return system
 
@@ -33,13 +33,17 @@ def _trajectory(snaps):
 
 def test_fast_and_realtime_runners_give_the_same_trajectory():
     n = 150  # 1.5 s
-    with _system() as fast_system:
+    # the first tick searches for the capsule: in simulated time inline, delivered after
+    # the latency; in real time in the search worker's process, adopted on the same frame
+    # when it is done by then (a latency far above its ≈ 0.1 s: a loaded machine too)
+    lat = {"offload_latency_s": 1.0}
+    with _system(**lat) as fast_system:
         fast = []
         fast_system.controller.subscribe(fast.append)
         assert isinstance(fast_system.runner, FastRunner)
         fast_system.runner.run(max_ticks=n)
 
-    with _system(runner="realtime") as rt_system:
+    with _system(runner="realtime", **lat) as rt_system:
         rt = []
         rt_system.controller.subscribe(rt.append)
         runner = rt_system.runner
@@ -55,6 +59,8 @@ def test_fast_and_realtime_runners_give_the_same_trajectory():
     assert [s.state for s in fast[:n]] == [s.state for s in rt[:n]]
     st = runner.stats.summary()
     assert st["ticks"] >= n and np.isfinite(st["tick_ms_p99"])
+    search = rt_system.localizer.search.stats()
+    assert search["where"] == "process" and search["jobs"] >= 1 and search["late"] == 0
 
 
 def test_fast_runner_run_arguments():

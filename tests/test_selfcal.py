@@ -164,13 +164,14 @@ def test_input_validation():
         SelfCalibration(s, prior_gain=np.eye(3))
 
 
-def _offer(jump_m: float, seconds: float = 2.0):
+def _offer(jump_m: float, seconds: float = 2.0, solver=None, before_frame=None):
     """Frames of a capsule 9 cm above the array under a turning actuator field, true
     gains = identity, exact readings (+0.6 µT noise) and exact fits; the capsule either
-    creeps on a line (jump 0) or jumps ``jump_m`` along x halfway (a slip)."""
+    creeps on a line (jump 0) or jumps ``jump_m`` along x halfway (a slip). ``solver``:
+    where the window solves run; ``before_frame(sc)`` is called before each frame."""
     rng = np.random.default_rng(2)
     s = grid_positions()
-    sc = SelfCalibration(s, every=10, solve_every=50, window_s=1.5)
+    sc = SelfCalibration(s, every=10, solve_every=50, window_s=1.5, solver=solver)
     sigma = np.full(len(s), 0.6e-6)
     p_act = np.array([0.0, 0.0, 0.25])
     for k in range(int(seconds * 100)):
@@ -181,6 +182,8 @@ def _offer(jump_m: float, seconds: float = 2.0):
         b_act = dipole_field(s, p_act, m_act)
         m_c = 0.93 * m_act / np.linalg.norm(m_act)
         y = b_act + dipole_field(s, p, m_c) + 0.6e-6 * rng.standard_normal((len(s), 3))
+        if before_frame is not None:
+            before_frame(sc)
         sc.add_frame(t, y, b_act, sigma, p, m_c)
     return sc
 
@@ -199,3 +202,45 @@ def test_a_window_that_is_not_one_smooth_path_teaches_nothing():
     # measured 0.14 % against 0.08 % without it), not absorbing the motion
     assert _rms(slip.gain - np.eye(3)) < 0.25 * 0.01
     assert _rms(smooth.gain - np.eye(3)) < 0.1 * 0.01
+
+
+def test_window_solves_off_the_tick_are_adopted_later_and_agree_with_inline():
+    """The window solve on a worker (core.localization.offload): in simulated time inline
+    and delivered 25 frames later, in a live session in a process of its own. Delivered
+    on the same frame, the process gives the very gains the inline worker gives; the
+    delay costs little: the session still learns; a window restarted while its solve is
+    pending does not take the stale step."""
+    from conftest import wait_for
+
+    from core.localization.offload import InlineWorker, ProcessWorker
+    from core.localization.selfcal import window_solve
+
+    now = _offer(0.0)
+    late = _offer(0.0, solver=InlineWorker(window_solve, 25))
+    assert late.solves >= 2 and late.rejected == 0 and late.window_chi2 < 1.5
+    assert late.solver.stats()["waited_frames_max"] >= 25 and late.solver.stats()["late"] == 0
+    # the true gains are I: both learn them from the 2 s to well within the prior's 1 %
+    # (RMS; measured 0.078 % at once, 0.087 % a quarter second late: one solve fewer)
+    assert _rms(late.gain - np.eye(3)) < 1.5 * _rms(now.gain - np.eye(3)) < 0.25 * 0.01
+
+    proc = ProcessWorker(window_solve, 25, name="window solve")
+    try:
+        def on_time(sc):  # the worker is given the time to answer before the frame it is due
+            if sc.solver.pending:
+                wait_for(lambda: sc.solver.answered, 60, "the window solve")
+
+        there = _offer(0.0, solver=proc, before_frame=on_time)
+        st = proc.stats()
+    finally:
+        proc.close()
+    assert there.solves == late.solves and st["where"] == "process" and st["late"] == 0
+    np.testing.assert_array_equal(there.gain, late.gain)
+    np.testing.assert_array_equal(there.offset, late.offset)
+
+    # a restart (the capsule lost) while a solve is pending: its answer is dropped
+    sc = _offer(0.0, seconds=0.6, solver=InlineWorker(window_solve, 25))
+    assert sc.solver.pending
+    g = sc.gain.copy()
+    sc.restart()
+    assert not sc.solver.pending
+    assert sc.solves == 0 and np.array_equal(sc.gain, g)

@@ -306,10 +306,11 @@ def test_an_emergency_stop_is_seen(emulated):
         arm.move_to([0.02, 0.0, 0.25], arm.state().axis)
 
 
-def test_a_dropped_link_is_a_fault_not_a_healthy_reading(emulated):
-    emu, arm = _arm(emulated)
+def _dropped_link(emu, arm) -> None:
+    """The link drops (the controller goes silent, sockets open): a fault, not a healthy
+    reading; restored, the driver reconnects."""
     assert arm.status().ok
-    emu.inject("link_drop")  # the controller goes silent; sockets stay open
+    emu.inject("link_drop")
 
     def lost():
         try:
@@ -325,6 +326,66 @@ def test_a_dropped_link_is_a_fault_not_a_healthy_reading(emulated):
     emu.inject("link_restore")
     wait_for_arm(lambda: _recovered(arm), "the driver to recover the link")
     assert arm.status().ok
+
+
+def _dropped_link_in_a_process(conn) -> None:
+    """:func:`_dropped_link` in a process of its own (spawned): "ok" or the failure."""
+    import traceback
+
+    from hardware.ur5 import UR5Arm
+
+    host = free_loopback_host()
+    cfg = _cfg(host)
+    emu = UREmulator(EmulatorConfig(host=host, profile="cb3",
+                                    initial_flange_pose=_flange_pose_for(cfg))).start()
+    arm = None
+    try:
+        arm = UR5Arm(cfg)
+        _dropped_link(emu, arm)
+        conn.send("ok")
+    except BaseException:  # noqa: BLE001 - handed to the test
+        conn.send(traceback.format_exc())
+    finally:
+        if arm is not None:
+            arm.close()
+        emu.stop()
+
+
+#: attempts of the dropped-link scenario when ur_rtde itself crashes
+LINK_ATTEMPTS = 3
+
+
+def test_a_dropped_link_is_a_fault_not_a_healthy_reading():
+    """In a process of its own: ur_rtde 1.6.5 itself sometimes crashes (SIGSEGV, or abort)
+    in ``reconnect()`` or a new interface's constructor while the controller's server
+    restarts — about 1 attempt in 15 on a loaded 2-core machine, with the driver's
+    reconnection in place and at most one per ``arm.retry_delay_s``. A crash is printed
+    and the scenario run again; any failure of the driver's own logic fails the test."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    crashes = []
+    for _ in range(LINK_ATTEMPTS):
+        mine, child = ctx.Pipe(duplex=False)
+        proc = ctx.Process(target=_dropped_link_in_a_process, args=(child,))
+        proc.start()
+        child.close()
+        try:
+            answer = mine.recv() if mine.poll(180) else None
+        except EOFError:  # it died without a word
+            answer = None
+        proc.join(60)
+        if proc.is_alive():
+            proc.kill()  # its own PID
+            proc.join(10)
+        if answer == "ok":
+            print(f"dropped link recovered; ur_rtde crashes before: {crashes}")
+            return
+        if answer is not None:
+            pytest.fail(f"the dropped-link scenario failed:\n{answer}")
+        crashes.append(proc.exitcode)
+        print(f"ur_rtde crashed in the dropped-link scenario (exit code {proc.exitcode})")
+    pytest.fail(f"ur_rtde crashed in all {LINK_ATTEMPTS} attempts (exit codes {crashes})")
 
 
 def _recovered(arm) -> bool:

@@ -39,7 +39,9 @@ import numpy as np
 from core.localization.axis import AxisEstimator
 from core.localization.inputs import SensorInputs
 from core.localization.model import Problem, linear_moment_scan, solve
+from core.localization.offload import Offload
 from core.localization.quality import Fit, FitGate
+from core.localization.search import InlineSearch, SearchWorker
 from core.localization.selfcal import SelfCalibration
 from core.localization.tracker import ACCEL_PSD, ConstantVelocityTracker
 from core.localization.weights import SensorSigma
@@ -126,6 +128,13 @@ class Localizer:
                        joint window knows |m| to this (relative 1-σ)
     track            : report the constant-velocity tracker's position (else the fit's)
     tracker_accel_psd: the tracker's acceleration noise density (m²/s³)
+    search           : where the global searches run (:mod:`.search`); default an
+                       :class:`~core.localization.search.InlineSearch` adopted in the
+                       frame that asked for it. A live session gives a
+                       :class:`~core.localization.search.ProcessSearch` (off the tick)
+    selfcal_solver   : where the self-calibration's window solves run (:mod:`.offload`,
+                       :func:`~core.localization.selfcal.window_solve`); default inline,
+                       adopted in the frame that asked
     """
 
     def __init__(
@@ -157,6 +166,8 @@ class Localizer:
         calibration_converged_rel: float = 0.003,
         track: bool = True,
         tracker_accel_psd: float = ACCEL_PSD,
+        search: SearchWorker | None = None,
+        selfcal_solver: Offload | None = None,
     ):
         self.s = _check_positions(sensor_positions)
         self._inputs = SensorInputs(self.s, calibration, background)
@@ -188,9 +199,14 @@ class Localizer:
         self.calibration_min_s = float(calibration_min_s)
         self.calibration_converged_rel = float(calibration_converged_rel)
         self._grid = init_grid(self.s, init_candidates)
+        #: where the global searches run; ``search.stats()`` their times
+        self.search: SearchWorker = InlineSearch(0) if search is None else search
+        self._frames = 0  # frames seen (the search worker's clock)
         self._axis = AxisEstimator(history_s)
         self._tracker = ConstantVelocityTracker(tracker_accel_psd) if track else None
         self.self_calibration = self._init_self_calibration(self_calibrate, self_calibration)
+        if self.self_calibration is not None and selfcal_solver is not None:
+            self.self_calibration.use_solver(selfcal_solver)
         self.reset_session()
 
     def _init_self_calibration(self, enabled: bool, given: SelfCalibration | None):
@@ -218,6 +234,7 @@ class Localizer:
         self._m_prev: np.ndarray | None = None
         self._hint: np.ndarray | None = None
         self._last_reinit_t = -np.inf
+        self.search.cancel()
         #: the fitting problem and start of the last frame (for benchmarks/diagnostics)
         self.last_problem: Problem | None = None
         self.last_start: tuple[np.ndarray, np.ndarray] | None = None
@@ -267,6 +284,14 @@ class Localizer:
     def ring_length_m(self) -> float:
         """Capsule magnet length of the ring-model error term (m)."""
         return self.sigma_model.ring_length_m
+
+    def offload_stats(self) -> dict:
+        """The work off the tick (:mod:`.offload`): ``search`` and, with a
+        self-calibration, ``selfcal`` — each its worker's ``stats()``."""
+        out = {"search": self.search.stats()}
+        if self.self_calibration is not None:
+            out["selfcal"] = self.self_calibration.solver.stats()
+        return out
 
     def seed(self, position) -> None:
         """Start the next fit near ``position`` (3,) m instead of a global search (the
@@ -348,28 +373,6 @@ class Localizer:
             act_prior_rel=self.actuator_scale_prior,
         )
 
-    def _global_search(self, pr: Problem):
-        costs, moms = linear_moment_scan(pr, self._grid)
-        order = np.argsort(costs)
-        picked: list[int] = []
-        h = 0.05
-        for i in order:
-            if all(np.sum((self._grid[i] - self._grid[j]) ** 2) > h * h for j in picked):
-                picked.append(int(i))
-            if len(picked) >= 5:
-                break
-        best = None
-        for i in picked:
-            m0 = moms[i]
-            nm = np.sqrt(m0 @ m0)
-            if not nm > 0:
-                continue
-            m0 = m0 * (pr.m0 / nm)
-            sol = solve(pr, self._grid[i], m0, None, max_iter=40)
-            if best is None or sol.cost < best.cost:
-                best = sol
-        return best
-
     # ------------------------------------------------------------------
     def update(
         self, frame: MagFrame, actuator_position=None, actuator_moment=None
@@ -381,25 +384,33 @@ class Localizer:
         s, b, b_act, n_used, use, y = self._inputs.frame_data(frame, b_act_all,
                                                               self.self_calibration)
         info: dict = {"n_used": n_used, "reinit": False}
+        self._frames += 1
         fit = None
         if n_used >= 8:
             if self._p is None and self._hint is not None:
                 self._start_at_hint(s, b, b_act, use, self._hint)
             if self._p is not None and self._m is not None:
                 fit = self._track(s, b, b_act, use, n_used, self._p, self._m)
-            if (fit is None or not fit.ok) and (
+            if (fit is None or not fit.ok) and not self.search.pending and (
                 frame.t - self._last_reinit_t >= self.reinit_interval_s - 1e-12
             ):
-                self._last_reinit_t = frame.t
+                sig = self._sigma(s, b_act, None, None, use)
+                if self.search.submit(self._frames, self._problem(s, b, sig, b_act),
+                                      self._grid):
+                    self._last_reinit_t = frame.t
+            found = self.search.poll(self._frames)
+            if found is not None:
                 info["reinit"] = True
-                fit = self._reinitialize(s, b, b_act, use, n_used, fit)
+                info["search_ms"] = found.compute_ms
+                info["search_waited_frames"] = found.waited_frames
+                fit = self._adopt(found.solution, s, b, b_act, use, n_used, fit)
         if fit is None:
             self.last_problem = None
             self._p = None
             if self._tracker is not None:
                 self._tracker.predict(frame.t)
             nan3 = np.full(3, np.nan)
-            info.update(reason="no fit")
+            info.update(reason="searching" if self.search.pending else "no fit")
             return CapsuleEstimate(frame.t, nan3, nan3, None, np.nan, np.nan, np.inf, False, info)
         self._keep_track(fit, info["reinit"])
         self.last_problem = fit.pr
@@ -435,16 +446,16 @@ class Localizer:
         sol = solve(pr, p, m_start, lin0, max_iter=15, tol_sigma=self.step_tol_sigma)
         return self.gate.judge(sol, pr, n_used)
 
-    def _reinitialize(self, s, b, b_act, use, n_used: int, fit: Fit | None) -> Fit | None:
-        """Global search, re-weighted with the found capsule's field and polished; it
-        replaces ``fit`` if there was none, if it is ok, or if its χ² is lower."""
-        sig = self._sigma(s, b_act, None, None, use)
-        cand = self._global_search(self._problem(s, b, sig, b_act))
+    def _adopt(self, cand, s, b, b_act, use, n_used: int, fit: Fit | None) -> Fit | None:
+        """A global search's solution ``cand`` (:mod:`.search`), re-weighted with its
+        capsule's field and polished on this frame; it replaces ``fit`` if there was none,
+        if it is ok, or if its χ² is lower."""
         if cand is None:
             return fit
         sig = self._sigma(s, b_act, cand.p, cand.m, use)
         pr = self._problem(s, b, sig, b_act)
-        cand = solve(pr, cand.p, cand.m, cand.lin, max_iter=20)
+        lin0 = cand.lin if len(cand.lin) == pr.n_lin else None  # (the model may have changed)
+        cand = solve(pr, cand.p, cand.m, lin0, max_iter=20)
         q = self.gate.judge(cand, pr, n_used)
         if fit is None or q.ok or cand.chi2 < fit.sol.chi2:
             self.last_start = (cand.p.copy(), cand.m.copy())

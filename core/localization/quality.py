@@ -27,7 +27,8 @@ class Fit(NamedTuple):
         """(3, 3) m²: the fit's position covariance, inflated by χ²_red when > 1."""
         c = self.sol.cov
         if c is None or not np.all(np.isfinite(c[0:3, 0:3])):
-            return np.eye(3) * self.position_std_m**2
+            # σ² on the diagonal, 0 off it (not eye × σ²: 0 × ∞ is NaN for an unbounded σ)
+            return np.diag(np.full(3, self.position_std_m**2))
         return c[0:3, 0:3] * max(1.0, self.chi2_red)
 
 

@@ -58,6 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.localization.offload import InlineWorker, Offload
 from core.magnetics import dipole_jacobians_at
 
 #: *estimate*: the sensors' pre-calibration spread (gain 1 % per axis, misalignment 0.5°
@@ -129,7 +130,7 @@ class SelfCalibration:
                  moment_prior: tuple[float, float] | None = None,
                  min_sweep: float = 0.02, settled_std_m: float = 3e-4,
                  max_window_chi2: float = 1.5, max_path_dev_m: float = 10e-3,
-                 max_speed_m_s: float = 10e-3):
+                 max_speed_m_s: float = 10e-3, solver: Offload | None = None):
         s = np.asarray(sensor_positions, dtype=float)
         if s.ndim != 2 or s.shape[1] != 3 or len(s) < 1:
             raise ValueError(f"sensor_positions must have shape (n, 3), got {s.shape}")
@@ -157,6 +158,10 @@ class SelfCalibration:
         self.max_speed_m_s = float(max_speed_m_s)
         self.path_dev_m = math.nan  # the last solved window's fits: RMS off their line (m)
         self.path_speed_m_s = math.nan  # the last window's joint speed after its step (m/s)
+        #: where the window solves run (:mod:`.offload`; default: adopted at once, inline)
+        self.solver: Offload = InlineWorker(window_solve, 0) if solver is None else solver
+        self._solving: _Solving | None = None  # what a pending solve was asked on
+        self._generation = 0  # of the window (a restart makes a pending solve stale)
         self._r0, self._lam0 = self._prior(prior_gain, prior_precision)
         self.reset()
 
@@ -207,6 +212,9 @@ class SelfCalibration:
         self._p_fit: list[np.ndarray] = []
         self._mu_fit: list[float] = []
         self._since = 0
+        self._generation += 1
+        self._solving = None
+        self.solver.cancel()
 
     def _publish(self) -> None:
         g = self._G
@@ -239,21 +247,35 @@ class SelfCalibration:
         self._p_fit.append(np.asarray(p_fit, dtype=float))
         self._mu_fit.append(float(np.linalg.norm(m_fit)))
         self._since += self.every
-        if self._since < self.solve_every or len(self._win.t) < 4:
-            return False
+        adopted = self._adopt_due()
+        if self._since < self.solve_every or len(self._win.t) < 4 or self.solver.pending:
+            return adopted
         self._since = 0
         informative = self._sweep() >= self.min_sweep
-        if informative and (not self._path_plausible() or not self._iterate()):
-            # the window is not one straight, smooth path (a slip, a jump, a wrong fit):
-            # learning from it would let the gains absorb the motion — keep G, and drop
-            # the window once it is full (a short one is judged again with more frames)
-            self.rejected += 1
-            if self._win.t[-1] - self._win.t[0] >= self.window_s - 1e-9:
-                self.restart()
-            return False
-        self._marginalize(informative)
-        self._publish()
-        return informative
+        if informative and not self._path_plausible():
+            self._reject()
+            return adopted
+        if not informative:
+            self._marginalize(False)
+            self._publish()
+            return adopted
+        self._submit_solve()
+        return self._adopt_due() or adopted
+
+    def use_solver(self, solver: Offload) -> None:
+        """Run the window solves on ``solver`` from now on (a pending one is dropped)."""
+        self.solver.cancel()
+        self._solving = None
+        self.solver = solver
+
+    def _reject(self) -> None:
+        """The window is not one straight, smooth path (a slip, a jump, a wrong fit), or
+        its step does not explain it: learning from it would let the gains absorb the
+        motion — keep G, and drop the window once it is full (a short one is judged again
+        with more frames)."""
+        self.rejected += 1
+        if self._win.t[-1] - self._win.t[0] >= self.window_s - 1e-9:
+            self.restart()
 
     def _path_plausible(self) -> bool:
         """Whether the window's per-frame fits stray from the straight line through them
@@ -298,34 +320,45 @@ class SelfCalibration:
         p0, v, t0 = self._traj
         return p0 + v * (tn - t0), v
 
-    def _iterate(self) -> bool:
-        """One Gauss–Newton iteration of the window's joint problem (module doc); False
-        (nothing changed) when the stepped model does not explain the window: its
-        reduced χ² (per reading, weights 1/σ²) above ``max_window_chi2``."""
+    def _submit_solve(self) -> None:
+        """One Gauss–Newton iteration of the window's joint problem (module doc), on the
+        solver: adopted by :meth:`_adopt_due` when it is delivered."""
         win = self._win
         tn = float(win.t[-1])
         p0, v = self._trajectory()
-        tt = win.t - tn
         mu = float(np.median(self._mu_fit)) if self._mu is None else self._mu
-        dp, dv, dmu, du, dg, post, var_mu = window_step(
-            self.s, tt, win.y, win.ba, win.w, win.m, mu, p0, v, self._G, self._lmean,
-            self._lam, self.moment_prior)
-        u = win.m + du
-        u = u / np.linalg.norm(u, axis=1)[:, None]
-        g_new = self._G + dg
-        self.window_chi2 = window_chi2(self.s, tt, win.y, win.ba, win.w, u, mu + dmu,
-                                       p0 + dp, v + dv, g_new)
-        self.path_speed_m_s = float(np.linalg.norm(v + dv))
-        if not (self.window_chi2 <= self.max_window_chi2
-                and self.path_speed_m_s <= self.max_speed_m_s):
+        args = (self.s, win.t - tn, win.y, win.ba, win.w, win.m, mu, p0, v, self._G,
+                self._lmean, self._lam, self.moment_prior)
+        if self.solver.submit(self.frames, *args):
+            self._solving = _Solving(self._generation, len(win.t), tn, p0, v, mu)
+
+    def _adopt_due(self) -> bool:
+        """A delivered window solve: its step taken, the window's old frames marginalized;
+        False (nothing changed) if none is due, if it raised, if the window was restarted
+        meanwhile, or when the stepped model does not explain the window: its reduced χ²
+        (per reading, weights 1/σ²) above ``max_window_chi2``, or a path faster than
+        ``max_speed_m_s``."""
+        found = self.solver.poll(self.frames)
+        if found is None:
+            return False
+        asked, self._solving = self._solving, None
+        if found.value is None or asked is None or asked.generation != self._generation:
+            return False
+        dp, dv, dmu, u, g_new, post, var_mu, chi2 = found.value
+        self.window_chi2 = chi2
+        self.path_speed_m_s = float(np.linalg.norm(asked.v + dv))
+        if not (chi2 <= self.max_window_chi2 and self.path_speed_m_s <= self.max_speed_m_s):
+            self._reject()
             return False
         self.moment_std = math.sqrt(max(var_mu, 0.0))
-        self._traj = (p0 + dp, v + dv, tn)
-        self._mu = mu + dmu
-        win.m[...] = u
+        self._traj = (asked.p0 + dp, asked.v + dv, asked.tn)
+        self._mu = asked.mu + dmu
+        self._win.m[:asked.frames] = u  # (frames stored since keep their directions)
         self._G = g_new
         self._P = post
         self.solves += 1
+        self._marginalize(True)
+        self._publish()
         return True
 
     def _marginalize(self, informative: bool) -> None:
@@ -423,6 +456,33 @@ class SelfCalibration:
             cal._r0[:, :, 3] = rows[:, :, 3]
             cal.reset()
         return cal
+
+
+@dataclass(frozen=True)
+class _Solving:
+    """What a pending window solve was asked on: the window's generation and frame count,
+    its newest time (s), the line (p₀ m, v m/s) and |m| (A·m²) it stepped from."""
+
+    generation: int
+    frames: int
+    tn: float
+    p0: np.ndarray
+    v: np.ndarray
+    mu: float
+
+
+def window_solve(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, mu_prior=None):
+    """One Gauss–Newton iteration of the window's joint problem and the stepped model's
+    reduced χ²: (δp₀, δv, δμ, the new unit directions û (T, 3), the new rows G (n, 3, k),
+    their posterior covariance, var(μ), χ²). A pure function of its arguments (those of
+    :func:`window_step`): it runs where the solver puts it (:mod:`.offload`)."""
+    dp, dv, dmu, du, dg, post, var_mu = window_step(s, tt, y, ba, w, u, mu, p0, v, gain,
+                                                    lmean, lam, mu_prior)
+    un = u + du
+    un = un / np.linalg.norm(un, axis=1)[:, None]
+    g_new = gain + dg
+    chi2 = window_chi2(s, tt, y, ba, w, un, mu + dmu, p0 + dp, v + dv, g_new)
+    return dp, dv, dmu, un, g_new, post, var_mu, chi2
 
 
 def window_chi2(s, tt, y, ba, w, u, mu, p0, v, gain) -> float:
