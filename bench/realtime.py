@@ -37,6 +37,9 @@ RT_PRIORITY = bounded(1, 99, integer=True)
 #: --foxglove PORT (0: any free port) and the rounds of --compare-recording
 LIVE_PORT = bounded(0, 65535, integer=True)
 ROUNDS = bounded(1, 50, integer=True)
+#: s between blindings of the simulated array (0: never) and how long each lasts
+LOSE_EVERY_S = bounded(0, 3600, "s")
+BLIND_S = bounded(0.01, 10, "s")
 #: ms: sys.setswitchinterval (rrma-console: 1 ms)
 SWITCH_MS = bounded(0.1, 100, "ms")
 
@@ -46,6 +49,13 @@ def add_arguments(p) -> None:
                    help=f"wall-clock seconds to run, in {DURATION_S} (default 60; target: "
                    "300 = 5 min)")
     p.add_argument("--tube", default="intestine", help="tube name (long tube: no early end)")
+    p.add_argument("--lose-capsule-every", type=LOSE_EVERY_S, default=60.0, metavar="S",
+                   help=f"every S wall seconds, blind the simulated array for "
+                   f"--blind-s so that the capsule is lost and found again by the global "
+                   f"search, in {LOSE_EVERY_S} (default 60; 0: never)")
+    p.add_argument("--blind-s", type=BLIND_S, default=0.3, metavar="S",
+                   help=f"how long each blinding lasts, in {BLIND_S} (default 0.3: shorter "
+                   "than the controller's 1 s to a localization FAULT)")
     p.add_argument("--mode", default="rrma", help="dma, crma or rrma (any case)")
     p.add_argument("--seed", type=SEED, default=0, help=f"world seed, in {SEED} (default 0)")
     p.add_argument("--json", metavar="PATH|-", default=None, type=output_file(stdout=True),

@@ -35,18 +35,27 @@ def realtime_system(args, mode: str, record=None):
     )
 
 
-def run_for(runner, duration: float, progress: bool) -> float:
-    """Run the loop thread for ``duration`` wall seconds (a progress bar); wall time."""
+def run_for(runner, duration: float, progress: bool, array=None, lose_every_s: float = 0.0,
+            blind_s: float = 0.3) -> float:
+    """Run the loop thread for ``duration`` wall seconds (a progress bar); wall time.
+    With the simulated ``array`` and ``lose_every_s`` > 0: blind it for ``blind_s`` every
+    ``lose_every_s`` s (the first halfway through the first interval)."""
     from tqdm import tqdm
 
     n_total = int(round(duration / runner.period))
     bar = tqdm(total=n_total, desc="realtime", unit="tick", file=sys.stderr,
                disable=not progress, mininterval=1.0)
     wall0 = time.perf_counter()
+    blind_at = wall0 + 0.5 * lose_every_s if array is not None and lose_every_s > 0 else None
     with runner:
         done = 0
         while done < n_total and runner.running:
-            time.sleep(0.2)
+            time.sleep(0.05)
+            if blind_at is not None and time.perf_counter() >= blind_at:
+                array.blind(True)
+                time.sleep(blind_s)
+                array.blind(False)
+                blind_at += lose_every_s
             now = min(runner.stats.ticks, n_total)
             bar.update(now - done)
             done = now
@@ -73,7 +82,9 @@ def one_run(args, mode: str, record_dir: str | None, live_port: int | None) -> d
         found = FoundCount()
         ctl.subscribe(found)
         ctl.submit(Command(CommandKind.START, client="rrma-bench"))
-        wall = run_for(runner, args.duration, not args.no_progress)
+        lose = float(getattr(args, "lose_capsule_every", 0.0) or 0.0)
+        wall = run_for(runner, args.duration, not args.no_progress, world.array, lose,
+                       float(getattr(args, "blind_s", 0.3)))
         snap = ctl.snapshot
         out = {
             "tool": "rrma-bench realtime",
@@ -89,6 +100,7 @@ def one_run(args, mode: str, record_dir: str | None, live_port: int | None) -> d
             "targets": {"tick_ms_p99_max": 3.0, "tick_ms_max_max": 20.0, "missed_ticks": 0,
                         "lost_and_found_min": 1},
             "capsule_lost": found.lost, "capsule_found_again": found.found_again,
+            "lose_capsule_every_s": lose,
             **system.localizer.offload_stats(),
             "loop_ms_max": max(runner.stats.loop_ms[1:], default=float("nan")),
             "error": None if runner.error is None else repr(runner.error),

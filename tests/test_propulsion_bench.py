@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 
 from bench import cli as bench
@@ -224,8 +225,25 @@ def test_realtime_bench_reports_tick_stats(tmp_path):
     assert rc == 0
     d = json.loads(out.read_text())
     assert d["ticks"] >= 10
-    for k in ("tick_ms_p50", "tick_ms_p99", "missed_ticks"):
+    for k in ("tick_ms_p50", "tick_ms_p99", "missed_ticks", "capsule_lost", "loop_ms_max"):
         assert k in d
+    assert d["search"]["where"] == d["selfcal"]["where"] == "process"
+
+
+def test_the_realtime_bench_counts_a_capsule_lost_and_found_again():
+    """From the snapshots: lost only after having been found, once per loss."""
+    from bench.realtime_loop import FoundCount
+    from core.types import CapsuleEstimate
+
+    def snap(ok):
+        class S:
+            estimate = CapsuleEstimate(0.0, np.zeros(3), np.zeros(3), None, 1.0, 0.0, 0.0, ok)
+        return S
+
+    c = FoundCount()
+    for ok in [False, False, True, True, False, False, False, True, False, True]:
+        c(snap(ok))
+    assert (c.lost, c.found_again) == (2, 2)
 
 
 def _modes(tmp_path, *extra) -> dict:

@@ -217,6 +217,19 @@ def test_dead_sensors_and_determinism():
         SimMagnetometerArray(lambda: _src(), errors=ArrayErrors(dead=(80,)))
 
 
+def test_a_blinded_array_sends_frames_on_time_with_every_sensor_invalid():
+    """The realtime bench's lost capsule: the frames keep coming (seq, time), none
+    usable; seeing again, the readings are what they would have been (same noise stream)."""
+    a, b = SimMagnetometerArray(lambda: _src(), seed=4), SimMagnetometerArray(lambda: _src(),
+                                                                              seed=4)
+    a.blind(True)
+    fa, fb = a.read_frame(), b.read_frame()
+    assert fa.seq == fb.seq == 1 and not fa.valid.any() and fb.valid.all()
+    np.testing.assert_array_equal(fa.readings, fb.readings)
+    a.blind(False)
+    assert a.read_frame().valid.all()
+
+
 def test_stall_raises_stale_frame_and_close():
     arr = SimMagnetometerArray(lambda: _src())
     arr.read_frame()

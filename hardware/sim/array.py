@@ -291,6 +291,7 @@ class SimMagnetometerArray(MagnetometerArray):
         self._seed = int(seed)
         self._seq = 0
         self._stalled = False
+        self._blind = False
         self._cal = SensorCalibration.identity(n)
 
     # -- interface ----------------------------------------------------------
@@ -312,6 +313,12 @@ class SimMagnetometerArray(MagnetometerArray):
         if calibration.offset.shape != (n, 3) or calibration.gain.shape != (n, 3, 3):
             raise ValueError(f"calibration must be for {n} sensors")
         self._cal = calibration
+
+    def blind(self, blinded: bool = True) -> None:
+        """Fault injection: while blinded, the frames come on time but every sensor reads
+        invalid (as saturated), so the capsule cannot be located: the localization is lost
+        and, once the array sees again, found by its global search."""
+        self._blind = bool(blinded)
 
     def stall(self, stalled: bool = True) -> None:
         """Fault injection: while stalled, :meth:`read_frame` raises StaleFrame."""
@@ -437,6 +444,8 @@ class SimMagnetometerArray(MagnetometerArray):
             )
         src = self._sources()
         raw, valid = self.sense(self.true_field(src))
+        if self._blind:
+            valid = np.zeros_like(valid)
         self._seq += 1
         return MagFrame(seq=self._seq, t=float(src.t), readings=raw, valid=valid)
 
