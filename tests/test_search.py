@@ -122,6 +122,32 @@ def test_a_late_answer_is_delivered_when_it_comes_and_counted(worker):
     assert late in (0, 1) and worker.stats()["jobs"] == 2
 
 
+def test_the_worker_runs_at_normal_priority_under_a_real_time_loop():
+    """Spawned from a SCHED_FIFO thread (the loop process), the worker does not keep it."""
+    import threading
+
+    if not hasattr(os, "sched_setscheduler"):
+        pytest.skip("not Linux")
+    got: dict = {}
+
+    def spawn():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(5))
+        except OSError as e:
+            got["skip"] = str(e)
+            return
+        w = ProcessSearch(0)
+        got["policy"] = os.sched_getscheduler(w.pid)
+        w.close()
+
+    t = threading.Thread(target=spawn)
+    t.start()
+    t.join(120)
+    if "skip" in got:
+        pytest.skip(f"SCHED_FIFO not permitted here: {got['skip']}")
+    assert got["policy"] == os.SCHED_OTHER
+
+
 def test_a_cancelled_search_is_dropped_and_the_next_one_waits_for_the_worker(worker):
     assert worker.submit(0, _problem(), GRID)
     worker.cancel()

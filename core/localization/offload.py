@@ -17,7 +17,8 @@ result ``latency_frames`` frames later:
   very object sent last time is not sent again (a constant grid, say). If the worker
   process ends, the error is logged and the work goes on inline (in the tick):
   ``stats()['error']`` says so; a job that raises in the worker is logged with its
-  traceback and delivers None.
+  traceback and delivers None. The worker runs at normal priority (SCHED_OTHER), also
+  when it is spawned from a real-time (SCHED_FIFO) loop: it is background work.
 
 Both report each job's compute time and the frames from submit to adoption (:meth:`stats`).
 Times in ms where a name says so.
@@ -175,8 +176,14 @@ _SAME = _Same()
 def _serve(conn, fn: Callable) -> None:
     """The worker process: (job id, args) → (job id, True, value, compute ms) or (job id,
     False, traceback text, nan); None ends it."""
+    import os
     import traceback
 
+    if hasattr(os, "sched_setscheduler"):  # Linux: background work, never real-time
+        try:  # (spawned from a SCHED_FIFO loop it would inherit the loop's priority)
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError as e:  # (lowering one's own priority is always permitted)
+            log.warning("%s worker: normal scheduling refused (%s)", fn.__name__, e)
     last: tuple = ()
     conn.send("ready")
     while True:
