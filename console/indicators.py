@@ -168,6 +168,8 @@ class LoopReport:
     search_ms_max: float | None = None
     search_late: int | None = None
     search_where: str | None = None
+    #: the longest tick of the recent ones (ms)
+    tick_ms_max: float | None = None
 
     def text(self) -> str:
         rate = "—" if not math.isfinite(self.rate_hz) else f"{self.rate_hz:.1f} Hz"
@@ -176,7 +178,9 @@ class LoopReport:
             parts.append(f"missed ticks {self.missed} ({self.missed_recent or 0} in the last "
                          f"{RECENT_S:.0f} s)")
         if self.tick_ms_p99 is not None and math.isfinite(self.tick_ms_p99):
-            parts.append(f"tick p99 {self.tick_ms_p99:.2f} ms")
+            worst = (f" (max {self.tick_ms_max:.1f} ms)" if self.tick_ms_max is not None
+                     and math.isfinite(self.tick_ms_max) else "")
+            parts.append(f"tick p99 {self.tick_ms_p99:.2f} ms{worst}")
         if self.search_ms_max is not None and self.search_ms_max > 0:
             where = "off the tick" if self.search_where == "process" else "in the tick"
             parts.append(f"capsule search ≤ {self.search_ms_max:.0f} ms ({where}, "
@@ -238,7 +242,7 @@ class LoopHealth:
             why.append(str(search["error"]))
         return LoopReport(rate, nominal, None if missed is None else int(missed), recent,
                           p99, tuple(why), search.get("compute_ms_max"), search.get("late"),
-                          search.get("where"))
+                          search.get("where"), stats.get("tick_ms_max"))
 
 
 # ---------------------------------------------------------------------------

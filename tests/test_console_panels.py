@@ -316,8 +316,10 @@ def test_loop_health_counts_ticks_against_wall_time_and_flags_degradation():
     # the capsule search off the tick: its longest time and its late adoptions shown; a
     # worker that ended is a degradation, said in its own words
     search = {"where": "process", "compute_ms_max": 84.4, "late": 2, "error": None}
-    rep = health.report({"missed_ticks": 3, "period_s": 0.01, "search": search})
+    rep = health.report({"missed_ticks": 3, "period_s": 0.01, "search": search,
+                         "tick_ms_p99": 1.4, "tick_ms_max": 3.38})
     assert "capsule search ≤ 84 ms (off the tick, 2 late)" in rep.text()
+    assert "tick p99 1.40 ms (max 3.4 ms)" in rep.text()
     err = "the search worker (pid 7, exit code -9) ended (…): searching in the control tick"
     rep = health.report({"missed_ticks": 3, "period_s": 0.01,
                          "search": {**search, "where": "process", "error": err}})
