@@ -21,15 +21,17 @@ lint: $(STAMP)
 	$(VENV)/bin/mypy core hardware console bench
 
 # two workers, a module to each at a time (module fixtures stay in one process), the
-# browser module first (the longest); see README "Tests"
+# browser module first (the longest); the tests that measure the loop's wall-clock timing
+# alone after them; see README "Tests"
 XDIST := -n 2 --dist loadfile --no-loadscope-reorder
 
 test: $(STAMP) lint
-	$(PY) -m pytest -q $(XDIST)
+	$(PY) -m pytest -q $(XDIST) -m "not timing"
+	$(PY) -m pytest -q -m timing
 
 # while working: no browser, no process of its own (emulator, loop process, Dask, scripts)
 test-fast: $(STAMP)
-	$(PY) -m pytest -q $(XDIST) -m "not browser and not slow"
+	$(PY) -m pytest -q $(XDIST) -m "not browser and not slow and not timing"
 
 clean-venv:
 	rm -rf $(VENV)

@@ -134,8 +134,12 @@ def test_actuator_pose_is_the_composition_of_eqs_3_to_5(w, alpha, beta, d):
         np.testing.assert_allclose(pose.p_actuator, p_c - r, rtol=0, atol=1e-15)
         np.testing.assert_allclose(pose.axis, axis, rtol=0, atol=1e-13)
         taz, tay = act.direction_angles(axis, "omega_a")
-        assert abs(_wrap(pose.theta_az - taz)) < 1e-12 and pose.theta_ay == pytest.approx(
-            tay, abs=1e-12)
+        # θ_az = atan2 of the axis's horizontal part ρ: a 1e-15 difference in the two
+        # computations' components turns it by ≈ 1e-15/ρ (an axis within 6e-9 of the
+        # vertical: ≈ 1e-11 rad, found by hypothesis)
+        rho = math.hypot(axis[0], axis[1])
+        assert abs(_wrap(pose.theta_az - taz)) < 1e-12 + 1e-15 / max(rho, 1e-300)
+        assert pose.theta_ay == pytest.approx(tay, abs=1e-12)
 
 
 def test_actuator_pose_rejects_bad_inputs_by_name():

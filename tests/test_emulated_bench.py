@@ -275,6 +275,7 @@ def test_the_emulated_benchmark_checks_its_arguments(capsys):
     assert "--alignment-s" in capsys.readouterr().err
 
 
+@pytest.mark.timing
 def test_the_alignment_part_pairs_frames_with_the_actuator_of_their_sampling(tmp_path):
     """On configs/emulated.toml (the array over a pty, the arm through ur_rtde to the
     emulator): frames arrive late, and the moment each was fitted with is nearer the

@@ -161,6 +161,7 @@ def test_serial_frames_carry_a_host_time_between_sampling_and_arrival():
 
 
 # ------------------------------------------- the whole chain: simulated world behind a pty
+@pytest.mark.timing
 def test_the_closed_loop_behind_a_pty_fits_the_actuator_of_the_frames_moment(tmp_path):
     """The world sampled once per step and sent over a pty, read by the real serial
     driver, while RRMA turns the magnet: a frame read a tick late is fitted with the
