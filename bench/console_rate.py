@@ -180,6 +180,8 @@ class FrameCounter:
     def __init__(self) -> None:
         self.counting = False
         self.frames = 0
+        self.undecodable = 0  # frames that did not decode (reported, not counted)
+        self.first_error: str | None = None
         self.stamps: list[float] = []
         #: the state banner's state, read every STATE_EVERY_S of the window
         self.states: list[str | None] = []
@@ -194,8 +196,10 @@ class FrameCounter:
         try:
             if moves_node(decode_window(bytes(payload))):
                 self.stamps.append(time.perf_counter())
-        except Exception:  # noqa: BLE001 (a frame we cannot decode is not counted)
-            pass
+        except Exception as e:  # noqa: BLE001 - not counted as a scene update; reported
+            self.undecodable += 1
+            if self.first_error is None:
+                self.first_error = f"{type(e).__name__}: {e}"
 
     @property
     def rate_hz(self) -> float:
@@ -289,6 +293,8 @@ def _result(args: argparse.Namespace, counter: FrameCounter, window: float, stat
         "window_s": window,
         "viewport": args.viewport,
         "ws_frames": counter.frames,
+        "ws_frames_undecodable": counter.undecodable,
+        "ws_first_decode_error": counter.first_error,
         "scene_updates": len(counter.stamps),
         "scene_update_hz": counter.rate_hz,
         "scene_gap_ms_max": counter.max_gap_ms,

@@ -755,6 +755,7 @@ def test_bench_rate_counts_frames_that_move_the_actuator(monkeypatch):
     assert out["final_state"] == "PROPELLING" and out["loop"]["ticks"] == 200
     assert out["final_reason"] == "a reason"
     assert out["scene_updates"] == 3 and out["ws_frames"] == 5
+    assert out["ws_frames_undecodable"] == 1 and out["ws_first_decode_error"]  # b"garbage"
     assert out["states_seen"] == {"ACQUIRING": 1, "PROPELLING": 2, "PAUSED": 1}
     assert out["propelling_fraction"] == 0.5
     assert "10.0 Hz" in br._summary_line(out) and "200 ticks" in br._summary_line(out)

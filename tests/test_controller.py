@@ -604,3 +604,33 @@ def test_every_warning_has_its_code_in_the_same_order():
     # what each is about, in SI and names: the console words it (console.warning_text)
     assert fields["height_limited"] == {"min_height_m": 0.25}
     assert fields["command_ignored"] == {"command": "start", "state": "emergency stop"}
+
+
+def test_a_pose_the_force_model_refuses_shows_no_forces_and_is_logged_once(monkeypatch,
+                                                                            caplog):
+    """core.controller.pose.ModelForces: the model's ValueError is no forces (None), said
+    once in the log and counted, not swallowed; the next good pose has forces again."""
+    import logging
+
+    from core import actuation
+    from core.controller import ControllerConfig
+    from core.controller.pose import ModelForces
+
+    mf = ModelForces(ControllerConfig(forces_every=1))
+    pose = actuation.actuator_pose(np.zeros(3), np.array([1.0, 0.0, 0.0]), 0.15,
+                                   math.radians(10), 0.0)
+    assert mf.at(0, pose, 0.3) is not None
+    real = actuation.force_split
+
+    def refuse(*a, **k):
+        raise ValueError("no such pose")
+
+    monkeypatch.setattr(actuation, "force_split", refuse)
+    with caplog.at_level(logging.WARNING, logger="core.controller.pose"):
+        assert mf.at(1, pose, 0.3) is None and mf.at(2, pose, 0.3) is None
+    assert mf.refused == 2
+    assert [r.getMessage() for r in caplog.records if "refuses" in r.getMessage()] == [
+        "the force model refuses the actuator pose (no such pose): no forces shown while "
+        "it does"]
+    monkeypatch.setattr(actuation, "force_split", real)
+    assert mf.at(3, pose, 0.3) is not None

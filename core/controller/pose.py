@@ -9,6 +9,7 @@ pose would put it lower.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, replace
 
@@ -18,6 +19,8 @@ from core import actuation
 from core.control_types import ForceSplit, OperatorParams
 from core.controller.config import ControllerConfig
 from core.devices import Arm, LimitViolation
+
+log = logging.getLogger(__name__)
 
 #: r and ω̂_a depend only on the heading and (α, β, d): they are recomputed when the
 #: heading has turned by more than 1e-3 rad (d·1e-3 ≤ 0.25 mm at the actuator, below the
@@ -97,6 +100,7 @@ class ModelForces:
     def __init__(self, config: ControllerConfig):
         self.config = config
         self._last: ForceSplit | None = None
+        self.refused = 0  # poses the force model refused (no forces shown for them)
 
     def at(self, tick: int, pose: actuation.ActuatorPose | None,
            theta_ax: float) -> ForceSplit | None:
@@ -111,7 +115,11 @@ class ModelForces:
             fs = actuation.force_split(pose, theta_ax, cfg.m_actuator, cfg.m_capsule)
             forces: ForceSplit | None = ForceSplit(fs.f_p[0], fs.f_l[0], fs.f_r[0],
                                                    float(theta_ax))
-        except ValueError:  # the model refuses the pose: no forces shown
+        except ValueError as e:  # the model refuses the pose: no forces shown, logged once
+            if self.refused == 0:
+                log.warning("the force model refuses the actuator pose (%s): no forces "
+                            "shown while it does", e)
+            self.refused += 1
             forces = None
         self._last = forces
         return forces

@@ -439,7 +439,8 @@ class SimWorld:
     # ------------------------------------------------------------------------------
     @property
     def synchronous(self) -> bool:
-        """No pole slip (moment lagging the field by > 90°) in the last ``sync_window_s``."""
+        """No pole slip (the moment's lag behind the field wrapping past ±180°: a pole
+        passed) in the last ``sync_window_s``."""
         return (self.t - self._last_slip_t) > self.params.sync_window_s
 
     def capsule_pose(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
