@@ -218,8 +218,10 @@ class InProcessSession:
     read_only = False
 
     def __init__(self, controller: Controller, world=None, *, runner=None, recorder=None,
-                 tap: FrameTap | None = None, rebuild: Callable[[], None] | None = None):
+                 tap: FrameTap | None = None, rebuild: Callable[[], None] | None = None,
+                 localizer: Localizer | None = None):
         self.controller = controller
+        self._localizer = localizer  # its work off the tick goes into loop_stats
         self._world = world
         self._runner, self._rebuild = runner, rebuild
         self.recorder = recorder  # the session's core.recording.Recorder (None: none)
@@ -263,7 +265,7 @@ class InProcessSession:
     def loop_stats(self) -> dict | None:
         if self._runner is None:
             return None
-        return runner_stats(self._runner, self.controller.localizer)
+        return runner_stats(self._runner, self._localizer)
 
     def recording(self) -> RecordingStatus:
         return recording_status(self.recorder)
@@ -485,7 +487,8 @@ def _wire(cfg, devices, runner, controller, params, record, record_metadata, pro
     if cal_file is not None:
         system._on_close.append(lambda: _save_selfcal(localizer, cal_file))
     system.source = InProcessSession(
-        ctl, devices.world, runner=run if isinstance(run, RealtimeRunner) else None)
+        ctl, devices.world, runner=run if isinstance(run, RealtimeRunner) else None,
+        localizer=localizer)
     if record is not None:
         system.recorder = _open_recorder(system, Path(record), record_metadata, provenance,
                                          block_s=60.0 if runner == "fast" else 0.0,

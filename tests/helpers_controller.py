@@ -151,6 +151,9 @@ class FakeLocalizer:
         self.ok = True
         self.calls = []
 
+    def seed_heading(self, direction):  # (the controller seeds the axis's sign at Start)
+        pass
+
     def update(self, frame, actuator_position=None, actuator_moment=None):
         self.calls.append((frame.seq, actuator_position, actuator_moment))
         m = np.array([0.0, -math.sin(self.roll), math.cos(self.roll)])

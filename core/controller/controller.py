@@ -30,7 +30,7 @@ from core.controller.device_link import DeviceLink
 from core.controller.limiter import PoseLimiter
 from core.controller.observables import ProgressMark
 from core.controller.pose import ModelForces, OperatingPose, PoseTarget, pose_infeasible
-from core.controller.tracking import CapsuleTrack, LossVerdict
+from core.controller.tracking import CapsuleLocalizer, CapsuleTrack, LossVerdict
 from core.devices import Arm, DeviceTimeout, EmergencyStop, MagnetometerArray, Motor
 from core.schedules import Mode, ScheduleParams
 from core.types import MagFrame
@@ -185,8 +185,9 @@ class RateMeter:
 class Controller:
     """The SMAL loop over one arm, one motor and one magnetometer array (package doc).
 
-    ``localizer`` needs ``update(frame, actuator_position=..., actuator_moment=...)``
-    → :class:`CapsuleEstimate` (``core.localization.Localizer``). ``clock`` (s) is
+    ``localizer`` is a :class:`~core.controller.tracking.CapsuleLocalizer`: ``update(frame,
+    actuator_position=..., actuator_moment=...)`` → :class:`CapsuleEstimate` and
+    ``seed_heading(direction)`` (``core.localization.Localizer``). ``clock`` (s) is
     used only to measure the loop rate; control depends on frame times only, so a
     simulated run is deterministic.
 
@@ -196,8 +197,9 @@ class Controller:
     tick's state.
     """
 
-    def __init__(self, arm: Arm, motor: Motor, array: MagnetometerArray, localizer,
-                 config: ControllerConfig | None = None, params: OperatorParams | None = None,
+    def __init__(self, arm: Arm, motor: Motor, array: MagnetometerArray,
+                 localizer: CapsuleLocalizer, config: ControllerConfig | None = None,
+                 params: OperatorParams | None = None,
                  clock: Callable[[], float] | None = None):
         self.arm, self.motor, self.array, self.localizer = arm, motor, array, localizer
         cfg = self.config = (config or ControllerConfig()).validated()
@@ -418,9 +420,8 @@ class Controller:
 
     def _handle_motion(self, k: CommandKind, s: ControllerState, client: str) -> None:
         if k == CommandKind.START and s == S.IDLE:
-            seed = getattr(self.localizer, "seed_heading", None)
-            if callable(seed):  # the axis's sign: the operator's heading until real progress
-                seed(self._track.heading.value)
+            # the axis's sign: the operator's heading until real progress
+            self.localizer.seed_heading(self._track.heading.value)
             prog = self._track.progress
             prog.reset(self._t)
             prog.stuck_ref = ProgressMark(0.0, 0.0)

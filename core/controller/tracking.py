@@ -19,6 +19,7 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
+from typing import Protocol
 
 import numpy as np
 
@@ -49,11 +50,22 @@ class LossVerdict(StrEnum):
     FAULT = "fault"  # not ok for ``lost_stop_ticks``
 
 
-class CapsuleTrack:
-    """The capsule as the controller tracks it (module doc). ``localizer`` needs
-    ``update(frame, actuator_position=..., actuator_moment=...)`` → CapsuleEstimate."""
+class CapsuleLocalizer(Protocol):
+    """What the controller needs of a localizer (core.localization.Localizer is one)."""
 
-    def __init__(self, config: ControllerConfig, localizer):
+    def update(self, frame: MagFrame, actuator_position=None,
+               actuator_moment=None) -> CapsuleEstimate:
+        """The capsule in this frame, the actuator's field removed."""
+
+    def seed_heading(self, direction) -> None:
+        """The operator's heading (3,) at Start: the axis's sign until real progress."""
+
+
+class CapsuleTrack:
+    """The capsule as the controller tracks it (module doc), from a
+    :class:`CapsuleLocalizer`."""
+
+    def __init__(self, config: ControllerConfig, localizer: CapsuleLocalizer):
         self.config = config
         self.localizer = localizer
         self.actuator = ActuatorTrack(config.m_actuator)
