@@ -28,7 +28,6 @@ from core.controller.autopilot import Autopilot, Observation, operator_ranges
 from core.controller.config import ControllerConfig, apply_changes, validate_params
 from core.controller.device_link import DeviceLink
 from core.controller.limiter import PoseLimiter
-from core.controller.observables import ProgressMark
 from core.controller.pose import ModelForces, OperatingPose, PoseTarget, pose_infeasible
 from core.controller.tracking import CapsuleLocalizer, CapsuleTrack, LossVerdict
 from core.devices import Arm, DeviceTimeout, EmergencyStop, MagnetometerArray, Motor
@@ -422,9 +421,7 @@ class Controller:
         if k == CommandKind.START and s == S.IDLE:
             # the axis's sign: the operator's heading until real progress
             self.localizer.seed_heading(self._track.heading.value)
-            prog = self._track.progress
-            prog.reset(self._t)
-            prog.stuck_ref = ProgressMark(0.0, 0.0)
+            self._track.progress.reset(self._t)  # (the stuck rule counts from here)
             self._auto.reset(self._t)
             self._acquisition.start(self._t)
             self._set_state(S.ACQUIRING, "")
