@@ -40,6 +40,7 @@ from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
 from console.foxglove_client import SUBPROTOCOLS
+from console.live import LiveSystem
 from core.cli.args import bounded
 from core.recording import SCHEMAS, Recorder
 from core.recording.messages import dumps_json
@@ -236,9 +237,10 @@ def serve_system(system, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
 
 
 def start(args, live_system, policy: AccessPolicy) -> FoxgloveLive | int | None:
-    """``--foxglove``: serve ``live_system`` (console.live.LiveSystem, whose ``system`` is
-    the in-process system; None in a replay) live. None when not asked for; 2 after a
-    one-line error."""
+    """``--foxglove``: serve ``live_system`` live — a console.live.LiveSystem (its
+    ``system`` is in this process); a hardware.loop_process.LoopProcess cannot be (its
+    recorder is in the loop's process); None in a replay. None when not asked for; 2 after
+    a one-line error."""
     port = getattr(args, "foxglove", None)
     if port is None:
         return None
@@ -246,7 +248,7 @@ def start(args, live_system, policy: AccessPolicy) -> FoxgloveLive | int | None:
         print("rrma-console: --foxglove serves live sessions; open the recording itself in "
               "Foxglove to view a replay", file=sys.stderr)
         return None
-    system = getattr(live_system, "system", None)
+    system = live_system.system if isinstance(live_system, LiveSystem) else None
     if system is None:
         print("rrma-console: error: --foxglove needs the control loop in this process "
               "(the live view taps its recorder)", file=sys.stderr)

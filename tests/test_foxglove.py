@@ -796,8 +796,11 @@ def test_a_busy_foxglove_port_is_a_one_line_error(capsys):
         s.listen()
         port = s.getsockname()[1]
 
-        class Live:
-            system = object()  # never reached: the server fails first
+        from console.live import LiveSystem
+
+        class Live(LiveSystem):  # an in-process session (none built: the server fails first)
+            def __init__(self):
+                self.system = object()
 
         args = Namespace(foxglove=port, host="127.0.0.1")
         assert foxglove_live.start(args, Live(), AccessPolicy()) == 2
@@ -806,3 +809,8 @@ def test_a_busy_foxglove_port_is_a_one_line_error(capsys):
     assert "in use" in err[0]
     assert foxglove_live.start(Namespace(foxglove=None, host="127.0.0.1"), Live(),
                                AccessPolicy()) is None  # off by default
+    # the loop in a process of its own (not an in-process session): refused in one line
+    assert foxglove_live.start(args, object(), AccessPolicy()) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["rrma-console: error: --foxglove needs the control loop in this process "
+                   "(the live view taps its recorder)"]
