@@ -213,8 +213,15 @@ def _alignment(config, seconds: float) -> dict:
         def pct(x):
             return {f"p{q}": float(np.percentile(x, q)) for q in (50, 90, 99)}
 
+        # the frames read a step or more after their sampling: there the tick's own state
+        # has turned on and the alignment shows (the others are read in their own tick)
+        late = np.asarray(age_ms) > 0.5e3 * float(system.runner.period)
+        a_, u_ = np.asarray(aligned), np.asarray(unaligned)
         return {"seconds": seconds, "frames": len(aligned), "aligned_deg": pct(aligned),
-                "tick_state_deg": pct(unaligned), "frame_age_ms": pct(age_ms)}
+                "tick_state_deg": pct(unaligned), "frame_age_ms": pct(age_ms),
+                "late_frames": int(late.sum()),
+                "late_aligned_deg_mean": float(a_[late].mean()) if late.any() else None,
+                "late_tick_state_deg_mean": float(u_[late].mean()) if late.any() else None}
     finally:
         system.close()
 

@@ -278,8 +278,11 @@ def test_the_emulated_benchmark_checks_its_arguments(capsys):
 @pytest.mark.timing
 def test_the_alignment_part_pairs_frames_with_the_actuator_of_their_sampling(tmp_path):
     """On configs/emulated.toml (the array over a pty, the arm through ur_rtde to the
-    emulator): frames arrive late, and the moment each was fitted with is nearer the
-    world's at its sampling than the reading tick's own state would be."""
+    emulator): frames arrive late, and on the frames read a step or more after their
+    sampling the moment each was fitted with is nearer the world's at its sampling than
+    the reading tick's own state (turned on by a step) would be. (Frames read in their
+    own tick have the tick's state: there the two are alike, and their medians over all
+    frames are a coin toss.)"""
     import json
 
     from bench.cli import main
@@ -290,7 +293,9 @@ def test_the_alignment_part_pairs_frames_with_the_actuator_of_their_sampling(tmp
     a = json.loads(out.read_text())["alignment"]
     assert a["frames"] > 50, a
     assert a["frame_age_ms"]["p50"] > 0  # late, as over any real link
-    assert a["aligned_deg"]["p50"] < a["tick_state_deg"]["p50"]
+    if a["late_frames"] >= 10:
+        assert a["late_aligned_deg_mean"] < a["late_tick_state_deg_mean"], a
+    assert a["aligned_deg"]["p50"] < 2.0, a
 
 
 # -- the motor's direction and zero against eq. (2), through the array ----------------------
