@@ -38,7 +38,7 @@ from core.controller import Controller, ControllerConfig
 from core.devices import DeviceUnavailable, UnsupportedCommand
 from core.localization import Localizer
 from core.localization.offload import OFFLOAD_LATENCY_S, InlineWorker, Offload, ProcessWorker
-from core.localization.search import InlineSearch, ProcessSearch, SearchWorker
+from core.localization.search import InlineSearch, ProcessSearch
 from core.localization.selfcal import SelfCalibration, selfcal_path, window_solve
 from core.recording import Recorder, to_jsonable
 from core.runner import FastRunner, RealtimeRunner
@@ -118,7 +118,7 @@ class Offloads:
     """The localizer's work off the tick (core.localization.offload): the global search
     and the self-calibration's window solves."""
 
-    search: SearchWorker
+    search: Offload
     selfcal: Offload
 
     def close(self) -> None:
@@ -297,6 +297,7 @@ class System:
     runner: FastRunner | RealtimeRunner
     recorder: Any = None
     source: InProcessSession | None = None  # the session a front end drives
+    offloads: Offloads | None = None  # the localizer's work off the tick (closed with it)
     _closed: bool = False
     _on_close: list[Callable[[], None]] = dataclasses.field(default_factory=list)
     #: after close(): device name → "stopped" or "FAILED to stop: <error>" (the true state)
@@ -448,10 +449,8 @@ def build_system(
             system.check_devices()
         return system
     except BaseException:
-        if system is not None:
-            system.localizer.search.close()
-            if system.localizer.self_calibration is not None:
-                system.localizer.self_calibration.solver.close()
+        if system is not None and system.offloads is not None:
+            system.offloads.close()
         devices.close()
         raise
 
@@ -482,7 +481,7 @@ def _wire(cfg, devices, runner, controller, params, record, record_metadata, pro
     except BaseException:
         work.close()
         raise
-    system = System(cfg, devices, localizer, ctl, run)
+    system = System(cfg, devices, localizer, ctl, run, offloads=work)
     system._on_close.append(work.close)
     if cal_file is not None:
         system._on_close.append(lambda: _save_selfcal(localizer, cal_file))

@@ -41,7 +41,7 @@ from core.localization.inputs import SensorInputs
 from core.localization.model import Problem, linear_moment_scan, solve
 from core.localization.offload import Offload
 from core.localization.quality import Fit, FitGate
-from core.localization.search import InlineSearch, SearchWorker
+from core.localization.search import InlineSearch
 from core.localization.selfcal import SelfCalibration
 from core.localization.tracker import ACCEL_PSD, ConstantVelocityTracker
 from core.localization.weights import SensorSigma
@@ -166,7 +166,7 @@ class Localizer:
         calibration_converged_rel: float = 0.003,
         track: bool = True,
         tracker_accel_psd: float = ACCEL_PSD,
-        search: SearchWorker | None = None,
+        search: Offload | None = None,
         selfcal_solver: Offload | None = None,
     ):
         self.s = _check_positions(sensor_positions)
@@ -200,7 +200,7 @@ class Localizer:
         self.calibration_converged_rel = float(calibration_converged_rel)
         self._grid = init_grid(self.s, init_candidates)
         #: where the global searches run; ``search.stats()`` their times
-        self.search: SearchWorker = InlineSearch(0) if search is None else search
+        self.search: Offload = InlineSearch(0) if search is None else search
         self._frames = 0  # frames seen (the search worker's clock)
         self._axis = AxisEstimator(history_s)
         self._tracker = ConstantVelocityTracker(tracker_accel_psd) if track else None

@@ -3,8 +3,8 @@
 When the capsule is first found or its fit is lost, the localizer searches the whole
 volume over the array (:func:`global_search`: a grid scan with the moment solved linearly
 per candidate, then Levenberg–Marquardt from the best few). That is ≈ 40–120 ms of one
-core, ten times a 10 ms control tick. The localizer therefore hands it to a
-:class:`SearchWorker`: it submits the frame's fitting problem, goes on reporting the
+core, ten times a 10 ms control tick. The localizer therefore hands it to an
+:class:`~.offload.Offload`: it submits the frame's fitting problem, goes on reporting the
 capsule lost (or tracking it, if the track comes back), and adopts the search's start
 position ``latency_frames`` frames later, polished against the frame of that tick.
 
@@ -20,10 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from core.localization.model import Problem, Solution, linear_moment_scan, solve
-from core.localization.offload import InlineWorker, Offload, ProcessWorker
-
-#: where the localizer's searches run: ``submit(frame, problem, grid)``
-SearchWorker = Offload
+from core.localization.offload import InlineWorker, ProcessWorker
 
 #: the candidates polished by Levenberg–Marquardt: the best of the scan, at least
 #: ``PICK_SPACING_M`` apart
