@@ -164,6 +164,68 @@ def _force_case(repeats: int, poses: int) -> dict:
     return res
 
 
+def _kernels_case(repeats: int) -> dict:
+    """The two per-frame hot paths, compiled (core.compiled) vs their numpy references:
+    the localizer's frame fit (a tracking solve at 11 cm: fixed moment, uniform field,
+    actuator scale, its prior; a warm start 0.5 mm off) and the simulated array's field
+    (the ring capsule's dipole + l = 2 term, the actuator's dipole). Both are checked to
+    agree."""
+    from core import compiled
+    from core.localization.model import Problem, solve
+    from hardware.sim.array import ring_l2_field, ring_shape_moment
+
+    res: dict[str, Any] = {"kernel": compiled.KERNEL}
+    if compiled.KERNEL != "numba":
+        return res
+    compiled.warm_up()
+    rng = np.random.default_rng(0)
+    s = layout.grid_positions()
+    p = np.array([0.21, 0.27, 0.11])
+    m = 0.93 * np.array([0.96, 0.2, 0.2]) / np.linalg.norm([0.96, 0.2, 0.2])
+    ba = magnetics.dipole_field_at(s - np.array([0.2, 0.25, 0.26]), np.array([0, 30.0, 60.0]))
+    b = magnetics.dipole_field_at(s - p, m) + 0.01 * ba + rng.normal(0, 1e-6, s.shape)
+    pr = Problem(s=s, b=b, sigma=np.full(len(s), 1.2e-6), b_act=ba, uniform=True, m0=0.93,
+                 moment="fixed", act_prior_rel=0.02)
+    p0 = p + np.array([5e-4, -3e-4, 2e-4])
+
+    def fit_c():
+        return solve(pr, p0, m, max_iter=15)
+
+    def fit_np():
+        return solve(pr, p0, m, max_iter=15, kernel="numpy")
+
+    a, c = np.array([0.0, 1.0, 0.0]), np.array([0.2, 0.3, 0.09])
+    pa, ma = np.array([0.2, 0.25, 0.26]), np.array([0.0, 30.0, 60.0])
+    q2 = ring_shape_moment(0.0128, 0.009, 0.015)
+
+    def frame_c():
+        out = np.zeros_like(s)
+        compiled.add_dipole_field(s, c, m, out)
+        compiled.add_ring_l2_field(s, c, a, m, q2, out)
+        compiled.add_dipole_field(s, pa, ma, out)
+        return out
+
+    def frame_np():
+        return (ring_l2_field(s, c, a, m, q2, with_dipole=True)
+                + magnetics.dipole_field_at(s - pa, ma))
+
+    fc, fn = fit_c(), fit_np()
+    res.update(
+        numba=compiled._numba.__version__,
+        fit_iterations=fc.iterations,
+        fit_compiled_us=_median_us(fit_c, repeats, inner=5),
+        fit_numpy_us=_median_us(fit_np, repeats),
+        fit_max_position_diff_m=float(np.max(np.abs(fc.p - fn.p))),
+        frame_compiled_us=_median_us(frame_c, repeats, inner=10),
+        frame_numpy_us=_median_us(frame_np, repeats, inner=5),
+        frame_max_rel_diff=float(np.max(np.abs(frame_c() - frame_np()))
+                                 / np.max(np.abs(frame_np()))),
+    )
+    res["fit_speedup"] = res["fit_numpy_us"] / res["fit_compiled_us"]
+    res["frame_speedup"] = res["frame_numpy_us"] / res["frame_compiled_us"]
+    return res
+
+
 def run(args) -> int:
     REPEATS.check("--repeats", args.repeats)
     POSES.check("--poses", args.poses)
@@ -176,7 +238,8 @@ def run(args) -> int:
         "repeats": args.repeats,
     }
     cases = [("field_80_sensors", lambda: _field_case(args.repeats)),
-             ("force_split", lambda: _force_case(args.repeats, args.poses))]
+             ("force_split", lambda: _force_case(args.repeats, args.poses)),
+             ("compiled_kernels", lambda: _kernels_case(args.repeats))]
     for name, fn in tqdm(cases, desc="magnetics benchmark", unit="case", file=sys.stderr,
                          leave=False):
         out[name] = fn()
@@ -204,7 +267,19 @@ def format_report(out: dict) -> str:
         lines.append(f"  magpylib getFT(Dipole path)  {g['magpylib_getFT_us']:10.1f}   "
                      f"ratio {g['speedup_vs_magpylib']:.1f}× (force only; max rel diff "
                      f"{g['magpylib_max_rel_diff']:.1e})")
-    lines += [f"  naive per-pose loop          {g['naive_loop_us']:10.1f}   "
-              f"ratio {g['speedup_vs_naive']:.1f}×",
-              "(2-core machine shared with other jobs: absolute numbers are pessimistic)"]
+    lines.append(f"  naive per-pose loop          {g['naive_loop_us']:10.1f}   "
+                 f"ratio {g['speedup_vs_naive']:.1f}×")
+    k = out.get("compiled_kernels", {})
+    if k.get("kernel") == "numba":
+        lines += [f"per-frame hot paths, compiled (numba {k['numba']}) vs numpy (median, µs)",
+                  f"  frame fit, 80 sensors, {k['fit_iterations']} iterations   "
+                  f"{k['fit_compiled_us']:8.1f} vs {k['fit_numpy_us']:8.1f}   "
+                  f"{k['fit_speedup']:.1f}× (positions agree to "
+                  f"{k['fit_max_position_diff_m']:.1e} m)",
+                  f"  simulated frame field (ring + actuator)  {k['frame_compiled_us']:8.1f} "
+                  f"vs {k['frame_numpy_us']:8.1f}   {k['frame_speedup']:.1f}× (max rel diff "
+                  f"{k['frame_max_rel_diff']:.1e})"]
+    else:
+        lines.append("per-frame hot paths: numpy (RRMA_KERNEL=numpy or numba unavailable)")
+    lines += ["(2-core machine shared with other jobs: absolute numbers are pessimistic)"]
     return "\n".join(lines)

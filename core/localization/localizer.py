@@ -36,6 +36,7 @@ import math
 
 import numpy as np
 
+from core import compiled
 from core.localization.axis import AxisEstimator
 from core.localization.inputs import SensorInputs
 from core.localization.model import Problem, linear_moment_scan, solve
@@ -208,6 +209,7 @@ class Localizer:
         if self.self_calibration is not None and selfcal_solver is not None:
             self.self_calibration.use_solver(selfcal_solver)
         self.reset_session()
+        compiled.warm_up()  # the frame fit compiled or loaded now, not in a tick
 
     def _init_self_calibration(self, enabled: bool, given: SelfCalibration | None):
         if not enabled or self.gain_rel_sigma <= 0:

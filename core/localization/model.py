@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from core import compiled as kernels
+from core.localization import compiled
 from core.magnetics import dipole_jacobians_at, dipole_tensor_at
 
 #: D(r) (..., 3, 3) T/(A·m²) with B = D m, for offsets r = s − p (..., 3) m (the kernel's
@@ -257,27 +259,28 @@ def _lm_iteration(
     return False, False
 
 
-def _solution(pr: Problem, it: _Iterate, iterations: int, converged: bool,
-              want_cov: bool) -> Solution:
-    """The :class:`Solution` at the final iterate (χ², covariance, unweighted residual)."""
+def _solution(pr: Problem, p, m, lin, e, H, cov, cost: float, iterations: int,
+              converged: bool, want_cov: bool) -> Solution:
+    """The :class:`Solution` at the final point (χ², covariance, unweighted residual):
+    whitened residual ``e``, Gauss–Newton matrix ``H`` there, ``cov`` ≈ H⁻¹ if the last
+    step gave it (else None: inverted here if wanted)."""
     n3 = 3 * len(pr.s)
-    es = it.e[:n3]
-    cov = None
-    if want_cov:
-        cov = it.cov
-        if cov is None:
-            try:
-                cov = np.linalg.inv(it.H)
-            except np.linalg.LinAlgError:
-                cov = None
+    es = e[:n3]
+    if not want_cov:
+        cov = None
+    elif cov is None:
+        try:
+            cov = np.linalg.inv(H)
+        except np.linalg.LinAlgError:
+            cov = None
     resid = es.reshape(-1, 3) * pr.sigma[:, None]
     return Solution(
-        p=it.p,
-        m=it.m,
-        lin=it.lin,
-        cost=float(it.cost),
+        p=p,
+        m=m,
+        lin=lin,
+        cost=float(cost),
         chi2=float(es @ es),
-        dof=max(n3 - it.J.shape[1], 1),
+        dof=max(n3 - H.shape[0], 1),
         iterations=iterations,
         converged=bool(converged),
         cov=cov,
@@ -296,6 +299,7 @@ def solve(
     tol_moment_rel: float = 1e-5,
     tol_sigma: float = 0.1,
     want_cov: bool = True,
+    kernel: str = "default",
 ) -> Solution:
     """Levenberg–Marquardt from (p0, m0_vec) with the analytic Jacobian.
 
@@ -305,9 +309,19 @@ def solve(
     ``tol_moment_rel``·m0, or every parameter by less than ``tol_sigma`` times its
     (conditional) standard deviation 1/√H_jj — far below the statistical error; that
     last step is taken on the linearization. At most ``max_iter`` iterations.
+
+    ``kernel``: "default" runs the compiled iterations (:mod:`.compiled`) where numba is
+    available and ``RRMA_KERNEL`` is not "numpy", else this module's numpy reference;
+    "numpy" always the reference.
     """
-    it = _start(pr, p0, m0_vec, lin0)
+    if kernel not in ("default", "numpy"):
+        raise ValueError(f"kernel must be 'default' or 'numpy', got {kernel!r}")
     tol_m2 = (tol_moment_rel * pr.m0) ** 2
+    if kernels.KERNEL == "numba" and kernel != "numpy":
+        p, m, lin, e, H, cov, cost, n_iter, converged = compiled.lm_solve(
+            pr, p0, m0_vec, lin0, max_iter, tol_step_m, tol_m2, tol_sigma)
+        return _solution(pr, p, m, lin, e, H, cov, cost, n_iter, converged, want_cov)
+    it = _start(pr, p0, m0_vec, lin0)
     converged = False
     n_iter = 0
     for n_iter in range(1, max_iter + 1):  # noqa: B007
@@ -317,7 +331,24 @@ def solve(
         if not accepted:  # no descent direction left: a minimum to working precision
             converged = True
             break
-    return _solution(pr, it, n_iter, converged, want_cov)
+    return _solution(pr, it.p, it.m, it.lin, it.e, it.H, it.cov, it.cost, n_iter, converged,
+                     want_cov)
+
+
+@kernels.on_warm_up
+def _warm_up_fit() -> None:
+    """Compile (or load from the cache) the compiled fit for every layout the localizer
+    uses (:func:`core.compiled.warm_up` calls it, outside any control tick)."""
+    g = np.linspace(0.0, 0.42, 8)
+    s = np.array([[x, y, 0.0] for x in g for y in g[:3]])
+    b = np.full((len(s), 3), 1e-6)
+    for free, uniform, act in ((False, True, True), (True, True, True), (False, False, False),
+                               (True, False, False)):
+        pr = Problem(s=s, b=b, sigma=np.full(len(s), 1e-6), b_act=b if act else None,
+                     uniform=uniform, m0=0.9, moment="free" if free else "fixed",
+                     m_prior_rel=0.05 if free else None,
+                     act_prior_rel=0.02 if act else None)
+        solve(pr, np.array([0.2, 0.1, 0.1]), np.array([0.9, 0.0, 0.0]), max_iter=2)
 
 
 def fisher_information(pr: Problem, p, m, lin=None) -> np.ndarray:

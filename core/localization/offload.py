@@ -184,6 +184,9 @@ def _serve(conn, fn: Callable) -> None:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         except OSError as e:  # (lowering one's own priority is always permitted)
             log.warning("%s worker: normal scheduling refused (%s)", fn.__name__, e)
+    from core import compiled
+
+    compiled.warm_up()  # (the fits it runs: compiled or loaded before it says ready)
     last: tuple = ()
     conn.send("ready")
     while True:

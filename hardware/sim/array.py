@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from core import compiled
 from core.layout import grid_positions
 from core.magnetics import MU0_OVER_4PI, dipole_field_at, dipole_tensor_at
 from core.types import MagFrame, SensorCalibration
@@ -293,6 +294,7 @@ class SimMagnetometerArray(MagnetometerArray):
         self._stalled = False
         self._blind = False
         self._cal = SensorCalibration.identity(n)
+        compiled.warm_up()  # the frame's kernels compiled or loaded now, not in a tick
 
     # -- interface ----------------------------------------------------------
     @property
@@ -334,6 +336,8 @@ class SimMagnetometerArray(MagnetometerArray):
         field is linear in the moment, which turns every frame). The frame's point
         dipoles are evaluated in one call of the kernel.
         """
+        if compiled.KERNEL == "numba":
+            return self._true_field_compiled(src)
         b = self._earth_rows.copy()
         offsets, moments = [], []  # the point dipoles evaluated directly
         if src.capsule_present:
@@ -357,6 +361,28 @@ class SimMagnetometerArray(MagnetometerArray):
             b += dipole_field_at(offsets[0], moments[0])
         elif offsets:
             b += dipole_field_at(np.array(offsets), np.array(moments)[:, None, :]).sum(axis=0)
+        return b
+
+    def _true_field_compiled(self, src: FieldSources) -> np.ndarray:
+        """:meth:`true_field` by the compiled kernels of :mod:`core.compiled` (the same
+        terms, written out per sensor; tests/test_compiled.py holds the two together)."""
+        b = self._earth_rows.copy()
+        if src.capsule_present:
+            m = np.asarray(src.capsule_moment, dtype=float).reshape(3)
+            c = np.asarray(src.capsule_position, dtype=float).reshape(3)
+            compiled.add_dipole_field(self._s, c, m, b)
+            if not self.capsule_point_dipole:
+                a = np.asarray(src.capsule_axis, dtype=float).reshape(3)
+                compiled.add_ring_l2_field(self._s, c, a / math.sqrt(a @ a), m, self._q2, b)
+                compiled.add_tensor_field(self._ring_correction(src), m, b)
+        ma = np.asarray(src.actuator_moment, dtype=float).reshape(3)
+        if ma[0] != 0.0 or ma[1] != 0.0 or ma[2] != 0.0:
+            pa = np.asarray(src.actuator_position, dtype=float).reshape(3)
+            tensor = self._actuator_tensor(pa)
+            if tensor is None:
+                compiled.add_dipole_field(self._s, pa, ma, b)
+            else:
+                compiled.add_tensor_field(tensor, ma, b)
         return b
 
     def _actuator_tensor(self, p: np.ndarray) -> np.ndarray | None:
@@ -418,8 +444,13 @@ class SimMagnetometerArray(MagnetometerArray):
         """Apply the sensor model to a true field (N, 3) T → (raw (N, 3) T, valid (N,))."""
         t = self._truth
         e = self.errors
-        raw = np.einsum("nij,nj->ni", t.gain, true_field)
-        raw += t.offset
+        if compiled.KERNEL == "numba":
+            raw = np.empty_like(t.offset)
+            compiled.apply_gain(t.gain, np.ascontiguousarray(true_field, dtype=float),
+                                t.offset, raw)
+        else:
+            raw = np.einsum("nij,nj->ni", t.gain, true_field)
+            raw += t.offset
         if noise and e.noise_T > 0:
             raw += e.noise_T * self._rng.standard_normal(raw.shape)
         if e.lsb_T > 0:
