@@ -105,7 +105,7 @@ def run_case(spec: dict) -> dict:
             if reason is None and snap.state == ControllerState.PAUSED \
                     and not snap.reason.startswith("paused by"):
                 reason = "paused"  # any other pause asks the operator too (twist alarm)
-            if reason in ("stuck", "paused") and asked < spec["max_interventions"]:
+            if reason in ("stuck", "paused", "tumble") and asked < spec["max_interventions"]:
                 asked += 1
                 ctl.submit(Command(CommandKind.START, client="simulated operator"))
                 reason = None

@@ -199,6 +199,10 @@ def summarize(runs: list[dict]) -> dict:
         "mean_abs_net_roll_turns": float(np.mean([abs(r["net_roll_turns"]) for r in runs])),
         "mean_loc_error_mm": mean("mean_loc_error_mm", runs),
         "mean_heading_error_deg": mean("mean_heading_error_deg", runs),
+        "max_heading_error_deg": max((r.get("max_heading_error_deg") or 0.0 for r in runs),
+                                     default=0.0),
+        "max_abs_heading_elevation_error_deg": max(
+            (r.get("max_abs_heading_elevation_error_deg") or 0.0 for r in runs), default=0.0),
         "mean_travelled_mm": mean("travelled_mm", runs),
         "mean_lateral_offset_mm": mean("mean_lateral_offset_mm", runs),
         "mean_abs_lateral_offset_mm": _mean_abs(runs, "mean_lateral_offset_mm"),
@@ -237,7 +241,9 @@ _TABLE_COLUMNS: tuple[tuple[str, Callable[[dict], str]], ...] = (
                                       "%")),
     ("|net roll| turns", lambda r: _cell(r["mean_abs_net_roll_turns"], ".2f")),
     ("loc err mm", lambda r: _cell(r["mean_loc_error_mm"], ".2f")),
-    ("heading err °", lambda r: _cell(r["mean_heading_error_deg"], ".1f")),
+    ("heading err ° (max)", lambda r: f"{_cell(r['mean_heading_error_deg'], '.1f')} "
+                                      f"({r.get('max_heading_error_deg', 0.0):.1f})"),
+    ("elev err ° (max)", lambda r: f"{r.get('max_abs_heading_elevation_error_deg', 0.0):.1f}"),
     ("travelled mm", lambda r: _cell(r["mean_travelled_mm"], ".1f")),
     ("lateral mm (max)", lambda r: f"{_cell(r.get('mean_abs_lateral_offset_mm'), '.2f')} "
                                    f"({r.get('max_abs_lateral_offset_mm', 0.0):.2f})"),

@@ -375,11 +375,13 @@ def test_heading_is_rate_limited():
     cfg = ControllerConfig(acquire_ok_ticks=3, approach_speed=0.5, arm_max_speed=0.5)
     c, arm, motor, array, loc = make(cfg)
     start_propelling(c)
-    loc.axis = np.array([0.0, 1.0, 0.0])
+    # 55° from the operator's heading (within heading_max_path_angle of it: observed)
+    turned = np.array([math.cos(math.radians(55.0)), math.sin(math.radians(55.0)), 0.0])
+    loc.axis = turned
     hs = [c.tick().heading for _ in range(600)]
     ang = [math.acos(np.clip(a @ b, -1, 1)) for a, b in zip(hs[:-1], hs[1:], strict=True)]
     assert max(ang) <= cfg.heading_max_rate * PERIOD + 1e-9
-    assert hs[-1] @ np.array([0.0, 1.0, 0.0]) > 0.99
+    assert hs[-1] @ turned > 0.99
 
 
 @pytest.mark.parametrize("rate_turns_s", [0.5, -0.25])
@@ -568,11 +570,12 @@ def test_heading_is_assumed_until_the_axis_is_observed():
     assert c.heading_status == "assumed"
     assert any(w.startswith("heading: assumed") for w in snap.warnings)
     np.testing.assert_allclose(snap.heading, [1.0, 0.0, 0.0])  # the operator's
-    loc.axis = np.array([0.0, 1.0, 0.0])
+    turned = np.array([math.cos(math.radians(50.0)), math.sin(math.radians(50.0)), 0.0])
+    loc.axis = turned
     snap = c.tick()
     assert c.heading_status == "observed"
     assert not any(w.startswith("heading") for w in snap.warnings)
-    assert snap.heading @ np.array([0.0, 1.0, 0.0]) > 0.999  # the first observation replaces it
+    assert snap.heading @ turned > 0.999  # the first observation replaces it
     loc.axis = None
     snap = c.tick()
     assert c.heading_status == "held" and not any(w.startswith("heading") for w in snap.warnings)

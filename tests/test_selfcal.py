@@ -244,3 +244,54 @@ def test_window_solves_off_the_tick_are_adopted_later_and_agree_with_inline():
     sc.restart()
     assert not sc.solver.pending
     assert sc.solves == 0 and np.array_equal(sc.gain, g)
+
+
+def test_gain_directions_the_actuator_did_not_excite_are_held():
+    """The actuator's moment sweeps one plane at a fixed centre, so at each sensor its
+    field spans a plane: with ``min_excitation`` the step leaves every row of G unchanged
+    along that plane's normal (the capsule's field, which the gains would absorb, cannot
+    teach it) and keeps its prior variance there; without it the step moves it."""
+    from core.localization.selfcal import excitation_pin
+
+    rng = np.random.default_rng(8)
+    s = grid_positions()[::4]
+    n, nt = len(s), 8
+    tt = np.linspace(-0.7, 0.0, nt)
+    u = rng.standard_normal((nt, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    mu, p0, v = 0.93, np.array([0.2, 0.25, 0.1]), np.array([2e-3, 0.0, 0.0])
+    th = np.linspace(0.0, 2.5, nt)
+    ba = np.stack([dipole_field(s, [0.2, 0.25, 0.26], 60.0 * np.array([np.cos(a), 0.0, np.sin(a)]))
+                   for a in th])  # the moment in the x–z plane
+    k = 3
+    gain = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+    true_g = np.eye(3) + 0.01 * rng.standard_normal((n, 3, 3))
+    b, _, _ = dipole_fields(s, p0 + tt[:, None] * v, mu * u)
+    y = np.einsum("nrl,tnl->tnr", true_g, ba + b) + 1e-7 * rng.standard_normal((nt, n, 3))
+    w = np.full((nt, n), 1e12)
+    lam = np.broadcast_to(np.eye(k) * 1e4, (n, k, k)).copy()
+    lmean = np.broadcast_to(np.eye(3), (n, 3, 3)) @ lam
+    prior_cov = np.linalg.inv(lam)
+    pin, proj = excitation_pin(ba, w, k, 0.01)
+    normals = []
+    for i in range(n):  # the held direction is the normal of the field's plane
+        ev = np.linalg.eigh(proj[i])[1][:, -1]
+        nrm = np.cross(ba[0, i], ba[-1, i])
+        normals.append(nrm / np.linalg.norm(nrm))
+        assert abs(abs(float(ev @ normals[-1])) - 1.0) < 1e-6
+        assert np.trace(proj[i]) == pytest.approx(1.0)
+    normals = np.array(normals)
+    *_, dg_free, _, _ = window_step(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam)
+    *_, dg_held, post, _ = window_step(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam,
+                                       None, 0.01, prior_cov)
+    along_free = np.abs(np.einsum("nrl,nl->nr", dg_free, normals))
+    along_held = np.abs(np.einsum("nrl,nl->nr", dg_held, normals))
+    assert np.max(along_held) < 1e-3 * np.max(along_free)
+    assert np.max(along_free) > 1e-4
+    # in the plane both learn the same
+    inplane = dg_held - np.einsum("nrl,nl,nm->nrm", dg_held, normals, normals)
+    inplane_f = dg_free - np.einsum("nrl,nl,nm->nrm", dg_free, normals, normals)
+    assert np.max(np.abs(inplane - inplane_f)) < 0.35 * np.max(np.abs(inplane_f))
+    # the posterior variance along the held normal is the prior's
+    var_n = np.einsum("ni,nij,nj->n", normals, post, normals)
+    np.testing.assert_allclose(var_n, 1e-4, rtol=0.01)

@@ -24,6 +24,29 @@ class ControllerConfig:
     heading_max_rate: float = math.radians(20.0)  # rad/s (*estimate*)
     heading_max_axis_std: float = math.radians(20.0)  # rad; axis estimates less sure: unused
     initial_heading: tuple[float, float, float] = (1.0, 0.0, 0.0)  # bed's long axis (+x)
+    # the heading against the explored path (observables.Heading, PathMemory): its
+    # elevation fused with the path's slope, axis estimates far from the path refused
+    path_step: float = 0.002  # m, spacing of the explored path's points
+    path_tau: float = 0.5  # s, low-pass of the track for the path (*estimate*)
+    path_memory: float = 0.08  # m of explored path kept (the newest)
+    #: m, the chord of explored path the slope and direction come from (issue 24: the
+    #: last 20–30 mm); shorter than ``heading_path_min`` explored: not yet used
+    heading_path_window: float = 0.025
+    heading_path_min: float = 0.015  # m
+    #: rad, the axis's elevation 1-σ is at least this (*estimate*: the moment's sweep
+    #: plane was measured tilted 4.4–4.8° in elevation with a reported 1-σ of 0.5–0.6°)
+    heading_axis_elevation_floor: float = math.radians(3.0)
+    #: rad, the lumen's change of slope over the chord (*estimate*; range 0.5–3°)
+    heading_path_slope_std: float = math.radians(1.0)
+    #: rad, 1-σ of the initial heading's elevation until the path is known (*estimate*:
+    #: the bowel lies on the bed; range 2–10°)
+    heading_initial_elevation_std: float = math.radians(3.0)
+    #: rad, an axis estimate further than this from the explored path's direction is
+    #: refused (*estimate*: a 25 mm chord on a 30 mm bend radius lags the axis by ≈ 24°)
+    heading_max_path_angle: float = math.radians(60.0)
+    #: s of refused axis estimates in a row (the capsule seen turned across its path)
+    #: before propulsion pauses with "tumble" (*estimate*)
+    tumble_pause_s: float = 2.0
     position_tau: float = 0.1  # s, low-pass of the estimate used for the arm target
     # localization loss
     lost_hold_ticks: int = 5  # ticks not ok → hold arm and motor

@@ -38,6 +38,8 @@ log = logging.getLogger(__name__)
 
 S = ControllerState
 _ACTIVE = (S.ACQUIRING, S.PROPELLING, S.PAUSED)
+#: the start of the reason of a pause for a capsule seen turned across its path
+TUMBLE = "tumble"
 _LATCHED = (S.FAULT, S.ESTOP)
 
 
@@ -421,11 +423,14 @@ class Controller:
         if k == CommandKind.START and s == S.IDLE:
             # the axis's sign: the operator's heading until real progress
             self.localizer.seed_heading(self._track.heading.value)
+            self._track.heading.restart()  # (a new explored path from here)
             self._track.progress.reset(self._t)  # (the stuck rule counts from here)
             self._auto.reset(self._t)
             self._acquisition.start(self._t)
             self._set_state(S.ACQUIRING, "")
         elif k in (CommandKind.START, CommandKind.RESUME) and s == S.PAUSED:
+            if self.reason.startswith(TUMBLE):  # the operator has looked: a new path
+                self._track.heading.restart(gate=False)
             self._track.progress.mark(self._t)
             self._enter_propelling()
         elif k == CommandKind.STOP and s in _ACTIVE:
@@ -579,6 +584,14 @@ class Controller:
             self._hold_devices()
             self._set_state(S.PAUSED, f"stuck: less than {cfg.min_progress * 1e3:.0f} mm in "
                                       f"{cfg.stuck_time:.0f} s")
+        heading = self._track.heading
+        if heading.tumble and self.state == S.PROPELLING:
+            self._hold_devices()
+            self._set_state(S.PAUSED, f"{TUMBLE}: the capsule's axis has been seen "
+                            f"{math.degrees(heading.refused_angle):.0f}° from the path it "
+                            f"came along for {cfg.tumble_pause_s:.0f} s; check the capsule "
+                            "on the camera, then press Start (the heading restarts from "
+                            "there)")
         alarm = self._twist.step(self._t, prog.net_roll, self._drive, self._schedule_params())
         for w, fields in zip(alarm.warnings, alarm.fields, strict=True):
             self._warnings.add("net_roll", w, **fields)

@@ -14,13 +14,104 @@ from core.geometry import rotate_towards, unit
 from core.types import CapsuleEstimate
 
 
+class PathMemory:
+    """The explored path: the tracked position every ``path_step`` m of new ground, in the
+    order explored, the newest ``path_memory`` m kept. A capsule that slides back moves
+    inside it and adds nothing until it passes the frontier again; :meth:`direction` is
+    the path's forward direction where the capsule is (the chord over the last
+    ``heading_path_window`` m of path up to the nearest point)."""
+
+    def __init__(self, config: ControllerConfig):
+        self.config = config
+        self._pts = np.zeros((max(8, int(math.ceil(config.path_memory / config.path_step)) + 2),
+                              3))
+        self._n = 0
+        self._lp: np.ndarray | None = None  # the track low-passed by ``path_tau``
+
+    def reset(self) -> None:
+        self._n = 0
+        self._lp = None
+
+    @property
+    def points(self) -> np.ndarray:
+        """(k, 3) m, the explored path, oldest first."""
+        return self._pts[: self._n].copy()
+
+    def add(self, p: np.ndarray) -> None:
+        """The track's position ``p`` (3,) m, low-passed by ``path_tau`` (the capsule's
+        wobble in a loose lumen and the fits' noise are not the path): a new point if it
+        is ``path_step`` beyond every point kept and nearest to the frontier (the newest
+        three)."""
+        cfg = self.config
+        if self._lp is None:
+            self._lp = np.array(p, dtype=float)
+        else:
+            self._lp += min(1.0, cfg.period / cfg.path_tau) * (p - self._lp)
+        p = self._lp
+        n = self._n
+        if n == 0:
+            self._pts[0] = p
+            self._n = 1
+            return
+        d2 = np.einsum("ij,ij->i", self._pts[:n] - p, self._pts[:n] - p)
+        j = int(np.argmin(d2))
+        if d2[j] < cfg.path_step * cfg.path_step or j < n - 3:
+            return
+        if n == len(self._pts):  # drop the oldest beyond the memory
+            self._pts[:-1] = self._pts[1:].copy()
+            n -= 1
+        self._pts[n] = p
+        self._n = n + 1
+
+    def direction(self, p: np.ndarray) -> tuple[np.ndarray, float] | None:
+        """(unit forward direction, chord length m) of the explored path at the point
+        nearest ``p``: the chord to it from the newest earlier point at least
+        ``heading_path_window`` m away (or the farthest earlier one); None if that chord
+        is shorter than ``heading_path_min``."""
+        cfg, n = self.config, self._n
+        if n < 2:
+            return None
+        pts = self._pts[:n]
+        j = int(np.argmin(np.einsum("ij,ij->i", pts - p, pts - p)))
+        if j == 0:
+            return None
+        c = pts[j] - pts[:j]  # chords from every earlier point
+        d2 = np.einsum("ij,ij->i", c, c)
+        far = np.nonzero(d2 >= cfg.heading_path_window**2)[0]
+        k = int(far[-1]) if len(far) else int(np.argmax(d2))
+        length = math.sqrt(float(d2[k]))
+        if length < cfg.heading_path_min:
+            return None
+        return c[k] / length, length
+
+
+def _elevation(v: np.ndarray) -> float:
+    return math.asin(max(-1.0, min(1.0, float(v[2]) / math.sqrt(float(v @ v)))))
+
+
 class Heading:
-    """ω̂_dc: the estimated axis, low-pass filtered and rate-limited, its sign continuous
-    with the heading in use (which starts at the operator's ``initial_heading``): it
-    never flips. The localizer gives the unsigned axis from the moment's sweep plane and
-    its sign from real progress only (``core.localization.axis``; it is seeded with the
-    same heading at Start); only estimates it reports as observed (``axis_source``
-    ``normal`` or ``trajectory``) with a 1-σ below ``heading_max_axis_std`` are used.
+    """ω̂_dc: the estimated axis, low-pass filtered and rate-limited, its sign the
+    explored path's (before there is one, the heading's at Start, which begins as the
+    operator's ``initial_heading``): it never flips. The localizer gives the unsigned
+    axis from the moment's sweep plane and its sign from real progress only
+    (``core.localization.axis``; it is seeded with the same heading at Start); only
+    estimates it reports as observed (``axis_source`` ``normal`` or ``trajectory``) with
+    a 1-σ below ``heading_max_axis_std`` are used.
+
+    Against the explored path (:class:`PathMemory`, issue 24):
+
+    * **elevation** — the axis's elevation is fused with the path's slope (inverse
+      variances: the axis's 1-σ at least ``heading_axis_elevation_floor``, the path's
+      √2 σ_position / chord ⊕ ``heading_path_slope_std``; before ``heading_path_min`` of
+      path, the initial heading's elevation with ``heading_initial_elevation_std``): a
+      sweep plane tilted by a few degrees cannot pitch the heading and halve the magnet's
+      forward offset d·sin α;
+    * **direction** — an axis estimate more than ``heading_max_path_angle`` from the
+      path's forward direction (before there is a path: from the heading at Start, the
+      operator's) is refused (the heading is held): it cannot turn round unseen, nor
+      start sideways from a capsule dragged across by the magnet's approach; refused for
+      ``tumble_pause_s`` in a row, :attr:`tumble` says so (the controller pauses, and the
+      operator is told).
 
     ``status``: ``"assumed"`` until the axis has been observed (it needs the capsule to
     rotate or to move: under DMA at rest it is not), then ``"observed"`` while it is and
@@ -30,30 +121,96 @@ class Heading:
 
     #: the localizer's axis sources that are an observation (else: none, or held)
     OBSERVED = ("normal", "trajectory")
+    #: s: refusals further apart than this are not one run (the tumble needs a run)
+    REFUSAL_GAP_S = 0.5
 
     def __init__(self, config: ControllerConfig):
         self.config = config
         self.value = unit(config.initial_heading)
         self.status = "assumed"
+        self.path = PathMemory(config)
+        self.refused_since: float | None = None  # s, the first of the refusals in a row
+        self.refused_angle = 0.0  # rad, the last refused axis's angle from the path
+        self.refusals = 0  # axis estimates refused since the start
+        self._refused_last = 0.0  # s, the last refusal's estimate time
+        #: the gate's direction while there is no explored path: the heading at Start
+        self._start_heading: np.ndarray | None = self.value.copy()
+
+    def restart(self, gate: bool = True) -> None:
+        """A new propulsion from here (Start): the explored path is forgotten; until there
+        is one again the heading now (the operator's at the first Start) is the gate's
+        direction, or none (``gate`` False: the operator has looked at a capsule the
+        estimates saw turned, and goes on from what they see)."""
+        self.path.reset()
+        self.refused_since = None
+        self._start_heading = self.value.copy() if gate else None
+
+    @property
+    def tumble(self) -> bool:
+        """Every axis estimate for ``tumble_pause_s`` (estimate time) was refused, the
+        refusals never more than :attr:`REFUSAL_GAP_S` apart."""
+        return (self.refused_since is not None
+                and self._refused_last - self.refused_since >= self.config.tumble_pause_s)
 
     def update(self, est: CapsuleEstimate) -> None:
         cfg, dt = self.config, self.config.period
         info = est.info or {}
+        p = np.asarray(est.position, float)
+        if np.all(np.isfinite(p)):
+            self.path.add(p)
         axis_std = float(info.get("axis_std_rad", 0.0))
         observed = est.axis is not None and info.get("axis_source", "normal") in self.OBSERVED
         if not observed or axis_std > cfg.heading_max_axis_std:
             if self.status == "observed":
                 self.status = "held"
             return
+        ref = self.path.direction(p) if np.all(np.isfinite(p)) else None
+        gate = ref[0] if ref is not None else self._start_heading
+        # the axis's sign: the way the capsule has come (the path; before it, the heading
+        # at Start), not the heading in use, which may itself be what went wrong
         a = unit(est.axis)
-        if a @ self.value < 0:
+        if a @ (self.value if gate is None else gate) < 0:
             a = -a
+        if gate is not None:
+            ang = math.acos(max(-1.0, min(1.0, float(a @ gate))))
+            if ang > cfg.heading_max_path_angle:  # turned across the path: refused
+                self.refusals += 1
+                self.refused_angle = ang
+                t = float(est.t)
+                if self.refused_since is None or t - self._refused_last > self.REFUSAL_GAP_S:
+                    self.refused_since = t  # (a new run of refusals)
+                self._refused_last = t
+                if self.status == "observed":
+                    self.status = "held"
+                return
+        self.refused_since = None
+        a = self._fused_elevation(a, axis_std, ref, float(est.position_std_m))
         if self.status == "assumed":  # the first observation replaces the assumption
             self.value = a
         else:
             self.value = rotate_towards(self.value, a, cfg.heading_max_rate * dt,
                                         min(1.0, dt / cfg.heading_tau))
         self.status = "observed"
+
+    def _fused_elevation(self, a: np.ndarray, axis_std: float,
+                         ref: tuple[np.ndarray, float] | None, pos_std: float) -> np.ndarray:
+        """``a`` with its elevation fused with the path's (class doc); its azimuth kept."""
+        cfg = self.config
+        h = math.hypot(float(a[0]), float(a[1]))
+        if h < 1e-6:  # (an axis straight up: no azimuth to keep)
+            return a
+        if ref is None:
+            el_p, sp = _elevation(np.asarray(cfg.initial_heading, float)), \
+                cfg.heading_initial_elevation_std
+        else:
+            pos_std = pos_std if math.isfinite(pos_std) else 0.0
+            el_p = _elevation(ref[0])
+            sp = math.hypot(math.sqrt(2.0) * pos_std / ref[1], cfg.heading_path_slope_std)
+        sa = max(axis_std if math.isfinite(axis_std) else 0.0, cfg.heading_axis_elevation_floor)
+        wa, wp = 1.0 / (sa * sa), 1.0 / (sp * sp)
+        el = (wa * _elevation(a) + wp * el_p) / (wa + wp)
+        c = math.cos(el) / h
+        return np.array([a[0] * c, a[1] * c, math.sin(el)])
 
 
 @dataclass(frozen=True)

@@ -120,6 +120,9 @@ class AxisEstimator:
         floor_rad: float = np.radians(0.5),
         min_progress_m: float = 0.001,
         progress_sigma: float = 3.0,
+        max_flatness: float = 0.004,
+        max_half_angle_rad: float = np.radians(10.0),
+        max_path_rms_m: float = 0.002,
     ):
         if not history_s > 0:
             raise ValueError(f"history_s must be > 0 s, got {history_s}")
@@ -130,6 +133,13 @@ class AxisEstimator:
         self.floor_rad = float(floor_rad)
         self.min_progress_m = float(min_progress_m)
         self.progress_sigma = float(progress_sigma)
+        self.max_flatness = float(max_flatness)
+        self.max_half_angle_rad = float(max_half_angle_rad)
+        self.max_path_rms_m = float(max_path_rms_m)
+        #: why the last window gave no normal: "", "sweep", "flatness", "halves", "jerked"
+        self.normal_refused = ""
+        #: the last window's flatness λ₃/λ₂, path RMS (m), half-windows' angle (rad)
+        self.diagnostics: dict[str, float] = {}
         self._seed: np.ndarray | None = None
         self.reset()
 
@@ -199,14 +209,52 @@ class AxisEstimator:
         if ts[0] < t - self.history_s:
             self._a += int(np.searchsorted(ts, t - self.history_s, side="left"))
 
-    def _normal(self, S: np.ndarray, k: int):
-        """Normal of the moment's sweep plane from the scatter S = mean(m̂ m̂ᵀ)."""
+    def _normal(self, w: np.ndarray, S: np.ndarray, k: int, path_rms_m: float):
+        """Normal of the moment's sweep plane from the scatter S = mean(m̂ m̂ᵀ) of the
+        window ``w`` (its rows), or (None, inf) when the window does not show one plane:
+
+        * too little sweep (λ₂ < ``min_sweep_l2``);
+        * not flat (λ₃/λ₂ > ``max_flatness``: healthy sweeps ≤ 0.0015, noise ≤ 0.004): a
+          sweep whose out-of-plane spread outgrows its in-plane spread swaps the
+          eigenvectors and would report a normal 90° off;
+        * the two half-windows' normals more than ``max_half_angle_rad`` apart;
+        * the capsule jerked: its positions off the window's line (actuator-periodic part
+          removed) by more than ``max_path_rms_m`` RMS.
+
+        The 1-σ is √(λ₃ / (K_eff λ₂)) (white scatter about the plane) ⊕ half the
+        half-windows' disagreement (systematic non-planarity, which the first treats as
+        noise) ⊕ ``floor_rad``."""
         (l3, l2, _), v = sym3_smallest_eig(S)
         l3 = max(l3, 0.0)
+        self.normal_refused = ""
+        self.diagnostics = {"flatness": l3 / l2 if l2 > 0 else math.inf,
+                            "path_rms_m": path_rms_m, "half_angle_rad": math.nan}
         if l2 < self.min_sweep_l2 or v is None:
+            self.normal_refused = "sweep"
             return None, np.inf
+        if l3 > self.max_flatness * l2:
+            self.normal_refused = "flatness"
+            return None, np.inf
+        if path_rms_m > self.max_path_rms_m:
+            self.normal_refused = "jerked"
+            return None, np.inf
+        h = k // 2
+        halves: list[np.ndarray] = []
+        for part in (w[:h, 5:8], w[h:, 5:8]):
+            (_, hl2, _), hv = sym3_smallest_eig(part.T @ part / len(part))
+            if hv is None or hl2 < 0.5 * self.min_sweep_l2:
+                halves = []
+                break
+            halves.append(hv)
+        spread = 0.0
+        if halves:
+            spread = math.acos(min(1.0, abs(float(halves[0] @ halves[1]))))
+            self.diagnostics["half_angle_rad"] = spread
+            if spread > self.max_half_angle_rad:
+                self.normal_refused = "halves"
+                return None, np.inf
         k_eff = max(k / self.corr_frames, 1.0)
-        std = math.sqrt(l3 / (k_eff * l2) + self.floor_rad**2)
+        std = math.sqrt(l3 / (k_eff * l2) + (0.5 * spread) ** 2 + self.floor_rad**2)
         return v, std
 
     def _regress(self, g: np.ndarray):
@@ -229,11 +277,13 @@ class AxisEstimator:
 
     def _trajectory(self, g: np.ndarray, span: float, track_std_m: float):
         """Real progress from the Gram matrix g of the window: (direction or None, its
-        angular σ, speed (m/s), speed σ (m/s), displacement (m) if real else 0)."""
+        angular σ, speed (m/s), speed σ (m/s), displacement (m) if real else 0, the
+        positions' RMS off the line (m))."""
         reg = self._regress(g)
         if reg is None:
-            return None, np.inf, 0.0, 0.0, 0.0
+            return None, np.inf, 0.0, 0.0, 0.0, math.inf
         beta, ixx, var_p, k_eff = reg
+        rms = math.sqrt(3.0 * var_p)
         v = beta[1]  # slope (m/s)
         var_v = var_p * max(ixx[1, 1], 0.0) * (g[0, 0] / k_eff)
         speed = float(np.sqrt(v @ v))
@@ -241,8 +291,8 @@ class AxisEstimator:
         disp = speed * span
         need = max(self.min_progress_m, self.progress_sigma * math.sqrt(2.0) * track_std_m)
         if speed == 0.0 or speed < self.progress_sigma * sv or disp < need:
-            return None, np.inf, speed, sv, 0.0
-        return v / speed, float(np.sqrt(2.0 * var_v) / speed), speed, sv, disp
+            return None, np.inf, speed, sv, 0.0, rms
+        return v / speed, float(np.sqrt(2.0 * var_v) / speed), speed, sv, disp, rms
 
     def estimate(self, m_dir_now: np.ndarray, track_std_m: float = 0.0,
                  progress_ok: bool = True) -> AxisResult:
@@ -266,8 +316,8 @@ class AxisEstimator:
         shift[1:5] = w[-1, 1:5]
         w = w - shift
         g = w.T @ w
-        n, sn = self._normal(g[5:8, 5:8] / k, k)
-        d, st, speed, sv, disp = self._trajectory(g, span, track_std_m)
+        d, st, speed, sv, disp, rms = self._trajectory(g, span, track_std_m)
+        n, sn = self._normal(w, g[5:8, 5:8] / k, k, rms)
         if not progress_ok:
             d, st, disp = None, np.inf, 0.0
         # real progress must hold for two estimates in a row, the same way

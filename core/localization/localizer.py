@@ -526,6 +526,8 @@ class Localizer:
             # while the gains are being learnt, the fits move with them: no real progress
             progress_ok = sc is None or sc.solves == 0 or self.calibrated
             ax = self._axis.estimate(m_dir, std if tr is not None else 0.0, progress_ok)
+            info["axis_refused"] = self._axis.normal_refused
+            info["axis_diagnostics"] = dict(self._axis.diagnostics)
         info.update(
             iterations=sol.iterations,
             chi2_red=chi2_red,

@@ -64,6 +64,13 @@ from core.magnetics import dipole_jacobians_at
 #: *estimate*: the sensors' pre-calibration spread (gain 1 % per axis, misalignment 0.5°
 #: ≈ 0.9 % off the diagonal), the prior's 1-σ on every element of G
 PRIOR_GAIN_SIGMA = 0.01
+#: the default of SelfCalibration(min_excitation=): per sensor, field directions with less
+#: than this fraction of the actuator field's energy over a window are not learnt there
+#: (:func:`excitation_pin`; 0: everything is learnt, the capsule's field teaching too).
+#: *estimate*: 1 % of the energy (a single sweep plane leaves its normal with ≈ 0.1 %, a
+#: sweep through two planes 60° apart ≥ 10 %); measured on RRMA colon155 seeds
+#: 5151–5155 (issue 24): the sweep plane's late elevation error 0.2–4.4° → 0.2–1.1°
+MIN_EXCITATION = 0.01
 #: the file format's version (a load refuses another)
 _VERSION = 2
 
@@ -130,7 +137,8 @@ class SelfCalibration:
                  moment_prior: tuple[float, float] | None = None,
                  min_sweep: float = 0.02, settled_std_m: float = 3e-4,
                  max_window_chi2: float = 1.5, max_path_dev_m: float = 10e-3,
-                 max_speed_m_s: float = 10e-3, solver: Offload | None = None):
+                 max_speed_m_s: float = 10e-3, solver: Offload | None = None,
+                 min_excitation: float | None = None):
         s = np.asarray(sensor_positions, dtype=float)
         if s.ndim != 2 or s.shape[1] != 3 or len(s) < 1:
             raise ValueError(f"sensor_positions must have shape (n, 3), got {s.shape}")
@@ -156,6 +164,11 @@ class SelfCalibration:
         self.max_window_chi2 = float(max_window_chi2)
         self.max_path_dev_m = float(max_path_dev_m)
         self.max_speed_m_s = float(max_speed_m_s)
+        if min_excitation is None:
+            min_excitation = MIN_EXCITATION
+        if not 0.0 <= min_excitation < 1.0 / 3.0:
+            raise ValueError(f"min_excitation must be in [0, 1/3), got {min_excitation}")
+        self.min_excitation = float(min_excitation)
         self.path_dev_m = math.nan  # the last solved window's fits: RMS off their line (m)
         self.path_speed_m_s = math.nan  # the last window's joint speed after its step (m/s)
         #: where the window solves run (:mod:`.offload`; default: adopted at once, inline)
@@ -328,7 +341,7 @@ class SelfCalibration:
         p0, v = self._trajectory()
         mu = float(np.median(self._mu_fit)) if self._mu is None else self._mu
         args = (self.s, win.t - tn, win.y, win.ba, win.w, win.m, mu, p0, v, self._G,
-                self._lmean, self._lam, self.moment_prior)
+                self._lmean, self._lam, self.moment_prior, self.min_excitation, self._P)
         if self.solver.submit(self.frames, *args):
             self._solving = _Solving(self._generation, len(win.t), tn, p0, v, mu)
 
@@ -471,13 +484,15 @@ class _Solving:
     mu: float
 
 
-def window_solve(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, mu_prior=None):
+def window_solve(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, mu_prior=None,
+                 min_excitation=0.0, prior_cov=None):
     """One Gauss–Newton iteration of the window's joint problem and the stepped model's
     reduced χ²: (δp₀, δv, δμ, the new unit directions û (T, 3), the new rows G (n, 3, k),
     their posterior covariance, var(μ), χ²). A pure function of its arguments (those of
     :func:`window_step`): it runs where the solver puts it (:mod:`.offload`)."""
     dp, dv, dmu, du, dg, post, var_mu = window_step(s, tt, y, ba, w, u, mu, p0, v, gain,
-                                                    lmean, lam, mu_prior)
+                                                    lmean, lam, mu_prior, min_excitation,
+                                                    prior_cov)
     un = u + du
     un = un / np.linalg.norm(un, axis=1)[:, None]
     g_new = gain + dg
@@ -521,7 +536,8 @@ def _tangents(u: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(u, e1)], axis=2)
 
 
-def window_step(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, mu_prior=None):
+def window_step(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, mu_prior=None,
+                min_excitation=0.0, prior_cov=None):
     """One Gauss–Newton iteration of the window's joint problem (module doc), all SI.
 
     s (n, 3) sensors; tt (T,) frame times relative to p₀'s; y, ba (T, n, 3) readings and
@@ -530,8 +546,18 @@ def window_step(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, mu_prior=None):
     known without the window about them, as a quadratic ½ gᵀΛg − gᵀ(Λ·mean) per row:
     lmean (n, 3, k), lam (n, k, k); mu_prior (mean, 1-σ) A·m² or None. Returns (δp₀, δv,
     δμ, δu (T, 3) in the tangent planes, δG (n, 3, k), posterior covariance of a row
-    (n, k, k), var(μ) (A·m²)²). Written with batched matrix products (BLAS), not einsum."""
-    sy = _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam)
+    (n, k, k), var(μ) (A·m²)²). Written with batched matrix products (BLAS), not einsum.
+
+    ``min_excitation`` > 0: per sensor, the directions of the field along which the
+    actuator's field over the window has less than this fraction of its energy (the
+    normal of a single sweep plane) are not learnt in this step: the rows of G are held
+    there (:func:`excitation_pin`), so the capsule's estimated field — whose errors the
+    gains would absorb — cannot teach them; ``prior_cov`` (n, k, k), the rows' covariance
+    before the step, is kept there in the posterior returned."""
+    pin = None
+    if min_excitation > 0.0:
+        pin = excitation_pin(ba, w, gain.shape[2], min_excitation)
+    sy = _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, pin)
     hmat, rhs, al, be, tb, c, ztn, post = sy
     nt, nc, nf = len(tt), al.shape[3], be.shape[3]
     if mu_prior is not None:
@@ -545,7 +571,30 @@ def window_step(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, mu_prior=None):
     dc, df = dx[:nc], dx[nc:].reshape(nt, nf)
     d = al @ dc + (be @ df[:, None, :, None])[..., 0]  # (T, n, 3)
     dg = c - (d.transpose(1, 2, 0) @ ztn) @ post
+    if pin is not None and prior_cov is not None:
+        proj = pin[1]  # (n, k, k) projector on the held directions
+        post = post + proj @ prior_cov @ proj
     return dc[:3], dc[3:6], float(dc[6]), (tb @ df[:, :, None])[..., 0], dg, post, var_mu
+
+
+def excitation_pin(ba, w, k: int, min_excitation: float):
+    """(precision (n, k, k), projector (n, k, k)) that hold each sensor's rows of G along
+    the field directions the actuator did not excite over the window: the eigenvectors of
+    Σ_t w_t b_a b_aᵀ (ba (T, n, 3) T, w (T, n) 1/T²) whose eigenvalue is below
+    ``min_excitation`` × its trace. The precision is 10⁶ × the actuator's information
+    along them (the offset column untouched)."""
+    n = ba.shape[1]
+    a = np.einsum("tni,tnj,tn->nij", ba, ba, w)
+    lam_e, vec = np.linalg.eigh(a)  # ascending
+    tr = np.maximum(lam_e.sum(axis=1), 1e-300)
+    held = lam_e < min_excitation * tr[:, None]  # (n, 3)
+    vh = vec * held[:, None, :]  # the held eigenvectors (others zeroed)
+    proj3 = vh @ vec.transpose(0, 2, 1)  # Σ v vᵀ over the held ones
+    pin = np.zeros((n, k, k))
+    proj = np.zeros((n, k, k))
+    pin[:, :3, :3] = 1e6 * tr[:, None, None] * proj3
+    proj[:, :3, :3] = proj3
+    return pin, proj
 
 
 def window_bound(s, tt, ba, w, u, mu, p0, v, gain, lam) -> np.ndarray:
@@ -558,7 +607,7 @@ def window_bound(s, tt, ba, w, u, mu, p0, v, gain, lam) -> np.ndarray:
     return np.linalg.inv(hmat)[:7, :7]
 
 
-def _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam):
+def _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, pin=None):
     """The window's normal equations over (p₀, v, μ, tangents of û_t) with every G
     eliminated, and what the step needs to recover δG: (h, rhs, ∂pred/∂common,
     ∂pred/∂own, tangent bases, P b_g, Z̃ per sensor, P)."""
@@ -575,7 +624,10 @@ def _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam):
     al = np.concatenate([gj, gj * tt[:, None, None, None], gmu], axis=3)  # (p₀, v, μ)
     zt = z * w[..., None]
     ztn, zn = zt.transpose(1, 0, 2), z.transpose(1, 0, 2)  # (n, T, k)
-    post = np.linalg.inv(ztn.transpose(0, 2, 1) @ zn + lam)
+    info = ztn.transpose(0, 2, 1) @ zn + lam
+    if pin is not None:  # (held at the current rows: no gradient there, only precision)
+        info = info + pin[0]
+    post = np.linalg.inv(info)
     bg = e.transpose(1, 2, 0) @ ztn + lmean - gain @ lam  # (n, 3, k); Λ symmetric
     c = bg @ post
     sm = ztn @ post @ ztn.transpose(0, 2, 1)  # Sᵢ = Z̃ᵢ Pᵢ Z̃ᵢᵀ (n, T, T)

@@ -27,6 +27,7 @@ import time
 import numpy as np
 
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams
+from core.controller.controller import TUMBLE
 from hardware.config import SimConfig, SystemConfig
 from hardware.sim.params import WorldParams
 from hardware.sim.world import SimWorld
@@ -44,6 +45,12 @@ def _angle_deg(a, b) -> float:
     b = np.asarray(b, float)
     c = float(a @ b) / float(np.linalg.norm(a) * np.linalg.norm(b))
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def _elevation_deg(v) -> float:
+    """Elevation (°) of the direction ``v`` above the bed's plane."""
+    v = np.asarray(v, float)
+    return math.degrees(math.asin(max(-1.0, min(1.0, float(v[2]) / float(np.linalg.norm(v))))))
 
 
 def operator_heading(tangent) -> tuple[float, float, float]:
@@ -71,7 +78,7 @@ def trial_system(spec: dict, recording: str | None = None):
     return build_system(
         config, runner="fast", world=world,
         controller={"stuck_time": float(spec.get("stuck_time", 30.0)),
-                    "initial_heading": heading},
+                    "initial_heading": heading, **(spec.get("controller") or {})},
         params=OperatorParams(**spec["params"]), record=recording, record_metadata=meta,
     )
 
@@ -89,6 +96,12 @@ class TrialMonitor:
         self.s_prop = self.s0
         self.loc_err: list[float] = []
         self.head_err: list[float] = []
+        self.elev_err: list[float] = []  # °, the heading's elevation − the true axis's
+        #: ° of the localizer's sweep-plane normals from the true axis, and how many of them
+        #: lay within their reported 1-σ
+        self.axis_err: list[float] = []
+        self.axis_cover = 0
+        self.axis_elev_err: list[float] = []  # °, their elevation − the true axis's
         self.peak_twist = 0.0
         self.truth = truth0
         #: during propulsion: Σ and extremes of the lateral offset (m), the yaw (rad) of the
@@ -104,10 +117,23 @@ class TrialMonitor:
         est = snap.estimate
         if est is not None and est.ok:
             self.loc_err.append(float(np.linalg.norm(est.position - truth.capsule_position_m)))
+            info = est.info or {}
+            if est.axis is not None and info.get("axis_source") == "normal":
+                err = _angle_deg(est.axis, truth.capsule_axis_dir)
+                err = min(err, 180.0 - err)  # (the normal is unsigned)
+                self.axis_err.append(err)
+                a = np.asarray(est.axis, float)
+                ta = np.asarray(truth.capsule_axis_dir, float)
+                if float(a @ ta) < 0:
+                    a = -a
+                self.axis_elev_err.append(_elevation_deg(a) - _elevation_deg(ta))
+                self.axis_cover += err <= math.degrees(float(info.get("axis_std_rad", 0.0)))
         if snap.state == ControllerState.PROPELLING:
             if self.t_prop is None:
                 self.t_prop, self.s_prop = world.t, float(truth.s_m)
             self.head_err.append(_angle_deg(snap.heading, truth.capsule_axis_dir))
+            self.elev_err.append(_elevation_deg(snap.heading)
+                                 - _elevation_deg(truth.capsule_axis_dir))
             y, chi = float(truth.lateral_offset_m), float(truth.yaw_rad)
             lat = self.lat
             lat[0] += y
@@ -124,6 +150,8 @@ class TrialMonitor:
             return f"fault: {snap.reason}"
         if snap.state == ControllerState.PAUSED and snap.reason.startswith("stuck"):
             return "stuck"
+        if snap.state == ControllerState.PAUSED and snap.reason.startswith(TUMBLE):
+            return "tumble"
         return None
 
     def summary(self, snap, reason: str, ticks: int, twist_limit_deg: float) -> dict:
@@ -150,6 +178,26 @@ class TrialMonitor:
             "mean_loc_error_mm": float(np.mean(self.loc_err) * 1e3) if self.loc_err else None,
             "loc_ok_fraction": float(len(self.loc_err) / max(1, ticks)),
             "mean_heading_error_deg": float(np.mean(self.head_err)) if self.head_err else None,
+            # (signed: a heading reversed against the capsule's forward axis is 180°)
+            "max_heading_error_deg": float(np.max(self.head_err)) if self.head_err else None,
+            "max_abs_heading_elevation_error_deg": (
+                float(np.max(np.abs(self.elev_err))) if self.elev_err else None),
+            "axis_normal_estimates": len(self.axis_err),
+            "median_axis_error_deg": (float(np.median(self.axis_err)) if self.axis_err
+                                      else None),
+            "max_axis_error_deg": float(np.max(self.axis_err)) if self.axis_err else None,
+            "p68_axis_error_deg": (float(np.percentile(self.axis_err, 68.0)) if self.axis_err
+                                   else None),
+            # the fraction of sweep-plane normals within their reported 1-σ (a 1-σ that
+            # covers the error: ≥ 0.68)
+            "max_abs_axis_elevation_error_deg": (
+                float(np.max(np.abs(self.axis_elev_err))) if self.axis_elev_err else None),
+            # over the last quarter of the normals: the tilt the session has grown into
+            "late_axis_elevation_error_deg": (
+                float(np.median(self.axis_elev_err[-max(1, len(self.axis_elev_err) // 4):]))
+                if self.axis_elev_err else None),
+            "axis_std_coverage": (self.axis_cover / len(self.axis_err) if self.axis_err
+                                  else None),
             **self._lateral_summary(),
             "sim_seconds": float(t_end - self.t_start),
         }
@@ -169,8 +217,9 @@ class TrialMonitor:
 
 def run_trial(spec: dict) -> dict:
     """One closed-loop run; ``spec``: mode, seed, tube, params (OperatorParams fields, SI),
-    world (WorldParams overrides), time_limit (s or None), stuck_time (s), record (folder
-    or None), can. Returns the run's dict (see module doc)."""
+    world (WorldParams overrides), controller (ControllerConfig overrides, optional),
+    time_limit (s or None), stuck_time (s), record (folder or None), can. Returns the
+    run's dict (see module doc)."""
 
     wall0, cpu0 = time.perf_counter(), time.process_time()
     recording = None

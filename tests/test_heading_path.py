@@ -1,0 +1,211 @@
+"""The heading against the explored path (core.controller.observables.PathMemory,
+Heading; issue 24): its elevation from the path's slope, axis estimates that turn across
+the path refused, a tumble that pauses propulsion and says why."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from core.control_types import Command, CommandKind, ControllerState
+from core.controller.config import ControllerConfig
+from core.controller.controller import TUMBLE
+from core.controller.observables import Heading, PathMemory
+from core.types import CapsuleEstimate
+from tests.helpers_controller import make, run, start_propelling
+
+CFG = ControllerConfig()
+
+
+def _dir(az_deg: float, el_deg: float) -> np.ndarray:
+    az, el = math.radians(az_deg), math.radians(el_deg)
+    return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+
+
+AXIS_STD = math.radians(0.5)
+
+
+def _est(t, p, axis, axis_std=AXIS_STD, pos_std=3e-4, source="normal"):
+    m = np.cross(axis, [0.0, 0.0, 1.0])
+    m /= np.linalg.norm(m)
+    return CapsuleEstimate(t, np.asarray(p, float), m, np.asarray(axis, float), 0.93, 1e-7,
+                           pos_std, True, {"axis_std_rad": axis_std, "axis_source": source})
+
+
+def _elev_deg(v) -> float:
+    return math.degrees(math.asin(v[2] / np.linalg.norm(v)))
+
+
+#: the memory's geometry without the low-pass (each position taken as it comes)
+RAW = ControllerConfig(path_tau=ControllerConfig().period)
+
+
+def test_the_path_is_kept_in_the_order_explored_and_a_slide_back_adds_nothing():
+    pm = PathMemory(RAW)
+    d = _dir(30.0, 5.0)
+    for k in range(400):  # 40 mm at 0.1 mm a frame
+        pm.add(k * 1e-4 * d)
+    pts = pm.points
+    assert 19 <= len(pts) <= 21
+    steps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    assert np.all(steps >= RAW.path_step - 1e-12)
+    got = pm.direction(0.04 * d)
+    assert got is not None
+    np.testing.assert_allclose(got[0], d, atol=1e-9)
+    assert RAW.heading_path_window <= got[1] <= RAW.heading_path_window + RAW.path_step
+    n = len(pts)
+    for k in range(290):  # slides back 29 mm: inside the explored path
+        pm.add((0.04 - k * 1e-4) * d)
+    assert len(pm.points) == n
+    back = pm.direction(0.02 * d)  # the direction where it is now: still forward
+    assert back is not None and float(back[0] @ d) > 0.999
+    assert pm.direction(0.012 * d) is None  # too little path behind that point
+    for k in range(500):  # forward again past the frontier: new points from there
+        pm.add((0.01 + k * 1e-4) * d)
+    assert len(pm.points) > n
+    assert np.all(np.linalg.norm(np.diff(pm.points, axis=0), axis=1) < 1.5 * RAW.path_step)
+
+
+def test_the_memory_keeps_the_newest_path():
+    pm = PathMemory(RAW)
+    for k in range(3000):  # 300 mm along x
+        pm.add(np.array([k * 1e-4, 0.0, 0.0]))
+    pts = pm.points
+    assert pts[-1, 0] == pytest.approx(0.2999, abs=RAW.path_step)
+    assert pts[-1, 0] - pts[0, 0] <= RAW.path_memory + 2 * RAW.path_step
+
+
+def test_a_capsule_wobbling_across_a_loose_lumen_gives_the_path_along_it():
+    """±2 mm of lateral wobble at 0.7 Hz and 0.5 mm of noise per frame on a 3 mm/s
+    advance (the loose colon's capsule): the low-passed path's direction is within 6°
+    of the lumen's."""
+    rng = np.random.default_rng(2)
+    pm = PathMemory(CFG)
+    d, side = _dir(-20.0, 0.0), _dir(70.0, 0.0)
+    worst = 0.0
+    for k in range(2000):  # 20 s: 60 mm
+        t = k * CFG.period
+        p = 3e-3 * t * d + 2e-3 * math.sin(2 * math.pi * 0.7 * t) * side
+        pm.add(p + rng.normal(0.0, 5e-4, 3))
+        got = pm.direction(p)
+        if got is not None and t > 10.0:
+            worst = max(worst, math.degrees(math.acos(min(1.0, float(got[0] @ d)))))
+    assert 0.0 < worst < 6.0
+
+
+@pytest.mark.parametrize("slope_deg", [0.0, 8.0, -6.0])
+def test_a_tilted_sweep_plane_cannot_pitch_the_heading_off_the_path(slope_deg):
+    """The capsule advances along a path of slope ``slope_deg`` while its axis estimate
+    reads 5° above it with a 1-σ of 0.5° (the issue's seeds 5152/5153): once the path is
+    known the heading's elevation stays within 1.3° of the path's."""
+    h = Heading(CFG)
+    d = _dir(10.0, slope_deg)
+    axis = _dir(10.0, slope_deg + 5.0)
+    worst_after = 0.0
+    for k in range(2000):  # 20 s at 2 mm/s: 40 mm
+        t = k * CFG.period
+        h.update(_est(t, k * 2e-5 * d, axis))
+        if k * 2e-5 > CFG.heading_path_min + 0.005:
+            worst_after = max(worst_after, abs(_elev_deg(h.value) - slope_deg))
+    assert worst_after < 1.6
+    assert abs(_elev_deg(h.value) - slope_deg) < 1.0
+    assert h.status == "observed"
+    # the azimuth is the axis's
+    assert math.degrees(math.atan2(h.value[1], h.value[0])) == pytest.approx(10.0, abs=0.05)
+
+
+def test_before_the_path_is_known_the_initial_heading_holds_the_elevation_back():
+    h = Heading(CFG)  # initial heading +x: level
+    for k in range(200):  # at rest: no path
+        h.update(_est(k * CFG.period, np.zeros(3), _dir(0.0, 6.0)))
+    # axis 1-σ floor 3°, the initial elevation's 3°: half way
+    assert _elev_deg(h.value) == pytest.approx(3.0, abs=0.2)
+
+
+def test_an_axis_across_the_path_is_refused_and_a_tumble_is_reported():
+    h = Heading(CFG)
+    d = _dir(0.0, 0.0)
+    k = 0
+    for k in range(1500):  # 30 mm along +x, the axis along it
+        h.update(_est(k * CFG.period, k * 2e-5 * d, d))
+    before = h.value.copy()
+    p = 1500 * 2e-5 * d
+    t0 = k * CFG.period
+    across = _dir(80.0, 0.0)  # the sweep-plane normal 80° off (a jerked capsule)
+    n_pause = int(CFG.tumble_pause_s / CFG.period)
+    for i in range(1, n_pause + 5):
+        h.update(_est(t0 + i * CFG.period, p, across))
+        if i < n_pause:
+            assert not h.tumble
+    np.testing.assert_allclose(h.value, before)  # the heading did not move at all
+    assert h.status == "held" and h.tumble
+    assert math.degrees(h.refused_angle) == pytest.approx(80.0, abs=0.5)
+    # one estimate along the path again ends it
+    h.update(_est(t0 + (n_pause + 6) * CFG.period, p, d))
+    assert not h.tumble and h.status == "observed"
+
+
+def test_the_heading_cannot_turn_round_through_a_series_of_small_steps():
+    """The axis estimate drifts away from the path at 5°/s (the rate limit lets the
+    heading follow it): it follows to the gate and no further."""
+    h = Heading(CFG)
+    d = _dir(0.0, 0.0)
+    for k in range(1500):
+        h.update(_est(k * CFG.period, k * 2e-5 * d, d))
+    p = 1500 * 2e-5 * d
+    for i in range(3000):  # 30 s: the estimate turns 150° away
+        ang = 5.0 * i * CFG.period
+        h.update(_est(15.0 + i * CFG.period, p, _dir(min(ang, 150.0), 0.0)))
+    assert math.degrees(math.acos(float(h.value @ d))) <= math.degrees(
+        CFG.heading_max_path_angle) + 0.5
+
+
+def test_the_controller_pauses_on_a_tumble_and_restarts_the_path_on_start():
+    cfg = ControllerConfig(acquire_ok_ticks=3, approach_speed=0.5, arm_max_speed=0.5,
+                           arm_max_accel=5.0, stuck_time=1000.0)
+    c, _arm, _motor, _array, loc = make(cfg)
+    snap = start_propelling(c)
+    assert snap.state == ControllerState.PROPELLING
+    for _ in range(1500):  # 30 mm along +x, axis along it
+        loc.p = loc.p + np.array([2e-5, 0.0, 0.0])
+        snap = c.tick()
+    assert snap.state == ControllerState.PROPELLING
+    loc.axis = _dir(85.0, 0.0)
+    n = int(cfg.tumble_pause_s / cfg.period) + 20
+    snap = run(c, n)
+    assert snap.state == ControllerState.PAUSED
+    assert snap.reason.startswith(TUMBLE) and "85°" in snap.reason
+    assert "press Start" in snap.reason
+    c.submit(Command(CommandKind.START))
+    snap = run(c, 5)
+    assert snap.state == ControllerState.PROPELLING  # the operator looked: a new path
+    snap = run(c, n)
+    assert snap.state == ControllerState.PROPELLING  # no path behind it yet: not refused
+
+
+def test_scattered_refusals_are_not_a_tumble():
+    """A refused estimate now and then, with no axis observed between them (held), for
+    longer than tumble_pause_s: not a run of refusals, no tumble."""
+    h = Heading(CFG)
+    across = _dir(90.0, 0.0)
+    for i in range(10):  # one refusal a second for 10 s, nothing else seen
+        h.update(_est(float(i), np.zeros(3), across))
+        assert not h.tumble
+    assert h.refusals == 10
+
+
+def test_an_axis_across_the_operators_heading_is_refused_until_the_operator_has_looked():
+    """No path yet: an axis 90° from the heading at Start (a capsule dragged across by
+    the magnet's approach) is refused; after a tumble pause and Start (restart without
+    the gate) it is taken."""
+    h = Heading(CFG)
+    across = _dir(90.0, 0.0)
+    for i in range(300):
+        h.update(_est(i * CFG.period, np.zeros(3), across))
+    assert h.status == "assumed" and h.tumble
+    np.testing.assert_allclose(h.value, [1.0, 0.0, 0.0])
+    h.restart(gate=False)
+    h.update(_est(3.0, np.zeros(3), across))
+    assert h.status == "observed" and abs(float(h.value @ across)) > 0.999
