@@ -498,3 +498,19 @@ def test_a_fit_without_a_covariance_reports_its_sigma_on_the_diagonal(std):
         cov = fit.position_cov()
     np.testing.assert_array_equal(np.diag(cov), [std**2] * 3)
     assert np.all(cov[~np.eye(3, dtype=bool)] == 0.0)
+
+
+def test_a_run_with_the_actuator_off_its_recorded_centre_records_the_nominal_centre():
+    """RunSpec.actuator_center_error_m: the frames see the magnet where it truly is
+    (offset in the actuator's frame), the recording says where the arm puts it — the
+    error a localizer must live with (issue 24). The readings differ by the dipole's
+    gradient times the offset (≈ 3B/r · 2 mm, tens of µT near the magnet)."""
+    from hardware.sim.recording_npz import RunSpec, simulate_run
+
+    base = dict(mode="rrma", duration_s=0.2, seed=3, errors=ArrayErrors.ideal())
+    a = simulate_run(RunSpec(**base))
+    b = simulate_run(RunSpec(**base, actuator_center_error_m=(0.0, 0.0, 0.002)))
+    np.testing.assert_array_equal(a["actuator_positions"], b["actuator_positions"])
+    np.testing.assert_array_equal(a["true_positions"], b["true_positions"])
+    d = np.abs(a["readings"] - b["readings"]).max()
+    assert 5e-6 < d < 5e-4

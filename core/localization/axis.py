@@ -221,9 +221,10 @@ class AxisEstimator:
         * the capsule jerked: its positions off the window's line (actuator-periodic part
           removed) by more than ``max_path_rms_m`` RMS.
 
-        The 1-σ is √(λ₃ / (K_eff λ₂)) (white scatter about the plane) ⊕ half the
-        half-windows' disagreement (systematic non-planarity, which the first treats as
-        noise) ⊕ ``floor_rad``."""
+        The 1-σ, of the axis now: √(λ₃ / (K_eff λ₂)) (the mean plane's, white scatter
+        about it) ⊕ √(λ₃/λ₂) (the axis's own wobble about the mean within the window) ⊕
+        half the half-windows' disagreement (systematic non-planarity, which the first
+        treats as noise) ⊕ ``floor_rad``."""
         (l3, l2, _), v = sym3_smallest_eig(S)
         l3 = max(l3, 0.0)
         self.normal_refused = ""
@@ -254,7 +255,10 @@ class AxisEstimator:
                 self.normal_refused = "halves"
                 return None, np.inf
         k_eff = max(k / self.corr_frames, 1.0)
-        std = math.sqrt(l3 / (k_eff * l2) + (0.5 * spread) ** 2 + self.floor_rad**2)
+        # the window's mean plane to √(λ₃/(K_eff λ₂)); the axis *now* anywhere in the
+        # wobble about it, RMS √(λ₃/λ₂) (a capsule yawing with each reversal)
+        std = math.sqrt(l3 / l2 * (1.0 / k_eff + 1.0) + (0.5 * spread) ** 2
+                        + self.floor_rad**2)
         return v, std
 
     def _regress(self, g: np.ndarray):

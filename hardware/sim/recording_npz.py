@@ -38,6 +38,7 @@ from core.actuation import (
     direction_angles,
     rot_z,
 )
+from core.localization.model import tangent_basis
 from core.magnetics import ACTUATOR_N42_SPHERE_50MM, CAPSULE_N38SH_RING, dipole_field
 from core.schedules import AngleSchedule, Mode, ScheduleParams
 from hardware.sim.array import ArrayErrors, RingGeometry, SimMagnetometerArray
@@ -66,6 +67,10 @@ class RunSpec:
     actuator_moment: float = ACTUATOR_N42_SPHERE_50MM.moment  # nominal (A·m²)
     capsule_moment_error: float = 0.0  # true = nominal·(1 + e)
     actuator_moment_error: float = 0.0  # true = nominal·(1 + e)
+    #: m, the magnet's true centre off the recorded one, in the actuator's frame (its
+    #: rotation axis, and two directions ⟂ it: core.localization.model.tangent_basis) —
+    #: the magnet-in-flange transform measured by hand to a millimetre or two
+    actuator_center_error_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     errors: ArrayErrors = field(default_factory=ArrayErrors)
     geometry: RingGeometry = field(default_factory=RingGeometry)
     point_dipole: bool = False  # capsule as a point dipole (model checks only)
@@ -150,10 +155,15 @@ def simulate_run(spec: RunSpec) -> dict:
         if spec.reverse_rotation:
             theta = 2.0 * math.pi - theta
         ma_dir = actuator_moment_dir(theta, *direction_angles(axis, "actuator axis"))
-        b_c = dipole_field(p, pose.p_actuator, ma_dir * m_true_a)
+        pa_true = pose.p_actuator
+        if any(spec.actuator_center_error_m):
+            ax = np.asarray(axis, float) / np.linalg.norm(axis)
+            frame = np.column_stack([ax, tangent_basis(ax)])
+            pa_true = pose.p_actuator + frame @ np.asarray(spec.actuator_center_error_m, float)
+        b_c = dipole_field(p, pa_true, ma_dir * m_true_a)
         mc_dir = _capsule_roll(spec, b_c, w, mc_dir)
         if spec.with_actuator:
-            pa, ma = pose.p_actuator, ma_dir * m_true_a
+            pa, ma = pa_true, ma_dir * m_true_a
         else:
             pa, ma = np.array([0.0, 0.0, 10.0]), np.zeros(3)
         state["src"] = FieldSources(t, p.copy(), w, mc_dir * m_true_c, pa, ma, True)
@@ -161,7 +171,7 @@ def simulate_run(spec: RunSpec) -> dict:
         out["readings"][k] = f.readings
         out["valid"][k] = f.valid
         out["timestamps"][k] = t
-        out["actuator_positions"][k] = pa
+        out["actuator_positions"][k] = pose.p_actuator if spec.with_actuator else pa
         out["actuator_moments"][k] = ma_dir * spec.actuator_moment if spec.with_actuator else 0
         out["true_positions"][k] = p
         out["true_axes"][k] = w
