@@ -25,12 +25,18 @@ lint: $(STAMP)
 # alone after them; see README "Tests"
 XDIST := -n 2 --dist loadfile --no-loadscope-reorder
 
+# the numba kernels compiled once (cached in __pycache__) before the workers and the
+# processes the tests spawn, which would otherwise each compile them on a fresh checkout
+KERNELS := $(PY) -c "import core.localization.model; from core import compiled; compiled.warm_up()"
+
 test: $(STAMP) lint
+	$(KERNELS)
 	$(PY) -m pytest -q $(XDIST) -m "not timing"
 	$(PY) -m pytest -q -m timing
 
 # while working: no browser, no process of its own (emulator, loop process, Dask, scripts)
 test-fast: $(STAMP)
+	$(KERNELS)
 	$(PY) -m pytest -q $(XDIST) -m "not browser and not slow and not timing"
 
 clean-venv:
