@@ -587,11 +587,11 @@ class Controller:
         heading = self._track.heading
         if heading.tumble and self.state == S.PROPELLING:
             self._hold_devices()
-            self._set_state(S.PAUSED, f"{TUMBLE}: the capsule's axis has been seen "
-                            f"{math.degrees(heading.refused_angle):.0f}° from the path it "
-                            f"came along for {cfg.tumble_pause_s:.0f} s; check the capsule "
-                            "on the camera, then press Start (the heading restarts from "
-                            "there)")
+            # (short: the banner shows one line; Start then restarts the heading there)
+            self._set_state(S.PAUSED, f"{TUMBLE}: the capsule seen turned "
+                            f"{math.degrees(heading.refused_angle):.0f}° across its path "
+                            f"for {cfg.tumble_pause_s:.0f} s: check it on the camera, then "
+                            "press Start")
         alarm = self._twist.step(self._t, prog.net_roll, self._drive, self._schedule_params())
         for w, fields in zip(alarm.warnings, alarm.fields, strict=True):
             self._warnings.add("net_roll", w, **fields)
