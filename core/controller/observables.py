@@ -27,10 +27,12 @@ class PathMemory:
                               3))
         self._n = 0
         self._lp: np.ndarray | None = None  # the track low-passed by ``path_tau``
+        self._dir_cache: tuple | None = None  # ((n, j, x_j), direction) of the last query
 
     def reset(self) -> None:
         self._n = 0
         self._lp = None
+        self._dir_cache = None
 
     @property
     def points(self) -> np.ndarray:
@@ -53,6 +55,8 @@ class PathMemory:
             self._pts[0] = p
             self._n = 1
             return
+        if self._near_newest(p):  # (most ticks: no new ground, no search)
+            return
         d2 = np.einsum("ij,ij->i", self._pts[:n] - p, self._pts[:n] - p)
         j = int(np.argmin(d2))
         if d2[j] < cfg.path_step * cfg.path_step or j < n - 3:
@@ -63,26 +67,42 @@ class PathMemory:
         self._pts[n] = p
         self._n = n + 1
 
-    def direction(self, p: np.ndarray) -> tuple[np.ndarray, float] | None:
+    def direction(self, p: np.ndarray | None = None) -> tuple[np.ndarray, float] | None:
         """(unit forward direction, chord length m) of the explored path at the point
-        nearest ``p``: the chord to it from the newest earlier point at least
-        ``heading_path_window`` m away (or the farthest earlier one); None if that chord
-        is shorter than ``heading_path_min``."""
+        nearest ``p`` (default: the low-passed track, where the capsule is): the chord to
+        it from the newest earlier point at least ``heading_path_window`` m away (or the
+        farthest earlier one); None if that chord is shorter than ``heading_path_min``."""
         cfg, n = self.config, self._n
         if n < 2:
             return None
+        if p is None:
+            if self._lp is None:
+                return None
+            p = self._lp
         pts = self._pts[:n]
-        j = int(np.argmin(np.einsum("ij,ij->i", pts - p, pts - p)))
+        if self._near_newest(p):  # at the frontier (most ticks): the newest point
+            j = n - 1
+        else:
+            j = int(np.argmin(np.einsum("ij,ij->i", pts - p, pts - p)))
         if j == 0:
             return None
+        key = (n, j, float(pts[j, 0]))
+        if self._dir_cache is not None and self._dir_cache[0] == key:
+            return self._dir_cache[1]
         c = pts[j] - pts[:j]  # chords from every earlier point
         d2 = np.einsum("ij,ij->i", c, c)
         far = np.nonzero(d2 >= cfg.heading_path_window**2)[0]
         k = int(far[-1]) if len(far) else int(np.argmax(d2))
         length = math.sqrt(float(d2[k]))
-        if length < cfg.heading_path_min:
-            return None
-        return c[k] / length, length
+        out = None if length < cfg.heading_path_min else (c[k] / length, length)
+        self._dir_cache = (key, out)
+        return out
+
+    def _near_newest(self, p: np.ndarray) -> bool:
+        """Whether ``p`` lies within ``path_step`` of the newest point (plain floats)."""
+        q = self._pts[self._n - 1]
+        dx, dy, dz = float(p[0] - q[0]), float(p[1] - q[1]), float(p[2] - q[2])
+        return dx * dx + dy * dy + dz * dz < self.config.path_step**2
 
 
 def _elevation(v: np.ndarray) -> float:
@@ -156,7 +176,8 @@ class Heading:
         cfg, dt = self.config, self.config.period
         info = est.info or {}
         p = np.asarray(est.position, float)
-        if np.all(np.isfinite(p)):
+        finite = bool(np.isfinite(p).all())
+        if finite:
             self.path.add(p)
         axis_std = float(info.get("axis_std_rad", 0.0))
         observed = est.axis is not None and info.get("axis_source", "normal") in self.OBSERVED
@@ -164,7 +185,7 @@ class Heading:
             if self.status == "observed":
                 self.status = "held"
             return
-        ref = self.path.direction(p) if np.all(np.isfinite(p)) else None
+        ref = self.path.direction() if finite else None
         gate = ref[0] if ref is not None else self._start_heading
         # the axis's sign: the way the capsule has come (the path; before it, the heading
         # at Start), not the heading in use, which may itself be what went wrong
