@@ -350,20 +350,20 @@ def _lm_solve(s, bw, w, ba, use_ba, uniform, free, m0, mp_sd, ap, p0, mv0, lin0,
     return p, m, lin, e, H, cov, has_cov, cost, n_iter, converged
 
 
-def lm_solve(pr, p0, m0_vec, lin0, max_iter, tol_step_m, tol_m2, tol_sigma):
-    """The compiled iterations for the :class:`~core.localization.model.Problem` ``pr``:
-    (p, m, lin, e, H, cov or None, cost, iterations, converged)."""
-    w = 1.0 / pr.sigma
-    bw = (pr.b * w[:, None]).reshape(-1)
-    use_ba = pr.b_act is not None
-    ba = pr.b_act * w[:, None] if use_ba else _NO_BA
+def lm_solve(pr, template, p0, m0_vec, lin0, max_iter, tol_step_m, tol_m2, tol_sigma):
+    """The compiled iterations for the :class:`~core.localization.model.Problem` ``pr``
+    and its per-problem constants ``template`` (``model._template``: 1/σ, whitened data
+    and actuator column, the priors' layout): (p, m, lin, e, H, cov or None, cost,
+    iterations, converged)."""
+    w, bw, ba, _wI, _k, _nm, has_mp, has_ap, n_pri = template
+    use_ba = ba is not None
     free = pr.moment == "free"
-    mp_sd = float(pr.m_prior_rel * pr.m0) if (free and pr.m_prior_rel) else 0.0
-    ap = float(pr.act_prior_rel) if (use_ba and pr.act_prior_rel) else 0.0
-    n_pri = int(mp_sd > 0.0) + int(ap > 0.0)
+    mp_sd = float(pr.m_prior_rel * pr.m0) if has_mp else 0.0
+    ap = float(pr.act_prior_rel) if has_ap else 0.0
     lin = np.zeros(pr.n_lin) if lin0 is None else np.asarray(lin0, dtype=float)
     p, m, ln, e, H, cov, has_cov, cost, it, conv = _lm_solve(
-        np.ascontiguousarray(pr.s, dtype=float), bw, w, np.ascontiguousarray(ba), use_ba,
+        np.ascontiguousarray(pr.s, dtype=float), bw, w,
+        np.ascontiguousarray(ba) if use_ba else _NO_BA, use_ba,
         bool(pr.uniform), free, float(pr.m0), mp_sd, ap,
         np.asarray(p0, dtype=float).reshape(3).copy(),
         np.asarray(m0_vec, dtype=float).reshape(3).copy(), lin.reshape(-1).copy(),

@@ -318,8 +318,10 @@ def solve(
         raise ValueError(f"kernel must be 'default' or 'numpy', got {kernel!r}")
     tol_m2 = (tol_moment_rel * pr.m0) ** 2
     if kernels.KERNEL == "numba" and kernel != "numpy":
+        if pr._w is None:
+            pr._w = _template(pr)
         p, m, lin, e, H, cov, cost, n_iter, converged = compiled.lm_solve(
-            pr, p0, m0_vec, lin0, max_iter, tol_step_m, tol_m2, tol_sigma)
+            pr, pr._w, p0, m0_vec, lin0, max_iter, tol_step_m, tol_m2, tol_sigma)
         return _solution(pr, p, m, lin, e, H, cov, cost, n_iter, converged, want_cov)
     it = _start(pr, p0, m0_vec, lin0)
     converged = False
