@@ -503,6 +503,26 @@ def _localization_line(snap: Snapshot) -> str:
             f" · σ {est.position_std_m * 1e3:.1f} mm")
 
 
+def _calibration_line(snap: Snapshot) -> str | None:
+    """What the session has learnt of the sensors' gains and of the actuator magnet (its
+    moment and where its centre sits against the arm's pose); None without an estimate."""
+    est = snap.estimate
+    info = (est.info or {}) if est is not None else {}
+    if est is None or "calibrated" not in info:
+        return None
+    rel = info.get("selfcal_rel_std")
+    gains = "sensor gains " + ("learnt" if info.get("calibrated") else "being learnt")
+    if rel is not None and math.isfinite(float(rel)):
+        gains += f" (±{float(rel) * 100:.1f} %)"
+    scale, off = info.get("actuator_moment_scale"), info.get("actuator_offset_m")
+    if scale is None or off is None:
+        return f"Calibration: {gains} · actuator magnet: as configured"
+    o = np.asarray(off, dtype=float) * 1e3
+    return (f"Calibration: {gains} · actuator magnet: moment {(float(scale) - 1) * 100:+.1f} % "
+            f"of configured, centre {float(np.linalg.norm(o)):.1f} mm from the arm's pose "
+            f"(x {o[0]:+.1f}, y {o[1]:+.1f}, z {o[2]:+.1f} mm)")
+
+
 def _motion_lines(snap: Snapshot, motion: MotionReport | None) -> list[str]:
     """Speed, direction and Travelled (signed); blank while not propelling, where the
     controller's speed is not updated — the estimate's own motion is shown instead."""
@@ -560,6 +580,9 @@ def status_markdown(snap: Snapshot | None, recording: str | None = None, *,
         lines.append(loop.text() + (f" · **⚠ {'; '.join(loop.degraded)}**"
                                     if loop.degraded else ""))
     lines.append(_localization_line(snap))
+    cal = _calibration_line(snap)
+    if cal is not None:
+        lines.append(cal)
     lines += _motion_lines(snap, motion)
     if tube:
         lines.append(tube)

@@ -139,6 +139,16 @@ def actuator_moment_dir(theta_ax, theta_az: float, theta_ay: float) -> np.ndarra
     return local @ frame.T
 
 
+def magnet_frame(axis, roll: float) -> np.ndarray:
+    """(3, 3): the actuator magnet's mounting frame in bed axes, its columns (x, y, z): x the
+    motor's zero direction m̂_a(θ_ax = roll) (:class:`core.devices.ArmState`: θ_ax =
+    motor angle + roll), z the rotation axis, y = z × x. Fixed to the flange (it does not
+    turn with the motor): a centre offset of the magnet in it is a mounting error."""
+    z = unit(axis, "axis")
+    x = actuator_moment_dir(roll, *direction_angles(z, "axis"))
+    return np.column_stack([x, np.cross(z, x), z])
+
+
 def capsule_moment_dir(b_c, omega_c) -> np.ndarray:
     """m̂_c = normalize(b_c − (b_cᵀ ω̂_c) ω̂_c), eq. (6): the moment turns about ω̂_c only.
 

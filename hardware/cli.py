@@ -19,6 +19,7 @@ import math
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -403,12 +404,17 @@ def _axis_and_angle_for(m_dir: np.ndarray, roll: float):
 
 def _array_calibrate(args) -> int:
     try:
-        from core.localization.calibration import calibration_sweep, fit_calibration
+        from core.localization.calibration import (
+            calibration_sweep,
+            fit_actuator,
+            fit_calibration,
+        )
     except ImportError:
         print("rrma-hw array calibrate: core.localization.calibration.fit_calibration is "
               "unavailable in this install", file=sys.stderr)
         return 1
-    from core.actuation import actuator_moment_dir, direction_angles
+    from core.actuation import actuator_moment_dir, direction_angles, magnet_frame
+    from core.localization.localizer import DEFAULT_NOISE_T
     from core.magnetics import ACTUATOR_N42_SPHERE_50MM
     from hardware.array_link import load_background, save_calibration
     from hardware.opening import open_devices
@@ -425,7 +431,7 @@ def _array_calibrate(args) -> int:
         if args.max_poses:
             P, M = P[: args.max_poses], M[: args.max_poses]
         moment = float(np.linalg.norm(M[0])) if len(M) else ACTUATOR_N42_SPHERE_50MM.moment
-        pos_out, mom_out, read_out, valid_out = [], [], [], []
+        pos_out, mom_out, read_out, valid_out, rot_out = [], [], [], [], []
         from tqdm import tqdm
 
         motor.run()
@@ -454,6 +460,7 @@ def _array_calibrate(args) -> int:
                 acc += f.readings
                 ok &= f.valid
             pos_out.append(st.p_actuator)
+            rot_out.append(magnet_frame(st.axis, st.roll))
             mom_out.append(m_actual)
             read_out.append(acc / per_pose)
             valid_out.append(ok)
@@ -461,11 +468,41 @@ def _array_calibrate(args) -> int:
         bg = None
         if config.array.background_file is not None:
             bg = load_background(config.array.background_file, len(sensors))
-        cal = fit_calibration(np.array(pos_out), np.array(mom_out), np.array(read_out),
-                              sensors, background=bg, valid=np.array(valid_out))
+        # the actuator step: its moment scale and its centre in the mounting frame, with
+        # every sensor's gain and constant eliminated (core.localization.calibration)
+        P_, M_, R_ = np.array(pos_out), np.array(mom_out), np.array(read_out)
+        rots = np.array(rot_out)
+        act = fit_actuator(P_, M_, R_, sensors, background=bg, valid=np.array(valid_out),
+                           rotations=rots, noise_T=DEFAULT_NOISE_T / math.sqrt(per_pose))
+        P_ = P_ + rots @ act.offset_m
+        M_ = M_ * act.moment_scale
+        cal = fit_calibration(P_, M_, R_, sensors, background=bg, valid=np.array(valid_out))
     save_calibration(args.out, cal)
     print(f"calibration of {len(sensors)} sensors from {len(pos_out)} poses → {args.out}")
+    o = act.offset_m * 1e3
+    print(f"actuator magnet: moment {act.moment_scale:.4f} × configured "
+          f"(±{act.moment_scale_std * 100:.2f} %), centre off the configured mounting by "
+          f"x {o[0]:+.2f}, y {o[1]:+.2f}, z {o[2]:+.2f} mm in the magnet frame "
+          f"(x the motor's zero direction, z its axis; ±{act.offset_std_m.max() * 1e3:.2f} mm)")
+    if config.source is not None:
+        path = _save_actuator_prior(config.source, sensors, act)
+        print(f"actuator model → {path} (the sessions' starting point)")
     return 0
+
+
+def _save_actuator_prior(config_source, sensors, act) -> Path:
+    """Write the sweep's actuator model as the array's self-calibration prior
+    (core.localization.selfcal; the gains relative to the new bench calibration start at
+    the identity), replacing what the sessions had learnt against the old one."""
+    from core.localization.selfcal import SelfCalibration, selfcal_path
+
+    cov = np.diag(np.concatenate([[act.moment_scale_std], act.offset_std_m]) ** 2)
+    cov = cov + np.diag([1e-8, 1e-14, 1e-14, 1e-14])  # (never a singular precision)
+    prior = (np.concatenate([[act.moment_scale], act.offset_m]), np.linalg.inv(cov))
+    sc = SelfCalibration(sensors, estimate_actuator=True, actuator_prior=prior)
+    path = selfcal_path(config_source)
+    sc.save(path)
+    return path
 
 
 # --------------------------------------------------------------------------

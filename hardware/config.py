@@ -168,6 +168,11 @@ class SimConfig:
     #: ``[arm] backend = "ur5"`` on a loopback host (the real driver and ur_rtde against
     #: hardware.sim.ur_controller; the world's magnet follows the emulated robot)
     ur_emulator: str = "none"
+    #: the simulated actuator against the configured one (WorldParams): its true moment is
+    #: the configured × (1 + actuator_moment_error), its centre actuator_mount_error_mm off
+    #: the configured mounting in the magnet frame (core.actuation.magnet_frame)
+    actuator_moment_error: float = 0.0
+    actuator_mount_error_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         if self.array_link not in SIM_ARRAY_LINKS:
@@ -479,6 +484,14 @@ def _parse_array(sec: _Section) -> ArrayConfig:
     return cfg
 
 
+def _mount_error(sec: _Section) -> tuple[float, float, float]:
+    v = sec.vector("actuator_mount_error_mm", (0.0, 0.0, 0.0))
+    if max(abs(x) for x in v) > 20.0:
+        raise ConfigError(f"{sec.key('actuator_mount_error_mm')} = {list(v)!r}: allowed range "
+                          f"[-20, 20] mm per axis")
+    return v
+
+
 def _parse_sim(sec: _Section) -> SimConfig:
     d = SimConfig()
     link = sec.choice("array_link", d.array_link, SIM_ARRAY_LINKS)
@@ -496,6 +509,9 @@ def _parse_sim(sec: _Section) -> SimConfig:
         motor_link=sec.choice("motor_link", d.motor_link, SIM_MOTOR_LINKS),
         motor_protocol=sec.choice("motor_protocol", d.motor_protocol, SIM_MOTOR_PROTOCOLS),
         ur_emulator=sec.choice("ur_emulator", d.ur_emulator, SIM_UR_EMULATORS),
+        actuator_moment_error=sec.number("actuator_moment_error", d.actuator_moment_error,
+                                         -0.2, 0.2),
+        actuator_mount_error_mm=_mount_error(sec),
     )
     sec.done()
     return cfg

@@ -110,8 +110,19 @@ class Devices:
 
 def _make_world(config: SystemConfig):
     cls = backend_class("arm", "sim")
+    sim = config.sim
+    kw = {}
+    if sim.actuator_moment_error or any(sim.actuator_mount_error_mm):
+        import dataclasses
+
+        from hardware.sim.params import WorldParams
+
+        ex, ey, ez = (x * 1e-3 for x in sim.actuator_mount_error_mm)
+        kw["params"] = dataclasses.replace(
+            WorldParams(), actuator_moment_error=sim.actuator_moment_error,
+            actuator_mount_error_x_m=ex, actuator_mount_error_y_m=ey, actuator_mount_error_z_m=ez)
     try:
-        return cls(tube=config.sim.tube, seed=config.sim.seed)
+        return cls(tube=config.sim.tube, seed=config.sim.seed, **kw)
     except (ValueError, KeyError) as e:
         raise ConfigError(f"sim.tube = {config.sim.tube!r} / sim.seed = {config.sim.seed}: {e}") \
             from e

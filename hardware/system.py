@@ -97,7 +97,9 @@ def make_localizer(devices: Devices, selfcal_file: Path | None = None,
     if selfcal_file is not None and selfcal_file.exists():
 
         try:
-            kw["self_calibration"] = SelfCalibration.load(selfcal_file, positions)
+            # (the actuator's model learnt with it is this session's prior too)
+            kw["self_calibration"] = SelfCalibration.load(selfcal_file, positions,
+                                                          estimate_actuator=True)
             log.info("self-calibration continued from %s", selfcal_file)
         except (OSError, ValueError, KeyError) as e:  # another array, a damaged file
             log.warning("self-calibration %s not used (%s): starting afresh", selfcal_file, e)

@@ -43,8 +43,13 @@ for h in HEIGHTS:
             for k in range(T):
                 raw, valid = arr.sense(B[k] + arr.earth_field_T)
                 r["readings"][k], r["valid"][k] = raw, valid
-            out = _run_localizer(r, _localizer(r, "new"), "x", 5.0)
+            loc = _localizer(r, "new")
+            out = _run_localizer(r, loc, "x", 5.0)
+            am = loc.actuator_model()
+            act = None if am is None else (round((am["moment_scale"] - 1) * 100, 2),
+                                           tuple(round(x * 1e3, 2) for x in am["offset_m"]))
             res.append((round(out["position_error_median_mm"], 2), round(out["moment_dir_error_median_deg"], 2),
-                        None if out["axis_error_median_deg"] is None else round(out["axis_error_median_deg"], 2)))
+                        None if out["axis_error_median_deg"] is None else round(out["axis_error_median_deg"], 2),
+                        act))
         print(f"h={h*100:.0f} cm actuator moment {me*100:+.1f}% centre off {tuple(round(x*1e3,1) for x in off)} mm: "
-              f"(position mm, moment °, axis °) seeds 0,1: {res}", flush=True)
+              f"(position mm, moment °, axis °, actuator estimate (scale − 1 %, offset mm)) seeds 0,1: {res}", flush=True)

@@ -206,3 +206,24 @@ def test_the_track_stays_finite_and_near_noisy_fits_over_random_sessions():
             tr.update(t, z, R)
             assert np.all(np.isfinite(tr.x))
             assert np.linalg.norm(tr.p - p) < 0.05  # never far from the capsule
+
+
+def test_the_covariance_stays_positive_definite_under_a_manoeuvres_process_noise():
+    """Process noise 10⁴–10⁶ × the creeping density (a manoeuvre's, and beyond) against a
+    0.1 mm fit with correlated axes: the velocity variance is then ~10⁶ × the position's
+    and the plain update P − K Hᵀ P lost positive definiteness (measured: an indefinite
+    innovation covariance gave d² < 0, passed the gate and sent a closed-loop track off at
+    1 m/s). Joseph's form keeps every eigenvalue positive, every d² ≥ 0, and the track on
+    the fits."""
+    rng = np.random.default_rng(0)
+    r = np.diag([0.14e-3, 0.12e-3, 0.1e-3]) ** 2
+    r[0, 1] = r[1, 0] = 0.9 * 0.14e-3 * 0.12e-3
+    for psd in (1e-2, 1e-1, 1.0):
+        tr = ConstantVelocityTracker(accel_psd=psd, adapt=False)
+        for k in range(3000):
+            z = rng.multivariate_normal(np.zeros(3), r)
+            tr.update(k * 0.01, z, r)
+            ev = np.linalg.eigvalsh(tr.P)
+            assert ev[0] > 0.0, (psd, k, ev)
+            assert tr.last_d2 >= 0.0
+            assert np.linalg.norm(tr.p) < 2e-3  # on the fits (they scatter by 0.1 mm)

@@ -11,8 +11,12 @@ Output JSON: ``frames`` [{``t``, ``position``, ``moment_dir``, ``axis`` (null un
 known), ``residual_rms_T``, ``ok``, ``moment``, ``position_std_m``,
 ``moment_dir_std_rad``, ``reinit``, ``fit_position``, ``axis_source``, ``axis_sign``,
 ``calibrated``}] and ``per_frame_ms_median`` (plus ``per_frame_ms_p99``,
-``ok_fraction``, ``n_frames``, ``position_source``, ``session_moment_Am2``). Non-finite
-numbers are written as null.
+``ok_fraction``, ``n_frames``, ``position_source``, ``session_moment_Am2``), and
+(contract 19) ``actuator_moment_scale`` (the session's estimate of the actuator's true
+moment over the given one; null without actuator poses or before anything was learnt)
+with ``actuator_offset_m`` (its centre relative to the given positions, world axes, m) and
+their 1-σ ``actuator_moment_scale_std``, ``actuator_offset_std_m``. Non-finite numbers are
+written as null.
 
 ``position`` (and ``position_std_m``) is the causal tracker's, as the controller uses it;
 the frame's own fit is ``fit_position``. The whole pipeline runs on the file's frames:
@@ -285,6 +289,9 @@ def localize(data: dict, noise_T: float = DEFAULT_NOISE_T, estimate_moment: bool
             }
         )
     ms = np.asarray(times) * 1e3
+    act = loc.actuator_model() if ap is not None else None
+    if act is not None and act["settled_frames"] == 0:
+        act = None  # nothing learnt: the prior is not an estimate
     return {
         "frames": frames,
         "per_frame_ms_median": _num(np.median(ms)) if T else None,
@@ -295,6 +302,12 @@ def localize(data: dict, noise_T: float = DEFAULT_NOISE_T, estimate_moment: bool
         # `fit_position`), as the controller and the console use it
         "position_source": "tracker",
         "session_moment_Am2": _num(loc.session_moment_Am2) if loc.calibrated else None,
+        # contract 19: the actuator's true moment over the given one, and its centre
+        # relative to the given positions (world axes), as the session estimated them
+        "actuator_moment_scale": None if act is None else _num(act["moment_scale"]),
+        "actuator_moment_scale_std": None if act is None else _num(act["moment_scale_std"]),
+        "actuator_offset_m": None if act is None else _vec(act["offset_m"]),
+        "actuator_offset_std_m": None if act is None else _vec(act["offset_std_m"]),
     }
 
 

@@ -15,6 +15,7 @@ estimates, and how long good estimates have been missing.
 
 from __future__ import annotations
 
+import inspect
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -23,6 +24,7 @@ from typing import Protocol
 
 import numpy as np
 
+from core.actuation import magnet_frame
 from core.controller.actuator_history import ActuatorTrack
 from core.controller.autopilot import moment_lag
 from core.controller.config import ControllerConfig
@@ -36,10 +38,13 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class FieldInputs:
     """The actuator's state a frame is fitted with: its centre ``p_actuator`` (3,) m and
-    moment ``m_actuator`` (3,) A·m², when the frame was sampled."""
+    moment ``m_actuator`` (3,) A·m², when the frame was sampled, and the magnet's
+    mounting frame ``r_actuator`` (3, 3) (:func:`core.actuation.magnet_frame`; None:
+    unknown), in which the localizer estimates the centre's offset."""
 
     p_actuator: np.ndarray
     m_actuator: np.ndarray
+    r_actuator: np.ndarray | None = None
 
 
 class LossVerdict(StrEnum):
@@ -54,11 +59,21 @@ class CapsuleLocalizer(Protocol):
     """What the controller needs of a localizer (core.localization.Localizer is one)."""
 
     def update(self, frame: MagFrame, actuator_position=None,
-               actuator_moment=None) -> CapsuleEstimate:
-        """The capsule in this frame, the actuator's field removed."""
+               actuator_moment=None, actuator_rotation=None) -> CapsuleEstimate:
+        """The capsule in this frame, the actuator's field removed (``actuator_rotation``:
+        the magnet's mounting frame, or None)."""
 
     def seed_heading(self, direction) -> None:
         """The operator's heading (3,) at Start: the axis's sign until real progress."""
+
+
+def _accepts(fn, name: str) -> bool:
+    """Whether the callable ``fn`` takes a keyword argument ``name``."""
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+    return name in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
 
 
 class CapsuleTrack:
@@ -68,6 +83,8 @@ class CapsuleTrack:
     def __init__(self, config: ControllerConfig, localizer: CapsuleLocalizer):
         self.config = config
         self.localizer = localizer
+        # (a localizer written to the older protocol takes no mounting frame)
+        self._rotation_kw = _accepts(localizer.update, "actuator_rotation")
         self.actuator = ActuatorTrack(config.m_actuator)
         self.estimate: CapsuleEstimate | None = None  # the last fit's
         self.field_inputs: FieldInputs | None = None  # the last fitted frame's
@@ -84,7 +101,7 @@ class CapsuleTrack:
         ``arm`` its arm state, for a frame read at once; ``host_clock``: the clock of
         ``MagFrame.t_host``)."""
         p, m = self.actuator.for_frame(frame, theta, arm.p_actuator, arm.axis, host_clock)
-        self.field_inputs = FieldInputs(p, m)
+        self.field_inputs = FieldInputs(p, m, magnet_frame(arm.axis, arm.roll))
         return self.field_inputs
 
     def localize(self, frame: MagFrame, inputs: FieldInputs) -> str | None:
@@ -92,8 +109,9 @@ class CapsuleTrack:
         the localizer raised (a localizer bug must not leave the devices running: the
         estimate is then None and the error logged)."""
         try:
+            kw = {"actuator_rotation": inputs.r_actuator} if self._rotation_kw else {}
             self.estimate = self.localizer.update(frame, actuator_position=inputs.p_actuator,
-                                                  actuator_moment=inputs.m_actuator)
+                                                  actuator_moment=inputs.m_actuator, **kw)
         except Exception as e:  # handed to the caller as a fault, logged with its trace
             log.exception("localization failed at t = %.3f s (frame %d)", frame.t, frame.seq)
             self.estimate = None

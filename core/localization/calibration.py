@@ -17,6 +17,8 @@ fitting and the sweep poses (:func:`calibration_sweep`).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from core.magnetics import ACTUATOR_N42_SPHERE_50MM, dipole_field
@@ -128,3 +130,102 @@ def fit_calibration(
         if background is None:
             offset[bad] = 0.0
     return SensorCalibration(offset=offset, gain=gain)
+
+
+@dataclass(frozen=True)
+class ActuatorFit:
+    """The actuator magnet as a calibration sweep measured it (:func:`fit_actuator`):
+    ``moment_scale`` its moment over the given one, ``offset_m`` (3,) its centre relative
+    to the given positions (in the axes of the rotations given, else world), their 1-σ,
+    and the sweep's poses used."""
+
+    moment_scale: float
+    offset_m: np.ndarray
+    moment_scale_std: float
+    offset_std_m: np.ndarray
+    poses: int
+
+
+def fit_actuator(actuator_positions, actuator_moments, readings, sensor_positions,
+                 background=None, valid=None, rotations=None, noise_T: float = 0.6e-6,
+                 gain_sigma: float = 0.01, offset_sigma_T: float = 1e-3,
+                 saturation_T: float = AK8963_RANGE_T, iterations: int = 6) -> ActuatorFit:
+    """The actuator's moment scale and centre offset from a sweep with the capsule absent,
+    every sensor's gain (prior ``gain_sigma`` about the identity: the sensors' spread)
+    and constant (prior ``offset_sigma_T``; none with a ``background``) eliminated — the
+    same estimator as the session's (:func:`core.localization.selfcal.actuator_system`),
+    on the sweep's poses. ``rotations`` (K, 3, 3): the magnet's mounting frame at each pose
+    (:func:`core.actuation.magnet_frame`), in which the offset is estimated (a mounting
+    error turns with the flange); None: world axes. ``noise_T``: the 1-σ of one reading
+    (T; of an average, the frame noise over √frames). Gauss–Newton, relinearized at each
+    iteration (the model is exact in the scale, first order in the offset per step).
+    Arguments otherwise as :func:`fit_calibration`."""
+    from core.localization.selfcal import (
+        _NB,
+        ACTUATOR_OFFSET_SIGMA_M,
+        ACTUATOR_SCALE_SIGMA,
+        N_ACT,
+        SelfCalibration,
+        actuator_system,
+    )
+
+    P = np.asarray(actuator_positions, dtype=float)
+    M = np.asarray(actuator_moments, dtype=float)
+    R = np.asarray(readings, dtype=float)
+    S = np.asarray(sensor_positions, dtype=float)
+    n, k_poses = len(S), len(P)
+    if P.shape != (k_poses, 3) or M.shape != (k_poses, 3) or R.shape != (k_poses, n, 3):
+        raise ValueError(f"expected actuator_positions, actuator_moments (K, 3) and readings "
+                         f"(K, {n}, 3); got {P.shape}, {M.shape}, {R.shape}")
+    if not (noise_T > 0 and gain_sigma > 0 and offset_sigma_T > 0):
+        raise ValueError(f"noise_T, gain_sigma and offset_sigma_T must be > 0, got "
+                         f"{noise_T}, {gain_sigma}, {offset_sigma_T}")
+    rot = None if rotations is None else np.asarray(rotations, dtype=float)
+    if rot is not None and rot.shape != (k_poses, 3, 3):
+        raise ValueError(f"rotations must have shape ({k_poses}, 3, 3), got {rot.shape}")
+    use = np.all(np.abs(R) < 0.99 * saturation_T, axis=2) & np.all(np.isfinite(R), axis=2)
+    if valid is not None:
+        use &= np.asarray(valid, dtype=bool).reshape(k_poses, n)
+    if background is not None:
+        y = R - np.asarray(background, dtype=float).reshape(n, 3)[None]
+        kk = 3
+    else:
+        y, kk = R, 4
+    y = np.where(use[..., None], y, 0.0)
+    w = use.astype(float) / noise_T**2  # (K, n)
+    r0 = np.zeros((n, 3, kk))
+    r0[:, :, :3] = np.eye(3)
+    lam0 = np.zeros((n, kk, kk))
+    lam0[:, [0, 1, 2], [0, 1, 2]] = gain_sigma**-2
+    if kk == 4:
+        lam0[:, 3, 3] = offset_sigma_T**-2
+    a0 = np.array([1.0, 0.0, 0.0, 0.0])
+    alam0 = np.diag([ACTUATOR_SCALE_SIGMA**-2] + [ACTUATOR_OFFSET_SIGMA_M**-2] * 3)
+    a = a0.copy()
+    cov = np.linalg.inv(alam0)
+    for _ in range(max(1, int(iterations))):
+        # the basis at the current model (δ relative to it: exact in s, linear in the step)
+        off = a[1:] if rot is None else rot @ a[1:]
+        mm = np.zeros((k_poses, n, kk, _NB))
+        for i in range(k_poses):
+            pa = P[i] + (off[i] if off.ndim == 2 else off)
+            mm[i, :, :3, :N_ACT] = SelfCalibration.actuator_basis(
+                S, pa, M[i], None if rot is None else rot[i])
+        mm[:, :, :3, 1:N_ACT] *= a[0]  # ∂/∂δ at the current scale
+        if kk == 4:
+            mm[:, :, 3, N_ACT] = 1.0
+        mn = mm.reshape(k_poses, n, kk * _NB).transpose(1, 0, 2)
+        mw = mn * w.T[:, :, None]
+        q = mw.transpose(0, 2, 1) @ mn
+        yy = y.transpose(1, 2, 0) @ mw
+        # the unknowns relative to the basis point: (s, δ − δ_now); the prior moved with it
+        rel = np.array([a[0], 0.0, 0.0, 0.0])
+        rel0 = a0 - np.array([0.0, *a[1:]])
+        grad, h, _ = actuator_system(q, yy, r0, lam0, rel, rel0, alam0)
+        cov = np.linalg.inv(h)
+        da = cov @ grad
+        a = a + da
+        if abs(da[0]) < 1e-6 and np.all(np.abs(da[1:]) < 1e-7):
+            break
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return ActuatorFit(float(a[0]), a[1:].copy(), float(sd[0]), sd[1:], int(k_poses))

@@ -133,6 +133,10 @@ class Localizer:
                        :class:`~core.localization.search.InlineSearch` adopted in the
                        frame that asked for it. A live session gives a
                        :class:`~core.localization.search.ProcessSearch` (off the tick)
+    estimate_actuator: estimate the actuator's model in the session's self-calibration
+                       (:mod:`.selfcal`): its moment scale and its centre's offset (world
+                       axes) from where the given poses put it; the actuator's field
+                       removed from each frame is then the corrected one
     selfcal_solver   : where the self-calibration's window solves run (:mod:`.offload`,
                        :func:`~core.localization.selfcal.window_solve`); default inline,
                        adopted in the frame that asked
@@ -169,6 +173,7 @@ class Localizer:
         tracker_accel_psd: float = ACCEL_PSD,
         search: Offload | None = None,
         selfcal_solver: Offload | None = None,
+        estimate_actuator: bool = True,
     ):
         self.s = _check_positions(sensor_positions)
         self._inputs = SensorInputs(self.s, calibration, background)
@@ -197,6 +202,9 @@ class Localizer:
         self.step_tol_sigma = float(step_tol_sigma)
         self.axis_every = int(axis_every)
         self.session_moment = bool(session_moment)
+        self.estimate_actuator = bool(estimate_actuator)
+        self._act_nominal: tuple | None = None  # this frame's (position, moment, frame)
+        self._offset_world = np.zeros(3)  # the offset (m) in bed axes at the last frame
         self.calibration_min_s = float(calibration_min_s)
         self.calibration_converged_rel = float(calibration_converged_rel)
         self._grid = init_grid(self.s, init_candidates)
@@ -224,7 +232,7 @@ class Localizer:
         return SelfCalibration(self.s, prior_gain_sigma=self.gain_rel_sigma,
                                offset_sigma_T=(0.0 if self._inputs.background is not None
                                                else OFFSET_PRIOR_T),
-                               moment_prior=mp)
+                               moment_prior=mp, estimate_actuator=self.estimate_actuator)
 
     # ------------------------------------------------------------------
     def reset(self) -> None:
@@ -337,15 +345,50 @@ class Localizer:
         """(N, 3) T: calibrated field with the background (or the offsets) removed."""
         return self._inputs.corrected(self._inputs.reading(readings), self.self_calibration)
 
-    def actuator_field(self, actuator_position, actuator_moment) -> np.ndarray:
-        """(N, 3) T: the actuator sphere's (exact dipole) field at the sensors."""
+    def actuator_field(self, actuator_position, actuator_moment,
+                       actuator_rotation=None) -> np.ndarray:
+        """(N, 3) T: the actuator sphere's (exact dipole) field at the sensors, at the
+        session's estimate of its moment scale and centre (:meth:`actuator_model`; the
+        offset in the axes of ``actuator_rotation`` (3, 3), world if None)."""
+        pa, ma = self._nominal_actuator(actuator_position, actuator_moment)
+        sc = self.self_calibration
+        if sc is not None and sc.estimate_actuator:
+            off = sc.actuator_offset
+            if actuator_rotation is not None:
+                off = actuator_rotation @ off
+            self._offset_world = off
+            return dipole_field_at(self.s - (pa + off), ma * sc.actuator_scale)
+        return dipole_field_at(self.s - pa, ma)
+
+    def _nominal_actuator(self, actuator_position, actuator_moment):
+        """(position (3,) m, moment (3,) A·m²) as given (``actuator_moment``'s magnitude)."""
         pa = np.asarray(actuator_position, dtype=float).reshape(3)
         ma = np.asarray(actuator_moment, dtype=float).reshape(3)
         if self.actuator_moment is not None:
             nm = math.sqrt(ma @ ma)
             if nm > 0:
                 ma = ma * (self.actuator_moment / nm)
-        return dipole_field_at(self.s - pa, ma)
+        return pa, ma
+
+    def actuator_model(self) -> dict | None:
+        """The session's actuator model, or None when it is not estimated (no
+        self-calibration, or ``estimate_actuator`` off): ``moment_scale`` (its true moment
+        over the given one), ``offset_m`` (3,) (its centre relative to the given positions,
+        world axes), their 1-σ ``moment_scale_std``, ``offset_std_m`` (3,), and
+        ``settled_frames`` (the frames it is learnt from); with a mounting frame given to
+        :meth:`update`, ``offset_m`` is in bed axes at the last frame and ``mount_offset_m``
+        (3,) in the mounting frame (as are the 1-σ then)."""
+        sc = self.self_calibration
+        if sc is None or not sc.estimate_actuator:
+            return None
+        s_std, off_std = sc.actuator_std
+        rot = None if self._act_nominal is None else self._act_nominal[2]
+        out = {"moment_scale": sc.actuator_scale, "moment_scale_std": s_std,
+               "offset_m": sc.actuator_offset if rot is None else rot @ sc.actuator_offset,
+               "offset_std_m": off_std, "settled_frames": sc.settled_frames}
+        if rot is not None:
+            out["mount_offset_m"] = sc.actuator_offset
+        return out
 
     def _sigma(self, s, b_act, p_pred, m_pred, use=None) -> np.ndarray:
         """Per-sensor 1-σ (T) (:class:`~core.localization.weights.SensorSigma`), with the
@@ -377,12 +420,19 @@ class Localizer:
 
     # ------------------------------------------------------------------
     def update(
-        self, frame: MagFrame, actuator_position=None, actuator_moment=None
+        self, frame: MagFrame, actuator_position=None, actuator_moment=None,
+        actuator_rotation=None,
     ) -> CapsuleEstimate:
-        """Localize the capsule in one frame; the actuator's field is removed if given."""
+        """Localize the capsule in one frame; the actuator's field is removed if given.
+        ``actuator_rotation`` (3, 3): the magnet's mounting frame in bed axes
+        (:func:`core.actuation.magnet_frame`), in which the session estimates its centre's
+        offset; None: world axes (the offset then assumed fixed in the bed)."""
         b_act_all = None
+        self._act_nominal = None
         if actuator_position is not None and actuator_moment is not None:
-            b_act_all = self.actuator_field(actuator_position, actuator_moment)
+            rot = None if actuator_rotation is None else np.asarray(actuator_rotation, float)
+            self._act_nominal = (actuator_position, actuator_moment, rot)
+            b_act_all = self.actuator_field(actuator_position, actuator_moment, rot)
         s, b, b_act, n_used, use, y = self._inputs.frame_data(frame, b_act_all,
                                                               self.self_calibration)
         info: dict = {"n_used": n_used, "reinit": False}
@@ -486,7 +536,11 @@ class Localizer:
             return
         sol = fit.sol
         sig = self.sigma_model.learning_sigma(s, sol.p, sol.m)
-        if not sc.add_frame(t, y, b_act, sig, sol.p, sol.m, use):
+        basis = None
+        if sc.estimate_actuator and self._act_nominal is not None:
+            pa, ma = self._nominal_actuator(*self._act_nominal[:2])
+            basis = SelfCalibration.actuator_basis(s, pa, ma, self._act_nominal[2])
+        if not sc.add_frame(t, y, b_act, sig, sol.p, sol.m, use, act_basis=basis):
             return
         if not (self.estimate_moment and self.session_moment):
             return
@@ -542,6 +596,10 @@ class Localizer:
             calibrated=self.session_moment_Am2 is not None,
             selfcal_rel_std=self._sc_rel,
         )
+        sc = self.self_calibration
+        if sc is not None and sc.estimate_actuator and sc.settled_frames:
+            info["actuator_moment_scale"] = sc.actuator_scale
+            info["actuator_offset_m"] = self._offset_world.copy()
         if self.uniform:
             info["uniform_field_T"] = sol.lin[0:3].copy()
         if pr.b_act is not None:

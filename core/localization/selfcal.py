@@ -71,8 +71,21 @@ PRIOR_GAIN_SIGMA = 0.01
 #: sweep through two planes 60° apart ≥ 10 %); measured on RRMA colon155 seeds
 #: 5151–5155 (issue 24): the sweep plane's late elevation error 0.2–4.4° → 0.2–1.1°
 MIN_EXCITATION = 0.01
-#: the file format's version (a load refuses another)
-_VERSION = 2
+#: *estimate*: the actuator's moment scale prior 1-σ (relative): N42–N52 grade tolerance
+#: ±1–2 % in remanence (the sphere's volume is exact to ≪ 1 %); range 0.005–0.05
+ACTUATOR_SCALE_SIGMA = 0.02
+#: *estimate*: the prior 1-σ (m) per axis of the actuator magnet's centre against where the
+#: arm's pose and the mounting's transform put it (measured by hand to 1–2 mm); range 0.5–5 mm
+ACTUATOR_OFFSET_SIGMA_M = 0.003
+#: the actuator model's unknowns: moment scale s and centre offset δ (world axes), and the
+#: number of basis columns of a regressor (those four and the capsule's field)
+N_ACT = 4
+_NB = N_ACT + 1
+#: *estimate*: a saved actuator model reused is widened by this 1-σ (scale, δ m per axis):
+#: the magnet may have been remounted (1 mm) or aged (0.2 % remanence)
+ACTUATOR_REUSE_STD = (0.002, 1e-3, 1e-3, 1e-3)
+#: the file format's version (a load refuses another; version 2 has no actuator model)
+_VERSION = 3
 
 
 def selfcal_path(config_path) -> Path:
@@ -92,14 +105,20 @@ def dipole_fields(s: np.ndarray, p: np.ndarray, m: np.ndarray):
 @dataclass
 class _Window:
     """The stored frames (T of them), newest last: times (s), readings y (T, n, 3) T,
-    actuator fields (T, n, 3) T, weights 1/σ² (T, n) (0: sensor unused), moment
-    directions (T, 3) (unit; the magnitude is one for the window)."""
+    the actuator field's basis (T, n, 3, 4) (its field is basis · (s, δ): first order in
+    δ), weights 1/σ² (T, n) (0: sensor unused), moment directions (T, 3) (unit; the
+    magnitude is one for the window)."""
 
     t: np.ndarray
     y: np.ndarray
-    ba: np.ndarray
+    basis: np.ndarray  # (T, n, 3, 4): the actuator field's ∂/∂(s, δ) at the nominal model
     w: np.ndarray
     m: np.ndarray
+
+
+def _empty_window(n: int) -> _Window:
+    return _Window(np.zeros(0), np.zeros((0, n, 3)), np.zeros((0, n, 3, N_ACT)),
+                   np.zeros((0, n)), np.zeros((0, 3)))
 
 
 class SelfCalibration:
@@ -138,7 +157,8 @@ class SelfCalibration:
                  min_sweep: float = 0.02, settled_std_m: float = 3e-4,
                  max_window_chi2: float = 1.5, max_path_dev_m: float = 10e-3,
                  max_speed_m_s: float = 10e-3, solver: Offload | None = None,
-                 min_excitation: float | None = None):
+                 min_excitation: float | None = None, estimate_actuator: bool = False,
+                 actuator_prior: tuple[np.ndarray, np.ndarray] | None = None):
         s = np.asarray(sensor_positions, dtype=float)
         if s.ndim != 2 or s.shape[1] != 3 or len(s) < 1:
             raise ValueError(f"sensor_positions must have shape (n, 3), got {s.shape}")
@@ -169,6 +189,10 @@ class SelfCalibration:
         if not 0.0 <= min_excitation < 1.0 / 3.0:
             raise ValueError(f"min_excitation must be in [0, 1/3), got {min_excitation}")
         self.min_excitation = float(min_excitation)
+        self.estimate_actuator = bool(estimate_actuator)
+        self._a0, self._alam0 = self._actuator_prior(actuator_prior)
+        if not self.estimate_actuator:  # the actuator field given is taken as exact
+            self._a0 = np.array([1.0, 0.0, 0.0, 0.0])
         self.path_dev_m = math.nan  # the last solved window's fits: RMS off their line (m)
         self.path_speed_m_s = math.nan  # the last window's joint speed after its step (m/s)
         #: where the window solves run (:mod:`.offload`; default: adopted at once, inline)
@@ -177,6 +201,21 @@ class SelfCalibration:
         self._generation = 0  # of the window (a restart makes a pending solve stale)
         self._r0, self._lam0 = self._prior(prior_gain, prior_precision)
         self.reset()
+
+    @staticmethod
+    def _actuator_prior(prior) -> tuple[np.ndarray, np.ndarray]:
+        """(prior mean (s, δx, δy, δz), its precision (4, 4)) of the actuator model."""
+        if prior is None:
+            a0 = np.array([1.0, 0.0, 0.0, 0.0])
+            lam = np.diag([ACTUATOR_SCALE_SIGMA**-2] + [ACTUATOR_OFFSET_SIGMA_M**-2] * 3)
+            return a0, lam
+        a0 = np.asarray(prior[0], dtype=float).reshape(-1)
+        lam = np.asarray(prior[1], dtype=float)
+        if a0.shape != (N_ACT,) or lam.shape != (N_ACT, N_ACT) or not (
+                np.all(np.isfinite(a0)) and np.all(np.isfinite(lam)) and a0[0] > 0):
+            raise ValueError(f"actuator_prior must be (mean (4,) with scale > 0, precision "
+                             f"(4, 4)), finite; got shapes {a0.shape}, {lam.shape}")
+        return a0, lam
 
     def _prior(self, prior_gain, prior_precision) -> tuple[np.ndarray, np.ndarray]:
         """(prior mean of the rows [G | c] (n, 3, k), their prior precision (n, k, k))."""
@@ -203,6 +242,14 @@ class SelfCalibration:
         """Forget the session's data (back to the prior)."""
         # the frames that left the window, as a linear regression with their field fixed
         # (Σ w z zᵀ, Σ w y zᵀ), on top of the prior: precision and "Λ·mean" of the rows
+        n, kq = self.n, self.k * _NB
+        # ... kept as their second moments over the regressor's basis (z = M·(s, δ, 1)), so
+        # that the actuator model can change after they left: Σ w M⊗M and Σ w y⊗M
+        self._Q = np.zeros((n, kq, kq))
+        self._Y = np.zeros((n, 3, kq))
+        self.settled_frames = 0  # frames in that regression
+        self._a = self._a0.copy()  # the actuator model (s, δ m)
+        self._a_cov = np.linalg.inv(self._alam0)
         self._lam = self._lam0.copy()
         self._lmean = self._r0 @ self._lam0  # (n, 3, k); Λ symmetric
         self._G = self._r0.copy()  # the estimate
@@ -217,8 +264,7 @@ class SelfCalibration:
     def restart(self) -> None:
         """Drop the window and the trajectory (the capsule was lost); the gains stay."""
         n = self.n
-        self._win = _Window(np.zeros(0), np.zeros((0, n, 3)), np.zeros((0, n, 3)),
-                            np.zeros((0, n)), np.zeros((0, 3)))
+        self._win = _empty_window(n)
         self._traj: tuple[np.ndarray, np.ndarray, float] | None = None  # (p₀, v, t₀)
         self._mu: float | None = None  # the moment's magnitude (A·m²)
         self.moment_std = math.inf  # its 1-σ (A·m²)
@@ -238,24 +284,36 @@ class SelfCalibration:
 
     # ------------------------------------------------------------------ data
     def add_frame(self, t: float, y: np.ndarray, b_act: np.ndarray, sigma: np.ndarray,
-                  p_fit: np.ndarray, m_fit: np.ndarray, use: np.ndarray | None = None) -> bool:
-        """Offer one frame with a trusted fit: time (s), readings ``y`` (m, 3) T, nominal
+                  p_fit: np.ndarray, m_fit: np.ndarray, use: np.ndarray | None = None,
+                  act_basis: np.ndarray | None = None) -> bool:
+        """Offer one frame with a trusted fit: time (s), readings ``y`` (m, 3) T, the
         actuator field ``b_act`` (m, 3) T, per-sensor 1-σ ``sigma`` (m,) T (noise and
         model error, not the gains), the fit's position (3,) m and moment (3,) A·m², for
-        the sensors ``use`` (indices into n; all if None, then m = n). Every ``every``-th
-        is stored; returns True when an iteration ran (the gains changed)."""
+        the sensors ``use`` (indices into n; all if None, then m = n). With
+        ``estimate_actuator``, ``act_basis`` (m, 3, 4) is required instead of ``b_act``'s
+        model: the nominal actuator's field and its derivative with respect to the
+        magnet's centre (∂B/∂p_src, T/m), the field at the model (s, δ) being
+        s·basis[…, 0] + basis[…, 1:]·δ (:meth:`actuator_basis`); without it ``b_act`` is
+        taken as exact. Every ``every``-th frame is stored; returns True when an iteration
+        ran (the gains changed)."""
         self.frames += 1
         if not self.wants(self.frames - 1):
             return False
         n = self.n
+        if act_basis is None:
+            if self.estimate_actuator:
+                raise ValueError("add_frame: estimate_actuator needs act_basis (m, 3, 4)")
+            act_basis = np.zeros(np.shape(b_act) + (N_ACT,))
+            act_basis[..., 0] = b_act
         if use is None:
-            yy, bb, ww = y, b_act, 1.0 / (sigma * sigma)
+            yy, bb, ww = y, act_basis, 1.0 / (sigma * sigma)
         else:
-            yy, bb, ww = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n)
-            yy[use], bb[use], ww[use] = y, b_act, 1.0 / (sigma * sigma)
+            yy, bb, ww = np.zeros((n, 3)), np.zeros((n, 3, N_ACT)), np.zeros(n)
+            yy[use], bb[use], ww[use] = y, act_basis, 1.0 / (sigma * sigma)
         win = self._win
         self._win = _Window(np.append(win.t, t), np.concatenate([win.y, yy[None]]),
-                            np.concatenate([win.ba, bb[None]]), np.concatenate([win.w, ww[None]]),
+                            np.concatenate([win.basis, bb[None]]),
+                            np.concatenate([win.w, ww[None]]),
                             np.concatenate([win.m, (m_fit / np.linalg.norm(m_fit))[None]]))
         self._p_fit.append(np.asarray(p_fit, dtype=float))
         self._mu_fit.append(float(np.linalg.norm(m_fit)))
@@ -306,7 +364,7 @@ class SelfCalibration:
         """How much the actuator's field turned over the window: the mean over the sensors
         of the second eigenvalue of the scatter of its unit direction (0: it did not turn,
         as under DMA; ≈ 0.15 for a ±40° sweep in a plane)."""
-        ba = self._win.ba
+        ba = self._win.basis[..., 0]  # (its direction: the nominal's, to first order)
         nb = np.linalg.norm(ba, axis=2, keepdims=True)
         u = ba / np.where(nb > 0, nb, 1.0)
         scatter = np.einsum("tni,tnj->nij", u, u) / len(u)
@@ -340,7 +398,7 @@ class SelfCalibration:
         tn = float(win.t[-1])
         p0, v = self._trajectory()
         mu = float(np.median(self._mu_fit)) if self._mu is None else self._mu
-        args = (self.s, win.t - tn, win.y, win.ba, win.w, win.m, mu, p0, v, self._G,
+        args = (self.s, win.t - tn, win.y, win.basis @ self._a, win.w, win.m, mu, p0, v, self._G,
                 self._lmean, self._lam, self.moment_prior, self.min_excitation, self._P)
         if self.solver.submit(self.frames, *args):
             self._solving = _Solving(self._generation, len(win.t), tn, p0, v, mu)
@@ -389,21 +447,63 @@ class SelfCalibration:
         p0, v, t0 = self._traj
         pos = p0 + v * (win.t[old] - t0)[:, None]
         b, _, _ = dipole_fields(self.s, pos, self._mu * win.m[old])
-        z = _regressors(win.ba[old] + b, self.k)
         # the field is fixed at an estimate whose error (≈ settled_std_m) moves it by ≈ 3σ/r
         d = self.s[None] - pos[:, None]
         db2 = 9.0 * self.settled_std_m**2 * np.einsum("tni,tni->tn", b, b) / np.einsum(
             "tni,tni->tn", d, d)
         w = 1.0 / (1.0 / win.w[old] + db2)
-        zt = (z * w[..., None]).transpose(1, 0, 2)  # (n, T_old, k)
-        self._lam = self._lam + zt.transpose(0, 2, 1) @ z.transpose(1, 0, 2)
-        self._lmean = self._lmean + win.y[old].transpose(1, 2, 0) @ zt
+        # the regressor z = M·(s, δ, 1): M's columns the actuator basis and the capsule field
+        nt, n, k = int(np.sum(old)), self.n, self.k
+        mm = np.zeros((nt, n, k, _NB))
+        mm[:, :, :3, :N_ACT] = win.basis[old]
+        mm[:, :, :3, N_ACT] = b
+        if k == 4:
+            mm[:, :, 3, N_ACT] = 1.0
+        mn = mm.reshape(nt, n, k * _NB).transpose(1, 0, 2)  # (n, T_old, k·5)
+        mw = mn * w.T[:, :, None]
+        self._Q += mw.transpose(0, 2, 1) @ mn
+        self._Y += win.y[old].transpose(1, 2, 0) @ mw
+        self.settled_frames += nt
         self._drop(~old)
+        if self.estimate_actuator:
+            self._actuator_step()
+        else:
+            self._regression()
+
+    def _regression(self) -> None:
+        """The settled frames' regression (Λ, Λ·mean of the rows, on top of the prior) at
+        the current actuator model."""
+        n, k = self.n, self.k
+        aa = np.append(self._a, 1.0)
+        q = self._Q.reshape(n, k, _NB, k, _NB)
+        self._lam = self._lam0 + np.einsum("njplq,p,q->njl", q, aa, aa)
+        self._lmean = self._r0 @ self._lam0 + np.einsum(
+            "nrjp,p->nrj", self._Y.reshape(n, 3, k, _NB), aa)
+
+    def _actuator_step(self) -> None:
+        """One Gauss–Newton step of the actuator model (s, δ) on the settled frames with
+        every sensor's G at its optimum for them (:func:`actuator_system`), within a trust
+        region; the gains in use shift by their optimum's change."""
+        grad, h, g = actuator_system(self._Q, self._Y, self._r0, self._lam0, self._a,
+                                     self._a0, self._alam0)
+        try:
+            cov = np.linalg.inv(h)
+        except np.linalg.LinAlgError:
+            return
+        da = cov @ grad
+        # a trust region (the model is first order in δ): ≤ 1 % of scale, ≤ 1 mm of centre
+        lim = np.array([0.01, 1e-3, 1e-3, 1e-3])
+        da *= min(1.0, float(np.min(lim / np.maximum(np.abs(da), 1e-300))))
+        self._a = self._a + da
+        self._a_cov = cov
+        self._regression()
+        self._G = self._G + (self._lmean @ np.linalg.inv(self._lam) - g)
 
     def _drop(self, keep: np.ndarray) -> None:
         """Keep only the window's frames ``keep`` (mask)."""
         win = self._win
-        self._win = _Window(win.t[keep], win.y[keep], win.ba[keep], win.w[keep], win.m[keep])
+        self._win = _Window(win.t[keep], win.y[keep], win.basis[keep], win.w[keep],
+                            win.m[keep])
         self._p_fit = [p for p, k in zip(self._p_fit, keep, strict=True) if k]
         self._mu_fit = [m for m, k in zip(self._mu_fit, keep, strict=True) if k]
 
@@ -412,6 +512,42 @@ class SelfCalibration:
     def trajectory(self) -> tuple[np.ndarray, np.ndarray, float] | None:
         """(p₀ (3,) m, v (3,) m/s, t₀ s) of the last window, or None."""
         return self._traj
+
+    @property
+    def actuator_scale(self) -> float:
+        """The actuator's moment: the estimate of its true value over the given one."""
+        return float(self._a[0])
+
+    @property
+    def actuator_offset(self) -> np.ndarray:
+        """(3,) m: the estimate of the actuator magnet's centre relative to the given
+        position (the axes of :meth:`actuator_basis`'s rotation; world by default)."""
+        return self._a[1:].copy()
+
+    @property
+    def actuator_std(self) -> tuple[float, np.ndarray]:
+        """(1-σ of the scale, 1-σ per axis of the offset (3,) m) of the actuator model."""
+        sd = np.sqrt(np.maximum(np.diag(self._a_cov), 0.0))
+        return float(sd[0]), sd[1:]
+
+    def actuator_field(self, basis: np.ndarray) -> np.ndarray:
+        """(…, 3) T: the actuator's field at the current model, from its ``basis``
+        (…, 3, 4) (:meth:`actuator_basis`): first order in the offset."""
+        return basis @ self._a
+
+    @staticmethod
+    def actuator_basis(s: np.ndarray, position, moment, rotation=None) -> np.ndarray:
+        """(n, 3, 4): the nominal actuator's field at the sensors ``s`` (n, 3) m (a dipole
+        of ``moment`` (3,) A·m² at ``position`` (3,) m) and its derivative (T/m) with
+        respect to the magnet's centre, in the axes of ``rotation`` (3, 3) (their
+        columns in world axes; None: world)."""
+        pa = np.asarray(position, dtype=float).reshape(3)
+        ma = np.asarray(moment, dtype=float).reshape(3)
+        b, jp, _ = dipole_jacobians_at(s - pa, ma)
+        out = np.empty((len(s), 3, N_ACT))
+        out[:, :, 0] = b
+        out[:, :, 1:] = jp if rotation is None else jp @ np.asarray(rotation, dtype=float)
+        return out
 
     @property
     def window_moment(self) -> float | None:
@@ -442,20 +578,29 @@ class SelfCalibration:
         with open(Path(path), "wb") as f:
             np.savez(f, version=_VERSION, sensor_positions=self.s, rows=self._G,
                      precision=np.linalg.inv(self._P), prior_gain_sigma=self.prior_gain_sigma,
-                     offset_sigma_T=self.offset_sigma_T, frames=self.frames)
+                     offset_sigma_T=self.offset_sigma_T, frames=self.frames,
+                     estimate_actuator=self.estimate_actuator, actuator=self._a,
+                     actuator_precision=np.linalg.inv(self._a_cov))
 
     @classmethod
     def load(cls, path, sensor_positions, **kw) -> SelfCalibration:
         """The next session's self-calibration, its prior the posterior saved in ``path``
         (precision capped so the relative std is ≥ ``reuse_floor``). ValueError if the
-        file is for another array (sensor positions differ by > 1 mm) or another format."""
+        file is for another array (sensor positions differ by > 1 mm) or another format.
+        A saved actuator model (format 3) is the next session's prior too, its covariance
+        widened by ``ACTUATOR_REUSE_STD`` (a remount, a new magnet) when estimated again."""
         s = np.asarray(sensor_positions, dtype=float)
         with np.load(Path(path), allow_pickle=False) as z:
-            if int(z["version"]) != _VERSION:
-                raise ValueError(f"{path}: self-calibration format {int(z['version'])}, "
-                                 f"expected {_VERSION}")
+            version = int(z["version"])
+            if version not in (2, _VERSION):
+                raise ValueError(f"{path}: self-calibration format {version}, "
+                                 f"expected {_VERSION} (or 2)")
             saved_s, rows, a = z["sensor_positions"], z["rows"], z["precision"]
             sigma, off = float(z["prior_gain_sigma"]), float(z["offset_sigma_T"])
+            act = None
+            if version >= 3 and bool(z["estimate_actuator"]):
+                act = (np.array(z["actuator"], dtype=float),
+                       np.array(z["actuator_precision"], dtype=float))
         if saved_s.shape != s.shape or np.max(np.abs(saved_s - s)) > 1e-3:
             raise ValueError(f"{path}: self-calibration of another array "
                              f"({len(saved_s)} sensors, positions differ)")
@@ -464,6 +609,9 @@ class SelfCalibration:
         floor = float(kw.get("reuse_floor", 1e-3))
         lam_max = np.linalg.eigvalsh(a[:, :3, :3])[:, -1]
         scale = np.minimum(1.0, 1.0 / (floor**2 * lam_max))
+        if act is not None and kw.get("estimate_actuator", False) and "actuator_prior" not in kw:
+            cov = np.linalg.inv(act[1]) + np.diag(np.square(ACTUATOR_REUSE_STD))
+            kw["actuator_prior"] = (act[0], np.linalg.inv(cov))
         cal = cls(s, prior_gain=rows[:, :, :3], prior_precision=a * scale[:, None, None], **kw)
         if cal.k == 4:  # the offsets' prior mean as saved
             cal._r0[:, :, 3] = rows[:, :, 3]
@@ -482,6 +630,58 @@ class _Solving:
     p0: np.ndarray
     v: np.ndarray
     mu: float
+
+
+def actuator_system(q, y, r0, lam0, a, a0, alam0):
+    """The actuator model's Gauss–Newton system on the settled frames' regression, every
+    sensor's rows G eliminated at their optimum G* = (r₀Λ₀ + S_yz) (Λ₀ + S_zz)⁻¹ (their
+    prior kept): (gradient −∂F/∂a (4,), Hessian (4, 4), G* (n, 3, k)), where F(a) is the
+    profile cost :func:`actuator_profile_cost` and a = (s, δ). ``q`` (n, 5k, 5k) Σ w M⊗M
+    and ``y`` (n, 3, 5k) Σ w y⊗M over the frames' regressor bases z = M·(s, δ, 1); r0, lam0
+    the rows' prior (n, 3, k), (n, k, k); a0, alam0 the actuator's prior mean and precision.
+    The gradient is exact (G* is optimal, so its change does not enter); the Hessian is
+    Gauss–Newton's (the a–a block minus the G–a coupling through each sensor's G block).
+
+    What makes each unknown observable: a common scale of every gain is the actuator's
+    scale over again, so the scale is learnt only against the gains' prior — the sensors'
+    independent 1 % spread, which makes a common 1 % improbable (its 1-σ ≈ 1 %/√(3n):
+    0.07 % over 80 sensors); a centre offset δ at one actuator pose is a gain pattern
+    (3|δ|/r ≈ 2.5 % for 2 mm at 25 cm, against 1 % of prior) and, as the actuator moves
+    and turns, not one pattern: both the gains' prior and the pose's motion separate it.
+    Without a turning field (DMA) no frame settles and nothing is learnt."""
+    n, k = r0.shape[0], r0.shape[2]
+    aa = np.append(a, 1.0)
+    qr = q.reshape(n, k, _NB, k, _NB)
+    ym = y.reshape(n, 3, k, _NB)
+    lam = lam0 + np.einsum("njplq,p,q->njl", qr, aa, aa)
+    lin = r0 @ lam0 + np.einsum("nrjp,p->nrj", ym, aa)
+    pm = np.linalg.inv(lam)
+    g = lin @ pm
+    gtg = g.transpose(0, 2, 1) @ g  # (n, k, k)
+    grad = (np.einsum("nrj,nrjp->p", g, ym[..., :N_ACT])
+            - np.einsum("njl,njplq,q->p", gtg, qr[:, :, :N_ACT], aa))
+    grad = grad - alam0 @ (a - a0)
+    haa = np.einsum("njl,njplq->pq", gtg, qr[:, :, :N_ACT, :, :N_ACT])
+    # the G–a block X[n, r, j, p] = Σ_l G_rl Σ_q a_q Q[j, q, l, p]
+    wq = np.einsum("njqlp,q->njlp", qr[:, :, :, :, :N_ACT], aa)
+    x = np.einsum("nrl,njlp->nrjp", g, wq)  # (n, 3, k, 4)
+    px = pm[:, None] @ x
+    h = haa + alam0 - np.einsum("nrjp,nrjq->pq", x, px)
+    return grad, 0.5 * (h + h.T), g
+
+
+def actuator_profile_cost(q, y, r0, lam0, a, a0, alam0) -> float:
+    """F(a): half the settled frames' weighted squared residual with every sensor's rows
+    at their optimum for the actuator model a = (s, δ), plus the actuator's prior, up to a
+    constant (−½ Σᵢ tr(Lᵢ Hᵢ⁻¹ Lᵢᵀ) + ½ (a − a₀)ᵀ Λₐ (a − a₀)); arguments as
+    :func:`actuator_system`."""
+    n, k = r0.shape[0], r0.shape[2]
+    aa = np.append(a, 1.0)
+    lam = lam0 + np.einsum("njplq,p,q->njl", q.reshape(n, k, _NB, k, _NB), aa, aa)
+    lin = r0 @ lam0 + np.einsum("nrjp,p->nrj", y.reshape(n, 3, k, _NB), aa)
+    da = np.asarray(a) - a0
+    return float(-0.5 * np.einsum("nrj,nrj->", lin, np.linalg.solve(lam, lin.transpose(0, 2, 1))
+                                  .transpose(0, 2, 1)) + 0.5 * da @ alam0 @ da)
 
 
 def window_solve(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, mu_prior=None,

@@ -7,7 +7,9 @@ frame with few sensors or a poor fit counts for less. With R from a 0.3–1.6 mm
 per-frame fit (the capsule 8–14 cm above the array) and the default density, the
 filter's position time constant is ≈ 0.2 s and its steady 1-σ is ≈ ¼ of the fit's.
 
-A measurement whose innovation is beyond ``gate_sigma`` (Mahalanobis) is not used; after
+The covariance update is Joseph's form (positive definite to rounding), and an innovation
+whose covariance is not positive definite (d² < 0) restarts the track at the fit. A
+measurement whose innovation is beyond ``gate_sigma`` (Mahalanobis) is not used; after
 ``max_rejects`` such frames in a row the track restarts at the fit (a real jump, e.g.
 after the global search). A frame costs a handful of 6 × 6 products (≈ 15 µs).
 
@@ -151,6 +153,9 @@ class ConstantVelocityTracker:
         e = z - self.x[:3]
         d2 = float(e @ (si @ e))
         self.last_d2 = d2
+        if not d2 >= 0.0:  # S is not positive definite: the fit's R or P is unusable
+            self._start(t, z, R)
+            return True
         if self.adapt:
             self._adapt(d2, dt)
         if not d2 <= self.gate2:
@@ -163,10 +168,15 @@ class ConstantVelocityTracker:
         ph = self.P[:, :3]
         k = ph @ si  # (6, 3)
         self.x = self.x + k @ e
-        self.P = self.P - k @ ph.T
+        # Joseph's form (I − KH) P (I − KH)ᵀ + K R Kᵀ: positive definite to rounding, where
+        # P − K Hᵀ P lost it under a manoeuvre's process noise (velocity variance 10⁴×
+        # the position's; measured: an indefinite S gave a negative d², passed the gate and
+        # sent the track off at 1 m/s in a closed-loop run)
+        ikh = np.eye(6)
+        ikh[:, :3] -= k
+        p_new = ikh @ self.P @ ikh.T + k @ R @ k.T
+        self.P = 0.5 * (p_new + p_new.T)
         self._n += 1
-        if self._n % 64 == 0:  # rounding makes P drift from symmetric over many updates
-            self.P = 0.5 * (self.P + self.P.T)
         return True
 
     def _adapt(self, d2: float, dt_s: float) -> None:

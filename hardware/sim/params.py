@@ -72,6 +72,23 @@ class WorldParams:
         "A·m²",
         "N42 sphere Ø50 mm, B_r 1.30 T: B_r·V/μ0 (core.magnetics preset)",
     )
+    #: the actuator as it truly is against what the configuration says (the localizer is
+    #: told ``actuator_moment_Am2`` and the arm's pose; the world's field and forces come
+    #: from the true magnet): a scenario, 0 by default
+    actuator_moment_error: float = _p(
+        0.0, "1", "estimate: true moment = configured × (1 + e); NdFeB grade tolerance "
+        "±1–2 % in remanence (e.g. MMPA 0100-00 N42: B_r 1.28–1.32 T)", lo=-0.02, hi=0.02,
+        draw=False)
+    actuator_mount_error_x_m: float = _p(
+        0.0, "m", "estimate: the magnet's centre off its configured mounting, along the "
+        "magnet frame's x (core.actuation.magnet_frame); a hand-measured transform, 1–2 mm",
+        lo=-0.002, hi=0.002, draw=False)
+    actuator_mount_error_y_m: float = _p(
+        0.0, "m", "estimate: as actuator_mount_error_x_m, along the magnet frame's y",
+        lo=-0.002, hi=0.002, draw=False)
+    actuator_mount_error_z_m: float = _p(
+        0.0, "m", "estimate: as actuator_mount_error_x_m, along the rotation axis",
+        lo=-0.002, hi=0.002, draw=False)
     capsule_moment_Am2: float = _p(
         magnetics.CAPSULE_N38SH_RING.moment,
         "A·m²",

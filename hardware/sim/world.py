@@ -111,7 +111,15 @@ class SimWorld:
         if not isinstance(self.tube, Tube):
             raise TypeError(f"tube must be a Tube or a tube name, got {type(tube).__name__}")
         self.t = 0.0
-        self.actuator_moment = float(p.actuator_moment_Am2)
+        #: the true magnet (the configured one is params.actuator_moment_Am2) and its
+        #: centre off the configured mounting, in the magnet frame (m)
+        self.actuator_moment = float(p.actuator_moment_Am2) * (1.0 + p.actuator_moment_error)
+        self._mount_error = np.array([p.actuator_mount_error_x_m, p.actuator_mount_error_y_m,
+                                      p.actuator_mount_error_z_m])
+        if not (self.actuator_moment > 0 and np.all(np.abs(self._mount_error) < 0.05)):
+            raise ValueError(f"WorldParams.actuator_moment_error must be > -1 and the mount "
+                             f"errors within ±50 mm; got {p.actuator_moment_error}, "
+                             f"{self._mount_error} m")
         self.capsule_moment = float(p.capsule_moment_Am2)
         half = 0.5 * p.capsule_length_m
         if self.tube.length <= 2 * half:
@@ -250,6 +258,14 @@ class SimWorld:
         th = math.radians(self.motor_model.angle_deg) + st.roll
         return self.actuator_moment * actuation.actuator_moment_dir(th, taz, tay)
 
+    def magnet_position(self) -> np.ndarray:
+        """(3,) m: where the magnet's centre truly is — the arm's pose, plus the mounting
+        error in the magnet frame (WorldParams.actuator_mount_error_*_m; 0 by default)."""
+        if not self._mount_error.any():
+            return self.arm.position
+        return self.arm.position + actuation.magnet_frame(
+            self.arm.axis, self.arm.roll) @ self._mount_error
+
     def _actuator_moment_fast(self) -> np.ndarray:
         e_c, e_s = actuator_basis(self.arm.axis, self.actuator_moment)
         th = self._theta_now()
@@ -281,7 +297,7 @@ class SimWorld:
     def _update_field(self) -> None:
         """Bilinear field/force coefficients at the capsule for the arm's current pose."""
         frame, lateral, t = self._capsule_frame()
-        self._coef = field_coefficients(frame, lateral, t, self.arm.position,
+        self._coef = field_coefficients(frame, lateral, t, self.magnet_position(),
                                         actuator_basis(self.arm.axis, self.actuator_moment),
                                         self._m * self._g)
 
@@ -464,7 +480,7 @@ class SimWorld:
             capsule_position=pos,
             capsule_axis=axis,
             capsule_moment=self.capsule_moment * mdir,
-            actuator_position=self.arm.position.copy(),
+            actuator_position=self.magnet_position().copy(),
             actuator_moment=self._actuator_moment_fast(),
             capsule_present=self.capsule_present,
         )
