@@ -283,6 +283,24 @@ def test_status_text_reports_the_snapshot():
     assert "Recording: off" in status_markdown(make_live_snapshot())
 
 
+def test_status_shows_what_the_session_learnt_of_the_gains_and_the_actuator():
+    """The Calibration line: the gains' state and the actuator magnet's estimated moment and
+    centre (issue 24), with units; 'as configured' before anything was learnt; no line
+    without the localizer's report."""
+    base = make_live_snapshot()
+    assert "Calibration:" not in status_markdown(base)  # (an estimate without the info)
+    est = replace(base.estimate, info={"calibrated": False, "selfcal_rel_std": 0.006})
+    text = status_markdown(replace(base, estimate=est))
+    assert "Calibration: sensor gains being learnt (±0.6 %) · actuator magnet: as " \
+           "configured" in text
+    est = replace(base.estimate, info={
+        "calibrated": True, "selfcal_rel_std": 0.0012, "actuator_moment_scale": 1.0147,
+        "actuator_offset_m": np.array([0.0012, -0.0004, 0.0009])})
+    text = status_markdown(replace(base, estimate=est))
+    assert ("Calibration: sensor gains learnt (±0.1 %) · actuator magnet: moment +1.5 % of "
+            "configured, centre 1.6 mm from the arm's pose (x +1.2, y -0.4, z +0.9 mm)") in text
+
+
 def test_backward_motion_is_negative_and_stale_numbers_are_blank():
     """Travelled is signed (backward shows negative); speed and forces are blank while not
     propelling (the controller does not update them then)."""

@@ -343,12 +343,18 @@ def test_the_arrays_self_calibration_is_persisted_next_to_the_config_and_reused(
         learnt = system.localizer.self_calibration
         assert learnt is not None and learnt.frames > 0
         gain = learnt.gain.copy()
+        # the actuator's model, learnt in the magnet's mounting frame (the controller
+        # passes it), persists with the gains
+        assert learnt.estimate_actuator and learnt.settled_frames > 0
+        act = (learnt.actuator_scale, learnt.actuator_offset)
     assert path.exists()
     assert not np.allclose(gain, np.eye(3))  # it learnt something (the sim's gains ≠ 1)
     with build_system(cfg, runner="fast") as again:  # the next session continues from it
         start = again.localizer.self_calibration
         assert start is not learnt and start.frames == 0
         np.testing.assert_allclose(start.gain, gain, atol=1e-12)
+        assert start.estimate_actuator and start.actuator_scale == act[0]
+        np.testing.assert_array_equal(start.actuator_offset, act[1])
     assert selfcal_file(load_config(None)) is None  # the built-in config persists nothing
 
 

@@ -38,11 +38,16 @@ makes the whole 3 × 3 observable; with one plane (RRMA at a fixed pose) G is ri
 that plane and no worse than the prior elsewhere. Under DMA nothing rotates: the gains
 stay at their prior (physics, not a limitation of the estimator).
 
-A common error of the actuator's moment (its magnitude is known to ~1 %) is a common
-gain scale here: G absorbs it, and the capsule's moment absorbs its inverse, so
-neither needs to stay free once this has converged (:class:`Localizer` then fixes the
-session's moment magnitude, from this window's moments, and drops the actuator-scale
-nuisance).
+**The actuator as an unknown** (``estimate_actuator``): its moment scale s and its
+centre's offset δ (in the axes of the basis the caller gives: the magnet's mounting frame,
+or world) are estimated too. The settled frames are kept as second moments over their
+regressor's basis z = M·(s, δ, 1) (:meth:`_marginalize`), so the regression can be
+re-evaluated at a new model; after each adopted window one Gauss–Newton step of (s, δ) on
+them, every G eliminated (:func:`actuator_system`: what makes each observable is said
+there). Without it, a common error of the actuator's moment is a common gain scale: G
+absorbs it and the capsule's moment its inverse (:class:`Localizer` fixes the session's
+moment magnitude from this window's moments once converged, and drops the frame fit's
+actuator-scale nuisance).
 
 The posterior (mean and precision) persists per array: :meth:`save` / :meth:`load`
 (``.npz``, checked against the sensor positions); a loaded one is the next session's
@@ -475,10 +480,9 @@ class SelfCalibration:
         the current actuator model."""
         n, k = self.n, self.k
         aa = np.append(self._a, 1.0)
-        q = self._Q.reshape(n, k, _NB, k, _NB)
-        self._lam = self._lam0 + np.einsum("njplq,p,q->njl", q, aa, aa)
-        self._lmean = self._r0 @ self._lam0 + np.einsum(
-            "nrjp,p->nrj", self._Y.reshape(n, 3, k, _NB), aa)
+        qa = self._Q.reshape(n, k, _NB, k, _NB) @ aa
+        self._lam = self._lam0 + (qa.transpose(0, 1, 3, 2) @ aa)
+        self._lmean = self._r0 @ self._lam0 + self._Y.reshape(n, 3, k, _NB) @ aa
 
     def _actuator_step(self) -> None:
         """One Gauss–Newton step of the actuator model (s, δ) on the settled frames with
@@ -653,20 +657,21 @@ def actuator_system(q, y, r0, lam0, a, a0, alam0):
     aa = np.append(a, 1.0)
     qr = q.reshape(n, k, _NB, k, _NB)
     ym = y.reshape(n, 3, k, _NB)
-    lam = lam0 + np.einsum("njplq,p,q->njl", qr, aa, aa)
-    lin = r0 @ lam0 + np.einsum("nrjp,p->nrj", ym, aa)
+    qa = qr @ aa  # (n, j, p, l): Σ_q Q[j, p, l, q] a_q
+    lam = lam0 + (qa.transpose(0, 1, 3, 2) @ aa)
+    lin = r0 @ lam0 + ym @ aa
     pm = np.linalg.inv(lam)
     g = lin @ pm
     gtg = g.transpose(0, 2, 1) @ g  # (n, k, k)
-    grad = (np.einsum("nrj,nrjp->p", g, ym[..., :N_ACT])
-            - np.einsum("njl,njplq,q->p", gtg, qr[:, :, :N_ACT], aa))
+    grad = (np.tensordot(g, ym[..., :N_ACT], axes=([0, 1, 2], [0, 1, 2]))
+            - np.tensordot(gtg, qa[:, :, :N_ACT, :], axes=([0, 1, 2], [0, 1, 3])))
     grad = grad - alam0 @ (a - a0)
-    haa = np.einsum("njl,njplq->pq", gtg, qr[:, :, :N_ACT, :, :N_ACT])
+    haa = np.tensordot(gtg, qr[:, :, :N_ACT, :, :N_ACT], axes=([0, 1, 2], [0, 1, 3]))
     # the G–a block X[n, r, j, p] = Σ_l G_rl Σ_q a_q Q[j, q, l, p]
-    wq = np.einsum("njqlp,q->njlp", qr[:, :, :, :, :N_ACT], aa)
-    x = np.einsum("nrl,njlp->nrjp", g, wq)  # (n, 3, k, 4)
+    wq = (qr[:, :, :, :, :N_ACT].transpose(0, 1, 3, 4, 2) @ aa)  # (n, j, l, p)
+    x = (g @ wq.transpose(0, 2, 1, 3).reshape(n, k, k * N_ACT)).reshape(n, 3, k, N_ACT)
     px = pm[:, None] @ x
-    h = haa + alam0 - np.einsum("nrjp,nrjq->pq", x, px)
+    h = haa + alam0 - np.tensordot(x, px, axes=([0, 1, 2], [0, 1, 2]))
     return grad, 0.5 * (h + h.T), g
 
 
