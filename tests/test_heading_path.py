@@ -116,6 +116,30 @@ def test_a_tilted_sweep_plane_cannot_pitch_the_heading_off_the_path(slope_deg):
     assert math.degrees(math.atan2(h.value[1], h.value[0])) == pytest.approx(10.0, abs=0.05)
 
 
+def test_a_path_made_under_another_field_model_is_forgotten():
+    """While the actuator's model is being learnt the position estimates slide (here 4 mm
+    up over the first 20 mm of a level path: a 11° slope that is not the tube's); the
+    localizer's ``model_epoch`` counts such changes, and a path from before the last one
+    is dropped, so the heading's elevation comes from the level path made after it."""
+    def elevation_at_end(with_epochs: bool) -> float:
+        h = Heading(CFG)
+        d = _dir(0.0, 0.0)
+        axis = _dir(0.0, 0.0)
+        for k in range(2500):  # 25 s at 2 mm/s: 50 mm
+            t = k * CFG.period
+            s = k * 2e-5
+            slide = min(s, 0.02) / 0.02 * 0.004  # the estimate's drift while learning
+            est = _est(t, s * d + np.array([0.0, 0.0, slide]), axis)
+            if with_epochs:
+                est.info["model_epoch"] = min(int(s / 0.004), 5)  # a change every 4 mm
+            h.update(est)
+            if k == 1200:  # 24 mm: the drifting part is the whole memory's chord
+                mid = _elev_deg(h.value)
+        return mid
+    assert elevation_at_end(False) > 4.0  # the drifted path pitched it
+    assert abs(elevation_at_end(True)) < 1.5
+
+
 def test_before_the_path_is_known_the_initial_heading_holds_the_elevation_back():
     h = Heading(CFG)  # initial heading +x: level
     for k in range(200):  # at rest: no path

@@ -5,6 +5,8 @@ without a turning field (DMA); persistence per array."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -164,14 +166,14 @@ def test_input_validation():
         SelfCalibration(s, prior_gain=np.eye(3))
 
 
-def _offer(jump_m: float, seconds: float = 2.0, solver=None, before_frame=None):
+def _offer(jump_m: float, seconds: float = 2.0, solver=None, before_frame=None, **kw):
     """Frames of a capsule 9 cm above the array under a turning actuator field, true
     gains = identity, exact readings (+0.6 µT noise) and exact fits; the capsule either
     creeps on a line (jump 0) or jumps ``jump_m`` along x halfway (a slip). ``solver``:
     where the window solves run; ``before_frame(sc)`` is called before each frame."""
     rng = np.random.default_rng(2)
     s = grid_positions()
-    sc = SelfCalibration(s, every=10, solve_every=50, window_s=1.5, solver=solver)
+    sc = SelfCalibration(s, every=10, solve_every=50, window_s=1.5, solver=solver, **kw)
     sigma = np.full(len(s), 0.6e-6)
     p_act = np.array([0.0, 0.0, 0.25])
     for k in range(int(seconds * 100)):
@@ -295,3 +297,43 @@ def test_gain_directions_the_actuator_did_not_excite_are_held():
     # the posterior variance along the held normal is the prior's
     var_n = np.einsum("ni,nij,nj->n", normals, post, normals)
     np.testing.assert_allclose(var_n, 1e-4, rtol=0.01)
+
+
+def test_a_persistently_poor_fit_is_learnt_from_and_a_transient_is_not():
+    """The window χ² gate: one window explained worse than its neighbours (a slip) is
+    dropped; a run of them (a model still being learnt: an actuator centre 0.2 mm off
+    leaves χ² 2–3) is learnt from once it has lasted — rejecting it stopped the learning
+    for good in a closed loop whose actuator was not the configured one. (The χ² values
+    are scripted onto real window solves.)"""
+    from core.localization.offload import InlineWorker
+    from core.localization.selfcal import window_solve
+
+    def scripted(values):
+        it = iter(values)
+        return InlineWorker(lambda *a: (*window_solve(*a)[:-1], next(it)), 0)
+
+    n = 11  # window solves in 6 s (every 50 frames from the 4th stored)
+    transient = _offer(0.0, seconds=6.0, solver=scripted([1.0] * 6 + [2.4] + [1.0] * n))
+    assert transient.rejected == 1 and transient.solves >= 9
+    persistent = _offer(0.0, seconds=6.0, solver=scripted([1.0] * 3 + [2.4] * n))
+    # the run's first four stand out against the windows before and are dropped; from the
+    # fifth on it is the norm (the median of the last ones) and is learnt from
+    assert persistent.rejected == 4 and persistent.solves >= 8
+    assert persistent.window_chi2 == 2.4
+
+
+def test_the_settled_frames_fade_with_the_memory():
+    """``memory_s``: the settled regression's weight decays as exp(−age/τ), so that what it
+    was settled with (estimates since improved, gains since drifted) does not stay locked
+    in; with τ = ∞ every frame counts for the session. Same frames, same solves: the
+    information the regression holds (Λ − Λ₀) is in the ratio the decay predicts."""
+    kept = _offer(0.0, seconds=6.0, memory_s=math.inf)
+    faded = _offer(0.0, seconds=6.0, memory_s=2.0)
+    assert kept.settled_frames == faded.settled_frames > 20
+    info_kept = np.trace(kept._lam - kept._lam0, axis1=1, axis2=2).sum()
+    info_faded = np.trace(faded._lam - faded._lam0, axis1=1, axis2=2).sum()
+    # ≈ 10 frames settle per second: Σ e^(−age/2 s) over ≈ 4.5 s of settled frames against
+    # their count — about 2 s / 4.5 s of the information (the fits differ a little)
+    assert 0.3 < info_faded / info_kept < 0.6
+    with pytest.raises(ValueError, match="memory_s"):
+        SelfCalibration(grid_positions(), memory_s=0.0)

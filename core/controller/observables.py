@@ -155,6 +155,7 @@ class Heading:
         self._refused_last = 0.0  # s, the last refusal's estimate time
         #: the gate's direction while there is no explored path: the heading at Start
         self._start_heading: np.ndarray | None = self.value.copy()
+        self._epoch: int | None = None  # the localizer's model epoch the path was made in
 
     def restart(self, gate: bool = True) -> None:
         """A new propulsion from here (Start): the explored path is forgotten; until there
@@ -177,6 +178,16 @@ class Heading:
         info = est.info or {}
         p = np.asarray(est.position, float)
         finite = bool(np.isfinite(p).all())
+        epoch = info.get("model_epoch")
+        if epoch != self._epoch:
+            if self._epoch is not None and self.path.points.shape[0]:
+                # the localizer's field model changed enough to move its positions by
+                # ≈ 1 mm: the path so far is another model's (its slope, e.g., the
+                # estimate sliding as the actuator's centre is learnt, not the tube's)
+                self.path.reset()
+                if self._start_heading is not None:
+                    self._start_heading = self.value.copy()
+            self._epoch = epoch
         if finite:
             self.path.add(p)
         axis_std = float(info.get("axis_std_rad", 0.0))

@@ -210,7 +210,7 @@ def fit_actuator(actuator_positions, actuator_moments, readings, sensor_position
         for i in range(k_poses):
             pa = P[i] + (off[i] if off.ndim == 2 else off)
             mm[i, :, :3, :N_ACT] = SelfCalibration.actuator_basis(
-                S, pa, M[i], None if rot is None else rot[i])
+                S, pa, M[i], None if rot is None else rot[i])[..., :N_ACT]
         mm[:, :, :3, 1:N_ACT] *= a[0]  # ∂/∂δ at the current scale
         if kk == 4:
             mm[:, :, 3, N_ACT] = 1.0

@@ -539,7 +539,7 @@ class Localizer:
         basis = None
         if sc.estimate_actuator and self._act_nominal is not None:
             pa, ma = self._nominal_actuator(*self._act_nominal[:2])
-            basis = SelfCalibration.actuator_basis(s, pa, ma, self._act_nominal[2])
+            basis = sc.actuator_linearization(s, pa, ma, self._act_nominal[2])
         if not sc.add_frame(t, y, b_act, sig, sol.p, sol.m, use, act_basis=basis):
             return
         if not (self.estimate_moment and self.session_moment):
@@ -597,9 +597,12 @@ class Localizer:
             selfcal_rel_std=self._sc_rel,
         )
         sc = self.self_calibration
-        if sc is not None and sc.estimate_actuator and sc.settled_frames:
-            info["actuator_moment_scale"] = sc.actuator_scale
-            info["actuator_offset_m"] = self._offset_world.copy()
+        if sc is not None and sc.estimate_actuator:
+            # (positions from another epoch of the actuator's model are not comparable)
+            info["model_epoch"] = sc.model_epoch
+            if sc.settled_frames:
+                info["actuator_moment_scale"] = sc.actuator_scale
+                info["actuator_offset_m"] = self._offset_world.copy()
         if self.uniform:
             info["uniform_field_T"] = sol.lin[0:3].copy()
         if pr.b_act is not None:

@@ -89,6 +89,11 @@ _NB = N_ACT + 1
 #: *estimate*: a saved actuator model reused is widened by this 1-σ (scale, δ m per axis):
 #: the magnet may have been remounted (1 mm) or aged (0.2 % remanence)
 ACTUATOR_REUSE_STD = (0.002, 1e-3, 1e-3, 1e-3)
+#: a change of the actuator model that moves the capsule's estimate by ≈ 1 mm: 0.5 % of
+#: its moment or 0.5 mm of its centre (measured on the magpylib sessions at 9–13 cm: 1.5 %
+#: and 1.5 mm cost 3.7–4.7 mm). Each such change since the last is a new model epoch
+#: (:attr:`SelfCalibration.model_epoch`): positions from before it are not comparable
+MODEL_EPOCH_CHANGE = (0.005, 5e-4)
 #: the file format's version (a load refuses another; version 2 has no actuator model)
 _VERSION = 3
 
@@ -110,19 +115,20 @@ def dipole_fields(s: np.ndarray, p: np.ndarray, m: np.ndarray):
 @dataclass
 class _Window:
     """The stored frames (T of them), newest last: times (s), readings y (T, n, 3) T,
-    the actuator field's basis (T, n, 3, 4) (its field is basis · (s, δ): first order in
-    δ), weights 1/σ² (T, n) (0: sensor unused), moment directions (T, 3) (unit; the
+    the actuator field's linearization (T, n, 3, 5) (its field is basis[…, :4] · (s, δ) +
+    basis[…, 4]: first order in δ about the model when the frame came), weights 1/σ²
+    (T, n) (0: sensor unused), moment directions (T, 3) (unit; the
     magnitude is one for the window)."""
 
     t: np.ndarray
     y: np.ndarray
-    basis: np.ndarray  # (T, n, 3, 4): the actuator field's ∂/∂(s, δ) at the nominal model
+    basis: np.ndarray  # (T, n, 3, 5): the actuator field = basis[…, :4]·(s, δ) + basis[…, 4]
     w: np.ndarray
     m: np.ndarray
 
 
 def _empty_window(n: int) -> _Window:
-    return _Window(np.zeros(0), np.zeros((0, n, 3)), np.zeros((0, n, 3, N_ACT)),
+    return _Window(np.zeros(0), np.zeros((0, n, 3)), np.zeros((0, n, 3, _NB)),
                    np.zeros((0, n)), np.zeros((0, 3)))
 
 
@@ -146,7 +152,19 @@ class SelfCalibration:
     max_window_chi2  : a window whose reduced χ² after its step is above this is not one
                        smooth straight path (a slip, a jump, a wrong fit): it is dropped
                        and G kept (*estimate*: 1.5; a consistent window gives 0.9–1.0,
-                       an 8 mm slip in it 1.6)
+                       an 8 mm slip in it 1.6) — unless the windows before it were as
+                       poorly explained (within ``CHI2_PERSISTENT`` of the median of the
+                       last ``CHI2_HISTORY`` solved): a slip is a transient, a model still
+                       being learnt (an actuator centre 0.2 mm off leaves ≈ 2 µT: χ² 2–3)
+                       persists, and rejecting it would stop the learning for good
+    memory_s         : the settled frames fade with this time constant (s; inf: kept for
+                       the session). *estimate*: 20 s — the estimates they were settled
+                       with carry errors that a regression keeping them all locks in
+                       (measured, colon155 seed 5155 closed loop: the windows' χ² crept
+                       from 1.2 to 2.5 over 70 s without, stayed 1.2–1.7 with 10 s), the
+                       gains drift and the arm turns; over RRMA on colon155 (seeds 0–19,
+                       5151–5155, and 5151–5155 with the magnet 1.5 % and 2.3 mm off) 20 s
+                       gave 2.68 / 2.66 / 2.53 mm/s against 2.66 / 2.65 / 2.45 without
     max_path_dev_m, max_speed_m_s : nor is one whose per-frame fits stray from their
                        straight line by more than this RMS (m), or whose joint solution
                        moves faster than this (m/s) (*estimates*: 10 mm, above the
@@ -163,7 +181,8 @@ class SelfCalibration:
                  max_window_chi2: float = 1.5, max_path_dev_m: float = 10e-3,
                  max_speed_m_s: float = 10e-3, solver: Offload | None = None,
                  min_excitation: float | None = None, estimate_actuator: bool = False,
-                 actuator_prior: tuple[np.ndarray, np.ndarray] | None = None):
+                 actuator_prior: tuple[np.ndarray, np.ndarray] | None = None,
+                 memory_s: float = 20.0):
         s = np.asarray(sensor_positions, dtype=float)
         if s.ndim != 2 or s.shape[1] != 3 or len(s) < 1:
             raise ValueError(f"sensor_positions must have shape (n, 3), got {s.shape}")
@@ -195,6 +214,9 @@ class SelfCalibration:
             raise ValueError(f"min_excitation must be in [0, 1/3), got {min_excitation}")
         self.min_excitation = float(min_excitation)
         self.estimate_actuator = bool(estimate_actuator)
+        if not memory_s > 0:
+            raise ValueError(f"memory_s must be > 0 s (inf: no forgetting), got {memory_s}")
+        self.memory_s = float(memory_s)
         self._a0, self._alam0 = self._actuator_prior(actuator_prior)
         if not self.estimate_actuator:  # the actuator field given is taken as exact
             self._a0 = np.array([1.0, 0.0, 0.0, 0.0])
@@ -221,6 +243,12 @@ class SelfCalibration:
             raise ValueError(f"actuator_prior must be (mean (4,) with scale > 0, precision "
                              f"(4, 4)), finite; got shapes {a0.shape}, {lam.shape}")
         return a0, lam
+
+    #: the window χ² gate's memory (solved windows) and how far above their median a
+    #: window's χ² is a transient (*estimates*: 8 windows = 4 s; an 8 mm slip raises it
+    #: 1.7×, a model being learnt varies by ≤ 1.5× window to window)
+    CHI2_HISTORY = 8
+    CHI2_PERSISTENT = 1.25
 
     def _prior(self, prior_gain, prior_precision) -> tuple[np.ndarray, np.ndarray]:
         """(prior mean of the rows [G | c] (n, 3, k), their prior precision (n, k, k))."""
@@ -253,7 +281,11 @@ class SelfCalibration:
         self._Q = np.zeros((n, kq, kq))
         self._Y = np.zeros((n, 3, kq))
         self.settled_frames = 0  # frames in that regression
+        self._t_settled: float | None = None  # the newest one's time (s)
         self._a = self._a0.copy()  # the actuator model (s, δ m)
+        #: counts the actuator model's changes of MODEL_EPOCH_CHANGE (module constant)
+        self.model_epoch = 0
+        self._a_epoch = self._a.copy()  # the model at the epoch's start
         self._a_cov = np.linalg.inv(self._alam0)
         self._lam = self._lam0.copy()
         self._lmean = self._r0 @ self._lam0  # (n, 3, k); Λ symmetric
@@ -263,6 +295,7 @@ class SelfCalibration:
         self.solves = 0
         self.rejected = 0  # windows dropped because the model did not explain them
         self.window_chi2 = math.nan  # the last window's reduced χ² after its step
+        self._chi2_recent: list[float] = []  # the last solved windows' χ² (the gate's)
         self.restart()
         self._publish()
 
@@ -295,11 +328,11 @@ class SelfCalibration:
         actuator field ``b_act`` (m, 3) T, per-sensor 1-σ ``sigma`` (m,) T (noise and
         model error, not the gains), the fit's position (3,) m and moment (3,) A·m², for
         the sensors ``use`` (indices into n; all if None, then m = n). With
-        ``estimate_actuator``, ``act_basis`` (m, 3, 4) is required instead of ``b_act``'s
-        model: the nominal actuator's field and its derivative with respect to the
-        magnet's centre (∂B/∂p_src, T/m), the field at the model (s, δ) being
-        s·basis[…, 0] + basis[…, 1:]·δ (:meth:`actuator_basis`); without it ``b_act`` is
-        taken as exact. Every ``every``-th frame is stored; returns True when an iteration
+        ``estimate_actuator``, ``act_basis`` (m, 3, 5) is required instead of ``b_act``'s
+        model: the actuator's field linearized in (s, δ) about the current model, the
+        field at (s, δ) being basis[…, :4]·(s, δ) + basis[…, 4]
+        (:meth:`actuator_linearization`); without it ``b_act`` is taken as exact. Every
+        ``every``-th frame is stored; returns True when an iteration
         ran (the gains changed)."""
         self.frames += 1
         if not self.wants(self.frames - 1):
@@ -307,13 +340,13 @@ class SelfCalibration:
         n = self.n
         if act_basis is None:
             if self.estimate_actuator:
-                raise ValueError("add_frame: estimate_actuator needs act_basis (m, 3, 4)")
-            act_basis = np.zeros(np.shape(b_act) + (N_ACT,))
+                raise ValueError("add_frame: estimate_actuator needs act_basis (m, 3, 5)")
+            act_basis = np.zeros(np.shape(b_act) + (_NB,))
             act_basis[..., 0] = b_act
         if use is None:
             yy, bb, ww = y, act_basis, 1.0 / (sigma * sigma)
         else:
-            yy, bb, ww = np.zeros((n, 3)), np.zeros((n, 3, N_ACT)), np.zeros(n)
+            yy, bb, ww = np.zeros((n, 3)), np.zeros((n, 3, _NB)), np.zeros(n)
             yy[use], bb[use], ww[use] = y, act_basis, 1.0 / (sigma * sigma)
         win = self._win
         self._win = _Window(np.append(win.t, t), np.concatenate([win.y, yy[None]]),
@@ -403,7 +436,8 @@ class SelfCalibration:
         tn = float(win.t[-1])
         p0, v = self._trajectory()
         mu = float(np.median(self._mu_fit)) if self._mu is None else self._mu
-        args = (self.s, win.t - tn, win.y, win.basis @ self._a, win.w, win.m, mu, p0, v, self._G,
+        args = (self.s, win.t - tn, win.y, self.actuator_field(win.basis), win.w, win.m, mu,
+                p0, v, self._G,
                 self._lmean, self._lam, self.moment_prior, self.min_excitation, self._P)
         if self.solver.submit(self.frames, *args):
             self._solving = _Solving(self._generation, len(win.t), tn, p0, v, mu)
@@ -423,7 +457,13 @@ class SelfCalibration:
         dp, dv, dmu, u, g_new, post, var_mu, chi2 = found.value
         self.window_chi2 = chi2
         self.path_speed_m_s = float(np.linalg.norm(asked.v + dv))
-        if not (chi2 <= self.max_window_chi2 and self.path_speed_m_s <= self.max_speed_m_s):
+        recent = self._chi2_recent
+        persistent = len(recent) >= self.CHI2_HISTORY // 2 and (
+            chi2 <= self.CHI2_PERSISTENT * float(np.median(recent)))
+        recent.append(chi2)
+        del recent[:-self.CHI2_HISTORY]
+        if not ((chi2 <= self.max_window_chi2 or persistent)
+                and self.path_speed_m_s <= self.max_speed_m_s):
             self._reject()
             return False
         self.moment_std = math.sqrt(max(var_mu, 0.0))
@@ -460,12 +500,18 @@ class SelfCalibration:
         # the regressor z = M·(s, δ, 1): M's columns the actuator basis and the capsule field
         nt, n, k = int(np.sum(old)), self.n, self.k
         mm = np.zeros((nt, n, k, _NB))
-        mm[:, :, :3, :N_ACT] = win.basis[old]
-        mm[:, :, :3, N_ACT] = b
+        mm[:, :, :3, :] = win.basis[old]
+        mm[:, :, :3, N_ACT] += b
         if k == 4:
             mm[:, :, 3, N_ACT] = 1.0
         mn = mm.reshape(nt, n, k * _NB).transpose(1, 0, 2)  # (n, T_old, k·5)
         mw = mn * w.T[:, :, None]
+        t_new = float(win.t[old][-1])
+        if math.isfinite(self.memory_s) and self._t_settled is not None:
+            fade = math.exp(-max(t_new - self._t_settled, 0.0) / self.memory_s)
+            self._Q *= fade
+            self._Y *= fade
+        self._t_settled = t_new
         self._Q += mw.transpose(0, 2, 1) @ mn
         self._Y += win.y[old].transpose(1, 2, 0) @ mw
         self.settled_frames += nt
@@ -500,6 +546,11 @@ class SelfCalibration:
         da *= min(1.0, float(np.min(lim / np.maximum(np.abs(da), 1e-300))))
         self._a = self._a + da
         self._a_cov = cov
+        d = self._a - self._a_epoch
+        if (abs(d[0]) / MODEL_EPOCH_CHANGE[0]
+                + float(np.linalg.norm(d[1:])) / MODEL_EPOCH_CHANGE[1]) >= 1.0:
+            self.model_epoch += 1
+            self._a_epoch = self._a.copy()
         self._regression()
         self._G = self._G + (self._lmean @ np.linalg.inv(self._lam) - g)
 
@@ -535,22 +586,42 @@ class SelfCalibration:
         return float(sd[0]), sd[1:]
 
     def actuator_field(self, basis: np.ndarray) -> np.ndarray:
-        """(…, 3) T: the actuator's field at the current model, from its ``basis``
-        (…, 3, 4) (:meth:`actuator_basis`): first order in the offset."""
-        return basis @ self._a
+        """(…, 3) T: the actuator's field at the current model, from its linearization
+        ``basis`` (…, 3, 5) (:meth:`actuator_linearization`)."""
+        return basis[..., :N_ACT] @ self._a + basis[..., N_ACT]
+
+    def actuator_linearization(self, s: np.ndarray, position, moment,
+                               rotation=None) -> np.ndarray:
+        """(n, 3, 5): the actuator's field at the sensors ``s`` (n, 3) m linearized in
+        (s, δ) about the current model — the magnet of the given ``moment`` (3,) A·m² at
+        the given ``position`` (3,) m plus the offset δ in the axes of ``rotation`` (3, 3)
+        (their columns in world axes; None: world): columns ∂B/∂s, ∂B/∂δ (T/m) and the
+        constant that makes basis[…, :4]·(s, δ) + basis[…, 4] exact at the model. (About
+        the nominal one, δ = 2 mm at 23 cm leaves ≈ 1 µT of second-order error: more than
+        the noise, which the windows' χ² gate then rejected for good.)"""
+        pa = np.asarray(position, dtype=float).reshape(3)
+        ma = np.asarray(moment, dtype=float).reshape(3)
+        rot = None if rotation is None else np.asarray(rotation, dtype=float)
+        scale, off = float(self._a[0]), self._a[1:]
+        p_lin = pa + (off if rot is None else rot @ off)
+        b, jp, _ = dipole_jacobians_at(s - p_lin, ma)
+        out = np.empty((len(s), 3, _NB))
+        out[:, :, 0] = b
+        out[:, :, 1:N_ACT] = scale * (jp if rot is None else jp @ rot)
+        out[:, :, N_ACT] = -(out[:, :, 1:N_ACT] @ off)
+        return out
 
     @staticmethod
     def actuator_basis(s: np.ndarray, position, moment, rotation=None) -> np.ndarray:
-        """(n, 3, 4): the nominal actuator's field at the sensors ``s`` (n, 3) m (a dipole
-        of ``moment`` (3,) A·m² at ``position`` (3,) m) and its derivative (T/m) with
-        respect to the magnet's centre, in the axes of ``rotation`` (3, 3) (their
-        columns in world axes; None: world)."""
+        """(n, 3, 5): :meth:`actuator_linearization` about the nominal model (s = 1,
+        δ = 0): the field of ``moment`` at ``position`` and its derivative with respect
+        to the magnet's centre, the constant 0."""
         pa = np.asarray(position, dtype=float).reshape(3)
         ma = np.asarray(moment, dtype=float).reshape(3)
         b, jp, _ = dipole_jacobians_at(s - pa, ma)
-        out = np.empty((len(s), 3, N_ACT))
+        out = np.zeros((len(s), 3, _NB))
         out[:, :, 0] = b
-        out[:, :, 1:] = jp if rotation is None else jp @ np.asarray(rotation, dtype=float)
+        out[:, :, 1:N_ACT] = jp if rotation is None else jp @ np.asarray(rotation, dtype=float)
         return out
 
     @property
