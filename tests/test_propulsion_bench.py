@@ -352,3 +352,41 @@ def test_the_table_headers_sit_over_their_numbers():
         for row in (crma, dma):
             assert row[end - 1] != " " and row[end] == " ", (header, row)
     assert "—" in dma and "—" in crma and crma.endswith("reached end 2, stuck 3")
+
+
+def test_max_heading_error_is_against_the_tube_after_5_s_of_propulsion():
+    """Contract 19: ``max_heading_error_deg`` is the largest angle between the heading in
+    use and the tube's forward tangent at the true capsule position, after the first 5 s
+    of propulsion — a reversed heading reads near 180°, one within the first 5 s does not
+    count, and the capsule's own axis (turned in a loose lumen) is not the reference."""
+    from types import SimpleNamespace
+
+    from core.control_types import ControllerState
+    from hardware.sim.trial import HEADING_SETTLE_S, TrialMonitor
+    from hardware.sim.world import SimWorld
+
+    def run(headings):
+        world = SimWorld(tube="colon155", seed=0)
+        mon = TrialMonitor(world)
+        for k, h in enumerate(headings):
+            world.t = 0.01 * k  # (time only: the monitor reads the world's truth as is)
+            snap = SimpleNamespace(estimate=None, state=ControllerState.PROPELLING,
+                                   heading=h(world), reason="", travelled_m=0.0,
+                                   net_roll_turns=0.0)
+            mon.observe(snap)
+        return mon.summary(snap, "timeout", len(headings), 400.0)
+
+    tangent = lambda w: w.tube.tangent(float(w.truth().s_m))  # noqa: E731
+    n_settle = int(HEADING_SETTLE_S / 0.01)
+    along = run([tangent] * (n_settle + 200))
+    assert along["max_heading_error_deg"] == pytest.approx(0.0, abs=1e-6)
+    reversed_late = run([tangent] * (n_settle + 100) + [lambda w: -tangent(w)] * 5)
+    assert reversed_late["max_heading_error_deg"] == pytest.approx(180.0, abs=1e-6)
+    reversed_early = run([lambda w: -tangent(w)] * 100 + [tangent] * (n_settle + 100))
+    assert reversed_early["max_heading_error_deg"] == pytest.approx(0.0, abs=1e-6)
+    # against the capsule's axis it would count (kept as max_heading_axis_error_deg)
+    assert reversed_early["max_heading_axis_error_deg"] > 170.0
+    tilted = np.array([math.cos(0.3), math.sin(0.3), 0.0])
+    expect = math.degrees(math.acos(float(tilted @ tangent(SimWorld(tube="colon155", seed=0)))))
+    got = run([lambda w: tilted] * (n_settle + 10))["max_heading_error_deg"]
+    assert got == pytest.approx(expect, abs=1e-6)

@@ -33,6 +33,10 @@ from hardware.sim.params import WorldParams
 from hardware.sim.world import SimWorld
 from hardware.system import build_system
 
+#: s of propulsion before contract 19's heading error counts (the operator's heading at
+#: Start is replaced by the observed axis within them)
+HEADING_SETTLE_S = 5.0
+
 
 def default_time_limit(length_m: float) -> float:
     """3 × the tube length at 1 mm/s, bounded to [60, 3600] s."""
@@ -95,7 +99,10 @@ class TrialMonitor:
         self.t_prop: float | None = None
         self.s_prop = self.s0
         self.loc_err: list[float] = []
-        self.head_err: list[float] = []
+        self.head_err: list[float] = []  # °, the heading in use against the capsule's axis
+        #: °, the heading in use against the tube's forward tangent at the capsule, after
+        #: the first HEADING_SETTLE_S of propulsion (contract 19's max_heading_error_deg)
+        self.head_tangent_err: list[float] = []
         self.elev_err: list[float] = []  # °, the heading's elevation − the true axis's
         #: ° of the localizer's sweep-plane normals from the true axis, and how many of them
         #: lay within their reported 1-σ
@@ -132,6 +139,9 @@ class TrialMonitor:
             if self.t_prop is None:
                 self.t_prop, self.s_prop = world.t, float(truth.s_m)
             self.head_err.append(_angle_deg(snap.heading, truth.capsule_axis_dir))
+            if world.t - self.t_prop >= HEADING_SETTLE_S:  # contract 19's measure
+                self.head_tangent_err.append(
+                    _angle_deg(snap.heading, world.tube.tangent(float(truth.s_m))))
             self.elev_err.append(_elevation_deg(snap.heading)
                                  - _elevation_deg(truth.capsule_axis_dir))
             y, chi = float(truth.lateral_offset_m), float(truth.yaw_rad)
@@ -179,7 +189,9 @@ class TrialMonitor:
             "loc_ok_fraction": float(len(self.loc_err) / max(1, ticks)),
             "mean_heading_error_deg": float(np.mean(self.head_err)) if self.head_err else None,
             # (signed: a heading reversed against the capsule's forward axis is 180°)
-            "max_heading_error_deg": float(np.max(self.head_err)) if self.head_err else None,
+            "max_heading_error_deg": (float(np.max(self.head_tangent_err))
+                                      if self.head_tangent_err else None),
+            "max_heading_axis_error_deg": float(np.max(self.head_err)) if self.head_err else None,
             "max_abs_heading_elevation_error_deg": (
                 float(np.max(np.abs(self.elev_err))) if self.elev_err else None),
             "axis_normal_estimates": len(self.axis_err),
