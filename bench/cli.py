@@ -16,6 +16,7 @@ from core.cli.args import BadArguments, OneLineParser
 SUBCOMMANDS = {
     "magnetics": "bench.magnetics",
     "localization": "bench.localization",
+    "exact-field": "bench.exact_field",
     "sim": "bench.sim",
     "tissue": "bench.tissue",
     "propulsion": "bench.propulsion",

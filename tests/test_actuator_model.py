@@ -212,3 +212,30 @@ def test_the_calibration_sweep_measures_the_actuator(capsys, tmp_path):
                               estimate_actuator=True)
     assert sc.actuator_scale == pytest.approx(scale, abs=1e-4)
     np.testing.assert_allclose(sc.actuator_offset * 1e3, [1.5, -1.0, 0.5], atol=0.1)
+
+
+def test_the_exact_field_bench_learns_the_actuator_from_magpylibs_field(tmp_path, capsys):
+    """``rrma-bench exact-field``: sessions whose field is magpylib's (not our dipole
+    model); the actuator's estimate is closer to its truth than to what the localizer was
+    told, in both off cases; a bad flag is one line naming it."""
+    import json
+
+    from bench.cli import main
+
+    path = tmp_path / "ef.json"
+    assert main(["exact-field", "--seconds", "6", "--heights-cm", "9", "--seeds", "1",
+                 "--json", str(path)]) == 0
+    d = json.loads(path.read_text())
+    assert [c["actuator_moment_error"] for c in d["cases"]] == [0.0, 0.015, -0.02]
+    for c in d["cases"]:
+        (r,) = c["runs"]
+        assert 0 < r["position_error_median_mm"] < 3.0
+        truth_s, truth_o = 1.0 + c["actuator_moment_error"], np.array(c["actuator_offset_m"])
+        if c["actuator_moment_error"]:
+            assert abs(r["actuator_moment_scale"] - truth_s) < 0.5 * abs(truth_s - 1.0)
+            assert np.linalg.norm(np.array(r["actuator_offset_m"]) - truth_o) < \
+                0.5 * np.linalg.norm(truth_o)
+    capsys.readouterr()
+    assert main(["exact-field", "--seconds", "1"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "--seconds" in err
