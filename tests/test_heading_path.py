@@ -140,6 +140,22 @@ def test_a_path_made_under_another_field_model_is_forgotten():
     assert abs(elevation_at_end(True)) < 1.5
 
 
+def test_a_capsule_yawed_in_the_lumen_turns_the_heading_half_way_to_its_path():
+    """The capsule creeps along +x with its axis yawed 16° (a loose lumen): once the path
+    is known the heading's azimuth is the inverse-variance mean of the axis's (1-σ at least
+    8°) and the path's (8° ⊕ the position's share): ≈ 8° off the path; before it, the
+    axis's."""
+    h = Heading(CFG)
+    axis = _dir(16.0, 0.0)
+    for k in range(300):  # 6 mm: no path yet
+        h.update(_est(k * CFG.period, np.array([k * 2e-5, 0.0, 0.0]), axis))
+    assert math.degrees(math.atan2(h.value[1], h.value[0])) == pytest.approx(16.0, abs=0.5)
+    for k in range(300, 2500):  # to 50 mm
+        h.update(_est(k * CFG.period, np.array([k * 2e-5, 0.0, 0.0]), axis))
+    assert math.degrees(math.atan2(h.value[1], h.value[0])) == pytest.approx(8.0, abs=1.0)
+    assert abs(_elev_deg(h.value)) < 0.5
+
+
 def test_before_the_path_is_known_the_initial_heading_holds_the_elevation_back():
     h = Heading(CFG)  # initial heading +x: level
     for k in range(200):  # at rest: no path

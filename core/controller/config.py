@@ -41,6 +41,13 @@ class ControllerConfig:
     #: rad, 1-σ of the initial heading's elevation until the path is known (*estimate*:
     #: the bowel lies on the bed; range 2–10°)
     heading_initial_elevation_std: float = math.radians(3.0)
+    #: rad, the axis's azimuth 1-σ as a guide to the lumen's direction is at least this
+    #: (*estimate*: the capsule's yaw against the tube in a loose lumen, 5–9° on average
+    #: and up to 25–35° in `rrma-bench propulsion`'s yaw column; range 3–20°)
+    heading_axis_azimuth_floor: float = math.radians(8.0)
+    #: rad, the explored path's azimuth 1-σ: its chord's lag on a bend (*estimate*: a 25 mm
+    #: chord on a 90 mm bend radius ≈ 8°; range 2–25°)
+    heading_path_azimuth_std: float = math.radians(8.0)
     #: rad, an axis estimate further than this from the explored path's direction is
     #: refused (*estimate*: a 25 mm chord on a 30 mm bend radius lags the axis by ≈ 24°)
     heading_max_path_angle: float = math.radians(60.0)

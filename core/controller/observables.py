@@ -126,6 +126,12 @@ class Heading:
       path, the initial heading's elevation with ``heading_initial_elevation_std``): a
       sweep plane tilted by a few degrees cannot pitch the heading and halve the magnet's
       forward offset d·sin α;
+    * **azimuth** — likewise fused with the path's (the axis's 1-σ at least
+      ``heading_axis_azimuth_floor``, the path's √2 σ_position / chord ⊕
+      ``heading_path_azimuth_std``): a capsule yawed in a loose lumen points the magnet
+      half way back towards the way the lumen goes (the paper's heading is the capsule's
+      moving direction; the axis alone left the heading 30–66° off the tube's tangent in
+      5 of 8 long-intestine runs, 2 of 8 with this);
     * **direction** — an axis estimate more than ``heading_max_path_angle`` from the
       path's forward direction (before there is a path: from the heading at Start, the
       operator's) is refused (the heading is held): it cannot turn round unseen, nor
@@ -226,7 +232,7 @@ class Heading:
 
     def _fused_elevation(self, a: np.ndarray, axis_std: float,
                          ref: tuple[np.ndarray, float] | None, pos_std: float) -> np.ndarray:
-        """``a`` with its elevation fused with the path's (class doc); its azimuth kept."""
+        """``a`` with its elevation and its azimuth fused with the path's (class doc)."""
         cfg = self.config
         h = math.hypot(float(a[0]), float(a[1]))
         if h < 1e-6:  # (an axis straight up: no azimuth to keep)
@@ -241,8 +247,22 @@ class Heading:
         sa = max(axis_std if math.isfinite(axis_std) else 0.0, cfg.heading_axis_elevation_floor)
         wa, wp = 1.0 / (sa * sa), 1.0 / (sp * sp)
         el = (wa * _elevation(a) + wp * el_p) / (wa + wp)
-        c = math.cos(el) / h
-        return np.array([a[0] * c, a[1] * c, math.sin(el)])
+        ax, ay = float(a[0]) / h, float(a[1]) / h
+        if ref is not None and cfg.heading_axis_azimuth_floor > 0:
+            hp = math.hypot(float(ref[0][0]), float(ref[0][1]))
+            if hp > 1e-6:
+                sa_z = max(axis_std if math.isfinite(axis_std) else 0.0,
+                           cfg.heading_axis_azimuth_floor)
+                sp_z = math.hypot(math.sqrt(2.0) * pos_std / ref[1],
+                                  cfg.heading_path_azimuth_std)
+                waz, wpz = 1.0 / (sa_z * sa_z), 1.0 / (sp_z * sp_z)
+                az_a = math.atan2(ay, ax)
+                d = math.atan2(float(ref[0][1]), float(ref[0][0])) - az_a
+                d = (d + math.pi) % (2.0 * math.pi) - math.pi
+                az = az_a + wpz / (waz + wpz) * d
+                ax, ay = math.cos(az), math.sin(az)
+        c = math.cos(el)
+        return np.array([ax * c, ay * c, math.sin(el)])
 
 
 @dataclass(frozen=True)
