@@ -102,6 +102,13 @@ class AxisEstimator:
     min_sweep_l2   : minimum in-plane spread λ₂ of m̂ for the normal fit (≈ ±20° sweep)
     corr_frames    : frames per independent sample in the window (errors of
                      consecutive frames are correlated; *estimate*)
+    floor_rad      : the sweep plane's systematic tilt, in every normal's 1-σ
+                     (*estimate*: 2.5°; the moment's errors that follow the actuator's
+                     phase — the sensors' misalignment out of its plane, which RRMA at a
+                     fixed pose cannot observe, and the self-calibration's locked-in
+                     errors — tilt the plane by a per-run median 0.9–4.1° on colon155,
+                     seeds 0–19; with 0.5° the 1-σ held the true error in 29 % of ticks,
+                     with 2.5° in 80 % (65 % on the held-out seeds 5151–5155))
     min_progress_m : displacement over the window below which motion is never real (m)
     progress_sigma : how many standard errors real progress needs
     """
@@ -117,7 +124,7 @@ class AxisEstimator:
         min_span_frac: float = 0.5,
         min_sweep_l2: float = 0.03,
         corr_frames: float = 5.0,
-        floor_rad: float = np.radians(0.5),
+        floor_rad: float = np.radians(2.5),
         min_progress_m: float = 0.001,
         progress_sigma: float = 3.0,
         max_flatness: float = 0.004,
