@@ -101,7 +101,9 @@ class CapsuleTrack:
         ``arm`` its arm state, for a frame read at once; ``host_clock``: the clock of
         ``MagFrame.t_host``)."""
         p, m = self.actuator.for_frame(frame, theta, arm.p_actuator, arm.axis, host_clock)
-        self.field_inputs = FieldInputs(p, m, magnet_frame(arm.axis, arm.roll))
+        # (the mounting frame only for a localizer that takes it: a tick's work)
+        rot = magnet_frame(arm.axis, arm.roll) if self._rotation_kw else None
+        self.field_inputs = FieldInputs(p, m, rot)
         return self.field_inputs
 
     def localize(self, frame: MagFrame, inputs: FieldInputs) -> str | None:

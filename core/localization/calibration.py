@@ -164,9 +164,8 @@ def fit_actuator(actuator_positions, actuator_moments, readings, sensor_position
         _NB,
         ACTUATOR_OFFSET_SIGMA_M,
         ACTUATOR_SCALE_SIGMA,
-        N_ACT,
-        SelfCalibration,
         actuator_system,
+        linearize_actuator,
     )
 
     P = np.asarray(actuator_positions, dtype=float)
@@ -204,24 +203,18 @@ def fit_actuator(actuator_positions, actuator_moments, readings, sensor_position
     a = a0.copy()
     cov = np.linalg.inv(alam0)
     for _ in range(max(1, int(iterations))):
-        # the basis at the current model (δ relative to it: exact in s, linear in the step)
-        off = a[1:] if rot is None else rot @ a[1:]
+        # every pose's field linearized about the current model (exact in s)
         mm = np.zeros((k_poses, n, kk, _NB))
         for i in range(k_poses):
-            pa = P[i] + (off[i] if off.ndim == 2 else off)
-            mm[i, :, :3, :N_ACT] = SelfCalibration.actuator_basis(
-                S, pa, M[i], None if rot is None else rot[i])[..., :N_ACT]
-        mm[:, :, :3, 1:N_ACT] *= a[0]  # ∂/∂δ at the current scale
+            mm[i, :, :3, :] = linearize_actuator(S, P[i], M[i], a,
+                                                 None if rot is None else rot[i])
         if kk == 4:
-            mm[:, :, 3, N_ACT] = 1.0
+            mm[:, :, 3, -1] = 1.0
         mn = mm.reshape(k_poses, n, kk * _NB).transpose(1, 0, 2)
         mw = mn * w.T[:, :, None]
         q = mw.transpose(0, 2, 1) @ mn
         yy = y.transpose(1, 2, 0) @ mw
-        # the unknowns relative to the basis point: (s, δ − δ_now); the prior moved with it
-        rel = np.array([a[0], 0.0, 0.0, 0.0])
-        rel0 = a0 - np.array([0.0, *a[1:]])
-        grad, h, _ = actuator_system(q, yy, r0, lam0, rel, rel0, alam0)
+        grad, h, _ = actuator_system(q, yy, r0, lam0, a, a0, alam0)
         cov = np.linalg.inv(h)
         da = cov @ grad
         a = a + da

@@ -576,7 +576,7 @@ class SelfCalibration:
     @property
     def actuator_offset(self) -> np.ndarray:
         """(3,) m: the estimate of the actuator magnet's centre relative to the given
-        position (the axes of :meth:`actuator_basis`'s rotation; world by default)."""
+        position (the axes of the rotation the frames came with; world by default)."""
         return self._a[1:].copy()
 
     @property
@@ -592,37 +592,8 @@ class SelfCalibration:
 
     def actuator_linearization(self, s: np.ndarray, position, moment,
                                rotation=None) -> np.ndarray:
-        """(n, 3, 5): the actuator's field at the sensors ``s`` (n, 3) m linearized in
-        (s, δ) about the current model — the magnet of the given ``moment`` (3,) A·m² at
-        the given ``position`` (3,) m plus the offset δ in the axes of ``rotation`` (3, 3)
-        (their columns in world axes; None: world): columns ∂B/∂s, ∂B/∂δ (T/m) and the
-        constant that makes basis[…, :4]·(s, δ) + basis[…, 4] exact at the model. (About
-        the nominal one, δ = 2 mm at 23 cm leaves ≈ 1 µT of second-order error: more than
-        the noise, which the windows' χ² gate then rejected for good.)"""
-        pa = np.asarray(position, dtype=float).reshape(3)
-        ma = np.asarray(moment, dtype=float).reshape(3)
-        rot = None if rotation is None else np.asarray(rotation, dtype=float)
-        scale, off = float(self._a[0]), self._a[1:]
-        p_lin = pa + (off if rot is None else rot @ off)
-        b, jp, _ = dipole_jacobians_at(s - p_lin, ma)
-        out = np.empty((len(s), 3, _NB))
-        out[:, :, 0] = b
-        out[:, :, 1:N_ACT] = scale * (jp if rot is None else jp @ rot)
-        out[:, :, N_ACT] = -(out[:, :, 1:N_ACT] @ off)
-        return out
-
-    @staticmethod
-    def actuator_basis(s: np.ndarray, position, moment, rotation=None) -> np.ndarray:
-        """(n, 3, 5): :meth:`actuator_linearization` about the nominal model (s = 1,
-        δ = 0): the field of ``moment`` at ``position`` and its derivative with respect
-        to the magnet's centre, the constant 0."""
-        pa = np.asarray(position, dtype=float).reshape(3)
-        ma = np.asarray(moment, dtype=float).reshape(3)
-        b, jp, _ = dipole_jacobians_at(s - pa, ma)
-        out = np.zeros((len(s), 3, _NB))
-        out[:, :, 0] = b
-        out[:, :, 1:N_ACT] = jp if rotation is None else jp @ np.asarray(rotation, dtype=float)
-        return out
+        """(n, 3, 5): :func:`linearize_actuator` about the current model."""
+        return linearize_actuator(s, position, moment, self._a, rotation)
 
     @property
     def window_moment(self) -> float | None:
@@ -705,6 +676,27 @@ class _Solving:
     p0: np.ndarray
     v: np.ndarray
     mu: float
+
+
+def linearize_actuator(s: np.ndarray, position, moment, a, rotation=None) -> np.ndarray:
+    """(n, 3, 5): the actuator's field at the sensors ``s`` (n, 3) m linearized in (s, δ)
+    about the model ``a`` = (s, δ) — the magnet of the given ``moment`` (3,) A·m² at the
+    given ``position`` (3,) m plus the offset δ in the axes of ``rotation`` (3, 3) (their
+    columns in world axes; None: world): columns ∂B/∂s, ∂B/∂δ (T/m) and the constant that
+    makes basis[…, :4]·(s, δ) + basis[…, 4] exact at ``a``. (About the nominal model
+    instead, δ = 2 mm at 23 cm leaves a second-order error of up to ≈ 1 µT, *estimate*:
+    more than the noise.)"""
+    pa = np.asarray(position, dtype=float).reshape(3)
+    ma = np.asarray(moment, dtype=float).reshape(3)
+    rot = None if rotation is None else np.asarray(rotation, dtype=float)
+    scale, off = float(a[0]), np.asarray(a[1:], dtype=float)
+    p_lin = pa + (off if rot is None else rot @ off)
+    b, jp, _ = dipole_jacobians_at(s - p_lin, ma)
+    out = np.empty((len(s), 3, _NB))
+    out[:, :, 0] = b
+    out[:, :, 1:N_ACT] = scale * (jp if rot is None else jp @ rot)
+    out[:, :, N_ACT] = -(out[:, :, 1:N_ACT] @ off)
+    return out
 
 
 def actuator_system(q, y, r0, lam0, a, a0, alam0):

@@ -86,7 +86,6 @@ class ConstantVelocityTracker:
         self.P = np.eye(6) * np.nan
         self.rejects = 0
         self.last_d2 = 0.0
-        self._n = 0
         self.nis = 1.0  # the innovations' averaged normalized squared size, per axis
         self.q_scale = 1.0  # the process noise's current factor over ``accel_psd``
 
@@ -176,7 +175,6 @@ class ConstantVelocityTracker:
         ikh[:, :3] -= k
         p_new = ikh @ self.P @ ikh.T + k @ R @ k.T
         self.P = 0.5 * (p_new + p_new.T)
-        self._n += 1
         return True
 
     def _adapt(self, d2: float, dt_s: float) -> None:
