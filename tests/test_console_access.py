@@ -35,6 +35,9 @@ from core.control_types import CommandKind, ControllerState, OperatorParams, Sna
 from core.layout import grid_positions
 
 PROTOCOL = f"viser-v{viser.__version__}"
+#: s: the bound on a hang of any awaited event here (a connect, a refusal, a command): 20 s
+#: was exceeded once with a core kept busy beside the suite's two workers and a browser
+HANG_S = 90.0
 #: viser counts a client as connected at its first camera report (as a browser sends)
 CAMERA = {"type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0],
           "position": [0.0, -1.0, 0.5], "fov": 0.8, "near": 0.01, "far": 100.0,
@@ -120,13 +123,13 @@ def test_a_foreign_origin_is_refused_the_consoles_own_is_accepted(console):
     assert con.clients == {} and con.arbiter.holder is None  # nobody got in, nor control
     own = RawClient(_url(server), origin=f"http://127.0.0.1:{port}")
     try:
-        wait_for(lambda: con.clients, 20, "the console's own page to connect")
+        wait_for(lambda: con.clients, HANG_S, "the console's own page to connect")
         assert con.arbiter.holder is not None  # it got control
     finally:
         own.close()
     scripted = RawClient(_url(server))  # no Origin at all: a local program, not a page
     try:
-        wait_for(lambda: con.clients, 20, "a client without Origin to connect")
+        wait_for(lambda: con.clients, HANG_S, "a client without Origin to connect")
     finally:
         scripted.close()
 
@@ -146,7 +149,7 @@ def test_forged_gui_updates_are_refused_and_snap_back(console):
     server, con, ctl = console
     client = RawClient(_url(server))
     try:
-        (cid,) = wait_for(lambda: list(con.clients), 20, "the client")
+        (cid,) = wait_for(lambda: list(con.clients), HANG_S, "the client")
         panel = con.control_panel(cid)
         d = panel.gui_sliders["d"]._impl.uuid
         forged = [(d, {"value": 60.0}), (d, {"value": "abc"}), (d, {"value": None}),
@@ -155,14 +158,14 @@ def test_forged_gui_updates_are_refused_and_snap_back(console):
                   (d, {"min": 0.0, "max": 1000.0, "value": 1000.0})]
         for k, (uuid, updates) in enumerate(forged, start=1):
             client.send({"type": "GuiUpdateMessage", "uuid": uuid, "updates": updates})
-            wait_for(lambda k=k: len(con.refusals) >= k, 20, f"refusal {k}")
+            wait_for(lambda k=k: len(con.refusals) >= k, HANG_S, f"refusal {k}")
         assert ctl.commands == []  # nothing reached the controller
         assert [r["field"] for r in con.refusals] == ["d", "d", "d", "alpha", "mode", "d"]
         assert all(r["client"] == f"Console {cid + 1}" for r in con.refusals)
         assert panel.get_params() == OperatorParams()
         assert panel.gui_sliders["d"].max == 250.0 and panel.gui_sliders["d"].min == 100.0
         # the client got its value put back, and was told
-        wait_for(lambda: len(client.of_type("NotificationShowMessage")) >= 6, 20, "toasts")
+        wait_for(lambda: len(client.of_type("NotificationShowMessage")) >= 6, HANG_S, "toasts")
         titles = {m["props"]["title"] for m in client.of_type("NotificationShowMessage")}
         assert "Refused" in titles
         back = [m["updates"]["value"] for m in client.of_type("GuiUpdateMessage")
@@ -170,7 +173,7 @@ def test_forged_gui_updates_are_refused_and_snap_back(console):
         assert back and back[-1] == 150.0
         # a value inside the range goes through
         client.send({"type": "GuiUpdateMessage", "uuid": d, "updates": {"value": 250.0}})
-        wait_for(lambda: ctl.commands, 20, "d = 250 mm at the controller")
+        wait_for(lambda: ctl.commands, HANG_S, "d = 250 mm at the controller")
         ((_t, cmd),) = ctl.arrivals
         assert cmd.kind == CommandKind.SET_PARAMS and cmd.params == {"d": pytest.approx(0.25)}
     finally:
@@ -184,17 +187,17 @@ def test_closing_the_controlling_client_submits_operator_lost_at_once(console, m
     server, con, ctl = console
     monkeypatch.setattr(access, "HEARTBEAT_TIMEOUT_S", 1e6)  # read at every check
     holder = RawClient(_url(server))
-    (cid,) = wait_for(lambda: list(con.clients), 20, "the holder")
+    (cid,) = wait_for(lambda: list(con.clients), HANG_S, "the holder")
     watcher = RawClient(_url(server))
-    wait_for(lambda: len(con.clients) == 2, 20, "the watcher")
+    wait_for(lambda: len(con.clients) == 2, HANG_S, "the watcher")
     assert con.arbiter.holds(cid)
     t0 = time.monotonic()
     holder.close()
-    wait_for(lambda: ctl.commands, 20, "OPERATOR_LOST")
+    wait_for(lambda: ctl.commands, HANG_S, "OPERATOR_LOST")
     t, cmd = ctl.arrivals[0]
     assert cmd.kind == CommandKind.OPERATOR_LOST and cmd.client == f"Console {cid + 1}"
     print(f"OPERATOR_LOST {t - t0:.3f} s after the close")
-    wait_for(lambda: watcher.of_type("NotificationShowMessage"), 20, "the watcher told")
+    wait_for(lambda: watcher.of_type("NotificationShowMessage"), HANG_S, "the watcher told")
     titles = [m["props"]["title"] for m in watcher.of_type("NotificationShowMessage")]
     assert f"Operator Console {cid + 1} disconnected: propulsion paused" in titles
     watcher.close()
@@ -223,9 +226,9 @@ def test_a_vanished_controlling_client_is_dropped_within_the_heartbeat(console):
     sock = _silent_client(server.get_port())
     t0 = time.monotonic()
     try:
-        (cid,) = wait_for(lambda: list(con.clients), 20, "the silent client")
+        (cid,) = wait_for(lambda: list(con.clients), HANG_S, "the silent client")
         assert con.arbiter.holds(cid)
-        wait_for(lambda: ctl.commands, 20, "OPERATOR_LOST after the heartbeat")
+        wait_for(lambda: ctl.commands, HANG_S, "OPERATOR_LOST after the heartbeat")
         t, cmd = ctl.arrivals[0]
         assert cmd.kind == CommandKind.OPERATOR_LOST and cmd.client == f"Console {cid + 1}"
         print(f"dropped {t - t0:.3f} s after the handshake "
@@ -239,7 +242,7 @@ def test_a_live_client_keeps_its_connection(console):
     server, con, ctl = console
     client = RawClient(_url(server))  # answers pings (its reader thread)
     try:
-        wait_for(lambda: con.clients, 20, "the client")
+        wait_for(lambda: con.clients, HANG_S, "the client")
         time.sleep(3 * access.HEARTBEAT_TIMEOUT_S)  # a window in which nothing may happen
         assert con.clients and ctl.commands == []
     finally:
