@@ -513,12 +513,14 @@ def _calibration_line(snap: Snapshot) -> str | None:
     rel = info.get("selfcal_rel_std")
     gains = "sensor gains " + ("learnt" if info.get("calibrated") else "being learnt")
     if rel is not None and math.isfinite(float(rel)):
-        gains += f" (±{float(rel) * 100:.1f} %)"
+        pct = float(rel) * 100
+        gains += f" (±{pct:.2f} %)" if pct < 0.1 else f" (±{pct:.1f} %)"
     scale, off = info.get("actuator_moment_scale"), info.get("actuator_offset_m")
     if scale is None or off is None:
         return f"Calibration: {gains} · actuator magnet: as configured"
     o = np.asarray(off, dtype=float) * 1e3
-    return (f"Calibration: {gains} · actuator magnet: moment {(float(scale) - 1) * 100:+.1f} % "
+    dm = round((float(scale) - 1) * 100, 1) + 0.0  # (+ 0.0: never "-0.0 %")
+    return (f"Calibration: {gains} · actuator magnet: moment {dm:+.1f} % "
             f"of configured, centre {float(np.linalg.norm(o)):.1f} mm from the arm's pose "
             f"(x {o[0]:+.1f}, y {o[1]:+.1f}, z {o[2]:+.1f} mm)")
 

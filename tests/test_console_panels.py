@@ -299,6 +299,12 @@ def test_status_shows_what_the_session_learnt_of_the_gains_and_the_actuator():
     text = status_markdown(replace(base, estimate=est))
     assert ("Calibration: sensor gains learnt (±0.1 %) · actuator magnet: moment +1.5 % of "
             "configured, centre 1.6 mm from the arm's pose (x +1.2, y -0.4, z +0.9 mm)") in text
+    # what a converged session shows (seen in the browser as "±0.0 %" and "-0.0 %")
+    est = replace(base.estimate, info={
+        "calibrated": True, "selfcal_rel_std": 0.0004, "actuator_moment_scale": 0.99996,
+        "actuator_offset_m": np.array([0.0, 0.0, -0.0001])})
+    text = status_markdown(replace(base, estimate=est))
+    assert "sensor gains learnt (±0.04 %)" in text and "moment +0.0 % of configured" in text
 
 
 def test_backward_motion_is_negative_and_stale_numbers_are_blank():
