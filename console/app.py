@@ -44,7 +44,7 @@ from console import foxglove_live  # --foxglove (console/foxglove_live.py)
 from console.access import AccessPolicy, GuardedServer, console_urls, guard_gui_updates
 from console.camera import CameraDirector
 from console.clients import ClientRegistry, ClientUI, notify
-from console.indicators import LoopHealth, MotionWatch, TwistAlarmLatch
+from console.indicators import LoopHealth, MotionWatch, PathPosition, TwistAlarmLatch
 from console.live import LiveSystem, controller_overrides
 from console.notifier import WARNING_REPEAT_S, Notifier
 from console.operator_actions import OperatorActions
@@ -130,6 +130,7 @@ class Console:
         self.period = 1.0 / rate_hz
         self.loop_health = LoopHealth()
         self.motion = MotionWatch()
+        self.path = PathPosition()  # the page's one position figure (console.indicators)
         self.twist = TwistAlarmLatch()
         self.arbiter = ControlArbiter()
         self._clients = ClientRegistry()
@@ -150,7 +151,7 @@ class Console:
         self.status_view = StatusView(
             self.page, self.source, self.live, safety=self.safety,
             loop_health=self.loop_health, motion=self.motion, twist=self.twist,
-            clients=self._clients, arbiter=self.arbiter, record=self._record,
+            path=self.path, clients=self._clients, arbiter=self.arbiter, record=self._record,
             broadcast=self._clients.broadcast)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -298,6 +299,7 @@ class Console:
         self.plots.add(snap)
         self.loop_health.observe(snap)
         self.motion.observe(snap)
+        self.path.observe(snap)
         if self.twist.observe(snap):
             self._twist_raised()
         self._steps += 1
@@ -333,6 +335,7 @@ class Console:
         """After Reset world: the trail, the motion watch and the plots start afresh."""
         self.scene.reset_trail()
         self.motion.reset()
+        self.path.reset()
         self.plots.history.clear()
 
     def _twist_raised(self) -> None:

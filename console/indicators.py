@@ -123,6 +123,7 @@ def state_banner_html(snap: Snapshot | None, *, detail: str = "",
         f'</div><div style="{one}">Next: {html.escape(action)}</div>{extra_html}</div></div>'
         # the docked panels start below the strip
         f"<style>#root > div {{ padding-top:{height}px; box-sizing:border-box; }}"
+        f"{SAFETY_STRIP_CSS}"
         # viser leaves the number box beside a disabled slider editable: make it look and
         # act disabled (the server refuses a watcher's value anyway)
         "div:has(> .mantine-Slider-root[data-disabled]) input.mantine-NumberInput-input"
@@ -496,6 +497,109 @@ class TwistAlarmLatch:
                 f"— {what}. Acknowledge to clear this message.")
 
 
+class PathPosition:
+    """The one position figure: the capsule's progress along the path (the controller's
+    ``travelled``, signed, + along the heading) since Start and since the session began
+    (the sum over the Starts: the controller counts from zero at each Start from IDLE);
+    :meth:`reset` at a new world."""
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self._base_m = 0.0  # m, what the earlier Starts travelled
+        self._last_m = 0.0  # m, the current Start's travelled
+        self._state: ControllerState | None = None
+
+    def observe(self, snap: Snapshot | None) -> None:
+        if snap is None:
+            return
+        state = ControllerState(snap.state)
+        if state == S.ACQUIRING and self._state in (None, S.IDLE):
+            self._base_m += self._last_m
+            self._last_m = 0.0
+        self._state = state
+        if state != S.IDLE and math.isfinite(snap.travelled_m):
+            self._last_m = float(snap.travelled_m)
+
+    @property
+    def since_start_mm(self) -> float:
+        return self._last_m * 1e3
+
+    @property
+    def since_session_mm(self) -> float:
+        return (self._base_m + self._last_m) * 1e3
+
+
+def shown_speed_mm_s(snap: Snapshot | None, motion: MotionReport | None) -> float | None:
+    """The one speed figure (mm/s, + along the heading) every part of the page shows:
+    while propelling the controller's (the filtered path over its window), otherwise the
+    estimates' own motion (a capsule moving unpropelled), None when neither is known."""
+    if snap is None:
+        return None
+    if ControllerState(snap.state) == S.PROPELLING:
+        return snap.speed_m_s * 1e3
+    return None if motion is None else motion.speed_mm_s
+
+
+def force_magnitude_mN(snap: Snapshot | None) -> float | None:
+    """|F| (mN) of the model's magnetic force on the capsule while propelling, else None."""
+    if snap is None or snap.forces is None or ControllerState(snap.state) != S.PROPELLING:
+        return None
+    fs = snap.forces
+    f = np.asarray(fs.f_p, float) + np.asarray(fs.f_l, float) + np.asarray(fs.f_r, float)
+    return float(np.linalg.norm(f)) * 1e3 if np.all(np.isfinite(f)) else None
+
+
+def strip_readings_html(snap: Snapshot | None, path: PathPosition,
+                        motion: MotionReport | None) -> str:
+    """The safety strip's key readings (id ``rrma-strip``), each with its unit and, where
+    there is one, its limit: position along the path (since Start, since the session
+    began), speed (:func:`shown_speed_mm_s`), the model's force on the capsule, net roll
+    against the twist alarm's level."""
+    row = ('<div style="display:flex;justify-content:space-between;gap:8px;">'
+           '<span style="color:#495057;">{}</span><span style="font-weight:700;{}">{}</span>'
+           "</div>")
+    if snap is None:
+        return '<div id="rrma-strip" style="font-size:13px;">Waiting for the controller…</div>'
+    v = shown_speed_mm_s(snap, motion)
+    speed = "—" if v is None or not math.isfinite(v) else (
+        f"{v:+.1f} mm/s · {direction_text(v)}")
+    back = v is not None and math.isfinite(v) and v < -UNCOMMANDED_SPEED_MM_S
+    f = force_magnitude_mN(snap)
+    level = snap.net_roll_alarm_turns
+    roll = f"{snap.net_roll_turns:+.2f} turns" + (
+        f" (alarm ±{level:g})" if level is not None and math.isfinite(level) else "")
+    over = (level is not None and math.isfinite(level)
+            and abs(snap.net_roll_turns) >= level)
+    red = "color:#c92a2a;"
+    rows = [
+        row.format("Along the path", "",
+                   f"{signed_mm(path.since_start_mm)} mm since Start · "
+                   f"{signed_mm(path.since_session_mm)} mm in all"),
+        row.format("Speed", red if back else "", html.escape(speed)),
+        row.format("Force on capsule (model)", "", "—" if f is None else f"{f:.0f} mN"),
+        row.format("Net roll", red if over else "", roll),
+    ]
+    return ('<div id="rrma-strip" style="font-size:13px;line-height:19px;padding:0 8px;'
+            'font-family:system-ui,sans-serif;">' + "".join(rows) + "</div>")
+
+
+#: CSS (in the state banner's style block) that keeps the safety strip's folder — the one
+#: holding the Emergency stop (its icon is unique on the page) — at the top of the right
+#: panel while the panel scrolls, on every window size: sticky needs every ancestor up to
+#: the scrolling viewport to leave overflow visible; its header cannot collapse it
+SAFETY_STRIP_CSS = (
+    ".mantine-ScrollArea-content div:has(.icon-tabler-alert-octagon)"
+    "{overflow:visible !important;}"
+    ".mantine-ScrollArea-content .mantine-Paper-root:has(.icon-tabler-alert-octagon)"
+    "{position:sticky;top:10px;z-index:30;background:#fff;"
+    "box-shadow:0 -12px 0 2px #fff,0 3px 6px rgba(0,0,0,0.25);border:2px solid #c92a2a;}"
+    ".mantine-ScrollArea-content .mantine-Paper-root:has(.icon-tabler-alert-octagon)"
+    " > :first-child{pointer-events:none;}"
+)
+
+
 def tube_progress_text(truth: SimTruth | None, tube_length_m: float | None,
                        motion: MotionReport) -> str | None:
     """Simulation only: where the capsule is along the known tube, the fraction of it
@@ -504,10 +608,9 @@ def tube_progress_text(truth: SimTruth | None, tube_length_m: float | None,
         return None
     s_mm = truth.s_m * 1e3
     length = f" of {tube_length_m * 1e3:.0f} mm" if tube_length_m else ""
-    frac = truth.progress_fraction  # of the way the capsule's centre can go (half a
-    frac_text = ("" if not math.isfinite(frac)  # capsule from either end)
-                 else f" ({100.0 * frac:.0f} % of the way to the end)")
-    since = ("" if motion.tube_since_start_mm is None
-             else f" · {signed_mm(motion.tube_since_start_mm)} mm along it since Start")
+    # (no percentage: of the way the centre can go, half a capsule short of each end, it
+    # read "99 mm of 155 mm (68 %)" — a figure that contradicted the two beside it)
+    frac_text = ""
+    since = ""  # (the one distance figure is the path's: PathPosition, Travelled)
     end = " · **END OF TUBE reached**" if truth.finished else ""
     return f"Along the tube (sim): centre at {s_mm:.0f} mm{length}{frac_text}{since}{end}"

@@ -27,8 +27,10 @@ import viser.uplot as uplot
 from console.indicators import (
     LoopReport,
     MotionReport,
+    PathPosition,
     direction_text,
     localization_quality,
+    shown_speed_mm_s,
     signed_mm,
 )
 from console.warning_text import warning_texts
@@ -81,6 +83,8 @@ _RUNNING = (ControllerState.ACQUIRING, ControllerState.PROPELLING)  # Start not 
 _STOPPABLE = (ControllerState.ACQUIRING, ControllerState.PROPELLING, ControllerState.PAUSED)
 _LATCHED = (ControllerState.ESTOP, ControllerState.FAULT)
 _WORLD_RESETTABLE = (ControllerState.IDLE, *_LATCHED)  # nothing moves: rebuild allowed
+#: the safety strip's folder title (console.indicators.SAFETY_STRIP_CSS keeps it in view)
+STRIP_TITLE = "Safety"
 
 
 def _show_value(handle: viser.GuiInputHandle, value) -> None:
@@ -234,6 +238,12 @@ class ControlPanel:
         p = initial or OperatorParams()
         self._params = p
 
+        # the safety strip: who has control, the key readings, Start / Stop / Emergency
+        # stop; kept at the top of the panel while the rest scrolls (its CSS:
+        # console.indicators.SAFETY_STRIP_CSS, keyed on the Emergency stop's icon)
+        self.strip = gui.add_folder(STRIP_TITLE, order=order - 5.0)
+        with self.strip:
+            self._add_strip(gui)
         self.folder = gui.add_folder("Control", order=order)
         with self.folder:
             self._add_controls(gui, p)
@@ -253,13 +263,32 @@ class ControlPanel:
             _on_click(self.gui_reset_world, on_reset_world)
         self.set_access(may_control(), None)
 
-    def _add_controls(self, gui: viser.GuiApi, p: OperatorParams) -> None:
-        """The handles, top to bottom: banner, Request control, Mode, sliders, buttons."""
+    def _add_strip(self, gui: viser.GuiApi) -> None:
+        """The strip's handles, top to bottom: who has control, Request control, the key
+        readings (:meth:`show_readings`), Start, Stop, Emergency stop."""
         self.gui_banner = gui.add_markdown("", order=0)
         self.gui_request = gui.add_button(
             "Request control", icon=viser.Icon.HAND_STOP, visible=False, order=1,
             hint="Ask the operator who holds control to hand it over",
         )
+        self.gui_readings = gui.add_html("", order=2)
+        self.gui_start = gui.add_button("Start", color="green", icon=viser.Icon.PLAYER_PLAY,
+                                        order=4, hint="Locate the capsule and propel it")
+        self.gui_stop = gui.add_button("Stop", icon=viser.Icon.PLAYER_STOP, order=5,
+                                       hint="Stop propulsion (actuator stops, arm holds)")
+        self.gui_estop = gui.add_button(
+            "Emergency stop", color="red", icon=viser.Icon.ALERT_OCTAGON, order=6,
+            hint="Stop motor and arm at once; latched until Reset. Always available.",
+        )
+
+    def show_readings(self, html_text: str) -> None:
+        """The strip's key readings (console.indicators.strip_readings_html)."""
+        if self.gui_readings.content != html_text:
+            self.gui_readings.content = html_text
+
+    def _add_controls(self, gui: viser.GuiApi, p: OperatorParams) -> None:
+        """The Control folder's handles, top to bottom: Mode, sliders, Reset, Reset world,
+        Release control."""
         self.gui_mode = gui.add_dropdown(
             "Mode", MODES, initial_value=Mode.parse(p.mode).value, order=2,
             hint="DMA: drag · CRMA: continuous rotation · RRMA: reciprocating rotation",
@@ -270,14 +299,6 @@ class ControlPanel:
                 s.label, min=s.lo, max=s.hi, step=s.step,
                 initial_value=s.from_si(getattr(p, s.field)), hint=s.hint, order=3 + i / 10,
             )
-        self.gui_start = gui.add_button("Start", color="green", icon=viser.Icon.PLAYER_PLAY,
-                                        order=4, hint="Locate the capsule and propel it")
-        self.gui_stop = gui.add_button("Stop", icon=viser.Icon.PLAYER_STOP, order=5,
-                                       hint="Stop propulsion (actuator stops, arm holds)")
-        self.gui_estop = gui.add_button(
-            "Emergency stop", color="red", icon=viser.Icon.ALERT_OCTAGON, order=6,
-            hint="Stop motor and arm at once; latched until Reset. Always available.",
-        )
         self.gui_reset = gui.add_button(
             "Reset", icon=viser.Icon.REFRESH, order=7, disabled=True,
             hint="Clear an emergency stop or fault (back to idle)",
@@ -425,6 +446,7 @@ class ControlPanel:
         self._theta_ar_access()
 
     def remove(self) -> None:
+        self.strip.remove()
         self.folder.remove()
 
 
@@ -525,23 +547,22 @@ def _calibration_line(snap: Snapshot) -> str | None:
             f"(x {o[0]:+.1f}, y {o[1]:+.1f}, z {o[2]:+.1f} mm)")
 
 
-def _motion_lines(snap: Snapshot, motion: MotionReport | None) -> list[str]:
-    """Speed, direction and Travelled (signed); blank while not propelling, where the
-    controller's speed is not updated — the estimate's own motion is shown instead."""
-    propelling = ControllerState(snap.state) == ControllerState.PROPELLING
-    lines = []
-    if propelling:
-        v = snap.speed_m_s * 1e3
-        lines.append(f"Capsule speed: {v:+.2f} mm/s · {direction_text(v) or '—'}")
+def _motion_lines(snap: Snapshot, motion: MotionReport | None,
+                  path: PathPosition | None = None) -> list[str]:
+    """Speed (the page's one figure: console.indicators.shown_speed_mm_s) and Travelled
+    (the one position figure: along the path, signed, since Start and in all)."""
+    v = shown_speed_mm_s(snap, motion)
+    if v is None or not math.isfinite(v):
+        lines = ["Capsule speed: — (not propelling, not moving)"]
     else:
-        lines.append("Capsule speed: — (not propelling)")
+        src = "" if ControllerState(snap.state) == ControllerState.PROPELLING else (
+            " (not propelled: from the estimates)")
+        lines = [f"Capsule speed: {v:+.1f} mm/s · {direction_text(v) or '—'}{src}"]
     travelled = snap.travelled_m * 1e3
     trend = " (backward)" if travelled <= -0.5 else ""
-    lines.append(f"Travelled: {round(travelled)} mm{trend} (along the path while "
-                 "propelling; + forward, − back)")
-    if motion is not None and motion.since_start_mm is not None:
-        lines.append(f"Moved since Start (estimate): {signed_mm(motion.since_start_mm)} mm "
-                     f"along the heading, {motion.straight_mm:.0f} mm straight-line")
+    total = "" if path is None else f" · {signed_mm(path.since_session_mm)} mm in all"
+    lines.append(f"Travelled: {round(travelled)} mm{trend} since Start (along the path; + "
+                 f"forward, − back){total}")
     if motion is not None and motion.uncommanded:
         lines.append(f"**⚠ Capsule moving while not propelled: "
                      f"{direction_text(motion.speed_mm_s)}**")
@@ -559,7 +580,8 @@ def _force_line(snap: Snapshot) -> str:
 
 def status_markdown(snap: Snapshot | None, recording: str | None = None, *,
                     loop: LoopReport | None = None, motion: MotionReport | None = None,
-                    roll: str | None = None, tube: str | None = None) -> str:
+                    roll: str | None = None, tube: str | None = None,
+                    path: PathPosition | None = None) -> str:
     """The status panel's text (Markdown). Contains ``Travelled: <n> mm`` (signed) and
     ``State: <STATE>``. ``loop``: the loop's health; ``motion``: the estimate's motion;
     ``roll``: the net-roll line (with its alarm gauge); ``tube``: progress along the
@@ -585,7 +607,7 @@ def status_markdown(snap: Snapshot | None, recording: str | None = None, *,
     cal = _calibration_line(snap)
     if cal is not None:
         lines.append(cal)
-    lines += _motion_lines(snap, motion)
+    lines += _motion_lines(snap, motion, path)
     if tube:
         lines.append(tube)
     lines.append(roll if roll is not None else

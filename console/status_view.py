@@ -15,10 +15,12 @@ from console.indicators import (
     UNCOMMANDED_SPEED_MM_S,
     LoopHealth,
     MotionWatch,
+    PathPosition,
     TwistAlarmLatch,
     direction_text,
     located,
     roll_gauge_html,
+    strip_readings_html,
     tube_progress_text,
 )
 from console.minimap import minimap_svg
@@ -40,12 +42,13 @@ class StatusView:
     def __init__(self, page: Page, source: SessionView, live: LiveSession | None, *,
                  safety: SafetyWatch,
                  loop_health: LoopHealth, motion: MotionWatch, twist: TwistAlarmLatch,
-                 clients: ClientRegistry, arbiter: ControlArbiter,
+                 path: PathPosition | None = None, clients: ClientRegistry, arbiter: ControlArbiter,
                  record: Callable[[str, dict], object], broadcast: Broadcast,
                  clock: Callable[[], float] = time.monotonic):
         self.page, self.source = page, source
         self.read_only, self.live = source.read_only, live
         self.safety, self.loop_health, self.motion, self.twist = safety, loop_health, motion, twist
+        self.path = PathPosition() if path is None else path
         self.clients, self.arbiter = clients, arbiter
         self._record, self._broadcast, self.clock = record, broadcast, clock
         self._end_told = False
@@ -71,12 +74,15 @@ class StatusView:
             roll = (f"Net roll: {snap.net_roll_turns:+.2f} turns (gauge under *Twist / net "
                     "roll*)" + ("" if twist_deg is None else
                                 f" · tube twist (sim) {twist_deg:+.0f}°"))
+        readings = strip_readings_html(snap, self.path, motion)
         for cid, ui in self.clients.all().items():
+            ui.control.show_readings(readings)
             if ui.auto is not None:
                 ui.auto.update(snap, self.arbiter.holds(cid))
         self.page.status.update(snap, recording, loop=loop, motion=motion, roll=roll,
                                 tube=tube_progress_text(None if snap is None else snap.truth,
-                                                        self.page.tube_length_m, motion))
+                                                        self.page.tube_length_m, motion),
+                                path=self.path)
         detail, extra = self.banner_lines(snap, loop, motion)
         self.page.state_banner.update(snap, detail=detail, loop_stopped=self.safety.loop_down,
                                       extra=tuple(extra),

@@ -347,6 +347,63 @@ def to_idle(session, page) -> None:
     wait_for(lambda: ctl.snapshot.state == ControllerState.IDLE, UI_S, "idle")
 
 
+#: the window sizes the console is used at (issue 26): a bedside laptop to a wall screen
+WINDOW_SIZES = ({"width": 1024, "height": 768}, {"width": 1400, "height": 900},
+                {"width": 1920, "height": 1080})
+
+
+#: in the page: scroll the right panel to fraction ``f`` of its range, then for each of
+#: the strip's buttons whether it lies wholly in the window and a click at its centre
+#: lands on it (no panel, toast or strip over it); and the panel's scroll range (px)
+STRIP_CHECK_JS = """([f, names]) => {
+  const find = (n) => [...document.querySelectorAll('button')].find(
+      (x) => x.textContent.trim() === n);
+  const v = find('Emergency stop').closest('.mantine-ScrollArea-viewport');
+  v.scrollTop = f * (v.scrollHeight - v.clientHeight);
+  const seen = names.map((n) => {
+    const r = find(n).getBoundingClientRect();
+    if (r.top < 0 || r.left < 0 || r.bottom > innerHeight || r.right > innerWidth) return false;
+    const hit = document.elementFromPoint((r.left + r.right) / 2, (r.top + r.bottom) / 2);
+    return !!hit && hit.closest('button') === find(n);
+  });
+  return [v.scrollHeight - v.clientHeight, seen];
+}"""
+STRIP_BUTTONS = ["Start", "Stop", "Emergency stop"]
+
+
+def test_the_safety_strip_never_scrolls_out_of_view(session, browser):
+    """Start, Stop and Emergency stop (and the strip's readings: position along the path,
+    speed, force, net roll, with units) stay in view at every scroll position of the right
+    panel at 1024×768, 1400×900 and 1920×1080; the strip cannot be folded away.
+    Screenshots: tests/artifacts/strip_<width>.png (scrolled to the bottom)."""
+    page = browser.new_context(viewport=WINDOW_SIZES[0]).new_page()
+    page.set_default_timeout(UI_MS)
+    page.goto(session.url)
+    page.get_by_text("Status", exact=True).wait_for(timeout=UI_MS)
+    for size in WINDOW_SIZES:  # (one page resized: a page load costs ≈ 10 s of CPU)
+        page.set_viewport_size(size)
+        page.wait_for_timeout(300)
+        strip = page.locator("#rrma-strip")
+        wait_for(lambda strip=strip: "Along the path" in (strip.text_content() or ""), UI_S,
+                 "the safety strip's readings")
+        text = strip.text_content() or ""
+        for label in ("Along the path", "mm since Start", "Speed", "Force on capsule (model)",
+                      "Net roll", "turns"):
+            assert label in text, (size, label, text)
+        for frac in (0.0, 0.25, 0.5, 0.75, 1.0):
+            room, seen = page.evaluate(STRIP_CHECK_JS, [frac, STRIP_BUTTONS])
+            assert room > 0, f"{size}: the right panel does not scroll; nothing is tested"
+            assert all(seen), (size, frac, dict(zip(STRIP_BUTTONS, seen, strict=True)))
+        # its header does not fold the strip away
+        page.get_by_text("Safety", exact=True).first.click(force=True)
+        page.wait_for_timeout(400)
+        assert all(page.evaluate(STRIP_CHECK_JS, [1.0, STRIP_BUTTONS])[1]), (size, "folded")
+        dismiss_notifications(page)
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / f"strip_{size['width']}.png"))
+    page.context.close()
+
+
 def _start_propelling(session, page, timeout: float = 60.0) -> None:
     from core.control_types import ControllerState
 

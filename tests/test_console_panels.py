@@ -274,7 +274,7 @@ def test_status_text_reports_the_snapshot():
     assert "PROPELLING" in text and "100.0 Hz" in text and "tick p99 1.50 ms" in text
     assert "In use: RRMA · θ_ar 90° · α 10° · β 0° · d 150 mm · 360 °/s" in text
     assert "residual 0.40 µT" in text and "σ 1.2 mm" in text
-    assert "2.50 mm/s" in text and "+0.25 turns" in text
+    assert "Capsule speed: +2.5 mm/s · forward 2.5 mm/s" in text and "+0.25 turns" in text
     assert "REC console-1.mcap" in text and "net roll above 3 turns" in text
     fp = float(np.dot(snap.forces.f_p, snap.heading)) * 1e3
     assert f"f_p {fp:+.1f}" in text
@@ -313,7 +313,7 @@ def test_backward_motion_is_negative_and_stale_numbers_are_blank():
     back = status_markdown(make_live_snapshot(travelled_m=-0.170, speed_m_s=-0.0625))
     assert "Travelled: -170 mm (backward)" in back and "BACKWARD 62.5 mm/s" in back
     paused = status_markdown(make_live_snapshot(state=ControllerState.PAUSED, speed_m_s=-0.0625))
-    assert "Capsule speed: — (not propelling)" in paused and "62.5" not in paused
+    assert "Capsule speed: — (not propelling, not moving)" in paused and "62.5" not in paused
     assert "Force at capsule (model, mN): — (not propelling)" in paused
     h = History(dt_s=0.1)
     for k, st in enumerate([ControllerState.PROPELLING] * 3 + [ControllerState.IDLE] * 2):
@@ -1073,9 +1073,8 @@ def test_progress_along_the_simulated_tube_and_the_minimap():
 
     truth = make_truth(s_m=0.1234, progress_fraction=0.62, finished=True)
     text = tube_progress_text(truth, 0.155, MotionReport(tube_since_start_mm=45.0))
-    assert text == ("Along the tube (sim): centre at 123 mm of 155 mm (62 % of the way to "
-                    "the end) · "
-                    "+45 mm along it since Start · **END OF TUBE reached**")
+    # no percentage beside the figures, no second distance since Start (PathPosition's)
+    assert text == "Along the tube (sim): centre at 123 mm of 155 mm · **END OF TUBE reached**"
     assert tube_progress_text(None, None, MotionReport()) is None
     trail = np.array([[0.0, 0.0, 0.05], [0.01, 0.002, 0.05], [0.02, 0.004, 0.05]])
     svg = minimap_svg(grid_positions(), tube_xy=trail, trail_xy=trail, capsule_xy=trail[-1],
@@ -1348,3 +1347,30 @@ def test_warnings_are_notified_once_per_code_not_per_text(console):
     old = make_live_snapshot(warnings=("holding: localization not ok for 5 ticks",
                                   "holding: localization not ok for 6 ticks"))
     assert len(set(warning_kinds(old))) == 1
+
+
+def test_the_one_position_figure_adds_up_over_starts_and_the_strip_shows_it():
+    """PathPosition: since Start is the controller's travelled; in all sums the Starts (the
+    controller counts from zero at each Start from IDLE); a new world starts afresh. The
+    strip's readings carry each figure with its unit, speed the same as Status's."""
+    from console.indicators import PathPosition, strip_readings_html
+
+    S = ControllerState
+    path = PathPosition()
+    for state, travelled in ((S.IDLE, 0.0), (S.ACQUIRING, 0.0), (S.PROPELLING, 0.020),
+                             (S.PAUSED, 0.031), (S.PROPELLING, 0.035), (S.IDLE, 0.035),
+                             (S.ACQUIRING, 0.0), (S.PROPELLING, -0.012)):
+        path.observe(make_live_snapshot(state=state, travelled_m=travelled))
+    assert path.since_start_mm == pytest.approx(-12.0)
+    assert path.since_session_mm == pytest.approx(23.0)
+    snap = make_live_snapshot(travelled_m=-0.012, speed_m_s=-0.0031, net_roll_alarm_turns=3.0)
+    html_text = strip_readings_html(snap, path, None)
+    assert "-12 mm since Start · +23 mm in all" in html_text
+    assert "-3.1 mm/s · BACKWARD 3.1 mm/s" in html_text and "#c92a2a" in html_text
+    assert "Capsule speed: -3.1 mm/s" in status_markdown(snap, path=path)
+    assert "+23 mm in all" in status_markdown(snap, path=path)
+    f = snap.forces
+    mag = float(np.linalg.norm(np.asarray(f.f_p) + np.asarray(f.f_l) + np.asarray(f.f_r))) * 1e3
+    assert f"{mag:.0f} mN" in html_text and "turns (alarm ±3)" in html_text
+    path.reset()
+    assert path.since_session_mm == 0.0 and path.since_start_mm == 0.0

@@ -371,6 +371,26 @@ def test_travelled_speed_and_heading_sign():
     assert snap.speed_m_s == pytest.approx(v, rel=0.25)
 
 
+def test_speed_is_continuous_below_the_travelled_quantum():
+    """A capsule at 0.5 mm/s: the snapshot's speed reads 0.5 mm/s at every tick once its
+    window has filled (of the unquantized path: the 2 mm quanta of ``travelled`` made it
+    read 0 and 1 mm/s by turns), while ``travelled`` still counts in quanta."""
+    c, arm, motor, array, loc = make()
+    loc.axis = np.array([1.0, 0.0, 0.0])
+    start_propelling(c)
+    v = 0.0005  # m/s along +x
+    speeds, travelled = [], set()
+    for k in range(1500):
+        loc.p = loc.p + np.array([v * PERIOD, 0.0, 0.0])
+        snap = c.tick()
+        if k >= 500:  # the window (2 s) and the position filter settled
+            speeds.append(snap.speed_m_s)
+            travelled.add(round(snap.travelled_m, 6))
+    assert min(speeds) == pytest.approx(v, rel=0.1) and max(speeds) == pytest.approx(v, rel=0.1)
+    steps = np.diff(sorted(travelled))
+    assert len(steps) >= 2 and steps.min() >= 0.99 * c.config.progress_step
+
+
 def test_heading_is_rate_limited():
     cfg = ControllerConfig(acquire_ok_ticks=3, approach_speed=0.5, arm_max_speed=0.5)
     c, arm, motor, array, loc = make(cfg)

@@ -285,7 +285,7 @@ class Progress:
         self.config = config
         self.travelled = 0.0  # m, in quanta of progress_step
         self.path = 0.0  # m, unquantized
-        self.speed = 0.0  # m/s, over speed_window
+        self.speed = 0.0  # m/s, of ``path`` over speed_window
         self.net_roll = 0.0  # turns
         self.stuck_ref = ProgressMark(0.0, 0.0)  # where the stuck rule counts from
         self._anchor: np.ndarray | None = None  # m, where the current quantum started
@@ -340,12 +340,15 @@ class Progress:
         self._update_roll(np.asarray(moment_dir, float), a)
 
     def _update_speed(self, t: float) -> None:
+        """The speed over ``speed_window``: of the unquantized ``path`` (the low-pass
+        filtered position's steps along the heading), not of ``travelled`` — its 2 mm
+        quanta made a 0.5 mm/s capsule read 0 and 1 mm/s by turns (issue 26)."""
         hist = self._hist
-        hist.append(ProgressMark(t, self.travelled))
+        hist.append(ProgressMark(t, self.path))
         while hist and hist[0].t < t - self.config.speed_window:
             hist.popleft()
         t_old, s_old = hist[0].t, hist[0].travelled
-        self.speed = (self.travelled - s_old) / (t - t_old) if t > t_old else 0.0
+        self.speed = (self.path - s_old) / (t - t_old) if t > t_old else 0.0
 
     def _update_roll(self, m: np.ndarray, h: np.ndarray) -> None:
         """Net roll: the moment's angle about the heading, unwrapped tick to tick."""
