@@ -42,6 +42,8 @@ import viser
 
 from console import foxglove_live  # --foxglove (console/foxglove_live.py)
 from console.access import AccessPolicy, GuardedServer, console_urls, guard_gui_updates
+from console.alarm_view import AlarmPanel
+from console.alarms import AlarmManager
 from console.camera import CameraDirector
 from console.clients import ClientRegistry, ClientUI, notify
 from console.indicators import LoopHealth, MotionWatch, PathPosition, TwistAlarmLatch
@@ -59,7 +61,7 @@ from console.panels import (
     params_close,
 )
 from console.replay import ReplayFeed
-from console.safety import TOAST_S, SafetyWatch
+from console.safety import SafetyWatch
 from console.status_view import StatusView
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
 from core.controller.config import NET_ROLL_ACTIONS
@@ -135,13 +137,19 @@ class Console:
         self.arbiter = ControlArbiter()
         self._clients = ClientRegistry()
         self.access = OperatorAccess(self.source, self._clients, self.arbiter, self._record)
+        #: the latched alarms (console.alarms), each event logged and recorded
+        self.alarms = AlarmManager(on_event=self._alarm_event)
         self.actions = OperatorActions(
             self.source, self.live, self._clients, self.arbiter, self.twist,
             record=self._record, on_reset=self._display_reset,
-            on_acknowledged=lambda: self.status_view.refresh(self.source.snapshot))
+            on_acknowledged=lambda: self.status_view.refresh(self.source.snapshot),
+            alarms=self.alarms)
         self.page = build_page(server, sensor_positions, tube, arm_base,
                                read_only=self.read_only,
                                on_acknowledge_twist=self.actions.acknowledge_twist)
+        self.alarm_panel = AlarmPanel(server.gui, self.alarms, self.actions.acknowledge_alarms,
+                                      order=7.0, on_unwind=self.actions.unwind,
+                                      on_rrma=self.actions.switch_to_rrma)
         self.scene, self.plots, self.status = self.page.scene, self.page.plots, self.page.status
         self.alerts, self.state_banner = self.page.alerts, self.page.state_banner
         self.camera = CameraDirector(self.scene, self._clients)
@@ -151,8 +159,9 @@ class Console:
         self.status_view = StatusView(
             self.page, self.source, self.live, safety=self.safety,
             loop_health=self.loop_health, motion=self.motion, twist=self.twist,
-            path=self.path, clients=self._clients, arbiter=self.arbiter, record=self._record,
-            broadcast=self._clients.broadcast)
+            path=self.path, alarms=self.alarms, clients=self._clients, arbiter=self.arbiter,
+            record=self._record, broadcast=self._clients.broadcast)
+        self.status_view.alarm_panel = self.alarm_panel
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._steps = 0
@@ -338,10 +347,16 @@ class Console:
         self.path.reset()
         self.plots.history.clear()
 
+    def _alarm_event(self, ev) -> None:
+        """An alarm raised, ended or acknowledged (console.alarms): a log line and an
+        ``alarm`` event in the recording."""
+        (log.warning if ev.kind == "raised" and ev.priority == "HIGH" else log.info)(
+            "rrma-console: alarm %s: %s %s (%s)", ev.kind, ev.priority, ev.text, ev.who or "-")
+        self._record("alarm", ev.as_dict())
+
     def _twist_raised(self) -> None:
         text = self.twist.text
-        log.warning("rrma-console: %s", text)
-        self._clients.broadcast("Twist alarm", text, "red", close_s=TOAST_S)
+        log.warning("rrma-console: %s", text)  # (its toast: the alarm's, console.alarms)
         self._record("console", {"note": "twist alarm raised", "text": text})
 
     def _sync_watchers(self, params: OperatorParams) -> None:

@@ -57,10 +57,10 @@ BANNER_PX = 12 + 2 * TEXT_LINE_PX + ALARM_LINES * EXTRA_LINE_PX
 
 def alarm_lines(extra: tuple[str, ...], n: int = ALARM_LINES) -> list[str]:
     """The banner's ``n`` alarm lines ("" where none): the first n − 1 alarms, then the
-    next one, or with more "(+k more: see Status)" and the rest after it."""
+    next one, or with more "(+k more, see Alarms)" and the rest after it."""
     out = list(extra[:n])
     if len(extra) > n:
-        out[-1] = f"(+{len(extra) - n + 1} more, see Status) " + " · ".join(extra[n - 1:])
+        out[-1] = f"(+{len(extra) - n + 1} more, see Alarms) " + " · ".join(extra[n - 1:])
     return out + [""] * (n - len(out))
 
 #: loop health thresholds: degraded when the true rate is below this fraction of the
@@ -89,7 +89,7 @@ def state_look(snap: Snapshot | None, loop_stopped: bool = False) -> tuple[str, 
 
 def state_banner_html(snap: Snapshot | None, *, detail: str = "",
                       loop_stopped: bool = False, extra: tuple[str, ...] = (),
-                      action: str | None = None) -> str:
+                      action: str | None = None, urgent: int = 0) -> str:
     """The banner: a strip fixed across the top of the page (id ``rrma-state``, with
     ``data-state`` = the title), the state in large letters, then the reason, ``detail``
     (e.g. the direction of motion), the next action and ``extra`` lines (alarms)."""
@@ -101,10 +101,14 @@ def state_banner_html(snap: Snapshot | None, *, detail: str = "",
     # one line each, cut with "…" when the window is narrow (the full text is in the status
     # panel and the line's tooltip): the strip's height is then exactly known
     one = "white-space:nowrap;overflow:hidden;text-overflow:ellipsis;"
+    # the first ``urgent`` lines (unacknowledged high-priority clinical alarms) flash red
+    flash = ("background:#c92a2a;animation:rrma-flash 1s steps(1) infinite;padding:0 6px;"
+             "border-radius:3px;")
     extra_html = "".join(
         f'<div title="{html.escape(e)}" style="{one}font-size:13px;font-weight:700;'
-        f'line-height:{EXTRA_LINE_PX}px;">{"⚠ " if e else ""}{html.escape(e)}&nbsp;</div>'
-        for e in alarm_lines(extra))
+        f'line-height:{EXTRA_LINE_PX}px;{flash if i < urgent and e else ""}">'
+        f'{"⚠ " if e else ""}{html.escape(e)}&nbsp;</div>'
+        for i, e in enumerate(alarm_lines(extra)))
     height = BANNER_PX
     stripes = ("background-image:repeating-linear-gradient(45deg,transparent 0 14px,"
                "rgba(255,255,255,0.10) 14px 28px);" if title in ("EMERGENCY STOP", "FAULT",
@@ -124,6 +128,7 @@ def state_banner_html(snap: Snapshot | None, *, detail: str = "",
         # the docked panels start below the strip
         f"<style>#root > div {{ padding-top:{height}px; box-sizing:border-box; }}"
         f"{SAFETY_STRIP_CSS}"
+        "@keyframes rrma-flash{0%{filter:none;}50%{filter:brightness(1.5);}}"
         # viser leaves the number box beside a disabled slider editable: make it look and
         # act disabled (the server refuses a watcher's value anyway)
         "div:has(> .mantine-Slider-root[data-disabled]) input.mantine-NumberInput-input"
@@ -141,9 +146,9 @@ class StateBanner:
         self.gui_html = gui.add_html(state_banner_html(None), order=order)
 
     def update(self, snap: Snapshot | None, *, detail: str = "", loop_stopped: bool = False,
-               extra: tuple[str, ...] = (), action: str | None = None) -> str:
+               extra: tuple[str, ...] = (), action: str | None = None, urgent: int = 0) -> str:
         text = state_banner_html(snap, detail=detail, loop_stopped=loop_stopped, extra=extra,
-                                 action=action)
+                                 action=action, urgent=urgent)
         if text != self._content:
             self._content = text
             self.gui_html.content = text
@@ -464,10 +469,12 @@ class TwistAlarmLatch:
 
     def __init__(self) -> None:
         self.raised = False
+        self.active = False  # the alarm's condition at the last observed snapshot
         self.peak = 0.0
         self.phase = ""
         self.action = ""
         self.alarm = math.nan
+        self._acked_while_active = False
 
     def observe(self, snap: Snapshot | None) -> bool:
         if snap is None:
@@ -475,7 +482,15 @@ class TwistAlarmLatch:
         alarm = _num(snap.net_roll_alarm_turns)
         over = math.isfinite(alarm) and abs(snap.net_roll_turns) > alarm
         active = over or snap.twist_alarm in ("pause", "unwinding", "braking")
+        self.active = active
         if not active:
+            self._acked_while_active = False
+            return False
+        if self._acked_while_active:  # acknowledged: not raised again until it has ended
+            if abs(snap.net_roll_turns) > abs(self.peak):
+                self.peak = snap.net_roll_turns
+            if snap.twist_alarm:
+                self.phase = snap.twist_alarm
             return False
         new = not self.raised
         self.raised, self.alarm, self.action = True, alarm, snap.twist_alarm_action or ""
@@ -486,9 +501,19 @@ class TwistAlarmLatch:
         return new
 
     def acknowledge(self) -> None:
+        """The operator has seen it: its box goes; while its condition lasts it is not
+        raised (nor toasted) again — console.alarms keeps it listed as acknowledged."""
         self.raised = False
-        self.peak = 0.0
-        self.phase = ""
+        self._acked_while_active = self.active
+        if not self.active:
+            self.peak = 0.0
+            self.phase = ""
+
+    @property
+    def summary(self) -> str:
+        """The alarm in one line, for console.alarms: the largest net roll, what is done."""
+        what = PHASE_TEXT.get(self.phase, ACTION_TEXT.get(self.action, ""))
+        return f"net roll reached {self.peak:+.1f} turns (alarm ±{self.alarm:g}) — {what}"
 
     @property
     def text(self) -> str:

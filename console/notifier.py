@@ -16,6 +16,9 @@ from console.warning_text import warning_texts
 from core.control_types import ControllerState, Snapshot
 
 WARNING_REPEAT_S = 30.0  # s: a recurring kind of warning is notified at most this often
+#: the warning codes that are routine decisions, toasted as information (blue), not as a
+#: warning (issue 26: every Auto decision was a yellow Warning every ≈ 10 s)
+INFORMATION_CODES = frozenset({"auto"})
 _NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?")
 
 #: (title, body, color, close_s): a toast to every page (console.clients.ClientRegistry)
@@ -70,6 +73,9 @@ class Notifier:
             if kind in self._last_warnings:
                 continue
             if now - self._warned_at.get(kind, -math.inf) >= WARNING_REPEAT_S:
-                self._broadcast("Warning", text, "yellow", 8.0)
+                if kind in INFORMATION_CODES:  # a routine decision: information
+                    self._broadcast("Auto", text, "blue", 5.0)
+                else:
+                    self._broadcast("Warning", text, "yellow", 8.0)
                 self._warned_at[kind] = now
         self._last_warnings = frozenset(kinds)

@@ -8,10 +8,12 @@ import logging
 import threading
 from collections.abc import Callable
 
+from console.alarms import AlarmManager
 from console.clients import ClientRegistry
 from console.indicators import TwistAlarmLatch
 from console.panels import ControlArbiter, client_label
-from core.control_types import ControllerState
+from core.control_types import Command, CommandKind, ControllerState
+from core.schedules import Mode
 from core.session import LiveSession, SessionView
 
 log = logging.getLogger(__name__)
@@ -31,9 +33,11 @@ class OperatorActions:
     def __init__(self, source: SessionView, live: LiveSession | None, clients: ClientRegistry,
                  arbiter: ControlArbiter, twist: TwistAlarmLatch, *,
                  record: Callable[[str, dict], object],
-                 on_reset: Callable[[], object], on_acknowledged: Callable[[], object]):
+                 on_reset: Callable[[], object], on_acknowledged: Callable[[], object],
+                 alarms: AlarmManager | None = None):
         self.source, self.live, self.clients, self.arbiter = source, live, clients, arbiter
         self.twist = twist
+        self.alarms = AlarmManager() if alarms is None else alarms
         self._record, self._on_reset, self._on_acknowledged = record, on_reset, on_acknowledged
         self._resetting = threading.Lock()
 
@@ -60,6 +64,7 @@ class OperatorActions:
             try:
                 live.reset_world()
                 self.twist.acknowledge()
+                self.alarms.reset()
                 self._on_reset()
                 self.clients.broadcast("Reset world", "A fresh world: the capsule is back at "
                                        "the start.", "green", close_s=6)
@@ -84,4 +89,48 @@ class OperatorActions:
         self._record("console", {"note": "twist alarm acknowledged", "client": name,
                                  "text": self.twist.text})
         self.twist.acknowledge()
+        self.alarms.acknowledge(name, ["twist"])
+        self._on_acknowledged()
+
+    def _holder_command(self, client_id: int | None, what: str, cmd: Command) -> bool:
+        """Submit ``cmd`` for the operator in control (``client_id`` None: local); a page
+        that does not hold control (or a replay) is told why not."""
+        if self.live is None or client_id is not None and not self.arbiter.holds(client_id):
+            self.clients.tell(client_id, f"Not {what}", "Only the operator in control can "
+                              f"{what} (a replay: nothing to command).", color="yellow",
+                              close_s=6)
+            return False
+        try:
+            self.live.submit(cmd)
+        except ValueError as e:
+            self.clients.tell(client_id, f"Not {what}", str(e), color="yellow", close_s=6)
+            return False
+        return True
+
+    def unwind(self, client_id: int | None) -> bool:
+        """The twist alarm's Unwind now (core.control_types.CommandKind.UNWIND)."""
+        name = "local" if client_id is None else client_label(client_id)
+        return self._holder_command(client_id, "unwound",
+                                    Command(CommandKind.UNWIND, {}, client=name))
+
+    def switch_to_rrma(self, client_id: int | None) -> bool:
+        """The twist alarm's Switch to RRMA (the mode that does not wind the bowel up)."""
+        name = "local" if client_id is None else client_label(client_id)
+        return self._holder_command(client_id, "switched", Command(
+            CommandKind.SET_PARAMS, {"mode": Mode.RRMA}, client=name))
+
+    def acknowledge_alarms(self, client_id: int | None) -> None:
+        """Acknowledge every alarm shown (console.alarms): the operator in control only
+        (``client_id`` None: the local operator). Ended alarms go; ongoing ones stay,
+        marked acknowledged, until they end."""
+        if self.source.read_only or not self.arbiter.holds(client_id) and client_id is not None:
+            why = ("A replay's alarms are the recording's: nothing to acknowledge."
+                   if self.source.read_only else
+                   "Only the operator in control can acknowledge alarms.")
+            self.clients.tell(client_id, "Not acknowledged", why, color="yellow", close_s=6)
+            return
+        name = "local" if client_id is None else client_label(client_id)
+        if self.alarms.get("twist") is not None:
+            self.twist.acknowledge()
+        self.alarms.acknowledge(name)
         self._on_acknowledged()

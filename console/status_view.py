@@ -10,6 +10,8 @@ import math
 import time
 from collections.abc import Callable
 
+from console.alarm_view import AlarmPanel
+from console.alarms import AlarmManager, Condition, banner_line
 from console.clients import ClientRegistry
 from console.indicators import (
     UNCOMMANDED_SPEED_MM_S,
@@ -20,6 +22,7 @@ from console.indicators import (
     direction_text,
     located,
     roll_gauge_html,
+    signed_mm,
     strip_readings_html,
     tube_progress_text,
 )
@@ -42,13 +45,17 @@ class StatusView:
     def __init__(self, page: Page, source: SessionView, live: LiveSession | None, *,
                  safety: SafetyWatch,
                  loop_health: LoopHealth, motion: MotionWatch, twist: TwistAlarmLatch,
-                 path: PathPosition | None = None, clients: ClientRegistry, arbiter: ControlArbiter,
+                 path: PathPosition | None = None, alarms: AlarmManager | None = None,
+                 clients: ClientRegistry, arbiter: ControlArbiter,
                  record: Callable[[str, dict], object], broadcast: Broadcast,
                  clock: Callable[[], float] = time.monotonic):
         self.page, self.source = page, source
         self.read_only, self.live = source.read_only, live
         self.safety, self.loop_health, self.motion, self.twist = safety, loop_health, motion, twist
         self.path = PathPosition() if path is None else path
+        self.alarms = AlarmManager() if alarms is None else alarms
+        #: console.alarm_view.AlarmPanel, set by the Console
+        self.alarm_panel: AlarmPanel | None = None
         self.clients, self.arbiter = clients, arbiter
         self._record, self._broadcast, self.clock = record, broadcast, clock
         self._end_told = False
@@ -84,9 +91,12 @@ class StatusView:
                                                         self.page.tube_length_m, motion),
                                 path=self.path)
         detail, extra = self.banner_lines(snap, loop, motion)
+        if self.alarm_panel is not None:
+            self.alarm_panel.update()
         self.page.state_banner.update(snap, detail=detail, loop_stopped=self.safety.loop_down,
                                       extra=tuple(extra),
-                                      action=REPLAY_ACTION if self.read_only else None)
+                                      action=REPLAY_ACTION if self.read_only else None,
+                                      urgent=len(self.alarms.unacknowledged_high))
 
     def _loop_stats(self) -> dict | None:
         if self.live is None:
@@ -97,35 +107,56 @@ class StatusView:
             log.debug("loop statistics unavailable", exc_info=True)
             return None
 
-    def banner_lines(self, snap: Snapshot | None, loop, motion) -> tuple[str, list[str]]:
-        """The banner's detail (mode and direction of motion while propelling) and its
-        alarm lines (module doc)."""
-        extra: list[str] = []
+    def conditions(self, snap: Snapshot | None, loop, motion) -> dict[str, Condition]:
+        """The alarm conditions present now (console.alarms.SPECS' codes), each with its
+        live text and engineering detail."""
+        out: dict[str, Condition] = {}
         lost = self.lost_text(snap)
         if lost:
-            extra.append(lost)
+            out["lost"] = Condition(lost, "the localizer's estimate has no finite position")
         if self.safety.recording_failed:
-            extra.append("RECORDING FAILED: this session is not being recorded")
+            out["recording"] = Condition("this session is not being recorded",
+                                         str(self.source.recording().error or ""))
         end = self.end_of_tube(snap)
         if end:
-            extra.append(end)
-        if self.twist.raised:
-            extra.append(self.twist.text)
+            out["end_of_tube"] = Condition(end)
+        if self.twist.raised or self.twist.active:
+            out["twist"] = Condition(self.twist.summary, f"twist alarm phase "
+                                     f"{self.twist.phase or '—'}, action "
+                                     f"{self.twist.action or '—'}")
         if loop is not None and loop.degraded:
-            extra.append("Loop degraded: " + "; ".join(loop.degraded))
-        detail = "REPLAY of a recording (read-only)" if self.read_only else ""
+            out["loop"] = Condition("; ".join(loop.degraded), loop.text())
+        if snap is not None and ControllerState(snap.state) == ControllerState.FAULT:
+            out["fault"] = Condition(snap.reason or "a device stopped answering",
+                                     "; ".join(snap.faults))
         propelling = snap is not None and ControllerState(snap.state) == \
             ControllerState.PROPELLING
         if propelling and not self.read_only:
             assert snap is not None
             v = snap.speed_m_s * 1e3
-            detail = f"{snap.params.mode} · {direction_text(v)}"
             if v < -UNCOMMANDED_SPEED_MM_S:
-                extra.append(f"Capsule moving BACKWARD {-v:.1f} mm/s, against the heading: "
-                             "Stop if this is not intended")
+                out["backward"] = Condition(
+                    f"{-v:.1f} mm/s against the heading; "
+                    f"{signed_mm(self.path.since_start_mm)} mm along the path since Start",
+                    "speed of the filtered path over the controller's speed window")
         elif motion.uncommanded:
-            extra.append("Capsule moving while not propelled: "
-                         + direction_text(motion.speed_mm_s))
+            out["uncommanded"] = Condition(direction_text(motion.speed_mm_s),
+                                           "speed of the estimates over the last 2 s")
+        return out
+
+    def banner_lines(self, snap: Snapshot | None, loop, motion) -> tuple[str, list[str]]:
+        """The banner's detail (mode and direction of motion while propelling) and its
+        alarm lines: the latched alarms, most urgent first (console.alarms; a technical
+        one never before a clinical one)."""
+        events = self.alarms.update(self.conditions(snap, loop, motion))
+        for ev in events:
+            if ev.kind == "raised" and ev.priority == "HIGH" and ev.clinical:
+                self._broadcast("Alarm", ev.text, "red", TOAST_S)
+        extra = [banner_line(a) for a in self.alarms.alarms]
+        detail = "REPLAY of a recording (read-only)" if self.read_only else ""
+        if snap is not None and ControllerState(snap.state) == ControllerState.PROPELLING \
+                and not self.read_only:
+            detail = f"{snap.params.mode} · {direction_text(snap.speed_m_s * 1e3)}"
         return detail, extra
 
     def lost_text(self, snap: Snapshot | None) -> str | None:

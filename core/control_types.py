@@ -138,6 +138,10 @@ class CommandKind(StrEnum):
     #: ``{"freeze": [names], "unfreeze": [names], "ranges": {name: [lo, hi] (SI)}}``; a
     #: frozen parameter stays as set, a range narrows the operator limits Auto may use
     AUTOPILOT = "autopilot"
+    #: the operator asks the twist alarm to unwind now (PROPELLING or PAUSED; whatever
+    #: its configured action): the actuator turns back until |net roll| ≤ the unwind
+    #: level, then the mode's schedule goes on (core.controller.alarms)
+    UNWIND = "unwind"
 
 
 @dataclass(frozen=True)

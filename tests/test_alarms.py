@@ -166,3 +166,38 @@ def test_the_controller_unwinds_a_capsule_that_follows_the_field():
     k = phases.index("braking")
     assert max(rolls[:k]) > 1.0 and abs(rolls[k]) <= 0.25 + 0.05
     assert phases[-1] in ("", "unwinding")  # back to the mode (and round again)
+
+
+def test_the_operator_unwinds_a_paused_alarm_from_the_page():
+    """``pause`` action: the alarm pauses; the operator's UNWIND command resumes with the
+    actuator turned back until |net roll| ≤ the unwind level (a capsule that follows the
+    field), then the mode goes on; UNWIND while IDLE is refused with a warning."""
+    from core.control_types import Command, CommandKind, ControllerState
+
+    c, motor, loc = _controller("pause")
+    deg0 = motor.deg
+    snap = None
+    for _ in range(600):
+        loc.roll = math.radians(motor.deg - deg0)
+        snap = c.tick()
+        if snap.state == ControllerState.PAUSED:
+            break
+    assert snap.state == ControllerState.PAUSED and snap.net_roll_turns > 1.0
+    c.submit(Command(CommandKind.UNWIND, client="test"))
+    phases, rolls = [], []
+    for _ in range(1500):
+        loc.roll = math.radians(motor.deg - deg0)
+        snap = c.tick()
+        phases.append(snap.twist_alarm)
+        rolls.append(snap.net_roll_turns)
+        if snap.twist_alarm == "" and "braking" in phases:
+            break
+    assert snap.state == ControllerState.PROPELLING, snap.reason
+    assert "unwinding" in phases and "braking" in phases
+    assert abs(rolls[phases.index("braking")]) <= 0.25 + 0.05
+    c.submit(Command(CommandKind.STOP, client="test"))
+    c.tick()
+    c.submit(Command(CommandKind.UNWIND, client="test"))
+    snap = c.tick()
+    assert snap.state == ControllerState.IDLE
+    assert "command_ignored" in snap.warning_codes

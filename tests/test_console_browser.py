@@ -656,7 +656,8 @@ def test_the_banner_shows_every_state_with_its_reason_and_next_action(session, b
     wait_banner(page, "PAUSED")  # (or paused already: stuck at the end of the tube)
     wait_for(lambda: ctl.snapshot.reason in banner.inner_text(), UI_S, "the reason")
     assert "Start to resume" in banner.inner_text()
-    assert "Capsule speed: — (not propelling)" in page.inner_text("body")
+    # (the estimates' own motion while not propelled: the page's one speed figure)
+    assert re.search(r"Capsule speed: [^\n]*not propell", page.inner_text("body"))
     shot(page, "state_paused")
     page.get_by_role("button", name="Emergency stop", exact=True).click()
     wait_banner(page, "EMERGENCY STOP")
@@ -813,8 +814,12 @@ def test_backward_motion_is_shown_as_negative(browser):
     try:
         wait_for(lambda: travelled_mm(page) == -170, UI_S, "Travelled: -170 mm")
         body = page.inner_text("body")
-        assert "(backward)" in body and "Capsule speed: -62.50 mm/s · BACKWARD 62.5 mm/s" in body
+        assert "(backward)" in body and "Capsule speed: -62.5 mm/s · BACKWARD 62.5 mm/s" in body
         assert "BACKWARD 62.5 mm/s" in page.locator("#rrma-state").inner_text()
+        # a clinical high-priority alarm: in the banner (flashing) and the Alarms panel
+        wait_for(lambda: "HIGH · Capsule sliding BACKWARD" in page.locator(
+            "#rrma-state").inner_text(), UI_S, "the backward alarm in the banner")
+        assert page.locator('.rrma-alarm[data-code="backward"]').count() == 1
         shot(page, "backward")
     finally:
         page.context.close()
@@ -856,7 +861,7 @@ def test_the_twist_alarm_stays_until_acknowledged(browser):
     a red box and the banner say what was done, and they stay after the roll is back,
     until the operator in control acknowledges."""
     _require_chromium()
-    from core.control_types import ControllerState
+    from core.control_types import CommandKind, ControllerState
 
     src, con, server, page = _scripted_console(
         browser, net_roll_turns=1.0, net_roll_alarm_turns=3.0, twist_alarm_action="pause")
@@ -869,16 +874,32 @@ def test_the_twist_alarm_stays_until_acknowledged(browser):
         alarm = page.locator("#rrma-twist-alarm")
         alarm.wait_for(timeout=UI_MS)  # (software WebGL under load: the page is slow)
         assert "+3.4 turns" in alarm.inner_text() and "PAUSED" in alarm.inner_text()
-        wait_for(lambda: "TWIST ALARM" in page.locator("#rrma-state").inner_text(), UI_S,
+        wait_for(lambda: "Twist alarm" in page.locator("#rrma-state").inner_text(), UI_S,
                  "the alarm in the banner")
+        assert page.locator('.rrma-alarm[data-code="twist"]').count() == 1
+        # the ways forward, on the page: Unwind now and Switch to RRMA
+        page.get_by_role("button", name="Unwind now").wait_for(timeout=UI_MS)
         shot(page, "twist_alarm")
+        page.get_by_role("button", name="Switch to RRMA").click()
+        wait_for(lambda: any(c.kind == CommandKind.SET_PARAMS and c.params == {"mode": "RRMA"}
+                             for c in src.commands), UI_S, "the switch to RRMA")
+        page.get_by_role("button", name="Unwind now").click()
+        wait_for(lambda: any(c.kind == CommandKind.UNWIND for c in src.commands), UI_S,
+                 "the unwind command")
         src.set(net_roll_turns=0.5, twist_alarm="", state=ControllerState.PROPELLING,
                 reason="")
         page.wait_for_timeout(1500)
         assert alarm.is_visible()  # still there: not acknowledged
         page.get_by_role("button", name="Acknowledge twist alarm").click()
         alarm.wait_for(state="hidden", timeout=UI_MS)
-        assert "TWIST ALARM" not in page.locator("#rrma-state").inner_text()
+        # acknowledged and ended: it leaves the banner and the Alarms panel, and stays in
+        # the log
+        wait_for(lambda: "Twist alarm" not in page.locator("#rrma-state").inner_text(), UI_S,
+                 "the acknowledged alarm to leave the banner")
+        page.locator('.rrma-alarm[data-code="twist"]').wait_for(state="detached",
+                                                                 timeout=UI_MS)
+        kinds = [e.kind for e in con.alarms.log if e.code == "twist"]
+        assert kinds[0] == "raised" and sorted(kinds[1:]) == ["acknowledged", "ended"]
     finally:
         page.context.close()
         con.stop()

@@ -1132,11 +1132,24 @@ def test_the_console_shows_a_lost_capsule_as_lost(server):
     assert "Localization: **LOST**" in con.status.gui_text.content
     assert "LOCALIZATION LOST for" in con.state_banner._content
     assert "nan" not in con.page.minimap.content.lower()
-    ctl.snapshot = snap  # found again: the line goes
+    assert 'data-code="lost" data-priority="HIGH"' in con.alarm_panel.gui_list.content
+    assert "rrma-flash" in con.state_banner._content  # high priority, unacknowledged
+    ctl.snapshot = snap  # found again: the alarm stays latched, marked ended
+    for _ in range(STATUS_EVERY_STEPS):
+        con.step()
+    assert "HIGH (ended) · Capsule not located" in con.state_banner._content
+    assert "Localization: **good**" in con.status.gui_text.content
+    con.actions.acknowledge_alarms(None)  # acknowledged (and ended): it goes
     for _ in range(STATUS_EVERY_STEPS):
         con.step()
     assert "LOCALIZATION LOST" not in con.state_banner._content
-    assert "Localization: **good**" in con.status.gui_text.content
+    assert "No alarms." in con.alarm_panel.gui_list.content
+    assert [e.kind for e in con.alarms.log] == ["raised", "ended", "acknowledged"]
+    recorded = [d for k, d in ctl.events if k == "alarm"]  # the recording's event log
+    assert [(d["event"], d["code"], d["priority"], d["category"]) for d in recorded] == [
+        ("raised", "lost", "HIGH", "clinical"), ("ended", "lost", "HIGH", "clinical"),
+        ("acknowledged", "lost", "HIGH", "clinical")]
+    assert recorded[2]["who"] == "local"
 
 
 def test_the_twist_stripe_turns_by_the_tubes_twist_at_the_capsule_and_not_beyond_its_span():
@@ -1216,7 +1229,7 @@ def test_the_banner_keeps_its_height_whatever_the_alarms():
         heights.add(re.search(r"height:(\d+)px", text).group(1))
     assert heights == {str(BANNER_PX)}
     assert alarm_lines(()) == ["", ""] and alarm_lines(("a",)) == ["a", ""]
-    assert alarm_lines(("a", "b", "c")) == ["a", "(+2 more, see Status) b · c"]
+    assert alarm_lines(("a", "b", "c")) == ["a", "(+2 more, see Alarms) b · c"]
 
 
 # ---------------------------------------------------------------------------
@@ -1332,10 +1345,12 @@ def test_warnings_are_notified_once_per_code_not_per_text(console):
                                    "magnet height limited to 100 mm above the bed"),
                          warning_codes=("auto", "auto", "height_limited"))
     con.notifier.new(snap)
-    warned = [b for t, b in client.notifications if t == "Warning"]
+    warned = [b for t, b in client.notifications if t in ("Warning", "Auto")]
     assert warned == ["Auto: d 150 → 140 mm", "magnet height limited to 100 mm above the bed"]
+    # Auto's routine decision is information (a blue "Auto" toast), not a warning
+    assert [b for t, b in client.notifications if t == "Warning"] == [warned[1]]
     con.notifier.new(replace(snap, warnings=("Auto: d 140 → 130 mm",), warning_codes=("auto",)))
-    assert len([t for t, _ in client.notifications if t == "Warning"]) == 2  # persists
+    assert len([t for t, _ in client.notifications if t in ("Warning", "Auto")]) == 2
     # worded by the console from the fields (SI → mm), the controller's line without them
     worded = make_live_snapshot(
         warnings=("magnet height limited to 0.100 m above the bed",

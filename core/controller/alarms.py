@@ -108,6 +108,9 @@ class TwistAlarm:
         self.unwind_to = min(float(config.net_roll_unwind_to), self.threshold)
         self.status = ""
         self._pause_level = self.threshold
+        #: the operator asked to unwind (request_unwind): this alarm unwinds once, to
+        #: unwind_to, whatever its configured action
+        self._manual = False
         self._unwinder: UnwindSchedule | None = None
         self._probe: _DirectionCheck | None = None
         self._started_at = 0.0  # |roll| when the unwinding started
@@ -132,7 +135,9 @@ class TwistAlarm:
                                 f"±{self.unwind_to:.1f}")
             out.fields.append({"net_roll_turns": float(roll), "alarm_turns": self.threshold,
                                "unwinding": not over, "unwind_to_turns": self.unwind_to})
-        if self.action == "warn":
+        if self._manual or self._unwinder is not None and self.action != "unwind":
+            self._unwind_step(t, roll, drive, params, out)
+        elif self.action == "warn":
             self.status = "warn" if over else ""
         elif self.action == "pause":
             self._pause_step(roll, out)
@@ -154,9 +159,14 @@ class TwistAlarm:
                      out: AlarmStep) -> None:
         u = self._unwinder
         if u is None:
-            if abs(roll) > self.threshold and drive.schedule is not None:
+            level = self.unwind_to if self._manual else self.threshold
+            if abs(roll) > level and drive.schedule is not None:
                 self._start_unwind(t, roll, drive, params)
-            else:
+                self._manual = False  # (this unwinding is the one asked for)
+            elif self._manual and abs(roll) <= level:
+                self._manual = False  # nothing to unwind
+                self.status = ""
+            elif not self._manual:
                 self.status = ""
             return
         if u.braking:
@@ -179,6 +189,13 @@ class TwistAlarm:
             drive.schedule = None
             self._end_unwind()
             self.status = "pause"
+
+    def request_unwind(self) -> None:
+        """The operator asks to unwind now (CommandKind.UNWIND): from the next propelling
+        tick the actuator turns back until |net roll| ≤ ``unwind_to`` (module doc), then the
+        mode's schedule goes on — with any configured action."""
+        if self._unwinder is None:
+            self._manual = True
 
     def _start_unwind(self, t: float, roll: float, drive, params: ScheduleParams) -> None:
         s = drive.schedule

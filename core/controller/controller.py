@@ -433,6 +433,14 @@ class Controller:
                 self._track.heading.restart(gate=False)
             self._track.progress.mark(self._t)
             self._enter_propelling()
+        elif k == CommandKind.UNWIND and s in (S.PROPELLING, S.PAUSED):
+            self._twist.request_unwind()
+            if s == S.PAUSED:
+                self._track.progress.mark(self._t)
+                self._enter_propelling()
+        elif k == CommandKind.UNWIND:
+            self._warnings.add("command_ignored", f"{k} ignored: nothing turns in {s}",
+                               command=str(k), state=str(s))
         elif k == CommandKind.STOP and s in _ACTIVE:
             self._hold_devices()
             self._set_state(S.IDLE, f"stopped by {client}")

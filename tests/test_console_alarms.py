@@ -1,0 +1,155 @@
+"""Managed alarms (console.alarms, console.alarm_view; issue 26): latching until
+acknowledged, IEC 60601-1-8's ordering (clinical before technical, then priority), the
+log and its recording, the twist alarm's acknowledgement, the high-priority sound."""
+
+from __future__ import annotations
+
+import io
+import wave
+
+import numpy as np
+import pytest
+from conftest import make_live_snapshot
+
+from console.alarms import SPECS, AlarmManager, Condition, Priority, banner_line
+
+
+class Clock:
+    def __init__(self):
+        self.t = 1000.0
+
+    def __call__(self):
+        return self.t
+
+
+def test_an_alarm_is_latched_until_acknowledged_and_a_return_is_a_new_alarm():
+    clock, events = Clock(), []
+    m = AlarmManager(clock=clock, on_event=events.append)
+    m.update({"backward": Condition("3.1 mm/s against the heading")})
+    clock.t += 4.0
+    m.update({})  # the slide ended: still shown, marked ended, until acknowledged
+    (a,) = m.alarms
+    assert a.code == "backward" and not a.active and a.ended_at == 1004.0
+    assert a.raised_at == 1000.0 and "(ended)" in banner_line(a)
+    clock.t += 60.0
+    m.update({})
+    assert [x.code for x in m.alarms] == ["backward"]  # 60 s later: still there
+    m.acknowledge("Console 1")
+    assert m.alarms == []
+    m.update({"backward": Condition("again")})
+    assert m.alarms[0].number == 2  # a new alarm
+    assert [(e.kind, e.who) for e in events] == [
+        ("raised", ""), ("ended", ""), ("acknowledged", "Console 1"), ("raised", "")]
+    assert events[2].as_dict()["category"] == "clinical"
+
+
+def test_acknowledged_while_ongoing_it_stays_marked_until_it_ends():
+    clock = Clock()
+    m = AlarmManager(clock=clock)
+    m.update({"lost": Condition("for 3 s")})
+    assert [a.code for a in m.unacknowledged_high] == ["lost"]
+    m.acknowledge("Console 2")
+    m.update({"lost": Condition("for 4 s")})
+    (a,) = m.alarms
+    assert a.acknowledged and a.active and a.text == "for 4 s" and m.unacknowledged_high == []
+    assert "acknowledged" in banner_line(a)
+    m.update({})  # ended after acknowledgement: it goes
+    assert m.alarms == []
+    assert [e.kind for e in m.log] == ["raised", "acknowledged", "ended"]
+
+
+def test_clinical_alarms_come_before_technical_ones_then_by_priority():
+    clock = Clock()
+    m = AlarmManager(clock=clock)
+    m.update({"loop": Condition("tick p99 6 ms"), "recording": Condition("disk full")})
+    clock.t += 1
+    m.update({"loop": Condition(), "recording": Condition(),
+              "end_of_tube": Condition("end"), "twist": Condition("+3.2 turns")})
+    order = [a.code for a in m.alarms]
+    assert order == ["twist", "end_of_tube", "recording", "loop"]
+    # every clinical one before every technical one, whatever the priorities
+    kinds = [SPECS[c].clinical for c in order]
+    assert kinds == sorted(kinds, reverse=True)
+    m.acknowledge("x", ["twist"])
+    m.update({"twist": Condition(), "end_of_tube": Condition(), "loop": Condition(),
+              "recording": Condition(), "uncommanded": Condition("2.5 mm/s")})
+    assert [a.code for a in m.alarms][:2] == ["uncommanded", "twist"]  # unacknowledged first
+
+
+def test_every_alarm_has_a_priority_a_category_and_operator_advice():
+    for code, spec in SPECS.items():
+        assert spec.code == code and isinstance(spec.priority, Priority)
+        assert spec.advice and spec.title and "µT" not in spec.advice
+    for code in ("backward", "uncommanded", "twist", "force", "lost", "fault"):
+        assert SPECS[code].clinical and SPECS[code].priority == Priority.HIGH
+    assert not SPECS["loop"].clinical and not SPECS["recording"].clinical
+    with pytest.raises(ValueError, match="unknown alarm code.*'nope'.*known"):
+        AlarmManager().update({"nope": Condition()})
+
+
+def test_the_twist_alarm_acknowledged_while_over_is_not_raised_again_until_it_ends():
+    from console.indicators import TwistAlarmLatch
+
+    latch = TwistAlarmLatch()
+    over = make_live_snapshot(net_roll_turns=3.5, net_roll_alarm_turns=3.0)
+    back = make_live_snapshot(net_roll_turns=1.0, net_roll_alarm_turns=3.0)
+    assert latch.observe(over) and latch.raised
+    latch.acknowledge()
+    for _ in range(5):
+        assert not latch.observe(over)  # no new toast, no box
+    assert not latch.raised and latch.active
+    assert not latch.observe(back) and not latch.active
+    assert latch.observe(over)  # ended, then over again: raised anew
+
+
+def test_the_high_priority_sound_is_iec_s_burst_and_plays_once_per_new_alarm():
+    from console.alarm_view import AlarmPanel, high_priority_wav
+
+    with wave.open(io.BytesIO(high_priority_wav())) as w:
+        rate = w.getframerate()
+        x = np.frombuffer(w.readframes(w.getnframes()), "<i2").astype(float)
+    loud = np.abs(x) > 2000
+    frames = loud.reshape(-1, rate // 100).any(axis=1)  # 10 ms frames
+    starts = np.flatnonzero(np.diff(frames.astype(int)) == 1)
+    assert len(starts) + int(frames[0]) == 5  # 3 + 2 pulses
+
+    class Html:
+        def __init__(self):
+            self.content, self.visible = "", True
+
+    class Gui:
+        def add_folder(self, *a, **k):
+            class F:
+                def __enter__(s):
+                    return s
+
+                def __exit__(s, *a):
+                    return None
+            return F()
+
+        def add_html(self, content, **k):
+            h = Html()
+            h.content = content
+            return h
+
+        def add_button(self, *a, **k):
+            class B(Html):
+                def on_click(self, cb):
+                    self.cb = cb
+            return B()
+
+    clock = Clock()
+    m = AlarmManager(clock=clock)
+    panel = AlarmPanel(Gui(), m, lambda cid: None)
+    m.update({"lost": Condition("for 1 s")})
+    panel.update(clock.t)
+    first = panel.gui_sound.content
+    assert "<audio autoplay" in first and 'data-alarm="1"' in first
+    assert panel.gui_ack.visible and "rrma-flash" in panel.gui_list.content
+    m.update({"lost": Condition("for 2 s")})
+    panel.update(clock.t)
+    assert panel.gui_sound.content == first  # the same alarm: no new sound
+    m.acknowledge("op")
+    panel.update(clock.t)
+    assert not panel.gui_ack.visible and "rrma-flash" not in panel.gui_list.content.split(
+        "</style>")[1]
