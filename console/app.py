@@ -33,6 +33,7 @@ import signal
 import sys
 import threading
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -58,6 +59,7 @@ from console.panels import (
     ControlPanel,
     ViewPanel,
     client_label,
+    confirm,
     params_close,
 )
 from console.replay import ReplayFeed
@@ -82,6 +84,11 @@ STATUS_EVERY = 5  # display steps between status-text updates (5 Hz)
 PLOTS_EVERY = 10  # display steps between plot refreshes (2.5 Hz)
 MINIMAP_EVERY = 25  # display steps between minimap redraws (1 Hz)
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
+#: what the Reset world confirmation says (Markdown)
+RESET_WORLD_QUESTION = (
+    "A fresh simulated world: the capsule goes back to the start of the tube and the "
+    "trail, plots and alarms start afresh.\n\nThis world's recording is closed and kept; "
+    "the new world records to a file of its own.")
 #: SCHED_FIFO priority of the loop process (low among real-time priorities: above every
 #: normal process, below the kernel's own real-time threads)
 DEFAULT_RT_PRIORITY = 10
@@ -153,7 +160,7 @@ class Console:
         self.scene, self.plots, self.status = self.page.scene, self.page.plots, self.page.status
         self.alerts, self.state_banner = self.page.alerts, self.page.state_banner
         self.camera = CameraDirector(self.scene, self._clients)
-        self.notifier = Notifier(self._clients.broadcast)
+        self.notifier = Notifier(self._clients.broadcast, replay=self.read_only)
         self.safety = SafetyWatch(self.live, record=self._record, alert=self.alerts.set,
                                   announce=self._clients.broadcast)
         self.status_view = StatusView(
@@ -210,7 +217,9 @@ class Console:
         holds = lambda: self.arbiter.holds(cid)  # noqa: E731
         reset = None
         if self.live is not None and self.live.can_reset_world:
-            reset = lambda: self.actions.reset_world(cid)  # noqa: E731
+            reset = lambda: confirm(  # noqa: E731
+                client.gui, "Reset world?", RESET_WORLD_QUESTION, "Reset world",
+                lambda: self.actions.reset_world(cid))
         panel = ControlPanel(
             client.gui, send, may_control=holds, client_name=client_label(cid),
             initial=self._current_params(),
@@ -345,6 +354,7 @@ class Console:
         self.scene.reset_trail()
         self.motion.reset()
         self.path.reset()
+        self.status_view.world_reset()
         self.plots.history.clear()
 
     def _alarm_event(self, ev) -> None:
@@ -515,7 +525,8 @@ def _live_system(args) -> LiveSystem | LoopProcess:
                           twist_action=args.twist_action, rt_priority=args.rt_priority or None)
 
     return LoopProcess(
-        config=args.config, record_metadata={"tool": "rrma-console"},
+        config=args.config, record_metadata={"tool": "rrma-console",
+                                             "session_id": uuid.uuid4().hex},
         record=None if record_dir is None else default_recording_path(record_dir,
                                                                       prefix="console"),
         stop_on_recording_failure=args.stop_on_recording_failure,

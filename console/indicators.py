@@ -87,16 +87,24 @@ def state_look(snap: Snapshot | None, loop_stopped: bool = False) -> tuple[str, 
     return STATE_LOOK[ControllerState(snap.state)]
 
 
+#: the replay banner's colour (violet: never one of the live states' colours)
+REPLAY_BG = "#5f3dc4"
+
+
 def state_banner_html(snap: Snapshot | None, *, detail: str = "",
                       loop_stopped: bool = False, extra: tuple[str, ...] = (),
-                      action: str | None = None, urgent: int = 0) -> str:
+                      action: str | None = None, urgent: int = 0, replay: bool = False) -> str:
     """The banner: a strip fixed across the top of the page (id ``rrma-state``, with
     ``data-state`` = the title), the state in large letters, then the reason, ``detail``
     (e.g. the direction of motion), the next action and ``extra`` lines (alarms)."""
     bg, title, next_action = state_look(snap, loop_stopped)
     action = next_action if action is None else action
     reason = "" if snap is None or loop_stopped else snap.reason
-    parts = [p for p in (reason, detail) if p]
+    recorded = ""
+    if replay:  # a recording played back: REPLAY first, the recorded state after it
+        recorded = f"recorded state: {title}"
+        bg, title = REPLAY_BG, "REPLAY"
+    parts = [p for p in (recorded, reason, detail) if p]
     sub = " · ".join(parts)
     # one line each, cut with "…" when the window is narrow (the full text is in the status
     # panel and the line's tooltip): the strip's height is then exactly known
@@ -146,9 +154,10 @@ class StateBanner:
         self.gui_html = gui.add_html(state_banner_html(None), order=order)
 
     def update(self, snap: Snapshot | None, *, detail: str = "", loop_stopped: bool = False,
-               extra: tuple[str, ...] = (), action: str | None = None, urgent: int = 0) -> str:
+               extra: tuple[str, ...] = (), action: str | None = None, urgent: int = 0,
+               replay: bool = False) -> str:
         text = state_banner_html(snap, detail=detail, loop_stopped=loop_stopped, extra=extra,
-                                 action=action, urgent=urgent)
+                                 action=action, urgent=urgent, replay=replay)
         if text != self._content:
             self._content = text
             self.gui_html.content = text

@@ -5,6 +5,7 @@ overrides the console's options make (:func:`controller_overrides`)."""
 from __future__ import annotations
 
 import threading
+import uuid
 
 import numpy as np
 
@@ -39,6 +40,8 @@ class LiveSystem:
         except ImportError as e:  # a part of the stack is missing from this install
             raise RuntimeError(f"the live console needs {e.name}, which is not available") from e
         self._build_system, self._recording_path = build_system, default_recording_path
+        self.worlds = 0  # systems built (1 + the Reset worlds)
+        self.session_id = uuid.uuid4().hex  # the console session's, in every recording
         overrides = {**(controller or {}), **(controller_overrides(twist_action) or {})}
         self._args = (config_path, record_dir, stop_on_recording_failure, overrides or None)
         self._rt_priority = rt_priority  # the loop thread's SCHED_FIFO priority, or None
@@ -48,10 +51,14 @@ class LiveSystem:
 
     def _build(self) -> None:
         config_path, record_dir, stop_on_failure, overrides = self._args
+        # a new file per world (a timestamped name: a Reset world never truncates one)
         record = None if record_dir is None else self._recording_path(record_dir,
                                                                       prefix="console")
+        self.worlds += 1
         self.system = self._build_system(config_path, runner="realtime", record=record,
-                                         record_metadata={"tool": "rrma-console"},
+                                         record_metadata={"tool": "rrma-console",
+                                                          "session_id": self.session_id,
+                                                          "world": self.worlds},
                                          stop_on_recording_failure=stop_on_failure,
                                          controller=overrides, rt_priority=self._rt_priority)
         sys_ = self.system

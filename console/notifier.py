@@ -38,8 +38,14 @@ class Notifier:
     """Decides which of a snapshot's faults and warnings become toasts (module doc).
     ``clock``: monotonic s."""
 
-    def __init__(self, broadcast: Broadcast, clock: Callable[[], float] = time.monotonic):
-        self._broadcast = broadcast
+    def __init__(self, broadcast: Broadcast, clock: Callable[[], float] = time.monotonic,
+                 replay: bool = False):
+        if replay:  # a replay's toasts say they are the recording's and ask for nothing
+            def recorded(title: str, body: str, color: str, close_s: float | None = None):
+                return broadcast(f"Recorded: {title}", body, color, close_s)
+            self._broadcast: Broadcast = recorded
+        else:
+            self._broadcast = broadcast
         self.clock = clock
         self._last_faults: tuple[str, ...] = ()
         self._last_warnings: frozenset[str] = frozenset()

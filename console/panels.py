@@ -247,6 +247,16 @@ class ControlPanel:
         self.folder = gui.add_folder("Control", order=order)
         with self.folder:
             self._add_controls(gui, p)
+        # Reset world set apart from Reset (issue 26: side by side they looked alike), below
+        # the View folder; it asks for confirmation (console.app.Console.connect)
+        self.sim_folder = gui.add_folder("Simulated world", order=order + 34.0)
+        with self.sim_folder:
+            self.gui_reset_world = gui.add_button(
+                "Reset world", icon=viser.Icon.WORLD, order=0, visible=False, disabled=True,
+                color="orange",
+                hint="Rebuild the system: a fresh simulated world, the capsule back at the "
+                     "start (only while idle, faulted or stopped; asks first). The session's "
+                     "recording is kept; the new world records to a file of its own.")
         self.gui_mode.on_update(self._on_input)
         for h in self.gui_sliders.values():
             h.on_update(self._on_input)
@@ -258,7 +268,7 @@ class ControlPanel:
             _on_click(self.gui_request, on_request_control)
         if on_release_control is not None:
             _on_click(self.gui_release, on_release_control)
-        self.gui_reset_world.visible = on_reset_world is not None
+        self.sim_folder.visible = self.gui_reset_world.visible = on_reset_world is not None
         if on_reset_world is not None:
             _on_click(self.gui_reset_world, on_reset_world)
         self.set_access(may_control(), None)
@@ -302,11 +312,6 @@ class ControlPanel:
         self.gui_reset = gui.add_button(
             "Reset", icon=viser.Icon.REFRESH, order=7, disabled=True,
             hint="Clear an emergency stop or fault (back to idle)",
-        )
-        self.gui_reset_world = gui.add_button(
-            "Reset world", icon=viser.Icon.WORLD, order=7.5, visible=False, disabled=True,
-            hint="Rebuild the system: a fresh simulated world, the capsule back at the "
-                 "start (only while idle, faulted or stopped)",
         )
         self.gui_release = gui.add_button(
             "Release control", icon=viser.Icon.HAND_OFF, order=8, visible=False,
@@ -448,6 +453,25 @@ class ControlPanel:
     def remove(self) -> None:
         self.strip.remove()
         self.folder.remove()
+        self.sim_folder.remove()
+
+
+def confirm(gui: viser.GuiApi, title: str, body: str, yes: str,
+            on_yes: Callable[[], object]) -> viser.GuiModalHandle:
+    """A modal on one page asking ``title`` (``body``: Markdown); ``yes`` (red) runs
+    ``on_yes`` and closes it, Cancel only closes it."""
+    with gui.add_modal(title) as modal:
+        gui.add_markdown(body)
+        b_yes = gui.add_button(yes, color="red")
+        b_no = gui.add_button("Cancel")
+
+    def yes_cb(_e: viser.GuiEvent) -> None:
+        modal.close()
+        on_yes()
+
+    b_yes.on_click(yes_cb)
+    b_no.on_click(lambda _e: modal.close())
+    return modal
 
 
 def _as_dict(p: OperatorParams) -> dict:

@@ -60,6 +60,7 @@ class StatusView:
         self._record, self._broadcast, self.clock = record, broadcast, clock
         self._end_told = False
         self._lost_since: float | None = None  # clock s when the capsule was lost
+        self._located_once = False  # the capsule was located in this world
 
     def refresh(self, snap: Snapshot | None) -> None:
         """Status text, the twist gauge, the Auto panels and the state banner."""
@@ -96,7 +97,8 @@ class StatusView:
         self.page.state_banner.update(snap, detail=detail, loop_stopped=self.safety.loop_down,
                                       extra=tuple(extra),
                                       action=REPLAY_ACTION if self.read_only else None,
-                                      urgent=len(self.alarms.unacknowledged_high))
+                                      urgent=len(self.alarms.unacknowledged_high),
+                                      replay=self.read_only)
 
     def _loop_stats(self) -> dict | None:
         if self.live is None:
@@ -112,7 +114,9 @@ class StatusView:
         live text and engineering detail."""
         out: dict[str, Condition] = {}
         lost = self.lost_text(snap)
-        if lost:
+        if lost and (self._located_once or snap is not None and ControllerState(
+                snap.state) != ControllerState.IDLE):
+            # (not while idle before the capsule was ever located: a start-up, no alarm)
             out["lost"] = Condition(lost, "the localizer's estimate has no finite position")
         if self.safety.recording_failed:
             out["recording"] = Condition("this session is not being recorded",
@@ -151,7 +155,8 @@ class StatusView:
         events = self.alarms.update(self.conditions(snap, loop, motion))
         for ev in events:
             if ev.kind == "raised" and ev.priority == "HIGH" and ev.clinical:
-                self._broadcast("Alarm", ev.text, "red", TOAST_S)
+                self._broadcast("Alarm (recorded)" if self.read_only else "Alarm", ev.text,
+                                "red", TOAST_S)
         extra = [banner_line(a) for a in self.alarms.alarms]
         detail = "REPLAY of a recording (read-only)" if self.read_only else ""
         if snap is not None and ControllerState(snap.state) == ControllerState.PROPELLING \
@@ -163,6 +168,8 @@ class StatusView:
         """The banner line while the localizer has lost the capsule (its estimate has no
         finite position): since when, and where the scene shows it."""
         est = None if snap is None else snap.estimate
+        if est is not None and located(est):
+            self._located_once = True
         if est is None or located(est):
             self._lost_since = None
             return None
@@ -172,6 +179,11 @@ class StatusView:
         lost_s = self.clock() - self._lost_since
         return (f"LOCALIZATION LOST for {lost_s:.0f} s: the capsule is not located "
                 "(grey in the scene where it was last located)")
+
+    def world_reset(self) -> None:
+        """A new world: the capsule has not been located in it yet."""
+        self._located_once = False
+        self._lost_since = None
 
     def end_of_tube(self, snap: Snapshot | None) -> str | None:
         """Simulation only: the banner line (and one notification) once the capsule has
@@ -183,8 +195,8 @@ class StatusView:
         text = "END OF TUBE (sim): the capsule reached the end of the simulated tube."
         if not self._end_told:
             self._end_told = True
-            self._broadcast("End of tube", text + " Stop, or Reset world to start again.",
-                            "blue", TOAST_S)
+            self._broadcast("End of tube", text if self.read_only else
+                            text + " Stop, or Reset world to start again.", "blue", TOAST_S)
         return text
 
     def minimap(self, snap: Snapshot | None) -> None:

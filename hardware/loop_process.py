@@ -55,6 +55,7 @@ import numpy as np
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
 from core.controller import apply_changes
 from core.session import RecordingStatus
+from core.recording import world_recording_path
 from hardware.system import FrameTap, build_system, geometry, recording_status, runner_stats
 
 log = logging.getLogger(__name__)
@@ -140,9 +141,19 @@ class _Child:
     tap: FrameTap = dataclasses.field(default_factory=FrameTap)
     stats: dict = dataclasses.field(default_factory=dict)
 
-    def build(self) -> dict:
+    builds: int = 0
 
-        self.system = sys_ = build_system(runner="realtime", **self.kwargs)
+    def build(self) -> dict:
+        """Build the system; after a world reset its recording goes to a new file beside
+        the first (core.recording.world_recording_path): nothing is overwritten."""
+        self.builds += 1
+        kw = dict(self.kwargs)
+        meta = dict(kw.get("record_metadata") or {})
+        meta["world"] = self.builds
+        kw["record_metadata"] = meta
+        if self.builds > 1 and kw.get("record") is not None:
+            kw["record"] = world_recording_path(kw["record"], self.builds)
+        self.system = sys_ = build_system(runner="realtime", **kw)
         self.tap.set_calibration(getattr(sys_.array, "calibration", None))
         sys_.controller.subscribe_frames(self.tap)
         sys_.controller.subscribe(self._on_snapshot)

@@ -978,3 +978,66 @@ def test_the_loop_process_console(browser, tmp_path):
         proc.close()
     assert proc.describe_close().startswith("devices safe")
     assert proc.loop_summary()["ticks"] > 100
+
+
+def test_reset_world_asks_first_and_every_world_keeps_its_recording(browser, tmp_path):
+    """Reset world (set apart from Reset, in *Simulated world*) asks for confirmation:
+    Cancel changes nothing; confirmed, the world is rebuilt and records to a file of its
+    own. After three Reset worlds all four recordings are there, each as long as its world
+    ran (issue 26: a reset truncated the session's one file). Screenshot:
+    reset_world_confirm.png."""
+    _require_chromium()
+    from pathlib import Path
+
+    from console.access import GuardedServer
+    from console.app import build_console
+    from core.recording import RecordingReader
+    from hardware.loop_process import LoopProcess
+
+    proc = LoopProcess(record=tmp_path / "console-1.mcap",
+                       record_metadata={"tool": "test", "session_id": "s-browser"})
+    server = GuardedServer("127.0.0.1", 0, verbose=False)
+    con = build_console(server, proc, sensor_positions=proc.sensor_positions, tube=proc.tube,
+                        arm_base=proc.arm_base)
+    ran: list[tuple[str, float]] = []  # (file, controller seconds it ran at least)
+    try:
+        proc.start()
+        page = open_page(browser, f"http://127.0.0.1:{server.get_port()}")
+        page.get_by_text("You have control.").wait_for(timeout=UI_MS)
+        wait_banner(page, "IDLE", 30)
+        reset = page.get_by_role("button", name="Reset world")
+        for world in range(1, 5):
+            path = wait_for(lambda: proc.recording().path, UI_S, "the recording")
+            assert Path(path).name == ("console-1.mcap" if world == 1 else
+                                       f"console-1-world{world}.mcap")
+            wait_for(lambda: proc.snapshot is not None and proc.snapshot.t > 1.0, UI_S,
+                     "a second of this world")
+            if world == 4:
+                ran.append((path, proc.snapshot.t))
+                break
+            reset.click()
+            dialog = page.get_by_text("Reset world?")
+            dialog.wait_for(timeout=UI_MS)
+            if world == 1:
+                shot(page, "reset_world_confirm")
+                page.get_by_role("button", name="Cancel").click()
+                dialog.wait_for(state="hidden", timeout=UI_MS)
+                page.wait_for_timeout(1000)
+                assert proc.recording().path == path  # nothing was reset
+                reset.click()
+                dialog.wait_for(timeout=UI_MS)
+            ran.append((path, proc.snapshot.t))
+            page.locator(".mantine-Modal-content").get_by_role(
+                "button", name="Reset world").click()
+            wait_for(lambda path=path: proc.recording().path not in (None, path), 120,
+                     "the new world's recording")
+    finally:
+        con.stop()
+        server.stop()
+        proc.close()
+    assert len({p for p, _ in ran}) == 4
+    for p, t in ran:
+        with RecordingReader(p) as r:
+            t0, t1 = r.time_range
+            assert t1 - t0 >= t - 0.5, (p, t0, t1, t)  # none shorter than its world ran
+            assert r.metadata["rrma.session"]["session_id"] == "s-browser"

@@ -31,8 +31,9 @@ def test_the_slot_gives_the_latest_complete_payload_and_never_a_torn_one():
 
 
 @pytest.fixture(scope="module")
-def proc():
-    p = LoopProcess()
+def proc(tmp_path_factory):
+    p = LoopProcess(record=tmp_path_factory.mktemp("rec") / "console-1.mcap",
+                    record_metadata={"tool": "test", "session_id": "s1"})
     p.start()
     yield p
     p.close()
@@ -70,13 +71,29 @@ def test_emergency_stop_latches_queued_or_direct(proc):
 
 
 def test_reset_world_builds_a_fresh_system(proc):
+    """A new system in the same process, recording to a new file: the first world's
+    recording stays whole (issue 26: a reset overwrote it), both carry the session id
+    and their world number."""
+    from pathlib import Path
+
+    from core.recording import RecordingReader
+
     wait_for(lambda: proc.snapshot is not None and proc.snapshot.tick > 50, 60, "ticks")
+    first = wait_for(lambda: proc.recording().path, 30, "the first world's recording")
     pid, ticks = proc.pid, proc.snapshot.tick
     proc.reset_world()
     assert proc.pid == pid  # the same process, a new system in it
     wait_for(lambda: proc.snapshot is not None and proc.snapshot.tick < ticks, 30,
              "the new loop's first ticks")
     assert proc.snapshot.state == ControllerState.IDLE
+    wait_for(lambda: Path(proc.recording().path or "").name == "console-1-world2.mcap", 30,
+             "the second world recording to a file of its own")
+    assert Path(first).is_file()
+    with RecordingReader(first) as r:
+        t0, t1 = r.time_range
+        assert t1 - t0 >= 0.4  # the first world's ≥ 50 ticks, not truncated
+        meta = r.metadata["rrma.session"]
+        assert meta["session_id"] == "s1" and meta["world"] == "1"
 
 
 def test_close_leaves_the_devices_safe_and_reports_the_loop():

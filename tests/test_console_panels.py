@@ -1389,3 +1389,29 @@ def test_the_one_position_figure_adds_up_over_starts_and_the_strip_shows_it():
     assert f"{mag:.0f} mN" in html_text and "turns (alarm ±3)" in html_text
     path.reset()
     assert path.since_session_mm == 0.0 and path.since_start_mm == 0.0
+
+
+def test_a_replay_says_replay_first_and_its_toasts_are_the_recordings(server):
+    """Read-only (a replay): the banner's title is REPLAY (violet), the recorded state
+    after it; the recorded emergency stop is toasted as "Recorded: …"; nothing offers a
+    Reset world."""
+    from console.indicators import REPLAY_BG
+
+    feed = SnapshotFeed(grid_positions())
+    con = Console(server, feed, sensor_positions=feed.sensor_positions)
+    c = StandInClient(302, server.gui)
+    con.connect(c)
+    try:
+        feed.push(make_live_snapshot(state=ControllerState.ESTOP, reason="emergency stop by x"))
+        for _ in range(STATUS_EVERY_STEPS):
+            con.step()
+        banner = con.state_banner._content
+        assert 'data-state="REPLAY"' in banner and REPLAY_BG in banner
+        assert "recorded state: EMERGENCY STOP" in banner
+        assert banner.index("REPLAY") < banner.index("EMERGENCY STOP")
+        titles = [t for t, _ in c.notifications]
+        assert "Recorded: Emergency stop" in titles and "Emergency stop" not in titles
+        assert not con.control_panel(302).gui_reset_world.visible
+    finally:
+        con.control_panel(302).remove()
+        con.clients[302].view.folder.remove()

@@ -53,7 +53,12 @@ from core.recording.schemas import (
     SNAPSHOT_TOPICS,
     TOPICS,
 )
-from core.recording.writer import Recorder, default_recording_path, software_version
+from core.recording.writer import (
+    Recorder,
+    default_recording_path,
+    software_version,
+    world_recording_path,
+)
 
 __all__ = [
     "FORMAT",
@@ -73,6 +78,7 @@ __all__ = [
     "RecordingReader",
     "compare_with_logged",
     "default_recording_path",
+    "world_recording_path",
     "frame_from_message",
     "frame_message",
     "load_localization_input",

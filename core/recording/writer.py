@@ -99,6 +99,22 @@ def default_recording_path(dir: str | os.PathLike = "recordings", prefix: str = 
     return p
 
 
+def world_recording_path(first: str | os.PathLike, world: int) -> Path:
+    """Where world number ``world`` (≥ 2: after a Reset world) of the console session
+    whose first world records to ``first`` records: ``<first stem>-world<N>.mcap`` beside
+    it (never an existing file: a reset never truncates a recording)."""
+    if int(world) < 2:
+        raise ValueError(f"world must be >= 2 (the first world records to {first}), "
+                         f"got {world}")
+    f = Path(first)
+    p = f.with_name(f"{f.stem}-world{int(world)}{f.suffix or '.mcap'}")
+    k = 1
+    while p.exists():
+        p = f.with_name(f"{f.stem}-world{int(world)}-{k}{f.suffix or '.mcap'}")
+        k += 1
+    return p
+
+
 def _session_metadata(
     flush_interval_s: float,
     compression: str,
