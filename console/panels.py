@@ -457,7 +457,7 @@ class ControlPanel:
 
 
 def confirm(gui: viser.GuiApi, title: str, body: str, yes: str,
-            on_yes: Callable[[], object]) -> viser.GuiModalHandle:
+            on_yes: Callable[[], object]):
     """A modal on one page asking ``title`` (``body``: Markdown); ``yes`` (red) runs
     ``on_yes`` and closes it, Cancel only closes it."""
     with gui.add_modal(title) as modal:

@@ -54,8 +54,8 @@ import numpy as np
 
 from core.control_types import Command, CommandKind, ControllerState, OperatorParams, Snapshot
 from core.controller import apply_changes
-from core.session import RecordingStatus
 from core.recording import world_recording_path
+from core.session import RecordingStatus
 from hardware.system import FrameTap, build_system, geometry, recording_status, runner_stats
 
 log = logging.getLogger(__name__)
