@@ -47,7 +47,13 @@ from console.alarm_view import AlarmPanel
 from console.alarms import AlarmManager
 from console.camera import CameraDirector
 from console.clients import ClientRegistry, ClientUI, notify
-from console.indicators import LoopHealth, MotionWatch, PathPosition, TwistAlarmLatch
+from console.indicators import (
+    ForceWatch,
+    LoopHealth,
+    MotionWatch,
+    PathPosition,
+    TwistAlarmLatch,
+)
 from console.live import LiveSystem, controller_overrides
 from console.notifier import WARNING_REPEAT_S, Notifier
 from console.operator_actions import OperatorActions
@@ -140,6 +146,7 @@ class Console:
         self.loop_health = LoopHealth()
         self.motion = MotionWatch()
         self.path = PathPosition()  # the page's one position figure (console.indicators)
+        self.forces = ForceWatch()  # the model force against the limit and its start
         self.twist = TwistAlarmLatch()
         self.arbiter = ControlArbiter()
         self._clients = ClientRegistry()
@@ -166,7 +173,8 @@ class Console:
         self.status_view = StatusView(
             self.page, self.source, self.live, safety=self.safety,
             loop_health=self.loop_health, motion=self.motion, twist=self.twist,
-            path=self.path, alarms=self.alarms, clients=self._clients, arbiter=self.arbiter,
+            path=self.path, alarms=self.alarms, forces=self.forces, clients=self._clients,
+            arbiter=self.arbiter,
             record=self._record, broadcast=self._clients.broadcast)
         self.status_view.alarm_panel = self.alarm_panel
         self._stop = threading.Event()
@@ -318,6 +326,7 @@ class Console:
         self.loop_health.observe(snap)
         self.motion.observe(snap)
         self.path.observe(snap)
+        self.forces.observe(snap)
         if self.twist.observe(snap):
             self._twist_raised()
         self._steps += 1
@@ -354,6 +363,7 @@ class Console:
         self.scene.reset_trail()
         self.motion.reset()
         self.path.reset()
+        self.forces.reset()
         self.status_view.world_reset()
         self.plots.history.clear()
 

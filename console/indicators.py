@@ -585,6 +585,67 @@ def force_magnitude_mN(snap: Snapshot | None) -> float | None:
     return float(np.linalg.norm(f)) * 1e3 if np.all(np.isfinite(f)) else None
 
 
+#: an obstruction: stuck (Auto recovering or asking, or paused as stuck) with the model
+#: force at least this many times what it was when propulsion began (*estimate*)
+OBSTRUCTION_FORCE_RATIO = 1.5
+#: s of propulsion after each Start over which the force's baseline is taken
+FORCE_BASELINE_S = 5.0
+
+
+class ForceWatch:
+    """The model force on the capsule against the operator's limit and against what it
+    was when propulsion began (its median over the first FORCE_BASELINE_S s after each
+    Start): ``over_limit`` and ``obstruction`` (stuck with a rising force)."""
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self._state: ControllerState | None = None
+        self._t0: float | None = None
+        self._early: list[float] = []
+        self.baseline_mN: float | None = None
+        self.last_mN: float | None = None  # the latest while propelling
+
+    def observe(self, snap: Snapshot | None) -> None:
+        if snap is None:
+            return
+        state = ControllerState(snap.state)
+        if state == S.ACQUIRING and self._state in (None, S.IDLE):
+            self._t0, self._early, self.baseline_mN, self.last_mN = None, [], None, None
+        self._state = state
+        f = force_magnitude_mN(snap)
+        if f is None:
+            return
+        self.last_mN = f
+        if self._t0 is None:
+            self._t0 = snap.t
+        if snap.t - self._t0 <= FORCE_BASELINE_S:
+            self._early.append(f)
+            self.baseline_mN = float(np.median(self._early))
+
+    def over_limit(self, snap: Snapshot | None) -> float | None:
+        """The force (mN) while it is above the snapshot's limit, else None."""
+        f, lim = force_magnitude_mN(snap), None if snap is None else snap.force_limit_N
+        if f is None or lim is None or not math.isfinite(lim) or f <= lim * 1e3:
+            return None
+        return f
+
+    def obstruction(self, snap: Snapshot | None) -> tuple[float, float] | None:
+        """(force now, at the start) in mN while the capsule is stuck with the force
+        risen OBSTRUCTION_FORCE_RATIO× since propulsion began, else None."""
+        if snap is None or self.baseline_mN is None or self.last_mN is None:
+            return None
+        state = ControllerState(snap.state)
+        auto = snap.autopilot
+        stuck = (state == S.PAUSED and snap.reason.startswith("stuck")) or (
+            state in (S.PROPELLING, S.PAUSED) and auto is not None
+            and str(auto.phase) in ("recover", "asked"))
+        if stuck and self.last_mN >= OBSTRUCTION_FORCE_RATIO * max(self.baseline_mN, 1e-6):
+            return self.last_mN, self.baseline_mN
+        return None
+
+
 def strip_readings_html(snap: Snapshot | None, path: PathPosition,
                         motion: MotionReport | None) -> str:
     """The safety strip's key readings (id ``rrma-strip``), each with its unit and, where
@@ -601,6 +662,12 @@ def strip_readings_html(snap: Snapshot | None, path: PathPosition,
         f"{v:+.1f} mm/s · {direction_text(v)}")
     back = v is not None and math.isfinite(v) and v < -UNCOMMANDED_SPEED_MM_S
     f = force_magnitude_mN(snap)
+    lim = snap.force_limit_N
+    lim_mN = lim * 1e3 if lim is not None and math.isfinite(lim) else None
+    force = "—" if f is None else f"{f:.0f} mN"
+    if lim_mN is not None:
+        force += f" (limit {lim_mN:.0f} mN)"
+    force_over = f is not None and lim_mN is not None and f > lim_mN
     level = snap.net_roll_alarm_turns
     roll = f"{snap.net_roll_turns:+.2f} turns" + (
         f" (alarm ±{level:g})" if level is not None and math.isfinite(level) else "")
@@ -612,7 +679,7 @@ def strip_readings_html(snap: Snapshot | None, path: PathPosition,
                    f"{signed_mm(path.since_start_mm)} mm since Start · "
                    f"{signed_mm(path.since_session_mm)} mm in all"),
         row.format("Speed", red if back else "", html.escape(speed)),
-        row.format("Force on capsule (model)", "", "—" if f is None else f"{f:.0f} mN"),
+        row.format("Force on capsule (model)", red if force_over else "", force),
         row.format("Net roll", red if over else "", roll),
     ]
     return ('<div id="rrma-strip" style="font-size:13px;line-height:19px;padding:0 8px;'

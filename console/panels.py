@@ -45,6 +45,7 @@ from core.control_types import (
     Snapshot,
 )
 from core.controller.autopilot import SYMBOL, show
+from core.controller.config import FORCE_LIMIT_RANGE_N, ControllerConfig
 from core.schedules import Mode
 
 # ---------------------------------------------------------------------------
@@ -260,6 +261,7 @@ class ControlPanel:
         self.gui_mode.on_update(self._on_input)
         for h in self.gui_sliders.values():
             h.on_update(self._on_input)
+        self.gui_force_limit.on_update(self._on_force_limit)
         _on_click(self.gui_start, self.start)
         _on_click(self.gui_stop, self.stop)
         _on_click(self.gui_estop, self.emergency_stop)
@@ -309,6 +311,12 @@ class ControlPanel:
                 s.label, min=s.lo, max=s.hi, step=s.step,
                 initial_value=s.from_si(getattr(p, s.field)), hint=s.hint, order=3 + i / 10,
             )
+        lo, hi = FORCE_LIMIT_RANGE_N
+        self.gui_force_limit = gui.add_slider(
+            "Force limit (mN)", min=lo * 1e3, max=hi * 1e3, step=10.0,
+            initial_value=ControllerConfig().force_limit * 1e3, order=3.95,
+            hint="The model force on the capsule that Auto never raises past and that "
+                 "raises an alarm when exceeded")
         self.gui_reset = gui.add_button(
             "Reset", icon=viser.Icon.REFRESH, order=7, disabled=True,
             hint="Clear an emergency stop or fault (back to idle)",
@@ -361,6 +369,7 @@ class ControlPanel:
         watch = not controlling
         latched = state in _LATCHED
         self.gui_mode.disabled = watch
+        self.gui_force_limit.disabled = watch
         for h in self.gui_sliders.values():
             h.disabled = watch
         self._theta_ar_access()
@@ -436,6 +445,37 @@ class ControlPanel:
                 self._params = p
             else:  # not allowed: snap the control back to the last accepted value
                 self._show(self._params)
+
+    def show_force_limit(self, limit_N: float) -> None:
+        """Show the controller's force limit (N) without sending anything."""
+        if not math.isfinite(limit_N):
+            return
+        with self._lock:
+            self._syncing += 1
+            try:
+                _show_value(self.gui_force_limit, round(limit_N * 1e3, 3))
+            finally:
+                self._syncing -= 1
+            self._force_limit_N = limit_N
+
+    def _on_force_limit(self, _event: viser.GuiEvent) -> None:
+        """The force limit slider moved: the holder's value goes to the controller (an
+        AUTOPILOT command's ``force_limit``, N); outside its range it is refused."""
+        with self._lock:
+            if self._syncing:
+                return
+            v = self.gui_force_limit.value
+            lo, hi = FORCE_LIMIT_RANGE_N
+            ok = isinstance(v, int | float) and math.isfinite(v) and lo <= v / 1e3 <= hi
+            back = getattr(self, "_force_limit_N", ControllerConfig().force_limit)
+            if not ok:
+                self.show_force_limit(back)
+                if self._on_refused is not None:
+                    self._on_refused("force_limit", v, f"allowed {lo * 1e3:.0f}–"
+                                     f"{hi * 1e3:.0f} mN")
+                return
+            if not self._submit(CommandKind.AUTOPILOT, {"force_limit": float(v) / 1e3}):
+                self.show_force_limit(back)
 
     def _theta_ar_access(self) -> None:
         """θ_ar acts only in RRMA: its slider is disabled in DMA and CRMA (hint says why)."""

@@ -15,6 +15,7 @@ from console.alarms import AlarmManager, Condition, banner_line
 from console.clients import ClientRegistry
 from console.indicators import (
     UNCOMMANDED_SPEED_MM_S,
+    ForceWatch,
     LoopHealth,
     MotionWatch,
     PathPosition,
@@ -46,6 +47,7 @@ class StatusView:
                  safety: SafetyWatch,
                  loop_health: LoopHealth, motion: MotionWatch, twist: TwistAlarmLatch,
                  path: PathPosition | None = None, alarms: AlarmManager | None = None,
+                 forces: ForceWatch | None = None,
                  clients: ClientRegistry, arbiter: ControlArbiter,
                  record: Callable[[str, dict], object], broadcast: Broadcast,
                  clock: Callable[[], float] = time.monotonic):
@@ -54,6 +56,7 @@ class StatusView:
         self.safety, self.loop_health, self.motion, self.twist = safety, loop_health, motion, twist
         self.path = PathPosition() if path is None else path
         self.alarms = AlarmManager() if alarms is None else alarms
+        self.forces = ForceWatch() if forces is None else forces
         #: console.alarm_view.AlarmPanel, set by the Console
         self.alarm_panel: AlarmPanel | None = None
         self.clients, self.arbiter = clients, arbiter
@@ -85,6 +88,8 @@ class StatusView:
         readings = strip_readings_html(snap, self.path, motion)
         for cid, ui in self.clients.all().items():
             ui.control.show_readings(readings)
+            if snap is not None:
+                ui.control.show_force_limit(snap.force_limit_N)
             if ui.auto is not None:
                 ui.auto.update(snap, self.arbiter.holds(cid))
         self.page.status.update(snap, recording, loop=loop, motion=motion, roll=roll,
@@ -133,6 +138,19 @@ class StatusView:
         if snap is not None and ControllerState(snap.state) == ControllerState.FAULT:
             out["fault"] = Condition(snap.reason or "a device stopped answering",
                                      "; ".join(snap.faults))
+        over = self.forces.over_limit(snap)
+        if over is not None:
+            assert snap is not None
+            out["force"] = Condition(
+                f"{over:.0f} mN, the limit is {snap.force_limit_N * 1e3:.0f} mN",
+                f"model force |F| (d {snap.params.d * 1e3:.0f} mm, "
+                f"α {math.degrees(snap.params.alpha):.0f}°)")
+        stuck = self.forces.obstruction(snap)
+        if stuck is not None:
+            out["obstruction"] = Condition(
+                f"not moving, the force rose from {stuck[1]:.0f} to {stuck[0]:.0f} mN",
+                "stuck (Auto recovering or asking, or paused as stuck) with the model force "
+                "≥ 1.5× its median over the first 5 s of propulsion")
         propelling = snap is not None and ControllerState(snap.state) == \
             ControllerState.PROPELLING
         if propelling and not self.read_only:

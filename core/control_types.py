@@ -264,5 +264,8 @@ class Snapshot:
     net_roll_unwind_to_turns: float = math.nan
     #: mode Auto only (core.controller.autopilot): its state now, None in the other modes
     autopilot: AutopilotStatus | None = None
+    #: N, the operator's force limit on the model force (Auto stays within it; NaN: a
+    #: recording from before it)
+    force_limit_N: float = math.nan
     #: the autopilot's decisions in this tick, each with its reason ("θ_ar 90° → 135°: …")
     autopilot_events: tuple[str, ...] = ()

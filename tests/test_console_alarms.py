@@ -153,3 +153,38 @@ def test_the_high_priority_sound_is_iec_s_burst_and_plays_once_per_new_alarm():
     panel.update(clock.t)
     assert not panel.gui_ack.visible and "rrma-flash" not in panel.gui_list.content.split(
         "</style>")[1]
+
+
+def test_force_over_the_limit_and_an_obstruction_are_alarms():
+    """ForceWatch: the model force beyond the snapshot's limit is the ``force`` alarm; stuck
+    (Auto recovering) with the force risen 1.5× since the start of propulsion is an
+    ``obstruction``; the strip shows the force against its limit, red beyond it."""
+    import dataclasses
+
+    from console.indicators import ForceWatch, PathPosition, strip_readings_html
+    from core.control_types import AutoPhase, ControllerState, ForceSplit
+
+    def snap(t, f_N, state=ControllerState.PROPELLING, phase=None, reason=""):
+        base = make_live_snapshot(t=t, state=state, reason=reason, force_limit_N=0.15)
+        forces = ForceSplit(np.array([f_N, 0.0, 0.0]), np.zeros(3), np.zeros(3))
+        auto = None
+        if phase is not None:
+            auto = dataclasses.replace(base.autopilot, phase=phase) if base.autopilot else None
+        return dataclasses.replace(base, forces=forces, autopilot=auto)
+
+    w = ForceWatch()
+    w.observe(snap(0.0, 0.0, ControllerState.IDLE))
+    w.observe(snap(0.1, 0.0, ControllerState.ACQUIRING))
+    for k in range(50):
+        w.observe(snap(1.0 + 0.1 * k, 0.06))  # 60 mN over the first 5 s
+    assert w.baseline_mN == pytest.approx(60.0)
+    assert w.over_limit(snap(7.0, 0.12)) is None
+    assert w.over_limit(snap(7.0, 0.16)) == pytest.approx(160.0)
+    s_stuck = snap(8.0, 0.10, ControllerState.PAUSED, reason="stuck: less than 5 mm in 30 s")
+    w.observe(s_stuck)  # (not propelling: no force; the last one stays)
+    w.observe(snap(8.0, 0.10))
+    assert w.obstruction(s_stuck) == pytest.approx((100.0, 60.0))
+    assert w.obstruction(snap(8.1, 0.10)) is None  # propelling, not stuck
+    html_text = strip_readings_html(snap(9.0, 0.16), PathPosition(), None)
+    assert "160 mN (limit 150 mN)" in html_text and "#c92a2a" in html_text
+    assert AutoPhase.RECOVER == "recover"

@@ -657,3 +657,34 @@ def test_a_pose_the_force_model_refuses_shows_no_forces_and_is_logged_once(monke
         "it does"]
     monkeypatch.setattr(actuation, "force_split", real)
     assert mf.at(3, pose, 0.3) is not None
+
+
+def test_the_force_limit_refuses_auto_a_step_that_would_raise_the_force_past_it():
+    """Auto's envelope includes the operator's force limit (the model force's peak over a
+    turn): d 150 → 100 mm (290–330 mN) is refused under 150 mN, d → 130 mm (≈ 120 mN) is
+    not, and a step back towards the limit always is allowed; the limit is set by an
+    AUTOPILOT command (refused outside 20–1000 mN, naming the range) and published."""
+    from core.actuation import actuator_pose
+    from core.control_types import Command, CommandKind
+    from core.controller.pose import force_beyond_limit, peak_force
+
+    c, arm, motor, array, loc = make()
+    start_propelling(c)
+    p, h = np.array([0.0, 0.0, 0.08]), np.array([1.0, 0.0, 0.0])
+    par = OperatorParams(d=0.15, alpha=math.radians(10.0))
+    m_a, m_c = c.config.m_actuator, c.config.m_capsule
+    op = peak_force(actuator_pose(p, h, 0.15, math.radians(10.0), 0.0), m_a, m_c)
+    assert 0.05 < op < 0.1  # the paper's operating point: ≈ 72 mN
+    why = force_beyond_limit(p, h, par, {"d": 0.10}, 0.15, m_a, m_c)
+    assert why is not None and "above the 150 mN limit" in why
+    assert force_beyond_limit(p, h, par, {"d": 0.13}, 0.15, m_a, m_c) is None
+    close = OperatorParams(d=0.10, alpha=math.radians(10.0))
+    assert force_beyond_limit(p, h, close, {"d": 0.11}, 0.15, m_a, m_c) is None  # back
+    assert c.tick().force_limit_N == pytest.approx(c.config.force_limit)
+    assert c._auto_feasible({"d": 0.10}) is not None  # the controller's envelope has it
+    c.submit(Command(CommandKind.AUTOPILOT, {"force_limit": 0.5}))
+    assert c.tick().force_limit_N == pytest.approx(0.5)
+    assert c._auto_feasible({"d": 0.13}) is None
+    with pytest.raises(ValueError, match="force_limit.*20–1000 mN.*5.0"):
+        c.submit(Command(CommandKind.AUTOPILOT, {"force_limit": 5.0}))
+    assert c.tick().force_limit_N == pytest.approx(0.5)

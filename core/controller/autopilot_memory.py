@@ -39,6 +39,7 @@ from core.controller.autopilot_types import (
     change_text,
     show,
 )
+from core.controller.config import FORCE_LIMIT_RANGE_N
 
 
 @dataclass(frozen=True)
@@ -190,10 +191,16 @@ class Envelope:
 
     def check_command(self, params: dict) -> None:
         """ValueError naming what is wrong in an AUTOPILOT command's ``params``."""
-        unknown = sorted(set(params) - {"freeze", "unfreeze", "ranges"})
+        unknown = sorted(set(params) - {"freeze", "unfreeze", "ranges", "force_limit"})
         if unknown:
             raise ValueError(f"autopilot command: unknown key(s) {unknown}; allowed: "
-                             "freeze, unfreeze, ranges")
+                             "freeze, unfreeze, ranges, force_limit")
+        if "force_limit" in params:  # N (the controller keeps it: Controller.force_limit)
+            lo, hi = FORCE_LIMIT_RANGE_N
+            v = params["force_limit"]
+            if not (isinstance(v, int | float) and lo <= v <= hi):
+                raise ValueError(f"autopilot force_limit: N within [{lo:g}, {hi:g}] "
+                                 f"({lo * 1e3:.0f}–{hi * 1e3:.0f} mN), got {v!r}")
         for key in ("freeze", "unfreeze"):
             names = params.get(key, [])
             if not isinstance(names, list | tuple | set) or not all(n in TUNED for n in names):

@@ -10,6 +10,9 @@ from core import actuation, magnetics
 from core.control_types import OPERATOR_LIMITS, OperatorParams
 from core.schedules import Mode
 
+#: N, the force limit the operator may set (20 mN: below the operating point's force
+#: nothing propels; 1 N: far beyond anything the magnet makes at the allowed d)
+FORCE_LIMIT_RANGE_N = (0.02, 1.0)
 #: what the net-roll (twist) alarm may do (core.controller.alarms)
 NET_ROLL_ACTIONS = ("warn", "pause", "unwind")
 
@@ -90,6 +93,11 @@ class ControllerConfig:
     #: what the alarm does: "warn", "pause" or "unwind" (core.controller.alarms)
     net_roll_action: str = "warn"
     net_roll_unwind_to: float = 0.5  # turns; "unwind" turns back until |net roll| ≤ this
+    #: N, the model force on the capsule (its peak over an actuator turn) that mode Auto
+    #: never raises past and the console alarms beyond (*estimate*: ≈ 2× the paper's
+    #: operating point's 72 mN at d 150 mm, α 10°; d 100 mm makes 290–330 mN); the operator
+    #: sets it (an AUTOPILOT command's ``force_limit``), within FORCE_LIMIT_RANGE_N
+    force_limit: float = 0.15
     # acquisition
     acquire_ok_ticks: int = 10  # consecutive ok estimates to accept the capsule
     acquire_timeout: float = 20.0  # s to find the capsule → FAULT

@@ -25,10 +25,21 @@ from core.control_types import (
 from core.controller.acquisition import Acquisition
 from core.controller.alarms import TwistAlarm
 from core.controller.autopilot import Autopilot, Observation, operator_ranges
-from core.controller.config import ControllerConfig, apply_changes, validate_params
+from core.controller.config import (
+    FORCE_LIMIT_RANGE_N,
+    ControllerConfig,
+    apply_changes,
+    validate_params,
+)
 from core.controller.device_link import DeviceLink
 from core.controller.limiter import PoseLimiter
-from core.controller.pose import ModelForces, OperatingPose, PoseTarget, pose_infeasible
+from core.controller.pose import (
+    ModelForces,
+    OperatingPose,
+    PoseTarget,
+    force_beyond_limit,
+    pose_infeasible,
+)
 from core.controller.tracking import CapsuleLocalizer, CapsuleTrack, LossVerdict
 from core.devices import Arm, DeviceTimeout, EmergencyStop, MagnetometerArray, Motor
 from core.schedules import Mode, ScheduleParams
@@ -217,6 +228,8 @@ class Controller:
         self._drive = self._devices.drive  # the motor's schedule and angle (motor_drive.py)
         self._track = CapsuleTrack(cfg, localizer)  # estimate, heading, position, progress
         self._twist = TwistAlarm(cfg)  # the net-roll alarm's action (alarms.py)
+        #: N, the operator's force limit (ControllerConfig.force_limit until set)
+        self.force_limit = float(cfg.force_limit)
         # mode Auto's decisions (autopilot.py), within validate_params' ranges
         self._auto = Autopilot(operator_ranges(cfg.min_distance, cfg.max_distance,
                                                cfg.motor_max_speed))
@@ -408,8 +421,13 @@ class Controller:
         elif k == CommandKind.SET_PARAMS:
             self._set_params(cmd.params)
         elif k == CommandKind.AUTOPILOT:
+            params = dict(cmd.params)
+            if "force_limit" in params:
+                self._set_force_limit(params.pop("force_limit"), cmd.client)
+                if not params:
+                    return
             try:
-                self._auto_note(self._auto.command(cmd.params, cmd.client, self.params))
+                self._auto_note(self._auto.command(params, cmd.client, self.params))
             except ValueError as e:
                 self._warnings.add("autopilot_rejected", f"autopilot command rejected: {e}",
                                    error=str(e))
@@ -455,6 +473,22 @@ class Controller:
             else:
                 self._set_state(S.PAUSED, f"operator lost ({client}): paused; take control "
                                           "and press Start to resume")
+
+    def _set_force_limit(self, value, client: str) -> None:
+        """The operator's force limit (N; FORCE_LIMIT_RANGE_N), which Auto never raises
+        the model force past; a bad value is refused with a warning naming the range."""
+        lo, hi = FORCE_LIMIT_RANGE_N
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            v = math.nan
+        if not lo <= v <= hi:
+            self._warnings.add("autopilot_rejected", f"force limit {value!r} refused: "
+                               f"allowed {lo * 1e3:.0f}–{hi * 1e3:.0f} mN",
+                               error="force_limit out of range")
+            return
+        self.force_limit = v
+        self._auto_note([f"force limit {v * 1e3:.0f} mN (set by {client})"])
 
     def _set_params(self, changes: dict) -> None:
         try:
@@ -649,10 +683,15 @@ class Controller:
     def _auto_feasible(self, changes: dict) -> str | None:
         """None if the pose for ``changes`` (α, d) keeps the magnet above its minimum
         height (with the autopilot's margin) and inside the arm's limits, else why not."""
-        return pose_infeasible(self._track.position.value, self._track.heading.value,
-                               self.params, changes,
-                               self.config.min_height + self._auto.config.height_margin,
-                               self.arm)
+        why = pose_infeasible(self._track.position.value, self._track.heading.value,
+                              self.params, changes,
+                              self.config.min_height + self._auto.config.height_margin,
+                              self.arm)
+        if why is None:
+            why = force_beyond_limit(self._track.position.value, self._track.heading.value,
+                                     self.params, changes, self.force_limit,
+                                     self.config.m_actuator, self.config.m_capsule)
+        return why
 
     # ------------------------------------------------------------ publishing
     def _publish(self, t0: float) -> Snapshot:
@@ -676,6 +715,7 @@ class Controller:
             travelled_m=prog.travelled,
             speed_m_s=prog.speed,
             net_roll_turns=prog.net_roll,
+            force_limit_N=self.force_limit,
             forces=self._forces.at(self._tick, self._pose.last, self._drive.theta_cmd),
             faults=(self.reason,) if self.state in _LATCHED else (),
             warnings=tuple(self._warnings.texts),

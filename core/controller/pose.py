@@ -73,6 +73,36 @@ class OperatingPose:
         return PoseTarget(pose, target, limited)
 
 
+def peak_force(pose: actuation.ActuatorPose, m_actuator: float, m_capsule: float,
+               n: int = 24) -> float:
+    """N: the largest |F| of the model force on the capsule over a whole actuator turn
+    (``n`` angles) at ``pose`` — what any mode can make there."""
+    theta = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    f = actuation.force_split(pose, theta, m_actuator, m_capsule).f
+    return float(np.sqrt(np.max(np.einsum("ij,ij->i", f, f))))
+
+
+def force_beyond_limit(p_capsule: np.ndarray | None, heading: np.ndarray,
+                       params: OperatorParams, changes: dict, limit: float,
+                       m_actuator: float, m_capsule: float) -> str | None:
+    """Why ``changes`` (α, d; SI) would raise the model force on the capsule past
+    ``limit`` (N), or None: a change is refused only when its peak force is above the
+    limit *and* above the current one (a step back towards the limit is always allowed)."""
+    if p_capsule is None or not changes:
+        return None
+    p = replace(params, **changes)
+    new = peak_force(actuation.actuator_pose(p_capsule, heading, p.d, p.alpha, p.beta),
+                     m_actuator, m_capsule)
+    if new <= limit:
+        return None
+    now = peak_force(actuation.actuator_pose(p_capsule, heading, params.d, params.alpha,
+                                             params.beta), m_actuator, m_capsule)
+    if new <= now:
+        return None
+    return (f"the force on the capsule would peak at {new * 1e3:.0f} mN, above the "
+            f"{limit * 1e3:.0f} mN limit")
+
+
 def pose_infeasible(p_capsule: np.ndarray | None, heading: np.ndarray,
                     params: OperatorParams, changes: dict, z_min: float,
                     arm: Arm) -> str | None:
