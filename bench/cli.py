@@ -30,6 +30,7 @@ SUBCOMMANDS = {
     "drivers": "bench.drivers",
     "loop": "bench.loop_alone",
     "console-rate": "bench.console_rate",
+    "alarms": "bench.alarms",
 }
 
 

@@ -1041,3 +1041,22 @@ def test_reset_world_asks_first_and_every_world_keeps_its_recording(browser, tmp
             t0, t1 = r.time_range
             assert t1 - t0 >= t - 0.5, (p, t0, t1, t)  # none shorter than its world ran
             assert r.metadata["rrma.session"]["session_id"] == "s-browser"
+
+
+def test_rrma_bench_alarms_measures_every_clinical_alarm_and_its_latching(tmp_path):
+    """``rrma-bench alarms`` (one repeat, a 1 s hold): every clinical condition reaches the
+    page as its alarm, all are still shown after their conditions ended, and Acknowledge
+    clears them; a bad flag is one line naming it (exit 2)."""
+    import json
+
+    _require_chromium()
+    from bench.cli import main
+
+    out = tmp_path / "alarms.json"
+    assert main(["alarms", "--repeats", "1", "--hold-s", "1", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    codes = [c["code"] for c in res["conditions"]]
+    assert codes == ["backward", "uncommanded", "twist", "force", "lost", "fault"]
+    assert all(c["alarm_ms"] > 0 and c["n"] == 1 for c in res["conditions"])
+    assert all(res["still_shown"].values()) and res["acknowledged_cleared"]
+    assert main(["alarms", "--repeats", "0"]) == 2
