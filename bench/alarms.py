@@ -221,7 +221,7 @@ def run(args) -> int:
         with sync_playwright() as pw:
             b = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True,
                                    args=["--no-sandbox", "--disable-gpu"])
-            page = b.new_page(viewport=window)
+            page = b.new_page(viewport=window)  # type: ignore[arg-type]
             page.set_default_timeout(120_000)
             page.goto(f"http://127.0.0.1:{server.get_port()}")
             page.get_by_text("You have control.").wait_for()
