@@ -4,6 +4,9 @@ capsule; technical: the equipment), and is *latched*: raised with its time, show
 the operator acknowledges it — also after its condition has ended — and logged (raised,
 ended, acknowledged, by whom) on the page and in the session's recording.
 
+A non-latching alarm (``AlarmSpec.latching`` False: the loop running late, a low-priority
+technical one) goes when its condition ends.
+
 Acknowledging an alarm whose condition persists keeps it on screen, marked acknowledged
 (no flashing, no sound, no new toast) until the condition ends; one whose condition has
 ended is removed. A condition that returns after that is a new alarm.
@@ -49,6 +52,9 @@ class AlarmSpec:
     clinical: bool
     title: str
     advice: str
+    #: latched until acknowledged (IEC 60601-1-8 lets a low-priority technical alarm go
+    #: when its condition ends: nothing to do at the bed)
+    latching: bool = True
 
 
 #: every alarm condition the console raises, by code
@@ -75,7 +81,8 @@ SPECS: dict[str, AlarmSpec] = {s.code: s for s in (
     AlarmSpec("recording", Priority.MEDIUM, False, "Recording failed",
               "The session goes on unrecorded: note what happens, check the disk."),
     AlarmSpec("loop", Priority.LOW, False, "Control loop running late",
-              "Nothing to do at the bed; close other programs on this computer."),
+              "Nothing to do at the bed; close other programs on this computer.",
+              latching=False),
 )}
 
 
@@ -170,7 +177,7 @@ class AlarmManager:
                 continue
             a.active, a.ended_at = False, now
             events.append(self._event(now, "ended", a))
-            if a.acknowledged:
+            if a.acknowledged or not a.spec.latching:
                 del self._alarms[code]
         return events
 

@@ -41,11 +41,18 @@ def minimap_svg(sensor_positions, tube_xy=None, trail_xy=None, capsule_xy=None,
         colour = "#c0392b" if end_reached else "#7f8c8d"
         parts.append(f'<text x="{ex:.1f}" y="{ey - 6:.1f}" font-size="10" fill="{colour}" '
                      f'text-anchor="middle">{"END REACHED" if end_reached else "end"}</text>')
-    if trail_xy is not None and len(trail_xy) > 1:
-        tr = np.asarray(trail_xy, dtype=float)[:, :2]
-        parts.append(f'<polyline points="{_polyline(tr, to_px)}" fill="none" stroke="#34495e"'
-                     ' stroke-width="2"/>')
-        sx, sy = to_px(tr[0])
+    # the trail: one array, or a list of pieces (console.scene.Trail.pieces: no line is
+    # drawn across a gap — a glitch or lost frames — that would spike off the path)
+    pieces = [] if trail_xy is None else (
+        [np.asarray(q, dtype=float) for q in trail_xy] if isinstance(trail_xy, list)
+        else [np.asarray(trail_xy, dtype=float)])
+    pieces = [q[:, :2] for q in pieces if len(q)]
+    for q in pieces:
+        if len(q) > 1:
+            parts.append(f'<polyline points="{_polyline(q, to_px)}" fill="none" '
+                         'stroke="#34495e" stroke-width="2"/>')
+    if pieces and sum(len(q) for q in pieces) > 1:
+        sx, sy = to_px(pieces[0][0])
         parts.append(f'<circle cx="{sx:.1f}" cy="{sy:.1f}" r="3" fill="none" stroke="#34495e"/>')
     if truth_xy is not None:
         tx, ty = to_px(np.asarray(truth_xy, dtype=float))

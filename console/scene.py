@@ -80,6 +80,16 @@ TWIST_LABEL_MIN_DEG = 10.0
 
 TRAIL_MAX_POINTS = 2000
 TRAIL_MIN_STEP_M = 0.001
+#: the halo that makes the capsule findable at a glance (issue 26: a pale green capsule of
+#: ≈ 20 px on green sensor squares): a translucent bright-yellow sphere of this radius (m)
+#: around the estimate — the capsule is Ø 16 × 35 mm
+HALO_RADIUS_M = 0.03
+HALO_RGB = (255, 212, 0)
+HALO_OPACITY = 0.3
+#: m: a step between two trail points longer than this is not drawn (a glitch of the
+#: estimate, or the capsule found again elsewhere): at the display's 25 Hz even a 20 mm/s
+#: slide moves < 1 mm, so a 15 mm step is no path (issue 26: long dark spikes off the tube)
+TRAIL_MAX_STEP_M = 0.015
 #: the trail (up to 2000 segments) is re-sent only every this many scene updates
 TRAIL_EVERY_UPDATES = 10
 
@@ -339,19 +349,34 @@ class Trail:
             thickness=2.5, thickness_units="screen", visible=False,
         )
         self._points: list[np.ndarray] = []
+        #: whether each point is joined to the one before it (False: a gap — the first
+        #: point, one after lost frames, or a step longer than TRAIL_MAX_STEP_M)
+        self._joined: list[bool] = []
+        self._gap = True  # the next point starts a new piece of the line
         self._dirty = False
         self._since_flush = 0
 
     def add(self, p: np.ndarray) -> None:
-        if self._points and np.linalg.norm(p - self._points[-1]) < TRAIL_MIN_STEP_M:
+        step = math.inf if not self._points else float(np.linalg.norm(p - self._points[-1]))
+        if step < TRAIL_MIN_STEP_M:
             return
         self._points.append(p.copy())
+        self._joined.append(not self._gap and step <= TRAIL_MAX_STEP_M)
+        self._gap = False
         if len(self._points) > TRAIL_MAX_POINTS:
-            del self._points[: len(self._points) - TRAIL_MAX_POINTS]
+            cut = len(self._points) - TRAIL_MAX_POINTS
+            del self._points[:cut]
+            del self._joined[:cut]
         self._dirty = True
+
+    def gap(self) -> None:
+        """The capsule was not located (or not trusted): no line across what follows."""
+        self._gap = True
 
     def reset(self) -> None:
         self._points.clear()
+        self._joined.clear()
+        self._gap = True
         self._dirty = True
 
     def points(self) -> np.ndarray:
@@ -364,10 +389,28 @@ class Trail:
         if self._dirty and self._since_flush >= TRAIL_EVERY_UPDATES:
             self.flush()
 
+    def pieces(self) -> list[np.ndarray]:
+        """The trail split at its gaps: a list of (k, 3) m, oldest first."""
+        out: list[list[np.ndarray]] = []
+        for p, joined in zip(self._points, self._joined, strict=True):
+            if joined and out:
+                out[-1].append(p)
+            else:
+                out.append([p])
+        return [np.array(q) for q in out]
+
+    def segments(self) -> np.ndarray:
+        """(k, 2, 3) the drawn segments: consecutive points joined, never across a gap."""
+        if len(self._points) < 2:
+            return np.zeros((0, 2, 3), np.float32)
+        seg = _segments(np.array(self._points))
+        return seg[np.asarray(self._joined[1:], dtype=bool)]
+
     def flush(self) -> None:
         self._since_flush = 0
-        if len(self._points) >= 2:
-            self.node.points = _segments(np.array(self._points))
+        seg = self.segments()
+        if len(seg):
+            self.node.points = seg
             self.node.visible = True
         else:
             self.node.visible = False
@@ -617,6 +660,9 @@ class SceneView:
         self.capsule = CapsuleMarker(scene, writer, "/capsule/estimate", cap, CAPSULE_RGB,
                                      moment_arrow=True)
         self.quality = EstimateQuality(scene, writer, self.capsule)
+        self.halo = scene.add_icosphere(
+            "/capsule/halo", radius=HALO_RADIUS_M, color=HALO_RGB, opacity=HALO_OPACITY,
+            subdivisions=2, cast_shadow=False, receive_shadow=False, visible=False)
         self.ghost = CapsuleMarker(scene, writer, "/capsule/truth", cap, GHOST_RGB,
                                    opacity=0.35)
         self.error = TruthError(scene, writer)
@@ -668,18 +714,22 @@ class SceneView:
         lost the capsule: then drawn grey where it was last located)."""
         w = self._writer
         self.lost = est is not None and not located(est)
+        if est is None or not located(est) or not est.ok:
+            self.trail.gap()  # no line drawn through frames not located or not trusted
         if not located(est):
             self.quality.hide()
             w.show(False, *self.capsule.arrows())
             if self.lost and self._last_located is not None:
                 self.capsule.update(*self._last_located)
+                w.set(self.halo, "position", self._last_located[0])
+                w.show(True, self.halo)
                 w.set(self.capsule.node, "color", LOST_RGB)
                 w.set(self.lost_label, "position",
                       self._last_located[0] + LABEL_LOST_OFFSET_M)
                 w.show(True, self.lost_label)
             else:
                 self.capsule.hide()
-                w.show(False, self.lost_label)
+                w.show(False, self.lost_label, self.halo)
             return None
         assert est is not None
         w.show(False, self.lost_label)
@@ -688,6 +738,8 @@ class SceneView:
         R = capsule_rotation(finite_axis(est), est.moment_dir)
         self._last_located = (p_c, R)
         self.capsule.update(p_c, R)
+        w.set(self.halo, "position", p_c)
+        w.show(True, self.halo)
         self.quality.update(est, shape=self.updates % SLOW_EVERY_UPDATES == 0)
         if trail and est.ok:  # an estimate the controller does not trust is no path
             self.trail.add(p_c)

@@ -223,7 +223,7 @@ class StatusView:
         tp = None if truth is None else truth.capsule_position_m
         est = None if snap is None else snap.estimate
         scene = self.page.scene
-        svg = minimap_svg(scene.sensor_positions, self.page.tube, scene.trail.points(),
+        svg = minimap_svg(scene.sensor_positions, self.page.tube, scene.trail.pieces(),
                           est.position if est is not None and located(est) else None,
                           None if tp is None else tp[:2],
                           truth is not None and truth.finished)

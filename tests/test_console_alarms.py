@@ -188,3 +188,11 @@ def test_force_over_the_limit_and_an_obstruction_are_alarms():
     html_text = strip_readings_html(snap(9.0, 0.16), PathPosition(), None)
     assert "160 mN (limit 150 mN)" in html_text and "#c92a2a" in html_text
     assert AutoPhase.RECOVER == "recover"
+
+
+def test_a_low_priority_technical_alarm_goes_when_its_condition_ends():
+    m = AlarmManager(clock=Clock())
+    m.update({"loop": Condition("3 missed ticks"), "recording": Condition("disk full")})
+    m.update({})
+    assert [a.code for a in m.alarms] == ["recording"]  # latching; the loop's is not
+    assert SPECS["loop"].latching is False and SPECS["recording"].latching

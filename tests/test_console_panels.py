@@ -566,7 +566,8 @@ def test_scene_trail_is_sent_every_few_updates_and_resets(server):
     assert not view.trail.node.visible  # not yet re-sent
     view.update(replace(snap, estimate=replace(est, position=est.position + [0.05, 0, 0])))
     assert view.trail.node.visible
-    assert len(view.trail.node.points) == TRAIL_EVERY_UPDATES - 1  # segments
+    # segments: the last step (a 34 mm jump) is a gap, not drawn (TRAIL_MAX_STEP_M)
+    assert len(view.trail.node.points) == TRAIL_EVERY_UPDATES - 2
     view.update(snap, trail=False)  # a replayed jump adds nothing
     view.reset_trail()
     view.flush_trail_now()
@@ -1415,3 +1416,36 @@ def test_a_replay_says_replay_first_and_its_toasts_are_the_recordings(server):
     finally:
         con.control_panel(302).remove()
         con.clients[302].view.folder.remove()
+
+
+def test_the_trail_draws_no_line_across_a_glitch_or_lost_frames():
+    """A 40 mm jump of the estimate (a glitch, then back) and a gap of lost frames are not
+    drawn: the trail's segments are its steps ≤ 15 mm between points not separated by a
+    gap; the top view draws the same pieces (issue 26: long dark spikes off the tube)."""
+    from console.minimap import minimap_svg
+    from console.scene import TRAIL_MAX_STEP_M, Trail
+
+    class Scene:
+        def add_line_segments(self, *a, **k):
+            class N:
+                points, visible = None, False
+            return N()
+
+    tr = Trail(Scene())
+    xs = [0.0, 0.002, 0.004, 0.006]
+    for x in xs:
+        tr.add(np.array([x, 0.0, 0.05]))
+    tr.add(np.array([0.006, 0.040, 0.05]))  # a glitch 40 mm off
+    tr.add(np.array([0.008, 0.0, 0.05]))  # back
+    tr.gap()  # lost frames
+    tr.add(np.array([0.012, 0.0, 0.05]))
+    tr.add(np.array([0.014, 0.0, 0.05]))
+    seg = tr.segments()
+    lengths = np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1)
+    assert len(seg) == 4 and lengths.max() <= TRAIL_MAX_STEP_M  # 3 + 1: no spike, no bridge
+    pieces = tr.pieces()
+    assert [len(q) for q in pieces] == [4, 1, 1, 2]
+    svg = minimap_svg(grid_positions(), trail_xy=pieces)
+    assert svg.count("<polyline") == 2  # the two pieces with a line; the lone points none
+    tr.reset()
+    assert len(tr.segments()) == 0 and tr.pieces() == []
