@@ -66,8 +66,11 @@ from console.panels import (
     ViewPanel,
     client_label,
     confirm,
+    console_label,
     params_close,
+    set_operator_name,
 )
+from console.recordings import RecordingsPanel
 from console.replay import ReplayFeed
 from console.safety import SafetyWatch
 from console.status_view import StatusView
@@ -89,6 +92,7 @@ DISPLAY_HZ = 25.0
 STATUS_EVERY = 5  # display steps between status-text updates (5 Hz)
 PLOTS_EVERY = 10  # display steps between plot refreshes (2.5 Hz)
 MINIMAP_EVERY = 25  # display steps between minimap redraws (1 Hz)
+RECORDINGS_EVERY = 125  # display steps between re-listings of the recordings (5 s)
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 #: what the Reset world confirmation says (Markdown)
 RESET_WORLD_QUESTION = (
@@ -134,6 +138,7 @@ class Console:
         rate_hz: float = DISPLAY_HZ,
         title: str = "RRMA capsule console",
         arm_base=None,
+        recordings_dir=None,
     ):
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError(f"rate_hz must be > 0 Hz, got {rate_hz}")
@@ -177,6 +182,12 @@ class Console:
             arbiter=self.arbiter,
             record=self._record, broadcast=self._clients.broadcast)
         self.status_view.alarm_panel = self.alarm_panel
+        #: the recording folder's sessions, each openable as a replay (console.recordings)
+        self.recordings: RecordingsPanel | None = None
+        if recordings_dir is not None and not self.read_only:
+            self.recordings = RecordingsPanel(
+                server.gui, recordings_dir, lambda: self.source.recording().path,
+                notify=self._clients.broadcast)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._steps = 0
@@ -201,6 +212,8 @@ class Console:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
+        if self.recordings is not None:
+            self.recordings.stop()  # the replays it started, each by its PID
 
     # -- pages ------------------------------------------------------------------------
     @property
@@ -235,6 +248,7 @@ class Console:
             on_release_control=lambda: self.arbiter.release(cid),
             on_refused=lambda field, value, why: self.access.refused(cid, field, value, why),
             on_reset_world=reset, order=10,
+            on_name=None if self.read_only else (lambda text: self._named(cid, text)),
         )
         auto = AutopilotPanel(client.gui, send, may_control=holds,
                               client_name=client_label(cid), order=16)
@@ -245,9 +259,25 @@ class Console:
             self.arbiter.connect(cid)
         self.access.refresh()
 
+    def _named(self, cid: int, text: str) -> None:
+        """Page ``cid``'s operator typed a name: kept for its messages and records, an
+        ``operator`` event in the recording, every page's access line refreshed."""
+        before = client_label(cid)
+        name = set_operator_name(cid, text)
+        ui = self._clients.get(cid)
+        if ui is not None:  # its commands carry the name from now on
+            ui.control.client_name = client_label(cid)
+            if ui.auto is not None:
+                ui.auto.client_name = client_label(cid)
+        self._record("operator", {"console": console_label(cid), "name": name,
+                                  "before": before})
+        log.info("rrma-console: %s is now %s", before, client_label(cid))
+        self.access.refresh()
+
     def disconnect(self, client: viser.ClientHandle) -> None:
         """A page went away (viser's callback): the operator in control leaving pauses."""
         self._clients.remove(client.client_id)
+        set_operator_name(client.client_id, "")  # (its records keep the name it had)
         if self.arbiter.disconnect(client.client_id) and not self.read_only:
             self.safety.operator_lost(client_label(client.client_id))
 
@@ -345,6 +375,8 @@ class Console:
             self.plots.refresh()
         if self._steps % MINIMAP_EVERY == 1:
             self.status_view.minimap(snap)
+        if self.recordings is not None and self._steps % RECORDINGS_EVERY == 2:
+            self.recordings.refresh()
         self._last_state = state
         self.step_ms.append((time.perf_counter() - t0) * 1e3)
         if len(self.step_ms) > 10000:
@@ -400,11 +432,13 @@ def build_console(
     rate_hz: float = DISPLAY_HZ,
     start: bool = True,
     arm_base=None,
+    recordings_dir=None,
 ) -> Console:
     """Put the console on ``server`` for ``source`` (a controller, or a SnapshotFeed);
-    ``arm_base`` (3,) m: where the configured arm stands (default: core.layout's)."""
+    ``arm_base`` (3,) m: where the configured arm stands (default: core.layout's);
+    ``recordings_dir``: the folder the session records into (a Recordings panel)."""
     console = Console(server, source, sensor_positions=sensor_positions, tube=tube,
-                      rate_hz=rate_hz, arm_base=arm_base)
+                      rate_hz=rate_hz, arm_base=arm_base, recordings_dir=recordings_dir)
     return console.start() if start else console
 
 
@@ -517,7 +551,8 @@ def _open_source(args, parser, session: _Session) -> dict | int:
         flag = f"--config {args.config}" if args.config else "simulated world"
         return _fail(parser, f"{flag}: {e}")
     return {"source": system, "sensor_positions": system.sensor_positions,
-            "tube": system.tube, "arm_base": system.arm_base}
+            "tube": system.tube, "arm_base": system.arm_base,
+            "recordings_dir": None if args.no_record else args.record}
 
 
 def _live_system(args) -> LiveSystem | LoopProcess:

@@ -11,13 +11,18 @@ from collections import deque
 from collections.abc import Callable
 
 from console.clients import ClientRegistry
-from console.panels import ControlArbiter, client_label
+from console.panels import OPERATOR_NAMES, ControlArbiter, client_label, console_label
 from core.control_types import ControllerState
 from core.session import SessionView
 
 log = logging.getLogger(__name__)
 
 REFUSALS_KEPT = 1000  # refused inputs kept in memory (all of them are recorded)
+
+
+def _md(text: str) -> str:
+    """``text`` safe inside Markdown (a typed name: no emphasis, links or HTML)."""
+    return "".join("\\" + ch if ch in "\\`*_{}[]#!|<>~" else ch for ch in text)
 
 
 class OperatorAccess:
@@ -42,27 +47,36 @@ class OperatorAccess:
         n_req = len(self.arbiter.requests)
         for cid, ui in self.clients.all().items():
             holds = self.arbiter.holds(cid)
-            key = (holds, state, holder, n_req, self.read_only)
+            key = (holds, state, holder, n_req, self.read_only,
+                   None if holder is None else client_label(holder), client_label(cid))
             if key == ui.access_key:
                 continue
             became_holder = holds and not ui.control.controlling
             ui.control.gui_request.label = "Take control" if holder is None else "Request control"
             if became_holder and snap is not None:
                 ui.control.set_params(snap.params)
-            ui.control.set_access(holds, state, banner=self._banner(holds, holder, n_req),
+            ui.control.set_access(holds, state, banner=self._banner(holds, holder, n_req,
+                                                                    cid),
                                   requesters=n_req)
             ui.access_key = key
 
-    def _banner(self, holds: bool, holder: int | None, n_req: int) -> str:
+    def _banner(self, holds: bool, holder: int | None, n_req: int, cid: int = 0) -> str:
+        """The access line of page ``cid``: who has control, and which console this is."""
+        me = f" · this page: {console_label(cid)}"
         if self.read_only:
             return "**Replay** — read-only: this console shows a recording."
         if holds:
-            return "**You have control.**" + (
-                f" {n_req} console(s) ask for control." if n_req else "")
+            named = OPERATOR_NAMES.get(cid)
+            who = f"**You have control** as **{_md(named)}**." if named else (
+                "**You have control.**")
+            return (who + me + (f" {n_req} console(s) ask for control." if n_req else "")
+                    + ("" if named else " Type your name below."))
         if holder is None:
-            return "**Control is free** — press *Take control*."
-        return ("**Watching** — another console has control; controls are locked. "
-                "Emergency stop stays available.")
+            return f"**Control is free** — press *Take control*.{me}"
+        named = OPERATOR_NAMES.get(holder)
+        label = f"{_md(named)} ({console_label(holder)})" if named else console_label(holder)
+        return (f"**Watching** — {label} has control; controls are locked. "
+                f"Emergency stop stays available.{me}")
 
     def request(self, cid: int) -> None:
         """A page asks for control: granted when free, else the holder is asked."""

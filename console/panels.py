@@ -29,6 +29,7 @@ from console.indicators import (
     MotionReport,
     PathPosition,
     direction_text,
+    force_magnitude_mN,
     localization_quality,
     shown_speed_mm_s,
     signed_mm,
@@ -61,10 +62,34 @@ SLIDER_BY_FIELD = {s.field: s for s in SLIDERS}
 MODES: tuple[str, ...] = tuple(m.value for m in Mode)
 
 
-def client_label(client_id: int) -> str:
-    """The one name of a browser in every message and record: "Console 1", "Console 2", …
-    (viser numbers its connections from 0)."""
+#: the names operators typed, by client id (console.app: a page's *Your name* box)
+OPERATOR_NAMES: dict[int, str] = {}
+#: characters kept of a typed name
+NAME_MAX = 40
+
+
+def console_label(client_id: int) -> str:
+    """A browser's console number: "Console 1", "Console 2", … (viser numbers its
+    connections from 0)."""
     return f"Console {int(client_id) + 1}"
+
+
+def client_label(client_id: int) -> str:
+    """The one name of a browser in every message and record: "Console 1", or with the
+    name its operator typed "Anna Berg (Console 1)"."""
+    name = OPERATOR_NAMES.get(int(client_id))
+    return f"{name} (Console {int(client_id) + 1})" if name else console_label(client_id)
+
+
+def set_operator_name(client_id: int, text: object) -> str:
+    """Keep the name typed on page ``client_id`` (no password: who is at the controls);
+    printable characters, spaces folded, at most NAME_MAX; "" forgets it. Returns it."""
+    name = " ".join("".join(ch for ch in str(text) if ch.isprintable()).split())[:NAME_MAX]
+    if name:
+        OPERATOR_NAMES[int(client_id)] = name
+    else:
+        OPERATOR_NAMES.pop(int(client_id), None)
+    return name
 
 
 def refusal(mode: object, values: dict[str, object]) -> tuple[str, object, str] | None:
@@ -226,12 +251,13 @@ class ControlPanel:
         on_release_control: Callable[[], object] | None = None,
         on_refused: Callable[[str, object, str], object] | None = None,
         on_reset_world: Callable[[], object] | None = None,
+        on_name: Callable[[str], object] | None = None,
         order: float = 10.0,
     ):
         self._send = send
         self._on_refused = on_refused
         self._may_control = may_control
-        self._client_name = client_name
+        self.client_name = client_name
         self._lock = threading.RLock()  # read-then-submit atomically, in order
         self._syncing = 0
         self._controlling = False
@@ -265,6 +291,11 @@ class ControlPanel:
         _on_click(self.gui_start, self.start)
         _on_click(self.gui_stop, self.stop)
         _on_click(self.gui_estop, self.emergency_stop)
+        self.gui_name.visible = on_name is not None
+        if on_name is not None:
+            def named(_e: viser.GuiEvent) -> None:
+                on_name(self.gui_name.value)
+            self.gui_name.on_update(named)
         _on_click(self.gui_reset, self.reset)
         if on_request_control is not None:
             _on_click(self.gui_request, on_request_control)
@@ -279,6 +310,10 @@ class ControlPanel:
         """The strip's handles, top to bottom: who has control, Request control, the key
         readings (:meth:`show_readings`), Start, Stop, Emergency stop."""
         self.gui_banner = gui.add_markdown("", order=0)
+        self.gui_name = gui.add_text(
+            "Your name", initial_value="", order=0.5,
+            hint="Who is at the controls (no password): shown on every page and kept in "
+                 "the recording's event log. Never a patient's name.")
         self.gui_request = gui.add_button(
             "Request control", icon=viser.Icon.HAND_STOP, visible=False, order=1,
             hint="Ask the operator who holds control to hand it over",
@@ -393,7 +428,7 @@ class ControlPanel:
         if self._send is None or not self._may_control():
             return False
         try:
-            self._send(Command(kind, dict(params or {}), client=self._client_name))
+            self._send(Command(kind, dict(params or {}), client=self.client_name))
         except ValueError:  # rejected (e.g. a parameter out of range); the sender reports it
             return False
         return True
@@ -420,7 +455,7 @@ class ControlPanel:
         """Any client may stop: this does not require holding control."""
         if self._send is None:
             return False
-        self._send(Command(CommandKind.ESTOP, {}, client=self._client_name))
+        self._send(Command(CommandKind.ESTOP, {}, client=self.client_name))
         return True
 
     def _send_changed(self) -> None:
@@ -642,48 +677,71 @@ def _force_line(snap: Snapshot) -> str:
     return f"Force at capsule (model, mN): f_p {fp:+.1f} · |f_l| {fl:.1f} · |f_r| {fr:.1f}"
 
 
-def status_markdown(snap: Snapshot | None, recording: str | None = None, *,
-                    loop: LoopReport | None = None, motion: MotionReport | None = None,
-                    roll: str | None = None, tube: str | None = None,
-                    path: PathPosition | None = None) -> str:
-    """The status panel's text (Markdown). Contains ``Travelled: <n> mm`` (signed) and
-    ``State: <STATE>``. ``loop``: the loop's health; ``motion``: the estimate's motion;
-    ``roll``: the net-roll line (with its alarm gauge); ``tube``: progress along the
-    simulated tube."""
+def status_lines(snap: Snapshot | None, recording: str | None = None, *,
+                 loop: LoopReport | None = None, motion: MotionReport | None = None,
+                 roll: str | None = None, tube: str | None = None,
+                 path: PathPosition | None = None) -> tuple[list[str], list[str]]:
+    """(the operator's lines, the engineering detail's lines) of the status (Markdown;
+    :func:`status_markdown`'s arguments). The operator's are in words and units; the
+    loop's timing, the fit's residual and σ, the calibration and the force's components
+    (f_p, f_l, f_r) are engineering detail (issue 26: jargon on the operator's surface)."""
     rec = _recording_text(recording)
     if snap is None:
-        return f"**State:** waiting for the controller…\n\nTravelled: 0 mm\n\nRecording: {rec}"
+        return (["**State:** waiting for the controller…", "Travelled: 0 mm",
+                 f"Recording: {rec}"], [])
     state = ControllerState(snap.state)
     head = f"**State:** {state.value.upper()}"
     if snap.reason:
         head += f" — {snap.reason}"
     p = snap.params
-    lines = [head,
-             f"In use: {Mode.parse(p.mode).value} · θ_ar {math.degrees(p.theta_ar):.0f}° · "
-             f"α {math.degrees(p.alpha):.0f}° · β {math.degrees(p.beta):.0f}° · "
-             f"d {p.d * 1e3:.0f} mm · {math.degrees(p.speed):.0f} °/s · t = {snap.t:.1f} s"]
+    ops = [head,
+           f"In use: {Mode.parse(p.mode).value} · θ_ar {math.degrees(p.theta_ar):.0f}° · "
+           f"α {math.degrees(p.alpha):.0f}° · β {math.degrees(p.beta):.0f}° · "
+           f"d {p.d * 1e3:.0f} mm · {math.degrees(p.speed):.0f} °/s · t = {snap.t:.1f} s"]
+    eng = []
     if loop is None:
-        lines.append(f"Loop: tick {snap.tick_ms:.2f} ms")
+        eng.append(f"Loop: tick {snap.tick_ms:.2f} ms")
     else:
-        lines.append(loop.text() + (f" · **⚠ {'; '.join(loop.degraded)}**"
-                                    if loop.degraded else ""))
-    lines.append(_localization_line(snap))
+        eng.append(loop.text() + (f" · **⚠ {'; '.join(loop.degraded)}**"
+                                  if loop.degraded else ""))
+    loc = _localization_line(snap)
+    if " · residual" in loc:  # the word for the operator, the fit's figures for detail
+        word, fit = loc.split(" · ", 1)
+        ops.append(word)
+        eng.append(f"Localization fit: {fit}")
+    else:
+        ops.append(loc)
     cal = _calibration_line(snap)
     if cal is not None:
-        lines.append(cal)
-    lines += _motion_lines(snap, motion, path)
+        eng.append(cal)
+    ops += _motion_lines(snap, motion, path)
     if tube:
-        lines.append(tube)
-    lines.append(roll if roll is not None else
-                 f"Net roll: {snap.net_roll_turns:+.2f} turns "
-                 f"`{roll_indicator(snap.net_roll_turns)}`")
-    lines.append(_force_line(snap))
-    lines.append(f"Recording: {rec}")
+        ops.append(tube)
+    ops.append(roll if roll is not None else
+               f"Net roll: {snap.net_roll_turns:+.2f} turns "
+               f"`{roll_indicator(snap.net_roll_turns)}`")
+    f = force_magnitude_mN(snap)
+    lim = snap.force_limit_N
+    if f is not None:
+        ops.append(f"Force on the capsule (model): {f:.0f} mN"
+                   + (f" (limit {lim * 1e3:.0f} mN)" if math.isfinite(lim) else ""))
+    eng.append(_force_line(snap))
+    ops.append(f"Recording: {rec}")
     if snap.faults:
-        lines.append("**Faults:** " + "; ".join(snap.faults))
+        ops.append("**Faults:** " + "; ".join(snap.faults))
     if snap.warnings:
-        lines.append("**Warnings:** " + "; ".join(warning_texts(snap)))
-    return "\n\n".join(lines)
+        ops.append("**Warnings:** " + "; ".join(warning_texts(snap)))
+    return ops, eng
+
+
+def status_markdown(snap: Snapshot | None, recording: str | None = None, **kw) -> str:
+    """The status's whole text (Markdown): the operator's lines, then the engineering
+    detail's (:func:`status_lines`). Contains ``Travelled: <n> mm`` (signed) and
+    ``State: <STATE>``. ``loop``: the loop's health; ``motion``: the estimate's motion;
+    ``roll``: the net-roll line (with its alarm gauge); ``tube``: progress along the
+    simulated tube; ``path``: the position along the path."""
+    ops, eng = status_lines(snap, recording, **kw)
+    return "\n\n".join(ops + eng)
 
 
 class AlertBanner:
@@ -825,7 +883,7 @@ class AutopilotPanel:
     def __init__(self, gui: viser.GuiApi, send: Callable[[Command], None] | None, *,
                  may_control: Callable[[], bool] = lambda: True, client_name: str = "local",
                  order: float = 16.0):
-        self._send, self._may_control, self._client_name = send, may_control, client_name
+        self._send, self._may_control, self.client_name = send, may_control, client_name
         self._syncing = 0
         self._frozen: frozenset[str] = frozenset()
         #: name → (wanted, time.monotonic() sent): a tick sent and not yet seen applied;
@@ -858,7 +916,7 @@ class AutopilotPanel:
             try:
                 send(Command(CommandKind.AUTOPILOT,
                                    {"freeze" if want else "unfreeze": [name]},
-                                   client=self._client_name))
+                                   client=self.client_name))
             except ValueError:
                 ok = False
         if ok:
@@ -916,13 +974,22 @@ class StatusPanel:
         self.folder = gui.add_folder("Status", order=order)
         with self.folder:
             self.gui_text = gui.add_markdown(status_markdown(None))
+        # the engineering detail, folded away (the operator's surface in words and units)
+        self.detail_folder = gui.add_folder("Engineering detail", order=order + 0.5,
+                                            expand_by_default=False)
+        with self.detail_folder:
+            self.gui_detail = gui.add_markdown("")
 
     def update(self, snap: Snapshot | None, recording: str | None = None, **kw) -> str:
-        """Show ``status_markdown(snap, recording, **kw)``; returns the text."""
-        text = status_markdown(snap, recording, **kw)
+        """Show :func:`status_lines`' operator part in *Status* and the engineering part
+        in *Engineering detail*; returns the whole text (:func:`status_markdown`)."""
+        ops, eng = status_lines(snap, recording, **kw)
+        text, detail = "\n\n".join(ops), "\n\n".join(eng)
         if text != self.gui_text.content:
             self.gui_text.content = text
-        return text
+        if detail != self.gui_detail.content:
+            self.gui_detail.content = detail
+        return "\n\n".join(ops + eng)
 
 
 # ---------------------------------------------------------------------------

@@ -958,6 +958,7 @@ def test_the_loop_process_console(browser, tmp_path):
         wait_banner(page, "IDLE", 30)
         page.get_by_role("button", name="Start", exact=True).click()
         wait_banner(page, "PROPELLING", 60)
+        page.get_by_text("Engineering detail", exact=True).click()  # (folded by default)
         wait_for(lambda: "Loop: 10" in page.inner_text("body") or "Loop: 9" in page.inner_text(
             "body"), UI_S, "the true loop rate")
         page.get_by_role("button", name="Emergency stop", exact=True).click()
@@ -1048,12 +1049,18 @@ def test_rrma_bench_alarms_measures_every_clinical_alarm_and_its_latching(tmp_pa
     page as its alarm, all are still shown after their conditions ended, and Acknowledge
     clears them; a bad flag is one line naming it (exit 2)."""
     import json
+    import subprocess
+    import sys
 
     _require_chromium()
     from bench.cli import main
 
     out = tmp_path / "alarms.json"
-    assert main(["alarms", "--repeats", "1", "--hold-s", "1", "--json", str(out)]) == 0
+    # (in a process of its own: this module's browser fixture holds Playwright's loop here)
+    done = subprocess.run([sys.executable, "-m", "bench", "alarms", "--repeats", "1",
+                           "--hold-s", "1", "--json", str(out)], capture_output=True,
+                          text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
     res = json.loads(out.read_text())
     codes = [c["code"] for c in res["conditions"]]
     assert codes == ["backward", "uncommanded", "twist", "force", "lost", "fault"]

@@ -1449,3 +1449,29 @@ def test_the_trail_draws_no_line_across_a_glitch_or_lost_frames():
     assert svg.count("<polyline") == 2  # the two pieces with a line; the lone points none
     tr.reset()
     assert len(tr.segments()) == 0 and tr.pieces() == []
+
+
+def test_the_operator_types_a_name_shown_on_every_page_and_recorded(server, console):
+    """The holder types a name (no password): its messages and records carry it, the
+    watchers' access line says who has control, every page says which console it is; the
+    name is kept Markdown-safe and printable, and a page that goes forgets it."""
+    from console.panels import OPERATOR_NAMES, client_label
+
+    con, ctl = console
+    a, b = StandInClient(111, server.gui), StandInClient(112, server.gui)
+    con.connect(a)
+    con.connect(b)
+    pa, pb = con.control_panel(111), con.control_panel(112)
+    assert "**You have control.**" in pa.gui_banner.content
+    assert "this page: Console 112" in pa.gui_banner.content
+    pa.gui_name.value = "  Dr *Berg*\x07 "
+    assert client_label(111) == "Dr *Berg* (Console 112)"
+    assert "**You have control** as **Dr \\*Berg\\***." in pa.gui_banner.content
+    assert "Dr \\*Berg\\* (Console 112) has control" in pb.gui_banner.content
+    assert "this page: Console 113" in pb.gui_banner.content
+    assert ("operator", {"console": "Console 112", "name": "Dr *Berg*",
+                         "before": "Console 112"}) in ctl.events
+    click(pa.gui_stop)  # (a command carries the name)
+    assert ctl.commands[-1].client == "Dr *Berg* (Console 112)"
+    con.disconnect(a)
+    assert 111 not in OPERATOR_NAMES
