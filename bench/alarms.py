@@ -46,6 +46,9 @@ def add_arguments(p) -> None:
     p.add_argument("--repeats", type=REPEATS, default=5,
                    help=f"measurements per condition, {REPEATS} (default 5; acknowledged "
                         "between them)")
+    p.add_argument("--shots", metavar="DIR", default=None,
+                   help="save a screenshot of each alarm at 1024×768, 1400×900 and "
+                        "1920×1080 into DIR (alarm_<code>_<width>.png; the folder must exist)")
     p.add_argument("--json", metavar="PATH|-", default=None, type=output_file(stdout=True),
                    help="write results as JSON (its folder must exist; - for stdout)")
 
@@ -195,6 +198,8 @@ WAIT_JS = """([sel, text]) => new Promise((resolve) => {
 
 
 def run(args) -> int:
+    if args.shots is not None and not Path(args.shots).is_dir():
+        raise ValueError(f"--shots {args.shots}: no such folder")
     if not CHROMIUM.is_file():
         print(f"rrma-bench alarms: needs {CHROMIUM} (apt-get install -y chromium)")
         return 1
@@ -246,6 +251,8 @@ def run(args) -> int:
                                                      SPECS[code].title])
                 lead = (t_js - t0) * 1e3
                 samples.setdefault(code, []).append((lead + a_ms, lead + b_ms))
+                if last and args.shots is not None:
+                    _shots(page, Path(args.shots), code, window)
                 if mover is not None:
                     stop_mov.set()
                     mover.join()
@@ -297,6 +304,22 @@ def run(args) -> int:
     lines.append(f"acknowledged: {'all cleared' if cleared else 'NOT cleared'}")
     emit_report("\n".join(lines), out, args.json)
     return 0 if all(shown.values()) and cleared else 1
+
+
+SIZES = ({"width": 1024, "height": 768}, {"width": 1400, "height": 900},
+         {"width": 1920, "height": 1080})
+
+
+def _shots(page, folder: Path, code: str, window: dict) -> None:
+    """The page with alarm ``code`` raised at each of SIZES (toasts closed first)."""
+    page.evaluate("() => document.querySelectorAll('button.mantine-Notification-closeButton')"
+                  ".forEach(b => b.click())")
+    for size in SIZES:
+        page.set_viewport_size(size)  # type: ignore[arg-type]
+        page.wait_for_timeout(600)
+        page.screenshot(path=str(folder / f"alarm_{code}_{size['width']}.png"))
+    page.set_viewport_size(window)  # type: ignore[arg-type]
+    page.wait_for_timeout(300)
 
 
 def _wait_cleared(page, codes, timeout_s: float = 10.0) -> bool:

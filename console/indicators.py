@@ -249,7 +249,8 @@ class LoopHealth:
         if math.isfinite(rate) and rate < RATE_MIN_FRACTION * nominal:
             why.append(f"loop at {rate:.1f} Hz < {RATE_MIN_FRACTION * nominal:.0f} Hz")
         if recent:
-            why.append(f"{recent} missed ticks in the last {RECENT_S:.0f} s")
+            why.append(f"{recent} missed tick{'' if recent == 1 else 's'} in the last "
+                       f"{RECENT_S:.0f} s")
         if p99 is not None and math.isfinite(p99) and p99 > TICK_P99_MAX_MS:
             why.append(f"tick p99 {p99:.1f} ms > {TICK_P99_MAX_MS:.0f} ms")
         search = stats.get("search") or {}
@@ -466,8 +467,8 @@ def roll_gauge_html(turns: float, alarm: float, action: str = "",
         '<div style="position:absolute;left:50%;top:0;bottom:0;border-left:1px solid #555;">'
         f"</div>{marks}{marker}</div>"
         '<div style="display:flex;justify-content:space-between;font-size:11px;color:#555;">'
-        f"<span>−{full:g}</span><span>alarm ±{alarm:g} turns → {html.escape(act)}</span>"
-        f"<span>+{full:g}</span></div></div>"
+        f"<span>−{full:g} turns</span><span>alarm ±{alarm:g} turns → {html.escape(act)}"
+        f"</span><span>+{full:g} turns</span></div></div>"
     )
 
 
@@ -659,7 +660,7 @@ def strip_readings_html(snap: Snapshot | None, path: PathPosition,
         return '<div id="rrma-strip" style="font-size:13px;">Waiting for the controller…</div>'
     v = shown_speed_mm_s(snap, motion)
     speed = "—" if v is None or not math.isfinite(v) else (
-        f"{v:+.1f} mm/s · {direction_text(v)}")
+        f"{round(v, 1) + 0.0:+.1f} mm/s · {direction_text(v)}")  # (+ 0.0: never "-0.0")
     back = v is not None and math.isfinite(v) and v < -UNCOMMANDED_SPEED_MM_S
     f = force_magnitude_mN(snap)
     lim = snap.force_limit_N
@@ -698,6 +699,9 @@ SAFETY_STRIP_CSS = (
     "box-shadow:0 -12px 0 2px #fff,0 3px 6px rgba(0,0,0,0.25);border:2px solid #c92a2a;}"
     ".mantine-ScrollArea-content .mantine-Paper-root:has(.icon-tabler-alert-octagon)"
     " > :first-child{pointer-events:none;}"
+    # the Emergency stop: the strongest red on the page, larger and bold
+    "button:has(.icon-tabler-alert-octagon):not([data-disabled]){background:#c92a2a "
+    "!important;font-weight:800;font-size:15px;min-height:34px;}"
 )
 
 

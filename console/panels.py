@@ -656,7 +656,8 @@ def _motion_lines(snap: Snapshot, motion: MotionReport | None,
     else:
         src = "" if ControllerState(snap.state) == ControllerState.PROPELLING else (
             " (not propelled: from the estimates)")
-        lines = [f"Capsule speed: {v:+.1f} mm/s · {direction_text(v) or '—'}{src}"]
+        shown = round(v, 1) + 0.0  # (never "-0.0")
+        lines = [f"Capsule speed: {shown:+.1f} mm/s · {direction_text(v) or '—'}{src}"]
     travelled = snap.travelled_m * 1e3
     trend = " (backward)" if travelled <= -0.5 else ""
     total = "" if path is None else f" · {signed_mm(path.since_session_mm)} mm in all"
@@ -1086,7 +1087,9 @@ class PlotsPanel:
 
         def axes(unit: str) -> tuple[uplot.Axis, uplot.Axis]:
             del unit  # (in the title)
-            return (uplot.Axis(size=30), uplot.Axis(size=44))
+            # the time axis says its unit (issue 26: numbers without units)
+            return (uplot.Axis(size=40, label="s before now", labelSize=14),
+                    uplot.Axis(size=44))
 
         self.folder = gui.add_folder("Plots (last 60 s)", order=order) if folder else None
         with self.folder if self.folder is not None else contextlib.nullcontext():

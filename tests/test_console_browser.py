@@ -1047,7 +1047,8 @@ def test_reset_world_asks_first_and_every_world_keeps_its_recording(browser, tmp
 def test_rrma_bench_alarms_measures_every_clinical_alarm_and_its_latching(tmp_path):
     """``rrma-bench alarms`` (one repeat, a 1 s hold): every clinical condition reaches the
     page as its alarm, all are still shown after their conditions ended, and Acknowledge
-    clears them; a bad flag is one line naming it (exit 2)."""
+    clears them; a bad flag is one line naming it (exit 2). Screenshots of each alarm at
+    1024×768, 1400×900, 1920×1080: tests/artifacts/alarm_<code>_<width>.png."""
     import json
     import subprocess
     import sys
@@ -1057,13 +1058,17 @@ def test_rrma_bench_alarms_measures_every_clinical_alarm_and_its_latching(tmp_pa
 
     out = tmp_path / "alarms.json"
     # (in a process of its own: this module's browser fixture holds Playwright's loop here)
+    ARTIFACTS.mkdir(exist_ok=True)
     done = subprocess.run([sys.executable, "-m", "bench", "alarms", "--repeats", "1",
-                           "--hold-s", "1", "--json", str(out)], capture_output=True,
-                          text=True, timeout=600)
+                           "--hold-s", "1", "--json", str(out), "--shots", str(ARTIFACTS)],
+                          capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     res = json.loads(out.read_text())
     codes = [c["code"] for c in res["conditions"]]
     assert codes == ["backward", "uncommanded", "twist", "force", "lost", "fault"]
     assert all(c["alarm_ms"] > 0 and c["n"] == 1 for c in res["conditions"])
     assert all(res["still_shown"].values()) and res["acknowledged_cleared"]
+    for code in codes:  # each alarm at the three window sizes (looked at: docs/console.md)
+        for w in (1024, 1400, 1920):
+            assert (ARTIFACTS / f"alarm_{code}_{w}.png").stat().st_size > 10_000
     assert main(["alarms", "--repeats", "0"]) == 2
