@@ -77,7 +77,10 @@ def test_step_sampler_sends_one_frame_per_period_of_each_step_sampled_at_its_end
     # the five frames of the long step are spread over it, all with its field
     assert all(o[0][0, 0] == pytest.approx(0.06e-6) for o in out[1:])
     gaps = np.diff(stamps[1:])
-    np.testing.assert_allclose(gaps, gaps[0], rtol=1e-6)
+    # (equal to a nanosecond: the stamps are monotonic-clock seconds, whose resolution at
+    # a machine's uptime of hours is ≈ 1e-11 s — a relative tolerance on gaps of a few µs
+    # failed after 9 h of uptime)
+    np.testing.assert_allclose(gaps, gaps[0], rtol=0, atol=1e-9)
     with pytest.raises(DeviceTimeout):
         src()
 
