@@ -444,9 +444,12 @@ def _exercise_proc(tmp_path, host, *extra):
     import sys
 
     cfg = tmp_path / "arm.toml"
-    # link_timeout_s: a loaded 2-core test machine may hold either process up for 20 ms
+    # link_timeout_s: a loaded 2-core test machine may hold either process up for 20 ms;
+    # watchdog_hz 4 (250 ms, default 10): beside a browser test on the other worker a
+    # process stalled > 100 ms once and the watchdog stopped the program mid-circle — the
+    # hold of 1–1.5 s still shows that holding feeds it
     cfg.write_text(f'[arm]\nbackend = "ur5"\nhost = "{host}"\nconnect_retries = 1\n'
-                   'link_timeout_s = 0.5\n'
+                   'link_timeout_s = 0.5\nwatchdog_hz = 4.0\n'
                    'base_in_bed = { position_m = [-0.5, 0.1, 0.02], rpy_deg = [0.0, 0.0, 90.0] }\n'
                    'magnet_in_flange = { position_m = [0.0, 0.0, 0.085], '
                    'motor_axis = [0.0, 0.0, 1.0], zero_dir = [1.0, 0.0, 0.0] }\n')
