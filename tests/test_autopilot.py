@@ -612,3 +612,23 @@ def test_a_roll_that_outruns_the_field_pauses_and_asks_within_a_fraction_of_a_se
     assert "operator needed" in r.pause
     assert r.t - t0 <= r.ap.config.outrun_window_s + 3 * r.dt
     assert r.params.d == pytest.approx(0.150) and r.params.alpha == pytest.approx(10 * DEG)
+
+
+def test_stuck_under_the_force_limit_asks_before_pushing_harder():
+    """A feasibility that refuses d closer than 130 mm by the force limit (its words, as
+    core.controller.pose.force_beyond_limit says it): Auto takes the larger θ_ar and d
+    → 130 mm, then at the step to 100 mm it does not skip to α and a turn: it pauses and
+    asks the operator, naming the force (issue 26: it escalated to 300 mN unasked)."""
+    from core.controller.pose import FORCE_LIMIT_WORDS
+
+    def feasible(changes):
+        d = changes.get("d")
+        if d is not None and d < 0.13 - 1e-9:
+            return f"the force on the capsule would peak at 330 mN, {FORCE_LIMIT_WORDS} of 150 mN"
+        return None
+
+    r = Run(World(speed=lambda p: 0.0), feasible=feasible).run(400)
+    assert r.pause is not None and "force limit" in r.pause and "obstruction" in r.pause
+    assert min(r.values("d")) == pytest.approx(0.13)  # never closer
+    assert max(r.values("alpha")) == pytest.approx(PAPER.alpha)  # nor tilted more
+    assert "one-way turn of" not in _texts(r) and r.ap.asks == 1

@@ -676,7 +676,7 @@ def test_the_force_limit_refuses_auto_a_step_that_would_raise_the_force_past_it(
     op = peak_force(actuator_pose(p, h, 0.15, math.radians(10.0), 0.0), m_a, m_c)
     assert 0.05 < op < 0.1  # the paper's operating point: ≈ 72 mN
     why = force_beyond_limit(p, h, par, {"d": 0.10}, 0.15, m_a, m_c)
-    assert why is not None and "above the 150 mN limit" in why
+    assert why is not None and "above the force limit of 150 mN" in why
     assert force_beyond_limit(p, h, par, {"d": 0.13}, 0.15, m_a, m_c) is None
     close = OperatorParams(d=0.10, alpha=math.radians(10.0))
     assert force_beyond_limit(p, h, close, {"d": 0.11}, 0.15, m_a, m_c) is None  # back

@@ -561,6 +561,13 @@ class Autopilot:
                           else AutoPhase.ONE_WAY_TURN)
             return
         p = ctx.params
+        refused, self.ladder.force_refused = self.ladder.force_refused, None
+        if refused is not None:  # stuck, and the next step would push harder than allowed
+            self._ask(ctx.dec, f"stuck ({v * 1e3:.2f} mm/s) and Auto's next step would push "
+                               f"harder than the force limit allows ({refused}): possible "
+                               "obstruction — operator needed (check the position; raise "
+                               "the limit only if it is safe; Start resumes)")
+            return
         self._ask(ctx.dec, f"stuck: Auto's recovery did not restore progress "
                            f"({v * 1e3:.2f} mm/s; θ_ar {show('theta_ar', p.theta_ar)}, d "
                            f"{show('d', p.d)}, α {show('alpha', p.alpha)}, a one-way turn): "

@@ -17,6 +17,7 @@ from core.controller.autopilot_memory import BoundKind, DecisionContext, Envelop
 from core.controller.autopilot_monitor import Coupling
 from core.controller.autopilot_turns import TurnKind, Turns
 from core.controller.autopilot_types import LADDER, AutopilotConfig, show
+from core.controller.pose import FORCE_LIMIT_WORDS
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,9 @@ class RecoveryLadder:
         self.step = 0
         self.changes: list[RecoveryChange] = []
         self.relaxed = 0
+        #: the step the operator's force limit refused (its words), else None: Auto asks
+        #: before pushing harder into what may be an obstruction (issue 26)
+        self.force_refused: str | None = None
 
     def next(self, ctx: DecisionContext, v: float, drive) -> bool:
         """The next step that changes something (its events in ``ctx``); False when the
@@ -64,6 +68,11 @@ class RecoveryLadder:
                                 f"{why} ({k}: a larger tilt, more propulsive force)")
             else:
                 no = self._start_spin(ctx, drive, f"{why} ({k}")
+            if no is not None and FORCE_LIMIT_WORDS in no:
+                self.force_refused = f"{k}: {no}"
+                ctx.dec.events.append(f"{k} refused: {no}")
+                self.step = 0
+                return False
             if no is None:
                 for name in ("d", "alpha"):
                     if name in ctx.dec.changes and ctx.value(name) != getattr(p, name):

@@ -73,6 +73,10 @@ class OperatingPose:
         return PoseTarget(pose, target, limited)
 
 
+#: the words of a refusal by the force limit (Auto asks the operator on one)
+FORCE_LIMIT_WORDS = "above the force limit"
+
+
 def peak_force(pose: actuation.ActuatorPose, m_actuator: float, m_capsule: float,
                n: int = 24) -> float:
     """N: the largest |F| of the model force on the capsule over a whole actuator turn
@@ -99,8 +103,8 @@ def force_beyond_limit(p_capsule: np.ndarray | None, heading: np.ndarray,
                                              params.beta), m_actuator, m_capsule)
     if new <= now:
         return None
-    return (f"the force on the capsule would peak at {new * 1e3:.0f} mN, above the "
-            f"{limit * 1e3:.0f} mN limit")
+    return (f"the force on the capsule would peak at {new * 1e3:.0f} mN, {FORCE_LIMIT_WORDS} "
+            f"of {limit * 1e3:.0f} mN")
 
 
 def pose_infeasible(p_capsule: np.ndarray | None, heading: np.ndarray,
