@@ -288,9 +288,11 @@ class MotionWatch:
         self._last_state: ControllerState | None = None
         self._s_start: float | None = None
         self._s_now: float | None = None
+        self._propelled_t: float | None = None  # controller s of the last PROPELLING seen
 
     def reset(self) -> None:
         self._start = self._s_start = self._s_now = None
+        self._propelled_t = None
         self._recent.clear()
 
     def observe(self, snap: Snapshot | None) -> None:
@@ -300,6 +302,8 @@ class MotionWatch:
         if state == S.ACQUIRING and self._last_state in (None, S.IDLE):
             self.reset()
         self._last_state = state
+        if state == S.PROPELLING:
+            self._propelled_t = snap.t
         est = snap.estimate
         if est is None or not located(est) or not est.ok:
             return
@@ -338,7 +342,11 @@ class MotionWatch:
             out.speed_mm_s = float(v @ h) * 1e3 if h is not None else float(
                 np.linalg.norm(v)) * 1e3
             moving = float(np.linalg.norm(v)) * 1e3 > UNCOMMANDED_SPEED_MM_S
-            out.uncommanded = moving and ControllerState(snap.state) != S.PROPELLING
+            # judged on estimates from after propulsion ended only: the window still holds
+            # the propelled motion for RATE_WINDOW_S after a Pause or Stop (a false HIGH
+            # alarm at every pause, seen in the screenshots)
+            after = self._propelled_t is None or t0 >= self._propelled_t
+            out.uncommanded = moving and after and ControllerState(snap.state) != S.PROPELLING
         return out
 
 

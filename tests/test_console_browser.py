@@ -567,13 +567,20 @@ def test_a_token_console_opens_from_its_url_only(browser):
 # ---------------------------------------------------------------------------
 # the operator's instrument: the state banner, backward motion, the twist alarm, cameras
 # ---------------------------------------------------------------------------
-def shot(page, name: str) -> None:
-    """A full-size screenshot for review: tests/artifacts/<name>.png."""
-    page.set_viewport_size(SHOT)
-    page.wait_for_timeout(1200)  # relayout, a status refresh
-    dismiss_notifications(page)
+def shot(page, name: str, sizes: bool = False) -> None:
+    """A full-size screenshot for review: tests/artifacts/<name>.png (1400×900); with
+    ``sizes`` also <name>_1024.png and <name>_1920.png (issue 26: every state at the three
+    window sizes)."""
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(ARTIFACTS / f"{name}.png"))
+    dismissed = False
+    for size, suffix in ((SHOT, ""), *(((WINDOW_SIZES[0], "_1024"), (WINDOW_SIZES[2], "_1920"))
+                                       if sizes else ())):
+        page.set_viewport_size(size)
+        page.wait_for_timeout(1200 if not dismissed else 700)  # relayout, a status refresh
+        if not dismissed:
+            dismiss_notifications(page)
+            dismissed = True
+        page.screenshot(path=str(ARTIFACTS / f"{name}{suffix}.png"))
     page.set_viewport_size(SMALL)
 
 
@@ -635,7 +642,7 @@ def test_the_banner_shows_every_state_with_its_reason_and_next_action(session, b
         " return [r.x, r.y, r.width, r.height]; }")
     assert x <= 0 and y <= 0 and w >= SMALL["width"] - 1 and h >= 40  # across the top
     assert session.console.scene.actuator.state_label.text.startswith("IDLE")
-    shot(page, "state_idle")
+    shot(page, "state_idle", sizes=True)
     page.evaluate(_WATCH_BANNER)
     page.set_viewport_size(SHOT)  # laid out before Start: the acquisition lasts ≈ 3 s
     page.wait_for_timeout(1200)
@@ -651,24 +658,24 @@ def test_the_banner_shows_every_state_with_its_reason_and_next_action(session, b
     wait_for(lambda: re.search(r"(forward|BACKWARD) [\d.]+ mm/s|not moving",
                                banner.inner_text()), UI_S, "the direction of motion")
     assert session.console.scene.actuator.state_label.visible is False
-    shot(page, "state_propelling")
+    shot(page, "state_propelling", sizes=True)
     ctl.submit(Command(CommandKind.PAUSE, client="test"))
     wait_banner(page, "PAUSED")  # (or paused already: stuck at the end of the tube)
     wait_for(lambda: ctl.snapshot.reason in banner.inner_text(), UI_S, "the reason")
     assert "Start to resume" in banner.inner_text()
     # (the estimates' own motion while not propelled: the page's one speed figure)
     assert re.search(r"Capsule speed: [^\n]*not propell", page.inner_text("body"))
-    shot(page, "state_paused")
+    shot(page, "state_paused", sizes=True)
     page.get_by_role("button", name="Emergency stop", exact=True).click()
     wait_banner(page, "EMERGENCY STOP")
     assert "Reset to clear" in banner.inner_text()
-    shot(page, "state_estop")
+    shot(page, "state_estop", sizes=True)
     page.get_by_role("button", name="Reset", exact=True).click()
     wait_banner(page, "IDLE")
     ctl.device_fault("test arm", RuntimeError("injected fault"))  # as a device error does
     wait_banner(page, "FAULT")
     assert "injected fault" in banner.inner_text() and "Reset to clear" in banner.inner_text()
-    shot(page, "state_fault")
+    shot(page, "state_fault", sizes=True)
     page.get_by_role("button", name="Reset", exact=True).click()
     wait_banner(page, "IDLE")
     page.context.close()

@@ -372,6 +372,27 @@ def test_motion_while_not_propelled_is_reported_signed_along_the_heading():
     assert rep.since_start_mm == pytest.approx(-174.0, rel=1e-6)  # where it was last seen
 
 
+def test_the_motion_of_propulsion_just_ended_is_not_uncommanded():
+    """Propelled at 4 mm/s, then paused: for the window's 2 s the estimates still hold the
+    propelled motion — no 'moving while not propelled' until every estimate in the window
+    is from after the pause; motion that goes on after it is."""
+    watch = MotionWatch()
+    base = make_live_snapshot()
+    S = ControllerState
+
+    def at(t, x, state):
+        est = replace(base.estimate, position=base.estimate.position + base.heading * x)
+        snap = replace(base, t=t, state=state, estimate=est)
+        watch.observe(snap)
+        return watch.report(snap)
+
+    for k in range(30):
+        at(0.1 * k, 0.004 * 0.1 * k, S.PROPELLING)
+    reps = [at(3.0 + 0.1 * k, 0.0116 + 0.004 * 0.1 * k, S.PAUSED) for k in range(40)]
+    assert not any(r.uncommanded for r in reps[:19])  # the window still holds propulsion
+    assert reps[-1].uncommanded  # still moving 4 s after the pause: uncommanded
+
+
 @pytest.mark.parametrize(("state", "title", "action"), [
     (ControllerState.IDLE, "IDLE", "press Start"),
     (ControllerState.ACQUIRING, "ACQUIRING", "Stop to abort"),
