@@ -497,8 +497,13 @@ class GeometryOverlay:
         w.set(self.lines, "points", np.array([[p_c, p_a], [p_c, p_c + d * up]], np.float32))
         w.set(self.lines, "colors",
               np.array([[GEOMETRY_RGB] * 2, [(150, 150, 150)] * 2], np.uint8))
-        w.set(self.label, "text", f"d {d * 1e3:.0f} mm · α {math.degrees(p.alpha):.0f}° · "
-                                  f"β {math.degrees(p.beta):.0f}°")
+        angles = f"α {math.degrees(p.alpha):.0f}° · β {math.degrees(p.beta):.0f}°"
+        if ControllerState(snap.state) == ControllerState.PROPELLING:
+            text = f"d {d * 1e3:.0f} mm · {angles}"  # the pose in use
+        else:  # (issue 26: a measured d beside an α not yet applied read as one pose)
+            text = (f"magnet {d * 1e3:.0f} mm away · set: d {p.d * 1e3:.0f} mm · {angles} "
+                    "(applied at Start)")
+        w.set(self.label, "text", text)
         # a third of the way up from the capsule, to −y: clear of the magnet's N, ω_a and
         # state (+y) and of the truth's error label (+y) in the top view as well
         w.set(self.label, "position", p_c + (p_a - p_c) / 3.0 + LABEL_GEOMETRY_OFFSET_M)

@@ -555,6 +555,12 @@ def test_scene_follows_the_snapshot(server):
     assert view.ghost.node.visible and view.heading_arrow.node.visible
     assert view.geometry.lines.visible and view.arm.nodes["upper_arm"].visible
     assert "d 150 mm" in view.geometry.label.text and "α 10°" in view.geometry.label.text
+    idle = replace(snap, state=ControllerState.IDLE,
+                   params=replace(snap.params, alpha=math.radians(20.0)))
+    view.update(idle)  # not applied yet: said so, not mixed with the measured d
+    assert view.geometry.label.text == ("magnet 150 mm away · set: d 150 mm · α 20° · β 0° "
+                                        "(applied at Start)")
+    view.update(snap)
     assert len(view.tube_nodes) == 2
     view.update(replace(snap, estimate=None, truth=None))
     assert not view.capsule.node.visible and not view.ghost.node.visible
