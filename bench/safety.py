@@ -96,8 +96,11 @@ def _inject(fault: str, system) -> None:
         ctl.submit(Command(CommandKind.OPERATOR_LOST, client="rrma-bench"))
 
 
-def measure(fault: str, seed: int = 0, timeout_s: float = 30.0) -> dict:
-    """One fault on a fresh system; the times (ms) and ticks to the safe state."""
+def measure(fault: str, seed: int = 0, timeout_s: float = 30.0,
+            motor_timeout_s: float = 0.05) -> dict:
+    """One fault on a fresh system; the times (ms) and ticks to the safe state.
+    ``motor_timeout_s``: the RMD driver's reply timeout (0.05 s: a real bus's, as on the
+    bench; the tests give the simulated motor, a thread sharing a loaded machine, more)."""
     from core.control_types import Command, CommandKind, ControllerState
     from core.runner import RealtimeRunner
     from hardware.config import SimConfig, SystemConfig
@@ -108,7 +111,7 @@ def measure(fault: str, seed: int = 0, timeout_s: float = 30.0) -> dict:
     with build_system(cfg, runner="realtime", controller={"stuck_time": 1e6}) as system:
         ctl, runner = system.controller, system.runner
         assert isinstance(runner, RealtimeRunner)
-        system.motor.timeout = 0.05  # a real bus's timeout, as on the bench
+        system.motor.timeout = float(motor_timeout_s)
         clock = _StopClock(system)
         left = threading.Event()
         t_left: list[float] = []
@@ -132,7 +135,7 @@ def measure(fault: str, seed: int = 0, timeout_s: float = 30.0) -> dict:
         t0 = time.perf_counter()
         _inject(fault, system)
         left.wait(5.0)
-        time.sleep(0.3)  # let a slow stop (a silent motor's timeout) complete
+        time.sleep(max(0.3, 3.0 * motor_timeout_s))  # a slow stop (a silent motor's timeout)
         ticks = runner.stats.ticks - tick0
 
         def ms(t):

@@ -58,7 +58,7 @@ from console.live import LiveSystem, controller_overrides
 from console.notifier import WARNING_REPEAT_S, Notifier
 from console.operator_actions import OperatorActions
 from console.operators import OperatorAccess
-from console.page import build_page
+from console.page import MIN_SCENE_PX, build_page, fold_left_column_if_narrow
 from console.panels import (
     AutopilotPanel,
     ControlArbiter,
@@ -195,6 +195,9 @@ class Console:
         self._last_params: OperatorParams | None = None
         self._scene_failed_at = -math.inf
         self.step_ms: list[float] = []  # display step durations (for benchmarks)
+        #: a page whose 3-D view is narrower than this (px) folds its left column
+        #: (console.page.fold_left_column_if_narrow); read at each page's connect
+        self.fold_left_below_px = MIN_SCENE_PX
         self.arbiter.on_change(self.access.refresh)
         server.on_client_connect(self.connect)
         server.on_client_disconnect(self.disconnect)
@@ -255,6 +258,8 @@ class Console:
         view = ViewPanel(client.gui, order=40, legend_html=self.page.legend_html,
                          on_camera=lambda name: self.camera.preset(client, name))
         self._clients.add(ClientUI(client, panel, view, auto=auto))
+        if self.fold_left_below_px > 0:
+            fold_left_column_if_narrow(client, self.page, self.fold_left_below_px)
         if not self.read_only:
             self.arbiter.connect(cid)
         self.access.refresh()

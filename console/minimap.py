@@ -68,7 +68,9 @@ def minimap_svg(sensor_positions, tube_xy=None, trail_xy=None, capsule_xy=None,
     parts.append(f'<text x="{12 + bar:.1f}" y="{by + 4}" font-size="10">100 mm · x →, y ↑'
                  "</text>")
     body = "".join(parts)
-    return (f'<div style="font-size:12px;margin-bottom:2px;">{html.escape("Top view")}: '
-            "trail since Start (dark), start ○, capsule ● (estimate), truth ○ (sim, violet)"
-            f'</div><svg id="rrma-minimap" width="{WIDTH_PX}" height="{HEIGHT_PX}" '
+    # (the panel's tab says "Top view"; the drawing scales to the panel's width)
+    legend = "Trail since Start (dark), start ○, capsule ● (estimate), truth ○ (sim, violet)"
+    return ('<div style="font-size:12px;margin-bottom:2px;">'
+            f'{html.escape(legend)}'
+            f'</div><svg id="rrma-minimap" width="100%" style="max-width:{WIDTH_PX}px" '
             f'viewBox="0 0 {WIDTH_PX} {HEIGHT_PX}">{body}</svg>')

@@ -19,7 +19,12 @@ from console.scene import SceneView, field_legend_html
 from console.scene_aids import scene_legend_html
 
 RIGHT_PANEL_PX = 380  # controls and Status (right)
-LEFT_PANEL_PX = 340  # plots and minimap (left)
+LEFT_PANEL_PX = 340  # plots and the top view (left)
+#: a page whose 3-D view would be narrower than this (px) starts with the left column
+#: (plots, top view) folded to its rail — at 1024×768 the two docked columns left the
+#: scene a 300 px strip; the operator unfolds it with its ">>" (fold_left_column_if_narrow)
+MIN_SCENE_PX = 560
+TOP_VIEW_WAITING = "Top view: drawn at the first estimate of the capsule."
 
 
 @dataclass
@@ -57,10 +62,13 @@ def build_page(server: viser.ViserServer, sensor_positions, tube, arm_base, *,
     twist_panel = TwistPanel(server.gui, on_acknowledge_twist, order=15)
     status = StatusPanel(server.gui, order=20)
     plots_panel = server.gui.add_panel()
-    plots_title = "Recorded plots (60 s)" if read_only else "Live plots (last 60 s)"
+    plots_title = ("Top view · recorded (60 s)" if read_only
+                   else "Top view · plots (last 60 s)")
     with plots_panel.add_tab(plots_title, viser.Icon.CHART_LINE):
+        # the top view first: below the three plots it was cut off at 1400×900 (a split
+        # panel of its own took half the column and cut the plots instead)
+        minimap = server.gui.add_html(TOP_VIEW_WAITING)
         plots = PlotsPanel(server.gui, folder=False)
-        minimap = server.gui.add_html("")
     centreline = None if tube is None else np.asarray(tube[0], dtype=float)
     length = None if centreline is None else float(
         np.sum(np.linalg.norm(np.diff(centreline, axis=0), axis=1)))
@@ -75,6 +83,37 @@ def build_page(server: viser.ViserServer, sensor_positions, tube, arm_base, *,
     server.initial_camera.position = (cx + 0.25, cy - 0.75, 0.58)
     server.initial_camera.look_at = (cx, cy + 0.02, 0.06)
     return Page(state_banner=state_banner, alerts=alerts, twist_panel=twist_panel,
-                status=status, plots_panel=plots_panel, plots=plots, minimap=minimap,
+                status=status, plots_panel=plots_panel, plots=plots,
+                minimap=minimap,
                 scene=scene, legend_html=field_legend_html() + scene_legend_html(),
                 tube=centreline, tube_length_m=length)
+
+
+def fold_left_column_if_narrow(client: viser.ClientHandle, page: Page,
+                               min_scene_px: int = MIN_SCENE_PX) -> None:
+    """On ``client``'s page, fold the left column (plots and top view) to its rail once,
+    the first time the page reports a 3-D view narrower than ``min_scene_px`` (its
+    camera messages carry the canvas size). Once only: an operator who unfolds it keeps
+    it. For that page only — the others keep their layout.
+
+    viser 1.1 has no per-client placement call for a server-scoped panel; the collapse
+    message is sent on the client's own GUI channel with the client scope's run id and
+    counter, which the page takes as a fresh, deliberate command (viser's
+    GuiSetPanelPositionMessage doc). Pinned with viser (pyproject), checked by
+    tests/test_console_browser.py at 1024×768."""
+    from viser._messages import GuiSetPanelCollapsedMessage
+
+    done = False
+
+    def on_camera(camera: viser.CameraHandle) -> None:
+        nonlocal done
+        width = int(camera.image_width)
+        if done or width <= 0 or width >= min_scene_px:
+            return
+        done = True
+        gui = client.gui
+        gui._websock_interface.queue_message(GuiSetPanelCollapsedMessage(
+            page.plots_panel._impl.uuid, True, counter=gui._next_layout_counter(),
+            run_id=gui._layout_run_id))
+
+    client.camera.on_update(on_camera)

@@ -1069,7 +1069,7 @@ def send_plot_data(handle: viser.GuiUplotHandle, t: np.ndarray, cols: list[np.nd
 #: left in px; a chart with no data in its window — all gaps — has no y axis), an
 #: aspect that suits the 340 px panel; the units are in the titles, the x axis is seconds
 #: before now (the tab says so): no axis labels, so the three charts and the top view fit
-_PLOT_KW: dict = {"aspect": 2.4, "padding": (14, 12, 0, 10)}
+_PLOT_KW: dict = {"aspect": 2.7, "padding": (14, 12, 0, 10)}
 #: a static legend (no "t (s): --" hover readout), only where there are several series
 _LEGEND = uplot.Legend(show=True, live=False)
 _NO_LEGEND = uplot.Legend(show=False)

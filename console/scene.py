@@ -655,6 +655,14 @@ class SceneView:
         scene.set_up_direction("+z")
         # no shadow maps: they cost the most on software-rendered browsers, add nothing here
         scene.configure_default_lights(enabled=True, cast_shadow=False)
+        # no environment map: viser holds the canvas at 5 % opacity until its HDR JPEG is
+        # decoded (2.2 s on an idle 2-core machine, more under load: the "first ≈ 5 s
+        # blank" of issue 26); the default lights light the scene from the first frame
+        scene.configure_environment_map(hdri=None)
+        # in its place a sky/ground light: without it the metal-free standard materials
+        # read black wherever the directional lights do not face them
+        scene.add_light_hemisphere("/lights/sky", sky_color=(255, 255, 255),
+                                   ground_color=(150, 150, 160), intensity=2.2)
         add_bed(scene, sp)
         scene_aids.add_room(scene, sp)
         self.sensors = SensorGrid(scene, sp, writer)

@@ -19,48 +19,34 @@ Never downloads a browser.
 from __future__ import annotations
 
 import math
-import os
 import re
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import StandInSession, non_loopback_address, wait_for
+from helpers_browser import (
+    ARTIFACTS,
+    SHOT,
+    SMALL,
+    UI_MS,
+    UI_S,
+    WINDOW_SIZES,
+    banner_state,
+    dismiss_notifications,
+    launch_browser,
+    open_page,
+    require_chromium,
+    shot,
+    wait_banner,
+)
 
 from core.session import RecordingStatus
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-    "--disable-component-update", "--disable-sync", "--no-first-run",
-]
-ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
-#: how long a test waits for the page or the loop to show what it expects (s, and ms for
-#: Playwright): the page applies viser's messages once per drawn frame and software
-#: WebGL draws a frame on the CPU, so on a loaded 2-core machine a page can lag seconds
-#: behind. A passing wait returns as soon as the thing is seen; only a failure waits this
-#: long.
-UI_S = 60.0
-UI_MS = int(UI_S * 1000)
-ARTIFACT = ARTIFACTS / "console.png"
-#: interactions run in a small window (software WebGL renders every frame on the CPU);
-#: the screenshot is taken at SHOT size
-SMALL = {"width": 1000, "height": 760}
-SHOT = {"width": 1400, "height": 900}
 TRAVELLED = re.compile(r"Travelled: (-?\d+) mm")
-
-
-def _require_chromium() -> None:
-    if not CHROMIUM.is_file():
-        msg = f"{CHROMIUM} not found (install Debian's chromium: apt-get install -y chromium)"
-        if os.environ.get("CI"):
-            pytest.fail(msg + " — required when CI is set")
-        pytest.skip(msg)
-    pytest.importorskip("playwright.sync_api")
 
 
 class Session:
@@ -86,6 +72,7 @@ class Session:
             self.server, self.system, sensor_positions=self.system.sensor_positions,
             tube=self.system.tube, arm_base=self.system.arm_base,
         )
+        self.console.fold_left_below_px = 0  # see helpers_browser.SMALL
         self.system.start()
         self.url = f"http://127.0.0.1:{self.server.get_port()}"
 
@@ -118,7 +105,7 @@ class Session:
 
 @pytest.fixture(scope="module")
 def session():
-    _require_chromium()
+    require_chromium()
     import sys
 
     old = sys.getswitchinterval()
@@ -132,15 +119,7 @@ def session():
     sys.setswitchinterval(old)
 
 
-@pytest.fixture(scope="module")
-def browser():
-    _require_chromium()
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
-        yield b
-        b.close()
+browser = pytest.fixture(scope="module", name="browser")(launch_browser)
 
 
 @pytest.fixture(autouse=True)
@@ -154,14 +133,6 @@ def _close_pages(request):
                 ctx.close()
             except Exception:  # noqa: BLE001 - already gone
                 pass
-
-
-def open_page(browser, url):
-    page = browser.new_context(viewport=SMALL).new_page()
-    page.set_default_timeout(UI_MS)  # every click and fill: see UI_S
-    page.goto(url)
-    page.get_by_text("Status", exact=True).wait_for(timeout=UI_MS)
-    return page
 
 
 def slider_root(page, label: str):
@@ -180,22 +151,6 @@ def set_slider(page, label: str, value: float) -> None:
     box.fill(f"{value:g}")
     box.press("Enter")
     box.blur()
-
-
-def dismiss_notifications(page) -> None:
-    """Close the toasts (e.g. the browser's software-WebGL notice) before a screenshot."""
-    from playwright.sync_api import Error
-
-    close = page.locator("button.mantine-Notification-closeButton")
-    for _ in range(10):
-        if close.count() == 0:
-            return
-        try:  # (a click in the page: no waiting for the toast to be "stable")
-            page.evaluate("() => document.querySelectorAll("
-                          "'button.mantine-Notification-closeButton').forEach(b => b.click())")
-        except Error:
-            pass
-        page.wait_for_timeout(400)
 
 
 def travelled_mm(page) -> int | None:
@@ -319,8 +274,8 @@ def test_operator_session_in_the_browser(session, browser):
     page.set_viewport_size(SHOT)
     page.wait_for_timeout(1500)  # relayout, plots refresh
     dismiss_notifications(page)
-    ARTIFACT.parent.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(ARTIFACT))
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "console.png"))
     page.set_viewport_size(SMALL)
 
     # Emergency stop: applied by the next tick, which stops the motor in that same tick
@@ -345,11 +300,6 @@ def to_idle(session, page) -> None:
     elif ctl.snapshot.state != ControllerState.IDLE:
         page.get_by_role("button", name="Stop", exact=True).click()
     wait_for(lambda: ctl.snapshot.state == ControllerState.IDLE, UI_S, "idle")
-
-
-#: the window sizes the console is used at (issue 26): a bedside laptop to a wall screen
-WINDOW_SIZES = ({"width": 1024, "height": 768}, {"width": 1400, "height": 900},
-                {"width": 1920, "height": 1080})
 
 
 #: in the page: scroll the right panel to fraction ``f`` of its range, then for each of
@@ -402,6 +352,75 @@ def test_the_safety_strip_never_scrolls_out_of_view(session, browser):
         ARTIFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / f"strip_{size['width']}.png"))
     page.context.close()
+
+
+#: in the page: the 3-D view's width (px: the largest canvas), the top view's box (top,
+#: bottom, px) or None, and every opacity the 3-D canvas was given since the page opened
+LAYOUT_JS = """() => {
+  const c = [...document.querySelectorAll('canvas')].sort(
+      (a, b) => b.getBoundingClientRect().width - a.getBoundingClientRect().width)[0];
+  const m = document.getElementById('rrma-minimap');
+  const r = m ? m.getBoundingClientRect() : null;
+  return [c ? c.getBoundingClientRect().width : 0, r && r.width > 0 ? [r.top, r.bottom] : null,
+          window.__rrmaOpacities || []];
+}"""
+#: before the page's scripts: record each opacity set on a canvas (viser holds its canvas
+#: at 5 % while an environment map loads: the scene blank for seconds)
+WATCH_OPACITY_JS = """
+window.__rrmaOpacities = [];
+new MutationObserver((ms) => { for (const m of ms) {
+    if (m.target.tagName === 'CANVAS' && m.target.style.opacity !== '')
+      window.__rrmaOpacities.push(Number(m.target.style.opacity)); } }
+).observe(document, {subtree: true, attributes: true, attributeFilter: ['style']});
+"""
+
+
+def test_the_scene_and_the_top_view_fit_every_window_size(session, browser):
+    """At 1024×768 the left column (plots, top view) starts folded, leaving the 3-D view
+    ≥ MIN_SCENE_PX wide (it was a 300 px strip), and the operator unfolds it with its
+    "Expand column"; at 1400×900 and 1920×1080 it is open and the top view whole in the
+    window (it was cut off at 1400×900); the 3-D view does not wait for an environment map
+    (it kept the view at 5 % opacity for the first seconds: "blank"). Screenshots:
+    tests/artifacts/layout_<width>.png."""
+    from console.page import LEFT_PANEL_PX, MIN_SCENE_PX, RIGHT_PANEL_PX
+
+    session.console.fold_left_below_px = MIN_SCENE_PX  # the default (see helpers_browser)
+    try:
+        for size in WINDOW_SIZES:
+            ctx = browser.new_context(viewport=size)
+            ctx.add_init_script(WATCH_OPACITY_JS)
+            page = ctx.new_page()
+            page.set_default_timeout(UI_MS)
+            page.goto(session.url)
+            page.get_by_text("Status", exact=True).wait_for(timeout=UI_MS)
+            expand = page.get_by_label("Expand column")
+            if size["width"] - LEFT_PANEL_PX - RIGHT_PANEL_PX < MIN_SCENE_PX:
+                wait_for(lambda p=page: p.evaluate(LAYOUT_JS)[0] >= MIN_SCENE_PX, UI_S,
+                         f"{size}: the left column folded, the 3-D view ≥ {MIN_SCENE_PX} px")
+                dismiss_notifications(page)
+                ARTIFACTS.mkdir(exist_ok=True)
+                page.screenshot(path=str(ARTIFACTS / f"layout_{size['width']}.png"))
+                expand.first.click()
+                wait_for(lambda p=page: p.evaluate(LAYOUT_JS)[1] is not None, UI_S,
+                         f"{size}: the top view shown after Expand column")
+            else:
+                wait_for(lambda p=page: p.evaluate(LAYOUT_JS)[1] is not None, UI_S,
+                         f"{size}: the top view drawn")
+                width, (top, bottom), _ = page.evaluate(LAYOUT_JS)
+                assert expand.count() == 0, f"{size}: the left column folded on a wide window"
+                assert width >= MIN_SCENE_PX, (size, width)
+                assert 0 <= top and bottom <= size["height"], (size, top, bottom)
+                dismiss_notifications(page)
+                page.screenshot(path=str(ARTIFACTS / f"layout_{size['width']}.png"))
+            # viser's client starts on its built-in environment map (the canvas at 5 %) until
+            # the server's "none" arrives; a map that loads fades the canvas in over frames
+            # (0.24, 0.43, …): no such step, and the view opaque by now
+            opacities = page.evaluate(LAYOUT_JS)[2]
+            assert not [o for o in opacities if 0.06 < o < 0.99], (size, opacities)
+            assert opacities and opacities[-1] >= 0.99, (size, opacities)
+            ctx.close()
+    finally:
+        session.console.fold_left_below_px = 0
 
 
 def _start_propelling(session, page, timeout: float = 60.0) -> None:
@@ -501,7 +520,7 @@ class _StoppedLoop(StandInSession):
 def test_alarms_reach_the_browser(browser):
     """A stopped loop and a failed recording: red banner lines and toasts on the page;
     Emergency stop goes straight to the devices."""
-    _require_chromium()
+    require_chromium()
     from console.access import GuardedServer
     from console.app import build_console
     from core.layout import grid_positions
@@ -510,6 +529,7 @@ def test_alarms_reach_the_browser(browser):
     src.recording_status = RecordingStatus(path="/tmp/rec/console-x.mcap")
     server = GuardedServer("127.0.0.1", 0, verbose=False)
     con = build_console(server, src, sensor_positions=grid_positions())
+    con.fold_left_below_px = 0  # see helpers_browser.SMALL
     try:
         page = open_page(browser, f"http://127.0.0.1:{server.get_port()}")
         page.get_by_text("You have control.").wait_for(timeout=UI_MS)
@@ -537,7 +557,7 @@ def test_alarms_reach_the_browser(browser):
 def test_a_token_console_opens_from_its_url_only(browser):
     """Off the loopback: the printed URL (with the token) opens a working console — the
     page's cookie carries the token to its websocket; the bare address is refused."""
-    _require_chromium()
+    require_chromium()
     from console.access import AccessPolicy, GuardedServer, console_urls
     from console.app import build_console
     from core.layout import grid_positions
@@ -548,6 +568,7 @@ def test_a_token_console_opens_from_its_url_only(browser):
     policy = AccessPolicy.for_host(host)
     server = GuardedServer(host, 0, policy, verbose=False)
     con = build_console(server, _StoppedLoop(), sensor_positions=grid_positions())
+    con.fold_left_below_px = 0  # see helpers_browser.SMALL
     try:
         (url,) = console_urls(host, server.get_port(), policy.token)
         page = browser.new_context(viewport=SMALL).new_page()
@@ -567,39 +588,6 @@ def test_a_token_console_opens_from_its_url_only(browser):
 # ---------------------------------------------------------------------------
 # the operator's instrument: the state banner, backward motion, the twist alarm, cameras
 # ---------------------------------------------------------------------------
-def shot(page, name: str, sizes: bool = False) -> None:
-    """A full-size screenshot for review: tests/artifacts/<name>.png (1400×900); with
-    ``sizes`` also <name>_1024.png and <name>_1920.png (issue 26: every state at the three
-    window sizes)."""
-    ARTIFACTS.mkdir(parents=True, exist_ok=True)
-    dismissed = False
-    for size, suffix in ((SHOT, ""), *(((WINDOW_SIZES[0], "_1024"), (WINDOW_SIZES[2], "_1920"))
-                                       if sizes else ())):
-        page.set_viewport_size(size)
-        page.wait_for_timeout(1200 if not dismissed else 700)  # relayout, a status refresh
-        if not dismissed:
-            dismiss_notifications(page)
-            dismissed = True
-        page.screenshot(path=str(ARTIFACTS / f"{name}{suffix}.png"))
-    page.set_viewport_size(SMALL)
-
-
-def banner_state(page) -> str | None:
-    return page.locator("#rrma-state").get_attribute("data-state")
-
-
-def wait_banner(page, state: str, timeout: float = 20.0, controller=None) -> None:
-    try:
-        wait_for(lambda: banner_state(page) == state, timeout, f"the banner to say {state}",
-                 interval=0.1)
-    except AssertionError as e:
-        seen = f"banner: {banner_state(page)!r}, {page.locator('#rrma-state').inner_text()!r}"
-        if controller is not None:
-            snap = controller.snapshot
-            seen += f"; controller: {snap.state} {snap.reason!r}, warnings {snap.warnings}"
-        raise AssertionError(f"{e} ({seen})") from None
-
-
 _WATCH_BANNER = """() => {
   window.__rrmaBanner = [];
   const log = () => { const el = document.getElementById('rrma-state');
@@ -807,6 +795,7 @@ def _scripted_console(browser, **snap):
     src = ScriptedSource(Snapshot(**base))
     server = GuardedServer("127.0.0.1", 0, verbose=False)
     con = build_console(server, src, sensor_positions=grid_positions())
+    con.fold_left_below_px = 0  # see helpers_browser.SMALL
     page = open_page(browser, f"http://127.0.0.1:{server.get_port()}")
     page.get_by_text("You have control.").wait_for(timeout=UI_MS)
     return src, con, server, page
@@ -815,7 +804,7 @@ def _scripted_console(browser, **snap):
 def test_backward_motion_is_shown_as_negative(browser):
     """A capsule pulled back (α = −20° did it: −170 mm at up to 62 mm/s) shows a negative
     Travelled, BACKWARD in the banner and the status, and its speed as negative."""
-    _require_chromium()
+    require_chromium()
     src, con, server, page = _scripted_console(browser, travelled_m=-0.170,
                                                speed_m_s=-0.0625)
     try:
@@ -838,7 +827,7 @@ def test_a_lost_capsule_is_shown_as_lost(browser):
     """The localizer loses the capsule (its estimate has NaN position and moment): the
     page says LOCALIZATION LOST in the banner and the status, the scene keeps the capsule
     grey where it was last located — and the display goes on (no exception each step)."""
-    _require_chromium()
+    require_chromium()
     from core.types import CapsuleEstimate
 
     found = CapsuleEstimate(5.0, np.array([0.02, 0.01, 0.05]), np.array([0.0, 1.0, 0.0]),
@@ -867,7 +856,7 @@ def test_the_twist_alarm_stays_until_acknowledged(browser):
     """Net roll over the alarm with the ``pause`` action: the gauge is scaled to the alarm,
     a red box and the banner say what was done, and they stay after the roll is back,
     until the operator in control acknowledges."""
-    _require_chromium()
+    require_chromium()
     from core.control_types import CommandKind, ControllerState
 
     src, con, server, page = _scripted_console(
@@ -916,7 +905,7 @@ def test_the_twist_alarm_stays_until_acknowledged(browser):
 def test_unwind_turns_the_capsule_back_in_the_simulated_world(browser):
     """CRMA at d = 100 mm winds the capsule up; with the ``unwind`` action (alarm 1 turn,
     back to 0.25) the controller turns the actuator back and propulsion goes on."""
-    _require_chromium()
+    require_chromium()
     from core.control_types import ControllerState
 
     s = Session(twist_action="unwind",
@@ -949,7 +938,7 @@ def test_the_loop_process_console(browser, tmp_path):
     """The console over its loop in a process of its own (hardware.loop_process): Start
     propels, Emergency stop latches, the banner follows; closing the controlling page
     pauses; the process closes the devices safely."""
-    _require_chromium()
+    require_chromium()
     from console.access import GuardedServer
     from console.app import build_console
     from hardware.loop_process import LoopProcess
@@ -958,6 +947,7 @@ def test_the_loop_process_console(browser, tmp_path):
     server = GuardedServer("127.0.0.1", 0, verbose=False)
     con = build_console(server, proc, sensor_positions=proc.sensor_positions, tube=proc.tube,
                         arm_base=proc.arm_base)
+    con.fold_left_below_px = 0  # see helpers_browser.SMALL
     try:
         proc.start()
         page = open_page(browser, f"http://127.0.0.1:{server.get_port()}")

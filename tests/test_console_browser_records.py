@@ -7,30 +7,20 @@ from __future__ import annotations
 
 import pytest
 from conftest import wait_for
-from test_console_browser import (
+from helpers_browser import (
     ARTIFACTS,
-    CHROMIUM,
-    CHROMIUM_ARGS,
     UI_MS,
     UI_S,
-    _require_chromium,
+    launch_browser,
     open_page,
+    require_chromium,
     shot,
     wait_banner,
 )
 
 pytestmark = pytest.mark.browser
 
-
-@pytest.fixture(scope="module")
-def browser():
-    _require_chromium()
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
-        yield b
-        b.close()
+browser = pytest.fixture(scope="module", name="browser")(launch_browser)
 
 
 def test_reset_world_asks_first_and_every_world_keeps_its_recording(browser, tmp_path):
@@ -39,7 +29,7 @@ def test_reset_world_asks_first_and_every_world_keeps_its_recording(browser, tmp
     own. After three Reset worlds all four recordings are there, each as long as its world
     ran (issue 26: a reset truncated the session's one file). Screenshot:
     reset_world_confirm.png."""
-    _require_chromium()
+    require_chromium()
     from pathlib import Path
 
     from console.access import GuardedServer
@@ -52,6 +42,7 @@ def test_reset_world_asks_first_and_every_world_keeps_its_recording(browser, tmp
     server = GuardedServer("127.0.0.1", 0, verbose=False)
     con = build_console(server, proc, sensor_positions=proc.sensor_positions, tube=proc.tube,
                         arm_base=proc.arm_base)
+    con.fold_left_below_px = 0  # see helpers_browser.SMALL
     ran: list[tuple[str, float]] = []  # (file, controller seconds it ran at least)
     try:
         proc.start()
@@ -105,7 +96,7 @@ def test_rrma_bench_alarms_measures_every_clinical_alarm_and_its_latching(tmp_pa
     import subprocess
     import sys
 
-    _require_chromium()
+    require_chromium()
     from bench.cli import main
 
     out = tmp_path / "alarms.json"

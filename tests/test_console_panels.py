@@ -73,6 +73,24 @@ class StandInController(StandInSession):
     real controller's rules reject."""
 
 
+class StandInCamera:
+    """A page's camera as Console uses it: its canvas size and update callbacks."""
+
+    def __init__(self, image_width: int = 0):
+        self.image_width = image_width
+        self.callbacks: list = []
+
+    def on_update(self, cb):
+        self.callbacks.append(cb)
+        return cb
+
+    def report(self, image_width: int) -> None:
+        """The page sent a camera message with this canvas width (px)."""
+        self.image_width = image_width
+        for cb in list(self.callbacks):
+            cb(self)
+
+
 class StandInClient:
     """What Console needs of a viser ClientHandle (id, gui, notifications, camera)."""
 
@@ -80,6 +98,7 @@ class StandInClient:
         self.client_id = client_id
         self.gui = gui
         self.notifications: list[tuple[str, str]] = []
+        self.camera = StandInCamera()
 
     def add_notification(self, title, body, **_kw):
         self.notifications.append((title, body))
@@ -622,6 +641,37 @@ def console(server):
         ui.view.folder.remove()
         if ui.auto is not None:
             ui.auto.remove()
+
+
+def test_a_narrow_page_folds_the_left_column_once_and_only_its_own(server, console,
+                                                                    monkeypatch):
+    """A page whose 3-D view is narrower than MIN_SCENE_PX gets one collapse of the left
+    column's panel, on its own GUI channel (viser's message, the client scope's run id),
+    at its first narrow camera message only; a wide page gets none."""
+    from viser._messages import GuiSetPanelCollapsedMessage
+
+    from console.page import MIN_SCENE_PX
+
+    con, _ctl = console
+    sent: list = []
+    monkeypatch.setattr(server.gui._websock_interface, "queue_message", sent.append)
+    wide, narrow = StandInClient(201, server.gui), StandInClient(202, server.gui)
+    con.connect(wide)
+    con.connect(narrow)
+    sent.clear()
+    wide.camera.report(MIN_SCENE_PX + 100)
+    assert not [m for m in sent if isinstance(m, GuiSetPanelCollapsedMessage)]
+    narrow.camera.report(0)  # (a page not laid out yet says 0: nothing)
+    narrow.camera.report(MIN_SCENE_PX - 1)
+    folds = [m for m in sent if isinstance(m, GuiSetPanelCollapsedMessage)]
+    assert len(folds) == 1 and folds[0].collapsed
+    assert folds[0].uuid == con.page.plots_panel._impl.uuid
+    assert folds[0].run_id == server.gui._layout_run_id
+    narrow.camera.report(MIN_SCENE_PX - 200)  # the operator unfolded it, or resized: kept
+    narrow.camera.report(MIN_SCENE_PX - 1)
+    assert len([m for m in sent if isinstance(m, GuiSetPanelCollapsedMessage)]) == 1
+    con.disconnect(wide)
+    con.disconnect(narrow)
 
 
 def test_console_one_client_controls_the_others_watch(server, console):

@@ -329,7 +329,9 @@ class TestArmUR5Emulated(ArmBackToBack):
         # link_timeout_s: the emulator is a process of its own, and a loaded 2-core machine
         # may hold it up for more than the default two periods (20 ms); these tests are of
         # the interface, the link-loss detection has its own (tests/test_ur_emulator.py)
-        toml = {"arm": dict(ARM_TOML["arm"], host=host, link_timeout_s=0.5)}
+        # watchdog_hz 4 (250 ms, default 10): a loaded machine held the driver's polls in a
+        # moveL past 100 ms and the emulator stopped the program, as a UR would
+        toml = {"arm": dict(ARM_TOML["arm"], host=host, link_timeout_s=0.5, watchdog_hz=4.0)}
         cfg = parse_config(toml).arm
         T_bed_mag = np.eye(4)
         T_bed_mag[:3, 3] = [0.0, 0.0, 0.25]

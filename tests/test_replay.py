@@ -185,7 +185,7 @@ def test_replay_feed_plays_a_damaged_recording_and_warns_once(session, tmp_path,
 
 def test_the_console_opens_a_replay_paused_and_never_says_it_records(session):
     """rrma-console --replay: the timeline starts paused (Play starts it), the status's
-    recording line names the replay without "● REC", the plots are "Recorded plots"."""
+    recording line names the replay without "● REC", the plots are "recorded plots"."""
     import viser
 
     from console.app import Console, _open_source, _Session, make_parser
@@ -208,7 +208,7 @@ def test_the_console_opens_a_replay_paused_and_never_says_it_records(session):
         try:
             con = Console(server, sess.feed, sensor_positions=opened["sensor_positions"])
             assert con.read_only
-            assert "Recorded plots" in con.page.plots_panel._impl.props._tab_labels[0]
+            assert "recorded (60 s)" in con.page.plots_panel._impl.props._tab_labels[0]
         finally:
             server.stop()
     finally:

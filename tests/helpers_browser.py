@@ -1,0 +1,116 @@
+"""Shared by the browser test modules (tests/test_console_browser*.py): Debian's chromium
+(never a downloaded browser), the window sizes, opening a page, screenshots, the state
+banner."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+from conftest import wait_for
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync", "--no-first-run",
+]
+ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
+#: how long a test waits for the page or the loop to show what it expects (s, and ms for
+#: Playwright): the page applies viser's messages once per drawn frame and software
+#: WebGL draws a frame on the CPU, so on a loaded 2-core machine a page can lag seconds
+#: behind. A passing wait returns as soon as the thing is seen; only a failure waits this
+#: long.
+UI_S = 60.0
+UI_MS = int(UI_S * 1000)
+#: interactions run in a small window (software WebGL renders every frame on the CPU);
+#: the screenshot is taken at SHOT size. The tests' consoles keep the left column open at
+#: this width (``Console.fold_left_below_px = 0``): folded, the 3-D view would be twice as
+#: wide and cost twice the CPU, and the screenshots at 1400 px would show it folded;
+#: tests/test_console_browser.py's layout test checks the fold itself
+SMALL = {"width": 1000, "height": 760}
+SHOT = {"width": 1400, "height": 900}
+def require_chromium() -> None:
+    if not CHROMIUM.is_file():
+        msg = f"{CHROMIUM} not found (install Debian's chromium: apt-get install -y chromium)"
+        if os.environ.get("CI"):
+            pytest.fail(msg + " — required when CI is set")
+        pytest.skip(msg)
+    pytest.importorskip("playwright.sync_api")
+
+
+
+def launch_browser():
+    """One headless chromium (Playwright, /usr/bin/chromium), yielded; each browser module
+    makes it its module fixture: ``browser = pytest.fixture(scope="module")(launch_browser)``."""
+    require_chromium()
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+def open_page(browser, url):
+    page = browser.new_context(viewport=SMALL).new_page()
+    page.set_default_timeout(UI_MS)  # every click and fill: see UI_S
+    page.goto(url)
+    page.get_by_text("Status", exact=True).wait_for(timeout=UI_MS)
+    return page
+
+
+def dismiss_notifications(page) -> None:
+    """Close the toasts (e.g. the browser's software-WebGL notice) before a screenshot."""
+    from playwright.sync_api import Error
+
+    close = page.locator("button.mantine-Notification-closeButton")
+    for _ in range(10):
+        if close.count() == 0:
+            return
+        try:  # (a click in the page: no waiting for the toast to be "stable")
+            page.evaluate("() => document.querySelectorAll("
+                          "'button.mantine-Notification-closeButton').forEach(b => b.click())")
+        except Error:
+            pass
+        page.wait_for_timeout(400)
+
+
+#: the window sizes the console is used at (issue 26): a bedside laptop to a wall screen
+WINDOW_SIZES = ({"width": 1024, "height": 768}, {"width": 1400, "height": 900},
+                {"width": 1920, "height": 1080})
+
+
+def shot(page, name: str, sizes: bool = False) -> None:
+    """A full-size screenshot for review: tests/artifacts/<name>.png (1400×900); with
+    ``sizes`` also <name>_1024.png and <name>_1920.png (issue 26: every state at the three
+    window sizes)."""
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    dismissed = False
+    for size, suffix in ((SHOT, ""), *(((WINDOW_SIZES[0], "_1024"), (WINDOW_SIZES[2], "_1920"))
+                                       if sizes else ())):
+        page.set_viewport_size(size)
+        page.wait_for_timeout(1200 if not dismissed else 700)  # relayout, a status refresh
+        if not dismissed:
+            dismiss_notifications(page)
+            dismissed = True
+        page.screenshot(path=str(ARTIFACTS / f"{name}{suffix}.png"))
+    page.set_viewport_size(SMALL)
+
+
+def banner_state(page) -> str | None:
+    return page.locator("#rrma-state").get_attribute("data-state")
+
+
+def wait_banner(page, state: str, timeout: float = 20.0, controller=None) -> None:
+    try:
+        wait_for(lambda: banner_state(page) == state, timeout, f"the banner to say {state}",
+                 interval=0.1)
+    except AssertionError as e:
+        seen = f"banner: {banner_state(page)!r}, {page.locator('#rrma-state').inner_text()!r}"
+        if controller is not None:
+            snap = controller.snapshot
+            seen += f"; controller: {snap.state} {snap.reason!r}, warnings {snap.warnings}"
+        raise AssertionError(f"{e} ({seen})") from None
+
+
