@@ -125,7 +125,7 @@ def _run_ticks(loop, n: int, profiler, bar, lateral: list) -> tuple[int, int, fl
         lateral[4] += world._out.normal
         if bar is not None and (i & 63) == 63:
             bar.update(64)
-        if world.finished:
+        if world.finished or world.torn:
             break
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     if profiler is not None:
@@ -162,8 +162,13 @@ def _result(args, loop, mode: str, s0: float, ticks: int, sync_ticks: int,
         "mean_speed_mm_s": 1e3 * (world.s - s0) / sim_s if sim_s > 0 else 0.0,
         "progress": tr.progress_fraction,
         "finished": bool(tr.finished),
+        "torn": bool(tr.torn),
         "peak_twist_deg": math.degrees(tr.peak_twist_rad),
         "final_twist_deg": math.degrees(tr.twist_rad),
+        # contract 18: the wall's torque against what could hold it, its fibres, its squeeze
+        "max_wall_torque_ratio": world.max_wall_torque_ratio,
+        "max_fibre_strain": world.max_fibre_strain,
+        "peak_constriction_N": world.peak_constriction,
         "synchronous_fraction": sync_ticks / max(ticks, 1),
         "lateral_offset_mm": 1e3 * lateral[0] / k,
         "max_abs_lateral_offset_mm": 1e3 * lateral[1],

@@ -270,6 +270,8 @@ def _run_open_loop(loop, limit_s: float, stuck_s: float) -> tuple[str, float, fl
     for _ in range(n):
         loop.tick()
         peak = max(peak, abs(world.psi))
+        if world.torn:
+            return "torn", peak, s0
         if world.finished:
             return "reached end", peak, s0
         if world.s - ref_s >= OPEN_LOOP_MIN_PROGRESS_M:

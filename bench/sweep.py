@@ -8,9 +8,9 @@ seeding: trial k uses world seed SEED+k) with one parameter changed:
   friction coefficient μ (``WorldParams.mu``), environmental resistance (one scale on
   every resistance of the wall besides Coulomb: the mucus film's coefficient
   ``film_coefficient_N_s_m``, the nose/peel force ``nose_resistance_N`` and, where a
-  stricture is opened, the viscoelastic loss part ``wall_modulus_instant_Pa −
-  wall_modulus_Pa`` of the Zhang-form resistance; on a loose colon the first two are
-  the whole of it) and wall torsional stiffness (a scale on ``twist_shear_modulus_Pa``);
+  stricture is opened, the viscoelastic loss part ``wall_modulus_ratio − 1`` of the
+  Zhang-form resistance; on a loose colon the first two are the whole of it) and wall
+  stiffness (a scale on ``wall_modulus_Pa``: the twist's torsion and helical fibres);
 * a 2-D regime map μ × resistance per mode: where DMA stalls and rotation helps.
 
 Outputs in ``--out DIR``: ``sweep.csv`` (one row per cell and mode),
@@ -91,7 +91,7 @@ def _cell_changes(name: str, value: float, base_world) -> tuple[dict, dict]:
     if name == "resistance":
         return {}, resistance_changes(value, base_world)
     if name == "stiffness":
-        return {}, {"twist_shear_modulus_Pa": base_world.twist_shear_modulus_Pa * value}
+        return {}, {"wall_modulus_Pa": base_world.wall_modulus_Pa * value}
     raise ValueError(f"unknown sweep {name!r}")
 
 
@@ -100,11 +100,10 @@ def resistance_changes(scale: float, base_world) -> dict:
     (≥ 0): the mucus film's coefficient, the nose/peel force, and the viscoelastic loss
     part of the stricture-opening resistance (kept a hair above zero: the wall's
     instantaneous modulus must exceed its relaxed one)."""
-    er = base_world.wall_modulus_Pa
-    de = base_world.wall_modulus_instant_Pa - er
+    de = base_world.wall_modulus_ratio - 1.0
     return {"film_coefficient_N_s_m": base_world.film_coefficient_N_s_m * scale,
             "nose_resistance_N": base_world.nose_resistance_N * scale,
-            "wall_modulus_instant_Pa": er + max(scale, 1e-6) * de}
+            "wall_modulus_ratio": 1.0 + max(scale, 1e-6) * de}
 
 
 def _parse_only(text: str) -> list[str]:

@@ -125,7 +125,7 @@ _TRUTH_RECORD_KEYS: dict[str, str] = {
 }
 _TRUTH_VECTORS = ("capsule_position_m", "capsule_axis_dir", "capsule_moment_dir",
                   "magnetic_force_N")
-_TRUTH_FLAGS = ("twist_limit_exceeded", "synchronous", "finished")
+_TRUTH_FLAGS = ("twist_limit_exceeded", "synchronous", "finished", "torn")
 
 
 @dataclass(frozen=True, eq=False)
@@ -223,6 +223,17 @@ class SimTruth:
     """No pole slip in the last ``WorldParams.sync_window_s``."""
     finished: bool
     """The capsule has reached the end of the tube."""
+    torn: bool = False
+    """The wall tore: a helical fibre strain past the failure strain (the run ends)."""
+    wall_fibre_strain: float = 0.0
+    """The twisted wall's larger helical fibre strain (1) now."""
+    wall_torque_N_m: float = 0.0
+    """The twisted wall's torque (N·m) on the capsule's contact, elastic + viscous."""
+    twist_slip_rad: float = 0.0
+    """How far (rad) the wall's fixations have slipped (the elastic twist is
+    ``twist_rad`` − this)."""
+    bench_torque_N_m: float = 0.0
+    """Friction torque (N·m) of the bench on a segment lying on it (0 elsewhere)."""
 
     def __post_init__(self):
         for name in _TRUTH_VECTORS:

@@ -278,8 +278,8 @@ def test_the_phantom_is_easy(tmp_path):
     for run in (crma, rrma):
         assert run["travelled_mm"] > 100.0 and run["mean_speed_mm_s"] > 2.0, run
     assert dma["travelled_mm"] > 30.0 and dma["mean_speed_mm_s"] > 0.5, dma  # slides
-    assert res["crma"]["peak_twist_deg"] > 1.5 * res["rrma"]["peak_twist_deg"]
-    assert dma["peak_twist_deg"] < 5.0  # dragged, not rotated
+    # the bore held open twists as a closed ring: a few degrees at most in any mode
+    assert max(res[m]["peak_twist_deg"] for m in ("dma", "crma", "rrma")) < 5.0
     # CRMA rolls the capsule on and on; RRMA's reciprocation cancels (net roll ≈ 0)
     assert abs(crma["net_roll_turns"]) > 3.0 and abs(rrma["net_roll_turns"]) < 0.5
     # the controller's roll estimate agrees with the simulator's true roll
@@ -288,15 +288,15 @@ def test_the_phantom_is_easy(tmp_path):
 
 
 @pytest.mark.slow
-def test_crma_twists_the_colon_more_than_rrma(tmp_path):
-    # the loose colon (open-section wall): CRMA's one-way torque winds it up, RRMA's
-    # alternation keeps it to the wall's elastic swing; DMA hardly turns the capsule
+def test_on_its_bench_the_colon_turns_at_most_tens_of_degrees(tmp_path):
+    # the colon on its bench (free, pinned or clamped ends: the nominal is pinned): the
+    # bottom wall, pinned between capsule and bench, holds it; the paper sees no visible
+    # twist under RRMA and only occasional turning under CRMA (PHYSICS.md)
     res = _modes(tmp_path, "--tube", "colon155", "--modes", "dma,crma,rrma",
                  "--time-limit", "30")
     crma, rrma, dma = (res[m]["runs"][0] for m in ("crma", "rrma", "dma"))
-    assert res["crma"]["peak_twist_deg"] > 1.5 * res["rrma"]["peak_twist_deg"]
-    assert crma["peak_twist_deg"] > 180.0 and rrma["peak_twist_deg"] < 180.0
-    assert dma["peak_twist_deg"] < 0.5 * rrma["peak_twist_deg"]
+    for run in (crma, rrma, dma):
+        assert run["peak_twist_deg"] < 90.0, run
     assert abs(crma["net_roll_turns"]) > abs(rrma["net_roll_turns"])
     for run in (crma, rrma, dma):
         assert run["max_abs_lateral_offset_mm"] is not None

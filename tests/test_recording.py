@@ -189,6 +189,8 @@ TRUTH_KEYS = [
     "nose_force_N", "friction_torque_N_m", "slip_m_s", "env_resistance_N", "magnetic_force_N",
     "magnetic_force_axial_N", "magnetic_torque_axial_N_m", "magnetic_torque_yaw_N_m",
     "pole_slips", "lag_rad", "lumen_radius_m", "synchronous", "finished",
+    # issue 23: the twisted wall (added: an older recording reads False / NaN)
+    "torn", "wall_fibre_strain", "wall_torque_N_m", "twist_slip_rad", "bench_torque_N_m",
 ]
 
 

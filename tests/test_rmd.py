@@ -355,7 +355,9 @@ def test_default_model_uses_wall_clock(channel):
     bus_drv = can.Bus(interface="virtual", channel=channel)
     bus_sim = can.Bus(interface="virtual", channel=channel)
     with SimRmdMotor(bus_sim) as sim:
-        drv = RmdMotor(bus_drv)
+        # (0.5 s: the peer is a thread of this process; on a loaded machine it missed the
+        # default 50 ms — this test is of the model's clock, not of the timeout)
+        drv = RmdMotor(bus_drv, timeout=0.5)
         drv.set_speed(360)
         time.sleep(0.1)  # wall time passes (any amount will do): the model integrates it
         assert drv.read_multi_turn_angle() > 0.0
@@ -682,7 +684,7 @@ def test_bus_state_checked_when_a_request_fails(channel):
     bus_sim = can.Bus(interface="virtual", channel=channel)
     sim = SimRmdMotor(bus_sim)
     try:
-        drv = RmdMotor(bus, timeout=0.05)
+        drv = RmdMotor(bus, timeout=0.5)  # (the probe at connect: a loaded machine's margin)
         assert drv.bus_state == "ACTIVE" and drv.protocol == "v1"
         sim.respond = False
         bus.forced_state = can.BusState.PASSIVE

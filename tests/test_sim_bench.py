@@ -30,7 +30,12 @@ def test_sim_bench_writes_contract_keys(tmp_path, capsys):
     assert d["realtime_factor"] == pytest.approx(d["sim_seconds"] / d["wall_seconds"])
     assert d["tube"] == "straight" and d["mode"] == "RRMA" and d["ticks"] == 30
     assert d["frames"] == (30 if d["sensors"] else 0)
-    assert d["peak_twist_deg"] > 0  # RRMA turns the capsule: the wall twists with it
+    assert d["peak_twist_deg"] >= 0
+    # contract 18: the wall's torque against what can hold it (never more), its fibres, its
+    # squeeze
+    assert 0.0 <= d["max_wall_torque_ratio"] <= 1.0 + 1e-9
+    assert 0.0 <= d["max_fibre_strain"] < 1.13 and d["peak_constriction_N"] >= 0.0
+    assert d["torn"] is False
 
 
 def test_sim_bench_reports_the_lateral_freedom_keys_of_contract_11(capsys):
@@ -125,16 +130,20 @@ def test_a_vertical_tube_cannot_be_climbed(tmp_path, capsys):
         assert abs(d["travelled_mm"]) < 1e-6 and d["progress"] < 1e-6 and not d["finished"]
 
 
-def test_crma_winds_the_tissue_up_rrma_keeps_it_bounded(capsys):
-    # colon155: the distended wall grips the capsule; CRMA's friction torque always turns
-    # the tissue one way (it creeps on), RRMA's reverses every half cycle
-    twist = {}
+def test_off_the_bench_crma_turns_the_wall_one_way_and_rrma_back_and_forth(capsys):
+    """colon155 lifted off its bench (bench_friction 0), clamped ends: CRMA's friction
+    torque turns the wall one way to the bound of its standard linear solid (no creep
+    without end: PHYSICS.md), RRMA's reverses every half cycle; neither tears nor squeezes
+    past tens of mN, and the wall never holds more torque than can hold it."""
+    out = {}
     for mode in ("crma", "rrma"):
-        for seconds in (1, 4):
-            d = sim(capsys, "--tube", "colon155", "--mode", mode, "--duration", str(seconds),
-                    "--no-sensors")
-            twist[mode, seconds] = d["peak_twist_deg"]
-    assert twist["crma", 4] > twist["crma", 1] + 10.0  # still winding up
-    assert abs(twist["rrma", 4] - twist["rrma", 1]) < 3.0  # bounded within the first second
-    assert twist["crma", 4] > 2.0 * twist["rrma", 4]
-    assert 5.0 < twist["rrma", 4] < 90.0  # the wall's elastic swing, not a wind-up
+        out[mode] = sim(capsys, "--tube", "colon155", "--mode", mode, "--duration", "4",
+                        "--no-sensors", "--set", "bench_friction=0",
+                        "--set", "segment_end_condition=2")
+    crma, rrma = out["crma"], out["rrma"]
+    assert crma["final_twist_deg"] > 0.5 * crma["peak_twist_deg"] > 0  # one way
+    assert abs(rrma["final_twist_deg"]) < crma["final_twist_deg"]
+    for d in (crma, rrma):
+        assert d["peak_twist_deg"] < 90.0 and not d["torn"]
+        assert d["peak_constriction_N"] < 0.1
+        assert 0.0 < d["max_wall_torque_ratio"] <= 1.0 + 1e-9

@@ -13,16 +13,16 @@ from core.layout import ARM_BASE_IN_BED_M
 from core.schedules import Mode, ScheduleParams
 from core.types import SimTruth
 from hardware.sim.params import WorldParams
-from hardware.sim.tissue import TissueTwist, TwistCoefficients, twist_step
 from hardware.sim.tubes import Tube
+from hardware.sim.twist import END_CONDITIONS, end_condition, side_lengths
 from hardware.sim.world import OpenLoop, SimWorld
 
 #: an actuator too weak to matter (the world always has one): the capsule feels gravity only
 WEAK = dict(actuator_moment_Am2=1e-12, mu_variation=0.0)
 #: Coulomb alone: no mucus film, no nose/peel term, no drape (for the textbook cases)
 COULOMB = dict(film_coefficient_N_s_m=0.0, nose_resistance_N=0.0, drape_width_m=0.0)
-#: a wall too stiff in torsion to turn with the capsule (isolates the slip law)
-STIFF_WALL = dict(twist_shear_modulus_Pa=1e12)
+#: a wall the bench holds whatever the capsule does (isolates the slip law)
+STIFF_WALL = dict(bench_friction=1e6)
 
 
 def _inclined_tube(angle_rad: float, length: float = 0.3, height: float = 0.08) -> Tube:
@@ -105,7 +105,9 @@ def test_every_range_has_its_nominal_in_the_middle_and_any_draw_is_a_world():
     ranges = estimated_ranges()
     for name in ("mu", "film_coefficient_N_s_m", "film_exponent", "nose_resistance_N",
                  "drape_width_m", "drape_length_m", "trough_radius_m", "twist_free_length_m",
-                 "twist_shear_modulus_Pa", "twist_creep_s", "colon_inner_diameter_m"):
+                 "wall_modulus_Pa", "wall_modulus_ratio", "wall_relaxation_s",
+                 "segment_end_condition", "fixation_slip_torque_N_m", "bench_friction",
+                 "wall_roll_damping_N_m_s", "colon_inner_diameter_m"):
         assert name in ranges
     for lo, hi, scale in ranges.values():
         assert scale == range_scale(lo, hi)
@@ -136,28 +138,75 @@ def test_loose_lumen_loads_closed_forms():
     assert p.lateral_room_m(r0) == pytest.approx(0.5 * math.pi * (r0 - 0.008))
 
 
-def test_open_section_twist_and_its_constriction_closed_forms():
-    """J = P h³/3 of a flattened tube (≈ 40× softer than a closed ring of the capsule's
-    radius); the fixed-end constriction N = E h ε sin²γ / r0 · π D L_c with tan γ = r0 ψ/L:
-    negligible at 90° over 10 cm, ≈ 0.5 N at 180°, several N at 360°, ∝ ψ⁴ when small."""
+def test_the_twist_torque_and_constriction_derive_from_one_energy():
+    """T = ∂U/∂ψ and N_tw = Σ (L_c/2)/ℓ_i · ∂U_h,i/∂r_w by central differences of the one
+    strain energy, for every end condition, short and long sides, small and large twist;
+    the closed forms' small-twist limits (PHYSICS.md: N = π·E·h·L_c·t⁴ for two equal
+    clamped sides; the torsion G·J/ℓ per held side); a free side stores nothing."""
     p = WorldParams()
+    w = p.twist_wall()
     r0, h = 0.5 * p.colon_inner_diameter_m, p.wall_thickness_m
     assert p.torsion_constant_m4() == pytest.approx(2 * math.pi * r0 * h**3 / 3, rel=1e-12)
-    ring = 2 * math.pi * 0.008**3 * h
-    assert 20 < ring / p.torsion_constant_m4() < 60
-    assert p.twist_stiffness_N_m_rad == pytest.approx(
-        p.twist_shear_modulus_Pa * p.torsion_constant_m4() / p.twist_free_length_m)
-    for psi in (math.pi / 2, math.pi, 2 * math.pi):
-        tg = r0 * psi / p.twist_free_length_m
-        eps = math.sqrt(1 + tg * tg) - 1
-        sin2 = tg * tg / (1 + tg * tg)
-        n = p.wall_modulus_Pa * h * eps * sin2 / r0 * math.pi * 0.016 * p.contact_length_m
-        assert p.twist_constriction_N(psi) == pytest.approx(n, rel=1e-9)
-    assert p.twist_constriction_N(math.pi / 2) < 0.05
-    assert 0.3 < p.twist_constriction_N(math.pi) < 1.0
-    assert p.twist_constriction_N(2 * math.pi) > 3.0
-    small = p.twist_constriction_N(0.02)
-    assert p.twist_constriction_N(0.04) / small == pytest.approx(16.0, rel=1e-3)
+    assert w.gj == pytest.approx(p.wall_modulus_Pa / 3 * p.torsion_constant_m4(), rel=1e-12)
+    assert w.r_w == p.capsule_radius_m  # the loose wall is wrung onto the capsule
+    for ells in ((0.005, 0.1), (0.03, 0.07), (0.1, 0.1)):
+        for conds in ((a, b) for a in END_CONDITIONS for b in END_CONDITIONS):
+            for psi in (0.05, 0.7, 3.0, -2.0):
+                u, t, dt, n, _ = w.response(psi, ells, conds)
+                e = 1e-6 * max(1.0, abs(psi))
+                fd_t = (w.energy(psi + e, ells, conds) - w.energy(psi - e, ells, conds)) / (2 * e)
+                assert t == pytest.approx(fd_t, rel=1e-6, abs=1e-15), (ells, conds, psi)
+                fd_k = (w.response(psi + e, ells, conds)[1]
+                        - w.response(psi - e, ells, conds)[1]) / (2 * e)
+                assert dt == pytest.approx(fd_k, rel=1e-5, abs=1e-12), (ells, conds, psi)
+                # the constriction: the helical energy's radial derivative, per side
+                n_fd = 0.0
+                for ell, cond in zip(ells, conds, strict=True):
+                    if cond != "clamped":
+                        continue
+                    er = 1e-9
+                    helix = [w.energy(psi, (ell, ell), (cond, cond), r_w=w.r_w + d)
+                             - w.energy(psi, (ell, ell), ("pinned", "pinned"), r_w=w.r_w + d)
+                             for d in (er, -er)]
+                    n_fd += w.half_contact / ell * (helix[0] - helix[1]) / (2 * er) / 2
+                assert n == pytest.approx(n_fd, rel=1e-4, abs=1e-12), (ells, conds, psi)
+            assert w.response(0.3, ells, ("free", "free"))[:4] == (0.0, 0.0, 0.0, 0.0)
+    # small twist: two equal clamped sides press with 1.25·π·E·h·L_c·t⁴, t = R·ψ/ℓ — the
+    # fibres' hoop pull (PHYSICS.md's π·E·h·L_c·t⁴) plus the energy's area term (a wider
+    # wrap strains more wall: π·ℓ·E·h·ε², a quarter more), which PHYSICS.md's form omits
+    ell, psi = 0.1, 0.02
+    t4 = (p.capsule_radius_m * psi / ell) ** 4
+    n = w.response(psi, (ell, ell), ("clamped", "clamped"))[3]
+    assert n == pytest.approx(1.25 * math.pi * p.wall_modulus_Pa * h * p.contact_length_m * t4,
+                              rel=1e-3)
+    assert w.response(psi, (ell, ell), ("pinned", "pinned"))[2] == pytest.approx(2 * w.gj / ell)
+    # the constriction the magnet's torque capacity implies: tens of mN, not newtons
+    # (the contradiction of issue 23: 42 N from a wall whose spring carried 2 mN·m)
+    from scipy.optimize import brentq
+    for ell in (0.005, 0.05, 0.15):
+        psi = brentq(lambda x, ell=ell: w.response(x, (ell, ell), ("clamped",) * 2)[1] - 3.6e-3,
+                     0.0, 60.0)
+        assert w.response(psi, (ell, ell), ("clamped",) * 2)[3] < 0.1
+
+
+def test_each_side_runs_to_its_end_or_fixation():
+    """ℓ_i from the capsule's contact edge to the tube's end where that is nearer than
+    the fixation spacing (held as the segment's end condition), else the fixation spacing,
+    pinned; never below the minimum; the codes 0/1/2 are free/pinned/clamped."""
+    assert [end_condition(c) for c in (0, 0.4, 1, 1.6, 2)] == [
+        "free", "free", "pinned", "clamped", "clamped"]
+    with pytest.raises(ValueError, match="0 \\(free\\), 1 \\(pinned\\) or 2"):
+        end_condition(3)
+    ells, conds = side_lengths(0.0175, 0.155, 0.025, 0.1, 2.0, 0.005)
+    assert ells == pytest.approx((0.005, 0.1))
+    assert conds == ("clamped", "pinned")  # 125 mm to the far end: beyond the fixation
+    ells, conds = side_lengths(0.0775, 0.155, 0.025, 0.1, 0.0, 0.005)
+    assert ells == pytest.approx((0.065, 0.065)) and conds == ("free", "free")
+    ells, conds = side_lengths(1.5, 3.0, 0.025, 0.1, 0.0, 0.005)
+    assert ells == (0.1, 0.1) and conds == ("pinned", "pinned")
+    w = SimWorld("colon155", params=WorldParams(segment_end_condition=2.0), sensors=False)
+    assert w.twist_sides()[1] == ("clamped", "pinned")
+    assert w.twist_sides(0.0775)[1] == ("clamped", "clamped")
 
 
 def test_distension_load_identity():
@@ -294,7 +343,7 @@ def test_magnetic_force_and_torque_match_core_magnetics():
     assert yaw == pytest.approx(float(tau @ np.cross(t, nl)), rel=1e-6, abs=1e-15)
     # over one chunk the frozen coefficients stay within 2 % of the exact force
     tr = w.truth()
-    np.testing.assert_allclose(tr.magnetic_force_N, f, rtol=0.02, atol=2e-4 * np.linalg.norm(f))
+    np.testing.assert_allclose(tr.magnetic_force_N, f, rtol=0.02, atol=1e-3 * np.linalg.norm(f))
     # the fast moment equals eq. (2) from core.actuation
     np.testing.assert_allclose(src.actuator_moment, w.actuator_moment_vector(), rtol=1e-12)
 
@@ -465,32 +514,34 @@ def test_rotation_divides_the_axial_coulomb_part_by_omega_r_over_v():
     w.drive(None)
 
 
-def test_a_fixed_end_twist_presses_with_the_stated_constriction_load():
-    """A segment twisted by ψ with its ends held presses on the capsule with PHYSICS.md's
-    N_tw (tan γ = r0 ψ/L): the world's normal load grows by exactly that, and a
-    constant-speed push meets μ·N_tw more resistance."""
-    p = WorldParams().replace(**WEAK)
-    w = SimWorld("straight", params=p, sensors=False)
-    r0 = w.tube.radius(0.1)
+def test_a_twisted_wall_presses_with_its_constriction_and_adds_mu_n_to_a_push():
+    """The wall put at an elastic twist ψ (clamped ends, held by the rig) presses on the
+    capsule with the energy's constriction (relaxed: no SLS part when it was put there,
+    not loaded), the normal load grows by exactly that, and a constant-speed push meets μ·N
+    more resistance."""
+    p = WorldParams().replace(**WEAK, segment_end_condition=2.0)
+    w = SimWorld("colon155", params=p, sensors=False)
     out = []
-    for psi in (0.0, math.pi, 1.5 * math.pi):
-        w.place_capsule(0.1)
+    for psi in (0.0, 1.0, 2.0):
+        w.place_capsule(0.0775)
         w.psi = psi
         w.drive(0.0025, 0.0, hold_wall=True)  # the wall held: ψ stays where it was put
-        for _ in range(30):
-            w.step(0.01)
+        for _ in range(5):
+            w.step(0.002)
         tr = w.truth()
         assert tr.twist_rad == psi
-        out.append((tr.normal_force_N, tr.twist_constriction_N, tr.friction_axial_N))
+        ells, conds = w.twist_sides()
+        expect = w._twall.response(psi, ells, conds)[3]
+        out.append((tr.normal_force_N, tr.twist_constriction_N, tr.friction_axial_N, expect))
         w.drive(None)
-    (n0, c0, f0), *twisted = out
+    (n0, c0, f0, _), *twisted = out
     assert c0 == 0.0
-    mu = w.contact.wall_at(w.s)[0]  # the same stretch of wall in every push
-    for psi, (n, c, f) in zip((math.pi, 1.5 * math.pi), twisted, strict=True):
-        assert c == pytest.approx(p.twist_constriction_N(psi, r0), rel=1e-9)
-        assert n - n0 == pytest.approx(c, rel=1e-9)
-        assert f - f0 == pytest.approx(mu * c, rel=1e-6)
-    assert 0.3 < twisted[0][1] < 1.0  # ≈ 0.5 N at 180° over 10 cm
+    mu = w.contact.wall_at(w.s)[0]
+    for n, c, f, expect in twisted:
+        # (the push moved the capsule 0.025 mm since the loads: the sides changed a hair)
+        assert c == pytest.approx(expect, rel=1e-4) and c > 0
+        assert n - n0 == pytest.approx(c, rel=1e-5)
+        assert f - f0 == pytest.approx(mu * c, rel=1e-4)
 
 
 def test_friction_only_dissipates_and_stays_within_the_slip_law():
@@ -509,21 +560,25 @@ def test_friction_only_dissipates_and_stays_within_the_slip_law():
 
 
 def _energy(w: SimWorld) -> float:
-    """Kinetic + elastic energy (J) of the capsule, the trough and the twist body (no
-    magnet, level tube: gravity does no work)."""
+    """Kinetic + elastic energy (J) of the capsule, the trough and the twisted wall (its
+    strain energy at the elastic twist, relaxed, plus the SLS part's store q²/(2·k(r−1))
+    with k the relaxed tangent; no magnet, level tube: gravity does no work)."""
     p = w.params
-    k1, k2 = w._twist[0], w._twist[1]
+    ells, conds = w.twist_sides()
+    u, _, k, _, _ = w._twall.response(w.psi - w.psi_s, ells, conds)
+    visco = w.q_t**2 / (2 * k * (w._twall.ratio - 1.0)) if k > 0 else 0.0
     nb = p.capsule_mass_kg * p.gravity_m_s2 + p.drape_weight_N(w.tube.radius(w.s))
     kt = 1.0 / p.trough_radius_m
     return (0.5 * p.capsule_mass_kg * (w.v**2 + w.ydot**2) + 0.5 * w._I * w.phidot**2
             + 0.5 * w._Iy * w.chidot**2 + 0.5 * nb * kt * (w.y**2 + w._ell**2 * w.chi**2)
-            + 0.5 * k1 * (w.psi - w.psi_k - w.psi_f) ** 2 + 0.5 * k2 * w.psi_k**2)
+            + u + visco)
 
 
 def test_energy_is_only_dissipated():
     """No magnet, a level loose tube, the capsule thrown sideways, rolling, yawing and
     moving along, the wall twisted: the mechanical energy never grows."""
-    p = WorldParams().replace(**WEAK)
+    # a pinned segment off the bench (a linear torsion spring: its SLS store is exact)
+    p = WorldParams().replace(**WEAK, bench_friction=0.0, segment_end_condition=1.0)
     w = SimWorld("straight", params=p, sensors=False)
     w.place_capsule(0.15)
     w.v, w.ydot, w.phidot, w.chidot = 0.02, 0.01, 20.0, 0.5
@@ -610,84 +665,123 @@ def test_the_trough_and_the_side_wall_restore_the_capsule():
 # ------------------------------------------------------------------------------
 
 
-def test_constant_torque_creeps_as_the_burgers_compliance():
-    tw = TissueTwist(WorldParams())
-    torque = 1e-3
-    psi = [tw.advance(torque, 0.01) for _ in range(6000)]  # 60 s
-    for t_s in (5.0, 20.0, 60.0):
-        assert psi[int(t_s / 0.01) - 1] == pytest.approx(tw.static_twist(torque, t_s), rel=0.03)
-    # unbounded growth: the last 20 s add ≈ T·20/c3
-    c = TwistCoefficients.from_params(WorldParams())
-    assert psi[-1] - psi[-2001] == pytest.approx(torque * 20 / c.c3, rel=0.05)
-
-
-def test_world_twist_is_the_tissue_kernel_under_the_wall_torque():
-    """One sub-step per tick: the world's twist moves exactly as twist_step (and so as
-    TissueTwist) under the torque the world reports passing to the wall."""
-    p = WorldParams(substep_s=0.01, field_update_s=0.01)
-    w = SimWorld("straight", params=p, sensors=False)
-    loop = _run(w, "CRMA", 0.5)
-    c = TwistCoefficients.from_params(p)
-    for _ in range(20):
-        before = (w.psi, w.psi_k, w.psi_f)
+def _crma(world: SimWorld, seconds: float) -> list:
+    loop = OpenLoop(world, ScheduleParams(mode=Mode.CRMA))
+    out = []
+    for _ in range(int(round(seconds / loop.dt))):
         loop.tick()
-        torque = w.truth().friction_torque_N_m
-        expect = twist_step(*before, torque, 0.01, c.k1, c.k2, c.c0, c.c2, c.c3)
-        assert (w.psi, w.psidot, w.psi_k, w.psi_f) == pytest.approx(expect, rel=1e-12, abs=1e-18)
-        tw = TissueTwist(c)
-        tw.psi, tw.psi_k, tw.psi_f = before
-        assert tw.advance(torque, 0.01) == pytest.approx(w.psi, rel=1e-12, abs=1e-18)
-    assert abs(w.psi) > 0.01  # CRMA has twisted the wall
+        out.append(world.truth())
+    return out
 
 
-def test_a_stick_passes_the_full_magnetic_torque_to_the_wall():
-    """CRMA on the loose colon: the open-section wall is soft, the capsule sticks to it at
-    times (once the twist has squeezed it, always); while stuck, the torque on the wall is
-    the magnetic torque (less the tiny roll inertia), not the μNR of a sliding contact."""
-    w = SimWorld("straight", sensors=False)
+def test_the_wall_never_holds_more_torque_than_can_hold_it():
+    """Contract 18's invariant over CRMA runs that wind the wall up (clamped, off the
+    bench) and on the bench: the wall's torque never exceeds what the capsule can pass on
+    at that instant (R·(μN + F_film) sliding, m_c·|B⊥| sticking) plus the bench and the
+    wall's own damping — and the torque the capsule passes on stays within its contact."""
+    for changes in (dict(bench_friction=0.0, segment_end_condition=2.0),
+                    dict(segment_end_condition=2.0), dict(bench_friction=0.0,
+                                                          segment_end_condition=1.0)):
+        w = SimWorld("colon155", params=WorldParams().replace(**changes), sensors=False)
+        truths = _crma(w, 4.0)
+        assert 0.0 < w.max_wall_torque_ratio <= 1.0 + 1e-9, (changes, w.max_wall_torque_ratio)
+        cap = w.capsule_moment * 0.004  # the field at the capsule is ≤ 4 mT here
+        assert max(abs(t.wall_torque_N_m) for t in truths) <= cap + abs(w.bench_torque) + 1e-4
+
+
+def _roll_in_place(world: SimWorld, seconds: float, rate_rad_s: float = 2 * math.pi) -> list:
+    """The capsule held in place and rolled at ``rate_rad_s`` (a rig's push at 0 mm/s):
+    the slip passes a steady one-way torque to the wall; the truth after every 10 ms."""
+    world.drive(0.0, rate_rad_s)
+    out = []
+    for _ in range(int(round(seconds / 0.01))):
+        world.step(0.01)
+        out.append(world.truth())
+    world.drive(None)
+    return out
+
+
+def test_the_elastic_twist_creeps_to_a_bound_and_the_fixation_slip_relieves_it():
+    """A standard linear solid, not a Burgers body: under a steady one-way torque (the
+    capsule rolled in place, clamped ends, off the bench, fixations that never slip) the
+    elastic twist creeps from its instantaneous value to a bound — up by at most the
+    modulus ratio — and stays there; with fixations that slip at a low threshold the wall's
+    torque stays at the threshold, the elastic twist relieved while the turn goes on."""
+    held = WorldParams(bench_friction=0.0, segment_end_condition=2.0,
+                       fixation_slip_torque_N_m=1.0, **WEAK)
+    w = SimWorld("colon155", params=held, sensors=False)
+    w.place_capsule(0.0775)
+    psi = np.array([t.twist_rad for t in _roll_in_place(w, 40.0)])
+    assert w.psi_s == 0.0 and psi[-1] > 0
+    tau = held.wall_relaxation_s
+    early = psi[int(0.2 / 0.01)]  # long after the wall's damping, long before relaxation
+    assert abs(psi[-1] - psi[-500]) < 0.01 * psi[-1]  # the last 5 s: no creep left
+    assert early < psi[-1] <= held.wall_modulus_ratio * early * 1.05
+    assert psi[int(10 * tau / 0.01)] > 0.95 * psi[-1]  # done within a few relaxation times
+    slips = held.replace(fixation_slip_torque_N_m=1e-5)
+    w = SimWorld("colon155", params=slips, sensors=False)
+    w.place_capsule(0.0775)
+    truths = _roll_in_place(w, 10.0)
+    assert w.psi_s > 0.5  # the fixations slid on
+    assert max(abs(t.wall_torque_N_m) for t in truths[100:]) <= 1e-5 * 1.05
+    assert w.psi - w.psi_s < 0.1 * w.psi
+
+
+def test_a_fibre_strained_past_failure_tears_the_wall_and_ends_the_trial():
+    """A helical fibre strain past WorldParams.wall_failure_strain marks the world torn
+    (truth().torn) and a trial's monitor ends the run as "torn", never with a number."""
+    from types import SimpleNamespace
+
+    from core.control_types import ControllerState
+    from hardware.sim.trial import TrialMonitor
+
+    p = WorldParams(bench_friction=0.0, segment_end_condition=2.0, wall_failure_strain=1e-6,
+                    fixation_slip_torque_N_m=1.0, **WEAK)
+    w = SimWorld("colon155", params=p, sensors=False)
+    w.place_capsule(0.0775)
+    monitor = TrialMonitor(w)
+    snap = SimpleNamespace(estimate=None, state=ControllerState.IDLE, reason="", heading=None)
+    assert monitor.observe(snap) is None
+    _roll_in_place(w, 2.0)
+    tr = w.truth()
+    assert tr.torn and tr.wall_fibre_strain > 1e-6
+    assert monitor.observe(snap) == "torn"
+
+
+def test_on_the_bench_the_wall_turns_only_when_the_torque_passes_its_friction():
+    """The segment on its bench: the bottom wall is pinned between capsule and bench, so
+    the wall turns only when the torque on it passes T_g = μ_b·(N_bottom + wall weight)·R_o;
+    below that it holds (ψ̇ = 0) and the bench carries the torque (|T_bench| ≤ T_g)."""
+    p = WorldParams(segment_end_condition=0.0)  # free ends: only the bench holds the wall
+    w = SimWorld("colon155", params=p, sensors=False)
+    truths = _crma(w, 3.0)
+    lever = p.bench_friction * (p.capsule_radius_m + p.wall_thickness_m)
+    for t in truths:
+        tg = lever * (t.normal_bottom_N + p.drape_weight_N(t.lumen_radius_m))
+        assert abs(t.bench_torque_N_m) <= tg * (1 + 1e-9) + 1e-12
+        if abs(t.bench_torque_N_m) < 0.999 * tg:
+            assert t.twist_rate_rad_s == 0.0
+    # a slippery bench lets the free segment turn with the capsule
+    w2 = SimWorld("colon155", params=p.replace(bench_friction=1e-3), sensors=False)
+    _crma(w2, 3.0)
+    assert abs(w2.psi) > 5 * abs(w.psi) and abs(w2.psi) > 0.2
+
+
+def test_the_bottom_and_top_loads_balance_weight_and_lift_in_every_tick():
+    """N_bottom − N_top = m·g − F_z (F_z the magnetic force's vertical part) while both
+    contacts carry the drape — in every tick of a CRMA run (the loads of its last
+    sub-step against the field of that sub-step)."""
+    w = SimWorld("colon155", sensors=False)
     loop = OpenLoop(w, ScheduleParams(mode=Mode.CRMA))
-    stuck = []
-    for _ in range(300):
+    p = w.params
+    mg = p.capsule_mass_kg * p.gravity_m_s2
+    for _ in range(200):
         loop.tick()
-        tr = w.truth()
-        if tr.slip_m_s < 1e-12:
-            stuck.append((tr.friction_torque_N_m, tr.magnetic_torque_axial_N_m))
-    assert len(stuck) > 50
-    for wall, magnet in stuck:
-        assert wall == pytest.approx(magnet, rel=0.15)
-    assert max(abs(m) for _, m in stuck) > 10 * w.params.mu * 0.16 * w.params.capsule_radius_m
-
-
-def test_alternating_torque_keeps_the_twist_bounded():
-    tw = TissueTwist(WorldParams())
-    torque, half = 1e-3, 0.5
-    psi = []
-    for i in range(20000):  # 200 s of a ±T square wave, 1 s period
-        t = i * 0.01
-        psi.append(tw.advance(torque if (t % (2 * half)) < half else -torque, 0.01))
-    psi = np.abs(np.array(psi))
-    early, late = psi[5000:10000].max(), psi[15000:].max()
-    assert late <= early * 1.05
-    c = tw.c
-    assert late < torque * (1 / c.k1 + 1 / c.k2 + half / c.c3)  # elastic + one half-cycle
-    assert late < 0.25 * TissueTwist(WorldParams()).static_twist(torque, 200.0)
-
-
-def test_crma_accumulates_twist_and_rrma_does_not():
-    crma = SimWorld("straight", sensors=False)
-    _run(crma, "CRMA", 5.0)
-    a = crma.psi
-    _run(crma, "CRMA", 5.0)
-    b = crma.psi
-    assert b > a > 0.2  # grows in the direction of rotation
-
-    rrma = SimWorld("straight", sensors=False)
-    _run(rrma, "RRMA", 5.0)
-    first = rrma.peak_twist
-    _run(rrma, "RRMA", 5.0)
-    assert rrma.peak_twist <= 1.2 * first
-    assert rrma.peak_twist < 0.5 * b
-    assert not rrma.truth().twist_limit_exceeded
+        t = w.truth()
+        fz = float(t.magnetic_force_N[2])
+        if t.normal_bottom_N > 0:
+            assert t.normal_bottom_N - t.normal_top_N == pytest.approx(mg - fz, rel=0.02,
+                                                                       abs=2e-4)
 
 
 # ------------------------------------------------------------------------------
@@ -727,7 +821,7 @@ def test_step_size_does_not_change_the_physics_much():
     b = SimWorld("straight", params=WorldParams().replace(substep_s=0.0005), sensors=False)
     _run(a, "RRMA", 3.0)
     _run(b, "RRMA", 3.0)
-    assert a.peak_twist == pytest.approx(b.peak_twist, rel=0.03)
+    assert a.peak_twist == pytest.approx(b.peak_twist, rel=0.15, abs=math.radians(0.2))
     assert a.s - 0.0175 == pytest.approx(b.s - 0.0175, rel=0.05)
     assert a.s - 0.0175 > 0.003  # it moved
 

@@ -203,8 +203,11 @@ def test_every_estimated_parameter_is_drawn_on_its_scale():
     uniformly otherwise (μ 0.01–0.05), and every draw is a valid world."""
     ranges = study.parameter_ranges()
     assert ranges == world_params.estimated_ranges() and len(ranges) >= 20
-    assert ranges["film_coefficient_N_s_m"] == (0.3, 10.0, "log")
-    assert ranges["twist_creep_s"] == (10.0, 100.0, "log")
+    assert ranges["film_coefficient_N_s_m"] == (0.05, 50.0, "log")
+    assert ranges["wall_modulus_Pa"] == (0.18e6, 2.0e6, "log")
+    assert ranges["segment_end_condition"] == (0.0, 2.0, "linear")
+    assert ranges["bench_friction"] == (0.1, 0.5, "linear")
+    assert "twist_creep_s" not in ranges  # no Burgers creep (issue 23)
     assert ranges["mu"] == (0.01, 0.05, "linear")
     draws = [study.draw_params(0, k, ranges) for k in range(300)]
     for name, (lo, hi, scale) in ranges.items():

@@ -176,6 +176,17 @@ class WallContact:
         _, _, gamma, kappa = lateral
         return self._chunk_k._replace(cg=math.cos(gamma), sg=math.sin(gamma), kappa=kappa)
 
+    def film_force_N(self, slip_m_s: float, coefficient_at_m_s: float | None = None) -> float:
+        """|F_film| (N) of the shear-thinning film at the slip speed |u| (m/s), its
+        coefficient taken at ``coefficient_at_m_s`` (default: at |u|; the slip law takes the
+        previous sub-step's slip)."""
+        cf, nm1, inv_ref, u0 = self._film
+        if cf <= 0.0:
+            return 0.0
+        u = abs(slip_m_s)
+        uc = u if coefficient_at_m_s is None else abs(coefficient_at_m_s)
+        return cf * ((uc if uc > u0 else u0) * inv_ref) ** nm1 * u
+
     def slip_law(self, vs: float, us: float, ys: float, cs: float, a1: float, a2: float,
                  a3: float, a4: float, fmax: float, slip_prev: float):
         """The one slip law on the free slips (axial, roll, lateral, yaw·ℓ) (m/s) with

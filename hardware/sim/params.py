@@ -117,11 +117,13 @@ class WorldParams:
         "spacing, 2–5 cm)", lo=0.02, hi=0.05,
     )
     film_coefficient_N_s_m: float = _p(
-        math.sqrt(3.0),
+        math.sqrt(0.05 * 50.0),
         "N·s/m",
-        "estimate (PHYSICS.md: c_f 0.3–10 N·s/m): mucus-film drag F = c_f·(|u|/u_ref)^(n−1)·u "
-        "on the slip u relative to the wall at the reference slip u_ref; geometric middle",
-        lo=0.3, hi=10.0,
+        "estimate (PHYSICS.md: c_f ≈ η·A/δ, apparent viscosity η 0.1–10 Pa·s, wetted area A "
+        "3–6 cm², film δ 0.1–0.8 mm: Lai 2009, Atuma 2001 → 0.05–50 N·s/m): mucus-film drag "
+        "F = c_f·(|u|/u_ref)^(n−1)·u on the slip u relative to the wall at the reference slip "
+        "u_ref; geometric middle",
+        lo=0.05, hi=50.0,
     )
     film_exponent: float = _p(
         0.65,
@@ -222,61 +224,78 @@ class WorldParams:
         lo=0.019, hi=0.031,
     )
     wall_modulus_Pa: float = _p(
-        180e3,
+        math.sqrt(0.18e6 * 2.0e6),
         "Pa",
-        "porcine small intestine, circumferential low-strain modulus 180 ± 17 kPa "
-        "(Terry et al. 2014, PHYSICS.md): the hoop of a stricture, the helical fibres of a "
-        "twisted segment, the taut side of the flattened tube",
-        lo=163e3, hi=197e3,
+        "relaxed modulus of the bowel wall, 0.18–2 MPa (PHYSICS.md: Terry et al. 2014 low to "
+        "high strain, Christensen et al. 2015 colon; geometric middle): the hoop of a "
+        "stricture, the helical fibres and (G = E/3) the torsion of a twisted segment, the "
+        "taut side of the flattened tube",
+        lo=0.18e6, hi=2.0e6,
     )
-    wall_modulus_instant_Pa: float = _p(
-        270e3,
-        "Pa",
-        "estimate: instantaneous (unrelaxed) modulus of the standard linear solid, 1.5× the "
-        "relaxed one (1.2–1.8×): peak loss tangent ≈ 0.2, typical of soft tissue (Smith et "
-        "al. 2005 fit an SLS; constants not reported); only where a stricture is distended",
-        lo=216e3, hi=324e3,
+    wall_modulus_ratio: float = _p(
+        1.6,
+        "1",
+        "estimate (PHYSICS.md: 1.2–2): instantaneous/relaxed modulus of the wall's standard "
+        "linear solid (Smith et al. 2005 fit an SLS to intestinal creep; constants not "
+        "reported): the stricture's opening loss, the twist's and the constriction's "
+        "relaxation",
+        lo=1.2, hi=2.0,
     )
     wall_relaxation_s: float = _p(
-        1.0, "s", "estimate: SLS relaxation time of the wall (Smith et al. 2005: order "
-        "seconds); only where a stricture is distended", lo=0.1, hi=10.0,
+        math.sqrt(10.0), "s", "estimate (PHYSICS.md: 1–10 s): SLS relaxation time of the "
+        "wall (Smith et al. 2005: order seconds); geometric middle", lo=1.0, hi=10.0,
     )
 
-    # -- tissue twist (Burgers body driven by the torque passed to the wall) --------------
+    # -- tissue twist: one strain energy per side (hardware/sim/twist.py) -----------------
     twist_free_length_m: float = _p(
         0.10,
         "m",
-        "estimate (PHYSICS.md: the decisive unmeasured quantity): length of bowel between "
-        "the capsule and the nearest fixation (mesentery / the ex-vivo colon's clamps) "
-        "that twists; 5–15 cm",
+        "estimate (PHYSICS.md: the decisive unmeasured quantity): spacing of the fixations "
+        "(mesentery) along a long bowel: a side of the capsule whose tube end is farther "
+        "than this twists over this length, pinned; 5–15 cm",
         lo=0.05, hi=0.15,
     )
-    twist_shear_modulus_Pa: float = _p(
-        81e3, "Pa", "estimate: E/3 (incompressible isotropic) of the low-strain moduli, "
-        "180 kPa circumferential to 307 kPa longitudinal (Terry et al. 2014)",
-        lo=60e3, hi=102e3,
-    )
-    twist_delayed_ratio: float = _p(
+    segment_end_condition: float = _p(
         1.0,
         "1",
-        "estimate: Kelvin (delayed-elastic) stiffness relative to the instantaneous one",
-        lo=0.25, hi=4.0,
+        "estimate: how a segment's ends are held where a tube end is nearer than the "
+        "fixation spacing (an ex-vivo colon's ends): 0 free, 1 pinned (torsion held, "
+        "axially free), 2 clamped (both held); a draw from [0, 2] is rounded (PHYSICS.md: "
+        "per scenario, colon155 unknown)",
+        lo=0.0, hi=2.0,
     )
-    twist_delay_s: float = _p(2.0, "s", "estimate: Kelvin retardation time of the twist "
-                              "(order seconds)", lo=0.5, hi=8.0)
-    twist_creep_s: float = _p(
-        math.sqrt(10.0 * 100.0),
-        "s",
-        "estimate: Maxwell flow time constant c/k of the twist: sustained torque creeps "
-        "(tissue and mesentery slide), order tens of seconds (10–100 s, geometric middle)",
-        lo=10.0, hi=100.0,
+    twist_min_length_m: float = _p(
+        0.005, "m", "estimate: shortest twisting wall between the contact's edge and a held "
+        "end (a clamp's jaw, the tissue's own bending)", lo=0.004, hi=0.006, draw=False,
     )
-    twist_damping_ratio_s: float = _p(
-        0.05,
-        "s",
-        "estimate: local wall damping c0 as a time constant c0/k of the tube's instantaneous "
-        "twist response",
-        lo=0.01, hi=0.25,
+    wall_failure_strain: float = _p(
+        1.13, "1", "porcine colon failure strain 113 % (Christensen et al. 2015, PHYSICS.md): "
+        "a helical fibre strain past it tears the wall and ends the run (range: estimate)",
+        lo=0.76, hi=1.5,
+        draw=False,
+    )
+    fixation_slip_torque_N_m: float = _p(
+        math.sqrt(0.5e-3 * 20e-3),
+        "N·m",
+        "estimate (PHYSICS.md: a torque-threshold slip of tissue or mesentery at a fixation, "
+        "relieving the elastic twist; no measurement found): 0.5–20 mN·m, geometric middle",
+        lo=0.5e-3, hi=20e-3,
+    )
+    wall_roll_damping_N_m_s: float = _p(
+        math.sqrt(1e-6 * 5e-5),
+        "N·m·s/rad",
+        "estimate: damping of the wall section at the capsule turning in what surrounds it "
+        "(outer film, mesentery, the bench's wet surface); 0.04 mN·m at 1 rev/s at the "
+        "geometric middle",
+        lo=1e-6, hi=5e-5,
+    )
+    bench_friction: float = _p(
+        0.3,
+        "1",
+        "estimate (PHYSICS.md: μ_b 0.1–0.5): friction of a segment lying on a bench "
+        "(colon155, straight) on its platform: the bottom wall, pinned between capsule and "
+        "bench, resists turning with T_g = μ_b·(N_bottom + wall weight)·R_o",
+        lo=0.1, hi=0.5,
     )
     twist_limit_deg: float = _p(
         180.0, "deg", "PHYSICS.md: obstruction follows a twist beyond ≈ 180° (clinical)"
@@ -362,10 +381,10 @@ class WorldParams:
             "intestine_stricture_spacing_m", "intestine_stricture_diameter_m",
             "intestine_stricture_length_m", "wall_density_kg_m3", "drape_length_m",
             "trough_radius_m", "wall_modulus_Pa",
-            "wall_modulus_instant_Pa", "wall_relaxation_s", "wall_thickness_m",
-            "contact_length_m", "twist_free_length_m",
-            "twist_shear_modulus_Pa", "twist_delayed_ratio", "twist_delay_s", "twist_creep_s",
-            "twist_damping_ratio_s", "twist_limit_deg", "tube_height_m", "intestine_length_m",
+            "wall_modulus_ratio", "wall_relaxation_s", "wall_thickness_m",
+            "contact_length_m", "twist_free_length_m", "twist_min_length_m",
+            "wall_failure_strain", "fixation_slip_torque_N_m", "wall_roll_damping_N_m_s",
+            "twist_limit_deg", "tube_height_m", "intestine_length_m",
             "intestine_min_curvature_radius_m", "distance_m", "arm_reach_m", "arm_speed_m_s",
             "arm_accel_m_s2", "arm_slew_rad_s", "substep_s", "field_update_s", "sync_window_s",
         ]
@@ -374,6 +393,7 @@ class WorldParams:
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"WorldParams.{name} must be a finite number > 0, got {v!r}")
         nonneg = ["mu", "mu_variation", "film_coefficient_N_s_m", "nose_resistance_N",
+                  "bench_friction",
                   "drape_width_m", "gravity_m_s2",
                   "intestine_diameter_variation", "intestine_height_amplitude_m",
                   "arm_min_height_m"]
@@ -381,6 +401,12 @@ class WorldParams:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"WorldParams.{name} must be a finite number >= 0, got {v!r}")
+        if not self.wall_modulus_ratio >= 1.0:
+            raise ValueError(f"WorldParams.wall_modulus_ratio must be >= 1 (instantaneous over "
+                             f"relaxed modulus), got {self.wall_modulus_ratio}")
+        if not 0.0 <= self.segment_end_condition <= 2.0:
+            raise ValueError("WorldParams.segment_end_condition must be in [0, 2] (0 free, "
+                             f"1 pinned, 2 clamped), got {self.segment_end_condition}")
         if not self.film_exponent <= 1.0:
             raise ValueError(f"WorldParams.film_exponent must be in (0, 1] (shear-thinning or "
                              f"Newtonian), got {self.film_exponent}")
@@ -599,7 +625,7 @@ class WorldParams:
         ΔF = π·(E_i − E_r)·h·(R − r0)²/r0, ℓ = √(R² − r0²) (the one home of this model;
         the world evaluates it once per field chunk)."""
         r, r0 = self.capsule_radius_m, float(inner_radius_m)
-        df = math.pi * (self.wall_modulus_instant_Pa - self.wall_modulus_Pa)
+        df = math.pi * self.wall_modulus_Pa * (self.wall_modulus_ratio - 1.0)
         df *= self.wall_thickness_m * (r - r0) ** 2 / r0
         return df, math.sqrt(r * r - r0 * r0)
 
@@ -614,28 +640,42 @@ class WorldParams:
             return 2.0 * math.pi * r0**3 * h
         return 2.0 * math.pi * r0 * h**3 / 3.0
 
-    def twist_stiffness(self, inner_radius_m: float | None = None,
-                        held_open: bool = False) -> float:
-        """k1 = G·J/L (N·m/rad) over the free length L to the nearest fixation."""
-        j = self.torsion_constant_m4(inner_radius_m, held_open)
-        return self.twist_shear_modulus_Pa * j / self.twist_free_length_m
+    def twist_wall(self, inner_radius_m: float | None = None, held_open: bool = False):
+        """The twisted wall's constants (:class:`hardware.sim.twist.TwistWall`): G = E/3,
+        the open section's (or the held bore's) J, the wrap radius R (loose: the wall is
+        wrung onto the capsule) or r0 (a bore held open), L_c/2, E₀/E∞, τ, failure strain."""
+        from hardware.sim.twist import TwistWall
 
-    @property
-    def twist_stiffness_N_m_rad(self) -> float:
-        """k1 of the loose colon (open section): :meth:`twist_stiffness`."""
-        return self.twist_stiffness()
-
-    def twist_constriction_N(self, twist_rad: float, inner_radius_m: float | None = None) -> float:
-        """Normal load (N) of a twisted segment with fixed ends pressing on the capsule:
-        its fibres run helically, tan γ = r0·ψ/L, strain ε_g = √(1 + tan²γ) − 1, and the
-        wall presses with N_tw = E·h·ε_g·sin²γ/r0 · π·D·L_c (grows as (ψ/L)⁴ when small)."""
         r0 = 0.5 * self.colon_inner_diameter_m if inner_radius_m is None else inner_radius_m
-        tg = r0 * float(twist_rad) / self.twist_free_length_m
-        t2 = tg * tg
-        eps = t2 / (math.sqrt(1.0 + t2) + 1.0)  # √(1 + t²) − 1 without cancellation
-        sin2 = t2 / (1.0 + t2)
-        return (self.wall_modulus_Pa * self.wall_thickness_m * eps * sin2 / r0
-                * math.pi * self.capsule_diameter_m * self.contact_length_m)
+        e = self.wall_modulus_Pa
+        return TwistWall(
+            gj=e / 3.0 * self.torsion_constant_m4(r0, held_open), eh=e * self.wall_thickness_m,
+            r_w=r0 if held_open else self.capsule_radius_m,
+            half_contact=0.5 * self.contact_length_m, ratio=self.wall_modulus_ratio,
+            tau=self.wall_relaxation_s, failure_strain=self.wall_failure_strain)
+
+    def twist_torque_N_m(self, twist_rad: float, inner_radius_m: float | None = None,
+                         condition: str = "clamped") -> float:
+        """Relaxed torque (N·m) of a wall twisted by ``twist_rad`` with both sides the
+        fixation spacing long and held as ``condition``."""
+        ell = (self.twist_free_length_m, self.twist_free_length_m)
+        return self.twist_wall(inner_radius_m).response(float(twist_rad), ell,
+                                                        (condition, condition))[1]
+
+    def twist_constriction_N(self, twist_rad: float, inner_radius_m: float | None = None,
+                             condition: str = "clamped") -> float:
+        """Relaxed constriction (N) of the same wall (:meth:`twist_torque_N_m`)."""
+        ell = (self.twist_free_length_m, self.twist_free_length_m)
+        return self.twist_wall(inner_radius_m).response(float(twist_rad), ell,
+                                                        (condition, condition))[3]
+
+    def bench_torque_N_m(self, bottom_load_N: float, inner_radius_m: float | None = None
+                         ) -> float:
+        """T_g = μ_b·(N_bottom + the draped wall's weight)·R_o (N·m): the torque the bench
+        resists the bottom wall's turning with (R_o = R + h)."""
+        r0 = 0.5 * self.colon_inner_diameter_m if inner_radius_m is None else inner_radius_m
+        load = max(0.0, float(bottom_load_N)) + self.drape_weight_N(r0)
+        return self.bench_friction * load * (self.capsule_radius_m + self.wall_thickness_m)
 
     def derived(self) -> dict[str, tuple[float, str]]:
         r_colon = 0.5 * self.colon_inner_diameter_m
@@ -657,7 +697,11 @@ class WorldParams:
                 self.axial_resistance_N(0.0025, n_rest), "N"),
             "film_force_at_2.5mm_s_N": (self.film_force_N(0.0025), "N"),
             "twist_torsion_constant_m4": (self.torsion_constant_m4(r_colon), "m⁴"),
-            "twist_stiffness_N_m_rad": (self.twist_stiffness_N_m_rad, "N·m/rad"),
+            "twist_torque_at_180deg_clamped_N_m": (self.twist_torque_N_m(math.pi), "N·m"),
+            "twist_torque_at_180deg_pinned_N_m": (
+                self.twist_torque_N_m(math.pi, condition="pinned"), "N·m"),
+            "bench_torque_at_rest_N_m": (self.bench_torque_N_m(
+                self.loose_lumen_loads_N(-weight, r_colon)[0]), "N·m"),
             "twist_constriction_at_180deg_N": (self.twist_constriction_N(math.pi), "N"),
             "twist_constriction_at_360deg_N": (self.twist_constriction_N(2 * math.pi), "N"),
         }

@@ -152,6 +152,8 @@ class TrialMonitor:
             lat[3] = max(lat[3], abs(chi))
             lat[4] += float(truth.normal_force_N)
             lat[5] += 1
+        if truth.torn:  # a helical fibre past its failure strain: no number from this run
+            return "torn"
         if truth.finished:
             # dragged through by the magnet while the controller was still acquiring: the
             # mode never ran, so the run does not score as the mode's success

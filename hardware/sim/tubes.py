@@ -60,11 +60,16 @@ class Tube:
     """A lumen: smooth centreline (m) with natural inner radius (m) along arc length s (m)."""
 
     def __init__(self, centreline, radius, name: str = "tube", source: str | None = None,
-                 wall: str = "loose"):
+                 wall: str = "loose", on_bench: bool = False):
         src = source or f"tube {name!r}"
         if wall not in WALL_KINDS:
             raise TubeError(f"{src}: wall must be one of {', '.join(WALL_KINDS)}, got {wall!r}")
         self.wall = wall
+        #: an ex-vivo segment lying on a bench (its platform resists the wall's turning:
+        #: WorldParams.bench_friction), not a bowel in the abdomen
+        if not isinstance(on_bench, bool):
+            raise TubeError(f"{src}: on_bench must be true or false, got {on_bench!r}")
+        self.on_bench = on_bench
         p = np.asarray(centreline, dtype=float)
         if p.ndim != 2 or p.shape[1] != 3:
             raise TubeError(f"{src}: centreline must have shape (M, 3), got {p.shape}")
@@ -255,6 +260,7 @@ class Tube:
             "centreline": self.control_points.tolist(),
             "radius": self.control_radius.tolist(),
             "wall": self.wall,
+            "on_bench": self.on_bench,
         }
 
     def __repr__(self) -> str:
@@ -326,10 +332,12 @@ def load_tube(path) -> Tube:
     if ext not in readers:
         raise TubeError(f"{src}: unknown extension {ext!r}; allowed: .json, .csv, .npz")
     try:
-        pts, rad, name, *wall = readers[ext](path, src)
+        pts, rad, name, *extra = readers[ext](path, src)
     except OSError as e:
         raise TubeError(f"{src}: cannot read ({e})") from None
-    return Tube(pts, rad, name=name, source=src, wall=wall[0] if wall else "loose")
+    wall = extra[0] if extra else "loose"
+    on_bench = extra[1] if len(extra) > 1 else False
+    return Tube(pts, rad, name=name, source=src, wall=wall, on_bench=on_bench)
 
 
 def _length_field(data: dict, key: str, src: str, what: str):
@@ -355,9 +363,12 @@ def _read_json(path: Path, src: str):
     wall = data.get("wall", "loose")
     if wall not in WALL_KINDS:
         raise TubeError(f"{src}: 'wall' must be one of {', '.join(WALL_KINDS)}, got {wall!r}")
+    on_bench = data.get("on_bench", False)
+    if not isinstance(on_bench, bool):
+        raise TubeError(f"{src}: 'on_bench' must be true or false, got {on_bench!r}")
     try:
         return (np.asarray(pts, dtype=float) * scale, np.asarray(rad, dtype=float) * rscale,
-                name, wall)
+                name, wall, on_bench)
     except (TypeError, ValueError):
         raise TubeError(f"{src}: 'centreline' and 'radius' must be numbers") from None
 
@@ -410,7 +421,7 @@ def make_tube(name: str, seed: int = 0, params: WorldParams | None = None) -> Tu
     if key == "straight":
         x = np.linspace(-0.15, 0.15, 2)
         pts = np.column_stack([x, np.zeros(2), np.full(2, h)])
-        return Tube(pts, 0.5 * p.colon_inner_diameter_m, name="straight")
+        return Tube(pts, 0.5 * p.colon_inner_diameter_m, name="straight", on_bench=True)
     if key == "phantom":
         x = np.linspace(-0.15, 0.15, 2)
         pts = np.column_stack([x, np.zeros(2), np.full(2, h)])
@@ -420,7 +431,7 @@ def make_tube(name: str, seed: int = 0, params: WorldParams | None = None) -> Tu
         length, rc = 0.155, 0.12
         phi = np.linspace(-0.5 * length / rc, 0.5 * length / rc, 32)
         pts = np.column_stack([rc * np.sin(phi), rc * (1 - np.cos(phi)) - 0.01, np.full(32, h)])
-        return Tube(pts, 0.5 * p.colon_inner_diameter_m, name="colon155")
+        return Tube(pts, 0.5 * p.colon_inner_diameter_m, name="colon155", on_bench=True)
     if key == "intestine":
         return _make_intestine(seed, p)
     raise ValueError(f"unknown tube name {name!r}; allowed: {', '.join(TUBE_NAMES)}")

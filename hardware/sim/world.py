@@ -14,8 +14,10 @@ State of the capsule, relative to the tube's centreline at arc length ``s``:
 * ``phi`` (rad) roll of the ring's moment about the capsule's axis, measured from the
   tube's parallel-transported normal ``u1`` (turned with the yaw) towards ``u2``;
   ``phidot`` (rad/s);
-* ``psi`` (rad) twist of the tissue at the capsule about the tube's axis, with the
-  Burgers body's internal states ``psi_k`` (delayed elastic) and ``psi_f`` (creep).
+* ``psi`` (rad) turn of the wall at the capsule about the tube's axis; ``psi_s`` (rad) the
+  fixations' slip (the elastic twist is ψ − ψ_s); ``q_t`` (N·m), ``q_n`` (N) the standard
+  linear solid's internal torque and constriction (hardware/sim/twist.py: one strain
+  energy per side of the capsule).
 
 One :meth:`SimWorld.step` advances in chunks of ≤ ``field_update_s`` (the actuator's
 field and force at the capsule are evaluated once per chunk in a bilinear form
@@ -54,8 +56,8 @@ from hardware.sim.field_model import (
 from hardware.sim.motor_model import MotorModel
 from hardware.sim.params import WorldParams
 from hardware.sim.sources import FieldSources
-from hardware.sim.tissue import TwistCoefficients, twist_step
 from hardware.sim.tubes import Tube, load_tube, make_tube
+from hardware.sim.twist import side_lengths
 
 _HELD = 1e12  # kg (kg·m²): the inertia of a degree of freedom held by a kinematic push
 
@@ -142,7 +144,7 @@ class SimWorld:
         self.s, self.v = s0, 0.0
         self.y = self.ydot = self.chi = self.chidot = 0.0
         self.phi, self.phidot = 0.0, 0.0
-        self.psi, self.psidot, self.psi_k, self.psi_f = 0.0, 0.0, 0.0, 0.0
+        self._reset_twist()
         self._slip_prev, self._froll_prev = 0.0, 0.0
         self.peak_twist = 0.0
         self.finished = False
@@ -173,9 +175,10 @@ class SimWorld:
         self._R = p.capsule_radius_m
         self._ell = p.contact_length_m / math.sqrt(12.0)  # RMS lever of the yaw slip
         r_mean = float(np.mean(self.tube.samples[2]))
-        k1 = p.twist_stiffness(r_mean, held_open=self.tube.wall == "open")
-        tw = TwistCoefficients.from_params(p, k1=k1)
-        self._twist = (tw.k1, tw.k2, tw.c0, tw.c2, tw.c3)
+        #: the twisted wall (one strain energy per side: hardware/sim/twist.py)
+        self._twall = p.twist_wall(r_mean, held_open=self.tube.wall == "open")
+        self._bench = self.tube.on_bench and p.bench_friction > 0.0
+        self._bench_lever = p.bench_friction * (p.capsule_radius_m + p.wall_thickness_m)
         self._g = p.gravity_m_s2
         self._lever = 2.0 / p.contact_length_m
         #: the wall under the capsule: friction along the tube, loads, the slip law
@@ -211,13 +214,38 @@ class SimWorld:
             )
         self.s, self.v, self.phidot = float(s_m), 0.0, 0.0
         self.y = self.ydot = self.chi = self.chidot = 0.0
-        self.psi = self.psidot = self.psi_k = self.psi_f = 0.0
+        self._reset_twist()
         self._slip_prev, self._froll_prev = 0.0, 0.0
         self.finished = False
         self._last_slip_t = -math.inf
         self._update_field()
         self.phi = self._field_roll() if roll_rad is None else float(roll_rad)
         self._out.lag = self._lag_now()
+
+    def _reset_twist(self) -> None:
+        self.psi = self.psidot = self.psi_s = self.q_t = self.q_n = 0.0
+        #: the wall tore (a helical fibre strain past WorldParams.wall_failure_strain): the
+        #: run ends as "torn", never as a number
+        self.torn = False
+        self.fibre_strain = 0.0  # 1, the larger side's helical fibre strain now
+        self.wall_torque = 0.0  # N·m, the wall's (elastic + viscous) torque now
+        self.bench_torque = 0.0  # N·m, the bench's friction on the wall in the last sub-step
+        #: contract 18, over the run: the largest ratio of the wall's torque to what could
+        #: hold it at that instant (the capsule: R·(μN + F_film) sliding, its magnetic
+        #: torque capacity m_c·|B⊥| sticking; plus a bench's T_g), the largest fibre strain,
+        #: the largest constriction (N)
+        self.max_wall_torque_ratio = 0.0
+        self.max_fibre_strain = 0.0
+        self.peak_constriction = 0.0
+
+    def twist_sides(self, s_m: float | None = None
+                    ) -> tuple[tuple[float, float], tuple[str, str]]:
+        """((ℓ_1, ℓ_2) (m), (condition_1, condition_2)) of the wall's two sides for the
+        capsule at ``s_m`` (default: where it is): hardware.sim.twist.side_lengths."""
+        p = self.params
+        return side_lengths(self.s if s_m is None else s_m, self.tube.length,
+                            p.contact_length_m, p.twist_free_length_m,
+                            p.segment_end_condition, p.twist_min_length_m)
 
     def drive(self, speed_m_s: float | None, roll_rate_rad_s: float = 0.0,
               hold_wall: bool = False) -> None:
@@ -346,8 +374,14 @@ class SimWorld:
 
     def _substeps(self, h: float, n: int, th0: float, dth: float, t0: float) -> None:
         """``n`` semi-implicit sub-steps of ``h`` s, θ_ax = th0 + dth·(j + 1) (rad) in
-        sub-step j; the chunk began at ``t0`` s. Updates the capsule and twist state, the
-        end stop, pole slips, the peak twist and ``self._out``'s loads and lag."""
+        sub-step j; the chunk began at ``t0`` s. Updates the capsule and the wall's twist,
+        the end stop, pole slips, the peak twist and ``self._out``'s loads and lag.
+
+        The wall at the capsule turns under the torque R·f_roll the slip passes to it
+        against its torque T_w (relaxed response of the elastic twist + the SLS part, the
+        tangent implicit), its damping c0 and — for a segment on a bench — the bench's
+        Coulomb torque T_g: the slip is solved with the wall held first; only if the torque
+        it would need exceeds T_g is it solved again with the wall free to turn."""
         c, k = self._coef, self.contact.chunk(self._coef.frame[4], self._coef.lateral)
         gt, gv, _ = c.g
         mc, m, inertia, R, iy, ell = (self.capsule_moment, self._m, self._I, self._R,
@@ -355,16 +389,27 @@ class SimWorld:
         if self._driven is not None:  # kinematic push: v and φ̇ held, the rest free
             self.v, self.phidot = self._driven
             m = inertia = iy = _HELD
-        k1, k2, c0, c2, c3 = self._twist
-        rigid, a2, wall, mu, n_fix = self._roll_constants(h, inertia)
-        smin, smax, half = self._s_min, self._s_max, 0.5 * self.params.capsule_length_m
+        p = self.params
+        wall_model = self._twall
+        ells, conds = self.twist_sides()
+        held_sides = conds != ("free", "free")
+        ratio, decay = wall_model.ratio, math.exp(-h / wall_model.tau)
+        c0, t_fix, bench, lever_b = (p.wall_roll_damping_N_m_s, p.fixation_slip_torque_N_m,
+                                     self._bench, self._bench_lever)
+        rigid = self._hold_wall  # the wall held by a test rig does not turn
+        mu, n_fix = self.contact.wall_at(self.s)
+        smin, smax, half = self._s_min, self._s_max, 0.5 * p.capsule_length_m
         lc2, lever, wd, kt, cg, sg = ell * ell, self._lever, k.wd, k.kt, k.cg, k.sg
         s, v, phi, phidot = self.s, self.v, self.phi, self.phidot
         y, ydot, chi, chidot = self.y, self.ydot, self.chi, self.chidot
-        psi, psidot, psi_k, psi_f = self.psi, self.psidot, self.psi_k, self.psi_f
+        psi, psidot, psi_s, q_t, q_n = self.psi, self.psidot, self.psi_s, self.q_t, self.q_n
         slip, froll = self._slip_prev, self._froll_prev
         lag_prev, side, ce = self._out.lag, (0.0, 0.0, 0.0, 0.0), 0.0
-        slip_law = self.contact.slip_law
+        slip_law, film = self.contact.slip_law, self.contact.film_force_N
+        ratio_max = self.max_wall_torque_ratio
+        a_roll = R * R * h / inertia  # the roll slip's compliance with the wall held
+        _, t_inf, dt_inf, n_inf, eps = wall_model.response(psi - psi_s, ells, conds)
+        tb = 0.0
         for j in range(n):
             th = th0 + dth * (j + 1)
             cp, sp = math.cos(phi), math.sin(phi)
@@ -374,9 +419,10 @@ class SimWorld:
             lift = fv + gv
             nb = wd - lift if wd > lift else 0.0
             nt = wd if wd > lift else (lift if lift > 0.0 else 0.0)
-            t2 = k.g_tw * psi
-            t2 *= t2
-            n_tw = k.k_tw * t2 * t2 / ((math.sqrt(1.0 + t2) + 1.0) * (1.0 + t2))
+            t_w = t_inf + q_t  # the wall's torque (elastic twist: relaxed + SLS)
+            n_tw = n_inf + q_n
+            if n_tw < 0.0:
+                n_tw = 0.0
             if abs(y) + half * abs(chi) > k.room:  # an end against the taut side wall
                 side = side_wall(k, y, chi, half)
             elif side[0]:
@@ -394,14 +440,63 @@ class SimWorld:
             den = 1.0 + h * h * (nb * kt * lc2 + side[3] * half * half) / iy
             tyaw = side[2] - mc * bt * (sp * cg - cp * sg) - nb * kt * lc2 * chi
             cs, a4 = ell * (chidot + h * tyaw / iy) / den, lc2 * (h / iy) / den
-            us = R * (phidot + h * tau_m / inertia + wall * (psi - psi_k - psi_f))
-            forces = slip_law(vs, us, ys, cs, a1, a2, a3, a4, mu * ntot, slip)
+            u_cap = R * (phidot + h * tau_m / inertia)  # the capsule's free roll slip speed
+            fmax = mu * ntot
+            psidot, tb = 0.0, 0.0
+            if rigid:
+                forces = slip_law(vs, u_cap, ys, cs, a1, a_roll, a3, a4, fmax, slip)
+            else:
+                c0p = c0 + ratio * dt_inf * h  # the wall's damping, its spring implicit
+                tg = lever_b * (nb + wd) if bench else 0.0
+                forces = None
+                if tg > 0.0:  # the bench holds the wall unless the torque needed passes T_g
+                    held = slip_law(vs, u_cap, ys, cs, a1, a_roll, a3, a4, fmax, slip)
+                    excess = R * held[1] - t_w
+                    if abs(excess) <= tg:
+                        forces, tb = held, excess
+                    else:
+                        tb = tg if excess > 0.0 else -tg
+                if forces is None:
+                    forces = slip_law(vs, u_cap + R * (t_w + tb) / c0p, ys, cs, a1,
+                                      a_roll + R * R / c0p, a3, a4, fmax, slip)
+                    psidot = (R * forces[1] - t_w - tb) / c0p
+                    if tg > 0.0 and psidot * tb < 0.0:  # would turn against the bench: held
+                        forces, tb, psidot = held, R * held[1] - t_w, 0.0
+            slip_in = slip  # the film's coefficient is the previous slip's (slip_law)
             fr1, fr2, fr3, fr4, froll, slip = forces
+            if t_w != 0.0 and not rigid:
+                # contract 18: what can hold the wall's torque now — the most the capsule can
+                # pass on (sliding: R·(μN + F_film); sticking: its magnetic torque capacity),
+                # the bench's torque and the wall's own damping while it turns (c0'·|ψ̇|:
+                # c0'·ψ̇ = R·f_roll − T_w − T_bench in this step): > 1 only if the slip
+                # passed on more torque than its contact can
+                hold = (mc * math.sqrt(b1 * b1 + b2 * b2) if slip < 1e-6
+                        else R * (fmax + film(slip, slip_in))) + abs(tb) + c0p * abs(psidot)
+                if hold > 0.0 and abs(t_w) > ratio_max * hold:
+                    ratio_max = abs(t_w) / hold
             v, ydot, chidot = vs - a1 * fr1, ys - a3 * fr3, (cs - a4 * fr4) / ell
             phidot = phidot + h / inertia * (tau_m - R * fr2)  # R·f_roll: torque on the wall
-            if not rigid:
-                psi, psidot, psi_k, psi_f = twist_step(psi, psi_k, psi_f, R * fr2, h, k1, k2,
-                                                       c0, c2, c3)
+            if psidot != 0.0:
+                psi += h * psidot
+                _, t_new, dt_new, n_new, eps = wall_model.response(psi - psi_s, ells, conds)
+                q_t = q_t * decay + (ratio - 1.0) * (t_new - t_inf)
+                q_n = q_n * decay + (ratio - 1.0) * (n_new - n_inf)
+                t_inf, dt_inf, n_inf = t_new, dt_new, n_new
+                t_now = t_inf + q_t
+                if held_sides and abs(t_now) > t_fix and dt_inf > 0.0:
+                    # the fixations slip: the elastic twist relieved to the threshold torque
+                    d = (abs(t_now) - t_fix) / (ratio * dt_inf)
+                    psi_s += d if t_now > 0.0 else -d
+                    _, t_new, dt_new, n_new, eps = wall_model.response(psi - psi_s, ells,
+                                                                       conds)
+                    q_t += (ratio - 1.0) * (t_new - t_inf)
+                    q_n += (ratio - 1.0) * (n_new - n_inf)
+                    t_inf, dt_inf, n_inf = t_new, dt_new, n_new
+                if eps > wall_model.failure_strain:
+                    self.torn = True
+            else:
+                q_t *= decay
+                q_n *= decay
             s += h * v
             y += h * ydot
             chi += h * (chidot - k.kappa * v)  # the tangent turns under a moving capsule
@@ -420,19 +515,13 @@ class SimWorld:
         self.peak_twist = max(self.peak_twist, abs(psi))
         self.s, self.v, self.phi, self.phidot = s, v, phi, phidot
         self.y, self.ydot, self.chi, self.chidot = y, ydot, chi, chidot
-        self.psi, self.psidot, self.psi_k, self.psi_f = psi, psidot, psi_k, psi_f
+        self.psi, self.psidot, self.psi_s, self.q_t, self.q_n = psi, psidot, psi_s, q_t, q_n
+        self.fibre_strain, self.wall_torque, self.bench_torque = eps, t_inf + q_t, tb
+        self.max_wall_torque_ratio = ratio_max
+        self.max_fibre_strain = max(self.max_fibre_strain, eps)
+        self.peak_constriction = max(self.peak_constriction, n_tw)
         self._slip_prev, self._froll_prev = slip, froll
         self.contact.report(self._out, (nb, nt, ntot, side[0], n_tw), forces, lag_prev, ce * v)
-
-    def _roll_constants(self, h: float, inertia: float):
-        """(wall held?, roll compliance a2 (m/s per N), the twist spring's pull on the free
-        roll slip (1/s), μ and the distension load (N) at the chunk's start (≤ 1 mm))."""
-        k1, c0 = self._twist[0], self._twist[2]
-        rigid = self._hold_wall  # the wall held by a test rig does not turn
-        c0p = c0 + k1 * h  # the twist's damping with its spring implicit, as in twist_step
-        a2 = self._R * self._R * (h / inertia + (0.0 if rigid else 1.0 / c0p))
-        mu, n_dist = self.contact.wall_at(self.s)
-        return rigid, a2, 0.0 if rigid else k1 / c0p, mu, n_dist
 
     # ------------------------------------------------------------------------------
     # lifecycle
@@ -518,7 +607,9 @@ class SimWorld:
             magnetic_force_N=fvec, magnetic_force_axial_N=fa,
             magnetic_torque_axial_N_m=o.tau_m, magnetic_torque_yaw_N_m=o.tau_yaw,
             pole_slip_count=self.pole_slips, lag_rad=o.lag, lumen_radius_m=r0,
-            synchronous=self.synchronous, finished=self.finished,
+            synchronous=self.synchronous, finished=self.finished, torn=self.torn,
+            wall_fibre_strain=self.fibre_strain, wall_torque_N_m=self.wall_torque,
+            twist_slip_rad=self.psi_s, bench_torque_N_m=self.bench_torque,
         )
 
 
