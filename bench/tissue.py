@@ -32,6 +32,12 @@ PUSH_S = bounded(0.1, 60.0, "s")
 DEFAULT_SPEEDS_MM_S = (0.25, 0.5, 1.0, 2.0, 3.0, 4.0, 5.0, 7.5, 10.0)
 
 #: PHYSICS.md's measured resistance (N) for calibration (not the paper's Table I)
+#: the measured coefficient of friction per unit load (PHYSICS.md "Calibrate per unit
+#: load": the sled's absolute forces came from a 1.5–2 N sled, not a 0.1 N capsule)
+COF_BAND = {
+    "Lyle et al. 2013b: steel sled on small-bowel lumen, rising with speed": [0.007, 0.054],
+    "Lyle et al. 2013a: polymers and steel on small-bowel lumen": [0.0004, 0.018],
+}
 MEASURED_BAND = {
     "tens of mN at 1-5 mm/s for a capsule this size (PHYSICS.md)": [0.01, 0.1],
     "Lyle, Terry, Schoen, Rentschler 2013: steel sled on small-bowel lumen": [0.013, 0.08],
@@ -103,9 +109,19 @@ def measure(tube: str, seed: int, params, speeds_mm_s, roll_dps: float,
         out["resistance_rotating_free_wall_N"].append(free["resistance_N"])
         out["twist_free_wall_deg"].append(math.degrees(free["twist_rad"]))
     world.close()
+    # the effective coefficient per unit load, F/N without rotation, and its range over
+    # the pushes at 1–5 mm/s against the measured band (PHYSICS.md)
+    cof = [f / n if n > 0 else math.nan for f, n in zip(out["resistance_N"],
+                                                        out["normal_load_N"], strict=True)]
+    in_range = [c for v_mm, c in zip(speeds_mm_s, cof, strict=True) if 1.0 <= v_mm <= 5.0]
+    lo_b = min(b[0] for b in COF_BAND.values())
+    hi_b = max(b[1] for b in COF_BAND.values())
+    span = [min(in_range), max(in_range)] if in_range else None
     return {"tool": "rrma-bench tissue", "tube": world.tube.name, "wall": world.tube.wall,
             "seed": seed, "speeds_mm_s": list(speeds_mm_s), **out, "roll_dps": roll_dps,
             "push_s": push_s, "measured_band": MEASURED_BAND,
+            "effective_cof": cof, "effective_cof_1_5_mm_s": span, "cof_band": COF_BAND,
+            "cof_in_band": None if span is None else bool(lo_b <= span[0] and span[1] <= hi_b),
             "params": {k: v for k, v in dataclasses.asdict(params).items()}}
 
 
@@ -161,11 +177,16 @@ def run(args) -> int:
 def format_table(result: dict) -> str:
     """One row per speed: the resistances (mN), the free wall's twist (°), the normal load."""
     rows = [f"{'v mm/s':>7} {'still mN':>9} {'rolling mN':>10} {'free wall mN':>12} "
-            f"{'twist °':>8} {'N mN':>7}"]
+            f"{'twist °':>8} {'N mN':>7} {'F/N':>7}"]
     for i, v in enumerate(result["speeds_mm_s"]):
         rows.append(f"{v:7.2f} {1e3 * result['resistance_N'][i]:9.2f} "
                     f"{1e3 * result['resistance_rotating_N'][i]:10.2f} "
                     f"{1e3 * result['resistance_rotating_free_wall_N'][i]:12.2f} "
                     f"{result['twist_free_wall_deg'][i]:8.1f} "
-                    f"{1e3 * result['normal_load_N'][i]:7.1f}")
+                    f"{1e3 * result['normal_load_N'][i]:7.1f} "
+                    f"{result['effective_cof'][i]:7.4f}")
+    span = result.get("effective_cof_1_5_mm_s")
+    if span:
+        rows.append(f"F/N at 1–5 mm/s: {span[0]:.4f}–{span[1]:.4f}; measured 0.0004–0.054 "
+                    f"(Lyle 2013a/b): {'in' if result['cof_in_band'] else 'OUTSIDE'} the band")
     return "\n".join(rows)

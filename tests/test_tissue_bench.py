@@ -53,6 +53,24 @@ def test_nominal_colon_at_1_to_5_mm_s_is_mN_to_tens_of_mN(capsys):
     assert 0.013 < wet["resistance_N"][0] and wet["resistance_N"][1] < 0.08
 
 
+def test_the_effective_coefficient_per_unit_load_is_reported_against_the_cof_band(capsys):
+    """PHYSICS.md "calibrate per unit load": F/N (no rotation) per speed, its range over
+    1–5 mm/s, and whether it lies in the measured COF band (Lyle 2013a/b, 0.0004–0.054):
+    the number is the model's, whatever it is; a Coulomb-only wall reads μ exactly."""
+    d = tissue(capsys, "--speeds-mm-s", "0.5,1,5,10", "--push-s", "0.4")
+    for f, n, c in zip(d["resistance_N"], d["normal_load_N"], d["effective_cof"], strict=True):
+        assert c == pytest.approx(f / n, rel=1e-12)
+    assert d["effective_cof_1_5_mm_s"] == [pytest.approx(min(d["effective_cof"][1:3])),
+                                           pytest.approx(max(d["effective_cof"][1:3]))]
+    lo, hi = d["effective_cof_1_5_mm_s"]
+    assert d["cof_in_band"] == (0.0004 <= lo and hi <= 0.054)
+    dry = tissue(capsys, "--tube", "straight", "--speeds-mm-s", "1,5", "--push-s", "0.4",
+                 "--set", "mu_variation=0", "--set", "film_coefficient_N_s_m=0",
+                 "--set", "nose_resistance_N=0", "--set", "mu=0.02")
+    assert dry["effective_cof"] == [pytest.approx(0.02, rel=1e-6)] * 2
+    assert dry["cof_in_band"] is True
+
+
 def test_plot_and_bad_flags(tmp_path, capsys):
     png = tmp_path / "t.png"
     assert bench.main(["tissue", "--speeds-mm-s", "1,2", "--push-s", "0.2", "--plot",
