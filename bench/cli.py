@@ -31,6 +31,7 @@ SUBCOMMANDS = {
     "loop": "bench.loop_alone",
     "console-rate": "bench.console_rate",
     "alarms": "bench.alarms",
+    "observations": "bench.observations",
 }
 
 

@@ -83,3 +83,21 @@ def test_plot_and_bad_flags(tmp_path, capsys):
                        (["--tube", "duodenum"], "--tube")):
         assert bench.main(["tissue", *argv]) == 2
         assert word in capsys.readouterr().err
+
+
+def test_rrma_bench_observations_reports_the_papers_observations(capsys):
+    """``rrma-bench observations``: per mode and seed the lag (|lag| median ≤ p90), the
+    wall's turning (a fraction and its episodes: no episode without turning), the twist,
+    the lateral offset; bad modes are named."""
+    assert bench.main(["observations", "--modes", "crma,rrma", "--seeds", "1",
+                       "--seconds", "1.5", "--json", "-"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert [r["mode"] for r in d["runs"]] == ["CRMA", "RRMA"]
+    for r in d["runs"]:
+        assert 0 <= r["lag_median_deg"] <= r["lag_p90_deg"] <= 180
+        assert 0 <= r["wall_turning_fraction"] <= 1
+        assert (r["wall_turning_episodes"] == 0) == (r["wall_turning_fraction"] == 0)
+        assert r["peak_twist_deg"] >= abs(r["final_twist_deg"]) - 1e-9
+        assert r["mean_speed_mm_s"] > 0 and not r["torn"]
+    assert bench.main(["observations", "--modes", "crma,spin"]) == 2
+    assert "spin" in capsys.readouterr().err
