@@ -632,3 +632,22 @@ def test_stuck_under_the_force_limit_asks_before_pushing_harder():
     assert min(r.values("d")) == pytest.approx(0.13)  # never closer
     assert max(r.values("alpha")) == pytest.approx(PAPER.alpha)  # nor tilted more
     assert "one-way turn of" not in _texts(r) and r.ap.asks == 1
+
+
+def test_a_probe_the_force_limit_refuses_is_said_once_not_skipped_silently():
+    """Climbing at a steady speed, the probes of d closer are refused by the force limit
+    (its words): the log says so once per refused probe direction — not at every window,
+    and not never (issue 26: they were skipped without a word) — and d never goes closer."""
+    from core.controller.pose import FORCE_LIMIT_WORDS
+
+    def feasible(changes):
+        d = changes.get("d")
+        if d is not None and d < 0.15 - 1e-9:
+            return f"the force on the capsule would peak at 200 mN, {FORCE_LIMIT_WORDS} of 150 mN"
+        return None
+
+    r = Run(World(speed=lambda p: 0.002), feasible=feasible).run(600)
+    said = [t for t in _texts(r).splitlines() if "not tried" in t and FORCE_LIMIT_WORDS in t]
+    assert len(said) == 1, said
+    assert said[0].startswith("d down not tried")
+    assert min(r.values("d")) == pytest.approx(0.15)

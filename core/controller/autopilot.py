@@ -91,6 +91,7 @@ from core.controller.autopilot_types import (
     operator_ranges,
     show,
 )
+from core.controller.pose import FORCE_LIMIT_WORDS
 
 __all__ = [
     "FIRST_DIRECTION", "LADDER", "LOG_LENGTH", "SYMBOL", "TUNED", "Autopilot",
@@ -177,6 +178,10 @@ class Autopilot:
         cfg = self.config
         self.envelope.bounds = Bounds(cfg)
         self.climb = Climb()
+        #: (parameter, direction) probes the force limit has refused, said once each until
+        #: the next Start (issue 26: they were skipped without a word; at every window
+        #: they would be routine noise)
+        self._force_skipped: set[tuple[str, int]] = set()
         self.slips = SlipCounter(cfg.slip_window_s)
         self.asks = 0
         self.n_changes = 0
@@ -546,12 +551,17 @@ class Autopilot:
                 continue
             cur = getattr(ctx.params, name)
             word = "up" if direction > 0 else "down"
-            if ctx.change(name, cur + direction * cfg.step(name),
-                          f"probe {word}: progress {v * 1e3:.2f} mm/s over "
-                          f"{cfg.window_s:.0f} s") is None:
+            why = ctx.change(name, cur + direction * cfg.step(name),
+                             f"probe {word}: progress {v * 1e3:.2f} mm/s over "
+                             f"{cfg.window_s:.0f} s")
+            if why is None:
                 self.climb.start(Probe(name, cur, ctx.value(name), v, direction))
                 self.phase = AutoPhase.PROBE
                 return
+            key = (name, 1 if direction > 0 else -1)
+            if FORCE_LIMIT_WORDS in why and key not in self._force_skipped:
+                self._force_skipped.add(key)
+                ctx.dec.events.append(f"{SYMBOL[name]} {word} not tried: {why}")
         self.phase = AutoPhase.SETTLED
 
     def _recover(self, ctx: DecisionContext, v: float, drive) -> None:
