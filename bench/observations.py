@@ -8,7 +8,8 @@ the true capsule at the operating point, per mode and seed:
   episodes (intermittent, not a wind-up, under CRMA), its peak and final twist (°; no
   visible twist under RRMA);
 * the capsule's mean lateral offset (mm, + to the right looking along the tube: the
-  paper's sideways deflection under CRMA), its mean speed and whether it reached the end.
+  paper's sideways deflection under CRMA) and how far the segment itself slid sideways on
+  its bench (mm, largest |·|: colon155), its mean speed and whether it reached the end.
 
 JSON: ``runs`` (one per mode and seed, the keys above), ``tube``, ``seconds``,
 ``world_overrides``.
@@ -52,13 +53,14 @@ def observe(tube: str, mode: str, seed: int, seconds: float, params) -> dict:
     w = SimWorld(tube, seed=seed, params=params, sensors=False)
     loop = OpenLoop(w, ScheduleParams(mode=Mode[mode.upper()]))
     s0 = w.s
-    lag, turning, lateral = [], [], []
+    lag, turning, lateral, slid = [], [], [], []
     for _ in range(int(round(seconds / loop.dt))):
         loop.tick()
         t = w.truth()
         lag.append(abs(math.degrees(t.lag_rad)))
         turning.append(t.twist_rate_rad_s != 0.0)
         lateral.append(t.lateral_offset_m)
+        slid.append(abs(t.bench_offset_m))
         if w.finished or w.torn:
             break
     turn = np.array(turning, dtype=bool)
@@ -68,6 +70,7 @@ def observe(tube: str, mode: str, seed: int, seconds: float, params) -> dict:
            "wall_turning_fraction": float(turn.mean()), "wall_turning_episodes": episodes,
            "peak_twist_deg": math.degrees(w.peak_twist), "final_twist_deg": math.degrees(w.psi),
            "lateral_offset_mean_mm": 1e3 * float(np.mean(lateral)),
+           "bench_slide_max_mm": 1e3 * float(np.max(slid)),
            "mean_speed_mm_s": 1e3 * (w.s - s0) / w.t if w.t > 0 else 0.0,
            "finished": bool(w.finished), "torn": bool(w.torn)}
     w.close()
@@ -87,12 +90,14 @@ def run(args) -> int:
     runs = [observe(args.tube, m, args.seed + k, args.seconds, params)
             for m in modes for k in range(int(args.seeds))]
     rows = [f"{'mode':<5} {'seed':>4} {'lag med °':>9} {'lag p90 °':>9} {'turning %':>9} "
-            f"{'episodes':>8} {'peak twist °':>12} {'lateral mm':>10} {'speed mm/s':>10}"]
+            f"{'episodes':>8} {'peak twist °':>12} {'lateral mm':>10} {'tube slid mm':>12} "
+            f"{'speed mm/s':>10}"]
     for r in runs:
         rows.append(f"{r['mode']:<5} {r['seed']:>4} {r['lag_median_deg']:9.2f} "
                     f"{r['lag_p90_deg']:9.2f} {100 * r['wall_turning_fraction']:9.2f} "
                     f"{r['wall_turning_episodes']:8d} {r['peak_twist_deg']:12.2f} "
-                    f"{r['lateral_offset_mean_mm']:10.2f} {r['mean_speed_mm_s']:10.2f}")
+                    f"{r['lateral_offset_mean_mm']:10.2f} {r['bench_slide_max_mm']:12.4f} "
+                    f"{r['mean_speed_mm_s']:10.2f}")
     out = {"tool": "rrma-bench observations", "tube": args.tube, "seconds": args.seconds,
            "world_overrides": overrides, "runs": runs}
     emit_report("\n".join(rows), out, args.json)

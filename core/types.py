@@ -234,6 +234,12 @@ class SimTruth:
     ``twist_rad`` − this)."""
     bench_torque_N_m: float = 0.0
     """Friction torque (N·m) of the bench on a segment lying on it (0 elsewhere)."""
+    bench_offset_m: float = 0.0
+    """How far (m, along n_l) a segment lying on a bench has slid sideways under the
+    capsule (0 elsewhere); ``lateral_offset_m`` is from the tube's rest centreline."""
+    bench_lateral_N: float = 0.0
+    """The bench's sideways friction (N, along n_l) on the section under the capsule
+    (0 elsewhere); at most μ_b·(N_bottom + W_d)."""
 
     def __post_init__(self):
         for name in _TRUTH_VECTORS:

@@ -191,6 +191,8 @@ TRUTH_KEYS = [
     "pole_slips", "lag_rad", "lumen_radius_m", "synchronous", "finished",
     # issue 23: the twisted wall (added: an older recording reads False / NaN)
     "torn", "wall_fibre_strain", "wall_torque_N_m", "twist_slip_rad", "bench_torque_N_m",
+    # the tube sliding sideways on its bench
+    "bench_offset_m", "bench_lateral_N",
 ]
 
 

@@ -767,6 +767,72 @@ def test_on_the_bench_the_wall_turns_only_when_the_torque_passes_its_friction():
     assert abs(w2.psi) > 5 * abs(w.psi) and abs(w2.psi) > 0.2
 
 
+def test_on_the_bench_the_tube_slides_sideways_only_past_its_friction():
+    """The section under the capsule is held sideways by the bench's friction
+    μ_b·(N_bottom + W_d + W_b) and, between held ends, by the segment's bending k_b; it
+    slides only past that friction (|F_bench| never above it), and a free-ended segment
+    (W_b: its whole weight must slide) stays put under CRMA's sideways traction."""
+    for cond, mu_b in ((1.0, 0.1), (2.0, 0.1), (0.0, 0.3)):
+        p = WorldParams(segment_end_condition=cond, bench_friction=mu_b)
+        w = SimWorld("colon155", params=p, sensors=False)
+        truths = _crma(w, 3.0)
+        k_b, w_b = w.bench_hold()
+        for t in truths:
+            hold = mu_b * (t.normal_bottom_N + p.drape_weight_N(t.lumen_radius_m) + w_b)
+            assert abs(t.bench_lateral_N) <= hold * (1 + 1e-9) + 1e-12
+        if cond == 0.0:
+            assert w_b > 0.0 and k_b == 0.0
+            assert w.bench_slides == 0 and all(t.bench_offset_m == 0.0 for t in truths)
+        else:  # held ends: it slides, a few µm, far less than the capsule moves sideways
+            assert w_b == 0.0 and k_b > 0.0 and w.bench_slides > 0
+            offsets = [abs(t.bench_offset_m) for t in truths]
+            assert 0.0 < max(offsets) < 0.1 * max(abs(t.lateral_offset_m) for t in truths)
+    # off the bench nothing slides
+    w = SimWorld("straight", sensors=False)
+    _crma(w, 1.0)
+    assert w.bench_slides == 0 and w.truth().bench_offset_m == 0.0
+
+
+def test_the_bench_and_the_bending_carry_the_magnets_sideways_pull_at_rest():
+    """Action and reaction through the wall: the capsule put 4 mm off its trough's bottom
+    with the magnet held still settles; then the magnet's lateral pull on it is what the
+    section carries, k_b·y_b − F_bench (pinned ends), or −F_bench alone (free ends on a
+    slippery bench, which the tube slid sideways on, towards the capsule)."""
+    for cond, mu_b in ((1.0, 0.1), (0.0, 0.01)):
+        p = WorldParams(segment_end_condition=cond, bench_friction=mu_b)
+        w = SimWorld("colon155", params=p, sensors=False)
+        w.place_capsule(0.07, roll_rad=None)
+        w.y = 0.004
+        for _ in range(2000):
+            w.step(0.01)
+        assert abs(w.ydot) < 2e-5 and abs(w.v) < 1e-4  # settled
+        t = w.truth()
+        k_b, _ = w.bench_hold()
+        pull = float(np.dot(t.magnetic_force_N, w.tube.lateral_fast(w.s)[0]))
+        assert abs(pull) > 2e-4
+        assert k_b * t.bench_offset_m - t.bench_lateral_N == pytest.approx(pull, rel=0.01)
+        assert t.bench_offset_m > 0.0
+
+
+def test_the_segments_bending_stiffness_closed_forms():
+    """k_b of a beam loaded at a, b from its ends: clamped = pinned·L²/(a·b) (4× at the
+    middle); symmetric in a ↔ b; pinned at the middle 48·EI/L³; stiffer with E."""
+    p = WorldParams(segment_end_condition=1.0)
+    w = SimWorld("colon155", params=p, sensors=False)
+    length, r0 = w.tube.length, w.tube.radius(0.5 * w.tube.length)
+    ei = p.wall_modulus_Pa * 2 * p.wall_thickness_m * (math.pi * r0) ** 3 / 12
+    k_mid, w_b = w.bench_hold(0.5 * length)
+    assert w_b == 0.0 and k_mid == pytest.approx(48 * ei / length**3, rel=1e-9)
+    assert w.bench_hold(0.04)[0] == pytest.approx(w.bench_hold(length - 0.04)[0], rel=1e-6)
+    wc = SimWorld("colon155", params=p.replace(segment_end_condition=2.0), sensors=False)
+    a = 0.04
+    assert wc.bench_hold(a)[0] == pytest.approx(
+        w.bench_hold(a)[0] * length**2 / (a * (length - a)), rel=1e-9)
+    assert wc.bench_hold(0.5 * length)[0] == pytest.approx(4 * k_mid, rel=1e-9)
+    stiff = SimWorld("colon155", params=p.replace(wall_modulus_Pa=2e6), sensors=False)
+    assert stiff.bench_hold(a)[0] > w.bench_hold(a)[0]
+
+
 def test_the_bottom_and_top_loads_balance_weight_and_lift_in_every_tick():
     """N_bottom − N_top = m·g − F_z (F_z the magnetic force's vertical part) while both
     contacts carry the drape — in every tick of a CRMA run (the loads of its last

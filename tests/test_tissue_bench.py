@@ -99,5 +99,7 @@ def test_rrma_bench_observations_reports_the_papers_observations(capsys):
         assert (r["wall_turning_episodes"] == 0) == (r["wall_turning_fraction"] == 0)
         assert r["peak_twist_deg"] >= abs(r["final_twist_deg"]) - 1e-9
         assert r["mean_speed_mm_s"] > 0 and not r["torn"]
+        # the segment slides sideways on its bench far less than the capsule moves in it
+        assert 0 <= r["bench_slide_max_mm"] < max(0.05, abs(r["lateral_offset_mean_mm"]))
     assert bench.main(["observations", "--modes", "crma,spin"]) == 2
     assert "spin" in capsys.readouterr().err

@@ -17,7 +17,13 @@ State of the capsule, relative to the tube's centreline at arc length ``s``:
 * ``psi`` (rad) turn of the wall at the capsule about the tube's axis; ``psi_s`` (rad) the
   fixations' slip (the elastic twist is ψ − ψ_s); ``q_t`` (N·m), ``q_n`` (N) the standard
   linear solid's internal torque and constriction (hardware/sim/twist.py: one strain
-  energy per side of the capsule).
+  energy per side of the capsule);
+* for a segment lying on a bench, ``bench_offset`` (m) the tube's own sideways
+  displacement at the capsule along n_l: the section under the capsule slides when the
+  lateral load it carries passes the bench's friction μ_b·(N_bottom + W_d (+ the rest of
+  the segment's weight if an end is free)), restored by the segment's bending between
+  held ends (:meth:`SimWorld.bench_hold`); massless, so quasi-static. ``y`` is measured
+  from the tube's rest centreline: the trough and the side wall act on y − bench_offset.
 
 One :meth:`SimWorld.step` advances in chunks of ≤ ``field_update_s`` (the actuator's
 field and force at the capsule are evaluated once per chunk in a bilinear form
@@ -145,6 +151,7 @@ class SimWorld:
         self.y = self.ydot = self.chi = self.chidot = 0.0
         self.phi, self.phidot = 0.0, 0.0
         self._reset_twist()
+        self._reset_bench()
         self._slip_prev, self._froll_prev = 0.0, 0.0
         self.peak_twist = 0.0
         self.finished = False
@@ -215,12 +222,41 @@ class SimWorld:
         self.s, self.v, self.phidot = float(s_m), 0.0, 0.0
         self.y = self.ydot = self.chi = self.chidot = 0.0
         self._reset_twist()
+        self._reset_bench()
         self._slip_prev, self._froll_prev = 0.0, 0.0
         self.finished = False
         self._last_slip_t = -math.inf
         self._update_field()
         self.phi = self._field_roll() if roll_rad is None else float(roll_rad)
         self._out.lag = self._lag_now()
+
+    def _reset_bench(self) -> None:
+        """The segment back at rest on its bench: not slid sideways."""
+        self.bench_offset = 0.0  # m, the tube's sideways displacement at the capsule (n_l)
+        self.bench_lateral = 0.0  # N, the bench's sideways friction on the tube (last sub-step)
+        self.bench_slides = 0  # sub-steps in which the tube slid on its bench
+
+    def bench_hold(self, s_m: float | None = None) -> tuple[float, float]:
+        """(k_b (N/m), W_b (N)) of a segment on its bench for the capsule at ``s_m`` (m,
+        default: where it is): the lateral stiffness of the segment at the capsule, held
+        at both ends (pinned, clamped), from the in-plane bending of its flattened wall
+        (two layers 2h thick, π·r0 wide: EI = E·2h·(π r0)³/12; a beam of length L loaded
+        at a, b from its ends: pinned 3EI·L/(a²b²), clamped 3EI·L³/(a³b³)); with a free
+        end the section can only slide with the whole segment, so the segment's weight
+        outside the capsule, W_b, adds to what the bench's friction holds (else 0)."""
+        p, tube = self.params, self.tube
+        s = self.s if s_m is None else float(s_m)
+        r0 = tube.radius(s)
+        a, b, length = max(s, 1e-3), max(tube.length - s, 1e-3), tube.length
+        cond = int(round(p.segment_end_condition))
+        if cond == 0:
+            w = (p.wall_density_kg_m3 * p.gravity_m_s2 * p.wall_thickness_m * 2.0 * math.pi
+                 * r0 * max(length - p.contact_length_m, 0.0))
+            return 0.0, w
+        ei = p.wall_modulus_Pa * 2.0 * p.wall_thickness_m * (math.pi * r0) ** 3 / 12.0
+        if cond == 1:
+            return 3.0 * ei * length / (a * a * b * b), 0.0
+        return 3.0 * ei * length ** 3 / (a ** 3 * b ** 3), 0.0
 
     def _reset_twist(self) -> None:
         self.psi = self.psidot = self.psi_s = self.q_t = self.q_n = 0.0
@@ -381,7 +417,11 @@ class SimWorld:
         against its torque T_w (relaxed response of the elastic twist + the SLS part, the
         tangent implicit), its damping c0 and — for a segment on a bench — the bench's
         Coulomb torque T_g: the slip is solved with the wall held first; only if the torque
-        it would need exceeds T_g is it solved again with the wall free to turn."""
+        it would need exceeds T_g is it solved again with the wall free to turn. The same
+        bench holds the section under the capsule sideways with μ_b·(N_bottom + W_d): where
+        the lateral load the capsule puts on the wall (trough, side wall, friction) passes it,
+        the section slides by exactly as much as brings that load back to the friction
+        (the trough's and side wall's stiffness; a massless tube)."""
         c, k = self._coef, self.contact.chunk(self._coef.frame[4], self._coef.lateral)
         gt, gv, _ = c.g
         mc, m, inertia, R, iy, ell = (self.capsule_moment, self._m, self._I, self._R,
@@ -410,6 +450,10 @@ class SimWorld:
         a_roll = R * R * h / inertia  # the roll slip's compliance with the wall held
         _, t_inf, dt_inf, n_inf, eps = wall_model.response(psi - psi_s, ells, conds)
         tb = 0.0
+        slide = bench and not rigid and self._driven is None
+        mu_b = p.bench_friction
+        yb, fbench, slides = self.bench_offset, 0.0, 0
+        k_b, w_b = self.bench_hold(s) if slide else (0.0, 0.0)
         for j in range(n):
             th = th0 + dth * (j + 1)
             cp, sp = math.cos(phi), math.sin(phi)
@@ -423,8 +467,9 @@ class SimWorld:
             n_tw = n_inf + q_n
             if n_tw < 0.0:
                 n_tw = 0.0
-            if abs(y) + half * abs(chi) > k.room:  # an end against the taut side wall
-                side = side_wall(k, y, chi, half)
+            dy = y - yb  # from the trough's bottom (the tube's own centreline)
+            if abs(dy) + half * abs(chi) > k.room:  # an end against the taut side wall
+                side = side_wall(k, dy, chi, half)
             elif side[0]:
                 side = (0.0, 0.0, 0.0, 0.0)
             ntot = nb + nt + lever * abs(mc * bt * (cp * cg + sp * sg)) + n_tw + n_fix + side[0]
@@ -435,7 +480,8 @@ class SimWorld:
             vs, a1 = (v + h * (fa + gt) / m) / den, (h / m) / den
             kty = nb * kt + side[3]
             den = 1.0 + h * h * kty / m
-            fy = fl + side[1] - nb * kt * y + ((nb - nt) / ntot * froll if ntot > 0 else 0.0)
+            f_roll_y = (nb - nt) / ntot * froll if ntot > 0 else 0.0
+            fy = fl + side[1] - nb * kt * dy + f_roll_y
             ys, a3 = (ydot + h * fy / m) / den, (h / m) / den
             den = 1.0 + h * h * (nb * kt * lc2 + side[3] * half * half) / iy
             tyaw = side[2] - mc * bt * (sp * cg - cp * sg) - nb * kt * lc2 * chi
@@ -499,6 +545,26 @@ class SimWorld:
                 q_n *= decay
             s += h * v
             y += h * ydot
+            if slide:
+                # the lateral load on the tube's section: the reaction to the trough, the side
+                # wall and the friction (the roll's sideways part and the lateral slip's),
+                # less the segment's bending; the bench holds it up to μ_b·(N_b + W_d + W_b),
+                # past that the section slides by as much as brings it back to that (the
+                # trough's, side wall's and bending's stiffness: a massless tube; its slide
+                # is not fed back into the lateral slip, which stays relative to the bench)
+                f_t = nb * kt * (y - yb) - side[1] - f_roll_y + fr3 - k_b * yb
+                f_hold = mu_b * (nb + wd + w_b)
+                if abs(f_t) > f_hold:
+                    stiff = nb * kt + side[3] + k_b
+                    if stiff > 0.0:
+                        d = (abs(f_t) - f_hold) / stiff
+                        d = d if f_t > 0.0 else -d
+                    else:  # lifted off the trough, free ends: dragged along with the capsule
+                        d = h * ydot
+                    yb += d
+                    slides += 1
+                    f_t = f_t - stiff * d if stiff > 0.0 else (f_hold if f_t > 0 else -f_hold)
+                fbench = -f_t
             chi += h * (chidot - k.kappa * v)  # the tangent turns under a moving capsule
             phi += h * phidot
             if s <= smin:
@@ -518,6 +584,9 @@ class SimWorld:
         self.psi, self.psidot, self.psi_s, self.q_t, self.q_n = psi, psidot, psi_s, q_t, q_n
         self.fibre_strain, self.wall_torque, self.bench_torque = eps, t_inf + q_t, tb
         self.max_wall_torque_ratio = ratio_max
+        if slide:
+            self.bench_offset, self.bench_lateral = yb, fbench
+            self.bench_slides += slides
         self.max_fibre_strain = max(self.max_fibre_strain, eps)
         self.peak_constriction = max(self.peak_constriction, n_tw)
         self._slip_prev, self._froll_prev = slip, froll
@@ -610,6 +679,7 @@ class SimWorld:
             synchronous=self.synchronous, finished=self.finished, torn=self.torn,
             wall_fibre_strain=self.fibre_strain, wall_torque_N_m=self.wall_torque,
             twist_slip_rad=self.psi_s, bench_torque_N_m=self.bench_torque,
+            bench_offset_m=self.bench_offset, bench_lateral_N=self.bench_lateral,
         )
 
 
