@@ -26,7 +26,9 @@ tube, operating point, limits) and the nominal WorldParams, and computes only th
 JSON (contract 13; SI unless the key says otherwise): ``executor``, ``draws`` (list:
 ``draw``, ``seed``, ``params``, per mode {``success``, ``mean_speed_mm_s``,
 ``peak_twist_deg``, ``travelled_mm``, ``reason``}, ``winner``), ``summary`` → mode →
-{``success_rate``, ``median_speed_mm_s`` (over all draws), …}, ``sensitivities``
+{``success_rate``, ``median_speed_mm_s`` (over all draws), …}, ``in_cof_band`` (the same
+over the draws whose friction per unit load lies in the measured band:
+:func:`cof_band_summary`), ``sensitivities``
 (Spearman rank correlations of every parameter with each mode's speed and success, with
 which mode wins and with the speed difference of each pair of modes), ``wall_seconds``,
 ``workers``, ``load_average``.
@@ -447,6 +449,28 @@ def summarize(draws: list[dict], modes: list[str]) -> dict:
     return out
 
 
+def cof_band_summary(draws: list[dict], modes: list[str]) -> dict:
+    """The study on the draws the measured friction band admits ("calibrate per unit
+    load", PHYSICS.md): a draw is in the band when its slip law's F/N for a 1.5–2 N sled
+    at 1–5 mm/s (``WorldParams.sled_cof_span``) lies within 0.0004–0.054; per mode the
+    success rate and median speed over those draws (None where none is)."""
+    from hardware.sim.params import WorldParams
+
+    base = WorldParams()
+    inside = [d for d in draws if base.replace(**d["params"]).in_cof_band()]
+    out: dict = {"rule": "F/N of a 1.5-2 N sled at 1-5 mm/s within 0.0004-0.054 "
+                         "(core.tissue_figures)",
+                 "draws": len(inside), "fraction": len(inside) / max(1, len(draws))}
+    for m in modes:
+        runs = [d[m] for d in inside]
+        out[m] = None if not runs else {
+            "success_rate": sum(bool(r["success"]) for r in runs) / len(runs),
+            "median_speed_mm_s": float(np.median([float(r["mean_speed_mm_s"])
+                                                  for r in runs])),
+        }
+    return out
+
+
 def spearman(x, y) -> dict | None:
     """Spearman's ρ and its p-value (scipy.stats.spearmanr); None where it is undefined
     (fewer than 3 draws, or either side constant: no ranking to correlate)."""
@@ -569,6 +593,7 @@ def build_report(args, modes, ranges, tasks, lines, info) -> dict:
         "stuck_time_s": args.stuck_time_s,
         "draws": draws,
         "summary": summarize(draws, modes),
+        "in_cof_band": cof_band_summary(draws, modes),
         "tie_rate": sum(d["winner"] is None for d in draws) / max(1, len(draws)),
         "sensitivities": sensitivities(draws, modes, list(ranges)),
         "sim_seconds": float(sum(r["sim_seconds"] for r in runs)),
@@ -597,6 +622,13 @@ def format_summary(report: dict) -> str:
         lines.append(f"{m.upper():<5} {r['success_rate'] * 100:>7.0f}% "
                      f"{r['median_speed_mm_s']:>17.3f} {r['win_rate'] * 100:>5.0f}%  "
                      + " | ".join(tops))
+    band = report.get("in_cof_band")
+    if band:
+        cells = ", ".join(f"{m.upper()} {band[m]['success_rate'] * 100:.0f}%"
+                          for m in report["modes"] if band.get(m))
+        lines.append(f"in the measured friction band (F/N of a 1.5-2 N sled at 1-5 mm/s "
+                     f"within 0.0004-0.054): {band['draws']} of {report['n_draws']} draws"
+                     + (f": {cells}" if cells else ""))
     return "\n".join(lines)
 
 

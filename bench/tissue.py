@@ -11,7 +11,10 @@ relative to a held wall (the slip law's relief), and rolling against the free wa
 wall held), ``resistance_rotating_free_wall_N`` and ``twist_free_wall_deg`` (rolling,
 wall free, at the end of the push), ``normal_load_N`` (no rotation), ``roll_dps``,
 ``push_s``, ``tube``, ``seed``, ``measured_band`` (PHYSICS.md's figures to compare
-with), ``params`` (the WorldParams used).
+with), ``effective_cof`` (F/N per speed) and ``cof_in_band`` (at 1–5 mm/s, at the
+capsule's load), ``effective_cof_sled_load`` and ``cof_in_band_at_sled_load`` (the same
+slip law's F/N under the measured band's own 1.5–2 N sled load, ``sled_load_N``: the
+calibration per unit load), ``params`` (the WorldParams used).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from core import tissue_figures
 from core.cli.args import SEED, BoundedList, bounded, emit_report, output_file
 
 HELP = "the wall's resistance on a capsule pushed at constant speed, with and without roll " \
@@ -117,11 +121,16 @@ def measure(tube: str, seed: int, params, speeds_mm_s, roll_dps: float,
     lo_b = min(b[0] for b in COF_BAND.values())
     hi_b = max(b[1] for b in COF_BAND.values())
     span = [min(in_range), max(in_range)] if in_range else None
+    # the same slip law under the measured band's own load, a 1.5–2 N sled: the film's drag
+    # does not scale with load, so this is the figure the band calibrates
+    sled = list(params.sled_cof_span())
     return {"tool": "rrma-bench tissue", "tube": world.tube.name, "wall": world.tube.wall,
             "seed": seed, "speeds_mm_s": list(speeds_mm_s), **out, "roll_dps": roll_dps,
             "push_s": push_s, "measured_band": MEASURED_BAND,
             "effective_cof": cof, "effective_cof_1_5_mm_s": span, "cof_band": COF_BAND,
             "cof_in_band": None if span is None else bool(lo_b <= span[0] and span[1] <= hi_b),
+            "sled_load_N": list(tissue_figures.SLED_LOAD_N), "effective_cof_sled_load": sled,
+            "cof_in_band_at_sled_load": bool(params.in_cof_band()),
             "params": {k: v for k, v in dataclasses.asdict(params).items()}}
 
 
@@ -188,5 +197,12 @@ def format_table(result: dict) -> str:
     span = result.get("effective_cof_1_5_mm_s")
     if span:
         rows.append(f"F/N at 1–5 mm/s: {span[0]:.4f}–{span[1]:.4f}; measured 0.0004–0.054 "
-                    f"(Lyle 2013a/b): {'in' if result['cof_in_band'] else 'OUTSIDE'} the band")
+                    f"(Lyle 2013a/b): {'in' if result['cof_in_band'] else 'OUTSIDE'} the band "
+                    "at the capsule's own load")
+    sled = result.get("effective_cof_sled_load")
+    if sled:
+        lo_n, hi_n = result["sled_load_N"]
+        rows.append(f"F/N at 1–5 mm/s under the band's own {lo_n:g}–{hi_n:g} N sled load: "
+                    f"{sled[0]:.4f}–{sled[1]:.4f}: "
+                    f"{'in' if result['cof_in_band_at_sled_load'] else 'OUTSIDE'} the band")
     return "\n".join(rows)

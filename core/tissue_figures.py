@@ -23,3 +23,10 @@ WALL_FRICTION_MU = 0.03
 WALL_FRICTION_MU_RANGE = (0.01, 0.05)
 #: The measured span (1) of both studies together, for the record.
 WALL_FRICTION_MU_MEASURED = (0.0004, 0.054)
+#: The normal load (N) under which those coefficients were measured: a ≈ 1.5–2 N sled
+#: (PHYSICS.md "Calibrate per unit load"). A film's drag does not scale with load, so a
+#: world's effective coefficient F/N is compared with the measured band at this load,
+#: not at a capsule's ≈ 0.1–0.16 N.
+SLED_LOAD_N = (1.5, 2.0)
+#: The sliding speeds (m/s) over which the effective coefficient is compared: 1–5 mm/s.
+SLED_SPEEDS_M_S = (0.001, 0.002, 0.003, 0.004, 0.005)

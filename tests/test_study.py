@@ -107,6 +107,20 @@ def test_sensitivities_winner_and_summary_of_a_known_answer(tmp_path, ranges, mo
     assert sens["wins"]["rrma"]["strongest"] == "mu"
     assert sens["speed_difference"]["dma-rrma"]["rho"]["mu"]["rho"] == pytest.approx(-1.0)
     assert (tmp_path / "study.png").stat().st_size > 0
+    # the draws the measured friction band admits (F/N of a 1.5–2 N sled at 1–5 mm/s in
+    # 0.0004–0.054): recomputed here from the slip law's closed form, draw by draw
+    band = d["in_cof_band"]
+    inside = []
+    for x in d["draws"]:
+        p = world_params.WorldParams(mu=x["params"]["mu"])
+        cof = [p.axial_resistance_N(v, n) / n for v in (1e-3, 3e-3, 5e-3) for n in (1.5, 2.0)]
+        if 0.0004 <= min(cof) and max(cof) <= 0.054:
+            inside.append(x["params"]["mu"])
+    assert 0 < band["draws"] == len(inside) and band["fraction"] == len(inside) / 40
+    assert band["dma"]["success_rate"] == pytest.approx(sum(m < 0.01 for m in inside)
+                                                        / len(inside))
+    assert band["rrma"]["median_speed_mm_s"] == pytest.approx(float(np.median(
+        [1e3 * m for m in inside])))
 
 
 def test_a_rerun_resumes_from_the_finished_runs(tmp_path, ranges, monkeypatch):

@@ -69,6 +69,33 @@ def test_the_effective_coefficient_per_unit_load_is_reported_against_the_cof_ban
                  "--set", "nose_resistance_N=0", "--set", "mu=0.02")
     assert dry["effective_cof"] == [pytest.approx(0.02, rel=1e-6)] * 2
     assert dry["cof_in_band"] is True
+    # under the band's own 1.5–2 N sled load a pure Coulomb wall reads μ again, and the
+    # film's load-independent drag weighs less than at the capsule's ≈ 0.16 N
+    assert dry["sled_load_N"] == [1.5, 2.0]
+    assert dry["effective_cof_sled_load"] == [pytest.approx(0.02, rel=1e-9)] * 2
+    assert d["effective_cof_sled_load"][1] < d["effective_cof_1_5_mm_s"][1]
+    assert d["effective_cof_sled_load"][0] >= WorldParams().mu
+    assert d["cof_in_band_at_sled_load"] == (0.0004 <= d["effective_cof_sled_load"][0]
+                                             and d["effective_cof_sled_load"][1] <= 0.054)
+
+
+def test_the_band_admits_a_world_by_its_friction_per_unit_load_under_a_sled():
+    """WorldParams.sled_cof_span: F/N of the slip law for a 1.5–2 N sled at 1–5 mm/s —
+    its extremes at (1 mm/s, 2 N) and (5 mm/s, 1.5 N), the film rising with speed and
+    weighing less under more load; in_cof_band: within 0.0004–0.054. The nominal world is
+    in; a film at the top of its range (50 N·s/m) or a Coulomb μ above the band is not."""
+    p = WorldParams()
+    lo, hi = p.sled_cof_span()
+    assert lo == pytest.approx(p.axial_resistance_N(1e-3, 2.0) / 2.0, rel=1e-12)
+    assert hi == pytest.approx(p.axial_resistance_N(5e-3, 1.5) / 1.5, rel=1e-12)
+    assert p.mu < lo < hi and p.in_cof_band()
+    assert not p.replace(film_coefficient_N_s_m=50.0).in_cof_band()
+    assert not p.replace(mu=0.06, film_coefficient_N_s_m=0.0, nose_resistance_N=0.0
+                         ).in_cof_band()
+    assert p.replace(mu=0.05, film_coefficient_N_s_m=0.0, nose_resistance_N=0.0
+                     ).sled_cof_span() == (pytest.approx(0.05), pytest.approx(0.05))
+    with pytest.raises(ValueError, match="normal_N"):
+        p.effective_cof(1e-3, 0.0)
 
 
 def test_plot_and_bad_flags(tmp_path, capsys):

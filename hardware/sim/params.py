@@ -561,6 +561,30 @@ class WorldParams:
             return 0.0
         return (self.mu * normal_N / u + self.film_drag_N_s_m(u)) * v + self.nose_resistance_N
 
+    def effective_cof(self, speed_m_s: float, normal_N: float) -> float:
+        """The slip law's effective coefficient F/N (1) of a push at ``speed_m_s`` (m/s)
+        without rotation under the normal load ``normal_N`` (N, > 0)."""
+        n = float(normal_N)
+        if not (math.isfinite(n) and n > 0.0):
+            raise ValueError(f"normal_N must be a finite load > 0 N, got {normal_N}")
+        return self.axial_resistance_N(speed_m_s, n) / n
+
+    def sled_cof_span(self) -> tuple[float, float]:
+        """(min, max) of :meth:`effective_cof` over the measured band's conditions: a sled
+        of 1.5–2 N pushed at 1–5 mm/s (``core.tissue_figures.SLED_LOAD_N``,
+        ``SLED_SPEEDS_M_S``): the figure "calibrate per unit load" compares with
+        ``WALL_FRICTION_MU_MEASURED``."""
+        cof = [self.effective_cof(v, n) for v in tissue_figures.SLED_SPEEDS_M_S
+               for n in tissue_figures.SLED_LOAD_N]
+        return min(cof), max(cof)
+
+    def in_cof_band(self) -> bool:
+        """Whether :meth:`sled_cof_span` lies within the measured band
+        (``core.tissue_figures.WALL_FRICTION_MU_MEASURED``)."""
+        lo, hi = self.sled_cof_span()
+        b_lo, b_hi = tissue_figures.WALL_FRICTION_MU_MEASURED
+        return b_lo <= lo and hi <= b_hi
+
     def roll_drag_torque_N_m(self, roll_slip_m_s: float, normal_N: float,
                              speed_m_s: float = 0.0) -> float:
         """Torque (N·m) the slip law needs to roll at roll slip R·(φ̇ − ψ̇) while moving at
