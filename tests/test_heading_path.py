@@ -249,3 +249,40 @@ def test_an_axis_across_the_operators_heading_is_refused_until_the_operator_has_
     h.restart(gate=False)
     h.update(_est(3.0, np.zeros(3), across))
     assert h.status == "observed" and abs(float(h.value @ across)) > 0.999
+
+
+def _no_axis(t, p, pos_std=3e-4):
+    """An estimate with no axis observed (DMA: nothing sweeps, progress too slow)."""
+    return CapsuleEstimate(t, np.asarray(p, float), np.array([0.0, 0.0, 1.0]), None, 0.93,
+                           1e-7, pos_std, True, {"axis_std_rad": math.inf,
+                                                 "axis_source": "none"})
+
+
+def test_with_no_axis_observed_the_heading_follows_the_explored_path():
+    """A capsule creeping at 0.5 mm/s (under DMA: no sweep, too slow for the localizer's
+    window) along an arc that bends 40° over 120 mm: with no axis the heading follows the
+    explored path's direction (status "path") and stays within a few degrees of the arc's
+    tangent, where a held heading would end 40° off; a path across the operator's heading
+    is not taken before any axis has been."""
+    h = Heading(CFG)  # the operator's heading +x
+    radius = 0.12 / math.radians(40.0)
+    worst, t, arc = 0.0, 0.0, 0.0
+    while arc < 0.12:
+        th = arc / radius
+        p = radius * np.array([math.sin(th), 1.0 - math.cos(th), 0.0])
+        h.update(_no_axis(t, p))
+        if arc > 0.04:
+            assert h.status == "path"
+            tangent = np.array([math.cos(th), math.sin(th), 0.0])
+            worst = max(worst, math.degrees(math.acos(min(1.0, float(h.value @ tangent)))))
+        t += CFG.period
+        arc += 0.5e-3 * CFG.period
+    # the chord over the last 25 mm lags the tangent by half its turn (≈ 4°), plus the
+    # filter's lag
+    assert worst < 8.0
+    # the operator's heading +x; a path straight across it (+y) before any axis: not taken
+    h = Heading(CFG)
+    for k in range(4000):
+        h.update(_no_axis(k * CFG.period, np.array([0.0, k * 1e-5, 0.0])))
+    assert h.status == "assumed"
+    np.testing.assert_allclose(h.value, [1.0, 0.0, 0.0])

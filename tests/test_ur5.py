@@ -156,10 +156,13 @@ def test_closest_roll_beats_every_other_roll(axis, rv_prev):
     F = axis_frame(axis)
     R_prev = Rotation.from_rotvec(rv_prev).as_matrix()
     r = closest_roll(F, R_prev)
-    best = Rotation.from_matrix(R_prev.T @ F @ rot_x(r)).magnitude()
+    # compared on the trace it maximizes (the rotation angle is arccos((tr − 1)/2): near
+    # 180° a trace 1e-10 larger reads as an angle 1e-5 rad smaller, so the angle cannot
+    # rank two rolls there; hypothesis found such a case)
+    best = np.trace(R_prev.T @ F @ rot_x(r))
     grid = np.linspace(-np.pi, np.pi, 721)
-    others = Rotation.from_matrix(R_prev.T @ F @ rot_x(grid)).magnitude()
-    assert best <= others.min() + 1e-6
+    others = np.trace(R_prev.T @ F @ rot_x(grid), axis1=-2, axis2=-1)
+    assert best >= others.max() - 1e-9
 
 
 # -- streaming -------------------------------------------------------------------------------

@@ -288,7 +288,8 @@ class Controller:
     @property
     def heading_status(self) -> str:
         """``"assumed"`` (the operator's initial heading: the axis not observed yet),
-        ``"observed"`` or ``"held"`` (see :class:`~core.controller.observables.Heading`)."""
+        ``"observed"``, ``"path"`` (the explored path's direction, the axis not observed)
+        or ``"held"`` (see :class:`~core.controller.observables.Heading`)."""
         return self._track.heading.status
 
     @property

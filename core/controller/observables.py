@@ -141,7 +141,12 @@ class Heading:
 
     ``status``: ``"assumed"`` until the axis has been observed (it needs the capsule to
     rotate or to move: under DMA at rest it is not), then ``"observed"`` while it is and
-    ``"held"`` while it is not (the last observation is kept). The first observation
+    ``"held"`` while it is not (the last observation is kept); ``"path"`` while it is not
+    but the explored path has a direction (≥ ``heading_path_min`` of it): the heading then
+    follows the path, filtered and rate-limited like an axis — the capsule's moving
+    direction, which a capsule creeping under DMA (too slowly for the localizer's 1 s
+    window to call it progress) shows only over millimetres (colon155, DMA, seed 4: the
+    held heading drifted 34° off the bending colon over 80 mm). The first observation
     replaces the assumption at once (its sign still the assumed one's); later ones are
     filtered and rate-limited."""
 
@@ -198,11 +203,20 @@ class Heading:
             self.path.add(p)
         axis_std = float(info.get("axis_std_rad", 0.0))
         observed = est.axis is not None and info.get("axis_source", "normal") in self.OBSERVED
+        ref = self.path.direction() if finite else None
         if not observed or axis_std > cfg.heading_max_axis_std:
-            if self.status == "observed":
+            if ref is not None and (
+                    self.status != "assumed" or self._start_heading is None
+                    or float(ref[0] @ self._start_heading)
+                    >= math.cos(cfg.heading_max_path_angle)):
+                # no axis, but a path (before any axis, not across the heading at Start):
+                # the capsule's moving direction is the path's
+                self.value = rotate_towards(self.value, ref[0], cfg.heading_max_rate * dt,
+                                            min(1.0, dt / cfg.heading_tau))
+                self.status = "path"
+            elif self.status in ("observed", "path"):
                 self.status = "held"
             return
-        ref = self.path.direction() if finite else None
         gate = ref[0] if ref is not None else self._start_heading
         # the axis's sign: the way the capsule has come (the path; before it, the heading
         # at Start), not the heading in use, which may itself be what went wrong

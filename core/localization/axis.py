@@ -17,7 +17,13 @@ Xu et al. 2020, as cited by the RRMA paper, Sec. III-C), in two separate parts:
   is beyond ``progress_sigma`` of its standard error *and* the displacement over the
   window beyond ``min_progress_m`` and ``progress_sigma`` × √2 × the tracker's position
   σ, in two estimates in a row, and while the positions are comparable (not while the
-  self-calibration is still changing the gains: that moves the fits too). Until then
+  self-calibration is still changing the gains: that moves the fits too; nor while the
+  actuator's pose relative to the capsule changes by more than ``max_actuator_shift_m``
+  within the window — the approach, the step to the operating point, a new (α, d) —
+  since an error in the actuator's model biases the fit by an amount that follows that
+  relative pose: on colon155 under DMA, the descent moved the estimate 0.8 mm sideways
+  while the capsule moved 0.3 mm, and that "progress" turned the heading 37° away from
+  the tube). Until then
   the sign is the seed's (:meth:`AxisEstimator.seed`: the operator's initial heading,
   the tube's entry direction) or, without one, arbitrary; the first real progress sets
   it, and from then on it is continuous: the axis never flips.
@@ -111,10 +117,14 @@ class AxisEstimator:
                      with 2.5° in 80 % (65 % on the held-out seeds 5151–5155))
     min_progress_m : displacement over the window below which motion is never real (m)
     progress_sigma : how many standard errors real progress needs
+    max_actuator_shift_m : how far (m) the actuator's position relative to the capsule may
+                     move within the window for its motion to count as real progress
+                     (*estimate*: 10 mm; an actuator model 1.5 % and 1.5 mm off moves the
+                     fit ≈ 1 mm over a 70 mm approach, ≈ 0.15 mm over 10 mm)
     """
 
-    #: buffer columns: [1, t, p (3), m̂ (3), m̂_actuator (3)]
-    _COLS = 11
+    #: buffer columns: [1, t, p (3), m̂ (3), m̂_actuator (3), p_actuator − p (3), has it]
+    _COLS = 15
     _X = np.array([0, 1, 8, 9, 10])  # trajectory regressors: 1, t, m̂_actuator
     _Y = np.array([2, 3, 4])
 
@@ -130,6 +140,7 @@ class AxisEstimator:
         max_flatness: float = 0.004,
         max_half_angle_rad: float = np.radians(10.0),
         max_path_rms_m: float = 0.002,
+        max_actuator_shift_m: float = 0.01,
     ):
         if not history_s > 0:
             raise ValueError(f"history_s must be > 0 s, got {history_s}")
@@ -143,6 +154,11 @@ class AxisEstimator:
         self.max_flatness = float(max_flatness)
         self.max_half_angle_rad = float(max_half_angle_rad)
         self.max_path_rms_m = float(max_path_rms_m)
+        if not max_actuator_shift_m > 0:
+            raise ValueError(f"max_actuator_shift_m must be > 0 m, got {max_actuator_shift_m}")
+        self.max_actuator_shift_m = float(max_actuator_shift_m)
+        #: the last window's largest move (m) of the actuator relative to the capsule
+        self.actuator_shift_m = 0.0
         #: why the last window gave no normal: "", "sweep", "flatness", "halves", "jerked"
         self.normal_refused = ""
         #: the last window's flatness λ₃/λ₂, path RMS (m), half-windows' angle (rad)
@@ -195,9 +211,10 @@ class AxisEstimator:
                           r.trajectory_std_rad, r.speed_m_s, r.sign, r.progress_m)
 
     def push(self, t: float, p: np.ndarray, m_dir: np.ndarray,
-             actuator_dir: np.ndarray | None = None) -> None:
+             actuator_dir: np.ndarray | None = None,
+             actuator_position: np.ndarray | None = None) -> None:
         """Add one trusted frame (t s, position m, unit moment direction, the actuator's
-        unit moment direction or None)."""
+        unit moment direction or None, the actuator's position (m) or None)."""
         if self._b == len(self._buf):
             live = self._buf[self._a : self._b]
             if len(live) > len(self._buf) // 2:
@@ -211,6 +228,11 @@ class AxisEstimator:
         row[2:5] = p
         row[5:8] = m_dir
         row[8:11] = 0.0 if actuator_dir is None else actuator_dir
+        if actuator_position is None:
+            row[11:15] = 0.0
+        else:
+            row[11:14] = np.asarray(actuator_position, float).reshape(3) - p
+            row[14] = 1.0
         self._b += 1
         ts = self._buf[self._a : self._b, 1]
         if ts[0] < t - self.history_s:
@@ -322,6 +344,9 @@ class AxisEstimator:
         if k < 5 or w[-1, 1] - w[0, 1] < self.min_span:
             return self._hold(none, m_dir_now)
         span = float(w[-1, 1] - w[0, 1])
+        self.actuator_shift_m = self._actuator_shift(w)
+        if self.actuator_shift_m > self.max_actuator_shift_m:
+            progress_ok = False  # the fits' bias moved with the actuator's relative pose
         # centre t and p on the newest sample for conditioning
         shift = np.zeros(self._COLS)
         shift[1:5] = w[-1, 1:5]
@@ -348,6 +373,17 @@ class AxisEstimator:
         a = a / na
         self._last = a
         return AxisResult(a, std, src, sn, st, speed, self._sign, disp)
+
+    @staticmethod
+    def _actuator_shift(w: np.ndarray) -> float:
+        """The largest distance (m) of the actuator's position relative to the capsule in
+        the window ``w`` from its newest (rows that carry one; 0 if none or one)."""
+        has = w[:, 14] > 0.5
+        if int(np.count_nonzero(has)) < 2:
+            return 0.0
+        rel = w[has, 11:14]
+        d = rel - rel[-1]
+        return float(math.sqrt(float(np.max(np.einsum("ij,ij->i", d, d)))))
 
     def _signed(self, a: np.ndarray, progress_dir: np.ndarray | None) -> np.ndarray:
         """``a`` with its sign: the first real progress decides it, then continuity with

@@ -473,7 +473,9 @@ class Localizer:
             ma_dir = ma / nma if nma > 0 else None
         if fit.ok:
             m_dir = fit.sol.m / math.sqrt(fit.sol.m @ fit.sol.m)
-            self._axis.push(frame.t, fit.sol.p.copy(), m_dir, ma_dir)
+            self._axis.push(frame.t, fit.sol.p.copy(), m_dir, ma_dir,
+                            None if actuator_position is None else
+                            np.asarray(actuator_position, dtype=float))
             if b_act is not None and fit.chi2_red <= self.learn_max_chi2_red:
                 self._learn(fit, s, b_act, y, use, frame.t)
         return self._estimate(frame.t, fit, info)
