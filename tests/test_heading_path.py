@@ -286,3 +286,27 @@ def test_with_no_axis_observed_the_heading_follows_the_explored_path():
         h.update(_no_axis(k * CFG.period, np.array([0.0, k * 1e-5, 0.0])))
     assert h.status == "assumed"
     np.testing.assert_allclose(h.value, [1.0, 0.0, 0.0])
+
+
+def test_a_held_axis_gives_way_to_the_path_only_after_heading_path_window():
+    """The axis seen along +x at the start, then no more while the capsule creeps along
+    a path 30° off it: the heading is held for the first ``heading_path_window`` of
+    ground (in a bend the path's chord lags the tube; a recent axis is the better guess),
+    then follows the path."""
+    h = Heading(CFG)
+    d = _dir(30.0, 0.0)
+    h.update(_est(0.0, np.zeros(3), _dir(0.0, 0.0)))
+    assert h.status == "observed"
+    held = h.value.copy()
+    k, seen_path = 1, None
+    while k * 1e-5 < 0.06:  # 60 mm at 1 mm/s
+        p = k * 1e-5 * d
+        h.update(_no_axis(k * CFG.period, p))
+        if k * 1e-5 < CFG.heading_path_window - 1e-4:
+            assert h.status == "held"
+            np.testing.assert_allclose(h.value, held)
+        elif h.status == "path" and seen_path is None:
+            seen_path = k * 1e-5
+        k += 1
+    assert seen_path == pytest.approx(CFG.heading_path_window, abs=1e-3)
+    assert h.status == "path" and float(h.value @ d) > math.cos(math.radians(2.0))

@@ -424,8 +424,9 @@ def test_a_fit_that_drifts_while_the_actuator_moves_relative_to_the_capsule_is_n
     """Under DMA nothing sweeps, so the axis is the direction of real progress. A fit
     drifting by 2.5 mm/s (what an actuator model a little off does while the magnet descends
     and steps over the capsule) is not progress while the actuator's pose relative to the
-    capsule changes by more than ``max_actuator_shift_m`` in the window; the same drift with
-    the actuator following at a fixed relative pose (SMAL) is, and sets the axis."""
+    capsule moves more than 1/``actuator_bias_ratio`` times as far in the window; the same
+    drift with the actuator following at a fixed relative pose (SMAL), or lagging by as
+    much as the capsule moves, is, and sets the axis."""
     drift = np.array([2.0e-3, 1.5e-3, 0.0])  # m/s
     m = np.array([0.0, 0.0, 1.0])  # DMA: the moment held, no sweep
     ma = np.array([0.0, 0.0, 1.0])
@@ -442,20 +443,25 @@ def test_a_fit_that_drifts_while_the_actuator_moves_relative_to_the_capsule_is_n
                 out.append(est.estimate(m, track_std_m=1e-4))
         return est, out
 
-    # the magnet coming down at 50 mm/s: the relative pose moves 50 mm in a window
-    est, out = run(lambda t, p: np.array([0.0, 0.0, 0.30 - 0.05 * t]))
-    assert est.actuator_shift_m > 0.04
+    # the magnet coming down at 100 mm/s: the relative pose moves ≈ 100 mm in a window
+    est, out = run(lambda t, p: np.array([0.0, 0.0, 0.40 - 0.1 * t]))
+    assert est.actuator_shift_m > 0.09
     assert all(r.source != "trajectory" and r.progress_m == 0.0 for r in out)
     # the magnet following 150 mm above: a fixed relative pose, the drift is progress
     est, out = run(lambda t, p: p + np.array([0.0, 0.0, 0.15]))
     assert est.actuator_shift_m < 1e-12
     moving = [r for r in out if r.source == "trajectory"]
     assert moving and moving[-1].axis @ (drift / np.linalg.norm(drift)) > 0.99
+    # the magnet standing still while the capsule moves under it: the relative pose moves
+    # as far as the capsule, which is real progress
+    est, out = run(lambda t, p: np.array([0.0, 0.0, 0.23]))
+    assert 0.0 < est.actuator_shift_m < 0.01
+    assert any(r.source == "trajectory" for r in out)
     # without an actuator position the gate is not applied (offline fits of old sessions)
     est, out = run(lambda t, p: None)
     assert est.actuator_shift_m == 0.0 and any(r.source == "trajectory" for r in out)
-    with pytest.raises(ValueError, match="max_actuator_shift_m"):
-        AxisEstimator(max_actuator_shift_m=0.0)
+    with pytest.raises(ValueError, match="actuator_bias_ratio"):
+        AxisEstimator(actuator_bias_ratio=1.0)
 
 
 def _independent_crb_5d(s, p, m, sigma, h=1e-7):

@@ -142,8 +142,9 @@ class Heading:
     ``status``: ``"assumed"`` until the axis has been observed (it needs the capsule to
     rotate or to move: under DMA at rest it is not), then ``"observed"`` while it is and
     ``"held"`` while it is not (the last observation is kept); ``"path"`` while it is not
-    but the explored path has a direction (≥ ``heading_path_min`` of it): the heading then
-    follows the path, filtered and rate-limited like an axis — the capsule's moving
+    but the explored path has a direction (≥ ``heading_path_min`` of it) and the capsule
+    has gone ``heading_path_window`` since the axis was last seen (or it never was): the
+    heading then follows the path, filtered and rate-limited like an axis — the capsule's moving
     direction, which a capsule creeping under DMA (too slowly for the localizer's 1 s
     window to call it progress) shows only over millimetres (colon155, DMA, seed 4: the
     held heading drifted 34° off the bending colon over 80 mm). The first observation
@@ -167,6 +168,7 @@ class Heading:
         #: the gate's direction while there is no explored path: the heading at Start
         self._start_heading: np.ndarray | None = self.value.copy()
         self._epoch: int | None = None  # the localizer's model epoch the path was made in
+        self._observed_at: np.ndarray | None = None  # m, where the axis was last observed
 
     def restart(self, gate: bool = True) -> None:
         """A new propulsion from here (Start): the explored path is forgotten; until there
@@ -205,12 +207,9 @@ class Heading:
         observed = est.axis is not None and info.get("axis_source", "normal") in self.OBSERVED
         ref = self.path.direction() if finite else None
         if not observed or axis_std > cfg.heading_max_axis_std:
-            if ref is not None and (
-                    self.status != "assumed" or self._start_heading is None
-                    or float(ref[0] @ self._start_heading)
-                    >= math.cos(cfg.heading_max_path_angle)):
-                # no axis, but a path (before any axis, not across the heading at Start):
-                # the capsule's moving direction is the path's
+            if ref is not None and self._path_takes_over(p, ref[0]):
+                # no axis for a while, but a path: the capsule's moving direction is the
+                # path's
                 self.value = rotate_towards(self.value, ref[0], cfg.heading_max_rate * dt,
                                             min(1.0, dt / cfg.heading_tau))
                 self.status = "path"
@@ -236,6 +235,8 @@ class Heading:
                     self.status = "held"
                 return
         self.refused_since = None
+        if finite:
+            self._observed_at = p.copy()
         a = self._fused_elevation(a, axis_std, ref, float(est.position_std_m))
         if self.status == "assumed":  # the first observation replaces the assumption
             self.value = a
@@ -243,6 +244,19 @@ class Heading:
             self.value = rotate_towards(self.value, a, cfg.heading_max_rate * dt,
                                         min(1.0, dt / cfg.heading_tau))
         self.status = "observed"
+
+    def _path_takes_over(self, p: np.ndarray, path_dir: np.ndarray) -> bool:
+        """Whether the path's direction replaces a heading no axis supports now: before
+        any axis, a path within ``heading_max_path_angle`` of the heading at Start; after
+        one, once the capsule is ``heading_path_window`` from where the axis was last
+        observed (nearer, the held axis is the better guess: in a bend the path's chord
+        lags the tube by half its turn)."""
+        cfg = self.config
+        if self.status == "assumed" or self._observed_at is None:
+            return (self._start_heading is None or float(path_dir @ self._start_heading)
+                    >= math.cos(cfg.heading_max_path_angle))
+        d = p - self._observed_at
+        return float(d @ d) >= cfg.heading_path_window ** 2
 
     def _fused_elevation(self, a: np.ndarray, axis_std: float,
                          ref: tuple[np.ndarray, float] | None, pos_std: float) -> np.ndarray:

@@ -17,13 +17,14 @@ Xu et al. 2020, as cited by the RRMA paper, Sec. III-C), in two separate parts:
   is beyond ``progress_sigma`` of its standard error *and* the displacement over the
   window beyond ``min_progress_m`` and ``progress_sigma`` × √2 × the tracker's position
   σ, in two estimates in a row, and while the positions are comparable (not while the
-  self-calibration is still changing the gains: that moves the fits too; nor while the
-  actuator's pose relative to the capsule changes by more than ``max_actuator_shift_m``
-  within the window — the approach, the step to the operating point, a new (α, d) —
-  since an error in the actuator's model biases the fit by an amount that follows that
-  relative pose: on colon155 under DMA, the descent moved the estimate 0.8 mm sideways
-  while the capsule moved 0.3 mm, and that "progress" turned the heading 37° away from
-  the tube). Until then
+  self-calibration is still changing the gains: that moves the fits too); and the
+  displacement must also pass ``actuator_bias_ratio`` × how far the actuator's position
+  relative to the capsule moved within the window — the approach, the step to the
+  operating point, a new (α, d) — since an error in the actuator's model biases the fit
+  by an amount that follows that relative pose (on colon155 under DMA the descent moved
+  the estimate 0.8 mm sideways while the capsule moved 0.3 mm, and that "progress"
+  turned the heading 37° away from the tube; a capsule the magnet lags behind moves
+  the relative pose by as much as it moves itself, and still counts). Until then
   the sign is the seed's (:meth:`AxisEstimator.seed`: the operator's initial heading,
   the tube's entry direction) or, without one, arbitrary; the first real progress sets
   it, and from then on it is continuous: the axis never flips.
@@ -117,10 +118,11 @@ class AxisEstimator:
                      with 2.5° in 80 % (65 % on the held-out seeds 5151–5155))
     min_progress_m : displacement over the window below which motion is never real (m)
     progress_sigma : how many standard errors real progress needs
-    max_actuator_shift_m : how far (m) the actuator's position relative to the capsule may
-                     move within the window for its motion to count as real progress
-                     (*estimate*: 10 mm; an actuator model 1.5 % and 1.5 mm off moves the
-                     fit ≈ 1 mm over a 70 mm approach, ≈ 0.15 mm over 10 mm)
+    actuator_bias_ratio : real progress must exceed this fraction of how far the
+                     actuator's position relative to the capsule moved within the window
+                     (*estimate*: 0.1; an actuator model ≈ 1.5 % and 1.5 mm off moved the
+                     fit ≈ 1.3 mm over a 70 mm approach, a ratio of 0.02; 0.05 still let the
+                     step to the operating point through on colon155, seed 3)
     """
 
     #: buffer columns: [1, t, p (3), m̂ (3), m̂_actuator (3), p_actuator − p (3), has it]
@@ -140,7 +142,7 @@ class AxisEstimator:
         max_flatness: float = 0.004,
         max_half_angle_rad: float = np.radians(10.0),
         max_path_rms_m: float = 0.002,
-        max_actuator_shift_m: float = 0.01,
+        actuator_bias_ratio: float = 0.1,
     ):
         if not history_s > 0:
             raise ValueError(f"history_s must be > 0 s, got {history_s}")
@@ -154,9 +156,9 @@ class AxisEstimator:
         self.max_flatness = float(max_flatness)
         self.max_half_angle_rad = float(max_half_angle_rad)
         self.max_path_rms_m = float(max_path_rms_m)
-        if not max_actuator_shift_m > 0:
-            raise ValueError(f"max_actuator_shift_m must be > 0 m, got {max_actuator_shift_m}")
-        self.max_actuator_shift_m = float(max_actuator_shift_m)
+        if not 0 <= actuator_bias_ratio < 1:
+            raise ValueError(f"actuator_bias_ratio must be in [0, 1), got {actuator_bias_ratio}")
+        self.actuator_bias_ratio = float(actuator_bias_ratio)
         #: the last window's largest move (m) of the actuator relative to the capsule
         self.actuator_shift_m = 0.0
         #: why the last window gave no normal: "", "sweep", "flatness", "halves", "jerked"
@@ -322,7 +324,8 @@ class AxisEstimator:
         speed = float(np.sqrt(v @ v))
         sv = float(np.sqrt(var_v))
         disp = speed * span
-        need = max(self.min_progress_m, self.progress_sigma * math.sqrt(2.0) * track_std_m)
+        need = max(self.min_progress_m, self.progress_sigma * math.sqrt(2.0) * track_std_m,
+                   self.actuator_bias_ratio * self.actuator_shift_m)
         if speed == 0.0 or speed < self.progress_sigma * sv or disp < need:
             return None, np.inf, speed, sv, 0.0, rms
         return v / speed, float(np.sqrt(2.0 * var_v) / speed), speed, sv, disp, rms
@@ -345,8 +348,6 @@ class AxisEstimator:
             return self._hold(none, m_dir_now)
         span = float(w[-1, 1] - w[0, 1])
         self.actuator_shift_m = self._actuator_shift(w)
-        if self.actuator_shift_m > self.max_actuator_shift_m:
-            progress_ok = False  # the fits' bias moved with the actuator's relative pose
         # centre t and p on the newest sample for conditioning
         shift = np.zeros(self._COLS)
         shift[1:5] = w[-1, 1:5]
