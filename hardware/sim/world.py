@@ -418,10 +418,11 @@ class SimWorld:
         tangent implicit), its damping c0 and — for a segment on a bench — the bench's
         Coulomb torque T_g: the slip is solved with the wall held first; only if the torque
         it would need exceeds T_g is it solved again with the wall free to turn. The same
-        bench holds the section under the capsule sideways with μ_b·(N_bottom + W_d): where
-        the lateral load the capsule puts on the wall (trough, side wall, friction) passes it,
-        the section slides by exactly as much as brings that load back to the friction
-        (the trough's and side wall's stiffness; a massless tube)."""
+        bench holds the section under the capsule sideways with μ_b·(N_bottom + W_d + W_b)
+        (:meth:`bench_hold`): where the lateral load the capsule puts on the wall (trough,
+        side wall, friction) less the segment's bending passes it, the section slides by
+        exactly as much as brings that load back to the friction (the trough's, side
+        wall's and bending's stiffness; a massless tube)."""
         c, k = self._coef, self.contact.chunk(self._coef.frame[4], self._coef.lateral)
         gt, gv, _ = c.g
         mc, m, inertia, R, iy, ell = (self.capsule_moment, self._m, self._I, self._R,
