@@ -62,7 +62,7 @@ class OperatorAccess:
 
     def _banner(self, holds: bool, holder: int | None, n_req: int, cid: int = 0) -> str:
         """The access line of page ``cid``: who has control, and which console this is."""
-        me = f" · this page: {console_label(cid)}"
+        me = f" · this page: {console_label(cid)}."
         if self.read_only:
             return "**Replay** — read-only: this console shows a recording."
         if holds:
