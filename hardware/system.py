@@ -39,7 +39,12 @@ from core.devices import DeviceUnavailable, UnsupportedCommand
 from core.localization import Localizer
 from core.localization.offload import OFFLOAD_LATENCY_S, InlineWorker, Offload, ProcessWorker
 from core.localization.search import InlineSearch, ProcessSearch
-from core.localization.selfcal import SelfCalibration, selfcal_path, window_solve
+from core.localization.selfcal import (
+    PATH_SIGMA_M,
+    SelfCalibration,
+    selfcal_path,
+    window_solve,
+)
 from core.recording import Recorder, to_jsonable
 from core.runner import FastRunner, RealtimeRunner
 from core.session import RecordingStatus, SessionGeometry
@@ -99,7 +104,8 @@ def make_localizer(devices: Devices, selfcal_file: Path | None = None,
         try:
             # (the actuator's model learnt with it is this session's prior too)
             kw["self_calibration"] = SelfCalibration.load(selfcal_file, positions,
-                                                          estimate_actuator=True)
+                                                          estimate_actuator=True,
+                                                          path_sigma_m=PATH_SIGMA_M)
             log.info("self-calibration continued from %s", selfcal_file)
         except (OSError, ValueError, KeyError) as e:  # another array, a damaged file
             log.warning("self-calibration %s not used (%s): starting afresh", selfcal_file, e)
@@ -111,6 +117,10 @@ def make_localizer(devices: Devices, selfcal_file: Path | None = None,
         actuator_moment=m_actuator,
         search=None if offload is None else offload.search,
         selfcal_solver=None if offload is None else offload.selfcal,
+        # the capsule this system drives moves in step with the actuator's turn (it rolls
+        # sideways, it slips in steps): the self-calibration must not take that as a gain
+        # error (core.localization.selfcal, "The path is not a line")
+        path_sigma_m=PATH_SIGMA_M,
         **kw,
     )
 

@@ -25,24 +25,31 @@ from hardware.sim.array import ArrayErrors
 from hardware.sim.recording_npz import RunSpec, simulate_run
 
 
-def _pred(s, tt, ba, u, mu, p0, v, gain, x):
-    """The readings the window's model predicts for parameters x = (δp₀, δv, δμ, δ_t)."""
+def _pred(s, tt, ba, u, mu, p0, v, gain, x, dev=None):
+    """The readings the window's model predicts for parameters x = (δp₀, δv, δμ, per frame
+    δ_t (2) and, with ``dev`` (T, 3) m given, δd_t (3)): the line plus dev + δd."""
     nt = len(tt)
-    dp, dv, dmu, dt = x[:3], x[3:6], x[6], x[7:7 + 2 * nt].reshape(nt, 2)
-    uu = u + (_tangents(u) @ dt[:, :, None])[..., 0]
+    nf = 2 if dev is None else 5
+    dp, dv, dmu = x[:3], x[3:6], x[6]
+    own = x[7:7 + nf * nt].reshape(nt, nf)
+    uu = u + (_tangents(u) @ own[:, :2, None])[..., 0]
     uu /= np.linalg.norm(uu, axis=1)[:, None]
-    b, _, _ = dipole_fields(s, (p0 + dp) + tt[:, None] * (v + dv), (mu + dmu) * uu)
+    pos = (p0 + dp) + tt[:, None] * (v + dv)
+    if dev is not None:
+        pos = pos + dev + own[:, 2:5]
+    b, _, _ = dipole_fields(s, pos, (mu + dmu) * uu)
     z = ba + b
     if gain.shape[2] == 4:
         z = np.concatenate([z, np.ones(z.shape[:2] + (1,))], axis=2)
     return np.einsum("nrl,tnl->tnr", gain, z), z
 
 
-@pytest.mark.parametrize("k", [3, 4])
-def test_window_step_matches_a_dense_gauss_newton(k):
-    """Same linearization point, same priors: the eliminated step (δp₀, δv, δμ, δû, δG)
-    equals the dense normal equations' over every unknown (capsule part by central
-    finite differences, the gains' exactly)."""
+@pytest.mark.parametrize("k, path", [(3, False), (4, False), (3, True), (4, True)])
+def test_window_step_matches_a_dense_gauss_newton(k, path):
+    """Same linearization point, same priors: the eliminated step (δp₀, δv, δμ, δû, δG, and
+    with ``path`` each frame's deviation off the line under its Gaussian prior) equals the
+    dense normal equations' over every unknown (capsule part by central finite
+    differences, the gains' exactly)."""
     rng = np.random.default_rng(4)
     s = grid_positions()[::4]  # 20 sensors
     n, nt = len(s), 6
@@ -55,22 +62,26 @@ def test_window_step_matches_a_dense_gauss_newton(k):
     gain[:, :, :3] = np.eye(3) + 0.01 * rng.standard_normal((n, 3, 3))
     if k == 4:
         gain[:, :, 3] = 1e-6 * rng.standard_normal((n, 3))
-    y = _pred(s, tt, ba, u, mu, p0, v, gain, np.zeros(7 + 2 * nt))[0] + 1e-6 * rng.standard_normal(
+    nf = 5 if path else 2
+    dev = 1e-3 * rng.standard_normal((nt, 3)) if path else None
+    rho = 1.0 / (1.5e-3) ** 2 if path else 0.0
+    nc = 7 + nf * nt
+    y = _pred(s, tt, ba, u, mu, p0, v, gain, np.zeros(nc), dev)[0] + 1e-6 * rng.standard_normal(
         (nt, n, 3))
     w = rng.uniform(0.5, 2.0, (nt, n)) * 1e12
     lam = np.broadcast_to(np.eye(k) * 1e4, (n, k, k)).copy()
     lmean = (np.eye(3, k)[None] + 0.002 * rng.standard_normal((n, 3, k))) @ lam
-    dp, dv, dmu, du, dg, _, _ = window_step(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam)
+    dp, dv, dmu, du, dd, dg, _, _ = window_step(s, tt, y, ba, w, u, mu, p0, v, gain, lmean,
+                                                lam, dev=dev, dev_prec=rho)
 
-    nc = 7 + 2 * nt
-    base, z = _pred(s, tt, ba, u, mu, p0, v, gain, np.zeros(nc))
+    base, z = _pred(s, tt, ba, u, mu, p0, v, gain, np.zeros(nc), dev)
     jc = np.empty((nt, n, 3, nc))
-    h = np.r_[[1e-7] * 6, 1e-7, [1e-7] * (2 * nt)]
+    h = np.full(nc, 1e-7)
     for j in range(nc):
         e = np.zeros(nc)
         e[j] = h[j]
-        jc[..., j] = (_pred(s, tt, ba, u, mu, p0, v, gain, e)[0]
-                      - _pred(s, tt, ba, u, mu, p0, v, gain, -e)[0]) / (2 * h[j])
+        jc[..., j] = (_pred(s, tt, ba, u, mu, p0, v, gain, e, dev)[0]
+                      - _pred(s, tt, ba, u, mu, p0, v, gain, -e, dev)[0]) / (2 * h[j])
     jg = np.zeros((nt, n, 3, n, 3, k))  # ∂pred_r / ∂G[n, r, l] = z_l
     for i in range(n):
         for r in range(3):
@@ -84,12 +95,25 @@ def test_window_step_matches_a_dense_gauss_newton(k):
             sl = slice(nc + (i * 3 + r) * k, nc + (i * 3 + r + 1) * k)
             hmat[sl, sl] += lam[i]
             g[sl] += lmean[i, r] - lam[i] @ gain[i, r]
+    if path:  # the deviations' prior ½ρ|d + δd|²
+        idx = (7 + nf * np.arange(nt)[:, None] + np.arange(2, 5)[None, :]).reshape(-1)
+        hmat[idx, idx] += rho
+        g[idx] -= rho * dev.reshape(-1)
     dx = np.linalg.solve(hmat, g)
-    dense_du = (_tangents(u) @ dx[7:nc].reshape(nt, 2)[:, :, None])[..., 0]
-    np.testing.assert_allclose(dp, dx[:3], rtol=1e-4, atol=1e-9)
-    np.testing.assert_allclose(dv, dx[3:6], rtol=1e-4, atol=1e-9)
+    own = dx[7:nc].reshape(nt, nf)
+    dense_du = (_tangents(u) @ own[:, :2, None])[..., 0]
+    # (the step's 1e-6 diagonal damping moves the line by ≈ 3e-4 of itself when the path's
+    # deviations, whose mean trades against p₀ under their prior only, are unknowns too)
+    tol = 1e-3 if path else 1e-4
+    np.testing.assert_allclose(dp, dx[:3], rtol=tol, atol=1e-9)
+    np.testing.assert_allclose(dv, dx[3:6], rtol=tol, atol=1e-9)
     assert dmu == pytest.approx(dx[6], rel=1e-4, abs=1e-9)
     np.testing.assert_allclose(du, dense_du, atol=1e-4 * np.abs(dense_du).max())
+    if path:
+        np.testing.assert_allclose(dd, own[:, 2:5], atol=tol * np.abs(own[:, 2:5]).max())
+        assert np.abs(own[:, 2:5]).max() > 1e-5  # (the deviations did move)
+    else:
+        assert not np.any(dd)
     dense_dg = dx[nc:].reshape(n, 3, k)
     np.testing.assert_allclose(dg, dense_dg, atol=1e-4 * np.abs(dense_dg).max())
 
@@ -166,10 +190,12 @@ def test_input_validation():
         SelfCalibration(s, prior_gain=np.eye(3))
 
 
-def _offer(jump_m: float, seconds: float = 2.0, solver=None, before_frame=None, **kw):
+def _offer(jump_m: float, seconds: float = 2.0, solver=None, before_frame=None,
+           wobble_m: float = 0.0, **kw):
     """Frames of a capsule 9 cm above the array under a turning actuator field, true
     gains = identity, exact readings (+0.6 µT noise) and exact fits; the capsule either
-    creeps on a line (jump 0) or jumps ``jump_m`` along x halfway (a slip). ``solver``:
+    creeps on a line (jump 0) or jumps ``jump_m`` along x halfway (a slip); ``wobble_m``:
+    it also rolls sideways (y) by ± that in step with the actuator's turn. ``solver``:
     where the window solves run; ``before_frame(sc)`` is called before each frame."""
     rng = np.random.default_rng(2)
     s = grid_positions()
@@ -180,7 +206,8 @@ def _offer(jump_m: float, seconds: float = 2.0, solver=None, before_frame=None, 
         t = k * 0.01
         th = np.radians(360.0) * t
         m_act = 67.7 * np.array([np.cos(th), 0.0, np.sin(th)])
-        p = np.array([-0.04 + 2e-3 * t + (jump_m if t >= seconds / 2 else 0.0), 0.0, 0.09])
+        p = np.array([-0.04 + 2e-3 * t + (jump_m if t >= seconds / 2 else 0.0),
+                      wobble_m * np.sin(th), 0.09])
         b_act = dipole_field(s, p_act, m_act)
         m_c = 0.93 * m_act / np.linalg.norm(m_act)
         y = b_act + dipole_field(s, p, m_c) + 0.6e-6 * rng.standard_normal((len(s), 3))
@@ -191,19 +218,56 @@ def _offer(jump_m: float, seconds: float = 2.0, solver=None, before_frame=None, 
 
 
 def test_a_window_that_is_not_one_smooth_path_teaches_nothing():
-    """A slip (8 mm in one frame) inside the window: the line-plus-gains model cannot
-    explain it (χ² ≫ 1); the window is dropped and the gains stay where they were, instead
-    of absorbing the motion (which lost the capsule on the phantom). The same session
-    without the slip is learnt from (its χ² ≈ 1)."""
-    smooth = _offer(0.0)
-    assert smooth.solves >= 2 and smooth.rejected == 0
-    assert smooth.window_chi2 < 1.5
-    slip = _offer(0.008)
-    assert slip.rejected >= 1
-    # the true gains are I: the slip leaves them within a quarter of the prior's 1 % (RMS;
-    # measured 0.14 % against 0.08 % without it), not absorbing the motion
-    assert _rms(slip.gain - np.eye(3)) < 0.25 * 0.01
-    assert _rms(smooth.gain - np.eye(3)) < 0.1 * 0.01
+    """A slip (8 mm in one frame) inside the window. With the strict line (the default,
+    ``path_sigma_m=0``) the line-plus-gains model cannot explain it (χ² ≫ 1): the window
+    is dropped and the gains stay where they were, instead of absorbing the motion (which
+    lost the capsule on the phantom). With the path's deviations off the line (the closed
+    loop's ``PATH_SIGMA_M``) the slip is explained as the capsule's own motion — the
+    deviations take it — and the gains do not absorb it either. The same session without
+    the slip is learnt from (its χ² ≈ 1)."""
+    from core.localization.selfcal import PATH_SIGMA_M
+
+    for sigma in (0.0, PATH_SIGMA_M):
+        smooth = _offer(0.0, path_sigma_m=sigma)
+        assert smooth.solves >= 2 and smooth.rejected == 0
+        assert smooth.window_chi2 < 1.5
+        slip = _offer(0.008, path_sigma_m=sigma)
+        if sigma == 0.0:
+            assert slip.rejected >= 1
+        else:  # the frames after the slip sit ≈ half of it off the window's line
+            assert np.abs(slip._win.d).max() > 0.003
+        # the true gains are I: the slip leaves them within a quarter of the prior's 1 %
+        # (RMS; measured 0.14 % strict, 0.08 % with the path, against 0.07–0.08 % without
+        # the slip), not absorbing the motion
+        assert _rms(slip.gain - np.eye(3)) < 0.25 * 0.01
+        assert _rms(smooth.gain - np.eye(3)) < 0.1 * 0.01
+
+
+def test_a_capsule_rolling_sideways_in_step_with_the_actuator_is_not_a_gain_error():
+    """Under RRMA the capsule rolls sideways in its trough in step with the actuator's turn
+    (±1.5 mm on colon155). Its field then changes with the actuator's phase exactly as a
+    gain error's would: the strict line (the default, ``path_sigma_m=0``) teaches the
+    gains that motion (measured: 0.20 % RMS off the true identity, the line 4.6 mm low),
+    the path's deviations off the line (``PATH_SIGMA_M``) keep the gains as without the
+    roll (0.06 %) and the line on the truth (< 0.5 mm). True gains I, exact fits, 0.6 µT
+    noise, 4 s."""
+    from core.localization.selfcal import PATH_SIGMA_M
+
+    strict = _offer(0.0, seconds=4.0, wobble_m=1.5e-3)
+    path = _offer(0.0, seconds=4.0, wobble_m=1.5e-3, path_sigma_m=PATH_SIGMA_M)
+    still = _offer(0.0, seconds=4.0, path_sigma_m=PATH_SIGMA_M)
+    for sc in (strict, path, still):
+        assert sc.solves >= 6 and sc.rejected == 0
+
+    def line_error(sc):  # the line at its newest frame against the mean path there (m)
+        p0, _, t0 = sc.trajectory
+        return np.abs(p0 - np.array([-0.04 + 2e-3 * t0, 0.0, 0.09]))
+
+    assert _rms(strict.gain - np.eye(3)) > 0.15 * 0.01
+    assert line_error(strict)[2] > 2e-3
+    assert _rms(path.gain - np.eye(3)) < 1.5 * _rms(still.gain - np.eye(3))
+    assert _rms(path.gain - np.eye(3)) < 0.1 * 0.01
+    assert np.all(line_error(path) < 1e-3)
 
 
 def test_window_solves_off_the_tick_are_adopted_later_and_agree_with_inline():
@@ -337,3 +401,27 @@ def test_the_settled_frames_fade_with_the_memory():
     assert 0.3 < info_faded / info_kept < 0.6
     with pytest.raises(ValueError, match="memory_s"):
         SelfCalibration(grid_positions(), memory_s=0.0)
+
+
+def test_the_closed_loop_takes_the_path_off_the_line_and_a_plain_localizer_does_not():
+    """The system built for the simulated world (hardware.system.make_localizer) gives its
+    self-calibration the path's deviations (the capsule it drives moves in step with the
+    actuator); a Localizer built without saying so keeps the strict line (a recording of
+    a capsule that moves smoothly loses nothing)."""
+    from core.localization.selfcal import PATH_SIGMA_M, PATH_SIGMA_Z_M
+    from hardware.config import SimConfig, SystemConfig
+    from hardware.system import build_system
+
+    with build_system(SystemConfig(sim=SimConfig(tube="straight", seed=0)),
+                      runner="fast") as system:
+        sc = system.controller._track.localizer.self_calibration
+        assert sc.path_sigma_m == PATH_SIGMA_M and sc.path_sigma_z_m == PATH_SIGMA_Z_M
+        prec = sc._path_precision(np.zeros(3))
+        np.testing.assert_allclose(np.diag(prec), [PATH_SIGMA_M**-2] * 2 + [PATH_SIGMA_Z_M**-2])
+    plain = Localizer(grid_positions())
+    assert plain.self_calibration.path_sigma_m == 0.0
+    assert plain.self_calibration._path_precision(np.zeros(3)) == 0.0
+    with pytest.raises(ValueError, match="path_sigma_m"):
+        Localizer(grid_positions(), path_sigma_m=-1e-3)
+    with pytest.raises(ValueError, match="path_sigma_z_m"):
+        SelfCalibration(grid_positions(), path_sigma_z_m=math.nan)

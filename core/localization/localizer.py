@@ -140,6 +140,12 @@ class Localizer:
     selfcal_solver   : where the self-calibration's window solves run (:mod:`.offload`,
                        :func:`~core.localization.selfcal.window_solve`); default inline,
                        adopted in the frame that asked
+    path_sigma_m     : the self-calibration's 1-σ (m) of the capsule's path off each
+                       window's straight line, horizontally (vertically
+                       ``selfcal.PATH_SIGMA_Z_M``); 0 (default): the strict line, right for
+                       a capsule that moves smoothly; the closed loop, whose capsule the
+                       actuator drives in step with its turn, gives
+                       ``selfcal.PATH_SIGMA_M`` (:func:`hardware.system.make_localizer`)
     """
 
     def __init__(
@@ -174,6 +180,7 @@ class Localizer:
         search: Offload | None = None,
         selfcal_solver: Offload | None = None,
         estimate_actuator: bool = True,
+        path_sigma_m: float = 0.0,
     ):
         self.s = _check_positions(sensor_positions)
         self._inputs = SensorInputs(self.s, calibration, background)
@@ -203,6 +210,9 @@ class Localizer:
         self.axis_every = int(axis_every)
         self.session_moment = bool(session_moment)
         self.estimate_actuator = bool(estimate_actuator)
+        if not (math.isfinite(path_sigma_m) and path_sigma_m >= 0):
+            raise ValueError(f"path_sigma_m must be finite and >= 0 m, got {path_sigma_m}")
+        self.path_sigma_m = float(path_sigma_m)
         self._act_nominal: tuple | None = None  # this frame's (position, moment, frame)
         self._offset_world = np.zeros(3)  # the offset (m) in bed axes at the last frame
         self.calibration_min_s = float(calibration_min_s)
@@ -232,7 +242,8 @@ class Localizer:
         return SelfCalibration(self.s, prior_gain_sigma=self.gain_rel_sigma,
                                offset_sigma_T=(0.0 if self._inputs.background is not None
                                                else OFFSET_PRIOR_T),
-                               moment_prior=mp, estimate_actuator=self.estimate_actuator)
+                               moment_prior=mp, estimate_actuator=self.estimate_actuator,
+                               path_sigma_m=self.path_sigma_m)
 
     # ------------------------------------------------------------------
     def reset(self) -> None:

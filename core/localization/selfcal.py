@@ -33,6 +33,18 @@ fits' 2.5 mm bias to 0.35–0.6 mm, the joint problem's own Cramér–Rao bound
 (:func:`window_bound`); a window in which the actuator's field did not turn
 (``min_sweep``: DMA) is not solved, and its frames are dropped.
 
+**The path is not a line.** Under RRMA the capsule rolls sideways in its trough in step
+with the actuator (±1.5 mm on colon155), and under CRMA it slips in steps: its field then
+changes with the actuator's phase just as a gain error's would, and a strict line makes the
+gains learn the motion (measured on the closed loop, ideal sensors, no noise: a 1.6 mm bias,
+1 mm of it vertical). So each frame's position may leave the line by d_t under a Gaussian
+prior (``path_sigma_m`` horizontally, ``path_sigma_z_m`` vertically: the floor holds the
+capsule), d_t three more unknowns per frame in the reduced system. What stays unobservable
+then: a gain pattern that mimics a displacement linear in the actuator's phase within one
+window (per sensor ΔG_i = J_i D Tᵢ⁻¹, a few directions in all) is held by the gains' prior
+and by the windows at other capsule positions (J_i, T_i change along the path), not by
+the window.
+
 A sweep through two non-parallel planes (the acquisition's calibration manoeuvre)
 makes the whole 3 × 3 observable; with one plane (RRMA at a fixed pose) G is right in
 that plane and no worse than the prior elsewhere. Under DMA nothing rotates: the gains
@@ -94,6 +106,16 @@ ACTUATOR_REUSE_STD = (0.002, 1e-3, 1e-3, 1e-3)
 #: and 1.5 mm cost 3.7–4.7 mm). Each such change since the last is a new model epoch
 #: (:attr:`SelfCalibration.model_epoch`): positions from before it are not comparable
 MODEL_EPOCH_CHANGE = (0.005, 5e-4)
+#: *estimate*: 1-σ (m, per horizontal axis of the bed) of the capsule's path off the
+#: window's straight line (:class:`SelfCalibration` ``path_sigma_m``): under RRMA it rolls
+#: sideways in its trough in step with the actuator (colon155's world: ±1.5 mm, 1.5 mm RMS
+#: off a 1.5 s line), under CRMA it slips in steps; range 0.5–3 mm (0: the strict line)
+PATH_SIGMA_M = 1.5e-3
+#: *estimate*: the same vertically (``path_sigma_z_m``): the capsule lies on the tube's floor,
+#: pressed by its weight and the magnet's pull; rolling 1.5 mm up the side of a trough of
+#: ≈ 8–10 mm radius lifts it by y²/2R ≈ 0.1–0.15 mm, the wall's give under the load varies by
+#: ≈ 0.1–0.3 mm; range 0.1–1 mm
+PATH_SIGMA_Z_M = 4e-4
 #: the file format's version (a load refuses another; version 2 has no actuator model)
 _VERSION = 3
 
@@ -125,11 +147,12 @@ class _Window:
     basis: np.ndarray  # (T, n, 3, 5): the actuator field = basis[…, :4]·(s, δ) + basis[…, 4]
     w: np.ndarray
     m: np.ndarray
+    d: np.ndarray  # (T, 3) m: each frame's position off the window's line (path_sigma_m)
 
 
 def _empty_window(n: int) -> _Window:
     return _Window(np.zeros(0), np.zeros((0, n, 3)), np.zeros((0, n, 3, _NB)),
-                   np.zeros((0, n)), np.zeros((0, 3)))
+                   np.zeros((0, n)), np.zeros((0, 3)), np.zeros((0, 3)))
 
 
 class SelfCalibration:
@@ -165,6 +188,10 @@ class SelfCalibration:
                        gains drift and the arm turns; over RRMA on colon155 (seeds 0–19,
                        5151–5155, and 5151–5155 with the magnet 1.5 % and 2.3 mm off) 20 s
                        gave 2.68 / 2.66 / 2.53 mm/s against 2.66 / 2.65 / 2.45 without
+    path_sigma_m, path_sigma_z_m : 1-σ (m) of each frame's position off the window's line,
+                       horizontally and vertically (module doc); path_sigma_m 0 (the
+                       default) or path_sigma_z_m 0: the strict line; the closed loop
+                       uses ``PATH_SIGMA_M``
     max_path_dev_m, max_speed_m_s : nor is one whose per-frame fits stray from their
                        straight line by more than this RMS (m), or whose joint solution
                        moves faster than this (m/s) (*estimates*: 10 mm, above the
@@ -182,7 +209,8 @@ class SelfCalibration:
                  max_speed_m_s: float = 10e-3, solver: Offload | None = None,
                  min_excitation: float | None = None, estimate_actuator: bool = False,
                  actuator_prior: tuple[np.ndarray, np.ndarray] | None = None,
-                 memory_s: float = 20.0):
+                 memory_s: float = 20.0, path_sigma_m: float = 0.0,
+                 path_sigma_z_m: float = PATH_SIGMA_Z_M):
         s = np.asarray(sensor_positions, dtype=float)
         if s.ndim != 2 or s.shape[1] != 3 or len(s) < 1:
             raise ValueError(f"sensor_positions must have shape (n, 3), got {s.shape}")
@@ -217,6 +245,17 @@ class SelfCalibration:
         if not memory_s > 0:
             raise ValueError(f"memory_s must be > 0 s (inf: no forgetting), got {memory_s}")
         self.memory_s = float(memory_s)
+        if not (path_sigma_m >= 0 and math.isfinite(path_sigma_m)):
+            raise ValueError(f"path_sigma_m must be finite and >= 0 m (0: a strict line), "
+                             f"got {path_sigma_m}")
+        self.path_sigma_m = float(path_sigma_m)
+        if not (path_sigma_z_m >= 0 and math.isfinite(path_sigma_z_m)):
+            raise ValueError(f"path_sigma_z_m must be finite and >= 0 m, got {path_sigma_z_m}")
+        self.path_sigma_z_m = float(path_sigma_z_m)
+        #: the deviations' prior precision per world axis (1/m²; 0: the strict line)
+        self._path_prec: float | np.ndarray = 0.0
+        if path_sigma_m > 0 and path_sigma_z_m > 0:
+            self._path_prec = np.array([path_sigma_m, path_sigma_m, path_sigma_z_m]) ** -2.0
         self._a0, self._alam0 = self._actuator_prior(actuator_prior)
         if not self.estimate_actuator:  # the actuator field given is taken as exact
             self._a0 = np.array([1.0, 0.0, 0.0, 0.0])
@@ -352,7 +391,8 @@ class SelfCalibration:
         self._win = _Window(np.append(win.t, t), np.concatenate([win.y, yy[None]]),
                             np.concatenate([win.basis, bb[None]]),
                             np.concatenate([win.w, ww[None]]),
-                            np.concatenate([win.m, (m_fit / np.linalg.norm(m_fit))[None]]))
+                            np.concatenate([win.m, (m_fit / np.linalg.norm(m_fit))[None]]),
+                            np.concatenate([win.d, np.zeros((1, 3))]))
         self._p_fit.append(np.asarray(p_fit, dtype=float))
         self._mu_fit.append(float(np.linalg.norm(m_fit)))
         self._since += self.every
@@ -438,9 +478,20 @@ class SelfCalibration:
         mu = float(np.median(self._mu_fit)) if self._mu is None else self._mu
         args = (self.s, win.t - tn, win.y, self.actuator_field(win.basis), win.w, win.m, mu,
                 p0, v, self._G,
-                self._lmean, self._lam, self.moment_prior, self.min_excitation, self._P)
+                self._lmean, self._lam, self.moment_prior, self.min_excitation, self._P,
+                win.d, self._path_precision(v))
         if self.solver.submit(self.frames, *args):
             self._solving = _Solving(self._generation, len(win.t), tn, p0, v, mu)
+
+    def _path_precision(self, v: np.ndarray):
+        """The deviations' prior precision (3, 3) 1/m² (world axes) for a window moving at
+        ``v`` (m/s): horizontally 1/path_sigma_m², vertically 1/path_sigma_z_m²; 0: the
+        strict line. (Sideways only, along v strict, was tried: on colon155 the capsule's
+        stick-slip along its path matters as much as its roll, 1.58 against 0.85 mm.)"""
+        if not (self.path_sigma_m > 0 and self.path_sigma_z_m > 0):
+            return 0.0
+        return np.diag(np.array([self.path_sigma_m, self.path_sigma_m, self.path_sigma_z_m])
+                       ** -2.0)
 
     def _adopt_due(self) -> bool:
         """A delivered window solve: its step taken, the window's old frames marginalized;
@@ -454,7 +505,7 @@ class SelfCalibration:
         asked, self._solving = self._solving, None
         if found.value is None or asked is None or asked.generation != self._generation:
             return False
-        dp, dv, dmu, u, g_new, post, var_mu, chi2 = found.value
+        dp, dv, dmu, u, dev, g_new, post, var_mu, chi2 = found.value
         self.window_chi2 = chi2
         self.path_speed_m_s = float(np.linalg.norm(asked.v + dv))
         recent = self._chi2_recent
@@ -470,6 +521,7 @@ class SelfCalibration:
         self._traj = (asked.p0 + dp, asked.v + dv, asked.tn)
         self._mu = asked.mu + dmu
         self._win.m[:asked.frames] = u  # (frames stored since keep their directions)
+        self._win.d[:asked.frames] = dev
         self._G = g_new
         self._P = post
         self.solves += 1
@@ -490,7 +542,7 @@ class SelfCalibration:
             self._drop(~old)
             return
         p0, v, t0 = self._traj
-        pos = p0 + v * (win.t[old] - t0)[:, None]
+        pos = p0 + v * (win.t[old] - t0)[:, None] + win.d[old]
         b, _, _ = dipole_fields(self.s, pos, self._mu * win.m[old])
         # the field is fixed at an estimate whose error (≈ settled_std_m) moves it by ≈ 3σ/r
         d = self.s[None] - pos[:, None]
@@ -558,7 +610,7 @@ class SelfCalibration:
         """Keep only the window's frames ``keep`` (mask)."""
         win = self._win
         self._win = _Window(win.t[keep], win.y[keep], win.basis[keep], win.w[keep],
-                            win.m[keep])
+                            win.m[keep], win.d[keep])
         self._p_fit = [p for p, k in zip(self._p_fit, keep, strict=True) if k]
         self._mu_fit = [m for m, k in zip(self._mu_fit, keep, strict=True) if k]
 
@@ -753,28 +805,33 @@ def actuator_profile_cost(q, y, r0, lam0, a, a0, alam0) -> float:
 
 
 def window_solve(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, mu_prior=None,
-                 min_excitation=0.0, prior_cov=None):
+                 min_excitation=0.0, prior_cov=None, dev=None, dev_prec=0.0):
     """One Gauss–Newton iteration of the window's joint problem and the stepped model's
-    reduced χ²: (δp₀, δv, δμ, the new unit directions û (T, 3), the new rows G (n, 3, k),
-    their posterior covariance, var(μ), χ²). A pure function of its arguments (those of
-    :func:`window_step`): it runs where the solver puts it (:mod:`.offload`)."""
-    dp, dv, dmu, du, dg, post, var_mu = window_step(s, tt, y, ba, w, u, mu, p0, v, gain,
-                                                    lmean, lam, mu_prior, min_excitation,
-                                                    prior_cov)
+    reduced χ²: (δp₀, δv, δμ, the new unit directions û (T, 3), the new deviations off the
+    line (T, 3) m, the new rows G (n, 3, k), their posterior covariance, var(μ), χ²). A
+    pure function of its arguments (those of :func:`window_step`): it runs where the
+    solver puts it (:mod:`.offload`)."""
+    dp, dv, dmu, du, dd, dg, post, var_mu = window_step(
+        s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, mu_prior, min_excitation,
+        prior_cov, dev, dev_prec)
     un = u + du
     un = un / np.linalg.norm(un, axis=1)[:, None]
     g_new = gain + dg
-    chi2 = window_chi2(s, tt, y, ba, w, un, mu + dmu, p0 + dp, v + dv, g_new)
-    return dp, dv, dmu, un, g_new, post, var_mu, chi2
+    dev_new = dd if dev is None else np.asarray(dev, float) + dd
+    chi2 = window_chi2(s, tt, y, ba, w, un, mu + dmu, p0 + dp, v + dv, g_new, dev_new)
+    return dp, dv, dmu, un, dev_new, g_new, post, var_mu, chi2
 
 
-def window_chi2(s, tt, y, ba, w, u, mu, p0, v, gain) -> float:
-    """Reduced χ² (per used reading) of the window under the model: a line p₀ + v·t, the
-    moments μ·û_t, the rows [G | c] ``gain``; arguments as :func:`window_step`. ≈ 1 when
-    the model explains the window to its noise (the gains' own fit takes < 25 % of the
-    degrees of freedom for T ≥ 4 frames of 80 sensors), ≫ 1 when the capsule did not
-    move on one smooth line."""
-    b, _, _ = dipole_fields(s, p0 + tt[:, None] * v, mu * u)
+def window_chi2(s, tt, y, ba, w, u, mu, p0, v, gain, dev=None) -> float:
+    """Reduced χ² (per used reading) of the window under the model: a line p₀ + v·t (plus
+    each frame's deviation ``dev`` (T, 3) m off it, if given), the moments μ·û_t, the rows
+    [G | c] ``gain``; arguments as :func:`window_step`. ≈ 1 when the model explains the
+    window to its noise (the gains' own fit takes < 25 % of the degrees of freedom for
+    T ≥ 4 frames of 80 sensors), ≫ 1 when the capsule did not move on one smooth line."""
+    pos = p0 + tt[:, None] * v
+    if dev is not None:
+        pos = pos + dev
+    b, _, _ = dipole_fields(s, pos, mu * u)
     z = _regressors(ba + b, gain.shape[2])
     e = y - (gain[None] @ z[..., None])[..., 0]
     used = w > 0
@@ -805,7 +862,7 @@ def _tangents(u: np.ndarray) -> np.ndarray:
 
 
 def window_step(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, mu_prior=None,
-                min_excitation=0.0, prior_cov=None):
+                min_excitation=0.0, prior_cov=None, dev=None, dev_prec=0.0):
     """One Gauss–Newton iteration of the window's joint problem (module doc), all SI.
 
     s (n, 3) sensors; tt (T,) frame times relative to p₀'s; y, ba (T, n, 3) readings and
@@ -813,8 +870,15 @@ def window_step(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, mu_prior=None,
     magnitude (A·m²); p₀, v (3,) the line; gain (n, 3, k) the rows [G | c] now; what is
     known without the window about them, as a quadratic ½ gᵀΛg − gᵀ(Λ·mean) per row:
     lmean (n, 3, k), lam (n, k, k); mu_prior (mean, 1-σ) A·m² or None. Returns (δp₀, δv,
-    δμ, δu (T, 3) in the tangent planes, δG (n, 3, k), posterior covariance of a row
-    (n, k, k), var(μ) (A·m²)²). Written with batched matrix products (BLAS), not einsum.
+    δμ, δu (T, 3) in the tangent planes, δd (T, 3) m, δG (n, 3, k), posterior covariance
+    of a row (n, k, k), var(μ) (A·m²)²). Written with batched matrix products (BLAS), not
+    einsum.
+
+    ``dev_prec`` > 0 (1/m²): each frame's position may leave the line by d_t (3,) m (now
+    ``dev`` (T, 3), zeros if None), with the prior ½·dev_prec·|d_t|² (an isotropic
+    Gaussian of 1-σ dev_prec^-½): the path the capsule really takes about its mean line
+    (under RRMA it rolls sideways in its trough in step with the actuator, ±1–2 mm) is
+    then not a field error for the gains to absorb. 0: the strict line (δd = 0).
 
     ``min_excitation`` > 0: per sensor, the directions of the field along which the
     actuator's field over the window has less than this fraction of its energy (the
@@ -825,9 +889,11 @@ def window_step(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, mu_prior=None,
     pin = None
     if min_excitation > 0.0:
         pin = excitation_pin(ba, w, gain.shape[2], min_excitation)
-    sy = _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, pin)
+    nt = len(tt)
+    dev = np.zeros((nt, 3)) if dev is None else np.asarray(dev, dtype=float)
+    sy = _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, pin, dev, dev_prec)
     hmat, rhs, al, be, tb, c, ztn, post = sy
-    nt, nc, nf = len(tt), al.shape[3], be.shape[3]
+    nc, nf = al.shape[3], be.shape[3]
     if mu_prior is not None:
         hmat[6, 6] += mu_prior[1] ** -2.0
         rhs[6] += (mu_prior[0] - mu) * mu_prior[1] ** -2.0
@@ -842,7 +908,9 @@ def window_step(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, mu_prior=None,
     if pin is not None and prior_cov is not None:
         proj = pin[1]  # (n, k, k) projector on the held directions
         post = post + proj @ prior_cov @ proj
-    return dc[:3], dc[3:6], float(dc[6]), (tb @ df[:, :, None])[..., 0], dg, post, var_mu
+    dd = df[:, 2:5] if nf == 5 else np.zeros((nt, 3))
+    return (dc[:3], dc[3:6], float(dc[6]), (tb @ df[:, :2, None])[..., 0], dd, dg, post,
+            var_mu)
 
 
 def excitation_pin(ba, w, k: int, min_excitation: float):
@@ -865,22 +933,30 @@ def excitation_pin(ba, w, k: int, min_excitation: float):
     return pin, proj
 
 
-def window_bound(s, tt, ba, w, u, mu, p0, v, gain, lam) -> np.ndarray:
+def window_bound(s, tt, ba, w, u, mu, p0, v, gain, lam, dev_prec=0.0) -> np.ndarray:
     """Cramér–Rao bound of the window's joint problem at the truth (a line, one |m|, a
-    moment direction per frame, every sensor's gain with prior precision ``lam``):
+    moment direction per frame, every sensor's gain with prior precision ``lam``; with
+    ``dev_prec`` > 0 each frame's deviation off the line too, under its prior):
     the covariance (7, 7) of (p₀ (m), v (m/s), μ (A·m²)), p₀ at the newest frame. Same
     arguments as :func:`window_step` (the readings do not enter)."""
-    y = np.zeros((len(tt), len(s), 3))
-    hmat = _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, gain @ lam, lam)[0]
+    nt = len(tt)
+    y = np.zeros((nt, len(s), 3))
+    hmat = _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, gain @ lam, lam, None,
+                          np.zeros((nt, 3)), dev_prec)[0]
     return np.linalg.inv(hmat)[:7, :7]
 
 
-def _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, pin=None):
-    """The window's normal equations over (p₀, v, μ, tangents of û_t) with every G
+def _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, pin=None, dev=None,
+                   dev_prec=0.0):
+    """The window's normal equations over (p₀, v, μ, per frame the tangents of û_t and,
+    with ``dev_prec`` > 0, the deviation d_t off the line under its prior) with every G
     eliminated, and what the step needs to recover δG: (h, rhs, ∂pred/∂common,
     ∂pred/∂own, tangent bases, P b_g, Z̃ per sensor, P)."""
     k = gain.shape[2]
-    b, jp, jm = dipole_fields(s, p0 + tt[:, None] * v, mu * u)
+    pos = p0 + tt[:, None] * v
+    if dev is not None:
+        pos = pos + dev
+    b, jp, jm = dipole_fields(s, pos, mu * u)
     z = _regressors(ba + b, k)  # (T, n, k)
     e = y - (gain[None] @ z[..., None])[..., 0]
     g3 = gain[None, :, :, :3]
@@ -888,6 +964,8 @@ def _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, pin=None):
     tb = _tangents(u)  # (T, 3, 2)
     be = (gb @ tb[:, None]) * mu  # ∂pred/∂(tangent of û_t) (T, n, 3, 2)
     gj = g3 @ jp
+    if np.any(np.asarray(dev_prec) != 0.0):  # ∂pred/∂d_t = ∂pred/∂p (T, n, 3, 3)
+        be = np.concatenate([be, gj], axis=3)
     gmu = (gb @ u[:, None, :, None])  # ∂pred/∂μ (T, n, 3, 1)
     al = np.concatenate([gj, gj * tt[:, None, None, None], gmu], axis=3)  # (p₀, v, μ)
     zt = z * w[..., None]
@@ -901,7 +979,24 @@ def _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, pin=None):
     sm = ztn @ post @ ztn.transpose(0, 2, 1)  # Sᵢ = Z̃ᵢ Pᵢ Z̃ᵢᵀ (n, T, T)
     q = (ztn[:, None, :, :] @ c[:, :, :, None])[..., 0]  # (n, 3, T): Z̃ᵢ Pᵢ b_g,ir
     hmat, rhs = _reduced_system(al, be, w, e, sm, q.transpose(2, 0, 1))
+    if np.any(np.asarray(dev_prec) != 0.0):  # the prior ½·d_tᵀ·P·d_t per frame
+        nt, nc, nf = len(tt), al.shape[3], be.shape[3]
+        idx = (nc + nf * np.arange(nt)[:, None] + np.arange(2, 5)[None, :]).reshape(-1)
+        prec = _precision3(dev_prec)
+        d0 = np.zeros((nt, 3)) if dev is None else np.asarray(dev, float)
+        for t in range(nt):
+            sl = idx[3 * t:3 * t + 3]
+            hmat[np.ix_(sl, sl)] += prec
+            rhs[sl] -= prec @ d0[t]
     return hmat, rhs, al, be, tb, c, ztn, post
+
+
+def _precision3(dev_prec) -> np.ndarray:
+    """(3, 3) 1/m²: a deviation prior's precision given as a scalar, per axis (3,) or whole."""
+    a = np.asarray(dev_prec, dtype=float)
+    if a.ndim == 2:
+        return a
+    return np.diag(np.broadcast_to(a, (3,)).astype(float))
 
 
 def _reduced_system(al, be, w, e, sm, q):
