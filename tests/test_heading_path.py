@@ -310,3 +310,62 @@ def test_a_held_axis_gives_way_to_the_path_only_after_heading_path_window():
         k += 1
     assert seen_path == pytest.approx(CFG.heading_path_window, abs=1e-3)
     assert h.status == "path" and float(h.value @ d) > math.cos(math.radians(2.0))
+
+
+def _arc(radius: float, s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(point m, unit tangent) at arc length ``s`` (m) of a circle of ``radius`` in the bed's
+    plane, starting at the origin heading +x and turning left."""
+    a = s / radius
+    return (np.array([radius * math.sin(a), radius * (1.0 - math.cos(a)), 0.0]),
+            np.array([math.cos(a), math.sin(a), 0.0]))
+
+
+def test_the_paths_direction_on_a_bend_is_its_tangent_where_the_capsule_is_not_the_chord():
+    """On a bend of 40 mm radius the 24 mm arc behind the capsule has a chord that lags the
+    tangent by L/2R ≈ 17°; the parabola's end derivative gives the tangent (< 1°, points
+    2 mm apart as kept)."""
+    from core.controller.observables import _end_tangent
+
+    radius = 0.04
+    pts = np.array([_arc(radius, s)[0] for s in np.arange(0.0, 0.0251, 0.002)])
+    tangent = _arc(radius, 0.024)[1]  # (at the last point)
+    chord = (pts[-1] - pts[0]) / np.linalg.norm(pts[-1] - pts[0])
+    lag = math.degrees(math.acos(float(chord @ tangent)))
+    assert lag == pytest.approx(math.degrees(0.5 * (pts.shape[0] - 1) * 0.002 / radius), rel=0.02)
+    got = _end_tangent(pts, chord)
+    assert math.degrees(math.acos(min(1.0, float(got @ tangent)))) < 1.0
+    # a straight path: its own direction; too few points: the chord
+    line = np.outer(np.arange(6) * 0.002, _dir(20.0, 3.0))
+    np.testing.assert_allclose(_end_tangent(line, _dir(20.0, 3.0)), _dir(20.0, 3.0), atol=1e-9)
+    assert _end_tangent(pts[:3], chord) is chord
+
+
+@pytest.mark.parametrize("speed", [0.005, 0.02])
+def test_a_capsule_running_through_a_bend_keeps_the_heading_on_the_tangent(speed):
+    """A capsule at 20 mm/s through a 40 mm bend (the tangent turns at 29°/s, past the
+    heading's 20°/s rate limit and with its 0.5 s low-pass 14° behind): the heading's rate
+    limit and low-pass scale with the speed (``heading_min_bend_radius``,
+    ``heading_tau_length``) and it stays within 10° of the tangent (measured 8.0°: the
+    low-passes' 3 mm of travel and the path's 2 mm spacing behind, (3 + 1) mm / R); with
+    them off (a time-only filter) it lags by more than 20° (measured 30.5°). At 5 mm/s
+    both keep it within 10° (6.4°). The axis estimates are the exact tangent; the track
+    velocity as the tracker reports it."""
+    radius = 0.04
+    cfgs = {"scaled": CFG,
+            "time only": ControllerConfig(heading_min_bend_radius=1e9, heading_tau_length=1e9)}
+    worst = {}
+    for name, cfg in cfgs.items():
+        h = Heading(ControllerConfig(**{**cfg.__dict__, "initial_heading": (1.0, 0.0, 0.0)}))
+        errs = []
+        for k in range(int(0.06 / (speed * cfg.period))):  # 60 mm of the bend (86°)
+            t = k * cfg.period
+            p, tan = _arc(radius, speed * t)
+            e = _est(t, p, tan)
+            e.info["track_velocity_m_s"] = speed * tan
+            h.update(e)
+            if speed * t > 0.03:  # (after the path is known and the filter settled)
+                errs.append(math.degrees(math.acos(min(1.0, float(h.value @ tan)))))
+        worst[name] = max(errs)
+    assert worst["scaled"] < 10.0, worst
+    if speed > 0.01:
+        assert worst["time only"] > 20.0, worst

@@ -25,6 +25,14 @@ class ControllerConfig:
     # heading ω̂_dc
     heading_tau: float = 0.5  # s, low-pass time constant (*estimate*)
     heading_max_rate: float = math.radians(20.0)  # rad/s (*estimate*)
+    #: m, the tightest bend the heading must follow at speed: its rate limit is at least
+    #: speed / this and its low-pass at most ``heading_tau_length`` / speed, so that a
+    #: capsule running fast through a bend does not leave the heading behind (*estimate*:
+    #: the long intestine's bends ≥ 35 mm radius, hardware.sim.tubes; range 20–100 mm)
+    heading_min_bend_radius: float = 0.03
+    #: m of travel, the heading's and the explored path's low-pass at speed (*estimate*:
+    #: 3 mm = heading_tau × 6 mm/s, the paper's creeping speed ×2; range 1–10 mm)
+    heading_tau_length: float = 0.003
     heading_max_axis_std: float = math.radians(20.0)  # rad; axis estimates less sure: unused
     initial_heading: tuple[float, float, float] = (1.0, 0.0, 0.0)  # bed's long axis (+x)
     # the heading against the explored path (observables.Heading, PathMemory): its

@@ -39,16 +39,20 @@ class PathMemory:
         """(k, 3) m, the explored path, oldest first."""
         return self._pts[: self._n].copy()
 
-    def add(self, p: np.ndarray) -> None:
-        """The track's position ``p`` (3,) m, low-passed by ``path_tau`` (the capsule's
-        wobble in a loose lumen and the fits' noise are not the path): a new point if it
-        is ``path_step`` beyond every point kept and nearest to the frontier (the newest
-        three)."""
+    def add(self, p: np.ndarray, speed: float = 0.0) -> None:
+        """The track's position ``p`` (3,) m, low-passed by ``path_tau`` — at most
+        ``heading_tau_length`` / ``speed`` (m/s) (the capsule's wobble in a loose lumen and
+        the fits' noise are not the path; a fast capsule's low-pass would lag it by
+        speed × path_tau on its bends): a new point if it is ``path_step`` beyond every
+        point kept and nearest to the frontier (the newest three)."""
         cfg = self.config
         if self._lp is None:
             self._lp = np.array(p, dtype=float)
         else:
-            self._lp += min(1.0, cfg.period / cfg.path_tau) * (p - self._lp)
+            tau = cfg.path_tau
+            if speed * tau > cfg.heading_tau_length:
+                tau = cfg.heading_tau_length / speed
+            self._lp += min(1.0, cfg.period / tau) * (p - self._lp)
         p = self._lp
         n = self._n
         if n == 0:
@@ -94,7 +98,9 @@ class PathMemory:
         far = np.nonzero(d2 >= cfg.heading_path_window**2)[0]
         k = int(far[-1]) if len(far) else int(np.argmax(d2))
         length = math.sqrt(float(d2[k]))
-        out = None if length < cfg.heading_path_min else (c[k] / length, length)
+        out = None
+        if length >= cfg.heading_path_min:
+            out = (_end_tangent(pts[k:j + 1], c[k] / length), length)
         self._dir_cache = (key, out)
         return out
 
@@ -103,6 +109,32 @@ class PathMemory:
         q = self._pts[self._n - 1]
         dx, dy, dz = float(p[0] - q[0]), float(p[1] - q[1]), float(p[2] - q[2])
         return dx * dx + dy * dy + dz * dz < self.config.path_step**2
+
+
+def _end_tangent(pts: np.ndarray, chord: np.ndarray) -> np.ndarray:
+    """The path's unit direction at the last of ``pts`` (k, 3) m: its azimuth the
+    derivative at the end of a parabola in arc length fitted to the points' horizontal
+    positions (least squares), not their chord's — the chord of L on a bend of radius R
+    lags the tangent there by L/2R (12° for 25 mm on 60 mm) — its elevation the chord's
+    (the parabola's end slope is 3–4× noisier, and the heading's elevation is fused with
+    it: ``heading_path_slope_std``). ``chord`` (unit) for fewer than 4 points, a chord
+    within 1° of vertical, or when the fit turns more than the chord's own lag could (a
+    kink of noise, > 45° from it)."""
+    h = math.hypot(float(chord[0]), float(chord[1]))
+    if len(pts) < 4 or h < math.sin(math.radians(1.0)):
+        return chord
+    d = np.diff(pts, axis=0)
+    sl = np.concatenate([[0.0], np.cumsum(np.sqrt(np.einsum("ij,ij->i", d, d)))])
+    sl = sl - sl[-1]  # 0 at the end
+    x = np.column_stack([np.ones_like(sl), sl, sl * sl])
+    t = np.linalg.lstsq(x, pts[:, :2], rcond=None)[0][1]  # d(x, y)/ds at s = 0
+    n = math.hypot(float(t[0]), float(t[1]))
+    if not n > 0:
+        return chord
+    tx, ty = float(t[0]) / n, float(t[1]) / n
+    if (tx * float(chord[0]) + ty * float(chord[1])) / h < math.cos(math.radians(45.0)):
+        return chord
+    return np.array([tx * h, ty * h, float(chord[2])])
 
 
 def _elevation(v: np.ndarray) -> float:
@@ -139,6 +171,16 @@ class Heading:
       ``tumble_pause_s`` in a row, :attr:`tumble` says so (the controller pauses, and the
       operator is told).
 
+    * **at speed** — the low-pass (``heading_tau``) and the rate limit
+      (``heading_max_rate``) are the creeping capsule's; a capsule running at speed v
+      through a bend of radius R turns its tangent at v/R (29°/s at 20 mm/s on the long
+      intestine's 40 mm bends: past the 20°/s limit, the 0.5 s low-pass 14° behind), so
+      the rate limit is at least v / ``heading_min_bend_radius`` and the low-pass at most
+      ``heading_tau_length`` of travel (v from the track's velocity low-passed as a
+      vector: a capsule rolling to and fro is not fast); the explored path's low-pass
+      likewise, and its direction is the parabola's end tangent, not the chord's (which
+      lags by L/2R).
+
     ``status``: ``"assumed"`` until the axis has been observed (it needs the capsule to
     rotate or to move: under DMA at rest it is not), then ``"observed"`` while it is and
     ``"held"`` while it is not (the last observation is kept); ``"path"`` while it is not
@@ -168,6 +210,10 @@ class Heading:
         #: the gate's direction while there is no explored path: the heading at Start
         self._start_heading: np.ndarray | None = self.value.copy()
         self._epoch: int | None = None  # the localizer's model epoch the path was made in
+        #: m/s, the track's velocity low-passed over ``heading_tau`` as a vector (a
+        #: capsule rolling to and fro in its trough is not fast), and its norm
+        self._v = np.zeros(3)
+        self.speed = 0.0
         self._observed_at: np.ndarray | None = None  # m, where the axis was last observed
 
     def restart(self, gate: bool = True) -> None:
@@ -201,8 +247,14 @@ class Heading:
                 if self._start_heading is not None:
                     self._start_heading = self.value.copy()
             self._epoch = epoch
+        v = info.get("track_velocity_m_s")
+        if v is not None and finite:
+            v = np.asarray(v, float)
+            if np.all(np.isfinite(v)):
+                self._v += min(1.0, dt / cfg.heading_tau) * (v - self._v)
+                self.speed = float(np.sqrt(self._v @ self._v))
         if finite:
-            self.path.add(p)
+            self.path.add(p, self.speed)
         axis_std = float(info.get("axis_std_rad", 0.0))
         observed = est.axis is not None and info.get("axis_source", "normal") in self.OBSERVED
         ref = self.path.direction() if finite else None
@@ -210,8 +262,8 @@ class Heading:
             if ref is not None and self._path_takes_over(p, ref[0]):
                 # no axis for a while, but a path: the capsule's moving direction is the
                 # path's
-                self.value = rotate_towards(self.value, ref[0], cfg.heading_max_rate * dt,
-                                            min(1.0, dt / cfg.heading_tau))
+                self.value = rotate_towards(self.value, ref[0], self._max_step(),
+                                            self._frac())
                 self.status = "path"
             elif self.status in ("observed", "path"):
                 self.status = "held"
@@ -241,9 +293,23 @@ class Heading:
         if self.status == "assumed":  # the first observation replaces the assumption
             self.value = a
         else:
-            self.value = rotate_towards(self.value, a, cfg.heading_max_rate * dt,
-                                        min(1.0, dt / cfg.heading_tau))
+            self.value = rotate_towards(self.value, a, self._max_step(), self._frac())
         self.status = "observed"
+
+    def _max_step(self) -> float:
+        """rad a tick: ``heading_max_rate``, or at speed the turn of the tightest bend
+        (speed / ``heading_min_bend_radius``)."""
+        cfg = self.config
+        return max(cfg.heading_max_rate, self.speed / cfg.heading_min_bend_radius) * cfg.period
+
+    def _frac(self) -> float:
+        """The low-pass's fraction a tick: over ``heading_tau``, at speed over
+        ``heading_tau_length`` of travel."""
+        cfg = self.config
+        tau = cfg.heading_tau
+        if self.speed * tau > cfg.heading_tau_length:
+            tau = cfg.heading_tau_length / self.speed
+        return min(1.0, cfg.period / tau)
 
     def _path_takes_over(self, p: np.ndarray, path_dir: np.ndarray) -> bool:
         """Whether the path's direction replaces a heading no axis supports now: before
