@@ -6,6 +6,7 @@ without a turning field (DMA); persistence per array."""
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -425,3 +426,36 @@ def test_the_closed_loop_takes_the_path_off_the_line_and_a_plain_localizer_does_
         Localizer(grid_positions(), path_sigma_m=-1e-3)
     with pytest.raises(ValueError, match="path_sigma_z_m"):
         SelfCalibration(grid_positions(), path_sigma_z_m=math.nan)
+
+
+def test_the_window_solve_is_the_same_on_one_blas_thread_and_on_many():
+    """The reduced system with the path's deviations has 7 + 5·T unknowns (112 for 21
+    frames), where OpenBLAS factors on its threads and rounds otherwise than on one; the
+    step is solved on one thread, so a session gives the same numbers in a process whose
+    BLAS has one thread (a Dask worker) and in one with several (the study's serial
+    executor; tests/test_study.py compares the two on closed-loop runs)."""
+    from threadpoolctl import ThreadpoolController
+
+    from core.localization.selfcal import window_step
+
+    rng = np.random.default_rng(9)
+    s = grid_positions()
+    n, nt = len(s), 21
+    tt = np.linspace(-2.0, 0.0, nt)
+    u = rng.standard_normal((nt, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    ba = np.stack([dipole_field(s, [0.0, 0.0, 0.25], [40.0, 30.0 * t, 50.0]) for t in tt])
+    gain = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+    y = ba + 1e-6 * rng.standard_normal((nt, n, 3))
+    w = np.full((nt, n), 1e12)
+    lam = np.broadcast_to(np.eye(3) * 1e4, (n, 3, 3)).copy()
+    args = (s, tt, y, ba, w, u, 0.93, np.array([0.0, 0.0, 0.09]), np.array([2e-3, 0, 0]),
+            gain, gain @ lam, lam)
+    kw = {"dev": 1e-4 * rng.standard_normal((nt, 3)), "dev_prec": 1.5e-3**-2}
+    ctl = ThreadpoolController()
+    out = {}
+    for threads in (1, max(2, os.cpu_count() or 1)):
+        with ctl.limit(limits=threads, user_api="blas"):
+            out[threads] = window_step(*args, **kw)
+    for a, b in zip(*out.values(), strict=True):
+        assert np.array_equal(np.asarray(a), np.asarray(b))

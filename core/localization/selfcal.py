@@ -74,6 +74,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from core.localization.offload import InlineWorker, Offload
 from core.magnetics import dipole_jacobians_at
@@ -118,6 +119,23 @@ PATH_SIGMA_M = 1.5e-3
 PATH_SIGMA_Z_M = 4e-4
 #: the file format's version (a load refuses another; version 2 has no actuator model)
 _VERSION = 3
+
+
+_BLAS: ThreadpoolController | None = None  # (made on first use: it scans the libraries)
+
+
+def one_blas_thread():
+    """A context in which BLAS / LAPACK run on one thread. The window's reduced system has
+    7 + 5·T unknowns (82 for T = 15, 112 for 21): past ≈ 64 OpenBLAS factors it on its
+    threads, and rounds otherwise than on one — the same session then gave other numbers
+    in a process whose BLAS has one thread (a Dask worker) than in one with two (measured:
+    the gains' sum differed in the 14th digit at the first solve, a closed-loop run's
+    travel by 1 µm in 6 s). On one thread the solve is the same everywhere (≈ 0.02 ms to
+    switch)."""
+    global _BLAS
+    if _BLAS is None:
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api="blas")
 
 
 def selfcal_path(config_path) -> Path:
@@ -900,7 +918,8 @@ def window_step(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, mu_prior=None,
     hmat[np.diag_indices_from(hmat)] *= 1.0 + 1e-6
     unit = np.zeros(len(rhs))
     unit[6] = 1.0
-    sol = np.linalg.solve(hmat, np.column_stack([rhs, unit]))
+    with one_blas_thread():
+        sol = np.linalg.solve(hmat, np.column_stack([rhs, unit]))
     dx, var_mu = sol[:, 0], float(sol[6, 1])
     dc, df = dx[:nc], dx[nc:].reshape(nt, nf)
     d = al @ dc + (be @ df[:, None, :, None])[..., 0]  # (T, n, 3)
@@ -943,7 +962,8 @@ def window_bound(s, tt, ba, w, u, mu, p0, v, gain, lam, dev_prec=0.0) -> np.ndar
     y = np.zeros((nt, len(s), 3))
     hmat = _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, gain @ lam, lam, None,
                           np.zeros((nt, 3)), dev_prec)[0]
-    return np.linalg.inv(hmat)[:7, :7]
+    with one_blas_thread():
+        return np.linalg.inv(hmat)[:7, :7]
 
 
 def _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, pin=None, dev=None,
