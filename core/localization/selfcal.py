@@ -25,8 +25,9 @@ linearly and independently per sensor, so they are eliminated in closed form (a 
 complement with k × k blocks; each frame's readings are a Kronecker product of the
 identity and the field, so the reduced system over the 7 + 2T capsule unknowns is built
 from T × T matrices per sensor, with batched BLAS products): one iteration costs
-≈ 2–5 ms for T = 15 and runs every ``solve_every`` frames, consecutive windows acting as
-further iterations. Frames leaving the window join a per-sensor regression with their
+≈ 2–6 ms for T = 15 (7–14 ms with the path's deviations below: 5 unknowns a frame, not
+2) and runs every ``solve_every`` frames, consecutive windows acting as further
+iterations. Frames leaving the window join a per-sensor regression with their
 field fixed at the estimate (its error, ``settled_std_m``, counted as noise). A batch
 check (11 cm, RRMA, 1 µT, 1 % gains, 0.5° misalignment, 2 s) brings the uncalibrated
 fits' 2.5 mm bias to 0.35–0.6 mm, the joint problem's own Cramér–Rao bound
