@@ -284,21 +284,9 @@ def test_operator_session_in_the_browser(session, browser):
     # reset after the E-stop
     reset = page.get_by_role("button", name="Reset", exact=True)
     wait_for(reset.is_enabled, UI_S, "Reset enabled")
-    click_reset(page)
+    reset.click()
     wait_for(lambda: ctl.snapshot.state == ControllerState.IDLE, UI_S, "idle after Reset")
     page.context.close()
-
-
-def click_reset(page) -> None:
-    """Click Reset in the safety strip. The strip is sticky and its readings reflow as they
-    update (a value that wraps to a second line moves every button below it), so
-    Playwright's wait for a *stable* box can go on for ever (a CI run hung 300 s here);
-    the click is a real mouse click at the button's centre without that wait — whether it
-    lands there unobstructed is test_the_safety_strip_never_scrolls_out_of_view's, and
-    every caller checks the state it leads to."""
-    reset = page.get_by_role("button", name="Reset", exact=True)
-    wait_for(reset.is_enabled, UI_S, "Reset enabled")
-    reset.click(force=True, timeout=UI_MS)
 
 
 def to_idle(session, page) -> None:
@@ -308,7 +296,7 @@ def to_idle(session, page) -> None:
 
     ctl = session.controller
     if ctl.snapshot.state in (ControllerState.FAULT, ControllerState.ESTOP):
-        click_reset(page)
+        page.get_by_role("button", name="Reset", exact=True).click()
     elif ctl.snapshot.state != ControllerState.IDLE:
         page.get_by_role("button", name="Stop", exact=True).click()
     wait_for(lambda: ctl.snapshot.state == ControllerState.IDLE, UI_S, "idle")
@@ -672,13 +660,13 @@ def test_the_banner_shows_every_state_with_its_reason_and_next_action(session, b
     wait_banner(page, "EMERGENCY STOP")
     assert "Reset to clear" in banner.inner_text()
     shot(page, "state_estop", sizes=True)
-    click_reset(page)
+    page.get_by_role("button", name="Reset", exact=True).click()
     wait_banner(page, "IDLE")
     ctl.device_fault("test arm", RuntimeError("injected fault"))  # as a device error does
     wait_banner(page, "FAULT")
     assert "injected fault" in banner.inner_text() and "Reset to clear" in banner.inner_text()
     shot(page, "state_fault", sizes=True)
-    click_reset(page)
+    page.get_by_role("button", name="Reset", exact=True).click()
     wait_banner(page, "IDLE")
     page.context.close()
 
@@ -974,7 +962,7 @@ def test_the_loop_process_console(browser, tmp_path):
             "body"), UI_S, "the true loop rate")
         page.get_by_role("button", name="Emergency stop", exact=True).click()
         wait_banner(page, "EMERGENCY STOP", 5)
-        click_reset(page)
+        page.get_by_role("button", name="Reset", exact=True).click()
         wait_banner(page, "IDLE", 5)
         page.get_by_role("button", name="Start", exact=True).click()
         wait_banner(page, "PROPELLING", 60)
