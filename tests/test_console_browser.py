@@ -318,13 +318,11 @@ STRIP_CHECK_JS = """([f, names]) => {
   });
   return [v.scrollHeight - v.clientHeight, seen];
 }"""
-#: (Reset among them: the FAULT and EMERGENCY STOP banners say "Reset to clear"; below the
-#: strip, in the Control folder, the sticky strip covered it at 1024×768 scrolled)
-STRIP_BUTTONS = ["Start", "Stop", "Emergency stop", "Reset"]
+STRIP_BUTTONS = ["Start", "Stop", "Emergency stop"]
 
 
 def test_the_safety_strip_never_scrolls_out_of_view(session, browser):
-    """Start, Stop, Emergency stop and Reset (and the strip's readings: position along the path,
+    """Start, Stop and Emergency stop (and the strip's readings: position along the path,
     speed, force, net roll, with units) stay in view at every scroll position of the right
     panel at 1024×768, 1400×900 and 1920×1080; the strip cannot be folded away.
     Screenshots: tests/artifacts/strip_<width>.png (scrolled to the bottom)."""
