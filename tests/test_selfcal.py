@@ -417,11 +417,11 @@ def test_the_closed_loop_takes_the_path_off_the_line_and_a_plain_localizer_does_
                       runner="fast") as system:
         sc = system.controller._track.localizer.self_calibration
         assert sc.path_sigma_m == PATH_SIGMA_M and sc.path_sigma_z_m == PATH_SIGMA_Z_M
-        prec = sc._path_precision(np.zeros(3))
+        prec = sc._path_prec
         np.testing.assert_allclose(np.diag(prec), [PATH_SIGMA_M**-2] * 2 + [PATH_SIGMA_Z_M**-2])
     plain = Localizer(grid_positions())
     assert plain.self_calibration.path_sigma_m == 0.0
-    assert plain.self_calibration._path_precision(np.zeros(3)) == 0.0
+    assert plain.self_calibration._path_prec == 0.0
     with pytest.raises(ValueError, match="path_sigma_m"):
         Localizer(grid_positions(), path_sigma_m=-1e-3)
     with pytest.raises(ValueError, match="path_sigma_z_m"):

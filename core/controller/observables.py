@@ -49,9 +49,7 @@ class PathMemory:
         if self._lp is None:
             self._lp = np.array(p, dtype=float)
         else:
-            tau = cfg.path_tau
-            if speed * tau > cfg.heading_tau_length:
-                tau = cfg.heading_tau_length / speed
+            tau = _tau_at_speed(cfg.path_tau, speed, cfg.heading_tau_length)
             self._lp += min(1.0, cfg.period / tau) * (p - self._lp)
         p = self._lp
         n = self._n
@@ -109,6 +107,12 @@ class PathMemory:
         q = self._pts[self._n - 1]
         dx, dy, dz = float(p[0] - q[0]), float(p[1] - q[1]), float(p[2] - q[2])
         return dx * dx + dy * dy + dz * dz < self.config.path_step**2
+
+
+def _tau_at_speed(tau: float, speed: float, length: float) -> float:
+    """A low-pass time constant ``tau`` (s), at most ``length`` (m) of travel at ``speed``
+    (m/s)."""
+    return length / speed if speed * tau > length else tau
 
 
 def _end_tangent(pts: np.ndarray, chord: np.ndarray) -> np.ndarray:
@@ -306,10 +310,8 @@ class Heading:
         """The low-pass's fraction a tick: over ``heading_tau``, at speed over
         ``heading_tau_length`` of travel."""
         cfg = self.config
-        tau = cfg.heading_tau
-        if self.speed * tau > cfg.heading_tau_length:
-            tau = cfg.heading_tau_length / self.speed
-        return min(1.0, cfg.period / tau)
+        return min(1.0, cfg.period / _tau_at_speed(cfg.heading_tau, self.speed,
+                                                   cfg.heading_tau_length))
 
     def _path_takes_over(self, p: np.ndarray, path_dir: np.ndarray) -> bool:
         """Whether the path's direction replaces a heading no axis supports now: before

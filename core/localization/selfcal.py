@@ -271,10 +271,14 @@ class SelfCalibration:
         if not (path_sigma_z_m >= 0 and math.isfinite(path_sigma_z_m)):
             raise ValueError(f"path_sigma_z_m must be finite and >= 0 m, got {path_sigma_z_m}")
         self.path_sigma_z_m = float(path_sigma_z_m)
-        #: the deviations' prior precision per world axis (1/m²; 0: the strict line)
+        #: the deviations' prior precision (3, 3) 1/m² in world axes: horizontally
+        #: 1/path_sigma_m², vertically 1/path_sigma_z_m²; 0.0: the strict line. (Sideways
+        #: only, along the path strict, was tried: on colon155 the capsule's stick-slip along
+        #: its path matters as much as its roll, 1.58 against 0.85 mm.)
         self._path_prec: float | np.ndarray = 0.0
         if path_sigma_m > 0 and path_sigma_z_m > 0:
-            self._path_prec = np.array([path_sigma_m, path_sigma_m, path_sigma_z_m]) ** -2.0
+            self._path_prec = np.diag(
+                np.array([path_sigma_m, path_sigma_m, path_sigma_z_m]) ** -2.0)
         self._a0, self._alam0 = self._actuator_prior(actuator_prior)
         if not self.estimate_actuator:  # the actuator field given is taken as exact
             self._a0 = np.array([1.0, 0.0, 0.0, 0.0])
@@ -498,19 +502,9 @@ class SelfCalibration:
         args = (self.s, win.t - tn, win.y, self.actuator_field(win.basis), win.w, win.m, mu,
                 p0, v, self._G,
                 self._lmean, self._lam, self.moment_prior, self.min_excitation, self._P,
-                win.d, self._path_precision(v))
+                win.d, self._path_prec)
         if self.solver.submit(self.frames, *args):
             self._solving = _Solving(self._generation, len(win.t), tn, p0, v, mu)
-
-    def _path_precision(self, v: np.ndarray):
-        """The deviations' prior precision (3, 3) 1/m² (world axes) for a window moving at
-        ``v`` (m/s): horizontally 1/path_sigma_m², vertically 1/path_sigma_z_m²; 0: the
-        strict line. (Sideways only, along v strict, was tried: on colon155 the capsule's
-        stick-slip along its path matters as much as its roll, 1.58 against 0.85 mm.)"""
-        if not (self.path_sigma_m > 0 and self.path_sigma_z_m > 0):
-            return 0.0
-        return np.diag(np.array([self.path_sigma_m, self.path_sigma_m, self.path_sigma_z_m])
-                       ** -2.0)
 
     def _adopt_due(self) -> bool:
         """A delivered window solve: its step taken, the window's old frames marginalized;
@@ -1005,10 +999,9 @@ def _window_system(s, tt, y, ba, w, u, mu, p0, v, gain, lmean, lam, pin=None, de
         idx = (nc + nf * np.arange(nt)[:, None] + np.arange(2, 5)[None, :]).reshape(-1)
         prec = _precision3(dev_prec)
         d0 = np.zeros((nt, 3)) if dev is None else np.asarray(dev, float)
-        for t in range(nt):
-            sl = idx[3 * t:3 * t + 3]
-            hmat[np.ix_(sl, sl)] += prec
-            rhs[sl] -= prec @ d0[t]
+        blk = idx.reshape(nt, 3)
+        hmat[blk[:, :, None], blk[:, None, :]] += prec  # (each frame's own 3 × 3 block)
+        rhs[idx] -= (d0 @ prec).reshape(-1)  # (prec symmetric)
     return hmat, rhs, al, be, tb, c, ztn, post
 
 
