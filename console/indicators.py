@@ -707,6 +707,12 @@ SAFETY_STRIP_CSS = (
     "box-shadow:0 -12px 0 2px #fff,0 3px 6px rgba(0,0,0,0.25);border:2px solid #c92a2a;}"
     ".mantine-ScrollArea-content .mantine-Paper-root:has(.icon-tabler-alert-octagon)"
     " > :first-child{pointer-events:none;}"
+    # what is scrolled to (a click's or find-in-page's scroll into view, the keyboard's
+    # focus) lands below the strip, not under it: the strip is 290 px from the panel's
+    # top (10 px + its 280 px at every window size); at 1024x768 Reset, Acknowledge alarms
+    # and Release control were otherwise brought to just under it, hidden
+    ".mantine-ScrollArea-viewport:has(.icon-tabler-alert-octagon)"
+    "{scroll-padding-top:300px;}"
     # the Emergency stop: the strongest red on the page, larger and bold
     "button:has(.icon-tabler-alert-octagon):not([data-disabled]){background:#c92a2a "
     "!important;font-weight:800;font-size:15px;min-height:34px;}"

@@ -28,6 +28,7 @@ import pytest
 from conftest import StandInSession, non_loopback_address, wait_for
 from helpers_browser import (
     ARTIFACTS,
+    BROWSER_TEST_TIMEOUT_S,
     SHOT,
     SMALL,
     UI_MS,
@@ -44,7 +45,7 @@ from helpers_browser import (
 
 from core.session import RecordingStatus
 
-pytestmark = pytest.mark.browser
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(BROWSER_TEST_TIMEOUT_S)]
 
 TRAVELLED = re.compile(r"Travelled: (-?\d+) mm")
 
@@ -319,12 +320,37 @@ STRIP_CHECK_JS = """([f, names]) => {
   return [v.scrollHeight - v.clientHeight, seen];
 }"""
 STRIP_BUTTONS = ["Start", "Stop", "Emergency stop"]
+#: in the page: each shown button of the right panel outside the strip, put with the
+#: panel's scroll under the strip's middle, then scrolled into view as a click, a
+#: find-in-page or the keyboard's focus does (``scrollIntoView`` "nearest": only if
+#: needed); [its label, whether it was under the strip, whether a click at its centre
+#: then lands on it]
+UNDER_STRIP_JS = """() => {
+  const estop = [...document.querySelectorAll('button')].find(
+      (x) => x.textContent.trim() === 'Emergency stop');
+  const v = estop.closest('.mantine-ScrollArea-viewport');
+  const strip = estop.closest('.mantine-Paper-root');
+  const out = [];
+  for (const b of v.querySelectorAll('button')) {
+    if (strip.contains(b) || !b.offsetParent || !b.textContent.trim()) continue;
+    v.scrollTop = 0;
+    v.scrollTop += b.getBoundingClientRect().top - (strip.getBoundingClientRect().top
+                                                   + strip.getBoundingClientRect().height / 2);
+    const under = b.getBoundingClientRect().top < strip.getBoundingClientRect().bottom;
+    b.scrollIntoView({block: 'nearest'});
+    const r = b.getBoundingClientRect();
+    const hit = document.elementFromPoint((r.left + r.right) / 2, (r.top + r.bottom) / 2);
+    out.push([b.textContent.trim(), under, !!hit && hit.closest('button') === b]);
+  }
+  return out;
+}"""
 
 
 def test_the_safety_strip_never_scrolls_out_of_view(session, browser):
     """Start, Stop and Emergency stop (and the strip's readings: position along the path,
     speed, force, net roll, with units) stay in view at every scroll position of the right
-    panel at 1024×768, 1400×900 and 1920×1080; the strip cannot be folded away.
+    panel at 1024×768, 1400×900 and 1920×1080; the strip cannot be folded away; a button
+    scrolled into view lands below the strip, not under it.
     Screenshots: tests/artifacts/strip_<width>.png (scrolled to the bottom)."""
     page = browser.new_context(viewport=WINDOW_SIZES[0]).new_page()
     page.set_default_timeout(UI_MS)
@@ -344,6 +370,13 @@ def test_the_safety_strip_never_scrolls_out_of_view(session, browser):
             room, seen = page.evaluate(STRIP_CHECK_JS, [frac, STRIP_BUTTONS])
             assert room > 0, f"{size}: the right panel does not scroll; nothing is tested"
             assert all(seen), (size, frac, dict(zip(STRIP_BUTTONS, seen, strict=True)))
+        # a button scrolled to is not left under the sticky strip (Reset, Acknowledge
+        # alarms: a click there found the strip over them)
+        found = page.evaluate(UNDER_STRIP_JS)
+        names = {n for n, _u, _h in found}
+        assert {"Reset", "Acknowledge alarms", "Release control"} <= names, (size, found)
+        assert any(u for _n, u, _h in found), (size, "nothing was put under the strip", found)
+        assert all(h for _n, _u, h in found), (size, [n for n, _u, h in found if not h])
         # its header does not fold the strip away
         page.get_by_text("Safety", exact=True).first.click(force=True)
         page.wait_for_timeout(400)
@@ -908,8 +941,12 @@ def test_unwind_turns_the_capsule_back_in_the_simulated_world(browser):
     require_chromium()
     from core.control_types import ControllerState
 
+    # (the stuck rule off, as in the module's session: on a loaded machine the page's steps
+    # outlast its 30 s of a wound-up capsule that is not getting anywhere — a CI run found
+    # the session PAUSED there, not by the unwinding)
     s = Session(twist_action="unwind",
-                controller={"net_roll_alarm": 1.0, "net_roll_unwind_to": 0.25})
+                controller={"net_roll_alarm": 1.0, "net_roll_unwind_to": 0.25,
+                            "stuck_time": 3600.0})
     try:
         ctl = s.controller
         page = open_page(browser, s.url)
@@ -928,7 +965,8 @@ def test_unwind_turns_the_capsule_back_in_the_simulated_world(browser):
         wait_for(lambda: ctl.snapshot.twist_alarm in ("braking", ""), 60, "unwound")
         snaps = s.snapshot_list()
         assert abs(snaps[-1].net_roll_turns) < 1.0
-        assert ctl.snapshot.state == ControllerState.PROPELLING
+        snap = ctl.snapshot
+        assert snap.state == ControllerState.PROPELLING, (snap.state, snap.reason)
         page.context.close()
     finally:
         s.close()

@@ -9,6 +9,7 @@ import pytest
 from conftest import wait_for
 from helpers_browser import (
     ARTIFACTS,
+    BROWSER_TEST_TIMEOUT_S,
     UI_MS,
     UI_S,
     launch_browser,
@@ -18,7 +19,7 @@ from helpers_browser import (
     wait_banner,
 )
 
-pytestmark = pytest.mark.browser
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(BROWSER_TEST_TIMEOUT_S)]
 
 browser = pytest.fixture(scope="module", name="browser")(launch_browser)
 
