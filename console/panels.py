@@ -308,7 +308,7 @@ class ControlPanel:
 
     def _add_strip(self, gui: viser.GuiApi) -> None:
         """The strip's handles, top to bottom: who has control, Request control, the key
-        readings (:meth:`show_readings`), Start, Stop, Emergency stop."""
+        readings (:meth:`show_readings`), Start, Stop, Emergency stop, Reset."""
         self.gui_banner = gui.add_markdown("", order=0)
         self.gui_name = gui.add_text(
             "Your name", initial_value="", order=0.5,
@@ -327,6 +327,13 @@ class ControlPanel:
             "Emergency stop", color="red", icon=viser.Icon.ALERT_OCTAGON, order=6,
             hint="Stop motor and arm at once; latched until Reset. Always available.",
         )
+        # in the strip, not the Control folder: the FAULT and EMERGENCY STOP banners say
+        # "Reset to clear", and at 1024×768 with the panel scrolled the sticky strip
+        # covered a Reset below it
+        self.gui_reset = gui.add_button(
+            "Reset", icon=viser.Icon.REFRESH, order=7, disabled=True,
+            hint="Clear an emergency stop or fault (back to idle)",
+        )
 
     def show_readings(self, html_text: str) -> None:
         """The strip's key readings (console.indicators.strip_readings_html)."""
@@ -334,7 +341,7 @@ class ControlPanel:
             self.gui_readings.content = html_text
 
     def _add_controls(self, gui: viser.GuiApi, p: OperatorParams) -> None:
-        """The Control folder's handles, top to bottom: Mode, sliders, Reset, Reset world,
+        """The Control folder's handles, top to bottom: Mode, sliders, the force limit,
         Release control."""
         self.gui_mode = gui.add_dropdown(
             "Mode", MODES, initial_value=Mode.parse(p.mode).value, order=2,
@@ -352,10 +359,6 @@ class ControlPanel:
             initial_value=ControllerConfig().force_limit * 1e3, order=3.95,
             hint="The model force on the capsule that Auto never raises past and that "
                  "raises an alarm when exceeded")
-        self.gui_reset = gui.add_button(
-            "Reset", icon=viser.Icon.REFRESH, order=7, disabled=True,
-            hint="Clear an emergency stop or fault (back to idle)",
-        )
         self.gui_release = gui.add_button(
             "Release control", icon=viser.Icon.HAND_OFF, order=8, visible=False,
             color="gray",

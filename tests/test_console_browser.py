@@ -319,7 +319,9 @@ STRIP_CHECK_JS = """([f, names]) => {
   });
   return [v.scrollHeight - v.clientHeight, seen];
 }"""
-STRIP_BUTTONS = ["Start", "Stop", "Emergency stop"]
+#: (Reset among them: the FAULT and EMERGENCY STOP banners say "Reset to clear"; below the
+#: strip, in the Control folder, the sticky strip covered it at 1024×768 scrolled)
+STRIP_BUTTONS = ["Start", "Stop", "Emergency stop", "Reset"]
 #: in the page: each shown button of the right panel outside the strip, put with the
 #: panel's scroll under the strip's middle, then scrolled into view as a click, a
 #: find-in-page or the keyboard's focus does (``scrollIntoView`` "nearest": only if
@@ -347,7 +349,7 @@ UNDER_STRIP_JS = """() => {
 
 
 def test_the_safety_strip_never_scrolls_out_of_view(session, browser):
-    """Start, Stop and Emergency stop (and the strip's readings: position along the path,
+    """Start, Stop, Emergency stop and Reset (and the strip's readings: position along the path,
     speed, force, net roll, with units) stay in view at every scroll position of the right
     panel at 1024×768, 1400×900 and 1920×1080; the strip cannot be folded away; a button
     scrolled into view lands below the strip, not under it.
@@ -370,11 +372,11 @@ def test_the_safety_strip_never_scrolls_out_of_view(session, browser):
             room, seen = page.evaluate(STRIP_CHECK_JS, [frac, STRIP_BUTTONS])
             assert room > 0, f"{size}: the right panel does not scroll; nothing is tested"
             assert all(seen), (size, frac, dict(zip(STRIP_BUTTONS, seen, strict=True)))
-        # a button scrolled to is not left under the sticky strip (Reset, Acknowledge
-        # alarms: a click there found the strip over them)
+        # a button scrolled to is not left under the sticky strip (Acknowledge alarms,
+        # Release control; Reset before it moved into the strip: a click found it covered)
         found = page.evaluate(UNDER_STRIP_JS)
         names = {n for n, _u, _h in found}
-        assert {"Reset", "Acknowledge alarms", "Release control"} <= names, (size, found)
+        assert {"Acknowledge alarms", "Release control"} <= names, (size, found)
         assert any(u for _n, u, _h in found), (size, "nothing was put under the strip", found)
         assert all(h for _n, _u, h in found), (size, [n for n, _u, h in found if not h])
         # its header does not fold the strip away
