@@ -661,9 +661,15 @@ def strip_readings_html(snap: Snapshot | None, path: PathPosition,
     there is one, its limit: position along the path (since Start, since the session
     began), speed (:func:`shown_speed_mm_s`), the model's force on the capsule, net roll
     against the twist alarm's level."""
-    row = ('<div style="display:flex;justify-content:space-between;gap:8px;">'
-           '<span style="color:#495057;">{}</span><span style="font-weight:700;{}">{}</span>'
-           "</div>")
+    # one line each, whatever the values (a value that wrapped to a second line moved
+    # every button below it, and the strip's height is what the panel's scroll padding
+    # keeps clear: SAFETY_STRIP_CSS): the label never wraps, a value too long for the
+    # panel ends in "…" with the whole of it in its tooltip
+    row = ('<div style="display:flex;justify-content:space-between;gap:8px;'
+           'white-space:nowrap;">'
+           '<span style="color:#495057;flex:none;">{}</span>'
+           '<span title="{}" style="font-weight:700;min-width:0;overflow:hidden;'
+           'text-overflow:ellipsis;{}">{}</span></div>')
     if snap is None:
         return '<div id="rrma-strip" style="font-size:13px;">Waiting for the controller…</div>'
     v = shown_speed_mm_s(snap, motion)
@@ -683,14 +689,13 @@ def strip_readings_html(snap: Snapshot | None, path: PathPosition,
     over = (level is not None and math.isfinite(level)
             and abs(snap.net_roll_turns) >= level)
     red = "color:#c92a2a;"
-    rows = [
-        row.format("Along the path", "",
-                   f"{signed_mm(path.since_start_mm)} mm since Start · "
-                   f"{signed_mm(path.since_session_mm)} mm in all"),
-        row.format("Speed", red if back else "", html.escape(speed)),
-        row.format("Force on capsule (model)", red if force_over else "", force),
-        row.format("Net roll", red if over else "", roll),
-    ]
+    along = (f"{signed_mm(path.since_start_mm)} mm since Start · "
+             f"{signed_mm(path.since_session_mm)} mm in all")
+    rows = [row.format(label, html.escape(value, quote=True), style, html.escape(value))
+            for label, style, value in (
+                ("Along the path", "", along), ("Speed", red if back else "", speed),
+                ("Force on capsule (model)", red if force_over else "", force),
+                ("Net roll", red if over else "", roll))]
     return ('<div id="rrma-strip" style="font-size:13px;line-height:19px;padding:0 8px;'
             'font-family:system-ui,sans-serif;">' + "".join(rows) + "</div>")
 
@@ -708,11 +713,12 @@ SAFETY_STRIP_CSS = (
     ".mantine-ScrollArea-content .mantine-Paper-root:has(.icon-tabler-alert-octagon)"
     " > :first-child{pointer-events:none;}"
     # what is scrolled to (a click's or find-in-page's scroll into view, the keyboard's
-    # focus) lands below the strip, not under it: the strip is 290 px from the panel's
-    # top (10 px + its 280 px at every window size); at 1024x768 Reset, Acknowledge alarms
-    # and Release control were otherwise brought to just under it, hidden
+    # focus) lands below the strip, not under it: the strip ends 324 px below the panel's
+    # top (10 px + its 314 px at every window size, Reset included); at 1024x768
+    # Acknowledge alarms and Release control were otherwise brought to just under it,
+    # hidden (tests/test_console_browser.py's strip test puts every button there)
     ".mantine-ScrollArea-viewport:has(.icon-tabler-alert-octagon)"
-    "{scroll-padding-top:300px;}"
+    "{scroll-padding-top:340px;}"
     # the Emergency stop: the strongest red on the page, larger and bold
     "button:has(.icon-tabler-alert-octagon):not([data-disabled]){background:#c92a2a "
     "!important;font-weight:800;font-size:15px;min-height:34px;}"

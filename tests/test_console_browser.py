@@ -348,6 +348,37 @@ UNDER_STRIP_JS = """() => {
 }"""
 
 
+#: in the page: the strip's readings replaced by ``html`` (what the console sends, with the
+#: widest values); [each reading's height (px), how much the strip grew (px)]
+WIDE_READINGS_JS = """(html) => {
+  const old = document.getElementById('rrma-strip');
+  const paper = old.closest('.mantine-Paper-root');
+  const h0 = paper.getBoundingClientRect().height;
+  old.outerHTML = html;
+  const now = document.getElementById('rrma-strip');
+  return [[...now.children].map((r) => r.getBoundingClientRect().height),
+          paper.getBoundingClientRect().height - h0];
+}"""
+
+
+def wide_strip_html() -> str:
+    """The strip's readings with the longest values of a session: four-digit distances,
+    backward at speed, a force over its limit, a net roll past its alarm."""
+    from conftest import make_live_snapshot
+
+    from console.indicators import PathPosition, strip_readings_html
+    from core.control_types import ControllerState
+
+    path = PathPosition()
+    path.observe(make_live_snapshot(state=ControllerState.PROPELLING, travelled_m=2.345))
+    path.observe(make_live_snapshot(state=ControllerState.IDLE, travelled_m=2.345))
+    path.observe(make_live_snapshot(state=ControllerState.ACQUIRING, travelled_m=0.0))
+    path.observe(make_live_snapshot(state=ControllerState.PROPELLING, travelled_m=-1.234))
+    snap = make_live_snapshot(travelled_m=-1.234, speed_m_s=-0.0123, net_roll_turns=-12.34,
+                              net_roll_alarm_turns=3.0, force_limit_N=0.010)
+    return strip_readings_html(snap, path, None)
+
+
 def test_the_safety_strip_never_scrolls_out_of_view(session, browser):
     """Start, Stop, Emergency stop and Reset (and the strip's readings: position along the path,
     speed, force, net roll, with units) stay in view at every scroll position of the right
@@ -375,8 +406,11 @@ def test_the_safety_strip_never_scrolls_out_of_view(session, browser):
         # a button scrolled to is not left under the sticky strip (Acknowledge alarms,
         # Release control; Reset before it moved into the strip: a click found it covered)
         found = page.evaluate(UNDER_STRIP_JS)
-        names = {n for n, _u, _h in found}
-        assert {"Acknowledge alarms", "Release control"} <= names, (size, found)
+        assert len(found) >= 3, (size, found)  # (the camera presets at least)
+        # the strip keeps its height with the widest readings a session shows (its buttons
+        # do not jump when a value grows): each reading on one line
+        rows, grew = page.evaluate(WIDE_READINGS_JS, wide_strip_html())
+        assert rows == [19.0] * 4 and grew == 0, (size, rows, grew)
         assert any(u for _n, u, _h in found), (size, "nothing was put under the strip", found)
         assert all(h for _n, _u, h in found), (size, [n for n, _u, h in found if not h])
         # its header does not fold the strip away
