@@ -696,8 +696,11 @@ def strip_readings_html(snap: Snapshot | None, path: PathPosition,
                 ("Along the path", "", along), ("Speed", red if back else "", speed),
                 ("Force on capsule (model)", red if force_over else "", force),
                 ("Net roll", red if over else "", roll))]
+    # (width 0, at least the panel's: the lines' own width never widens the panel — in a
+    # shrink-to-fit panel the unwrapped values pushed its right edge 53 px out of view)
     return ('<div id="rrma-strip" style="font-size:13px;line-height:19px;padding:0 8px;'
-            'font-family:system-ui,sans-serif;">' + "".join(rows) + "</div>")
+            'font-family:system-ui,sans-serif;width:0;min-width:100%;box-sizing:border-box;">'
+            + "".join(rows) + "</div>")
 
 
 #: CSS (in the state banner's style block) that keeps the safety strip's folder — the one

@@ -349,15 +349,21 @@ UNDER_STRIP_JS = """() => {
 
 
 #: in the page: the strip's readings replaced by ``html`` (what the console sends, with the
-#: widest values); [each reading's height (px), how much the strip grew (px)]
+#: widest values); [each reading's height (px), how much the strip grew in height and in
+#: width (px), how far the panel then scrolls sideways (px), how far past the strip's
+#: right edge a reading ends (px; ≤ 0: within it)]
 WIDE_READINGS_JS = """(html) => {
   const old = document.getElementById('rrma-strip');
   const paper = old.closest('.mantine-Paper-root');
-  const h0 = paper.getBoundingClientRect().height;
+  const v = old.closest('.mantine-ScrollArea-viewport');
+  const r0 = paper.getBoundingClientRect();
   old.outerHTML = html;
   const now = document.getElementById('rrma-strip');
-  return [[...now.children].map((r) => r.getBoundingClientRect().height),
-          paper.getBoundingClientRect().height - h0];
+  const r = paper.getBoundingClientRect();
+  const ends = [...now.querySelectorAll('span')].map((x) => x.getBoundingClientRect().right);
+  return [[...now.children].map((x) => x.getBoundingClientRect().height),
+          r.height - r0.height, r.width - r0.width, v.scrollWidth - v.clientWidth,
+          Math.max(...ends) - r.right];
 }"""
 
 
@@ -408,9 +414,11 @@ def test_the_safety_strip_never_scrolls_out_of_view(session, browser):
         found = page.evaluate(UNDER_STRIP_JS)
         assert len(found) >= 3, (size, found)  # (the camera presets at least)
         # the strip keeps its height with the widest readings a session shows (its buttons
-        # do not jump when a value grows): each reading on one line
-        rows, grew = page.evaluate(WIDE_READINGS_JS, wide_strip_html())
-        assert rows == [19.0] * 4 and grew == 0, (size, rows, grew)
+        # do not jump when a value grows): each reading on one line, within the strip
+        rows, taller, wider, sideways, past = page.evaluate(WIDE_READINGS_JS, wide_strip_html())
+        assert rows == [19.0] * 4 and taller == 0, (size, rows, taller)
+        # ... and in the panel's width (no value pushes the strip's edge out of view)
+        assert wider == 0 and sideways <= 0 and past <= 0, (size, wider, sideways, past)
         assert any(u for _n, u, _h in found), (size, "nothing was put under the strip", found)
         assert all(h for _n, _u, h in found), (size, [n for n, _u, h in found if not h])
         # its header does not fold the strip away
