@@ -200,7 +200,10 @@ def _alignment(config, seconds: float) -> dict:
             unaligned.append(_angle_deg(m_true, m_tick))
             age_ms.append(1e3 * ctl.frame_lag_s)
 
-        world.add_step_listener(on_step)
+        # (before the board's sampler: a frame's host time is never earlier than the truth
+        # of its own step; after it, under load 68 of 404 frames were scored against the
+        # step before)
+        world.add_step_listener(on_step, first=True)
         ctl.subscribe_frames(on_frame)
         runner: Any = system.runner  # real time
         with runner:

@@ -207,7 +207,7 @@ def test_the_closed_loop_behind_a_pty_fits_the_actuator_of_the_frames_moment(tmp
         if len(errors) >= 300:
             enough.set()
 
-    world.add_step_listener(on_step)
+    world.add_step_listener(on_step, first=True)  # (the truth before the board samples)
     ctl.subscribe_frames(on_frame)
     try:
         with runner:

@@ -976,3 +976,17 @@ def test_the_real_rmd_driver_turns_the_world_motor_over_a_virtual_can_bus():
             assert math.degrees(w._theta) == pytest.approx(270.0, abs=0.5)
         finally:
             peer.shutdown()
+
+
+def test_step_listeners_run_in_order_and_a_first_one_before_those_added():
+    """A benchmark's truth (``first``) is taken before the board's sample of the same step
+    (added earlier, when the array was opened), each once per step, after the step."""
+    w = SimWorld("colon155", sensors=False)
+    calls: list[tuple[str, float]] = []
+    w.add_step_listener(lambda t: calls.append(("board", t)))
+    w.add_step_listener(lambda t: calls.append(("later", t)))
+    w.add_step_listener(lambda t: calls.append(("truth", t)), first=True)
+    w.step(0.01)
+    w.step(0.01)
+    assert [n for n, _ in calls] == ["truth", "board", "later"] * 2
+    assert [t for _, t in calls] == pytest.approx([0.01] * 3 + [0.02] * 3)

@@ -387,10 +387,15 @@ class SimWorld:
         for listener in self._step_listeners:
             listener(self.t)
 
-    def add_step_listener(self, listener) -> None:
+    def add_step_listener(self, listener, first: bool = False) -> None:
         """Call ``listener(t)`` after every :meth:`step` (a simulated board sampling the
-        world as its time advances: hardware.sim.board.StepSampler)."""
-        self._step_listeners.append(listener)
+        world as its time advances: hardware.sim.board.StepSampler), in the order added;
+        ``first``: before those added so far (a benchmark's truth, to be taken before the
+        board's sample of the same step is stamped)."""
+        if first:
+            self._step_listeners.insert(0, listener)
+        else:
+            self._step_listeners.append(listener)
 
     def _integrate(self, h_chunk: float, th0: float, th1: float) -> None:
         """Advance capsule and tissue over one chunk of ``h_chunk`` s while θ_ax goes from
