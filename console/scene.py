@@ -241,6 +241,7 @@ class SensorGrid:
     def __init__(self, scene: viser.SceneApi, sensor_positions: np.ndarray, writer: NodeWriter):
         self._writer = writer
         self._n = len(sensor_positions)
+        self._shown: np.ndarray | None = None  # (N, 3) uint8, the colours last sent
         self.node = scene.add_point_cloud(
             "/sensors",
             points=sensor_positions.astype(np.float32),
@@ -251,11 +252,29 @@ class SensorGrid:
             precision="float32",
         )
 
-    def show_field(self, field_T) -> None:
-        """Colour the squares by ``field_T`` (N,) |B| in T; other shapes are ignored."""
+    #: a new set of colours is sent only when a square's colour has moved by at least this
+    #: much (0–255, any channel) since the last one sent (≈ 2 % of the scale: about the
+    #: smallest step of the viridis map one tells apart on a bedside screen; *estimate*)
+    MIN_CHANGE = 6
+
+    def show_field(self, field_T, *, slow: bool = True) -> None:
+        """Colour the squares by ``field_T`` (N,) |B| in T; other shapes are ignored.
+
+        Sent at the scene's slow cadence (``slow`` True: the caller's every
+        SLOW_EVERY_UPDATES-th update), and only when a colour moved by ``MIN_CHANGE``: viser
+        rebuilds the point cloud's material (a shader program) on every change of its
+        colours, and in a browser without a GPU that cost the 3-D view most of its frame
+        rate (measured: 18 frames/s with the squares alone recoloured at 25 Hz, 60 without
+        the recolouring)."""
         b = np.asarray(field_T, dtype=float).reshape(-1)
-        if b.shape == (self._n,):
-            self._writer.set(self.node, "colors", field_colors(b))
+        if b.shape != (self._n,) or not slow:
+            return
+        c = field_colors(b)
+        if self._shown is not None and int(np.max(np.abs(
+                c.astype(np.int16) - self._shown.astype(np.int16)))) < self.MIN_CHANGE:
+            return
+        self._shown = c
+        self._writer.set(self.node, "colors", c)
 
 
 def add_tube(scene: viser.SceneApi, centreline, radius) -> list[viser.SceneNodeHandle]:
@@ -696,11 +715,14 @@ class SceneView:
 
     def update(self, snap: Snapshot | None, field_T=None, *, trail: bool = True) -> None:
         """Move the scene to ``snap``; ``field_T`` is (N,) |B| per sensor (T) or None."""
-        if field_T is not None:
-            self.sensors.show_field(field_T)
         if snap is None:
+            if field_T is not None:
+                self.sensors.show_field(field_T)
             return
         self.updates += 1
+        if field_T is not None:
+            self.sensors.show_field(field_T,
+                                    slow=(self.updates - 1) % SLOW_EVERY_UPDATES == 0)
         p_c = self._update_capsule(snap.estimate, trail)
         p_truth = self._update_ghost(snap.truth)
         self.capsule_position = p_c if p_c is not None else p_truth

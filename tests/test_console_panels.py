@@ -539,6 +539,43 @@ def test_field_colours_are_monotonic_on_the_log_scale():
     assert tuple(field_colors([np.nan])[0]) == (160, 160, 160)
 
 
+def test_the_sensor_colours_are_sent_at_the_slow_cadence_and_only_when_seen_to_change(server):
+    """viser rebuilds the point cloud's material on every change of its colours (a shader
+    program: most of a software-rendered frame rate). The squares get their colours at the
+    first update, then at most every SLOW_EVERY_UPDATES-th, and only when one moved by
+    MIN_CHANGE; what is sent is field_colors of that update's field."""
+    from console.scene import SLOW_EVERY_UPDATES, SensorGrid
+
+    sp = grid_positions()
+    view = SceneView(server.scene, sp)
+    sent: list[tuple[int, np.ndarray]] = []
+    writer = view.sensors._writer
+    real = writer.set
+
+    def spy(handle, name, value):
+        if handle is view.sensors.node and name == "colors":
+            sent.append((view.updates, np.array(value)))
+        real(handle, name, value)
+
+    writer.set = spy
+    snap = make_live_snapshot()
+    b0 = np.geomspace(2e-6, 4e-3, len(sp))
+    fields = []
+    for k in range(40):  # a field drifting by 0.2 % an update, then a step of 30 %
+        fields.append(b0 * (1.002 ** k) * (1.3 if k >= 23 else 1.0))
+        view.update(snap, fields[-1])
+    ticks = [u for u, _ in sent]
+    assert ticks[0] == 1  # at once
+    assert all((u - 1) % SLOW_EVERY_UPDATES == 0 for u in ticks), ticks
+    assert 26 in ticks  # the step, at the first slow update after it (update 24)
+    for u, c in sent:
+        np.testing.assert_array_equal(c, field_colors(fields[u - 1]))
+    # between two sends no colour was seen to move less than MIN_CHANGE
+    for (_u0, c0), (_u1, c1) in zip(sent, sent[1:], strict=False):
+        assert np.abs(c1.astype(int) - c0.astype(int)).max() >= SensorGrid.MIN_CHANGE
+    assert len(sent) < 40 // SLOW_EVERY_UPDATES + 1  # (the drift alone is not each)
+
+
 def test_meshes_have_the_paper_dimensions():
     cap = meshes.load_capsule_mesh()
     np.testing.assert_allclose(cap.bounds[1] - cap.bounds[0], [0.016, 0.016, 0.035], atol=1e-4)
