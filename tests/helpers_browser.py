@@ -25,10 +25,11 @@ UI_S = 60.0
 UI_MS = int(UI_S * 1000)
 #: a browser test's own time limit (s; pytest-timeout's 300 s for the rest): it waits on
 #: events only, but every Playwright step is a round trip through the page's main thread,
-#: and software WebGL draws the 3-D view there at ~110 ms a frame (≈ 6-9 frames/s on an
-#: idle 2-core machine, whatever the canvas size). In a CI-like run (-n 2, load average
-#: 8) single locator lookups took 10-19 s and the operator session test 268 s of 300; the
-#: CI runs that failed with it "hanging" in a click were that test reaching 300 s
+#: and software WebGL draws the 3-D view there (≈ 80 ms a frame on an idle 2-core machine,
+#: whatever the canvas size; ≈ 150 ms when the following was measured, before the sensor
+#: colours went to 5 Hz). In a CI-like run (-n 2, load average 8) single locator lookups
+#: took 10-19 s and the operator session test 268 s of 300; the CI runs that failed with
+#: it "hanging" in a click were that test reaching 300 s
 BROWSER_TEST_TIMEOUT_S = 900
 #: interactions run in a small window (software WebGL renders every frame on the CPU);
 #: the screenshot is taken at SHOT size. The tests' consoles keep the left column open at
