@@ -37,6 +37,17 @@ def notify(client, title: str, body: str, color: str | None = None,
         log.debug("notification to client failed", exc_info=True)
 
 
+def connected(client) -> bool:
+    """False once the page's connection has closed, before viser's disconnect callback has
+    removed it (two pages closing at once: the first one's callback refreshed the second's
+    controls, and viser warned of writes to a closed connection, which under the tests'
+    warnings-as-errors ended that callback before it paused propulsion). Unknown: True."""
+    try:
+        return not client._websock_connection.get_message_buffer().done
+    except AttributeError:
+        return True
+
+
 class ClientRegistry:
     """The connected pages by client id (viser's), safe to use from any thread."""
 
@@ -59,9 +70,10 @@ class ClientRegistry:
             return self._clients.get(client_id)
 
     def all(self) -> dict[int, ClientUI]:
-        """A copy: iterate it while pages come and go."""
+        """A copy of the pages still connected (:func:`connected`): iterate it while pages
+        come and go."""
         with self._lock:
-            return dict(self._clients)
+            return {k: ui for k, ui in self._clients.items() if connected(ui.client)}
 
     def tell(self, client_id: int | None, title: str, body: str, color: str | None = None,
              close_s: float | None = None) -> None:

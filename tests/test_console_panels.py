@@ -1589,3 +1589,33 @@ def test_the_operator_types_a_name_shown_on_every_page_and_recorded(server, cons
     assert ctl.commands[-1].client == "Dr *Berg* (Console 112)"
     con.disconnect(a)
     assert 111 not in OPERATOR_NAMES
+
+
+def test_a_page_whose_connection_closed_is_no_longer_among_the_connected():
+    """Between a page's connection closing and viser's disconnect callback, the registry
+    no longer hands it out to be written to (get still finds it, for its removal)."""
+    import inspect
+    import types
+
+    import viser
+
+    from console.clients import ClientRegistry, ClientUI, connected
+
+    def page(cid: int, done: bool):
+        buf = types.SimpleNamespace(done=done)
+        conn = types.SimpleNamespace(get_message_buffer=lambda: buf)
+        client = types.SimpleNamespace(client_id=cid, _websock_connection=conn)
+        return ClientUI(client=client, control=None, view=None), buf  # type: ignore[arg-type]
+
+    reg = ClientRegistry()
+    (a, _), (b, b_buf) = page(1, False), page(2, False)
+    reg.add(a)
+    reg.add(b)
+    assert sorted(reg.all()) == [1, 2]
+    b_buf.done = True  # its websocket closed; the callback has not run yet
+    assert sorted(reg.all()) == [1] and reg.get(2) is b and not connected(b.client)
+    assert connected(types.SimpleNamespace())  # (a stand-in without a connection: yes)
+    # the attributes read are viser's own (a rename would make every page "connected")
+    assert "_websock_connection" in inspect.getsource(viser.ClientHandle.__init__)
+    from viser.infra._async_message_buffer import AsyncMessageBuffer
+    assert "self.done" in inspect.getsource(AsyncMessageBuffer)
