@@ -20,8 +20,9 @@ ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
 #: Playwright): the page applies viser's messages once per drawn frame and software
 #: WebGL draws a frame on the CPU, so on a loaded 2-core machine a page can lag seconds
 #: behind. A passing wait returns as soon as the thing is seen; only a failure waits this
-#: long.
-UI_S = 60.0
+#: long. (60 s was too short once: a fresh-clone CI's second page needed over 60 s to find
+#: a slider's number box, load average ≈ 8 on 2 cores.)
+UI_S = 120.0
 UI_MS = int(UI_S * 1000)
 #: a browser test's own time limit (s; pytest-timeout's 300 s for the rest): it waits on
 #: events only, but every Playwright step is a round trip through the page's main thread,
