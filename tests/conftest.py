@@ -199,6 +199,15 @@ _PROCESS_MODULES = {"test_ur_emulator", "test_emulated_bench", "test_console_loo
                     "test_study", "test_examples"}
 
 
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Each phase's report on the test item (``item.rep_call`` …): fixtures' teardowns
+    see whether the test failed (the browser tests then report their pages)."""
+    outcome = yield
+    rep = outcome.get_result()
+    setattr(item, f"rep_{rep.when}", rep)
+
+
 def pytest_collection_modifyitems(config, items):
     # the browser module first: it is the longest (≈ 4 min), and ``make test``'s workers
     # take modules in this order (xdist's --no-loadscope-reorder), so the other worker

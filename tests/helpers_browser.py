@@ -5,6 +5,8 @@ banner."""
 from __future__ import annotations
 
 import os
+import time
+import weakref
 from pathlib import Path
 
 import pytest
@@ -61,9 +63,64 @@ def launch_browser():
         b.close()
 
 
+#: what each page opened by :func:`open_page` went through (its script errors, console
+#: errors and warnings, its websockets opening and closing, a crash), newest last, each
+#: with the s since that page was opened: :func:`report_pages` prints them when a test fails
+PAGE_EVENTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _watch_page(page) -> None:
+    t0 = time.monotonic()
+    events: list[str] = []
+    PAGE_EVENTS[page] = events
+
+    def note(text: str) -> None:
+        events.append(f"{time.monotonic() - t0:7.1f} s {text}")
+        del events[:-60]
+
+    page.on("pageerror", lambda e: note(f"script error: {e}"))
+    page.on("console", lambda m: m.type in ("error", "warning")
+            and "GL Driver Message" not in m.text and note(f"console {m.type}: {m.text[:300]}"))
+    page.on("crash", lambda _p: note("the page crashed"))
+
+    def websocket(ws) -> None:
+        note(f"websocket open {ws.url}")
+        ws.on("close", lambda _w: note(f"websocket closed {ws.url}"))
+        ws.on("socketerror", lambda err: note(f"websocket error {err}"))
+
+    page.on("websocket", websocket)
+
+
+def report_pages(browser) -> str:
+    """Every open page of ``browser`` as the failed test left it: its events
+    (:data:`PAGE_EVENTS`), the start of its text, a screenshot in tests/artifacts/
+    (failed_<n>.png). For a failure's report: what the page showed, not only what was not
+    found."""
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    out = []
+    pages = [pg for ctx in browser.contexts for pg in ctx.pages]
+    for n, page in enumerate(pages):
+        out.append(f"-- page {n}: {page.url}")
+        out.extend(PAGE_EVENTS.get(page, ["(not opened by open_page: no events)"]))
+        try:
+            text = page.inner_text("body", timeout=30_000)
+            out.append("text: " + " | ".join(t.strip() for t in text.splitlines()
+                                            if t.strip())[:1500])
+        except Exception as e:  # noqa: BLE001 - a report of a page that may be gone
+            out.append(f"text: not read ({type(e).__name__}: {str(e)[:200]})")
+        try:
+            path = ARTIFACTS / f"failed_{n}.png"
+            page.screenshot(path=str(path), timeout=60_000)
+            out.append(f"screenshot: {path}")
+        except Exception as e:  # noqa: BLE001
+            out.append(f"screenshot: not taken ({type(e).__name__}: {str(e)[:200]})")
+    return "\n".join(out) if out else "(no pages open)"
+
+
 def open_page(browser, url):
     page = browser.new_context(viewport=SMALL).new_page()
     page.set_default_timeout(UI_MS)  # every click and fill: see UI_S
+    _watch_page(page)
     page.goto(url)
     page.get_by_text("Status", exact=True).wait_for(timeout=UI_MS)
     return page

@@ -38,6 +38,7 @@ from helpers_browser import (
     dismiss_notifications,
     launch_browser,
     open_page,
+    report_pages,
     require_chromium,
     shot,
     wait_banner,
@@ -98,6 +99,20 @@ class Session:
         with self._lock:
             return [(c, t) for c, t in self.applied if kind is None or c.kind == kind]
 
+    def describe(self) -> str:
+        """The server's side, for a failed test's report: its pages, who has control, the
+        controller, viser's callback pool (a page's connect callback waits there)."""
+        snap = self.controller.snapshot
+        pool = self.server._thread_executor  # viser's: sync callbacks run there
+        return (f"console pages {sorted(self.console.clients)}, viser clients "
+                f"{sorted(self.server.get_clients())}, control held by "
+                f"{self.console.arbiter.holder}; controller "
+                f"{None if snap is None else (snap.tick, snap.state.value, snap.reason)}; "
+                f"display thread alive "
+                f"{self.console._thread is not None and self.console._thread.is_alive()}; "
+                f"viser callback pool: {len(pool._threads)} threads, "
+                f"{pool._work_queue.qsize()} waiting")
+
     def close(self):
         self.system.close()
         self.console.stop()
@@ -129,6 +144,12 @@ def _close_pages(request):
     control, and every later test would only watch)."""
     yield
     if "browser" in request.fixturenames:
+        rep = getattr(request.node, "rep_call", None)
+        if rep is not None and rep.failed:  # what the pages and the server were doing
+            server = (request.getfixturevalue("session").describe()
+                      if "session" in request.fixturenames else "")
+            pages = report_pages(request.getfixturevalue("browser"))
+            print(f"== the failed test's pages ==\n{pages}\n== the server ==\n{server}")
         for ctx in list(request.getfixturevalue("browser").contexts):
             try:
                 ctx.close()
@@ -1058,3 +1079,4 @@ def test_the_loop_process_console(browser, tmp_path):
         proc.close()
     assert proc.describe_close().startswith("devices safe")
     assert proc.loop_summary()["ticks"] > 100
+
