@@ -21,7 +21,7 @@ lint: $(STAMP)
 	$(VENV)/bin/mypy core hardware console bench
 
 # two workers, a module to each at a time (module fixtures stay in one process), the
-# browser module first (the longest); the tests that measure the loop's wall-clock timing
+# first browser module first (the longest), the other last (never two at once); the tests that measure the loop's wall-clock timing
 # alone after them; see README "Tests"
 XDIST := -n 2 --dist loadfile --no-loadscope-reorder
 

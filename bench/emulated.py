@@ -10,11 +10,12 @@ drive, the simulated world following the emulated robot):
 * ``faults`` — on the console's stack, propelling: a link drop, a protective stop and a
   program stop injected into the emulator; the wall time from the injection to the
   controller's FAULT (ms), then Reset (the driver re-uploads and re-verifies the TCP);
-* ``alignment`` — ``--alignment-s`` of RRMA on the configured stack with the array over
-  its link: the angle (°, p50/p90/p99) between the actuator moment the localizer was
-  given for each frame and the world's own when that frame was sampled; beside it the
-  same frames paired with the state of the tick that read them (no time alignment), and
-  the frames' age at the read (ms);
+* ``alignment`` — ``--alignment-s`` of RRMA propelling (timed from PROPELLING: the
+  acquisition before it, at most ``ACQUIRE_TIMEOUT_S``, is reported as ``acquire_s``) on
+  the configured stack with the array over its link: the angle (°, p50/p90/p99) between
+  the actuator moment the localizer was given for each frame and the world's own when that
+  frame was sampled; beside it the same frames paired with the state of the tick that read
+  them (no time alignment), and the frames' age at the read (ms);
 * ``session`` — ``--session-s`` of RRMA with a 5 s pause every ``--pause-every-s``:
   script uploads, program starts and TCP read-backs, and the progress along the tube, next
   to the same pattern on the all-simulated stack (simulated time, same tube and seed).
@@ -36,6 +37,9 @@ PAUSE_EVERY_S = bounded(5, 3600, "s")
 HOLD_S = bounded(0, 60, "s")
 PARTS = ("tracking", "faults", "alignment", "session")
 ALIGNMENT_S = bounded(5, 600, "s")
+#: s of wall time the alignment part waits for PROPELLING (on a loaded machine the
+#: acquisition's approach runs slower than its 2-4 s on an idle one)
+ACQUIRE_TIMEOUT_S = 120.0
 #: mm along the tube: the session's time to each (the speed, before a short tube's end)
 MILESTONES_MM = (25.0, 50.0, 100.0)
 
@@ -208,6 +212,13 @@ def _alignment(config, seconds: float) -> dict:
         runner: Any = system.runner  # real time
         with runner:
             _submit(ctl, K.START)
+            acquire_s = _wait_state(ctl, ("propelling",), ACQUIRE_TIMEOUT_S)
+            if acquire_s is None:
+                snap = ctl.snapshot
+                where = ("no snapshot" if snap is None
+                         else f"{snap.state.value} ({snap.reason or 'no reason given'})")
+                return {"frames": 0, "why": f"not propelling within {ACQUIRE_TIMEOUT_S:g} s "
+                        f"of Start: {where}"}
             time.sleep(seconds)
         if not aligned:
             return {"frames": 0, "why": "no frame with a host time while propelling (is the "
@@ -220,7 +231,8 @@ def _alignment(config, seconds: float) -> dict:
         # has turned on and the alignment shows (the others are read in their own tick)
         late = np.asarray(age_ms) > 0.5e3 * float(system.runner.period)
         a_, u_ = np.asarray(aligned), np.asarray(unaligned)
-        return {"seconds": seconds, "frames": len(aligned), "aligned_deg": pct(aligned),
+        return {"seconds": seconds, "acquire_s": acquire_s, "frames": len(aligned),
+                "aligned_deg": pct(aligned),
                 "tick_state_deg": pct(unaligned), "frame_age_ms": pct(age_ms),
                 "late_frames": int(late.sum()),
                 "late_aligned_deg_mean": float(a_[late].mean()) if late.any() else None,

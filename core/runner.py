@@ -165,6 +165,11 @@ class RealtimeRunner:
         self.period = float(period or controller.config.period)
         if not self.period > 0:
             raise ValueError(f"period must be > 0 s, got {self.period}")
+        on_wall = getattr(world, "run_on_wall_clock", None)
+        if world_clock == "wall" and on_wall is not None:
+            # its devices run on between steps (a simulated drive answers where its shaft
+            # is when asked), at most one longest step ahead: never past the next step
+            on_wall(self.MAX_WALL_STEP_S)
         self.stats = TickStats()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None

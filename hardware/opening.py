@@ -222,7 +222,8 @@ def _open_motor(config: SystemConfig, devs: Devices):
     link = MotorLink(getattr(devs.world, "motor_model", None), config.sim.motor_link,
                      motor_id=cfg.motor_id, protocol=config.sim.motor_protocol,
                      driver_protocol=None if cfg.protocol == "auto" else cfg.protocol,
-                     comm_timeout_ms=cfg.comm_timeout_ms)
+                     comm_timeout_ms=cfg.comm_timeout_ms,
+                     answer_clock=getattr(devs.world, "device_time", None))
     link.motor.bitrate_check = "not readable: simulated motor on python-can's virtual bus"
     devs.peers.insert(0, link)
     devs.motor_link = link

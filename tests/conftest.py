@@ -208,13 +208,23 @@ def pytest_runtest_makereport(item, call):
     setattr(item, f"rep_{rep.when}", rep)
 
 
+def _module_name(item) -> str:
+    return item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
+
+
 def pytest_collection_modifyitems(config, items):
-    # the browser module first: it is the longest (≈ 4 min), and ``make test``'s workers
-    # take modules in this order (xdist's --no-loadscope-reorder), so the other worker
-    # runs the rest beside it instead of the browser tests running alone at the end
-    items.sort(key=lambda it: it.get_closest_marker("browser") is None)
+    # the first browser module first, the other browser modules last: ``make test``'s
+    # workers take modules in this order (xdist's --no-loadscope-reorder), so the other
+    # worker runs the rest beside the longest module (≈ 4-6 min) instead of it running
+    # alone at the end, and never two browser modules at once. With both browser modules
+    # first, each worker took one: three or four pages drew their 3-D views in software
+    # WebGL on the two cores at once (load average 15) and a CI run's second page had not
+    # connected after 120 s
+    first = next((_module_name(it) for it in items if it.get_closest_marker("browser")), None)
+    items.sort(key=lambda it: (1 if it.get_closest_marker("browser") is None
+                               else 0 if _module_name(it) == first else 2))
     for item in items:
-        module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
+        module = _module_name(item)
         cls = item.cls.__name__ if item.cls is not None else ""
         if module in _PROCESS_MODULES or cls.endswith("Emulated"):
             item.add_marker(pytest.mark.slow)

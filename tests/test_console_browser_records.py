@@ -1,6 +1,7 @@
 """The console's record and alarms in a real browser (Debian's chromium, headless,
 Playwright), apart from tests/test_console_browser.py so that ``make test``'s two workers
-share the browser tests: Reset world asks first and every world keeps its recording; the
+share the browser tests (this module runs last, never beside the other one: tests/conftest.py's
+ordering): Reset world asks first and every world keeps its recording; the
 ``rrma-bench alarms`` measurement with its screenshots at three window sizes."""
 
 from __future__ import annotations

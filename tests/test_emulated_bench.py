@@ -290,9 +290,14 @@ def test_the_alignment_part_pairs_frames_with_the_actuator_of_their_sampling(tmp
 
     from bench.cli import main
 
+    # a copy of the config: the session's self-calibration is saved next to it (here, in
+    # tmp_path), not next to the repository's, where a later session would start from it
+    config = tmp_path / "emulated.toml"
+    config.write_text((Path(__file__).resolve().parents[1] / "configs" / "emulated.toml")
+                      .read_text())
     out = tmp_path / "a.json"
-    assert main(["emulated", "--parts", "alignment", "--alignment-s", "8",
-                 "--json", str(out)]) == 0
+    assert main(["emulated", "--config", str(config), "--parts", "alignment",
+                 "--alignment-s", "8", "--json", str(out)]) == 0
     a = json.loads(out.read_text())["alignment"]
     assert a["frames"] > 50, a
     assert a["frame_age_ms"]["p50"] > 0  # late, as over any real link

@@ -990,3 +990,57 @@ def test_step_listeners_run_in_order_and_a_first_one_before_those_added():
     w.step(0.01)
     assert [n for n, _ in calls] == ["truth", "board", "later"] * 2
     assert [t for _, t in calls] == pytest.approx([0.01] * 3 + [0.02] * 3)
+
+
+def _let_wall_time_pass(s: float) -> None:
+    """Until the wall clock has moved on by at least ``s`` (an event, not a timing claim)."""
+    import time
+
+    end = time.monotonic() + s
+    while time.monotonic() < end:
+        time.sleep(s / 4)
+
+
+def test_on_the_wall_clock_the_drive_answers_where_its_shaft_is_when_asked():
+    """A world stepped on the wall clock (core.runner's world_clock "wall"): the simulated
+    drive answers with the shaft's angle at the wall time it is asked (the last step's
+    angle plus speed × the time since that step ended, as a real shaft turns between the
+    host's requests), never past the next step; in simulated time it answers the step's
+    angle however long the wall clock ran. Over python-can's virtual bus, to the real
+    driver."""
+    import time
+
+    from hardware.sim.can_link import MotorLink
+
+    world = SimWorld(tube="colon155", seed=0)
+    link = MotorLink(world.motor_model, "virtual", protocol="v1",
+                     answer_clock=world.device_time)
+    try:
+        world.motor_model.set_speed(360.0)
+        for _ in range(5):  # up to speed (36000 °/s²: 10 ms)
+            world.step(0.01)
+        assert world.motor_model.speed_dps == pytest.approx(360.0)
+        at_step = world.motor_model.angle_deg
+        _let_wall_time_pass(0.02)
+        assert link.motor.read_multi_turn_angle() == pytest.approx(at_step, abs=0.011)
+
+        world.run_on_wall_clock(0.25)
+        before = time.monotonic()
+        world.step(0.01)
+        after_step = time.monotonic()
+        at_step = world.motor_model.angle_deg
+        _let_wall_time_pass(0.02)
+        asked = time.monotonic()
+        read = link.motor.read_multi_turn_angle()
+        answered = time.monotonic()
+        lo = at_step + 360.0 * min(asked - after_step, 0.25)
+        hi = at_step + 360.0 * min(answered - before, 0.25)
+        assert lo - 0.011 <= read <= hi + 0.011, (lo, read, hi)
+        assert read > at_step + 360.0 * 0.02 - 0.011  # it ran on: ≥ 20 ms of turning
+        # the next step (as long as the cap) starts where the world is: never behind it
+        world.step(0.25)
+        assert world.motor_model.angle_deg == pytest.approx(at_step + 360.0 * 0.25, abs=1e-6)
+    finally:
+        link.close()
+    with pytest.raises(ValueError, match="max_ahead_s"):
+        world.run_on_wall_clock(0.0)

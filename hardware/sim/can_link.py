@@ -72,7 +72,9 @@ class MotorLink:
     ``protocol``: the simulated drive's firmware ("v1" or "v3"); ``driver_protocol``: the
     driver's (default: the same, so connecting sends no probe; "auto" probes the peer);
     ``comm_timeout_ms``: the V3 communication-interruption timeout the driver sets (the
-    simulated drive measures it on its model's clock, simulated time in a study).
+    simulated drive measures it on its model's clock, simulated time in a study);
+    ``answer_clock``: the time the drive answers at (SimRmdMotor; a world's
+    ``device_time``).
     ``motor`` is the driver the controller uses; ``sim`` the simulated drive; ``close()``
     closes the driver, the peer and the buses (safe to call twice).
     """
@@ -80,7 +82,8 @@ class MotorLink:
     def __init__(self, model=None, kind: str = "virtual", motor_id: int = 1,
                  timeout: float = SIM_CAN_TIMEOUT_S, protocol: str = "v1",
                  driver_protocol: str | None = None,
-                 comm_timeout_ms: int = DEFAULT_COMM_TIMEOUT_MS):
+                 comm_timeout_ms: int = DEFAULT_COMM_TIMEOUT_MS,
+                 answer_clock=None):
         if kind not in CAN_KINDS:
             raise ValueError(f"CAN link kind must be one of {', '.join(CAN_KINDS)}, "
                              f"got {kind!r}")
@@ -90,7 +93,7 @@ class MotorLink:
         self._buses: list[can.BusABC] = [can.Bus(interface="virtual", channel=channel)]
         try:
             self.sim = SimRmdMotor(self._buses[0], motor_id=motor_id, model=model,
-                                   protocol=protocol)
+                                   protocol=protocol, answer_clock=answer_clock)
             if kind == "virtual":
                 self._buses.append(can.Bus(interface="virtual", channel=channel))
             else:  # the peer's own thread listens on a channel nobody else uses

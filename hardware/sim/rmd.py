@@ -30,6 +30,7 @@ from __future__ import annotations
 import struct
 import threading
 from collections import Counter
+from collections.abc import Callable
 
 from hardware import rmd
 from hardware.sim.motor_model import MotorModel
@@ -46,6 +47,10 @@ class SimRmdMotor:
     protocol : "v1" (GYEMS V1.6x, default) or "v3" (MyActuator V4.2), module docstring
     comm_timeout_ms : V3: the communication-interruption timeout at power-up (0 = off;
                0xB3 changes it)
+    answer_clock : the time (the model's clock, s) each request is answered at: the model
+               is brought up to it before it answers or obeys (a real drive's shaft turns
+               between the host's requests). Default: the model's own clock. A world
+               stepped on the wall clock gives its ``device_time`` (hardware.sim.world).
     """
 
     def __init__(
@@ -62,6 +67,7 @@ class SimRmdMotor:
         model_name: str = "L-90V3",
         version_date: int = 20220206,
         poll_s: float = 0.02,
+        answer_clock: Callable[[], float] | None = None,
     ):
         motor_id = rmd.check_motor_id(motor_id)
         if protocol not in SIM_PROTOCOLS:
@@ -78,6 +84,7 @@ class SimRmdMotor:
         self.protocol = protocol
         self.codec = rmd.CODECS[protocol]
         self.model = model if model is not None else MotorModel()
+        self.answer_clock = answer_clock
         self.encoder_bits = encoder_bits
         self.voltage_v = float(voltage_v)
         self.iq_a_per_dps = float(iq_a_per_dps)
@@ -201,6 +208,8 @@ class SimRmdMotor:
     def handle(self, data: bytes) -> bytes | None:
         """The reply to one request frame (None for commands the firmware ignores)."""
         cmd = data[0]
+        if self.answer_clock is not None:
+            self.model.advance_to(self.answer_clock())
         self._frame_seen(cmd)
         if not self.codec.supports(cmd):
             self.requests_ignored += 1

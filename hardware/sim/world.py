@@ -43,6 +43,7 @@ emerges without regularization. :meth:`SimWorld.truth` reports the state as a
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -139,6 +140,10 @@ class SimWorld:
         self._init_constants(p)
         # devices
         self._step_listeners: list = []
+        #: on the wall clock (run_on_wall_clock): (world t, time.monotonic()) at the last
+        #: step's end, and how far past it device_time may run (s); None: simulated time
+        self._wall_anchor: tuple[float, float] | None = None
+        self._wall_max_ahead_s: float | None = None
         self.motor_model = MotorModel(clock=lambda: self.t)
         self.motor_model.set_angle_origin(180.0)
         s0 = self._s_min
@@ -384,8 +389,37 @@ class SimWorld:
             self._theta = th1
             self._update_field()
             self._integrate(h_chunk, th0, th1)
+        if self._wall_max_ahead_s is not None:
+            self._wall_anchor = (self.t, time.monotonic())
         for listener in self._step_listeners:
             listener(self.t)
+
+    def run_on_wall_clock(self, max_ahead_s: float) -> None:
+        """The world is stepped on the wall clock (core.runner.RealtimeRunner's
+        ``world_clock = "wall"``: each step as long as the time since the last): from now
+        on :meth:`device_time` runs on between steps, as a real motor turns between the
+        loop's reads. ``max_ahead_s`` (s, > 0): at most this far past the last step (a
+        stalled world does not run away; below the next step's length, so the devices'
+        clock never passes the world's)."""
+        if not (max_ahead_s > 0 and math.isfinite(max_ahead_s)):
+            raise ValueError(f"max_ahead_s must be a finite number > 0 s, got {max_ahead_s}")
+        self._wall_max_ahead_s = float(max_ahead_s)
+
+    def device_time(self) -> float:
+        """The world time (s) a simulated device answering now describes: the world's
+        ``t`` in simulated time; on the wall clock (:meth:`run_on_wall_clock`) ``t`` plus
+        the wall time since the last step ended (at most ``max_ahead_s``), because the
+        board sampled that step at its end and a real drive reports its shaft where it is
+        when asked: a drive that answered with the last step's angle, stamped by the host
+        when it asked, put the actuator up to a period late in the states a frame is
+        paired with (core.controller.actuator_history; ``rrma-bench emulated --parts
+        alignment``)."""
+        anchor = self._wall_anchor
+        if anchor is None or self._wall_max_ahead_s is None:
+            return self.t
+        t, wall = anchor
+        ahead = min(max(time.monotonic() - wall, 0.0), self._wall_max_ahead_s)
+        return max(self.t, t + ahead)
 
     def add_step_listener(self, listener, first: bool = False) -> None:
         """Call ``listener(t)`` after every :meth:`step` (a simulated board sampling the
