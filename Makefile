@@ -20,9 +20,10 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check core hardware console bench tests examples
 	$(VENV)/bin/mypy core hardware console bench
 
-# two workers, a module to each at a time (module fixtures stay in one process), the
-# first browser module first (the longest), the other last (never two at once); the tests that measure the loop's wall-clock timing
-# alone after them; see README "Tests"
+# two workers, a module to each at a time (module fixtures stay in one process); then the
+# browser modules alone, one after the other (beside the numerics, software WebGL pages fell
+# minutes behind: CI runs failed waiting for a page); then the tests that measure the
+# loop's wall-clock timing, alone; see README "Tests"
 XDIST := -n 2 --dist loadfile --no-loadscope-reorder
 
 # the numba kernels compiled once (cached in __pycache__) before the workers and the
@@ -31,7 +32,8 @@ KERNELS := $(PY) -c "import core.localization.model; from core import compiled; 
 
 test: $(STAMP) lint
 	$(KERNELS)
-	$(PY) -m pytest -q $(XDIST) -m "not timing"
+	$(PY) -m pytest -q $(XDIST) -m "not timing and not browser"
+	$(PY) -m pytest -q -m "browser and not timing"
 	$(PY) -m pytest -q -m timing
 
 # while working: no browser, no process of its own (emulator, loop process, Dask, scripts)

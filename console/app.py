@@ -90,6 +90,10 @@ DEFAULT_PORT = 8080
 #: on its own thread and never waits for the display.
 DISPLAY_HZ = 25.0
 STATUS_EVERY = 5  # display steps between status-text updates (5 Hz)
+#: the display loop pauses at least this fraction of its period after every step, even
+#: when it is behind (Console._run): the time viser's event loop needs to send what the
+#: step queued (*estimate*: a third of the 40 ms period; range 0.2-0.5)
+MIN_PAUSE_FRACTION = 0.33
 PLOTS_EVERY = 10  # display steps between plot refreshes (2.5 Hz)
 MINIMAP_EVERY = 25  # display steps between minimap redraws (1 Hz)
 RECORDINGS_EVERY = 125  # display steps between re-listings of the recordings (5 s)
@@ -333,12 +337,19 @@ class Console:
                 self.step()
             except Exception:  # the display must never take the console down
                 log.exception("console display step failed")
-            delay = next_t - time.monotonic()
-            if delay < -self.period:  # fell behind (e.g. GC pause): do not burst
-                next_t = time.monotonic()
-                delay = 0.0
-            if delay > 0:
-                self._stop.wait(delay)
+            now = time.monotonic()
+            delay = next_t - now
+            pause = MIN_PAUSE_FRACTION * self.period
+            if delay < pause:
+                # behind (a slow step on a loaded machine): pause anyway and let the rate
+                # drop. viser sends nothing shared (the banner, the status) while the
+                # scene's atomic block is open: steps back to back left it open nearly
+                # all the time, and on a loaded 2-core machine a page showed PROPELLING
+                # for over 120 s after an emergency stop (a CI run). The control loop
+                # and the pages' callbacks get the interpreter in the pause too.
+                delay = pause
+                next_t = now + pause
+            self._stop.wait(delay)
 
     def step(self) -> None:
         """One display update: scene, then (less often) status text, plots, notifications."""

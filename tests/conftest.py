@@ -213,13 +213,12 @@ def _module_name(item) -> str:
 
 
 def pytest_collection_modifyitems(config, items):
-    # the first browser module first, the other browser modules last: ``make test``'s
-    # workers take modules in this order (xdist's --no-loadscope-reorder), so the other
-    # worker runs the rest beside the longest module (≈ 4-6 min) instead of it running
-    # alone at the end, and never two browser modules at once. With both browser modules
-    # first, each worker took one: three or four pages drew their 3-D views in software
-    # WebGL on the two cores at once (load average 15) and a CI run's second page had not
-    # connected after 120 s
+    # the first browser module first, the other browser modules last: under xdist
+    # (--no-loadscope-reorder: the workers take modules in this order) never two browser
+    # modules at once. (``make test`` runs them apart from the workers, alone: with both
+    # first, each worker took one, three or four pages drew their 3-D views in software
+    # WebGL on the two cores (load average 15), and beside the numerics a CI run's page
+    # had not shown a change after 120 s.)
     first = next((_module_name(it) for it in items if it.get_closest_marker("browser")), None)
     items.sort(key=lambda it: (1 if it.get_closest_marker("browser") is None
                                else 0 if _module_name(it) == first else 2))

@@ -1619,3 +1619,37 @@ def test_a_page_whose_connection_closed_is_no_longer_among_the_connected():
     assert "_websock_connection" in inspect.getsource(viser.ClientHandle.__init__)
     from viser.infra._async_message_buffer import AsyncMessageBuffer
     assert "self.done" in inspect.getsource(AsyncMessageBuffer)
+
+
+def test_the_display_loop_pauses_after_every_step_even_when_behind(console, monkeypatch):
+    """Console._run: a step slower than the display period is followed by a pause of at
+    least MIN_PAUSE_FRACTION of the period (not the next step at once): viser sends nothing
+    shared while the scene's atomic block is open, and the control loop and the pages'
+    callbacks need the interpreter too. The rate drops instead."""
+    import console.app as app
+
+    con, _ctl = console
+    waits: list[float] = []
+    steps = {"n": 0}
+
+    def slow_step() -> None:  # a step that always overruns (the clock moved on 2 periods)
+        steps["n"] += 1
+        clock["t"] += 2.0 * con.period
+
+    def wait(delay: float) -> bool:
+        waits.append(delay)
+        clock["t"] += delay
+        return len(waits) >= 5  # stop after five steps
+
+    clock = {"t": 100.0}
+    import types
+
+    # (console.app's own name for the time module: the server's threads keep the real one)
+    monkeypatch.setattr(app, "time", types.SimpleNamespace(monotonic=lambda: clock["t"]))
+    monkeypatch.setattr(con, "step", slow_step)
+    monkeypatch.setattr(con._stop, "wait", wait)
+    monkeypatch.setattr(con._stop, "is_set", lambda: len(waits) >= 5)
+    con._run()
+    assert steps["n"] == 5 and len(waits) == 5
+    assert all(w == pytest.approx(app.MIN_PAUSE_FRACTION * con.period) for w in waits)
+    assert 0.2 <= app.MIN_PAUSE_FRACTION <= 0.5
