@@ -99,6 +99,7 @@ def make_localizer(devices: Devices, selfcal_file: Path | None = None,
     m_capsule, m_actuator = magnet_moments(devices.world)
     positions = np.asarray(array.sensor_positions, dtype=float)
     kw: dict[str, Any] = {}
+    source = None
     if selfcal_file is not None and selfcal_file.exists():
 
         try:
@@ -107,9 +108,10 @@ def make_localizer(devices: Devices, selfcal_file: Path | None = None,
                                                           estimate_actuator=True,
                                                           path_sigma_m=PATH_SIGMA_M)
             log.info("self-calibration continued from %s", selfcal_file)
+            source = selfcal_file
         except (OSError, ValueError, KeyError) as e:  # another array, a damaged file
             log.warning("self-calibration %s not used (%s): starting afresh", selfcal_file, e)
-    return Localizer(
+    loc = Localizer(
         positions,
         calibration=getattr(array, "calibration", None),
         background=array_background(array),
@@ -123,6 +125,9 @@ def make_localizer(devices: Devices, selfcal_file: Path | None = None,
         path_sigma_m=PATH_SIGMA_M,
         **kw,
     )
+    #: the file this session's self-calibration continued from (None: afresh)
+    loc.self_calibration_source = source
+    return loc
 
 
 @dataclasses.dataclass
@@ -493,6 +498,14 @@ def _wire(cfg, devices, runner, controller, params, record, record_metadata, pro
     except BaseException:
         work.close()
         raise
+    source = getattr(localizer, "self_calibration_source", None)
+    if source is not None:
+        # a saved model the data disagree with (the magnet remounted, the array moved) is
+        # not relearnt if the capsule is never found with it (the fit's weights do not
+        # carry the actuator model's uncertainty): say so where the fault is read
+        ctl.find_hint = (f" (this session started from the self-calibration in {source}: "
+                         "if the magnet was remounted or the array moved, delete that file "
+                         "and Start again)")
     system = System(cfg, devices, localizer, ctl, run, offloads=work)
     system._on_close.append(work.close)
     if cal_file is not None:

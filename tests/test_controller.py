@@ -688,3 +688,16 @@ def test_the_force_limit_refuses_auto_a_step_that_would_raise_the_force_past_it(
     with pytest.raises(ValueError, match="force_limit.*20–1000 mN.*5.0"):
         c.submit(Command(CommandKind.AUTOPILOT, {"force_limit": 5.0}))
     assert c.tick().force_limit_N == pytest.approx(0.5)
+
+
+def test_not_finding_the_capsule_says_what_the_system_adds():
+    """FAULT after ``acquire_timeout`` without the capsule: the reason is "capsule not found
+    within … s" followed by the controller's ``find_hint`` (the system's: e.g. the saved
+    self-calibration the session started from)."""
+    c, *_rest, loc = make(ControllerConfig(acquire_ok_ticks=3, acquire_timeout=1.0))
+    loc.ok = False
+    c.find_hint = " (hint)"
+    c.submit(Command(CommandKind.START))
+    snap = run(c, 150)
+    assert snap.state == ControllerState.FAULT
+    assert snap.reason == "capsule not found within 1 s (hint)"

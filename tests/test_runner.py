@@ -338,6 +338,8 @@ def test_the_arrays_self_calibration_is_persisted_next_to_the_config_and_reused(
     path = selfcal_file(cfg)
     assert path == tmp_path / "bench.selfcal.npz" and not path.exists()
     with build_system(cfg, runner="fast") as system:
+        assert system.controller.find_hint == ""  # nothing saved yet: nothing to say
+        assert system.localizer.self_calibration_source is None
         system.controller.submit(Command(CommandKind.START, client="test"))
         system.runner.run(duration=8.0)
         learnt = system.localizer.self_calibration
@@ -355,6 +357,13 @@ def test_the_arrays_self_calibration_is_persisted_next_to_the_config_and_reused(
         np.testing.assert_allclose(start.gain, gain, atol=1e-12)
         assert start.estimate_actuator and start.actuator_scale == act[0]
         np.testing.assert_array_equal(start.actuator_offset, act[1])
+        # a "capsule not found" of this session names the file it started from
+        assert again.localizer.self_calibration_source == path
+        assert str(path) in again.controller.find_hint and "delete" in again.controller.find_hint
+    path.write_bytes(b"not a calibration")  # damaged: not used, so not named
+    with build_system(cfg, runner="fast") as fresh:
+        assert fresh.localizer.self_calibration_source is None
+        assert fresh.controller.find_hint == ""
     assert selfcal_file(load_config(None)) is None  # the built-in config persists nothing
 
 

@@ -237,6 +237,9 @@ class Controller:
         #: the clock of MagFrame.t_host (time.monotonic; a test may replace it)
         self.host_clock: Callable[[], float] = time.monotonic
         self._acquisition = Acquisition(cfg)  # ACQUIRING's phases (acquisition.py)
+        #: said after "capsule not found" (the system sets it: e.g. that the session started
+        #: from a saved self-calibration, which a remounted magnet or a moved array makes wrong)
+        self.find_hint = ""
         self._pose = OperatingPose(cfg)
         self._forces = ModelForces(cfg)
         self._limiter: PoseLimiter | None = None
@@ -556,7 +559,7 @@ class Controller:
             fault = self._acquisition.find(self._t, self._track.ok_run >= cfg.acquire_ok_ticks
                                            and self._track.position.value is not None)
             if fault:
-                self._fault(fault)
+                self._fault(fault + self.find_hint)
             elif not self._acquisition.finding:
                 self._track.holding = False
             return

@@ -224,6 +224,8 @@ class Localizer:
         self._axis = AxisEstimator(history_s)
         self._tracker = ConstantVelocityTracker(tracker_accel_psd) if track else None
         self.self_calibration = self._init_self_calibration(self_calibrate, self_calibration)
+        #: where ``self_calibration`` was loaded from (its caller says: a path), or None
+        self.self_calibration_source: object | None = None
         if self.self_calibration is not None and selfcal_solver is not None:
             self.self_calibration.use_solver(selfcal_solver)
         self.reset_session()
