@@ -12,8 +12,10 @@ Acknowledging an alarm whose condition persists keeps it on screen, marked ackno
 ended is removed. A condition that returns after that is a new alarm.
 
 Ordering (the banner, the Alarms panel): clinical before technical, then high before
-medium before low, then unacknowledged first, then newest first — so a technical alarm
-never crowds out a clinical one.
+medium before low, then unacknowledged first, then ongoing before ended (latched), then
+newest first — so a technical alarm never crowds out a clinical one, and an alarm whose
+condition has ended (still shown until acknowledged) never heads the banner above one that
+is still going on.
 
 Pure logic (no viser): :class:`AlarmManager` is fed the conditions present at each
 display step (:meth:`AlarmManager.update`) by console.status_view; console.alarm_view
@@ -118,7 +120,7 @@ class Alarm:
 
     def sort_key(self) -> tuple:
         return (not self.spec.clinical, -int(self.spec.priority), self.acknowledged,
-                -self.raised_at)
+                not self.active, -self.raised_at)
 
 
 @dataclass(frozen=True)

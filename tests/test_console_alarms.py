@@ -76,6 +76,22 @@ def test_clinical_alarms_come_before_technical_ones_then_by_priority():
     assert [a.code for a in m.alarms][:2] == ["uncommanded", "twist"]  # unacknowledged first
 
 
+def test_an_ongoing_alarm_comes_before_an_ended_one_of_its_rank():
+    """Of two unacknowledged high clinical alarms, the one whose condition is still on
+    heads the banner, though the ended one is newer (a CI screenshot had "HIGH (ended) ·
+    Capsule moving while not propelled" above the ongoing twist and force alarms)."""
+    clock = Clock()
+    m = AlarmManager(clock=clock)
+    m.update({"twist": Condition("+3.2 turns")})
+    clock.t += 1
+    m.update({"twist": Condition("+3.3 turns"), "uncommanded": Condition("1.1 mm/s")})
+    assert [a.code for a in m.alarms] == ["uncommanded", "twist"]  # both on: newest first
+    clock.t += 1
+    m.update({"twist": Condition("+3.4 turns")})  # the uncommanded motion ended
+    assert [(a.code, a.active) for a in m.alarms] == [("twist", True), ("uncommanded", False)]
+    assert "(ended)" in banner_line(m.alarms[1]) and "(ended)" not in banner_line(m.alarms[0])
+
+
 def test_every_alarm_has_a_priority_a_category_and_operator_advice():
     for code, spec in SPECS.items():
         assert spec.code == code and isinstance(spec.priority, Priority)
