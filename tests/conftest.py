@@ -213,15 +213,6 @@ def _module_name(item) -> str:
 
 
 def pytest_collection_modifyitems(config, items):
-    # the first browser module first, the other browser modules last: under xdist
-    # (--no-loadscope-reorder: the workers take modules in this order) never two browser
-    # modules at once. (``make test`` runs them apart from the workers, alone: with both
-    # first, each worker took one, three or four pages drew their 3-D views in software
-    # WebGL on the two cores (load average 15), and beside the numerics a CI run's page
-    # had not shown a change after 120 s.)
-    first = next((_module_name(it) for it in items if it.get_closest_marker("browser")), None)
-    items.sort(key=lambda it: (1 if it.get_closest_marker("browser") is None
-                               else 0 if _module_name(it) == first else 2))
     for item in items:
         module = _module_name(item)
         cls = item.cls.__name__ if item.cls is not None else ""

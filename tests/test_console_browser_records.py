@@ -1,8 +1,8 @@
 """The console's record and alarms in a real browser (Debian's chromium, headless,
-Playwright), apart from tests/test_console_browser.py so that ``make test``'s two workers
-share the browser tests (this module runs last, never beside the other one: tests/conftest.py's
-ordering): Reset world asks first and every world keeps its recording; the
-``rrma-bench alarms`` measurement with its screenshots at three window sizes."""
+Playwright), apart from tests/test_console_browser.py (``make test`` runs the browser
+modules alone, one after the other): Reset world asks first and every world keeps its
+recording; the ``rrma-bench alarms`` measurement with its screenshots at three window
+sizes."""
 
 from __future__ import annotations
 
